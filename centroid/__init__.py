@@ -1,0 +1,1 @@
+"""startrack.centroid"""

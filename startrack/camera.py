@@ -1,0 +1,215 @@
+"""Camera models: a thin, immutable wrapper around mrcal lens models.
+
+Conventions (DESIGN.md): pixel (x, y) with x to the right, y down, (0, 0) the
+centre of the top-left pixel; camera frame +z along the boresight, +x along
+image +x, +y along image +y. Projection and unprojection are mrcal's; files are
+mrcal ``.cameramodel``. The model is LENSMODEL_PINHOLE, or LENSMODEL_OPENCVn
+when distortion is present (intrinsics ``fx, fy, cx, cy, k1, k2, p1, p2[, k3 ...]``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import mrcal
+except ImportError as exc:  # pragma: no cover - install problem
+    raise ImportError("startrack needs mrcal: run scripts/setup.sh (Debian: apt-get install python3-mrcal)") from exc
+
+from startrack.io_util import atomic_path
+
+_OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8",
+                    12: "LENSMODEL_OPENCV12"}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """An intrinsic camera model (no extrinsics).
+
+    Attributes
+    ----------
+    lensmodel : str
+        mrcal lens model name, e.g. ``"LENSMODEL_PINHOLE"``.
+    intrinsics : (4 + n,) float64
+        ``fx, fy, cx, cy`` in px, then the lens model's distortion terms.
+    width_px, height_px : int
+        Imager size.
+    """
+
+    lensmodel: str
+    intrinsics: np.ndarray = field(repr=False)
+    width_px: int
+    height_px: int
+
+    def __post_init__(self):
+        intr = np.array(self.intrinsics, dtype=float).ravel()
+        try:
+            n = mrcal.lensmodel_num_params(self.lensmodel)
+        except Exception as exc:
+            raise ValueError(f"unknown mrcal lens model {self.lensmodel!r}") from exc
+        if intr.size != n:
+            raise ValueError(f"{self.lensmodel} takes {n} intrinsics, got {intr.size}")
+        if not np.all(np.isfinite(intr)):
+            raise ValueError(f"camera intrinsics must be finite, got {intr.tolist()}")
+        if intr[0] <= 0 or intr[1] <= 0:
+            raise ValueError(f"focal lengths fx, fy must be > 0 px, got {intr[0]}, {intr[1]}")
+        if int(self.width_px) < 2 or int(self.height_px) < 2:
+            raise ValueError(f"imager size must be at least 2x2 px, got {self.width_px}x{self.height_px}")
+        intr.setflags(write=False)
+        object.__setattr__(self, "intrinsics", intr)
+        object.__setattr__(self, "width_px", int(self.width_px))
+        object.__setattr__(self, "height_px", int(self.height_px))
+
+    # ---- construction -------------------------------------------------
+    @classmethod
+    def pinhole(cls, focal_length_px: float, width_px: int, height_px: int, cx_px: float | None = None,
+                cy_px: float | None = None, distortion=None, fy_px: float | None = None) -> "Camera":
+        """A pinhole camera, optionally with OPENCV distortion coefficients.
+
+        ``cx_px, cy_px`` default to the imager centre ((W-1)/2, (H-1)/2).
+        ``distortion`` is ``k1, k2, p1, p2[, k3[, k4, k5, k6]]`` (4, 5 or 8 numbers),
+        selecting LENSMODEL_OPENCV4/5/8.
+        """
+        cx = (width_px - 1) / 2.0 if cx_px is None else float(cx_px)
+        cy = (height_px - 1) / 2.0 if cy_px is None else float(cy_px)
+        fy = float(focal_length_px) if fy_px is None else float(fy_px)
+        intr = [float(focal_length_px), fy, cx, cy]
+        if distortion is None or len(distortion) == 0:
+            return cls("LENSMODEL_PINHOLE", np.array(intr), width_px, height_px)
+        dist = [float(d) for d in distortion]
+        if len(dist) not in _OPENCV_BY_NDIST:
+            raise ValueError(f"distortion takes 4, 5, 8 or 12 OPENCV coefficients, got {len(dist)}")
+        return cls(_OPENCV_BY_NDIST[len(dist)], np.array(intr + dist), width_px, height_px)
+
+    @classmethod
+    def from_mm(cls, focal_length_mm: float, pixel_pitch_mm: float, width_px: int, height_px: int,
+                **kwargs) -> "Camera":
+        """A pinhole camera from a focal length and pixel pitch in mm."""
+        if not (focal_length_mm > 0 and pixel_pitch_mm > 0):
+            raise ValueError(f"focal_length_mm and pixel_pitch_mm must be > 0, got {focal_length_mm}, {pixel_pitch_mm}")
+        return cls.pinhole(focal_length_mm / pixel_pitch_mm, width_px, height_px, **kwargs)
+
+    @classmethod
+    def read(cls, path) -> "Camera":
+        """Read an mrcal ``.cameramodel`` file."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"camera model file not found: {path}")
+        try:
+            m = mrcal.cameramodel(str(path))
+        except Exception as exc:
+            raise ValueError(f"{path}: not a readable mrcal .cameramodel file ({exc})") from exc
+        lensmodel, intr = m.intrinsics()
+        w, h = m.imagersize()
+        return cls(lensmodel, intr, int(w), int(h))
+
+    def write(self, path, note: str | None = None) -> None:
+        """Write an mrcal ``.cameramodel`` file atomically."""
+        m = mrcal.cameramodel(intrinsics=(self.lensmodel, np.array(self.intrinsics)),
+                              imagersize=np.array([self.width_px, self.height_px]),
+                              extrinsics_rt_fromref=np.zeros(6))
+        with atomic_path(path, suffix=".cameramodel") as tmp:
+            m.write(str(tmp), note=note)
+
+    def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> "Camera":
+        return replace(self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel)
+
+    # ---- properties ---------------------------------------------------
+    @property
+    def fx_px(self) -> float:
+        return float(self.intrinsics[0])
+
+    @property
+    def fy_px(self) -> float:
+        return float(self.intrinsics[1])
+
+    @property
+    def focal_length_px(self) -> float:
+        """Mean of fx and fy."""
+        return 0.5 * (self.fx_px + self.fy_px)
+
+    @property
+    def cx_px(self) -> float:
+        return float(self.intrinsics[2])
+
+    @property
+    def cy_px(self) -> float:
+        return float(self.intrinsics[3])
+
+    @property
+    def distortion(self) -> np.ndarray:
+        return np.array(self.intrinsics[4:])
+
+    @property
+    def is_pinhole(self) -> bool:
+        return self.lensmodel == "LENSMODEL_PINHOLE"
+
+    @property
+    def size_px(self) -> tuple[int, int]:
+        return self.width_px, self.height_px
+
+    @property
+    def center_px(self) -> tuple[float, float]:
+        """Centre of the imager, ((W-1)/2, (H-1)/2)."""
+        return (self.width_px - 1) / 2.0, (self.height_px - 1) / 2.0
+
+    # ---- geometry -----------------------------------------------------
+    def project(self, v_cam) -> np.ndarray:
+        """Pixel coordinates (..., 2) of camera-frame directions (..., 3). Points behind give NaN."""
+        v = np.asarray(v_cam, dtype=float)
+        q = mrcal.project(np.ascontiguousarray(v), self.lensmodel, np.array(self.intrinsics))
+        q = np.array(q, dtype=float)
+        q[v[..., 2] <= 0] = np.nan
+        return q
+
+    def unproject(self, q_px) -> np.ndarray:
+        """Unit camera-frame directions (..., 3) of pixel coordinates (..., 2)."""
+        q = np.ascontiguousarray(np.asarray(q_px, dtype=float))
+        if q.shape[-1] != 2:
+            raise ValueError(f"pixel coordinates must have shape (..., 2), got {q.shape}")
+        if q.size == 0:
+            return np.zeros(q.shape[:-1] + (3,))
+        return np.array(mrcal.unproject(q, self.lensmodel, np.array(self.intrinsics), normalize=True))
+
+    def in_image(self, q_px, margin_px: float = 0.0) -> np.ndarray:
+        """Boolean mask: pixel coordinates inside the imager (outer pixel edges), shrunk by ``margin_px``."""
+        q = np.asarray(q_px, dtype=float)
+        x, y = q[..., 0], q[..., 1]
+        with np.errstate(invalid="ignore"):
+            return ((x >= -0.5 + margin_px) & (x <= self.width_px - 0.5 - margin_px)
+                    & (y >= -0.5 + margin_px) & (y <= self.height_px - 0.5 - margin_px))
+
+    def corners_px(self) -> np.ndarray:
+        """The imager's four outer corners (4, 2)."""
+        w, h = self.width_px - 0.5, self.height_px - 0.5
+        return np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
+
+    def fov_deg(self) -> dict[str, float]:
+        """Field of view in degrees across the outer pixel edges: ``horizontal``, ``vertical``, ``diagonal``.
+
+        Horizontal/vertical are measured through the principal point's row/column;
+        diagonal is the largest corner-to-corner angle.
+        """
+        cx, cy = self.cx_px, self.cy_px
+        w, h = self.width_px - 0.5, self.height_px - 0.5
+        pts = np.array([[-0.5, cy], [w, cy], [cx, -0.5], [cx, h]])
+        v = self.unproject(pts)
+        c = self.unproject(self.corners_px())
+        ang = lambda a, b: float(np.degrees(np.arccos(np.clip(a @ b, -1, 1))))
+        return {"horizontal": ang(v[0], v[1]), "vertical": ang(v[2], v[3]),
+                "diagonal": max(ang(c[0], c[2]), ang(c[1], c[3]))}
+
+    def boresight_offset_px(self) -> tuple[float, float]:
+        """Principal point minus imager centre (px)."""
+        cx0, cy0 = self.center_px
+        return self.cx_px - cx0, self.cy_px - cy0
+
+    def pixel_scale_arcsec(self) -> float:
+        """Angular size of one pixel at the principal point (arcsec/px)."""
+        return float(np.degrees(1.0 / self.focal_length_px) * 3600.0)
+
+    def to_dict(self) -> dict:
+        return {"lensmodel": self.lensmodel, "intrinsics": [float(x) for x in self.intrinsics],
+                "width_px": self.width_px, "height_px": self.height_px}

@@ -110,8 +110,10 @@ def random_attitudes(rng: np.random.Generator, n: int) -> np.ndarray:
 # ---- error metrics ------------------------------------------------------
 def rotation_angle_rad(R) -> float:
     """Principal angle (rad) of a rotation matrix."""
-    c = (np.trace(np.asarray(R, float)) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    R = np.asarray(R, float)
+    c = (np.trace(R) - 1.0) / 2.0
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.arctan2(s, c))  # atan2 keeps precision near 0 and pi, where arccos loses it
 
 
 def attitude_error_deg(R_est, R_true) -> float:

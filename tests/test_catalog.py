@@ -1,0 +1,72 @@
+"""Hipparcos-2 catalogue: counts, known stars, proper motion, cache."""
+import numpy as np
+import pytest
+
+from startrack import catalog as cat
+from startrack.catalog import load_catalog, propagate_proper_motion, radec_to_vectors, vectors_to_radec
+
+
+def test_counts_at_magnitude_limits():
+    # Hipparcos-2 Hp magnitudes (DESIGN.md): 1,471 stars at Hp <= 5.0
+    assert len(load_catalog(5.0)) == 1471
+    assert len(load_catalog(6.0)) == 4559
+    assert len(load_catalog(-10.0)) == 0
+
+
+def test_brightest_first_and_unit_vectors():
+    c = load_catalog(5.0)
+    assert np.all(np.diff(c.mag) >= 0)
+    assert np.allclose(np.linalg.norm(c.vectors_icrs, axis=1), 1.0)
+    assert c.hip[0] == 32349  # Sirius is the brightest star in Hp
+
+
+@pytest.mark.parametrize("hip, ra_deg, dec_deg, tol_arcsec", [
+    # SIMBAD ICRS J2000 positions (epoch 2000)
+    (32349, 101.287155, -16.716116, 2.0),   # Sirius: large proper motion (-546, -1223 mas/yr)
+    (11767, 37.954561, 89.264109, 2.0),     # Polaris
+    (91262, 279.234735, 38.783689, 2.0),    # Vega
+])
+def test_known_star_positions_at_j2000(hip, ra_deg, dec_deg, tol_arcsec):
+    c = load_catalog(3.0, epoch_jyear=2000.0)
+    i = c.index_of(hip)
+    ref = radec_to_vectors(np.radians(ra_deg), np.radians(dec_deg))
+    sep = np.degrees(np.arccos(np.clip(ref @ c.vectors_icrs[i], -1, 1))) * 3600
+    assert sep < tol_arcsec
+
+
+def test_proper_motion_is_applied():
+    # Sirius moves ~1.34 arcsec/yr: between J1991.25 and J2025 about 45 arcsec
+    a = load_catalog(0.0, epoch_jyear=1991.25)
+    b = load_catalog(0.0, epoch_jyear=2025.0)
+    i = a.index_of(32349)
+    sep = np.degrees(np.arccos(a.vectors_icrs[i] @ b.vectors_icrs[i])) * 3600
+    assert 44.0 < sep < 46.0
+
+
+def test_propagate_zero_motion_and_roundtrip():
+    ra = np.array([0.1, 3.0, 6.0]); dec = np.array([-1.2, 0.0, 1.3])
+    r2, d2 = propagate_proper_motion(ra, dec, np.zeros(3), np.zeros(3), 50.0)
+    assert np.allclose(r2, ra) and np.allclose(d2, dec)
+    r3, d3 = vectors_to_radec(radec_to_vectors(ra, dec))
+    assert np.allclose(r3, ra) and np.allclose(d3, dec)
+
+
+def test_corrupt_cache_is_rebuilt(tmp_path, monkeypatch):
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    first = cat.load_raw_catalog()
+    files = list(tmp_path.glob("hip2-*.npz"))
+    assert len(files) == 1
+    files[0].write_bytes(b"not a zip file")
+    again = cat.load_raw_catalog()
+    assert np.array_equal(first["hip"], again["hip"])
+    with np.load(files[0]) as z:  # rewritten, valid
+        assert z["hip"].shape == first["hip"].shape
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="mag_limit"):
+        load_catalog(float("nan"))
+    with pytest.raises(ValueError, match="epoch"):
+        load_catalog(5.0, epoch_jyear=20.0)
+    with pytest.raises(KeyError, match="HIP 1 "):
+        load_catalog(2.0).index_of(1)

@@ -1,0 +1,139 @@
+"""Interstellar and dihedral angles of spherical star triangles (paper, Appendix A).
+
+For unit vectors ``b_A, b_B, b_C`` the interstellar angles are the sides
+``a = ∠(b_B, b_C)``, ``b = ∠(b_A, b_C)``, ``c = ∠(b_A, b_B)`` (Eq. 4) and the
+dihedral angles ``A, B, C`` are the spherical triangle's vertex angles: ``A``
+is the angle at ``b_A`` between the great circles towards ``b_B`` and ``b_C``.
+
+The paper computes one vertex angle by the spherical law of cosines (Eq. 5) and
+the other two by the sine rule (Eq. 6), which cannot tell ``x`` from ``π - x``
+and so is wrong for an angle above 90° (:func:`dihedral_angles_sine_rule`
+reproduces it, for comparison only). :func:`dihedral_angles` is unambiguous and
+well conditioned everywhere: with the tangent vectors at ``b_A``,
+``t_B = b_B - (b_A·b_B) b_A`` and ``t_C = b_C - (b_A·b_C) b_A``,
+
+    cos A ∝ t_B·t_C = b_B·b_C - (b_A·b_B)(b_A·b_C)
+    sin A ∝ |t_B × t_C| = |b_A·(b_B × b_C)|
+
+so ``A = atan2(|det|, b_B·b_C - (b_A·b_B)(b_A·b_C))``, and the same ``|det|``
+(the triple product) serves all three vertices. No arccos near ±1, no division.
+
+All functions broadcast over leading dimensions: inputs ``(..., 3)``, outputs
+``(..., 3)`` (or ``(...)`` for the triple product). Angles are in radians.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _as_vectors(*vs):
+    out = [np.asarray(v, dtype=float) for v in vs]
+    for v in out:
+        if v.shape[-1:] != (3,):
+            raise ValueError(f"star vectors must have shape (..., 3), got {v.shape}")
+    return out
+
+
+def _dot(u, v):
+    return np.einsum("...i,...i->...", u, v)
+
+
+def triple_product(b_A, b_B, b_C) -> np.ndarray:
+    """``b_A · (b_B × b_C)``, the handedness of the ordered triangle (A, B, C).
+
+    Positive when A → B → C runs counter-clockwise seen from outside the
+    sphere. Rotations keep its sign; a mirror image flips it.
+    """
+    b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
+    return _dot(b_A, np.cross(b_B, b_C))
+
+
+def interstellar_angles(b_A, b_B, b_C) -> np.ndarray:
+    """Sides ``(a, b, c)`` (..., 3) of the triangle, radians (Eq. 4, via atan2 for accuracy).
+
+    ``a`` is opposite ``A`` (between ``b_B`` and ``b_C``), and so on.
+    """
+    b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
+
+    def ang(u, v):
+        return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), _dot(u, v))
+
+    return np.stack([ang(b_B, b_C), ang(b_A, b_C), ang(b_A, b_B)], axis=-1)
+
+
+def dihedral_angles(b_A, b_B, b_C) -> np.ndarray:
+    """Vertex (dihedral) angles ``(A, B, C)`` (..., 3) in radians, in ``[0, π]``.
+
+    Exact for any non-degenerate triangle, including obtuse angles. The inputs
+    need to be unit vectors (the formulas use their dot products as cosines).
+
+    Parameters
+    ----------
+    b_A, b_B, b_C : (..., 3) array_like
+        Unit vectors of the three stars.
+
+    Returns
+    -------
+    (..., 3) ndarray
+        ``A`` at ``b_A``, ``B`` at ``b_B``, ``C`` at ``b_C``.
+    """
+    b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
+    cos_a, cos_b, cos_c = _dot(b_B, b_C), _dot(b_A, b_C), _dot(b_A, b_B)
+    s = np.abs(_dot(b_A, np.cross(b_B, b_C)))
+    return np.stack([np.arctan2(s, cos_a - cos_b * cos_c),
+                     np.arctan2(s, cos_b - cos_a * cos_c),
+                     np.arctan2(s, cos_c - cos_a * cos_b)], axis=-1)
+
+
+def dihedral_angles_from_sides(a, b, c) -> np.ndarray:
+    """Vertex angles from the three sides by the spherical law of cosines (Eq. 5 for every vertex).
+
+    Unambiguous (arccos covers [0, π]) but less accurate than
+    :func:`dihedral_angles` for very small or very flat triangles.
+    """
+    a, b, c = (np.asarray(x, float) for x in (a, b, c))
+    ca, cb, cc = np.cos(a), np.cos(b), np.cos(c)
+    sa, sb, sc = np.sin(a), np.sin(b), np.sin(c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        A = np.arccos(np.clip((ca - cb * cc) / (sb * sc), -1.0, 1.0))
+        B = np.arccos(np.clip((cb - ca * cc) / (sa * sc), -1.0, 1.0))
+        C = np.arccos(np.clip((cc - ca * cb) / (sa * sb), -1.0, 1.0))
+    return np.stack([A, B, C], axis=-1)
+
+
+def dihedral_angles_sine_rule(b_A, b_B, b_C) -> np.ndarray:
+    """The paper's shortcut (Eq. 5 for the angle opposite the smallest side, Eq. 6 for the others).
+
+    Kept to document its ambiguity: ``arcsin`` returns at most π/2, so an
+    obtuse angle ``x`` that is not opposite the smallest side comes out as
+    ``π - x``. Do not use it for identification.
+    """
+    sides = interstellar_angles(b_A, b_B, b_C)
+    exact = dihedral_angles_from_sides(sides[..., 0], sides[..., 1], sides[..., 2])
+    smallest = np.argmin(sides, axis=-1)
+    first = np.take_along_axis(exact, smallest[..., None], axis=-1)[..., 0]
+    s_first = np.take_along_axis(sides, smallest[..., None], axis=-1)[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sin(first) / np.sin(s_first)
+        out = np.arcsin(np.clip(ratio[..., None] * np.sin(sides), -1.0, 1.0))
+    np.put_along_axis(out, smallest[..., None], first[..., None], axis=-1)
+    return out
+
+
+def sorted_dihedral_angles(b_A, b_B, b_C) -> tuple[np.ndarray, np.ndarray]:
+    """Dihedral angles sorted ascending and the vertex order that sorts them.
+
+    Returns
+    -------
+    angles : (..., 3) ndarray
+        Smallest, middle, largest vertex angle (radians).
+    order : (..., 3) int ndarray
+        ``order[..., m]`` is the vertex (0 = A, 1 = B, 2 = C) of the m-th angle.
+    """
+    ang = dihedral_angles(b_A, b_B, b_C)
+    order = np.argsort(ang, axis=-1, kind="stable")
+    return np.take_along_axis(ang, order, axis=-1), order
+
+
+__all__ = ["dihedral_angles", "dihedral_angles_from_sides", "dihedral_angles_sine_rule",
+           "interstellar_angles", "sorted_dihedral_angles", "triple_product"]

@@ -1,0 +1,249 @@
+"""The n-dimensional k-vector (Arnas, Leake & Mortari 2020) for orthogonal range searching.
+
+A k-vector is kept for every dimension ``d`` of an ``(M, n)`` data set: the
+permutation ``order[d]`` that sorts column ``d`` and, on an evenly spaced grid
+``z_i = lo_d + i h_d`` (``i = 0..B``, the straight line of Mortari's k-vector
+through the extreme values), the counts ``kv[d][i] = #{values < z_i}``. For a
+box ``[lo, hi]`` the sorted positions of the values inside ``[lo_d, hi_d]``
+lie within ``kv[d][floor((lo_d - z_0)/h)] .. kv[d][floor((hi_d - z_0)/h) + 1]``,
+found in O(1), and the width of that window is an O(1) upper bound on the
+number of candidates of dimension ``d``. A query takes the dimension with the
+smallest window and checks only its elements against every bound.
+
+The query loops are compiled with numba. Indices returned are rows of the
+data, in ascending order of the chosen dimension's values (not row order).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _window(kv, z0, inv_h, nb, lo, hi):
+    """Sorted-position window [start, stop) containing every value in [lo, hi]."""
+    if hi < lo:
+        return 0, 0
+    a = (lo - z0) * inv_h
+    b = (hi - z0) * inv_h
+    if b < 0.0 or a > nb:
+        return 0, 0
+    # one grid cell of slack on each side absorbs rounding between build and query
+    ia = 0 if a < 1.0 else int(a) - 1
+    ib = nb + 1 if b >= nb - 1 else int(b) + 2
+    return kv[ia], kv[ib]
+
+
+@numba.njit(cache=True, nogil=True)
+def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
+    nd = lo.shape[0]
+    best, bstart, bstop = -1, 0, 0
+    for d in range(nd):
+        s, e = _window(kvs[d], z0s[d], inv_hs[d], nb, lo[d], hi[d])
+        if best < 0 or e - s < bstop - bstart:
+            best, bstart, bstop = d, s, e
+    return best, bstart, bstop
+
+
+@numba.njit(cache=True, nogil=True)
+def _inside(data, row, lo, hi):
+    for d in range(lo.shape[0]):
+        v = data[row, d]
+        if v < lo[d] or v > hi[d]:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_many(data, orders, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
+    """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
+    m = los.shape[0]
+    counts = np.zeros(m, np.int64)
+    for q in range(m):
+        lo = los[q]
+        hi = his[q]
+        d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+        order = orders[d]
+        c = 0
+        for p in range(s, e):
+            row = order[p]
+            if _inside(data, row, lo, hi):
+                if c < max_keep:
+                    first[q, c] = row
+                c += 1
+        counts[q] = c
+    return counts
+
+
+@numba.njit(cache=True, nogil=True)
+def _query_many(data, orders, kvs, z0s, inv_hs, nb, los, his):
+    """All rows inside each box, as CSR ``(offsets, rows)``."""
+    m = los.shape[0]
+    first = np.empty((m, 1), np.int64)
+    counts = _count_many(data, orders, kvs, z0s, inv_hs, nb, los, his, 0, first)
+    offsets = np.zeros(m + 1, np.int64)
+    for q in range(m):
+        offsets[q + 1] = offsets[q] + counts[q]
+    rows = np.empty(offsets[m], np.int64)
+    for q in range(m):
+        lo = los[q]
+        hi = his[q]
+        d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+        order = orders[d]
+        w = offsets[q]
+        for p in range(s, e):
+            row = order[p]
+            if _inside(data, row, lo, hi):
+                rows[w] = row
+                w += 1
+    return offsets, rows
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
+    m, nd = los.shape
+    out = np.empty((m, nd), np.int64)
+    for q in range(m):
+        for d in range(nd):
+            s, e = _window(kvs[d], z0s[d], inv_hs[d], nb, los[q, d], his[q, d])
+            out[q, d] = e - s
+    return out
+
+
+@dataclass(frozen=True)
+class NDKVector:
+    """An n-dimensional k-vector over the rows of ``data`` (M, n).
+
+    Build with :meth:`build` (or :meth:`from_arrays` for stored arrays).
+
+    Attributes
+    ----------
+    data : (M, n) float64
+        The points (C-contiguous).
+    orders : (n, M) int64
+        ``orders[d]`` sorts ``data[:, d]`` ascending.
+    kvs : (n, B + 2) int64
+        k-vector counts per dimension on ``B + 1`` grid points (plus a final ``M``).
+    z0, inv_h : (n,) float64
+        Grid origin and inverse spacing per dimension.
+    """
+
+    data: np.ndarray
+    orders: np.ndarray
+    kvs: np.ndarray
+    z0: np.ndarray
+    inv_h: np.ndarray
+
+    @property
+    def n_bins(self) -> int:
+        return int(self.kvs.shape[1] - 2)
+
+    @property
+    def ndim(self) -> int:
+        return int(self.data.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.data.shape[0])
+
+    @classmethod
+    def build(cls, data, n_bins: int | None = None, orders=None) -> "NDKVector":
+        """Sort each dimension and build its k-vector.
+
+        Parameters
+        ----------
+        data : (M, n) array_like
+            Finite values.
+        n_bins : int, optional
+            Grid intervals per dimension (default ``M``, as in Mortari's k-vector).
+        orders : (n, M) array_like, optional
+            Precomputed sorting permutations (e.g. from a cache).
+        """
+        data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
+        if data.ndim != 2 or data.shape[1] < 1:
+            raise ValueError(f"data must be (M, n) with n >= 1, got shape {data.shape}")
+        if not np.all(np.isfinite(data)):
+            raise ValueError("data must be finite (NaN or inf found)")
+        m, nd = data.shape
+        nb = max(1, int(n_bins if n_bins is not None else m))
+        if orders is None:
+            orders = np.stack([np.argsort(data[:, d], kind="stable") for d in range(nd)]) if m else \
+                np.zeros((nd, 0), np.int64)
+        orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
+        if orders.shape != (nd, m):
+            raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
+        kvs = np.empty((nd, nb + 2), np.int64)
+        z0 = np.zeros(nd)
+        inv_h = np.ones(nd)
+        for d in range(nd):
+            s = data[orders[d], d]
+            if m:
+                lo, hi = float(s[0]), float(s[-1])
+                span = hi - lo
+                # widen by a few ulps so that both extremes fall strictly inside the grid
+                pad = 4 * np.finfo(float).eps * max(abs(lo), abs(hi), 1.0)
+                lo -= pad
+                span += 2 * pad
+                z0[d], inv_h[d] = lo, nb / span
+                grid = lo + np.arange(nb + 1) * (span / nb)
+                kvs[d, :nb + 1] = np.searchsorted(s, grid, side="left")
+            else:
+                kvs[d, :nb + 1] = 0
+            kvs[d, nb + 1] = m
+        return cls(data, orders, kvs, z0, inv_h)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays that :meth:`from_arrays` takes back (for an on-disk cache)."""
+        return {"ndkv_orders": self.orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
+
+    @classmethod
+    def from_arrays(cls, data, arrays: dict) -> "NDKVector":
+        data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
+        out = cls(data, np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
+                  np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
+                  np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float))
+        nd, m = out.orders.shape
+        if data.shape != (m, nd) or out.kvs.shape[0] != nd or out.kvs[0, -1] != m:
+            raise ValueError("stored n-dimensional k-vector arrays do not match the data")
+        return out
+
+    # ---- queries --------------------------------------------------------
+    def _boxes(self, lo, hi):
+        lo = np.atleast_2d(np.asarray(lo, dtype=np.float64))
+        hi = np.atleast_2d(np.asarray(hi, dtype=np.float64))
+        if lo.shape != hi.shape or lo.shape[1] != self.ndim:
+            raise ValueError(f"box bounds must be (n,) or (Q, n) with n = {self.ndim}, got {lo.shape} and {hi.shape}")
+        return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+
+    def query(self, lo, hi) -> np.ndarray:
+        """Rows with ``lo <= data <= hi`` in every dimension (one box, bounds (n,))."""
+        offsets, rows = self.query_many(lo, hi)
+        if offsets.size != 2:
+            raise ValueError("query takes a single box; use query_many for several")
+        return rows
+
+    def query_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+        """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
+        lo, hi = self._boxes(lo, hi)
+        return _query_many(self.data, self.orders, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
+
+    def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Number of rows in each box and the first ``max_keep`` of them (-1 padded).
+
+        Returns ``(counts (Q,), rows (Q, max_keep))``. This is what a uniqueness
+        test needs: ``counts == 1`` and ``rows[:, 0]``.
+        """
+        lo, hi = self._boxes(lo, hi)
+        first = np.full((lo.shape[0], max(1, int(max_keep))), -1, np.int64)
+        counts = _count_many(self.data, self.orders, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi,
+                             int(max_keep), first)
+        return counts, first
+
+    def window_sizes(self, lo, hi) -> np.ndarray:
+        """The O(1) per-dimension candidate counts (Q, n) (upper bounds of the true counts)."""
+        lo, hi = self._boxes(lo, hi)
+        return _window_sizes(self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
+
+
+__all__ = ["NDKVector"]

@@ -1,0 +1,199 @@
+"""The non-dimensional database of NDSIA (paper Section 2.1, Table 1).
+
+Every triangle of catalogue stars whose three sides are at most ``fov_rad``
+(use the camera's *diagonal* field of view, see DESIGN.md), with its three
+dihedral angles sorted ascending and its stars in the matching order:
+
+=========  ==========================================================
+``angles_rad`` (M, 3)   smallest, middle, largest dihedral angle (rad)
+``stars`` (M, 3)        catalogue rows of the stars at those vertices
+=========  ==========================================================
+
+plus an :class:`~startrack.identify.ndkv.NDKVector` over ``angles_rad`` for
+the orthogonal range searches.
+
+Build: ``scipy.spatial.cKDTree.query_pairs`` gives every pair closer than the
+FOV; triangles ``i < j < k`` are the pairs ``(i, j)`` extended by each upper
+neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted-key
+membership test with ``np.searchsorted``). Everything is vectorised and the
+result is cached on disk (:mod:`startrack.identify.cache`), keyed by the
+catalogue's content, the FOV and :data:`FORMAT_VERSION`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from startrack.catalog import Catalog, catalog_key
+from startrack.identify.cache import cached_arrays
+from startrack.identify.dihedral import dihedral_angles
+from startrack.identify.ndkv import NDKVector
+
+FORMAT_VERSION = 1
+_CHUNK = 1 << 21  # triangle candidates processed per block (bounds the memory of the build)
+
+
+@dataclass(frozen=True)
+class TriangleDatabase:
+    """The non-dimensional (dihedral-angle) star-triangle database.
+
+    Attributes
+    ----------
+    catalog : Catalog
+        The stars the rows of ``stars`` refer to.
+    fov_rad : float
+        Largest side (interstellar angle) of the triangles kept, radians.
+    angles_rad : (M, 3) float64
+        Dihedral angles sorted ascending per triangle (Table 1 rows 1-3).
+    stars : (M, 3) int32
+        Catalogue rows of the vertices in the order of ``angles_rad`` (rows 4-6).
+    ndkv : NDKVector
+        Range-search structure over ``angles_rad``.
+    build_seconds : float
+        Time to build (0 when loaded from the cache).
+    """
+
+    catalog: Catalog
+    fov_rad: float
+    angles_rad: np.ndarray
+    stars: np.ndarray
+    ndkv: NDKVector = field(repr=False)
+    build_seconds: float = 0.0
+    from_cache: bool = False
+
+    def __len__(self) -> int:
+        return int(self.stars.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the table itself (angles + stars), as the paper's 99.46 MB counts it."""
+        return int(self.angles_rad.nbytes + self.stars.nbytes)
+
+    @property
+    def nbytes_total(self) -> int:
+        """Bytes including the n-dimensional k-vector."""
+        k = self.ndkv
+        return self.nbytes + int(k.orders.nbytes + k.kvs.nbytes + k.z0.nbytes + k.inv_h.nbytes)
+
+    def hip(self, rows) -> np.ndarray:
+        """HIP numbers of database triangle rows (..., 3)."""
+        return self.catalog.hip[self.stars[np.asarray(rows)]]
+
+
+def neighbour_pairs(vectors, max_angle_rad: float) -> np.ndarray:
+    """All pairs ``(i, j)``, ``i < j``, of unit vectors at most ``max_angle_rad`` apart, sorted (P, 2) int64."""
+    v = np.asarray(vectors, float)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vectors must be (N, 3), got {v.shape}")
+    if not (0.0 < max_angle_rad < np.pi):
+        raise ValueError(f"max_angle_rad must be in (0, π), got {max_angle_rad}")
+    chord = 2.0 * np.sin(max_angle_rad / 2.0)
+    pairs = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int64)
+    if pairs.size == 0:
+        return np.zeros((0, 2), np.int64)
+    pairs.sort(axis=1)
+    # the chord test is exact up to rounding: re-check with the angle itself
+    cosang = np.einsum("ij,ij->i", v[pairs[:, 0]], v[pairs[:, 1]])
+    pairs = pairs[cosang >= np.cos(max_angle_rad)]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def triangles_from_pairs(pairs, n_vertices: int) -> np.ndarray:
+    """Every triangle ``(i, j, k)``, ``i < j < k``, all of whose sides are in ``pairs`` (T, 3) int64.
+
+    ``pairs`` must hold each pair once as ``(low, high)``.
+    """
+    pairs = np.asarray(pairs, np.int64)
+    n = int(n_vertices)
+    if pairs.size == 0:
+        return np.zeros((0, 3), np.int64)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    # upper adjacency of each vertex: pairs (j, k) with j < k, as CSR over the sorted pairs
+    start = np.searchsorted(pairs[:, 0], np.arange(n + 1))
+    deg = np.diff(start)
+    # candidates: pair (i, j) extended by every k in the upper adjacency of j
+    n_cand = deg[pairs[:, 1]]
+    out = []
+    total = int(n_cand.sum())
+    csum = np.concatenate([[0], np.cumsum(n_cand)])
+    p0 = 0
+    while p0 < pairs.shape[0]:
+        p1 = int(np.searchsorted(csum, csum[p0] + _CHUNK, side="right")) - 1
+        p1 = max(p1, p0 + 1)
+        blk = np.arange(p0, p1)
+        cnt = n_cand[blk]
+        rep = np.repeat(blk, cnt)
+        # position within j's upper adjacency for each candidate
+        within = np.arange(rep.size) - np.repeat(csum[blk] - csum[p0], cnt)
+        i = pairs[rep, 0]
+        j = pairs[rep, 1]
+        k = pairs[start[j] + within, 1]
+        cand = i * n + k
+        pos = np.searchsorted(keys, cand)
+        pos[pos >= keys.size] = keys.size - 1
+        hit = keys[pos] == cand
+        out.append(np.column_stack([i[hit], j[hit], k[hit]]))
+        p0 = p1
+    del total
+    return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
+
+
+def _build_arrays(vectors, fov_rad: float) -> dict[str, np.ndarray]:
+    pairs = neighbour_pairs(vectors, fov_rad)
+    tri = triangles_from_pairs(pairs, vectors.shape[0])
+    ang = dihedral_angles(vectors[tri[:, 0]], vectors[tri[:, 1]], vectors[tri[:, 2]])
+    order = np.argsort(ang, axis=1, kind="stable")
+    ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
+    stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
+    ndkv = NDKVector.build(ang)
+    return {"angles_rad": ang, "stars": stars, "n_pairs": np.int64(pairs.shape[0]), **ndkv.arrays()}
+
+
+def build_triangle_database(catalog: Catalog, fov_rad: float, *, use_cache: bool = True) -> TriangleDatabase:
+    """Build (or load from the on-disk cache) the non-dimensional database of ``catalog``.
+
+    Parameters
+    ----------
+    catalog : Catalog
+        Stars to use (magnitude limit already applied).
+    fov_rad : float
+        Largest triangle side in radians: the camera's diagonal FOV,
+        e.g. ``np.radians(camera.fov_deg()["diagonal"])``.
+    use_cache : bool
+        Read and write the cache (``$STARTRACK_CACHE_DIR``).
+    """
+    fov_rad = float(fov_rad)
+    if not (0.0 < fov_rad < np.pi / 2):
+        raise ValueError(f"fov_rad must be in (0, π/2) radians, got {fov_rad!r}")
+    if len(catalog) < 3:
+        raise ValueError(f"the catalogue has {len(catalog)} stars; a triangle database needs at least 3")
+    vectors = np.asarray(catalog.vectors_icrs, float)
+    key = {"catalog": catalog_key(catalog), "n_stars": len(catalog), "fov_rad": fov_rad}
+    built = {}
+
+    def build():
+        t0 = time.perf_counter()
+        arrays = _build_arrays(vectors, fov_rad)
+        built["seconds"] = time.perf_counter() - t0
+        return arrays
+
+    def validate(a):
+        m = a["angles_rad"].shape[0]
+        return (a["angles_rad"].shape == (m, 3) and a["stars"].shape == (m, 3)
+                and (m == 0 or int(a["stars"].max()) < len(catalog)) and a["ndkv_orders"].shape == (3, m))
+
+    arrays = cached_arrays("ndsia-triangles", key, build, version=FORMAT_VERSION, validate=validate,
+                           use_cache=use_cache)
+    ang = np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64)
+    ndkv = NDKVector.from_arrays(ang, arrays)
+    return TriangleDatabase(catalog=catalog, fov_rad=fov_rad, angles_rad=ang,
+                            stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32), ndkv=ndkv,
+                            build_seconds=built.get("seconds", 0.0), from_cache="seconds" not in built)
+
+
+__all__ = ["TriangleDatabase", "build_triangle_database", "neighbour_pairs", "triangles_from_pairs",
+           "FORMAT_VERSION"]

@@ -1,0 +1,72 @@
+"""n-dimensional k-vector: orthogonal range searches against brute force."""
+import numpy as np
+import pytest
+
+from startrack.identify.ndkv import NDKVector
+
+
+def _brute(data, lo, hi):
+    return np.flatnonzero(np.all((data >= lo) & (data <= hi), axis=1))
+
+
+@pytest.mark.parametrize("dist", ["uniform", "clustered", "ties"])
+def test_random_3d_boxes_match_brute_force(dist):
+    rng = np.random.default_rng(10)
+    m = 20000
+    if dist == "uniform":
+        data = rng.uniform(-1, 1, (m, 3))
+    elif dist == "clustered":
+        data = np.concatenate([rng.normal(0, 0.01, (m // 2, 3)), rng.exponential(1.0, (m - m // 2, 3))])
+    else:  # many exact ties, and box edges falling exactly on values
+        data = rng.integers(0, 50, (m, 3)).astype(float) / 7.0
+    kv = NDKVector.build(data)
+    q = 300
+    centre = data[rng.integers(0, m, q)] + rng.normal(0, 0.02, (q, 3))
+    half = rng.uniform(0.0, 0.2, (q, 3))
+    lo, hi = centre - half, centre + half
+    if dist == "ties":
+        lo, hi = np.round(lo * 7) / 7, np.round(hi * 7) / 7
+    offsets, rows = kv.query_many(lo, hi)
+    counts, first = kv.count_many(lo, hi, max_keep=2)
+    sizes = kv.window_sizes(lo, hi)
+    for t in range(q):
+        want = _brute(data, lo[t], hi[t])
+        got = np.sort(rows[offsets[t]:offsets[t + 1]])
+        np.testing.assert_array_equal(got, want)
+        assert counts[t] == want.size
+        assert set(first[t][first[t] >= 0]) <= set(want) and np.sum(first[t] >= 0) == min(2, want.size)
+        # the O(1) counts are upper bounds per dimension
+        for d in range(3):
+            assert sizes[t, d] >= np.count_nonzero((data[:, d] >= lo[t, d]) & (data[:, d] <= hi[t, d]))
+    np.testing.assert_array_equal(np.sort(kv.query(lo[0], hi[0])), _brute(data, lo[0], hi[0]))
+
+
+def test_boxes_outside_empty_and_everything():
+    rng = np.random.default_rng(11)
+    data = rng.uniform(0, 1, (1000, 2))
+    kv = NDKVector.build(data, n_bins=17)
+    assert kv.query([2, 2], [3, 3]).size == 0
+    assert kv.query([-3, -3], [-2, -2]).size == 0
+    assert kv.query([0.5, 0.5], [0.4, 0.6]).size == 0  # inverted bounds
+    np.testing.assert_array_equal(np.sort(kv.query([-1, -1], [2, 2])), np.arange(1000))
+    # a box exactly on the extreme values
+    lo, hi = data.min(axis=0), data.max(axis=0)
+    np.testing.assert_array_equal(np.sort(kv.query(lo, hi)), np.arange(1000))
+
+
+def test_round_trip_through_arrays_and_bad_input():
+    rng = np.random.default_rng(12)
+    data = rng.uniform(0, 1, (500, 3))
+    kv = NDKVector.build(data)
+    kv2 = NDKVector.from_arrays(data, kv.arrays())
+    np.testing.assert_array_equal(np.sort(kv2.query([0.1] * 3, [0.6] * 3)), _brute(data, [0.1] * 3, [0.6] * 3))
+    with pytest.raises(ValueError, match="finite"):
+        NDKVector.build(np.array([[0.0, np.nan]]))
+    with pytest.raises(ValueError, match=r"\(M, n\)"):
+        NDKVector.build(np.zeros(5))
+    with pytest.raises(ValueError, match="box bounds"):
+        kv.query([0, 0], [1, 1])
+    with pytest.raises(ValueError, match="do not match"):
+        NDKVector.from_arrays(data[:10], kv.arrays())
+    empty = NDKVector.build(np.zeros((0, 3)))
+    assert empty.query([0, 0, 0], [1, 1, 1]).size == 0

@@ -1,0 +1,227 @@
+"""Render star-tracker frames of a scene: stars, false stars, background, hot pixels, sensor noise.
+
+One frame (see startrack.scene for the parameters):
+
+1. the catalogue stars (Hp <= render_mag_limit) whose true direction falls on
+   the imager of the *actual* camera, at mid-exposure attitude ``R_cam_icrs``;
+2. their flux ``zero_point_photons_per_s * quantum_efficiency * 10**(-0.4 mag) * exposure_s``
+   electrons, spread by the pixel-integrated Gaussian PSF (startrack.render.psf)
+   along the path the body rate sweeps (startrack.render.motion);
+3. false stars ("spikes"): U[0, max_count] point sources, uniform on the
+   imager, magnitude uniform in the scene's spike range, not smeared;
+4. sky background (optionally a linear gradient), dark current, hot pixels;
+5. the detector (startrack.render.sensor): Poisson shot noise, full well,
+   read noise, gain, bias, bit depth.
+
+Random draws, in order, come from the one generator given: spikes (count,
+positions, magnitudes), then the pixel noise. ``frame_rng(seed, i)`` is the
+generator of frame ``i`` of a scene, so frames are independent of how many are
+made; ``frame_attitude`` draws frame ``i``'s attitude from it first.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from startrack.attitude import (R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R,
+                                random_attitudes)
+from startrack.render.motion import smear_steps, smeared_positions
+from startrack.render.psf import accumulate, psf_stamps
+from startrack.render.sensor import ConstantLevelSampler, SensorModel, sample_adu
+from startrack.render.vectors import stars_in_view
+
+
+def frame_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of frame ``index`` of a scene with seed ``seed``."""
+    return np.random.default_rng([int(seed), int(index)])
+
+
+def frame_attitude(scene, index: int, rng: np.random.Generator) -> np.ndarray:
+    """``R_cam_icrs`` of frame ``index``: uniform random (drawn from ``rng``) or the scene's fixed list."""
+    a = scene.attitude
+    if a.mode == "fixed":
+        k = int(index) % len(a.ra_deg)
+        return R_from_radec_roll(a.ra_deg[k], a.dec_deg[k], a.roll_deg[k])
+    return random_attitudes(rng, 1)[0]
+
+
+def star_flux_e(mag, scene) -> np.ndarray:
+    """Electrons collected over the exposure from stars of Hp magnitude ``mag``."""
+    s = scene.sensor
+    return s.zero_point_photons_per_s * s.quantum_efficiency * s.exposure_s * 10.0 ** (-0.4 * np.asarray(mag, float))
+
+
+def hot_pixel_positions(scene) -> np.ndarray:
+    """Flat indices (row * W + col) of the scene's hot pixels, fixed by ``hot_pixel_seed``."""
+    s, c = scene.sensor, scene.camera
+    n = int(s.hot_pixel_count)
+    npx = c.width_px * c.height_px
+    if n > npx:
+        raise ValueError(f"{scene.source}: [sensor] hot_pixel_count = {n} exceeds the {npx} pixels of the imager")
+    if n == 0:
+        return np.zeros(0, np.int64)
+    return np.sort(np.random.default_rng(s.hot_pixel_seed).choice(npx, size=n, replace=False)).astype(np.int64)
+
+
+def background_rate_e_per_s(scene) -> np.ndarray | float:
+    """Sky + dark rate per pixel (e/s): a float when flat, else a (H, W) map."""
+    b, c = scene.background, scene.camera
+    base = b.sky_e_per_s
+    gx, gy = b.gradient_fraction
+    dark = scene.sensor.dark_current_e_per_s
+    if (gx == 0 and gy == 0) or base == 0:
+        return float(base + dark)
+    x = np.arange(c.width_px) / (c.width_px - 1) - 0.5
+    y = np.arange(c.height_px) / (c.height_px - 1) - 0.5
+    return base * (1.0 + gx * x[None, :] + gy * y[:, None]) + dark
+
+
+@dataclass
+class RenderedFrame:
+    """One rendered frame: the image (H, W) uint16 in ADU and its truth (see :meth:`Renderer.render`)."""
+
+    image: np.ndarray
+    truth: dict = field(repr=False)
+
+
+class Renderer:
+    """Renders frames of one scene; holds what frames share (catalogue, cameras, noise tables).
+
+    Parameters
+    ----------
+    scene : startrack.scene.Scene
+    catalog : startrack.catalog.Catalog, optional
+        Stars to draw; default the scene's catalogue at ``render_mag_limit``.
+    """
+
+    def __init__(self, scene, catalog=None):
+        self.scene = scene
+        self.catalog = scene.load_catalog(render=True) if catalog is None else catalog
+        self.nominal = scene.nominal_camera()
+        self.actual = scene.actual_camera()
+        s = scene.sensor
+        self.sensor = SensorModel(read_noise_e=s.read_noise_e, gain_e_per_adu=s.gain_e_per_adu,
+                                  bias_adu=s.bias_adu, bit_depth=s.bit_depth, full_well_e=s.full_well_e)
+        self.hot_pixels = hot_pixel_positions(scene)
+        rate = background_rate_e_per_s(scene)
+        self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))
+        self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) \
+            else None
+        self.rate_rad_per_s = np.radians(np.asarray(scene.motion.angular_rate_deg_per_s, float))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.actual.height_px, self.actual.width_px
+
+    def signal_e(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None):
+        """Noise-free signal of the stars and spikes: sparse (flat index, electrons) and the truth lists.
+
+        ``n_spikes`` fixes the number of spikes; default U[0, max_count] from ``rng``.
+        """
+        sc = self.scene
+        W, H = self.actual.width_px, self.actual.height_px
+        R = np.asarray(R_cam_icrs, float)
+        rows, v, px = stars_in_view(self.catalog, R, self.actual)
+        mag = self.catalog.mag[rows]
+        flux = star_flux_e(mag, sc)
+        sigma = sc.optics.psf_sigma_px
+        n_steps = smear_steps(self.actual, v, self.rate_rad_per_s, sc.sensor.exposure_s, sigma)
+        if n_steps > 1:
+            path = smeared_positions(self.actual, v, self.rate_rad_per_s, sc.sensor.exposure_s, n_steps)
+            fs, vs = psf_stamps(path[..., 0].ravel(), path[..., 1].ravel(), np.tile(flux / n_steps, n_steps),
+                                sigma, W, H)
+        else:
+            fs, vs = psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H)
+
+        n = int(rng.integers(0, sc.false_stars.max_count + 1)) if n_spikes is None else int(n_spikes)
+        sx = rng.uniform(-0.5, W - 0.5, n)
+        sy = rng.uniform(-0.5, H - 0.5, n)
+        lo, hi = sc.spike_mag_range
+        smag = rng.uniform(lo, hi, n)
+        sflux = star_flux_e(smag, sc)
+        if n:
+            f2, v2 = psf_stamps(sx, sy, sflux, sc.spike_sigma_px, W, H)
+            fs, vs = np.concatenate([fs, f2]), np.concatenate([vs, v2])
+        idx, val = accumulate(fs, vs)
+        stars = [{"hip": int(h), "x": float(p[0]), "y": float(p[1]), "mag": float(m), "flux_e": float(f)}
+                 for h, p, m, f in zip(self.catalog.hip[rows], px, mag, flux)]
+        spikes = [{"x": float(x), "y": float(y), "mag": float(m), "flux_e": float(f)}
+                  for x, y, m, f in zip(sx, sy, smag, sflux)]
+        return idx, val, stars, spikes
+
+    def expose(self, signal_index, signal_e, rng: np.random.Generator) -> np.ndarray:
+        """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU."""
+        H, W = self.shape
+        t = self.scene.sensor.exposure_s
+        hot_e = self.scene.sensor.hot_pixel_e_per_s * t
+        if self._sampler is None:  # spatially varying background: every pixel drawn exactly
+            lam = np.array(self.background_e, float).reshape(-1)
+            np.add.at(lam, signal_index, signal_e)
+            lam[self.hot_pixels] += hot_e
+            return sample_adu(lam, self.sensor, rng).reshape(H, W)
+        img = self._sampler.sample(H * W, rng)
+        if len(self.hot_pixels):
+            idx = np.union1d(signal_index, self.hot_pixels)
+            sig = np.zeros(idx.size)
+            sig[np.searchsorted(idx, signal_index)] = signal_e
+            sig[np.searchsorted(idx, self.hot_pixels)] += hot_e
+        else:
+            idx, sig = signal_index, signal_e
+        if idx.size:
+            img[idx] = sample_adu(self.background_e + sig, self.sensor, rng)
+        return img.reshape(H, W)
+
+    def render(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None,
+               frame_index: int | None = None) -> RenderedFrame:
+        """Render one frame at attitude ``R_cam_icrs`` (ICRS → camera, at mid-exposure).
+
+        Returns
+        -------
+        RenderedFrame
+            ``image``: (H, W) uint16, ADU. ``truth``: a JSON-ready dict with
+            ``R_cam_icrs`` (3×3 list), ``quaternion_wxyz``, ``ra_deg``, ``dec_deg``,
+            ``roll_deg`` (boresight, tetra3 roll), ``stars`` (every rendered
+            catalogue star, brightest first: ``hip``, ``x``, ``y`` (px, actual
+            camera, mid-exposure), ``mag``, ``flux_e`` (expected electrons)),
+            ``spikes`` (``x``, ``y``, ``mag``, ``flux_e``), ``hot_pixels``
+            (``x``, ``y``), and ``frame``, ``scene``, ``image_shape``.
+        """
+        R = np.asarray(R_cam_icrs, float)
+        idx, val, stars, spikes = self.signal_e(R, rng, n_spikes)
+        image = self.expose(idx, val, rng)
+        ra, dec, roll = radec_roll_from_R(R)
+        W = self.actual.width_px
+        truth = {
+            "frame": None if frame_index is None else int(frame_index),
+            "scene": self.scene.name,
+            "image_shape": [int(image.shape[0]), int(image.shape[1])],
+            "R_cam_icrs": R.tolist(),
+            "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
+            "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
+            "stars": stars,
+            "spikes": spikes,
+            "hot_pixels": [{"x": int(i % W), "y": int(i // W)} for i in self.hot_pixels],
+        }
+        return RenderedFrame(image=image, truth=truth)
+
+    def render_index(self, index: int, seed: int | None = None) -> RenderedFrame:
+        """Frame ``index`` of the scene: its generator ``frame_rng(seed, index)``, attitude, then render."""
+        rng = frame_rng(self.scene.frames.seed if seed is None else seed, index)
+        R = frame_attitude(self.scene, index, rng)
+        return self.render(R, rng, frame_index=index)
+
+
+def render_frame(scene, R_cam_icrs, rng: np.random.Generator, catalog=None,
+                 n_spikes: int | None = None) -> tuple[np.ndarray, dict]:
+    """Render one frame of ``scene``: ``(image uint16 (H, W), truth dict)``; see :meth:`Renderer.render`.
+
+    For many frames build one :class:`Renderer` and call its ``render`` (it
+    loads the catalogue and noise tables once).
+    """
+    fr = Renderer(scene, catalog).render(R_cam_icrs, rng, n_spikes=n_spikes)
+    return fr.image, fr.truth
+
+
+__all__ = ["Renderer", "RenderedFrame", "render_frame", "frame_rng", "frame_attitude", "star_flux_e",
+           "hot_pixel_positions", "background_rate_e_per_s"]

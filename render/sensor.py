@@ -1,0 +1,149 @@
+"""Detector model: photon/shot noise, dark current, read noise, gain, bit depth, saturation.
+
+The model of one pixel whose expected charge is λ electrons (signal + sky +
+dark current, over the exposure)::
+
+    charge = min(Poisson(λ), full_well_e)                  # shot noise, full-well saturation
+    v      = charge + N(0, read_noise_e²)                   # read noise
+    adu    = clip(floor(v / gain_e_per_adu + bias_adu + ½), 0, 2**bit_depth - 1)   # ADC
+
+Two samplers draw from exactly this model:
+
+* :func:`sample_adu` for any array of λ (numpy's Poisson and normal draws);
+* :class:`ConstantLevelSampler` for the many pixels that share one λ (a
+  star-free frame with a flat sky): it computes the model's ADU distribution
+  once and draws from it by inverse CDF with a 2**16-entry table refined to
+  32-bit resolution, about ten times faster than Poisson + normal draws.
+  Pixels with other λ (stars, hot pixels) are drawn with :func:`sample_adu`;
+  the sum of independent Poisson variables is Poisson, so splitting the frame
+  this way changes nothing in the model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+from scipy.stats import poisson
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Read-out parameters (the [sensor] section of a scene, without the photometry)."""
+
+    read_noise_e: float = 10.0
+    gain_e_per_adu: float = 5.0
+    bias_adu: float = 100.0
+    bit_depth: int = 12
+    full_well_e: float = 20000.0
+
+    def __post_init__(self):
+        if not (self.read_noise_e >= 0 and self.gain_e_per_adu > 0 and self.bias_adu >= 0
+                and 1 <= self.bit_depth <= 16 and self.full_well_e > 0):
+            raise ValueError(f"invalid sensor parameters: {self}")
+
+    @property
+    def max_adu(self) -> int:
+        return (1 << int(self.bit_depth)) - 1
+
+    def electrons_to_adu(self, charge_e) -> np.ndarray:
+        """Noise-free ADC of a charge (electrons), with the full-well and ADC clips."""
+        c = np.minimum(np.asarray(charge_e, float), self.full_well_e)
+        return np.clip(np.floor(c / self.gain_e_per_adu + self.bias_adu + 0.5), 0, self.max_adu)
+
+
+def sample_adu(lam_e, sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
+    """Draw ADU values (uint16, shape of ``lam_e``) for expected charges ``lam_e`` (electrons)."""
+    lam = np.asarray(lam_e, float)
+    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise ValueError("expected charges must be finite and >= 0")
+    charge = np.minimum(rng.poisson(lam), sensor.full_well_e).astype(float)
+    if sensor.read_noise_e > 0:
+        charge += sensor.read_noise_e * rng.standard_normal(lam.shape)
+    adu = np.floor(charge / sensor.gain_e_per_adu + sensor.bias_adu + 0.5)
+    return np.clip(adu, 0, sensor.max_adu).astype(np.uint16)
+
+
+def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
+    """The exact ADU distribution of a pixel with expected charge ``lam_e``.
+
+    Returns
+    -------
+    adu : (K,) int64
+        Consecutive ADU values.
+    pmf : (K,) float64
+        Their probabilities (sum 1 up to ~1e-15; tails beyond 12σ are dropped).
+    """
+    lam = float(lam_e)
+    if not (lam >= 0 and np.isfinite(lam)):
+        raise ValueError(f"expected charge must be finite and >= 0, got {lam_e!r}")
+    spread = 12.0 * np.sqrt(lam) + 12.0
+    c = np.arange(max(0, int(np.floor(lam - spread))), int(np.ceil(lam + spread)) + 1)
+    pc = poisson.pmf(c, lam)
+    fw = sensor.full_well_e
+    if c[-1] >= fw:  # charges at or above the full well are read as full_well_e
+        above = c >= fw
+        charge = np.concatenate([c[~above].astype(float), [fw]])
+        pc = np.concatenate([pc[~above], [pc[above].sum() + poisson.sf(c[-1], lam)]])
+    else:
+        charge = c.astype(float)
+    g, b, sr = sensor.gain_e_per_adu, sensor.bias_adu, sensor.read_noise_e
+    lo = np.floor((charge.min() - 12 * sr) / g + b + 0.5)
+    hi = np.floor((charge.max() + 12 * sr) / g + b + 0.5)
+    lo, hi = int(np.clip(lo, 0, sensor.max_adu)), int(np.clip(hi, 0, sensor.max_adu))
+    adu = np.arange(lo, hi + 1)
+    if sr == 0:
+        a = np.clip(np.floor(charge / g + b + 0.5), 0, sensor.max_adu).astype(np.int64)
+        pmf = np.bincount(a - lo, weights=pc, minlength=adu.size)
+    else:
+        # P(adu = a | charge) = Φ((g(a + ½ - b) - charge)/σ) - Φ((g(a - ½ - b) - charge)/σ)
+        edges = g * (np.arange(lo, hi + 2) - 0.5 - b)
+        cdf = ndtr((edges[None, :] - charge[:, None]) / sr)
+        cdf[:, 0] = 0.0  # the lowest ADU takes everything below (the ADC clip, or a tail < 1e-30)
+        cdf[:, -1] = 1.0  # the highest takes everything above
+        pmf = pc @ np.diff(cdf, axis=1)
+    pmf = np.clip(pmf, 0.0, None)
+    return adu.astype(np.int64), pmf / pmf.sum()
+
+
+class ConstantLevelSampler:
+    """Fast exact draws of ADU values for pixels that all have expected charge ``lam_e``.
+
+    Inverse-CDF sampling with 32-bit uniform integers: the top 16 bits index a
+    table that settles almost every draw; the few draws whose table slot spans
+    a CDF step are settled by a binary search on the full 32 bits.
+    """
+
+    def __init__(self, lam_e: float, sensor: SensorModel):
+        adu, pmf = adu_distribution(lam_e, sensor)
+        self.lam_e = float(lam_e)
+        self.adu = adu.astype(np.uint16)
+        cdf = np.cumsum(pmf)[:-1]
+        # draw u in [0, 2^32): value index = #thresholds <= u
+        self._thresholds = np.round(cdf * 2.0 ** 32).astype(np.uint64)
+        slots = np.arange(1 << 16, dtype=np.uint64) << np.uint64(16)
+        first = np.searchsorted(self._thresholds, slots, side="right")
+        last = np.searchsorted(self._thresholds, slots + np.uint64(0xFFFF), side="right")
+        self._table = self.adu[first]
+        self._ambiguous = first != last
+
+    def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
+        """ADU values (uint16) of the given shape."""
+        u = rng.integers(0, 1 << 32, size=shape, dtype=np.uint32)
+        slot = u >> np.uint32(16)
+        out = self._table[slot].reshape(-1)
+        amb = np.flatnonzero(self._ambiguous[slot])
+        if amb.size:
+            uu = u.reshape(-1)[amb].astype(np.uint64)
+            out[amb] = self.adu[np.searchsorted(self._thresholds, uu, side="right")]
+        return out.reshape(shape)
+
+
+def expected_adu_moments(lam_e: float, sensor: SensorModel) -> tuple[float, float]:
+    """Mean and variance of the ADU of a pixel with expected charge ``lam_e`` (from the exact distribution)."""
+    adu, pmf = adu_distribution(lam_e, sensor)
+    mean = float(pmf @ adu)
+    return mean, float(pmf @ (adu - mean) ** 2)
+
+
+__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler", "expected_adu_moments"]

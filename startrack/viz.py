@@ -1,0 +1,175 @@
+"""rerun logging shared by every command (``--rrd FILE.rrd`` or ``--rerun``).
+
+Usage::
+
+    from startrack import viz
+    v = viz.init("startrack simulate", rrd="out.rrd")     # or spawn=True, or viz.disabled()
+    v.set_frame(3)                                          # the "frame" sequence timeline
+    v.log_image("frame/image", image)
+    v.log_points("frame/stars", xy_px, labels=["HIP 32349", ...])
+    v.log_attitude("frame/attitude", R_cam_icrs)
+    v.close()
+
+A disabled :class:`Viz` accepts every call and does nothing, so callers never
+test whether logging is on. Pixel positions are given in startrack's
+convention ((0, 0) the centre of the top-left pixel) and shifted by +0.5 px
+for rerun, whose pixel centres are at half-integers, so that points sit on the
+image where they belong.
+
+Works with rerun-sdk 0.23 and later: it uses only ``RecordingStream`` with
+``save``/``spawn``/``set_time(timeline, sequence=...)``/``log`` and the
+archetypes ``Image``, ``Points2D``, ``TextDocument``, ``Scalars`` (``Scalar``
+before 0.23).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from startrack.attitude import quaternion_from_matrix, radec_roll_from_R
+
+FRAME_TIMELINE = "frame"
+RERUN_PIXEL_OFFSET = 0.5
+
+
+class Viz:
+    """A rerun recording, or a no-op when ``recording`` is None."""
+
+    def __init__(self, recording=None, rrd_path: Path | None = None):
+        self.rec = recording
+        self.rrd_path = rrd_path
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None
+
+    def set_frame(self, index: int) -> None:
+        """Set the ``frame`` sequence time of what is logged next."""
+        if self.rec is not None:
+            self.rec.set_time(FRAME_TIMELINE, sequence=int(index))
+
+    def log_image(self, path: str, image) -> None:
+        """Log an image (H, W) or (H, W, 3) of any integer or float dtype, as is."""
+        if self.rec is not None:
+            import rerun as rr
+            self.rec.log(path, rr.Image(np.ascontiguousarray(image)))
+
+    def log_points(self, path: str, xy_px, labels=None, colors=None, radii=None, show_labels=None) -> None:
+        """Log 2-D points (N, 2) in startrack pixel coordinates, with optional labels and colours.
+
+        ``colors`` is one RGB(A) triple for all points or (N, 3|4) uint8; ``radii``
+        is in px (a scalar or (N,)).
+        """
+        if self.rec is None:
+            return
+        import rerun as rr
+        xy = np.asarray(xy_px, float).reshape(-1, 2) + RERUN_PIXEL_OFFSET
+        kw = {}
+        if labels is not None:
+            kw["labels"] = [str(s) for s in labels]
+        if colors is not None:
+            c = np.asarray(colors, np.uint8)
+            kw["colors"] = np.broadcast_to(c, (len(xy), c.shape[-1])) if c.ndim == 1 else c
+        if radii is not None:
+            kw["radii"] = np.broadcast_to(np.asarray(radii, np.float32), (len(xy),))
+        if show_labels is not None:
+            kw["show_labels"] = bool(show_labels)
+        self.rec.log(path, rr.Points2D(xy, **kw))
+
+    def log_text(self, path: str, text: str, markdown: bool = False) -> None:
+        if self.rec is not None:
+            import rerun as rr
+            self.rec.log(path, rr.TextDocument(text, media_type="text/markdown" if markdown else "text/plain"))
+
+    def log_scalar(self, path: str, value: float) -> None:
+        """Log one number on a time series (``Scalars`` in rerun >= 0.23, ``Scalar`` before)."""
+        if self.rec is None:
+            return
+        import rerun as rr
+        arch = rr.Scalars(float(value)) if hasattr(rr, "Scalars") else rr.Scalar(float(value))
+        self.rec.log(path, arch)
+
+    def log_attitude(self, path: str, R_cam_icrs, label: str = "attitude") -> None:
+        """Log an attitude: a text panel (RA/Dec/roll, quaternion, matrix) and ra/dec/roll time series."""
+        if self.rec is None:
+            return
+        R = np.asarray(R_cam_icrs, float)
+        ra, dec, roll = radec_roll_from_R(R)
+        q = quaternion_from_matrix(R)
+        text = (f"{label}\nRA {ra:.6f} deg  Dec {dec:+.6f} deg  roll {roll:.6f} deg\n"
+                f"q_wxyz [{q[0]:.9f}, {q[1]:.9f}, {q[2]:.9f}, {q[3]:.9f}]\nR_cam_icrs\n"
+                + "\n".join("  " + "  ".join(f"{x:+.9f}" for x in row) for row in R))
+        self.log_text(f"{path}/text", text)
+        for name, val in (("ra_deg", ra), ("dec_deg", dec), ("roll_deg", roll)):
+            self.log_scalar(f"{path}/{name}", val)
+
+    def close(self) -> None:
+        """Flush and finish the recording (the .rrd file is complete afterwards)."""
+        if self.rec is not None:
+            try:
+                self.rec.flush()
+            finally:
+                self.rec.disconnect()
+            self.rec = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def disabled() -> Viz:
+    """A Viz that logs nothing."""
+    return Viz(None)
+
+
+def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = None) -> Viz:
+    """Start a recording named ``name``: saved to ``rrd`` (a path), or streamed to a spawned viewer.
+
+    With neither, returns a disabled Viz. ``recording_id`` makes the recording id
+    deterministic (default: rerun picks one).
+    """
+    if rrd is None and not spawn:
+        return disabled()
+    import rerun as rr
+    kw = {"recording_id": recording_id} if recording_id else {}
+    rec = rr.RecordingStream(name, **kw)
+    path = None
+    if rrd is not None:
+        path = Path(rrd)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(path))
+    else:
+        rec.spawn()
+    return Viz(rec, path)
+
+
+def from_args(args, name: str) -> Viz:
+    """The Viz that a command's ``--rrd FILE`` / ``--rerun`` options ask for (startrack.cli.add_viz_options)."""
+    return init(name, rrd=getattr(args, "rrd", None), spawn=bool(getattr(args, "rerun", False)))
+
+
+def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> None:
+    """Log a rendered frame: the image, true stars labelled with HIP numbers, spikes, hot pixels, attitude."""
+    if not v.enabled:
+        return
+    v.set_frame(index)
+    v.log_image(f"{prefix}/image", image)
+    stars = truth.get("stars", [])
+    v.log_points(f"{prefix}/image/stars", [[s["x"], s["y"]] for s in stars],
+                 labels=[f"HIP {s['hip']}" for s in stars], colors=[80, 220, 80], radii=4.0)
+    spikes = truth.get("spikes", [])
+    v.log_points(f"{prefix}/image/spikes", [[s["x"], s["y"]] for s in spikes],
+                 labels=["spike"] * len(spikes), colors=[240, 70, 70], radii=4.0)
+    hot = truth.get("hot_pixels", [])
+    if hot:
+        v.log_points(f"{prefix}/image/hot_pixels", [[h["x"], h["y"]] for h in hot], colors=[240, 200, 40],
+                     radii=2.0)
+    v.log_attitude(f"{prefix}/attitude", truth["R_cam_icrs"], label="true attitude (ICRS -> camera)")
+    v.log_scalar(f"{prefix}/n_stars", len(stars))
+    v.log_scalar(f"{prefix}/n_spikes", len(spikes))
+
+
+__all__ = ["Viz", "init", "disabled", "from_args", "log_frame", "FRAME_TIMELINE"]

@@ -1,0 +1,274 @@
+"""Renderer properties against independent truth: PSF flux, positions, noise model, saturation, seeds,
+motion smear, and the paper's vector-level model (Eq. 2-3)."""
+import numpy as np
+import pytest
+
+from startrack.attitude import R_from_radec_roll, random_attitudes
+from startrack.camera import Camera
+from startrack.render import Renderer, frame_rng
+from startrack.render.psf import psf_stamps, render_psf
+from startrack.render.sensor import ConstantLevelSampler, SensorModel, adu_distribution, sample_adu
+from startrack.render.vectors import observe_vectors
+from startrack.scene import load_scene, parse_scene
+
+SMALL = """
+[camera]
+width_px = 256
+height_px = 256
+focal_length_px = 700.0
+[optics]
+psf_sigma_px = 1.2
+[catalog]
+mag_limit = 6.0
+[sensor]
+read_noise_e = 8.0
+dark_current_e_per_s = 10.0
+full_well_e = 20000.0
+[background]
+sky_e_per_s = 20.0
+[frames]
+count = 3
+seed = 11
+"""
+
+
+def small_scene(extra="", **sections):
+    """The small test scene, with extra TOML (new sections) and overrides of existing ones."""
+    s = parse_scene(SMALL + extra, "small")
+    for name, values in sections.items():
+        s = s.with_section(name, **values)
+    return s
+
+
+BLANK = {"catalog": {"mag_limit": -2.0}}  # no star is that bright: a blank sky
+
+
+# ---- PSF ----------------------------------------------------------------------
+@pytest.mark.parametrize("sigma", [0.4, 1.0, 2.5])
+def test_psf_conserves_flux_and_matches_brute_force_integration(sigma):
+    rng = np.random.default_rng(1)
+    x, y = 30 + rng.random(5), 40 + rng.random(5)
+    flux = rng.uniform(100, 1e4, 5)
+    img = render_psf(x, y, flux, sigma, 80, 80)
+    assert img.sum() == pytest.approx(flux.sum(), rel=1e-5)
+    # brute force: integrate the Gaussian over each pixel on a 40x40 sub-grid
+    one = render_psf(x[:1], y[:1], [1.0], sigma, 80, 80)
+    n = 40
+    sub = (np.arange(n) + 0.5) / n - 0.5
+    cols, rows = np.arange(24, 38), np.arange(34, 48)
+    gx = (cols[:, None] + sub[None, :]).ravel()
+    gy = (rows[:, None] + sub[None, :]).ravel()
+    g = np.exp(-((gy[:, None] - y[0]) ** 2 + (gx[None, :] - x[0]) ** 2) / (2 * sigma ** 2)) / (2 * np.pi * sigma ** 2)
+    brute = g.reshape(len(rows), n, len(cols), n).sum(axis=(1, 3)) / n ** 2
+    np.testing.assert_allclose(one[34:48, 24:38], brute, atol=2e-3 * brute.max())
+
+
+def test_psf_drops_flux_off_the_edge():
+    img = render_psf([-0.5], [10.0], [1000.0], 1.0, 20, 20)
+    assert img.sum() == pytest.approx(500.0, rel=1e-4)  # a source on the outer edge keeps half its flux
+    flat, val = psf_stamps([100.0], [100.0], [1.0], 1.0, 20, 20)
+    assert flat.size == 0
+
+
+# ---- sensor model ---------------------------------------------------------------
+def test_adu_distribution_matches_independent_moments():
+    s = SensorModel(read_noise_e=8.0, gain_e_per_adu=2.0, bias_adu=50.0, bit_depth=12, full_well_e=1e5)
+    for lam in (0.0, 3.0, 40.0, 900.0):
+        adu, pmf = adu_distribution(lam, s)
+        mean, var = pmf @ adu, pmf @ (adu - pmf @ adu) ** 2
+        # Poisson + Gaussian read noise, then rounding to the ADU grid (Sheppard: + 1/12)
+        assert mean == pytest.approx(50.0 + lam / 2.0, abs=1e-3)
+        assert var == pytest.approx((lam + 64.0) / 4.0 + 1 / 12, rel=2e-3)
+
+
+def test_fast_sampler_draws_the_same_distribution_as_direct_draws():
+    s = SensorModel(read_noise_e=3.0, gain_e_per_adu=1.5, bias_adu=20.0)
+    lam = 7.5
+    rng = np.random.default_rng(5)
+    fast = ConstantLevelSampler(lam, s).sample(400_000, rng).astype(int)
+    slow = sample_adu(np.full(400_000, lam), s, rng).astype(int)
+    adu, pmf = adu_distribution(lam, s)
+    for draws in (fast, slow):
+        hist = np.bincount(draws - adu[0], minlength=adu.size)[: adu.size]
+        expected = pmf * draws.size
+        ok = expected > 20
+        chi2 = np.sum((hist[ok] - expected[ok]) ** 2 / expected[ok])
+        assert chi2 < ok.sum() + 6 * np.sqrt(2 * ok.sum())  # chi-square within ~6 sigma of its mean
+
+
+def test_blank_frame_noise_mean_and_variance_match_the_model():
+    sc = small_scene(**BLANK)
+    r = Renderer(sc)
+    assert len(r.catalog) == 0
+    img = r.render(np.eye(3), np.random.default_rng(3), n_spikes=0).image.astype(float)
+    s = sc.sensor
+    lam = (sc.background.sky_e_per_s + s.dark_current_e_per_s) * s.exposure_s
+    mean = s.bias_adu + lam / s.gain_e_per_adu
+    var = (lam + s.read_noise_e ** 2) / s.gain_e_per_adu ** 2 + 1 / 12
+    n = img.size
+    assert img.mean() == pytest.approx(mean, abs=5 * np.sqrt(var / n))
+    assert img.var() == pytest.approx(var, rel=5 * np.sqrt(2 / n) + 0.01)
+    # the exact per-pixel path (a background gradient): mean level and slope as modelled
+    g = sc.with_section("background", sky_e_per_s=200.0, gradient_fraction=[1.0, 0.0])
+    img2 = Renderer(g).render(np.eye(3), np.random.default_rng(3), n_spikes=0).image.astype(float)
+    lam2 = (200.0 + s.dark_current_e_per_s) * s.exposure_s
+    var2 = (lam2 + s.read_noise_e ** 2) / s.gain_e_per_adu ** 2 + 1 / 12
+    assert img2.mean() == pytest.approx(s.bias_adu + lam2 / s.gain_e_per_adu, abs=5 * np.sqrt(var2 / n))
+    left, right = img2[:, :40].mean(), img2[:, -40:].mean()
+    slope_adu = 200.0 * s.exposure_s * 1.0 / s.gain_e_per_adu  # across the full width
+    assert right - left == pytest.approx(slope_adu * (255 - 39 - 0) / 255, rel=0.05)
+
+
+def test_saturation_clips_at_full_well_and_at_the_adc():
+    s = SensorModel(read_noise_e=0.0, gain_e_per_adu=4.0, bias_adu=100.0, bit_depth=12, full_well_e=10000.0)
+    adu = sample_adu(np.array([1e6, 5e4, 100.0]), s, np.random.default_rng(0))
+    assert adu[0] == adu[1] == 10000 / 4 + 100  # full well: 2600 ADU, below the 12-bit ADC limit
+    s2 = SensorModel(read_noise_e=5.0, gain_e_per_adu=1.0, bias_adu=100.0, bit_depth=12, full_well_e=1e5)
+    adu2 = sample_adu(np.full(1000, 9e4), s2, np.random.default_rng(0))
+    assert np.all(adu2 == 4095)  # ADC clip
+    # in a rendered frame, a very bright star's core sits at the full-well level
+    sc = small_scene().with_section("sensor", read_noise_e=0.0, full_well_e=5000.0, gain_e_per_adu=5.0,
+                                    zero_point_photons_per_s=1e9)
+    fr = Renderer(sc).render_index(0)
+    assert fr.image.max() == 5000 / 5 + 100
+    assert np.sum(fr.image == fr.image.max()) > 4
+
+
+# ---- stars in the image -----------------------------------------------------------
+def test_brightest_pixel_of_isolated_stars_is_within_one_pixel_of_truth():
+    sc = small_scene("[false_stars]\nmax_count = 0\n")
+    r = Renderer(sc)
+    checked = 0
+    for i in range(6):
+        fr = r.render(random_attitudes(frame_rng(4, i), 1)[0], frame_rng(5, i))
+        stars = fr.truth["stars"]
+        xy = np.array([[s["x"], s["y"]] for s in stars]).reshape(-1, 2)
+        for k, st in enumerate(stars):
+            d = np.hypot(*(xy - xy[k]).T)
+            isolated = np.all((d > 12) | (np.arange(len(stars)) == k))
+            inside = 6 <= st["x"] <= 249 and 6 <= st["y"] <= 249
+            if not (isolated and inside and st["flux_e"] > 3000):
+                continue
+            cx, cy = int(round(st["x"])), int(round(st["y"]))
+            win = fr.image[cy - 5:cy + 6, cx - 5:cx + 6]
+            jy, jx = np.unravel_index(np.argmax(win), win.shape)
+            assert np.hypot(cx - 5 + jx - st["x"], cy - 5 + jy - st["y"]) <= 1.0
+            checked += 1
+    assert checked >= 5
+
+
+def test_truth_lists_match_the_catalogue_and_the_actual_camera():
+    sc = small_scene("[perturbation]\ndelta_f_fraction = -0.02\ndelta_x_px = 3.0\ndelta_y_px = -4.0\n")
+    r = Renderer(sc)
+    R = R_from_radec_roll(83.8, -5.4, 30.0)  # Orion's belt
+    fr = r.render(R, np.random.default_rng(0), n_spikes=2)
+    act = sc.actual_camera()
+    for st in fr.truth["stars"]:
+        row = r.catalog.index_of(st["hip"])
+        px = act.project(R @ r.catalog.vectors_icrs[row])
+        assert np.allclose(px, [st["x"], st["y"]], atol=1e-9)
+        assert st["mag"] == r.catalog.mag[row]
+    assert len(fr.truth["spikes"]) == 2
+    assert {"R_cam_icrs", "quaternion_wxyz", "ra_deg", "dec_deg", "roll_deg"} <= fr.truth.keys()
+    assert fr.truth["ra_deg"] == pytest.approx(83.8) and fr.truth["dec_deg"] == pytest.approx(-5.4)
+
+
+def test_spike_counts_are_uniform_zero_to_max():
+    sc = small_scene("[false_stars]\nmax_count = 3\n", **BLANK)
+    r = Renderer(sc)
+    counts = [len(r.render(np.eye(3), np.random.default_rng(i)).truth["spikes"]) for i in range(40)]
+    assert set(counts) == {0, 1, 2, 3}
+
+
+def test_hot_pixels_are_fixed_and_bright():
+    sc = small_scene(sensor={"hot_pixel_count": 7, "hot_pixel_e_per_s": 50000.0}, **BLANK)
+    a = Renderer(sc).render(np.eye(3), np.random.default_rng(1), n_spikes=0)
+    b = Renderer(sc.with_frames(seed=99)).render(np.eye(3), np.random.default_rng(2), n_spikes=0)
+    assert a.truth["hot_pixels"] == b.truth["hot_pixels"] and len(a.truth["hot_pixels"]) == 7
+    for h in a.truth["hot_pixels"]:
+        assert a.image[h["y"], h["x"]] > 1000  # 5000 e / 5 e/ADU over a bias of 100
+
+
+def test_same_seed_gives_identical_bytes_and_another_seed_differs():
+    sc = small_scene("[false_stars]\nmax_count = 2\n[motion]\nangular_rate_deg_per_s = [0.0, 0.5, 1.0]\n")
+    a = Renderer(sc).render_index(1)
+    b = Renderer(sc).render_index(1)
+    c = Renderer(sc.with_frames(seed=12)).render_index(1)
+    assert a.image.tobytes() == b.image.tobytes() and a.truth == b.truth
+    assert a.image.tobytes() != c.image.tobytes()
+
+
+def test_motion_smear_spreads_light_along_the_path_and_keeps_the_centroid():
+    rate = 4.0  # deg/s about camera +y: stars move along image x
+    base = small_scene(sensor={"exposure_s": 0.05, "read_noise_e": 0.0, "dark_current_e_per_s": 0.0},
+                       background={"sky_e_per_s": 0.0})
+    moving = base.with_section("motion", angular_rate_deg_per_s=[0.0, rate, 0.0])
+    R = R_from_radec_roll(83.8, -5.4, 30.0)
+    full = Renderer(base)
+    v = full.catalog.vectors_icrs @ R.T
+    one = full.catalog.subset([int(np.argmax(v[:, 2]))])  # a single star, the one nearest the boresight
+    r0, r1 = Renderer(base, one), Renderer(moving, one)
+    idx0, val0, stars, _ = r0.signal_e(R, np.random.default_rng(0), n_spikes=0)
+    idx1, val1, _, _ = r1.signal_e(R, np.random.default_rng(0), n_spikes=0)
+    st = stars[0]
+    W = 256
+    length_px = np.radians(rate) * 0.05 * 700.0  # path length near the boresight, px
+
+    def moments(idx, val):
+        x, y = idx % W, idx // W
+        near = (np.abs(x - st["x"]) < 15) & (np.abs(y - st["y"]) < 15)
+        w = val[near]
+        mx, my = (w @ x[near]) / w.sum(), (w @ y[near]) / w.sum()
+        return mx, my, (w @ (x[near] - mx) ** 2) / w.sum(), (w @ (y[near] - my) ** 2) / w.sum()
+
+    mx0, my0, vx0, vy0 = moments(idx0, val0)
+    mx1, my1, vx1, vy1 = moments(idx1, val1)
+    assert np.hypot(mx1 - mx0, my1 - my0) < 0.05  # mid-exposure attitude: centroid unchanged
+    assert vx1 - vx0 == pytest.approx(length_px ** 2 / 12, rel=0.1)  # uniform motion adds L^2/12
+    assert vy1 == pytest.approx(vy0, abs=0.02)
+    assert val1.sum() == pytest.approx(val0.sum(), rel=1e-3)
+
+
+# ---- the paper's vector-level model (Eq. 2-3) ----------------------------------------
+def _scene_cams(df=0.0, dx=0.0, dy=0.0):
+    nominal = Camera.pinhole(2803.9, 1024, 1024)
+    actual = Camera.pinhole(2803.9 + df, 1024, 1024, nominal.cx_px + dx, nominal.cy_px + dy)
+    return nominal, actual
+
+
+def test_vector_model_without_perturbation_or_noise_returns_true_vectors():
+    cat = load_scene("paper/test1").load_catalog()
+    nominal, actual = _scene_cams()
+    for R in random_attitudes(np.random.default_rng(2), 5):
+        obs = observe_vectors(cat, R, nominal, actual, 0.0, np.random.default_rng(0))
+        true = cat.vectors_icrs[obs.catalog_rows] @ R.T
+        np.testing.assert_allclose(obs.vectors_cam, true, atol=1e-12)
+
+
+@pytest.mark.parametrize("frac", [0.02, -0.02, 0.005])
+def test_vector_model_focal_error_scales_off_axis_angles(frac):
+    cat = load_scene("paper/test1").load_catalog()
+    f = 2803.9
+    nominal, actual = _scene_cams(df=frac * f)
+    R = R_from_radec_roll(100.0, -30.0, 10.0)
+    obs = observe_vectors(cat, R, nominal, actual, 0.0, np.random.default_rng(0))
+    true = cat.vectors_icrs[obs.catalog_rows] @ R.T
+    theta_true = np.arctan2(np.hypot(true[:, 0], true[:, 1]), true[:, 2])
+    theta_obs = np.arctan2(np.hypot(obs.vectors_cam[:, 0], obs.vectors_cam[:, 1]), obs.vectors_cam[:, 2])
+    assert len(obs) > 5
+    np.testing.assert_allclose(np.tan(theta_obs), (1 + frac) * np.tan(theta_true), rtol=1e-9)
+    # azimuths about the boresight do not change
+    np.testing.assert_allclose(np.arctan2(obs.vectors_cam[:, 1], obs.vectors_cam[:, 0]),
+                               np.arctan2(true[:, 1], true[:, 0]), atol=1e-9)
+
+
+def test_vector_model_noise_has_the_requested_sigma():
+    cat = load_scene("paper/test1").load_catalog()
+    nominal, actual = _scene_cams()
+    errs = []
+    for i, R in enumerate(random_attitudes(np.random.default_rng(3), 20)):
+        obs = observe_vectors(cat, R, nominal, actual, 10.0, np.random.default_rng(i))
+        true = cat.vectors_icrs[obs.catalog_rows] @ R.T
+        errs.append(np.degrees(np.arccos(np.clip(np.sum(obs.vectors_cam * true, 1), -1, 1))) * 3600)
+    e = np.concatenate(errs)
+    assert np.sqrt(np.mean(e ** 2)) == pytest.approx(10.0, rel=0.1)  # |θ| with θ ~ N(0, σ²)

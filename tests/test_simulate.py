@@ -1,0 +1,105 @@
+"""`startrack simulate`: the frame folder it writes, seeds, errors, and the .rrd recording."""
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from startrack import cli
+from startrack.cli import main
+from startrack.frames import list_frames, read_cameras, read_image, read_truth, truth_path, truth_star_arrays
+from startrack.scene import load_scene
+
+
+@pytest.fixture(autouse=True)
+def only_simulate(monkeypatch):
+    """Build the CLI with the simulate subcommand alone, independent of the other subcommands' modules."""
+    monkeypatch.setattr(cli, "SUBCOMMANDS", ["simulate"])
+
+
+def run(argv):
+    return main(["simulate", *argv, "--quiet"])
+
+
+def test_demo_scene_writes_every_file_and_a_readable_recording(tmp_path):
+    out, rrd = tmp_path / "demo", tmp_path / "demo.rrd"
+    assert run(["-o", str(out), "--frames", "3", "--rrd", str(rrd)]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["actual.cameramodel", "frame_0000.json", "frame_0000.png", "frame_0001.json", "frame_0001.png",
+                     "frame_0002.json", "frame_0002.png", "nominal.cameramodel", "scene.toml"]
+    scene = load_scene("demo")
+    nominal, actual = read_cameras(out)
+    np.testing.assert_allclose(nominal.intrinsics, scene.nominal_camera().intrinsics, rtol=1e-6)
+    np.testing.assert_allclose(actual.intrinsics, scene.actual_camera().intrinsics, rtol=1e-6)
+    copy = load_scene(out / "scene.toml")
+    assert copy.frames.count == 3 and copy.camera == scene.camera and copy.perturbation == scene.perturbation
+    frames = list_frames(out)
+    assert [p.name for p in frames] == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+    for p in frames:
+        img = read_image(p)
+        assert img.dtype == np.uint16 and img.shape == (1024, 1024)
+        t = read_truth(truth_path(p))
+        assert t["R_cam_icrs"].shape == (3, 3)
+        assert np.allclose(t["R_cam_icrs"] @ t["R_cam_icrs"].T, np.eye(3), atol=1e-12)
+        assert {"quaternion_wxyz", "ra_deg", "dec_deg", "roll_deg", "stars", "spikes"} <= t.keys()
+        hip, xy, mag = truth_star_arrays(t)
+        assert len(hip) > 10 and np.all(np.diff(mag) >= 0)
+        assert all({"hip", "x", "y", "mag", "flux_e"} <= s.keys() for s in t["stars"])
+        assert all({"x", "y"} <= s.keys() for s in t["spikes"])
+        # each truth star is where the actual camera images its catalogue direction
+        cat = scene.load_catalog(render=True)
+        rows = [cat.index_of(h) for h in hip[:5]]
+        np.testing.assert_allclose(actual.project(cat.vectors_icrs[rows] @ t["R_cam_icrs"].T), xy[:5], atol=1e-6)
+    # the recording is readable by rerun
+    import rerun as rr
+    rec = rr.dataframe.load_recording(str(rrd))
+    paths = {c.entity_path for c in rec.schema().component_columns()}
+    assert {"/frame/image", "/frame/image/stars", "/frame/image/spikes"} <= paths
+    table = rec.view(index="frame", contents="/frame/image").select().read_all()
+    assert table.num_rows == 3
+    exe = shutil.which("rerun") or str(Path(rr.__file__).parents[3] / "bin" / "rerun")
+    if Path(exe).exists():
+        res = subprocess.run([exe, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+
+
+def test_same_seed_same_bytes_and_other_seed_differs(tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    for folder, seed in ((a, 3), (b, 3), (c, 4)):
+        assert run(["scenes/paper/test7.toml", "-o", str(folder), "--frames", "2", "--seed", str(seed)]) == 0
+    for name in ("frame_0000.png", "frame_0001.png", "frame_0001.json", "scene.toml", "actual.cameramodel"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert (a / "frame_0000.png").read_bytes() != (c / "frame_0000.png").read_bytes()
+    t = json.loads((a / "frame_0000.json").read_text())
+    assert t["scene"] == "paper-test7"
+
+
+def test_fewer_frames_remove_stale_ones_and_keep_earlier_frames_identical(tmp_path):
+    out = tmp_path / "o"
+    assert run(["paper/test1", "-o", str(out), "--frames", "3"]) == 0
+    first = (out / "frame_0001.png").read_bytes()
+    assert run(["paper/test1", "-o", str(out), "--frames", "2"]) == 0
+    assert not (out / "frame_0002.png").exists() and not (out / "frame_0002.json").exists()
+    assert (out / "frame_0001.png").read_bytes() == first  # frame i does not depend on the frame count
+
+
+def test_bad_scene_and_bad_options_fail_with_a_message(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[camera]\nwidth_px = 64\nheight_px = 64\nfocal_length_px = 100.0\n[optics]\npsf_sigma_px = -1.0\n")
+    assert run([str(bad), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "psf_sigma_px = -1.0" in err
+    assert run([str(tmp_path / "missing.toml"), "-o", str(tmp_path / "o")]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+    assert run(["demo", "-o", str(tmp_path / "o"), "--frames", "0"]) == 2
+    assert "count = 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_summary_and_progress(tmp_path, capsys):
+    assert main(["simulate", "paper/test2", "-o", str(tmp_path / "s"), "--frames", "2"]) == 0
+    cap = capsys.readouterr()
+    assert "paper-test2" in cap.out and "frames     2 (seed 0)" in cap.out and "1668 stars" in cap.out
+    assert "2/2" in cap.err  # the tqdm progress bar

@@ -124,18 +124,19 @@ class ConstantLevelSampler:
         slots = np.arange(1 << 16, dtype=np.uint64) << np.uint64(16)
         first = np.searchsorted(self._thresholds, slots, side="right")
         last = np.searchsorted(self._thresholds, slots + np.uint64(0xFFFF), side="right")
-        self._table = self.adu[first]
-        self._ambiguous = first != last
+        # slots whose range spans a CDF step hold a sentinel: an ADU value outside the support
+        lo, hi = int(self.adu[0]), int(self.adu[-1])
+        self._sentinel = np.uint16(hi + 1 if hi < 65535 else lo - 1)
+        self._table = np.where(first == last, self.adu[np.minimum(first, len(self.adu) - 1)],
+                               self._sentinel).astype(np.uint16)
 
     def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
         """ADU values (uint16) of the given shape."""
-        u = rng.integers(0, 1 << 32, size=shape, dtype=np.uint32)
-        slot = u >> np.uint32(16)
-        out = self._table[slot].reshape(-1)
-        amb = np.flatnonzero(self._ambiguous[slot])
+        u = rng.integers(0, 1 << 32, size=shape, dtype=np.uint32).reshape(-1)
+        out = np.take(self._table, u >> np.uint32(16))
+        amb = np.flatnonzero(out == self._sentinel)
         if amb.size:
-            uu = u.reshape(-1)[amb].astype(np.uint64)
-            out[amb] = self.adu[np.searchsorted(self._thresholds, uu, side="right")]
+            out[amb] = self.adu[np.searchsorted(self._thresholds, u[amb].astype(np.uint64), side="right")]
         return out.reshape(shape)
 
 

@@ -121,3 +121,20 @@ def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camer
     px, mag, hip, rows = px[order], mag[order], hip[order], rows[order]
     return VectorObservation(vectors_cam=nominal.unproject(px), px=px, hip=hip.astype(np.int64),
                              catalog_rows=rows.astype(np.int64), mag=mag, R_cam_icrs=R)
+
+
+def observe_scene_vectors(scene, R_cam_icrs, rng: np.random.Generator, catalog: Catalog | None = None,
+                          nominal: Camera | None = None, actual: Camera | None = None) -> VectorObservation:
+    """One vector-level frame of a scene (startrack.scene.Scene): the paper's Monte-Carlo run.
+
+    Draws the number of spikes from U[0, ``[false_stars] max_count``] first, then
+    calls :func:`observe_vectors` with the scene's cameras and
+    ``[centroid_noise] sigma_arcsec``. Pass ``catalog`` (default: the scene's
+    tracker catalogue, ``[catalog] mag_limit``) and the cameras to avoid
+    rebuilding them for every run.
+    """
+    cat = scene.load_catalog() if catalog is None else catalog
+    nom = scene.nominal_camera() if nominal is None else nominal
+    act = scene.actual_camera() if actual is None else actual
+    n_spikes = int(rng.integers(0, scene.false_stars.max_count + 1))
+    return observe_vectors(cat, R_cam_icrs, nom, act, scene.centroid_noise.sigma_arcsec, rng, n_spikes=n_spikes)

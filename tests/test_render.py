@@ -272,3 +272,39 @@ def test_vector_model_noise_has_the_requested_sigma():
         errs.append(np.degrees(np.arccos(np.clip(np.sum(obs.vectors_cam * true, 1), -1, 1))) * 3600)
     e = np.concatenate(errs)
     assert np.sqrt(np.mean(e ** 2)) == pytest.approx(10.0, rel=0.1)  # |θ| with θ ~ N(0, σ²)
+
+
+def test_scene_vector_runs_follow_the_scene():
+    from startrack.render.vectors import observe_scene_vectors
+    sc = load_scene("paper/test7")
+    cat = sc.load_catalog()
+    counts = []
+    for i, R in enumerate(random_attitudes(np.random.default_rng(8), 30)):
+        obs = observe_scene_vectors(sc, R, np.random.default_rng(i), catalog=cat)
+        counts.append(int(np.sum(obs.hip < 0)))
+        real = obs.hip >= 0
+        # the observed pixels are those of the actual camera; the vectors are read through the nominal one
+        np.testing.assert_allclose(obs.vectors_cam[real], sc.nominal_camera().unproject(obs.px[real]), atol=1e-12)
+    assert set(counts) <= set(range(6)) and len(set(counts)) >= 4
+
+
+def test_sixteen_bit_sensor_near_the_adc_limit_samples_exactly():
+    s = SensorModel(read_noise_e=2.0, gain_e_per_adu=1.0, bias_adu=65530.0, bit_depth=16, full_well_e=1e6)
+    fast = ConstantLevelSampler(3.0, s).sample(200_000, np.random.default_rng(0)).astype(int)
+    adu, pmf = adu_distribution(3.0, s)
+    assert adu[-1] == 65535 and fast.max() == 65535
+    hist = np.array([(fast == a).mean() for a in adu])
+    np.testing.assert_allclose(hist, pmf, atol=5 * np.sqrt(pmf.max() / fast.size))
+
+
+def test_distorted_actual_camera_renders_stars_where_mrcal_projects_them():
+    sc = small_scene(perturbation={"distortion": [-0.2, 0.05, 0.001, -0.001]})
+    r = Renderer(sc)
+    assert r.actual.lensmodel == "LENSMODEL_OPENCV4"
+    R = R_from_radec_roll(83.8, -5.4, 30.0)
+    fr = r.render(R, np.random.default_rng(0), n_spikes=0)
+    for st in fr.truth["stars"]:
+        v = R @ r.catalog.vectors_icrs[r.catalog.index_of(st["hip"])]
+        assert np.allclose(r.actual.project(v), [st["x"], st["y"]], atol=1e-9)
+    pinhole = Renderer(small_scene()).render(R, np.random.default_rng(0), n_spikes=0)
+    assert {s["hip"] for s in fr.truth["stars"]} != set() and fr.truth["stars"] != pinhole.truth["stars"]

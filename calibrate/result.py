@@ -1,0 +1,199 @@
+"""What a calibration returns: the camera with 1σ uncertainties, per-frame attitudes and residuals."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from startrack.attitude import quaternion_from_matrix, radec_roll_from_R
+from startrack.camera import Camera
+
+from startrack.calibrate.matches import CalibrationError
+
+
+@dataclass
+class FrameReport:
+    """One input frame's part in the calibration.
+
+    Attributes
+    ----------
+    name : str
+    used : bool
+        The frame took part in the final fit.
+    reason : str
+        Why it was rejected (empty when used).
+    n_stars : int
+        Matched stars given.
+    inlier : (N,) bool
+        Stars used in the final fit (all False for a rejected frame).
+    R_cam_icrs : (3, 3) or None
+        Fitted attitude (None when rejected).
+    residuals_before_px : (N, 2) or None
+        ``project(R r) - px`` with the *initial* camera and the attitude re-fitted to the
+        inliers with that camera (Wahba), px. None when the frame's input was invalid.
+    residuals_after_px : (N, 2) or None
+        ``project(R r) - px`` with the calibrated camera and fitted attitude, px.
+    rms_before_px, rms_after_px : float
+        Per-axis RMS of those residuals over the inliers, px (NaN when unused).
+    """
+
+    name: str
+    used: bool
+    reason: str
+    n_stars: int
+    inlier: np.ndarray
+    R_cam_icrs: np.ndarray | None = None
+    residuals_before_px: np.ndarray | None = None
+    residuals_after_px: np.ndarray | None = None
+    rms_before_px: float = float("nan")
+    rms_after_px: float = float("nan")
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inlier))
+
+    def to_dict(self) -> dict:
+        d = {"name": self.name, "used": self.used, "reason": self.reason, "n_stars": self.n_stars,
+             "n_inliers": self.n_inliers, "rms_before_px": _num(self.rms_before_px),
+             "rms_after_px": _num(self.rms_after_px)}
+        if self.R_cam_icrs is not None:
+            ra, dec, roll = radec_roll_from_R(self.R_cam_icrs)
+            d["attitude"] = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
+                             "quaternion": [float(x) for x in quaternion_from_matrix(self.R_cam_icrs)]}
+        return d
+
+
+@dataclass
+class CalibrationResult:
+    """The calibrated camera and everything needed to judge it.
+
+    Attributes
+    ----------
+    camera : Camera
+        The calibrated camera (lens model of the fit).
+    initial : Camera
+        The starting camera, in the fit's lens model.
+    param_names : tuple of str
+        Free intrinsics, in the order of ``covariance`` (``f`` or ``fx, fy``; ``cx, cy``;
+        distortion terms ``k1, k2, p1, p2[, k3]``).
+    estimate, sigma : dict
+        Name → fitted value and its 1σ (px for focal lengths and principal point).
+    covariance : (P, P)
+        Covariance of the free intrinsics, the per-frame attitudes marginalised.
+    frames : list of FrameReport
+        One per input frame, in input order.
+    rms_before_px, rms_after_px : float
+        Per-axis RMS reprojection error over the inliers of the used frames, px,
+        with the initial and the calibrated camera.
+    sigma_residual : float
+        Residual standard deviation per axis in units of the input ``sigma_px``
+        (px when none was given): ``sqrt(2·cost / dof)`` of the final fit.
+    dof : int
+        Residuals minus unknowns of the final fit.
+    condition_number : float
+        Of the intrinsics' marginal information matrix scaled to unit diagonal.
+    determined : bool
+        The estimate is determined (full rank, uncertainties below the limits). When False,
+        ``reasons`` says why and :meth:`write_camera` refuses to write.
+    reasons : list of str
+    history : list of dict
+        One record per solver iteration: ``round``, ``stage`` (``"robust"``/``"final"``),
+        ``iteration``, ``fx_px``, ``fy_px``, ``cx_px``, ``cy_px``, ``cost``.
+    """
+
+    camera: Camera
+    initial: Camera
+    param_names: tuple
+    estimate: dict
+    sigma: dict
+    covariance: np.ndarray
+    frames: list
+    rms_before_px: float
+    rms_after_px: float
+    sigma_residual: float
+    dof: int
+    condition_number: float
+    determined: bool
+    reasons: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+
+    @property
+    def R_cam_icrs(self) -> list:
+        """Fitted attitude per input frame (None where the frame was rejected)."""
+        return [f.R_cam_icrs for f in self.frames]
+
+    @property
+    def n_frames_used(self) -> int:
+        return sum(f.used for f in self.frames)
+
+    @property
+    def n_stars_used(self) -> int:
+        return sum(f.n_inliers for f in self.frames if f.used)
+
+    @property
+    def n_stars_rejected(self) -> int:
+        """Stars of the used frames that were rejected as outliers."""
+        return sum(f.n_stars - f.n_inliers for f in self.frames if f.used)
+
+    def sigma_of(self, name: str) -> float:
+        """1σ of ``f``, ``fx``, ``fy``, ``cx``, ``cy`` or a distortion term (0 when not fitted)."""
+        if name in self.sigma:
+            return self.sigma[name]
+        if name in ("fx", "fy") and "f" in self.sigma:
+            return self.sigma["f"] * (1.0 if name == "fx" else self.camera.fy_px / self.camera.fx_px)
+        if name == "f" and "fx" in self.sigma:
+            return 0.5 * float(np.hypot(self.sigma["fx"], self.sigma["fy"]))
+        return 0.0
+
+    def write_camera(self, path, note: str | None = None) -> None:
+        """Write the calibrated camera as an mrcal ``.cameramodel`` (atomically).
+
+        Raises
+        ------
+        CalibrationError
+            When the estimate is not determined; nothing is written.
+        """
+        if not self.determined:
+            raise CalibrationError(f"not writing {path}: the calibration is not determined ({'; '.join(self.reasons)})")
+        self.camera.write(path, note=note)
+
+    def to_dict(self) -> dict:
+        """A JSON-able report: fitted values with 1σ, RMS before/after, frames and stars used/rejected."""
+        cam = self.camera
+        params = {}
+        for name in ("f", "fx", "fy", "cx", "cy"):
+            val = {"f": cam.focal_length_px, "fx": cam.fx_px, "fy": cam.fy_px, "cx": cam.cx_px, "cy": cam.cy_px}[name]
+            params[f"{name}_px"] = {"value": val, "sigma": _num(self.sigma_of(name)),
+                                    "initial": {"f": self.initial.focal_length_px, "fx": self.initial.fx_px,
+                                                "fy": self.initial.fy_px, "cx": self.initial.cx_px,
+                                                "cy": self.initial.cy_px}[name]}
+        dist = {n: {"value": float(self.estimate[n]), "sigma": _num(self.sigma[n])}
+                for n in self.param_names if n not in ("f", "fx", "fy", "cx", "cy")}
+        ox, oy = cam.boresight_offset_px()
+        return {
+            "camera": cam.to_dict(),
+            "parameters": params,
+            "distortion": dist,
+            "optical_axis_offset_px": [ox, oy],
+            "fitted": list(self.param_names),
+            "covariance": [[_num(x) for x in row] for row in np.asarray(self.covariance)],
+            "rms_before_px": _num(self.rms_before_px),
+            "rms_after_px": _num(self.rms_after_px),
+            "sigma_residual": _num(self.sigma_residual),
+            "dof": int(self.dof),
+            "condition_number": _num(self.condition_number),
+            "determined": bool(self.determined),
+            "reasons": list(self.reasons),
+            "frames_used": self.n_frames_used,
+            "frames_rejected": len(self.frames) - self.n_frames_used,
+            "stars_used": self.n_stars_used,
+            "stars_rejected": self.n_stars_rejected,
+            "frames": [f.to_dict() for f in self.frames],
+            "iterations": len(self.history),
+        }
+
+
+def _num(x):
+    """float, or None for NaN/inf (JSON has neither)."""
+    x = float(x)
+    return x if np.isfinite(x) else None

@@ -1,0 +1,335 @@
+"""Joint least squares of the camera intrinsics and every frame's attitude from matched stars.
+
+The unknowns are the free intrinsics (shared by all frames) and one small rotation per
+frame about its current attitude (see :mod:`startrack.calibrate.model`); the residuals are
+pixel reprojection errors through mrcal's lens model, with the analytic Jacobian.
+
+Robustness: rounds of a robust fit (``loss``, scale from the residuals' MAD), after
+each of which stars whose residual exceeds ``outlier_sigma`` robust standard deviations
+(or ``max_residual_px``) are set aside (and re-admitted if they fit again) and frames left with
+too few inliers are dropped. A last non-robust fit on the inliers gives the estimate,
+and its Jacobian the covariance (:mod:`startrack.calibrate.covariance`), scaled by the
+residual variance of that fit.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from startrack.attitude import solve_wahba_svd
+from startrack.camera import Camera
+
+from startrack.calibrate.covariance import marginal_information
+from startrack.calibrate.matches import CalibrationError, FrameMatches, check_frame
+from startrack.calibrate.model import (IntrinsicsLayout, StackedStars, assemble_jacobian, convert_intrinsics,
+                                       lensmodel_of, residuals_and_jacobian, rotation_exp)
+from startrack.calibrate.result import CalibrationResult, FrameReport
+
+_MAD_TO_SIGMA = 1.4826
+_SPARSE_ABOVE = 50_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
+
+
+def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str | None = None,
+                     fit_fxfy_separately: bool = False, fit_principal_point: bool = True,
+                     loss: str = "soft_l1", outlier_sigma: float = 4.0, max_residual_px: float = 10.0,
+                     min_stars_per_frame: int = 4, min_inlier_fraction: float = 0.5, max_rounds: int = 8,
+                     max_iterations: int = 100, scale_covariance: bool = True,
+                     max_sigma_f_rel: float = 1e-3, max_sigma_pp_px: float | None = None, min_dof: int = 10,
+                     callback=None, sparse: bool | None = None) -> CalibrationResult:
+    """Recover the intrinsics (f, cx, cy[, distortion]) and each frame's attitude.
+
+    Parameters
+    ----------
+    frames : list of FrameMatches
+        Matched stars per frame with an initial attitude. Invalid frames or frames with
+        fewer than ``min_stars_per_frame`` stars are reported and skipped, not fatal.
+    initial : Camera
+        Starting camera (the nominal one); also fixes the imager size and, with
+        ``fit_fxfy_separately=False``, the pixel aspect ratio fy/fx.
+    model : {"pinhole", "opencv4", "opencv5", "opencv8"} or None
+        Lens model to fit (None: the initial camera's). Distortion starts from the initial
+        camera's terms, zero-padded.
+    fit_fxfy_separately : bool
+        Fit fx and fy (else one focal length f).
+    fit_principal_point : bool
+        Fit cx, cy (else keep the initial ones).
+    loss : str
+        scipy ``least_squares`` loss of the robust rounds (``"soft_l1"``, ``"huber"``,
+        ``"cauchy"``, ``"arctan"`` or ``"linear"``).
+    outlier_sigma : float
+        A star is an outlier when its residual norm exceeds this many robust (MAD)
+        per-axis standard deviations. For Gaussian noise 4 rejects 3e-4 of good stars.
+    max_residual_px : float
+        A star is an outlier when its residual norm exceeds this many px, whatever the scatter.
+    min_stars_per_frame : int
+        A frame needs this many inliers to be used.
+    min_inlier_fraction : float
+        A frame whose inlier fraction falls below this is rejected (probably misidentified).
+    max_rounds : int
+        Robust fit / rejection rounds at most (stops when the inlier set is stable).
+    max_iterations : int
+        Solver iterations per fit (``max_nfev`` of least_squares).
+    scale_covariance : bool
+        Scale the covariance by the fitted residual variance (True: honest whatever the
+        given ``sigma_px``; False: trust the given ``sigma_px`` as the true noise).
+    max_sigma_f_rel, max_sigma_pp_px : float
+        The estimate counts as not determined when σ_f/f or σ_cx, σ_cy exceed these
+        (``max_sigma_pp_px`` defaults to 1 % of the imager's smaller side, the scale of the
+        optical-axis shifts one wants to detect: the paper's 2 % offset is 10 px at 1024 px).
+    min_dof : int
+        The estimate counts as not determined with fewer residual degrees of freedom than
+        this: the residual variance, hence every σ, would itself be too uncertain.
+    callback : callable, optional
+        Called with each history record (a dict) as the solver iterates.
+    sparse : bool, optional
+        Force the sparse (True) or dense (False) Jacobian path; default by problem size.
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    CalibrationError
+        No frames; no usable frame (with each frame's reason); fewer residuals than
+        unknowns; every frame rejected as outliers.
+    ValueError
+        Bad options (unknown model or loss, ...).
+    """
+    lensmodel = lensmodel_of(model, initial.lensmodel)
+    if loss not in ("linear", "soft_l1", "huber", "cauchy", "arctan"):
+        raise ValueError(f"loss must be linear, soft_l1, huber, cauchy or arctan, got {loss!r}")
+    if not outlier_sigma > 0 or not max_residual_px > 0:
+        raise ValueError(f"outlier_sigma and max_residual_px must be > 0, got {outlier_sigma}, {max_residual_px}")
+    if min_stars_per_frame < 2:
+        raise ValueError(f"min_stars_per_frame must be >= 2, got {min_stars_per_frame}")
+    frames = list(frames)
+    if not frames:
+        raise CalibrationError("no frames to calibrate from")
+    base = convert_intrinsics(initial, lensmodel)
+    init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
+    layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0])
+    P = layout.size
+    if max_sigma_pp_px is None:
+        max_sigma_pp_px = 0.01 * min(initial.width_px, initial.height_px)
+
+    # ---- validate frames -------------------------------------------------
+    reports: list[FrameReport] = []
+    data = []  # (input index, px, r, R_init, sigma)
+    for i, fm in enumerate(frames):
+        name = getattr(fm, "name", f"#{i}")
+        try:
+            px, r, R0, sig = check_frame(fm)
+        except ValueError as exc:
+            reports.append(FrameReport(str(name), False, f"invalid input: {exc}", _safe_len(fm), np.zeros(_safe_len(fm), bool)))
+            continue
+        rep = FrameReport(str(name), False, "", px.shape[0], np.zeros(px.shape[0], bool))
+        reports.append(rep)
+        if px.shape[0] < min_stars_per_frame:
+            rep.reason = f"only {px.shape[0]} matched stars (need >= {min_stars_per_frame})"
+            continue
+        data.append((i, px, r, R0, sig))
+    if not data:
+        raise CalibrationError("no usable frame: " + "; ".join(f"{r.name}: {r.reason}" for r in reports))
+
+    K = len(data)
+    stars = StackedStars(np.concatenate([d[1] for d in data]), np.concatenate([d[2] for d in data]),
+                         np.concatenate([np.full(d[1].shape[0], k) for k, d in enumerate(data)]).astype(int),
+                         np.concatenate([d[4] for d in data]), K)
+    R_ref = np.array([d[3] for d in data])
+    n_total = stars.px.shape[0]
+    if 2 * n_total <= P + 3 * K:
+        raise CalibrationError(f"too few stars to constrain the model: {n_total} stars in {K} frames give "
+                               f"{2 * n_total} residuals for {P + 3 * K} unknowns ({P} intrinsics + 3 per frame)")
+
+    # ---- robust rounds with outlier rejection -----------------------------
+    p = layout.pack(base)
+    history: list[dict] = []
+    active = np.ones(K, bool)
+    frame_reason = [""] * K
+    res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
+    inlier = front.copy()
+    scale = _robust_scale(res_w[inlier]) if inlier.any() else 1.0
+    for rnd in range(max_rounds):
+        use = inlier & active[stars.frame]
+        if not use.any():
+            break
+        p, R_ref = _solve(p, R_ref, stars, use, active, layout, base, loss, max(scale, 1e-6), max_iterations,
+                          history, rnd, "robust", callback, sparse)
+        res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
+        use = inlier & active[stars.frame]
+        n_used, k_used = int(use.sum()), int(np.unique(stars.frame[use]).size)
+        dof_round = 2 * n_used - P - 3 * k_used
+        if dof_round < min_dof:
+            break  # too few residual degrees of freedom to tell outliers from noise
+        # the fitted residuals are smaller than the noise by sqrt(dof / m): undo that bias
+        scale = _robust_scale(res_w[use]) * np.sqrt(2 * n_used / dof_round)
+        norm_w = np.hypot(res_w[:, 0], res_w[:, 1])
+        norm_px = np.hypot(res_px[:, 0], res_px[:, 1])
+        new_inlier = front & (norm_w <= max(outlier_sigma * scale, 1e-6)) & (norm_px <= max_residual_px)
+        new_active = active.copy()
+        for k in np.flatnonzero(active):
+            sel = stars.frame == k
+            n_in, n = int(new_inlier[sel].sum()), int(sel.sum())
+            if n_in < min_stars_per_frame:
+                new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
+                                                         f"(need >= {min_stars_per_frame})")
+            elif n_in < min_inlier_fraction * n:
+                new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
+                                                         f"(< {min_inlier_fraction:.0%}): misidentified?")
+        stable = np.array_equal(new_inlier & new_active[stars.frame], inlier & active[stars.frame]) \
+            and np.array_equal(new_active, active)
+        inlier, active = new_inlier, new_active
+        if stable and rnd > 0:
+            break
+    use = inlier & active[stars.frame]
+    if not active.any() or not use.any():
+        raise CalibrationError("every frame was rejected: " + "; ".join(
+            f"{reports[d[0]].name}: {frame_reason[k]}" for k, d in enumerate(data)))
+    n_use, K_use = int(use.sum()), int(active.sum())
+    dof = 2 * n_use - P - 3 * K_use
+    if dof <= 0:
+        raise CalibrationError(f"too few stars to constrain the model after outlier rejection: {n_use} stars in "
+                               f"{K_use} frames give {2 * n_use} residuals for {P + 3 * K_use} unknowns")
+
+    # ---- final non-robust fit on the inliers and its covariance ------------
+    p, R_ref = _solve(p, R_ref, stars, use, active, layout, base, "linear", 1.0, max_iterations, history,
+                      len({h["round"] for h in history}), "final", callback, sparse)
+    sub, R_sub = _subproblem(stars, use, active, R_ref)
+    x = np.concatenate([p, np.zeros(3 * sub.n_frames)])
+    res, J_intr, J_rot = residuals_and_jacobian(x, sub, layout, base, R_sub)
+    chi2 = float(res @ res)
+    s2 = chi2 / dof if scale_covariance else 1.0
+    mi = marginal_information(J_intr, J_rot, sub.frame, sub.n_frames)
+    cov = mi.covariance * s2
+    sig = np.sqrt(np.clip(np.diag(cov), 0, None))
+    intr = layout.unpack(p, base)
+    camera = Camera(lensmodel, intr, initial.width_px, initial.height_px)
+
+    # ---- determination ------------------------------------------------------
+    reasons = []
+    if dof < min_dof:
+        reasons.append(f"only {dof} residual degrees of freedom ({n_use} stars in {K_use} frames; need >= {min_dof}): "
+                       "the uncertainties cannot be estimated")
+    if not np.isfinite(mi.condition_number) or not mi.frame_rank_ok:
+        reasons.append("the intrinsics are not determined by these stars (singular information matrix: "
+                       "too few stars or degenerate geometry)")
+    else:
+        names = layout.names
+        sf = sig[0] / p[0]
+        if sf > max_sigma_f_rel:
+            reasons.append(f"sigma_f/f = {sf:.2g} exceeds {max_sigma_f_rel:.2g}")
+        for n in ("cx", "cy"):
+            if n in names and sig[names.index(n)] > max_sigma_pp_px:
+                reasons.append(f"sigma_{n} = {sig[names.index(n)]:.3g} px exceeds {max_sigma_pp_px:.3g} px")
+
+    # ---- per-frame reports ----------------------------------------------------
+    res_w, res_px, _ = _all_residuals(p, stars, layout, base, R_ref)
+    before_all, after_all = [], []
+    for k, (i, px, r, R0, _) in enumerate(data):
+        rep = reports[i]
+        sel = stars.frame == k
+        inl = use[sel]
+        rep.inlier = inl.copy()
+        rep.used = bool(active[k])
+        if not rep.used:
+            rep.reason = frame_reason[k] or "rejected"
+            rep.inlier[:] = False
+            continue
+        rep.R_cam_icrs = R_ref[k].copy()
+        rep.residuals_after_px = res_px[sel].copy()
+        R_b = solve_wahba_svd(init_cam.unproject(px[inl]), r[inl]) if inl.sum() >= 2 else R0
+        rep.residuals_before_px = init_cam.project(r @ R_b.T) - px
+        rep.rms_before_px = _rms(rep.residuals_before_px[inl])
+        rep.rms_after_px = _rms(rep.residuals_after_px[inl])
+        before_all.append(rep.residuals_before_px[inl])
+        after_all.append(rep.residuals_after_px[inl])
+    return CalibrationResult(
+        camera=camera, initial=init_cam, param_names=layout.names,
+        estimate=dict(zip(layout.names, map(float, p))), sigma=dict(zip(layout.names, map(float, sig))),
+        covariance=cov, frames=reports, rms_before_px=_rms(np.concatenate(before_all)),
+        rms_after_px=_rms(np.concatenate(after_all)), sigma_residual=float(np.sqrt(chi2 / dof)), dof=int(dof),
+        condition_number=float(mi.condition_number), determined=not reasons, reasons=reasons, history=history)
+
+
+# ---- helpers ------------------------------------------------------------------
+def _safe_len(fm) -> int:
+    try:
+        return int(np.asarray(fm.px).reshape(-1, 2).shape[0])
+    except Exception:
+        return 0
+
+
+def _rms(res) -> float:
+    res = np.asarray(res, float)
+    return float(np.sqrt(np.mean(res ** 2))) if res.size else float("nan")
+
+
+def _robust_scale(res_w) -> float:
+    """Per-axis standard deviation from the median absolute residual (robust to outliers)."""
+    return float(_MAD_TO_SIGMA * np.median(np.abs(res_w)))
+
+
+def _all_residuals(p, stars: StackedStars, layout, base, R_ref):
+    """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
+    intr = layout.unpack(p, base)
+    v = np.einsum("mij,mj->mi", R_ref[stars.frame], stars.r_icrs)
+    from mrcal import project
+    q = np.asarray(project(np.ascontiguousarray(v), layout.lensmodel, intr))
+    res_px = q - stars.px
+    front = v[:, 2] > 0
+    res_px[~front] = np.inf
+    return res_px / stars.sigma_px[:, None], res_px, front
+
+
+def _subproblem(stars: StackedStars, use, active, R_ref):
+    """The stars in ``use`` with frames re-indexed over the active frames."""
+    idx = np.cumsum(active) - 1
+    sub = stars.subset(use)
+    sub.frame = idx[sub.frame]
+    sub.n_frames = int(active.sum())
+    return sub, R_ref[active]
+
+
+def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterations, history, rnd, stage,
+           callback, sparse):
+    """One least-squares fit over the used stars; returns the intrinsics and the re-centred attitudes."""
+    sub, R_sub = _subproblem(stars, use, active, R_ref)
+    P = layout.size
+    n = P + 3 * sub.n_frames
+    use_sparse = (2 * len(sub.frame) * n > _SPARSE_ABOVE) if sparse is None else bool(sparse)
+    cache = {}
+
+    def fun(x):
+        res, Ji, Jr = residuals_and_jacobian(x, sub, layout, base, R_sub)
+        cache["x"], cache["J"] = x.copy(), (Ji, Jr)
+        return res
+
+    def jac(x):
+        if "x" not in cache or not np.array_equal(cache["x"], x):
+            fun(x)
+        Ji, Jr = cache["J"]
+        return assemble_jacobian(Ji, Jr, sub.frame, sub.n_frames, use_sparse)
+
+    def cb(intermediate_result):
+        intr = layout.unpack(intermediate_result.x[:P], base)
+        rec = {"round": int(rnd), "stage": stage, "iteration": len([h for h in history if h["round"] == rnd
+                                                                    and h["stage"] == stage]),
+               "fx_px": float(intr[0]), "fy_px": float(intr[1]), "cx_px": float(intr[2]), "cy_px": float(intr[3]),
+               "cost": float(intermediate_result.cost)}
+        history.append(rec)
+        if callback is not None:
+            callback(rec)
+
+    x0 = np.concatenate([p, np.zeros(3 * sub.n_frames)])
+    # tight LSMR tolerances: the default ones give inexact steps and hundreds of iterations
+    kw = dict(tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12}) if use_sparse else {}
+    sol = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac",
+                        max_nfev=max_iterations, ftol=1e-12, xtol=1e-12, gtol=1e-12, callback=cb, **kw)
+    p_new = sol.x[:P]
+    omega = sol.x[P:].reshape(-1, 3)
+    R_new = R_ref.copy()
+    R_new[active] = rotation_exp(omega) @ R_sub
+    # keep the attitudes exact rotations after re-centring
+    U, _, Vt = np.linalg.svd(R_new)
+    return p_new, U @ Vt

@@ -8,7 +8,7 @@ A frame folder holds::
     actual.cameramodel     the camera that rendered the images (mrcal)
     scene.toml             the scene, with every key written out (re-renders the same frames)
 
-``frame_NNNN.json`` (format version 1; keys are stable, new keys may be added)::
+frame_NNNN.json, format version 1 (keys are stable; new keys may be added):
 
     format               "startrack-frame-truth", version  1
     frame, scene, image, image_shape [H, W]

@@ -598,6 +598,14 @@ def schema_markdown() -> str:
                 default = f"`{_toml_value(list(f.default_factory()))}`"
             out.append(f"| `{f.name}` | {_allowed_text(m)} | {default} | {m['doc']} |")
         out.append("")
+    demo = resources.files("startrack.scenes").joinpath("demo.toml").read_text(encoding="utf-8")
+    out += ["## Example: the packaged demo scene (`scenes/demo.toml`)", "", "```toml", demo.strip(), "```", "",
+            "## What `startrack simulate` writes", "",
+            "See `startrack.frames`: one folder per run, every file written atomically.", "", "```text"]
+    from startrack import frames
+    body = frames.__doc__.split("A frame folder holds::", 1)[1].split("Every file is written", 1)[0]
+    out += [line[4:] if line.startswith("    ") else line for line in body.strip("\n").splitlines()]
+    out += ["```", ""]
     return "\n".join(out)
 
 

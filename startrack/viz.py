@@ -142,13 +142,32 @@ def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = No
         path.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path))
     else:
-        rec.spawn()
+        _put_viewer_on_path()
+        try:
+            rec.spawn()
+        except RuntimeError as exc:
+            raise RuntimeError(f"--rerun could not start the rerun viewer ({str(exc).splitlines()[0]}); "
+                               "save a recording with --rrd FILE.rrd and open it with `rerun FILE.rrd`") from exc
     return Viz(rec, path)
+
+
+def _put_viewer_on_path() -> None:
+    """Let rerun find the ``rerun`` viewer installed beside this Python (a venv not on PATH)."""
+    import os
+    import shutil
+    import sys
+    here = Path(sys.executable).parent
+    if shutil.which("rerun") is None and (here / "rerun").exists():
+        os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
 def from_args(args, name: str) -> Viz:
     """The Viz that a command's ``--rrd FILE`` / ``--rerun`` options ask for (startrack.cli.add_viz_options)."""
-    return init(name, rrd=getattr(args, "rrd", None), spawn=bool(getattr(args, "rerun", False)))
+    try:
+        return init(name, rrd=getattr(args, "rrd", None), spawn=bool(getattr(args, "rerun", False)))
+    except RuntimeError as exc:
+        from startrack.cli import CliError
+        raise CliError(str(exc)) from exc
 
 
 def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> None:

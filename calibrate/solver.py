@@ -26,7 +26,7 @@ from startrack.calibrate.model import (IntrinsicsLayout, StackedStars, assemble_
 from startrack.calibrate.result import CalibrationResult, FrameReport
 
 _MAD_TO_SIGMA = 1.4826
-_SPARSE_ABOVE = 50_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
+_SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
 
 
 def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str | None = None,

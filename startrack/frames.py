@@ -154,6 +154,11 @@ def read_truth(json_path) -> dict:
     return doc
 
 
+def read_frame(image_path) -> tuple[np.ndarray, dict]:
+    """An image and its truth (the JSON beside it)."""
+    return read_image(image_path), read_truth(truth_path(image_path))
+
+
 def truth_star_arrays(truth: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(hip (N,), xy_px (N, 2), mag (N,))`` of a truth dict's stars, brightest first."""
     stars = truth["stars"]
@@ -182,5 +187,5 @@ def read_cameras(folder) -> tuple[Camera, Camera | None]:
 
 
 __all__ = ["frame_stem", "write_image", "write_frame", "write_folder_header", "remove_stale_frames", "list_frames",
-           "truth_path", "read_image", "read_truth", "truth_star_arrays", "camera_paths", "read_cameras",
+           "truth_path", "read_image", "read_truth", "read_frame", "truth_star_arrays", "camera_paths", "read_cameras",
            "NOMINAL_CAMERA", "ACTUAL_CAMERA", "SCENE_COPY"]

@@ -103,3 +103,29 @@ def test_summary_and_progress(tmp_path, capsys):
     cap = capsys.readouterr()
     assert "paper-test2" in cap.out and "frames     2 (seed 0)" in cap.out and "1668 stars" in cap.out
     assert "2/2" in cap.err  # the tqdm progress bar
+
+
+def test_frame_readers_reject_bad_files(tmp_path):
+    from startrack.frames import read_frame, write_frame
+    img = np.arange(12, dtype=np.uint16).reshape(3, 4) * 1000
+    png, js = write_frame(tmp_path, 5, img, {"R_cam_icrs": np.eye(3).tolist(), "stars": [], "spikes": []})
+    assert png.name == "frame_0005.png" and js.name == "frame_0005.json"
+    back, truth = read_frame(png)
+    assert back.dtype == np.uint16 and np.array_equal(back, img)  # 16-bit PNG round trip, exact
+    assert truth["frame"] == 5 and truth["format"] == "startrack-frame-truth"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary files left
+    (tmp_path / "frame_0006.json").write_text("{not json")
+    with pytest.raises(ValueError, match="frame_0006.json: not valid JSON"):
+        read_truth(tmp_path / "frame_0006.json")
+    (tmp_path / "frame_0007.json").write_text('{"stars": []}')
+    with pytest.raises(ValueError, match="not a startrack frame truth file"):
+        read_truth(tmp_path / "frame_0007.json")
+    (tmp_path / "frame_0008.png").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="frame_0008.png: not an image"):
+        read_image(tmp_path / "frame_0008.png")
+    with pytest.raises(FileNotFoundError, match="nominal.cameramodel"):
+        read_cameras(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        list_frames(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="uint16"):
+        write_frame(tmp_path, 9, img.astype(np.float32), {})

@@ -1,0 +1,160 @@
+"""The Pyramid database: catalogue star pairs sorted by interstellar angle, with a k-vector.
+
+Every pair of catalogue stars whose angular separation is at most the camera's
+largest possible interstellar angle (its *diagonal* field of view, DESIGN.md)
+is stored once, ``(row_a, row_b)`` with ``row_a < row_b``, sorted by the angle
+in radians, together with the 1-D k-vector of those angles. Pairs are found
+with a k-d tree on the unit vectors (a separation θ is a chord 2 sin(θ/2)),
+and angles are computed as ``atan2(|a × b|, a · b)`` (accurate at small angles).
+
+With Hipparcos-2 at epoch J2000, Hp <= 5.0 (1,471 stars) gives 75,980 pairs at
+29.0° and 40,603 at 20.7°; the paper's camera (50.47 mm, 18 µm, 1024²) has a
+diagonal of 28.96°, which gives 75,800.
+
+The database is cached on disk by :func:`startrack.identify.cache.cached_arrays`
+under a key of the catalogue's content and the angle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from startrack.camera import Camera
+from startrack.catalog import Catalog, catalog_key
+from startrack.identify.cache import cached_arrays
+from startrack.identify.kvector import KVector, build_kvector
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PyramidDatabase:
+    """Catalogue star pairs for Pyramid.
+
+    Attributes
+    ----------
+    max_angle_deg : float
+        Largest interstellar angle stored (inclusive), degrees.
+    catalog_hip : (N,) int64
+        HIP numbers of the catalogue rows.
+    catalog_vectors_icrs : (N, 3) float64
+        ICRS unit vectors of the catalogue rows.
+    catalog_mag : (N,) float64
+        Magnitudes of the catalogue rows.
+    pair_rows : (P, 2) int32
+        Catalogue rows of each pair (first < second), in ascending angle order.
+    pair_angle_rad : (P,) float64
+        Interstellar angle of each pair, ascending.
+    kvector : KVector
+        k-vector over ``pair_angle_rad`` (its ``order`` is the identity).
+    catalog_digest : str
+        :func:`startrack.catalog.catalog_key` of the catalogue it was built from.
+    """
+
+    max_angle_deg: float
+    catalog_hip: np.ndarray
+    catalog_vectors_icrs: np.ndarray
+    catalog_mag: np.ndarray
+    pair_rows: np.ndarray
+    pair_angle_rad: np.ndarray
+    kvector: KVector
+    catalog_digest: str
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.pair_angle_rad.size)
+
+    @property
+    def n_stars(self) -> int:
+        return int(self.catalog_hip.size)
+
+    def pairs_in_range(self, lo_rad: float, hi_rad: float) -> np.ndarray:
+        """Catalogue-row pairs (M, 2) whose angle lies in ``[lo_rad, hi_rad]``."""
+        a, b = self.kvector.bounds(lo_rad, hi_rad)
+        return self.pair_rows[a:b]
+
+
+def max_pair_angle_deg(camera: Camera) -> float:
+    """The largest interstellar angle a camera can see: its diagonal field of view, degrees."""
+    return float(camera.fov_deg()["diagonal"])
+
+
+def interstellar_angles_rad(a, b) -> np.ndarray:
+    """Angles (rad) between unit vectors ``a`` and ``b`` (..., 3), accurate at small angles."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
+def _check_angle(max_angle_deg) -> float:
+    ang = float(max_angle_deg)
+    if not (0.0 < ang < 180.0):
+        raise ValueError(f"max_angle_deg must be in (0, 180) degrees, got {max_angle_deg!r}")
+    return ang
+
+
+def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, np.ndarray]:
+    v = np.ascontiguousarray(vectors_icrs, dtype=np.float64)
+    max_rad = np.radians(max_angle_deg)
+    if v.shape[0] < 2:
+        rows = np.zeros((0, 2), np.int32)
+    else:
+        chord = 2.0 * np.sin(max_rad / 2.0) * (1.0 + 1e-9)  # a hair wide; trimmed exactly by angle below
+        rows = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int32)
+    ang = interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]) if rows.size else np.zeros(0)
+    keep = ang <= max_rad
+    rows, ang = rows[keep], ang[keep]
+    rows = np.sort(rows, axis=1)
+    order = np.lexsort((rows[:, 1], rows[:, 0], ang))  # by angle, ties by rows: deterministic
+    rows, ang = np.ascontiguousarray(rows[order]), np.ascontiguousarray(ang[order])
+    kv = build_kvector(ang)
+    return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays()}
+
+
+def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bool = False) -> PyramidDatabase:
+    """Build the Pyramid pair database of ``catalog`` up to ``max_angle_deg`` (see the module docstring).
+
+    Parameters
+    ----------
+    catalog : Catalog
+        The stars the tracker can see (magnitude limit applied).
+    max_angle_deg : float
+        Largest pair separation kept, degrees; use :func:`max_pair_angle_deg` of the nominal camera.
+    use_cache : bool
+        Read/write the on-disk cache (:func:`load_or_build_pyramid_database` sets it).
+    """
+    ang = _check_angle(max_angle_deg)
+    n = len(catalog)
+    key = {"catalog": catalog_key(catalog), "n_stars": n, "mag_limit": float(catalog.mag_limit),
+           "epoch_jyear": float(catalog.epoch_jyear), "max_angle_deg": ang}
+
+    def validate(arr):
+        rows, a = arr["pair_rows"], arr["pair_angle_rad"]
+        KVector.from_arrays(arr)  # raises if inconsistent
+        return (rows.ndim == 2 and rows.shape == (a.size, 2) and arr["kv_sorted_values"].size == a.size
+                and (rows.size == 0 or (int(rows.min()) >= 0 and int(rows.max()) < n)))
+
+    arrays = cached_arrays("pyramid-pairs", key, lambda: _build_arrays(catalog.vectors_icrs, ang),
+                           version=FORMAT_VERSION, validate=validate, use_cache=use_cache)
+    kv = KVector.from_arrays(arrays)
+    return PyramidDatabase(max_angle_deg=ang, catalog_hip=np.asarray(catalog.hip, np.int64),
+                           catalog_vectors_icrs=np.ascontiguousarray(catalog.vectors_icrs, np.float64),
+                           catalog_mag=np.asarray(catalog.mag, np.float64),
+                           pair_rows=np.ascontiguousarray(arrays["pair_rows"], np.int32),
+                           pair_angle_rad=np.ascontiguousarray(arrays["pair_angle_rad"], np.float64),
+                           kvector=kv, catalog_digest=key["catalog"])
+
+
+def load_or_build_pyramid_database(catalog: Catalog, max_angle_deg: float) -> PyramidDatabase:
+    """The Pyramid database of ``catalog`` up to ``max_angle_deg``, from the on-disk cache when valid.
+
+    A missing, stale (different catalogue, angle or format version) or corrupt
+    cache file is rebuilt and rewritten atomically.
+    """
+    return build_pyramid_database(catalog, max_angle_deg, use_cache=True)
+
+
+__all__ = ["PyramidDatabase", "build_pyramid_database", "load_or_build_pyramid_database",
+           "max_pair_angle_deg", "interstellar_angles_rad", "FORMAT_VERSION"]

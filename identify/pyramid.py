@@ -1,0 +1,636 @@
+"""Pyramid star identification (Mortari, Bruccoleri & Junkins 2004; Section 1 of the paper).
+
+Input: observed unit vectors in the nominal camera frame (brightest first) and
+a :class:`~startrack.identify.pairs.PyramidDatabase`. Steps:
+
+1. **Unique triangle.** Star triples ``(i, j, k)`` of the brightest
+   ``max_stars`` observations are taken in pattern-shifting order
+   (:func:`~startrack.identify.kernels.pattern_shifting_array`). For each, the
+   three interstellar angles are searched in the pair database with the
+   k-vector over ``θ ± ε`` (``ε = n_sigma · sigma_arcsec``). Catalogue
+   triangles ``(I, J, K)`` are built by joining the ``ij`` and ``ik``
+   candidate pairs on their shared star ``I`` (a per-star linked list of the
+   ``ik`` candidates, so the join costs O(|ij| + |ik|)) and checking the third
+   side ``JK`` against ``θ_jk ± ε``. The mirror image is rejected by the sign
+   of the triple product ``b_i · (b_j × b_k)`` versus ``r_I · (r_J × r_K)``
+   whenever the observed sign is clear of the noise. Exactly one catalogue
+   triangle must remain, and none of its stars may be one of a close
+   catalogue double (closer than ``double_sigma · ε``: indistinguishable).
+2. **Reference star.** Another observation ``r`` confirms the triangle when
+   exactly one catalogue star ``R`` has all three angles to ``I, J, K``
+   within ``ε`` of ``θ_ir, θ_jr, θ_kr`` (the triangles ``{i,j,r}``,
+   ``{i,k,r}``, ``{j,k,r}`` then have a unique consistent completion) and the
+   same orientation. If no observation confirms it, the next triple is tried.
+3. **Remaining stars.** Every other observation ``s`` is identified by the
+   same technique with all four pyramid stars (angles to ``I, J, K, R`` within
+   ``ε``, orientation, exactly one catalogue star, not a close double) or
+   discarded. Two observations claiming one catalogue star are both discarded.
+4. **Attitude and post-fit checks.** Wahba's problem (SVD, compiled; the same
+   solution as :func:`startrack.attitude.solve_wahba_svd`) is solved on the
+   identified stars; stars whose residual exceeds ``max_residual_sigma · σ``
+   are discarded and the fit repeated. The solution is rejected, and the
+   search resumes with the next triple, if a pyramid star is such an outlier,
+   fewer than ``min_identified`` stars remain, the RMS residual exceeds
+   ``max_rms_sigma · σ``, the residuals show a radial scale (focal-length
+   error) worth more than ``max_scale_sigma · σ``, or fewer than
+   ``min_present_fraction`` of the catalogue stars that the attitude puts in
+   the observed field (no fainter than the faintest identified star) have an
+   observation there. After ``max_rejected`` rejected pyramids it gives up.
+
+These checks go beyond the paper's Pyramid, on purpose: with a drifted camera
+(the paper's Tests 2, 3, 6-8) the paper's Pyramid still reports an attitude in
+40-75 % of the runs, some with wrong stars; this one reports ``failed``
+(the cue for NDSIA and calibration) and never a wrong HIP in the benchmark's
+runs. Steps 1-4 run in numba-compiled loops; precision is favoured over recall
+everywhere: any ambiguity skips the triple or discards the star.
+"""
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+
+from startrack.attitude import ARCSEC_PER_RAD
+from startrack.identify.kernels import pattern_shifting_array
+from startrack.identify.kvector import kvector_bounds
+from startrack.identify.pairs import PyramidDatabase
+from startrack.identify.result import IDENTIFIED, Identification
+
+METHOD = "pyramid"
+
+# stats slots filled by the compiled core
+_S_TRIPLES, _S_UNIQUE, _S_AMBIGUOUS, _S_NO_REF = range(4)
+
+
+@numba.njit(cache=True, nogil=True)
+def _angle_matrix(b):
+    n = b.shape[0]
+    A = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            cx = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
+            cy = b[i, 2] * b[j, 0] - b[i, 0] * b[j, 2]
+            cz = b[i, 0] * b[j, 1] - b[i, 1] * b[j, 0]
+            d = b[i, 0] * b[j, 0] + b[i, 1] * b[j, 1] + b[i, 2] * b[j, 2]
+            a = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), d)
+            A[i, j] = a
+            A[j, i] = a
+    return A
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dot(c, a, b):
+    return c[a, 0] * c[b, 0] + c[a, 1] * c[b, 1] + c[a, 2] * c[b, 2]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _triple(v, a, b, c):
+    """v[a] · (v[b] × v[c])."""
+    return (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
+            + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+            + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cos_window(theta, eps):
+    """(cos_lo, cos_hi): an angle is within theta ± eps iff cos_lo <= cos(angle) <= cos_hi."""
+    hi = theta + eps
+    lo = theta - eps
+    cos_lo = -1.0 if hi >= np.pi else np.cos(hi)
+    cos_hi = 1.0 if lo <= 0.0 else np.cos(lo)
+    return cos_lo, cos_hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
+    """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
+
+    Candidates come from the k-vector range of the angle (x, anchor 0) joined on
+    the anchor's catalogue star; the other anchors are checked by dot products,
+    and the orientation (triple product) of ``x`` with the best-conditioned
+    anchor pair must match when it is clear of the noise (a mirrored sky keeps
+    every angle). Returns the row, -1 if none, -2 if more than one.
+    """
+    # best-conditioned anchor pair for the orientation check
+    best = 0.0
+    u_best = 0
+    v_best = 1
+    for u in range(n_anchor):
+        for v in range(u + 1, n_anchor):
+            tpv = _triple(b, anchors_obs[u], anchors_obs[v], x)
+            if abs(tpv) > abs(best):
+                best = tpv
+                u_best = u
+                v_best = v
+    ou = anchors_obs[u_best]
+    ov = anchors_obs[v_best]
+    signed = abs(best) > eps * (A[ou, ov] + A[ou, x] + A[ov, x])
+    a0 = anchors_cat[0]
+    lo_b, hi_b = kvector_bounds(s, K, m, q, A[x, anchors_obs[0]] - eps, A[x, anchors_obs[0]] + eps)
+    if lo_b == hi_b:
+        return -1
+    cos_lo = np.empty(n_anchor)
+    cos_hi = np.empty(n_anchor)
+    for t in range(1, n_anchor):
+        cos_lo[t], cos_hi[t] = _cos_window(A[x, anchors_obs[t]], eps)
+    found = -1
+    for p in range(lo_b, hi_b):
+        pa = prows[p, 0]
+        pb = prows[p, 1]
+        if pa == a0:
+            cand = pb
+        elif pb == a0:
+            cand = pa
+        else:
+            continue
+        if exclude_mask[cand]:
+            continue
+        ok = True
+        for t in range(1, n_anchor):
+            d = _dot(cat, anchors_cat[t], cand)
+            if d < cos_lo[t] or d > cos_hi[t]:
+                ok = False
+                break
+        if ok and signed and best * _triple(cat, anchors_cat[u_best], anchors_cat[v_best], cand) < 0.0:
+            ok = False  # mirror image
+        if ok:
+            if found >= 0 and found != cand:
+                return -2
+            found = cand
+    return found
+
+
+@numba.njit(cache=True, nogil=True)
+def _pyramid_core(b, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous, rows_out, stats, pyr):
+    """Try triples ``t_begin <= t < t_end``; on a confirmed pyramid fill ``rows_out`` and return t + 1.
+
+    Returns the index of the next triple to try; ``pyr`` receives
+    ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found).
+    """
+    n = b.shape[0]
+    ncat = cat.shape[0]
+    A = _angle_matrix(b)
+    head = np.full(ncat, -1, np.int64)
+    head_stamp = np.full(ncat, -1, np.int64)
+    exclude = np.zeros(ncat, np.bool_)
+    anchors_obs = np.empty(4, np.int64)
+    anchors_cat = np.empty(4, np.int64)
+    pyr[0] = -1
+    for t in range(t_begin, t_end):
+        i = triples[t, 0]
+        j = triples[t, 1]
+        k = triples[t, 2]
+        stats[_S_TRIPLES] += 1
+        a1, b1 = kvector_bounds(s, K, m, q, A[i, j] - eps, A[i, j] + eps)
+        if a1 == b1:
+            continue
+        a2, b2 = kvector_bounds(s, K, m, q, A[i, k] - eps, A[i, k] + eps)
+        if a2 == b2:
+            continue
+        cjk_lo, cjk_hi = _cos_window(A[j, k], eps)
+        tp_obs = _triple(b, i, j, k)
+        # sign check only where the observed orientation is clear of the noise
+        signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
+        # linked lists of the ik candidates by star: node 2p+side holds the partner
+        n2 = 2 * (b2 - a2)
+        link = np.empty(n2, np.int64)
+        partner = np.empty(n2, np.int64)
+        for p in range(a2, b2):
+            for side in range(2):
+                star = prows[p, side]
+                node = 2 * (p - a2) + side
+                partner[node] = prows[p, 1 - side]
+                if head_stamp[star] != t:
+                    head_stamp[star] = t
+                    head[star] = -1
+                link[node] = head[star]
+                head[star] = node
+        count = 0
+        fI = -1
+        fJ = -1
+        fK = -1
+        for p in range(a1, b1):
+            for side in range(2):
+                I = prows[p, side]
+                J = prows[p, 1 - side]
+                if head_stamp[I] != t:
+                    continue
+                node = head[I]
+                while node >= 0:
+                    Kc = partner[node]
+                    node = link[node]
+                    if Kc == J:
+                        continue
+                    d = _dot(cat, J, Kc)
+                    if d < cjk_lo or d > cjk_hi:
+                        continue
+                    if signed and tp_obs * _triple(cat, I, J, Kc) < 0.0:
+                        continue  # mirror image
+                    count += 1
+                    fI = I
+                    fJ = J
+                    fK = Kc
+                    if count > 1:
+                        break
+                if count > 1:
+                    break
+            if count > 1:
+                break
+        if count == 1 and (ambiguous[fI] or ambiguous[fJ] or ambiguous[fK]):
+            count = 2  # a vertex is one of a close double: not uniquely identifiable
+        if count != 1:
+            if count > 1:
+                stats[_S_AMBIGUOUS] += 1
+            continue
+        stats[_S_UNIQUE] += 1
+        # reference star
+        anchors_obs[0] = i
+        anchors_obs[1] = j
+        anchors_obs[2] = k
+        anchors_cat[0] = fI
+        anchors_cat[1] = fJ
+        anchors_cat[2] = fK
+        exclude[fI] = True
+        exclude[fJ] = True
+        exclude[fK] = True
+        r = -1
+        R = -1
+        for x in range(n):
+            if x == i or x == j or x == k:
+                continue
+            c = _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, 3, x, exclude)
+            if c >= 0 and not ambiguous[c]:
+                r = x
+                R = c
+                break
+        if r < 0:
+            exclude[fI] = False
+            exclude[fJ] = False
+            exclude[fK] = False
+            stats[_S_NO_REF] += 1
+            continue
+        # the pyramid stands: identify or discard every other star against all four vertices
+        anchors_obs[3] = r
+        anchors_cat[3] = R
+        exclude[R] = True
+        for x in range(n):
+            rows_out[x] = -1
+        rows_out[i] = fI
+        rows_out[j] = fJ
+        rows_out[k] = fK
+        rows_out[r] = R
+        for x in range(n):
+            if x == i or x == j or x == k or x == r:
+                continue
+            c = _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, 4, x, exclude)
+            rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
+        # two observations claiming one catalogue star: discard both
+        for x in range(n):
+            cx = rows_out[x]
+            if cx < 0 or x == i or x == j or x == k or x == r:
+                continue
+            dup = False
+            for y in range(x + 1, n):
+                if rows_out[y] == cx:
+                    rows_out[y] = -1
+                    dup = True
+            if dup:
+                rows_out[x] = -1
+        exclude[fI] = False
+        exclude[fJ] = False
+        exclude[fK] = False
+        exclude[R] = False
+        pyr[0] = i
+        pyr[1] = j
+        pyr[2] = k
+        pyr[3] = r
+        pyr[4] = fI
+        pyr[5] = fJ
+        pyr[6] = fK
+        pyr[7] = R
+        return t + 1
+    return t_end
+
+
+def _check_vectors(vectors_cam) -> np.ndarray:
+    b = np.asarray(vectors_cam, dtype=np.float64)
+    if b.ndim != 2 or b.shape[1] != 3:
+        raise ValueError(f"vectors_cam must be an (N, 3) array of unit vectors, got shape {b.shape}")
+    if not np.all(np.isfinite(b)):
+        raise ValueError("vectors_cam contains NaN or inf")
+    norm = np.linalg.norm(b, axis=1)
+    if b.shape[0] and np.any(norm < 1e-12):
+        raise ValueError("vectors_cam contains a zero vector")
+    return np.ascontiguousarray(b / norm[:, None]) if b.shape[0] else b.reshape(0, 3)
+
+
+@numba.njit(cache=True, nogil=True)
+def _wahba_fit(b, cat, rows, R_out, res_out):
+    """Wahba by SVD (the same solution as :func:`startrack.attitude.solve_wahba_svd`, unit weights)
+    on observations with ``rows >= 0``; residual angles (rad) into ``res_out`` (NaN elsewhere)."""
+    B = np.zeros((3, 3))
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            continue
+        for u in range(3):
+            for v in range(3):
+                B[u, v] += b[x, u] * cat[c, v]
+    U, _, Vt = np.linalg.svd(B)
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    for u in range(3):
+        for v in range(3):
+            R_out[u, v] = U[u, 0] * Vt[0, v] + U[u, 1] * Vt[1, v] + d * U[u, 2] * Vt[2, v]
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            res_out[x] = np.nan
+            continue
+        p0 = R_out[0, 0] * cat[c, 0] + R_out[0, 1] * cat[c, 1] + R_out[0, 2] * cat[c, 2]
+        p1 = R_out[1, 0] * cat[c, 0] + R_out[1, 1] * cat[c, 1] + R_out[1, 2] * cat[c, 2]
+        p2 = R_out[2, 0] * cat[c, 0] + R_out[2, 1] * cat[c, 1] + R_out[2, 2] * cat[c, 2]
+        cx = b[x, 1] * p2 - b[x, 2] * p1
+        cy = b[x, 2] * p0 - b[x, 0] * p2
+        cz = b[x, 0] * p1 - b[x, 1] * p0
+        res_out[x] = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), b[x, 0] * p0 + b[x, 1] * p1 + b[x, 2] * p2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _focal_scale(b, cat, rows, R):
+    """Least-squares radial scale s of observed vs predicted gnomonic coordinates (u_obs ≈ s u_pred)
+    and the RMS radius of the predictions (rad); s = 1 for a camera whose focal length is right."""
+    num = 0.0
+    den = 0.0
+    n = 0
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            continue
+        p0 = R[0, 0] * cat[c, 0] + R[0, 1] * cat[c, 1] + R[0, 2] * cat[c, 2]
+        p1 = R[1, 0] * cat[c, 0] + R[1, 1] * cat[c, 1] + R[1, 2] * cat[c, 2]
+        p2 = R[2, 0] * cat[c, 0] + R[2, 1] * cat[c, 1] + R[2, 2] * cat[c, 2]
+        if p2 <= 0.0 or b[x, 2] <= 0.0:
+            continue
+        ux, uy = p0 / p2, p1 / p2
+        num += (b[x, 0] / b[x, 2]) * ux + (b[x, 1] / b[x, 2]) * uy
+        den += ux * ux + uy * uy
+        n += 1
+    if n == 0 or den <= 0.0:
+        return 1.0, 0.0
+    return num / den, np.sqrt(den / n)
+
+
+@numba.njit(cache=True, nogil=True)
+def _predicted_presence(b, cat, cat_mag, rows, R, cos_tol):
+    """Catalogue stars no fainter than the faintest identified one that ``R`` puts inside the
+    observations' bounding box (gnomonic coordinates), and how many of them have an observation
+    within the tolerance: ``(n_predicted, n_present)``."""
+    n = b.shape[0]
+    mag_lim = -np.inf
+    for x in range(n):
+        if rows[x] >= 0:
+            mag_lim = max(mag_lim, cat_mag[rows[x]])
+    xmin = np.inf
+    xmax = -np.inf
+    ymin = np.inf
+    ymax = -np.inf
+    for x in range(n):
+        if b[x, 2] <= 0.0:
+            continue
+        ux = b[x, 0] / b[x, 2]
+        uy = b[x, 1] / b[x, 2]
+        xmin = min(xmin, ux)
+        xmax = max(xmax, ux)
+        ymin = min(ymin, uy)
+        ymax = max(ymax, uy)
+    n_pred = 0
+    n_present = 0
+    for c in range(cat.shape[0]):
+        if cat_mag[c] > mag_lim:
+            continue
+        p2 = R[2, 0] * cat[c, 0] + R[2, 1] * cat[c, 1] + R[2, 2] * cat[c, 2]
+        if p2 <= 0.0:
+            continue
+        p0 = R[0, 0] * cat[c, 0] + R[0, 1] * cat[c, 1] + R[0, 2] * cat[c, 2]
+        p1 = R[1, 0] * cat[c, 0] + R[1, 1] * cat[c, 1] + R[1, 2] * cat[c, 2]
+        ux = p0 / p2
+        uy = p1 / p2
+        if ux < xmin or ux > xmax or uy < ymin or uy > ymax:
+            continue
+        n_pred += 1
+        for x in range(n):
+            if b[x, 0] * p0 + b[x, 1] * p1 + b[x, 2] * p2 >= cos_tol:
+                n_present += 1
+                break
+    return n_pred, n_present
+
+
+# post-fit outcome codes
+_FIT_OK, _FIT_FEW, _FIT_PYRAMID_OUTLIER, _FIT_UNSETTLED = range(4)
+
+
+@numba.njit(cache=True, nogil=True)
+def _post_fit_core(b, cat, rows, pyr_obs, tol_rad, min_identified, max_passes, R_out, res_out):
+    """Fit, discard stars with residual > tol, refit (up to ``max_passes``). ``rows`` is edited in place."""
+    n = b.shape[0]
+    for _ in range(max_passes):
+        n_id = 0
+        for x in range(n):
+            if rows[x] >= 0:
+                n_id += 1
+        if n_id < min_identified:
+            return _FIT_FEW
+        _wahba_fit(b, cat, rows, R_out, res_out)
+        n_bad = 0
+        for x in range(n):
+            if rows[x] >= 0 and res_out[x] > tol_rad:
+                for v in range(4):
+                    if pyr_obs[v] == x:
+                        return _FIT_PYRAMID_OUTLIER
+                rows[x] = -1
+                n_bad += 1
+        if n_bad == 0:
+            return _FIT_OK
+    return _FIT_UNSETTLED
+
+
+def _close_doubles(db: PyramidDatabase, max_sep_rad: float) -> np.ndarray:
+    """Mask of catalogue rows with another catalogue star within ``max_sep_rad``: not distinguishable."""
+    a, b = db.kvector.bounds(-1.0, max_sep_rad)
+    mask = np.zeros(db.n_stars, bool)
+    mask[db.pair_rows[a:b].ravel()] = True
+    return mask
+
+
+def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 10.0, n_sigma: float = 3.0,
+                     max_stars: int | None = 30, time_budget_ms: float | None = None,
+                     max_residual_sigma: float = 3.0, max_rms_sigma: float = 2.0,
+                     max_scale_sigma: float | None = 1.5, min_present_fraction: float = 0.5,
+                     min_identified: int = 5,
+                     double_sigma: float = 2.0, max_rejected: int = 3, chunk: int = 512) -> Identification:
+    """Identify observed stars with Pyramid (see the module docstring).
+
+    Parameters
+    ----------
+    vectors_cam : (N, 3) array_like
+        Observed unit vectors in the nominal camera frame, brightest first
+        (normalised here). May include false stars.
+    db : PyramidDatabase
+        Pair database of the catalogue (:func:`~startrack.identify.pairs.load_or_build_pyramid_database`).
+    sigma_arcsec : float
+        1σ error of an observed direction (the paper's θ of Eq. 2), arcsec; an
+        interstellar angle then has about the same 1σ error.
+    n_sigma : float
+        Range-search half-width ε in units of ``sigma_arcsec`` (the paper: 3).
+    max_stars : int or None
+        Triples are formed from the brightest ``max_stars`` observations only
+        (reference and remaining stars come from all of them); None = all.
+    time_budget_ms : float or None
+        Stop trying triples after this much wall time (checked every ``chunk``
+        triples); None = try them all.
+    max_residual_sigma : float
+        A star whose post-fit residual exceeds this many σ is discarded.
+    max_rms_sigma : float
+        The solution is rejected if the RMS residual exceeds this many σ.
+    max_scale_sigma : float or None
+        The solution is rejected if the residuals show a radial scale (a
+        focal-length error) whose RMS displacement exceeds this many σ: with a
+        drifted focal length, neighbouring catalogue stars can be swapped while
+        the attitude fit still looks good. None disables the check.
+    min_present_fraction : float
+        The solution is rejected unless at least this fraction of the
+        catalogue stars that the attitude places inside the observations'
+        bounding box, and that are no fainter than the faintest identified
+        star, have an observation within ``max_residual_sigma · σ`` (0
+        disables). Catches chance pyramids and neighbour swaps with a
+        drifted camera.
+    min_identified : int
+        Fewest identified stars accepted (the four pyramid vertices plus at
+        least one more by default: a bare pyramid is too easily a chance match
+        when the camera has drifted or ``n_sigma · sigma`` is wide).
+    double_sigma : float
+        Catalogue stars with a neighbour closer than ``double_sigma · ε`` cannot
+        be told apart: they are never reported and never used as vertices.
+    max_rejected : int
+        Give up after this many pyramids failed the post-fit checks.
+    chunk : int
+        Triples tried per call of the compiled core.
+
+    Returns
+    -------
+    Identification
+        ``method="pyramid"``; ``hip`` per input (-1 unidentified); on success
+        ``R_cam_icrs`` and ``residual_rms_arcsec``; ``timings_ms`` with
+        ``search``, ``fit`` and ``total``; ``info`` with ``pyramid`` (the four
+        observation indices), ``triples_tried``, ``unique_triangles``,
+        ``ambiguous_triangles``, ``unconfirmed_triangles``,
+        ``rejected_pyramids``, ``focal_scale`` (observed/predicted radial
+        scale) and ``residuals_arcsec`` per input (NaN where unidentified).
+    """
+    t0 = time.perf_counter()
+    b = _check_vectors(vectors_cam)
+    n = b.shape[0]
+    if not (sigma_arcsec > 0 and np.isfinite(sigma_arcsec)):
+        raise ValueError(f"sigma_arcsec must be a positive number of arcsec, got {sigma_arcsec!r}")
+    if not (n_sigma > 0 and np.isfinite(n_sigma)):
+        raise ValueError(f"n_sigma must be > 0, got {n_sigma!r}")
+    if max_stars is not None and int(max_stars) < 4:
+        raise ValueError(f"max_stars must be >= 4 or None, got {max_stars!r}")
+    if int(min_identified) < 4:
+        raise ValueError(f"min_identified must be >= 4 (the pyramid), got {min_identified!r}")
+    if not (max_residual_sigma > 0 and max_rms_sigma > 0):
+        raise ValueError("max_residual_sigma and max_rms_sigma must be > 0")
+    info = {"sigma_arcsec": float(sigma_arcsec), "n_sigma": float(n_sigma), "n_observed": n}
+    if n < max(4, int(min_identified)):
+        return Identification.failed(METHOD, n, f"Pyramid needs at least {max(4, int(min_identified))} observed "
+                                     f"stars, got {n}", timings_ms={"total": (time.perf_counter() - t0) * 1e3},
+                                     info=info)
+    n_use = n if max_stars is None else min(n, int(max_stars))
+    triples = pattern_shifting_array(n_use)
+    eps = n_sigma * sigma_arcsec / ARCSEC_PER_RAD
+    sigma_rad = sigma_arcsec / ARCSEC_PER_RAD
+    tol = max_residual_sigma * sigma_rad
+    kv = db.kvector
+    cat = db.catalog_vectors_icrs
+    ambiguous = _close_doubles(db, double_sigma * eps)
+    rows = np.full(n, -1, np.int64)
+    stats = np.zeros(4, np.int64)
+    pyr = np.full(8, -1, np.int64)
+    R = np.empty((3, 3))
+    res = np.empty(n)
+    t_next = 0
+    n_trip = triples.shape[0]
+    rejected = []
+    t_fit = 0.0
+    t_search0 = time.perf_counter()
+    accepted = False
+    budget_hit = False
+    scale = rms_scale = float("nan")
+    while t_next < n_trip and len(rejected) < max_rejected:
+        if time_budget_ms is not None and (time.perf_counter() - t0) * 1e3 > time_budget_ms:
+            budget_hit = True
+            break
+        t_stop = min(n_trip, t_next + chunk)
+        t_next = _pyramid_core(b, cat, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, triples, t_next, t_stop,
+                               eps, ambiguous, rows, stats, pyr)
+        if pyr[0] < 0:
+            continue
+        tf = time.perf_counter()
+        code = _post_fit_core(b, cat, rows, pyr[:4], tol, int(min_identified), 3, R, res)
+        why = ""
+        if code == _FIT_FEW:
+            why = f"fewer than {int(min_identified)} stars identified"
+        elif code == _FIT_PYRAMID_OUTLIER:
+            why = f"a pyramid star has a post-fit residual > {max_residual_sigma:g} sigma"
+        elif code == _FIT_UNSETTLED:
+            why = "post-fit outliers did not settle"
+        else:
+            sel = rows >= 0
+            rms = float(np.sqrt(np.mean(res[sel] ** 2)))
+            scale, r_rms = _focal_scale(b, cat, rows, R)
+            rms_scale = abs(scale - 1.0) * r_rms
+            if rms > max_rms_sigma * sigma_rad:
+                why = f"post-fit RMS residual {rms * ARCSEC_PER_RAD:.1f} arcsec > {max_rms_sigma:g} sigma"
+            elif max_scale_sigma is not None and rms_scale > max_scale_sigma * sigma_rad:
+                why = (f"residuals show a focal-length scale error of {100 * (scale - 1):+.3f} % "
+                       f"(RMS {rms_scale * ARCSEC_PER_RAD:.1f} arcsec > {max_scale_sigma:g} sigma): camera drifted?")
+            elif min_present_fraction:
+                n_pred, n_present = _predicted_presence(b, cat, db.catalog_mag, rows, R, np.cos(tol))
+                if n_present < min_present_fraction * n_pred:
+                    why = (f"only {n_present} of the {n_pred} catalogue stars predicted inside the observed "
+                           f"field have an observation within {max_residual_sigma:g} sigma")
+        t_fit += time.perf_counter() - tf
+        if why:
+            rejected.append(why)
+            pyr[:] = -1
+            continue
+        accepted = True
+        break
+    t_end = time.perf_counter()
+    info.update(triples_tried=int(stats[_S_TRIPLES]), unique_triangles=int(stats[_S_UNIQUE]),
+                ambiguous_triangles=int(stats[_S_AMBIGUOUS]), unconfirmed_triangles=int(stats[_S_NO_REF]),
+                rejected_pyramids=len(rejected), n_triples_available=int(n_trip), rejections=rejected[-5:],
+                focal_scale=float(scale))
+    timings = {"search": (t_end - t_search0 - t_fit) * 1e3, "fit": t_fit * 1e3, "total": (t_end - t0) * 1e3}
+    if not accepted:
+        if rejected:
+            reason = f"{len(rejected)} pyramid(s) found but rejected by the post-fit check (last: {rejected[-1]})"
+        elif budget_hit:
+            reason = f"time budget of {time_budget_ms} ms exhausted after {stats[_S_TRIPLES]} triples"
+        elif stats[_S_UNIQUE]:
+            reason = f"no reference star confirmed any of {stats[_S_UNIQUE]} unique triangles"
+        else:
+            reason = f"no unique star triangle among {stats[_S_TRIPLES]} triples"
+        return Identification.failed(METHOD, n, reason, timings_ms=timings, info=info)
+    sel = rows >= 0
+    hip = np.full(n, -1, np.int64)
+    hip[sel] = db.catalog_hip[rows[sel]]
+    res_arcsec = res * ARCSEC_PER_RAD
+    info.update(pyramid=[int(x) for x in pyr[:4]], residuals_arcsec=res_arcsec, catalog_rows=rows.copy())
+    return Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R.copy(),
+                          residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))), reason="",
+                          timings_ms=timings, info=info)
+
+
+__all__ = ["identify_pyramid", "METHOD"]

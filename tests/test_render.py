@@ -308,3 +308,38 @@ def test_distorted_actual_camera_renders_stars_where_mrcal_projects_them():
         assert np.allclose(r.actual.project(v), [st["x"], st["y"]], atol=1e-9)
     pinhole = Renderer(small_scene()).render(R, np.random.default_rng(0), n_spikes=0)
     assert {s["hip"] for s in fr.truth["stars"]} != set() and fr.truth["stars"] != pinhole.truth["stars"]
+
+
+def test_psf_centroid_is_the_source_position_in_the_pixel_centre_convention():
+    rng = np.random.default_rng(9)
+    x, y = 20 + rng.random(20) * 3, 22 + rng.random(20) * 3
+    for xi, yi in zip(x, y):
+        img = render_psf([xi], [yi], [1.0], 1.0, 48, 48)
+        rows, cols = np.mgrid[0:48, 0:48]
+        assert (img * cols).sum() == pytest.approx(xi, abs=1e-4)  # pixel (0, 0) is centred at (0, 0)
+        assert (img * rows).sum() == pytest.approx(yi, abs=1e-4)
+
+
+def test_rendered_bright_stars_centroid_on_their_truth_positions():
+    sc = small_scene("[false_stars]\nmax_count = 0\n")
+    r = Renderer(sc)
+    bias = sc.sensor.bias_adu + (sc.background.sky_e_per_s + sc.sensor.dark_current_e_per_s) \
+        * sc.sensor.exposure_s / sc.sensor.gain_e_per_adu
+    errs = []
+    for i in range(8):
+        fr = r.render(random_attitudes(frame_rng(21, i), 1)[0], frame_rng(22, i))
+        xy = np.array([[s["x"], s["y"]] for s in fr.truth["stars"]]).reshape(-1, 2)
+        for st in fr.truth["stars"]:
+            if st["flux_e"] < 2e4 or not (8 <= st["x"] <= 247 and 8 <= st["y"] <= 247):
+                continue
+            if np.sum(np.hypot(*(xy - [st["x"], st["y"]]).T) < 12) > 1:  # a neighbour in the window
+                continue
+            cx, cy = int(round(st["x"])), int(round(st["y"]))
+            win = fr.image[cy - 6:cy + 7, cx - 6:cx + 7].astype(float) - bias
+            if win.max() >= sc.sensor.full_well_e / sc.sensor.gain_e_per_adu:
+                continue
+            rows, cols = np.mgrid[-6:7, -6:7]
+            errs.append([(win * cols).sum() / win.sum() + cx - st["x"], (win * rows).sum() / win.sum() + cy - st["y"]])
+    errs = np.array(errs)
+    assert len(errs) >= 5
+    assert np.all(np.abs(errs) < 0.1) and np.all(np.abs(errs.mean(axis=0)) < 0.03)

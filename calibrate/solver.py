@@ -142,21 +142,31 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         raise CalibrationError(f"too few stars to constrain the model: {n_total} stars in {K} frames give "
                                f"{2 * n_total} residuals for {P + 3 * K} unknowns ({P} intrinsics + 3 per frame)")
 
-    # ---- robust rounds with outlier rejection -----------------------------
+    # ---- robust rounds: anneal the loss scale, then reject outliers -------------
     p = layout.pack(base)
     history: list[dict] = []
     active = np.ones(K, bool)
     frame_reason = [""] * K
     res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
     inlier = front.copy()
-    scale = _robust_scale(res_w[inlier]) if inlier.any() else 1.0
+    if not inlier.any():
+        raise CalibrationError("no matched star is in front of the camera with the initial attitudes (R_init)")
+    scale = _robust_scale(res_w[inlier])
+    rnd = 0
+    # (a) the initial residuals are dominated by the wrong camera and attitudes, not by noise: re-solve with
+    # the robust loss's scale shrinking to the residual scale until it settles, before judging any star
     for rnd in range(max_rounds):
-        use = inlier & active[stars.frame]
-        if not use.any():
-            break
-        p, R_ref = _solve(p, R_ref, stars, use, active, layout, base, loss, max(scale, 1e-6), max_iterations,
+        p, R_ref = _solve(p, R_ref, stars, inlier, active, layout, base, loss, max(scale, 1e-6), max_iterations,
                           history, rnd, "robust", callback, sparse)
         res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
+        inlier = front
+        new_scale = _robust_scale(res_w[inlier]) if inlier.any() else scale
+        settled = new_scale > 0.7 * scale
+        scale = new_scale
+        if settled:
+            break
+    # (b) reject stars (re-admitting those that fit again) and frames left with too few, re-solve, repeat
+    for rnd in range(rnd + 1, rnd + 1 + max_rounds):
         use = inlier & active[stars.frame]
         n_used, k_used = int(use.sum()), int(np.unique(stars.frame[use]).size)
         dof_round = 2 * n_used - P - 3 * k_used
@@ -177,11 +187,13 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
             elif n_in < min_inlier_fraction * n:
                 new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
                                                          f"(< {min_inlier_fraction:.0%}): misidentified?")
-        stable = np.array_equal(new_inlier & new_active[stars.frame], inlier & active[stars.frame]) \
-            and np.array_equal(new_active, active)
+        stable = np.array_equal(new_inlier & new_active[stars.frame], use) and np.array_equal(new_active, active)
         inlier, active = new_inlier, new_active
-        if stable and rnd > 0:
+        if stable or not (inlier & active[stars.frame]).any():
             break
+        p, R_ref = _solve(p, R_ref, stars, inlier & active[stars.frame], active, layout, base, loss,
+                          max(scale, 1e-6), max_iterations, history, rnd, "robust", callback, sparse)
+        res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
     use = inlier & active[stars.frame]
     if not active.any() or not use.any():
         raise CalibrationError("every frame was rejected: " + "; ".join(

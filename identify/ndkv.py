@@ -15,7 +15,7 @@ data, in ascending order of the chosen dimension's values (not row order).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -48,56 +48,79 @@ def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _inside(data, row, lo, hi):
-    for d in range(lo.shape[0]):
-        v = data[row, d]
-        if v < lo[d] or v > hi[d]:
-            return False
-    return True
+def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
+    """Rows inside one box: the k-vector window of the best dimension ``d``, filtered on the
+    columns ``sdata[d]`` (the points in ``d``'s sorted order, contiguous per dimension).
+
+    A first branch-free pass counts the hits and remembers the last one (LLVM vectorises it);
+    a second pass collects them only when more than one is wanted. Writes up to ``max_keep``
+    rows to ``out`` and returns the count.
+    """
+    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+    if e <= s:
+        return 0
+    cols = sdata[d]
+    nd = lo.shape[0]
+    c = 0
+    last = -1
+    if nd == 3:
+        x0, x1, x2 = cols[0], cols[1], cols[2]
+        l0, l1, l2, h0, h1, h2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+        for p in range(s, e):
+            ok = ((x0[p] >= l0) & (x0[p] <= h0) & (x1[p] >= l1) & (x1[p] <= h1)
+                  & (x2[p] >= l2) & (x2[p] <= h2))
+            c += ok
+            last = max(last, p if ok else -1)
+    else:
+        for p in range(s, e):
+            ok = True
+            for dd in range(nd):
+                v = cols[dd, p]
+                ok &= (v >= lo[dd]) & (v <= hi[dd])
+            c += ok
+            last = max(last, p if ok else -1)
+    if c == 0 or max_keep <= 0:
+        return c
+    if c == 1 or max_keep == 1:
+        out[0] = orders[d][last]
+        return c
+    w = 0
+    for p in range(s, e):
+        ok = True
+        for dd in range(nd):
+            v = cols[dd, p]
+            ok &= (v >= lo[dd]) & (v <= hi[dd])
+        if ok:
+            out[w] = orders[d][p]
+            w += 1
+            if w == max_keep:
+                break
+    return c
 
 
 @numba.njit(cache=True, nogil=True)
-def _count_many(data, orders, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
+def _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
     """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
     m = los.shape[0]
     counts = np.zeros(m, np.int64)
     for q in range(m):
-        lo = los[q]
-        hi = his[q]
-        d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
-        order = orders[d]
-        c = 0
-        for p in range(s, e):
-            row = order[p]
-            if _inside(data, row, lo, hi):
-                if c < max_keep:
-                    first[q, c] = row
-                c += 1
-        counts[q] = c
+        counts[q] = _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep)
     return counts
 
 
 @numba.njit(cache=True, nogil=True)
-def _query_many(data, orders, kvs, z0s, inv_hs, nb, los, his):
+def _query_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his):
     """All rows inside each box, as CSR ``(offsets, rows)``."""
     m = los.shape[0]
     first = np.empty((m, 1), np.int64)
-    counts = _count_many(data, orders, kvs, z0s, inv_hs, nb, los, his, 0, first)
+    counts = _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, 0, first)
     offsets = np.zeros(m + 1, np.int64)
     for q in range(m):
         offsets[q + 1] = offsets[q] + counts[q]
     rows = np.empty(offsets[m], np.int64)
     for q in range(m):
-        lo = los[q]
-        hi = his[q]
-        d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
-        order = orders[d]
-        w = offsets[q]
-        for p in range(s, e):
-            row = order[p]
-            if _inside(data, row, lo, hi):
-                rows[w] = row
-                w += 1
+        _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], rows[offsets[q]:offsets[q + 1]],
+              offsets[q + 1] - offsets[q])
     return offsets, rows
 
 
@@ -128,6 +151,8 @@ class NDKVector:
         k-vector counts per dimension on ``B + 1`` grid points (plus a final ``M``).
     z0, inv_h : (n,) float64
         Grid origin and inverse spacing per dimension.
+    sorted_data : (n, n, M) float64
+        ``data[orders[d]].T`` per dimension, derived (not stored in caches).
     """
 
     data: np.ndarray
@@ -135,6 +160,17 @@ class NDKVector:
     kvs: np.ndarray
     z0: np.ndarray
     inv_h: np.ndarray
+    sorted_data: np.ndarray = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.sorted_data is None:
+            # per dimension, the points in that dimension's sorted order, one column per
+            # dimension: the scan of a k-vector window then reads contiguous memory
+            nd = self.data.shape[1]
+            sd = np.empty((nd, nd, self.data.shape[0]), np.float64)
+            for d in range(nd):
+                sd[d] = self.data[self.orders[d]].T
+            object.__setattr__(self, "sorted_data", sd)
 
     @property
     def n_bins(self) -> int:
@@ -199,14 +235,15 @@ class NDKVector:
 
     @classmethod
     def from_arrays(cls, data, arrays: dict) -> "NDKVector":
+        """Rebuild from ``data`` and the arrays of :meth:`arrays` (checked for consistency)."""
         data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
-        out = cls(data, np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
-                  np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
-                  np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float))
-        nd, m = out.orders.shape
-        if data.shape != (m, nd) or out.kvs.shape[0] != nd or out.kvs[0, -1] != m:
-            raise ValueError("stored n-dimensional k-vector arrays do not match the data")
-        return out
+        orders = np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64)
+        kvs = np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64)
+        nd, m = orders.shape
+        if data.shape != (m, nd) or kvs.shape[0] != nd or kvs[0, -1] != m:
+            raise ValueError(f"stored n-dimensional k-vector arrays (for {m} points in {nd} dimensions) "
+                             f"do not match the data {data.shape}")
+        return cls(data, orders, kvs, np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float))
 
     # ---- queries --------------------------------------------------------
     def _boxes(self, lo, hi):
@@ -226,7 +263,7 @@ class NDKVector:
     def query_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
-        return _query_many(self.data, self.orders, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
+        return _query_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Number of rows in each box and the first ``max_keep`` of them (-1 padded).
@@ -236,7 +273,7 @@ class NDKVector:
         """
         lo, hi = self._boxes(lo, hi)
         first = np.full((lo.shape[0], max(1, int(max_keep))), -1, np.int64)
-        counts = _count_many(self.data, self.orders, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi,
+        counts = _count_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi,
                              int(max_keep), first)
         return counts, first
 

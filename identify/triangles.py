@@ -46,6 +46,10 @@ class TriangleDatabase:
         The stars the rows of ``stars`` refer to.
     fov_rad : float
         Largest side (interstellar angle) of the triangles kept, radians.
+    min_separation_rad : float
+        Stars closer than this to another star are not in any triangle.
+    excluded : (E,) int64
+        Catalogue rows of those stars.
     angles_rad : (M, 3) float64
         Dihedral angles sorted ascending per triangle (Table 1 rows 1-3).
     stars : (M, 3) int32
@@ -58,6 +62,8 @@ class TriangleDatabase:
 
     catalog: Catalog
     fov_rad: float
+    min_separation_rad: float
+    excluded: np.ndarray
     angles_rad: np.ndarray
     stars: np.ndarray
     ndkv: NDKVector = field(repr=False)
@@ -142,18 +148,33 @@ def triangles_from_pairs(pairs, n_vertices: int) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
 
 
-def _build_arrays(vectors, fov_rad: float) -> dict[str, np.ndarray]:
-    pairs = neighbour_pairs(vectors, fov_rad)
+def close_pair_stars(vectors, min_separation_rad: float) -> np.ndarray:
+    """Rows of stars that have another star closer than ``min_separation_rad`` (sorted, unique)."""
+    if min_separation_rad <= 0:
+        return np.zeros(0, np.int64)
+    return np.unique(neighbour_pairs(vectors, min_separation_rad))
+
+
+def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[str, np.ndarray]:
+    excluded = close_pair_stars(vectors, min_separation_rad)
+    keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
+    pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
     tri = triangles_from_pairs(pairs, vectors.shape[0])
     ang = dihedral_angles(vectors[tri[:, 0]], vectors[tri[:, 1]], vectors[tri[:, 2]])
     order = np.argsort(ang, axis=1, kind="stable")
     ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
     stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
     ndkv = NDKVector.build(ang)
-    return {"angles_rad": ang, "stars": stars, "n_pairs": np.int64(pairs.shape[0]), **ndkv.arrays()}
+    return {"angles_rad": ang, "stars": stars, "n_pairs": np.int64(pairs.shape[0]), "excluded": excluded,
+            **ndkv.arrays()}
 
 
-def build_triangle_database(catalog: Catalog, fov_rad: float, *, use_cache: bool = True) -> TriangleDatabase:
+DEFAULT_MIN_SEPARATION_RAD = np.radians(300.0 / 3600.0)
+
+
+def build_triangle_database(catalog: Catalog, fov_rad: float, *,
+                            min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD,
+                            use_cache: bool = True) -> TriangleDatabase:
     """Build (or load from the on-disk cache) the non-dimensional database of ``catalog``.
 
     Parameters
@@ -163,6 +184,12 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *, use_cache: bool
     fov_rad : float
         Largest triangle side in radians: the camera's diagonal FOV,
         e.g. ``np.radians(camera.fov_deg()["diagonal"])``.
+    min_separation_rad : float
+        Stars with another catalogue star closer than this (close doubles, e.g.
+        Albireo at 35", ε Lyrae) are left out: an observation of one of them
+        matches its companion's triangles as well as its own, so it cannot be
+        identified safely. Default 300" (about 4 px of the paper's camera);
+        0 keeps every star.
     use_cache : bool
         Read and write the cache (``$STARTRACK_CACHE_DIR``).
     """
@@ -172,12 +199,16 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *, use_cache: bool
     if len(catalog) < 3:
         raise ValueError(f"the catalogue has {len(catalog)} stars; a triangle database needs at least 3")
     vectors = np.asarray(catalog.vectors_icrs, float)
-    key = {"catalog": catalog_key(catalog), "n_stars": len(catalog), "fov_rad": fov_rad}
+    min_separation_rad = float(min_separation_rad)
+    if not (0.0 <= min_separation_rad < fov_rad):
+        raise ValueError(f"min_separation_rad must be in [0, fov_rad), got {min_separation_rad!r}")
+    key = {"catalog": catalog_key(catalog), "n_stars": len(catalog), "fov_rad": fov_rad,
+           "min_separation_rad": min_separation_rad}
     built = {}
 
     def build():
         t0 = time.perf_counter()
-        arrays = _build_arrays(vectors, fov_rad)
+        arrays = _build_arrays(vectors, fov_rad, min_separation_rad)
         built["seconds"] = time.perf_counter() - t0
         return arrays
 
@@ -190,10 +221,12 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *, use_cache: bool
                            use_cache=use_cache)
     ang = np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64)
     ndkv = NDKVector.from_arrays(ang, arrays)
-    return TriangleDatabase(catalog=catalog, fov_rad=fov_rad, angles_rad=ang,
+    return TriangleDatabase(catalog=catalog, fov_rad=fov_rad, min_separation_rad=min_separation_rad,
+                            excluded=np.asarray(arrays["excluded"], np.int64), angles_rad=ang,
                             stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32), ndkv=ndkv,
                             build_seconds=built.get("seconds", 0.0), from_cache="seconds" not in built)
 
 
 __all__ = ["TriangleDatabase", "build_triangle_database", "neighbour_pairs", "triangles_from_pairs",
+           "close_pair_stars", "DEFAULT_MIN_SEPARATION_RAD",
            "FORMAT_VERSION"]

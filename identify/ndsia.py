@@ -1,0 +1,421 @@
+"""The Non-Dimensional Star-ID Algorithm, NDSIA (Leake, Arnas & Mortari; paper Section 2.2).
+
+Stars are recognised by the dihedral (vertex) angles of the spherical triangles
+they form. Those angles barely change when the focal length or the optical
+axis of the camera drifts, unlike the interstellar angles that Pyramid uses.
+
+Steps (paper sections):
+
+2.2.1  Unique star triangle: for a triple from the pattern-shifting kernel
+       generator, the sorted dihedral angles ``±ε`` define a box; the triangle
+       is *unique* when the n-dimensional k-vector finds exactly one database
+       triangle in it and the L2 distance of Eq. 1 is below ``ε``.
+2.2.2  First reference star ``r``: ``{r,i,j}, {r,i,k}, {r,j,k}`` unique and
+       consistent with the catalogue stars of ``i, j, k``.
+2.2.3  Second reference star ``r2``: the six triangles with ``i, j, k, r``.
+2.2.4  Remaining stars: three unique triangles with ``i, j, k`` each.
+2.2.5  Final check: no two identified stars farther apart than the FOV.
+
+Beyond the paper, for safety (never assign a wrong HIP):
+
+* *Vertex correspondence and mirror images.* Dihedral angles do not change
+  under reflection, and two nearly equal angles can sort differently in the
+  camera and in the database. A matched triangle's vertices are therefore
+  assigned by trying the six permutations and keeping those whose angles meet
+  Eq. 1 *and* whose handedness (sign of the triple product) equals the camera
+  triangle's; the match counts only when exactly one permutation survives.
+  Near-collinear camera triangles (handedness within noise) are not used.
+* *Post-fit residual check* (``max_residual_deg``): a star whose residual after
+  the Wahba fit exceeds the bound is dropped; if a star of the verified
+  five-star core exceeds it the identification fails.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numba
+import numpy as np
+
+from startrack.identify.dihedral import dihedral_angles, triple_product
+from startrack.identify.kernels import pattern_shifting_array
+from startrack.identify.ndkv import _scan
+from startrack.identify.result import IDENTIFIED, Identification, fit_attitude
+from startrack.identify.triangles import TriangleDatabase
+
+METHOD = "ndsia"
+ARCSEC = np.pi / (180.0 * 3600.0)
+
+# the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
+_PERMS = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]], dtype=np.int64)
+_PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
+_NOT_DONE = -2
+
+EpsilonFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def match_triangles(db: TriangleDatabase, angles_sorted_rad, epsilon_rad, max_keep: int = 1):
+    """Orthogonal range search of sorted dihedral angles (Q, 3) with half-width ``epsilon_rad``.
+
+    Parameters
+    ----------
+    db : TriangleDatabase
+    angles_sorted_rad : (Q, 3) array_like
+        Camera-frame dihedral angles, each row sorted ascending (radians).
+    epsilon_rad : float or (Q,) array_like
+        Tolerance per triangle (radians): box half-width and the Eq. 1 L2 bound.
+    max_keep : int
+        How many matching rows to return per query.
+
+    Returns
+    -------
+    counts : (Q,) int64
+        Database triangles inside each box.
+    rows : (Q, max_keep) int64
+        The first matching database rows (-1 padded).
+    within_l2 : (Q, max_keep) bool
+        Whether each returned row also meets Eq. 1.
+    """
+    a = np.atleast_2d(np.asarray(angles_sorted_rad, float))
+    eps = np.broadcast_to(np.asarray(epsilon_rad, float), a.shape[:1])
+    if np.any(~np.isfinite(eps)) or np.any(eps <= 0):
+        raise ValueError("epsilon_rad must be finite and > 0")
+    counts, rows = db.ndkv.count_many(a - eps[:, None], a + eps[:, None], max_keep=max_keep)
+    d = db.angles_rad[np.maximum(rows, 0)] - a[:, None, :]
+    within = (rows >= 0) & (np.sqrt(np.sum(d * d, axis=-1)) < eps[:, None])
+    return counts, rows, within
+
+
+def match_triangle(db: TriangleDatabase, angles_rad, epsilon_rad: float) -> np.ndarray:
+    """Database rows whose sorted angles are within ``±ε`` of ``angles_rad`` (3,) and meet Eq. 1.
+
+    ``angles_rad`` may be in any order (it is sorted here). Returns the
+    candidate rows (possibly empty); a *unique* triangle is one with exactly one
+    row in the box (see :func:`match_triangles`) that meets Eq. 1.
+    """
+    a = np.sort(np.asarray(angles_rad, float).ravel())
+    if a.shape != (3,):
+        raise ValueError(f"angles_rad must hold 3 angles, got {np.shape(angles_rad)}")
+    eps = float(epsilon_rad)
+    if not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"epsilon_rad must be finite and > 0, got {epsilon_rad!r}")
+    rows = db.ndkv.query(a - eps, a + eps)
+    d = db.angles_rad[rows] - a
+    return np.sort(rows[np.sqrt(np.sum(d * d, axis=1)) < eps])
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
+    """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
+
+    Returns True when the box holds exactly one database triangle, it meets Eq. 1, the camera
+    triangle's handedness is above noise, and exactly one vertex correspondence has both
+    Eq. 1 and the same handedness.
+    """
+    va, vb, vc = v[a], v[b], v[c]
+    cab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
+    cac = va[0] * vc[0] + va[1] * vc[1] + va[2] * vc[2]
+    cbc = vb[0] * vc[0] + vb[1] * vc[1] + vb[2] * vc[2]
+    det = (va[0] * (vb[1] * vc[2] - vb[2] * vc[1]) - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
+           + va[2] * (vb[0] * vc[1] - vb[1] * vc[0]))
+    # handedness noise: δdet <= ε × longest chord
+    chord = 0.0
+    for u, w in ((va, vb), (va, vc), (vb, vc)):
+        d2 = (u[0] - w[0]) ** 2 + (u[1] - w[1]) ** 2 + (u[2] - w[2]) ** 2
+        if d2 > chord:
+            chord = d2
+    if abs(det) <= margin * eps * np.sqrt(chord):
+        return False
+    sd = abs(det)
+    ang = np.empty(3)
+    ang[0] = np.arctan2(sd, cbc - cab * cac)
+    ang[1] = np.arctan2(sd, cac - cab * cbc)
+    ang[2] = np.arctan2(sd, cab - cac * cbc)
+    srt = np.sort(ang)
+    lo = srt - eps
+    hi = srt + eps
+    first = np.empty(1, np.int64)
+    cnt = _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, first, 1)
+    if cnt != 1:
+        return False
+    row = first[0]
+    l2 = 0.0
+    for t in range(3):
+        l2 += (srt[t] - data[row, t]) ** 2
+    if not np.sqrt(l2) < eps:
+        return False
+    s0, s1, s2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
+    r0, r1, r2 = cat_v[s0], cat_v[s1], cat_v[s2]
+    det_db = (r0[0] * (r1[1] * r2[2] - r1[2] * r2[1]) - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+              + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0]))
+    n_valid = 0
+    for p in range(6):
+        cost = 0.0
+        for t in range(3):
+            cost += (ang[t] - data[row, _PERMS[p, t]]) ** 2
+        same = (det > 0) == (det_db * _PERM_SIGN[p] > 0)
+        if np.sqrt(cost) < eps and same:
+            n_valid += 1
+            for t in range(3):
+                out[t] = db_stars[row, _PERMS[p, t]]
+    return n_valid == 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup(table, v, triples, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
+    """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique), memoised in ``table``."""
+    n = v.shape[0]
+    m = triples.shape[0]
+    out = np.full((m, 3), -1, np.int64)
+    tmp = np.empty(3, np.int64)
+    for q in range(m):
+        t0, t1, t2 = triples[q, 0], triples[q, 1], triples[q, 2]
+        # sort the three indices, remembering where each went
+        i0, i1, i2 = 0, 1, 2
+        x = np.array([t0, t1, t2])
+        if x[i0] > x[i1]:
+            i0, i1 = i1, i0
+        if x[i1] > x[i2]:
+            i1, i2 = i2, i1
+        if x[i0] > x[i1]:
+            i0, i1 = i1, i0
+        a, b, c = x[i0], x[i1], x[i2]
+        key = (a * n + b) * n + c
+        if table[key, 0] == _NOT_DONE:
+            stats[0] += 1
+            if _unique_triangle(v, a, b, c, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                                db_stars, cat_v, tmp):
+                stats[1] += 1
+                table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
+            else:
+                table[key, 0], table[key, 1], table[key, 2] = -1, -1, -1
+        out[q, i0] = table[key, 0]
+        out[q, i1] = table[key, 1]
+        out[q, i2] = table[key, 2]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _missing(table, n, triples):
+    m = triples.shape[0]
+    miss = np.zeros(m, np.bool_)
+    for q in range(m):
+        x = np.sort(triples[q])
+        miss[q] = table[(x[0] * n + x[1]) * n + x[2], 0] == _NOT_DONE
+    return miss
+
+
+class _FrameTriangles:
+    """Memoised unique-triangle look-ups for the observed stars of one frame.
+
+    ``lookup(triples)`` returns for each observed triple the catalogue row of
+    each of its vertices (in the triple's order), or -1 in all three places when
+    the triple is not a unique star triangle with a unique vertex correspondence.
+    """
+
+    def __init__(self, db: TriangleDatabase, vectors: np.ndarray, epsilon: float | EpsilonFn,
+                 handedness_margin: float):
+        self.db = db
+        self.v = np.ascontiguousarray(vectors, dtype=np.float64)
+        self.n = vectors.shape[0]
+        self.epsilon = epsilon
+        self.margin = float(handedness_margin)
+        self.table = np.full((self.n ** 3, 3), _NOT_DONE, dtype=np.int64)
+        self.stats = np.zeros(2, np.int64)  # triangles tested, unique
+        k = db.ndkv
+        self._args = (k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
+                      np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
+
+    @property
+    def n_queries(self) -> int:
+        return int(self.stats[0])
+
+    @property
+    def n_unique(self) -> int:
+        return int(self.stats[1])
+
+    def lookup(self, triples: np.ndarray) -> np.ndarray:
+        t = np.ascontiguousarray(triples, dtype=np.int64)
+        if callable(self.epsilon):
+            eps = np.ones(t.shape[0])
+            miss = _missing(self.table, self.n, t)
+            if miss.any():
+                b = self.v[t[miss]]
+                e = np.asarray(self.epsilon(b, dihedral_angles(b[:, 0], b[:, 1], b[:, 2])), float)
+                if e.shape != (b.shape[0],) or np.any(~np.isfinite(e)) or np.any(e <= 0):
+                    raise ValueError("epsilon_rad(b, angles) must return finite positive values, one per triangle")
+                eps[miss] = e
+        else:
+            eps = np.full(t.shape[0], float(self.epsilon))
+        return _lookup(self.table, self.v, t, eps, self.margin, *self._args, self.stats)
+
+
+def _verify(frame: _FrameTriangles, i: int, j: int, k: int, I: int, J: int, K: int):
+    """Reference stars (2.2.2, 2.2.3) and remaining stars (2.2.4) for a unique triangle.
+
+    Returns ``(obs_indices, catalogue_rows, core)`` or ``None``.
+    """
+    n = frame.n
+    others = np.setdiff1d(np.arange(n), [i, j, k])
+    if others.size < 2:
+        return None
+    L = others.size
+    ones = np.ones(L, np.int64)
+    T = np.concatenate([np.column_stack([others, i * ones, j * ones]),
+                        np.column_stack([others, i * ones, k * ones]),
+                        np.column_stack([others, j * ones, k * ones])])
+    c = frame.lookup(T).reshape(3, L, 3)
+    S = c[0, :, 0]
+    ok = ((S >= 0) & (c[1, :, 0] == S) & (c[2, :, 0] == S)
+          & (c[0, :, 1] == I) & (c[0, :, 2] == J) & (c[1, :, 1] == I) & (c[1, :, 2] == K)
+          & (c[2, :, 1] == J) & (c[2, :, 2] == K) & (S != I) & (S != J) & (S != K))
+    cand = others[ok]
+    cat = S[ok]
+    if cand.size < 2:
+        return None
+    for a in range(cand.size):
+        r, R = int(cand[a]), int(cat[a])
+        sel = (np.arange(cand.size) != a) & (cat != R)
+        r2s, S2 = cand[sel], cat[sel]
+        if r2s.size == 0:
+            continue
+        M = r2s.size
+        ones = np.ones(M, np.int64)
+        T2 = np.concatenate([np.column_stack([i * ones, r * ones, r2s]),
+                             np.column_stack([j * ones, r * ones, r2s]),
+                             np.column_stack([k * ones, r * ones, r2s])])
+        c2 = frame.lookup(T2).reshape(3, M, 3)
+        ok2 = ((c2[0, :, 0] == I) & (c2[1, :, 0] == J) & (c2[2, :, 0] == K)
+               & (c2[:, :, 1] == R).all(axis=0) & (c2[:, :, 2] == S2[None, :]).all(axis=0))
+        if not ok2.any():
+            continue
+        r2 = int(r2s[np.argmax(ok2)])
+        # every star that passed the three-triangle test is identified (2.2.4); a catalogue star
+        # claimed by two observations is ambiguous, so both are dropped (the core never collides)
+        obs = np.concatenate([[i, j, k], cand])
+        rows = np.concatenate([[I, J, K], cat])
+        uniq, cnt = np.unique(rows, return_counts=True)
+        dup = np.isin(rows, uniq[cnt > 1])
+        core = np.isin(obs, [i, j, k, r, r2])
+        keep = ~dup | core
+        return obs[keep], rows[keep], (i, j, k, r, r2)
+    return None
+
+
+def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
+                   epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
+                   max_residual_deg: float | None = 1.0, handedness_margin: float = 10.0,
+                   max_kernel_triples: int | None = None) -> Identification:
+    """Identify observed stars with NDSIA.
+
+    Parameters
+    ----------
+    vectors_cam : (N, 3) array_like
+        Observed unit vectors in the (nominal) camera frame, brightest first.
+    db : TriangleDatabase
+        The non-dimensional database (:func:`~startrack.identify.triangles.build_triangle_database`).
+    sigma_arcsec : float
+        1σ centroid error; sets the default tolerance.
+    epsilon_rad : float or callable, optional
+        Range-search half-width and Eq. 1 bound, radians. Default ``3 σ`` (the
+        paper's rule). A callable ``epsilon_rad(b, angles)`` receives the
+        triangles' vectors (M, 3, 3) and dihedral angles (M, 3) and returns (M,).
+    fov_rad : float, optional
+        Largest allowed separation of two identified stars (final check,
+        2.2.5); default ``db.fov_rad``.
+    max_residual_deg : float or None
+        Post-fit residual bound (see the module notes); ``None`` disables it.
+    handedness_margin : float
+        Camera triangles with ``|triple product| <= margin × ε × longest side``
+        are not used (their handedness is within noise).
+    max_kernel_triples : int, optional
+        Stop after this many kernel triples (default: all of them).
+
+    Returns
+    -------
+    Identification
+        ``method="ndsia"``; ``info`` holds ``core`` (the i, j, k, r, r2
+        observation indices), ``n_kernel_triples``, ``n_queries``,
+        ``n_unique_triangles``, ``epsilon_rad``.
+    """
+    t0 = time.perf_counter()
+    v = np.asarray(vectors_cam, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vectors_cam must be (N, 3), got shape {v.shape}")
+    n = v.shape[0]
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vectors_cam must be finite (NaN or inf found)")
+    norms = np.linalg.norm(v, axis=1)
+    if np.any(norms < 1e-12):
+        raise ValueError("vectors_cam contains a zero vector")
+    v = v / norms[:, None]
+    if not (np.isfinite(sigma_arcsec) and sigma_arcsec > 0):
+        raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec!r}")
+    eps = 3.0 * sigma_arcsec * ARCSEC if epsilon_rad is None else epsilon_rad
+    if not callable(eps) and not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"epsilon_rad must be > 0 radians or a callable, got {epsilon_rad!r}")
+    fov = db.fov_rad if fov_rad is None else float(fov_rad)
+    info = {"epsilon_rad": None if callable(eps) else float(eps), "n_kernel_triples": 0}
+
+    def done(result: Identification) -> Identification:
+        result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        return result
+
+    if n < 5:
+        return done(Identification.failed(METHOD, n, f"NDSIA needs at least 5 stars, got {n}", info=info))
+
+    frame = _FrameTriangles(db, v, eps, handedness_margin)
+    triples = pattern_shifting_array(n)
+    if max_kernel_triples is not None:
+        triples = triples[:int(max_kernel_triples)]
+    found = None
+    pos, chunk, n_unique_ijk = 0, 16, 0
+    while pos < triples.shape[0] and found is None:
+        blk = triples[pos:pos + chunk]
+        cats = frame.lookup(blk)
+        for t in np.flatnonzero(cats[:, 0] >= 0):
+            n_unique_ijk += 1
+            i, j, k = (int(x) for x in blk[t])
+            found = _verify(frame, i, j, k, *(int(x) for x in cats[t]))
+            if found is not None:
+                info["n_kernel_triples"] = pos + int(t) + 1
+                break
+        else:
+            info["n_kernel_triples"] = pos + blk.shape[0]
+        pos += chunk
+        chunk = min(2 * chunk, 256)
+    info.update(n_queries=frame.n_queries, n_unique_triangles=frame.n_unique, n_unique_kernel_triangles=n_unique_ijk)
+    if found is None:
+        reason = ("no unique star triangle" if n_unique_ijk == 0
+                  else "no unique star triangle was confirmed by two reference stars")
+        return done(Identification.failed(METHOD, n, reason, info=info))
+
+    obs, rows, core = found
+    info["core"] = list(core)
+    cat_v = db.catalog.vectors_icrs[rows]
+    cosines = np.clip(cat_v @ cat_v.T, -1.0, 1.0)
+    if np.min(cosines) < np.cos(fov):
+        return done(Identification.failed(
+            METHOD, n, "final check failed: two identified stars are farther apart than the FOV", info=info))
+
+    per_obs = np.full(n, -1, dtype=np.int64)
+    per_obs[obs] = rows
+    R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
+    if max_residual_deg is not None:
+        bad = res > max_residual_deg * 3600.0
+        if bad.any():
+            ident = np.flatnonzero(per_obs >= 0)
+            if np.isin(ident[bad], core).any():
+                return done(Identification.failed(
+                    METHOD, n, f"post-fit check failed: a core star's residual exceeds {max_residual_deg} deg",
+                    info=info))
+            per_obs[ident[bad]] = -1
+            info["n_dropped_residual"] = int(bad.sum())
+            R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
+    hip = np.where(per_obs >= 0, db.catalog.hip[np.maximum(per_obs, 0)], -1).astype(np.int64)
+    info["catalog_rows"] = per_obs
+    return done(Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R,
+                               residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), info=info))
+
+
+__all__ = ["identify_ndsia", "match_triangle", "match_triangles", "METHOD"]

@@ -64,6 +64,9 @@ def main(argv=None) -> int:
     k = iter(range(10 * n))
     t_demo = _timeit(lambda: demo.render_index(next(k)), max(10, n // 3))
 
+    grad = Renderer(scene.with_section("background", gradient_fraction=[0.3, -0.2]), catalog=r.catalog)
+    t_grad = _timeit(lambda: grad.render(Rs[0], np.random.default_rng(5), n_spikes=5), max(5, n // 6))
+
     img = r.render(Rs[0], np.random.default_rng(3), n_spikes=5).image
     with tempfile.TemporaryDirectory() as d:
         t_png = _timeit(lambda: write_image(os.path.join(d, "f.png"), img), 10)
@@ -81,6 +84,7 @@ def main(argv=None) -> int:
         ("  of which signal (stars in view, PSF stamps)", t_signal, None),
         ("  of which exposure (background, noise, ADC)", t_expose, None),
         ("render demo frame (with motion smear, hot pixels)", t_demo, None),
+        ("render with a sky gradient (every pixel drawn by Poisson + normal)", t_grad, None),
         ("write 16-bit PNG (not part of the target)", t_png, None),
         ("vector model observe_vectors (Hp<=5.10)", t_vec, None),
     ]

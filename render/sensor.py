@@ -111,7 +111,8 @@ class ConstantLevelSampler:
 
     Inverse-CDF sampling with 32-bit uniform integers: the top 16 bits index a
     table that settles almost every draw; the few draws whose table slot spans
-    a CDF step are settled by a binary search on the full 32 bits.
+    a CDF step get their low 16 bits and are settled by a binary search on the
+    full 32 bits (probabilities are resolved to 2**-32).
     """
 
     def __init__(self, lam_e: float, sensor: SensorModel):
@@ -132,11 +133,14 @@ class ConstantLevelSampler:
 
     def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
         """ADU values (uint16) of the given shape."""
-        u = rng.integers(0, 1 << 32, size=shape, dtype=np.uint32).reshape(-1)
-        out = np.take(self._table, u >> np.uint32(16))
+        # the top 16 bits of a 32-bit uniform draw; the low 16 bits are drawn only where needed
+        hi16 = rng.integers(0, 1 << 16, size=shape, dtype=np.uint16).reshape(-1)
+        out = np.take(self._table, hi16)
         amb = np.flatnonzero(out == self._sentinel)
         if amb.size:
-            out[amb] = self.adu[np.searchsorted(self._thresholds, u[amb].astype(np.uint64), side="right")]
+            lo16 = rng.integers(0, 1 << 16, size=amb.size, dtype=np.uint64)
+            u = (hi16[amb].astype(np.uint64) << np.uint64(16)) | lo16
+            out[amb] = self.adu[np.searchsorted(self._thresholds, u, side="right")]
         return out.reshape(shape)
 
 

@@ -30,11 +30,14 @@ class FrameReport:
         Fitted attitude (None when rejected).
     residuals_before_px : (N, 2) or None
         ``project(R r) - px`` with the *initial* camera and the attitude re-fitted to the
-        inliers with that camera (Wahba), px. None when the frame's input was invalid.
+        inliers with that camera (Wahba), px. None for a rejected frame.
     residuals_after_px : (N, 2) or None
-        ``project(R r) - px`` with the calibrated camera and fitted attitude, px.
+        ``project(R r) - px`` with the calibrated camera and fitted attitude, px (None for a
+        rejected frame).
     rms_before_px, rms_after_px : float
         Per-axis RMS of those residuals over the inliers, px (NaN when unused).
+    hip : (N,) or None
+        The input's catalogue ids, if given.
     """
 
     name: str
@@ -47,6 +50,7 @@ class FrameReport:
     residuals_after_px: np.ndarray | None = None
     rms_before_px: float = float("nan")
     rms_after_px: float = float("nan")
+    hip: np.ndarray | None = None
 
     @property
     def n_inliers(self) -> int:

@@ -13,6 +13,7 @@ residual variance of that fit.
 """
 from __future__ import annotations
 
+import mrcal
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -121,9 +122,11 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         try:
             px, r, R0, sig = check_frame(fm)
         except ValueError as exc:
-            reports.append(FrameReport(str(name), False, f"invalid input: {exc}", _safe_len(fm), np.zeros(_safe_len(fm), bool)))
+            n = _safe_len(fm)
+            reports.append(FrameReport(str(name), False, f"invalid input: {exc}", n, np.zeros(n, bool)))
             continue
-        rep = FrameReport(str(name), False, "", px.shape[0], np.zeros(px.shape[0], bool))
+        hip = None if fm.hip is None else np.asarray(fm.hip).copy()
+        rep = FrameReport(str(name), False, "", px.shape[0], np.zeros(px.shape[0], bool), hip=hip)
         reports.append(rep)
         if px.shape[0] < min_stars_per_frame:
             rep.reason = f"only {px.shape[0]} matched stars (need >= {min_stars_per_frame})"
@@ -286,8 +289,7 @@ def _all_residuals(p, stars: StackedStars, layout, base, R_ref):
     """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
     intr = layout.unpack(p, base)
     v = np.einsum("mij,mj->mi", R_ref[stars.frame], stars.r_icrs)
-    from mrcal import project
-    q = np.asarray(project(np.ascontiguousarray(v), layout.lensmodel, intr))
+    q = np.asarray(mrcal.project(np.ascontiguousarray(v), layout.lensmodel, intr))
     res_px = q - stars.px
     front = v[:, 2] > 0
     res_px[~front] = np.inf

@@ -63,8 +63,8 @@ class SyntheticMatches:
     R_true : (K, 3, 3)
         True attitudes.
     px_true : list of (N_k, 2)
-        Noise-free pixels of the matched catalogue star (NaN... never: wrong matches keep
-        the true pixel of the star actually imaged).
+        Noise-free pixels of the stars imaged (for a wrong match, of the star actually
+        imaged, not of the catalogue star it was matched to).
     wrong : list of (N_k,) bool
         Which matches were replaced by a wrong catalogue star.
     nominal, actual : Camera

@@ -63,17 +63,23 @@ METHOD = "pyramid"
 _S_TRIPLES, _S_UNIQUE, _S_AMBIGUOUS, _S_NO_REF = range(4)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ang(b, i, j):
+    """Angle (rad) between rows i and j of unit vectors b, accurate at small angles."""
+    cx = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
+    cy = b[i, 2] * b[j, 0] - b[i, 0] * b[j, 2]
+    cz = b[i, 0] * b[j, 1] - b[i, 1] * b[j, 0]
+    d = b[i, 0] * b[j, 0] + b[i, 1] * b[j, 1] + b[i, 2] * b[j, 2]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), d)
+
+
 @numba.njit(cache=True, nogil=True)
-def _angle_matrix(b):
-    n = b.shape[0]
+def _angle_matrix(b, n):
+    """Angles between the first ``n`` rows of ``b`` (n, n)."""
     A = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1, n):
-            cx = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
-            cy = b[i, 2] * b[j, 0] - b[i, 0] * b[j, 2]
-            cz = b[i, 0] * b[j, 1] - b[i, 1] * b[j, 0]
-            d = b[i, 0] * b[j, 0] + b[i, 1] * b[j, 1] + b[i, 2] * b[j, 2]
-            a = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), d)
+            a = _ang(b, i, j)
             A[i, j] = a
             A[j, i] = a
     return A
@@ -103,7 +109,7 @@ def _cos_window(theta, eps):
 
 
 @numba.njit(cache=True, nogil=True)
-def _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
+def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
     """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
 
     Candidates come from the k-vector range of the angle (x, anchor 0) joined on
@@ -125,15 +131,16 @@ def _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_c
                 v_best = v
     ou = anchors_obs[u_best]
     ov = anchors_obs[v_best]
-    signed = abs(best) > eps * (A[ou, ov] + A[ou, x] + A[ov, x])
+    signed = abs(best) > eps * (_ang(b, ou, ov) + _ang(b, ou, x) + _ang(b, ov, x))
     a0 = anchors_cat[0]
-    lo_b, hi_b = kvector_bounds(s, K, m, q, A[x, anchors_obs[0]] - eps, A[x, anchors_obs[0]] + eps)
+    ax0 = _ang(b, x, anchors_obs[0])
+    lo_b, hi_b = kvector_bounds(s, K, m, q, ax0 - eps, ax0 + eps)
     if lo_b == hi_b:
         return -1
     cos_lo = np.empty(n_anchor)
     cos_hi = np.empty(n_anchor)
     for t in range(1, n_anchor):
-        cos_lo[t], cos_hi[t] = _cos_window(A[x, anchors_obs[t]], eps)
+        cos_lo[t], cos_hi[t] = _cos_window(_ang(b, x, anchors_obs[t]), eps)
     found = -1
     for p in range(lo_b, hi_b):
         pa = prows[p, 0]
@@ -162,15 +169,16 @@ def _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_c
 
 
 @numba.njit(cache=True, nogil=True)
-def _pyramid_core(b, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous, rows_out, stats, pyr):
-    """Try triples ``t_begin <= t < t_end``; on a confirmed pyramid fill ``rows_out`` and return t + 1.
+def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous, rows_out, stats, pyr):
+    """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
+    and return t + 1.
 
     Returns the index of the next triple to try; ``pyr`` receives
     ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found).
     """
     n = b.shape[0]
     ncat = cat.shape[0]
-    A = _angle_matrix(b)
+    A = _angle_matrix(b, n_use)
     head = np.full(ncat, -1, np.int64)
     head_stamp = np.full(ncat, -1, np.int64)
     exclude = np.zeros(ncat, np.bool_)
@@ -259,7 +267,7 @@ def _pyramid_core(b, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambig
         for x in range(n):
             if x == i or x == j or x == k:
                 continue
-            c = _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, 3, x, exclude)
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude)
             if c >= 0 and not ambiguous[c]:
                 r = x
                 R = c
@@ -283,7 +291,7 @@ def _pyramid_core(b, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambig
         for x in range(n):
             if x == i or x == j or x == k or x == r:
                 continue
-            c = _unique_completion(b, cat, prows, s, K, m, q, A, eps, anchors_obs, anchors_cat, 4, x, exclude)
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude)
             rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
         # two observations claiming one catalogue star: discard both
         for x in range(n):
@@ -572,7 +580,7 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
             budget_hit = True
             break
         t_stop = min(n_trip, t_next + chunk)
-        t_next = _pyramid_core(b, cat, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, triples, t_next, t_stop,
+        t_next = _pyramid_core(b, n_use, cat, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, triples, t_next, t_stop,
                                eps, ambiguous, rows, stats, pyr)
         if pyr[0] < 0:
             continue

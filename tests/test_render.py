@@ -343,3 +343,42 @@ def test_rendered_bright_stars_centroid_on_their_truth_positions():
     errs = np.array(errs)
     assert len(errs) >= 5
     assert np.all(np.abs(errs) < 0.1) and np.all(np.abs(errs.mean(axis=0)) < 0.03)
+
+
+# ---- real sky: the renderer's geometry against real frames ---------------------------------------
+# cedar-solve's solutions of three ESA tetra3 test frames (../shared/real/README.md): RA, Dec, roll, FOV
+_TETRA3_REFS = {"Alt40_Azi-135": (230.668, 11.036, 332.28, 11.422), "Alt40_Azi45": (355.206, 58.152, 53.30, 11.425),
+                "Alt60_Azi135": (286.436, 28.944, 28.63, 11.421)}
+
+
+@pytest.mark.parametrize("key", sorted(_TETRA3_REFS))
+def test_rendered_stars_fall_on_real_stars_of_a_solved_real_frame(key):
+    import os
+    from pathlib import Path
+
+    import cv2
+    from scipy import ndimage
+
+    root = os.environ.get("STARTRACK_REAL_DATA")
+    if not root:
+        pytest.skip("STARTRACK_REAL_DATA is not set (the folder of real frames, e.g. ../shared/real)")
+    folder = Path(root) / "esa_tetra3"
+    files = sorted(folder.glob(f"*_{key}_*.tiff"))
+    if not files:
+        pytest.skip(f"no {key} frame in {folder}")
+    img = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED).astype(float)
+    dog = ndimage.gaussian_filter(img, 1.5) - ndimage.gaussian_filter(img, 10.0)
+    noise = 1.4826 * np.median(np.abs(dog - np.median(dog)))
+    peaks = (dog == ndimage.maximum_filter(dog, 9)) & (dog > 15 * noise)
+    py, px = np.nonzero(peaks)
+    ra, dec, roll, fov = _TETRA3_REFS[key]
+    h, w = img.shape
+    f_px = (w / 2) / np.tan(np.radians(fov / 2))
+    sc = parse_scene(f"[camera]\nwidth_px = {w}\nheight_px = {h}\nfocal_length_px = {f_px}\n"
+                     "[catalog]\nmag_limit = 6.5\n", "tetra3 camera")
+    fr = Renderer(sc).render(R_from_radec_roll(ra, dec, roll), np.random.default_rng(0), n_spikes=0)
+    brightest = fr.truth["stars"][:8]
+    assert len(brightest) >= 5
+    d = np.array([np.min(np.hypot(px - s["x"], py - s["y"])) for s in brightest])
+    # a wrong roll sign, a mirrored axis or a half-pixel shift would put these tens of px (or 0.5 px) off
+    assert np.mean(d < 1.5) >= 0.8 and np.median(d) < 1.0, d

@@ -21,7 +21,7 @@ fifth star, close doubles) to compare with the paper's Pyramid, and shows why
 they exist (its wrongHIP column).
 
 Usage: .venv/bin/python benchmarks/bench_pyramid.py [--runs 200|1000] [--seed 1] [--tests 1,2,...]
-       [--checks strict|paper|both] [--df-sign 1|-1] [--no-sweep]
+       [--checks strict|paper|both] [--df-sign 1|-1] [--from-scenes] [--no-sweep]
 """
 from __future__ import annotations
 
@@ -69,6 +69,14 @@ def cameras(df_frac: float, oa_frac: float, df_sign: float = 1.0) -> tuple[Camer
     return nominal, actual
 
 
+def scene_setup(test: int):
+    """(nominal, actual, sensor σ", Pyramid σ", catalogue) of ``scenes/paper/test<N>.toml``."""
+    from startrack.scene import load_scene
+    s = load_scene(f"paper/test{test}")
+    return (s.nominal_camera(), s.actual_camera(), float(s.centroid_noise.sigma_arcsec),
+            float(s.assumed_sigma_arcsec), s.load_catalog())
+
+
 def make_frames(catalog, nominal, actual, sigma_arcsec, runs, seed):
     rng = np.random.default_rng(seed)
     Rs = random_attitudes(rng, runs)
@@ -108,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=200, help="frames per test (the paper: 1000)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--tests", default="1,2,3,4,5,6,7,8")
+    ap.add_argument("--from-scenes", action="store_true",
+                    help="take Tests 1-8 from the packaged scenes/paper/test<N>.toml instead of the built-in setups")
     ap.add_argument("--repeats", type=int, default=3, help="timing passes per table row (best is printed)")
     ap.add_argument("--df-sign", type=float, default=1.0, choices=(1.0, -1.0))
     ap.add_argument("--no-sweep", action="store_true", help="skip the Table 4 sweep")
@@ -141,11 +151,19 @@ def main(argv=None) -> int:
         print("-" * len(hdr))
         for t in [int(x) for x in args.tests.split(",") if x.strip()]:
             df, oa, sig, psig = TESTS[t]
-            nom, act = cameras(df, oa, args.df_sign)
-            frames = make_frames(catalog, nom, act, sig, args.runs, args.seed + 1000 * t)
-            r = run_frames(frames, db, psig, args.repeats, **kw)
+            if args.from_scenes:
+                nom, act, sig, psig, scat = scene_setup(t)
+                df = act.focal_length_px / nom.focal_length_px - 1.0
+                oa = (act.cx_px - nom.cx_px) / (W / 2)
+                sdb = build_pyramid_database(scat, max_pair_angle_deg(nom), use_cache=True)
+                frames = make_frames(scat, nom, act, sig, args.runs, args.seed + 1000 * t)
+                r = run_frames(frames, sdb, psig, args.repeats, **kw)
+            else:
+                nom, act = cameras(df, oa, args.df_sign)
+                frames = make_frames(catalog, nom, act, sig, args.runs, args.seed + 1000 * t)
+                r = run_frames(frames, db, psig, args.repeats, **kw)
             p = PAPER_TABLE3[t]
-            print(f"{t:>4} {100 * df * args.df_sign:>5.1f} {oa * W / 2:>6.2f} {sig:>4.0f} | {r['n_id']:>6.1f} "
+            print(f"{t:>4} {100 * df * (1 if args.from_scenes else args.df_sign):>5.1f} {oa * W / 2:>6.2f} {sig:>4.0f} | {r['n_id']:>6.1f} "
                   f"{r['n_3deg']:>8.3f} {r['t_ms']:>9.3f} {r['wrong_runs']:>8d} {r['recall']:>6.1f} | "
                   f"       {p[0]:>6.1f} {p[1]:>8.3f} {p[2]:>7.3f}", flush=True)
 

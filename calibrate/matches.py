@@ -53,8 +53,12 @@ def check_frame(fm: FrameMatches) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
         Naming the frame and the offending field.
     """
     name = fm.name
-    px = np.asarray(fm.px, float)
-    r = np.asarray(fm.r_icrs, float)
+    try:
+        px = np.asarray(fm.px, float)
+        r = np.asarray(fm.r_icrs, float)
+        R = np.asarray(fm.R_init, float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"frame {name!r}: px, r_icrs and R_init must be numeric arrays ({exc})") from None
     if px.size == 0 and r.size == 0:
         px, r = px.reshape(0, 2), r.reshape(0, 3)
     if px.ndim != 2 or px.shape[1] != 2:
@@ -66,7 +70,6 @@ def check_frame(fm: FrameMatches) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     norm = np.linalg.norm(r, axis=1)
     if np.any(np.abs(norm - 1.0) > 1e-6):
         raise ValueError(f"frame {name!r}: r_icrs rows must be unit vectors (norms {norm.min():.6g}..{norm.max():.6g})")
-    R = np.asarray(fm.R_init, float)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise ValueError(f"frame {name!r}: R_init must be a finite (3, 3) rotation, got shape {R.shape}")
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
@@ -77,8 +80,11 @@ def check_frame(fm: FrameMatches) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     if fm.sigma_px is None:
         sig = np.ones(n)
     else:
-        sig = np.broadcast_to(np.asarray(fm.sigma_px, float), (n,)).copy() if np.ndim(fm.sigma_px) == 0 \
-            else np.asarray(fm.sigma_px, float)
+        try:
+            sig = np.asarray(fm.sigma_px, float)
+        except (TypeError, ValueError):
+            sig = np.array([np.nan])
+        sig = np.full(n, float(sig)) if sig.ndim == 0 else sig
         if sig.shape != (n,) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
             raise ValueError(f"frame {name!r}: sigma_px must be a positive number or (N,) positive values")
     return px, r / norm[:, None], R, sig

@@ -102,7 +102,8 @@ class CalibrationResult:
     reasons : list of str
     history : list of dict
         One record per solver iteration: ``round``, ``stage`` (``"robust"``/``"final"``),
-        ``iteration``, ``fx_px``, ``fy_px``, ``cx_px``, ``cy_px``, ``cost``.
+        ``iteration``, ``f_px`` (mean of fx, fy), ``fx_px``, ``fy_px``, ``cx_px``, ``cy_px``, ``cost``
+        (the solver's cost: half the sum of squared, robustified residuals).
     """
 
     camera: Camera

@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from startrack.attitude import rotation_from_axis_angle, solve_wahba_svd
+from startrack.attitude import attitude_error_deg, rotation_from_axis_angle, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
 from startrack.calibrate import (CalibrationError, FrameMatches, calibrate_camera, cramer_rao_bound)
@@ -178,6 +178,43 @@ def test_one_frame_gives_f_and_optical_axis(catalog, cams, sigma):
     assert 1 / 1.5 < one.sigma["cx"] / crb["sigma"]["cx"] < 1.5
 
 
+def test_poor_start_still_converges_with_all_frames(catalog, sigma):
+    """5 % focal error, 50 px OA offset, and initial attitudes off by 2°."""
+    nominal, actual = paper_cameras(0.05, (50.0, -30.0))
+    sim = simulate_matches(catalog, nominal, actual, 6, sigma, np.random.default_rng(31), n_wrong=2)
+    rng = np.random.default_rng(32)
+    frames = [FrameMatches(f.name, f.px, f.r_icrs, rotation_from_axis_angle(rng.normal(size=3), np.radians(2.0))
+                           @ f.R_init) for f in sim.frames]
+    res = calibrate_camera(frames, nominal)
+    assert res.n_frames_used == 6
+    assert np.all(np.abs(_z(res, actual)) < 3)
+    # the attitudes are back from 2° to the level of the OA uncertainty (an OA shift is nearly a rotation)
+    tol_arcsec = 3 * np.hypot(res.sigma["cx"], res.sigma["cy"]) * nominal.pixel_scale_arcsec() + 10
+    for R_fit, R_true in zip(res.R_cam_icrs, sim.R_true):
+        assert attitude_error_deg(R_fit, R_true) * 3600 < tol_arcsec
+
+
+def test_per_star_sigma_weights(catalog, cams, sigma):
+    """Heteroscedastic noise with the true sigma_px given: residuals whiten to 1, σ needs no rescaling."""
+    nominal, actual = cams
+    sim = simulate_matches(catalog, nominal, actual, 8, 0.0, np.random.default_rng(41))
+    rng = np.random.default_rng(42)
+    frames = []
+    for f, q in zip(sim.frames, sim.px_true):
+        s_px = np.where(rng.random(len(f)) < 0.5, sigma, 4 * sigma)
+        frames.append(FrameMatches(f.name, q + rng.normal(size=q.shape) * s_px[:, None], f.r_icrs, f.R_init,
+                                   sigma_px=s_px))
+    res = calibrate_camera(frames, nominal)
+    assert res.sigma_residual == pytest.approx(1.0, abs=0.1)
+    assert np.all(np.abs(_z(res, actual)) < 3)
+    trusted = calibrate_camera(frames, nominal, scale_covariance=False)
+    for n in res.param_names:
+        assert trusted.sigma[n] == pytest.approx(res.sigma[n], rel=0.1)
+    # ignoring the weights loses information: the weighted σ is smaller
+    unweighted = calibrate_camera([FrameMatches(f.name, f.px, f.r_icrs, f.R_init) for f in frames], nominal)
+    assert res.sigma["f"] < unweighted.sigma["f"]
+
+
 def test_separate_fx_fy_and_fixed_principal_point(catalog, sigma):
     nominal = paper_cameras()[0]
     actual = Camera.pinhole(2860.0, 1024, 1024, 520.0, 500.0, fy_px=2866.0)
@@ -308,12 +345,15 @@ def test_invalid_frames_reported_and_skipped(catalog, cams, sigma):
         FrameMatches("notrot", f.px, f.r_icrs, 2 * f.R_init),
         FrameMatches("nonunit", f.px, 2 * f.r_icrs, f.R_init),
         FrameMatches("empty", np.zeros((0, 2)), np.zeros((0, 3)), f.R_init),
+        FrameMatches("noatt", f.px, f.r_icrs, None),
+        FrameMatches("text", "abc", f.r_icrs, f.R_init),
     ]
     res = calibrate_camera(frames, nominal)
-    assert [r.used for r in res.frames] == [True] * 3 + [False] * 5
+    assert [r.used for r in res.frames] == [True] * 3 + [False] * 7
     reasons = [r.reason for r in res.frames[3:]]
     assert "finite" in reasons[0] and "(N, 2)" in reasons[1] and "rotation" in reasons[2]
     assert "unit" in reasons[3] and "only 0 matched stars" in reasons[4]
+    assert "R_init" in reasons[5] and "numeric" in reasons[6] and "'text'" in reasons[6]
     with pytest.raises(CalibrationError, match="no usable frame"):
         calibrate_camera(frames[3:], nominal)
 

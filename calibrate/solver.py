@@ -327,9 +327,9 @@ def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterat
 
     def cb(intermediate_result):
         intr = layout.unpack(intermediate_result.x[:P], base)
-        rec = {"round": int(rnd), "stage": stage, "iteration": len([h for h in history if h["round"] == rnd
-                                                                    and h["stage"] == stage]),
-               "f_px": float(0.5 * (intr[0] + intr[1])), "fx_px": float(intr[0]), "fy_px": float(intr[1]), "cx_px": float(intr[2]), "cy_px": float(intr[3]),
+        n_done = sum(1 for h in history if h["round"] == rnd and h["stage"] == stage)
+        rec = {"round": int(rnd), "stage": stage, "iteration": n_done, "f_px": float(0.5 * (intr[0] + intr[1])),
+               "fx_px": float(intr[0]), "fy_px": float(intr[1]), "cx_px": float(intr[2]), "cy_px": float(intr[3]),
                "cost": float(intermediate_result.cost)}
         history.append(rec)
         if callback is not None:

@@ -1,0 +1,284 @@
+"""Background and noise maps on a coarse grid of cells.
+
+The image is cut into cells of about ``cell_px`` pixels; in each cell a fixed
+sub-sample of pixels gives a sigma-clipped median (the background level) and a
+robust spread (the noise), from the 15.87 % and 84.13 % points, which stars
+(a few bright pixels per cell) barely move. A 3×3 median filter over the grid
+removes cells taken over by a very bright star; the map is then interpolated
+bilinearly between cell centres. This follows gradients and stray light on
+scales larger than a cell, unlike one global number.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_P16 = 0.158655
+_P84 = 0.841345
+_P98 = 0.977250
+
+
+@dataclass(frozen=True)
+class BackgroundMap:
+    """A coarse background level and noise map.
+
+    Attributes
+    ----------
+    level_adu : (ny, nx) float32
+        Background level per cell.
+    noise_adu : (ny, nx) float32
+        1σ per-pixel noise per cell.
+    y_edges_px, x_edges_px : (ny+1,), (nx+1,) int
+        Cell boundaries in pixel indices (cell j spans rows ``y_edges_px[j]:y_edges_px[j+1]``).
+    shape : (int, int)
+        (H, W) of the image.
+    """
+
+    level_adu: np.ndarray
+    noise_adu: np.ndarray
+    y_edges_px: np.ndarray
+    x_edges_px: np.ndarray
+    shape: tuple
+
+    @property
+    def median_level_adu(self) -> float:
+        return float(np.median(self.level_adu))
+
+    @property
+    def median_noise_adu(self) -> float:
+        return float(np.median(self.noise_adu))
+
+    def sample(self, grid: np.ndarray, x_px, y_px) -> np.ndarray:
+        """Bilinear interpolation of a (ny, nx) ``grid`` (e.g. ``level_adu``) at pixel positions.
+
+        Between cell centres the map is bilinear; beyond the outermost centres
+        (the half cell at the image border) it is extrapolated linearly.
+        """
+        x = np.atleast_1d(np.asarray(x_px, float))
+        y = np.atleast_1d(np.asarray(y_px, float))
+        g = grid.astype(float)
+        ny, nx = g.shape
+        j0, fx = _interp_index(x, self.x_edges_px)
+        i0, fy = _interp_index(y, self.y_edges_px)
+        j1, i1 = np.minimum(j0 + 1, nx - 1), np.minimum(i0 + 1, ny - 1)
+        out = ((1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1])
+               + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1]))
+        return out.reshape(np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape)
+
+    def upsample(self, grid: np.ndarray | None = None) -> np.ndarray:
+        """The (H, W) float32 map of ``grid`` (default ``level_adu``), bilinear between cell centres."""
+        import cv2
+
+        g = self.level_adu if grid is None else grid
+        h, w = self.shape
+        return upsample_grid(np.asarray(g, np.float32), h, w, cv2)
+
+
+def _interp_index(coords: np.ndarray, edges: np.ndarray):
+    """Lower cell index and (unclipped) fraction of linear interpolation between cell centres."""
+    centres = 0.5 * (edges[:-1] + edges[1:]) - 0.5
+    n = centres.size
+    if n == 1:
+        return np.zeros(coords.shape, int), np.zeros(coords.shape)
+    i0 = np.clip(np.searchsorted(centres, coords, side="right") - 1, 0, n - 2)
+    f = (coords - centres[i0]) / (centres[i0 + 1] - centres[i0])
+    return i0, f
+
+
+def _extrapolate_pad(grid: np.ndarray) -> np.ndarray:
+    """Pad a grid by one cell on every side, extrapolating linearly (replicating along a 1-cell axis)."""
+    g = grid.astype(np.float32)
+    if g.shape[0] > 1:
+        g = np.vstack([2 * g[:1] - g[1:2], g, 2 * g[-1:] - g[-2:-1]])
+    else:
+        g = np.vstack([g, g, g])
+    if g.shape[1] > 1:
+        g = np.hstack([2 * g[:, :1] - g[:, 1:2], g, 2 * g[:, -1:] - g[:, -2:-1]])
+    else:
+        g = np.hstack([g, g, g])
+    return g
+
+
+def upsample_grid(grid: np.ndarray, h: int, w: int, cv2=None) -> np.ndarray:
+    """Resize a (ny, nx) cell grid to (h, w) float32: bilinear between cell centres, linear beyond them.
+
+    Assumes near-equal cells (``cell_edges``); OpenCV's resize of the grid padded
+    by one linearly extrapolated cell, cropped to the image.
+    """
+    if cv2 is None:
+        import cv2
+    ny, nx = grid.shape
+    if ny == 1 and nx == 1:
+        return np.full((h, w), grid[0, 0], np.float32)
+    cy, cx = h / ny, w / nx
+    oy, ox = int(round(cy)), int(round(cx))
+    big = cv2.resize(_extrapolate_pad(grid), (w + 2 * ox, h + 2 * oy), interpolation=cv2.INTER_LINEAR)
+    return big[oy:oy + h, ox:ox + w]
+
+
+def cell_edges(n_px: int, cell_px: int) -> np.ndarray:
+    """Boundaries of about ``n_px / cell_px`` (at least 1) near-equal cells along one axis."""
+    n_cells = max(1, int(round(n_px / float(cell_px))))
+    return np.round(np.linspace(0, n_px, n_cells + 1)).astype(int)
+
+
+def _sample_index(edges: np.ndarray, m: int) -> np.ndarray:
+    """``m`` evenly spread pixel indices inside each cell, shape (n_cells, m)."""
+    lo = edges[:-1, None].astype(float)
+    size = (edges[1:] - edges[:-1])[:, None].astype(float)
+    return (lo + np.floor((np.arange(m) + 0.5) * size / m)).astype(int)
+
+
+def sample_grid(y_edges: np.ndarray, x_edges: np.ndarray, samples_per_axis: int = 16):
+    """Row and column indices of the per-cell sub-sample: ``iy`` (ny*my,), ``ix`` (nx*mx,), and (my, mx)."""
+    my = int(min(samples_per_axis, np.min(np.diff(y_edges))))
+    mx = int(min(samples_per_axis, np.min(np.diff(x_edges))))
+    return _sample_index(y_edges, my).ravel(), _sample_index(x_edges, mx).ravel(), (my, mx)
+
+
+def to_cells(values: np.ndarray, n_cells: tuple, m: tuple) -> np.ndarray:
+    """(ny*my, nx*mx) sample values → (ny, nx, my*mx), one row of samples per cell."""
+    ny, nx = n_cells
+    my, mx = m
+    return values.reshape(ny, my, nx, mx).transpose(0, 2, 1, 3).reshape(ny, nx, my * mx)
+
+
+def cell_samples(image: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, samples_per_axis: int = 16):
+    """Sub-sample each cell on a regular grid: returns (ny, nx, m_y * m_x) values."""
+    iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
+    return to_cells(image[np.ix_(iy, ix)], (y_edges.size - 1, x_edges.size - 1), m)
+
+
+def _interp_matrix(coords: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(len(coords), n_cells) weights of linear interpolation between cell centres (extrapolated beyond)."""
+    n = edges.size - 1
+    m = np.zeros((coords.size, n))
+    if n == 1:
+        m[:, 0] = 1.0
+        return m
+    i0, f = _interp_index(np.asarray(coords, float), edges)
+    r = np.arange(coords.size)
+    m[r, i0] = 1.0 - f
+    m[r, i0 + 1] += f
+    return m
+
+
+def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.ndarray, ix: np.ndarray):
+    """Bilinear interpolation of a cell grid on the pixel grid ``iy × ix``: (len(iy), len(ix))."""
+    return _interp_matrix(iy, y_edges) @ grid.astype(float) @ _interp_matrix(ix, x_edges).T
+
+
+def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):
+    """Sigma-clipped median and robust 1σ noise along the last axis.
+
+    A first median and spread (half the 15.87–84.13 % range) give one clipping
+    pass at ``clip_sigma``; the level is the median of the kept samples. The
+    noise is the larger of the kept samples' central spread and the upper
+    spread ``(p97.72 − median) / 2`` of the samples below ``tail_clip_sigma``:
+    equal for Gaussian noise, but the upper spread is the honest one for
+    images whose noise has a heavy positive tail (warm pixels, debayering) or
+    whose low side is clipped at zero (dark-subtracted frames).
+    """
+    s = np.sort(samples, axis=-1)
+    n = s.shape[-1]
+
+    def at(idx):
+        return np.take_along_axis(s, np.clip(idx, 0, n - 1)[..., None], axis=-1)[..., 0]
+
+    def count_below(v, strict=True):
+        return np.sum(s < v[..., None], axis=-1) if strict else np.sum(s <= v[..., None], axis=-1)
+
+    med = s[..., n // 2]
+    spread = 0.5 * (s[..., int(_P84 * (n - 1) + 0.5)] - s[..., int(_P16 * (n - 1) + 0.5)])
+    if np.any(spread <= 0):  # more than 68 % equal values (clipped or quantised): use the upper side
+        spread = np.where(spread > 0, spread, s[..., int(_P98 * (n - 1) + 0.5)] - med)
+    n_lo = count_below(med - clip_sigma * spread)
+    n_keep = np.maximum(count_below(med + clip_sigma * spread, strict=False) - n_lo, 1)
+    level = at(n_lo + n_keep // 2)
+    central = 0.5 * (at(n_lo + np.round(_P84 * (n_keep - 1)).astype(int))
+                     - at(n_lo + np.round(_P16 * (n_keep - 1)).astype(int)))
+    n_tail = np.maximum(count_below(level + tail_clip_sigma * np.maximum(central, spread), strict=False), 1)
+    upper = 0.5 * (at(np.round(_P98 * (n_tail - 1)).astype(int)) - level)
+    noise = np.maximum(central, upper)
+    return level.astype(np.float32), noise.astype(np.float32)
+
+
+def _median3(grid: np.ndarray) -> np.ndarray:
+    if grid.shape[0] < 3 and grid.shape[1] < 3:
+        return grid
+    from scipy.ndimage import median_filter
+
+    return median_filter(grid, size=3, mode="nearest")
+
+
+def _replace_outlier_cells(level: np.ndarray, noise: np.ndarray, k: float = 5.0) -> np.ndarray:
+    """Replace cells more than ``k``·noise above the median of their 3×3 neighbourhood by that median.
+
+    A cell taken over by a very bright star or its halo stands out upwards; a
+    plain 3×3 median filter would instead bend real gradients at the border.
+    """
+    med = _median3(level)
+    if med is level:
+        return level
+    return np.where(level - med > k * noise, med, level).astype(np.float32)
+
+
+def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, clip_sigma: float = 3.0):
+    """Level map of ``images[0]`` and noise maps of every image in ``images``, on one cell grid.
+
+    The level (sigma-clipped median per cell, outlier cells replaced) comes from
+    ``images[0]``; the noise of each image is the robust spread of its samples
+    *minus the interpolated level*, so that a gradient inside a cell (stray
+    light, vignetting) does not count as noise.
+
+    Returns (level (ny, nx), [noise (ny, nx) per image]).
+    """
+    iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
+    nc = (y_edges.size - 1, x_edges.size - 1)
+    first = images[0][np.ix_(iy, ix)].astype(np.float32)
+    level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
+    level = _replace_outlier_cells(level, _median3(nse0))
+    lev_px = grid_at(level, y_edges, x_edges, iy, ix).astype(np.float32)
+    noises = []
+    for k, img in enumerate(images):
+        vals = first if k == 0 else img[np.ix_(iy, ix)].astype(np.float32)
+        _, nse = robust_level_noise(to_cells(vals - lev_px, nc, m), clip_sigma)
+        noises.append(_median3(nse))
+    return level, noises
+
+
+def estimate_background(image: np.ndarray, cell_px: int = 64, samples_per_axis: int = 16,
+                        noise_floor_adu: float = 0.0, clip_sigma: float = 3.0) -> BackgroundMap:
+    """Estimate a coarse background level and noise map of ``image``.
+
+    Parameters
+    ----------
+    image : (H, W) float array
+        Finite values (replace NaNs first).
+    cell_px : int
+        Target cell size in pixels (the map resolves structure larger than this).
+    samples_per_axis : int
+        Samples per cell along each axis (16 → 256 values per cell).
+    noise_floor_adu : float
+        Lower bound of the noise (e.g. the quantisation noise, 1/√12 ADU for integer data).
+    clip_sigma : float
+        Sigma-clipping limit of the one clipping pass.
+
+    Returns
+    -------
+    BackgroundMap
+    """
+    img = np.asarray(image)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"expected a non-empty 2-D image, got shape {img.shape}")
+    h, w = img.shape
+    ye = cell_edges(h, cell_px)
+    xe = cell_edges(w, cell_px)
+    level, (noise,) = background_and_noise([img], ye, xe, samples_per_axis, clip_sigma)
+    noise = np.maximum(noise, np.float32(noise_floor_adu))
+    return BackgroundMap(level_adu=level, noise_adu=noise, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
+
+
+__all__ = ["BackgroundMap", "estimate_background", "background_and_noise", "robust_level_noise", "cell_edges",
+           "cell_samples", "sample_grid", "grid_at", "upsample_grid"]

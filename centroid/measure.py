@@ -1,0 +1,190 @@
+"""Per-star measurements on small windows: stamps, windowed centroids, moments.
+
+Everything here is vectorised over stars: windows are (N, 2r+1, 2r+1)
+stacks cut around integer pixel positions, with a validity mask for the
+pixels that fall outside the image. Window coordinates are relative to the
+window's centre pixel.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def cut_windows(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, radius_px: int):
+    """Cut (N, 2r+1, 2r+1) windows centred on integer pixels ``(x_px, y_px)``.
+
+    Returns
+    -------
+    windows : (N, m, m) float32
+        Pixel values; outside the image the nearest edge pixel is repeated.
+    valid : (N, m, m) bool
+        True for pixels inside the image.
+    """
+    h, w = image.shape
+    off = np.arange(-radius_px, radius_px + 1)
+    iy = np.asarray(y_px, int)[:, None] + off[None, :]
+    ix = np.asarray(x_px, int)[:, None] + off[None, :]
+    vy = (iy >= 0) & (iy < h)
+    vx = (ix >= 0) & (ix < w)
+    win = image[np.clip(iy, 0, h - 1)[:, :, None], np.clip(ix, 0, w - 1)[:, None, :]]
+    return win, vy[:, :, None] & vx[:, None, :]
+
+
+def centre_crop(windows: np.ndarray, radius_px: int) -> np.ndarray:
+    """The central (2r+1)² part of a stack of larger windows."""
+    big = (windows.shape[-1] - 1) // 2
+    if radius_px > big:
+        raise ValueError(f"crop radius {radius_px} larger than the window radius {big}")
+    s = slice(big - radius_px, big + radius_px + 1)
+    return windows[..., s, s]
+
+
+def peak_fraction(stamps: np.ndarray, valid: np.ndarray):
+    """Sharpness of the brightest pixel near the window centre.
+
+    Finds the brightest valid pixel in the central 3×3 and returns its value
+    divided by the sum over the 3×3 around it (background-subtracted
+    ``stamps``), with that pixel's offset. A hot pixel or cosmic-ray hit gives
+    a fraction near 1; a pixel-integrated Gaussian of σ = 1 px gives at most
+    0.2, of σ = 0.5 px about 0.47.
+
+    Returns (fraction (N,), dx (N,) int, dy (N,) int).
+    """
+    n, m, _ = stamps.shape
+    c = (m - 1) // 2
+    if c < 2:
+        raise ValueError("peak_fraction needs windows of radius >= 2")
+    s = np.where(valid, stamps, -np.inf)
+    core = s[:, c - 1:c + 2, c - 1:c + 2].reshape(n, 9)
+    k = np.argmax(core, axis=1)
+    dy, dx = k // 3 - 1, k % 3 - 1
+    z = np.where(valid, stamps, 0.0)
+    iy = (c + dy)[:, None] + np.arange(-1, 2)[None, :]
+    ix = (c + dx)[:, None] + np.arange(-1, 2)[None, :]
+    nine = z[np.arange(n)[:, None, None], iy[:, :, None], ix[:, None, :]]
+    total = nine.sum(axis=(1, 2))
+    peak = nine[:, 1, 1]
+    frac = np.where(total > 0, peak / np.where(total > 0, total, 1.0), 1.0)
+    return frac, dx, dy
+
+
+def windowed_centroid(stamps: np.ndarray, valid: np.ndarray, start_x: np.ndarray, start_y: np.ndarray,
+                      sigma_px: float, n_iter: int = 15, tol_px: float = 1e-4):
+    """Iterated Gaussian-windowed centroid (as SExtractor's XWIN/YWIN).
+
+    The centre is the point where the first moment of ``w·I`` vanishes, ``w`` a
+    circular Gaussian of ``sigma_px`` centred on the estimate; for a
+    Gaussian PSF of the same width the estimate reaches the Cramér–Rao bound
+    and a constant background residual does not bias it. ``stamps`` are
+    background-subtracted; coordinates relative to the window centre.
+
+    Returns (x (N,), y (N,), ok (N,) bool, sum_wI (N,)).
+    """
+    n, m, _ = stamps.shape
+    c = (m - 1) // 2
+    g = np.arange(m, dtype=float) - c
+    z = np.where(valid, stamps, 0.0).astype(float)
+    x = np.array(start_x, float, copy=True)
+    y = np.array(start_y, float, copy=True)
+    ok = np.ones(n, bool)
+    inv2s2 = 0.5 / (sigma_px * sigma_px)
+    lim = max(c - 1.0, 0.5)
+    swi = np.zeros(n)
+    for _ in range(n_iter):
+        dx = g[None, :] - x[:, None]
+        dy = g[None, :] - y[:, None]
+        wx = np.exp(-dx * dx * inv2s2)
+        wy = np.exp(-dy * dy * inv2s2)
+        wi = z * wy[:, :, None] * wx[:, None, :] * valid
+        swi = wi.sum(axis=(1, 2))
+        good = swi > 0
+        safe = np.where(good, swi, 1.0)
+        sx = 2.0 * np.einsum("nyx,nx->n", wi, dx) / safe
+        sy = 2.0 * np.einsum("nyx,ny->n", wi, dy) / safe
+        sx = np.clip(np.where(good, sx, 0.0), -1.0, 1.0)
+        sy = np.clip(np.where(good, sy, 0.0), -1.0, 1.0)
+        ok &= good
+        x = np.clip(x + sx, -lim, lim)
+        y = np.clip(y + sy, -lim, lim)
+        if np.all(np.maximum(np.abs(sx), np.abs(sy)) < tol_px):
+            break
+    ok &= (np.abs(x) < lim) & (np.abs(y) < lim)
+    return x, y, ok, swi
+
+
+def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np.ndarray, sigma_px: float):
+    """Intrinsic second moments (Cxx, Cyy, Cxy) in px² from Gaussian-windowed moments.
+
+    With a Gaussian window of covariance s²·I, a Gaussian source of covariance C
+    gives windowed moments M with M⁻¹ = C⁻¹ + I/s²; this inverts that relation.
+    Where the inversion is not positive definite (noise), NaN is returned.
+    """
+    n, m, _ = stamps.shape
+    c = (m - 1) // 2
+    g = np.arange(m, dtype=float) - c
+    z = np.where(valid, stamps, 0.0).astype(float)
+    s2 = sigma_px * sigma_px
+    dx = g[None, :] - x[:, None]
+    dy = g[None, :] - y[:, None]
+    wx = np.exp(-0.5 * dx * dx / s2)
+    wy = np.exp(-0.5 * dy * dy / s2)
+    wi = z * wy[:, :, None] * wx[:, None, :] * valid
+    swi = wi.sum(axis=(1, 2))
+    safe = np.where(swi > 0, swi, np.nan)
+    mxx = np.einsum("nyx,nx->n", wi, dx * dx) / safe
+    myy = np.einsum("nyx,ny->n", wi, dy * dy) / safe
+    mxy = np.einsum("nyx,ny,nx->n", wi, dy, dx) / safe
+    # invert M, subtract I/s², invert again
+    det = mxx * myy - mxy * mxy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ixx = myy / det - 1.0 / s2
+        iyy = mxx / det - 1.0 / s2
+        ixy = -mxy / det
+        det2 = ixx * iyy - ixy * ixy
+        pd = (det > 0) & (mxx > 0) & (ixx > 0) & (iyy > 0) & (det2 > 0)
+        cxx = np.where(pd, iyy / det2, np.nan)
+        cyy = np.where(pd, ixx / det2, np.nan)
+        cxy = np.where(pd, -ixy / det2, np.nan)
+    return cxx, cyy, cxy
+
+
+def axis_sigmas(cxx, cyy, cxy):
+    """Major and minor 1σ widths (px) of covariances (Cxx, Cyy, Cxy)."""
+    tr = 0.5 * (cxx + cyy)
+    d = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
+    return np.sqrt(np.maximum(tr + d, 0.0)), np.sqrt(np.maximum(tr - d, 0.0))
+
+
+def estimate_psf_sigma(stamps: np.ndarray, valid: np.ndarray, start_sigma_px: float = 1.5, n_iter: int = 6,
+                       bounds_px=(0.4, 5.0)) -> float:
+    """Effective (pixel-sampled) PSF σ in px: the median over ``stamps`` of the windowed-moment width.
+
+    Iterates: windowed centroid and moments with the current σ on a window of
+    radius ⌈3σ⌉ + 1, deconvolve the window, set σ to the median of
+    sqrt((Cxx + Cyy) / 2). Returns NaN when no stamp gives a width.
+    """
+    n, m, _ = stamps.shape
+    if n == 0:
+        return float("nan")
+    big = (m - 1) // 2
+    s = float(start_sigma_px)
+    x = np.zeros(n)
+    y = np.zeros(n)
+    for _ in range(n_iter):
+        r = int(min(big, np.ceil(3.0 * s) + 1))
+        st, va = centre_crop(stamps, r), centre_crop(valid, r)
+        x, y, ok, _ = windowed_centroid(st, va, x, y, s, n_iter=8, tol_px=1e-3)
+        cxx, cyy, _ = windowed_moments(st, va, x, y, s)
+        wid = np.sqrt(0.5 * (cxx + cyy))
+        wid = wid[ok & np.isfinite(wid)]
+        if wid.size == 0:
+            return float("nan")
+        s_new = float(np.clip(np.median(wid), *bounds_px))
+        if abs(s_new - s) < 2e-3:
+            return s_new
+        s = s_new
+    return s
+
+
+__all__ = ["cut_windows", "centre_crop", "peak_fraction", "windowed_centroid", "windowed_moments",
+           "axis_sigmas", "estimate_psf_sigma"]

@@ -1,0 +1,134 @@
+"""``startrack centroid IMAGE... [--json] [--rrd F | --rerun]``: list the stars found in images.
+
+Each image is read as grey (8/16-bit PNG or TIFF, mono or RGB; FITS with
+astropy), its stars found by :func:`startrack.centroid.extract_centroids`,
+and listed brightest first. An unreadable image is reported on stderr by name
+and the others are still processed; the exit code is then 1.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+from startrack.cli import add_viz_options
+
+_FLAG_COLORS = {  # rerun colours of the detections, by their most important flag
+    "ok": (60, 220, 60), "SATURATED": (240, 60, 60), "MERGED": (250, 160, 30), "ELONGATED": (250, 220, 40),
+    "EDGE": (80, 160, 250), "rejected": (200, 60, 220),
+}
+
+
+def add_parser(subparsers) -> None:
+    from startrack.centroid import REFINE_MODES
+
+    p = subparsers.add_parser(
+        "centroid", help="find stars and their sub-pixel centroids in images",
+        description="Find the stars in each image and list them brightest first: x, y (px; (0, 0) is the "
+                    "centre of the top-left pixel, x the column), flux (ADU), SNR and flags "
+                    "(1 saturated, 2 merged, 4 elongated, 8 edge, 16 Gaussian fit failed).")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="PNG/TIFF (8 or 16 bit, mono or RGB), FITS, .npy")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON list: per image {image, stars: [{x, y, flux, snr, flags}], background, "
+                        "noise, psf_sigma_px}")
+    p.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in sigma (default 5)")
+    p.add_argument("--max-stars", type=int, default=None, help="keep only the N brightest")
+    p.add_argument("--refine", choices=REFINE_MODES, default="none",
+                   help="'gaussian': refine centroids with a pixel-integrated Gaussian fit")
+    p.add_argument("--psf-sigma", type=float, default=None, metavar="PX",
+                   help="PSF sigma in px (default: estimated from each image)")
+    p.add_argument("--min-area", type=int, default=2, metavar="PX", help="smallest detection area (default 2)")
+    p.add_argument("--max-area", type=int, default=3000, metavar="PX", help="largest detection area (default 3000)")
+    p.add_argument("--saturation", type=float, default=None, metavar="ADU",
+                   help="saturation level (default: from the file's bit depth / clipped maximum)")
+    p.add_argument("--gain", type=float, default=None, metavar="E_PER_ADU",
+                   help="electrons per ADU, adds shot noise to the SNR")
+    p.add_argument("--limit", type=int, default=20, help="rows per image in the text listing (default 20)")
+    add_viz_options(p)
+    p.set_defaults(func=run)
+
+
+def result_to_json(image_name: str, res) -> dict:
+    """The ``--json`` object of one image."""
+    return {"image": image_name, "stars": res.stars_as_dicts(), "background": float(res.background_adu),
+            "noise": float(res.noise_adu), "psf_sigma_px": float(res.psf_sigma_px)}
+
+
+def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
+    """Log an image, its background map and its detections (coloured by flag) to a :class:`startrack.viz.Viz`."""
+    if not v.enabled:
+        return
+    from startrack.centroid import CentroidFlag, RejectReason
+
+    v.log_image(f"{prefix}/image", image)
+    if res.background is not None:
+        v.log_image(f"{prefix}/background", res.background.upsample())
+    if len(res):
+        colors = np.empty((len(res), 3), np.uint8)
+        colors[:] = _FLAG_COLORS["ok"]
+        for name in ("EDGE", "ELONGATED", "MERGED", "SATURATED"):  # later ones win
+            colors[res.has_flag(CentroidFlag[name])] = _FLAG_COLORS[name]
+        labels = [f"#{i} snr {res.snr[i]:.0f}" + (" " + "|".join(res.flag_names(i)) if res.flags[i] else "")
+                  for i in range(len(res))]
+        v.log_points(f"{prefix}/image/stars", res.xy, labels=labels, colors=colors,
+                     radii=np.clip(1.5 * res.psf_sigma_px + 0.5 * np.log10(np.maximum(res.snr, 1.0)), 1.5, 8.0))
+    if res.rejected_x.size:
+        v.log_points(f"{prefix}/image/rejected", np.column_stack([res.rejected_x, res.rejected_y]),
+                     labels=[RejectReason(int(r)).name for r in res.rejected_reason],
+                     colors=_FLAG_COLORS["rejected"], radii=1.5)
+    v.log_text(f"{prefix}/summary",
+               f"{len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
+               f"PSF sigma {res.psf_sigma_px:.2f} px, {res.rejected_x.size} rejected, "
+               f"{res.timings_ms.get('total', float('nan')):.1f} ms")
+    v.log_scalar(f"{prefix}/n_stars", len(res))
+
+
+def _print_table(name: str, res, limit: int) -> None:
+    print(f"{name}: {len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
+          f"PSF sigma {res.psf_sigma_px:.2f} px ({res.timings_ms.get('total', float('nan')):.1f} ms)")
+    if len(res):
+        print(f"  {'#':>4} {'x_px':>9} {'y_px':>9} {'flux_adu':>11} {'snr':>8}  flags")
+    n = len(res) if limit is None or limit < 0 else min(limit, len(res))
+    for i in range(n):
+        fl = "|".join(res.flag_names(i)) or "-"
+        print(f"  {i:4d} {res.x[i]:9.3f} {res.y[i]:9.3f} {res.flux[i]:11.1f} {res.snr[i]:8.1f}  {fl}")
+    if n < len(res):
+        print(f"  ... {len(res) - n} more (--limit -1 lists all)")
+
+
+def run(args) -> int:
+    from startrack import viz
+    from startrack.centroid import extract_centroids
+    from startrack.imageio import load_image
+
+    options = dict(k_sigma=args.k_sigma, max_stars=args.max_stars, refine=args.refine,
+                   psf_sigma_px=args.psf_sigma, min_area_px=args.min_area, max_area_px=args.max_area,
+                   saturation_adu="auto" if args.saturation is None else args.saturation,
+                   gain_e_per_adu=args.gain)
+    out, failed = [], 0
+    with viz.from_args(args, "startrack centroid") as v:
+        for i, name in enumerate(args.images):
+            try:
+                img = load_image(name)
+                res = extract_centroids(img.pixels, **options)
+            except (FileNotFoundError, ValueError, OSError) as exc:
+                failed += 1
+                msg = str(exc) if str(name) in str(exc) else f"{name}: {exc}"
+                print(f"startrack centroid: error: {msg}", file=sys.stderr)
+                continue
+            if v.enabled:
+                v.set_frame(i)
+                log_centroids(v, img.pixels, res)
+            if args.json:
+                out.append(result_to_json(name, res))
+            else:
+                _print_table(name, res, args.limit)
+    if args.json:
+        json.dump(out, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    if failed:
+        print(f"startrack centroid: {failed} of {len(args.images)} images could not be processed",
+              file=sys.stderr)
+        return 1
+    return 0

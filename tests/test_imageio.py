@@ -1,0 +1,138 @@
+"""startrack.imageio: grey float images from PNG/TIFF/FITS/.npy files, clear errors for bad files."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from startrack.imageio import load_image, read_image, to_grey
+
+
+def _pattern(dtype, shape=(37, 53)):
+    rng = np.random.default_rng(0)
+    hi = np.iinfo(dtype).max if np.dtype(dtype).kind in "ui" else 1.0
+    a = rng.uniform(0, hi, shape)
+    return a.astype(dtype)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".tiff", ".tif"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_mono_round_trip(tmp_path, suffix, dtype):
+    a = _pattern(dtype)
+    a[3, 7] = np.iinfo(dtype).max
+    p = tmp_path / f"img{suffix}"
+    assert cv2.imwrite(str(p), a)
+    im = load_image(p)
+    assert im.pixels.dtype == np.float32 and im.pixels.shape == a.shape
+    np.testing.assert_array_equal(im.pixels, a.astype(np.float32))
+    assert im.full_scale_adu == float(np.iinfo(dtype).max)
+    assert im.dtype == np.dtype(dtype).name and im.channels == 1
+    np.testing.assert_array_equal(read_image(str(p)), im.pixels)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".tiff"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_rgb_is_channel_mean(tmp_path, suffix, dtype):
+    rgb = np.stack([_pattern(dtype), _pattern(dtype)[::-1], _pattern(dtype)[:, ::-1]], axis=2)
+    p = tmp_path / f"rgb{suffix}"
+    assert cv2.imwrite(str(p), rgb[:, :, ::-1])  # OpenCV writes BGR
+    im = load_image(p)
+    assert im.channels == 3
+    np.testing.assert_allclose(im.pixels, rgb.astype(np.float64).mean(axis=2), rtol=1e-6)
+
+
+def test_grey_stored_as_rgb_keeps_values(tmp_path):
+    g = _pattern(np.uint8)
+    p = tmp_path / "grey_rgb.png"
+    assert cv2.imwrite(str(p), np.repeat(g[:, :, None], 3, axis=2))
+    np.testing.assert_array_equal(read_image(p), g.astype(np.float32))
+
+
+def test_rgba_drops_alpha(tmp_path):
+    g = _pattern(np.uint8)
+    rgba = np.dstack([g, g, g, np.full_like(g, 7)])
+    p = tmp_path / "rgba.png"
+    assert cv2.imwrite(str(p), rgba)
+    np.testing.assert_array_equal(read_image(p), g.astype(np.float32))
+
+
+def test_float_tiff_and_npy(tmp_path):
+    tifffile = pytest.importorskip("tifffile")
+    a = _pattern(np.float32) * 1234.5
+    p = tmp_path / "f.tiff"
+    tifffile.imwrite(p, a)
+    im = load_image(p)
+    np.testing.assert_allclose(im.pixels, a)
+    assert im.full_scale_adu is None
+    q = tmp_path / "a.npy"
+    np.save(q, a.astype(np.float64))
+    np.testing.assert_allclose(read_image(q), a, rtol=1e-6)
+
+
+def test_to_grey_shapes():
+    g = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    np.testing.assert_array_equal(to_grey(g), g)
+    np.testing.assert_array_equal(to_grey(g[:, :, None]), g)
+    np.testing.assert_array_equal(to_grey(np.dstack([g, g * 0])), g)  # grey + alpha
+    with pytest.raises(ValueError):
+        to_grey(np.zeros((3, 4, 5)))
+    with pytest.raises(ValueError):
+        to_grey(np.zeros(5))
+
+
+def test_missing_file_names_it(tmp_path):
+    p = tmp_path / "nope.png"
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        read_image(p)
+
+
+@pytest.mark.parametrize("name, data", [("junk.png", b"\x89PNG but not really"), ("empty.tiff", b""),
+                                        ("text.jpg", b"hello"), ("bad.npy", b"not numpy")])
+def test_unreadable_file_names_it(tmp_path, name, data):
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(ValueError, match=name):
+        read_image(p)
+
+
+def test_npy_of_wrong_shape_or_type(tmp_path):
+    p = tmp_path / "v.npy"
+    np.save(p, np.zeros(10))
+    with pytest.raises(ValueError, match="v.npy"):
+        read_image(p)
+    q = tmp_path / "s.npy"
+    np.save(q, np.array([["a", "b"]]))
+    with pytest.raises(ValueError, match="s.npy"):
+        read_image(q)
+
+
+def test_fits(tmp_path):
+    p = tmp_path / "frame.fits"
+    try:
+        from astropy.io import fits
+    except ImportError:
+        p.write_bytes(b"SIMPLE  =                    T" + b" " * 2850)
+        with pytest.raises(ValueError, match="astropy"):
+            read_image(p)
+        return
+    a = _pattern(np.uint16)
+    fits.PrimaryHDU(a).writeto(p)
+    np.testing.assert_array_equal(read_image(p), a.astype(np.float32))
+
+
+def test_real_frames_read():
+    d = os.environ.get("STARTRACK_REAL_DATA")
+    if not d or not Path(d).is_dir():
+        pytest.skip("STARTRACK_REAL_DATA is not set (path of ../shared/real)")
+    tiffs = sorted(Path(d).glob("esa_tetra3/*.tiff"))
+    pngs = sorted(Path(d).glob("openstartracker/*/*.png"))
+    if not tiffs or not pngs:
+        pytest.skip("real frames missing")
+    t = load_image(tiffs[0])
+    assert t.pixels.shape == (768, 1024) and t.dtype == "uint16" and t.channels == 1
+    p = load_image(pngs[0])
+    assert p.pixels.shape == (1040, 1392) and p.dtype == "uint8" and p.channels == 3
+    assert 0 <= p.pixels.min() and p.pixels.max() <= 255

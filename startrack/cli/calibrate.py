@@ -1,0 +1,53 @@
+"""``startrack calibrate``: recover focal length and optical axis (and distortion) from a folder of frames."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from startrack.cli import CliError, add_viz_options
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("calibrate", help="recover f, cx, cy (and distortion) from star images",
+                       description="Centroid and identify every image of DIR with the nominal camera (Pyramid, "
+                                   "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
+                                   "write the calibrated mrcal .cameramodel, then re-identify with it.")
+    p.add_argument("folder", metavar="DIR", help="folder of PNG/TIFF/FITS frames (a simulate output works as is)")
+    p.add_argument("--camera", metavar="NOMINAL.cameramodel",
+                   help="nominal camera (default: DIR/nominal.cameramodel)")
+    p.add_argument("-o", "--output", metavar="CALIBRATED.cameramodel",
+                   help="calibrated camera file (default: DIR/calibrated.cameramodel)")
+    p.add_argument("--model", choices=["pinhole", "opencv4", "opencv5"], default="pinhole",
+                   help="lens model to fit (default pinhole)")
+    p.add_argument("--fxfy", action="store_true", help="fit fx and fy separately (default: one f)")
+    p.add_argument("--report", metavar="report.json", help="write the full report as JSON")
+    p.add_argument("--sigma-arcsec", type=float, help="1σ direction error for identification")
+    p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit for identification")
+    p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used per frame (default 30)")
+    add_viz_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from startrack import viz
+    from startrack.pipeline import calibrate_folder
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise CliError(f"{folder}: not a folder")
+    cam_path = Path(args.camera) if args.camera else folder / "nominal.cameramodel"
+    if not cam_path.is_file():
+        raise CliError(f"no nominal camera: {cam_path} does not exist (give --camera NOMINAL.cameramodel)")
+    out = Path(args.output) if args.output else folder / "calibrated.cameramodel"
+    v = viz.from_args(args, "startrack calibrate")
+    try:
+        report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
+                                  sigma_arcsec=args.sigma_arcsec, mag_limit=args.mag_limit,
+                                  max_stars=args.max_stars, report_path=args.report, viz=v, progress=True)
+    finally:
+        v.close()
+    print(report["summary_text"])
+    if not report["written"]:
+        print(f"startrack calibrate: not written: {report['calibration'].get('reasons') or report.get('error')}",
+              file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,122 @@
+"""``startrack identify``: identify the stars of images (or centroid lists) and print the attitude."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from startrack.cli import CliError, add_viz_options
+from startrack.pipeline import METHODS, Solver, SolverConfig, frame_result_to_dict
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("identify", help="identify stars in images and print the attitude",
+                       description="Centroid each image, identify its stars (Pyramid, then NDSIA when Pyramid "
+                                   "fails: --method auto) and print the attitude. Star ids are HIP numbers.")
+    p.add_argument("images", nargs="*", metavar="IMAGE", help="PNG/TIFF (8/16-bit, mono or RGB) images")
+    p.add_argument("--camera", metavar="CAM.cameramodel",
+                   help="nominal camera model (default: nominal.cameramodel beside the first input)")
+    p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
+                   help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
+                        "`startrack centroid --json`); repeatable")
+    p.add_argument("--method", choices=METHODS, default="auto", help="identification algorithm (default auto)")
+    p.add_argument("--sigma-arcsec", type=float, help="1σ direction error for the range searches "
+                                                      "(default 0.25 px at the plate scale)")
+    p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit (default: ~22 stars per FOV)")
+    p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used (default 30)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's rules only (no in-frame camera fit after NDSIA)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per input (a JSON list)")
+    add_viz_options(p)
+    p.set_defaults(func=run)
+
+
+def read_centroid_file(path: Path):
+    """(name, x, y, flux) lists from a centroid JSON file (a list of {x, y[, flux]} or centroid --json output)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"centroid file not found: {path}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    items = []
+    if isinstance(data, dict) and "stars" in data:
+        data = [data]
+    if isinstance(data, list) and data and isinstance(data[0], dict) and "stars" in data[0]:
+        for d in data:
+            items.append((str(d.get("image", path)), d["stars"]))
+    elif isinstance(data, list):
+        items.append((str(path), data))
+    else:
+        raise ValueError(f"{path}: expected a JSON list of {{x, y[, flux]}} objects")
+    out = []
+    for name, stars in items:
+        try:
+            x = np.array([float(s["x"]) for s in stars])
+            y = np.array([float(s["y"]) for s in stars])
+            f = np.array([float(s.get("flux", 1.0)) for s in stars])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: every centroid needs numeric 'x' and 'y' (and optional 'flux'): {exc}") from None
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise ValueError(f"{path}: centroid coordinates must be finite")
+        out.append((name, x, y, f))
+    return out
+
+
+def find_camera(args) -> Path:
+    if args.camera:
+        return Path(args.camera)
+    first = (args.images or args.centroids or [None])[0]
+    if first is not None:
+        cand = Path(first).parent / "nominal.cameramodel"
+        if cand.is_file():
+            return cand
+    raise CliError("no camera model: give --camera CAM.cameramodel (or run on a simulate folder, which has "
+                   "nominal.cameramodel)")
+
+
+def summary_line(d: dict) -> str:
+    if d["status"] == "identified":
+        a = d["attitude"]
+        return (f"{d['image']}: identified {d['n_identified']}/{len(d['stars'])} stars by {d['method']}, "
+                f"RA {a['ra_deg']:.4f} Dec {a['dec_deg']:+.4f} roll {a['roll_deg']:.3f} deg, "
+                f"residual {d['residual_rms_arcsec']:.1f}\", {d['timings_ms']['total']:.1f} ms")
+    return f"{d['image']}: failed ({d['reason']}), {len(d['stars'])} centroids"
+
+
+def run(args) -> int:
+    from startrack import viz
+    from startrack.camera import Camera
+    if not args.images and not args.centroids:
+        raise CliError("give at least one IMAGE or --centroids FILE.json")
+    camera = Camera.read(find_camera(args))
+    solver = Solver(camera, SolverConfig(method=args.method, sigma_arcsec=args.sigma_arcsec,
+                                         mag_limit=args.mag_limit, max_stars=args.max_stars,
+                                         improved=not args.paper))
+    rec = viz.from_args(args, "startrack identify")
+    results, failures = [], 0
+    jobs = [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
+    for i, (kind, path) in enumerate(jobs):
+        try:
+            if kind == "image":
+                frames = [solver.identify_image(path, keep_image=rec.enabled)]
+            else:
+                frames = [solver.identify_centroids(x, y, f, name=name) for name, x, y, f in read_centroid_file(path)]
+        except (OSError, ValueError) as exc:
+            failures += 1
+            print(f"startrack identify: error: {exc}", file=sys.stderr)
+            continue
+        for res in frames:
+            d = frame_result_to_dict(res)
+            results.append(d)
+            if not args.json:
+                print(summary_line(d), flush=True)
+            viz.log_identification(rec, len(results) - 1, res)
+            res.image = None
+    if args.json:
+        json.dump(results, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    rec.close()
+    return 1 if failures else 0

@@ -191,4 +191,82 @@ def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> 
     v.log_scalar(f"{prefix}/n_spikes", len(spikes))
 
 
-__all__ = ["Viz", "init", "disabled", "from_args", "log_frame", "FRAME_TIMELINE"]
+def log_arrows(v: Viz, path: str, origins_px, vectors_px, colors=None, labels=None) -> None:
+    """Log 2-D arrows from ``origins_px`` (N, 2) along ``vectors_px`` (N, 2), startrack pixel coordinates."""
+    if not v.enabled:
+        return
+    import rerun as rr
+    o = np.asarray(origins_px, float).reshape(-1, 2) + RERUN_PIXEL_OFFSET
+    kw = {}
+    if colors is not None:
+        kw["colors"] = np.broadcast_to(np.asarray(colors, np.uint8), (len(o), len(colors)))
+    if labels is not None:
+        kw["labels"] = [str(x) for x in labels]
+    v.rec.log(path, rr.Arrows2D(origins=o, vectors=np.asarray(vectors_px, float).reshape(-1, 2), **kw))
+
+
+def log_identification(v: Viz, index: int, res, prefix: str = "identify", residual_gain: float = 100.0) -> None:
+    """Log one identified frame (a :class:`startrack.pipeline.FrameResult`).
+
+    The image (when the frame came from one), every centroid, the identified stars
+    labelled with HIP number and magnitude, the catalogue stars re-projected with the
+    solved attitude, residual arrows magnified ``residual_gain`` times, and the attitude.
+    """
+    if not v.enabled:
+        return
+    v.set_frame(index)
+    if getattr(res, "image", None) is not None:
+        v.log_image(f"{prefix}/image", res.image)
+    xy = np.column_stack([res.x_px, res.y_px])
+    v.log_points(f"{prefix}/image/centroids", xy, colors=[120, 160, 255], radii=5.0)
+    ident = res.identification
+    v.log_text(f"{prefix}/status", f"{res.name}: {ident.status} by {ident.method}"
+               + (f" ({ident.reason})" if ident.reason else ""))
+    if not ident.ok:
+        v.log_scalar(f"{prefix}/n_identified", 0)
+        return
+    cam = res.camera
+    sel = ident.hip >= 0
+    rows = np.array([res.catalog.index_of(int(h)) for h in ident.hip[sel]], dtype=np.int64)
+    labels = [f"HIP {h} ({res.catalog.mag[r]:.1f})" for h, r in zip(ident.hip[sel], rows)]
+    v.log_points(f"{prefix}/image/identified", xy[sel], labels=labels, colors=[80, 220, 80], radii=7.0)
+    from startrack.render.vectors import stars_in_view
+    _, _, pred = stars_in_view(res.catalog, ident.R_cam_icrs, cam)
+    v.log_points(f"{prefix}/image/catalogue", pred, colors=[240, 200, 40], radii=3.0)
+    proj = cam.project(res.catalog.vectors_icrs[rows] @ np.asarray(ident.R_cam_icrs).T)
+    log_arrows(v, f"{prefix}/image/residuals_x{residual_gain:g}", xy[sel], (proj - xy[sel]) * residual_gain,
+               colors=[255, 90, 200])
+    v.log_attitude(f"{prefix}/attitude", ident.R_cam_icrs, label=f"solved attitude ({ident.method})")
+    v.log_scalar(f"{prefix}/n_identified", int(sel.sum()))
+    v.log_scalar(f"{prefix}/residual_rms_arcsec", float(ident.residual_rms_arcsec))
+
+
+def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_gain: float = 100.0) -> None:
+    """Log a calibration: per frame the residual vectors before and after (magnified), and
+    the convergence of f, cx, cy and the cost per solver iteration (timeline ``iteration``)."""
+    if not v.enabled:
+        return
+    for i, (fr, fm) in enumerate(zip(cal.frames, matches)):
+        v.set_frame(i)
+        px = np.asarray(fm.px, float)
+        if fr.residuals_before_px is not None:
+            log_arrows(v, f"{prefix}/residuals_before_x{residual_gain:g}", px, fr.residuals_before_px * residual_gain,
+                       colors=[255, 120, 60])
+        if fr.residuals_after_px is not None:
+            log_arrows(v, f"{prefix}/residuals_after_x{residual_gain:g}", px, fr.residuals_after_px * residual_gain,
+                       colors=[60, 200, 255])
+        v.log_points(f"{prefix}/stars", px, labels=[f"HIP {h}" for h in (fm.hip if fm.hip is not None else [])]
+                     or None, colors=[80, 220, 80], radii=4.0)
+        v.log_scalar(f"{prefix}/frame_rms_before_px", fr.rms_before_px)
+        v.log_scalar(f"{prefix}/frame_rms_after_px", fr.rms_after_px)
+    for k, rec in enumerate(cal.history):
+        v.rec.set_time("iteration", sequence=k)
+        for key in ("fx_px", "fy_px", "cx_px", "cy_px", "cost"):
+            if key in rec and rec[key] is not None:
+                v.log_scalar(f"{prefix}/convergence/{key}", float(rec[key]))
+    v.log_text(f"{prefix}/result", "\n".join(f"{n} = {cal.estimate[n]:.6g} ± {cal.sigma[n]:.3g}"
+                                             for n in cal.param_names))
+
+
+__all__ = ["Viz", "init", "disabled", "from_args", "log_frame", "log_arrows", "log_identification",
+           "log_calibration", "FRAME_TIMELINE"]

@@ -1,0 +1,202 @@
+"""Centroiding benchmark: speed, accuracy and recall of startrack.centroid and its peers.
+
+Frames: startrack.render's demo scene (the paper's camera: 1024×1024 px, f = 2803.9 px,
+12-bit sensor in 16-bit frames, read/shot noise, hot pixels, false stars, slow roll),
+and for the error-vs-SNR curve a dense synthetic grid of isolated stars (the
+generator of tests/test_centroid.py). Peers are measured on the same frames in
+the same run when installed: cedar-solve (``tetra3.get_centroids_from_image``,
+defaults) and ``tetra3rs.extract_centroids`` (defaults, one thread). Every
+method runs on one core (OpenCV and tetra3rs limited to one thread).
+
+SNR of a true star: F / sqrt(F + 4π(σ² + 1/12)(B + R²)) in electrons (F star flux,
+σ PSF, B background per pixel, R read noise): the optimal PSF-fit SNR.
+
+Usage: .venv/bin/python benchmarks/run.py centroid      (or this file with --frames N)
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _methods():
+    """name → function(image uint16) -> (N, 2) [x, y] in startrack's pixel convention, brightest first."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    from startrack.centroid import extract_centroids
+
+    m = {"startrack": lambda im: extract_centroids(im).xy,
+         "startrack gauss": lambda im: extract_centroids(im, refine="gaussian").xy}
+    try:
+        import tetra3rs
+
+        def t3rs(im):
+            r = tetra3rs.extract_centroids(im, threads=1)
+            h, w = im.shape
+            return np.array([[c.x + (w - 1) / 2.0, c.y + (h - 1) / 2.0] for c in r.centroids]).reshape(-1, 2)
+        m["tetra3rs"] = t3rs
+    except ImportError:
+        print("(tetra3rs not installed: skipped)")
+    try:
+        import tetra3
+
+        def cedar(im):  # (y, x) with pixel centres at +0.5
+            c = np.asarray(tetra3.get_centroids_from_image(im), float).reshape(-1, 2)
+            return c[:, ::-1] - 0.5
+        m["cedar-solve"] = cedar
+    except ImportError:
+        print("(cedar-solve / tetra3 not installed: skipped)")
+    return m
+
+
+def _synth_module():
+    spec = importlib.util.spec_from_file_location("_test_centroid_gen", ROOT / "tests" / "test_centroid.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _render_frames(n_frames: int):
+    from startrack.render.renderer import Renderer
+    from startrack.scene import load_scene
+
+    scene = load_scene("demo")
+    r = Renderer(scene)
+    frames = [r.render_index(i) for i in range(n_frames)]
+    return scene, r, frames
+
+
+def _truth_arrays(scene, renderer, truth):
+    s = scene.sensor
+    sig = scene.optics.psf_sigma_px
+    stars = truth["stars"]
+    xy = np.array([[t["x"], t["y"]] for t in stars], float).reshape(-1, 2)
+    f = np.array([t["flux_e"] for t in stars], float)
+    bg_e = float(np.mean(renderer.background_e))
+    snr = f / np.sqrt(f + 4 * np.pi * (sig ** 2 + 1 / 12) * (bg_e + s.read_noise_e ** 2))
+    peak_e = f * 0.147 / sig ** 2 + bg_e
+    sat = (peak_e >= s.full_well_e) | (peak_e / s.gain_e_per_adu + s.bias_adu >= 2 ** s.bit_depth - 1)
+    spikes = np.array([[t["x"], t["y"]] for t in truth["spikes"]], float).reshape(-1, 2)
+    hot = np.array([[t["x"], t["y"]] for t in truth["hot_pixels"]], float).reshape(-1, 2)
+    h, w = truth["image_shape"]
+    inside = (xy[:, 0] > 4) & (xy[:, 0] < w - 5) & (xy[:, 1] > 4) & (xy[:, 1] < h - 5)
+    tree = cKDTree(xy) if len(xy) else None
+    crowd = np.array([len(tree.query_ball_point(p, 6.0)) > 1 for p in xy]) if len(xy) else np.zeros(0, bool)
+    return xy, snr, sat, inside & ~crowd, spikes, hot
+
+
+def _time(fn, img, repeat):
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn(img)
+        ts.append(time.perf_counter() - t0)
+    return out, ts
+
+
+def bench_frames(methods, n_frames, repeat):
+    scene, renderer, frames = _render_frames(n_frames)
+    n_stars = [len(f.truth["stars"]) for f in frames]
+    print(f"demo scene: {n_frames} frames 1024x1024 uint16 (12-bit), f = {scene.focal_length_px:.1f} px, "
+          f"PSF sigma {scene.optics.psf_sigma_px} px, stars per frame {min(n_stars)}-{max(n_stars)} "
+          f"(median {int(np.median(n_stars))}), {len(frames[0].truth['hot_pixels'])} hot pixels")
+    rows = []
+    for name, fn in methods.items():
+        fn(frames[0].image)  # warm-up (imports, JIT, caches)
+        times, hits, errs_hi, errs_mid, n_false, hot_rep, hot_n, sat_ok, sat_n = [], [], [], [], 0, 0, 0, 0, 0
+        for fr in frames:
+            xy_det, ts = _time(fn, fr.image, repeat)
+            times.extend(ts)
+            xy, snr, sat, clean, spikes, hot = _truth_arrays(scene, renderer, fr.truth)
+            if len(xy_det) == 0:
+                hits.append(np.zeros(int(np.sum(clean & ~sat & (snr >= 10))), bool))
+                continue
+            tree = cKDTree(xy_det)
+            d, j = tree.query(xy)
+            sel = clean & ~sat & (snr >= 10)
+            hits.append(d[sel] < 1.5)
+            errs_hi.append(d[clean & ~sat & (snr >= 50) & (d < 1.5)])
+            errs_mid.append(d[clean & ~sat & (snr >= 20) & (snr < 50) & (d < 1.5)])
+            for k in np.nonzero(sat & clean)[0]:
+                near = tree.query_ball_point(xy[k], 8.0)
+                sat_n += 1
+                sat_ok += int(len(near) == 1 and d[k] <= 0.3)
+            src = np.vstack([xy, spikes])
+            dd = cKDTree(src).query(xy_det)[0]
+            real = dd < 3.0
+            if len(hot):
+                far = cKDTree(src).query(hot)[0] > 4
+                dh = tree.query(hot[far])[0]
+                hot_rep += int(np.sum(dh < 1.5))
+                hot_n += int(far.sum())
+                real |= cKDTree(hot).query(xy_det)[0] < 1.5
+            n_false += int(np.sum(~real))
+        hits = np.concatenate(hits)
+        e_hi = np.concatenate(errs_hi) if errs_hi else np.zeros(0)
+        e_mid = np.concatenate(errs_mid) if errs_mid else np.zeros(0)
+        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, hits.mean() if hits.size else np.nan,
+                     hits.size, np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
+                     np.sqrt(np.mean(e_mid ** 2)) if e_mid.size else np.nan, e_mid.size,
+                     hot_rep / hot_n if hot_n else np.nan, n_false / len(frames), sat_ok, sat_n))
+    print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'recall SNR>=10':>15s} {'rms SNR>=50':>12s} "
+          f"{'rms SNR 20-50':>14s} {'hot reported':>12s} {'false/frame':>11s} {'saturated ok':>12s}")
+    base = rows[0][1]
+    for r in rows:
+        print(f"{r[0]:16s} {r[1]:9.2f} {r[2]:7.2f} {r[3]:9.4f} (n={r[4]:3d}) {r[5]:6.3f} (n={r[6]:3d}) "
+              f"{r[7]:7.3f} (n={r[8]:3d}) {r[9]:12.3f} {r[10]:11.2f} {r[11]:5d}/{r[12]:<6d}")
+    print("\nspeed ratio (median time / startrack's):", ", ".join(f"{r[0]} {r[1] / base:.2f}x" for r in rows))
+    return rows
+
+
+def bench_snr_curve(methods, seed=1):
+    gen = _synth_module()
+    bins = [(5, 10), (10, 15), (15, 20), (20, 30), (30, 50), (50, 100), (100, 300), (300, 1000)]
+    sigma, bg_e, read_e = 1.0, gen.BG_E, gen.READ_E
+    rng = np.random.default_rng(seed)
+    shape = (1024, 1024)
+    table = {name: [] for name in methods}
+    for lo, hi in bins:
+        xs, ys = gen.grid_positions(rng, shape, 24)
+        snr = rng.uniform(lo, hi, xs.size)
+        img = gen.synth_frame(rng, shape, xs, ys, gen.flux_for_snr(snr, sigma, bg_e, read_e), sigma, bg_e, read_e)
+        for name, fn in methods.items():
+            det = fn(img)
+            if len(det) == 0:
+                table[name].append((0.0, np.nan))
+                continue
+            d = cKDTree(det).query(np.column_stack([xs, ys]))[0]
+            ok = d < 1.5
+            table[name].append((ok.mean(), np.sqrt(np.mean(d[ok] ** 2)) if ok.any() else np.nan))
+    print(f"\nerror vs SNR: synthetic grid, PSF sigma {sigma} px, background {bg_e:.0f} e, read noise {read_e:.0f} e, "
+          f"{xs.size} isolated stars per bin; cells: recall / RMS error px")
+    print(f"{'SNR':>9s} " + " ".join(f"{n:>19s}" for n in methods))
+    for k, (lo, hi) in enumerate(bins):
+        print(f"{lo:>4d}-{hi:<4d} " + " ".join(f"{table[n][k][0]:8.3f} / {table[n][k][1]:7.4f}" for n in methods))
+    return table
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="bench_centroid", description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=12)
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--no-curve", action="store_true")
+    a = p.parse_args([] if argv is None else argv)
+    methods = _methods()
+    bench_frames(methods, a.frames, a.repeat)
+    if not a.no_curve:
+        bench_snr_curve(methods)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main(sys.argv[1:]))

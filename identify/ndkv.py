@@ -84,8 +84,20 @@ def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
     if c == 1 or max_keep == 1:
         out[0] = orders[d][last]
         return c
+    _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out[:max_keep])
+    return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out):
+    """Write the first ``out.size`` rows inside the box to ``out`` (one pass over the window)."""
+    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+    cols = sdata[d]
+    nd = lo.shape[0]
     w = 0
     for p in range(s, e):
+        if w == out.shape[0]:
+            break
         ok = True
         for dd in range(nd):
             v = cols[dd, p]
@@ -93,9 +105,6 @@ def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
         if ok:
             out[w] = orders[d][p]
             w += 1
-            if w == max_keep:
-                break
-    return c
 
 
 @numba.njit(cache=True, nogil=True)
@@ -119,8 +128,8 @@ def _query_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his):
         offsets[q + 1] = offsets[q] + counts[q]
     rows = np.empty(offsets[m], np.int64)
     for q in range(m):
-        _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], rows[offsets[q]:offsets[q + 1]],
-              offsets[q + 1] - offsets[q])
+        if counts[q]:
+            _collect(orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], rows[offsets[q]:offsets[q + 1]])
     return offsets, rows
 
 
@@ -192,7 +201,10 @@ class NDKVector:
         data : (M, n) array_like
             Finite values.
         n_bins : int, optional
-            Grid intervals per dimension (default ``M``, as in Mortari's k-vector).
+            Grid intervals per dimension. Mortari's k-vector uses ``M``; the default
+            ``M // 16`` gives windows only ~16 points wider but a table 16 times
+            smaller, which stays in cache (measured ~1.5x faster queries on the
+            2.4-million-triangle database).
         orders : (n, M) array_like, optional
             Precomputed sorting permutations (e.g. from a cache).
         """
@@ -202,7 +214,7 @@ class NDKVector:
         if not np.all(np.isfinite(data)):
             raise ValueError("data must be finite (NaN or inf found)")
         m, nd = data.shape
-        nb = max(1, int(n_bins if n_bins is not None else m))
+        nb = max(1, int(n_bins if n_bins is not None else m // 16))
         if orders is None:
             orders = np.stack([np.argsort(data[:, d], kind="stable") for d in range(nd)]) if m else \
                 np.zeros((nd, 0), np.int64)

@@ -32,6 +32,7 @@ Beyond the paper, for safety (never assign a wrong HIP):
 from __future__ import annotations
 
 import time
+from itertools import combinations
 from typing import Callable
 
 import numba
@@ -162,47 +163,117 @@ def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv
 
 
 @numba.njit(cache=True, nogil=True)
-def _lookup(table, v, triples, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
-    """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique), memoised in ``table``."""
+def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
+                cat_v, stats, out):
+    """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
+
+    Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
+    whether the triple is unique.
+    """
     n = v.shape[0]
+    # sort the three indices, remembering where each went
+    x0, x1, x2 = t0, t1, t2
+    i0, i1, i2 = 0, 1, 2
+    if x0 > x1:
+        x0, x1, i0, i1 = x1, x0, i1, i0
+    if x1 > x2:
+        x1, x2, i1, i2 = x2, x1, i2, i1
+    if x0 > x1:
+        x0, x1, i0, i1 = x1, x0, i1, i0
+    key = (x0 * n + x1) * n + x2
+    if table[key, 0] == _NOT_DONE:
+        stats[0] += 1
+        tmp = np.empty(3, np.int64)
+        eps = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
+        if _unique_triangle(v, x0, x1, x2, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                            db_stars, cat_v, tmp):
+            stats[1] += 1
+            table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
+        else:
+            table[key, 0], table[key, 1], table[key, 2] = -1, -1, -1
+    out[i0] = table[key, 0]
+    out[i1] = table[key, 1]
+    out[i2] = table[key, 2]
+    return out[0] >= 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
+            stats):
+    """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    tmp = np.empty(3, np.int64)
     for q in range(m):
-        t0, t1, t2 = triples[q, 0], triples[q, 1], triples[q, 2]
-        # sort the three indices, remembering where each went
-        i0, i1, i2 = 0, 1, 2
-        x = np.array([t0, t1, t2])
-        if x[i0] > x[i1]:
-            i0, i1 = i1, i0
-        if x[i1] > x[i2]:
-            i1, i2 = i2, i1
-        if x[i0] > x[i1]:
-            i0, i1 = i1, i0
-        a, b, c = x[i0], x[i1], x[i2]
-        key = (a * n + b) * n + c
-        if table[key, 0] == _NOT_DONE:
-            stats[0] += 1
-            if _unique_triangle(v, a, b, c, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                                db_stars, cat_v, tmp):
-                stats[1] += 1
-                table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
-            else:
-                table[key, 0], table[key, 1], table[key, 2] = -1, -1, -1
-        out[q, i0] = table[key, 0]
-        out[q, i1] = table[key, 1]
-        out[q, i2] = table[key, 2]
+        _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], margin, data, orders, sdata,
+                    kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out[q])
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _missing(table, n, triples):
-    m = triples.shape[0]
-    miss = np.zeros(m, np.bool_)
-    for q in range(m):
-        x = np.sort(triples[q])
-        miss[q] = table[(x[0] * n + x[1]) * n + x[2], 0] == _NOT_DONE
-    return miss
+def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
+            stats, cand_obs, cand_cat):
+    """Sections 2.2.1-2.2.4 over the kernel triples.
+
+    Returns ``(n_cand, core (5,), ijk_rows (3,), n_kernel_done, n_unique_ijk)``; ``n_cand < 0``
+    when nothing was confirmed. On success ``cand_obs[:n_cand], cand_cat[:n_cand]`` are the stars that passed
+    the three-triangle test with i, j, k (2.2.4), ``core`` holds i, j, k, r, r2.
+    """
+    n = v.shape[0]
+    core = np.full(5, -1, np.int64)
+    c = np.empty(3, np.int64)
+    ijk = np.empty(3, np.int64)
+    n_unique_ijk = 0
+    for t in range(kernel.shape[0]):
+        i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
+        if not _lookup_one(table, eps_table, v, i, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, ijk):
+            continue
+        n_unique_ijk += 1
+        I, J, K = ijk[0], ijk[1], ijk[2]
+        # stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with I, J, K (2.2.2 and 2.2.4)
+        L = 0
+        for s in range(n):
+            if s == i or s == j or s == k:
+                continue
+            if not _lookup_one(table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                               db_stars, cat_v, stats, c):
+                continue
+            S = c[0]
+            if c[1] != I or c[2] != J or S == K:
+                continue
+            if not _lookup_one(table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                               db_stars, cat_v, stats, c):
+                continue
+            if c[0] != S or c[1] != I or c[2] != K:
+                continue
+            if not _lookup_one(table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                               db_stars, cat_v, stats, c):
+                continue
+            if c[0] != S or c[1] != J or c[2] != K:
+                continue
+            cand_obs[L] = s
+            cand_cat[L] = S
+            L += 1
+        # first reference star r (2.2.2), then a second one r2 (2.2.3)
+        for a in range(L):
+            r, R = cand_obs[a], cand_cat[a]
+            for b in range(L):
+                if b == a or cand_cat[b] == R:
+                    continue
+                r2, S2 = cand_obs[b], cand_cat[b]
+                ok = True
+                for base, B in ((i, I), (j, J), (k, K)):
+                    if not _lookup_one(table, eps_table, v, base, r, r2, margin, data, orders, sdata, kvs, z0s,
+                                       inv_hs, nb, db_stars, cat_v, stats, c):
+                        ok = False
+                        break
+                    if c[0] != B or c[1] != R or c[2] != S2:
+                        ok = False
+                        break
+                if ok:
+                    core[0], core[1], core[2], core[3], core[4] = i, j, k, r, r2
+                    return L, core, ijk, t + 1, n_unique_ijk
+    return -1, core, ijk, kernel.shape[0], n_unique_ijk
 
 
 class _FrameTriangles:
@@ -211,20 +282,31 @@ class _FrameTriangles:
     ``lookup(triples)`` returns for each observed triple the catalogue row of
     each of its vertices (in the triple's order), or -1 in all three places when
     the triple is not a unique star triangle with a unique vertex correspondence.
+    A callable tolerance is evaluated up front for every possible triple (``eps_table``).
     """
 
     def __init__(self, db: TriangleDatabase, vectors: np.ndarray, epsilon: float | EpsilonFn,
                  handedness_margin: float):
         self.db = db
         self.v = np.ascontiguousarray(vectors, dtype=np.float64)
-        self.n = vectors.shape[0]
-        self.epsilon = epsilon
+        n = self.n = vectors.shape[0]
         self.margin = float(handedness_margin)
-        self.table = np.full((self.n ** 3, 3), _NOT_DONE, dtype=np.int64)
+        self.table = np.full((n ** 3, 3), _NOT_DONE, dtype=np.int32)
+        if callable(epsilon):
+            self.eps_table = np.ones(n ** 3)
+            if n >= 3:
+                a, b, c = np.array(list(combinations(range(n), 3)), dtype=np.int64).T
+                vec = self.v[np.stack([a, b, c], axis=1)]
+                e = np.asarray(epsilon(vec, dihedral_angles(vec[:, 0], vec[:, 1], vec[:, 2])), float)
+                if e.shape != (a.size,) or np.any(~np.isfinite(e)) or np.any(e <= 0):
+                    raise ValueError("epsilon_rad(b, angles) must return finite positive values, one per triangle")
+                self.eps_table[(a * n + b) * n + c] = e
+        else:
+            self.eps_table = np.full(1, float(epsilon))  # one value for every triple
         self.stats = np.zeros(2, np.int64)  # triangles tested, unique
         k = db.ndkv
-        self._args = (k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
-                      np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
+        self.args = (self.v, self.margin, k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins,
+                     db.stars, np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
 
     @property
     def n_queries(self) -> int:
@@ -235,71 +317,22 @@ class _FrameTriangles:
         return int(self.stats[1])
 
     def lookup(self, triples: np.ndarray) -> np.ndarray:
-        t = np.ascontiguousarray(triples, dtype=np.int64)
-        if callable(self.epsilon):
-            eps = np.ones(t.shape[0])
-            miss = _missing(self.table, self.n, t)
-            if miss.any():
-                b = self.v[t[miss]]
-                e = np.asarray(self.epsilon(b, dihedral_angles(b[:, 0], b[:, 1], b[:, 2])), float)
-                if e.shape != (b.shape[0],) or np.any(~np.isfinite(e)) or np.any(e <= 0):
-                    raise ValueError("epsilon_rad(b, angles) must return finite positive values, one per triangle")
-                eps[miss] = e
-        else:
-            eps = np.full(t.shape[0], float(self.epsilon))
-        return _lookup(self.table, self.v, t, eps, self.margin, *self._args, self.stats)
+        t = np.ascontiguousarray(np.atleast_2d(triples), dtype=np.int64)
+        if t.shape[1:] != (3,) or t.min(initial=0) < 0 or t.max(initial=0) >= self.n:
+            raise ValueError(f"triples must be (M, 3) indices below {self.n}")
+        return _lookup(self.table, self.eps_table, self.v, t, *self.args[1:], self.stats)
 
-
-def _verify(frame: _FrameTriangles, i: int, j: int, k: int, I: int, J: int, K: int):
-    """Reference stars (2.2.2, 2.2.3) and remaining stars (2.2.4) for a unique triangle.
-
-    Returns ``(obs_indices, catalogue_rows, core)`` or ``None``.
-    """
-    n = frame.n
-    others = np.setdiff1d(np.arange(n), [i, j, k])
-    if others.size < 2:
-        return None
-    L = others.size
-    ones = np.ones(L, np.int64)
-    T = np.concatenate([np.column_stack([others, i * ones, j * ones]),
-                        np.column_stack([others, i * ones, k * ones]),
-                        np.column_stack([others, j * ones, k * ones])])
-    c = frame.lookup(T).reshape(3, L, 3)
-    S = c[0, :, 0]
-    ok = ((S >= 0) & (c[1, :, 0] == S) & (c[2, :, 0] == S)
-          & (c[0, :, 1] == I) & (c[0, :, 2] == J) & (c[1, :, 1] == I) & (c[1, :, 2] == K)
-          & (c[2, :, 1] == J) & (c[2, :, 2] == K) & (S != I) & (S != J) & (S != K))
-    cand = others[ok]
-    cat = S[ok]
-    if cand.size < 2:
-        return None
-    for a in range(cand.size):
-        r, R = int(cand[a]), int(cat[a])
-        sel = (np.arange(cand.size) != a) & (cat != R)
-        r2s, S2 = cand[sel], cat[sel]
-        if r2s.size == 0:
-            continue
-        M = r2s.size
-        ones = np.ones(M, np.int64)
-        T2 = np.concatenate([np.column_stack([i * ones, r * ones, r2s]),
-                             np.column_stack([j * ones, r * ones, r2s]),
-                             np.column_stack([k * ones, r * ones, r2s])])
-        c2 = frame.lookup(T2).reshape(3, M, 3)
-        ok2 = ((c2[0, :, 0] == I) & (c2[1, :, 0] == J) & (c2[2, :, 0] == K)
-               & (c2[:, :, 1] == R).all(axis=0) & (c2[:, :, 2] == S2[None, :]).all(axis=0))
-        if not ok2.any():
-            continue
-        r2 = int(r2s[np.argmax(ok2)])
-        # every star that passed the three-triangle test is identified (2.2.4); a catalogue star
-        # claimed by two observations is ambiguous, so both are dropped (the core never collides)
-        obs = np.concatenate([[i, j, k], cand])
-        rows = np.concatenate([[I, J, K], cat])
-        uniq, cnt = np.unique(rows, return_counts=True)
-        dup = np.isin(rows, uniq[cnt > 1])
-        core = np.isin(obs, [i, j, k, r, r2])
-        keep = ~dup | core
-        return obs[keep], rows[keep], (i, j, k, r, r2)
-    return None
+    def search(self, kernel: np.ndarray):
+        """Run 2.2.1-2.2.4 over ``kernel`` triples; returns ``(obs, rows, core, n_kernel, n_unique_ijk)``."""
+        cand_obs = np.empty(self.n, np.int64)
+        cand_cat = np.empty(self.n, np.int64)
+        L, core, ijk, n_done, n_ijk = _search(np.ascontiguousarray(kernel, dtype=np.int64), self.table, self.eps_table,
+                                         *self.args, self.stats, cand_obs, cand_cat)
+        if L < 0:
+            return None, None, None, int(n_done), int(n_ijk)
+        obs = np.concatenate([core[:3], cand_obs[:L]])
+        rows = np.concatenate([ijk, cand_cat[:L]])
+        return obs, rows, tuple(int(x) for x in core), int(n_done), int(n_ijk)
 
 
 def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
@@ -368,30 +401,18 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     triples = pattern_shifting_array(n)
     if max_kernel_triples is not None:
         triples = triples[:int(max_kernel_triples)]
-    found = None
-    pos, chunk, n_unique_ijk = 0, 16, 0
-    while pos < triples.shape[0] and found is None:
-        blk = triples[pos:pos + chunk]
-        cats = frame.lookup(blk)
-        for t in np.flatnonzero(cats[:, 0] >= 0):
-            n_unique_ijk += 1
-            i, j, k = (int(x) for x in blk[t])
-            found = _verify(frame, i, j, k, *(int(x) for x in cats[t]))
-            if found is not None:
-                info["n_kernel_triples"] = pos + int(t) + 1
-                break
-        else:
-            info["n_kernel_triples"] = pos + blk.shape[0]
-        pos += chunk
-        chunk = min(2 * chunk, 256)
-    info.update(n_queries=frame.n_queries, n_unique_triangles=frame.n_unique, n_unique_kernel_triangles=n_unique_ijk)
-    if found is None:
+    obs, rows, core, n_done, n_unique_ijk = frame.search(triples)
+    info.update(n_kernel_triples=n_done, n_queries=frame.n_queries, n_unique_triangles=frame.n_unique,
+                n_unique_kernel_triangles=n_unique_ijk)
+    if obs is None:
         reason = ("no unique star triangle" if n_unique_ijk == 0
                   else "no unique star triangle was confirmed by two reference stars")
         return done(Identification.failed(METHOD, n, reason, info=info))
-
-    obs, rows, core = found
     info["core"] = list(core)
+    # a catalogue star claimed by two observations is ambiguous: drop both (the core never collides)
+    uniq, cnt = np.unique(rows, return_counts=True)
+    keep = ~np.isin(rows, uniq[cnt > 1]) | np.isin(obs, core)
+    obs, rows = obs[keep], rows[keep]
     cat_v = db.catalog.vectors_icrs[rows]
     cosines = np.clip(cat_v @ cat_v.T, -1.0, 1.0)
     if np.min(cosines) < np.cos(fov):

@@ -32,7 +32,7 @@ from startrack.identify.cache import cached_arrays
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndkv import NDKVector
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: close doubles left out, coarser k-vector grid
 _CHUNK = 1 << 21  # triangle candidates processed per block (bounds the memory of the build)
 
 

@@ -223,6 +223,46 @@ def _prepare(image):
     return img, in_dtype, 0
 
 
+def _border_noise_factor(n_px: int, filter_px: int) -> np.ndarray:
+    """Noise of a reflected-border box mean relative to the interior, for the first ``r`` pixels of an axis."""
+    r = filter_px // 2
+    out = np.ones(min(r, n_px))
+    for d in range(out.size):
+        idx = np.arange(d - r, d + r + 1)
+        idx = np.where(idx < 0, -idx - 1, idx)  # BORDER_REFLECT: fedcba|abcdef
+        idx = np.minimum(idx, n_px - 1)
+        counts = np.bincount(idx)
+        out[d] = np.sqrt(np.sum(counts.astype(float) ** 2) / filter_px)
+    return out
+
+
+def _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px) -> None:
+    """Raise the detection threshold near the border, where the box mean of reflected pixels is noisier.
+
+    Reflection counts border pixels more than once, so the smoothed noise there is
+    up to 1.7× (corner, 3×3 box) the interior's; ``thr`` is corrected in place.
+    """
+    h, w = thr.shape
+    fy = np.ones(h)
+    fx = np.ones(w)
+    fb = _border_noise_factor(h, filter_px)
+    fy[:fb.size] = fb
+    fy[h - fb.size:] = np.maximum(fy[h - fb.size:], fb[::-1])
+    fb = _border_noise_factor(w, filter_px)
+    fx[:fb.size] = fb
+    fx[w - fb.size:] = np.maximum(fx[w - fb.size:], fb[::-1])
+    rows = np.nonzero(fy > 1)[0]
+    cols = np.nonzero(fx > 1)[0]
+    for sl_rows, sl_cols in ((rows, np.arange(w)), (np.arange(h), cols)):
+        if sl_rows.size == 0 or sl_cols.size == 0:
+            continue
+        yy, xx = np.meshgrid(sl_rows, sl_cols, indexing="ij")
+        nse = bg.sample(noise_f, xx.ravel(), yy.ravel()).reshape(yy.shape)
+        fac = fy[yy] * fx[xx]
+        base = thr[yy, xx] - k_sigma * nse
+        thr[yy, xx] = np.maximum(thr[yy, xx], base + k_sigma * nse * fac)
+
+
 def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge_fraction, k_sigma):
     """Add the stars of blends that the smoothed image merges into one maximum.
 
@@ -299,7 +339,7 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     return order[~np.isin(order, fainter)]
 
 
-def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 25, default_px: float = 1.0) -> float:
+def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 15, default_px: float = 1.0) -> float:
     """Effective PSF σ (px, pixel-sampled) from Gaussian fits to the brightest usable unsaturated stars.
 
     Stars whose peak exceeds 70 % of the brightest peak are skipped when there are
@@ -314,11 +354,11 @@ def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 25, default_px:
     if lower.size >= 5:
         cand = lower
     cand = cand[np.argsort(-wins[cand, big_r, big_r])][:n_use]
-    rad = min(4, big_r)
+    rad = min(3, big_r)
     st = centre_crop(wins[cand], rad).astype(float)
     p0 = np.column_stack([np.zeros(cand.size), np.zeros(cand.size), np.maximum(st.sum(axis=(1, 2)), 1.0),
                           np.ones(cand.size), np.zeros(cand.size)])
-    p, ok = fit_gaussians(st, centre_crop(valid[cand], rad).astype(float), p0, n_iter=15)
+    p, ok = fit_gaussians(st, centre_crop(valid[cand], rad).astype(float), p0, n_iter=10)
     if not np.any(ok):
         return default_px
     return float(np.clip(np.sqrt(np.median(p[ok, 3]) ** 2 + 1.0 / 12.0), 0.5, 4.0))
@@ -424,7 +464,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     filt = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True,
                          borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
-    level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe)
+    level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
     noise_r = np.maximum(noise_r, np.float32(noise_floor))
     noise_f = np.maximum(noise_f, np.float32(noise_floor / filter_px))
     bg = BackgroundMap(level_adu=level_f, noise_adu=noise_r, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
@@ -433,6 +473,8 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
 
     # ---- 2. detection ------------------------------------------------------------------
     thr = upsample_grid(level_f + np.float32(k_sigma) * noise_f, h, w, cv2)
+    if filter_px > 1:
+        _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px)
     mask = cv2.compare(filt, thr, cv2.CMP_GT)
     # GRANA (block-based) with 32-bit labels is ~3x faster here than the default algorithm with stats
     n_lab, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
@@ -470,21 +512,31 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
             lab_s = lab_s[lab_s > 0]
             comp_sat[np.unique(lab_s) - 1] = True
 
-    # flat-topped components (clipped below the nominal saturation level, e.g. dark-subtracted 8-bit
-    # frames) are saturated in effect: five or more pixels within 10 % of the component's peak
-    for i in np.nonzero(comp_ok & ~comp_sat & (area >= 12))[0]:
-        sl = (slice(by[i], by[i] + bh[i]), slice(bx[i], bx[i] + bw[i]))
-        vals = img[sl][labels[sl] == i + 1].astype(np.float32)
-        base = float(bg.sample(level_f, bx[i] + 0.5 * bw[i], by[i] + 0.5 * bh[i]))
-        top = float(vals.max()) - base
-        if top > 0 and np.count_nonzero(vals - base >= 0.9 * top) >= 5:
-            comp_sat[i] = True
-
-    # local maxima (5×5) of the smoothed image inside accepted, unsaturated components
+    # pixels of the accepted components
     nz = cv2.findNonZero(mask)[:, 0, :]
     mx, my = nz[:, 0], nz[:, 1]
     mlab = labels[my, mx]
-    keep = comp_ok[mlab - 1] & ~comp_sat[mlab - 1]
+    keep = comp_ok[mlab - 1]
+    mx, my, mlab = mx[keep], my[keep], mlab[keep]
+
+    # flat-topped components (clipped below the nominal saturation level, e.g. dark-subtracted 8-bit
+    # frames) are saturated in effect: five or more pixels within 10 % of the component's peak
+    cand = comp_ok & ~comp_sat & (area >= 12)
+    if np.any(cand):
+        sel_px = cand[mlab - 1]
+        cl, cxp, cyp = mlab[sel_px], mx[sel_px], my[sel_px]
+        rvals = img[cyp, cxp].astype(np.float32)
+        top = np.full(n_lab, -np.inf, np.float32)
+        np.maximum.at(top, cl, rvals)
+        ci = np.nonzero(cand)[0]
+        base = np.zeros(n_lab, np.float32)
+        base[ci + 1] = bg.sample(level_f, bx[ci] + 0.5 * bw[ci], by[ci] + 0.5 * bh[ci])
+        near_top = rvals - base[cl] >= 0.9 * (top[cl] - base[cl])
+        n_top = np.bincount(cl[near_top], minlength=n_lab)
+        comp_sat[ci] |= (n_top[ci + 1] >= 5) & (top[ci + 1] > base[ci + 1])
+
+    # local maxima (5×5) of the smoothed image inside accepted, unsaturated components
+    keep = ~comp_sat[mlab - 1]
     mx, my, mlab = mx[keep], my[keep], mlab[keep]
     v = filt[my, mx]
     is_max = np.ones(v.size, bool)
@@ -559,7 +611,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     s9s = np.where(s9 > 0, s9, 1.0)
     x0 = pdx + np.einsum("nyx,x->n", nine, o3.astype(float)) / s9s
     y0 = pdy + np.einsum("nyx,y->n", nine, o3.astype(float)) / s9s
-    xw, yw, okw, _ = windowed_centroid(stamp, vstamp, x0, y0, psf)
+    xw, yw, okw, _ = windowed_centroid(stamp, vstamp, x0, y0, psf, n_iter=12, tol_px=2e-4)
     # in a blend the window slides towards the brighter neighbour: keep the local 3×3 centroid instead
     drift = merged & (np.hypot(xw - x0, yw - y0) > 0.6)
     xw, yw = np.where(drift, x0, xw), np.where(drift, y0, yw)
@@ -581,6 +633,22 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         (np.isfinite(smin) & (smin > max_width_factor * psf)) | (~np.isfinite(smin) & (frac <= 0.5)))
     elong = bright & np.isfinite(smin) & (smaj > elongation_limit * np.maximum(smin, 1e-6))
     faint = ~okw | ~(flux > 0) | ~(snr >= min_snr)
+    # along a trail (motion smear) the small window has no restoring force: use the intensity-weighted
+    # centroid of the whole connected component instead (it holds one star unless MERGED)
+    trail = elong & ~merged & ~faint
+    if n and np.any(trail):
+        labs_t = plab[trail]
+        in_t = np.isin(mlab, labs_t)
+        tl, tx, ty = mlab[in_t], mx[in_t], my[in_t]
+        base_t = np.zeros(n_lab)
+        base_t[labs_t] = bgl[trail]
+        wv = np.maximum(img[ty, tx].astype(float) - base_t[tl], 0.0)
+        sw = np.bincount(tl, weights=wv, minlength=n_lab)
+        cgx = np.bincount(tl, weights=wv * tx, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
+        cgy = np.bincount(tl, weights=wv * ty, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
+        ti = np.nonzero(trail)[0]
+        xw[ti] = cgx[labs_t] - px[ti]
+        yw[ti] = cgy[labs_t] - py[ti]
 
     for cond, reason in ((hot, RejectReason.HOT_PIXEL), (sharp & ~hot, RejectReason.SHARP),
                          (extended, RejectReason.EXTENDED), (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT)):
@@ -597,8 +665,8 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
 
     # ---- optional Gaussian refinement ---------------------------------------------------------
     xr, yr = xw.copy(), yw.copy()
-    if refine == "gaussian" and np.any(good):
-        gi = np.nonzero(good)[0]
+    if n and refine == "gaussian" and np.any(good & ~trail):
+        gi = np.nonzero(good & ~trail)[0]
         sig0 = np.sqrt(max(psf * psf - 1.0 / 12.0, 0.09))
         p0 = np.column_stack([xw[gi], yw[gi], np.maximum(flux[gi], 1.0), np.full(gi.size, sig0),
                               np.zeros(gi.size)])

@@ -164,11 +164,11 @@ def main(argv=None):
     cat = load_catalog(6.0)
     nominal, actual = paper_cameras()
     sigma = 10.0 / nominal.pixel_scale_arcsec()
-    accuracy_table(cat, nominal, actual, sigma, (10, 20), args.seeds)
+    accuracy_table(cat, nominal, actual, sigma, (1, 10, 20), args.seeds)
     coverage_table(cat, nominal, actual, sigma, args.runs, 10, "pinhole")
     nominal_d, actual_d = paper_cameras(distortion=DIST)
     print(f"\n(OPENCV4 actual camera: k1, k2, p1, p2 = {DIST})")
-    coverage_table(cat, nominal_d, actual_d, sigma, max(args.runs // 2, 10), 10, "opencv4")
+    coverage_table(cat, nominal_d, actual_d, sigma, args.runs, 10, "opencv4")
     timing_table(cat, nominal, actual, sigma, (1, 10, 20, 50, 100))
     if not args.no_peer:
         peer_table(cat, nominal, actual, sigma, 20)

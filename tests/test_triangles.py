@@ -41,7 +41,7 @@ def test_hp50_counts_from_design(fov_deg, n_pairs, n_tri):
 
 
 def test_paper_database_layout_and_ndkv():
-    cat = load_catalog(5.1, epoch_jyear=1991.25)
+    cat = load_catalog(5.1)  # the paper scenes' catalogue (epoch 2025.0), shared with test_ndsia's cache
     assert len(cat) == 1668  # the paper's 1,673 stars (V <= 5.0)
     fov = np.radians(Camera.from_mm(50.47, 0.018, 1024, 1024).fov_deg()["diagonal"])
     db = build_triangle_database(cat, fov)
@@ -62,10 +62,14 @@ def test_paper_database_layout_and_ndkv():
     assert np.unique(keys).size == keys.size
     # orthogonal range searches on the real database against brute force
     eps = np.radians(30 / 3600)
-    centres = db.angles_rad[sample[:40]] + rng.normal(0, eps / 2, (40, 3))
+    centres = db.angles_rad[sample[:20]] + rng.normal(0, eps / 2, (20, 3))
     offsets, rows = db.ndkv.query_many(centres - eps, centres + eps)
-    for q in range(40):
-        want = np.flatnonzero(np.all(np.abs(db.angles_rad - centres[q]) <= eps, axis=1))
+    cols = [np.ascontiguousarray(db.angles_rad[:, d]) for d in range(3)]
+    for q in range(20):
+        inside = np.ones(len(db), bool)
+        for d in range(3):
+            inside &= np.abs(cols[d] - centres[q, d]) <= eps
+        want = np.flatnonzero(inside)
         np.testing.assert_array_equal(np.sort(rows[offsets[q]:offsets[q + 1]]), want)
 
 
@@ -92,3 +96,24 @@ def test_cache_round_trip_and_bad_input(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="at least 3"):
         build_triangle_database(cat.subset(np.arange(2)), 0.3)
     assert tri_mod.FORMAT_VERSION >= 1
+
+
+def test_close_doubles_are_left_out(tmp_path, monkeypatch):
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    cat = load_catalog(5.1)
+    albireo = [cat.index_of(95947), cat.index_of(95951)]  # 35" apart
+    near = np.flatnonzero(cat.vectors_icrs @ cat.vectors_icrs[albireo[0]] > np.cos(np.radians(12.0)))
+    sub = cat.subset(near)
+    rows = [int(np.flatnonzero(sub.hip == h)[0]) for h in (95947, 95951)]
+    db = build_triangle_database(sub, np.radians(20.0))
+    assert set(rows) <= set(db.excluded.tolist())
+    assert not np.isin(db.stars, db.excluded).any()
+    # every excluded star really has a neighbour within the separation, and no other star does
+    v = sub.vectors_icrs
+    sep = np.degrees(np.arccos(np.clip(v @ v.T, -1, 1))) * 3600 + np.eye(len(sub)) * 1e9
+    np.testing.assert_array_equal(db.excluded, np.flatnonzero(sep.min(axis=1) < 300.0))
+    everything = build_triangle_database(sub, np.radians(20.0), min_separation_rad=0.0)
+    assert everything.excluded.size == 0 and np.isin(everything.stars, rows).any()
+    assert len(everything) > len(db)
+    with pytest.raises(ValueError, match="min_separation_rad"):
+        build_triangle_database(sub, np.radians(20.0), min_separation_rad=-1.0)

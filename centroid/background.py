@@ -150,23 +150,19 @@ def cell_samples(image: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, sa
     return to_cells(image[np.ix_(iy, ix)], (y_edges.size - 1, x_edges.size - 1), m)
 
 
-def _interp_matrix(coords: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """(len(coords), n_cells) weights of linear interpolation between cell centres (extrapolated beyond)."""
-    n = edges.size - 1
-    m = np.zeros((coords.size, n))
-    if n == 1:
-        m[:, 0] = 1.0
-        return m
-    i0, f = _interp_index(np.asarray(coords, float), edges)
-    r = np.arange(coords.size)
-    m[r, i0] = 1.0 - f
-    m[r, i0 + 1] += f
-    return m
-
-
 def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.ndarray, ix: np.ndarray):
-    """Bilinear interpolation of a cell grid on the pixel grid ``iy × ix``: (len(iy), len(ix))."""
-    return _interp_matrix(iy, y_edges) @ grid.astype(float) @ _interp_matrix(ix, x_edges).T
+    """Bilinear interpolation (extrapolated beyond the outer cell centres) of a cell grid on the pixel grid
+    ``iy × ix``: (len(iy), len(ix)) float32."""
+    g = grid.astype(np.float32)
+    ny, nx = g.shape
+    i0, fy = _interp_index(np.asarray(iy, float), y_edges)
+    j0, fx = _interp_index(np.asarray(ix, float), x_edges)
+    i1, j1 = np.minimum(i0 + 1, ny - 1), np.minimum(j0 + 1, nx - 1)
+    fy = fy.astype(np.float32)[:, None]
+    fx = fx.astype(np.float32)[None, :]
+    top = g[i0][:, j0] * (1 - fx) + g[i0][:, j1] * fx
+    bot = g[i1][:, j0] * (1 - fx) + g[i1][:, j1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):

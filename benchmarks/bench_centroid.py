@@ -94,12 +94,15 @@ def _truth_arrays(scene, renderer, truth):
 
 
 def _time(fn, img, repeat):
-    ts = []
+    """Wall and process CPU times (s) of ``repeat`` calls; CPU time is what a busy machine cannot inflate much."""
+    ts, cs = [], []
     for _ in range(repeat):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         out = fn(img)
         ts.append(time.perf_counter() - t0)
-    return out, ts
+        cs.append(time.process_time() - c0)
+    return out, ts, cs
 
 
 def bench_frames(methods, n_frames, repeat):
@@ -111,10 +114,11 @@ def bench_frames(methods, n_frames, repeat):
     rows = []
     for name, fn in methods.items():
         fn(frames[0].image)  # warm-up (imports, JIT, caches)
-        times, hits, errs_hi, errs_mid, n_false, hot_rep, hot_n, sat_ok, sat_n = [], [], [], [], 0, 0, 0, 0, 0
+        times, cpus, hits, errs_hi, errs_mid, n_false, hot_rep, hot_n, sat_ok, sat_n = [], [], [], [], [], 0, 0, 0, 0, 0
         for fr in frames:
-            xy_det, ts = _time(fn, fr.image, repeat)
+            xy_det, ts, cs = _time(fn, fr.image, repeat)
             times.extend(ts)
+            cpus.extend(cs)
             xy, snr, sat, clean, spikes, hot = _truth_arrays(scene, renderer, fr.truth)
             if len(xy_det) == 0:
                 hits.append(np.zeros(int(np.sum(clean & ~sat & (snr >= 10))), bool))
@@ -142,17 +146,19 @@ def bench_frames(methods, n_frames, repeat):
         hits = np.concatenate(hits)
         e_hi = np.concatenate(errs_hi) if errs_hi else np.zeros(0)
         e_mid = np.concatenate(errs_mid) if errs_mid else np.zeros(0)
-        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, hits.mean() if hits.size else np.nan,
+        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, np.median(cpus) * 1e3, hits.mean() if hits.size else np.nan,
                      hits.size, np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
                      np.sqrt(np.mean(e_mid ** 2)) if e_mid.size else np.nan, e_mid.size,
                      hot_rep / hot_n if hot_n else np.nan, n_false / len(frames), sat_ok, sat_n))
-    print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'recall SNR>=10':>15s} {'rms SNR>=50':>12s} "
-          f"{'rms SNR 20-50':>14s} {'hot reported':>12s} {'false/frame':>11s} {'saturated ok':>12s}")
-    base = rows[0][1]
+    print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'cpu ms':>7s} {'recall SNR>=10':>15s} "
+          f"{'rms SNR>=50':>13s} {'rms SNR 20-50':>14s} {'hot reported':>12s} {'false/frame':>11s} "
+          f"{'saturated ok':>12s}")
+    base, base_cpu = rows[0][1], rows[0][3]
     for r in rows:
-        print(f"{r[0]:16s} {r[1]:9.2f} {r[2]:7.2f} {r[3]:9.4f} (n={r[4]:3d}) {r[5]:6.3f} (n={r[6]:3d}) "
-              f"{r[7]:7.3f} (n={r[8]:3d}) {r[9]:12.3f} {r[10]:11.2f} {r[11]:5d}/{r[12]:<6d}")
-    print("\nspeed ratio (median time / startrack's):", ", ".join(f"{r[0]} {r[1] / base:.2f}x" for r in rows))
+        print(f"{r[0]:16s} {r[1]:9.2f} {r[2]:7.2f} {r[3]:7.2f} {r[4]:7.4f} (n={r[5]:3d}) {r[6]:6.3f} (n={r[7]:3d}) "
+              f"{r[8]:6.3f} (n={r[9]:3d}) {r[10]:12.3f} {r[11]:11.2f} {r[12]:5d}/{r[13]:<6d}")
+    print("\ntime ratio to startrack (median wall / median cpu):",
+          ", ".join(f"{r[0]} {r[1] / base:.2f}x / {r[3] / base_cpu:.2f}x" for r in rows))
     return rows
 
 

@@ -240,27 +240,28 @@ def _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px) -> None:
     """Raise the detection threshold near the border, where the box mean of reflected pixels is noisier.
 
     Reflection counts border pixels more than once, so the smoothed noise there is
-    up to 1.7× (corner, 3×3 box) the interior's; ``thr`` is corrected in place.
+    up to 1.7× (corner, 3×3 box) the interior's. ``thr`` is corrected in place, with
+    the largest noise of the cells along each border (conservative, and cheap).
     """
     h, w = thr.shape
-    fy = np.ones(h)
-    fx = np.ones(w)
-    fb = _border_noise_factor(h, filter_px)
-    fy[:fb.size] = fb
-    fy[h - fb.size:] = np.maximum(fy[h - fb.size:], fb[::-1])
-    fb = _border_noise_factor(w, filter_px)
-    fx[:fb.size] = fb
-    fx[w - fb.size:] = np.maximum(fx[w - fb.size:], fb[::-1])
-    rows = np.nonzero(fy > 1)[0]
-    cols = np.nonzero(fx > 1)[0]
-    for sl_rows, sl_cols in ((rows, np.arange(w)), (np.arange(h), cols)):
-        if sl_rows.size == 0 or sl_cols.size == 0:
-            continue
-        yy, xx = np.meshgrid(sl_rows, sl_cols, indexing="ij")
-        nse = bg.sample(noise_f, xx.ravel(), yy.ravel()).reshape(yy.shape)
-        fac = fy[yy] * fx[xx]
-        base = thr[yy, xx] - k_sigma * nse
-        thr[yy, xx] = np.maximum(thr[yy, xx], base + k_sigma * nse * fac)
+    fy = _border_noise_factor(h, filter_px)
+    fx = _border_noise_factor(w, filter_px)
+    kn = np.float32(k_sigma)
+    top, bottom = kn * float(noise_f[0].max()), kn * float(noise_f[-1].max())
+    left, right = kn * float(noise_f[:, 0].max()), kn * float(noise_f[:, -1].max())
+    for d in range(fy.size):  # rows (corners get the product of both factors below)
+        thr[d, :] += np.float32((fy[d] - 1.0) * top)
+        thr[h - 1 - d, :] += np.float32((fy[d] - 1.0) * bottom)
+    for d in range(fx.size):
+        thr[:, d] += np.float32((fx[d] - 1.0) * left)
+        thr[:, w - 1 - d] += np.float32((fx[d] - 1.0) * right)
+    for dy in range(fy.size):
+        for dx in range(fx.size):
+            extra = np.float32((fy[dy] * fx[dx] - fy[dy] - fx[dx] + 1.0) * max(top, bottom, left, right))
+            thr[dy, dx] += extra
+            thr[dy, w - 1 - dx] += extra
+            thr[h - 1 - dy, dx] += extra
+            thr[h - 1 - dy, w - 1 - dx] += extra
 
 
 def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge_fraction, k_sigma):
@@ -279,11 +280,12 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
         return px, py, plab
     rv = img[my, mx]
     rmax = np.ones(rv.size, bool)
+    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in (-1, 0, 1)]
     for ddy in (-1, 0, 1):
-        yy = np.clip(my + ddy, 0, h - 1)
-        for ddx in (-1, 0, 1):
+        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
+        for k, ddx in enumerate((-1, 0, 1)):
             if ddy or ddx:
-                rmax &= rv >= img[yy, np.clip(mx + ddx, 0, w - 1)]
+                rmax &= rv >= img[yy, xs_off[k]]
     cx, cy, clab = mx[rmax], my[rmax], mlab[rmax]
     if cx.size <= 1:
         return px, py, plab
@@ -339,7 +341,7 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     return order[~np.isin(order, fainter)]
 
 
-def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 15, default_px: float = 1.0) -> float:
+def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: float = 1.0) -> float:
     """Effective PSF σ (px, pixel-sampled) from Gaussian fits to the brightest usable unsaturated stars.
 
     Stars whose peak exceeds 70 % of the brightest peak are skipped when there are
@@ -358,7 +360,7 @@ def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 15, default_px:
     st = centre_crop(wins[cand], rad).astype(float)
     p0 = np.column_stack([np.zeros(cand.size), np.zeros(cand.size), np.maximum(st.sum(axis=(1, 2)), 1.0),
                           np.ones(cand.size), np.zeros(cand.size)])
-    p, ok = fit_gaussians(st, centre_crop(valid[cand], rad).astype(float), p0, n_iter=10)
+    p, ok = fit_gaussians(st, centre_crop(valid[cand], rad).astype(float), p0, n_iter=6)
     if not np.any(ok):
         return default_px
     return float(np.clip(np.sqrt(np.median(p[ok, 3]) ** 2 + 1.0 / 12.0), 0.5, 4.0))
@@ -540,11 +542,12 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     mx, my, mlab = mx[keep], my[keep], mlab[keep]
     v = filt[my, mx]
     is_max = np.ones(v.size, bool)
+    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in range(-2, 3)]
     for ddy in range(-2, 3):
-        yy = np.clip(my + ddy, 0, h - 1)
-        for ddx in range(-2, 3):
+        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
+        for k, ddx in enumerate(range(-2, 3)):
             if ddy or ddx:
-                is_max &= v >= filt[yy, np.clip(mx + ddx, 0, w - 1)]
+                is_max &= v >= filt[yy, xs_off[k]]
     px, py, plab = mx[is_max], my[is_max], mlab[is_max]
     height = filt[py, px] - bg.sample(level_f, px, py)
     order = np.lexsort((-height, plab))

@@ -95,14 +95,14 @@ def windowed_centroid(stamps: np.ndarray, valid: np.ndarray, start_x: np.ndarray
         dy = g[None, :] - y[:, None]
         wx = np.exp(-dx * dx * inv2s2)
         wy = np.exp(-dy * dy * inv2s2)
-        wi = z * wy[:, :, None] * wx[:, None, :] * valid
-        swi = wi.sum(axis=(1, 2))
+        # separable window: reduce over x first, then over y
+        a = np.einsum("nyx,nx->ny", z, wx)
+        b = np.einsum("nyx,nx->ny", z, wx * dx)
+        swi = np.einsum("ny,ny->n", a, wy)
         good = swi > 0
         safe = np.where(good, swi, 1.0)
-        sx = 2.0 * np.einsum("nyx,nx->n", wi, dx) / safe
-        sy = 2.0 * np.einsum("nyx,ny->n", wi, dy) / safe
-        sx = np.clip(np.where(good, sx, 0.0), -1.0, 1.0)
-        sy = np.clip(np.where(good, sy, 0.0), -1.0, 1.0)
+        sx = np.clip(np.where(good, 2.0 * np.einsum("ny,ny->n", b, wy) / safe, 0.0), -1.0, 1.0)
+        sy = np.clip(np.where(good, 2.0 * np.einsum("ny,ny->n", a, wy * dy) / safe, 0.0), -1.0, 1.0)
         ok &= good
         x = np.clip(x + sx, -lim, lim)
         y = np.clip(y + sy, -lim, lim)

@@ -28,6 +28,20 @@ Beyond the paper, for safety (never assign a wrong HIP):
 * *Post-fit residual check* (``max_residual_deg``): a star whose residual after
   the Wahba fit exceeds the bound is dropped; if a star of the verified
   five-star core exceeds it the identification fails.
+* *Close doubles* (Albireo, ε Lyrae, ...) are left out of the database
+  (:func:`~startrack.identify.triangles.build_triangle_database`,
+  ``min_separation_rad``): an observation of one matches its companion too.
+
+On the tolerance: the paper's rule ε = 3σ (30" for σ = 10") is much tighter
+than the noise of a dihedral angle, which is about σ divided by the adjacent
+sides in radians (a 10° side turns 10" of centroid noise into ~60" at the
+vertex). With it only the largest triangles match, and NDSIA identifies fewer
+frames than the paper reports; ``epsilon_rad`` can be set wider, or per
+triangle (a callable), and ``benchmarks/bench_ndsia.py`` measures both.
+
+Implementation: the whole search (kernel triples, reference stars, remaining
+stars) runs in numba over a per-frame memo table, so each camera triangle is
+looked up in the database at most once.
 """
 from __future__ import annotations
 
@@ -38,7 +52,7 @@ from typing import Callable
 import numba
 import numpy as np
 
-from startrack.identify.dihedral import dihedral_angles, triple_product
+from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.ndkv import _scan
 from startrack.identify.result import IDENTIFIED, Identification, fit_attitude
@@ -276,6 +290,49 @@ def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, 
     return -1, core, ijk, kernel.shape[0], n_unique_ijk
 
 
+@numba.njit(cache=True, nogil=True)
+def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+    m = b.shape[0]
+    out = np.full((m, 3), -1, np.int64)
+    tmp = np.empty(3, np.int64)
+    for q in range(m):
+        if _unique_triangle(b[q], 0, 1, 2, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
+                            cat_v, tmp):
+            out[q] = tmp
+    return out
+
+
+def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, handedness_margin: float = 10.0) -> np.ndarray:
+    """Catalogue rows of the vertices of camera triangles that are unique star triangles.
+
+    Parameters
+    ----------
+    db : TriangleDatabase
+    b : (M, 3, 3) array_like
+        Camera-frame unit vectors of M triangles (vertex, xyz).
+    epsilon_rad : float or (M,) array_like
+        Tolerance per triangle (box half-width and Eq. 1 bound), radians.
+    handedness_margin : float
+        See :func:`identify_ndsia`.
+
+    Returns
+    -------
+    (M, 3) int64
+        ``rows[m, v]`` is the catalogue row of vertex ``v`` of triangle ``m``, or -1 in all
+        three places when the triangle is not unique or its vertex correspondence is not.
+    """
+    b = np.ascontiguousarray(np.asarray(b, dtype=np.float64))
+    if b.ndim != 3 or b.shape[1:] != (3, 3):
+        raise ValueError(f"b must be (M, 3, 3) triangle vectors, got shape {b.shape}")
+    eps = np.ascontiguousarray(np.broadcast_to(np.asarray(epsilon_rad, float), b.shape[:1]))
+    if np.any(~np.isfinite(eps)) or np.any(eps <= 0):
+        raise ValueError("epsilon_rad must be finite and > 0")
+    k = db.ndkv
+    rows = _unique_many(b, eps, float(handedness_margin), k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h,
+                        k.n_bins, db.stars, np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
+    return rows
+
+
 class _FrameTriangles:
     """Memoised unique-triangle look-ups for the observed stars of one frame.
 
@@ -338,6 +395,7 @@ class _FrameTriangles:
 def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
                    epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
                    max_residual_deg: float | None = 1.0, handedness_margin: float = 10.0,
+                   min_separation_rad: float | None = None,
                    max_kernel_triples: int | None = None) -> Identification:
     """Identify observed stars with NDSIA.
 
@@ -361,6 +419,11 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     handedness_margin : float
         Camera triangles with ``|triple product| <= margin × ε × longest side``
         are not used (their handedness is within noise).
+    min_separation_rad : float, optional
+        Observations closer than this to another observation are not used and
+        stay unidentified: such a pair is one unresolved source (a close double,
+        or a false star on top of a star), like the close doubles the database
+        leaves out. Default ``db.min_separation_rad``.
     max_kernel_triples : int, optional
         Stop after this many kernel triples (default: all of them).
 
@@ -397,8 +460,20 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     if n < 5:
         return done(Identification.failed(METHOD, n, f"NDSIA needs at least 5 stars, got {n}", info=info))
 
-    frame = _FrameTriangles(db, v, eps, handedness_margin)
-    triples = pattern_shifting_array(n)
+    min_sep = db.min_separation_rad if min_separation_rad is None else float(min_separation_rad)
+    usable = np.arange(n)
+    if min_sep > 0:
+        cosines = v @ v.T
+        np.fill_diagonal(cosines, -1.0)
+        crowded = cosines.max(axis=1) > np.cos(min_sep)
+        usable = np.flatnonzero(~crowded)
+        info["n_unresolved"] = int(crowded.sum())
+    if usable.size < 5:
+        return done(Identification.failed(
+            METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
+
+    frame = _FrameTriangles(db, v[usable], eps, handedness_margin)
+    triples = pattern_shifting_array(usable.size)
     if max_kernel_triples is not None:
         triples = triples[:int(max_kernel_triples)]
     obs, rows, core, n_done, n_unique_ijk = frame.search(triples)
@@ -408,6 +483,8 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         reason = ("no unique star triangle" if n_unique_ijk == 0
                   else "no unique star triangle was confirmed by two reference stars")
         return done(Identification.failed(METHOD, n, reason, info=info))
+    obs = usable[obs]
+    core = tuple(int(usable[c]) for c in core)
     info["core"] = list(core)
     # a catalogue star claimed by two observations is ambiguous: drop both (the core never collides)
     uniq, cnt = np.unique(rows, return_counts=True)
@@ -439,4 +516,4 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
                                residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), info=info))
 
 
-__all__ = ["identify_ndsia", "match_triangle", "match_triangles", "METHOD"]
+__all__ = ["identify_ndsia", "match_triangle", "match_triangles", "unique_triangle_stars", "METHOD"]

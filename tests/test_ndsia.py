@@ -196,3 +196,45 @@ def test_bad_input(db):
                        epsilon_rad=lambda b, a: np.zeros(1))
     # dihedral angles of the frame's vectors are what the search used (sanity of the helper)
     assert dihedral_angles(*np.eye(3)).shape == (3,)
+
+
+def test_unique_triangle_stars_agrees_with_frame_lookup(db):
+    from startrack.identify.ndsia import unique_triangle_stars
+    n_real = n_right = 0
+    for f in _frames(db, 1, 4, seed=21):
+        n = len(f)
+        tri = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n) for c in range(b + 1, n)])[:, [2, 0, 1]]
+        want = _FrameTriangles(db, f.vectors_cam, 120 * ARCSEC, 10.0).lookup(tri)
+        got = unique_triangle_stars(db, f.vectors_cam[tri], 120 * ARCSEC)
+        np.testing.assert_array_equal(got, want)
+        truth = f.catalog_rows[tri]
+        real = np.all(truth >= 0, axis=1) & (got[:, 0] >= 0)
+        n_real += real.sum()
+        n_right += np.all(got[real] == truth[real], axis=1).sum()
+    # a unique triangle of three real stars is almost always the right one; a wrong unique
+    # match is possible, which is why NDSIA confirms it with reference stars
+    assert n_real >= 20 and n_right >= 0.9 * n_real
+    with pytest.raises(ValueError, match=r"\(M, 3, 3\)"):
+        unique_triangle_stars(db, np.zeros((4, 3)), 1e-4)
+
+
+def test_false_star_on_top_of_a_star_is_not_identified(db):
+    rng = np.random.default_rng(31)
+    n_checked = 0
+    for f in _frames(db, 1, 12, seed=31):
+        res = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC)
+        if not res.ok:
+            continue
+        # a spike 5" from the brightest core star: the pair is one unresolved source
+        c = res.info["core"][0]
+        d = np.cross(f.vectors_cam[c], rng.standard_normal(3))
+        spike = f.vectors_cam[c] + 5 * ARCSEC * d / np.linalg.norm(d)
+        v = np.vstack([f.vectors_cam, spike / np.linalg.norm(spike)])
+        out = identify_ndsia(v, db, epsilon_rad=120 * ARCSEC)
+        assert out.hip[-1] == -1 and out.hip[c] == -1
+        assert out.info["n_unresolved"] == 2
+        if out.ok:
+            got = out.hip[:-1] >= 0
+            np.testing.assert_array_equal(out.hip[:-1][got], f.hip[got])
+        n_checked += 1
+    assert n_checked >= 5

@@ -377,8 +377,6 @@ def test_result_helpers():
 
 def _render_frames(n_frames=3, **sections):
     render = pytest.importorskip("startrack.render.renderer")
-    from startrack.scene import load_scene  # noqa: F401  (the renderer's scene API)
-
     scene = _demo_scene()
     for name, values in sections.items():
         scene = scene.with_section(name, **values)
@@ -387,14 +385,9 @@ def _render_frames(n_frames=3, **sections):
 
 
 def _demo_scene():
-    from startrack import scene as scene_mod
+    from startrack.scene import load_scene
 
-    for name in ("load_demo_scene", "demo_scene", "default_scene"):
-        if hasattr(scene_mod, name):
-            return getattr(scene_mod, name)()
-    from importlib.resources import files
-
-    return scene_mod.load_scene(files("startrack.scenes") / "demo.toml")
+    return load_scene("demo")
 
 
 def _truth_snr_adu(scene, flux_e, bg_e):
@@ -563,3 +556,20 @@ def test_real_esa_tetra3_frames():
         g = extract_centroids(im.pixels, refine="gaussian", max_stars=15)
         d = cKDTree(res.xy[:30]).query(g.xy)[0]
         assert np.median(d) < 0.15
+
+
+def test_render_saturated_bright_stars_one_centroid():
+    pytest.importorskip("startrack.render.renderer")
+    from startrack.attitude import R_from_radec_roll
+    from startrack.render.renderer import Renderer
+
+    scene = _demo_scene().with_section("motion", angular_rate_deg_per_s=[0.0, 0.0, 0.0])
+    r = Renderer(scene)
+    for ra, dec in [(101.287, -16.716), (279.23, 38.78)]:  # Sirius, Vega near the boresight
+        fr = r.render(R_from_radec_roll(ra + 0.3, dec + 0.2, 10.0), np.random.default_rng(0), n_spikes=0)
+        res = extract_centroids(fr.image.astype(np.float32))  # as startrack.imageio.read_image returns it
+        star = fr.truth["stars"][0]
+        d = np.hypot(res.x - star["x"], res.y - star["y"])
+        assert np.sum(d < 8.0) == 1
+        i = int(np.argmin(d))
+        assert d[i] <= 0.3 and res.has_flag(CentroidFlag.SATURATED)[i] and i == 0

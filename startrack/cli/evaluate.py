@@ -1,0 +1,111 @@
+"""``startrack evaluate``: the paper's Monte-Carlo tests (Tables 3 and 4, Figures 1–16), our metrics, peers."""
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+from startrack.cli import CliError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "evaluate", help="run the paper's Monte-Carlo tests and write Tables 3/4, histograms and JSON",
+        description="Run every test scene of a folder (e.g. scenes/paper/: the paper's Tests 1-8) --runs times "
+                    "with uniform random attitudes, identify with Pyramid, NDSIA (paper's rule) and the improved "
+                    "auto chain, and write OUT/results.md (Table 3 and Table 4 layouts beside the paper's values, "
+                    "per-star precision/recall, attitude errors), OUT/results.json (every number) and attitude-"
+                    "error histograms OUT/fig_test<N>_<algorithm>.png. Results depend only on --seed, not on "
+                    "--workers.")
+    p.add_argument("scenes", metavar="SCENES", help="folder of scene files (test<N>.toml) or one scene file; "
+                                                     "packaged names work too (scenes/paper, paper/test3)")
+    p.add_argument("--runs", type=int, default=1000, help="runs per test (default 1000, as in the paper)")
+    p.add_argument("--level", choices=("vectors", "images", "both"), default="vectors",
+                   help="vectors: the paper's Eq. 2-3 model (default); images: render, centroid, identify "
+                        "(and run the installed peers); both")
+    p.add_argument("--tests", metavar="LIST", help="test numbers to run, e.g. 1,3,7 or 1-4 (default all)")
+    p.add_argument("--algorithms", default="pyramid,ndsia,auto", metavar="LIST",
+                   help="comma-separated, among pyramid, ndsia, auto (default all three)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="run (test, r) uses numpy.random.default_rng([seed, test, r])")
+    p.add_argument("--sweep-test", type=int, default=6,
+                   help="test whose frames the Table 4 sweep re-runs with Pyramid (default 6; 0: no sweep)")
+    p.add_argument("--sweep-sigmas", default="10,15,20,25,30,35,40", metavar="LIST",
+                   help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
+    p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
+    p.add_argument("--peer-timeout-ms", type=float, default=2000.0, help="peers' time limit per frame")
+    p.add_argument("--extend", action="store_true",
+                   help="image level: also identify the remaining centroids by projection after a solve")
+    p.add_argument("-o", "--output", required=True, metavar="OUT/", help="output folder")
+    p.add_argument("--docs", action="store_true",
+                   help="write a documentation page: histograms in OUT/figures/, results.json without per-run "
+                        "records (e.g. -o docs/ for docs/results.md)")
+    p.add_argument("--no-figures", action="store_true", help="skip the histogram PNGs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _list(text: str, what: str) -> list[str]:
+    items = [s.strip() for s in str(text).split(",") if s.strip()]
+    if not items:
+        raise CliError(f"{what}: expected a comma-separated list, got {text!r}")
+    return items
+
+
+def canonical_command(args) -> str:
+    """The command line that reproduces this evaluation (every option that changes a number spelled out)."""
+    parts = ["startrack", "evaluate", args.scenes, "--runs", str(args.runs), "--level", args.level]
+    if args.tests:
+        parts += ["--tests", args.tests]
+    parts += ["--algorithms", args.algorithms, "--seed", str(args.seed), "--workers", str(args.workers)]
+    if args.sweep_test != 6:
+        parts += ["--sweep-test", str(args.sweep_test)]
+    if args.sweep_sigmas != "10,15,20,25,30,35,40":
+        parts += ["--sweep-sigmas", args.sweep_sigmas]
+    if args.no_peers:
+        parts.append("--no-peers")
+    if args.peer_timeout_ms != 2000.0:
+        parts += ["--peer-timeout-ms", f"{args.peer_timeout_ms:g}"]
+    if args.extend:
+        parts.append("--extend")
+    parts += ["-o", args.output]
+    if args.docs:
+        parts.append("--docs")
+    return shlex.join(parts)
+
+
+def run(args) -> int:
+    from startrack.evaluate import EvalConfig, discover_tests, evaluate, write_report
+    if args.runs < 1:
+        raise CliError(f"--runs must be >= 1, got {args.runs}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    algorithms = tuple(_list(args.algorithms, "--algorithms"))
+    try:
+        sigmas = tuple(float(s) for s in _list(args.sweep_sigmas, "--sweep-sigmas"))
+    except ValueError:
+        raise CliError(f"--sweep-sigmas: expected numbers like 10,15,20, got {args.sweep_sigmas!r}") from None
+    levels = ("vectors", "images") if args.level == "both" else (args.level,)
+    try:
+        config = EvalConfig(runs=args.runs, levels=levels, algorithms=algorithms, seed=args.seed,
+                            sweep_test=args.sweep_test or None, sweep_sigmas_arcsec=sigmas,
+                            peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    cases = discover_tests(args.scenes, args.tests)
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"-o {out}: exists and is not a folder")
+    print(f"startrack evaluate: {len(cases)} test(s) ({', '.join(str(c.number) for c in cases)}) x {args.runs} "
+          f"runs, level {args.level}, algorithms {', '.join(algorithms)}, {args.workers} worker(s)", file=sys.stderr)
+    result = evaluate(cases, config, workers=args.workers, progress=not args.no_progress)
+    paths = write_report(result, out, canonical_command(args), figures_subdir="figures" if args.docs else "",
+                         with_records=not args.docs, figures=not args.no_figures)
+    for level in levels:
+        for row in result.rows(level=level, table="3"):
+            print(f"{level:>7} test {row['test']} {row['algorithm']:>8}: n_id {row['n_id_pct']:6.1f} %  "
+                  f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
+                  f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
+    print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
+          f"in {result.wall_s:.1f} s", file=sys.stderr)
+    return 0

@@ -1,0 +1,192 @@
+"""startrack.evaluate and `startrack evaluate`: small seeded Monte-Carlo runs of the paper's tests."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from startrack import evaluate as ev
+from startrack.attitude import attitude_error_deg, random_attitudes
+from startrack.cli import main as cli_main
+from startrack.render.vectors import observe_scene_vectors
+
+PAPER_DIR = Path(__file__).resolve().parents[1] / "scenes" / "paper"
+
+
+def _no_timing(rows):
+    """The rows without timings, as JSON text (so that NaN equals NaN)."""
+    drop = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
+    return json.dumps([{k: v for k, v in r.items() if k not in drop} for r in rows], sort_keys=True)
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    """Tests 1 and 6, 8 runs, Pyramid + NDSIA at the vector level, with the Table 4 sweep."""
+    cases = ev.discover_tests(PAPER_DIR, "1,6")
+    cfg = ev.EvalConfig(runs=8, algorithms=("pyramid", "ndsia"), seed=3)
+    return cases, cfg, ev.evaluate(cases, cfg, workers=1, progress=False)
+
+
+def test_discover_paper_tests_folder_and_packaged():
+    cases = ev.discover_tests(PAPER_DIR)
+    assert [c.number for c in cases] == list(range(1, 9))
+    assert all(c.is_paper for c in cases)
+    assert cases[7].scene.centroid_noise.sigma_arcsec == 15.0  # Test 8: the larger centroid error
+    packaged = ev.discover_tests("scenes/paper/", (3, 7))
+    assert [c.number for c in packaged] == [3, 7]
+    one = ev.discover_tests(PAPER_DIR / "test4.toml")
+    assert [c.number for c in one] == [4]
+
+
+def test_parse_tests():
+    assert ev.parse_tests("1,3,7") == (1, 3, 7)
+    assert ev.parse_tests("1-3, 8,2") == (1, 2, 3, 8)
+    assert ev.parse_tests("") is None
+    for bad in ("1,x", "3-1", "1;2"):
+        with pytest.raises(ValueError, match="--tests"):
+            ev.parse_tests(bad)
+
+
+def test_bad_inputs_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_such_folder"):
+        ev.discover_tests(tmp_path / "no_such_folder")
+    with pytest.raises(FileNotFoundError, match="no scene files"):
+        ev.discover_tests(tmp_path)
+    with pytest.raises(ValueError, match=r"no test 9 .*found tests 1, 2, 3, 4, 5, 6, 7, 8"):
+        ev.discover_tests(PAPER_DIR, "1,9")
+    (tmp_path / "test1.toml").write_text("[camera]\nwidth_px = 10\n")
+    with pytest.raises(ValueError, match="test1.toml"):
+        ev.discover_tests(tmp_path)
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        ev.EvalConfig(algorithms=("pyramid", "tetra9"))
+    with pytest.raises(ValueError, match="runs"):
+        ev.EvalConfig(runs=0)
+    with pytest.raises(ValueError, match="levels"):
+        ev.EvalConfig(levels=("pixels",))
+
+
+def test_cli_bad_input_exit_code(tmp_path, capsys):
+    out = str(tmp_path / "out")
+    assert cli_main(["evaluate", str(tmp_path / "missing"), "--runs", "1", "-o", out]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert cli_main(["evaluate", str(PAPER_DIR), "--runs", "1", "--tests", "one", "-o", out]) == 2
+    assert "--tests" in capsys.readouterr().err
+    assert cli_main(["evaluate", str(PAPER_DIR), "--runs", "1", "--algorithms", "pyramid,foo", "-o", out]) == 2
+    assert "foo" in capsys.readouterr().err
+    assert not Path(out).exists()
+
+
+def test_table_shape_and_sane_values(small_run):
+    _, cfg, res = small_run
+    t3 = res.rows(level="vectors", table="3")
+    assert [(r["test"], r["algorithm"]) for r in t3] == [(1, "pyramid"), (1, "ndsia"), (6, "pyramid"), (6, "ndsia")]
+    assert all(r["runs"] == cfg.runs for r in res.summary)
+    p1 = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
+    # Test 1 is the nominal camera: Pyramid identifies (nearly) every run, every one correctly
+    assert p1["n_id_pct"] >= 75.0
+    assert p1["n_lt3_pct"] == 100.0
+    assert p1["precision_pct"] == 100.0 and p1["wrong_ids"] == 0
+    assert 0.5 < p1["attitude_error_median_arcsec"] < 60.0  # ~15 stars with 10" noise
+    assert p1["paper"] == {"n_id_pct": 100.0, "n_lt3_pct": 100.0, "t_avg_ms": 0.139}
+    for r in res.summary:
+        assert 0.0 <= r["n_id_pct"] <= 100.0
+        assert r["correct_stars"] <= r["identified_stars"] and r["correct_stars"] <= r["true_stars"]
+        assert r["t_avg_ms"] > 0
+    # Table 4: the sweep's σ = 10" row is Test 6's Pyramid row (same frames, same σ), as in the paper
+    t4 = res.rows(level="vectors", table="4")
+    assert [r["sigma_arcsec"] for r in t4] == list(ev.SWEEP_SIGMAS_ARCSEC)
+    assert all(r["test"] == 6 for r in t4)
+    keys = ("run", "ok", "attitude_error_arcsec", "n_identified", "n_correct", "n_wrong")
+    sweep10 = [{k: r[k] for k in keys} for r in res.records if r["table"] == "4" and r["sigma_arcsec"] == 10.0]
+    test6 = [{k: r[k] for k in keys} for r in res.records
+             if r["table"] == "3" and r["test"] == 6 and r["algorithm"] == "pyramid"]
+    assert sweep10 == test6 and len(test6) == cfg.runs
+    assert t4[-1]["paper"]["n_id_pct"] == 99.9
+
+
+def test_records_match_independent_recomputation(small_run):
+    cases, cfg, res = small_run
+    case = cases[0]
+    recs = [r for r in res.records if r["test"] == 1 and r["algorithm"] == "pyramid"]
+    assert [r["run"] for r in recs] == list(range(cfg.runs))
+    solver = ev.solver_for(case.scene, "pyramid")
+    for r in recs[:3]:
+        rng = np.random.default_rng([cfg.seed, 1, r["run"]])
+        R = random_attitudes(rng, 1)[0]
+        obs = observe_scene_vectors(case.scene, R, rng)
+        ident = solver.identify_vectors(obs.vectors_cam[:30])
+        assert r["ok"] == ident.ok
+        assert r["n_true"] == int(np.count_nonzero(obs.hip[:30] >= 0))
+        assert r["n_spikes"] == int(np.count_nonzero(obs.hip[:30] < 0))
+        if ident.ok:
+            assert r["attitude_error_arcsec"] == pytest.approx(attitude_error_deg(ident.R_cam_icrs, R) * 3600)
+            good = (ident.hip >= 0) & (ident.hip == obs.hip[:30])
+            assert r["n_correct"] == int(np.count_nonzero(good))
+
+
+def test_workers_give_identical_results():
+    cases = ev.discover_tests(PAPER_DIR, "1,3")
+    cfg = ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=11, sweep_test=None)
+    one = ev.evaluate(cases, cfg, workers=1, progress=False, chunk_runs=1)
+    two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=1)
+    assert _no_timing(one.records) == _no_timing(two.records)
+    assert _no_timing(one.summary) == _no_timing(two.summary)
+    other = ev.evaluate(cases, ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=12, sweep_test=None),
+                        progress=False)
+    assert _no_timing(other.records) != _no_timing(one.records)  # the seed matters
+
+
+def test_report_files(small_run, tmp_path):
+    _, _, res = small_run
+    paths = ev.write_report(res, tmp_path / "rep", "startrack evaluate scenes/paper/ --runs 8")
+    md = paths["markdown"].read_text()
+    assert "## Table 3 (vector level)" in md and "## Table 4 (vector level)" in md
+    assert "(41.7)" in md and "(84.2)" in md  # the paper's values beside ours
+    assert "Reproduce with: `startrack evaluate scenes/paper/ --runs 8`" in md
+    names = {p.name for p in paths["figures"]}
+    assert {"fig_test1_pyramid.png", "fig_test1_ndsia.png", "fig_test6_pyramid.png"} <= names
+    for p in paths["figures"]:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"({p.name})" in md
+    data = json.loads(paths["json"].read_text())
+    assert len(data["records"]) == len(res.records)
+    assert data["summary"][0]["runs"] == 8 and "cpu" in data["machine"]
+    docs = ev.write_report(res, tmp_path / "docs", "cmd", figures_subdir="figures", with_records=False)
+    assert all(p.parent.name == "figures" for p in docs["figures"])
+    assert "](figures/fig_test1_pyramid.png)" in docs["markdown"].read_text()
+    assert "records" not in json.loads(docs["json"].read_text())
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    out = tmp_path / "report"
+    assert cli_main(["evaluate", str(PAPER_DIR / "test1.toml"), "--runs", "3", "--algorithms", "pyramid",
+                     "--no-progress", "-o", str(out)]) == 0
+    assert (out / "results.md").is_file() and (out / "fig_test1_pyramid.png").is_file()
+    data = json.loads((out / "results.json").read_text())
+    assert data["command"].startswith("startrack evaluate ") and "--runs 3" in data["command"]
+    assert [r["test"] for r in data["summary"]] == [1]
+    assert "test 1" in capsys.readouterr().out
+
+
+def test_image_level_same_attitudes_and_peers():
+    cases = ev.discover_tests(PAPER_DIR, "1")
+    cfg = ev.EvalConfig(runs=2, levels=("vectors", "images"), algorithms=("pyramid",), seed=5, sweep_test=None,
+                        peer_timeout_ms=500.0)
+    res = ev.evaluate(cases, cfg, progress=False)
+    vec = [r for r in res.records if r["level"] == "vectors"]
+    img = [r for r in res.records if r["level"] == "images" and r["algorithm"] == "pyramid"]
+    assert len(vec) == len(img) == 2
+    for v, i in zip(vec, img):
+        assert i["n_centroids"] >= i["n_true"] > 0
+        if v["ok"] and i["ok"]:  # the same sky: both attitudes are the run's true one
+            assert v["attitude_error_arcsec"] < 120 and i["attitude_error_arcsec"] < 120
+    peers = ev.available_peers()
+    got = sorted({r["algorithm"] for r in res.records if r["table"] == "peers"})
+    assert got == sorted("peer:" + p for p in peers)
+    if not peers:
+        pytest.skip("no peer (cedar-solve, tetra3rs) installed")
+    for r in res.records:
+        if r["table"] == "peers" and r["ok"]:
+            assert r["attitude_error_arcsec"] < 3 * 3600

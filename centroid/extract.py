@@ -459,7 +459,10 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     step = (max(1, h // 64), max(1, w // 64))
     probe = img[::step[0], ::step[1]]
     integer_valued = img.dtype.kind in "ui" or bool(np.all(probe == np.round(probe)))
-    noise_floor = 1.0 / np.sqrt(12.0) if integer_valued else 1e-6 * max(1.0, float(np.abs(np.median(probe))))
+    if integer_valued:
+        noise_floor = 1.0 / np.sqrt(12.0)  # quantisation noise of integer ADU
+    else:  # float data of any scale: a floor far below its own spread, only to avoid a zero noise
+        noise_floor = 1e-7 * max(float(np.abs(np.median(probe))), float(np.ptp(probe))) + 1e-30
     sat = _auto_saturation(img, in_dtype, integer_valued) if saturation_adu == "auto" else saturation_adu
     sat = None if sat is None else float(sat)
 
@@ -497,7 +500,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     area = st[:, cv2.CC_STAT_AREA]
     bx, by = st[:, cv2.CC_STAT_LEFT], st[:, cv2.CC_STAT_TOP]
     bw, bh = st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT]
-    for cond, reason in ((area < min_area_px, RejectReason.SMALL), (area > max_area_px, RejectReason.LARGE)):  # noqa
+    for cond, reason in ((area < min_area_px, RejectReason.SMALL), (area > max_area_px, RejectReason.LARGE)):
         if np.any(cond):
             rej_x.append(bx[cond] + 0.5 * (bw[cond] - 1))
             rej_y.append(by[cond] + 0.5 * (bh[cond] - 1))
@@ -587,7 +590,10 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         valid_unsat = valid & (wins + bgl[:, None, None] < sat_thr)
     else:
         valid_unsat = valid
-    frac, pdx, pdy = peak_fraction(centre_crop(wins, 2), centre_crop(valid, 2)) if n else (np.zeros(0), np.zeros(0, int), np.zeros(0, int))
+    if n:
+        frac, pdx, pdy = peak_fraction(centre_crop(wins, 2), centre_crop(valid, 2))
+    else:
+        frac, pdx, pdy = np.zeros(0), np.zeros(0, int), np.zeros(0, int)
     hot = frac > max_peak_fraction
 
     if psf_sigma_px is None:

@@ -17,7 +17,6 @@ import time
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from startrack.attitude import angular_residuals_arcsec, rotation_from_axis_angle, solve_wahba_svd
 from startrack.camera import Camera
@@ -31,8 +30,11 @@ def _get(db_or_factory):
 
 
 def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_point: bool = True,
-                         prior_pp_px: float | None = None):
+                         prior_pp_px: float | None = None, iterations: int = 8):
     """Fit focal length, principal point and attitude to one frame's identified stars.
+
+    Gauss-Newton on the pinhole ``x = f·X/Z + cx``, ``y = f·a·Y/Z + cy``
+    (a = fy/fx of the nominal camera) with a small rotation of the attitude.
 
     Parameters
     ----------
@@ -43,54 +45,74 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
     R_init : (3, 3)
         Starting ``R_cam_icrs``.
     camera : Camera
-        The nominal camera (starting intrinsics; only pinhole terms are fitted).
+        The nominal camera (starting intrinsics; only the pinhole terms are fitted,
+        the distortion terms are kept).
     fit_principal_point : bool
         Fit cx, cy as well as f (needs stars spread over the field).
     prior_pp_px : float, optional
-        1σ of a Gaussian prior holding the principal point near the nominal one;
-        default 5 % of the imager's half width.
+        1σ (px) of a Gaussian prior holding the principal point near the nominal one,
+        in units where the pixel residuals have σ = 0.1 px; default 5 % of half the width.
+        The optical axis is nearly degenerate with the attitude in one frame.
 
     Returns
     -------
     camera : Camera
-        The corrected camera (same lens model; f, cx, cy replaced; fx = fy scaled together).
+        The corrected camera (same lens model; f, cx, cy replaced; fy/fx kept).
     R : (3, 3)
         Fitted attitude.
     rms_px : float
-        RMS pixel residual of the fit.
+        RMS pixel residual (norm per star) of the fit.
     """
     q = np.asarray(q_px, float)
     r = np.asarray(r_icrs, float)
-    f0, cx0, cy0 = camera.focal_length_px, camera.cx_px, camera.cy_px
-    aspect = camera.fy_px / camera.fx_px
+    m = q.shape[0]
+    f, cx, cy = camera.focal_length_px, camera.cx_px, camera.cy_px
+    cx0, cy0 = cx, cy
+    a = camera.fy_px / camera.fx_px
     prior = prior_pp_px if prior_pp_px is not None else 0.05 * camera.width_px / 2
-    scale_px = 0.1  # residual unit, px: keeps the prior term commensurate
-
-    def model(p):
-        Rk = rotation_from_axis_angle(p[:3], np.linalg.norm(p[:3])) if np.any(p[:3]) else np.eye(3)
-        v = r @ (Rk @ R_init).T
-        f = f0 * (1 + p[3])
-        cx = cx0 + (p[4] if fit_principal_point else 0.0)
-        cy = cy0 + (p[5] if fit_principal_point else 0.0)
-        return np.column_stack([f * v[:, 0] / v[:, 2] + cx, f * aspect * v[:, 1] / v[:, 2] + cy]), Rk
-
-    def resid(p):
-        pred, _ = model(p)
-        res = ((pred - q) / scale_px).ravel()
+    w_prior = 0.1 / prior  # pixel equations have unit weight at 0.1 px
+    R = np.asarray(R_init, float)
+    for _ in range(iterations):
+        # Gauss-Newton on (rotation increment, f, cx, cy): joint, because cx, cy and the
+        # attitude are nearly degenerate and alternating between them converges slowly
+        c = r @ R.T
+        X, Y, Z = c[:, 0], c[:, 1], c[:, 2]
+        pred = np.column_stack([f * X / Z + cx, f * a * Y / Z + cy])
+        res = (q - pred).ravel() / 0.1
+        dxdc = np.zeros((m, 2, 3))
+        dxdc[:, 0, 0], dxdc[:, 0, 2] = f / Z, -f * X / Z ** 2
+        dxdc[:, 1, 1], dxdc[:, 1, 2] = f * a / Z, -f * a * Y / Z ** 2
+        skew_c = np.zeros((m, 3, 3))  # dc/dθ = -[c×]
+        skew_c[:, 0, 1], skew_c[:, 0, 2], skew_c[:, 1, 2] = Z, -Y, X
+        skew_c[:, 1, 0], skew_c[:, 2, 0], skew_c[:, 2, 1] = -Z, Y, -X
+        J = np.zeros((m, 2, 6))
+        J[:, :, :3] = dxdc @ skew_c
+        J[:, 0, 3], J[:, 1, 3] = X / Z, a * Y / Z
+        J[:, 0, 4], J[:, 1, 5] = 1.0, 1.0
+        J = J.reshape(2 * m, 6) / 0.1
         if fit_principal_point:
-            res = np.concatenate([res, p[4:6] / prior / (scale_px / 0.1)])
-        return res
-
-    p0 = np.zeros(6)
-    sol = least_squares(resid, p0, x_scale=np.array([1e-3, 1e-3, 1e-3, 1e-3, 1.0, 1.0]), method="lm")
-    pred, Rk = model(sol.x)
+            Jp = np.zeros((2, 6))
+            Jp[0, 4], Jp[1, 5] = w_prior, w_prior
+            J = np.vstack([J, Jp])
+            res = np.concatenate([res, [w_prior * (cx0 - cx), w_prior * (cy0 - cy)]])
+        else:
+            J = J[:, :4]
+        step = np.linalg.lstsq(J, res, rcond=None)[0]
+        th = np.linalg.norm(step[:3])
+        if th > 0:
+            R = rotation_from_axis_angle(step[:3], th) @ R
+        f += step[3]
+        if fit_principal_point:
+            cx += step[4]
+            cy += step[5]
+        if np.max(np.abs(step[3:])) < 1e-6 and th < 1e-10:
+            break
+    c = r @ R.T
+    pred = np.column_stack([f * c[:, 0] / c[:, 2] + cx, f * a * c[:, 1] / c[:, 2] + cy])
     rms = float(np.sqrt(np.mean(np.sum((pred - q) ** 2, axis=1))))
-    f = f0 * (1 + sol.x[3])
     intr = np.array(camera.intrinsics, float)
-    intr[0], intr[1] = f, f * aspect
-    if fit_principal_point:
-        intr[2], intr[3] = cx0 + sol.x[4], cy0 + sol.x[5]
-    return camera.with_intrinsics(intr), Rk @ R_init, rms
+    intr[0], intr[1], intr[2], intr[3] = f, f * a, cx, cy
+    return camera.with_intrinsics(intr), R, rms
 
 
 def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera, catalog_vectors_of,
@@ -145,17 +167,23 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
 
 def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog_vectors_of: Callable,
                    pyramid_db, nd_db, sigma_arcsec: float, improved: bool = True,
+                   focal_uncertainty: float = 0.03, oa_uncertainty_px: float | None = None,
                    pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
     ``pyramid_db`` and ``nd_db`` may be databases or zero-argument callables that
     build them on first use (so that a Pyramid success never builds the triangle
-    database). The result's ``method`` names the algorithm that answered
-    (``"pyramid"``, ``"ndsia"`` or ``"ndsia+refit"``); ``info["chain"]`` lists
-    what was tried, with reasons.
+    database). With ``improved=False`` NDSIA is the paper's (one ε = 3σ, unique
+    triangles); with ``improved=True`` it is :func:`~startrack.identify.robust.identify_ndsia_robust`
+    (per-triangle tolerances from σ, ``focal_uncertainty`` (fraction) and
+    ``oa_uncertainty_px``, hypotheses verified on the frame), followed by the
+    in-frame camera fit and a second Pyramid pass. The result's ``method`` names
+    what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
+    ``info["chain"]`` lists what was tried, with reasons.
     """
     from startrack.identify.ndsia import identify_ndsia
     from startrack.identify.pyramid import identify_pyramid
+    from startrack.identify.robust import identify_ndsia_robust
     v = np.asarray(vectors_cam, float)
     if method not in ("auto", "pyramid", "ndsia"):
         raise ValueError(f"method must be auto, pyramid or ndsia, got {method!r}")
@@ -167,8 +195,13 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
         if res.ok or method == "pyramid":
             res.info["chain"] = tried
             return res
-    res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
-    tried.append(("ndsia", res.status, res.reason))
+    if improved:
+        oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
+        res = identify_ndsia_robust(v, _get(nd_db), sigma_arcsec=sigma_arcsec, focal_fraction=focal_uncertainty,
+                                    oa_offset_rad=oa_px / camera.focal_length_px, **(ndsia_kwargs or {}))
+    else:
+        res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
+    tried.append((res.method, res.status, res.reason))
     if res.ok and improved:
         res = refine_with_camera_fit(v, res, camera=camera, catalog_vectors_of=catalog_vectors_of,
                                      pyramid_db=pyramid_db, sigma_arcsec=sigma_arcsec,

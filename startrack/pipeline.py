@@ -53,7 +53,14 @@ class SolverConfig:
     max_stars : int
         Brightest centroids passed to identification.
     improved : bool
-        The "beyond the paper" chain (in-frame camera fit after NDSIA, then Pyramid again).
+        The "beyond the paper" chain: NDSIA with per-triangle tolerances and hypotheses
+        verified on the frame, then an in-frame camera fit and Pyramid again. False: the
+        paper's NDSIA (ε = 3σ, unique triangles).
+    focal_uncertainty : float
+        How far (fraction) the true focal length may be from the nominal one (improved chain).
+    oa_uncertainty_px : float or None
+        How far (px) the optical axis may be from the nominal one; default 3 % of half
+        the imager's larger side (improved chain).
     epoch_jyear : float
         Epoch of the catalogue positions.
     extend : bool
@@ -68,6 +75,8 @@ class SolverConfig:
     mag_limit: float | None = None
     max_stars: int = 30
     improved: bool = True
+    focal_uncertainty: float = 0.03
+    oa_uncertainty_px: float | None = None
     epoch_jyear: float = 2025.0
     extend: bool = True
     extend_mag: float = 1.0
@@ -77,6 +86,10 @@ class SolverConfig:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.sigma_arcsec is not None and not self.sigma_arcsec > 0:
             raise ValueError(f"sigma_arcsec must be > 0, got {self.sigma_arcsec}")
+        if not 0 <= self.focal_uncertainty < 0.5:
+            raise ValueError(f"focal_uncertainty must be a fraction in [0, 0.5), got {self.focal_uncertainty}")
+        if self.oa_uncertainty_px is not None and self.oa_uncertainty_px < 0:
+            raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
         if self.max_stars < 3:
             raise ValueError(f"max_stars must be >= 3, got {self.max_stars}")
 
@@ -159,7 +172,9 @@ class Solver:
         return identify_chain(np.asarray(vectors_cam, float), method=m, camera=self.camera,
                               catalog_vectors_of=self.catalog_vectors_of,
                               pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
-                              sigma_arcsec=self.sigma_arcsec, improved=self.config.improved)
+                              sigma_arcsec=self.sigma_arcsec, improved=self.config.improved,
+                              focal_uncertainty=self.config.focal_uncertainty,
+                              oa_uncertainty_px=self.config.oa_uncertainty_px)
 
     def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
         """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``)."""

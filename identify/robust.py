@@ -1,0 +1,254 @@
+"""NDSIA with honest tolerances and hypothesis verification (beyond the paper).
+
+The paper's NDSIA demands that a star triangle match exactly one database
+triangle within ε = 3σ. With honest tolerances (see
+:mod:`startrack.identify.tolerance`: a vertex angle moves by about σ / side, so
+hundreds of arcseconds for a few-degree side) a triangle usually matches a
+handful of database triangles. Instead of discarding such triangles, this
+variant treats every match as a hypothesis and verifies it on the whole frame:
+
+1. Kernel triangles in pattern-shifting order; sorted dihedral angles; an
+   orthogonal range search (n-dimensional k-vector) with the per-triangle
+   tolerance from the centroid noise and the stated focal-length and
+   optical-axis uncertainty.
+2. Per candidate: the vertex correspondence from the sorted angles (both
+   orders where two angles are within the tolerance), the handedness (triple
+   product sign) check, the focal scale from the ratio of the sides (rejected
+   outside the stated uncertainty), and the attitude from the three stars.
+3. Verification: catalogue stars are predicted on the imager with that
+   attitude and scale; observations within the tolerance of a prediction are
+   matched (mutually nearest, unambiguous); the scale and attitude are refitted
+   to the matches and the matching repeated with a tight tolerance.
+4. The hypothesis is accepted when at least ``min_matches`` stars match and
+   at least ``min_match_fraction`` of the predicted catalogue stars are seen.
+   A wrong hypothesis puts its predictions at random places, where a chance
+   match within tens of arcseconds has a probability of ~1e-4 per star, so a
+   handful of extra matches is conclusive.
+
+Returns an :class:`~startrack.identify.result.Identification` with
+``method="ndsia-robust"`` and ``info["focal_scale"]`` (observed / catalogue
+angular scale near the boresight: the true focal length divided by the nominal one).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
+from startrack.identify.dihedral import dihedral_angles
+from startrack.identify.kernels import pattern_shifting_array
+from startrack.identify.result import IDENTIFIED, Identification
+from startrack.identify.tolerance import propagated_epsilon
+
+ARCSEC = np.pi / (180.0 * 3600.0)
+
+
+def _tangent(v):
+    return v[..., :2] / v[..., 2:3]
+
+
+def _from_tangent(t):
+    v = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+class _Verifier:
+    """Predicts catalogue stars for a hypothesis and matches them to the observations."""
+
+    def __init__(self, db, t_obs, fov_rad: float, sigma_rad: float, min_matches: int, min_match_fraction: float,
+                 focal_fraction: float, oa_rad: float, n_sigma: float):
+        self.db = db
+        self.r = db.catalog.vectors_icrs
+        self.t_obs = t_obs
+        self.tree = cKDTree(t_obs)
+        self.cos_fov = np.cos(min(fov_rad * 0.75, np.pi / 2 - 1e-3))
+        # half extent of the observed field in tangent units (for "in field" predictions)
+        self.lo = t_obs.min(axis=0)
+        self.hi = t_obs.max(axis=0)
+        self.sigma = sigma_rad
+        self.min_matches = min_matches
+        self.min_fraction = min_match_fraction
+        self.focal_fraction = focal_fraction
+        self.oa = oa_rad
+        self.n_sigma = n_sigma
+
+    def _match(self, R, scale, tol):
+        """(obs indices, catalogue rows, n predicted in field) for the hypothesis."""
+        c = self.r @ R.T
+        front = np.flatnonzero(c[:, 2] > self.cos_fov)
+        tc = _tangent(c[front]) * scale
+        inside = np.all((tc >= self.lo - tol) & (tc <= self.hi + tol), axis=1)
+        front, tc = front[inside], tc[inside]
+        if front.size == 0:
+            return np.zeros(0, int), np.zeros(0, int), 0
+        d, i = self.tree.query(tc, k=2 if len(self.t_obs) > 1 else 1)
+        d = d.reshape(len(tc), -1)
+        i = i.reshape(len(tc), -1)
+        ok = d[:, 0] <= tol
+        if d.shape[1] > 1:
+            ok &= d[:, 1] > 2 * tol  # no second observation nearby
+        # the observation's nearest prediction must be this star, and no other prediction close
+        pt = cKDTree(tc)
+        d2, j2 = pt.query(self.t_obs[i[:, 0]], k=2 if len(tc) > 1 else 1)
+        d2 = d2.reshape(len(tc), -1)
+        j2 = j2.reshape(len(tc), -1)
+        ok &= j2[:, 0] == np.arange(len(tc))
+        if d2.shape[1] > 1:
+            ok &= d2[:, 1] > 2 * tol
+        return i[ok, 0], front[ok], int(front.size)
+
+    def verify(self, obs3, rows3):
+        """Full verification of the hypothesis obs3 -> rows3; returns (obs, rows, R, scale) or None."""
+        t3 = self.t_obs[obs3]
+        v3 = _from_tangent(t3)
+        r3 = self.r[rows3]
+        ang_o = np.arccos(np.clip(np.sum(v3[[0, 0, 1]] * v3[[1, 2, 2]], axis=1), -1, 1))
+        ang_c = np.arccos(np.clip(np.sum(r3[[0, 0, 1]] * r3[[1, 2, 2]], axis=1), -1, 1))
+        scale = float(np.sum(ang_o) / np.sum(ang_c))  # ≈ f_true / f_nominal
+        margin = 3 * self.sigma * np.sqrt(2) / max(float(np.mean(ang_c)), 1e-6)
+        if abs(scale - 1) > self.focal_fraction + margin:
+            return None
+        R = solve_wahba_svd(_from_tangent(t3 / scale), r3)
+        # loose pass: the 3-star scale and attitude are uncertain
+        tol = self.n_sigma * self.sigma * (1.0 + 2.0 * float(np.max(np.abs(self.hi - self.lo))) /
+                                           max(float(np.mean(ang_c)), 1e-6)) + self.oa * 0.05
+        obs, rows, _ = self._match(R, scale, tol)
+        if obs.size < self.min_matches:
+            return None
+        for _ in range(2):
+            scale, R = fit_scale_attitude(self.t_obs[obs], self.r[rows], scale, R)
+            tol = self.n_sigma * self.sigma * 1.5
+            obs, rows, n_pred = self._match(R, scale, tol)
+            if obs.size < self.min_matches:
+                return None
+        if obs.size < self.min_fraction * n_pred or abs(scale - 1) > self.focal_fraction * 1.5 + 1e-3:
+            return None
+        return obs, rows, R, scale
+
+
+def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
+    """Alternate Wahba (attitude) and a linear fit of the tangent-plane scale."""
+    scale, R = scale0, R0
+    for _ in range(iterations):
+        R = solve_wahba_svd(_from_tangent(t_obs / scale), r_icrs)
+        tc = _tangent(r_icrs @ R.T)
+        denom = float(np.sum(tc * tc))
+        if denom <= 0:
+            break
+        scale = float(np.sum(t_obs * tc) / denom)
+    return scale, R
+
+
+def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_fraction: float = 0.03,
+                          oa_offset_rad: float = 0.0, n_sigma: float = 3.0, max_stars: int = 16,
+                          min_matches: int = 5, min_match_fraction: float = 0.5,
+                          max_candidates: int = 64, max_triangles: int | None = 400,
+                          batch: int = 48) -> Identification:
+    """Identify observed stars by NDSIA hypotheses verified on the whole frame.
+
+    Parameters
+    ----------
+    vectors_cam : (N, 3)
+        Observed unit vectors in the nominal camera frame, brightest first.
+    db : TriangleDatabase
+        The non-dimensional database (:mod:`startrack.identify.triangles`).
+    sigma_arcsec : float
+        1σ direction error of an observed star.
+    focal_fraction : float
+        Stated uncertainty of the focal length (fraction): widens the triangle
+        tolerance and bounds the accepted focal scale.
+    oa_offset_rad : float
+        Stated optical-axis uncertainty as an angle (offset_px / f_px).
+    n_sigma : float
+        Tolerance multiple of the propagated noise.
+    max_stars : int
+        Kernel triangles are formed from the brightest ``max_stars`` observations.
+    min_matches : int
+        Fewest matched stars (kernel included) to accept a hypothesis.
+    min_match_fraction : float
+        Fewest matched stars as a fraction of the catalogue stars predicted in the
+        observed field.
+    max_candidates : int
+        Database matches per kernel triangle beyond which the triangle is skipped.
+    max_triangles : int or None
+        Kernel triangles tried at most.
+    batch : int
+        Kernel triangles searched per vectorised step.
+    """
+    t_start = time.perf_counter()
+    v = np.asarray(vectors_cam, float)
+    n = v.shape[0]
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vectors_cam must be (N, 3), got {v.shape}")
+    if n < 3:
+        return Identification.failed("ndsia-robust", n, f"{n} stars: at least 3 are needed")
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    if np.any(v[:, 2] <= 0):
+        return Identification.failed("ndsia-robust", n, "observations behind the camera")
+    t_obs = _tangent(v)
+    sig = sigma_arcsec * ARCSEC
+    eps_fn = propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma)
+    ver = _Verifier(db, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction, oa_offset_rad,
+                    n_sigma)
+    triples = pattern_shifting_array(min(n, max_stars))
+    if max_triangles is not None:
+        triples = triples[:max_triangles]
+    tried = hyps = 0
+    # growing batches: the first few kernel triangles usually succeed, so search them alone first
+    starts = [0]
+    size = 4
+    while starts[-1] < len(triples):
+        starts.append(starts[-1] + size)
+        size = min(2 * size, batch)
+    for s, e in zip(starts[:-1], starts[1:]):
+        tri = triples[s:e]
+        b = v[tri]
+        ang = dihedral_angles(b[:, 0], b[:, 1], b[:, 2])
+        order = np.argsort(ang, axis=1)
+        a_sorted = np.take_along_axis(ang, order, axis=1)
+        eps = eps_fn(b, ang)
+        offsets, rows = db.ndkv.query_many(a_sorted - eps[:, None], a_sorted + eps[:, None])
+        triple_obs = np.take_along_axis(tri, order, axis=1)
+        for q in range(len(tri)):
+            tried += 1
+            cand = rows[offsets[q]:offsets[q + 1]]
+            if cand.size == 0 or cand.size > max_candidates:
+                continue
+            # the L2 condition of Eq. 1, with this triangle's tolerance
+            d = np.linalg.norm(db.angles_rad[cand] - a_sorted[q], axis=1)
+            cand = cand[d < eps[q] * np.sqrt(3)]
+            perms = [np.array([0, 1, 2])]
+            gaps = np.diff(a_sorted[q])
+            if gaps[0] < 2 * eps[q]:
+                perms.append(np.array([1, 0, 2]))
+            if gaps[1] < 2 * eps[q]:
+                perms.append(np.array([0, 2, 1]))
+            for row in cand:
+                stars = db.stars[row]
+                rr = db.catalog.vectors_icrs[stars]
+                tp_cat = np.linalg.det(rr)
+                for p in perms:
+                    obs3 = triple_obs[q][p]
+                    if (np.linalg.det(v[obs3]) > 0) != (tp_cat > 0):  # mirror image
+                        continue
+                    hyps += 1
+                    out = ver.verify(obs3, stars)
+                    if out is None:
+                        continue
+                    obs, crow, R, scale = out
+                    hip = np.full(n, -1, dtype=np.int64)
+                    hip[obs] = db.catalog.hip[crow]
+                    vv = _from_tangent(t_obs[obs] / scale)
+                    res = angular_residuals_arcsec(R, vv, db.catalog.vectors_icrs[crow])
+                    dt = (time.perf_counter() - t_start) * 1e3
+                    return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
+                                          residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))),
+                                          timings_ms={"total": dt},
+                                          info={"focal_scale": scale, "kernel": obs3.tolist(),
+                                                "triangles_tried": tried, "hypotheses": hyps})
+    dt = (time.perf_counter() - t_start) * 1e3
+    return Identification.failed("ndsia-robust", n, f"no verified hypothesis in {tried} kernel triangles "
+                                 f"({hyps} hypotheses)", timings_ms={"total": dt},
+                                 info={"triangles_tried": tried, "hypotheses": hyps})

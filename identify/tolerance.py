@@ -1,0 +1,88 @@
+"""Per-triangle tolerances for NDSIA: propagate centroid noise and camera uncertainty.
+
+The paper uses one tolerance ε = 3σ for every dihedral angle. But a vertex
+angle's sensitivity to a centroid error is about σ / side: for a 2° triangle
+side a 10″ error moves the angle by ~0.08°, for a 20° side by ~0.008°. And a
+focal-length or optical-axis error changes the angles of wide triangles more
+than those of small ones. :func:`propagated_epsilon` returns, per observed
+triangle, the tolerance that covers both:
+
+    ε = n_sigma · σ_A  +  |ΔA_f|  +  |ΔA_oa|,
+
+with σ_A the centroid noise propagated through the angles' Jacobian, ΔA_f the
+change of the angles when the focal length is off by the stated fraction (the
+larger of the two signs) and ΔA_oa the worst-case change when the optical axis
+is off by the stated distance in any direction. Each is the largest of the
+three sorted angles' values.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from startrack.identify.dihedral import dihedral_angles
+
+ARCSEC = np.pi / (180.0 * 3600.0)
+
+
+def _angles_from_tangent(t):
+    """Sorted dihedral angles (M, 3) of triangles given by tangent-plane coordinates t (M, 3, 2)."""
+    v = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.sort(dihedral_angles(v[:, 0], v[:, 1], v[:, 2]), axis=-1)
+
+
+def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offset_rad: float = 0.0,
+                       n_sigma: float = 3.0, floor_arcsec: float | None = None):
+    """An ``epsilon_rad(b, angles)`` callable for :func:`startrack.identify.ndsia.identify_ndsia`.
+
+    Parameters
+    ----------
+    sigma_arcsec : float
+        1σ direction error of an observed star (arcsec).
+    focal_fraction : float
+        Stated uncertainty of the focal length, as a fraction (0.02 = ±2 %).
+    oa_offset_rad : float
+        Stated uncertainty of the optical axis (principal point), as an angle:
+        ``offset_px / focal_length_px``.
+    n_sigma : float
+        Multiple of the propagated noise.
+    floor_arcsec : float, optional
+        Smallest tolerance returned (default ``n_sigma · sigma_arcsec``, the paper's ε).
+
+    Returns
+    -------
+    callable
+        ``eps(b, angles) -> (M,)`` radians, for observed triangles ``b`` (M, 3, 3)
+        (unit vectors in the nominal camera frame) and their dihedral angles.
+    """
+    if not sigma_arcsec > 0:
+        raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec}")
+    if focal_fraction < 0 or oa_offset_rad < 0:
+        raise ValueError("focal_fraction and oa_offset_rad must be >= 0")
+    sig = sigma_arcsec * ARCSEC
+    floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * ARCSEC
+    h = sig  # finite-difference step: one sigma, in tangent-plane radians
+
+    def eps(b, angles):
+        b = np.asarray(b, float)
+        t = b[..., :2] / b[..., 2:3]
+        a0 = _angles_from_tangent(t)
+        # centroid noise: each of the 6 vertex coordinates
+        var = np.zeros_like(a0)
+        for vtx in range(3):
+            for ax in range(2):
+                tp = t.copy()
+                tp[:, vtx, ax] += h
+                var += ((_angles_from_tangent(tp) - a0) / h) ** 2
+        total = n_sigma * sig * np.sqrt(var)
+        if focal_fraction > 0:
+            d_plus = np.abs(_angles_from_tangent(t / (1 + focal_fraction)) - a0)
+            d_minus = np.abs(_angles_from_tangent(t / (1 - focal_fraction)) - a0)
+            total += np.maximum(d_plus, d_minus)
+        if oa_offset_rad > 0:
+            jx = (_angles_from_tangent(t - np.array([h, 0.0])) - a0) / h
+            jy = (_angles_from_tangent(t - np.array([0.0, h])) - a0) / h
+            total += oa_offset_rad * np.hypot(jx, jy)
+        return np.maximum(total.max(axis=-1), floor)
+
+    return eps

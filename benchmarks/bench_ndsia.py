@@ -6,7 +6,9 @@ are identified with every tolerance rule asked for: ``3σ`` is the paper's rule
 identification rate depends on ε. Columns: n_id (% of frames identified),
 n<3° (% of identified frames with attitude error below 3°), wrong (stars given
 a wrong HIP, over all frames), stars (% of the true stars in identified frames
-that got their HIP), t_avg (ms per identification, mean), t_p99 (ms).
+that got their HIP), t_avg (ms per identification, mean wall time), t_cpu
+(mean process CPU time: on a shared machine wall time includes waiting for a
+core), t_p99 (ms, wall).
 
 Also the non-dimensional database: triangles, MB, build time (no cache).
 
@@ -16,6 +18,7 @@ Usage: .venv/bin/python benchmarks/run.py ndsia
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -58,11 +61,12 @@ def make_frames(catalog, test: int, runs: int, seed: int):
 def run_rule(db, frames, sigma_arcsec: float, eps_sigma: float) -> dict:
     eps = eps_sigma * sigma_arcsec * ARCSEC
     n_id = n3 = wrong = stars_ok = stars_true = 0
-    times = []
+    times, cpu = [], []
     for f in frames:
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         res = identify_ndsia(f.vectors_cam, db, sigma_arcsec=sigma_arcsec, epsilon_rad=eps)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if not res.ok:
             continue
         n_id += 1
@@ -75,7 +79,7 @@ def run_rule(db, frames, sigma_arcsec: float, eps_sigma: float) -> dict:
     n = len(frames)
     return {"n_id": 100.0 * n_id / n, "n3": 100.0 * n3 / n_id if n_id else float("nan"), "wrong": wrong,
             "stars": 100.0 * stars_ok / stars_true if stars_true else float("nan"),
-            "t_avg": float(t.mean()), "t_p99": float(np.percentile(t, 99))}
+            "t_avg": float(t.mean()), "t_p99": float(np.percentile(t, 99)), "t_cpu": float(np.mean(cpu)) * 1e3}
 
 
 def main(argv=None) -> int:
@@ -106,8 +110,10 @@ def main(argv=None) -> int:
         identify_ndsia(f.vectors_cam, db)
 
     hdr = (f"{'test':>4} {'rule':>5} | {'n_id%':>6} {'n<3°%':>6} {'wrong':>5} {'stars%':>6} {'t_avg':>7} "
-           f"{'t_p99':>7} | paper {'n_id%':>6} {'n<3°%':>6} {'t_avg':>7}")
-    print(f"{args.runs} runs per test; times in ms (this machine, Python+numba; the paper: C++)")
+           f"{'t_cpu':>7} {'t_p99':>7} | paper {'n_id%':>6} {'n<3°%':>6} {'t_avg':>7}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"{args.runs} runs per test; times in ms (this machine, Python+numba, load average {load:.1f} on "
+          f"{os.cpu_count()} CPUs; t_avg is wall time, t_cpu the process CPU time; the paper: C++ wall time)")
     print(hdr)
     print("-" * len(hdr))
     for test in args.tests:
@@ -117,7 +123,7 @@ def main(argv=None) -> int:
             r = run_rule(db, frames, sigma, k)
             p = PAPER[test]
             print(f"{test:>4} {k:>4g}σ | {r['n_id']:>6.1f} {r['n3']:>6.1f} {r['wrong']:>5d} {r['stars']:>6.1f} "
-                  f"{r['t_avg']:>7.3f} {r['t_p99']:>7.2f} |       {p[0]:>6.1f} {p[1]:>6.1f} {p[2]:>7.3f}", flush=True)
+                  f"{r['t_avg']:>7.3f} {r['t_cpu']:>7.3f} {r['t_p99']:>7.2f} |       {p[0]:>6.1f} {p[1]:>6.1f} {p[2]:>7.3f}", flush=True)
     return 0
 
 

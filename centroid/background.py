@@ -144,12 +144,6 @@ def to_cells(values: np.ndarray, n_cells: tuple, m: tuple) -> np.ndarray:
     return values.reshape(ny, my, nx, mx).transpose(0, 2, 1, 3).reshape(ny, nx, my * mx)
 
 
-def cell_samples(image: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, samples_per_axis: int = 16):
-    """Sub-sample each cell on a regular grid: returns (ny, nx, m_y * m_x) values."""
-    iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
-    return to_cells(image[np.ix_(iy, ix)], (y_edges.size - 1, x_edges.size - 1), m)
-
-
 def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.ndarray, ix: np.ndarray):
     """Bilinear interpolation (extrapolated beyond the outer cell centres) of a cell grid on the pixel grid
     ``iy × ix``: (len(iy), len(ix)) float32."""
@@ -236,12 +230,11 @@ def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, c
     level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
     level = _replace_outlier_cells(level, _median3(nse0))
     lev_px = grid_at(level, y_edges, x_edges, iy, ix).astype(np.float32)
-    noises = []
-    for k, img in enumerate(images):
-        vals = first if k == 0 else img[np.ix_(iy, ix)].astype(np.float32)
-        _, nse = robust_level_noise(to_cells(vals - lev_px, nc, m), clip_sigma)
-        noises.append(_median3(nse))
-    return level, noises
+    # all residual sets in one call: (n_images * ny, nx, m) cells
+    res = [to_cells((first if k == 0 else img[np.ix_(iy, ix)].astype(np.float32)) - lev_px, nc, m)
+           for k, img in enumerate(images)]
+    _, nse = robust_level_noise(np.concatenate(res, axis=0), clip_sigma)
+    return level, [_median3(nse[k * nc[0]:(k + 1) * nc[0]]) for k in range(len(images))]
 
 
 def estimate_background(image: np.ndarray, cell_px: int = 64, samples_per_axis: int = 16,
@@ -277,4 +270,4 @@ def estimate_background(image: np.ndarray, cell_px: int = 64, samples_per_axis: 
 
 
 __all__ = ["BackgroundMap", "estimate_background", "background_and_noise", "robust_level_noise", "cell_edges",
-           "cell_samples", "sample_grid", "grid_at", "upsample_grid"]
+           "sample_grid", "grid_at", "upsample_grid"]

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges, upsample_grid
+from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
 from startrack.centroid.gaussfit import fit_gaussians
 from startrack.centroid.measure import (axis_sigmas, centre_crop, cut_windows, peak_fraction,
                                         windowed_centroid, windowed_moments)
@@ -477,7 +477,11 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     t1 = time.perf_counter()
 
     # ---- 2. detection ------------------------------------------------------------------
-    thr = upsample_grid(level_f + np.float32(k_sigma) * noise_f, h, w, cv2)
+    # the threshold map is held constant beyond the outer cell centres (a plain resize: cheaper than
+    # extrapolating; a crossing there that is no star fails the SNR test with the extrapolated level)
+    thr_grid = level_f + np.float32(k_sigma) * noise_f
+    thr = (cv2.resize(thr_grid, (w, h), interpolation=cv2.INTER_LINEAR) if thr_grid.size > 1
+           else np.full((h, w), thr_grid.flat[0], np.float32))
     if filter_px > 1:
         _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px)
     mask = cv2.compare(filt, thr, cv2.CMP_GT)

@@ -155,36 +155,5 @@ def axis_sigmas(cxx, cyy, cxy):
     return np.sqrt(np.maximum(tr + d, 0.0)), np.sqrt(np.maximum(tr - d, 0.0))
 
 
-def estimate_psf_sigma(stamps: np.ndarray, valid: np.ndarray, start_sigma_px: float = 1.5, n_iter: int = 6,
-                       bounds_px=(0.4, 5.0)) -> float:
-    """Effective (pixel-sampled) PSF σ in px: the median over ``stamps`` of the windowed-moment width.
-
-    Iterates: windowed centroid and moments with the current σ on a window of
-    radius ⌈3σ⌉ + 1, deconvolve the window, set σ to the median of
-    sqrt((Cxx + Cyy) / 2). Returns NaN when no stamp gives a width.
-    """
-    n, m, _ = stamps.shape
-    if n == 0:
-        return float("nan")
-    big = (m - 1) // 2
-    s = float(start_sigma_px)
-    x = np.zeros(n)
-    y = np.zeros(n)
-    for _ in range(n_iter):
-        r = int(min(big, np.ceil(3.0 * s) + 1))
-        st, va = centre_crop(stamps, r), centre_crop(valid, r)
-        x, y, ok, _ = windowed_centroid(st, va, x, y, s, n_iter=8, tol_px=1e-3)
-        cxx, cyy, _ = windowed_moments(st, va, x, y, s)
-        wid = np.sqrt(0.5 * (cxx + cyy))
-        wid = wid[ok & np.isfinite(wid)]
-        if wid.size == 0:
-            return float("nan")
-        s_new = float(np.clip(np.median(wid), *bounds_px))
-        if abs(s_new - s) < 2e-3:
-            return s_new
-        s = s_new
-    return s
-
-
 __all__ = ["cut_windows", "centre_crop", "peak_fraction", "windowed_centroid", "windowed_moments",
-           "axis_sigmas", "estimate_psf_sigma"]
+           "axis_sigmas"]

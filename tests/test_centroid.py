@@ -573,3 +573,26 @@ def test_render_saturated_bright_stars_one_centroid():
         assert np.sum(d < 8.0) == 1
         i = int(np.argmin(d))
         assert d[i] <= 0.3 and res.has_flag(CentroidFlag.SATURATED)[i] and i == 0
+
+
+# ---------------------------------------------------------------- background map alone
+
+def test_estimate_background_follows_gradient_not_stars():
+    from startrack.centroid import estimate_background
+
+    rng = np.random.default_rng(30)
+    h, w = 300, 400
+    yy, xx = np.mgrid[0:h, 0:w]
+    truth = 500.0 + 0.8 * xx - 0.5 * yy  # ADU
+    img = truth + rng.normal(0.0, 7.0, (h, w))
+    xs, ys = grid_positions(rng, (h, w), 25)
+    img += synth_frame(rng, (h, w), xs, ys, np.full(xs.size, 3e4), bg_e=0.0, read_e=0.0, bias_adu=0.0)
+    bgm = estimate_background(img, cell_px=50)
+    assert bgm.level_adu.shape == (6, 8)
+    full = bgm.upsample()
+    assert np.percentile(np.abs(full - truth), 95) < 3.0  # including the extrapolated borders
+    # the noise is the larger of two robust spreads (see robust_level_noise): a few % high, never low
+    assert np.median(bgm.noise_adu) == pytest.approx(7.0, rel=0.1)
+    assert np.all((bgm.noise_adu > 6.3) & (bgm.noise_adu < 8.8))
+    np.testing.assert_allclose(bgm.sample(bgm.level_adu, [10.0, 390.0], [5.0, 290.0]),
+                               truth[[5, 290], [10, 390]], atol=3.0)

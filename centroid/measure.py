@@ -7,6 +7,7 @@ window's centre pixel.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -76,40 +77,59 @@ def windowed_centroid(stamps: np.ndarray, valid: np.ndarray, start_x: np.ndarray
     circular Gaussian of ``sigma_px`` centred on the estimate; for a
     Gaussian PSF of the same width the estimate reaches the Cramér–Rao bound
     and a constant background residual does not bias it. ``stamps`` are
-    background-subtracted; coordinates relative to the window centre.
+    background-subtracted; coordinates relative to the window centre. Each
+    step is ``2·Σ w·I·(x − x̂) / Σ w·I`` (exact for a Gaussian PSF matching the
+    window), clipped to ±1 px; a star stops when its step is below ``tol_px``.
 
     Returns (x (N,), y (N,), ok (N,) bool, sum_wI (N,)).
     """
     n, m, _ = stamps.shape
-    c = (m - 1) // 2
-    g = np.arange(m, dtype=float) - c
-    z = np.where(valid, stamps, 0.0).astype(float)
-    x = np.array(start_x, float, copy=True)
-    y = np.array(start_y, float, copy=True)
-    ok = np.ones(n, bool)
-    inv2s2 = 0.5 / (sigma_px * sigma_px)
-    lim = max(c - 1.0, 0.5)
+    z = np.ascontiguousarray(np.where(valid, stamps, 0.0), dtype=np.float64)
+    x = np.array(start_x, np.float64, copy=True)
+    y = np.array(start_y, np.float64, copy=True)
+    ok = np.ones(n, np.bool_)
     swi = np.zeros(n)
-    for _ in range(n_iter):
-        dx = g[None, :] - x[:, None]
-        dy = g[None, :] - y[:, None]
-        wx = np.exp(-dx * dx * inv2s2)
-        wy = np.exp(-dy * dy * inv2s2)
-        # separable window: reduce over x first, then over y
-        a = np.einsum("nyx,nx->ny", z, wx)
-        b = np.einsum("nyx,nx->ny", z, wx * dx)
-        swi = np.einsum("ny,ny->n", a, wy)
-        good = swi > 0
-        safe = np.where(good, swi, 1.0)
-        sx = np.clip(np.where(good, 2.0 * np.einsum("ny,ny->n", b, wy) / safe, 0.0), -1.0, 1.0)
-        sy = np.clip(np.where(good, 2.0 * np.einsum("ny,ny->n", a, wy * dy) / safe, 0.0), -1.0, 1.0)
-        ok &= good
-        x = np.clip(x + sx, -lim, lim)
-        y = np.clip(y + sy, -lim, lim)
-        if np.all(np.maximum(np.abs(sx), np.abs(sy)) < tol_px):
-            break
-    ok &= (np.abs(x) < lim) & (np.abs(y) < lim)
+    c = (m - 1) // 2
+    _windowed_centroid_kernel(z, x, y, ok, swi, 0.5 / (sigma_px * sigma_px), max(c - 1.0, 0.5), int(n_iter),
+                              float(tol_px))
     return x, y, ok, swi
+
+
+@numba.njit(cache=True, nogil=True)
+def _windowed_centroid_kernel(z, x, y, ok, swi, inv2s2, lim, n_iter, tol):  # pragma: no cover - compiled
+    n, m, _ = z.shape
+    c = (m - 1) // 2
+    wx = np.empty(m)
+    wy = np.empty(m)
+    for i in range(n):
+        for _ in range(n_iter):
+            for k in range(m):
+                d = k - c - x[i]
+                wx[k] = np.exp(-d * d * inv2s2)
+                d = k - c - y[i]
+                wy[k] = np.exp(-d * d * inv2s2)
+            s = 0.0
+            sx = 0.0
+            sy = 0.0
+            for r in range(m):
+                dy = r - c - y[i]
+                for q in range(m):
+                    v = z[i, r, q] * wy[r] * wx[q]
+                    s += v
+                    sx += v * (q - c - x[i])
+                    sy += v * dy
+            swi[i] = s
+            if not s > 0:
+                ok[i] = False
+                break
+            stx = min(max(2.0 * sx / s, -1.0), 1.0)
+            sty = min(max(2.0 * sy / s, -1.0), 1.0)
+            x[i] = min(max(x[i] + stx, -lim), lim)
+            y[i] = min(max(y[i] + sty, -lim), lim)
+            if abs(stx) < tol and abs(sty) < tol:
+                break
+        if abs(x[i]) >= lim or abs(y[i]) >= lim:
+            ok[i] = False
 
 
 def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np.ndarray, sigma_px: float):

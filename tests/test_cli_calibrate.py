@@ -1,0 +1,75 @@
+"""`startrack calibrate` and `startrack demo`: the closed loop of the paper's conclusion, and bad input."""
+import json
+
+import numpy as np
+import pytest
+
+from startrack.camera import Camera
+from startrack.cli import main
+
+
+@pytest.fixture(scope="module")
+def test7_folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("t7") / "frames"
+    assert main(["simulate", "paper/test7", "-o", str(out), "--frames", "6", "--seed", "21", "--quiet"]) == 0
+    return out
+
+
+def test_closed_loop_on_paper_test7(test7_folder, tmp_path, capsys):
+    cal = tmp_path / "cal.cameramodel"
+    rep = tmp_path / "report.json"
+    rrd = tmp_path / "cal.rrd"
+    assert main(["calibrate", str(test7_folder), "-o", str(cal), "--report", str(rep), "--rrd", str(rrd)]) == 0
+    out = capsys.readouterr().out
+    assert "Pyramid identifies" in out and "wrote" in out
+    report = json.loads(rep.read_text())
+    actual = Camera.read(test7_folder / "actual.cameramodel")
+    got = Camera.read(cal)
+    p = report["calibration"]["parameters"]
+    for name, true in (("f_px", actual.focal_length_px), ("cx_px", actual.cx_px), ("cy_px", actual.cy_px)):
+        est, sig = p[name]["value"], p[name]["sigma"]
+        assert abs(est - true) <= 3 * sig + 1e-9, (name, est, true, sig)
+    assert abs(got.focal_length_px - actual.focal_length_px) / actual.focal_length_px < 1e-4
+    # the nominal camera is 2 % off: Pyramid fails; with the calibrated one it works again
+    assert report["identified_before"]["pyramid"] <= 1
+    assert report["identified_before"]["any_method"] == 6
+    assert report["identified_after"]["pyramid"] >= 5
+    assert report["truth"]["error"]["f_px"] == pytest.approx(got.focal_length_px - actual.focal_length_px, abs=1e-4)
+    assert rrd.stat().st_size > 10_000
+
+
+def test_no_images(tmp_path, capsys):
+    Camera.pinhole(1000.0, 100, 100).write(tmp_path / "nominal.cameramodel")
+    assert main(["calibrate", str(tmp_path), "-o", str(tmp_path / "c.cameramodel")]) == 2
+    assert "no images" in capsys.readouterr().err
+    assert not (tmp_path / "c.cameramodel").exists()
+
+
+def test_missing_folder_and_camera(tmp_path, capsys):
+    assert main(["calibrate", str(tmp_path / "nope")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert main(["calibrate", str(tmp_path)]) == 2
+    assert "nominal.cameramodel" in capsys.readouterr().err
+
+
+def test_unreadable_and_unidentifiable_frames(test7_folder, tmp_path, capsys):
+    """Bad frames are reported and skipped; with nothing identifiable, no camera file is written."""
+    import shutil
+    d = tmp_path / "mixed"
+    d.mkdir()
+    shutil.copy(test7_folder / "nominal.cameramodel", d)
+    (d / "broken.png").write_bytes(b"junk")
+    rng = np.random.default_rng(0)
+    import cv2
+    cv2.imwrite(str(d / "noise.png"), rng.normal(1000, 20, (1024, 1024)).clip(0).astype(np.uint16))
+    assert main(["calibrate", str(d), "-o", str(d / "c.cameramodel"), "--report", str(d / "r.json")]) == 1
+    captured = capsys.readouterr()
+    assert "broken.png" in captured.err
+    assert not (d / "c.cameramodel").exists()
+    r = json.loads((d / "r.json").read_text())
+    assert r["written"] is False and r["unreadable"][0]["image"] == "broken.png"
+    # one good frame among the bad ones is still used
+    shutil.copy(test7_folder / "frame_0000.png", d)
+    assert main(["calibrate", str(d), "-o", str(d / "c.cameramodel"), "--report", str(d / "r.json")]) == 0
+    r = json.loads((d / "r.json").read_text())
+    assert r["calibration"]["frames_used"] == 1 and (d / "c.cameramodel").exists()

@@ -35,7 +35,14 @@ def _as_vectors(*vs):
 
 
 def _dot(u, v):
-    return np.einsum("...i,...i->...", u, v)
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
+
+
+def _det(a, b, c):
+    """a · (b × c), by components (faster than np.cross on millions of rows)."""
+    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
+            + a[..., 1] * (b[..., 2] * c[..., 0] - b[..., 0] * c[..., 2])
+            + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]))
 
 
 def triple_product(b_A, b_B, b_C) -> np.ndarray:
@@ -45,7 +52,7 @@ def triple_product(b_A, b_B, b_C) -> np.ndarray:
     sphere. Rotations keep its sign; a mirror image flips it.
     """
     b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
-    return _dot(b_A, np.cross(b_B, b_C))
+    return _det(b_A, b_B, b_C)
 
 
 def interstellar_angles(b_A, b_B, b_C) -> np.ndarray:
@@ -79,7 +86,7 @@ def dihedral_angles(b_A, b_B, b_C) -> np.ndarray:
     """
     b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
     cos_a, cos_b, cos_c = _dot(b_B, b_C), _dot(b_A, b_C), _dot(b_A, b_B)
-    s = np.abs(_dot(b_A, np.cross(b_B, b_C)))
+    s = np.abs(_det(b_A, b_B, b_C))
     return np.stack([np.arctan2(s, cos_a - cos_b * cos_c),
                      np.arctan2(s, cos_b - cos_a * cos_c),
                      np.arctan2(s, cos_c - cos_a * cos_b)], axis=-1)

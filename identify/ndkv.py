@@ -176,9 +176,11 @@ class NDKVector:
             # per dimension, the points in that dimension's sorted order, one column per
             # dimension: the scan of a k-vector window then reads contiguous memory
             nd = self.data.shape[1]
+            cols = np.ascontiguousarray(self.data.T)
             sd = np.empty((nd, nd, self.data.shape[0]), np.float64)
             for d in range(nd):
-                sd[d] = self.data[self.orders[d]].T
+                for dd in range(nd):
+                    np.take(cols[dd], self.orders[d], out=sd[d, dd])
             object.__setattr__(self, "sorted_data", sd)
 
     @property
@@ -216,7 +218,7 @@ class NDKVector:
         m, nd = data.shape
         nb = max(1, int(n_bins if n_bins is not None else m // 16))
         if orders is None:
-            orders = np.stack([np.argsort(data[:, d], kind="stable") for d in range(nd)]) if m else \
+            orders = np.stack([np.argsort(data[:, d]) for d in range(nd)]) if m else \
                 np.zeros((nd, 0), np.int64)
         orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
         if orders.shape != (nd, m):

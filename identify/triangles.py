@@ -124,7 +124,6 @@ def triangles_from_pairs(pairs, n_vertices: int) -> np.ndarray:
     # candidates: pair (i, j) extended by every k in the upper adjacency of j
     n_cand = deg[pairs[:, 1]]
     out = []
-    total = int(n_cand.sum())
     csum = np.concatenate([[0], np.cumsum(n_cand)])
     p0 = 0
     while p0 < pairs.shape[0]:
@@ -144,7 +143,6 @@ def triangles_from_pairs(pairs, n_vertices: int) -> np.ndarray:
         hit = keys[pos] == cand
         out.append(np.column_stack([i[hit], j[hit], k[hit]]))
         p0 = p1
-    del total
     return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
 
 

@@ -342,11 +342,13 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
 
 
 def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: float = 1.0) -> float:
-    """Effective PSF σ (px, pixel-sampled) from Gaussian fits to the brightest usable unsaturated stars.
+    """Effective (pixel-sampled) PSF σ in px from the brightest usable unsaturated stars.
 
+    Gaussian-windowed second moments with a window of σ_w = 1.5 px (then of the
+    estimate, if wider), deconvolved (M⁻¹ = C⁻¹ − 1/σ_w²), median over the stars.
     Stars whose peak exceeds 70 % of the brightest peak are skipped when there are
     enough others (near-saturated or clipped stars look wider than the PSF).
-    Returns the median of sqrt(σ_fit² + 1/12), or ``default_px`` without stars.
+    Returns ``default_px`` without usable stars; clipped to [0.5, 4] px.
     """
     cand = np.nonzero(usable & valid.all(axis=(1, 2)))[0]
     if cand.size == 0:
@@ -356,14 +358,22 @@ def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: 
     if lower.size >= 5:
         cand = lower
     cand = cand[np.argsort(-wins[cand, big_r, big_r])][:n_use]
-    rad = min(3, big_r)
-    st = centre_crop(wins[cand], rad).astype(float)
-    p0 = np.column_stack([np.zeros(cand.size), np.zeros(cand.size), np.maximum(st.sum(axis=(1, 2)), 1.0),
-                          np.ones(cand.size), np.zeros(cand.size)])
-    p, ok = fit_gaussians(st, centre_crop(valid[cand], rad).astype(float), p0, n_iter=6)
-    if not np.any(ok):
-        return default_px
-    return float(np.clip(np.sqrt(np.median(p[ok, 3]) ** 2 + 1.0 / 12.0), 0.5, 4.0))
+    s_w, est = 1.5, float("nan")
+    for _ in range(2):
+        r = int(min(big_r, np.ceil(3.0 * s_w)))
+        st, va = centre_crop(wins[cand], r), centre_crop(valid[cand], r)
+        x, y, ok, _ = windowed_centroid(st, va, np.zeros(cand.size), np.zeros(cand.size), s_w, n_iter=10,
+                                        tol_px=1e-3)
+        cxx, cyy, _ = windowed_moments(st, va, x, y, s_w)
+        width = np.sqrt(0.5 * (cxx + cyy))
+        width = width[ok & np.isfinite(width)]
+        if width.size == 0:
+            break
+        est = float(np.median(width))
+        if est <= s_w:
+            break
+        s_w = est
+    return float(np.clip(est, 0.5, 4.0)) if np.isfinite(est) else default_px
 
 
 def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_area_px: int = 3000,

@@ -1,0 +1,79 @@
+"""Throughput of `startrack evaluate`: runs per second per level and worker count, and what a run costs.
+
+Prints, for the vector and the image level, the wall time of ``--runs`` runs of
+the chosen paper tests (all three algorithms, the Table 4 sweep when Test 6 is
+included, peers at image level) with 1 and 2 worker processes, the runs per
+second beyond start-up (processes, imports, databases: measured on a one-run evaluation and
+subtracted), the projected time of the paper's full 8 tests x 1,000 runs, and
+whether the results (timings aside) are identical for both worker counts.
+The mean identification time per algorithm and the centroiding time per frame
+come from the same runs.
+
+Usage: .venv/bin/python benchmarks/bench_evaluate.py [--runs 20] [--tests 1,6] [--levels vectors,images]
+       [--workers 1,2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from startrack.evaluate import EvalConfig, discover_tests, evaluate
+
+
+def _strip(rows):
+    drop = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
+    return json.dumps([{k: v for k, v in r.items() if k not in drop} for r in rows], sort_keys=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--tests", default="1,6")
+    ap.add_argument("--levels", default="vectors,images")
+    ap.add_argument("--workers", default="1,2")
+    args = ap.parse_args(argv)
+    cases = discover_tests("scenes/paper", args.tests)
+    workers = [int(w) for w in args.workers.split(",")]
+    print(f"{'level':>8} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} "
+          f"{'8x1000 runs':>14} {'same as 1 worker':>16}")
+    details = {}
+    for level in args.levels.split(","):
+        cfg = EvalConfig(runs=args.runs, levels=(level,), peers=True)
+        base = None
+        for w in workers:
+            # start-up (processes, imports, databases, numba) measured on one run per test, then subtracted
+            t0 = time.perf_counter()
+            evaluate(cases, EvalConfig(runs=1, levels=(level,), peers=True), workers=w, progress=False)
+            startup = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            res = evaluate(cases, cfg, workers=w, progress=False)
+            wall = time.perf_counter() - t0
+            n = len(cases) * args.runs
+            rate = (n - len(cases)) / max(wall - startup, 1e-9)
+            same = "—"
+            # peers have time limits, so only our algorithms are compared across worker counts
+            ours = [r for r in res.records if r["table"] != "peers"]
+            if base is None:
+                base = ours
+                details[level] = res
+            else:
+                same = "yes" if _strip(ours) == _strip(base) else "NO"
+            print(f"{level:>8} {w:>7} {args.runs:>5} {wall:>7.1f} {startup:>9.1f} {rate:>7.1f} "
+                  f"{(8000 / rate + startup) / 60:>10.1f} min {same:>16}", flush=True)
+    for level, res in details.items():
+        print(f"\n{level} level, mean time per run (ms), 1 worker:")
+        for row in res.rows(level=level):
+            if row["table"] in ("3", "peers"):
+                print(f"  test {row['test']} {row['algorithm']:>18}: {row['t_avg_ms']:8.3f}")
+        if level == "images":
+            c = [r["centroid_ms"] for r in res.records if r["level"] == "images" and r["algorithm"] == "pyramid"]
+            if c:
+                print(f"  centroiding (once per frame): {np.mean(c):.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

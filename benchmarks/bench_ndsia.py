@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=200, help="frames per test (the paper: 1000)")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--tests", type=int, nargs="*", default=list(TESTS))
-    ap.add_argument("--eps-sigma", type=float, nargs="*", default=[3.0, 12.0],
+    ap.add_argument("--eps-sigma", type=float, nargs="*", default=[3.0, 9.0, 12.0],
                     help="tolerance rules as multiples of σ (3 = the paper's rule)")
     ap.add_argument("--no-build", action="store_true", help="skip timing an uncached database build")
     args = ap.parse_args(argv)

@@ -395,7 +395,7 @@ class _FrameTriangles:
 def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
                    epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
                    max_residual_deg: float | None = 1.0, handedness_margin: float = 10.0,
-                   min_separation_rad: float | None = None,
+                   min_separation_rad: float | None = None, max_stars: int | None = 60,
                    max_kernel_triples: int | None = None) -> Identification:
     """Identify observed stars with NDSIA.
 
@@ -424,6 +424,10 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         stay unidentified: such a pair is one unresolved source (a close double,
         or a false star on top of a star), like the close doubles the database
         leaves out. Default ``db.min_separation_rad``.
+    max_stars : int or None
+        Use only the first (brightest) ``max_stars`` observations; the others
+        stay unidentified. The per-frame memo table grows as N³, so this bounds
+        memory and time on crowded frames (the paper's frames have at most ~45).
     max_kernel_triples : int, optional
         Stop after this many kernel triples (default: all of them).
 
@@ -453,7 +457,10 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     fov = db.fov_rad if fov_rad is None else float(fov_rad)
     info = {"epsilon_rad": None if callable(eps) else float(eps), "n_kernel_triples": 0}
 
+    timings = {}
+
     def done(result: Identification) -> Identification:
+        result.timings_ms.update(timings)
         result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return result
 
@@ -468,6 +475,10 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         crowded = cosines.max(axis=1) > np.cos(min_sep)
         usable = np.flatnonzero(~crowded)
         info["n_unresolved"] = int(crowded.sum())
+    if max_stars is not None:
+        if int(max_stars) < 5:
+            raise ValueError(f"max_stars must be >= 5 (or None), got {max_stars!r}")
+        usable = usable[:int(max_stars)]
     if usable.size < 5:
         return done(Identification.failed(
             METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
@@ -476,7 +487,9 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     triples = pattern_shifting_array(usable.size)
     if max_kernel_triples is not None:
         triples = triples[:int(max_kernel_triples)]
+    t_search = time.perf_counter()
     obs, rows, core, n_done, n_unique_ijk = frame.search(triples)
+    timings["search"] = (time.perf_counter() - t_search) * 1e3
     info.update(n_kernel_triples=n_done, n_queries=frame.n_queries, n_unique_triangles=frame.n_unique,
                 n_unique_kernel_triangles=n_unique_ijk)
     if obs is None:

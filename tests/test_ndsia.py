@@ -238,3 +238,14 @@ def test_false_star_on_top_of_a_star_is_not_identified(db):
             np.testing.assert_array_equal(out.hip[:-1][got], f.hip[got])
         n_checked += 1
     assert n_checked >= 5
+
+
+def test_max_stars_limits_the_search(db):
+    f = next(f for f in _frames(db, 1, 10, seed=41) if len(f) >= 12)
+    res = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC, max_stars=8)
+    assert np.all(res.hip[8:] == -1) and res.timings_ms["total"] >= res.timings_ms.get("search", 0.0)
+    if res.ok:
+        got = res.hip >= 0
+        np.testing.assert_array_equal(res.hip[got], f.hip[got])
+    with pytest.raises(ValueError, match="max_stars"):
+        identify_ndsia(f.vectors_cam, db, max_stars=3)

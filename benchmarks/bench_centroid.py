@@ -162,6 +162,37 @@ def bench_frames(methods, n_frames, repeat):
     return rows
 
 
+def bench_saturated(methods):
+    """Frames centred near the brightest stars (saturated at 4095 ADU): one centroid within 0.3 px?"""
+    from startrack.attitude import R_from_radec_roll
+    from startrack.render.renderer import Renderer
+    from startrack.scene import load_scene
+
+    scene = load_scene("demo").with_section("motion", angular_rate_deg_per_s=[0.0, 0.0, 0.0])
+    r = Renderer(scene)
+    targets = [(101.287, -16.716), (95.988, -52.696), (213.915, 19.182), (279.235, 38.784), (78.634, -8.202),
+               (114.825, 5.225), (88.793, 7.407), (24.429, -57.237)]  # Sirius Canopus Arcturus Vega Rigel ...
+    frames = [r.render(R_from_radec_roll(ra + 0.4, dec - 0.3, 30.0 * k), np.random.default_rng(k), n_spikes=0)
+              for k, (ra, dec) in enumerate(targets)]
+    n_clip = sum(int(fr.image[int(round(fr.truth["stars"][0]["y"])), int(round(fr.truth["stars"][0]["x"]))]
+                     >= 2 ** scene.sensor.bit_depth - 1) for fr in frames)
+    print(f"\nsaturated bright stars: {len(frames)} frames near the brightest stars (Hp "
+          f"{min(fr.truth['stars'][0]['mag'] for fr in frames):.1f}..{max(fr.truth['stars'][0]['mag'] for fr in frames):.1f});"
+          f" {n_clip} of them clipped at {2 ** scene.sensor.bit_depth - 1} ADU at the star's centre")
+    print(f"{'method':16s} {'one centroid <= 0.3 px':>23s} {'centroids within 8 px':>22s} {'error px':>9s}")
+    for name, fn in methods.items():
+        good, counts, errs = 0, [], []
+        for fr in frames:
+            st = fr.truth["stars"][0]
+            det = fn(fr.image)
+            d = np.hypot(det[:, 0] - st["x"], det[:, 1] - st["y"]) if len(det) else np.array([np.inf])
+            counts.append(int(np.sum(d < 8)))
+            errs.append(float(d.min()))
+            good += int(counts[-1] == 1 and d.min() <= 0.3)
+        print(f"{name:16s} {good:>17d}/{len(frames):<5d} {'/'.join(map(str, counts)):>22s} "
+              f"{np.median(errs):9.3f}")
+
+
 def bench_snr_curve(methods, seed=1):
     gen = _synth_module()
     bins = [(5, 10), (10, 15), (15, 20), (20, 30), (30, 50), (50, 100), (100, 300), (300, 1000)]
@@ -197,6 +228,7 @@ def main(argv=None) -> int:
     a = p.parse_args([] if argv is None else argv)
     methods = _methods()
     bench_frames(methods, a.frames, a.repeat)
+    bench_saturated(methods)
     if not a.no_curve:
         bench_snr_curve(methods)
     return 0

@@ -29,6 +29,9 @@ def add_parser(sub) -> None:
     p.add_argument("--paper", action="store_true",
                    help="the paper's rules only (no in-frame camera fit after NDSIA)")
     p.add_argument("--json", action="store_true", help="print one JSON object per input (a JSON list)")
+    p.add_argument("--wcs", metavar="OUT.wcs",
+                   help="write a FITS TAN WCS header per identified frame (needs astropy: startrack[fits]); with "
+                        "several images OUT_<image stem>.wcs, with a directory DIR/<image stem>.wcs")
     add_viz_options(p)
     p.set_defaults(func=run)
 
@@ -95,6 +98,12 @@ def run(args) -> int:
     solver = Solver(camera, SolverConfig(method=args.method, sigma_arcsec=args.sigma_arcsec,
                                          mag_limit=args.mag_limit, max_stars=args.max_stars,
                                          improved=not args.paper))
+    if args.wcs:
+        try:
+            from startrack import wcs as wcsmod
+            wcsmod.require_astropy()
+        except ImportError as exc:
+            raise CliError(str(exc)) from None
     rec = viz.from_args(args, "startrack identify")
     results, failures = [], 0
     jobs = [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
@@ -114,6 +123,10 @@ def run(args) -> int:
             if not args.json:
                 print(summary_line(d), flush=True)
             viz.log_identification(rec, len(results) - 1, res)
+            if args.wcs and res.ok:
+                out = wcsmod.wcs_output_path(args.wcs, res.name, several=len(jobs) > 1 or len(frames) > 1)
+                wcsmod.write_frame_wcs(out, res)
+                print(f"wrote {out}", file=sys.stderr)
             res.image = None
     if args.json:
         json.dump(results, sys.stdout, indent=1)

@@ -146,8 +146,8 @@ def bench_frames(methods, n_frames, repeat):
         hits = np.concatenate(hits)
         e_hi = np.concatenate(errs_hi) if errs_hi else np.zeros(0)
         e_mid = np.concatenate(errs_mid) if errs_mid else np.zeros(0)
-        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, np.median(cpus) * 1e3, hits.mean() if hits.size else np.nan,
-                     hits.size, np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
+        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, np.median(cpus) * 1e3,
+                     hits.mean() if hits.size else np.nan, hits.size, np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
                      np.sqrt(np.mean(e_mid ** 2)) if e_mid.size else np.nan, e_mid.size,
                      hot_rep / hot_n if hot_n else np.nan, n_false / len(frames), sat_ok, sat_n))
     print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'cpu ms':>7s} {'recall SNR>=10':>15s} "
@@ -176,9 +176,9 @@ def bench_saturated(methods):
               for k, (ra, dec) in enumerate(targets)]
     n_clip = sum(int(fr.image[int(round(fr.truth["stars"][0]["y"])), int(round(fr.truth["stars"][0]["x"]))]
                      >= 2 ** scene.sensor.bit_depth - 1) for fr in frames)
-    print(f"\nsaturated bright stars: {len(frames)} frames near the brightest stars (Hp "
-          f"{min(fr.truth['stars'][0]['mag'] for fr in frames):.1f}..{max(fr.truth['stars'][0]['mag'] for fr in frames):.1f});"
-          f" {n_clip} of them clipped at {2 ** scene.sensor.bit_depth - 1} ADU at the star's centre")
+    mags = [fr.truth["stars"][0]["mag"] for fr in frames]
+    print(f"\nsaturated bright stars: {len(frames)} frames near the brightest stars (Hp {min(mags):.1f}.."
+          f"{max(mags):.1f}); {n_clip} of them clipped at {2 ** scene.sensor.bit_depth - 1} ADU at the star's centre")
     print(f"{'method':16s} {'one centroid <= 0.3 px':>23s} {'centroids within 8 px':>22s} {'error px':>9s}")
     for name, fn in methods.items():
         good, counts, errs = 0, [], []

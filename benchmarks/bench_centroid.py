@@ -147,7 +147,8 @@ def bench_frames(methods, n_frames, repeat):
         e_hi = np.concatenate(errs_hi) if errs_hi else np.zeros(0)
         e_mid = np.concatenate(errs_mid) if errs_mid else np.zeros(0)
         rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, np.median(cpus) * 1e3,
-                     hits.mean() if hits.size else np.nan, hits.size, np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
+                     hits.mean() if hits.size else np.nan, hits.size,
+                     np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
                      np.sqrt(np.mean(e_mid ** 2)) if e_mid.size else np.nan, e_mid.size,
                      hot_rep / hot_n if hot_n else np.nan, n_false / len(frames), sat_ok, sat_n))
     print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'cpu ms':>7s} {'recall SNR>=10':>15s} "

@@ -384,7 +384,7 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         n = min(len(obs), solver.config.max_stars)
         v, truth = obs.vectors_cam[:n], obs.hip[:n]
         t0 = time.perf_counter()
-        ident = solver.identify_vectors(v)
+        ident, error = _guarded(lambda: solver.identify_vectors(v), alg, n)
         dt = (time.perf_counter() - t0) * 1e3
         hip = ident.hip if ident.ok else np.full(n, -1)
         idm = hip >= 0
@@ -393,8 +393,22 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
                            np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
                            np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
                            table=table, sigma=solver.sigma_arcsec,
-                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0))}))
+                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)), **error}))
     return out
+
+
+def _guarded(identify, algorithm: str, n: int):
+    """``(identification, {})``, or a failed identification and ``{"error": text}`` when it raised.
+
+    An exception in one run is recorded (and counted in the summary) instead of
+    ending a long evaluation.
+    """
+    from startrack.identify.result import Identification
+    try:
+        return identify(), {}
+    except Exception as exc:  # noqa: BLE001 - reported in the record and the summary
+        text = f"{type(exc).__name__}: {exc}"[:300]
+        return Identification.failed(algorithm, n, text), {"error": text}
 
 
 def _score(x_px, y_px, hip, truth) -> dict:
@@ -423,15 +437,15 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     for alg, sigma, table in jobs:
         solver = solver_for(scene, alg, sigma, extend=config.extend)
         t1 = time.perf_counter()
-        res = solver.identify_centroids(x, y, flux)
+        res, error = _guarded(lambda: solver.identify_centroids(x, y, flux), alg, x.size)
         dt = (time.perf_counter() - t1) * 1e3
-        ident = res.identification
-        hip = ident.hip if ident.ok else np.full(res.x_px.size, -1)
-        sc = _score(res.x_px, res.y_px, hip, frame.truth)
+        ident = res if error else res.identification
+        hip = ident.hip if ident.ok else np.full(x.size, -1)
+        sc = _score(x if error else res.x_px, y if error else res.y_px, hip, frame.truth)
         out.append(_record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
                            sc["identified"], sc["correct"], sc["wrong"], dt,
                            method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
-                           extra=dict(common, n_detected_truth=sc["detected_truth"])))
+                           extra=dict(common, n_detected_truth=sc["detected_truth"], **error)))
     if config.peers:
         for peer in available_peers():
             out.append(_peer_record(peer, case, run, x, y, frame.truth, R_true, n_true, config, common))
@@ -676,6 +690,8 @@ def summarize(records) -> list[dict]:
                "precision_pct": _pct(corr, ident), "recall_pct": _pct(corr, true),
                "wrong_ids": sum(r["n_wrong"] for r in rs),
                "runs_with_wrong": sum(1 for r in ok if r["n_wrong"] > 0),
+               "errors": sum(1 for r in rs if r.get("error")),
+               "answered_by": {m: sum(1 for r in ok if r["method"] == m) for m in sorted({r["method"] for r in ok})},
                "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
                "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan")}
         paper = None
@@ -831,6 +847,11 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
     if cfg.runs < 1000:
         L += [f"**Note: {cfg.runs} runs per test, fewer than the paper's 1,000**: percentages have a "
               f"binomial standard error of up to {50 / math.sqrt(cfg.runs):.1f} points.", ""]
+    errors = [r for r in result.records if r.get("error")]
+    if errors:
+        first = sorted({r["error"] for r in errors})[:3]
+        L += [f"**{len(errors)} identification(s) raised an exception** and count as failed runs; "
+              f"e.g. {'; '.join(f'`{e}`' for e in first)}.", ""]
     L += ["Tests (scene files):", ""]
     for t in result.tests:
         L.append(f"- Test {t['number']}: {t['description'] or t['name']} (`{t['source']}`)")
@@ -860,12 +881,14 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
               "offered to the algorithm; wrong ids = stars (or false stars) given a wrong HIP; attitude error "
               "over completed runs.", "",
               "| test | algorithm | runs | completed | precision % | recall % | wrong ids | runs with a wrong id | "
-              "att. err. median ″ | att. err. p99 ″ | t_median ms |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "att. err. median ″ | att. err. p99 ″ | t_median ms | answered by |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for row in result.rows(level=level, table="3"):
+            by = ", ".join(f"{m} {k}" for m, k in row["answered_by"].items()) or "—"
             L.append(f"| {row['test']} | {ALGORITHM_LABELS[row['algorithm']]} | {row['runs']} | {row['completed']} | "
                      f"{_f(row['precision_pct'], 2)} | {_f(row['recall_pct'])} | {row['wrong_ids']} | "
                      f"{row['runs_with_wrong']} | {_err(row['attitude_error_median_arcsec'])} | "
-                     f"{_err(row['attitude_error_p99_arcsec'])} | {_f(row['t_median_ms'], 3)} |")
+                     f"{_err(row['attitude_error_p99_arcsec'])} | {_f(row['t_median_ms'], 3)} | {by} |")
         sweep = result.rows(level=level, table="4")
         if sweep:
             tnum = sweep[0]["test"]

@@ -190,3 +190,22 @@ def test_image_level_same_attitudes_and_peers():
     for r in res.records:
         if r["table"] == "peers" and r["ok"]:
             assert r["attitude_error_arcsec"] < 3 * 3600
+
+
+def test_an_exception_is_recorded_not_fatal(monkeypatch):
+    cases = ev.discover_tests(PAPER_DIR, "2")
+    solver = ev.solver_for(cases[0].scene, "pyramid")
+    rng = ev.run_rng(0, 2, 1)
+    v_run1 = observe_scene_vectors(cases[0].scene, random_attitudes(rng, 1)[0], rng).vectors_cam[:30]
+
+    def flaky(v, method=None):
+        if v.shape == v_run1.shape and np.array_equal(v, v_run1):
+            raise RuntimeError("boom in run 1")
+        return type(solver).identify_vectors(solver, v, method)
+
+    monkeypatch.setattr(solver, "identify_vectors", flaky)
+    res = ev.evaluate(cases, ev.EvalConfig(runs=3, algorithms=("pyramid",), sweep_test=None), progress=False)
+    bad = [r for r in res.records if r.get("error")]
+    assert [(r["run"], r["ok"], r["error"]) for r in bad] == [(1, False, "RuntimeError: boom in run 1")]
+    assert res.summary[0]["errors"] == 1 and res.summary[0]["runs"] == 3
+    assert "raised an exception" in ev.results_markdown(res, "cmd", machine=ev.machine_description())

@@ -106,6 +106,10 @@ def run(args) -> int:
             print(f"{level:>7} test {row['test']} {row['algorithm']:>8}: n_id {row['n_id_pct']:6.1f} %  "
                   f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
                   f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
+    errors = [r for r in result.records if r.get("error")]
+    if errors:
+        print(f"startrack evaluate: warning: {len(errors)} identification(s) raised an exception (counted as failed), "
+              f"e.g. {errors[0]['error']}", file=sys.stderr)
     print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
           f"in {result.wall_s:.1f} s", file=sys.stderr)
     return 0

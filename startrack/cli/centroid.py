@@ -62,8 +62,11 @@ def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
     from startrack.centroid import CentroidFlag, RejectReason
 
     v.log_image(f"{prefix}/image", image)
-    if res.background is not None:
-        v.log_image(f"{prefix}/background", res.background.upsample())
+    if res.background is not None:  # a smooth map: 1/step of the resolution (≤ 256 px a side) is plenty
+        step = max(1, max(res.shape) // 256)
+        v.log_image(f"{prefix}/background", res.background.upsample()[::step, ::step])
+        v.log_text(f"{prefix}/background/info", f"background map, every {step}th pixel; cell grid "
+                   f"{res.background.level_adu.shape[1]}x{res.background.level_adu.shape[0]}")
     if len(res):
         colors = np.empty((len(res), 3), np.uint8)
         colors[:] = _FLAG_COLORS["ok"]

@@ -142,5 +142,38 @@ def sorted_dihedral_angles(b_A, b_B, b_C) -> tuple[np.ndarray, np.ndarray]:
     return np.take_along_axis(ang, order, axis=-1), order
 
 
-__all__ = ["dihedral_angles", "dihedral_angles_from_sides", "dihedral_angles_sine_rule",
+def _tangent_basis(b):
+    """Two unit vectors (..., 3) perpendicular to ``b`` and to each other."""
+    helper = np.where(np.abs(b[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    e1 = np.cross(helper, b)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return e1, np.cross(b, e1)
+
+
+def dihedral_angle_sigma(b_A, b_B, b_C, sigma_rad: float, step_rad: float = 1e-6) -> np.ndarray:
+    """1σ of each vertex angle (..., 3) under isotropic direction noise of the three stars.
+
+    First-order propagation: each star moves in its tangent plane with
+    per-axis standard deviation ``sigma_rad / √2`` (the paper's Eq. 2: a
+    rotation by θ ~ N(0, σ²) about a random perpendicular axis), and the
+    Jacobian of :func:`dihedral_angles` is taken by central differences.
+    Useful for a per-triangle search tolerance; the noise of an angle grows
+    roughly as σ over the adjacent sides (radians).
+    """
+    b = [np.asarray(x, float) for x in _as_vectors(b_A, b_B, b_C)]
+    var = np.zeros(np.broadcast_shapes(*(x.shape for x in b)))
+    per_axis = sigma_rad / np.sqrt(2.0)
+    for vtx in range(3):
+        for e in _tangent_basis(b[vtx]):
+            moved_p, moved_m = list(b), list(b)
+            moved_p[vtx] = b[vtx] + step_rad * e
+            moved_m[vtx] = b[vtx] - step_rad * e
+            moved_p[vtx] = moved_p[vtx] / np.linalg.norm(moved_p[vtx], axis=-1, keepdims=True)
+            moved_m[vtx] = moved_m[vtx] / np.linalg.norm(moved_m[vtx], axis=-1, keepdims=True)
+            d = (dihedral_angles(*moved_p) - dihedral_angles(*moved_m)) / (2 * step_rad)
+            var += (d * per_axis) ** 2
+    return np.sqrt(var)
+
+
+__all__ = ["dihedral_angle_sigma", "dihedral_angles", "dihedral_angles_from_sides", "dihedral_angles_sine_rule",
            "interstellar_angles", "sorted_dihedral_angles", "triple_product"]

@@ -110,3 +110,21 @@ def test_sorted_angles_and_order():
 def test_bad_shape_is_rejected():
     with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
         dihedral_angles(np.zeros(2), np.zeros(3), np.zeros(3))
+
+
+def test_propagated_sigma_matches_monte_carlo():
+    from startrack.identify.dihedral import dihedral_angle_sigma
+    from startrack.render.vectors import perturb_directions
+    rng = np.random.default_rng(6)
+    b = _random_triangles(rng, 4, max_side_rad=0.4)
+    sigma_arcsec = 10.0
+    pred = dihedral_angle_sigma(*b, sigma_arcsec * np.pi / 180 / 3600)
+    assert pred.shape == (4, 3) and np.all(pred > 0)
+    for t in range(4):
+        v = np.stack([b[0][t], b[1][t], b[2][t]])
+        samples = np.array([dihedral_angles(*perturb_directions(v, sigma_arcsec, rng)) for _ in range(3000)])
+        np.testing.assert_allclose(samples.std(axis=0), pred[t], rtol=0.1)
+    # smaller triangles have noisier angles
+    small = [(x - b[0]) * 0.1 + b[0] for x in b]
+    small = [x / np.linalg.norm(x, axis=-1, keepdims=True) for x in small]
+    assert np.all(dihedral_angle_sigma(*small, 1e-5).max(axis=-1) > dihedral_angle_sigma(*b, 1e-5).max(axis=-1))

@@ -77,8 +77,9 @@ def match_triangles(db: TriangleDatabase, angles_sorted_rad, epsilon_rad, max_ke
     db : TriangleDatabase
     angles_sorted_rad : (Q, 3) array_like
         Camera-frame dihedral angles, each row sorted ascending (radians).
-    epsilon_rad : float or (Q,) array_like
-        Tolerance per triangle (radians): box half-width and the Eq. 1 L2 bound.
+    epsilon_rad : float, (Q,) or (Q, 3) array_like
+        Tolerance per triangle, or per sorted angle (radians): box half-width and
+        the Eq. 1 bound (``Σ ((A - A_d) / ε)² < 1``, the paper's L2 < ε for one ε).
     max_keep : int
         How many matching rows to return per query.
 
@@ -92,12 +93,10 @@ def match_triangles(db: TriangleDatabase, angles_sorted_rad, epsilon_rad, max_ke
         Whether each returned row also meets Eq. 1.
     """
     a = np.atleast_2d(np.asarray(angles_sorted_rad, float))
-    eps = np.broadcast_to(np.asarray(epsilon_rad, float), a.shape[:1])
-    if np.any(~np.isfinite(eps)) or np.any(eps <= 0):
-        raise ValueError("epsilon_rad must be finite and > 0")
-    counts, rows = db.ndkv.count_many(a - eps[:, None], a + eps[:, None], max_keep=max_keep)
-    d = db.angles_rad[np.maximum(rows, 0)] - a[:, None, :]
-    within = (rows >= 0) & (np.sqrt(np.sum(d * d, axis=-1)) < eps[:, None])
+    eps = _per_angle(epsilon_rad, a.shape[0])
+    counts, rows = db.ndkv.count_many(a - eps, a + eps, max_keep=max_keep)
+    d = (db.angles_rad[np.maximum(rows, 0)] - a[:, None, :]) / eps[:, None, :]
+    within = (rows >= 0) & (np.sum(d * d, axis=-1) < 1.0)
     return counts, rows, within
 
 
@@ -120,12 +119,14 @@ def match_triangle(db: TriangleDatabase, angles_rad, epsilon_rad: float) -> np.n
 
 
 @numba.njit(cache=True, nogil=True)
-def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
+def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
     """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
 
-    Returns True when the box holds exactly one database triangle, it meets Eq. 1, the camera
-    triangle's handedness is above noise, and exactly one vertex correspondence has both
-    Eq. 1 and the same handedness.
+    ``eps3`` holds the tolerance of the angle at a, b and c. Returns True when the box (each
+    sorted angle ± its tolerance) holds exactly one database triangle, that triangle meets
+    Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
+    triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
+    vertex correspondence meets the same condition with the same handedness.
     """
     va, vb, vc = v[a], v[b], v[c]
     cab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
@@ -133,22 +134,24 @@ def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv
     cbc = vb[0] * vc[0] + vb[1] * vc[1] + vb[2] * vc[2]
     det = (va[0] * (vb[1] * vc[2] - vb[2] * vc[1]) - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
            + va[2] * (vb[0] * vc[1] - vb[1] * vc[0]))
-    # handedness noise: δdet <= ε × longest chord
+    # handedness noise: δdet ≈ (direction noise) × longest chord
     chord = 0.0
     for u, w in ((va, vb), (va, vc), (vb, vc)):
         d2 = (u[0] - w[0]) ** 2 + (u[1] - w[1]) ** 2 + (u[2] - w[2]) ** 2
         if d2 > chord:
             chord = d2
-    if abs(det) <= margin * eps * np.sqrt(chord):
+    if abs(det) <= det_min * np.sqrt(chord):
         return False
     sd = abs(det)
     ang = np.empty(3)
     ang[0] = np.arctan2(sd, cbc - cab * cac)
     ang[1] = np.arctan2(sd, cac - cab * cbc)
     ang[2] = np.arctan2(sd, cab - cac * cbc)
-    srt = np.sort(ang)
-    lo = srt - eps
-    hi = srt + eps
+    idx = np.argsort(ang)
+    srt = ang[idx]
+    es = eps3[idx]
+    lo = srt - es
+    hi = srt + es
     first = np.empty(1, np.int64)
     cnt = _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, first, 1)
     if cnt != 1:
@@ -156,8 +159,8 @@ def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv
     row = first[0]
     l2 = 0.0
     for t in range(3):
-        l2 += (srt[t] - data[row, t]) ** 2
-    if not np.sqrt(l2) < eps:
+        l2 += ((srt[t] - data[row, t]) / es[t]) ** 2
+    if not l2 < 1.0:
         return False
     s0, s1, s2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
     r0, r1, r2 = cat_v[s0], cat_v[s1], cat_v[s2]
@@ -167,9 +170,9 @@ def _unique_triangle(v, a, b, c, eps, margin, data, orders, sdata, kvs, z0s, inv
     for p in range(6):
         cost = 0.0
         for t in range(3):
-            cost += (ang[t] - data[row, _PERMS[p, t]]) ** 2
+            cost += ((ang[t] - data[row, _PERMS[p, t]]) / eps3[t]) ** 2
         same = (det > 0) == (det_db * _PERM_SIGN[p] > 0)
-        if np.sqrt(cost) < eps and same:
+        if cost < 1.0 and same:
             n_valid += 1
             for t in range(3):
                 out[t] = db_stars[row, _PERMS[p, t]]
@@ -198,8 +201,8 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kv
     if table[key, 0] == _NOT_DONE:
         stats[0] += 1
         tmp = np.empty(3, np.int64)
-        eps = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
-        if _unique_triangle(v, x0, x1, x2, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+        eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
+        if _unique_triangle(v, x0, x1, x2, eps3, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
                             db_stars, cat_v, tmp):
             stats[1] += 1
             table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
@@ -302,7 +305,22 @@ def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_s
     return out
 
 
-def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, handedness_margin: float = 10.0) -> np.ndarray:
+def _per_angle(eps, m: int) -> np.ndarray:
+    """Tolerances as a C-contiguous (m, 3) array from a scalar, (m,) (per triangle) or (m, 3) (per angle)."""
+    e = np.asarray(eps, dtype=np.float64)
+    if e.ndim == 1:
+        e = e[:, None]
+    try:
+        e = np.ascontiguousarray(np.broadcast_to(e, (m, 3)))
+    except ValueError:
+        raise ValueError(f"epsilon_rad must be a scalar, (M,) or (M, 3) with M = {m}, got shape {e.shape}") from None
+    if np.any(~np.isfinite(e)) or np.any(e <= 0):
+        raise ValueError("epsilon_rad must be finite and > 0")
+    return e
+
+
+def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, *, sigma_arcsec: float = 10.0,
+                          handedness_margin: float = 30.0) -> np.ndarray:
     """Catalogue rows of the vertices of camera triangles that are unique star triangles.
 
     Parameters
@@ -310,9 +328,9 @@ def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, handedness_margi
     db : TriangleDatabase
     b : (M, 3, 3) array_like
         Camera-frame unit vectors of M triangles (vertex, xyz).
-    epsilon_rad : float or (M,) array_like
-        Tolerance per triangle (box half-width and Eq. 1 bound), radians.
-    handedness_margin : float
+    epsilon_rad : float, (M,) or (M, 3) array_like
+        Tolerance per triangle, or per vertex angle (in the vertex order of ``b``), radians.
+    sigma_arcsec, handedness_margin : float
         See :func:`identify_ndsia`.
 
     Returns
@@ -324,13 +342,11 @@ def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, handedness_margi
     b = np.ascontiguousarray(np.asarray(b, dtype=np.float64))
     if b.ndim != 3 or b.shape[1:] != (3, 3):
         raise ValueError(f"b must be (M, 3, 3) triangle vectors, got shape {b.shape}")
-    eps = np.ascontiguousarray(np.broadcast_to(np.asarray(epsilon_rad, float), b.shape[:1]))
-    if np.any(~np.isfinite(eps)) or np.any(eps <= 0):
-        raise ValueError("epsilon_rad must be finite and > 0")
+    eps = _per_angle(epsilon_rad, b.shape[0])
     k = db.ndkv
-    rows = _unique_many(b, eps, float(handedness_margin), k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h,
-                        k.n_bins, db.stars, np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
-    return rows
+    return _unique_many(b, eps, float(handedness_margin) * sigma_arcsec * ARCSEC, k.data, k.orders, k.sorted_data,
+                        k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
+                        np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
 
 
 class _FrameTriangles:
@@ -342,27 +358,27 @@ class _FrameTriangles:
     A callable tolerance is evaluated up front for every possible triple (``eps_table``).
     """
 
-    def __init__(self, db: TriangleDatabase, vectors: np.ndarray, epsilon: float | EpsilonFn,
-                 handedness_margin: float):
+    def __init__(self, db: TriangleDatabase, vectors: np.ndarray, epsilon: float | EpsilonFn, det_min: float):
         self.db = db
         self.v = np.ascontiguousarray(vectors, dtype=np.float64)
         n = self.n = vectors.shape[0]
-        self.margin = float(handedness_margin)
         self.table = np.full((n ** 3, 3), _NOT_DONE, dtype=np.int32)
         if callable(epsilon):
-            self.eps_table = np.ones(n ** 3)
+            self.eps_table = np.ones((n ** 3, 3))
             if n >= 3:
                 a, b, c = np.array(list(combinations(range(n), 3)), dtype=np.int64).T
                 vec = self.v[np.stack([a, b, c], axis=1)]
-                e = np.asarray(epsilon(vec, dihedral_angles(vec[:, 0], vec[:, 1], vec[:, 2])), float)
-                if e.shape != (a.size,) or np.any(~np.isfinite(e)) or np.any(e <= 0):
-                    raise ValueError("epsilon_rad(b, angles) must return finite positive values, one per triangle")
-                self.eps_table[(a * n + b) * n + c] = e
+                e = epsilon(vec, dihedral_angles(vec[:, 0], vec[:, 1], vec[:, 2]))
+                try:
+                    self.eps_table[(a * n + b) * n + c] = _per_angle(e, a.size)
+                except ValueError as exc:
+                    raise ValueError(f"epsilon_rad(b, angles) must return finite positive tolerances, (M,) or "
+                                     f"(M, 3) for M = {a.size} triangles: {exc}") from None
         else:
-            self.eps_table = np.full(1, float(epsilon))  # one value for every triple
+            self.eps_table = np.full((1, 3), float(epsilon))  # one value for every triple
         self.stats = np.zeros(2, np.int64)  # triangles tested, unique
         k = db.ndkv
-        self.args = (self.v, self.margin, k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins,
+        self.args = (self.v, float(det_min), k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins,
                      db.stars, np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
 
     @property
@@ -394,7 +410,7 @@ class _FrameTriangles:
 
 def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
                    epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
-                   max_residual_deg: float | None = 1.0, handedness_margin: float = 10.0,
+                   max_residual_deg: float | None = 1.0, handedness_margin: float = 30.0,
                    min_separation_rad: float | None = None, max_stars: int | None = 60,
                    max_kernel_triples: int | None = None) -> Identification:
     """Identify observed stars with NDSIA.
@@ -409,15 +425,18 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         1σ centroid error; sets the default tolerance.
     epsilon_rad : float or callable, optional
         Range-search half-width and Eq. 1 bound, radians. Default ``3 σ`` (the
-        paper's rule). A callable ``epsilon_rad(b, angles)`` receives the
-        triangles' vectors (M, 3, 3) and dihedral angles (M, 3) and returns (M,).
+        paper's rule). A callable ``epsilon_rad(b, angles)`` receives every
+        triangle of the frame, vectors (M, 3, 3) and vertex angles (M, 3), and
+        returns a tolerance per triangle (M,) or per vertex angle (M, 3); with
+        per-angle tolerances the box is anisotropic and Eq. 1 becomes
+        ``Σ ((A - A_d) / ε_A)² < 1``.
     fov_rad : float, optional
         Largest allowed separation of two identified stars (final check,
         2.2.5); default ``db.fov_rad``.
     max_residual_deg : float or None
         Post-fit residual bound (see the module notes); ``None`` disables it.
     handedness_margin : float
-        Camera triangles with ``|triple product| <= margin × ε × longest side``
+        Camera triangles with ``|triple product| <= margin × σ × longest chord``
         are not used (their handedness is within noise).
     min_separation_rad : float, optional
         Observations closer than this to another observation are not used and
@@ -483,7 +502,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         return done(Identification.failed(
             METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
 
-    frame = _FrameTriangles(db, v[usable], eps, handedness_margin)
+    frame = _FrameTriangles(db, v[usable], eps, handedness_margin * sigma_arcsec * ARCSEC)
     triples = pattern_shifting_array(usable.size)
     if max_kernel_triples is not None:
         triples = triples[:int(max_kernel_triples)]

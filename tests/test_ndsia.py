@@ -13,6 +13,7 @@ from startrack.identify.triangles import build_triangle_database
 from startrack.render.vectors import observe_vectors
 
 ARCSEC = np.pi / 180 / 3600
+DET_MIN = 30 * 10 * ARCSEC  # identify_ndsia's default handedness margin (30 σ) for σ = 10"
 NOMINAL = Camera.from_mm(50.47, 0.018, 1024, 1024)
 # the paper's tests 1, 3 and 7 (+2 % focal length; OA moved by 2 % of 512 px right and up)
 ACTUAL = {
@@ -65,8 +66,10 @@ def test_epsilon_callable_matches_scalar(db):
     for f in frames:
         a = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC)
         b = identify_ndsia(f.vectors_cam, db, epsilon_rad=lambda vec, ang: np.full(vec.shape[0], 120 * ARCSEC))
-        assert a.status == b.status
+        c = identify_ndsia(f.vectors_cam, db, epsilon_rad=lambda vec, ang: np.full(ang.shape, 120 * ARCSEC))
+        assert a.status == b.status == c.status
         np.testing.assert_array_equal(a.hip, b.hip)
+        np.testing.assert_array_equal(a.hip, c.hip)
 
 
 def test_match_triangle_against_brute_force(db):
@@ -85,6 +88,17 @@ def test_match_triangle_against_brute_force(db):
             assert rows[0, 0] == np.flatnonzero(box)[0] and within[0, 0] == l2[rows[0, 0]]
     with pytest.raises(ValueError, match="epsilon"):
         match_triangle(db, [0.1, 0.2, 0.3], 0.0)
+    # per-angle (anisotropic) tolerances: box per angle and Σ (Δ/ε)² < 1
+    e3 = np.array([[20.0, 60.0, 150.0]]) * ARCSEC
+    for row in rng.integers(0, len(db), 3):
+        qs = np.sort(db.angles_rad[row] + rng.normal(0, 20 * ARCSEC, 3))[None]
+        counts, rows, within = match_triangles(db, qs, e3)
+        box = np.all(np.abs(db.angles_rad - qs) <= e3, axis=1)
+        assert counts[0] == box.sum()
+        if counts[0] == 1:
+            assert within[0, 0] == (np.sum(((db.angles_rad[rows[0, 0]] - qs[0]) / e3[0]) ** 2) < 1)
+    with pytest.raises(ValueError, match="epsilon_rad"):
+        match_triangles(db, np.zeros((2, 3)), np.ones((3, 3)))
 
 
 def _rotated(db, rows, rng):
@@ -106,7 +120,7 @@ def test_vertex_order_near_ties_and_mirror_images(db):
         stars = db.stars[row]
         v = _rotated(db, stars, rng)
         for perm in permutations(range(3)):
-            frame = _FrameTriangles(db, v[list(perm)], eps, 10.0)
+            frame = _FrameTriangles(db, v[list(perm)], eps, DET_MIN)
             got = frame.lookup(np.array([[0, 1, 2]]))[0]
             if got[0] >= 0:
                 n_unique += 1
@@ -118,13 +132,13 @@ def test_vertex_order_near_ties_and_mirror_images(db):
     n_matched = 0
     for row in rng.choice(clear, 200, replace=False):
         v = _rotated(db, db.stars[row], rng)
-        n_matched += _FrameTriangles(db, v, eps, 10.0).lookup(np.array([[0, 1, 2]]))[0, 0] >= 0
-        mirrored = _FrameTriangles(db, v * np.array([-1.0, 1.0, 1.0]), eps, 10.0)
+        n_matched += _FrameTriangles(db, v, eps, DET_MIN).lookup(np.array([[0, 1, 2]]))[0, 0] >= 0
+        mirrored = _FrameTriangles(db, v * np.array([-1.0, 1.0, 1.0]), eps, DET_MIN)
         assert np.all(mirrored.lookup(np.array([[0, 1, 2]])) == -1)
     assert n_matched >= 150
     for row in tied[:100]:
         v = _rotated(db, db.stars[row], rng)
-        got = _FrameTriangles(db, v * np.array([-1.0, 1.0, 1.0]), eps, 10.0).lookup(np.array([[0, 1, 2]]))[0]
+        got = _FrameTriangles(db, v * np.array([-1.0, 1.0, 1.0]), eps, DET_MIN).lookup(np.array([[0, 1, 2]]))[0]
         if got[0] >= 0:
             tie = int(np.argmin(d[row]))  # angles tie..tie+1 are within ε: swapped in the mirror
             swapped = list(range(3))
@@ -136,7 +150,7 @@ def test_vertex_order_near_ties_and_mirror_images(db):
         v = _rotated(db, stars, rng)
         v = v + rng.normal(0, 10 * ARCSEC, v.shape)
         v /= np.linalg.norm(v, axis=1, keepdims=True)
-        got = _FrameTriangles(db, v, eps, 10.0).lookup(np.array([[0, 1, 2], [2, 0, 1]]))
+        got = _FrameTriangles(db, v, eps, DET_MIN).lookup(np.array([[0, 1, 2], [2, 0, 1]]))
         for g, order in zip(got, ([0, 1, 2], [2, 0, 1])):
             assert g[0] < 0 or np.array_equal(g, stars[order])
 
@@ -204,7 +218,7 @@ def test_unique_triangle_stars_agrees_with_frame_lookup(db):
     for f in _frames(db, 1, 4, seed=21):
         n = len(f)
         tri = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n) for c in range(b + 1, n)])[:, [2, 0, 1]]
-        want = _FrameTriangles(db, f.vectors_cam, 120 * ARCSEC, 10.0).lookup(tri)
+        want = _FrameTriangles(db, f.vectors_cam, 120 * ARCSEC, DET_MIN).lookup(tri)
         got = unique_triangle_stars(db, f.vectors_cam[tri], 120 * ARCSEC)
         np.testing.assert_array_equal(got, want)
         truth = f.catalog_rows[tri]

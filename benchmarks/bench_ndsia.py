@@ -13,7 +13,7 @@ core), t_p99 (ms, wall).
 Also the non-dimensional database: triangles, MB, build time (no cache).
 
 Usage: .venv/bin/python benchmarks/run.py ndsia
-       .venv/bin/python benchmarks/bench_ndsia.py --runs 1000 --eps-sigma 3 12
+       .venv/bin/python benchmarks/bench_ndsia.py --runs 1000 --eps-sigma 3 9 12
 """
 from __future__ import annotations
 

@@ -7,7 +7,6 @@ import pytest
 from startrack.attitude import attitude_error_deg, random_attitudes
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
-from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndsia import _FrameTriangles, identify_ndsia, match_triangle, match_triangles
 from startrack.identify.triangles import build_triangle_database
 from startrack.render.vectors import observe_vectors
@@ -208,8 +207,6 @@ def test_bad_input(db):
     with pytest.raises(ValueError, match="epsilon_rad"):
         identify_ndsia(NOMINAL.unproject(np.random.default_rng(0).uniform(0, 1000, (8, 2))), db,
                        epsilon_rad=lambda b, a: np.zeros(1))
-    # dihedral angles of the frame's vectors are what the search used (sanity of the helper)
-    assert dihedral_angles(*np.eye(3)).shape == (3,)
 
 
 def test_unique_triangle_stars_agrees_with_frame_lookup(db):

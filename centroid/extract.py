@@ -672,6 +672,9 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         ti = np.nonzero(trail)[0]
         xw[ti] = cgx[labs_t] - px[ti]
         yw[ti] = cgy[labs_t] - py[ti]
+        # a trail longer than the window: its flux is at least what its component holds
+        flux[ti] = np.maximum(flux[ti], sw[labs_t])
+        snr[ti] = flux[ti] / np.sqrt(noise_term[ti] + (flux[ti] / gain_e_per_adu if gain_e_per_adu else 0.0))
 
     for cond, reason in ((hot, RejectReason.HOT_PIXEL), (sharp & ~hot, RejectReason.SHARP),
                          (extended, RejectReason.EXTENDED), (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT)):

@@ -168,7 +168,7 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
 def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog_vectors_of: Callable,
                    pyramid_db, nd_db, sigma_arcsec: float, improved: bool = True,
                    focal_uncertainty: float = 0.03, oa_uncertainty_px: float | None = None,
-                   pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None) -> Identification:
+                   verify_catalog=None, pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
     ``pyramid_db`` and ``nd_db`` may be databases or zero-argument callables that
@@ -176,7 +176,8 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     database). With ``improved=False`` NDSIA is the paper's (one ε = 3σ, unique
     triangles); with ``improved=True`` it is :func:`~startrack.identify.robust.identify_ndsia_robust`
     (per-triangle tolerances from σ, ``focal_uncertainty`` (fraction) and
-    ``oa_uncertainty_px``, hypotheses verified on the frame), followed by the
+    ``oa_uncertainty_px``, hypotheses verified on the frame against
+    ``verify_catalog``, default the triangle database's stars), followed by the
     in-frame camera fit and a second Pyramid pass. The result's ``method`` names
     what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
     ``info["chain"]`` lists what was tried, with reasons.
@@ -198,7 +199,8 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     if improved:
         oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
         res = identify_ndsia_robust(v, _get(nd_db), sigma_arcsec=sigma_arcsec, focal_fraction=focal_uncertainty,
-                                    oa_offset_rad=oa_px / camera.focal_length_px, **(ndsia_kwargs or {}))
+                                    oa_offset_rad=oa_px / camera.focal_length_px, verify_catalog=verify_catalog,
+                                    **(ndsia_kwargs or {}))
     else:
         res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
     tried.append((res.method, res.status, res.reason))

@@ -7,10 +7,10 @@ hundreds of arcseconds for a few-degree side) a triangle usually matches a
 handful of database triangles. Instead of discarding such triangles, this
 variant treats every match as a hypothesis and verifies it on the whole frame:
 
-1. Kernel triangles in pattern-shifting order; sorted dihedral angles; an
-   orthogonal range search (n-dimensional k-vector) with the per-triangle
-   tolerance from the centroid noise and the stated focal-length and
-   optical-axis uncertainty.
+1. All kernel triangles of the brightest stars, each with its sorted dihedral
+   angles and its tolerance from the centroid noise and the stated
+   focal-length and optical-axis uncertainty; tried most discriminating first
+   (smallest n-dimensional k-vector window), by orthogonal range search.
 2. Per candidate: the vertex correspondence from the sorted angles (both
    orders where two angles are within the tolerance), the handedness (triple
    product sign) check, the focal scale from the ratio of the sides (rejected
@@ -57,10 +57,11 @@ def _from_tangent(t):
 class _Verifier:
     """Predicts catalogue stars for a hypothesis and matches them to the observations."""
 
-    def __init__(self, db, t_obs, fov_rad: float, sigma_rad: float, min_matches: int, min_match_fraction: float,
-                 focal_fraction: float, oa_rad: float, n_sigma: float):
+    def __init__(self, db, catalog, t_obs, fov_rad: float, sigma_rad: float, min_matches: int,
+                 min_match_fraction: float, focal_fraction: float, oa_rad: float, n_sigma: float):
         self.db = db
-        self.r = db.catalog.vectors_icrs
+        self.r_db = db.catalog.vectors_icrs
+        self.r = catalog.vectors_icrs
         self.t_obs = t_obs
         self.tree = cKDTree(t_obs)
         self.cos_fov = np.cos(min(fov_rad * 0.75, np.pi / 2 - 1e-3))
@@ -103,7 +104,7 @@ class _Verifier:
         """Full verification of the hypothesis obs3 -> rows3; returns (obs, rows, R, scale) or None."""
         t3 = self.t_obs[obs3]
         v3 = _from_tangent(t3)
-        r3 = self.r[rows3]
+        r3 = self.r_db[rows3]
         ang_o = np.arccos(np.clip(np.sum(v3[[0, 0, 1]] * v3[[1, 2, 2]], axis=1), -1, 1))
         ang_c = np.arccos(np.clip(np.sum(r3[[0, 0, 1]] * r3[[1, 2, 2]], axis=1), -1, 1))
         scale = float(np.sum(ang_o) / np.sum(ang_c))  # ≈ f_true / f_nominal
@@ -123,9 +124,17 @@ class _Verifier:
             obs, rows, n_pred = self._match(R, scale, tol)
             if obs.size < self.min_matches:
                 return None
-        if obs.size < self.min_fraction * n_pred or abs(scale - 1) > self.focal_fraction * 1.5 + 1e-3:
+        # predicted stars fainter than the observations given cannot all be seen
+        if obs.size < self.min_fraction * min(n_pred, len(self.t_obs)) or \
+                abs(scale - 1) > self.focal_fraction * 1.5 + 1e-3:
             return None
         return obs, rows, R, scale
+
+
+def _sides(b):
+    """Interstellar angles (M, 3) of triangles (M, 3, 3): sides 0-1, 0-2, 1-2."""
+    d = np.stack([np.sum(b[:, 0] * b[:, 1], -1), np.sum(b[:, 0] * b[:, 2], -1), np.sum(b[:, 1] * b[:, 2], -1)], -1)
+    return np.arccos(np.clip(d, -1.0, 1.0))
 
 
 def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
@@ -144,8 +153,8 @@ def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
 def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_fraction: float = 0.03,
                           oa_offset_rad: float = 0.0, n_sigma: float = 3.0, max_stars: int = 16,
                           min_matches: int = 5, min_match_fraction: float = 0.5,
-                          max_candidates: int = 64, max_triangles: int | None = 400,
-                          batch: int = 48) -> Identification:
+                          max_candidates: int = 20000, max_triangles: int | None = 400,
+                          batch: int = 48, max_window: int = 300_000, verify_catalog=None) -> Identification:
     """Identify observed stars by NDSIA hypotheses verified on the whole frame.
 
     Parameters
@@ -173,9 +182,16 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     max_candidates : int
         Database matches per kernel triangle beyond which the triangle is skipped.
     max_triangles : int or None
-        Kernel triangles tried at most.
+        Kernel triangles tried at most (the most discriminating ones: see the code).
     batch : int
         Kernel triangles searched per vectorised step.
+    max_window : int
+        Kernel triangles whose smallest k-vector window (rows scanned) exceeds this
+        are not searched: too slow and too ambiguous.
+    verify_catalog : Catalog, optional
+        Stars predicted and matched in the verification (default the database's own).
+        A deeper catalogue than the triangle database's helps sparse fields: the
+        triangles need only three database stars, the verification counts them all.
     """
     t_start = time.perf_counter()
     v = np.asarray(vectors_cam, float)
@@ -190,27 +206,37 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     t_obs = _tangent(v)
     sig = sigma_arcsec * ARCSEC
     eps_fn = propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma)
-    ver = _Verifier(db, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction, oa_offset_rad,
-                    n_sigma)
+    vcat = db.catalog if verify_catalog is None else verify_catalog
+    ver = _Verifier(db, vcat, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction,
+                    oa_offset_rad, n_sigma)
     triples = pattern_shifting_array(min(n, max_stars))
+    # every kernel triangle's angles and tolerance at once; then the most discriminating
+    # first: the smallest per-dimension window of the n-dimensional k-vector (an O(1)
+    # upper bound of the candidates), so wide, well-measured triangles lead and tiny
+    # ones, which match thousands of database triangles, come last or not at all
+    b_all = v[triples]
+    ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
+    order_all = np.argsort(ang_all, axis=1)
+    a_all = np.take_along_axis(ang_all, order_all, axis=1)
+    eps_all = eps_fn(b_all, ang_all)
+    window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
+    rank = np.argsort(window, kind="stable")
+    rank = rank[window[rank] <= max_window]
     if max_triangles is not None:
-        triples = triples[:max_triangles]
+        rank = rank[:max_triangles]
     tried = hyps = 0
     # growing batches: the first few kernel triangles usually succeed, so search them alone first
     starts = [0]
     size = 4
-    while starts[-1] < len(triples):
+    while starts[-1] < len(rank):
         starts.append(starts[-1] + size)
         size = min(2 * size, batch)
     for s, e in zip(starts[:-1], starts[1:]):
-        tri = triples[s:e]
-        b = v[tri]
-        ang = dihedral_angles(b[:, 0], b[:, 1], b[:, 2])
-        order = np.argsort(ang, axis=1)
-        a_sorted = np.take_along_axis(ang, order, axis=1)
-        eps = eps_fn(b, ang)
+        sel = rank[s:e]
+        tri = triples[sel]
+        a_sorted, eps = a_all[sel], eps_all[sel]
         offsets, rows = db.ndkv.query_many(a_sorted - eps[:, None], a_sorted + eps[:, None])
-        triple_obs = np.take_along_axis(tri, order, axis=1)
+        triple_obs = np.take_along_axis(tri, order_all[sel], axis=1)
         for q in range(len(tri)):
             tried += 1
             cand = rows[offsets[q]:offsets[q + 1]]
@@ -225,29 +251,43 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
                 perms.append(np.array([1, 0, 2]))
             if gaps[1] < 2 * eps[q]:
                 perms.append(np.array([0, 2, 1]))
-            for row in cand:
+            # vectorised pre-checks of every candidate: handedness and one common scale
+            rr_all = db.catalog.vectors_icrs[db.stars[cand]]  # (C, 3, 3)
+            det_cat = np.linalg.det(rr_all) > 0
+            cat_sides = _sides(rr_all)
+            hyp_rows, hyp_perm = [], []
+            for pi, p in enumerate(perms):
+                obs3 = triple_obs[q][p]
+                if not np.any(det_cat == (np.linalg.det(v[obs3]) > 0)):
+                    continue
+                obs_sides = _sides(v[obs3][None])[0]
+                ratio = obs_sides / np.maximum(cat_sides, 1e-12)
+                tol_r = n_sigma * sig * np.sqrt(2) / np.maximum(cat_sides, 1e-9)
+                keep = (det_cat == (np.linalg.det(v[obs3]) > 0)) \
+                    & np.all(np.abs(ratio - 1) <= focal_fraction + tol_r, axis=1) \
+                    & (np.ptp(ratio, axis=1) <= 2 * np.max(tol_r, axis=1) + 0.1 * focal_fraction)
+                hyp_rows.append(cand[keep])
+                hyp_perm.append(np.full(int(keep.sum()), pi))
+            if not hyp_rows:
+                continue
+            for row, pi in zip(np.concatenate(hyp_rows), np.concatenate(hyp_perm)):
                 stars = db.stars[row]
-                rr = db.catalog.vectors_icrs[stars]
-                tp_cat = np.linalg.det(rr)
-                for p in perms:
-                    obs3 = triple_obs[q][p]
-                    if (np.linalg.det(v[obs3]) > 0) != (tp_cat > 0):  # mirror image
-                        continue
-                    hyps += 1
-                    out = ver.verify(obs3, stars)
-                    if out is None:
-                        continue
-                    obs, crow, R, scale = out
-                    hip = np.full(n, -1, dtype=np.int64)
-                    hip[obs] = db.catalog.hip[crow]
-                    vv = _from_tangent(t_obs[obs] / scale)
-                    res = angular_residuals_arcsec(R, vv, db.catalog.vectors_icrs[crow])
-                    dt = (time.perf_counter() - t_start) * 1e3
-                    return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
-                                          residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))),
-                                          timings_ms={"total": dt},
-                                          info={"focal_scale": scale, "kernel": obs3.tolist(),
-                                                "triangles_tried": tried, "hypotheses": hyps})
+                obs3 = triple_obs[q][perms[pi]]
+                hyps += 1
+                out = ver.verify(obs3, stars)
+                if out is None:
+                    continue
+                obs, crow, R, scale = out
+                hip = np.full(n, -1, dtype=np.int64)
+                hip[obs] = vcat.hip[crow]
+                vv = _from_tangent(t_obs[obs] / scale)
+                res = angular_residuals_arcsec(R, vv, vcat.vectors_icrs[crow])
+                dt = (time.perf_counter() - t_start) * 1e3
+                return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
+                                      residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))),
+                                      timings_ms={"total": dt},
+                                      info={"focal_scale": scale, "kernel": obs3.tolist(),
+                                            "triangles_tried": tried, "hypotheses": hyps})
     dt = (time.perf_counter() - t_start) * 1e3
     return Identification.failed("ndsia-robust", n, f"no verified hypothesis in {tried} kernel triangles "
                                  f"({hyps} hypotheses)", timings_ms={"total": dt},

@@ -49,7 +49,10 @@ class SolverConfig:
     sigma_arcsec : float or None
         1σ direction error assumed by the range searches (ε = 3σ); default from the plate scale.
     mag_limit : float or None
-        Catalogue magnitude limit of the databases; default from the FOV.
+        Catalogue magnitude limit of the Pyramid database; default: ~22 stars per FOV.
+    nd_mag_limit : float or None
+        Magnitude limit of the non-dimensional (triangle) database; default ``mag_limit``
+        when that is given, else ~12 stars per FOV (the database grows with its square).
     max_stars : int
         Brightest centroids passed to identification.
     improved : bool
@@ -73,6 +76,7 @@ class SolverConfig:
     method: str = "auto"
     sigma_arcsec: float | None = None
     mag_limit: float | None = None
+    nd_mag_limit: float | None = None
     max_stars: int = 30
     improved: bool = True
     focal_uncertainty: float = 0.03
@@ -131,6 +135,12 @@ class Solver:
         self.config = config or SolverConfig()
         cfg = self.config
         self.mag_limit = cfg.mag_limit if cfg.mag_limit is not None else default_mag_limit(camera)
+        if cfg.nd_mag_limit is not None:
+            self.nd_mag_limit = min(cfg.nd_mag_limit, self.mag_limit)
+        elif cfg.mag_limit is not None:
+            self.nd_mag_limit = self.mag_limit
+        else:  # triangles grow as (stars per FOV)²: keep the non-dimensional database smaller
+            self.nd_mag_limit = min(default_mag_limit(camera, stars_per_fov=12.0), self.mag_limit)
         self.sigma_arcsec = cfg.sigma_arcsec if cfg.sigma_arcsec is not None else default_sigma_arcsec(camera)
         self.catalog = load_catalog(self.mag_limit, cfg.epoch_jyear)
         self.match_catalog = load_catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
@@ -151,7 +161,9 @@ class Solver:
     def nd_db(self):
         if self._nd_db is None:
             from startrack.identify.triangles import build_triangle_database
-            self._nd_db = build_triangle_database(self.catalog, np.radians(self.fov_deg["diagonal"]))
+            cat = self.catalog if self.nd_mag_limit >= self.mag_limit else self.catalog.subset(
+                self.catalog.mag <= self.nd_mag_limit)
+            self._nd_db = build_triangle_database(cat, np.radians(self.fov_deg["diagonal"]))
         return self._nd_db
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
@@ -174,7 +186,7 @@ class Solver:
                               pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
                               sigma_arcsec=self.sigma_arcsec, improved=self.config.improved,
                               focal_uncertainty=self.config.focal_uncertainty,
-                              oa_uncertainty_px=self.config.oa_uncertainty_px)
+                              oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog)
 
     def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
         """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``)."""
@@ -242,15 +254,7 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
 
     from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
     from startrack.render.vectors import stars_in_view
-    fit = ident.info.get("camera_fit") or {}
-    cam = camera
-    if "focal_length_px" in fit:
-        intr = np.array(camera.intrinsics, float)
-        scale = fit["focal_length_px"] / camera.focal_length_px
-        intr[0] *= scale
-        intr[1] *= scale
-        intr[2], intr[3] = fit["cx_px"], fit["cy_px"]
-        cam = camera.with_intrinsics(intr)
+    cam = solved_camera(camera, ident)
     q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
     v_obs = cam.unproject(q)
     base = ident.hip >= 0
@@ -297,6 +301,19 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
     ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
 
 
+def solved_camera(camera: Camera, ident) -> Camera:
+    """The camera an identification's attitude refers to: ``camera``, or its in-frame fit when one was made."""
+    fit = ident.info.get("camera_fit") or {}
+    if "focal_length_px" not in fit:
+        return camera
+    intr = np.array(camera.intrinsics, float)
+    scale = fit["focal_length_px"] / camera.focal_length_px
+    intr[0] *= scale
+    intr[1] *= scale
+    intr[2], intr[3] = fit["cx_px"], fit["cy_px"]
+    return camera.with_intrinsics(intr)
+
+
 def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
     order = np.argsort(catalog.hip)
     pos = order[np.searchsorted(catalog.hip, np.asarray(hip, np.int64), sorter=order)]
@@ -335,8 +352,14 @@ def frame_result_to_dict(res: FrameResult) -> dict:
     if ident is not None and ident.ok:
         R = ident.R_cam_icrs
         ra, dec, roll = radec_roll_from_R(R)
+        cam = solved_camera(res.camera, ident)
+        from startrack.catalog import vectors_to_radec
+        centre = np.asarray(R).T @ cam.unproject(np.array(cam.center_px))
+        cra, cdec = vectors_to_radec(centre)
         d["attitude"] = {"R_cam_icrs": np.asarray(R).tolist(), "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
-                         "ra_deg": ra, "dec_deg": dec, "roll_deg": roll}
+                         "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
+                         "center_ra_deg": float(np.degrees(cra)), "center_dec_deg": float(np.degrees(cdec)),
+                         "fov_deg": cam.fov_deg()["horizontal"]}
         d["residual_rms_arcsec"] = float(ident.residual_rms_arcsec)
         if "camera_fit" in ident.info:
             d["camera_fit"] = ident.info["camera_fit"]

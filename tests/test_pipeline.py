@@ -62,7 +62,7 @@ def test_identify_cli_on_simulate_folder_and_centroid_list(tmp_path, capsys):
     assert [d["image"] for d in data] == imgs
     for d in data:
         assert d["status"] == "identified" and d["method"] == "pyramid"
-        assert set(d["attitude"]) == {"R_cam_icrs", "quaternion_wxyz", "ra_deg", "dec_deg", "roll_deg"}
+        assert {"R_cam_icrs", "quaternion_wxyz", "ra_deg", "dec_deg", "roll_deg"} <= set(d["attitude"])
         truth = json.loads((out / (d["image"].rsplit("/", 1)[1][:-4] + ".json")).read_text())
         assert abs(d["attitude"]["ra_deg"] - truth["ra_deg"]) * np.cos(np.radians(truth["dec_deg"])) < 0.01
         assert all({"x", "y", "flux", "hip"} <= set(s) for s in d["stars"])

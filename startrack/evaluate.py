@@ -13,10 +13,13 @@ level see the same sky in run ``(test, run)``. Then
   centroided once (:func:`startrack.centroid.extract_centroids`) and every
   algorithm, and every installed peer, gets the same centroids.
 
-Algorithms (:data:`ALGORITHMS`): ``pyramid`` (strict Pyramid), ``ndsia`` (NDSIA
-with the paper's rule, no in-frame camera fit) and ``auto`` (Pyramid, then NDSIA,
-then the in-frame camera fit and Pyramid again: the improved chain). Each uses
-the scene's assumed σ (``[identify]``) for its range searches (ε = 3σ).
+Algorithms (:data:`ALGORITHMS`): ``pyramid`` (strict Pyramid, this project's
+post-fit checks), ``pyramid-paper`` (Pyramid with the paper's checks only: no
+post-fit residual, focal-scale or presence checks, four stars suffice),
+``ndsia`` (NDSIA with the paper's rule, no in-frame camera fit) and ``auto``
+(Pyramid, then NDSIA, then the in-frame camera fit and Pyramid again: the
+improved chain). Each uses the scene's assumed σ (``[identify]``) for its range
+searches (ε = 3σ).
 
 Metrics per (level, test, algorithm), see :func:`summarize`:
 
@@ -55,8 +58,16 @@ from startrack.attitude import attitude_error_deg, random_attitudes
 LEVELS = ("vectors", "images")
 LEVEL_LABELS = {"vectors": "vector level", "images": "image level"}
 #: our algorithm names -> (Solver method, improved)
-ALGORITHMS = {"pyramid": ("pyramid", False), "ndsia": ("ndsia", False), "auto": ("auto", True)}
-ALGORITHM_LABELS = {"pyramid": "Pyramid", "ndsia": "NDSIA (paper)", "auto": "auto (improved chain)"}
+ALGORITHMS = {"pyramid": ("pyramid", False), "pyramid-paper": ("pyramid", False), "ndsia": ("ndsia", False),
+              "auto": ("auto", True)}
+DEFAULT_ALGORITHMS = ("pyramid", "pyramid-paper", "ndsia", "auto")
+ALGORITHM_LABELS = {"pyramid": "Pyramid", "pyramid-paper": "Pyramid (paper's checks)", "ndsia": "NDSIA (paper)",
+                    "auto": "auto (improved chain)"}
+#: ``identify_pyramid`` options of "pyramid-paper": the paper's Pyramid, without this project's extra
+#: checks (post-fit residual, focal scale, predicted stars present, a fifth star, close doubles)
+PAPER_PYRAMID_CHECKS = dict(max_residual_sigma=1e9, max_rms_sigma=1e9, max_scale_sigma=None,
+                            min_present_fraction=0.0, min_identified=4, double_sigma=0.0)
+PYRAMIDS = ("pyramid", "pyramid-paper")
 #: image-level peers, run when their package is installed
 PEERS = ("cedar-fov", "cedar-nofov", "tetra3rs")
 PEER_LABELS = {"cedar-fov": "cedar-solve (FOV estimate)", "cedar-nofov": "cedar-solve (no FOV estimate)",
@@ -99,7 +110,7 @@ class EvalConfig:
     seed : int
         Run ``(test, run)`` draws from ``numpy.random.default_rng([seed, test, run])``.
     sweep_test : int or None
-        Test whose frames the Table 4 sweep re-runs with Pyramid (None: no sweep).
+        Test whose frames the Table 4 sweep re-runs with each selected Pyramid (None: no sweep).
     sweep_sigmas_arcsec : tuple of float
         σ values Pyramid assumes in the sweep.
     peers : bool
@@ -114,7 +125,7 @@ class EvalConfig:
 
     runs: int = 1000
     levels: tuple = ("vectors",)
-    algorithms: tuple = ("pyramid", "ndsia", "auto")
+    algorithms: tuple = DEFAULT_ALGORITHMS
     seed: int = 0
     sweep_test: int | None = PAPER_SWEEP_TEST
     sweep_sigmas_arcsec: tuple = SWEEP_SIGMAS_ARCSEC
@@ -256,6 +267,8 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
     """The cached :class:`startrack.pipeline.Solver` of ``scene`` for ``algorithm`` (in this process)."""
     from startrack.pipeline import Solver, SolverConfig
     sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)
+    if algorithm == "pyramid-paper":
+        algorithm = "pyramid"  # the same solver; identify_with applies the paper's checks
     key = ("solver", scene.source, scene.name, algorithm, sigma, bool(extend))
     if key not in _STATE:
         method, improved = ALGORITHMS[algorithm]
@@ -265,6 +278,34 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
         _share_databases(s)
         _STATE[key] = s
     return _STATE[key]
+
+
+def identify_with(algorithm: str, solver, vectors_cam):
+    """Identify unit vectors with ``algorithm`` using ``solver`` (from :func:`solver_for`)."""
+    if algorithm == "pyramid-paper":
+        from startrack.identify.pyramid import identify_pyramid
+        return identify_pyramid(vectors_cam, solver.pyramid_db, sigma_arcsec=solver.sigma_arcsec,
+                                **PAPER_PYRAMID_CHECKS)
+    return solver.identify_vectors(vectors_cam)
+
+
+def _identify_pixels(algorithm: str, solver, x, y, flux):
+    """Identify centroids (brightest first): ``(x, y, Identification)`` aligned with the returned x, y."""
+    if algorithm == "pyramid-paper":
+        n = min(x.size, solver.config.max_stars)
+        ident = identify_with(algorithm, solver, solver.camera.unproject(np.column_stack([x[:n], y[:n]])))
+        ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, np.int64)])
+        return x, y, ident
+    res = solver.identify_centroids(x, y, flux)
+    return res.x_px, res.y_px, res.identification
+
+
+def _jobs(case: TestCase, config: EvalConfig) -> list[tuple]:
+    """(algorithm, assumed σ or None, table) of one run: Table 3's algorithms, then Table 4's sweep."""
+    jobs = [(a, None, "3") for a in config.algorithms]
+    if config.sweep_test == case.number:
+        jobs += [(p, s, "4") for p in PYRAMIDS if p in config.algorithms for s in config.sweep_sigmas_arcsec]
+    return jobs
 
 
 def _scene_parts(scene) -> dict:
@@ -376,15 +417,12 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     obs = observe_scene_vectors(scene, R_true, rng, catalog=parts["catalog"], nominal=parts["nominal"],
                                 actual=parts["actual"])
     out = []
-    jobs = [(a, None, "3") for a in config.algorithms]
-    if config.sweep_test == case.number and "pyramid" in config.algorithms:
-        jobs += [("pyramid", s, "4") for s in config.sweep_sigmas_arcsec]
-    for alg, sigma, table in jobs:
+    for alg, sigma, table in _jobs(case, config):
         solver = solver_for(scene, alg, sigma)
         n = min(len(obs), solver.config.max_stars)
         v, truth = obs.vectors_cam[:n], obs.hip[:n]
         t0 = time.perf_counter()
-        ident, error = _guarded(lambda: solver.identify_vectors(v), alg, n)
+        ident, error = _guarded(lambda: identify_with(alg, solver, v), alg, n)
         dt = (time.perf_counter() - t0) * 1e3
         hip = ident.hip if ident.ok else np.full(n, -1)
         idm = hip >= 0
@@ -431,17 +469,14 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     n_true = sum(1 for s in frame.truth["stars"] if s["mag"] <= scene.catalog.mag_limit)
     common = {"n_centroids": int(x.size), "centroid_ms": centroid_ms}
     out = []
-    jobs = [(a, None, "3") for a in config.algorithms]
-    if config.sweep_test == case.number and "pyramid" in config.algorithms:
-        jobs += [("pyramid", s, "4") for s in config.sweep_sigmas_arcsec]
-    for alg, sigma, table in jobs:
+    for alg, sigma, table in _jobs(case, config):
         solver = solver_for(scene, alg, sigma, extend=config.extend)
         t1 = time.perf_counter()
-        res, error = _guarded(lambda: solver.identify_centroids(x, y, flux), alg, x.size)
+        res, error = _guarded(lambda: _identify_pixels(alg, solver, x, y, flux), alg, x.size)
         dt = (time.perf_counter() - t1) * 1e3
-        ident = res if error else res.identification
-        hip = ident.hip if ident.ok else np.full(x.size, -1)
-        sc = _score(x if error else res.x_px, y if error else res.y_px, hip, frame.truth)
+        rx, ry, ident = (x, y, res) if error else res
+        hip = ident.hip if ident.ok else np.full(rx.size, -1)
+        sc = _score(rx, ry, hip, frame.truth)
         out.append(_record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
                            sc["identified"], sc["correct"], sc["wrong"], dt,
                            method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
@@ -572,7 +607,7 @@ def _warm(config: EvalConfig, cases) -> None:
                 obs = observe_scene_vectors(case.scene, random_attitudes(rng, 1)[0], rng,
                                             catalog=parts["catalog"], nominal=parts["nominal"],
                                             actual=parts["actual"])
-                s.identify_vectors(obs.vectors_cam[:s.config.max_stars])
+                identify_with(alg, s, obs.vectors_cam[:s.config.max_stars])
 
 
 def _worker_init(config: EvalConfig, cases) -> None:
@@ -695,9 +730,10 @@ def summarize(records) -> list[dict]:
                "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
                "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan")}
         paper = None
-        if table == "3" and test in PAPER_TABLE3 and alg in PAPER_TABLE3[test]:
-            paper = PAPER_TABLE3[test][alg]
-        elif table == "4" and sigma in PAPER_TABLE4 and test == PAPER_SWEEP_TEST:
+        key = "pyramid" if alg in PYRAMIDS else alg
+        if table == "3" and test in PAPER_TABLE3 and key in PAPER_TABLE3[test]:
+            paper = PAPER_TABLE3[test][key]
+        elif table == "4" and sigma in PAPER_TABLE4 and test == PAPER_SWEEP_TEST and alg in PYRAMIDS:
             paper = PAPER_TABLE4[sigma]
         row["paper"] = None if paper is None else {"n_id_pct": paper[0], "n_lt3_pct": paper[1],
                                                    "t_avg_ms": paper[2]}
@@ -855,7 +891,9 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
     L += ["Tests (scene files):", ""]
     for t in result.tests:
         L.append(f"- Test {t['number']}: {t['description'] or t['name']} (`{t['source']}`)")
-    L += ["", "Algorithms: **Pyramid** (strict, with this project's post-fit checks); **NDSIA (paper)**: "
+    L += ["", "Algorithms: **Pyramid** (strict, with this project's post-fit checks); **Pyramid (paper's checks)**: "
+          "the same search without those checks (no post-fit residual, focal-scale or predicted-star checks; "
+          "four stars suffice), as the paper's Pyramid; **NDSIA (paper)**: "
           "the Non-Dimensional Star-ID with the paper's rule; **auto**: Pyramid, then NDSIA, then an in-frame "
           "focal-length/optical-axis fit and Pyramid again (beyond the paper). Range searches use ε = 3σ with the "
           "scene's assumed σ.", "",
@@ -896,11 +934,12 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
                   "Only the σ that Pyramid's range searches assume changes (ε = 3σ); the frames, and their true "
                   "centroid noise, are Test "
                   f"{tnum}'s.", "",
-                  "| σ assumed ″ | n_id % (paper) | n_<3° % (paper) | t_avg ms (paper) | precision % | wrong ids | "
-                  "runs with a wrong id | att. err. median ″ |", "|---|---|---|---|---|---|---|---|"]
+                  "| algorithm | σ assumed ″ | n_id % (paper) | n_<3° % (paper) | t_avg ms (paper) | precision % | "
+                  "wrong ids | runs with a wrong id | att. err. median ″ |", "|---|---|---|---|---|---|---|---|---|"]
             for row in sweep:
                 p = row["paper"] or {}
-                L.append(f"| {row['sigma_arcsec']:g} | {_ours_paper(row['n_id_pct'], p.get('n_id_pct'))} | "
+                L.append(f"| {ALGORITHM_LABELS[row['algorithm']]} | {row['sigma_arcsec']:g} | "
+                         f"{_ours_paper(row['n_id_pct'], p.get('n_id_pct'))} | "
                          f"{_ours_paper(row['n_lt3_pct'], p.get('n_lt3_pct'), 1, 3)} | "
                          f"{_ours_paper(row['t_avg_ms'], p.get('t_avg_ms'), 3)} | {_f(row['precision_pct'], 2)} | "
                          f"{row['wrong_ids']} | {row['runs_with_wrong']} | "

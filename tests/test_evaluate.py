@@ -25,7 +25,7 @@ def _no_timing(rows):
 def small_run():
     """Tests 1 and 6, 8 runs, Pyramid + NDSIA at the vector level, with the Table 4 sweep."""
     cases = ev.discover_tests(PAPER_DIR, "1,6")
-    cfg = ev.EvalConfig(runs=8, algorithms=("pyramid", "ndsia"), seed=3)
+    cfg = ev.EvalConfig(runs=8, algorithms=("pyramid", "pyramid-paper", "ndsia"), seed=3)
     return cases, cfg, ev.evaluate(cases, cfg, workers=1, progress=False)
 
 
@@ -81,7 +81,8 @@ def test_cli_bad_input_exit_code(tmp_path, capsys):
 def test_table_shape_and_sane_values(small_run):
     _, cfg, res = small_run
     t3 = res.rows(level="vectors", table="3")
-    assert [(r["test"], r["algorithm"]) for r in t3] == [(1, "pyramid"), (1, "ndsia"), (6, "pyramid"), (6, "ndsia")]
+    assert [(r["test"], r["algorithm"]) for r in t3] == [(t, a) for t in (1, 6)
+                                                         for a in ("pyramid", "pyramid-paper", "ndsia")]
     assert all(r["runs"] == cfg.runs for r in res.summary)
     p1 = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
     # Test 1 is the nominal camera: Pyramid identifies (nearly) every run, every one correctly
@@ -96,10 +97,19 @@ def test_table_shape_and_sane_values(small_run):
         assert r["t_avg_ms"] > 0
     # Table 4: the sweep's σ = 10" row is Test 6's Pyramid row (same frames, same σ), as in the paper
     t4 = res.rows(level="vectors", table="4")
-    assert [r["sigma_arcsec"] for r in t4] == list(ev.SWEEP_SIGMAS_ARCSEC)
+    assert [(r["algorithm"], r["sigma_arcsec"]) for r in t4] == [(a, s) for a in ("pyramid", "pyramid-paper")
+                                                                for s in ev.SWEEP_SIGMAS_ARCSEC]
     assert all(r["test"] == 6 for r in t4)
+    # the paper's Pyramid only drops checks: wherever strict Pyramid completes, it completes too
+    by_run = {}
+    for r in res.records:
+        if r["algorithm"] in ev.PYRAMIDS:
+            by_run.setdefault((r["table"], r["test"], r["run"], r["sigma_arcsec"]), {})[r["algorithm"]] = r["ok"]
+    assert all(v["pyramid-paper"] for v in by_run.values() if v["pyramid"])
+    assert sum(v["pyramid-paper"] for v in by_run.values()) > 0
     keys = ("run", "ok", "attitude_error_arcsec", "n_identified", "n_correct", "n_wrong")
-    sweep10 = [{k: r[k] for k in keys} for r in res.records if r["table"] == "4" and r["sigma_arcsec"] == 10.0]
+    sweep10 = [{k: r[k] for k in keys} for r in res.records
+               if r["table"] == "4" and r["sigma_arcsec"] == 10.0 and r["algorithm"] == "pyramid"]
     test6 = [{k: r[k] for k in keys} for r in res.records
              if r["table"] == "3" and r["test"] == 6 and r["algorithm"] == "pyramid"]
     assert sweep10 == test6 and len(test6) == cfg.runs
@@ -146,7 +156,8 @@ def test_report_files(small_run, tmp_path):
     assert "(41.7)" in md and "(84.2)" in md  # the paper's values beside ours
     assert "Reproduce with: `startrack evaluate scenes/paper/ --runs 8`" in md
     names = {p.name for p in paths["figures"]}
-    assert {"fig_test1_pyramid.png", "fig_test1_ndsia.png", "fig_test6_pyramid.png"} <= names
+    assert {"fig_test1_pyramid.png", "fig_test1_pyramid-paper.png", "fig_test1_ndsia.png",
+            "fig_test6_pyramid.png"} <= names
     for p in paths["figures"]:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({p.name})" in md

@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "evaluate", help="run the paper's Monte-Carlo tests and write Tables 3/4, histograms and JSON",
         description="Run every test scene of a folder (e.g. scenes/paper/: the paper's Tests 1-8) --runs times "
-                    "with uniform random attitudes, identify with Pyramid, NDSIA (paper's rule) and the improved "
-                    "auto chain, and write OUT/results.md (Table 3 and Table 4 layouts beside the paper's values, "
+                    "with uniform random attitudes, identify with Pyramid (strict and with the paper's checks), NDSIA "
+                    "(paper's rule) and the improved auto chain, and write OUT/results.md (Table 3 and Table 4 layouts beside the paper's values, "
                     "per-star precision/recall, attitude errors), OUT/results.json (every number) and attitude-"
                     "error histograms OUT/fig_test<N>_<algorithm>.png. Results depend only on --seed, not on "
                     "--workers.")
@@ -24,12 +24,13 @@ def add_parser(sub) -> None:
                    help="vectors: the paper's Eq. 2-3 model (default); images: render, centroid, identify "
                         "(and run the installed peers); both")
     p.add_argument("--tests", metavar="LIST", help="test numbers to run, e.g. 1,3,7 or 1-4 (default all)")
-    p.add_argument("--algorithms", default="pyramid,ndsia,auto", metavar="LIST",
-                   help="comma-separated, among pyramid, ndsia, auto (default all three)")
+    p.add_argument("--algorithms", default="pyramid,pyramid-paper,ndsia,auto", metavar="LIST",
+                   help="comma-separated, among pyramid (strict), pyramid-paper (the paper's checks only), "
+                        "ndsia (the paper's rule), auto (the improved chain); default all four")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="run (test, r) uses numpy.random.default_rng([seed, test, r])")
     p.add_argument("--sweep-test", type=int, default=6,
-                   help="test whose frames the Table 4 sweep re-runs with Pyramid (default 6; 0: no sweep)")
+                   help="test whose frames the Table 4 sweep re-runs with each selected Pyramid (default 6; 0: no sweep)")
     p.add_argument("--sweep-sigmas", default="10,15,20,25,30,35,40", metavar="LIST",
                    help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
@@ -103,7 +104,7 @@ def run(args) -> int:
                          with_records=not args.docs, figures=not args.no_figures)
     for level in levels:
         for row in result.rows(level=level, table="3"):
-            print(f"{level:>7} test {row['test']} {row['algorithm']:>8}: n_id {row['n_id_pct']:6.1f} %  "
+            print(f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
                   f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
                   f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
     errors = [r for r in result.records if r.get("error")]

@@ -821,8 +821,11 @@ def plot_histogram(errors_arcsec, path, title: str, runs: int) -> None:
     plt.close(fig)
 
 
-def write_figures(result: EvalResult, folder) -> list[str]:
-    """One histogram per (level, test, algorithm) and per peer into ``folder``; returns the file names."""
+def write_figures(result: EvalResult, folder) -> list[dict]:
+    """One histogram per (level, test, algorithm) and per peer into ``folder``.
+
+    Returns ``[{"level", "test", "algorithm", "file"}]`` (file: the PNG's name in ``folder``).
+    """
     folder = Path(folder)
     names = []
     groups: dict[tuple, list] = {}
@@ -834,8 +837,12 @@ def write_figures(result: EvalResult, folder) -> list[str]:
         label = ALGORITHM_LABELS.get(alg) or PEER_LABELS.get(alg[5:], alg)
         name = figure_name(level, test, alg)
         plot_histogram(e, folder / name, f"Test {test}: {label} ({LEVEL_LABELS[level]})", len(rs))
-        names.append(name)
+        names.append({"level": level, "test": test, "algorithm": alg, "file": name})
     return names
+
+
+def _label(algorithm: str) -> str:
+    return ALGORITHM_LABELS.get(algorithm) or PEER_LABELS.get(algorithm.removeprefix("peer:"), algorithm)
 
 
 def _f(x, nd=1) -> str:
@@ -984,13 +991,18 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
     if figures:
         L += ["## Attitude-error histograms (the paper's Figures 1–16)", "",
               "Completed runs only; logarithmic axis in arcsec; the dashed line is 3°.", ""]
-        by_level: dict[str, list] = {}
-        for name in figures:
-            by_level.setdefault("images" if name.startswith("fig_images_") else "vectors", []).append(name)
-        for level, names in by_level.items():
-            L += [f"### {LEVEL_LABELS[level].capitalize()}", ""]
-            for name in names:
-                L.append(f"![{name}]({figures_prefix}{name})")
+        for level in LEVELS:
+            figs = [f for f in figures if f["level"] == level]
+            if not figs:
+                continue
+            algs = sorted({f["algorithm"] for f in figs}, key=_algorithm_rank)
+            cell = {(f["test"], f["algorithm"]): f["file"] for f in figs}
+            L += [f"### {LEVEL_LABELS[level].capitalize()}", "",
+                  "| test | " + " | ".join(_label(a) for a in algs) + " |", "|---|" + "---|" * len(algs)]
+            for t in sorted({f["test"] for f in figs}):
+                L.append(f"| {t} | " + " | ".join(
+                    f"![Test {t}: {_label(a)}]({figures_prefix}{cell[(t, a)]})" if (t, a) in cell else "—"
+                    for a in algs) + " |")
             L.append("")
     return "\n".join(L) + "\n"
 
@@ -1015,12 +1027,12 @@ def write_report(result: EvalResult, out_dir, command: str, *, figures_subdir: s
     md = results_markdown(result, command, prefix, machine, names, code)
     payload = {"command": command, "machine": machine, "code": code, "config": asdict(result.config), "tests": result.tests,
                "workers": result.workers, "wall_s": result.wall_s, "peers": result.peers,
-               "summary": result.summary, "figures": [prefix + n for n in names]}
+               "summary": result.summary, "figures": [dict(f, file=prefix + f["file"]) for f in names]}
     if with_records:
         payload["records"] = result.records
     atomic_write_json(out / "results.json", to_jsonable(payload))
     atomic_write_text(out / "results.md", md)
-    return {"markdown": out / "results.md", "json": out / "results.json", "figures": [fig_dir / n for n in names]}
+    return {"markdown": out / "results.md", "json": out / "results.json", "figures": [fig_dir / f["file"] for f in names]}
 
 
 __all__ = ["EvalConfig", "EvalResult", "TestCase", "ALGORITHMS", "LEVELS", "PEERS", "PAPER_TABLE3", "PAPER_TABLE4",

@@ -244,8 +244,9 @@ class NDKVector:
         return cls(data, orders, kvs, z0, inv_h)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays that :meth:`from_arrays` takes back (for an on-disk cache)."""
-        return {"ndkv_orders": self.orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
+        """The arrays that :meth:`from_arrays` takes back (for an on-disk cache; orders as int32 when they fit)."""
+        orders = self.orders.astype(np.int32) if self.orders.shape[1] < 2 ** 31 else self.orders
+        return {"ndkv_orders": orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
 
     @classmethod
     def from_arrays(cls, data, arrays: dict) -> "NDKVector":

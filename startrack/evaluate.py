@@ -985,7 +985,8 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
                 for r in [p for p in peers if p["test"] == t["number"]]:
                     L.append(f"| {r['test']} | {PEER_LABELS.get(r['algorithm'][5:], r['algorithm'])} | "
                              f"{_f(r['n_id_pct'])} | {_f(r['correct_pct'])} | {_f(r['precision_pct'], 2)} | "
-                             f"{_f(r['recall_pct'])} | {_err(r['attitude_error_median_arcsec'])} | {_f(r['t_avg_ms'], 3)} | "
+                             f"{_f(r['recall_pct'])} | {_err(r['attitude_error_median_arcsec'])} | "
+                             f"{_f(r['t_avg_ms'], 3)} | "
                              f"{_f(r['t_median_ms'], 3)} |")
             L.append("")
     if figures:
@@ -1025,14 +1026,16 @@ def write_report(result: EvalResult, out_dir, command: str, *, figures_subdir: s
     machine = machine_description()
     code = code_version()
     md = results_markdown(result, command, prefix, machine, names, code)
-    payload = {"command": command, "machine": machine, "code": code, "config": asdict(result.config), "tests": result.tests,
+    payload = {"command": command, "machine": machine, "code": code, "config": asdict(result.config),
+               "tests": result.tests,
                "workers": result.workers, "wall_s": result.wall_s, "peers": result.peers,
                "summary": result.summary, "figures": [dict(f, file=prefix + f["file"]) for f in names]}
     if with_records:
         payload["records"] = result.records
     atomic_write_json(out / "results.json", to_jsonable(payload))
     atomic_write_text(out / "results.md", md)
-    return {"markdown": out / "results.md", "json": out / "results.json", "figures": [fig_dir / f["file"] for f in names]}
+    return {"markdown": out / "results.md", "json": out / "results.json",
+            "figures": [fig_dir / f["file"] for f in names]}
 
 
 __all__ = ["EvalConfig", "EvalResult", "TestCase", "ALGORITHMS", "LEVELS", "PEERS", "PAPER_TABLE3", "PAPER_TABLE4",

@@ -13,7 +13,8 @@ def add_parser(sub) -> None:
         "evaluate", help="run the paper's Monte-Carlo tests and write Tables 3/4, histograms and JSON",
         description="Run every test scene of a folder (e.g. scenes/paper/: the paper's Tests 1-8) --runs times "
                     "with uniform random attitudes, identify with Pyramid (strict and with the paper's checks), NDSIA "
-                    "(paper's rule) and the improved auto chain, and write OUT/results.md (Table 3 and Table 4 layouts beside the paper's values, "
+                    "(paper's rule) and the improved auto chain, and write OUT/results.md (Table 3 and Table 4 "
+                    "layouts beside the paper's values, "
                     "per-star precision/recall, attitude errors), OUT/results.json (every number) and attitude-"
                     "error histograms OUT/fig_test<N>_<algorithm>.png. Results depend only on --seed, not on "
                     "--workers.")
@@ -30,7 +31,8 @@ def add_parser(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="run (test, r) uses numpy.random.default_rng([seed, test, r])")
     p.add_argument("--sweep-test", type=int, default=6,
-                   help="test whose frames the Table 4 sweep re-runs with each selected Pyramid (default 6; 0: no sweep)")
+                   help="test whose frames the Table 4 sweep re-runs with each selected Pyramid "
+                        "(default 6; 0: no sweep)")
     p.add_argument("--sweep-sigmas", default="10,15,20,25,30,35,40", metavar="LIST",
                    help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")

@@ -260,3 +260,21 @@ def test_max_stars_limits_the_search(db):
         np.testing.assert_array_equal(res.hip[got], f.hip[got])
     with pytest.raises(ValueError, match="max_stars"):
         identify_ndsia(f.vectors_cam, db, max_stars=3)
+
+
+def test_post_fit_residual_check(db):
+    frames = _frames(db, 7, 40, seed=51)
+    ok = [f for f in frames if identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC).ok][:4]
+    assert ok
+    for f in ok:
+        res = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC, max_residual_deg=1e-5)
+        assert not res.ok and "post-fit" in res.reason
+    # residuals of these frames are a few hundred arcsec (2 % focal error): the default 1° keeps
+    # every star, and a bound below them rejects the core
+    for f in ok:
+        full = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC, max_residual_deg=None)
+        default = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC)
+        np.testing.assert_array_equal(default.hip, full.hip)
+        assert 30.0 < full.residual_rms_arcsec < 3600.0
+        tight = identify_ndsia(f.vectors_cam, db, epsilon_rad=120 * ARCSEC, max_residual_deg=0.03)
+        assert not tight.ok and "post-fit" in tight.reason

@@ -330,9 +330,14 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     """``order`` (brightest first) without detections closer than ``min_sep_px`` to a brighter one."""
     if order.size < 2:
         return order
-    from scipy.spatial import cKDTree
+    if order.size <= 400:  # brute force is cheaper than building a tree for a few hundred points
+        d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
+        i, j = np.nonzero(np.triu(d2 < min_sep_px * min_sep_px, k=1))
+        pairs = np.column_stack([i, j])
+    else:
+        from scipy.spatial import cKDTree
 
-    pairs = cKDTree(np.column_stack([x, y])).query_pairs(min_sep_px, output_type="ndarray")
+        pairs = cKDTree(np.column_stack([x, y])).query_pairs(min_sep_px, output_type="ndarray")
     if pairs.size == 0:
         return order
     rank = np.empty(order.size, int)

@@ -596,3 +596,20 @@ def test_estimate_background_follows_gradient_not_stars():
     assert np.all((bgm.noise_adu > 6.3) & (bgm.noise_adu < 8.8))
     np.testing.assert_allclose(bgm.sample(bgm.level_adu, [10.0, 390.0], [5.0, 290.0]),
                                truth[[5, 290], [10, 390]], atol=3.0)
+
+
+@pytest.mark.parametrize("n", [60, 900])  # brute-force and k-d tree paths
+def test_drop_duplicates_keeps_the_brighter_of_close_pairs(n):
+    from startrack.centroid.extract import _drop_duplicates
+
+    rng = np.random.default_rng(n)
+    x, y = rng.uniform(0, 3 * np.sqrt(n), n), rng.uniform(0, 3 * np.sqrt(n), n)
+    order = rng.permutation(n)  # brightest first
+    rank = np.argsort(order)
+    fainter = set()
+    for i in range(n):
+        for j in range(i + 1, n):
+            if (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 < 1.0:
+                fainter.add(i if rank[i] > rank[j] else j)
+    assert fainter  # the case is exercised
+    np.testing.assert_array_equal(_drop_duplicates(x, y, order), order[~np.isin(order, list(fainter))])

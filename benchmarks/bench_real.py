@@ -1,0 +1,408 @@
+"""Real frames (../shared/real): startrack beside cedar-solve and tetra3rs on the same frames in the same run.
+
+Per frame: our centroid and identify times, status and boresight error
+against the reference (astrometry.net's ``.wcs`` at the image centre for the
+openstartracker sets, cedar-solve's README solution for esa_tetra3) and the
+horizontal FOV of our WCS (a TAN fitted to the identified stars); our
+identifications checked against astrometry.net's ``.corr`` matches; then
+cedar-solve (``tetra3.Tetra3().solve_from_image``, its default 10–30°
+database) and tetra3rs (``extract_centroids`` + ``solve_from_centroids``
+with a Gaia 4–40° database, cached on disk) on the same frames. Per set, the
+camera calibrated from our identified frames (f, cx, cy ± 1σ, RMS residual).
+
+Every tool gets the set's nominal camera only: the datasheet/plate-scale FOV
+as ``fov_estimate`` (cedar-solve, tetra3rs) or the ``startrack camera`` model
+(ours). Our databases are built before timing (setup column); per-frame times
+are steady state. OpenCV and tetra3rs run on one thread.
+
+Usage: .venv/bin/python benchmarks/run.py real
+       .venv/bin/python benchmarks/bench_real.py [--data DIR] [--sets esa_tetra3 feb16] [--no-peers]
+                                                 [--markdown docs/real-data.md]
+The data folder defaults to $STARTRACK_REAL_DATA, then ../shared/real beside the repository.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib.util
+import io
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import redirect_stdout
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# cedar-solve's blob-area limit is raised for feb16 (trailed ~8x14 px stars), as the data README did
+CEDAR_KWARGS = {"feb16": {"max_area": 400}}
+TETRA3RS_FOV_DEG = (4.0, 40.0)
+
+
+def _refs():
+    """The reference tables and set definitions of tests/test_real_data.py (one source of truth)."""
+    spec = importlib.util.spec_from_file_location("_test_real_data", ROOT / "tests" / "test_real_data.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _data_dir(arg):
+    for cand in (arg, os.environ.get("STARTRACK_REAL_DATA"), ROOT.parent / "shared" / "real"):
+        if cand and Path(cand).is_dir():
+            return Path(cand).resolve()
+    return None
+
+
+def _angle_arcmin(a, b) -> float:
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))) * 60.0)
+
+
+def _vec(ra_deg, dec_deg):
+    ra, dec = np.radians(ra_deg), np.radians(dec_deg)
+    return np.array([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
+
+
+def _nominal_camera(cam_args, folder):
+    from startrack.cli import main as cli
+    path = Path(folder) / "nominal.cameramodel"
+    with redirect_stdout(io.StringIO()):
+        rc = cli(["camera", *cam_args, "-o", str(path)])
+    if rc != 0:
+        raise RuntimeError(f"startrack camera {' '.join(cam_args)} failed")
+    return path
+
+
+def _reference_fov(refs, set_name, image):
+    if set_name == "esa_tetra3":
+        key = next(k for k in refs.CEDAR if f"_{k}_" in image.name)
+        return refs.CEDAR[key][3]
+    from startrack.wcs import read_wcs, wcs_pointing
+    return wcs_pointing(read_wcs(image.with_suffix(".wcs")))["fov_deg"]
+
+
+# ---- startrack ----------------------------------------------------------------
+def run_ours(refs, set_name, images, cam_path):
+    from startrack.calibrate import FrameMatches
+    from startrack.camera import Camera
+    from startrack.catalog import load_catalog
+    from startrack.pipeline import Solver
+    from startrack.wcs import compare_with_corr, frame_wcs, read_corr, wcs_pointing
+    cam = Camera.read(cam_path)
+    t0 = time.perf_counter()
+    solver = Solver(cam)
+    solver.pyramid_db, solver.nd_db  # build (or load) both databases before timing frames
+    setup_s = time.perf_counter() - t0
+    j2000 = load_catalog(10.0, 2000.0)  # astrometry.net's index positions are J2000
+    order = np.argsort(j2000.hip)
+    rows, matches = [], []
+    for img in images:
+        t0 = time.perf_counter()
+        res = solver.identify_image(img, name=img.name)
+        wall = (time.perf_counter() - t0) * 1e3
+        t = res.timings_ms
+        row = {"frame": img.stem, "ok": res.ok, "centroid_ms": t.get("centroid", np.nan),
+               "identify_ms": t.get("unproject", 0) + t.get("identify", 0) + t.get("extend", 0), "wall_ms": wall,
+               "n_centroids": int(res.x_px.size), "method": res.identification.method, "n_id": 0,
+               "err_arcmin": np.nan, "fov_deg": np.nan, "ref_fov_deg": _reference_fov(refs, set_name, img),
+               "corr": "", "reason": "" if res.ok else res.identification.reason}
+        if res.ok:
+            ident = res.identification
+            row["n_id"] = ident.n_identified
+            row["err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], refs.reference_boresight(set_name, img))
+            try:
+                row["fov_deg"] = wcs_pointing(frame_wcs(res))["fov_deg"]
+            except ValueError:
+                pass
+            if img.with_suffix(".corr").is_file():
+                cmp = compare_with_corr(res.x_px, res.y_px, ident.hip, read_corr(img.with_suffix(".corr")),
+                                        lambda h: j2000.vectors_icrs[order[np.searchsorted(j2000.hip, h,
+                                                                                           sorter=order)]],
+                                        radius_px=3.0)
+                bad = int(np.sum(cmp["separation_arcsec"] > 10.0))
+                row["corr"] = f"{cmp['compared'] - bad}/{cmp['compared']}"
+            if ident.n_identified >= 4:
+                px, r, hip = res.matched()
+                matches.append(FrameMatches(name=img.name, px=px, r_icrs=r, R_init=ident.R_cam_icrs, hip=hip))
+        rows.append(row)
+    return {"setup_s": setup_s, "rows": rows, "matches": matches, "camera": cam,
+            "mag_limit": solver.mag_limit, "sigma_arcsec": solver.sigma_arcsec}
+
+
+def calibrate_set(ours):
+    from startrack.calibrate import CalibrationError, calibrate_camera
+    if len(ours["matches"]) < 2:
+        return {"error": f"{len(ours['matches'])} identified frame(s): not enough to calibrate"}
+    t0 = time.perf_counter()
+    try:
+        cal = calibrate_camera(ours["matches"], ours["camera"])
+    except CalibrationError as exc:
+        return {"error": str(exc)}
+    c = cal.camera
+    return {"f": c.focal_length_px, "f_sigma": cal.sigma_of("f"), "cx": c.cx_px, "cx_sigma": cal.sigma_of("cx"),
+            "cy": c.cy_px, "cy_sigma": cal.sigma_of("cy"), "fov_deg": c.fov_deg()["horizontal"],
+            "pixscale_arcsec": c.pixel_scale_arcsec(), "rms_px": cal.rms_after_px,
+            "rms_arcsec": cal.rms_after_px * c.pixel_scale_arcsec(), "frames": cal.n_frames_used,
+            "stars": cal.n_stars_used, "rejected": cal.n_stars_rejected, "determined": cal.determined,
+            "time_ms": (time.perf_counter() - t0) * 1e3,
+            "nominal_f": ours["camera"].focal_length_px, "nominal_fov_deg": ours["camera"].fov_deg()["horizontal"]}
+
+
+# ---- peers ----------------------------------------------------------------------
+def cedar_solver():
+    try:
+        import tetra3
+    except ImportError:
+        return None, "cedar-solve (tetra3) not installed"
+    try:
+        with redirect_stdout(io.StringIO()):
+            return tetra3.Tetra3(), ""
+    except Exception as exc:  # a peer's problem must not stop our benchmark
+        return None, f"cedar-solve failed to load its database: {type(exc).__name__}: {exc}"
+
+
+def run_cedar(t3, refs, set_name, images, fov_deg):
+    from PIL import Image
+
+    from startrack.imageio import read_image
+    rows = []
+    for img in images:
+        pil = Image.fromarray(np.asarray(read_image(img), np.float32), mode="F")
+        t0 = time.perf_counter()
+        try:
+            sol = t3.solve_from_image(pil, fov_estimate=fov_deg, **CEDAR_KWARGS.get(set_name, {}))
+        except Exception as exc:  # noqa: BLE001 - reported in the table
+            sol = {"RA": None, "error": f"{type(exc).__name__}: {exc}"}
+        wall = (time.perf_counter() - t0) * 1e3
+        ok = sol.get("RA") is not None
+        rows.append({"ok": ok, "wall_ms": wall, "extract_ms": sol.get("T_extract", np.nan),
+                     "solve_ms": sol.get("T_solve", np.nan),
+                     "err_arcmin": _angle_arcmin(_vec(sol["RA"], sol["Dec"]), refs.reference_boresight(set_name, img))
+                     if ok else np.nan, "fov_deg": sol.get("FOV", np.nan) if ok else np.nan,
+                     "matches": sol.get("Matches", 0) if ok else 0})
+    return rows
+
+
+def tetra3rs_database():
+    try:
+        import tetra3rs
+    except ImportError:
+        return None, "tetra3rs not installed", 0.0
+    import importlib.metadata as md
+
+    from startrack.io_util import cache_dir
+    lo, hi = TETRA3RS_FOV_DEG
+    path = cache_dir() / f"tetra3rs-{md.version('tetra3rs')}-gaia-{lo:g}-{hi:g}deg.bin"
+    t0 = time.perf_counter()
+    try:
+        if path.is_file():
+            db = tetra3rs.SolverDatabase.load_from_file(str(path))
+        else:
+            db = tetra3rs.SolverDatabase.generate_from_gaia(max_fov_deg=hi, min_fov_deg=lo)
+            tmp = path.with_suffix(".tmp")
+            db.save_to_file(str(tmp))
+            os.replace(tmp, path)
+    except Exception as exc:  # noqa: BLE001
+        return None, f"tetra3rs database failed: {type(exc).__name__}: {exc}", 0.0
+    return db, "", time.perf_counter() - t0
+
+
+def run_tetra3rs(db, refs, set_name, images, fov_deg):
+    import tetra3rs
+
+    from startrack.imageio import read_image
+    rows = []
+    for img in images:
+        im = np.ascontiguousarray(read_image(img), dtype=np.float32)
+        h, w = im.shape
+        t0 = time.perf_counter()
+        try:
+            ext = tetra3rs.extract_centroids(im, threads=1)
+            t1 = time.perf_counter()
+            sol = db.solve_from_centroids(ext.centroids, fov_estimate_deg=fov_deg, image_width=w, image_height=h,
+                                          fov_max_error=0.1 * fov_deg)
+            err = ""
+        except Exception as exc:  # noqa: BLE001
+            t1, sol, err = time.perf_counter(), None, f"{type(exc).__name__}: {exc}"
+        t2 = time.perf_counter()
+        ok = sol is not None and getattr(sol, "ra_deg", None) is not None and \
+            str(getattr(sol, "status", "match")).lower() in ("match", "matchfound", "match_found", "ok", "solved")
+        rows.append({"ok": ok, "wall_ms": (t2 - t0) * 1e3, "extract_ms": (t1 - t0) * 1e3,
+                     "solve_ms": (t2 - t1) * 1e3,
+                     "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+                     if ok else np.nan, "fov_deg": float(sol.fov_deg) if ok else np.nan,
+                     "matches": int(sol.num_matches) if ok else 0, "error": err})
+    return rows
+
+
+# ---- report -----------------------------------------------------------------------
+def _f(x, fmt):
+    return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
+
+
+def _peer_cells(r):
+    if r is None:
+        return "n/a", "–", "–"
+    return ("yes" if r["ok"] else "no"), _f(r["err_arcmin"], ".2f"), _f(r["wall_ms"], ".0f")
+
+
+def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
+    rows = ours["rows"]
+    n_ok = sum(r["ok"] for r in rows)
+    out = [f"### {set_name} (`{folder}`)", "",
+           f"Nominal camera: `startrack camera {' '.join(cam_args)}` → f = {ours['camera'].focal_length_px:.1f} px, "
+           f"horizontal FOV {ours['camera'].fov_deg()['horizontal']:.3f}°. Defaults: magnitude limit "
+           f"{ours['mag_limit']:.2f}, σ = {ours['sigma_arcsec']:.1f}″. Database setup {ours['setup_s']:.1f} s.", "",
+           f"startrack identifies **{n_ok}/{len(rows)}** (target ≥ {need}, boresight within {tol}′); "
+           f"cedar-solve {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)}, "
+           f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)}.", "",
+           "| frame | centroids | ours | method | stars | err ′ | FOV ° (ref) | .corr agree | centroid ms | "
+           "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for i, r in enumerate(rows):
+        c = _peer_cells(cedar[i] if cedar else None)
+        t = _peer_cells(t3rs[i] if t3rs else None)
+        out.append(f"| {r['frame']} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
+                   f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
+                   f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
+                   f"{r['centroid_ms']:.0f} | {r['identify_ms']:.0f} | {c[0]} | {c[1]} | {c[2]} | "
+                   f"{t[0]} | {t[1]} | {t[2]} |")
+    fails = [r for r in rows if not r["ok"]]
+    if fails:
+        out += ["", "Failures (startrack's reason):", ""]
+        out += [f"- {r['frame']}: {r['reason']}" for r in fails]
+    out += ["", "Calibrated from our identified frames (pinhole f, cx, cy ± 1σ):", ""]
+    if "error" in cal:
+        out.append(f"- not calibrated: {cal['error']}")
+    else:
+        out.append(f"- f = {cal['f']:.2f} ± {cal['f_sigma']:.2f} px (nominal {cal['nominal_f']:.2f}), "
+                   f"horizontal FOV {cal['fov_deg']:.4f}° (nominal {cal['nominal_fov_deg']:.4f}°), "
+                   f"{cal['pixscale_arcsec']:.4f}″/px")
+        out.append(f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px")
+        out.append(f"- RMS residual {cal['rms_px']:.3f} px ({cal['rms_arcsec']:.2f}″); {cal['frames']} frames, "
+                   f"{cal['stars']} stars used, {cal['rejected']} rejected; determined: {cal['determined']}; "
+                   f"{cal['time_ms']:.0f} ms")
+    return out
+
+
+def _git_rev():
+    try:
+        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev + (" (with uncommitted changes)" if dirty else "")
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+def _versions():
+    import importlib.metadata as md
+    out = []
+    for pkg in ("cedar-solve", "tetra3rs", "astropy"):
+        try:
+            out.append(f"{pkg} {md.version(pkg)}")
+        except md.PackageNotFoundError:
+            out.append(f"{pkg} not installed")
+    return ", ".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", help="the real-data folder (default $STARTRACK_REAL_DATA or ../shared/real)")
+    ap.add_argument("--sets", nargs="*", help="sets to run (default all)")
+    ap.add_argument("--no-peers", action="store_true", help="skip cedar-solve and tetra3rs")
+    ap.add_argument("--markdown", metavar="FILE.md", help="also write the report (docs/real-data.md)")
+    args = ap.parse_args([] if argv is None else argv)
+    data = _data_dir(args.data)
+    if data is None:
+        print("real frames not found: set STARTRACK_REAL_DATA or --data (../shared/real); skipped")
+        return 0
+    try:
+        refs = _refs()
+    except Exception as exc:  # noqa: BLE001 - e.g. astropy missing (pytest.importorskip)
+        print(f"cannot load the references (tests/test_real_data.py): {type(exc).__name__}: {exc}; skipped")
+        return 0
+    import cv2
+    cv2.setNumThreads(1)
+    names = args.sets or list(refs.SETS)
+    unknown = [n for n in names if n not in refs.SETS]
+    if unknown:
+        raise SystemExit(f"unknown set(s) {unknown}; have {list(refs.SETS)}")
+    t3, t3_note = (None, "skipped (--no-peers)") if args.no_peers else cedar_solver()
+    db, db_note, db_s = (None, "skipped (--no-peers)", 0.0) if args.no_peers else tetra3rs_database()
+    md = ["# startrack on real star-tracker frames", "",
+          "<!-- generated by `.venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md`; "
+          "do not edit by hand -->", "",
+          f"Generated {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from startrack "
+          f"{_git_rev()} on {platform.machine()} ({os.cpu_count()} CPUs, shared), Python "
+          f"{platform.python_version()}; {_versions()}.", "",
+          "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
+          "at the image centre (openstartracker sets), cedar-solve's published solutions (esa_tetra3; no ground "
+          "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: boresight "
+          "error in arcminutes; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
+          "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
+          "are the same star (within 10″) / all such stars. Times are per frame on one core, steady state (our "
+          "databases are built or loaded before timing; `setup` says how long that took). cedar-solve: "
+          "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
+          + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
+          + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
+          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error` 10 %.", ""]
+    if t3_note:
+        md.append(f"cedar-solve: {t3_note}.")
+    if db_note:
+        md.append(f"tetra3rs: {db_note}.")
+    elif db is not None:
+        md.append(f"tetra3rs database loaded/built in {db_s:.1f} s.")
+    md.append("")
+    summary = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            folder, cam_args, n_frames, need, tol = refs.SETS[name]
+            images = refs._images(data / folder)
+            (Path(tmp) / name).mkdir()
+            cam_path = _nominal_camera(cam_args, Path(tmp) / name)
+            print(f"\n{name}: {len(images)} frames, nominal `startrack camera {' '.join(cam_args)}`", flush=True)
+            ours = run_ours(refs, name, images, cam_path)
+            cal = calibrate_set(ours)
+            fov = ours["camera"].fov_deg()["horizontal"]
+            cedar = run_cedar(t3, refs, name, images, fov) if t3 is not None else None
+            t3rs = run_tetra3rs(db, refs, name, images, fov) if db is not None else None
+            lines = set_markdown(name, folder, cam_args, ours, cal, cedar, t3rs, tol, need)
+            print("\n".join(lines[2:]), flush=True)
+            md += lines + [""]
+            rows = ours["rows"]
+            summary.append(f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
+                           f"{_f(np.nanmax([r['err_arcmin'] for r in rows]) if any(r['ok'] for r in rows) else np.nan, '.2f')}"
+                           f" (< {tol}) | {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)} | "
+                           f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} | "
+                           f"{np.median([r['centroid_ms'] + r['identify_ms'] for r in rows]):.0f} | "
+                           f"{'–' if cedar is None else format(np.median([r['wall_ms'] for r in cedar]), '.0f')} | "
+                           f"{'–' if t3rs is None else format(np.median([r['wall_ms'] for r in t3rs]), '.0f')} |")
+    head = ["## Summary", "",
+            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs | ours ms/frame (median) | "
+            "cedar ms | tetra3rs ms |", "|---|---|---|---|---|---|---|---|", *summary, "", "## Per frame", ""]
+    k = _intro_end(md)
+    text = "\n".join(md[:k] + head + md[k:]) + "\n"
+    print("\n" + "\n".join(head[:-3]))
+    if args.markdown:
+        from startrack.io_util import atomic_write_text
+        atomic_write_text(args.markdown, text)
+        print(f"\nwrote {args.markdown}")
+    return 0
+
+
+def _intro_end(md):
+    """Index of the first per-set section (the summary goes before it)."""
+    for i, line in enumerate(md):
+        if line.startswith("### "):
+            return i
+    return len(md)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -482,7 +482,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     sat = None if sat is None else float(sat)
 
     filt = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True,
-                         borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img
+                         borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img.astype(np.float32, copy=False)
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
     noise_r = np.maximum(noise_r, np.float32(noise_floor))

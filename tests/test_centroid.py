@@ -132,6 +132,15 @@ def test_error_decreases_with_snr():
     assert rms[2] < 0.02
 
 
+@pytest.mark.parametrize("filter_px", [1, 5])
+def test_other_detection_filters(filter_px):
+    img, xs, ys, *_ = _field(3, 40, 60, shape=(200, 200), spacing=30)
+    res = extract_centroids(img, filter_px=filter_px)
+    found, j, d = match(res, xs, ys)
+    assert found.all() and len(res) == xs.size
+    assert np.sqrt(np.mean(d ** 2)) < 0.08
+
+
 def test_wider_psf_is_measured():
     img, xs, ys, *_ = _field(7, 60, 80, sigma=2.0, spacing=32)
     res = extract_centroids(img)

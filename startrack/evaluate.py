@@ -532,6 +532,7 @@ def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common) -
     W, H = nom.width_px, nom.height_px
     fov = float(nom.fov_deg()["horizontal"])
     ok, R, ident_xy, ident_hip, info = False, None, None, None, {}
+    dt = float("nan")
     try:
         if peer.startswith("cedar"):
             t3 = _cedar()
@@ -569,7 +570,6 @@ def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common) -
                 ident_hip = _hip_of_tetra3rs_stars(db, ids, scene)
                 info = {"fov_deg": float(sol.fov_deg), "n_matches": int(sol.num_matches)}
     except Exception as exc:  # a peer's failure must not stop the evaluation
-        dt = float("nan") if "dt" not in locals() else dt
         info = {"error": f"{type(exc).__name__}: {exc}"[:200]}
         ok = False
     n_id = n_correct = n_wrong = 0
@@ -598,18 +598,16 @@ def _run_chunk(case: TestCase, runs: range, config: EvalConfig) -> list[dict]:
 
 
 def _warm(config: EvalConfig, cases) -> None:
-    """Build databases and compile numba kernels before any timed identification."""
-    from startrack.identify.result import Identification  # noqa: F401
+    """Build databases and compile numba kernels before any timed identification (own seeds, not the runs')."""
+    from startrack.render.vectors import observe_scene_vectors
     for case in cases:
+        parts = _scene_parts(case.scene)
         for alg in config.algorithms:
             s = solver_for(case.scene, alg, extend=config.extend)
-            for seed in range(2):
-                rng = np.random.default_rng([2**31 - 1, seed])
-                from startrack.render.vectors import observe_scene_vectors
-                parts = _scene_parts(case.scene)
-                obs = observe_scene_vectors(case.scene, random_attitudes(rng, 1)[0], rng,
-                                            catalog=parts["catalog"], nominal=parts["nominal"],
-                                            actual=parts["actual"])
+            for k in range(2):
+                rng = np.random.default_rng([2**31 - 1, k])
+                obs = observe_scene_vectors(case.scene, random_attitudes(rng, 1)[0], rng, catalog=parts["catalog"],
+                                            nominal=parts["nominal"], actual=parts["actual"])
                 identify_with(alg, s, obs.vectors_cam[:s.config.max_stars])
 
 

@@ -404,7 +404,8 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     refine : {"none", "gaussian"}
         ``"gaussian"`` refines unsaturated centroids with a pixel-integrated Gaussian fit.
     psf_sigma_px : float or None
-        Effective PSF σ (px); estimated from the brightest unsaturated stars if None.
+        Effective (pixel-sampled) PSF σ in px, ≥ 0.3; estimated from the brightest unsaturated
+        stars if None.
     saturation_adu : float, None or "auto"
         Pixels at or above it are saturated. ``"auto"``: the integer type's maximum for
         integer images (or a smaller n-bit full scale, e.g. 4095, that ≥ 2 pixels reach); for
@@ -458,8 +459,10 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         raise ValueError(f"need 1 <= min_area_px <= max_area_px, got {min_area_px}, {max_area_px}")
     if max_stars is not None and max_stars < 0:
         raise ValueError(f"max_stars must be >= 0, got {max_stars}")
-    if psf_sigma_px is not None and not (0.2 <= psf_sigma_px <= 20):
-        raise ValueError(f"psf_sigma_px must be in [0.2, 20] px, got {psf_sigma_px}")
+    if psf_sigma_px is not None and not (0.3 <= psf_sigma_px <= 20):
+        raise ValueError(f"psf_sigma_px must be in [0.3, 20] px (effective, pixel-sampled), got {psf_sigma_px}")
+    if window_radius_px is not None and not (2 <= window_radius_px <= 32):
+        raise ValueError(f"window_radius_px must be in [2, 32], got {window_radius_px}")
     if gain_e_per_adu is not None and not gain_e_per_adu > 0:
         raise ValueError(f"gain_e_per_adu must be > 0, got {gain_e_per_adu}")
     if cell_px < 4:
@@ -623,6 +626,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     if r > big_r:
         wins, valid = cut_windows(img, px, py, r)
         wins = wins - bgl[:, None, None]
+        valid_unsat = valid & (wins + bgl[:, None, None] < sat_thr) if sat_thr is not None and n else valid
         big_r = r
     stamp = centre_crop(wins, r)
     vstamp = centre_crop(valid, r)
@@ -639,13 +643,15 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     s9s = np.where(s9 > 0, s9, 1.0)
     x0 = pdx + np.einsum("nyx,x->n", nine, o3.astype(float)) / s9s
     y0 = pdy + np.einsum("nyx,y->n", nine, o3.astype(float)) / s9s
-    xw, yw, okw, _ = windowed_centroid(stamp, vstamp, x0, y0, psf, n_iter=12, tol_px=2e-4)
+    # window σ: the PSF's, but not below 0.5 px (narrower windows see one pixel and lock onto it)
+    s_win = max(psf, 0.5)
+    xw, yw, okw, _ = windowed_centroid(stamp, vstamp, x0, y0, s_win, n_iter=12, tol_px=2e-4)
     # in a blend the window slides towards the brighter neighbour: keep the local 3×3 centroid instead
     drift = merged & (np.hypot(xw - x0, yw - y0) > 0.6)
     xw, yw = np.where(drift, x0, xw), np.where(drift, y0, yw)
 
     flux = np.where(vstamp, stamp, 0.0).sum(axis=(1, 2)).astype(float)
-    cxx, cyy, cxy = windowed_moments(stamp, vstamp, xw, yw, psf)
+    cxx, cyy, cxy = windowed_moments(stamp, vstamp, xw, yw, s_win)
     smaj, smin = axis_sigmas(cxx, cyy, cxy)
     noise_term = 4.0 * np.pi * psf * psf * nse * nse
     shot = np.maximum(flux, 0.0) / gain_e_per_adu if gain_e_per_adu else 0.0

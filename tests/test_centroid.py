@@ -141,6 +141,17 @@ def test_other_detection_filters(filter_px):
     assert np.sqrt(np.mean(d ** 2)) < 0.08
 
 
+@pytest.mark.parametrize("kw, max_rms_px", [(dict(window_radius_px=12, refine="gaussian"), 0.08),
+                                             (dict(window_radius_px=2), 0.1), (dict(cell_px=4), 0.08),
+                                             (dict(cell_px=5000), 0.08),
+                                             (dict(psf_sigma_px=0.3), 0.35)])  # a PSF 3x too narrow: degraded
+def test_option_extremes_still_work(kw, max_rms_px):
+    img, xs, ys, *_ = _field(3, 40, 60, shape=(200, 200), spacing=30)
+    found, j, d = match(extract_centroids(img, **kw), xs, ys)
+    assert found.mean() >= 0.95
+    assert np.sqrt(np.mean(d[found] ** 2)) < max_rms_px
+
+
 def test_wider_psf_is_measured():
     img, xs, ys, *_ = _field(7, 60, 80, sigma=2.0, spacing=32)
     res = extract_centroids(img)
@@ -354,7 +365,8 @@ def test_bad_images_raise_value_error(bad):
 
 @pytest.mark.parametrize("kw", [dict(k_sigma=0), dict(refine="psf"), dict(filter_px=2), dict(min_area_px=0),
                                 dict(min_area_px=10, max_area_px=5), dict(max_stars=-1), dict(psf_sigma_px=0.0),
-                                dict(gain_e_per_adu=-1.0), dict(cell_px=1)])
+                                dict(gain_e_per_adu=-1.0), dict(cell_px=1), dict(window_radius_px=1),
+                                dict(psf_sigma_px=0.1)])
 def test_bad_options_raise_value_error(kw):
     with pytest.raises(ValueError):
         extract_centroids(np.zeros((32, 32)), **kw)

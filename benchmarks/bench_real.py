@@ -91,7 +91,7 @@ def run_ours(refs, set_name, images, cam_path):
     from startrack.camera import Camera
     from startrack.catalog import load_catalog
     from startrack.pipeline import Solver
-    from startrack.wcs import compare_with_corr, frame_wcs, read_corr, wcs_pointing
+    from startrack.wcs import compare_with_corr, frame_camera, frame_wcs, image_center_vector, read_corr, wcs_pointing
     cam = Camera.read(cam_path)
     t0 = time.perf_counter()
     solver = Solver(cam)
@@ -113,7 +113,10 @@ def run_ours(refs, set_name, images, cam_path):
         if res.ok:
             ident = res.identification
             row["n_id"] = ident.n_identified
-            row["err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], refs.reference_boresight(set_name, img))
+            # the pointing of the image centre (what the references give), not the fitted optical axis
+            centre = image_center_vector(ident.R_cam_icrs, frame_camera(res))
+            row["err_arcmin"] = _angle_arcmin(centre, refs.reference_boresight(set_name, img))
+            row["axis_err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], refs.reference_boresight(set_name, img))
             try:
                 row["fov_deg"] = wcs_pointing(frame_wcs(res))["fov_deg"]
             except ValueError:
@@ -260,14 +263,15 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
            f"startrack identifies **{n_ok}/{len(rows)}** (target ≥ {need}, boresight within {tol}′); "
            f"cedar-solve {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)}, "
            f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)}.", "",
-           "| frame | centroids | ours | method | stars | err ′ | FOV ° (ref) | .corr agree | centroid ms | "
+           "| frame | centroids | ours | method | stars | err ′ | axis ′ | FOV ° (ref) | .corr agree | centroid ms | "
            "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows):
         c = _peer_cells(cedar[i] if cedar else None)
         t = _peer_cells(t3rs[i] if t3rs else None)
         out.append(f"| {r['frame']} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
                    f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
+                   f"{_f(r.get('axis_err_arcmin', np.nan), '.2f')} | "
                    f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
                    f"{r['centroid_ms']:.0f} | {r['identify_ms']:.0f} | {c[0]} | {c[1]} | {c[2]} | "
                    f"{t[0]} | {t[1]} | {t[2]} |")
@@ -343,8 +347,10 @@ def main(argv=None) -> int:
           f"{platform.python_version()}; {_versions()}.", "",
           "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
           "at the image centre (openstartracker sets), cedar-solve's published solutions (esa_tetra3; no ground "
-          "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: boresight "
-          "error in arcminutes; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
+          "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: error of "
+          "the pointing at the image centre in arcminutes (what the references and peers report); `axis ′`: the "
+          "same for our optical axis R_cam_icrs[2] (the JSON's ra/dec), which an in-frame camera fit moves off "
+          "the centre; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
           "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
           "are the same star (within 10″) / all such stars. Times are per frame on one core, steady state (our "
           "databases are built or loaded before timing; `setup` says how long that took). cedar-solve: "

@@ -171,17 +171,33 @@ def wcs_from_matches(px, r_icrs, width_px: int, height_px: int, sip_degree: int 
     return w
 
 
+def camera_with_fit(camera: Camera, camera_fit: dict | None) -> Camera:
+    """``camera`` with an identification's in-frame fit applied (``info["camera_fit"]``: ``focal_length_px``,
+    ``cx_px``, ``cy_px``; fy/fx and distortion kept); ``camera`` itself when there is no fit."""
+    fit = camera_fit or {}
+    if "focal_length_px" not in fit:
+        return camera
+    intr = np.array(camera.intrinsics, float)
+    intr[:2] *= fit["focal_length_px"] / camera.focal_length_px
+    intr[2], intr[3] = fit.get("cx_px", intr[2]), fit.get("cy_px", intr[3])
+    return camera.with_intrinsics(intr)
+
+
 def frame_camera(res) -> Camera:
     """The camera an identification used: the nominal one, or its in-frame fit (``info["camera_fit"]``)."""
-    cam = res.camera
-    fit = (res.identification.info or {}).get("camera_fit") or {}
-    if "focal_length_px" not in fit:
-        return cam
-    intr = np.array(cam.intrinsics, float)
-    scale = fit["focal_length_px"] / cam.focal_length_px
-    intr[:2] *= scale
-    intr[2], intr[3] = fit["cx_px"], fit["cy_px"]
-    return cam.with_intrinsics(intr)
+    return camera_with_fit(res.camera, (res.identification.info or {}).get("camera_fit"))
+
+
+def image_center_vector(R_cam_icrs, camera: Camera, px=None) -> np.ndarray:
+    """ICRS unit vector seen at a pixel (default the image centre ((W-1)/2, (H-1)/2)).
+
+    This is where peers (cedar-solve, tetra3rs, astrometry.net's ``RA_CENTER``)
+    report the pointing. It differs from the optical axis ``R_cam_icrs[2]``
+    when the principal point is not at the centre, e.g. after an in-frame
+    camera fit moved it (by up to ~25 px, 16′, on the ESA frames).
+    """
+    q = np.asarray(camera.center_px if px is None else px, float)
+    return np.asarray(R_cam_icrs, float).T @ camera.unproject(q)
 
 
 def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8):
@@ -434,7 +450,7 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     return out
 
 
-__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "frame_camera", "wcs_header", "write_wcs",
+__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "frame_camera", "camera_with_fit", "image_center_vector", "wcs_header", "write_wcs",
            "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors", "wcs_vectors_to_pixel", "wcs_pointing",
            "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
            "vectors_from_radec_deg"]

@@ -28,8 +28,8 @@ pytest.importorskip("astropy", reason="reading the astrometry.net references nee
 from startrack.attitude import R_from_radec_roll  # noqa: E402
 from startrack.camera import Camera  # noqa: E402
 from startrack.cli import main  # noqa: E402
-from startrack.wcs import (compare_with_corr, read_corr, read_wcs, wcs_pixel_to_vectors, wcs_pointing,  # noqa: E402
-                           wcs_vectors_to_pixel)
+from startrack.wcs import (camera_with_fit, compare_with_corr, image_center_vector, read_corr,  # noqa: E402
+                           read_wcs, wcs_pixel_to_vectors, wcs_pointing, wcs_vectors_to_pixel)
 
 _ENV = os.environ.get("STARTRACK_REAL_DATA")
 REAL = Path(_ENV) if _ENV else None
@@ -76,13 +76,15 @@ def _run_cli(argv) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
+def centre_pointing(d: dict, nominal: Camera) -> np.ndarray:
+    """ICRS direction of the image centre of an `identify --json` object (peers and astrometry.net report
+    this; the JSON's ra/dec is the optical axis, which an in-frame camera fit moves off the centre)."""
+    cam = camera_with_fit(nominal, d.get("camera_fit"))
+    return image_center_vector(np.array(d["attitude"]["R_cam_icrs"]), cam)
+
+
 def _angle_arcmin(a, b) -> float:
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))) * 60.0)
-
-
-def _radec_vec(ra, dec):
-    ra, dec = np.radians(ra), np.radians(dec)
-    return np.array([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
 
 
 def reference_boresight(set_name: str, image: Path) -> np.ndarray:
@@ -120,13 +122,12 @@ def identified(nominal_cameras, tmp_path_factory):
     return out
 
 
-def _frame_lines(set_name, results):
+def _frame_lines(set_name, results, nominal):
     lines = []
     for d in results:
         img = Path(d["image"])
         if d["status"] == "identified":
-            a = d["attitude"]
-            err = _angle_arcmin(_radec_vec(a["ra_deg"], a["dec_deg"]), reference_boresight(set_name, img))
+            err = _angle_arcmin(centre_pointing(d, nominal), reference_boresight(set_name, img))
             lines.append(f"{img.name}: {d['method']} {d['n_identified']} stars, boresight error {err:.2f}'")
         else:
             lines.append(f"{img.name}: failed ({d['reason']})")
@@ -172,17 +173,17 @@ def test_corr_pixels_are_fits_one_based(set_name):
 
 # ---- identification -----------------------------------------------------------
 @pytest.mark.parametrize("set_name", list(SETS))
-def test_identified_frames_and_boresight(set_name, identified):
+def test_identified_frames_and_boresight(set_name, identified, nominal_cameras):
     folder, _, n_frames, n_required, tol_arcmin = SETS[set_name]
     results = identified[set_name]
+    nominal = Camera.read(nominal_cameras[set_name])
     assert len(results) == n_frames
-    lines = _frame_lines(set_name, results)
+    lines = _frame_lines(set_name, results, nominal)
     ok = [d for d in results if d["status"] == "identified"]
     assert len(ok) >= n_required, (f"{set_name}: {len(ok)}/{n_frames} identified, need {n_required}:\n  "
                                    + "\n  ".join(lines))
     for d in ok:
-        a = d["attitude"]
-        err = _angle_arcmin(_radec_vec(a["ra_deg"], a["dec_deg"]), reference_boresight(set_name, Path(d["image"])))
+        err = _angle_arcmin(centre_pointing(d, nominal), reference_boresight(set_name, Path(d["image"])))
         assert err < tol_arcmin, f"{Path(d['image']).name}: boresight {err:.2f}' from the reference " \
                                  f"(limit {tol_arcmin}')\n  " + "\n  ".join(lines)
 

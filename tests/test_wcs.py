@@ -103,6 +103,20 @@ def test_fit_from_matches_absorbs_focal_error():
         wcs_from_matches(q[:5], r[:4], 1024, 768)
 
 
+def test_image_centre_pointing_and_camera_fit():
+    from startrack.wcs import camera_with_fit, image_center_vector
+    R = R_from_radec_roll(10.0, 20.0, 30.0)
+    centred = Camera.pinhole(5000.0, 1024, 768)
+    assert np.allclose(image_center_vector(R, centred), R[2], atol=1e-15)
+    fitted = camera_with_fit(centred, {"focal_length_px": 5100.0, "cx_px": 536.5, "cy_px": 383.5})
+    assert (fitted.focal_length_px, fitted.cx_px, fitted.cy_px) == (5100.0, 536.5, 383.5)
+    assert camera_with_fit(centred, None) is centred
+    # principal point 25 px right of the centre: the centre is seen 25 px (1.0e3 arcsec) left of the axis
+    v = image_center_vector(R, fitted)
+    assert _sep_arcsec(v, R[2]) == pytest.approx(np.degrees(np.arctan(25 / 5100.0)) * 3600, rel=1e-9)
+    assert np.abs(fitted.project(R @ v) - np.array(fitted.center_px)).max() < 1e-9
+
+
 def test_radec_vectors_round_trip():
     v = RNG.normal(size=(50, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)

@@ -634,3 +634,25 @@ def test_drop_duplicates_keeps_the_brighter_of_close_pairs(n):
                 fainter.add(i if rank[i] > rank[j] else j)
     assert fainter  # the case is exercised
     np.testing.assert_array_equal(_drop_duplicates(x, y, order), order[~np.isin(order, list(fainter))])
+
+
+def test_gaussian_fit_recovers_noiseless_parameters():
+    from startrack.centroid.gaussfit import fit_gaussians, gaussian_model
+
+    truth = np.array([[0.3, -0.4, 5000.0, 1.1, 7.0], [-1.2, 0.8, 800.0, 0.6, 0.0]])
+    c = np.arange(-4, 5)
+
+    def profile(x0, s):
+        return 0.5 * (erf((c + 0.5 - x0) / (np.sqrt(2) * s)) - erf((c - 0.5 - x0) / (np.sqrt(2) * s)))
+    win = np.stack([p[2] * np.outer(profile(p[1], p[3]), profile(p[0], p[3])) + p[4] for p in truth])
+    model = gaussian_model(truth, 4)
+    np.testing.assert_allclose(model, win, rtol=1e-9, atol=1e-9)  # same erf pixel integral as the generator
+    p0 = np.array([[0.0, 0.0, 4000.0, 1.0, 0.0], [0.0, 0.0, 1000.0, 1.0, 0.0]])
+    p, ok = fit_gaussians(win, np.ones_like(win), p0, n_iter=40)
+    assert ok.all()
+    np.testing.assert_allclose(p, truth, rtol=1e-4, atol=1e-4)
+    # saturated pixels left out (weight 0) do not move the fit
+    clipped = np.minimum(win, 0.5 * win.max(axis=(1, 2), keepdims=True))
+    p2, ok2 = fit_gaussians(clipped, (clipped == win).astype(float), p0, n_iter=40)
+    assert ok2.all()
+    np.testing.assert_allclose(p2[:, :2], truth[:, :2], atol=1e-3)

@@ -30,7 +30,7 @@ def _get(db_or_factory):
 
 
 def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_point: bool = True,
-                         prior_pp_px: float | None = None, iterations: int = 8):
+                         prior_pp_px: float | None = None, sigma_px: float = 0.1, iterations: int = 8):
     """Fit focal length, principal point and attitude to one frame's identified stars.
 
     Gauss-Newton on the pinhole ``x = f·X/Z + cx``, ``y = f·a·Y/Z + cy``
@@ -50,9 +50,11 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
     fit_principal_point : bool
         Fit cx, cy as well as f (needs stars spread over the field).
     prior_pp_px : float, optional
-        1σ (px) of a Gaussian prior holding the principal point near the nominal one,
-        in units where the pixel residuals have σ = 0.1 px; default 5 % of half the width.
-        The optical axis is nearly degenerate with the attitude in one frame.
+        1σ (px) of a Gaussian prior holding the principal point near the nominal one;
+        default 5 % of half the width. The optical axis is nearly degenerate with the
+        attitude in one frame.
+    sigma_px : float
+        1σ centroid error (px) of the stars, weighting them against the prior.
 
     Returns
     -------
@@ -70,7 +72,7 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
     cx0, cy0 = cx, cy
     a = camera.fy_px / camera.fx_px
     prior = prior_pp_px if prior_pp_px is not None else 0.05 * camera.width_px / 2
-    w_prior = 0.1 / prior  # pixel equations have unit weight at 0.1 px
+    w_prior = 1.0 / prior
     R = np.asarray(R_init, float)
     for _ in range(iterations):
         # Gauss-Newton on (rotation increment, f, cx, cy): joint, because cx, cy and the
@@ -78,7 +80,7 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
         c = r @ R.T
         X, Y, Z = c[:, 0], c[:, 1], c[:, 2]
         pred = np.column_stack([f * X / Z + cx, f * a * Y / Z + cy])
-        res = (q - pred).ravel() / 0.1
+        res = (q - pred).ravel() / sigma_px
         dxdc = np.zeros((m, 2, 3))
         dxdc[:, 0, 0], dxdc[:, 0, 2] = f / Z, -f * X / Z ** 2
         dxdc[:, 1, 1], dxdc[:, 1, 2] = f * a / Z, -f * a * Y / Z ** 2
@@ -89,7 +91,7 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
         J[:, :, :3] = dxdc @ skew_c
         J[:, 0, 3], J[:, 1, 3] = X / Z, a * Y / Z
         J[:, 0, 4], J[:, 1, 5] = 1.0, 1.0
-        J = J.reshape(2 * m, 6) / 0.1
+        J = J.reshape(2 * m, 6) / sigma_px
         if fit_principal_point:
             Jp = np.zeros((2, 6))
             Jp[0, 4], Jp[1, 5] = w_prior, w_prior
@@ -132,8 +134,9 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     q = camera.project(v)
     r = catalog_vectors_of(ident.hip[sel])
     fit_pp = sel.size >= 8
-    cam2, R2, rms_px = fit_pinhole_in_frame(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp)
     sigma_px = sigma_arcsec * ARCSEC * camera.focal_length_px
+    cam2, R2, rms_px = fit_pinhole_in_frame(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp,
+                                            sigma_px=max(sigma_px, 1e-3))
     if not np.isfinite(rms_px) or rms_px > 4 * max(sigma_px, 1e-3):
         ident.info["camera_fit"] = {"rejected": f"in-frame fit RMS {rms_px:.3f} px > 4σ"}
         return ident

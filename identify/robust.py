@@ -64,7 +64,9 @@ class _Verifier:
         self.r = catalog.vectors_icrs
         self.t_obs = t_obs
         self.tree = cKDTree(t_obs)
-        self.cos_fov = np.cos(min(fov_rad * 0.75, np.pi / 2 - 1e-3))
+        # catalogue stars near a boresight: a KD-tree on the unit vectors, radius ~ the FOV
+        self.cat_tree = cKDTree(self.r)
+        self.chord = 2 * np.sin(min(fov_rad * 0.75, np.pi / 2 - 1e-3) / 2)
         # half extent of the observed field in tangent units (for "in field" predictions)
         self.lo = t_obs.min(axis=0)
         self.hi = t_obs.max(axis=0)
@@ -75,30 +77,80 @@ class _Verifier:
         self.oa = oa_rad
         self.n_sigma = n_sigma
 
+    def _predict(self, R, scale, tol):
+        """Catalogue rows predicted in the observed field and their tangent coordinates."""
+        front = np.asarray(self.cat_tree.query_ball_point(R[2], self.chord), dtype=np.int64)
+        if front.size == 0:
+            return front, np.zeros((0, 2))
+        c = self.r[front] @ R.T
+        tc = _tangent(c) * scale
+        inside = (c[:, 2] > 0) & np.all((tc >= self.lo - tol) & (tc <= self.hi + tol), axis=1)
+        return front[inside], tc[inside]
+
+    def _count(self, R, scale, tol) -> int:
+        """Cheap pre-check: predictions with an observation within ``tol``."""
+        front, tc = self._predict(R, scale, tol)
+        if front.size == 0:
+            return 0
+        d, _ = self.tree.query(tc, k=1, distance_upper_bound=tol)
+        return int(np.count_nonzero(np.isfinite(d)))
+
     def _match(self, R, scale, tol):
-        """(obs indices, catalogue rows, n predicted in field) for the hypothesis."""
-        c = self.r @ R.T
-        front = np.flatnonzero(c[:, 2] > self.cos_fov)
-        tc = _tangent(c[front]) * scale
-        inside = np.all((tc >= self.lo - tol) & (tc <= self.hi + tol), axis=1)
-        front, tc = front[inside], tc[inside]
+        """(obs indices, catalogue rows, n predicted in field): unambiguous one-to-one matches."""
+        front, tc = self._predict(R, scale, tol)
         if front.size == 0:
             return np.zeros(0, int), np.zeros(0, int), 0
-        d, i = self.tree.query(tc, k=2 if len(self.t_obs) > 1 else 1)
-        d = d.reshape(len(tc), -1)
-        i = i.reshape(len(tc), -1)
+        k = 2 if len(self.t_obs) > 1 else 1
+        d, i = self.tree.query(tc, k=k)
+        d = d.reshape(len(tc), k)
+        i = i.reshape(len(tc), k)
         ok = d[:, 0] <= tol
-        if d.shape[1] > 1:
-            ok &= d[:, 1] > 2 * tol  # no second observation nearby
-        # the observation's nearest prediction must be this star, and no other prediction close
-        pt = cKDTree(tc)
-        d2, j2 = pt.query(self.t_obs[i[:, 0]], k=2 if len(tc) > 1 else 1)
-        d2 = d2.reshape(len(tc), -1)
-        j2 = j2.reshape(len(tc), -1)
-        ok &= j2[:, 0] == np.arange(len(tc))
-        if d2.shape[1] > 1:
-            ok &= d2[:, 1] > 2 * tol
+        if k > 1:
+            ok &= d[:, 1] > 2 * tol  # no second observation near the prediction
+        # one observation claimed by two predictions within 2 tol (a close pair): neither
+        near = d[:, 0] <= 2 * tol
+        claimed = np.bincount(i[near, 0], minlength=len(self.t_obs))
+        ok &= claimed[i[:, 0]] == 1
         return i[ok, 0], front[ok], int(front.size)
+
+    def _match_obs(self, R, scale, tol):
+        """Observations matched to the catalogue star they land on (within ``tol`` (N,), unambiguous)."""
+        w = _from_tangent(self.t_obs / scale) @ R
+        d, j = self.cat_tree.query(w, k=2)
+        ok = (d[:, 0] <= tol) & (d[:, 1] > 2 * tol)
+        claimed = np.bincount(j[ok, 0], minlength=self.r.shape[0])
+        ok &= claimed[j[:, 0]] == 1
+        return np.flatnonzero(ok), j[ok, 0]
+
+    def screen(self, obs3, rows3) -> np.ndarray:
+        """Vectorised pre-check of H hypotheses (H, 3) obs -> (H, 3) database rows.
+
+        Per hypothesis: the scale from the sides, the attitude from the three stars
+        (batched SVD), every observation rotated into ICRS, and the count of those
+        that land within the loose tolerance of a catalogue star. Returns (H,) counts.
+        """
+        t3 = self.t_obs[obs3]  # (H, 3, 2)
+        v3 = _from_tangent(t3)
+        r3 = self.r_db[rows3]  # (H, 3, 3)
+        ang_c = _sides(r3)
+        scale = _sides(v3).sum(axis=1) / ang_c.sum(axis=1)
+        mean_side = np.maximum(ang_c.mean(axis=1), 1e-6)
+        ok = np.abs(scale - 1) <= self.focal_fraction + 3 * self.sigma * np.sqrt(2) / mean_side
+        b3 = _from_tangent(t3 / scale[:, None, None])
+        B = np.einsum("hki,hkj->hij", b3, r3)
+        U, _, Vt = np.linalg.svd(B)
+        d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+        U[:, :, 2] *= d[:, None]
+        R = U @ Vt  # (H, 3, 3), R_cam_icrs
+        w = _from_tangent(self.t_obs[None] / scale[:, None, None]) @ R  # observations in ICRS (H, N, 3)
+        # the three-star attitude and scale err by ~σ/side, growing with the distance from the kernel
+        far = np.linalg.norm(self.t_obs[None] - t3.mean(axis=1)[:, None, :], axis=2)  # (H, N)
+        tol = self.n_sigma * self.sigma * (1.0 + 2.0 * far / mean_side[:, None]) + self.oa * 0.05
+        dist, _ = self.cat_tree.query(w.reshape(-1, 3), k=1, distance_upper_bound=float(tol.max()) * 1.001)
+        hit = dist.reshape(w.shape[:2]) <= tol
+        counts = hit.sum(axis=1)
+        counts[~ok] = 0
+        return counts
 
     def verify(self, obs3, rows3):
         """Full verification of the hypothesis obs3 -> rows3; returns (obs, rows, R, scale) or None."""
@@ -112,10 +164,11 @@ class _Verifier:
         if abs(scale - 1) > self.focal_fraction + margin:
             return None
         R = solve_wahba_svd(_from_tangent(t3 / scale), r3)
-        # loose pass: the 3-star scale and attitude are uncertain
-        tol = self.n_sigma * self.sigma * (1.0 + 2.0 * float(np.max(np.abs(self.hi - self.lo))) /
-                                           max(float(np.mean(ang_c)), 1e-6)) + self.oa * 0.05
-        obs, rows, _ = self._match(R, scale, tol)
+        # loose pass, observation by observation: the three-star attitude and scale err
+        # by ~σ/side, growing with the distance from the kernel
+        far = np.linalg.norm(self.t_obs - t3.mean(axis=0), axis=1)
+        tol = self.n_sigma * self.sigma * (1.0 + 2.0 * far / max(float(np.mean(ang_c)), 1e-6)) + self.oa * 0.05
+        obs, rows = self._match_obs(R, scale, tol)
         if obs.size < self.min_matches:
             return None
         for _ in range(2):
@@ -152,9 +205,10 @@ def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
 
 def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_fraction: float = 0.03,
                           oa_offset_rad: float = 0.0, n_sigma: float = 3.0, max_stars: int = 16,
-                          min_matches: int = 5, min_match_fraction: float = 0.5,
+                          min_matches: int = 5, min_match_fraction: float = 0.35,
                           max_candidates: int = 20000, max_triangles: int | None = 400,
-                          batch: int = 48, max_window: int = 300_000, verify_catalog=None) -> Identification:
+                          batch: int = 48, max_window: int = 300_000, verify_catalog=None,
+                          time_budget_ms: float | None = 3000.0) -> Identification:
     """Identify observed stars by NDSIA hypotheses verified on the whole frame.
 
     Parameters
@@ -188,6 +242,8 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     max_window : int
         Kernel triangles whose smallest k-vector window (rows scanned) exceeds this
         are not searched: too slow and too ambiguous.
+    time_budget_ms : float or None
+        Give up after this much wall time (checked between kernel-triangle batches).
     verify_catalog : Catalog, optional
         Stars predicted and matched in the verification (default the database's own).
         A deeper catalogue than the triangle database's helps sparse fields: the
@@ -232,6 +288,8 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
         starts.append(starts[-1] + size)
         size = min(2 * size, batch)
     for s, e in zip(starts[:-1], starts[1:]):
+        if time_budget_ms is not None and (time.perf_counter() - t_start) * 1e3 > time_budget_ms:
+            break
         sel = rank[s:e]
         tri = triples[sel]
         a_sorted, eps = a_all[sel], eps_all[sel]
@@ -270,10 +328,18 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
                 hyp_perm.append(np.full(int(keep.sum()), pi))
             if not hyp_rows:
                 continue
-            for row, pi in zip(np.concatenate(hyp_rows), np.concatenate(hyp_perm)):
-                stars = db.stars[row]
-                obs3 = triple_obs[q][perms[pi]]
-                hyps += 1
+            h_rows = np.concatenate(hyp_rows)
+            h_perm = np.concatenate(hyp_perm)
+            if h_rows.size == 0:
+                continue
+            h_obs = np.stack([triple_obs[q][perms[pi]] for pi in h_perm]) if h_perm.size else np.zeros((0, 3), int)
+            counts = ver.screen(h_obs, db.stars[h_rows])
+            hyps += int(h_rows.size)
+            for h in np.argsort(-counts, kind="stable"):
+                if counts[h] < min_matches:
+                    break
+                stars = db.stars[h_rows[h]]
+                obs3 = h_obs[h]
                 out = ver.verify(obs3, stars)
                 if out is None:
                     continue

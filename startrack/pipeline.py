@@ -71,6 +71,8 @@ class SolverConfig:
         predicted at its position with the solved attitude (and fitted camera).
     extend_mag : float
         That matching uses stars down to ``mag_limit + extend_mag``.
+    sigma_ladder : tuple of float
+        With the default σ, a failed frame is tried again with σ times each factor.
     """
 
     method: str = "auto"
@@ -84,6 +86,7 @@ class SolverConfig:
     epoch_jyear: float = 2025.0
     extend: bool = True
     extend_mag: float = 1.0
+    sigma_ladder: tuple = (1.0, 5.0)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -178,15 +181,30 @@ class Solver:
         return self.catalog.vectors_icrs[pos]
 
     def identify_vectors(self, vectors_cam, method: str | None = None):
-        """Identify unit vectors (N, 3) in the nominal camera frame, brightest first."""
+        """Identify unit vectors (N, 3) in the nominal camera frame, brightest first.
+
+        When σ was not given (``SolverConfig.sigma_arcsec is None``), a failed
+        identification is retried with σ widened by the factors of
+        ``SolverConfig.sigma_ladder``: the default σ fits well-focused stars, and
+        trailed or defocused ones need more (the verification keeps wrong answers out).
+        """
         from startrack.identify.chain import identify_chain
         m = method or self.config.method
-        return identify_chain(np.asarray(vectors_cam, float), method=m, camera=self.camera,
-                              catalog_vectors_of=self.catalog_vectors_of,
-                              pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
-                              sigma_arcsec=self.sigma_arcsec, improved=self.config.improved,
-                              focal_uncertainty=self.config.focal_uncertainty,
-                              oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog)
+        ladder = (1.0,) if self.config.sigma_arcsec is not None else tuple(self.config.sigma_ladder)
+        t0 = time.perf_counter()
+        for k, factor in enumerate(ladder):
+            sigma = self.sigma_arcsec * factor
+            res = identify_chain(np.asarray(vectors_cam, float), method=m, camera=self.camera,
+                                 catalog_vectors_of=self.catalog_vectors_of,
+                                 pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
+                                 sigma_arcsec=sigma, improved=self.config.improved,
+                                 focal_uncertainty=self.config.focal_uncertainty,
+                                 oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog)
+            res.info["sigma_arcsec"] = sigma
+            if res.ok:
+                break
+        res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
+        return res
 
     def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
         """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``)."""
@@ -207,7 +225,8 @@ class Solver:
         if x.size > n:  # stars beyond max_stars start unidentified
             ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, dtype=np.int64)])
         if ident.ok and self.config.extend:
-            extend_by_projection(x, y, ident, self.camera, self.match_catalog, self.sigma_arcsec)
+            extend_by_projection(x, y, ident, self.camera, self.match_catalog,
+                                 ident.info.get("sigma_arcsec", self.sigma_arcsec))
         t3 = time.perf_counter()
         timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3, "extend": (t3 - t2) * 1e3}
         timings.update({f"identify.{k}": v for k, v in ident.timings_ms.items()})

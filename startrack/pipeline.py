@@ -147,6 +147,7 @@ class Solver:
         self.sigma_arcsec = cfg.sigma_arcsec if cfg.sigma_arcsec is not None else default_sigma_arcsec(camera)
         self.catalog = load_catalog(self.mag_limit, cfg.epoch_jyear)
         self.match_catalog = load_catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
+        self._deep = None
         self.fov_deg = camera.fov_deg()
         self._pyramid_db = None
         self._nd_db = None
@@ -168,6 +169,13 @@ class Solver:
                 self.catalog.mag <= self.nd_mag_limit)
             self._nd_db = build_triangle_database(cat, np.radians(self.fov_deg["diagonal"]))
         return self._nd_db
+
+    @property
+    def deep_catalog(self) -> Catalog:
+        """Stars 2.5 mag fainter than the databases', for the ambiguity audit."""
+        if self._deep is None:
+            self._deep = load_catalog(self.mag_limit + 2.5, self.config.epoch_jyear)
+        return self._deep
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
@@ -227,6 +235,8 @@ class Solver:
         if ident.ok and self.config.extend:
             extend_by_projection(x, y, ident, self.camera, self.match_catalog,
                                  ident.info.get("sigma_arcsec", self.sigma_arcsec))
+        if ident.ok:
+            audit_identifications(x, y, ident, self.camera, self.deep_catalog, self.match_catalog)
         t3 = time.perf_counter()
         timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3, "extend": (t3 - t2) * 1e3}
         timings.update({f"identify.{k}": v for k, v in ident.timings_ms.items()})
@@ -318,6 +328,47 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
     ident.hip = hip
     ident.R_cam_icrs = R
     ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+
+
+def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, catalog: Catalog) -> int:
+    """Withdraw identifications that a fainter catalogue star explains better (in place).
+
+    With the final attitude (and fitted camera), a centroid keeps its HIP number
+    only if no other star of the deeper catalogue ``deep`` is predicted closer to
+    it than the assigned star: a faint neighbour a few pixels from a bright star
+    may be what was detected, and an identification must never be wrong. The
+    attitude is refitted to the stars that remain. Returns how many were withdrawn.
+    """
+    from scipy.spatial import cKDTree
+
+    from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
+    sel = np.flatnonzero(ident.hip >= 0)
+    if sel.size == 0:
+        return 0
+    cam = solved_camera(camera, ident)
+    q = np.column_stack([np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel]])
+    v_obs = cam.unproject(q)
+    R = np.asarray(ident.R_cam_icrs)
+    w = v_obs @ R  # observed directions in ICRS
+    assigned = _vectors_of(catalog, ident.hip[sel])
+    d_assigned = np.linalg.norm(w - assigned, axis=1)
+    tree = cKDTree(deep.vectors_icrs)
+    d, j = tree.query(w, k=3)
+    other_closer = np.zeros(sel.size, bool)
+    for col in range(d.shape[1]):
+        other_closer |= (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned)
+    if not np.any(other_closer):
+        return 0
+    ident.hip[sel[other_closer]] = -1
+    keep = sel[~other_closer]
+    ident.info["audit_withdrawn"] = int(other_closer.sum())
+    if keep.size >= 3:
+        r = _vectors_of(catalog, ident.hip[keep])
+        vk = cam.unproject(np.column_stack([np.asarray(x_px, float)[keep], np.asarray(y_px, float)[keep]]))
+        ident.R_cam_icrs = solve_wahba_svd(vk, r)
+        res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+    return int(other_closer.sum())
 
 
 def solved_camera(camera: Camera, ident) -> Camera:

@@ -215,30 +215,40 @@ def tetra3rs_database():
 
 
 def run_tetra3rs(db, refs, set_name, images, fov_deg):
+    """tetra3rs per frame: its own centroids (``own``) and, to separate extraction from identification,
+    startrack's centroids (``ours``; origin at the image centre, +x right, +y down, flux as brightness)."""
     import tetra3rs
 
+    from startrack.centroid import extract_centroids
     from startrack.imageio import read_image
     rows = []
     for img in images:
         im = np.ascontiguousarray(read_image(img), dtype=np.float32)
         h, w = im.shape
-        t0 = time.perf_counter()
-        try:
-            ext = tetra3rs.extract_centroids(im, threads=1)
-            t1 = time.perf_counter()
-            sol = db.solve_from_centroids(ext.centroids, fov_estimate_deg=fov_deg, image_width=w, image_height=h,
-                                          fov_max_error=0.1 * fov_deg)
-            err = ""
-        except Exception as exc:  # noqa: BLE001
-            t1, sol, err = time.perf_counter(), None, f"{type(exc).__name__}: {exc}"
-        t2 = time.perf_counter()
-        ok = sol is not None and getattr(sol, "ra_deg", None) is not None and \
-            str(getattr(sol, "status", "match")).lower() in ("match", "matchfound", "match_found", "ok", "solved")
-        rows.append({"ok": ok, "wall_ms": (t2 - t0) * 1e3, "extract_ms": (t1 - t0) * 1e3,
-                     "solve_ms": (t2 - t1) * 1e3,
-                     "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
-                     if ok else np.nan, "fov_deg": float(sol.fov_deg) if ok else np.nan,
-                     "matches": int(sol.num_matches) if ok else 0, "error": err})
+        row = {}
+        for mode in ("own", "ours"):
+            t0 = time.perf_counter()
+            try:
+                if mode == "own":
+                    cents = tetra3rs.extract_centroids(im, threads=1).centroids
+                else:
+                    c = extract_centroids(im)
+                    cents = np.ascontiguousarray(np.column_stack([c.x - (w - 1) / 2.0, c.y - (h - 1) / 2.0, c.flux]))
+                t1 = time.perf_counter()
+                sol = db.solve_from_centroids(cents, fov_estimate_deg=fov_deg, image_width=w, image_height=h,
+                                              fov_max_error_deg=0.1 * fov_deg)
+                err = ""
+            except Exception as exc:  # noqa: BLE001 - reported in the table
+                t1, sol, err = time.perf_counter(), None, f"{type(exc).__name__}: {exc}"
+            t2 = time.perf_counter()
+            ok = sol is not None and hasattr(sol, "ra_deg")  # a SolveFailure has only status and time
+            r = {"ok": ok, "wall_ms": (t2 - t0) * 1e3, "extract_ms": (t1 - t0) * 1e3, "solve_ms": (t2 - t1) * 1e3,
+                 "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+                 if ok else np.nan, "fov_deg": float(sol.fov_deg) if ok else np.nan,
+                 "matches": int(sol.num_matches) if ok else 0,
+                 "status": err or str(getattr(sol, "status", ""))}
+            row.update(r if mode == "own" else {f"ours_{k}": v for k, v in r.items()})
+        rows.append(row)
     return rows
 
 
@@ -262,19 +272,22 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
            f"{ours['mag_limit']:.2f}, σ = {ours['sigma_arcsec']:.1f}″. Database setup {ours['setup_s']:.1f} s.", "",
            f"startrack identifies **{n_ok}/{len(rows)}** (target ≥ {need}, boresight within {tol}′); "
            f"cedar-solve {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)}, "
-           f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)}.", "",
+           f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
+           f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}/{len(rows)} on our centroids).", "",
            "| frame | centroids | ours | method | stars | err ′ | axis ′ | FOV ° (ref) | .corr agree | centroid ms | "
-           "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms | tetra3rs on our centroids | err ′ |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, r in enumerate(rows):
         c = _peer_cells(cedar[i] if cedar else None)
         t = _peer_cells(t3rs[i] if t3rs else None)
+        to = _peer_cells({"ok": t3rs[i]["ours_ok"], "err_arcmin": t3rs[i]["ours_err_arcmin"],
+                          "wall_ms": t3rs[i]["ours_wall_ms"]} if t3rs else None)
         out.append(f"| {r['frame']} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
                    f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
                    f"{_f(r.get('axis_err_arcmin', np.nan), '.2f')} | "
                    f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
                    f"{r['centroid_ms']:.0f} | {r['identify_ms']:.0f} | {c[0]} | {c[1]} | {c[2]} | "
-                   f"{t[0]} | {t[1]} | {t[2]} |")
+                   f"{t[0]} | {t[1]} | {t[2]} | {to[0]} | {to[1]} |")
     fails = [r for r in rows if not r["ok"]]
     if fails:
         out += ["", "Failures (startrack's reason):", ""]
@@ -357,7 +370,7 @@ def main(argv=None) -> int:
           "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
           + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
           + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
-          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error` 10 %.", ""]
+          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error_deg` 10 % of the FOV, on its own centroids and on ours.", ""]
     if t3_note:
         md.append(f"cedar-solve: {t3_note}.")
     if db_note:
@@ -385,12 +398,13 @@ def main(argv=None) -> int:
             summary.append(f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
                            f"{_f(np.nanmax([r['err_arcmin'] for r in rows]) if any(r['ok'] for r in rows) else np.nan, '.2f')}"
                            f" (< {tol}) | {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)} | "
-                           f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} | "
+                           f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
+                           f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}) | "
                            f"{np.median([r['centroid_ms'] + r['identify_ms'] for r in rows]):.0f} | "
                            f"{'–' if cedar is None else format(np.median([r['wall_ms'] for r in cedar]), '.0f')} | "
                            f"{'–' if t3rs is None else format(np.median([r['wall_ms'] for r in t3rs]), '.0f')} |")
     head = ["## Summary", "",
-            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs | ours ms/frame (median) | "
+            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | ours ms/frame (median) | "
             "cedar ms | tetra3rs ms |", "|---|---|---|---|---|---|---|---|", *summary, "", "## Per frame", ""]
     k = _intro_end(md)
     text = "\n".join(md[:k] + head + md[k:]) + "\n"

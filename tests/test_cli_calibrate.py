@@ -73,3 +73,21 @@ def test_unreadable_and_unidentifiable_frames(test7_folder, tmp_path, capsys):
     assert main(["calibrate", str(d), "-o", str(d / "c.cameramodel"), "--report", str(d / "r.json")]) == 0
     r = json.loads((d / "r.json").read_text())
     assert r["calibration"]["frames_used"] == 1 and (d / "c.cameramodel").exists()
+
+
+def test_calibrate_opencv4_distortion(tmp_path, capsys):
+    """A distorted actual camera, calibrated with --model opencv4: residuals at the noise, k1 within 3σ."""
+    from startrack.scene import load_scene
+    scene = load_scene("paper/test1").with_section("perturbation", distortion=[-0.08, 0.0, 0.0, 0.0])
+    (tmp_path / "s.toml").write_text(scene.to_toml())
+    out = tmp_path / "frames"
+    assert main(["simulate", str(tmp_path / "s.toml"), "-o", str(out), "--frames", "6", "--seed", "4", "--quiet"]) == 0
+    rep = tmp_path / "r.json"
+    assert main(["calibrate", str(out), "--model", "opencv4", "-o", str(tmp_path / "c.cameramodel"),
+                 "--report", str(rep)]) == 0
+    r = json.loads(rep.read_text())
+    cal = r["calibration"]
+    assert Camera.read(tmp_path / "c.cameramodel").lensmodel == "LENSMODEL_OPENCV4"
+    k1 = cal["distortion"]["k1"]
+    assert abs(k1["value"] - (-0.08)) <= 3 * k1["sigma"]
+    assert cal["rms_after_px"] < 0.5 * cal["rms_before_px"]

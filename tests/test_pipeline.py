@@ -105,3 +105,21 @@ def test_solver_config_bad_input():
         SolverConfig(method="magic")
     with pytest.raises(ValueError, match="sigma_arcsec"):
         SolverConfig(sigma_arcsec=-1)
+
+
+def test_demo_scene_drifted_camera_precision_and_recall():
+    """The demo camera is 2 % long and its axis moved: Pyramid alone fails, the chain identifies."""
+    scene = load_scene("demo").with_frames(count=4, seed=2)
+    r = Renderer(scene)
+    solver = Solver(scene.nominal_camera())
+    n_truth = n_correct = 0
+    for i in range(4):
+        fr = r.render_index(i)
+        res = solver.identify_image(fr.image)
+        assert res.ok, res.identification.reason
+        assert res.identification.method != "pyramid"
+        s = _score(res, fr.truth)
+        assert s["wrong"] == 0
+        n_truth += s["detected_truth"]
+        n_correct += s["correct"]
+    assert n_correct >= 0.9 * n_truth

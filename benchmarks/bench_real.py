@@ -97,6 +97,7 @@ def run_ours(refs, set_name, images, cam_path):
     solver = Solver(cam)
     solver.pyramid_db, solver.nd_db  # build (or load) both databases before timing frames
     setup_s = time.perf_counter() - t0
+    solver.identify_image(images[0])  # warm-up (numba JIT, caches): frame times are steady state
     j2000 = load_catalog(10.0, 2000.0)  # astrometry.net's index positions are J2000
     order = np.argsort(j2000.hip)
     rows, matches = [], []
@@ -173,7 +174,7 @@ def run_cedar(t3, refs, set_name, images, fov_deg):
 
     from startrack.imageio import read_image
     rows = []
-    for img in images:
+    for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
         pil = Image.fromarray(np.asarray(read_image(img), np.float32), mode="F")
         t0 = time.perf_counter()
         try:
@@ -182,6 +183,8 @@ def run_cedar(t3, refs, set_name, images, fov_deg):
             sol = {"RA": None, "error": f"{type(exc).__name__}: {exc}"}
         wall = (time.perf_counter() - t0) * 1e3
         ok = sol.get("RA") is not None
+        if i == 0:
+            continue
         rows.append({"ok": ok, "wall_ms": wall, "extract_ms": sol.get("T_extract", np.nan),
                      "solve_ms": sol.get("T_solve", np.nan),
                      "err_arcmin": _angle_arcmin(_vec(sol["RA"], sol["Dec"]), refs.reference_boresight(set_name, img))
@@ -222,7 +225,7 @@ def run_tetra3rs(db, refs, set_name, images, fov_deg):
     from startrack.centroid import extract_centroids
     from startrack.imageio import read_image
     rows = []
-    for img in images:
+    for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
         im = np.ascontiguousarray(read_image(img), dtype=np.float32)
         h, w = im.shape
         row = {}
@@ -248,7 +251,8 @@ def run_tetra3rs(db, refs, set_name, images, fov_deg):
                  "matches": int(sol.num_matches) if ok else 0,
                  "status": err or str(getattr(sol, "status", ""))}
             row.update(r if mode == "own" else {f"ours_{k}": v for k, v in r.items()})
-        rows.append(row)
+        if i > 0:
+            rows.append(row)
     return rows
 
 
@@ -263,8 +267,19 @@ def _peer_cells(r):
     return ("yes" if r["ok"] else "no"), _f(r["err_arcmin"], ".2f"), _f(r["wall_ms"], ".0f")
 
 
+def _short_names(stems):
+    """Frame names without the set's common ``prefix_`` and ``_suffix`` (the ESA date and ``_Try1``)."""
+    import os.path
+    pre = os.path.commonprefix(stems)
+    pre = pre[:pre.rfind("_") + 1] if "_" in pre else ""
+    suf = os.path.commonprefix([t[::-1] for t in stems])[::-1]
+    suf = suf[suf.find("_"):] if "_" in suf else ""
+    return [t[len(pre):len(t) - len(suf)] or t for t in stems]
+
+
 def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
     rows = ours["rows"]
+    names = _short_names([r["frame"] for r in rows]) if len(rows) > 1 else [r["frame"] for r in rows]
     n_ok = sum(r["ok"] for r in rows)
     out = [f"### {set_name} (`{folder}`)", "",
            f"Nominal camera: `startrack camera {' '.join(cam_args)}` → f = {ours['camera'].focal_length_px:.1f} px, "
@@ -282,7 +297,7 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
         t = _peer_cells(t3rs[i] if t3rs else None)
         to = _peer_cells({"ok": t3rs[i]["ours_ok"], "err_arcmin": t3rs[i]["ours_err_arcmin"],
                           "wall_ms": t3rs[i]["ours_wall_ms"]} if t3rs else None)
-        out.append(f"| {r['frame']} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
+        out.append(f"| {names[i]} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
                    f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
                    f"{_f(r.get('axis_err_arcmin', np.nan), '.2f')} | "
                    f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
@@ -366,7 +381,8 @@ def main(argv=None) -> int:
           "the centre; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
           "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
           "are the same star (within 10″) / all such stars. Times are per frame on one core, steady state (our "
-          "databases are built or loaded before timing; `setup` says how long that took). cedar-solve: "
+          "databases are built or loaded before timing; `setup` says how long that took; one warm-up frame per "
+          "tool). cedar-solve: "
           "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
           + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
           + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
@@ -406,8 +422,28 @@ def main(argv=None) -> int:
     head = ["## Summary", "",
             "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | ours ms/frame (median) | "
             "cedar ms | tetra3rs ms |", "|---|---|---|---|---|---|---|---|", *summary, "", "## Per frame", ""]
+    tail = ["## Reproduce, and the files", "",
+            "    startrack camera --focal-mm 35 --pixel-um 6.9 --size 1024x768 -o nominal.cameramodel",
+            "    startrack identify ../shared/real/esa_tetra3/*.tiff --camera nominal.cameramodel --json --wcs out/",
+            "    startrack calibrate ../shared/real/esa_tetra3 --camera nominal.cameramodel -o calibrated.cameramodel",
+            "    STARTRACK_REAL_DATA=../shared/real .venv/bin/python -m pytest -q tests/test_real_data.py",
+            "    .venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md   # this page", "",
+            "`--wcs OUT.wcs` (needs astropy: `pip install 'startrack[fits]'`) writes a FITS TAN header per identified "
+            "frame (data-less primary HDU with IMAGEW/IMAGEH, astrometry.net's `.wcs` layout): `OUT.wcs` for one "
+            "image, `OUT_<image stem>.wcs` for several, `DIR/<image stem>.wcs` when OUT is a directory. With at "
+            "least 8 identified stars the TAN is fitted to them (which absorbs a wrong nominal focal length), "
+            "otherwise it is the camera model with the solved attitude (exact for a pinhole camera; TAN-SIP for "
+            "a distorted one).", "",
+            "Pixel conventions: startrack's pixels are 0-based ((0, 0) the centre of the top-left pixel), FITS's "
+            "are 1-based. `CRPIX` = principal point + 1. In astrometry.net's `.corr` tables `field_x`, `field_y`, "
+            "`index_x`, `index_y` are 1-based: `index_x/y` equal the `.wcs` projection of `index_ra/dec` at origin "
+            "1 (to 0.5 px: astrometry.net inverts SIP with its AP/BP polynomials), and `field_x/y − 1` sit on "
+            "startrack's centroids (median 0.1–0.2 px on science_cam); `startrack.wcs.read_corr` returns them "
+            "0-based. The `.solved` files here are `wcsinfo` text (`KEY=value`), read by "
+            "`startrack.wcs.read_solved`. Roll from a `.wcs` (`startrack.wcs.wcs_pointing`) uses the local image "
+            "axes at the centre and differs from the README's values by up to 0.2° (SIP terms).", ""]
     k = _intro_end(md)
-    text = "\n".join(md[:k] + head + md[k:]) + "\n"
+    text = "\n".join(md[:k] + head + md[k:] + tail) + "\n"
     print("\n" + "\n".join(head[:-3]))
     if args.markdown:
         from startrack.io_util import atomic_write_text

@@ -83,8 +83,8 @@ def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int = 3, grid_n: int
     principal-point direction, ``CRPIX = (cx + 1, cy + 1)`` and
     ``CD = [e·x̂/fx, e·ŷ/fy; n·x̂/fx, n·ŷ/fy]`` in degrees per pixel (east/north
     ``e, n`` at the tangent point, ``x̂, ŷ`` the camera axes in ICRS). With
-    distortion, the same linear part plus SIP polynomials of ``sip_degree``
-    fitted on a ``grid_n × grid_n`` pixel grid unprojected by mrcal.
+    distortion, a TAN-SIP of ``sip_degree`` (tangent point on the optical axis)
+    fitted by astropy to a ``grid_n × grid_n`` pixel grid unprojected by mrcal.
     """
     _, WCS = require_astropy()
     R = np.asarray(R_cam_icrs, float)
@@ -269,7 +269,7 @@ def wcs_output_path(out, image_name: str, several: bool) -> Path:
 
 # ---- reading ----------------------------------------------------------------
 def read_wcs(path):
-    """``astropy.wcs.WCS`` of a FITS WCS file (e.g. astrometry.net's ``.wcs``), with ``pixel_shape`` from IMAGEW/IMAGEH."""
+    """``astropy.wcs.WCS`` of a FITS WCS file (e.g. astrometry.net's ``.wcs``); ``pixel_shape`` from IMAGEW/IMAGEH."""
     fits, WCS = require_astropy()
     path = Path(path)
     if not path.is_file():
@@ -423,14 +423,16 @@ def read_solved(path) -> dict:
 
 
 def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius_px: float = 1.5) -> dict:
-    """Check identified HIP numbers against astrometry.net's matches, star by star.
+    """Pair identified centroids with astrometry.net's matched stars and measure how far apart the stars are.
 
-    Every identified centroid within ``radius_px`` of a ``.corr`` field star is
-    paired with it; the pair *agrees* when the HIP star's direction (from
-    ``hip_vectors_of(hip) -> (M, 3)`` ICRS) is within a few arcsec of the index
-    star (returned as ``separation_arcsec``). Returns ``compared``, ``agree``,
-    ``disagree`` (lists of (x, y, hip, separation_arcsec)) and ``corr_matched``
-    (the .corr stars that got any identified centroid).
+    Every identified centroid (``hip >= 0``) within ``radius_px`` of a ``.corr``
+    field star (0-based pixels, as :func:`read_corr` returns them) is paired
+    with its nearest one. ``hip_vectors_of(hip) -> (M, 3)`` gives the ICRS
+    directions of HIP numbers (choose the catalogue epoch of the index, about
+    J2000). Returns ``compared`` (number of pairs), ``separation_arcsec`` (M,)
+    between our HIP star and the index star, and ``pairs``: (x, y, hip,
+    separation_arcsec) per pair. The same star gives a few arcsec (catalogue
+    differences, proper motion); a wrong identification gives arcminutes.
     """
     from scipy.spatial import cKDTree
     q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
@@ -450,7 +452,7 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     return out
 
 
-__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "frame_camera", "camera_with_fit", "image_center_vector", "wcs_header", "write_wcs",
-           "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors", "wcs_vectors_to_pixel", "wcs_pointing",
-           "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
+__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "frame_camera", "camera_with_fit", "image_center_vector",
+           "wcs_header", "write_wcs", "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors",
+           "wcs_vectors_to_pixel", "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
            "vectors_from_radec_deg"]

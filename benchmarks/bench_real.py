@@ -438,10 +438,11 @@ def main(argv=None) -> int:
             "are 1-based. `CRPIX` = principal point + 1. In astrometry.net's `.corr` tables `field_x`, `field_y`, "
             "`index_x`, `index_y` are 1-based: `index_x/y` equal the `.wcs` projection of `index_ra/dec` at origin "
             "1 (to 0.5 px: astrometry.net inverts SIP with its AP/BP polynomials), and `field_x/y − 1` sit on "
-            "startrack's centroids (median 0.1–0.2 px on science_cam); `startrack.wcs.read_corr` returns them "
+            "startrack's centroids (tests/test_real_data.py checks both); `startrack.wcs.read_corr` returns them "
             "0-based. The `.solved` files here are `wcsinfo` text (`KEY=value`), read by "
             "`startrack.wcs.read_solved`. Roll from a `.wcs` (`startrack.wcs.wcs_pointing`) uses the local image "
-            "axes at the centre and differs from the README's values by up to 0.2° (SIP terms).", ""]
+            "axes at the centre (SIP terms included), so it differs slightly from the README's values (the test "
+            "allows 0.25°).", ""]
     k = _intro_end(md)
     text = "\n".join(md[:k] + head + md[k:] + tail) + "\n"
     print("\n" + "\n".join(head[:-3]))

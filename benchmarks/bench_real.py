@@ -89,17 +89,14 @@ def _reference_fov(refs, set_name, image):
 def run_ours(refs, set_name, images, cam_path):
     from startrack.calibrate import FrameMatches
     from startrack.camera import Camera
-    from startrack.catalog import load_catalog
     from startrack.pipeline import Solver
-    from startrack.wcs import compare_with_corr, frame_camera, frame_wcs, image_center_vector, read_corr, wcs_pointing
+    from startrack.wcs import frame_camera, frame_wcs, image_center_vector, wcs_pointing
     cam = Camera.read(cam_path)
     t0 = time.perf_counter()
     solver = Solver(cam)
     solver.pyramid_db, solver.nd_db  # build (or load) both databases before timing frames
     setup_s = time.perf_counter() - t0
     solver.identify_image(images[0])  # warm-up (numba JIT, caches): frame times are steady state
-    j2000 = load_catalog(10.0, 2000.0)  # astrometry.net's index positions are J2000
-    order = np.argsort(j2000.hip)
     rows, matches = [], []
     for img in images:
         t0 = time.perf_counter()
@@ -123,12 +120,11 @@ def run_ours(refs, set_name, images, cam_path):
             except ValueError:
                 pass
             if img.with_suffix(".corr").is_file():
-                cmp = compare_with_corr(res.x_px, res.y_px, ident.hip, read_corr(img.with_suffix(".corr")),
-                                        lambda h: j2000.vectors_icrs[order[np.searchsorted(j2000.hip, h,
-                                                                                           sorter=order)]],
-                                        radius_px=3.0)
-                bad = int(np.sum(cmp["separation_arcsec"] > 10.0))
-                row["corr"] = f"{cmp['compared'] - bad}/{cmp['compared']}"
+                c = refs.corr_check(res.x_px, res.y_px, ident.hip, img)
+                row["corr"] = f"{c['compared'] - len(c['wrong'])}/{c['compared']}" + (
+                    f" ({len(c['proper_motion'])} pm)" if c["proper_motion"] else "") + (
+                    f" ({len(c['excused'])} excused)" if c["excused"] else "")
+                row["corr_wrong"] = c["wrong"]
             if ident.n_identified >= 4:
                 px, r, hip = res.matched()
                 matches.append(FrameMatches(name=img.name, px=px, r_icrs=r, R_init=ident.R_cam_icrs, hip=hip))
@@ -380,7 +376,9 @@ def main(argv=None) -> int:
           "same for our optical axis R_cam_icrs[2] (the JSON's ra/dec), which an in-frame camera fit moves off "
           "the centre; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
           "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
-          "are the same star (within 10″) / all such stars. Times are per frame on one core, steady state (our "
+          "are the same star / all such stars (same star: within 10″ at J2000, or nearest to the index star "
+          "within 60″ when proper motion separates them (`pm`); `excused`: astrometry.net matched the faint "
+          "neighbour of a bright star its index lacks; see `corr_check` in tests/test_real_data.py). Times are per frame on one core, steady state (our "
           "databases are built or loaded before timing; `setup` says how long that took; one warm-up frame per "
           "tool). cedar-solve: "
           "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"

@@ -188,9 +188,11 @@ def test_identified_frames_and_boresight(set_name, identified, nominal_cameras):
                                  f"(limit {tol_arcmin}')\n  " + "\n  ".join(lines)
 
 
-@pytest.mark.parametrize("set_name", CORR_SETS)
-def test_no_wrong_identification(set_name, identified):
-    """Every identified star that astrometry.net also matched is the same star.
+_J2000 = {}
+
+
+def corr_check(x, y, hip, image: Path) -> dict:
+    """Our identified stars against astrometry.net's matches of ``image`` (its ``.corr`` and ``.wcs``).
 
     Same star: within 10" of the index star at J2000, or (proper motion: the index
     epoch is not exactly J2000, Arcturus moves 2.3"/yr) the Hipparcos star nearest
@@ -200,21 +202,56 @@ def test_no_wrong_identification(set_name, identified):
     of it holds: its index star is at least 2 mag fainter than our star, and its own
     WCS puts our (bright) star within 10 px of this centroid with no other centroid
     nearer: the blob is the only candidate for the bright star, which the index lacks,
-    so it matched the faint neighbour (feb16/3: mu Cyg, Hp 4.6, against HIP 107326,
-    Hp 7.0, 198" away, on the frame's second-brightest blob).
+    so it matched the faint neighbour (seen on feb16/3: mu Cyg, Hp 4.6, the frame's
+    second-brightest blob, matched by astrometry.net to HIP 107326, Hp 7.0, 198" away).
+
+    Returns ``compared`` (our ids paired with a .corr star within 3 px), ``same``,
+    ``proper_motion``, ``excused`` and ``wrong`` (lists of (x, y, our hip,
+    separation ", hip nearest to the index star)), ``n_corr``.
     """
     from scipy.spatial import cKDTree
 
     from startrack.catalog import load_catalog
-    cat = load_catalog(10.0, 2000.0)  # the astrometry.net index positions are (about) J2000
-    order = np.argsort(cat.hip)
-    tree = cKDTree(cat.vectors_icrs)
+    if not _J2000:
+        cat = load_catalog(10.0, 2000.0)  # the astrometry.net index positions are (about) J2000
+        _J2000.update(cat=cat, order=np.argsort(cat.hip), tree=cKDTree(cat.vectors_icrs))
+    cat, order, tree = _J2000["cat"], _J2000["order"], _J2000["tree"]
 
-    def vectors_of(h):
+    def rows_of(h):
         pos = order[np.searchsorted(cat.hip, h, sorter=order)]
         assert np.all(cat.hip[pos] == h), "HIP number not in the catalogue"
-        return cat.vectors_icrs[pos]
+        return pos
 
+    x, y, hip = np.asarray(x, float), np.asarray(y, float), np.asarray(hip, np.int64)
+    corr = read_corr(image.with_suffix(".corr"))
+    ref = read_wcs(image.with_suffix(".wcs"))
+    cmp = compare_with_corr(x, y, hip, corr, lambda h: cat.vectors_icrs[rows_of(h)], radius_px=3.0)
+    out = {"compared": cmp["compared"], "n_corr": len(corr), "same": [], "proper_motion": [], "excused": [],
+           "wrong": []}
+    for px, py, h, sep in cmp["pairs"]:
+        k = int(np.argmin(np.hypot(corr.x_px - px, corr.y_px - py)))
+        dist, nearest = tree.query(corr.index_vectors[k])
+        entry = (round(px, 1), round(py, 1), h, round(sep, 1), int(cat.hip[nearest]))
+        if sep <= 10.0:
+            out["same"].append(entry)
+            continue
+        if cat.hip[nearest] == h and sep < 60.0:
+            out["proper_motion"].append(entry)
+            continue
+        pred = wcs_vectors_to_pixel(ref, cat.vectors_icrs[rows_of(np.array([h]))])[0]
+        only_candidate = (int(np.argmin(np.hypot(x - pred[0], y - pred[1]))) == int(np.argmin(np.hypot(x - px, y - py)))
+                          and np.hypot(*(pred - [px, py])) < 10.0)
+        idx_mag = cat.mag[nearest] if np.degrees(dist) * 3600 < 10.0 else np.inf
+        if only_candidate and idx_mag - cat.mag[rows_of(np.array([h]))[0]] >= 2.0:
+            out["excused"].append(entry)
+        else:
+            out["wrong"].append(entry)
+    return out
+
+
+@pytest.mark.parametrize("set_name", CORR_SETS)
+def test_no_wrong_identification(set_name, identified):
+    """Every identified star that astrometry.net also matched is the same star (see :func:`corr_check`)."""
     checked, excused = 0, []
     for d in identified[set_name]:
         if d["status"] != "identified":
@@ -222,35 +259,18 @@ def test_no_wrong_identification(set_name, identified):
         x = np.array([s["x"] for s in d["stars"]])
         y = np.array([s["y"] for s in d["stars"]])
         hip = np.array([s["hip"] if s["hip"] is not None else -1 for s in d["stars"]], np.int64)
-        corr = read_corr(Path(d["image"]).with_suffix(".corr"))
-        ref = read_wcs(Path(d["image"]).with_suffix(".wcs"))
-        cmp = compare_with_corr(x, y, hip, corr, vectors_of, radius_px=3.0)
-        bad = []
-        for px, py, h, sep in cmp["pairs"]:
-            if sep <= 10.0:
-                continue
-            k = int(np.argmin(np.hypot(corr.x_px - px, corr.y_px - py)))
-            dist, nearest = tree.query(corr.index_vectors[k])
-            if cat.hip[nearest] == h and sep < 60.0:
-                continue  # proper motion
-            ours = vectors_of(np.array([h]))
-            pred = wcs_vectors_to_pixel(ref, ours)[0]
-            only_candidate = int(np.argmin(np.hypot(x - pred[0], y - pred[1]))) == int(
-                np.argmin(np.hypot(x - px, y - py))) and np.hypot(*(pred - [px, py])) < 10.0
-            idx_mag = cat.mag[nearest] if np.degrees(dist) * 3600 < 10.0 else np.inf
-            if only_candidate and idx_mag - cat.mag[order[np.searchsorted(cat.hip, h, sorter=order)]] >= 2.0:
-                excused.append((Path(d["image"]).name, h, int(cat.hip[nearest])))
-                continue  # astrometry.net matched the faint neighbour of a bright star its index lacks
-            bad.append((round(px, 1), round(py, 1), h, round(sep, 1), int(cat.hip[nearest])))
-        assert not bad, f"{Path(d['image']).name}: HIP ids that disagree with astrometry.net " \
-                        f"(x, y, our hip, separation \", hip nearest to its index star): {bad}"
+        name = Path(d["image"]).name
+        c = corr_check(x, y, hip, Path(d["image"]))
+        assert not c["wrong"], f"{name}: HIP ids that disagree with astrometry.net " \
+                               f"(x, y, our hip, separation \", hip nearest to its index star): {c['wrong']}"
         # an identification in the wrong place would share few stars with astrometry.net's matches
-        assert cmp["compared"] >= min(3, len(corr)), f"{Path(d['image']).name}: only {cmp['compared']} of our " \
-                                                     f"{int(np.sum(hip >= 0))} ids are among its {len(corr)} matches"
+        assert c["compared"] >= min(3, c["n_corr"]), f"{name}: only {c['compared']} of our " \
+                                                     f"{int(np.sum(hip >= 0))} ids are among its {c['n_corr']} matches"
+        excused += [(name, *e) for e in c["excused"]]
         checked += 1
     if not checked:
         pytest.skip(f"{set_name}: no frame identified, nothing to compare (test_identified_frames_and_boresight fails)")
-    print(f"{set_name}: {checked} frames checked; excused (frame, our hip, astrometry.net's): {excused}")
+    print(f"{set_name}: {checked} frames checked; excused (frame, x, y, our hip, \", astrometry.net's): {excused}")
 
 
 def test_wcs_output_agrees_with_astrometry_net(identified):

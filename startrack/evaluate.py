@@ -628,6 +628,7 @@ class EvalResult:
     peers: list = field(default_factory=list)
     wall_s: float = 0.0
     workers: int = 1
+    code: dict = field(default_factory=dict)  # code_version() when the evaluation started
 
     def rows(self, level: str | None = None, table: str | None = None, test: int | None = None,
              algorithm: str | None = None) -> list[dict]:
@@ -655,6 +656,7 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
     chunk = chunk_runs or max(1, min(50, config.runs // (4 * workers) or 1))
     tasks = [(c, range(a, min(a + chunk, config.runs))) for c in cases for a in range(0, config.runs, chunk)]
     records: list[dict] = []
+    code = code_version()
     t0 = time.perf_counter()
     with tqdm(total=total, desc="evaluate", unit="run", disable=not progress, smoothing=0.05) as bar:
         if workers == 1:
@@ -678,7 +680,7 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
               "source": c.scene.source, "paper": c.is_paper} for c in cases]
     peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
     return EvalResult(config=config, tests=tests, records=records, summary=summarize(records), peers=peers,
-                      wall_s=wall, workers=workers)
+                      wall_s=wall, workers=workers, code=code)
 
 
 def _median(values) -> float:
@@ -1037,7 +1039,7 @@ def write_report(result: EvalResult, out_dir, command: str, *, figures_subdir: s
     names = write_figures(result, fig_dir) if figures else []
     prefix = (figures_subdir.rstrip("/") + "/") if figures_subdir else ""
     machine = machine_description()
-    code = code_version()
+    code = result.code or code_version()
     md = results_markdown(result, command, prefix, machine, names, code)
     payload = {"command": command, "machine": machine, "code": code, "config": asdict(result.config),
                "tests": result.tests,

@@ -33,6 +33,22 @@ def default_mag_limit(camera: Camera, stars_per_fov: float = 22.0, lo: float = 4
     return round(float(np.clip(np.round(mag / 0.05) * 0.05, lo, hi)), 2)
 
 
+def estimate_triangles(catalog: Catalog, fov_rad: float) -> float:
+    """Approximate number of star triangles with all sides <= ``fov_rad`` (for memory planning).
+
+    Each star with ``d`` neighbours closer than the FOV starts ``d(d-1)/2`` pairs of sides,
+    of which about 59 % close into a triangle within the FOV (two random points of a disk
+    are within its radius of each other with that probability); each triangle is counted
+    at its three vertices.
+    """
+    from scipy.spatial import cKDTree
+    if len(catalog) < 3:
+        return 0.0
+    chord = 2 * np.sin(fov_rad / 2)
+    deg = cKDTree(catalog.vectors_icrs).query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
+    return float(0.59 * np.sum(deg * (deg - 1) / 2.0) / 3.0)
+
+
 def default_sigma_arcsec(camera: Camera, centroid_error_px: float = 0.25) -> float:
     """A default 1σ direction error for range searches: ``centroid_error_px`` at the camera's plate scale."""
     return float(max(1.0, centroid_error_px * camera.pixel_scale_arcsec()))
@@ -73,6 +89,9 @@ class SolverConfig:
         That matching uses stars down to ``mag_limit + extend_mag``.
     sigma_ladder : tuple of float
         With the default σ, a failed frame is tried again with σ times each factor.
+    max_triangles : float
+        Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
+        magnitude limit of that database is lowered (with a message) to stay under it.
     """
 
     method: str = "auto"
@@ -87,6 +106,7 @@ class SolverConfig:
     extend: bool = True
     extend_mag: float = 1.0
     sigma_ladder: tuple = (1.0, 5.0)
+    max_triangles: float = 8e6
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -165,9 +185,20 @@ class Solver:
     def nd_db(self):
         if self._nd_db is None:
             from startrack.identify.triangles import build_triangle_database
-            cat = self.catalog if self.nd_mag_limit >= self.mag_limit else self.catalog.subset(
-                self.catalog.mag <= self.nd_mag_limit)
-            self._nd_db = build_triangle_database(cat, np.radians(self.fov_deg["diagonal"]))
+            fov_rad = np.radians(self.fov_deg["diagonal"])
+            limit = self.nd_mag_limit
+            while True:
+                cat = self.catalog.subset(self.catalog.mag <= limit)
+                est = estimate_triangles(cat, fov_rad)
+                if est <= self.config.max_triangles or limit <= 3.0:
+                    break
+                limit = round(limit - 0.25, 2)
+            if limit != self.nd_mag_limit:
+                print(f"startrack: the triangle database at Hp <= {self.nd_mag_limit:g} would hold ~"
+                      f"{estimate_triangles(self.catalog.subset(self.catalog.mag <= self.nd_mag_limit), fov_rad):.3g}"
+                      f" triangles (limit {self.config.max_triangles:.3g}); using Hp <= {limit:g}", file=sys.stderr)
+                self.nd_mag_limit = limit
+            self._nd_db = build_triangle_database(cat, fov_rad)
         return self._nd_db
 
     @property
@@ -236,7 +267,8 @@ class Solver:
             extend_by_projection(x, y, ident, self.camera, self.match_catalog,
                                  ident.info.get("sigma_arcsec", self.sigma_arcsec))
         if ident.ok:
-            audit_identifications(x, y, ident, self.camera, self.deep_catalog, self.match_catalog)
+            audit_identifications(x, y, ident, self.camera, self.deep_catalog, self.match_catalog,
+                                  flux=f if flux is not None else None)
         t3 = time.perf_counter()
         timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3, "extend": (t3 - t2) * 1e3}
         timings.update({f"identify.{k}": v for k, v in ident.timings_ms.items()})
@@ -330,14 +362,19 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
     ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
 
 
-def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, catalog: Catalog) -> int:
+def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, catalog: Catalog,
+                          flux=None, photometric_margin_mag: float = 1.0) -> int:
     """Withdraw identifications that a fainter catalogue star explains better (in place).
 
     With the final attitude (and fitted camera), a centroid keeps its HIP number
     only if no other star of the deeper catalogue ``deep`` is predicted closer to
     it than the assigned star: a faint neighbour a few pixels from a bright star
-    may be what was detected, and an identification must never be wrong. The
-    attitude is refitted to the stars that remain. Returns how many were withdrawn.
+    may be what was detected, and an identification must never be wrong. When
+    ``flux`` is given, the photometry can save the assignment: the centroid's
+    magnitude (its flux on the zero point of the identified stars) must then be
+    closer to the neighbour's than to the assigned star's plus
+    ``photometric_margin_mag`` for the identification to be withdrawn. The attitude
+    is refitted to the stars that remain. Returns how many were withdrawn.
     """
     from scipy.spatial import cKDTree
 
@@ -354,9 +391,23 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
     d_assigned = np.linalg.norm(w - assigned, axis=1)
     tree = cKDTree(deep.vectors_icrs)
     d, j = tree.query(w, k=3)
+    m_obs = None
+    if flux is not None:
+        f = np.asarray(flux, float)[sel]
+        good = f > 0
+        if np.count_nonzero(good) >= 3 and np.ptp(f[good]) > 0:
+            m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
+            zp = np.nanmedian(_mags_of(catalog, ident.hip[sel])[good] - m_inst[good])
+            m_obs = m_inst + zp
+    m_assigned = _mags_of(catalog, ident.hip[sel])
     other_closer = np.zeros(sel.size, bool)
     for col in range(d.shape[1]):
-        other_closer |= (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned)
+        closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned)
+        if m_obs is not None:
+            photometry_keeps = np.isfinite(m_obs) & (
+                np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]]))
+            closer &= ~photometry_keeps
+        other_closer |= closer
     if not np.any(other_closer):
         return 0
     ident.hip[sel[other_closer]] = -1
@@ -382,6 +433,11 @@ def solved_camera(camera: Camera, ident) -> Camera:
     intr[1] *= scale
     intr[2], intr[3] = fit["cx_px"], fit["cy_px"]
     return camera.with_intrinsics(intr)
+
+
+def _mags_of(catalog: Catalog, hip) -> np.ndarray:
+    order = np.argsort(catalog.hip)
+    return catalog.mag[order[np.searchsorted(catalog.hip, np.asarray(hip, np.int64), sorter=order)]]
 
 
 def _vectors_of(catalog: Catalog, hip) -> np.ndarray:

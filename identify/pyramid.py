@@ -476,7 +476,7 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
                      max_residual_sigma: float = 3.0, max_rms_sigma: float = 2.0,
                      max_scale_sigma: float | None = 1.5, min_present_fraction: float = 0.5,
                      min_identified: int = 5,
-                     double_sigma: float = 2.0, max_rejected: int = 3, chunk: int = 512) -> Identification:
+                     double_sigma: float = 4.0, max_rejected: int = 3, chunk: int = 512) -> Identification:
     """Identify observed stars with Pyramid (see the module docstring).
 
     Parameters

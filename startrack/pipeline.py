@@ -368,8 +368,10 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
 
     With the final attitude (and fitted camera), a centroid keeps its HIP number
     only if no other star of the deeper catalogue ``deep`` is predicted closer to
-    it than the assigned star: a faint neighbour a few pixels from a bright star
-    may be what was detected, and an identification must never be wrong. When
+    it than the assigned star plus twice the residual scatter (or σ): a neighbour
+    that close (a faint companion a few pixels from a bright star, or a close
+    double such as ν Dra at 62″) may be what was detected, and an identification
+    must never be wrong. When
     ``flux`` is given, the photometry can save the assignment: the centroid's
     magnitude (its flux on the zero point of the identified stars) must then be
     closer to the neighbour's than to the assigned star's plus
@@ -391,6 +393,9 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
     d_assigned = np.linalg.norm(w - assigned, axis=1)
     tree = cKDTree(deep.vectors_icrs)
     d, j = tree.query(w, k=3)
+    # a neighbour within the measurement scatter of the assigned star competes with it
+    res_rad = np.linalg.norm(w - assigned, axis=1)
+    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD)
     m_obs = None
     if flux is not None:
         f = np.asarray(flux, float)[sel]
@@ -402,7 +407,7 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
     m_assigned = _mags_of(catalog, ident.hip[sel])
     other_closer = np.zeros(sel.size, bool)
     for col in range(d.shape[1]):
-        closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned)
+        closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned + margin)
         if m_obs is not None:
             photometry_keeps = np.isfinite(m_obs) & (
                 np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]]))

@@ -146,8 +146,8 @@ def test_noise_free_frames_identify_every_star(cat51, db51, camera):
         obs = observe_vectors(cat51, R, camera, camera, 0.0, rng)
         res = identify_pyramid(obs.vectors_cam, db51)
         assert res.ok and res.method == "pyramid" and res.reason == ""
-        # every star is identified except members of close catalogue doubles (< 2ε apart: indistinguishable)
-        amb = _close_double_rows(db51, 2 * 3 * 10.0)
+        # every star is identified except members of close catalogue doubles (< 4ε apart: indistinguishable)
+        amb = _close_double_rows(db51, 4 * 3 * 10.0)
         expect = ~np.isin(obs.catalog_rows, np.flatnonzero(amb))
         assert np.array_equal(res.hip[expect], obs.hip[expect])
         assert np.all(res.hip[~expect] == -1)

@@ -1,15 +1,18 @@
 """Throughput of `startrack evaluate`: runs per second per level and worker count, and what a run costs.
 
-Prints, for the vector and the image level, the wall time of ``--runs`` runs of
-the chosen paper tests (all three algorithms, the Table 4 sweep when Test 6 is
-included, peers at image level) with 1 and 2 worker processes, the runs per
-second beyond start-up (processes, imports, databases: measured on a one-run evaluation and
-subtracted), the projected time of the paper's full 8 tests x 1,000 runs, and
-whether the results (timings aside) are identical for both worker counts.
+Prints, for the vector and the image level, the wall time of ``--runs-vectors``
+/ ``--runs-images`` runs of the chosen paper tests (all four algorithms, the
+Table 4 sweeps when Test 6 is included, peers at image level) with 1 and 2
+worker processes, the runs per second beyond start-up (processes, imports,
+databases: measured on a one-run evaluation), the projected time of the paper's
+full 8 tests x 1,000 runs, and whether the results (timings aside) are
+identical for both worker counts ("NO" is expected only when an identification
+ran out of a time budget: the count is printed).
 The mean identification time per algorithm and the centroiding time per frame
 come from the same runs.
 
-Usage: .venv/bin/python benchmarks/bench_evaluate.py [--runs 20] [--tests 1,6] [--levels vectors,images]
+Usage: .venv/bin/python benchmarks/bench_evaluate.py [--runs-vectors 300] [--runs-images 50] [--tests 1,6]
+       [--levels vectors,images]
        [--workers 1,2]
 """
 from __future__ import annotations
@@ -30,7 +33,8 @@ def _strip(rows):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--runs-vectors", type=int, default=300, help="runs per test at the vector level")
+    ap.add_argument("--runs-images", type=int, default=50, help="runs per test at the image level")
     ap.add_argument("--tests", default="1,6")
     ap.add_argument("--levels", default="vectors,images")
     ap.add_argument("--workers", default="1,2")
@@ -41,18 +45,21 @@ def main(argv=None) -> int:
           f"{'8x1000 runs':>14} {'same as 1 worker':>16}")
     details = {}
     for level in args.levels.split(","):
-        cfg = EvalConfig(runs=args.runs, levels=(level,), peers=True)
+        runs = args.runs_vectors if level == "vectors" else args.runs_images
+        cfg = EvalConfig(runs=runs, levels=(level,), peers=True)
         base = None
         for w in workers:
-            # start-up (processes, imports, databases, numba) measured on one run per test, then subtracted
+            # start-up (processes, imports, databases, numba) measured on one run per test; with one worker
+            # the databases then stay in this process, so the main evaluation has no start-up; with
+            # worker processes every evaluation starts a new pool, so one run's time is subtracted
             t0 = time.perf_counter()
             evaluate(cases, EvalConfig(runs=1, levels=(level,), peers=True), workers=w, progress=False)
             startup = time.perf_counter() - t0
             t0 = time.perf_counter()
             res = evaluate(cases, cfg, workers=w, progress=False)
             wall = time.perf_counter() - t0
-            n = len(cases) * args.runs
-            rate = (n - len(cases)) / max(wall - startup, 1e-9)
+            n = len(cases) * runs
+            rate = n / wall if w == 1 else (n - len(cases)) / (wall - startup) if wall > startup else float("nan")
             same = "—"
             # peers have time limits, so only our algorithms are compared across worker counts
             ours = [r for r in res.records if r["table"] != "peers"]
@@ -61,7 +68,12 @@ def main(argv=None) -> int:
                 details[level] = res
             else:
                 same = "yes" if _strip(ours) == _strip(base) else "NO"
-            print(f"{level:>8} {w:>7} {args.runs:>5} {wall:>7.1f} {startup:>9.1f} {rate:>7.1f} "
+                if res.code_changed:
+                    same += " (code changed meanwhile)"
+                budget = sum(r["time_budget_failures"] for r in res.summary)
+                if budget:
+                    same += f" ({budget} time-budget failures)"
+            print(f"{level:>8} {w:>7} {runs:>5} {wall:>7.1f} {startup:>9.1f} {rate:>7.1f} "
                   f"{(8000 / rate + startup) / 60:>10.1f} min {same:>16}", flush=True)
     for level, res in details.items():
         print(f"\n{level} level, mean time per run (ms), 1 worker:")

@@ -433,8 +433,19 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
                            np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
                            np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
                            table=table, sigma=solver.sigma_arcsec, residual_rms_arcsec=ident.residual_rms_arcsec,
-                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)), **error}))
+                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)),
+                                  **_reason(ident), **error}))
     return out
+
+
+def _reason(ident) -> dict:
+    """``{"reason": ...}`` of a failed identification (shortened), else ``{}``."""
+    return {} if ident.ok or not ident.reason else {"reason": str(ident.reason)[:160]}
+
+
+def _timed_out(record) -> bool:
+    """Whether a failed run ran out of a time budget (its outcome then depends on the machine's speed)."""
+    return not record["ok"] and "budget" in record.get("reason", "")
 
 
 def _guarded(identify, algorithm: str, n: int):
@@ -483,7 +494,7 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
                            sc["identified"], sc["correct"], sc["wrong"], dt,
                            method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
                            residual_rms_arcsec=ident.residual_rms_arcsec,
-                           extra=dict(common, n_detected_truth=sc["detected_truth"], **error)))
+                           extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error)))
     if config.peers:
         for peer in available_peers():
             out.append(_peer_record(peer, case, run, x, y, frame.truth, R_true, n_true, config, common))
@@ -629,6 +640,7 @@ class EvalResult:
     wall_s: float = 0.0
     workers: int = 1
     code: dict = field(default_factory=dict)  # code_version() when the evaluation started
+    code_changed: bool = False  # the checkout's commit or modified files changed while it ran
 
     def rows(self, level: str | None = None, table: str | None = None, test: int | None = None,
              algorithm: str | None = None) -> list[dict]:
@@ -679,8 +691,10 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
     tests = [{"number": c.number, "name": c.name, "description": c.scene.scene.description,
               "source": c.scene.source, "paper": c.is_paper} for c in cases]
     peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
+    # worker processes import the code when they start: a checkout edited meanwhile may mix versions
+    changed = bool(code) and code_version() != code
     return EvalResult(config=config, tests=tests, records=records, summary=summarize(records), peers=peers,
-                      wall_s=wall, workers=workers, code=code)
+                      wall_s=wall, workers=workers, code=code, code_changed=changed)
 
 
 def _median(values) -> float:
@@ -734,6 +748,7 @@ def summarize(records) -> list[dict]:
                "wrong_ids": sum(r["n_wrong"] for r in rs),
                "runs_with_wrong": sum(1 for r in ok if r["n_wrong"] > 0),
                "errors": sum(1 for r in rs if r.get("error")),
+               "time_budget_failures": sum(1 for r in rs if _timed_out(r)),
                "answered_by": {m: sum(1 for r in ok if r["method"] == m) for m in sorted({r["method"] for r in ok})},
                "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
                "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan"),
@@ -904,6 +919,15 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
         first = sorted({r["error"] for r in errors})[:3]
         L += [f"**{len(errors)} identification(s) raised an exception** and count as failed runs; "
               f"e.g. {'; '.join(f'`{e}`' for e in first)}.", ""]
+    if result.code_changed:
+        L += ["**The code changed while this evaluation ran** (another commit or edited files): processes "
+              "started at different times may have run different versions; rerun the command.", ""]
+    budget = [r for r in result.records if _timed_out(r)]
+    if budget:
+        algs = sorted({r["algorithm"] for r in budget}, key=_algorithm_rank)
+        L += [f"**{len(budget)} run(s) failed by exhausting an identification time budget** "
+              f"({', '.join(algs)}): those outcomes depend on the machine's speed and load, so they can differ "
+              "between runs of the same command.", ""]
     L += ["Tests (scene files):", ""]
     for t in result.tests:
         L.append(f"- Test {t['number']}: {t['description'] or t['name']} (`{t['source']}`)")
@@ -1042,9 +1066,8 @@ def write_report(result: EvalResult, out_dir, command: str, *, figures_subdir: s
     code = result.code or code_version()
     md = results_markdown(result, command, prefix, machine, names, code)
     payload = {"command": command, "machine": machine, "code": code, "config": asdict(result.config),
-               "tests": result.tests,
-               "workers": result.workers, "wall_s": result.wall_s, "peers": result.peers,
-               "summary": result.summary, "figures": [dict(f, file=prefix + f["file"]) for f in names]}
+               "tests": result.tests, "workers": result.workers, "wall_s": result.wall_s,
+               "code_changed": result.code_changed, "peers": result.peers, "summary": result.summary, "figures": [dict(f, file=prefix + f["file"]) for f in names]}
     if with_records:
         payload["records"] = result.records
     atomic_write_json(out / "results.json", to_jsonable(payload))

@@ -220,3 +220,24 @@ def test_an_exception_is_recorded_not_fatal(monkeypatch):
     assert [(r["run"], r["ok"], r["error"]) for r in bad] == [(1, False, "RuntimeError: boom in run 1")]
     assert res.summary[0]["errors"] == 1 and res.summary[0]["runs"] == 3
     assert "raised an exception" in ev.results_markdown(res, "cmd", machine=ev.machine_description())
+
+
+def test_summarize_by_hand():
+    def rec(run, ok, err, ident, correct, true, t, reason=""):
+        r = {"level": "vectors", "table": "3", "test": 2, "run": run, "algorithm": "ndsia", "sigma_arcsec": 10.0,
+             "ok": ok, "method": "ndsia" if ok else "", "attitude_error_arcsec": err, "n_true": true,
+             "n_identified": ident, "n_correct": correct, "n_wrong": ident - correct, "time_ms": t,
+             "residual_rms_arcsec": 5.0 if ok else None}
+        return dict(r, reason=reason) if reason else r
+    rows = ev.summarize([rec(0, True, 10.0, 5, 5, 6, 1.0), rec(1, True, 20.0, 4, 3, 5, 2.0),
+                         rec(2, True, 4 * 3600.0, 4, 0, 4, 3.0),
+                         rec(3, False, None, 0, 0, 5, 6.0, "time budget of 3000 ms exhausted")])
+    (r,) = rows
+    assert (r["runs"], r["completed"]) == (4, 3)
+    assert r["n_id_pct"] == 75.0 and r["n_lt3_pct"] == pytest.approx(200 / 3) and r["correct_pct"] == 50.0
+    assert r["t_avg_ms"] == 3.0 and r["t_median_ms"] == 2.5
+    assert r["precision_pct"] == pytest.approx(800 / 13) and r["recall_pct"] == pytest.approx(40.0)
+    assert (r["wrong_ids"], r["runs_with_wrong"], r["time_budget_failures"]) == (5, 2, 1)
+    assert r["attitude_error_median_arcsec"] == 20.0
+    assert r["answered_by"] == {"ndsia": 3}
+    assert r["paper"] == {"n_id_pct": 79.4, "n_lt3_pct": 100.0, "t_avg_ms": 3.799}

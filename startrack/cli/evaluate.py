@@ -109,6 +109,9 @@ def run(args) -> int:
             print(f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
                   f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
                   f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
+    if result.code_changed:
+        print("startrack evaluate: warning: the code changed while the evaluation ran; rerun for consistent "
+              "results", file=sys.stderr)
     errors = [r for r in result.records if r.get("error")]
     if errors:
         print(f"startrack evaluate: warning: {len(errors)} identification(s) raised an exception (counted as failed), "

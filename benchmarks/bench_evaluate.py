@@ -3,11 +3,12 @@
 Prints, for the vector and the image level, the wall time of ``--runs-vectors``
 / ``--runs-images`` runs of the chosen paper tests (all four algorithms, the
 Table 4 sweeps when Test 6 is included, peers at image level) with 1 and 2
-worker processes, the runs per second beyond start-up (processes, imports,
-databases: measured on a one-run evaluation), the projected time of the paper's
-full 8 tests x 1,000 runs, and whether the results (timings aside) are
-identical for both worker counts ("NO" is expected only when an identification
-ran out of a time budget: the count is printed).
+worker processes, the runs per second (start-up included: with worker
+processes every evaluation starts its pool, imports and builds databases; the
+"startup" column is a one-run evaluation's wall time), and whether the results
+(timings aside) are identical for both worker counts ("NO" is expected only
+when an identification ran out of a time budget or the code changed meanwhile:
+both are printed).
 The mean identification time per algorithm and the centroiding time per frame
 come from the same runs.
 
@@ -42,16 +43,16 @@ def main(argv=None) -> int:
     cases = discover_tests("scenes/paper", args.tests)
     workers = [int(w) for w in args.workers.split(",")]
     print(f"{'level':>8} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} "
-          f"{'8x1000 runs':>14} {'same as 1 worker':>16}")
+          f"{'same as 1 worker':>16}")
     details = {}
     for level in args.levels.split(","):
         runs = args.runs_vectors if level == "vectors" else args.runs_images
         cfg = EvalConfig(runs=runs, levels=(level,), peers=True)
         base = None
         for w in workers:
-            # start-up (processes, imports, databases, numba) measured on one run per test; with one worker
-            # the databases then stay in this process, so the main evaluation has no start-up; with
-            # worker processes every evaluation starts a new pool, so one run's time is subtracted
+            # start-up (processes, imports, databases, numba) shown by a one-run evaluation; with one worker
+            # the databases then stay in this process, so the timed evaluation has no start-up; with worker
+            # processes every evaluation starts a new pool, so its wall time includes one
             t0 = time.perf_counter()
             evaluate(cases, EvalConfig(runs=1, levels=(level,), peers=True), workers=w, progress=False)
             startup = time.perf_counter() - t0
@@ -59,7 +60,7 @@ def main(argv=None) -> int:
             res = evaluate(cases, cfg, workers=w, progress=False)
             wall = time.perf_counter() - t0
             n = len(cases) * runs
-            rate = n / wall if w == 1 else (n - len(cases)) / (wall - startup) if wall > startup else float("nan")
+            rate = n / wall
             same = "—"
             # peers have time limits, so only our algorithms are compared across worker counts
             ours = [r for r in res.records if r["table"] != "peers"]
@@ -73,8 +74,7 @@ def main(argv=None) -> int:
                 budget = sum(r["time_budget_failures"] for r in res.summary)
                 if budget:
                     same += f" ({budget} time-budget failures)"
-            print(f"{level:>8} {w:>7} {runs:>5} {wall:>7.1f} {startup:>9.1f} {rate:>7.1f} "
-                  f"{(8000 / rate + startup) / 60:>10.1f} min {same:>16}", flush=True)
+            print(f"{level:>8} {w:>7} {runs:>5} {wall:>7.1f} {startup:>9.1f} {rate:>7.1f} {same:>16}", flush=True)
     for level, res in details.items():
         print(f"\n{level} level, mean time per run (ms), 1 worker:")
         for row in res.rows(level=level):

@@ -940,7 +940,8 @@ def results_markdown(result: EvalResult, command: str, figures_prefix: str = "",
           "Metrics (the paper's): n_id = % of runs where the star-ID completed; n_<3° = % of completed runs "
           "with attitude error below 3°; t_avg = mean identification time per run (ms, centroiding excluded; "
           "the paper ran C++ on an i5-2400, we run Python/numba, so compare times within a table, not with the "
-          "paper's). Values in parentheses are the paper's.", ""]
+          "paper's; the mean is sensitive to other load on the machine, the median, t_median, much less). "
+          "Values in parentheses are the paper's.", ""]
     for level in cfg.levels:
         L += [f"## Table 3 ({LEVEL_LABELS[level]})", "",
               ("Vector level: the paper's own method (Eq. 2–3: catalogue vectors, centroid noise, actual camera "

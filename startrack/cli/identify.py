@@ -26,8 +26,12 @@ def add_parser(sub) -> None:
                                                       "(default 0.25 px at the plate scale)")
     p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit (default: ~22 stars per FOV)")
     p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used (default 30)")
+    p.add_argument("--focal-uncertainty", type=float, default=0.03, metavar="FRACTION",
+                   help="how far the true focal length may be from the camera model's (default 0.03 = ±3 %%)")
+    p.add_argument("--oa-uncertainty-px", type=float, metavar="PX",
+                   help="how far the optical axis may be from the model's (default 3 %% of half the width)")
     p.add_argument("--paper", action="store_true",
-                   help="the paper's rules only (no in-frame camera fit after NDSIA)")
+                   help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)")
     p.add_argument("--json", action="store_true", help="print one JSON object per input (a JSON list)")
     p.add_argument("--wcs", metavar="OUT.wcs",
                    help="write a FITS TAN WCS header per identified frame (needs astropy: startrack[fits]); with "
@@ -97,7 +101,8 @@ def run(args) -> int:
     camera = Camera.read(find_camera(args))
     solver = Solver(camera, SolverConfig(method=args.method, sigma_arcsec=args.sigma_arcsec,
                                          mag_limit=args.mag_limit, max_stars=args.max_stars,
-                                         improved=not args.paper))
+                                         improved=not args.paper, focal_uncertainty=args.focal_uncertainty,
+                                         oa_uncertainty_px=args.oa_uncertainty_px))
     if args.wcs:
         try:
             from startrack import wcs as wcsmod

@@ -1077,7 +1077,8 @@ def write_report(result: EvalResult, out_dir, command: str, *, figures_subdir: s
             "figures": [fig_dir / f["file"] for f in names]}
 
 
-__all__ = ["EvalConfig", "EvalResult", "TestCase", "ALGORITHMS", "LEVELS", "PEERS", "PAPER_TABLE3", "PAPER_TABLE4",
+__all__ = ["EvalConfig", "EvalResult", "TestCase", "ALGORITHMS", "DEFAULT_ALGORITHMS", "PAPER_PYRAMID_CHECKS",
+           "LEVELS", "PEERS", "PAPER_TABLE3", "PAPER_TABLE4", "identify_with", "code_version",
            "SWEEP_SIGMAS_ARCSEC", "discover_tests", "parse_tests", "evaluate", "run_one", "run_rng", "summarize",
            "available_peers", "machine_description", "results_markdown", "write_report", "write_figures",
            "plot_histogram", "figure_name", "solver_for"]

@@ -273,7 +273,8 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
     if key not in _STATE:
         method, improved = ALGORITHMS[algorithm]
         cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
-                           improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend))
+                           improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
+                           time_budget_ms=None)  # results must not depend on the machine's load
         s = Solver(scene.nominal_camera(), cfg)
         _share_databases(s)
         _STATE[key] = s

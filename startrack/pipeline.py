@@ -89,6 +89,9 @@ class SolverConfig:
         That matching uses stars down to ``mag_limit + extend_mag``.
     sigma_ladder : tuple of float
         With the default σ, a failed frame is tried again with σ times each factor.
+    time_budget_ms : float or None
+        Wall-time limit of the improved NDSIA per attempt (None: none, so that results
+        never depend on the machine's load, as ``startrack evaluate`` needs).
     max_triangles : float
         Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
         magnitude limit of that database is lowered (with a message) to stay under it.
@@ -107,6 +110,7 @@ class SolverConfig:
     extend_mag: float = 1.0
     sigma_ladder: tuple = (1.0, 5.0)
     max_triangles: float = 8e6
+    time_budget_ms: float | None = 3000.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -238,7 +242,9 @@ class Solver:
                                  pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
                                  sigma_arcsec=sigma, improved=self.config.improved,
                                  focal_uncertainty=self.config.focal_uncertainty,
-                                 oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog)
+                                 oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog,
+                                 ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
+                                               if self.config.improved else None))
             res.info["sigma_arcsec"] = sigma
             if res.ok:
                 break

@@ -112,9 +112,7 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
     c = r @ R.T
     pred = np.column_stack([f * c[:, 0] / c[:, 2] + cx, f * a * c[:, 1] / c[:, 2] + cy])
     rms = float(np.sqrt(np.mean(np.sum((pred - q) ** 2, axis=1))))
-    intr = np.array(camera.intrinsics, float)
-    intr[0], intr[1], intr[2], intr[3] = f, f * a, cx, cy
-    return camera.with_intrinsics(intr), R, rms
+    return camera.with_pinhole_terms(f * (1 + a) / 2, cx, cy), R, rms
 
 
 def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera, catalog_vectors_of,

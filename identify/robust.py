@@ -65,7 +65,7 @@ class _Verifier:
         self.t_obs = t_obs
         self.tree = cKDTree(t_obs)
         # catalogue stars near a boresight: a KD-tree on the unit vectors, radius ~ the FOV
-        self.cat_tree = cKDTree(self.r)
+        self.cat_tree = catalog.tree  # built once per catalogue, not per frame
         self.chord = 2 * np.sin(min(fov_rad * 0.75, np.pi / 2 - 1e-3) / 2)
         # half extent of the observed field in tangent units (for "in field" predictions)
         self.lo = t_obs.min(axis=0)

@@ -116,6 +116,18 @@ class Camera:
     def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> "Camera":
         return replace(self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel)
 
+    def with_pinhole_terms(self, focal_length_px: float, cx_px: float | None = None,
+                           cy_px: float | None = None) -> "Camera":
+        """This camera with a new mean focal length (fx, fy scaled together, so fy/fx is kept) and
+        principal point (unchanged where None); distortion terms are kept."""
+        intr = np.array(self.intrinsics, float)
+        intr[:2] *= float(focal_length_px) / self.focal_length_px
+        if cx_px is not None:
+            intr[2] = cx_px
+        if cy_px is not None:
+            intr[3] = cy_px
+        return self.with_intrinsics(intr)
+
     # ---- properties ---------------------------------------------------
     @property
     def fx_px(self) -> float:

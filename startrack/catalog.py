@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -60,10 +61,34 @@ class Catalog:
 
     def index_of(self, hip: int) -> int:
         """Row of HIP number ``hip``; raises ``KeyError`` if absent."""
-        rows = np.flatnonzero(self.hip == hip)
-        if rows.size == 0:
-            raise KeyError(f"HIP {hip} is not in this catalogue (mag <= {self.mag_limit})")
-        return int(rows[0])
+        try:
+            return int(self.rows_of([hip])[0])
+        except KeyError:
+            raise KeyError(f"HIP {hip} is not in this catalogue (mag <= {self.mag_limit})") from None
+
+    @cached_property
+    def _hip_order(self) -> np.ndarray:
+        return np.argsort(self.hip, kind="stable")
+
+    def rows_of(self, hip) -> np.ndarray:
+        """Rows (M,) of HIP numbers (M,); raises ``KeyError`` naming those not in the catalogue."""
+        hip = np.asarray(hip, dtype=np.int64).ravel()
+        if self.hip.size == 0:
+            if hip.size:
+                raise KeyError(f"HIP {hip[:5].tolist()} not in this (empty) catalogue")
+            return np.zeros(0, np.int64)
+        idx = np.clip(np.searchsorted(self.hip, hip, sorter=self._hip_order), 0, self.hip.size - 1)
+        rows = self._hip_order[idx]
+        missing = self.hip[rows] != hip
+        if np.any(missing):
+            raise KeyError(f"HIP {hip[missing][:5].tolist()} not in this catalogue (mag <= {self.mag_limit})")
+        return rows
+
+    @cached_property
+    def tree(self):
+        """A ``scipy.spatial.cKDTree`` of ``vectors_icrs`` (built once, on first use)."""
+        from scipy.spatial import cKDTree
+        return cKDTree(self.vectors_icrs)
 
     def subset(self, rows: np.ndarray) -> "Catalog":
         """The catalogue restricted to ``rows`` (indices or boolean mask)."""

@@ -41,11 +41,10 @@ def estimate_triangles(catalog: Catalog, fov_rad: float) -> float:
     are within its radius of each other with that probability); each triangle is counted
     at its three vertices.
     """
-    from scipy.spatial import cKDTree
     if len(catalog) < 3:
         return 0.0
     chord = 2 * np.sin(fov_rad / 2)
-    deg = cKDTree(catalog.vectors_icrs).query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
+    deg = catalog.tree.query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
     return float(0.59 * np.sum(deg * (deg - 1) / 2.0) / 3.0)
 
 
@@ -149,7 +148,7 @@ class FrameResult:
         """(px (M, 2), r_icrs (M, 3), hip (M,)) of the identified stars."""
         hip = self.identification.hip
         sel = hip >= 0
-        rows = np.array([self.catalog.index_of(h) for h in hip[sel]], dtype=np.int64)
+        rows = self.catalog.rows_of(hip[sel])
         px = np.column_stack([self.x_px[sel], self.y_px[sel]])
         return px, self.catalog.vectors_icrs[rows], hip[sel]
 
@@ -175,7 +174,6 @@ class Solver:
         self.fov_deg = camera.fov_deg()
         self._pyramid_db = None
         self._nd_db = None
-        self._hip_sorter = None
 
     # databases are built on first use: Pyramid-only runs never pay for the triangle database
     @property
@@ -214,14 +212,7 @@ class Solver:
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
-        hip = np.asarray(hip, dtype=np.int64)
-        if self._hip_sorter is None:
-            self._hip_sorter = np.argsort(self.catalog.hip)
-        idx = np.searchsorted(self.catalog.hip, hip, sorter=self._hip_sorter)
-        pos = self._hip_sorter[np.clip(idx, 0, max(self.catalog.hip.size - 1, 0))]
-        if np.any(self.catalog.hip[pos] != hip):
-            raise KeyError(f"HIP numbers not in the catalogue: {hip[self.catalog.hip[pos] != hip][:5].tolist()}")
-        return self.catalog.vectors_icrs[pos]
+        return self.catalog.vectors_icrs[self.catalog.rows_of(hip)]
 
     def identify_vectors(self, vectors_cam, method: str | None = None):
         """Identify unit vectors (N, 3) in the nominal camera frame, brightest first.
@@ -328,6 +319,7 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
     hip = ident.hip.copy()
     R = ident.R_cam_icrs
     px_per_arcsec = cam.focal_length_px / ARCSEC_PER_RAD
+    centroid_tree = cKDTree(q)
     for _ in range(iterations):
         rows, _, pred = stars_in_view(catalog, R, cam, margin_px=-3.0)
         if rows.size == 0:
@@ -344,7 +336,7 @@ def extend_by_projection(x_px, y_px, ident, camera: Camera, catalog: Catalog, si
         d2 = d[:, 1] if k == 2 else np.full(len(q), np.inf)
         cand = (d[:, 0] <= tol_px) & (d2 > 2 * tol_px)
         # mutual nearest: the predicted star's nearest centroid must be this centroid
-        back_d, back_i = cKDTree(q).query(pred[idx[:, 0]], k=1)
+        _, back_i = centroid_tree.query(pred[idx[:, 0]], k=1)
         cand &= back_i == np.arange(len(q))
         new_hip = np.where(base, ident.hip, np.where(cand, catalog.hip[rows[idx[:, 0]]], -1))
         _, first = np.unique(new_hip, return_index=True)
@@ -384,8 +376,6 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
     ``photometric_margin_mag`` for the identification to be withdrawn. The attitude
     is refitted to the stars that remain. Returns how many were withdrawn.
     """
-    from scipy.spatial import cKDTree
-
     from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
     sel = np.flatnonzero(ident.hip >= 0)
     if sel.size == 0:
@@ -397,8 +387,7 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
     w = v_obs @ R  # observed directions in ICRS
     assigned = _vectors_of(catalog, ident.hip[sel])
     d_assigned = np.linalg.norm(w - assigned, axis=1)
-    tree = cKDTree(deep.vectors_icrs)
-    d, j = tree.query(w, k=3)
+    d, j = deep.tree.query(w, k=3)
     # a neighbour within the measurement scatter of the assigned star competes with it
     res_rad = np.linalg.norm(w - assigned, axis=1)
     margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD)
@@ -435,26 +424,16 @@ def audit_identifications(x_px, y_px, ident, camera: Camera, deep: Catalog, cata
 
 def solved_camera(camera: Camera, ident) -> Camera:
     """The camera an identification's attitude refers to: ``camera``, or its in-frame fit when one was made."""
-    fit = ident.info.get("camera_fit") or {}
-    if "focal_length_px" not in fit:
-        return camera
-    intr = np.array(camera.intrinsics, float)
-    scale = fit["focal_length_px"] / camera.focal_length_px
-    intr[0] *= scale
-    intr[1] *= scale
-    intr[2], intr[3] = fit["cx_px"], fit["cy_px"]
-    return camera.with_intrinsics(intr)
+    from startrack.wcs import camera_with_fit
+    return camera_with_fit(camera, ident.info.get("camera_fit"))
 
 
 def _mags_of(catalog: Catalog, hip) -> np.ndarray:
-    order = np.argsort(catalog.hip)
-    return catalog.mag[order[np.searchsorted(catalog.hip, np.asarray(hip, np.int64), sorter=order)]]
+    return catalog.mag[catalog.rows_of(hip)]
 
 
 def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
-    order = np.argsort(catalog.hip)
-    pos = order[np.searchsorted(catalog.hip, np.asarray(hip, np.int64), sorter=order)]
-    return catalog.vectors_icrs[pos]
+    return catalog.vectors_icrs[catalog.rows_of(hip)]
 
 
 def residuals_arcsec(res: FrameResult) -> np.ndarray:
@@ -475,8 +454,8 @@ def frame_result_to_dict(res: FrameResult) -> dict:
     hips = ident.hip if ident is not None else np.full(res.x_px.size, -1)
     mags = {}
     if ident is not None and ident.ok:
-        for h in hips[hips >= 0]:
-            mags[int(h)] = float(res.catalog.mag[res.catalog.index_of(int(h))])
+        ids = hips[hips >= 0]
+        mags = dict(zip(ids.tolist(), res.catalog.mag[res.catalog.rows_of(ids)].tolist()))
     stars = [{"x": float(x), "y": float(y), "flux": float(f), "hip": (int(h) if h >= 0 else None),
               **({"mag": mags[int(h)]} if h >= 0 and int(h) in mags else {})}
              for x, y, f, h in zip(res.x_px, res.y_px, res.flux, hips)]

@@ -227,7 +227,7 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
         return
     cam = res.camera
     sel = ident.hip >= 0
-    rows = np.array([res.catalog.index_of(int(h)) for h in ident.hip[sel]], dtype=np.int64)
+    rows = res.catalog.rows_of(ident.hip[sel])
     labels = [f"HIP {h} ({res.catalog.mag[r]:.1f})" for h, r in zip(ident.hip[sel], rows)]
     v.log_points(f"{prefix}/image/identified", xy[sel], labels=labels, colors=[80, 220, 80], radii=7.0)
     from startrack.render.vectors import stars_in_view

@@ -177,10 +177,7 @@ def camera_with_fit(camera: Camera, camera_fit: dict | None) -> Camera:
     fit = camera_fit or {}
     if "focal_length_px" not in fit:
         return camera
-    intr = np.array(camera.intrinsics, float)
-    intr[:2] *= fit["focal_length_px"] / camera.focal_length_px
-    intr[2], intr[3] = fit.get("cx_px", intr[2]), fit.get("cy_px", intr[3])
-    return camera.with_intrinsics(intr)
+    return camera.with_pinhole_terms(fit["focal_length_px"], fit.get("cx_px"), fit.get("cy_px"))
 
 
 def frame_camera(res) -> Camera:

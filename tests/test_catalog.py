@@ -70,3 +70,15 @@ def test_bad_arguments():
         load_catalog(5.0, epoch_jyear=20.0)
     with pytest.raises(KeyError, match="HIP 1 "):
         load_catalog(2.0).index_of(1)
+
+
+def test_rows_of_matches_a_scan_and_rejects_unknown_hip():
+    c = load_catalog(4.0)
+    rng = np.random.default_rng(0)
+    hips = rng.choice(c.hip, 50)
+    assert np.array_equal(c.rows_of(hips), [int(np.flatnonzero(c.hip == h)[0]) for h in hips])
+    assert c.index_of(int(hips[0])) == c.rows_of(hips[:1])[0]
+    with pytest.raises(KeyError, match="HIP \\[1\\]"):
+        c.rows_of([int(hips[0]), 1])
+    d, i = c.tree.query(c.vectors_icrs[:5])
+    assert np.array_equal(i, np.arange(5)) and c.tree is c.tree

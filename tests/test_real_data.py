@@ -209,18 +209,11 @@ def corr_check(x, y, hip, image: Path) -> dict:
     ``proper_motion``, ``excused`` and ``wrong`` (lists of (x, y, our hip,
     separation ", hip nearest to the index star)), ``n_corr``.
     """
-    from scipy.spatial import cKDTree
-
     from startrack.catalog import load_catalog
     if not _J2000:
-        cat = load_catalog(10.0, 2000.0)  # the astrometry.net index positions are (about) J2000
-        _J2000.update(cat=cat, order=np.argsort(cat.hip), tree=cKDTree(cat.vectors_icrs))
-    cat, order, tree = _J2000["cat"], _J2000["order"], _J2000["tree"]
-
-    def rows_of(h):
-        pos = order[np.searchsorted(cat.hip, h, sorter=order)]
-        assert np.all(cat.hip[pos] == h), "HIP number not in the catalogue"
-        return pos
+        _J2000["cat"] = load_catalog(10.0, 2000.0)  # the astrometry.net index positions are (about) J2000
+    cat = _J2000["cat"]
+    tree, rows_of = cat.tree, cat.rows_of
 
     x, y, hip = np.asarray(x, float), np.asarray(y, float), np.asarray(hip, np.int64)
     corr = read_corr(image.with_suffix(".corr"))

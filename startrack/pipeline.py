@@ -436,13 +436,6 @@ def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
     return catalog.vectors_icrs[catalog.rows_of(hip)]
 
 
-def residuals_arcsec(res: FrameResult) -> np.ndarray:
-    """Angular residuals (arcsec) of the identified stars of a frame."""
-    from startrack.attitude import angular_residuals_arcsec
-    px, r, _ = res.matched()
-    return angular_residuals_arcsec(res.identification.R_cam_icrs, res.camera.unproject(px), r)
-
-
 __all__ = ["Solver", "SolverConfig", "FrameResult", "default_mag_limit", "default_sigma_arcsec", "METHODS",
            "ARCSEC_PER_RAD"]
 

@@ -89,8 +89,8 @@ def _reference_fov(refs, set_name, image):
 def run_ours(refs, set_name, images, cam_path):
     from startrack.calibrate import FrameMatches
     from startrack.camera import Camera
-    from startrack.pipeline import Solver
-    from startrack.wcs import frame_camera, frame_wcs, image_center_vector, wcs_pointing
+    from startrack.app.solver import Solver
+    from startrack.wcs import frame_wcs, image_center_vector, wcs_pointing
     cam = Camera.read(cam_path)
     t0 = time.perf_counter()
     solver = Solver(cam)
@@ -112,7 +112,7 @@ def run_ours(refs, set_name, images, cam_path):
             ident = res.identification
             row["n_id"] = ident.n_identified
             # the pointing of the image centre (what the references give), not the fitted optical axis
-            centre = image_center_vector(ident.R_cam_icrs, frame_camera(res))
+            centre = image_center_vector(ident.R_cam_icrs, res.solved_camera)
             row["err_arcmin"] = _angle_arcmin(centre, refs.reference_boresight(set_name, img))
             row["axis_err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], refs.reference_boresight(set_name, img))
             try:

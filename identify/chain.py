@@ -20,7 +20,7 @@ import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, rotation_from_axis_angle, solve_wahba_svd
 from startrack.camera import Camera
-from startrack.identify.result import FAILED, Identification
+from startrack.identify.result import FAILED, CameraFit, Identification
 
 ARCSEC = np.pi / (180.0 * 3600.0)
 
@@ -136,12 +136,10 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     cam2, R2, rms_px = fit_pinhole_in_frame(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp,
                                             sigma_px=max(sigma_px, 1e-3))
     if not np.isfinite(rms_px) or rms_px > 4 * max(sigma_px, 1e-3):
-        ident.info["camera_fit"] = {"rejected": f"in-frame fit RMS {rms_px:.3f} px > 4σ"}
+        ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
     v2 = cam2.unproject(q)
     second = identify_pyramid(v2, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
-    fit_info = {"focal_length_px": cam2.focal_length_px, "cx_px": cam2.cx_px, "cy_px": cam2.cy_px,
-                "principal_point_fitted": bool(fit_pp), "rms_px": rms_px, "n_stars": int(sel.size)}
     out_hip = ident.hip.copy()
     if second.ok and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0]):
         # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out
@@ -150,20 +148,22 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
         vals, counts = np.unique(out_hip[out_hip >= 0], return_counts=True)
         if np.any(counts > 1):
             out_hip = ident.hip.copy()
-    fit_info["second_pass"] = "pyramid" if second.ok else f"pyramid failed: {second.reason}"
+    fit = CameraFit(focal_length_px=cam2.focal_length_px, cx_px=cam2.cx_px, cy_px=cam2.cy_px,
+                    principal_point_fitted=bool(fit_pp), rms_px=rms_px, n_stars=int(sel.size),
+                    second_pass="pyramid" if second.ok else f"pyramid failed: {second.reason}")
     sel2 = np.flatnonzero(out_hip >= 0)
     r2 = catalog_vectors_of(out_hip[sel2])
     R = solve_wahba_svd(v2[sel2], r2)
     res = angular_residuals_arcsec(R, v2[sel2], r2)
     dt = (time.perf_counter() - t0) * 1e3
     info = dict(ident.info)
-    info["camera_fit"] = fit_info
+    info["second_pass_hypotheses"] = int(second.info.get("unique_triangles", 0))
     timings = dict(ident.timings_ms)
     timings["refit"] = dt
     timings["total"] = timings.get("total", 0.0) + dt
     return Identification(status=ident.status, method=ident.method + "+refit", hip=out_hip, R_cam_icrs=R,
                           residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), reason="",
-                          timings_ms=timings, info=info)
+                          timings_ms=timings, info=info, camera_fit=fit)
 
 
 def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog_vectors_of: Callable,

@@ -16,6 +16,45 @@ FAILED = "failed"
 
 
 @dataclass
+class CameraFit:
+    """An in-frame fit of the pinhole terms, made with one frame's identified stars.
+
+    The attitude of the :class:`Identification` that holds it refers to this
+    camera (the nominal one with f, cx, cy replaced; fy/fx and distortion kept).
+
+    Attributes
+    ----------
+    focal_length_px, cx_px, cy_px : float
+        Fitted focal length and principal point (px).
+    principal_point_fitted : bool
+        False when only f was fitted (cx, cy are the nominal camera's).
+    rms_px : float
+        RMS pixel residual (norm per star) of the fit.
+    n_stars : int
+        Stars the fit used.
+    second_pass : str
+        What the identification with the corrected camera gave (``"pyramid"`` or why it failed).
+    """
+
+    focal_length_px: float
+    cx_px: float
+    cy_px: float
+    principal_point_fitted: bool
+    rms_px: float
+    n_stars: int
+    second_pass: str = ""
+
+    def apply_to(self, camera):
+        """``camera`` (a :class:`startrack.camera.Camera`) with these pinhole terms."""
+        return camera.with_pinhole_terms(self.focal_length_px, self.cx_px, self.cy_px)
+
+    def to_dict(self) -> dict:
+        return {"focal_length_px": float(self.focal_length_px), "cx_px": float(self.cx_px),
+                "cy_px": float(self.cy_px), "principal_point_fitted": bool(self.principal_point_fitted),
+                "rms_px": float(self.rms_px), "n_stars": int(self.n_stars), "second_pass": self.second_pass}
+
+
+@dataclass
 class Identification:
     """Outcome of one star identification.
 
@@ -36,7 +75,10 @@ class Identification:
     timings_ms : dict
         Wall time per stage in milliseconds.
     info : dict
-        Algorithm-specific diagnostics (triangles tried, fitted camera, ...).
+        Algorithm-specific diagnostics (triangles tried, ...).
+    camera_fit : CameraFit or None
+        The in-frame camera fit that ``R_cam_icrs`` refers to (None: the camera
+        the observations were read with).
     """
 
     status: str
@@ -47,6 +89,12 @@ class Identification:
     reason: str = ""
     timings_ms: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    camera_fit: CameraFit | None = None
+
+    def camera_for(self, camera):
+        """The camera the attitude refers to: ``camera`` (the one the observations were read with)
+        with the in-frame fit applied when one was made."""
+        return camera if self.camera_fit is None else self.camera_fit.apply_to(camera)
 
     @property
     def ok(self) -> bool:

@@ -225,6 +225,21 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *,
                             build_seconds=built.get("seconds", 0.0), from_cache="seconds" not in built)
 
 
-__all__ = ["TriangleDatabase", "build_triangle_database", "neighbour_pairs", "triangles_from_pairs",
+
+def estimate_triangles(catalog, fov_rad: float) -> float:
+    """Approximate number of star triangles with all sides <= ``fov_rad`` (for memory planning).
+
+    Each star with ``d`` neighbours closer than the FOV starts ``d(d-1)/2`` pairs of sides,
+    of which about 59 % close into a triangle within the FOV (two random points of a disk
+    are within its radius of each other with that probability); each triangle is counted
+    at its three vertices.
+    """
+    if len(catalog) < 3:
+        return 0.0
+    chord = 2 * np.sin(fov_rad / 2)
+    deg = catalog.tree.query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
+    return float(0.59 * np.sum(deg * (deg - 1) / 2.0) / 3.0)
+
+__all__ = ["estimate_triangles", "TriangleDatabase", "build_triangle_database", "neighbour_pairs", "triangles_from_pairs",
            "close_pair_stars", "DEFAULT_MIN_SEPARATION_RAD",
            "FORMAT_VERSION"]

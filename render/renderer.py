@@ -29,7 +29,7 @@ from startrack.attitude import (R_from_radec_roll, quaternion_from_matrix, radec
 from startrack.render.motion import smear_steps, smeared_positions
 from startrack.render.psf import accumulate, psf_stamps
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, sample_adu
-from startrack.render.vectors import stars_in_view
+from startrack.camera import stars_in_view
 
 
 def frame_rng(seed: int, index: int) -> np.random.Generator:

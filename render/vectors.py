@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from startrack.camera import Camera
+from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
 
 ARCSEC = np.pi / (180.0 * 3600.0)
@@ -63,18 +63,6 @@ def perturb_directions(b_true, sigma_arcsec: float, rng: np.random.Generator) ->
     # C_p(e, θ) b with e ⊥ b: b cos θ - (e × b) sin θ  (the paper's passive C_p)
     out = b * np.cos(theta)[:, None] - np.cross(e, b) * np.sin(theta)[:, None]
     return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def stars_in_view(catalog: Catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
-    """Rows of catalogue stars that the camera images, their camera-frame vectors and pixels."""
-    v = catalog.vectors_icrs @ np.asarray(R_cam_icrs, float).T
-    half_diag = np.hypot(camera.width_px, camera.height_px) / 2 + abs(camera.cx_px - camera.center_px[0]) \
-        + abs(camera.cy_px - camera.center_px[1])
-    cos_lim = np.cos(min(np.arctan(half_diag / camera.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
-    rows = np.flatnonzero(v[:, 2] > cos_lim)
-    px = camera.project(v[rows])
-    inside = camera.in_image(px, margin_px)
-    return rows[inside], v[rows[inside]], px[inside]
 
 
 def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camera, sigma_arcsec: float,

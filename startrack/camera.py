@@ -225,3 +225,35 @@ class Camera:
     def to_dict(self) -> dict:
         return {"lensmodel": self.lensmodel, "intrinsics": [float(x) for x in self.intrinsics],
                 "width_px": self.width_px, "height_px": self.height_px}
+
+
+def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
+    """Catalogue stars that ``camera`` images with attitude ``R_cam_icrs``.
+
+    Parameters
+    ----------
+    catalog : startrack.catalog.Catalog
+        Stars (``vectors_icrs`` (N, 3)).
+    R_cam_icrs : (3, 3)
+        Attitude, ICRS → camera.
+    camera : Camera
+    margin_px : float
+        Keep pixels at least this far inside the imager edge (negative: outside too).
+
+    Returns
+    -------
+    rows : (M,) int
+        Catalogue rows of the stars in view.
+    v_cam : (M, 3)
+        Their unit vectors in the camera frame.
+    px : (M, 2)
+        Their pixels (x, y).
+    """
+    v = catalog.vectors_icrs @ np.asarray(R_cam_icrs, float).T
+    half_diag = np.hypot(camera.width_px, camera.height_px) / 2 + abs(camera.cx_px - camera.center_px[0]) \
+        + abs(camera.cy_px - camera.center_px[1])
+    cos_lim = np.cos(min(np.arctan(half_diag / camera.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
+    rows = np.flatnonzero(v[:, 2] > cos_lim)
+    px = camera.project(v[rows])
+    inside = camera.in_image(px, margin_px)
+    return rows[inside], v[rows[inside]], px[inside]

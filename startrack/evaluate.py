@@ -238,34 +238,10 @@ def discover_tests(path, tests=None) -> list[TestCase]:
 _STATE: dict = {}
 
 
-def _db_key(solver) -> tuple:
-    cam = solver.camera
-    return (round(float(solver.mag_limit), 6), float(solver.config.epoch_jyear), cam.width_px, cam.height_px,
-            tuple(np.round(np.asarray(cam.intrinsics, float), 9)), cam.lensmodel)
-
-
-def _share_databases(solver) -> None:
-    """Let solvers of the same catalogue and nominal camera share their (lazily built) databases."""
-    if not (hasattr(solver, "_pyramid_db") and hasattr(solver, "_nd_db")):
-        return  # pipeline internals changed: every solver builds its own
-    key = _db_key(solver)
-    dbs = _STATE.setdefault("dbs", {})
-    if key not in dbs:
-        dbs[key] = solver
-        return
-    owner = dbs[key]
-    cls = type(solver)
-
-    class _Shared(cls):  # databases come from (and are built once by) the owner
-        pyramid_db = property(lambda self: owner.pyramid_db)
-        nd_db = property(lambda self: owner.nd_db)
-
-    solver.__class__ = _Shared
-
-
 def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend: bool = False):
-    """The cached :class:`startrack.pipeline.Solver` of ``scene`` for ``algorithm`` (in this process)."""
-    from startrack.pipeline import Solver, SolverConfig
+    """The cached :class:`startrack.app.solver.Solver` of ``scene`` for ``algorithm`` (in this process)."""
+    from startrack.app.databases import DatabaseStore
+    from startrack.app.solver import Solver, SolverConfig
     sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)
     if algorithm == "pyramid-paper":
         algorithm = "pyramid"  # the same solver; identify_with applies the paper's checks
@@ -275,8 +251,8 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
         cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
                            improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
                            time_budget_ms=None)  # results must not depend on the machine's load
-        s = Solver(scene.nominal_camera(), cfg)
-        _share_databases(s)
+        # one store per process: solvers of one catalogue and camera share their databases
+        s = Solver(scene.nominal_camera(), cfg, databases=_STATE.setdefault("databases", DatabaseStore()))
         _STATE[key] = s
     return _STATE[key]
 
@@ -464,7 +440,7 @@ def _guarded(identify, algorithm: str, n: int):
 
 
 def _score(x_px, y_px, hip, truth) -> dict:
-    from startrack.pipeline import score_against_truth
+    from startrack.app.truth import score_against_truth
     return score_against_truth(x_px, y_px, hip, truth)
 
 

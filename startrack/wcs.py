@@ -4,7 +4,7 @@ Writing: :func:`wcs_from_camera` turns a camera model and an attitude into a
 FITS TAN WCS (exact for a pinhole camera; a fitted TAN-SIP when the camera has
 distortion), :func:`wcs_from_matches` fits one to matched stars the way
 astrometry.net does, :func:`frame_wcs` picks between them for a
-:class:`startrack.pipeline.FrameResult` and :func:`write_wcs` writes the header
+:class:`startrack.app.solver.FrameResult` and :func:`write_wcs` writes the header
 as a data-less FITS file (astrometry.net's ``.wcs`` format).
 
 Reading: :func:`read_wcs` (``.wcs`` headers), :func:`read_corr` (``.corr``
@@ -171,20 +171,6 @@ def wcs_from_matches(px, r_icrs, width_px: int, height_px: int, sip_degree: int 
     return w
 
 
-def camera_with_fit(camera: Camera, camera_fit: dict | None) -> Camera:
-    """``camera`` with an identification's in-frame fit applied (``info["camera_fit"]``: ``focal_length_px``,
-    ``cx_px``, ``cy_px``; fy/fx and distortion kept); ``camera`` itself when there is no fit."""
-    fit = camera_fit or {}
-    if "focal_length_px" not in fit:
-        return camera
-    return camera.with_pinhole_terms(fit["focal_length_px"], fit.get("cx_px"), fit.get("cy_px"))
-
-
-def frame_camera(res) -> Camera:
-    """The camera an identification used: the nominal one, or its in-frame fit (``info["camera_fit"]``)."""
-    return camera_with_fit(res.camera, (res.identification.info or {}).get("camera_fit"))
-
-
 def image_center_vector(R_cam_icrs, camera: Camera, px=None) -> np.ndarray:
     """ICRS unit vector seen at a pixel (default the image centre ((W-1)/2, (H-1)/2)).
 
@@ -198,7 +184,7 @@ def image_center_vector(R_cam_icrs, camera: Camera, px=None) -> np.ndarray:
 
 
 def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8):
-    """The WCS of an identified :class:`~startrack.pipeline.FrameResult`.
+    """The WCS of an identified :class:`~startrack.app.solver.FrameResult`.
 
     ``fit="camera"``: from the camera model (or its in-frame fit) and the solved
     attitude (:func:`wcs_from_camera`); ``fit="matches"``: a TAN fitted to the
@@ -212,9 +198,9 @@ def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8):
         raise ValueError(f"{res.name or 'frame'}: not identified, no WCS")
     px, r, _ = res.matched()
     if fit == "matches" or (fit == "auto" and px.shape[0] >= min_stars_fit):
-        cam = frame_camera(res)
+        cam = res.solved_camera
         return wcs_from_matches(px, r, cam.width_px, cam.height_px, principal_point_px=(cam.cx_px, cam.cy_px))
-    return wcs_from_camera(frame_camera(res), res.identification.R_cam_icrs)
+    return wcs_from_camera(res.solved_camera, res.identification.R_cam_icrs)
 
 
 def wcs_header(wcs, comments=()):
@@ -449,7 +435,7 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     return out
 
 
-__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "frame_camera", "camera_with_fit", "image_center_vector",
+__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "image_center_vector",
            "wcs_header", "write_wcs", "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors",
            "wcs_vectors_to_pixel", "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
            "vectors_from_radec_deg"]

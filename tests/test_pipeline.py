@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from startrack.cli import main
-from startrack.pipeline import Solver, SolverConfig, default_mag_limit, score_against_truth
+from startrack.app.solver import Solver, SolverConfig, default_mag_limit
+from startrack.app.truth import score_against_truth
 from startrack.render import Renderer
 from startrack.scene import load_scene
 

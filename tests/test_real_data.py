@@ -28,7 +28,7 @@ pytest.importorskip("astropy", reason="reading the astrometry.net references nee
 from startrack.attitude import R_from_radec_roll  # noqa: E402
 from startrack.camera import Camera  # noqa: E402
 from startrack.cli import main  # noqa: E402
-from startrack.wcs import (camera_with_fit, compare_with_corr, image_center_vector, read_corr,  # noqa: E402
+from startrack.wcs import (compare_with_corr, image_center_vector, read_corr,  # noqa: E402
                            read_wcs, wcs_pixel_to_vectors, wcs_pointing, wcs_vectors_to_pixel)
 
 _ENV = os.environ.get("STARTRACK_REAL_DATA")
@@ -79,7 +79,8 @@ def _run_cli(argv) -> tuple[int, str]:
 def centre_pointing(d: dict, nominal: Camera) -> np.ndarray:
     """ICRS direction of the image centre of an `identify --json` object (peers and astrometry.net report
     this; the JSON's ra/dec is the optical axis, which an in-frame camera fit moves off the centre)."""
-    cam = camera_with_fit(nominal, d.get("camera_fit"))
+    fit = d.get("camera_fit")
+    cam = nominal if fit is None else nominal.with_pinhole_terms(fit["focal_length_px"], fit["cx_px"], fit["cy_px"])
     return image_center_vector(np.array(d["attitude"]["R_cam_icrs"]), cam)
 
 

@@ -8,7 +8,7 @@ from startrack.identify.chain import fit_pinhole_in_frame
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.robust import identify_ndsia_robust
 from startrack.identify.tolerance import propagated_epsilon
-from startrack.pipeline import Solver, SolverConfig
+from startrack.app.solver import Solver, SolverConfig
 from startrack.render.vectors import observe_vectors
 
 NOM = Camera.from_mm(50.47, 0.018, 1024, 1024)
@@ -80,8 +80,8 @@ def test_auto_chain_recovers_what_pyramid_loses(solver):
             auto += 1
             assert np.all(res.hip[res.hip >= 0] == o.hip[res.hip >= 0])
             assert res.method.startswith("ndsia-robust")
-            fit = res.info["camera_fit"]
-            assert fit["focal_length_px"] == pytest.approx(act.focal_length_px, rel=2e-3)
+            fit = res.camera_fit
+            assert fit.focal_length_px == pytest.approx(act.focal_length_px, rel=2e-3)
     assert pyr <= 2 and auto >= 11
 
 
@@ -98,7 +98,7 @@ def test_in_frame_fit_recovers_focal_length_and_principal_point():
     rng = np.random.default_rng(2)
     act = _actual(0.02, 10.24)
     from startrack.catalog import load_catalog
-    from startrack.render.vectors import stars_in_view
+    from startrack.camera import stars_in_view
     cat = load_catalog(6.0)
     R = random_attitudes(rng, 1)[0]
     rows, v, px = stars_in_view(cat, R, act)

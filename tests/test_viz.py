@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from startrack import viz
+from startrack.app import viz
 from startrack.attitude import R_from_radec_roll
 
 rr = pytest.importorskip("rerun")

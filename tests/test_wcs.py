@@ -104,13 +104,17 @@ def test_fit_from_matches_absorbs_focal_error():
 
 
 def test_image_centre_pointing_and_camera_fit():
-    from startrack.wcs import camera_with_fit, image_center_vector
+    from startrack.identify.result import CameraFit, Identification
+    from startrack.wcs import image_center_vector
     R = R_from_radec_roll(10.0, 20.0, 30.0)
     centred = Camera.pinhole(5000.0, 1024, 768)
     assert np.allclose(image_center_vector(R, centred), R[2], atol=1e-15)
-    fitted = camera_with_fit(centred, {"focal_length_px": 5100.0, "cx_px": 536.5, "cy_px": 383.5})
+    ident = Identification(status="identified", method="test", hip=np.zeros(0, np.int64), R_cam_icrs=R,
+                           camera_fit=CameraFit(5100.0, 536.5, 383.5, True, 0.1, 10))
+    fitted = ident.camera_for(centred)
     assert (fitted.focal_length_px, fitted.cx_px, fitted.cy_px) == (5100.0, 536.5, 383.5)
-    assert camera_with_fit(centred, None) is centred
+    ident.camera_fit = None
+    assert ident.camera_for(centred) is centred
     # principal point 25 px right of the centre: the centre is seen 25 px (1.0e3 arcsec) left of the axis
     v = image_center_vector(R, fitted)
     assert _sep_arcsec(v, R[2]) == pytest.approx(np.degrees(np.arctan(25 / 5100.0)) * 3600, rel=1e-9)
@@ -235,7 +239,7 @@ def test_frame_wcs_from_camera_and_from_matches(tmp_path):
     from startrack.attitude import solve_wahba_svd
     from startrack.catalog import load_catalog
     from startrack.identify.result import Identification
-    from startrack.pipeline import FrameResult
+    from startrack.app.solver import FrameResult
     actual = Camera.pinhole(2803.9 * 1.004, 1024, 1024, cx_px=515.0, cy_px=508.0)
     nominal = Camera.pinhole(2803.9, 1024, 1024)
     R = R_from_radec_roll(250.0, 36.0, 100.0)

@@ -40,6 +40,15 @@ def add_viz_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rrd", metavar="FILE.rrd", help="save a rerun recording to FILE.rrd")
 
 
+def viz_from_args(args, name: str):
+    """The rerun recording that ``--rrd`` / ``--rerun`` ask for; a viewer that cannot start is a usage error."""
+    from startrack.app import viz
+    try:
+        return viz.from_args(args, name)
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from exc
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from startrack.cli import CliError, add_viz_options
+from startrack.cli import CliError, add_viz_options, viz_from_args
 
 
 def add_parser(sub) -> None:
@@ -29,8 +29,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from startrack import viz
-    from startrack.pipeline import calibrate_folder
+    from startrack.app import viz
+    from startrack.app.calibrate_folder import calibrate_folder
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{folder}: not a folder")
@@ -38,7 +38,7 @@ def run(args) -> int:
     if not cam_path.is_file():
         raise CliError(f"no nominal camera: {cam_path} does not exist (give --camera NOMINAL.cameramodel)")
     out = Path(args.output) if args.output else folder / "calibrated.cameramodel"
-    v = viz.from_args(args, "startrack calibrate")
+    v = viz_from_args(args, "startrack calibrate")
     try:
         report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
                                   sigma_arcsec=args.sigma_arcsec, mag_limit=args.mag_limit,

@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from startrack.cli import add_viz_options
+from startrack.cli import add_viz_options, viz_from_args
 
 _FLAG_COLORS = {  # rerun colours of the detections, by their most important flag
     "ok": (60, 220, 60), "SATURATED": (240, 60, 60), "MERGED": (250, 160, 30), "ELONGATED": (250, 220, 40),
@@ -101,7 +101,7 @@ def _print_table(name: str, res, limit: int) -> None:
 
 
 def run(args) -> int:
-    from startrack import viz
+    from startrack.app import viz
     from startrack.centroid import extract_centroids
     from startrack.imageio import load_image
 
@@ -110,7 +110,7 @@ def run(args) -> int:
                    saturation_adu="auto" if args.saturation is None else args.saturation,
                    gain_e_per_adu=args.gain)
     out, failed = [], 0
-    with viz.from_args(args, "startrack centroid") as v:
+    with viz_from_args(args, "startrack centroid") as v:
         for i, name in enumerate(args.images):
             try:
                 img = load_image(name)

@@ -24,9 +24,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from startrack import viz
+    from startrack.app import viz
     from startrack.cli import simulate
-    from startrack.pipeline import calibrate_folder
+    from startrack.app.calibrate_folder import calibrate_folder
     out = Path(args.output)
     frames = out / "frames"
     print(f"== 1/2 simulate {args.scene} -> {frames}/", flush=True)

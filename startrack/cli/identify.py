@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from startrack.cli import CliError, add_viz_options
-from startrack.pipeline import METHODS, Solver, SolverConfig, frame_result_to_dict
+from startrack.app.output import frame_result_to_dict
+from startrack.app.solver import METHODS, Solver, SolverConfig
+from startrack.cli import CliError, add_viz_options, viz_from_args
 
 
 def add_parser(sub) -> None:
@@ -94,7 +95,7 @@ def summary_line(d: dict) -> str:
 
 
 def run(args) -> int:
-    from startrack import viz
+    from startrack.app import viz
     from startrack.camera import Camera
     if not args.images and not args.centroids:
         raise CliError("give at least one IMAGE or --centroids FILE.json")
@@ -109,7 +110,7 @@ def run(args) -> int:
             wcsmod.require_astropy()
         except ImportError as exc:
             raise CliError(str(exc)) from None
-    rec = viz.from_args(args, "startrack identify")
+    rec = viz_from_args(args, "startrack identify")
     results, failures = [], 0
     jobs = [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
     for i, (kind, path) in enumerate(jobs):

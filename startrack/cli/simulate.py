@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from startrack.cli import add_viz_options
+from startrack.cli import add_viz_options, viz_from_args
 
 
 def add_parser(subparsers) -> None:
@@ -33,7 +33,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from startrack import viz
+    from startrack.app import viz
     from startrack.frames import remove_stale_frames, write_folder_header, write_frame
     from startrack.render import Renderer
     from startrack.scene import load_scene
@@ -47,7 +47,7 @@ def run(args) -> int:
     write_folder_header(out, scene, renderer.nominal, renderer.actual)
     n = scene.frames.count
     stale = remove_stale_frames(out, keep=n)
-    v = viz.from_args(args, f"startrack simulate {scene.name}")
+    v = viz_from_args(args, f"startrack simulate {scene.name}")
     n_stars, n_spikes = [], []
     try:
         bar = tqdm(range(n), desc=f"simulate {scene.name}", unit="frame", disable=args.quiet or n < 2,

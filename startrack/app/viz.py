@@ -2,7 +2,7 @@
 
 Usage::
 
-    from startrack import viz
+    from startrack.app import viz
     v = viz.init("startrack simulate", rrd="out.rrd")     # or spawn=True, or viz.disabled()
     v.set_frame(3)                                          # the "frame" sequence timeline
     v.log_image("frame/image", image)
@@ -162,12 +162,11 @@ def _put_viewer_on_path() -> None:
 
 
 def from_args(args, name: str) -> Viz:
-    """The Viz that a command's ``--rrd FILE`` / ``--rerun`` options ask for (startrack.cli.add_viz_options)."""
-    try:
-        return init(name, rrd=getattr(args, "rrd", None), spawn=bool(getattr(args, "rerun", False)))
-    except RuntimeError as exc:
-        from startrack.cli import CliError
-        raise CliError(str(exc)) from exc
+    """The Viz that a command's ``--rrd FILE`` / ``--rerun`` options ask for (``startrack.cli.add_viz_options``).
+
+    Raises ``RuntimeError`` when the viewer cannot be started (the CLI reports it as a usage error).
+    """
+    return init(name, rrd=getattr(args, "rrd", None), spawn=bool(getattr(args, "rerun", False)))
 
 
 def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> None:
@@ -206,11 +205,13 @@ def log_arrows(v: Viz, path: str, origins_px, vectors_px, colors=None, labels=No
 
 
 def log_identification(v: Viz, index: int, res, prefix: str = "identify", residual_gain: float = 100.0) -> None:
-    """Log one identified frame (a :class:`startrack.pipeline.FrameResult`).
+    """Log one identified frame (a :class:`startrack.app.solver.FrameResult`).
 
     The image (when the frame came from one), every centroid, the identified stars
     labelled with HIP number and magnitude, the catalogue stars re-projected with the
-    solved attitude, residual arrows magnified ``residual_gain`` times, and the attitude.
+    solved attitude through the camera it refers to (the in-frame fit when one was
+    made), residual arrows (predicted − observed) magnified ``residual_gain`` times,
+    and the attitude.
     """
     if not v.enabled:
         return
@@ -225,12 +226,12 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     if not ident.ok:
         v.log_scalar(f"{prefix}/n_identified", 0)
         return
-    cam = res.camera
+    cam = res.solved_camera
     sel = ident.hip >= 0
     rows = res.catalog.rows_of(ident.hip[sel])
     labels = [f"HIP {h} ({res.catalog.mag[r]:.1f})" for h, r in zip(ident.hip[sel], rows)]
     v.log_points(f"{prefix}/image/identified", xy[sel], labels=labels, colors=[80, 220, 80], radii=7.0)
-    from startrack.render.vectors import stars_in_view
+    from startrack.camera import stars_in_view
     _, _, pred = stars_in_view(res.catalog, ident.R_cam_icrs, cam)
     v.log_points(f"{prefix}/image/catalogue", pred, colors=[240, 200, 40], radii=3.0)
     proj = cam.project(res.catalog.vectors_icrs[rows] @ np.asarray(ident.R_cam_icrs).T)

@@ -1,0 +1,84 @@
+"""Ambiguity audit: withdraw identifications that a fainter catalogue star explains better."""
+from __future__ import annotations
+
+import numpy as np
+
+from startrack.attitude import ARCSEC_PER_RAD, angular_residuals_arcsec, solve_wahba_svd
+from startrack.camera import Camera
+from startrack.catalog import Catalog
+from startrack.identify.result import Identification
+
+
+def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, deep: Catalog, catalog: Catalog,
+                          flux=None, photometric_margin_mag: float = 1.0) -> int:
+    """Withdraw identifications that a fainter catalogue star explains better (in place).
+
+    ``camera`` is the camera the attitude refers to (``ident.camera_for(nominal)``);
+    ``catalog`` holds the assigned stars, ``deep`` the fainter competitors.
+
+    With the final attitude (and fitted camera), a centroid keeps its HIP number
+    only if no other star of the deeper catalogue ``deep`` is predicted closer to
+    it than the assigned star plus twice the residual scatter (or σ): a neighbour
+    that close (a faint companion a few pixels from a bright star, or a close
+    double such as ν Dra at 62″) may be what was detected, and an identification
+    must never be wrong. When
+    ``flux`` is given, the photometry can save the assignment: the centroid's
+    magnitude (its flux on the zero point of the identified stars) must then be
+    closer to the neighbour's than to the assigned star's plus
+    ``photometric_margin_mag`` for the identification to be withdrawn. The attitude
+    is refitted to the stars that remain. Returns how many were withdrawn.
+    """
+    sel = np.flatnonzero(ident.hip >= 0)
+    if sel.size == 0:
+        return 0
+    cam = camera
+    q = np.column_stack([np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel]])
+    v_obs = cam.unproject(q)
+    R = np.asarray(ident.R_cam_icrs)
+    w = v_obs @ R  # observed directions in ICRS
+    assigned = _vectors_of(catalog, ident.hip[sel])
+    d_assigned = np.linalg.norm(w - assigned, axis=1)
+    d, j = deep.tree.query(w, k=3)
+    # a neighbour within the measurement scatter of the assigned star competes with it
+    res_rad = np.linalg.norm(w - assigned, axis=1)
+    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD)
+    m_obs = None
+    if flux is not None:
+        f = np.asarray(flux, float)[sel]
+        good = f > 0
+        if np.count_nonzero(good) >= 3 and np.ptp(f[good]) > 0:
+            m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
+            zp = np.nanmedian(_mags_of(catalog, ident.hip[sel])[good] - m_inst[good])
+            m_obs = m_inst + zp
+    m_assigned = _mags_of(catalog, ident.hip[sel])
+    other_closer = np.zeros(sel.size, bool)
+    for col in range(d.shape[1]):
+        closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned + margin)
+        if m_obs is not None:
+            photometry_keeps = np.isfinite(m_obs) & (
+                np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]]))
+            closer &= ~photometry_keeps
+        other_closer |= closer
+    if not np.any(other_closer):
+        return 0
+    ident.hip[sel[other_closer]] = -1
+    keep = sel[~other_closer]
+    ident.info["audit_withdrawn"] = int(other_closer.sum())
+    if keep.size >= 3:
+        r = _vectors_of(catalog, ident.hip[keep])
+        vk = cam.unproject(np.column_stack([np.asarray(x_px, float)[keep], np.asarray(y_px, float)[keep]]))
+        ident.R_cam_icrs = solve_wahba_svd(vk, r)
+        res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+    return int(other_closer.sum())
+
+
+def _mags_of(catalog: Catalog, hip) -> np.ndarray:
+    return catalog.mag[catalog.rows_of(hip)]
+
+
+def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
+    return catalog.vectors_icrs[catalog.rows_of(hip)]
+
+
+__all__ = ["audit_identifications"]

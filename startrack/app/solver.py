@@ -1,0 +1,289 @@
+"""The identification service: image → centroids → unit vectors → identification → extend/audit → attitude.
+
+A :class:`Solver` holds the catalogue and the identification databases for one
+nominal camera, so that many frames are identified without rebuilding them;
+solvers given one :class:`~startrack.app.databases.DatabaseStore` share their
+databases. See docs/architecture.md for the data flow.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from startrack.app.databases import DatabaseStore
+from startrack.camera import Camera
+from startrack.catalog import Catalog, load_raw_catalog
+
+METHODS = ("auto", "pyramid", "ndsia")
+
+
+def default_mag_limit(camera: Camera, stars_per_fov: float = 22.0, lo: float = 4.0, hi: float = 8.0) -> float:
+    """Faintest Hp magnitude for which the field of view holds ``stars_per_fov`` catalogue stars on average.
+
+    The identification databases use stars down to this limit. Clipped to ``[lo, hi]``
+    and rounded to 0.05 mag.
+    """
+    fov = camera.fov_deg()
+    solid_sr = np.radians(fov["horizontal"]) * np.radians(fov["vertical"])
+    n_sky = stars_per_fov * 4 * np.pi / solid_sr
+    mags = np.sort(load_raw_catalog()["mag"])
+    mag = mags[int(min(n_sky, mags.size - 1))]
+    return round(float(np.clip(np.round(mag / 0.05) * 0.05, lo, hi)), 2)
+
+
+def default_sigma_arcsec(camera: Camera, centroid_error_px: float = 0.25) -> float:
+    """A default 1σ direction error for range searches: ``centroid_error_px`` at the camera's plate scale."""
+    return float(max(1.0, centroid_error_px * camera.pixel_scale_arcsec()))
+
+
+@dataclass
+class SolverConfig:
+    """Options of identification.
+
+    Attributes
+    ----------
+    method : str
+        ``"auto"`` (Pyramid, then NDSIA when Pyramid fails), ``"pyramid"`` or ``"ndsia"``.
+    sigma_arcsec : float or None
+        1σ direction error assumed by the range searches (ε = 3σ); default from the plate scale.
+    mag_limit : float or None
+        Catalogue magnitude limit of the Pyramid database; default: ~22 stars per FOV.
+    nd_mag_limit : float or None
+        Magnitude limit of the non-dimensional (triangle) database; default ``mag_limit``
+        when that is given, else ~12 stars per FOV (the database grows with its square).
+    max_stars : int
+        Brightest centroids passed to identification.
+    improved : bool
+        The "beyond the paper" chain: NDSIA with per-triangle tolerances and hypotheses
+        verified on the frame, then an in-frame camera fit and Pyramid again. False: the
+        paper's NDSIA (ε = 3σ, unique triangles).
+    focal_uncertainty : float
+        How far (fraction) the true focal length may be from the nominal one (improved chain).
+    oa_uncertainty_px : float or None
+        How far (px) the optical axis may be from the nominal one; default 3 % of half
+        the imager's larger side (improved chain).
+    epoch_jyear : float
+        Epoch of the catalogue positions.
+    extend : bool
+        After identification, match every other centroid to the catalogue star
+        predicted at its position with the solved attitude (and fitted camera).
+    extend_mag : float
+        That matching uses stars down to ``mag_limit + extend_mag``.
+    sigma_ladder : tuple of float
+        With the default σ, a failed frame is tried again with σ times each factor.
+    time_budget_ms : float or None
+        Wall-time limit of the improved NDSIA per attempt (None: none, so that results
+        never depend on the machine's load, as ``startrack evaluate`` needs).
+    max_triangles : float
+        Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
+        magnitude limit of that database is lowered (with a message) to stay under it.
+    """
+
+    method: str = "auto"
+    sigma_arcsec: float | None = None
+    mag_limit: float | None = None
+    nd_mag_limit: float | None = None
+    max_stars: int = 30
+    improved: bool = True
+    focal_uncertainty: float = 0.03
+    oa_uncertainty_px: float | None = None
+    epoch_jyear: float = 2025.0
+    extend: bool = True
+    extend_mag: float = 1.0
+    sigma_ladder: tuple = (1.0, 5.0)
+    max_triangles: float = 8e6
+    time_budget_ms: float | None = 3000.0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.sigma_arcsec is not None and not self.sigma_arcsec > 0:
+            raise ValueError(f"sigma_arcsec must be > 0, got {self.sigma_arcsec}")
+        if not 0 <= self.focal_uncertainty < 0.5:
+            raise ValueError(f"focal_uncertainty must be a fraction in [0, 0.5), got {self.focal_uncertainty}")
+        if self.oa_uncertainty_px is not None and self.oa_uncertainty_px < 0:
+            raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
+        if self.max_stars < 3:
+            raise ValueError(f"max_stars must be >= 3, got {self.max_stars}")
+
+
+@dataclass
+class FrameResult:
+    """Everything known about one identified (or not) frame."""
+
+    name: str
+    x_px: np.ndarray
+    y_px: np.ndarray
+    flux: np.ndarray
+    identification: object  # startrack.identify.result.Identification or None
+    catalog: Catalog
+    camera: Camera
+    centroids: object | None = None  # startrack.centroid result when from an image
+    timings_ms: dict = field(default_factory=dict)
+    error: str = ""
+    image: np.ndarray | None = None  # kept only when asked (for logging)
+
+    @property
+    def ok(self) -> bool:
+        return self.identification is not None and self.identification.ok
+
+    @property
+    def solved_camera(self) -> Camera:
+        """The camera the attitude refers to: ``camera``, or its in-frame fit when one was made."""
+        if self.identification is None:
+            return self.camera
+        return self.identification.camera_for(self.camera)
+
+    def matched(self):
+        """(px (M, 2), r_icrs (M, 3), hip (M,)) of the identified stars."""
+        hip = self.identification.hip
+        sel = hip >= 0
+        rows = self.catalog.rows_of(hip[sel])
+        px = np.column_stack([self.x_px[sel], self.y_px[sel]])
+        return px, self.catalog.vectors_icrs[rows], hip[sel]
+
+
+class Solver:
+    """Identification for one nominal camera: catalogue and databases built once, reused per frame.
+
+    Parameters
+    ----------
+    camera : Camera
+        The nominal camera the observations are read with.
+    config : SolverConfig, optional
+        Options (default ``SolverConfig()``).
+    databases : DatabaseStore, optional
+        Where catalogues and databases come from; solvers given the same store share
+        them (default: a store of this solver's own).
+    """
+
+    def __init__(self, camera: Camera, config: SolverConfig | None = None, databases: DatabaseStore | None = None):
+        self.camera = camera
+        self.config = config or SolverConfig()
+        self.databases = databases if databases is not None else DatabaseStore()
+        cfg = self.config
+        self.mag_limit = cfg.mag_limit if cfg.mag_limit is not None else default_mag_limit(camera)
+        if cfg.nd_mag_limit is not None:
+            self.nd_mag_limit = min(cfg.nd_mag_limit, self.mag_limit)
+        elif cfg.mag_limit is not None:
+            self.nd_mag_limit = self.mag_limit
+        else:  # triangles grow as (stars per FOV)²: keep the non-dimensional database smaller
+            self.nd_mag_limit = min(default_mag_limit(camera, stars_per_fov=12.0), self.mag_limit)
+        self.sigma_arcsec = cfg.sigma_arcsec if cfg.sigma_arcsec is not None else default_sigma_arcsec(camera)
+        self.catalog = self.databases.catalog(self.mag_limit, cfg.epoch_jyear)
+        self.match_catalog = self.databases.catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
+        self.fov_deg = camera.fov_deg()
+
+    # databases are built on first use: Pyramid-only runs never pay for the triangle database
+    @property
+    def pyramid_db(self):
+        """The Pyramid pair database (catalogue to ``mag_limit``, pairs up to the diagonal FOV)."""
+        return self.databases.pyramid(self.catalog, self.fov_deg["diagonal"])
+
+    @property
+    def nd_db(self):
+        """The triangle database (``nd_mag_limit``, lowered when it would exceed ``max_triangles``)."""
+        db, used = self.databases.triangles(self.catalog, np.radians(self.fov_deg["diagonal"]), self.nd_mag_limit,
+                                            self.config.max_triangles)
+        self.nd_mag_limit = used
+        return db
+
+    @property
+    def deep_catalog(self) -> Catalog:
+        """Stars 2.5 mag fainter than the databases', for the ambiguity audit."""
+        return self.databases.catalog(self.mag_limit + 2.5, self.config.epoch_jyear)
+
+    def catalog_vectors_of(self, hip) -> np.ndarray:
+        """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
+        return self.catalog.vectors_icrs[self.catalog.rows_of(hip)]
+
+    def identify_vectors(self, vectors_cam, method: str | None = None):
+        """Identify unit vectors (N, 3) in the nominal camera frame, brightest first.
+
+        When σ was not given (``SolverConfig.sigma_arcsec is None``), a failed
+        identification is retried with σ widened by the factors of
+        ``SolverConfig.sigma_ladder``: the default σ fits well-focused stars, and
+        trailed or defocused ones need more (the verification keeps wrong answers out).
+        """
+        from startrack.identify.chain import identify_chain
+        m = method or self.config.method
+        ladder = (1.0,) if self.config.sigma_arcsec is not None else tuple(self.config.sigma_ladder)
+        t0 = time.perf_counter()
+        for k, factor in enumerate(ladder):
+            sigma = self.sigma_arcsec * factor
+            res = identify_chain(np.asarray(vectors_cam, float), method=m, camera=self.camera,
+                                 catalog_vectors_of=self.catalog_vectors_of,
+                                 pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
+                                 sigma_arcsec=sigma, improved=self.config.improved,
+                                 focal_uncertainty=self.config.focal_uncertainty,
+                                 oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog,
+                                 ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
+                                               if self.config.improved else None))
+            res.info["sigma_arcsec"] = sigma
+            if res.ok:
+                break
+        res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
+        return res
+
+    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
+        """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``)."""
+        x = np.asarray(x_px, float).ravel()
+        y = np.asarray(y_px, float).ravel()
+        if x.shape != y.shape:
+            raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
+        f = np.ones_like(x) if flux is None else np.asarray(flux, float).ravel()
+        if flux is not None:
+            order = np.argsort(-f, kind="stable")
+            x, y, f = x[order], y[order], f[order]
+        from startrack.identify.audit import audit_identifications
+        from startrack.identify.extend import extend_by_projection
+        t0 = time.perf_counter()
+        n = min(x.size, self.config.max_stars)
+        v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
+        t1 = time.perf_counter()
+        ident = self.identify_vectors(v)
+        t2 = time.perf_counter()
+        if x.size > n:  # stars beyond max_stars start unidentified
+            ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, dtype=np.int64)])
+        if ident.ok and self.config.extend:
+            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog,
+                                 ident.info.get("sigma_arcsec", self.sigma_arcsec))
+        if ident.ok:
+            audit_identifications(x, y, ident, ident.camera_for(self.camera), self.deep_catalog,
+                                  self.match_catalog, flux=f if flux is not None else None)
+        t3 = time.perf_counter()
+        timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3, "extend": (t3 - t2) * 1e3}
+        timings.update({f"identify.{k}": v for k, v in ident.timings_ms.items()})
+        return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
+                           camera=self.camera, centroids=centroids, timings_ms=timings)
+
+    def identify_image(self, image_or_path, name: str | None = None, keep_image: bool = False,
+                       **centroid_options) -> FrameResult:
+        """Centroid and identify one image (array or file path); ``keep_image`` keeps the pixels in the result."""
+        from startrack.centroid import extract_centroids
+        from startrack.imageio import read_image
+        t0 = time.perf_counter()
+        if isinstance(image_or_path, (str, Path)):
+            name = name or str(image_or_path)
+            image = read_image(image_or_path)
+        else:
+            image = np.asarray(image_or_path)
+        t1 = time.perf_counter()
+        if image.shape[:2] != (self.camera.height_px, self.camera.width_px):
+            raise ValueError(f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
+                             f"model's {self.camera.width_px}x{self.camera.height_px}")
+        cents = extract_centroids(image, **centroid_options)
+        t2 = time.perf_counter()
+        res = self.identify_centroids(cents.x, cents.y, cents.flux, name=name or "", centroids=cents)
+        res.timings_ms = {"read": (t1 - t0) * 1e3, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
+        if keep_image:
+            res.image = image
+        return res
+
+
+
+
+__all__ = ["Solver", "SolverConfig", "FrameResult", "default_mag_limit", "default_sigma_arcsec", "METHODS"]

@@ -25,6 +25,16 @@ from startrack.identify.result import FAILED, CameraFit, Identification
 ARCSEC = np.pi / (180.0 * 3600.0)
 
 
+def hypotheses_of(ident: Identification) -> int:
+    """Attitude hypotheses an algorithm examined (for the false-match test's look-elsewhere factor):
+    Pyramid's unique triangles, the paper NDSIA's unique triangles, the robust NDSIA's hypotheses."""
+    info = ident.info or {}
+    for key in ("hypotheses", "unique_triangles", "n_unique_triangles"):
+        if key in info:
+            return int(info[key])
+    return 0
+
+
 def _get(db_or_factory):
     return db_or_factory() if callable(db_or_factory) else db_or_factory
 
@@ -191,11 +201,14 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
         raise ValueError(f"method must be auto, pyramid or ndsia, got {method!r}")
     tried = []
     t0 = time.perf_counter()
+    n_hyp = 0
     if method in ("auto", "pyramid"):
         res = identify_pyramid(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
         tried.append(("pyramid", res.status, res.reason))
+        n_hyp += hypotheses_of(res)
         if res.ok or method == "pyramid":
             res.info["chain"] = tried
+            res.info["hypotheses_total"] = n_hyp
             return res
     if improved:
         oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
@@ -205,11 +218,14 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     else:
         res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
     tried.append((res.method, res.status, res.reason))
+    n_hyp += hypotheses_of(res)
     if res.ok and improved:
         res = refine_with_camera_fit(v, res, camera=camera, catalog_vectors_of=catalog_vectors_of,
                                      pyramid_db=pyramid_db, sigma_arcsec=sigma_arcsec,
                                      pyramid_kwargs=pyramid_kwargs)
+        n_hyp += int(res.info.get("second_pass_hypotheses", 0))
     res.info["chain"] = tried
+    res.info["hypotheses_total"] = n_hyp
     if not res.ok and method == "auto":
         res.reason = "; ".join(f"{m}: {r}" for m, s, r in tried if s == FAILED)
     res.timings_ms["chain_total"] = (time.perf_counter() - t0) * 1e3

@@ -79,6 +79,8 @@ class Identification:
     camera_fit : CameraFit or None
         The in-frame camera fit that ``R_cam_icrs`` refers to (None: the camera
         the observations were read with).
+    acceptance : Acceptance or None
+        The false-match test of the answer (:mod:`startrack.identify.acceptance`).
     """
 
     status: str
@@ -90,6 +92,7 @@ class Identification:
     timings_ms: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     camera_fit: CameraFit | None = None
+    acceptance: object | None = None  # startrack.identify.acceptance.Acceptance, set by the service
 
     def camera_for(self, camera):
         """The camera the attitude refers to: ``camera`` (the one the observations were read with)

@@ -13,18 +13,26 @@ residual variance of that fit.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import mrcal
 import numpy as np
 from scipy.optimize import least_squares
+from startrack.calibrate.covariance import marginal_information
+from startrack.calibrate.matches import CalibrationError, FrameMatches, check_frame
+from startrack.calibrate.model import (
+    IntrinsicsLayout,
+    StackedStars,
+    assemble_jacobian,
+    convert_intrinsics,
+    lensmodel_of,
+    residuals_and_jacobian,
+    rotation_exp,
+)
+from startrack.calibrate.result import CalibrationResult, FrameReport
 
 from startrack.attitude import solve_wahba_svd
 from startrack.camera import Camera
-
-from startrack.calibrate.covariance import marginal_information
-from startrack.calibrate.matches import CalibrationError, FrameMatches, check_frame
-from startrack.calibrate.model import (IntrinsicsLayout, StackedStars, assemble_jacobian, convert_intrinsics,
-                                       lensmodel_of, residuals_and_jacobian, rotation_exp)
-from startrack.calibrate.result import CalibrationResult, FrameReport
 
 _MAD_TO_SIGMA = 1.4826
 _SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
@@ -98,25 +106,86 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         Bad options (unknown model or loss, ...).
     """
     lensmodel = lensmodel_of(model, initial.lensmodel)
-    if loss not in ("linear", "soft_l1", "huber", "cauchy", "arctan"):
-        raise ValueError(f"loss must be linear, soft_l1, huber, cauchy or arctan, got {loss!r}")
-    if not outlier_sigma > 0 or not max_residual_px > 0:
-        raise ValueError(f"outlier_sigma and max_residual_px must be > 0, got {outlier_sigma}, {max_residual_px}")
-    if min_stars_per_frame < 2:
-        raise ValueError(f"min_stars_per_frame must be >= 2, got {min_stars_per_frame}")
+    _check_options(loss, outlier_sigma, max_residual_px, min_stars_per_frame)
     frames = list(frames)
     if not frames:
         raise CalibrationError("no frames to calibrate from")
     base = convert_intrinsics(initial, lensmodel)
     init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
     layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0])
-    P = layout.size
     if max_sigma_pp_px is None:
         max_sigma_pp_px = 0.01 * min(initial.width_px, initial.height_px)
+    reports, data = _collect_frames(frames, min_stars_per_frame)
+    stars, R_ref = _stack(data, layout.size)
+    fit = _Fit(stars, layout, base, loss, max_iterations, callback, sparse)
+    rej = _Rejection(outlier_sigma, max_residual_px, min_stars_per_frame, min_inlier_fraction, min_dof)
+    p, R_ref, scale, front, rnd = _anneal(fit, layout.pack(base), R_ref, max_rounds)
+    p, R_ref, use, active, frame_reason = _reject_outliers(fit, rej, p, R_ref, scale, front, rnd, max_rounds)
+    dof = _check_final_set(use, active, layout.size, reports, data, frame_reason)
+    p, R_ref = fit.solve(p, R_ref, use, active, "linear", 1.0, len({h["round"] for h in fit.history}), "final")
+    chi2, cov, sig, mi = _covariance(fit, p, R_ref, use, active, dof, scale_covariance)
+    camera = Camera(lensmodel, layout.unpack(p, base), initial.width_px, initial.height_px)
+    reasons = _determination_reasons(p, sig, mi, layout.names, dof, int(use.sum()), int(active.sum()),
+                                     min_dof, max_sigma_f_rel, max_sigma_pp_px)
+    res_px = fit.residuals(p, R_ref)[1]
+    before_all, after_all = _fill_frame_reports(reports, data, stars.frame, use, active, frame_reason, R_ref,
+                                                res_px, init_cam)
+    return CalibrationResult(
+        camera=camera, initial=init_cam, param_names=layout.names,
+        estimate=dict(zip(layout.names, map(float, p))), sigma=dict(zip(layout.names, map(float, sig))),
+        covariance=cov, frames=reports, rms_before_px=_rms(np.concatenate(before_all)),
+        rms_after_px=_rms(np.concatenate(after_all)), sigma_residual=float(np.sqrt(chi2 / dof)), dof=int(dof),
+        condition_number=float(mi.condition_number), determined=not reasons, reasons=reasons, history=fit.history)
 
-    # ---- validate frames -------------------------------------------------
+
+# ---- sections of calibrate_camera -----------------------------------------------
+@dataclass
+class _Fit:
+    """The fixed parts of the least-squares problem: stars, parameterisation and solver options."""
+
+    stars: StackedStars
+    layout: IntrinsicsLayout
+    base: np.ndarray
+    loss: str
+    max_iterations: int
+    callback: object
+    sparse: bool | None
+    history: list = field(default_factory=list)
+
+    def residuals(self, p, R_ref):
+        """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
+        return _all_residuals(p, self.stars, self.layout, self.base, R_ref)
+
+    def solve(self, p, R_ref, use, active, loss, f_scale, rnd, stage):
+        """One least-squares fit over the stars ``use`` of the ``active`` frames."""
+        return _solve(p, R_ref, self.stars, use, active, self.layout, self.base, loss, f_scale, self.max_iterations,
+                      self.history, rnd, stage, self.callback, self.sparse)
+
+
+@dataclass(frozen=True)
+class _Rejection:
+    """Outlier-rejection thresholds (see :func:`calibrate_camera`)."""
+
+    outlier_sigma: float
+    max_residual_px: float
+    min_stars_per_frame: int
+    min_inlier_fraction: float
+    min_dof: int
+
+
+def _check_options(loss, outlier_sigma, max_residual_px, min_stars_per_frame) -> None:
+    if loss not in ("linear", "soft_l1", "huber", "cauchy", "arctan"):
+        raise ValueError(f"loss must be linear, soft_l1, huber, cauchy or arctan, got {loss!r}")
+    if not outlier_sigma > 0 or not max_residual_px > 0:
+        raise ValueError(f"outlier_sigma and max_residual_px must be > 0, got {outlier_sigma}, {max_residual_px}")
+    if min_stars_per_frame < 2:
+        raise ValueError(f"min_stars_per_frame must be >= 2, got {min_stars_per_frame}")
+
+
+def _collect_frames(frames, min_stars_per_frame: int):
+    """Validate every frame: one FrameReport per input, and (input index, px, r, R_init, sigma) of the usable ones."""
     reports: list[FrameReport] = []
-    data = []  # (input index, px, r, R_init, sigma)
+    data = []
     for i, fm in enumerate(frames):
         name = getattr(fm, "name", f"#{i}")
         try:
@@ -134,70 +203,97 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         data.append((i, px, r, R0, sig))
     if not data:
         raise CalibrationError("no usable frame: " + "; ".join(f"{r.name}: {r.reason}" for r in reports))
+    return reports, data
 
+
+def _stack(data, P: int):
+    """All usable frames' stars as one StackedStars, and the initial attitudes (K, 3, 3)."""
     K = len(data)
     stars = StackedStars(np.concatenate([d[1] for d in data]), np.concatenate([d[2] for d in data]),
                          np.concatenate([np.full(d[1].shape[0], k) for k, d in enumerate(data)]).astype(int),
                          np.concatenate([d[4] for d in data]), K)
-    R_ref = np.array([d[3] for d in data])
     n_total = stars.px.shape[0]
     if 2 * n_total <= P + 3 * K:
         raise CalibrationError(f"too few stars to constrain the model: {n_total} stars in {K} frames give "
                                f"{2 * n_total} residuals for {P + 3 * K} unknowns ({P} intrinsics + 3 per frame)")
+    return stars, np.array([d[3] for d in data])
 
-    # ---- robust rounds: anneal the loss scale, then reject outliers -------------
-    p = layout.pack(base)
-    history: list[dict] = []
-    active = np.ones(K, bool)
-    frame_reason = [""] * K
-    res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
+
+def _anneal(fit: _Fit, p, R_ref, max_rounds: int):
+    """Robust rounds with the loss scale shrinking to the residual scale until it settles.
+
+    The initial residuals are dominated by the wrong camera and attitudes, not by noise:
+    no star is judged before this settles. Returns p, R_ref, the scale, the in-front mask
+    and the last round number.
+    """
+    active = np.ones(fit.stars.n_frames, bool)
+    res_w, _, front = fit.residuals(p, R_ref)
     inlier = front.copy()
     if not inlier.any():
         raise CalibrationError("no matched star is in front of the camera with the initial attitudes (R_init)")
     scale = _robust_scale(res_w[inlier])
     rnd = 0
-    # (a) the initial residuals are dominated by the wrong camera and attitudes, not by noise: re-solve with
-    # the robust loss's scale shrinking to the residual scale until it settles, before judging any star
     for rnd in range(max_rounds):
-        p, R_ref = _solve(p, R_ref, stars, inlier, active, layout, base, loss, max(scale, 1e-6), max_iterations,
-                          history, rnd, "robust", callback, sparse)
-        res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
+        p, R_ref = fit.solve(p, R_ref, inlier, active, fit.loss, max(scale, 1e-6), rnd, "robust")
+        res_w, _, front = fit.residuals(p, R_ref)
         inlier = front
         new_scale = _robust_scale(res_w[inlier]) if inlier.any() else scale
         settled = new_scale > 0.7 * scale
         scale = new_scale
         if settled:
             break
-    # (b) reject stars (re-admitting those that fit again) and frames left with too few, re-solve, repeat
-    for rnd in range(rnd + 1, rnd + 1 + max_rounds):
+    return p, R_ref, scale, front, rnd
+
+
+def _reject_frames(stars: StackedStars, new_inlier, active, frame_reason, rej: _Rejection):
+    """Frames left with too few inliers (or too small an inlier fraction) are deactivated, with a reason."""
+    new_active = active.copy()
+    for k in np.flatnonzero(active):
+        sel = stars.frame == k
+        n_in, n = int(new_inlier[sel].sum()), int(sel.sum())
+        if n_in < rej.min_stars_per_frame:
+            new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
+                                                     f"(need >= {rej.min_stars_per_frame})")
+        elif n_in < rej.min_inlier_fraction * n:
+            new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
+                                                     f"(< {rej.min_inlier_fraction:.0%}): misidentified?")
+    return new_active
+
+
+def _reject_outliers(fit: _Fit, rej: _Rejection, p, R_ref, scale, front, rnd: int, max_rounds: int):
+    """Reject stars (re-admitting those that fit again) and frames left with too few, re-solve, repeat.
+
+    Returns p, R_ref, the stars used (M,) bool, the active frames (K,) bool and each frame's rejection reason.
+    """
+    stars, P = fit.stars, fit.layout.size
+    active = np.ones(stars.n_frames, bool)
+    frame_reason = [""] * stars.n_frames
+    inlier = front
+    res_w, res_px, front = fit.residuals(p, R_ref)
+    for rnd in range(rnd + 1, rnd + 1 + max_rounds):  # noqa: B020 (continues the round count of _anneal)
         use = inlier & active[stars.frame]
         n_used, k_used = int(use.sum()), int(np.unique(stars.frame[use]).size)
         dof_round = 2 * n_used - P - 3 * k_used
-        if dof_round < min_dof:
+        if dof_round < rej.min_dof:
             break  # too few residual degrees of freedom to tell outliers from noise
         # the fitted residuals are smaller than the noise by sqrt(dof / m): undo that bias
         scale = _robust_scale(res_w[use]) * np.sqrt(2 * n_used / dof_round)
         norm_w = np.hypot(res_w[:, 0], res_w[:, 1])
         norm_px = np.hypot(res_px[:, 0], res_px[:, 1])
-        new_inlier = front & (norm_w <= max(outlier_sigma * scale, 1e-6)) & (norm_px <= max_residual_px)
-        new_active = active.copy()
-        for k in np.flatnonzero(active):
-            sel = stars.frame == k
-            n_in, n = int(new_inlier[sel].sum()), int(sel.sum())
-            if n_in < min_stars_per_frame:
-                new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
-                                                         f"(need >= {min_stars_per_frame})")
-            elif n_in < min_inlier_fraction * n:
-                new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
-                                                         f"(< {min_inlier_fraction:.0%}): misidentified?")
+        new_inlier = front & (norm_w <= max(rej.outlier_sigma * scale, 1e-6)) & (norm_px <= rej.max_residual_px)
+        new_active = _reject_frames(stars, new_inlier, active, frame_reason, rej)
         stable = np.array_equal(new_inlier & new_active[stars.frame], use) and np.array_equal(new_active, active)
         inlier, active = new_inlier, new_active
         if stable or not (inlier & active[stars.frame]).any():
             break
-        p, R_ref = _solve(p, R_ref, stars, inlier & active[stars.frame], active, layout, base, loss,
-                          max(scale, 1e-6), max_iterations, history, rnd, "robust", callback, sparse)
-        res_w, res_px, front = _all_residuals(p, stars, layout, base, R_ref)
-    use = inlier & active[stars.frame]
+        p, R_ref = fit.solve(p, R_ref, inlier & active[stars.frame], active, fit.loss, max(scale, 1e-6), rnd,
+                             "robust")
+        res_w, res_px, front = fit.residuals(p, R_ref)
+    return p, R_ref, inlier & active[stars.frame], active, frame_reason
+
+
+def _check_final_set(use, active, P: int, reports, data, frame_reason) -> int:
+    """Residual degrees of freedom of the final inlier set (raises when nothing or too little is left)."""
     if not active.any() or not use.any():
         raise CalibrationError("every frame was rejected: " + "; ".join(
             f"{reports[d[0]].name}: {frame_reason[k]}" for k, d in enumerate(data)))
@@ -206,22 +302,24 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
     if dof <= 0:
         raise CalibrationError(f"too few stars to constrain the model after outlier rejection: {n_use} stars in "
                                f"{K_use} frames give {2 * n_use} residuals for {P + 3 * K_use} unknowns")
+    return dof
 
-    # ---- final non-robust fit on the inliers and its covariance ------------
-    p, R_ref = _solve(p, R_ref, stars, use, active, layout, base, "linear", 1.0, max_iterations, history,
-                      len({h["round"] for h in history}), "final", callback, sparse)
-    sub, R_sub = _subproblem(stars, use, active, R_ref)
+
+def _covariance(fit: _Fit, p, R_ref, use, active, dof: int, scale_covariance: bool):
+    """chi², the intrinsics' covariance (attitudes marginalised), their 1σ and the marginal information."""
+    sub, R_sub = _subproblem(fit.stars, use, active, R_ref)
     x = np.concatenate([p, np.zeros(3 * sub.n_frames)])
-    res, J_intr, J_rot = residuals_and_jacobian(x, sub, layout, base, R_sub)
+    res, J_intr, J_rot = residuals_and_jacobian(x, sub, fit.layout, fit.base, R_sub)
     chi2 = float(res @ res)
     s2 = chi2 / dof if scale_covariance else 1.0
     mi = marginal_information(J_intr, J_rot, sub.frame, sub.n_frames)
     cov = mi.covariance * s2
-    sig = np.sqrt(np.clip(np.diag(cov), 0, None))
-    intr = layout.unpack(p, base)
-    camera = Camera(lensmodel, intr, initial.width_px, initial.height_px)
+    return chi2, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), mi
 
-    # ---- determination ------------------------------------------------------
+
+def _determination_reasons(p, sig, mi, names, dof: int, n_use: int, K_use: int, min_dof: int,
+                           max_sigma_f_rel: float, max_sigma_pp_px: float) -> list[str]:
+    """Why the estimate is not determined (empty when it is)."""
     reasons = []
     if dof < min_dof:
         reasons.append(f"only {dof} residual degrees of freedom ({n_use} stars in {K_use} frames; need >= {min_dof}): "
@@ -229,21 +327,22 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
     if not np.isfinite(mi.condition_number) or not mi.frame_rank_ok:
         reasons.append("the intrinsics are not determined by these stars (singular information matrix: "
                        "too few stars or degenerate geometry)")
-    else:
-        names = layout.names
-        sf = sig[0] / p[0]
-        if sf > max_sigma_f_rel:
-            reasons.append(f"sigma_f/f = {sf:.2g} exceeds {max_sigma_f_rel:.2g}")
-        for n in ("cx", "cy"):
-            if n in names and sig[names.index(n)] > max_sigma_pp_px:
-                reasons.append(f"sigma_{n} = {sig[names.index(n)]:.3g} px exceeds {max_sigma_pp_px:.3g} px")
+        return reasons
+    sf = sig[0] / p[0]
+    if sf > max_sigma_f_rel:
+        reasons.append(f"sigma_f/f = {sf:.2g} exceeds {max_sigma_f_rel:.2g}")
+    for n in ("cx", "cy"):
+        if n in names and sig[names.index(n)] > max_sigma_pp_px:
+            reasons.append(f"sigma_{n} = {sig[names.index(n)]:.3g} px exceeds {max_sigma_pp_px:.3g} px")
+    return reasons
 
-    # ---- per-frame reports ----------------------------------------------------
-    res_w, res_px, _ = _all_residuals(p, stars, layout, base, R_ref)
+
+def _fill_frame_reports(reports, data, frame, use, active, frame_reason, R_ref, res_px, init_cam: Camera):
+    """Per-frame attitude, residuals before/after and RMS into ``reports``; the inliers' residuals (before, after)."""
     before_all, after_all = [], []
     for k, (i, px, r, R0, _) in enumerate(data):
         rep = reports[i]
-        sel = stars.frame == k
+        sel = frame == k
         inl = use[sel]
         rep.inlier = inl.copy()
         rep.used = bool(active[k])
@@ -259,12 +358,7 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         rep.rms_after_px = _rms(rep.residuals_after_px[inl])
         before_all.append(rep.residuals_before_px[inl])
         after_all.append(rep.residuals_after_px[inl])
-    return CalibrationResult(
-        camera=camera, initial=init_cam, param_names=layout.names,
-        estimate=dict(zip(layout.names, map(float, p))), sigma=dict(zip(layout.names, map(float, sig))),
-        covariance=cov, frames=reports, rms_before_px=_rms(np.concatenate(before_all)),
-        rms_after_px=_rms(np.concatenate(after_all)), sigma_residual=float(np.sqrt(chi2 / dof)), dof=int(dof),
-        condition_number=float(mi.condition_number), determined=not reasons, reasons=reasons, history=history)
+    return before_all, after_all
 
 
 # ---- helpers ------------------------------------------------------------------

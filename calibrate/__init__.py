@@ -4,12 +4,14 @@ Input is plain data, one :class:`FrameMatches` per frame (centroids in px, match
 unit vectors, an initial attitude); :func:`calibrate_camera` fits the intrinsics shared by
 all frames and one attitude per frame by least squares on pixel reprojection errors
 through mrcal's lens models, with outlier rejection and an honest covariance;
-:func:`cramer_rao_bound` gives the physical limit for the same stars.
+:func:`cramer_rao_bound` gives the physical limit for the same stars; :func:`fit_frame` is the
+single-frame fit (f, cx, cy and attitude, principal point held by a prior) on the same model.
 """
 from startrack.calibrate.covariance import cramer_rao_bound, marginal_information
+from startrack.calibrate.frame_fit import fit_frame
 from startrack.calibrate.matches import CalibrationError, FrameMatches
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.calibrate.solver import calibrate_camera
 
 __all__ = ["FrameMatches", "CalibrationResult", "FrameReport", "CalibrationError", "calibrate_camera",
-           "cramer_rao_bound", "marginal_information"]
+           "cramer_rao_bound", "marginal_information", "fit_frame"]

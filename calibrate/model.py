@@ -52,19 +52,22 @@ class IntrinsicsLayout:
         Fit cx, cy (else they stay at the starting values).
     aspect : float
         fy / fx kept fixed when ``separate_fxfy`` is False.
+    fit_distortion : bool
+        Fit the lens model's distortion terms (else they stay at the starting values).
     """
 
     lensmodel: str
     separate_fxfy: bool = False
     fit_principal_point: bool = True
     aspect: float = 1.0
+    fit_distortion: bool = True
 
     @property
     def names(self) -> tuple[str, ...]:
         n = ("fx", "fy") if self.separate_fxfy else ("f",)
         if self.fit_principal_point:
             n += ("cx", "cy")
-        return n + distortion_names(self.lensmodel)
+        return n + (distortion_names(self.lensmodel) if self.fit_distortion else ())
 
     @property
     def size(self) -> int:
@@ -76,7 +79,7 @@ class IntrinsicsLayout:
         p = [intr[0], intr[1]] if self.separate_fxfy else [intr[0]]
         if self.fit_principal_point:
             p += [intr[2], intr[3]]
-        return np.concatenate([p, intr[4:]])
+        return np.concatenate([p, intr[4:] if self.fit_distortion else []])
 
     def unpack(self, p, base_intrinsics) -> np.ndarray:
         """Full mrcal intrinsics from the free vector ``p`` (fixed values from ``base_intrinsics``)."""
@@ -92,7 +95,8 @@ class IntrinsicsLayout:
         if self.fit_principal_point:
             intr[2], intr[3] = p[j], p[j + 1]
             j += 2
-        intr[4:] = p[j:]
+        if self.fit_distortion:
+            intr[4:] = p[j:]
         return intr
 
     def reduce_gradient(self, dq_dintr: np.ndarray) -> np.ndarray:
@@ -101,7 +105,8 @@ class IntrinsicsLayout:
         cols = [g[..., 0:1], g[..., 1:2]] if self.separate_fxfy else [g[..., 0:1] + self.aspect * g[..., 1:2]]
         if self.fit_principal_point:
             cols.append(g[..., 2:4])
-        cols.append(g[..., 4:])
+        if self.fit_distortion:
+            cols.append(g[..., 4:])
         return np.concatenate(cols, axis=-1)
 
 
@@ -159,7 +164,7 @@ class StackedStars:
     sigma_px: np.ndarray
     n_frames: int
 
-    def subset(self, mask) -> "StackedStars":
+    def subset(self, mask) -> StackedStars:
         mask = np.asarray(mask, bool)
         return StackedStars(self.px[mask], self.r_icrs[mask], self.frame[mask], self.sigma_px[mask], self.n_frames)
 
@@ -175,6 +180,39 @@ def project_with_gradients(lensmodel: str, intrinsics, v_cam):
     q, dq_dv, dq_di = mrcal.project(np.ascontiguousarray(v_cam), lensmodel, np.ascontiguousarray(intrinsics),
                                     get_gradients=True)
     return q, dq_dv, dq_di
+
+
+def projection_residuals(layout: IntrinsicsLayout, intrinsics, v_cam, px, sigma_px):
+    """The measurement model at given camera-frame vectors: mrcal projection, whitened residuals, gradients.
+
+    Parameters
+    ----------
+    layout : IntrinsicsLayout
+    intrinsics : (4 + n,)
+        Full mrcal intrinsics.
+    v_cam : (M, 3)
+        Camera-frame directions of the stars.
+    px : (M, 2)
+        Observed centroids, px.
+    sigma_px : (M,)
+        1σ centroid noise per axis, px.
+
+    Returns
+    -------
+    res : (2M,)
+        ``(project(v) - px) / sigma`` flattened star by star (x then y).
+    J_intr : (M, 2, P)
+        d res / d free intrinsics.
+    dq_dv : (M, 2, 3)
+        d project / d v (px per unit of v, not whitened).
+    w : (M,)
+        ``1 / sigma_px``.
+    """
+    q, dq_dv, dq_di = project_with_gradients(layout.lensmodel, intrinsics, v_cam)
+    w = 1.0 / sigma_px
+    res = ((q - px) * w[:, None]).ravel()
+    J_intr = layout.reduce_gradient(dq_di) * w[:, None, None]
+    return res, J_intr, dq_dv, w
 
 
 def residuals_and_jacobian(x, stars: StackedStars, layout: IntrinsicsLayout, base_intrinsics, R_ref,
@@ -194,12 +232,9 @@ def residuals_and_jacobian(x, stars: StackedStars, layout: IntrinsicsLayout, bas
     intr = layout.unpack(x[:P], base_intrinsics)
     omega = x[P:].reshape(stars.n_frames, 3)
     v = camera_vectors(stars, R_ref, omega)
-    q, dq_dv, dq_di = project_with_gradients(layout.lensmodel, intr, v)
-    w = 1.0 / stars.sigma_px
-    res = ((q - stars.px) * w[:, None]).ravel()
+    res, J_intr, dq_dv, w = projection_residuals(layout, intr, v, stars.px, stars.sigma_px)
     if not want_jacobian:
         return res, None, None
-    J_intr = layout.reduce_gradient(dq_di) * w[:, None, None]
     # dv/dω = -[v×] J_l(ω)  (left perturbation of the frame's rotation)
     dv_dw = -_skew(v) @ left_jacobian(omega)[stars.frame]
     J_rot = (dq_dv @ dv_dw) * w[:, None, None]

@@ -25,6 +25,9 @@ def frame_result_to_dict(res: FrameResult) -> dict:
          "stars": stars, "attitude": None, "residual_rms_arcsec": None,
          "camera": {"focal_length_px": res.camera.focal_length_px, "cx_px": res.camera.cx_px,
                     "cy_px": res.camera.cy_px, "fov_deg": res.camera.fov_deg()}}
+    acc = getattr(ident, "acceptance", None) if ident is not None else None
+    d["false_match_probability"] = None if acc is None else float(acc.false_match_probability)
+    d["acceptance"] = None if acc is None else acc.to_dict()
     if ident is not None and ident.ok:
         R = ident.R_cam_icrs
         ra, dec, roll = radec_roll_from_R(R)

@@ -77,6 +77,9 @@ class SolverConfig:
     time_budget_ms : float or None
         Wall-time limit of the improved NDSIA per attempt (None: none, so that results
         never depend on the machine's load, as ``startrack evaluate`` needs).
+    max_false_match_probability : float
+        An answer is accepted only when a random field would match as well with at most
+        this probability, the hypotheses tried included (:mod:`startrack.identify.acceptance`).
     max_triangles : float
         Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
         magnitude limit of that database is lowered (with a message) to stay under it.
@@ -96,6 +99,7 @@ class SolverConfig:
     sigma_ladder: tuple = (1.0, 5.0)
     max_triangles: float = 8e6
     time_budget_ms: float | None = 3000.0
+    max_false_match_probability: float = 1e-9
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -106,6 +110,8 @@ class SolverConfig:
             raise ValueError(f"focal_uncertainty must be a fraction in [0, 0.5), got {self.focal_uncertainty}")
         if self.oa_uncertainty_px is not None and self.oa_uncertainty_px < 0:
             raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
+        if not 0 < self.max_false_match_probability < 1:
+            raise ValueError(f"max_false_match_probability must be in (0, 1), got {self.max_false_match_probability}")
         if self.max_stars < 3:
             raise ValueError(f"max_stars must be >= 3, got {self.max_stars}")
 
@@ -203,19 +209,73 @@ class Solver:
     def identify_vectors(self, vectors_cam, method: str | None = None):
         """Identify unit vectors (N, 3) in the nominal camera frame, brightest first.
 
-        When σ was not given (``SolverConfig.sigma_arcsec is None``), a failed
-        identification is retried with σ widened by the factors of
-        ``SolverConfig.sigma_ladder``: the default σ fits well-focused stars, and
-        trailed or defocused ones need more (the verification keeps wrong answers out).
+        The vector-level path (no extension, no audit): the chain of ``method``,
+        the σ ladder and the false-match test (:meth:`identify_centroids`).
+        Returns an :class:`~startrack.identify.result.Identification`.
+        """
+        v = np.asarray(vectors_cam, float)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"vectors_cam must be (N, 3), got {v.shape}")
+        ok = v[:, 2] > 0
+        px = np.full((v.shape[0], 2), np.nan)
+        if np.any(ok):
+            px[ok] = self.camera.project(v[ok])
+        ident, _ = self._solve(px[:, 0], px[:, 1], None, v, method=method, pixel_level=False)
+        return ident
+
+    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
+        """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``).
+
+        The brightest ``max_stars`` go to the solve chain (Pyramid, then NDSIA);
+        an answer is extended to every centroid by projection, audited against
+        fainter neighbours, and accepted only when it passes the false-match
+        test (:mod:`startrack.identify.acceptance`). When σ was not given
+        (``SolverConfig.sigma_arcsec is None``), a frame that fails is tried again
+        with σ widened by the factors of ``SolverConfig.sigma_ladder`` (trailed or
+        defocused stars need more than the default σ); every try counts in the
+        test's look-elsewhere factor, so a widened σ never accepts more easily.
+        """
+        x = np.asarray(x_px, float).ravel()
+        y = np.asarray(y_px, float).ravel()
+        if x.shape != y.shape:
+            raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise ValueError("centroid coordinates must be finite")
+        f = np.ones_like(x) if flux is None else np.asarray(flux, float).ravel()
+        if f.shape != x.shape:
+            raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
+        if flux is not None:
+            order = np.argsort(-f, kind="stable")
+            x, y, f = x[order], y[order], f[order]
+        t0 = time.perf_counter()
+        n = min(x.size, self.config.max_stars)
+        v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
+        t1 = time.perf_counter()
+        ident, t_post = self._solve(x, y, f if flux is not None else None, v, pixel_level=True)
+        t2 = time.perf_counter()
+        timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3 - t_post, "extend": t_post}
+        timings.update({f"identify.{k}": val for k, val in ident.timings_ms.items()})
+        return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
+                           camera=self.camera, centroids=centroids, timings_ms=timings)
+
+    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool):
+        """The σ ladder around chain → (extend → audit) → false-match test.
+
+        ``x``, ``y``: every centroid (NaN where a vector is behind the camera);
+        ``v``: unit vectors of the first ones (the chain's input). Returns the
+        Identification (hip aligned with ``x``) and the milliseconds spent after
+        the chain (extension, audit, test).
         """
         from startrack.identify.chain import identify_chain
+        from startrack.identify.result import FAILED
         m = method or self.config.method
         ladder = (1.0,) if self.config.sigma_arcsec is not None else tuple(self.config.sigma_ladder)
         t0 = time.perf_counter()
-        for k, factor in enumerate(ladder):
+        n_trials = 0
+        t_post = 0.0
+        for factor in ladder:
             sigma = self.sigma_arcsec * factor
-            res = identify_chain(np.asarray(vectors_cam, float), method=m, camera=self.camera,
-                                 catalog_vectors_of=self.catalog_vectors_of,
+            res = identify_chain(v, method=m, camera=self.camera, catalog_vectors_of=self.catalog_vectors_of,
                                  pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
                                  sigma_arcsec=sigma, improved=self.config.improved,
                                  focal_uncertainty=self.config.focal_uncertainty,
@@ -223,42 +283,64 @@ class Solver:
                                  ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
                                                if self.config.improved else None))
             res.info["sigma_arcsec"] = sigma
-            if res.ok:
+            n_trials += int(res.info.get("hypotheses_total", 0))
+            if x.size > res.hip.size:  # centroids beyond max_stars start unidentified
+                res.hip = np.concatenate([res.hip, np.full(x.size - res.hip.size, -1, dtype=np.int64)])
+            if not res.ok:
+                continue
+            tp = time.perf_counter()
+            catalog = self.catalog
+            if pixel_level:
+                catalog = self._extend_and_audit(x, y, flux, res, sigma)
+            res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog)
+            t_post += (time.perf_counter() - tp) * 1e3
+            if res.acceptance.accepted:
                 break
+            acc = res.acceptance
+            res.status = FAILED
+            res.reason = (f"{res.method} answer rejected by the false-match test: probability "
+                          f"{acc.false_match_probability:.2g} > {acc.threshold:.2g} ({acc.n_matched} stars matched "
+                          f"within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
+                          f"{acc.n_observed} centroids, {acc.n_trials} hypotheses)")
+            res.hip = np.full(x.size, -1, dtype=np.int64)
+        res.info["hypotheses_total"] = n_trials
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
-        return res
+        return res, t_post
 
-    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
-        """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``)."""
-        x = np.asarray(x_px, float).ravel()
-        y = np.asarray(y_px, float).ravel()
-        if x.shape != y.shape:
-            raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
-        f = np.ones_like(x) if flux is None else np.asarray(flux, float).ravel()
-        if flux is not None:
-            order = np.argsort(-f, kind="stable")
-            x, y, f = x[order], y[order], f[order]
+    def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float) -> Catalog:
+        """Extension by projection and the ambiguity audit (in place); the catalogue matches come from."""
         from startrack.identify.audit import audit_identifications
         from startrack.identify.extend import extend_by_projection
-        t0 = time.perf_counter()
-        n = min(x.size, self.config.max_stars)
-        v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
-        t1 = time.perf_counter()
-        ident = self.identify_vectors(v)
-        t2 = time.perf_counter()
-        if x.size > n:  # stars beyond max_stars start unidentified
-            ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, dtype=np.int64)])
-        if ident.ok and self.config.extend:
-            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog,
-                                 ident.info.get("sigma_arcsec", self.sigma_arcsec))
-        if ident.ok:
-            audit_identifications(x, y, ident, ident.camera_for(self.camera), self.deep_catalog,
-                                  self.match_catalog, flux=f if flux is not None else None)
-        t3 = time.perf_counter()
-        timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3, "extend": (t3 - t2) * 1e3}
-        timings.update({f"identify.{k}": v for k, v in ident.timings_ms.items()})
-        return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
-                           camera=self.camera, centroids=centroids, timings_ms=timings)
+        if self.config.extend:
+            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog, sigma_arcsec)
+        audit_identifications(x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog,
+                              flux=flux)
+        return self.match_catalog if self.config.extend else self.catalog
+
+    def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog):
+        """The false-match test of an answer (:func:`startrack.identify.acceptance.false_match_test`).
+
+        ``x_px``, ``y_px``: every centroid of the frame (``ident.hip`` aligned with
+        them); ``catalog``: the stars matches were drawn from; ``n_trials``: the
+        attitude hypotheses examined to reach this answer.
+        """
+        from startrack.camera import stars_in_view
+        from startrack.identify.acceptance import false_match_test, free_matches
+        cam = ident.camera_for(self.camera)
+        R = np.asarray(ident.R_cam_icrs, float)
+        sel = np.flatnonzero(ident.hip >= 0)
+        q = np.column_stack([x_px, y_px])
+        pred = cam.project(catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])] @ R.T)
+        resid = np.linalg.norm(pred - q[sel], axis=1)
+        rows, _, _ = stars_in_view(catalog, R, cam)
+        finite = np.all(np.isfinite(q), axis=1)
+        n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
+        fit = ident.camera_fit
+        terms = 0 if fit is None else (3 if fit.principal_point_fitted else 1)
+        return false_match_test(resid, n_observed=max(n_obs, sel.size), n_catalog_in_field=rows.size,
+                                field_area_px2=float(cam.width_px * cam.height_px),
+                                n_free=free_matches(ident.method, terms), n_trials=max(int(n_trials), 1),
+                                threshold=self.config.max_false_match_probability)
 
     def identify_image(self, image_or_path, name: str | None = None, keep_image: bool = False,
                        **centroid_options) -> FrameResult:

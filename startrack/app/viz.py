@@ -223,6 +223,10 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     ident = res.identification
     v.log_text(f"{prefix}/status", f"{res.name}: {ident.status} by {ident.method}"
                + (f" ({ident.reason})" if ident.reason else ""))
+    acc = getattr(ident, "acceptance", None)
+    if acc is not None:
+        v.log_scalar(f"{prefix}/log10_false_match_probability", acc.log10_false_match_probability)
+        v.log_text(f"{prefix}/acceptance", "\n".join(f"{k}: {val}" for k, val in acc.to_dict().items()))
     if not ident.ok:
         v.log_scalar(f"{prefix}/n_identified", 0)
         return

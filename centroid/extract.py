@@ -25,6 +25,11 @@ Pipeline of :func:`extract_centroids`:
    intensity-weighted centroid of their whole connected component.
 5. **Flux and SNR** (see :class:`CentroidResult`), sorted brightest first,
    optionally cut to ``max_stars``.
+
+This module holds the public API, input validation, stage 1 and the result
+(flags, rejections, sorting); stage 2 is in :mod:`startrack.centroid.detect`,
+stages 3–4 in :mod:`startrack.centroid.stars` (unsaturated stars) and
+:mod:`startrack.centroid.saturated`.
 """
 from __future__ import annotations
 
@@ -33,11 +38,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
-from startrack.centroid.gaussfit import fit_gaussians
-from startrack.centroid.measure import (axis_sigmas, centre_crop, cut_windows, peak_fraction,
-                                        windowed_centroid, windowed_moments)
+from startrack.centroid.detect import Components, Detections, find_stars, label_components, threshold_mask
+from startrack.centroid.saturated import SaturatedStars, measure_saturated
+from startrack.centroid.stars import StarMeasurements, measure_stars, refine_gaussian
 
 
 class CentroidFlag(enum.IntFlag):
@@ -142,7 +146,7 @@ class CentroidResult:
         return [{"x": float(self.x[i]), "y": float(self.y[i]), "flux": float(self.flux[i]),
                  "snr": float(self.snr[i]), "flags": int(self.flags[i])} for i in range(len(self))]
 
-    def subset(self, index) -> "CentroidResult":
+    def subset(self, index) -> CentroidResult:
         """A result with only the stars ``index`` (bool mask or integer indices), in that order."""
         kw = {k: getattr(self, k)[index] for k in ("x", "y", "flux", "snr", "flags", "peak_adu", "area_px")}
         return CentroidResult(**kw, background_adu=self.background_adu, noise_adu=self.noise_adu,
@@ -223,107 +227,143 @@ def _prepare(image):
     return img, in_dtype, 0
 
 
-def _border_noise_factor(n_px: int, filter_px: int) -> np.ndarray:
-    """Noise of a reflected-border box mean relative to the interior, for the first ``r`` pixels of an axis."""
-    r = filter_px // 2
-    out = np.ones(min(r, n_px))
-    for d in range(out.size):
-        idx = np.arange(d - r, d + r + 1)
-        idx = np.where(idx < 0, -idx - 1, idx)  # BORDER_REFLECT: fedcba|abcdef
-        idx = np.minimum(idx, n_px - 1)
-        counts = np.bincount(idx)
-        out[d] = np.sqrt(np.sum(counts.astype(float) ** 2) / filter_px)
-    return out
+def _check_options(refine, k_sigma, filter_px, min_area_px, max_area_px, max_stars, psf_sigma_px, window_radius_px,
+                   gain_e_per_adu, cell_px) -> None:
+    """Raise ValueError for the first invalid option of :func:`extract_centroids`."""
+    if refine not in REFINE_MODES:
+        raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
+    if not (np.isfinite(k_sigma) and k_sigma > 0):
+        raise ValueError(f"k_sigma must be > 0, got {k_sigma}")
+    if filter_px < 1 or filter_px % 2 == 0:
+        raise ValueError(f"filter_px must be an odd integer >= 1, got {filter_px}")
+    if min_area_px < 1 or max_area_px < min_area_px:
+        raise ValueError(f"need 1 <= min_area_px <= max_area_px, got {min_area_px}, {max_area_px}")
+    if max_stars is not None and max_stars < 0:
+        raise ValueError(f"max_stars must be >= 0, got {max_stars}")
+    if psf_sigma_px is not None and not (0.3 <= psf_sigma_px <= 20):
+        raise ValueError(f"psf_sigma_px must be in [0.3, 20] px (effective, pixel-sampled), got {psf_sigma_px}")
+    if window_radius_px is not None and not (2 <= window_radius_px <= 32):
+        raise ValueError(f"window_radius_px must be in [2, 32], got {window_radius_px}")
+    if gain_e_per_adu is not None and not gain_e_per_adu > 0:
+        raise ValueError(f"gain_e_per_adu must be > 0, got {gain_e_per_adu}")
+    if cell_px < 4:
+        raise ValueError(f"cell_px must be >= 4, got {cell_px}")
 
 
-def _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px) -> None:
-    """Raise the detection threshold near the border, where the box mean of reflected pixels is noisier.
-
-    Reflection counts border pixels more than once, so the smoothed noise there is
-    up to 1.7× (corner, 3×3 box) the interior's. ``thr`` is corrected in place, with
-    the largest noise of the cells along each border (conservative, and cheap).
-    """
-    h, w = thr.shape
-    fy = _border_noise_factor(h, filter_px)
-    fx = _border_noise_factor(w, filter_px)
-    kn = np.float32(k_sigma)
-    top, bottom = kn * float(noise_f[0].max()), kn * float(noise_f[-1].max())
-    left, right = kn * float(noise_f[:, 0].max()), kn * float(noise_f[:, -1].max())
-    for d in range(fy.size):  # rows (corners get the product of both factors below)
-        thr[d, :] += np.float32((fy[d] - 1.0) * top)
-        thr[h - 1 - d, :] += np.float32((fy[d] - 1.0) * bottom)
-    for d in range(fx.size):
-        thr[:, d] += np.float32((fx[d] - 1.0) * left)
-        thr[:, w - 1 - d] += np.float32((fx[d] - 1.0) * right)
-    for dy in range(fy.size):
-        for dx in range(fx.size):
-            extra = np.float32((fy[dy] * fx[dx] - fy[dy] - fx[dx] + 1.0) * max(top, bottom, left, right))
-            thr[dy, dx] += extra
-            thr[dy, w - 1 - dx] += extra
-            thr[h - 1 - dy, dx] += extra
-            thr[h - 1 - dy, w - 1 - dx] += extra
-
-
-def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge_fraction, k_sigma):
-    """Add the stars of blends that the smoothed image merges into one maximum.
-
-    Candidates are 3×3 maxima of the raw image inside the components (pixels
-    ``mx, my`` with labels ``mlab``), at least ``merge_fraction`` of the
-    component's highest and ``k_sigma``·noise above the background, 2 px or more
-    from every star already found, and separated from the nearest one by a dip:
-    the lowest pixel on the straight line between them is at least
-    max(10 %, ``k_sigma``·noise) below the candidate. The monotonic wings of a
-    single star never pass this test.
-    """
+def _integer_valued_and_noise_floor(img: np.ndarray):
+    """Whether ``img`` holds integers (probed on a sparse sub-grid), and the noise floor in ADU."""
     h, w = img.shape
-    if mx.size == 0:
-        return px, py, plab
-    rv = img[my, mx]
-    rmax = np.ones(rv.size, bool)
-    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in (-1, 0, 1)]
-    for ddy in (-1, 0, 1):
-        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
-        for k, ddx in enumerate((-1, 0, 1)):
-            if ddy or ddx:
-                rmax &= rv >= img[yy, xs_off[k]]
-    cx, cy, clab = mx[rmax], my[rmax], mlab[rmax]
-    if cx.size <= 1:
-        return px, py, plab
-    ch = img[cy, cx].astype(float) - bg.sample(level, cx, cy)
-    cn = bg.sample(noise, cx, cy)
-    top = np.zeros(n_lab)
-    np.maximum.at(top, clab, ch)
-    cand = (ch >= merge_fraction * top[clab]) & (ch >= k_sigma * cn)
-    counts = np.bincount(clab[cand], minlength=n_lab)
-    labs = np.nonzero(counts >= 2)[0]
-    if labs.size == 0:
-        return px, py, plab
-    add_x, add_y, add_l = [], [], []
-    for lab in labs:
-        acc = [(int(x), int(y)) for x, y in zip(px[plab == lab], py[plab == lab])]
-        if not acc:
-            continue
-        idx = np.nonzero(cand & (clab == lab))[0]
-        idx = idx[np.argsort(-ch[idx])]
-        for i in idx:
-            x, y = int(cx[i]), int(cy[i])
-            d2 = [(x - ax) ** 2 + (y - ay) ** 2 for ax, ay in acc]
-            if min(d2) < 4:
-                continue
-            ax, ay = acc[int(np.argmin(d2))]
-            n = int(np.ceil(2 * np.sqrt(min(d2)))) + 1
-            lx = np.rint(np.linspace(x, ax, n)).astype(int)
-            ly = np.rint(np.linspace(y, ay, n)).astype(int)
-            saddle = float(img[ly, lx].min()) - float(bg.sample(level, x, y))
-            if ch[i] - saddle >= max(0.1 * ch[i], k_sigma * cn[i]):
-                acc.append((x, y))
-                add_x.append(x)
-                add_y.append(y)
-                add_l.append(lab)
-    if not add_x:
-        return px, py, plab
-    return (np.concatenate([px, np.array(add_x, px.dtype)]), np.concatenate([py, np.array(add_y, py.dtype)]),
-            np.concatenate([plab, np.array(add_l, plab.dtype)]))
+    step = (max(1, h // 64), max(1, w // 64))
+    probe = img[::step[0], ::step[1]]
+    integer_valued = img.dtype.kind in "ui" or bool(np.all(probe == np.round(probe)))
+    if integer_valued:
+        noise_floor = 1.0 / np.sqrt(12.0)  # quantisation noise of integer ADU
+    else:  # float data of any scale: a floor far below its own spread, only to avoid a zero noise
+        noise_floor = 1e-7 * max(float(np.abs(np.median(probe))), float(np.ptp(probe))) + 1e-30
+    return integer_valued, noise_floor
+
+
+def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturation_adu):
+    """(saturation level, threshold) in ADU, both None without a saturation level.
+
+    Pixels at or above the threshold are saturated: half an ADU below the level for
+    integer data, a relative 1e-6 below it for float data.
+    """
+    sat = _auto_saturation(img, in_dtype, integer_valued) if saturation_adu == "auto" else saturation_adu
+    if sat is None:
+        return None, None
+    sat = float(sat)
+    return sat, (sat - 0.5 if integer_valued else sat * (1 - 1e-6))
+
+
+def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float):
+    """Stage 1: the smoothed image and the background map.
+
+    Returns
+    -------
+    filt : (H, W) float32
+        ``img`` smoothed with a ``filter_px`` box (reflected border), in ADU.
+    bg : BackgroundMap
+        Level of ``filt`` and per-pixel noise of ``img`` per cell of about ``cell_px``, in ADU.
+    noise_f : (ny, nx) float32
+        Noise of ``filt`` per cell in ADU.
+    """
+    import cv2
+
+    h, w = img.shape
+    filt = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True,
+                         borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img.astype(np.float32, copy=False)
+    ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
+    level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
+    noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))
+    noise_f = np.maximum(noise_f, np.float32(noise_floor_adu / filter_px))
+    bg = BackgroundMap(level_adu=level_f, noise_adu=noise_r, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
+    return filt, bg, noise_f
+
+
+class _Rejections:
+    """Rejected candidates in the order they are found: positions in px and :class:`RejectReason` codes."""
+
+    def __init__(self):
+        self._x, self._y, self._reason = [], [], []
+
+    def add(self, x_px, y_px, reason) -> None:
+        """Append candidates at ``x_px, y_px`` (float64 arrays) with one reason, or one per candidate."""
+        if np.size(x_px):
+            self._x.append(x_px)
+            self._y.append(y_px)
+            self._reason.append(np.broadcast_to(np.asarray(reason, int), np.shape(x_px)))
+
+    def arrays(self):
+        """(x_px, y_px, reason) arrays: (M,) float64, float64, int."""
+        rx = np.concatenate(self._x) if self._x else np.zeros(0)
+        ry = np.concatenate(self._y) if self._y else np.zeros(0)
+        rr = np.concatenate(self._reason).astype(int) if self._reason else np.zeros(0, int)
+        return rx, ry, rr
+
+
+def _reject_by_area(rejected: _Rejections, comps: Components, min_area_px: int, max_area_px: int) -> None:
+    """Record components outside the area limits (at their bounding-box centre)."""
+    area, bx, by, bw, bh = comps.area_px, comps.left_px, comps.top_px, comps.width_px, comps.height_px
+    for cond, reason in ((area < min_area_px, RejectReason.SMALL), (area > max_area_px, RejectReason.LARGE)):
+        rejected.add(bx[cond] + 0.5 * (bw[cond] - 1), by[cond] + 0.5 * (bh[cond] - 1), reason)
+
+
+def _reject_unsaturated(rejected: _Rejections, det: Detections, stars: StarMeasurements) -> None:
+    """Record the unsaturated stars that fail a test (at their brightest pixel), one reason each."""
+    hot, sharp, extended, faint = stars.hot, stars.sharp, stars.extended, stars.faint
+    x_px, y_px = det.peak_x_px + stars.peak_dx_px, det.peak_y_px + stars.peak_dy_px
+    for cond, reason in ((hot, RejectReason.HOT_PIXEL), (sharp & ~hot, RejectReason.SHARP),
+                         (extended, RejectReason.EXTENDED), (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT)):
+        rejected.add(x_px[cond].astype(float), y_px[cond].astype(float), reason)
+
+
+def _star_flags(det: Detections, stars: StarMeasurements) -> np.ndarray:
+    """(N,) int32 :class:`CentroidFlag` bits of the unsaturated stars (without FIT_FAILED)."""
+    flags = np.zeros(det.peak_x_px.size, np.int32)
+    flags[det.merged] |= CentroidFlag.MERGED
+    flags[stars.elongated] |= CentroidFlag.ELONGATED
+    flags[stars.edge] |= CentroidFlag.EDGE
+    return flags
+
+
+def _unsaturated_columns(det: Detections, stars: StarMeasurements, dx_px, dy_px, flags, good) -> dict:
+    """The :class:`CentroidResult` star columns of the ``good`` unsaturated stars (centroids ``peak + d``)."""
+    gx = (det.peak_x_px + dx_px)[good]
+    gy = (det.peak_y_px + dy_px)[good]
+    return dict(x=gx.astype(float), y=gy.astype(float), flux=stars.flux_adu[good], snr=stars.snr[good],
+                flags=flags[good], peak_adu=stars.peak_adu[good],
+                area_px=det.components.area_px[det.peak_label[good] - 1].astype(int))
+
+
+def _append_saturated(out: dict, sat: SaturatedStars) -> dict:
+    """``out`` (star columns) with the saturated stars appended, flagged SATURATED (and EDGE)."""
+    if not sat.x_px.size:
+        return out
+    flags = np.where(sat.edge, int(CentroidFlag.SATURATED | CentroidFlag.EDGE), int(CentroidFlag.SATURATED))
+    add = dict(x=sat.x_px, y=sat.y_px, flux=sat.flux_adu, snr=sat.snr, flags=flags.astype(np.int32),
+               peak_adu=sat.peak_adu, area_px=sat.area_px)
+    return {k: np.concatenate([out[k], add[k]]) for k in out}
 
 
 def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
@@ -346,39 +386,13 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     return order[~np.isin(order, fainter)]
 
 
-def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: float = 1.0) -> float:
-    """Effective (pixel-sampled) PSF σ in px from the brightest usable unsaturated stars.
-
-    Gaussian-windowed second moments with a window of σ_w = 1.5 px (then of the
-    estimate, if wider), deconvolved (M⁻¹ = C⁻¹ − 1/σ_w²), median over the stars.
-    Stars whose peak exceeds 70 % of the brightest peak are skipped when there are
-    enough others (near-saturated or clipped stars look wider than the PSF).
-    Returns ``default_px`` without usable stars; clipped to [0.5, 4] px.
-    """
-    cand = np.nonzero(usable & valid.all(axis=(1, 2)))[0]
-    if cand.size == 0:
-        return default_px
-    peaks = wins[cand, big_r, big_r]
-    lower = cand[peaks < 0.7 * peaks.max()]
-    if lower.size >= 5:
-        cand = lower
-    cand = cand[np.argsort(-wins[cand, big_r, big_r])][:n_use]
-    s_w, est = 1.5, float("nan")
-    for _ in range(2):
-        r = int(min(big_r, np.ceil(3.0 * s_w)))
-        st, va = centre_crop(wins[cand], r), centre_crop(valid[cand], r)
-        x, y, ok, _ = windowed_centroid(st, va, np.zeros(cand.size), np.zeros(cand.size), s_w, n_iter=10,
-                                        tol_px=1e-3)
-        cxx, cyy, _ = windowed_moments(st, va, x, y, s_w)
-        width = np.sqrt(0.5 * (cxx + cyy))
-        width = width[ok & np.isfinite(width)]
-        if width.size == 0:
-            break
-        est = float(np.median(width))
-        if est <= s_w:
-            break
-        s_w = est
-    return float(np.clip(est, 0.5, 4.0)) if np.isfinite(est) else default_px
+def _brightest_first(out: dict, max_stars: int | None) -> dict:
+    """Star columns sorted by decreasing flux, without duplicates, cut to ``max_stars``."""
+    order = np.argsort(-out["flux"], kind="stable")
+    order = _drop_duplicates(out["x"], out["y"], order)
+    if max_stars is not None:
+        order = order[:max_stars]
+    return {k: v[order] for k, v in out.items()}
 
 
 def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_area_px: int = 3000,
@@ -446,346 +460,67 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     ValueError
         For an empty or non-2-D image, or an invalid option value.
     """
-    import cv2
-
     t0 = time.perf_counter()
-    if refine not in REFINE_MODES:
-        raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
-    if not (np.isfinite(k_sigma) and k_sigma > 0):
-        raise ValueError(f"k_sigma must be > 0, got {k_sigma}")
-    if filter_px < 1 or filter_px % 2 == 0:
-        raise ValueError(f"filter_px must be an odd integer >= 1, got {filter_px}")
-    if min_area_px < 1 or max_area_px < min_area_px:
-        raise ValueError(f"need 1 <= min_area_px <= max_area_px, got {min_area_px}, {max_area_px}")
-    if max_stars is not None and max_stars < 0:
-        raise ValueError(f"max_stars must be >= 0, got {max_stars}")
-    if psf_sigma_px is not None and not (0.3 <= psf_sigma_px <= 20):
-        raise ValueError(f"psf_sigma_px must be in [0.3, 20] px (effective, pixel-sampled), got {psf_sigma_px}")
-    if window_radius_px is not None and not (2 <= window_radius_px <= 32):
-        raise ValueError(f"window_radius_px must be in [2, 32], got {window_radius_px}")
-    if gain_e_per_adu is not None and not gain_e_per_adu > 0:
-        raise ValueError(f"gain_e_per_adu must be > 0, got {gain_e_per_adu}")
-    if cell_px < 4:
-        raise ValueError(f"cell_px must be >= 4, got {cell_px}")
-
+    _check_options(refine, k_sigma, filter_px, min_area_px, max_area_px, max_stars, psf_sigma_px, window_radius_px,
+                   gain_e_per_adu, cell_px)
     img, in_dtype, n_bad = _prepare(image)
-    h, w = img.shape
     if n_bad == img.size:
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
 
     # ---- 1. background and noise ---------------------------------------------------------
-    step = (max(1, h // 64), max(1, w // 64))
-    probe = img[::step[0], ::step[1]]
-    integer_valued = img.dtype.kind in "ui" or bool(np.all(probe == np.round(probe)))
-    if integer_valued:
-        noise_floor = 1.0 / np.sqrt(12.0)  # quantisation noise of integer ADU
-    else:  # float data of any scale: a floor far below its own spread, only to avoid a zero noise
-        noise_floor = 1e-7 * max(float(np.abs(np.median(probe))), float(np.ptp(probe))) + 1e-30
-    sat = _auto_saturation(img, in_dtype, integer_valued) if saturation_adu == "auto" else saturation_adu
-    sat = None if sat is None else float(sat)
-
-    filt = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True,
-                         borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img.astype(np.float32, copy=False)
-    ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
-    level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
-    noise_r = np.maximum(noise_r, np.float32(noise_floor))
-    noise_f = np.maximum(noise_f, np.float32(noise_floor / filter_px))
-    bg = BackgroundMap(level_adu=level_f, noise_adu=noise_r, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
+    integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
+    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu)
+    filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()
-
-    # ---- 2. detection ------------------------------------------------------------------
-    # the threshold map is held constant beyond the outer cell centres (a plain resize: cheaper than
-    # extrapolating; a crossing there that is no star fails the SNR test with the extrapolated level)
-    thr_grid = level_f + np.float32(k_sigma) * noise_f
-    thr = (cv2.resize(thr_grid, (w, h), interpolation=cv2.INTER_LINEAR) if thr_grid.size > 1
-           else np.full((h, w), thr_grid.flat[0], np.float32))
-    if filter_px > 1:
-        _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px)
-    mask = cv2.compare(filt, thr, cv2.CMP_GT)
-    # GRANA (block-based) with 32-bit labels is ~3x faster here than the default algorithm with stats
-    n_lab, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
-    rej_x, rej_y, rej_r = [], [], []
     timings = {"background": (t1 - t0) * 1e3}
 
-    def finish_empty(psf=float("nan")):
-        timings["total"] = (time.perf_counter() - t0) * 1e3
-        rx = np.concatenate(rej_x) if rej_x else np.zeros(0)
-        ry = np.concatenate(rej_y) if rej_y else np.zeros(0)
-        rr = np.concatenate(rej_r).astype(int) if rej_r else np.zeros(0, int)
-        return _empty_result((h, w), bg, psf, sat, (rx, ry, rr), timings, level_med, noise_med)
-
-    if n_lab <= 1:
+    # ---- 2. detection ------------------------------------------------------------------
+    mask = threshold_mask(filt, bg, noise_f, k_sigma, filter_px)
+    comps = label_components(mask, min_area_px, max_area_px)
+    rejected = _Rejections()
+    if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3
-        return finish_empty(psf_sigma_px or float("nan"))
-    st = stats[1:]
-    area = st[:, cv2.CC_STAT_AREA]
-    bx, by = st[:, cv2.CC_STAT_LEFT], st[:, cv2.CC_STAT_TOP]
-    bw, bh = st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT]
-    for cond, reason in ((area < min_area_px, RejectReason.SMALL), (area > max_area_px, RejectReason.LARGE)):
-        if np.any(cond):
-            rej_x.append(bx[cond] + 0.5 * (bw[cond] - 1))
-            rej_y.append(by[cond] + 0.5 * (bh[cond] - 1))
-            rej_r.append(np.full(int(cond.sum()), int(reason)))
-    comp_ok = (area >= min_area_px) & (area <= max_area_px)
-
-    comp_sat = np.zeros(n_lab - 1, bool)
-    sat_thr = None
-    if sat is not None:
-        sat_thr = sat - 0.5 if integer_valued else sat * (1 - 1e-6)
-        if float(img.max()) >= sat_thr:
-            sy, sx = np.nonzero(img >= sat_thr)
-            lab_s = labels[sy, sx]
-            lab_s = lab_s[lab_s > 0]
-            comp_sat[np.unique(lab_s) - 1] = True
-
-    # pixels of the accepted components
-    nz = cv2.findNonZero(mask)[:, 0, :]
-    mx, my = nz[:, 0], nz[:, 1]
-    mlab = labels[my, mx]
-    keep = comp_ok[mlab - 1]
-    mx, my, mlab = mx[keep], my[keep], mlab[keep]
-
-    # flat-topped components (clipped below the nominal saturation level, e.g. dark-subtracted 8-bit
-    # frames) are saturated in effect: five or more pixels within 10 % of the component's peak
-    cand = comp_ok & ~comp_sat & (area >= 12)
-    if np.any(cand):
-        sel_px = cand[mlab - 1]
-        cl, cxp, cyp = mlab[sel_px], mx[sel_px], my[sel_px]
-        rvals = img[cyp, cxp].astype(np.float32)
-        top = np.full(n_lab, -np.inf, np.float32)
-        np.maximum.at(top, cl, rvals)
-        ci = np.nonzero(cand)[0]
-        base = np.zeros(n_lab, np.float32)
-        base[ci + 1] = bg.sample(level_f, bx[ci] + 0.5 * bw[ci], by[ci] + 0.5 * bh[ci])
-        near_top = rvals - base[cl] >= 0.9 * (top[cl] - base[cl])
-        n_top = np.bincount(cl[near_top], minlength=n_lab)
-        comp_sat[ci] |= (n_top[ci + 1] >= 5) & (top[ci + 1] > base[ci + 1])
-
-    # local maxima (5×5) of the smoothed image inside accepted, unsaturated components
-    keep = ~comp_sat[mlab - 1]
-    mx, my, mlab = mx[keep], my[keep], mlab[keep]
-    v = filt[my, mx]
-    is_max = np.ones(v.size, bool)
-    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in range(-2, 3)]
-    for ddy in range(-2, 3):
-        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
-        for k, ddx in enumerate(range(-2, 3)):
-            if ddy or ddx:
-                is_max &= v >= filt[yy, xs_off[k]]
-    px, py, plab = mx[is_max], my[is_max], mlab[is_max]
-    height = filt[py, px] - bg.sample(level_f, px, py)
-    order = np.lexsort((-height, plab))
-    py, px, plab, height = py[order], px[order], plab[order], height[order]
-    first = np.ones(plab.size, bool)
-    first[1:] = plab[1:] != plab[:-1]
-    sel = first.copy()
-    multi = np.nonzero(~first)[0]
-    if multi.size:
-        for lab in np.unique(plab[multi]):
-            idx = np.nonzero(plab == lab)[0]
-            top = height[idx[0]]
-            acc = [idx[0]]
-            for i in idx[1:]:
-                if height[i] < merge_fraction * top:
-                    break
-                d2 = (px[acc] - px[i]) ** 2 + (py[acc] - py[i]) ** 2
-                if np.all(d2 >= 6.25):
-                    acc.append(i)
-            sel[acc] = True
-    py, px, plab = py[sel], px[sel], plab[sel]
-    px, py, plab = _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level_f, noise_r, n_lab, merge_fraction,
-                                k_sigma)
-    merged = np.bincount(plab, minlength=n_lab)[plab] > 1
-    sat_labs = np.nonzero(comp_sat & comp_ok)[0] + 1
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return _empty_result(img.shape, bg, psf_sigma_px or float("nan"), sat, rejected.arrays(), timings,
+                             level_med, noise_med)
+    _reject_by_area(rejected, comps, min_area_px, max_area_px)
+    det = find_stars(img, filt, mask, comps, bg, sat_thr, merge_fraction=merge_fraction, k_sigma=k_sigma)
     t2 = time.perf_counter()
     timings["detect"] = (t2 - t1) * 1e3
 
     # ---- 3./4. measurement of unsaturated stars ------------------------------------------------
-    n = px.size
-    big_r = 8
-    wins, valid = cut_windows(img, px, py, big_r)
-    bgl = bg.sample(level_f, px, py).astype(np.float32)
-    nse = bg.sample(noise_r, px, py)
-    wins = wins - bgl[:, None, None]
-    if sat_thr is not None and n:
-        valid_unsat = valid & (wins + bgl[:, None, None] < sat_thr)
-    else:
-        valid_unsat = valid
-    if n:
-        frac, pdx, pdy = peak_fraction(centre_crop(wins, 2), centre_crop(valid, 2))
-    else:
-        frac, pdx, pdy = np.zeros(0), np.zeros(0, int), np.zeros(0, int)
-    hot = frac > max_peak_fraction
-
-    if psf_sigma_px is None:
-        psf = _estimate_psf_sigma(wins, valid, ~hot & ~merged, big_r)
-    else:
-        psf = float(psf_sigma_px)
-    r = int(window_radius_px) if window_radius_px is not None else int(np.clip(np.ceil(3.0 * psf), 2, big_r))
-    if r > big_r:
-        wins, valid = cut_windows(img, px, py, r)
-        wins = wins - bgl[:, None, None]
-        valid_unsat = valid & (wins + bgl[:, None, None] < sat_thr) if sat_thr is not None and n else valid
-        big_r = r
-    stamp = centre_crop(wins, r)
-    vstamp = centre_crop(valid, r)
-
-    # start: the 3×3 centre of gravity around the brightest raw pixel
-    n_idx = np.arange(n)
-    o3 = np.arange(-1, 2)
-    c = r
-    iy = (c + pdy)[:, None] + o3[None, :]
-    ix = (c + pdx)[:, None] + o3[None, :]
-    nine = np.where(vstamp, stamp, 0.0)[n_idx[:, None, None], iy[:, :, None], ix[:, None, :]]
-    nine = np.maximum(nine, 0.0)
-    s9 = nine.sum(axis=(1, 2))
-    s9s = np.where(s9 > 0, s9, 1.0)
-    x0 = pdx + np.einsum("nyx,x->n", nine, o3.astype(float)) / s9s
-    y0 = pdy + np.einsum("nyx,y->n", nine, o3.astype(float)) / s9s
-    # window σ: the PSF's, but not below 0.5 px (narrower windows see one pixel and lock onto it)
-    s_win = max(psf, 0.5)
-    xw, yw, okw, _ = windowed_centroid(stamp, vstamp, x0, y0, s_win, n_iter=12, tol_px=2e-4)
-    # in a blend the window slides towards the brighter neighbour: keep the local 3×3 centroid instead
-    drift = merged & (np.hypot(xw - x0, yw - y0) > 0.6)
-    xw, yw = np.where(drift, x0, xw), np.where(drift, y0, yw)
-
-    flux = np.where(vstamp, stamp, 0.0).sum(axis=(1, 2)).astype(float)
-    cxx, cyy, cxy = windowed_moments(stamp, vstamp, xw, yw, s_win)
-    smaj, smin = axis_sigmas(cxx, cyy, cxy)
-    noise_term = 4.0 * np.pi * psf * psf * nse * nse
-    shot = np.maximum(flux, 0.0) / gain_e_per_adu if gain_e_per_adu else 0.0
-    snr = flux / np.sqrt(noise_term + shot)
-    bright = snr >= 20
-    peak = stamp[n_idx, c + pdy, c + pdx].astype(float) if n else np.zeros(0)
-    sharp = bright & np.isfinite(smin) & (smin < min_width_fraction * psf) & ~hot
-    # a moment inversion that is not positive definite at high SNR means a source narrower than the window model
-    sharp |= bright & ~np.isfinite(smin) & (frac > 0.5) & ~hot
-    # a bright source broader than the PSF along both axes (or too broad to measure in the window)
-    # is not a star: background structure the coarse map does not follow (stray light, nebulosity)
-    extended = bright & ~hot & ~sharp & (peak < 10.0 * nse) & (
-        (np.isfinite(smin) & (smin > max_width_factor * psf)) | (~np.isfinite(smin) & (frac <= 0.5)))
-    elong = bright & np.isfinite(smin) & (smaj > elongation_limit * np.maximum(smin, 1e-6))
-    faint = ~okw | ~(flux > 0) | ~(snr >= min_snr)
-    # along a trail (motion smear) the small window has no restoring force: use the intensity-weighted
-    # centroid of the whole connected component instead (it holds one star unless MERGED)
-    trail = elong & ~merged & ~faint
-    if n and np.any(trail):
-        labs_t = plab[trail]
-        in_t = np.isin(mlab, labs_t)
-        tl, tx, ty = mlab[in_t], mx[in_t], my[in_t]
-        base_t = np.zeros(n_lab)
-        base_t[labs_t] = bgl[trail]
-        wv = np.maximum(img[ty, tx].astype(float) - base_t[tl], 0.0)
-        sw = np.bincount(tl, weights=wv, minlength=n_lab)
-        cgx = np.bincount(tl, weights=wv * tx, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
-        cgy = np.bincount(tl, weights=wv * ty, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
-        ti = np.nonzero(trail)[0]
-        xw[ti] = cgx[labs_t] - px[ti]
-        yw[ti] = cgy[labs_t] - py[ti]
-        # a trail longer than the window: its flux is at least what its component holds
-        flux[ti] = np.maximum(flux[ti], sw[labs_t])
-        snr[ti] = flux[ti] / np.sqrt(noise_term[ti] + (flux[ti] / gain_e_per_adu if gain_e_per_adu else 0.0))
-
-    for cond, reason in ((hot, RejectReason.HOT_PIXEL), (sharp & ~hot, RejectReason.SHARP),
-                         (extended, RejectReason.EXTENDED), (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT)):
-        if np.any(cond):
-            rej_x.append((px + pdx)[cond].astype(float))
-            rej_y.append((py + pdy)[cond].astype(float))
-            rej_r.append(np.full(int(cond.sum()), int(reason)))
-    good = ~(hot | sharp | faint | extended)
-    flags = np.zeros(n, np.int32)
-    flags[merged] |= CentroidFlag.MERGED
-    flags[elong] |= CentroidFlag.ELONGATED
-    flags[~vstamp.all(axis=(1, 2))] |= CentroidFlag.EDGE
+    stars = measure_stars(img, det, bg, sat_thr, psf_sigma_px=psf_sigma_px, window_radius_px=window_radius_px,
+                          gain_e_per_adu=gain_e_per_adu, max_peak_fraction=max_peak_fraction,
+                          min_width_fraction=min_width_fraction, max_width_factor=max_width_factor,
+                          elongation_limit=elongation_limit, min_snr=min_snr)
+    _reject_unsaturated(rejected, det, stars)
+    good = ~stars.rejected
+    flags = _star_flags(det, stars)
     t3 = time.perf_counter()
 
     # ---- optional Gaussian refinement ---------------------------------------------------------
-    xr, yr = xw.copy(), yw.copy()
-    if n and refine == "gaussian" and np.any(good & ~trail):
-        gi = np.nonzero(good & ~trail)[0]
-        sig0 = np.sqrt(max(psf * psf - 1.0 / 12.0, 0.09))
-        p0 = np.column_stack([xw[gi], yw[gi], np.maximum(flux[gi], 1.0), np.full(gi.size, sig0),
-                              np.zeros(gi.size)])
-        wts = centre_crop(valid_unsat, r)[gi].astype(float)
-        p, okf = fit_gaussians(stamp[gi], wts, p0)
-        okf &= (np.hypot(p[:, 0] - xw[gi], p[:, 1] - yw[gi]) < np.where(merged[gi], 0.6, 1.5))
-        xr[gi[okf]] = p[okf, 0]
-        yr[gi[okf]] = p[okf, 1]
-        flags[gi[~okf]] |= CentroidFlag.FIT_FAILED
+    dx_px, dy_px = stars.dx_px, stars.dy_px
+    if refine == "gaussian":
+        dx_px, dy_px, failed = refine_gaussian(stars, good & ~stars.trail, det.merged)
+        flags[failed] |= CentroidFlag.FIT_FAILED
     t4 = time.perf_counter()
 
-    gx = (px + xr)[good]
-    gy = (py + yr)[good]
-    out = dict(x=gx.astype(float), y=gy.astype(float), flux=flux[good], snr=snr[good], flags=flags[good],
-               peak_adu=peak[good], area_px=area[plab[good] - 1].astype(int))
-
-    # ---- saturated stars: one centroid per saturated component -----------------------------------
-    if sat_labs.size:
-        sx_l, sy_l, sf, ss, sfl, spk, sar = [], [], [], [], [], [], []
-        for lab in sat_labs:
-            i = lab - 1
-            x_lo, y_lo = max(bx[i] - r, 0), max(by[i] - r, 0)
-            x_hi, y_hi = min(bx[i] + bw[i] + r, w), min(by[i] + bh[i] + r, h)
-            sub = img[y_lo:y_hi, x_lo:x_hi]
-            bgs = float(bg.sample(level_f, np.array([bx[i] + 0.5 * bw[i]]), np.array([by[i] + 0.5 * bh[i]]))[0])
-            nss = float(bg.sample(noise_r, np.array([bx[i] + 0.5 * bw[i]]), np.array([by[i] + 0.5 * bh[i]]))[0])
-            z = sub.astype(np.float32) - bgs
-            inside = labels[y_lo:y_hi, x_lo:x_hi] == lab
-            # a saturated hot pixel: the brightest pixel outshines its 3×3 neighbourhood
-            ky, kx = np.unravel_index(int(np.argmax(np.where(inside, z, -np.inf))), z.shape)
-            nb = z[max(ky - 1, 0):ky + 2, max(kx - 1, 0):kx + 2]
-            nb_sum = float(np.maximum(nb, 0.0).sum())
-            if nb_sum > 0 and z[ky, kx] / nb_sum > max_peak_fraction:
-                rej_x.append(np.array([float(x_lo + kx)]))
-                rej_y.append(np.array([float(y_lo + ky)]))
-                rej_r.append(np.array([int(RejectReason.HOT_PIXEL)]))
-                continue
-            yy, xx = np.mgrid[y_lo:y_hi, x_lo:x_hi]
-            # a cosmic-ray track: the region above half the peak is a line, narrower than any star
-            half = inside & (z >= 0.5 * z[ky, kx])
-            if np.count_nonzero(half) >= 3:
-                cov = np.cov(np.vstack([xx[half], yy[half]]).astype(float), bias=True)
-                if np.sqrt(max(np.linalg.eigvalsh(cov)[0], 0.0)) < 0.4:
-                    rej_x.append(np.array([float(xx[half].mean())]))
-                    rej_y.append(np.array([float(yy[half].mean())]))
-                    rej_r.append(np.array([int(RejectReason.SHARP)]))
-                    continue
-            wz = np.where(inside, np.maximum(z, 0.0), 0.0)
-            tot = float(wz.sum())
-            if not tot > 0:
-                continue
-            f_all = float(z.sum())
-            sx_l.append(float((wz * xx).sum() / tot))
-            sy_l.append(float((wz * yy).sum() / tot))
-            sf.append(max(f_all, tot))
-            ss.append(sf[-1] / np.sqrt(4.0 * np.pi * psf * psf * nss * nss
-                                       + (sf[-1] / gain_e_per_adu if gain_e_per_adu else 0.0)))
-            fl = int(CentroidFlag.SATURATED)
-            if bx[i] - r < 0 or by[i] - r < 0 or bx[i] + bw[i] + r > w or by[i] + bh[i] + r > h:
-                fl |= int(CentroidFlag.EDGE)
-            sfl.append(fl)
-            spk.append(float(z.max()))
-            sar.append(int(area[i]))
-        if sx_l:
-            add = dict(x=np.array(sx_l), y=np.array(sy_l), flux=np.array(sf), snr=np.array(ss),
-                       flags=np.array(sfl, np.int32), peak_adu=np.array(spk), area_px=np.array(sar, int))
-            out = {k: np.concatenate([out[k], add[k]]) for k in out}
-
-    order = np.argsort(-out["flux"], kind="stable")
-    order = _drop_duplicates(out["x"], out["y"], order)
-    if max_stars is not None:
-        order = order[:max_stars]
-    out = {k: v[order] for k, v in out.items()}
+    # ---- saturated stars (one centroid per saturated component), result ----------------------
+    out = _unsaturated_columns(det, stars, dx_px, dy_px, flags, good)
+    sat_stars = measure_saturated(img, comps, det.saturated_labels, bg, psf_sigma_px=stars.psf_sigma_px,
+                                  radius_px=stars.radius_px, gain_e_per_adu=gain_e_per_adu,
+                                  max_peak_fraction=max_peak_fraction)
+    rejected.add(sat_stars.rejected_x_px, sat_stars.rejected_y_px,
+                 np.where(sat_stars.rejected_hot, int(RejectReason.HOT_PIXEL), int(RejectReason.SHARP)))
+    out = _brightest_first(_append_saturated(out, sat_stars), max_stars)
     t5 = time.perf_counter()
     timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3,
                     "total": (t5 - t0) * 1e3})
-    rx = np.concatenate(rej_x) if rej_x else np.zeros(0)
-    ry = np.concatenate(rej_y) if rej_y else np.zeros(0)
-    rr = np.concatenate(rej_r).astype(int) if rej_r else np.zeros(0, int)
+    rx, ry, rr = rejected.arrays()
     return CentroidResult(**out, background_adu=level_med, noise_adu=noise_med, background=bg,
-                          psf_sigma_px=float(psf), saturation_adu=sat, rejected_x=rx, rejected_y=ry,
-                          rejected_reason=rr, timings_ms=timings, shape=(h, w))
+                          psf_sigma_px=float(stars.psf_sigma_px), saturation_adu=sat, rejected_x=rx, rejected_y=ry,
+                          rejected_reason=rr, timings_ms=timings, shape=img.shape)
 
 
 __all__ = ["extract_centroids", "CentroidResult", "CentroidFlag", "RejectReason", "REFINE_MODES"]

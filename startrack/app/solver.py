@@ -303,6 +303,7 @@ class Solver:
                           f"within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
                           f"{acc.n_observed} centroids, {acc.n_trials} hypotheses)")
             res.hip = np.full(x.size, -1, dtype=np.int64)
+            res.R_cam_icrs = None  # a rejected answer has no attitude (its test stays in res.acceptance)
         res.info["hypotheses_total"] = n_trials
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from startrack.evaluate import EvalConfig, discover_tests, evaluate
+from startrack.app.evaluate import EvalConfig, discover_tests, evaluate
 
 
 def _strip(rows):

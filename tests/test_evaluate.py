@@ -1,4 +1,4 @@
-"""startrack.evaluate and `startrack evaluate`: small seeded Monte-Carlo runs of the paper's tests."""
+"""startrack.app.evaluate and `startrack evaluate`: small seeded Monte-Carlo runs of the paper's tests."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from startrack import evaluate as ev
+from startrack.app import evaluate as ev
 from startrack.attitude import attitude_error_deg, random_attitudes
 from startrack.cli import main as cli_main
 from startrack.render.vectors import observe_scene_vectors

@@ -37,6 +37,13 @@ def add_parser(sub) -> None:
                    help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
     p.add_argument("--peer-timeout-ms", type=float, default=2000.0, help="peers' time limit per frame")
+    from startrack.app.evaluate.config import EvalConfig
+    lo, hi = EvalConfig.false_field_stars
+    p.add_argument("--false-fields", type=int, default=EvalConfig.false_fields, metavar="N",
+                   help=f"false-match Monte-Carlo: N random fields per test (points uniform over the nominal "
+                        f"imager, {lo}-{hi} of them, {100 * EvalConfig.false_dense_share:g} %% of the fields dense "
+                        f"with up to {EvalConfig.false_dense_max_stars}) given to every selected algorithm and to "
+                        f"auto; any identification is a false one (default {EvalConfig.false_fields}: off)")
     p.add_argument("--extend", action="store_true",
                    help="image level: also identify the remaining centroids by projection after a solve")
     p.add_argument("-o", "--output", required=True, metavar="OUT/", help="output folder")
@@ -71,6 +78,8 @@ def canonical_command(args) -> str:
         parts += ["--peer-timeout-ms", f"{args.peer_timeout_ms:g}"]
     if args.extend:
         parts.append("--extend")
+    if args.false_fields:
+        parts += ["--false-fields", str(args.false_fields)]
     parts += ["-o", args.output]
     if args.docs:
         parts.append("--docs")
@@ -78,11 +87,13 @@ def canonical_command(args) -> str:
 
 
 def run(args) -> int:
-    from startrack.evaluate import EvalConfig, discover_tests, evaluate, write_report
+    from startrack.app.evaluate import EvalConfig, discover_tests, evaluate, write_report
     if args.runs < 1:
         raise CliError(f"--runs must be >= 1, got {args.runs}")
     if args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
+    if args.false_fields < 0:
+        raise CliError(f"--false-fields must be >= 0, got {args.false_fields}")
     algorithms = tuple(_list(args.algorithms, "--algorithms"))
     try:
         sigmas = tuple(float(s) for s in _list(args.sweep_sigmas, "--sweep-sigmas"))
@@ -92,7 +103,8 @@ def run(args) -> int:
     try:
         config = EvalConfig(runs=args.runs, levels=levels, algorithms=algorithms, seed=args.seed,
                             sweep_test=args.sweep_test or None, sweep_sigmas_arcsec=sigmas,
-                            peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend)
+                            peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend,
+                            false_fields=args.false_fields)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     cases = discover_tests(args.scenes, args.tests)
@@ -109,6 +121,10 @@ def run(args) -> int:
             print(f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
                   f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
                   f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
+    for row in result.false_summary:
+        if row["test"] is None:
+            print(f"  false matches {row['algorithm']:>13}: {row['identified']} of {row['fields']} random fields "
+                  f"identified ({row['identified_dense']} of {row['dense_fields']} dense)")
     if result.code_changed:
         print("startrack evaluate: warning: the code changed while the evaluation ran; rerun for consistent "
               "results", file=sys.stderr)

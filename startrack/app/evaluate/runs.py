@@ -1,0 +1,304 @@
+"""One run's records (vector level, image level, peers) and the whole evaluation over a process pool.
+
+A record is a flat dict per (level, table, test, run, algorithm[, σ]): outcome,
+attitude and boresight errors (arcsec), star counts (true, identified, correct,
+wrong), identification time (ms). :func:`evaluate` runs chunks of runs (and of
+random fields, :mod:`startrack.app.evaluate.falsematch`) in worker processes and
+sorts the records so that they do not depend on the number of workers.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+
+from startrack.app.evaluate import falsematch, state
+from startrack.app.evaluate.config import PYRAMIDS, EvalConfig, TestCase
+from startrack.app.evaluate.stats import summarize
+from startrack.attitude import ARCSEC_PER_RAD, random_attitudes, rotation_angle_rad
+
+
+def run_rng(seed: int, test: int, run: int) -> np.random.Generator:
+    """The generator of run ``run`` of test ``test``."""
+    return np.random.default_rng([int(seed), int(test), int(run)])
+
+
+def _jobs(case: TestCase, config: EvalConfig) -> list[tuple]:
+    """(algorithm, assumed σ or None, table) of one run: Table 3's algorithms, then Table 4's sweep."""
+    jobs = [(a, None, "3") for a in config.algorithms]
+    if config.sweep_test == case.number:
+        jobs += [(p, s, "4") for p in PYRAMIDS if p in config.algorithms for s in config.sweep_sigmas_arcsec]
+    return jobs
+
+
+def _angle_arcsec(a, b) -> float:
+    """Angle between two vectors (arcsec), exact near 0 (atan2, not arccos)."""
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)) * ARCSEC_PER_RAD)
+
+
+def _record(level, test, run, algorithm, ok, R_est, R_true, n_true, n_identified, n_correct, n_wrong, time_ms,
+            method="", table="3", sigma=None, extra=None, residual_rms_arcsec=None) -> dict:
+    err = None
+    bore = None
+    if ok and R_est is not None:
+        err = rotation_angle_rad(np.asarray(R_est, float) @ np.asarray(R_true, float).T) * ARCSEC_PER_RAD
+        bore = _angle_arcsec(np.asarray(R_est, float)[2], np.asarray(R_true, float)[2])
+    rec = {"level": level, "table": table, "test": int(test), "run": int(run), "algorithm": algorithm,
+           "sigma_arcsec": None if sigma is None else float(sigma), "ok": bool(ok), "method": method,
+           "attitude_error_arcsec": err, "boresight_error_arcsec": bore, "n_true": int(n_true),
+           "n_identified": int(n_identified), "n_correct": int(n_correct), "n_wrong": int(n_wrong),
+           "time_ms": float(time_ms),
+           "residual_rms_arcsec": (float(residual_rms_arcsec) if ok and residual_rms_arcsec is not None
+                                   and math.isfinite(residual_rms_arcsec) else None)}
+    if extra:
+        rec.update(extra)
+    return rec
+
+
+def _reason(ident) -> dict:
+    """``{"reason": ...}`` of a failed identification (shortened), else ``{}``."""
+    return {} if ident.ok or not ident.reason else {"reason": str(ident.reason)[:160]}
+
+
+def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
+    from startrack.render.vectors import observe_scene_vectors
+    scene = case.scene
+    parts = state.scene_parts(scene)
+    rng = run_rng(config.seed, case.number, run)
+    R_true = random_attitudes(rng, 1)[0]
+    obs = observe_scene_vectors(scene, R_true, rng, catalog=parts["catalog"], nominal=parts["nominal"],
+                                actual=parts["actual"])
+    out = []
+    for alg, sigma, table in _jobs(case, config):
+        solver = state.solver_for(scene, alg, sigma)
+        n = min(len(obs), solver.config.max_stars)
+        v, truth = obs.vectors_cam[:n], obs.hip[:n]
+        t0 = time.perf_counter()
+        ident, error = state.guarded(partial(state.identify_with, alg, solver, v), alg, n)
+        dt = (time.perf_counter() - t0) * 1e3
+        hip = ident.hip if ident.ok else np.full(n, -1)
+        idm = hip >= 0
+        correct = int(np.count_nonzero(idm & (hip == truth)))
+        out.append(_record("vectors", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true,
+                           np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
+                           np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
+                           table=table, sigma=solver.sigma_arcsec, residual_rms_arcsec=ident.residual_rms_arcsec,
+                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)),
+                                  **_reason(ident), **error}))
+    return out
+
+
+def _score(x_px, y_px, hip, truth) -> dict:
+    from startrack.app.truth import score_against_truth
+    return score_against_truth(x_px, y_px, hip, truth)
+
+
+def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
+    from startrack.app.peers import available_peers
+    from startrack.centroid import extract_centroids
+    scene = case.scene
+    rng = run_rng(config.seed, case.number, run)
+    R_true = random_attitudes(rng, 1)[0]
+    frame = state.renderer(scene).render(R_true, rng, frame_index=run)
+    t0 = time.perf_counter()
+    cents = extract_centroids(frame.image)
+    centroid_ms = (time.perf_counter() - t0) * 1e3
+    order = np.argsort(-np.asarray(cents.flux, float), kind="stable")
+    x, y, flux = (np.asarray(a, float)[order] for a in (cents.x, cents.y, cents.flux))
+    # true stars the tracker's catalogue holds (the renderer may draw fainter ones)
+    n_true = sum(1 for s in frame.truth["stars"] if s["mag"] <= scene.catalog.mag_limit)
+    common = {"n_centroids": int(x.size), "centroid_ms": centroid_ms}
+    out = []
+    for alg, sigma, table in _jobs(case, config):
+        solver = state.solver_for(scene, alg, sigma, extend=config.extend)
+        t1 = time.perf_counter()
+        res, error = state.guarded(partial(state.identify_pixels, alg, solver, x, y, flux), alg, x.size)
+        dt = (time.perf_counter() - t1) * 1e3
+        rx, ry, ident = (x, y, res) if error else res
+        hip = ident.hip if ident.ok else np.full(rx.size, -1)
+        sc = _score(rx, ry, hip, frame.truth)
+        out.append(_record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
+                           sc["identified"], sc["correct"], sc["wrong"], dt,
+                           method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
+                           residual_rms_arcsec=ident.residual_rms_arcsec,
+                           extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error)))
+    if config.peers:
+        for peer in available_peers():
+            out.append(_peer_record(peer, case, run, x, y, frame.truth, R_true, n_true, config, common))
+    return out
+
+
+def _peer_solve(peer: str, scene, x, y, config: EvalConfig):
+    """``(PeerSolution, info)`` of one peer on the centroids (brightest first); matched ids become HIP numbers."""
+    from startrack.app import peers as pe
+    nom = state.scene_parts(scene)["nominal"]
+    W, H = nom.width_px, nom.height_px
+    fov = float(nom.fov_deg()["horizontal"])
+    if peer.startswith("cedar"):
+        est = dict(fov_estimate_deg=fov, fov_max_error_deg=0.05 * fov) if peer == "cedar-fov" else {}
+        sol = pe.cedar_solve_centroids(pe.cedar_solver(), x, y, W, H, timeout_ms=config.peer_timeout_ms, **est)
+        return sol, ({"fov_deg": sol.fov_deg} if sol.ok else {})
+    db = pe.tetra3rs_database()
+    sol = pe.tetra3rs_solve_centroids(db, x, y, W, H, fov, 0.05 * fov, timeout_ms=config.peer_timeout_ms)
+    if sol.ok:  # tetra3rs reports Gaia DR3 ids: give them the HIP of the Hipparcos-2 star there
+        cat = state.databases().catalog(float(scene.render_mag_limit) + 2.0, float(scene.catalog.epoch_jyear))
+        sol.matched_ids = pe.hip_of_tetra3rs_stars(db, sol.matched_ids, cat)
+    return sol, ({"fov_deg": sol.fov_deg, "n_matches": sol.n_matches} if sol.ok else {})
+
+
+def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common) -> dict:
+    """One peer on the frame's centroids (brightest first). A peer's exception counts as a failed frame."""
+    ok, R, ident_xy, ident_hip, dt = False, None, None, None, float("nan")
+    try:
+        sol, info = _peer_solve(peer, case.scene, x, y, config)
+        if sol.error:
+            info = {"error": sol.error}
+        else:
+            ok, R, ident_xy, ident_hip, dt = sol.ok, sol.R_cam_icrs, sol.matched_xy_px, sol.matched_ids, sol.wall_ms
+    except Exception as exc:  # noqa: BLE001 - a peer's failure must not stop the evaluation
+        info = {"error": f"{type(exc).__name__}: {exc}"[:200]}
+        ok = False
+    n_id = n_correct = n_wrong = 0
+    if ok and ident_xy is not None and len(ident_xy):
+        sc = _score(ident_xy[:, 0], ident_xy[:, 1], ident_hip, truth)
+        n_id, n_correct, n_wrong = sc["identified"], sc["correct"], sc["wrong"]
+    return _record("images", case.number, run, "peer:" + peer, ok, R, R_true, n_true, n_id, n_correct, n_wrong,
+                   dt, method=peer if ok else "", table="peers", extra=dict(common, **info))
+
+
+def run_one(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
+    """Every record of run ``run`` of ``case``: one per (level, algorithm[, sweep σ][, peer])."""
+    out = []
+    if "vectors" in config.levels:
+        out += _vector_records(case, run, config)
+    if "images" in config.levels:
+        out += _image_records(case, run, config)
+    return out
+
+
+def _run_chunk(case: TestCase, runs: range, config: EvalConfig, kind: str = "runs") -> tuple[str, list[dict]]:
+    """``(kind, records)`` of a chunk of runs (``kind="runs"``) or of random fields (``"false"``)."""
+    out = []
+    for r in runs:
+        out += run_one(case, r, config) if kind == "runs" else falsematch.field_records(case, r, config)
+    return kind, out
+
+
+def _warm(config: EvalConfig, cases) -> None:
+    """Build databases and compile numba kernels before any timed identification (own seeds, not the runs')."""
+    from startrack.render.vectors import observe_scene_vectors
+    for case in cases:
+        parts = state.scene_parts(case.scene)
+        for alg in config.algorithms:
+            s = state.solver_for(case.scene, alg, extend=config.extend)
+            for k in range(2):
+                rng = np.random.default_rng([2**31 - 1, k])
+                obs = observe_scene_vectors(case.scene, random_attitudes(rng, 1)[0], rng, catalog=parts["catalog"],
+                                            nominal=parts["nominal"], actual=parts["actual"])
+                state.identify_with(alg, s, obs.vectors_cam[:s.config.max_stars])
+
+
+def _worker_init(config: EvalConfig, cases) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _warm(config, cases)
+
+
+@dataclass
+class EvalResult:
+    """Records of every run and their summaries (see :func:`~startrack.app.evaluate.stats.summarize`).
+
+    ``false_records`` and ``false_summary`` are the false-match Monte-Carlo's
+    (:mod:`startrack.app.evaluate.falsematch`; empty when ``config.false_fields`` is 0).
+    """
+
+    config: EvalConfig
+    tests: list  # TestCase.describe() of each test
+    records: list = field(repr=False)
+    summary: list = field(default_factory=list)
+    peers: list = field(default_factory=list)
+    wall_s: float = 0.0
+    workers: int = 1
+    code: dict = field(default_factory=dict)  # code_version() when the evaluation started
+    code_changed: bool = False  # the checkout's commit or modified files changed while it ran
+    false_records: list = field(default_factory=list, repr=False)
+    false_summary: list = field(default_factory=list)
+
+    def rows(self, level: str | None = None, table: str | None = None, test: int | None = None,
+             algorithm: str | None = None) -> list[dict]:
+        """Summary rows matching the given keys."""
+        return [r for r in self.summary if (level is None or r["level"] == level)
+                and (table is None or r["table"] == table) and (test is None or r["test"] == test)
+                and (algorithm is None or r["algorithm"] == algorithm)]
+
+
+def _tasks(cases, config: EvalConfig, workers: int, chunk_runs: int | None) -> list[tuple]:
+    """(case, range, kind) chunks: the runs of every test, then its random fields."""
+    chunk = chunk_runs or max(1, min(50, config.runs // (4 * workers) or 1))
+    tasks = [(c, range(a, min(a + chunk, config.runs)), "runs") for c in cases for a in range(0, config.runs, chunk)]
+    n = config.false_fields
+    if n:
+        fchunk = chunk_runs or max(1, min(50, n // (4 * workers) or 1))
+        tasks += [(c, range(a, min(a + fchunk, n)), "false") for c in cases for a in range(0, n, fchunk)]
+    return tasks
+
+
+def _execute(tasks, config: EvalConfig, cases, workers: int, progress: bool) -> dict[str, list]:
+    """Run the chunks here (``workers == 1``) or in a pool of spawned processes; records by kind."""
+    from tqdm import tqdm
+    out: dict[str, list] = {"runs": [], "false": []}
+    total = sum(len(rr) for _, rr, _ in tasks)
+    with tqdm(total=total, desc="evaluate", unit="run", disable=not progress, smoothing=0.05) as bar:
+        if workers == 1:
+            _warm(config, cases)
+            for c, rr, kind in tasks:
+                out[kind] += _run_chunk(c, rr, config, kind)[1]
+                bar.update(len(rr))
+            return out
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(config, cases)) as ex:
+            futs = {ex.submit(_run_chunk, c, rr, config, kind): len(rr) for c, rr, kind in tasks}
+            for f in as_completed(futs):
+                kind, recs = f.result()
+                out[kind] += recs
+                bar.update(futs[f])
+    return out
+
+
+def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
+             chunk_runs: int | None = None) -> EvalResult:
+    """Run every test of ``cases`` (from :func:`discover_tests`) ``config.runs`` times.
+
+    ``workers > 1`` spreads chunks of runs over that many processes (each builds
+    its databases once). The records are sorted by (level, table, test, run,
+    algorithm, σ), so they do not depend on ``workers``. With
+    ``config.false_fields`` > 0 the false-match Monte-Carlo runs in the same pool.
+    """
+    from startrack.app.evaluate.report import code_version
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    cases = list(cases)
+    if not cases:
+        raise ValueError("no tests to evaluate")
+    tasks = _tasks(cases, config, workers, chunk_runs)
+    code = code_version()
+    t0 = time.perf_counter()
+    got = _execute(tasks, config, cases, workers, progress)
+    wall = time.perf_counter() - t0
+    records = got["runs"]
+    records.sort(key=lambda r: (r["level"], r["table"], r["test"], r["run"], r["algorithm"],
+                                r["sigma_arcsec"] if r["sigma_arcsec"] is not None else -1.0))
+    false_records = falsematch.sort_records(got["false"])
+    peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
+    # worker processes import the code when they start: a checkout edited meanwhile may mix versions
+    changed = bool(code) and code_version() != code
+    return EvalResult(config=config, tests=[c.describe() for c in cases], records=records,
+                      summary=summarize(records), peers=peers, wall_s=wall, workers=workers, code=code,
+                      code_changed=changed, false_records=false_records,
+                      false_summary=falsematch.summarize_false(false_records))

@@ -1,0 +1,88 @@
+"""Per-process state of an evaluation: solvers, renderers and scene parts, built once per worker process.
+
+Solvers of scenes with the same catalogue and nominal camera share their
+databases through one :class:`startrack.app.databases.DatabaseStore` per process.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from startrack.app.evaluate.config import ALGORITHMS, PAPER_PYRAMID_CHECKS
+
+_STATE: dict = {}
+
+
+def databases():
+    """This process's :class:`~startrack.app.databases.DatabaseStore` (one for every solver)."""
+    from startrack.app.databases import DatabaseStore
+    if "databases" not in _STATE:
+        _STATE["databases"] = DatabaseStore()
+    return _STATE["databases"]
+
+
+def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend: bool = False):
+    """The cached :class:`startrack.app.solver.Solver` of ``scene`` for ``algorithm`` (in this process)."""
+    from startrack.app.solver import Solver, SolverConfig
+    sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)
+    if algorithm == "pyramid-paper":
+        algorithm = "pyramid"  # the same solver; identify_with applies the paper's checks
+    key = ("solver", scene.source, scene.name, algorithm, sigma, bool(extend))
+    if key not in _STATE:
+        method, improved = ALGORITHMS[algorithm]
+        cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
+                           improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
+                           time_budget_ms=None)  # results must not depend on the machine's load
+        _STATE[key] = Solver(scene.nominal_camera(), cfg, databases=databases())
+    return _STATE[key]
+
+
+def identify_with(algorithm: str, solver, vectors_cam):
+    """Identify unit vectors with ``algorithm`` using ``solver`` (from :func:`solver_for`)."""
+    if algorithm == "pyramid-paper":
+        from startrack.identify.pyramid import identify_pyramid
+        return identify_pyramid(vectors_cam, solver.pyramid_db, sigma_arcsec=solver.sigma_arcsec,
+                                **PAPER_PYRAMID_CHECKS)
+    return solver.identify_vectors(vectors_cam)
+
+
+def identify_pixels(algorithm: str, solver, x, y, flux):
+    """Identify centroids (brightest first): ``(x, y, Identification)`` aligned with the returned x, y."""
+    if algorithm == "pyramid-paper":
+        n = min(x.size, solver.config.max_stars)
+        ident = identify_with(algorithm, solver, solver.camera.unproject(np.column_stack([x[:n], y[:n]])))
+        ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, np.int64)])
+        return x, y, ident
+    res = solver.identify_centroids(x, y, flux)
+    return res.x_px, res.y_px, res.identification
+
+
+def guarded(identify, algorithm: str, n: int):
+    """``(identification, {})``, or a failed identification and ``{"error": text}`` when it raised.
+
+    An exception in one run is recorded (and counted in the summary) instead of
+    ending a long evaluation.
+    """
+    from startrack.identify.result import Identification
+    try:
+        return identify(), {}
+    except Exception as exc:  # noqa: BLE001 - reported in the record and the summary
+        text = f"{type(exc).__name__}: {exc}"[:300]
+        return Identification.failed(algorithm, n, text), {"error": text}
+
+
+def scene_parts(scene) -> dict:
+    """The scene's catalogue and its nominal and actual cameras (built once)."""
+    key = ("parts", scene.source, scene.name)
+    if key not in _STATE:
+        _STATE[key] = {"catalog": scene.load_catalog(), "nominal": scene.nominal_camera(),
+                       "actual": scene.actual_camera()}
+    return _STATE[key]
+
+
+def renderer(scene):
+    """The scene's :class:`startrack.render.Renderer` (built once)."""
+    key = ("renderer", scene.source, scene.name)
+    if key not in _STATE:
+        from startrack.render import Renderer
+        _STATE[key] = Renderer(scene)
+    return _STATE[key]

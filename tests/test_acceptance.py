@@ -10,7 +10,7 @@ from startrack.attitude import R_from_radec_roll
 from startrack.camera import Camera
 from startrack.identify.acceptance import false_match_test, free_matches, log10_binomial_sf
 
-PAPER_CAM = Camera.pinhole(2803.9, 1024, 1024)
+PAPER_CAM = Camera.pinhole(2803.9, 1024, 1024)  # module-level for the helpers; the same as the paper_camera fixture
 
 
 def _exact_log10_sf(k, n, p):
@@ -96,9 +96,9 @@ def test_bad_input():
 
 # ---- end to end: fields without a sky are never identified ------------------------------------
 @pytest.fixture(scope="module")
-def solver():
+def solver(paper_camera):
     # a short time budget keeps the test fast; fewer hypotheses can only make a false answer rarer
-    return Solver(PAPER_CAM, SolverConfig(time_budget_ms=400.0))
+    return Solver(paper_camera, SolverConfig(time_budget_ms=400.0))
 
 
 @pytest.mark.parametrize("n_points", [10, 30, 100, 500])

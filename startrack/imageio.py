@@ -4,8 +4,14 @@ Reads 8- and 16-bit PNG and TIFF (mono, grey+alpha, RGB or RGBA; colour is
 converted to grey as the mean of the colour channels, so a grey image stored
 as RGB keeps its values), float TIFF, ``.npy`` arrays, and FITS when
 ``astropy`` is installed (optional). Pixel values stay in the file's ADU: no
-rescaling. Pixel convention (DESIGN.md): ``image[y, x]``, x the column, y the
+rescaling. Pixel convention (docs/architecture.md): ``image[y, x]``, x the column, y the
 row, (0, 0) the centre of the top-left pixel.
+
+Before anything is decoded, the file's header (PNG IHDR, TIFF tags, FITS
+header, ``.npy`` header, JPEG and other formats through Pillow's lazy
+``Image.open``) gives its size, channels and sample size, and an image that
+would need more memory than the budget of :mod:`startrack.limits` is refused
+with a ``ValueError`` (:func:`read_image_header`, :func:`check_image_file`).
 """
 from __future__ import annotations
 
@@ -13,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from startrack.limits import check_image_size
 
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")
 
@@ -66,11 +74,13 @@ def load_image(path) -> LoadedImage:
     FileNotFoundError
         If ``path`` does not exist.
     ValueError
-        If the file cannot be decoded as an image (the message names the file).
+        If the file cannot be decoded as an image, or its header declares an image over the
+        memory budget of :mod:`startrack.limits` (the message names the file).
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such image file")
+    check_image_file(p)
     name = p.name.lower()
     if name.endswith(FITS_SUFFIXES):
         raw = _read_fits(p)
@@ -97,6 +107,148 @@ def load_image(path) -> LoadedImage:
 def read_image(path) -> np.ndarray:
     """Read an image file as an (H, W) float32 grey array in the file's ADU (see :func:`load_image`)."""
     return load_image(path).pixels
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What a file's header says about its image, read without decoding the pixels.
+
+    Attributes
+    ----------
+    width_px, height_px : int
+        Image size, pixels.
+    channels : int
+        Samples per pixel as decoded (a palette PNG decodes to 3).
+    bytes_per_sample : int
+        1 (8-bit), 2 (16-bit), 4 (32-bit or float32), 8 (float64).
+    """
+
+    width_px: int
+    height_px: int
+    channels: int
+    bytes_per_sample: int
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels as decoded (palette -> RGB)
+_PIL_MODES = {"1": (1, 1), "L": (1, 1), "P": (3, 1), "LA": (2, 1), "La": (2, 1), "PA": (4, 1), "RGB": (3, 1),
+              "RGBA": (4, 1), "RGBa": (4, 1), "RGBX": (4, 1), "CMYK": (4, 1), "YCbCr": (3, 1), "LAB": (3, 1),
+              "HSV": (3, 1), "I": (1, 4), "F": (1, 4)}
+
+
+def read_image_header(path) -> ImageHeader | None:
+    """The image size and sample layout declared by the file's header, without decoding it.
+
+    PNG (IHDR chunk), TIFF (tifffile's page tags), FITS (astropy header), ``.npy``
+    (array header); other formats (JPEG...) through Pillow's lazy ``Image.open``.
+    None when the format is not recognised (decoding then reports the error).
+    """
+    p = Path(path)
+    name = p.name.lower()
+    if name.endswith(FITS_SUFFIXES):
+        return _fits_header(p)
+    if name.endswith(".npy"):
+        return _npy_header(p)
+    with open(p, "rb") as fh:
+        head = fh.read(33)
+    if head.startswith(_PNG_SIGNATURE):
+        return _png_header(head, p)
+    if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return _tiff_header(p)
+    return _pil_header(p)
+
+
+def check_image_file(path) -> ImageHeader | None:
+    """Read the header of ``path`` and refuse (``ValueError``) an image over the memory budget.
+
+    Returns the header (None for an unrecognised format, which is left to the decoder).
+    """
+    p = Path(path)
+    h = read_image_header(p)
+    if h is not None:
+        check_image_size(h.width_px, h.height_px, h.channels, h.bytes_per_sample, name=str(p))
+    return h
+
+
+def _png_header(head: bytes, p: Path) -> ImageHeader:
+    import struct
+
+    if len(head) < 29 or head[12:16] != b"IHDR":
+        raise ValueError(f"{p}: not a valid PNG file (no IHDR chunk)")
+    width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
+    if colour not in _PNG_CHANNELS or width == 0 or height == 0:
+        raise ValueError(f"{p}: not a valid PNG file (size {width}x{height}, colour type {colour})")
+    return ImageHeader(width, height, _PNG_CHANNELS[colour], 2 if depth == 16 else 1)
+
+
+def _tiff_header(p: Path) -> ImageHeader | None:
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(p) as tif:
+            page = tif.pages[0]
+            shape, dtype = tuple(page.shape), np.dtype(page.dtype)
+    except Exception:
+        return None  # the decoders say what is wrong
+    return _header_from_shape(shape, dtype.itemsize)
+
+
+def _header_from_shape(shape: tuple, itemsize: int) -> ImageHeader | None:
+    if len(shape) < 2:
+        return None
+    if len(shape) == 2:
+        return ImageHeader(int(shape[1]), int(shape[0]), 1, int(itemsize))
+    if len(shape) == 3 and shape[0] in (3, 4) and shape[2] not in (3, 4):  # planar (C, H, W)
+        return ImageHeader(int(shape[2]), int(shape[1]), int(shape[0]), int(itemsize))
+    return ImageHeader(int(shape[1]), int(shape[0]), int(np.prod(shape[2:])), int(itemsize))
+
+
+def _npy_header(p: Path) -> ImageHeader | None:
+    try:
+        arr = np.load(p, mmap_mode="r", allow_pickle=False)  # maps the file: reads the header only
+        shape, itemsize = tuple(arr.shape), arr.dtype.itemsize
+        del arr
+    except Exception:
+        return None
+    return _header_from_shape(shape, itemsize)
+
+
+def _fits_header(p: Path) -> ImageHeader | None:
+    try:
+        from astropy.io import fits
+
+        with fits.open(p, memmap=True, lazy_load_hdus=True) as hdul:
+            for hdu in hdul:
+                hdr = hdu.header
+                naxis = int(hdr.get("NAXIS", 0))
+                dims = [int(hdr.get(f"NAXIS{i}", 0)) for i in range(1, naxis + 1)]
+                if naxis >= 2 and all(d > 0 for d in dims):
+                    shape = tuple(reversed(dims))  # numpy order (..., H, W)
+                    itemsize = abs(int(hdr.get("BITPIX", 16))) // 8
+                    if naxis == 2:
+                        return ImageHeader(dims[0], dims[1], 1, itemsize)
+                    return ImageHeader(dims[0], dims[1], int(np.prod(shape[:-2])), itemsize)
+    except Exception:
+        return None  # astropy missing or not FITS: the reader says so
+    return None
+
+
+def _pil_header(p: Path) -> ImageHeader | None:
+    try:
+        from PIL import Image
+    except ImportError:
+        return None
+    old = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # the budget decides, not Pillow's decompression-bomb guard
+    try:
+        with Image.open(p) as im:  # lazy: reads the header only
+            width, height, mode = im.size[0], im.size[1], im.mode
+    except Exception:
+        return None
+    finally:
+        Image.MAX_IMAGE_PIXELS = old
+    channels, nbytes = _PIL_MODES.get(mode, (1, 2) if mode.startswith("I;16") else (4, 1))
+    return ImageHeader(int(width), int(height), channels, nbytes)
 
 
 def _read_with_opencv(p: Path) -> np.ndarray:
@@ -146,4 +298,5 @@ def _read_fits(p: Path) -> np.ndarray:
     return data
 
 
-__all__ = ["LoadedImage", "load_image", "read_image", "to_grey", "FITS_SUFFIXES"]
+__all__ = ["LoadedImage", "ImageHeader", "load_image", "read_image", "read_image_header", "check_image_file",
+           "to_grey", "FITS_SUFFIXES"]

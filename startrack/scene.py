@@ -33,8 +33,18 @@ from pathlib import Path
 from typing import Any
 
 from startrack.camera import Camera
+from startrack.limits import budget_bytes, budget_text, check_image_size, format_bytes
 
 _REQUIRED = object()
+
+RENDER_BYTES_PER_STAMP_PX = 72
+"""Bytes a rendered star needs per pixel of its PSF stamp and smear step (measured 64 with tracemalloc)."""
+TRUTH_BYTES_PER_STAR = 1024
+"""Bytes a rendered star takes in the frame's truth (a Python dict, then JSON text)."""
+SKY_DENSITY_FACTOR = 3.0
+"""Stars in the densest field (the galactic plane) over the sky average, for planning (Hipparcos: ~2-3)."""
+HIPPARCOS_STARS = 117955
+"""Stars in Hipparcos-2: no scene draws more."""
 
 
 def _key(default=_REQUIRED, doc: str = "", kind: str = "float", lo=None, hi=None, lo_open=False,
@@ -342,14 +352,14 @@ class Scene:
         lim = self.render_mag_limit if render else self.catalog.mag_limit
         return load_catalog(mag_limit=lim, epoch_jyear=self.catalog.epoch_jyear)
 
-    def with_frames(self, count: int | None = None, seed: int | None = None) -> "Scene":
+    def with_frames(self, count: int | None = None, seed: int | None = None) -> Scene:
         """A copy with another frame count and/or seed (validated)."""
         fr = self.frames
         new = {"count": fr.count if count is None else count, "seed": fr.seed if seed is None else seed}
         checked = _build_section("frames", FramesSpec, new, f"{self.source} (command line)")
         return replace(self, frames=checked)
 
-    def with_section(self, name: str, **values) -> "Scene":
+    def with_section(self, name: str, **values) -> Scene:
         """A copy with keys of section ``name`` changed (validated like a file)."""
         cls = SECTIONS[name]
         old = _section_as_dict(getattr(self, name))
@@ -515,6 +525,57 @@ def _check_scene(s: Scene, where: str) -> None:
     lo, hi = s.spike_mag_range
     if lo > hi:
         raise ValueError(f"{where}: [false_stars] mag_min = {lo!r} is fainter than mag_max = {hi!r}")
+    _check_memory(s, where)
+
+
+def _fov_fraction(s: Scene) -> float:
+    """Fraction of the sphere the actual camera's imager sees (a rectangular pyramid's solid angle / 4π)."""
+    f = s.focal_length_px + s.delta_f_px
+    a = math.atan(s.camera.width_px / (2.0 * f))
+    b = math.atan(s.camera.height_px / (2.0 * f))
+    return 4.0 * math.asin(math.sin(a) * math.sin(b)) / (4.0 * math.pi)
+
+
+def expected_stars_per_frame(s: Scene, n_catalog: int | None = None) -> float:
+    """Planning bound on the catalogue stars in one rendered frame.
+
+    ``n_catalog`` stars with Hp <= ``render_mag_limit`` (default: counted in Hipparcos-2)
+    spread over the sphere, times :data:`SKY_DENSITY_FACTOR` for the densest field, capped
+    at the catalogue.
+    """
+    if n_catalog is None:
+        from startrack.catalog import load_raw_catalog
+        n_catalog = int(sum(load_raw_catalog()["mag"] <= s.render_mag_limit))
+    return float(min(n_catalog, SKY_DENSITY_FACTOR * n_catalog * _fov_fraction(s)))
+
+
+def render_star_bytes(s: Scene, n_stars: float) -> float:
+    """Bytes that drawing ``n_stars`` stars (PSF stamps, smear steps, truth) needs (planning)."""
+    sigma = max(s.optics.psf_sigma_px, s.spike_sigma_px)
+    side = 2 * max(2, math.ceil(5.0 * sigma)) + 1
+    rate_rad = math.radians(math.hypot(*s.motion.angular_rate_deg_per_s))
+    f = s.focal_length_px + s.delta_f_px
+    smear_px = rate_rad * s.sensor.exposure_s * max(f, math.hypot(s.camera.width_px, s.camera.height_px) / 2)
+    steps = min(512, max(1, math.ceil(smear_px / (0.25 * s.optics.psf_sigma_px))))
+    n = n_stars + s.false_stars.max_count
+    return n * (side * side * steps * RENDER_BYTES_PER_STAMP_PX + TRUTH_BYTES_PER_STAR)
+
+
+def _check_memory(s: Scene, where: str) -> None:
+    """Refuse a scene whose frames would need more memory than the budget of :mod:`startrack.limits`."""
+    c = s.camera
+    check_image_size(c.width_px, c.height_px, 1, 2, name=f"{where}: [camera] width_px x height_px")
+    limit = budget_bytes()
+    if render_star_bytes(s, expected_stars_per_frame(s, HIPPARCOS_STARS)) <= limit:
+        return  # even every Hipparcos star in the densest field fits: no need to count
+    n = expected_stars_per_frame(s)
+    need = render_star_bytes(s, n)
+    if need > limit:
+        key = "render_mag_limit" if s.catalog.render_mag_limit is not None else "mag_limit"
+        raise ValueError(f"{where}: [catalog] {key} = {s.render_mag_limit:g} would draw up to ~{n:.3g} stars a frame "
+                         f"(field of view {100 * _fov_fraction(s):.2g} % of the sky), which need ~"
+                         f"{format_bytes(need)} to render, over {budget_text()}: lower {key}, the PSF size "
+                         f"or the motion smear")
 
 
 def parse_scene(text: str, source: str = "<string>") -> Scene:
@@ -609,4 +670,5 @@ def schema_markdown() -> str:
     return "\n".join(out)
 
 
-__all__ = ["Scene", "SECTIONS", "load_scene", "parse_scene", "packaged_scenes", "schema_markdown"]
+__all__ = ["Scene", "SECTIONS", "expected_stars_per_frame", "render_star_bytes",
+           "load_scene", "parse_scene", "packaged_scenes", "schema_markdown"]

@@ -5,13 +5,72 @@ catalogue's contents and the angular range), so solvers of the same catalogue
 and field of view, e.g. one per algorithm in ``startrack evaluate``, share one
 copy in memory. Databases are built on first use: a Pyramid-only run never
 pays for the triangle database.
+
+Every database is sized before it is built (:mod:`startrack.identify.sizing`)
+and planned against the memory budget of :mod:`startrack.limits` (default
+2 GB, ``STARTRACK_MEMORY_BUDGET_MB``): :data:`RESERVE_BYTES` are kept for the
+interpreter, libraries, catalogues and one frame; of the rest, the Pyramid
+database may take :data:`PYRAMID_SHARE` while it is built (it then holds ~1/5 of
+that) and the triangle database :data:`TRIANGLE_SHARE` while it is built, so
+that both fit, built in either order. A database over its share is built from a
+brighter catalogue: the magnitude limit is lowered in 0.25 mag steps, with a
+message on stderr.
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
-from typing import Callable
+from collections.abc import Callable
+
+import numpy as np
 
 from startrack.catalog import Catalog, catalog_key, load_catalog
+from startrack.limits import budget_bytes, budget_text, format_bytes
+
+RESERVE_BYTES = 256 * 2**20
+"""Bytes of the budget kept for the interpreter, libraries, catalogues and one frame."""
+PYRAMID_SHARE = 0.5
+"""Fraction of the budget (after :data:`RESERVE_BYTES`) the Pyramid database may use while it is built."""
+TRIANGLE_SHARE = 0.9
+"""Fraction of the budget (after :data:`RESERVE_BYTES`) the triangle database may use while it is built."""
+LIMIT_STEP_MAG = 0.25
+"""Magnitude step by which a limit is lowered."""
+LOWEST_MAG_LIMIT = 3.0
+"""The magnitude limit is never lowered below this."""
+
+
+def database_bytes(share: float, budget_mb: float | None = None) -> int:
+    """Bytes a database may use while it is built: ``share`` of the budget after :data:`RESERVE_BYTES`."""
+    total = budget_bytes(budget_mb)
+    return int(share * max(total - RESERVE_BYTES, total / 4))
+
+
+def plan_mag_limit(catalog: Catalog, mag_limit: float, estimate: Callable[[Catalog], float], max_count: float,
+                   power: float) -> tuple[float, float, float]:
+    """(limit, estimate at limit, estimate at ``mag_limit``): the faintest limit on the 0.25 mag grid
+    below ``mag_limit`` (down to :data:`LOWEST_MAG_LIMIT`) whose estimated count is <= ``max_count``.
+
+    ``estimate(catalog)`` counts the items of the database of a catalogue; counts grow
+    about as (stars)^``power``, which lets the search skip limits far over ``max_count``.
+    """
+    mags = np.sort(np.asarray(catalog.mag, float))
+    limit = float(mag_limit)
+    first = None
+    while True:
+        est = float(estimate(catalog.subset(catalog.mag <= limit)))
+        first = est if first is None else first
+        if est <= max_count or limit <= LOWEST_MAG_LIMIT:
+            return limit, est, first
+        n_now = np.searchsorted(mags, limit, side="right")
+        n_fit = 1.1 * n_now * (max_count / est) ** (1.0 / power)  # a 10 % margin: never skip a limit that fits
+        nxt = round(limit - LIMIT_STEP_MAG, 2)
+        while nxt - LIMIT_STEP_MAG >= LOWEST_MAG_LIMIT and np.searchsorted(mags, nxt, side="right") > n_fit:
+            nxt = round(nxt - LIMIT_STEP_MAG, 2)
+        limit = max(nxt, LOWEST_MAG_LIMIT)
+
+
+def _brighter(catalog: Catalog, limit: float) -> Catalog:
+    return dataclasses.replace(catalog.subset(catalog.mag <= limit), mag_limit=float(limit))
 
 
 class DatabaseStore:
@@ -42,34 +101,56 @@ class DatabaseStore:
         return self.get(key, lambda: load_catalog(mag_limit, epoch_jyear))
 
     def pyramid(self, catalog: Catalog, max_angle_deg: float):
-        """The Pyramid pair database of ``catalog`` up to ``max_angle_deg`` (disk-cached)."""
-        from startrack.identify.pairs import load_or_build_pyramid_database
-        key = ("pyramid", catalog_key(catalog), round(float(max_angle_deg), 9))
-        return self.get(key, lambda: load_or_build_pyramid_database(catalog, max_angle_deg))
+        """The Pyramid pair database of ``catalog`` up to ``max_angle_deg`` (disk-cached).
+
+        When the pairs of ``catalog`` would need more than the Pyramid share of the memory
+        budget to build, the database holds the brighter stars of ``catalog`` only (a
+        message on stderr says which limit): Pyramid identifies against the stars its
+        database holds (``db.catalog_hip``), a subset of ``catalog``.
+        """
+        key = ("pyramid", catalog_key(catalog), round(float(max_angle_deg), 9), budget_bytes())
+        return self.get(key, lambda: _build_pyramid(catalog, max_angle_deg))
 
     def triangles(self, catalog: Catalog, fov_rad: float, mag_limit: float, max_triangles: float):
         """(database, magnitude limit used): the triangle database of the stars of ``catalog`` with
         Hp <= ``mag_limit``, the limit lowered in 0.25 mag steps (with a message) until the estimated
-        number of triangles is at most ``max_triangles``."""
+        number of triangles is at most ``max_triangles`` and the build fits the triangle share of
+        the memory budget."""
         key = ("triangles", catalog_key(catalog), round(float(fov_rad), 12), round(float(mag_limit), 6),
-               float(max_triangles))
+               float(max_triangles), budget_bytes())
         return self.get(key, lambda: _build_triangles(catalog, fov_rad, mag_limit, max_triangles))
 
 
+def _build_pyramid(catalog: Catalog, max_angle_deg: float):
+    from startrack.identify.pairs import load_or_build_pyramid_database
+    from startrack.identify.sizing import PAIR_BUILD_BYTES, estimate_pairs
+    share = database_bytes(PYRAMID_SHARE)
+    max_pairs = share / PAIR_BUILD_BYTES
+    angle_rad = np.radians(float(max_angle_deg))
+    top = float(catalog.mag_limit)
+    limit, _, first = plan_mag_limit(catalog, top, lambda c: estimate_pairs(c, angle_rad), max_pairs, power=2)
+    if limit == top:
+        return load_or_build_pyramid_database(catalog, max_angle_deg)
+    print(f"startrack: the Pyramid database at Hp <= {catalog.mag_limit:g} would hold ~{first:.3g} pairs "
+          f"(~{format_bytes(first * PAIR_BUILD_BYTES)} to build), over its share ({format_bytes(share)}) of "
+          f"{budget_text()}; using Hp <= {limit:g}", file=sys.stderr)
+    return load_or_build_pyramid_database(_brighter(catalog, limit), max_angle_deg)
+
+
 def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_triangles: float):
-    from startrack.identify.triangles import build_triangle_database, estimate_triangles
-    limit = mag_limit
-    while True:
-        cat = catalog.subset(catalog.mag <= limit)
-        est = estimate_triangles(cat, fov_rad)
-        if est <= max_triangles or limit <= 3.0:
-            break
-        limit = round(limit - 0.25, 2)
+    from startrack.identify.sizing import TRIANGLE_BUILD_BYTES, estimate_triangles
+    from startrack.identify.triangles import build_triangle_database
+    share = database_bytes(TRIANGLE_SHARE)
+    cap = min(float(max_triangles), share / TRIANGLE_BUILD_BYTES)
+    limit, _, first = plan_mag_limit(catalog, mag_limit, lambda c: estimate_triangles(c, fov_rad), cap, power=3)
     if limit != mag_limit:
-        first = estimate_triangles(catalog.subset(catalog.mag <= mag_limit), fov_rad)
+        why = (f"limit {max_triangles:.3g}" if cap == max_triangles else
+               f"~{format_bytes(first * TRIANGLE_BUILD_BYTES)} to build, over its share ({format_bytes(share)}) "
+               f"of {budget_text()}")
         print(f"startrack: the triangle database at Hp <= {mag_limit:g} would hold ~{first:.3g} triangles "
-              f"(limit {max_triangles:.3g}); using Hp <= {limit:g}", file=sys.stderr)
-    return build_triangle_database(cat, fov_rad), float(limit)
+              f"({why}); using Hp <= {limit:g}", file=sys.stderr)
+    return build_triangle_database(catalog.subset(catalog.mag <= limit), fov_rad), float(limit)
 
 
-__all__ = ["DatabaseStore"]
+__all__ = ["DatabaseStore", "database_bytes", "plan_mag_limit", "RESERVE_BYTES", "PYRAMID_SHARE",
+           "TRIANGLE_SHARE"]

@@ -87,14 +87,14 @@ def _reference_fov(refs, set_name, image):
 
 # ---- startrack ----------------------------------------------------------------
 def run_ours(refs, set_name, images, cam_path):
+    from startrack.app.solver import Solver
     from startrack.calibrate import FrameMatches
     from startrack.camera import Camera
-    from startrack.app.solver import Solver
     from startrack.wcs import frame_wcs, image_center_vector, wcs_pointing
     cam = Camera.read(cam_path)
     t0 = time.perf_counter()
     solver = Solver(cam)
-    solver.pyramid_db, solver.nd_db  # build (or load) both databases before timing frames
+    _ = (solver.pyramid_db, solver.nd_db)  # build (or load) both databases before timing frames
     setup_s = time.perf_counter() - t0
     solver.identify_image(images[0])  # warm-up (numba JIT, caches): frame times are steady state
     rows, matches = [], []
@@ -152,101 +152,72 @@ def calibrate_set(ours):
             "nominal_f": ours["camera"].focal_length_px, "nominal_fov_deg": ours["camera"].fov_deg()["horizontal"]}
 
 
-# ---- peers ----------------------------------------------------------------------
+# ---- peers (startrack.app.peers: the adapters and the one definition of a peer's success) ----------
 def cedar_solver():
+    """(cedar-solve's solver or None, why not)."""
+    from startrack.app.peers import cedar_solver as load
     try:
-        import tetra3
+        return load(), ""
     except ImportError:
         return None, "cedar-solve (tetra3) not installed"
-    try:
-        with redirect_stdout(io.StringIO()):
-            return tetra3.Tetra3(), ""
-    except Exception as exc:  # a peer's problem must not stop our benchmark
+    except Exception as exc:  # noqa: BLE001 - a peer's problem must not stop our benchmark
         return None, f"cedar-solve failed to load its database: {type(exc).__name__}: {exc}"
 
 
 def run_cedar(t3, refs, set_name, images, fov_deg):
-    from PIL import Image
-
+    from startrack.app.peers import cedar_solve_image
     from startrack.imageio import read_image
     rows = []
     for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
-        pil = Image.fromarray(np.asarray(read_image(img), np.float32), mode="F")
-        t0 = time.perf_counter()
-        try:
-            sol = t3.solve_from_image(pil, fov_estimate=fov_deg, **CEDAR_KWARGS.get(set_name, {}))
-        except Exception as exc:  # noqa: BLE001 - reported in the table
-            sol = {"RA": None, "error": f"{type(exc).__name__}: {exc}"}
-        wall = (time.perf_counter() - t0) * 1e3
-        ok = sol.get("RA") is not None
+        sol = cedar_solve_image(t3, read_image(img), fov_estimate_deg=fov_deg, **CEDAR_KWARGS.get(set_name, {}))
         if i == 0:
             continue
-        rows.append({"ok": ok, "wall_ms": wall, "extract_ms": sol.get("T_extract", np.nan),
-                     "solve_ms": sol.get("T_solve", np.nan),
-                     "err_arcmin": _angle_arcmin(_vec(sol["RA"], sol["Dec"]), refs.reference_boresight(set_name, img))
-                     if ok else np.nan, "fov_deg": sol.get("FOV", np.nan) if ok else np.nan,
-                     "matches": sol.get("Matches", 0) if ok else 0})
+        rows.append({"ok": sol.ok, "wall_ms": sol.wall_ms, "extract_ms": sol.extract_ms, "solve_ms": sol.solve_ms,
+                     "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+                     if sol.ok else np.nan, "fov_deg": sol.fov_deg if sol.ok else np.nan,
+                     "matches": sol.n_matches, "status": sol.error or sol.status})
     return rows
 
 
 def tetra3rs_database():
-    try:
-        import tetra3rs
-    except ImportError:
-        return None, "tetra3rs not installed", 0.0
-    import importlib.metadata as md
-
-    from startrack.io_util import cache_dir
-    lo, hi = TETRA3RS_FOV_DEG
-    path = cache_dir() / f"tetra3rs-{md.version('tetra3rs')}-gaia-{lo:g}-{hi:g}deg.bin"
+    """(tetra3rs's database for TETRA3RS_FOV_DEG or None, why not, seconds to load or build it)."""
+    from startrack.app.peers import tetra3rs_database as load
     t0 = time.perf_counter()
     try:
-        if path.is_file():
-            db = tetra3rs.SolverDatabase.load_from_file(str(path))
-        else:
-            db = tetra3rs.SolverDatabase.generate_from_gaia(max_fov_deg=hi, min_fov_deg=lo)
-            tmp = path.with_suffix(".tmp")
-            db.save_to_file(str(tmp))
-            os.replace(tmp, path)
+        db = load(*TETRA3RS_FOV_DEG)
+    except ImportError:
+        return None, "tetra3rs not installed", 0.0
     except Exception as exc:  # noqa: BLE001
         return None, f"tetra3rs database failed: {type(exc).__name__}: {exc}", 0.0
     return db, "", time.perf_counter() - t0
 
 
+def _tetra3rs_row(sol, refs, set_name, img, extract_ms=None):
+    ok = sol.ok
+    return {"ok": ok, "wall_ms": sol.wall_ms + (extract_ms or 0.0),
+            "extract_ms": sol.extract_ms if extract_ms is None else extract_ms, "solve_ms": sol.solve_ms,
+            "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+            if ok else np.nan, "fov_deg": sol.fov_deg if ok else np.nan, "matches": sol.n_matches,
+            "status": sol.error or sol.status}
+
+
 def run_tetra3rs(db, refs, set_name, images, fov_deg):
     """tetra3rs per frame: its own centroids (``own``) and, to separate extraction from identification,
-    startrack's centroids (``ours``; origin at the image centre, +x right, +y down, flux as brightness)."""
-    import tetra3rs
-
+    startrack's centroids (``ours``, with their flux as brightness)."""
+    from startrack.app.peers import tetra3rs_solve_centroids, tetra3rs_solve_image
     from startrack.centroid import extract_centroids
     from startrack.imageio import read_image
     rows = []
     for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
         im = np.ascontiguousarray(read_image(img), dtype=np.float32)
         h, w = im.shape
-        row = {}
-        for mode in ("own", "ours"):
-            t0 = time.perf_counter()
-            try:
-                if mode == "own":
-                    cents = tetra3rs.extract_centroids(im, threads=1).centroids
-                else:
-                    c = extract_centroids(im)
-                    cents = np.ascontiguousarray(np.column_stack([c.x - (w - 1) / 2.0, c.y - (h - 1) / 2.0, c.flux]))
-                t1 = time.perf_counter()
-                sol = db.solve_from_centroids(cents, fov_estimate_deg=fov_deg, image_width=w, image_height=h,
-                                              fov_max_error_deg=0.1 * fov_deg)
-                err = ""
-            except Exception as exc:  # noqa: BLE001 - reported in the table
-                t1, sol, err = time.perf_counter(), None, f"{type(exc).__name__}: {exc}"
-            t2 = time.perf_counter()
-            ok = sol is not None and hasattr(sol, "ra_deg")  # a SolveFailure has only status and time
-            r = {"ok": ok, "wall_ms": (t2 - t0) * 1e3, "extract_ms": (t1 - t0) * 1e3, "solve_ms": (t2 - t1) * 1e3,
-                 "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
-                 if ok else np.nan, "fov_deg": float(sol.fov_deg) if ok else np.nan,
-                 "matches": int(sol.num_matches) if ok else 0,
-                 "status": err or str(getattr(sol, "status", ""))}
-            row.update(r if mode == "own" else {f"ours_{k}": v for k, v in r.items()})
+        own = tetra3rs_solve_image(db, im, fov_deg, 0.1 * fov_deg, threads=1)
+        t0 = time.perf_counter()
+        c = extract_centroids(im)
+        extract_ms = (time.perf_counter() - t0) * 1e3
+        ours = tetra3rs_solve_centroids(db, c.x, c.y, w, h, fov_deg, 0.1 * fov_deg, flux=c.flux)
+        row = _tetra3rs_row(own, refs, set_name, img)
+        row.update({f"ours_{k}": v for k, v in _tetra3rs_row(ours, refs, set_name, img, extract_ms).items()})
         if i > 0:
             rows.append(row)
     return rows
@@ -310,7 +281,8 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
         out.append(f"- f = {cal['f']:.2f} ± {cal['f_sigma']:.2f} px (nominal {cal['nominal_f']:.2f}), "
                    f"horizontal FOV {cal['fov_deg']:.4f}° (nominal {cal['nominal_fov_deg']:.4f}°), "
                    f"{cal['pixscale_arcsec']:.4f}″/px")
-        out.append(f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px")
+        out.append(f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, "
+                   f"cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px")
         out.append(f"- RMS residual {cal['rms_px']:.3f} px ({cal['rms_arcsec']:.2f}″); {cal['frames']} frames, "
                    f"{cal['stars']} stars used, {cal['rejected']} rejected; determined: {cal['determined']}; "
                    f"{cal['time_ms']:.0f} ms")
@@ -366,7 +338,7 @@ def main(argv=None) -> int:
     md = ["# startrack on real star-tracker frames", "",
           "<!-- generated by `.venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md`; "
           "do not edit by hand -->", "",
-          f"Generated {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from startrack "
+          f"Generated {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC from startrack "
           f"{_git_rev()} on {platform.machine()} ({os.cpu_count()} CPUs, shared), Python "
           f"{platform.python_version()}; {_versions()}.", "",
           "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
@@ -378,13 +350,15 @@ def main(argv=None) -> int:
           "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
           "are the same star / all such stars (same star: within 10″ at J2000, or nearest to the index star "
           "within 60″ when proper motion separates them (`pm`); `excused`: astrometry.net matched the faint "
-          "neighbour of a bright star its index lacks; see `corr_check` in tests/test_real_data.py). Times are per frame on one core, steady state (our "
+          "neighbour of a bright star its index lacks; see `corr_check` in tests/test_real_data.py). "
+          "Times are per frame on one core, steady state (our "
           "databases are built or loaded before timing; `setup` says how long that took; one warm-up frame per "
           "tool). cedar-solve: "
           "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
           + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
           + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
-          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error_deg` 10 % of the FOV, on its own centroids and on ours.", ""]
+          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error_deg` 10 % of the FOV, on its own centroids and on "
+          "ours.", ""]
     if t3_note:
         md.append(f"cedar-solve: {t3_note}.")
     if db_note:
@@ -409,8 +383,9 @@ def main(argv=None) -> int:
             print("\n".join(lines[2:]), flush=True)
             md += lines + [""]
             rows = ours["rows"]
+            worst = np.nanmax([r["err_arcmin"] for r in rows]) if any(r["ok"] for r in rows) else np.nan
             summary.append(f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
-                           f"{_f(np.nanmax([r['err_arcmin'] for r in rows]) if any(r['ok'] for r in rows) else np.nan, '.2f')}"
+                           f"{_f(worst, '.2f')}"
                            f" (< {tol}) | {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)} | "
                            f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
                            f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}) | "
@@ -418,7 +393,8 @@ def main(argv=None) -> int:
                            f"{'–' if cedar is None else format(np.median([r['wall_ms'] for r in cedar]), '.0f')} | "
                            f"{'–' if t3rs is None else format(np.median([r['wall_ms'] for r in t3rs]), '.0f')} |")
     head = ["## Summary", "",
-            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | ours ms/frame (median) | "
+            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | "
+            "ours ms/frame (median) | "
             "cedar ms | tetra3rs ms |", "|---|---|---|---|---|---|---|---|", *summary, "", "## Per frame", ""]
     tail = ["## Reproduce, and the files", "",
             "    startrack camera --focal-mm 35 --pixel-um 6.9 --size 1024x768 -o nominal.cameramodel",

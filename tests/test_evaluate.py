@@ -164,6 +164,7 @@ def test_report_files(small_run, tmp_path):
     data = json.loads(paths["json"].read_text())
     assert len(data["records"]) == len(res.records)
     assert data["summary"][0]["runs"] == 8 and "cpu" in data["machine"]
+    assert "false_match" not in data and "False matches" not in md  # off by default
     docs = ev.write_report(res, tmp_path / "docs", "cmd", figures_subdir="figures", with_records=False)
     assert all(p.parent.name == "figures" for p in docs["figures"])
     assert "](figures/fig_test1_pyramid.png)" in docs["markdown"].read_text()
@@ -241,3 +242,77 @@ def test_summarize_by_hand():
     assert r["attitude_error_median_arcsec"] == 20.0
     assert r["answered_by"] == {"ndsia": 3}
     assert r["paper"] == {"n_id_pct": 79.4, "n_lt3_pct": 100.0, "t_avg_ms": 3.799}
+
+
+@pytest.fixture(scope="module")
+def false_run():
+    """Test 1, 6 random fields (half of them dense), Pyramid selected (auto runs besides it)."""
+    cases = ev.discover_tests(PAPER_DIR, "1")
+    cfg = ev.EvalConfig(runs=1, algorithms=("pyramid",), seed=4, sweep_test=None, false_fields=6,
+                        false_dense_share=0.5)
+    return cases, cfg, ev.evaluate(cases, cfg, progress=False)
+
+
+def test_false_fields_seeding_and_geometry(false_run):
+    cases, cfg, res = false_run
+    fr = res.false_records
+    assert [(r["field"], r["algorithm"]) for r in fr] == [(f, a) for f in range(6) for a in ("auto", "pyramid")]
+    nominal = cases[0].scene.nominal_camera()
+    lo, hi = cfg.false_field_stars
+    for r in fr[::2]:
+        # the same seed gives the same field, drawn independently of the evaluation
+        xy, v, dense = ev.random_field(nominal, ev.field_rng(cfg.seed, 1, r["field"]), cfg.false_field_stars,
+                                       cfg.false_dense_share, cfg.false_dense_max_stars)
+        xy2, _, _ = ev.random_field(nominal, np.random.default_rng([cfg.seed, 1, 1_000_000 + r["field"]]),
+                                    cfg.false_field_stars, cfg.false_dense_share, cfg.false_dense_max_stars)
+        assert np.array_equal(xy, xy2)
+        assert (r["n_stars"], r["dense"]) == (len(v), dense)
+        assert (hi < len(v) <= cfg.false_dense_max_stars) if dense else (lo <= len(v) <= hi)
+        assert np.all((xy >= -0.5) & (xy < [nominal.width_px - 0.5, nominal.height_px - 0.5]))
+        assert np.allclose(np.linalg.norm(v, axis=1), 1.0)
+        assert np.allclose(nominal.project(v), xy, atol=1e-6)  # unprojected with the nominal camera
+        # the record is what the solver answers for that field
+        ident = ev.solver_for(cases[0].scene, "auto").identify_vectors(v)
+        assert r["identified"] == ident.ok
+    other = ev.random_field(nominal, ev.field_rng(cfg.seed + 1, 1, 0))[0]
+    first = ev.random_field(nominal, ev.field_rng(cfg.seed, 1, 0))[0]
+    assert other.shape != first.shape or not np.allclose(other, first)  # the seed matters
+
+
+def test_false_fields_counting(false_run):
+    _, cfg, res = false_run
+    rows = {(s["test"], s["algorithm"]): s for s in res.false_summary}
+    assert set(rows) == {(1, "auto"), (1, "pyramid"), (None, "auto"), (None, "pyramid")}
+    for alg in ("auto", "pyramid"):
+        mine = [r for r in res.false_records if r["algorithm"] == alg]
+        for key in ((1, alg), (None, alg)):
+            s = rows[key]
+            assert s["fields"] == cfg.false_fields == len(mine)
+            assert s["identified"] == sum(r["identified"] for r in mine)
+            assert s["dense_fields"] == sum(r["dense"] for r in mine) and 0 < s["dense_fields"] < 6
+            assert s["n_stars_max"] == max(r["n_stars"] for r in mine)
+    # by hand: the largest reported false-match probability over identified fields only
+    recs = [{"test": 2, "field": k, "algorithm": "auto", "n_stars": 20, "dense": k == 3, "identified": ok,
+             "n_identified": 5 if ok else 0, "false_match_probability": p, "time_ms": 1.0}
+            for k, (ok, p) in enumerate([(True, 1e-12), (False, 0.5), (True, None), (True, 3e-10), (False, None)])]
+    (row, total) = ev.summarize_false(recs)
+    assert row == dict(total, test=2)
+    assert (row["fields"], row["identified"], row["identified_dense"], row["identified_stars"]) == (5, 3, 1, 15)
+    assert row["identified_pct"] == 60.0 and row["max_false_match_probability"] == 3e-10
+    assert row["identified_upper95_pct"] > 60.0
+    none = ev.summarize_false([dict(r, identified=False) for r in recs])[0]
+    assert none["max_false_match_probability"] is None
+    assert none["identified_upper95_pct"] == pytest.approx(100 * (1 - 0.05 ** (1 / 5)))  # 0 of 5: 1 - 0.05^(1/n)
+
+
+def test_false_fields_report_and_workers(false_run, tmp_path):
+    cases, cfg, res = false_run
+    paths = ev.write_report(res, tmp_path, "cmd", figures=False)
+    md = paths["markdown"].read_text()
+    assert "## False matches on random fields" in md and "6 random fields per test" in md
+    data = json.loads(paths["json"].read_text())
+    assert data["false_match"]["fields_per_test"] == 6
+    assert [r["identified"] for r in data["false_match"]["summary"]] == [r["identified"] for r in res.false_summary]
+    assert len(data["false_match"]["records"]) == len(res.false_records)
+    two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=2)
+    assert _no_timing(two.false_records) == _no_timing(res.false_records)

@@ -71,7 +71,7 @@ class PeerSolution:
         Their catalogue ids: HIP numbers for cedar-solve, Gaia DR3 (or
         Hipparcos gap-fill) ids for tetra3rs (see :func:`hip_of_tetra3rs_stars`).
     wall_ms : float
-        Wall time of the peer's call(s), ms (NaN when it raised).
+        Wall time of the peer's call(s), ms (also when it raised).
     extract_ms, solve_ms : float
         Centroid extraction and solve times, ms (the peer's own where it reports them).
     status : str
@@ -145,6 +145,11 @@ def _ms(value) -> float:
     return float("nan") if value is None else float(value)
 
 
+def _since(t0: float) -> float:
+    """Milliseconds since ``time.perf_counter()`` returned ``t0``."""
+    return (time.perf_counter() - t0) * 1e3
+
+
 def _error(exc: Exception, limit: int = 200) -> str:
     return f"{type(exc).__name__}: {exc}"[:limit]
 
@@ -201,15 +206,14 @@ def cedar_solve_centroids(t3, x_px, y_px, width_px: int, height_px: int, fov_est
         kw["fov_max_error"] = float(fov_max_error_deg)
     if timeout_ms is not None:
         kw["solve_timeout"] = timeout_ms
+    t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():  # cedar-solve 0.5 uses np.math (deprecated in numpy 1.25)
             warnings.simplefilter("ignore", DeprecationWarning)
-            t0 = time.perf_counter()
             sol = t3.solve_from_centroids(cen, (int(height_px), int(width_px)), return_matches=True, **kw)
-            wall = (time.perf_counter() - t0) * 1e3
     except Exception as exc:  # noqa: BLE001 - a peer's failure is a failed frame
-        return PeerSolution(error=_error(exc))
-    return _cedar_solution(sol, wall)
+        return PeerSolution(error=_error(exc), wall_ms=_since(t0))
+    return _cedar_solution(sol, _since(t0))
 
 
 def cedar_solve_image(t3, image, fov_estimate_deg: float | None = None, **kwargs) -> PeerSolution:
@@ -221,15 +225,14 @@ def cedar_solve_image(t3, image, fov_estimate_deg: float | None = None, **kwargs
     from PIL import Image
     pil = Image.fromarray(np.asarray(image, np.float32), mode="F")
     kw = dict(kwargs) if fov_estimate_deg is None else dict(kwargs, fov_estimate=float(fov_estimate_deg))
+    t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            t0 = time.perf_counter()
             sol = t3.solve_from_image(pil, **kw)
-            wall = (time.perf_counter() - t0) * 1e3
     except Exception as exc:  # noqa: BLE001
-        return PeerSolution(error=_error(exc))
-    return _cedar_solution(sol, wall)
+        return PeerSolution(error=_error(exc), wall_ms=_since(t0))
+    return _cedar_solution(sol, _since(t0))
 
 
 # ---- tetra3rs ------------------------------------------------------------------------------
@@ -296,13 +299,13 @@ def tetra3rs_solve_centroids(db, x_px, y_px, width_px: int, height_px: int, fov_
         cols.append(np.asarray(flux, float))
     cen = np.ascontiguousarray(np.column_stack(cols))
     kw = {} if timeout_ms is None else {"solve_timeout_ms": int(timeout_ms)}
+    t0 = time.perf_counter()
     try:
-        t0 = time.perf_counter()
         sol = db.solve_from_centroids(cen, fov_estimate_deg=float(fov_estimate_deg), image_width=int(width_px),
                                       image_height=int(height_px), fov_max_error_deg=float(fov_max_error_deg), **kw)
-        dt = (time.perf_counter() - t0) * 1e3
     except Exception as exc:  # noqa: BLE001
-        return PeerSolution(error=_error(exc))
+        return PeerSolution(error=_error(exc), wall_ms=_since(t0))
+    dt = _since(t0)
     return _tetra3rs_solution(sol, x, y, dt, 0.0, dt)
 
 
@@ -323,8 +326,7 @@ def tetra3rs_solve_image(db, image, fov_estimate_deg: float, fov_max_error_deg: 
         sol = db.solve_from_centroids(cents, fov_estimate_deg=float(fov_estimate_deg), image_width=w,
                                       image_height=h, fov_max_error_deg=float(fov_max_error_deg), **kw)
     except Exception as exc:  # noqa: BLE001
-        t2 = time.perf_counter()
-        return PeerSolution(error=_error(exc), wall_ms=(t2 - t0) * 1e3)
+        return PeerSolution(error=_error(exc), wall_ms=_since(t0))
     t2 = time.perf_counter()
     return _tetra3rs_solution(sol, None, None, (t2 - t0) * 1e3, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
 

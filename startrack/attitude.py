@@ -15,24 +15,18 @@ from __future__ import annotations
 
 import numpy as np
 
-ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+from startrack.geometry import (
+    ARCSEC_PER_RAD,
+    angle_between_rad,
+    east_north,
+    radec_to_vectors,
+    rotation_from_axis_angle,
+    vectors_to_radec,
+)
 
 
 # ---- rotations and quaternions ----------------------------------------
-def skew(v) -> np.ndarray:
-    """The cross-product matrix ``[v×]`` (3, 3)."""
-    x, y, z = np.asarray(v, float)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def rotation_from_axis_angle(axis, angle_rad: float) -> np.ndarray:
-    """Active rotation matrix turning vectors by ``angle_rad`` about unit ``axis`` (Rodrigues)."""
-    a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
-    K = skew(a)
-    return np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K)
-
-
+# rotation_from_axis_angle is startrack.geometry's, re-exported here for the attitude API
 def matrix_from_quaternion(q) -> np.ndarray:
     """Rotation matrix (3, 3) of a scalar-first unit quaternion ``[w, x, y, z]``."""
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
@@ -65,24 +59,12 @@ def quaternion_from_matrix(R) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
-def orthonormalize(R) -> np.ndarray:
-    """Nearest rotation matrix to ``R`` (via SVD)."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, float))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 # ---- boresight RA/Dec/roll ----------------------------------------------
-def _north_east(ra_rad: float, dec_rad: float):
-    b = np.array([np.cos(dec_rad) * np.cos(ra_rad), np.cos(dec_rad) * np.sin(ra_rad), np.sin(dec_rad)])
-    e = np.array([-np.sin(ra_rad), np.cos(ra_rad), 0.0])
-    n = np.cross(b, e)
-    return b, n, e
-
-
 def R_from_radec_roll(ra_deg: float, dec_deg: float, roll_deg: float) -> np.ndarray:
     """``R_cam_icrs`` of a camera whose boresight is at (RA, Dec) with the given roll (all degrees)."""
-    b, n, e = _north_east(np.radians(ra_deg), np.radians(dec_deg))
+    ra, dec = np.radians(float(ra_deg)), np.radians(float(dec_deg))
+    b = radec_to_vectors(ra, dec)
+    e, n = east_north(ra, dec)
     r = np.radians(roll_deg)
     x = -(np.cos(r) * e + np.sin(r) * n)
     y = -(np.cos(r) * n - np.sin(r) * e)
@@ -92,9 +74,11 @@ def R_from_radec_roll(ra_deg: float, dec_deg: float, roll_deg: float) -> np.ndar
 def radec_roll_from_R(R) -> tuple[float, float, float]:
     """Boresight RA in [0, 360), Dec in [-90, 90] and roll in [0, 360), degrees, of ``R_cam_icrs``."""
     R = np.asarray(R, float)
-    b = R[2]
-    ra = np.degrees(np.arctan2(b[1], b[0])) % 360.0
-    dec = np.degrees(np.arcsin(np.clip(b[2], -1.0, 1.0)))
+    if R.shape != (3, 3):
+        raise ValueError(f"R must be a 3x3 rotation matrix, got shape {R.shape}")
+    ra_rad, dec_rad = vectors_to_radec(R[2])
+    ra = np.degrees(ra_rad) % 360.0
+    dec = np.degrees(dec_rad)
     roll = np.degrees(np.arctan2(-R[0, 2], -R[1, 2])) % 360.0
     return float(ra), float(dec), float(roll)
 
@@ -123,17 +107,13 @@ def attitude_error_deg(R_est, R_true) -> float:
 
 def boresight_error_deg(R_est, R_true) -> float:
     """Angle (degrees) between the two boresights."""
-    c = float(np.clip(np.asarray(R_est)[2] @ np.asarray(R_true)[2], -1.0, 1.0))
-    return float(np.degrees(np.arccos(c)))
+    return float(np.degrees(angle_between_rad(np.asarray(R_est)[2], np.asarray(R_true)[2])))
 
 
 def angular_residuals_arcsec(R_cam_icrs, b_cam, r_icrs) -> np.ndarray:
     """Angle (arcsec) between each observed ``b_cam`` and the rotated reference ``R @ r_icrs``."""
     pred = np.asarray(r_icrs, float) @ np.asarray(R_cam_icrs, float).T
-    b = np.asarray(b_cam, float)
-    cross = np.linalg.norm(np.cross(b, pred), axis=-1)
-    dot = np.sum(b * pred, axis=-1)
-    return np.arctan2(cross, dot) * ARCSEC_PER_RAD
+    return angle_between_rad(b_cam, pred) * ARCSEC_PER_RAD
 
 
 # ---- Wahba's problem ----------------------------------------------------
@@ -208,8 +188,7 @@ def solve_wahba_quest(b_cam, r_icrs, weights=None, iterations: int = 6) -> np.nd
     return matrix_from_quaternion(q)
 
 
-def wahba_covariance_rad2(R_cam_icrs, b_cam, sigma_rad: float) -> np.ndarray:
-    """QUEST measurement-model attitude covariance (3, 3) in rad² (camera frame small angles)."""
-    b = np.asarray(b_cam, float)
-    F = np.eye(3) * b.shape[0] - b.T @ b
-    return sigma_rad ** 2 * np.linalg.inv(F)
+
+__all__ = ["ARCSEC_PER_RAD", "rotation_from_axis_angle", "matrix_from_quaternion", "quaternion_from_matrix",
+           "R_from_radec_roll", "radec_roll_from_R", "random_attitudes", "rotation_angle_rad", "attitude_error_deg",
+           "boresight_error_deg", "angular_residuals_arcsec", "solve_wahba_svd", "solve_wahba_quest"]

@@ -1,6 +1,6 @@
 """Camera models: a thin, immutable wrapper around mrcal lens models.
 
-Conventions (DESIGN.md): pixel (x, y) with x to the right, y down, (0, 0) the
+Conventions (docs/architecture.md): pixel (x, y) with x to the right, y down, (0, 0) the
 centre of the top-left pixel; camera frame +z along the boresight, +x along
 image +x, +y along image +y. Projection and unprojection are mrcal's; files are
 mrcal ``.cameramodel``. The model is LENSMODEL_PINHOLE, or LENSMODEL_OPENCVn
@@ -18,6 +18,7 @@ try:
 except ImportError as exc:  # pragma: no cover - install problem
     raise ImportError("startrack needs mrcal: run scripts/setup.sh (Debian: apt-get install python3-mrcal)") from exc
 
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.io_util import atomic_path
 
 _OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8",
@@ -65,7 +66,7 @@ class Camera:
     # ---- construction -------------------------------------------------
     @classmethod
     def pinhole(cls, focal_length_px: float, width_px: int, height_px: int, cx_px: float | None = None,
-                cy_px: float | None = None, distortion=None, fy_px: float | None = None) -> "Camera":
+                cy_px: float | None = None, distortion=None, fy_px: float | None = None) -> Camera:
         """A pinhole camera, optionally with OPENCV distortion coefficients.
 
         ``cx_px, cy_px`` default to the imager centre ((W-1)/2, (H-1)/2).
@@ -85,14 +86,14 @@ class Camera:
 
     @classmethod
     def from_mm(cls, focal_length_mm: float, pixel_pitch_mm: float, width_px: int, height_px: int,
-                **kwargs) -> "Camera":
+                **kwargs) -> Camera:
         """A pinhole camera from a focal length and pixel pitch in mm."""
         if not (focal_length_mm > 0 and pixel_pitch_mm > 0):
             raise ValueError(f"focal_length_mm and pixel_pitch_mm must be > 0, got {focal_length_mm}, {pixel_pitch_mm}")
         return cls.pinhole(focal_length_mm / pixel_pitch_mm, width_px, height_px, **kwargs)
 
     @classmethod
-    def read(cls, path) -> "Camera":
+    def read(cls, path) -> Camera:
         """Read an mrcal ``.cameramodel`` file."""
         path = Path(path)
         if not path.is_file():
@@ -113,11 +114,11 @@ class Camera:
         with atomic_path(path, suffix=".cameramodel") as tmp:
             m.write(str(tmp), note=note)
 
-    def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> "Camera":
+    def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> Camera:
         return replace(self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel)
 
     def with_pinhole_terms(self, focal_length_px: float, cx_px: float | None = None,
-                           cy_px: float | None = None) -> "Camera":
+                           cy_px: float | None = None) -> Camera:
         """This camera with a new mean focal length (fx, fy scaled together, so fy/fx is kept) and
         principal point (unchanged where None); distortion terms are kept."""
         intr = np.array(self.intrinsics, float)
@@ -209,9 +210,9 @@ class Camera:
         pts = np.array([[-0.5, cy], [w, cy], [cx, -0.5], [cx, h]])
         v = self.unproject(pts)
         c = self.unproject(self.corners_px())
-        ang = lambda a, b: float(np.degrees(np.arccos(np.clip(a @ b, -1, 1))))
-        return {"horizontal": ang(v[0], v[1]), "vertical": ang(v[2], v[3]),
-                "diagonal": max(ang(c[0], c[2]), ang(c[1], c[3]))}
+        h, vert = np.degrees(angle_between_rad(v[[0, 2]], v[[1, 3]]))
+        diag = np.degrees(angle_between_rad(c[[0, 1]], c[[2, 3]]))
+        return {"horizontal": float(h), "vertical": float(vert), "diagonal": float(diag.max())}
 
     def boresight_offset_px(self) -> tuple[float, float]:
         """Principal point minus imager centre (px)."""
@@ -220,7 +221,7 @@ class Camera:
 
     def pixel_scale_arcsec(self) -> float:
         """Angular size of one pixel at the principal point (arcsec/px)."""
-        return float(np.degrees(1.0 / self.focal_length_px) * 3600.0)
+        return float(ARCSEC_PER_RAD / self.focal_length_px)
 
     def to_dict(self) -> dict:
         return {"lensmodel": self.lensmodel, "intrinsics": [float(x) for x in self.intrinsics],

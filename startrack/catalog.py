@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from startrack.geometry import RAD_PER_MAS, east_north, radec_to_vectors, vectors_to_radec
 from startrack.io_util import atomic_write_npz, cache_dir
 
 CACHE_VERSION = 1
 HIP2_EPOCH_JYEAR = 1991.25
-MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
 
 # whitespace-split field indices (0-based) in hip2.dat
 _F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP = 0, 4, 5, 7, 8, 19
@@ -71,18 +71,30 @@ class Catalog:
         return np.argsort(self.hip, kind="stable")
 
     def rows_of(self, hip) -> np.ndarray:
-        """Rows (M,) of HIP numbers (M,); raises ``KeyError`` naming those not in the catalogue."""
-        hip = np.asarray(hip, dtype=np.int64).ravel()
+        """Rows (M,) of HIP numbers (M,) (or a scalar, giving (1,)).
+
+        Raises
+        ------
+        ValueError
+            If a HIP number is not an integer (e.g. 12.5 or NaN).
+        KeyError
+            Naming the HIP numbers that are not in the catalogue.
+        """
+        hip = _hip_numbers(hip)
         if self.hip.size == 0:
             if hip.size:
-                raise KeyError(f"HIP {hip[:5].tolist()} not in this (empty) catalogue")
+                raise KeyError(f"HIP {_some(hip)} not in this (empty) catalogue")
             return np.zeros(0, np.int64)
         idx = np.clip(np.searchsorted(self.hip, hip, sorter=self._hip_order), 0, self.hip.size - 1)
         rows = self._hip_order[idx]
         missing = self.hip[rows] != hip
         if np.any(missing):
-            raise KeyError(f"HIP {hip[missing][:5].tolist()} not in this catalogue (mag <= {self.mag_limit})")
+            raise KeyError(f"HIP {_some(hip[missing])} not in this catalogue (mag <= {self.mag_limit})")
         return rows
+
+    def vectors_of(self, hip) -> np.ndarray:
+        """ICRS unit vectors (M, 3) of HIP numbers (M,); errors as :meth:`rows_of`."""
+        return self.vectors_icrs[self.rows_of(hip)]
 
     @cached_property
     def tree(self):
@@ -90,26 +102,35 @@ class Catalog:
         from scipy.spatial import cKDTree
         return cKDTree(self.vectors_icrs)
 
-    def subset(self, rows: np.ndarray) -> "Catalog":
+    def subset(self, rows: np.ndarray) -> Catalog:
         """The catalogue restricted to ``rows`` (indices or boolean mask)."""
         return Catalog(self.hip[rows], self.ra_rad[rows], self.dec_rad[rows], self.mag[rows],
                        self.vectors_icrs[rows], self.epoch_jyear, self.mag_limit)
 
 
-def radec_to_vectors(ra_rad, dec_rad) -> np.ndarray:
-    """Unit vectors (N, 3) from right ascension and declination in radians."""
-    ra = np.asarray(ra_rad, dtype=float)
-    dec = np.asarray(dec_rad, dtype=float)
-    cd = np.cos(dec)
-    return np.stack([cd * np.cos(ra), cd * np.sin(ra), np.sin(dec)], axis=-1)
+def _hip_numbers(hip) -> np.ndarray:
+    """HIP numbers as a flat int64 array; ``ValueError`` naming any that is not an integer."""
+    a = np.asarray(hip).ravel()
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64, copy=False)
+    if a.size == 0:
+        return np.zeros(0, np.int64)
+    if a.dtype.kind != "f":
+        raise ValueError(f"HIP numbers must be integers, got {a.dtype} values {_some(a)}")
+    bad = ~np.isfinite(a) | (a != np.round(a))
+    if np.any(bad):
+        raise ValueError(f"HIP numbers must be integers, got {_some(a[bad])}")
+    return a.astype(np.int64)
 
 
-def vectors_to_radec(v) -> tuple[np.ndarray, np.ndarray]:
-    """Right ascension in [0, 2π) and declination in radians of vectors (..., 3)."""
-    v = np.asarray(v, dtype=float)
-    ra = np.mod(np.arctan2(v[..., 1], v[..., 0]), 2 * np.pi)
-    dec = np.arcsin(np.clip(v[..., 2] / np.linalg.norm(v, axis=-1), -1.0, 1.0))
-    return ra, dec
+def _some(values, n: int = 5) -> str:
+    """The first ``n`` values, and how many more, for error messages."""
+    shown = np.asarray(values).ravel()[:n].tolist()
+    more = np.size(values) - len(shown)
+    return f"{shown}" + (f" and {more} more" if more > 0 else "")
+
+
+# radec_to_vectors and vectors_to_radec are startrack.geometry's, re-exported here (many callers use them)
 
 
 def propagate_proper_motion(ra_rad, dec_rad, pmra_masyr, pmdec_masyr, years) -> tuple[np.ndarray, np.ndarray]:
@@ -119,12 +140,9 @@ def propagate_proper_motion(ra_rad, dec_rad, pmra_masyr, pmdec_masyr, years) -> 
     ignored (below 0.1 arcsec over a century for the stars used here).
     """
     v = radec_to_vectors(ra_rad, dec_rad)
-    ra = np.asarray(ra_rad, float)
-    dec = np.asarray(dec_rad, float)
-    east = np.stack([-np.sin(ra), np.cos(ra), np.zeros_like(ra)], axis=-1)
-    north = np.stack([-np.sin(dec) * np.cos(ra), -np.sin(dec) * np.sin(ra), np.cos(dec)], axis=-1)
+    east, north = east_north(ra_rad, dec_rad)
     mu = (np.asarray(pmra_masyr, float)[..., None] * east
-          + np.asarray(pmdec_masyr, float)[..., None] * north) * MAS_TO_RAD
+          + np.asarray(pmdec_masyr, float)[..., None] * north) * RAD_PER_MAS
     moved = v + mu * years
     moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
     return vectors_to_radec(moved)

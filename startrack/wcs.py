@@ -15,7 +15,7 @@ astropy's (an optional dependency: ``pip install startrack[fits]``).
 Pixel conventions
 -----------------
 startrack pixels are 0-based with (0, 0) the centre of the top-left pixel
-(DESIGN.md); FITS pixels are 1-based with (1, 1) that same centre. Everything
+(docs/architecture.md); FITS pixels are 1-based with (1, 1) that same centre. Everything
 here takes and returns startrack's 0-based pixels and converts at the FITS
 boundary: ``CRPIX = (cx + 1, cy + 1)``, and the ``.corr`` columns ``field_x``,
 ``field_y``, ``index_x``, ``index_y`` (1-based: astrometry.net writes the ``.wcs``
@@ -40,6 +40,7 @@ import numpy as np
 
 from startrack.attitude import radec_roll_from_R
 from startrack.camera import Camera
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad, east_north, radec_to_vectors, vectors_to_radec
 from startrack.io_util import atomic_path
 
 
@@ -54,25 +55,17 @@ def require_astropy():
 
 
 # ---- sky vectors <-> RA/Dec -------------------------------------------------
+# FITS speaks degrees: thin wrappers of startrack.geometry's radian functions
 def radec_deg_from_vectors(v) -> tuple[np.ndarray, np.ndarray]:
-    """RA in [0, 360) and Dec (degrees) of unit vectors (..., 3) in ICRS."""
-    v = np.asarray(v, float)
-    ra = np.degrees(np.arctan2(v[..., 1], v[..., 0])) % 360.0
-    dec = np.degrees(np.arcsin(np.clip(v[..., 2] / np.linalg.norm(v, axis=-1), -1.0, 1.0)))
-    return ra, dec
+    """RA in [0, 360) and Dec (degrees) of directions (..., 3) in ICRS."""
+    ra, dec = vectors_to_radec(v)
+    ra_deg = np.degrees(ra)
+    return np.where(ra_deg >= 360.0, 0.0, ra_deg), np.degrees(dec)
 
 
 def vectors_from_radec_deg(ra_deg, dec_deg) -> np.ndarray:
     """ICRS unit vectors (..., 3) of RA/Dec in degrees."""
-    ra, dec = np.radians(np.asarray(ra_deg, float)), np.radians(np.asarray(dec_deg, float))
-    return np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)], axis=-1)
-
-
-def _east_north(ra_deg: float, dec_deg: float):
-    ra, dec = np.radians(ra_deg), np.radians(dec_deg)
-    e = np.array([-np.sin(ra), np.cos(ra), 0.0])
-    n = np.array([-np.sin(dec) * np.cos(ra), -np.sin(dec) * np.sin(ra), np.cos(dec)])
-    return e, n
+    return radec_to_vectors(np.radians(np.asarray(ra_deg, float)), np.radians(np.asarray(dec_deg, float)))
 
 
 # ---- writing ----------------------------------------------------------------
@@ -90,8 +83,8 @@ def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int = 3, grid_n: int
     R = np.asarray(R_cam_icrs, float)
     if R.shape != (3, 3):
         raise ValueError(f"R_cam_icrs must be 3x3, got shape {R.shape}")
+    e, n = east_north(*vectors_to_radec(R[2]))
     ra0, dec0 = radec_deg_from_vectors(R[2])
-    e, n = _east_north(float(ra0), float(dec0))
     deg = np.degrees(1.0)
     cd = deg * np.array([[e @ R[0] / camera.fx_px, e @ R[1] / camera.fy_px],
                          [n @ R[0] / camera.fx_px, n @ R[1] / camera.fy_px]])
@@ -308,11 +301,11 @@ def wcs_pointing(wcs, x_px: float | None = None, y_px: float | None = None) -> d
     ra, dec, roll = radec_roll_from_R(R)
     out = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll, "R_cam_icrs": R,
            "mirrored": bool((v[2] - b) @ y < 0),
-           "pixscale_arcsec": float(np.degrees(np.arccos(np.clip(v[1] @ b, -1, 1))) * 3600.0)}
+           "pixscale_arcsec": float(angle_between_rad(v[1], b) * ARCSEC_PER_RAD)}
     if wcs.pixel_shape is not None:
         w = wcs.pixel_shape[0]
         e = wcs_pixel_to_vectors(wcs, [[-0.5, y_px], [w - 0.5, y_px]])
-        out["fov_deg"] = float(np.degrees(np.arccos(np.clip(e[0] @ e[1], -1, 1))))
+        out["fov_deg"] = float(np.degrees(angle_between_rad(e[0], e[1])))
     return out
 
 
@@ -429,13 +422,13 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     s, j = sel[near], j[near]
     r = np.asarray(hip_vectors_of(hip[s]), float).reshape(-1, 3)
     c = corr.index_vectors[j]
-    sep = np.degrees(np.arctan2(np.linalg.norm(np.cross(r, c), axis=1), np.sum(r * c, axis=1))) * 3600.0
+    sep = angle_between_rad(r, c) * ARCSEC_PER_RAD
     out.update(compared=int(s.size), separation_arcsec=sep,
                pairs=[(float(q[a, 0]), float(q[a, 1]), int(hip[a]), float(e)) for a, e in zip(s, sep)])
     return out
 
 
-__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "image_center_vector",
-           "wcs_header", "write_wcs", "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors",
-           "wcs_vectors_to_pixel", "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
+__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "image_center_vector", "wcs_header", "write_wcs",
+           "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors", "wcs_vectors_to_pixel",
+           "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
            "vectors_from_radec_deg"]

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from startrack import attitude as att
+from startrack.geometry import ARCSEC_PER_RAD
 
 
 def test_quaternion_roundtrip_and_scalar_first():
@@ -46,7 +47,8 @@ def test_random_attitudes_are_uniform():
 def test_wahba_recovers_rotation(solver):
     rng = np.random.default_rng(3)
     for R in att.random_attitudes(rng, 40):
-        r = rng.standard_normal((12, 3)); r /= np.linalg.norm(r, axis=1, keepdims=True)
+        r = rng.standard_normal((12, 3))
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
         b = r @ R.T
         assert att.attitude_error_deg(solver(b, r), R) < 1e-6
         noisy = b + 1e-5 * rng.standard_normal(b.shape)
@@ -68,7 +70,22 @@ def test_errors_and_residuals():
     r = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     b = r @ att.rotation_from_axis_angle([0, 0, 1], 1e-5).T
     res = att.angular_residuals_arcsec(np.eye(3), b, r)
-    assert np.allclose(res, 1e-5 * att.ARCSEC_PER_RAD, rtol=1e-6)
+    assert np.allclose(res, 1e-5 * ARCSEC_PER_RAD, rtol=1e-6)
+
+
+def test_small_errors_are_resolved():
+    # 1e-9 rad (0.2 mas): arccos of the boresights' dot product cannot resolve it (cos rounds to 1)
+    R = att.R_from_radec_roll(123.0, -45.0, 10.0)
+    R2 = att.rotation_from_axis_angle([1, 0, 0], 1e-9) @ R  # tilt the boresight about the camera x axis
+    assert att.boresight_error_deg(R2, R) == pytest.approx(np.degrees(1e-9), rel=1e-6)
+    r = np.array([[1.0, 0, 0], [0, 0.6, 0.8]])
+    res = att.angular_residuals_arcsec(np.eye(3), r @ att.rotation_from_axis_angle([0, 0, 1], 1e-10).T, r)
+    np.testing.assert_allclose(res, [1e-10 * ARCSEC_PER_RAD, 0.6 * 1e-10 * ARCSEC_PER_RAD], rtol=1e-5)
+
+
+def test_radec_roll_from_R_rejects_a_non_matrix():
+    with pytest.raises(ValueError, match="3x3"):
+        att.radec_roll_from_R(np.eye(3)[:2])
 
 
 def test_wahba_bad_input():

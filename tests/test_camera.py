@@ -6,7 +6,8 @@ from startrack.camera import Camera
 
 
 def _dirs(rng, n, half_angle_rad):
-    th = rng.uniform(0, half_angle_rad, n); ph = rng.uniform(0, 2 * np.pi, n)
+    th = rng.uniform(0, half_angle_rad, n)
+    ph = rng.uniform(0, 2 * np.pi, n)
     return np.column_stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
 
 
@@ -67,7 +68,8 @@ def test_bad_input(tmp_path):
         Camera.pinhole(100.0, 1, 100)
     with pytest.raises(FileNotFoundError, match="nope.cameramodel"):
         Camera.read(tmp_path / "nope.cameramodel")
-    bad = tmp_path / "bad.cameramodel"; bad.write_text("garbage {")
+    bad = tmp_path / "bad.cameramodel"
+    bad.write_text("garbage {")
     with pytest.raises(ValueError, match="bad.cameramodel"):
         Camera.read(bad)
     with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):

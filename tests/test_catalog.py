@@ -4,10 +4,11 @@ import pytest
 
 from startrack import catalog as cat
 from startrack.catalog import load_catalog, propagate_proper_motion, radec_to_vectors, vectors_to_radec
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 
 
 def test_counts_at_magnitude_limits():
-    # Hipparcos-2 Hp magnitudes (DESIGN.md): 1,471 stars at Hp <= 5.0
+    # Hipparcos-2 Hp magnitudes: 1,471 stars at Hp <= 5.0
     assert len(load_catalog(5.0)) == 1471
     assert len(load_catalog(6.0)) == 4559
     assert len(load_catalog(-10.0)) == 0
@@ -30,7 +31,7 @@ def test_known_star_positions_at_j2000(hip, ra_deg, dec_deg, tol_arcsec):
     c = load_catalog(3.0, epoch_jyear=2000.0)
     i = c.index_of(hip)
     ref = radec_to_vectors(np.radians(ra_deg), np.radians(dec_deg))
-    sep = np.degrees(np.arccos(np.clip(ref @ c.vectors_icrs[i], -1, 1))) * 3600
+    sep = angle_between_rad(ref, c.vectors_icrs[i]) * ARCSEC_PER_RAD
     assert sep < tol_arcsec
 
 
@@ -39,12 +40,13 @@ def test_proper_motion_is_applied():
     a = load_catalog(0.0, epoch_jyear=1991.25)
     b = load_catalog(0.0, epoch_jyear=2025.0)
     i = a.index_of(32349)
-    sep = np.degrees(np.arccos(a.vectors_icrs[i] @ b.vectors_icrs[i])) * 3600
+    sep = angle_between_rad(a.vectors_icrs[i], b.vectors_icrs[i]) * ARCSEC_PER_RAD
     assert 44.0 < sep < 46.0
 
 
 def test_propagate_zero_motion_and_roundtrip():
-    ra = np.array([0.1, 3.0, 6.0]); dec = np.array([-1.2, 0.0, 1.3])
+    ra = np.array([0.1, 3.0, 6.0])
+    dec = np.array([-1.2, 0.0, 1.3])
     r2, d2 = propagate_proper_motion(ra, dec, np.zeros(3), np.zeros(3), 50.0)
     assert np.allclose(r2, ra) and np.allclose(d2, dec)
     r3, d3 = vectors_to_radec(radec_to_vectors(ra, dec))
@@ -82,3 +84,24 @@ def test_rows_of_matches_a_scan_and_rejects_unknown_hip():
         c.rows_of([int(hips[0]), 1])
     d, i = c.tree.query(c.vectors_icrs[:5])
     assert np.array_equal(i, np.arange(5)) and c.tree is c.tree
+
+
+def test_vectors_of_matches_rows_and_names_missing_hip():
+    c = load_catalog(4.0)
+    hips = np.random.default_rng(1).choice(c.hip, 20)
+    v = c.vectors_of(hips)
+    assert v.shape == (20, 3)
+    for h, row in zip(hips, v):
+        assert np.array_equal(row, c.vectors_icrs[int(np.flatnonzero(c.hip == h)[0])])
+    assert c.vectors_of(np.zeros(0, np.int64)).shape == (0, 3)
+    assert c.vectors_of([]).shape == (0, 3)
+    assert np.array_equal(c.vectors_of(int(hips[0])), v[:1])  # a scalar gives one row
+    assert np.array_equal(c.vectors_of(hips.astype(float)), v)  # integral floats are HIP numbers too
+    with pytest.raises(KeyError, match=r"HIP \[1, 2\] not in this catalogue"):
+        c.vectors_of([int(hips[0]), 1, 2])
+    with pytest.raises(KeyError, match="and 2 more"):
+        c.vectors_of([1, 2, 3, 4, 5, 6, 7])
+    with pytest.raises(ValueError, match=r"integers, got \[12.5\]"):
+        c.vectors_of([int(hips[0]), 12.5])
+    with pytest.raises(ValueError, match="integers"):
+        c.vectors_of(["HIP 1"])

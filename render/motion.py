@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from startrack.attitude import rotation_from_axis_angle
+from startrack.geometry import rotation_from_axis_angle
 
 
 def path_rotations(rate_rad_per_s, exposure_s: float, n_steps: int) -> np.ndarray:
@@ -27,7 +27,7 @@ def path_rotations(rate_rad_per_s, exposure_s: float, n_steps: int) -> np.ndarra
     taus = ((np.arange(int(n_steps)) + 0.5) / int(n_steps) - 0.5) * float(exposure_s)
     if speed == 0.0:
         return np.repeat(np.eye(3)[None], len(taus), axis=0)
-    return np.array([rotation_from_axis_angle(w, -speed * t) for t in taus])
+    return rotation_from_axis_angle(w, -speed * taus)
 
 
 def smear_steps(camera, v_cam, rate_rad_per_s, exposure_s: float, sigma_px: float,

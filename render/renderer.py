@@ -24,12 +24,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from startrack.attitude import (R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R,
-                                random_attitudes)
+from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R, random_attitudes
+from startrack.camera import stars_in_view
 from startrack.render.motion import smear_steps, smeared_positions
 from startrack.render.psf import accumulate, psf_stamps
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, sample_adu
-from startrack.camera import stars_in_view
 
 
 def frame_rng(seed: int, index: int) -> np.random.Generator:

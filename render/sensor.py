@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import ndtr
-from scipy.stats import poisson
 
 
 @dataclass(frozen=True)
@@ -74,6 +73,8 @@ def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.
     pmf : (K,) float64
         Their probabilities (sum 1 up to ~1e-15; tails beyond 12σ are dropped).
     """
+    from scipy.stats import poisson  # imported here: scipy.stats adds about a second to every CLI start-up
+
     lam = float(lam_e)
     if not (lam >= 0 and np.isfinite(lam)):
         raise ValueError(f"expected charge must be finite and >= 0, got {lam_e!r}")
@@ -144,11 +145,4 @@ class ConstantLevelSampler:
         return out.reshape(shape)
 
 
-def expected_adu_moments(lam_e: float, sensor: SensorModel) -> tuple[float, float]:
-    """Mean and variance of the ADU of a pixel with expected charge ``lam_e`` (from the exact distribution)."""
-    adu, pmf = adu_distribution(lam_e, sensor)
-    mean = float(pmf @ adu)
-    return mean, float(pmf @ (adu - mean) ** 2)
-
-
-__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler", "expected_adu_moments"]
+__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler"]

@@ -16,8 +16,7 @@ import numpy as np
 
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
-
-ARCSEC = np.pi / (180.0 * 3600.0)
+from startrack.geometry import RAD_PER_ARCSEC
 
 
 @dataclass
@@ -56,7 +55,7 @@ def perturb_directions(b_true, sigma_arcsec: float, rng: np.random.Generator) ->
     b = np.asarray(b_true, float)
     if sigma_arcsec == 0 or b.shape[0] == 0:
         return b.copy()
-    theta = rng.normal(0.0, sigma_arcsec * ARCSEC, size=b.shape[0])
+    theta = rng.normal(0.0, sigma_arcsec * RAD_PER_ARCSEC, size=b.shape[0])
     v = rng.standard_normal(b.shape)
     e = np.cross(v, b)
     e /= np.linalg.norm(e, axis=1, keepdims=True)

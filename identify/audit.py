@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.attitude import ARCSEC_PER_RAD, angular_residuals_arcsec, solve_wahba_svd
+from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.catalog import Catalog
+from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
@@ -36,12 +37,13 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
     v_obs = cam.unproject(q)
     R = np.asarray(ident.R_cam_icrs)
     w = v_obs @ R  # observed directions in ICRS
-    assigned = _vectors_of(catalog, ident.hip[sel])
+    assigned = catalog.vectors_of(ident.hip[sel])
     d_assigned = np.linalg.norm(w - assigned, axis=1)
     d, j = deep.tree.query(w, k=3)
     # a neighbour within the measurement scatter of the assigned star competes with it
     res_rad = np.linalg.norm(w - assigned, axis=1)
-    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD)
+    sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
+    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), sigma_rad)
     m_obs = None
     if flux is not None:
         f = np.asarray(flux, float)[sel]
@@ -65,7 +67,7 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
     keep = sel[~other_closer]
     ident.info["audit_withdrawn"] = int(other_closer.sum())
     if keep.size >= 3:
-        r = _vectors_of(catalog, ident.hip[keep])
+        r = catalog.vectors_of(ident.hip[keep])
         vk = cam.unproject(np.column_stack([np.asarray(x_px, float)[keep], np.asarray(y_px, float)[keep]]))
         ident.R_cam_icrs = solve_wahba_svd(vk, r)
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
@@ -75,10 +77,6 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
 
 def _mags_of(catalog: Catalog, hip) -> np.ndarray:
     return catalog.mag[catalog.rows_of(hip)]
-
-
-def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
-    return catalog.vectors_icrs[catalog.rows_of(hip)]
 
 
 __all__ = ["audit_identifications"]

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 

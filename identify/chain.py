@@ -14,15 +14,15 @@ Its answer is taken only when it agrees with every NDSIA identification.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from startrack.attitude import angular_residuals_arcsec, rotation_from_axis_angle, solve_wahba_svd
+from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
+from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
+from startrack.geometry import rotation_from_axis_angle
 from startrack.identify.result import FAILED, CameraFit, Identification
-
-ARCSEC = np.pi / (180.0 * 3600.0)
 
 
 def hypotheses_of(ident: Identification) -> int:

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.geometry import angle_between_rad
+
 
 def _as_vectors(*vs):
     out = [np.asarray(v, dtype=float) for v in vs]
@@ -61,11 +63,7 @@ def interstellar_angles(b_A, b_B, b_C) -> np.ndarray:
     ``a`` is opposite ``A`` (between ``b_B`` and ``b_C``), and so on.
     """
     b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
-
-    def ang(u, v):
-        return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), _dot(u, v))
-
-    return np.stack([ang(b_B, b_C), ang(b_A, b_C), ang(b_A, b_B)], axis=-1)
+    return np.stack([angle_between_rad(b_B, b_C), angle_between_rad(b_A, b_C), angle_between_rad(b_A, b_B)], axis=-1)
 
 
 def dihedral_angles(b_A, b_B, b_C) -> np.ndarray:

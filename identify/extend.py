@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from startrack.attitude import ARCSEC_PER_RAD, angular_residuals_arcsec, solve_wahba_svd
+from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
+from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
@@ -39,7 +40,7 @@ def extend_by_projection(x_px, y_px, ident: Identification, camera: Camera, cata
         if rows.size == 0:
             return
         sel = np.flatnonzero(hip >= 0)
-        r_sel = _vectors_of(catalog, hip[sel])
+        r_sel = catalog.vectors_of(hip[sel])
         rms = float(np.sqrt(np.mean(angular_residuals_arcsec(R, v_obs[sel], r_sel) ** 2))) if sel.size else 0.0
         tol_px = max(n_sigma * sigma_arcsec, 4.0 * rms) * px_per_arcsec
         tree = cKDTree(pred)
@@ -58,24 +59,20 @@ def extend_by_projection(x_px, y_px, ident: Identification, camera: Camera, cata
         dup[first] = False
         new_hip[dup & ~base] = -1
         sel = np.flatnonzero(new_hip >= 0)
-        r_all = _vectors_of(catalog, new_hip[sel])
+        r_all = catalog.vectors_of(new_hip[sel])
         R = solve_wahba_svd(v_obs[sel], r_all)
         res = angular_residuals_arcsec(R, v_obs[sel], r_all)
         drop = (res * px_per_arcsec > tol_px) & ~base[sel]
         new_hip[sel[drop]] = -1
         hip = new_hip
     sel = np.flatnonzero(hip >= 0)
-    r_all = _vectors_of(catalog, hip[sel])
+    r_all = catalog.vectors_of(hip[sel])
     R = solve_wahba_svd(v_obs[sel], r_all)
     res = angular_residuals_arcsec(R, v_obs[sel], r_all)
     ident.info["extended"] = int(np.count_nonzero(hip >= 0) - np.count_nonzero(base))
     ident.hip = hip
     ident.R_cam_icrs = R
     ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
-
-
-def _vectors_of(catalog: Catalog, hip) -> np.ndarray:
-    return catalog.vectors_icrs[catalog.rows_of(hip)]
 
 
 __all__ = ["extend_by_projection"]

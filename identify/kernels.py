@@ -8,8 +8,8 @@ poisoning the first ``(n-1)(n-2)/2`` of them.
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
 from functools import lru_cache
-from typing import Iterator
 
 import numpy as np
 

@@ -156,7 +156,7 @@ class KVector:
                 prefix + "K": self.K, prefix + "line": np.array([self.m, self.q])}
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "kv_") -> "KVector":
+    def from_arrays(cls, arrays, prefix: str = "kv_") -> KVector:
         """Inverse of :meth:`to_arrays`; checks shapes, order and the line (``ValueError`` if inconsistent)."""
         s = np.ascontiguousarray(arrays[prefix + "sorted_values"], dtype=np.float64)
         order = np.ascontiguousarray(arrays[prefix + "order"], dtype=np.int64)

@@ -195,7 +195,7 @@ class NDKVector:
         return int(self.data.shape[0])
 
     @classmethod
-    def build(cls, data, n_bins: int | None = None, orders=None) -> "NDKVector":
+    def build(cls, data, n_bins: int | None = None, orders=None) -> NDKVector:
         """Sort each dimension and build its k-vector.
 
         Parameters
@@ -249,7 +249,7 @@ class NDKVector:
         return {"ndkv_orders": orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
 
     @classmethod
-    def from_arrays(cls, data, arrays: dict) -> "NDKVector":
+    def from_arrays(cls, data, arrays: dict) -> NDKVector:
         """Rebuild from ``data`` and the arrays of :meth:`arrays` (checked for consistency)."""
         data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
         orders = np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64)
@@ -288,8 +288,8 @@ class NDKVector:
         """
         lo, hi = self._boxes(lo, hi)
         first = np.full((lo.shape[0], max(1, int(max_keep))), -1, np.int64)
-        counts = _count_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi,
-                             int(max_keep), first)
+        counts = _count_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins,
+                             lo, hi, int(max_keep), first)
         return counts, first
 
     def window_sizes(self, lo, hi) -> np.ndarray:

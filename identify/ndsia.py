@@ -46,12 +46,13 @@ looked up in the database at most once.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from itertools import combinations
-from typing import Callable
 
 import numba
 import numpy as np
 
+from startrack.geometry import ARCSEC_PER_DEG, RAD_PER_ARCSEC
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.ndkv import _scan
@@ -59,7 +60,6 @@ from startrack.identify.result import IDENTIFIED, Identification, fit_attitude
 from startrack.identify.triangles import TriangleDatabase
 
 METHOD = "ndsia"
-ARCSEC = np.pi / (180.0 * 3600.0)
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
 _PERMS = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]], dtype=np.int64)
@@ -344,8 +344,8 @@ def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, *, sigma_arcsec:
         raise ValueError(f"b must be (M, 3, 3) triangle vectors, got shape {b.shape}")
     eps = _per_angle(epsilon_rad, b.shape[0])
     k = db.ndkv
-    return _unique_many(b, eps, float(handedness_margin) * sigma_arcsec * ARCSEC, k.data, k.orders, k.sorted_data,
-                        k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
+    det_min = float(handedness_margin) * sigma_arcsec * RAD_PER_ARCSEC
+    return _unique_many(b, eps, det_min, k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
                         np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
 
 
@@ -470,7 +470,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     v = v / norms[:, None]
     if not (np.isfinite(sigma_arcsec) and sigma_arcsec > 0):
         raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec!r}")
-    eps = 3.0 * sigma_arcsec * ARCSEC if epsilon_rad is None else epsilon_rad
+    eps = 3.0 * sigma_arcsec * RAD_PER_ARCSEC if epsilon_rad is None else epsilon_rad
     if not callable(eps) and not (np.isfinite(eps) and eps > 0):
         raise ValueError(f"epsilon_rad must be > 0 radians or a callable, got {epsilon_rad!r}")
     fov = db.fov_rad if fov_rad is None else float(fov_rad)
@@ -502,7 +502,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         return done(Identification.failed(
             METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
 
-    frame = _FrameTriangles(db, v[usable], eps, handedness_margin * sigma_arcsec * ARCSEC)
+    frame = _FrameTriangles(db, v[usable], eps, handedness_margin * sigma_arcsec * RAD_PER_ARCSEC)
     triples = pattern_shifting_array(usable.size)
     if max_kernel_triples is not None:
         triples = triples[:int(max_kernel_triples)]
@@ -532,7 +532,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     per_obs[obs] = rows
     R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
     if max_residual_deg is not None:
-        bad = res > max_residual_deg * 3600.0
+        bad = res > max_residual_deg * ARCSEC_PER_DEG
         if bad.any():
             ident = np.flatnonzero(per_obs >= 0)
             if np.isin(ident[bad], core).any():

@@ -1,7 +1,7 @@
 """The Pyramid database: catalogue star pairs sorted by interstellar angle, with a k-vector.
 
 Every pair of catalogue stars whose angular separation is at most the camera's
-largest possible interstellar angle (its *diagonal* field of view, DESIGN.md)
+largest possible interstellar angle (its *diagonal* field of view, docs/architecture.md)
 is stored once, ``(row_a, row_b)`` with ``row_a < row_b``, sorted by the angle
 in radians, together with the 1-D k-vector of those angles. Pairs are found
 with a k-d tree on the unit vectors (a separation θ is a chord 2 sin(θ/2)),
@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
+from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
 from startrack.identify.kvector import KVector, build_kvector
 
@@ -81,11 +82,8 @@ def max_pair_angle_deg(camera: Camera) -> float:
     return float(camera.fov_deg()["diagonal"])
 
 
-def interstellar_angles_rad(a, b) -> np.ndarray:
-    """Angles (rad) between unit vectors ``a`` and ``b`` (..., 3), accurate at small angles."""
-    a = np.asarray(a, float)
-    b = np.asarray(b, float)
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+# the angle between catalogue directions (a, b) (..., 3) in rad: startrack.geometry's, under its Pyramid name
+interstellar_angles_rad = angle_between_rad
 
 
 def _check_angle(max_angle_deg) -> float:

@@ -51,7 +51,7 @@ import time
 import numba
 import numpy as np
 
-from startrack.attitude import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.kvector import kvector_bounds
 from startrack.identify.pairs import PyramidDatabase

@@ -108,7 +108,7 @@ class Identification:
         return int(np.count_nonzero(self.hip >= 0))
 
     @classmethod
-    def failed(cls, method: str, n: int, reason: str, **kw) -> "Identification":
+    def failed(cls, method: str, n: int, reason: str, **kw) -> Identification:
         return cls(status=FAILED, method=method, hip=np.full(int(n), -1, dtype=np.int64), reason=reason, **kw)
 
 

@@ -37,12 +37,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
+from startrack.geometry import RAD_PER_ARCSEC, angle_between_rad
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.result import IDENTIFIED, Identification
 from startrack.identify.tolerance import propagated_epsilon
-
-ARCSEC = np.pi / (180.0 * 3600.0)
 
 
 def _tangent(v):
@@ -157,8 +156,8 @@ class _Verifier:
         t3 = self.t_obs[obs3]
         v3 = _from_tangent(t3)
         r3 = self.r_db[rows3]
-        ang_o = np.arccos(np.clip(np.sum(v3[[0, 0, 1]] * v3[[1, 2, 2]], axis=1), -1, 1))
-        ang_c = np.arccos(np.clip(np.sum(r3[[0, 0, 1]] * r3[[1, 2, 2]], axis=1), -1, 1))
+        ang_o = angle_between_rad(v3[[0, 0, 1]], v3[[1, 2, 2]])
+        ang_c = angle_between_rad(r3[[0, 0, 1]], r3[[1, 2, 2]])
         scale = float(np.sum(ang_o) / np.sum(ang_c))  # ≈ f_true / f_nominal
         margin = 3 * self.sigma * np.sqrt(2) / max(float(np.mean(ang_c)), 1e-6)
         if abs(scale - 1) > self.focal_fraction + margin:
@@ -186,8 +185,7 @@ class _Verifier:
 
 def _sides(b):
     """Interstellar angles (M, 3) of triangles (M, 3, 3): sides 0-1, 0-2, 1-2."""
-    d = np.stack([np.sum(b[:, 0] * b[:, 1], -1), np.sum(b[:, 0] * b[:, 2], -1), np.sum(b[:, 1] * b[:, 2], -1)], -1)
-    return np.arccos(np.clip(d, -1.0, 1.0))
+    return angle_between_rad(b[:, [0, 0, 1]], b[:, [1, 2, 2]])
 
 
 def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
@@ -260,7 +258,7 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     if np.any(v[:, 2] <= 0):
         return Identification.failed("ndsia-robust", n, "observations behind the camera")
     t_obs = _tangent(v)
-    sig = sigma_arcsec * ARCSEC
+    sig = sigma_arcsec * RAD_PER_ARCSEC
     eps_fn = propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma)
     vcat = db.catalog if verify_catalog is None else verify_catalog
     ver = _Verifier(db, vcat, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction,

@@ -19,9 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.dihedral import dihedral_angles
-
-ARCSEC = np.pi / (180.0 * 3600.0)
 
 
 def _angles_from_tangent(t):
@@ -59,8 +58,8 @@ def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offs
         raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec}")
     if focal_fraction < 0 or oa_offset_rad < 0:
         raise ValueError("focal_fraction and oa_offset_rad must be >= 0")
-    sig = sigma_arcsec * ARCSEC
-    floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * ARCSEC
+    sig = sigma_arcsec * RAD_PER_ARCSEC
+    floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * RAD_PER_ARCSEC
     h = sig  # finite-difference step: one sigma, in tangent-plane radians
 
     def eps(b, angles):

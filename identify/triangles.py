@@ -1,7 +1,7 @@
 """The non-dimensional database of NDSIA (paper Section 2.1, Table 1).
 
 Every triangle of catalogue stars whose three sides are at most ``fov_rad``
-(use the camera's *diagonal* field of view, see DESIGN.md), with its three
+(use the camera's *diagonal* field of view, see docs/architecture.md), with its three
 dihedral angles sorted ascending and its stars in the matching order:
 
 =========  ==========================================================
@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from startrack.catalog import Catalog, catalog_key
+from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import cached_arrays
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndkv import NDKVector
@@ -167,7 +168,7 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
             **ndkv.arrays()}
 
 
-DEFAULT_MIN_SEPARATION_RAD = np.radians(300.0 / 3600.0)
+DEFAULT_MIN_SEPARATION_RAD = 300.0 * RAD_PER_ARCSEC
 
 
 def build_triangle_database(catalog: Catalog, fov_rad: float, *,
@@ -240,6 +241,5 @@ def estimate_triangles(catalog, fov_rad: float) -> float:
     deg = catalog.tree.query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
     return float(0.59 * np.sum(deg * (deg - 1) / 2.0) / 3.0)
 
-__all__ = ["estimate_triangles", "TriangleDatabase", "build_triangle_database", "neighbour_pairs", "triangles_from_pairs",
-           "close_pair_stars", "DEFAULT_MIN_SEPARATION_RAD",
-           "FORMAT_VERSION"]
+__all__ = ["estimate_triangles", "TriangleDatabase", "build_triangle_database", "neighbour_pairs",
+           "triangles_from_pairs", "close_pair_stars", "DEFAULT_MIN_SEPARATION_RAD", "FORMAT_VERSION"]

@@ -2,8 +2,15 @@
 import numpy as np
 import pytest
 
-from startrack.identify.dihedral import (dihedral_angles, dihedral_angles_from_sides, dihedral_angles_sine_rule,
-                                         interstellar_angles, sorted_dihedral_angles, triple_product)
+from startrack.geometry import RAD_PER_ARCSEC, angle_between_rad
+from startrack.identify.dihedral import (
+    dihedral_angles,
+    dihedral_angles_from_sides,
+    dihedral_angles_sine_rule,
+    interstellar_angles,
+    sorted_dihedral_angles,
+    triple_product,
+)
 
 
 def _unit(v):
@@ -25,9 +32,7 @@ def _random_triangles(rng, n, max_side_rad=0.5):
 def _angles_from_normals(b_A, b_B, b_C):
     """Vertex angle at A = angle between the planes (A, B) and (A, C), from their normals."""
     def at(p, q, r):
-        n1 = _unit(np.cross(p, q))
-        n2 = _unit(np.cross(p, r))
-        return np.arccos(np.clip(np.sum(n1 * n2, axis=-1), -1, 1))
+        return angle_between_rad(np.cross(p, q), np.cross(p, r))
     return np.stack([at(b_A, b_B, b_C), at(b_B, b_C, b_A), at(b_C, b_A, b_B)], axis=-1)
 
 
@@ -118,7 +123,7 @@ def test_propagated_sigma_matches_monte_carlo():
     rng = np.random.default_rng(6)
     b = _random_triangles(rng, 4, max_side_rad=0.4)
     sigma_arcsec = 10.0
-    pred = dihedral_angle_sigma(*b, sigma_arcsec * np.pi / 180 / 3600)
+    pred = dihedral_angle_sigma(*b, sigma_arcsec * RAD_PER_ARCSEC)
     assert pred.shape == (4, 3) and np.all(pred > 0)
     for t in range(4):
         v = np.stack([b[0][t], b[1][t], b[2][t]])

@@ -7,11 +7,11 @@ import pytest
 from startrack.attitude import attitude_error_deg, random_attitudes
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
+from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
 from startrack.identify.ndsia import _FrameTriangles, identify_ndsia, match_triangle, match_triangles
 from startrack.identify.triangles import build_triangle_database
 from startrack.render.vectors import observe_vectors
 
-ARCSEC = np.pi / 180 / 3600
 DET_MIN = 30 * 10 * ARCSEC  # identify_ndsia's default handedness margin (30 σ) for σ = 10"
 NOMINAL = Camera.from_mm(50.47, 0.018, 1024, 1024)
 # the paper's tests 1, 3 and 7 (+2 % focal length; OA moved by 2 % of 512 px right and up)

@@ -2,12 +2,16 @@
 import numpy as np
 import pytest
 
-from startrack.attitude import (attitude_error_deg, random_attitudes, R_from_radec_roll, solve_wahba_svd)
+from startrack.attitude import R_from_radec_roll, attitude_error_deg, random_attitudes, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.catalog import Catalog, load_catalog, radec_to_vectors
 from startrack.identify.cache import cache_path, cached_arrays
-from startrack.identify.pairs import (build_pyramid_database, interstellar_angles_rad,
-                                      load_or_build_pyramid_database, max_pair_angle_deg)
+from startrack.identify.pairs import (
+    build_pyramid_database,
+    interstellar_angles_rad,
+    load_or_build_pyramid_database,
+    max_pair_angle_deg,
+)
 from startrack.identify.pyramid import identify_pyramid
 from startrack.identify.result import fit_attitude
 from startrack.render.vectors import observe_vectors
@@ -99,7 +103,7 @@ def test_pair_database_matches_brute_force():
 
 
 def test_pair_counts_of_the_paper_setup(camera):
-    """DESIGN.md: Hipparcos-2 Hp <= 5.0 gives 75,980 pairs at 29.0 deg and 40,603 at 20.7 deg."""
+    """Hipparcos-2 Hp <= 5.0 gives 75,980 pairs at 29.0 deg and 40,603 at 20.7 deg."""
     cat = load_catalog(5.0, 2000.0)
     assert len(cat) == 1471
     assert build_pyramid_database(cat, 29.0).n_pairs == 75980

@@ -5,6 +5,7 @@ import pytest
 
 from startrack.attitude import R_from_radec_roll, random_attitudes
 from startrack.camera import Camera
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.render import Renderer, frame_rng
 from startrack.render.psf import psf_stamps, render_psf
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, adu_distribution, sample_adu
@@ -269,7 +270,7 @@ def test_vector_model_noise_has_the_requested_sigma():
     for i, R in enumerate(random_attitudes(np.random.default_rng(3), 20)):
         obs = observe_vectors(cat, R, nominal, actual, 10.0, np.random.default_rng(i))
         true = cat.vectors_icrs[obs.catalog_rows] @ R.T
-        errs.append(np.degrees(np.arccos(np.clip(np.sum(obs.vectors_cam * true, 1), -1, 1))) * 3600)
+        errs.append(angle_between_rad(obs.vectors_cam, true) * ARCSEC_PER_RAD)
     e = np.concatenate(errs)
     assert np.sqrt(np.mean(e ** 2)) == pytest.approx(10.0, rel=0.1)  # |θ| with θ ~ N(0, σ²)
 

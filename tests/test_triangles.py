@@ -6,13 +6,10 @@ import pytest
 
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad, pairwise_angles_rad
 from startrack.identify import triangles as tri_mod
 from startrack.identify.dihedral import dihedral_angles, triple_product
 from startrack.identify.triangles import build_triangle_database, neighbour_pairs, triangles_from_pairs
-
-
-def _angle(u, v):
-    return np.arccos(np.clip(u @ v, -1, 1))
 
 
 def test_pairs_and_triangles_match_brute_force():
@@ -20,7 +17,7 @@ def test_pairs_and_triangles_match_brute_force():
     v = cat.vectors_icrs
     fov = np.radians(25.0)
     pairs = neighbour_pairs(v, fov)
-    want = {(i, j) for i, j in combinations(range(len(cat)), 2) if _angle(v[i], v[j]) <= fov}
+    want = {(i, j) for i, j in combinations(range(len(cat)), 2) if angle_between_rad(v[i], v[j]) <= fov}
     assert set(map(tuple, pairs.tolist())) == want
     tri = triangles_from_pairs(pairs, len(cat))
     want_t = {t for t in combinations(range(len(cat)), 3)
@@ -32,7 +29,7 @@ def test_pairs_and_triangles_match_brute_force():
 
 @pytest.mark.parametrize("fov_deg,n_pairs,n_tri", [(29.0, 75_980, 1_803_986), (20.7, 40_603, 534_655)])
 def test_hp50_counts_from_design(fov_deg, n_pairs, n_tri):
-    # DESIGN.md: Hp <= 5.0 (1,471 stars, J1991.25) at the diagonal / side FOV of the paper's camera
+    # Hp <= 5.0 (1,471 stars, J1991.25) at the diagonal / side FOV of the paper's camera
     cat = load_catalog(5.0, epoch_jyear=1991.25)
     assert len(cat) == 1471
     pairs = neighbour_pairs(cat.vectors_icrs, np.radians(fov_deg))
@@ -53,7 +50,7 @@ def test_paper_database_layout_and_ndkv():
     v = cat.vectors_icrs[db.stars[sample]]
     # stars are in the order of their sorted dihedral angles
     np.testing.assert_allclose(dihedral_angles(v[:, 0], v[:, 1], v[:, 2]), db.angles_rad[sample], atol=1e-12)
-    sides = np.arccos(np.clip(np.einsum("ij,ij->i", v[:, 0], v[:, 1]), -1, 1))
+    sides = angle_between_rad(v[:, 0], v[:, 1])
     assert sides.max() <= fov + 1e-12
     assert np.all(np.abs(triple_product(v[:, 0], v[:, 1], v[:, 2])) > 0)
     # each triangle appears once as a set of stars
@@ -110,7 +107,7 @@ def test_close_doubles_are_left_out(tmp_path, monkeypatch):
     assert not np.isin(db.stars, db.excluded).any()
     # every excluded star really has a neighbour within the separation, and no other star does
     v = sub.vectors_icrs
-    sep = np.degrees(np.arccos(np.clip(v @ v.T, -1, 1))) * 3600 + np.eye(len(sub)) * 1e9
+    sep = pairwise_angles_rad(v) * ARCSEC_PER_RAD + np.eye(len(sub)) * 1e9
     np.testing.assert_array_equal(db.excluded, np.flatnonzero(sep.min(axis=1) < 300.0))
     everything = build_triangle_database(sub, np.radians(20.0), min_separation_rad=0.0)
     assert everything.excluded.size == 0 and np.isin(everything.stars, rows).any()

@@ -14,10 +14,13 @@ The budget is, in order of precedence:
 
 Images are planned at :data:`BYTES_PER_PIXEL_WORK` bytes per pixel on top of
 the decoded samples: the grey float32 copy (4 bytes) plus
-:data:`CENTROID_WORK_COPIES` float64 working copies that
-``startrack.centroid.extract_centroids`` holds at its peak (measured with
-``tracemalloc`` on a 1024² float32 frame with 30 stars: a peak of 29 MB, 3.6
-float64 copies of the frame, rounded up to 4). The identification databases are
+:data:`CENTROID_WORK_COPIES` float64 working copies for
+``startrack.centroid.extract_centroids``. Its peak, measured with
+``tracemalloc`` on float32 frames of 1024² to 4096² pixels with 30 to 200
+stars (after a first call, which also pays for imports), is 1.13-1.15 float64
+copies of the frame beyond the input (the peak RSS of a 4096² frame agrees);
+the factor is rounded up to 2 for OpenCV's temporaries, which ``tracemalloc``
+does not see. The identification databases are
 planned in ``startrack.app.databases`` from the same budget.
 """
 from __future__ import annotations
@@ -31,11 +34,17 @@ DEFAULT_BUDGET_MB = 2048.0
 ENV_VAR = "STARTRACK_MEMORY_BUDGET_MB"
 """Environment variable that sets the budget, MiB."""
 
-CENTROID_WORK_COPIES = 4
-"""Float64 copies of the frame that the centroider holds at its peak (measured 3.6, see the module docstring)."""
+CENTROID_WORK_COPIES = 2
+"""Float64 copies of the frame that the centroider holds at its peak (measured 1.15, see the module docstring)."""
 
 BYTES_PER_PIXEL_WORK = 4 + 8 * CENTROID_WORK_COPIES
 """Bytes per pixel besides the decoded samples: the grey float32 image and the centroider's float64 copies."""
+
+MAX_CENTROID_FILE_BYTES = 200 * 2**20
+"""Largest centroid JSON file read (200 MiB): a million centroids as JSON take ~60 MB."""
+
+MAX_CENTROIDS_PER_FRAME = 1_000_000
+"""Most centroids one frame of a centroid file may list."""
 
 _MIB = 2**20
 
@@ -119,8 +128,8 @@ def check_image_size(width: int, height: int, channels: int = 1, bytes_per_sampl
     Raises
     ------
     ValueError
-        ``"IMAGE: 20000x20000 pixels need ~14.9 GB to process, over the memory budget of 2 GB
-        (STARTRACK_MEMORY_BUDGET_MB)"``, or when a size is not a positive integer.
+        ``"IMAGE: 20000x20000 pixels need ~7.823 GB to process, over the memory budget of 2 GB
+        (STARTRACK_MEMORY_BUDGET_MB)"`` (8-bit grey), or when a size is not a positive integer.
     """
     for label, v in (("width", width), ("height", height), ("channels", channels),
                      ("bytes_per_sample", bytes_per_sample)):
@@ -134,4 +143,5 @@ def check_image_size(width: int, height: int, channels: int = 1, bytes_per_sampl
 
 
 __all__ = ["DEFAULT_BUDGET_MB", "ENV_VAR", "CENTROID_WORK_COPIES", "BYTES_PER_PIXEL_WORK", "resolve_budget_mb",
-           "budget_bytes", "budget_text", "format_bytes", "image_bytes", "max_image_pixels", "check_image_size"]
+           "budget_bytes", "budget_text", "MAX_CENTROID_FILE_BYTES", "MAX_CENTROIDS_PER_FRAME", "format_bytes",
+           "image_bytes", "max_image_pixels", "check_image_size"]

@@ -136,3 +136,50 @@ def test_real_frames_read():
     p = load_image(pngs[0])
     assert p.pixels.shape == (1040, 1392) and p.dtype == "uint8" and p.channels == 3
     assert 0 <= p.pixels.min() and p.pixels.max() <= 255
+
+
+# ---- headers, read before decoding (the memory budget of startrack.limits) ----------------
+@pytest.mark.parametrize("suffix", [".png", ".tiff", ".npy", ".fits", ".jpg"])
+@pytest.mark.parametrize("channels", [1, 3, 4])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_header_matches_decoded_image(tmp_path, suffix, channels, dtype):
+    from startrack.imageio import read_image_header
+    if suffix == ".jpg" and (dtype != np.uint8 or channels == 4):
+        pytest.skip("JPEG is 8-bit grey or RGB")
+    if suffix == ".fits" and channels != 1:
+        pytest.skip("FITS frames here are grey")
+    shape = (37, 53) if channels == 1 else (37, 53, channels)
+    a = _pattern(dtype, shape)
+    p = tmp_path / f"img{suffix}"
+    if suffix == ".npy":
+        np.save(p, a)
+    elif suffix == ".fits":
+        fits = pytest.importorskip("astropy.io.fits")
+        a = a.astype(np.int16) if dtype == np.uint8 else a.astype(np.float32)  # BITPIX 16 and -32
+        fits.PrimaryHDU(a).writeto(p)
+    else:
+        assert cv2.imwrite(str(p), a)
+    h = read_image_header(p)
+    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if suffix in (".png", ".tiff", ".jpg") else None
+    if raw is None:
+        raw = np.load(p) if suffix == ".npy" else a
+    assert (h.width_px, h.height_px) == (raw.shape[1], raw.shape[0])
+    assert h.channels == (1 if raw.ndim == 2 else raw.shape[2])
+    assert h.bytes_per_sample == raw.dtype.itemsize
+    assert load_image(p).channels == h.channels
+
+
+def test_unrecognised_file_has_no_header_and_still_fails_clearly(tmp_path):
+    from startrack.imageio import read_image_header
+    p = tmp_path / "junk.png.txt"
+    p.write_bytes(b"not an image at all")
+    assert read_image_header(p) is None
+    with pytest.raises(ValueError, match="cannot read as an image"):
+        load_image(p)
+
+
+def test_truncated_png_header_is_a_clear_error(tmp_path):
+    p = tmp_path / "cut.png"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(ValueError, match="not a valid PNG"):
+        load_image(p)

@@ -10,6 +10,7 @@ import numpy as np
 from startrack.app.output import frame_result_to_dict
 from startrack.app.solver import METHODS, Solver, SolverConfig
 from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
 
 
 def add_parser(sub) -> None:
@@ -42,25 +43,44 @@ def add_parser(sub) -> None:
 
 
 def read_centroid_file(path: Path):
-    """(name, x, y, flux) lists from a centroid JSON file (a list of {x, y[, flux]} or centroid --json output)."""
+    """(name, x, y, flux) lists from a centroid JSON file (a list of {x, y[, flux]} or centroid --json output).
+
+    Raises ``ValueError`` for a file over ``startrack.limits.MAX_CENTROID_FILE_BYTES``, a frame of
+    more than ``MAX_CENTROIDS_PER_FRAME`` centroids, invalid or too deeply nested JSON, and any
+    other layout (nested or mixed lists, centroids that are not {x, y[, flux]} objects).
+    """
     try:
-        data = json.loads(Path(path).read_text())
+        size = Path(path).stat().st_size
     except FileNotFoundError:
         raise FileNotFoundError(f"centroid file not found: {path}") from None
+    if size > MAX_CENTROID_FILE_BYTES:
+        raise ValueError(f"{path}: centroid file of {format_bytes(size)} is over the limit of "
+                         f"{format_bytes(MAX_CENTROID_FILE_BYTES)} (startrack.limits.MAX_CENTROID_FILE_BYTES)")
+    layout = "expected a JSON list of {x, y[, flux]} objects, or the output of `startrack centroid --json`"
+    try:
+        data = json.loads(Path(path).read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    items = []
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply: {layout}") from None
     if isinstance(data, dict) and "stars" in data:
         data = [data]
     if isinstance(data, list) and data and isinstance(data[0], dict) and "stars" in data[0]:
-        for d in data:
-            items.append((str(d.get("image", path)), d["stars"]))
+        if not all(isinstance(d, dict) and isinstance(d.get("stars"), list) for d in data):
+            raise ValueError(f"{path}: every frame must be an object with a 'stars' list: {layout}")
+        items = [(str(d.get("image", path)), d["stars"]) for d in data]
     elif isinstance(data, list):
-        items.append((str(path), data))
+        items = [(str(path), data)]
     else:
-        raise ValueError(f"{path}: expected a JSON list of {{x, y[, flux]}} objects")
+        raise ValueError(f"{path}: {layout}")
     out = []
     for name, stars in items:
+        if len(stars) > MAX_CENTROIDS_PER_FRAME:
+            raise ValueError(f"{path}: frame {name} lists {len(stars)} centroids, over the limit of "
+                             f"{MAX_CENTROIDS_PER_FRAME} a frame (startrack.limits.MAX_CENTROIDS_PER_FRAME)")
+        if not all(isinstance(s, dict) for s in stars):
+            raise ValueError(f"{path}: every centroid must be an object {{x, y[, flux]}} (found a "
+                             f"{type(next(s for s in stars if not isinstance(s, dict))).__name__}): {layout}")
         try:
             x = np.array([float(s["x"]) for s in stars])
             y = np.array([float(s["y"]) for s in stars])

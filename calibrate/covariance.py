@@ -18,9 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from startrack.camera import Camera
-
 from startrack.calibrate.model import IntrinsicsLayout, StackedStars, convert_intrinsics, residuals_and_jacobian
+from startrack.camera import Camera
 
 
 @dataclass

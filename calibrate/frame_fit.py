@@ -11,8 +11,8 @@ multi-frame fits, docs/architecture.md).
 from __future__ import annotations
 
 import numpy as np
-from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
 
+from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
 from startrack.camera import Camera
 
 

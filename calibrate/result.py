@@ -6,9 +6,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from startrack.attitude import quaternion_from_matrix, radec_roll_from_R
-from startrack.camera import Camera
-
 from startrack.calibrate.matches import CalibrationError
+from startrack.camera import Camera
 
 
 @dataclass

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import mrcal
 import numpy as np
 from scipy.optimize import least_squares
+
+from startrack.attitude import solve_wahba_svd
 from startrack.calibrate.covariance import marginal_information
 from startrack.calibrate.matches import CalibrationError, FrameMatches, check_frame
 from startrack.calibrate.model import (
@@ -30,8 +32,6 @@ from startrack.calibrate.model import (
     rotation_exp,
 )
 from startrack.calibrate.result import CalibrationResult, FrameReport
-
-from startrack.attitude import solve_wahba_svd
 from startrack.camera import Camera
 
 _MAD_TO_SIGMA = 1.4826
@@ -40,7 +40,8 @@ _SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is
 
 def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str | None = None,
                      fit_fxfy_separately: bool = False, fit_principal_point: bool = True,
-                     loss: str = "soft_l1", outlier_sigma: float = 4.0, max_residual_px: float = 10.0,
+                     fit_distortion: bool = True, loss: str = "soft_l1", outlier_sigma: float = 4.0,
+                     max_residual_px: float = 10.0,
                      min_stars_per_frame: int = 4, min_inlier_fraction: float = 0.5, max_rounds: int = 8,
                      max_iterations: int = 100, scale_covariance: bool = True,
                      max_sigma_f_rel: float = 1e-3, max_sigma_pp_px: float | None = None, min_dof: int = 10,
@@ -62,6 +63,8 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         Fit fx and fy (else one focal length f).
     fit_principal_point : bool
         Fit cx, cy (else keep the initial ones).
+    fit_distortion : bool
+        Fit the lens model's distortion terms (else keep the initial camera's, zero-padded).
     loss : str
         scipy ``least_squares`` loss of the robust rounds (``"soft_l1"``, ``"huber"``,
         ``"cauchy"``, ``"arctan"`` or ``"linear"``).
@@ -112,7 +115,8 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         raise CalibrationError("no frames to calibrate from")
     base = convert_intrinsics(initial, lensmodel)
     init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
-    layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0])
+    layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0],
+                              fit_distortion)
     if max_sigma_pp_px is None:
         max_sigma_pp_px = 0.01 * min(initial.width_px, initial.height_px)
     reports, data = _collect_frames(frames, min_stars_per_frame)

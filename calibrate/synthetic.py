@@ -16,10 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from startrack.attitude import random_attitudes, solve_wahba_svd
+from startrack.calibrate.matches import FrameMatches
 from startrack.camera import Camera
 from startrack.catalog import Catalog
-
-from startrack.calibrate.matches import FrameMatches
 
 PAPER_F_MM, PAPER_PITCH_MM, PAPER_SIZE_PX = 50.47, 0.018, 1024
 

@@ -14,12 +14,17 @@ import numpy as np
 import pytest
 
 from startrack.attitude import attitude_error_deg, rotation_from_axis_angle, solve_wahba_svd
+from startrack.calibrate import CalibrationError, FrameMatches, calibrate_camera, cramer_rao_bound
+from startrack.calibrate.model import (
+    IntrinsicsLayout,
+    StackedStars,
+    left_jacobian,
+    residuals_and_jacobian,
+    rotation_exp,
+)
+from startrack.calibrate.synthetic import paper_cameras, sigma_px_per_axis, simulate_matches
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
-from startrack.calibrate import (CalibrationError, FrameMatches, calibrate_camera, cramer_rao_bound)
-from startrack.calibrate.model import (IntrinsicsLayout, StackedStars, left_jacobian, residuals_and_jacobian,
-                                       rotation_exp)
-from startrack.calibrate.synthetic import paper_cameras, sigma_px_per_axis, simulate_matches
 
 DIST = [-0.1, 0.05, 2e-4, -1e-4]  # k1, k2, p1, p2: about 5 px of barrel distortion at the corners
 

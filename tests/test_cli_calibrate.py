@@ -23,6 +23,8 @@ def test_closed_loop_on_paper_test7(test7_folder, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "Pyramid identifies" in out and "wrote" in out
     report = json.loads(rep.read_text())
+    assert report["consistency"]["verdict"] in ("consistent", "excess scatter")
+    assert len(report["consistency"]["frames"]) == 6
     actual = Camera.read(test7_folder / "actual.cameramodel")
     got = Camera.read(cal)
     p = report["calibration"]["parameters"]
@@ -91,3 +93,67 @@ def test_calibrate_opencv4_distortion(tmp_path, capsys):
     k1 = cal["distortion"]["k1"]
     assert abs(k1["value"] - (-0.08)) <= 3 * k1["sigma"]
     assert cal["rms_after_px"] < 0.5 * cal["rms_before_px"]
+
+
+# ---- frames of two cameras (issue 11) ---------------------------------------------
+def _simulate_demo(tmp_path, name, frames, seed, delta_f_px=None):
+    """The demo scene (2 % focal error) or, with ``delta_f_px``, the same scene with another actual focal length."""
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "scenes" / "demo.toml").read_text()
+    assert "delta_f_fraction = 0.02" in text
+    if delta_f_px is not None:
+        text = text.replace("delta_f_fraction = 0.02", f"delta_f_px = {delta_f_px}")
+    scene = tmp_path / f"{name}.toml"
+    scene.write_text(text)
+    out = tmp_path / name
+    assert main(["simulate", str(scene), "-o", str(out), "--frames", str(frames), "--seed", str(seed), "--quiet"]) == 0
+    return out
+
+
+def test_frames_of_two_cameras_are_refused(tmp_path, capsys):
+    """f = 2860 px (demo) and f = 2805 px frames in one folder: no camera explains both; nothing is written."""
+    import shutil
+    a = _simulate_demo(tmp_path, "a", 3, 1)
+    b = _simulate_demo(tmp_path, "b", 2, 2, delta_f_px=1.1)
+    assert abs(Camera.read(a / "actual.cameramodel").focal_length_px - 2860.0) < 1
+    assert abs(Camera.read(b / "actual.cameramodel").focal_length_px - 2805.0) < 1
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    shutil.copy(a / "nominal.cameramodel", mixed)
+    for src, prefix in ((a, "a_"), (b, "b_")):
+        for f in src.glob("frame_*"):
+            shutil.copy(f, mixed / (prefix + f.name))
+    out = tmp_path / "cal" / "calibrated.cameramodel"
+    out.parent.mkdir()
+    capsys.readouterr()
+    assert main(["calibrate", str(mixed), "-o", str(out)]) == 1
+    captured = capsys.readouterr()
+    assert not out.exists()
+    report_path = out.with_name("report.json")  # the report is always written, by default beside the camera
+    assert f"report: {report_path}" in captured.out
+    report = json.loads(report_path.read_text())
+    cons = report["consistency"]
+    assert report["written"] is False and cons["verdict"] == "inconsistent"
+    second = sorted(p.name for p in mixed.glob("b_*.png"))
+    assert sorted(cons["disagreeing"]) == second
+    assert all(n in captured.err and n in captured.out for n in second)
+    assert "not consistent with one camera" in captured.err
+    assert cons["p_value"] < 1e-6 and cons["chi2"] > cons["dof"]
+    f = {fr["name"]: fr["f_px"] for fr in cons["frames"]}
+    for name, fit in f.items():  # each frame alone recovers its own camera
+        true = 2805.0 if name.startswith("b_") else 2860.0
+        assert abs(fit["value"] - true) < 1.5, (name, fit)
+        assert 0 < fit["sigma"] < 0.5
+
+
+def test_frames_of_one_camera_calibrate(tmp_path, capsys):
+    """The same demo scene alone: consistent, written, the report beside the camera says so."""
+    a = _simulate_demo(tmp_path, "a", 3, 1)
+    out = tmp_path / "c.cameramodel"
+    assert main(["calibrate", str(a), "-o", str(out)]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    cons = report["consistency"]
+    assert out.exists() and report["written"] is True
+    assert cons["verdict"] == "consistent" and cons["disagreeing"] == [] and cons["p_value"] > 1e-3
+    assert 0.5 < cons["residual_ratio"] < 1.5
+    assert "one camera: the 3 frames fitted alone agree" in capsys.readouterr().out

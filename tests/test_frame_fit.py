@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from startrack.calibrate import cramer_rao_bound, fit_frame
-from startrack.calibrate.synthetic import paper_cameras, simulate_matches
-from startrack.identify.chain import fit_pinhole_in_frame
 
 from startrack.attitude import attitude_error_deg
+from startrack.calibrate import cramer_rao_bound, fit_frame
+from startrack.calibrate.synthetic import paper_cameras, simulate_matches
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
+from startrack.identify.chain import fit_pinhole_in_frame
 
 SIGMA_PX = 0.1
 

@@ -1,4 +1,9 @@
-"""Calibrate a folder: identify every frame with the nominal camera, fit the camera, re-identify."""
+"""Calibrate a folder: identify every frame with the nominal camera, fit the camera, re-identify.
+
+The camera is written only when the joint estimate is determined *and* the frames are
+consistent with one camera (:mod:`startrack.calibrate.consistency`: per-frame fits that agree
+within their σ, joint residuals near the frames' own). The report is always written.
+"""
 from __future__ import annotations
 
 import sys
@@ -9,8 +14,8 @@ import numpy as np
 from startrack.app.solver import Solver, SolverConfig
 from startrack.camera import Camera
 
-
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".fits", ".fit", ".fts", ".jpg", ".jpeg")
+REPORT_NAME = "report.json"
 
 
 def list_images(folder) -> list[Path]:
@@ -19,9 +24,16 @@ def list_images(folder) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
 
 
+def default_report_path(output) -> Path:
+    """Where the report goes when no path is given: ``report.json`` beside the output camera."""
+    return Path(output).with_name(REPORT_NAME)
+
+
 def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
     s = sig or {}
-    pm = lambda k: f" ± {s[k]:.3g}" if s.get(k) else ""
+
+    def pm(k):
+        return f" ± {s[k]:.3g}" if s.get(k) else ""
     return (f"{label:<11} f = {cam.focal_length_px:10.3f}{pm('f')} px   cx = {cam.cx_px:8.3f}{pm('cx')}   "
             f"cy = {cam.cy_px:8.3f}{pm('cy')}" + (f"   dist = {np.round(cam.distortion, 6).tolist()}"
                                                   if cam.distortion.size else ""))
@@ -29,26 +41,70 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
 
 def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit_fxfy_separately: bool = False,
                      sigma_arcsec: float | None = None, mag_limit: float | None = None, max_stars: int = 30,
-                     report_path=None, viz=None, progress: bool = True) -> dict:
-    """Centroid and identify every image of ``folder``, calibrate, write ``output``, re-identify.
+                     report_path=None, viz=None, progress: bool = True, consistency_alpha: float = 1e-3,
+                     max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0) -> dict:
+    """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
-    Returns the report (also written as JSON to ``report_path`` when given). The
-    camera file is written only when the estimate is determined; ``report["written"]``
-    says whether it was. Unreadable images and frames where nothing is identified
-    are reported and skipped.
+    Parameters
+    ----------
+    folder, camera_path, output : path
+        Frames, nominal camera, calibrated camera to write.
+    model, fit_fxfy_separately : str, bool
+        Lens model and focal-length parameterisation of the joint fit.
+    sigma_arcsec, mag_limit, max_stars :
+        Identification settings (see :class:`startrack.app.solver.SolverConfig`).
+    report_path : path, optional
+        JSON report (default ``report.json`` beside ``output``); always written.
+    consistency_alpha, max_birge_ratio, max_residual_ratio : float
+        Thresholds of the one-camera test (:func:`startrack.calibrate.consistency.check_consistency`).
+
+    Returns
+    -------
+    dict
+        The report. ``report["written"]`` says whether the camera file was written and
+        ``report["not_written"]`` why not; ``report["consistency"]`` holds the one-camera test
+        (per-frame f ± σ, χ², p-value, the frames that disagree, verdict); ``report["report_path"]``
+        where the report went. Unreadable images and frames where nothing is identified are
+        reported and skipped.
     """
-    from tqdm import tqdm
-
     from startrack.app import viz as vizmod
-    from startrack.calibrate import CalibrationError, FrameMatches, calibrate_camera
-    from startrack.io_util import atomic_write_json, to_jsonable
     folder = Path(folder)
     v = viz or vizmod.disabled()
     images = list_images(folder)
     if not images:
         raise ValueError(f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
     nominal = Camera.read(camera_path)
+    report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, SolverConfig(sigma_arcsec=sigma_arcsec, mag_limit=mag_limit, max_stars=max_stars))
+    results, errors, matches = _identify_all(solver, images, v, progress)
+    report = {"folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
+              "unreadable": errors, "identified_before": _method_counts(results), "written": False,
+              "not_written": [], "output": str(output), "report_path": str(report_path)}
+    n_pyr_before = report["identified_before"]["pyramid"]
+    lines = [f"{folder}: {len(images)} images, {len(results)} read, {sum(r.ok for r in results)} identified "
+             f"({n_pyr_before} by Pyramid with the nominal camera)"]
+    cal = _calibrate(matches, nominal, model, fit_fxfy_separately, report, lines)
+    if cal is not None:
+        vizmod.log_calibration(v, cal, matches)
+        lines += _camera_lines(nominal, cal, folder, report)
+        cons = _consistency(matches, cal, (consistency_alpha, max_birge_ratio, max_residual_ratio), report, lines)
+        _write_if_sound(cal, cons, output, folder, len(matches), report, lines)
+        n_after = _reidentify(cal.camera, solver, results, max_stars, progress)
+        report["identified_after"] = {"frames": len(results), "pyramid": n_after}
+        lines.append(f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
+                     f"{n_after}/{len(results)} with the calibrated one")
+    report["summary_text"] = "\n".join(lines)
+    _write_report(report, report_path)
+    return report
+
+
+# ---- steps ----------------------------------------------------------------------
+def _identify_all(solver: Solver, images, v, progress: bool):
+    """Identify every image: the results, the unreadable images and the matches of the identified frames."""
+    from tqdm import tqdm
+
+    from startrack.app import viz as vizmod
+    from startrack.calibrate import FrameMatches
     results, errors, matches = [], [], []
     for i, path in enumerate(tqdm(images, desc="identify", unit="frame", disable=not progress, leave=False)):
         try:
@@ -64,37 +120,43 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
             px, r, hip = res.matched()
             matches.append(FrameMatches(name=path.name, px=px, r_icrs=r, R_init=res.identification.R_cam_icrs,
                                         hip=hip))
-    report = {"folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
-              "unreadable": errors, "identified_before": {}, "written": False, "output": str(output)}
-    n_pyr_before = sum(1 for r in results if r.ok and r.identification.method == "pyramid")
-    report["identified_before"] = {"frames": len(results), "any_method": sum(r.ok for r in results),
-                                   "pyramid": n_pyr_before,
-                                   "methods": {m: sum(1 for r in results if r.ok and r.identification.method == m)
-                                               for m in sorted({r.identification.method for r in results if r.ok})}}
-    lines = [f"{folder}: {len(images)} images, {len(results)} read, {sum(r.ok for r in results)} identified "
-             f"({n_pyr_before} by Pyramid with the nominal camera)"]
+    return results, errors, matches
+
+
+def _method_counts(results) -> dict:
+    ok = [r for r in results if r.ok]
+    methods = sorted({r.identification.method for r in ok})
+    return {"frames": len(results), "any_method": len(ok),
+            "pyramid": sum(1 for r in ok if r.identification.method == "pyramid"),
+            "methods": {m: sum(1 for r in ok if r.identification.method == m) for m in methods}}
+
+
+def _calibrate(matches, nominal: Camera, model: str, fit_fxfy_separately: bool, report: dict, lines: list):
+    """The joint fit, or None (with the reason in the report) when there is nothing to fit or it fails."""
+    from startrack.calibrate import CalibrationError, calibrate_camera
     if not matches:
         report["error"] = "no frame was identified: nothing to calibrate"
         report["calibration"] = {"reasons": [report["error"]]}
-        report["summary_text"] = "\n".join(lines + [report["error"]])
-        if report_path:
-            atomic_write_json(report_path, to_jsonable(report))
-        return report
+        report["not_written"].append(report["error"])
+        lines.append(report["error"])
+        return None
     try:
         cal = calibrate_camera(matches, nominal, model=model, fit_fxfy_separately=fit_fxfy_separately)
     except CalibrationError as exc:
         report["error"] = str(exc)
         report["calibration"] = {"reasons": [str(exc)]}
-        report["summary_text"] = "\n".join(lines + [f"calibration failed: {exc}"])
-        if report_path:
-            atomic_write_json(report_path, to_jsonable(report))
-        return report
+        report["not_written"].append(f"calibration failed: {exc}")
+        lines.append(f"calibration failed: {exc}")
+        return None
     report["calibration"] = cal.to_dict()
-    vizmod.log_calibration(v, cal, matches)
+    return cal
+
+
+def _camera_lines(nominal: Camera, cal, folder: Path, report: dict) -> list[str]:
+    """Nominal, calibrated (and, for a simulated folder, actual) camera lines; the error vs truth into the report."""
     cam = cal.camera
-    lines.append(_camera_line("nominal", nominal))
-    lines.append(_camera_line("calibrated", cam, cal.sigma if "f" in cal.sigma else
-                              {**cal.sigma, "f": cal.sigma_of("f")}))
+    lines = [_camera_line("nominal", nominal),
+             _camera_line("calibrated", cam, cal.sigma if "f" in cal.sigma else {**cal.sigma, "f": cal.sigma_of("f")})]
     actual_path = folder / "actual.cameramodel"
     if actual_path.is_file():
         actual = Camera.read(actual_path)
@@ -109,30 +171,73 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
             f"{k} {err[k]:+.3f} px ({err[k] / sig[k]:+.1f}σ)" if sig[k] else f"{k} {err[k]:+.3f} px" for k in err)
             + f", |Δf|/f = {abs(err['f_px']) / actual.focal_length_px:.2e}")
     lines.append(f"RMS reprojection error: {cal.rms_before_px:.3f} px before, {cal.rms_after_px:.3f} px after; "
-                 f"{cal.n_frames_used}/{len(matches)} frames and {cal.n_stars_used} stars used, "
+                 f"{cal.n_frames_used}/{len(cal.frames)} frames and {cal.n_stars_used} stars used, "
                  f"{cal.n_stars_rejected} stars rejected")
-    if cal.determined:
-        note = (f"startrack calibrate from {len(matches)} frames of {folder}: "
-                + ", ".join(f"{k} sigma {cal.sigma_of(k):.3g}" for k in ("f", "cx", "cy")))
-        cal.write_camera(output, note=note)
-        report["written"] = True
-        lines.append(f"wrote {output}")
+    return lines
+
+
+def _consistency(matches, cal, thresholds, report: dict, lines: list):
+    """The one-camera test on every identified frame, into the report and the summary."""
+    from startrack.calibrate.consistency import frames_consistency
+    alpha, max_birge, max_ratio = thresholds
+    cons = frames_consistency(matches, cal.camera, cal.sigma_residual, alpha=alpha, max_birge_ratio=max_birge,
+                              max_residual_ratio=max_ratio)
+    report["consistency"] = cons.to_dict()
+    n_tested = sum(e.tested for e in cons.frames)
+    if cons.verdict == "consistent":
+        p = f"p = {cons.p_value:.2g}, " if np.isfinite(cons.p_value) else ""
+        lines.append(f"one camera: the {n_tested} frames fitted alone agree ({p}residuals "
+                     f"{cons.residual_ratio:.2f}× the in-frame ones)")
+    elif cons.verdict == "excess scatter":
+        lines.append(f"one camera: yes, but {'; '.join(cons.notes)}")
+    elif cons.verdict == "not tested":
+        lines.append(f"one camera: not tested ({'; '.join(cons.reasons)})")
     else:
-        lines.append(f"not determined: {'; '.join(cal.reasons)}")
-    # re-identify with the calibrated camera: does Pyramid work again?
-    after = Solver(cam, SolverConfig(method="pyramid", sigma_arcsec=solver.sigma_arcsec, mag_limit=solver.mag_limit,
-                                     max_stars=max_stars))
+        lines.append("the frames are not consistent with one camera: " + "; ".join(cons.reasons))
+        if cons.disagreeing:
+            by_name = {e.name: e for e in cons.frames}
+            n_group = n_tested - len(cons.disagreeing)
+            lines.append(f"frames that disagree with the largest consistent group ({n_group} frames, f = "
+                         f"{cons.group_mean[0]:.2f} px): " + ", ".join(
+                             f"{n} (f = {by_name[n].value[0]:.2f} ± {by_name[n].sigma[0]:.2g} px)"
+                             for n in cons.disagreeing))
+    return cons
+
+
+def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict, lines: list) -> None:
+    """Write the camera when it is determined and the frames are consistent; else say why not."""
+    if not cal.determined:
+        report["not_written"].append(f"not determined: {'; '.join(cal.reasons)}")
+    if not cons.consistent:
+        msg = "the frames are not consistent with one camera"
+        if cons.disagreeing:
+            msg += f" (frames that disagree: {', '.join(cons.disagreeing)})"
+        report["not_written"].append(msg)
+    if report["not_written"]:
+        lines.append(f"not written: {'; '.join(report['not_written'])}")
+        return
+    note = (f"startrack calibrate from {n_frames} frames of {folder}: "
+            + ", ".join(f"{k} sigma {cal.sigma_of(k):.3g}" for k in ("f", "cx", "cy")))
+    cal.write_camera(output, note=note)
+    report["written"] = True
+    lines.append(f"wrote {output}")
+
+
+def _reidentify(camera: Camera, solver: Solver, results, max_stars: int, progress: bool) -> int:
+    """Frames that Pyramid identifies with ``camera`` (does the nominal algorithm work again?)."""
+    from tqdm import tqdm
+    after = Solver(camera, SolverConfig(method="pyramid", sigma_arcsec=solver.sigma_arcsec,
+                                        mag_limit=solver.mag_limit, max_stars=max_stars))
     n_after = 0
     for res in tqdm(results, desc="re-identify", unit="frame", disable=not progress, leave=False):
-        r2 = after.identify_centroids(res.x_px, res.y_px, res.flux, name=res.name)
-        n_after += int(r2.ok)
-    report["identified_after"] = {"frames": len(results), "pyramid": n_after}
-    lines.append(f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
-                 f"{n_after}/{len(results)} with the calibrated one")
-    report["summary_text"] = "\n".join(lines)
-    if report_path:
-        atomic_write_json(report_path, to_jsonable(report))
-    return report
+        n_after += int(after.identify_centroids(res.x_px, res.y_px, res.flux, name=res.name).ok)
+    return n_after
 
 
-__all__ = ["calibrate_folder", "list_images", "IMAGE_SUFFIXES"]
+def _write_report(report: dict, path: Path) -> None:
+    from startrack.io_util import atomic_write_json, to_jsonable
+    report["summary_text"] += f"\nreport: {path}"
+    atomic_write_json(path, to_jsonable(report))
+
+
+__all__ = ["calibrate_folder", "list_images", "default_report_path", "IMAGE_SUFFIXES", "REPORT_NAME"]

@@ -11,7 +11,10 @@ def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="recover f, cx, cy (and distortion) from star images",
                        description="Centroid and identify every image of DIR with the nominal camera (Pyramid, "
                                    "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
-                                   "write the calibrated mrcal .cameramodel, then re-identify with it.")
+                                   "write the calibrated mrcal .cameramodel, then re-identify with it. "
+                                   "No camera is written (exit 1) when the estimate is not determined or the frames "
+                                   "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
+                                   "or joint residuals far above the frames' own).")
     p.add_argument("folder", metavar="DIR", help="folder of PNG/TIFF/FITS frames (a simulate output works as is)")
     p.add_argument("--camera", metavar="NOMINAL.cameramodel",
                    help="nominal camera (default: DIR/nominal.cameramodel)")
@@ -20,7 +23,9 @@ def add_parser(sub) -> None:
     p.add_argument("--model", choices=["pinhole", "opencv4", "opencv5"], default="pinhole",
                    help="lens model to fit (default pinhole)")
     p.add_argument("--fxfy", action="store_true", help="fit fx and fy separately (default: one f)")
-    p.add_argument("--report", metavar="report.json", help="write the full report as JSON")
+    p.add_argument("--report", metavar="report.json",
+                   help="full report as JSON (default: report.json beside the calibrated camera); always written, "
+                        "with the one-camera consistency test of the frames")
     p.add_argument("--sigma-arcsec", type=float, help="1σ direction error for identification")
     p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit for identification")
     p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used per frame (default 30)")
@@ -29,7 +34,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from startrack.app import viz
     from startrack.app.calibrate_folder import calibrate_folder
     folder = Path(args.folder)
     if not folder.is_dir():
@@ -47,7 +51,6 @@ def run(args) -> int:
         v.close()
     print(report["summary_text"])
     if not report["written"]:
-        print(f"startrack calibrate: not written: {report['calibration'].get('reasons') or report.get('error')}",
-              file=sys.stderr)
+        print(f"startrack calibrate: {out} not written: {'; '.join(report['not_written'])}", file=sys.stderr)
         return 1
     return 0

@@ -78,7 +78,7 @@ def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool =
         res, J[:2 * m] = _linearise(layout, base, p, R, q, r, sig)
         if fit_principal_point:
             res = np.concatenate([res, (p[1:3] - p0[1:3]) / prior])
-        step = -np.linalg.lstsq(J, res, rcond=None)[0]
+        step = _gauss_newton_step(J, res)
         p = p + step[:P]
         R = _rotation_exp(step[P:]) @ R
         if np.max(np.abs(step[:P])) < 1e-6 and np.linalg.norm(step[P:]) < 1e-10:
@@ -127,6 +127,21 @@ def _linearise(layout: IntrinsicsLayout, base, p, R, q, r, sigma_px):
     minus_skew_v[:, 1, 0], minus_skew_v[:, 2, 0], minus_skew_v[:, 2, 1] = -v[:, 2], v[:, 1], -v[:, 0]
     J_rot = (dq_dv @ minus_skew_v) * w[:, None, None]
     return res, np.concatenate([J_intr, J_rot], axis=2).reshape(2 * m, -1)
+
+
+def _gauss_newton_step(J, res) -> np.ndarray:
+    """The least-squares step ``-argmin |J δ + res|`` through column-scaled normal equations.
+
+    Scaling every column to unit norm keeps the normal matrix well conditioned (f in px and the
+    rotation in rad differ by ~10⁴); a fraction of lstsq's cost for these few columns.
+    """
+    scale = np.sqrt(np.einsum("ij,ij->j", J, J))
+    scale[scale == 0] = 1.0
+    Js = J / scale
+    try:
+        return -np.linalg.solve(Js.T @ Js, Js.T @ res) / scale
+    except np.linalg.LinAlgError:
+        return -np.linalg.lstsq(J, res, rcond=None)[0]
 
 
 def _rotation_exp(omega) -> np.ndarray:

@@ -246,8 +246,8 @@ def check_consistency(estimates: list[FrameEstimate], sigma_residual_joint_px: f
                            f"{max_residual_ratio:g} for one camera)")
     disagreeing, group_mean = [], np.full(3, np.nan)
     if reasons and len(tested) >= 2:
-        group, group_mean = _consistent_group(tested, alpha)
-        disagreeing = [e.name for e in tested if e.name not in group]
+        member, group_mean = _consistent_group(tested, alpha)
+        disagreeing = [e.name for e, m in zip(tested, member) if not m]
     if reasons:
         verdict = "inconsistent"
     elif len(tested) < 2 and not np.isfinite(ratio):
@@ -314,7 +314,7 @@ def _pair_distance(a: FrameEstimate, b: FrameEstimate) -> tuple[float, int]:
 
 
 def _consistent_group(tested: list[FrameEstimate], alpha: float, max_passes: int = 10):
-    """Names of the largest group of frames consistent with one camera (see the module docstring), its mean."""
+    """Membership (n,) bool of the largest group of frames consistent with one camera (module docstring), its mean."""
     n = len(tested)
     agree = np.eye(n, dtype=bool)
     dist = np.zeros((n, n))
@@ -335,7 +335,7 @@ def _consistent_group(tested: list[FrameEstimate], alpha: float, max_passes: int
         if np.array_equal(new, member):
             break
         member = new
-    return {e.name for e, m in zip(tested, member) if m}, mean
+    return member, mean
 
 
 def _fits_mean(e: FrameEstimate, mean, cov_mean, alpha: float) -> bool:

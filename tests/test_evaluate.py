@@ -75,6 +75,8 @@ def test_cli_bad_input_exit_code(tmp_path, capsys):
     assert "--tests" in capsys.readouterr().err
     assert cli_main(["evaluate", str(PAPER_DIR), "--runs", "1", "--algorithms", "pyramid,foo", "-o", out]) == 2
     assert "foo" in capsys.readouterr().err
+    assert cli_main(["evaluate", str(PAPER_DIR), "--runs", "1", "--false-fields", "-1", "-o", out]) == 2
+    assert "--false-fields" in capsys.readouterr().err
     assert not Path(out).exists()
 
 

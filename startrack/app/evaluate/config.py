@@ -124,6 +124,9 @@ class EvalConfig:
     def _check_false_fields(self) -> None:
         if not isinstance(self.false_fields, int) or self.false_fields < 0:
             raise ValueError(f"false_fields must be an integer >= 0, got {self.false_fields!r}")
+        if self.false_fields and self.runs > FALSE_FIELD_OFFSET:
+            raise ValueError(f"with false_fields, runs must be <= {FALSE_FIELD_OFFSET} (the fields' seeds start "
+                             f"there), got {self.runs}")
         lo, hi = (tuple(self.false_field_stars) + (None, None))[:2]
         if len(self.false_field_stars) != 2 or not (isinstance(lo, int) and isinstance(hi, int) and 3 <= lo <= hi):
             raise ValueError(f"false_field_stars must be two integers 3 <= lo <= hi, got {self.false_field_stars!r}")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from startrack.app.evaluate.config import ALGORITHM_LABELS, LEVEL_LABELS, LEVELS
+from startrack.app.evaluate.config import ALGORITHM_LABELS, FALSE_FIELD_OFFSET, LEVEL_LABELS, LEVELS
 from startrack.app.evaluate.stats import algorithm_label, algorithm_rank, timed_out
 from startrack.app.peers import HIP_MATCH_ARCSEC, PEER_LABELS, TETRA3RS_DB_OPTIONS
 
@@ -305,13 +305,14 @@ def _false_matches(result) -> list[str]:
     if not cfg.false_fields or not rows:
         return []
     lo, hi = cfg.false_field_stars
-    dense = (f"; a share of {100 * cfg.false_dense_share:g} % of the fields is dense, with U[{hi + 1}, "
+    dense = (f"; {100 * cfg.false_dense_share:g} % of the fields (drawn per field) are dense, with U[{hi + 1}, "
              f"{cfg.false_dense_max_stars}] points" if cfg.false_dense_share > 0 else "")
     L = ["## False matches on random fields", "",
          f"{cfg.false_fields} random fields per test: U[{lo}, {hi}] points uniform over the nominal camera's "
          f"{_per_test(result.tests, _size)} imager{dense}, read through the nominal camera as unit vectors "
-         "(seeded by `numpy.random.default_rng([seed, test, 1000000 + field])`) and given to each algorithm "
-         "as a run's vectors; auto always runs, being what `startrack identify` uses. No star pattern explains "
+         f"(seeded by `numpy.random.default_rng([seed, test, {FALSE_FIELD_OFFSET} + field])`) and given whole, "
+         "in the drawn order, to each algorithm's identification of the vector level; auto always runs, being what "
+         "`startrack identify` uses. No star pattern explains "
          "such a field, so every identified field is a false identification. upper 95 % = one-sided "
          "Clopper-Pearson bound of the rate; max P(false) = the largest false-match probability the "
          "identification reported for an identified field (— when none reported one).", "",
@@ -363,7 +364,7 @@ def false_match_block(result, with_records: bool = True) -> dict:
     cfg = result.config
     block = {"fields_per_test": cfg.false_fields, "stars": list(cfg.false_field_stars),
              "dense_share": cfg.false_dense_share, "dense_max_stars": cfg.false_dense_max_stars,
-             "seed": "numpy.random.default_rng([seed, test, 1000000 + field])",
+             "seed": f"numpy.random.default_rng([seed, test, {FALSE_FIELD_OFFSET} + field])",
              "summary": getattr(result, "false_summary", [])}
     if with_records:
         block["records"] = getattr(result, "false_records", [])

@@ -126,12 +126,16 @@ def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_poi
 
 
 def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera, catalog_vectors_of,
-                           pyramid_db, sigma_arcsec: float, pyramid_kwargs: dict | None = None) -> Identification:
+                           pyramid_db, sigma_arcsec: float, fit_camera: Callable,
+                           pyramid_kwargs: dict | None = None) -> Identification:
     """The "beyond the paper" step: in-frame camera fit, then Pyramid with the corrected camera.
 
-    ``catalog_vectors_of(hip_array) -> (M, 3)`` maps HIP numbers to ICRS vectors.
-    Returns a new Identification (``method`` gets a ``+refit`` suffix) or ``ident``
-    unchanged when the fit or the second pass does not hold.
+    ``catalog_vectors_of(hip_array) -> (M, 3)`` maps HIP numbers to ICRS vectors;
+    ``fit_camera(px, r_icrs, R_init, camera, *, fit_principal_point, sigma_px) ->
+    (camera, R, rms_px)`` is the camera fitter (the application layer passes
+    :func:`startrack.calibrate.fit_frame`: one fitter for in-frame and multi-frame
+    fits, docs/architecture.md). Returns a new Identification (``method`` gets a
+    ``+refit`` suffix) or ``ident`` unchanged when the fit or the second pass does not hold.
     """
     from startrack.identify.pyramid import identify_pyramid
     t0 = time.perf_counter()
@@ -143,8 +147,8 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     r = catalog_vectors_of(ident.hip[sel])
     fit_pp = sel.size >= 8
     sigma_px = sigma_arcsec * ARCSEC * camera.focal_length_px
-    cam2, R2, rms_px = fit_pinhole_in_frame(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp,
-                                            sigma_px=max(sigma_px, 1e-3))
+    cam2, _, rms_px = fit_camera(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp,
+                                 sigma_px=max(sigma_px, 1e-3))
     if not np.isfinite(rms_px) or rms_px > 4 * max(sigma_px, 1e-3):
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
@@ -179,7 +183,8 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
 def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog_vectors_of: Callable,
                    pyramid_db, nd_db, sigma_arcsec: float, improved: bool = True,
                    focal_uncertainty: float = 0.03, oa_uncertainty_px: float | None = None,
-                   verify_catalog=None, pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None) -> Identification:
+                   verify_catalog=None, pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None,
+                   camera_fitter: Callable | None = None) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
     ``pyramid_db`` and ``nd_db`` may be databases or zero-argument callables that
@@ -188,7 +193,8 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     triangles); with ``improved=True`` it is :func:`~startrack.identify.robust.identify_ndsia_robust`
     (per-triangle tolerances from σ, ``focal_uncertainty`` (fraction) and
     ``oa_uncertainty_px``, hypotheses verified on the frame against
-    ``verify_catalog``, default the triangle database's stars), followed by the
+    ``verify_catalog``, default the triangle database's stars), followed, when a
+    ``camera_fitter`` is given (see :func:`refine_with_camera_fit`), by the
     in-frame camera fit and a second Pyramid pass. The result's ``method`` names
     what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
     ``info["chain"]`` lists what was tried, with reasons.
@@ -219,9 +225,9 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
         res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
     tried.append((res.method, res.status, res.reason))
     n_hyp += hypotheses_of(res)
-    if res.ok and improved:
+    if res.ok and improved and camera_fitter is not None:
         res = refine_with_camera_fit(v, res, camera=camera, catalog_vectors_of=catalog_vectors_of,
-                                     pyramid_db=pyramid_db, sigma_arcsec=sigma_arcsec,
+                                     pyramid_db=pyramid_db, sigma_arcsec=sigma_arcsec, fit_camera=camera_fitter,
                                      pyramid_kwargs=pyramid_kwargs)
         n_hyp += int(res.info.get("second_pass_hypotheses", 0))
     res.info["chain"] = tried

@@ -266,6 +266,7 @@ class Solver:
         Identification (hip aligned with ``x``) and the milliseconds spent after
         the chain (extension, audit, test).
         """
+        from startrack.calibrate import fit_frame
         from startrack.identify.chain import identify_chain
         from startrack.identify.result import FAILED
         m = method or self.config.method
@@ -281,7 +282,8 @@ class Solver:
                                  focal_uncertainty=self.config.focal_uncertainty,
                                  oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog,
                                  ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
-                                               if self.config.improved else None))
+                                               if self.config.improved else None),
+                                 camera_fitter=fit_frame)
             res.info["sigma_arcsec"] = sigma
             n_trials += int(res.info.get("hypotheses_total", 0))
             if x.size > res.hip.size:  # centroids beyond max_stars start unidentified

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
-from startrack.geometry import RAD_PER_ARCSEC, angle_between_rad
+from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.result import IDENTIFIED, Identification
@@ -124,17 +124,21 @@ class _Verifier:
     def screen(self, obs3, rows3) -> np.ndarray:
         """Vectorised pre-check of H hypotheses (H, 3) obs -> (H, 3) database rows.
 
-        Per hypothesis: the scale from the sides, the attitude from the three stars
-        (batched SVD), every observation rotated into ICRS, and the count of those
-        that land within the loose tolerance of a catalogue star. Returns (H,) counts.
+        Per hypothesis: the scale from the sides (hypotheses outside the stated focal
+        uncertainty count 0), the attitude from the three stars (batched SVD), every
+        observation rotated into ICRS, and the count of those that land within the
+        loose tolerance of a catalogue star. Returns (H,) counts.
         """
+        counts = np.zeros(len(obs3), np.int64)
         t3 = self.t_obs[obs3]  # (H, 3, 2)
-        v3 = _from_tangent(t3)
         r3 = self.r_db[rows3]  # (H, 3, 3)
         ang_c = _sides(r3)
-        scale = _sides(v3).sum(axis=1) / ang_c.sum(axis=1)
+        scale = _sides(_from_tangent(t3)).sum(axis=1) / ang_c.sum(axis=1)
         mean_side = np.maximum(ang_c.mean(axis=1), 1e-6)
-        ok = np.abs(scale - 1) <= self.focal_fraction + 3 * self.sigma * np.sqrt(2) / mean_side
+        ok = np.flatnonzero(np.abs(scale - 1) <= self.focal_fraction + 3 * self.sigma * np.sqrt(2) / mean_side)
+        if ok.size == 0:
+            return counts
+        t3, r3, scale, mean_side = t3[ok], r3[ok], scale[ok], mean_side[ok]
         b3 = _from_tangent(t3 / scale[:, None, None])
         B = np.einsum("hki,hkj->hij", b3, r3)
         U, _, Vt = np.linalg.svd(B)
@@ -146,9 +150,7 @@ class _Verifier:
         far = np.linalg.norm(self.t_obs[None] - t3.mean(axis=1)[:, None, :], axis=2)  # (H, N)
         tol = self.n_sigma * self.sigma * (1.0 + 2.0 * far / mean_side[:, None]) + self.oa * 0.05
         dist, _ = self.cat_tree.query(w.reshape(-1, 3), k=1, distance_upper_bound=float(tol.max()) * 1.001)
-        hit = dist.reshape(w.shape[:2]) <= tol
-        counts = hit.sum(axis=1)
-        counts[~ok] = 0
+        counts[ok] = (dist.reshape(w.shape[:2]) <= tol).sum(axis=1)
         return counts
 
     def verify(self, obs3, rows3):
@@ -156,8 +158,8 @@ class _Verifier:
         t3 = self.t_obs[obs3]
         v3 = _from_tangent(t3)
         r3 = self.r_db[rows3]
-        ang_o = angle_between_rad(v3[[0, 0, 1]], v3[[1, 2, 2]])
-        ang_c = angle_between_rad(r3[[0, 0, 1]], r3[[1, 2, 2]])
+        ang_o = _sides(v3[None])[0]
+        ang_c = _sides(r3[None])[0]
         scale = float(np.sum(ang_o) / np.sum(ang_c))  # ≈ f_true / f_nominal
         margin = 3 * self.sigma * np.sqrt(2) / max(float(np.mean(ang_c)), 1e-6)
         if abs(scale - 1) > self.focal_fraction + margin:
@@ -183,9 +185,34 @@ class _Verifier:
         return obs, rows, R, scale
 
 
+# vertex pairs of the three sides of a triangle (M, 3, 3): 0-1, 0-2, 1-2
+_SIDE_I = np.array([0, 0, 1])
+_SIDE_J = np.array([1, 2, 2])
+# vertex orders tried for a kernel triangle (rows: identity, swap of the two smallest angles, of the two largest)
+_PERMS = np.array([[0, 1, 2], [1, 0, 2], [0, 2, 1]])
+
+
 def _sides(b):
-    """Interstellar angles (M, 3) of triangles (M, 3, 3): sides 0-1, 0-2, 1-2."""
-    return angle_between_rad(b[:, [0, 0, 1]], b[:, [1, 2, 2]])
+    """Interstellar angles (M, 3) rad of triangles ``b`` (M, 3, 3) of unit vectors: sides 0-1, 0-2, 1-2.
+
+    ``atan2(|a × b|, a · b)`` written by components (the same values as
+    :func:`startrack.geometry.angle_between_rad`, without its per-call overhead).
+    """
+    x, y, z = b[..., 0], b[..., 1], b[..., 2]  # (M, 3) each
+    ax, ay, az = x[:, _SIDE_I], y[:, _SIDE_I], z[:, _SIDE_I]
+    bx, by, bz = x[:, _SIDE_J], y[:, _SIDE_J], z[:, _SIDE_J]
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), ax * bx + ay * by + az * bz)
+
+
+def _right_handed(b):
+    """(M,) bool: triple product ``b0 · (b1 × b2) > 0`` of triangles ``b`` (M, 3, 3)."""
+    p, q, r = b[:, 0], b[:, 1], b[:, 2]
+    return (p[:, 0] * (q[:, 1] * r[:, 2] - q[:, 2] * r[:, 1])
+            + p[:, 1] * (q[:, 2] * r[:, 0] - q[:, 0] * r[:, 2])
+            + p[:, 2] * (q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0])) > 0
 
 
 def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
@@ -199,6 +226,162 @@ def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
             break
         scale = float(np.sum(t_obs * tc) / denom)
     return scale, R
+
+
+class _Kernels:
+    """Kernel triangles in the order they are tried (see :func:`_kernel_triangles`)."""
+
+    def __init__(self, rank, triple_obs, a_sorted, eps):
+        self.rank = rank  # (K,) rows of the arrays below, most discriminating first
+        self.triple_obs = triple_obs  # (M, 3) observation indices, ordered by ascending dihedral angle
+        self.a_sorted = a_sorted  # (M, 3) sorted dihedral angles, rad
+        self.eps = eps  # (M,) tolerance, rad
+
+
+def _kernel_triangles(v, db, eps_fn, max_stars: int, max_window: int, max_triangles: int | None) -> _Kernels:
+    """Every kernel triangle of the brightest ``max_stars`` observations ``v`` (N, 3), ranked.
+
+    Each triangle's sorted dihedral angles and tolerance at once; then the most
+    discriminating first: the smallest per-dimension window of the n-dimensional
+    k-vector (an O(1) upper bound of the candidates), so wide, well-measured
+    triangles lead and tiny ones, which match thousands of database triangles,
+    come last or not at all (windows above ``max_window`` rows are dropped).
+    """
+    triples = pattern_shifting_array(min(v.shape[0], max_stars))
+    b_all = v[triples]
+    ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
+    order_all = np.argsort(ang_all, axis=1)
+    a_all = np.take_along_axis(ang_all, order_all, axis=1)
+    eps_all = eps_fn(b_all, ang_all)
+    window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
+    rank = np.argsort(window, kind="stable")
+    rank = rank[window[rank] <= max_window]
+    if max_triangles is not None:
+        rank = rank[:max_triangles]
+    return _Kernels(rank, np.take_along_axis(triples, order_all, axis=1), a_all, eps_all)
+
+
+def _batch_bounds(n: int, batch: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` of the kernel-triangle batches: 4, 8, 16, ... up to ``batch`` per step.
+
+    The first few kernel triangles usually succeed, so they are searched alone first.
+    """
+    starts = [0]
+    size = 4
+    while starts[-1] < n:
+        starts.append(starts[-1] + size)
+        size = min(2 * size, batch)
+    return list(zip(starts[:-1], starts[1:]))
+
+
+class _PreCheck:
+    """Database candidates of a batch of kernel triangles and their vectorised pre-checks.
+
+    Parameters
+    ----------
+    db : TriangleDatabase
+    v : (N, 3)
+        Observed unit vectors (nominal camera frame).
+    side_sigma_rad : float
+        Tolerance of an interstellar angle (``n_sigma · σ · √2``, rad).
+    focal_fraction : float
+        Stated focal-length uncertainty (fraction).
+    max_candidates : int
+        Kernel triangles with more database matches than this are skipped.
+    """
+
+    def __init__(self, db, v, side_sigma_rad: float, focal_fraction: float, max_candidates: int):
+        self.db = db
+        self.v = v
+        self.side_tol = side_sigma_rad
+        self.ff = focal_fraction
+        self.max_candidates = max_candidates
+
+    def candidates(self, a_sorted, eps):
+        """``(q, rows)``: database triangles within each kernel triangle's box and the L2 condition of Eq. 1.
+
+        ``q`` (C,) is the kernel triangle (row of ``a_sorted``) of each candidate, ascending.
+        """
+        offsets, rows = self.db.ndkv.query_many(a_sorted - eps[:, None], a_sorted + eps[:, None])
+        sizes = np.diff(offsets)
+        q = np.repeat(np.arange(len(a_sorted)), sizes)
+        keep = (sizes <= self.max_candidates)[q]
+        q, rows = q[keep], rows[keep]
+        d = np.linalg.norm(self.db.angles_rad[rows] - a_sorted[q], axis=1)
+        keep = d < eps[q] * np.sqrt(3)
+        return q[keep], rows[keep]
+
+    def hypotheses(self, triple_obs, a_sorted, eps):
+        """Hypotheses ``(q (H,), obs3 (H, 3), rows (H,))`` of a batch of kernel triangles.
+
+        Per kernel triangle ``q``: the vertex orders (both where two sorted angles are
+        within 2 ε), then per order its candidates that pass the handedness check and
+        one common focal scale of the three sides. Ordered by kernel triangle, then
+        vertex order, then candidate, as the per-triangle loop they replace.
+        """
+        q, rows = self.candidates(a_sorted, eps)
+        gaps = np.diff(a_sorted, axis=1)
+        use = np.column_stack([np.ones(len(eps), bool), gaps[:, 0] < 2 * eps, gaps[:, 1] < 2 * eps])  # (B, 3)
+        obs_p = triple_obs[:, _PERMS]  # (B, 3 orders, 3)
+        b_obs = self.v[obs_p.reshape(-1, 3)]
+        hand_obs = _right_handed(b_obs).reshape(-1, 3)
+        sides_obs = _sides(b_obs).reshape(-1, 3, 3)
+        rr = self.db.catalog.vectors_icrs[self.db.stars[rows]]  # (C, 3, 3)
+        hand_cat = _right_handed(rr)
+        cat_sides = _sides(rr)
+        tol_r = self.side_tol / np.maximum(cat_sides, 1e-9)
+        cat_sides = np.maximum(cat_sides, 1e-12)
+        max_tol = np.max(tol_r, axis=1)
+        out_q, out_k, out_c = [], [], []
+        for k in range(3):
+            c = np.flatnonzero(use[q, k])
+            qc = q[c]
+            ratio = sides_obs[qc, k] / cat_sides[c]
+            keep = (hand_cat[c] == hand_obs[qc, k]) \
+                & np.all(np.abs(ratio - 1) <= self.ff + tol_r[c], axis=1) \
+                & (np.ptp(ratio, axis=1) <= 2 * max_tol[c] + 0.1 * self.ff)
+            out_q.append(qc[keep])
+            out_k.append(np.full(int(np.count_nonzero(keep)), k))
+            out_c.append(c[keep])
+        h_q, h_k, h_c = np.concatenate(out_q), np.concatenate(out_k), np.concatenate(out_c)
+        order = np.lexsort((h_c, h_k, h_q))
+        h_q, h_k, h_c = h_q[order], h_k[order], h_c[order]
+        return h_q, obs_p[h_q, h_k], rows[h_c]
+
+
+def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):
+    """First hypothesis that verifies: kernel triangles in order, each one's by descending screen count.
+
+    Returns ``(h, verify output)`` (``h`` the hypothesis) or None.
+    """
+    if h_q.size == 0:
+        return None
+    bounds = np.flatnonzero(np.diff(h_q)) + 1
+    starts = np.concatenate([[0], bounds])
+    stops = np.concatenate([bounds, [h_q.size]])
+    best = np.maximum.reduceat(counts, starts)
+    for s, e in zip(starts[best >= min_matches], stops[best >= min_matches]):
+        for h in s + np.argsort(-counts[s:e], kind="stable"):
+            if counts[h] < min_matches:
+                break
+            out = ver.verify(h_obs[h], h_stars[h])
+            if out is not None:
+                return int(h), out
+    return None
+
+
+def _identified(out, kernel, n: int, t_obs, vcat, tried: int, hyps: int, t_start: float):
+    """The :class:`Identification` of a verified hypothesis ``out = (obs, rows, R, scale)`` of ``kernel`` (3,)."""
+    obs, crow, R, scale = out
+    hip = np.full(n, -1, dtype=np.int64)
+    hip[obs] = vcat.hip[crow]
+    vv = _from_tangent(t_obs[obs] / scale)
+    res = angular_residuals_arcsec(R, vv, vcat.vectors_icrs[crow])
+    dt = (time.perf_counter() - t_start) * 1e3
+    return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
+                          residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), timings_ms={"total": dt},
+                          info={"focal_scale": scale, "kernel": kernel.tolist(), "triangles_tried": tried,
+                                "hypotheses": hyps})
 
 
 def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_fraction: float = 0.03,
@@ -259,99 +442,27 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
         return Identification.failed("ndsia-robust", n, "observations behind the camera")
     t_obs = _tangent(v)
     sig = sigma_arcsec * RAD_PER_ARCSEC
-    eps_fn = propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma)
     vcat = db.catalog if verify_catalog is None else verify_catalog
     ver = _Verifier(db, vcat, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction,
                     oa_offset_rad, n_sigma)
-    triples = pattern_shifting_array(min(n, max_stars))
-    # every kernel triangle's angles and tolerance at once; then the most discriminating
-    # first: the smallest per-dimension window of the n-dimensional k-vector (an O(1)
-    # upper bound of the candidates), so wide, well-measured triangles lead and tiny
-    # ones, which match thousands of database triangles, come last or not at all
-    b_all = v[triples]
-    ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
-    order_all = np.argsort(ang_all, axis=1)
-    a_all = np.take_along_axis(ang_all, order_all, axis=1)
-    eps_all = eps_fn(b_all, ang_all)
-    window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
-    rank = np.argsort(window, kind="stable")
-    rank = rank[window[rank] <= max_window]
-    if max_triangles is not None:
-        rank = rank[:max_triangles]
+    kern = _kernel_triangles(v, db, propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma),
+                             max_stars, max_window, max_triangles)
+    checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
     tried = hyps = 0
-    # growing batches: the first few kernel triangles usually succeed, so search them alone first
-    starts = [0]
-    size = 4
-    while starts[-1] < len(rank):
-        starts.append(starts[-1] + size)
-        size = min(2 * size, batch)
-    for s, e in zip(starts[:-1], starts[1:]):
+    for s, e in _batch_bounds(len(kern.rank), batch):
         if time_budget_ms is not None and (time.perf_counter() - t_start) * 1e3 > time_budget_ms:
             break
-        sel = rank[s:e]
-        tri = triples[sel]
-        a_sorted, eps = a_all[sel], eps_all[sel]
-        offsets, rows = db.ndkv.query_many(a_sorted - eps[:, None], a_sorted + eps[:, None])
-        triple_obs = np.take_along_axis(tri, order_all[sel], axis=1)
-        for q in range(len(tri)):
-            tried += 1
-            cand = rows[offsets[q]:offsets[q + 1]]
-            if cand.size == 0 or cand.size > max_candidates:
-                continue
-            # the L2 condition of Eq. 1, with this triangle's tolerance
-            d = np.linalg.norm(db.angles_rad[cand] - a_sorted[q], axis=1)
-            cand = cand[d < eps[q] * np.sqrt(3)]
-            perms = [np.array([0, 1, 2])]
-            gaps = np.diff(a_sorted[q])
-            if gaps[0] < 2 * eps[q]:
-                perms.append(np.array([1, 0, 2]))
-            if gaps[1] < 2 * eps[q]:
-                perms.append(np.array([0, 2, 1]))
-            # vectorised pre-checks of every candidate: handedness and one common scale
-            rr_all = db.catalog.vectors_icrs[db.stars[cand]]  # (C, 3, 3)
-            det_cat = np.linalg.det(rr_all) > 0
-            cat_sides = _sides(rr_all)
-            hyp_rows, hyp_perm = [], []
-            for pi, p in enumerate(perms):
-                obs3 = triple_obs[q][p]
-                if not np.any(det_cat == (np.linalg.det(v[obs3]) > 0)):
-                    continue
-                obs_sides = _sides(v[obs3][None])[0]
-                ratio = obs_sides / np.maximum(cat_sides, 1e-12)
-                tol_r = n_sigma * sig * np.sqrt(2) / np.maximum(cat_sides, 1e-9)
-                keep = (det_cat == (np.linalg.det(v[obs3]) > 0)) \
-                    & np.all(np.abs(ratio - 1) <= focal_fraction + tol_r, axis=1) \
-                    & (np.ptp(ratio, axis=1) <= 2 * np.max(tol_r, axis=1) + 0.1 * focal_fraction)
-                hyp_rows.append(cand[keep])
-                hyp_perm.append(np.full(int(keep.sum()), pi))
-            if not hyp_rows:
-                continue
-            h_rows = np.concatenate(hyp_rows)
-            h_perm = np.concatenate(hyp_perm)
-            if h_rows.size == 0:
-                continue
-            h_obs = np.stack([triple_obs[q][perms[pi]] for pi in h_perm]) if h_perm.size else np.zeros((0, 3), int)
-            counts = ver.screen(h_obs, db.stars[h_rows])
-            hyps += int(h_rows.size)
-            for h in np.argsort(-counts, kind="stable"):
-                if counts[h] < min_matches:
-                    break
-                stars = db.stars[h_rows[h]]
-                obs3 = h_obs[h]
-                out = ver.verify(obs3, stars)
-                if out is None:
-                    continue
-                obs, crow, R, scale = out
-                hip = np.full(n, -1, dtype=np.int64)
-                hip[obs] = vcat.hip[crow]
-                vv = _from_tangent(t_obs[obs] / scale)
-                res = angular_residuals_arcsec(R, vv, vcat.vectors_icrs[crow])
-                dt = (time.perf_counter() - t_start) * 1e3
-                return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
-                                      residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))),
-                                      timings_ms={"total": dt},
-                                      info={"focal_scale": scale, "kernel": obs3.tolist(),
-                                            "triangles_tried": tried, "hypotheses": hyps})
+        sel = kern.rank[s:e]
+        h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+        counts = ver.screen(h_obs, db.stars[h_rows])
+        found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)
+        if found is not None:
+            h, out = found
+            q = h_q[h]
+            return _identified(out, h_obs[h], n, t_obs, vcat, tried + int(q) + 1,
+                               hyps + int(np.count_nonzero(h_q <= q)), t_start)
+        tried += len(sel)
+        hyps += int(h_q.size)
     dt = (time.perf_counter() - t_start) * 1e3
     return Identification.failed("ndsia-robust", n, f"no verified hypothesis in {tried} kernel triangles "
                                  f"({hyps} hypotheses)", timings_ms={"total": dt},

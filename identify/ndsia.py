@@ -227,6 +227,68 @@ def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s,
 
 
 @numba.njit(cache=True, nogil=True)
+def _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                      db_stars, cat_v, stats, c, cand_obs, cand_cat):
+    """Stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with the catalogue rows ``ijk`` of i, j, k
+    (2.2.2 and 2.2.4): written to ``cand_obs``, their catalogue rows to ``cand_cat``; returns how many."""
+    n = v.shape[0]
+    I_cat, J_cat, K_cat = ijk[0], ijk[1], ijk[2]
+    n_cand = 0
+    for s in range(n):
+        if s == i or s == j or s == k:
+            continue
+        if not _lookup_one(table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        S_cat = c[0]
+        if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
+            continue
+        if not _lookup_one(table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
+            continue
+        if not _lookup_one(table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
+            continue
+        cand_obs[n_cand] = s
+        cand_cat[n_cand] = S_cat
+        n_cand += 1
+    return n_cand
+
+
+@numba.njit(cache=True, nogil=True)
+def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                    db_stars, cat_v, stats, c, cand_obs, cand_cat):
+    """First reference star r (2.2.2), then a second one r2 (2.2.3) among the ``n_cand`` candidates.
+
+    Returns the candidate indices ``(a, b)`` of r and r2, or ``(-1, -1)`` when no pair makes
+    ``{i,r,r2}``, ``{j,r,r2}``, ``{k,r,r2}`` unique and consistent.
+    """
+    I_cat, J_cat, K_cat = ijk[0], ijk[1], ijk[2]
+    for a in range(n_cand):
+        r, R_cat = cand_obs[a], cand_cat[a]
+        for b in range(n_cand):
+            if b == a or cand_cat[b] == R_cat:
+                continue
+            r2, S2_cat = cand_obs[b], cand_cat[b]
+            ok = True
+            for base, B_cat in ((i, I_cat), (j, J_cat), (k, K_cat)):
+                if not _lookup_one(table, eps_table, v, base, r, r2, margin, data, orders, sdata, kvs, z0s,
+                                   inv_hs, nb, db_stars, cat_v, stats, c):
+                    ok = False
+                    break
+                if c[0] != B_cat or c[1] != R_cat or c[2] != S2_cat:
+                    ok = False
+                    break
+            if ok:
+                return a, b
+    return -1, -1
+
+
+@numba.njit(cache=True, nogil=True)
 def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
             stats, cand_obs, cand_cat):
     """Sections 2.2.1-2.2.4 over the kernel triples.
@@ -235,7 +297,6 @@ def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, 
     when nothing was confirmed. On success ``cand_obs[:n_cand], cand_cat[:n_cand]`` are the stars that passed
     the three-triangle test with i, j, k (2.2.4), ``core`` holds i, j, k, r, r2.
     """
-    n = v.shape[0]
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
@@ -246,50 +307,13 @@ def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, 
                            db_stars, cat_v, stats, ijk):
             continue
         n_unique_ijk += 1
-        I, J, K = ijk[0], ijk[1], ijk[2]
-        # stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with I, J, K (2.2.2 and 2.2.4)
-        L = 0
-        for s in range(n):
-            if s == i or s == j or s == k:
-                continue
-            if not _lookup_one(table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                               db_stars, cat_v, stats, c):
-                continue
-            S = c[0]
-            if c[1] != I or c[2] != J or S == K:
-                continue
-            if not _lookup_one(table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                               db_stars, cat_v, stats, c):
-                continue
-            if c[0] != S or c[1] != I or c[2] != K:
-                continue
-            if not _lookup_one(table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                               db_stars, cat_v, stats, c):
-                continue
-            if c[0] != S or c[1] != J or c[2] != K:
-                continue
-            cand_obs[L] = s
-            cand_cat[L] = S
-            L += 1
-        # first reference star r (2.2.2), then a second one r2 (2.2.3)
-        for a in range(L):
-            r, R = cand_obs[a], cand_cat[a]
-            for b in range(L):
-                if b == a or cand_cat[b] == R:
-                    continue
-                r2, S2 = cand_obs[b], cand_cat[b]
-                ok = True
-                for base, B in ((i, I), (j, J), (k, K)):
-                    if not _lookup_one(table, eps_table, v, base, r, r2, margin, data, orders, sdata, kvs, z0s,
-                                       inv_hs, nb, db_stars, cat_v, stats, c):
-                        ok = False
-                        break
-                    if c[0] != B or c[1] != R or c[2] != S2:
-                        ok = False
-                        break
-                if ok:
-                    core[0], core[1], core[2], core[3], core[4] = i, j, k, r, r2
-                    return L, core, ijk, t + 1, n_unique_ijk
+        n_cand = _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs,
+                                   nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
+        a, b = _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s,
+                               inv_hs, nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
+        if a >= 0:
+            core[0], core[1], core[2], core[3], core[4] = i, j, k, cand_obs[a], cand_obs[b]
+            return n_cand, core, ijk, t + 1, n_unique_ijk
     return -1, core, ijk, kernel.shape[0], n_unique_ijk
 
 
@@ -408,6 +432,69 @@ class _FrameTriangles:
         return obs, rows, tuple(int(x) for x in core), int(n_done), int(n_ijk)
 
 
+def _check_input(vectors_cam, sigma_arcsec, epsilon_rad):
+    """Unit vectors (N, 3) and the tolerance (radians, or the callable) of :func:`identify_ndsia`; ValueError
+    for bad input."""
+    v = np.asarray(vectors_cam, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vectors_cam must be (N, 3), got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vectors_cam must be finite (NaN or inf found)")
+    norms = np.linalg.norm(v, axis=1)
+    if np.any(norms < 1e-12):
+        raise ValueError("vectors_cam contains a zero vector")
+    v = v / norms[:, None]
+    if not (np.isfinite(sigma_arcsec) and sigma_arcsec > 0):
+        raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec!r}")
+    eps = 3.0 * sigma_arcsec * RAD_PER_ARCSEC if epsilon_rad is None else epsilon_rad
+    if not callable(eps) and not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"epsilon_rad must be > 0 radians or a callable, got {epsilon_rad!r}")
+    return v, eps
+
+
+def _usable_stars(v: np.ndarray, min_sep_rad: float, max_stars: int | None, info: dict) -> np.ndarray:
+    """Indices of the observations the search uses: resolved (no other observation within ``min_sep_rad``;
+    the unresolved count goes to ``info``), then the first ``max_stars`` of them."""
+    usable = np.arange(v.shape[0])
+    if min_sep_rad > 0:
+        cosines = v @ v.T
+        np.fill_diagonal(cosines, -1.0)
+        crowded = cosines.max(axis=1) > np.cos(min_sep_rad)
+        usable = np.flatnonzero(~crowded)
+        info["n_unresolved"] = int(crowded.sum())
+    if max_stars is not None:
+        if int(max_stars) < 5:
+            raise ValueError(f"max_stars must be >= 5 (or None), got {max_stars!r}")
+        usable = usable[:int(max_stars)]
+    return usable
+
+
+def _drop_shared(obs: np.ndarray, rows: np.ndarray, core: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Drop both observations of a catalogue star claimed twice (ambiguous); the core never collides."""
+    uniq, cnt = np.unique(rows, return_counts=True)
+    keep = ~np.isin(rows, uniq[cnt > 1]) | np.isin(obs, core)
+    return obs[keep], rows[keep]
+
+
+def _fit_with_residual_check(v, db: TriangleDatabase, per_obs: np.ndarray, core: tuple,
+                             max_residual_deg: float | None, info: dict):
+    """Wahba fit; stars whose residual exceeds ``max_residual_deg`` are dropped (``per_obs`` edited in place) and
+    the fit repeated. Returns ``(R, residuals_arcsec, "")``, or ``(None, None, reason)`` when a core star is off."""
+    R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
+    if max_residual_deg is None:
+        return R, res, ""
+    bad = res > max_residual_deg * ARCSEC_PER_DEG
+    if not bad.any():
+        return R, res, ""
+    ident = np.flatnonzero(per_obs >= 0)
+    if np.isin(ident[bad], core).any():
+        return None, None, f"post-fit check failed: a core star's residual exceeds {max_residual_deg} deg"
+    per_obs[ident[bad]] = -1
+    info["n_dropped_residual"] = int(bad.sum())
+    R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
+    return R, res, ""
+
+
 def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
                    epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
                    max_residual_deg: float | None = 1.0, handedness_margin: float = 30.0,
@@ -458,21 +545,8 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         ``n_unique_triangles``, ``epsilon_rad``.
     """
     t0 = time.perf_counter()
-    v = np.asarray(vectors_cam, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vectors_cam must be (N, 3), got shape {v.shape}")
+    v, eps = _check_input(vectors_cam, sigma_arcsec, epsilon_rad)
     n = v.shape[0]
-    if not np.all(np.isfinite(v)):
-        raise ValueError("vectors_cam must be finite (NaN or inf found)")
-    norms = np.linalg.norm(v, axis=1)
-    if np.any(norms < 1e-12):
-        raise ValueError("vectors_cam contains a zero vector")
-    v = v / norms[:, None]
-    if not (np.isfinite(sigma_arcsec) and sigma_arcsec > 0):
-        raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec!r}")
-    eps = 3.0 * sigma_arcsec * RAD_PER_ARCSEC if epsilon_rad is None else epsilon_rad
-    if not callable(eps) and not (np.isfinite(eps) and eps > 0):
-        raise ValueError(f"epsilon_rad must be > 0 radians or a callable, got {epsilon_rad!r}")
     fov = db.fov_rad if fov_rad is None else float(fov_rad)
     info = {"epsilon_rad": None if callable(eps) else float(eps), "n_kernel_triples": 0}
 
@@ -487,17 +561,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         return done(Identification.failed(METHOD, n, f"NDSIA needs at least 5 stars, got {n}", info=info))
 
     min_sep = db.min_separation_rad if min_separation_rad is None else float(min_separation_rad)
-    usable = np.arange(n)
-    if min_sep > 0:
-        cosines = v @ v.T
-        np.fill_diagonal(cosines, -1.0)
-        crowded = cosines.max(axis=1) > np.cos(min_sep)
-        usable = np.flatnonzero(~crowded)
-        info["n_unresolved"] = int(crowded.sum())
-    if max_stars is not None:
-        if int(max_stars) < 5:
-            raise ValueError(f"max_stars must be >= 5 (or None), got {max_stars!r}")
-        usable = usable[:int(max_stars)]
+    usable = _usable_stars(v, min_sep, max_stars, info)
     if usable.size < 5:
         return done(Identification.failed(
             METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
@@ -518,10 +582,7 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     obs = usable[obs]
     core = tuple(int(usable[c]) for c in core)
     info["core"] = list(core)
-    # a catalogue star claimed by two observations is ambiguous: drop both (the core never collides)
-    uniq, cnt = np.unique(rows, return_counts=True)
-    keep = ~np.isin(rows, uniq[cnt > 1]) | np.isin(obs, core)
-    obs, rows = obs[keep], rows[keep]
+    obs, rows = _drop_shared(obs, rows, core)
     cat_v = db.catalog.vectors_icrs[rows]
     cosines = np.clip(cat_v @ cat_v.T, -1.0, 1.0)
     if np.min(cosines) < np.cos(fov):
@@ -530,22 +591,12 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
 
     per_obs = np.full(n, -1, dtype=np.int64)
     per_obs[obs] = rows
-    R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
-    if max_residual_deg is not None:
-        bad = res > max_residual_deg * ARCSEC_PER_DEG
-        if bad.any():
-            ident = np.flatnonzero(per_obs >= 0)
-            if np.isin(ident[bad], core).any():
-                return done(Identification.failed(
-                    METHOD, n, f"post-fit check failed: a core star's residual exceeds {max_residual_deg} deg",
-                    info=info))
-            per_obs[ident[bad]] = -1
-            info["n_dropped_residual"] = int(bad.sum())
-            R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
+    R, res, reason = _fit_with_residual_check(v, db, per_obs, core, max_residual_deg, info)
+    if reason:
+        return done(Identification.failed(METHOD, n, reason, info=info))
     hip = np.where(per_obs >= 0, db.catalog.hip[np.maximum(per_obs, 0)], -1).astype(np.int64)
     info["catalog_rows"] = per_obs
     return done(Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R,
                                residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), info=info))
-
 
 __all__ = ["identify_ndsia", "match_triangle", "match_triangles", "unique_triangle_stars", "METHOD"]

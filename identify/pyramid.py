@@ -47,6 +47,7 @@ everywhere: any ambiguity skips the triple or discards the star.
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -168,8 +169,10 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
     return found
 
 
+# numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
 @numba.njit(cache=True, nogil=True)
-def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous, rows_out, stats, pyr):
+def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous,  # noqa: C901
+                  rows_out, stats, pyr):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
     and return t + 1.
 
@@ -220,25 +223,25 @@ def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps
         fK = -1
         for p in range(a1, b1):
             for side in range(2):
-                I = prows[p, side]
-                J = prows[p, 1 - side]
-                if head_stamp[I] != t:
+                I_cat = prows[p, side]
+                J_cat = prows[p, 1 - side]
+                if head_stamp[I_cat] != t:
                     continue
-                node = head[I]
+                node = head[I_cat]
                 while node >= 0:
-                    Kc = partner[node]
+                    K_cat = partner[node]
                     node = link[node]
-                    if Kc == J:
+                    if K_cat == J_cat:
                         continue
-                    d = _dot(cat, J, Kc)
+                    d = _dot(cat, J_cat, K_cat)
                     if d < cjk_lo or d > cjk_hi:
                         continue
-                    if signed and tp_obs * _triple(cat, I, J, Kc) < 0.0:
+                    if signed and tp_obs * _triple(cat, I_cat, J_cat, K_cat) < 0.0:
                         continue  # mirror image
                     count += 1
-                    fI = I
-                    fJ = J
-                    fK = Kc
+                    fI = I_cat
+                    fJ = J_cat
+                    fK = K_cat
                     if count > 1:
                         break
                 if count > 1:
@@ -471,6 +474,92 @@ def _close_doubles(db: PyramidDatabase, max_sep_rad: float) -> np.ndarray:
     return mask
 
 
+def _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma) -> None:
+    """Raise ValueError for a parameter of :func:`identify_pyramid` out of its range."""
+    if not (sigma_arcsec > 0 and np.isfinite(sigma_arcsec)):
+        raise ValueError(f"sigma_arcsec must be a positive number of arcsec, got {sigma_arcsec!r}")
+    if not (n_sigma > 0 and np.isfinite(n_sigma)):
+        raise ValueError(f"n_sigma must be > 0, got {n_sigma!r}")
+    if max_stars is not None and int(max_stars) < 4:
+        raise ValueError(f"max_stars must be >= 4 or None, got {max_stars!r}")
+    if int(min_identified) < 4:
+        raise ValueError(f"min_identified must be >= 4 (the pyramid), got {min_identified!r}")
+    if not (max_residual_sigma > 0 and max_rms_sigma > 0):
+        raise ValueError("max_residual_sigma and max_rms_sigma must be > 0")
+
+
+class _PostFitChecks(NamedTuple):
+    """Bounds of the post-fit checks (see :func:`identify_pyramid`); ``tol_rad`` and ``sigma_rad`` in radians."""
+
+    tol_rad: float
+    sigma_rad: float
+    min_identified: int
+    max_residual_sigma: float
+    max_rms_sigma: float
+    max_scale_sigma: float | None
+    min_present_fraction: float
+
+
+def _post_fit_check(b, db: PyramidDatabase, rows, pyr, R, res, checks: _PostFitChecks) -> tuple[str, float | None]:
+    """Fit the attitude of a confirmed pyramid (``rows``, ``R`` and ``res`` are filled in place) and check it.
+
+    Returns ``(why, scale)``: why the solution is rejected ("" when it is accepted), and the
+    observed/predicted radial scale of the fit (None when the fit did not settle).
+    """
+    code = _post_fit_core(b, db.catalog_vectors_icrs, rows, pyr[:4], checks.tol_rad, checks.min_identified, 3, R,
+                          res)
+    if code == _FIT_FEW:
+        return f"fewer than {checks.min_identified} stars identified", None
+    if code == _FIT_PYRAMID_OUTLIER:
+        return f"a pyramid star has a post-fit residual > {checks.max_residual_sigma:g} sigma", None
+    if code == _FIT_UNSETTLED:
+        return "post-fit outliers did not settle", None
+    scale, r_rms = _focal_scale(b, db.catalog_vectors_icrs, rows, R)
+    return _fit_quality_reason(b, db, rows, R, res, scale, r_rms, checks), scale
+
+
+def _fit_quality_reason(b, db: PyramidDatabase, rows, R, res, scale, r_rms, checks: _PostFitChecks) -> str:
+    """Why a settled fit is rejected: RMS residual, focal-length scale, stars missing from the field; "" if none."""
+    sel = rows >= 0
+    rms = float(np.sqrt(np.mean(res[sel] ** 2)))
+    rms_scale = abs(scale - 1.0) * r_rms
+    if rms > checks.max_rms_sigma * checks.sigma_rad:
+        return f"post-fit RMS residual {rms * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_rms_sigma:g} sigma"
+    if checks.max_scale_sigma is not None and rms_scale > checks.max_scale_sigma * checks.sigma_rad:
+        return (f"residuals show a focal-length scale error of {100 * (scale - 1):+.3f} % "
+                f"(RMS {rms_scale * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_scale_sigma:g} sigma): camera drifted?")
+    if checks.min_present_fraction:
+        n_pred, n_present = _predicted_presence(b, db.catalog_vectors_icrs, db.catalog_mag, rows, R,
+                                                np.cos(checks.tol_rad))
+        if n_present < checks.min_present_fraction * n_pred:
+            return (f"only {n_present} of the {n_pred} catalogue stars predicted inside the observed "
+                    f"field have an observation within {checks.max_residual_sigma:g} sigma")
+    return ""
+
+
+def _failure_reason(rejected: list[str], budget_hit: bool, stats, time_budget_ms) -> str:
+    """Why no pyramid was accepted: rejected by the post-fit checks, out of time, or none confirmed."""
+    if rejected:
+        return f"{len(rejected)} pyramid(s) found but rejected by the post-fit check (last: {rejected[-1]})"
+    if budget_hit:
+        return f"time budget of {time_budget_ms} ms exhausted after {stats[_S_TRIPLES]} triples"
+    if stats[_S_UNIQUE]:
+        return f"no reference star confirmed any of {stats[_S_UNIQUE]} unique triangles"
+    return f"no unique star triangle among {stats[_S_TRIPLES]} triples"
+
+
+def _identified(db: PyramidDatabase, rows, pyr, R, res, timings: dict, info: dict) -> Identification:
+    """The successful result: HIP per observation, attitude, residuals (arcsec) and the pyramid in ``info``."""
+    sel = rows >= 0
+    hip = np.full(rows.shape[0], -1, np.int64)
+    hip[sel] = db.catalog_hip[rows[sel]]
+    res_arcsec = res * ARCSEC_PER_RAD
+    info.update(pyramid=[int(x) for x in pyr[:4]], residuals_arcsec=res_arcsec, catalog_rows=rows.copy())
+    return Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R.copy(),
+                          residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))), reason="",
+                          timings_ms=timings, info=info)
+
+
 def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 10.0, n_sigma: float = 3.0,
                      max_stars: int | None = 30, time_budget_ms: float | None = None,
                      max_residual_sigma: float = 3.0, max_rms_sigma: float = 2.0,
@@ -539,16 +628,7 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
     t0 = time.perf_counter()
     b = _check_vectors(vectors_cam)
     n = b.shape[0]
-    if not (sigma_arcsec > 0 and np.isfinite(sigma_arcsec)):
-        raise ValueError(f"sigma_arcsec must be a positive number of arcsec, got {sigma_arcsec!r}")
-    if not (n_sigma > 0 and np.isfinite(n_sigma)):
-        raise ValueError(f"n_sigma must be > 0, got {n_sigma!r}")
-    if max_stars is not None and int(max_stars) < 4:
-        raise ValueError(f"max_stars must be >= 4 or None, got {max_stars!r}")
-    if int(min_identified) < 4:
-        raise ValueError(f"min_identified must be >= 4 (the pyramid), got {min_identified!r}")
-    if not (max_residual_sigma > 0 and max_rms_sigma > 0):
-        raise ValueError("max_residual_sigma and max_rms_sigma must be > 0")
+    _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma)
     info = {"sigma_arcsec": float(sigma_arcsec), "n_sigma": float(n_sigma), "n_observed": n}
     if n < max(4, int(min_identified)):
         return Identification.failed(METHOD, n, f"Pyramid needs at least {max(4, int(min_identified))} observed "
@@ -558,7 +638,10 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
     triples = pattern_shifting_array(n_use)
     eps = n_sigma * sigma_arcsec / ARCSEC_PER_RAD
     sigma_rad = sigma_arcsec / ARCSEC_PER_RAD
-    tol = max_residual_sigma * sigma_rad
+    checks = _PostFitChecks(tol_rad=max_residual_sigma * sigma_rad, sigma_rad=sigma_rad,
+                            min_identified=int(min_identified), max_residual_sigma=max_residual_sigma,
+                            max_rms_sigma=max_rms_sigma, max_scale_sigma=max_scale_sigma,
+                            min_present_fraction=min_present_fraction)
     kv = db.kvector
     cat = db.catalog_vectors_icrs
     ambiguous = _close_doubles(db, double_sigma * eps)
@@ -574,7 +657,7 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
     t_search0 = time.perf_counter()
     accepted = False
     budget_hit = False
-    scale = rms_scale = float("nan")
+    scale = float("nan")
     while t_next < n_trip and len(rejected) < max_rejected:
         if time_budget_ms is not None and (time.perf_counter() - t0) * 1e3 > time_budget_ms:
             budget_hit = True
@@ -585,29 +668,9 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
         if pyr[0] < 0:
             continue
         tf = time.perf_counter()
-        code = _post_fit_core(b, cat, rows, pyr[:4], tol, int(min_identified), 3, R, res)
-        why = ""
-        if code == _FIT_FEW:
-            why = f"fewer than {int(min_identified)} stars identified"
-        elif code == _FIT_PYRAMID_OUTLIER:
-            why = f"a pyramid star has a post-fit residual > {max_residual_sigma:g} sigma"
-        elif code == _FIT_UNSETTLED:
-            why = "post-fit outliers did not settle"
-        else:
-            sel = rows >= 0
-            rms = float(np.sqrt(np.mean(res[sel] ** 2)))
-            scale, r_rms = _focal_scale(b, cat, rows, R)
-            rms_scale = abs(scale - 1.0) * r_rms
-            if rms > max_rms_sigma * sigma_rad:
-                why = f"post-fit RMS residual {rms * ARCSEC_PER_RAD:.1f} arcsec > {max_rms_sigma:g} sigma"
-            elif max_scale_sigma is not None and rms_scale > max_scale_sigma * sigma_rad:
-                why = (f"residuals show a focal-length scale error of {100 * (scale - 1):+.3f} % "
-                       f"(RMS {rms_scale * ARCSEC_PER_RAD:.1f} arcsec > {max_scale_sigma:g} sigma): camera drifted?")
-            elif min_present_fraction:
-                n_pred, n_present = _predicted_presence(b, cat, db.catalog_mag, rows, R, np.cos(tol))
-                if n_present < min_present_fraction * n_pred:
-                    why = (f"only {n_present} of the {n_pred} catalogue stars predicted inside the observed "
-                           f"field have an observation within {max_residual_sigma:g} sigma")
+        why, fit_scale = _post_fit_check(b, db, rows, pyr, R, res, checks)
+        if fit_scale is not None:
+            scale = fit_scale
         t_fit += time.perf_counter() - tf
         if why:
             rejected.append(why)
@@ -622,23 +685,8 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
                 focal_scale=float(scale))
     timings = {"search": (t_end - t_search0 - t_fit) * 1e3, "fit": t_fit * 1e3, "total": (t_end - t0) * 1e3}
     if not accepted:
-        if rejected:
-            reason = f"{len(rejected)} pyramid(s) found but rejected by the post-fit check (last: {rejected[-1]})"
-        elif budget_hit:
-            reason = f"time budget of {time_budget_ms} ms exhausted after {stats[_S_TRIPLES]} triples"
-        elif stats[_S_UNIQUE]:
-            reason = f"no reference star confirmed any of {stats[_S_UNIQUE]} unique triangles"
-        else:
-            reason = f"no unique star triangle among {stats[_S_TRIPLES]} triples"
-        return Identification.failed(METHOD, n, reason, timings_ms=timings, info=info)
-    sel = rows >= 0
-    hip = np.full(n, -1, np.int64)
-    hip[sel] = db.catalog_hip[rows[sel]]
-    res_arcsec = res * ARCSEC_PER_RAD
-    info.update(pyramid=[int(x) for x in pyr[:4]], residuals_arcsec=res_arcsec, catalog_rows=rows.copy())
-    return Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R.copy(),
-                          residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))), reason="",
-                          timings_ms=timings, info=info)
-
+        return Identification.failed(METHOD, n, _failure_reason(rejected, budget_hit, stats, time_budget_ms),
+                                     timings_ms=timings, info=info)
+    return _identified(db, rows, pyr, R, res, timings, info)
 
 __all__ = ["identify_pyramid", "METHOD"]

@@ -177,15 +177,16 @@ def false_match_test(residuals_px, *, n_observed: int, n_catalog_in_field: int, 
 def free_matches(method: str, camera_terms_fitted: int = 0) -> int:
     """Matches that built a hypothesis of ``method`` and are not evidence for it.
 
-    Three stars fix an attitude and a fourth (chosen among all the observations,
-    Pyramid's reference star) confirms it; each two fitted camera terms (the
-    robust NDSIA's focal scale; the in-frame fit's f, cx, cy) absorb about one
-    more star (two coordinates).
+    Three stars fix an attitude (and, for the robust NDSIA, the focal scale: a
+    triangle's three sides give the rotation's freedom and the scale). Every
+    further match is a prediction that could have failed: Pyramid's reference
+    star and the NDSIA's reference stars are searched among all observations,
+    which is exactly what the random-field model counts (any of the ``N``
+    centroids may match). Each two camera terms fitted to the matches (the
+    in-frame fit's f, cx, cy) absorb one more star (two coordinates).
     """
-    extra = camera_terms_fitted
-    if method.startswith("ndsia-robust"):
-        extra += 1  # the focal scale fitted in the verification
-    return 4 + (extra + 1) // 2
+    del method  # every algorithm starts from a three-star pattern
+    return 3 + int(camera_terms_fitted) // 2
 
 
 __all__ = ["Acceptance", "false_match_test", "free_matches", "log10_binomial_sf", "DEFAULT_THRESHOLD"]

@@ -48,6 +48,7 @@ def test_evidence_grows_with_matches_and_shrinks_with_radius_and_trials():
     # only the free stars matched: no evidence at all
     assert _test(np.full(4, 0.01)).false_match_probability == 1.0
     assert not _test(np.full(4, 0.01)).accepted
+    assert _test(np.full(3, 0.01), n_free=3).false_match_probability == 1.0
 
 
 def test_known_value():
@@ -78,9 +79,10 @@ def test_single_hypothesis_p_value_is_valid_on_random_fields():
 
 
 def test_free_matches():
-    assert free_matches("pyramid") == 4
-    assert free_matches("ndsia-robust") == 5
-    assert free_matches("ndsia-robust+refit", camera_terms_fitted=3) == 6
+    assert free_matches("pyramid") == 3
+    assert free_matches("ndsia-robust") == 3
+    assert free_matches("ndsia-robust+refit", camera_terms_fitted=1) == 3
+    assert free_matches("ndsia-robust+refit", camera_terms_fitted=3) == 4
 
 
 def test_bad_input():

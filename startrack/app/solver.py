@@ -80,6 +80,9 @@ class SolverConfig:
     max_false_match_probability : float
         An answer is accepted only when a random field would match as well with at most
         this probability, the hypotheses tried included (:mod:`startrack.identify.acceptance`).
+    acceptance : bool
+        Apply the false-match test (True for every answer startrack gives; ``startrack
+        evaluate`` turns it off only to reproduce the paper's algorithms as specified).
     max_triangles : float
         Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
         magnitude limit of that database is lowered (with a message) to stay under it.
@@ -100,6 +103,7 @@ class SolverConfig:
     max_triangles: float = 8e6
     time_budget_ms: float | None = 3000.0
     max_false_match_probability: float = 1e-9
+    acceptance: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -296,7 +300,7 @@ class Solver:
                 catalog = self._extend_and_audit(x, y, flux, res, sigma)
             res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog)
             t_post += (time.perf_counter() - tp) * 1e3
-            if res.acceptance.accepted:
+            if res.acceptance.accepted or not self.config.acceptance:
                 break
             acc = res.acceptance
             res.status = FAILED

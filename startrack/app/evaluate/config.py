@@ -16,6 +16,8 @@ LEVEL_LABELS = {"vectors": "vector level", "images": "image level"}
 ALGORITHMS = {"pyramid": ("pyramid", False), "pyramid-paper": ("pyramid", False), "ndsia": ("ndsia", False),
               "auto": ("auto", True)}
 DEFAULT_ALGORITHMS = ("pyramid", "pyramid-paper", "ndsia", "auto")
+#: reproductions of the paper's algorithms as specified: their answers skip the false-match test
+PAPER_RULE_ALGORITHMS = ("pyramid-paper", "ndsia")
 ALGORITHM_LABELS = {"pyramid": "Pyramid", "pyramid-paper": "Pyramid (paper's checks)", "ndsia": "NDSIA (paper)",
                     "auto": "auto (improved chain)"}
 #: ``identify_pyramid`` options of "pyramid-paper": the paper's Pyramid, without this project's extra

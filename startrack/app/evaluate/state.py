@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.app.evaluate.config import ALGORITHMS, PAPER_PYRAMID_CHECKS
+from startrack.app.evaluate.config import ALGORITHMS, PAPER_PYRAMID_CHECKS, PAPER_RULE_ALGORITHMS
 
 _STATE: dict = {}
 
@@ -31,7 +31,10 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
         method, improved = ALGORITHMS[algorithm]
         cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
                            improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
-                           time_budget_ms=None)  # results must not depend on the machine's load
+                           time_budget_ms=None,  # results must not depend on the machine's load
+                           # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
+                           # test (every answer startrack gives a user passes it; see docs/architecture.md)
+                           acceptance=algorithm not in PAPER_RULE_ALGORITHMS)
         _STATE[key] = Solver(scene.nominal_camera(), cfg, databases=databases())
     return _STATE[key]
 

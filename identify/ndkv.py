@@ -118,19 +118,82 @@ def _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, max_keep, f
 
 
 @numba.njit(cache=True, nogil=True)
-def _query_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his):
-    """All rows inside each box, as CSR ``(offsets, rows)``."""
+def _gather(cols, d, s, e, lo, hi, out, w):
+    """Append the sorted positions ``s..e`` (of dimension ``d``) inside the box to ``out`` from ``w``.
+
+    Column ``d`` is sorted, so a binary search trims ``s..e`` to its exact range and
+    the scan tests only the other columns. Branch-free: every position is stored and
+    the end advances only for those inside, so ``out`` needs room for the whole
+    window past ``w``. Returns the new end.
+    """
+    s = s + np.searchsorted(cols[d, s:e], lo[d], side="left")
+    e = s + np.searchsorted(cols[d, s:e], hi[d], side="right")
+    nd = lo.shape[0]
+    if nd == 3:
+        d1 = 1 if d == 0 else 0
+        d2 = 1 if d == 2 else 2
+        x1, x2 = cols[d1], cols[d2]
+        l1, l2, h1, h2 = lo[d1], lo[d2], hi[d1], hi[d2]
+        for p in range(s, e):
+            out[w] = p
+            w += (x1[p] >= l1) & (x1[p] <= h1) & (x2[p] >= l2) & (x2[p] <= h2)
+        return w
+    for p in range(s, e):
+        ok = True
+        for dd in range(nd):
+            v = cols[dd, p]
+            ok &= (v >= lo[dd]) & (v <= hi[dd])
+        out[w] = p
+        w += ok
+    return w
+
+
+@numba.njit(cache=True, nogil=True)
+def _positions(sdata, kvs, z0s, inv_hs, nb, los, his):
+    """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the sorted positions inside it.
+
+    One pass over each box's window; the windows' total size bounds the output, so
+    the positions are gathered into one buffer of that size, box after box.
+    """
     m = los.shape[0]
-    first = np.empty((m, 1), np.int64)
-    counts = _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, 0, first)
+    best = np.empty(m, np.int64)
+    start = np.empty(m, np.int64)
+    stop = np.empty(m, np.int64)
+    total = 0
+    for q in range(m):
+        best[q], start[q], stop[q] = _best_dim(kvs, z0s, inv_hs, nb, los[q], his[q])
+        total += max(stop[q] - start[q], 0)
+    pos = np.empty(total, np.int64)
     offsets = np.zeros(m + 1, np.int64)
+    w = 0
     for q in range(m):
-        offsets[q + 1] = offsets[q] + counts[q]
-    rows = np.empty(offsets[m], np.int64)
-    for q in range(m):
-        if counts[q]:
-            _collect(orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], rows[offsets[q]:offsets[q + 1]])
-    return offsets, rows
+        if stop[q] > start[q]:
+            w = _gather(sdata[best[q]], best[q], start[q], stop[q], los[q], his[q], pos, w)
+        offsets[q + 1] = w
+    return best, offsets, pos
+
+
+@numba.njit(cache=True, nogil=True)
+def _query_many(orders, sdata, kvs, z0s, inv_hs, nb, los, his, with_values):
+    """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``.
+
+    The values come from the per-dimension sorted copies, read in order, not from
+    random rows of ``data`` (the same numbers).
+    """
+    best, offsets, pos = _positions(sdata, kvs, z0s, inv_hs, nb, los, his)
+    nd = los.shape[1]
+    rows = np.empty(offsets[-1], np.int64)
+    values = np.empty((offsets[-1] if with_values else 0, nd), np.float64)
+    for q in range(los.shape[0]):
+        d = best[q]
+        order = orders[d]
+        cols = sdata[d]
+        for i in range(offsets[q], offsets[q + 1]):
+            rows[i] = order[pos[i]]
+            if with_values:
+                for dd in range(nd):
+                    values[i, dd] = cols[dd, pos[i]]
+    return offsets, rows, values
 
 
 @numba.njit(cache=True, nogil=True)
@@ -278,7 +341,14 @@ class NDKVector:
     def query_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
-        return _query_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
+        offsets, rows, _ = _query_many(self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins,
+                                       lo, hi, False)
+        return offsets, rows
+
+    def query_many_values(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`query_many`, plus ``values = data[rows]`` (C, n), read without random access."""
+        lo, hi = self._boxes(lo, hi)
+        return _query_many(self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True)
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Number of rows in each box and the first ``max_keep`` of them (-1 padded).

@@ -207,6 +207,14 @@ def _sides(b):
     return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), ax * bx + ay * by + az * bz)
 
 
+def _angle(a, b):
+    """Angles (M,) rad between unit vectors ``a`` and ``b`` (M, 3), by components as :func:`_sides`."""
+    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2])
+
+
 def _right_handed(b):
     """(M,) bool: triple product ``b0 · (b1 × b2) > 0`` of triangles ``b`` (M, 3, 3)."""
     p, q, r = b[:, 0], b[:, 1], b[:, 2]
@@ -302,13 +310,15 @@ class _PreCheck:
 
         ``q`` (C,) is the kernel triangle (row of ``a_sorted``) of each candidate, ascending.
         """
-        offsets, rows = self.db.ndkv.query_many(a_sorted - eps[:, None], a_sorted + eps[:, None])
+        offsets, rows, ang = self.db.ndkv.query_many_values(a_sorted - eps[:, None], a_sorted + eps[:, None])
         sizes = np.diff(offsets)
         q = np.repeat(np.arange(len(a_sorted)), sizes)
-        keep = (sizes <= self.max_candidates)[q]
-        q, rows = q[keep], rows[keep]
-        d = np.linalg.norm(self.db.angles_rad[rows] - a_sorted[q], axis=1)
-        keep = d < eps[q] * np.sqrt(3)
+        if np.any(sizes > self.max_candidates):
+            keep = (sizes <= self.max_candidates)[q]
+            q, rows, ang = q[keep], rows[keep], ang[keep]
+        d = ang - a_sorted[q]
+        d0, d1, d2 = d[:, 0], d[:, 1], d[:, 2]
+        keep = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < eps[q] * np.sqrt(3)
         return q[keep], rows[keep]
 
     def hypotheses(self, triple_obs, a_sorted, eps):
@@ -316,8 +326,10 @@ class _PreCheck:
 
         Per kernel triangle ``q``: the vertex orders (both where two sorted angles are
         within 2 ε), then per order its candidates that pass the handedness check and
-        one common focal scale of the three sides. Ordered by kernel triangle, then
-        vertex order, then candidate, as the per-triangle loop they replace.
+        one common focal scale of the three sides (each side's ratio within the focal
+        uncertainty plus its noise, tested side by side on the survivors, then their
+        spread). Ordered by kernel triangle, then vertex order, then candidate, as the
+        per-triangle loop they replace.
         """
         q, rows = self.candidates(a_sorted, eps)
         gaps = np.diff(a_sorted, axis=1)
@@ -326,27 +338,25 @@ class _PreCheck:
         b_obs = self.v[obs_p.reshape(-1, 3)]
         hand_obs = _right_handed(b_obs).reshape(-1, 3)
         sides_obs = _sides(b_obs).reshape(-1, 3, 3)
-        rr = self.db.catalog.vectors_icrs[self.db.stars[rows]]  # (C, 3, 3)
-        hand_cat = _right_handed(rr)
-        cat_sides = _sides(rr)
-        tol_r = self.side_tol / np.maximum(cat_sides, 1e-9)
-        cat_sides = np.maximum(cat_sides, 1e-12)
-        max_tol = np.max(tol_r, axis=1)
-        out_q, out_k, out_c = [], [], []
-        for k in range(3):
-            c = np.flatnonzero(use[q, k])
-            qc = q[c]
-            ratio = sides_obs[qc, k] / cat_sides[c]
-            keep = (hand_cat[c] == hand_obs[qc, k]) \
-                & np.all(np.abs(ratio - 1) <= self.ff + tol_r[c], axis=1) \
-                & (np.ptp(ratio, axis=1) <= 2 * max_tol[c] + 0.1 * self.ff)
-            out_q.append(qc[keep])
-            out_k.append(np.full(int(np.count_nonzero(keep)), k))
-            out_c.append(c[keep])
-        h_q, h_k, h_c = np.concatenate(out_q), np.concatenate(out_k), np.concatenate(out_c)
-        order = np.lexsort((h_c, h_k, h_q))
-        h_q, h_k, h_c = h_q[order], h_k[order], h_c[order]
-        return h_q, obs_p[h_q, h_k], rows[h_c]
+        stars = self.db.stars[rows]
+        vec = self.db.catalog.vectors_icrs
+        hand_cat = _right_handed(vec[stars])
+        c, k = np.nonzero(use[q] & (hand_cat[:, None] == hand_obs[q]))  # (candidate, order) pairs
+        ratios, tols = [], []
+        for s in range(3):
+            cs = _angle(vec[stars[c, _SIDE_I[s]]], vec[stars[c, _SIDE_J[s]]])
+            r = sides_obs[q[c], k, s] / np.maximum(cs, 1e-12)
+            t = self.side_tol / np.maximum(cs, 1e-9)
+            keep = np.abs(r - 1) <= self.ff + t
+            c, k = c[keep], k[keep]
+            ratios = [x[keep] for x in ratios] + [r[keep]]
+            tols = [x[keep] for x in tols] + [t[keep]]
+        spread = np.maximum(np.maximum(*ratios[:2]), ratios[2]) - np.minimum(np.minimum(*ratios[:2]), ratios[2])
+        keep = spread <= 2 * np.maximum(np.maximum(*tols[:2]), tols[2]) + 0.1 * self.ff
+        c, k = c[keep], k[keep]
+        order = np.lexsort((c, k, q[c]))
+        c, k = c[order], k[order]
+        return q[c], obs_p[q[c], k], rows[c]
 
 
 def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):

@@ -184,7 +184,7 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
                    pyramid_db, nd_db, sigma_arcsec: float, improved: bool = True,
                    focal_uncertainty: float = 0.03, oa_uncertainty_px: float | None = None,
                    verify_catalog=None, pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None,
-                   camera_fitter: Callable | None = None) -> Identification:
+                   camera_fitter: Callable | None = None, n_sigma: float = 3.0) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
     ``pyramid_db`` and ``nd_db`` may be databases or zero-argument callables that
@@ -197,7 +197,8 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     ``camera_fitter`` is given (see :func:`refine_with_camera_fit`), by the
     in-frame camera fit and a second Pyramid pass. The result's ``method`` names
     what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
-    ``info["chain"]`` lists what was tried, with reasons.
+    ``info["chain"]`` lists what was tried, with reasons. ``n_sigma`` sets every
+    range search's half width, ε = ``n_sigma`` · ``sigma_arcsec`` (the paper: 3).
     """
     from startrack.identify.ndsia import identify_ndsia
     from startrack.identify.pyramid import identify_pyramid
@@ -208,8 +209,9 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     tried = []
     t0 = time.perf_counter()
     n_hyp = 0
+    pyramid_kwargs = {"n_sigma": n_sigma, **(pyramid_kwargs or {})}
     if method in ("auto", "pyramid"):
-        res = identify_pyramid(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
+        res = identify_pyramid(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
         tried.append(("pyramid", res.status, res.reason))
         n_hyp += hypotheses_of(res)
         if res.ok or method == "pyramid":
@@ -220,9 +222,10 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
         oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
         res = identify_ndsia_robust(v, _get(nd_db), sigma_arcsec=sigma_arcsec, focal_fraction=focal_uncertainty,
                                     oa_offset_rad=oa_px / camera.focal_length_px, verify_catalog=verify_catalog,
-                                    **(ndsia_kwargs or {}))
+                                    n_sigma=n_sigma, **(ndsia_kwargs or {}))
     else:
-        res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **(ndsia_kwargs or {}))
+        kw = {"epsilon_rad": n_sigma * sigma_arcsec * ARCSEC, **(ndsia_kwargs or {})}
+        res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **kw)
     tried.append((res.method, res.status, res.reason))
     n_hyp += hypotheses_of(res)
     if res.ok and improved and camera_fitter is not None:

@@ -124,3 +124,19 @@ def test_demo_scene_drifted_camera_precision_and_recall():
         n_truth += s["detected_truth"]
         n_correct += s["correct"]
     assert n_correct >= 0.9 * n_truth
+
+
+def test_epsilon_factor_reaches_the_range_searches(paper_camera):
+    """A scene's [identify] epsilon_factor sets ε = factor · σ in Pyramid (through SolverConfig.n_sigma)."""
+    from startrack.app.evaluate.state import solver_for
+    from startrack.attitude import R_from_radec_roll
+    from startrack.render.vectors import observe_vectors
+    scene = load_scene("paper/test1").with_section("identify", epsilon_factor=4.5)
+    solver = solver_for(scene, "pyramid")
+    assert solver.config.n_sigma == 4.5
+    rng = np.random.default_rng(2)
+    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), paper_camera, paper_camera, 10.0, rng)
+    res = solver.identify_vectors(obs.vectors_cam)
+    assert res.ok and res.info["n_sigma"] == 4.5
+    with pytest.raises(ValueError, match="n_sigma"):
+        SolverConfig(n_sigma=0.0)

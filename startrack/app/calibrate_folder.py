@@ -40,8 +40,7 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
 
 
 def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit_fxfy_separately: bool = False,
-                     sigma_arcsec: float | None = None, mag_limit: float | None = None, max_stars: int = 30,
-                     report_path=None, viz=None, progress: bool = True, consistency_alpha: float = 1e-3,
+                     config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True, consistency_alpha: float = 1e-3,
                      max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
@@ -51,8 +50,9 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
         Frames, nominal camera, calibrated camera to write.
     model, fit_fxfy_separately : str, bool
         Lens model and focal-length parameterisation of the joint fit.
-    sigma_arcsec, mag_limit, max_stars :
-        Identification settings (see :class:`startrack.app.solver.SolverConfig`).
+    config : SolverConfig, optional
+        Identification settings (default ``SolverConfig()``); the re-identification with the
+        calibrated camera uses Pyramid with the same σ and catalogue.
     report_path : path, optional
         JSON report (default ``report.json`` beside ``output``); always written.
     consistency_alpha, max_birge_ratio, max_residual_ratio : float
@@ -75,7 +75,7 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
         raise ValueError(f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
     nominal = Camera.read(camera_path)
     report_path = Path(report_path) if report_path else default_report_path(output)
-    solver = Solver(nominal, SolverConfig(sigma_arcsec=sigma_arcsec, mag_limit=mag_limit, max_stars=max_stars))
+    solver = Solver(nominal, config or SolverConfig())
     results, errors, matches = _identify_all(solver, images, v, progress)
     report = {"folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
               "unreadable": errors, "identified_before": _method_counts(results), "written": False,
@@ -89,7 +89,7 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
         lines += _camera_lines(nominal, cal, folder, report)
         cons = _consistency(matches, cal, (consistency_alpha, max_birge_ratio, max_residual_ratio), report, lines)
         _write_if_sound(cal, cons, output, folder, len(matches), report, lines)
-        n_after = _reidentify(cal.camera, solver, results, max_stars, progress)
+        n_after = _reidentify(cal.camera, solver, results, progress)
         report["identified_after"] = {"frames": len(results), "pyramid": n_after}
         lines.append(f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
                      f"{n_after}/{len(results)} with the calibrated one")
@@ -223,11 +223,12 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
     lines.append(f"wrote {output}")
 
 
-def _reidentify(camera: Camera, solver: Solver, results, max_stars: int, progress: bool) -> int:
+def _reidentify(camera: Camera, solver: Solver, results, progress: bool) -> int:
     """Frames that Pyramid identifies with ``camera`` (does the nominal algorithm work again?)."""
     from tqdm import tqdm
-    after = Solver(camera, SolverConfig(method="pyramid", sigma_arcsec=solver.sigma_arcsec,
-                                        mag_limit=solver.mag_limit, max_stars=max_stars))
+    from dataclasses import replace
+    after = Solver(camera, replace(solver.config, method="pyramid", sigma_arcsec=solver.sigma_arcsec,
+                                   mag_limit=solver.mag_limit), databases=solver.databases)
     n_after = 0
     for res in tqdm(results, desc="re-identify", unit="frame", disable=not progress, leave=False):
         n_after += int(after.identify_centroids(res.x_px, res.y_px, res.flux, name=res.name).ok)

@@ -48,7 +48,10 @@ class SolverConfig:
     method : str
         ``"auto"`` (Pyramid, then NDSIA when Pyramid fails), ``"pyramid"`` or ``"ndsia"``.
     sigma_arcsec : float or None
-        1σ direction error assumed by the range searches (ε = 3σ); default from the plate scale.
+        1σ direction error assumed by the range searches; default from the plate scale.
+    n_sigma : float
+        Range-search half width in σ: ε = ``n_sigma`` · σ (the paper: 3; a scene's
+        ``[identify] epsilon_factor``), also the extension's match tolerance.
     mag_limit : float or None
         Catalogue magnitude limit of the Pyramid database; default: ~22 stars per FOV.
     nd_mag_limit : float or None
@@ -90,6 +93,7 @@ class SolverConfig:
 
     method: str = "auto"
     sigma_arcsec: float | None = None
+    n_sigma: float = 3.0
     mag_limit: float | None = None
     nd_mag_limit: float | None = None
     max_stars: int = 30
@@ -108,6 +112,8 @@ class SolverConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if not (np.isfinite(self.n_sigma) and self.n_sigma > 0):
+            raise ValueError(f"n_sigma must be > 0, got {self.n_sigma}")
         if self.sigma_arcsec is not None and not self.sigma_arcsec > 0:
             raise ValueError(f"sigma_arcsec must be > 0, got {self.sigma_arcsec}")
         if not 0 <= self.focal_uncertainty < 0.5:
@@ -285,9 +291,9 @@ class Solver:
                                  sigma_arcsec=sigma, improved=self.config.improved,
                                  focal_uncertainty=self.config.focal_uncertainty,
                                  oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog,
+                                 n_sigma=self.config.n_sigma, camera_fitter=fit_frame,
                                  ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
-                                               if self.config.improved else None),
-                                 camera_fitter=fit_frame)
+                                               if self.config.improved else None))
             res.info["sigma_arcsec"] = sigma
             n_trials += int(res.info.get("hypotheses_total", 0))
             if x.size > res.hip.size:  # centroids beyond max_stars start unidentified
@@ -319,7 +325,8 @@ class Solver:
         from startrack.identify.audit import audit_identifications
         from startrack.identify.extend import extend_by_projection
         if self.config.extend:
-            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog, sigma_arcsec)
+            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog, sigma_arcsec,
+                                 n_sigma=self.config.n_sigma)
         audit_identifications(x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog,
                               flux=flux)
         return self.match_catalog if self.config.extend else self.catalog

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.solver_options import add_solver_options, solver_config
 
 
 def add_parser(sub) -> None:
@@ -26,9 +27,7 @@ def add_parser(sub) -> None:
     p.add_argument("--report", metavar="report.json",
                    help="full report as JSON (default: report.json beside the calibrated camera); always written, "
                         "with the one-camera consistency test of the frames")
-    p.add_argument("--sigma-arcsec", type=float, help="1σ direction error for identification")
-    p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit for identification")
-    p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used per frame (default 30)")
+    add_solver_options(p)
     add_viz_options(p)
     p.set_defaults(func=run)
 
@@ -45,8 +44,7 @@ def run(args) -> int:
     v = viz_from_args(args, "startrack calibrate")
     try:
         report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
-                                  sigma_arcsec=args.sigma_arcsec, mag_limit=args.mag_limit,
-                                  max_stars=args.max_stars, report_path=args.report, viz=v, progress=True)
+                                  config=solver_config(args), report_path=args.report, viz=v, progress=True)
     finally:
         v.close()
     print(report["summary_text"])

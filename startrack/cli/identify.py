@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from startrack.app.output import frame_result_to_dict
-from startrack.app.solver import METHODS, Solver, SolverConfig
+from startrack.app.solver import Solver
 from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
 
 
@@ -23,17 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
                    help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
                         "`startrack centroid --json`); repeatable")
-    p.add_argument("--method", choices=METHODS, default="auto", help="identification algorithm (default auto)")
-    p.add_argument("--sigma-arcsec", type=float, help="1σ direction error for the range searches "
-                                                      "(default 0.25 px at the plate scale)")
-    p.add_argument("--mag-limit", type=float, help="catalogue magnitude limit (default: ~22 stars per FOV)")
-    p.add_argument("--max-stars", type=int, default=30, help="brightest centroids used (default 30)")
-    p.add_argument("--focal-uncertainty", type=float, default=0.03, metavar="FRACTION",
-                   help="how far the true focal length may be from the camera model's (default 0.03 = ±3 %%)")
-    p.add_argument("--oa-uncertainty-px", type=float, metavar="PX",
-                   help="how far the optical axis may be from the model's (default 3 %% of half the width)")
-    p.add_argument("--paper", action="store_true",
-                   help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)")
+    add_solver_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object per input (a JSON list)")
     p.add_argument("--wcs", metavar="OUT.wcs",
                    help="write a FITS TAN WCS header per identified frame (needs astropy: startrack[fits]); with "
@@ -120,10 +111,7 @@ def run(args) -> int:
     if not args.images and not args.centroids:
         raise CliError("give at least one IMAGE or --centroids FILE.json")
     camera = Camera.read(find_camera(args))
-    solver = Solver(camera, SolverConfig(method=args.method, sigma_arcsec=args.sigma_arcsec,
-                                         mag_limit=args.mag_limit, max_stars=args.max_stars,
-                                         improved=not args.paper, focal_uncertainty=args.focal_uncertainty,
-                                         oa_uncertainty_px=args.oa_uncertainty_px))
+    solver = Solver(camera, solver_config(args))
     if args.wcs:
         try:
             from startrack import wcs as wcsmod

@@ -30,6 +30,7 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
     if key not in _STATE:
         method, improved = ALGORITHMS[algorithm]
         cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
+                           n_sigma=float(scene.identify.epsilon_factor),
                            improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
                            time_budget_ms=None,  # results must not depend on the machine's load
                            # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
@@ -44,6 +45,7 @@ def identify_with(algorithm: str, solver, vectors_cam):
     if algorithm == "pyramid-paper":
         from startrack.identify.pyramid import identify_pyramid
         return identify_pyramid(vectors_cam, solver.pyramid_db, sigma_arcsec=solver.sigma_arcsec,
+                                n_sigma=solver.config.n_sigma,
                                 **PAPER_PYRAMID_CHECKS)
     return solver.identify_vectors(vectors_cam)
 

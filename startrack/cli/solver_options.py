@@ -1,0 +1,47 @@
+"""Identification options shared by the commands that identify stars (``identify``, ``calibrate``).
+
+Defaults come from :class:`startrack.app.solver.SolverConfig`, the one source of them.
+"""
+from __future__ import annotations
+
+import argparse
+
+from startrack.app.solver import METHODS, SolverConfig
+
+_D = SolverConfig()
+
+
+def add_solver_options(p: argparse.ArgumentParser) -> None:
+    """Register the identification options on a subcommand's parser."""
+    g = p.add_argument_group("identification")
+    g.add_argument("--method", choices=METHODS, default=_D.method,
+                   help=f"identification algorithm (default {_D.method}: Pyramid, then NDSIA when it fails)")
+    g.add_argument("--sigma-arcsec", type=float, default=_D.sigma_arcsec,
+                   help="1σ direction error for the range searches (default 0.25 px at the plate scale, "
+                        "widened on a failed frame)")
+    g.add_argument("--n-sigma", type=float, default=_D.n_sigma,
+                   help=f"range-search half width in σ, ε = N·σ (default {_D.n_sigma:g}, as in the paper)")
+    g.add_argument("--mag-limit", type=float, default=_D.mag_limit,
+                   help="catalogue magnitude limit (default: ~22 stars per FOV)")
+    g.add_argument("--max-stars", type=int, default=_D.max_stars,
+                   help=f"brightest centroids used by the search (default {_D.max_stars})")
+    g.add_argument("--focal-uncertainty", type=float, default=_D.focal_uncertainty, metavar="FRACTION",
+                   help=f"how far the true focal length may be from the camera model's "
+                        f"(default {_D.focal_uncertainty:g} = ±{100 * _D.focal_uncertainty:g} %%)")
+    g.add_argument("--oa-uncertainty-px", type=float, default=_D.oa_uncertainty_px, metavar="PX",
+                   help="how far the optical axis may be from the model's (default 3 %% of half the width)")
+    g.add_argument("--max-false-match-probability", type=float, default=_D.max_false_match_probability,
+                   metavar="P", help="accept an answer only when a random field would match as well with at most "
+                                     f"this probability, the hypotheses tried included (default "
+                                     f"{_D.max_false_match_probability:g})")
+    g.add_argument("--paper", action="store_true",
+                   help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)")
+
+
+def solver_config(args: argparse.Namespace, **overrides) -> SolverConfig:
+    """The :class:`SolverConfig` of parsed options (``ValueError`` with a clear message when out of range)."""
+    kw = dict(method=args.method, sigma_arcsec=args.sigma_arcsec, n_sigma=args.n_sigma, mag_limit=args.mag_limit,
+              max_stars=args.max_stars, improved=not args.paper, focal_uncertainty=args.focal_uncertainty,
+              oa_uncertainty_px=args.oa_uncertainty_px, max_false_match_probability=args.max_false_match_probability)
+    kw.update(overrides)
+    return SolverConfig(**kw)

@@ -67,3 +67,36 @@ def test_from_args_reads_the_cli_options(tmp_path):
         rrd = None
         rerun = False
     assert not viz.from_args(B(), "t").enabled
+
+
+def test_identification_residuals_are_drawn_through_the_fitted_camera(tmp_path):
+    """After an in-frame camera fit, the logged residual arrows are the JSON's residuals (not the nominal camera's)."""
+    from startrack.app.output import frame_result_to_dict
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.camera import Camera
+    from startrack.render.vectors import observe_vectors
+    nominal = Camera.pinhole(2803.9, 1024, 1024)
+    actual = Camera.pinhole(2803.9 * 1.02, 1024, 1024, cx_px=521.74, cy_px=501.26)  # Test 7's drift
+    solver = Solver(nominal, SolverConfig(sigma_arcsec=10.0, mag_limit=5.1))
+    rng = np.random.default_rng(7)
+    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), nominal, actual, 10.0, rng)
+    res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1])
+    assert res.ok and res.identification.camera_fit is not None, res.identification.reason
+    d = frame_result_to_dict(res)
+    fit = d["camera_fit"]
+    path = tmp_path / "id.rrd"
+    gain = 100.0
+    with viz.init("t", rrd=path) as v:
+        viz.log_identification(v, 0, res, residual_gain=gain)
+    rec = rr.dataframe.load_recording(str(path))
+    t = _column(rec, f"/identify/image/residuals_x{gain:g}")
+    col = [c for c in t.column_names if "Vector2D" in c or "vectors" in c.lower()][0]
+    arrows_px = np.array(t.column(col)[0].as_py()) / gain
+    # the JSON's residuals: catalogue stars through the fitted camera, minus the centroids
+    cam = nominal.with_pinhole_terms(fit["focal_length_px"], fit["cx_px"], fit["cy_px"])
+    R = np.array(d["attitude"]["R_cam_icrs"])
+    ids = [s for s in d["stars"] if s["hip"] is not None]
+    r = res.catalog.vectors_of(np.array([s["hip"] for s in ids]))
+    expected = cam.project(r @ R.T) - np.array([[s["x"], s["y"]] for s in ids])
+    np.testing.assert_allclose(arrows_px, expected, atol=1e-6)
+    assert np.sqrt(np.mean(np.sum(arrows_px ** 2, axis=1))) < 0.5  # the nominal camera's would be 10-40 px

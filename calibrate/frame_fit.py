@@ -14,6 +14,7 @@ import numpy as np
 
 from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
 from startrack.camera import Camera
+from startrack.geometry import rotation_exp
 
 
 def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool = True,
@@ -80,7 +81,7 @@ def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool =
             res = np.concatenate([res, (p[1:3] - p0[1:3]) / prior])
         step = _gauss_newton_step(J, res)
         p = p + step[:P]
-        R = _rotation_exp(step[P:]) @ R
+        R = rotation_exp(step[P:]) @ R
         if np.max(np.abs(step[:P])) < 1e-6 and np.linalg.norm(step[P:]) < 1e-10:
             break
     res = projection_residuals(layout, layout.unpack(p, base), r @ R.T, q, sig)[0]
@@ -142,13 +143,3 @@ def _gauss_newton_step(J, res) -> np.ndarray:
         return -np.linalg.solve(Js.T @ Js, Js.T @ res) / scale
     except np.linalg.LinAlgError:
         return -np.linalg.lstsq(J, res, rcond=None)[0]
-
-
-def _rotation_exp(omega) -> np.ndarray:
-    """exp([ω×]) of one rotation vector ω (3,), rad (Rodrigues)."""
-    th = float(np.sqrt(omega @ omega))
-    if th < 1e-12:
-        return np.eye(3)
-    k = omega / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import mrcal
 import numpy as np
 
+from startrack.geometry import rotation_exp, skew
+
 # distortion term names of the OPENCV lens models (mrcal order)
 _OPENCV_TERMS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 
@@ -110,35 +112,16 @@ class IntrinsicsLayout:
         return np.concatenate(cols, axis=-1)
 
 
-def rotation_exp(omega) -> np.ndarray:
-    """Rotation matrices exp([ω×]) (..., 3, 3) of rotation vectors ω (..., 3), rad."""
-    w = np.asarray(omega, float)
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew(w)
-    small = th < 1e-8
-    th_safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(th_safe) / th_safe)
-    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe ** 2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def left_jacobian(omega) -> np.ndarray:
     """SO(3) left Jacobian J_l(ω) (..., 3, 3): exp([(ω+δ)×]) ≈ exp([(J_l δ)×]) exp([ω×])."""
     w = np.asarray(omega, float)
     th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew(w)
+    K = skew(w)
     small = th < 1e-6
     th_safe = np.where(small, 1.0, th)
     b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe ** 2)
     c = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (th_safe - np.sin(th_safe)) / th_safe ** 3)
     return np.eye(3) + b * K + c * (K @ K)
-
-
-def _skew(w) -> np.ndarray:
-    w = np.asarray(w, float)
-    z = np.zeros(w.shape[:-1])
-    x, y, zz = w[..., 0], w[..., 1], w[..., 2]
-    return np.stack([np.stack([z, -zz, y], -1), np.stack([zz, z, -x], -1), np.stack([-y, x, z], -1)], -2)
 
 
 @dataclass
@@ -236,7 +219,7 @@ def residuals_and_jacobian(x, stars: StackedStars, layout: IntrinsicsLayout, bas
     if not want_jacobian:
         return res, None, None
     # dv/dω = -[v×] J_l(ω)  (left perturbation of the frame's rotation)
-    dv_dw = -_skew(v) @ left_jacobian(omega)[stars.frame]
+    dv_dw = -skew(v) @ left_jacobian(omega)[stars.frame]
     J_rot = (dq_dv @ dv_dw) * w[:, None, None]
     return res, J_intr, J_rot
 

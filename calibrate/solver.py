@@ -29,10 +29,10 @@ from startrack.calibrate.model import (
     convert_intrinsics,
     lensmodel_of,
     residuals_and_jacobian,
-    rotation_exp,
 )
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.camera import Camera
+from startrack.geometry import rotation_exp
 
 _MAD_TO_SIGMA = 1.4826
 _SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)

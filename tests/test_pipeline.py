@@ -4,9 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from startrack.cli import main
 from startrack.app.solver import Solver, SolverConfig, default_mag_limit
 from startrack.app.truth import score_against_truth
+from startrack.cli import main
 from startrack.render import Renderer
 from startrack.scene import load_scene
 

@@ -40,7 +40,8 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
 
 
 def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit_fxfy_separately: bool = False,
-                     config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True, consistency_alpha: float = 1e-3,
+                     config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True,
+                     consistency_alpha: float = 1e-3,
                      max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
@@ -225,8 +226,9 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
 
 def _reidentify(camera: Camera, solver: Solver, results, progress: bool) -> int:
     """Frames that Pyramid identifies with ``camera`` (does the nominal algorithm work again?)."""
-    from tqdm import tqdm
     from dataclasses import replace
+
+    from tqdm import tqdm
     after = Solver(camera, replace(solver.config, method="pyramid", sigma_arcsec=solver.sigma_arcsec,
                                    mag_limit=solver.mag_limit), databases=solver.databases)
     n_after = 0

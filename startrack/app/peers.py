@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from startrack.attitude import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD
 
 #: the peers ``startrack evaluate`` runs at image level when their packages are installed
 PEERS = ("cedar-fov", "cedar-nofov", "tetra3rs")

@@ -7,6 +7,7 @@ import re
 import numpy as np
 
 from startrack.camera import Camera
+from startrack.geometry import RAD_PER_ARCSEC
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -42,7 +43,8 @@ def add_parser(sub) -> None:
     p.add_argument("--cx", type=float, help="principal point x in px (default (W-1)/2)")
     p.add_argument("--cy", type=float, help="principal point y in px (default (H-1)/2)")
     p.add_argument("--distortion", type=_floats, metavar="K1,K2,P1,P2[,K3]",
-                   help="OPENCV distortion coefficients (selects LENSMODEL_OPENCV4/5/8); write --distortion=-0.1,... when the first is negative")
+                   help="OPENCV distortion coefficients (selects LENSMODEL_OPENCV4/5/8); "
+                        "write --distortion=-0.1,... when the first is negative")
     p.add_argument("-o", "--output", required=True, metavar="CAM.cameramodel")
     p.set_defaults(func=run)
 
@@ -66,7 +68,7 @@ def focal_length_px_from_args(args) -> float:
     if args.pixscale_arcsec is not None:
         if args.pixscale_arcsec <= 0:
             raise ValueError(f"--pixscale-arcsec must be > 0, got {args.pixscale_arcsec}")
-        return 1.0 / np.radians(args.pixscale_arcsec / 3600.0)
+        return 1.0 / (args.pixscale_arcsec * RAD_PER_ARCSEC)
     if not (0 < args.fov_deg < 179):
         raise ValueError(f"--fov-deg must be in (0, 179) degrees, got {args.fov_deg}")
     return (w / 2.0) / np.tan(np.radians(args.fov_deg) / 2.0)

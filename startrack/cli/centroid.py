@@ -101,7 +101,6 @@ def _print_table(name: str, res, limit: int) -> None:
 
 
 def run(args) -> int:
-    from startrack.app import viz
     from startrack.centroid import extract_centroids
     from startrack.imageio import load_image
 

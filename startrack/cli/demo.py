@@ -25,8 +25,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from startrack.app import viz
-    from startrack.cli import simulate
     from startrack.app.calibrate_folder import calibrate_folder
+    from startrack.cli import simulate
     out = Path(args.output)
     frames = out / "frames"
     print(f"== 1/2 simulate {args.scene} -> {frames}/", flush=True)

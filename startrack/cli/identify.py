@@ -121,7 +121,7 @@ def run(args) -> int:
     rec = viz_from_args(args, "startrack identify")
     results, failures = [], 0
     jobs = [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
-    for i, (kind, path) in enumerate(jobs):
+    for kind, path in jobs:
         try:
             if kind == "image":
                 frames = [solver.identify_image(path, keep_image=rec.enabled)]

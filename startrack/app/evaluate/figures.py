@@ -7,7 +7,7 @@ import numpy as np
 
 from startrack.app.evaluate.config import LEVEL_LABELS
 from startrack.app.evaluate.stats import LIMIT_ARCSEC, algorithm_label
-from startrack.attitude import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD
 
 
 def figure_name(level: str, test: int, algorithm: str) -> str:

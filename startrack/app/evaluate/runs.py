@@ -20,7 +20,8 @@ import numpy as np
 from startrack.app.evaluate import falsematch, state
 from startrack.app.evaluate.config import PYRAMIDS, EvalConfig, TestCase
 from startrack.app.evaluate.stats import summarize
-from startrack.attitude import ARCSEC_PER_RAD, random_attitudes, rotation_angle_rad
+from startrack.attitude import random_attitudes, rotation_angle_rad
+from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 
 
 def run_rng(seed: int, test: int, run: int) -> np.random.Generator:
@@ -38,7 +39,7 @@ def _jobs(case: TestCase, config: EvalConfig) -> list[tuple]:
 
 def _angle_arcsec(a, b) -> float:
     """Angle between two vectors (arcsec), exact near 0 (atan2, not arccos)."""
-    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)) * ARCSEC_PER_RAD)
+    return float(angle_between_rad(a, b) * ARCSEC_PER_RAD)
 
 
 def _record(level, test, run, algorithm, ok, R_est, R_true, n_true, n_identified, n_correct, n_wrong, time_ms,

@@ -13,7 +13,7 @@ from startrack.app.evaluate.config import (
     PYRAMIDS,
 )
 from startrack.app.peers import PEER_LABELS, PEERS
-from startrack.attitude import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD
 
 #: the paper's 3° limit in arcsec (records give attitude errors in arcsec)
 LIMIT_ARCSEC = float(np.radians(LIMIT_DEG) * ARCSEC_PER_RAD)

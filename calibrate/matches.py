@@ -19,7 +19,7 @@ class FrameMatches:
     name : str
         Frame name (file name), used in reports and error messages.
     px : (N, 2) float
-        Measured centroids in px (DESIGN.md convention: x right, y down, (0, 0) the
+        Measured centroids in px (docs/architecture.md convention: x right, y down, (0, 0) the
         centre of the top-left pixel).
     r_icrs : (N, 3) float
         ICRS unit vectors of the catalogue stars matched to the centroids.

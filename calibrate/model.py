@@ -2,7 +2,7 @@
 
 Conventions
 -----------
-* Pixels follow DESIGN.md ((x, y), x right, y down, (0, 0) the centre of the top-left pixel).
+* Pixels follow docs/architecture.md ((x, y), x right, y down, (0, 0) the centre of the top-left pixel).
 * The state is ``[intrinsics..., ω_0, ω_1, ...]``: the *free* intrinsics (see
   :class:`IntrinsicsLayout`) followed by one rotation vector ``ω_k`` (rad) per frame, a
   left perturbation of that frame's reference attitude: ``R_k = exp([ω_k×]) R_ref_k``.

@@ -1,7 +1,7 @@
 """startrack.centroid: star detection and sub-pixel centroids.
 
 ``extract_centroids(image, ...) -> CentroidResult`` is the entry point (see
-:mod:`startrack.centroid.extract`); pixel convention of DESIGN.md: x the
+:mod:`startrack.centroid.extract`); pixel convention of docs/architecture.md: x the
 column, y the row, (0, 0) the centre of the top-left pixel.
 """
 from startrack.centroid.background import BackgroundMap, estimate_background

@@ -1,7 +1,7 @@
 """Star detection: threshold mask, connected components, saturated components, one peak per star.
 
 Stage 2 of :func:`startrack.centroid.extract_centroids` (see there for the
-whole pipeline). Pixel convention of DESIGN.md: ``image[y, x]``, x the column,
+whole pipeline). Pixel convention of docs/architecture.md: ``image[y, x]``, x the column,
 y the row. Component labels follow OpenCV: 0 is the background, component
 ``l ≥ 1`` is row ``l − 1`` of the per-component arrays.
 """

@@ -1,6 +1,6 @@
 """Star centroid extraction: background → detection → rejection → sub-pixel centroids.
 
-Pixel convention (DESIGN.md): ``image[y, x]``, x the column, y the row, and
+Pixel convention (docs/architecture.md): ``image[y, x]``, x the column, y the row, and
 (0, 0) is the centre of the top-left pixel.
 
 Pipeline of :func:`extract_centroids`:

@@ -5,7 +5,7 @@ Part of stage 4 of :func:`startrack.centroid.extract_centroids`. A saturated
 mean of the component's background-subtracted pixels, and its flux the sum over
 the component's bounding box grown by the window radius (a lower bound: the
 clipped core is missing). Saturated hot pixels and cosmic-ray tracks are told
-apart first. Pixel convention of DESIGN.md: x the column, y the row.
+apart first. Pixel convention of docs/architecture.md: x the column, y the row.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ generated from it (:func:`schema_markdown`). Loading is strict: an unknown
 section or key, a wrong type or an out-of-range value raises ``ValueError``
 naming the file, the key, the value and what is allowed.
 
-Conventions (DESIGN.md): pixels (x, y) with (0, 0) the centre of the top-left
+Conventions (docs/architecture.md): pixels (x, y) with (0, 0) the centre of the top-left
 pixel; the imager centre is ((W-1)/2, (H-1)/2). The actual camera is a pinhole
 (or OPENCV model with distortion) with focal length ``f + δf`` and principal
 point ``(cx + δx, cy + δy)``: the paper's Eq. 3 carried into image space.

@@ -104,7 +104,7 @@ def run_ours(refs, set_name, images, cam_path):
         wall = (time.perf_counter() - t0) * 1e3
         t = res.timings_ms
         row = {"frame": img.stem, "ok": res.ok, "centroid_ms": t.get("centroid", np.nan),
-               "identify_ms": t.get("unproject", 0) + t.get("identify", 0) + t.get("extend", 0), "wall_ms": wall,
+               "identify_ms": t.get("identify", np.nan), "wall_ms": wall,
                "n_centroids": int(res.x_px.size), "method": res.identification.method, "n_id": 0,
                "err_arcmin": np.nan, "fov_deg": np.nan, "ref_fov_deg": _reference_fov(refs, set_name, img),
                "corr": "", "reason": "" if res.ok else res.identification.reason}

@@ -263,7 +263,9 @@ class Solver:
         t1 = time.perf_counter()
         ident, t_post = self._solve(x, y, f if flux is not None else None, v, pixel_level=True)
         t2 = time.perf_counter()
-        timings = {"unproject": (t1 - t0) * 1e3, "identify": (t2 - t1) * 1e3 - t_post, "extend": t_post}
+        # "identify": everything after centroiding up to the final answer; sub-steps beside it
+        timings = {"identify": (t2 - t0) * 1e3, "identify.unproject": (t1 - t0) * 1e3,
+                   "identify.extend": t_post}
         timings.update({f"identify.{k}": val for k, val in ident.timings_ms.items()})
         return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
                            camera=self.camera, centroids=centroids, timings_ms=timings)

@@ -33,10 +33,11 @@ from __future__ import annotations
 
 import time
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
+from startrack.attitude import angular_residuals_arcsec
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
@@ -164,7 +165,7 @@ class _Verifier:
         margin = 3 * self.sigma * np.sqrt(2) / max(float(np.mean(ang_c)), 1e-6)
         if abs(scale - 1) > self.focal_fraction + margin:
             return None
-        R = solve_wahba_svd(_from_tangent(t3 / scale), r3)
+        R = _wahba(_from_tangent(t3 / scale), r3)
         # loose pass, observation by observation: the three-star attitude and scale err
         # by ~σ/side, growing with the distance from the kernel
         far = np.linalg.norm(self.t_obs - t3.mean(axis=0), axis=1)
@@ -207,14 +208,6 @@ def _sides(b):
     return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), ax * bx + ay * by + az * bz)
 
 
-def _angle(a, b):
-    """Angles (M,) rad between unit vectors ``a`` and ``b`` (M, 3), by components as :func:`_sides`."""
-    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2])
-
-
 def _right_handed(b):
     """(M,) bool: triple product ``b0 · (b1 × b2) > 0`` of triangles ``b`` (M, 3, 3)."""
     p, q, r = b[:, 0], b[:, 1], b[:, 2]
@@ -223,11 +216,18 @@ def _right_handed(b):
             + p[:, 2] * (q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0])) > 0
 
 
+def _wahba(b, r):
+    """:func:`startrack.attitude.solve_wahba_svd` with unit weights, without its input checks (same result)."""
+    U, _, Vt = np.linalg.svd(b.T @ r)
+    U[:, 2] *= np.linalg.det(U) * np.linalg.det(Vt)
+    return U @ Vt
+
+
 def fit_scale_attitude(t_obs, r_icrs, scale0: float, R0, iterations: int = 3):
     """Alternate Wahba (attitude) and a linear fit of the tangent-plane scale."""
     scale, R = scale0, R0
     for _ in range(iterations):
-        R = solve_wahba_svd(_from_tangent(t_obs / scale), r_icrs)
+        R = _wahba(_from_tangent(t_obs / scale), r_icrs)
         tc = _tangent(r_icrs @ R.T)
         denom = float(np.sum(tc * tc))
         if denom <= 0:
@@ -338,25 +338,79 @@ class _PreCheck:
         b_obs = self.v[obs_p.reshape(-1, 3)]
         hand_obs = _right_handed(b_obs).reshape(-1, 3)
         sides_obs = _sides(b_obs).reshape(-1, 3, 3)
-        stars = self.db.stars[rows]
-        vec = self.db.catalog.vectors_icrs
-        hand_cat = _right_handed(vec[stars])
-        c, k = np.nonzero(use[q] & (hand_cat[:, None] == hand_obs[q]))  # (candidate, order) pairs
-        ratios, tols = [], []
-        for s in range(3):
-            cs = _angle(vec[stars[c, _SIDE_I[s]]], vec[stars[c, _SIDE_J[s]]])
-            r = sides_obs[q[c], k, s] / np.maximum(cs, 1e-12)
-            t = self.side_tol / np.maximum(cs, 1e-9)
-            keep = np.abs(r - 1) <= self.ff + t
-            c, k = c[keep], k[keep]
-            ratios = [x[keep] for x in ratios] + [r[keep]]
-            tols = [x[keep] for x in tols] + [t[keep]]
-        spread = np.maximum(np.maximum(*ratios[:2]), ratios[2]) - np.minimum(np.minimum(*ratios[:2]), ratios[2])
-        keep = spread <= 2 * np.maximum(np.maximum(*tols[:2]), tols[2]) + 0.1 * self.ff
-        c, k = c[keep], k[keep]
-        order = np.lexsort((c, k, q[c]))
-        c, k = c[order], k[order]
-        return q[c], obs_p[q[c], k], rows[c]
+        starts = np.searchsorted(q, np.arange(len(eps) + 1))
+        h_q, h_k, h_c = _precheck(starts, rows, self.db.stars, self.db.catalog.vectors_icrs, use, hand_obs, sides_obs,
+                                  self.side_tol, self.ff)
+        return h_q, obs_p[h_q, h_k], rows[h_c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _side_rad(v, i, j):
+    """Angle (rad) between rows ``i`` and ``j`` of the unit vectors ``v``, by the formula of :func:`_sides`."""
+    cx = v[i, 1] * v[j, 2] - v[i, 2] * v[j, 1]
+    cy = v[i, 2] * v[j, 0] - v[i, 0] * v[j, 2]
+    cz = v[i, 0] * v[j, 1] - v[i, 1] * v[j, 0]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), v[i, 0] * v[j, 0] + v[i, 1] * v[j, 1] + v[i, 2] * v[j, 2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _common_scale(sides_obs, cat_sides, side_tol, ff):
+    """The common-scale test: each side ratio within ``ff`` plus its noise, and their spread small."""
+    rmin, rmax, tmax = np.inf, -np.inf, -np.inf
+    for s in range(3):
+        r = sides_obs[s] / max(cat_sides[s], 1e-12)
+        t = side_tol / max(cat_sides[s], 1e-9)
+        if not abs(r - 1) <= ff + t:
+            return False
+        rmin, rmax, tmax = min(rmin, r), max(rmax, r), max(tmax, t)
+    return rmax - rmin <= 2 * tmax + 0.1 * ff
+
+
+@numba.njit(cache=True, nogil=True)
+def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol, ff):
+    """Hypotheses of a batch: the (triangle, vertex order, candidate) triples that pass the pre-checks.
+
+    Candidates ``starts[t]:starts[t + 1]`` (database rows ``rows``) belong to kernel
+    triangle ``t``; for each of its vertex orders ``k`` with ``use[t, k]`` (identity
+    first), the candidates whose catalogue triangle has the handedness ``hand_obs[t, k]``
+    and whose sides share one focal scale with ``sides_obs[t, k]`` (``_common_scale``).
+    One pass over the candidates' stars, without the (C, 3, 3) temporaries of the
+    numpy form (measured: ~150 ns per candidate there). Returns ``(t, k, c)`` arrays,
+    in that order.
+    """
+    n = rows.shape[0]
+    out_t = np.empty(n, np.int64)
+    out_k = np.empty(n, np.int64)
+    out_c = np.empty(n, np.int64)
+    m = 0
+    cat_sides = np.empty(3)
+    for t in range(starts.shape[0] - 1):
+        for k in range(3):
+            if not use[t, k]:
+                continue
+            for c in range(starts[t], starts[t + 1]):
+                i0, i1, i2 = stars[rows[c], 0], stars[rows[c], 1], stars[rows[c], 2]
+                det = (vec[i0, 0] * (vec[i1, 1] * vec[i2, 2] - vec[i1, 2] * vec[i2, 1])
+                       + vec[i0, 1] * (vec[i1, 2] * vec[i2, 0] - vec[i1, 0] * vec[i2, 2])
+                       + vec[i0, 2] * (vec[i1, 0] * vec[i2, 1] - vec[i1, 1] * vec[i2, 0]))
+                if (det > 0) != hand_obs[t, k]:
+                    continue
+                cat_sides[0] = _side_rad(vec, i0, i1)
+                cat_sides[1] = _side_rad(vec, i0, i2)
+                cat_sides[2] = _side_rad(vec, i1, i2)
+                if _common_scale(sides_obs[t, k], cat_sides, side_tol, ff):
+                    if m == out_t.shape[0]:  # more hypotheses than candidates (several orders): grow
+                        out_t, out_k, out_c = _grow(out_t), _grow(out_k), _grow(out_c)
+                    out_t[m], out_k[m], out_c[m] = t, k, c
+                    m += 1
+    return out_t[:m].copy(), out_k[:m].copy(), out_c[:m].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow(a):
+    b = np.empty(2 * a.shape[0] + 1, a.dtype)
+    b[:a.shape[0]] = a
+    return b
 
 
 def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):

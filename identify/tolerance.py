@@ -27,7 +27,11 @@ def _angles_from_tangent(t):
     """Sorted dihedral angles (M, 3) of triangles given by tangent-plane coordinates t (M, 3, 2)."""
     v = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.sort(dihedral_angles(v[:, 0], v[:, 1], v[:, 2]), axis=-1)
+    a = dihedral_angles(v[:, 0], v[:, 1], v[:, 2])
+    # sorted by a selection network (np.sort along a length-3 axis costs ~30 ns per row)
+    lo, hi = np.minimum(a[:, 0], a[:, 1]), np.maximum(a[:, 0], a[:, 1])
+    return np.stack([np.minimum(lo, a[:, 2]), np.maximum(lo, np.minimum(hi, a[:, 2])), np.maximum(hi, a[:, 2])],
+                    axis=-1)
 
 
 def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offset_rad: float = 0.0,
@@ -65,22 +69,30 @@ def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offs
     def eps(b, angles):
         b = np.asarray(b, float)
         t = b[..., :2] / b[..., 2:3]
-        a0 = _angles_from_tangent(t)
-        # centroid noise: each of the 6 vertex coordinates
-        var = np.zeros_like(a0)
-        for vtx in range(3):
+        # every perturbed copy of the triangles in one call (the same numbers as one call per copy)
+        variants = [t]
+        for vtx in range(3):  # centroid noise: each of the 6 vertex coordinates
             for ax in range(2):
                 tp = t.copy()
                 tp[:, vtx, ax] += h
-                var += ((_angles_from_tangent(tp) - a0) / h) ** 2
-        total = n_sigma * sig * np.sqrt(var)
+                variants.append(tp)
         if focal_fraction > 0:
-            d_plus = np.abs(_angles_from_tangent(t / (1 + focal_fraction)) - a0)
-            d_minus = np.abs(_angles_from_tangent(t / (1 - focal_fraction)) - a0)
-            total += np.maximum(d_plus, d_minus)
+            variants += [t / (1 + focal_fraction), t / (1 - focal_fraction)]
         if oa_offset_rad > 0:
-            jx = (_angles_from_tangent(t - np.array([h, 0.0])) - a0) / h
-            jy = (_angles_from_tangent(t - np.array([0.0, h])) - a0) / h
+            variants += [t - np.array([h, 0.0]), t - np.array([0.0, h])]
+        a = _angles_from_tangent(np.concatenate(variants)).reshape(len(variants), *t.shape[:-2], 3)
+        a0 = a[0]
+        var = np.zeros_like(a0)
+        for i in range(1, 7):
+            var += ((a[i] - a0) / h) ** 2
+        total = n_sigma * sig * np.sqrt(var)
+        i = 7
+        if focal_fraction > 0:
+            total += np.maximum(np.abs(a[i] - a0), np.abs(a[i + 1] - a0))
+            i += 2
+        if oa_offset_rad > 0:
+            jx = (a[i] - a0) / h
+            jy = (a[i + 1] - a0) / h
             total += oa_offset_rad * np.hypot(jx, jy)
         return np.maximum(total.max(axis=-1), floor)
 

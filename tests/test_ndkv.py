@@ -27,6 +27,10 @@ def test_random_3d_boxes_match_brute_force(dist):
     if dist == "ties":
         lo, hi = np.round(lo * 7) / 7, np.round(hi * 7) / 7
     offsets, rows = kv.query_many(lo, hi)
+    off_v, rows_v, values = kv.query_many_values(lo, hi)
+    np.testing.assert_array_equal(off_v, offsets)
+    np.testing.assert_array_equal(rows_v, rows)
+    np.testing.assert_array_equal(values, data[rows])
     counts, first = kv.count_many(lo, hi, max_keep=2)
     sizes = kv.window_sizes(lo, hi)
     for t in range(q):
@@ -49,6 +53,14 @@ def test_boxes_outside_empty_and_everything():
     assert kv.query([-3, -3], [-2, -2]).size == 0
     assert kv.query([0.5, 0.5], [0.4, 0.6]).size == 0  # inverted bounds
     np.testing.assert_array_equal(np.sort(kv.query([-1, -1], [2, 2])), np.arange(1000))
+    # two dimensions (the general scan), several boxes at once, with their values
+    rng_lo = rng.uniform(-0.1, 1.0, (50, 2))
+    rng_hi = rng_lo + rng.uniform(-0.05, 0.4, (50, 2))
+    offsets, rows, values = kv.query_many_values(rng_lo, rng_hi)
+    for t in range(50):
+        got = rows[offsets[t]:offsets[t + 1]]
+        np.testing.assert_array_equal(np.sort(got), _brute(data, rng_lo[t], rng_hi[t]))
+    np.testing.assert_array_equal(values, data[rows])
     # a box exactly on the extreme values
     lo, hi = data.min(axis=0), data.max(axis=0)
     np.testing.assert_array_equal(np.sort(kv.query(lo, hi)), np.arange(1000))

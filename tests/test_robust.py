@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
+from startrack.app.solver import Solver, SolverConfig
 from startrack.attitude import attitude_error_deg, random_attitudes
 from startrack.camera import Camera
 from startrack.identify.chain import fit_pinhole_in_frame
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.robust import identify_ndsia_robust
 from startrack.identify.tolerance import propagated_epsilon
-from startrack.app.solver import Solver, SolverConfig
 from startrack.render.vectors import observe_vectors
 
 NOM = Camera.from_mm(50.47, 0.018, 1024, 1024)
@@ -97,8 +97,8 @@ def test_noise_only_vectors_fail(solver):
 def test_in_frame_fit_recovers_focal_length_and_principal_point():
     rng = np.random.default_rng(2)
     act = _actual(0.02, 10.24)
-    from startrack.catalog import load_catalog
     from startrack.camera import stars_in_view
+    from startrack.catalog import load_catalog
     cat = load_catalog(6.0)
     R = random_attitudes(rng, 1)[0]
     rows, v, px = stars_in_view(cat, R, act)
@@ -107,3 +107,155 @@ def test_in_frame_fit_recovers_focal_length_and_principal_point():
     assert rms < 0.3
     assert cam.focal_length_px == pytest.approx(act.focal_length_px, rel=2e-4)
     assert abs(cam.cx_px - act.cx_px) < 3 and abs(cam.cy_px - act.cy_px) < 3
+
+
+# ---- the batched hypothesis loop against per-triangle references ----------------------------------------------------
+def _reference_hypotheses(db, v, triple_obs, a_sorted, eps, side_tol, ff, max_candidates=20000):
+    """The per-kernel-triangle loop the batched pre-checks replace (np.linalg.det, angle_between_rad, np.ptp)."""
+    from startrack.geometry import angle_between_rad
+    out = []
+    for q in range(len(a_sorted)):
+        cand = db.ndkv.query(a_sorted[q] - eps[q], a_sorted[q] + eps[q])
+        if cand.size == 0 or cand.size > max_candidates:
+            continue
+        cand = cand[np.linalg.norm(db.angles_rad[cand] - a_sorted[q], axis=1) < eps[q] * np.sqrt(3)]
+        perms = [[0, 1, 2]]
+        gaps = np.diff(a_sorted[q])
+        if gaps[0] < 2 * eps[q]:
+            perms.append([1, 0, 2])
+        if gaps[1] < 2 * eps[q]:
+            perms.append([0, 2, 1])
+        rr = db.catalog.vectors_icrs[db.stars[cand]]
+        det_cat = np.linalg.det(rr) > 0
+        cat_sides = angle_between_rad(rr[:, [0, 0, 1]], rr[:, [1, 2, 2]])
+        for p in perms:
+            obs3 = triple_obs[q][p]
+            obs_sides = angle_between_rad(v[obs3][[0, 0, 1]], v[obs3][[1, 2, 2]])
+            ratio = obs_sides / np.maximum(cat_sides, 1e-12)
+            tol_r = side_tol / np.maximum(cat_sides, 1e-9)
+            keep = (det_cat == (np.linalg.det(v[obs3]) > 0)) \
+                & np.all(np.abs(ratio - 1) <= ff + tol_r, axis=1) \
+                & (np.ptp(ratio, axis=1) <= 2 * np.max(tol_r, axis=1) + 0.1 * ff)
+            out += [(q, tuple(obs3), int(r)) for r in cand[keep]]
+    return out
+
+
+def test_sides_and_handedness_by_components_match_numpy():
+    from startrack.geometry import angle_between_rad
+    from startrack.identify.robust import _right_handed, _sides
+    rng = np.random.default_rng(21)
+    b = rng.normal(size=(2000, 3, 3))
+    b /= np.linalg.norm(b, axis=2, keepdims=True)
+    b[:5, 1] = b[:5, 0]  # degenerate: two equal vertices, a zero side
+    want = angle_between_rad(b[:, [0, 0, 1]], b[:, [1, 2, 2]])
+    np.testing.assert_allclose(_sides(b), want, rtol=0, atol=1e-15)
+    assert np.all(_sides(b)[:5, 0] == 0)
+    det = np.linalg.det(b)
+    clear = np.abs(det) > 1e-12
+    np.testing.assert_array_equal(_right_handed(b)[clear], det[clear] > 0)
+
+
+@pytest.mark.parametrize("kind", ["frame", "noise"])
+def test_batched_precheck_equals_per_triangle_loop(solver, kind):
+    """Hypotheses of a batch of kernel triangles, in order, equal the per-triangle loop's (real and noise fields)."""
+    from startrack.identify.robust import _kernel_triangles, _PreCheck
+    rng = np.random.default_rng(22)
+    db = solver.nd_db
+    if kind == "frame":
+        v = observe_vectors(solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng,
+                            n_spikes=3).vectors_cam
+    else:
+        v = NOM.unproject(rng.uniform(0, 1023, (30, 2)))
+    ff, oa = 0.03, 15.0 / NOM.focal_length_px
+    kern = _kernel_triangles(v, db, propagated_epsilon(10.0, ff, oa), 16, 300_000, 400)
+    side_tol = 3.0 * 10.0 * ARCSEC * np.sqrt(2)
+    checks = _PreCheck(db, v, side_tol, ff, 20000)
+    total = 0
+    for sel in (kern.rank[:4], kern.rank[40:88], kern.rank[300:348]):
+        h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+        got = [(int(q), tuple(int(x) for x in o), int(r)) for q, o, r in zip(h_q, h_obs, h_rows)]
+        want = _reference_hypotheses(db, v, kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel], side_tol, ff)
+        assert got == want
+        total += len(got)
+    assert total > 0  # the comparison is not vacuous
+
+
+def test_precheck_kernel_against_brute_force_on_random_candidates(solver):
+    """The numba pre-check on random database rows, random vertex orders and observed sides near the catalogue's."""
+    from startrack.identify.robust import _PERMS, _precheck, _right_handed, _sides
+    rng = np.random.default_rng(23)
+    db = solver.nd_db
+    n_tri = 40
+    sizes = rng.integers(0, 60, n_tri)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    rows = rng.integers(0, len(db), starts[-1])
+    use = np.column_stack([np.ones(n_tri, bool), rng.random((n_tri, 2)) < 0.4])
+    # observed triangles: each a (scaled, noisy) copy of one of its candidates, so that many pass
+    vec = db.catalog.vectors_icrs
+    src = rows[np.minimum(starts[:-1], len(rows) - 1)]
+    b = vec[db.stars[src]] * rng.choice([-1.0, 1.0], (n_tri, 1, 1))  # half of them mirrored
+    b = b + rng.normal(0, 2e-4, b.shape)
+    b /= np.linalg.norm(b, axis=2, keepdims=True)
+    bp = b[:, _PERMS].reshape(-1, 3, 3)
+    hand_obs = _right_handed(bp).reshape(-1, 3)
+    sides_obs = _sides(bp).reshape(-1, 3, 3) * rng.uniform(0.98, 1.02, (n_tri, 1, 1))
+    side_tol, ff = 3.0 * 10.0 * ARCSEC * np.sqrt(2), 0.03
+    got_t, got_k, got_c = _precheck(starts, rows, db.stars, vec, use, hand_obs, sides_obs, side_tol, ff)
+    want = []
+    for t in range(n_tri):
+        for k in range(3):
+            for c in range(starts[t], starts[t + 1]):
+                if not use[t, k]:
+                    continue
+                rr = vec[db.stars[rows[c]]]
+                cs = _sides(rr[None])[0]
+                ratio = sides_obs[t, k] / np.maximum(cs, 1e-12)
+                tol = side_tol / np.maximum(cs, 1e-9)
+                if (np.linalg.det(rr) > 0) == hand_obs[t, k] and np.all(np.abs(ratio - 1) <= ff + tol) \
+                        and np.ptp(ratio) <= 2 * tol.max() + 0.1 * ff:
+                    want.append((t, k, c))
+    assert list(zip(got_t.tolist(), got_k.tolist(), got_c.tolist())) == want
+    assert 5 <= len(want) < len(rows)
+
+
+def test_screen_in_one_call_equals_one_hypothesis_at_a_time(solver):
+    from startrack.identify.robust import _tangent, _Verifier
+    rng = np.random.default_rng(24)
+    db = solver.nd_db
+    o = observe_vectors(solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng)
+    v = o.vectors_cam
+    ver = _Verifier(db, solver.catalog, _tangent(v), db.fov_rad, 10 * ARCSEC, 5, 0.35, 0.03, 0.005, 3.0)
+    # the true hypotheses (database triangles of the observed stars) and random ones
+    row_of = {int(h): i for i, h in enumerate(db.catalog.hip)}
+    true_rows = [row_of.get(int(h), -1) for h in o.hip[:3]]
+    obs3 = np.vstack([[0, 1, 2], rng.integers(0, len(v), (30, 3))])
+    rows3 = np.vstack([true_rows, db.stars[rng.integers(0, len(db), 30)]])
+    assert min(true_rows) >= 0
+    counts = ver.screen(obs3, rows3)
+    one = np.array([ver.screen(obs3[i:i + 1], rows3[i:i + 1])[0] for i in range(len(obs3))])
+    np.testing.assert_array_equal(counts, one)
+    assert counts[0] >= 5 and np.all(counts[1:] < 5)  # the true kernel sees the frame, random ones do not
+    assert ver.screen(np.zeros((0, 3), int), np.zeros((0, 3), int)).shape == (0,)
+
+
+def test_verify_batch_order_and_first_success():
+    """Kernel triangles in order, each one's hypotheses by descending count (ties in order); first success stops."""
+    from startrack.identify.robust import _verify_batch
+
+    class Recorder:
+        def __init__(self, accept):
+            self.calls, self.accept = [], accept
+
+        def verify(self, obs3, stars3):
+            self.calls.append(int(obs3[0]))
+            return ("ok",) if int(obs3[0]) == self.accept else None
+
+    h_q = np.array([0, 0, 0, 2, 2, 5, 5, 5])
+    counts = np.array([6, 9, 6, 3, 4, 7, 7, 8])
+    h_obs = np.arange(8)[:, None].repeat(3, axis=1)
+    rec = Recorder(accept=6)
+    h, out = _verify_batch(rec, h_q, h_obs, h_obs, counts, 5)
+    assert rec.calls == [1, 0, 2, 7, 5, 6] and h == 6 and out == ("ok",)
+    rec = Recorder(accept=-1)
+    assert _verify_batch(rec, h_q, h_obs, h_obs, counts, 5) is None and rec.calls == [1, 0, 2, 7, 5, 6]
+    assert _verify_batch(rec, h_q[:0], h_obs[:0], h_obs[:0], counts[:0], 5) is None

@@ -1,0 +1,413 @@
+"""Compiled (numba) kernels of Pyramid star identification: the search and the attitude fit.
+
+:func:`_pyramid_core` runs steps 1-3 of :mod:`startrack.identify.pyramid` over a
+chunk of star triples (unique triangle from the pair database's k-vector,
+reference star, remaining stars through :func:`_unique_completion`);
+:func:`_post_fit_core` runs step 4's fit-discard-refit loop with :func:`_wahba_fit`
+(Wahba by SVD), and :func:`_focal_scale` and :func:`_predicted_presence` give
+the post-fit checks their numbers. The Python driver, the checks' thresholds and
+the result are in :mod:`startrack.identify.pyramid`.
+
+Conventions (docs/architecture.md): unit vectors as rows, camera frame for
+observations and ICRS for the catalogue; ``R`` maps ICRS to camera
+(``b ≈ R r``); angles in radians.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from startrack.identify.kvector import kvector_bounds
+
+# stats slots filled by the compiled core
+_S_TRIPLES, _S_UNIQUE, _S_AMBIGUOUS, _S_NO_REF = range(4)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ang(b, i, j):
+    """Angle (rad) between rows i and j of unit vectors b, accurate at small angles."""
+    cx = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
+    cy = b[i, 2] * b[j, 0] - b[i, 0] * b[j, 2]
+    cz = b[i, 0] * b[j, 1] - b[i, 1] * b[j, 0]
+    d = b[i, 0] * b[j, 0] + b[i, 1] * b[j, 1] + b[i, 2] * b[j, 2]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _angle_matrix(b, n):
+    """Angles between the first ``n`` rows of ``b`` (n, n)."""
+    A = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = _ang(b, i, j)
+            A[i, j] = a
+            A[j, i] = a
+    return A
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dot(c, a, b):
+    return c[a, 0] * c[b, 0] + c[a, 1] * c[b, 1] + c[a, 2] * c[b, 2]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _triple(v, a, b, c):
+    """v[a] · (v[b] × v[c])."""
+    return (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
+            + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+            + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cos_window(theta, eps):
+    """(cos_lo, cos_hi): an angle is within theta ± eps iff cos_lo <= cos(angle) <= cos_hi."""
+    hi = theta + eps
+    lo = theta - eps
+    cos_lo = -1.0 if hi >= np.pi else np.cos(hi)
+    cos_hi = 1.0 if lo <= 0.0 else np.cos(lo)
+    return cos_lo, cos_hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
+    """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
+
+    Candidates come from the k-vector range of the angle (x, anchor 0) joined on
+    the anchor's catalogue star; the other anchors are checked by dot products,
+    and the orientation (triple product) of ``x`` with the best-conditioned
+    anchor pair must match when it is clear of the noise (a mirrored sky keeps
+    every angle). Returns the row, -1 if none, -2 if more than one.
+    """
+    # best-conditioned anchor pair for the orientation check
+    best = 0.0
+    u_best = 0
+    v_best = 1
+    for u in range(n_anchor):
+        for v in range(u + 1, n_anchor):
+            tpv = _triple(b, anchors_obs[u], anchors_obs[v], x)
+            if abs(tpv) > abs(best):
+                best = tpv
+                u_best = u
+                v_best = v
+    ou = anchors_obs[u_best]
+    ov = anchors_obs[v_best]
+    signed = abs(best) > eps * (_ang(b, ou, ov) + _ang(b, ou, x) + _ang(b, ov, x))
+    a0 = anchors_cat[0]
+    ax0 = _ang(b, x, anchors_obs[0])
+    lo_b, hi_b = kvector_bounds(s, K, m, q, ax0 - eps, ax0 + eps)
+    if lo_b == hi_b:
+        return -1
+    cos_lo = np.empty(n_anchor)
+    cos_hi = np.empty(n_anchor)
+    for t in range(1, n_anchor):
+        cos_lo[t], cos_hi[t] = _cos_window(_ang(b, x, anchors_obs[t]), eps)
+    found = -1
+    for p in range(lo_b, hi_b):
+        pa = prows[p, 0]
+        pb = prows[p, 1]
+        if pa == a0:
+            cand = pb
+        elif pb == a0:
+            cand = pa
+        else:
+            continue
+        if exclude_mask[cand]:
+            continue
+        ok = True
+        for t in range(1, n_anchor):
+            d = _dot(cat, anchors_cat[t], cand)
+            if d < cos_lo[t] or d > cos_hi[t]:
+                ok = False
+                break
+        if ok and signed and best * _triple(cat, anchors_cat[u_best], anchors_cat[v_best], cand) < 0.0:
+            ok = False  # mirror image
+        if ok:
+            if found >= 0 and found != cand:
+                return -2
+            found = cand
+    return found
+
+
+# numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
+@numba.njit(cache=True, nogil=True)
+def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous,  # noqa: C901
+                  rows_out, stats, pyr):
+    """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
+    and return t + 1.
+
+    Returns the index of the next triple to try; ``pyr`` receives
+    ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found).
+    """
+    n = b.shape[0]
+    ncat = cat.shape[0]
+    A = _angle_matrix(b, n_use)
+    head = np.full(ncat, -1, np.int64)
+    head_stamp = np.full(ncat, -1, np.int64)
+    exclude = np.zeros(ncat, np.bool_)
+    anchors_obs = np.empty(4, np.int64)
+    anchors_cat = np.empty(4, np.int64)
+    pyr[0] = -1
+    for t in range(t_begin, t_end):
+        i = triples[t, 0]
+        j = triples[t, 1]
+        k = triples[t, 2]
+        stats[_S_TRIPLES] += 1
+        a1, b1 = kvector_bounds(s, K, m, q, A[i, j] - eps, A[i, j] + eps)
+        if a1 == b1:
+            continue
+        a2, b2 = kvector_bounds(s, K, m, q, A[i, k] - eps, A[i, k] + eps)
+        if a2 == b2:
+            continue
+        cjk_lo, cjk_hi = _cos_window(A[j, k], eps)
+        tp_obs = _triple(b, i, j, k)
+        # sign check only where the observed orientation is clear of the noise
+        signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
+        # linked lists of the ik candidates by star: node 2p+side holds the partner
+        n2 = 2 * (b2 - a2)
+        link = np.empty(n2, np.int64)
+        partner = np.empty(n2, np.int64)
+        for p in range(a2, b2):
+            for side in range(2):
+                star = prows[p, side]
+                node = 2 * (p - a2) + side
+                partner[node] = prows[p, 1 - side]
+                if head_stamp[star] != t:
+                    head_stamp[star] = t
+                    head[star] = -1
+                link[node] = head[star]
+                head[star] = node
+        count = 0
+        fI = -1
+        fJ = -1
+        fK = -1
+        for p in range(a1, b1):
+            for side in range(2):
+                I_cat = prows[p, side]
+                J_cat = prows[p, 1 - side]
+                if head_stamp[I_cat] != t:
+                    continue
+                node = head[I_cat]
+                while node >= 0:
+                    K_cat = partner[node]
+                    node = link[node]
+                    if K_cat == J_cat:
+                        continue
+                    d = _dot(cat, J_cat, K_cat)
+                    if d < cjk_lo or d > cjk_hi:
+                        continue
+                    if signed and tp_obs * _triple(cat, I_cat, J_cat, K_cat) < 0.0:
+                        continue  # mirror image
+                    count += 1
+                    fI = I_cat
+                    fJ = J_cat
+                    fK = K_cat
+                    if count > 1:
+                        break
+                if count > 1:
+                    break
+            if count > 1:
+                break
+        if count == 1 and (ambiguous[fI] or ambiguous[fJ] or ambiguous[fK]):
+            count = 2  # a vertex is one of a close double: not uniquely identifiable
+        if count != 1:
+            if count > 1:
+                stats[_S_AMBIGUOUS] += 1
+            continue
+        stats[_S_UNIQUE] += 1
+        # reference star
+        anchors_obs[0] = i
+        anchors_obs[1] = j
+        anchors_obs[2] = k
+        anchors_cat[0] = fI
+        anchors_cat[1] = fJ
+        anchors_cat[2] = fK
+        exclude[fI] = True
+        exclude[fJ] = True
+        exclude[fK] = True
+        r = -1
+        R = -1
+        for x in range(n):
+            if x == i or x == j or x == k:
+                continue
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude)
+            if c >= 0 and not ambiguous[c]:
+                r = x
+                R = c
+                break
+        if r < 0:
+            exclude[fI] = False
+            exclude[fJ] = False
+            exclude[fK] = False
+            stats[_S_NO_REF] += 1
+            continue
+        # the pyramid stands: identify or discard every other star against all four vertices
+        anchors_obs[3] = r
+        anchors_cat[3] = R
+        exclude[R] = True
+        for x in range(n):
+            rows_out[x] = -1
+        rows_out[i] = fI
+        rows_out[j] = fJ
+        rows_out[k] = fK
+        rows_out[r] = R
+        for x in range(n):
+            if x == i or x == j or x == k or x == r:
+                continue
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude)
+            rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
+        # two observations claiming one catalogue star: discard both
+        for x in range(n):
+            cx = rows_out[x]
+            if cx < 0 or x == i or x == j or x == k or x == r:
+                continue
+            dup = False
+            for y in range(x + 1, n):
+                if rows_out[y] == cx:
+                    rows_out[y] = -1
+                    dup = True
+            if dup:
+                rows_out[x] = -1
+        exclude[fI] = False
+        exclude[fJ] = False
+        exclude[fK] = False
+        exclude[R] = False
+        pyr[0] = i
+        pyr[1] = j
+        pyr[2] = k
+        pyr[3] = r
+        pyr[4] = fI
+        pyr[5] = fJ
+        pyr[6] = fK
+        pyr[7] = R
+        return t + 1
+    return t_end
+
+
+@numba.njit(cache=True, nogil=True)
+def _wahba_fit(b, cat, rows, R_out, res_out):
+    """Wahba by SVD (the same solution as :func:`startrack.attitude.solve_wahba_svd`, unit weights)
+    on observations with ``rows >= 0``; residual angles (rad) into ``res_out`` (NaN elsewhere)."""
+    B = np.zeros((3, 3))
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            continue
+        for u in range(3):
+            for v in range(3):
+                B[u, v] += b[x, u] * cat[c, v]
+    U, _, Vt = np.linalg.svd(B)
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    for u in range(3):
+        for v in range(3):
+            R_out[u, v] = U[u, 0] * Vt[0, v] + U[u, 1] * Vt[1, v] + d * U[u, 2] * Vt[2, v]
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            res_out[x] = np.nan
+            continue
+        p0 = R_out[0, 0] * cat[c, 0] + R_out[0, 1] * cat[c, 1] + R_out[0, 2] * cat[c, 2]
+        p1 = R_out[1, 0] * cat[c, 0] + R_out[1, 1] * cat[c, 1] + R_out[1, 2] * cat[c, 2]
+        p2 = R_out[2, 0] * cat[c, 0] + R_out[2, 1] * cat[c, 1] + R_out[2, 2] * cat[c, 2]
+        cx = b[x, 1] * p2 - b[x, 2] * p1
+        cy = b[x, 2] * p0 - b[x, 0] * p2
+        cz = b[x, 0] * p1 - b[x, 1] * p0
+        res_out[x] = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), b[x, 0] * p0 + b[x, 1] * p1 + b[x, 2] * p2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _focal_scale(b, cat, rows, R):
+    """Least-squares radial scale s of observed vs predicted gnomonic coordinates (u_obs ≈ s u_pred)
+    and the RMS radius of the predictions (rad); s = 1 for a camera whose focal length is right."""
+    num = 0.0
+    den = 0.0
+    n = 0
+    for x in range(b.shape[0]):
+        c = rows[x]
+        if c < 0:
+            continue
+        p0 = R[0, 0] * cat[c, 0] + R[0, 1] * cat[c, 1] + R[0, 2] * cat[c, 2]
+        p1 = R[1, 0] * cat[c, 0] + R[1, 1] * cat[c, 1] + R[1, 2] * cat[c, 2]
+        p2 = R[2, 0] * cat[c, 0] + R[2, 1] * cat[c, 1] + R[2, 2] * cat[c, 2]
+        if p2 <= 0.0 or b[x, 2] <= 0.0:
+            continue
+        ux, uy = p0 / p2, p1 / p2
+        num += (b[x, 0] / b[x, 2]) * ux + (b[x, 1] / b[x, 2]) * uy
+        den += ux * ux + uy * uy
+        n += 1
+    if n == 0 or den <= 0.0:
+        return 1.0, 0.0
+    return num / den, np.sqrt(den / n)
+
+
+@numba.njit(cache=True, nogil=True)
+def _predicted_presence(b, cat, cat_mag, rows, R, cos_tol):
+    """Catalogue stars no fainter than the faintest identified one that ``R`` puts inside the
+    observations' bounding box (gnomonic coordinates), and how many of them have an observation
+    within the tolerance: ``(n_predicted, n_present)``."""
+    n = b.shape[0]
+    mag_lim = -np.inf
+    for x in range(n):
+        if rows[x] >= 0:
+            mag_lim = max(mag_lim, cat_mag[rows[x]])
+    xmin = np.inf
+    xmax = -np.inf
+    ymin = np.inf
+    ymax = -np.inf
+    for x in range(n):
+        if b[x, 2] <= 0.0:
+            continue
+        ux = b[x, 0] / b[x, 2]
+        uy = b[x, 1] / b[x, 2]
+        xmin = min(xmin, ux)
+        xmax = max(xmax, ux)
+        ymin = min(ymin, uy)
+        ymax = max(ymax, uy)
+    n_pred = 0
+    n_present = 0
+    for c in range(cat.shape[0]):
+        if cat_mag[c] > mag_lim:
+            continue
+        p2 = R[2, 0] * cat[c, 0] + R[2, 1] * cat[c, 1] + R[2, 2] * cat[c, 2]
+        if p2 <= 0.0:
+            continue
+        p0 = R[0, 0] * cat[c, 0] + R[0, 1] * cat[c, 1] + R[0, 2] * cat[c, 2]
+        p1 = R[1, 0] * cat[c, 0] + R[1, 1] * cat[c, 1] + R[1, 2] * cat[c, 2]
+        ux = p0 / p2
+        uy = p1 / p2
+        if ux < xmin or ux > xmax or uy < ymin or uy > ymax:
+            continue
+        n_pred += 1
+        for x in range(n):
+            if b[x, 0] * p0 + b[x, 1] * p1 + b[x, 2] * p2 >= cos_tol:
+                n_present += 1
+                break
+    return n_pred, n_present
+
+
+# post-fit outcome codes
+_FIT_OK, _FIT_FEW, _FIT_PYRAMID_OUTLIER, _FIT_UNSETTLED = range(4)
+
+
+@numba.njit(cache=True, nogil=True)
+def _post_fit_core(b, cat, rows, pyr_obs, tol_rad, min_identified, max_passes, R_out, res_out):
+    """Fit, discard stars with residual > tol, refit (up to ``max_passes``). ``rows`` is edited in place."""
+    n = b.shape[0]
+    for _ in range(max_passes):
+        n_id = 0
+        for x in range(n):
+            if rows[x] >= 0:
+                n_id += 1
+        if n_id < min_identified:
+            return _FIT_FEW
+        _wahba_fit(b, cat, rows, R_out, res_out)
+        n_bad = 0
+        for x in range(n):
+            if rows[x] >= 0 and res_out[x] > tol_rad:
+                for v in range(4):
+                    if pyr_obs[v] == x:
+                        return _FIT_PYRAMID_OUTLIER
+                rows[x] = -1
+                n_bad += 1
+        if n_bad == 0:
+            return _FIT_OK
+    return _FIT_UNSETTLED

@@ -1,0 +1,236 @@
+"""Compiled (numba) search kernels of NDSIA, the Non-Dimensional Star-ID Algorithm.
+
+:func:`_unique_triangle` is the unique-star-triangle test of one camera triangle
+(the n-dimensional k-vector box of its sorted dihedral angles, Eq. 1, and the
+vertex correspondence by permutation and handedness); :func:`_lookup_one` and
+:func:`_lookup` memoise it in a per-frame table; :func:`_consistent_stars`,
+:func:`_reference_pair` and :func:`_search` run the paper's steps 2.2.1-2.2.4
+over the kernel triples; :func:`_unique_many` tests a batch of independent
+triangles. The Python side (input checks, tolerances, the memo's set-up, the
+fit and the result) is in :mod:`startrack.identify.ndsia`.
+
+Conventions (docs/architecture.md): unit vectors as rows, camera frame for
+observations and ICRS for the catalogue; angles and tolerances in radians.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from startrack.identify.ndkv import _scan
+
+# the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
+_PERMS = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]], dtype=np.int64)
+_PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
+_NOT_DONE = -2
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
+    """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
+
+    ``eps3`` holds the tolerance of the angle at a, b and c. Returns True when the box (each
+    sorted angle ± its tolerance) holds exactly one database triangle, that triangle meets
+    Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
+    triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
+    vertex correspondence meets the same condition with the same handedness.
+    """
+    va, vb, vc = v[a], v[b], v[c]
+    cab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
+    cac = va[0] * vc[0] + va[1] * vc[1] + va[2] * vc[2]
+    cbc = vb[0] * vc[0] + vb[1] * vc[1] + vb[2] * vc[2]
+    det = (va[0] * (vb[1] * vc[2] - vb[2] * vc[1]) - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
+           + va[2] * (vb[0] * vc[1] - vb[1] * vc[0]))
+    # handedness noise: δdet ≈ (direction noise) × longest chord
+    chord = 0.0
+    for u, w in ((va, vb), (va, vc), (vb, vc)):
+        d2 = (u[0] - w[0]) ** 2 + (u[1] - w[1]) ** 2 + (u[2] - w[2]) ** 2
+        if d2 > chord:
+            chord = d2
+    if abs(det) <= det_min * np.sqrt(chord):
+        return False
+    sd = abs(det)
+    ang = np.empty(3)
+    ang[0] = np.arctan2(sd, cbc - cab * cac)
+    ang[1] = np.arctan2(sd, cac - cab * cbc)
+    ang[2] = np.arctan2(sd, cab - cac * cbc)
+    idx = np.argsort(ang)
+    srt = ang[idx]
+    es = eps3[idx]
+    lo = srt - es
+    hi = srt + es
+    first = np.empty(1, np.int64)
+    cnt = _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, first, 1)
+    if cnt != 1:
+        return False
+    row = first[0]
+    l2 = 0.0
+    for t in range(3):
+        l2 += ((srt[t] - data[row, t]) / es[t]) ** 2
+    if not l2 < 1.0:
+        return False
+    s0, s1, s2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
+    r0, r1, r2 = cat_v[s0], cat_v[s1], cat_v[s2]
+    det_db = (r0[0] * (r1[1] * r2[2] - r1[2] * r2[1]) - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+              + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0]))
+    n_valid = 0
+    for p in range(6):
+        cost = 0.0
+        for t in range(3):
+            cost += ((ang[t] - data[row, _PERMS[p, t]]) / eps3[t]) ** 2
+        same = (det > 0) == (det_db * _PERM_SIGN[p] > 0)
+        if cost < 1.0 and same:
+            n_valid += 1
+            for t in range(3):
+                out[t] = db_stars[row, _PERMS[p, t]]
+    return n_valid == 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
+                cat_v, stats, out):
+    """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
+
+    Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
+    whether the triple is unique.
+    """
+    n = v.shape[0]
+    # sort the three indices, remembering where each went
+    x0, x1, x2 = t0, t1, t2
+    i0, i1, i2 = 0, 1, 2
+    if x0 > x1:
+        x0, x1, i0, i1 = x1, x0, i1, i0
+    if x1 > x2:
+        x1, x2, i1, i2 = x2, x1, i2, i1
+    if x0 > x1:
+        x0, x1, i0, i1 = x1, x0, i1, i0
+    key = (x0 * n + x1) * n + x2
+    if table[key, 0] == _NOT_DONE:
+        stats[0] += 1
+        tmp = np.empty(3, np.int64)
+        eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
+        if _unique_triangle(v, x0, x1, x2, eps3, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                            db_stars, cat_v, tmp):
+            stats[1] += 1
+            table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
+        else:
+            table[key, 0], table[key, 1], table[key, 2] = -1, -1, -1
+    out[i0] = table[key, 0]
+    out[i1] = table[key, 1]
+    out[i2] = table[key, 2]
+    return out[0] >= 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
+            stats):
+    """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
+    m = triples.shape[0]
+    out = np.full((m, 3), -1, np.int64)
+    for q in range(m):
+        _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], margin, data, orders, sdata,
+                    kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out[q])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                      db_stars, cat_v, stats, c, cand_obs, cand_cat):
+    """Stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with the catalogue rows ``ijk`` of i, j, k
+    (2.2.2 and 2.2.4): written to ``cand_obs``, their catalogue rows to ``cand_cat``; returns how many."""
+    n = v.shape[0]
+    I_cat, J_cat, K_cat = ijk[0], ijk[1], ijk[2]
+    n_cand = 0
+    for s in range(n):
+        if s == i or s == j or s == k:
+            continue
+        if not _lookup_one(table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        S_cat = c[0]
+        if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
+            continue
+        if not _lookup_one(table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
+            continue
+        if not _lookup_one(table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, c):
+            continue
+        if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
+            continue
+        cand_obs[n_cand] = s
+        cand_cat[n_cand] = S_cat
+        n_cand += 1
+    return n_cand
+
+
+@numba.njit(cache=True, nogil=True)
+def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                    db_stars, cat_v, stats, c, cand_obs, cand_cat):
+    """First reference star r (2.2.2), then a second one r2 (2.2.3) among the ``n_cand`` candidates.
+
+    Returns the candidate indices ``(a, b)`` of r and r2, or ``(-1, -1)`` when no pair makes
+    ``{i,r,r2}``, ``{j,r,r2}``, ``{k,r,r2}`` unique and consistent.
+    """
+    I_cat, J_cat, K_cat = ijk[0], ijk[1], ijk[2]
+    for a in range(n_cand):
+        r, R_cat = cand_obs[a], cand_cat[a]
+        for b in range(n_cand):
+            if b == a or cand_cat[b] == R_cat:
+                continue
+            r2, S2_cat = cand_obs[b], cand_cat[b]
+            ok = True
+            for base, B_cat in ((i, I_cat), (j, J_cat), (k, K_cat)):
+                if not _lookup_one(table, eps_table, v, base, r, r2, margin, data, orders, sdata, kvs, z0s,
+                                   inv_hs, nb, db_stars, cat_v, stats, c):
+                    ok = False
+                    break
+                if c[0] != B_cat or c[1] != R_cat or c[2] != S2_cat:
+                    ok = False
+                    break
+            if ok:
+                return a, b
+    return -1, -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
+            stats, cand_obs, cand_cat):
+    """Sections 2.2.1-2.2.4 over the kernel triples.
+
+    Returns ``(n_cand, core (5,), ijk_rows (3,), n_kernel_done, n_unique_ijk)``; ``n_cand < 0``
+    when nothing was confirmed. On success ``cand_obs[:n_cand], cand_cat[:n_cand]`` are the stars that passed
+    the three-triangle test with i, j, k (2.2.4), ``core`` holds i, j, k, r, r2.
+    """
+    core = np.full(5, -1, np.int64)
+    c = np.empty(3, np.int64)
+    ijk = np.empty(3, np.int64)
+    n_unique_ijk = 0
+    for t in range(kernel.shape[0]):
+        i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
+        if not _lookup_one(table, eps_table, v, i, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
+                           db_stars, cat_v, stats, ijk):
+            continue
+        n_unique_ijk += 1
+        n_cand = _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs,
+                                   nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
+        a, b = _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s,
+                               inv_hs, nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
+        if a >= 0:
+            core[0], core[1], core[2], core[3], core[4] = i, j, k, cand_obs[a], cand_obs[b]
+            return n_cand, core, ijk, t + 1, n_unique_ijk
+    return -1, core, ijk, kernel.shape[0], n_unique_ijk
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+    m = b.shape[0]
+    out = np.full((m, 3), -1, np.int64)
+    tmp = np.empty(3, np.int64)
+    for q in range(m):
+        if _unique_triangle(b[q], 0, 1, 2, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
+                            cat_v, tmp):
+            out[q] = tmp
+    return out

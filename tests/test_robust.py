@@ -259,3 +259,35 @@ def test_verify_batch_order_and_first_success():
     rec = Recorder(accept=-1)
     assert _verify_batch(rec, h_q, h_obs, h_obs, counts, 5) is None and rec.calls == [1, 0, 2, 7, 5, 6]
     assert _verify_batch(rec, h_q[:0], h_obs[:0], h_obs[:0], counts[:0], 5) is None
+
+
+@pytest.mark.parametrize("edge", ["low", "high"])
+def test_precheck_kernel_at_the_tolerance_edge(solver, edge):
+    """Observed sides just inside / just outside a side's bound: accepted / rejected exactly as the direct test."""
+    from startrack.identify.robust import _precheck, _right_handed, _sides
+    rng = np.random.default_rng(25)
+    db = solver.nd_db
+    rows = rng.integers(0, len(db), 200)
+    rr = db.catalog.vectors_icrs[db.stars[rows]]
+    cs = _sides(rr)
+    side_tol, ff = 3.0 * 10.0 * ARCSEC * np.sqrt(2), 0.03
+    n = len(rows)
+    inside = np.arange(n) % 2 == 0  # alternate: just inside, just outside the bound of side 0
+    delta = np.where(inside, 1e-6, -1e-6) * side_tol
+    so = cs * (1 + ff)
+    so[:, 0] = cs[:, 0] * (1 + ff) + side_tol - delta if edge == "low" else cs[:, 0] * (1 - ff) - side_tol + delta
+    if edge == "high":
+        so[:, 1:] = cs[:, 1:] * (1 - ff)
+    sides_obs = np.zeros((n, 3, 3))
+    sides_obs[:, 0] = so
+    use = np.zeros((n, 3), bool)
+    use[:, 0] = True
+    hand_obs = np.zeros((n, 3), bool)
+    hand_obs[:, 0] = _right_handed(rr)
+    t, k, c = _precheck(np.arange(n + 1), rows, db.stars, db.catalog.vectors_icrs, use, hand_obs, sides_obs,
+                        side_tol, ff)
+    ratio = so / cs
+    tol = side_tol / cs
+    want = np.all(np.abs(ratio - 1) <= ff + tol, axis=1) & (np.ptp(ratio, axis=1) <= 2 * tol.max(axis=1) + 0.1 * ff)
+    np.testing.assert_array_equal(t, np.flatnonzero(want))
+    np.testing.assert_array_equal(want, inside)  # the construction does sit on the edge

@@ -8,10 +8,10 @@ through mrcal's lens models, with outlier rejection and an honest covariance;
 single-frame fit (f, cx, cy and attitude, principal point held by a prior) on the same model.
 """
 from startrack.calibrate.covariance import cramer_rao_bound, marginal_information
-from startrack.calibrate.frame_fit import fit_frame
+from startrack.calibrate.frame_fit import FrameFit, fit_frame, fit_frame_model, select_frame_model
 from startrack.calibrate.matches import CalibrationError, FrameMatches
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.calibrate.solver import calibrate_camera
 
 __all__ = ["FrameMatches", "CalibrationResult", "FrameReport", "CalibrationError", "calibrate_camera",
-           "cramer_rao_bound", "marginal_information", "fit_frame"]
+           "cramer_rao_bound", "marginal_information", "fit_frame", "fit_frame_model", "select_frame_model", "FrameFit"]

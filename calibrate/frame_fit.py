@@ -10,6 +10,8 @@ multi-frame fits, docs/architecture.md).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
@@ -143,3 +145,192 @@ def _gauss_newton_step(J, res) -> np.ndarray:
         return -np.linalg.solve(Js.T @ Js, Js.T @ res) / scale
     except np.linalg.LinAlgError:
         return -np.linalg.lstsq(J, res, rcond=None)[0]
+
+
+@dataclass
+class FrameFit:
+    """A weighted, robust single-frame fit of the attitude and (some) pinhole terms, with covariance.
+
+    Attributes
+    ----------
+    camera : Camera
+        The camera the attitude refers to (the starting one with the fitted terms replaced).
+    R_cam_icrs : (3, 3)
+        Fitted attitude, ICRS → camera.
+    names : tuple of str
+        The free parameters in covariance order: the fitted intrinsics among ``f``, ``cx``,
+        ``cy`` (px), then ``wx``, ``wy``, ``wz``, a small rotation about the camera x, y, z
+        axes (rad; ``R ← exp([w×]) R``).
+    covariance : (P, P)
+        Their covariance (px², px·rad, rad²), scaled up by ``scale²`` when the residuals
+        exceed the stated centroid errors.
+    chi2 : float
+        Weighted sum of squared whitened residuals of the stars (prior terms excluded).
+    dof : int
+        ``2 M`` minus the free parameters.
+    scale : float
+        ``max(1, sqrt(chi2 / dof))``: the factor applied to the σ of the covariance.
+    rms_px : float
+        RMS pixel residual (norm per star), px.
+    weights : (M,)
+        The robust (Huber) weight of each star, 1 for a star within ``huber_k`` σ.
+    """
+
+    camera: Camera
+    R_cam_icrs: np.ndarray
+    names: tuple
+    covariance: np.ndarray
+    chi2: float
+    dof: int
+    scale: float
+    rms_px: float
+    weights: np.ndarray
+
+    @property
+    def rotation_covariance_rad2(self) -> np.ndarray:
+        """3×3 covariance of the small rotation about the camera x, y, z axes (rad²), marginal over the
+        fitted camera terms (their correlation with the attitude included)."""
+        return self.covariance[-3:, -3:]
+
+    def sigma_of(self, name: str) -> float:
+        """1σ of a free parameter (px or rad); 0 for one that was not fitted."""
+        if name not in self.names:
+            return 0.0
+        i = self.names.index(name)
+        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
+
+
+def fit_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, fit_focal: bool = True,
+                    fit_principal_point: bool = False, prior_pp_px: float | None = None, huber_k: float = 3.0,
+                    iterations: int = 10, rescale: str = "up") -> FrameFit:
+    """Fit the attitude and, optionally, f and the principal point to one frame's stars, robustly.
+
+    Gauss–Newton on calibrate's measurement model (mrcal projection), each star weighted by
+    its own ``sigma_px`` and by a Huber weight (iteratively reweighted: a star whose whitened
+    residual norm exceeds ``huber_k`` counts as ``huber_k / |e|``), with a Gaussian prior of
+    1σ ``prior_pp_px`` on the principal point when it is fitted.
+
+    Parameters
+    ----------
+    px : (M, 2)
+        Pixel coordinates of the stars (as read with ``camera``), px.
+    r_icrs : (M, 3)
+        Their catalogue unit vectors.
+    R_init : (3, 3)
+        Starting ``R_cam_icrs``.
+    camera : Camera
+        Starting camera; fy/fx and distortion are kept.
+    sigma_px : float or (M,)
+        1σ centroid error per image axis, px.
+    fit_focal, fit_principal_point : bool
+        Which pinhole terms are free (the rotation always is).
+    prior_pp_px : float, optional
+        Prior 1σ of the principal point (default 5 % of half the width).
+    huber_k : float
+        Huber threshold in σ (``inf``: plain least squares).
+    rescale : {"up", "both"}
+        How the covariance follows the residuals: ``"up"`` scales it up when χ²/dof > 1
+        (the stated σ is a floor); ``"both"`` by χ²/dof either way (the stated σ is only a
+        starting guess: the a-posteriori variance factor).
+
+    Returns
+    -------
+    FrameFit
+    """
+    if rescale not in ("up", "both"):
+        raise ValueError(f"rescale must be 'up' or 'both', got {rescale!r}")
+    q, r, R = _check_inputs(px, r_icrs, R_init, 1.0, prior_pp_px)
+    m = q.shape[0]
+    sig = np.broadcast_to(np.asarray(sigma_px, float), (m,)).copy()
+    if not np.all(np.isfinite(sig) & (sig > 0)):
+        raise ValueError("sigma_px must be finite and > 0")
+    prior = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
+    layout = IntrinsicsLayout(camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px,
+                              fit_distortion=False)
+    keep = np.ones(layout.size + 3, bool)
+    keep[0] = fit_focal  # column 0 is f
+    names = tuple(n for n, k in zip(layout.names + ("wx", "wy", "wz"), keep) if k)
+    base = np.array(camera.intrinsics, float)
+    p = layout.pack(base)
+    p0 = p.copy()
+    P = layout.size
+    wts = np.ones(m)
+    for _ in range(iterations):
+        res, J = _linearise(layout, base, p, R, q, r, sig)
+        wts = _huber_weights(res, huber_k)
+        sw = np.repeat(np.sqrt(wts), 2)
+        res, J = res * sw, J[:, keep] * sw[:, None]
+        res, J = _with_prior(res, J, p, p0, prior, fit_principal_point, fit_focal)
+        step = np.zeros(P + 3)
+        step[keep] = _gauss_newton_step(J, res)
+        p = p + step[:P]
+        R = rotation_exp(step[P:]) @ R
+        if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
+            break
+    res, J = _linearise(layout, base, p, R, q, r, sig)
+    wts = _huber_weights(res, huber_k)
+    sw = np.repeat(np.sqrt(wts), 2)
+    chi2 = float(np.sum((res * sw) ** 2))
+    _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior, fit_principal_point, fit_focal)
+    dof = max(2 * m - int(keep.sum()), 1)
+    scale = float(np.sqrt(chi2 / dof))
+    if rescale == "up":
+        scale = max(1.0, scale)
+    cov = np.linalg.pinv(Jw.T @ Jw) * scale ** 2
+    d = (res.reshape(m, 2) * sig[:, None])
+    rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+    return FrameFit(camera=camera.with_intrinsics(layout.unpack(p, base)), R_cam_icrs=R, names=names,
+                    covariance=cov, chi2=chi2, dof=dof, scale=scale, rms_px=rms, weights=wts)
+
+
+def _huber_weights(res, k: float) -> np.ndarray:
+    """Per-star Huber weights of whitened residuals (2M,) flattened star by star."""
+    e = np.sqrt(np.sum(res.reshape(-1, 2) ** 2, axis=1))
+    with np.errstate(divide="ignore"):
+        return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
+
+
+def _with_prior(res, J, p, p0, prior: float, fit_principal_point: bool, fit_focal: bool):
+    """Append the principal-point prior rows (cx, cy) to whitened residuals and Jacobian."""
+    if not fit_principal_point:
+        return res, J
+    rows = np.zeros((2, J.shape[1]))
+    i0 = 1 if fit_focal else 0  # cx, cy follow f among the kept columns
+    rows[0, i0] = rows[1, i0 + 1] = 1.0 / prior
+    return np.concatenate([res, (p[1:3] - p0[1:3]) / prior]), np.vstack([J, rows])
+
+
+def select_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, prior_pp_px: float,
+                       min_stars_focal: int = 5, min_stars_pp: int = 8, alpha: float = 0.01,
+                       huber_k: float = 3.0, rescale: str = "up") -> FrameFit:
+    """The single-frame model the stars support: rotation, + f, + principal point.
+
+    f is fitted whenever at least ``min_stars_focal`` stars are given (it is nearly
+    independent of the attitude, so it costs the attitude little). The principal point is
+    freed (with its prior) only when that lowers χ² significantly, by an F-test at level
+    ``alpha`` (2 more terms, the larger model's residual variance), with at least ``min_stars_pp`` stars:
+    in one frame it is nearly degenerate with the attitude, and freeing it without need
+    costs accuracy. Returns the chosen :class:`FrameFit`.
+    """
+    m = np.asarray(px).shape[0]
+    fit_f = m >= min_stars_focal
+    base = fit_frame_model(px, r_icrs, R_init, camera, sigma_px=sigma_px, fit_focal=fit_f,
+                           fit_principal_point=False, huber_k=huber_k, rescale=rescale)
+    if m < min_stars_pp or not fit_f:
+        return base
+    free = fit_frame_model(px, r_icrs, base.R_cam_icrs, base.camera, sigma_px=sigma_px, fit_focal=True,
+                           fit_principal_point=True, prior_pp_px=prior_pp_px, huber_k=huber_k, rescale=rescale)
+    return free if _f_test_p_value(base, free) < alpha else base
+
+
+def _f_test_p_value(base: FrameFit, free: FrameFit) -> float:
+    """p-value of the F-test of ``free`` (2 more terms) against ``base``.
+
+    The χ² gain per added term is compared with the residual variance of the larger
+    model, not with the stated σ: a σ that is off by a factor scales both alike, and the
+    simpler model's own χ² is inflated precisely when it lacks the terms.
+    """
+    from scipy.special import fdtrc
+    gain = max(base.chi2 - free.chi2, 0.0) / 2.0
+    var = max(free.chi2 / free.dof, 1e-300)
+    return float(fdtrc(2.0, float(free.dof), gain / var))

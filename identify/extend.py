@@ -34,6 +34,8 @@ def extend_by_projection(x_px, y_px, ident: Identification, camera: Camera, cata
     hip = ident.hip.copy()
     R = ident.R_cam_icrs
     px_per_arcsec = cam.focal_length_px / ARCSEC_PER_RAD
+    if np.count_nonzero(base) < 2:
+        return  # nothing to extend from (an audit may have withdrawn the rest)
     centroid_tree = cKDTree(q)
     for _ in range(iterations):
         rows, _, pred = stars_in_view(catalog, R, cam, margin_px=-3.0)

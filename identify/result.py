@@ -34,6 +34,8 @@ class CameraFit:
         Stars the fit used.
     second_pass : str
         What the identification with the corrected camera gave (``"pyramid"`` or why it failed).
+    sigma_focal_length_px, sigma_cx_px, sigma_cy_px : float or None
+        1σ of the fitted terms (0 for a term held at the camera's value; None when unknown).
     """
 
     focal_length_px: float
@@ -43,6 +45,9 @@ class CameraFit:
     rms_px: float
     n_stars: int
     second_pass: str = ""
+    sigma_focal_length_px: float | None = None
+    sigma_cx_px: float | None = None
+    sigma_cy_px: float | None = None
 
     def apply_to(self, camera):
         """``camera`` (a :class:`startrack.camera.Camera`) with these pinhole terms."""
@@ -51,7 +56,13 @@ class CameraFit:
     def to_dict(self) -> dict:
         return {"focal_length_px": float(self.focal_length_px), "cx_px": float(self.cx_px),
                 "cy_px": float(self.cy_px), "principal_point_fitted": bool(self.principal_point_fitted),
-                "rms_px": float(self.rms_px), "n_stars": int(self.n_stars), "second_pass": self.second_pass}
+                "rms_px": float(self.rms_px), "n_stars": int(self.n_stars), "second_pass": self.second_pass,
+                "sigma_focal_length_px": _opt(self.sigma_focal_length_px), "sigma_cx_px": _opt(self.sigma_cx_px),
+                "sigma_cy_px": _opt(self.sigma_cy_px)}
+
+
+def _opt(x):
+    return None if x is None else float(x)
 
 
 @dataclass
@@ -81,6 +92,9 @@ class Identification:
         the observations were read with).
     acceptance : Acceptance or None
         The false-match test of the answer (:mod:`startrack.identify.acceptance`).
+    attitude_covariance_arcsec2 : (3, 3) or None
+        Covariance of the small rotation about the camera x, y, z axes that takes the
+        estimated attitude to the true one, arcsec² (marginal over the fitted camera terms).
     """
 
     status: str
@@ -93,6 +107,7 @@ class Identification:
     info: dict = field(default_factory=dict)
     camera_fit: CameraFit | None = None
     acceptance: object | None = None  # startrack.identify.acceptance.Acceptance, set by the service
+    attitude_covariance_arcsec2: np.ndarray | None = None
 
     def camera_for(self, camera):
         """The camera the attitude refers to: ``camera`` (the one the observations were read with)

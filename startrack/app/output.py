@@ -38,6 +38,14 @@ def frame_result_to_dict(res: FrameResult) -> dict:
                          "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
                          "center_ra_deg": float(np.degrees(cra)), "center_dec_deg": float(np.degrees(cdec)),
                          "fov_deg": cam.fov_deg()["horizontal"]}
+        cov = ident.attitude_covariance_arcsec2
+        if cov is not None:
+            c = np.asarray(cov, float)
+            d["attitude"]["covariance_arcsec2"] = c.tolist()
+            d["attitude"]["sigma_boresight_arcsec"] = float(np.sqrt(max(c[0, 0] + c[1, 1], 0.0)))
+            d["attitude"]["sigma_roll_arcsec"] = float(np.sqrt(max(c[2, 2], 0.0)))
+        else:
+            d["attitude"].update(covariance_arcsec2=None, sigma_boresight_arcsec=None, sigma_roll_arcsec=None)
         d["residual_rms_arcsec"] = float(ident.residual_rms_arcsec)
         if ident.camera_fit is not None:
             d["camera_fit"] = ident.camera_fit.to_dict()

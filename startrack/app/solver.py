@@ -270,13 +270,14 @@ class Solver:
         return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
                            camera=self.camera, centroids=centroids, timings_ms=timings)
 
-    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool):
-        """The σ ladder around chain → (extend → audit) → false-match test.
+    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None):
+        """The σ ladder around chain → (extend → audit → final fit, iterated) → false-match test.
 
         ``x``, ``y``: every centroid (NaN where a vector is behind the camera);
-        ``v``: unit vectors of the first ones (the chain's input). Returns the
+        ``v``: unit vectors of the first ones (the chain's input); ``star_sigma_px``:
+        each centroid's 1σ per axis when the centroider measured it. Returns the
         Identification (hip aligned with ``x``) and the milliseconds spent after
-        the chain (extension, audit, test).
+        the chain (extension, audit, fit, test).
         """
         from startrack.calibrate import fit_frame
         from startrack.identify.chain import identify_chain
@@ -303,9 +304,7 @@ class Solver:
             if not res.ok:
                 continue
             tp = time.perf_counter()
-            catalog = self.catalog
-            if pixel_level:
-                catalog = self._extend_and_audit(x, y, flux, res, sigma)
+            catalog = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level)
             res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog)
             t_post += (time.perf_counter() - tp) * 1e3
             if res.acceptance.accepted or not self.config.acceptance:
@@ -321,6 +320,67 @@ class Solver:
         res.info["hypotheses_total"] = n_trials
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post
+
+    def _refine(self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool) -> Catalog:
+        """Extension, audit and the final fit, repeated until the identified set is stable (in place).
+
+        Returns the catalogue the matches come from.
+        """
+        catalog = self.catalog
+        for _ in range(3):
+            before = ident.hip.copy()
+            if pixel_level:
+                catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec)
+            self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px)
+            if not pixel_level or np.array_equal(before, ident.hip):
+                break
+        return catalog
+
+    def _final_fit(self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None) -> None:
+        """The attitude and the camera terms the identified stars support, with covariance (in place).
+
+        :func:`startrack.calibrate.select_frame_model` on every identified star, from the
+        nominal camera: f when at least five stars are identified, the principal point
+        only when it lowers χ² significantly (prior: the stated optical-axis uncertainty);
+        each star weighted by its centroid σ (the centroider's, else σ of the range
+        searches per axis), robustly (Huber). Sets ``R_cam_icrs``, ``camera_fit``,
+        ``residual_rms_arcsec`` and ``attitude_covariance_arcsec2``.
+        """
+        from startrack.attitude import angular_residuals_arcsec
+        from startrack.calibrate import select_frame_model
+        from startrack.geometry import ARCSEC_PER_RAD
+        from startrack.identify.result import CameraFit
+        sel = np.flatnonzero(ident.hip >= 0)
+        if sel.size < 3:
+            return
+        q = np.column_stack([x, y])[sel]
+        r = catalog.vectors_of(ident.hip[sel])
+        if star_sigma_px is not None:
+            sig, rescale = np.maximum(np.asarray(star_sigma_px, float)[sel], 1e-3), "up"
+        else:  # σ of Eq. 2 is a direction error: σ/√2 per image axis
+            sig = np.full(sel.size, sigma_arcsec / self.camera.pixel_scale_arcsec() / np.sqrt(2.0))
+            # a σ the user stated is a floor; the default one is only a guess, so follow the residuals
+            rescale = "up" if self.config.sigma_arcsec is not None or sel.size < 8 else "both"
+        cam0 = self.camera
+        oa_px = self.config.oa_uncertainty_px
+        if oa_px is None:
+            oa_px = 0.03 * max(cam0.width_px, cam0.height_px) / 2
+        fit = select_frame_model(q, r, ident.R_cam_icrs, cam0, sigma_px=sig, prior_pp_px=max(oa_px, 1e-3),
+                                 rescale=rescale)
+        old = ident.camera_fit
+        cam = fit.camera
+        ident.R_cam_icrs = fit.R_cam_icrs
+        if "f" in fit.names:
+            ident.camera_fit = CameraFit(
+                focal_length_px=cam.focal_length_px, cx_px=cam.cx_px, cy_px=cam.cy_px,
+                principal_point_fitted="cx" in fit.names, rms_px=fit.rms_px, n_stars=int(sel.size),
+                second_pass=old.second_pass if old is not None else "",
+                sigma_focal_length_px=fit.sigma_of("f"), sigma_cx_px=fit.sigma_of("cx"), sigma_cy_px=fit.sigma_of("cy"))
+        else:
+            ident.camera_fit = None
+        res = angular_residuals_arcsec(fit.R_cam_icrs, cam.unproject(q), r)
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+        ident.attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD ** 2
 
     def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float) -> Catalog:
         """Extension by projection and the ambiguity audit (in place); the catalogue matches come from."""

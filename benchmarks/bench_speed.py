@@ -285,13 +285,14 @@ def real_sets(data: Path | None, names, tmp: Path, max_frames: int | None) -> tu
 
 # ---- in-process stages ------------------------------------------------------------------------------
 def _peer_read(path):
-    """What the tetra3rs script reads with: ``cv2.imread`` (unchanged depth), grey when the file is colour."""
+    """What the tetra3rs script reads with: ``cv2.imread`` (unchanged depth); colour becomes the mean of the
+    colour channels, as startrack's ``read_image`` does, so that every tool sees the same pixels."""
     import cv2
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise ValueError(f"cv2.imread could not read {path}")
     if im.ndim == 3:
-        im = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY if im.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        im = im[:, :, :3].mean(axis=2, dtype=np.float32)
     return im
 
 
@@ -402,8 +403,8 @@ db = tetra3rs.SolverDatabase.load_from_file(db_path)
 out = []
 for p in sys.argv[3:]:
     im = cv2.imread(p, cv2.IMREAD_UNCHANGED)
-    if im.ndim == 3:
-        im = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY if im.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if im.ndim == 3:  # colour: the mean of the colour channels, as startrack reads it (the same pixels)
+        im = im[:, :, :3].mean(axis=2, dtype="float32")
     h, w = im.shape
     cents = tetra3rs.extract_centroids(im).centroids
     sol = db.solve_from_centroids(cents, fov_estimate_deg=fov, image_width=w, image_height=h,
@@ -593,6 +594,13 @@ def measure_set(fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict
         return rows + [Row(fs.name, "processes", math.nan, note=f"failed: {exc}"[:300])]
 
 
+def _load_average() -> str:
+    try:
+        return "(" + ", ".join(f"{x:.1f}" for x in os.getloadavg()) + ")"
+    except OSError:
+        return "unknown"
+
+
 def _environment_notes() -> list[str]:
     return [f"`{k}={os.environ[k]}`" for k in THREAD_ENV if k in os.environ]
 
@@ -664,6 +672,7 @@ def main(argv=None) -> int:
     started = datetime.datetime.now(datetime.UTC)
     command = "python benchmarks/bench_speed.py " + " ".join(argv or [])
     have_tetra3rs, t3, notes = _peers(not args.no_peers)
+    load_start = _load_average()
     rows, db_cache = [], {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmpname:
         tmp = Path(tmpname)
@@ -678,6 +687,9 @@ def main(argv=None) -> int:
             from startrack.app.peers import TETRA3RS_DB_OPTIONS
             rows += database_rows(paper.camera_path, (TETRA3RS_DB_OPTIONS["min_fov_deg"],
                                                       TETRA3RS_DB_OPTIONS["max_fov_deg"]), tmp, have_tetra3rs)
+    notes.append(f"load average (1, 5, 15 min) at the start {load_start}, at the end {_load_average()} on "
+                 f"{os.cpu_count()} CPUs: other work on the machine slows every tool; the per-frame stages of "
+                 "the tools run interleaved frame by frame, so their ratios suffer least from it")
     print()
     print(text_table(rows))
     for n in notes:

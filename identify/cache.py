@@ -1,28 +1,51 @@
-"""A generic on-disk cache for databases made of numpy arrays.
+"""A generic on-disk cache for databases made of numpy arrays, memory-mapped when read.
 
 A database (Pyramid pairs, NDSIA triangles, ...) is a dict of arrays built by
-a pure function of some inputs. :func:`cached_arrays` stores it as one ``.npz``
-file in :func:`startrack.io_util.cache_dir`, named after a digest of those
-inputs and a format version, so that
+a pure function of some inputs. :func:`cached_arrays` stores it as one
+uncompressed ``.npz`` file in :func:`startrack.io_util.cache_dir`, named after a
+digest of those inputs, the database's format version and :data:`CONTAINER_VERSION`, so that
 
-* a change of any input or of the format version selects a different file
+* a change of any input or of a format version selects a different file
   (stale caches are never read);
 * the inputs are also written inside the file and compared on reading, so a
   digest collision or a renamed file cannot return the wrong database;
-* a file that cannot be read (truncated, corrupt, missing arrays, or refused by
-  the caller's ``validate`` function) is rebuilt and rewritten atomically.
+* a file that cannot be read (truncated, not a zip, a compressed or missing member,
+  an array that runs past its member, or one refused by the caller's ``validate``
+  function) is rebuilt and rewritten atomically;
+* a cache folder that cannot be written (read-only) still works: the database is
+  built and returned, and the write is skipped.
+
+Reading maps the arrays of the file into memory (``numpy.memmap``, copy-on-write)
+instead of loading them: a process reads from disk, and holds in memory, only the
+pages it touches (a few k-vector windows of a 100 MB triangle table), and processes
+share those pages through the page cache. Each member's data starts on a 64-byte
+boundary (the local header is padded with an extra field), so the arrays are aligned.
+The file stays an ordinary ``.npz`` that ``numpy.load`` reads. The members' CRCs
+are not checked on reading (that would read every page): the file is trusted once
+its structure, stored key and ``validate`` pass; it is only ever written whole by
+an atomic rename.
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import struct
+import sys
+import zipfile
 from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from startrack.io_util import atomic_write_npz, cache_dir
+from startrack.io_util import atomic_path, cache_dir
 
 _KEY_FIELD = "__cache_key__"
+CONTAINER_VERSION = 2
+"""Version of the file layout (1: compressed-or-not ``numpy.savez``, loaded whole; 2: aligned, memory-mapped)."""
+_ALIGN = 64  # bytes; numpy's own .npy header alignment
+_LOCAL_HEADER = struct.Struct("<4s5H3L2H")  # zip local file header (30 bytes)
+_ZIP64_EXTRA_BYTES = 20  # the zip64 extra field zipfile appends to a local header written with force_zip64
+_PAD_EXTRA_ID = 0xD935  # extra-field id of zip alignment padding (as Android's zipalign writes)
 
 
 def _canonical(obj):
@@ -46,8 +69,9 @@ def _canonical(obj):
 
 
 def cache_key_text(key: Mapping, version: int) -> str:
-    """The canonical text of a key (what is hashed and stored in the file)."""
-    return json.dumps({"key": _canonical(dict(key)), "format_version": int(version)}, sort_keys=True)
+    """The canonical text of a key (what is hashed and stored in the file), with both format versions."""
+    return json.dumps({"key": _canonical(dict(key)), "format_version": int(version),
+                       "container_version": CONTAINER_VERSION}, sort_keys=True)
 
 
 def cache_path(name: str, key: Mapping, version: int):
@@ -58,13 +82,97 @@ def cache_path(name: str, key: Mapping, version: int):
     return cache_dir() / f"{name}-{digest}.npz"
 
 
+# ---- writing ------------------------------------------------------------------
+def _padding_extra(header_offset: int, member_name: bytes) -> bytes:
+    """Extra-field bytes that put a member's data, after its local header, on an :data:`_ALIGN` boundary."""
+    start = header_offset + _LOCAL_HEADER.size + len(member_name) + _ZIP64_EXTRA_BYTES
+    pad = -start % _ALIGN
+    if 0 < pad < 4:  # an extra field is at least its 4-byte (id, size) head
+        pad += _ALIGN
+    return struct.pack("<HH", _PAD_EXTRA_ID, pad - 4) + bytes(pad - 4) if pad else b""
+
+
+def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write ``arrays`` as an uncompressed ``.npz`` whose array data are 64-byte aligned, atomically.
+
+    Readable by ``numpy.load`` and by :func:`map_arrays`. Object arrays are refused (``ValueError``).
+    """
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as f, \
+            zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, value in arrays.items():
+            arr = np.asanyarray(value)
+            if arr.dtype.hasobject:
+                raise ValueError(f"array {name!r} has dtype object; store numeric or string arrays")
+            member = f"{name}.npy"
+            info = zipfile.ZipInfo(member, date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_STORED
+            info.extra = _padding_extra(f.tell(), member.encode())
+            with zf.open(info, "w", force_zip64=True) as out:
+                np.lib.format.write_array(out, arr, allow_pickle=False)
+
+
+# ---- reading ------------------------------------------------------------------
+def _member_data_start(f, info: zipfile.ZipInfo) -> int:
+    """File offset of a stored member's bytes (after its local header)."""
+    f.seek(info.header_offset)
+    head = f.read(_LOCAL_HEADER.size)
+    if len(head) != _LOCAL_HEADER.size:
+        raise ValueError("truncated local header")
+    fields = _LOCAL_HEADER.unpack(head)
+    if fields[0] != b"PK\x03\x04":
+        raise ValueError("bad local header signature")
+    return info.header_offset + _LOCAL_HEADER.size + fields[9] + fields[10]
+
+
+def _map_member(path, f, info: zipfile.ZipInfo, file_size: int) -> np.ndarray:
+    """One stored ``.npy`` member as a copy-on-write memory map (plain ndarray view)."""
+    if info.compress_type != zipfile.ZIP_STORED:
+        raise ValueError(f"member {info.filename} is compressed")
+    start = _member_data_start(f, info)
+    f.seek(start)
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    else:
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    if dtype.hasobject:
+        raise ValueError(f"member {info.filename} holds objects")
+    offset = f.tell()
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if offset + nbytes > min(start + info.file_size, file_size):
+        raise ValueError(f"member {info.filename} runs past its end")
+    if nbytes == 0:
+        return np.zeros(shape, dtype, order="F" if fortran else "C")
+    mm = np.memmap(path, dtype=dtype, mode="c", offset=offset, shape=shape, order="F" if fortran else "C")
+    return mm.view(np.ndarray)
+
+
+def map_arrays(path) -> dict[str, np.ndarray]:
+    """The arrays of an uncompressed ``.npz`` (e.g. one :func:`write_arrays` wrote), memory-mapped copy-on-write.
+
+    Raises
+    ------
+    OSError, ValueError, zipfile.BadZipFile
+        When the file is missing, not a zip, or has a compressed, duplicated or truncated member.
+    """
+    out = {}
+    with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
+        file_size = f.seek(0, io.SEEK_END)
+        for info in zf.infolist():
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if name in out:
+                raise ValueError(f"member {info.filename} appears twice")
+            out[name] = _map_member(path, f, info, file_size)
+    return out
+
+
 def _read(path, key_text: str, validate) -> dict[str, np.ndarray] | None:
     try:
-        with np.load(path, allow_pickle=False) as z:
-            if _KEY_FIELD not in z.files or str(z[_KEY_FIELD][()]) != key_text:
-                return None
-            arrays = {n: z[n] for n in z.files if n != _KEY_FIELD}
-    except Exception:  # truncated / not a zip / bad array: rebuild
+        arrays = map_arrays(path)
+        stored = arrays.pop(_KEY_FIELD, None)
+        if stored is None or stored.shape != () or str(stored[()]) != key_text:
+            return None
+    except Exception:  # truncated / not a zip / bad member: rebuild
         return None
     if validate is not None:
         try:
@@ -75,10 +183,18 @@ def _read(path, key_text: str, validate) -> dict[str, np.ndarray] | None:
     return arrays
 
 
+def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
+    try:
+        write_arrays(path, arrays)
+    except OSError as exc:  # read-only or full cache folder: the database is still returned
+        print(f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time",
+              file=sys.stderr)
+
+
 def cached_arrays(name: str, key: Mapping, build: Callable[[], Mapping[str, np.ndarray]], *,
                   version: int = 1, validate: Callable[[dict], bool] | None = None,
                   use_cache: bool = True) -> dict[str, np.ndarray]:
-    """Return the arrays built by ``build()``, from the on-disk cache when it is valid.
+    """Return the arrays built by ``build()``, memory-mapped from the on-disk cache when it is valid.
 
     Parameters
     ----------
@@ -95,20 +211,27 @@ def cached_arrays(name: str, key: Mapping, build: Callable[[], Mapping[str, np.n
         Format version of the database; bump it whenever ``build`` changes.
     validate : callable, optional
         ``validate(arrays) -> bool`` run on a cached file's arrays; ``False`` (or
-        an exception) means corrupt, and the database is rebuilt.
+        an exception) means corrupt, and the database is rebuilt. It sees memory
+        maps: checks of shapes and of a few elements cost nothing, a scan of a
+        whole array reads it from disk.
     use_cache : bool
         ``False`` always builds and neither reads nor writes the cache.
 
     Returns
     -------
     dict of str to ndarray
-        The database arrays (same names as ``build`` returned).
+        The database arrays (same names as ``build`` returned). From the cache they
+        are copy-on-write memory maps: writing to one changes this process's copy only.
     """
     if not use_cache:
         return {k: np.asarray(v) for k, v in build().items()}
     key_text = cache_key_text(key, version)
-    path = cache_path(name, key, version)
-    if path.is_file():
+    try:
+        path = cache_path(name, key, version)
+    except OSError as exc:  # no cache folder can be made: build every time
+        print(f"startrack: no cache folder ({exc}); building {name} without a cache", file=sys.stderr)
+        path = None
+    if path is not None and path.is_file():
         arrays = _read(path, key_text, validate)
         if arrays is not None:
             return arrays
@@ -118,8 +241,9 @@ def cached_arrays(name: str, key: Mapping, build: Callable[[], Mapping[str, np.n
             raise ValueError(f"database array names must not start with '__', got {k!r}")
         if v.dtype == object:
             raise ValueError(f"database array {k!r} has dtype object; store numeric or string arrays")
-    atomic_write_npz(path, **{_KEY_FIELD: np.array(key_text)}, **built)
+    if path is not None:
+        _write_or_skip(path, {_KEY_FIELD: np.array(key_text), **built})
     return built
 
 
-__all__ = ["cached_arrays", "cache_path", "cache_key_text"]
+__all__ = ["cached_arrays", "cache_path", "cache_key_text", "write_arrays", "map_arrays", "CONTAINER_VERSION"]

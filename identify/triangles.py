@@ -17,7 +17,9 @@ FOV; triangles ``i < j < k`` are the pairs ``(i, j)`` extended by each upper
 neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted-key
 membership test with ``np.searchsorted``). Everything is vectorised and the
 result is cached on disk (:mod:`startrack.identify.cache`), keyed by the
-catalogue's content, the FOV and :data:`FORMAT_VERSION`.
+catalogue's content, the FOV and :data:`FORMAT_VERSION`. The cache holds the k-vector's
+derived arrays too (about 132 bytes a triangle on disk), so that a cached database is
+memory-mapped as it is: a process reads only the pages its range searches touch.
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from startrack.identify.cache import cached_arrays
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndkv import NDKVector
 
-FORMAT_VERSION = 2  # 2: close doubles left out, coarser k-vector grid
+FORMAT_VERSION = 3  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored
 _CHUNK = 1 << 21  # triangle candidates processed per block (bounds the memory of the build)
 
 
@@ -164,8 +166,37 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
     ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
     stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
     ndkv = NDKVector.build(ang)
+    # stored whole (orders as int64, the per-dimension sorted copies included) so that a cached
+    # database is memory-mapped as it is used, with no conversion or derivation on loading
     return {"angles_rad": ang, "stars": stars, "n_pairs": np.int64(pairs.shape[0]), "excluded": excluded,
-            **ndkv.arrays()}
+            **ndkv.arrays(), "ndkv_orders": ndkv.orders, "ndkv_sorted_data": ndkv.sorted_data}
+
+
+def _validate_arrays(a: dict, n_stars: int) -> bool:
+    """Shapes and dtypes of cached triangle arrays (no scan of the tables: they are memory-mapped)."""
+    m = a["angles_rad"].shape[0]
+    nd = 3
+    shapes_ok = (a["angles_rad"].shape == (m, nd) and a["stars"].shape == (m, nd)
+                 and a["ndkv_orders"].shape == (nd, m) and a["ndkv_sorted_data"].shape == (nd, nd, m)
+                 and a["ndkv_kvs"].ndim == 2 and a["ndkv_kvs"].shape[0] == nd and a["ndkv_kvs"].shape[1] >= 3
+                 and a["ndkv_z0"].shape == (nd,) and a["ndkv_inv_h"].shape == (nd,))
+    dtypes_ok = (a["angles_rad"].dtype == np.float64 and a["stars"].dtype == np.int32
+                 and a["ndkv_orders"].dtype == np.int64 and a["ndkv_sorted_data"].dtype == np.float64
+                 and a["ndkv_kvs"].dtype == np.int64)
+    if not (shapes_ok and dtypes_ok):
+        return False
+    kvs = a["ndkv_kvs"]
+    return bool(np.all(kvs[:, -1] == m) and np.all(kvs[:, 0] >= 0) and int(a["excluded"].max(initial=-1)) < n_stars
+                and (m == 0 or (0 <= int(a["stars"][0].min()) and int(a["stars"][-1].max()) < n_stars)))
+
+
+def _ndkv_of(arrays: dict) -> NDKVector:
+    """The :class:`NDKVector` of (validated) cached or built arrays, without copies."""
+    return NDKVector(np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64),
+                     np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
+                     np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
+                     np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float),
+                     sorted_data=np.ascontiguousarray(arrays["ndkv_sorted_data"], dtype=np.float64))
 
 
 DEFAULT_MIN_SEPARATION_RAD = 300.0 * RAD_PER_ARCSEC
@@ -211,17 +242,11 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *,
         built["seconds"] = time.perf_counter() - t0
         return arrays
 
-    def validate(a):
-        m = a["angles_rad"].shape[0]
-        return (a["angles_rad"].shape == (m, 3) and a["stars"].shape == (m, 3)
-                and (m == 0 or int(a["stars"].max()) < len(catalog)) and a["ndkv_orders"].shape == (3, m))
-
-    arrays = cached_arrays("ndsia-triangles", key, build, version=FORMAT_VERSION, validate=validate,
-                           use_cache=use_cache)
-    ang = np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64)
-    ndkv = NDKVector.from_arrays(ang, arrays)
+    arrays = cached_arrays("ndsia-triangles", key, build, version=FORMAT_VERSION,
+                           validate=lambda a: _validate_arrays(a, len(catalog)), use_cache=use_cache)
+    ndkv = _ndkv_of(arrays)
     return TriangleDatabase(catalog=catalog, fov_rad=fov_rad, min_separation_rad=min_separation_rad,
-                            excluded=np.asarray(arrays["excluded"], np.int64), angles_rad=ang,
+                            excluded=np.asarray(arrays["excluded"], np.int64), angles_rad=ndkv.data,
                             stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32), ndkv=ndkv,
                             build_seconds=built.get("seconds", 0.0), from_cache="seconds" not in built)
 

@@ -2,12 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
-
-import numpy as np
-
-from startrack.camera import Camera
-from startrack.geometry import RAD_PER_ARCSEC
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -68,13 +64,15 @@ def focal_length_px_from_args(args) -> float:
     if args.pixscale_arcsec is not None:
         if args.pixscale_arcsec <= 0:
             raise ValueError(f"--pixscale-arcsec must be > 0, got {args.pixscale_arcsec}")
+        from startrack.geometry import RAD_PER_ARCSEC
         return 1.0 / (args.pixscale_arcsec * RAD_PER_ARCSEC)
     if not (0 < args.fov_deg < 179):
         raise ValueError(f"--fov-deg must be in (0, 179) degrees, got {args.fov_deg}")
-    return (w / 2.0) / np.tan(np.radians(args.fov_deg) / 2.0)
+    return (w / 2.0) / math.tan(math.radians(args.fov_deg) / 2.0)
 
 
 def run(args) -> int:
+    from startrack.camera import Camera
     w, h = args.size
     f = focal_length_px_from_args(args)
     cam = Camera.pinhole(f, w, h, args.cx, args.cy, distortion=args.distortion)

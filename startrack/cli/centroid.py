@@ -9,10 +9,16 @@ from __future__ import annotations
 
 import json
 import sys
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from startrack.cli import add_viz_options, viz_from_args
+
+if TYPE_CHECKING:
+    import numpy as np
+
+REFINE_MODES = ("none", "gaussian")
+"""The ``--refine`` choices: :data:`startrack.centroid.REFINE_MODES`, repeated so that ``--help`` needs no import
+of the centroid stage (tests/test_cli_imports.py checks they are equal)."""
 
 _FLAG_COLORS = {  # rerun colours of the detections, by their most important flag
     "ok": (60, 220, 60), "SATURATED": (240, 60, 60), "MERGED": (250, 160, 30), "ELONGATED": (250, 220, 40),
@@ -21,8 +27,6 @@ _FLAG_COLORS = {  # rerun colours of the detections, by their most important fla
 
 
 def add_parser(subparsers) -> None:
-    from startrack.centroid import REFINE_MODES
-
     p = subparsers.add_parser(
         "centroid", help="find stars and their sub-pixel centroids in images",
         description="Find the stars in each image and list them brightest first: x, y (px; (0, 0) is the "
@@ -59,6 +63,8 @@ def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
     """Log an image, its background map and its detections (coloured by flag) to a :class:`startrack.viz.Viz`."""
     if not v.enabled:
         return
+    import numpy as np
+
     from startrack.centroid import CentroidFlag, RejectReason
 
     v.log_image(f"{prefix}/image", image)

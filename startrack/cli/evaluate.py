@@ -7,6 +7,11 @@ from pathlib import Path
 
 from startrack.cli import CliError
 
+FALSE_FIELD_DEFAULTS = dict(false_fields=0, false_field_stars=(10, 60), false_dense_share=0.1,
+                            false_dense_max_stars=500)
+"""The false-match defaults of :class:`startrack.app.evaluate.EvalConfig` that the help quotes, repeated so that
+``--help`` imports no part of the evaluation (tests/test_cli_imports.py checks they are equal)."""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -37,13 +42,13 @@ def add_parser(sub) -> None:
                    help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
     p.add_argument("--peer-timeout-ms", type=float, default=2000.0, help="peers' time limit per frame")
-    from startrack.app.evaluate.config import EvalConfig
-    lo, hi = EvalConfig.false_field_stars
-    p.add_argument("--false-fields", type=int, default=EvalConfig.false_fields, metavar="N",
+    lo, hi = FALSE_FIELD_DEFAULTS["false_field_stars"]
+    p.add_argument("--false-fields", type=int, default=FALSE_FIELD_DEFAULTS["false_fields"], metavar="N",
                    help=f"false-match Monte-Carlo: N random fields per test (points uniform over the nominal "
-                        f"imager, {lo}-{hi} of them, {100 * EvalConfig.false_dense_share:g} %% of the fields dense "
-                        f"with up to {EvalConfig.false_dense_max_stars}) given to every selected algorithm and to "
-                        f"auto; any identification is a false one (default {EvalConfig.false_fields}: off)")
+                        f"imager, {lo}-{hi} of them, {100 * FALSE_FIELD_DEFAULTS['false_dense_share']:g} %% of the "
+                        f"fields dense with up to {FALSE_FIELD_DEFAULTS['false_dense_max_stars']}) given to every "
+                        f"selected algorithm and to auto; any identification is a false one "
+                        f"(default {FALSE_FIELD_DEFAULTS['false_fields']}: off)")
     p.add_argument("--extend", action="store_true",
                    help="image level: also identify the remaining centroids by projection after a solve")
     p.add_argument("-o", "--output", required=True, metavar="OUT/", help="output folder")

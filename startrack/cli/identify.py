@@ -5,10 +5,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from startrack.app.output import frame_result_to_dict
-from startrack.app.solver import Solver
 from startrack.cli import CliError, add_viz_options, viz_from_args
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
@@ -64,24 +60,27 @@ def read_centroid_file(path: Path):
         items = [(str(path), data)]
     else:
         raise ValueError(f"{path}: {layout}")
-    out = []
-    for name, stars in items:
-        if len(stars) > MAX_CENTROIDS_PER_FRAME:
-            raise ValueError(f"{path}: frame {name} lists {len(stars)} centroids, over the limit of "
-                             f"{MAX_CENTROIDS_PER_FRAME} a frame (startrack.limits.MAX_CENTROIDS_PER_FRAME)")
-        if not all(isinstance(s, dict) for s in stars):
-            raise ValueError(f"{path}: every centroid must be an object {{x, y[, flux]}} (found a "
-                             f"{type(next(s for s in stars if not isinstance(s, dict))).__name__}): {layout}")
-        try:
-            x = np.array([float(s["x"]) for s in stars])
-            y = np.array([float(s["y"]) for s in stars])
-            f = np.array([float(s.get("flux", 1.0)) for s in stars])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: every centroid needs numeric 'x' and 'y' (and optional 'flux'): {exc}") from None
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-            raise ValueError(f"{path}: centroid coordinates must be finite")
-        out.append((name, x, y, f))
-    return out
+    return [_centroid_arrays(path, name, stars, layout) for name, stars in items]
+
+
+def _centroid_arrays(path: Path, name: str, stars: list, layout: str):
+    """(name, x, y, flux) of one frame's list of centroid objects (``ValueError`` naming ``path`` if bad)."""
+    import numpy as np
+    if len(stars) > MAX_CENTROIDS_PER_FRAME:
+        raise ValueError(f"{path}: frame {name} lists {len(stars)} centroids, over the limit of "
+                         f"{MAX_CENTROIDS_PER_FRAME} a frame (startrack.limits.MAX_CENTROIDS_PER_FRAME)")
+    if not all(isinstance(s, dict) for s in stars):
+        raise ValueError(f"{path}: every centroid must be an object {{x, y[, flux]}} (found a "
+                         f"{type(next(s for s in stars if not isinstance(s, dict))).__name__}): {layout}")
+    try:
+        x = np.array([float(s["x"]) for s in stars])
+        y = np.array([float(s["y"]) for s in stars])
+        f = np.array([float(s.get("flux", 1.0)) for s in stars])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: every centroid needs numeric 'x' and 'y' (and optional 'flux'): {exc}") from None
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError(f"{path}: centroid coordinates must be finite")
+    return name, x, y, f
 
 
 def find_camera(args) -> Path:
@@ -107,6 +106,8 @@ def summary_line(d: dict) -> str:
 
 def run(args) -> int:
     from startrack.app import viz
+    from startrack.app.output import frame_result_to_dict
+    from startrack.app.solver import Solver
     from startrack.camera import Camera
     if not args.images and not args.centroids:
         raise CliError("give at least one IMAGE or --centroids FILE.json")

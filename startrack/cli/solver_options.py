@@ -1,14 +1,21 @@
 """Identification options shared by the commands that identify stars (``identify``, ``calibrate``).
 
-Defaults come from :class:`startrack.app.solver.SolverConfig`, the one source of them.
+The defaults are those of :class:`startrack.app.solver.SolverConfig`, the one source of them,
+repeated here as literals (:data:`DEFAULTS`, :data:`METHODS`) so that building the parser
+(``startrack --help``) imports no part of the solver; tests/test_cli_imports.py checks that
+they equal the solver's, and that parsing no option gives ``SolverConfig()``.
 """
 from __future__ import annotations
 
 import argparse
+from types import SimpleNamespace
 
-from startrack.app.solver import METHODS, SolverConfig
-
-_D = SolverConfig()
+METHODS = ("auto", "pyramid", "ndsia")
+"""The ``--method`` choices: :data:`startrack.app.solver.METHODS`."""
+DEFAULTS = dict(method="auto", sigma_arcsec=None, n_sigma=3.0, mag_limit=None, max_stars=30, improved=True,
+                focal_uncertainty=0.03, oa_uncertainty_px=None, max_false_match_probability=1e-9)
+"""The :class:`~startrack.app.solver.SolverConfig` defaults of the options below."""
+_D = SimpleNamespace(**DEFAULTS)
 
 
 def add_solver_options(p: argparse.ArgumentParser) -> None:
@@ -38,8 +45,10 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
                    help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)")
 
 
-def solver_config(args: argparse.Namespace, **overrides) -> SolverConfig:
-    """The :class:`SolverConfig` of parsed options (``ValueError`` with a clear message when out of range)."""
+def solver_config(args: argparse.Namespace, **overrides):
+    """The :class:`~startrack.app.solver.SolverConfig` of parsed options (``ValueError`` with a clear message when
+    out of range)."""
+    from startrack.app.solver import SolverConfig
     kw = dict(method=args.method, sigma_arcsec=args.sigma_arcsec, n_sigma=args.n_sigma, mag_limit=args.mag_limit,
               max_stars=args.max_stars, improved=not args.paper, focal_uncertainty=args.focal_uncertainty,
               oa_uncertainty_px=args.oa_uncertainty_px, max_false_match_probability=args.max_false_match_probability)

@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
-from startrack.catalog import load_catalog
 from startrack.calibrate import calibrate_camera, cramer_rao_bound
 from startrack.calibrate.synthetic import paper_cameras, simulate_matches
+from startrack.catalog import load_catalog
 
 DIST = [-0.1, 0.05, 2e-4, -1e-4]  # k1, k2, p1, p2: ~5 px barrel distortion at the corners
 N_WRONG = 2

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -94,9 +95,10 @@ def main(argv=None) -> int:
             us, out = _per_call(fn, centres, eps)
             results[name] = (us, out)
         nq = len(centres)
-        b_ndkv, (off, rows) = _batch(lambda: kv.query_many(centres - eps, centres + eps), nq)
-        b_count, (counts, _) = _batch(lambda: kv.count_many(centres - eps, centres + eps), nq)
-        b_tree, _ = _batch(lambda: tree.query_ball_point(centres, r=eps, p=np.inf), nq)
+        lo, hi = centres - eps, centres + eps
+        b_ndkv, (off, rows) = _batch(partial(kv.query_many, lo, hi), nq)
+        b_count, (counts, _) = _batch(partial(kv.count_many, lo, hi), nq)
+        b_tree, _ = _batch(partial(tree.query_ball_point, centres, r=eps, p=np.inf), nq)
         ref = [np.sort(r) for r in results["sorted"][1]]
         for name in ("ndkv", "cKDTree"):
             for q, r in enumerate(results[name][1]):

@@ -163,7 +163,8 @@ def main(argv=None) -> int:
                 frames = make_frames(catalog, nom, act, sig, args.runs, args.seed + 1000 * t)
                 r = run_frames(frames, db, psig, args.repeats, **kw)
             p = PAPER_TABLE3[t]
-            print(f"{t:>4} {100 * df * (1 if args.from_scenes else args.df_sign):>5.1f} {oa * W / 2:>6.2f} {sig:>4.0f} | {r['n_id']:>6.1f} "
+            print(f"{t:>4} {100 * df * (1 if args.from_scenes else args.df_sign):>5.1f} {oa * W / 2:>6.2f} "
+                  f"{sig:>4.0f} | {r['n_id']:>6.1f} "
                   f"{r['n_3deg']:>8.3f} {r['t_ms']:>9.3f} {r['wrong_runs']:>8d} {r['recall']:>6.1f} | "
                   f"       {p[0]:>6.1f} {p[1]:>8.3f} {p[2]:>7.3f}", flush=True)
 

@@ -50,10 +50,12 @@ def main(argv=None) -> int:
     r.render(Rs[0], next(rngs), n_spikes=5)  # warm-up
     counts = []
 
-    def one(i=[0]):
-        fr = r.render(Rs[i[0] % n], next(rngs), n_spikes=5)
+    calls = [0]
+
+    def one():
+        fr = r.render(Rs[calls[0] % n], next(rngs), n_spikes=5)
         counts.append(len(fr.truth["stars"]))
-        i[0] += 1
+        calls[0] += 1
 
     t_frame = _timeit(one, n)
     t_signal = _timeit(lambda: r.signal_e(Rs[0], np.random.default_rng(1), n_spikes=5), n)

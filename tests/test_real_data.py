@@ -28,8 +28,15 @@ pytest.importorskip("astropy", reason="reading the astrometry.net references nee
 from startrack.attitude import R_from_radec_roll  # noqa: E402
 from startrack.camera import Camera  # noqa: E402
 from startrack.cli import main  # noqa: E402
-from startrack.wcs import (compare_with_corr, image_center_vector, read_corr,  # noqa: E402
-                           read_wcs, wcs_pixel_to_vectors, wcs_pointing, wcs_vectors_to_pixel)
+from startrack.wcs import (  # noqa: E402
+    compare_with_corr,
+    image_center_vector,
+    read_corr,
+    read_wcs,
+    wcs_pixel_to_vectors,
+    wcs_pointing,
+    wcs_vectors_to_pixel,
+)
 
 _ENV = os.environ.get("STARTRACK_REAL_DATA")
 REAL = Path(_ENV) if _ENV else None

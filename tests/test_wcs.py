@@ -14,9 +14,22 @@ from astropy.io import fits  # noqa: E402
 from startrack.attitude import R_from_radec_roll, attitude_error_deg, random_attitudes  # noqa: E402
 from startrack.camera import Camera  # noqa: E402
 from startrack.cli import main  # noqa: E402
-from startrack.wcs import (compare_with_corr, frame_wcs, read_corr, read_solved, read_wcs,  # noqa: E402
-                           radec_deg_from_vectors, vectors_from_radec_deg, wcs_from_camera, wcs_from_matches,
-                           wcs_output_path, wcs_pixel_to_vectors, wcs_pointing, wcs_vectors_to_pixel, write_wcs)
+from startrack.wcs import (  # noqa: E402
+    compare_with_corr,
+    frame_wcs,
+    radec_deg_from_vectors,
+    read_corr,
+    read_solved,
+    read_wcs,
+    vectors_from_radec_deg,
+    wcs_from_camera,
+    wcs_from_matches,
+    wcs_output_path,
+    wcs_pixel_to_vectors,
+    wcs_pointing,
+    wcs_vectors_to_pixel,
+    write_wcs,
+)
 
 RNG = np.random.default_rng(20261212)
 
@@ -235,11 +248,12 @@ def test_identify_wcs_option_end_to_end(tmp_path, capsys):
 
 
 def test_frame_wcs_from_camera_and_from_matches(tmp_path):
-    """A frame identified with a 0.4 % wrong nominal focal length: the camera WCS inherits the error, the fit does not."""
+    """A frame identified with a 0.4 % wrong nominal focal length: the camera WCS inherits the error,
+    the fit does not."""
+    from startrack.app.solver import FrameResult
     from startrack.attitude import solve_wahba_svd
     from startrack.catalog import load_catalog
     from startrack.identify.result import Identification
-    from startrack.app.solver import FrameResult
     actual = Camera.pinhole(2803.9 * 1.004, 1024, 1024, cx_px=515.0, cy_px=508.0)
     nominal = Camera.pinhole(2803.9, 1024, 1024)
     R = R_from_radec_roll(250.0, 36.0, 100.0)

@@ -12,8 +12,16 @@ core), t_p99 (ms, wall).
 
 Also the non-dimensional database: triangles, MB, build time (no cache).
 
+With ``--robust`` also the robust NDSIA (``identify_ndsia_robust``, the
+default fallback after Pyramid: honest tolerances, verified hypotheses) on the
+same frames and on ``--noise-fields`` fields of random unit vectors (10-60 per
+field over the imager), which must all fail: its failing path is what an
+evaluation of 10^4 random fields pays for. Stated uncertainties: 3 % focal
+length, 3 % of the half width (15.4 px) optical axis; no time budget.
+
 Usage: .venv/bin/python benchmarks/run.py ndsia
        .venv/bin/python benchmarks/bench_ndsia.py --runs 1000 --eps-sigma 3 9 12
+       .venv/bin/python benchmarks/bench_ndsia.py --runs 100 --eps-sigma 3 --robust --noise-fields 200
 """
 from __future__ import annotations
 
@@ -28,6 +36,7 @@ from startrack.camera import Camera
 from startrack.catalog import load_catalog
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.ndsia import identify_ndsia
+from startrack.identify.robust import identify_ndsia_robust
 from startrack.identify.triangles import build_triangle_database
 from startrack.render.vectors import observe_vectors
 
@@ -82,6 +91,47 @@ def run_rule(db, frames, sigma_arcsec: float, eps_sigma: float) -> dict:
             "t_avg": float(t.mean()), "t_p99": float(np.percentile(t, 99)), "t_cpu": float(np.mean(cpu)) * 1e3}
 
 
+def _robust(v, db, sigma_arcsec: float):
+    return identify_ndsia_robust(v, db, sigma_arcsec=sigma_arcsec, focal_fraction=0.03,
+                                 oa_offset_rad=0.03 * 512 / NOMINAL.focal_length_px, time_budget_ms=None)
+
+
+def run_robust(db, inputs, sigma_arcsec: float) -> dict:
+    """Robust NDSIA on (vectors, hip or None) inputs: identified %, wrong HIPs, times (ms)."""
+    n_id = wrong = 0
+    times, cpu = [], []
+    for v, hip in inputs:
+        c0, t0 = time.process_time(), time.perf_counter()
+        res = _robust(v, db, sigma_arcsec)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        if res.ok:
+            n_id += 1
+            got = res.hip >= 0
+            wrong += int(np.count_nonzero(got)) if hip is None else int(np.count_nonzero(res.hip[got] != hip[got]))
+    t, c = np.array(times) * 1e3, np.array(cpu) * 1e3
+    return {"n_id": 100.0 * n_id / len(inputs), "wrong": wrong, "t_med": float(np.median(t)),
+            "t_avg": float(t.mean()), "t_cpu": float(c.mean()), "t_p99": float(np.percentile(t, 99))}
+
+
+def print_robust(db, cat, args) -> None:
+    hdr = f"{'input':>6} | {'n_id%':>6} {'wrong':>5} {'t_med':>7} {'t_avg':>7} {'t_cpu':>7} {'t_p99':>7}"
+    print("\nrobust NDSIA (ms; 3 % focal length, 15.4 px optical axis stated; no time budget)")
+    print(f"{hdr}\n{'-' * len(hdr)}")
+    rows = [(f"test{t}", [(f.vectors_cam, f.hip) for f in make_frames(cat, t, args.runs, args.seed)], TESTS[t][3])
+            for t in args.tests]
+    rng = np.random.default_rng([args.seed, 99])
+    noise = [(NOMINAL.unproject(rng.uniform(-0.5, NOMINAL.width_px - 0.5, (int(rng.integers(10, 61)), 2))), None)
+             for _ in range(args.noise_fields)]
+    rows.append(("noise", noise, 10.0))
+    for name, inputs, sigma in rows:
+        if not inputs:
+            continue
+        r = run_robust(db, inputs, sigma)
+        print(f"{name:>6} | {r['n_id']:>6.1f} {r['wrong']:>5d} {r['t_med']:>7.2f} {r['t_avg']:>7.2f} "
+              f"{r['t_cpu']:>7.2f} {r['t_p99']:>7.1f}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="NDSIA on the paper's tests 1-8 (vector level)")
     ap.add_argument("--runs", type=int, default=200, help="frames per test (the paper: 1000)")
@@ -90,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--eps-sigma", type=float, nargs="*", default=[3.0, 9.0, 12.0],
                     help="tolerance rules as multiples of σ (3 = the paper's rule)")
     ap.add_argument("--no-build", action="store_true", help="skip timing an uncached database build")
+    ap.add_argument("--robust", action="store_true", help="also time the robust NDSIA (frames and noise fields)")
+    ap.add_argument("--noise-fields", type=int, default=100, help="random-vector fields for --robust (must fail)")
     args = ap.parse_args(argv)
 
     cat = load_catalog(5.10)
@@ -108,6 +160,8 @@ def main(argv=None) -> int:
     warm = make_frames(cat, 1, 3, args.seed + 99)
     for f in warm:
         identify_ndsia(f.vectors_cam, db)
+        if args.robust:
+            _robust(f.vectors_cam, db, 10.0)
 
     hdr = (f"{'test':>4} {'rule':>5} | {'n_id%':>6} {'n<3°%':>6} {'wrong':>5} {'stars%':>6} {'t_avg':>7} "
            f"{'t_cpu':>7} {'t_p99':>7} | paper {'n_id%':>6} {'n<3°%':>6} {'t_avg':>7}")
@@ -123,7 +177,10 @@ def main(argv=None) -> int:
             r = run_rule(db, frames, sigma, k)
             p = PAPER[test]
             print(f"{test:>4} {k:>4g}σ | {r['n_id']:>6.1f} {r['n3']:>6.1f} {r['wrong']:>5d} {r['stars']:>6.1f} "
-                  f"{r['t_avg']:>7.3f} {r['t_cpu']:>7.3f} {r['t_p99']:>7.2f} |       {p[0]:>6.1f} {p[1]:>6.1f} {p[2]:>7.3f}", flush=True)
+                  f"{r['t_avg']:>7.3f} {r['t_cpu']:>7.3f} {r['t_p99']:>7.2f} |       "
+                  f"{p[0]:>6.1f} {p[1]:>6.1f} {p[2]:>7.3f}", flush=True)
+    if args.robust:
+        print_robust(db, cat, args)
     return 0
 
 

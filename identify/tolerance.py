@@ -20,18 +20,28 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.geometry import RAD_PER_ARCSEC
-from startrack.identify.dihedral import dihedral_angles
 
 
 def _angles_from_tangent(t):
-    """Sorted dihedral angles (M, 3) of triangles given by tangent-plane coordinates t (M, 3, 2)."""
-    v = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
-    v /= np.linalg.norm(v, axis=-1, keepdims=True)
-    a = dihedral_angles(v[:, 0], v[:, 1], v[:, 2])
+    """Sorted dihedral angles (M, 3) of triangles given by tangent-plane coordinates t (M, 3, 2).
+
+    The formulas of :func:`startrack.identify.dihedral.dihedral_angles`, by components
+    on contiguous (M,) arrays (the same numbers, about twice as fast).
+    """
+    x, y = t[..., 0], t[..., 1]
+    n = np.sqrt(x * x + y * y + 1.0)
+    ux, uy, uz = x / n, y / n, 1.0 / n  # unit vectors (M, 3) per component
+    (ax, bx, cx), (ay, by, cy), (az, bz, cz) = ux.T, uy.T, uz.T
+    cos_a = bx * cx + by * cy + bz * cz
+    cos_b = ax * cx + ay * cy + az * cz
+    cos_c = ax * bx + ay * by + az * bz
+    s = np.abs(ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx))
+    a0 = np.arctan2(s, cos_a - cos_b * cos_c)
+    a1 = np.arctan2(s, cos_b - cos_a * cos_c)
+    a2 = np.arctan2(s, cos_c - cos_a * cos_b)
     # sorted by a selection network (np.sort along a length-3 axis costs ~30 ns per row)
-    lo, hi = np.minimum(a[:, 0], a[:, 1]), np.maximum(a[:, 0], a[:, 1])
-    return np.stack([np.minimum(lo, a[:, 2]), np.maximum(lo, np.minimum(hi, a[:, 2])), np.maximum(hi, a[:, 2])],
-                    axis=-1)
+    lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
+    return np.stack([np.minimum(lo, a2), np.maximum(lo, np.minimum(hi, a2)), np.maximum(hi, a2)], axis=-1)
 
 
 def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offset_rad: float = 0.0,

@@ -46,12 +46,19 @@ from startrack.identify.tolerance import propagated_epsilon
 
 
 def _tangent(v):
+    """Tangent-plane coordinates (..., 2) of directions ``v`` (..., 3) (z > 0)."""
     return v[..., :2] / v[..., 2:3]
 
 
 def _from_tangent(t):
-    v = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    """Unit vectors (..., 3) of tangent-plane coordinates ``t`` (..., 2): ``(x, y, 1) / |(x, y, 1)|``."""
+    x, y = t[..., 0], t[..., 1]
+    n = np.sqrt(x * x + y * y + 1.0)
+    v = np.empty(t.shape[:-1] + (3,))
+    np.divide(x, n, out=v[..., 0])
+    np.divide(y, n, out=v[..., 1])
+    np.divide(1.0, n, out=v[..., 2])
+    return v
 
 
 class _Verifier:

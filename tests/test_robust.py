@@ -291,3 +291,14 @@ def test_precheck_kernel_at_the_tolerance_edge(solver, edge):
     want = np.all(np.abs(ratio - 1) <= ff + tol, axis=1) & (np.ptp(ratio, axis=1) <= 2 * tol.max(axis=1) + 0.1 * ff)
     np.testing.assert_array_equal(t, np.flatnonzero(want))
     np.testing.assert_array_equal(want, inside)  # the construction does sit on the edge
+
+
+def test_tangent_round_trip():
+    from startrack.identify.robust import _from_tangent, _tangent
+    rng = np.random.default_rng(26)
+    t = rng.normal(0, 0.2, (50, 3, 2))
+    v = _from_tangent(t)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(_tangent(v), t, rtol=0, atol=1e-15)
+    ref = np.concatenate([t, np.ones((50, 3, 1))], axis=-1)
+    np.testing.assert_array_equal(v, ref / np.linalg.norm(ref, axis=-1, keepdims=True))

@@ -16,10 +16,11 @@ Per set, median per frame of each stage, in this process, one warm-up frame per 
 
 then whole processes (start-up included, caches warm): ``startrack identify FRAMES --json`` beside a
 tetra3rs script doing the same work (read, extract, solve every frame), on the folder and on one
-frame, with each child's peak resident memory (``os.wait4``); and the database set-up of the paper
-camera in a child process, cold (``STARTRACK_CACHE_DIR`` a fresh folder) and warm. Identification
-counts sit beside the times so that speed is compared at equal work. OpenCV runs on one thread in
-this process; the child processes run with their defaults.
+frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 10⁶ bytes); and the
+database set-up of the paper camera in a child process, cold (``STARTRACK_CACHE_DIR`` a fresh folder)
+and warm. Every tool sees the same pixels (colour files: the mean of the channels). Identification
+counts sit beside the times so that speed is compared at equal work. OpenCV and tetra3rs run on one
+thread in this process; the child processes run with their defaults (all cores).
 
 Usage: .venv/bin/python benchmarks/run.py speed
        .venv/bin/python benchmarks/bench_speed.py [--quick] [--data DIR] [--sets drifted nominal esa_tetra3 ...]

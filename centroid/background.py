@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 _P16 = 0.158655
@@ -147,16 +148,22 @@ def to_cells(values: np.ndarray, n_cells: tuple, m: tuple) -> np.ndarray:
 def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.ndarray, ix: np.ndarray):
     """Bilinear interpolation (extrapolated beyond the outer cell centres) of a cell grid on the pixel grid
     ``iy × ix``: (len(iy), len(ix)) float32."""
-    g = grid.astype(np.float32)
-    ny, nx = g.shape
-    i0, fy = _interp_index(np.asarray(iy, float), y_edges)
-    j0, fx = _interp_index(np.asarray(ix, float), x_edges)
-    i1, j1 = np.minimum(i0 + 1, ny - 1), np.minimum(j0 + 1, nx - 1)
-    fy = fy.astype(np.float32)[:, None]
-    fx = fx.astype(np.float32)[None, :]
-    top = g[i0][:, j0] * (1 - fx) + g[i0][:, j1] * fx
-    bot = g[i1][:, j0] * (1 - fx) + g[i1][:, j1] * fx
-    return top * (1 - fy) + bot * fy
+    g = np.asarray(grid, float)
+    # separable: (len(iy), ny) and (len(ix), nx) interpolation matrices around the grid
+    return (_interp_matrix(np.asarray(iy, float), y_edges) @ g @ _interp_matrix(np.asarray(ix, float), x_edges).T
+            ).astype(np.float32)
+
+
+def _interp_matrix(coords: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(len(coords), n_cells) weights of the linear interpolation (extrapolation) between cell centres."""
+    n = edges.size - 1
+    i0, f = _interp_index(coords, edges)
+    i1 = np.minimum(i0 + 1, n - 1)
+    w = np.zeros((coords.size, n))
+    rows = np.arange(coords.size)
+    np.add.at(w, (rows, i0), 1.0 - f)
+    np.add.at(w, (rows, i1), f)
+    return w
 
 
 def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):
@@ -170,28 +177,37 @@ def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_s
     images whose noise has a heavy positive tail (warm pixels, debayering) or
     whose low side is clipped at zero (dark-subtracted frames).
     """
-    s = np.sort(samples, axis=-1)
-    n = s.shape[-1]
+    a = np.asarray(samples, np.float32)
+    s = np.sort(a.reshape(-1, a.shape[-1]), axis=-1)
+    level, noise = _robust_sorted(s, np.float32(clip_sigma), np.float32(tail_clip_sigma))
+    return level.reshape(a.shape[:-1]), noise.reshape(a.shape[:-1])
 
-    def at(idx):
-        return np.take_along_axis(s, np.clip(idx, 0, n - 1)[..., None], axis=-1)[..., 0]
 
-    def count_below(v, strict=True):
-        return np.sum(s < v[..., None], axis=-1) if strict else np.sum(s <= v[..., None], axis=-1)
-
-    med = s[..., n // 2]
-    spread = 0.5 * (s[..., int(_P84 * (n - 1) + 0.5)] - s[..., int(_P16 * (n - 1) + 0.5)])
-    if np.any(spread <= 0):  # more than 68 % equal values (clipped or quantised): use the upper side
-        spread = np.where(spread > 0, spread, s[..., int(_P98 * (n - 1) + 0.5)] - med)
-    n_lo = count_below(med - clip_sigma * spread)
-    n_keep = np.maximum(count_below(med + clip_sigma * spread, strict=False) - n_lo, 1)
-    level = at(n_lo + n_keep // 2)
-    central = 0.5 * (at(n_lo + np.round(_P84 * (n_keep - 1)).astype(int))
-                     - at(n_lo + np.round(_P16 * (n_keep - 1)).astype(int)))
-    n_tail = np.maximum(count_below(level + tail_clip_sigma * np.maximum(central, spread), strict=False), 1)
-    upper = 0.5 * (at(np.round(_P98 * (n_tail - 1)).astype(int)) - level)
-    noise = np.maximum(central, upper)
-    return level.astype(np.float32), noise.astype(np.float32)
+@numba.njit(cache=True, nogil=True)
+def _robust_sorted(s, clip, tail):  # pragma: no cover - compiled
+    """:func:`robust_level_noise` on the rows of a sorted (M, n) float32 array (float32 arithmetic)."""
+    m, n = s.shape
+    level = np.empty(m, np.float32)
+    noise = np.empty(m, np.float32)
+    half = np.float32(0.5)
+    i84, i16, i98 = int(_P84 * (n - 1) + 0.5), int(_P16 * (n - 1) + 0.5), int(_P98 * (n - 1) + 0.5)
+    for k in range(m):
+        row = s[k]
+        med = row[n // 2]
+        spread = half * (row[i84] - row[i16])
+        if not spread > 0:  # more than 68 % equal values (clipped or quantised): use the upper side
+            spread = row[i98] - med
+        n_lo = np.searchsorted(row, med - clip * spread, side="left")
+        n_keep = max(np.searchsorted(row, med + clip * spread, side="right") - n_lo, 1)
+        lev = row[min(n_lo + n_keep // 2, n - 1)]
+        hi = row[min(max(n_lo + round(_P84 * (n_keep - 1)), 0), n - 1)]
+        lo = row[min(max(n_lo + round(_P16 * (n_keep - 1)), 0), n - 1)]
+        central = half * (hi - lo)
+        n_tail = max(np.searchsorted(row, lev + tail * max(central, spread), side="right"), 1)
+        upper = half * (row[min(max(round(_P98 * (n_tail - 1)), 0), n - 1)] - lev)
+        level[k] = lev
+        noise[k] = max(central, upper)
+    return level, noise
 
 
 def _median3(grid: np.ndarray) -> np.ndarray:
@@ -214,8 +230,12 @@ def _replace_outlier_cells(level: np.ndarray, noise: np.ndarray, k: float = 5.0)
     return np.where(level - med > k * noise, med, level).astype(np.float32)
 
 
-def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, clip_sigma: float = 3.0):
+def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, clip_sigma: float = 3.0,
+                         sampled: bool = False):
     """Level map of ``images[0]`` and noise maps of every image in ``images``, on one cell grid.
+
+    With ``sampled=True`` the entries of ``images`` are already their values on the
+    sub-sample grid ``np.ix_(iy, ix)`` of :func:`sample_grid` (float32), not whole images.
 
     The level (sigma-clipped median per cell, outlier cells replaced) comes from
     ``images[0]``; the noise of each image is the robust spread of its samples
@@ -226,12 +246,15 @@ def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, c
     """
     iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
     nc = (y_edges.size - 1, x_edges.size - 1)
-    first = images[0][np.ix_(iy, ix)].astype(np.float32)
+    def samples(img):
+        return img if sampled else img[np.ix_(iy, ix)].astype(np.float32)
+
+    first = samples(images[0])
     level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
     level = _replace_outlier_cells(level, _median3(nse0))
     lev_px = grid_at(level, y_edges, x_edges, iy, ix).astype(np.float32)
     # all residual sets in one call: (n_images * ny, nx, m) cells
-    res = [to_cells((first if k == 0 else img[np.ix_(iy, ix)].astype(np.float32)) - lev_px, nc, m)
+    res = [to_cells((first if k == 0 else samples(img)) - lev_px, nc, m)
            for k, img in enumerate(images)]
     _, nse = robust_level_noise(np.concatenate(res, axis=0), clip_sigma)
     return level, [_median3(nse[k * nc[0]:(k + 1) * nc[0]]) for k in range(len(images))]

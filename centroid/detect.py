@@ -9,8 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from startrack.centroid.background import BackgroundMap
+from startrack.centroid.sparse import label_pixels, threshold_crossings
 
 
 @dataclass
@@ -29,6 +31,8 @@ class Components:
         Bounding box of each component (column, row of its top-left pixel; size).
     accepted : (n_labels − 1,) bool
         Area within [``min_area_px``, ``max_area_px``].
+    pixel_x_px, pixel_y_px, pixel_label : (P,) int32
+        Every pixel of the mask (raster order) with its label.
     """
 
     n_labels: int
@@ -39,6 +43,9 @@ class Components:
     width_px: np.ndarray
     height_px: np.ndarray
     accepted: np.ndarray
+    pixel_x_px: np.ndarray
+    pixel_y_px: np.ndarray
+    pixel_label: np.ndarray
 
 
 @dataclass
@@ -114,26 +121,23 @@ def _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px) -> None:
             thr[h - 1 - dy, w - 1 - dx] += extra
 
 
-def threshold_mask(filt: np.ndarray, bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float,
-                   filter_px: int) -> np.ndarray:
-    """(H, W) uint8 mask (255 = detected) of the smoothed image above background + ``k_sigma``·σ.
+def threshold_map(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filter_px: int) -> np.ndarray:
+    """(H, W) float32 detection threshold in ADU: background + ``k_sigma``·σ of the smoothed image.
 
     Parameters
     ----------
-    filt : (H, W) float32
-        The image smoothed with a ``filter_px`` box, in ADU.
     bg : BackgroundMap
-        Background level (of ``filt``) on the cell grid.
+        Background level (of the smoothed image) on the cell grid.
     noise_f : (ny, nx) float32
-        1σ noise of ``filt`` per cell in ADU.
+        1σ noise of the smoothed image per cell in ADU.
     k_sigma : float
-        Threshold in σ of ``filt``.
+        Threshold in σ of the smoothed image.
     filter_px : int
         Side of the box filter (1 = no smoothing, no border correction).
     """
     import cv2
 
-    h, w = filt.shape
+    h, w = bg.shape
     # the threshold map is held constant beyond the outer cell centres (a plain resize: cheaper than
     # extrapolating; a crossing there that is no star fails the SNR test with the extrapolated level)
     thr_grid = bg.level_adu + np.float32(k_sigma) * noise_f
@@ -141,40 +145,38 @@ def threshold_mask(filt: np.ndarray, bg: BackgroundMap, noise_f: np.ndarray, k_s
            else np.full((h, w), thr_grid.flat[0], np.float32))
     if filter_px > 1:
         _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px)
-    return cv2.compare(filt, thr, cv2.CMP_GT)
+    return thr
 
 
-def label_components(mask: np.ndarray, min_area_px: int, max_area_px: int) -> Components:
-    """8-connected components of ``mask``, accepted if their area is within [``min_area_px``, ``max_area_px``]."""
-    import cv2
+def label_components(filt: np.ndarray, thr: np.ndarray, min_area_px: int, max_area_px: int) -> Components:
+    """8-connected components of the pixels with ``filt > thr`` (the detection mask).
 
-    # GRANA (block-based) with 32-bit labels is ~3x faster here than the default algorithm with stats
-    n_lab, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
-    st = stats[1:]
-    area = st[:, cv2.CC_STAT_AREA]
-    return Components(n_labels=n_lab, labels=labels, area_px=area, left_px=st[:, cv2.CC_STAT_LEFT],
-                      top_px=st[:, cv2.CC_STAT_TOP], width_px=st[:, cv2.CC_STAT_WIDTH],
-                      height_px=st[:, cv2.CC_STAT_HEIGHT], accepted=(area >= min_area_px) & (area <= max_area_px))
+    A component is accepted if its area is within [``min_area_px``, ``max_area_px``]. The
+    crossings are found and labelled as a sparse pixel list (:mod:`startrack.centroid.sparse`),
+    several times cheaper than a full-frame mask and connected-component pass; the dense label
+    image is zero-filled lazily and set only at the crossings.
+    """
+    ys, xs = threshold_crossings(filt, thr)
+    lab, area, left, top, width, height = label_pixels(ys, xs)
+    labels = np.zeros(filt.shape, np.int32)
+    labels[ys, xs] = lab
+    return Components(n_labels=int(area.size) + 1, labels=labels, area_px=area, left_px=left, top_px=top,
+                      width_px=width, height_px=height, accepted=(area >= min_area_px) & (area <= max_area_px),
+                      pixel_x_px=xs, pixel_y_px=ys, pixel_label=lab)
 
 
 def _reach_saturation(img: np.ndarray, comps: Components, sat_thr: float | None) -> np.ndarray:
     """(n_labels − 1,) bool: components holding a pixel at or above ``sat_thr`` (ADU)."""
     comp_sat = np.zeros(comps.n_labels - 1, bool)
-    if sat_thr is not None and float(img.max()) >= sat_thr:
-        sy, sx = np.nonzero(img >= sat_thr)
-        lab_s = comps.labels[sy, sx]
-        lab_s = lab_s[lab_s > 0]
-        comp_sat[np.unique(lab_s) - 1] = True
+    if sat_thr is not None:
+        lab_s = comps.pixel_label[img[comps.pixel_y_px, comps.pixel_x_px] >= sat_thr]
+        comp_sat[lab_s - 1] = True
     return comp_sat
 
 
-def _accepted_pixels(mask: np.ndarray, comps: Components):
+def _accepted_pixels(comps: Components):
     """(x, y, label) of the pixels of the accepted components."""
-    import cv2
-
-    nz = cv2.findNonZero(mask)[:, 0, :]
-    mx, my = nz[:, 0], nz[:, 1]
-    mlab = comps.labels[my, mx]
+    mx, my, mlab = comps.pixel_x_px, comps.pixel_y_px, comps.pixel_label
     keep = comps.accepted[mlab - 1]
     return mx[keep], my[keep], mlab[keep]
 
@@ -226,23 +228,36 @@ def _significant_maxima(filt: np.ndarray, px, py, plab, bg: BackgroundMap, merge
     height = filt[py, px] - bg.sample(bg.level_adu, px, py)
     order = np.lexsort((-height, plab))
     py, px, plab, height = py[order], px[order], plab[order], height[order]
-    first = np.ones(plab.size, bool)
-    first[1:] = plab[1:] != plab[:-1]
-    sel = first.copy()
-    multi = np.nonzero(~first)[0]
-    if multi.size:
-        for lab in np.unique(plab[multi]):
-            idx = np.nonzero(plab == lab)[0]
-            top = height[idx[0]]
-            acc = [idx[0]]
-            for i in idx[1:]:
-                if height[i] < merge_fraction * top:
-                    break
-                d2 = (px[acc] - px[i]) ** 2 + (py[acc] - py[i]) ** 2
-                if np.all(d2 >= 6.25):
-                    acc.append(i)
-            sel[acc] = True
+    sel = _select_maxima(px.astype(np.int64), py.astype(np.int64), plab.astype(np.int64), height.astype(float),
+                         float(merge_fraction))
     return px[sel], py[sel], plab[sel]
+
+
+@numba.njit(cache=True, nogil=True)
+def _select_maxima(px, py, plab, height, merge_fraction):  # pragma: no cover - compiled
+    """Per label (rows sorted by label, then decreasing height): the highest, then each next one at least
+    ``merge_fraction`` of it and 2.5 px or more from those accepted before it."""
+    n = px.size
+    sel = np.zeros(n, np.bool_)
+    start = 0
+    while start < n:
+        end = start + 1
+        while end < n and plab[end] == plab[start]:
+            end += 1
+        sel[start] = True
+        top = height[start]
+        for i in range(start + 1, end):
+            if height[i] < merge_fraction * top:
+                break
+            far = True
+            for j in range(start, i):
+                if sel[j] and (px[j] - px[i]) ** 2 + (py[j] - py[i]) ** 2 < 6.25:
+                    far = False
+                    break
+            if far:
+                sel[i] = True
+        start = end
+    return sel
 
 
 def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge_fraction, k_sigma):
@@ -270,44 +285,85 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     cx, cy, clab = mx[rmax], my[rmax], mlab[rmax]
     if cx.size <= 1:
         return px, py, plab
-    ch = img[cy, cx].astype(float) - bg.sample(level, cx, cy)
+    bgc = bg.sample(level, cx, cy)
+    ch = img[cy, cx].astype(float) - bgc
     cn = bg.sample(noise, cx, cy)
     top = np.zeros(n_lab)
     np.maximum.at(top, clab, ch)
     cand = (ch >= merge_fraction * top[clab]) & (ch >= k_sigma * cn)
     counts = np.bincount(clab[cand], minlength=n_lab)
-    labs = np.nonzero(counts >= 2)[0]
-    if labs.size == 0:
+    if not np.any(counts >= 2):
         return px, py, plab
-    add_x, add_y, add_l = [], [], []
-    for lab in labs:
-        acc = [(int(x), int(y)) for x, y in zip(px[plab == lab], py[plab == lab])]
-        if not acc:
-            continue
-        idx = np.nonzero(cand & (clab == lab))[0]
-        idx = idx[np.argsort(-ch[idx])]
-        for i in idx:
-            x, y = int(cx[i]), int(cy[i])
-            d2 = [(x - ax) ** 2 + (y - ay) ** 2 for ax, ay in acc]
-            if min(d2) < 4:
+    # candidates of the labels with two or more, sorted by label, then decreasing height
+    # (per label the same argsort as a per-label loop would do, so that ties keep their order)
+    ci = np.nonzero(cand & (counts[clab] >= 2))[0]
+    ci = ci[np.argsort(clab[ci], kind="stable")]
+    groups = np.split(ci, np.nonzero(np.diff(clab[ci]))[0] + 1)
+    ci = np.concatenate([g[np.argsort(-ch[g])] for g in groups])
+    so = np.argsort(plab, kind="stable")
+    add_x, add_y, add_l = _deblend_kernel(img, cx[ci].astype(np.int64), cy[ci].astype(np.int64),
+                                          clab[ci].astype(np.int64), ch[ci], cn[ci], bgc[ci],
+                                          px[so].astype(np.int64), py[so].astype(np.int64),
+                                          plab[so].astype(np.int64), float(k_sigma))
+    if not add_x.size:
+        return px, py, plab
+    return (np.concatenate([px, add_x.astype(px.dtype)]), np.concatenate([py, add_y.astype(py.dtype)]),
+            np.concatenate([plab, add_l.astype(plab.dtype)]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _dip_to_nearest(img, x, y, ax, ay, n):  # pragma: no cover - compiled
+    """Lowest pixel of ``img`` on the ``n``-point straight line from (x, y) to (ax, ay) (``np.linspace``, rounded)."""
+    low = np.inf
+    for k in range(n):
+        if k == n - 1:
+            fx, fy = float(ax), float(ay)
+        else:
+            fx = x + k * ((ax - x) / (n - 1))
+            fy = y + k * ((ay - y) / (n - 1))
+        low = min(low, float(img[int(np.rint(fy)), int(np.rint(fx))]))
+    return low
+
+
+@numba.njit(cache=True, nogil=True)
+def _deblend_kernel(img, cx, cy, clab, ch, cn, bgc, px, py, plab, k_sigma):  # pragma: no cover - compiled
+    """The dip test of :func:`_deblend_raw` over candidates sorted by label, then decreasing height."""
+    nc = cx.size
+    acc_x = np.empty(nc + px.size, np.int64)
+    acc_y = np.empty(nc + px.size, np.int64)
+    out = np.empty((nc, 3), np.int64)
+    n_out = 0
+    start = 0
+    while start < nc:
+        lab = clab[start]
+        end = start + 1
+        while end < nc and clab[end] == lab:
+            end += 1
+        n_acc = 0
+        for j in range(np.searchsorted(plab, lab), np.searchsorted(plab, lab, side="right")):
+            acc_x[n_acc], acc_y[n_acc] = px[j], py[j]
+            n_acc += 1
+        for i in range(start, end if n_acc else start):
+            x, y = cx[i], cy[i]
+            best, jb = 2 ** 62, 0
+            for j in range(n_acc):
+                d2 = (x - acc_x[j]) ** 2 + (y - acc_y[j]) ** 2
+                if d2 < best:
+                    best, jb = d2, j
+            if best < 4:
                 continue
-            ax, ay = acc[int(np.argmin(d2))]
-            n = int(np.ceil(2 * np.sqrt(min(d2)))) + 1
-            lx = np.rint(np.linspace(x, ax, n)).astype(int)
-            ly = np.rint(np.linspace(y, ay, n)).astype(int)
-            saddle = float(img[ly, lx].min()) - float(bg.sample(level, x, y))
+            n = int(np.ceil(2 * np.sqrt(best))) + 1
+            saddle = _dip_to_nearest(img, x, y, acc_x[jb], acc_y[jb], n) - bgc[i]
             if ch[i] - saddle >= max(0.1 * ch[i], k_sigma * cn[i]):
-                acc.append((x, y))
-                add_x.append(x)
-                add_y.append(y)
-                add_l.append(lab)
-    if not add_x:
-        return px, py, plab
-    return (np.concatenate([px, np.array(add_x, px.dtype)]), np.concatenate([py, np.array(add_y, py.dtype)]),
-            np.concatenate([plab, np.array(add_l, plab.dtype)]))
+                acc_x[n_acc], acc_y[n_acc] = x, y
+                n_acc += 1
+                out[n_out, 0], out[n_out, 1], out[n_out, 2] = x, y, lab
+                n_out += 1
+        start = end
+    return out[:n_out, 0].copy(), out[:n_out, 1].copy(), out[:n_out, 2].copy()
 
 
-def find_stars(img: np.ndarray, filt: np.ndarray, mask: np.ndarray, comps: Components, bg: BackgroundMap,
+def find_stars(img: np.ndarray, filt: np.ndarray, comps: Components, bg: BackgroundMap,
                sat_thr: float | None, *, merge_fraction: float, k_sigma: float) -> Detections:
     """Split the accepted components into saturated ones (one star each) and stars at local maxima.
 
@@ -321,10 +377,8 @@ def find_stars(img: np.ndarray, filt: np.ndarray, mask: np.ndarray, comps: Compo
         The image in ADU (as prepared by :func:`startrack.centroid.extract._prepare`).
     filt : (H, W) float32
         ``img`` smoothed for detection, in ADU.
-    mask : (H, W) uint8
-        Detection mask (:func:`threshold_mask`); ``comps`` are its components.
     comps : Components
-        Components with at least one besides the background.
+        Components of the detection mask (:func:`label_components`), at least one besides the background.
     bg : BackgroundMap
         Background level (of ``filt``) and per-pixel noise (of ``img``) in ADU.
     sat_thr : float or None
@@ -333,7 +387,7 @@ def find_stars(img: np.ndarray, filt: np.ndarray, mask: np.ndarray, comps: Compo
         As in :func:`startrack.centroid.extract_centroids`.
     """
     comp_sat = _reach_saturation(img, comps, sat_thr)
-    mx, my, mlab = _accepted_pixels(mask, comps)
+    mx, my, mlab = _accepted_pixels(comps)
     _mark_flat_topped(img, comps, comp_sat, mx, my, mlab, bg)
     keep = ~comp_sat[mlab - 1]
     mx, my, mlab = mx[keep], my[keep], mlab[keep]

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
-from startrack.centroid.detect import Components, Detections, find_stars, label_components, threshold_mask
+from startrack.centroid.detect import Components, Detections, find_stars, label_components, threshold_map
 from startrack.centroid.saturated import SaturatedStars, measure_saturated
 from startrack.centroid.stars import StarMeasurements, measure_stars, refine_gaussian
 
@@ -476,8 +476,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     timings = {"background": (t1 - t0) * 1e3}
 
     # ---- 2. detection ------------------------------------------------------------------
-    mask = threshold_mask(filt, bg, noise_f, k_sigma, filter_px)
-    comps = label_components(mask, min_area_px, max_area_px)
+    comps = label_components(filt, threshold_map(bg, noise_f, k_sigma, filter_px), min_area_px, max_area_px)
     rejected = _Rejections()
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3
@@ -485,7 +484,7 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         return _empty_result(img.shape, bg, psf_sigma_px or float("nan"), sat, rejected.arrays(), timings,
                              level_med, noise_med)
     _reject_by_area(rejected, comps, min_area_px, max_area_px)
-    det = find_stars(img, filt, mask, comps, bg, sat_thr, merge_fraction=merge_fraction, k_sigma=k_sigma)
+    det = find_stars(img, filt, comps, bg, sat_thr, merge_fraction=merge_fraction, k_sigma=k_sigma)
     t2 = time.perf_counter()
     timings["detect"] = (t2 - t1) * 1e3
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Components
@@ -48,52 +49,70 @@ class SaturatedStars:
     rejected_hot: np.ndarray
 
 
-def _track_centre(z, inside, ky: int, kx: int, xx, yy):
-    """(x, y) of a cosmic-ray track, or None: the region above half the peak is a line, narrower than any star."""
-    half = inside & (z >= 0.5 * z[ky, kx])
-    if np.count_nonzero(half) >= 3:
-        cov = np.cov(np.vstack([xx[half], yy[half]]).astype(float), bias=True)
-        if np.sqrt(max(np.linalg.eigvalsh(cov)[0], 0.0)) < 0.4:
-            return float(xx[half].mean()), float(yy[half].mean())
-    return None
+@numba.njit(cache=True, nogil=True)
+def _component_kernel(img, labels, lab, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction, out):  # pragma: no cover
+    """Measure one saturated component on its grown box; fills ``out`` (kind, x, y, flux, peak).
 
-
-def _measure_component(img, comps: Components, lab: int, bg: BackgroundMap, psf: float, r: int,
-                       gain_e_per_adu: float | None, max_peak_fraction: float):
-    """(star, rejection) of saturated component ``lab``: at most one of them is not None.
-
-    ``star`` is (x_px, y_px, flux_adu, snr, peak_adu, area_px, edge); ``rejection`` is
-    (x_px, y_px, is_hot_pixel). Both are None for a component without positive flux.
+    kind: 0 no positive flux, 1 star, 2 saturated hot pixel, 3 cosmic-ray track.
     """
-    h, w = img.shape
-    i = lab - 1
-    bx, by, bw, bh = comps.left_px[i], comps.top_px[i], comps.width_px[i], comps.height_px[i]
-    x_lo, y_lo = max(bx - r, 0), max(by - r, 0)
-    x_hi, y_hi = min(bx + bw + r, w), min(by + bh + r, h)
-    sub = img[y_lo:y_hi, x_lo:x_hi]
-    bgs = float(bg.sample(bg.level_adu, np.array([bx + 0.5 * bw]), np.array([by + 0.5 * bh]))[0])
-    nss = float(bg.sample(bg.noise_adu, np.array([bx + 0.5 * bw]), np.array([by + 0.5 * bh]))[0])
-    z = sub.astype(np.float32) - bgs
-    inside = comps.labels[y_lo:y_hi, x_lo:x_hi] == lab
+    ny, nx = y_hi - y_lo, x_hi - x_lo
+    z = np.empty((ny, nx), np.float32)
+    ky, kx, best = -1, -1, -np.inf
+    for j in range(ny):
+        for i in range(nx):
+            z[j, i] = np.float32(img[y_lo + j, x_lo + i]) - np.float32(bgs)
+            if labels[y_lo + j, x_lo + i] == lab and z[j, i] > best:
+                best, ky, kx = z[j, i], j, i
     # a saturated hot pixel: the brightest pixel outshines its 3×3 neighbourhood
-    ky, kx = np.unravel_index(int(np.argmax(np.where(inside, z, -np.inf))), z.shape)
-    nb = z[max(ky - 1, 0):ky + 2, max(kx - 1, 0):kx + 2]
-    nb_sum = float(np.maximum(nb, 0.0).sum())
+    nb_sum = 0.0
+    for j in range(max(ky - 1, 0), min(ky + 2, ny)):
+        for i in range(max(kx - 1, 0), min(kx + 2, nx)):
+            nb_sum += max(z[j, i], 0.0)
     if nb_sum > 0 and z[ky, kx] / nb_sum > max_peak_fraction:
-        return None, (float(x_lo + kx), float(y_lo + ky), True)
-    yy, xx = np.mgrid[y_lo:y_hi, x_lo:x_hi]
-    track = _track_centre(z, inside, ky, kx, xx, yy)
-    if track is not None:
-        return None, (*track, False)
-    wz = np.where(inside, np.maximum(z, 0.0), 0.0)
-    tot = float(wz.sum())
+        out[0], out[1], out[2] = 2.0, x_lo + kx, y_lo + ky
+        return
+    # a cosmic-ray track: the region above half the peak is a line, narrower than any star
+    half = 0.5 * z[ky, kx]
+    n, sx, sy, sxx, syy, sxy = 0, 0.0, 0.0, 0.0, 0.0, 0.0
+    tot, wx, wy, zsum, zmax = 0.0, 0.0, 0.0, 0.0, -np.inf
+    for j in range(ny):
+        for i in range(nx):
+            v = z[j, i]
+            zsum += v
+            zmax = max(zmax, v)
+            if labels[y_lo + j, x_lo + i] != lab:
+                continue
+            if v >= half:
+                n += 1
+                sx += i
+                sy += j
+                sxx += i * i
+                syy += j * j
+                sxy += i * j
+            if v > 0:
+                tot += v
+                wx += v * (x_lo + i)
+                wy += v * (y_lo + j)
+    if n >= 3:
+        mx, my = sx / n, sy / n
+        cxx, cyy, cxy = sxx / n - mx * mx, syy / n - my * my, sxy / n - mx * my
+        lam_min = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
+        if np.sqrt(max(lam_min, 0.0)) < 0.4:
+            out[0], out[1], out[2] = 3.0, x_lo + mx, y_lo + my
+            return
     if not tot > 0:
-        return None, None
-    flux = max(float(z.sum()), tot)
-    snr = flux / np.sqrt(4.0 * np.pi * psf * psf * nss * nss + (flux / gain_e_per_adu if gain_e_per_adu else 0.0))
-    edge = bool(bx - r < 0 or by - r < 0 or bx + bw + r > w or by + bh + r > h)
-    return (float((wz * xx).sum() / tot), float((wz * yy).sum() / tot), flux, snr, float(z.max()),
-            int(comps.area_px[i]), edge), None
+        out[0] = 0.0
+        return
+    out[0], out[1], out[2], out[3], out[4] = 1.0, wx / tot, wy / tot, max(zsum, tot), zmax
+
+
+@numba.njit(cache=True, nogil=True)
+def _components_kernel(img, labels, labs, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction):  # pragma: no cover
+    out = np.zeros((labs.size, 5))
+    for k in range(labs.size):
+        _component_kernel(img, labels, labs[k], x_lo[k], y_lo[k], x_hi[k], y_hi[k], bgs[k], max_peak_fraction,
+                          out[k])
+    return out
 
 
 def measure_saturated(img: np.ndarray, comps: Components, labels, bg: BackgroundMap, *, psf_sigma_px: float,
@@ -119,18 +138,24 @@ def measure_saturated(img: np.ndarray, comps: Components, labels, bg: Background
     max_peak_fraction : float
         Hot-pixel test (as in :func:`startrack.centroid.extract_centroids`).
     """
-    stars, rejected = [], []
-    for lab in labels:
-        star, rejection = _measure_component(img, comps, lab, bg, psf_sigma_px, radius_px, gain_e_per_adu,
-                                             max_peak_fraction)
-        if star is not None:
-            stars.append(star)
-        elif rejection is not None:
-            rejected.append(rejection)
-    cols = [list(c) for c in zip(*stars)] if stars else [[]] * 7
-    rcols = [list(c) for c in zip(*rejected)] if rejected else [[]] * 3
-    return SaturatedStars(x_px=np.array(cols[0], float), y_px=np.array(cols[1], float),
-                          flux_adu=np.array(cols[2], float), snr=np.array(cols[3], float),
-                          peak_adu=np.array(cols[4], float), area_px=np.array(cols[5], int),
-                          edge=np.array(cols[6], bool), rejected_x_px=np.array(rcols[0], float),
-                          rejected_y_px=np.array(rcols[1], float), rejected_hot=np.array(rcols[2], bool))
+    h, w = img.shape
+    labs = np.asarray(labels, np.int64).reshape(-1)
+    i = labs - 1
+    bx, by = comps.left_px[i].astype(np.int64), comps.top_px[i].astype(np.int64)
+    bw, bh = comps.width_px[i].astype(np.int64), comps.height_px[i].astype(np.int64)
+    x_lo, y_lo = np.maximum(bx - radius_px, 0), np.maximum(by - radius_px, 0)
+    x_hi, y_hi = np.minimum(bx + bw + radius_px, w), np.minimum(by + bh + radius_px, h)
+    cx, cy = bx + 0.5 * bw, by + 0.5 * bh
+    bgs = bg.sample(bg.level_adu, cx, cy).astype(float) if labs.size else np.zeros(0)
+    nss = bg.sample(bg.noise_adu, cx, cy).astype(float) if labs.size else np.zeros(0)
+    res = _components_kernel(np.ascontiguousarray(img), comps.labels, labs, x_lo, y_lo, x_hi, y_hi, bgs,
+                             float(max_peak_fraction))
+    kind = res[:, 0].astype(int)
+    st, rj = kind == 1, (kind == 2) | (kind == 3)
+    flux = res[st, 3]
+    shot = flux / gain_e_per_adu if gain_e_per_adu else 0.0
+    snr = flux / np.sqrt(4.0 * np.pi * psf_sigma_px * psf_sigma_px * nss[st] ** 2 + shot)
+    edge = (bx - radius_px < 0) | (by - radius_px < 0) | (bx + bw + radius_px > w) | (by + bh + radius_px > h)
+    return SaturatedStars(x_px=res[st, 1], y_px=res[st, 2], flux_adu=flux, snr=snr, peak_adu=res[st, 4],
+                          area_px=comps.area_px[i[st]].astype(int), edge=edge[st], rejected_x_px=res[rj, 1],
+                          rejected_y_px=res[rj, 2], rejected_hot=kind[rj] == 2)

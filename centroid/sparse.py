@@ -1,0 +1,142 @@
+"""Sparse detection kernels: threshold crossings as a pixel list, and their 8-connected components.
+
+A star field's detection mask holds well under 1 % of the pixels; scanning the
+smoothed image once for the crossings and labelling only those pixels (union-find
+on the raster-ordered list) is several times cheaper than a full-frame mask,
+connected-component pass and ``nonzero``. numba is used only for these two loops,
+which numpy cannot express. Pixel convention of docs/architecture.md: ``image[y, x]``,
+x the column, y the row; labels as OpenCV's: 1, 2, … in the raster order of each
+component's first pixel, 0 the background.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_rows(filt, thr):  # pragma: no cover - compiled
+    h, w = filt.shape
+    cnt = np.zeros(h, np.int64)
+    for y in range(h):
+        c = 0
+        for x in range(w):
+            c += filt[y, x] > thr[y, x]
+        cnt[y] = c
+    return cnt
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_crossings(filt, thr, cnt):  # pragma: no cover - compiled
+    h, w = filt.shape
+    ys = np.empty(cnt.sum(), np.int32)
+    xs = np.empty(ys.size, np.int32)
+    k = 0
+    for y in range(h):
+        if cnt[y] == 0:
+            continue
+        for x in range(w):
+            if filt[y, x] > thr[y, x]:
+                ys[k] = y
+                xs[k] = x
+                k += 1
+    return ys, xs
+
+
+def threshold_crossings(filt: np.ndarray, thr: np.ndarray):
+    """(y, x) int32 arrays, in raster order, of the pixels where ``filt > thr`` (both (H, W) float32).
+
+    A branch-free count per row (vectorised by the compiler), then a fill of the few rows with crossings.
+    """
+    filt, thr = np.ascontiguousarray(filt, np.float32), np.ascontiguousarray(thr, np.float32)
+    return _fill_crossings(filt, thr, _count_rows(filt, thr))
+
+
+@numba.njit(cache=True, nogil=True)
+def _find(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@numba.njit(cache=True, nogil=True)
+def _union(parent, a, b):  # pragma: no cover - compiled
+    ra = _find(parent, a)
+    rb = _find(parent, b)
+    if ra < rb:
+        parent[rb] = ra
+    elif rb < ra:
+        parent[ra] = rb
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_kernel(ys, xs):  # pragma: no cover - compiled
+    n = ys.size
+    parent = np.arange(n)
+    prev_lo = 0  # first pixel of the previous row
+    prev_hi = 0  # one past its last pixel
+    row_lo = 0
+    p = 0
+    for i in range(n):
+        y = ys[i]
+        x = xs[i]
+        if i == 0 or y != ys[i - 1]:  # a new row
+            if i > 0 and ys[i - 1] == y - 1:
+                prev_lo, prev_hi = row_lo, i
+            else:
+                prev_lo, prev_hi = i, i
+            row_lo = i
+            p = prev_lo
+        if i > row_lo and xs[i - 1] == x - 1:
+            _union(parent, i, i - 1)
+        while p < prev_hi and xs[p] < x - 1:
+            p += 1
+        q = p
+        while q < prev_hi and xs[q] <= x + 1:
+            _union(parent, i, q)
+            q += 1
+    # final labels 1.. in the order of each component's first (raster) pixel
+    lab = np.zeros(n, np.int32)
+    root_lab = np.zeros(n, np.int32)
+    n_lab = 0
+    for i in range(n):
+        r = _find(parent, i)
+        if root_lab[r] == 0:
+            n_lab += 1
+            root_lab[r] = n_lab
+        lab[i] = root_lab[r]
+    area = np.zeros(n_lab, np.int32)
+    x0 = np.full(n_lab, 2 ** 30, np.int32)
+    y0 = np.full(n_lab, 2 ** 30, np.int32)
+    x1 = np.full(n_lab, -1, np.int32)
+    y1 = np.full(n_lab, -1, np.int32)
+    for i in range(n):
+        k = lab[i] - 1
+        area[k] += 1
+        x0[k] = min(x0[k], xs[i])
+        x1[k] = max(x1[k], xs[i])
+        y0[k] = min(y0[k], ys[i])
+        y1[k] = max(y1[k], ys[i])
+    return lab, area, x0, y0, x1 - x0 + 1, y1 - y0 + 1
+
+
+def label_pixels(ys: np.ndarray, xs: np.ndarray):
+    """8-connected components of a raster-ordered pixel list.
+
+    Parameters
+    ----------
+    ys, xs : (P,) int32
+        Pixel rows and columns, sorted by row, then column (as :func:`threshold_crossings` gives them).
+
+    Returns
+    -------
+    label : (P,) int32
+        Component label of every pixel, 1 … n in the raster order of the components' first pixels.
+    area_px, left_px, top_px, width_px, height_px : (n,) int32
+        Pixels per component and bounding box (column, row of the top-left pixel; size).
+    """
+    return _label_kernel(np.ascontiguousarray(ys, np.int32), np.ascontiguousarray(xs, np.int32))
+
+
+__all__ = ["threshold_crossings", "label_pixels"]

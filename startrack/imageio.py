@@ -298,5 +298,118 @@ def _read_fits(p: Path) -> np.ndarray:
     return data
 
 
+# ---- observation time ---------------------------------------------------------------
+_EXIF_DATETIME_ORIGINAL = 0x9003  # in the Exif sub-IFD
+_EXIF_SUBSEC_ORIGINAL = 0x9291
+_EXIF_IFD = 0x8769
+_EXIF_DATETIME = 0x0132  # IFD0 DateTime (last change), used when DateTimeOriginal is absent
+
+
+def read_image_time(path) -> str | None:
+    """The observation time an image file records, as ISO 8601 UTC text (``"2025-03-20T12:00:00"``).
+
+    - FITS: the ``DATE-OBS`` card (astropy header), with ``TIME-OBS`` when ``DATE-OBS`` holds the
+      date only; a ``TIMESYS`` other than UTC (e.g. ``TT``) is converted to UTC with astropy.
+    - JPEG, TIFF and other Pillow formats: EXIF ``DateTimeOriginal`` (with ``SubSecTimeOriginal``),
+      else the IFD0 ``DateTime``. EXIF stores no time zone: the time is taken as UTC, so a camera
+      clock set to local time gives a time off by the zone offset.
+
+    FITS ``DATE-OBS`` is usually the start of the exposure; for aberration the difference from
+    mid-exposure is immaterial (Earth's velocity turns by ~1° a day).
+
+    Parameters
+    ----------
+    path : str or Path
+        An image file.
+
+    Returns
+    -------
+    str or None
+        The time (see :func:`startrack.aberration.format_obstime`), or None when the file records
+        none (PNG, ``.npy``, a FITS without ``DATE-OBS``, a JPEG without EXIF).
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the file records a time that is not a valid date and time (the message names the file and
+        the value).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such image file")
+    name = p.name.lower()
+    if name.endswith(FITS_SUFFIXES):
+        return _fits_time(p)
+    if name.endswith(".npy"):
+        return None
+    return _exif_time(p)
+
+
+def _fits_time(p: Path) -> str | None:
+    try:
+        from astropy.io import fits
+    except ImportError:
+        raise ValueError(f"{p}: reading FITS needs astropy (pip install 'startrack[fits]')") from None
+    try:
+        with fits.open(p, memmap=True, lazy_load_hdus=True) as hdul:
+            hdr = next((h.header for h in hdul if "DATE-OBS" in h.header), None)
+            if hdr is None:
+                return None
+            date, tod, timesys = hdr["DATE-OBS"], hdr.get("TIME-OBS"), str(hdr.get("TIMESYS", "UTC")).strip()
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read as FITS ({exc})") from None
+    text = str(date).strip()
+    if "T" not in text and tod is not None:
+        text = f"{text}T{str(tod).strip()}"
+    return _to_utc_text(text, timesys, f"{p}: DATE-OBS")
+
+
+def _to_utc_text(text: str, timesys: str, what: str) -> str:
+    from startrack.aberration import format_obstime
+
+    if timesys.upper() in ("UTC", ""):
+        try:
+            return format_obstime(text)
+        except ValueError:
+            raise ValueError(f"{what} = {text!r} is not an ISO 8601 date and time") from None
+    from astropy.time import Time
+
+    try:
+        t = Time(text, format="isot", scale=timesys.lower()).utc
+    except ValueError as exc:
+        raise ValueError(f"{what} = {text!r} (TIMESYS {timesys!r}) is not a time astropy reads ({exc})") from None
+    return format_obstime(t.to_datetime())
+
+
+def _exif_time(p: Path) -> str | None:
+    try:
+        from PIL import Image
+    except ImportError:
+        return None
+    old = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # only the header is read
+    try:
+        with Image.open(p) as im:
+            exif = im.getexif()
+    except Exception:
+        return None  # not an image Pillow knows: it records no time we can read
+    finally:
+        Image.MAX_IMAGE_PIXELS = old
+    sub = exif.get_ifd(_EXIF_IFD)
+    raw, subsec = sub.get(_EXIF_DATETIME_ORIGINAL), sub.get(_EXIF_SUBSEC_ORIGINAL)
+    if raw is None:
+        raw, subsec = exif.get(_EXIF_DATETIME), None
+    if raw is None:
+        return None
+    text = str(raw).strip().rstrip("\x00")
+    if len(text) >= 19 and text[4] == ":" and text[7] == ":":  # EXIF "YYYY:MM:DD HH:MM:SS"
+        text = f"{text[:4]}-{text[5:7]}-{text[8:10]}T{text[11:]}"
+    if subsec is not None and str(subsec).strip().rstrip("\x00").isdigit():
+        text += "." + str(subsec).strip().rstrip("\x00")
+    return _to_utc_text(text, "UTC", f"{p}: EXIF DateTimeOriginal")
+
+
 __all__ = ["LoadedImage", "ImageHeader", "load_image", "read_image", "read_image_header", "check_image_file",
-           "to_grey", "FITS_SUFFIXES"]
+           "to_grey", "read_image_time", "FITS_SUFFIXES"]

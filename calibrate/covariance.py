@@ -11,6 +11,9 @@ which is what ``(JᵀJ)⁻¹`` restricted to the intrinsics would give, without 
 The optical-axis offset is nearly a rotation (only the perspective towards the field
 edge separates them), so S is computed in column-normalised form to keep the
 condition number honest.
+
+:func:`attitude_bound` is the other marginal: the Cramér–Rao bound of one frame's
+attitude with the pinhole terms (f, cx, cy) as nuisance parameters.
 """
 from __future__ import annotations
 
@@ -18,8 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.calibrate.frame_fit import fit_frame_model
 from startrack.calibrate.model import IntrinsicsLayout, StackedStars, convert_intrinsics, residuals_and_jacobian
 from startrack.camera import Camera
+from startrack.geometry import ARCSEC_PER_RAD
+
+#: prior 1σ (px) standing for "no prior" on a free principal point: its information, 1/σ², is
+#: ~1e-18 of a single star's (σ ≈ 0.1 px), far below the bound's numerical precision
+_NO_PRIOR_PP_PX = 1e9
 
 
 @dataclass
@@ -146,3 +155,76 @@ def cramer_rao_bound(camera: Camera, R_cam_icrs_list, r_icrs_list, sigma_px: flo
     sig_f = sig[0] if not separate_fxfy else float(np.sqrt(np.mean(sig[:2] ** 2)))
     return {"names": names, "covariance": mi.covariance, "sigma": dict(zip(names, map(float, sig))),
             "sigma_f_rel": float(sig_f / f0), "condition_number": mi.condition_number}
+
+
+def attitude_bound(camera: Camera, R_cam_icrs, r_icrs, sigma_px, *, fit_focal: bool = True,
+                   fit_principal_point: bool = True, prior_pp_px: float | None = None) -> np.ndarray:
+    """Cramér–Rao bound of one frame's attitude from its stars, with f, cx, cy free as asked.
+
+    The inverse Fisher information of the small rotation ``w`` about the camera x, y, z
+    axes (``R ← exp([w×]) R``, as :class:`~startrack.calibrate.frame_fit.FrameFit`), at the
+    true camera and attitude, for independent Gaussian centroid errors of ``sigma_px``
+    per image axis, marginal over the free pinhole terms (their correlation with the
+    attitude included). It is :func:`~startrack.calibrate.frame_fit.fit_frame_model`'s
+    covariance at noise-free pixels (the stars projected by ``camera``), started at the
+    truth, without robust weights: ``(JᵀJ)⁻¹`` of the whitened measurement model.
+
+    Parameters
+    ----------
+    camera : Camera
+        The true (actual) camera; its fy/fx and distortion are held.
+    R_cam_icrs : (3, 3)
+        True attitude, ICRS → camera.
+    r_icrs : (M, 3)
+        ICRS unit vectors of the stars observed (M >= 3, all in front of the camera).
+    sigma_px : float or (M,)
+        1σ centroid error per image axis, px (> 0).
+    fit_focal, fit_principal_point : bool
+        Whether f, and cx and cy, are free (unknown) or known.
+    prior_pp_px : float, optional
+        1σ (px) of a Gaussian prior on the principal point when it is free; None: no prior.
+
+    Returns
+    -------
+    (3, 3) ndarray
+        Covariance of ``w``, rad².
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 stars, bad shapes, non-finite input, a non-positive ``sigma_px`` or
+        ``prior_pp_px``, or a star behind the camera.
+    """
+    r = np.asarray(r_icrs, float)
+    R = np.asarray(R_cam_icrs, float)
+    if r.ndim != 2 or r.shape[1] != 3 or r.shape[0] < 3:
+        raise ValueError(f"r_icrs must be (M, 3) with M >= 3 stars, got shape {r.shape}")
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise ValueError(f"R_cam_icrs must be a finite (3, 3) rotation, got shape {R.shape}")
+    sig = np.asarray(sigma_px, float)
+    if sig.ndim > 1 or (sig.ndim == 1 and sig.size != r.shape[0]) or not np.all(np.isfinite(sig) & (sig > 0)):
+        raise ValueError(f"sigma_px must be > 0, a scalar or one per star ({r.shape[0]}), got {sigma_px!r}")
+    v = r @ R.T
+    if np.any(v[:, 2] <= 0):
+        raise ValueError("a star is behind the camera (r_icrs · boresight <= 0)")
+    px = camera.project(v)
+    if not np.all(np.isfinite(px)):
+        raise ValueError("a star does not project through the camera (non-finite pixel)")
+    prior = _NO_PRIOR_PP_PX if prior_pp_px is None else prior_pp_px
+    fit = fit_frame_model(px, r, R, camera, sigma_px=sig, fit_focal=fit_focal,
+                          fit_principal_point=fit_principal_point, prior_pp_px=prior, huber_k=np.inf,
+                          rescale="up")
+    cov = fit.rotation_covariance_rad2
+    return 0.5 * (cov + cov.T)
+
+
+def boresight_bound_arcsec(cov_rad2) -> float:
+    """1σ of the boresight direction (arcsec) from a small-rotation covariance (rad², camera axes).
+
+    The boresight (camera +z) moves under rotations about the camera x and y axes only, so its
+    angular error has variance ``C_xx + C_yy``; returns ``sqrt(C_xx + C_yy) · ARCSEC_PER_RAD``.
+    """
+    C = np.asarray(cov_rad2, float)
+    if C.shape != (3, 3):
+        raise ValueError(f"cov_rad2 must be (3, 3), got shape {C.shape}")
+    return float(np.sqrt(max(C[0, 0] + C[1, 1], 0.0)) * ARCSEC_PER_RAD)

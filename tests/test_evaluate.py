@@ -157,6 +157,12 @@ def test_report_files(small_run, tmp_path):
     assert "## Table 3 (vector level)" in md and "## Table 4 (vector level)" in md
     assert "(41.7)" in md and "(84.2)" in md  # the paper's values beside ours
     assert "Reproduce with: `startrack evaluate scenes/paper/ --runs 8`" in md
+    # the bound columns and the paragraph with the σ the vector level's bound assumes (from the scenes)
+    assert "| err/bound median | err/bound p99 |" in md and "| err/σ median | err/σ p99 |" in md
+    s_px = res.tests[0]["centroid_sigma_px_per_axis"]
+    assert 0.05 < s_px < 0.2 and f"10″ → {round(s_px, 4):g} px" in md
+    p1 = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
+    assert f"| {p1['boresight_bound_known_camera_median_arcsec']:.2f} | {p1['error_over_bound_median']:.3g} |" in md
     names = {p.name for p in paths["figures"]}
     assert {"fig_test1_pyramid.png", "fig_test1_pyramid-paper.png", "fig_test1_ndsia.png",
             "fig_test6_pyramid.png"} <= names
@@ -196,6 +202,10 @@ def test_image_level_same_attitudes_and_peers():
         assert i["n_centroids"] >= i["n_true"] > 0
         if v["ok"] and i["ok"]:  # the same sky: both attitudes are the run's true one
             assert v["attitude_error_arcsec"] < 120 and i["attitude_error_arcsec"] < 120
+        if i["ok"]:  # the bound of the identified true stars, with the measured (or centroider's) σ
+            assert 3 <= i["bound_n_stars"] <= i["n_identified"] and 0 < i["bound_sigma_px"] < 1.0
+            assert 0 < i["boresight_bound_known_camera_arcsec"] <= i["boresight_bound_arcsec"]
+            assert np.isfinite(i["boresight_error_over_bound"]) and i["boresight_error_over_bound"] > 0
     peers = ev.available_peers()
     got = sorted({r["algorithm"] for r in res.records if r["table"] == "peers"})
     assert got == sorted("peer:" + p for p in peers)
@@ -204,6 +214,10 @@ def test_image_level_same_attitudes_and_peers():
     for r in res.records:
         if r["table"] == "peers" and r["ok"]:
             assert r["attitude_error_arcsec"] < 3 * 3600
+            assert r["boresight_error_over_sigma"] is None  # a peer states no σ
+            if r["bound_n_stars"] is not None:
+                assert r["boresight_error_over_bound"] > 0 and r["boresight_bound_arcsec"] > 0
+    assert any(r["boresight_error_over_bound"] for r in res.records if r["table"] == "peers")
 
 
 def test_an_exception_is_recorded_not_fatal(monkeypatch):
@@ -318,3 +332,117 @@ def test_false_fields_report_and_workers(false_run, tmp_path):
     assert len(data["false_match"]["records"]) == len(res.false_records)
     two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=2)
     assert _no_timing(two.false_records) == _no_timing(res.false_records)
+
+
+# ---- the attitude error against the Cramér–Rao bound ------------------------------------------------------------
+def _fd_boresight_bound_arcsec(camera, R, r_icrs, sigma_px, free_camera: bool) -> float:
+    """Brute-force boresight bound: Fisher matrix of the pixel predictions by central differences, inverted.
+
+    Parameters f, cx, cy (px, when ``free_camera``) and a small rotation w (rad, ``R ← exp([w×]) R``).
+    """
+    from startrack.geometry import ARCSEC_PER_RAD, rotation_exp
+    f0, cx0, cy0 = camera.focal_length_px, camera.cx_px, camera.cy_px
+
+    def predict(t):
+        cam = camera.with_pinhole_terms(f0 + t[0], cx0 + t[1], cy0 + t[2])
+        return cam.project(r_icrs @ (rotation_exp(t[3:]) @ R).T).ravel()
+
+    cols = []
+    for i in (range(6) if free_camera else range(3, 6)):
+        h = 1e-3 if i < 3 else 1e-6
+        d = np.zeros(6)
+        d[i] = h
+        cols.append((predict(d) - predict(-d)) / (2 * h))
+    J = np.array(cols).T / sigma_px
+    s = np.linalg.norm(J, axis=0)
+    cov = np.linalg.inv((J / s).T @ (J / s)) / np.outer(s, s)
+    return float(np.sqrt(cov[-3, -3] + cov[-2, -2]) * ARCSEC_PER_RAD)
+
+
+def test_bound_fields_in_records_and_summary(small_run):
+    _, _, res = small_run
+    from startrack.app.evaluate.bounds import BOUND_KEYS
+    assert all(set(BOUND_KEYS) <= set(r) for r in res.records)
+    for r in res.records:
+        if not r["ok"]:
+            assert all(r[k] is None for k in BOUND_KEYS)
+    new = ("error_over_bound_median", "error_over_bound_p99", "error_over_sigma_median", "error_over_sigma_p99",
+           "boresight_bound_median_arcsec", "boresight_bound_known_camera_median_arcsec",
+           "error_over_known_camera_bound_median", "bound_sigma_median_px")
+    assert all(set(new) <= set(r) for r in res.summary)
+    good = [r for r in res.records if r["ok"] and r["test"] == 1 and r["algorithm"] == "pyramid"]
+    assert len(good) >= 4
+    for r in good:
+        assert np.isfinite(r["boresight_error_over_bound"]) and r["boresight_error_over_bound"] > 0
+        assert r["boresight_error_over_bound"] == pytest.approx(r["boresight_error_arcsec"]
+                                                               / r["boresight_bound_arcsec"])
+        # freeing f, cx, cy can only loosen the bound
+        assert r["boresight_bound_known_camera_arcsec"] <= r["boresight_bound_arcsec"]
+        assert r["bound_n_stars"] == r["n_correct"]  # Test 1: every identified star is a correct one
+        assert r["boresight_error_over_sigma"] > 0  # Pyramid's final fit states its covariance
+    assert all(r["boresight_error_over_sigma"] is None for r in res.records
+               if r["ok"] and r["algorithm"] == "pyramid-paper")  # the paper's Pyramid states none
+    # the nominal camera, Eq. 2 noise: Pyramid's attitude is nearly efficient, err/bound(known) ~ sqrt(ln 2)
+    row = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
+    assert 0.3 < row["error_over_known_camera_bound_median"] < 2.5
+    assert row["error_over_bound_median"] == pytest.approx(
+        float(np.median([r["boresight_error_over_bound"] for r in good])))
+
+
+def test_record_bound_equals_brute_force(small_run):
+    """A Test 1 record (actual = nominal camera): its bounds are the brute-force ones of its true stars."""
+    from startrack.calibrate.synthetic import sigma_px_per_axis
+    cases, cfg, res = small_run
+    scene = cases[0].scene
+    solver = ev.solver_for(scene, "pyramid")
+    rec = next(r for r in res.records if r["ok"] and r["test"] == 1 and r["algorithm"] == "pyramid")
+    rng = np.random.default_rng([cfg.seed, 1, rec["run"]])
+    R = random_attitudes(rng, 1)[0]
+    obs = observe_scene_vectors(scene, R, rng)
+    n = min(len(obs), solver.config.max_stars)
+    ident = solver.identify_vectors(obs.vectors_cam[:n])
+    sel = (ident.hip >= 0) & (obs.hip[:n] >= 0)
+    r_icrs = scene.load_catalog().vectors_icrs[obs.catalog_rows[:n][sel]]
+    actual = scene.actual_camera()
+    sigma_px = sigma_px_per_axis(scene.centroid_noise.sigma_arcsec, actual)
+    assert rec["bound_sigma_px"] == pytest.approx(sigma_px)
+    assert rec["boresight_bound_known_camera_arcsec"] == pytest.approx(
+        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, False), rel=1e-5)
+    assert rec["boresight_bound_arcsec"] == pytest.approx(
+        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, True), rel=1e-3)
+
+
+def test_true_stars_of_image_by_hand():
+    """Identified centroids near truth stars: their true directions, the centroider's σ or the measured scatter."""
+    from startrack.app.evaluate.bounds import true_stars_of_image
+    from startrack.camera import Camera
+    cam = Camera.pinhole(2000.0, 1001, 1001, 505.0, 497.0)
+    R = random_attitudes(np.random.default_rng(2), 1)[0]
+    txy = np.array([[100.0, 120.0], [800.0, 300.0], [450.0, 900.0], [600.0, 610.0]])
+    truth = {"stars": [{"hip": 10 + i, "x": x, "y": y, "mag": 4.0} for i, (x, y) in enumerate(txy)]}
+    off = np.array([[0.3, 0.0], [0.0, -0.3], [-0.3, 0.0], [5.0, 5.0]])  # the last is no star (> 1.5 px off)
+    q = txy + off
+    hip = np.array([10, 11, 99, 13])  # a wrong HIP still names a true star
+    r, sig = true_stars_of_image(q[:, 0], q[:, 1], hip, truth, cam, R)
+    assert r.shape == (3, 3)
+    np.testing.assert_allclose(cam.project(r @ R.T), txy[:3], atol=1e-6)
+    assert sig == pytest.approx(np.sqrt(3 * 0.09 / 6))  # RMS per axis over both axes
+    per_star = np.array([0.05, 0.07, 0.09, 0.11])
+    r2, sig2 = true_stars_of_image(q[:, 0], q[:, 1], np.array([10, -1, 12, 13]), truth, cam, R,
+                                   centroids=(q[:, 0], q[:, 1], per_star))
+    np.testing.assert_allclose(sig2, [0.05, 0.09])
+    assert r2.shape == (2, 3)
+
+
+def test_bound_stats_by_hand():
+    base = {"level": "vectors", "table": "3", "test": 2, "run": 0, "algorithm": "pyramid", "sigma_arcsec": 10.0,
+            "ok": True, "method": "pyramid", "attitude_error_arcsec": 1.0, "n_true": 5, "n_identified": 5,
+            "n_correct": 5, "n_wrong": 0, "time_ms": 1.0}
+    vals = [(0.5, 2.0, 10.0), (1.0, None, 20.0), (3.0, 1.0, 30.0)]
+    recs = [dict(base, run=k, boresight_error_over_bound=a, boresight_error_over_sigma=b, boresight_bound_arcsec=c)
+            for k, (a, b, c) in enumerate(vals)] + [dict(base, run=3, ok=False, boresight_error_over_bound=None)]
+    (row,) = ev.summarize(recs)
+    assert row["error_over_bound_median"] == 1.0
+    assert row["error_over_bound_p99"] == pytest.approx(np.percentile([0.5, 1.0, 3.0], 99))
+    assert row["error_over_sigma_median"] == 1.5 and row["boresight_bound_median_arcsec"] == 20.0
+    assert np.isnan(row["error_over_known_camera_bound_median"])  # no record has it

@@ -162,7 +162,8 @@ class TestCase:
         stars per frame are U[0, that]), ``centroid_sigma_arcsec`` (the true
         centroid error of Eq. 2), ``assumed_sigma_arcsec`` (what the star-ID
         assumes), ``mag_limit`` (catalogue Hp limit), ``oa_offset_px`` (actual
-        minus nominal optical axis, x and y) and ``delta_f_px``.
+        minus nominal optical axis, x and y), ``delta_f_px`` and ``centroid_sigma_px_per_axis``
+        (Eq. 2's σ per image axis through the actual camera, px: the vector level's bound uses it).
         """
         sc = self.scene
         return {"number": self.number, "name": self.name, "description": sc.scene.description,
@@ -170,7 +171,14 @@ class TestCase:
                 "height_px": int(sc.camera.height_px), "false_stars_max": int(sc.false_stars.max_count),
                 "centroid_sigma_arcsec": float(sc.centroid_noise.sigma_arcsec),
                 "assumed_sigma_arcsec": float(sc.assumed_sigma_arcsec), "mag_limit": float(sc.catalog.mag_limit),
-                "oa_offset_px": [float(d) for d in sc.delta_xy_px], "delta_f_px": float(sc.delta_f_px)}
+                "oa_offset_px": [float(d) for d in sc.delta_xy_px], "delta_f_px": float(sc.delta_f_px),
+                "centroid_sigma_px_per_axis": _sigma_px_per_axis(sc)}
+
+
+def _sigma_px_per_axis(scene) -> float:
+    """Eq. 2's centroid σ per image axis (px) through the scene's actual camera: σ / pixel scale / √2."""
+    from startrack.calibrate.synthetic import sigma_px_per_axis
+    return sigma_px_per_axis(float(scene.centroid_noise.sigma_arcsec), scene.actual_camera())
 
 
 def parse_tests(text: str | None) -> tuple[int, ...] | None:

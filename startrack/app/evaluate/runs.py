@@ -2,7 +2,9 @@
 
 A record is a flat dict per (level, table, test, run, algorithm[, σ]): outcome,
 attitude and boresight errors (arcsec), star counts (true, identified, correct,
-wrong), identification time (ms). :func:`evaluate` runs chunks of runs (and of
+wrong), identification time (ms), and the boresight error against the Cramér–Rao
+bound of the stars identified and against the answer's own σ
+(:mod:`startrack.app.evaluate.bounds`). :func:`evaluate` runs chunks of runs (and of
 random fields, :mod:`startrack.app.evaluate.falsematch`) in worker processes and
 sorts the records so that they do not depend on the number of workers.
 """
@@ -17,7 +19,7 @@ from functools import partial
 
 import numpy as np
 
-from startrack.app.evaluate import falsematch, state
+from startrack.app.evaluate import bounds, falsematch, state
 from startrack.app.evaluate.config import PYRAMIDS, EvalConfig, TestCase
 from startrack.app.evaluate.stats import summarize
 from startrack.attitude import random_attitudes, rotation_angle_rad
@@ -67,6 +69,7 @@ def _reason(ident) -> dict:
 
 
 def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
+    from startrack.calibrate.synthetic import sigma_px_per_axis
     from startrack.render.vectors import observe_scene_vectors
     scene = case.scene
     parts = state.scene_parts(scene)
@@ -75,6 +78,7 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     obs = observe_scene_vectors(scene, R_true, rng, catalog=parts["catalog"], nominal=parts["nominal"],
                                 actual=parts["actual"])
     out = []
+    cache: dict = {}
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma)
         n = min(len(obs), solver.config.max_stars)
@@ -85,13 +89,20 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         hip = ident.hip if ident.ok else np.full(n, -1)
         idm = hip >= 0
         correct = int(np.count_nonzero(idm & (hip == truth)))
-        out.append(_record("vectors", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true,
-                           np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
-                           np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
-                           table=table, sigma=solver.sigma_arcsec, residual_rms_arcsec=ident.residual_rms_arcsec,
-                           extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)),
-                                  **_reason(ident), **error}))
+        rec = _record("vectors", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true,
+                      np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
+                      np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
+                      table=table, sigma=solver.sigma_arcsec, residual_rms_arcsec=ident.residual_rms_arcsec,
+                      extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)),
+                             **_reason(ident), **error})
+        # the bound: identified observations that are truly stars, at their true directions
+        rows = obs.catalog_rows[:n][idm & (truth >= 0)]
+        rec.update(bounds.bound_fields(rec, parts["actual"], R_true, parts["catalog"].vectors_icrs[rows],
+                                       sigma_px_per_axis(float(scene.centroid_noise.sigma_arcsec), parts["actual"]),
+                                       getattr(ident, "attitude_covariance_arcsec2", None), cache))
+        out.append(rec)
     return out
+
 
 
 def _score(x_px, y_px, hip, truth) -> dict:
@@ -114,6 +125,9 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     # true stars the tracker's catalogue holds (the renderer may draw fainter ones)
     n_true = sum(1 for s in frame.truth["stars"] if s["mag"] <= scene.catalog.mag_limit)
     common = {"n_centroids": int(x.size), "centroid_ms": centroid_ms}
+    sig = getattr(cents, "sigma_px", None)  # the centroider's per-star σ, when it gives one
+    truth_bound = _TruthBound(frame.truth, state.scene_parts(scene)["actual"], R_true,
+                              (x, y, None if sig is None else np.asarray(sig, float)[order]))
     out = []
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma, extend=config.extend)
@@ -123,15 +137,32 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         rx, ry, ident = (x, y, res) if error else res
         hip = ident.hip if ident.ok else np.full(rx.size, -1)
         sc = _score(rx, ry, hip, frame.truth)
-        out.append(_record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
-                           sc["identified"], sc["correct"], sc["wrong"], dt,
-                           method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
-                           residual_rms_arcsec=ident.residual_rms_arcsec,
-                           extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error)))
+        rec = _record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
+                      sc["identified"], sc["correct"], sc["wrong"], dt,
+                      method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
+                      residual_rms_arcsec=ident.residual_rms_arcsec,
+                      extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error))
+        rec.update(truth_bound.fields(rec, rx, ry, hip, getattr(ident, "attitude_covariance_arcsec2", None)))
+        out.append(rec)
     if config.peers:
         for peer in available_peers():
-            out.append(_peer_record(peer, case, run, x, y, frame.truth, R_true, n_true, config, common))
+            out.append(_peer_record(peer, case, run, x, y, frame.truth, R_true, n_true, config, common, truth_bound))
     return out
+
+
+class _TruthBound:
+    """The bound fields of one frame's records (:mod:`startrack.app.evaluate.bounds`), star sets cached."""
+
+    def __init__(self, truth: dict, actual, R_true, centroids):
+        self.truth, self.actual, self.R_true, self.centroids = truth, actual, R_true, centroids
+        self.cache: dict = {}
+
+    def fields(self, rec: dict, qx, qy, hip, cov_arcsec2=None) -> dict:
+        """Bound fields of ``rec`` whose answer identified centroids ``qx``, ``qy`` as ``hip`` (-1: none)."""
+        if not rec["ok"] or qx is None:
+            return bounds.empty_fields()
+        r, sig = bounds.true_stars_of_image(qx, qy, hip, self.truth, self.actual, self.R_true, self.centroids)
+        return bounds.bound_fields(rec, self.actual, self.R_true, r, sig, cov_arcsec2, self.cache)
 
 
 def _peer_solve(peer: str, scene, x, y, config: EvalConfig):
@@ -152,8 +183,11 @@ def _peer_solve(peer: str, scene, x, y, config: EvalConfig):
     return sol, ({"fov_deg": sol.fov_deg, "n_matches": sol.n_matches} if sol.ok else {})
 
 
-def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common) -> dict:
-    """One peer on the frame's centroids (brightest first). A peer's exception counts as a failed frame."""
+def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common, truth_bound=None) -> dict:
+    """One peer on the frame's centroids (brightest first). A peer's exception counts as a failed frame.
+
+    With ``truth_bound`` (a :class:`_TruthBound`) the record gets the bound fields of its matched
+    stars (a peer gives no σ of its own)."""
     ok, R, ident_xy, ident_hip, dt = False, None, None, None, float("nan")
     try:
         sol, info = _peer_solve(peer, case.scene, x, y, config)
@@ -168,8 +202,13 @@ def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common) -
     if ok and ident_xy is not None and len(ident_xy):
         sc = _score(ident_xy[:, 0], ident_xy[:, 1], ident_hip, truth)
         n_id, n_correct, n_wrong = sc["identified"], sc["correct"], sc["wrong"]
-    return _record("images", case.number, run, "peer:" + peer, ok, R, R_true, n_true, n_id, n_correct, n_wrong,
-                   dt, method=peer if ok else "", table="peers", extra=dict(common, **info))
+    rec = _record("images", case.number, run, "peer:" + peer, ok, R, R_true, n_true, n_id, n_correct, n_wrong,
+                  dt, method=peer if ok else "", table="peers", extra=dict(common, **info))
+    if truth_bound is not None:
+        has = ok and ident_xy is not None and len(ident_xy)
+        rec.update(truth_bound.fields(rec, ident_xy[:, 0] if has else None, ident_xy[:, 1] if has else None,
+                                      np.zeros(len(ident_xy), np.int64) if has else None))  # all matched
+    return rec
 
 
 def run_one(case: TestCase, run: int, config: EvalConfig) -> list[dict]:

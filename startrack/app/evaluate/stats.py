@@ -25,6 +25,29 @@ def median_of(values) -> float:
     return float(np.median(v)) if v.size else float("nan")
 
 
+def percentile_of(values, q: float) -> float:
+    """``q``-th percentile of the values that are not None (NaN when there are none)."""
+    v = np.array([x for x in values if x is not None], float)
+    return float(np.percentile(v, q)) if v.size else float("nan")
+
+
+def _bound_stats(ok: list) -> dict:
+    """Medians and 99th percentiles over completed runs of the boresight error against the bound and the σ.
+
+    See :mod:`startrack.app.evaluate.bounds` for the record fields (None where not available).
+    """
+    def col(k):
+        return [r.get(k) for r in ok]
+    return {"error_over_bound_median": median_of(col("boresight_error_over_bound")),
+            "error_over_bound_p99": percentile_of(col("boresight_error_over_bound"), 99),
+            "error_over_known_camera_bound_median": median_of(col("boresight_error_over_known_camera_bound")),
+            "error_over_sigma_median": median_of(col("boresight_error_over_sigma")),
+            "error_over_sigma_p99": percentile_of(col("boresight_error_over_sigma"), 99),
+            "boresight_bound_median_arcsec": median_of(col("boresight_bound_arcsec")),
+            "boresight_bound_known_camera_median_arcsec": median_of(col("boresight_bound_known_camera_arcsec")),
+            "bound_sigma_median_px": median_of(col("bound_sigma_px"))}
+
+
 def pct(a, b) -> float:
     """``100 a / b`` (NaN when b is 0)."""
     return 100.0 * a / b if b else float("nan")
@@ -83,6 +106,7 @@ def _row(key: tuple, rs: list) -> dict:
             "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
             "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan"),
             "residual_rms_median_arcsec": median_of([r.get("residual_rms_arcsec") for r in ok]),
+            **_bound_stats(ok),
             "paper": _paper_values(table, test, alg, sigma)}
 
 
@@ -96,7 +120,13 @@ def summarize(records) -> list[dict]:
     ``wrong_ids``: stars given a wrong HIP (or a false star given one);
     ``runs_with_wrong``: completed runs with at least one. Attitude errors
     (arcsec) are over completed runs. For peers ``correct_pct`` is % of all runs
-    solved with attitude error < 3°. ``paper``: the paper's values of the row, or None.
+    solved with attitude error < 3°. ``error_over_bound_*``: the boresight error over the
+    Cramér–Rao bound of the identified true stars (f, cx, cy and the rotation free; median and
+    99th percentile over completed runs; ``error_over_known_camera_bound_median`` over the bound
+    with the camera known), ``error_over_sigma_*``: over the answer's own 1σ (NaN for
+    algorithms that give none), ``boresight_bound_median_arcsec`` (and ``..._known_camera_...``):
+    the median bound (:mod:`startrack.app.evaluate.bounds`). ``paper``: the paper's values of
+    the row, or None.
     """
     groups: dict[tuple, list] = {}
     for r in records:

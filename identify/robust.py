@@ -15,6 +15,10 @@ variant treats every match as a hypothesis and verifies it on the whole frame:
    orders where two angles are within the tolerance), the handedness (triple
    product sign) check, the focal scale from the ratio of the sides (rejected
    outside the stated uncertainty), and the attitude from the three stars.
+   All of it for a whole batch of kernel triangles at once (the range
+   searches, a compiled pass over the candidates, one screening call), in the
+   order of a per-triangle loop, so the first hypothesis that verifies is the
+   same.
 3. Verification: catalogue stars are predicted on the imager with that
    attitude and scale; observations within the tolerance of a prediction are
    matched (mutually nearest, unambiguous); the scale and attitude are refitted
@@ -545,9 +549,9 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     """
     t_start = time.perf_counter()
     v = np.asarray(vectors_cam, float)
-    n = v.shape[0]
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vectors_cam must be (N, 3), got {v.shape}")
+    n = v.shape[0]
     if n < 3:
         return Identification.failed("ndsia-robust", n, f"{n} stars: at least 3 are needed")
     v = v / np.linalg.norm(v, axis=1, keepdims=True)

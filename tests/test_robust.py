@@ -302,3 +302,12 @@ def test_tangent_round_trip():
     np.testing.assert_allclose(_tangent(v), t, rtol=0, atol=1e-15)
     ref = np.concatenate([t, np.ones((50, 3, 1))], axis=-1)
     np.testing.assert_array_equal(v, ref / np.linalg.norm(ref, axis=-1, keepdims=True))
+
+
+def test_robust_bad_input(solver):
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        identify_ndsia_robust(np.zeros(3), solver.nd_db)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        identify_ndsia_robust(np.zeros((4, 2)), solver.nd_db)
+    behind = NOM.unproject(np.array([[10.0, 10.0], [500.0, 500.0], [900.0, 100.0]])) * [1, 1, -1]
+    assert not identify_ndsia_robust(behind, solver.nd_db).ok

@@ -29,7 +29,10 @@ Metrics per (level, test, algorithm), see :func:`summarize`:
   identification time over all runs; centroiding excluded);
 * ours: per-star ``precision`` (correct HIP / identified) and ``recall``
   (correct / true stars offered), wrong identifications (stars and runs), the
-  attitude error of completed runs in arcsec (median, 99th percentile).
+  attitude error of completed runs in arcsec (median, 99th percentile), and the
+  boresight error over the Cramér–Rao bound of the identified true stars (camera
+  free and known) and over the answer's own stated σ
+  (:mod:`~startrack.app.evaluate.bounds`; the peers too, against the bound).
 
 Table 4 re-runs Pyramid on the sweep test's frames (Test 6) with its assumed σ
 set to 10–40″ while the true centroid noise stays the scene's. With
@@ -44,6 +47,7 @@ Modules: :mod:`~startrack.app.evaluate.config` (what to run),
 :mod:`~startrack.app.evaluate.state` (per-process solvers),
 :mod:`~startrack.app.evaluate.runs` (records, the process pool),
 :mod:`~startrack.app.evaluate.falsematch` (random fields),
+:mod:`~startrack.app.evaluate.bounds` (error against the Cramér–Rao bound),
 :mod:`~startrack.app.evaluate.stats` (summaries),
 :mod:`~startrack.app.evaluate.report` (Markdown and JSON),
 :mod:`~startrack.app.evaluate.figures` (histograms, matplotlib).

@@ -2,8 +2,11 @@
 
 One frame (see startrack.scene for the parameters):
 
-1. the catalogue stars (Hp <= render_mag_limit) whose true direction falls on
+1. the catalogue stars (Hp <= render_mag_limit) whose apparent direction falls on
    the imager of the *actual* camera, at mid-exposure attitude ``R_cam_icrs``;
+   the apparent direction is the catalogue one displaced by stellar aberration
+   when the scene's ``[observer]`` gives a time and/or a velocity
+   (startrack.aberration), else the catalogue direction itself;
 2. their flux ``zero_point_photons_per_s * quantum_efficiency * 10**(-0.4 mag) * exposure_s``
    electrons, spread by the pixel-integrated Gaussian PSF (startrack.render.psf)
    along the path the body rate sweeps (startrack.render.motion);
@@ -24,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from startrack.aberration import apparent_catalog
 from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R, random_attitudes
 from startrack.camera import stars_in_view
 from startrack.render.motion import smear_steps, smeared_positions
@@ -92,11 +96,21 @@ class Renderer:
     scene : startrack.scene.Scene
     catalog : startrack.catalog.Catalog, optional
         Stars to draw; default the scene's catalogue at ``render_mag_limit``.
+
+    Attributes
+    ----------
+    velocity_kms : (3,) ndarray or None
+        The observer's velocity w.r.t. the barycentre (km/s, ICRS axes) that aberrates the
+        stars, from the scene's ``[observer]``; None: no aberration.
+    apparent : startrack.catalog.Catalog
+        ``catalog`` at the apparent directions (``catalog`` itself without aberration).
     """
 
     def __init__(self, scene, catalog=None):
         self.scene = scene
         self.catalog = scene.load_catalog(render=True) if catalog is None else catalog
+        self.velocity_kms = scene.observer_velocity_kms()
+        self.apparent = apparent_catalog(self.catalog, self.velocity_kms)
         self.nominal = scene.nominal_camera()
         self.actual = scene.actual_camera()
         s = scene.sensor
@@ -121,7 +135,7 @@ class Renderer:
         sc = self.scene
         W, H = self.actual.width_px, self.actual.height_px
         R = np.asarray(R_cam_icrs, float)
-        rows, v, px = stars_in_view(self.catalog, R, self.actual)
+        rows, v, px = stars_in_view(self.apparent, R, self.actual)
         mag = self.catalog.mag[rows]
         flux = star_flux_e(mag, sc)
         sigma = sc.optics.psf_sigma_px
@@ -184,7 +198,10 @@ class Renderer:
             catalogue star, brightest first: ``hip``, ``x``, ``y`` (px, actual
             camera, mid-exposure), ``mag``, ``flux_e`` (expected electrons)),
             ``spikes`` (``x``, ``y``, ``mag``, ``flux_e``), ``hot_pixels``
-            (``x``, ``y``), and ``frame``, ``scene``, ``image_shape``.
+            (``x``, ``y``), ``obstime_utc`` (ISO 8601 UTC of the scene's ``[observer]``, or
+            None) and ``observer_velocity_kms`` (the velocity that aberrated the stars, km/s,
+            ICRS axes, or None), and ``frame``, ``scene``, ``image_shape``. Star pixels are
+            at the apparent (aberrated) directions; ``R_cam_icrs`` maps ICRS to the camera.
         """
         R = np.asarray(R_cam_icrs, float)
         idx, val, stars, spikes = self.signal_e(R, rng, n_spikes)
@@ -201,6 +218,8 @@ class Renderer:
             "stars": stars,
             "spikes": spikes,
             "hot_pixels": [{"x": int(i % W), "y": int(i // W)} for i in self.hot_pixels],
+            "obstime_utc": self.scene.obstime_utc,
+            "observer_velocity_kms": None if self.velocity_kms is None else [float(x) for x in self.velocity_kms],
         }
         return RenderedFrame(image=image, truth=truth)
 

@@ -6,7 +6,9 @@ camera (Eq. 3: focal length f + δf, optical axis moved by δx, δy) and read
 back through the *nominal* camera, which is what the star tracker's software
 believes. Carrying Eq. 3 into image space this way (project with the actual
 camera, unproject with the nominal one) is exactly the paper's model for a
-pinhole and extends it to distortion.
+pinhole and extends it to distortion. With an observer velocity the true
+directions are the apparent ones, displaced by stellar aberration
+(startrack.aberration), as in the rendered frames.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.aberration import apparent_catalog
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
 from startrack.geometry import RAD_PER_ARCSEC
@@ -65,7 +68,7 @@ def perturb_directions(b_true, sigma_arcsec: float, rng: np.random.Generator) ->
 
 
 def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camera, sigma_arcsec: float,
-                    rng: np.random.Generator, n_spikes: int = 0) -> VectorObservation:
+                    rng: np.random.Generator, n_spikes: int = 0, velocity_kms=None) -> VectorObservation:
     """Simulate one frame at the vector level (Eq. 2 then Eq. 3).
 
     Parameters
@@ -82,13 +85,16 @@ def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camer
         Source of every random draw.
     n_spikes : int
         False stars, uniformly placed on the imager and at random brightness ranks.
+    velocity_kms : (3,) array_like, optional
+        Observer velocity w.r.t. the barycentre, km/s, ICRS axes: the stars are seen at their
+        aberrated directions (startrack.aberration.aberrate). None: no aberration.
     """
     if sigma_arcsec < 0:
         raise ValueError(f"sigma_arcsec must be >= 0, got {sigma_arcsec}")
     if n_spikes < 0:
         raise ValueError(f"n_spikes must be >= 0, got {n_spikes}")
     R = np.asarray(R_cam_icrs, float)
-    rows, v_true, _ = stars_in_view(catalog, R, actual)
+    rows, v_true, _ = stars_in_view(apparent_catalog(catalog, velocity_kms), R, actual)
     v_obs = perturb_directions(v_true, sigma_arcsec, rng)
     px = actual.project(v_obs)
     keep = actual.in_image(px)
@@ -116,7 +122,8 @@ def observe_scene_vectors(scene, R_cam_icrs, rng: np.random.Generator, catalog: 
 
     Draws the number of spikes from U[0, ``[false_stars] max_count``] first, then
     calls :func:`observe_vectors` with the scene's cameras and
-    ``[centroid_noise] sigma_arcsec``. Pass ``catalog`` (default: the scene's
+    ``[centroid_noise] sigma_arcsec`` and the ``[observer]`` velocity (aberration; Earth's
+    velocity is computed once per observation time and cached). Pass ``catalog`` (default: the scene's
     tracker catalogue, ``[catalog] mag_limit``) and the cameras to avoid
     rebuilding them for every run.
     """
@@ -124,4 +131,5 @@ def observe_scene_vectors(scene, R_cam_icrs, rng: np.random.Generator, catalog: 
     nom = scene.nominal_camera() if nominal is None else nominal
     act = scene.actual_camera() if actual is None else actual
     n_spikes = int(rng.integers(0, scene.false_stars.max_count + 1))
-    return observe_vectors(cat, R_cam_icrs, nom, act, scene.centroid_noise.sigma_arcsec, rng, n_spikes=n_spikes)
+    return observe_vectors(cat, R_cam_icrs, nom, act, scene.centroid_noise.sigma_arcsec, rng, n_spikes=n_spikes,
+                           velocity_kms=scene.observer_velocity_kms())

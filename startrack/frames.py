@@ -20,6 +20,10 @@ frame_NNNN.json, format version 1 (keys are stable; new keys may be added):
                          ((0, 0) the centre of the top-left pixel), flux_e expected electrons
     spikes               false stars: {x, y, mag, flux_e}
     hot_pixels           {x, y}
+    obstime_utc          ISO 8601 UTC observation time of the scene's [observer], or null
+    observer_velocity_kms  [vx, vy, vz] km/s, ICRS axes: the observer velocity w.r.t. the
+                         barycentre that aberrated the stars (x, y are at the apparent
+                         directions), or null (no aberration)
 
 Every file is written to a temporary name and renamed into place.
 """

@@ -33,6 +33,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from startrack.aberration import format_obstime, observer_velocity_kms, parse_obstime
 from startrack.camera import Camera
 from startrack.limits import budget_bytes, budget_text, check_image_size, format_bytes
 from startrack.scene_schema import (
@@ -46,6 +49,7 @@ from startrack.scene_schema import (
     FramesSpec,
     IdentifySpec,
     MotionSpec,
+    ObserverSpec,
     OpticsSpec,
     PerturbationSpec,
     SceneInfo,
@@ -87,6 +91,7 @@ class Scene:
     motion: MotionSpec
     centroid_noise: CentroidNoiseSpec
     identify: IdentifySpec
+    observer: ObserverSpec
     frames: FramesSpec
     source: str = "<string>"
 
@@ -144,6 +149,30 @@ class Scene:
     def epsilon_arcsec(self) -> float:
         """Half width of the identification range searches (ε = epsilon_factor × assumed σ)."""
         return self.identify.epsilon_factor * self.assumed_sigma_arcsec
+
+    @property
+    def has_aberration(self) -> bool:
+        """Whether frames render stellar aberration (``[observer]`` gives a time and/or a velocity)."""
+        return self.observer.obstime_utc is not None or self.observer.velocity_kms is not None
+
+    @property
+    def obstime_utc(self) -> str | None:
+        """The ``[observer]`` observation time as normalised ISO 8601 UTC text, or None."""
+        t = self.observer.obstime_utc
+        return None if t is None else format_obstime(t)
+
+    def observer_velocity_kms(self):
+        """The observer's velocity w.r.t. the barycentre, (3,) km/s in ICRS axes, or None without aberration.
+
+        Earth's velocity at ``[observer] obstime_utc`` (needs astropy) plus ``velocity_kms``; with
+        only ``velocity_kms``, that velocity alone (see :mod:`startrack.aberration`).
+        """
+        o = self.observer
+        if o.obstime_utc is not None:
+            return observer_velocity_kms(o.obstime_utc, o.velocity_kms)
+        if o.velocity_kms is not None:
+            return np.array(o.velocity_kms, float)
+        return None
 
     def nominal_camera(self) -> Camera:
         """The camera the tracker's software believes in (pinhole)."""
@@ -239,6 +268,11 @@ def _check_scene(s: Scene, where: str) -> None:
     lo, hi = s.spike_mag_range
     if lo > hi:
         raise ValueError(f"{where}: [false_stars] mag_min = {lo!r} is fainter than mag_max = {hi!r}")
+    if s.observer.obstime_utc is not None:
+        try:
+            parse_obstime(s.observer.obstime_utc)
+        except ValueError as exc:
+            raise ValueError(f"{where}: [observer] obstime_utc: {exc}") from None
     _check_memory(s, where)
 
 

@@ -214,6 +214,26 @@ class IdentifySpec:
 
 
 @dataclass(frozen=True)
+class ObserverSpec:
+    """[observer]: the observer's motion, which displaces the stars by stellar aberration (startrack.aberration).
+
+    With ``obstime_utc`` the stars are imaged where an observer moving with Earth
+    (barycentric velocity from astropy's ephemeris, the ``fits`` extra) sees them at
+    that time: up to 20.5″ of annual aberration. ``velocity_kms`` adds a spacecraft
+    velocity relative to Earth (GCRS axes, parallel to ICRS); given alone, it is the
+    whole observer velocity with respect to the barycentre. Without either (the
+    default, and every scene without this section) no aberration is rendered. The
+    truth attitude stays ``R_cam_icrs``, the camera's attitude in ICRS.
+    """
+
+    obstime_utc: str | None = _key(None, "observation time, ISO 8601 UTC, e.g. \"2025-03-20T12:00:00\" "
+                                   "(none: Earth's motion not modelled)", kind="str")
+    velocity_kms: tuple | None = _key(None, "spacecraft velocity relative to Earth [vx, vy, vz], GCRS/ICRS axes, "
+                                      "km/s (none: at rest with respect to Earth)", kind="floats", lo=-1e4,
+                                      hi=1e4, lengths=(3,))
+
+
+@dataclass(frozen=True)
 class FramesSpec:
     """[frames]: how many frames and the seed of every random draw."""
 
@@ -226,7 +246,7 @@ SECTIONS: dict[str, type] = {
     "scene": SceneInfo, "camera": CameraSpec, "perturbation": PerturbationSpec, "sensor": SensorSpec,
     "optics": OpticsSpec, "background": BackgroundSpec, "catalog": CatalogSpec, "attitude": AttitudeSpec,
     "false_stars": FalseStarSpec, "motion": MotionSpec, "centroid_noise": CentroidNoiseSpec,
-    "identify": IdentifySpec, "frames": FramesSpec,
+    "identify": IdentifySpec, "observer": ObserverSpec, "frames": FramesSpec,
 }
 
 
@@ -376,4 +396,4 @@ def schema_markdown() -> str:
 
 __all__ = ["SECTIONS", "SceneInfo", "CameraSpec", "PerturbationSpec", "SensorSpec", "OpticsSpec",
            "BackgroundSpec", "CatalogSpec", "AttitudeSpec", "FalseStarSpec", "MotionSpec", "CentroidNoiseSpec",
-           "IdentifySpec", "FramesSpec", "schema_markdown"]
+           "IdentifySpec", "ObserverSpec", "FramesSpec", "schema_markdown"]

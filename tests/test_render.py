@@ -383,3 +383,87 @@ def test_rendered_stars_fall_on_real_stars_of_a_solved_real_frame(key):
     d = np.array([np.min(np.hypot(px - s["x"], py - s["y"])) for s in brightest])
     # a wrong roll sign, a mirrored axis or a half-pixel shift would put these tens of px (or 0.5 px) off
     assert np.mean(d < 1.5) >= 0.8 and np.median(d) < 1.0, d
+
+
+# ---- stellar aberration ([observer]) --------------------------------------------------------
+OBSERVER = '[observer]\nobstime_utc = "2025-03-20T12:00:00"\nvelocity_kms = [3.0, -6.0, 2.5]\n'
+
+
+def _truth_directions_icrs(truth, camera):
+    """Apparent ICRS directions of a truth frame's stars: unproject their pixels, rotate camera -> ICRS."""
+    xy = np.array([[s["x"], s["y"]] for s in truth["stars"]])
+    return camera.unproject(xy) @ np.asarray(truth["R_cam_icrs"])
+
+
+def test_aberrated_frame_round_trips_to_the_catalogue():
+    pytest.importorskip("astropy")
+    from startrack.aberration import unaberrate
+
+    sc = small_scene(OBSERVER + "[perturbation]\ndelta_f_fraction = 0.01\ndistortion = [0.01, 0.0, 0.0, 0.0]\n")
+    r = Renderer(sc)
+    fr = r.render(R_from_radec_roll(83.8, -5.4, 30.0), np.random.default_rng(0), n_spikes=0)
+    t = fr.truth
+    assert t["obstime_utc"] == "2025-03-20T12:00:00"
+    v = np.array(t["observer_velocity_kms"])
+    assert 25 < np.linalg.norm(v) < 40  # Earth's ~30 km/s plus the spacecraft's
+    cat = r.catalog.vectors_icrs[r.catalog.rows_of([s["hip"] for s in t["stars"]])]
+    apparent = _truth_directions_icrs(t, sc.actual_camera())
+    assert len(cat) >= 10
+    shift = angle_between_rad(apparent, cat) * ARCSEC_PER_RAD
+    assert shift.min() > 3 and np.median(shift) > 8  # the frame shows aberration (Orion is ~30 deg from the antapex)
+    back = unaberrate(apparent, v)
+    assert (angle_between_rad(back, cat) * ARCSEC_PER_RAD).max() < 0.05
+
+
+def test_frames_without_an_observer_record_no_aberration():
+    t = Renderer(small_scene()).render(R_from_radec_roll(83.8, -5.4, 30.0), np.random.default_rng(0)).truth
+    assert t["obstime_utc"] is None and t["observer_velocity_kms"] is None
+
+
+@pytest.mark.parametrize("towards, sign", [("apex", -1.0), ("antapex", 1.0)])
+def test_aberration_changes_the_apparent_scale_by_beta_cos_theta(towards, sign):
+    """Pairwise angles across a 20 deg field shrink by ~|β| = 1e-4 looking at the apex, grow at the antapex."""
+    pytest.importorskip("astropy")
+    from startrack.aberration import SPEED_OF_LIGHT_KMS
+    from startrack.geometry import vectors_to_radec
+
+    sc = small_scene('[observer]\nobstime_utc = "2025-03-20T12:00:00"\n', catalog={"mag_limit": 7.5})
+    r = Renderer(sc)
+    v = r.velocity_kms
+    ra, dec = vectors_to_radec(sign * -v)  # apex: along v
+    t = r.render(R_from_radec_roll(np.degrees(ra), np.degrees(dec), 0.0), np.random.default_rng(0), n_spikes=0).truth
+    apparent = _truth_directions_icrs(t, sc.actual_camera())
+    cat = r.catalog.vectors_icrs[r.catalog.rows_of([s["hip"] for s in t["stars"]])]
+    i, j = np.triu_indices(len(cat), 1)
+    far = angle_between_rad(cat[i], cat[j]) > np.radians(5)  # long baselines: the scale, not rounding
+    assert far.sum() > 100
+    ratio = angle_between_rad(apparent[i], apparent[j])[far] / angle_between_rad(cat[i], cat[j])[far] - 1
+    beta = np.linalg.norm(v) / SPEED_OF_LIGHT_KMS
+    assert beta == pytest.approx(1e-4, rel=0.02)
+    # first order: a pair's scale changes by -β·(mean direction of the pair), cos θ within ~[0.97, 1] here
+    expect = -(((cat[i] + cat[j]) / 2) @ (v / SPEED_OF_LIGHT_KMS))[far]
+    np.testing.assert_allclose(ratio, expect, atol=2e-6)
+    assert np.median(ratio) == pytest.approx(sign * beta, rel=0.04)
+
+
+def test_vector_model_places_stars_at_their_aberrated_directions():
+    from startrack.aberration import aberrate
+    from startrack.render.vectors import observe_scene_vectors
+
+    cat = load_scene("paper/test1").load_catalog()
+    nominal, actual = _scene_cams()
+    v = np.array([-0.6, -27.4, -11.9])
+    R = R_from_radec_roll(100.0, -30.0, 10.0)
+    obs = observe_vectors(cat, R, nominal, actual, 0.0, np.random.default_rng(0), velocity_kms=v)
+    assert len(obs) > 5
+    np.testing.assert_allclose(obs.vectors_cam, aberrate(cat.vectors_icrs[obs.catalog_rows], v) @ R.T, atol=1e-12)
+    plain = observe_vectors(cat, R, nominal, actual, 0.0, np.random.default_rng(0))
+    same = np.intersect1d(obs.hip, plain.hip)
+    assert angle_between_rad(obs.vectors_cam[np.isin(obs.hip, same)],
+                             plain.vectors_cam[np.isin(plain.hip, same)]).min() * ARCSEC_PER_RAD > 5
+    # the scene's [observer] reaches the Monte-Carlo runs
+    sc = load_scene("paper/test1").with_section("observer", velocity_kms=list(v))
+    run = observe_scene_vectors(sc, R, np.random.default_rng(0), catalog=cat)
+    real = run.hip >= 0
+    np.testing.assert_allclose(run.vectors_cam[real] @ R, aberrate(cat.vectors_icrs[run.catalog_rows[real]], v),
+                               atol=2e-4)  # centroid noise of the scene: 10"

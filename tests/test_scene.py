@@ -163,3 +163,35 @@ def test_docs_scene_format_is_generated_from_the_schema():
     doc = (REPO / "docs" / "scene-format.md").read_text()
     assert doc.strip() == schema_markdown().strip(), "regenerate docs/scene-format.md from schema_markdown()"
     assert "`delta_f_fraction`" in doc and "`psf_sigma_px`" in doc
+
+
+# ---- [observer]: stellar aberration ---------------------------------------------------------
+def test_observer_section_is_optional_and_parses():
+    s = parse_scene(MINIMAL)
+    assert not s.has_aberration and s.observer_velocity_kms() is None and s.obstime_utc is None
+    v = parse_scene(MINIMAL + '[observer]\nvelocity_kms = [7.5, 0.0, -1.0]\n')
+    assert v.has_aberration and v.obstime_utc is None
+    np.testing.assert_array_equal(v.observer_velocity_kms(), [7.5, 0.0, -1.0])  # alone: the whole velocity
+    t = parse_scene(MINIMAL + '[observer]\nobstime_utc = "2025-03-20T13:00:00+01:00"\nvelocity_kms = [7.5, 0, 0]\n')
+    assert t.obstime_utc == "2025-03-20T12:00:00"
+    assert parse_scene(t.to_toml()) == t  # round trip through TOML
+    pytest.importorskip("astropy")
+    from startrack.aberration import observer_velocity_kms
+
+    np.testing.assert_allclose(t.observer_velocity_kms(), observer_velocity_kms("2025-03-20T12:00:00") + [7.5, 0, 0])
+    assert 25 < np.linalg.norm(t.observer_velocity_kms()) < 40
+
+
+@pytest.mark.parametrize("extra, pieces", [
+    ('[observer]\nobstime_utc = "20 March 2025"\n', ["bad.toml", "[observer] obstime_utc", "20 March 2025",
+                                                      "ISO 8601"]),
+    ("[observer]\nobstime_utc = 2025\n", ["bad.toml", "[observer] obstime_utc = 2025", "a string"]),
+    ("[observer]\nvelocity_kms = [1.0, 2.0]\n", ["bad.toml", "[observer] velocity_kms", "length 3"]),
+    ("[observer]\nvelocity_kms = [1.0, 2.0, 3e5]\n", ["bad.toml", "velocity_kms", "[-10000, 10000]"]),
+    ("[observer]\nspeed = 3.0\n", ["bad.toml", "unknown key 'speed' in [observer]", "velocity_kms"]),
+])
+def test_bad_observer_sections_fail_with_clear_messages(tmp_path, extra, pieces):
+    with pytest.raises(ValueError) as ei:
+        load_scene(write(tmp_path, MINIMAL + extra))
+    for piece in pieces:
+        assert piece in str(ei.value)

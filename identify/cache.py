@@ -143,8 +143,12 @@ def _map_member(path, f, info: zipfile.ZipInfo, file_size: int) -> np.ndarray:
         raise ValueError(f"member {info.filename} runs past its end")
     if nbytes == 0:
         return np.zeros(shape, dtype, order="F" if fortran else "C")
-    mm = np.memmap(path, dtype=dtype, mode="c", offset=offset, shape=shape, order="F" if fortran else "C")
-    return mm.view(np.ndarray)
+    order = "F" if fortran else "C"
+    try:
+        return np.memmap(path, dtype=dtype, mode="c", offset=offset, shape=shape, order=order).view(np.ndarray)
+    except OSError:  # a file system that cannot map files: read the array instead
+        f.seek(offset)
+        return np.fromfile(f, dtype=dtype, count=nbytes // dtype.itemsize).reshape(shape, order=order)
 
 
 def map_arrays(path) -> dict[str, np.ndarray]:

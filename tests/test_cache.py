@@ -59,6 +59,20 @@ def test_write_and_map_round_trip(tmp_path):
         assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_STORED}
 
 
+def test_unmappable_file_system_reads_the_arrays(tmp_path, monkeypatch):
+    path = tmp_path / "a.npz"
+    write_arrays(path, _arrays())
+
+    def no_mmap(*a, **k):
+        raise OSError(19, "No such device")
+
+    monkeypatch.setattr(np, "memmap", no_mmap)
+    out = map_arrays(path)
+    for k, v in _arrays().items():
+        assert np.array_equal(out[k], v) and not _is_mapped(out[k]), k
+    assert out["fortran"].flags.f_contiguous
+
+
 def test_map_refuses_compressed_and_truncated(tmp_path):
     path = tmp_path / "c.npz"
     np.savez_compressed(path, a=np.arange(10))

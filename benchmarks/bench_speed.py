@@ -51,7 +51,7 @@ DRIFTED_SCENE, NOMINAL_SCENE, RENDER_MAG_LIMIT = "paper/test7", "paper/test1", 6
 #: frames per simulated set: (full run, --quick)
 FRAMES = {"drifted": (60, 10), "nominal": (20, 5)}
 #: real frames per set in --quick (a full run takes them all)
-QUICK_REAL_FRAMES = 3
+QUICK_REAL_FRAMES = 2
 #: real sets: folder under the data directory, file pattern, ``startrack camera`` arguments of the nominal camera
 REAL_SETS = {
     "esa_tetra3": ("esa_tetra3", "*.tiff", ["--focal-mm", "35", "--pixel-um", "6.9", "--size", "1024x768"]),
@@ -501,12 +501,18 @@ def tetra3rs_process(fs: FrameSet, images, db_path: Path, script: Path) -> tuple
     return run, sum(x["ok"] for x in d), sum(x["matches"] for x in d)
 
 
-def process_rows(fs: FrameSet, db_path: Path | None, script: Path, one_frame_runs: int = 3) -> list[Row]:
-    """Whole processes on one frame (median of ``one_frame_runs``, after one unrecorded run) and on the folder."""
+def process_rows(fs: FrameSet, db_path: Path | None, script: Path, one_frame_runs: int = 3,
+                 unrecorded: int = 1) -> list[Row]:
+    """Whole processes on one frame (median of ``one_frame_runs``, after ``unrecorded`` runs) and on the folder.
+
+    The caches on disk are warm already (the in-process stages built them); the unrecorded runs warm the
+    operating system's file cache for the programs' own files.
+    """
     one = [fs.images[0]]
     tgt_mem = Target("value", 200.0, 250.0)
-    ours_one = [ours_process(fs, one) for _ in range(one_frame_runs + 1)][1:]
-    t3_one = [tetra3rs_process(fs, one, db_path, script) for _ in range(one_frame_runs + 1)][1:] if db_path else []
+    n_runs = one_frame_runs + unrecorded
+    ours_one = [ours_process(fs, one) for _ in range(n_runs)][unrecorded:]
+    t3_one = [tetra3rs_process(fs, one, db_path, script) for _ in range(n_runs)][unrecorded:] if db_path else []
     ours_all = ours_process(fs, fs.images)
     t3_all = tetra3rs_process(fs, fs.images, db_path, script) if db_path else None
     n = len(fs.images)
@@ -580,8 +586,9 @@ def _tetra3rs_db(fov_range, tmp: Path, cache: dict):
     return cache[fov_range]
 
 
-def measure_set(fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict, script: Path) -> list[Row]:
-    """Every row of one frame set (in-process stages, then the child processes)."""
+def measure_set(fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict, script: Path,
+                quick: bool = False) -> list[Row]:
+    """Every row of one frame set (in-process stages, then the child processes; ``quick``: one run of each)."""
     from startrack.app.solver import Solver
     from startrack.camera import Camera
     db, db_path = _tetra3rs_db(fs.tetra3rs_fov_deg, tmp, db_cache) if have_tetra3rs else (None, None)
@@ -590,7 +597,7 @@ def measure_set(fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict
     print(f"{fs.name}: {len(fs.images)} frames, nominal FOV {fs.fov_deg:.2f}°", flush=True)
     rows = stage_rows(fs, run_stages(fs, solver, db, t3))
     try:
-        return rows + process_rows(fs, db_path, script)
+        return rows + process_rows(fs, db_path, script, *((1, 0) if quick else (3, 1)))
     except RuntimeError as exc:  # a child that failed: say so in the table and go on with the next set
         return rows + [Row(fs.name, "processes", math.nan, note=f"failed: {exc}"[:300])]
 
@@ -659,7 +666,8 @@ def _data_dir(arg):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer frames (10 drifted, 5 nominal, 3 per real set)")
+    ap.add_argument("--quick", action="store_true",
+                    help="fewer frames (10 drifted, 5 nominal, 2 per real set) and one run of each process")
     ap.add_argument("--frames", type=int, help="frames per simulated set (default 60 drifted, 20 nominal)")
     ap.add_argument("--data", help="the real-data folder (default $STARTRACK_REAL_DATA or ../shared/real)")
     ap.add_argument("--sets", nargs="*", help="sets to run: drifted nominal " + " ".join(REAL_SETS))
@@ -682,7 +690,7 @@ def main(argv=None) -> int:
         sets, skipped = build_sets(args, tmp)
         notes += skipped
         for fs in sets:
-            rows += measure_set(fs, tmp, have_tetra3rs, t3, db_cache, script)
+            rows += measure_set(fs, tmp, have_tetra3rs, t3, db_cache, script, quick=args.quick)
         paper = next((fs for fs in sets if fs.kind in ("drifted", "nominal")), None)
         if paper is not None:
             from startrack.app.peers import TETRA3RS_DB_OPTIONS

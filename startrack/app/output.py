@@ -25,6 +25,8 @@ def frame_result_to_dict(res: FrameResult) -> dict:
          "stars": stars, "attitude": None, "residual_rms_arcsec": None,
          "camera": {"focal_length_px": res.camera.focal_length_px, "cx_px": res.camera.cx_px,
                     "cy_px": res.camera.cy_px, "fov_deg": res.camera.fov_deg()}}
+    d["obstime_utc"] = res.obstime_utc
+    d["observer_velocity_kms"] = None if res.velocity_kms is None else [float(v) for v in res.velocity_kms]
     acc = getattr(ident, "acceptance", None) if ident is not None else None
     d["false_match_probability"] = None if acc is None else float(acc.false_match_probability)
     d["acceptance"] = None if acc is None else acc.to_dict()

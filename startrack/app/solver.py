@@ -83,6 +83,16 @@ class SolverConfig:
     max_false_match_probability : float
         An answer is accepted only when a random field would match as well with at most
         this probability, the hypotheses tried included (:mod:`startrack.identify.acceptance`).
+    obstime_utc : str or None
+        Observation time (ISO 8601, UTC) for stellar aberration: the final fit compares the
+        stars with their apparent directions for the observer's velocity (Earth's at that
+        time plus ``velocity_kms``); None: the image's own time when it has one
+        (``image_time``), else no aberration.
+    velocity_kms : (3,) or None
+        The observer's velocity relative to Earth (a spacecraft's orbit), GCRS axes, km/s;
+        without any time it is taken as the whole observer velocity.
+    image_time : bool
+        Read a frame's time from FITS ``DATE-OBS`` or EXIF when ``obstime_utc`` is None.
     acceptance : bool
         Apply the false-match test (True for every answer startrack gives; ``startrack
         evaluate`` turns it off only to reproduce the paper's algorithms as specified).
@@ -108,6 +118,9 @@ class SolverConfig:
     time_budget_ms: float | None = 3000.0
     max_false_match_probability: float = 1e-9
     acceptance: bool = True
+    obstime_utc: str | None = None
+    velocity_kms: tuple | None = None
+    image_time: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -120,6 +133,14 @@ class SolverConfig:
             raise ValueError(f"focal_uncertainty must be a fraction in [0, 0.5), got {self.focal_uncertainty}")
         if self.oa_uncertainty_px is not None and self.oa_uncertainty_px < 0:
             raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
+        if self.obstime_utc is not None:
+            from startrack.aberration import format_obstime, parse_obstime
+            self.obstime_utc = format_obstime(parse_obstime(self.obstime_utc))
+        if self.velocity_kms is not None:
+            v = np.asarray(self.velocity_kms, float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) >= 299792.458:
+                raise ValueError(f"velocity_kms must be 3 finite numbers (km/s, below c), got {self.velocity_kms!r}")
+            self.velocity_kms = tuple(float(x) for x in v)
         if not 0 < self.max_false_match_probability < 1:
             raise ValueError(f"max_false_match_probability must be in (0, 1), got {self.max_false_match_probability}")
         if self.max_stars < 3:
@@ -141,6 +162,8 @@ class FrameResult:
     timings_ms: dict = field(default_factory=dict)
     error: str = ""
     image: np.ndarray | None = None  # kept only when asked (for logging)
+    obstime_utc: str | None = None
+    velocity_kms: np.ndarray | None = None  # the observer velocity aberration was corrected for (ICRS, km/s)
 
     @property
     def ok(self) -> bool:
@@ -154,12 +177,17 @@ class FrameResult:
         return self.identification.camera_for(self.camera)
 
     def matched(self):
-        """(px (M, 2), r_icrs (M, 3), hip (M,)) of the identified stars."""
+        """(px (M, 2), r_icrs (M, 3), hip (M,)) of the identified stars; ``r_icrs`` are the apparent
+        (aberrated) directions when the frame was corrected for aberration."""
         hip = self.identification.hip
         sel = hip >= 0
         rows = self.catalog.rows_of(hip[sel])
         px = np.column_stack([self.x_px[sel], self.y_px[sel]])
-        return px, self.catalog.vectors_icrs[rows], hip[sel]
+        r = self.catalog.vectors_icrs[rows]
+        if self.velocity_kms is not None:
+            from startrack.aberration import aberrate
+            r = aberrate(r, self.velocity_kms)
+        return px, r, hip[sel]
 
 
 class Solver:
@@ -233,7 +261,8 @@ class Solver:
         ident, _ = self._solve(px[:, 0], px[:, 1], None, v, method=method, pixel_level=False)
         return ident
 
-    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None) -> FrameResult:
+    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None, sigma_px=None,
+                           obstime_utc: str | None = None) -> FrameResult:
         """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``).
 
         The brightest ``max_stars`` go to the solve chain (Pyramid, then NDSIA);
@@ -244,6 +273,8 @@ class Solver:
         with σ widened by the factors of ``SolverConfig.sigma_ladder`` (trailed or
         defocused stars need more than the default σ); every try counts in the
         test's look-elsewhere factor, so a widened σ never accepts more easily.
+        ``sigma_px``: each centroid's 1σ per axis (px) when measured (weights of the
+        final fit); ``obstime_utc``: the frame's time for aberration (default the config's).
         """
         x = np.asarray(x_px, float).ravel()
         y = np.asarray(y_px, float).ravel()
@@ -254,23 +285,42 @@ class Solver:
         f = np.ones_like(x) if flux is None else np.asarray(flux, float).ravel()
         if f.shape != x.shape:
             raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
+        s = None if sigma_px is None else np.asarray(sigma_px, float).ravel()
+        if s is not None and s.shape != x.shape:
+            raise ValueError(f"sigma_px must have one value per centroid, got {s.size} for {x.size}")
         if flux is not None:
             order = np.argsort(-f, kind="stable")
             x, y, f = x[order], y[order], f[order]
+            s = None if s is None else s[order]
+        obstime = obstime_utc or self.config.obstime_utc
+        vel = self.observer_velocity_kms(obstime)
         t0 = time.perf_counter()
         n = min(x.size, self.config.max_stars)
         v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
         t1 = time.perf_counter()
-        ident, t_post = self._solve(x, y, f if flux is not None else None, v, pixel_level=True)
+        ident, t_post = self._solve(x, y, f if flux is not None else None, v, pixel_level=True, star_sigma_px=s,
+                                    velocity_kms=vel)
         t2 = time.perf_counter()
         # "identify": everything after centroiding up to the final answer; sub-steps beside it
         timings = {"identify": (t2 - t0) * 1e3, "identify.unproject": (t1 - t0) * 1e3,
                    "identify.extend": t_post}
         timings.update({f"identify.{k}": val for k, val in ident.timings_ms.items()})
         return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
-                           camera=self.camera, centroids=centroids, timings_ms=timings)
+                           camera=self.camera, centroids=centroids, timings_ms=timings, obstime_utc=obstime,
+                           velocity_kms=vel)
 
-    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None):
+    def observer_velocity_kms(self, obstime_utc: str | None = None):
+        """The observer's velocity (ICRS axes, km/s) aberration is corrected for, or None."""
+        cfg = self.config
+        if obstime_utc is None and cfg.velocity_kms is None:
+            return None
+        if obstime_utc is None:
+            return np.asarray(cfg.velocity_kms, float)
+        from startrack.aberration import observer_velocity_kms
+        return observer_velocity_kms(obstime_utc, cfg.velocity_kms)
+
+    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None,
+               velocity_kms=None):
         """The σ ladder around chain → (extend → audit → final fit, iterated) → false-match test.
 
         ``x``, ``y``: every centroid (NaN where a vector is behind the camera);
@@ -304,7 +354,7 @@ class Solver:
             if not res.ok:
                 continue
             tp = time.perf_counter()
-            catalog = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level)
+            catalog = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level, velocity_kms)
             res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog)
             t_post += (time.perf_counter() - tp) * 1e3
             if res.acceptance.accepted or not self.config.acceptance:
@@ -321,7 +371,8 @@ class Solver:
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post
 
-    def _refine(self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool) -> Catalog:
+    def _refine(self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool,
+                velocity_kms=None) -> Catalog:
         """Extension, audit and the final fit, repeated until the identified set is stable (in place).
 
         Returns the catalogue the matches come from.
@@ -331,20 +382,22 @@ class Solver:
             before = ident.hip.copy()
             if pixel_level:
                 catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec)
-            self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px)
+            self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px, velocity_kms)
             if not pixel_level or np.array_equal(before, ident.hip):
                 break
         return catalog
 
-    def _final_fit(self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None) -> None:
+    def _final_fit(self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None,
+                   velocity_kms=None) -> None:
         """The attitude and the camera terms the identified stars support, with covariance (in place).
 
         :func:`startrack.calibrate.select_frame_model` on every identified star, from the
         nominal camera: f when at least five stars are identified, the principal point
         only when it lowers χ² significantly (prior: the stated optical-axis uncertainty);
         each star weighted by its centroid σ (the centroider's, else σ of the range
-        searches per axis), robustly (Huber). Sets ``R_cam_icrs``, ``camera_fit``,
-        ``residual_rms_arcsec`` and ``attitude_covariance_arcsec2``.
+        searches per axis), robustly (Huber), against the stars' apparent directions when
+        ``velocity_kms`` is given (stellar aberration; the attitude stays ICRS → camera).
+        Sets ``R_cam_icrs``, ``camera_fit``, ``residual_rms_arcsec`` and ``attitude_covariance_arcsec2``.
         """
         from startrack.attitude import angular_residuals_arcsec
         from startrack.calibrate import select_frame_model
@@ -355,6 +408,9 @@ class Solver:
             return
         q = np.column_stack([x, y])[sel]
         r = catalog.vectors_of(ident.hip[sel])
+        if velocity_kms is not None:
+            from startrack.aberration import aberrate
+            r = aberrate(r, velocity_kms)
         if star_sigma_px is not None:
             sig, rescale = np.maximum(np.asarray(star_sigma_px, float)[sel], 1e-3), "up"
         else:  # σ of Eq. 2 is a direction error: σ/√2 per image axis
@@ -435,7 +491,12 @@ class Solver:
                              f"model's {self.camera.width_px}x{self.camera.height_px}")
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
-        res = self.identify_centroids(cents.x, cents.y, cents.flux, name=name or "", centroids=cents)
+        obstime = self.config.obstime_utc
+        if obstime is None and self.config.image_time and isinstance(image_or_path, (str, Path)):
+            from startrack.imageio import read_image_time
+            obstime = read_image_time(image_or_path)
+        res = self.identify_centroids(cents.x, cents.y, cents.flux, name=name or "", centroids=cents,
+                                      sigma_px=getattr(cents, "sigma_px", None), obstime_utc=obstime)
         res.timings_ms = {"read": (t1 - t0) * 1e3, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
         if keep_image:
             res.image = image

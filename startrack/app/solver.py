@@ -329,7 +329,7 @@ class Solver:
         Identification (hip aligned with ``x``) and the milliseconds spent after
         the chain (extension, audit, fit, test).
         """
-        from startrack.calibrate import fit_frame
+        from startrack.calibrate.frame_fit import fit_frame
         from startrack.identify.chain import identify_chain
         from startrack.identify.result import FAILED
         m = method or self.config.method
@@ -400,7 +400,7 @@ class Solver:
         Sets ``R_cam_icrs``, ``camera_fit``, ``residual_rms_arcsec`` and ``attitude_covariance_arcsec2``.
         """
         from startrack.attitude import angular_residuals_arcsec
-        from startrack.calibrate import select_frame_model
+        from startrack.calibrate.frame_fit import select_frame_model
         from startrack.geometry import ARCSEC_PER_RAD
         from startrack.identify.result import CameraFit
         sel = np.flatnonzero(ident.hip >= 0)

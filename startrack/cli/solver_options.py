@@ -13,7 +13,8 @@ from types import SimpleNamespace
 METHODS = ("auto", "pyramid", "ndsia")
 """The ``--method`` choices: :data:`startrack.app.solver.METHODS`."""
 DEFAULTS = dict(method="auto", sigma_arcsec=None, n_sigma=3.0, mag_limit=None, max_stars=30, improved=True,
-                focal_uncertainty=0.03, oa_uncertainty_px=None, max_false_match_probability=1e-9)
+                focal_uncertainty=0.03, oa_uncertainty_px=None, max_false_match_probability=1e-9,
+                obstime_utc=None, velocity_kms=None, image_time=True)
 """The :class:`~startrack.app.solver.SolverConfig` defaults of the options below."""
 _D = SimpleNamespace(**DEFAULTS)
 
@@ -43,6 +44,24 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
                                      f"{_D.max_false_match_probability:g})")
     g.add_argument("--paper", action="store_true",
                    help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)")
+    a = p.add_argument_group("stellar aberration")
+    a.add_argument("--obstime", metavar="UTC", default=_D.obstime_utc,
+                   help="observation time (ISO 8601, UTC) for stellar aberration (Earth's orbital motion, up to "
+                        "20.5″); default: the image's FITS DATE-OBS or EXIF time when it has one, else none")
+    a.add_argument("--velocity-kms", metavar="VX,VY,VZ", type=_velocity, default=_D.velocity_kms,
+                   help="the observer's velocity relative to Earth (e.g. an orbit), GCRS axes, km/s")
+    a.add_argument("--no-image-time", dest="image_time", action="store_false", default=_D.image_time,
+                   help="do not read the observation time from the images")
+
+
+def _velocity(text: str) -> tuple:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected VX,VY,VZ in km/s, got {text!r}") from None
+    if len(v) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers VX,VY,VZ in km/s, got {text!r}")
+    return v
 
 
 def solver_config(args: argparse.Namespace, **overrides):
@@ -51,6 +70,7 @@ def solver_config(args: argparse.Namespace, **overrides):
     from startrack.app.solver import SolverConfig
     kw = dict(method=args.method, sigma_arcsec=args.sigma_arcsec, n_sigma=args.n_sigma, mag_limit=args.mag_limit,
               max_stars=args.max_stars, improved=not args.paper, focal_uncertainty=args.focal_uncertainty,
-              oa_uncertainty_px=args.oa_uncertainty_px, max_false_match_probability=args.max_false_match_probability)
+              oa_uncertainty_px=args.oa_uncertainty_px, max_false_match_probability=args.max_false_match_probability,
+              obstime_utc=args.obstime, velocity_kms=args.velocity_kms, image_time=args.image_time)
     kw.update(overrides)
     return SolverConfig(**kw)

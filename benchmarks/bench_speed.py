@@ -483,7 +483,8 @@ def _json_or_raise(run: ChildRun, what: str):
     try:
         return json.loads(run.stdout)
     except json.JSONDecodeError:
-        raise RuntimeError(f"{what} exited {run.returncode} without JSON: {run.stderr.strip()[-500:]}") from None
+        last = (run.stderr.strip().splitlines() or ["no error output"])[-1]  # the exception's own line
+        raise RuntimeError(f"{what} exited {run.returncode} without JSON: {last[:300]}") from None
 
 
 def ours_process(fs: FrameSet, images) -> tuple[ChildRun, int, int]:

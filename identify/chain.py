@@ -21,7 +21,6 @@ import numpy as np
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
-from startrack.geometry import rotation_from_axis_angle
 from startrack.identify.result import FAILED, CameraFit, Identification
 
 
@@ -37,92 +36,6 @@ def hypotheses_of(ident: Identification) -> int:
 
 def _get(db_or_factory):
     return db_or_factory() if callable(db_or_factory) else db_or_factory
-
-
-def fit_pinhole_in_frame(q_px, r_icrs, R_init, camera: Camera, fit_principal_point: bool = True,
-                         prior_pp_px: float | None = None, sigma_px: float = 0.1, iterations: int = 8):
-    """Fit focal length, principal point and attitude to one frame's identified stars.
-
-    Gauss-Newton on the pinhole ``x = f·X/Z + cx``, ``y = f·a·Y/Z + cy``
-    (a = fy/fx of the nominal camera) with a small rotation of the attitude.
-
-    Parameters
-    ----------
-    q_px : (M, 2)
-        Pixel coordinates of the identified stars (as read with ``camera``).
-    r_icrs : (M, 3)
-        Their catalogue unit vectors.
-    R_init : (3, 3)
-        Starting ``R_cam_icrs``.
-    camera : Camera
-        The nominal camera (starting intrinsics; only the pinhole terms are fitted,
-        the distortion terms are kept).
-    fit_principal_point : bool
-        Fit cx, cy as well as f (needs stars spread over the field).
-    prior_pp_px : float, optional
-        1σ (px) of a Gaussian prior holding the principal point near the nominal one;
-        default 5 % of half the width. The optical axis is nearly degenerate with the
-        attitude in one frame.
-    sigma_px : float
-        1σ centroid error (px) of the stars, weighting them against the prior.
-
-    Returns
-    -------
-    camera : Camera
-        The corrected camera (same lens model; f, cx, cy replaced; fy/fx kept).
-    R : (3, 3)
-        Fitted attitude.
-    rms_px : float
-        RMS pixel residual (norm per star) of the fit.
-    """
-    q = np.asarray(q_px, float)
-    r = np.asarray(r_icrs, float)
-    m = q.shape[0]
-    f, cx, cy = camera.focal_length_px, camera.cx_px, camera.cy_px
-    cx0, cy0 = cx, cy
-    a = camera.fy_px / camera.fx_px
-    prior = prior_pp_px if prior_pp_px is not None else 0.05 * camera.width_px / 2
-    w_prior = 1.0 / prior
-    R = np.asarray(R_init, float)
-    for _ in range(iterations):
-        # Gauss-Newton on (rotation increment, f, cx, cy): joint, because cx, cy and the
-        # attitude are nearly degenerate and alternating between them converges slowly
-        c = r @ R.T
-        X, Y, Z = c[:, 0], c[:, 1], c[:, 2]
-        pred = np.column_stack([f * X / Z + cx, f * a * Y / Z + cy])
-        res = (q - pred).ravel() / sigma_px
-        dxdc = np.zeros((m, 2, 3))
-        dxdc[:, 0, 0], dxdc[:, 0, 2] = f / Z, -f * X / Z ** 2
-        dxdc[:, 1, 1], dxdc[:, 1, 2] = f * a / Z, -f * a * Y / Z ** 2
-        skew_c = np.zeros((m, 3, 3))  # dc/dθ = -[c×]
-        skew_c[:, 0, 1], skew_c[:, 0, 2], skew_c[:, 1, 2] = Z, -Y, X
-        skew_c[:, 1, 0], skew_c[:, 2, 0], skew_c[:, 2, 1] = -Z, Y, -X
-        J = np.zeros((m, 2, 6))
-        J[:, :, :3] = dxdc @ skew_c
-        J[:, 0, 3], J[:, 1, 3] = X / Z, a * Y / Z
-        J[:, 0, 4], J[:, 1, 5] = 1.0, 1.0
-        J = J.reshape(2 * m, 6) / sigma_px
-        if fit_principal_point:
-            Jp = np.zeros((2, 6))
-            Jp[0, 4], Jp[1, 5] = w_prior, w_prior
-            J = np.vstack([J, Jp])
-            res = np.concatenate([res, [w_prior * (cx0 - cx), w_prior * (cy0 - cy)]])
-        else:
-            J = J[:, :4]
-        step = np.linalg.lstsq(J, res, rcond=None)[0]
-        th = np.linalg.norm(step[:3])
-        if th > 0:
-            R = rotation_from_axis_angle(step[:3], th) @ R
-        f += step[3]
-        if fit_principal_point:
-            cx += step[4]
-            cy += step[5]
-        if np.max(np.abs(step[3:])) < 1e-6 and th < 1e-10:
-            break
-    c = r @ R.T
-    pred = np.column_stack([f * c[:, 0] / c[:, 2] + cx, f * a * c[:, 1] / c[:, 2] + cy])
-    rms = float(np.sqrt(np.mean(np.sum((pred - q) ** 2, axis=1))))
-    return camera.with_pinhole_terms(f * (1 + a) / 2, cx, cy), R, rms
 
 
 def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera, catalog_vectors_of,

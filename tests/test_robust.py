@@ -4,8 +4,8 @@ import pytest
 
 from startrack.app.solver import Solver, SolverConfig
 from startrack.attitude import attitude_error_deg, random_attitudes
+from startrack.calibrate import fit_frame
 from startrack.camera import Camera
-from startrack.identify.chain import fit_pinhole_in_frame
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.robust import identify_ndsia_robust
 from startrack.identify.tolerance import propagated_epsilon
@@ -103,7 +103,7 @@ def test_in_frame_fit_recovers_focal_length_and_principal_point():
     R = random_attitudes(rng, 1)[0]
     rows, v, px = stars_in_view(cat, R, act)
     px = px + rng.normal(0, 0.1, px.shape)
-    cam, R2, rms = fit_pinhole_in_frame(px, cat.vectors_icrs[rows], R, NOM, prior_pp_px=1e3)
+    cam, R2, rms = fit_frame(px, cat.vectors_icrs[rows], R, NOM, prior_pp_px=1e3)
     assert rms < 0.3
     assert cam.focal_length_px == pytest.approx(act.focal_length_px, rel=2e-4)
     assert abs(cam.cx_px - act.cx_px) < 3 and abs(cam.cy_px - act.cy_px) < 3

@@ -148,22 +148,15 @@ def to_cells(values: np.ndarray, n_cells: tuple, m: tuple) -> np.ndarray:
 def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.ndarray, ix: np.ndarray):
     """Bilinear interpolation (extrapolated beyond the outer cell centres) of a cell grid on the pixel grid
     ``iy × ix``: (len(iy), len(ix)) float32."""
-    g = np.asarray(grid, float)
-    # separable: (len(iy), ny) and (len(ix), nx) interpolation matrices around the grid
-    return (_interp_matrix(np.asarray(iy, float), y_edges) @ g @ _interp_matrix(np.asarray(ix, float), x_edges).T
-            ).astype(np.float32)
-
-
-def _interp_matrix(coords: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """(len(coords), n_cells) weights of the linear interpolation (extrapolation) between cell centres."""
-    n = edges.size - 1
-    i0, f = _interp_index(coords, edges)
-    i1 = np.minimum(i0 + 1, n - 1)
-    w = np.zeros((coords.size, n))
-    rows = np.arange(coords.size)
-    np.add.at(w, (rows, i0), 1.0 - f)
-    np.add.at(w, (rows, i1), f)
-    return w
+    g = grid.astype(np.float32)
+    ny, nx = g.shape
+    i0, fy = _interp_index(np.asarray(iy, float), y_edges)
+    j0, fx = _interp_index(np.asarray(ix, float), x_edges)
+    i1, j1 = np.minimum(i0 + 1, ny - 1), np.minimum(j0 + 1, nx - 1)
+    fy = fy.astype(np.float32)[:, None]
+    fx = fx.astype(np.float32)[None, :]
+    rows = g[:, j0] * (1 - fx) + g[:, j1] * fx  # along x on the grid's rows first, then along y
+    return rows[i0] * (1 - fy) + rows[i1] * fy
 
 
 def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):

@@ -23,8 +23,6 @@ class Components:
     ----------
     n_labels : int
         Number of labels including the background (0).
-    labels : (H, W) int32
-        Label of every pixel, 0 outside the mask.
     area_px : (n_labels − 1,) int32
         Pixels per component.
     left_px, top_px, width_px, height_px : (n_labels − 1,) int32
@@ -36,7 +34,6 @@ class Components:
     """
 
     n_labels: int
-    labels: np.ndarray
     area_px: np.ndarray
     left_px: np.ndarray
     top_px: np.ndarray
@@ -153,14 +150,11 @@ def label_components(filt: np.ndarray, thr: np.ndarray, min_area_px: int, max_ar
 
     A component is accepted if its area is within [``min_area_px``, ``max_area_px``]. The
     crossings are found and labelled as a sparse pixel list (:mod:`startrack.centroid.sparse`),
-    several times cheaper than a full-frame mask and connected-component pass; the dense label
-    image is zero-filled lazily and set only at the crossings.
+    several times cheaper than a full-frame mask and connected-component pass (no label image).
     """
     ys, xs = threshold_crossings(filt, thr)
     lab, area, left, top, width, height = label_pixels(ys, xs)
-    labels = np.zeros(filt.shape, np.int32)
-    labels[ys, xs] = lab
-    return Components(n_labels=int(area.size) + 1, labels=labels, area_px=area, left_px=left, top_px=top,
+    return Components(n_labels=int(area.size) + 1, area_px=area, left_px=left, top_px=top,
                       width_px=width, height_px=height, accepted=(area >= min_area_px) & (area <= max_area_px),
                       pixel_x_px=xs, pixel_y_px=ys, pixel_label=lab)
 
@@ -195,8 +189,7 @@ def _mark_flat_topped(img, comps: Components, comp_sat, mx, my, mlab, bg: Backgr
     sel_px = cand[mlab - 1]
     cl, cxp, cyp = mlab[sel_px], mx[sel_px], my[sel_px]
     rvals = img[cyp, cxp].astype(np.float32)
-    top = np.full(n_lab, -np.inf, np.float32)
-    np.maximum.at(top, cl, rvals)
+    top = _group_max(cl.astype(np.int64), rvals, n_lab)
     ci = np.nonzero(cand)[0]
     base = np.zeros(n_lab, np.float32)
     base[ci + 1] = bg.sample(bg.level_adu, bx[ci] + 0.5 * bw[ci], by[ci] + 0.5 * bh[ci])
@@ -205,18 +198,37 @@ def _mark_flat_topped(img, comps: Components, comp_sat, mx, my, mlab, bg: Backgr
     comp_sat[ci] |= (n_top[ci + 1] >= 5) & (top[ci + 1] > base[ci + 1])
 
 
+@numba.njit(cache=True, nogil=True)
+def _group_max(lab, values, n_lab):  # pragma: no cover - compiled
+    """(n_lab,) maximum of ``values`` per label (−inf for labels without values)."""
+    top = np.full(n_lab, -np.inf, values.dtype)
+    for i in range(lab.size):
+        top[lab[i]] = max(top[lab[i]], values[i])
+    return top
+
+
 def _smoothed_maxima(filt: np.ndarray, mx, my, mlab):
     """(x, y, label) of the pixels ``mx, my`` that are 5×5 local maxima of the smoothed image."""
-    h, w = filt.shape
-    v = filt[my, mx]
-    is_max = np.ones(v.size, bool)
-    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in range(-2, 3)]
-    for ddy in range(-2, 3):
-        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
-        for k, ddx in enumerate(range(-2, 3)):
-            if ddy or ddx:
-                is_max &= v >= filt[yy, xs_off[k]]
+    is_max = _is_local_max(filt, mx.astype(np.int64), my.astype(np.int64), 2)
     return mx[is_max], my[is_max], mlab[is_max]
+
+
+@numba.njit(cache=True, nogil=True)
+def _is_local_max(img, xs, ys, r):  # pragma: no cover - compiled
+    """(P,) bool: ``img[y, x] >=`` every pixel of its (2r+1)² neighbourhood (clamped at the border)."""
+    h, w = img.shape
+    out = np.ones(xs.size, np.bool_)
+    for i in range(xs.size):
+        v = img[ys[i], xs[i]]
+        for dy in range(-r, r + 1):
+            yy = min(max(ys[i] + dy, 0), h - 1)
+            for dx in range(-r, r + 1):
+                if v < img[yy, min(max(xs[i] + dx, 0), w - 1)]:
+                    out[i] = False
+                    break
+            if not out[i]:
+                break
+    return out
 
 
 def _significant_maxima(filt: np.ndarray, px, py, plab, bg: BackgroundMap, merge_fraction: float):
@@ -271,25 +283,16 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     max(10 %, ``k_sigma``·noise) below the candidate. The monotonic wings of a
     single star never pass this test.
     """
-    h, w = img.shape
     if mx.size == 0:
         return px, py, plab
-    rv = img[my, mx]
-    rmax = np.ones(rv.size, bool)
-    xs_off = [np.minimum(np.maximum(mx + ddx, 0), w - 1) for ddx in (-1, 0, 1)]
-    for ddy in (-1, 0, 1):
-        yy = np.minimum(np.maximum(my + ddy, 0), h - 1)
-        for k, ddx in enumerate((-1, 0, 1)):
-            if ddy or ddx:
-                rmax &= rv >= img[yy, xs_off[k]]
+    rmax = _is_local_max(img, mx.astype(np.int64), my.astype(np.int64), 1)
     cx, cy, clab = mx[rmax], my[rmax], mlab[rmax]
     if cx.size <= 1:
         return px, py, plab
     bgc = bg.sample(level, cx, cy)
     ch = img[cy, cx].astype(float) - bgc
     cn = bg.sample(noise, cx, cy)
-    top = np.zeros(n_lab)
-    np.maximum.at(top, clab, ch)
+    top = np.maximum(_group_max(clab.astype(np.int64), ch, n_lab), 0.0)
     cand = (ch >= merge_fraction * top[clab]) & (ch >= k_sigma * cn)
     counts = np.bincount(clab[cand], minlength=n_lab)
     if not np.any(counts >= 2):

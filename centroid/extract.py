@@ -370,7 +370,7 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     """``order`` (brightest first) without detections closer than ``min_sep_px`` to a brighter one."""
     if order.size < 2:
         return order
-    if order.size <= 400:  # brute force is cheaper than building a tree for a few hundred points
+    if order.size <= 64:  # brute force is cheaper than building a tree for a few dozen points
         d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
         i, j = np.nonzero(np.triu(d2 < min_sep_px * min_sep_px, k=1))
         pairs = np.column_stack([i, j])

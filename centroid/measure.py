@@ -21,14 +21,26 @@ def cut_windows(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, radius_px
     valid : (N, m, m) bool
         True for pixels inside the image.
     """
+    return _cut_kernel(np.ascontiguousarray(image), np.asarray(x_px, np.int64).reshape(-1),
+                       np.asarray(y_px, np.int64).reshape(-1), int(radius_px))
+
+
+@numba.njit(cache=True, nogil=True)
+def _cut_kernel(image, xs, ys, r):  # pragma: no cover - compiled
     h, w = image.shape
-    off = np.arange(-radius_px, radius_px + 1)
-    iy = np.asarray(y_px, int)[:, None] + off[None, :]
-    ix = np.asarray(x_px, int)[:, None] + off[None, :]
-    vy = (iy >= 0) & (iy < h)
-    vx = (ix >= 0) & (ix < w)
-    win = image[np.clip(iy, 0, h - 1)[:, :, None], np.clip(ix, 0, w - 1)[:, None, :]]
-    return win, vy[:, :, None] & vx[:, None, :]
+    m = 2 * r + 1
+    win = np.empty((xs.size, m, m), image.dtype)
+    valid = np.empty((xs.size, m, m), np.bool_)
+    for i in range(xs.size):
+        for a in range(m):
+            yy = ys[i] + a - r
+            vy = 0 <= yy < h
+            yc = min(max(yy, 0), h - 1)
+            for b in range(m):
+                xx = xs[i] + b - r
+                win[i, a, b] = image[yc, min(max(xx, 0), w - 1)]
+                valid[i, a, b] = vy and 0 <= xx < w
+    return win, valid
 
 
 def centre_crop(windows: np.ndarray, radius_px: int) -> np.ndarray:

@@ -50,24 +50,35 @@ class SaturatedStars:
 
 
 @numba.njit(cache=True, nogil=True)
-def _component_kernel(img, labels, lab, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction, out):  # pragma: no cover
-    """Measure one saturated component on its grown box; fills ``out`` (kind, x, y, flux, peak).
+def _positive_sum_3x3(z, ky, kx):  # pragma: no cover - compiled
+    """Sum of the positive values of ``z`` in the 3×3 around (ky, kx), clipped to the array."""
+    ny, nx = z.shape
+    total = 0.0
+    for j in range(max(ky - 1, 0), min(ky + 2, ny)):
+        for i in range(max(kx - 1, 0), min(kx + 2, nx)):
+            total += max(z[j, i], 0.0)
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _component_kernel(img, cx, cy, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction, out):  # pragma: no cover
+    """Measure one saturated component (pixels ``cx, cy``) on its grown box; fills ``out`` (kind, x, y, flux, peak).
 
     kind: 0 no positive flux, 1 star, 2 saturated hot pixel, 3 cosmic-ray track.
     """
     ny, nx = y_hi - y_lo, x_hi - x_lo
+    inside = np.zeros((ny, nx), np.bool_)
+    for k in range(cx.size):
+        inside[cy[k] - y_lo, cx[k] - x_lo] = True
     z = np.empty((ny, nx), np.float32)
     ky, kx, best = -1, -1, -np.inf
     for j in range(ny):
         for i in range(nx):
             z[j, i] = np.float32(img[y_lo + j, x_lo + i]) - np.float32(bgs)
-            if labels[y_lo + j, x_lo + i] == lab and z[j, i] > best:
+            if inside[j, i] and z[j, i] > best:
                 best, ky, kx = z[j, i], j, i
     # a saturated hot pixel: the brightest pixel outshines its 3×3 neighbourhood
-    nb_sum = 0.0
-    for j in range(max(ky - 1, 0), min(ky + 2, ny)):
-        for i in range(max(kx - 1, 0), min(kx + 2, nx)):
-            nb_sum += max(z[j, i], 0.0)
+    nb_sum = _positive_sum_3x3(z, ky, kx)
     if nb_sum > 0 and z[ky, kx] / nb_sum > max_peak_fraction:
         out[0], out[1], out[2] = 2.0, x_lo + kx, y_lo + ky
         return
@@ -80,7 +91,7 @@ def _component_kernel(img, labels, lab, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fr
             v = z[j, i]
             zsum += v
             zmax = max(zmax, v)
-            if labels[y_lo + j, x_lo + i] != lab:
+            if not inside[j, i]:
                 continue
             if v >= half:
                 n += 1
@@ -107,10 +118,12 @@ def _component_kernel(img, labels, lab, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fr
 
 
 @numba.njit(cache=True, nogil=True)
-def _components_kernel(img, labels, labs, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction):  # pragma: no cover
-    out = np.zeros((labs.size, 5))
-    for k in range(labs.size):
-        _component_kernel(img, labels, labs[k], x_lo[k], y_lo[k], x_hi[k], y_hi[k], bgs[k], max_peak_fraction,
+def _components_kernel(img, px, py, start, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction):  # pragma: no cover
+    """:func:`_component_kernel` for each component k, whose pixels are ``px, py[start[k]:start[k + 1]]``."""
+    out = np.zeros((x_lo.size, 5))
+    for k in range(x_lo.size):
+        a, b = start[k], start[k + 1]
+        _component_kernel(img, px[a:b], py[a:b], x_lo[k], y_lo[k], x_hi[k], y_hi[k], bgs[k], max_peak_fraction,
                           out[k])
     return out
 
@@ -148,7 +161,15 @@ def measure_saturated(img: np.ndarray, comps: Components, labels, bg: Background
     cx, cy = bx + 0.5 * bw, by + 0.5 * bh
     bgs = bg.sample(bg.level_adu, cx, cy).astype(float) if labs.size else np.zeros(0)
     nss = bg.sample(bg.noise_adu, cx, cy).astype(float) if labs.size else np.zeros(0)
-    res = _components_kernel(np.ascontiguousarray(img), comps.labels, labs, x_lo, y_lo, x_hi, y_hi, bgs,
+    # the pixels of the components, grouped in the order of ``labs``
+    rank = np.full(comps.n_labels, -1, np.int64)
+    rank[labs] = np.arange(labs.size)
+    pr = rank[comps.pixel_label]
+    sel = np.nonzero(pr >= 0)[0]
+    sel = sel[np.argsort(pr[sel], kind="stable")]
+    start = np.concatenate([[0], np.cumsum(np.bincount(pr[sel], minlength=labs.size))])
+    res = _components_kernel(np.ascontiguousarray(img), comps.pixel_x_px[sel].astype(np.int64),
+                             comps.pixel_y_px[sel].astype(np.int64), start, x_lo, y_lo, x_hi, y_hi, bgs,
                              float(max_peak_fraction))
     kind = res[:, 0].astype(int)
     st, rj = kind == 1, (kind == 2) | (kind == 3)

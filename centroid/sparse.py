@@ -15,41 +15,41 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def _count_rows(filt, thr):  # pragma: no cover - compiled
+def _crossings_kernel(filt, thr):  # pragma: no cover - compiled
     h, w = filt.shape
-    cnt = np.zeros(h, np.int64)
+    cap = 4096
+    ys = np.empty(cap, np.int32)
+    xs = np.empty(cap, np.int32)
+    n = 0
     for y in range(h):
         c = 0
-        for x in range(w):
+        for x in range(w):  # branch-free count (vectorised by the compiler)
             c += filt[y, x] > thr[y, x]
-        cnt[y] = c
-    return cnt
-
-
-@numba.njit(cache=True, nogil=True)
-def _fill_crossings(filt, thr, cnt):  # pragma: no cover - compiled
-    h, w = filt.shape
-    ys = np.empty(cnt.sum(), np.int32)
-    xs = np.empty(ys.size, np.int32)
-    k = 0
-    for y in range(h):
-        if cnt[y] == 0:
+        if c == 0:
             continue
+        if n + c > cap:
+            while n + c > cap:
+                cap *= 2
+            ys2 = np.empty(cap, np.int32)
+            xs2 = np.empty(cap, np.int32)
+            ys2[:n] = ys[:n]
+            xs2[:n] = xs[:n]
+            ys = ys2
+            xs = xs2
         for x in range(w):
             if filt[y, x] > thr[y, x]:
-                ys[k] = y
-                xs[k] = x
-                k += 1
-    return ys, xs
+                ys[n] = y
+                xs[n] = x
+                n += 1
+    return ys[:n].copy(), xs[:n].copy()
 
 
 def threshold_crossings(filt: np.ndarray, thr: np.ndarray):
     """(y, x) int32 arrays, in raster order, of the pixels where ``filt > thr`` (both (H, W) float32).
 
-    A branch-free count per row (vectorised by the compiler), then a fill of the few rows with crossings.
+    One pass: a branch-free count per row, then a fill of that row if it has crossings.
     """
-    filt, thr = np.ascontiguousarray(filt, np.float32), np.ascontiguousarray(thr, np.float32)
-    return _fill_crossings(filt, thr, _count_rows(filt, thr))
+    return _crossings_kernel(np.ascontiguousarray(filt, np.float32), np.ascontiguousarray(thr, np.float32))
 
 
 @numba.njit(cache=True, nogil=True)

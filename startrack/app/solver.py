@@ -242,13 +242,13 @@ class Solver:
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
-        return self.catalog.vectors_icrs[self.catalog.rows_of(hip)]
+        return self.catalog.vectors_of(hip)
 
     def identify_vectors(self, vectors_cam, method: str | None = None):
         """Identify unit vectors (N, 3) in the nominal camera frame, brightest first.
 
         The vector-level path (no extension, no audit): the chain of ``method``,
-        the σ ladder and the false-match test (:meth:`identify_centroids`).
+        the σ ladder, the final fit and the false-match test (:meth:`identify_centroids`).
         Returns an :class:`~startrack.identify.result.Identification`.
         """
         v = np.asarray(vectors_cam, float)

@@ -356,18 +356,24 @@ def packaged_scenes() -> list[str]:
 def load_scene(path_or_name="demo") -> Scene:
     """Load a scene file, or a packaged scene by name (``"demo"``, ``"paper/test7"``).
 
-    Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for an invalid one.
+    Precedence: an existing *file* at ``path_or_name`` wins; a packaged scene of that name is used
+    only when no such file exists (a folder of that name, e.g. ``./demo/``, does not hide the
+    packaged ``demo``). The returned scene's ``source`` says which was used: the file's path, or
+    ``startrack.scenes:NAME.toml``.
+
+    Raises ``FileNotFoundError`` for a missing file (or a folder that is no packaged name),
+    ``ValueError`` for an invalid one.
     """
     p = Path(path_or_name)
     if p.is_file():
         return parse_scene(p.read_text(encoding="utf-8"), str(p))
-    if p.is_dir():
-        raise FileNotFoundError(f"scene {p} is a folder, expected a .toml file")
     if not p.is_absolute():
         name = str(path_or_name).replace("\\", "/").removesuffix(".toml").removeprefix("scenes/")
         res = resources.files("startrack.scenes").joinpath(*(name + ".toml").split("/"))
         if res.is_file():
             return parse_scene(res.read_text(encoding="utf-8"), f"startrack.scenes:{name}.toml")
+    if p.is_dir():
+        raise FileNotFoundError(f"scene {p} is a folder, expected a .toml file")
     raise FileNotFoundError(f"scene file not found: {p} (packaged scenes: {', '.join(packaged_scenes())})")
 
 

@@ -76,13 +76,66 @@ def test_same_seed_same_bytes_and_other_seed_differs(tmp_path):
     assert t["scene"] == "paper-test7"
 
 
-def test_fewer_frames_remove_stale_ones_and_keep_earlier_frames_identical(tmp_path):
+def test_fewer_frames_are_refused_then_overwrite_removes_stale_ones(tmp_path, capsys):
     out = tmp_path / "o"
     assert run(["paper/test1", "-o", str(out), "--frames", "3"]) == 0
-    first = (out / "frame_0001.png").read_bytes()
-    assert run(["paper/test1", "-o", str(out), "--frames", "2"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert run(["paper/test1", "-o", str(out), "--frames", "2"]) == 2  # other frames: refused, nothing touched
+    assert "--overwrite" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert run(["paper/test1", "-o", str(out), "--frames", "2", "--overwrite"]) == 0
     assert not (out / "frame_0002.png").exists() and not (out / "frame_0002.json").exists()
-    assert (out / "frame_0001.png").read_bytes() == first  # frame i does not depend on the frame count
+    assert (out / "frame_0001.png").read_bytes() == before["frame_0001.png"]  # frame i does not depend on the count
+    assert not (out / ".startrack.lock").exists()
+
+
+def test_same_scene_again_is_allowed_and_another_scene_is_refused(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert run(["paper/test1", "-o", str(out), "--frames", "2"]) == 0
+    first = (out / "frame_0000.png").read_bytes()
+    assert run(["scenes/paper/test1.toml", "-o", str(out), "--frames", "2"]) == 0  # same scene, same frames
+    assert (out / "frame_0000.png").read_bytes() == first
+    assert run(["paper/test2", "-o", str(out), "--frames", "1"]) == 2
+    assert "another scene" in capsys.readouterr().err
+    assert read_truth(out / "frame_0001.json")["scene"] == "paper-test1"  # no mix of two scenes
+    assert run(["paper/test2", "-o", str(out), "--frames", "1", "--overwrite"]) == 0
+    assert sorted(p.name for p in out.glob("frame_*")) == ["frame_0000.json", "frame_0000.png"]
+    assert read_truth(out / "frame_0000.json")["scene"] == "paper-test2"
+
+
+def test_unrelated_folder_is_refused(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert run(["paper/test1", "-o", str(tmp_path), "--frames", "1"]) == 2
+    assert "not a startrack frame folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_lock_file_refuses_a_concurrent_run_and_names_the_file(tmp_path, capsys):
+    import os
+    out = tmp_path / "o"
+    out.mkdir()
+    lock = out / ".startrack.lock"
+    lock.write_text(f"{os.getpid()} startrack simulate\n")  # a live process holds it
+    assert run(["paper/test1", "-o", str(out), "--frames", "1"]) == 1
+    err = capsys.readouterr().err
+    assert str(lock) in err and "another startrack run" in err
+    assert not list(out.glob("frame_*"))
+    lock.write_text("999999999 startrack simulate\n")  # no such process: a stale lock
+    assert run(["paper/test1", "-o", str(out), "--frames", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "stale lock file" in err and str(lock) in err
+    lock.unlink()
+    assert run(["paper/test1", "-o", str(out), "--frames", "1"]) == 0
+    assert not lock.exists() and (out / "frame_0000.png").is_file()
+
+
+def test_folder_named_like_a_packaged_scene_does_not_hide_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").mkdir()
+    assert main(["simulate", "demo", "-o", str(tmp_path / "o"), "--frames", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "startrack.scenes:demo.toml" in cap.out
+    assert "demo is a folder" in cap.err
 
 
 def test_bad_scene_and_bad_options_fail_with_a_message(tmp_path, capsys):

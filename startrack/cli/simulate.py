@@ -3,7 +3,14 @@
 Writes ``frame_NNNN.png`` + ``frame_NNNN.json`` per frame, ``nominal.cameramodel``,
 ``actual.cameramodel`` and ``scene.toml`` (see startrack.frames). Frame ``i``
 draws everything from ``numpy.random.default_rng([seed, i])``: the same seed
-gives the same bytes, and ``--frames`` only adds or drops frames at the end.
+gives the same bytes.
+
+Data safety: a non-empty output folder is written into only when it holds the
+same scene with the same frames (a re-run rewrites the same bytes); any other
+content (another scene, another frame count or seed, unrelated files) is refused
+unless ``--overwrite``, which first removes the old ``frame_NNNN.png/json``. While
+it writes, the folder holds ``.startrack.lock`` (created exclusively) so that two
+runs into one folder cannot interleave.
 """
 from __future__ import annotations
 
@@ -11,67 +18,117 @@ import sys
 import time
 from pathlib import Path
 
-from startrack.cli import add_viz_options, viz_from_args
+from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, epilog, exit_status
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate", help="render a scene into a folder of frames",
         description="Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
-                    "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene.")
+                    "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene. "
+                    "A folder that holds anything else than this scene's frames is refused unless --overwrite.",
+        epilog=epilog("when it wrote the frames"))
     p.add_argument("scene", nargs="?", default="demo",
-                   help="scene file, or a packaged scene name (demo, paper/test1 ... paper/test8); default demo")
+                   help="scene file, or a packaged scene name (demo, paper/test1 ... paper/test8); default demo. "
+                        "An existing file of that name wins over the packaged scene")
     p.add_argument("-o", "--output", default="out/simulate", metavar="OUT/",
                    help="output folder (default out/simulate)")
     p.add_argument("--frames", type=int, metavar="N", help="number of frames (default: the scene's [frames] count)")
     p.add_argument("--seed", type=int, metavar="S", help="random seed (default: the scene's [frames] seed)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a folder that holds another scene or other frames (its old frame files are "
+                        "removed first)")
+    add_quiet_option(p, "no progress bar or summary")
     add_viz_options(p)
     p.set_defaults(func=run)
 
 
+def check_output_folder(out: Path, scene_toml: str, overwrite: bool) -> str | None:
+    """Refuse (``CliError``) a non-empty ``out`` that is not this scene's earlier output, unless ``overwrite``.
+
+    Returns None when ``out`` is new, empty or holds the very same scene (same ``scene.toml``: the
+    same frames and seed), else a description of what ``--overwrite`` replaces.
+    """
+    from startrack.frames import SCENE_COPY
+    if out.exists() and not out.is_dir():
+        raise CliError(f"output {out} exists and is not a folder")
+    if not out.is_dir():
+        return None
+    entries = [p for p in out.iterdir() if p.name != LOCK_NAME]
+    if not entries:
+        return None
+    copy = out / SCENE_COPY
+    old = copy.read_text(encoding="utf-8", errors="replace") if copy.is_file() else None
+    if old is not None and _settings(old) == _settings(scene_toml):
+        return None
+    what = ("another scene, or other frames or seed, than this run (its scene.toml differs)" if old is not None
+            else f"{len(entries)} files that are not a startrack frame folder")
+    if not overwrite:
+        raise CliError(f"output folder {out} holds {what}: give --overwrite to replace its frames, or write elsewhere")
+    return what
+
+
+def _settings(toml_text: str) -> list[str]:
+    """The lines of a scene copy without its comments (which name the file it came from)."""
+    return [ln.strip() for ln in toml_text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+@exit_status("simulate")
 def run(args) -> int:
+    from startrack.scene import load_scene
+    scene = load_scene(args.scene).with_frames(count=args.frames, seed=args.seed)
+    if Path(args.scene).is_dir() and not args.quiet:
+        print(f"startrack simulate: {args.scene} is a folder, not a scene file: using the packaged scene "
+              f"({scene.source})", file=sys.stderr)
+    out = Path(args.output)
+    replaced = check_output_folder(out, scene.to_toml(), getattr(args, "overwrite", False))
+    v = viz_from_args(args, f"startrack simulate {scene.name}")
+    try:
+        with FolderLock(out, "startrack simulate"):
+            summary = _render(scene, out, v, args.quiet, replaced is not None)
+    finally:
+        v.close()
+    if not args.quiet:
+        _print_summary(scene, out, v, summary, replaced)
+    return 0
+
+
+def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
+    """Render every frame of ``scene`` into ``out`` (old frames removed first when ``remove_old``)."""
     from tqdm import tqdm
 
     from startrack.app import viz
     from startrack.frames import remove_stale_frames, write_folder_header, write_frame
     from startrack.render import Renderer
-    from startrack.scene import load_scene
-
-    scene = load_scene(args.scene).with_frames(count=args.frames, seed=args.seed)
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output {out} exists and is not a folder")
     t0 = time.perf_counter()
     renderer = Renderer(scene)
-    write_folder_header(out, scene, renderer.nominal, renderer.actual)
     n = scene.frames.count
-    stale = remove_stale_frames(out, keep=n)
-    v = viz_from_args(args, f"startrack simulate {scene.name}")
+    removed = remove_stale_frames(out, keep=0 if remove_old else n) if out.is_dir() else 0
+    write_folder_header(out, scene, renderer.nominal, renderer.actual)
     n_stars, n_spikes = [], []
-    try:
-        bar = tqdm(range(n), desc=f"simulate {scene.name}", unit="frame", disable=args.quiet or n < 2,
-                   file=sys.stderr)
-        for i in bar:
-            fr = renderer.render_index(i)
-            write_frame(out, i, fr.image, fr.truth)
-            viz.log_frame(v, i, fr.image, fr.truth)
-            n_stars.append(len(fr.truth["stars"]))
-            n_spikes.append(len(fr.truth["spikes"]))
-    finally:
-        v.close()
-    dt = time.perf_counter() - t0
-    if not args.quiet:
-        nom, act = renderer.nominal, renderer.actual
-        dx, dy = scene.delta_xy_px
-        print(f"scene      {scene.name} ({scene.source})")
-        print(f"camera     {nom.width_px}x{nom.height_px} px, nominal f {nom.focal_length_px:.2f} px, "
-              f"actual f {act.focal_length_px:.2f} px (δf {scene.delta_f_px:+.2f} px), "
-              f"OA offset ({dx:+.2f}, {dy:+.2f}) px, FOV {nom.fov_deg()['horizontal']:.2f} deg")
-        print(f"catalogue  {len(renderer.catalog)} stars with Hp <= {scene.render_mag_limit:g} rendered")
-        print(f"frames     {n} (seed {scene.frames.seed}), stars per frame {min(n_stars)}..{max(n_stars)} "
-              f"(mean {sum(n_stars) / n:.1f}), spikes {sum(n_spikes)} in total")
-        if stale:
-            print(f"removed    {stale} stale frame files of an earlier run")
-        print(f"wrote      {out}/ in {dt:.1f} s" + (f"; recording {v.rrd_path}" if v.rrd_path else ""))
-    return 0
+    bar = tqdm(range(n), desc=f"simulate {scene.name}", unit="frame", disable=quiet or n < 2, file=sys.stderr)
+    for i in bar:
+        fr = renderer.render_index(i)
+        write_frame(out, i, fr.image, fr.truth)
+        viz.log_frame(v, i, fr.image, fr.truth)
+        n_stars.append(len(fr.truth["stars"]))
+        n_spikes.append(len(fr.truth["spikes"]))
+    return {"renderer": renderer, "n_stars": n_stars, "n_spikes": n_spikes, "removed": removed,
+            "seconds": time.perf_counter() - t0}
+
+
+def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
+    nom, act = s["renderer"].nominal, s["renderer"].actual
+    n_stars, n = s["n_stars"], scene.frames.count
+    dx, dy = scene.delta_xy_px
+    print(f"scene      {scene.name} ({scene.source})")
+    print(f"camera     {nom.width_px}x{nom.height_px} px, nominal f {nom.focal_length_px:.2f} px, "
+          f"actual f {act.focal_length_px:.2f} px (δf {scene.delta_f_px:+.2f} px), "
+          f"OA offset ({dx:+.2f}, {dy:+.2f}) px, FOV {nom.fov_deg()['horizontal']:.2f} deg")
+    print(f"catalogue  {len(s['renderer'].catalog)} stars with Hp <= {scene.render_mag_limit:g} rendered")
+    print(f"frames     {n} (seed {scene.frames.seed}), stars per frame {min(n_stars)}..{max(n_stars)} "
+          f"(mean {sum(n_stars) / n:.1f}), spikes {sum(s['n_spikes'])} in total")
+    if replaced:
+        print(f"replaced   {s['removed']} frame files of {replaced} (--overwrite)")
+    print(f"wrote      {out}/ in {s['seconds']:.1f} s" + (f"; recording {v.rrd_path}" if v.rrd_path else ""))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
+from startrack.attitude import solve_wahba_svd
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
 from startrack.geometry import ARCSEC_PER_RAD
@@ -26,6 +26,8 @@ MIN_MATCHES = 3
 #: the tight window: this many RMS residuals, at least TIGHT_FLOOR_PX
 TIGHT_N_SIGMA = 3.0
 TIGHT_FLOOR_PX = 1.0
+#: reweighting iterations of the refit after the wide pass
+ROBUST_ITERATIONS = 4
 
 
 def _nearest2(tree: cKDTree, points: np.ndarray, n_tree: int):
@@ -94,12 +96,47 @@ def _match_pass(q, v_obs, catalog: Catalog, R, camera: Camera, window_px: float)
     return hip, int(rows.size)
 
 
-def _refit(v_obs, hip, catalog: Catalog, px_per_arcsec: float):
-    """Attitude refitted to the matches; the residuals, px (in the order of ``hip >= 0``)."""
+def _residuals_px(R, b, r, px_per_arcsec: float) -> np.ndarray:
+    """Angles between ``b`` and ``R r``, px (from the chord: exact to rounding at these small angles)."""
+    chord = np.linalg.norm(b - r @ R.T, axis=1)
+    return 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0)) * ARCSEC_PER_RAD * px_per_arcsec
+
+
+def _refit(v_obs, hip, catalog: Catalog, px_per_arcsec: float, robust_iterations: int = 0):
+    """Attitude refitted to the matches; the residuals, px (in the order of ``hip >= 0``).
+
+    ``robust_iterations`` > 0: when a residual exceeds ``TIGHT_FLOOR_PX``, the fit is iteratively
+    reweighted with Cauchy weights ``1 / (1 + (r / c)²)``, ``c`` the robust RMS residual (at least
+    ``TIGHT_FLOOR_PX``), so that a false match of the wide window does not pull the attitude (with
+    a few stars, one such match moves every residual).
+    """
     sel = np.flatnonzero(hip >= 0)
-    r = catalog.vectors_of(hip[sel])
-    R = solve_wahba_svd(v_obs[sel], r)
-    return R, angular_residuals_arcsec(R, v_obs[sel], r) * px_per_arcsec
+    b, r = v_obs[sel], catalog.vectors_of(hip[sel])
+    R = solve_wahba_svd(b, r)
+    res_px = _residuals_px(R, b, r, px_per_arcsec)
+    if np.max(res_px) <= TIGHT_FLOOR_PX:
+        return R, res_px
+    for _ in range(robust_iterations):
+        c = max(TIGHT_FLOOR_PX, _robust_rms_px(res_px))
+        R = solve_wahba_svd(b, r, 1.0 / (1.0 + (res_px / c) ** 2))
+        res_px = _residuals_px(R, b, r, px_per_arcsec)
+    return R, res_px
+
+
+def _sky_cone(catalog: Catalog, R, camera: Camera, window_px: float) -> Catalog:
+    """The stars of ``catalog`` that can fall on the imager (or within ``2 window_px`` of it) near ``R``."""
+    half_diag_px = np.hypot(camera.width_px, camera.height_px) / 2 + abs(camera.cx_px - camera.center_px[0]) \
+        + abs(camera.cy_px - camera.center_px[1]) + 2.0 * window_px
+    cos_lim = np.cos(min(np.arctan(half_diag_px / camera.focal_length_px) + np.radians(0.5), np.pi / 2 - 1e-6))
+    return catalog.subset(np.flatnonzero(catalog.vectors_icrs @ np.asarray(R, float)[2] > cos_lim))
+
+
+def _robust_rms_px(res_px: np.ndarray) -> float:
+    """RMS of 2-D pixel residuals, robust to a few false matches: 1.2 × their median.
+
+    For a circular Gaussian of σ per axis the median distance is σ √(2 ln 2) and the RMS σ √2.
+    """
+    return float(np.sqrt(2.0) / np.sqrt(2.0 * np.log(2.0)) * np.median(res_px)) if res_px.size else 0.0
 
 
 def _check_inputs(x_px, y_px, R_pred, window_px):
@@ -110,7 +147,7 @@ def _check_inputs(x_px, y_px, R_pred, window_px):
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise ValueError("centroid coordinates must be finite")
     R = np.asarray(R_pred, float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.max(np.abs(R @ R.T - np.eye(3))) < 1e-6:
         raise ValueError(f"R_pred must be a 3x3 rotation matrix, got {R.tolist() if R.size <= 9 else R.shape}")
     if not (np.isfinite(window_px) and window_px > 0):
         raise ValueError(f"window_px must be a finite number > 0, got {window_px}")
@@ -126,10 +163,13 @@ def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window
     the imager included) and matched to the centroids by :func:`match_nearest`
     within ``window_px``. The attitude is refitted to the matches
     (:func:`startrack.attitude.solve_wahba_svd` on ``camera.unproject`` of the
-    centroids against ``catalog.vectors_of``), and the matching is repeated
+    centroids against ``catalog.vectors_of``; reweighted, robust to a false match
+    the wide window let in), and the matching is repeated
     once with the refitted attitude and a tight window: ``3 ×`` the RMS pixel
-    residual of the fit, at least 1 px and at most ``window_px``; the attitude
-    is refitted to that final set.
+    residual of the fit (robust: from the median, so that a false match in the
+    wide window does not widen it), at least 1 px and at most ``window_px``. The
+    attitude is refitted to that set, matches left beyond the tight window are
+    dropped and it is refitted again.
 
     Parameters
     ----------
@@ -164,6 +204,7 @@ def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window
         return Identification.failed(METHOD, q.shape[0], f"{q.shape[0]} centroids, tracking needs {MIN_MATCHES}",
                                      info=info)
     v_obs = camera.unproject(q)
+    catalog = _sky_cone(catalog, R, camera, window_px)  # every pass projects these stars only
     px_per_arcsec = camera.focal_length_px / ARCSEC_PER_RAD
     hip, info["n_predicted"] = _match_pass(q, v_obs, catalog, R, camera, window_px)
     info["matched_first_pass"] = int(np.count_nonzero(hip >= 0))
@@ -171,15 +212,23 @@ def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window
         return Identification.failed(METHOD, q.shape[0], f"{info['matched_first_pass']} of {info['n_predicted']} "
                                      f"predicted stars matched within {window_px:.2f} px (need {MIN_MATCHES})",
                                      info=info)
-    R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec)
-    tight = float(min(window_px, max(TIGHT_FLOOR_PX, TIGHT_N_SIGMA * np.sqrt(np.mean(res_px ** 2)))))
+    R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec, robust_iterations=ROBUST_ITERATIONS)
+    tight = float(min(window_px, max(TIGHT_FLOOR_PX, TIGHT_N_SIGMA * _robust_rms_px(res_px))))
     info["tight_window_px"] = tight
     hip, info["n_predicted"] = _match_pass(q, v_obs, catalog, R, camera, tight)
-    n = int(np.count_nonzero(hip >= 0))
-    if n < MIN_MATCHES:
-        return Identification.failed(METHOD, q.shape[0], f"{n} stars matched within the tight window "
-                                     f"{tight:.2f} px (need {MIN_MATCHES})", info=info)
-    R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec)
+    for _ in range(2):  # refit; matches the refit leaves beyond the tight window are dropped
+        n = int(np.count_nonzero(hip >= 0))
+        if n < MIN_MATCHES:
+            return Identification.failed(METHOD, q.shape[0], f"{n} stars matched within the tight window "
+                                         f"{tight:.2f} px (need {MIN_MATCHES})", info=info)
+        R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec)
+        beyond = res_px > tight
+        if not np.any(beyond):
+            break
+        hip[np.flatnonzero(hip >= 0)[beyond]] = -1
+    else:
+        return Identification.failed(METHOD, q.shape[0], f"the matches do not settle within the tight window "
+                                     f"{tight:.2f} px", info=info)
     res_arcsec = res_px / px_per_arcsec
     # per-axis σ of a direction: two components per star, three rotation parameters fitted
     sigma = float(np.sqrt(np.sum(res_arcsec ** 2) / max(2 * n - 3, 1)))

@@ -280,15 +280,19 @@ class Tracker:
             raise ValueError(f"time_s must be finite seconds (or None), got {time_s}")
         x, y, f = _check_centroids(x_px, y_px, flux)
         index = self._index
+        t0 = time.perf_counter()
         pred = self._prediction(index, time_s)
+        t_predict_ms = (time.perf_counter() - t0) * 1e3
         if x.size < 3:
             res = self._no_stars(x, y, f, name, centroids)
         elif pred is None:
             res = self.solver.identify_centroids(x, y, f if flux is not None else None, name=name,
                                                  centroids=centroids)
             res = TrackResult(**{fl.name: getattr(res, fl.name) for fl in fields(FrameResult)}, mode=LOST_IN_SPACE)
-        else:
+        else:  # "identify" covers the prediction too, as the solver's covers everything after centroiding
             res = self._track(x, y, f, name, centroids, *pred)
+            res.timings_ms["identify"] += t_predict_ms
+            res.timings_ms["identify.predict"] = t_predict_ms
         res.index, res.time_s = index, (None if time_s is None else float(time_s))
         self._index += 1
         self._locked = res.ok

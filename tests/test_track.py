@@ -32,13 +32,14 @@ def solver(paper_camera):
     return Solver(paper_camera, SolverConfig(mag_limit=5.1, sigma_arcsec=10.0))
 
 
-def simulate(catalog, camera, n, seed, *, ra_deg=80.0, dec_deg=20.0, n_false=3, keep_brightest=None):
-    """Frames (x, y, flux, true hip per centroid (-1 false), R_true); ``keep_brightest[k]``: stars kept in frame k."""
+def simulate(catalog, camera, n, seed, *, ra_deg=80.0, dec_deg=20.0, n_false=3, keep_brightest=None, times_s=None):
+    """Frames (x, y, flux, true hip per centroid (-1 false), R_true); ``keep_brightest[k]``: stars kept in frame k;
+    ``times_s``: frame times (default k · DT_S)."""
     rng = np.random.default_rng(seed)
     R0 = R_from_radec_roll(ra_deg, dec_deg, 30.0)
     frames = []
     for k in range(n):
-        R = rotation_exp(-OMEGA_RAD_S * DT_S * k) @ R0
+        R = rotation_exp(-OMEGA_RAD_S * (DT_S * k if times_s is None else times_s[k])) @ R0
         rows, _, px = stars_in_view(catalog, R, camera)
         order = np.argsort(catalog.mag[rows], kind="stable")
         rows, px = rows[order], px[order]
@@ -108,6 +109,22 @@ def test_match_predicted_recovers_ids_and_attitude_from_a_perturbed_prior(paper_
     np.testing.assert_allclose(ident.attitude_covariance_arcsec2, wahba_covariance_arcsec2(b, s), rtol=1e-6)
 
 
+def test_a_false_star_near_an_unseen_faint_star_is_not_matched(paper_camera, catalog):
+    """Few stars and a wide window: the false star must not pull the refit and widen the tight window."""
+    x, y, flux, hip, R = simulate(catalog, paper_camera, 1, seed=5, n_false=0, keep_brightest={0: 5})[0]
+    rows, _, px = stars_in_view(catalog, R, paper_camera, margin_px=20.0)
+    d = np.linalg.norm(px[:, None] - px[None], axis=2) + np.eye(len(px)) * 1e9
+    lonely = np.flatnonzero(~np.isin(catalog.hip[rows], hip) & (d.min(axis=1) > 20.0))
+    fake = px[lonely[-1]] + [2.0, 1.5]  # 2.5 px from an isolated star in view that is not among the centroids
+    x, y = np.append(x, fake[0]), np.append(y, fake[1])
+    R_pred = rotation_exp(np.radians([7e-3, -7e-3, 0.0])) @ R  # a 0.5-px prediction error
+    _, _, pred = stars_in_view(catalog, R_pred, paper_camera, margin_px=-4.0)
+    assert match_nearest(np.column_stack([x, y]), pred, 4.0)[-1] >= 0  # the wide window takes the false star
+    ident = match_predicted(x, y, catalog, R_pred, paper_camera, window_px=4.0, sigma_arcsec=10.0)
+    assert ident.ok and ident.hip[-1] == -1 and np.array_equal(ident.hip[:-1], hip)
+    assert ident.info["tight_window_px"] == pytest.approx(1.0)
+
+
 def test_match_predicted_fails_far_from_the_prior_and_on_bad_input(paper_camera, catalog):
     x, y, _, _, R = simulate(catalog, paper_camera, 1, seed=3)[0]
     far = rotation_exp(np.radians([0.0, 0.0, 3.0])) @ R  # 3 deg roll: stars move by up to ~40 px
@@ -153,6 +170,22 @@ def test_tracked_sequence_ids_correct_and_rate_within_3_sigma(paper_camera, cata
         assert r.predicted_from == r.index - 1 and r.identification.method == "track"
         assert r.identification.acceptance.accepted and r.identification.acceptance.n_trials == 1
         assert r.window_px < 10.0
+
+
+def test_irregular_frame_times_give_the_rate_and_a_json_record(paper_camera, catalog, solver):
+    from startrack.app.output import frame_result_to_dict
+    times = np.cumsum(np.random.default_rng(2).uniform(0.05, 0.3, 8))
+    frames = simulate(catalog, paper_camera, 8, seed=12, times_s=times)
+    tracker = Tracker(solver)  # no dt_s: the frames' own times
+    results = [tracker.feed(x, y, f, time_s=t) for (x, y, f, _, _), t in zip(frames, times)]
+    for r, (_, _, f, hip, _) in zip(results[2:], frames[2:]):
+        assert r.ok and r.mode == "track" and score(r, f, hip)[1] == 0
+        assert np.all(np.abs(r.rate_deg_s - np.degrees(OMEGA_RAD_S)) <= 3 * r.rate_sigma_deg_s)
+    d = frame_result_to_dict(results[-1])  # the identify JSON writer takes a TrackResult as it is
+    assert d["method"] == "track" and d["status"] == "identified" and d["n_identified"] >= 20
+    assert d["acceptance"]["n_trials"] == 1 and d["attitude"]["sigma_roll_arcsec"] > 0
+    with pytest.raises(ValueError, match="not after"):
+        tracker.feed(frames[0][0], frames[0][1], frames[0][2], time_s=times[-1])
 
 
 def test_tracked_frames_are_faster_than_lost_in_space(paper_camera, catalog, solver):

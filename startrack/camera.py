@@ -23,6 +23,9 @@ from startrack.io_util import atomic_path
 
 _OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8",
                     12: "LENSMODEL_OPENCV12"}
+SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE",) + tuple(_OPENCV_BY_NDIST.values())
+"""Lens models a camera file may have (:meth:`Camera.read` refuses others: the identification's
+plate-scale, FOV and in-frame fits assume a pinhole with OPENCV distortion)."""
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,8 @@ class Camera:
 
     @classmethod
     def read(cls, path) -> Camera:
-        """Read an mrcal ``.cameramodel`` file."""
+        """Read an mrcal ``.cameramodel`` file; ``ValueError`` for a lens model not in :data:`SUPPORTED_LENSMODELS`
+        (LATLON, STEREOGRAPHIC, splined ...)."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"camera model file not found: {path}")
@@ -103,6 +107,9 @@ class Camera:
         except Exception as exc:
             raise ValueError(f"{path}: not a readable mrcal .cameramodel file ({exc})") from exc
         lensmodel, intr = m.intrinsics()
+        if lensmodel not in SUPPORTED_LENSMODELS:
+            raise ValueError(f"{path}: lens model {lensmodel} is not supported (startrack reads "
+                             f"{', '.join(SUPPORTED_LENSMODELS)}); fit a pinhole or OPENCV model of the camera")
         w, h = m.imagersize()
         return cls(lensmodel, intr, int(w), int(h))
 

@@ -15,9 +15,24 @@ import numpy as np
 
 
 def cache_dir() -> Path:
-    """The on-disk cache folder: ``$STARTRACK_CACHE_DIR`` or ``~/.cache/startrack`` (created)."""
-    d = Path(os.environ.get("STARTRACK_CACHE_DIR") or Path.home() / ".cache" / "startrack")
-    d.mkdir(parents=True, exist_ok=True)
+    """The on-disk cache folder: ``$STARTRACK_CACHE_DIR`` or ``~/.cache/startrack`` (created).
+
+    Raises ``NotADirectoryError`` naming the path (and the variable) when it, or a parent, is a file,
+    and ``PermissionError`` likewise when it cannot be created.
+    """
+    env = os.environ.get("STARTRACK_CACHE_DIR")
+    d = Path(env).expanduser() if env else Path.home() / ".cache" / "startrack"
+    where = f"STARTRACK_CACHE_DIR={env}" if env else f"the cache folder {d}"
+    if d.exists() and not d.is_dir():
+        raise NotADirectoryError(f"{where} is a file, not a folder: point STARTRACK_CACHE_DIR at a folder")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        raise NotADirectoryError(f"{where} cannot be created: a part of the path is a file ({exc.strerror}); "
+                                 "point STARTRACK_CACHE_DIR at a folder") from None
+    except PermissionError as exc:
+        raise PermissionError(f"{where} cannot be created ({exc.strerror}): point STARTRACK_CACHE_DIR at a "
+                              "writable folder") from None
     return d
 
 
@@ -74,5 +89,9 @@ def _json_default(o):
 
 
 def to_jsonable(obj):
-    """Convert numpy scalars/arrays inside ``obj`` to plain Python for ``json``."""
-    return json.loads(json.dumps(obj, default=_json_default))
+    """Convert numpy scalars/arrays inside ``obj`` to plain Python for ``json``; NaN and ±inf become ``None``.
+
+    JSON has no NaN (``json.dumps`` would write the non-standard ``NaN`` that strict readers refuse), so a
+    value that is not a finite number is written ``null``: the result passes ``json.dumps(..., allow_nan=False)``.
+    """
+    return json.loads(json.dumps(obj, default=_json_default), parse_constant=lambda _name: None)

@@ -78,7 +78,8 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
     report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, config or SolverConfig())
     results, errors, matches = _identify_all(solver, images, v, progress)
-    report = {"folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
+    report = {"format": "startrack.calibrate/1",
+              "folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
               "unreadable": errors, "identified_before": _method_counts(results), "written": False,
               "not_written": [], "output": str(output), "report_path": str(report_path)}
     n_pyr_before = report["identified_before"]["pyramid"]

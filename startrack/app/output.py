@@ -1,60 +1,113 @@
-"""The identify JSON object of one frame (see the README, "Output formats")."""
+"""The identify JSON object of one frame, format ``startrack.identify/1`` (schema: docs/schema/identify-1.json).
+
+Format 1 keeps the keys scripts read (``image``, ``status``, ``stars[].x/y/flux/hip``, ``attitude.*``,
+``timings_ms.*``); every object also names its ``format``, the ``startrack_version`` and the ``config``
+that produced it, and the ``camera`` with its lens model and distortion. Values that are not known are
+``null`` rather than missing, and no value is NaN (:func:`startrack.io_util.to_jsonable`).
+"""
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from startrack.app.solver import FrameResult
 from startrack.attitude import quaternion_from_matrix, radec_roll_from_R
 from startrack.catalog import vectors_to_radec
+from startrack.io_util import to_jsonable
+
+IDENTIFY_FORMAT = "startrack.identify/1"
+"""The ``format`` of every identify per-frame object."""
 
 
-def frame_result_to_dict(res: FrameResult) -> dict:
-    """The JSON object of one identified frame (see README, "Output formats")."""
+def camera_to_dict(cam) -> dict:
+    """The ``camera`` block: pinhole terms (px), field of view (deg), mrcal lens model and its distortion terms."""
+    return {"focal_length_px": cam.focal_length_px, "cx_px": cam.cx_px, "cy_px": cam.cy_px,
+            "fov_deg": cam.fov_deg(), "lensmodel": cam.lensmodel, "fx_px": cam.fx_px, "fy_px": cam.fy_px,
+            "distortion": [float(v) for v in cam.distortion], "width_px": cam.width_px, "height_px": cam.height_px}
+
+
+def config_to_dict(config) -> dict | None:
+    """A :class:`~startrack.app.solver.SolverConfig` (or any dataclass) as a plain dict; ``None`` stays ``None``."""
+    if config is None:
+        return None
+    if dataclasses.is_dataclass(config):
+        config = dataclasses.asdict(config)
+    return to_jsonable(dict(config))
+
+
+def frame_result_to_dict(res: FrameResult, config=None) -> dict:
+    """The JSON object of one identified (or failed) frame, format :data:`IDENTIFY_FORMAT`.
+
+    Parameters
+    ----------
+    res : FrameResult
+    config : SolverConfig or dict, optional
+        The configuration that produced ``res`` (written as ``config``; ``null`` when not given).
+
+    Returns
+    -------
+    dict
+        Plain JSON values (no numpy, no NaN).
+    """
+    from startrack import __version__
     ident = res.identification
+    ok = ident is not None and ident.ok
     hips = ident.hip if ident is not None else np.full(res.x_px.size, -1)
-    mags = {}
-    if ident is not None and ident.ok:
-        ids = hips[hips >= 0]
-        mags = dict(zip(ids.tolist(), res.catalog.mag[res.catalog.rows_of(ids)].tolist()))
-    stars = [{"x": float(x), "y": float(y), "flux": float(f), "hip": (int(h) if h >= 0 else None),
-              **({"mag": mags[int(h)]} if h >= 0 and int(h) in mags else {})}
-             for x, y, f, h in zip(res.x_px, res.y_px, res.flux, hips)]
-    d = {"image": res.name, "status": ident.status if ident is not None else "failed",
+    d = {"format": IDENTIFY_FORMAT, "startrack_version": __version__, "config": config_to_dict(config),
+         "image": res.name, "status": ident.status if ident is not None else "failed",
          "reason": (ident.reason if ident is not None else res.error), "method": ident.method if ident else None,
-         "n_identified": int(np.count_nonzero(hips >= 0)) if ident is not None and ident.ok else 0,
-         "stars": stars, "attitude": None, "residual_rms_arcsec": None,
-         "camera": {"focal_length_px": res.camera.focal_length_px, "cx_px": res.camera.cx_px,
-                    "cy_px": res.camera.cy_px, "fov_deg": res.camera.fov_deg()}}
+         "n_identified": int(np.count_nonzero(hips >= 0)) if ok else 0,
+         "stars": _stars(res, hips, ok), "attitude": None, "residual_rms_arcsec": None,
+         "camera": camera_to_dict(res.camera), "camera_fit": None}
     d["obstime_utc"] = res.obstime_utc
     d["observer_velocity_kms"] = None if res.velocity_kms is None else [float(v) for v in res.velocity_kms]
     acc = getattr(ident, "acceptance", None) if ident is not None else None
     d["false_match_probability"] = None if acc is None else float(acc.false_match_probability)
     d["acceptance"] = None if acc is None else acc.to_dict()
-    if ident is not None and ident.ok:
-        R = ident.R_cam_icrs
-        ra, dec, roll = radec_roll_from_R(R)
-        cam = res.solved_camera
-        centre = np.asarray(R).T @ cam.unproject(np.array(cam.center_px))
-        cra, cdec = vectors_to_radec(centre)
-        d["attitude"] = {"R_cam_icrs": np.asarray(R).tolist(), "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
-                         "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
-                         "center_ra_deg": float(np.degrees(cra)), "center_dec_deg": float(np.degrees(cdec)),
-                         "fov_deg": cam.fov_deg()["horizontal"]}
-        cov = ident.attitude_covariance_arcsec2
-        if cov is not None:
-            c = np.asarray(cov, float)
-            d["attitude"]["covariance_arcsec2"] = c.tolist()
-            d["attitude"]["sigma_boresight_arcsec"] = float(np.sqrt(max(c[0, 0] + c[1, 1], 0.0)))
-            d["attitude"]["sigma_roll_arcsec"] = float(np.sqrt(max(c[2, 2], 0.0)))
-        else:
-            d["attitude"].update(covariance_arcsec2=None, sigma_boresight_arcsec=None, sigma_roll_arcsec=None)
+    if ok:
+        d["attitude"] = _attitude(res)
         d["residual_rms_arcsec"] = float(ident.residual_rms_arcsec)
         if ident.camera_fit is not None:
             d["camera_fit"] = ident.camera_fit.to_dict()
     t = dict(res.timings_ms)
     t["total"] = float(sum(v for k, v in t.items() if "." not in k))
     d["timings_ms"] = {k: round(float(v), 3) for k, v in t.items()}
-    return d
+    return to_jsonable(d)
 
 
-__all__ = ["frame_result_to_dict"]
+def _stars(res: FrameResult, hips: np.ndarray, ok: bool) -> list[dict]:
+    """Per-centroid objects: x, y (px), flux (ADU), hip (or null), mag (Hp of the identified star, or null)."""
+    mags = {}
+    if ok:
+        ids = hips[hips >= 0]
+        mags = dict(zip(ids.tolist(), res.catalog.mag[res.catalog.rows_of(ids)].tolist()))
+    return [{"x": float(x), "y": float(y), "flux": float(f), "hip": (int(h) if h >= 0 else None),
+             "mag": mags.get(int(h)) if h >= 0 else None}
+            for x, y, f, h in zip(res.x_px, res.y_px, res.flux, hips)]
+
+
+def _attitude(res: FrameResult) -> dict:
+    """The ``attitude`` block of an identified frame: optical axis RA/Dec/roll, image centre RA/Dec, covariance."""
+    ident = res.identification
+    R = np.asarray(ident.R_cam_icrs)
+    ra, dec, roll = radec_roll_from_R(R)
+    cam = res.solved_camera
+    centre = R.T @ cam.unproject(np.array(cam.center_px))
+    cra, cdec = vectors_to_radec(centre)
+    a = {"R_cam_icrs": R.tolist(), "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
+         "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
+         "center_ra_deg": float(np.degrees(cra)), "center_dec_deg": float(np.degrees(cdec)),
+         "fov_deg": cam.fov_deg()["horizontal"]}
+    cov = ident.attitude_covariance_arcsec2
+    if cov is not None:
+        c = np.asarray(cov, float)
+        a["covariance_arcsec2"] = c.tolist()
+        a["sigma_boresight_arcsec"] = float(np.sqrt(max(c[0, 0] + c[1, 1], 0.0)))
+        a["sigma_roll_arcsec"] = float(np.sqrt(max(c[2, 2], 0.0)))
+    else:
+        a.update(covariance_arcsec2=None, sigma_boresight_arcsec=None, sigma_roll_arcsec=None)
+    return a
+
+
+__all__ = ["frame_result_to_dict", "camera_to_dict", "config_to_dict", "IDENTIFY_FORMAT"]

@@ -3,7 +3,11 @@
 Each image is read as grey (8/16-bit PNG or TIFF, mono or RGB; FITS with
 astropy), its stars found by :func:`startrack.centroid.extract_centroids`,
 and listed brightest first. An unreadable image is reported on stderr by name
-and the others are still processed; the exit code is then 1.
+and the others are still processed. Inputs are files, folders (their images, sorted by name) and glob
+patterns alike. ``--json`` objects are of format ``startrack.centroid/1`` (docs/schema/centroid-1.json).
+
+Exit status: 0 when the output was written (every image processed), 1 when an image could not be read or
+an output could not be written, 2 for a usage error (a bad option, an output that names an input).
 """
 from __future__ import annotations
 
@@ -11,10 +15,15 @@ import json
 import sys
 from typing import TYPE_CHECKING
 
-from startrack.cli import add_viz_options, viz_from_args
+from startrack.cli import CliError, Progress, add_viz_options, check_outputs, expand_inputs, viz_from_args
 
 if TYPE_CHECKING:
     import numpy as np
+
+CENTROID_FORMAT = "startrack.centroid/1"
+"""The ``format`` of every centroid ``--json`` object."""
+EPILOG = ("exit status: 0 the output was written; 1 an image could not be read or an output written (the other "
+          "images are still processed); 2 usage error")
 
 REFINE_MODES = ("none", "gaussian")
 """The ``--refine`` choices: :data:`startrack.centroid.REFINE_MODES`, repeated so that ``--help`` needs no import
@@ -31,8 +40,9 @@ def add_parser(subparsers) -> None:
         "centroid", help="find stars and their sub-pixel centroids in images",
         description="Find the stars in each image and list them brightest first: x, y (px; (0, 0) is the "
                     "centre of the top-left pixel, x the column), flux (ADU), SNR and flags "
-                    "(1 saturated, 2 merged, 4 elongated, 8 edge, 16 Gaussian fit failed).")
-    p.add_argument("images", nargs="+", metavar="IMAGE", help="PNG/TIFF (8 or 16 bit, mono or RGB), FITS, .npy")
+                    "(1 saturated, 2 merged, 4 elongated, 8 edge, 16 Gaussian fit failed).", epilog=EPILOG)
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="PNG/TIFF (8 or 16 bit, mono or RGB), FITS, .npy; folders of images or glob patterns")
     p.add_argument("--json", action="store_true",
                    help="print a JSON list: per image {image, stars: [{x, y, flux, snr, flags}], background, "
                         "noise, psf_sigma_px}")
@@ -49,14 +59,40 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gain", type=float, default=None, metavar="E_PER_ADU",
                    help="electrons per ADU, adds shot noise to the SNR")
     p.add_argument("--limit", type=int, default=20, help="rows per image in the text listing (default 20)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no per-image messages on stderr")
     add_viz_options(p)
     p.set_defaults(func=run)
 
 
-def result_to_json(image_name: str, res) -> dict:
-    """The ``--json`` object of one image."""
-    return {"image": image_name, "stars": res.stars_as_dicts(), "background": float(res.background_adu),
-            "noise": float(res.noise_adu), "psf_sigma_px": float(res.psf_sigma_px)}
+def result_to_json(image_name: str, res, options: dict | None = None) -> dict:
+    """The ``--json`` object of one image (format :data:`CENTROID_FORMAT`; NaN written as null)."""
+    from startrack import __version__
+    from startrack.io_util import to_jsonable
+    return to_jsonable({"format": CENTROID_FORMAT, "startrack_version": __version__, "config": options,
+                        "image": str(image_name), "stars": res.stars_as_dicts(),
+                        "background": float(res.background_adu), "noise": float(res.noise_adu),
+                        "psf_sigma_px": float(res.psf_sigma_px)})
+
+
+def check_options(args) -> None:
+    """``CliError`` naming the option for a value out of range (checked before any image is read)."""
+    import math
+
+    def positive(name, value, allow_none=True):
+        if value is None and allow_none:
+            return
+        if not (math.isfinite(value) and value > 0):
+            raise CliError(f"{name} must be a finite number > 0, got {value}")
+    positive("--k-sigma", args.k_sigma, allow_none=False)
+    positive("--psf-sigma", args.psf_sigma)
+    positive("--saturation", args.saturation)
+    positive("--gain", args.gain)
+    if args.max_stars is not None and args.max_stars < 1:
+        raise CliError(f"--max-stars must be >= 1, got {args.max_stars}")
+    if args.min_area < 1:
+        raise CliError(f"--min-area must be >= 1 px, got {args.min_area}")
+    if args.max_area < args.min_area:
+        raise CliError(f"--max-area ({args.max_area} px) must be >= --min-area ({args.min_area} px)")
 
 
 def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
@@ -93,50 +129,59 @@ def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
     v.log_scalar(f"{prefix}/n_stars", len(res))
 
 
-def _print_table(name: str, res, limit: int) -> None:
-    print(f"{name}: {len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
-          f"PSF sigma {res.psf_sigma_px:.2f} px ({res.timings_ms.get('total', float('nan')):.1f} ms)")
+def _print_table(name: str, res, limit: int, emit=print) -> None:
+    emit(f"{name}: {len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
+         f"PSF sigma {res.psf_sigma_px:.2f} px ({res.timings_ms.get('total', float('nan')):.1f} ms)")
     if len(res):
-        print(f"  {'#':>4} {'x_px':>9} {'y_px':>9} {'flux_adu':>11} {'snr':>8}  flags")
+        emit(f"  {'#':>4} {'x_px':>9} {'y_px':>9} {'flux_adu':>11} {'snr':>8}  flags")
     n = len(res) if limit is None or limit < 0 else min(limit, len(res))
     for i in range(n):
         fl = "|".join(res.flag_names(i)) or "-"
-        print(f"  {i:4d} {res.x[i]:9.3f} {res.y[i]:9.3f} {res.flux[i]:11.1f} {res.snr[i]:8.1f}  {fl}")
+        emit(f"  {i:4d} {res.x[i]:9.3f} {res.y[i]:9.3f} {res.flux[i]:11.1f} {res.snr[i]:8.1f}  {fl}")
     if n < len(res):
-        print(f"  ... {len(res) - n} more (--limit -1 lists all)")
+        emit(f"  ... {len(res) - n} more (--limit -1 lists all)")
+
+
+def _options(args) -> dict:
+    return dict(k_sigma=args.k_sigma, max_stars=args.max_stars, refine=args.refine,
+                psf_sigma_px=args.psf_sigma, min_area_px=args.min_area, max_area_px=args.max_area,
+                saturation_adu="auto" if args.saturation is None else args.saturation,
+                gain_e_per_adu=args.gain)
 
 
 def run(args) -> int:
+    """Centroid every image; 0 when all were processed and the output written, 1 when one could not be read."""
+    check_options(args)
+    images = expand_inputs(args.images)
+    check_outputs(images, [args.rrd])
     from startrack.centroid import extract_centroids
     from startrack.imageio import load_image
 
-    options = dict(k_sigma=args.k_sigma, max_stars=args.max_stars, refine=args.refine,
-                   psf_sigma_px=args.psf_sigma, min_area_px=args.min_area, max_area_px=args.max_area,
-                   saturation_adu="auto" if args.saturation is None else args.saturation,
-                   gain_e_per_adu=args.gain)
+    options = _options(args)
     out, failed = [], 0
-    with viz_from_args(args, "startrack centroid") as v:
-        for i, name in enumerate(args.images):
+    with viz_from_args(args, "startrack centroid") as v, Progress(len(images), args.quiet, "centroid") as progress:
+        for i, name in enumerate(images):
             try:
                 img = load_image(name)
                 res = extract_centroids(img.pixels, **options)
             except (FileNotFoundError, ValueError, OSError) as exc:
                 failed += 1
                 msg = str(exc) if str(name) in str(exc) else f"{name}: {exc}"
-                print(f"startrack centroid: error: {msg}", file=sys.stderr)
+                progress.print(f"startrack centroid: error: {msg}", file=sys.stderr)
+                progress.update()
                 continue
             if v.enabled:
                 v.set_frame(i)
                 log_centroids(v, img.pixels, res)
             if args.json:
-                out.append(result_to_json(name, res))
+                out.append(result_to_json(name, res, options))
             else:
-                _print_table(name, res, args.limit)
+                _print_table(name, res, args.limit, progress.print)
+            progress.update()
     if args.json:
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
+        sys.stdout.write(json.dumps(out, indent=1, allow_nan=False) + "\n")
+        sys.stdout.flush()
     if failed:
-        print(f"startrack centroid: {failed} of {len(args.images)} images could not be processed",
-              file=sys.stderr)
+        print(f"startrack centroid: {failed} of {len(images)} images could not be processed", file=sys.stderr)
         return 1
     return 0

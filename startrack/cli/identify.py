@@ -1,30 +1,67 @@
-"""``startrack identify``: identify the stars of images (or centroid lists) and print the attitude."""
+"""``startrack identify``: identify the stars of images (or centroid lists) and print the attitude.
+
+Inputs are files, folders (their images, sorted by name) and glob patterns alike. Output: one text line a
+frame, or with ``--json`` / ``--jsonl`` objects of format ``startrack.identify/1``
+(docs/schema/identify-1.json).
+"""
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
-from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli import CliError, Progress, add_viz_options, check_outputs, expand_inputs, viz_from_args
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
+
+EXIT_OK, EXIT_IO_ERROR, EXIT_USAGE, EXIT_NOT_IDENTIFIED = 0, 1, 2, 3
+CENTROID_RANGE_FACTOR = 10.0
+"""A centroid more than this many imager widths (heights) from the principal point is refused as not of
+this camera."""
+
+EPILOG = """\
+exit status:
+  0  every input was identified
+  3  some inputs were not identified (each is still reported)
+  1  an input could not be read or an output could not be written (reported; the other inputs are
+     still processed)
+  2  usage error (bad option, no camera model, an output that would overwrite an input)
+
+per-frame outputs (--wcs, --plot): with one frame the path itself; with several OUT_<image stem>.wcs
+(.png), or DIR/<image stem>.wcs (.png) when the path is a folder or ends in '/'. Two inputs with the same
+stem (a/frame_0000.png, b/frame_0000.png) do not overwrite each other: the second gets its parent
+folder's name (b_frame_0000.wcs), or else a counter (frame_0000_2.wcs).
+"""
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("identify", help="identify stars in images and print the attitude",
                        description="Centroid each image, identify its stars (Pyramid, then NDSIA when Pyramid "
-                                   "fails: --method auto) and print the attitude. Star ids are HIP numbers.")
-    p.add_argument("images", nargs="*", metavar="IMAGE", help="PNG/TIFF (8/16-bit, mono or RGB) images")
+                                   "fails: --method auto) and print the image centre's RA/Dec, the roll and the "
+                                   "optical axis. Star ids are HIP numbers.",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("images", nargs="*", metavar="IMAGE",
+                   help="PNG/TIFF (8/16-bit, mono or RGB) images, folders of images, or glob patterns")
     p.add_argument("--camera", metavar="CAM.cameramodel",
                    help="nominal camera model (default: nominal.cameramodel beside the first input)")
     p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
                    help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
-                        "`startrack centroid --json`); repeatable")
+                        "`startrack centroid --json`); repeatable, glob patterns allowed")
     add_solver_options(p)
-    p.add_argument("--json", action="store_true", help="print one JSON object per input (a JSON list)")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true",
+                     help="print one JSON object per frame (a JSON list, at the end)")
+    out.add_argument("--jsonl", action="store_true",
+                     help="print one JSON object per line, each as its frame finishes")
     p.add_argument("--wcs", metavar="OUT.wcs",
                    help="write a FITS TAN WCS header per identified frame (needs astropy: startrack[fits]); with "
-                        "several images OUT_<image stem>.wcs, with a directory DIR/<image stem>.wcs")
+                        "several frames OUT_<image stem>.wcs, with a directory DIR/<image stem>.wcs (see below)")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="draw each frame (image, detected centroids, identified stars with HIP labels, predicted "
+                        "catalogue stars) to a PNG (needs matplotlib); several frames: FILE_<stem>.png or a folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame messages on stderr")
     add_viz_options(p)
     p.set_defaults(func=run)
 
@@ -95,56 +132,220 @@ def find_camera(args) -> Path:
                    "nominal.cameramodel)")
 
 
+def check_centroid_range(name: str, x, y, camera, factor: float = CENTROID_RANGE_FACTOR) -> None:
+    """``ValueError`` unless every centroid is finite and within ``factor`` imager sizes of the principal point.
+
+    Parameters
+    ----------
+    name : str
+        The frame, for the message.
+    x, y : (N,) arrays
+        Centroids (px).
+    camera : Camera
+        The camera the centroids are of (its imager size and principal point, px).
+    """
+    import numpy as np
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    w, h = camera.size_px
+    with np.errstate(invalid="ignore", over="ignore"):
+        good = np.isfinite(x) & np.isfinite(y) & (np.abs(x - camera.cx_px) <= factor * w) \
+            & (np.abs(y - camera.cy_px) <= factor * h)
+    if not good.all():
+        i = int(np.argmin(good))
+        raise ValueError(f"{name}: centroid {i} at ({x[i]:g}, {y[i]:g}) px is not finite or more than {factor:g}x "
+                         f"the imager size ({w}x{h} px) from the principal point: not a centroid of this camera")
+
+
 def summary_line(d: dict) -> str:
+    """One text line of a frame: the image centre's RA/Dec and the roll, then the optical axis separately."""
     if d["status"] == "identified":
         a = d["attitude"]
         return (f"{d['image']}: identified {d['n_identified']}/{len(d['stars'])} stars by {d['method']}, "
-                f"RA {a['ra_deg']:.4f} Dec {a['dec_deg']:+.4f} roll {a['roll_deg']:.3f} deg, "
+                f"centre RA {a['center_ra_deg']:.4f} Dec {a['center_dec_deg']:+.4f} deg, roll {a['roll_deg']:.3f} "
+                f"deg (optical axis RA {a['ra_deg']:.4f} Dec {a['dec_deg']:+.4f}), "
                 f"residual {d['residual_rms_arcsec']:.1f}\", {d['timings_ms']['total']:.1f} ms")
     return f"{d['image']}: failed ({d['reason']}), {len(d['stars'])} centroids"
 
 
-def run(args) -> int:
-    from startrack.app import viz
-    from startrack.app.output import frame_result_to_dict
-    from startrack.app.solver import Solver
-    from startrack.camera import Camera
+def _is_folder_output(out) -> bool:
+    return Path(out).is_dir() or str(out).endswith(("/", "\\"))
+
+
+class OutputNames:
+    """Per-frame output paths (``--wcs``, ``--plot``) that never name an input or an earlier output of the run.
+
+    ``OUT`` a folder (or ending in ``/``): ``OUT/<stem><suffix>``; else ``OUT`` for one frame and
+    ``OUT_<stem><suffix>`` for several. A path already taken becomes ``<parent folder>_<stem>``, then
+    ``<stem>_2``, ``<stem>_3``...
+    """
+
+    def __init__(self, out, suffix: str, taken: set):
+        self.out, self.suffix, self.taken = str(out), suffix, taken
+
+    def _candidate(self, stem: str, several: bool) -> Path:
+        out = Path(self.out)
+        if _is_folder_output(self.out):
+            return out / f"{stem}{self.suffix}"
+        if not several:
+            return out
+        return out.with_name(f"{out.stem}_{stem}{out.suffix or self.suffix}")
+
+    def path_for(self, image_name: str, several: bool) -> Path:
+        """The output path of frame ``image_name`` (reserved: the next call gives another)."""
+        src = Path(str(image_name))
+        stem = src.stem or "frame"
+        cands = [self._candidate(stem, several)]
+        if src.parent.name:
+            cands.append(self._candidate(f"{src.parent.name}_{stem}", True))
+        cands += (self._candidate(f"{stem}_{k}", True) for k in range(2, 10_000))
+        for c in cands:
+            r = c.resolve()
+            if r not in self.taken:
+                self.taken.add(r)
+                return c
+        raise CliError(f"no free output name for {image_name} under {self.out}")
+
+
+def check_output_folder(out) -> None:
+    """``PermissionError`` (exit 1) unless the folder of output ``out`` can be written (or created), checked
+    before any frame is processed; ``NotADirectoryError`` when a path component is a file."""
+    p = Path(out)
+    folder = p if _is_folder_output(out) else p.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise NotADirectoryError(20, "not a folder (checked before starting)", str(existing))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(13, "folder is not writable (checked before starting)", str(existing))
+
+
+def _ascii_name(res):
+    """``res`` with its name escaped to ASCII (FITS headers hold ASCII only)."""
+    import dataclasses
+    name = str(res.name)
+    if name.isascii():
+        return res
+    return dataclasses.replace(res, name=name.encode("ascii", "backslashreplace").decode("ascii"))
+
+
+class _Run:
+    """One ``identify`` run: the solver, the outputs and the counts behind the exit status."""
+
+    def __init__(self, args, solver, rec, n_jobs: int):
+        import dataclasses
+        self.args, self.solver, self.rec, self.n_jobs = args, solver, rec, n_jobs
+        self.config = dataclasses.asdict(solver.config)
+        self.results, self.n_frames, self.io_errors, self.unidentified = [], 0, 0, 0
+        taken = {Path(p).resolve() for p in [*args.images, *args.centroids]}
+        self.wcs_names = OutputNames(args.wcs, ".wcs", taken) if args.wcs else None
+        self.plot_names = OutputNames(args.plot, ".png", taken) if args.plot else None
+
+    def error(self, progress: Progress, msg: str) -> None:
+        self.io_errors += 1
+        progress.print(f"startrack identify: error: {msg}", file=sys.stderr)
+
+    def frames_of(self, kind: str, path: str):
+        """The :class:`FrameResult` of one input (several for a centroid file of several frames)."""
+        if kind == "image":
+            keep = self.rec.enabled or bool(self.args.plot)
+            return [self.solver.identify_image(path, keep_image=keep)]
+        frames = []
+        for name, x, y, f in read_centroid_file(Path(path)):
+            check_centroid_range(name, x, y, self.solver.camera)
+            frames.append((name, x, y, f))
+        return [self.solver.identify_centroids(x, y, f, name=name) for name, x, y, f in frames]
+
+    def report(self, progress: Progress, res, several: bool) -> None:
+        """Print, write and log one frame."""
+        from startrack.app import viz
+        from startrack.app.output import frame_result_to_dict
+        d = frame_result_to_dict(res, self.config)
+        self.n_frames += 1
+        self.unidentified += not res.ok
+        if self.args.jsonl:
+            progress.print(json.dumps(d, allow_nan=False))
+        elif self.args.json:
+            self.results.append(d)
+        else:
+            progress.print(summary_line(d))
+        viz.log_identification(self.rec, self.n_frames - 1, res)
+        if self.wcs_names is not None and res.ok:
+            self._write(progress, "WCS", self.wcs_names.path_for(res.name, several), _write_wcs, res)
+        if self.plot_names is not None:
+            self._write(progress, "plot", self.plot_names.path_for(res.name, several), _write_plot, res)
+        res.image = None
+
+    def _write(self, progress: Progress, what: str, out: Path, writer, res) -> None:
+        try:
+            writer(out, res)
+        except (OSError, ValueError) as exc:
+            self.error(progress, f"{res.name}: could not write the {what} {out}: {exc}")
+            return
+        progress.info(f"wrote {out}")
+
+
+def _write_wcs(out: Path, res) -> None:
+    from startrack import wcs as wcsmod
+    wcsmod.write_frame_wcs(out, _ascii_name(res))
+
+
+def _write_plot(out: Path, res) -> None:
+    from startrack.app.plot import plot_frame
+    plot_frame(res, out)
+
+
+def _prepare(args) -> list[tuple[str, str]]:
+    """Expand the inputs, check the outputs and optional libraries before any frame is processed; the jobs."""
+    args.images = expand_inputs(args.images)
+    args.centroids = expand_inputs(args.centroids, suffixes=(".json",), what="centroid JSON")
     if not args.images and not args.centroids:
         raise CliError("give at least one IMAGE or --centroids FILE.json")
-    camera = Camera.read(find_camera(args))
-    solver = Solver(camera, solver_config(args))
+    inputs = [*args.images, *args.centroids, args.camera]
+    several = len(args.images) + len(args.centroids) > 1
+    singles = [o for o in (args.wcs, args.plot) if o and not _is_folder_output(o) and not several]
+    check_outputs(inputs, [args.rrd, *singles])
     if args.wcs:
         try:
             from startrack import wcs as wcsmod
             wcsmod.require_astropy()
         except ImportError as exc:
             raise CliError(str(exc)) from None
-    rec = viz_from_args(args, "startrack identify")
-    results, failures = [], 0
-    jobs = [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
-    for kind, path in jobs:
+    if args.plot:
         try:
-            if kind == "image":
-                frames = [solver.identify_image(path, keep_image=rec.enabled)]
-            else:
-                frames = [solver.identify_centroids(x, y, f, name=name) for name, x, y, f in read_centroid_file(path)]
-        except (OSError, ValueError) as exc:
-            failures += 1
-            print(f"startrack identify: error: {exc}", file=sys.stderr)
-            continue
-        for res in frames:
-            d = frame_result_to_dict(res)
-            results.append(d)
-            if not args.json:
-                print(summary_line(d), flush=True)
-            viz.log_identification(rec, len(results) - 1, res)
-            if args.wcs and res.ok:
-                out = wcsmod.wcs_output_path(args.wcs, res.name, several=len(jobs) > 1 or len(frames) > 1)
-                wcsmod.write_frame_wcs(out, res)
-                print(f"wrote {out}", file=sys.stderr)
-            res.image = None
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CliError("--plot needs matplotlib (pip install matplotlib)") from None
+    for out in (args.wcs, args.plot, args.rrd):
+        if out:
+            check_output_folder(out)
+    return [("image", p) for p in args.images] + [("centroids", p) for p in args.centroids]
+
+
+def run(args) -> int:
+    """Identify every input; the exit status of the epilog (0, 3 or 1)."""
+    from startrack.app.solver import Solver
+    from startrack.camera import Camera
+    jobs = _prepare(args)
+    camera = Camera.read(find_camera(args))
+    solver = Solver(camera, solver_config(args))
+    rec = viz_from_args(args, "startrack identify")
+    state = _Run(args, solver, rec, len(jobs))
+    with Progress(len(jobs), args.quiet, "identify") as progress:
+        for kind, path in jobs:
+            try:
+                frames = state.frames_of(kind, path)
+            except (OSError, ValueError) as exc:
+                state.error(progress, str(exc) if str(path) in str(exc) else f"{path}: {exc}")
+                progress.update()
+                continue
+            for res in frames:
+                state.report(progress, res, several=len(jobs) > 1 or len(frames) > 1)
+            progress.update()
     if args.json:
-        json.dump(results, sys.stdout, indent=1)
-        sys.stdout.write("\n")
+        sys.stdout.write(json.dumps(state.results, indent=1, allow_nan=False) + "\n")
+        sys.stdout.flush()
     rec.close()
-    return 1 if failures else 0
+    if state.io_errors:
+        return EXIT_IO_ERROR
+    return EXIT_NOT_IDENTIFIED if state.unidentified else EXIT_OK

@@ -67,6 +67,36 @@ class RejectReason(enum.IntEnum):
 
 REFINE_MODES = ("none", "gaussian")
 
+SIGMA_FLOOR_PX = 0.0015  #: systematic floor of ``CentroidResult.sigma_px`` (pixel-phase, PSF-model residuals)
+SATURATED_SIGMA_FLOOR_PX = 0.02  #: floor of ``sigma_px`` for saturated stars (centroid of the clipped core)
+
+
+def centroid_sigma_px(flux_adu, snr, psf_sigma_px: float, gain_e_per_adu: float | None = None,
+                      saturated=None) -> np.ndarray:
+    """1σ error per image axis (px) of the Gaussian-windowed centroid, with a floor in quadrature.
+
+    For a Gaussian PSF of σ (the effective ``psf_sigma_px``) and a window of the same σ, the
+    centroid's variance is ``σ²/F² · (2·B + (16/9)·S)`` with F the flux, B = 4πσ²·noise² the
+    background term and S = F/gain the star's shot-noise term of the SNR (all in ADU²), i.e.
+    √2 (background-limited) to 4/3 (photon-limited) times the Cramér–Rao bound
+    σ²/N_e · (1 + 4πσ² b/N_e) = (σ/SNR)². B and S are recovered from ``flux_adu`` and ``snr``
+    (``F²/SNR² = B + S``); without a gain S = 0 (the star's own shot noise is unknown and bright
+    stars' errors are underestimated). The floor is ``SIGMA_FLOOR_PX``, or
+    ``SATURATED_SIGMA_FLOOR_PX`` where ``saturated``. Non-positive SNR or flux gives inf.
+    """
+    f = np.asarray(flux_adu, float)
+    snr = np.asarray(snr, float)
+    ok = (snr > 0) & (f > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total = np.where(ok, (f / np.where(ok, snr, 1.0)) ** 2, np.inf)  # B + S, ADU²
+        shot = np.clip(f / gain_e_per_adu, 0.0, total) if gain_e_per_adu else np.zeros_like(total)
+        var = np.where(ok, float(psf_sigma_px) ** 2 * (2.0 * (total - shot) + 16.0 / 9.0 * shot)
+                       / np.where(ok, f * f, 1.0), np.inf)
+    floor = np.full(f.shape, SIGMA_FLOOR_PX)
+    if saturated is not None:
+        floor = np.where(saturated, SATURATED_SIGMA_FLOOR_PX, floor)
+    return np.sqrt(var + floor * floor)
+
 
 @dataclass
 class CentroidResult:
@@ -85,6 +115,16 @@ class CentroidResult:
         (pixel-sampled) PSF width ``psf_sigma_px``, ``4πσ²`` the noise-equivalent area of a
         Gaussian PSF, ``noise`` the local background noise per pixel in ADU, and the shot
         term is present only when ``gain_e_per_adu`` is given (else background-limited).
+    sigma_px : (N,) float64
+        Estimated 1σ error of the centroid along each image axis (x and y alike), in px, from the
+        flux, the local background noise, ``psf_sigma_px`` and the gain where given
+        (:func:`centroid_sigma_px`): the Cramér–Rao bound of a Gaussian PSF,
+        σ_PSF²/N_e · (1 + 4π σ_PSF² b/N_e) = (σ_PSF/SNR)², times the windowed centroid's
+        efficiency factor (√2 background-limited, 4/3 photon-limited), with a small floor in
+        quadrature. It shares the SNR's noise model: without ``gain_e_per_adu`` the star's own shot
+        noise is left out and bright stars' errors are underestimated. Saturated stars get a
+        larger floor (``SATURATED_SIGMA_FLOOR_PX``). Round PSF assumed (ELONGATED trails err more
+        along the trail).
     flags : (N,) int32
         :class:`CentroidFlag` bits.
     peak_adu : (N,) float64
@@ -111,6 +151,7 @@ class CentroidResult:
     y: np.ndarray
     flux: np.ndarray
     snr: np.ndarray
+    sigma_px: np.ndarray
     flags: np.ndarray
     peak_adu: np.ndarray
     area_px: np.ndarray
@@ -142,13 +183,15 @@ class CentroidResult:
         return [f.name for f in CentroidFlag if self.flags[i] & f]
 
     def stars_as_dicts(self) -> list[dict]:
-        """``[{x, y, flux, snr, flags}, ...]`` with plain Python numbers (for JSON)."""
+        """``[{x, y, flux, snr, sigma_px, flags}, ...]`` with plain Python numbers (for JSON)."""
         return [{"x": float(self.x[i]), "y": float(self.y[i]), "flux": float(self.flux[i]),
-                 "snr": float(self.snr[i]), "flags": int(self.flags[i])} for i in range(len(self))]
+                 "snr": float(self.snr[i]), "sigma_px": float(self.sigma_px[i]), "flags": int(self.flags[i])}
+                for i in range(len(self))]
 
     def subset(self, index) -> CentroidResult:
         """A result with only the stars ``index`` (bool mask or integer indices), in that order."""
-        kw = {k: getattr(self, k)[index] for k in ("x", "y", "flux", "snr", "flags", "peak_adu", "area_px")}
+        kw = {k: getattr(self, k)[index] for k in ("x", "y", "flux", "snr", "sigma_px", "flags", "peak_adu",
+                                                    "area_px")}
         return CentroidResult(**kw, background_adu=self.background_adu, noise_adu=self.noise_adu,
                               background=self.background, psf_sigma_px=self.psf_sigma_px,
                               saturation_adu=self.saturation_adu, rejected_x=self.rejected_x,
@@ -160,7 +203,8 @@ def _empty_result(shape, bg=None, psf_sigma_px=float("nan"), saturation=None, re
                   level=float("nan"), noise=float("nan")) -> CentroidResult:
     f = np.zeros(0)
     rx, ry, rr = rejected if rejected is not None else (f, f, np.zeros(0, int))
-    return CentroidResult(x=f, y=f.copy(), flux=f.copy(), snr=f.copy(), flags=np.zeros(0, np.int32),
+    return CentroidResult(x=f, y=f.copy(), flux=f.copy(), snr=f.copy(), sigma_px=f.copy(),
+                          flags=np.zeros(0, np.int32),
                           peak_adu=f.copy(), area_px=np.zeros(0, int), background_adu=level, noise_adu=noise,
                           background=bg, psf_sigma_px=psf_sigma_px, saturation_adu=saturation,
                           rejected_x=rx, rejected_y=ry, rejected_reason=rr, timings_ms=timings or {},
@@ -513,6 +557,8 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     rejected.add(sat_stars.rejected_x_px, sat_stars.rejected_y_px,
                  np.where(sat_stars.rejected_hot, int(RejectReason.HOT_PIXEL), int(RejectReason.SHARP)))
     out = _brightest_first(_append_saturated(out, sat_stars), max_stars)
+    out["sigma_px"] = centroid_sigma_px(out["flux"], out["snr"], stars.psf_sigma_px, gain_e_per_adu,
+                                        (out["flags"] & CentroidFlag.SATURATED) != 0)
     t5 = time.perf_counter()
     timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3,
                     "total": (t5 - t0) * 1e3})

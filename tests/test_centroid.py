@@ -122,6 +122,38 @@ def test_centroid_rms_error_at_snr(snr_lo, snr_hi, max_rms_px, refine):
     assert np.median(res.snr[j] / snr) == pytest.approx(1.0, abs=0.12)
 
 
+@pytest.mark.parametrize("refine", ["none", "gaussian"])
+def test_sigma_px_matches_the_scatter_of_centroids(refine):
+    """(measured − true) / sigma_px has unit RMS in every SNR bin (x and y pooled), with the gain known."""
+    for lo, hi in [(6, 10), (10, 20), (20, 50), (50, 100), (100, 300)]:
+        z = []
+        for seed in (31, 32):
+            img, xs, ys, *_ = _field(seed, lo, hi)
+            res = extract_centroids(img, refine=refine, gain_e_per_adu=1.0)
+            found, j, _ = match(res, xs, ys)
+            assert found.mean() > (0.75 if lo < 10 else 0.97)
+            assert res.sigma_px.shape == res.x.shape and np.all(res.sigma_px > 0)
+            jj = j[found]
+            z += [(res.x[jj] - xs[found]) / res.sigma_px[jj], (res.y[jj] - ys[found]) / res.sigma_px[jj]]
+        rms = float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
+        assert 0.8 <= rms <= 1.25, f"RMS of normalised errors {rms:.2f} at SNR {lo}-{hi} ({refine})"
+
+
+def test_sigma_px_without_gain_is_background_limited():
+    """Without the gain the star's shot noise is left out: sigma_px is smaller, most for bright stars."""
+    img, xs, ys, *_ = _field(33, 30, 300, shape=(256, 256))
+    with_gain = extract_centroids(img, gain_e_per_adu=1.0)
+    no_gain = extract_centroids(img)
+    assert np.allclose(with_gain.x, no_gain.x) and len(with_gain) > 20
+    ratio = no_gain.sigma_px / with_gain.sigma_px
+    assert np.all(ratio <= 1.0 + 1e-12)
+    bright = with_gain.snr > np.median(with_gain.snr)
+    assert np.median(ratio[bright]) < np.median(ratio[~bright])
+    # and it falls with the SNR as psf / SNR does
+    order = np.argsort(no_gain.snr)
+    assert np.corrcoef(np.log(no_gain.snr[order]), np.log(no_gain.sigma_px[order]))[0, 1] < -0.99
+
+
 def test_error_decreases_with_snr():
     rms = []
     for lo, hi in [(15, 20), (40, 50), (150, 200)]:
@@ -387,10 +419,10 @@ def test_result_helpers():
     img, *_ = _field(18, 40, 100, shape=(200, 200), spacing=30)
     res = extract_centroids(img)
     d = res.stars_as_dicts()
-    assert len(d) == len(res) and set(d[0]) == {"x", "y", "flux", "snr", "flags"}
+    assert len(d) == len(res) and set(d[0]) == {"x", "y", "flux", "snr", "sigma_px", "flags"}
     json.dumps(d)
     sub = res.subset(np.arange(3))
-    assert len(sub) == 3 and sub.x[0] == res.x[0]
+    assert len(sub) == 3 and sub.x[0] == res.x[0] and sub.sigma_px[0] == res.sigma_px[0]
     assert set(res.timings_ms) >= {"background", "detect", "measure", "total"}
 
 
@@ -488,7 +520,8 @@ def test_cli_json_and_bad_file(tmp_path, capsys):
     assert len(stars) == found.sum() == xs.size
     got = np.array([[s["x"], s["y"]] for s in stars])
     assert np.max(cKDTree(got).query(np.column_stack([xs, ys]))[0]) < 0.2
-    assert all(set(s) == {"x", "y", "flux", "snr", "flags"} for s in stars)
+    assert all(set(s) == {"x", "y", "flux", "snr", "sigma_px", "flags"} for s in stars)
+    assert all(0 < s["sigma_px"] < 0.2 for s in stars)
 
 
 def test_cli_text_and_rrd(tmp_path, capsys):

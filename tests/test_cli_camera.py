@@ -92,7 +92,7 @@ def test_quiet_rrd_and_exit_status_in_help(tmp_path, capsys):
     assert {"/camera/principal_point", "/camera/imager_corners", "/camera/summary"} <= paths
     with pytest.raises(SystemExit):
         main(["camera", "--help"])
-    assert "exit status: 0 when it wrote the camera file" in capsys.readouterr().out.replace("\n", " ")
+    assert "0  it wrote the camera file" in capsys.readouterr().out
 
 
 def test_output_that_is_a_folder_or_cannot_be_written(tmp_path, capsys):

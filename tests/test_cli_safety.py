@@ -82,7 +82,9 @@ def test_check_outputs_resolves_paths(tmp_path):
         check_outputs({}, {"-o": tmp_path / "x", "--report": tmp_path / "x"})
     with pytest.raises(CliError, match="is a folder"):
         check_outputs({}, {"-o": tmp_path / "d"})
-    check_outputs({"nominal camera": img}, {"-o": img}, allow_overwrite=("nominal camera",))
+    check_outputs({"nominal camera": img}, {"-o": img}, allow_overwrite={"-o": ("nominal camera",)})
+    with pytest.raises(CliError, match="would overwrite the nominal camera"):
+        check_outputs({"nominal camera": img}, {"--report": img}, allow_overwrite={"-o": ("nominal camera",)})
 
 
 def test_folder_lock_is_exclusive_and_removed(tmp_path):

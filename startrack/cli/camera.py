@@ -11,7 +11,7 @@ import math
 import re
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import add_quiet_option, check_outputs, epilog, exit_status
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog
 
 MAX_FOV_DEG = 179.0
 """Widest horizontal field of view a pinhole camera may have (``--fov-deg`` and the focal length), degrees."""
@@ -41,7 +41,8 @@ def add_parser(sub) -> None:
                                    "as --focal-mm with --pixel-um, or --focal-px, or --pixscale-arcsec, or --fov-deg "
                                    "(horizontal). The principal point defaults to the imager centre. Values are "
                                    "checked against the scene schema's ranges (docs/scene-format.md).",
-                       epilog=epilog("when it wrote the camera file"))
+                       epilog=epilog("it wrote the camera file"),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=_size, required=True, metavar="WxH", help="imager size in pixels, e.g. 1024x768")
     g = p.add_argument_group("focal length (one of)")
     g.add_argument("--focal-mm", type=float, help="focal length in mm (needs --pixel-um)")
@@ -130,7 +131,6 @@ def check_args(args) -> float:
     return f
 
 
-@exit_status("camera")
 def run(args) -> int:
     from startrack.camera import Camera
     w, h = args.size

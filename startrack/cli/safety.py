@@ -2,30 +2,27 @@
 
 - :func:`check_outputs` refuses, before anything is read or written, an output path that is an
   input (resolved: symbolic links and ``..`` do not hide it) or another output.
-- :func:`exit_status` turns an input/output error (``OSError``) into exit status 1 with a message
-  (a missing input file stays a usage error, exit status 2, as everywhere in the CLI).
 - :class:`FolderLock` is ``FOLDER/.startrack.lock``, created exclusively (``O_EXCL``), so that two
   runs writing into one folder do not interleave.
 
-:data:`EXIT_EPILOG` is the exit-status paragraph of a command's ``--help`` (see docs/architecture.md).
+:func:`epilog` is the exit-status paragraph of a command's ``--help``; ``startrack.cli.main`` gives
+status 1 for an input/output error (``OSError``) and 2 for a usage error.
 """
 from __future__ import annotations
 
-import functools
 import os
-import sys
 from pathlib import Path
 
 LOCK_NAME = ".startrack.lock"
 """The lock file of a folder that a command is writing into."""
 
-EXIT_EPILOG = ("exit status: 0 {ok}; 1 {fail}an input/output error (the output cannot be written, the folder is "
-               "busy); 2 a usage error (bad option, missing input file, an output that would overwrite an input)")
-
-
 def epilog(ok: str, fail: str = "") -> str:
-    """The ``--help`` epilog stating a command's exit statuses (``ok``: when it exits 0)."""
-    return EXIT_EPILOG.format(ok=ok, fail=f"{fail}, or " if fail else "")
+    """The ``--help`` epilog stating a command's exit statuses (``ok``: when it exits 0; ``fail``: when it exits 1
+    besides an input/output error); use with ``formatter_class=argparse.RawDescriptionHelpFormatter``."""
+    lines = ["exit status:", f"  0  {ok}",
+             f"  1  {fail + ', or ' if fail else ''}an input could not be read or an output could not be written",
+             "  2  usage error (bad option, missing input, an output that would overwrite an input)"]
+    return "\n".join(lines)
 
 
 def add_quiet_option(p, what: str = "no progress bars or summary") -> None:
@@ -37,7 +34,7 @@ def _resolved(path) -> Path:
     return Path(path).expanduser().resolve()
 
 
-def check_outputs(inputs: dict, outputs: dict, *, allow_overwrite: tuple = ()) -> None:
+def check_outputs(inputs: dict, outputs: dict, *, allow_overwrite: dict | None = None) -> None:
     """Refuse outputs that would overwrite an input or one another (``CliError``, before any work).
 
     Parameters
@@ -46,8 +43,9 @@ def check_outputs(inputs: dict, outputs: dict, *, allow_overwrite: tuple = ()) -
         ``{description: path or list of paths}`` of everything the command reads.
     outputs : dict
         ``{option name: path or None}`` of everything the command writes (None: not written).
-    allow_overwrite : tuple of str
-        Descriptions of inputs that an output may replace (the user gave ``--overwrite``).
+    allow_overwrite : dict, optional
+        ``{option name: descriptions of the inputs that this output may replace}`` (the user gave
+        ``--overwrite``).
     """
     from startrack.cli import CliError
     seen_in = {}
@@ -64,26 +62,10 @@ def check_outputs(inputs: dict, outputs: dict, *, allow_overwrite: tuple = ()) -
         if r in seen_out:
             raise CliError(f"{opt} {p} is also the {seen_out[r]} output: give them different files")
         seen_out[r] = opt
-        if r in seen_in and seen_in[r][0] not in allow_overwrite:
+        if r in seen_in and seen_in[r][0] not in (allow_overwrite or {}).get(opt, ()):
             what, src = seen_in[r]
-            hint = " (give --overwrite to replace it)" if what in ("nominal camera",) else ""
+            hint = " (give --overwrite to replace it)" if what == "nominal camera" and opt == "-o" else ""
             raise CliError(f"{opt} {p} would overwrite the {what} {src}: choose another output file{hint}")
-
-
-def exit_status(command: str):
-    """Decorate a subcommand's ``run``: an ``OSError`` (other than a missing input file) gives exit status 1."""
-    def wrap(run):
-        @functools.wraps(run)
-        def wrapped(args) -> int:
-            try:
-                return run(args)
-            except FileNotFoundError:
-                raise
-            except OSError as exc:
-                print(f"startrack {command}: error: {exc}", file=sys.stderr)
-                return 1
-        return wrapped
-    return wrap
 
 
 class FolderLock:
@@ -143,4 +125,4 @@ def _process_exists(pid: int) -> bool:
     return True
 
 
-__all__ = ["LOCK_NAME", "FolderLock", "add_quiet_option", "check_outputs", "epilog", "exit_status"]
+__all__ = ["LOCK_NAME", "FolderLock", "add_quiet_option", "check_outputs", "epilog"]

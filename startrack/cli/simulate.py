@@ -14,12 +14,13 @@ runs into one folder cannot interleave.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, epilog, exit_status
+from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, epilog
 
 
 def add_parser(subparsers) -> None:
@@ -28,7 +29,8 @@ def add_parser(subparsers) -> None:
         description="Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
                     "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene. "
                     "A folder that holds anything else than this scene's frames is refused unless --overwrite.",
-        epilog=epilog("when it wrote the frames"))
+        epilog=epilog("it wrote the frames", "another run holds the folder's lock file (.startrack.lock)"),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene", nargs="?", default="demo",
                    help="scene file, or a packaged scene name (demo, paper/test1 ... paper/test8); default demo. "
                         "An existing file of that name wins over the packaged scene")
@@ -74,7 +76,6 @@ def _settings(toml_text: str) -> list[str]:
     return [ln.strip() for ln in toml_text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
 
 
-@exit_status("simulate")
 def run(args) -> int:
     from startrack.scene import load_scene
     scene = load_scene(args.scene).with_frames(count=args.frames, seed=args.seed)

@@ -27,7 +27,7 @@ else
         echo "setup: using $PY ($($PY --version)) with mrcal from pip"
         "$PY" -m venv "$VENV"
         "$VENV/bin/pip" install -q --upgrade pip
-        "$VENV/bin/pip" install -q -e ".[mrcal,test,fits]"
+        "$VENV/bin/pip" install -q -e ".[mrcal,test,fits,distributed]"
     else
         echo "setup: no Python >= 3.12; using Debian's python3-mrcal and /usr/bin/python3"
         if ! /usr/bin/python3 -c 'import mrcal' 2>/dev/null || ! /usr/bin/python3 -c 'import ensurepip' 2>/dev/null; then
@@ -37,7 +37,7 @@ else
         fi
         /usr/bin/python3 -m venv --system-site-packages "$VENV"
         "$VENV/bin/pip" install -q --upgrade "pip<25"
-        "$VENV/bin/pip" install -q -c constraints-debian12.txt -e ".[test,fits]"
+        "$VENV/bin/pip" install -q -c constraints-debian12.txt -e ".[test,fits,distributed]"
     fi
     "$VENV/bin/python" -c 'import mrcal, numpy, rerun, cv2, startrack; print("setup: mrcal", mrcal.__version__ if hasattr(mrcal, "__version__") else "?", "numpy", numpy.__version__, "rerun", rerun.__version__)'
     touch "$VENV/.stamp"

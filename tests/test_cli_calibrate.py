@@ -157,3 +157,116 @@ def test_frames_of_one_camera_calibrate(tmp_path, capsys):
     assert cons["verdict"] == "consistent" and cons["disagreeing"] == [] and cons["p_value"] > 1e-3
     assert 0.5 < cons["residual_ratio"] < 1.5
     assert "one camera: the 3 frames fitted alone agree" in capsys.readouterr().out
+
+
+# ---- data safety, --centroids, --quiet, exit statuses (issue 17) ---------------------------------
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.mark.parametrize("outputs, msg", [
+    (["-o", "{d}/frame_0001.png", "--report", "{d}/frame_0000.json"], "would overwrite the input image"),
+    (["-o", "{d}/../frames/nominal.cameramodel"], "would overwrite the nominal camera"),
+    (["-o", "{t}/x.cameramodel", "--report", "{t}/x.cameramodel"], "is also the -o output"),
+    (["-o", "{t}/x.cameramodel", "--report", "{d}/frame_0002.json"], "would overwrite the truth file"),
+    (["-o", "{d}/actual.cameramodel"], "would overwrite the actual camera"),
+    (["-o", "{t}/x.cameramodel", "--rrd", "{d}/frame_0003.png"], "would overwrite the input image"),
+    (["-o", "{t}/report.json"], "is also the -o output"),  # the default report goes beside -o
+    (["-o", "{t}"], "is a folder"),
+])
+def test_outputs_never_overwrite_inputs_or_each_other(test7_folder, tmp_path, capsys, outputs, msg):
+    before = _snapshot(test7_folder)
+    argv = [a.format(d=test7_folder, t=tmp_path) for a in outputs]
+    assert main(["calibrate", str(test7_folder), *argv]) == 2
+    err = capsys.readouterr().err
+    assert msg in err
+    assert _snapshot(test7_folder) == before
+    assert not (tmp_path / "x.cameramodel").exists()
+
+
+def test_nominal_camera_replaced_only_with_overwrite(test7_folder, tmp_path, capsys):
+    import shutil
+    d = tmp_path / "f"
+    d.mkdir()
+    for name in ("nominal.cameramodel", "actual.cameramodel", "frame_0000.png", "frame_0001.png", "frame_0002.png"):
+        shutil.copy(test7_folder / name, d)
+    nominal = (d / "nominal.cameramodel").read_bytes()
+    assert main(["calibrate", str(d), "-o", str(d / "nominal.cameramodel"), "--quiet"]) == 2
+    assert "give --overwrite" in capsys.readouterr().err
+    assert (d / "nominal.cameramodel").read_bytes() == nominal
+    assert main(["calibrate", str(d), "-o", str(d / "nominal.cameramodel"), "--overwrite", "--quiet"]) == 0
+    assert capsys.readouterr().out == ""  # --quiet: no summary
+    actual = Camera.read(d / "actual.cameramodel")
+    assert abs(Camera.read(d / "nominal.cameramodel").focal_length_px - actual.focal_length_px) < 0.5
+    assert json.loads((d / "report.json").read_text())["written"] is True  # the report beside the camera
+
+
+def _huge_png_header(width, height) -> bytes:
+    """A PNG signature and IHDR chunk announcing a 16-bit grey width × height image (no pixel data)."""
+    import struct
+    import zlib
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return b"\x89PNG\r\n\x1a\n" + chunk
+
+
+def test_an_image_over_the_memory_budget_is_skipped_not_fatal(test7_folder, tmp_path, capsys):
+    import shutil
+    d = tmp_path / "f"
+    d.mkdir()
+    for name in ("nominal.cameramodel", "frame_0000.png", "frame_0001.png", "frame_0002.png"):
+        shutil.copy(test7_folder / name, d)
+    (d / "frame_0001b.png").write_bytes(_huge_png_header(40000, 30000))
+    assert main(["calibrate", str(d), "-o", str(tmp_path / "c.cameramodel"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "skipping frame_0001b.png" in err and "40000" in err
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert [u["image"] for u in r["unreadable"]] == ["frame_0001b.png"]
+    assert r["calibration"]["frames_used"] == 3 and (tmp_path / "c.cameramodel").is_file()
+
+
+def test_centroid_files_calibrate_like_images(test7_folder, tmp_path, capsys):
+    """Truth star positions (plus 0.05 px noise) as centroid files: the fit recovers the actual camera."""
+    from startrack.frames import read_truth
+    rng = np.random.default_rng(5)
+    files = []
+    for i in range(6):
+        truth = read_truth(test7_folder / f"frame_{i:04d}.json")
+        stars = [{"x": s["x"] + rng.normal(0, 0.05), "y": s["y"] + rng.normal(0, 0.05), "flux": s["flux_e"]}
+                 for s in truth["stars"]]
+        f = tmp_path / f"c{i}.json"
+        f.write_text(json.dumps(stars))
+        files += ["--centroids", str(f)]
+    out = tmp_path / "cal.cameramodel"
+    assert main(["calibrate", str(test7_folder), *files, "-o", str(out)]) == 0
+    assert "6 centroid frames" in capsys.readouterr().out
+    actual = Camera.read(test7_folder / "actual.cameramodel")
+    got = Camera.read(out)
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert r["input"] == "centroids" and r["images"] == 6
+    p = r["calibration"]["parameters"]
+    for name, true in (("f_px", actual.focal_length_px), ("cx_px", actual.cx_px), ("cy_px", actual.cy_px)):
+        assert abs(p[name]["value"] - true) <= 4 * p[name]["sigma"], (name, p[name], true)
+    assert abs(got.focal_length_px - actual.focal_length_px) / actual.focal_length_px < 1e-4
+    # a centroid file is an input: the report may not overwrite it
+    assert main(["calibrate", str(test7_folder), *files, "-o", str(out), "--report", files[1]]) == 2
+    assert "would overwrite the centroid file" in capsys.readouterr().err
+
+
+def test_bad_centroid_file_is_a_usage_error(test7_folder, tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"x": 1, "y": 2}, [3, 4]]')
+    assert main(["calibrate", str(test7_folder), "--centroids", str(bad), "-o", str(tmp_path / "c.cameramodel")]) == 2
+    assert "bad.json" in capsys.readouterr().err
+    assert not (tmp_path / "c.cameramodel").exists()
+
+
+def test_model_choices_are_the_fitters_and_help_states_exit_statuses(capsys):
+    from startrack.calibrate.model import MODEL_LENSMODELS
+    from startrack.cli.calibrate import MODELS
+    assert set(MODELS) == set(MODEL_LENSMODELS)
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--help"])
+    out = capsys.readouterr().out
+    assert "opencv8" in out and "--quiet" in out and "--centroids" in out and "--focal-uncertainty" in out
+    assert "0  it wrote the calibrated camera" in out and "1  it refused" in out and "2  usage error" in out

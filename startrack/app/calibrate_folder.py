@@ -41,7 +41,7 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
 
 def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit_fxfy_separately: bool = False,
                      config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True,
-                     consistency_alpha: float = 1e-3,
+                     centroid_frames=None, consistency_alpha: float = 1e-3,
                      max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
@@ -56,6 +56,9 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
         calibrated camera uses Pyramid with the same σ and catalogue.
     report_path : path, optional
         JSON report (default ``report.json`` beside ``output``); always written.
+    centroid_frames : list of (name, x_px, y_px, flux), optional
+        Centroids of each frame (e.g. read by ``startrack.cli.identify.read_centroid_file``), used
+        instead of the images of ``folder`` (which then only gives the truth camera, if any).
     consistency_alpha, max_birge_ratio, max_residual_ratio : float
         Thresholds of the one-camera test (:func:`startrack.calibrate.consistency.check_consistency`).
 
@@ -71,19 +74,22 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
     from startrack.app import viz as vizmod
     folder = Path(folder)
     v = viz or vizmod.disabled()
-    images = list_images(folder)
-    if not images:
-        raise ValueError(f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
+    jobs = list(centroid_frames) if centroid_frames is not None else list_images(folder)
+    if not jobs:
+        raise ValueError("no centroid frames given" if centroid_frames is not None else
+                         f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
     nominal = Camera.read(camera_path)
     report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, config or SolverConfig())
-    results, errors, matches = _identify_all(solver, images, v, progress)
+    results, errors, matches = _identify_all(solver, jobs, v, progress)
     report = {"format": "startrack.calibrate/1",
-              "folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(images),
+              "folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(jobs),
+              "input": "centroids" if centroid_frames is not None else "images",
               "unreadable": errors, "identified_before": _method_counts(results), "written": False,
               "not_written": [], "output": str(output), "report_path": str(report_path)}
     n_pyr_before = report["identified_before"]["pyramid"]
-    lines = [f"{folder}: {len(images)} images, {len(results)} read, {sum(r.ok for r in results)} identified "
+    kind = "centroid frames" if centroid_frames is not None else "images"
+    lines = [f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified "
              f"({n_pyr_before} by Pyramid with the nominal camera)"]
     cal = _calibrate(matches, nominal, model, fit_fxfy_separately, report, lines)
     if cal is not None:
@@ -101,26 +107,42 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
 
 
 # ---- steps ----------------------------------------------------------------------
-def _identify_all(solver: Solver, images, v, progress: bool):
-    """Identify every image: the results, the unreadable images and the matches of the identified frames."""
+def _identify_one(solver: Solver, job, keep_image: bool):
+    """Identify one image path, or one ``(name, x, y, flux)`` centroid frame."""
+    if isinstance(job, tuple):
+        name, x, y, flux = job
+        return solver.identify_centroids(x, y, flux, name=str(name))
+    return solver.identify_image(job, name=job.name, keep_image=keep_image)
+
+
+def _identify_all(solver: Solver, jobs, v, progress: bool):
+    """Identify every frame: the results, the unreadable frames and the matches of the identified frames.
+
+    ``jobs`` are image paths or ``(name, x, y, flux)`` centroid frames. A frame that cannot be read
+    (an I/O error, a file that is not an image, an image over the memory budget of
+    :mod:`startrack.limits`, which ``read_image`` refuses with ``ValueError`` before decoding) is
+    reported and skipped: it never stops the calibration.
+    """
     from tqdm import tqdm
 
     from startrack.app import viz as vizmod
     from startrack.calibrate import FrameMatches
     results, errors, matches = [], [], []
-    for i, path in enumerate(tqdm(images, desc="identify", unit="frame", disable=not progress, leave=False)):
+    for i, job in enumerate(tqdm(jobs, desc="identify", unit="frame", disable=not progress, leave=False)):
+        name = str(job[0]) if isinstance(job, tuple) else job.name
         try:
-            res = solver.identify_image(path, name=path.name, keep_image=v.enabled)
-        except (OSError, ValueError) as exc:
-            errors.append({"image": path.name, "error": str(exc)})
-            print(f"startrack calibrate: skipping {path.name}: {exc}", file=sys.stderr)
+            res = _identify_one(solver, job, v.enabled)
+        except (OSError, ValueError, MemoryError) as exc:
+            msg = str(exc) or type(exc).__name__
+            errors.append({"image": name, "error": msg})
+            print(f"startrack calibrate: skipping {name}: {msg}", file=sys.stderr)
             continue
         results.append(res)
         vizmod.log_identification(v, i, res)
         res.image = None
         if res.ok and res.identification.n_identified >= 4:
             px, r, hip = res.matched()
-            matches.append(FrameMatches(name=path.name, px=px, r_icrs=r, R_init=res.identification.R_cam_icrs,
+            matches.append(FrameMatches(name=name, px=px, r_icrs=r, R_init=res.identification.R_cam_icrs,
                                         hip=hip))
     return results, errors, matches
 

@@ -1,11 +1,22 @@
-"""``startrack calibrate``: recover focal length and optical axis (and distortion) from a folder of frames."""
+"""``startrack calibrate``: recover focal length and optical axis (and distortion) from a folder of frames.
+
+Data safety: every output (the camera, the report, the recording) is checked against every input
+(the images, their truth JSON, the nominal and actual cameras, the scene copy, centroid files) and
+against the other outputs, resolved, before anything is read; the nominal camera may be replaced
+only with ``--overwrite``.
+"""
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog
 from startrack.cli.solver_options import add_solver_options, solver_config
+
+MODELS = ("pinhole", "opencv4", "opencv5", "opencv8")
+"""The ``--model`` choices: lens models the joint fit can estimate (``startrack.calibrate``)."""
 
 
 def add_parser(sub) -> None:
@@ -15,25 +26,55 @@ def add_parser(sub) -> None:
                                    "write the calibrated mrcal .cameramodel, then re-identify with it. "
                                    "No camera is written (exit 1) when the estimate is not determined or the frames "
                                    "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
-                                   "or joint residuals far above the frames' own).")
+                                   "or joint residuals far above the frames' own). Frames that cannot be read or "
+                                   "identified are reported and skipped.",
+                       epilog=epilog("it wrote the calibrated camera (frames it could not identify are reported, "
+                                     "not an error)",
+                                     "it refused to write a camera (not determined, frames not of one camera) or "
+                                     "the fit failed"),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("folder", metavar="DIR", help="folder of PNG/TIFF/FITS frames (a simulate output works as is)")
     p.add_argument("--camera", metavar="NOMINAL.cameramodel",
                    help="nominal camera (default: DIR/nominal.cameramodel)")
+    p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
+                   help="centroid lists instead of the images of DIR: a JSON list of {x, y[, flux]} per file, or "
+                        "the output of `startrack centroid --json` (one frame per image); repeatable")
     p.add_argument("-o", "--output", metavar="CALIBRATED.cameramodel",
                    help="calibrated camera file (default: DIR/calibrated.cameramodel)")
-    p.add_argument("--model", choices=["pinhole", "opencv4", "opencv5"], default="pinhole",
-                   help="lens model to fit (default pinhole)")
+    p.add_argument("--model", choices=MODELS, default="pinhole", help="lens model to fit (default pinhole)")
     p.add_argument("--fxfy", action="store_true", help="fit fx and fy separately (default: one f)")
     p.add_argument("--report", metavar="report.json",
                    help="full report as JSON (default: report.json beside the calibrated camera); always written, "
                         "with the one-camera consistency test of the frames")
+    p.add_argument("--overwrite", action="store_true",
+                   help="let -o replace the nominal camera file (never an image, truth or centroid file)")
+    add_quiet_option(p, "no progress bars or summary")
     add_solver_options(p)
     add_viz_options(p)
     p.set_defaults(func=run)
 
 
+def _inputs(folder: Path, cam_path: Path, centroid_files: list) -> dict:
+    """Every file the run reads, by description (for :func:`startrack.cli.safety.check_outputs`)."""
+    from startrack.app.calibrate_folder import list_images
+    from startrack.frames import ACTUAL_CAMERA, SCENE_COPY
+    images = [] if centroid_files else list_images(folder)
+    return {"input image": images, "truth file": [p.with_suffix(".json") for p in images],
+            "nominal camera": [cam_path], "actual camera": [folder / ACTUAL_CAMERA],
+            "scene copy": [folder / SCENE_COPY], "centroid file": [Path(c) for c in centroid_files]}
+
+
+def _read_centroids(files: list) -> list:
+    """(name, x, y, flux) of every frame of the centroid files (``ValueError`` naming a bad file)."""
+    from startrack.cli.identify import read_centroid_file
+    frames = []
+    for path in files:
+        frames += read_centroid_file(Path(path))
+    return frames
+
+
 def run(args) -> int:
-    from startrack.app.calibrate_folder import calibrate_folder
+    from startrack.app.calibrate_folder import calibrate_folder, default_report_path
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{folder}: not a folder")
@@ -41,14 +82,23 @@ def run(args) -> int:
     if not cam_path.is_file():
         raise CliError(f"no nominal camera: {cam_path} does not exist (give --camera NOMINAL.cameramodel)")
     out = Path(args.output) if args.output else folder / "calibrated.cameramodel"
+    report_path = Path(args.report) if args.report else default_report_path(out)
+    check_outputs(_inputs(folder, cam_path, args.centroids),
+                  {"-o": out, "--report": report_path, "--rrd": getattr(args, "rrd", None)},
+                  allow_overwrite={"-o": ("nominal camera",)} if args.overwrite else None)
+    frames = _read_centroids(args.centroids) if args.centroids else None
+    config = solver_config(args)
     v = viz_from_args(args, "startrack calibrate")
     try:
         report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
-                                  config=solver_config(args), report_path=args.report, viz=v, progress=True)
+                                  config=config, report_path=report_path, viz=v, progress=not args.quiet,
+                                  centroid_frames=frames)
     finally:
         v.close()
-    print(report["summary_text"])
+    if not args.quiet:
+        print(report["summary_text"])
     if not report["written"]:
-        print(f"startrack calibrate: {out} not written: {'; '.join(report['not_written'])}", file=sys.stderr)
+        print(f"startrack calibrate: {out} not written: {'; '.join(report['not_written'])} (report: {report_path})",
+              file=sys.stderr)
         return 1
     return 0

@@ -39,8 +39,6 @@ from startrack.scene import Scene, load_scene
 MAX_CACHED_SOLVERS = 8
 """Solvers kept by the per-process cache (least recently used dropped first)."""
 
-_CALIBRATE_OPTIONS = ("model", "fit_fxfy_separately", "report_path", "progress", "consistency_alpha",
-                      "max_birge_ratio", "max_residual_ratio")
 _lock = threading.Lock()
 _solvers: OrderedDict = OrderedDict()
 _store = None  # the DatabaseStore every cached solver shares
@@ -113,15 +111,16 @@ class IdentifyResult:
     prints for the frame).
     """
 
-    def __init__(self, frame: FrameResult):
+    def __init__(self, frame: FrameResult, config: SolverConfig | None = None):
         self.frame = frame
+        self.config = config
         self._dict = None
 
     def to_dict(self) -> dict:
         """The identify JSON object of the frame (:func:`startrack.app.output.frame_result_to_dict`)."""
         if self._dict is None:
             from startrack.app.output import frame_result_to_dict
-            self._dict = frame_result_to_dict(self.frame)
+            self._dict = frame_result_to_dict(self.frame, self.config)
         return self._dict
 
     @property
@@ -340,7 +339,7 @@ def identify_image(image_or_path, camera=None, *, config: SolverConfig | None = 
     cam = as_camera(camera, beside)
     solver = get_solver(cam, make_config(config, **solver_opts))
     path_or_array = Path(image_or_path) if isinstance(image_or_path, os.PathLike) else image_or_path
-    return IdentifyResult(solver.identify_image(path_or_array, name=name, **cent_opts))
+    return IdentifyResult(solver.identify_image(path_or_array, name=name, **cent_opts), solver.config)
 
 
 def identify_centroids(x_px, y_px, flux=None, camera=None, *, config: SolverConfig | None = None, name: str = "",
@@ -370,7 +369,7 @@ def identify_centroids(x_px, y_px, flux=None, camera=None, *, config: SolverConf
     """
     solver_opts, _ = split_options(options, "identify_centroids", centroid=False)
     solver = get_solver(as_camera(camera), make_config(config, **solver_opts))
-    return IdentifyResult(solver.identify_centroids(x_px, y_px, flux, name=name, sigma_px=sigma_px))
+    return IdentifyResult(solver.identify_centroids(x_px, y_px, flux, name=name, sigma_px=sigma_px), solver.config)
 
 
 # ---- calibration --------------------------------------------------------------
@@ -390,9 +389,9 @@ def calibrate_folder(folder, camera=None, output=None, *, config: SolverConfig |
         Base identification settings; ``options`` replace its fields.
     **options
         :class:`~startrack.app.solver.SolverConfig` fields, and the keywords of
-        :func:`startrack.app.calibrate_folder.calibrate_folder`: ``model`` ("pinhole" ...),
+        :func:`startrack.app.calibrate_folder.calibrate_folder` (``model`` ("pinhole" ...),
         ``fit_fxfy_separately``, ``report_path``, ``progress`` (default False here: no progress bar),
-        ``consistency_alpha``, ``max_birge_ratio``, ``max_residual_ratio``.
+        ``consistency_alpha``, ``max_birge_ratio``, ``max_residual_ratio`` ...).
 
     Returns
     -------
@@ -402,11 +401,13 @@ def calibrate_folder(folder, camera=None, output=None, *, config: SolverConfig |
     """
     from startrack.app.calibrate_folder import calibrate_folder as run
     solver_names = _solver_fields()
+    cal_names = sorted(p.name for p in inspect.signature(run).parameters.values()
+                       if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "config")
     solver_opts = {k: v for k, v in options.items() if k in solver_names}
-    cal_opts = {k: v for k, v in options.items() if k in _CALIBRATE_OPTIONS}
+    cal_opts = {k: v for k, v in options.items() if k in cal_names and k not in solver_names}
     unknown = set(options) - set(solver_opts) - set(cal_opts)
     if unknown:
-        raise _unknown("calibrate_folder", unknown, f"SolverConfig fields or {', '.join(_CALIBRATE_OPTIONS)}")
+        raise _unknown("calibrate_folder", unknown, f"SolverConfig fields or {', '.join(cal_names)}")
     folder = Path(folder)
     cam = as_camera(camera, folder / "nominal.cameramodel")
     out = Path(output) if output is not None else folder / "calibrated.cameramodel"

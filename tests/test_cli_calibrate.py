@@ -270,3 +270,27 @@ def test_model_choices_are_the_fitters_and_help_states_exit_statuses(capsys):
     out = capsys.readouterr().out
     assert "opencv8" in out and "--quiet" in out and "--centroids" in out and "--focal-uncertainty" in out
     assert "0  it wrote the calibrated camera" in out and "1  it refused" in out and "2  usage error" in out
+
+
+def test_demo_quiet_recordings_and_folder_safety(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--frames", "4", "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+    assert (out / "calibrated.cameramodel").is_file() and (out / "demo.rrd").stat().st_size > 10_000
+    r = json.loads((out / "report.json").read_text())
+    assert r["written"] is True and r["images"] == 4
+    # other frames over the same folder: refused, the earlier frames untouched; --overwrite replaces them
+    before = _snapshot(out / "frames")
+    assert main(["demo", "-o", str(out), "--frames", "3", "--no-rrd", "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert _snapshot(out / "frames") == before
+    rrd = tmp_path / "elsewhere.rrd"
+    assert main(["demo", "-o", str(out), "--frames", "3", "--overwrite", "--rrd", str(rrd), "--quiet"]) == 0
+    assert sorted(p.name for p in (out / "frames").glob("frame_*.png")) == [f"frame_000{i}.png" for i in range(3)]
+    assert rrd.stat().st_size > 10_000
+    assert json.loads((out / "report.json").read_text())["images"] == 3
+    # contradictory recording options, and a recording over an input frame, are usage errors
+    assert main(["demo", "-o", str(out), "--frames", "3", "--no-rrd", "--rrd", str(rrd)]) == 2
+    assert main(["demo", "-o", str(out), "--frames", "3", "--rrd", str(out / "frames" / "frame_0000.png")]) == 2
+    assert "would overwrite the frame file" in capsys.readouterr().err
+    assert _snapshot(out / "frames")["frame_0000.png"][:8] == b"\x89PNG\r\n\x1a\n"

@@ -97,3 +97,53 @@ def test_folder_lock_is_exclusive_and_removed(tmp_path):
         with FolderLock(tmp_path, "test"):
             raise RuntimeError("boom")
     assert not (tmp_path / ".startrack.lock").exists()  # removed after an error too
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_rerun_without_a_display_is_reported(tmp_path, monkeypatch, capsys):
+    """The real viewer, with no display: a usage error naming the cause, and nothing written."""
+    from startrack.app import viz
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(viz, "VIEWER_PORT", _free_port())
+    out = tmp_path / "c.cameramodel"
+    assert main(["camera", "--size", "64x48", "--focal-px", "100", "-o", str(out), "--rerun"]) == 2
+    err = capsys.readouterr().err
+    assert "could not start the rerun viewer" in err and "--rrd FILE.rrd" in err
+    assert not out.exists()
+
+
+def test_spawned_viewer_binds_to_localhost_and_its_error_is_reported(tmp_path, monkeypatch):
+    import sys
+
+    from startrack.app import viz
+    argv_file = tmp_path / "argv.txt"
+    fake = tmp_path / "rerun"
+    fake.write_text(f"#!{sys.executable}\nimport sys\nopen({str(argv_file)!r}, 'w').write(' '.join(sys.argv[1:]))\n"
+                    "sys.stderr.write('[x INFO  grpc] Listening\\nError: no display here\\n')\nsys.exit(3)\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(viz, "_viewer_executable", lambda: str(fake))
+    with pytest.raises(RuntimeError, match="exited with status 3: Error: no display here"):
+        viz.init("t", spawn=True, port=_free_port())
+    args = argv_file.read_text().split()
+    assert args[args.index("--bind") + 1] == "127.0.0.1"
+
+
+def test_a_listening_viewer_is_reused_not_spawned(monkeypatch):
+    import socket
+
+    from startrack.app import viz
+
+    def no_spawn():
+        raise AssertionError("a second viewer was started")
+    monkeypatch.setattr(viz, "_viewer_executable", no_spawn)
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        viz._spawn_viewer(srv.getsockname()[1])  # returns: the listening one is used

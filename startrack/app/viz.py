@@ -17,7 +17,8 @@ for rerun, whose pixel centres are at half-integers, so that points sit on the
 image where they belong.
 
 Works with rerun-sdk 0.23 and later: it uses only ``RecordingStream`` with
-``save``/``spawn``/``set_time(timeline, sequence=...)``/``log`` and the
+``save``/``connect_grpc``/``set_time(timeline, sequence=...)``/``log`` (``--rerun`` starts the
+``rerun`` viewer itself, bound to 127.0.0.1, and reports a viewer that does not start) and the
 archetypes ``Image``, ``Points2D``, ``TextDocument``, ``Scalars`` (``Scalar``
 before 0.23).
 """
@@ -125,9 +126,24 @@ def disabled() -> Viz:
     return Viz(None)
 
 
-def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = None) -> Viz:
-    """Start a recording named ``name``: saved to ``rrd`` (a path), or streamed to a spawned viewer.
+VIEWER_HOST = "127.0.0.1"
+"""The address the spawned viewer's gRPC server binds to: this machine only (rerun's default is 0.0.0.0)."""
+VIEWER_PORT = 9876
+"""rerun's default port; a viewer already listening there on this machine is reused."""
+VIEWER_START_TIMEOUT_S = 20.0
+"""How long to wait for a spawned viewer to listen, s."""
+VIEWER_SETTLE_S = 1.0
+"""How long a viewer must stay alive once it listens before it counts as started (one without a display
+listens, then exits), s."""
 
+
+def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = None, port: int | None = None) -> Viz:
+    """Start a recording named ``name``: saved to ``rrd`` (a path), or streamed to a viewer.
+
+    With ``spawn``, a viewer already listening on ``VIEWER_HOST:port`` (default :data:`VIEWER_PORT`) is
+    used; else one is started, bound to :data:`VIEWER_HOST` (never all interfaces), and ``RuntimeError``
+    says why when it does not start (no display, no ``rerun`` executable) instead of a recording that
+    goes nowhere.
     With neither, returns a disabled Viz. ``recording_id`` makes the recording id
     deterministic (default: rerun picks one).
     """
@@ -142,23 +158,72 @@ def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = No
         path.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path))
     else:
-        _put_viewer_on_path()
+        port = VIEWER_PORT if port is None else int(port)
         try:
-            rec.spawn()
+            _spawn_viewer(port)
         except RuntimeError as exc:
-            raise RuntimeError(f"--rerun could not start the rerun viewer ({str(exc).splitlines()[0]}); "
-                               "save a recording with --rrd FILE.rrd and open it with `rerun FILE.rrd`") from exc
+            raise RuntimeError(f"--rerun could not start the rerun viewer ({exc}); save a recording with "
+                               "--rrd FILE.rrd and open it with `rerun FILE.rrd`") from exc
+        rec.connect_grpc(f"rerun+http://{VIEWER_HOST}:{port}/proxy")
     return Viz(rec, path)
 
 
-def _put_viewer_on_path() -> None:
-    """Let rerun find the ``rerun`` viewer installed beside this Python (a venv not on PATH)."""
-    import os
+def _listening(port: int) -> bool:
+    import socket
+    try:
+        with socket.create_connection((VIEWER_HOST, int(port)), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def _viewer_executable() -> str:
+    """The ``rerun`` viewer: on PATH, or installed beside this Python (a venv not on PATH)."""
     import shutil
     import sys
-    here = Path(sys.executable).parent
-    if shutil.which("rerun") is None and (here / "rerun").exists():
-        os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
+    exe = shutil.which("rerun")
+    here = Path(sys.executable).parent / "rerun"
+    if exe is None and here.exists():
+        exe = str(here)
+    if exe is None:
+        raise RuntimeError("no `rerun` viewer executable on PATH (pip install rerun-sdk)")
+    return exe
+
+
+def viewer_command(exe: str, port: int) -> list[str]:
+    """The command line of a viewer that listens on ``VIEWER_HOST:port`` only."""
+    return [exe, "--bind", VIEWER_HOST, "--port", str(int(port)), "--expect-data-soon", "--memory-limit", "75%"]
+
+
+def _spawn_viewer(port: int) -> None:
+    """Start a detached viewer on ``VIEWER_HOST:port`` (or reuse a listening one); ``RuntimeError`` with the
+    viewer's own error when it exits or does not listen in :data:`VIEWER_START_TIMEOUT_S`."""
+    import subprocess
+    import tempfile
+    import time
+    if _listening(port):
+        return
+    log = tempfile.TemporaryFile()
+    proc = subprocess.Popen(viewer_command(_viewer_executable(), port), stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
+    deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if _listening(port):
+            time.sleep(VIEWER_SETTLE_S)
+            if proc.poll() is None:
+                log.close()
+                return
+            break
+        time.sleep(0.1)
+    if proc.poll() is None:  # neither listening nor exited: stop the viewer this call started
+        proc.terminate()
+        log.close()
+        raise RuntimeError(f"the viewer did not listen on {VIEWER_HOST}:{port} within {VIEWER_START_TIMEOUT_S:g} s")
+    log.seek(0)
+    text = log.read().decode("utf-8", "replace")
+    log.close()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and " INFO " not in ln]
+    raise RuntimeError(f"the viewer exited with status {proc.returncode}" + (f": {lines[-1]}" if lines else ""))
 
 
 def from_args(args, name: str) -> Viz:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import shlex
 import sys
+import tempfile
 from pathlib import Path
 
 from startrack.cli import CliError
@@ -33,7 +34,20 @@ def add_parser(sub) -> None:
     p.add_argument("--algorithms", default="pyramid,pyramid-paper,ndsia,auto", metavar="LIST",
                    help="comma-separated, among pyramid (strict), pyramid-paper (the paper's checks only), "
                         "ndsia (the paper's rule), auto (the improved chain); default all four")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes (default 1; local processes are capped at the CPU count); with "
+                        "--scheduler local, the local cluster's workers")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a Dask cluster: tcp://HOST:PORT of a running `dask scheduler`, or 'local' "
+                        "(a LocalCluster of --workers processes); default: local processes, no Dask "
+                        "(needs the distributed extra, see docs/scale.md)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds allowed to reach the --scheduler (default 10)")
+    p.add_argument("--chunk-runs", type=int, metavar="N",
+                   help="runs per task (default: about 4 tasks per worker, at most 50 runs)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted evaluation from OUT/chunks/ (finished chunks of the same "
+                        "settings are kept; only the missing runs are run); without it OUT/chunks/ starts empty")
     p.add_argument("--seed", type=int, default=0, help="run (test, r) uses numpy.random.default_rng([seed, test, r])")
     p.add_argument("--sweep-test", type=int, default=6,
                    help="test whose frames the Table 4 sweep re-runs with each selected Pyramid "
@@ -91,14 +105,29 @@ def canonical_command(args) -> str:
     return shlex.join(parts)
 
 
-def run(args) -> int:
-    from startrack.app.evaluate import EvalConfig, discover_tests, evaluate, write_report
-    if args.runs < 1:
-        raise CliError(f"--runs must be >= 1, got {args.runs}")
-    if args.workers < 1:
-        raise CliError(f"--workers must be >= 1, got {args.workers}")
+def _check_writable(out: Path) -> None:
+    """Create ``out`` and write a file there, before any work (a CliError naming the folder if not)."""
+    if out.exists() and not out.is_dir():
+        raise CliError(f"-o {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".startrack-write-test-"):
+            pass
+    except OSError as exc:
+        raise CliError(f"-o {out}: cannot write there ({exc.strerror or exc})") from None
+
+
+def _config(args):
+    from startrack.app.evaluate import EvalConfig
+    for name in ("runs", "workers"):
+        if getattr(args, name) < 1:
+            raise CliError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.false_fields < 0:
         raise CliError(f"--false-fields must be >= 0, got {args.false_fields}")
+    if args.chunk_runs is not None and args.chunk_runs < 1:
+        raise CliError(f"--chunk-runs must be >= 1, got {args.chunk_runs}")
+    if not args.connect_timeout > 0:
+        raise CliError(f"--connect-timeout must be > 0 s, got {args.connect_timeout}")
     algorithms = tuple(_list(args.algorithms, "--algorithms"))
     try:
         sigmas = tuple(float(s) for s in _list(args.sweep_sigmas, "--sweep-sigmas"))
@@ -106,21 +135,85 @@ def run(args) -> int:
         raise CliError(f"--sweep-sigmas: expected numbers like 10,15,20, got {args.sweep_sigmas!r}") from None
     levels = ("vectors", "images") if args.level == "both" else (args.level,)
     try:
-        config = EvalConfig(runs=args.runs, levels=levels, algorithms=algorithms, seed=args.seed,
-                            sweep_test=args.sweep_test or None, sweep_sigmas_arcsec=sigmas,
-                            peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend,
-                            false_fields=args.false_fields)
+        return EvalConfig(runs=args.runs, levels=levels, algorithms=algorithms, seed=args.seed,
+                          sweep_test=args.sweep_test or None, sweep_sigmas_arcsec=sigmas,
+                          peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend,
+                          false_fields=args.false_fields)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def _workers(args) -> int:
+    """``--workers``, capped at the CPU count for local processes and a local cluster (with a message)."""
+    from startrack.app.evaluate.runs import cap_workers
+    if args.scheduler not in (None, "local"):
+        return args.workers
+    n, message = cap_workers(args.workers)
+    if message:
+        print(f"startrack evaluate: {message}", file=sys.stderr)
+    return n
+
+
+def _evaluate(cases, config, args, out: Path, workers: int):
+    """Run the evaluation; an incomplete one writes OUT/results.partial.json and ends the command."""
+    from startrack.app.distributed import DaskUnavailable, SchedulerError
+    from startrack.app.evaluate.runs import EvaluationIncomplete, evaluate, write_partial
+    try:
+        return evaluate(cases, config, workers=workers, progress=not args.no_progress, chunk_runs=args.chunk_runs,
+                        scheduler=args.scheduler, out_dir=out, resume=args.resume, timeout_s=args.connect_timeout)
+    except (SchedulerError, DaskUnavailable) as exc:
+        raise CliError(str(exc)) from None
+    except EvaluationIncomplete as exc:
+        path = write_partial(exc.result, out, canonical_command(args), exc.reason)
+        done = len({(r["test"], r["run"]) for r in exc.result.records})
+        print(f"startrack evaluate: {exc.reason}: stopped after {done} of {config.runs * len(cases)} runs; wrote "
+              f"{path} (partial: no results.json/md); continue with the same command and --resume",
+              file=sys.stderr)
+        raise _Stop(130 if exc.interrupted else 1) from None
+
+
+class _Stop(Exception):
+    """End the command with this exit code (the message is already printed)."""
+
+    def __init__(self, code: int):
+        super().__init__(code)
+        self.code = code
+
+
+def run(args) -> int:
+    from startrack.app.evaluate import discover_tests, write_report
+    from startrack.app.evaluate.runs import PARTIAL_NAME
+    config = _config(args)
+    if args.scheduler is not None:
+        from startrack.app.distributed import SchedulerError, check_address
+        try:
+            args.scheduler = check_address(args.scheduler)
+        except SchedulerError as exc:
+            raise CliError(str(exc)) from None
     cases = discover_tests(args.scenes, args.tests)
     out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"-o {out}: exists and is not a folder")
+    _check_writable(out)
+    workers = _workers(args)
+    where = f"Dask scheduler {args.scheduler}" if args.scheduler else f"{workers} worker(s)"
     print(f"startrack evaluate: {len(cases)} test(s) ({', '.join(str(c.number) for c in cases)}) x {args.runs} "
-          f"runs, level {args.level}, algorithms {', '.join(algorithms)}, {args.workers} worker(s)", file=sys.stderr)
-    result = evaluate(cases, config, workers=args.workers, progress=not args.no_progress)
+          f"runs, level {args.level}, algorithms {', '.join(config.algorithms)}, {where}", file=sys.stderr)
+    try:
+        result = _evaluate(cases, config, args, out, workers)
+    except _Stop as stop:
+        return stop.code
+    if result.resumed_chunks:
+        print(f"startrack evaluate: resumed from {result.resumed_chunks} chunk file(s) in {out / 'chunks'}",
+              file=sys.stderr)
     paths = write_report(result, out, canonical_command(args), figures_subdir="figures" if args.docs else "",
                          with_records=not args.docs, figures=not args.no_figures)
+    (out / PARTIAL_NAME).unlink(missing_ok=True)
+    _print_summary(result, config.levels)
+    print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
+          f"in {result.wall_s:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _print_summary(result, levels) -> None:
     for level in levels:
         for row in result.rows(level=level, table="3"):
             print(f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
@@ -137,6 +230,3 @@ def run(args) -> int:
     if errors:
         print(f"startrack evaluate: warning: {len(errors)} identification(s) raised an exception (counted as failed), "
               f"e.g. {errors[0]['error']}", file=sys.stderr)
-    print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
-          f"in {result.wall_s:.1f} s", file=sys.stderr)
-    return 0

@@ -5,21 +5,26 @@ attitude and boresight errors (arcsec), star counts (true, identified, correct,
 wrong), identification time (ms), and the boresight error against the Cramér–Rao
 bound of the stars identified and against the answer's own σ
 (:mod:`startrack.app.evaluate.bounds`). :func:`evaluate` runs chunks of runs (and of
-random fields, :mod:`startrack.app.evaluate.falsematch`) in worker processes and
-sorts the records so that they do not depend on the number of workers.
+random fields, :mod:`startrack.app.evaluate.falsematch`) in local worker processes or on a
+Dask cluster (:mod:`startrack.app.distributed`), writes each finished chunk to disk when
+given an output folder (:mod:`startrack.app.evaluate.chunks`, for ``--resume``), and sorts
+the records (each once) so that they depend neither on the workers nor on the chunking.
 """
 from __future__ import annotations
 
 import math
 import os
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from contextlib import closing, contextmanager
+from dataclasses import asdict, dataclass, field
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
-from startrack.app.evaluate import bounds, falsematch, state
+from startrack.app.evaluate import bounds, chunks, falsematch, state
 from startrack.app.evaluate.config import PYRAMIDS, EvalConfig, TestCase
 from startrack.app.evaluate.stats import summarize
 from startrack.attitude import random_attitudes, rotation_angle_rad
@@ -243,7 +248,14 @@ def _warm(config: EvalConfig, cases) -> None:
                 state.identify_with(alg, s, obs.vectors_cam[:s.config.max_stars])
 
 
-def _worker_init(config: EvalConfig, cases) -> None:
+def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True) -> None:
+    """Set up a worker process: one BLAS thread, databases built and kernels compiled.
+
+    A pool's workers ignore Ctrl-C (the parent ends them), so that an interrupted
+    evaluation prints no traceback per process.
+    """
+    if ignore_sigint:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _warm(config, cases)
 
@@ -267,6 +279,8 @@ class EvalResult:
     code_changed: bool = False  # the checkout's commit or modified files changed while it ran
     false_records: list = field(default_factory=list, repr=False)
     false_summary: list = field(default_factory=list)
+    complete: bool = True  # False: stopped part-way (see EvaluationIncomplete)
+    resumed_chunks: int = 0  # chunk files an evaluation resumed from
 
     def rows(self, level: str | None = None, table: str | None = None, test: int | None = None,
              algorithm: str | None = None) -> list[dict]:
@@ -276,49 +290,200 @@ class EvalResult:
                 and (algorithm is None or r["algorithm"] == algorithm)]
 
 
-def _tasks(cases, config: EvalConfig, workers: int, chunk_runs: int | None) -> list[tuple]:
-    """(case, range, kind) chunks: the runs of every test, then its random fields."""
-    chunk = chunk_runs or max(1, min(50, config.runs // (4 * workers) or 1))
-    tasks = [(c, range(a, min(a + chunk, config.runs)), "runs") for c in cases for a in range(0, config.runs, chunk)]
-    n = config.false_fields
-    if n:
-        fchunk = chunk_runs or max(1, min(50, n // (4 * workers) or 1))
-        tasks += [(c, range(a, min(a + fchunk, n)), "false") for c in cases for a in range(0, n, fchunk)]
-    return tasks
-
-
-def _execute(tasks, config: EvalConfig, cases, workers: int, progress: bool) -> dict[str, list]:
-    """Run the chunks here (``workers == 1``) or in a pool of spawned processes; records by kind."""
-    from tqdm import tqdm
-    out: dict[str, list] = {"runs": [], "false": []}
-    total = sum(len(rr) for _, rr, _ in tasks)
-    with tqdm(total=total, desc="evaluate", unit="run", disable=not progress, smoothing=0.05) as bar:
-        if workers == 1:
-            _warm(config, cases)
-            for c, rr, kind in tasks:
-                out[kind] += _run_chunk(c, rr, config, kind)[1]
-                bar.update(len(rr))
-            return out
-        import multiprocessing as mp
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(config, cases)) as ex:
-            futs = {ex.submit(_run_chunk, c, rr, config, kind): len(rr) for c, rr, kind in tasks}
-            for f in as_completed(futs):
-                kind, recs = f.result()
-                out[kind] += recs
-                bar.update(futs[f])
+def _segments(todo: list[int], chunk: int) -> list[range]:
+    """Runs ``todo`` (sorted) as ranges of consecutive runs, at most ``chunk`` long."""
+    out, i = [], 0
+    while i < len(todo):
+        j = i
+        while j + 1 < len(todo) and todo[j + 1] == todo[j] + 1 and j + 1 - i < chunk:
+            j += 1
+        out.append(range(todo[i], todo[j] + 1))
+        i = j + 1
     return out
 
 
+def default_chunk_runs(n: int, workers: int) -> int:
+    """Runs per chunk when none is given: about four chunks per worker, at most 50 runs."""
+    return max(1, min(50, n // (4 * workers) or 1))
+
+
+def _tasks(cases, config: EvalConfig, workers: int, chunk_runs: int | None, done=frozenset()) -> list[tuple]:
+    """(case, range, kind) chunks: the runs of every test, then its random fields; runs in ``done`` skipped."""
+    tasks = []
+    for kind in chunks.KINDS:
+        n = chunks.count_of(config, kind)
+        if not n:
+            continue
+        size = chunk_runs or default_chunk_runs(n, workers)
+        for c in cases:
+            todo = [r for r in range(n) if (kind, c.number, r) not in done]
+            tasks += [(c, rr, kind) for rr in _segments(todo, size)]
+    return tasks
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def cap_workers(workers: int) -> tuple[int, str]:
+    """``(workers, "")``, or the CPU count and a message when ``workers`` exceeds it (local processes)."""
+    n = usable_cpus()
+    if workers > n:
+        return n, f"--workers {workers}: capped at the {n} CPU(s) this machine gives the process"
+    return workers, ""
+
+
+def _stop_pool(ex: ProcessPoolExecutor, finished: bool) -> None:
+    """Shut the pool down; when it did not finish (Ctrl-C, an error), cancel what is left and end its processes."""
+    if finished:
+        ex.shutdown()
+        return
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(timeout=5)
+
+
+def _local_results(tasks, config: EvalConfig, cases, workers: int):
+    """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in spawned processes."""
+    if workers == 1:
+        _warm(config, cases)
+        for c, rr, kind in tasks:
+            yield (c, rr, kind), _run_chunk(c, rr, config, kind)[1]
+        return
+    import multiprocessing as mp
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(config, cases))
+    finished = False
+    try:
+        futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
+        for f in as_completed(futs):
+            yield futs[f], f.result()[1]
+        finished = True
+    finally:
+        _stop_pool(ex, finished)
+
+
+def _dask_chunk(config: EvalConfig, cases, warm_key: str, test: int, start: int, stop: int, kind: str) -> list:
+    """A chunk on a Dask worker: the worker's solvers are built (and warmed) by its first chunk, then reused."""
+    state.once(("warm", warm_key), partial(_worker_init, config, cases, False))
+    case = next(c for c in cases if c.number == test)
+    return _run_chunk(case, range(start, stop), config, kind)[1]
+
+
+def _dask_results(tasks, config: EvalConfig, cases, client):
+    """Yield ``(task, records)`` as the cluster's futures complete (chunks retried when a worker dies)."""
+    import uuid
+
+    from distributed import as_completed as dask_completed
+
+    from startrack.app.distributed import TASK_RETRIES
+    [config_f, cases_f] = client.scatter([config, list(cases)], broadcast=True, hash=False)
+    warm_key = "-".join(chunks.config_hash(config, c) for c in cases)
+    token = uuid.uuid4().hex[:8]
+    futs = {client.submit(_dask_chunk, config_f, cases_f, warm_key, c.number, rr.start, rr.stop, kind,
+                          key=f"startrack-{kind}-test{c.number}-{rr.start}-{rr.stop}-{token}",
+                          retries=TASK_RETRIES): (c, rr, kind) for c, rr, kind in tasks}
+    try:
+        for f in dask_completed(list(futs)):
+            task = futs.pop(f)
+            yield task, f.result()
+            f.release()
+    finally:
+        if futs:
+            client.cancel(list(futs))
+
+
+@contextmanager
+def _backend(scheduler, workers: int, timeout_s: float, config: EvalConfig, cases):
+    """``(results(tasks), n_workers)``: the local pool (``scheduler`` None) or a Dask cluster."""
+    if scheduler is None:
+        yield partial(_local_results, config=config, cases=cases, workers=workers), workers
+        return
+    from startrack.app.distributed import dask_client
+    with dask_client(scheduler, workers, timeout_s) as client:
+        n = max(1, sum(client.nthreads().values()))
+        yield partial(_dask_results, config=config, cases=cases, client=client), n
+
+
+def _collect(stream, got: dict, store, bar) -> int:
+    """Gather the records of finished chunks (written to ``store`` as they come); chunks done."""
+    from startrack.io_util import to_jsonable
+    n = 0
+    with closing(stream):
+        for (case, rr, kind), recs in stream:
+            recs = store.write(kind, case.number, rr, recs) if store is not None else to_jsonable(recs)
+            got[kind] += recs
+            bar.update(len(rr))
+            n += 1
+    return n
+
+
+def _unique(records, key) -> list[dict]:
+    """Records without repeats of ``key(record)`` (a chunk counted twice counts once), the first kept."""
+    seen, out = set(), []
+    for r in records:
+        k = key(r)
+        if k not in seen:
+            seen.add(k)
+            out.append(r)
+    return out
+
+
+def _run_key(r: dict) -> tuple:
+    return (r["level"], r["table"], r["test"], r["run"], r["algorithm"],
+            r["sigma_arcsec"] if r["sigma_arcsec"] is not None else -1.0)
+
+
+class EvaluationIncomplete(RuntimeError):
+    """An evaluation stopped before its end (Ctrl-C, a chunk that failed on every retry).
+
+    ``result`` holds the records of the chunks that finished (``result.complete`` is
+    False); with an output folder they are in its chunk files too, and ``--resume``
+    continues from them. ``interrupted`` is True for Ctrl-C.
+    """
+
+    def __init__(self, result: EvalResult, reason: str, interrupted: bool = False):
+        super().__init__(reason)
+        self.result, self.reason, self.interrupted = result, reason, interrupted
+
+
 def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
-             chunk_runs: int | None = None) -> EvalResult:
+             chunk_runs: int | None = None, *, scheduler=None, out_dir=None, resume: bool = False,
+             timeout_s: float = 10.0) -> EvalResult:
     """Run every test of ``cases`` (from :func:`discover_tests`) ``config.runs`` times.
 
-    ``workers > 1`` spreads chunks of runs over that many processes (each builds
-    its databases once). The records are sorted by (level, table, test, run,
-    algorithm, σ), so they do not depend on ``workers``. With
-    ``config.false_fields`` > 0 the false-match Monte-Carlo runs in the same pool.
+    Parameters
+    ----------
+    workers : int
+        Local worker processes (``scheduler`` None; each builds its databases once), or the
+        workers of a ``scheduler="local"`` cluster.
+    chunk_runs : int, optional
+        Runs per chunk (default :func:`default_chunk_runs`).
+    scheduler : str or distributed.Client, optional
+        None: local processes; ``"local"``: a Dask ``LocalCluster``; ``tcp://HOST:PORT``: a running
+        Dask scheduler (:func:`startrack.app.distributed.dask_client`).
+    out_dir : path, optional
+        Write every finished chunk's records to ``out_dir/chunks/``
+        (:class:`~startrack.app.evaluate.chunks.ChunkStore`); without ``resume`` older chunk files
+        are removed first.
+    resume : bool
+        Keep the matching chunk files of ``out_dir`` and run only the runs they lack.
+    timeout_s : float
+        Time allowed to connect to a scheduler (s).
+
+    The records are sorted by (level, table, test, run, algorithm, σ) and each appears
+    once, so they depend neither on the workers, the scheduler, the chunking nor on a
+    resume. With ``config.false_fields`` > 0 the false-match Monte-Carlo runs as well.
+    Raises :class:`EvaluationIncomplete` (with the finished chunks' records) when stopped
+    part-way, and ``startrack.app.distributed.SchedulerError`` before any work when the
+    scheduler cannot be reached.
     """
     from startrack.app.evaluate.report import code_version
     if not isinstance(workers, int) or workers < 1:
@@ -326,19 +491,65 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
     cases = list(cases)
     if not cases:
         raise ValueError("no tests to evaluate")
-    tasks = _tasks(cases, config, workers, chunk_runs)
+    store = chunks.ChunkStore(out_dir, cases, config) if out_dir is not None else None
+    got, done, n_resumed = {k: [] for k in chunks.KINDS}, set(), 0
+    if store is not None and resume:
+        got, done, n_resumed = store.load()
+    elif store is not None:
+        store.clear()
     code = code_version()
     t0 = time.perf_counter()
-    got = _execute(tasks, config, cases, workers, progress)
+    total = sum(chunks.count_of(config, k) for k in chunks.KINDS) * len(cases)
+    with _backend(scheduler, workers, timeout_s, config, cases) as (results, n_workers):
+        tasks = _tasks(cases, config, n_workers, chunk_runs, done)
+        with _bar(total, len(done), progress) as bar:
+            try:
+                _collect(results(tasks), got, store, bar)
+            except KeyboardInterrupt:
+                raise EvaluationIncomplete(_result(cases, config, got, workers, code, t0, False, n_resumed),
+                                           "interrupted (Ctrl-C)", interrupted=True) from None
+            except Exception as exc:  # noqa: BLE001 - the finished chunks are kept and reported
+                raise EvaluationIncomplete(_result(cases, config, got, workers, code, t0, False, n_resumed),
+                                           f"{type(exc).__name__}: {exc}") from exc
+    return _result(cases, config, got, workers, code, t0, True, n_resumed)
+
+
+def _bar(total: int, initial: int, progress: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc="evaluate", unit="run", disable=not progress, smoothing=0.05)
+
+
+def _result(cases, config, got, workers, code, t0, complete: bool, n_resumed: int) -> EvalResult:
+    """The :class:`EvalResult` of the records gathered (sorted, each once)."""
+    from startrack.app.evaluate.report import code_version
     wall = time.perf_counter() - t0
-    records = got["runs"]
-    records.sort(key=lambda r: (r["level"], r["table"], r["test"], r["run"], r["algorithm"],
-                                r["sigma_arcsec"] if r["sigma_arcsec"] is not None else -1.0))
-    false_records = falsematch.sort_records(got["false"])
+    records = sorted(_unique(got["runs"], _run_key), key=_run_key)
+    false_records = falsematch.sort_records(_unique(got["false"], lambda r: (r["test"], r["field"], r["algorithm"])))
     peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
     # worker processes import the code when they start: a checkout edited meanwhile may mix versions
     changed = bool(code) and code_version() != code
     return EvalResult(config=config, tests=[c.describe() for c in cases], records=records,
                       summary=summarize(records), peers=peers, wall_s=wall, workers=workers, code=code,
                       code_changed=changed, false_records=false_records,
-                      false_summary=falsematch.summarize_false(false_records))
+                      false_summary=falsematch.summarize_false(false_records), complete=complete,
+                      resumed_chunks=n_resumed)
+
+
+PARTIAL_NAME = "results.partial.json"
+
+
+def write_partial(result: EvalResult, out_dir, command: str, reason: str) -> Path:
+    """Write what an incomplete evaluation has (``OUT/results.partial.json``); its path.
+
+    The summary covers only the runs that finished; ``runs_done`` says how many of
+    ``runs_total``. ``--resume`` continues from the chunk files.
+    """
+    from startrack.io_util import atomic_write_json, to_jsonable
+    path = Path(out_dir) / PARTIAL_NAME
+    total = result.config.runs * len(result.tests)
+    done = len({(r["test"], r["run"]) for r in result.records})
+    atomic_write_json(path, to_jsonable({
+        "complete": False, "reason": reason, "command": command, "config": asdict(result.config),
+        "tests": result.tests, "runs_done": done, "runs_total": total, "wall_s": result.wall_s,
+        "summary": result.summary, "false_summary": result.false_summary, "records": result.records}))
+    return path

@@ -91,3 +91,14 @@ def renderer(scene):
         from startrack.render import Renderer
         _STATE[key] = Renderer(scene)
     return _STATE[key]
+
+
+def once(key, build) -> None:
+    """Call ``build()`` the first time ``key`` is seen in this process (a worker's warm-up, kept for its later tasks).
+
+    A Dask worker runs many chunks in one process: its solvers, databases and compiled
+    kernels, cached here, are built by the first chunk only.
+    """
+    if key not in _STATE:
+        build()
+        _STATE[key] = True

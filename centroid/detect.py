@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 from startrack.centroid.background import BackgroundMap
-from startrack.centroid.sparse import label_pixels, threshold_crossings
+from startrack.centroid.sparse import label_pixels, threshold_crossings, threshold_crossings_rows
 
 
 @dataclass
@@ -145,14 +145,103 @@ def threshold_map(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filter
     return thr
 
 
-def label_components(filt: np.ndarray, thr: np.ndarray, min_area_px: int, max_area_px: int) -> Components:
+@dataclass
+class ThresholdRows:
+    """The threshold map of :func:`threshold_map` in separable form, evaluated one row at a time.
+
+    Row y of the map is ``(rows[i0[y]]·b0[y] + rows[i1[y]]·b1[y] + row_add[y]) + col_add``, plus
+    ``corner[dy, dx]`` in the r×r blocks at the four corners (float32 throughout).
+
+    Attributes
+    ----------
+    rows : (ny, W) float32
+        The cell grid's rows interpolated along x (OpenCV's horizontal resize pass), in ADU.
+    i0, i1 : (H,) int64; b0, b1 : (H,) float32
+        The two grid rows and their weights of each image row (OpenCV's vertical pass).
+    row_add : (H,) float32; col_add : (W,) float32; corner : (r, r) float32
+        The border raise of :func:`_raise_border_threshold` (zeros without smoothing).
+    """
+
+    rows: np.ndarray
+    i0: np.ndarray
+    i1: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    row_add: np.ndarray
+    col_add: np.ndarray
+    corner: np.ndarray
+
+
+def _vertical_weights(ny: int, h: int):
+    """(i0, i1, b0, b1) of OpenCV's linear resize from ``ny`` to ``h`` rows, read off a resized identity."""
+    import cv2
+
+    if ny == 1:
+        z = np.zeros(h, np.int64)
+        return z, z, np.ones(h, np.float32), np.zeros(h, np.float32)
+    e = cv2.resize(np.eye(ny, dtype=np.float32), (ny, h), interpolation=cv2.INTER_LINEAR)
+    i0 = np.argmax(e != 0, axis=1).astype(np.int64)
+    i1 = np.minimum(i0 + 1, ny - 1)
+    rows = np.arange(h)
+    b0 = e[rows, i0]
+    b1 = np.where(i1 > i0, e[rows, i1], 0.0).astype(np.float32)
+    return i0, i1, b0, b1
+
+
+def _border_adds(h: int, w: int, noise_f, k_sigma: float, filter_px: int):
+    """(row_add (h,), col_add (w,), corner (r, r)) float32 of :func:`_raise_border_threshold` (needs h, w >= 2r)."""
+    r = filter_px // 2
+    row_add, col_add, corner = np.zeros(h, np.float32), np.zeros(w, np.float32), np.zeros((r, r), np.float32)
+    if r == 0:
+        return row_add, col_add, corner
+    fy = _border_noise_factor(h, filter_px)
+    fx = _border_noise_factor(w, filter_px)
+    kn = np.float32(k_sigma)
+    top, bottom = kn * float(noise_f[0].max()), kn * float(noise_f[-1].max())
+    left, right = kn * float(noise_f[:, 0].max()), kn * float(noise_f[:, -1].max())
+    for d in range(r):
+        row_add[d] = np.float32((fy[d] - 1.0) * top)
+        row_add[h - 1 - d] = np.float32((fy[d] - 1.0) * bottom)
+        col_add[d] = np.float32((fx[d] - 1.0) * left)
+        col_add[w - 1 - d] = np.float32((fx[d] - 1.0) * right)
+    for dy in range(r):
+        for dx in range(r):
+            corner[dy, dx] = np.float32((fy[dy] * fx[dx] - fy[dy] - fx[dx] + 1.0) * max(top, bottom, left, right))
+    return row_add, col_add, corner
+
+
+def threshold_rows(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filter_px: int) -> ThresholdRows | None:
+    """:func:`threshold_map` in separable form (:class:`ThresholdRows`), or None for an image smaller than
+    two filter radii along an axis (where the border corrections overlap: use the dense map)."""
+    import cv2
+
+    h, w = bg.shape
+    r = filter_px // 2
+    if h < 2 * r or w < 2 * r:
+        return None
+    thr_grid = bg.level_adu + np.float32(k_sigma) * noise_f
+    ny = thr_grid.shape[0]
+    rows = (cv2.resize(thr_grid, (w, ny), interpolation=cv2.INTER_LINEAR) if thr_grid.size > 1
+            else np.full((1, w), thr_grid.flat[0], np.float32))
+    i0, i1, b0, b1 = _vertical_weights(ny, h)
+    return ThresholdRows(np.ascontiguousarray(rows, np.float32), i0, i1, b0, b1,
+                         *_border_adds(h, w, noise_f, k_sigma, filter_px))
+
+
+def label_components(filt: np.ndarray, thr, min_area_px: int, max_area_px: int) -> Components:
     """8-connected components of the pixels with ``filt > thr`` (the detection mask).
 
-    A component is accepted if its area is within [``min_area_px``, ``max_area_px``]. The
-    crossings are found and labelled as a sparse pixel list (:mod:`startrack.centroid.sparse`),
-    several times cheaper than a full-frame mask and connected-component pass (no label image).
+    ``thr`` is the (H, W) float32 threshold map or its separable form (:class:`ThresholdRows`,
+    never expanded to a full image). A component is accepted if its area is within
+    [``min_area_px``, ``max_area_px``]. The crossings are found and labelled as a sparse pixel
+    list (:mod:`startrack.centroid.sparse`), several times cheaper than a full-frame mask and
+    connected-component pass (no label image).
     """
-    ys, xs = threshold_crossings(filt, thr)
+    if isinstance(thr, ThresholdRows):
+        ys, xs = threshold_crossings_rows(filt, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add,
+                                          thr.col_add, thr.corner)
+    else:
+        ys, xs = threshold_crossings(filt, thr)
     lab, area, left, top, width, height = label_pixels(ys, xs)
     return Components(n_labels=int(area.size) + 1, area_px=area, left_px=left, top_px=top,
                       width_px=width, height_px=height, accepted=(area >= min_area_px) & (area <= max_area_px),

@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
-from startrack.centroid.detect import Components, Detections, find_stars, label_components, threshold_map
+from startrack.centroid.detect import (Components, Detections, find_stars, label_components, threshold_map,
+                                      threshold_rows)
 from startrack.centroid.saturated import SaturatedStars, measure_saturated
 from startrack.centroid.stars import StarMeasurements, measure_stars, refine_gaussian
 
@@ -520,7 +521,10 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     timings = {"background": (t1 - t0) * 1e3}
 
     # ---- 2. detection ------------------------------------------------------------------
-    comps = label_components(filt, threshold_map(bg, noise_f, k_sigma, filter_px), min_area_px, max_area_px)
+    thr = threshold_rows(bg, noise_f, k_sigma, filter_px)  # separable: the full map is never built
+    if thr is None:  # an image narrower than the box filter
+        thr = threshold_map(bg, noise_f, k_sigma, filter_px)
+    comps = label_components(filt, thr, min_area_px, max_area_px)
     rejected = _Rejections()
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3

@@ -53,6 +53,70 @@ def threshold_crossings(filt: np.ndarray, thr: np.ndarray):
 
 
 @numba.njit(cache=True, nogil=True)
+def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # pragma: no cover - compiled
+    """Row ``y`` of the separable threshold map (see :class:`startrack.centroid.detect.ThresholdRows`)."""
+    h = i0.size
+    w = out.size
+    r = corner.shape[0]
+    r0 = rows[i0[y]]
+    r1 = rows[i1[y]]
+    c0 = b0[y]
+    c1 = b1[y]
+    ra = row_add[y]
+    for x in range(w):
+        out[x] = (r0[x] * c0 + r1[x] * c1 + ra) + col_add[x]
+    dy = y if y < r else (h - 1 - y if y >= h - r else -1)
+    if dy >= 0:
+        for dx in range(r):
+            out[dx] += corner[dy, dx]
+            out[w - 1 - dx] += corner[dy, dx]
+
+
+@numba.njit(cache=True, nogil=True)
+def _crossings_rows_kernel(filt, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover - compiled
+    h, w = filt.shape
+    thr = np.empty(w, np.float32)
+    cap = 4096
+    ys = np.empty(cap, np.int32)
+    xs = np.empty(cap, np.int32)
+    n = 0
+    for y in range(h):
+        _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
+        c = 0
+        for x in range(w):  # branch-free count (vectorised by the compiler)
+            c += filt[y, x] > thr[x]
+        if c == 0:
+            continue
+        if n + c > cap:
+            while n + c > cap:
+                cap *= 2
+            ys2 = np.empty(cap, np.int32)
+            xs2 = np.empty(cap, np.int32)
+            ys2[:n] = ys[:n]
+            xs2[:n] = xs[:n]
+            ys = ys2
+            xs = xs2
+        for x in range(w):
+            if filt[y, x] > thr[x]:
+                ys[n] = y
+                xs[n] = x
+                n += 1
+    return ys[:n].copy(), xs[:n].copy()
+
+
+def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, col_add, corner):
+    """:func:`threshold_crossings` against a separable threshold map, built one row at a time.
+
+    The arguments after ``filt`` are the fields of :class:`startrack.centroid.detect.ThresholdRows`.
+    """
+    f32 = np.float32
+    return _crossings_rows_kernel(np.ascontiguousarray(filt, f32), np.ascontiguousarray(rows, f32),
+                                  np.asarray(i0, np.int64), np.asarray(i1, np.int64), np.asarray(b0, f32),
+                                  np.asarray(b1, f32), np.asarray(row_add, f32), np.asarray(col_add, f32),
+                                  np.ascontiguousarray(corner, f32))
+
+
+@numba.njit(cache=True, nogil=True)
 def _find(parent, i):  # pragma: no cover - compiled
     while parent[i] != i:
         parent[i] = parent[parent[i]]
@@ -139,4 +203,4 @@ def label_pixels(ys: np.ndarray, xs: np.ndarray):
     return _label_kernel(np.ascontiguousarray(ys, np.int32), np.ascontiguousarray(xs, np.int32))
 
 
-__all__ = ["threshold_crossings", "label_pixels"]
+__all__ = ["threshold_crossings", "threshold_crossings_rows", "label_pixels"]

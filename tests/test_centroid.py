@@ -689,3 +689,43 @@ def test_gaussian_fit_recovers_noiseless_parameters():
     p2, ok2 = fit_gaussians(clipped, (clipped == win).astype(float), p0, n_iter=40)
     assert ok2.all()
     np.testing.assert_allclose(p2[:, :2], truth[:, :2], atol=1e-3)
+
+
+@pytest.mark.parametrize("density", [0.02, 0.3, 0.6])
+def test_sparse_labels_equal_opencv_connected_components(density):
+    """label_pixels on a raster-ordered pixel list = OpenCV's 8-connected components (areas and boxes)."""
+    cv2 = pytest.importorskip("cv2")
+    from startrack.centroid.sparse import label_pixels
+
+    rng = np.random.default_rng(int(density * 100))
+    mask = (rng.random((97, 131)) < density).astype(np.uint8)
+    mask[40:44, :] = 1  # a component spanning the whole width
+    ys, xs = np.nonzero(mask)
+    lab, area, left, top, width, height = label_pixels(ys.astype(np.int32), xs.astype(np.int32))
+    n, ref, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    assert area.size == n - 1
+    # same partition: a one-to-one map between the two labellings
+    pairs = np.unique(np.column_stack([lab, ref[ys, xs]]), axis=0)
+    assert len(pairs) == n - 1 and len(np.unique(pairs[:, 0])) == len(np.unique(pairs[:, 1])) == n - 1
+    st = stats[pairs[:, 1]]
+    k = pairs[:, 0] - 1
+    assert np.array_equal(area[k], st[:, cv2.CC_STAT_AREA]) and np.array_equal(left[k], st[:, cv2.CC_STAT_LEFT])
+    assert np.array_equal(top[k], st[:, cv2.CC_STAT_TOP]) and np.array_equal(width[k], st[:, cv2.CC_STAT_WIDTH])
+    assert np.array_equal(height[k], st[:, cv2.CC_STAT_HEIGHT])
+
+
+@pytest.mark.parametrize("filter_px", [1, 3, 5])
+def test_separable_threshold_equals_dense_map(filter_px):
+    """The row-by-row threshold (never built as an image) finds the same crossings as the dense map."""
+    from startrack.centroid.detect import threshold_map, threshold_rows
+    from startrack.centroid.extract import _background
+    from startrack.centroid.sparse import threshold_crossings, threshold_crossings_rows
+
+    img, *_ = _field(41, 5, 50, shape=(300, 410), gradient=0.5)
+    filt, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))
+    dense = threshold_map(bg, noise_f, 5.0, filter_px)
+    t = threshold_rows(bg, noise_f, 5.0, filter_px)
+    ys, xs = threshold_crossings_rows(filt, t.rows, t.i0, t.i1, t.b0, t.b1, t.row_add, t.col_add, t.corner)
+    y2, x2 = np.nonzero(filt > dense)
+    assert ys.size > 100 and np.array_equal(ys, y2) and np.array_equal(xs, x2)
+    assert np.array_equal(threshold_crossings(filt, dense)[0], y2)

@@ -11,12 +11,19 @@ method runs on one core (OpenCV and tetra3rs limited to one thread).
 SNR of a true star: F / sqrt(F + 4π(σ² + 1/12)(B + R²)) in electrons (F star flux,
 σ PSF, B background per pixel, R read noise): the optimal PSF-fit SNR.
 
+Speed on the same frames for startrack and tetra3rs: the demo frames above, the paper's
+Test 1 frames (rendered here) and, when STARTRACK_REAL_DATA points at the real frames
+(../shared/real), every real frame, with startrack's per-stage timings (``timings_ms``).
+Wall time is the median of ``--repeat`` calls; CPU time (process time, all threads) is what
+a busy machine inflates least.
+
 Usage: .venv/bin/python benchmarks/run.py centroid      (or this file with --frames N)
 """
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import time
 from pathlib import Path
 
@@ -221,17 +228,79 @@ def bench_snr_curve(methods, seed=1):
     return table
 
 
+def _speed_row(name, fn, img, repeat):
+    """(name, median wall ms, median CPU ms, detections) of ``fn(img)``."""
+    fn(img)
+    out, ts, cs = _time(fn, img, repeat)
+    return name, np.median(ts) * 1e3, np.median(cs) * 1e3, len(out)
+
+
+def _stage_ms(img, repeat):
+    """startrack's median ``timings_ms`` per stage over ``repeat`` calls."""
+    from startrack.centroid import extract_centroids
+
+    runs = [extract_centroids(img).timings_ms for _ in range(repeat)]
+    return {k: float(np.median([r.get(k, np.nan) for r in runs])) for k in ("background", "detect", "measure")}
+
+
+def _paper_frames(n_frames: int):
+    from startrack.render.renderer import Renderer
+    from startrack.scene import load_scene
+
+    r = Renderer(load_scene("paper/test1"))
+    return [(f"paper test1 #{i}", r.render_index(i).image) for i in range(n_frames)]
+
+
+def _real_frames():
+    """(label, image) of every real frame under $STARTRACK_REAL_DATA, or [] without it."""
+    root = os.environ.get("STARTRACK_REAL_DATA")
+    if not root or not Path(root).is_dir():
+        print("\n(STARTRACK_REAL_DATA not set: real frames skipped)")
+        return []
+    from startrack.imageio import read_image
+
+    paths = sorted(p for ext in ("*.tiff", "*.png", "*.jpg") for p in Path(root).rglob(ext))
+    return [(f"{p.parent.name}/{p.name}", read_image(p)) for p in paths]
+
+
+def bench_speed_same_frames(methods, n_paper: int, repeat: int):
+    """Per frame: startrack vs tetra3rs (wall / CPU ms, detections) and startrack's stage times."""
+    names = [n for n in ("startrack", "tetra3rs") if n in methods]
+    frames = _paper_frames(n_paper) + _real_frames()
+    print(f"\nspeed on the same frames (median of {repeat}; wall / CPU ms, detections; startrack stages ms)")
+    print(f"{'frame':46s} {'shape':>10s} " + " ".join(f"{n:>22s}" for n in names)
+          + f" {'background':>10s} {'detect':>7s} {'measure':>7s}")
+    ratios = {}
+    for label, img in frames:
+        rows = [_speed_row(n, methods[n], img, repeat) for n in names]
+        st = _stage_ms(img, repeat)
+        group = label.split(" #")[0].split("/")[0]
+        ratios.setdefault(group, []).append(rows[0][2] / rows[-1][2])
+        print(f"{label[-46:]:46s} {str(img.shape[1]) + 'x' + str(img.shape[0]):>10s} "
+              + " ".join(f"{r[1]:7.2f} / {r[2]:6.2f} {r[3]:5d}" for r in rows)
+              + f" {st['background']:10.2f} {st['detect']:7.2f} {st['measure']:7.2f}")
+    if len(names) == 2:
+        print("CPU time startrack / tetra3rs (median per group): "
+              + ", ".join(f"{g} {np.median(v):.2f}x" for g, v in ratios.items()))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="bench_centroid", description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--no-curve", action="store_true")
+    p.add_argument("--paper-frames", type=int, default=5, help="paper Test 1 frames in the same-frames speed table")
+    p.add_argument("--speed-only", action="store_true", help="only the same-frames speed table")
     a = p.parse_args([] if argv is None else argv)
     methods = _methods()
+    if a.speed_only:
+        bench_speed_same_frames(methods, a.paper_frames, a.repeat)
+        return 0
     bench_frames(methods, a.frames, a.repeat)
     bench_saturated(methods)
     if not a.no_curve:
         bench_snr_curve(methods)
+    bench_speed_same_frames(methods, a.paper_frames, a.repeat)
     return 0
 
 

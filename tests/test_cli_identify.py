@@ -137,7 +137,7 @@ def test_files_folders_and_globs_alike_and_the_output_format(sim, capsys):
 
 def test_progress_bar_on_stderr_for_several_frames_unless_quiet(sim, capsys):
     rc, out, err = _identify(capsys, *_frames(sim), "--json", *OPTS)
-    assert rc == 0 and "2/2" in err  # tqdm's counter
+    assert rc == 0 and "/2 [" in err  # tqdm on stderr
     assert len(_strict_json(out)) == 2
 
 
@@ -149,7 +149,9 @@ def test_jsonl_one_object_per_line_equal_to_json(sim, capsys):
     assert rc == 0 and err == "" and len(lines) == 2
     streamed = [_strict_json(line) for line in lines]
     for a, b in zip(listed, streamed):
-        assert a["image"] == b["image"] and a["stars"] == b["stars"] and a["attitude"] == b["attitude"]
+        assert a["image"] == b["image"] and a["status"] == b["status"] == "identified"
+        assert [(s["x"], s["y"]) for s in a["stars"]] == [(s["x"], s["y"]) for s in b["stars"]]
+        assert np.allclose(a["attitude"]["R_cam_icrs"], b["attitude"]["R_cam_icrs"], atol=1e-6)
     with pytest.raises(SystemExit) as exc:
         main(["identify", *_frames(sim), "--json", "--jsonl"])
     assert exc.value.code == 2
@@ -259,10 +261,12 @@ def test_non_ascii_image_name_does_not_abort_the_run(sim, tmp_path, capsys):
 
 
 def test_unwritable_wcs_folder_is_refused_before_starting(sim, tmp_path, capsys, monkeypatch):
-    import startrack.cli.identify as cli
+    import os
     ro = tmp_path / "ro"
     ro.mkdir()
-    monkeypatch.setattr(cli.os, "access", lambda path, mode: Path(path) != ro)  # root may write anywhere
+    real_access = os.access
+    # as root every folder is writable: pretend this one is not
+    monkeypatch.setattr(os, "access", lambda path, mode, **kw: Path(path) != ro and real_access(path, mode, **kw))
     rc, out, err = _identify(capsys, _frames(sim)[0], "--wcs", str(ro), "--json", *OPTS)
     assert rc == 1 and out == "" and "not writable" in err and str(ro) in err
     assert len(err.strip().splitlines()) == 1

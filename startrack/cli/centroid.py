@@ -15,7 +15,15 @@ import json
 import sys
 from typing import TYPE_CHECKING
 
-from startrack.cli import CliError, Progress, add_viz_options, check_outputs, expand_inputs, viz_from_args
+from startrack.cli import (
+    CliError,
+    Progress,
+    add_viz_options,
+    check_output_folder,
+    check_outputs,
+    expand_inputs,
+    viz_from_args,
+)
 
 if TYPE_CHECKING:
     import numpy as np
@@ -154,6 +162,8 @@ def run(args) -> int:
     check_options(args)
     images = expand_inputs(args.images)
     check_outputs(images, [args.rrd])
+    if args.rrd:
+        check_output_folder(args.rrd)
     from startrack.centroid import extract_centroids
     from startrack.imageio import load_image
 

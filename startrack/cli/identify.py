@@ -8,11 +8,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from startrack.cli import CliError, Progress, add_viz_options, check_outputs, expand_inputs, viz_from_args
+from startrack.cli import (
+    CliError,
+    Progress,
+    add_viz_options,
+    check_output_folder,
+    check_outputs,
+    expand_inputs,
+    is_folder_output,
+    viz_from_args,
+)
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
 
@@ -167,10 +175,6 @@ def summary_line(d: dict) -> str:
     return f"{d['image']}: failed ({d['reason']}), {len(d['stars'])} centroids"
 
 
-def _is_folder_output(out) -> bool:
-    return Path(out).is_dir() or str(out).endswith(("/", "\\"))
-
-
 class OutputNames:
     """Per-frame output paths (``--wcs``, ``--plot``) that never name an input or an earlier output of the run.
 
@@ -184,7 +188,7 @@ class OutputNames:
 
     def _candidate(self, stem: str, several: bool) -> Path:
         out = Path(self.out)
-        if _is_folder_output(self.out):
+        if is_folder_output(self.out):
             return out / f"{stem}{self.suffix}"
         if not several:
             return out
@@ -204,20 +208,6 @@ class OutputNames:
                 self.taken.add(r)
                 return c
         raise CliError(f"no free output name for {image_name} under {self.out}")
-
-
-def check_output_folder(out) -> None:
-    """``PermissionError`` (exit 1) unless the folder of output ``out`` can be written (or created), checked
-    before any frame is processed; ``NotADirectoryError`` when a path component is a file."""
-    p = Path(out)
-    folder = p if _is_folder_output(out) else p.parent
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise NotADirectoryError(20, "not a folder (checked before starting)", str(existing))
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise PermissionError(13, "folder is not writable (checked before starting)", str(existing))
 
 
 def _ascii_name(res):
@@ -303,7 +293,7 @@ def _prepare(args) -> list[tuple[str, str]]:
         raise CliError("give at least one IMAGE or --centroids FILE.json")
     inputs = [*args.images, *args.centroids, args.camera]
     several = len(args.images) + len(args.centroids) > 1
-    singles = [o for o in (args.wcs, args.plot) if o and not _is_folder_output(o) and not several]
+    singles = [o for o in (args.wcs, args.plot) if o and not is_folder_output(o) and not several]
     check_outputs(inputs, [args.rrd, *singles])
     if args.wcs:
         try:

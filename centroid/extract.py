@@ -37,6 +37,7 @@ import enum
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
 from startrack.centroid.detect import (Components, Detections, find_stars, label_components, threshold_map,
@@ -237,6 +238,15 @@ def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool):
     return None
 
 
+@numba.njit(cache=True, nogil=True)
+def _count_nonfinite(img):  # pragma: no cover - compiled
+    """Number of NaN/inf pixels of a 2-D float array (one branch-free pass)."""
+    n = 0
+    for v in img.ravel():
+        n += not np.isfinite(v)
+    return n
+
+
 def _prepare(image):
     """Validate; returns (img, in_dtype, n_nonfinite).
 
@@ -261,9 +271,9 @@ def _prepare(image):
         return np.ascontiguousarray(a), in_dtype, 0
     img = np.ascontiguousarray(a, dtype=np.float32)
     if a.dtype.kind == "f":
-        fin = np.isfinite(img)
-        n_bad = int(img.size - np.count_nonzero(fin))
+        n_bad = _count_nonfinite(img)
         if n_bad:
+            fin = np.isfinite(img)
             if n_bad == img.size:
                 return img, in_dtype, n_bad
             img = img.copy() if img is a else img

@@ -151,21 +151,9 @@ def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np
     gives windowed moments M with M⁻¹ = C⁻¹ + I/s²; this inverts that relation.
     Where the inversion is not positive definite (noise), NaN is returned.
     """
-    n, m, _ = stamps.shape
-    c = (m - 1) // 2
-    g = np.arange(m, dtype=float) - c
-    z = np.where(valid, stamps, 0.0).astype(float)
     s2 = sigma_px * sigma_px
-    dx = g[None, :] - x[:, None]
-    dy = g[None, :] - y[:, None]
-    wx = np.exp(-0.5 * dx * dx / s2)
-    wy = np.exp(-0.5 * dy * dy / s2)
-    wi = z * wy[:, :, None] * wx[:, None, :] * valid
-    swi = wi.sum(axis=(1, 2))
-    safe = np.where(swi > 0, swi, np.nan)
-    mxx = np.einsum("nyx,nx->n", wi, dx * dx) / safe
-    myy = np.einsum("nyx,ny->n", wi, dy * dy) / safe
-    mxy = np.einsum("nyx,ny,nx->n", wi, dy, dx) / safe
+    mxx, myy, mxy = _windowed_second_moments(np.ascontiguousarray(stamps), np.ascontiguousarray(valid),
+                                             np.asarray(x, np.float64), np.asarray(y, np.float64), 0.5 / s2)
     # invert M, subtract I/s², invert again
     det = mxx * myy - mxy * mxy
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -178,6 +166,43 @@ def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np
         cyy = np.where(pd, ixx / det2, np.nan)
         cxy = np.where(pd, -ixy / det2, np.nan)
     return cxx, cyy, cxy
+
+
+@numba.njit(cache=True, nogil=True)
+def _windowed_second_moments(stamps, valid, x, y, inv2s2):  # pragma: no cover - compiled
+    """Gaussian-windowed second moments (Mxx, Myy, Mxy) about (x, y); NaN where the windowed sum is not > 0."""
+    n, m, _ = stamps.shape
+    c = (m - 1) // 2
+    mxx = np.empty(n)
+    myy = np.empty(n)
+    mxy = np.empty(n)
+    wx = np.empty(m)
+    wy = np.empty(m)
+    for i in range(n):
+        for k in range(m):
+            d = k - c - x[i]
+            wx[k] = np.exp(-d * d * inv2s2)
+            d = k - c - y[i]
+            wy[k] = np.exp(-d * d * inv2s2)
+        s = 0.0
+        sxx = 0.0
+        syy = 0.0
+        sxy = 0.0
+        for r in range(m):
+            dy = r - c - y[i]
+            for q in range(m):
+                if valid[i, r, q]:
+                    v = float(stamps[i, r, q]) * wy[r] * wx[q]
+                    dx = q - c - x[i]
+                    s += v
+                    sxx += v * dx * dx
+                    syy += v * dy * dy
+                    sxy += v * dy * dx
+        if s > 0:
+            mxx[i], myy[i], mxy[i] = sxx / s, syy / s, sxy / s
+        else:
+            mxx[i], myy[i], mxy[i] = np.nan, np.nan, np.nan
+    return mxx, myy, mxy
 
 
 def axis_sigmas(cxx, cyy, cxy):

@@ -210,6 +210,13 @@ def test_centroid_far_outside_the_imager_is_a_clear_per_frame_error(sim, tmp_pat
     assert rc == 1 and "far.json" in err and "1e+300" in err and "Traceback" not in err
     data = _strict_json(out)
     assert [d["image"] for d in data] == [str(good)] and data[0]["status"] == "identified"
+    # a file of two frames, one with the bad centroid: the other frame is still identified
+    two = tmp_path / "two.json"
+    two.write_text(json.dumps([{"image": "bad", "stars": stars + [{"x": -1e300, "y": 0.0}]},
+                               {"image": "good", "stars": stars}]))
+    rc, out, err = _identify(capsys, "--centroids", str(two), "--camera", cam, "--json", "--quiet", *OPTS)
+    assert rc == 1 and "bad: centroid" in err
+    assert [(d["image"], d["status"]) for d in _strict_json(out)] == [("good", "identified")]
 
 
 @pytest.mark.parametrize("text, expected", [("[[{\"x\": 1, \"y\": 2}], {\"x\": 1, \"y\": 2}]", "every centroid"),

@@ -222,9 +222,9 @@ def _ascii_name(res):
 class _Run:
     """One ``identify`` run: the solver, the outputs and the counts behind the exit status."""
 
-    def __init__(self, args, solver, rec, n_jobs: int):
+    def __init__(self, args, solver, rec):
         import dataclasses
-        self.args, self.solver, self.rec, self.n_jobs = args, solver, rec, n_jobs
+        self.args, self.solver, self.rec = args, solver, rec
         self.config = dataclasses.asdict(solver.config)
         self.results, self.n_frames, self.io_errors, self.unidentified = [], 0, 0, 0
         taken = {Path(p).resolve() for p in [*args.images, *args.centroids]}
@@ -236,15 +236,20 @@ class _Run:
         progress.print(f"startrack identify: error: {msg}", file=sys.stderr)
 
     def frames_of(self, kind: str, path: str):
-        """The :class:`FrameResult` of one input (several for a centroid file of several frames)."""
+        """The :class:`FrameResult` of one input (several for a centroid file of several frames; a frame whose
+        centroids are out of range is its ``ValueError`` instead)."""
         if kind == "image":
             keep = self.rec.enabled or bool(self.args.plot)
             return [self.solver.identify_image(path, keep_image=keep)]
         frames = []
         for name, x, y, f in read_centroid_file(Path(path)):
-            check_centroid_range(name, x, y, self.solver.camera)
-            frames.append((name, x, y, f))
-        return [self.solver.identify_centroids(x, y, f, name=name) for name, x, y, f in frames]
+            try:
+                check_centroid_range(name, x, y, self.solver.camera)
+            except ValueError as exc:  # this frame only: the file's other frames are still identified
+                frames.append(exc)
+                continue
+            frames.append(self.solver.identify_centroids(x, y, f, name=name))
+        return frames
 
     def report(self, progress: Progress, res, several: bool) -> None:
         """Print, write and log one frame."""
@@ -320,7 +325,7 @@ def run(args) -> int:
     camera = Camera.read(find_camera(args))
     solver = Solver(camera, solver_config(args))
     rec = viz_from_args(args, "startrack identify")
-    state = _Run(args, solver, rec, len(jobs))
+    state = _Run(args, solver, rec)
     with Progress(len(jobs), args.quiet, "identify") as progress:
         for kind, path in jobs:
             try:
@@ -330,7 +335,10 @@ def run(args) -> int:
                 progress.update()
                 continue
             for res in frames:
-                state.report(progress, res, several=len(jobs) > 1 or len(frames) > 1)
+                if isinstance(res, Exception):
+                    state.error(progress, f"{path}: {res}")
+                else:
+                    state.report(progress, res, several=len(jobs) > 1 or len(frames) > 1)
             progress.update()
     if args.json:
         sys.stdout.write(json.dumps(state.results, indent=1, allow_nan=False) + "\n")

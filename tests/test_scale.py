@@ -224,4 +224,4 @@ def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):
     assert sorted(d["image"] for d in unordered) == sorted(d["image"] for d in got)
     results = list(identify_map_distributed(client, cam, cfg)(paths))
     assert [r.ok for r in results[:-1]] == [d["attitude"] is not None for d in want]
-    assert isinstance(results[-1], str) and "missing.png" in results[-1]
+    assert isinstance(results[-1], OSError) and "missing.png" in str(results[-1])

@@ -230,10 +230,12 @@ def _identify_on(client, chunks, camera_path, config, ordered: bool, progress: b
 
 
 def identify_map_distributed(client, camera_path, config, chunk_size: int = 16):
-    """An ``identify_map(paths) -> iterator of FrameResult`` hook for a folder workflow, on ``client``.
+    """An ``identify_map(paths)`` hook for a folder workflow (calibrate's identification phase), on ``client``.
 
-    The results come back whole (centroids and identification, without pixels), in the
-    order of ``paths``, so that a local fit (e.g. calibrate's) can use them.
+    ``identify_map(paths)`` yields, in the order of ``paths``, each image's
+    :class:`~startrack.app.solver.FrameResult` (centroids and identification, without
+    pixels) or the ``OSError`` / ``ValueError`` / ``MemoryError`` that stopped it (an
+    unreadable image), so that a local fit can use the results.
     """
     camera_path = str(Path(camera_path).resolve())
 
@@ -251,7 +253,7 @@ def identify_map_distributed(client, camera_path, config, chunk_size: int = 16):
 
 
 def _results_of(paths, camera_path: str, config) -> list:
-    """``FrameResult`` or the exception text of each image (worker side)."""
+    """``FrameResult``, or the exception that stopped it, of each image (worker side)."""
     solver = _worker_solver(camera_path, config)
     out = []
     for p in paths:
@@ -259,8 +261,8 @@ def _results_of(paths, camera_path: str, config) -> list:
             res = solver.identify_image(p, name=Path(p).name)
             res.image = None
             out.append(res)
-        except (OSError, ValueError) as exc:
-            out.append(f"{type(exc).__name__}: {exc}")
+        except (OSError, ValueError, MemoryError) as exc:
+            out.append(exc)
     return out
 
 

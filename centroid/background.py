@@ -138,6 +138,21 @@ def sample_grid(y_edges: np.ndarray, x_edges: np.ndarray, samples_per_axis: int 
     return _sample_index(y_edges, my).ravel(), _sample_index(x_edges, mx).ravel(), (my, mx)
 
 
+def gather_grid(img: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+    """``img[np.ix_(iy, ix)]`` as float32 (one compiled pass, no index arrays of the grid's size)."""
+    return _gather_kernel(np.ascontiguousarray(img), np.asarray(iy, np.int64), np.asarray(ix, np.int64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_kernel(img, iy, ix):  # pragma: no cover - compiled
+    out = np.empty((iy.size, ix.size), np.float32)
+    for a in range(iy.size):
+        row = img[iy[a]]
+        for b in range(ix.size):
+            out[a, b] = row[ix[b]]
+    return out
+
+
 def to_cells(values: np.ndarray, n_cells: tuple, m: tuple) -> np.ndarray:
     """(ny*my, nx*mx) sample values → (ny, nx, my*mx), one row of samples per cell."""
     ny, nx = n_cells
@@ -240,7 +255,7 @@ def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, c
     iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
     nc = (y_edges.size - 1, x_edges.size - 1)
     def samples(img):
-        return img if sampled else img[np.ix_(iy, ix)].astype(np.float32)
+        return img if sampled else gather_grid(img, iy, ix)
 
     first = samples(images[0])
     level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)

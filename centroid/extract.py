@@ -225,14 +225,14 @@ def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool):
     if in_dtype.kind in "ui":
         full = float(np.iinfo(in_dtype).max)
         if vmax < full and vmax in _FULL_SCALES:  # e.g. a 12-bit sensor in a 16-bit file
-            n_at_max = int(np.count_nonzero(img == vmax))
+            n_at_max = int(_count_equal(img, img.dtype.type(vmax)))
             if n_at_max >= 2:
                 return vmax
         return full
     if vmax in _FULL_SCALES:
         return vmax
     if n_at_max is None:
-        n_at_max = int(np.count_nonzero(img == vmax))
+        n_at_max = int(_count_equal(img, img.dtype.type(vmax)))
     if n_at_max >= 3:  # a plateau at the maximum of integer data: clipping
         return vmax
     return None
@@ -244,6 +244,15 @@ def _count_nonfinite(img):  # pragma: no cover - compiled
     n = 0
     for v in img.ravel():
         n += not np.isfinite(v)
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_equal(img, value):  # pragma: no cover - compiled
+    """Number of pixels of a 2-D array equal to ``value`` (one branch-free pass, no temporary mask)."""
+    n = 0
+    for v in img.ravel():
+        n += v == value
     return n
 
 

@@ -182,3 +182,15 @@ def test_frame_readers_reject_bad_files(tmp_path):
         list_frames(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="uint16"):
         write_frame(tmp_path, 9, img.astype(np.float32), {})
+
+
+def test_recording_never_overwrites_the_scene_or_a_frame(tmp_path, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text(load_scene("paper/test1").to_toml())
+    text = scene.read_text()
+    out = tmp_path / "o"
+    assert run([str(scene), "-o", str(out), "--frames", "2", "--rrd", str(scene)]) == 2
+    assert "would overwrite the scene file" in capsys.readouterr().err and scene.read_text() == text
+    assert run([str(scene), "-o", str(out), "--frames", "2", "--rrd", str(out / "frame_0001.png")]) == 2
+    assert "would overwrite the file this run writes" in capsys.readouterr().err
+    assert not out.exists()

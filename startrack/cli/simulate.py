@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, epilog
+from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, check_outputs, epilog
 
 
 def add_parser(subparsers) -> None:
@@ -84,6 +84,7 @@ def run(args) -> int:
               f"({scene.source})", file=sys.stderr)
     out = Path(args.output)
     replaced = check_output_folder(out, scene.to_toml(), getattr(args, "overwrite", False))
+    _check_recording(args, scene, out)
     v = viz_from_args(args, f"startrack simulate {scene.name}")
     try:
         with FolderLock(out, "startrack simulate"):
@@ -93,6 +94,17 @@ def run(args) -> int:
     if not args.quiet:
         _print_summary(scene, out, v, summary, replaced)
     return 0
+
+
+def _check_recording(args, scene, out: Path) -> None:
+    """Refuse a ``--rrd`` that is the scene file or a file this run writes (``CliError``)."""
+    from startrack.frames import ACTUAL_CAMERA, NOMINAL_CAMERA, SCENE_COPY, frame_stem
+    if getattr(args, "rrd", None) is None:
+        return
+    written = [out / n for n in (NOMINAL_CAMERA, ACTUAL_CAMERA, SCENE_COPY)]
+    written += [out / f"{frame_stem(i)}.{ext}" for i in range(scene.frames.count) for ext in ("png", "json")]
+    scene_file = [Path(args.scene)] if Path(args.scene).is_file() else []
+    check_outputs({"scene file": scene_file, "file this run writes": written}, {"--rrd": args.rrd})
 
 
 def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:

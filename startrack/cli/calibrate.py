@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import add_quiet_option, check_outputs, epilog
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 from startrack.cli.solver_options import add_solver_options, solver_config
 
 MODELS = ("pinhole", "opencv4", "opencv5", "opencv8")
@@ -21,13 +21,13 @@ MODELS = ("pinhole", "opencv4", "opencv5", "opencv8")
 
 def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="recover f, cx, cy (and distortion) from star images",
-                       description="Centroid and identify every image of DIR with the nominal camera (Pyramid, "
+                       description=wrap("Centroid and identify every image of DIR with the nominal camera (Pyramid, "
                                    "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
                                    "write the calibrated mrcal .cameramodel, then re-identify with it. "
                                    "No camera is written (exit 1) when the estimate is not determined or the frames "
                                    "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
                                    "or joint residuals far above the frames' own). Frames that cannot be read or "
-                                   "identified are reported and skipped.",
+                                   "identified are reported and skipped."),
                        epilog=epilog("it wrote the calibrated camera (frames it could not identify are reported, "
                                      "not an error)",
                                      "it refused to write a camera (not determined, frames not of one camera) or "

@@ -11,7 +11,7 @@ import math
 import re
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import add_quiet_option, check_outputs, epilog
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 
 MAX_FOV_DEG = 179.0
 """Widest horizontal field of view a pinhole camera may have (``--fov-deg`` and the focal length), degrees."""
@@ -37,10 +37,10 @@ def _floats(text: str) -> list[float]:
 
 def add_parser(sub) -> None:
     p = sub.add_parser("camera", help="write a nominal .cameramodel from datasheet numbers",
-                       description="Write a nominal pinhole (or OPENCV) camera model. Give the focal length "
+                       description=wrap("Write a nominal pinhole (or OPENCV) camera model. Give the focal length "
                                    "as --focal-mm with --pixel-um, or --focal-px, or --pixscale-arcsec, or --fov-deg "
                                    "(horizontal). The principal point defaults to the imager centre. Values are "
-                                   "checked against the scene schema's ranges (docs/scene-format.md).",
+                                   "checked against the scene schema's ranges (docs/scene-format.md)."),
                        epilog=epilog("it wrote the camera file"),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=_size, required=True, metavar="WxH", help="imager size in pixels, e.g. 1024x768")

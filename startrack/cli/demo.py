@@ -16,13 +16,13 @@ import sys
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options
-from startrack.cli.safety import add_quiet_option, check_outputs, epilog
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 
 
 def add_parser(sub) -> None:
     from startrack.cli.calibrate import MODELS
     p = sub.add_parser("demo", help="simulate the demo scene, calibrate it, compare with the truth",
-                       description=__doc__.split("\n\n")[1].replace("\n", " "),
+                       description=wrap(__doc__.split("\n\n")[1]),
                        epilog=epilog("it wrote the frames, the calibrated camera and the report",
                                      "the calibration was not determined (no camera written)"),
                        formatter_class=argparse.RawDescriptionHelpFormatter)

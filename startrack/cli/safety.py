@@ -16,13 +16,26 @@ from pathlib import Path
 LOCK_NAME = ".startrack.lock"
 """The lock file of a folder that a command is writing into."""
 
+HELP_WIDTH = 100
+"""Width of the descriptions and epilogs this module wraps (they are shown as wrapped here)."""
+
+
+def wrap(text: str) -> str:
+    """A ``--help`` description wrapped to :data:`HELP_WIDTH` (paragraphs kept), for
+    ``formatter_class=argparse.RawDescriptionHelpFormatter``, which shows it as is."""
+    import textwrap
+    return "\n\n".join(textwrap.fill(" ".join(par.split()), HELP_WIDTH) for par in text.split("\n\n"))
+
+
 def epilog(ok: str, fail: str = "") -> str:
     """The ``--help`` epilog stating a command's exit statuses (``ok``: when it exits 0; ``fail``: when it exits 1
     besides an input/output error); use with ``formatter_class=argparse.RawDescriptionHelpFormatter``."""
-    lines = ["exit status:", f"  0  {ok}",
-             f"  1  {fail + ', or ' if fail else ''}an input could not be read or an output could not be written",
-             "  2  usage error (bad option, missing input, an output that would overwrite an input)"]
-    return "\n".join(lines)
+    import textwrap
+    rows = [("0", ok), ("1", f"{fail + ', or ' if fail else ''}an input could not be read or an output could not "
+                            "be written"),
+            ("2", "usage error (bad option, missing input, an output that would overwrite an input)")]
+    return "exit status:\n" + "\n".join(textwrap.fill(text, HELP_WIDTH, initial_indent=f"  {code}  ",
+                                                         subsequent_indent="     ") for code, text in rows)
 
 
 def add_quiet_option(p, what: str = "no progress bars or summary") -> None:
@@ -125,4 +138,4 @@ def _process_exists(pid: int) -> bool:
     return True
 
 
-__all__ = ["LOCK_NAME", "FolderLock", "add_quiet_option", "check_outputs", "epilog"]
+__all__ = ["LOCK_NAME", "HELP_WIDTH", "FolderLock", "add_quiet_option", "check_outputs", "epilog", "wrap"]

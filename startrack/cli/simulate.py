@@ -20,15 +20,15 @@ import time
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, check_outputs, epilog
+from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, check_outputs, epilog, wrap
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate", help="render a scene into a folder of frames",
-        description="Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
+        description=wrap("Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
                     "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene. "
-                    "A folder that holds anything else than this scene's frames is refused unless --overwrite.",
+                    "A folder that holds anything else than this scene's frames is refused unless --overwrite."),
         epilog=epilog("it wrote the frames", "another run holds the folder's lock file (.startrack.lock)"),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene", nargs="?", default="demo",

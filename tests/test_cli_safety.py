@@ -47,6 +47,8 @@ def test_identify_and_calibrate_refuse_a_stereographic_camera(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "LENSMODEL_STEREOGRAPHIC is not supported" in err
     assert not (tmp_path / "calibrated.cameramodel").exists()
+    assert main(["identify", str(img), "--camera", str(cam)]) == 2
+    assert "LENSMODEL_STEREOGRAPHIC is not supported" in capsys.readouterr().err
 
 
 def test_cache_dir_that_is_a_file(tmp_path, monkeypatch, capsys):

@@ -18,6 +18,11 @@ from startrack.camera import Camera
 from startrack.catalog import Catalog, load_raw_catalog
 
 METHODS = ("auto", "pyramid", "ndsia")
+#: 1σ per axis (px) added in quadrature to the centroider's per-star σ in the final fit: the
+#: systematic part of centroid errors (pixel phase, PSF model, trails): rendered Test 1 frames leave
+#: 0.02-0.06 px of residual per star where the centroider states ~0.01 px, and on the trailed real
+#: feb16 frames a smaller floor pulls the attitude towards the brightest (least Gaussian) stars
+CENTROID_SYSTEMATIC_PX = 0.05
 
 
 def default_mag_limit(camera: Camera, stars_per_fov: float = 22.0, lo: float = 4.0, hi: float = 8.0) -> float:
@@ -412,7 +417,10 @@ class Solver:
             from startrack.aberration import aberrate
             r = aberrate(r, velocity_kms)
         if star_sigma_px is not None:
-            sig, rescale = np.maximum(np.asarray(star_sigma_px, float)[sel], 1e-3), "up"
+            # the centroider's σ is the noise; pixel-phase and PSF-model errors add a floor that
+            # the noise of bright stars falls below (a principal point freed to fit it costs arcminutes)
+            sig = np.hypot(np.asarray(star_sigma_px, float)[sel], CENTROID_SYSTEMATIC_PX)
+            rescale = "up"
         else:  # σ of Eq. 2 is a direction error: σ/√2 per image axis
             sig = np.full(sel.size, sigma_arcsec / self.camera.pixel_scale_arcsec() / np.sqrt(2.0))
             # a σ the user stated is a floor; the default one is only a guess, so follow the residuals

@@ -225,3 +225,28 @@ def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):
     results = list(identify_map_distributed(client, cam, cfg)(paths))
     assert [r.ok for r in results[:-1]] == [d["attitude"] is not None for d in want]
     assert isinstance(results[-1], OSError) and "missing.png" in str(results[-1])
+
+
+_DIE_ONCE = """
+import os
+import startrack.app.evaluate.runs as R
+_real = R.run_one
+def _die_once(case, r, config, _real=_real, _mark={mark!r}):
+    if not os.path.exists(_mark):
+        open(_mark, "w").close()
+        os._exit(1)  # the worker process dies in the middle of its chunk
+    return _real(case, r, config)
+R.run_one = _die_once
+"""
+
+
+def test_a_worker_that_dies_mid_chunk_has_its_chunk_rerun_once(small, client, tmp_path):
+    cases, cfg = small
+    pool = ev.evaluate(cases, cfg, progress=False, scheduler=client)
+    mark = tmp_path / "died"
+    client.run(exec, _DIE_ONCE.format(mark=str(mark)), {})
+    again = ev.evaluate(cases, cfg, progress=False, scheduler=client, chunk_runs=1, out_dir=tmp_path / "o")
+    assert mark.exists()  # a worker did die
+    _same(again, pool)
+    keys = [(r["test"], r["run"], r["algorithm"]) for r in again.records]
+    assert len(keys) == len(set(keys)) == 2 * 4 * 2

@@ -256,7 +256,8 @@ def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True) -> None:
     """
     if ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.update(state.SINGLE_THREAD_ENV)
+    state.limit_blas_threads()
     _warm(config, cases)
 
 
@@ -350,19 +351,40 @@ def _stop_pool(ex: ProcessPoolExecutor, finished: bool) -> None:
         p.join(timeout=5)
 
 
+@contextmanager
+def _child_env(env: dict):
+    """``os.environ`` updated with ``env`` for the block (processes spawned meanwhile inherit it)."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _local_results(tasks, config: EvalConfig, cases, workers: int):
     """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in spawned processes."""
     if workers == 1:
-        _warm(config, cases)
-        for c, rr, kind in tasks:
-            yield (c, rr, kind), _run_chunk(c, rr, config, kind)[1]
+        limiter = state.limit_blas_threads()
+        try:
+            _warm(config, cases)
+            for c, rr, kind in tasks:
+                yield (c, rr, kind), _run_chunk(c, rr, config, kind)[1]
+        finally:
+            if limiter is not None:
+                limiter.restore_original_limits()
         return
     import multiprocessing as mp
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
                              initargs=(config, cases))
     finished = False
     try:
-        futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
+        with _child_env(state.SINGLE_THREAD_ENV):  # the processes start (spawn) as work is submitted
+            futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
         for f in as_completed(futs):
             yield futs[f], f.result()[1]
         finished = True
@@ -372,7 +394,7 @@ def _local_results(tasks, config: EvalConfig, cases, workers: int):
 
 def _dask_chunk(config: EvalConfig, cases, warm_key: str, test: int, start: int, stop: int, kind: str) -> list:
     """A chunk on a Dask worker: the worker's solvers are built (and warmed) by its first chunk, then reused."""
-    state.once(("warm", warm_key), partial(_worker_init, config, cases, False))
+    state.once(("warm", warm_key), partial(_worker_init, config, cases, False))  # also one BLAS thread
     case = next(c for c in cases if c.number == test)
     return _run_chunk(case, range(start, stop), config, kind)[1]
 

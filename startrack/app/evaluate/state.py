@@ -102,3 +102,23 @@ def once(key, build) -> None:
     if key not in _STATE:
         build()
         _STATE[key] = True
+
+
+#: environment of worker processes: one BLAS/OpenMP thread each (as Dask's nanny sets for its workers)
+SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def limit_blas_threads():
+    """Limit this process's BLAS to one thread (for good, in a worker); the ``threadpoolctl`` limiter or None.
+
+    The numbers of a run depend on the BLAS thread count at the last-digit level (a
+    threaded reduction sums in another order), amplified in ill-conditioned bounds; so
+    every evaluation computes with one BLAS thread per process, whatever runs it. Needs
+    ``threadpoolctl``; without it, returns None and the process keeps its threads (worker
+    processes still get one thread from :data:`SINGLE_THREAD_ENV`).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return None
+    return threadpool_limits(limits=1, user_api="blas")

@@ -192,7 +192,7 @@ def test_identify_mag_limit_9_stays_within_the_budget(tmp_path):
     env = {**os.environ, limits.ENV_VAR: str(budget_mb)}
     run = subprocess.run([sys.executable, "-c", wrapper, *cmd], capture_output=True, text=True, env=env, timeout=300)
     rep = json.loads(run.stdout)
-    assert rep["rc"] in (0, 1), rep["err"]
+    assert rep["rc"] in (0, 1, 3), rep["err"]  # 3: some frame not identified
     out = json.loads(rep["out"])
     assert len(out) == 1 and out[0]["image"].endswith("c.json")
     assert "the Pyramid database at Hp <= 9" in rep["err"] and "using Hp <= " in rep["err"]

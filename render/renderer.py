@@ -20,6 +20,15 @@ Random draws, in order, come from the one generator given: spikes (count,
 positions, magnitudes), then the pixel noise. ``frame_rng(seed, i)`` is the
 generator of frame ``i`` of a scene, so frames are independent of how many are
 made; ``frame_attitude`` draws frame ``i``'s attitude from it first.
+
+A scene with ``[sequence]`` connects its frames: frame 0 has the attitude above,
+frame ``i`` is at ``i * frame_interval_s`` with ``R_i = exp(-[ω_i Δt ×]) R_(i-1)``
+(ω_i the frame's rate, camera axes, :meth:`Scene.sequence_rates_deg_s`; the
+convention of startrack.app.tracker and of the smear, startrack.render.motion:
+a fixed star's camera direction moves as ``b(τ) = exp(-[ω×] τ) b(0)``), and the
+exposure is smeared with ω_i. Each frame still draws (and, after frame 0,
+discards) its random attitude first, so its spikes and noise are the same draws
+as without the sequence.
 """
 from __future__ import annotations
 
@@ -30,6 +39,7 @@ import numpy as np
 from startrack.aberration import apparent_catalog
 from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R, random_attitudes
 from startrack.camera import stars_in_view
+from startrack.geometry import rotation_exp
 from startrack.render.motion import smear_steps, smeared_positions
 from startrack.render.psf import accumulate, psf_stamps
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, sample_adu
@@ -122,26 +132,29 @@ class Renderer:
         self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) \
             else None
         self.rate_rad_per_s = np.radians(np.asarray(scene.motion.angular_rate_deg_per_s, float))
+        self._sequence: dict[int, tuple[list, np.ndarray]] = {}  # seed -> (attitudes so far, rates deg/s)
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.actual.height_px, self.actual.width_px
 
-    def signal_e(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None):
+    def signal_e(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None, rate_rad_per_s=None):
         """Noise-free signal of the stars and spikes: sparse (flat index, electrons) and the truth lists.
 
         ``n_spikes`` fixes the number of spikes; default U[0, max_count] from ``rng``.
+        ``rate_rad_per_s`` (camera axes) smears the stars; default the scene's ``[motion]`` rate.
         """
         sc = self.scene
+        rate = self.rate_rad_per_s if rate_rad_per_s is None else np.asarray(rate_rad_per_s, float)
         W, H = self.actual.width_px, self.actual.height_px
         R = np.asarray(R_cam_icrs, float)
         rows, v, px = stars_in_view(self.apparent, R, self.actual)
         mag = self.catalog.mag[rows]
         flux = star_flux_e(mag, sc)
         sigma = sc.optics.psf_sigma_px
-        n_steps = smear_steps(self.actual, v, self.rate_rad_per_s, sc.sensor.exposure_s, sigma)
+        n_steps = smear_steps(self.actual, v, rate, sc.sensor.exposure_s, sigma)
         if n_steps > 1:
-            path = smeared_positions(self.actual, v, self.rate_rad_per_s, sc.sensor.exposure_s, n_steps)
+            path = smeared_positions(self.actual, v, rate, sc.sensor.exposure_s, n_steps)
             fs, vs = psf_stamps(path[..., 0].ravel(), path[..., 1].ravel(), np.tile(flux / n_steps, n_steps),
                                 sigma, W, H)
         else:
@@ -186,8 +199,11 @@ class Renderer:
         return img.reshape(H, W)
 
     def render(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None,
-               frame_index: int | None = None) -> RenderedFrame:
+               frame_index: int | None = None, rate_deg_s=None, time_s: float | None = None) -> RenderedFrame:
         """Render one frame at attitude ``R_cam_icrs`` (ICRS → camera, at mid-exposure).
+
+        ``rate_deg_s`` (3,), camera axes, smears the exposure instead of the scene's ``[motion]``
+        rate; with ``time_s`` (s) too, the truth records both (frames of a ``[sequence]``).
 
         Returns
         -------
@@ -204,7 +220,8 @@ class Renderer:
             at the apparent (aberrated) directions; ``R_cam_icrs`` maps ICRS to the camera.
         """
         R = np.asarray(R_cam_icrs, float)
-        idx, val, stars, spikes = self.signal_e(R, rng, n_spikes)
+        rate_rad = None if rate_deg_s is None else np.radians(np.asarray(rate_deg_s, float))
+        idx, val, stars, spikes = self.signal_e(R, rng, n_spikes, rate_rad_per_s=rate_rad)
         image = self.expose(idx, val, rng)
         ra, dec, roll = radec_roll_from_R(R)
         W = self.actual.width_px
@@ -221,13 +238,42 @@ class Renderer:
             "obstime_utc": self.scene.obstime_utc,
             "observer_velocity_kms": None if self.velocity_kms is None else [float(x) for x in self.velocity_kms],
         }
+        if time_s is not None:
+            truth["time_s"] = float(time_s)
+        if rate_deg_s is not None:
+            truth["body_rate_deg_s"] = [float(w) for w in rate_deg_s]
         return RenderedFrame(image=image, truth=truth)
 
     def render_index(self, index: int, seed: int | None = None) -> RenderedFrame:
         """Frame ``index`` of the scene: its generator ``frame_rng(seed, index)``, attitude, then render."""
-        rng = frame_rng(self.scene.frames.seed if seed is None else seed, index)
+        seed = self.scene.frames.seed if seed is None else int(seed)
+        rng = frame_rng(seed, index)
         R = frame_attitude(self.scene, index, rng)
-        return self.render(R, rng, frame_index=index)
+        if not self.scene.is_sequence:
+            return self.render(R, rng, frame_index=index)
+        R, rate_deg_s = self.sequence_state(index, seed)
+        return self.render(R, rng, frame_index=index, rate_deg_s=rate_deg_s,
+                           time_s=index * self.scene.sequence.frame_interval_s)
+
+    def sequence_state(self, index: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_cam_icrs, rate_deg_s)`` of frame ``index`` of the scene's ``[sequence]`` (module docstring).
+
+        Attitudes are propagated from frame 0 and kept, so a whole sequence costs one step a frame.
+        """
+        if int(index) < 0:
+            raise ValueError(f"frame index must be >= 0, got {index}")
+        seed = self.scene.frames.seed if seed is None else int(seed)
+        Rs, rates = self._sequence.get(seed, (None, None))
+        if Rs is None or rates.shape[0] <= index:
+            n = max(int(index) + 1, self.scene.frames.count)
+            rates = self.scene.sequence_rates_deg_s(n, seed)
+            Rs = Rs or [frame_attitude(self.scene, 0, frame_rng(seed, 0))]
+            self._sequence[seed] = (Rs, rates)
+        dt = self.scene.sequence.frame_interval_s
+        while len(Rs) <= index:
+            k = len(Rs)
+            Rs.append(rotation_exp(-np.radians(rates[k]) * dt) @ Rs[-1])
+        return Rs[index], rates[index]
 
 
 def render_frame(scene, R_cam_icrs, rng: np.random.Generator, catalog=None,

@@ -54,6 +54,7 @@ from startrack.scene_schema import (
     PerturbationSpec,
     SceneInfo,
     SensorSpec,
+    SequenceSpec,
     _build_section,
     _section_as_dict,
     _toml_value,
@@ -92,6 +93,7 @@ class Scene:
     centroid_noise: CentroidNoiseSpec
     identify: IdentifySpec
     observer: ObserverSpec
+    sequence: SequenceSpec
     frames: FramesSpec
     source: str = "<string>"
 
@@ -174,6 +176,39 @@ class Scene:
             return np.array(o.velocity_kms, float)
         return None
 
+    @property
+    def is_sequence(self) -> bool:
+        """True when ``[sequence]`` connects the frames (its ``frame_interval_s`` is given)."""
+        return self.sequence.frame_interval_s is not None
+
+    @property
+    def max_rate_deg_s(self) -> float:
+        """Planning bound on the body rate during an exposure, deg/s: ``[motion]``, or the sequence's rate + 4σ."""
+        if not self.is_sequence:
+            return math.hypot(*self.motion.angular_rate_deg_per_s)
+        q = self.sequence
+        return math.hypot(*(q.body_rate_deg_s or (0.0, 0.0, 0.0))) + 4.0 * math.sqrt(3.0) * (q.rate_noise_deg_s or 0.0)
+
+    def sequence_rates_deg_s(self, count: int, seed: int | None = None) -> np.ndarray:
+        """Body rate (count, 3) of frames 0 … count-1 of the ``[sequence]``, deg/s, camera axes.
+
+        Frame ``i``'s rate is ``body_rate_deg_s`` plus Gaussian noise of ``rate_noise_deg_s`` per axis
+        drawn from ``numpy.random.default_rng([seed, i, 1])`` (``seed``: default ``[frames] seed``).
+        """
+        if not self.is_sequence:
+            raise ValueError(f"{self.source}: the scene has no [sequence] frame_interval_s: its frames are independent")
+        if int(count) < 0:
+            raise ValueError(f"count must be >= 0, got {count}")
+        q = self.sequence
+        seed = self.frames.seed if seed is None else int(seed)
+        base = np.array(q.body_rate_deg_s or (0.0, 0.0, 0.0), float)
+        sigma = float(q.rate_noise_deg_s or 0.0)
+        out = np.tile(base, (int(count), 1))
+        if sigma > 0:
+            for i in range(int(count)):
+                out[i] += np.random.default_rng([seed, i, 1]).normal(0.0, sigma, 3)
+        return out
+
     def nominal_camera(self) -> Camera:
         """The camera the tracker's software believes in (pinhole)."""
         c = self.camera
@@ -214,6 +249,8 @@ class Scene:
         out = {}
         for name in SECTIONS:
             d = _section_as_dict(getattr(self, name))
+            if name == "sequence" and all(v is None for v in d.values()):
+                continue  # scenes without a sequence read and write as before the section existed
             out[name] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if v is not None}
         return out
 
@@ -273,7 +310,23 @@ def _check_scene(s: Scene, where: str) -> None:
             parse_obstime(s.observer.obstime_utc)
         except ValueError as exc:
             raise ValueError(f"{where}: [observer] obstime_utc: {exc}") from None
+    _check_sequence(s, where)
     _check_memory(s, where)
+
+
+def _check_sequence(s: Scene, where: str) -> None:
+    """``[sequence]``: its rate keys need ``frame_interval_s``, and ``[motion]`` must not give a second rate."""
+    q = s.sequence
+    if not s.is_sequence:
+        given = [k for k in ("body_rate_deg_s", "rate_noise_deg_s") if getattr(q, k) is not None]
+        if given:
+            raise ValueError(f"{where}: [sequence] {', '.join(given)} needs frame_interval_s (the time between "
+                             f"frames, s > 0)")
+        return
+    if any(s.motion.angular_rate_deg_per_s):
+        raise ValueError(f"{where}: [motion] angular_rate_deg_per_s = {list(s.motion.angular_rate_deg_per_s)!r} "
+                         "is not allowed with [sequence]: give the rate as [sequence] body_rate_deg_s (the smear "
+                         "follows the sequence's rate)")
 
 
 def _fov_fraction(s: Scene) -> float:
@@ -301,7 +354,7 @@ def render_star_bytes(s: Scene, n_stars: float) -> float:
     """Bytes that drawing ``n_stars`` stars (PSF stamps, smear steps, truth) needs (planning)."""
     sigma = max(s.optics.psf_sigma_px, s.spike_sigma_px)
     side = 2 * max(2, math.ceil(5.0 * sigma)) + 1
-    rate_rad = math.radians(math.hypot(*s.motion.angular_rate_deg_per_s))
+    rate_rad = math.radians(s.max_rate_deg_s)
     f = s.focal_length_px + s.delta_f_px
     smear_px = rate_rad * s.sensor.exposure_s * max(f, math.hypot(s.camera.width_px, s.camera.height_px) / 2)
     steps = min(512, max(1, math.ceil(smear_px / (0.25 * s.optics.psf_sigma_px))))
@@ -346,10 +399,11 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
 
 
 def packaged_scenes() -> list[str]:
-    """Names of the scenes shipped in the package: ``demo``, ``paper/test1`` ..."""
+    """Names of the scenes shipped in the package: ``demo``, ``paper/test1`` ..., ``sequence/slow`` ..."""
     root = resources.files("startrack.scenes")
     names = [p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml")]
-    names += ["paper/" + p.name[:-5] for p in root.joinpath("paper").iterdir() if p.name.endswith(".toml")]
+    for sub in ("paper", "sequence"):
+        names += [f"{sub}/" + p.name[:-5] for p in root.joinpath(sub).iterdir() if p.name.endswith(".toml")]
     return sorted(names)
 
 

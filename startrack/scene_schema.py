@@ -234,6 +234,28 @@ class ObserverSpec:
 
 
 @dataclass(frozen=True)
+class SequenceSpec:
+    """[sequence]: frames of a stream connected by a body rate (tracking mode).
+
+    Without this section (or without ``frame_interval_s``) frames are independent. With it, frame 0
+    takes the ``[attitude]`` of frame 0 and frame ``i`` is at time ``i * frame_interval_s``, with
+    attitude ``R_i = exp(-[ω_i Δt ×]) R_(i-1)`` (the convention of startrack.app.tracker: ω in
+    camera axes, a fixed star's camera direction moves as ``db/dt = -ω × b``), where
+    ``ω_i = body_rate_deg_s + n_i`` holds over the interval before frame ``i`` and during its
+    exposure (the motion smear follows it; ``[motion]`` must then stay zero). ``n_i`` is Gaussian
+    with ``rate_noise_deg_s`` per axis, drawn from ``numpy.random.default_rng([seed, i, 1])``
+    (frame 0's rate too), so the frames' own draws are unchanged.
+    """
+
+    frame_interval_s: float | None = _key(None, "time between frames, s (none: no sequence)", lo=0, lo_open=True,
+                                          hi=86400)
+    body_rate_deg_s: tuple | None = _key(None, "body rate [wx, wy, wz], camera axes, deg/s (default zero)",
+                                         kind="floats", lo=-90, hi=90, lengths=(3,))
+    rate_noise_deg_s: float | None = _key(None, "1-sigma per axis of each frame's rate about body_rate_deg_s, "
+                                          "deg/s (default 0)", lo=0, hi=90)
+
+
+@dataclass(frozen=True)
 class FramesSpec:
     """[frames]: how many frames and the seed of every random draw."""
 
@@ -246,7 +268,7 @@ SECTIONS: dict[str, type] = {
     "scene": SceneInfo, "camera": CameraSpec, "perturbation": PerturbationSpec, "sensor": SensorSpec,
     "optics": OpticsSpec, "background": BackgroundSpec, "catalog": CatalogSpec, "attitude": AttitudeSpec,
     "false_stars": FalseStarSpec, "motion": MotionSpec, "centroid_noise": CentroidNoiseSpec,
-    "identify": IdentifySpec, "observer": ObserverSpec, "frames": FramesSpec,
+    "identify": IdentifySpec, "observer": ObserverSpec, "sequence": SequenceSpec, "frames": FramesSpec,
 }
 
 
@@ -356,8 +378,9 @@ def schema_markdown() -> str:
            "A scene is a TOML file. Every section is optional except `[camera]`; a key left out takes its "
            "default. An unknown section or key, a wrong type or an out-of-range value is an error that names "
            "the file, the key, the value and what is allowed. Packaged scenes: `demo` (the default of "
-           "`startrack simulate`) and `paper/test1` ... `paper/test8` (the paper's Table 2 camera and "
-           "its eight tests).", "",
+           "`startrack simulate`), `paper/test1` ... `paper/test8` (the paper's Table 2 camera and "
+           "its eight tests) and `sequence/slow`, `sequence/fast`, `sequence/drifted` (frame sequences for "
+           "tracking mode, `[sequence]`).", "",
            "Pixels are (x, y), x right, y down, (0, 0) the centre of the top-left pixel. The *nominal* camera "
            "is what the tracker's software believes; the *actual* camera renders the images: focal length "
            "f + δf, principal point (cx + δx, cy + δy), optional OPENCV distortion.", ""]
@@ -396,4 +419,4 @@ def schema_markdown() -> str:
 
 __all__ = ["SECTIONS", "SceneInfo", "CameraSpec", "PerturbationSpec", "SensorSpec", "OpticsSpec",
            "BackgroundSpec", "CatalogSpec", "AttitudeSpec", "FalseStarSpec", "MotionSpec", "CentroidNoiseSpec",
-           "IdentifySpec", "ObserverSpec", "FramesSpec", "schema_markdown"]
+           "IdentifySpec", "ObserverSpec", "SequenceSpec", "FramesSpec", "schema_markdown"]

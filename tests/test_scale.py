@@ -47,8 +47,8 @@ def reference(small):
 @pytest.fixture(scope="module")
 def client():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  host="127.0.0.1") as cluster, distributed.Client(cluster) as c:
+    from startrack.app.distributed import local_cluster
+    with local_cluster(2) as cluster, distributed.Client(cluster) as c:
         yield c
 
 
@@ -215,7 +215,7 @@ def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):
     cfg = SolverConfig(method="pyramid")
     got = list(identify_folder_distributed(paths, cam, cfg, client, chunk_size=2))
     solver = Solver(Camera.read(cam), cfg)
-    want = [frame_result_to_dict(solver.identify_image(p, name=str(p))) for p in paths[:-1]]
+    want = [frame_result_to_dict(solver.identify_image(p, name=str(p)), cfg) for p in paths[:-1]]
     strip = [{k: v for k, v in d.items() if k != "timings_ms"} for d in got]
     assert strip[:-1] == [{k: v for k, v in d.items() if k != "timings_ms"} for d in want]
     assert strip[-1]["status"] == "error" and "missing.png" in strip[-1]["image"]

@@ -83,7 +83,7 @@ def dask_client(scheduler, workers: int = 1, timeout_s: float = DEFAULT_TIMEOUT_
     address = check_address(scheduler)
     cluster = None
     if address == "local":
-        cluster = _local_cluster(distributed, int(workers))
+        cluster = local_cluster(int(workers))
         client = distributed.Client(cluster, timeout=f"{timeout_s}s")
     else:
         client = _connect(distributed, address, timeout_s)
@@ -97,13 +97,14 @@ def dask_client(scheduler, workers: int = 1, timeout_s: float = DEFAULT_TIMEOUT_
             cluster.close()
 
 
-def _local_cluster(distributed, workers: int):
+def local_cluster(workers: int):
     """A LocalCluster on loopback: ``workers`` processes of one thread, no dashboard.
 
     The scheduler's small HTTP endpoint (health, metrics) listens on 127.0.0.1 too; its
     "port 8787 is already in use" notice (another cluster on this machine) is silenced.
     """
     import warnings
+    distributed = require_distributed()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Port .* is already in use")
         return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -158,7 +159,7 @@ def identify_paths(paths, camera_path: str, config) -> list[dict]:
     out = []
     for p in paths:
         try:
-            out.append(frame_result_to_dict(solver.identify_image(p, name=str(p))))
+            out.append(frame_result_to_dict(solver.identify_image(p, name=str(p)), config))
         except (OSError, ValueError) as exc:
             out.append({"image": str(p), "status": "error", "reason": str(exc)})
     return out
@@ -194,7 +195,7 @@ def identify_folder_distributed(paths, camera_path, config=None, scheduler="loca
     Yields
     ------
     dict
-        One object per image (:func:`startrack.app.output.frame_result_to_dict`, or
+        One object per image (:func:`startrack.app.output.frame_result_to_dict` with ``config``, or
         ``{"image", "status": "error", "reason"}`` for an unreadable image).
     """
     from startrack.app.solver import SolverConfig
@@ -266,5 +267,5 @@ def _results_of(paths, camera_path: str, config) -> list:
     return out
 
 
-__all__ = ["DaskUnavailable", "SchedulerError", "require_distributed", "check_address", "dask_client",
+__all__ = ["DaskUnavailable", "SchedulerError", "require_distributed", "check_address", "dask_client", "local_cluster",
            "identify_folder_distributed", "identify_paths", "identify_map_distributed", "DASK_EXTRA_HINT"]

@@ -44,6 +44,7 @@ def frame_result_to_dict(res: FrameResult, config=None) -> dict:
     res : FrameResult
     config : SolverConfig or dict, optional
         The configuration that produced ``res`` (written as ``config``; ``null`` when not given).
+        A :class:`~startrack.app.tracker.TrackResult` adds a ``tracking`` block (:func:`_tracking`).
 
     Returns
     -------
@@ -73,7 +74,34 @@ def frame_result_to_dict(res: FrameResult, config=None) -> dict:
     t = dict(res.timings_ms)
     t["total"] = float(sum(v for k, v in t.items() if "." not in k))
     d["timings_ms"] = {k: round(float(v), 3) for k, v in t.items()}
+    tracking = _tracking(res)
+    if tracking is not None:
+        d["tracking"] = tracking
     return to_jsonable(d)
+
+
+def _vector(v) -> list[float] | None:
+    return None if v is None else [float(x) for x in np.asarray(v, float).ravel()]
+
+
+def _tracking(res: FrameResult) -> dict | None:
+    """The ``tracking`` block of a frame of a stream (:class:`~startrack.app.tracker.TrackResult`), else None.
+
+    ``mode`` (``lost_in_space``, ``track`` or ``none``: no usable stars), ``index`` (frame number in the
+    stream), ``time_s`` (s, as fed), ``predicted_from`` (the frame a tracked prediction started from),
+    ``window_px`` (px), the body rate (camera axes) ``rate_deg_s`` and its 1σ ``rate_sigma_deg_s`` (deg/s),
+    or ``rate_deg_per_frame`` / ``rate_sigma_deg_per_frame`` when the frames' interval is unknown; null
+    when not estimated (fewer than two frames identified in a row).
+    """
+    from startrack.app.tracker import TrackResult
+    if not isinstance(res, TrackResult):
+        return None
+    return {"mode": res.mode, "index": int(res.index), "time_s": None if res.time_s is None else float(res.time_s),
+            "predicted_from": None if res.predicted_from is None else int(res.predicted_from),
+            "window_px": None if res.window_px is None else float(res.window_px),
+            "rate_deg_s": _vector(res.rate_deg_s), "rate_sigma_deg_s": _vector(res.rate_sigma_deg_s),
+            "rate_deg_per_frame": _vector(res.rate_deg_per_frame),
+            "rate_sigma_deg_per_frame": _vector(res.rate_sigma_deg_per_frame)}
 
 
 def _stars(res: FrameResult, hips: np.ndarray, ok: bool) -> list[dict]:

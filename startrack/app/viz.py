@@ -311,6 +311,39 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     v.log_scalar(f"{prefix}/residual_rms_arcsec", float(ident.residual_rms_arcsec))
 
 
+def log_tracking(v: Viz, index: int, track_result, prefix: str = "identify") -> None:
+    """Log the tracking state of one frame of a stream (a :class:`startrack.app.tracker.TrackResult`).
+
+    On the ``frame`` timeline: ``{prefix}/tracked`` (1 for a tracked frame, 0 for lost-in-space or no
+    usable stars), ``{prefix}/track/status`` (text: mode, result, the frame the prediction came from,
+    the window), ``{prefix}/track/time_s`` (s, when known), the estimated body rate (camera axes) and its
+    1σ per axis ``{prefix}/track/rate_deg_s/{wx,wy,wz}`` and ``.../rate_sigma_deg_s/...`` (or
+    ``rate_deg_per_frame`` without frame times), and the predicted attitude of a tracked frame
+    (``{prefix}/track/predicted``). The solved attitude itself is :func:`log_identification`'s.
+    """
+    if not v.enabled:
+        return
+    r = track_result
+    v.set_frame(index)
+    tracked = r.mode == "track"
+    v.log_scalar(f"{prefix}/tracked", 1.0 if tracked else 0.0)
+    ident = r.identification
+    status = "identified" if r.ok else f"failed ({ident.reason if ident is not None else r.error})"
+    how = {"track": f"tracked from frame {r.predicted_from} (window {r.window_px:.1f} px)" if tracked else "",
+           "lost_in_space": "lost-in-space", "none": "no usable stars"}.get(r.mode, r.mode)
+    v.log_text(f"{prefix}/track/status", f"frame {r.index} {r.name}: {how}, {status}"
+               + ("" if r.time_s is None else f", t = {r.time_s:.6g} s"))
+    if r.time_s is not None:
+        v.log_scalar(f"{prefix}/track/time_s", float(r.time_s))
+    if tracked and r.R_predicted is not None:
+        v.log_attitude(f"{prefix}/track/predicted", r.R_predicted, label=f"predicted from frame {r.predicted_from}")
+    for name in ("rate_deg_s", "rate_sigma_deg_s", "rate_deg_per_frame", "rate_sigma_deg_per_frame"):
+        w = getattr(r, name, None)
+        if w is not None:
+            for axis, val in zip(("wx", "wy", "wz"), np.asarray(w, float)):
+                v.log_scalar(f"{prefix}/track/{name}/{axis}", float(val))
+
+
 def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_gain: float = 100.0) -> None:
     """Log a calibration: per frame the residual vectors before and after (magnified), and
     the convergence of f, cx, cy and the cost per solver iteration (timeline ``iteration``)."""
@@ -339,4 +372,4 @@ def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_ga
 
 
 __all__ = ["Viz", "init", "disabled", "from_args", "log_frame", "log_arrows", "log_identification",
-           "log_calibration", "FRAME_TIMELINE"]
+           "log_tracking", "log_calibration", "FRAME_TIMELINE"]

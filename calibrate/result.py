@@ -99,6 +99,16 @@ class CalibrationResult:
         The estimate is determined (full rank, uncertainties below the limits). When False,
         ``reasons`` says why and :meth:`write_camera` refuses to write.
     reasons : list of str
+    priors : dict
+        Free-parameter name → ``{"mean", "sigma"}`` of the Gaussian prior it was fitted with (empty:
+        no prior); the σ of such a term is the posterior's (stars and prior).
+    warnings : list of str
+        Why priors were added (a weakly determined principal point or distortion term), and the
+        values they gave: the camera is usable, but those terms are partly the prior's.
+    chi2 : float
+        Sum of the squared whitened residuals of the final fit (priors excluded).
+    n_residuals, n_unknowns : int
+        Residuals (2 per inlier star) and unknowns (intrinsics + 3 per used frame) of the final fit.
     history : list of dict
         One record per solver iteration: ``round``, ``stage`` (``"robust"``/``"final"``),
         ``iteration``, ``f_px`` (mean of fx, fy), ``fx_px``, ``fy_px``, ``cx_px``, ``cy_px``, ``cost``
@@ -120,6 +130,23 @@ class CalibrationResult:
     determined: bool
     reasons: list = field(default_factory=list)
     history: list = field(default_factory=list)
+    priors: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    chi2: float = float("nan")
+    n_residuals: int = 0
+    n_unknowns: int = 0
+
+    @property
+    def bic(self) -> float:
+        """Bayesian information criterion of the final fit, ``n·ln(χ²/n) + k·ln(n)`` (n residuals, k unknowns).
+
+        The Gaussian likelihood with the noise scale unknown (profiled out), so that models fitted to the
+        same stars compare whatever ``sigma_px`` was given; lower is better.
+        """
+        n = self.n_residuals
+        if n <= 0 or not self.chi2 > 0:
+            return float("nan")
+        return float(n * np.log(self.chi2 / n) + self.n_unknowns * np.log(n))
 
     @property
     def R_cam_icrs(self) -> list:
@@ -149,8 +176,13 @@ class CalibrationResult:
             return 0.5 * float(np.hypot(self.sigma["fx"], self.sigma["fy"]))
         return 0.0
 
-    def write_camera(self, path, note: str | None = None) -> None:
+    def write_camera(self, path, note: str | None = None, valid_region_px=None) -> None:
         """Write the calibrated camera as an mrcal ``.cameramodel`` (atomically).
+
+        The σ of every fitted term (and the priors, the warnings) go into the model's note, after
+        ``note``; ``valid_region_px`` ((N, 2) closed polygon, px; default computed by
+        :func:`startrack.calibrate.validity.valid_intrinsics_region`) is written as mrcal's
+        ``valid_intrinsics_region``.
 
         Raises
         ------
@@ -159,7 +191,21 @@ class CalibrationResult:
         """
         if not self.determined:
             raise CalibrationError(f"not writing {path}: the calibration is not determined ({'; '.join(self.reasons)})")
-        self.camera.write(path, note=note)
+        from startrack.calibrate.validity import valid_intrinsics_region, write_cameramodel
+        if valid_region_px is None:
+            valid_region_px = valid_intrinsics_region(self)
+        text = "\n".join(([note] if note else []) + self.sigma_table())
+        write_cameramodel(self.camera, path, note=text, valid_region_px=valid_region_px)
+
+    def sigma_table(self) -> list[str]:
+        """Lines ``name = value +- sigma`` of every fitted term (units: px for f, cx, cy), priors and warnings."""
+        lines = ["startrack calibration, 1-sigma of the fitted terms (px for f, fx, fy, cx, cy):"]
+        for n in self.param_names:
+            pr = self.priors.get(n)
+            extra = f"  (prior {pr['mean']:.6g} +- {pr['sigma']:.3g})" if pr else ""
+            lines.append(f"  {n} = {self.estimate[n]:.9g} +- {self.sigma[n]:.3g}{extra}")
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return lines
 
     def to_dict(self) -> dict:
         """A JSON-able report: fitted values with 1σ, RMS before/after, frames and stars used/rejected."""
@@ -188,6 +234,9 @@ class CalibrationResult:
             "condition_number": _num(self.condition_number),
             "determined": bool(self.determined),
             "reasons": list(self.reasons),
+            "warnings": list(self.warnings),
+            "priors": dict(self.priors),
+            "bic": _num(self.bic),
             "frames_used": self.n_frames_used,
             "frames_rejected": len(self.frames) - self.n_frames_used,
             "stars_used": self.n_stars_used,

@@ -45,7 +45,9 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
                      min_stars_per_frame: int = 4, min_inlier_fraction: float = 0.5, max_rounds: int = 8,
                      max_iterations: int = 100, scale_covariance: bool = True,
                      max_sigma_f_rel: float = 1e-3, max_sigma_pp_px: float | None = None, min_dof: int = 10,
-                     callback=None, sparse: bool | None = None) -> CalibrationResult:
+                     callback=None, sparse: bool | None = None, prior_sigma: dict | None = None,
+                     priors_when_weak: bool = False, prior_pp_px: float | None = None,
+                     prior_distortion=None) -> CalibrationResult:
     """Recover the intrinsics (f, cx, cy[, distortion]) and each frame's attitude.
 
     Parameters
@@ -95,6 +97,20 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
         Called with each history record (a dict) as the solver iterates.
     sparse : bool, optional
         Force the sparse (True) or dense (False) Jacobian path; default by problem size.
+    prior_sigma : dict, optional
+        Gaussian priors always applied: free-parameter name (``cx``, ``k1``, ...) → 1σ, centred on
+        the ``initial`` camera's value (px for f, cx, cy; unitless for distortion terms).
+    priors_when_weak : bool
+        Fit first without priors (beyond ``prior_sigma``); when the principal point is weakly
+        determined (σ_cx or σ_cy above ``max_sigma_pp_px``, or singular) or a distortion term is
+        (σ above its prior σ), fit again with priors on those terms, and say so in ``warnings``,
+        instead of returning a not-determined estimate.
+    prior_pp_px : float, optional
+        1σ (px) of that prior on cx and cy, centred on the initial camera's principal point;
+        default 3 % of half the imager width.
+    prior_distortion : dict or float, optional
+        1σ of the priors on distortion terms (name → σ, or one σ for every term), centred on the
+        initial camera's terms; default :data:`DISTORTION_PRIOR_SIGMA`.
 
     Returns
     -------
@@ -114,32 +130,150 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
     if not frames:
         raise CalibrationError("no frames to calibrate from")
     base = convert_intrinsics(initial, lensmodel)
-    init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
     layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0],
                               fit_distortion)
     if max_sigma_pp_px is None:
         max_sigma_pp_px = 0.01 * min(initial.width_px, initial.height_px)
-    reports, data = _collect_frames(frames, min_stars_per_frame)
+    opts = _Options(loss, max_iterations, callback, sparse, max_rounds, scale_covariance,
+                    _Rejection(outlier_sigma, max_residual_px, min_stars_per_frame, min_inlier_fraction, min_dof),
+                    (min_dof, max_sigma_f_rel, max_sigma_pp_px))
+    given = dict(prior_sigma or {})
+    unknown = set(given) - set(layout.names)
+    if unknown or not all(float(v) > 0 for v in given.values()):
+        raise ValueError(f"prior_sigma must map free parameters {list(layout.names)} to 1σ > 0, got {given!r}")
+    result = _calibrate_once(frames, initial, layout, base, opts, given)
+    if not priors_when_weak:
+        return result
+    pp_sigma = 0.03 * initial.width_px / 2 if prior_pp_px is None else float(prior_pp_px)
+    dist_sigma = distortion_prior_sigma(layout.names, prior_distortion)
+    weak, notes = _weak_terms(result, layout, max_sigma_pp_px, pp_sigma, dist_sigma, given)
+    if not weak:
+        return result
+    again = _calibrate_once(frames, initial, layout, base, opts, {**weak, **given})
+    again.warnings = notes + [f"{n} = {again.estimate[n]:.6g} ± {again.sigma[n]:.3g} (with the prior)" for n in weak]
+    return again
+
+
+#: default 1σ of the priors on distortion terms (centred on the starting camera's): radial terms
+#: k1..k6 0.05, tangential p1, p2 and thin-prism s1..s4 0.01
+DISTORTION_PRIOR_SIGMA = {"k1": 0.05, "k2": 0.05, "k3": 0.05, "k4": 0.05, "k5": 0.05, "k6": 0.05,
+                          "p1": 0.01, "p2": 0.01, "s1": 0.01, "s2": 0.01, "s3": 0.01, "s4": 0.01}
+
+
+def distortion_prior_sigma(names, prior_distortion=None) -> dict:
+    """1σ of the prior of every distortion term among ``names`` (see :func:`calibrate_camera`)."""
+    terms = [n for n in names if n in DISTORTION_PRIOR_SIGMA]
+    if prior_distortion is None:
+        return {n: DISTORTION_PRIOR_SIGMA[n] for n in terms}
+    if isinstance(prior_distortion, dict):
+        out = {n: float(prior_distortion.get(n, DISTORTION_PRIOR_SIGMA[n])) for n in terms}
+    else:
+        out = {n: float(prior_distortion) for n in terms}
+    if not all(v > 0 for v in out.values()):
+        raise ValueError(f"prior_distortion must be > 0, got {prior_distortion!r}")
+    return out
+
+
+def _weak_terms(result: CalibrationResult, layout, max_sigma_pp_px: float, pp_sigma: float, dist_sigma: dict,
+                given: dict):
+    """Priors ({name: 1σ}) for the weakly determined terms of ``result``, and a warning per group."""
+    sig = result.sigma
+    weak, notes = {}, []
+    pp = [n for n in ("cx", "cy") if n in layout.names and n not in given]
+    if pp and any(not np.isfinite(sig[n]) or sig[n] > max_sigma_pp_px for n in pp):
+        weak.update({n: pp_sigma for n in pp})
+        worst = max(sig[n] for n in pp)
+        notes.append(f"the principal point is weakly determined by these stars (sigma {worst:.3g} px > "
+                     f"{max_sigma_pp_px:.3g} px without a prior): fitted with a prior, nominal ± {pp_sigma:.3g} px")
+    bad = [n for n, s in dist_sigma.items() if n not in given and (not np.isfinite(sig[n]) or sig[n] > s)]
+    if bad:
+        weak.update({n: dist_sigma[n] for n in bad})
+        notes.append("distortion terms weakly determined (sigma above the prior's): " + ", ".join(
+            f"{n} (sigma {sig[n]:.3g})" for n in bad) + "; fitted with priors " + ", ".join(
+            f"{n} = nominal ± {dist_sigma[n]:.3g}" for n in bad))
+    return weak, notes
+
+
+@dataclass(frozen=True)
+class _Options:
+    """Solver options of :func:`calibrate_camera`."""
+
+    loss: str
+    max_iterations: int
+    callback: object
+    sparse: bool | None
+    max_rounds: int
+    scale_covariance: bool
+    rejection: _Rejection
+    limits: tuple  # min_dof, max_sigma_f_rel, max_sigma_pp_px
+
+
+@dataclass(frozen=True)
+class _Prior:
+    """Gaussian priors on some free intrinsics: rows ``s·(p[idx] - mean) / sigma`` of the whitened problem."""
+
+    idx: np.ndarray
+    mean: np.ndarray
+    sigma: np.ndarray
+    names: tuple
+
+    @classmethod
+    def of(cls, layout: IntrinsicsLayout, base, sigma_by_name: dict) -> _Prior | None:
+        if not sigma_by_name:
+            return None
+        names = tuple(n for n in layout.names if n in sigma_by_name)
+        idx = np.array([layout.names.index(n) for n in names])
+        p0 = layout.pack(base)
+        return cls(idx, p0[idx], np.array([float(sigma_by_name[n]) for n in names]), names)
+
+    def rows(self, p, scale: float) -> np.ndarray:
+        return scale * (np.asarray(p)[self.idx] - self.mean) / self.sigma
+
+    def jacobian(self, n_cols: int, scale: float) -> np.ndarray:
+        J = np.zeros((self.idx.size, n_cols))
+        J[np.arange(self.idx.size), self.idx] = scale / self.sigma
+        return J
+
+    def information(self, P: int) -> np.ndarray:
+        """Prior information (P, P) in the parameters' own units (1/σ² on the diagonal)."""
+        out = np.zeros((P, P))
+        out[self.idx, self.idx] = 1.0 / self.sigma ** 2
+        return out
+
+
+def _calibrate_once(frames, initial: Camera, layout: IntrinsicsLayout, base, opts: _Options,
+                    prior_sigma: dict) -> CalibrationResult:
+    """One robust fit with the given priors (the body of :func:`calibrate_camera`)."""
+    lensmodel = layout.lensmodel
+    init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
+    rej = opts.rejection
+    reports, data = _collect_frames(frames, rej.min_stars_per_frame)
     stars, R_ref = _stack(data, layout.size)
-    fit = _Fit(stars, layout, base, loss, max_iterations, callback, sparse)
-    rej = _Rejection(outlier_sigma, max_residual_px, min_stars_per_frame, min_inlier_fraction, min_dof)
-    p, R_ref, scale, front, rnd = _anneal(fit, layout.pack(base), R_ref, max_rounds)
-    p, R_ref, use, active, frame_reason = _reject_outliers(fit, rej, p, R_ref, scale, front, rnd, max_rounds)
+    prior = _Prior.of(layout, base, prior_sigma)
+    fit = _Fit(stars, layout, base, opts.loss, opts.max_iterations, opts.callback, opts.sparse, prior=prior)
+    p, R_ref, scale, front, rnd = _anneal(fit, layout.pack(base), R_ref, opts.max_rounds)
+    p, R_ref, use, active, frame_reason = _reject_outliers(fit, rej, p, R_ref, scale, front, rnd, opts.max_rounds)
     dof = _check_final_set(use, active, layout.size, reports, data, frame_reason)
+    if prior is not None:
+        res_w = fit.residuals(p, R_ref)[0]
+        fit.prior_scale = max(float(np.sqrt(np.mean(res_w[use] ** 2))), 1e-9) if opts.scale_covariance else 1.0
     p, R_ref = fit.solve(p, R_ref, use, active, "linear", 1.0, len({h["round"] for h in fit.history}), "final")
-    chi2, cov, sig, mi = _covariance(fit, p, R_ref, use, active, dof, scale_covariance)
+    chi2, cov, sig, mi, cond = _covariance(fit, p, R_ref, use, active, dof, opts.scale_covariance)
     camera = Camera(lensmodel, layout.unpack(p, base), initial.width_px, initial.height_px)
-    reasons = _determination_reasons(p, sig, mi, layout.names, dof, int(use.sum()), int(active.sum()),
-                                     min_dof, max_sigma_f_rel, max_sigma_pp_px)
+    reasons = _determination_reasons(p, sig, cond, mi.frame_rank_ok, layout.names, dof, int(use.sum()),
+                                     int(active.sum()), opts.limits, prior.names if prior else ())
     res_px = fit.residuals(p, R_ref)[1]
     before_all, after_all = _fill_frame_reports(reports, data, stars.frame, use, active, frame_reason, R_ref,
                                                 res_px, init_cam)
+    priors = {} if prior is None else {n: {"mean": float(m), "sigma": float(s)}
+                                       for n, m, s in zip(prior.names, prior.mean, prior.sigma)}
     return CalibrationResult(
         camera=camera, initial=init_cam, param_names=layout.names,
         estimate=dict(zip(layout.names, map(float, p))), sigma=dict(zip(layout.names, map(float, sig))),
         covariance=cov, frames=reports, rms_before_px=_rms(np.concatenate(before_all)),
         rms_after_px=_rms(np.concatenate(after_all)), sigma_residual=float(np.sqrt(chi2 / dof)), dof=int(dof),
-        condition_number=float(mi.condition_number), determined=not reasons, reasons=reasons, history=fit.history)
+        condition_number=float(cond), determined=not reasons, reasons=reasons, history=fit.history,
+        priors=priors, chi2=chi2, n_residuals=2 * int(use.sum()), n_unknowns=layout.size + 3 * int(active.sum()))
 
 
 # ---- sections of calibrate_camera -----------------------------------------------
@@ -155,6 +289,8 @@ class _Fit:
     callback: object
     sparse: bool | None
     history: list = field(default_factory=list)
+    prior: _Prior | None = None
+    prior_scale: float = 1.0
 
     def residuals(self, p, R_ref):
         """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
@@ -163,7 +299,7 @@ class _Fit:
     def solve(self, p, R_ref, use, active, loss, f_scale, rnd, stage):
         """One least-squares fit over the stars ``use`` of the ``active`` frames."""
         return _solve(p, R_ref, self.stars, use, active, self.layout, self.base, loss, f_scale, self.max_iterations,
-                      self.history, rnd, stage, self.callback, self.sparse)
+                      self.history, rnd, stage, self.callback, self.sparse, self.prior, self.prior_scale)
 
 
 @dataclass(frozen=True)
@@ -238,6 +374,7 @@ def _anneal(fit: _Fit, p, R_ref, max_rounds: int):
     scale = _robust_scale(res_w[inlier])
     rnd = 0
     for rnd in range(max_rounds):
+        fit.prior_scale = max(scale, 1e-6)
         p, R_ref = fit.solve(p, R_ref, inlier, active, fit.loss, max(scale, 1e-6), rnd, "robust")
         res_w, _, front = fit.residuals(p, R_ref)
         inlier = front
@@ -310,25 +447,45 @@ def _check_final_set(use, active, P: int, reports, data, frame_reason) -> int:
 
 
 def _covariance(fit: _Fit, p, R_ref, use, active, dof: int, scale_covariance: bool):
-    """chi², the intrinsics' covariance (attitudes marginalised), their 1σ and the marginal information."""
+    """chi², the intrinsics' covariance (attitudes marginalised, priors added), 1σ, the marginal information of
+    the stars and the condition number of the posterior information (scaled to unit diagonal)."""
     sub, R_sub = _subproblem(fit.stars, use, active, R_ref)
     x = np.concatenate([p, np.zeros(3 * sub.n_frames)])
     res, J_intr, J_rot = residuals_and_jacobian(x, sub, fit.layout, fit.base, R_sub)
     chi2 = float(res @ res)
     s2 = chi2 / dof if scale_covariance else 1.0
     mi = marginal_information(J_intr, J_rot, sub.frame, sub.n_frames)
-    cov = mi.covariance * s2
-    return chi2, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), mi
+    if fit.prior is None:
+        cov, cond = mi.covariance * s2, mi.condition_number
+    else:
+        cov, cond = _posterior_covariance(mi.information / s2 + fit.prior.information(fit.layout.size))
+    return chi2, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), mi, cond
 
 
-def _determination_reasons(p, sig, mi, names, dof: int, n_use: int, K_use: int, min_dof: int,
-                           max_sigma_f_rel: float, max_sigma_pp_px: float) -> list[str]:
-    """Why the estimate is not determined (empty when it is)."""
+def _posterior_covariance(info):
+    """Inverse of an information matrix in unit-diagonal form, and its condition number (inf when singular)."""
+    P = info.shape[0]
+    d = np.sqrt(np.clip(np.diag(info), 0, None))
+    if np.any(d == 0):
+        return np.full((P, P), np.inf), float("inf")
+    n = info / np.outer(d, d)
+    ev = np.linalg.eigvalsh(0.5 * (n + n.T))
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    if not np.isfinite(cond) or cond > 1e14:
+        return np.full((P, P), np.inf), float("inf")
+    cov = np.linalg.inv(n) / np.outer(d, d)
+    return 0.5 * (cov + cov.T), cond
+
+
+def _determination_reasons(p, sig, cond: float, frame_rank_ok: bool, names, dof: int, n_use: int, K_use: int,
+                           limits: tuple, with_prior=()) -> list[str]:
+    """Why the estimate is not determined (empty when it is); terms held by a prior are judged by it."""
+    min_dof, max_sigma_f_rel, max_sigma_pp_px = limits
     reasons = []
     if dof < min_dof:
         reasons.append(f"only {dof} residual degrees of freedom ({n_use} stars in {K_use} frames; need >= {min_dof}): "
                        "the uncertainties cannot be estimated")
-    if not np.isfinite(mi.condition_number) or not mi.frame_rank_ok:
+    if not np.isfinite(cond) or not frame_rank_ok:
         reasons.append("the intrinsics are not determined by these stars (singular information matrix: "
                        "too few stars or degenerate geometry)")
         return reasons
@@ -336,7 +493,7 @@ def _determination_reasons(p, sig, mi, names, dof: int, n_use: int, K_use: int, 
     if sf > max_sigma_f_rel:
         reasons.append(f"sigma_f/f = {sf:.2g} exceeds {max_sigma_f_rel:.2g}")
     for n in ("cx", "cy"):
-        if n in names and sig[names.index(n)] > max_sigma_pp_px:
+        if n in names and n not in with_prior and sig[names.index(n)] > max_sigma_pp_px:
             reasons.append(f"sigma_{n} = {sig[names.index(n)]:.3g} px exceeds {max_sigma_pp_px:.3g} px")
     return reasons
 
@@ -404,7 +561,7 @@ def _subproblem(stars: StackedStars, use, active, R_ref):
 
 
 def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterations, history, rnd, stage,
-           callback, sparse):
+           callback, sparse, prior=None, prior_scale=1.0):
     """One least-squares fit over the used stars; returns the intrinsics and the re-centred attitudes."""
     sub, R_sub = _subproblem(stars, use, active, R_ref)
     P = layout.size
@@ -415,13 +572,22 @@ def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterat
     def fun(x):
         res, Ji, Jr = residuals_and_jacobian(x, sub, layout, base, R_sub)
         cache["x"], cache["J"] = x.copy(), (Ji, Jr)
-        return res
+        if prior is None:
+            return res
+        return np.concatenate([res, prior.rows(x[:P], prior_scale)])
 
     def jac(x):
         if "x" not in cache or not np.array_equal(cache["x"], x):
             fun(x)
         Ji, Jr = cache["J"]
-        return assemble_jacobian(Ji, Jr, sub.frame, sub.n_frames, use_sparse)
+        J = assemble_jacobian(Ji, Jr, sub.frame, sub.n_frames, use_sparse)
+        if prior is None:
+            return J
+        Jp = prior.jacobian(n, prior_scale)
+        if use_sparse:
+            from scipy.sparse import csr_matrix, vstack
+            return vstack([J, csr_matrix(Jp)], format="csr")
+        return np.vstack([J, Jp])
 
     def cb(intermediate_result):
         intr = layout.unpack(intermediate_result.x[:P], base)

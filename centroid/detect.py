@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.sparse import label_pixels, threshold_crossings, threshold_crossings_rows
 

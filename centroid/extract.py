@@ -39,9 +39,16 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
+
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
-from startrack.centroid.detect import (Components, Detections, find_stars, label_components, threshold_map,
-                                      threshold_rows)
+from startrack.centroid.detect import (
+    Components,
+    Detections,
+    find_stars,
+    label_components,
+    threshold_map,
+    threshold_rows,
+)
 from startrack.centroid.saturated import SaturatedStars, measure_saturated
 from startrack.centroid.stars import StarMeasurements, measure_stars, refine_gaussian
 

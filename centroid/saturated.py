@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Components
 

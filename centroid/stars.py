@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Detections
 from startrack.centroid.gaussfit import fit_gaussians

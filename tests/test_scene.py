@@ -137,7 +137,8 @@ def test_bad_scene_files_fail_with_clear_messages(tmp_path, extra, pieces):
 def test_camera_section_errors(tmp_path):
     cases = [
         ("[camera]\nwidth_px = 640\nheight_px = 480\n", "needs focal_length_mm and pixel_pitch_mm"),
-        ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_mm = 50.0\n", "needs focal_length_mm and pixel_pitch_mm"),
+        ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_mm = 50.0\n",
+         "needs focal_length_mm and pixel_pitch_mm"),
         ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_px = 900.0\nfocal_length_mm = 5.0\n"
          "pixel_pitch_mm = 0.005\n", "not both"),
         ("[camera]\nheight_px = 480\nfocal_length_px = 900.0\n", "[camera] width_px is required"),

@@ -1,11 +1,17 @@
 """FITS world coordinate systems (TAN, TAN-SIP) for identified frames, and astrometry.net references.
 
 Writing: :func:`wcs_from_camera` turns a camera model and an attitude into a
-FITS TAN WCS (exact for a pinhole camera; a fitted TAN-SIP when the camera has
-distortion), :func:`wcs_from_matches` fits one to matched stars the way
-astrometry.net does, :func:`frame_wcs` picks between them for a
-:class:`startrack.app.solver.FrameResult` and :func:`write_wcs` writes the header
-as a data-less FITS file (astrometry.net's ``.wcs`` format).
+FITS TAN WCS (exact for a pinhole camera; a TAN-SIP when the camera has
+distortion, its polynomials and their inverse fitted linearly to mrcal's
+projection by :func:`camera_sip`, degree :func:`default_sip_degree`),
+:func:`wcs_from_matches` fits one to matched stars the way astrometry.net does,
+:func:`frame_wcs` picks between them for a
+:class:`startrack.app.solver.FrameResult` (the camera's TAN-SIP whenever the
+camera has distortion), :func:`wcs_residuals_arcsec` checks one at the identified
+stars, :func:`write_wcs` writes the header as a data-less FITS file
+(astrometry.net's ``.wcs`` format), :func:`write_image_fits` an image with its
+WCS, and :func:`match_table` / :func:`write_matches` the identified stars as a
+CSV or FITS table (astrometry.net's ``.corr`` in spirit).
 
 Reading: :func:`read_wcs` (``.wcs`` headers), :func:`read_corr` (``.corr``
 tables of matched field stars ↔ index stars) and :func:`read_solved` (the
@@ -69,43 +75,126 @@ def vectors_from_radec_deg(ra_deg, dec_deg) -> np.ndarray:
 
 
 # ---- writing ----------------------------------------------------------------
-def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int = 3, grid_n: int = 25):
+SIP_START_DEGREE = {"LENSMODEL_OPENCV4": 3, "LENSMODEL_OPENCV5": 3, "LENSMODEL_OPENCV8": 4, "LENSMODEL_OPENCV12": 4}
+"""The lowest SIP degree tried for a lens model (:func:`default_sip_degree` raises it until the fit is good)."""
+MAX_SIP_DEGREE = 9
+SIP_TOLERANCE_PX = 0.02
+"""Largest pixel error of an automatically chosen SIP polynomial over the imager (0.02 px: ~1.4″ at 70″/px)."""
+
+
+def _check_sip_degree(sip_degree) -> int:
+    d = int(sip_degree)
+    if d != sip_degree or not 2 <= d <= MAX_SIP_DEGREE:
+        raise ValueError(f"SIP degree must be an integer in [2, {MAX_SIP_DEGREE}], got {sip_degree!r}")
+    return d
+
+
+def _pinhole_cd_deg(camera: Camera, R) -> np.ndarray:
+    """CD (deg/px) of the pinhole part of ``camera`` with attitude ``R``, tangent point on the optical axis."""
+    e, n = east_north(*vectors_to_radec(R[2]))
+    return np.degrees(1.0) * np.array([[e @ R[0] / camera.fx_px, e @ R[1] / camera.fy_px],
+                                       [n @ R[0] / camera.fx_px, n @ R[1] / camera.fy_px]])
+
+
+def _sip_exponents(degree: int, lowest: int) -> list[tuple[int, int]]:
+    return [(p, t - p) for t in range(lowest, degree + 1) for p in range(t + 1)]
+
+
+def _fit_polynomial(u, v, du, dv, degree: int, lowest: int, scale: float):
+    """Least-squares polynomials ``du ≈ Σ a_pq u^p v^q``, ``dv ≈ Σ b_pq u^p v^q`` (lowest ≤ p+q ≤ degree).
+
+    Fitted in units of ``scale`` px (conditioning); returned as (degree+1, degree+1) arrays in px
+    units (astropy's ``Sip`` layout, ``a[p, q]``) and the largest error of the fit (px).
+    """
+    exps = _sip_exponents(degree, lowest)
+    un, vn = u / scale, v / scale
+    M = np.column_stack([un ** p * vn ** q for p, q in exps])
+    coef, *_ = np.linalg.lstsq(M, np.column_stack([du, dv]) / scale, rcond=None)
+    err_px = float(np.max(np.hypot(*(M @ coef * scale - np.column_stack([du, dv])).T)))
+    a = np.zeros((2, degree + 1, degree + 1))
+    for (p, q), c in zip(exps, coef):
+        a[:, p, q] = c * scale ** (1 - p - q)
+    return a[0], a[1], err_px
+
+
+def camera_sip(camera: Camera, sip_degree: int, grid_n: int = 33):
+    """SIP polynomials (pixel → TAN plane and back) of a distorted camera, fitted linearly to mrcal.
+
+    The TAN plane is the camera's own pinhole (``fx, fy, cx, cy`` without distortion): a pixel ``q``
+    seen in direction ``d = camera.unproject(q)`` lies at ``p = (fx·dx/dz + cx, fy·dy/dz + cy)`` on it,
+    so ``A, B`` fit ``p − q`` as polynomials of degree 2…``sip_degree`` in ``q − (cx, cy)`` and
+    ``AP, BP`` (degree 1…``sip_degree``, astrometry.net's layout) fit ``q − p`` in ``p − (cx, cy)``,
+    both on a ``grid_n × grid_n`` grid spanning the imager's outer pixel edges.
+
+    Returns
+    -------
+    a, b, ap, bp : (d+1, d+1) float
+        Coefficients in pixel units (``a[p, q]`` multiplies ``u^p v^q``), as :class:`astropy.wcs.Sip` takes them.
+    max_error_px : float
+        Largest error of the forward (A, B) fit over the grid.
+    """
+    d = _check_sip_degree(sip_degree)
+    if camera.is_pinhole:
+        raise ValueError("a pinhole camera has no distortion: its WCS is a plain TAN")
+    gx = np.linspace(-0.5, camera.width_px - 0.5, int(grid_n))
+    gy = np.linspace(-0.5, camera.height_px - 0.5, int(grid_n))
+    q = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    v = camera.unproject(q)
+    c = np.array([camera.cx_px, camera.cy_px])
+    p = v[:, :2] / v[:, 2:3] * np.array([camera.fx_px, camera.fy_px]) + c
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{camera.lensmodel} camera: some pixels unproject behind the camera; no TAN-SIP WCS")
+    uq, up = q - c, p - c
+    scale = camera.focal_length_px
+    a, b, err_px = _fit_polynomial(uq[:, 0], uq[:, 1], *(p - q).T, d, 2, scale)
+    ap, bp, _ = _fit_polynomial(up[:, 0], up[:, 1], *(q - p).T, d, 1, scale)
+    return a, b, ap, bp, err_px
+
+
+def default_sip_degree(camera: Camera, tol_px: float = SIP_TOLERANCE_PX) -> int | None:
+    """The SIP degree of a camera's WCS: None for a pinhole (plain TAN), else the lowest degree from
+    :data:`SIP_START_DEGREE` (3 for OPENCV4/5, 4 for OPENCV8/12) up to :data:`MAX_SIP_DEGREE` whose
+    fit (:func:`camera_sip`) is within ``tol_px`` everywhere on the imager (the largest when none is)."""
+    if camera.is_pinhole:
+        return None
+    for d in range(SIP_START_DEGREE.get(camera.lensmodel, 3), MAX_SIP_DEGREE + 1):
+        if camera_sip(camera, d)[4] <= tol_px:
+            return d
+    return MAX_SIP_DEGREE
+
+
+def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int | None = None, grid_n: int = 33):
     """A FITS WCS (``astropy.wcs.WCS``) of a camera with attitude ``R_cam_icrs``.
 
-    For a pinhole camera the TAN projection is exact: the tangent point is the
-    principal-point direction, ``CRPIX = (cx + 1, cy + 1)`` and
+    The tangent point is the principal-point direction, ``CRPIX = (cx + 1, cy + 1)`` and
     ``CD = [e·x̂/fx, e·ŷ/fy; n·x̂/fx, n·ŷ/fy]`` in degrees per pixel (east/north
-    ``e, n`` at the tangent point, ``x̂, ŷ`` the camera axes in ICRS). With
-    distortion, a TAN-SIP of ``sip_degree`` (tangent point on the optical axis)
-    fitted by astropy to a ``grid_n × grid_n`` pixel grid unprojected by mrcal.
+    ``e, n`` at the tangent point, ``x̂, ŷ`` the camera axes in ICRS): exact for a pinhole
+    camera. With distortion, a TAN-SIP: the SIP polynomials of :func:`camera_sip`
+    (``sip_degree``; None: :func:`default_sip_degree`), with their inverse (AP, BP).
+    ``sip_degree`` is ignored for a pinhole camera.
     """
     _, WCS = require_astropy()
     R = np.asarray(R_cam_icrs, float)
     if R.shape != (3, 3):
         raise ValueError(f"R_cam_icrs must be 3x3, got shape {R.shape}")
-    e, n = east_north(*vectors_to_radec(R[2]))
     ra0, dec0 = radec_deg_from_vectors(R[2])
-    deg = np.degrees(1.0)
-    cd = deg * np.array([[e @ R[0] / camera.fx_px, e @ R[1] / camera.fy_px],
-                         [n @ R[0] / camera.fx_px, n @ R[1] / camera.fy_px]])
     w = WCS(naxis=2)
     w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
     w.wcs.cunit = ["deg", "deg"]
     w.wcs.crval = [float(ra0), float(dec0)]
     w.wcs.crpix = [camera.cx_px + 1.0, camera.cy_px + 1.0]
-    w.wcs.cd = cd
+    w.wcs.cd = _pinhole_cd_deg(camera, R)
     w.wcs.radesys = "ICRS"
     w.pixel_shape = (camera.width_px, camera.height_px)
     if camera.is_pinhole:
         return w
-    from astropy.coordinates import SkyCoord
-    gx = np.linspace(-0.5, camera.width_px - 0.5, grid_n)
-    gy = np.linspace(-0.5, camera.height_px - 0.5, grid_n)
-    q = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
-    ra, dec = radec_deg_from_vectors(camera.unproject(q) @ R)
-    sky = SkyCoord(ra, dec, unit="deg", frame="icrs")
-    return _fit(q, sky, proj_point=SkyCoord(float(ra0), float(dec0), unit="deg", frame="icrs"),
-                sip_degree=sip_degree, shape=(camera.width_px, camera.height_px))
+    from astropy.wcs import Sip
+    degree = default_sip_degree(camera) if sip_degree is None else sip_degree
+    a, b, ap, bp, _ = camera_sip(camera, degree, grid_n=grid_n)
+    w.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"]
+    w.sip = Sip(a, b, ap, bp, w.wcs.crpix)
+    w.wcs.set()
+    return w
 
 
 def _fit(q_px, sky, proj_point, sip_degree, shape):
@@ -176,24 +265,63 @@ def image_center_vector(R_cam_icrs, camera: Camera, px=None) -> np.ndarray:
     return np.asarray(R_cam_icrs, float).T @ camera.unproject(q)
 
 
-def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8):
+def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8, sip_degree: int | None = None):
     """The WCS of an identified :class:`~startrack.app.solver.FrameResult`.
 
-    ``fit="camera"``: from the camera model (or its in-frame fit) and the solved
-    attitude (:func:`wcs_from_camera`); ``fit="matches"``: a TAN fitted to the
-    identified stars (:func:`wcs_from_matches`), which absorbs a wrong nominal
-    focal length; ``"auto"``: matches when at least ``min_stars_fit`` stars are
-    identified, else camera.
+    ``fit="camera"``: from the solved camera (the nominal one or its in-frame fit, distortion
+    kept) and the solved attitude (:func:`wcs_from_camera`: TAN for a pinhole, TAN-SIP of
+    ``sip_degree`` (None: :func:`default_sip_degree`) when the camera has distortion);
+    ``fit="matches"``: a TAN (TAN-SIP of ``sip_degree`` when given) fitted to the identified
+    stars (:func:`wcs_from_matches`), which absorbs a wrong nominal focal length; ``"auto"``:
+    the camera's TAN-SIP when the camera has distortion (a TAN fitted to the stars would drop
+    it: ~1′ on a 27° lens with k1 = −0.12), else matches when at least ``min_stars_fit`` stars
+    are identified, else camera.
     """
     if fit not in ("auto", "camera", "matches"):
         raise ValueError(f"fit must be 'auto', 'camera' or 'matches', got {fit!r}")
+    if sip_degree is not None:
+        _check_sip_degree(sip_degree)
     if not res.ok:
         raise ValueError(f"{res.name or 'frame'}: not identified, no WCS")
     px, r, _ = res.matched()
-    if fit == "matches" or (fit == "auto" and px.shape[0] >= min_stars_fit):
-        cam = res.solved_camera
-        return wcs_from_matches(px, r, cam.width_px, cam.height_px, principal_point_px=(cam.cx_px, cam.cy_px))
-    return wcs_from_camera(res.solved_camera, res.identification.R_cam_icrs)
+    cam = res.solved_camera
+    if fit == "matches" or (fit == "auto" and cam.is_pinhole and px.shape[0] >= min_stars_fit):
+        return wcs_from_matches(px, r, cam.width_px, cam.height_px, sip_degree=sip_degree,
+                                principal_point_px=(cam.cx_px, cam.cy_px))
+    return wcs_from_camera(cam, res.identification.R_cam_icrs, sip_degree=sip_degree)
+
+
+def wcs_residuals_arcsec(wcs, px, r_icrs) -> np.ndarray:
+    """Angles (arcsec, (M,)) between the sky directions a WCS gives at pixels ``px`` (M, 2), 0-based,
+    through astropy (SIP included), and the directions ``r_icrs`` (M, 3) of the stars seen there."""
+    v = wcs_pixel_to_vectors(wcs, px)
+    return angle_between_rad(v, np.asarray(r_icrs, float).reshape(-1, 3)) * ARCSEC_PER_RAD
+
+
+def ascii_text(text) -> str:
+    """``text`` with every non-ASCII character escaped (``\\xe9``, ``\\u2019``): FITS headers hold ASCII only."""
+    return str(text).encode("ascii", "backslashreplace").decode("ascii")
+
+
+def wcs_kind(wcs) -> str:
+    """``"TAN"`` or ``"TAN-SIP degree N"``."""
+    if wcs.sip is None:
+        return "TAN"
+    return f"TAN-SIP degree {int(np.asarray(wcs.sip.a).shape[0]) - 1}"
+
+
+def frame_wcs_comments(res, wcs) -> list[str]:
+    """FITS COMMENT lines of a frame's WCS: the image (ASCII-escaped), the identification, the WCS kind
+    and its check at the identified stars (astropy pixel → sky against their catalogue directions)."""
+    ident = res.identification
+    px, r, _ = res.matched()
+    sep = wcs_residuals_arcsec(wcs, px, r)
+    return [ascii_text(f"startrack identify: {res.name}"),
+            f"method {ident.method}, {ident.n_identified} stars identified, "
+            f"residual {ident.residual_rms_arcsec:.2f} arcsec",
+            f"camera {res.solved_camera.lensmodel}; WCS {wcs_kind(wcs)}",
+            f"WCS pixel->sky at the {sep.size} identified stars: median {np.median(sep):.2f}, "
+            f"max {sep.max():.2f} arcsec"]
 
 
 def wcs_header(wcs, comments=()):
@@ -203,7 +331,7 @@ def wcs_header(wcs, comments=()):
         hdr["IMAGEW"] = (int(wcs.pixel_shape[0]), "Image width, in pixels.")
         hdr["IMAGEH"] = (int(wcs.pixel_shape[1]), "Image height, in pixels.")
     for c in comments:
-        hdr.add_comment(str(c))
+        hdr.add_comment(ascii_text(c))
     return hdr
 
 
@@ -217,13 +345,143 @@ def write_wcs(path, wcs, comments=()) -> Path:
     return path
 
 
-def write_frame_wcs(path, res, fit: str = "auto") -> Path:
-    """:func:`frame_wcs` of an identified frame, written with :func:`write_wcs` (comments name the image and method)."""
-    w = frame_wcs(res, fit=fit)
-    ident = res.identification
-    return write_wcs(path, w, comments=(f"startrack identify: {res.name}",
-                                        f"method {ident.method}, {ident.n_identified} stars identified, "
-                                        f"residual {ident.residual_rms_arcsec:.2f} arcsec"))
+def write_frame_wcs(path, res, fit: str = "auto", sip_degree: int | None = None) -> Path:
+    """:func:`frame_wcs` of an identified frame, written with :func:`write_wcs` (comments of
+    :func:`frame_wcs_comments`; a non-ASCII image name is escaped)."""
+    w = frame_wcs(res, fit=fit, sip_degree=sip_degree)
+    return write_wcs(path, w, comments=frame_wcs_comments(res, w))
+
+
+# ---- the image with its WCS, and the matched stars ---------------------------
+def write_image_fits(path, pixels, wcs=None, comments=(), dtype: str | None = None) -> Path:
+    """Write an image as the primary HDU of a FITS file with a WCS header, atomically. Returns the path.
+
+    Parameters
+    ----------
+    path : path
+        The ``.fits`` file.
+    pixels : (H, W) array
+        ``pixels[y, x]`` with startrack's pixel (x, y) (0-based) written as FITS pixel (x + 1, y + 1),
+        the convention of every WCS here (the first FITS row is the image's top row, so viewers that
+        draw FITS row 1 at the bottom show the image flipped; the WCS agrees with the data).
+    wcs : astropy.wcs.WCS or None
+        The WCS written in the header (:func:`wcs_header`); its image size must be ``(W, H)``.
+    comments : sequence of str
+        FITS COMMENT lines (non-ASCII characters escaped).
+    dtype : str or None
+        The image file's sample type (``"uint8"``, ``"uint16"``...): integral pixels within its range
+        are written with it (astropy stores unsigned 16-bit as BITPIX 16 with BZERO 32768, read back
+        as ``uint16``), so an integer image keeps its values and type; else float32.
+    """
+    fits, _ = require_astropy()
+    a = np.asarray(pixels)
+    if a.ndim != 2:
+        raise ValueError(f"pixels must be a 2-D (H, W) image, got shape {a.shape}")
+    if wcs is not None and wcs.pixel_shape is not None and tuple(wcs.pixel_shape) != (a.shape[1], a.shape[0]):
+        raise ValueError(f"the WCS is of a {wcs.pixel_shape[0]}x{wcs.pixel_shape[1]} image, the pixels are "
+                         f"{a.shape[1]}x{a.shape[0]}")
+    data = _fits_data(a, dtype)
+    hdr = wcs_header(wcs, comments) if wcs is not None else fits.Header([("COMMENT", ascii_text(c)) for c in comments])
+    hdu = fits.PrimaryHDU(data=data, header=hdr)
+    with atomic_path(Path(path), suffix=".fits") as tmp:
+        hdu.writeto(str(tmp), overwrite=True)
+    return Path(path)
+
+
+def _fits_data(a: np.ndarray, dtype: str | None) -> np.ndarray:
+    """``a`` as ``dtype`` when it is an integer type holding every value exactly, else float32."""
+    if dtype is not None and np.dtype(dtype).kind in "ui":
+        info = np.iinfo(np.dtype(dtype))
+        if a.size and np.all(np.isfinite(a)) and np.all(a == np.round(a)) and a.min() >= info.min \
+                and a.max() <= info.max:
+            return np.ascontiguousarray(a, dtype=np.dtype(dtype))
+    return np.ascontiguousarray(a, dtype=np.float32 if a.dtype.kind != "f" or a.dtype.itemsize <= 4 else a.dtype)
+
+
+MATCH_COLUMNS = {"x_px": "pix", "y_px": "pix", "hip": "", "ra_deg": "deg", "dec_deg": "deg", "mag": "mag",
+                 "residual_arcsec": "arcsec"}
+"""Columns of the matched-star table (:func:`match_table`) and their FITS units (TUNITn)."""
+_MATCH_FORMATS = {"x_px": ".4f", "y_px": ".4f", "hip": "d", "ra_deg": ".9f", "dec_deg": ".9f", "mag": ".3f",
+                  "residual_arcsec": ".3f"}
+
+
+def match_table(res) -> dict[str, np.ndarray]:
+    """The identified stars of a frame, like astrometry.net's ``.corr``: a dict of the :data:`MATCH_COLUMNS`.
+
+    ``x_px, y_px``: the centroid, 0-based startrack pixels ((0, 0) the centre of the top-left
+    pixel; FITS/astrometry.net pixels are these + 1); ``hip``; ``ra_deg, dec_deg``: the catalogue
+    star (Hipparcos-2, ICRS, proper motion propagated to the solver's epoch); ``mag``: its Hp;
+    ``residual_arcsec``: the angle between the centroid's direction through the solved camera
+    (distortion included) and attitude and the star's direction (apparent, when aberration was
+    corrected), as in the identification's residual RMS.
+    """
+    if not res.ok:
+        raise ValueError(f"{res.name or 'frame'}: not identified, no matched stars")
+    px, r, hip = res.matched()
+    rows = res.catalog.rows_of(hip)
+    R = np.asarray(res.identification.R_cam_icrs, float)
+    v = res.solved_camera.unproject(px) @ R
+    return {"x_px": px[:, 0], "y_px": px[:, 1], "hip": hip.astype(np.int64),
+            "ra_deg": np.degrees(res.catalog.ra_rad[rows]), "dec_deg": np.degrees(res.catalog.dec_rad[rows]),
+            "mag": np.asarray(res.catalog.mag[rows], float),
+            "residual_arcsec": angle_between_rad(v, r) * ARCSEC_PER_RAD}
+
+
+def _table_kind(path: Path) -> str:
+    name = path.name.lower()
+    if name.endswith(".csv"):
+        return "csv"
+    if name.endswith((".fits", ".fit", ".fts")):
+        return "fits"
+    raise ValueError(f"{path}: a matched-star table must end in .csv or .fits, got {path.suffix or 'no suffix'!r}")
+
+
+def write_matches(path, table: dict, comments=()) -> Path:
+    """Write a :func:`match_table` as CSV (header row of the column names) or as a FITS binary table
+    (extension 1, ``TUNITn`` from :data:`MATCH_COLUMNS`, ``comments`` as COMMENT lines), by the path's
+    suffix; atomically. Returns the path."""
+    path = Path(path)
+    kind = _table_kind(path)
+    missing = [c for c in MATCH_COLUMNS if c not in table]
+    if missing:
+        raise ValueError(f"the match table lacks the columns {missing}")
+    cols = {c: np.asarray(table[c]).ravel() for c in MATCH_COLUMNS}
+    if len({v.size for v in cols.values()}) != 1:
+        raise ValueError(f"the match table's columns differ in length: { {c: v.size for c, v in cols.items()} }")
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        if kind == "csv":
+            lines = [",".join(MATCH_COLUMNS)]
+            lines += [",".join(format(val, _MATCH_FORMATS[c]) for c, val in zip(MATCH_COLUMNS, vals))
+                      for vals in zip(*(cols[c].tolist() for c in MATCH_COLUMNS))]
+            tmp.write_text("\n".join(lines) + "\n")
+        else:
+            fits, _ = require_astropy()
+            fcols = [fits.Column(name=c, format="K" if c == "hip" else "D", unit=u or None, array=cols[c])
+                     for c, u in MATCH_COLUMNS.items()]
+            hdu = fits.BinTableHDU.from_columns(fcols)
+            for c in ("x_px, y_px: 0-based pixels, (0, 0) the centre of the top-left pixel (FITS: +1)", *comments):
+                hdu.header.add_comment(ascii_text(c))
+            fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(str(tmp), overwrite=True)
+    return path
+
+
+def read_matches(path) -> dict[str, np.ndarray]:
+    """Read a table written by :func:`write_matches` (CSV or FITS) into a dict of its columns."""
+    path = Path(path)
+    kind = _table_kind(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"match table not found: {path}")
+    if kind == "csv":
+        import csv
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        names = list(rows[0]) if rows else list(MATCH_COLUMNS)
+        return {c: np.array([int(r[c]) if c == "hip" else float(r[c]) for r in rows],
+                            dtype=np.int64 if c == "hip" else float) for c in names}
+    fits, _ = require_astropy()
+    with fits.open(str(path)) as hdul:
+        data = hdul[1].data
+        return {c: np.array(data[c]) for c in hdul[1].columns.names}
 
 
 def wcs_output_path(out, image_name: str, several: bool) -> Path:
@@ -431,4 +689,6 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
 __all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "image_center_vector", "wcs_header", "write_wcs",
            "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors", "wcs_vectors_to_pixel",
            "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
-           "vectors_from_radec_deg"]
+           "vectors_from_radec_deg", "camera_sip", "default_sip_degree", "wcs_residuals_arcsec", "ascii_text",
+           "wcs_kind", "frame_wcs_comments", "write_image_fits", "MATCH_COLUMNS", "match_table", "write_matches",
+           "read_matches", "SIP_START_DEGREE", "MAX_SIP_DEGREE", "SIP_TOLERANCE_PX"]

@@ -22,6 +22,7 @@ from startrack.cli import (
     viz_from_args,
 )
 from startrack.cli.solver_options import add_solver_options, solver_config
+from startrack.cli.wcs_options import add_wcs_options, wcs_output_names, write_wcs_outputs
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
 
 EXIT_OK, EXIT_IO_ERROR, EXIT_USAGE, EXIT_NOT_IDENTIFIED = 0, 1, 2, 3
@@ -63,9 +64,7 @@ def add_parser(sub) -> None:
                      help="print one JSON object per frame (a JSON list, at the end)")
     out.add_argument("--jsonl", action="store_true",
                      help="print one JSON object per line, each as its frame finishes")
-    p.add_argument("--wcs", metavar="OUT.wcs",
-                   help="write a FITS TAN WCS header per identified frame (needs astropy: startrack[fits]); with "
-                        "several frames OUT_<image stem>.wcs, with a directory DIR/<image stem>.wcs (see below)")
+    add_wcs_options(p)
     p.add_argument("--plot", metavar="FILE.png",
                    help="draw each frame (image, detected centroids, identified stars with HIP labels, predicted "
                         "catalogue stars) to a PNG (needs matplotlib); several frames: FILE_<stem>.png or a folder")
@@ -250,7 +249,7 @@ class _Run:
         self.config = dataclasses.asdict(solver.config)
         self.results, self.n_frames, self.io_errors, self.unidentified = [], 0, 0, 0
         taken = {Path(p).resolve() for p in [*args.images, *args.centroids]}
-        self.wcs_names = OutputNames(args.wcs, ".wcs", taken) if args.wcs else None
+        self.wcs_names = wcs_output_names(args, taken, len(args.images) + len(args.centroids) > 1)
         self.plot_names = OutputNames(args.plot, ".png", taken) if args.plot else None
 
     def error(self, progress: Progress, msg: str) -> None:
@@ -287,8 +286,8 @@ class _Run:
         else:
             progress.print(summary_line(d))
         viz.log_identification(self.rec, self.n_frames - 1, res)
-        if self.wcs_names is not None and res.ok:
-            self._write(progress, "WCS", self.wcs_names.path_for(res.name, several), _write_wcs, res)
+        write_wcs_outputs(self.args, res, self.wcs_names, lambda *job: self._write(progress, *job, res), several,
+                          _write_wcs)
         if self.plot_names is not None:
             self._write(progress, "plot", self.plot_names.path_for(res.name, several), _write_plot, res)
         res.image = None

@@ -139,3 +139,23 @@ def fit_attitude(vectors_cam, catalog_vectors_icrs, rows, weights=None):
     r = np.asarray(catalog_vectors_icrs, float)[rows[sel]]
     R = solve_wahba_svd(b, r, None if weights is None else np.asarray(weights)[sel])
     return R, angular_residuals_arcsec(R, b, r)
+
+
+def centroid_arrays(x_px, y_px, flux=None):
+    """Validated centroid arrays: ``(x (N,), y (N,), flux (N,) or None)`` as float64, px.
+
+    Raises ``ValueError`` when the lengths differ or a coordinate is not finite.
+    """
+    x = np.asarray(x_px, float).ravel()
+    y = np.asarray(y_px, float).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("centroid coordinates must be finite")
+    if flux is None:
+        return x, y, None
+    f = np.asarray(flux, float).ravel()
+    if f.shape != x.shape:
+        raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
+    return x, y, f
+

@@ -18,7 +18,7 @@ from startrack.attitude import solve_wahba_svd
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import Catalog
 from startrack.geometry import ARCSEC_PER_RAD
-from startrack.identify.result import IDENTIFIED, Identification
+from startrack.identify.result import IDENTIFIED, Identification, centroid_arrays
 
 METHOD = "track"
 #: matches needed for an answer (three stars fix an attitude)
@@ -140,12 +140,7 @@ def _robust_rms_px(res_px: np.ndarray) -> float:
 
 
 def _check_inputs(x_px, y_px, R_pred, window_px):
-    x = np.asarray(x_px, float).ravel()
-    y = np.asarray(y_px, float).ravel()
-    if x.shape != y.shape:
-        raise ValueError(f"x_px and y_px must have the same length, got {x.size} and {y.size}")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise ValueError("centroid coordinates must be finite")
+    x, y, _ = centroid_arrays(x_px, y_px)
     R = np.asarray(R_pred, float)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.max(np.abs(R @ R.T - np.eye(3))) < 1e-6:
         raise ValueError(f"R_pred must be a 3x3 rotation matrix, got {R.tolist() if R.size <= 9 else R.shape}")

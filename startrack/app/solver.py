@@ -281,15 +281,9 @@ class Solver:
         ``sigma_px``: each centroid's 1σ per axis (px) when measured (weights of the
         final fit); ``obstime_utc``: the frame's time for aberration (default the config's).
         """
-        x = np.asarray(x_px, float).ravel()
-        y = np.asarray(y_px, float).ravel()
-        if x.shape != y.shape:
-            raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-            raise ValueError("centroid coordinates must be finite")
-        f = np.ones_like(x) if flux is None else np.asarray(flux, float).ravel()
-        if f.shape != x.shape:
-            raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
+        from startrack.identify.result import centroid_arrays
+        x, y, f = centroid_arrays(x_px, y_px, flux)
+        f = np.ones_like(x) if f is None else f
         s = None if sigma_px is None else np.asarray(sigma_px, float).ravel()
         if s is not None and s.shape != x.shape:
             raise ValueError(f"sigma_px must have one value per centroid, got {s.size} for {x.size}")

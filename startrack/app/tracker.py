@@ -128,17 +128,10 @@ def rotation_log(R) -> np.ndarray:
 
 
 def _check_centroids(x_px, y_px, flux):
-    x = np.asarray(x_px, float).ravel()
-    y = np.asarray(y_px, float).ravel()
-    if x.shape != y.shape:
-        raise ValueError(f"x and y must have the same length, got {x.size} and {y.size}")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise ValueError("centroid coordinates must be finite")
-    if flux is None:
+    from startrack.identify.result import centroid_arrays
+    x, y, f = centroid_arrays(x_px, y_px, flux)
+    if f is None:
         return x, y, np.ones_like(x)
-    f = np.asarray(flux, float).ravel()
-    if f.shape != x.shape:
-        raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
     order = np.argsort(-f, kind="stable")  # brightest first, as the solver orders them
     return x[order], y[order], f[order]
 

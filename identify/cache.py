@@ -34,9 +34,11 @@ import struct
 import sys
 import zipfile
 from collections.abc import Callable, Mapping
+from pathlib import Path
 
 import numpy as np
 
+from startrack.cachedir import ENV_MAX_MB, prune, touch
 from startrack.io_util import atomic_path, cache_dir
 
 _KEY_FIELD = "__cache_key__"
@@ -184,6 +186,7 @@ def _read(path, key_text: str, validate) -> dict[str, np.ndarray] | None:
                 return None
         except Exception:
             return None
+    touch(path)  # its last use, for the cache's least-recently-used pruning
     return arrays
 
 
@@ -193,6 +196,16 @@ def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
     except OSError as exc:  # read-only or full cache folder: the database is still returned
         print(f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time",
               file=sys.stderr)
+        return
+    try:
+        removed = prune(keep=[path], folder=Path(path).parent)
+    except (OSError, ValueError) as exc:
+        print(f"startrack: cache not pruned ({exc})", file=sys.stderr)
+        return
+    if removed:
+        mib = sum(e.size_bytes for e in removed) / 2**20
+        print(f"startrack: cache over its cap (${ENV_MAX_MB}): removed {len(removed)} least recently used "
+              f"file(s), {mib:.0f} MiB", file=sys.stderr)
 
 
 def cached_arrays(name: str, key: Mapping, build: Callable[[], Mapping[str, np.ndarray]], *,

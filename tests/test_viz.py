@@ -100,3 +100,28 @@ def test_identification_residuals_are_drawn_through_the_fitted_camera(tmp_path):
     expected = cam.project(r @ R.T) - np.array([[s["x"], s["y"]] for s in ids])
     np.testing.assert_allclose(arrows_px, expected, atol=1e-6)
     assert np.sqrt(np.mean(np.sum(arrows_px ** 2, axis=1))) < 0.5  # the nominal camera's would be 10-40 px
+
+
+def test_identification_logs_the_camera_on_the_sky(tmp_path):
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.camera import Camera
+    from startrack.render.vectors import observe_vectors
+    cam = Camera.pinhole(2803.9, 1024, 1024)
+    solver = Solver(cam, SolverConfig(sigma_arcsec=10.0, mag_limit=5.1))
+    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), cam, cam, 10.0,
+                          np.random.default_rng(1))
+    res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1])
+    assert res.ok
+    path = tmp_path / "sky.rrd"
+    with viz.init("t", rrd=path) as v:
+        viz.log_identification(v, 0, res)
+    rec = rr.dataframe.load_recording(str(path))
+    paths = {c.entity_path for c in rec.schema().component_columns()}
+    assert {"/sky/stars", "/sky/identified", "/sky/camera"} <= paths
+    t = _column(rec, "/sky/identified")
+    col = [c for c in t.column_names if "Position3D" in c or "positions" in c.lower()][0]
+    pts = np.array(t.column(col)[0].as_py())
+    assert pts.shape == (res.identification.n_identified, 3)
+    assert np.allclose(np.linalg.norm(pts, axis=1), 1.0, atol=1e-6)
+    # every identified star is within the field of view of the logged boresight
+    assert np.all(pts @ res.identification.R_cam_icrs[2] > np.cos(np.radians(15.0)))

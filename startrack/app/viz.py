@@ -235,11 +235,13 @@ def from_args(args, name: str) -> Viz:
 
 
 def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> None:
-    """Log a rendered frame: the image, true stars labelled with HIP numbers, spikes, hot pixels, attitude."""
+    """Log a rendered frame: the image (unless None), true stars labelled with HIP numbers, spikes, hot
+    pixels, attitude."""
     if not v.enabled:
         return
     v.set_frame(index)
-    v.log_image(f"{prefix}/image", image)
+    if image is not None:
+        v.log_image(f"{prefix}/image", image)
     stars = truth.get("stars", [])
     v.log_points(f"{prefix}/image/stars", [[s["x"], s["y"]] for s in stars],
                  labels=[f"HIP {s['hip']}" for s in stars], colors=[80, 220, 80], radii=4.0)
@@ -309,6 +311,33 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     v.log_attitude(f"{prefix}/attitude", ident.R_cam_icrs, label=f"solved attitude ({ident.method})")
     v.log_scalar(f"{prefix}/n_identified", int(sel.sum()))
     v.log_scalar(f"{prefix}/residual_rms_arcsec", float(ident.residual_rms_arcsec))
+    log_sky_view(v, index, res)
+
+
+def log_sky_view(v: Viz, index: int, res, prefix: str = "sky", field_factor: float = 1.5) -> None:
+    """The camera on the celestial sphere (3-D): catalogue stars around the boresight as points on the
+    unit sphere (ICRS), the identified ones highlighted, and the camera as a ``Transform3D`` (camera →
+    ICRS rotation) with a ``Pinhole`` of the camera the attitude refers to, so rerun draws its frustum."""
+    if not v.enabled or not res.ok:
+        return
+    import rerun as rr
+    v.set_frame(index)
+    cam = res.solved_camera
+    R = np.asarray(res.identification.R_cam_icrs, float)
+    cat = res.catalog
+    half_fov = np.radians(cam.fov_deg()["diagonal"]) / 2 * field_factor
+    near = cat.vectors_icrs @ R[2] > np.cos(min(half_fov, np.pi / 2))
+    mags = cat.mag[near]
+    v.rec.log(f"{prefix}/stars", rr.Points3D(cat.vectors_icrs[near], radii=np.clip(0.004 * (7.0 - mags), 5e-4, 0.02),
+                                             colors=[200, 200, 255]))
+    ids = res.identification.hip[res.identification.hip >= 0]
+    v.rec.log(f"{prefix}/identified", rr.Points3D(cat.vectors_of(ids), radii=0.006, colors=[80, 220, 80],
+                                                  labels=[f"HIP {h}" for h in ids]))
+    v.rec.log(f"{prefix}/camera", rr.Transform3D(mat3x3=R.T, translation=[0.0, 0.0, 0.0]))
+    v.rec.log(f"{prefix}/camera", rr.Pinhole(focal_length=[cam.fx_px, cam.fy_px],
+                                            principal_point=[cam.cx_px + RERUN_PIXEL_OFFSET,
+                                                             cam.cy_px + RERUN_PIXEL_OFFSET],
+                                            width=cam.width_px, height=cam.height_px, image_plane_distance=0.3))
 
 
 def log_tracking(v: Viz, index: int, track_result, prefix: str = "identify") -> None:

@@ -50,6 +50,17 @@ def _recording(args, out: Path):
     return (Path(args.rrd) if args.rrd else out / "demo.rrd"), False
 
 
+def _log_truth(v, frames: Path) -> None:
+    """The simulated truth of every frame (true stars, spikes, attitude) beside what calibrate logs."""
+    import json
+
+    from startrack.app import viz
+    if not v.enabled:
+        return
+    for i, path in enumerate(sorted(frames.glob("frame_*.json"))):
+        viz.log_frame(v, i, None, json.loads(path.read_text()), prefix="truth")
+
+
 def run(args) -> int:
     from startrack.app import viz
     from startrack.app.calibrate_folder import calibrate_folder
@@ -72,6 +83,7 @@ def run(args) -> int:
     except RuntimeError as exc:
         raise CliError(str(exc)) from exc
     try:
+        _log_truth(v, frames)
         report = calibrate_folder(frames, frames / "nominal.cameramodel", cal_path, model=args.model,
                                   report_path=report_path, viz=v, progress=not args.quiet)
     finally:

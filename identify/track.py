@@ -124,10 +124,15 @@ def _refit(v_obs, hip, catalog: Catalog, px_per_arcsec: float, robust_iterations
 
 
 def _sky_cone(catalog: Catalog, R, camera: Camera, window_px: float) -> Catalog:
-    """The stars of ``catalog`` that can fall on the imager (or within ``2 window_px`` of it) near ``R``."""
-    half_diag_px = np.hypot(camera.width_px, camera.height_px) / 2 + abs(camera.cx_px - camera.center_px[0]) \
-        + abs(camera.cy_px - camera.center_px[1]) + 2.0 * window_px
-    cos_lim = np.cos(min(np.arctan(half_diag_px / camera.focal_length_px) + np.radians(0.5), np.pi / 2 - 1e-6))
+    """The stars of ``catalog`` that can fall on the imager (or within ``2 window_px`` of it) near ``R``.
+
+    The cone is the largest angle from the boresight to an imager corner, through the camera's
+    lens model (distortion included), plus the window and half a degree.
+    """
+    corners = camera.unproject(camera.corners_px())
+    half_angle = float(np.max(np.arctan2(np.hypot(corners[:, 0], corners[:, 1]), corners[:, 2])))
+    half_angle += 2.0 * window_px / camera.focal_length_px + np.radians(0.5)
+    cos_lim = np.cos(min(half_angle, np.pi / 2 - 1e-6))
     return catalog.subset(np.flatnonzero(catalog.vectors_icrs @ np.asarray(R, float)[2] > cos_lim))
 
 

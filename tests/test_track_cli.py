@@ -229,3 +229,16 @@ def test_log_tracking_marks_tracked_frames_and_logs_the_rate():
     assert "lost-in-space" in got[5, "identify/track/status"]
     assert not any(t == 5 and "rate" in p for t, p in got)
     viz.log_tracking(viz.disabled(), 0, tracked)  # a disabled Viz takes the call and does nothing
+
+
+def test_track_acceptance_choices_are_the_trackers():
+    from startrack.app.tracker import ACCEPTANCE_MODES
+    from startrack.cli.identify import TRACK_ACCEPTANCE_MODES
+    assert TRACK_ACCEPTANCE_MODES == ACCEPTANCE_MODES
+
+
+@pytest.mark.parametrize("argv, match", [(["--dt", "0"], "--dt 0 is not allowed"),
+                                         (["--max-window-px", "1"], "smaller than --window-floor-px")])
+def test_bad_track_options_are_usage_errors(fast_folder, argv, match, capsys):
+    assert main(["identify", str(fast_folder), "--track", *argv]) == 2
+    assert match in capsys.readouterr().err

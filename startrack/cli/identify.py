@@ -26,6 +26,8 @@ from startrack.cli.wcs_options import add_wcs_options, wcs_output_names, write_w
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
 
 EXIT_OK, EXIT_IO_ERROR, EXIT_USAGE, EXIT_NOT_IDENTIFIED = 0, 1, 2, 3
+TRACK_ACCEPTANCE_MODES = ("prior", "fit")
+"""``--track-acceptance`` choices: startrack.app.tracker.ACCEPTANCE_MODES (not imported: the parser stays light)."""
 CENTROID_RANGE_FACTOR = 10.0
 """A centroid more than this many imager widths (heights) from the principal point is refused as not of
 this camera."""
@@ -75,8 +77,7 @@ def add_parser(sub) -> None:
 
 
 def add_track_options(p) -> None:
-    """``--track`` and its options (tracking mode: startrack.app.tracker)."""
-    from startrack.app.tracker import ACCEPTANCE_MODES
+    """``--track`` and its options (tracking mode: startrack.app.tracker; imports nothing heavy)."""
     g = p.add_argument_group("tracking mode (--track)")
     g.add_argument("--track", action="store_true",
                    help="the inputs are one sequence, in name order: identify the first frame (and any frame "
@@ -90,7 +91,7 @@ def add_track_options(p) -> None:
                    help="added to every tracking window, px (default 2)")
     g.add_argument("--max-window-px", type=float, default=30.0, metavar="PX",
                    help="largest tracking window, px (default 30)")
-    g.add_argument("--track-acceptance", choices=ACCEPTANCE_MODES, default="prior",
+    g.add_argument("--track-acceptance", choices=TRACK_ACCEPTANCE_MODES, default="prior",
                    help="false-match test of tracked frames: 'prior' (at the predicted attitude, no free "
                         "match: identifies frames of 3 stars) or 'fit' (as lost-in-space); default prior")
 

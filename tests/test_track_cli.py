@@ -242,3 +242,28 @@ def test_track_acceptance_choices_are_the_trackers():
 def test_bad_track_options_are_usage_errors(fast_folder, argv, match, capsys):
     assert main(["identify", str(fast_folder), "--track", *argv]) == 2
     assert match in capsys.readouterr().err
+
+
+def test_frame_times_from_the_files_else_the_truth_else_none(tmp_path):
+    from startrack.cli.identify import frame_times_s
+    paths = []
+    for k, t in enumerate((5.0, 5.5, 6.25)):
+        p = tmp_path / f"frame_{k:04d}.png"
+        write_image(p, np.zeros((8, 8), np.uint16))
+        p.with_suffix(".json").write_text(json.dumps({"time_s": t}))
+        paths.append(p)
+    assert frame_times_s(paths) == ([5.0, 5.5, 6.25], "truth JSON time_s")
+    paths[2].with_suffix(".json").write_text(json.dumps({"time_s": 5.5}))
+    times, why = frame_times_s(paths)
+    assert times == [None] * 3 and "do not increase" in why and "frame_0002.png at 5.5 s" in why
+    paths[2].with_suffix(".json").unlink()  # one frame without a time: none are used
+    assert frame_times_s(paths)[0] == [None] * 3
+    fits = pytest.importorskip("astropy.io.fits")
+    fpaths = []
+    for k, stamp in enumerate(("2025-03-20T12:00:00", "2025-03-20T12:00:00.25", "2025-03-20T12:00:01.5")):
+        hdu = fits.PrimaryHDU(np.zeros((8, 8), np.uint16))
+        hdu.header["DATE-OBS"] = stamp
+        fpaths.append(tmp_path / f"f{k}.fits")
+        hdu.writeto(fpaths[-1])
+    times, why = frame_times_s(fpaths)
+    assert times == pytest.approx([0.0, 0.25, 1.5]) and why.startswith("image times")

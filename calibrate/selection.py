@@ -110,7 +110,7 @@ def corner_coverage(frames, camera: Camera, min_radius: float = 0.7) -> np.ndarr
     return counts
 
 
-def select_model(frames, initial: Camera, *, candidates=CANDIDATES, folds: int = 5, tolerance: float = 0.02,
+def select_model(frames, initial: Camera, *, candidates=CANDIDATES, folds: int = 4, tolerance: float = 0.02,
                  min_corner_stars: int = 10, min_stars_per_param: int = 15, **calibrate_kw) -> ModelSelection:
     """Fit every candidate lens model and choose one by cross-validated reprojection RMS.
 
@@ -151,7 +151,7 @@ def select_model(frames, initial: Camera, *, candidates=CANDIDATES, folds: int =
     cv = "frames" if len(used) >= 3 else "stars"
     k = min(folds, len(used)) if cv == "frames" else folds
     for s in fitted:
-        s.heldout_rms_px = _heldout_rms(frames, initial, s.model, keep, used, k, cv, calibrate_kw)
+        s.heldout_rms_px = _heldout_rms(frames, s.result, keep, used, k, cv, calibrate_kw)
     return _choose(scores, tolerance, cv, k)
 
 
@@ -196,8 +196,26 @@ def _subset(fm: FrameMatches, mask) -> FrameMatches:
                         R_init=fm.R_init, hip=None if fm.hip is None else np.asarray(fm.hip)[mask], sigma_px=sig)
 
 
-def _heldout_rms(frames, initial, model, keep, used, k: int, cv: str, kw) -> float:
-    """Per-axis RMS (px) of the held-out stars over the k folds (NaN when a fold cannot be fitted)."""
+def _warm(frames, full: CalibrationResult) -> list:
+    """The frames with the full fit's attitudes as their starting ones (the folds then converge fast)."""
+    out = []
+    for fm, rep in zip(frames, full.frames):
+        R = rep.R_cam_icrs if rep.R_cam_icrs is not None else fm.R_init
+        out.append(FrameMatches(name=fm.name, px=fm.px, r_icrs=fm.r_icrs, R_init=R, hip=fm.hip, sigma_px=fm.sigma_px))
+    return out
+
+
+def _heldout_rms(frames, full: CalibrationResult, keep, used, k: int, cv: str, kw) -> float:
+    """Per-axis RMS (px) of the held-out stars over the k folds (NaN when a fold cannot be fitted).
+
+    Each fold starts from the full fit (its camera and attitudes) with the same priors (same σ, centred
+    on the full fit's values; the weak-term test is not repeated): a warm start, for speed.
+    """
+    frames = _warm(frames, full)
+    initial = full.camera
+    model = full.camera.lensmodel
+    kw = {**kw, "priors_when_weak": False,
+          "prior_sigma": {n: pr["sigma"] for n, pr in full.priors.items()} or None}
     res = []
     if cv == "frames":
         for fold in range(k):

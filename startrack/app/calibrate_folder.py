@@ -1,8 +1,11 @@
 """Calibrate a folder: identify every frame with the nominal camera, fit the camera, re-identify.
 
-The camera is written only when the joint estimate is determined *and* the frames are
-consistent with one camera (:mod:`startrack.calibrate.consistency`: per-frame fits that agree
-within their σ, joint residuals near the frames' own). The report is always written.
+The lens model is chosen by cross-validation unless one is named (``model="auto"``,
+:mod:`startrack.calibrate.selection`); terms the stars determine weakly are fitted with priors, with
+a warning. The camera (with its σ table and mrcal's valid-intrinsics region) is written only when
+the joint estimate is determined *and* the frames are consistent with one camera
+(:mod:`startrack.calibrate.consistency`: per-frame fits that agree within their σ, joint residuals
+near the frames' own). The report, with the residual map (and its PNG), is always written.
 """
 from __future__ import annotations
 
@@ -39,10 +42,12 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
                                                   if cam.distortion.size else ""))
 
 
-def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit_fxfy_separately: bool = False,
+def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fxfy_separately: bool = False,
                      config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True,
                      centroid_frames=None, consistency_alpha: float = 1e-3,
-                     max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0) -> dict:
+                     max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0, fit: str = "all",
+                     fix_principal_point: bool = False, oa_uncertainty_px: float | None = None,
+                     priors: bool = True, residual_png: bool = True) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
     Parameters
@@ -50,7 +55,21 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
     folder, camera_path, output : path
         Frames, nominal camera, calibrated camera to write.
     model, fit_fxfy_separately : str, bool
-        Lens model and focal-length parameterisation of the joint fit.
+        Lens model (``"auto"``: chosen by :func:`startrack.calibrate.selection.select_model` among pinhole,
+        opencv4, opencv5 and opencv8, the comparison table in ``report["model_selection"]``) and
+        focal-length parameterisation of the joint fit.
+    fit : {"all", "f"}
+        ``"f"``: fit the focal length only (principal point and distortion kept at the nominal camera's;
+        ``model="auto"`` then means the nominal camera's lens model): for narrow fields.
+    fix_principal_point : bool
+        Keep the principal point at the nominal one.
+    oa_uncertainty_px : float, optional
+        1σ (px) of the prior on the principal point used when the stars determine it weakly (default
+        3 % of half the imager width); distortion terms get :data:`startrack.calibrate.solver.DISTORTION_PRIOR_SIGMA`.
+    priors : bool
+        Fit weakly determined terms with those priors (and warn) instead of refusing to write the camera.
+    residual_png : bool
+        Draw the residual map (``report["residual_map"]``) as ``STEM_residuals.png`` beside the report.
     config : SolverConfig, optional
         Identification settings (default ``SolverConfig()``); the re-identification with the
         calibrated camera uses Pyramid with the same σ and catalogue.
@@ -91,8 +110,15 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "pinhole", fit
     kind = "centroid frames" if centroid_frames is not None else "images"
     lines = [f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified "
              f"({n_pyr_before} by Pyramid with the nominal camera)"]
-    cal = _calibrate(matches, nominal, model, fit_fxfy_separately, report, lines)
+    options = {"fit_fxfy_separately": fit_fxfy_separately, "priors_when_weak": priors,
+               "prior_pp_px": oa_uncertainty_px, "fit_principal_point": not (fix_principal_point or fit == "f"),
+               "fit_distortion": fit != "f"}
+    if fit not in ("all", "f"):
+        raise ValueError(f"fit must be 'all' or 'f', got {fit!r}")
+    cal = _calibrate(matches, nominal, model if not (model == "auto" and fit == "f") else None, options, report,
+                     lines)
     if cal is not None:
+        _residual_map(matches, cal, report, report_path if residual_png else None, lines)
         vizmod.log_calibration(v, cal, matches)
         lines += _camera_lines(nominal, cal, folder, report)
         cons = _consistency(matches, cal, (consistency_alpha, max_birge_ratio, max_residual_ratio), report, lines)
@@ -155,9 +181,10 @@ def _method_counts(results) -> dict:
             "methods": {m: sum(1 for r in ok if r.identification.method == m) for m in methods}}
 
 
-def _calibrate(matches, nominal: Camera, model: str, fit_fxfy_separately: bool, report: dict, lines: list):
-    """The joint fit, or None (with the reason in the report) when there is nothing to fit or it fails."""
+def _calibrate(matches, nominal: Camera, model, options: dict, report: dict, lines: list):
+    """The joint fit (or the model selection), or None (with the reason in the report) when it fails."""
     from startrack.calibrate import CalibrationError, calibrate_camera
+    from startrack.calibrate.selection import select_model
     if not matches:
         report["error"] = "no frame was identified: nothing to calibrate"
         report["calibration"] = {"reasons": [report["error"]]}
@@ -165,7 +192,15 @@ def _calibrate(matches, nominal: Camera, model: str, fit_fxfy_separately: bool, 
         lines.append(report["error"])
         return None
     try:
-        cal = calibrate_camera(matches, nominal, model=model, fit_fxfy_separately=fit_fxfy_separately)
+        if model == "auto":
+            sel = select_model(matches, nominal, **options)
+            report["model_selection"] = sel.to_dict()
+            lines.append(f"lens models compared (held-out RMS: k-fold by {sel.cv}, {sel.folds} folds; "
+                         f"chosen by {sel.criterion}):")
+            lines += ["  " + t for t in sel.table_lines()] + ["  " + n for n in sel.notes]
+            cal = sel.result
+        else:
+            cal = calibrate_camera(matches, nominal, model=model, **options)
     except CalibrationError as exc:
         report["error"] = str(exc)
         report["calibration"] = {"reasons": [str(exc)]}
@@ -173,7 +208,30 @@ def _calibrate(matches, nominal: Camera, model: str, fit_fxfy_separately: bool, 
         lines.append(f"calibration failed: {exc}")
         return None
     report["calibration"] = cal.to_dict()
+    report.setdefault("warnings", []).extend(cal.warnings)
+    lines += [f"warning: {w}" for w in cal.warnings]
     return cal
+
+
+def _residual_map(matches, cal, report: dict, report_path, lines: list) -> None:
+    """The residual map of the chosen fit into the report (a warning when structured) and, optionally, a PNG."""
+    from startrack.calibrate.selection import residual_map
+    rmap = residual_map(matches, cal)
+    report["residual_map"] = rmap.to_dict()
+    if rmap.structured:
+        report.setdefault("warnings", []).append(rmap.message())
+        lines.append(f"warning: {rmap.message()}")
+    if report_path is None:
+        return
+    from startrack.app.residual_plot import plot_residual_map, residual_png_path
+    png = residual_png_path(report_path)
+    try:
+        plot_residual_map(rmap, png, title=f"{cal.camera.lensmodel}: {rmap.message()}")
+    except (OSError, ImportError) as exc:
+        lines.append(f"residual map not drawn: {exc}")
+        return
+    report["residual_map"]["png"] = str(png)
+    lines.append(f"residual map: {png}")
 
 
 def _camera_lines(nominal: Camera, cal, folder: Path, report: dict) -> list[str]:
@@ -240,9 +298,11 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
     if report["not_written"]:
         lines.append(f"not written: {'; '.join(report['not_written'])}")
         return
-    note = (f"startrack calibrate from {n_frames} frames of {folder}: "
-            + ", ".join(f"{k} sigma {cal.sigma_of(k):.3g}" for k in ("f", "cx", "cy")))
-    cal.write_camera(output, note=note)
+    from startrack.calibrate.validity import valid_intrinsics_region
+    note = f"startrack calibrate from {n_frames} frames of {folder}"
+    region = valid_intrinsics_region(cal)
+    report["valid_intrinsics_region_px"] = region.tolist()
+    cal.write_camera(output, note=note, valid_region_px=region)
     report["written"] = True
     lines.append(f"wrote {output}")
 

@@ -15,15 +15,18 @@ from startrack.cli import CliError, add_viz_options, viz_from_args
 from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 from startrack.cli.solver_options import add_solver_options, solver_config
 
-MODELS = ("pinhole", "opencv4", "opencv5", "opencv8")
-"""The ``--model`` choices: lens models the joint fit can estimate (``startrack.calibrate``)."""
+MODELS = ("auto", "pinhole", "opencv4", "opencv5", "opencv8")
+"""The ``--model`` choices: ``auto`` (chosen by cross-validation) or a lens model the joint fit can estimate."""
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="recover f, cx, cy (and distortion) from star images",
                        description=wrap("Centroid and identify every image of DIR with the nominal camera (Pyramid, "
                                    "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
-                                   "write the calibrated mrcal .cameramodel, then re-identify with it. "
+                                   "write the calibrated mrcal .cameramodel, then re-identify with it. The lens model "
+                                   "is chosen by cross-validation (--model auto); a principal point or distortion term "
+                                   "the stars "
+                                   "determine weakly is fitted with a prior and a warning. "
                                    "No camera is written (exit 1) when the estimate is not determined or the frames "
                                    "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
                                    "or joint residuals far above the frames' own). Frames that cannot be read or "
@@ -41,8 +44,20 @@ def add_parser(sub) -> None:
                         "the output of `startrack centroid --json` (one frame per image); repeatable")
     p.add_argument("-o", "--output", metavar="CALIBRATED.cameramodel",
                    help="calibrated camera file (default: DIR/calibrated.cameramodel)")
-    p.add_argument("--model", choices=MODELS, default="pinhole", help="lens model to fit (default pinhole)")
+    p.add_argument("--model", choices=MODELS, default="auto",
+                   help="lens model to fit; auto (default): fit pinhole, opencv4, opencv5 (and opencv8 when stars "
+                        "reach the corners) and choose by held-out reprojection RMS (k-fold by frame); the comparison "
+                        "table is printed and reported")
     p.add_argument("--fxfy", action="store_true", help="fit fx and fy separately (default: one f)")
+    p.add_argument("--fit", choices=("all", "f"), default="all",
+                   help="f: fit the focal length only (principal point and distortion kept at the nominal camera's; "
+                        "for narrow fields); all (default): every term of the model")
+    p.add_argument("--fix-principal-point", action="store_true",
+                   help="keep the principal point at the nominal camera's")
+    p.add_argument("--no-priors", action="store_true",
+                   help="refuse (write nothing) when the principal point or a distortion term is weakly determined, "
+                        "instead of fitting it with a prior (nominal ± --oa-uncertainty-px for the principal point, "
+                        "± 0.05 for radial and ± 0.01 for tangential terms)")
     p.add_argument("--report", metavar="report.json",
                    help="full report as JSON (default: report.json beside the calibrated camera); always written, "
                         "with the one-camera consistency test of the frames")
@@ -83,8 +98,12 @@ def run(args) -> int:
         raise CliError(f"no nominal camera: {cam_path} does not exist (give --camera NOMINAL.cameramodel)")
     out = Path(args.output) if args.output else folder / "calibrated.cameramodel"
     report_path = Path(args.report) if args.report else default_report_path(out)
+    if args.oa_uncertainty_px is not None and not args.oa_uncertainty_px > 0:
+        raise CliError(f"--oa-uncertainty-px must be > 0, got {args.oa_uncertainty_px}")
+    from startrack.app.residual_plot import residual_png_path
     check_outputs(_inputs(folder, cam_path, args.centroids),
-                  {"-o": out, "--report": report_path, "--rrd": getattr(args, "rrd", None)},
+                  {"-o": out, "--report": report_path, "residual map": residual_png_path(report_path),
+                   "--rrd": getattr(args, "rrd", None)},
                   allow_overwrite={"-o": ("nominal camera",)} if args.overwrite else None)
     frames = _read_centroids(args.centroids) if args.centroids else None
     config = solver_config(args)
@@ -92,7 +111,8 @@ def run(args) -> int:
     try:
         report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
                                   config=config, report_path=report_path, viz=v, progress=not args.quiet,
-                                  centroid_frames=frames)
+                                  centroid_frames=frames, fit=args.fit, fix_principal_point=args.fix_principal_point,
+                                  oa_uncertainty_px=args.oa_uncertainty_px, priors=not args.no_priors)
     finally:
         v.close()
     if not args.quiet:

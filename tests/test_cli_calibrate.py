@@ -264,7 +264,7 @@ def test_bad_centroid_file_is_a_usage_error(test7_folder, tmp_path, capsys):
 def test_model_choices_are_the_fitters_and_help_states_exit_statuses(capsys):
     from startrack.calibrate.model import MODEL_LENSMODELS
     from startrack.cli.calibrate import MODELS
-    assert set(MODELS) == set(MODEL_LENSMODELS)
+    assert set(MODELS) == set(MODEL_LENSMODELS) | {"auto"} and MODELS[0] == "auto"
     with pytest.raises(SystemExit):
         main(["calibrate", "--help"])
     out = capsys.readouterr().out

@@ -62,3 +62,16 @@ def test_score_frame_against_brute_force():
     y, hip = np.append(y, 1000.0), np.append(hip, 555)
     assert score_frame(x, y, hip, truth) == (8, 2)
     assert score_frame(x, y, np.full(x.size, -1), truth) == (0, 0)
+
+
+def test_evaluate_cli_adds_the_tracking_section(tmp_path):
+    import json
+
+    from startrack.cli import main
+    out = tmp_path / "ev"
+    assert main(["evaluate", "scenes/paper", "--tests", "1", "--runs", "2", "--level", "vectors", "--no-figures",
+                 "--no-progress", "--tracking", "1", "-o", str(out)]) == 0
+    assert "## Tracking mode" in (out / "results.md").read_text()
+    tracking = json.loads((out / "results.json").read_text())["tracking"]
+    assert tracking["runs"] == 1
+    assert main(["evaluate", "scenes/paper", "--tracking", "-1", "-o", str(out)]) == 2

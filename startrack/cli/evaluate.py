@@ -57,6 +57,10 @@ def add_parser(sub) -> None:
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
     p.add_argument("--peer-timeout-ms", type=float, default=2000.0, help="peers' time limit per frame")
     lo, hi = FALSE_FIELD_DEFAULTS["false_field_stars"]
+    p.add_argument("--tracking", type=int, default=0, metavar="N",
+                   help="also run N seeded sequences of each packaged tracking scene (scenes/sequence/: slow, fast, "
+                        "drifted) through `identify --track`'s tracker and add a tracking section "
+                        "(frames identified, wrong ids, tracked / lost-in-space time, rate error) (default 0: off)")
     p.add_argument("--false-fields", type=int, default=FALSE_FIELD_DEFAULTS["false_fields"], metavar="N",
                    help=f"false-match Monte-Carlo: N random fields per test (points uniform over the nominal "
                         f"imager, {lo}-{hi} of them, {100 * FALSE_FIELD_DEFAULTS['false_dense_share']:g} %% of the "
@@ -99,6 +103,8 @@ def canonical_command(args) -> str:
         parts.append("--extend")
     if args.false_fields:
         parts += ["--false-fields", str(args.false_fields)]
+    if getattr(args, "tracking", 0):
+        parts += ["--tracking", str(args.tracking)]
     parts += ["-o", args.output]
     if args.docs:
         parts.append("--docs")
@@ -124,6 +130,8 @@ def _config(args):
             raise CliError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.false_fields < 0:
         raise CliError(f"--false-fields must be >= 0, got {args.false_fields}")
+    if args.tracking < 0:
+        raise CliError(f"--tracking must be >= 0, got {args.tracking}")
     if args.chunk_runs is not None and args.chunk_runs < 1:
         raise CliError(f"--chunk-runs must be >= 1, got {args.chunk_runs}")
     if not args.connect_timeout > 0:
@@ -180,6 +188,22 @@ class _Stop(Exception):
         self.code = code
 
 
+def _add_tracking(paths: dict, args) -> None:
+    """Run the tracking evaluation and add its section to results.md and its summary to results.json."""
+    import json
+
+    from startrack.app.evaluate.tracking import run_tracking_evaluation, tracking_markdown
+    from startrack.io_util import atomic_write_json, atomic_write_text, to_jsonable
+    print(f"startrack evaluate: tracking, {args.tracking} sequence(s) per scene", file=sys.stderr)
+    summary = run_tracking_evaluation(runs=args.tracking, seed=args.seed)
+    md = Path(paths["markdown"])
+    atomic_write_text(md, md.read_text().rstrip() + "\n\n" + tracking_markdown(summary).strip() + "\n")
+    js = Path(paths["json"])
+    payload = json.loads(js.read_text())
+    payload["tracking"] = summary
+    atomic_write_json(js, to_jsonable(payload))
+
+
 def run(args) -> int:
     from startrack.app.evaluate import discover_tests, write_report
     from startrack.app.evaluate.runs import PARTIAL_NAME
@@ -207,6 +231,8 @@ def run(args) -> int:
     paths = write_report(result, out, canonical_command(args), figures_subdir="figures" if args.docs else "",
                          with_records=not args.docs, figures=not args.no_figures)
     (out / PARTIAL_NAME).unlink(missing_ok=True)
+    if args.tracking:
+        _add_tracking(paths, args)
     _print_summary(result, config.levels)
     print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
           f"in {result.wall_s:.1f} s", file=sys.stderr)

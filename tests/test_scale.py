@@ -250,3 +250,26 @@ def test_a_worker_that_dies_mid_chunk_has_its_chunk_rerun_once(small, client, tm
     _same(again, pool)
     keys = [(r["test"], r["run"], r["algorithm"]) for r in again.records]
     assert len(keys) == len(set(keys)) == 2 * 4 * 2
+
+
+def test_identify_cli_on_a_local_cluster(tmp_path, capsys):
+    """``identify --scheduler local`` gives the same JSON as the local run (timings aside)."""
+    pytest.importorskip("distributed")
+    import json
+
+    from startrack.cli import main
+    sim = tmp_path / "sim"
+    assert main(["simulate", "paper/test1", "-o", str(sim), "--frames", "2", "--seed", "4", "--quiet"]) == 0
+    frames = sorted(str(p) for p in sim.glob("frame_*.png"))
+    capsys.readouterr()
+    assert main(["identify", *frames, "--json", "--quiet"]) == 0
+    local = json.loads(capsys.readouterr().out)
+    assert main(["identify", *frames, "--json", "--quiet", "--scheduler", "local", "--workers", "1"]) == 0
+    remote = json.loads(capsys.readouterr().out)
+    # identical answers; numbers to the last digits only (a Dask worker computes with one BLAS thread)
+    import numpy as np
+    assert [d["status"] for d in remote] == [d["status"] for d in local] == ["identified"] * 2
+    for r, lo in zip(remote, local):
+        assert [st["hip"] for st in r["stars"]] == [st["hip"] for st in lo["stars"]]
+        np.testing.assert_allclose(r["attitude"]["R_cam_icrs"], lo["attitude"]["R_cam_icrs"], atol=1e-10)
+    assert main(["identify", *frames, "--track", "--scheduler", "local"]) == 2

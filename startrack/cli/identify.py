@@ -72,8 +72,19 @@ def add_parser(sub) -> None:
                         "catalogue stars) to a PNG (needs matplotlib); several frames: FILE_<stem>.png or a folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame messages on stderr")
     add_track_options(p)
+    add_scheduler_options(p)
     add_viz_options(p)
     p.set_defaults(func=run)
+
+
+def add_scheduler_options(p) -> None:
+    """``--scheduler`` and ``--workers``: identify the images on a Dask cluster (docs/scale.md)."""
+    g = p.add_argument_group("scale-out")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="identify the images on a Dask cluster: tcp://HOST:PORT, or 'local' for a local cluster "
+                        "(needs the distributed extra; docs/scale.md); centroid files stay local")
+    g.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="worker processes of --scheduler local (default 2)")
 
 
 def add_track_options(p) -> None:
@@ -344,6 +355,8 @@ def run(args) -> int:
     from startrack.app.solver import Solver
     from startrack.camera import Camera
     jobs = _prepare(args)
+    if args.track and args.scheduler:
+        raise CliError("--track follows one sequence in order; it cannot be used with --scheduler")
     if args.track:
         jobs = _track_jobs(args, jobs)
     camera = Camera.read(find_camera(args))
@@ -353,6 +366,8 @@ def run(args) -> int:
     with Progress(len(jobs), args.quiet, "identify") as progress:
         if args.track:
             _run_track(state, progress, jobs)
+        elif args.scheduler:
+            jobs = _run_distributed(state, progress, jobs, find_camera(args))
         for kind, path in [] if args.track else jobs:
             try:
                 frames = state.frames_of(kind, path)
@@ -373,6 +388,32 @@ def run(args) -> int:
     if state.io_errors:
         return EXIT_IO_ERROR
     return EXIT_NOT_IDENTIFIED if state.unidentified else EXIT_OK
+
+
+def _run_distributed(state, progress, jobs, camera_path) -> list:
+    """Identify the image jobs on the Dask cluster of ``--scheduler`` (in order); the jobs left to run here."""
+    from startrack.app.distributed import (
+        DaskUnavailable,
+        SchedulerError,
+        check_address,
+        dask_client,
+        identify_map_distributed,
+    )
+    if state.args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {state.args.workers}")
+    images = [p for k, p in jobs if k == "image"]
+    try:
+        with dask_client(check_address(state.args.scheduler), state.args.workers) as client:
+            results = identify_map_distributed(client, camera_path, state.solver.config)(images)
+            for path, res in zip(images, results):
+                if isinstance(res, Exception):
+                    state.error(progress, f"{path}: {res}")
+                else:
+                    state.report(progress, res, several=len(jobs) > 1)
+                progress.update()
+    except (SchedulerError, DaskUnavailable) as exc:
+        raise CliError(str(exc)) from None
+    return [j for j in jobs if j[0] != "image"]
 
 
 # ---- tracking mode (--track) -------------------------------------------------------------------------

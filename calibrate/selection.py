@@ -7,7 +7,8 @@ the held-out frame's attitude re-fitted to its stars with them, Wahba on the unp
 centroids), or by star when there are fewer than 3 frames. The stars scored are the same for
 every model: those that at least one model's full fit kept as inliers (a wrong model is charged
 for the stars it cannot explain; a misidentified star is no model's inlier). The simplest model
-whose held-out RMS is within ``tolerance`` of the best is chosen; with no held-out score, the BIC.
+whose held-out RMS is within ``tolerance`` of the best is chosen (a model whose distortion terms
+needed priors only when nothing else is left); with no held-out score, the BIC.
 
 :func:`residual_map` bins a fit's residual vectors over the imager and flags the cells whose mean
 exceeds 3 standard errors (σ from the scatter within cells); the residuals are *structured*
@@ -252,9 +253,14 @@ def _heldout_rms(frames, full: CalibrationResult, keep, used, k: int, cv: str, k
 
 
 def _choose(scores, tolerance: float, cv: str, k: int) -> ModelSelection:
-    """The simplest model within ``tolerance`` of the best held-out RMS (determined fits preferred)."""
+    """The simplest model within ``tolerance`` of the best held-out RMS.
+
+    Determined fits are preferred, and among them those whose distortion terms the stars determined
+    alone: a model whose distortion needed priors is chosen only when no other model is left.
+    """
     fitted = [s for s in scores if s.result is not None]
     pool = [s for s in fitted if s.determined] or fitted
+    pool = [s for s in pool if not _distortion_held_by_prior(s.result)] or pool
     notes = []
     scored = [s for s in pool if np.isfinite(s.heldout_rms_px)]
     if scored:
@@ -268,6 +274,10 @@ def _choose(scores, tolerance: float, cv: str, k: int) -> ModelSelection:
         criterion, cv = "bic", "none"
     chosen.chosen = True
     return ModelSelection(scores, chosen.model, criterion, cv, k, notes)
+
+
+def _distortion_held_by_prior(result: CalibrationResult) -> bool:
+    return any(n not in ("f", "fx", "fy", "cx", "cy") for n in result.priors)
 
 
 # ---- residual map -----------------------------------------------------------------

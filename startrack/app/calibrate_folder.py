@@ -22,9 +22,19 @@ REPORT_NAME = "report.json"
 
 
 def list_images(folder) -> list[Path]:
-    """Image files of a folder (sorted by name; hidden files skipped)."""
+    """Image files of a folder (sorted by name; hidden files and a calibration's residual maps skipped).
+
+    A residual map is ``STEM_residuals.png`` beside its report ``STEM.json`` (a previous calibrate run of
+    this folder wrote them there): it is no frame.
+    """
     folder = Path(folder)
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+                  and not _is_residual_map(p))
+
+
+def _is_residual_map(path: Path) -> bool:
+    name = path.name
+    return name.endswith("_residuals.png") and path.with_name(name[:-len("_residuals.png")] + ".json").is_file()
 
 
 def default_report_path(output) -> Path:

@@ -273,3 +273,21 @@ def test_identify_cli_on_a_local_cluster(tmp_path, capsys):
         assert [st["hip"] for st in r["stars"]] == [st["hip"] for st in lo["stars"]]
         np.testing.assert_allclose(r["attitude"]["R_cam_icrs"], lo["attitude"]["R_cam_icrs"], atol=1e-10)
     assert main(["identify", *frames, "--track", "--scheduler", "local"]) == 2
+
+
+def test_calibrate_cli_on_a_local_cluster(tmp_path, capsys):
+    """``calibrate --scheduler local``: identification on the cluster, the fit here, the same camera."""
+    pytest.importorskip("distributed")
+    import numpy as np
+
+    from startrack.camera import Camera
+    from startrack.cli import main
+    sim = tmp_path / "sim"
+    assert main(["simulate", "demo", "-o", str(sim), "--frames", "3", "--seed", "2", "--quiet"]) == 0
+    a, b = tmp_path / "a.cameramodel", tmp_path / "b.cameramodel"
+    assert main(["calibrate", str(sim), "-o", str(a), "--quiet", "--model", "pinhole"]) == 0
+    assert main(["calibrate", str(sim), "-o", str(b), "--quiet", "--model", "pinhole", "--scheduler", "local",
+                 "--workers", "1"]) == 0
+    np.testing.assert_allclose(Camera.read(b).intrinsics, Camera.read(a).intrinsics, rtol=1e-7)
+    assert main(["calibrate", str(sim), "--scheduler", "tcp://127.0.0.1:1", "-o", str(tmp_path / "c.cameramodel"),
+                 "--quiet"]) == 2

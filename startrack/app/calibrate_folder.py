@@ -57,7 +57,7 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fx
                      centroid_frames=None, consistency_alpha: float = 1e-3,
                      max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0, fit: str = "all",
                      fix_principal_point: bool = False, oa_uncertainty_px: float | None = None,
-                     priors: bool = True, residual_png: bool = True) -> dict:
+                     priors: bool = True, residual_png: bool = True, identify_map=None) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
     Parameters
@@ -80,6 +80,10 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fx
         Fit weakly determined terms with those priors (and warn) instead of refusing to write the camera.
     residual_png : bool
         Draw the residual map (``report["residual_map"]``) as ``STEM_residuals.png`` beside the report.
+    identify_map : callable, optional
+        ``identify_map(image_paths)`` yields, in order, each image's FrameResult or the exception
+        that stopped it (e.g. :func:`startrack.app.distributed.identify_map_distributed`: the
+        identification on a Dask cluster, the fit here); centroid frames stay local.
     config : SolverConfig, optional
         Identification settings (default ``SolverConfig()``); the re-identification with the
         calibrated camera uses Pyramid with the same σ and catalogue.
@@ -110,7 +114,7 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fx
     nominal = Camera.read(camera_path)
     report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, config or SolverConfig())
-    results, errors, matches = _identify_all(solver, jobs, v, progress)
+    results, errors, matches = _identify_all(solver, jobs, v, progress, identify_map)
     report = {"format": "startrack.calibrate/1",
               "folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(jobs),
               "input": "centroids" if centroid_frames is not None else "images",
@@ -151,7 +155,29 @@ def _identify_one(solver: Solver, job, keep_image: bool):
     return solver.identify_image(job, name=job.name, keep_image=keep_image)
 
 
-def _identify_all(solver: Solver, jobs, v, progress: bool):
+def _identify_stream(solver: Solver, jobs, keep_image: bool, identify_map):
+    """(job, FrameResult or the exception that stopped it) per job, in order."""
+    if identify_map is not None:
+        images = [j for j in jobs if not isinstance(j, tuple)]
+        remote = iter(identify_map(images)) if images else iter(())
+        for job in jobs:
+            if isinstance(job, tuple):
+                yield job, _identify_guarded(solver, job, keep_image)
+            else:
+                yield job, next(remote)
+        return
+    for job in jobs:
+        yield job, _identify_guarded(solver, job, keep_image)
+
+
+def _identify_guarded(solver: Solver, job, keep_image: bool):
+    try:
+        return _identify_one(solver, job, keep_image)
+    except (OSError, ValueError, MemoryError) as exc:
+        return exc
+
+
+def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None):
     """Identify every frame: the results, the unreadable frames and the matches of the identified frames.
 
     ``jobs`` are image paths or ``(name, x, y, flux)`` centroid frames. A frame that cannot be read
@@ -164,12 +190,12 @@ def _identify_all(solver: Solver, jobs, v, progress: bool):
     from startrack.app import viz as vizmod
     from startrack.calibrate import FrameMatches
     results, errors, matches = [], [], []
-    for i, job in enumerate(tqdm(jobs, desc="identify", unit="frame", disable=not progress, leave=False)):
-        name = str(job[0]) if isinstance(job, tuple) else job.name
-        try:
-            res = _identify_one(solver, job, v.enabled)
-        except (OSError, ValueError, MemoryError) as exc:
-            msg = str(exc) or type(exc).__name__
+    stream = _identify_stream(solver, jobs, v.enabled, identify_map)
+    for i, (job, res) in enumerate(tqdm(stream, total=len(jobs), desc="identify", unit="frame",
+                                        disable=not progress, leave=False)):
+        name = str(job[0]) if isinstance(job, tuple) else Path(job).name
+        if isinstance(res, BaseException):
+            msg = str(res) or type(res).__name__
             errors.append({"image": name, "error": msg})
             print(f"startrack calibrate: skipping {name}: {msg}", file=sys.stderr)
             continue

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
@@ -65,6 +66,12 @@ def add_parser(sub) -> None:
                    help="let -o replace the nominal camera file (never an image, truth or centroid file)")
     add_quiet_option(p, "no progress bars or summary")
     add_solver_options(p)
+    g = p.add_argument_group("scale-out")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="identify the frames on a Dask cluster: tcp://HOST:PORT or 'local'; the fit runs here "
+                        "(needs the distributed extra; docs/scale.md)")
+    g.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="worker processes of --scheduler local (default 2)")
     add_viz_options(p)
     p.set_defaults(func=run)
 
@@ -88,6 +95,27 @@ def _read_centroids(files: list) -> list:
     return frames
 
 
+@contextmanager
+def _cluster(args):
+    """The Dask client of ``--scheduler`` (None without it); scheduler errors are usage errors."""
+    if not args.scheduler:
+        yield None
+        return
+    from startrack.app.distributed import DaskUnavailable, SchedulerError, check_address, dask_client
+    if args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        address = check_address(args.scheduler)
+        manager = dask_client(address, args.workers)
+        client = manager.__enter__()
+    except (SchedulerError, DaskUnavailable) as exc:
+        raise CliError(str(exc)) from None
+    try:
+        yield client
+    finally:
+        manager.__exit__(None, None, None)
+
+
 def run(args) -> int:
     from startrack.app.calibrate_folder import calibrate_folder, default_report_path
     folder = Path(args.folder)
@@ -107,12 +135,21 @@ def run(args) -> int:
                   allow_overwrite={"-o": ("nominal camera",)} if args.overwrite else None)
     frames = _read_centroids(args.centroids) if args.centroids else None
     config = solver_config(args)
+    if args.scheduler and args.centroids:
+        raise CliError("--scheduler identifies images; it cannot be used with --centroids")
     v = viz_from_args(args, "startrack calibrate")
     try:
-        report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
-                                  config=config, report_path=report_path, viz=v, progress=not args.quiet,
-                                  centroid_frames=frames, fit=args.fit, fix_principal_point=args.fix_principal_point,
-                                  oa_uncertainty_px=args.oa_uncertainty_px, priors=not args.no_priors)
+        with _cluster(args) as client:
+            hook = None
+            if client is not None:
+                from startrack.app.distributed import identify_map_distributed
+                hook = identify_map_distributed(client, cam_path, config)
+            report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
+                                      config=config, report_path=report_path, viz=v, progress=not args.quiet,
+                                      centroid_frames=frames, fit=args.fit,
+                                      fix_principal_point=args.fix_principal_point,
+                                      oa_uncertainty_px=args.oa_uncertainty_px, priors=not args.no_priors,
+                                      identify_map=hook)
     finally:
         v.close()
     if not args.quiet:

@@ -22,8 +22,9 @@ effect) multiplies the chance (Bonferroni, an upper bound):
 
     P_false = min(1, P_single · m · n_trials).
 
-An answer is accepted when ``P_false <= threshold`` (default 1e-9, about
-astrometry.net's log-odds 20.7 acceptance; tetra3 and tetra3rs use the same kind of
+An answer is accepted when ``P_false <= threshold`` (default 1e-8: a stricter bound than a
+single-hypothesis p-value, since it counts every hypothesis tried; astrometry.net accepts at
+log-odds 20.7 ≈ 1e-9 of its own Bayesian odds; tetra3 and tetra3rs use the same kind of
 binomial mismatch probability). ``P_false`` bounds the expected number of
 chance answers at least this good among everything that was tried.
 """
@@ -34,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import betainc, gammaln
 
-DEFAULT_THRESHOLD = 1e-9
+DEFAULT_THRESHOLD = 1e-8
 # log10 floor of a probability (below double precision's smallest normal number)
 LOG10_FLOOR = -300.0
 

@@ -121,7 +121,7 @@ class SolverConfig:
     sigma_ladder: tuple = (1.0, 5.0)
     max_triangles: float = 8e6
     time_budget_ms: float | None = 3000.0
-    max_false_match_probability: float = 1e-9
+    max_false_match_probability: float = 1e-8
     acceptance: bool = True
     obstime_utc: str | None = None
     velocity_kms: tuple | None = None

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 METHODS = ("auto", "pyramid", "ndsia")
 """The ``--method`` choices: :data:`startrack.app.solver.METHODS`."""
 DEFAULTS = dict(method="auto", sigma_arcsec=None, n_sigma=3.0, mag_limit=None, max_stars=30, improved=True,
-                focal_uncertainty=0.03, oa_uncertainty_px=None, max_false_match_probability=1e-9,
+                focal_uncertainty=0.03, oa_uncertainty_px=None, max_false_match_probability=1e-8,
                 obstime_utc=None, velocity_kms=None, image_time=True)
 """The :class:`~startrack.app.solver.SolverConfig` defaults of the options below."""
 _D = SimpleNamespace(**DEFAULTS)

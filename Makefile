@@ -10,6 +10,8 @@ demo: setup
 	$(VENV)/bin/startrack demo -o out/demo
 
 test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
 peers:

@@ -8,6 +8,7 @@ attitudes solved with the nominal camera (startrack.calibrate.synthetic).
 Usage: .venv/bin/python benchmarks/run.py calibrate
        .venv/bin/python benchmarks/bench_calibrate.py [--seeds 5] [--runs 100] [--no-peer]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,12 @@ N_WRONG = 2
 
 
 def _truth(actual):
-    return {"f": actual.focal_length_px, "cx": actual.cx_px, "cy": actual.cy_px,
-            **dict(zip(["k1", "k2", "p1", "p2", "k3"], actual.intrinsics[4:]))}
+    return {
+        "f": actual.focal_length_px,
+        "cx": actual.cx_px,
+        "cy": actual.cy_px,
+        **dict(zip(["k1", "k2", "p1", "p2", "k3"], actual.intrinsics[4:])),
+    }
 
 
 def _good(sim):
@@ -39,18 +44,23 @@ def _run(sim, model="pinhole"):
 
 
 def accuracy_table(cat, nominal, actual, sigma, frames_list, seeds):
-    print(f"\nTest 7 accuracy ({N_WRONG} wrong matches/frame, sigma = {sigma:.3f} px/axis): "
-          "error vs reported 1σ vs Cramér–Rao bound (CRB)")
-    hdr = (f"{'K':>3} {'seed':>4} {'stars':>5} {'df/f':>9} {'σf/f':>8} {'CRB':>8} | {'dcx':>6} {'σcx':>5} {'CRB':>5}"
-           f" | {'dcy':>6} {'σcy':>5} {'CRB':>5} | {'σ/CRB':>5} {'wrong rej':>9} {'good rej':>8} {'ms':>6}")
+    print(
+        f"\nTest 7 accuracy ({N_WRONG} wrong matches/frame, sigma = {sigma:.3f} px/axis): "
+        "error vs reported 1σ vs Cramér–Rao bound (CRB)"
+    )
+    hdr = (
+        f"{'K':>3} {'seed':>4} {'stars':>5} {'df/f':>9} {'σf/f':>8} {'CRB':>8} | {'dcx':>6} {'σcx':>5} {'CRB':>5}"
+        f" | {'dcy':>6} {'σcy':>5} {'CRB':>5} | {'σ/CRB':>5} {'wrong rej':>9} {'good rej':>8} {'ms':>6}"
+    )
     print(hdr)
     print("-" * len(hdr))
     summary = {}
     for K in frames_list:
         rows = []
         for seed in range(seeds):
-            sim = simulate_matches(cat, nominal, actual, K, sigma, np.random.default_rng(10_000 * K + seed),
-                                   n_wrong=N_WRONG)
+            sim = simulate_matches(
+                cat, nominal, actual, K, sigma, np.random.default_rng(10_000 * K + seed), n_wrong=N_WRONG
+            )
             res, dt = _run(sim)
             crb = cramer_rao_bound(actual, sim.R_true, _good(sim), sigma)
             t = _truth(actual)
@@ -60,17 +70,30 @@ def accuracy_table(cat, nominal, actual, sigma, frames_list, seeds):
             good_rej = sum(int(np.sum(~fr.inlier & ~w)) for fr, w in zip(res.frames, sim.wrong))
             n_stars = sum(len(f) for f in sim.frames)
             f = actual.focal_length_px
-            print(f"{K:3d} {seed:4d} {n_stars:5d} {d['f'] / f:9.2e} {res.sigma['f'] / f:8.2e} "
-                  f"{crb['sigma']['f'] / f:8.2e} | {d['cx']:6.2f} {res.sigma['cx']:5.2f} {crb['sigma']['cx']:5.2f} | "
-                  f"{d['cy']:6.2f} {res.sigma['cy']:5.2f} {crb['sigma']['cy']:5.2f} | {ratio:5.2f} "
-                  f"{wrong_rej:4d}/{N_WRONG * K:<4d} {good_rej:8d} {dt * 1e3:6.0f}")
-            rows.append([abs(d["f"]) / f, res.sigma["f"] / f, crb["sigma"]["f"] / f, res.sigma["cx"],
-                         crb["sigma"]["cx"], ratio, dt])
+            print(
+                f"{K:3d} {seed:4d} {n_stars:5d} {d['f'] / f:9.2e} {res.sigma['f'] / f:8.2e} "
+                f"{crb['sigma']['f'] / f:8.2e} | {d['cx']:6.2f} {res.sigma['cx']:5.2f} {crb['sigma']['cx']:5.2f} | "
+                f"{d['cy']:6.2f} {res.sigma['cy']:5.2f} {crb['sigma']['cy']:5.2f} | {ratio:5.2f} "
+                f"{wrong_rej:4d}/{N_WRONG * K:<4d} {good_rej:8d} {dt * 1e3:6.0f}"
+            )
+            rows.append(
+                [
+                    abs(d["f"]) / f,
+                    res.sigma["f"] / f,
+                    crb["sigma"]["f"] / f,
+                    res.sigma["cx"],
+                    crb["sigma"]["cx"],
+                    ratio,
+                    dt,
+                ]
+            )
         r = np.array(rows)
         summary[K] = r
-        print(f"{K:3d} mean      {'':5} {r[:, 0].mean():9.2e} {r[:, 1].mean():8.2e} {r[:, 2].mean():8.2e} | "
-              f"{'':6} {r[:, 3].mean():5.2f} {r[:, 4].mean():5.2f} |{'':20}| {r[:, 5].max():5.2f} (max)"
-              f"{'':20} {r[:, 6].mean() * 1e3:6.0f}")
+        print(
+            f"{K:3d} mean      {'':5} {r[:, 0].mean():9.2e} {r[:, 1].mean():8.2e} {r[:, 2].mean():8.2e} | "
+            f"{'':6} {r[:, 3].mean():5.2f} {r[:, 4].mean():5.2f} |{'':20}| {r[:, 5].max():5.2f} (max)"
+            f"{'':20} {r[:, 6].mean() * 1e3:6.0f}"
+        )
     return summary
 
 
@@ -85,15 +108,21 @@ def coverage_table(cat, nominal, actual, sigma, runs, K, model):
         ts.append(dt)
         rms.append(res.rms_after_px / sigma)
     z = np.array(zs)
-    print(f"\n3σ coverage, {runs} runs of {K} frames, model {model}: fraction of runs with |error| <= 3σ, "
-          f"and the spread of z = error/σ (1 if σ is honest)")
+    print(
+        f"\n3σ coverage, {runs} runs of {K} frames, model {model}: fraction of runs with |error| <= 3σ, "
+        f"and the spread of z = error/σ (1 if σ is honest)"
+    )
     print(f"{'param':>6} {'|z|<=3':>7} {'|z|<=1':>7} {'std z':>6} {'mean z':>7}")
     for j, n in enumerate(names):
-        print(f"{n:>6} {np.mean(np.abs(z[:, j]) <= 3):7.3f} {np.mean(np.abs(z[:, j]) <= 1):7.3f} "
-              f"{z[:, j].std():6.2f} {z[:, j].mean():7.2f}")
-    print(f"all params jointly within 3σ in {np.mean(np.all(np.abs(z) <= 3, axis=1)):.3f} of runs; "
-          f"RMS after / centroid noise: mean {np.mean(rms):.3f}, max {np.max(rms):.3f}; "
-          f"time per calibration {np.mean(ts) * 1e3:.0f} ms (median {np.median(ts) * 1e3:.0f})")
+        print(
+            f"{n:>6} {np.mean(np.abs(z[:, j]) <= 3):7.3f} {np.mean(np.abs(z[:, j]) <= 1):7.3f} "
+            f"{z[:, j].std():6.2f} {z[:, j].mean():7.2f}"
+        )
+    print(
+        f"all params jointly within 3σ in {np.mean(np.all(np.abs(z) <= 3, axis=1)):.3f} of runs; "
+        f"RMS after / centroid noise: mean {np.mean(rms):.3f}, max {np.max(rms):.3f}; "
+        f"time per calibration {np.mean(ts) * 1e3:.0f} ms (median {np.median(ts) * 1e3:.0f})"
+    )
     return z
 
 
@@ -126,8 +155,13 @@ def peer_table(cat, nominal, actual, sigma, K):
         fov = nominal.fov_deg()["horizontal"]
         for f in sim.frames:
             cen = np.ascontiguousarray(f.px - c0)  # tetra3rs: origin at the image centre, +x right, +y down
-            sol = db.solve_from_centroids(cen, fov_estimate_deg=fov, image_width=nominal.width_px,
-                                          image_height=nominal.height_px, fov_max_error_deg=1.0)
+            sol = db.solve_from_centroids(
+                cen,
+                fov_estimate_deg=fov,
+                image_width=nominal.width_px,
+                image_height=nominal.height_px,
+                fov_max_error_deg=1.0,
+            )
             if sol is not None:
                 sols.append(sol)
                 cents.append(cen)
@@ -135,8 +169,9 @@ def peer_table(cat, nominal, actual, sigma, K):
             print("\npeer tetra3rs: no frame solved; skipped")
             return
         t0 = time.perf_counter()
-        cal = db.calibrate_camera(sols, cents, image_width=nominal.width_px, image_height=nominal.height_px,
-                                  model="radial")
+        cal = db.calibrate_camera(
+            sols, cents, image_width=nominal.width_px, image_height=nominal.height_px, model="radial"
+        )
         t_cal = time.perf_counter() - t0
     except Exception as exc:  # a peer's API change must not break our benchmark
         print(f"\npeer tetra3rs failed: {type(exc).__name__}: {exc}; skipped")
@@ -147,12 +182,16 @@ def peer_table(cat, nominal, actual, sigma, K):
     f = actual.focal_length_px
     print(f"\npeer comparison on the same {K} frames ({len(sols)} solved by tetra3rs; database {t_db:.1f} s)")
     print(f"{'tool':>10} {'df/f':>9} {'OA err px':>9} {'OA fitted (x, y)':>18} {'ms':>7}")
-    print(f"{'tetra3rs':>10} {(cm.focal_length_px - f) / f:9.2e} {np.hypot(cm.crpix[0] - ox, cm.crpix[1] - oy):9.2f} "
-          f"({cm.crpix[0]:7.2f}, {cm.crpix[1]:7.2f}) {t_cal * 1e3:7.0f}")
+    print(
+        f"{'tetra3rs':>10} {(cm.focal_length_px - f) / f:9.2e} {np.hypot(cm.crpix[0] - ox, cm.crpix[1] - oy):9.2f} "
+        f"({cm.crpix[0]:7.2f}, {cm.crpix[1]:7.2f}) {t_cal * 1e3:7.0f}"
+    )
     oox, ooy = ours.camera.boresight_offset_px()
-    print(f"{'startrack':>10} {(ours.camera.focal_length_px - f) / f:9.2e} {np.hypot(oox - ox, ooy - oy):9.2f} "
-          f"({oox:7.2f}, {ooy:7.2f}) {t_ours * 1e3:7.0f}   (truth ({ox:.2f}, {oy:.2f}); our 1σ "
-          f"{ours.sigma['cx']:.2f}, {ours.sigma['cy']:.2f} px)")
+    print(
+        f"{'startrack':>10} {(ours.camera.focal_length_px - f) / f:9.2e} {np.hypot(oox - ox, ooy - oy):9.2f} "
+        f"({oox:7.2f}, {ooy:7.2f}) {t_ours * 1e3:7.0f}   (truth ({ox:.2f}, {oy:.2f}); our 1σ "
+        f"{ours.sigma['cx']:.2f}, {ours.sigma['cy']:.2f} px)"
+    )
 
 
 def main(argv=None):

@@ -19,6 +19,7 @@ a busy machine inflates least.
 
 Usage: .venv/bin/python benchmarks/run.py centroid      (or this file with --frames N)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,8 +41,10 @@ def _methods():
     cv2.setNumThreads(1)
     from startrack.centroid import extract_centroids
 
-    m = {"startrack": lambda im: extract_centroids(im).xy,
-         "startrack gauss": lambda im: extract_centroids(im, refine="gaussian").xy}
+    m = {
+        "startrack": lambda im: extract_centroids(im).xy,
+        "startrack gauss": lambda im: extract_centroids(im, refine="gaussian").xy,
+    }
     try:
         import tetra3rs
 
@@ -49,6 +52,7 @@ def _methods():
             r = tetra3rs.extract_centroids(im, threads=1)
             h, w = im.shape
             return np.array([[c.x + (w - 1) / 2.0, c.y + (h - 1) / 2.0] for c in r.centroids]).reshape(-1, 2)
+
         m["tetra3rs"] = t3rs
     except ImportError:
         print("(tetra3rs not installed: skipped)")
@@ -58,6 +62,7 @@ def _methods():
         def cedar(im):  # (y, x) with pixel centres at +0.5
             c = np.asarray(tetra3.get_centroids_from_image(im), float).reshape(-1, 2)
             return c[:, ::-1] - 0.5
+
         m["cedar-solve"] = cedar
     except ImportError:
         print("(cedar-solve / tetra3 not installed: skipped)")
@@ -88,9 +93,9 @@ def _truth_arrays(scene, renderer, truth):
     xy = np.array([[t["x"], t["y"]] for t in stars], float).reshape(-1, 2)
     f = np.array([t["flux_e"] for t in stars], float)
     bg_e = float(np.mean(renderer.background_e))
-    snr = f / np.sqrt(f + 4 * np.pi * (sig ** 2 + 1 / 12) * (bg_e + s.read_noise_e ** 2))
-    peak_e = f * 0.147 / sig ** 2 + bg_e
-    sat = (peak_e >= s.full_well_e) | (peak_e / s.gain_e_per_adu + s.bias_adu >= 2 ** s.bit_depth - 1)
+    snr = f / np.sqrt(f + 4 * np.pi * (sig**2 + 1 / 12) * (bg_e + s.read_noise_e**2))
+    peak_e = f * 0.147 / sig**2 + bg_e
+    sat = (peak_e >= s.full_well_e) | (peak_e / s.gain_e_per_adu + s.bias_adu >= 2**s.bit_depth - 1)
     spikes = np.array([[t["x"], t["y"]] for t in truth["spikes"]], float).reshape(-1, 2)
     hot = np.array([[t["x"], t["y"]] for t in truth["hot_pixels"]], float).reshape(-1, 2)
     h, w = truth["image_shape"]
@@ -115,9 +120,11 @@ def _time(fn, img, repeat):
 def bench_frames(methods, n_frames, repeat):
     scene, renderer, frames = _render_frames(n_frames)
     n_stars = [len(f.truth["stars"]) for f in frames]
-    print(f"demo scene: {n_frames} frames 1024x1024 uint16 (12-bit), f = {scene.focal_length_px:.1f} px, "
-          f"PSF sigma {scene.optics.psf_sigma_px} px, stars per frame {min(n_stars)}-{max(n_stars)} "
-          f"(median {int(np.median(n_stars))}), {len(frames[0].truth['hot_pixels'])} hot pixels")
+    print(
+        f"demo scene: {n_frames} frames 1024x1024 uint16 (12-bit), f = {scene.focal_length_px:.1f} px, "
+        f"PSF sigma {scene.optics.psf_sigma_px} px, stars per frame {min(n_stars)}-{max(n_stars)} "
+        f"(median {int(np.median(n_stars))}), {len(frames[0].truth['hot_pixels'])} hot pixels"
+    )
     rows = []
     for name, fn in methods.items():
         fn(frames[0].image)  # warm-up (imports, JIT, caches)
@@ -153,20 +160,39 @@ def bench_frames(methods, n_frames, repeat):
         hits = np.concatenate(hits)
         e_hi = np.concatenate(errs_hi) if errs_hi else np.zeros(0)
         e_mid = np.concatenate(errs_mid) if errs_mid else np.zeros(0)
-        rows.append((name, np.median(times) * 1e3, np.min(times) * 1e3, np.median(cpus) * 1e3,
-                     hits.mean() if hits.size else np.nan, hits.size,
-                     np.sqrt(np.mean(e_hi ** 2)) if e_hi.size else np.nan, e_hi.size,
-                     np.sqrt(np.mean(e_mid ** 2)) if e_mid.size else np.nan, e_mid.size,
-                     hot_rep / hot_n if hot_n else np.nan, n_false / len(frames), sat_ok, sat_n))
-    print(f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'cpu ms':>7s} {'recall SNR>=10':>15s} "
-          f"{'rms SNR>=50':>13s} {'rms SNR 20-50':>14s} {'hot reported':>12s} {'false/frame':>11s} "
-          f"{'saturated ok':>12s}")
+        rows.append(
+            (
+                name,
+                np.median(times) * 1e3,
+                np.min(times) * 1e3,
+                np.median(cpus) * 1e3,
+                hits.mean() if hits.size else np.nan,
+                hits.size,
+                np.sqrt(np.mean(e_hi**2)) if e_hi.size else np.nan,
+                e_hi.size,
+                np.sqrt(np.mean(e_mid**2)) if e_mid.size else np.nan,
+                e_mid.size,
+                hot_rep / hot_n if hot_n else np.nan,
+                n_false / len(frames),
+                sat_ok,
+                sat_n,
+            )
+        )
+    print(
+        f"\n{'method':16s} {'median ms':>9s} {'min ms':>7s} {'cpu ms':>7s} {'recall SNR>=10':>15s} "
+        f"{'rms SNR>=50':>13s} {'rms SNR 20-50':>14s} {'hot reported':>12s} {'false/frame':>11s} "
+        f"{'saturated ok':>12s}"
+    )
     base, base_cpu = rows[0][1], rows[0][3]
     for r in rows:
-        print(f"{r[0]:16s} {r[1]:9.2f} {r[2]:7.2f} {r[3]:7.2f} {r[4]:7.4f} (n={r[5]:3d}) {r[6]:6.3f} (n={r[7]:3d}) "
-              f"{r[8]:6.3f} (n={r[9]:3d}) {r[10]:12.3f} {r[11]:11.2f} {r[12]:5d}/{r[13]:<6d}")
-    print("\ntime ratio to startrack (median wall / median cpu):",
-          ", ".join(f"{r[0]} {r[1] / base:.2f}x / {r[3] / base_cpu:.2f}x" for r in rows))
+        print(
+            f"{r[0]:16s} {r[1]:9.2f} {r[2]:7.2f} {r[3]:7.2f} {r[4]:7.4f} (n={r[5]:3d}) {r[6]:6.3f} (n={r[7]:3d}) "
+            f"{r[8]:6.3f} (n={r[9]:3d}) {r[10]:12.3f} {r[11]:11.2f} {r[12]:5d}/{r[13]:<6d}"
+        )
+    print(
+        "\ntime ratio to startrack (median wall / median cpu):",
+        ", ".join(f"{r[0]} {r[1] / base:.2f}x / {r[3] / base_cpu:.2f}x" for r in rows),
+    )
     return rows
 
 
@@ -178,15 +204,32 @@ def bench_saturated(methods):
 
     scene = load_scene("demo").with_section("motion", angular_rate_deg_per_s=[0.0, 0.0, 0.0])
     r = Renderer(scene)
-    targets = [(101.287, -16.716), (95.988, -52.696), (213.915, 19.182), (279.235, 38.784), (78.634, -8.202),
-               (114.825, 5.225), (88.793, 7.407), (24.429, -57.237)]  # Sirius Canopus Arcturus Vega Rigel ...
-    frames = [r.render(R_from_radec_roll(ra + 0.4, dec - 0.3, 30.0 * k), np.random.default_rng(k), n_spikes=0)
-              for k, (ra, dec) in enumerate(targets)]
-    n_clip = sum(int(fr.image[int(round(fr.truth["stars"][0]["y"])), int(round(fr.truth["stars"][0]["x"]))]
-                     >= 2 ** scene.sensor.bit_depth - 1) for fr in frames)
+    targets = [
+        (101.287, -16.716),
+        (95.988, -52.696),
+        (213.915, 19.182),
+        (279.235, 38.784),
+        (78.634, -8.202),
+        (114.825, 5.225),
+        (88.793, 7.407),
+        (24.429, -57.237),
+    ]  # Sirius Canopus Arcturus Vega Rigel ...
+    frames = [
+        r.render(R_from_radec_roll(ra + 0.4, dec - 0.3, 30.0 * k), np.random.default_rng(k), n_spikes=0)
+        for k, (ra, dec) in enumerate(targets)
+    ]
+    n_clip = sum(
+        int(
+            fr.image[int(round(fr.truth["stars"][0]["y"])), int(round(fr.truth["stars"][0]["x"]))]
+            >= 2**scene.sensor.bit_depth - 1
+        )
+        for fr in frames
+    )
     mags = [fr.truth["stars"][0]["mag"] for fr in frames]
-    print(f"\nsaturated bright stars: {len(frames)} frames near the brightest stars (Hp {min(mags):.1f}.."
-          f"{max(mags):.1f}); {n_clip} of them clipped at {2 ** scene.sensor.bit_depth - 1} ADU at the star's centre")
+    print(
+        f"\nsaturated bright stars: {len(frames)} frames near the brightest stars (Hp {min(mags):.1f}.."
+        f"{max(mags):.1f}); {n_clip} of them clipped at {2**scene.sensor.bit_depth - 1} ADU at the star's centre"
+    )
     print(f"{'method':16s} {'one centroid <= 0.3 px':>23s} {'centroids within 8 px':>22s} {'error px':>9s}")
     for name, fn in methods.items():
         good, counts, errs = 0, [], []
@@ -197,8 +240,7 @@ def bench_saturated(methods):
             counts.append(int(np.sum(d < 8)))
             errs.append(float(d.min()))
             good += int(counts[-1] == 1 and d.min() <= 0.3)
-        print(f"{name:16s} {good:>17d}/{len(frames):<5d} {'/'.join(map(str, counts)):>22s} "
-              f"{np.median(errs):9.3f}")
+        print(f"{name:16s} {good:>17d}/{len(frames):<5d} {'/'.join(map(str, counts)):>22s} {np.median(errs):9.3f}")
 
 
 def bench_snr_curve(methods, seed=1):
@@ -220,8 +262,10 @@ def bench_snr_curve(methods, seed=1):
             d = cKDTree(det).query(np.column_stack([xs, ys]))[0]
             ok = d < 1.5
             table[name].append((ok.mean(), np.sqrt(np.mean(d[ok] ** 2)) if ok.any() else np.nan))
-    print(f"\nerror vs SNR: synthetic grid, PSF sigma {sigma} px, background {bg_e:.0f} e, read noise {read_e:.0f} e, "
-          f"{xs.size} isolated stars per bin; cells: recall / RMS error px")
+    print(
+        f"\nerror vs SNR: synthetic grid, PSF sigma {sigma} px, background {bg_e:.0f} e, read noise {read_e:.0f} e, "
+        f"{xs.size} isolated stars per bin; cells: recall / RMS error px"
+    )
     print(f"{'SNR':>9s} " + " ".join(f"{n:>19s}" for n in methods))
     for k, (lo, hi) in enumerate(bins):
         print(f"{lo:>4d}-{hi:<4d} " + " ".join(f"{table[n][k][0]:8.3f} / {table[n][k][1]:7.4f}" for n in methods))
@@ -268,20 +312,27 @@ def bench_speed_same_frames(methods, n_paper: int, repeat: int):
     names = [n for n in ("startrack", "tetra3rs") if n in methods]
     frames = _paper_frames(n_paper) + _real_frames()
     print(f"\nspeed on the same frames (median of {repeat}; wall / CPU ms, detections; startrack stages ms)")
-    print(f"{'frame':46s} {'shape':>10s} " + " ".join(f"{n:>22s}" for n in names)
-          + f" {'background':>10s} {'detect':>7s} {'measure':>7s}")
+    print(
+        f"{'frame':46s} {'shape':>10s} "
+        + " ".join(f"{n:>22s}" for n in names)
+        + f" {'background':>10s} {'detect':>7s} {'measure':>7s}"
+    )
     ratios = {}
     for label, img in frames:
         rows = [_speed_row(n, methods[n], img, repeat) for n in names]
         st = _stage_ms(img, repeat)
         group = label.split(" #")[0].split("/")[0]
         ratios.setdefault(group, []).append(rows[0][2] / rows[-1][2])
-        print(f"{label[-46:]:46s} {str(img.shape[1]) + 'x' + str(img.shape[0]):>10s} "
-              + " ".join(f"{r[1]:7.2f} / {r[2]:6.2f} {r[3]:5d}" for r in rows)
-              + f" {st['background']:10.2f} {st['detect']:7.2f} {st['measure']:7.2f}")
+        print(
+            f"{label[-46:]:46s} {str(img.shape[1]) + 'x' + str(img.shape[0]):>10s} "
+            + " ".join(f"{r[1]:7.2f} / {r[2]:6.2f} {r[3]:5d}" for r in rows)
+            + f" {st['background']:10.2f} {st['detect']:7.2f} {st['measure']:7.2f}"
+        )
     if len(names) == 2:
-        print("CPU time startrack / tetra3rs (median per group): "
-              + ", ".join(f"{g} {np.median(v):.2f}x" for g, v in ratios.items()))
+        print(
+            "CPU time startrack / tetra3rs (median per group): "
+            + ", ".join(f"{g} {np.median(v):.2f}x" for g, v in ratios.items())
+        )
 
 
 def main(argv=None) -> int:

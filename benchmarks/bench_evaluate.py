@@ -16,6 +16,7 @@ Usage: .venv/bin/python benchmarks/bench_evaluate.py [--runs-vectors 300] [--run
        [--levels vectors,images]
        [--workers 1,2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,8 +43,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     cases = discover_tests("scenes/paper", args.tests)
     workers = [int(w) for w in args.workers.split(",")]
-    print(f"{'level':>8} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} "
-          f"{'same as 1 worker':>16}")
+    print(
+        f"{'level':>8} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} {'same as 1 worker':>16}"
+    )
     details = {}
     for level in args.levels.split(","):
         runs = args.runs_vectors if level == "vectors" else args.runs_images

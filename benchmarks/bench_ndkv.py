@@ -11,6 +11,7 @@ NDSIA calls it) and, where the method has one, for a batch of queries.
 * cKDTree: ``query_ball_point(centre, r=ε, p=inf)`` (a Chebyshev ball is the cube).
 * sorted: ``np.searchsorted`` on the first dimension, then a numpy filter on the others.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -105,16 +106,18 @@ def main(argv=None) -> int:
                 if not np.array_equal(np.sort(r), ref[q]):
                     raise AssertionError(f"{name} disagrees with the sorted-array baseline on query {q}")
         for q in range(len(centres)):
-            if not np.array_equal(np.sort(rows[off[q]:off[q + 1]]), ref[q]):
+            if not np.array_equal(np.sort(rows[off[q] : off[q + 1]]), ref[q]):
                 raise AssertionError(f"ndkv batch disagrees on query {q}")
         hits = np.mean([r.size for r in ref])
         if not np.array_equal(counts, [r.size for r in ref]):
             raise AssertionError("ndkv count_many disagrees with the baseline")
         batch = {"ndkv": b_ndkv, "cKDTree": b_tree, "sorted": float("nan")}
         for name in ("ndkv", "cKDTree", "sorted"):
-            print(f"{eps_arcsec:>5.0f}\" {name:>8} {results[name][0]:>10.2f} {batch[name]:>11.2f} {hits:>10.2f}")
-        print(f"{eps_arcsec:>5.0f}\" {'ndkv cnt':>8} {'':>10} {b_count:>11.2f} {hits:>10.2f}"
-              "   (count + first row: NDSIA's uniqueness test)")
+            print(f'{eps_arcsec:>5.0f}" {name:>8} {results[name][0]:>10.2f} {batch[name]:>11.2f} {hits:>10.2f}')
+        print(
+            f'{eps_arcsec:>5.0f}" {"ndkv cnt":>8} {"":>10} {b_count:>11.2f} {hits:>10.2f}'
+            "   (count + first row: NDSIA's uniqueness test)"
+        )
     return 0
 
 

@@ -20,6 +20,7 @@ Usage: .venv/bin/python benchmarks/run.py real
                                                  [--markdown docs/real-data.md]
 The data folder defaults to $STARTRACK_REAL_DATA, then ../shared/real beside the repository.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,6 +70,7 @@ def _vec(ra_deg, dec_deg):
 
 def _nominal_camera(cam_args, folder):
     from startrack.cli import main as cli
+
     path = Path(folder) / "nominal.cameramodel"
     with redirect_stdout(io.StringIO()):
         rc = cli(["camera", *cam_args, "-o", str(path)])
@@ -82,6 +84,7 @@ def _reference_fov(refs, set_name, image):
         key = next(k for k in refs.CEDAR if f"_{k}_" in image.name)
         return refs.CEDAR[key][3]
     from startrack.wcs import read_wcs, wcs_pointing
+
     return wcs_pointing(read_wcs(image.with_suffix(".wcs")))["fov_deg"]
 
 
@@ -91,6 +94,7 @@ def run_ours(refs, set_name, images, cam_path):
     from startrack.calibrate import FrameMatches
     from startrack.camera import Camera
     from startrack.wcs import frame_wcs, image_center_vector, wcs_pointing
+
     cam = Camera.read(cam_path)
     t0 = time.perf_counter()
     solver = Solver(cam)
@@ -103,11 +107,21 @@ def run_ours(refs, set_name, images, cam_path):
         res = solver.identify_image(img, name=img.name)
         wall = (time.perf_counter() - t0) * 1e3
         t = res.timings_ms
-        row = {"frame": img.stem, "ok": res.ok, "centroid_ms": t.get("centroid", np.nan),
-               "identify_ms": t.get("identify", np.nan), "wall_ms": wall,
-               "n_centroids": int(res.x_px.size), "method": res.identification.method, "n_id": 0,
-               "err_arcmin": np.nan, "fov_deg": np.nan, "ref_fov_deg": _reference_fov(refs, set_name, img),
-               "corr": "", "reason": "" if res.ok else res.identification.reason}
+        row = {
+            "frame": img.stem,
+            "ok": res.ok,
+            "centroid_ms": t.get("centroid", np.nan),
+            "identify_ms": t.get("identify", np.nan),
+            "wall_ms": wall,
+            "n_centroids": int(res.x_px.size),
+            "method": res.identification.method,
+            "n_id": 0,
+            "err_arcmin": np.nan,
+            "fov_deg": np.nan,
+            "ref_fov_deg": _reference_fov(refs, set_name, img),
+            "corr": "",
+            "reason": "" if res.ok else res.identification.reason,
+        }
         if res.ok:
             ident = res.identification
             row["n_id"] = ident.n_identified
@@ -121,20 +135,29 @@ def run_ours(refs, set_name, images, cam_path):
                 pass
             if img.with_suffix(".corr").is_file():
                 c = refs.corr_check(res.x_px, res.y_px, ident.hip, img)
-                row["corr"] = f"{c['compared'] - len(c['wrong'])}/{c['compared']}" + (
-                    f" ({len(c['proper_motion'])} pm)" if c["proper_motion"] else "") + (
-                    f" ({len(c['excused'])} excused)" if c["excused"] else "")
+                row["corr"] = (
+                    f"{c['compared'] - len(c['wrong'])}/{c['compared']}"
+                    + (f" ({len(c['proper_motion'])} pm)" if c["proper_motion"] else "")
+                    + (f" ({len(c['excused'])} excused)" if c["excused"] else "")
+                )
                 row["corr_wrong"] = c["wrong"]
             if ident.n_identified >= 4:
                 px, r, hip = res.matched()
                 matches.append(FrameMatches(name=img.name, px=px, r_icrs=r, R_init=ident.R_cam_icrs, hip=hip))
         rows.append(row)
-    return {"setup_s": setup_s, "rows": rows, "matches": matches, "camera": cam,
-            "mag_limit": solver.mag_limit, "sigma_arcsec": solver.sigma_arcsec}
+    return {
+        "setup_s": setup_s,
+        "rows": rows,
+        "matches": matches,
+        "camera": cam,
+        "mag_limit": solver.mag_limit,
+        "sigma_arcsec": solver.sigma_arcsec,
+    }
 
 
 def calibrate_set(ours):
     from startrack.calibrate import CalibrationError, calibrate_camera
+
     if len(ours["matches"]) < 2:
         return {"error": f"{len(ours['matches'])} identified frame(s): not enough to calibrate"}
     t0 = time.perf_counter()
@@ -143,19 +166,32 @@ def calibrate_set(ours):
     except CalibrationError as exc:
         return {"error": str(exc)}
     c = cal.camera
-    return {"f": c.focal_length_px, "f_sigma": cal.sigma_of("f"), "cx": c.cx_px, "cx_sigma": cal.sigma_of("cx"),
-            "cy": c.cy_px, "cy_sigma": cal.sigma_of("cy"), "fov_deg": c.fov_deg()["horizontal"],
-            "pixscale_arcsec": c.pixel_scale_arcsec(), "rms_px": cal.rms_after_px,
-            "rms_arcsec": cal.rms_after_px * c.pixel_scale_arcsec(), "frames": cal.n_frames_used,
-            "stars": cal.n_stars_used, "rejected": cal.n_stars_rejected, "determined": cal.determined,
-            "time_ms": (time.perf_counter() - t0) * 1e3,
-            "nominal_f": ours["camera"].focal_length_px, "nominal_fov_deg": ours["camera"].fov_deg()["horizontal"]}
+    return {
+        "f": c.focal_length_px,
+        "f_sigma": cal.sigma_of("f"),
+        "cx": c.cx_px,
+        "cx_sigma": cal.sigma_of("cx"),
+        "cy": c.cy_px,
+        "cy_sigma": cal.sigma_of("cy"),
+        "fov_deg": c.fov_deg()["horizontal"],
+        "pixscale_arcsec": c.pixel_scale_arcsec(),
+        "rms_px": cal.rms_after_px,
+        "rms_arcsec": cal.rms_after_px * c.pixel_scale_arcsec(),
+        "frames": cal.n_frames_used,
+        "stars": cal.n_stars_used,
+        "rejected": cal.n_stars_rejected,
+        "determined": cal.determined,
+        "time_ms": (time.perf_counter() - t0) * 1e3,
+        "nominal_f": ours["camera"].focal_length_px,
+        "nominal_fov_deg": ours["camera"].fov_deg()["horizontal"],
+    }
 
 
 # ---- peers (startrack.app.peers: the adapters and the one definition of a peer's success) ----------
 def cedar_solver():
     """(cedar-solve's solver or None, why not)."""
     from startrack.app.peers import cedar_solver as load
+
     try:
         return load(), ""
     except ImportError:
@@ -167,21 +203,33 @@ def cedar_solver():
 def run_cedar(t3, refs, set_name, images, fov_deg):
     from startrack.app.peers import cedar_solve_image
     from startrack.imageio import read_image
+
     rows = []
     for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
         sol = cedar_solve_image(t3, read_image(img), fov_estimate_deg=fov_deg, **CEDAR_KWARGS.get(set_name, {}))
         if i == 0:
             continue
-        rows.append({"ok": sol.ok, "wall_ms": sol.wall_ms, "extract_ms": sol.extract_ms, "solve_ms": sol.solve_ms,
-                     "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
-                     if sol.ok else np.nan, "fov_deg": sol.fov_deg if sol.ok else np.nan,
-                     "matches": sol.n_matches, "status": sol.error or sol.status})
+        rows.append(
+            {
+                "ok": sol.ok,
+                "wall_ms": sol.wall_ms,
+                "extract_ms": sol.extract_ms,
+                "solve_ms": sol.solve_ms,
+                "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+                if sol.ok
+                else np.nan,
+                "fov_deg": sol.fov_deg if sol.ok else np.nan,
+                "matches": sol.n_matches,
+                "status": sol.error or sol.status,
+            }
+        )
     return rows
 
 
 def tetra3rs_database():
     """(tetra3rs's database for TETRA3RS_FOV_DEG or None, why not, seconds to load or build it)."""
     from startrack.app.peers import tetra3rs_database as load
+
     t0 = time.perf_counter()
     try:
         db = load(*TETRA3RS_FOV_DEG)
@@ -194,11 +242,18 @@ def tetra3rs_database():
 
 def _tetra3rs_row(sol, refs, set_name, img, extract_ms=None):
     ok = sol.ok
-    return {"ok": ok, "wall_ms": sol.wall_ms + (extract_ms or 0.0),
-            "extract_ms": sol.extract_ms if extract_ms is None else extract_ms, "solve_ms": sol.solve_ms,
-            "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
-            if ok else np.nan, "fov_deg": sol.fov_deg if ok else np.nan, "matches": sol.n_matches,
-            "status": sol.error or sol.status}
+    return {
+        "ok": ok,
+        "wall_ms": sol.wall_ms + (extract_ms or 0.0),
+        "extract_ms": sol.extract_ms if extract_ms is None else extract_ms,
+        "solve_ms": sol.solve_ms,
+        "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+        if ok
+        else np.nan,
+        "fov_deg": sol.fov_deg if ok else np.nan,
+        "matches": sol.n_matches,
+        "status": sol.error or sol.status,
+    }
 
 
 def run_tetra3rs(db, refs, set_name, images, fov_deg):
@@ -207,6 +262,7 @@ def run_tetra3rs(db, refs, set_name, images, fov_deg):
     from startrack.app.peers import tetra3rs_solve_centroids, tetra3rs_solve_image
     from startrack.centroid import extract_centroids
     from startrack.imageio import read_image
+
     rows = []
     for i, img in enumerate([images[0], *images]):  # the first pass is a warm-up, not reported
         im = np.ascontiguousarray(read_image(img), dtype=np.float32)
@@ -237,39 +293,50 @@ def _peer_cells(r):
 def _short_names(stems):
     """Frame names without the set's common ``prefix_`` and ``_suffix`` (the ESA date and ``_Try1``)."""
     import os.path
+
     pre = os.path.commonprefix(stems)
-    pre = pre[:pre.rfind("_") + 1] if "_" in pre else ""
+    pre = pre[: pre.rfind("_") + 1] if "_" in pre else ""
     suf = os.path.commonprefix([t[::-1] for t in stems])[::-1]
-    suf = suf[suf.find("_"):] if "_" in suf else ""
-    return [t[len(pre):len(t) - len(suf)] or t for t in stems]
+    suf = suf[suf.find("_") :] if "_" in suf else ""
+    return [t[len(pre) : len(t) - len(suf)] or t for t in stems]
 
 
 def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
     rows = ours["rows"]
     names = _short_names([r["frame"] for r in rows]) if len(rows) > 1 else [r["frame"] for r in rows]
     n_ok = sum(r["ok"] for r in rows)
-    out = [f"### {set_name} (`{folder}`)", "",
-           f"Nominal camera: `startrack camera {' '.join(cam_args)}` → f = {ours['camera'].focal_length_px:.1f} px, "
-           f"horizontal FOV {ours['camera'].fov_deg()['horizontal']:.3f}°. Defaults: magnitude limit "
-           f"{ours['mag_limit']:.2f}, σ = {ours['sigma_arcsec']:.1f}″. Database setup {ours['setup_s']:.1f} s.", "",
-           f"startrack identifies **{n_ok}/{len(rows)}** (target ≥ {need}, boresight within {tol}′); "
-           f"cedar-solve {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)}, "
-           f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
-           f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}/{len(rows)} on our centroids).", "",
-           "| frame | centroids | ours | method | stars | err ′ | axis ′ | FOV ° (ref) | .corr agree | centroid ms | "
-           "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms | tetra3rs on our centroids | err ′ |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        f"### {set_name} (`{folder}`)",
+        "",
+        f"Nominal camera: `startrack camera {' '.join(cam_args)}` → f = {ours['camera'].focal_length_px:.1f} px, "
+        f"horizontal FOV {ours['camera'].fov_deg()['horizontal']:.3f}°. Defaults: magnitude limit "
+        f"{ours['mag_limit']:.2f}, σ = {ours['sigma_arcsec']:.1f}″. Database setup {ours['setup_s']:.1f} s.",
+        "",
+        f"startrack identifies **{n_ok}/{len(rows)}** (target ≥ {need}, boresight within {tol}′); "
+        f"cedar-solve {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)}, "
+        f"tetra3rs {'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
+        f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}/{len(rows)} on our centroids).",
+        "",
+        "| frame | centroids | ours | method | stars | err ′ | axis ′ | FOV ° (ref) | .corr agree | centroid ms | "
+        "identify ms | cedar | err ′ | ms | tetra3rs | err ′ | ms | tetra3rs on our centroids | err ′ |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for i, r in enumerate(rows):
         c = _peer_cells(cedar[i] if cedar else None)
         t = _peer_cells(t3rs[i] if t3rs else None)
-        to = _peer_cells({"ok": t3rs[i]["ours_ok"], "err_arcmin": t3rs[i]["ours_err_arcmin"],
-                          "wall_ms": t3rs[i]["ours_wall_ms"]} if t3rs else None)
-        out.append(f"| {names[i]} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
-                   f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
-                   f"{_f(r.get('axis_err_arcmin', np.nan), '.2f')} | "
-                   f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
-                   f"{r['centroid_ms']:.0f} | {r['identify_ms']:.0f} | {c[0]} | {c[1]} | {c[2]} | "
-                   f"{t[0]} | {t[1]} | {t[2]} | {to[0]} | {to[1]} |")
+        to = _peer_cells(
+            {"ok": t3rs[i]["ours_ok"], "err_arcmin": t3rs[i]["ours_err_arcmin"], "wall_ms": t3rs[i]["ours_wall_ms"]}
+            if t3rs
+            else None
+        )
+        out.append(
+            f"| {names[i]} | {r['n_centroids']} | {'yes' if r['ok'] else 'no'} | "
+            f"{r['method'] if r['ok'] else '–'} | {r['n_id'] or '–'} | {_f(r['err_arcmin'], '.2f')} | "
+            f"{_f(r.get('axis_err_arcmin', np.nan), '.2f')} | "
+            f"{_f(r['fov_deg'], '.3f')} ({r['ref_fov_deg']:.3f}) | {r['corr'] or '–'} | "
+            f"{r['centroid_ms']:.0f} | {r['identify_ms']:.0f} | {c[0]} | {c[1]} | {c[2]} | "
+            f"{t[0]} | {t[1]} | {t[2]} | {to[0]} | {to[1]} |"
+        )
     fails = [r for r in rows if not r["ok"]]
     if fails:
         out += ["", "Failures (startrack's reason):", ""]
@@ -278,23 +345,33 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
     if "error" in cal:
         out.append(f"- not calibrated: {cal['error']}")
     else:
-        out.append(f"- f = {cal['f']:.2f} ± {cal['f_sigma']:.2f} px (nominal {cal['nominal_f']:.2f}), "
-                   f"horizontal FOV {cal['fov_deg']:.4f}° (nominal {cal['nominal_fov_deg']:.4f}°), "
-                   f"{cal['pixscale_arcsec']:.4f}″/px")
-        out.append(f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, "
-                   f"cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px")
-        out.append(f"- RMS residual {cal['rms_px']:.3f} px ({cal['rms_arcsec']:.2f}″); {cal['frames']} frames, "
-                   f"{cal['stars']} stars used, {cal['rejected']} rejected; determined: {cal['determined']}; "
-                   f"{cal['time_ms']:.0f} ms")
+        out.append(
+            f"- f = {cal['f']:.2f} ± {cal['f_sigma']:.2f} px (nominal {cal['nominal_f']:.2f}), "
+            f"horizontal FOV {cal['fov_deg']:.4f}° (nominal {cal['nominal_fov_deg']:.4f}°), "
+            f"{cal['pixscale_arcsec']:.4f}″/px"
+        )
+        out.append(
+            f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px"
+        )
+        out.append(
+            f"- RMS residual {cal['rms_px']:.3f} px ({cal['rms_arcsec']:.2f}″); {cal['frames']} frames, "
+            f"{cal['stars']} stars used, {cal['rejected']} rejected; determined: {cal['determined']}; "
+            f"{cal['time_ms']:.0f} ms"
+        )
     return out
 
 
 def _git_rev():
     try:
-        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
+        rev = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         return rev + (" (with uncommitted changes)" if dirty else "")
     except Exception:  # noqa: BLE001
         return "unknown"
@@ -302,6 +379,7 @@ def _git_rev():
 
 def _versions():
     import importlib.metadata as md
+
     out = []
     for pkg in ("cedar-solve", "tetra3rs", "astropy"):
         try:
@@ -328,6 +406,7 @@ def main(argv=None) -> int:
         print(f"cannot load the references (tests/test_real_data.py): {type(exc).__name__}: {exc}; skipped")
         return 0
     import cv2
+
     cv2.setNumThreads(1)
     names = args.sets or list(refs.SETS)
     unknown = [n for n in names if n not in refs.SETS]
@@ -335,30 +414,36 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown set(s) {unknown}; have {list(refs.SETS)}")
     t3, t3_note = (None, "skipped (--no-peers)") if args.no_peers else cedar_solver()
     db, db_note, db_s = (None, "skipped (--no-peers)", 0.0) if args.no_peers else tetra3rs_database()
-    md = ["# startrack on real star-tracker frames", "",
-          "<!-- generated by `.venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md`; "
-          "do not edit by hand -->", "",
-          f"Generated {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC from startrack "
-          f"{_git_rev()} on {platform.machine()} ({os.cpu_count()} CPUs, shared), Python "
-          f"{platform.python_version()}; {_versions()}.", "",
-          "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
-          "at the image centre (openstartracker sets), cedar-solve's published solutions (esa_tetra3; no ground "
-          "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: error of "
-          "the pointing at the image centre in arcminutes (what the references and peers report); `axis ′`: the "
-          "same for our optical axis R_cam_icrs[2] (the JSON's ra/dec), which an in-frame camera fit moves off "
-          "the centre; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
-          "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
-          "are the same star / all such stars (same star: within 10″ at J2000, or nearest to the index star "
-          "within 60″ when proper motion separates them (`pm`); `excused`: astrometry.net matched the faint "
-          "neighbour of a bright star its index lacks; see `corr_check` in tests/test_real_data.py). "
-          "Times are per frame on one core, steady state (our "
-          "databases are built or loaded before timing; `setup` says how long that took; one warm-up frame per "
-          "tool). cedar-solve: "
-          "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
-          + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
-          + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
-          f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error_deg` 10 % of the FOV, on its own centroids and on "
-          "ours.", ""]
+    md = [
+        "# startrack on real star-tracker frames",
+        "",
+        "<!-- generated by `.venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md`; "
+        "do not edit by hand -->",
+        "",
+        f"Generated {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC from startrack "
+        f"{_git_rev()} on {platform.machine()} ({os.cpu_count()} CPUs, shared), Python "
+        f"{platform.python_version()}; {_versions()}.",
+        "",
+        "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
+        "at the image centre (openstartracker sets), cedar-solve's published solutions (esa_tetra3; no ground "
+        "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: error of "
+        "the pointing at the image centre in arcminutes (what the references and peers report); `axis ′`: the "
+        "same for our optical axis R_cam_icrs[2] (the JSON's ra/dec), which an in-frame camera fit moves off "
+        "the centre; `FOV °`: horizontal FOV of our WCS (a TAN fitted to the identified stars) with the "
+        "reference's in brackets; `.corr agree`: our identified stars that astrometry.net also matched and that "
+        "are the same star / all such stars (same star: within 10″ at J2000, or nearest to the index star "
+        "within 60″ when proper motion separates them (`pm`); `excused`: astrometry.net matched the faint "
+        "neighbour of a bright star its index lacks; see `corr_check` in tests/test_real_data.py). "
+        "Times are per frame on one core, steady state (our "
+        "databases are built or loaded before timing; `setup` says how long that took; one warm-up frame per "
+        "tool). cedar-solve: "
+        "`solve_from_image` with its default database and `fov_estimate` = the nominal FOV"
+        + (", `max_area=400` on feb16 (trailed stars)" if CEDAR_KWARGS else "")
+        + f"; tetra3rs: `extract_centroids` + `solve_from_centroids` with a Gaia {TETRA3RS_FOV_DEG[0]:g}–"
+        f"{TETRA3RS_FOV_DEG[1]:g}° database, `fov_max_error_deg` 10 % of the FOV, on its own centroids and on "
+        "ours.",
+        "",
+    ]
     if t3_note:
         md.append(f"cedar-solve: {t3_note}.")
     if db_note:
@@ -384,44 +469,61 @@ def main(argv=None) -> int:
             md += lines + [""]
             rows = ours["rows"]
             worst = np.nanmax([r["err_arcmin"] for r in rows]) if any(r["ok"] for r in rows) else np.nan
-            summary.append(f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
-                           f"{_f(worst, '.2f')}"
-                           f" (< {tol}) | {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)} | "
-                           f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
-                           f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}) | "
-                           f"{np.median([r['centroid_ms'] + r['identify_ms'] for r in rows]):.0f} | "
-                           f"{'–' if cedar is None else format(np.median([r['wall_ms'] for r in cedar]), '.0f')} | "
-                           f"{'–' if t3rs is None else format(np.median([r['wall_ms'] for r in t3rs]), '.0f')} |")
-    head = ["## Summary", "",
-            "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | "
-            "ours ms/frame (median) | "
-            "cedar ms | tetra3rs ms |", "|---|---|---|---|---|---|---|---|", *summary, "", "## Per frame", ""]
-    tail = ["## Reproduce, and the files", "",
-            "    startrack camera --focal-mm 35 --pixel-um 6.9 --size 1024x768 -o nominal.cameramodel",
-            "    startrack identify ../shared/real/esa_tetra3/*.tiff --camera nominal.cameramodel --json --wcs out/",
-            "    startrack calibrate ../shared/real/esa_tetra3 --camera nominal.cameramodel -o calibrated.cameramodel",
-            "    STARTRACK_REAL_DATA=../shared/real .venv/bin/python -m pytest -q tests/test_real_data.py",
-            "    .venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md   # this page", "",
-            "`--wcs OUT.wcs` (needs astropy: `pip install 'startrack[fits]'`) writes a FITS TAN header per identified "
-            "frame (data-less primary HDU with IMAGEW/IMAGEH, astrometry.net's `.wcs` layout): `OUT.wcs` for one "
-            "image, `OUT_<image stem>.wcs` for several, `DIR/<image stem>.wcs` when OUT is a directory. With at "
-            "least 8 identified stars the TAN is fitted to them (which absorbs a wrong nominal focal length), "
-            "otherwise it is the camera model with the solved attitude (exact for a pinhole camera; TAN-SIP for "
-            "a distorted one).", "",
-            "Pixel conventions: startrack's pixels are 0-based ((0, 0) the centre of the top-left pixel), FITS's "
-            "are 1-based. `CRPIX` = principal point + 1. In astrometry.net's `.corr` tables `field_x`, `field_y`, "
-            "`index_x`, `index_y` are 1-based: `index_x/y` equal the `.wcs` projection of `index_ra/dec` at origin "
-            "1 (to 0.5 px: astrometry.net inverts SIP with its AP/BP polynomials), and `field_x/y − 1` sit on "
-            "startrack's centroids (tests/test_real_data.py checks both); `startrack.wcs.read_corr` returns them "
-            "0-based. The `.solved` files here are `wcsinfo` text (`KEY=value`), read by "
-            "`startrack.wcs.read_solved`. Roll from a `.wcs` (`startrack.wcs.wcs_pointing`) uses the local image "
-            "axes at the centre (SIP terms included), so it differs slightly from the README's values (the test "
-            "allows 0.25°).", ""]
+            summary.append(
+                f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
+                f"{_f(worst, '.2f')}"
+                f" (< {tol}) | {'–' if cedar is None else sum(r['ok'] for r in cedar)}/{len(rows)} | "
+                f"{'–' if t3rs is None else sum(r['ok'] for r in t3rs)}/{len(rows)} "
+                f"({'–' if t3rs is None else sum(r['ours_ok'] for r in t3rs)}) | "
+                f"{np.median([r['centroid_ms'] + r['identify_ms'] for r in rows]):.0f} | "
+                f"{'–' if cedar is None else format(np.median([r['wall_ms'] for r in cedar]), '.0f')} | "
+                f"{'–' if t3rs is None else format(np.median([r['wall_ms'] for r in t3rs]), '.0f')} |"
+            )
+    head = [
+        "## Summary",
+        "",
+        "| set | startrack identified | worst err ′ | cedar-solve | tetra3rs (on our centroids) | "
+        "ours ms/frame (median) | "
+        "cedar ms | tetra3rs ms |",
+        "|---|---|---|---|---|---|---|---|",
+        *summary,
+        "",
+        "## Per frame",
+        "",
+    ]
+    tail = [
+        "## Reproduce, and the files",
+        "",
+        "    startrack camera --focal-mm 35 --pixel-um 6.9 --size 1024x768 -o nominal.cameramodel",
+        "    startrack identify ../shared/real/esa_tetra3/*.tiff --camera nominal.cameramodel --json --wcs out/",
+        "    startrack calibrate ../shared/real/esa_tetra3 --camera nominal.cameramodel -o calibrated.cameramodel",
+        "    STARTRACK_REAL_DATA=../shared/real .venv/bin/python -m pytest -q tests/test_real_data.py",
+        "    .venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md   # this page",
+        "",
+        "`--wcs OUT.wcs` (needs astropy: `pip install 'startrack[fits]'`) writes a FITS TAN header per identified "
+        "frame (data-less primary HDU with IMAGEW/IMAGEH, astrometry.net's `.wcs` layout): `OUT.wcs` for one "
+        "image, `OUT_<image stem>.wcs` for several, `DIR/<image stem>.wcs` when OUT is a directory. With at "
+        "least 8 identified stars the TAN is fitted to them (which absorbs a wrong nominal focal length), "
+        "otherwise it is the camera model with the solved attitude (exact for a pinhole camera; TAN-SIP for "
+        "a distorted one).",
+        "",
+        "Pixel conventions: startrack's pixels are 0-based ((0, 0) the centre of the top-left pixel), FITS's "
+        "are 1-based. `CRPIX` = principal point + 1. In astrometry.net's `.corr` tables `field_x`, `field_y`, "
+        "`index_x`, `index_y` are 1-based: `index_x/y` equal the `.wcs` projection of `index_ra/dec` at origin "
+        "1 (to 0.5 px: astrometry.net inverts SIP with its AP/BP polynomials), and `field_x/y − 1` sit on "
+        "startrack's centroids (tests/test_real_data.py checks both); `startrack.wcs.read_corr` returns them "
+        "0-based. The `.solved` files here are `wcsinfo` text (`KEY=value`), read by "
+        "`startrack.wcs.read_solved`. Roll from a `.wcs` (`startrack.wcs.wcs_pointing`) uses the local image "
+        "axes at the centre (SIP terms included), so it differs slightly from the README's values (the test "
+        "allows 0.25°).",
+        "",
+    ]
     k = _intro_end(md)
     text = "\n".join(md[:k] + head + md[k:] + tail) + "\n"
     print("\n" + "\n".join(head[:-3]))
     if args.markdown:
         from startrack.io_util import atomic_write_text
+
         atomic_write_text(args.markdown, text)
         print(f"\nwrote {args.markdown}")
     return 0

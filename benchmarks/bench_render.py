@@ -6,6 +6,7 @@ cache in <= 50 ms.
 
     .venv/bin/python benchmarks/run.py render
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,8 +82,11 @@ def main(argv=None) -> int:
     rows = [
         (f"catalogue load from cache (Hp<=6, {len(r.catalog)} stars)", t_cat, 50.0),
         ("Renderer init (catalogue + noise tables)", np.array([t_init]), None),
-        (f"render frame 1024x1024, paper camera, Hp<=6 (mean {np.mean(counts):.0f} stars), 5 spikes, noise",
-         t_frame, 20.0),
+        (
+            f"render frame 1024x1024, paper camera, Hp<=6 (mean {np.mean(counts):.0f} stars), 5 spikes, noise",
+            t_frame,
+            20.0,
+        ),
         ("  of which signal (stars in view, PSF stamps)", t_signal, None),
         ("  of which exposure (background, noise, ADC)", t_expose, None),
         ("render demo frame (with motion smear, hot pixels)", t_demo, None),

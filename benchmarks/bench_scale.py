@@ -15,6 +15,7 @@ an empty task.
 Usage: .venv/bin/python benchmarks/bench_scale.py [--runs 200] [--tests 1] [--algorithms pyramid,ndsia]
        [--workers 1,2,4]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,19 +49,34 @@ def _pool_rows(cases, cfg, workers, n_runs, base):
         _, startup = _timed(lambda w=w: evaluate(cases, replace(cfg, runs=1), workers=w, progress=False))
         res, wall = _timed(lambda w=w: evaluate(cases, cfg, workers=w, progress=False))
         base = base or _strip(res.summary)
-        _row("processes", w, n_runs, wall, f"{startup:.1f}", default_chunk_runs(cfg.runs, w),
-             "yes" if _strip(res.summary) == base else "NO")
+        _row(
+            "processes",
+            w,
+            n_runs,
+            wall,
+            f"{startup:.1f}",
+            default_chunk_runs(cfg.runs, w),
+            "yes" if _strip(res.summary) == base else "NO",
+        )
     return base
 
 
 def _dask_rows(cases, cfg, workers, n_runs, base):
     from startrack.app.distributed import dask_client
+
     for w in workers:
         with dask_client("local", w) as client:
             _, startup = _timed(lambda: evaluate(cases, cfg, progress=False, scheduler=client))  # warms workers
             res, wall = _timed(lambda: evaluate(cases, cfg, progress=False, scheduler=client))
-            _row("dask local", w, n_runs, wall, f"({startup:.1f})", default_chunk_runs(cfg.runs, w),
-                 "yes" if _strip(res.summary) == base else "NO")
+            _row(
+                "dask local",
+                w,
+                n_runs,
+                wall,
+                f"({startup:.1f})",
+                default_chunk_runs(cfg.runs, w),
+                "yes" if _strip(res.summary) == base else "NO",
+            )
             if w == max(workers):
                 _chunk_overhead(client, cases, cfg, n_runs)
 
@@ -72,16 +88,20 @@ def _chunk_overhead(client, cases, cfg, n_runs) -> None:
     _, one = _timed(lambda: evaluate(cases, cfg, progress=False, scheduler=client, chunk_runs=1))
     _, big = _timed(lambda: evaluate(cases, cfg, progress=False, scheduler=client, chunk_runs=big_runs))
     n_one, n_big = n_runs, -(-cfg.runs // big_runs) * len(cases)
-    print(f"\nDask, {w} workers: chunks of 1 run {one:.2f} s ({n_one} chunks), of {big_runs} runs {big:.2f} s "
-          f"({n_big} chunks): {1e3 * (one - big) * w / max(n_one - n_big, 1):.1f} ms of worker time per extra chunk")
+    print(
+        f"\nDask, {w} workers: chunks of 1 run {one:.2f} s ({n_one} chunks), of {big_runs} runs {big:.2f} s "
+        f"({n_big} chunks): {1e3 * (one - big) * w / max(n_one - n_big, 1):.1f} ms of worker time per extra chunk"
+    )
     futs = [client.submit(int, i, pure=False) for i in range(200)]
     t0 = time.perf_counter()
     client.gather(futs)
     t_sub = time.perf_counter() - t0
     t0 = time.perf_counter()
     client.gather([client.submit(int, i, pure=False) for i in range(200)])
-    print(f"empty task: {1e3 * (time.perf_counter() - t0) / 200:.2f} ms per task submitted and gathered "
-          f"(200 tasks; first batch {1e3 * t_sub / 200:.2f} ms)")
+    print(
+        f"empty task: {1e3 * (time.perf_counter() - t0) / 200:.2f} ms per task submitted and gathered "
+        f"(200 tasks; first batch {1e3 * t_sub / 200:.2f} ms)"
+    )
 
 
 def main(argv=None) -> int:
@@ -96,8 +116,10 @@ def main(argv=None) -> int:
     workers = [int(w) for w in args.workers.split(",")]
     n_runs = args.runs * len(cases)
     print(f"{usable_cpus()} CPU(s); tests {args.tests}, algorithms {args.algorithms}, vector level")
-    print(f"{'backend':>12} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} {'chunk':>5} "
-          f"{'same':>6}")
+    print(
+        f"{'backend':>12} {'workers':>7} {'runs':>5} {'wall s':>7} {'startup s':>9} {'runs/s':>7} {'chunk':>5} "
+        f"{'same':>6}"
+    )
     base = _pool_rows(cases, cfg, workers, n_runs, None)
     _dask_rows(cases, cfg, workers, n_runs, base)
     return 0

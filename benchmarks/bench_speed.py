@@ -55,16 +55,27 @@ QUICK_REAL_FRAMES = 2
 #: real sets: folder under the data directory, file pattern, ``startrack camera`` arguments of the nominal camera
 REAL_SETS = {
     "esa_tetra3": ("esa_tetra3", "*.tiff", ["--focal-mm", "35", "--pixel-um", "6.9", "--size", "1024x768"]),
-    "science_cam": ("openstartracker/science_cam_0.1s_gain40", "*.png",
-                    ["--pixscale-arcsec", "15.71", "--size", "1392x1040"]),
+    "science_cam": (
+        "openstartracker/science_cam_0.1s_gain40",
+        "*.png",
+        ["--pixscale-arcsec", "15.71", "--size", "1392x1040"],
+    ),
     "feb16": ("openstartracker/feb16", "*.png", ["--pixscale-arcsec", "34.3", "--size", "1392x1040"]),
     "granasat_dmk": ("granasat_dmk", "*.jpg", ["--fov-deg", "27.5", "--size", "1280x960"]),
 }
 #: GNU time, for the peak memory of a child process (see :func:`run_child`)
 GNU_TIME = "/usr/bin/time" if Path("/usr/bin/time").is_file() else None
 #: environment variables that change how the libraries thread or tune; the page lists those set
-THREAD_ENV = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
-              "NUMBA_NUM_THREADS", "RAYON_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+THREAD_ENV = (
+    "OPENBLAS_CORETYPE",
+    "OPENBLAS_L2_SIZE",
+    "OPENBLAS_NUM_THREADS",
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "RAYON_NUM_THREADS",
+    "OPENCV_FOR_THREADS_NUM",
+)
 
 
 def _bench_real():
@@ -177,16 +188,36 @@ def _ratio_cell(x: float) -> str:
     return "–" if not math.isfinite(x) else f"{x:.2f}×"
 
 
-COLUMNS = ("set", "quantity", "unit", "startrack", "tetra3rs", "ratio", "cedar-solve", "ratio", "stars ours/theirs",
-           "target", "verdict")
+COLUMNS = (
+    "set",
+    "quantity",
+    "unit",
+    "startrack",
+    "tetra3rs",
+    "ratio",
+    "cedar-solve",
+    "ratio",
+    "stars ours/theirs",
+    "target",
+    "verdict",
+)
 
 
 def row_cells(row: Row) -> list[str]:
     """The cells of one row, in :data:`COLUMNS` order."""
-    return [row.group, row.quantity + (f" ({row.note})" if row.note else ""), row.unit, _cell(row.ours, row.unit),
-            _cell(row.tetra3rs, row.unit), _ratio_cell(ratio(row.ours, row.tetra3rs)), _cell(row.cedar, row.unit),
-            _ratio_cell(ratio(row.ours, row.cedar)), row.work or "–",
-            row.target.text(row.unit) if row.target else "", verdict(row) if row.target else ""]
+    return [
+        row.group,
+        row.quantity + (f" ({row.note})" if row.note else ""),
+        row.unit,
+        _cell(row.ours, row.unit),
+        _cell(row.tetra3rs, row.unit),
+        _ratio_cell(ratio(row.ours, row.tetra3rs)),
+        _cell(row.cedar, row.unit),
+        _ratio_cell(ratio(row.ours, row.cedar)),
+        row.work or "–",
+        row.target.text(row.unit) if row.target else "",
+        verdict(row) if row.target else "",
+    ]
 
 
 def text_table(rows: list[Row]) -> str:
@@ -235,9 +266,19 @@ class FrameSet:
 
 def _frame_set(name, images, cam_path, tetra3rs_fov, kind, cedar_kwargs=None) -> FrameSet:
     from startrack.camera import Camera
+
     cam = Camera.read(cam_path)
-    return FrameSet(name, list(images), Path(cam_path), cam.fov_deg()["horizontal"], cam.width_px, cam.height_px,
-                    tuple(tetra3rs_fov), dict(cedar_kwargs or {}), kind)
+    return FrameSet(
+        name,
+        list(images),
+        Path(cam_path),
+        cam.fov_deg()["horizontal"],
+        cam.width_px,
+        cam.height_px,
+        tuple(tetra3rs_fov),
+        dict(cedar_kwargs or {}),
+        kind,
+    )
 
 
 def simulate_set(kind: str, n_frames: int, folder: Path) -> FrameSet:
@@ -246,6 +287,7 @@ def simulate_set(kind: str, n_frames: int, folder: Path) -> FrameSet:
     from startrack.frames import list_frames, write_folder_header, write_frame
     from startrack.render import Renderer
     from startrack.scene import load_scene
+
     scene = load_scene(DRIFTED_SCENE if kind == "drifted" else NOMINAL_SCENE)
     scene = scene.with_section("catalog", render_mag_limit=RENDER_MAG_LIMIT).with_frames(count=n_frames, seed=1)
     renderer = Renderer(scene)
@@ -260,6 +302,7 @@ def simulate_set(kind: str, n_frames: int, folder: Path) -> FrameSet:
 def nominal_camera(cam_args, path: Path) -> Path:
     """``startrack camera ARGS -o path`` (in this process)."""
     from startrack.cli import main as cli
+
     with redirect_stdout(io.StringIO()):
         rc = cli(["camera", *cam_args, "-o", str(path)])
     if rc != 0:
@@ -289,6 +332,7 @@ def _peer_read(path):
     """What the tetra3rs script reads with: ``cv2.imread`` (unchanged depth); colour becomes the mean of the
     colour channels, as startrack's ``read_image`` does, so that every tool sees the same pixels."""
     import cv2
+
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise ValueError(f"cv2.imread could not read {path}")
@@ -300,27 +344,40 @@ def _peer_read(path):
 def _ours_frame(solver, path) -> dict:
     res = solver.identify_image(path, name=Path(path).name)
     t = res.timings_ms
-    return {"read": t.get("read", math.nan), "centroid": t.get("centroid", math.nan),
-            "identify": t.get("identify", math.nan), "ok": res.ok,
-            "n_id": res.identification.n_identified if res.ok else 0, "res": res}
+    return {
+        "read": t.get("read", math.nan),
+        "centroid": t.get("centroid", math.nan),
+        "identify": t.get("identify", math.nan),
+        "ok": res.ok,
+        "n_id": res.identification.n_identified if res.ok else 0,
+        "res": res,
+    }
 
 
 def _tetra3rs_frame(db, fs: FrameSet, path, res) -> dict:
     from startrack.app.peers import tetra3rs_solve_centroids, tetra3rs_solve_image
+
     t0 = time.perf_counter()
     im = _peer_read(path)
     read_ms = (time.perf_counter() - t0) * 1e3
     fov = fs.fov_deg
     own = tetra3rs_solve_image(db, im, fov, 0.1 * fov, threads=1)
-    on_ours = tetra3rs_solve_centroids(db, res.x_px, res.y_px, fs.width_px, fs.height_px, fov, 0.1 * fov,
-                                       flux=res.flux)
-    return {"read": read_ms, "centroid": own.extract_ms, "identify": own.solve_ms, "ok": own.ok,
-            "n_id": own.n_matches, "on_ours_ms": on_ours.solve_ms, "on_ours_ok": on_ours.ok,
-            "on_ours_n": on_ours.n_matches}
+    on_ours = tetra3rs_solve_centroids(db, res.x_px, res.y_px, fs.width_px, fs.height_px, fov, 0.1 * fov, flux=res.flux)
+    return {
+        "read": read_ms,
+        "centroid": own.extract_ms,
+        "identify": own.solve_ms,
+        "ok": own.ok,
+        "n_id": own.n_matches,
+        "on_ours_ms": on_ours.solve_ms,
+        "on_ours_ok": on_ours.ok,
+        "on_ours_n": on_ours.n_matches,
+    }
 
 
 def _cedar_frame(t3, fs: FrameSet, path) -> dict:
     from startrack.app.peers import cedar_solve_image
+
     sol = cedar_solve_image(t3, _peer_read(path), fov_estimate_deg=fs.fov_deg, **fs.cedar_kwargs)
     return {"centroid": sol.extract_ms, "identify": sol.solve_ms, "ok": sol.ok, "n_id": sol.n_matches}
 
@@ -375,22 +432,48 @@ def stage_rows(fs: FrameSet, st: dict) -> list[Row]:
     n = len(o)
     work = _stars_work(_total(o, "n_id"), _total(t, "n_id"))
     per_frame = [f["centroid"] + f["identify"] for f in o]
-    rows = [Row(fs.name, "frames solved", _total(o, "ok"), _total(t, "ok"), _total(c, "ok"), "frames",
-                note=f"of {n}"),
-            Row(fs.name, "stars identified", _total(o, "n_id"), _total(t, "n_id"), _total(c, "n_id"), "stars"),
-            Row(fs.name, "read, median", _col(o, "read"), _col(t, "read"), math.nan, work=work,
-                note="peer: cv2.imread"),
-            Row(fs.name, "centroid, median", _col(o, "centroid"), _col(t, "centroid"), _col(c, "centroid"),
-                target=tg["centroid"], work=work),
-            Row(fs.name, "identify, median", _col(o, "identify"), _col(t, "identify"), _col(c, "identify"),
-                target=tg.get("identify"), work=work),
-            Row(fs.name, "identify, tetra3rs on our centroids", _col(o, "identify"), _col(t, "on_ours_ms"),
-                work=_stars_work(_total(o, "n_id"), _total(t, "on_ours_n")),
-                note=f"tetra3rs solved {_cell(_total(t, 'on_ours_ok'), 'frames')}/{n}")]
-    rows.append(Row(fs.name, "centroid + identify, median", median(per_frame),
-                    median([f["centroid"] + f["identify"] for f in t]) if t else math.nan,
-                    median([f["centroid"] + f["identify"] for f in c]) if c else math.nan,
-                    target=tg.get("per frame"), work=work))
+    rows = [
+        Row(fs.name, "frames solved", _total(o, "ok"), _total(t, "ok"), _total(c, "ok"), "frames", note=f"of {n}"),
+        Row(fs.name, "stars identified", _total(o, "n_id"), _total(t, "n_id"), _total(c, "n_id"), "stars"),
+        Row(fs.name, "read, median", _col(o, "read"), _col(t, "read"), math.nan, work=work, note="peer: cv2.imread"),
+        Row(
+            fs.name,
+            "centroid, median",
+            _col(o, "centroid"),
+            _col(t, "centroid"),
+            _col(c, "centroid"),
+            target=tg["centroid"],
+            work=work,
+        ),
+        Row(
+            fs.name,
+            "identify, median",
+            _col(o, "identify"),
+            _col(t, "identify"),
+            _col(c, "identify"),
+            target=tg.get("identify"),
+            work=work,
+        ),
+        Row(
+            fs.name,
+            "identify, tetra3rs on our centroids",
+            _col(o, "identify"),
+            _col(t, "on_ours_ms"),
+            work=_stars_work(_total(o, "n_id"), _total(t, "on_ours_n")),
+            note=f"tetra3rs solved {_cell(_total(t, 'on_ours_ok'), 'frames')}/{n}",
+        ),
+    ]
+    rows.append(
+        Row(
+            fs.name,
+            "centroid + identify, median",
+            median(per_frame),
+            median([f["centroid"] + f["identify"] for f in t]) if t else math.nan,
+            median([f["centroid"] + f["identify"] for f in c]) if c else math.nan,
+            target=tg.get("per frame"),
+            work=work,
+        )
+    )
     return rows
 
 
@@ -502,8 +585,9 @@ def tetra3rs_process(fs: FrameSet, images, db_path: Path, script: Path) -> tuple
     return run, sum(x["ok"] for x in d), sum(x["matches"] for x in d)
 
 
-def process_rows(fs: FrameSet, db_path: Path | None, script: Path, one_frame_runs: int = 3,
-                 unrecorded: int = 1) -> list[Row]:
+def process_rows(
+    fs: FrameSet, db_path: Path | None, script: Path, one_frame_runs: int = 3, unrecorded: int = 1
+) -> list[Row]:
     """Whole processes on one frame (median of ``one_frame_runs``, after ``unrecorded`` runs) and on the folder.
 
     The caches on disk are warm already (the in-process stages built them); the unrecorded runs warm the
@@ -520,17 +604,41 @@ def process_rows(fs: FrameSet, db_path: Path | None, script: Path, one_frame_run
     folder_target = Target("tetra3rs", 1.0, 1.5) if fs.kind == "drifted" and n >= 60 else None
     t3_wall = t3_all[0].wall_ms if t3_all else math.nan
     return [
-        Row(fs.name, "process, one frame", median([r[0].wall_ms for r in ours_one]),
-            median([r[0].wall_ms for r in t3_one]), target=Target("value", 1000.0),
-            work=_stars_work(ours_one[0][2], t3_one[0][2] if t3_one else math.nan), note="warm"),
-        Row(fs.name, f"process, folder of {n}", ours_all[0].wall_ms, t3_wall, target=folder_target,
+        Row(
+            fs.name,
+            "process, one frame",
+            median([r[0].wall_ms for r in ours_one]),
+            median([r[0].wall_ms for r in t3_one]),
+            target=Target("value", 1000.0),
+            work=_stars_work(ours_one[0][2], t3_one[0][2] if t3_one else math.nan),
+            note="warm",
+        ),
+        Row(
+            fs.name,
+            f"process, folder of {n}",
+            ours_all[0].wall_ms,
+            t3_wall,
+            target=folder_target,
             work=_stars_work(ours_all[2], t3_all[2] if t3_all else math.nan),
-            note=f"solved {ours_all[1]} vs {t3_all[1] if t3_all else '–'}"),
+            note=f"solved {ours_all[1]} vs {t3_all[1] if t3_all else '–'}",
+        ),
         Row(fs.name, "process, folder, per frame", ours_all[0].wall_ms / n, t3_wall / n),
-        Row(fs.name, "peak memory, folder process", ours_all[0].peak_mb, t3_all[0].peak_mb if t3_all else math.nan,
-            unit="MB", target=tgt_mem),
-        Row(fs.name, "peak memory, one-frame process", ours_one[0][0].peak_mb,
-            t3_one[0][0].peak_mb if t3_one else math.nan, unit="MB", target=tgt_mem),
+        Row(
+            fs.name,
+            "peak memory, folder process",
+            ours_all[0].peak_mb,
+            t3_all[0].peak_mb if t3_all else math.nan,
+            unit="MB",
+            target=tgt_mem,
+        ),
+        Row(
+            fs.name,
+            "peak memory, one-frame process",
+            ours_one[0][0].peak_mb,
+            t3_one[0][0].peak_mb if t3_one else math.nan,
+            unit="MB",
+            target=tgt_mem,
+        ),
     ]
 
 
@@ -550,17 +658,26 @@ def database_rows(camera_path: Path, tetra3rs_fov, tmp: Path, with_tetra3rs: boo
     t_cold, t_cold_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
     t_warm, t_warm_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
     g = "databases (paper camera)"
-    return [Row(g, "set-up, cold", cold, t_cold, target=Target("value", 2000.0),
-                note=f"tetra3rs: generate_from_gaia {fov[0]}–{fov[1]}°"),
-            Row(g, "set-up, warm", warm, t_warm),
-            Row(g, "peak memory, cold set-up", cold_mb, t_cold_mb, unit="MB"),
-            Row(g, "peak memory, warm set-up", warm_mb, t_warm_mb, unit="MB")]
+    return [
+        Row(
+            g,
+            "set-up, cold",
+            cold,
+            t_cold,
+            target=Target("value", 2000.0),
+            note=f"tetra3rs: generate_from_gaia {fov[0]}–{fov[1]}°",
+        ),
+        Row(g, "set-up, warm", warm, t_warm),
+        Row(g, "peak memory, cold set-up", cold_mb, t_cold_mb, unit="MB"),
+        Row(g, "peak memory, warm set-up", warm_mb, t_warm_mb, unit="MB"),
+    ]
 
 
 # ---- the run -----------------------------------------------------------------------------------------
 def _peers(with_peers: bool):
     """(tetra3rs database loader or None, cedar-solve solver or None, notes)."""
     from startrack.app.peers import available_peers, cedar_solver
+
     have = available_peers() if with_peers else []
     notes = [] if with_peers else ["peers skipped (--no-peers)"]
     t3 = None
@@ -580,6 +697,7 @@ def _tetra3rs_db(fov_range, tmp: Path, cache: dict):
     """(tetra3rs database for ``fov_range`` through the adapter, and a copy of it on disk for the script)."""
     if fov_range not in cache:
         from startrack.app.peers import tetra3rs_database
+
         db = tetra3rs_database(*fov_range)
         path = tmp / f"tetra3rs_{fov_range[0]:g}-{fov_range[1]:g}.bin"
         db.save_to_file(str(path))
@@ -587,11 +705,13 @@ def _tetra3rs_db(fov_range, tmp: Path, cache: dict):
     return cache[fov_range]
 
 
-def measure_set(fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict, script: Path,
-                quick: bool = False) -> list[Row]:
+def measure_set(
+    fs: FrameSet, tmp: Path, have_tetra3rs: bool, t3, db_cache: dict, script: Path, quick: bool = False
+) -> list[Row]:
     """Every row of one frame set (in-process stages, then the child processes; ``quick``: one run of each)."""
     from startrack.app.solver import Solver
     from startrack.camera import Camera
+
     db, db_path = _tetra3rs_db(fs.tetra3rs_fov_deg, tmp, db_cache) if have_tetra3rs else (None, None)
     solver = Solver(Camera.read(fs.camera_path))
     _ = (solver.pyramid_db, solver.nd_db)
@@ -617,24 +737,32 @@ def _environment_notes() -> list[str]:
 def markdown_page(rows: list[Row], notes: list[str], command: str, started: datetime.datetime) -> str:
     """The generated page (docs/performance.md): machine, command, date, commit, the table and the targets."""
     from startrack.app.evaluate.report import code_version, machine_description
+
     m, c = machine_description(), code_version()
     commit = c.get("git_commit", "unknown")[:12]
     if c.get("git_modified_files"):
         commit += f" with {len(c['git_modified_files'])} modified tracked file(s)"
     env = _environment_notes()
     libs = ", ".join(f"{k} {v}" for k, v in m.items() if k not in ("cpu", "cores", "usable_cores", "os"))
-    out = ["# Performance: startrack beside tetra3rs and cedar-solve", "",
-           f"<!-- generated by `{command}`; do not edit by hand -->", "",
-           f"- Date: {started:%Y-%m-%d %H:%M} UTC",
-           f"- Command: `{command}`",
-           f"- Commit: {commit}",
-           f"- Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable, possibly shared), {m['os']}",
-           f"- Software: {libs}",
-           "- Thread/tuning environment: " + (", ".join(env) if env else "none of " + ", ".join(THREAD_ENV) + " set"),
-           "", (__doc__ or "").split("\n\n", 1)[1].split("\nUsage:")[0].strip(), "",
-           "Ratios are startrack / peer (below 1: startrack faster). `stars ours/theirs`: stars startrack identified "
-           "over those tetra3rs matched on the same frames (its own centroids; on our centroids for that row); "
-           "the whole-process rows count the processes' own output.", ""]
+    out = [
+        "# Performance: startrack beside tetra3rs and cedar-solve",
+        "",
+        f"<!-- generated by `{command}`; do not edit by hand -->",
+        "",
+        f"- Date: {started:%Y-%m-%d %H:%M} UTC",
+        f"- Command: `{command}`",
+        f"- Commit: {commit}",
+        f"- Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable, possibly shared), {m['os']}",
+        f"- Software: {libs}",
+        "- Thread/tuning environment: " + (", ".join(env) if env else "none of " + ", ".join(THREAD_ENV) + " set"),
+        "",
+        (__doc__ or "").split("\n\n", 1)[1].split("\nUsage:")[0].strip(),
+        "",
+        "Ratios are startrack / peer (below 1: startrack faster). `stars ours/theirs`: stars startrack identified "
+        "over those tetra3rs matched on the same frames (its own centroids; on our centroids for that row); "
+        "the whole-process rows count the processes' own output.",
+        "",
+    ]
     out += [f"- {n}" for n in notes] + ([""] if notes else [])
     out += ["## Measurements", "", *markdown_table(rows), "", "## The issue's targets", "", *target_summary(rows), ""]
     return "\n".join(out)
@@ -667,8 +795,11 @@ def _data_dir(arg):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true",
-                    help="fewer frames (10 drifted, 5 nominal, 2 per real set) and one run of each process")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer frames (10 drifted, 5 nominal, 2 per real set) and one run of each process",
+    )
     ap.add_argument("--frames", type=int, help="frames per simulated set (default 60 drifted, 20 nominal)")
     ap.add_argument("--data", help="the real-data folder (default $STARTRACK_REAL_DATA or ../shared/real)")
     ap.add_argument("--sets", nargs="*", help="sets to run: drifted nominal " + " ".join(REAL_SETS))
@@ -678,6 +809,7 @@ def main(argv=None) -> int:
     if args.frames is not None and args.frames < 1:
         raise SystemExit(f"--frames must be >= 1, got {args.frames}")
     import cv2
+
     cv2.setNumThreads(1)
     started = datetime.datetime.now(datetime.UTC)
     command = "python benchmarks/bench_speed.py " + " ".join(argv or [])
@@ -695,11 +827,18 @@ def main(argv=None) -> int:
         paper = next((fs for fs in sets if fs.kind in ("drifted", "nominal")), None)
         if paper is not None:
             from startrack.app.peers import TETRA3RS_DB_OPTIONS
-            rows += database_rows(paper.camera_path, (TETRA3RS_DB_OPTIONS["min_fov_deg"],
-                                                      TETRA3RS_DB_OPTIONS["max_fov_deg"]), tmp, have_tetra3rs)
-    notes.append(f"load average (1, 5, 15 min) at the start {load_start}, at the end {_load_average()} on "
-                 f"{os.cpu_count()} CPUs: other work on the machine slows every tool; the per-frame stages of "
-                 "the tools run interleaved frame by frame, so their ratios suffer least from it")
+
+            rows += database_rows(
+                paper.camera_path,
+                (TETRA3RS_DB_OPTIONS["min_fov_deg"], TETRA3RS_DB_OPTIONS["max_fov_deg"]),
+                tmp,
+                have_tetra3rs,
+            )
+    notes.append(
+        f"load average (1, 5, 15 min) at the start {load_start}, at the end {_load_average()} on "
+        f"{os.cpu_count()} CPUs: other work on the machine slows every tool; the per-frame stages of "
+        "the tools run interleaved frame by frame, so their ratios suffer least from it"
+    )
     print()
     print(text_table(rows))
     for n in notes:

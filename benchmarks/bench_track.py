@@ -19,6 +19,7 @@ stars of each frame after the first three).
 Usage: .venv/bin/python benchmarks/run.py track
        .venv/bin/python benchmarks/bench_track.py [--quick] [--sequences N] [--frames N] [--seed S]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,11 +69,23 @@ def _wrong(ident, hip_true) -> int:
 def run_set(name: str, solver: Solver, catalog, n_seq: int, n_frames: int, seed: int) -> dict:
     """Tracked vs lost-in-space on the tracked frames of ``n_seq`` sequences of set ``name``."""
     cam = solver.camera
-    actual = cam.with_pinhole_terms(1.02 * cam.focal_length_px, cam.cx_px + 10.0, cam.cy_px) \
-        if name == "drifted" else cam
+    actual = (
+        cam.with_pinhole_terms(1.02 * cam.focal_length_px, cam.cx_px + 10.0, cam.cy_px) if name == "drifted" else cam
+    )
     rng = np.random.default_rng(seed)
-    out = {"set": name, "frames": 0, "tracked": 0, "track_ok": 0, "lis_ok": 0, "track_wrong": 0, "lis_wrong": 0,
-           "track_ms": [], "lis_ms": [], "track_cpu_ms": [], "lis_cpu_ms": []}
+    out = {
+        "set": name,
+        "frames": 0,
+        "tracked": 0,
+        "track_ok": 0,
+        "lis_ok": 0,
+        "track_wrong": 0,
+        "lis_wrong": 0,
+        "track_ms": [],
+        "lis_ms": [],
+        "track_cpu_ms": [],
+        "lis_cpu_ms": [],
+    }
     for _ in range(n_seq):
         frames = simulate_sequence(catalog, actual, n_frames, rng, keep=SPARSE_STARS if name == "sparse" else None)
         tracker = Tracker(solver, dt_s=DT_S)
@@ -108,9 +121,11 @@ def _fmt_row(o: dict) -> str:
     verdict = "goal" if ratio <= GOAL_RATIO else ("target" if ratio <= TARGET_RATIO else "MISSED")
     if o["set"] == "sparse":
         verdict = "n/a"  # lost-in-space gives up early on a few centroids: not the same work
-    return (f"| {o['set']:<8} | {o['frames']:>6} | {o['tracked']:>7} | {tm:>8.2f} | {lm:>8.2f} | {ratio:>6.3f} "
-            f"{verdict:<6} | {tc:>7.2f} | {lc:>7.2f} | {tc / lc if lc > 0 else float('nan'):>9.3f} "
-            f"| {o['track_ok']:>8} | {o['lis_ok']:>6} | {o['track_wrong']:>11} | {o['lis_wrong']:>9} |")
+    return (
+        f"| {o['set']:<8} | {o['frames']:>6} | {o['tracked']:>7} | {tm:>8.2f} | {lm:>8.2f} | {ratio:>6.3f} "
+        f"{verdict:<6} | {tc:>7.2f} | {lc:>7.2f} | {tc / lc if lc > 0 else float('nan'):>9.3f} "
+        f"| {o['track_ok']:>8} | {o['lis_ok']:>6} | {o['track_wrong']:>11} | {o['lis_wrong']:>9} |"
+    )
 
 
 def main(argv=None) -> int:
@@ -130,18 +145,26 @@ def main(argv=None) -> int:
     catalog = load_catalog(6.0, 2025.0)
     t0 = time.perf_counter()
     solver.identify_centroids(*simulate_sequence(catalog, cam, 1, np.random.default_rng(0))[0][:3])  # warm-up
-    print(f"set-up and warm-up {time.perf_counter() - t0:.1f} s; {n_seq} sequences x {n_frames} frames per set, "
-          f"{RATE_DEG_S} deg/s, dt {DT_S} s, noise {NOISE_PX} px, {N_FALSE} false stars; target ratio "
-          f"<= {TARGET_RATIO} (goal {GOAL_RATIO})")
-    print("| set      | frames | tracked | track ms | LIS ms   | ratio         | track CPU | LIS CPU | CPU ratio "
-          "| track ok | LIS ok | track wrong | LIS wrong |")
-    print("|----------|-------:|--------:|---------:|---------:|--------------:|----------:|--------:|----------:"
-          "|---------:|-------:|------------:|----------:|")
+    print(
+        f"set-up and warm-up {time.perf_counter() - t0:.1f} s; {n_seq} sequences x {n_frames} frames per set, "
+        f"{RATE_DEG_S} deg/s, dt {DT_S} s, noise {NOISE_PX} px, {N_FALSE} false stars; target ratio "
+        f"<= {TARGET_RATIO} (goal {GOAL_RATIO})"
+    )
+    print(
+        "| set      | frames | tracked | track ms | LIS ms   | ratio         | track CPU | LIS CPU | CPU ratio "
+        "| track ok | LIS ok | track wrong | LIS wrong |"
+    )
+    print(
+        "|----------|-------:|--------:|---------:|---------:|--------------:|----------:|--------:|----------:"
+        "|---------:|-------:|------------:|----------:|"
+    )
     for i, name in enumerate(args.sets):
         print(_fmt_row(run_set(name, solver, catalog, n_seq, n_frames, args.seed + i)), flush=True)
-    print("track/LIS ms: median timings_ms['identify'] over the tracked frames (LIS: the same frames and centroids);\n"
-          "CPU: median process CPU ms of the whole calls (feed, identify_centroids), steadier under load;\n"
-          "sparse: no verdict, lost-in-space fails fast on eight centroids (the point there is frames identified).")
+    print(
+        "track/LIS ms: median timings_ms['identify'] over the tracked frames (LIS: the same frames and centroids);\n"
+        "CPU: median process CPU ms of the whole calls (feed, identify_centroids), steadier under load;\n"
+        "sparse: no verdict, lost-in-space fails fast on eight centroids (the point there is frames identified)."
+    )
     return 0
 
 

@@ -3,6 +3,7 @@
 Usage: .venv/bin/python benchmarks/run.py [NAME ...]   e.g. `render centroid`
 Each bench module has a ``main(argv=None)`` that prints its own table.
 """
+
 from __future__ import annotations
 
 import importlib.util

@@ -9,6 +9,7 @@ for one frame's attitude); :func:`fit_frame` is the single-frame fit (f, cx, cy 
 principal point held by a prior) on the same model, and :func:`select_frame_model` the final
 fit of identification (f, and the principal point only when the stars ask for it).
 """
+
 from startrack.calibrate.covariance import (
     attitude_bound,
     boresight_bound_arcsec,
@@ -20,6 +21,18 @@ from startrack.calibrate.matches import CalibrationError, FrameMatches
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.calibrate.solver import calibrate_camera
 
-__all__ = ["FrameMatches", "CalibrationResult", "FrameReport", "CalibrationError", "calibrate_camera",
-           "cramer_rao_bound", "marginal_information", "attitude_bound", "boresight_bound_arcsec", "fit_frame",
-           "fit_frame_model", "select_frame_model", "FrameFit"]
+__all__ = [
+    "FrameMatches",
+    "CalibrationResult",
+    "FrameReport",
+    "CalibrationError",
+    "calibrate_camera",
+    "cramer_rao_bound",
+    "marginal_information",
+    "attitude_bound",
+    "boresight_bound_arcsec",
+    "fit_frame",
+    "fit_frame_model",
+    "select_frame_model",
+    "FrameFit",
+]

@@ -26,6 +26,7 @@ themselves, without truth:
 The frames that disagree are those outside the largest mutually consistent group (seeded by
 the frame that agrees pairwise with most others, grown and pruned against the group's mean).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -83,9 +84,16 @@ class FrameEstimate:
         return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
 
     def to_dict(self) -> dict:
-        d = {"name": self.name, "tested": self.tested, "reason": self.reason, "params": list(self.params),
-             "n_stars": self.n_stars, "dof": self.dof, "sigma_residual_px": _num(self.sigma_residual_px),
-             "chi2": _num(self.chi2)}
+        d = {
+            "name": self.name,
+            "tested": self.tested,
+            "reason": self.reason,
+            "params": list(self.params),
+            "n_stars": self.n_stars,
+            "dof": self.dof,
+            "sigma_residual_px": _num(self.sigma_residual_px),
+            "chi2": _num(self.chi2),
+        }
         for j, p in enumerate(PARAMS):
             d[f"{p}_px"] = {"value": _num(self.value[j]), "sigma": _num(self.sigma[j])}
         return d
@@ -148,20 +156,30 @@ class ConsistencyResult:
         return self.verdict != "inconsistent"
 
     def to_dict(self) -> dict:
-        return {"verdict": self.verdict, "reasons": list(self.reasons), "chi2": _num(self.chi2), "dof": int(self.dof),
-                "p_value": _num(self.p_value), "alpha": self.alpha,
-                "birge_ratio": _num(self.birge_ratio), "max_birge_ratio": self.max_birge_ratio,
-                "notes": list(self.notes), "disagreeing": list(self.disagreeing),
-                "group_mean": {f"{p}_px": _num(v) for p, v in zip(PARAMS, self.group_mean)},
-                "mean": {f"{p}_px": _num(v) for p, v in zip(PARAMS, self.mean)},
-                "sigma_residual_joint_px": _num(self.sigma_residual_joint_px),
-                "sigma_residual_in_frame_px": _num(self.sigma_residual_in_frame_px),
-                "residual_ratio": _num(self.residual_ratio), "max_residual_ratio": self.max_residual_ratio,
-                "frames": [f.to_dict() for f in self.frames]}
+        return {
+            "verdict": self.verdict,
+            "reasons": list(self.reasons),
+            "chi2": _num(self.chi2),
+            "dof": int(self.dof),
+            "p_value": _num(self.p_value),
+            "alpha": self.alpha,
+            "birge_ratio": _num(self.birge_ratio),
+            "max_birge_ratio": self.max_birge_ratio,
+            "notes": list(self.notes),
+            "disagreeing": list(self.disagreeing),
+            "group_mean": {f"{p}_px": _num(v) for p, v in zip(PARAMS, self.group_mean)},
+            "mean": {f"{p}_px": _num(v) for p, v in zip(PARAMS, self.mean)},
+            "sigma_residual_joint_px": _num(self.sigma_residual_joint_px),
+            "sigma_residual_in_frame_px": _num(self.sigma_residual_in_frame_px),
+            "residual_ratio": _num(self.residual_ratio),
+            "max_residual_ratio": self.max_residual_ratio,
+            "frames": [f.to_dict() for f in self.frames],
+        }
 
 
-def fit_frames_alone(frames: list[FrameMatches], camera: Camera, *, min_dof: int = 10,
-                     max_sigma_pp_px: float | None = None) -> list[FrameEstimate]:
+def fit_frames_alone(
+    frames: list[FrameMatches], camera: Camera, *, min_dof: int = 10, max_sigma_pp_px: float | None = None
+) -> list[FrameEstimate]:
     """Calibrate every frame alone: one f, cx, cy and its attitude, the distortion of ``camera`` held.
 
     Parameters
@@ -187,8 +205,17 @@ def fit_frames_alone(frames: list[FrameMatches], camera: Camera, *, min_dof: int
         except (CalibrationError, ValueError) as exc:
             out.append(FrameEstimate(name, False, f"no single-frame fit: {exc}"))
             continue
-        est = FrameEstimate(name, False, "", (), np.array([res.estimate[p] for p in PARAMS]),
-                            np.array(res.covariance, float), res.sigma_residual, res.dof, res.n_stars_used)
+        est = FrameEstimate(
+            name,
+            False,
+            "",
+            (),
+            np.array([res.estimate[p] for p in PARAMS]),
+            np.array(res.covariance, float),
+            res.sigma_residual,
+            res.dof,
+            res.n_stars_used,
+        )
         sig = est.sigma
         if res.dof < min_dof:
             est.reason = f"only {res.dof} residual degrees of freedom (need >= {min_dof})"
@@ -201,9 +228,14 @@ def fit_frames_alone(frames: list[FrameMatches], camera: Camera, *, min_dof: int
     return out
 
 
-def check_consistency(estimates: list[FrameEstimate], sigma_residual_joint_px: float | None = None, *,
-                      alpha: float = 1e-3, max_birge_ratio: float = 4.0,
-                      max_residual_ratio: float = 3.0) -> ConsistencyResult:
+def check_consistency(
+    estimates: list[FrameEstimate],
+    sigma_residual_joint_px: float | None = None,
+    *,
+    alpha: float = 1e-3,
+    max_birge_ratio: float = 4.0,
+    max_residual_ratio: float = 3.0,
+) -> ConsistencyResult:
     """Test per-frame fits (from :func:`fit_frames_alone`) for one camera.
 
     Parameters
@@ -220,30 +252,38 @@ def check_consistency(estimates: list[FrameEstimate], sigma_residual_joint_px: f
         The joint residual σ may exceed the pooled in-frame σ by this factor.
     """
     if not 0 < alpha < 1 or not max_residual_ratio > 1 or not max_birge_ratio >= 1:
-        raise ValueError(f"alpha must be in (0, 1), max_birge_ratio >= 1 and max_residual_ratio > 1, got {alpha}, "
-                         f"{max_birge_ratio}, {max_residual_ratio}")
+        raise ValueError(
+            f"alpha must be in (0, 1), max_birge_ratio >= 1 and max_residual_ratio > 1, got {alpha}, "
+            f"{max_birge_ratio}, {max_residual_ratio}"
+        )
     tested = [e for e in estimates if e.tested]
     mean, chi2, dof, p_value = _spread(tested)
     reasons, notes = [], []
     if len(tested) >= 2 and p_value < alpha:
         f = np.array([e.value[0] for e in tested])
         birge = float(np.sqrt(chi2 / dof))
-        text = (f"χ² = {chi2:.4g} for {dof} degrees of freedom (p = {p_value:.2g} < {alpha:g}), {birge:.3g} times "
-                f"their σ; per-frame f from {f.min():.2f} to {f.max():.2f} px, median σ "
-                f"{np.median([e.sigma[0] for e in tested]):.2g} px")
+        text = (
+            f"χ² = {chi2:.4g} for {dof} degrees of freedom (p = {p_value:.2g} < {alpha:g}), {birge:.3g} times "
+            f"their σ; per-frame f from {f.min():.2f} to {f.max():.2f} px, median σ "
+            f"{np.median([e.sigma[0] for e in tested]):.2g} px"
+        )
         if birge > max_birge_ratio:
             reasons.append(f"the per-frame fits disagree beyond their σ: {text}")
         else:
-            notes.append(f"the per-frame fits scatter a little beyond their σ (at most {max_birge_ratio:g} times "
-                         f"for one camera; unmodelled distortion?): {text}")
+            notes.append(
+                f"the per-frame fits scatter a little beyond their σ (at most {max_birge_ratio:g} times "
+                f"for one camera; unmodelled distortion?): {text}"
+            )
     pooled = _pooled_sigma(tested)
     ratio = float("nan")
     if sigma_residual_joint_px is not None and np.isfinite(pooled) and pooled > 0:
         ratio = float(sigma_residual_joint_px) / pooled
         if ratio > max_residual_ratio:
-            reasons.append(f"the joint fit's residuals ({sigma_residual_joint_px:.3g} px per axis) are {ratio:.3g} "
-                           f"times the frames' own in-frame residuals ({pooled:.3g} px; at most "
-                           f"{max_residual_ratio:g} for one camera)")
+            reasons.append(
+                f"the joint fit's residuals ({sigma_residual_joint_px:.3g} px per axis) are {ratio:.3g} "
+                f"times the frames' own in-frame residuals ({pooled:.3g} px; at most "
+                f"{max_residual_ratio:g} for one camera)"
+            )
     disagreeing, group_mean = [], np.full(3, np.nan)
     if reasons and len(tested) >= 2:
         member, group_mean = _consistent_group(tested, alpha)
@@ -255,18 +295,46 @@ def check_consistency(estimates: list[FrameEstimate], sigma_residual_joint_px: f
         reasons.append(f"{len(tested)} frame(s) could be fitted alone: nothing to compare")
     else:
         verdict = "excess scatter" if notes else "consistent"
-    return ConsistencyResult(verdict, reasons, list(estimates), mean, chi2, dof, p_value, disagreeing, group_mean,
-                             float("nan") if sigma_residual_joint_px is None else float(sigma_residual_joint_px),
-                             pooled, ratio, alpha, max_birge_ratio, max_residual_ratio, notes)
+    return ConsistencyResult(
+        verdict,
+        reasons,
+        list(estimates),
+        mean,
+        chi2,
+        dof,
+        p_value,
+        disagreeing,
+        group_mean,
+        float("nan") if sigma_residual_joint_px is None else float(sigma_residual_joint_px),
+        pooled,
+        ratio,
+        alpha,
+        max_birge_ratio,
+        max_residual_ratio,
+        notes,
+    )
 
 
-def frames_consistency(frames: list[FrameMatches], camera: Camera, sigma_residual_joint_px: float | None = None,
-                       *, alpha: float = 1e-3, max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0,
-                       min_dof: int = 10, max_sigma_pp_px: float | None = None) -> ConsistencyResult:
+def frames_consistency(
+    frames: list[FrameMatches],
+    camera: Camera,
+    sigma_residual_joint_px: float | None = None,
+    *,
+    alpha: float = 1e-3,
+    max_birge_ratio: float = 4.0,
+    max_residual_ratio: float = 3.0,
+    min_dof: int = 10,
+    max_sigma_pp_px: float | None = None,
+) -> ConsistencyResult:
     """:func:`fit_frames_alone` then :func:`check_consistency`."""
     est = fit_frames_alone(frames, camera, min_dof=min_dof, max_sigma_pp_px=max_sigma_pp_px)
-    return check_consistency(est, sigma_residual_joint_px, alpha=alpha, max_birge_ratio=max_birge_ratio,
-                             max_residual_ratio=max_residual_ratio)
+    return check_consistency(
+        est,
+        sigma_residual_joint_px,
+        alpha=alpha,
+        max_birge_ratio=max_birge_ratio,
+        max_residual_ratio=max_residual_ratio,
+    )
 
 
 # ---- statistics ----------------------------------------------------------------
@@ -350,7 +418,7 @@ def _pooled_sigma(tested: list[FrameEstimate]) -> float:
     dof = sum(e.dof for e in tested)
     if dof <= 0:
         return float("nan")
-    return float(np.sqrt(sum(e.dof * e.sigma_residual_px ** 2 for e in tested) / dof))
+    return float(np.sqrt(sum(e.dof * e.sigma_residual_px**2 for e in tested) / dof))
 
 
 def _num(x):

@@ -15,6 +15,7 @@ condition number honest.
 :func:`attitude_bound` is the other marginal: the Cramér–Rao bound of one frame's
 attitude with the pinhole terms (f, cx, cy) as nuisance parameters.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -101,9 +102,16 @@ def marginal_information(J_intr, J_rot, frame, n_frames: int) -> MarginalInforma
     return MarginalInformation(S, 0.5 * (cov + cov.T), cond, ok)
 
 
-def cramer_rao_bound(camera: Camera, R_cam_icrs_list, r_icrs_list, sigma_px: float, *,
-                     separate_fxfy: bool = False, fit_principal_point: bool = True,
-                     lensmodel: str | None = None) -> dict:
+def cramer_rao_bound(
+    camera: Camera,
+    R_cam_icrs_list,
+    r_icrs_list,
+    sigma_px: float,
+    *,
+    separate_fxfy: bool = False,
+    fit_principal_point: bool = True,
+    lensmodel: str | None = None,
+) -> dict:
     """Cramér–Rao bound of the intrinsics for given stars and centroid noise.
 
     The bound is the inverse Fisher information of the free intrinsics with every frame's
@@ -153,12 +161,25 @@ def cramer_rao_bound(camera: Camera, R_cam_icrs_list, r_icrs_list, sigma_px: flo
     names = layout.names
     f0 = camera.focal_length_px
     sig_f = sig[0] if not separate_fxfy else float(np.sqrt(np.mean(sig[:2] ** 2)))
-    return {"names": names, "covariance": mi.covariance, "sigma": dict(zip(names, map(float, sig))),
-            "sigma_f_rel": float(sig_f / f0), "condition_number": mi.condition_number}
+    return {
+        "names": names,
+        "covariance": mi.covariance,
+        "sigma": dict(zip(names, map(float, sig))),
+        "sigma_f_rel": float(sig_f / f0),
+        "condition_number": mi.condition_number,
+    }
 
 
-def attitude_bound(camera: Camera, R_cam_icrs, r_icrs, sigma_px, *, fit_focal: bool = True,
-                   fit_principal_point: bool = True, prior_pp_px: float | None = None) -> np.ndarray:
+def attitude_bound(
+    camera: Camera,
+    R_cam_icrs,
+    r_icrs,
+    sigma_px,
+    *,
+    fit_focal: bool = True,
+    fit_principal_point: bool = True,
+    prior_pp_px: float | None = None,
+) -> np.ndarray:
     """Cramér–Rao bound of one frame's attitude from its stars, with f, cx, cy free as asked.
 
     The inverse Fisher information of the small rotation ``w`` about the camera x, y, z
@@ -211,9 +232,18 @@ def attitude_bound(camera: Camera, R_cam_icrs, r_icrs, sigma_px, *, fit_focal: b
     if not np.all(np.isfinite(px)):
         raise ValueError("a star does not project through the camera (non-finite pixel)")
     prior = _NO_PRIOR_PP_PX if prior_pp_px is None else prior_pp_px
-    fit = fit_frame_model(px, r, R, camera, sigma_px=sig, fit_focal=fit_focal,
-                          fit_principal_point=fit_principal_point, prior_pp_px=prior, huber_k=np.inf,
-                          rescale="up")
+    fit = fit_frame_model(
+        px,
+        r,
+        R,
+        camera,
+        sigma_px=sig,
+        fit_focal=fit_focal,
+        fit_principal_point=fit_principal_point,
+        prior_pp_px=prior,
+        huber_k=np.inf,
+        rescale="up",
+    )
     cov = fit.rotation_covariance_rad2
     return 0.5 * (cov + cov.T)
 

@@ -8,6 +8,7 @@ nearly degenerate with the attitude (only the perspective towards the field edge
 them). This is the in-frame fit of identification (one camera fitter for in-frame and
 multi-frame fits, docs/architecture.md).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,8 +20,17 @@ from startrack.camera import Camera
 from startrack.geometry import rotation_exp
 
 
-def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool = True,
-              prior_pp_px: float | None = None, sigma_px: float = 0.1, iterations: int = 8):
+def fit_frame(
+    px,
+    r_icrs,
+    R_init,
+    camera: Camera,
+    *,
+    fit_principal_point: bool = True,
+    prior_pp_px: float | None = None,
+    sigma_px: float = 0.1,
+    iterations: int = 8,
+):
     """Fit focal length, principal point and attitude to one frame's identified stars.
 
     One focal length ``f`` is fitted (fx = f, fy = f·a with a = fy/fx of ``camera`` kept),
@@ -66,8 +76,9 @@ def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool =
     """
     q, r, R = _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px)
     prior = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
-    layout = IntrinsicsLayout(camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px,
-                              fit_distortion=False)
+    layout = IntrinsicsLayout(
+        camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px, fit_distortion=False
+    )
     base = np.array(camera.intrinsics, float)
     p = layout.pack(base)
     p0 = p.copy()
@@ -78,7 +89,7 @@ def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool =
     if fit_principal_point:
         J[2 * m, 1] = J[2 * m + 1, 2] = 1.0 / prior
     for _ in range(iterations):
-        res, J[:2 * m] = _linearise(layout, base, p, R, q, r, sig)
+        res, J[: 2 * m] = _linearise(layout, base, p, R, q, r, sig)
         if fit_principal_point:
             res = np.concatenate([res, (p[1:3] - p0[1:3]) / prior])
         step = _gauss_newton_step(J, res)
@@ -87,7 +98,7 @@ def fit_frame(px, r_icrs, R_init, camera: Camera, *, fit_principal_point: bool =
         if np.max(np.abs(step[:P])) < 1e-6 and np.linalg.norm(step[P:]) < 1e-10:
             break
     res = projection_residuals(layout, layout.unpack(p, base), r @ R.T, q, sig)[0]
-    rms_px = float(sigma_px * np.sqrt(2.0 * np.mean(res ** 2)))
+    rms_px = float(sigma_px * np.sqrt(2.0 * np.mean(res**2)))
     return camera.with_intrinsics(layout.unpack(p, base)), R, rms_px
 
 
@@ -200,9 +211,20 @@ class FrameFit:
         return float(np.sqrt(max(self.covariance[i, i], 0.0)))
 
 
-def fit_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, fit_focal: bool = True,
-                    fit_principal_point: bool = False, prior_pp_px: float | None = None, huber_k: float = 3.0,
-                    iterations: int = 10, rescale: str = "up") -> FrameFit:
+def fit_frame_model(
+    px,
+    r_icrs,
+    R_init,
+    camera: Camera,
+    *,
+    sigma_px,
+    fit_focal: bool = True,
+    fit_principal_point: bool = False,
+    prior_pp_px: float | None = None,
+    huber_k: float = 3.0,
+    iterations: int = 10,
+    rescale: str = "up",
+) -> FrameFit:
     """Fit the attitude and, optionally, f and the principal point to one frame's stars, robustly.
 
     Gauss–Newton on calibrate's measurement model (mrcal projection), each star weighted by
@@ -245,8 +267,9 @@ def fit_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, fit_focal: 
     if not np.all(np.isfinite(sig) & (sig > 0)):
         raise ValueError("sigma_px must be finite and > 0")
     prior = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
-    layout = IntrinsicsLayout(camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px,
-                              fit_distortion=False)
+    layout = IntrinsicsLayout(
+        camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px, fit_distortion=False
+    )
     keep = np.ones(layout.size + 3, bool)
     keep[0] = fit_focal  # column 0 is f
     names = tuple(n for n, k in zip(layout.names + ("wx", "wy", "wz"), keep) if k)
@@ -276,11 +299,20 @@ def fit_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, fit_focal: 
     scale = float(np.sqrt(chi2 / dof))
     if rescale == "up":
         scale = max(1.0, scale)
-    cov = np.linalg.pinv(Jw.T @ Jw) * scale ** 2
-    d = (res.reshape(m, 2) * sig[:, None])
-    rms = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
-    return FrameFit(camera=camera.with_intrinsics(layout.unpack(p, base)), R_cam_icrs=R, names=names,
-                    covariance=cov, chi2=chi2, dof=dof, scale=scale, rms_px=rms, weights=wts)
+    cov = np.linalg.pinv(Jw.T @ Jw) * scale**2
+    d = res.reshape(m, 2) * sig[:, None]
+    rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    return FrameFit(
+        camera=camera.with_intrinsics(layout.unpack(p, base)),
+        R_cam_icrs=R,
+        names=names,
+        covariance=cov,
+        chi2=chi2,
+        dof=dof,
+        scale=scale,
+        rms_px=rms,
+        weights=wts,
+    )
 
 
 def _huber_weights(res, k: float) -> np.ndarray:
@@ -300,9 +332,20 @@ def _with_prior(res, J, p, p0, prior: float, fit_principal_point: bool, fit_foca
     return np.concatenate([res, (p[1:3] - p0[1:3]) / prior]), np.vstack([J, rows])
 
 
-def select_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, prior_pp_px: float,
-                       min_stars_focal: int = 5, min_stars_pp: int = 8, alpha: float = 0.01,
-                       huber_k: float = 3.0, rescale: str = "up") -> FrameFit:
+def select_frame_model(
+    px,
+    r_icrs,
+    R_init,
+    camera: Camera,
+    *,
+    sigma_px,
+    prior_pp_px: float,
+    min_stars_focal: int = 5,
+    min_stars_pp: int = 8,
+    alpha: float = 0.01,
+    huber_k: float = 3.0,
+    rescale: str = "up",
+) -> FrameFit:
     """The single-frame model the stars support: rotation, + f, + principal point.
 
     f is fitted whenever at least ``min_stars_focal`` stars are given (it is nearly
@@ -314,12 +357,31 @@ def select_frame_model(px, r_icrs, R_init, camera: Camera, *, sigma_px, prior_pp
     """
     m = np.asarray(px).shape[0]
     fit_f = m >= min_stars_focal
-    base = fit_frame_model(px, r_icrs, R_init, camera, sigma_px=sigma_px, fit_focal=fit_f,
-                           fit_principal_point=False, huber_k=huber_k, rescale=rescale)
+    base = fit_frame_model(
+        px,
+        r_icrs,
+        R_init,
+        camera,
+        sigma_px=sigma_px,
+        fit_focal=fit_f,
+        fit_principal_point=False,
+        huber_k=huber_k,
+        rescale=rescale,
+    )
     if m < min_stars_pp or not fit_f:
         return base
-    free = fit_frame_model(px, r_icrs, base.R_cam_icrs, base.camera, sigma_px=sigma_px, fit_focal=True,
-                           fit_principal_point=True, prior_pp_px=prior_pp_px, huber_k=huber_k, rescale=rescale)
+    free = fit_frame_model(
+        px,
+        r_icrs,
+        base.R_cam_icrs,
+        base.camera,
+        sigma_px=sigma_px,
+        fit_focal=True,
+        fit_principal_point=True,
+        prior_pp_px=prior_pp_px,
+        huber_k=huber_k,
+        rescale=rescale,
+    )
     return free if _f_test_p_value(base, free) < alpha else base
 
 
@@ -331,6 +393,7 @@ def _f_test_p_value(base: FrameFit, free: FrameFit) -> float:
     simpler model's own χ² is inflated precisely when it lacks the terms.
     """
     from scipy.special import fdtrc
+
     gain = max(base.chi2 - free.chi2, 0.0) / 2.0
     var = max(free.chi2 / free.dof, 1e-300)
     return float(fdtrc(2.0, float(free.dof), gain / var))

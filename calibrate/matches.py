@@ -1,4 +1,5 @@
 """The calibration's input: one frame's matched stars (centroid ↔ catalogue vector)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

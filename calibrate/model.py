@@ -13,6 +13,7 @@ Conventions
 Projections and their gradients are mrcal's (``mrcal.project(..., get_gradients=True)``);
 nothing here reimplements a lens model.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,8 +26,12 @@ from startrack.geometry import rotation_exp, skew
 # distortion term names of the OPENCV lens models (mrcal order)
 _OPENCV_TERMS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 
-MODEL_LENSMODELS = {"pinhole": "LENSMODEL_PINHOLE", "opencv4": "LENSMODEL_OPENCV4",
-                    "opencv5": "LENSMODEL_OPENCV5", "opencv8": "LENSMODEL_OPENCV8"}
+MODEL_LENSMODELS = {
+    "pinhole": "LENSMODEL_PINHOLE",
+    "opencv4": "LENSMODEL_OPENCV4",
+    "opencv5": "LENSMODEL_OPENCV5",
+    "opencv8": "LENSMODEL_OPENCV8",
+}
 
 
 def distortion_names(lensmodel: str) -> tuple[str, ...]:
@@ -119,8 +124,8 @@ def left_jacobian(omega) -> np.ndarray:
     K = skew(w)
     small = th < 1e-6
     th_safe = np.where(small, 1.0, th)
-    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe ** 2)
-    c = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (th_safe - np.sin(th_safe)) / th_safe ** 3)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe**2)
+    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (th_safe - np.sin(th_safe)) / th_safe**3)
     return np.eye(3) + b * K + c * (K @ K)
 
 
@@ -160,8 +165,9 @@ def camera_vectors(stars: StackedStars, R_ref: np.ndarray, omega: np.ndarray) ->
 
 def project_with_gradients(lensmodel: str, intrinsics, v_cam):
     """mrcal projection ``q`` (M, 2) and its gradients dq/dv (M, 2, 3), dq/dintrinsics (M, 2, 4+n)."""
-    q, dq_dv, dq_di = mrcal.project(np.ascontiguousarray(v_cam), lensmodel, np.ascontiguousarray(intrinsics),
-                                    get_gradients=True)
+    q, dq_dv, dq_di = mrcal.project(
+        np.ascontiguousarray(v_cam), lensmodel, np.ascontiguousarray(intrinsics), get_gradients=True
+    )
     return q, dq_dv, dq_di
 
 
@@ -198,8 +204,9 @@ def projection_residuals(layout: IntrinsicsLayout, intrinsics, v_cam, px, sigma_
     return res, J_intr, dq_dv, w
 
 
-def residuals_and_jacobian(x, stars: StackedStars, layout: IntrinsicsLayout, base_intrinsics, R_ref,
-                           want_jacobian: bool = True):
+def residuals_and_jacobian(
+    x, stars: StackedStars, layout: IntrinsicsLayout, base_intrinsics, R_ref, want_jacobian: bool = True
+):
     """Whitened residuals (2M,) and, optionally, the Jacobian blocks.
 
     Returns
@@ -236,13 +243,13 @@ def assemble_jacobian(J_intr, J_rot, frame, n_frames: int, sparse: bool):
         J[rows[:, None], cols] = J_rot.reshape(2 * M, 3)
         return J
     from scipy.sparse import csr_matrix
+
     rows = np.repeat(np.arange(2 * M), P + 3)
     cols_i = np.broadcast_to(np.arange(P), (2 * M, P))
     cols_r = P + 3 * np.repeat(frame, 2)[:, None] + np.arange(3)
     cols = np.concatenate([cols_i, cols_r], axis=1).ravel()
     vals = np.concatenate([J_intr.reshape(2 * M, P), J_rot.reshape(2 * M, 3)], axis=1).ravel()
     return csr_matrix((vals, (rows, cols)), shape=(2 * M, n))
-
 
 
 def lensmodel_of(model: str | None, initial_lensmodel: str) -> str:
@@ -268,10 +275,12 @@ def convert_intrinsics(camera, lensmodel: str) -> np.ndarray:
     n = mrcal.lensmodel_num_params(lensmodel) - 4
     dist = np.asarray(camera.intrinsics[4:], float)
     if dist.size > n and np.any(dist[n:] != 0):
-        raise ValueError(f"cannot start a {lensmodel} fit from a {camera.lensmodel} camera: it would drop the "
-                         f"non-zero distortion terms {dist[n:].tolist()}")
+        raise ValueError(
+            f"cannot start a {lensmodel} fit from a {camera.lensmodel} camera: it would drop the "
+            f"non-zero distortion terms {dist[n:].tolist()}"
+        )
     out = np.zeros(4 + n)
     out[:4] = camera.intrinsics[:4]
     k = min(n, dist.size)
-    out[4:4 + k] = dist[:k]
+    out[4 : 4 + k] = dist[:k]
     return out

@@ -1,4 +1,5 @@
 """What a calibration returns: the camera with 1σ uncertainties, per-frame attitudes and residuals."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -56,13 +57,23 @@ class FrameReport:
         return int(np.count_nonzero(self.inlier))
 
     def to_dict(self) -> dict:
-        d = {"name": self.name, "used": self.used, "reason": self.reason, "n_stars": self.n_stars,
-             "n_inliers": self.n_inliers, "rms_before_px": _num(self.rms_before_px),
-             "rms_after_px": _num(self.rms_after_px)}
+        d = {
+            "name": self.name,
+            "used": self.used,
+            "reason": self.reason,
+            "n_stars": self.n_stars,
+            "n_inliers": self.n_inliers,
+            "rms_before_px": _num(self.rms_before_px),
+            "rms_after_px": _num(self.rms_after_px),
+        }
         if self.R_cam_icrs is not None:
             ra, dec, roll = radec_roll_from_R(self.R_cam_icrs)
-            d["attitude"] = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
-                             "quaternion": [float(x) for x in quaternion_from_matrix(self.R_cam_icrs)]}
+            d["attitude"] = {
+                "ra_deg": ra,
+                "dec_deg": dec,
+                "roll_deg": roll,
+                "quaternion": [float(x) for x in quaternion_from_matrix(self.R_cam_icrs)],
+            }
         return d
 
 
@@ -192,6 +203,7 @@ class CalibrationResult:
         if not self.determined:
             raise CalibrationError(f"not writing {path}: the calibration is not determined ({'; '.join(self.reasons)})")
         from startrack.calibrate.validity import valid_intrinsics_region, write_cameramodel
+
         if valid_region_px is None:
             valid_region_px = valid_intrinsics_region(self)
         text = "\n".join(([note] if note else []) + self.sigma_table())
@@ -213,12 +225,22 @@ class CalibrationResult:
         params = {}
         for name in ("f", "fx", "fy", "cx", "cy"):
             val = {"f": cam.focal_length_px, "fx": cam.fx_px, "fy": cam.fy_px, "cx": cam.cx_px, "cy": cam.cy_px}[name]
-            params[f"{name}_px"] = {"value": val, "sigma": _num(self.sigma_of(name)),
-                                    "initial": {"f": self.initial.focal_length_px, "fx": self.initial.fx_px,
-                                                "fy": self.initial.fy_px, "cx": self.initial.cx_px,
-                                                "cy": self.initial.cy_px}[name]}
-        dist = {n: {"value": float(self.estimate[n]), "sigma": _num(self.sigma[n])}
-                for n in self.param_names if n not in ("f", "fx", "fy", "cx", "cy")}
+            params[f"{name}_px"] = {
+                "value": val,
+                "sigma": _num(self.sigma_of(name)),
+                "initial": {
+                    "f": self.initial.focal_length_px,
+                    "fx": self.initial.fx_px,
+                    "fy": self.initial.fy_px,
+                    "cx": self.initial.cx_px,
+                    "cy": self.initial.cy_px,
+                }[name],
+            }
+        dist = {
+            n: {"value": float(self.estimate[n]), "sigma": _num(self.sigma[n])}
+            for n in self.param_names
+            if n not in ("f", "fx", "fy", "cx", "cy")
+        }
         ox, oy = cam.boresight_offset_px()
         return {
             "camera": cam.to_dict(),

@@ -15,6 +15,7 @@ exceeds 3 standard errors (σ from the scatter within cells); the residuals are 
 (the model is wrong) when a cell is flagged and the χ² of all cell means against zero has a
 p-value below ``alpha``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -47,9 +48,17 @@ class ModelScore:
     def to_dict(self) -> dict:
         def num(x):
             return float(x) if np.isfinite(x) else None
-        return {"model": self.model, "parameters": self.n_params, "rms_px": num(self.rms_px),
-                "heldout_rms_px": num(self.heldout_rms_px), "bic": num(self.bic), "determined": self.determined,
-                "chosen": self.chosen, "note": self.note}
+
+        return {
+            "model": self.model,
+            "parameters": self.n_params,
+            "rms_px": num(self.rms_px),
+            "heldout_rms_px": num(self.heldout_rms_px),
+            "bic": num(self.bic),
+            "determined": self.determined,
+            "chosen": self.chosen,
+            "note": self.note,
+        }
 
 
 @dataclass
@@ -84,13 +93,21 @@ class ModelSelection:
         """The comparison table as text lines."""
         lines = [f"{'model':<8} {'params':>6} {'RMS px':>8} {'held-out':>9} {'BIC':>10}  chosen"]
         for s in self.scores:
-            lines.append(f"{s.model:<8} {s.n_params:>6d} {_fmt(s.rms_px, 8, 4)} {_fmt(s.heldout_rms_px, 9, 4)} "
-                         f"{_fmt(s.bic, 10, 1)}  {'*' if s.chosen else ''}{('  ' + s.note) if s.note else ''}")
+            lines.append(
+                f"{s.model:<8} {s.n_params:>6d} {_fmt(s.rms_px, 8, 4)} {_fmt(s.heldout_rms_px, 9, 4)} "
+                f"{_fmt(s.bic, 10, 1)}  {'*' if s.chosen else ''}{('  ' + s.note) if s.note else ''}"
+            )
         return lines
 
     def to_dict(self) -> dict:
-        return {"chosen": self.chosen, "criterion": self.criterion, "cross_validation": self.cv, "folds": self.folds,
-                "notes": list(self.notes), "table": [s.to_dict() for s in self.scores]}
+        return {
+            "chosen": self.chosen,
+            "criterion": self.criterion,
+            "cross_validation": self.cv,
+            "folds": self.folds,
+            "notes": list(self.notes),
+            "table": [s.to_dict() for s in self.scores],
+        }
 
 
 def _fmt(x: float, width: int, digits: int) -> str:
@@ -111,8 +128,17 @@ def corner_coverage(frames, camera: Camera, min_radius: float = 0.7) -> np.ndarr
     return counts
 
 
-def select_model(frames, initial: Camera, *, candidates=CANDIDATES, folds: int = 4, tolerance: float = 0.02,
-                 min_corner_stars: int = 10, min_stars_per_param: int = 15, **calibrate_kw) -> ModelSelection:
+def select_model(
+    frames,
+    initial: Camera,
+    *,
+    candidates=CANDIDATES,
+    folds: int = 4,
+    tolerance: float = 0.02,
+    min_corner_stars: int = 10,
+    min_stars_per_param: int = 15,
+    **calibrate_kw,
+) -> ModelSelection:
     """Fit every candidate lens model and choose one by cross-validated reprojection RMS.
 
     Parameters
@@ -142,8 +168,9 @@ def select_model(frames, initial: Camera, *, candidates=CANDIDATES, folds: int =
     if folds < 2 or not tolerance >= 0 or not candidates:
         raise ValueError(f"need folds >= 2, tolerance >= 0 and candidates, got {folds}, {tolerance}, {candidates!r}")
     frames = list(frames)
-    scores = [_fit_candidate(frames, initial, m, min_corner_stars, min_stars_per_param, calibrate_kw)
-              for m in candidates]
+    scores = [
+        _fit_candidate(frames, initial, m, min_corner_stars, min_stars_per_param, calibrate_kw) for m in candidates
+    ]
     fitted = [s for s in scores if s.result is not None]
     if not fitted:
         raise CalibrationError("no lens model could be fitted: " + "; ".join(f"{s.model}: {s.note}" for s in scores))
@@ -162,8 +189,10 @@ def _fit_candidate(frames, initial, model, min_corner, min_per_param, kw) -> Mod
     if model == "opencv8":
         corners = corner_coverage(frames, initial)
         if corners.min() < min_corner or n_stars < min_per_param * 11:
-            s.note = (f"not tried: needs >= {min_corner} stars in each corner (has {corners.tolist()}) and "
-                      f">= {min_per_param * 11} stars (has {n_stars})")
+            s.note = (
+                f"not tried: needs >= {min_corner} stars in each corner (has {corners.tolist()}) and "
+                f">= {min_per_param * 11} stars (has {n_stars})"
+            )
             return s
     try:
         res = calibrate_camera(frames, initial, model=model, **kw)
@@ -193,8 +222,14 @@ def _subset(fm: FrameMatches, mask) -> FrameMatches:
     sig = fm.sigma_px
     if sig is not None and np.ndim(sig) == 1:
         sig = np.asarray(sig)[mask]
-    return FrameMatches(name=fm.name, px=np.asarray(fm.px)[mask], r_icrs=np.asarray(fm.r_icrs)[mask],
-                        R_init=fm.R_init, hip=None if fm.hip is None else np.asarray(fm.hip)[mask], sigma_px=sig)
+    return FrameMatches(
+        name=fm.name,
+        px=np.asarray(fm.px)[mask],
+        r_icrs=np.asarray(fm.r_icrs)[mask],
+        R_init=fm.R_init,
+        hip=None if fm.hip is None else np.asarray(fm.hip)[mask],
+        sigma_px=sig,
+    )
 
 
 def _warm(frames, full: CalibrationResult) -> list:
@@ -215,8 +250,7 @@ def _heldout_rms(frames, full: CalibrationResult, keep, used, k: int, cv: str, k
     frames = _warm(frames, full)
     initial = full.camera
     model = full.camera.lensmodel
-    kw = {**kw, "priors_when_weak": False,
-          "prior_sigma": {n: pr["sigma"] for n, pr in full.priors.items()} or None}
+    kw = {**kw, "priors_when_weak": False, "prior_sigma": {n: pr["sigma"] for n, pr in full.priors.items()} or None}
     res = []
     if cv == "frames":
         for fold in range(k):
@@ -249,7 +283,7 @@ def _heldout_rms(frames, full: CalibrationResult, keep, used, k: int, cv: str, k
     if not res:
         return float("nan")
     e = np.concatenate(res)
-    return float(np.sqrt(np.mean(e ** 2)))
+    return float(np.sqrt(np.mean(e**2)))
 
 
 def _choose(scores, tolerance: float, cv: str, k: int) -> ModelSelection:
@@ -323,21 +357,36 @@ class ResidualMap:
     def message(self) -> str:
         n = int(self.flagged.sum())
         if not self.structured:
-            return (f"residual map: no structure ({n} of {int((self.count > 0).sum())} cells beyond 3 standard errors, "
-                    f"p = {self.p_value:.2g})")
+            return (
+                f"residual map: no structure ({n} of {int((self.count > 0).sum())} cells beyond 3 standard errors, "
+                f"p = {self.p_value:.2g})"
+            )
         worst = np.nanmax(np.hypot(self.mean_px[..., 0], self.mean_px[..., 1])[self.flagged])
-        return (f"the chosen model leaves structured residuals: {n} cells of the {self.count.shape[1]}x"
-                f"{self.count.shape[0]} map have a mean residual beyond 3 standard errors (largest {worst:.3g} px, "
-                f"p = {self.p_value:.2g}); a richer lens model may be needed")
+        return (
+            f"the chosen model leaves structured residuals: {n} cells of the {self.count.shape[1]}x"
+            f"{self.count.shape[0]} map have a mean residual beyond 3 standard errors (largest {worst:.3g} px, "
+            f"p = {self.p_value:.2g}); a richer lens model may be needed"
+        )
 
     def to_dict(self) -> dict:
         def arr(a):
             return np.where(np.isfinite(a), a, np.nan).tolist()
-        return {"cells": [int(self.count.shape[1]), int(self.count.shape[0])], "x_edges_px": self.x_edges_px.tolist(),
-                "y_edges_px": self.y_edges_px.tolist(), "count": self.count.tolist(), "mean_px": arr(self.mean_px),
-                "stderr_px": arr(self.stderr_px), "flagged": self.flagged.tolist(),
-                "sigma_within_px": self.sigma_within_px, "chi2": self.chi2, "dof": self.dof,
-                "p_value": self.p_value, "structured": self.structured, "message": self.message()}
+
+        return {
+            "cells": [int(self.count.shape[1]), int(self.count.shape[0])],
+            "x_edges_px": self.x_edges_px.tolist(),
+            "y_edges_px": self.y_edges_px.tolist(),
+            "count": self.count.tolist(),
+            "mean_px": arr(self.mean_px),
+            "stderr_px": arr(self.stderr_px),
+            "flagged": self.flagged.tolist(),
+            "sigma_within_px": self.sigma_within_px,
+            "chi2": self.chi2,
+            "dof": self.dof,
+            "p_value": self.p_value,
+            "structured": self.structured,
+            "message": self.message(),
+        }
 
 
 def fit_residuals(frames, result: CalibrationResult):
@@ -352,8 +401,16 @@ def fit_residuals(frames, result: CalibrationResult):
     return np.concatenate(pos), np.concatenate(res)
 
 
-def residual_map(frames, result: CalibrationResult, nx: int = 8, ny: int = 6, *, min_count: int = 5,
-                 z_flag: float = 3.0, alpha: float = 1e-3) -> ResidualMap:
+def residual_map(
+    frames,
+    result: CalibrationResult,
+    nx: int = 8,
+    ny: int = 6,
+    *,
+    min_count: int = 5,
+    z_flag: float = 3.0,
+    alpha: float = 1e-3,
+) -> ResidualMap:
     """Bin the fit's residuals in an ``nx`` × ``ny`` grid over the imager and test them for structure.
 
     ``frames`` are the FrameMatches the result was fitted to (for the star positions).
@@ -361,6 +418,7 @@ def residual_map(frames, result: CalibrationResult, nx: int = 8, ny: int = 6, *,
     if nx < 1 or ny < 1 or min_count < 2:
         raise ValueError(f"need nx, ny >= 1 and min_count >= 2, got {nx}, {ny}, {min_count}")
     from scipy.stats import chi2 as chi2_dist
+
     cam = result.camera
     pos, res = fit_residuals(frames, result)
     xe = np.linspace(-0.5, cam.width_px - 0.5, nx + 1)
@@ -373,7 +431,7 @@ def residual_map(frames, result: CalibrationResult, nx: int = 8, ny: int = 6, *,
         mean = np.stack([np.bincount(cell, res[:, a], nx * ny) / count for a in (0, 1)], 1)
         within = res - mean[cell]
         dof_w = max(len(res) - int((count > 0).sum()), 1)
-        sigma_w = float(np.sqrt(np.sum(within ** 2) / (2 * dof_w))) if len(res) else float("nan")
+        sigma_w = float(np.sqrt(np.sum(within**2) / (2 * dof_w))) if len(res) else float("nan")
         se = sigma_w / np.sqrt(count)
     ok = count >= min_count
     se = np.where(ok, se, np.nan)
@@ -383,6 +441,17 @@ def residual_map(frames, result: CalibrationResult, nx: int = 8, ny: int = 6, *,
     chi2 = float(np.sum(zz[ok] ** 2)) if ok.any() else 0.0
     dof = 2 * int(ok.sum())
     p = float(chi2_dist.sf(chi2, dof)) if dof else 1.0
-    return ResidualMap(xe, ye, count.reshape(ny, nx), mean.reshape(ny, nx, 2), se.reshape(ny, nx),
-                       z.reshape(ny, nx), flagged.reshape(ny, nx), sigma_w, chi2, dof, p,
-                       bool(flagged.any() and p < alpha))
+    return ResidualMap(
+        xe,
+        ye,
+        count.reshape(ny, nx),
+        mean.reshape(ny, nx, 2),
+        se.reshape(ny, nx),
+        z.reshape(ny, nx),
+        flagged.reshape(ny, nx),
+        sigma_w,
+        chi2,
+        dof,
+        p,
+        bool(flagged.any() and p < alpha),
+    )

@@ -11,6 +11,7 @@ too few inliers are dropped. A last non-robust fit on the inliers gives the esti
 and its Jacobian the covariance (:mod:`startrack.calibrate.covariance`), scaled by the
 residual variance of that fit.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -38,16 +39,32 @@ _MAD_TO_SIGMA = 1.4826
 _SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
 
 
-def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str | None = None,
-                     fit_fxfy_separately: bool = False, fit_principal_point: bool = True,
-                     fit_distortion: bool = True, loss: str = "soft_l1", outlier_sigma: float = 4.0,
-                     max_residual_px: float = 10.0,
-                     min_stars_per_frame: int = 4, min_inlier_fraction: float = 0.5, max_rounds: int = 8,
-                     max_iterations: int = 100, scale_covariance: bool = True,
-                     max_sigma_f_rel: float = 1e-3, max_sigma_pp_px: float | None = None, min_dof: int = 10,
-                     callback=None, sparse: bool | None = None, prior_sigma: dict | None = None,
-                     priors_when_weak: bool = False, prior_pp_px: float | None = None,
-                     prior_distortion=None) -> CalibrationResult:
+def calibrate_camera(
+    frames: list[FrameMatches],
+    initial: Camera,
+    *,
+    model: str | None = None,
+    fit_fxfy_separately: bool = False,
+    fit_principal_point: bool = True,
+    fit_distortion: bool = True,
+    loss: str = "soft_l1",
+    outlier_sigma: float = 4.0,
+    max_residual_px: float = 10.0,
+    min_stars_per_frame: int = 4,
+    min_inlier_fraction: float = 0.5,
+    max_rounds: int = 8,
+    max_iterations: int = 100,
+    scale_covariance: bool = True,
+    max_sigma_f_rel: float = 1e-3,
+    max_sigma_pp_px: float | None = None,
+    min_dof: int = 10,
+    callback=None,
+    sparse: bool | None = None,
+    prior_sigma: dict | None = None,
+    priors_when_weak: bool = False,
+    prior_pp_px: float | None = None,
+    prior_distortion=None,
+) -> CalibrationResult:
     """Recover the intrinsics (f, cx, cy[, distortion]) and each frame's attitude.
 
     Parameters
@@ -130,13 +147,19 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
     if not frames:
         raise CalibrationError("no frames to calibrate from")
     base = convert_intrinsics(initial, lensmodel)
-    layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0],
-                              fit_distortion)
+    layout = IntrinsicsLayout(lensmodel, fit_fxfy_separately, fit_principal_point, base[1] / base[0], fit_distortion)
     if max_sigma_pp_px is None:
         max_sigma_pp_px = 0.01 * min(initial.width_px, initial.height_px)
-    opts = _Options(loss, max_iterations, callback, sparse, max_rounds, scale_covariance,
-                    _Rejection(outlier_sigma, max_residual_px, min_stars_per_frame, min_inlier_fraction, min_dof),
-                    (min_dof, max_sigma_f_rel, max_sigma_pp_px))
+    opts = _Options(
+        loss,
+        max_iterations,
+        callback,
+        sparse,
+        max_rounds,
+        scale_covariance,
+        _Rejection(outlier_sigma, max_residual_px, min_stars_per_frame, min_inlier_fraction, min_dof),
+        (min_dof, max_sigma_f_rel, max_sigma_pp_px),
+    )
     given = dict(prior_sigma or {})
     unknown = set(given) - set(layout.names)
     if unknown or not all(float(v) > 0 for v in given.values()):
@@ -156,8 +179,20 @@ def calibrate_camera(frames: list[FrameMatches], initial: Camera, *, model: str 
 
 #: default 1σ of the priors on distortion terms (centred on the starting camera's): radial terms
 #: k1..k6 0.05, tangential p1, p2 and thin-prism s1..s4 0.01
-DISTORTION_PRIOR_SIGMA = {"k1": 0.05, "k2": 0.05, "k3": 0.05, "k4": 0.05, "k5": 0.05, "k6": 0.05,
-                          "p1": 0.01, "p2": 0.01, "s1": 0.01, "s2": 0.01, "s3": 0.01, "s4": 0.01}
+DISTORTION_PRIOR_SIGMA = {
+    "k1": 0.05,
+    "k2": 0.05,
+    "k3": 0.05,
+    "k4": 0.05,
+    "k5": 0.05,
+    "k6": 0.05,
+    "p1": 0.01,
+    "p2": 0.01,
+    "s1": 0.01,
+    "s2": 0.01,
+    "s3": 0.01,
+    "s4": 0.01,
+}
 
 
 def distortion_prior_sigma(names, prior_distortion=None) -> dict:
@@ -174,8 +209,9 @@ def distortion_prior_sigma(names, prior_distortion=None) -> dict:
     return out
 
 
-def _weak_terms(result: CalibrationResult, layout, max_sigma_pp_px: float, pp_sigma: float, dist_sigma: dict,
-                given: dict):
+def _weak_terms(
+    result: CalibrationResult, layout, max_sigma_pp_px: float, pp_sigma: float, dist_sigma: dict, given: dict
+):
     """Priors ({name: 1σ}) for the weakly determined terms of ``result``, and a warning per group."""
     sig = result.sigma
     weak, notes = {}, []
@@ -183,14 +219,19 @@ def _weak_terms(result: CalibrationResult, layout, max_sigma_pp_px: float, pp_si
     if pp and any(not np.isfinite(sig[n]) or sig[n] > max_sigma_pp_px for n in pp):
         weak.update({n: pp_sigma for n in pp})
         worst = max(sig[n] for n in pp)
-        notes.append(f"the principal point is weakly determined by these stars (sigma {worst:.3g} px > "
-                     f"{max_sigma_pp_px:.3g} px without a prior): fitted with a prior, nominal ± {pp_sigma:.3g} px")
+        notes.append(
+            f"the principal point is weakly determined by these stars (sigma {worst:.3g} px > "
+            f"{max_sigma_pp_px:.3g} px without a prior): fitted with a prior, nominal ± {pp_sigma:.3g} px"
+        )
     bad = [n for n, s in dist_sigma.items() if n not in given and (not np.isfinite(sig[n]) or sig[n] > s)]
     if bad:
         weak.update({n: dist_sigma[n] for n in bad})
-        notes.append("distortion terms weakly determined (sigma above the prior's): " + ", ".join(
-            f"{n} (sigma {sig[n]:.3g})" for n in bad) + "; fitted with priors " + ", ".join(
-            f"{n} = nominal ± {dist_sigma[n]:.3g}" for n in bad))
+        notes.append(
+            "distortion terms weakly determined (sigma above the prior's): "
+            + ", ".join(f"{n} (sigma {sig[n]:.3g})" for n in bad)
+            + "; fitted with priors "
+            + ", ".join(f"{n} = nominal ± {dist_sigma[n]:.3g}" for n in bad)
+        )
     return weak, notes
 
 
@@ -237,12 +278,13 @@ class _Prior:
     def information(self, P: int) -> np.ndarray:
         """Prior information (P, P) in the parameters' own units (1/σ² on the diagonal)."""
         out = np.zeros((P, P))
-        out[self.idx, self.idx] = 1.0 / self.sigma ** 2
+        out[self.idx, self.idx] = 1.0 / self.sigma**2
         return out
 
 
-def _calibrate_once(frames, initial: Camera, layout: IntrinsicsLayout, base, opts: _Options,
-                    prior_sigma: dict) -> CalibrationResult:
+def _calibrate_once(
+    frames, initial: Camera, layout: IntrinsicsLayout, base, opts: _Options, prior_sigma: dict
+) -> CalibrationResult:
     """One robust fit with the given priors (the body of :func:`calibrate_camera`)."""
     lensmodel = layout.lensmodel
     init_cam = Camera(lensmodel, base, initial.width_px, initial.height_px)
@@ -260,20 +302,48 @@ def _calibrate_once(frames, initial: Camera, layout: IntrinsicsLayout, base, opt
     p, R_ref = fit.solve(p, R_ref, use, active, "linear", 1.0, len({h["round"] for h in fit.history}), "final")
     chi2, cov, sig, mi, cond = _covariance(fit, p, R_ref, use, active, dof, opts.scale_covariance)
     camera = Camera(lensmodel, layout.unpack(p, base), initial.width_px, initial.height_px)
-    reasons = _determination_reasons(p, sig, cond, mi.frame_rank_ok, layout.names, dof, int(use.sum()),
-                                     int(active.sum()), opts.limits, prior.names if prior else ())
+    reasons = _determination_reasons(
+        p,
+        sig,
+        cond,
+        mi.frame_rank_ok,
+        layout.names,
+        dof,
+        int(use.sum()),
+        int(active.sum()),
+        opts.limits,
+        prior.names if prior else (),
+    )
     res_px = fit.residuals(p, R_ref)[1]
-    before_all, after_all = _fill_frame_reports(reports, data, stars.frame, use, active, frame_reason, R_ref,
-                                                res_px, init_cam)
-    priors = {} if prior is None else {n: {"mean": float(m), "sigma": float(s)}
-                                       for n, m, s in zip(prior.names, prior.mean, prior.sigma)}
+    before_all, after_all = _fill_frame_reports(
+        reports, data, stars.frame, use, active, frame_reason, R_ref, res_px, init_cam
+    )
+    priors = (
+        {}
+        if prior is None
+        else {n: {"mean": float(m), "sigma": float(s)} for n, m, s in zip(prior.names, prior.mean, prior.sigma)}
+    )
     return CalibrationResult(
-        camera=camera, initial=init_cam, param_names=layout.names,
-        estimate=dict(zip(layout.names, map(float, p))), sigma=dict(zip(layout.names, map(float, sig))),
-        covariance=cov, frames=reports, rms_before_px=_rms(np.concatenate(before_all)),
-        rms_after_px=_rms(np.concatenate(after_all)), sigma_residual=float(np.sqrt(chi2 / dof)), dof=int(dof),
-        condition_number=float(cond), determined=not reasons, reasons=reasons, history=fit.history,
-        priors=priors, chi2=chi2, n_residuals=2 * int(use.sum()), n_unknowns=layout.size + 3 * int(active.sum()))
+        camera=camera,
+        initial=init_cam,
+        param_names=layout.names,
+        estimate=dict(zip(layout.names, map(float, p))),
+        sigma=dict(zip(layout.names, map(float, sig))),
+        covariance=cov,
+        frames=reports,
+        rms_before_px=_rms(np.concatenate(before_all)),
+        rms_after_px=_rms(np.concatenate(after_all)),
+        sigma_residual=float(np.sqrt(chi2 / dof)),
+        dof=int(dof),
+        condition_number=float(cond),
+        determined=not reasons,
+        reasons=reasons,
+        history=fit.history,
+        priors=priors,
+        chi2=chi2,
+        n_residuals=2 * int(use.sum()),
+        n_unknowns=layout.size + 3 * int(active.sum()),
+    )
 
 
 # ---- sections of calibrate_camera -----------------------------------------------
@@ -298,8 +368,25 @@ class _Fit:
 
     def solve(self, p, R_ref, use, active, loss, f_scale, rnd, stage):
         """One least-squares fit over the stars ``use`` of the ``active`` frames."""
-        return _solve(p, R_ref, self.stars, use, active, self.layout, self.base, loss, f_scale, self.max_iterations,
-                      self.history, rnd, stage, self.callback, self.sparse, self.prior, self.prior_scale)
+        return _solve(
+            p,
+            R_ref,
+            self.stars,
+            use,
+            active,
+            self.layout,
+            self.base,
+            loss,
+            f_scale,
+            self.max_iterations,
+            self.history,
+            rnd,
+            stage,
+            self.callback,
+            self.sparse,
+            self.prior,
+            self.prior_scale,
+        )
 
 
 @dataclass(frozen=True)
@@ -349,13 +436,19 @@ def _collect_frames(frames, min_stars_per_frame: int):
 def _stack(data, P: int):
     """All usable frames' stars as one StackedStars, and the initial attitudes (K, 3, 3)."""
     K = len(data)
-    stars = StackedStars(np.concatenate([d[1] for d in data]), np.concatenate([d[2] for d in data]),
-                         np.concatenate([np.full(d[1].shape[0], k) for k, d in enumerate(data)]).astype(int),
-                         np.concatenate([d[4] for d in data]), K)
+    stars = StackedStars(
+        np.concatenate([d[1] for d in data]),
+        np.concatenate([d[2] for d in data]),
+        np.concatenate([np.full(d[1].shape[0], k) for k, d in enumerate(data)]).astype(int),
+        np.concatenate([d[4] for d in data]),
+        K,
+    )
     n_total = stars.px.shape[0]
     if 2 * n_total <= P + 3 * K:
-        raise CalibrationError(f"too few stars to constrain the model: {n_total} stars in {K} frames give "
-                               f"{2 * n_total} residuals for {P + 3 * K} unknowns ({P} intrinsics + 3 per frame)")
+        raise CalibrationError(
+            f"too few stars to constrain the model: {n_total} stars in {K} frames give "
+            f"{2 * n_total} residuals for {P + 3 * K} unknowns ({P} intrinsics + 3 per frame)"
+        )
     return stars, np.array([d[3] for d in data])
 
 
@@ -393,11 +486,15 @@ def _reject_frames(stars: StackedStars, new_inlier, active, frame_reason, rej: _
         sel = stars.frame == k
         n_in, n = int(new_inlier[sel].sum()), int(sel.sum())
         if n_in < rej.min_stars_per_frame:
-            new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
-                                                     f"(need >= {rej.min_stars_per_frame})")
+            new_active[k], frame_reason[k] = (
+                False,
+                (f"only {n_in} of {n} stars fit the camera (need >= {rej.min_stars_per_frame})"),
+            )
         elif n_in < rej.min_inlier_fraction * n:
-            new_active[k], frame_reason[k] = False, (f"only {n_in} of {n} stars fit the camera "
-                                                     f"(< {rej.min_inlier_fraction:.0%}): misidentified?")
+            new_active[k], frame_reason[k] = (
+                False,
+                (f"only {n_in} of {n} stars fit the camera (< {rej.min_inlier_fraction:.0%}): misidentified?"),
+            )
     return new_active
 
 
@@ -427,8 +524,7 @@ def _reject_outliers(fit: _Fit, rej: _Rejection, p, R_ref, scale, front, rnd: in
         inlier, active = new_inlier, new_active
         if stable or not (inlier & active[stars.frame]).any():
             break
-        p, R_ref = fit.solve(p, R_ref, inlier & active[stars.frame], active, fit.loss, max(scale, 1e-6), rnd,
-                             "robust")
+        p, R_ref = fit.solve(p, R_ref, inlier & active[stars.frame], active, fit.loss, max(scale, 1e-6), rnd, "robust")
         res_w, res_px, front = fit.residuals(p, R_ref)
     return p, R_ref, inlier & active[stars.frame], active, frame_reason
 
@@ -436,13 +532,17 @@ def _reject_outliers(fit: _Fit, rej: _Rejection, p, R_ref, scale, front, rnd: in
 def _check_final_set(use, active, P: int, reports, data, frame_reason) -> int:
     """Residual degrees of freedom of the final inlier set (raises when nothing or too little is left)."""
     if not active.any() or not use.any():
-        raise CalibrationError("every frame was rejected: " + "; ".join(
-            f"{reports[d[0]].name}: {frame_reason[k]}" for k, d in enumerate(data)))
+        raise CalibrationError(
+            "every frame was rejected: "
+            + "; ".join(f"{reports[d[0]].name}: {frame_reason[k]}" for k, d in enumerate(data))
+        )
     n_use, K_use = int(use.sum()), int(active.sum())
     dof = 2 * n_use - P - 3 * K_use
     if dof <= 0:
-        raise CalibrationError(f"too few stars to constrain the model after outlier rejection: {n_use} stars in "
-                               f"{K_use} frames give {2 * n_use} residuals for {P + 3 * K_use} unknowns")
+        raise CalibrationError(
+            f"too few stars to constrain the model after outlier rejection: {n_use} stars in "
+            f"{K_use} frames give {2 * n_use} residuals for {P + 3 * K_use} unknowns"
+        )
     return dof
 
 
@@ -477,17 +577,22 @@ def _posterior_covariance(info):
     return 0.5 * (cov + cov.T), cond
 
 
-def _determination_reasons(p, sig, cond: float, frame_rank_ok: bool, names, dof: int, n_use: int, K_use: int,
-                           limits: tuple, with_prior=()) -> list[str]:
+def _determination_reasons(
+    p, sig, cond: float, frame_rank_ok: bool, names, dof: int, n_use: int, K_use: int, limits: tuple, with_prior=()
+) -> list[str]:
     """Why the estimate is not determined (empty when it is); terms held by a prior are judged by it."""
     min_dof, max_sigma_f_rel, max_sigma_pp_px = limits
     reasons = []
     if dof < min_dof:
-        reasons.append(f"only {dof} residual degrees of freedom ({n_use} stars in {K_use} frames; need >= {min_dof}): "
-                       "the uncertainties cannot be estimated")
+        reasons.append(
+            f"only {dof} residual degrees of freedom ({n_use} stars in {K_use} frames; need >= {min_dof}): "
+            "the uncertainties cannot be estimated"
+        )
     if not np.isfinite(cond) or not frame_rank_ok:
-        reasons.append("the intrinsics are not determined by these stars (singular information matrix: "
-                       "too few stars or degenerate geometry)")
+        reasons.append(
+            "the intrinsics are not determined by these stars (singular information matrix: "
+            "too few stars or degenerate geometry)"
+        )
         return reasons
     sf = sig[0] / p[0]
     if sf > max_sigma_f_rel:
@@ -532,7 +637,7 @@ def _safe_len(fm) -> int:
 
 def _rms(res) -> float:
     res = np.asarray(res, float)
-    return float(np.sqrt(np.mean(res ** 2))) if res.size else float("nan")
+    return float(np.sqrt(np.mean(res**2))) if res.size else float("nan")
 
 
 def _robust_scale(res_w) -> float:
@@ -560,8 +665,25 @@ def _subproblem(stars: StackedStars, use, active, R_ref):
     return sub, R_ref[active]
 
 
-def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterations, history, rnd, stage,
-           callback, sparse, prior=None, prior_scale=1.0):
+def _solve(
+    p,
+    R_ref,
+    stars,
+    use,
+    active,
+    layout,
+    base,
+    loss,
+    f_scale,
+    max_iterations,
+    history,
+    rnd,
+    stage,
+    callback,
+    sparse,
+    prior=None,
+    prior_scale=1.0,
+):
     """One least-squares fit over the used stars; returns the intrinsics and the re-centred attitudes."""
     sub, R_sub = _subproblem(stars, use, active, R_ref)
     P = layout.size
@@ -586,15 +708,24 @@ def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterat
         Jp = prior.jacobian(n, prior_scale)
         if use_sparse:
             from scipy.sparse import csr_matrix, vstack
+
             return vstack([J, csr_matrix(Jp)], format="csr")
         return np.vstack([J, Jp])
 
     def cb(intermediate_result):
         intr = layout.unpack(intermediate_result.x[:P], base)
         n_done = sum(1 for h in history if h["round"] == rnd and h["stage"] == stage)
-        rec = {"round": int(rnd), "stage": stage, "iteration": n_done, "f_px": float(0.5 * (intr[0] + intr[1])),
-               "fx_px": float(intr[0]), "fy_px": float(intr[1]), "cx_px": float(intr[2]), "cy_px": float(intr[3]),
-               "cost": float(intermediate_result.cost)}
+        rec = {
+            "round": int(rnd),
+            "stage": stage,
+            "iteration": n_done,
+            "f_px": float(0.5 * (intr[0] + intr[1])),
+            "fx_px": float(intr[0]),
+            "fy_px": float(intr[1]),
+            "cx_px": float(intr[2]),
+            "cy_px": float(intr[3]),
+            "cost": float(intermediate_result.cost),
+        }
         history.append(rec)
         if callback is not None:
             callback(rec)
@@ -602,8 +733,21 @@ def _solve(p, R_ref, stars, use, active, layout, base, loss, f_scale, max_iterat
     x0 = np.concatenate([p, np.zeros(3 * sub.n_frames)])
     # tight LSMR tolerances: the default ones give inexact steps and hundreds of iterations
     kw = dict(tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12}) if use_sparse else {}
-    sol = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac",
-                        max_nfev=max_iterations, ftol=1e-12, xtol=1e-12, gtol=1e-12, callback=cb, **kw)
+    sol = least_squares(
+        fun,
+        x0,
+        jac=jac,
+        method="trf",
+        loss=loss,
+        f_scale=f_scale,
+        x_scale="jac",
+        max_nfev=max_iterations,
+        ftol=1e-12,
+        xtol=1e-12,
+        gtol=1e-12,
+        callback=cb,
+        **kw,
+    )
     p_new = sol.x[:P]
     omega = sol.x[P:].reshape(-1, 3)
     R_new = R_ref.copy()

@@ -9,6 +9,7 @@ solution on the nominal camera's unprojected centroids (outliers included).
 Noise convention: the paper's Eq. 2 rotates each direction by θ ~ N(0, σ²) about a random
 perpendicular axis, i.e. σ/√2 per image axis. :func:`sigma_px_per_axis` converts.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,8 +38,14 @@ def paper_cameras(focal_error: float = 0.02, offset_px=(10.24, -10.24), distorti
     """
     nominal = Camera.from_mm(PAPER_F_MM, PAPER_PITCH_MM, PAPER_SIZE_PX, PAPER_SIZE_PX)
     cx0, cy0 = nominal.center_px
-    actual = Camera.pinhole(nominal.focal_length_px * (1.0 + focal_error), PAPER_SIZE_PX, PAPER_SIZE_PX,
-                            cx0 + offset_px[0], cy0 + offset_px[1], distortion=distortion)
+    actual = Camera.pinhole(
+        nominal.focal_length_px * (1.0 + focal_error),
+        PAPER_SIZE_PX,
+        PAPER_SIZE_PX,
+        cx0 + offset_px[0],
+        cy0 + offset_px[1],
+        distortion=distortion,
+    )
     return nominal, actual
 
 
@@ -79,9 +86,19 @@ class SyntheticMatches:
     sigma_px: float
 
 
-def simulate_matches(catalog: Catalog, nominal: Camera, actual: Camera, n_frames: int, sigma_px: float,
-                     rng: np.random.Generator, *, n_wrong: int = 0, min_stars: int = 10,
-                     max_stars: int | None = None, edge_margin_px: float = 0.0) -> SyntheticMatches:
+def simulate_matches(
+    catalog: Catalog,
+    nominal: Camera,
+    actual: Camera,
+    n_frames: int,
+    sigma_px: float,
+    rng: np.random.Generator,
+    *,
+    n_wrong: int = 0,
+    min_stars: int = 10,
+    max_stars: int | None = None,
+    edge_margin_px: float = 0.0,
+) -> SyntheticMatches:
     """Simulate ``n_frames`` frames of matched stars.
 
     Parameters
@@ -130,8 +147,9 @@ def simulate_matches(catalog: Catalog, nominal: Camera, actual: Camera, n_frames
             r[idx] = catalog.vectors_icrs[rng.choice(others, n_wrong, replace=False)]
             wrong[idx] = True
         R_init = solve_wahba_svd(nominal.unproject(px), r)
-        frames.append(FrameMatches(name=f"frame{len(frames):03d}", px=px, r_icrs=r, R_init=R_init,
-                                   hip=catalog.hip[rows]))
+        frames.append(
+            FrameMatches(name=f"frame{len(frames):03d}", px=px, r_icrs=r, R_init=R_init, hip=catalog.hip[rows])
+        )
         Rs.append(R)
         pxt.append(q)
         wrongs.append(wrong)

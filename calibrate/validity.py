@@ -12,6 +12,7 @@ region is the contour ``σ_q = threshold_px`` around the part of the imager wher
 Pixels follow docs/architecture.md ((x, y), x right, y down, (0, 0) the centre of the top-left
 pixel).
 """
+
 from __future__ import annotations
 
 import mrcal
@@ -27,8 +28,9 @@ def layout_of(result) -> IntrinsicsLayout:
     cam = result.camera
     names = tuple(result.param_names)
     dist = distortion_names(cam.lensmodel)
-    return IntrinsicsLayout(cam.lensmodel, "fx" in names, "cx" in names, cam.fy_px / cam.fx_px,
-                            bool(dist) and dist[0] in names)
+    return IntrinsicsLayout(
+        cam.lensmodel, "fx" in names, "cx" in names, cam.fy_px / cam.fx_px, bool(dist) and dist[0] in names
+    )
 
 
 def grid_px(camera: Camera, nx: int = 32, ny: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -68,9 +70,9 @@ def projection_sigma_px(camera: Camera, layout: IntrinsicsLayout, covariance, q_
         return np.full(q.shape[0], np.inf)
     v = camera.unproject(q)
     _, dq_dv, dq_di = project_with_gradients(camera.lensmodel, np.asarray(camera.intrinsics, float), v)
-    Gp = layout.reduce_gradient(dq_di).reshape(-1, layout.size)        # (2M, P)
-    Gw = (dq_dv @ -skew(v)).reshape(-1, 3)                             # (2M, 3): d q / d small rotation
-    A = Gp - Gw @ np.linalg.lstsq(Gw, Gp, rcond=None)[0]               # motion no rotation absorbs
+    Gp = layout.reduce_gradient(dq_di).reshape(-1, layout.size)  # (2M, P)
+    Gw = (dq_dv @ -skew(v)).reshape(-1, 3)  # (2M, 3): d q / d small rotation
+    A = Gp - Gw @ np.linalg.lstsq(Gw, Gp, rcond=None)[0]  # motion no rotation absorbs
     A = A.reshape(-1, 2, layout.size)
     cov_q = np.einsum("mip,pq,mjq->mij", A, C, A)
     ev = np.linalg.eigvalsh(0.5 * (cov_q + np.swapaxes(cov_q, 1, 2)))
@@ -102,6 +104,7 @@ def valid_intrinsics_region(result, threshold_px: float = 1.0, nx: int = 32) -> 
     if not np.any(sig < threshold_px):
         return np.zeros((0, 2))
     from skimage.measure import find_contours
+
     big = np.where(np.isfinite(sig), sig, 1e30)
     padded = np.pad(big, 1, constant_values=max(float(big.max()), threshold_px) * 10.0)
     contours = [c for c in find_contours(padded, threshold_px) if len(c) >= 4]
@@ -125,9 +128,13 @@ def write_cameramodel(camera: Camera, path, note: str | None = None, valid_regio
     ``valid_region_px`` is an (N, 2) closed polygon (N >= 4) or ``(0, 2)`` (valid nowhere) in px, or None.
     """
     from startrack.io_util import atomic_path
+
     region = None if valid_region_px is None else np.asarray(valid_region_px, float).reshape(-1, 2)
-    m = mrcal.cameramodel(intrinsics=(camera.lensmodel, np.array(camera.intrinsics, float)),
-                          imagersize=np.array([camera.width_px, camera.height_px]),
-                          extrinsics_rt_fromref=np.zeros(6), valid_intrinsics_region=region)
+    m = mrcal.cameramodel(
+        intrinsics=(camera.lensmodel, np.array(camera.intrinsics, float)),
+        imagersize=np.array([camera.width_px, camera.height_px]),
+        extrinsics_rt_fromref=np.zeros(6),
+        valid_intrinsics_region=region,
+    )
     with atomic_path(path, suffix=".cameramodel") as tmp:
         m.write(str(tmp), note=note)

@@ -4,8 +4,16 @@
 :mod:`startrack.centroid.extract`); pixel convention of docs/architecture.md: x the
 column, y the row, (0, 0) the centre of the top-left pixel.
 """
+
 from startrack.centroid.background import BackgroundMap, estimate_background
 from startrack.centroid.extract import REFINE_MODES, CentroidFlag, CentroidResult, RejectReason, extract_centroids
 
-__all__ = ["extract_centroids", "CentroidResult", "CentroidFlag", "RejectReason", "REFINE_MODES",
-           "BackgroundMap", "estimate_background"]
+__all__ = [
+    "extract_centroids",
+    "CentroidResult",
+    "CentroidFlag",
+    "RejectReason",
+    "REFINE_MODES",
+    "BackgroundMap",
+    "estimate_background",
+]

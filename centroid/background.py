@@ -8,6 +8,7 @@ removes cells taken over by a very bright star; the map is then interpolated
 bilinearly between cell centres. This follows gradients and stray light on
 scales larger than a cell, unlike one global number.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -63,8 +64,7 @@ class BackgroundMap:
         j0, fx = _interp_index(x, self.x_edges_px)
         i0, fy = _interp_index(y, self.y_edges_px)
         j1, i1 = np.minimum(j0 + 1, nx - 1), np.minimum(i0 + 1, ny - 1)
-        out = ((1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1])
-               + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1]))
+        out = (1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1]) + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1])
         return out.reshape(np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape)
 
     def upsample(self, grid: np.ndarray | None = None) -> np.ndarray:
@@ -115,7 +115,7 @@ def upsample_grid(grid: np.ndarray, h: int, w: int, cv2=None) -> np.ndarray:
     cy, cx = h / ny, w / nx
     oy, ox = int(round(cy)), int(round(cx))
     big = cv2.resize(_extrapolate_pad(grid), (w + 2 * ox, h + 2 * oy), interpolation=cv2.INTER_LINEAR)
-    return big[oy:oy + h, ox:ox + w]
+    return big[oy : oy + h, ox : ox + w]
 
 
 def cell_edges(n_px: int, cell_px: int) -> np.ndarray:
@@ -238,8 +238,9 @@ def _replace_outlier_cells(level: np.ndarray, noise: np.ndarray, k: float = 5.0)
     return np.where(level - med > k * noise, med, level).astype(np.float32)
 
 
-def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, clip_sigma: float = 3.0,
-                         sampled: bool = False):
+def background_and_noise(
+    images, y_edges, x_edges, samples_per_axis: int = 16, clip_sigma: float = 3.0, sampled: bool = False
+):
     """Level map of ``images[0]`` and noise maps of every image in ``images``, on one cell grid.
 
     With ``sampled=True`` the entries of ``images`` are already their values on the
@@ -254,6 +255,7 @@ def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, c
     """
     iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
     nc = (y_edges.size - 1, x_edges.size - 1)
+
     def samples(img):
         return img if sampled else gather_grid(img, iy, ix)
 
@@ -262,14 +264,18 @@ def background_and_noise(images, y_edges, x_edges, samples_per_axis: int = 16, c
     level = _replace_outlier_cells(level, _median3(nse0))
     lev_px = grid_at(level, y_edges, x_edges, iy, ix).astype(np.float32)
     # all residual sets in one call: (n_images * ny, nx, m) cells
-    res = [to_cells((first if k == 0 else samples(img)) - lev_px, nc, m)
-           for k, img in enumerate(images)]
+    res = [to_cells((first if k == 0 else samples(img)) - lev_px, nc, m) for k, img in enumerate(images)]
     _, nse = robust_level_noise(np.concatenate(res, axis=0), clip_sigma)
-    return level, [_median3(nse[k * nc[0]:(k + 1) * nc[0]]) for k in range(len(images))]
+    return level, [_median3(nse[k * nc[0] : (k + 1) * nc[0]]) for k in range(len(images))]
 
 
-def estimate_background(image: np.ndarray, cell_px: int = 64, samples_per_axis: int = 16,
-                        noise_floor_adu: float = 0.0, clip_sigma: float = 3.0) -> BackgroundMap:
+def estimate_background(
+    image: np.ndarray,
+    cell_px: int = 64,
+    samples_per_axis: int = 16,
+    noise_floor_adu: float = 0.0,
+    clip_sigma: float = 3.0,
+) -> BackgroundMap:
     """Estimate a coarse background level and noise map of ``image``.
 
     Parameters
@@ -300,5 +306,13 @@ def estimate_background(image: np.ndarray, cell_px: int = 64, samples_per_axis: 
     return BackgroundMap(level_adu=level, noise_adu=noise, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
 
 
-__all__ = ["BackgroundMap", "estimate_background", "background_and_noise", "robust_level_noise", "cell_edges",
-           "sample_grid", "grid_at", "upsample_grid"]
+__all__ = [
+    "BackgroundMap",
+    "estimate_background",
+    "background_and_noise",
+    "robust_level_noise",
+    "cell_edges",
+    "sample_grid",
+    "grid_at",
+    "upsample_grid",
+]

@@ -5,6 +5,7 @@ whole pipeline). Pixel convention of docs/architecture.md: ``image[y, x]``, x th
 y the row. Component labels follow OpenCV: 0 is the background, component
 ``l ≥ 1`` is row ``l − 1`` of the per-component arrays.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -139,8 +140,11 @@ def threshold_map(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filter
     # the threshold map is held constant beyond the outer cell centres (a plain resize: cheaper than
     # extrapolating; a crossing there that is no star fails the SNR test with the extrapolated level)
     thr_grid = bg.level_adu + np.float32(k_sigma) * noise_f
-    thr = (cv2.resize(thr_grid, (w, h), interpolation=cv2.INTER_LINEAR) if thr_grid.size > 1
-           else np.full((h, w), thr_grid.flat[0], np.float32))
+    thr = (
+        cv2.resize(thr_grid, (w, h), interpolation=cv2.INTER_LINEAR)
+        if thr_grid.size > 1
+        else np.full((h, w), thr_grid.flat[0], np.float32)
+    )
     if filter_px > 1:
         _raise_border_threshold(thr, bg, noise_f, k_sigma, filter_px)
     return thr
@@ -222,11 +226,15 @@ def threshold_rows(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filte
         return None
     thr_grid = bg.level_adu + np.float32(k_sigma) * noise_f
     ny = thr_grid.shape[0]
-    rows = (cv2.resize(thr_grid, (w, ny), interpolation=cv2.INTER_LINEAR) if thr_grid.size > 1
-            else np.full((1, w), thr_grid.flat[0], np.float32))
+    rows = (
+        cv2.resize(thr_grid, (w, ny), interpolation=cv2.INTER_LINEAR)
+        if thr_grid.size > 1
+        else np.full((1, w), thr_grid.flat[0], np.float32)
+    )
     i0, i1, b0, b1 = _vertical_weights(ny, h)
-    return ThresholdRows(np.ascontiguousarray(rows, np.float32), i0, i1, b0, b1,
-                         *_border_adds(h, w, noise_f, k_sigma, filter_px))
+    return ThresholdRows(
+        np.ascontiguousarray(rows, np.float32), i0, i1, b0, b1, *_border_adds(h, w, noise_f, k_sigma, filter_px)
+    )
 
 
 def label_components(filt: np.ndarray, thr, min_area_px: int, max_area_px: int) -> Components:
@@ -239,14 +247,24 @@ def label_components(filt: np.ndarray, thr, min_area_px: int, max_area_px: int) 
     connected-component pass (no label image).
     """
     if isinstance(thr, ThresholdRows):
-        ys, xs = threshold_crossings_rows(filt, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add,
-                                          thr.col_add, thr.corner)
+        ys, xs = threshold_crossings_rows(
+            filt, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner
+        )
     else:
         ys, xs = threshold_crossings(filt, thr)
     lab, area, left, top, width, height = label_pixels(ys, xs)
-    return Components(n_labels=int(area.size) + 1, area_px=area, left_px=left, top_px=top,
-                      width_px=width, height_px=height, accepted=(area >= min_area_px) & (area <= max_area_px),
-                      pixel_x_px=xs, pixel_y_px=ys, pixel_label=lab)
+    return Components(
+        n_labels=int(area.size) + 1,
+        area_px=area,
+        left_px=left,
+        top_px=top,
+        width_px=width,
+        height_px=height,
+        accepted=(area >= min_area_px) & (area <= max_area_px),
+        pixel_x_px=xs,
+        pixel_y_px=ys,
+        pixel_label=lab,
+    )
 
 
 def _reach_saturation(img: np.ndarray, comps: Components, sat_thr: float | None) -> np.ndarray:
@@ -330,8 +348,9 @@ def _significant_maxima(filt: np.ndarray, px, py, plab, bg: BackgroundMap, merge
     height = filt[py, px] - bg.sample(bg.level_adu, px, py)
     order = np.lexsort((-height, plab))
     py, px, plab, height = py[order], px[order], plab[order], height[order]
-    sel = _select_maxima(px.astype(np.int64), py.astype(np.int64), plab.astype(np.int64), height.astype(float),
-                         float(merge_fraction))
+    sel = _select_maxima(
+        px.astype(np.int64), py.astype(np.int64), plab.astype(np.int64), height.astype(float), float(merge_fraction)
+    )
     return px[sel], py[sel], plab[sel]
 
 
@@ -394,14 +413,26 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     groups = np.split(ci, np.nonzero(np.diff(clab[ci]))[0] + 1)
     ci = np.concatenate([g[np.argsort(-ch[g])] for g in groups])
     so = np.argsort(plab, kind="stable")
-    add_x, add_y, add_l = _deblend_kernel(img, cx[ci].astype(np.int64), cy[ci].astype(np.int64),
-                                          clab[ci].astype(np.int64), ch[ci], cn[ci], bgc[ci],
-                                          px[so].astype(np.int64), py[so].astype(np.int64),
-                                          plab[so].astype(np.int64), float(k_sigma))
+    add_x, add_y, add_l = _deblend_kernel(
+        img,
+        cx[ci].astype(np.int64),
+        cy[ci].astype(np.int64),
+        clab[ci].astype(np.int64),
+        ch[ci],
+        cn[ci],
+        bgc[ci],
+        px[so].astype(np.int64),
+        py[so].astype(np.int64),
+        plab[so].astype(np.int64),
+        float(k_sigma),
+    )
     if not add_x.size:
         return px, py, plab
-    return (np.concatenate([px, add_x.astype(px.dtype)]), np.concatenate([py, add_y.astype(py.dtype)]),
-            np.concatenate([plab, add_l.astype(plab.dtype)]))
+    return (
+        np.concatenate([px, add_x.astype(px.dtype)]),
+        np.concatenate([py, add_y.astype(py.dtype)]),
+        np.concatenate([plab, add_l.astype(plab.dtype)]),
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -438,7 +469,7 @@ def _deblend_kernel(img, cx, cy, clab, ch, cn, bgc, px, py, plab, k_sigma):  # p
             n_acc += 1
         for i in range(start, end if n_acc else start):
             x, y = cx[i], cy[i]
-            best, jb = 2 ** 62, 0
+            best, jb = 2**62, 0
             for j in range(n_acc):
                 d2 = (x - acc_x[j]) ** 2 + (y - acc_y[j]) ** 2
                 if d2 < best:
@@ -456,8 +487,16 @@ def _deblend_kernel(img, cx, cy, clab, ch, cn, bgc, px, py, plab, k_sigma):  # p
     return out[:n_out, 0].copy(), out[:n_out, 1].copy(), out[:n_out, 2].copy()
 
 
-def find_stars(img: np.ndarray, filt: np.ndarray, comps: Components, bg: BackgroundMap,
-               sat_thr: float | None, *, merge_fraction: float, k_sigma: float) -> Detections:
+def find_stars(
+    img: np.ndarray,
+    filt: np.ndarray,
+    comps: Components,
+    bg: BackgroundMap,
+    sat_thr: float | None,
+    *,
+    merge_fraction: float,
+    k_sigma: float,
+) -> Detections:
     """Split the accepted components into saturated ones (one star each) and stars at local maxima.
 
     Each significant 5×5 maximum of the smoothed image ``filt`` in an unsaturated
@@ -486,9 +525,19 @@ def find_stars(img: np.ndarray, filt: np.ndarray, comps: Components, bg: Backgro
     mx, my, mlab = mx[keep], my[keep], mlab[keep]
     px, py, plab = _smoothed_maxima(filt, mx, my, mlab)
     px, py, plab = _significant_maxima(filt, px, py, plab, bg, merge_fraction)
-    px, py, plab = _deblend_raw(img, mx, my, mlab, px, py, plab, bg, bg.level_adu, bg.noise_adu, comps.n_labels,
-                                merge_fraction, k_sigma)
+    px, py, plab = _deblend_raw(
+        img, mx, my, mlab, px, py, plab, bg, bg.level_adu, bg.noise_adu, comps.n_labels, merge_fraction, k_sigma
+    )
     merged = np.bincount(plab, minlength=comps.n_labels)[plab] > 1
-    return Detections(components=comps, saturated=comp_sat, pixel_x_px=mx, pixel_y_px=my, pixel_label=mlab,
-                      peak_x_px=px, peak_y_px=py, peak_label=plab, merged=merged,
-                      saturated_labels=np.nonzero(comp_sat & comps.accepted)[0] + 1)
+    return Detections(
+        components=comps,
+        saturated=comp_sat,
+        pixel_x_px=mx,
+        pixel_y_px=my,
+        pixel_label=mlab,
+        peak_x_px=px,
+        peak_y_px=py,
+        peak_label=plab,
+        merged=merged,
+        saturated_labels=np.nonzero(comp_sat & comps.accepted)[0] + 1,
+    )

@@ -31,6 +31,7 @@ This module holds the public API, input validation, stage 1 and the result
 stages 3–4 in :mod:`startrack.centroid.stars` (unsaturated stars) and
 :mod:`startrack.centroid.saturated`.
 """
+
 from __future__ import annotations
 
 import enum
@@ -56,22 +57,22 @@ from startrack.centroid.stars import StarMeasurements, measure_stars, refine_gau
 class CentroidFlag(enum.IntFlag):
     """Bit flags of a centroid (``CentroidResult.flags``)."""
 
-    SATURATED = 1    #: a pixel reached the saturation level, or the star is flat-topped (clipped)
-    MERGED = 2       #: its connected component holds more than one star (blend)
-    ELONGATED = 4    #: major/minor width ratio above ``elongation_limit`` (blend, smear, trail)
-    EDGE = 8         #: the measurement window crosses the image border
+    SATURATED = 1  #: a pixel reached the saturation level, or the star is flat-topped (clipped)
+    MERGED = 2  #: its connected component holds more than one star (blend)
+    ELONGATED = 4  #: major/minor width ratio above ``elongation_limit`` (blend, smear, trail)
+    EDGE = 8  #: the measurement window crosses the image border
     FIT_FAILED = 16  #: ``refine="gaussian"`` failed; the windowed centroid is kept
 
 
 class RejectReason(enum.IntEnum):
     """Why a detected candidate is not in the star list (``CentroidResult.rejected_reason``)."""
 
-    SMALL = 1      #: component area < ``min_area_px``
-    LARGE = 2      #: component area > ``max_area_px``
+    SMALL = 1  #: component area < ``min_area_px``
+    LARGE = 2  #: component area > ``max_area_px``
     HOT_PIXEL = 3  #: one pixel holds most of the light (hot pixel, cosmic-ray hit)
-    SHARP = 4      #: narrower than the PSF along one axis (cosmic-ray track)
-    FAINT = 5      #: SNR below ``min_snr``, non-positive flux or centroid diverged
-    EXTENDED = 6   #: faint per pixel and broader than the PSF along both axes (background structure)
+    SHARP = 4  #: narrower than the PSF along one axis (cosmic-ray track)
+    FAINT = 5  #: SNR below ``min_snr``, non-positive flux or centroid diverged
+    EXTENDED = 6  #: faint per pixel and broader than the PSF along both axes (background structure)
 
 
 REFINE_MODES = ("none", "gaussian")
@@ -80,8 +81,9 @@ SIGMA_FLOOR_PX = 0.0015  #: systematic floor of ``CentroidResult.sigma_px`` (pix
 SATURATED_SIGMA_FLOOR_PX = 0.02  #: floor of ``sigma_px`` for saturated stars (centroid of the clipped core)
 
 
-def centroid_sigma_px(flux_adu, snr, psf_sigma_px: float, gain_e_per_adu: float | None = None,
-                      saturated=None) -> np.ndarray:
+def centroid_sigma_px(
+    flux_adu, snr, psf_sigma_px: float, gain_e_per_adu: float | None = None, saturated=None
+) -> np.ndarray:
     """1σ error per image axis (px) of the Gaussian-windowed centroid, with a floor in quadrature.
 
     For a Gaussian PSF of σ (the effective ``psf_sigma_px``) and a window of the same σ, the
@@ -99,8 +101,9 @@ def centroid_sigma_px(flux_adu, snr, psf_sigma_px: float, gain_e_per_adu: float 
     with np.errstate(divide="ignore", invalid="ignore"):
         total = np.where(ok, (f / np.where(ok, snr, 1.0)) ** 2, np.inf)  # B + S, ADU²
         shot = np.clip(f / gain_e_per_adu, 0.0, total) if gain_e_per_adu else np.zeros_like(total)
-        var = np.where(ok, float(psf_sigma_px) ** 2 * (2.0 * (total - shot) + 16.0 / 9.0 * shot)
-                       / np.where(ok, f * f, 1.0), np.inf)
+        var = np.where(
+            ok, float(psf_sigma_px) ** 2 * (2.0 * (total - shot) + 16.0 / 9.0 * shot) / np.where(ok, f * f, 1.0), np.inf
+        )
     floor = np.full(f.shape, SIGMA_FLOOR_PX)
     if saturated is not None:
         floor = np.where(saturated, SATURATED_SIGMA_FLOOR_PX, floor)
@@ -193,34 +196,71 @@ class CentroidResult:
 
     def stars_as_dicts(self) -> list[dict]:
         """``[{x, y, flux, snr, sigma_px, flags}, ...]`` with plain Python numbers (for JSON)."""
-        return [{"x": float(self.x[i]), "y": float(self.y[i]), "flux": float(self.flux[i]),
-                 "snr": float(self.snr[i]), "sigma_px": float(self.sigma_px[i]), "flags": int(self.flags[i])}
-                for i in range(len(self))]
+        return [
+            {
+                "x": float(self.x[i]),
+                "y": float(self.y[i]),
+                "flux": float(self.flux[i]),
+                "snr": float(self.snr[i]),
+                "sigma_px": float(self.sigma_px[i]),
+                "flags": int(self.flags[i]),
+            }
+            for i in range(len(self))
+        ]
 
     def subset(self, index) -> CentroidResult:
         """A result with only the stars ``index`` (bool mask or integer indices), in that order."""
-        kw = {k: getattr(self, k)[index] for k in ("x", "y", "flux", "snr", "sigma_px", "flags", "peak_adu",
-                                                    "area_px")}
-        return CentroidResult(**kw, background_adu=self.background_adu, noise_adu=self.noise_adu,
-                              background=self.background, psf_sigma_px=self.psf_sigma_px,
-                              saturation_adu=self.saturation_adu, rejected_x=self.rejected_x,
-                              rejected_y=self.rejected_y, rejected_reason=self.rejected_reason,
-                              timings_ms=dict(self.timings_ms), shape=self.shape)
+        kw = {k: getattr(self, k)[index] for k in ("x", "y", "flux", "snr", "sigma_px", "flags", "peak_adu", "area_px")}
+        return CentroidResult(
+            **kw,
+            background_adu=self.background_adu,
+            noise_adu=self.noise_adu,
+            background=self.background,
+            psf_sigma_px=self.psf_sigma_px,
+            saturation_adu=self.saturation_adu,
+            rejected_x=self.rejected_x,
+            rejected_y=self.rejected_y,
+            rejected_reason=self.rejected_reason,
+            timings_ms=dict(self.timings_ms),
+            shape=self.shape,
+        )
 
 
-def _empty_result(shape, bg=None, psf_sigma_px=float("nan"), saturation=None, rejected=None, timings=None,
-                  level=float("nan"), noise=float("nan")) -> CentroidResult:
+def _empty_result(
+    shape,
+    bg=None,
+    psf_sigma_px=float("nan"),
+    saturation=None,
+    rejected=None,
+    timings=None,
+    level=float("nan"),
+    noise=float("nan"),
+) -> CentroidResult:
     f = np.zeros(0)
     rx, ry, rr = rejected if rejected is not None else (f, f, np.zeros(0, int))
-    return CentroidResult(x=f, y=f.copy(), flux=f.copy(), snr=f.copy(), sigma_px=f.copy(),
-                          flags=np.zeros(0, np.int32),
-                          peak_adu=f.copy(), area_px=np.zeros(0, int), background_adu=level, noise_adu=noise,
-                          background=bg, psf_sigma_px=psf_sigma_px, saturation_adu=saturation,
-                          rejected_x=rx, rejected_y=ry, rejected_reason=rr, timings_ms=timings or {},
-                          shape=tuple(shape))
+    return CentroidResult(
+        x=f,
+        y=f.copy(),
+        flux=f.copy(),
+        snr=f.copy(),
+        sigma_px=f.copy(),
+        flags=np.zeros(0, np.int32),
+        peak_adu=f.copy(),
+        area_px=np.zeros(0, int),
+        background_adu=level,
+        noise_adu=noise,
+        background=bg,
+        psf_sigma_px=psf_sigma_px,
+        saturation_adu=saturation,
+        rejected_x=rx,
+        rejected_y=ry,
+        rejected_reason=rr,
+        timings_ms=timings or {},
+        shape=tuple(shape),
+    )
 
 
-_FULL_SCALES = {float(2 ** b - 1) for b in range(8, 17)} | {float((2 ** b - 1) * 2 ** (16 - b)) for b in range(8, 17)}
+_FULL_SCALES = {float(2**b - 1) for b in range(8, 17)} | {float((2**b - 1) * 2 ** (16 - b)) for b in range(8, 17)}
 
 
 def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool):
@@ -298,8 +338,18 @@ def _prepare(image):
     return img, in_dtype, 0
 
 
-def _check_options(refine, k_sigma, filter_px, min_area_px, max_area_px, max_stars, psf_sigma_px, window_radius_px,
-                   gain_e_per_adu, cell_px) -> None:
+def _check_options(
+    refine,
+    k_sigma,
+    filter_px,
+    min_area_px,
+    max_area_px,
+    max_stars,
+    psf_sigma_px,
+    window_radius_px,
+    gain_e_per_adu,
+    cell_px,
+) -> None:
     """Raise ValueError for the first invalid option of :func:`extract_centroids`."""
     if refine not in REFINE_MODES:
         raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
@@ -325,7 +375,7 @@ def _integer_valued_and_noise_floor(img: np.ndarray):
     """Whether ``img`` holds integers (probed on a sparse sub-grid), and the noise floor in ADU."""
     h, w = img.shape
     step = (max(1, h // 64), max(1, w // 64))
-    probe = img[::step[0], ::step[1]]
+    probe = img[:: step[0], :: step[1]]
     integer_valued = img.dtype.kind in "ui" or bool(np.all(probe == np.round(probe)))
     if integer_valued:
         noise_floor = 1.0 / np.sqrt(12.0)  # quantisation noise of integer ADU
@@ -362,8 +412,11 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     import cv2
 
     h, w = img.shape
-    filt = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True,
-                         borderType=cv2.BORDER_REFLECT) if filter_px > 1 else img.astype(np.float32, copy=False)
+    filt = (
+        cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
+        if filter_px > 1
+        else img.astype(np.float32, copy=False)
+    )
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
     noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))
@@ -404,8 +457,12 @@ def _reject_unsaturated(rejected: _Rejections, det: Detections, stars: StarMeasu
     """Record the unsaturated stars that fail a test (at their brightest pixel), one reason each."""
     hot, sharp, extended, faint = stars.hot, stars.sharp, stars.extended, stars.faint
     x_px, y_px = det.peak_x_px + stars.peak_dx_px, det.peak_y_px + stars.peak_dy_px
-    for cond, reason in ((hot, RejectReason.HOT_PIXEL), (sharp & ~hot, RejectReason.SHARP),
-                         (extended, RejectReason.EXTENDED), (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT)):
+    for cond, reason in (
+        (hot, RejectReason.HOT_PIXEL),
+        (sharp & ~hot, RejectReason.SHARP),
+        (extended, RejectReason.EXTENDED),
+        (faint & ~hot & ~sharp & ~extended, RejectReason.FAINT),
+    ):
         rejected.add(x_px[cond].astype(float), y_px[cond].astype(float), reason)
 
 
@@ -422,9 +479,15 @@ def _unsaturated_columns(det: Detections, stars: StarMeasurements, dx_px, dy_px,
     """The :class:`CentroidResult` star columns of the ``good`` unsaturated stars (centroids ``peak + d``)."""
     gx = (det.peak_x_px + dx_px)[good]
     gy = (det.peak_y_px + dy_px)[good]
-    return dict(x=gx.astype(float), y=gy.astype(float), flux=stars.flux_adu[good], snr=stars.snr[good],
-                flags=flags[good], peak_adu=stars.peak_adu[good],
-                area_px=det.components.area_px[det.peak_label[good] - 1].astype(int))
+    return dict(
+        x=gx.astype(float),
+        y=gy.astype(float),
+        flux=stars.flux_adu[good],
+        snr=stars.snr[good],
+        flags=flags[good],
+        peak_adu=stars.peak_adu[good],
+        area_px=det.components.area_px[det.peak_label[good] - 1].astype(int),
+    )
 
 
 def _append_saturated(out: dict, sat: SaturatedStars) -> dict:
@@ -432,8 +495,15 @@ def _append_saturated(out: dict, sat: SaturatedStars) -> dict:
     if not sat.x_px.size:
         return out
     flags = np.where(sat.edge, int(CentroidFlag.SATURATED | CentroidFlag.EDGE), int(CentroidFlag.SATURATED))
-    add = dict(x=sat.x_px, y=sat.y_px, flux=sat.flux_adu, snr=sat.snr, flags=flags.astype(np.int32),
-               peak_adu=sat.peak_adu, area_px=sat.area_px)
+    add = dict(
+        x=sat.x_px,
+        y=sat.y_px,
+        flux=sat.flux_adu,
+        snr=sat.snr,
+        flags=flags.astype(np.int32),
+        peak_adu=sat.peak_adu,
+        area_px=sat.area_px,
+    )
     return {k: np.concatenate([out[k], add[k]]) for k in out}
 
 
@@ -466,13 +536,27 @@ def _brightest_first(out: dict, max_stars: int | None) -> dict:
     return {k: v[order] for k, v in out.items()}
 
 
-def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_area_px: int = 3000,
-                      max_stars: int | None = None, refine: str = "none", psf_sigma_px: float | None = None,
-                      saturation_adu="auto", gain_e_per_adu: float | None = None, cell_px: int = 64,
-                      filter_px: int = 3, max_peak_fraction: float = 0.7, min_width_fraction: float = 0.45,
-                      merge_fraction: float = 0.1, elongation_limit: float = 1.6, max_width_factor: float = 2.5,
-                      min_snr: float = 3.0,
-                      window_radius_px: int | None = None) -> CentroidResult:
+def extract_centroids(
+    image,
+    *,
+    k_sigma: float = 5.0,
+    min_area_px: int = 2,
+    max_area_px: int = 3000,
+    max_stars: int | None = None,
+    refine: str = "none",
+    psf_sigma_px: float | None = None,
+    saturation_adu="auto",
+    gain_e_per_adu: float | None = None,
+    cell_px: int = 64,
+    filter_px: int = 3,
+    max_peak_fraction: float = 0.7,
+    min_width_fraction: float = 0.45,
+    merge_fraction: float = 0.1,
+    elongation_limit: float = 1.6,
+    max_width_factor: float = 2.5,
+    min_snr: float = 3.0,
+    window_radius_px: int | None = None,
+) -> CentroidResult:
     """Find stars in an image and measure sub-pixel centroids, flux and SNR.
 
     Parameters
@@ -532,8 +616,18 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
         For an empty or non-2-D image, or an invalid option value.
     """
     t0 = time.perf_counter()
-    _check_options(refine, k_sigma, filter_px, min_area_px, max_area_px, max_stars, psf_sigma_px, window_radius_px,
-                   gain_e_per_adu, cell_px)
+    _check_options(
+        refine,
+        k_sigma,
+        filter_px,
+        min_area_px,
+        max_area_px,
+        max_stars,
+        psf_sigma_px,
+        window_radius_px,
+        gain_e_per_adu,
+        cell_px,
+    )
     img, in_dtype, n_bad = _prepare(image)
     if n_bad == img.size:
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
@@ -555,18 +649,29 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
-        return _empty_result(img.shape, bg, psf_sigma_px or float("nan"), sat, rejected.arrays(), timings,
-                             level_med, noise_med)
+        return _empty_result(
+            img.shape, bg, psf_sigma_px or float("nan"), sat, rejected.arrays(), timings, level_med, noise_med
+        )
     _reject_by_area(rejected, comps, min_area_px, max_area_px)
     det = find_stars(img, filt, comps, bg, sat_thr, merge_fraction=merge_fraction, k_sigma=k_sigma)
     t2 = time.perf_counter()
     timings["detect"] = (t2 - t1) * 1e3
 
     # ---- 3./4. measurement of unsaturated stars ------------------------------------------------
-    stars = measure_stars(img, det, bg, sat_thr, psf_sigma_px=psf_sigma_px, window_radius_px=window_radius_px,
-                          gain_e_per_adu=gain_e_per_adu, max_peak_fraction=max_peak_fraction,
-                          min_width_fraction=min_width_fraction, max_width_factor=max_width_factor,
-                          elongation_limit=elongation_limit, min_snr=min_snr)
+    stars = measure_stars(
+        img,
+        det,
+        bg,
+        sat_thr,
+        psf_sigma_px=psf_sigma_px,
+        window_radius_px=window_radius_px,
+        gain_e_per_adu=gain_e_per_adu,
+        max_peak_fraction=max_peak_fraction,
+        min_width_fraction=min_width_fraction,
+        max_width_factor=max_width_factor,
+        elongation_limit=elongation_limit,
+        min_snr=min_snr,
+    )
     _reject_unsaturated(rejected, det, stars)
     good = ~stars.rejected
     flags = _star_flags(det, stars)
@@ -581,21 +686,41 @@ def extract_centroids(image, *, k_sigma: float = 5.0, min_area_px: int = 2, max_
 
     # ---- saturated stars (one centroid per saturated component), result ----------------------
     out = _unsaturated_columns(det, stars, dx_px, dy_px, flags, good)
-    sat_stars = measure_saturated(img, comps, det.saturated_labels, bg, psf_sigma_px=stars.psf_sigma_px,
-                                  radius_px=stars.radius_px, gain_e_per_adu=gain_e_per_adu,
-                                  max_peak_fraction=max_peak_fraction)
-    rejected.add(sat_stars.rejected_x_px, sat_stars.rejected_y_px,
-                 np.where(sat_stars.rejected_hot, int(RejectReason.HOT_PIXEL), int(RejectReason.SHARP)))
+    sat_stars = measure_saturated(
+        img,
+        comps,
+        det.saturated_labels,
+        bg,
+        psf_sigma_px=stars.psf_sigma_px,
+        radius_px=stars.radius_px,
+        gain_e_per_adu=gain_e_per_adu,
+        max_peak_fraction=max_peak_fraction,
+    )
+    rejected.add(
+        sat_stars.rejected_x_px,
+        sat_stars.rejected_y_px,
+        np.where(sat_stars.rejected_hot, int(RejectReason.HOT_PIXEL), int(RejectReason.SHARP)),
+    )
     out = _brightest_first(_append_saturated(out, sat_stars), max_stars)
-    out["sigma_px"] = centroid_sigma_px(out["flux"], out["snr"], stars.psf_sigma_px, gain_e_per_adu,
-                                        (out["flags"] & CentroidFlag.SATURATED) != 0)
+    out["sigma_px"] = centroid_sigma_px(
+        out["flux"], out["snr"], stars.psf_sigma_px, gain_e_per_adu, (out["flags"] & CentroidFlag.SATURATED) != 0
+    )
     t5 = time.perf_counter()
-    timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3,
-                    "total": (t5 - t0) * 1e3})
+    timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3, "total": (t5 - t0) * 1e3})
     rx, ry, rr = rejected.arrays()
-    return CentroidResult(**out, background_adu=level_med, noise_adu=noise_med, background=bg,
-                          psf_sigma_px=float(stars.psf_sigma_px), saturation_adu=sat, rejected_x=rx, rejected_y=ry,
-                          rejected_reason=rr, timings_ms=timings, shape=img.shape)
+    return CentroidResult(
+        **out,
+        background_adu=level_med,
+        noise_adu=noise_med,
+        background=bg,
+        psf_sigma_px=float(stars.psf_sigma_px),
+        saturation_adu=sat,
+        rejected_x=rx,
+        rejected_y=ry,
+        rejected_reason=rr,
+        timings_ms=timings,
+        shape=img.shape,
+    )
 
 
 __all__ = ["extract_centroids", "CentroidResult", "CentroidFlag", "RejectReason", "REFINE_MODES"]

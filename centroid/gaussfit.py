@@ -6,6 +6,7 @@ integrated over the pixel's square (erf differences), so that there is no
 pixel-phase bias. Pixels with weight 0 (saturated, outside the image) are
 left out of the fit.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -59,8 +60,9 @@ def _model_and_jacobian(p, cc):
     return model, jac.reshape(n, m * m, 5)
 
 
-def fit_gaussians(windows: np.ndarray, weights: np.ndarray, p0: np.ndarray, n_iter: int = 20,
-                  sigma_bounds_px=(0.2, 6.0)):
+def fit_gaussians(
+    windows: np.ndarray, weights: np.ndarray, p0: np.ndarray, n_iter: int = 20, sigma_bounds_px=(0.2, 6.0)
+):
     """Fit pixel-integrated Gaussians to star windows.
 
     Parameters

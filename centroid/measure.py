@@ -5,6 +5,7 @@ stacks cut around integer pixel positions, with a validity mask for the
 pixels that fall outside the image. Window coordinates are relative to the
 window's centre pixel.
 """
+
 from __future__ import annotations
 
 import numba
@@ -21,8 +22,12 @@ def cut_windows(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, radius_px
     valid : (N, m, m) bool
         True for pixels inside the image.
     """
-    return _cut_kernel(np.ascontiguousarray(image), np.asarray(x_px, np.int64).reshape(-1),
-                       np.asarray(y_px, np.int64).reshape(-1), int(radius_px))
+    return _cut_kernel(
+        np.ascontiguousarray(image),
+        np.asarray(x_px, np.int64).reshape(-1),
+        np.asarray(y_px, np.int64).reshape(-1),
+        int(radius_px),
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -68,7 +73,7 @@ def peak_fraction(stamps: np.ndarray, valid: np.ndarray):
     if c < 2:
         raise ValueError("peak_fraction needs windows of radius >= 2")
     s = np.where(valid, stamps, -np.inf)
-    core = s[:, c - 1:c + 2, c - 1:c + 2].reshape(n, 9)
+    core = s[:, c - 1 : c + 2, c - 1 : c + 2].reshape(n, 9)
     k = np.argmax(core, axis=1)
     dy, dx = k // 3 - 1, k % 3 - 1
     z = np.where(valid, stamps, 0.0)
@@ -81,8 +86,15 @@ def peak_fraction(stamps: np.ndarray, valid: np.ndarray):
     return frac, dx, dy
 
 
-def windowed_centroid(stamps: np.ndarray, valid: np.ndarray, start_x: np.ndarray, start_y: np.ndarray,
-                      sigma_px: float, n_iter: int = 15, tol_px: float = 1e-4):
+def windowed_centroid(
+    stamps: np.ndarray,
+    valid: np.ndarray,
+    start_x: np.ndarray,
+    start_y: np.ndarray,
+    sigma_px: float,
+    n_iter: int = 15,
+    tol_px: float = 1e-4,
+):
     """Iterated Gaussian-windowed centroid (as SExtractor's XWIN/YWIN).
 
     The centre is the point where the first moment of ``w·I`` vanishes, ``w`` a
@@ -102,8 +114,9 @@ def windowed_centroid(stamps: np.ndarray, valid: np.ndarray, start_x: np.ndarray
     ok = np.ones(n, np.bool_)
     swi = np.zeros(n)
     c = (m - 1) // 2
-    _windowed_centroid_kernel(z, x, y, ok, swi, 0.5 / (sigma_px * sigma_px), max(c - 1.0, 0.5), int(n_iter),
-                              float(tol_px))
+    _windowed_centroid_kernel(
+        z, x, y, ok, swi, 0.5 / (sigma_px * sigma_px), max(c - 1.0, 0.5), int(n_iter), float(tol_px)
+    )
     return x, y, ok, swi
 
 
@@ -152,8 +165,13 @@ def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np
     Where the inversion is not positive definite (noise), NaN is returned.
     """
     s2 = sigma_px * sigma_px
-    mxx, myy, mxy = _windowed_second_moments(np.ascontiguousarray(stamps), np.ascontiguousarray(valid),
-                                             np.asarray(x, np.float64), np.asarray(y, np.float64), 0.5 / s2)
+    mxx, myy, mxy = _windowed_second_moments(
+        np.ascontiguousarray(stamps),
+        np.ascontiguousarray(valid),
+        np.asarray(x, np.float64),
+        np.asarray(y, np.float64),
+        0.5 / s2,
+    )
     # invert M, subtract I/s², invert again
     det = mxx * myy - mxy * mxy
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -212,5 +230,4 @@ def axis_sigmas(cxx, cyy, cxy):
     return np.sqrt(np.maximum(tr + d, 0.0)), np.sqrt(np.maximum(tr - d, 0.0))
 
 
-__all__ = ["cut_windows", "centre_crop", "peak_fraction", "windowed_centroid", "windowed_moments",
-           "axis_sigmas"]
+__all__ = ["cut_windows", "centre_crop", "peak_fraction", "windowed_centroid", "windowed_moments", "axis_sigmas"]

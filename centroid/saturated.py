@@ -7,6 +7,7 @@ the component's bounding box grown by the window radius (a lower bound: the
 clipped core is missing). Saturated hot pixels and cosmic-ray tracks are told
 apart first. Pixel convention of docs/architecture.md: x the column, y the row.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -124,13 +125,21 @@ def _components_kernel(img, px, py, start, x_lo, y_lo, x_hi, y_hi, bgs, max_peak
     out = np.zeros((x_lo.size, 5))
     for k in range(x_lo.size):
         a, b = start[k], start[k + 1]
-        _component_kernel(img, px[a:b], py[a:b], x_lo[k], y_lo[k], x_hi[k], y_hi[k], bgs[k], max_peak_fraction,
-                          out[k])
+        _component_kernel(img, px[a:b], py[a:b], x_lo[k], y_lo[k], x_hi[k], y_hi[k], bgs[k], max_peak_fraction, out[k])
     return out
 
 
-def measure_saturated(img: np.ndarray, comps: Components, labels, bg: BackgroundMap, *, psf_sigma_px: float,
-                      radius_px: int, gain_e_per_adu: float | None, max_peak_fraction: float) -> SaturatedStars:
+def measure_saturated(
+    img: np.ndarray,
+    comps: Components,
+    labels,
+    bg: BackgroundMap,
+    *,
+    psf_sigma_px: float,
+    radius_px: int,
+    gain_e_per_adu: float | None,
+    max_peak_fraction: float,
+) -> SaturatedStars:
     """Centroid, flux and SNR of the saturated components ``labels``, or their rejection.
 
     Parameters
@@ -169,15 +178,33 @@ def measure_saturated(img: np.ndarray, comps: Components, labels, bg: Background
     sel = np.nonzero(pr >= 0)[0]
     sel = sel[np.argsort(pr[sel], kind="stable")]
     start = np.concatenate([[0], np.cumsum(np.bincount(pr[sel], minlength=labs.size))])
-    res = _components_kernel(np.ascontiguousarray(img), comps.pixel_x_px[sel].astype(np.int64),
-                             comps.pixel_y_px[sel].astype(np.int64), start, x_lo, y_lo, x_hi, y_hi, bgs,
-                             float(max_peak_fraction))
+    res = _components_kernel(
+        np.ascontiguousarray(img),
+        comps.pixel_x_px[sel].astype(np.int64),
+        comps.pixel_y_px[sel].astype(np.int64),
+        start,
+        x_lo,
+        y_lo,
+        x_hi,
+        y_hi,
+        bgs,
+        float(max_peak_fraction),
+    )
     kind = res[:, 0].astype(int)
     st, rj = kind == 1, (kind == 2) | (kind == 3)
     flux = res[st, 3]
     shot = flux / gain_e_per_adu if gain_e_per_adu else 0.0
     snr = flux / np.sqrt(4.0 * np.pi * psf_sigma_px * psf_sigma_px * nss[st] ** 2 + shot)
     edge = (bx - radius_px < 0) | (by - radius_px < 0) | (bx + bw + radius_px > w) | (by + bh + radius_px > h)
-    return SaturatedStars(x_px=res[st, 1], y_px=res[st, 2], flux_adu=flux, snr=snr, peak_adu=res[st, 4],
-                          area_px=comps.area_px[i[st]].astype(int), edge=edge[st], rejected_x_px=res[rj, 1],
-                          rejected_y_px=res[rj, 2], rejected_hot=kind[rj] == 2)
+    return SaturatedStars(
+        x_px=res[st, 1],
+        y_px=res[st, 2],
+        flux_adu=flux,
+        snr=snr,
+        peak_adu=res[st, 4],
+        area_px=comps.area_px[i[st]].astype(int),
+        edge=edge[st],
+        rejected_x_px=res[rj, 1],
+        rejected_y_px=res[rj, 2],
+        rejected_hot=kind[rj] == 2,
+    )

@@ -8,6 +8,7 @@ which numpy cannot express. Pixel convention of docs/architecture.md: ``image[y,
 x the column, y the row; labels as OpenCV's: 1, 2, … in the raster order of each
 component's first pixel, 0 the background.
 """
+
 from __future__ import annotations
 
 import numba
@@ -110,10 +111,17 @@ def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, co
     The arguments after ``filt`` are the fields of :class:`startrack.centroid.detect.ThresholdRows`.
     """
     f32 = np.float32
-    return _crossings_rows_kernel(np.ascontiguousarray(filt, f32), np.ascontiguousarray(rows, f32),
-                                  np.asarray(i0, np.int64), np.asarray(i1, np.int64), np.asarray(b0, f32),
-                                  np.asarray(b1, f32), np.asarray(row_add, f32), np.asarray(col_add, f32),
-                                  np.ascontiguousarray(corner, f32))
+    return _crossings_rows_kernel(
+        np.ascontiguousarray(filt, f32),
+        np.ascontiguousarray(rows, f32),
+        np.asarray(i0, np.int64),
+        np.asarray(i1, np.int64),
+        np.asarray(b0, f32),
+        np.asarray(b1, f32),
+        np.asarray(row_add, f32),
+        np.asarray(col_add, f32),
+        np.ascontiguousarray(corner, f32),
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -171,8 +179,8 @@ def _label_kernel(ys, xs):  # pragma: no cover - compiled
             root_lab[r] = n_lab
         lab[i] = root_lab[r]
     area = np.zeros(n_lab, np.int32)
-    x0 = np.full(n_lab, 2 ** 30, np.int32)
-    y0 = np.full(n_lab, 2 ** 30, np.int32)
+    x0 = np.full(n_lab, 2**30, np.int32)
+    y0 = np.full(n_lab, 2**30, np.int32)
     x1 = np.full(n_lab, -1, np.int32)
     y1 = np.full(n_lab, -1, np.int32)
     for i in range(n):

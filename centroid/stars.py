@@ -4,6 +4,7 @@ Stages 3–4 of :func:`startrack.centroid.extract_centroids` (see there for the
 whole pipeline), vectorised over the stars of :class:`~startrack.centroid.detect.Detections`.
 Centroids are offsets in px from each star's peak pixel; x the column, y the row.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -103,8 +104,7 @@ def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: 
     for _ in range(2):
         r = int(min(big_r, np.ceil(3.0 * s_w)))
         st, va = centre_crop(wins[cand], r), centre_crop(valid[cand], r)
-        x, y, ok, _ = windowed_centroid(st, va, np.zeros(cand.size), np.zeros(cand.size), s_w, n_iter=10,
-                                        tol_px=1e-3)
+        x, y, ok, _ = windowed_centroid(st, va, np.zeros(cand.size), np.zeros(cand.size), s_w, n_iter=10, tol_px=1e-3)
         cxx, cyy, _ = windowed_moments(st, va, x, y, s_w)
         width = np.sqrt(0.5 * (cxx + cyy))
         width = width[ok & np.isfinite(width)]
@@ -147,8 +147,20 @@ def _start_centroid(stamp, vstamp, pdx, pdy, r: int):
     return x0, y0
 
 
-def _shape_tests(snr, peak, nse, frac, smaj, smin, hot, psf: float, *, min_width_fraction: float,
-                 max_width_factor: float, elongation_limit: float):
+def _shape_tests(
+    snr,
+    peak,
+    nse,
+    frac,
+    smaj,
+    smin,
+    hot,
+    psf: float,
+    *,
+    min_width_fraction: float,
+    max_width_factor: float,
+    elongation_limit: float,
+):
     """(sharp, extended, elongated) from the minor/major σ (px) of bright (SNR ≥ 20) sources."""
     bright = snr >= 20
     sharp = bright & np.isfinite(smin) & (smin < min_width_fraction * psf) & ~hot
@@ -156,8 +168,13 @@ def _shape_tests(snr, peak, nse, frac, smaj, smin, hot, psf: float, *, min_width
     sharp |= bright & ~np.isfinite(smin) & (frac > 0.5) & ~hot
     # a bright source broader than the PSF along both axes (or too broad to measure in the window)
     # is not a star: background structure the coarse map does not follow (stray light, nebulosity)
-    extended = bright & ~hot & ~sharp & (peak < 10.0 * nse) & (
-        (np.isfinite(smin) & (smin > max_width_factor * psf)) | (~np.isfinite(smin) & (frac <= 0.5)))
+    extended = (
+        bright
+        & ~hot
+        & ~sharp
+        & (peak < 10.0 * nse)
+        & ((np.isfinite(smin) & (smin > max_width_factor * psf)) | (~np.isfinite(smin) & (frac <= 0.5)))
+    )
     elong = bright & np.isfinite(smin) & (smaj > elongation_limit * np.maximum(smin, 1e-6))
     return sharp, extended, elong
 
@@ -188,10 +205,21 @@ def _centre_trails(img, det: Detections, trail, bgl, xw, yw, flux, snr, noise_te
     snr[ti] = flux[ti] / np.sqrt(noise_term[ti] + (flux[ti] / gain_e_per_adu if gain_e_per_adu else 0.0))
 
 
-def measure_stars(img: np.ndarray, det: Detections, bg: BackgroundMap, sat_thr: float | None, *,
-                  psf_sigma_px: float | None, window_radius_px: int | None, gain_e_per_adu: float | None,
-                  max_peak_fraction: float, min_width_fraction: float, max_width_factor: float,
-                  elongation_limit: float, min_snr: float) -> StarMeasurements:
+def measure_stars(
+    img: np.ndarray,
+    det: Detections,
+    bg: BackgroundMap,
+    sat_thr: float | None,
+    *,
+    psf_sigma_px: float | None,
+    window_radius_px: int | None,
+    gain_e_per_adu: float | None,
+    max_peak_fraction: float,
+    min_width_fraction: float,
+    max_width_factor: float,
+    elongation_limit: float,
+    min_snr: float,
+) -> StarMeasurements:
     """Centroid, flux, SNR and rejection tests of the unsaturated stars of ``det``.
 
     Gaussian-windowed centroid (window σ = max(PSF σ, 0.5 px)) in (2r+1)² windows,
@@ -224,8 +252,7 @@ def measure_stars(img: np.ndarray, det: Detections, bg: BackgroundMap, sat_thr: 
         psf = _estimate_psf_sigma(wins, valid, ~hot & ~merged, _PROBE_RADIUS_PX)
     else:
         psf = float(psf_sigma_px)
-    r = (int(window_radius_px) if window_radius_px is not None
-         else int(np.clip(np.ceil(3.0 * psf), 2, _PROBE_RADIUS_PX)))
+    r = int(window_radius_px) if window_radius_px is not None else int(np.clip(np.ceil(3.0 * psf), 2, _PROBE_RADIUS_PX))
     if r > _PROBE_RADIUS_PX:
         wins, valid, valid_unsat = _windows(img, px, py, r, bgl, sat_thr)
     stamp = centre_crop(wins, r)
@@ -246,17 +273,43 @@ def measure_stars(img: np.ndarray, det: Detections, bg: BackgroundMap, sat_thr: 
     shot = np.maximum(flux, 0.0) / gain_e_per_adu if gain_e_per_adu else 0.0
     snr = flux / np.sqrt(noise_term + shot)
     peak = stamp[np.arange(n), r + pdy, r + pdx].astype(float) if n else np.zeros(0)
-    sharp, extended, elong = _shape_tests(snr, peak, nse, frac, smaj, smin, hot, psf,
-                                          min_width_fraction=min_width_fraction,
-                                          max_width_factor=max_width_factor, elongation_limit=elongation_limit)
+    sharp, extended, elong = _shape_tests(
+        snr,
+        peak,
+        nse,
+        frac,
+        smaj,
+        smin,
+        hot,
+        psf,
+        min_width_fraction=min_width_fraction,
+        max_width_factor=max_width_factor,
+        elongation_limit=elongation_limit,
+    )
     faint = ~okw | ~(flux > 0) | ~(snr >= min_snr)
     trail = elong & ~merged & ~faint
     if n and np.any(trail):
         _centre_trails(img, det, trail, bgl, xw, yw, flux, snr, noise_term, gain_e_per_adu)
-    return StarMeasurements(dx_px=xw, dy_px=yw, flux_adu=flux, snr=snr, peak_adu=peak, peak_dx_px=pdx,
-                            peak_dy_px=pdy, psf_sigma_px=psf, radius_px=r, stamps=stamp,
-                            unsaturated=centre_crop(valid_unsat, r), hot=hot, sharp=sharp, extended=extended,
-                            faint=faint, elongated=elong, trail=trail, edge=~vstamp.all(axis=(1, 2)))
+    return StarMeasurements(
+        dx_px=xw,
+        dy_px=yw,
+        flux_adu=flux,
+        snr=snr,
+        peak_adu=peak,
+        peak_dx_px=pdx,
+        peak_dy_px=pdy,
+        psf_sigma_px=psf,
+        radius_px=r,
+        stamps=stamp,
+        unsaturated=centre_crop(valid_unsat, r),
+        hot=hot,
+        sharp=sharp,
+        extended=extended,
+        faint=faint,
+        elongated=elong,
+        trail=trail,
+        edge=~vstamp.all(axis=(1, 2)),
+    )
 
 
 def refine_gaussian(stars: StarMeasurements, fit: np.ndarray, merged: np.ndarray):
@@ -283,7 +336,7 @@ def refine_gaussian(stars: StarMeasurements, fit: np.ndarray, merged: np.ndarray
     p0 = np.column_stack([xw[gi], yw[gi], np.maximum(flux[gi], 1.0), np.full(gi.size, sig0), np.zeros(gi.size)])
     wts = stars.unsaturated[gi].astype(float)
     p, okf = fit_gaussians(stars.stamps[gi], wts, p0)
-    okf &= (np.hypot(p[:, 0] - xw[gi], p[:, 1] - yw[gi]) < np.where(merged[gi], 0.6, 1.5))
+    okf &= np.hypot(p[:, 0] - xw[gi], p[:, 1] - yw[gi]) < np.where(merged[gi], 0.6, 1.5)
     xr[gi[okf]] = p[okf, 0]
     yr[gi[okf]] = p[okf, 1]
     failed[gi[~okf]] = True

@@ -28,6 +28,7 @@ log-odds 20.7 ≈ 1e-9 of its own Bayesian odds; tetra3 and tetra3rs use the sam
 binomial mismatch probability). ``P_false`` bounds the expected number of
 chance answers at least this good among everything that was tried.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -81,12 +82,18 @@ class Acceptance:
     n_trials: int
 
     def to_dict(self) -> dict:
-        return {"false_match_probability": float(self.false_match_probability),
-                "log10_false_match_probability": float(self.log10_false_match_probability),
-                "threshold": float(self.threshold), "accepted": bool(self.accepted),
-                "n_matched": int(self.n_matched), "n_free": int(self.n_free), "n_observed": int(self.n_observed),
-                "n_catalog_in_field": int(self.n_catalog_in_field),
-                "match_radius_px": float(self.match_radius_px), "n_trials": int(self.n_trials)}
+        return {
+            "false_match_probability": float(self.false_match_probability),
+            "log10_false_match_probability": float(self.log10_false_match_probability),
+            "threshold": float(self.threshold),
+            "accepted": bool(self.accepted),
+            "n_matched": int(self.n_matched),
+            "n_free": int(self.n_free),
+            "n_observed": int(self.n_observed),
+            "n_catalog_in_field": int(self.n_catalog_in_field),
+            "match_radius_px": float(self.match_radius_px),
+            "n_trials": int(self.n_trials),
+        }
 
 
 def log10_binomial_sf(k, n, p) -> np.ndarray:
@@ -114,9 +121,17 @@ def log10_binomial_sf(k, n, p) -> np.ndarray:
     return out
 
 
-def false_match_test(residuals_px, *, n_observed: int, n_catalog_in_field: int, field_area_px2: float,
-                     n_free: int, n_trials: int, threshold: float = DEFAULT_THRESHOLD,
-                     min_radius_px: float = 0.05) -> Acceptance:
+def false_match_test(
+    residuals_px,
+    *,
+    n_observed: int,
+    n_catalog_in_field: int,
+    field_area_px2: float,
+    n_free: int,
+    n_trials: int,
+    threshold: float = DEFAULT_THRESHOLD,
+    min_radius_px: float = 0.05,
+) -> Acceptance:
     """Test the matches of an answer against a random field (see the module docstring).
 
     Parameters
@@ -149,8 +164,9 @@ def false_match_test(residuals_px, *, n_observed: int, n_catalog_in_field: int, 
     if not np.all(np.isfinite(r)):
         raise ValueError("residuals_px must be finite")
     if field_area_px2 <= 0 or n_observed < 0 or n_catalog_in_field < 0:
-        raise ValueError(f"need field_area_px2 > 0 and counts >= 0, got {field_area_px2}, "
-                         f"{n_observed}, {n_catalog_in_field}")
+        raise ValueError(
+            f"need field_area_px2 > 0 and counts >= 0, got {field_area_px2}, {n_observed}, {n_catalog_in_field}"
+        )
     if not 0 < threshold < 1:
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     n_free = max(int(n_free), 0)
@@ -159,7 +175,7 @@ def false_match_test(residuals_px, *, n_observed: int, n_catalog_in_field: int, 
     k_cat = max(int(n_catalog_in_field), m) - n_free
     beyond = np.arange(1, m + 1) - n_free
     radius = np.maximum(r, min_radius_px)
-    p = np.minimum(1.0, n_observed * np.pi * radius ** 2 / float(field_area_px2))
+    p = np.minimum(1.0, n_observed * np.pi * radius**2 / float(field_area_px2))
     if m == 0 or k_cat <= 0 or np.all(beyond <= 0):
         log_single, best = 0.0, (m - 1 if m else -1)
     else:
@@ -168,11 +184,19 @@ def false_match_test(residuals_px, *, n_observed: int, n_catalog_in_field: int, 
         log_single = float(logs[best])
     log_p = min(0.0, log_single + np.log10(max(m, 1)) + np.log10(n_trials))
     log_p = max(log_p, LOG10_FLOOR)
-    prob = float(10.0 ** log_p) if log_p > LOG10_FLOOR else 0.0
-    return Acceptance(false_match_probability=prob, log10_false_match_probability=float(log_p),
-                      threshold=float(threshold), accepted=bool(prob <= threshold), n_matched=int(m),
-                      n_free=n_free, n_observed=int(n_observed), n_catalog_in_field=int(n_catalog_in_field),
-                      match_radius_px=float(radius[best]) if best >= 0 else float("nan"), n_trials=n_trials)
+    prob = float(10.0**log_p) if log_p > LOG10_FLOOR else 0.0
+    return Acceptance(
+        false_match_probability=prob,
+        log10_false_match_probability=float(log_p),
+        threshold=float(threshold),
+        accepted=bool(prob <= threshold),
+        n_matched=int(m),
+        n_free=n_free,
+        n_observed=int(n_observed),
+        n_catalog_in_field=int(n_catalog_in_field),
+        match_radius_px=float(radius[best]) if best >= 0 else float("nan"),
+        n_trials=n_trials,
+    )
 
 
 def free_matches(method: str, camera_terms_fitted: int = 0) -> int:

@@ -1,4 +1,5 @@
 """Ambiguity audit: withdraw identifications that a fainter catalogue star explains better."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +11,16 @@ from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
-def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, deep: Catalog, catalog: Catalog,
-                          flux=None, photometric_margin_mag: float = 1.0) -> int:
+def audit_identifications(
+    x_px,
+    y_px,
+    ident: Identification,
+    camera: Camera,
+    deep: Catalog,
+    catalog: Catalog,
+    flux=None,
+    photometric_margin_mag: float = 1.0,
+) -> int:
     """Withdraw identifications that a fainter catalogue star explains better (in place).
 
     ``camera`` is the camera the attitude refers to (``ident.camera_for(nominal)``);
@@ -43,7 +52,7 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
     # a neighbour within the measurement scatter of the assigned star competes with it
     res_rad = np.linalg.norm(w - assigned, axis=1)
     sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
-    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad ** 2))), sigma_rad)
+    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad**2))), sigma_rad)
     m_obs = None
     if flux is not None:
         f = np.asarray(flux, float)[sel]
@@ -58,7 +67,8 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
         closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned + margin)
         if m_obs is not None:
             photometry_keeps = np.isfinite(m_obs) & (
-                np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]]))
+                np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]])
+            )
             closer &= ~photometry_keeps
         other_closer |= closer
     if not np.any(other_closer):
@@ -71,7 +81,7 @@ def audit_identifications(x_px, y_px, ident: Identification, camera: Camera, dee
         vk = cam.unproject(np.column_stack([np.asarray(x_px, float)[keep], np.asarray(y_px, float)[keep]]))
         ident.R_cam_icrs = solve_wahba_svd(vk, r)
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
-        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
     return int(other_closer.sum())
 
 

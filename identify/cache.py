@@ -25,6 +25,7 @@ are not checked on reading (that would read every page): the file is trusted onc
 its structure, stored key and ``validate`` pass; it is only ever written whole by
 an atomic rename.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -57,8 +58,11 @@ def _canonical(obj):
     if isinstance(obj, (list, tuple)):
         return [_canonical(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return {"__ndarray_sha1__": hashlib.sha1(np.ascontiguousarray(obj).tobytes()).hexdigest(),
-                "dtype": str(obj.dtype), "shape": list(obj.shape)}
+        return {
+            "__ndarray_sha1__": hashlib.sha1(np.ascontiguousarray(obj).tobytes()).hexdigest(),
+            "dtype": str(obj.dtype),
+            "shape": list(obj.shape),
+        }
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.floating):
@@ -72,8 +76,10 @@ def _canonical(obj):
 
 def cache_key_text(key: Mapping, version: int) -> str:
     """The canonical text of a key (what is hashed and stored in the file), with both format versions."""
-    return json.dumps({"key": _canonical(dict(key)), "format_version": int(version),
-                       "container_version": CONTAINER_VERSION}, sort_keys=True)
+    return json.dumps(
+        {"key": _canonical(dict(key)), "format_version": int(version), "container_version": CONTAINER_VERSION},
+        sort_keys=True,
+    )
 
 
 def cache_path(name: str, key: Mapping, version: int):
@@ -99,8 +105,11 @@ def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
 
     Readable by ``numpy.load`` and by :func:`map_arrays`. Object arrays are refused (``ValueError``).
     """
-    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as f, \
-            zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+    with (
+        atomic_path(path, suffix=".npz") as tmp,
+        open(tmp, "wb") as f,
+        zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
+    ):
         for name, value in arrays.items():
             arr = np.asanyarray(value)
             if arr.dtype.hasobject:
@@ -194,8 +203,9 @@ def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
     try:
         write_arrays(path, arrays)
     except OSError as exc:  # read-only or full cache folder: the database is still returned
-        print(f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time",
-              file=sys.stderr)
+        print(
+            f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time", file=sys.stderr
+        )
         return
     try:
         removed = prune(keep=[path], folder=Path(path).parent)
@@ -204,13 +214,22 @@ def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
         return
     if removed:
         mib = sum(e.size_bytes for e in removed) / 2**20
-        print(f"startrack: cache over its cap (${ENV_MAX_MB}): removed {len(removed)} least recently used "
-              f"file(s), {mib:.0f} MiB", file=sys.stderr)
+        print(
+            f"startrack: cache over its cap (${ENV_MAX_MB}): removed {len(removed)} least recently used "
+            f"file(s), {mib:.0f} MiB",
+            file=sys.stderr,
+        )
 
 
-def cached_arrays(name: str, key: Mapping, build: Callable[[], Mapping[str, np.ndarray]], *,
-                  version: int = 1, validate: Callable[[dict], bool] | None = None,
-                  use_cache: bool = True) -> dict[str, np.ndarray]:
+def cached_arrays(
+    name: str,
+    key: Mapping,
+    build: Callable[[], Mapping[str, np.ndarray]],
+    *,
+    version: int = 1,
+    validate: Callable[[dict], bool] | None = None,
+    use_cache: bool = True,
+) -> dict[str, np.ndarray]:
     """Return the arrays built by ``build()``, memory-mapped from the on-disk cache when it is valid.
 
     Parameters

@@ -11,6 +11,7 @@ with the attitude) corrects the camera, the observations are re-read through
 the corrected camera, and Pyramid runs again to identify every remaining star.
 Its answer is taken only when it agrees with every NDSIA identification.
 """
+
 from __future__ import annotations
 
 import time
@@ -38,9 +39,17 @@ def _get(db_or_factory):
     return db_or_factory() if callable(db_or_factory) else db_or_factory
 
 
-def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera, catalog_vectors_of,
-                           pyramid_db, sigma_arcsec: float, fit_camera: Callable,
-                           pyramid_kwargs: dict | None = None) -> Identification:
+def refine_with_camera_fit(
+    vectors_cam,
+    ident: Identification,
+    *,
+    camera: Camera,
+    catalog_vectors_of,
+    pyramid_db,
+    sigma_arcsec: float,
+    fit_camera: Callable,
+    pyramid_kwargs: dict | None = None,
+) -> Identification:
     """The "beyond the paper" step: in-frame camera fit, then Pyramid with the corrected camera.
 
     ``catalog_vectors_of(hip_array) -> (M, 3)`` maps HIP numbers to ICRS vectors;
@@ -51,6 +60,7 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     ``+refit`` suffix) or ``ident`` unchanged when the fit or the second pass does not hold.
     """
     from startrack.identify.pyramid import identify_pyramid
+
     t0 = time.perf_counter()
     v = np.asarray(vectors_cam, float)
     sel = np.flatnonzero(ident.hip >= 0)
@@ -60,8 +70,9 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     r = catalog_vectors_of(ident.hip[sel])
     fit_pp = sel.size >= 8
     sigma_px = sigma_arcsec * ARCSEC * camera.focal_length_px
-    cam2, _, rms_px = fit_camera(q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp,
-                                 sigma_px=max(sigma_px, 1e-3))
+    cam2, _, rms_px = fit_camera(
+        q[sel], r, ident.R_cam_icrs, camera, fit_principal_point=fit_pp, sigma_px=max(sigma_px, 1e-3)
+    )
     if not np.isfinite(rms_px) or rms_px > 4 * max(sigma_px, 1e-3):
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
@@ -75,9 +86,15 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
         vals, counts = np.unique(out_hip[out_hip >= 0], return_counts=True)
         if np.any(counts > 1):
             out_hip = ident.hip.copy()
-    fit = CameraFit(focal_length_px=cam2.focal_length_px, cx_px=cam2.cx_px, cy_px=cam2.cy_px,
-                    principal_point_fitted=bool(fit_pp), rms_px=rms_px, n_stars=int(sel.size),
-                    second_pass="pyramid" if second.ok else f"pyramid failed: {second.reason}")
+    fit = CameraFit(
+        focal_length_px=cam2.focal_length_px,
+        cx_px=cam2.cx_px,
+        cy_px=cam2.cy_px,
+        principal_point_fitted=bool(fit_pp),
+        rms_px=rms_px,
+        n_stars=int(sel.size),
+        second_pass="pyramid" if second.ok else f"pyramid failed: {second.reason}",
+    )
     sel2 = np.flatnonzero(out_hip >= 0)
     r2 = catalog_vectors_of(out_hip[sel2])
     R = solve_wahba_svd(v2[sel2], r2)
@@ -88,16 +105,37 @@ def refine_with_camera_fit(vectors_cam, ident: Identification, *, camera: Camera
     timings = dict(ident.timings_ms)
     timings["refit"] = dt
     timings["total"] = timings.get("total", 0.0) + dt
-    return Identification(status=ident.status, method=ident.method + "+refit", hip=out_hip, R_cam_icrs=R,
-                          residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), reason="",
-                          timings_ms=timings, info=info, camera_fit=fit)
+    return Identification(
+        status=ident.status,
+        method=ident.method + "+refit",
+        hip=out_hip,
+        R_cam_icrs=R,
+        residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+        reason="",
+        timings_ms=timings,
+        info=info,
+        camera_fit=fit,
+    )
 
 
-def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog_vectors_of: Callable,
-                   pyramid_db, nd_db, sigma_arcsec: float, improved: bool = True,
-                   focal_uncertainty: float = 0.03, oa_uncertainty_px: float | None = None,
-                   verify_catalog=None, pyramid_kwargs: dict | None = None, ndsia_kwargs: dict | None = None,
-                   camera_fitter: Callable | None = None, n_sigma: float = 3.0) -> Identification:
+def identify_chain(
+    vectors_cam,
+    *,
+    method: str = "auto",
+    camera: Camera,
+    catalog_vectors_of: Callable,
+    pyramid_db,
+    nd_db,
+    sigma_arcsec: float,
+    improved: bool = True,
+    focal_uncertainty: float = 0.03,
+    oa_uncertainty_px: float | None = None,
+    verify_catalog=None,
+    pyramid_kwargs: dict | None = None,
+    ndsia_kwargs: dict | None = None,
+    camera_fitter: Callable | None = None,
+    n_sigma: float = 3.0,
+) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
     ``pyramid_db`` and ``nd_db`` may be databases or zero-argument callables that
@@ -116,6 +154,7 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
     from startrack.identify.ndsia import identify_ndsia
     from startrack.identify.pyramid import identify_pyramid
     from startrack.identify.robust import identify_ndsia_robust
+
     v = np.asarray(vectors_cam, float)
     if method not in ("auto", "pyramid", "ndsia"):
         raise ValueError(f"method must be auto, pyramid or ndsia, got {method!r}")
@@ -133,18 +172,32 @@ def identify_chain(vectors_cam, *, method: str = "auto", camera: Camera, catalog
             return res
     if improved:
         oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
-        res = identify_ndsia_robust(v, _get(nd_db), sigma_arcsec=sigma_arcsec, focal_fraction=focal_uncertainty,
-                                    oa_offset_rad=oa_px / camera.focal_length_px, verify_catalog=verify_catalog,
-                                    n_sigma=n_sigma, **(ndsia_kwargs or {}))
+        res = identify_ndsia_robust(
+            v,
+            _get(nd_db),
+            sigma_arcsec=sigma_arcsec,
+            focal_fraction=focal_uncertainty,
+            oa_offset_rad=oa_px / camera.focal_length_px,
+            verify_catalog=verify_catalog,
+            n_sigma=n_sigma,
+            **(ndsia_kwargs or {}),
+        )
     else:
         kw = {"epsilon_rad": n_sigma * sigma_arcsec * ARCSEC, **(ndsia_kwargs or {})}
         res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **kw)
     tried.append((res.method, res.status, res.reason))
     n_hyp += hypotheses_of(res)
     if res.ok and improved and camera_fitter is not None:
-        res = refine_with_camera_fit(v, res, camera=camera, catalog_vectors_of=catalog_vectors_of,
-                                     pyramid_db=pyramid_db, sigma_arcsec=sigma_arcsec, fit_camera=camera_fitter,
-                                     pyramid_kwargs=pyramid_kwargs)
+        res = refine_with_camera_fit(
+            v,
+            res,
+            camera=camera,
+            catalog_vectors_of=catalog_vectors_of,
+            pyramid_db=pyramid_db,
+            sigma_arcsec=sigma_arcsec,
+            fit_camera=camera_fitter,
+            pyramid_kwargs=pyramid_kwargs,
+        )
         n_hyp += int(res.info.get("second_pass_hypotheses", 0))
     res.info["chain"] = tried
     res.info["hypotheses_total"] = n_hyp

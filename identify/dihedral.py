@@ -21,6 +21,7 @@ so ``A = atan2(|det|, b_B·b_C - (b_A·b_B)(b_A·b_C))``, and the same ``|det|``
 All functions broadcast over leading dimensions: inputs ``(..., 3)``, outputs
 ``(..., 3)`` (or ``(...)`` for the triple product). Angles are in radians.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -42,9 +43,11 @@ def _dot(u, v):
 
 def _det(a, b, c):
     """a · (b × c), by components (faster than np.cross on millions of rows)."""
-    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
-            + a[..., 1] * (b[..., 2] * c[..., 0] - b[..., 0] * c[..., 2])
-            + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]))
+    return (
+        a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
+        + a[..., 1] * (b[..., 2] * c[..., 0] - b[..., 0] * c[..., 2])
+        + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0])
+    )
 
 
 def triple_product(b_A, b_B, b_C) -> np.ndarray:
@@ -85,9 +88,14 @@ def dihedral_angles(b_A, b_B, b_C) -> np.ndarray:
     b_A, b_B, b_C = _as_vectors(b_A, b_B, b_C)
     cos_a, cos_b, cos_c = _dot(b_B, b_C), _dot(b_A, b_C), _dot(b_A, b_B)
     s = np.abs(_det(b_A, b_B, b_C))
-    return np.stack([np.arctan2(s, cos_a - cos_b * cos_c),
-                     np.arctan2(s, cos_b - cos_a * cos_c),
-                     np.arctan2(s, cos_c - cos_a * cos_b)], axis=-1)
+    return np.stack(
+        [
+            np.arctan2(s, cos_a - cos_b * cos_c),
+            np.arctan2(s, cos_b - cos_a * cos_c),
+            np.arctan2(s, cos_c - cos_a * cos_b),
+        ],
+        axis=-1,
+    )
 
 
 def dihedral_angles_from_sides(a, b, c) -> np.ndarray:
@@ -173,5 +181,12 @@ def dihedral_angle_sigma(b_A, b_B, b_C, sigma_rad: float, step_rad: float = 1e-6
     return np.sqrt(var)
 
 
-__all__ = ["dihedral_angle_sigma", "dihedral_angles", "dihedral_angles_from_sides", "dihedral_angles_sine_rule",
-           "interstellar_angles", "sorted_dihedral_angles", "triple_product"]
+__all__ = [
+    "dihedral_angle_sigma",
+    "dihedral_angles",
+    "dihedral_angles_from_sides",
+    "dihedral_angles_sine_rule",
+    "interstellar_angles",
+    "sorted_dihedral_angles",
+    "triple_product",
+]

@@ -1,4 +1,5 @@
 """Extend an identification to every centroid: catalogue stars re-projected with the solved attitude."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,16 @@ from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
-def extend_by_projection(x_px, y_px, ident: Identification, camera: Camera, catalog: Catalog, sigma_arcsec: float,
-                         n_sigma: float = 3.0, iterations: int = 2) -> None:
+def extend_by_projection(
+    x_px,
+    y_px,
+    ident: Identification,
+    camera: Camera,
+    catalog: Catalog,
+    sigma_arcsec: float,
+    n_sigma: float = 3.0,
+    iterations: int = 2,
+) -> None:
     """Identify the remaining centroids by re-projecting catalogue stars with the solved attitude (in place).
 
     ``camera`` is the camera the attitude refers to (``ident.camera_for(nominal)``);
@@ -74,7 +83,7 @@ def extend_by_projection(x_px, y_px, ident: Identification, camera: Camera, cata
     ident.info["extended"] = int(np.count_nonzero(hip >= 0) - np.count_nonzero(base))
     ident.hip = hip
     ident.R_cam_icrs = R
-    ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
+    ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
 
 
 __all__ = ["extend_by_projection"]

@@ -6,6 +6,7 @@ first index in the inner loop, so consecutive triples share as few stars as
 possible: a spike at index 0 is left behind after one triple instead of
 poisoning the first ``(n-1)(n-2)/2`` of them.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterator

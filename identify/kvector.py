@@ -19,6 +19,7 @@ binary search. The answer is therefore always exactly ``{i : lo <= y[i] <= hi}``
 The numba kernels :func:`kvector_bounds` and :func:`kvector_bounds_many` work on
 the raw arrays so that compiled search loops (Pyramid) can call them.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -152,8 +153,12 @@ class KVector:
 
     def to_arrays(self, prefix: str = "kv_") -> dict[str, np.ndarray]:
         """The arrays to store (e.g. in :func:`startrack.identify.cache.cached_arrays`)."""
-        return {prefix + "sorted_values": self.sorted_values, prefix + "order": self.order,
-                prefix + "K": self.K, prefix + "line": np.array([self.m, self.q])}
+        return {
+            prefix + "sorted_values": self.sorted_values,
+            prefix + "order": self.order,
+            prefix + "K": self.K,
+            prefix + "line": np.array([self.m, self.q]),
+        }
 
     @classmethod
     def from_arrays(cls, arrays, prefix: str = "kv_") -> KVector:
@@ -165,8 +170,14 @@ class KVector:
         n = s.size
         if s.ndim != 1 or order.shape != (n,) or K.shape != (n,) or line.shape != (2,):
             raise ValueError("k-vector arrays have inconsistent shapes")
-        if n and (np.any(np.diff(s) < 0) or np.any(np.diff(K) < 0) or K[-1] > n or K[0] < 0
-                  or not np.all(np.isfinite(line)) or line[0] <= 0):
+        if n and (
+            np.any(np.diff(s) < 0)
+            or np.any(np.diff(K) < 0)
+            or K[-1] > n
+            or K[0] < 0
+            or not np.all(np.isfinite(line))
+            or line[0] <= 0
+        ):
             raise ValueError("k-vector arrays are not a valid k-vector (unsorted values, K or line)")
         return cls(s, order, K, float(line[0]), float(line[1]))
 

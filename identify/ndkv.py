@@ -13,6 +13,7 @@ smallest window and checks only its elements against every bound.
 The query loops are compiled with numba. Indices returned are rows of the
 data, in ascending order of the chosen dimension's values (not row order).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -67,8 +68,7 @@ def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
         x0, x1, x2 = cols[0], cols[1], cols[2]
         l0, l1, l2, h0, h1, h2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
         for p in range(s, e):
-            ok = ((x0[p] >= l0) & (x0[p] <= h0) & (x1[p] >= l1) & (x1[p] <= h1)
-                  & (x2[p] >= l2) & (x2[p] <= h2))
+            ok = (x0[p] >= l0) & (x0[p] <= h0) & (x1[p] >= l1) & (x1[p] <= h1) & (x2[p] >= l2) & (x2[p] <= h2)
             c += ok
             last = max(last, p if ok else -1)
     else:
@@ -281,8 +281,7 @@ class NDKVector:
         m, nd = data.shape
         nb = max(1, int(n_bins if n_bins is not None else m // 16))
         if orders is None:
-            orders = np.stack([np.argsort(data[:, d]) for d in range(nd)]) if m else \
-                np.zeros((nd, 0), np.int64)
+            orders = np.stack([np.argsort(data[:, d]) for d in range(nd)]) if m else np.zeros((nd, 0), np.int64)
         orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
         if orders.shape != (nd, m):
             raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
@@ -300,15 +299,15 @@ class NDKVector:
                 span += 2 * pad
                 z0[d], inv_h[d] = lo, nb / span
                 grid = lo + np.arange(nb + 1) * (span / nb)
-                kvs[d, :nb + 1] = np.searchsorted(s, grid, side="left")
+                kvs[d, : nb + 1] = np.searchsorted(s, grid, side="left")
             else:
-                kvs[d, :nb + 1] = 0
+                kvs[d, : nb + 1] = 0
             kvs[d, nb + 1] = m
         return cls(data, orders, kvs, z0, inv_h)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays that :meth:`from_arrays` takes back (for an on-disk cache; orders as int32 when they fit)."""
-        orders = self.orders.astype(np.int32) if self.orders.shape[1] < 2 ** 31 else self.orders
+        orders = self.orders.astype(np.int32) if self.orders.shape[1] < 2**31 else self.orders
         return {"ndkv_orders": orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
 
     @classmethod
@@ -319,8 +318,10 @@ class NDKVector:
         kvs = np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64)
         nd, m = orders.shape
         if data.shape != (m, nd) or kvs.shape[0] != nd or kvs[0, -1] != m:
-            raise ValueError(f"stored n-dimensional k-vector arrays (for {m} points in {nd} dimensions) "
-                             f"do not match the data {data.shape}")
+            raise ValueError(
+                f"stored n-dimensional k-vector arrays (for {m} points in {nd} dimensions) "
+                f"do not match the data {data.shape}"
+            )
         return cls(data, orders, kvs, np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float))
 
     # ---- queries --------------------------------------------------------
@@ -341,8 +342,9 @@ class NDKVector:
     def query_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
-        offsets, rows, _ = _query_many(self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins,
-                                       lo, hi, False)
+        offsets, rows, _ = _query_many(
+            self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
+        )
         return offsets, rows
 
     def query_many_values(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -358,8 +360,19 @@ class NDKVector:
         """
         lo, hi = self._boxes(lo, hi)
         first = np.full((lo.shape[0], max(1, int(max_keep))), -1, np.int64)
-        counts = _count_many(self.data, self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins,
-                             lo, hi, int(max_keep), first)
+        counts = _count_many(
+            self.data,
+            self.orders,
+            self.sorted_data,
+            self.kvs,
+            self.z0,
+            self.inv_h,
+            self.n_bins,
+            lo,
+            hi,
+            int(max_keep),
+            first,
+        )
         return counts, first
 
     def window_sizes(self, lo, hi) -> np.ndarray:

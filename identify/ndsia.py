@@ -45,6 +45,7 @@ memo table, so each camera triangle is looked up in the database at most once.
 This module checks the input, sets up the tolerances and the memo, and fits and
 checks the attitude.
 """
+
 from __future__ import annotations
 
 import time
@@ -128,8 +129,9 @@ def _per_angle(eps, m: int) -> np.ndarray:
     return e
 
 
-def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, *, sigma_arcsec: float = 10.0,
-                          handedness_margin: float = 30.0) -> np.ndarray:
+def unique_triangle_stars(
+    db: TriangleDatabase, b, epsilon_rad, *, sigma_arcsec: float = 10.0, handedness_margin: float = 30.0
+) -> np.ndarray:
     """Catalogue rows of the vertices of camera triangles that are unique star triangles.
 
     Parameters
@@ -154,8 +156,20 @@ def unique_triangle_stars(db: TriangleDatabase, b, epsilon_rad, *, sigma_arcsec:
     eps = _per_angle(epsilon_rad, b.shape[0])
     k = db.ndkv
     det_min = float(handedness_margin) * sigma_arcsec * RAD_PER_ARCSEC
-    return _unique_many(b, eps, det_min, k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins, db.stars,
-                        np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
+    return _unique_many(
+        b,
+        eps,
+        det_min,
+        k.data,
+        k.orders,
+        k.sorted_data,
+        k.kvs,
+        k.z0,
+        k.inv_h,
+        k.n_bins,
+        db.stars,
+        np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64),
+    )
 
 
 class _FrameTriangles:
@@ -171,9 +185,9 @@ class _FrameTriangles:
         self.db = db
         self.v = np.ascontiguousarray(vectors, dtype=np.float64)
         n = self.n = vectors.shape[0]
-        self.table = np.full((n ** 3, 3), _NOT_DONE, dtype=np.int32)
+        self.table = np.full((n**3, 3), _NOT_DONE, dtype=np.int32)
         if callable(epsilon):
-            self.eps_table = np.ones((n ** 3, 3))
+            self.eps_table = np.ones((n**3, 3))
             if n >= 3:
                 a, b, c = np.array(list(combinations(range(n), 3)), dtype=np.int64).T
                 vec = self.v[np.stack([a, b, c], axis=1)]
@@ -181,14 +195,27 @@ class _FrameTriangles:
                 try:
                     self.eps_table[(a * n + b) * n + c] = _per_angle(e, a.size)
                 except ValueError as exc:
-                    raise ValueError(f"epsilon_rad(b, angles) must return finite positive tolerances, (M,) or "
-                                     f"(M, 3) for M = {a.size} triangles: {exc}") from None
+                    raise ValueError(
+                        f"epsilon_rad(b, angles) must return finite positive tolerances, (M,) or "
+                        f"(M, 3) for M = {a.size} triangles: {exc}"
+                    ) from None
         else:
             self.eps_table = np.full((1, 3), float(epsilon))  # one value for every triple
         self.stats = np.zeros(2, np.int64)  # triangles tested, unique
         k = db.ndkv
-        self.args = (self.v, float(det_min), k.data, k.orders, k.sorted_data, k.kvs, k.z0, k.inv_h, k.n_bins,
-                     db.stars, np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64))
+        self.args = (
+            self.v,
+            float(det_min),
+            k.data,
+            k.orders,
+            k.sorted_data,
+            k.kvs,
+            k.z0,
+            k.inv_h,
+            k.n_bins,
+            db.stars,
+            np.ascontiguousarray(db.catalog.vectors_icrs, dtype=np.float64),
+        )
 
     @property
     def n_queries(self) -> int:
@@ -208,8 +235,15 @@ class _FrameTriangles:
         """Run 2.2.1-2.2.4 over ``kernel`` triples; returns ``(obs, rows, core, n_kernel, n_unique_ijk)``."""
         cand_obs = np.empty(self.n, np.int64)
         cand_cat = np.empty(self.n, np.int64)
-        L, core, ijk, n_done, n_ijk = _search(np.ascontiguousarray(kernel, dtype=np.int64), self.table, self.eps_table,
-                                         *self.args, self.stats, cand_obs, cand_cat)
+        L, core, ijk, n_done, n_ijk = _search(
+            np.ascontiguousarray(kernel, dtype=np.int64),
+            self.table,
+            self.eps_table,
+            *self.args,
+            self.stats,
+            cand_obs,
+            cand_cat,
+        )
         if L < 0:
             return None, None, None, int(n_done), int(n_ijk)
         obs = np.concatenate([core[:3], cand_obs[:L]])
@@ -250,7 +284,7 @@ def _usable_stars(v: np.ndarray, min_sep_rad: float, max_stars: int | None, info
     if max_stars is not None:
         if int(max_stars) < 5:
             raise ValueError(f"max_stars must be >= 5 (or None), got {max_stars!r}")
-        usable = usable[:int(max_stars)]
+        usable = usable[: int(max_stars)]
     return usable
 
 
@@ -261,8 +295,9 @@ def _drop_shared(obs: np.ndarray, rows: np.ndarray, core: tuple) -> tuple[np.nda
     return obs[keep], rows[keep]
 
 
-def _fit_with_residual_check(v, db: TriangleDatabase, per_obs: np.ndarray, core: tuple,
-                             max_residual_deg: float | None, info: dict):
+def _fit_with_residual_check(
+    v, db: TriangleDatabase, per_obs: np.ndarray, core: tuple, max_residual_deg: float | None, info: dict
+):
     """Wahba fit; stars whose residual exceeds ``max_residual_deg`` are dropped (``per_obs`` edited in place) and
     the fit repeated. Returns ``(R, residuals_arcsec, "")``, or ``(None, None, reason)`` when a core star is off."""
     R, res = fit_attitude(v, db.catalog.vectors_icrs, per_obs)
@@ -280,11 +315,19 @@ def _fit_with_residual_check(v, db: TriangleDatabase, per_obs: np.ndarray, core:
     return R, res, ""
 
 
-def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 10.0,
-                   epsilon_rad: float | EpsilonFn | None = None, fov_rad: float | None = None,
-                   max_residual_deg: float | None = 1.0, handedness_margin: float = 30.0,
-                   min_separation_rad: float | None = None, max_stars: int | None = 60,
-                   max_kernel_triples: int | None = None) -> Identification:
+def identify_ndsia(
+    vectors_cam,
+    db: TriangleDatabase,
+    *,
+    sigma_arcsec: float = 10.0,
+    epsilon_rad: float | EpsilonFn | None = None,
+    fov_rad: float | None = None,
+    max_residual_deg: float | None = 1.0,
+    handedness_margin: float = 30.0,
+    min_separation_rad: float | None = None,
+    max_stars: int | None = 60,
+    max_kernel_triples: int | None = None,
+) -> Identification:
     """Identify observed stars with NDSIA.
 
     Parameters
@@ -348,21 +391,31 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     min_sep = db.min_separation_rad if min_separation_rad is None else float(min_separation_rad)
     usable = _usable_stars(v, min_sep, max_stars, info)
     if usable.size < 5:
-        return done(Identification.failed(
-            METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info))
+        return done(
+            Identification.failed(
+                METHOD, n, f"NDSIA needs at least 5 resolved stars, got {usable.size} of {n}", info=info
+            )
+        )
 
     frame = _FrameTriangles(db, v[usable], eps, handedness_margin * sigma_arcsec * RAD_PER_ARCSEC)
     triples = pattern_shifting_array(usable.size)
     if max_kernel_triples is not None:
-        triples = triples[:int(max_kernel_triples)]
+        triples = triples[: int(max_kernel_triples)]
     t_search = time.perf_counter()
     obs, rows, core, n_done, n_unique_ijk = frame.search(triples)
     timings["search"] = (time.perf_counter() - t_search) * 1e3
-    info.update(n_kernel_triples=n_done, n_queries=frame.n_queries, n_unique_triangles=frame.n_unique,
-                n_unique_kernel_triangles=n_unique_ijk)
+    info.update(
+        n_kernel_triples=n_done,
+        n_queries=frame.n_queries,
+        n_unique_triangles=frame.n_unique,
+        n_unique_kernel_triangles=n_unique_ijk,
+    )
     if obs is None:
-        reason = ("no unique star triangle" if n_unique_ijk == 0
-                  else "no unique star triangle was confirmed by two reference stars")
+        reason = (
+            "no unique star triangle"
+            if n_unique_ijk == 0
+            else "no unique star triangle was confirmed by two reference stars"
+        )
         return done(Identification.failed(METHOD, n, reason, info=info))
     obs = usable[obs]
     core = tuple(int(usable[c]) for c in core)
@@ -371,8 +424,11 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
     cat_v = db.catalog.vectors_icrs[rows]
     cosines = np.clip(cat_v @ cat_v.T, -1.0, 1.0)
     if np.min(cosines) < np.cos(fov):
-        return done(Identification.failed(
-            METHOD, n, "final check failed: two identified stars are farther apart than the FOV", info=info))
+        return done(
+            Identification.failed(
+                METHOD, n, "final check failed: two identified stars are farther apart than the FOV", info=info
+            )
+        )
 
     per_obs = np.full(n, -1, dtype=np.int64)
     per_obs[obs] = rows
@@ -381,7 +437,16 @@ def identify_ndsia(vectors_cam, db: TriangleDatabase, *, sigma_arcsec: float = 1
         return done(Identification.failed(METHOD, n, reason, info=info))
     hip = np.where(per_obs >= 0, db.catalog.hip[np.maximum(per_obs, 0)], -1).astype(np.int64)
     info["catalog_rows"] = per_obs
-    return done(Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R,
-                               residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), info=info))
+    return done(
+        Identification(
+            status=IDENTIFIED,
+            method=METHOD,
+            hip=hip,
+            R_cam_icrs=R,
+            residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+            info=info,
+        )
+    )
+
 
 __all__ = ["identify_ndsia", "match_triangle", "match_triangles", "unique_triangle_stars", "METHOD"]

@@ -12,6 +12,7 @@ fit and the result) is in :mod:`startrack.identify.ndsia`.
 Conventions (docs/architecture.md): unit vectors as rows, camera frame for
 observations and ICRS for the catalogue; angles and tolerances in radians.
 """
+
 from __future__ import annotations
 
 import numba
@@ -39,8 +40,11 @@ def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, i
     cab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
     cac = va[0] * vc[0] + va[1] * vc[1] + va[2] * vc[2]
     cbc = vb[0] * vc[0] + vb[1] * vc[1] + vb[2] * vc[2]
-    det = (va[0] * (vb[1] * vc[2] - vb[2] * vc[1]) - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
-           + va[2] * (vb[0] * vc[1] - vb[1] * vc[0]))
+    det = (
+        va[0] * (vb[1] * vc[2] - vb[2] * vc[1])
+        - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
+        + va[2] * (vb[0] * vc[1] - vb[1] * vc[0])
+    )
     # handedness noise: δdet ≈ (direction noise) × longest chord
     chord = 0.0
     for u, w in ((va, vb), (va, vc), (vb, vc)):
@@ -71,8 +75,11 @@ def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, i
         return False
     s0, s1, s2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
     r0, r1, r2 = cat_v[s0], cat_v[s1], cat_v[s2]
-    det_db = (r0[0] * (r1[1] * r2[2] - r1[2] * r2[1]) - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
-              + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0]))
+    det_db = (
+        r0[0] * (r1[1] * r2[2] - r1[2] * r2[1])
+        - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+        + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0])
+    )
     n_valid = 0
     for p in range(6):
         cost = 0.0
@@ -87,8 +94,9 @@ def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, i
 
 
 @numba.njit(cache=True, nogil=True)
-def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
-                cat_v, stats, out):
+def _lookup_one(
+    table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out
+):
     """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
 
     Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
@@ -109,8 +117,9 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kv
         stats[0] += 1
         tmp = np.empty(3, np.int64)
         eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
-        if _unique_triangle(v, x0, x1, x2, eps3, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                            db_stars, cat_v, tmp):
+        if _unique_triangle(
+            v, x0, x1, x2, eps3, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, tmp
+        ):
             stats[1] += 1
             table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
         else:
@@ -122,20 +131,58 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kv
 
 
 @numba.njit(cache=True, nogil=True)
-def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
-            stats):
+def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
     for q in range(m):
-        _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], margin, data, orders, sdata,
-                    kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out[q])
+        _lookup_one(
+            table,
+            eps_table,
+            v,
+            triples[q, 0],
+            triples[q, 1],
+            triples[q, 2],
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            out[q],
+        )
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                      db_stars, cat_v, stats, c, cand_obs, cand_cat):
+def _consistent_stars(
+    table,
+    eps_table,
+    v,
+    i,
+    j,
+    k,
+    ijk,
+    margin,
+    data,
+    orders,
+    sdata,
+    kvs,
+    z0s,
+    inv_hs,
+    nb,
+    db_stars,
+    cat_v,
+    stats,
+    c,
+    cand_obs,
+    cand_cat,
+):
     """Stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with the catalogue rows ``ijk`` of i, j, k
     (2.2.2 and 2.2.4): written to ``cand_obs``, their catalogue rows to ``cand_cat``; returns how many."""
     n = v.shape[0]
@@ -144,19 +191,22 @@ def _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, s
     for s in range(n):
         if s == i or s == j or s == k:
             continue
-        if not _lookup_one(table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                           db_stars, cat_v, stats, c):
+        if not _lookup_one(
+            table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+        ):
             continue
         S_cat = c[0]
         if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
             continue
-        if not _lookup_one(table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                           db_stars, cat_v, stats, c):
+        if not _lookup_one(
+            table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+        ):
             continue
         if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
             continue
-        if not _lookup_one(table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                           db_stars, cat_v, stats, c):
+        if not _lookup_one(
+            table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+        ):
             continue
         if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
             continue
@@ -167,8 +217,30 @@ def _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, s
 
 
 @numba.njit(cache=True, nogil=True)
-def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                    db_stars, cat_v, stats, c, cand_obs, cand_cat):
+def _reference_pair(
+    table,
+    eps_table,
+    v,
+    i,
+    j,
+    k,
+    ijk,
+    n_cand,
+    margin,
+    data,
+    orders,
+    sdata,
+    kvs,
+    z0s,
+    inv_hs,
+    nb,
+    db_stars,
+    cat_v,
+    stats,
+    c,
+    cand_obs,
+    cand_cat,
+):
     """First reference star r (2.2.2), then a second one r2 (2.2.3) among the ``n_cand`` candidates.
 
     Returns the candidate indices ``(a, b)`` of r and r2, or ``(-1, -1)`` when no pair makes
@@ -183,8 +255,26 @@ def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, ord
             r2, S2_cat = cand_obs[b], cand_cat[b]
             ok = True
             for base, B_cat in ((i, I_cat), (j, J_cat), (k, K_cat)):
-                if not _lookup_one(table, eps_table, v, base, r, r2, margin, data, orders, sdata, kvs, z0s,
-                                   inv_hs, nb, db_stars, cat_v, stats, c):
+                if not _lookup_one(
+                    table,
+                    eps_table,
+                    v,
+                    base,
+                    r,
+                    r2,
+                    margin,
+                    data,
+                    orders,
+                    sdata,
+                    kvs,
+                    z0s,
+                    inv_hs,
+                    nb,
+                    db_stars,
+                    cat_v,
+                    stats,
+                    c,
+                ):
                     ok = False
                     break
                 if c[0] != B_cat or c[1] != R_cat or c[2] != S2_cat:
@@ -196,8 +286,25 @@ def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, ord
 
 
 @numba.njit(cache=True, nogil=True)
-def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v,
-            stats, cand_obs, cand_cat):
+def _search(
+    kernel,
+    table,
+    eps_table,
+    v,
+    margin,
+    data,
+    orders,
+    sdata,
+    kvs,
+    z0s,
+    inv_hs,
+    nb,
+    db_stars,
+    cat_v,
+    stats,
+    cand_obs,
+    cand_cat,
+):
     """Sections 2.2.1-2.2.4 over the kernel triples.
 
     Returns ``(n_cand, core (5,), ijk_rows (3,), n_kernel_done, n_unique_ijk)``; ``n_cand < 0``
@@ -210,14 +317,58 @@ def _search(kernel, table, eps_table, v, margin, data, orders, sdata, kvs, z0s, 
     n_unique_ijk = 0
     for t in range(kernel.shape[0]):
         i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
-        if not _lookup_one(table, eps_table, v, i, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb,
-                           db_stars, cat_v, stats, ijk):
+        if not _lookup_one(
+            table, eps_table, v, i, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, ijk
+        ):
             continue
         n_unique_ijk += 1
-        n_cand = _consistent_stars(table, eps_table, v, i, j, k, ijk, margin, data, orders, sdata, kvs, z0s, inv_hs,
-                                   nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
-        a, b = _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, margin, data, orders, sdata, kvs, z0s,
-                               inv_hs, nb, db_stars, cat_v, stats, c, cand_obs, cand_cat)
+        n_cand = _consistent_stars(
+            table,
+            eps_table,
+            v,
+            i,
+            j,
+            k,
+            ijk,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            c,
+            cand_obs,
+            cand_cat,
+        )
+        a, b = _reference_pair(
+            table,
+            eps_table,
+            v,
+            i,
+            j,
+            k,
+            ijk,
+            n_cand,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            c,
+            cand_obs,
+            cand_cat,
+        )
         if a >= 0:
             core[0], core[1], core[2], core[3], core[4] = i, j, k, cand_obs[a], cand_obs[b]
             return n_cand, core, ijk, t + 1, n_unique_ijk
@@ -230,7 +381,8 @@ def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_s
     out = np.full((m, 3), -1, np.int64)
     tmp = np.empty(3, np.int64)
     for q in range(m):
-        if _unique_triangle(b[q], 0, 1, 2, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars,
-                            cat_v, tmp):
+        if _unique_triangle(
+            b[q], 0, 1, 2, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, tmp
+        ):
             out[q] = tmp
     return out

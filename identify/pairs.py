@@ -14,6 +14,7 @@ diagonal of 28.96°, which gives 75,800.
 The database is cached on disk by :func:`startrack.identify.cache.cached_arrays`
 under a key of the catalogue's content and the angle.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -125,24 +126,43 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
     """
     ang = _check_angle(max_angle_deg)
     n = len(catalog)
-    key = {"catalog": catalog_key(catalog), "n_stars": n, "mag_limit": float(catalog.mag_limit),
-           "epoch_jyear": float(catalog.epoch_jyear), "max_angle_deg": ang}
+    key = {
+        "catalog": catalog_key(catalog),
+        "n_stars": n,
+        "mag_limit": float(catalog.mag_limit),
+        "epoch_jyear": float(catalog.epoch_jyear),
+        "max_angle_deg": ang,
+    }
 
     def validate(arr):
         rows, a = arr["pair_rows"], arr["pair_angle_rad"]
         KVector.from_arrays(arr)  # raises if inconsistent
-        return (rows.ndim == 2 and rows.shape == (a.size, 2) and arr["kv_sorted_values"].size == a.size
-                and (rows.size == 0 or (int(rows.min()) >= 0 and int(rows.max()) < n)))
+        return (
+            rows.ndim == 2
+            and rows.shape == (a.size, 2)
+            and arr["kv_sorted_values"].size == a.size
+            and (rows.size == 0 or (int(rows.min()) >= 0 and int(rows.max()) < n))
+        )
 
-    arrays = cached_arrays("pyramid-pairs", key, lambda: _build_arrays(catalog.vectors_icrs, ang),
-                           version=FORMAT_VERSION, validate=validate, use_cache=use_cache)
+    arrays = cached_arrays(
+        "pyramid-pairs",
+        key,
+        lambda: _build_arrays(catalog.vectors_icrs, ang),
+        version=FORMAT_VERSION,
+        validate=validate,
+        use_cache=use_cache,
+    )
     kv = KVector.from_arrays(arrays)
-    return PyramidDatabase(max_angle_deg=ang, catalog_hip=np.asarray(catalog.hip, np.int64),
-                           catalog_vectors_icrs=np.ascontiguousarray(catalog.vectors_icrs, np.float64),
-                           catalog_mag=np.asarray(catalog.mag, np.float64),
-                           pair_rows=np.ascontiguousarray(arrays["pair_rows"], np.int32),
-                           pair_angle_rad=np.ascontiguousarray(arrays["pair_angle_rad"], np.float64),
-                           kvector=kv, catalog_digest=key["catalog"])
+    return PyramidDatabase(
+        max_angle_deg=ang,
+        catalog_hip=np.asarray(catalog.hip, np.int64),
+        catalog_vectors_icrs=np.ascontiguousarray(catalog.vectors_icrs, np.float64),
+        catalog_mag=np.asarray(catalog.mag, np.float64),
+        pair_rows=np.ascontiguousarray(arrays["pair_rows"], np.int32),
+        pair_angle_rad=np.ascontiguousarray(arrays["pair_angle_rad"], np.float64),
+        kvector=kv,
+        catalog_digest=key["catalog"],
+    )
 
 
 def load_or_build_pyramid_database(catalog: Catalog, max_angle_deg: float) -> PyramidDatabase:
@@ -154,5 +174,11 @@ def load_or_build_pyramid_database(catalog: Catalog, max_angle_deg: float) -> Py
     return build_pyramid_database(catalog, max_angle_deg, use_cache=True)
 
 
-__all__ = ["PyramidDatabase", "build_pyramid_database", "load_or_build_pyramid_database",
-           "max_pair_angle_deg", "interstellar_angles_rad", "FORMAT_VERSION"]
+__all__ = [
+    "PyramidDatabase",
+    "build_pyramid_database",
+    "load_or_build_pyramid_database",
+    "max_pair_angle_deg",
+    "interstellar_angles_rad",
+    "FORMAT_VERSION",
+]

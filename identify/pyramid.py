@@ -46,6 +46,7 @@ precision is favoured over recall everywhere: any ambiguity skips the triple or
 discards the star. This module checks the input and parameters, drives the
 compiled search chunk by chunk and applies the post-fit thresholds.
 """
+
 from __future__ import annotations
 
 import time
@@ -126,8 +127,7 @@ def _post_fit_check(b, db: PyramidDatabase, rows, pyr, R, res, checks: _PostFitC
     Returns ``(why, scale)``: why the solution is rejected ("" when it is accepted), and the
     observed/predicted radial scale of the fit (None when the fit did not settle).
     """
-    code = _post_fit_core(b, db.catalog_vectors_icrs, rows, pyr[:4], checks.tol_rad, checks.min_identified, 3, R,
-                          res)
+    code = _post_fit_core(b, db.catalog_vectors_icrs, rows, pyr[:4], checks.tol_rad, checks.min_identified, 3, R, res)
     if code == _FIT_FEW:
         return f"fewer than {checks.min_identified} stars identified", None
     if code == _FIT_PYRAMID_OUTLIER:
@@ -146,14 +146,19 @@ def _fit_quality_reason(b, db: PyramidDatabase, rows, R, res, scale, r_rms, chec
     if rms > checks.max_rms_sigma * checks.sigma_rad:
         return f"post-fit RMS residual {rms * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_rms_sigma:g} sigma"
     if checks.max_scale_sigma is not None and rms_scale > checks.max_scale_sigma * checks.sigma_rad:
-        return (f"residuals show a focal-length scale error of {100 * (scale - 1):+.3f} % "
-                f"(RMS {rms_scale * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_scale_sigma:g} sigma): camera drifted?")
+        return (
+            f"residuals show a focal-length scale error of {100 * (scale - 1):+.3f} % "
+            f"(RMS {rms_scale * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_scale_sigma:g} sigma): camera drifted?"
+        )
     if checks.min_present_fraction:
-        n_pred, n_present = _predicted_presence(b, db.catalog_vectors_icrs, db.catalog_mag, rows, R,
-                                                np.cos(checks.tol_rad))
+        n_pred, n_present = _predicted_presence(
+            b, db.catalog_vectors_icrs, db.catalog_mag, rows, R, np.cos(checks.tol_rad)
+        )
         if n_present < checks.min_present_fraction * n_pred:
-            return (f"only {n_present} of the {n_pred} catalogue stars predicted inside the observed "
-                    f"field have an observation within {checks.max_residual_sigma:g} sigma")
+            return (
+                f"only {n_present} of the {n_pred} catalogue stars predicted inside the observed "
+                f"field have an observation within {checks.max_residual_sigma:g} sigma"
+            )
     return ""
 
 
@@ -175,17 +180,35 @@ def _identified(db: PyramidDatabase, rows, pyr, R, res, timings: dict, info: dic
     hip[sel] = db.catalog_hip[rows[sel]]
     res_arcsec = res * ARCSEC_PER_RAD
     info.update(pyramid=[int(x) for x in pyr[:4]], residuals_arcsec=res_arcsec, catalog_rows=rows.copy())
-    return Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R.copy(),
-                          residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))), reason="",
-                          timings_ms=timings, info=info)
+    return Identification(
+        status=IDENTIFIED,
+        method=METHOD,
+        hip=hip,
+        R_cam_icrs=R.copy(),
+        residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))),
+        reason="",
+        timings_ms=timings,
+        info=info,
+    )
 
 
-def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 10.0, n_sigma: float = 3.0,
-                     max_stars: int | None = 30, time_budget_ms: float | None = None,
-                     max_residual_sigma: float = 3.0, max_rms_sigma: float = 2.0,
-                     max_scale_sigma: float | None = 1.5, min_present_fraction: float = 0.5,
-                     min_identified: int = 5,
-                     double_sigma: float = 4.0, max_rejected: int = 3, chunk: int = 512) -> Identification:
+def identify_pyramid(
+    vectors_cam,
+    db: PyramidDatabase,
+    *,
+    sigma_arcsec: float = 10.0,
+    n_sigma: float = 3.0,
+    max_stars: int | None = 30,
+    time_budget_ms: float | None = None,
+    max_residual_sigma: float = 3.0,
+    max_rms_sigma: float = 2.0,
+    max_scale_sigma: float | None = 1.5,
+    min_present_fraction: float = 0.5,
+    min_identified: int = 5,
+    double_sigma: float = 4.0,
+    max_rejected: int = 3,
+    chunk: int = 512,
+) -> Identification:
     """Identify observed stars with Pyramid (see the module docstring).
 
     Parameters
@@ -251,17 +274,26 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
     _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma)
     info = {"sigma_arcsec": float(sigma_arcsec), "n_sigma": float(n_sigma), "n_observed": n}
     if n < max(4, int(min_identified)):
-        return Identification.failed(METHOD, n, f"Pyramid needs at least {max(4, int(min_identified))} observed "
-                                     f"stars, got {n}", timings_ms={"total": (time.perf_counter() - t0) * 1e3},
-                                     info=info)
+        return Identification.failed(
+            METHOD,
+            n,
+            f"Pyramid needs at least {max(4, int(min_identified))} observed stars, got {n}",
+            timings_ms={"total": (time.perf_counter() - t0) * 1e3},
+            info=info,
+        )
     n_use = n if max_stars is None else min(n, int(max_stars))
     triples = pattern_shifting_array(n_use)
     eps = n_sigma * sigma_arcsec / ARCSEC_PER_RAD
     sigma_rad = sigma_arcsec / ARCSEC_PER_RAD
-    checks = _PostFitChecks(tol_rad=max_residual_sigma * sigma_rad, sigma_rad=sigma_rad,
-                            min_identified=int(min_identified), max_residual_sigma=max_residual_sigma,
-                            max_rms_sigma=max_rms_sigma, max_scale_sigma=max_scale_sigma,
-                            min_present_fraction=min_present_fraction)
+    checks = _PostFitChecks(
+        tol_rad=max_residual_sigma * sigma_rad,
+        sigma_rad=sigma_rad,
+        min_identified=int(min_identified),
+        max_residual_sigma=max_residual_sigma,
+        max_rms_sigma=max_rms_sigma,
+        max_scale_sigma=max_scale_sigma,
+        min_present_fraction=min_present_fraction,
+    )
     kv = db.kvector
     cat = db.catalog_vectors_icrs
     ambiguous = _close_doubles(db, double_sigma * eps)
@@ -283,8 +315,24 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
             budget_hit = True
             break
         t_stop = min(n_trip, t_next + chunk)
-        t_next = _pyramid_core(b, n_use, cat, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, triples, t_next, t_stop,
-                               eps, ambiguous, rows, stats, pyr)
+        t_next = _pyramid_core(
+            b,
+            n_use,
+            cat,
+            db.pair_rows,
+            kv.sorted_values,
+            kv.K,
+            kv.m,
+            kv.q,
+            triples,
+            t_next,
+            t_stop,
+            eps,
+            ambiguous,
+            rows,
+            stats,
+            pyr,
+        )
         if pyr[0] < 0:
             continue
         tf = time.perf_counter()
@@ -299,14 +347,21 @@ def identify_pyramid(vectors_cam, db: PyramidDatabase, *, sigma_arcsec: float = 
         accepted = True
         break
     t_end = time.perf_counter()
-    info.update(triples_tried=int(stats[_S_TRIPLES]), unique_triangles=int(stats[_S_UNIQUE]),
-                ambiguous_triangles=int(stats[_S_AMBIGUOUS]), unconfirmed_triangles=int(stats[_S_NO_REF]),
-                rejected_pyramids=len(rejected), n_triples_available=int(n_trip), rejections=rejected[-5:],
-                focal_scale=float(scale))
+    info.update(
+        triples_tried=int(stats[_S_TRIPLES]),
+        unique_triangles=int(stats[_S_UNIQUE]),
+        ambiguous_triangles=int(stats[_S_AMBIGUOUS]),
+        unconfirmed_triangles=int(stats[_S_NO_REF]),
+        rejected_pyramids=len(rejected),
+        n_triples_available=int(n_trip),
+        rejections=rejected[-5:],
+        focal_scale=float(scale),
+    )
     timings = {"search": (t_end - t_search0 - t_fit) * 1e3, "fit": t_fit * 1e3, "total": (t_end - t0) * 1e3}
     if not accepted:
-        return Identification.failed(METHOD, n, _failure_reason(rejected, budget_hit, stats, time_budget_ms),
-                                     timings_ms=timings, info=info)
+        return Identification.failed(
+            METHOD, n, _failure_reason(rejected, budget_hit, stats, time_budget_ms), timings_ms=timings, info=info
+        )
     return _identified(db, rows, pyr, R, res, timings, info)
 
 

@@ -12,6 +12,7 @@ Conventions (docs/architecture.md): unit vectors as rows, camera frame for
 observations and ICRS for the catalogue; ``R`` maps ICRS to camera
 (``b ≈ R r``); angles in radians.
 """
+
 from __future__ import annotations
 
 import numba
@@ -53,9 +54,11 @@ def _dot(c, a, b):
 @numba.njit(cache=True, nogil=True, inline="always")
 def _triple(v, a, b, c):
     """v[a] · (v[b] × v[c])."""
-    return (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
-            + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
-            + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+    return (
+        v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
+        + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+        + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0])
+    )
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -130,8 +133,24 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
 
 # numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
 @numba.njit(cache=True, nogil=True)
-def _pyramid_core(b, n_use, cat, prows, s, K, m, q, triples, t_begin, t_end, eps, ambiguous,  # noqa: C901
-                  rows_out, stats, pyr):
+def _pyramid_core(  # noqa: C901
+    b,
+    n_use,
+    cat,
+    prows,
+    s,
+    K,
+    m,
+    q,
+    triples,
+    t_begin,
+    t_end,
+    eps,
+    ambiguous,
+    rows_out,
+    stats,
+    pyr,
+):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
     and return t + 1.
 

@@ -3,6 +3,7 @@
 ``Identification.hip`` is aligned with the input observations: entry ``i`` is
 the HIP number assigned to observation ``i`` or -1 when it was not identified.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -54,11 +55,18 @@ class CameraFit:
         return camera.with_pinhole_terms(self.focal_length_px, self.cx_px, self.cy_px)
 
     def to_dict(self) -> dict:
-        return {"focal_length_px": float(self.focal_length_px), "cx_px": float(self.cx_px),
-                "cy_px": float(self.cy_px), "principal_point_fitted": bool(self.principal_point_fitted),
-                "rms_px": float(self.rms_px), "n_stars": int(self.n_stars), "second_pass": self.second_pass,
-                "sigma_focal_length_px": _opt(self.sigma_focal_length_px), "sigma_cx_px": _opt(self.sigma_cx_px),
-                "sigma_cy_px": _opt(self.sigma_cy_px)}
+        return {
+            "focal_length_px": float(self.focal_length_px),
+            "cx_px": float(self.cx_px),
+            "cy_px": float(self.cy_px),
+            "principal_point_fitted": bool(self.principal_point_fitted),
+            "rms_px": float(self.rms_px),
+            "n_stars": int(self.n_stars),
+            "second_pass": self.second_pass,
+            "sigma_focal_length_px": _opt(self.sigma_focal_length_px),
+            "sigma_cx_px": _opt(self.sigma_cx_px),
+            "sigma_cy_px": _opt(self.sigma_cy_px),
+        }
 
 
 def _opt(x):
@@ -158,4 +166,3 @@ def centroid_arrays(x_px, y_px, flux=None):
     if f.shape != x.shape:
         raise ValueError(f"flux must have one value per centroid, got {f.size} for {x.size}")
     return x, y, f
-

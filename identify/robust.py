@@ -33,6 +33,7 @@ Returns an :class:`~startrack.identify.result.Identification` with
 ``method="ndsia-robust"`` and ``info["focal_scale"]`` (observed / catalogue
 angular scale near the boresight: the true focal length divided by the nominal one).
 """
+
 from __future__ import annotations
 
 import time
@@ -68,8 +69,19 @@ def _from_tangent(t):
 class _Verifier:
     """Predicts catalogue stars for a hypothesis and matches them to the observations."""
 
-    def __init__(self, db, catalog, t_obs, fov_rad: float, sigma_rad: float, min_matches: int,
-                 min_match_fraction: float, focal_fraction: float, oa_rad: float, n_sigma: float):
+    def __init__(
+        self,
+        db,
+        catalog,
+        t_obs,
+        fov_rad: float,
+        sigma_rad: float,
+        min_matches: int,
+        min_match_fraction: float,
+        focal_fraction: float,
+        oa_rad: float,
+        n_sigma: float,
+    ):
         self.db = db
         self.r_db = db.catalog.vectors_icrs
         self.r = catalog.vectors_icrs
@@ -191,8 +203,10 @@ class _Verifier:
             if obs.size < self.min_matches:
                 return None
         # predicted stars fainter than the observations given cannot all be seen
-        if obs.size < self.min_fraction * min(n_pred, len(self.t_obs)) or \
-                abs(scale - 1) > self.focal_fraction * 1.5 + 1e-3:
+        if (
+            obs.size < self.min_fraction * min(n_pred, len(self.t_obs))
+            or abs(scale - 1) > self.focal_fraction * 1.5 + 1e-3
+        ):
             return None
         return obs, rows, R, scale
 
@@ -222,9 +236,11 @@ def _sides(b):
 def _right_handed(b):
     """(M,) bool: triple product ``b0 · (b1 × b2) > 0`` of triangles ``b`` (M, 3, 3)."""
     p, q, r = b[:, 0], b[:, 1], b[:, 2]
-    return (p[:, 0] * (q[:, 1] * r[:, 2] - q[:, 2] * r[:, 1])
-            + p[:, 1] * (q[:, 2] * r[:, 0] - q[:, 0] * r[:, 2])
-            + p[:, 2] * (q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0])) > 0
+    return (
+        p[:, 0] * (q[:, 1] * r[:, 2] - q[:, 2] * r[:, 1])
+        + p[:, 1] * (q[:, 2] * r[:, 0] - q[:, 0] * r[:, 2])
+        + p[:, 2] * (q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0])
+    ) > 0
 
 
 def _wahba(b, r):
@@ -350,8 +366,9 @@ class _PreCheck:
         hand_obs = _right_handed(b_obs).reshape(-1, 3)
         sides_obs = _sides(b_obs).reshape(-1, 3, 3)
         starts = np.searchsorted(q, np.arange(len(eps) + 1))
-        h_q, h_k, h_c = _precheck(starts, rows, self.db.stars, self.db.catalog.vectors_icrs, use, hand_obs, sides_obs,
-                                  self.side_tol, self.ff)
+        h_q, h_k, h_c = _precheck(
+            starts, rows, self.db.stars, self.db.catalog.vectors_icrs, use, hand_obs, sides_obs, self.side_tol, self.ff
+        )
         return h_q, obs_p[h_q, h_k], rows[h_c]
 
 
@@ -408,8 +425,19 @@ def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: floa
     hi = np.clip((sides_obs + side_tol) / (1 - ff), 0.0, np.pi) if ff < 1 else np.full_like(sides_obs, np.pi)
     chord2_lo = (2 * np.sin(lo / 2)) ** 2 * (1 - 1e-7)
     chord2_hi = np.where(hi >= np.pi, np.inf, (2 * np.sin(hi / 2)) ** 2 * (1 + 1e-7))
-    return _precheck_kernel(starts, rows, stars, vec, use, hand_obs, np.ascontiguousarray(sides_obs),
-                            np.ascontiguousarray(chord2_lo), np.ascontiguousarray(chord2_hi), side_tol, ff)
+    return _precheck_kernel(
+        starts,
+        rows,
+        stars,
+        vec,
+        use,
+        hand_obs,
+        np.ascontiguousarray(sides_obs),
+        np.ascontiguousarray(chord2_lo),
+        np.ascontiguousarray(chord2_hi),
+        side_tol,
+        ff,
+    )
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -446,9 +474,11 @@ def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_
                 i0, i1, i2 = stars[rows[c], 0], stars[rows[c], 1], stars[rows[c], 2]
                 if not _chords_ok(vec, i0, i1, i2, lo, hi):
                     continue
-                det = (vec[i0, 0] * (vec[i1, 1] * vec[i2, 2] - vec[i1, 2] * vec[i2, 1])
-                       + vec[i0, 1] * (vec[i1, 2] * vec[i2, 0] - vec[i1, 0] * vec[i2, 2])
-                       + vec[i0, 2] * (vec[i1, 0] * vec[i2, 1] - vec[i1, 1] * vec[i2, 0]))
+                det = (
+                    vec[i0, 0] * (vec[i1, 1] * vec[i2, 2] - vec[i1, 2] * vec[i2, 1])
+                    + vec[i0, 1] * (vec[i1, 2] * vec[i2, 0] - vec[i1, 0] * vec[i2, 2])
+                    + vec[i0, 2] * (vec[i1, 0] * vec[i2, 1] - vec[i1, 1] * vec[i2, 0])
+                )
                 if (det > 0) != hand_obs[t, k]:
                     continue
                 if _common_scale(so[0], so[1], so[2], vec, i0, i1, i2, side_tol, ff):
@@ -462,7 +492,7 @@ def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_
 @numba.njit(cache=True, nogil=True)
 def _grow(a):
     b = np.empty(2 * a.shape[0] + 1, a.dtype)
-    b[:a.shape[0]] = a
+    b[: a.shape[0]] = a
     return b
 
 
@@ -495,18 +525,35 @@ def _identified(out, kernel, n: int, t_obs, vcat, tried: int, hyps: int, t_start
     vv = _from_tangent(t_obs[obs] / scale)
     res = angular_residuals_arcsec(R, vv, vcat.vectors_icrs[crow])
     dt = (time.perf_counter() - t_start) * 1e3
-    return Identification(status=IDENTIFIED, method="ndsia-robust", hip=hip, R_cam_icrs=R,
-                          residual_rms_arcsec=float(np.sqrt(np.mean(res ** 2))), timings_ms={"total": dt},
-                          info={"focal_scale": scale, "kernel": kernel.tolist(), "triangles_tried": tried,
-                                "hypotheses": hyps})
+    return Identification(
+        status=IDENTIFIED,
+        method="ndsia-robust",
+        hip=hip,
+        R_cam_icrs=R,
+        residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+        timings_ms={"total": dt},
+        info={"focal_scale": scale, "kernel": kernel.tolist(), "triangles_tried": tried, "hypotheses": hyps},
+    )
 
 
-def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_fraction: float = 0.03,
-                          oa_offset_rad: float = 0.0, n_sigma: float = 3.0, max_stars: int = 16,
-                          min_matches: int = 5, min_match_fraction: float = 0.35,
-                          max_candidates: int = 20000, max_triangles: int | None = 400,
-                          batch: int = 48, max_window: int = 300_000, verify_catalog=None,
-                          time_budget_ms: float | None = 3000.0) -> Identification:
+def identify_ndsia_robust(
+    vectors_cam,
+    db,
+    *,
+    sigma_arcsec: float = 10.0,
+    focal_fraction: float = 0.03,
+    oa_offset_rad: float = 0.0,
+    n_sigma: float = 3.0,
+    max_stars: int = 16,
+    min_matches: int = 5,
+    min_match_fraction: float = 0.35,
+    max_candidates: int = 20000,
+    max_triangles: int | None = 400,
+    batch: int = 48,
+    max_window: int = 300_000,
+    verify_catalog=None,
+    time_budget_ms: float | None = 3000.0,
+) -> Identification:
     """Identify observed stars by NDSIA hypotheses verified on the whole frame.
 
     Parameters
@@ -560,10 +607,17 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
     t_obs = _tangent(v)
     sig = sigma_arcsec * RAD_PER_ARCSEC
     vcat = db.catalog if verify_catalog is None else verify_catalog
-    ver = _Verifier(db, vcat, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction,
-                    oa_offset_rad, n_sigma)
-    kern = _kernel_triangles(v, db, propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma),
-                             max_stars, max_window, max_triangles)
+    ver = _Verifier(
+        db, vcat, t_obs, db.fov_rad, sig, min_matches, min_match_fraction, focal_fraction, oa_offset_rad, n_sigma
+    )
+    kern = _kernel_triangles(
+        v,
+        db,
+        propagated_epsilon(sigma_arcsec, focal_fraction, oa_offset_rad, n_sigma),
+        max_stars,
+        max_window,
+        max_triangles,
+    )
     checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
     tried = hyps = 0
     for s, e in _batch_bounds(len(kern.rank), batch):
@@ -576,11 +630,16 @@ def identify_ndsia_robust(vectors_cam, db, *, sigma_arcsec: float = 10.0, focal_
         if found is not None:
             h, out = found
             q = h_q[h]
-            return _identified(out, h_obs[h], n, t_obs, vcat, tried + int(q) + 1,
-                               hyps + int(np.count_nonzero(h_q <= q)), t_start)
+            return _identified(
+                out, h_obs[h], n, t_obs, vcat, tried + int(q) + 1, hyps + int(np.count_nonzero(h_q <= q)), t_start
+            )
         tried += len(sel)
         hyps += int(h_q.size)
     dt = (time.perf_counter() - t_start) * 1e3
-    return Identification.failed("ndsia-robust", n, f"no verified hypothesis in {tried} kernel triangles "
-                                 f"({hyps} hypotheses)", timings_ms={"total": dt},
-                                 info={"triangles_tried": tried, "hypotheses": hyps})
+    return Identification.failed(
+        "ndsia-robust",
+        n,
+        f"no verified hypothesis in {tried} kernel triangles ({hyps} hypotheses)",
+        timings_ms={"total": dt},
+        info={"triangles_tried": tried, "hypotheses": hyps},
+    )

@@ -20,6 +20,7 @@ A pair holds its two rows (int32), its angle and the k-vector's sorted value,
 order and K entry (float64/int64); a triangle holds its three angles, three
 star rows and the n-dimensional k-vector (``TriangleDatabase.nbytes_total``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -69,5 +70,13 @@ def estimate_triangles(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMP
     return float(0.59 * w * np.sum(d * (d - 1) / 2.0) / 3.0)
 
 
-__all__ = ["PAIR_BYTES", "PAIR_BUILD_BYTES", "TRIANGLE_BYTES", "TRIANGLE_BUILD_BYTES", "DEFAULT_SAMPLE",
-           "neighbour_counts", "estimate_pairs", "estimate_triangles"]
+__all__ = [
+    "PAIR_BYTES",
+    "PAIR_BUILD_BYTES",
+    "TRIANGLE_BYTES",
+    "TRIANGLE_BUILD_BYTES",
+    "DEFAULT_SAMPLE",
+    "neighbour_counts",
+    "estimate_pairs",
+    "estimate_triangles",
+]

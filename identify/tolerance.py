@@ -15,6 +15,7 @@ larger of the two signs) and ΔA_oa the worst-case change when the optical axis
 is off by the stated distance in any direction. Each is the largest of the
 three sorted angles' values.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,8 +45,13 @@ def _angles_from_tangent(t):
     return np.stack([np.minimum(lo, a2), np.maximum(lo, np.minimum(hi, a2)), np.maximum(hi, a2)], axis=-1)
 
 
-def propagated_epsilon(sigma_arcsec: float, focal_fraction: float = 0.0, oa_offset_rad: float = 0.0,
-                       n_sigma: float = 3.0, floor_arcsec: float | None = None):
+def propagated_epsilon(
+    sigma_arcsec: float,
+    focal_fraction: float = 0.0,
+    oa_offset_rad: float = 0.0,
+    n_sigma: float = 3.0,
+    floor_arcsec: float | None = None,
+):
     """An ``epsilon_rad(b, angles)`` callable for :func:`startrack.identify.ndsia.identify_ndsia`.
 
     Parameters

@@ -9,6 +9,7 @@ repeated with a window set by the fit's residuals. This is
 identification. The false-match test of the answer is the caller's
 (``startrack.app.tracker``). Conventions: docs/architecture.md.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -63,8 +64,8 @@ def match_nearest(q_px: np.ndarray, pred_px: np.ndarray, window_px: float) -> np
     out = np.full(n, -1, dtype=np.int64)
     if n == 0 or m == 0:
         return out
-    d_c, j = _nearest2(cKDTree(pred_px), q_px, m)   # per centroid: nearest stars
-    d_s, i_back = _nearest2(cKDTree(q_px), pred_px, n)   # per star: nearest centroids
+    d_c, j = _nearest2(cKDTree(pred_px), q_px, m)  # per centroid: nearest stars
+    d_s, i_back = _nearest2(cKDTree(q_px), pred_px, n)  # per star: nearest centroids
     j0 = j[:, 0]
     ok = (d_c[:, 0] <= window_px) & (d_c[:, 1] > 2.0 * window_px)
     ok &= i_back[j0, 0] == np.arange(n)
@@ -85,7 +86,7 @@ def wahba_covariance_arcsec2(b_cam, sigma_arcsec: float) -> np.ndarray:
     if not sigma_arcsec > 0:
         raise ValueError(f"sigma_arcsec must be > 0, got {sigma_arcsec}")
     info = b.shape[0] * np.eye(3) - b.T @ b
-    return sigma_arcsec ** 2 * np.linalg.pinv(info)
+    return sigma_arcsec**2 * np.linalg.pinv(info)
 
 
 def _match_pass(q, v_obs, catalog: Catalog, R, camera: Camera, window_px: float):
@@ -154,8 +155,9 @@ def _check_inputs(x_px, y_px, R_pred, window_px):
     return x, y, R
 
 
-def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window_px: float,
-                    sigma_arcsec: float | None = None) -> Identification:
+def match_predicted(
+    x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window_px: float, sigma_arcsec: float | None = None
+) -> Identification:
     """Identify centroids from a predicted attitude (method ``"track"``).
 
     Catalogue stars are projected with ``R_pred`` through ``camera``
@@ -201,17 +203,22 @@ def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window
     q = np.column_stack([x, y])
     info = {"window_px": float(window_px), "tight_window_px": None, "n_predicted": 0, "matched_first_pass": 0}
     if q.shape[0] < MIN_MATCHES:
-        return Identification.failed(METHOD, q.shape[0], f"{q.shape[0]} centroids, tracking needs {MIN_MATCHES}",
-                                     info=info)
+        return Identification.failed(
+            METHOD, q.shape[0], f"{q.shape[0]} centroids, tracking needs {MIN_MATCHES}", info=info
+        )
     v_obs = camera.unproject(q)
     catalog = _sky_cone(catalog, R, camera, window_px)  # every pass projects these stars only
     px_per_arcsec = camera.focal_length_px / ARCSEC_PER_RAD
     hip, info["n_predicted"] = _match_pass(q, v_obs, catalog, R, camera, window_px)
     info["matched_first_pass"] = int(np.count_nonzero(hip >= 0))
     if info["matched_first_pass"] < MIN_MATCHES:
-        return Identification.failed(METHOD, q.shape[0], f"{info['matched_first_pass']} of {info['n_predicted']} "
-                                     f"predicted stars matched within {window_px:.2f} px (need {MIN_MATCHES})",
-                                     info=info)
+        return Identification.failed(
+            METHOD,
+            q.shape[0],
+            f"{info['matched_first_pass']} of {info['n_predicted']} "
+            f"predicted stars matched within {window_px:.2f} px (need {MIN_MATCHES})",
+            info=info,
+        )
     R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec, robust_iterations=ROBUST_ITERATIONS)
     tight = float(min(window_px, max(TIGHT_FLOOR_PX, TIGHT_N_SIGMA * _robust_rms_px(res_px))))
     info["tight_window_px"] = tight
@@ -219,25 +226,36 @@ def match_predicted(x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window
     for _ in range(2):  # refit; matches the refit leaves beyond the tight window are dropped
         n = int(np.count_nonzero(hip >= 0))
         if n < MIN_MATCHES:
-            return Identification.failed(METHOD, q.shape[0], f"{n} stars matched within the tight window "
-                                         f"{tight:.2f} px (need {MIN_MATCHES})", info=info)
+            return Identification.failed(
+                METHOD,
+                q.shape[0],
+                f"{n} stars matched within the tight window {tight:.2f} px (need {MIN_MATCHES})",
+                info=info,
+            )
         R, res_px = _refit(v_obs, hip, catalog, px_per_arcsec)
         beyond = res_px > tight
         if not np.any(beyond):
             break
         hip[np.flatnonzero(hip >= 0)[beyond]] = -1
     else:
-        return Identification.failed(METHOD, q.shape[0], f"the matches do not settle within the tight window "
-                                     f"{tight:.2f} px", info=info)
+        return Identification.failed(
+            METHOD, q.shape[0], f"the matches do not settle within the tight window {tight:.2f} px", info=info
+        )
     res_arcsec = res_px / px_per_arcsec
     # per-axis σ of a direction: two components per star, three rotation parameters fitted
-    sigma = float(np.sqrt(np.sum(res_arcsec ** 2) / max(2 * n - 3, 1)))
+    sigma = float(np.sqrt(np.sum(res_arcsec**2) / max(2 * n - 3, 1)))
     if sigma_arcsec is not None:
         sigma = max(sigma, float(sigma_arcsec) / np.sqrt(2.0))
     cov = wahba_covariance_arcsec2(v_obs[hip >= 0], max(sigma, 1e-6))
-    return Identification(status=IDENTIFIED, method=METHOD, hip=hip, R_cam_icrs=R,
-                          residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec ** 2))), info=info,
-                          attitude_covariance_arcsec2=cov)
+    return Identification(
+        status=IDENTIFIED,
+        method=METHOD,
+        hip=hip,
+        R_cam_icrs=R,
+        residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec**2))),
+        info=info,
+        attitude_covariance_arcsec2=cov,
+    )
 
 
 __all__ = ["match_predicted", "match_nearest", "wahba_covariance_arcsec2", "METHOD", "MIN_MATCHES"]

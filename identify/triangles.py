@@ -21,6 +21,7 @@ catalogue's content, the FOV and :data:`FORMAT_VERSION`. The cache holds the k-v
 derived arrays too (about 132 bytes a triangle on disk), so that a cached database is
 memory-mapped as it is: a process reads only the pages its range searches touch.
 """
+
 from __future__ import annotations
 
 import time
@@ -168,43 +169,68 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
     ndkv = NDKVector.build(ang)
     # stored whole (orders as int64, the per-dimension sorted copies included) so that a cached
     # database is memory-mapped as it is used, with no conversion or derivation on loading
-    return {"angles_rad": ang, "stars": stars, "n_pairs": np.int64(pairs.shape[0]), "excluded": excluded,
-            **ndkv.arrays(), "ndkv_orders": ndkv.orders, "ndkv_sorted_data": ndkv.sorted_data}
+    return {
+        "angles_rad": ang,
+        "stars": stars,
+        "n_pairs": np.int64(pairs.shape[0]),
+        "excluded": excluded,
+        **ndkv.arrays(),
+        "ndkv_orders": ndkv.orders,
+        "ndkv_sorted_data": ndkv.sorted_data,
+    }
 
 
 def _validate_arrays(a: dict, n_stars: int) -> bool:
     """Shapes and dtypes of cached triangle arrays (no scan of the tables: they are memory-mapped)."""
     m = a["angles_rad"].shape[0]
     nd = 3
-    shapes_ok = (a["angles_rad"].shape == (m, nd) and a["stars"].shape == (m, nd)
-                 and a["ndkv_orders"].shape == (nd, m) and a["ndkv_sorted_data"].shape == (nd, nd, m)
-                 and a["ndkv_kvs"].ndim == 2 and a["ndkv_kvs"].shape[0] == nd and a["ndkv_kvs"].shape[1] >= 3
-                 and a["ndkv_z0"].shape == (nd,) and a["ndkv_inv_h"].shape == (nd,))
-    dtypes_ok = (a["angles_rad"].dtype == np.float64 and a["stars"].dtype == np.int32
-                 and a["ndkv_orders"].dtype == np.int64 and a["ndkv_sorted_data"].dtype == np.float64
-                 and a["ndkv_kvs"].dtype == np.int64)
+    shapes_ok = (
+        a["angles_rad"].shape == (m, nd)
+        and a["stars"].shape == (m, nd)
+        and a["ndkv_orders"].shape == (nd, m)
+        and a["ndkv_sorted_data"].shape == (nd, nd, m)
+        and a["ndkv_kvs"].ndim == 2
+        and a["ndkv_kvs"].shape[0] == nd
+        and a["ndkv_kvs"].shape[1] >= 3
+        and a["ndkv_z0"].shape == (nd,)
+        and a["ndkv_inv_h"].shape == (nd,)
+    )
+    dtypes_ok = (
+        a["angles_rad"].dtype == np.float64
+        and a["stars"].dtype == np.int32
+        and a["ndkv_orders"].dtype == np.int64
+        and a["ndkv_sorted_data"].dtype == np.float64
+        and a["ndkv_kvs"].dtype == np.int64
+    )
     if not (shapes_ok and dtypes_ok):
         return False
     kvs = a["ndkv_kvs"]
-    return bool(np.all(kvs[:, -1] == m) and np.all(kvs[:, 0] >= 0) and int(a["excluded"].max(initial=-1)) < n_stars
-                and (m == 0 or (0 <= int(a["stars"][0].min()) and int(a["stars"][-1].max()) < n_stars)))
+    return bool(
+        np.all(kvs[:, -1] == m)
+        and np.all(kvs[:, 0] >= 0)
+        and int(a["excluded"].max(initial=-1)) < n_stars
+        and (m == 0 or (0 <= int(a["stars"][0].min()) and int(a["stars"][-1].max()) < n_stars))
+    )
 
 
 def _ndkv_of(arrays: dict) -> NDKVector:
     """The :class:`NDKVector` of (validated) cached or built arrays, without copies."""
-    return NDKVector(np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64),
-                     np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
-                     np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
-                     np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float),
-                     sorted_data=np.ascontiguousarray(arrays["ndkv_sorted_data"], dtype=np.float64))
+    return NDKVector(
+        np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64),
+        np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
+        np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
+        np.asarray(arrays["ndkv_z0"], float),
+        np.asarray(arrays["ndkv_inv_h"], float),
+        sorted_data=np.ascontiguousarray(arrays["ndkv_sorted_data"], dtype=np.float64),
+    )
 
 
 DEFAULT_MIN_SEPARATION_RAD = 300.0 * RAD_PER_ARCSEC
 
 
-def build_triangle_database(catalog: Catalog, fov_rad: float, *,
-                            min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD,
-                            use_cache: bool = True) -> TriangleDatabase:
+def build_triangle_database(
+    catalog: Catalog, fov_rad: float, *, min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD, use_cache: bool = True
+) -> TriangleDatabase:
     """Build (or load from the on-disk cache) the non-dimensional database of ``catalog``.
 
     Parameters
@@ -232,8 +258,12 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *,
     min_separation_rad = float(min_separation_rad)
     if not (0.0 <= min_separation_rad < fov_rad):
         raise ValueError(f"min_separation_rad must be in [0, fov_rad), got {min_separation_rad!r}")
-    key = {"catalog": catalog_key(catalog), "n_stars": len(catalog), "fov_rad": fov_rad,
-           "min_separation_rad": min_separation_rad}
+    key = {
+        "catalog": catalog_key(catalog),
+        "n_stars": len(catalog),
+        "fov_rad": fov_rad,
+        "min_separation_rad": min_separation_rad,
+    }
     built = {}
 
     def build():
@@ -242,14 +272,26 @@ def build_triangle_database(catalog: Catalog, fov_rad: float, *,
         built["seconds"] = time.perf_counter() - t0
         return arrays
 
-    arrays = cached_arrays("ndsia-triangles", key, build, version=FORMAT_VERSION,
-                           validate=lambda a: _validate_arrays(a, len(catalog)), use_cache=use_cache)
+    arrays = cached_arrays(
+        "ndsia-triangles",
+        key,
+        build,
+        version=FORMAT_VERSION,
+        validate=lambda a: _validate_arrays(a, len(catalog)),
+        use_cache=use_cache,
+    )
     ndkv = _ndkv_of(arrays)
-    return TriangleDatabase(catalog=catalog, fov_rad=fov_rad, min_separation_rad=min_separation_rad,
-                            excluded=np.asarray(arrays["excluded"], np.int64), angles_rad=ndkv.data,
-                            stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32), ndkv=ndkv,
-                            build_seconds=built.get("seconds", 0.0), from_cache="seconds" not in built)
-
+    return TriangleDatabase(
+        catalog=catalog,
+        fov_rad=fov_rad,
+        min_separation_rad=min_separation_rad,
+        excluded=np.asarray(arrays["excluded"], np.int64),
+        angles_rad=ndkv.data,
+        stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32),
+        ndkv=ndkv,
+        build_seconds=built.get("seconds", 0.0),
+        from_cache="seconds" not in built,
+    )
 
 
 def estimate_triangles(catalog, fov_rad: float) -> float:
@@ -266,5 +308,14 @@ def estimate_triangles(catalog, fov_rad: float) -> float:
     deg = catalog.tree.query_ball_point(catalog.vectors_icrs, chord, return_length=True) - 1
     return float(0.59 * np.sum(deg * (deg - 1) / 2.0) / 3.0)
 
-__all__ = ["estimate_triangles", "TriangleDatabase", "build_triangle_database", "neighbour_pairs",
-           "triangles_from_pairs", "close_pair_stars", "DEFAULT_MIN_SEPARATION_RAD", "FORMAT_VERSION"]
+
+__all__ = [
+    "estimate_triangles",
+    "TriangleDatabase",
+    "build_triangle_database",
+    "neighbour_pairs",
+    "triangles_from_pairs",
+    "close_pair_stars",
+    "DEFAULT_MIN_SEPARATION_RAD",
+    "FORMAT_VERSION",
+]

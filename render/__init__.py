@@ -6,6 +6,7 @@
 * :mod:`startrack.render.motion`: motion smear from a body rate.
 * :mod:`startrack.render.vectors`: Eq. 2-3 observation model (unit vectors, no pixels).
 """
+
 from startrack.render.renderer import RenderedFrame, Renderer, frame_attitude, frame_rng, render_frame, star_flux_e
 
 __all__ = ["Renderer", "RenderedFrame", "render_frame", "frame_rng", "frame_attitude", "star_flux_e"]

@@ -8,6 +8,7 @@ the path, approximated by the midpoint rule with steps no longer than
 ``max_step_sigma`` PSF sigmas (0.25 σ: well below what a centroider or the eye
 can tell from the continuous integral).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,8 +31,15 @@ def path_rotations(rate_rad_per_s, exposure_s: float, n_steps: int) -> np.ndarra
     return rotation_from_axis_angle(w, -speed * taus)
 
 
-def smear_steps(camera, v_cam, rate_rad_per_s, exposure_s: float, sigma_px: float,
-                max_step_sigma: float = 0.25, max_steps: int = 512) -> int:
+def smear_steps(
+    camera,
+    v_cam,
+    rate_rad_per_s,
+    exposure_s: float,
+    sigma_px: float,
+    max_step_sigma: float = 0.25,
+    max_steps: int = 512,
+) -> int:
     """Number of sub-steps so that no star moves more than ``max_step_sigma * sigma_px`` per step."""
     v = np.asarray(v_cam, float)
     if v.shape[0] == 0 or not np.any(rate_rad_per_s):

@@ -14,6 +14,7 @@ sources are handled all at once as (N, K, K) stamps.
 Stamps are returned sparse (flat pixel indices and values) so that the sensor
 model can treat the few touched pixels exactly and the rest of the frame fast.
 """
+
 from __future__ import annotations
 
 import math
@@ -52,8 +53,9 @@ def pixel_fractions_1d(center_px, first_px, n: int, sigma_px: float) -> np.ndarr
     return np.diff(c, axis=1)
 
 
-def psf_stamps(x_px, y_px, flux, sigma_px: float, width_px: int, height_px: int,
-               radius_px: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def psf_stamps(
+    x_px, y_px, flux, sigma_px: float, width_px: int, height_px: int, radius_px: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Sparse pixel-integrated Gaussian stamps of point sources.
 
     Parameters
@@ -105,8 +107,9 @@ def accumulate(flat_index, value) -> tuple[np.ndarray, np.ndarray]:
     return idx, np.bincount(inv.ravel(), weights=value, minlength=idx.size)
 
 
-def render_psf(x_px, y_px, flux, sigma_px: float, width_px: int, height_px: int,
-               radius_px: int | None = None) -> np.ndarray:
+def render_psf(
+    x_px, y_px, flux, sigma_px: float, width_px: int, height_px: int, radius_px: int | None = None
+) -> np.ndarray:
     """A dense (height, width) float64 image of the sources' pixel-integrated Gaussians."""
     img = np.zeros(int(width_px) * int(height_px))
     flat, val = psf_stamps(x_px, y_px, flux, sigma_px, width_px, height_px, radius_px)

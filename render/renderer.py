@@ -30,6 +30,7 @@ exposure is smeared with ω_i. Each frame still draws (and, after frame 0,
 discards) its random attitude first, so its spikes and noise are the same draws
 as without the sequence.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -124,13 +125,17 @@ class Renderer:
         self.nominal = scene.nominal_camera()
         self.actual = scene.actual_camera()
         s = scene.sensor
-        self.sensor = SensorModel(read_noise_e=s.read_noise_e, gain_e_per_adu=s.gain_e_per_adu,
-                                  bias_adu=s.bias_adu, bit_depth=s.bit_depth, full_well_e=s.full_well_e)
+        self.sensor = SensorModel(
+            read_noise_e=s.read_noise_e,
+            gain_e_per_adu=s.gain_e_per_adu,
+            bias_adu=s.bias_adu,
+            bit_depth=s.bit_depth,
+            full_well_e=s.full_well_e,
+        )
         self.hot_pixels = hot_pixel_positions(scene)
         rate = background_rate_e_per_s(scene)
         self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))
-        self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) \
-            else None
+        self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) else None
         self.rate_rad_per_s = np.radians(np.asarray(scene.motion.angular_rate_deg_per_s, float))
         self._sequence: dict[int, tuple[list, np.ndarray]] = {}  # seed -> (attitudes so far, rates deg/s)
 
@@ -155,8 +160,9 @@ class Renderer:
         n_steps = smear_steps(self.actual, v, rate, sc.sensor.exposure_s, sigma)
         if n_steps > 1:
             path = smeared_positions(self.actual, v, rate, sc.sensor.exposure_s, n_steps)
-            fs, vs = psf_stamps(path[..., 0].ravel(), path[..., 1].ravel(), np.tile(flux / n_steps, n_steps),
-                                sigma, W, H)
+            fs, vs = psf_stamps(
+                path[..., 0].ravel(), path[..., 1].ravel(), np.tile(flux / n_steps, n_steps), sigma, W, H
+            )
         else:
             fs, vs = psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H)
 
@@ -170,10 +176,14 @@ class Renderer:
             f2, v2 = psf_stamps(sx, sy, sflux, sc.spike_sigma_px, W, H)
             fs, vs = np.concatenate([fs, f2]), np.concatenate([vs, v2])
         idx, val = accumulate(fs, vs)
-        stars = [{"hip": int(h), "x": float(p[0]), "y": float(p[1]), "mag": float(m), "flux_e": float(f)}
-                 for h, p, m, f in zip(self.catalog.hip[rows], px, mag, flux)]
-        spikes = [{"x": float(x), "y": float(y), "mag": float(m), "flux_e": float(f)}
-                  for x, y, m, f in zip(sx, sy, smag, sflux)]
+        stars = [
+            {"hip": int(h), "x": float(p[0]), "y": float(p[1]), "mag": float(m), "flux_e": float(f)}
+            for h, p, m, f in zip(self.catalog.hip[rows], px, mag, flux)
+        ]
+        spikes = [
+            {"x": float(x), "y": float(y), "mag": float(m), "flux_e": float(f)}
+            for x, y, m, f in zip(sx, sy, smag, sflux)
+        ]
         return idx, val, stars, spikes
 
     def expose(self, signal_index, signal_e, rng: np.random.Generator) -> np.ndarray:
@@ -198,8 +208,15 @@ class Renderer:
             img[idx] = sample_adu(self.background_e + sig, self.sensor, rng)
         return img.reshape(H, W)
 
-    def render(self, R_cam_icrs, rng: np.random.Generator, n_spikes: int | None = None,
-               frame_index: int | None = None, rate_deg_s=None, time_s: float | None = None) -> RenderedFrame:
+    def render(
+        self,
+        R_cam_icrs,
+        rng: np.random.Generator,
+        n_spikes: int | None = None,
+        frame_index: int | None = None,
+        rate_deg_s=None,
+        time_s: float | None = None,
+    ) -> RenderedFrame:
         """Render one frame at attitude ``R_cam_icrs`` (ICRS → camera, at mid-exposure).
 
         ``rate_deg_s`` (3,), camera axes, smears the exposure instead of the scene's ``[motion]``
@@ -231,7 +248,9 @@ class Renderer:
             "image_shape": [int(image.shape[0]), int(image.shape[1])],
             "R_cam_icrs": R.tolist(),
             "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
-            "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
+            "ra_deg": ra,
+            "dec_deg": dec,
+            "roll_deg": roll,
             "stars": stars,
             "spikes": spikes,
             "hot_pixels": [{"x": int(i % W), "y": int(i // W)} for i in self.hot_pixels],
@@ -252,8 +271,9 @@ class Renderer:
         if not self.scene.is_sequence:
             return self.render(R, rng, frame_index=index)
         R, rate_deg_s = self.sequence_state(index, seed)
-        return self.render(R, rng, frame_index=index, rate_deg_s=rate_deg_s,
-                           time_s=index * self.scene.sequence.frame_interval_s)
+        return self.render(
+            R, rng, frame_index=index, rate_deg_s=rate_deg_s, time_s=index * self.scene.sequence.frame_interval_s
+        )
 
     def sequence_state(self, index: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(R_cam_icrs, rate_deg_s)`` of frame ``index`` of the scene's ``[sequence]`` (module docstring).
@@ -276,8 +296,9 @@ class Renderer:
         return Rs[index], rates[index]
 
 
-def render_frame(scene, R_cam_icrs, rng: np.random.Generator, catalog=None,
-                 n_spikes: int | None = None) -> tuple[np.ndarray, dict]:
+def render_frame(
+    scene, R_cam_icrs, rng: np.random.Generator, catalog=None, n_spikes: int | None = None
+) -> tuple[np.ndarray, dict]:
     """Render one frame of ``scene``: ``(image uint16 (H, W), truth dict)``; see :meth:`Renderer.render`.
 
     For many frames build one :class:`Renderer` and call its ``render`` (it
@@ -287,5 +308,13 @@ def render_frame(scene, R_cam_icrs, rng: np.random.Generator, catalog=None,
     return fr.image, fr.truth
 
 
-__all__ = ["Renderer", "RenderedFrame", "render_frame", "frame_rng", "frame_attitude", "star_flux_e",
-           "hot_pixel_positions", "background_rate_e_per_s"]
+__all__ = [
+    "Renderer",
+    "RenderedFrame",
+    "render_frame",
+    "frame_rng",
+    "frame_attitude",
+    "star_flux_e",
+    "hot_pixel_positions",
+    "background_rate_e_per_s",
+]

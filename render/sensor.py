@@ -18,6 +18,7 @@ Two samplers draw from exactly this model:
   the sum of independent Poisson variables is Poisson, so splitting the frame
   this way changes nothing in the model.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,8 +38,13 @@ class SensorModel:
     full_well_e: float = 20000.0
 
     def __post_init__(self):
-        if not (self.read_noise_e >= 0 and self.gain_e_per_adu > 0 and self.bias_adu >= 0
-                and 1 <= self.bit_depth <= 16 and self.full_well_e > 0):
+        if not (
+            self.read_noise_e >= 0
+            and self.gain_e_per_adu > 0
+            and self.bias_adu >= 0
+            and 1 <= self.bit_depth <= 16
+            and self.full_well_e > 0
+        ):
             raise ValueError(f"invalid sensor parameters: {self}")
 
     @property
@@ -122,15 +128,16 @@ class ConstantLevelSampler:
         self.adu = adu.astype(np.uint16)
         cdf = np.cumsum(pmf)[:-1]
         # draw u in [0, 2^32): value index = #thresholds <= u
-        self._thresholds = np.round(cdf * 2.0 ** 32).astype(np.uint64)
+        self._thresholds = np.round(cdf * 2.0**32).astype(np.uint64)
         slots = np.arange(1 << 16, dtype=np.uint64) << np.uint64(16)
         first = np.searchsorted(self._thresholds, slots, side="right")
         last = np.searchsorted(self._thresholds, slots + np.uint64(0xFFFF), side="right")
         # slots whose range spans a CDF step hold a sentinel: an ADU value outside the support
         lo, hi = int(self.adu[0]), int(self.adu[-1])
         self._sentinel = np.uint16(hi + 1 if hi < 65535 else lo - 1)
-        self._table = np.where(first == last, self.adu[np.minimum(first, len(self.adu) - 1)],
-                               self._sentinel).astype(np.uint16)
+        self._table = np.where(first == last, self.adu[np.minimum(first, len(self.adu) - 1)], self._sentinel).astype(
+            np.uint16
+        )
 
     def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
         """ADU values (uint16) of the given shape."""

@@ -10,6 +10,7 @@ pinhole and extends it to distortion. With an observer velocity the true
 directions are the apparent ones, displaced by stellar aberration
 (startrack.aberration), as in the rendered frames.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -67,8 +68,16 @@ def perturb_directions(b_true, sigma_arcsec: float, rng: np.random.Generator) ->
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
-def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camera, sigma_arcsec: float,
-                    rng: np.random.Generator, n_spikes: int = 0, velocity_kms=None) -> VectorObservation:
+def observe_vectors(
+    catalog: Catalog,
+    R_cam_icrs,
+    nominal: Camera,
+    actual: Camera,
+    sigma_arcsec: float,
+    rng: np.random.Generator,
+    n_spikes: int = 0,
+    velocity_kms=None,
+) -> VectorObservation:
     """Simulate one frame at the vector level (Eq. 2 then Eq. 3).
 
     Parameters
@@ -102,8 +111,9 @@ def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camer
     mag = catalog.mag[rows]
     hip = catalog.hip[rows]
     if n_spikes:
-        spx = np.column_stack([rng.uniform(-0.5, actual.width_px - 0.5, n_spikes),
-                               rng.uniform(-0.5, actual.height_px - 0.5, n_spikes)])
+        spx = np.column_stack(
+            [rng.uniform(-0.5, actual.width_px - 0.5, n_spikes), rng.uniform(-0.5, actual.height_px - 0.5, n_spikes)]
+        )
         lo = float(catalog.mag.min()) if len(catalog) else 0.0
         smag = rng.uniform(lo, catalog.mag_limit, n_spikes)
         px = np.vstack([px, spx])
@@ -112,12 +122,24 @@ def observe_vectors(catalog: Catalog, R_cam_icrs, nominal: Camera, actual: Camer
         rows = np.concatenate([rows, np.full(n_spikes, -1, dtype=np.int64)])
     order = np.argsort(mag, kind="stable")
     px, mag, hip, rows = px[order], mag[order], hip[order], rows[order]
-    return VectorObservation(vectors_cam=nominal.unproject(px), px=px, hip=hip.astype(np.int64),
-                             catalog_rows=rows.astype(np.int64), mag=mag, R_cam_icrs=R)
+    return VectorObservation(
+        vectors_cam=nominal.unproject(px),
+        px=px,
+        hip=hip.astype(np.int64),
+        catalog_rows=rows.astype(np.int64),
+        mag=mag,
+        R_cam_icrs=R,
+    )
 
 
-def observe_scene_vectors(scene, R_cam_icrs, rng: np.random.Generator, catalog: Catalog | None = None,
-                          nominal: Camera | None = None, actual: Camera | None = None) -> VectorObservation:
+def observe_scene_vectors(
+    scene,
+    R_cam_icrs,
+    rng: np.random.Generator,
+    catalog: Catalog | None = None,
+    nominal: Camera | None = None,
+    actual: Camera | None = None,
+) -> VectorObservation:
     """One vector-level frame of a scene (startrack.scene.Scene): the paper's Monte-Carlo run.
 
     Draws the number of spikes from U[0, ``[false_stars] max_count``] first, then
@@ -131,5 +153,13 @@ def observe_scene_vectors(scene, R_cam_icrs, rng: np.random.Generator, catalog: 
     nom = scene.nominal_camera() if nominal is None else nominal
     act = scene.actual_camera() if actual is None else actual
     n_spikes = int(rng.integers(0, scene.false_stars.max_count + 1))
-    return observe_vectors(cat, R_cam_icrs, nom, act, scene.centroid_noise.sigma_arcsec, rng, n_spikes=n_spikes,
-                           velocity_kms=scene.observer_velocity_kms())
+    return observe_vectors(
+        cat,
+        R_cam_icrs,
+        nom,
+        act,
+        scene.centroid_noise.sigma_arcsec,
+        rng,
+        n_spikes=n_spikes,
+        velocity_kms=scene.observer_velocity_kms(),
+    )

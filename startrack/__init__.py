@@ -12,6 +12,7 @@ Subpackages: ``startrack.render``, ``startrack.centroid``, ``startrack.identify`
 ``scene``, ``frames``; the application layer in ``app`` (see docs/architecture.md), the command
 line in ``cli`` and the API in ``api``.
 """
+
 __version__ = "0.1.0"
 
 _LAZY = {
@@ -40,6 +41,7 @@ def __getattr__(name: str):
     if module is None:
         raise AttributeError(f"module 'startrack' has no attribute {name!r}")
     import importlib
+
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later lookups skip __getattr__
     return value

@@ -28,6 +28,7 @@ axes. Gravitational light deflection (by the Sun: ~4 mas at 90Â° from it, 1.75â€
 at the limb) is not modelled; nor is parallax (the catalogue directions are
 barycentric).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -67,16 +68,20 @@ def parse_obstime(text) -> datetime:
         dt = text
     else:
         if not isinstance(text, str):
-            raise ValueError(f"observation time {text!r} is not allowed: expected an ISO 8601 UTC string "
-                             f"such as '2025-03-20T12:00:00'")
+            raise ValueError(
+                f"observation time {text!r} is not allowed: expected an ISO 8601 UTC string "
+                f"such as '2025-03-20T12:00:00'"
+            )
         s = text.strip()
         if s.endswith(("Z", "z")):
             s = s[:-1] + "+00:00"
         try:
             dt = datetime.fromisoformat(s)
         except ValueError:
-            raise ValueError(f"observation time {text!r} is not an ISO 8601 UTC date and time: expected e.g. "
-                             f"'2025-03-20T12:00:00' or '2025-03-20T12:00:00.5Z'") from None
+            raise ValueError(
+                f"observation time {text!r} is not an ISO 8601 UTC date and time: expected e.g. "
+                f"'2025-03-20T12:00:00' or '2025-03-20T12:00:00.5Z'"
+            ) from None
     if dt.tzinfo is None:
         return dt.replace(tzinfo=UTC)
     return dt.astimezone(UTC)
@@ -94,8 +99,10 @@ def _earth_velocity_kms(iso_utc: str) -> tuple[float, float, float]:
         from astropy.coordinates import get_body_barycentric_posvel
         from astropy.time import Time
     except ImportError:
-        raise ImportError("Earth's velocity (stellar aberration) needs astropy: pip install 'startrack[fits]' "
-                          "(or pip install astropy)") from None
+        raise ImportError(
+            "Earth's velocity (stellar aberration) needs astropy: pip install 'startrack[fits]' "
+            "(or pip install astropy)"
+        ) from None
     _, vel = get_body_barycentric_posvel("earth", Time(iso_utc, format="isot", scale="utc"))
     return tuple(float(x) for x in vel.xyz.to_value(u.km / u.s))
 
@@ -137,8 +144,9 @@ def _velocity(velocity_kms, name: str = "velocity_kms") -> np.ndarray:
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise ValueError(f"{name} = {velocity_kms!r} is not allowed: expected 3 finite numbers (km/s)")
     if np.linalg.norm(v) >= SPEED_OF_LIGHT_KMS:
-        raise ValueError(f"{name} = {velocity_kms!r} is not allowed: its speed must be below c = "
-                         f"{SPEED_OF_LIGHT_KMS} km/s")
+        raise ValueError(
+            f"{name} = {velocity_kms!r} is not allowed: its speed must be below c = {SPEED_OF_LIGHT_KMS} km/s"
+        )
     return v
 
 
@@ -224,5 +232,12 @@ def apparent_catalog(catalog, velocity_kms):
     return dataclasses.replace(catalog, vectors_icrs=v, ra_rad=ra, dec_rad=dec)
 
 
-__all__ = ["SPEED_OF_LIGHT_KMS", "parse_obstime", "format_obstime", "observer_velocity_kms", "aberrate",
-           "unaberrate", "apparent_catalog"]
+__all__ = [
+    "SPEED_OF_LIGHT_KMS",
+    "parse_obstime",
+    "format_obstime",
+    "observer_velocity_kms",
+    "aberrate",
+    "unaberrate",
+    "apparent_catalog",
+]

@@ -19,6 +19,7 @@ Solvers, with their catalogues and databases, are cached per (camera, configurat
 process (:data:`MAX_CACHED_SOLVERS`, least recently used dropped; :func:`clear_cache`), so that
 repeated calls do not rebuild them. Solvers are not thread-safe: use one thread per process.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -83,11 +84,19 @@ class Attitude:
     def from_dict(cls, d: dict) -> Attitude:
         """From the ``"attitude"`` object of :func:`startrack.app.output.frame_result_to_dict`."""
         cov = d.get("covariance_arcsec2")
-        return cls(ra_deg=d["ra_deg"], dec_deg=d["dec_deg"], roll_deg=d["roll_deg"],
-                   center_ra_deg=d["center_ra_deg"], center_dec_deg=d["center_dec_deg"],
-                   R_cam_icrs=np.array(d["R_cam_icrs"], float), quaternion_wxyz=np.array(d["quaternion_wxyz"], float),
-                   fov_deg=d["fov_deg"], covariance_arcsec2=None if cov is None else np.array(cov, float),
-                   sigma_boresight_arcsec=d.get("sigma_boresight_arcsec"), sigma_roll_arcsec=d.get("sigma_roll_arcsec"))
+        return cls(
+            ra_deg=d["ra_deg"],
+            dec_deg=d["dec_deg"],
+            roll_deg=d["roll_deg"],
+            center_ra_deg=d["center_ra_deg"],
+            center_dec_deg=d["center_dec_deg"],
+            R_cam_icrs=np.array(d["R_cam_icrs"], float),
+            quaternion_wxyz=np.array(d["quaternion_wxyz"], float),
+            fov_deg=d["fov_deg"],
+            covariance_arcsec2=None if cov is None else np.array(cov, float),
+            sigma_boresight_arcsec=d.get("sigma_boresight_arcsec"),
+            sigma_roll_arcsec=d.get("sigma_roll_arcsec"),
+        )
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,7 @@ class IdentifyResult:
         """The identify JSON object of the frame (:func:`startrack.app.output.frame_result_to_dict`)."""
         if self._dict is None:
             from startrack.app.output import frame_result_to_dict
+
             self._dict = frame_result_to_dict(self.frame, self.config)
         return self._dict
 
@@ -160,8 +170,11 @@ class IdentifyResult:
     @property
     def stars(self) -> list[Star]:
         """The identified stars (brightest first), as :class:`Star`."""
-        return [Star(x=s["x"], y=s["y"], hip=s["hip"], mag=s.get("mag", float("nan")), flux=s["flux"])
-                for s in self.to_dict()["stars"] if s["hip"] is not None]
+        return [
+            Star(x=s["x"], y=s["y"], hip=s["hip"], mag=s.get("mag", float("nan")), flux=s["flux"])
+            for s in self.to_dict()["stars"]
+            if s["hip"] is not None
+        ]
 
     @property
     def camera_fit(self):
@@ -173,8 +186,10 @@ class IdentifyResult:
         if not self.ok:
             return f"IdentifyResult({self.frame.name!r}, failed: {self.reason})"
         a = self.attitude
-        return (f"IdentifyResult({self.frame.name!r}, {self.n_identified} stars by {self.method}, "
-                f"RA {a.ra_deg:.4f} Dec {a.dec_deg:+.4f} roll {a.roll_deg:.3f} deg)")
+        return (
+            f"IdentifyResult({self.frame.name!r}, {self.n_identified} stars by {self.method}, "
+            f"RA {a.ra_deg:.4f} Dec {a.dec_deg:+.4f} roll {a.roll_deg:.3f} deg)"
+        )
 
 
 @dataclass
@@ -213,6 +228,7 @@ def _solver_fields() -> set[str]:
 
 def _centroid_options() -> set[str]:
     from startrack.centroid import extract_centroids
+
     params = inspect.signature(extract_centroids).parameters.values()
     return {p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
@@ -254,8 +270,9 @@ def as_camera(camera, default_path=None) -> Camera:
     if camera is None:
         where = f" (and there is no {default_path})" if default_path is not None else ""
         raise TypeError(f"camera= is required: a .cameramodel path or a startrack.Camera{where}")
-    raise TypeError(f"camera must be a .cameramodel path or a startrack.Camera, got {type(camera).__name__} "
-                    f"{camera!r:.80}")
+    raise TypeError(
+        f"camera must be a .cameramodel path or a startrack.Camera, got {type(camera).__name__} {camera!r:.80}"
+    )
 
 
 def make_config(config: SolverConfig | None = None, **fields) -> SolverConfig:
@@ -286,6 +303,7 @@ def get_solver(camera: Camera, config: SolverConfig | None = None) -> Solver:
             return solver
         if _store is None:
             from startrack.app.databases import DatabaseStore
+
             _store = DatabaseStore()
         solver = Solver(camera, dataclasses.replace(config), databases=_store)
         _solvers[key] = solver
@@ -303,8 +321,9 @@ def clear_cache() -> None:
 
 
 # ---- identification -----------------------------------------------------------
-def identify_image(image_or_path, camera=None, *, config: SolverConfig | None = None, name: str | None = None,
-                   **options) -> IdentifyResult:
+def identify_image(
+    image_or_path, camera=None, *, config: SolverConfig | None = None, name: str | None = None, **options
+) -> IdentifyResult:
     """Centroid and identify one image, as ``startrack identify IMAGE`` does.
 
     Parameters
@@ -334,16 +353,18 @@ def identify_image(image_or_path, camera=None, *, config: SolverConfig | None = 
         A bad option value, an unreadable image, or an image of another size than the camera's.
     """
     solver_opts, cent_opts = split_options(options, "identify_image")
-    beside = Path(image_or_path).parent / "nominal.cameramodel" if isinstance(image_or_path, (str, os.PathLike)) \
-        else None
+    beside = (
+        Path(image_or_path).parent / "nominal.cameramodel" if isinstance(image_or_path, (str, os.PathLike)) else None
+    )
     cam = as_camera(camera, beside)
     solver = get_solver(cam, make_config(config, **solver_opts))
     path_or_array = Path(image_or_path) if isinstance(image_or_path, os.PathLike) else image_or_path
     return IdentifyResult(solver.identify_image(path_or_array, name=name, **cent_opts), solver.config)
 
 
-def identify_centroids(x_px, y_px, flux=None, camera=None, *, config: SolverConfig | None = None, name: str = "",
-                       sigma_px=None, **options) -> IdentifyResult:
+def identify_centroids(
+    x_px, y_px, flux=None, camera=None, *, config: SolverConfig | None = None, name: str = "", sigma_px=None, **options
+) -> IdentifyResult:
     """Identify a list of centroids, as ``startrack identify --centroids FILE.json`` does.
 
     Parameters
@@ -400,9 +421,13 @@ def calibrate_folder(folder, camera=None, output=None, *, config: SolverConfig |
         ``report["calibration"]``, ``report["consistency"]``, ``report["summary_text"]`` ...
     """
     from startrack.app.calibrate_folder import calibrate_folder as run
+
     solver_names = _solver_fields()
-    cal_names = sorted(p.name for p in inspect.signature(run).parameters.values()
-                       if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "config")
+    cal_names = sorted(
+        p.name
+        for p in inspect.signature(run).parameters.values()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "config"
+    )
     solver_opts = {k: v for k, v in options.items() if k in solver_names}
     cal_opts = {k: v for k, v in options.items() if k in cal_names and k not in solver_names}
     unknown = set(options) - set(solver_opts) - set(cal_opts)
@@ -428,8 +453,10 @@ def as_scene(scene) -> Scene:
         return scene
     if isinstance(scene, (str, os.PathLike)):
         return load_scene(scene)
-    raise TypeError(f"scene must be a packaged scene name, a .toml path or a startrack.Scene, "
-                    f"got {type(scene).__name__} {scene!r:.80}")
+    raise TypeError(
+        f"scene must be a packaged scene name, a .toml path or a startrack.Scene, "
+        f"got {type(scene).__name__} {scene!r:.80}"
+    )
 
 
 def simulate(scene="demo", output=None, frames: int | None = None, seed: int | None = None) -> Simulation:
@@ -454,6 +481,7 @@ def simulate(scene="demo", output=None, frames: int | None = None, seed: int | N
     """
     from startrack.frames import remove_stale_frames, write_folder_header, write_frame
     from startrack.render import Renderer
+
     sc = as_scene(scene).with_frames(count=frames, seed=seed)
     out = None if output is None else Path(output)
     if out is not None and out.exists() and not out.is_dir():
@@ -471,6 +499,25 @@ def simulate(scene="demo", output=None, frames: int | None = None, seed: int | N
     return sim
 
 
-__all__ = ["identify_image", "identify_centroids", "calibrate_folder", "simulate", "IdentifyResult", "Attitude",
-           "Star", "Simulation", "get_solver", "clear_cache", "split_options", "as_camera", "as_scene",
-           "make_config", "MAX_CACHED_SOLVERS", "Camera", "Scene", "load_scene", "SolverConfig", "FrameResult"]
+__all__ = [
+    "identify_image",
+    "identify_centroids",
+    "calibrate_folder",
+    "simulate",
+    "IdentifyResult",
+    "Attitude",
+    "Star",
+    "Simulation",
+    "get_solver",
+    "clear_cache",
+    "split_options",
+    "as_camera",
+    "as_scene",
+    "make_config",
+    "MAX_CACHED_SOLVERS",
+    "Camera",
+    "Scene",
+    "load_scene",
+    "SolverConfig",
+    "FrameResult",
+]

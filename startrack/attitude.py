@@ -11,6 +11,7 @@ Conventions
   axis from celestial north, positive from north towards west (image "up" is
   north and image right is west at roll 0 when looking at the sky).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -30,11 +31,13 @@ from startrack.geometry import (
 def matrix_from_quaternion(q) -> np.ndarray:
     """Rotation matrix (3, 3) of a scalar-first unit quaternion ``[w, x, y, z]``."""
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def quaternion_from_matrix(R) -> np.ndarray:
@@ -160,17 +163,18 @@ def solve_wahba_quest(b_cam, r_icrs, weights=None, iterations: int = 6) -> np.nd
     S = B + B.T
     z = np.array([B[1, 2] - B[2, 1], B[2, 0] - B[0, 2], B[0, 1] - B[1, 0]])
     sigma = np.trace(B)
-    kappa = (S[0, 0] * S[1, 1] - S[0, 1] ** 2 + S[0, 0] * S[2, 2] - S[0, 2] ** 2
-             + S[1, 1] * S[2, 2] - S[1, 2] ** 2)  # trace of adj(S)
+    kappa = (
+        S[0, 0] * S[1, 1] - S[0, 1] ** 2 + S[0, 0] * S[2, 2] - S[0, 2] ** 2 + S[1, 1] * S[2, 2] - S[1, 2] ** 2
+    )  # trace of adj(S)
     delta = np.linalg.det(S)
-    a = sigma ** 2 - kappa
-    bq = sigma ** 2 + z @ z
+    a = sigma**2 - kappa
+    bq = sigma**2 + z @ z
     c = delta + z @ S @ z
     d = z @ S @ S @ z
     lam = w.sum()
     for _ in range(iterations):
-        f = lam ** 4 - (a + bq) * lam ** 2 - c * lam + (a * bq + c * sigma - d)
-        fp = 4 * lam ** 3 - 2 * (a + bq) * lam - c
+        f = lam**4 - (a + bq) * lam**2 - c * lam + (a * bq + c * sigma - d)
+        fp = 4 * lam**3 - 2 * (a + bq) * lam - c
         if fp == 0:
             break
         step = f / fp
@@ -188,7 +192,18 @@ def solve_wahba_quest(b_cam, r_icrs, weights=None, iterations: int = 6) -> np.nd
     return matrix_from_quaternion(q)
 
 
-
-__all__ = ["ARCSEC_PER_RAD", "rotation_from_axis_angle", "matrix_from_quaternion", "quaternion_from_matrix",
-           "R_from_radec_roll", "radec_roll_from_R", "random_attitudes", "rotation_angle_rad", "attitude_error_deg",
-           "boresight_error_deg", "angular_residuals_arcsec", "solve_wahba_svd", "solve_wahba_quest"]
+__all__ = [
+    "ARCSEC_PER_RAD",
+    "rotation_from_axis_angle",
+    "matrix_from_quaternion",
+    "quaternion_from_matrix",
+    "R_from_radec_roll",
+    "radec_roll_from_R",
+    "random_attitudes",
+    "rotation_angle_rad",
+    "attitude_error_deg",
+    "boresight_error_deg",
+    "angular_residuals_arcsec",
+    "solve_wahba_svd",
+    "solve_wahba_quest",
+]

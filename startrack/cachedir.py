@@ -6,6 +6,7 @@ file's modification time is its last use (readers touch it), so pruning removes 
 used longest ago until the folder is under the cap: ``$STARTRACK_CACHE_MAX_MB`` (MiB,
 default 4096). ``startrack cache list|prune|clear`` exposes this.
 """
+
 from __future__ import annotations
 
 import os
@@ -107,5 +108,14 @@ def describe(e: CacheEntry, now: float | None = None) -> str:
     return f"{e.size_bytes / 2**20:10.1f} MiB  {age_h:8.1f} h ago  {e.kind:<18} {e.path.name}"
 
 
-__all__ = ["CacheEntry", "entries", "prune", "clear", "touch", "max_cache_bytes", "describe", "ENV_MAX_MB",
-           "DEFAULT_MAX_MB"]
+__all__ = [
+    "CacheEntry",
+    "entries",
+    "prune",
+    "clear",
+    "touch",
+    "max_cache_bytes",
+    "describe",
+    "ENV_MAX_MB",
+    "DEFAULT_MAX_MB",
+]

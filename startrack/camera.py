@@ -6,6 +6,7 @@ image +x, +y along image +y. Projection and unprojection are mrcal's; files are
 mrcal ``.cameramodel``. The model is LENSMODEL_PINHOLE, or LENSMODEL_OPENCVn
 when distortion is present (intrinsics ``fx, fy, cx, cy, k1, k2, p1, p2[, k3 ...]``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -21,8 +22,7 @@ except ImportError as exc:  # pragma: no cover - install problem
 from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.io_util import atomic_path
 
-_OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8",
-                    12: "LENSMODEL_OPENCV12"}
+_OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}
 SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE",) + tuple(_OPENCV_BY_NDIST.values())
 """Lens models a camera file may have (:meth:`Camera.read` refuses others: the identification's
 plate-scale, FOV and in-frame fits assume a pinhole with OPENCV distortion)."""
@@ -68,8 +68,16 @@ class Camera:
 
     # ---- construction -------------------------------------------------
     @classmethod
-    def pinhole(cls, focal_length_px: float, width_px: int, height_px: int, cx_px: float | None = None,
-                cy_px: float | None = None, distortion=None, fy_px: float | None = None) -> Camera:
+    def pinhole(
+        cls,
+        focal_length_px: float,
+        width_px: int,
+        height_px: int,
+        cx_px: float | None = None,
+        cy_px: float | None = None,
+        distortion=None,
+        fy_px: float | None = None,
+    ) -> Camera:
         """A pinhole camera, optionally with OPENCV distortion coefficients.
 
         ``cx_px, cy_px`` default to the imager centre ((W-1)/2, (H-1)/2).
@@ -88,8 +96,7 @@ class Camera:
         return cls(_OPENCV_BY_NDIST[len(dist)], np.array(intr + dist), width_px, height_px)
 
     @classmethod
-    def from_mm(cls, focal_length_mm: float, pixel_pitch_mm: float, width_px: int, height_px: int,
-                **kwargs) -> Camera:
+    def from_mm(cls, focal_length_mm: float, pixel_pitch_mm: float, width_px: int, height_px: int, **kwargs) -> Camera:
         """A pinhole camera from a focal length and pixel pitch in mm."""
         if not (focal_length_mm > 0 and pixel_pitch_mm > 0):
             raise ValueError(f"focal_length_mm and pixel_pitch_mm must be > 0, got {focal_length_mm}, {pixel_pitch_mm}")
@@ -108,24 +115,29 @@ class Camera:
             raise ValueError(f"{path}: not a readable mrcal .cameramodel file ({exc})") from exc
         lensmodel, intr = m.intrinsics()
         if lensmodel not in SUPPORTED_LENSMODELS:
-            raise ValueError(f"{path}: lens model {lensmodel} is not supported (startrack reads "
-                             f"{', '.join(SUPPORTED_LENSMODELS)}); fit a pinhole or OPENCV model of the camera")
+            raise ValueError(
+                f"{path}: lens model {lensmodel} is not supported (startrack reads "
+                f"{', '.join(SUPPORTED_LENSMODELS)}); fit a pinhole or OPENCV model of the camera"
+            )
         w, h = m.imagersize()
         return cls(lensmodel, intr, int(w), int(h))
 
     def write(self, path, note: str | None = None) -> None:
         """Write an mrcal ``.cameramodel`` file atomically."""
-        m = mrcal.cameramodel(intrinsics=(self.lensmodel, np.array(self.intrinsics)),
-                              imagersize=np.array([self.width_px, self.height_px]),
-                              extrinsics_rt_fromref=np.zeros(6))
+        m = mrcal.cameramodel(
+            intrinsics=(self.lensmodel, np.array(self.intrinsics)),
+            imagersize=np.array([self.width_px, self.height_px]),
+            extrinsics_rt_fromref=np.zeros(6),
+        )
         with atomic_path(path, suffix=".cameramodel") as tmp:
             m.write(str(tmp), note=note)
 
     def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> Camera:
         return replace(self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel)
 
-    def with_pinhole_terms(self, focal_length_px: float, cx_px: float | None = None,
-                           cy_px: float | None = None) -> Camera:
+    def with_pinhole_terms(
+        self, focal_length_px: float, cx_px: float | None = None, cy_px: float | None = None
+    ) -> Camera:
         """This camera with a new mean focal length (fx, fy scaled together, so fy/fx is kept) and
         principal point (unchanged where None); distortion terms are kept."""
         intr = np.array(self.intrinsics, float)
@@ -198,8 +210,12 @@ class Camera:
         q = np.asarray(q_px, dtype=float)
         x, y = q[..., 0], q[..., 1]
         with np.errstate(invalid="ignore"):
-            return ((x >= -0.5 + margin_px) & (x <= self.width_px - 0.5 - margin_px)
-                    & (y >= -0.5 + margin_px) & (y <= self.height_px - 0.5 - margin_px))
+            return (
+                (x >= -0.5 + margin_px)
+                & (x <= self.width_px - 0.5 - margin_px)
+                & (y >= -0.5 + margin_px)
+                & (y <= self.height_px - 0.5 - margin_px)
+            )
 
     def corners_px(self) -> np.ndarray:
         """The imager's four outer corners (4, 2)."""
@@ -231,8 +247,12 @@ class Camera:
         return float(ARCSEC_PER_RAD / self.focal_length_px)
 
     def to_dict(self) -> dict:
-        return {"lensmodel": self.lensmodel, "intrinsics": [float(x) for x in self.intrinsics],
-                "width_px": self.width_px, "height_px": self.height_px}
+        return {
+            "lensmodel": self.lensmodel,
+            "intrinsics": [float(x) for x in self.intrinsics],
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+        }
 
 
 def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
@@ -258,8 +278,11 @@ def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
         Their pixels (x, y).
     """
     v = catalog.vectors_icrs @ np.asarray(R_cam_icrs, float).T
-    half_diag = np.hypot(camera.width_px, camera.height_px) / 2 + abs(camera.cx_px - camera.center_px[0]) \
+    half_diag = (
+        np.hypot(camera.width_px, camera.height_px) / 2
+        + abs(camera.cx_px - camera.center_px[0])
         + abs(camera.cy_px - camera.center_px[1])
+    )
     cos_lim = np.cos(min(np.arctan(half_diag / camera.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
     rows = np.flatnonzero(v[:, 2] > cos_lim)
     px = camera.project(v[rows])

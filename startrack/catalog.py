@@ -9,6 +9,7 @@ The parsed catalogue is cached on disk (``$STARTRACK_CACHE_DIR`` or
 ``~/.cache/startrack``) keyed by the source file's size and modification time
 and the cache format version; a corrupt or stale cache is rebuilt.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -100,12 +101,20 @@ class Catalog:
     def tree(self):
         """A ``scipy.spatial.cKDTree`` of ``vectors_icrs`` (built once, on first use)."""
         from scipy.spatial import cKDTree
+
         return cKDTree(self.vectors_icrs)
 
     def subset(self, rows: np.ndarray) -> Catalog:
         """The catalogue restricted to ``rows`` (indices or boolean mask)."""
-        return Catalog(self.hip[rows], self.ra_rad[rows], self.dec_rad[rows], self.mag[rows],
-                       self.vectors_icrs[rows], self.epoch_jyear, self.mag_limit)
+        return Catalog(
+            self.hip[rows],
+            self.ra_rad[rows],
+            self.dec_rad[rows],
+            self.mag[rows],
+            self.vectors_icrs[rows],
+            self.epoch_jyear,
+            self.mag_limit,
+        )
 
 
 def _hip_numbers(hip) -> np.ndarray:
@@ -141,8 +150,9 @@ def propagate_proper_motion(ra_rad, dec_rad, pmra_masyr, pmdec_masyr, years) -> 
     """
     v = radec_to_vectors(ra_rad, dec_rad)
     east, north = east_north(ra_rad, dec_rad)
-    mu = (np.asarray(pmra_masyr, float)[..., None] * east
-          + np.asarray(pmdec_masyr, float)[..., None] * north) * RAD_PER_MAS
+    mu = (
+        np.asarray(pmra_masyr, float)[..., None] * east + np.asarray(pmdec_masyr, float)[..., None] * north
+    ) * RAD_PER_MAS
     moved = v + mu * years
     moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
     return vectors_to_radec(moved)
@@ -163,8 +173,14 @@ def catalog_source_path() -> Path:
 def _parse_hip2(path: Path) -> dict[str, np.ndarray]:
     cols = (_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP)
     data = np.loadtxt(path, usecols=cols, dtype=float)
-    return {"hip": data[:, 0].astype(np.int64), "ra_rad": data[:, 1], "dec_rad": data[:, 2],
-            "pmra_masyr": data[:, 3], "pmdec_masyr": data[:, 4], "mag": data[:, 5]}
+    return {
+        "hip": data[:, 0].astype(np.int64),
+        "ra_rad": data[:, 1],
+        "dec_rad": data[:, 2],
+        "pmra_masyr": data[:, 3],
+        "pmdec_masyr": data[:, 4],
+        "mag": data[:, 5],
+    }
 
 
 def _source_key(path: Path) -> str:
@@ -192,8 +208,9 @@ def load_raw_catalog(source: Path | None = None, use_cache: bool = True) -> dict
     return raw
 
 
-def load_catalog(mag_limit: float = 6.0, epoch_jyear: float = 2025.0, source: Path | None = None,
-                 use_cache: bool = True) -> Catalog:
+def load_catalog(
+    mag_limit: float = 6.0, epoch_jyear: float = 2025.0, source: Path | None = None, use_cache: bool = True
+) -> Catalog:
     """Load Hipparcos-2 stars with ``Hp <= mag_limit`` at epoch ``epoch_jyear``.
 
     Parameters
@@ -220,10 +237,18 @@ def load_catalog(mag_limit: float = 6.0, epoch_jyear: float = 2025.0, source: Pa
     keep = raw["mag"] <= mag_limit
     order = np.lexsort((raw["hip"][keep], raw["mag"][keep]))
     sel = {k: v[keep][order] for k, v in raw.items()}
-    ra, dec = propagate_proper_motion(sel["ra_rad"], sel["dec_rad"], sel["pmra_masyr"], sel["pmdec_masyr"],
-                                      epoch_jyear - HIP2_EPOCH_JYEAR)
-    return Catalog(hip=sel["hip"], ra_rad=ra, dec_rad=dec, mag=sel["mag"], vectors_icrs=radec_to_vectors(ra, dec),
-                   epoch_jyear=float(epoch_jyear), mag_limit=float(mag_limit))
+    ra, dec = propagate_proper_motion(
+        sel["ra_rad"], sel["dec_rad"], sel["pmra_masyr"], sel["pmdec_masyr"], epoch_jyear - HIP2_EPOCH_JYEAR
+    )
+    return Catalog(
+        hip=sel["hip"],
+        ra_rad=ra,
+        dec_rad=dec,
+        mag=sel["mag"],
+        vectors_icrs=radec_to_vectors(ra, dec),
+        epoch_jyear=float(epoch_jyear),
+        mag_limit=float(mag_limit),
+    )
 
 
 def catalog_key(catalog: Catalog) -> str:
@@ -234,5 +259,14 @@ def catalog_key(catalog: Catalog) -> str:
     return h.hexdigest()[:16]
 
 
-__all__ = ["Catalog", "load_catalog", "load_raw_catalog", "radec_to_vectors", "vectors_to_radec",
-           "propagate_proper_motion", "catalog_key", "catalog_source_path", "HIP2_EPOCH_JYEAR"]
+__all__ = [
+    "Catalog",
+    "load_catalog",
+    "load_raw_catalog",
+    "radec_to_vectors",
+    "vectors_to_radec",
+    "propagate_proper_motion",
+    "catalog_key",
+    "catalog_source_path",
+    "HIP2_EPOCH_JYEAR",
+]

@@ -27,6 +27,7 @@ frame_NNNN.json, format version 1 (keys are stable; new keys may be added):
 
 Every file is written to a temporary name and renamed into place.
 """
+
 from __future__ import annotations
 
 import json
@@ -144,10 +145,11 @@ def read_truth(json_path) -> dict:
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from exc
     if not isinstance(doc, dict) or doc.get("format") != TRUTH_FORMAT:
-        raise ValueError(f"{path}: not a startrack frame truth file (expected \"format\": \"{TRUTH_FORMAT}\")")
+        raise ValueError(f'{path}: not a startrack frame truth file (expected "format": "{TRUTH_FORMAT}")')
     if int(doc.get("version", 0)) > TRUTH_VERSION:
-        raise ValueError(f"{path}: truth format version {doc['version']} is newer than this startrack "
-                         f"reads ({TRUTH_VERSION})")
+        raise ValueError(
+            f"{path}: truth format version {doc['version']} is newer than this startrack reads ({TRUTH_VERSION})"
+        )
     missing = [k for k in ("R_cam_icrs", "stars", "spikes") if k not in doc]
     if missing:
         raise ValueError(f"{path}: truth file lacks {', '.join(missing)}")
@@ -190,6 +192,21 @@ def read_cameras(folder) -> tuple[Camera, Camera | None]:
     return Camera.read(nom), (Camera.read(act) if act is not None else None)
 
 
-__all__ = ["frame_stem", "write_image", "write_frame", "write_folder_header", "remove_stale_frames", "list_frames",
-           "truth_path", "read_image", "read_truth", "read_frame", "truth_star_arrays", "camera_paths", "read_cameras",
-           "NOMINAL_CAMERA", "ACTUAL_CAMERA", "SCENE_COPY"]
+__all__ = [
+    "frame_stem",
+    "write_image",
+    "write_frame",
+    "write_folder_header",
+    "remove_stale_frames",
+    "list_frames",
+    "truth_path",
+    "read_image",
+    "read_truth",
+    "read_frame",
+    "truth_star_arrays",
+    "camera_paths",
+    "read_cameras",
+    "NOMINAL_CAMERA",
+    "ACTUAL_CAMERA",
+    "SCENE_COPY",
+]

@@ -16,6 +16,7 @@ of the exact angle at every angle; ``arccos(a · b)`` loses half the digits near
 and π (errors up to ~2e-8 rad: an angle of 1e-8 rad has a cosine that rounds to 1). Numba kernels inline the same
 formula (``startrack.identify.pyramid``) but take their constants from here.
 """
+
 from __future__ import annotations
 
 import math
@@ -172,6 +173,17 @@ def rotation_from_axis_angle(axis, angle_rad) -> np.ndarray:
     return _rodrigues(skew(a / n[..., None]), s, c)
 
 
-__all__ = ["ARCSEC_PER_DEG", "ARCSEC_PER_RAD", "RAD_PER_ARCSEC", "RAD_PER_MAS", "angle_between_rad",
-           "pairwise_angles_rad", "radec_to_vectors", "vectors_to_radec", "east_north", "skew", "rotation_exp",
-           "rotation_from_axis_angle"]
+__all__ = [
+    "ARCSEC_PER_DEG",
+    "ARCSEC_PER_RAD",
+    "RAD_PER_ARCSEC",
+    "RAD_PER_MAS",
+    "angle_between_rad",
+    "pairwise_angles_rad",
+    "radec_to_vectors",
+    "vectors_to_radec",
+    "east_north",
+    "skew",
+    "rotation_exp",
+    "rotation_from_axis_angle",
+]

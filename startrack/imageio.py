@@ -13,6 +13,7 @@ header, ``.npy`` header, JPEG and other formats through Pillow's lazy
 would need more memory than the budget of :mod:`startrack.limits` is refused
 with a ``ValueError`` (:func:`read_image_header`, :func:`check_image_file`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -131,9 +132,24 @@ class ImageHeader:
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}  # colour type -> channels as decoded (palette -> RGB)
-_PIL_MODES = {"1": (1, 1), "L": (1, 1), "P": (3, 1), "LA": (2, 1), "La": (2, 1), "PA": (4, 1), "RGB": (3, 1),
-              "RGBA": (4, 1), "RGBa": (4, 1), "RGBX": (4, 1), "CMYK": (4, 1), "YCbCr": (3, 1), "LAB": (3, 1),
-              "HSV": (3, 1), "I": (1, 4), "F": (1, 4)}
+_PIL_MODES = {
+    "1": (1, 1),
+    "L": (1, 1),
+    "P": (3, 1),
+    "LA": (2, 1),
+    "La": (2, 1),
+    "PA": (4, 1),
+    "RGB": (3, 1),
+    "RGBA": (4, 1),
+    "RGBa": (4, 1),
+    "RGBX": (4, 1),
+    "CMYK": (4, 1),
+    "YCbCr": (3, 1),
+    "LAB": (3, 1),
+    "HSV": (3, 1),
+    "I": (1, 4),
+    "F": (1, 4),
+}
 
 
 def read_image_header(path) -> ImageHeader | None:
@@ -266,8 +282,9 @@ def _read_with_opencv(p: Path) -> np.ndarray:
             except Exception:
                 img = None
         if img is None:
-            raise ValueError(f"{p}: cannot read as an image (expected PNG or TIFF, 8/16-bit, "
-                             f"mono or RGB; FITS needs astropy)")
+            raise ValueError(
+                f"{p}: cannot read as an image (expected PNG or TIFF, 8/16-bit, mono or RGB; FITS needs astropy)"
+            )
         return img
     if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV gives BGR(A); grey conversion is symmetric but keep RGB order
         img = img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))]
@@ -411,5 +428,14 @@ def _exif_time(p: Path) -> str | None:
     return _to_utc_text(text, "UTC", f"{p}: EXIF DateTimeOriginal")
 
 
-__all__ = ["LoadedImage", "ImageHeader", "load_image", "read_image", "read_image_header", "check_image_file",
-           "to_grey", "read_image_time", "FITS_SUFFIXES"]
+__all__ = [
+    "LoadedImage",
+    "ImageHeader",
+    "load_image",
+    "read_image",
+    "read_image_header",
+    "check_image_file",
+    "to_grey",
+    "read_image_time",
+    "FITS_SUFFIXES",
+]

@@ -3,6 +3,7 @@
 Every file startrack writes goes to a temporary name in the same folder and
 is renamed into place, so a crash never leaves a half-written file.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,11 +29,14 @@ def cache_dir() -> Path:
     try:
         d.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError) as exc:
-        raise NotADirectoryError(f"{where} cannot be created: a part of the path is a file ({exc.strerror}); "
-                                 "point STARTRACK_CACHE_DIR at a folder") from None
+        raise NotADirectoryError(
+            f"{where} cannot be created: a part of the path is a file ({exc.strerror}); "
+            "point STARTRACK_CACHE_DIR at a folder"
+        ) from None
     except PermissionError as exc:
-        raise PermissionError(f"{where} cannot be created ({exc.strerror}): point STARTRACK_CACHE_DIR at a "
-                              "writable folder") from None
+        raise PermissionError(
+            f"{where} cannot be created ({exc.strerror}): point STARTRACK_CACHE_DIR at a writable folder"
+        ) from None
     return d
 
 
@@ -41,8 +45,9 @@ def atomic_path(path, suffix: str | None = None):
     """Yield a temporary path beside ``path``; rename it to ``path`` if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix, dir=path.parent
+    )
     os.close(fd)
     try:
         yield Path(tmp)

@@ -23,6 +23,7 @@ the factor is rounded up to 2 for OpenCV's temporaries, which ``tracemalloc``
 does not see. The identification databases are
 planned in ``startrack.app.databases`` from the same budget.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,11 +68,13 @@ def resolve_budget_mb(budget_mb: float | None = None) -> float:
     try:
         mb = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{source} = {value!r} is not allowed: expected a memory budget in MiB "
-                         f"(a positive number, e.g. 2048)") from None
+        raise ValueError(
+            f"{source} = {value!r} is not allowed: expected a memory budget in MiB (a positive number, e.g. 2048)"
+        ) from None
     if not (math.isfinite(mb) and mb > 0):
-        raise ValueError(f"{source} = {value!r} is not allowed: expected a memory budget in MiB "
-                         f"(a positive number, e.g. 2048)")
+        raise ValueError(
+            f"{source} = {value!r} is not allowed: expected a memory budget in MiB (a positive number, e.g. 2048)"
+        )
     return mb
 
 
@@ -108,8 +111,14 @@ def max_image_pixels(channels: int = 1, bytes_per_sample: int = 2, budget_mb: fl
     return budget_bytes(budget_mb) // (int(channels) * int(bytes_per_sample) + BYTES_PER_PIXEL_WORK)
 
 
-def check_image_size(width: int, height: int, channels: int = 1, bytes_per_sample: int = 2, name: str = "image",
-                     budget_mb: float | None = None) -> int:
+def check_image_size(
+    width: int,
+    height: int,
+    channels: int = 1,
+    bytes_per_sample: int = 2,
+    name: str = "image",
+    budget_mb: float | None = None,
+) -> int:
     """Refuse an image that would need more memory than the budget; return the bytes it needs.
 
     Parameters
@@ -131,17 +140,35 @@ def check_image_size(width: int, height: int, channels: int = 1, bytes_per_sampl
         ``"IMAGE: 20000x20000 pixels need ~7.823 GB to process, over the memory budget of 2 GB
         (STARTRACK_MEMORY_BUDGET_MB)"`` (8-bit grey), or when a size is not a positive integer.
     """
-    for label, v in (("width", width), ("height", height), ("channels", channels),
-                     ("bytes_per_sample", bytes_per_sample)):
+    for label, v in (
+        ("width", width),
+        ("height", height),
+        ("channels", channels),
+        ("bytes_per_sample", bytes_per_sample),
+    ):
         if int(v) != v or v < 1:
             raise ValueError(f"{name}: {label} = {v!r} is not allowed: expected a positive integer")
     need = image_bytes(width, height, channels, bytes_per_sample)
     if need > budget_bytes(budget_mb):
-        raise ValueError(f"{name}: {int(width)}x{int(height)} pixels need ~{format_bytes(need)} to process, "
-                         f"over {budget_text(budget_mb)}")
+        raise ValueError(
+            f"{name}: {int(width)}x{int(height)} pixels need ~{format_bytes(need)} to process, "
+            f"over {budget_text(budget_mb)}"
+        )
     return need
 
 
-__all__ = ["DEFAULT_BUDGET_MB", "ENV_VAR", "CENTROID_WORK_COPIES", "BYTES_PER_PIXEL_WORK", "resolve_budget_mb",
-           "budget_bytes", "budget_text", "MAX_CENTROID_FILE_BYTES", "MAX_CENTROIDS_PER_FRAME", "format_bytes",
-           "image_bytes", "max_image_pixels", "check_image_size"]
+__all__ = [
+    "DEFAULT_BUDGET_MB",
+    "ENV_VAR",
+    "CENTROID_WORK_COPIES",
+    "BYTES_PER_PIXEL_WORK",
+    "resolve_budget_mb",
+    "budget_bytes",
+    "budget_text",
+    "MAX_CENTROID_FILE_BYTES",
+    "MAX_CENTROIDS_PER_FRAME",
+    "format_bytes",
+    "image_bytes",
+    "max_image_pixels",
+    "check_image_size",
+]

@@ -24,6 +24,7 @@ Usage::
     scene = load_scene("demo")                 # packaged scene (or "paper/test7", or a path)
     nominal, actual = scene.nominal_camera(), scene.actual_camera()
 """
+
 from __future__ import annotations
 
 import math
@@ -218,12 +219,19 @@ class Scene:
         """The camera that images the sky: f + δf, principal point + (δx, δy), optional distortion."""
         nom = self.nominal_camera()
         dx, dy = self.delta_xy_px
-        return Camera.pinhole(self.focal_length_px + self.delta_f_px, nom.width_px, nom.height_px,
-                              nom.cx_px + dx, nom.cy_px + dy, distortion=list(self.perturbation.distortion) or None)
+        return Camera.pinhole(
+            self.focal_length_px + self.delta_f_px,
+            nom.width_px,
+            nom.height_px,
+            nom.cx_px + dx,
+            nom.cy_px + dy,
+            distortion=list(self.perturbation.distortion) or None,
+        )
 
     def load_catalog(self, render: bool = False):
         """The scene's Hipparcos-2 catalogue: the tracker's (``mag_limit``) or, with ``render``, the rendered one."""
         from startrack.catalog import load_catalog
+
         lim = self.render_mag_limit if render else self.catalog.mag_limit
         return load_catalog(mag_limit=lim, epoch_jyear=self.catalog.epoch_jyear)
 
@@ -266,8 +274,9 @@ class Scene:
 
 def _exclusive(where: str, section: str, obj, a: str, b: str):
     if getattr(obj, a) is not None and getattr(obj, b) is not None:
-        raise ValueError(f"{where}: [{section}] give {a} or {b}, not both "
-                         f"(got {a} = {getattr(obj, a)!r}, {b} = {getattr(obj, b)!r})")
+        raise ValueError(
+            f"{where}: [{section}] give {a} or {b}, not both (got {a} = {getattr(obj, a)!r}, {b} = {getattr(obj, b)!r})"
+        )
 
 
 def _check_scene(s: Scene, where: str) -> None:
@@ -280,28 +289,37 @@ def _check_scene(s: Scene, where: str) -> None:
     for key, size in (("cx_px", c.width_px), ("cy_px", c.height_px)):
         v = getattr(c, key)
         if v is not None and not (-0.5 <= v <= size - 0.5):
-            raise ValueError(f"{where}: [camera] {key} = {v!r} is not allowed: expected a number in "
-                             f"[-0.5, {size - 0.5}] (on the imager)")
+            raise ValueError(
+                f"{where}: [camera] {key} = {v!r} is not allowed: expected a number in "
+                f"[-0.5, {size - 0.5}] (on the imager)"
+            )
     p = s.perturbation
     _exclusive(where, "perturbation", p, "delta_f_px", "delta_f_fraction")
     _exclusive(where, "perturbation", p, "delta_x_px", "delta_x_fraction")
     _exclusive(where, "perturbation", p, "delta_y_px", "delta_y_fraction")
     if s.focal_length_px + s.delta_f_px <= 0:
-        raise ValueError(f"{where}: [perturbation] delta_f_px = {s.delta_f_px!r} makes the actual focal length "
-                         f"<= 0 (nominal {s.focal_length_px:.6g} px)")
+        raise ValueError(
+            f"{where}: [perturbation] delta_f_px = {s.delta_f_px!r} makes the actual focal length "
+            f"<= 0 (nominal {s.focal_length_px:.6g} px)"
+        )
     g = s.background.gradient_fraction
     if abs(g[0]) + abs(g[1]) > 2:
-        raise ValueError(f"{where}: [background] gradient_fraction = {list(g)!r} is not allowed: "
-                         "expected |gx| + |gy| <= 2 (the sky rate would go negative)")
+        raise ValueError(
+            f"{where}: [background] gradient_fraction = {list(g)!r} is not allowed: "
+            "expected |gx| + |gy| <= 2 (the sky rate would go negative)"
+        )
     a = s.attitude
     n = {len(a.ra_deg), len(a.dec_deg), len(a.roll_deg)}
     if a.mode == "fixed":
         if len(n) != 1 or 0 in n:
-            raise ValueError(f"{where}: [attitude] mode = \"fixed\" needs ra_deg, dec_deg and roll_deg lists of "
-                             f"one equal, non-zero length (got {len(a.ra_deg)}, {len(a.dec_deg)}, {len(a.roll_deg)})")
+            raise ValueError(
+                f'{where}: [attitude] mode = "fixed" needs ra_deg, dec_deg and roll_deg lists of '
+                f"one equal, non-zero length (got {len(a.ra_deg)}, {len(a.dec_deg)}, {len(a.roll_deg)})"
+            )
     elif n != {0}:
-        raise ValueError(f"{where}: [attitude] ra_deg/dec_deg/roll_deg are only used with mode = \"fixed\" "
-                         f"(mode is {a.mode!r})")
+        raise ValueError(
+            f'{where}: [attitude] ra_deg/dec_deg/roll_deg are only used with mode = "fixed" (mode is {a.mode!r})'
+        )
     lo, hi = s.spike_mag_range
     if lo > hi:
         raise ValueError(f"{where}: [false_stars] mag_min = {lo!r} is fainter than mag_max = {hi!r}")
@@ -320,13 +338,16 @@ def _check_sequence(s: Scene, where: str) -> None:
     if not s.is_sequence:
         given = [k for k in ("body_rate_deg_s", "rate_noise_deg_s") if getattr(q, k) is not None]
         if given:
-            raise ValueError(f"{where}: [sequence] {', '.join(given)} needs frame_interval_s (the time between "
-                             f"frames, s > 0)")
+            raise ValueError(
+                f"{where}: [sequence] {', '.join(given)} needs frame_interval_s (the time between frames, s > 0)"
+            )
         return
     if any(s.motion.angular_rate_deg_per_s):
-        raise ValueError(f"{where}: [motion] angular_rate_deg_per_s = {list(s.motion.angular_rate_deg_per_s)!r} "
-                         "is not allowed with [sequence]: give the rate as [sequence] body_rate_deg_s (the smear "
-                         "follows the sequence's rate)")
+        raise ValueError(
+            f"{where}: [motion] angular_rate_deg_per_s = {list(s.motion.angular_rate_deg_per_s)!r} "
+            "is not allowed with [sequence]: give the rate as [sequence] body_rate_deg_s (the smear "
+            "follows the sequence's rate)"
+        )
 
 
 def _fov_fraction(s: Scene) -> float:
@@ -346,6 +367,7 @@ def expected_stars_per_frame(s: Scene, n_catalog: int | None = None) -> float:
     """
     if n_catalog is None:
         from startrack.catalog import load_raw_catalog
+
         n_catalog = int(sum(load_raw_catalog()["mag"] <= s.render_mag_limit))
     return float(min(n_catalog, SKY_DENSITY_FACTOR * n_catalog * _fov_fraction(s)))
 
@@ -373,10 +395,12 @@ def _check_memory(s: Scene, where: str) -> None:
     need = render_star_bytes(s, n)
     if need > limit:
         key = "render_mag_limit" if s.catalog.render_mag_limit is not None else "mag_limit"
-        raise ValueError(f"{where}: [catalog] {key} = {s.render_mag_limit:g} would draw up to ~{n:.3g} stars a frame "
-                         f"(field of view {100 * _fov_fraction(s):.2g} % of the sky), which need ~"
-                         f"{format_bytes(need)} to render, over {budget_text()}: lower {key}, the PSF size "
-                         f"or the motion smear")
+        raise ValueError(
+            f"{where}: [catalog] {key} = {s.render_mag_limit:g} would draw up to ~{n:.3g} stars a frame "
+            f"(field of view {100 * _fov_fraction(s):.2g} % of the sky), which need ~"
+            f"{format_bytes(need)} to render, over {budget_text()}: lower {key}, the PSF size "
+            f"or the motion smear"
+        )
 
 
 def parse_scene(text: str, source: str = "<string>") -> Scene:
@@ -431,5 +455,13 @@ def load_scene(path_or_name="demo") -> Scene:
     raise FileNotFoundError(f"scene file not found: {p} (packaged scenes: {', '.join(packaged_scenes())})")
 
 
-__all__ = ["Scene", "SECTIONS", "expected_stars_per_frame", "render_star_bytes",
-           "load_scene", "parse_scene", "packaged_scenes", "schema_markdown"]
+__all__ = [
+    "Scene",
+    "SECTIONS",
+    "expected_stars_per_frame",
+    "render_star_bytes",
+    "load_scene",
+    "parse_scene",
+    "packaged_scenes",
+    "schema_markdown",
+]

@@ -11,6 +11,7 @@ itself are in :mod:`startrack.scene`, which re-exports the public names here.
 Conventions (docs/architecture.md): pixels (x, y) with (0, 0) the centre of the
 top-left pixel; the imager centre is ((W-1)/2, (H-1)/2).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,16 +23,34 @@ from typing import Any
 _REQUIRED = object()
 
 
-def _key(default=_REQUIRED, doc: str = "", kind: str = "float", lo=None, hi=None, lo_open=False,
-         hi_open=False, choices=None, lengths=None):
+def _key(
+    default=_REQUIRED,
+    doc: str = "",
+    kind: str = "float",
+    lo=None,
+    hi=None,
+    lo_open=False,
+    hi_open=False,
+    choices=None,
+    lengths=None,
+):
     """A schema key: a dataclass field with validation metadata.
 
     ``kind`` is one of ``float``, ``int``, ``str``, ``floats`` (a list of
     numbers), ``strs``. ``lo``/``hi`` bound numbers (each element of a list);
     ``lengths`` lists the allowed lengths of a list.
     """
-    meta = dict(doc=doc, kind=kind, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices,
-                lengths=lengths, required=default is _REQUIRED)
+    meta = dict(
+        doc=doc,
+        kind=kind,
+        lo=lo,
+        hi=hi,
+        lo_open=lo_open,
+        hi_open=hi_open,
+        choices=choices,
+        lengths=lengths,
+        required=default is _REQUIRED,
+    )
     if default is _REQUIRED:
         return field(default=None, metadata=meta)
     if isinstance(default, list):
@@ -57,11 +76,11 @@ class CameraSpec:
 
     width_px: int = _key(doc="imager width (columns)", kind="int", lo=2, hi=65535)
     height_px: int = _key(doc="imager height (rows)", kind="int", lo=2, hi=65535)
-    focal_length_mm: float | None = _key(None, "focal length (needs pixel_pitch_mm)", lo=0, lo_open=True,
-                                         hi=10000)
+    focal_length_mm: float | None = _key(None, "focal length (needs pixel_pitch_mm)", lo=0, lo_open=True, hi=10000)
     pixel_pitch_mm: float | None = _key(None, "pixel pitch (square pixels)", lo=0, lo_open=True, hi=1)
-    focal_length_px: float | None = _key(None, "focal length in pixels (instead of mm and pitch)", lo=0,
-                                         lo_open=True, hi=1e7)
+    focal_length_px: float | None = _key(
+        None, "focal length in pixels (instead of mm and pitch)", lo=0, lo_open=True, hi=1e7
+    )
     cx_px: float | None = _key(None, "nominal principal point x; default the imager centre (W-1)/2")
     cy_px: float | None = _key(None, "nominal principal point y; default the imager centre (H-1)/2")
 
@@ -78,16 +97,23 @@ class PerturbationSpec:
     """
 
     delta_f_px: float | None = _key(None, "focal length error f_actual - f_nominal, px", lo=-1e6, hi=1e6)
-    delta_f_fraction: float | None = _key(None, "focal length error as a fraction of f (0.02 = +2 %)",
-                                          lo=-0.5, hi=0.5)
+    delta_f_fraction: float | None = _key(None, "focal length error as a fraction of f (0.02 = +2 %)", lo=-0.5, hi=0.5)
     delta_x_px: float | None = _key(None, "optical-axis offset along +x, px", lo=-1e5, hi=1e5)
     delta_y_px: float | None = _key(None, "optical-axis offset along +y (down), px", lo=-1e5, hi=1e5)
-    delta_x_fraction: float | None = _key(None, "optical-axis offset along +x as a fraction of half the width",
-                                          lo=-1, hi=1)
-    delta_y_fraction: float | None = _key(None, "optical-axis offset along +y as a fraction of half the height",
-                                          lo=-1, hi=1)
-    distortion: tuple = _key([], "OPENCV distortion of the actual camera: k1, k2, p1, p2[, k3[, k4, k5, k6]] "
-                             "(empty: pinhole)", kind="floats", lo=-10, hi=10, lengths=(0, 4, 5, 8))
+    delta_x_fraction: float | None = _key(
+        None, "optical-axis offset along +x as a fraction of half the width", lo=-1, hi=1
+    )
+    delta_y_fraction: float | None = _key(
+        None, "optical-axis offset along +y as a fraction of half the height", lo=-1, hi=1
+    )
+    distortion: tuple = _key(
+        [],
+        "OPENCV distortion of the actual camera: k1, k2, p1, p2[, k3[, k4, k5, k6]] (empty: pinhole)",
+        kind="floats",
+        lo=-10,
+        hi=10,
+        lengths=(0, 4, 5, 8),
+    )
 
 
 @dataclass(frozen=True)
@@ -101,8 +127,9 @@ class SensorSpec:
     """
 
     exposure_s: float = _key(0.1, "exposure time, s", lo=0, lo_open=True, hi=3600)
-    zero_point_photons_per_s: float = _key(6.0e6, "photons/s reaching the detector from an Hp = 0 star",
-                                           lo=0, lo_open=True, hi=1e15)
+    zero_point_photons_per_s: float = _key(
+        6.0e6, "photons/s reaching the detector from an Hp = 0 star", lo=0, lo_open=True, hi=1e15
+    )
     quantum_efficiency: float = _key(0.6, "electrons per photon", lo=0, lo_open=True, hi=1)
     read_noise_e: float = _key(10.0, "read noise, electrons rms", lo=0, hi=1e4)
     dark_current_e_per_s: float = _key(5.0, "dark current, electrons/s/pixel", lo=0, hi=1e7)
@@ -110,11 +137,13 @@ class SensorSpec:
     bias_adu: float = _key(100.0, "bias (offset) level, ADU", lo=0, hi=65535)
     bit_depth: int = _key(12, "ADC bits; values are clipped to 2**bit_depth - 1", kind="int", lo=8, hi=16)
     full_well_e: float = _key(20000.0, "full-well capacity, electrons (saturation)", lo=0, lo_open=True, hi=1e8)
-    hot_pixel_count: int = _key(0, "number of hot pixels (fixed positions for a given hot_pixel_seed)",
-                                kind="int", lo=0, hi=100000)
+    hot_pixel_count: int = _key(
+        0, "number of hot pixels (fixed positions for a given hot_pixel_seed)", kind="int", lo=0, hi=100000
+    )
     hot_pixel_e_per_s: float = _key(2000.0, "extra dark current of a hot pixel, electrons/s", lo=0, hi=1e9)
-    hot_pixel_seed: int = _key(1, "seed of the hot-pixel positions (a property of the sensor, not the frame)",
-                               kind="int", lo=0, hi=2**63 - 1)
+    hot_pixel_seed: int = _key(
+        1, "seed of the hot-pixel positions (a property of the sensor, not the frame)", kind="int", lo=0, hi=2**63 - 1
+    )
 
 
 @dataclass(frozen=True)
@@ -133,8 +162,14 @@ class BackgroundSpec:
     """
 
     sky_e_per_s: float = _key(2.0, "mean sky background, electrons/s/pixel", lo=0, hi=1e9)
-    gradient_fraction: tuple = _key([0.0, 0.0], "linear gradient [gx, gy]: relative change across the imager",
-                                    kind="floats", lo=-2, hi=2, lengths=(2,))
+    gradient_fraction: tuple = _key(
+        [0.0, 0.0],
+        "linear gradient [gx, gy]: relative change across the imager",
+        kind="floats",
+        lo=-2,
+        hi=2,
+        lengths=(2,),
+    )
 
 
 @dataclass(frozen=True)
@@ -148,8 +183,7 @@ class CatalogSpec:
 
     mag_limit: float = _key(6.0, "faintest Hp magnitude in the tracker's catalogue", lo=-2, hi=12)
     render_mag_limit: float | None = _key(None, "faintest Hp magnitude rendered (default mag_limit)", lo=-2, hi=12)
-    epoch_jyear: float = _key(2025.0, "Julian epoch of the star positions (proper motion applied)", lo=1900,
-                              hi=2200)
+    epoch_jyear: float = _key(2025.0, "Julian epoch of the star positions (proper motion applied)", lo=1900, hi=2200)
 
 
 @dataclass(frozen=True)
@@ -176,8 +210,7 @@ class FalseStarSpec:
     they pass a centroider like stars do).
     """
 
-    max_count: int = _key(0, "spikes per frame are drawn from U[0, max_count] (integers)", kind="int", lo=0,
-                          hi=10000)
+    max_count: int = _key(0, "spikes per frame are drawn from U[0, max_count] (integers)", kind="int", lo=0, hi=10000)
     mag_min: float = _key(1.0, "brightest spike magnitude", lo=-2, hi=20)
     mag_max: float | None = _key(None, "faintest spike magnitude (default render_mag_limit)", lo=-2, hi=20)
     sigma_px: float | None = _key(None, "spike blob standard deviation, px (default psf_sigma_px)", lo=0.05, hi=50)
@@ -192,8 +225,9 @@ class MotionSpec:
     positions are at mid-exposure.
     """
 
-    angular_rate_deg_per_s: tuple = _key([0.0, 0.0, 0.0], "camera-frame rate [wx, wy, wz], deg/s",
-                                         kind="floats", lo=-90, hi=90, lengths=(3,))
+    angular_rate_deg_per_s: tuple = _key(
+        [0.0, 0.0, 0.0], "camera-frame rate [wx, wy, wz], deg/s", kind="floats", lo=-90, hi=90, lengths=(3,)
+    )
 
 
 @dataclass(frozen=True)
@@ -207,10 +241,12 @@ class CentroidNoiseSpec:
 class IdentifySpec:
     """[identify]: tolerances the identification assumes (the paper's ε = 3σ, Table 4's sweep)."""
 
-    assumed_sigma_arcsec: float | None = _key(None, "sigma the star-ID assumes (default centroid_noise.sigma_arcsec)",
-                                              lo=0, lo_open=True, hi=3600)
-    epsilon_factor: float = _key(3.0, "range-search half width ε = epsilon_factor * assumed sigma", lo=0,
-                                 lo_open=True, hi=100)
+    assumed_sigma_arcsec: float | None = _key(
+        None, "sigma the star-ID assumes (default centroid_noise.sigma_arcsec)", lo=0, lo_open=True, hi=3600
+    )
+    epsilon_factor: float = _key(
+        3.0, "range-search half width ε = epsilon_factor * assumed sigma", lo=0, lo_open=True, hi=100
+    )
 
 
 @dataclass(frozen=True)
@@ -226,11 +262,20 @@ class ObserverSpec:
     truth attitude stays ``R_cam_icrs``, the camera's attitude in ICRS.
     """
 
-    obstime_utc: str | None = _key(None, "observation time, ISO 8601 UTC, e.g. \"2025-03-20T12:00:00\" "
-                                   "(none: Earth's motion not modelled)", kind="str")
-    velocity_kms: tuple | None = _key(None, "spacecraft velocity relative to Earth [vx, vy, vz], GCRS/ICRS axes, "
-                                      "km/s (none: at rest with respect to Earth)", kind="floats", lo=-1e4,
-                                      hi=1e4, lengths=(3,))
+    obstime_utc: str | None = _key(
+        None,
+        'observation time, ISO 8601 UTC, e.g. "2025-03-20T12:00:00" (none: Earth\'s motion not modelled)',
+        kind="str",
+    )
+    velocity_kms: tuple | None = _key(
+        None,
+        "spacecraft velocity relative to Earth [vx, vy, vz], GCRS/ICRS axes, "
+        "km/s (none: at rest with respect to Earth)",
+        kind="floats",
+        lo=-1e4,
+        hi=1e4,
+        lengths=(3,),
+    )
 
 
 @dataclass(frozen=True)
@@ -247,12 +292,15 @@ class SequenceSpec:
     (frame 0's rate too), so the frames' own draws are unchanged.
     """
 
-    frame_interval_s: float | None = _key(None, "time between frames, s (none: no sequence)", lo=0, lo_open=True,
-                                          hi=86400)
-    body_rate_deg_s: tuple | None = _key(None, "body rate [wx, wy, wz], camera axes, deg/s (default zero)",
-                                         kind="floats", lo=-90, hi=90, lengths=(3,))
-    rate_noise_deg_s: float | None = _key(None, "1-sigma per axis of each frame's rate about body_rate_deg_s, "
-                                          "deg/s (default 0)", lo=0, hi=90)
+    frame_interval_s: float | None = _key(
+        None, "time between frames, s (none: no sequence)", lo=0, lo_open=True, hi=86400
+    )
+    body_rate_deg_s: tuple | None = _key(
+        None, "body rate [wx, wy, wz], camera axes, deg/s (default zero)", kind="floats", lo=-90, hi=90, lengths=(3,)
+    )
+    rate_noise_deg_s: float | None = _key(
+        None, "1-sigma per axis of each frame's rate about body_rate_deg_s, deg/s (default 0)", lo=0, hi=90
+    )
 
 
 @dataclass(frozen=True)
@@ -260,15 +308,25 @@ class FramesSpec:
     """[frames]: how many frames and the seed of every random draw."""
 
     count: int = _key(10, "number of frames", kind="int", lo=1, hi=10_000_000)
-    seed: int = _key(0, "seed: frame i uses numpy.random.default_rng([seed, i])", kind="int", lo=0,
-                     hi=2**63 - 1)
+    seed: int = _key(0, "seed: frame i uses numpy.random.default_rng([seed, i])", kind="int", lo=0, hi=2**63 - 1)
 
 
 SECTIONS: dict[str, type] = {
-    "scene": SceneInfo, "camera": CameraSpec, "perturbation": PerturbationSpec, "sensor": SensorSpec,
-    "optics": OpticsSpec, "background": BackgroundSpec, "catalog": CatalogSpec, "attitude": AttitudeSpec,
-    "false_stars": FalseStarSpec, "motion": MotionSpec, "centroid_noise": CentroidNoiseSpec,
-    "identify": IdentifySpec, "observer": ObserverSpec, "sequence": SequenceSpec, "frames": FramesSpec,
+    "scene": SceneInfo,
+    "camera": CameraSpec,
+    "perturbation": PerturbationSpec,
+    "sensor": SensorSpec,
+    "optics": OpticsSpec,
+    "background": BackgroundSpec,
+    "catalog": CatalogSpec,
+    "attitude": AttitudeSpec,
+    "false_stars": FalseStarSpec,
+    "motion": MotionSpec,
+    "centroid_noise": CentroidNoiseSpec,
+    "identify": IdentifySpec,
+    "observer": ObserverSpec,
+    "sequence": SequenceSpec,
+    "frames": FramesSpec,
 }
 
 
@@ -296,8 +354,13 @@ def _allowed_text(meta) -> str:
     kind = meta["kind"]
     if meta["choices"]:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
-    base = {"float": "a number", "int": "an integer", "str": "a string", "floats": "a list of numbers",
-            "strs": "a list of strings"}[kind]
+    base = {
+        "float": "a number",
+        "int": "an integer",
+        "str": "a string",
+        "floats": "a list of numbers",
+        "strs": "a list of strings",
+    }[kind]
     lo, hi = (None if v is None else (f"{v:g}" if isinstance(v, float) else str(v)) for v in (meta["lo"], meta["hi"]))
     rng = ""
     if lo is not None and hi is not None:
@@ -373,17 +436,23 @@ def _build_section(name: str, cls, table: dict, where: str):
 # ---- documentation --------------------------------------------------------------
 def schema_markdown() -> str:
     """The scene-format reference (``docs/scene-format.md``), generated from the schema."""
-    out = ["# Scene files (`startrack simulate SCENE.toml`)", "",
-           "<!-- generated by startrack.scene.schema_markdown(); edit the schema, not this file -->", "",
-           "A scene is a TOML file. Every section is optional except `[camera]`; a key left out takes its "
-           "default. An unknown section or key, a wrong type or an out-of-range value is an error that names "
-           "the file, the key, the value and what is allowed. Packaged scenes: `demo` (the default of "
-           "`startrack simulate`), `paper/test1` ... `paper/test8` (the paper's Table 2 camera and "
-           "its eight tests) and `sequence/slow`, `sequence/fast`, `sequence/drifted` (frame sequences for "
-           "tracking mode, `[sequence]`).", "",
-           "Pixels are (x, y), x right, y down, (0, 0) the centre of the top-left pixel. The *nominal* camera "
-           "is what the tracker's software believes; the *actual* camera renders the images: focal length "
-           "f + δf, principal point (cx + δx, cy + δy), optional OPENCV distortion.", ""]
+    out = [
+        "# Scene files (`startrack simulate SCENE.toml`)",
+        "",
+        "<!-- generated by startrack.scene.schema_markdown(); edit the schema, not this file -->",
+        "",
+        "A scene is a TOML file. Every section is optional except `[camera]`; a key left out takes its "
+        "default. An unknown section or key, a wrong type or an out-of-range value is an error that names "
+        "the file, the key, the value and what is allowed. Packaged scenes: `demo` (the default of "
+        "`startrack simulate`), `paper/test1` ... `paper/test8` (the paper's Table 2 camera and "
+        "its eight tests) and `sequence/slow`, `sequence/fast`, `sequence/drifted` (frame sequences for "
+        "tracking mode, `[sequence]`).",
+        "",
+        "Pixels are (x, y), x right, y down, (0, 0) the centre of the top-left pixel. The *nominal* camera "
+        "is what the tracker's software believes; the *actual* camera renders the images: focal length "
+        "f + δf, principal point (cx + δx, cy + δy), optional OPENCV distortion.",
+        "",
+    ]
     for name, cls in SECTIONS.items():
         doc = (cls.__doc__ or "").strip()
         head, _, rest = doc.partition("\n")
@@ -408,15 +477,43 @@ def schema_markdown() -> str:
             out.append(f"| `{f.name}` | {_allowed_text(m)} | {default} | {m['doc']} |")
         out.append("")
     demo = resources.files("startrack.scenes").joinpath("demo.toml").read_text(encoding="utf-8")
-    out += ["## Example: the packaged demo scene (`scenes/demo.toml`)", "", "```toml", demo.strip(), "```", "",
-            "## What `startrack simulate` writes", "",
-            "See `startrack.frames`: one folder per run, every file written atomically.", "", "```text"]
+    out += [
+        "## Example: the packaged demo scene (`scenes/demo.toml`)",
+        "",
+        "```toml",
+        demo.strip(),
+        "```",
+        "",
+        "## What `startrack simulate` writes",
+        "",
+        "See `startrack.frames`: one folder per run, every file written atomically.",
+        "",
+        "```text",
+    ]
     from startrack import frames
+
     body = frames.__doc__.split("A frame folder holds::", 1)[1].split("Every file is written", 1)[0]
     out += [line[4:] if line.startswith("    ") else line for line in body.strip("\n").splitlines()]
     out += ["```", ""]
     return "\n".join(out)
 
-__all__ = ["SECTIONS", "SceneInfo", "CameraSpec", "PerturbationSpec", "SensorSpec", "OpticsSpec",
-           "BackgroundSpec", "CatalogSpec", "AttitudeSpec", "FalseStarSpec", "MotionSpec", "CentroidNoiseSpec",
-           "IdentifySpec", "ObserverSpec", "SequenceSpec", "FramesSpec", "schema_markdown"]
+
+__all__ = [
+    "SECTIONS",
+    "SceneInfo",
+    "CameraSpec",
+    "PerturbationSpec",
+    "SensorSpec",
+    "OpticsSpec",
+    "BackgroundSpec",
+    "CatalogSpec",
+    "AttitudeSpec",
+    "FalseStarSpec",
+    "MotionSpec",
+    "CentroidNoiseSpec",
+    "IdentifySpec",
+    "ObserverSpec",
+    "SequenceSpec",
+    "FramesSpec",
+    "schema_markdown",
+]

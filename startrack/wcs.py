@@ -36,6 +36,7 @@ A WCS has no camera frame; :func:`wcs_pointing` defines one as startrack does
 image +y for an unmirrored image) and reports RA/Dec/roll with
 :func:`startrack.attitude.radec_roll_from_R` (tetra3's roll).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -55,8 +56,10 @@ def require_astropy():
         from astropy.io import fits
         from astropy.wcs import WCS
     except ImportError as exc:  # pragma: no cover - optional dependency
-        raise ImportError("FITS WCS support needs astropy: pip install 'startrack[fits]' "
-                          "(or .venv/bin/pip install -c constraints-debian12.txt astropy)") from exc
+        raise ImportError(
+            "FITS WCS support needs astropy: pip install 'startrack[fits]' "
+            "(or .venv/bin/pip install -c constraints-debian12.txt astropy)"
+        ) from exc
     return fits, WCS
 
 
@@ -92,8 +95,9 @@ def _check_sip_degree(sip_degree) -> int:
 def _pinhole_cd_deg(camera: Camera, R) -> np.ndarray:
     """CD (deg/px) of the pinhole part of ``camera`` with attitude ``R``, tangent point on the optical axis."""
     e, n = east_north(*vectors_to_radec(R[2]))
-    return np.degrees(1.0) * np.array([[e @ R[0] / camera.fx_px, e @ R[1] / camera.fy_px],
-                                       [n @ R[0] / camera.fx_px, n @ R[1] / camera.fy_px]])
+    return np.degrees(1.0) * np.array(
+        [[e @ R[0] / camera.fx_px, e @ R[1] / camera.fy_px], [n @ R[0] / camera.fx_px, n @ R[1] / camera.fy_px]]
+    )
 
 
 def _sip_exponents(degree: int, lowest: int) -> list[tuple[int, int]]:
@@ -108,7 +112,7 @@ def _fit_polynomial(u, v, du, dv, degree: int, lowest: int, scale: float):
     """
     exps = _sip_exponents(degree, lowest)
     un, vn = u / scale, v / scale
-    M = np.column_stack([un ** p * vn ** q for p, q in exps])
+    M = np.column_stack([un**p * vn**q for p, q in exps])
     coef, *_ = np.linalg.lstsq(M, np.column_stack([du, dv]) / scale, rcond=None)
     err_px = float(np.max(np.hypot(*(M @ coef * scale - np.column_stack([du, dv])).T)))
     a = np.zeros((2, degree + 1, degree + 1))
@@ -189,6 +193,7 @@ def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int | None = None, g
     if camera.is_pinhole:
         return w
     from astropy.wcs import Sip
+
     degree = default_sip_degree(camera) if sip_degree is None else sip_degree
     a, b, ap, bp, _ = camera_sip(camera, degree, grid_n=grid_n)
     w.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"]
@@ -199,16 +204,25 @@ def wcs_from_camera(camera: Camera, R_cam_icrs, sip_degree: int | None = None, g
 
 def _fit(q_px, sky, proj_point, sip_degree, shape):
     from astropy.wcs.utils import fit_wcs_from_points
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        w = fit_wcs_from_points((q_px[:, 0], q_px[:, 1]), sky, proj_point=proj_point, projection="TAN",
-                                sip_degree=sip_degree)
+        w = fit_wcs_from_points(
+            (q_px[:, 0], q_px[:, 1]), sky, proj_point=proj_point, projection="TAN", sip_degree=sip_degree
+        )
     w.pixel_shape = shape
     return w
 
 
-def wcs_from_matches(px, r_icrs, width_px: int, height_px: int, sip_degree: int | None = None,
-                     principal_point_px=None, iterations: int = 3):
+def wcs_from_matches(
+    px,
+    r_icrs,
+    width_px: int,
+    height_px: int,
+    sip_degree: int | None = None,
+    principal_point_px=None,
+    iterations: int = 3,
+):
     """A TAN (or TAN-SIP) WCS least-squares fitted to matched stars, as astrometry.net's tweak does.
 
     A pinhole camera is a TAN projection whose tangent point is the optical
@@ -232,14 +246,17 @@ def wcs_from_matches(px, r_icrs, width_px: int, height_px: int, sip_degree: int 
         Where the optical axis meets the image (0-based); default the image centre.
     """
     from astropy.coordinates import SkyCoord
+
     px = np.asarray(px, float).reshape(-1, 2)
     r = np.asarray(r_icrs, float).reshape(-1, 3)
     if px.shape[0] != r.shape[0]:
         raise ValueError(f"px and r_icrs must have the same length, got {px.shape[0]} and {r.shape[0]}")
     need = 4 if not sip_degree else 4 + (sip_degree + 1) * (sip_degree + 2)
     if px.shape[0] < need:
-        raise ValueError(f"fitting a {'TAN' if not sip_degree else f'TAN-SIP degree {sip_degree}'} WCS needs at "
-                         f"least {need} matched stars, got {px.shape[0]}")
+        raise ValueError(
+            f"fitting a {'TAN' if not sip_degree else f'TAN-SIP degree {sip_degree}'} WCS needs at "
+            f"least {need} matched stars, got {px.shape[0]}"
+        )
     pp = ((width_px - 1) / 2.0, (height_px - 1) / 2.0) if principal_point_px is None else principal_point_px
     ra, dec = radec_deg_from_vectors(r)
     sky = SkyCoord(ra, dec, unit="deg", frame="icrs")
@@ -248,8 +265,13 @@ def wcs_from_matches(px, r_icrs, width_px: int, height_px: int, sip_degree: int 
     for i in range(max(1, int(iterations))):
         ra0, dec0 = w.all_pix2world(float(pp[0]), float(pp[1]), 0)
         last = i == max(1, int(iterations)) - 1
-        w = _fit(px, sky, proj_point=SkyCoord(float(ra0), float(dec0), unit="deg", frame="icrs"),
-                 sip_degree=(sip_degree or None) if last else None, shape=shape)
+        w = _fit(
+            px,
+            sky,
+            proj_point=SkyCoord(float(ra0), float(dec0), unit="deg", frame="icrs"),
+            sip_degree=(sip_degree or None) if last else None,
+            shape=shape,
+        )
     return w
 
 
@@ -286,8 +308,9 @@ def frame_wcs(res, fit: str = "auto", min_stars_fit: int = 8, sip_degree: int | 
     px, r, _ = res.matched()
     cam = res.solved_camera
     if fit == "matches" or (fit == "auto" and cam.is_pinhole and px.shape[0] >= min_stars_fit):
-        return wcs_from_matches(px, r, cam.width_px, cam.height_px, sip_degree=sip_degree,
-                                principal_point_px=(cam.cx_px, cam.cy_px))
+        return wcs_from_matches(
+            px, r, cam.width_px, cam.height_px, sip_degree=sip_degree, principal_point_px=(cam.cx_px, cam.cy_px)
+        )
     return wcs_from_camera(cam, res.identification.R_cam_icrs, sip_degree=sip_degree)
 
 
@@ -316,12 +339,13 @@ def frame_wcs_comments(res, wcs) -> list[str]:
     ident = res.identification
     px, r, _ = res.matched()
     sep = wcs_residuals_arcsec(wcs, px, r)
-    return [ascii_text(f"startrack identify: {res.name}"),
-            f"method {ident.method}, {ident.n_identified} stars identified, "
-            f"residual {ident.residual_rms_arcsec:.2f} arcsec",
-            f"camera {res.solved_camera.lensmodel}; WCS {wcs_kind(wcs)}",
-            f"WCS pixel->sky at the {sep.size} identified stars: median {np.median(sep):.2f}, "
-            f"max {sep.max():.2f} arcsec"]
+    return [
+        ascii_text(f"startrack identify: {res.name}"),
+        f"method {ident.method}, {ident.n_identified} stars identified, "
+        f"residual {ident.residual_rms_arcsec:.2f} arcsec",
+        f"camera {res.solved_camera.lensmodel}; WCS {wcs_kind(wcs)}",
+        f"WCS pixel->sky at the {sep.size} identified stars: median {np.median(sep):.2f}, max {sep.max():.2f} arcsec",
+    ]
 
 
 def wcs_header(wcs, comments=()):
@@ -378,8 +402,9 @@ def write_image_fits(path, pixels, wcs=None, comments=(), dtype: str | None = No
     if a.ndim != 2:
         raise ValueError(f"pixels must be a 2-D (H, W) image, got shape {a.shape}")
     if wcs is not None and wcs.pixel_shape is not None and tuple(wcs.pixel_shape) != (a.shape[1], a.shape[0]):
-        raise ValueError(f"the WCS is of a {wcs.pixel_shape[0]}x{wcs.pixel_shape[1]} image, the pixels are "
-                         f"{a.shape[1]}x{a.shape[0]}")
+        raise ValueError(
+            f"the WCS is of a {wcs.pixel_shape[0]}x{wcs.pixel_shape[1]} image, the pixels are {a.shape[1]}x{a.shape[0]}"
+        )
     data = _fits_data(a, dtype)
     hdr = wcs_header(wcs, comments) if wcs is not None else fits.Header([("COMMENT", ascii_text(c)) for c in comments])
     hdu = fits.PrimaryHDU(data=data, header=hdr)
@@ -392,17 +417,36 @@ def _fits_data(a: np.ndarray, dtype: str | None) -> np.ndarray:
     """``a`` as ``dtype`` when it is an integer type holding every value exactly, else float32."""
     if dtype is not None and np.dtype(dtype).kind in "ui":
         info = np.iinfo(np.dtype(dtype))
-        if a.size and np.all(np.isfinite(a)) and np.all(a == np.round(a)) and a.min() >= info.min \
-                and a.max() <= info.max:
+        if (
+            a.size
+            and np.all(np.isfinite(a))
+            and np.all(a == np.round(a))
+            and a.min() >= info.min
+            and a.max() <= info.max
+        ):
             return np.ascontiguousarray(a, dtype=np.dtype(dtype))
     return np.ascontiguousarray(a, dtype=np.float32 if a.dtype.kind != "f" or a.dtype.itemsize <= 4 else a.dtype)
 
 
-MATCH_COLUMNS = {"x_px": "pix", "y_px": "pix", "hip": "", "ra_deg": "deg", "dec_deg": "deg", "mag": "mag",
-                 "residual_arcsec": "arcsec"}
+MATCH_COLUMNS = {
+    "x_px": "pix",
+    "y_px": "pix",
+    "hip": "",
+    "ra_deg": "deg",
+    "dec_deg": "deg",
+    "mag": "mag",
+    "residual_arcsec": "arcsec",
+}
 """Columns of the matched-star table (:func:`match_table`) and their FITS units (TUNITn)."""
-_MATCH_FORMATS = {"x_px": ".4f", "y_px": ".4f", "hip": "d", "ra_deg": ".9f", "dec_deg": ".9f", "mag": ".3f",
-                  "residual_arcsec": ".3f"}
+_MATCH_FORMATS = {
+    "x_px": ".4f",
+    "y_px": ".4f",
+    "hip": "d",
+    "ra_deg": ".9f",
+    "dec_deg": ".9f",
+    "mag": ".3f",
+    "residual_arcsec": ".3f",
+}
 
 
 def match_table(res) -> dict[str, np.ndarray]:
@@ -421,10 +465,15 @@ def match_table(res) -> dict[str, np.ndarray]:
     rows = res.catalog.rows_of(hip)
     R = np.asarray(res.identification.R_cam_icrs, float)
     v = res.solved_camera.unproject(px) @ R
-    return {"x_px": px[:, 0], "y_px": px[:, 1], "hip": hip.astype(np.int64),
-            "ra_deg": np.degrees(res.catalog.ra_rad[rows]), "dec_deg": np.degrees(res.catalog.dec_rad[rows]),
-            "mag": np.asarray(res.catalog.mag[rows], float),
-            "residual_arcsec": angle_between_rad(v, r) * ARCSEC_PER_RAD}
+    return {
+        "x_px": px[:, 0],
+        "y_px": px[:, 1],
+        "hip": hip.astype(np.int64),
+        "ra_deg": np.degrees(res.catalog.ra_rad[rows]),
+        "dec_deg": np.degrees(res.catalog.dec_rad[rows]),
+        "mag": np.asarray(res.catalog.mag[rows], float),
+        "residual_arcsec": angle_between_rad(v, r) * ARCSEC_PER_RAD,
+    }
 
 
 def _table_kind(path: Path) -> str:
@@ -451,13 +500,17 @@ def write_matches(path, table: dict, comments=()) -> Path:
     with atomic_path(path, suffix=path.suffix) as tmp:
         if kind == "csv":
             lines = [",".join(MATCH_COLUMNS)]
-            lines += [",".join(format(val, _MATCH_FORMATS[c]) for c, val in zip(MATCH_COLUMNS, vals))
-                      for vals in zip(*(cols[c].tolist() for c in MATCH_COLUMNS))]
+            lines += [
+                ",".join(format(val, _MATCH_FORMATS[c]) for c, val in zip(MATCH_COLUMNS, vals))
+                for vals in zip(*(cols[c].tolist() for c in MATCH_COLUMNS))
+            ]
             tmp.write_text("\n".join(lines) + "\n")
         else:
             fits, _ = require_astropy()
-            fcols = [fits.Column(name=c, format="K" if c == "hip" else "D", unit=u or None, array=cols[c])
-                     for c, u in MATCH_COLUMNS.items()]
+            fcols = [
+                fits.Column(name=c, format="K" if c == "hip" else "D", unit=u or None, array=cols[c])
+                for c, u in MATCH_COLUMNS.items()
+            ]
             hdu = fits.BinTableHDU.from_columns(fcols)
             for c in ("x_px, y_px: 0-based pixels, (0, 0) the centre of the top-left pixel (FITS: +1)", *comments):
                 hdu.header.add_comment(ascii_text(c))
@@ -473,11 +526,16 @@ def read_matches(path) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"match table not found: {path}")
     if kind == "csv":
         import csv
+
         with path.open(newline="") as fh:
             rows = list(csv.DictReader(fh))
         names = list(rows[0]) if rows else list(MATCH_COLUMNS)
-        return {c: np.array([int(r[c]) if c == "hip" else float(r[c]) for r in rows],
-                            dtype=np.int64 if c == "hip" else float) for c in names}
+        return {
+            c: np.array(
+                [int(r[c]) if c == "hip" else float(r[c]) for r in rows], dtype=np.int64 if c == "hip" else float
+            )
+            for c in names
+        }
     fits, _ = require_astropy()
     with fits.open(str(path)) as hdul:
         data = hdul[1].data
@@ -513,8 +571,7 @@ def read_wcs(path):
     except Exception as exc:
         raise ValueError(f"{path}: not a FITS file ({exc})") from exc
     if "CTYPE1" not in hdr or "RA---TAN" not in str(hdr["CTYPE1"]):
-        raise ValueError(f"{path}: expected a celestial TAN WCS (CTYPE1 'RA---TAN[-SIP]'), got "
-                         f"{hdr.get('CTYPE1')!r}")
+        raise ValueError(f"{path}: expected a celestial TAN WCS (CTYPE1 'RA---TAN[-SIP]'), got {hdr.get('CTYPE1')!r}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "more axes than the image": a header-only file has NAXIS = 0
         w = WCS(hdr)
@@ -557,9 +614,14 @@ def wcs_pointing(wcs, x_px: float | None = None, y_px: float | None = None) -> d
     y = np.cross(b, x)
     R = np.vstack([x, y, b])
     ra, dec, roll = radec_roll_from_R(R)
-    out = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll, "R_cam_icrs": R,
-           "mirrored": bool((v[2] - b) @ y < 0),
-           "pixscale_arcsec": float(angle_between_rad(v[1], b) * ARCSEC_PER_RAD)}
+    out = {
+        "ra_deg": ra,
+        "dec_deg": dec,
+        "roll_deg": roll,
+        "R_cam_icrs": R,
+        "mirrored": bool((v[2] - b) @ y < 0),
+        "pixscale_arcsec": float(angle_between_rad(v[1], b) * ARCSEC_PER_RAD),
+    }
     if wcs.pixel_shape is not None:
         w = wcs.pixel_shape[0]
         e = wcs_pixel_to_vectors(wcs, [[-0.5, y_px], [w - 0.5, y_px]])
@@ -606,8 +668,17 @@ class CorrMatches:
         return int(self.x_px.size)
 
 
-_CORR_COLUMNS = ("field_x", "field_y", "index_x", "index_y", "index_ra", "index_dec", "field_ra", "field_dec",
-                 "match_weight")
+_CORR_COLUMNS = (
+    "field_x",
+    "field_y",
+    "index_x",
+    "index_y",
+    "index_ra",
+    "index_dec",
+    "field_ra",
+    "field_dec",
+    "match_weight",
+)
 
 
 def read_corr(path) -> CorrMatches:
@@ -630,10 +701,17 @@ def read_corr(path) -> CorrMatches:
         raise ValueError(f"{path}: not an astrometry.net .corr table ({exc})") from None
     except OSError as exc:
         raise ValueError(f"{path}: not a FITS file ({exc})") from None
-    return CorrMatches(x_px=col["field_x"] - 1.0, y_px=col["field_y"] - 1.0, index_x_px=col["index_x"] - 1.0,
-                       index_y_px=col["index_y"] - 1.0, index_ra_deg=col["index_ra"],
-                       index_dec_deg=col["index_dec"], field_ra_deg=col["field_ra"],
-                       field_dec_deg=col["field_dec"], match_weight=col["match_weight"])
+    return CorrMatches(
+        x_px=col["field_x"] - 1.0,
+        y_px=col["field_y"] - 1.0,
+        index_x_px=col["index_x"] - 1.0,
+        index_y_px=col["index_y"] - 1.0,
+        index_ra_deg=col["index_ra"],
+        index_dec_deg=col["index_dec"],
+        field_ra_deg=col["field_ra"],
+        field_dec_deg=col["field_dec"],
+        match_weight=col["match_weight"],
+    )
 
 
 def read_solved(path) -> dict:
@@ -669,6 +747,7 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     differences, proper motion); a wrong identification gives arcminutes.
     """
     from scipy.spatial import cKDTree
+
     q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
     hip = np.asarray(hip, np.int64)
     sel = np.flatnonzero(hip >= 0)
@@ -681,14 +760,45 @@ def compare_with_corr(x_px, y_px, hip, corr: CorrMatches, hip_vectors_of, radius
     r = np.asarray(hip_vectors_of(hip[s]), float).reshape(-1, 3)
     c = corr.index_vectors[j]
     sep = angle_between_rad(r, c) * ARCSEC_PER_RAD
-    out.update(compared=int(s.size), separation_arcsec=sep,
-               pairs=[(float(q[a, 0]), float(q[a, 1]), int(hip[a]), float(e)) for a, e in zip(s, sep)])
+    out.update(
+        compared=int(s.size),
+        separation_arcsec=sep,
+        pairs=[(float(q[a, 0]), float(q[a, 1]), int(hip[a]), float(e)) for a, e in zip(s, sep)],
+    )
     return out
 
 
-__all__ = ["wcs_from_camera", "wcs_from_matches", "frame_wcs", "image_center_vector", "wcs_header", "write_wcs",
-           "write_frame_wcs", "wcs_output_path", "read_wcs", "wcs_pixel_to_vectors", "wcs_vectors_to_pixel",
-           "wcs_pointing", "CorrMatches", "read_corr", "read_solved", "compare_with_corr", "radec_deg_from_vectors",
-           "vectors_from_radec_deg", "camera_sip", "default_sip_degree", "wcs_residuals_arcsec", "ascii_text",
-           "wcs_kind", "frame_wcs_comments", "write_image_fits", "MATCH_COLUMNS", "match_table", "write_matches",
-           "read_matches", "SIP_START_DEGREE", "MAX_SIP_DEGREE", "SIP_TOLERANCE_PX"]
+__all__ = [
+    "wcs_from_camera",
+    "wcs_from_matches",
+    "frame_wcs",
+    "image_center_vector",
+    "wcs_header",
+    "write_wcs",
+    "write_frame_wcs",
+    "wcs_output_path",
+    "read_wcs",
+    "wcs_pixel_to_vectors",
+    "wcs_vectors_to_pixel",
+    "wcs_pointing",
+    "CorrMatches",
+    "read_corr",
+    "read_solved",
+    "compare_with_corr",
+    "radec_deg_from_vectors",
+    "vectors_from_radec_deg",
+    "camera_sip",
+    "default_sip_degree",
+    "wcs_residuals_arcsec",
+    "ascii_text",
+    "wcs_kind",
+    "frame_wcs_comments",
+    "write_image_fits",
+    "MATCH_COLUMNS",
+    "match_table",
+    "write_matches",
+    "read_matches",
+    "SIP_START_DEGREE",
+    "MAX_SIP_DEGREE",
+    "SIP_TOLERANCE_PX",
+]

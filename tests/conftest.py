@@ -1,4 +1,5 @@
 """Fixtures shared by the test modules: the paper's camera and scene, and the real-frame folder."""
+
 import os
 from pathlib import Path
 

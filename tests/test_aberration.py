@@ -1,5 +1,6 @@
 """Stellar aberration (startrack.aberration) against astropy/ERFA, round trips and first-order theory;
 observation times read from image files (startrack.imageio.read_image_time)."""
+
 from datetime import UTC, datetime
 
 import numpy as np
@@ -26,12 +27,15 @@ def random_directions(n, seed=1):
 
 
 # ---- time -------------------------------------------------------------------------
-@pytest.mark.parametrize("text, expected", [
-    ("2025-03-20T12:00:00", datetime(2025, 3, 20, 12, tzinfo=UTC)),
-    ("2025-03-20 12:00:00.25", datetime(2025, 3, 20, 12, 0, 0, 250000, tzinfo=UTC)),
-    ("2025-03-20T12:00:00Z", datetime(2025, 3, 20, 12, tzinfo=UTC)),
-    ("2025-03-20T14:30:00+02:30", datetime(2025, 3, 20, 12, tzinfo=UTC)),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("2025-03-20T12:00:00", datetime(2025, 3, 20, 12, tzinfo=UTC)),
+        ("2025-03-20 12:00:00.25", datetime(2025, 3, 20, 12, 0, 0, 250000, tzinfo=UTC)),
+        ("2025-03-20T12:00:00Z", datetime(2025, 3, 20, 12, tzinfo=UTC)),
+        ("2025-03-20T14:30:00+02:30", datetime(2025, 3, 20, 12, tzinfo=UTC)),
+    ],
+)
 def test_parse_obstime_gives_utc(text, expected):
     assert parse_obstime(text) == expected
     assert parse_obstime(text).tzinfo is UTC
@@ -127,7 +131,7 @@ def test_displacement_is_towards_the_apex_by_beta_sin_theta():
     theta_ap = np.arccos(ap[:, 2])
     # exact: cos θ' = (cos θ + β) / (1 + β cos θ); first order: θ - θ' = β sin θ
     np.testing.assert_allclose(np.cos(theta_ap), (np.cos(theta) + beta) / (1 + beta * np.cos(theta)), atol=1e-15)
-    np.testing.assert_allclose(theta - theta_ap, beta * np.sin(theta), atol=beta ** 2)
+    np.testing.assert_allclose(theta - theta_ap, beta * np.sin(theta), atol=beta**2)
     assert np.max((theta - theta_ap) * ARCSEC_PER_RAD) == pytest.approx(20.64, abs=0.01)  # 30 km/s at 90 deg
     np.testing.assert_allclose(ap[:, 1], 0.0, atol=1e-16)  # in the plane of u and v
     np.testing.assert_allclose(aberrate(u0, [0.0, 0.0, 0.0]), u0, atol=1e-16)

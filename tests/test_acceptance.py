@@ -1,4 +1,5 @@
 """The false-match test: exact tails, a valid p-value, and no identification of fields without a sky."""
+
 from fractions import Fraction
 from math import comb, log10
 
@@ -15,12 +16,13 @@ PAPER_CAM = Camera.pinhole(2803.9, 1024, 1024)  # module-level for the helpers; 
 
 def _exact_log10_sf(k, n, p):
     p = Fraction(p)
-    total = sum(comb(n, j) * p ** j * (1 - p) ** (n - j) for j in range(max(k, 0), n + 1))
+    total = sum(comb(n, j) * p**j * (1 - p) ** (n - j) for j in range(max(k, 0), n + 1))
     return log10(total) if total > 0 else -np.inf
 
 
-@pytest.mark.parametrize("k,n,p", [(1, 10, 0.1), (3, 10, 0.5), (5, 40, 1e-3), (12, 60, 1e-4), (30, 50, 1e-6),
-                                   (2, 2, 0.3), (40, 200, 0.01)])
+@pytest.mark.parametrize(
+    "k,n,p", [(1, 10, 0.1), (3, 10, 0.5), (5, 40, 1e-3), (12, 60, 1e-4), (30, 50, 1e-6), (2, 2, 0.3), (40, 200, 0.01)]
+)
 def test_binomial_tail_matches_exact_sum(k, n, p):
     assert log10_binomial_sf(k, n, p) == pytest.approx(_exact_log10_sf(k, n, p), abs=2e-3)
 
@@ -33,7 +35,7 @@ def test_binomial_tail_edges():
 
 
 def _test(resid, **kw):
-    args = dict(n_observed=30, n_catalog_in_field=40, field_area_px2=1024.0 ** 2, n_free=4, n_trials=100)
+    args = dict(n_observed=30, n_catalog_in_field=40, field_area_px2=1024.0**2, n_free=4, n_trials=100)
     args.update(kw)
     return false_match_test(resid, **args)
 
@@ -43,7 +45,7 @@ def test_evidence_grows_with_matches_and_shrinks_with_radius_and_trials():
     many = _test(np.full(20, 0.3))
     assert many.log10_false_match_probability < few.log10_false_match_probability
     assert _test(np.full(20, 3.0)).log10_false_match_probability > many.log10_false_match_probability
-    more_trials = _test(np.full(20, 0.3), n_trials=10 ** 6)
+    more_trials = _test(np.full(20, 0.3), n_trials=10**6)
     assert more_trials.log10_false_match_probability == pytest.approx(many.log10_false_match_probability + 4)
     # only the free stars matched: no evidence at all
     assert _test(np.full(4, 0.01)).false_match_probability == 1.0
@@ -54,7 +56,7 @@ def test_evidence_grows_with_matches_and_shrinks_with_radius_and_trials():
 def test_known_value():
     # 10 matches, 4 free: 6 beyond; K' = 36, p = 30 π 0.5² / 1024²; one radius of ten; 100 trials
     r = np.full(10, 0.5)
-    p = 30 * np.pi * 0.25 / 1024.0 ** 2
+    p = 30 * np.pi * 0.25 / 1024.0**2
     expected = _exact_log10_sf(6, 36, p) + log10(10) + log10(100)
     assert _test(r).log10_false_match_probability == pytest.approx(expected, abs=1e-3)
 
@@ -62,7 +64,7 @@ def test_known_value():
 def test_single_hypothesis_p_value_is_valid_on_random_fields():
     """Under the null (predictions and centroids unrelated), P(P_single <= α) <= α."""
     rng = np.random.default_rng(11)
-    area = 1024.0 ** 2
+    area = 1024.0**2
     radius = 6.0
     pvals = []
     for _ in range(3000):
@@ -70,8 +72,9 @@ def test_single_hypothesis_p_value_is_valid_on_random_fields():
         pred = rng.uniform(0, 1024, (30, 2))
         d = np.min(np.linalg.norm(pred[:, None] - cent[None], axis=2), axis=1)
         resid = d[d <= radius]
-        acc = false_match_test(resid, n_observed=40, n_catalog_in_field=30, field_area_px2=area, n_free=0,
-                               n_trials=1, min_radius_px=0.0)
+        acc = false_match_test(
+            resid, n_observed=40, n_catalog_in_field=30, field_area_px2=area, n_free=0, n_trials=1, min_radius_px=0.0
+        )
         pvals.append(acc.false_match_probability)
     pvals = np.array(pvals)
     for alpha in (0.01, 0.05, 0.2):
@@ -116,6 +119,7 @@ def test_random_point_lists_are_not_identified(solver, n_points):
 
 def _sky(solver, R, mag_max, rng):
     from startrack.camera import stars_in_view
+
     rows, _, px = stars_in_view(solver.catalog, R, PAPER_CAM, margin_px=2.0)
     keep = solver.catalog.mag[rows] <= mag_max
     px = px[keep] + rng.normal(0, 0.1, (int(keep.sum()), 2))
@@ -155,8 +159,8 @@ def test_real_skies_with_80_percent_false_stars(solver):
         ident = res.identification
         if res.ok:
             hip_stacked = ident.hip[inv]
-            assert np.all(hip_stacked[len(px):] == -1)
-            assert np.all((hip_stacked[:len(px)] == -1) | (hip_stacked[:len(px)] == hip))
+            assert np.all(hip_stacked[len(px) :] == -1)
+            assert np.all((hip_stacked[: len(px)] == -1) | (hip_stacked[: len(px)] == hip))
 
 
 def test_sparse_skies_with_false_stars_never_wrong(solver):
@@ -183,6 +187,7 @@ def test_a_real_sky_passes_with_overwhelming_evidence(solver):
     ident = res.identification.hip
     assert np.all((ident == -1) | (ident == hip[order]))
     from startrack.app.output import frame_result_to_dict
+
     d = frame_result_to_dict(res)
     assert d["false_match_probability"] == acc.false_match_probability
     assert d["acceptance"]["accepted"] is True
@@ -193,10 +198,11 @@ def test_random_blob_images_are_not_identified(solver):
     yy, xx = np.mgrid[0:1024, 0:1024]
     for n_blobs in (20, 80):
         img = rng.normal(100.0, 3.0, (1024, 1024))
-        for cx, cy, amp in zip(rng.uniform(5, 1018, n_blobs), rng.uniform(5, 1018, n_blobs),
-                               rng.uniform(50, 3000, n_blobs)):
+        for cx, cy, amp in zip(
+            rng.uniform(5, 1018, n_blobs), rng.uniform(5, 1018, n_blobs), rng.uniform(50, 3000, n_blobs)
+        ):
             x0, y0 = int(cx), int(cy)
             sl = (slice(y0 - 5, y0 + 6), slice(x0 - 5, x0 + 6))
-            img[sl] += amp * np.exp(-((xx[sl] - cx) ** 2 + (yy[sl] - cy) ** 2) / (2 * 1.2 ** 2))
+            img[sl] += amp * np.exp(-((xx[sl] - cx) ** 2 + (yy[sl] - cy) ** 2) / (2 * 1.2**2))
         res = solver.identify_image(np.clip(img, 0, 65535).astype(np.uint16))
         assert not res.ok

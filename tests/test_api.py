@@ -1,5 +1,6 @@
 """The Python API (startrack/api.py, docs/api.md): the same answers as the commands, option routing, bad input,
 a cheap ``import startrack``, and the examples of docs/api.md run as doctests."""
+
 import doctest
 import json
 import subprocess
@@ -79,12 +80,15 @@ def test_camera_path_and_object_give_the_same_answer(demo, tmp_path):
 def test_solvers_are_cached_per_camera_and_configuration(demo):
     cam = startrack.Camera.read(demo.output / "nominal.cameramodel")
     first = api.get_solver(cam, startrack.SolverConfig(method="pyramid"))
-    same = api.get_solver(startrack.Camera.read(demo.output / "nominal.cameramodel"),
-                          startrack.SolverConfig(method="pyramid"))
+    same = api.get_solver(
+        startrack.Camera.read(demo.output / "nominal.cameramodel"), startrack.SolverConfig(method="pyramid")
+    )
     assert same is first
     assert api.get_solver(cam, startrack.SolverConfig(method="ndsia")) is not first
-    assert api.get_solver(cam.with_pinhole_terms(cam.focal_length_px * 1.01),
-                          startrack.SolverConfig(method="pyramid")) is not first
+    assert (
+        api.get_solver(cam.with_pinhole_terms(cam.focal_length_px * 1.01), startrack.SolverConfig(method="pyramid"))
+        is not first
+    )
     api.clear_cache()
     assert api.get_solver(cam, startrack.SolverConfig(method="pyramid")) is not first
 
@@ -101,15 +105,21 @@ def test_options_go_to_their_owner(demo):
     assert strict.method is None or strict.method.startswith("ndsia")  # the solver got method
 
 
-@pytest.mark.parametrize("func, kwargs, bad", [
-    ("identify_image", {"k_sgma": 5.0}, "k_sgma"),
-    ("identify_image", {"methd": "pyramid", "method": "pyramid"}, "methd"),
-    ("identify_centroids", {"k_sigma": 5.0}, "k_sigma"),  # a centroid option has no place there
-    ("calibrate_folder", {"refine": "gaussian"}, "refine"),
-])
+@pytest.mark.parametrize(
+    "func, kwargs, bad",
+    [
+        ("identify_image", {"k_sgma": 5.0}, "k_sgma"),
+        ("identify_image", {"methd": "pyramid", "method": "pyramid"}, "methd"),
+        ("identify_centroids", {"k_sigma": 5.0}, "k_sigma"),  # a centroid option has no place there
+        ("calibrate_folder", {"refine": "gaussian"}, "refine"),
+    ],
+)
 def test_unknown_option_is_a_type_error_naming_it(demo, func, kwargs, bad):
-    args = {"identify_image": (demo.frames[0].image,), "identify_centroids": ([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]),
-            "calibrate_folder": (demo.output,)}[func]
+    args = {
+        "identify_image": (demo.frames[0].image,),
+        "identify_centroids": ([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]),
+        "calibrate_folder": (demo.output,),
+    }[func]
     with pytest.raises(TypeError, match=f"'{bad}'"):
         getattr(startrack, func)(*args, camera=demo.nominal, **kwargs)
 
@@ -128,8 +138,9 @@ def test_bad_scene_and_option_values(tmp_path):
     with pytest.raises(FileNotFoundError, match="nosuch"):
         startrack.simulate("nosuch")
     with pytest.raises(ValueError, match="n_sigma"):
-        startrack.identify_centroids([1.0, 2.0, 3.0], [4.0, 5.0, 6.0], camera=startrack.Camera.pinhole(
-            1000.0, 64, 64), n_sigma=-1.0)
+        startrack.identify_centroids(
+            [1.0, 2.0, 3.0], [4.0, 5.0, 6.0], camera=startrack.Camera.pinhole(1000.0, 64, 64), n_sigma=-1.0
+        )
     with pytest.raises(FileNotFoundError):
         startrack.identify_image(tmp_path / "none.png", camera=tmp_path / "none.cameramodel")
 
@@ -159,9 +170,11 @@ def test_calibrate_folder_with_a_camera_object(tmp_path):
 
 
 def test_import_startrack_is_cheap():
-    code = ("import startrack, sys, json\nnames = dir(startrack)\nassert 'identify_image' in names, names\n"
-            "assert set(startrack.__all__) <= set(names)\nassert not hasattr(startrack, 'no_such_name')\n"
-            "print(json.dumps(sorted(sys.modules)))")
+    code = (
+        "import startrack, sys, json\nnames = dir(startrack)\nassert 'identify_image' in names, names\n"
+        "assert set(startrack.__all__) <= set(names)\nassert not hasattr(startrack, 'no_such_name')\n"
+        "print(json.dumps(sorted(sys.modules)))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     loaded = {m.split(".")[0] for m in json.loads(out.stdout.splitlines()[-1])}
     assert "startrack" in loaded
@@ -176,6 +189,7 @@ def test_exports_are_the_library_objects():
     from startrack.app.solver import SolverConfig
     from startrack.camera import Camera
     from startrack.scene import Scene, load_scene
+
     assert startrack.Camera is Camera and startrack.Scene is Scene and startrack.load_scene is load_scene
     assert startrack.SolverConfig is SolverConfig
     for name in startrack.__all__:
@@ -184,7 +198,10 @@ def test_exports_are_the_library_objects():
 
 def test_docs_api_examples(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the examples' mkdtemp() lands in tmp_path
-    result = doctest.testfile(str(ROOT / "docs" / "api.md"), module_relative=False,
-                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    result = doctest.testfile(
+        str(ROOT / "docs" / "api.md"),
+        module_relative=False,
+        optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE,
+    )
     assert result.attempted > 20
     assert result.failed == 0

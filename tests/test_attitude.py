@@ -1,4 +1,5 @@
 """Attitude: quaternions, RA/Dec/roll, random attitudes, Wahba solvers."""
+
 import numpy as np
 import pytest
 
@@ -39,8 +40,9 @@ def test_random_attitudes_are_uniform():
     # rotation angles follow (1 - cos a)/pi: mean angle pi/2 + 2/pi
     ang = np.array([att.rotation_angle_rad(R) for R in Rs])
     assert abs(ang.mean() - (np.pi / 2 + 2 / np.pi)) < 0.03
-    assert np.array_equal(att.random_attitudes(np.random.default_rng(5), 3),
-                          att.random_attitudes(np.random.default_rng(5), 3))
+    assert np.array_equal(
+        att.random_attitudes(np.random.default_rng(5), 3), att.random_attitudes(np.random.default_rng(5), 3)
+    )
 
 
 @pytest.mark.parametrize("solver", [att.solve_wahba_svd, att.solve_wahba_quest])

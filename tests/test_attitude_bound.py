@@ -1,4 +1,5 @@
 """calibrate.covariance.attitude_bound: one frame's attitude Cramér–Rao bound against a brute-force Fisher matrix."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """benchmarks/bench_speed.py: the table-building helpers on made-up numbers (no timing is asserted)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -58,11 +59,21 @@ def test_median_ignores_missing(bench):
 
 
 def test_tables_carry_every_row_and_column(bench):
-    rows = [bench.Row("drifted", "centroid, median", 12.0, tetra3rs=10.0, cedar=80.0,
-                      target=bench.Target("tetra3rs", 1.0), work="500/450"),
-            bench.Row("drifted", "frames solved", 60, tetra3rs=58, unit="frames", note="of 60"),
-            bench.Row("drifted", "peak memory", 180.0, tetra3rs=90.0, unit="MB",
-                      target=bench.Target("value", 200.0, 250.0))]
+    rows = [
+        bench.Row(
+            "drifted",
+            "centroid, median",
+            12.0,
+            tetra3rs=10.0,
+            cedar=80.0,
+            target=bench.Target("tetra3rs", 1.0),
+            work="500/450",
+        ),
+        bench.Row("drifted", "frames solved", 60, tetra3rs=58, unit="frames", note="of 60"),
+        bench.Row(
+            "drifted", "peak memory", 180.0, tetra3rs=90.0, unit="MB", target=bench.Target("value", 200.0, 250.0)
+        ),
+    ]
     text = bench.text_table(rows).splitlines()
     assert len(text) == 2 + len(rows)
     assert "1.20×" in text[2] and "0.15×" in text[2] and "missed" in text[2] and "500/450" in text[2]

@@ -1,4 +1,5 @@
 """The memory-mapped database cache (identify/cache.py) and the triangle database's use of it."""
+
 import json
 import mmap
 import os
@@ -14,9 +15,14 @@ from startrack.identify.triangles import build_triangle_database
 
 
 def _arrays():
-    return {"ints": np.arange(1000, dtype=np.int32), "grid": np.arange(12.0).reshape(3, 4),
-            "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)), "empty": np.zeros((0, 3)),
-            "scalar": np.float64(2.5), "text": np.array(["ab", "c"])}
+    return {
+        "ints": np.arange(1000, dtype=np.int32),
+        "grid": np.arange(12.0).reshape(3, 4),
+        "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
+        "empty": np.zeros((0, 3)),
+        "scalar": np.float64(2.5),
+        "text": np.array(["ab", "c"]),
+    }
 
 
 def _is_mapped(a: np.ndarray) -> bool:
@@ -144,8 +150,10 @@ def test_read_only_cache_folder_still_works(cache_env, monkeypatch, capsys):
     os.chmod(tmp_path, 0o555)
     try:
         if os.geteuid() == 0:  # root ignores the mode: fail the temporary file as a read-only folder does
+
             def refuse(*a, **k):
                 raise PermissionError(13, "Read-only file system")
+
             monkeypatch.setattr("startrack.io_util.tempfile.mkstemp", refuse)
         out = cached_arrays("demo", key, build)  # read: fine
         assert len(calls) == 1 and _is_mapped(out["ints"])

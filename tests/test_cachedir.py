@@ -1,4 +1,5 @@
 """The cache folder: least-recently-used pruning under a cap, clear, and the cache command."""
+
 import os
 import time
 
@@ -47,6 +48,7 @@ def test_cap_from_the_environment(monkeypatch):
 
 def test_writing_a_database_prunes_to_the_cap(tmp_path, monkeypatch, capsys):
     from startrack.identify.cache import cached_arrays
+
     monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv(cachedir.ENV_MAX_MB, "1.5")
     stale = _file(tmp_path, "pyramid-old.npz", 1.0, 500)

@@ -6,6 +6,7 @@ for the paper camera), a few wrong matches, and initial attitudes solved with th
 camera. Every check compares with that independent truth, finite differences, or the
 Cramér–Rao bound of the same stars.
 """
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,14 @@ def sigma(cams):
 
 
 def _truth(actual):
-    return {"f": actual.focal_length_px, "fx": actual.fx_px, "fy": actual.fy_px, "cx": actual.cx_px,
-            "cy": actual.cy_px, **dict(zip(["k1", "k2", "p1", "p2", "k3"], actual.intrinsics[4:]))}
+    return {
+        "f": actual.focal_length_px,
+        "fx": actual.fx_px,
+        "fy": actual.fy_px,
+        "cx": actual.cx_px,
+        "cy": actual.cy_px,
+        **dict(zip(["k1", "k2", "p1", "p2", "k3"], actual.intrinsics[4:])),
+    }
 
 
 def _z(result, actual):
@@ -81,8 +88,9 @@ def test_left_jacobian_by_finite_differences():
         np.testing.assert_allclose(approx, Jl[:, j], atol=1e-5)
 
 
-@pytest.mark.parametrize("lensmodel,separate", [("LENSMODEL_PINHOLE", False), ("LENSMODEL_OPENCV4", True),
-                                                ("LENSMODEL_OPENCV5", False)])
+@pytest.mark.parametrize(
+    "lensmodel,separate", [("LENSMODEL_PINHOLE", False), ("LENSMODEL_OPENCV4", True), ("LENSMODEL_OPENCV5", False)]
+)
 def test_jacobian_matches_finite_differences(lensmodel, separate):
     rng = np.random.default_rng(1)
     n_dist = {"LENSMODEL_PINHOLE": 0, "LENSMODEL_OPENCV4": 4, "LENSMODEL_OPENCV5": 5}[lensmodel]
@@ -100,14 +108,16 @@ def test_jacobian_matches_finite_differences(lensmodel, separate):
     J = np.zeros((24, P + 6))
     J[:, :P] = Ji.reshape(24, P)
     for i, k in enumerate(frame):
-        J[2 * i:2 * i + 2, P + 3 * k:P + 3 * k + 3] = Jr[i]
+        J[2 * i : 2 * i + 2, P + 3 * k : P + 3 * k + 3] = Jr[i]
     step = np.concatenate([np.abs(layout.pack(base)) * 1e-7 + 1e-9, np.full(6, 1e-7)])
     for j in range(P + 6):
         xp, xm = x.copy(), x.copy()
         xp[j] += step[j]
         xm[j] -= step[j]
-        num = (residuals_and_jacobian(xp, stars, layout, base, R_ref, False)[0]
-               - residuals_and_jacobian(xm, stars, layout, base, R_ref, False)[0]) / (2 * step[j])
+        num = (
+            residuals_and_jacobian(xp, stars, layout, base, R_ref, False)[0]
+            - residuals_and_jacobian(xm, stars, layout, base, R_ref, False)[0]
+        ) / (2 * step[j])
         np.testing.assert_allclose(J[:, j], num, rtol=1e-4, atol=1e-4 * np.abs(num).max() + 1e-9)
 
 
@@ -188,8 +198,10 @@ def test_poor_start_still_converges_with_all_frames(catalog, sigma):
     nominal, actual = paper_cameras(0.05, (50.0, -30.0))
     sim = simulate_matches(catalog, nominal, actual, 6, sigma, np.random.default_rng(31), n_wrong=2)
     rng = np.random.default_rng(32)
-    frames = [FrameMatches(f.name, f.px, f.r_icrs, rotation_from_axis_angle(rng.normal(size=3), np.radians(2.0))
-                           @ f.R_init) for f in sim.frames]
+    frames = [
+        FrameMatches(f.name, f.px, f.r_icrs, rotation_from_axis_angle(rng.normal(size=3), np.radians(2.0)) @ f.R_init)
+        for f in sim.frames
+    ]
     res = calibrate_camera(frames, nominal)
     assert res.n_frames_used == 6
     assert np.all(np.abs(_z(res, actual)) < 3)
@@ -207,8 +219,9 @@ def test_per_star_sigma_weights(catalog, cams, sigma):
     frames = []
     for f, q in zip(sim.frames, sim.px_true):
         s_px = np.where(rng.random(len(f)) < 0.5, sigma, 4 * sigma)
-        frames.append(FrameMatches(f.name, q + rng.normal(size=q.shape) * s_px[:, None], f.r_icrs, f.R_init,
-                                   sigma_px=s_px))
+        frames.append(
+            FrameMatches(f.name, q + rng.normal(size=q.shape) * s_px[:, None], f.r_icrs, f.R_init, sigma_px=s_px)
+        )
     res = calibrate_camera(frames, nominal)
     assert res.sigma_residual == pytest.approx(1.0, abs=0.1)
     assert np.all(np.abs(_z(res, actual)) < 3)
@@ -302,8 +315,9 @@ def test_too_few_stars(catalog, cams, sigma):
         res.write_camera("/nonexistent-dir/never.cameramodel")
     # fewer residuals than unknowns
     with pytest.raises(CalibrationError, match="too few stars"):
-        calibrate_camera([FrameMatches("f4", f.px[:4], f.r_icrs[:4], f.R_init)], nominal, model="opencv5",
-                         fit_fxfy_separately=True)
+        calibrate_camera(
+            [FrameMatches("f4", f.px[:4], f.r_icrs[:4], f.R_init)], nominal, model="opencv5", fit_fxfy_separately=True
+        )
 
 
 def test_degenerate_geometry_not_determined(cams, tmp_path):

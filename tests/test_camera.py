@@ -1,4 +1,5 @@
 """Camera: mrcal projection round trips, hand-computed pinhole, files, FOV."""
+
 import numpy as np
 import pytest
 

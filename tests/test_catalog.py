@@ -1,4 +1,5 @@
 """Hipparcos-2 catalogue: counts, known stars, proper motion, cache."""
+
 import numpy as np
 import pytest
 
@@ -21,12 +22,15 @@ def test_brightest_first_and_unit_vectors():
     assert c.hip[0] == 32349  # Sirius is the brightest star in Hp
 
 
-@pytest.mark.parametrize("hip, ra_deg, dec_deg, tol_arcsec", [
-    # SIMBAD ICRS J2000 positions (epoch 2000)
-    (32349, 101.287155, -16.716116, 2.0),   # Sirius: large proper motion (-546, -1223 mas/yr)
-    (11767, 37.954561, 89.264109, 2.0),     # Polaris
-    (91262, 279.234735, 38.783689, 2.0),    # Vega
-])
+@pytest.mark.parametrize(
+    "hip, ra_deg, dec_deg, tol_arcsec",
+    [
+        # SIMBAD ICRS J2000 positions (epoch 2000)
+        (32349, 101.287155, -16.716116, 2.0),  # Sirius: large proper motion (-546, -1223 mas/yr)
+        (11767, 37.954561, 89.264109, 2.0),  # Polaris
+        (91262, 279.234735, 38.783689, 2.0),  # Vega
+    ],
+)
 def test_known_star_positions_at_j2000(hip, ra_deg, dec_deg, tol_arcsec):
     c = load_catalog(3.0, epoch_jyear=2000.0)
     i = c.index_of(hip)

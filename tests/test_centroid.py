@@ -10,6 +10,7 @@ SNR of a true star (the quantity the accuracy targets refer to), in electrons:
 optimal PSF-weighted flux measurement of a Gaussian PSF of σ px (σ² + 1/12:
 pixel-sampled width), with the star's own shot noise.
 """
+
 from __future__ import annotations
 
 import json
@@ -37,8 +38,22 @@ def _stamp(x, y, sigma, half):
     return iy0, ix0, ey[:, None] * ex[None, :]
 
 
-def synth_frame(rng, shape, xs, ys, flux_e, sigma_px=1.0, bg_e=100.0, read_e=5.0, gain=1.0, bias_adu=100.0,
-                hot=None, gradient=0.0, full_scale=65535, full_well_e=None):
+def synth_frame(
+    rng,
+    shape,
+    xs,
+    ys,
+    flux_e,
+    sigma_px=1.0,
+    bg_e=100.0,
+    read_e=5.0,
+    gain=1.0,
+    bias_adu=100.0,
+    hot=None,
+    gradient=0.0,
+    full_scale=65535,
+    full_well_e=None,
+):
     """uint16 frame: pixel-integrated Gaussians + background (+ linear gradient), Poisson + read noise."""
     h, w = shape
     mu = np.full(shape, float(bg_e))
@@ -51,7 +66,7 @@ def synth_frame(rng, shape, xs, ys, flux_e, sigma_px=1.0, bg_e=100.0, read_e=5.0
         y0, x0 = max(iy0, 0), max(ix0, 0)
         y1, x1 = min(iy0 + st.shape[0], h), min(ix0 + st.shape[1], w)
         if y1 > y0 and x1 > x0:
-            mu[y0:y1, x0:x1] += f * st[y0 - iy0:y1 - iy0, x0 - ix0:x1 - ix0]
+            mu[y0:y1, x0:x1] += f * st[y0 - iy0 : y1 - iy0, x0 - ix0 : x1 - ix0]
     e = rng.poisson(mu).astype(float)
     if full_well_e is not None:
         e = np.minimum(e, full_well_e)
@@ -64,20 +79,20 @@ def synth_frame(rng, shape, xs, ys, flux_e, sigma_px=1.0, bg_e=100.0, read_e=5.0
 
 
 def true_snr(flux_e, sigma_px, bg_e, read_e):
-    neff = 4.0 * np.pi * (sigma_px ** 2 + 1.0 / 12.0)
-    return flux_e / np.sqrt(flux_e + neff * (bg_e + read_e ** 2))
+    neff = 4.0 * np.pi * (sigma_px**2 + 1.0 / 12.0)
+    return flux_e / np.sqrt(flux_e + neff * (bg_e + read_e**2))
 
 
 def flux_for_snr(snr, sigma_px, bg_e, read_e):
-    neff = 4.0 * np.pi * (sigma_px ** 2 + 1.0 / 12.0)
+    neff = 4.0 * np.pi * (sigma_px**2 + 1.0 / 12.0)
     a = np.asarray(snr, float) ** 2
-    return 0.5 * (a + np.sqrt(a * a + 4.0 * a * neff * (bg_e + read_e ** 2)))
+    return 0.5 * (a + np.sqrt(a * a + 4.0 * a * neff * (bg_e + read_e**2)))
 
 
 def grid_positions(rng, shape, spacing, margin=12):
     """Star positions on a jittered grid (isolated: at least ``spacing - 2`` px apart)."""
     h, w = shape
-    gy, gx = np.mgrid[margin:h - margin:spacing, margin:w - margin:spacing]
+    gy, gx = np.mgrid[margin : h - margin : spacing, margin : w - margin : spacing]
     x = gx.ravel() + rng.uniform(-1.0, 1.0, gx.size)
     y = gy.ravel() + rng.uniform(-1.0, 1.0, gy.size)
     return x, y
@@ -105,6 +120,7 @@ def _field(seed, snr_lo, snr_hi, sigma=1.0, shape=(512, 512), spacing=24, **kw):
 
 # ---------------------------------------------------------------- accuracy
 
+
 @pytest.mark.parametrize("snr_lo, snr_hi, max_rms_px", [(50, 60, 0.05), (20, 25, 0.10)])
 @pytest.mark.parametrize("refine", ["none", "gaussian"])
 def test_centroid_rms_error_at_snr(snr_lo, snr_hi, max_rms_px, refine):
@@ -112,7 +128,7 @@ def test_centroid_rms_error_at_snr(snr_lo, snr_hi, max_rms_px, refine):
     res = extract_centroids(img, refine=refine, gain_e_per_adu=1.0)
     found, j, d = match(res, xs, ys)
     assert found.mean() == 1.0
-    rms = float(np.sqrt(np.mean(d ** 2)))
+    rms = float(np.sqrt(np.mean(d**2)))
     assert rms <= max_rms_px, f"rms {rms:.4f} px at SNR {snr_lo}-{snr_hi} ({refine})"
     # errors are not biased towards pixel centres or along one axis
     dx = res.x[j] - xs
@@ -170,13 +186,19 @@ def test_other_detection_filters(filter_px):
     res = extract_centroids(img, filter_px=filter_px)
     found, j, d = match(res, xs, ys)
     assert found.all() and len(res) == xs.size
-    assert np.sqrt(np.mean(d ** 2)) < 0.08
+    assert np.sqrt(np.mean(d**2)) < 0.08
 
 
-@pytest.mark.parametrize("kw, max_rms_px", [(dict(window_radius_px=12, refine="gaussian"), 0.08),
-                                             (dict(window_radius_px=2), 0.1), (dict(cell_px=4), 0.08),
-                                             (dict(cell_px=5000), 0.08),
-                                             (dict(psf_sigma_px=0.3), 0.35)])  # a PSF 3x too narrow: degraded
+@pytest.mark.parametrize(
+    "kw, max_rms_px",
+    [
+        (dict(window_radius_px=12, refine="gaussian"), 0.08),
+        (dict(window_radius_px=2), 0.1),
+        (dict(cell_px=4), 0.08),
+        (dict(cell_px=5000), 0.08),
+        (dict(psf_sigma_px=0.3), 0.35),
+    ],
+)  # a PSF 3x too narrow: degraded
 def test_option_extremes_still_work(kw, max_rms_px):
     img, xs, ys, *_ = _field(3, 40, 60, shape=(200, 200), spacing=30)
     found, j, d = match(extract_centroids(img, **kw), xs, ys)
@@ -190,10 +212,11 @@ def test_wider_psf_is_measured():
     found, j, d = match(res, xs, ys)
     assert found.mean() == 1.0
     assert res.psf_sigma_px == pytest.approx(np.sqrt(4.0 + 1.0 / 12.0), rel=0.08)
-    assert np.sqrt(np.mean(d ** 2)) < 0.08
+    assert np.sqrt(np.mean(d**2)) < 0.08
 
 
 # ---------------------------------------------------------------- recall, false detections, hot pixels
+
 
 def test_recall_at_snr_10_and_no_false_stars():
     img, xs, ys, f, snr = _field(3, 10, 12, shape=(640, 640), spacing=20)
@@ -248,12 +271,22 @@ def test_cosmic_ray_track_rejected():
 
 # ---------------------------------------------------------------- saturation, blends, edges, gradients
 
+
 @pytest.mark.parametrize("x, y", [(50.0, 60.0), (50.37, 60.81)])
 def test_saturated_star_one_centroid(x, y):
     rng = np.random.default_rng(8)
     # a 12-bit sensor in a 16-bit file, star ~60x full scale at the peak; full well clips it
-    img = synth_frame(rng, (128, 128), [x, 20.2], [y, 100.6], [4.0e6, 8000.0], sigma_px=1.2, gain=5.0,
-                      full_scale=4095, full_well_e=20000.0)
+    img = synth_frame(
+        rng,
+        (128, 128),
+        [x, 20.2],
+        [y, 100.6],
+        [4.0e6, 8000.0],
+        sigma_px=1.2,
+        gain=5.0,
+        full_scale=4095,
+        full_well_e=20000.0,
+    )
     res = extract_centroids(img)
     near = np.hypot(res.x - x, res.y - y) < 8
     assert near.sum() == 1, f"{near.sum()} centroids for one saturated star"
@@ -313,19 +346,23 @@ def test_gradient_and_stray_light():
     # background rises 4x across the frame, plus a broad stray-light glow
     img = synth_frame(rng, shape, xs, ys, f, bg_e=BG_E, gradient=6.0).astype(float)
     yy, xx = np.mgrid[0:512, 0:512]
-    img += 400.0 * np.exp(-((xx - 380.0) ** 2 + (yy - 150.0) ** 2) / (2 * 90.0 ** 2))
+    img += 400.0 * np.exp(-((xx - 380.0) ** 2 + (yy - 150.0) ** 2) / (2 * 90.0**2))
     res = extract_centroids(img)
     found, j, d = match(res, xs, ys)
     assert found.mean() >= 0.99
     dd, _ = cKDTree(np.column_stack([xs, ys])).query(res.xy)
     assert np.sum(dd > 2.0) <= 2
     bg = res.background.upsample()
-    true_bg = 100.0 + BG_E * (1.0 + 6.0 * (xx / 512 + 0.5 * yy / 512)) + 400.0 * np.exp(
-        -((xx - 380.0) ** 2 + (yy - 150.0) ** 2) / (2 * 90.0 ** 2))
+    true_bg = (
+        100.0
+        + BG_E * (1.0 + 6.0 * (xx / 512 + 0.5 * yy / 512))
+        + 400.0 * np.exp(-((xx - 380.0) ** 2 + (yy - 150.0) ** 2) / (2 * 90.0**2))
+    )
     assert np.median(np.abs(bg - true_bg)) < 10.0  # ADU, against a 100..1000 ADU background
 
 
 # ---------------------------------------------------------------- conventions, ordering, options
+
 
 def test_pixel_convention_x_is_column():
     img = np.zeros((40, 60))
@@ -388,17 +425,30 @@ def test_star_in_tiny_image_found():
     assert len(res) == 1 and np.hypot(res.x[0] - 9.2, res.y[0] - 13.7) < 0.15
 
 
-@pytest.mark.parametrize("bad", [np.zeros((0, 10)), np.zeros(10), np.zeros((4, 4, 4, 4)),
-                                 np.array([["a", "b"], ["c", "d"]])])
+@pytest.mark.parametrize(
+    "bad", [np.zeros((0, 10)), np.zeros(10), np.zeros((4, 4, 4, 4)), np.array([["a", "b"], ["c", "d"]])]
+)
 def test_bad_images_raise_value_error(bad):
     with pytest.raises(ValueError):
         extract_centroids(bad)
 
 
-@pytest.mark.parametrize("kw", [dict(k_sigma=0), dict(refine="psf"), dict(filter_px=2), dict(min_area_px=0),
-                                dict(min_area_px=10, max_area_px=5), dict(max_stars=-1), dict(psf_sigma_px=0.0),
-                                dict(gain_e_per_adu=-1.0), dict(cell_px=1), dict(window_radius_px=1),
-                                dict(psf_sigma_px=0.1)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(k_sigma=0),
+        dict(refine="psf"),
+        dict(filter_px=2),
+        dict(min_area_px=0),
+        dict(min_area_px=10, max_area_px=5),
+        dict(max_stars=-1),
+        dict(psf_sigma_px=0.0),
+        dict(gain_e_per_adu=-1.0),
+        dict(cell_px=1),
+        dict(window_radius_px=1),
+        dict(psf_sigma_px=0.1),
+    ],
+)
 def test_bad_options_raise_value_error(kw):
     with pytest.raises(ValueError):
         extract_centroids(np.zeros((32, 32)), **kw)
@@ -428,6 +478,7 @@ def test_result_helpers():
 
 # ---------------------------------------------------------------- startrack.render frames
 
+
 def _render_frames(n_frames=3, **sections):
     render = pytest.importorskip("startrack.render.renderer")
     scene = _demo_scene()
@@ -450,8 +501,9 @@ def _truth_snr_adu(scene, flux_e, bg_e):
 
 
 def test_render_frames_recall_accuracy_hot_pixels():
-    scene, r, frames = _render_frames(3, motion={"angular_rate_deg_per_s": [0.0, 0.0, 0.0]},
-                                      false_stars={"max_count": 0})
+    scene, r, frames = _render_frames(
+        3, motion={"angular_rate_deg_per_s": [0.0, 0.0, 0.0]}, false_stars={"max_count": 0}
+    )
     s = scene.sensor
     bg_e = float(np.mean(r.background_e))
     errs, snrs, found_all, n_hot, n_hot_reported = [], [], [], 0, 0
@@ -464,7 +516,7 @@ def test_render_frames_recall_accuracy_hot_pixels():
         # isolated (no other star within 6 px), inside the frame, not saturated
         tree = cKDTree(xy)
         crowd = np.array([len(tree.query_ball_point(p, 6.0)) for p in xy]) > 1
-        peak_e = flux * 0.147 / scene.optics.psf_sigma_px ** 2
+        peak_e = flux * 0.147 / scene.optics.psf_sigma_px**2
         inside = (xy[:, 0] > 3) & (xy[:, 0] < 1020) & (xy[:, 1] > 3) & (xy[:, 1] < 1020)
         ok = ~crowd & inside & (peak_e + bg_e < 0.8 * s.full_well_e)
         found, j, d = match(res, xy[:, 0], xy[:, 1])
@@ -492,6 +544,7 @@ def test_render_frames_recall_accuracy_hot_pixels():
 
 
 # ---------------------------------------------------------------- CLI
+
 
 def _write_png16(path, img):
     import cv2
@@ -540,6 +593,7 @@ def test_cli_text_and_rrd(tmp_path, capsys):
 
 # ---------------------------------------------------------------- real frames (STARTRACK_REAL_DATA)
 
+
 def _real_dir() -> Path:
     d = os.environ.get("STARTRACK_REAL_DATA")
     if not d:
@@ -555,10 +609,10 @@ def _read_corr_xy(path: Path) -> np.ndarray:
     b = path.read_bytes()
     off, hdr, ended = 2880, {}, False
     while not ended:
-        block = b[off:off + 2880]
+        block = b[off : off + 2880]
         off += 2880
         for i in range(36):
-            card = block[i * 80:(i + 1) * 80].decode("ascii")
+            card = block[i * 80 : (i + 1) * 80].decode("ascii")
             if card.startswith("END"):
                 ended = True
                 break
@@ -567,7 +621,7 @@ def _read_corr_xy(path: Path) -> np.ndarray:
     names = [hdr[f"TTYPE{k}"] for k in range(1, int(hdr["TFIELDS"]) + 1)]
     assert names[:2] == ["field_x", "field_y"] and hdr["TFORM1"].startswith("1D")
     n, row = int(hdr["NAXIS2"]), int(hdr["NAXIS1"])
-    xy = [struct.unpack(">dd", b[off + r * row: off + r * row + 16]) for r in range(n)]
+    xy = [struct.unpack(">dd", b[off + r * row : off + r * row + 16]) for r in range(n)]
     return np.array(xy).reshape(-1, 2) - 1.0  # FITS pixels are 1-based
 
 
@@ -631,6 +685,7 @@ def test_render_saturated_bright_stars_one_centroid():
 
 # ---------------------------------------------------------------- background map alone
 
+
 def test_estimate_background_follows_gradient_not_stars():
     from startrack.centroid import estimate_background
 
@@ -648,8 +703,9 @@ def test_estimate_background_follows_gradient_not_stars():
     # the noise is the larger of two robust spreads (see robust_level_noise): a few % high, never low
     assert np.median(bgm.noise_adu) == pytest.approx(7.0, rel=0.1)
     assert np.all((bgm.noise_adu > 6.3) & (bgm.noise_adu < 8.8))
-    np.testing.assert_allclose(bgm.sample(bgm.level_adu, [10.0, 390.0], [5.0, 290.0]),
-                               truth[[5, 290], [10, 390]], atol=3.0)
+    np.testing.assert_allclose(
+        bgm.sample(bgm.level_adu, [10.0, 390.0], [5.0, 290.0]), truth[[5, 290], [10, 390]], atol=3.0
+    )
 
 
 @pytest.mark.parametrize("n", [60, 900])  # brute-force and k-d tree paths
@@ -677,6 +733,7 @@ def test_gaussian_fit_recovers_noiseless_parameters():
 
     def profile(x0, s):
         return 0.5 * (erf((c + 0.5 - x0) / (np.sqrt(2) * s)) - erf((c - 0.5 - x0) / (np.sqrt(2) * s)))
+
     win = np.stack([p[2] * np.outer(profile(p[1], p[3]), profile(p[0], p[3])) + p[4] for p in truth])
     model = gaussian_model(truth, 4)
     np.testing.assert_allclose(model, win, rtol=1e-9, atol=1e-9)  # same erf pixel integral as the generator

@@ -1,4 +1,5 @@
 """`startrack calibrate` and `startrack demo`: the closed loop of the paper's conclusion, and bad input."""
+
 import json
 
 import numpy as np
@@ -57,12 +58,14 @@ def test_missing_folder_and_camera(tmp_path, capsys):
 def test_unreadable_and_unidentifiable_frames(test7_folder, tmp_path, capsys):
     """Bad frames are reported and skipped; with nothing identifiable, no camera file is written."""
     import shutil
+
     d = tmp_path / "mixed"
     d.mkdir()
     shutil.copy(test7_folder / "nominal.cameramodel", d)
     (d / "broken.png").write_bytes(b"junk")
     rng = np.random.default_rng(0)
     import cv2
+
     cv2.imwrite(str(d / "noise.png"), rng.normal(1000, 20, (1024, 1024)).clip(0).astype(np.uint16))
     assert main(["calibrate", str(d), "-o", str(d / "c.cameramodel"), "--report", str(d / "r.json")]) == 1
     captured = capsys.readouterr()
@@ -80,13 +83,16 @@ def test_unreadable_and_unidentifiable_frames(test7_folder, tmp_path, capsys):
 def test_calibrate_opencv4_distortion(tmp_path, capsys):
     """A distorted actual camera, calibrated with --model opencv4: residuals at the noise, k1 within 3σ."""
     from startrack.scene import load_scene
+
     scene = load_scene("paper/test1").with_section("perturbation", distortion=[-0.08, 0.0, 0.0, 0.0])
     (tmp_path / "s.toml").write_text(scene.to_toml())
     out = tmp_path / "frames"
     assert main(["simulate", str(tmp_path / "s.toml"), "-o", str(out), "--frames", "6", "--seed", "4", "--quiet"]) == 0
     rep = tmp_path / "r.json"
-    assert main(["calibrate", str(out), "--model", "opencv4", "-o", str(tmp_path / "c.cameramodel"),
-                 "--report", str(rep)]) == 0
+    assert (
+        main(["calibrate", str(out), "--model", "opencv4", "-o", str(tmp_path / "c.cameramodel"), "--report", str(rep)])
+        == 0
+    )
     r = json.loads(rep.read_text())
     cal = r["calibration"]
     assert Camera.read(tmp_path / "c.cameramodel").lensmodel == "LENSMODEL_OPENCV4"
@@ -99,6 +105,7 @@ def test_calibrate_opencv4_distortion(tmp_path, capsys):
 def _simulate_demo(tmp_path, name, frames, seed, delta_f_px=None):
     """The demo scene (2 % focal error) or, with ``delta_f_px``, the same scene with another actual focal length."""
     from pathlib import Path
+
     text = (Path(__file__).resolve().parents[1] / "scenes" / "demo.toml").read_text()
     assert "delta_f_fraction = 0.02" in text
     if delta_f_px is not None:
@@ -113,6 +120,7 @@ def _simulate_demo(tmp_path, name, frames, seed, delta_f_px=None):
 def test_frames_of_two_cameras_are_refused(tmp_path, capsys):
     """f = 2860 px (demo) and f = 2805 px frames in one folder: no camera explains both; nothing is written."""
     import shutil
+
     a = _simulate_demo(tmp_path, "a", 3, 1)
     b = _simulate_demo(tmp_path, "b", 2, 2, delta_f_px=1.1)
     assert abs(Camera.read(a / "actual.cameramodel").focal_length_px - 2860.0) < 1
@@ -164,16 +172,19 @@ def _snapshot(folder):
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
 
 
-@pytest.mark.parametrize("outputs, msg", [
-    (["-o", "{d}/frame_0001.png", "--report", "{d}/frame_0000.json"], "would overwrite the input image"),
-    (["-o", "{d}/../frames/nominal.cameramodel"], "would overwrite the nominal camera"),
-    (["-o", "{t}/x.cameramodel", "--report", "{t}/x.cameramodel"], "is also the -o output"),
-    (["-o", "{t}/x.cameramodel", "--report", "{d}/frame_0002.json"], "would overwrite the truth file"),
-    (["-o", "{d}/actual.cameramodel"], "would overwrite the actual camera"),
-    (["-o", "{t}/x.cameramodel", "--rrd", "{d}/frame_0003.png"], "would overwrite the input image"),
-    (["-o", "{t}/report.json"], "is also the -o output"),  # the default report goes beside -o
-    (["-o", "{t}"], "is a folder"),
-])
+@pytest.mark.parametrize(
+    "outputs, msg",
+    [
+        (["-o", "{d}/frame_0001.png", "--report", "{d}/frame_0000.json"], "would overwrite the input image"),
+        (["-o", "{d}/../frames/nominal.cameramodel"], "would overwrite the nominal camera"),
+        (["-o", "{t}/x.cameramodel", "--report", "{t}/x.cameramodel"], "is also the -o output"),
+        (["-o", "{t}/x.cameramodel", "--report", "{d}/frame_0002.json"], "would overwrite the truth file"),
+        (["-o", "{d}/actual.cameramodel"], "would overwrite the actual camera"),
+        (["-o", "{t}/x.cameramodel", "--rrd", "{d}/frame_0003.png"], "would overwrite the input image"),
+        (["-o", "{t}/report.json"], "is also the -o output"),  # the default report goes beside -o
+        (["-o", "{t}"], "is a folder"),
+    ],
+)
 def test_outputs_never_overwrite_inputs_or_each_other(test7_folder, tmp_path, capsys, outputs, msg):
     before = _snapshot(test7_folder)
     argv = [a.format(d=test7_folder, t=tmp_path) for a in outputs]
@@ -186,6 +197,7 @@ def test_outputs_never_overwrite_inputs_or_each_other(test7_folder, tmp_path, ca
 
 def test_nominal_camera_replaced_only_with_overwrite(test7_folder, tmp_path, capsys):
     import shutil
+
     d = tmp_path / "f"
     d.mkdir()
     for name in ("nominal.cameramodel", "actual.cameramodel", "frame_0000.png", "frame_0001.png", "frame_0002.png"):
@@ -205,6 +217,7 @@ def _huge_png_header(width, height) -> bytes:
     """A PNG signature and IHDR chunk announcing a 16-bit grey width × height image (no pixel data)."""
     import struct
     import zlib
+
     ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
     chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
     return b"\x89PNG\r\n\x1a\n" + chunk
@@ -212,6 +225,7 @@ def _huge_png_header(width, height) -> bytes:
 
 def test_an_image_over_the_memory_budget_is_skipped_not_fatal(test7_folder, tmp_path, capsys):
     import shutil
+
     d = tmp_path / "f"
     d.mkdir()
     for name in ("nominal.cameramodel", "frame_0000.png", "frame_0001.png", "frame_0002.png"):
@@ -228,12 +242,15 @@ def test_an_image_over_the_memory_budget_is_skipped_not_fatal(test7_folder, tmp_
 def test_centroid_files_calibrate_like_images(test7_folder, tmp_path, capsys):
     """Truth star positions (plus 0.05 px noise) as centroid files: the fit recovers the actual camera."""
     from startrack.frames import read_truth
+
     rng = np.random.default_rng(5)
     files = []
     for i in range(6):
         truth = read_truth(test7_folder / f"frame_{i:04d}.json")
-        stars = [{"x": s["x"] + rng.normal(0, 0.05), "y": s["y"] + rng.normal(0, 0.05), "flux": s["flux_e"]}
-                 for s in truth["stars"]]
+        stars = [
+            {"x": s["x"] + rng.normal(0, 0.05), "y": s["y"] + rng.normal(0, 0.05), "flux": s["flux_e"]}
+            for s in truth["stars"]
+        ]
         f = tmp_path / f"c{i}.json"
         f.write_text(json.dumps(stars))
         files += ["--centroids", str(f)]
@@ -264,6 +281,7 @@ def test_bad_centroid_file_is_a_usage_error(test7_folder, tmp_path, capsys):
 def test_model_choices_are_the_fitters_and_help_states_exit_statuses(capsys):
     from startrack.calibrate.model import MODEL_LENSMODELS
     from startrack.cli.calibrate import MODELS
+
     assert set(MODELS) == set(MODEL_LENSMODELS) | {"auto"} and MODELS[0] == "auto"
     with pytest.raises(SystemExit):
         main(["calibrate", "--help"])

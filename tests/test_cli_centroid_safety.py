@@ -1,4 +1,5 @@
 """``startrack centroid``: inputs (files, folders, globs), --quiet, option checks, exit status, and data safety."""
+
 import json
 import os
 import subprocess
@@ -20,7 +21,7 @@ def _star_image(seed: int) -> np.ndarray:
     yy, xx = np.mgrid[0:100, 0:100]
     img = rng.normal(1000.0, 5.0, (100, 100))
     for x, y in STARS_XY:
-        img += 3000.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 1.2 ** 2))
+        img += 3000.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 1.2**2))
     return img.clip(0, 65535).astype(np.uint16)
 
 
@@ -79,15 +80,26 @@ def test_check_outputs_compares_resolved_paths(tmp_path):
     a = tmp_path / "a.png"
     check_outputs([a], [tmp_path / "b.rrd", tmp_path / "c.wcs", None])
     from startrack.cli import CliError
+
     with pytest.raises(CliError, match="is the input"):
         check_outputs([a], [tmp_path / "sub" / ".." / "a.png"])
     with pytest.raises(CliError, match="same file"):
         check_outputs([a], [tmp_path / "x.json", tmp_path / "./x.json"])
 
 
-@pytest.mark.parametrize("option, value", [("--saturation", "0"), ("--saturation", "-5"), ("--k-sigma", "0"),
-                                           ("--k-sigma", "nan"), ("--psf-sigma", "-1"), ("--gain", "inf"),
-                                           ("--min-area", "0"), ("--max-stars", "0")])
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("--saturation", "0"),
+        ("--saturation", "-5"),
+        ("--k-sigma", "0"),
+        ("--k-sigma", "nan"),
+        ("--psf-sigma", "-1"),
+        ("--gain", "inf"),
+        ("--min-area", "0"),
+        ("--max-stars", "0"),
+    ],
+)
 def test_nonsense_options_are_refused(folder, capsys, option, value):
     rc, out, err = _centroid(capsys, str(folder), option, value)
     assert rc == 2 and option in err and out == ""
@@ -115,8 +127,14 @@ def test_pattern_without_match_and_empty_folder_are_usage_errors(tmp_path, capsy
 def test_json_into_a_closed_pipe_is_quiet(folder):
     exe = Path(sys.executable).parent / "startrack"
     # the reader leaves before the first byte is written; the writer must stop without a traceback
-    proc = subprocess.run(f"'{exe}' centroid '{folder}' --json --quiet | true; echo \"${{PIPESTATUS[0]}}\"",
-                          shell=True, executable="/bin/bash", capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        f"'{exe}' centroid '{folder}' --json --quiet | true; echo \"${{PIPESTATUS[0]}}\"",
+        shell=True,
+        executable="/bin/bash",
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.stdout.strip() == "141"
     assert "Traceback" not in proc.stderr and "Broken pipe" not in proc.stderr
 

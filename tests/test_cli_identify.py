@@ -1,4 +1,5 @@
 """``startrack identify``: inputs, exit status, --jsonl, the output format and its schema, --plot, data safety."""
+
 import dataclasses
 import json
 import shutil
@@ -66,14 +67,20 @@ def _schema(name: str) -> dict:
 
 def _strict_json(text: str):
     """JSON that refuses NaN / Infinity (what a strict reader does)."""
+
     def refuse(name):
         raise AssertionError(f"non-standard JSON constant {name}")
+
     return json.loads(text, parse_constant=refuse)
 
 
 def test_validator_rejects_what_it_should():
-    s = {"type": "object", "required": ["a"], "additionalProperties": False,
-         "properties": {"a": {"type": ["integer", "null"]}}}
+    s = {
+        "type": "object",
+        "required": ["a"],
+        "additionalProperties": False,
+        "properties": {"a": {"type": ["integer", "null"]}},
+    }
     validate({"a": None}, s)
     for bad in ({}, {"a": 1.5}, {"a": 1, "b": 2}, {"a": True}):
         with pytest.raises(AssertionError):
@@ -87,6 +94,7 @@ def test_every_schema_field_has_a_description():
             walk(sub, f"{where}.{key}")
         if isinstance(s.get("items"), dict):
             walk(s["items"], where + "[]")
+
     for name in ("identify-1", "centroid-1"):
         walk(_schema(name), name)
 
@@ -115,6 +123,7 @@ def _identify(capsys, *argv):
 def test_files_folders_and_globs_alike_and_the_output_format(sim, capsys):
     from startrack import __version__
     from startrack.app.solver import SolverConfig
+
     frames = _frames(sim)
     rc, out, err = _identify(capsys, str(sim), "--json", "--quiet", *OPTS)
     assert rc == 0 and err == ""  # --quiet: nothing on stderr
@@ -159,10 +168,17 @@ def test_jsonl_one_object_per_line_equal_to_json(sim, capsys):
 
 def test_text_prints_the_image_centre_and_the_optical_axis_separately():
     from startrack.cli.identify import summary_line
-    d = {"status": "identified", "image": "f.png", "n_identified": 5, "stars": [{}] * 6, "method": "pyramid",
-         "attitude": {"center_ra_deg": 10.25, "center_dec_deg": -5.5, "ra_deg": 10.5, "dec_deg": -5.25,
-                      "roll_deg": 3.0},
-         "residual_rms_arcsec": 1.0, "timings_ms": {"total": 2.0}}
+
+    d = {
+        "status": "identified",
+        "image": "f.png",
+        "n_identified": 5,
+        "stars": [{}] * 6,
+        "method": "pyramid",
+        "attitude": {"center_ra_deg": 10.25, "center_dec_deg": -5.5, "ra_deg": 10.5, "dec_deg": -5.25, "roll_deg": 3.0},
+        "residual_rms_arcsec": 1.0,
+        "timings_ms": {"total": 2.0},
+    }
     line = summary_line(d)
     assert "centre RA 10.2500 Dec -5.5000" in line and "optical axis RA 10.5000 Dec -5.2500" in line
 
@@ -205,23 +221,30 @@ def test_centroid_far_outside_the_imager_is_a_clear_per_frame_error(sim, tmp_pat
     good, far = tmp_path / "good.json", tmp_path / "far.json"
     good.write_text(json.dumps(stars))
     far.write_text(json.dumps(stars + [{"x": 1e300, "y": 3.0, "flux": 1.0}]))
-    rc, out, err = _identify(capsys, "--centroids", str(far), "--centroids", str(good), "--camera", cam, "--json",
-                             "--quiet", *OPTS)
+    rc, out, err = _identify(
+        capsys, "--centroids", str(far), "--centroids", str(good), "--camera", cam, "--json", "--quiet", *OPTS
+    )
     assert rc == 1 and "far.json" in err and "1e+300" in err and "Traceback" not in err
     data = _strict_json(out)
     assert [d["image"] for d in data] == [str(good)] and data[0]["status"] == "identified"
     # a file of two frames, one with the bad centroid: the other frame is still identified
     two = tmp_path / "two.json"
-    two.write_text(json.dumps([{"image": "bad", "stars": stars + [{"x": -1e300, "y": 0.0}]},
-                               {"image": "good", "stars": stars}]))
+    two.write_text(
+        json.dumps([{"image": "bad", "stars": stars + [{"x": -1e300, "y": 0.0}]}, {"image": "good", "stars": stars}])
+    )
     rc, out, err = _identify(capsys, "--centroids", str(two), "--camera", cam, "--json", "--quiet", *OPTS)
     assert rc == 1 and "bad: centroid" in err
     assert [(d["image"], d["status"]) for d in _strict_json(out)] == [("good", "identified")]
 
 
-@pytest.mark.parametrize("text, expected", [("[[{\"x\": 1, \"y\": 2}], {\"x\": 1, \"y\": 2}]", "every centroid"),
-                                            ("[" * 100000 + "]" * 100000, "nested too deeply"),
-                                            ("[{\"stars\": []}, [1]]", "every frame")])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ('[[{"x": 1, "y": 2}], {"x": 1, "y": 2}]', "every centroid"),
+        ("[" * 100000 + "]" * 100000, "nested too deeply"),
+        ('[{"stars": []}, [1]]', "every frame"),
+    ],
+)
 def test_mixed_or_deeply_nested_centroid_json_is_a_clear_error(sim, tmp_path, capsys, text, expected):
     bad = tmp_path / "bad.json"
     bad.write_text(text)
@@ -240,12 +263,14 @@ def test_same_stem_in_two_folders_gives_two_wcs_files(sim, tmp_path, capsys):
     shutil.copy(frames[1], b)  # a different frame under the same name
     out = tmp_path / "out"
     out.mkdir()
-    rc, _, err = _identify(capsys, str(a), str(b), "--camera", str(sim / "nominal.cameramodel"), "--wcs",
-                           str(out), "--json", *OPTS)
+    rc, _, err = _identify(
+        capsys, str(a), str(b), "--camera", str(sim / "nominal.cameramodel"), "--wcs", str(out), "--json", *OPTS
+    )
     assert rc == 0
     written = sorted(p.name for p in out.iterdir())
     assert written == ["b_frame_0000.wcs", "frame_0000.wcs"]
     from startrack.wcs import read_wcs
+
     centres = [read_wcs(out / n).wcs.crval for n in ("frame_0000.wcs", "b_frame_0000.wcs")]
     assert np.degrees(np.arccos(np.clip(np.dot(_unit(*centres[0]), _unit(*centres[1])), -1, 1))) > 1.0
     assert "b_frame_0000.wcs" in err
@@ -260,8 +285,16 @@ def test_non_ascii_image_name_does_not_abort_the_run(sim, tmp_path, capsys):
     pytest.importorskip("astropy")
     img = tmp_path / "étoile_ü.png"
     shutil.copy(_frames(sim)[0], img)
-    rc, out, err = _identify(capsys, str(img), "--camera", str(sim / "nominal.cameramodel"), "--wcs",
-                             str(tmp_path / "w") + "/", "--json", *OPTS)
+    rc, out, err = _identify(
+        capsys,
+        str(img),
+        "--camera",
+        str(sim / "nominal.cameramodel"),
+        "--wcs",
+        str(tmp_path / "w") + "/",
+        "--json",
+        *OPTS,
+    )
     assert rc == 0, err
     assert _strict_json(out)[0]["image"] == str(img)
     assert (tmp_path / "w" / "étoile_ü.wcs").is_file()
@@ -269,6 +302,7 @@ def test_non_ascii_image_name_does_not_abort_the_run(sim, tmp_path, capsys):
 
 def test_unwritable_wcs_folder_is_refused_before_starting(sim, tmp_path, capsys, monkeypatch):
     import os
+
     ro = tmp_path / "ro"
     ro.mkdir()
     real_access = os.access
@@ -282,12 +316,14 @@ def test_unwritable_wcs_folder_is_refused_before_starting(sim, tmp_path, capsys,
 def test_a_failed_per_frame_write_is_reported_and_the_run_goes_on(sim, tmp_path, capsys, monkeypatch):
     pytest.importorskip("astropy")
     import startrack.cli.identify as cli
+
     real = cli._write_wcs
 
     def flaky(out, res):
         if "0000" in out.name:
             raise OSError(28, "No space left on device", str(out))
         real(out, res)
+
     monkeypatch.setattr(cli, "_write_wcs", flaky)
     rc, out, err = _identify(capsys, *_frames(sim), "--wcs", str(tmp_path) + "/", "--json", "--quiet", *OPTS)
     assert rc == 1 and "No space left on device" in err and "frame_0000" in err
@@ -305,11 +341,16 @@ def test_an_output_that_is_an_input_is_refused(sim, capsys):
 
 def test_os_errors_give_one_line_and_a_closed_pipe_is_quiet(monkeypatch, capsys, tmp_path):
     import startrack.cli.identify as cli
-    for exc, code in ((IsADirectoryError(21, "Is a directory", "out.json"), 1),
-                      (PermissionError(13, "Permission denied", "/ro/x"), 1),
-                      (BrokenPipeError(32, "Broken pipe"), 141)):
+
+    for exc, code in (
+        (IsADirectoryError(21, "Is a directory", "out.json"), 1),
+        (PermissionError(13, "Permission denied", "/ro/x"), 1),
+        (BrokenPipeError(32, "Broken pipe"), 141),
+    ):
+
         def boom(args, exc=exc):
             raise exc
+
         monkeypatch.setattr(cli, "run", boom)
         capsys.readouterr()
         assert main(["identify", "x.png"]) == code
@@ -336,13 +377,15 @@ def test_plot_png_of_an_image_and_of_a_centroid_list(sim, tmp_path, capsys):
     assert rc == 0 and abs(w / h - 1.0) < 0.01  # the 1024 x 1024 image
     # a 1280 x 800 camera and a centroid list (no image): the plot keeps the imager's aspect
     from startrack.camera import Camera
+
     cam = tmp_path / "wide.cameramodel"
     Camera.pinhole(2000.0, 1280, 800).write(cam)
     rng = np.random.default_rng(2)
     cl = tmp_path / "c.json"
     cl.write_text(json.dumps([{"x": float(x), "y": float(y)} for x, y in rng.uniform(0, 800, (8, 2))]))
-    rc, _, _ = _identify(capsys, "--centroids", str(cl), "--camera", str(cam), "--plot", str(tmp_path / "q.png"),
-                         "--quiet")
+    rc, _, _ = _identify(
+        capsys, "--centroids", str(cl), "--camera", str(cam), "--plot", str(tmp_path / "q.png"), "--quiet"
+    )
     w, h = _png_size(tmp_path / "q.png")
     assert rc == 3 and abs(w / h - 1280 / 800) < 0.01
     # several frames: FILE_<stem>.png

@@ -1,4 +1,5 @@
 """``startrack --help`` imports no heavy library, and the literals the parser repeats equal the library's values."""
+
 import dataclasses
 import json
 import subprocess
@@ -6,21 +7,41 @@ import sys
 
 import pytest
 
-HEAVY = ("numpy", "scipy", "numba", "llvmlite", "mrcal", "cv2", "matplotlib", "astropy", "rerun", "tqdm", "PIL",
-         "tifffile")
+HEAVY = (
+    "numpy",
+    "scipy",
+    "numba",
+    "llvmlite",
+    "mrcal",
+    "cv2",
+    "matplotlib",
+    "astropy",
+    "rerun",
+    "tqdm",
+    "PIL",
+    "tifffile",
+)
 
 
 def _modules_after(code: str) -> set[str]:
     """Top-level packages imported by a fresh interpreter that runs ``code``."""
-    out = subprocess.run([sys.executable, "-c", code + "\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return {m.split(".")[0] for m in json.loads(out.stdout.splitlines()[-1])}
 
 
-@pytest.mark.parametrize("code", ["import startrack",
-                                  "import startrack.cli as c; c.build_parser()",
-                                  "import startrack.cli as c\ntry:\n c.main(['identify', '--help'])\n"
-                                  "except SystemExit:\n pass"])
+@pytest.mark.parametrize(
+    "code",
+    [
+        "import startrack",
+        "import startrack.cli as c; c.build_parser()",
+        "import startrack.cli as c\ntry:\n c.main(['identify', '--help'])\nexcept SystemExit:\n pass",
+    ],
+)
 def test_parser_imports_no_heavy_library(code):
     loaded = _modules_after(code)
     assert "startrack" in loaded
@@ -29,6 +50,7 @@ def test_parser_imports_no_heavy_library(code):
 
 def test_every_subcommand_is_registered():
     from startrack.cli import SUBCOMMANDS, build_parser
+
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert sorted(sub.choices) == sorted(SUBCOMMANDS)
 
@@ -36,12 +58,14 @@ def test_every_subcommand_is_registered():
 def test_refine_modes_equal_the_centroid_stage():
     from startrack.centroid import REFINE_MODES
     from startrack.cli import centroid
+
     assert centroid.REFINE_MODES == tuple(REFINE_MODES)
 
 
 def test_solver_option_defaults_equal_solver_config():
     from startrack.app.solver import METHODS, SolverConfig
     from startrack.cli import build_parser, solver_options
+
     assert solver_options.METHODS == tuple(METHODS)
     default = SolverConfig()
     for name, value in solver_options.DEFAULTS.items():
@@ -50,13 +74,15 @@ def test_solver_option_defaults_equal_solver_config():
     args = build_parser().parse_args(["identify", "x.png"])
     assert solver_options.solver_config(args) == default
     args = build_parser().parse_args(["calibrate", "DIR", "--method", "ndsia", "--n-sigma", "4", "--paper"])
-    assert solver_options.solver_config(args) == dataclasses.replace(default, method="ndsia", n_sigma=4.0,
-                                                                     improved=False)
+    assert solver_options.solver_config(args) == dataclasses.replace(
+        default, method="ndsia", n_sigma=4.0, improved=False
+    )
 
 
 def test_false_field_defaults_equal_eval_config():
     from startrack.app.evaluate import EvalConfig
     from startrack.cli import build_parser, evaluate
+
     for name, value in evaluate.FALSE_FIELD_DEFAULTS.items():
         assert getattr(EvalConfig, name) == value, name
     assert build_parser().parse_args(["evaluate", "S", "-o", "O"]).false_fields == EvalConfig.false_fields

@@ -1,4 +1,5 @@
 """Data safety of the commands: outputs never overwrite inputs, clear errors instead of tracebacks, exit statuses."""
+
 import os
 
 import mrcal
@@ -11,13 +12,23 @@ from startrack.cli.safety import FolderLock, check_outputs
 
 
 def _write_model(path, lensmodel, intrinsics, size=(640, 480)):
-    m = mrcal.cameramodel(intrinsics=(lensmodel, np.asarray(intrinsics, float)), imagersize=np.array(size),
-                          extrinsics_rt_fromref=np.zeros(6))
+    m = mrcal.cameramodel(
+        intrinsics=(lensmodel, np.asarray(intrinsics, float)),
+        imagersize=np.array(size),
+        extrinsics_rt_fromref=np.zeros(6),
+    )
     m.write(str(path))
 
 
-@pytest.mark.parametrize("lensmodel", ["LENSMODEL_LATLON", "LENSMODEL_STEREOGRAPHIC", "LENSMODEL_LONLAT",
-                                       "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=8_Ny=6_fov_x_deg=30"])
+@pytest.mark.parametrize(
+    "lensmodel",
+    [
+        "LENSMODEL_LATLON",
+        "LENSMODEL_STEREOGRAPHIC",
+        "LENSMODEL_LONLAT",
+        "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=8_Ny=6_fov_x_deg=30",
+    ],
+)
 def test_unsupported_lens_models_are_refused_on_read(tmp_path, lensmodel):
     n = mrcal.lensmodel_num_params(lensmodel)
     intr = np.r_[500.0, 500.0, 319.5, 239.5, np.zeros(n - 4)]
@@ -42,6 +53,7 @@ def test_identify_and_calibrate_refuse_a_stereographic_camera(tmp_path, capsys):
     _write_model(cam, "LENSMODEL_STEREOGRAPHIC", [500.0, 500.0, 319.5, 239.5])
     img = tmp_path / "frame.png"
     import cv2
+
     cv2.imwrite(str(img), np.full((480, 640), 100, np.uint16))
     assert main(["calibrate", str(tmp_path), "--camera", str(cam)]) == 2
     err = capsys.readouterr().err
@@ -53,6 +65,7 @@ def test_identify_and_calibrate_refuse_a_stereographic_camera(tmp_path, capsys):
 
 def test_cache_dir_that_is_a_file(tmp_path, monkeypatch, capsys):
     from startrack.io_util import cache_dir
+
     f = tmp_path / "cachefile"
     f.write_text("not a folder")
     monkeypatch.setenv("STARTRACK_CACHE_DIR", str(f))
@@ -71,6 +84,7 @@ def test_cache_dir_that_is_a_file(tmp_path, monkeypatch, capsys):
 
 def test_check_outputs_resolves_paths(tmp_path):
     from startrack.cli import CliError
+
     (tmp_path / "d").mkdir()
     img = tmp_path / "d" / "a.png"
     img.write_bytes(b"x")
@@ -103,6 +117,7 @@ def test_folder_lock_is_exclusive_and_removed(tmp_path):
 
 def _free_port() -> int:
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -111,6 +126,7 @@ def _free_port() -> int:
 def test_rerun_without_a_display_is_reported(tmp_path, monkeypatch, capsys):
     """The real viewer, with no display: a usage error naming the cause, and nothing written."""
     from startrack.app import viz
+
     for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setattr(viz, "VIEWER_PORT", _free_port())
@@ -125,10 +141,13 @@ def test_spawned_viewer_binds_to_localhost_and_its_error_is_reported(tmp_path, m
     import sys
 
     from startrack.app import viz
+
     argv_file = tmp_path / "argv.txt"
     fake = tmp_path / "rerun"
-    fake.write_text(f"#!{sys.executable}\nimport sys\nopen({str(argv_file)!r}, 'w').write(' '.join(sys.argv[1:]))\n"
-                    "sys.stderr.write('[x INFO  grpc] Listening\\nError: no display here\\n')\nsys.exit(3)\n")
+    fake.write_text(
+        f"#!{sys.executable}\nimport sys\nopen({str(argv_file)!r}, 'w').write(' '.join(sys.argv[1:]))\n"
+        "sys.stderr.write('[x INFO  grpc] Listening\\nError: no display here\\n')\nsys.exit(3)\n"
+    )
     fake.chmod(0o755)
     monkeypatch.setattr(viz, "_viewer_executable", lambda: str(fake))
     with pytest.raises(RuntimeError, match="exited with status 3: Error: no display here"):
@@ -144,6 +163,7 @@ def test_a_listening_viewer_is_reused_not_spawned(monkeypatch):
 
     def no_spawn():
         raise AssertionError("a second viewer was started")
+
     monkeypatch.setattr(viz, "_viewer_executable", no_spawn)
     with socket.socket() as srv:
         srv.bind(("127.0.0.1", 0))

@@ -4,6 +4,7 @@ Truth: synthetic matches (startrack.calibrate.synthetic) from one actual camera 
 whose focal lengths differ; hand-made per-frame estimates drawn from known Gaussians, checked
 against a brute-force χ² written out here.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -65,7 +66,8 @@ def test_two_cameras_are_inconsistent_and_the_minority_is_named(catalog):
     assert res.residual_ratio < 1.5 and len(res.reasons) == 1
     d = res.to_dict()
     assert d["verdict"] == "inconsistent" and d["frames"][4]["f_px"]["value"] == pytest.approx(
-        actual_b.focal_length_px, abs=0.5)
+        actual_b.focal_length_px, abs=0.5
+    )
 
 
 def test_chi2_is_the_weighted_spread(catalog):
@@ -92,8 +94,20 @@ def test_excess_scatter_is_noted_not_refused():
     """Spread 2× the σ: significant, but within max_birge_ratio: the camera stands, with a note."""
     rng = np.random.default_rng(5)
     C = np.diag([0.04, 1.0, 1.0])
-    est = [FrameEstimate(f"f{k}", True, "", PARAMS, np.array([2860.0, 520, 506]) + rng.normal(0, 2.0, 3) * np.sqrt(
-        np.diag(C)), C, 0.05, 50, 40) for k in range(30)]
+    est = [
+        FrameEstimate(
+            f"f{k}",
+            True,
+            "",
+            PARAMS,
+            np.array([2860.0, 520, 506]) + rng.normal(0, 2.0, 3) * np.sqrt(np.diag(C)),
+            C,
+            0.05,
+            50,
+            40,
+        )
+        for k in range(30)
+    ]
     res = check_consistency(est)
     assert res.p_value < 1e-3 and 1.5 < res.birge_ratio < 2.5
     assert res.verdict == "excess scatter" and res.consistent and res.notes and not res.reasons
@@ -120,8 +134,9 @@ def test_frames_that_cannot_be_fitted_alone_are_not_tested(catalog):
     assert res.consistent
 
 
-@pytest.mark.parametrize("kwargs", [dict(alpha=0.0), dict(alpha=1.5), dict(max_residual_ratio=1.0),
-                                    dict(max_birge_ratio=0.5)])
+@pytest.mark.parametrize(
+    "kwargs", [dict(alpha=0.0), dict(alpha=1.5), dict(max_residual_ratio=1.0), dict(max_birge_ratio=0.5)]
+)
 def test_bad_thresholds(kwargs):
     with pytest.raises(ValueError, match="alpha must be in"):
         check_consistency([], **kwargs)

@@ -1,4 +1,5 @@
 """Dihedral angles of spherical triangles (Appendix A) against known geometry and independent formulas."""
+
 import numpy as np
 import pytest
 
@@ -31,8 +32,10 @@ def _random_triangles(rng, n, max_side_rad=0.5):
 
 def _angles_from_normals(b_A, b_B, b_C):
     """Vertex angle at A = angle between the planes (A, B) and (A, C), from their normals."""
+
     def at(p, q, r):
         return angle_between_rad(np.cross(p, q), np.cross(p, r))
+
     return np.stack([at(b_A, b_B, b_C), at(b_B, b_C, b_A), at(b_C, b_A, b_B)], axis=-1)
 
 
@@ -89,7 +92,7 @@ def test_sine_rule_is_wrong_for_obtuse_angles():
     np.testing.assert_allclose(exact, _angles_from_normals(b_A, b_B, b_C)[...], atol=1e-9)
     sine = dihedral_angles_sine_rule(b_A, b_B, b_C)
     assert sine[0] == pytest.approx(np.pi - exact[0], abs=1e-9)  # the ambiguity: π - x instead of x
-    np.testing.assert_allclose(sine[1:], exact[1:], atol=1e-9)   # the acute ones agree
+    np.testing.assert_allclose(sine[1:], exact[1:], atol=1e-9)  # the acute ones agree
 
     # over many random triangles the two agree exactly when every angle is acute
     rng = np.random.default_rng(3)
@@ -120,6 +123,7 @@ def test_bad_shape_is_rejected():
 def test_propagated_sigma_matches_monte_carlo():
     from startrack.identify.dihedral import dihedral_angle_sigma
     from startrack.render.vectors import perturb_directions
+
     rng = np.random.default_rng(6)
     b = _random_triangles(rng, 4, max_side_rad=0.4)
     sigma_arcsec = 10.0

@@ -6,6 +6,7 @@ extension, the final fit) and tracking read the centroids through ``camera.unpro
 with ``camera.project`` (mrcal), so with the distorted camera as nominal the residuals are the
 centroid noise σ and no star is misidentified, as with an undistorted camera on undistorted data.
 """
+
 import numpy as np
 import pytest
 
@@ -44,8 +45,16 @@ def _run(camera: Camera, method: str, n: int = 5, seed: int = 5, **config):
         assert res.ok, res.identification.reason
         ident = res.identification
         got = ident.hip >= 0
-        out.append((ident.method, int(got.sum()), int(np.count_nonzero(ident.hip[got] != obs.hip[got])),
-                    ident.residual_rms_arcsec, _error_arcsec(ident.R_cam_icrs, R), res.solved_camera))
+        out.append(
+            (
+                ident.method,
+                int(got.sum()),
+                int(np.count_nonzero(ident.hip[got] != obs.hip[got])),
+                ident.residual_rms_arcsec,
+                _error_arcsec(ident.R_cam_icrs, R),
+                res.solved_camera,
+            )
+        )
     return out
 
 

@@ -1,4 +1,5 @@
 """startrack.app.evaluate and `startrack evaluate`: small seeded Monte-Carlo runs of the paper's tests."""
+
 from __future__ import annotations
 
 import json
@@ -83,8 +84,9 @@ def test_cli_bad_input_exit_code(tmp_path, capsys):
 def test_table_shape_and_sane_values(small_run):
     _, cfg, res = small_run
     t3 = res.rows(level="vectors", table="3")
-    assert [(r["test"], r["algorithm"]) for r in t3] == [(t, a) for t in (1, 6)
-                                                         for a in ("pyramid", "pyramid-paper", "ndsia")]
+    assert [(r["test"], r["algorithm"]) for r in t3] == [
+        (t, a) for t in (1, 6) for a in ("pyramid", "pyramid-paper", "ndsia")
+    ]
     assert all(r["runs"] == cfg.runs for r in res.summary)
     p1 = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
     # Test 1 is the nominal camera: Pyramid identifies (nearly) every run, every one correctly
@@ -99,8 +101,9 @@ def test_table_shape_and_sane_values(small_run):
         assert r["t_avg_ms"] > 0
     # Table 4: the sweep's σ = 10" row is Test 6's Pyramid row (same frames, same σ), as in the paper
     t4 = res.rows(level="vectors", table="4")
-    assert [(r["algorithm"], r["sigma_arcsec"]) for r in t4] == [(a, s) for a in ("pyramid", "pyramid-paper")
-                                                                for s in ev.SWEEP_SIGMAS_ARCSEC]
+    assert [(r["algorithm"], r["sigma_arcsec"]) for r in t4] == [
+        (a, s) for a in ("pyramid", "pyramid-paper") for s in ev.SWEEP_SIGMAS_ARCSEC
+    ]
     assert all(r["test"] == 6 for r in t4)
     # the paper's Pyramid only drops checks: wherever strict Pyramid completes, it completes too
     by_run = {}
@@ -110,10 +113,16 @@ def test_table_shape_and_sane_values(small_run):
     assert all(v["pyramid-paper"] for v in by_run.values() if v["pyramid"])
     assert sum(v["pyramid-paper"] for v in by_run.values()) > 0
     keys = ("run", "ok", "attitude_error_arcsec", "n_identified", "n_correct", "n_wrong")
-    sweep10 = [{k: r[k] for k in keys} for r in res.records
-               if r["table"] == "4" and r["sigma_arcsec"] == 10.0 and r["algorithm"] == "pyramid"]
-    test6 = [{k: r[k] for k in keys} for r in res.records
-             if r["table"] == "3" and r["test"] == 6 and r["algorithm"] == "pyramid"]
+    sweep10 = [
+        {k: r[k] for k in keys}
+        for r in res.records
+        if r["table"] == "4" and r["sigma_arcsec"] == 10.0 and r["algorithm"] == "pyramid"
+    ]
+    test6 = [
+        {k: r[k] for k in keys}
+        for r in res.records
+        if r["table"] == "3" and r["test"] == 6 and r["algorithm"] == "pyramid"
+    ]
     assert sweep10 == test6 and len(test6) == cfg.runs
     assert t4[-1]["paper"]["n_id_pct"] == 99.9
 
@@ -145,8 +154,9 @@ def test_workers_give_identical_results():
     two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=1)
     assert _no_timing(one.records) == _no_timing(two.records)
     assert _no_timing(one.summary) == _no_timing(two.summary)
-    other = ev.evaluate(cases, ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=12, sweep_test=None),
-                        progress=False)
+    other = ev.evaluate(
+        cases, ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=12, sweep_test=None), progress=False
+    )
     assert _no_timing(other.records) != _no_timing(one.records)  # the seed matters
 
 
@@ -164,8 +174,12 @@ def test_report_files(small_run, tmp_path):
     p1 = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
     assert f"| {p1['boresight_bound_known_camera_median_arcsec']:.2f} | {p1['error_over_bound_median']:.3g} |" in md
     names = {p.name for p in paths["figures"]}
-    assert {"fig_test1_pyramid.png", "fig_test1_pyramid-paper.png", "fig_test1_ndsia.png",
-            "fig_test6_pyramid.png"} <= names
+    assert {
+        "fig_test1_pyramid.png",
+        "fig_test1_pyramid-paper.png",
+        "fig_test1_ndsia.png",
+        "fig_test6_pyramid.png",
+    } <= names
     for p in paths["figures"]:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({p.name})" in md
@@ -181,8 +195,22 @@ def test_report_files(small_run, tmp_path):
 
 def test_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "report"
-    assert cli_main(["evaluate", str(PAPER_DIR / "test1.toml"), "--runs", "3", "--algorithms", "pyramid",
-                     "--no-progress", "-o", str(out)]) == 0
+    assert (
+        cli_main(
+            [
+                "evaluate",
+                str(PAPER_DIR / "test1.toml"),
+                "--runs",
+                "3",
+                "--algorithms",
+                "pyramid",
+                "--no-progress",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert (out / "results.md").is_file() and (out / "fig_test1_pyramid.png").is_file()
     data = json.loads((out / "results.json").read_text())
     assert data["command"].startswith("startrack evaluate ") and "--runs 3" in data["command"]
@@ -192,8 +220,9 @@ def test_cli_end_to_end(tmp_path, capsys):
 
 def test_image_level_same_attitudes_and_peers():
     cases = ev.discover_tests(PAPER_DIR, "1")
-    cfg = ev.EvalConfig(runs=2, levels=("vectors", "images"), algorithms=("pyramid",), seed=5, sweep_test=None,
-                        peer_timeout_ms=500.0)
+    cfg = ev.EvalConfig(
+        runs=2, levels=("vectors", "images"), algorithms=("pyramid",), seed=5, sweep_test=None, peer_timeout_ms=500.0
+    )
     res = ev.evaluate(cases, cfg, progress=False)
     vec = [r for r in res.records if r["level"] == "vectors"]
     img = [r for r in res.records if r["level"] == "images" and r["algorithm"] == "pyramid"]
@@ -241,14 +270,33 @@ def test_an_exception_is_recorded_not_fatal(monkeypatch):
 
 def test_summarize_by_hand():
     def rec(run, ok, err, ident, correct, true, t, reason=""):
-        r = {"level": "vectors", "table": "3", "test": 2, "run": run, "algorithm": "ndsia", "sigma_arcsec": 10.0,
-             "ok": ok, "method": "ndsia" if ok else "", "attitude_error_arcsec": err, "n_true": true,
-             "n_identified": ident, "n_correct": correct, "n_wrong": ident - correct, "time_ms": t,
-             "residual_rms_arcsec": 5.0 if ok else None}
+        r = {
+            "level": "vectors",
+            "table": "3",
+            "test": 2,
+            "run": run,
+            "algorithm": "ndsia",
+            "sigma_arcsec": 10.0,
+            "ok": ok,
+            "method": "ndsia" if ok else "",
+            "attitude_error_arcsec": err,
+            "n_true": true,
+            "n_identified": ident,
+            "n_correct": correct,
+            "n_wrong": ident - correct,
+            "time_ms": t,
+            "residual_rms_arcsec": 5.0 if ok else None,
+        }
         return dict(r, reason=reason) if reason else r
-    rows = ev.summarize([rec(0, True, 10.0, 5, 5, 6, 1.0), rec(1, True, 20.0, 4, 3, 5, 2.0),
-                         rec(2, True, 4 * 3600.0, 4, 0, 4, 3.0),
-                         rec(3, False, None, 0, 0, 5, 6.0, "time budget of 3000 ms exhausted")])
+
+    rows = ev.summarize(
+        [
+            rec(0, True, 10.0, 5, 5, 6, 1.0),
+            rec(1, True, 20.0, 4, 3, 5, 2.0),
+            rec(2, True, 4 * 3600.0, 4, 0, 4, 3.0),
+            rec(3, False, None, 0, 0, 5, 6.0, "time budget of 3000 ms exhausted"),
+        ]
+    )
     (r,) = rows
     assert (r["runs"], r["completed"]) == (4, 3)
     assert r["n_id_pct"] == 75.0 and r["n_lt3_pct"] == pytest.approx(200 / 3) and r["correct_pct"] == 50.0
@@ -264,8 +312,7 @@ def test_summarize_by_hand():
 def false_run():
     """Test 1, 6 random fields (half of them dense), Pyramid selected (auto runs besides it)."""
     cases = ev.discover_tests(PAPER_DIR, "1")
-    cfg = ev.EvalConfig(runs=1, algorithms=("pyramid",), seed=4, sweep_test=None, false_fields=6,
-                        false_dense_share=0.5)
+    cfg = ev.EvalConfig(runs=1, algorithms=("pyramid",), seed=4, sweep_test=None, false_fields=6, false_dense_share=0.5)
     return cases, cfg, ev.evaluate(cases, cfg, progress=False)
 
 
@@ -277,10 +324,20 @@ def test_false_fields_seeding_and_geometry(false_run):
     lo, hi = cfg.false_field_stars
     for r in fr[::2]:
         # the same seed gives the same field, drawn independently of the evaluation
-        xy, v, dense = ev.random_field(nominal, ev.field_rng(cfg.seed, 1, r["field"]), cfg.false_field_stars,
-                                       cfg.false_dense_share, cfg.false_dense_max_stars)
-        xy2, _, _ = ev.random_field(nominal, np.random.default_rng([cfg.seed, 1, 1_000_000 + r["field"]]),
-                                    cfg.false_field_stars, cfg.false_dense_share, cfg.false_dense_max_stars)
+        xy, v, dense = ev.random_field(
+            nominal,
+            ev.field_rng(cfg.seed, 1, r["field"]),
+            cfg.false_field_stars,
+            cfg.false_dense_share,
+            cfg.false_dense_max_stars,
+        )
+        xy2, _, _ = ev.random_field(
+            nominal,
+            np.random.default_rng([cfg.seed, 1, 1_000_000 + r["field"]]),
+            cfg.false_field_stars,
+            cfg.false_dense_share,
+            cfg.false_dense_max_stars,
+        )
         assert np.array_equal(xy, xy2)
         assert (r["n_stars"], r["dense"]) == (len(v), dense)
         assert (hi < len(v) <= cfg.false_dense_max_stars) if dense else (lo <= len(v) <= hi)
@@ -308,9 +365,20 @@ def test_false_fields_counting(false_run):
             assert s["dense_fields"] == sum(r["dense"] for r in mine) and 0 < s["dense_fields"] < 6
             assert s["n_stars_max"] == max(r["n_stars"] for r in mine)
     # by hand: the largest reported false-match probability over identified fields only
-    recs = [{"test": 2, "field": k, "algorithm": "auto", "n_stars": 20, "dense": k == 3, "identified": ok,
-             "n_identified": 5 if ok else 0, "false_match_probability": p, "time_ms": 1.0}
-            for k, (ok, p) in enumerate([(True, 1e-12), (False, 0.5), (True, None), (True, 3e-10), (False, None)])]
+    recs = [
+        {
+            "test": 2,
+            "field": k,
+            "algorithm": "auto",
+            "n_stars": 20,
+            "dense": k == 3,
+            "identified": ok,
+            "n_identified": 5 if ok else 0,
+            "false_match_probability": p,
+            "time_ms": 1.0,
+        }
+        for k, (ok, p) in enumerate([(True, 1e-12), (False, 0.5), (True, None), (True, 3e-10), (False, None)])
+    ]
     (row, total) = ev.summarize_false(recs)
     assert row == dict(total, test=2)
     assert (row["fields"], row["identified"], row["identified_dense"], row["identified_stars"]) == (5, 3, 1, 15)
@@ -341,6 +409,7 @@ def _fd_boresight_bound_arcsec(camera, R, r_icrs, sigma_px, free_camera: bool) -
     Parameters f, cx, cy (px, when ``free_camera``) and a small rotation w (rad, ``R ← exp([w×]) R``).
     """
     from startrack.geometry import ARCSEC_PER_RAD, rotation_exp
+
     f0, cx0, cy0 = camera.focal_length_px, camera.cx_px, camera.cy_px
 
     def predict(t):
@@ -348,7 +417,7 @@ def _fd_boresight_bound_arcsec(camera, R, r_icrs, sigma_px, free_camera: bool) -
         return cam.project(r_icrs @ (rotation_exp(t[3:]) @ R).T).ravel()
 
     cols = []
-    for i in (range(6) if free_camera else range(3, 6)):
+    for i in range(6) if free_camera else range(3, 6):
         h = 1e-3 if i < 3 else 1e-6
         d = np.zeros(6)
         d[i] = h
@@ -362,36 +431,48 @@ def _fd_boresight_bound_arcsec(camera, R, r_icrs, sigma_px, free_camera: bool) -
 def test_bound_fields_in_records_and_summary(small_run):
     _, _, res = small_run
     from startrack.app.evaluate.bounds import BOUND_KEYS
+
     assert all(set(BOUND_KEYS) <= set(r) for r in res.records)
     for r in res.records:
         if not r["ok"]:
             assert all(r[k] is None for k in BOUND_KEYS)
-    new = ("error_over_bound_median", "error_over_bound_p99", "error_over_sigma_median", "error_over_sigma_p99",
-           "boresight_bound_median_arcsec", "boresight_bound_known_camera_median_arcsec",
-           "error_over_known_camera_bound_median", "bound_sigma_median_px")
+    new = (
+        "error_over_bound_median",
+        "error_over_bound_p99",
+        "error_over_sigma_median",
+        "error_over_sigma_p99",
+        "boresight_bound_median_arcsec",
+        "boresight_bound_known_camera_median_arcsec",
+        "error_over_known_camera_bound_median",
+        "bound_sigma_median_px",
+    )
     assert all(set(new) <= set(r) for r in res.summary)
     good = [r for r in res.records if r["ok"] and r["test"] == 1 and r["algorithm"] == "pyramid"]
     assert len(good) >= 4
     for r in good:
         assert np.isfinite(r["boresight_error_over_bound"]) and r["boresight_error_over_bound"] > 0
-        assert r["boresight_error_over_bound"] == pytest.approx(r["boresight_error_arcsec"]
-                                                               / r["boresight_bound_arcsec"])
+        assert r["boresight_error_over_bound"] == pytest.approx(
+            r["boresight_error_arcsec"] / r["boresight_bound_arcsec"]
+        )
         # freeing f, cx, cy can only loosen the bound
         assert r["boresight_bound_known_camera_arcsec"] <= r["boresight_bound_arcsec"]
         assert r["bound_n_stars"] == r["n_correct"]  # Test 1: every identified star is a correct one
         assert r["boresight_error_over_sigma"] > 0  # Pyramid's final fit states its covariance
-    assert all(r["boresight_error_over_sigma"] is None for r in res.records
-               if r["ok"] and r["algorithm"] == "pyramid-paper")  # the paper's Pyramid states none
+    assert all(
+        r["boresight_error_over_sigma"] is None for r in res.records if r["ok"] and r["algorithm"] == "pyramid-paper"
+    )  # the paper's Pyramid states none
     # the nominal camera, Eq. 2 noise: Pyramid's attitude is nearly efficient, err/bound(known) ~ sqrt(ln 2)
     row = res.rows(level="vectors", table="3", test=1, algorithm="pyramid")[0]
     assert 0.3 < row["error_over_known_camera_bound_median"] < 2.5
     assert row["error_over_bound_median"] == pytest.approx(
-        float(np.median([r["boresight_error_over_bound"] for r in good])))
+        float(np.median([r["boresight_error_over_bound"] for r in good]))
+    )
 
 
 def test_record_bound_equals_brute_force(small_run):
     """A Test 1 record (actual = nominal camera): its bounds are the brute-force ones of its true stars."""
     from startrack.calibrate.synthetic import sigma_px_per_axis
+
     cases, cfg, res = small_run
     scene = cases[0].scene
     solver = ev.solver_for(scene, "pyramid")
@@ -407,15 +488,18 @@ def test_record_bound_equals_brute_force(small_run):
     sigma_px = sigma_px_per_axis(scene.centroid_noise.sigma_arcsec, actual)
     assert rec["bound_sigma_px"] == pytest.approx(sigma_px)
     assert rec["boresight_bound_known_camera_arcsec"] == pytest.approx(
-        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, False), rel=1e-5)
+        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, False), rel=1e-5
+    )
     assert rec["boresight_bound_arcsec"] == pytest.approx(
-        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, True), rel=1e-3)
+        _fd_boresight_bound_arcsec(actual, R, r_icrs, sigma_px, True), rel=1e-3
+    )
 
 
 def test_true_stars_of_image_by_hand():
     """Identified centroids near truth stars: their true directions, the centroider's σ or the measured scatter."""
     from startrack.app.evaluate.bounds import true_stars_of_image
     from startrack.camera import Camera
+
     cam = Camera.pinhole(2000.0, 1001, 1001, 505.0, 497.0)
     R = random_attitudes(np.random.default_rng(2), 1)[0]
     txy = np.array([[100.0, 120.0], [800.0, 300.0], [450.0, 900.0], [600.0, 610.0]])
@@ -428,19 +512,35 @@ def test_true_stars_of_image_by_hand():
     np.testing.assert_allclose(cam.project(r @ R.T), txy[:3], atol=1e-6)
     assert sig == pytest.approx(np.sqrt(3 * 0.09 / 6))  # RMS per axis over both axes
     per_star = np.array([0.05, 0.07, 0.09, 0.11])
-    r2, sig2 = true_stars_of_image(q[:, 0], q[:, 1], np.array([10, -1, 12, 13]), truth, cam, R,
-                                   centroids=(q[:, 0], q[:, 1], per_star))
+    r2, sig2 = true_stars_of_image(
+        q[:, 0], q[:, 1], np.array([10, -1, 12, 13]), truth, cam, R, centroids=(q[:, 0], q[:, 1], per_star)
+    )
     np.testing.assert_allclose(sig2, [0.05, 0.09])
     assert r2.shape == (2, 3)
 
 
 def test_bound_stats_by_hand():
-    base = {"level": "vectors", "table": "3", "test": 2, "run": 0, "algorithm": "pyramid", "sigma_arcsec": 10.0,
-            "ok": True, "method": "pyramid", "attitude_error_arcsec": 1.0, "n_true": 5, "n_identified": 5,
-            "n_correct": 5, "n_wrong": 0, "time_ms": 1.0}
+    base = {
+        "level": "vectors",
+        "table": "3",
+        "test": 2,
+        "run": 0,
+        "algorithm": "pyramid",
+        "sigma_arcsec": 10.0,
+        "ok": True,
+        "method": "pyramid",
+        "attitude_error_arcsec": 1.0,
+        "n_true": 5,
+        "n_identified": 5,
+        "n_correct": 5,
+        "n_wrong": 0,
+        "time_ms": 1.0,
+    }
     vals = [(0.5, 2.0, 10.0), (1.0, None, 20.0), (3.0, 1.0, 30.0)]
-    recs = [dict(base, run=k, boresight_error_over_bound=a, boresight_error_over_sigma=b, boresight_bound_arcsec=c)
-            for k, (a, b, c) in enumerate(vals)] + [dict(base, run=3, ok=False, boresight_error_over_bound=None)]
+    recs = [
+        dict(base, run=k, boresight_error_over_bound=a, boresight_error_over_sigma=b, boresight_bound_arcsec=c)
+        for k, (a, b, c) in enumerate(vals)
+    ] + [dict(base, run=3, ok=False, boresight_error_over_bound=None)]
     (row,) = ev.summarize(recs)
     assert row["error_over_bound_median"] == 1.0
     assert row["error_over_bound_p99"] == pytest.approx(np.percentile([0.5, 1.0, 3.0], 99))

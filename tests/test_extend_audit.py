@@ -1,4 +1,5 @@
 """Extension by projection and the ambiguity audit, against simulated truth."""
+
 import numpy as np
 import pytest
 
@@ -68,8 +69,9 @@ def test_audit_withdraws_an_id_a_fainter_neighbour_explains_better(catalog):
     deep = load_catalog(8.5, 2025.0)
     R_true, xy, hip_true = _frame(catalog, 5, n_spikes=0)
     real = np.flatnonzero(hip_true >= 0)
-    ident = Identification(status="identified", method="test", hip=hip_true.copy(), R_cam_icrs=R_true,
-                           residual_rms_arcsec=1.0)
+    ident = Identification(
+        status="identified", method="test", hip=hip_true.copy(), R_cam_icrs=R_true, residual_rms_arcsec=1.0
+    )
     # move one centroid onto a fainter deep-catalogue star that is not in ``catalog``
     rows, _, px_deep = stars_in_view(deep, R_true, CAM, margin_px=3.0)
     faint = np.flatnonzero(deep.mag[rows] > 7.0)
@@ -89,8 +91,9 @@ def test_audit_withdraws_an_id_a_fainter_neighbour_explains_better(catalog):
 def test_audit_keeps_clean_identifications(catalog):
     deep = load_catalog(8.5, 2025.0)
     R_true, xy, hip_true = _frame(catalog, 6, n_spikes=0, noise_px=0.05)
-    ident = Identification(status="identified", method="test", hip=hip_true.copy(), R_cam_icrs=R_true,
-                           residual_rms_arcsec=1.0)
+    ident = Identification(
+        status="identified", method="test", hip=hip_true.copy(), R_cam_icrs=R_true, residual_rms_arcsec=1.0
+    )
     mags = catalog.mag[catalog.rows_of(hip_true)]
     flux = 10 ** (-0.4 * mags)
     withdrawn = audit_identifications(xy[:, 0], xy[:, 1], ident, CAM, deep, catalog, flux=flux)

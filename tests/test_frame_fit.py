@@ -5,6 +5,7 @@ centroid noise, initial attitude from the nominal camera). The reference is a ha
 pinhole Gauss-Newton (``_reference_pinhole_fit`` below: identify's former in-frame fit), an independent
 implementation of the same estimator, and the Cramér-Rao bound of the same stars gives σ.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,9 @@ SIGMA_PX = 0.1
 @pytest.fixture(scope="module")
 def sim():
     nominal, actual = paper_cameras(0.02, (10.24, -10.24))  # the paper's Test 7
-    return simulate_matches(load_catalog(5.5), nominal, actual, 6, SIGMA_PX, np.random.default_rng(3),
-                            min_stars=20, max_stars=20)
+    return simulate_matches(
+        load_catalog(5.5), nominal, actual, 6, SIGMA_PX, np.random.default_rng(3), min_stars=20, max_stars=20
+    )
 
 
 def _crb(camera, R, r):
@@ -35,10 +37,12 @@ def test_agrees_with_the_pinhole_in_frame_fit(sim):
     for fm, R_true in zip(sim.frames, sim.R_true):
         sig = _crb(sim.actual, R_true, fm.r_icrs)
         for fit_pp in (True, False):
-            cam_a, R_a, rms_a = _reference_pinhole_fit(fm.px, fm.r_icrs, fm.R_init, sim.nominal,
-                                                     fit_principal_point=fit_pp, sigma_px=SIGMA_PX)
-            cam_b, R_b, rms_b = fit_frame(fm.px, fm.r_icrs, fm.R_init, sim.nominal, fit_principal_point=fit_pp,
-                                          sigma_px=SIGMA_PX)
+            cam_a, R_a, rms_a = _reference_pinhole_fit(
+                fm.px, fm.r_icrs, fm.R_init, sim.nominal, fit_principal_point=fit_pp, sigma_px=SIGMA_PX
+            )
+            cam_b, R_b, rms_b = fit_frame(
+                fm.px, fm.r_icrs, fm.R_init, sim.nominal, fit_principal_point=fit_pp, sigma_px=SIGMA_PX
+            )
             assert abs(cam_b.focal_length_px - cam_a.focal_length_px) < 1e-3 * sig["f"]
             assert abs(cam_b.cx_px - cam_a.cx_px) < 1e-3 * sig["cx"]
             assert abs(cam_b.cy_px - cam_a.cy_px) < 1e-3 * sig["cy"]
@@ -63,8 +67,9 @@ def test_distortion_is_kept_and_modelled():
     dist = [-0.1, 0.05, 2e-4, -1e-4]
     nominal = Camera.pinhole(2803.9, 1024, 1024, distortion=dist)
     actual = Camera.pinhole(2803.9 * 1.01, 1024, 1024, distortion=dist)
-    s = simulate_matches(load_catalog(5.5), nominal, actual, 3, SIGMA_PX, np.random.default_rng(5), min_stars=20,
-                         max_stars=30)
+    s = simulate_matches(
+        load_catalog(5.5), nominal, actual, 3, SIGMA_PX, np.random.default_rng(5), min_stars=20, max_stars=30
+    )
     for fm, R_true in zip(s.frames, s.R_true):
         cam, _, rms = fit_frame(fm.px, fm.r_icrs, fm.R_init, nominal, sigma_px=SIGMA_PX)
         assert cam.lensmodel == nominal.lensmodel and np.array_equal(cam.intrinsics[4:], nominal.intrinsics[4:])
@@ -79,14 +84,17 @@ def test_prior_holds_the_principal_point(sim):
     assert np.hypot(tight.cx_px - sim.nominal.cx_px, tight.cy_px - sim.nominal.cy_px) < 0.01
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(px=np.zeros((2, 2))), "M >= 3"),
-    (dict(r_icrs=np.zeros((4, 3)) + [0, 0, 1]), r"r_icrs must be \(20, 3\)"),
-    (dict(R_init=np.eye(2)), "R_init must be"),
-    (dict(sigma_px=0.0), "sigma_px must be > 0"),
-    (dict(prior_pp_px=-1.0), "prior_pp_px must be > 0"),
-    (dict(R_init="flip"), "behind the camera"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(px=np.zeros((2, 2))), "M >= 3"),
+        (dict(r_icrs=np.zeros((4, 3)) + [0, 0, 1]), r"r_icrs must be \(20, 3\)"),
+        (dict(R_init=np.eye(2)), "R_init must be"),
+        (dict(sigma_px=0.0), "sigma_px must be > 0"),
+        (dict(prior_pp_px=-1.0), "prior_pp_px must be > 0"),
+        (dict(R_init="flip"), "behind the camera"),
+    ],
+)
 def test_bad_input(sim, kwargs, match):
     fm = sim.frames[0]
     args = dict(px=fm.px, r_icrs=fm.r_icrs, R_init=fm.R_init, camera=sim.nominal, sigma_px=SIGMA_PX)
@@ -98,8 +106,16 @@ def test_bad_input(sim, kwargs, match):
 
 
 # ---- the independent reference ------------------------------------------------------------------
-def _reference_pinhole_fit(q_px, r_icrs, R_init, camera, fit_principal_point: bool = True,
-                         prior_pp_px: float | None = None, sigma_px: float = 0.1, iterations: int = 8):
+def _reference_pinhole_fit(
+    q_px,
+    r_icrs,
+    R_init,
+    camera,
+    fit_principal_point: bool = True,
+    prior_pp_px: float | None = None,
+    sigma_px: float = 0.1,
+    iterations: int = 8,
+):
     """Fit focal length, principal point and attitude to one frame's identified stars.
 
     Gauss-Newton on the pinhole ``x = f·X/Z + cx``, ``y = f·a·Y/Z + cy``
@@ -151,8 +167,8 @@ def _reference_pinhole_fit(q_px, r_icrs, R_init, camera, fit_principal_point: bo
         pred = np.column_stack([f * X / Z + cx, f * a * Y / Z + cy])
         res = (q - pred).ravel() / sigma_px
         dxdc = np.zeros((m, 2, 3))
-        dxdc[:, 0, 0], dxdc[:, 0, 2] = f / Z, -f * X / Z ** 2
-        dxdc[:, 1, 1], dxdc[:, 1, 2] = f * a / Z, -f * a * Y / Z ** 2
+        dxdc[:, 0, 0], dxdc[:, 0, 2] = f / Z, -f * X / Z**2
+        dxdc[:, 1, 1], dxdc[:, 1, 2] = f * a / Z, -f * a * Y / Z**2
         skew_c = np.zeros((m, 3, 3))  # dc/dθ = -[c×]
         skew_c[:, 0, 1], skew_c[:, 0, 2], skew_c[:, 1, 2] = Z, -Y, X
         skew_c[:, 1, 0], skew_c[:, 2, 0], skew_c[:, 2, 1] = -Z, Y, -X

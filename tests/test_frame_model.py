@@ -1,4 +1,5 @@
 """The final single-frame fit: honest covariance, and the principal point freed only when the data ask."""
+
 import numpy as np
 import pytest
 
@@ -69,25 +70,29 @@ def test_robust_weights_hold_off_an_outlier(catalog):
     clean = fit_frame_model(q, r, R, NOM, sigma_px=0.1)
     assert fit.weights[0] < 0.1 and np.all(fit.weights[1:] > 0.5)
     assert np.linalg.norm(_rotation_error(fit.R_cam_icrs, clean.R_cam_icrs)) < 3 * np.sqrt(
-        np.trace(clean.rotation_covariance_rad2))
+        np.trace(clean.rotation_covariance_rad2)
+    )
 
 
 def test_bad_input():
     with pytest.raises(ValueError, match="sigma_px"):
         fit_frame_model(np.zeros((4, 2)) + 500, np.tile([0, 0, 1.0], (4, 1)), np.eye(3), NOM, sigma_px=0.0)
     with pytest.raises(ValueError, match="rescale"):
-        fit_frame_model(np.zeros((4, 2)) + 500, np.tile([0, 0, 1.0], (4, 1)), np.eye(3), NOM, sigma_px=0.1,
-                        rescale="down")
+        fit_frame_model(
+            np.zeros((4, 2)) + 500, np.tile([0, 0, 1.0], (4, 1)), np.eye(3), NOM, sigma_px=0.1, rescale="down"
+        )
 
 
 def test_identify_json_carries_the_attitude_covariance(paper_camera):
     from startrack.app.output import frame_result_to_dict
     from startrack.app.solver import Solver, SolverConfig
     from startrack.render.vectors import observe_vectors
+
     solver = Solver(paper_camera, SolverConfig(sigma_arcsec=10.0, mag_limit=5.1))
     rng = np.random.default_rng(4)
-    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), paper_camera,
-                          CAMERAS["f only"], 10.0, rng)
+    obs = observe_vectors(
+        solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), paper_camera, CAMERAS["f only"], 10.0, rng
+    )
     res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1])
     assert res.ok
     a = frame_result_to_dict(res)["attitude"]
@@ -96,5 +101,7 @@ def test_identify_json_carries_the_attitude_covariance(paper_camera):
     assert a["sigma_boresight_arcsec"] == pytest.approx(np.sqrt(C[0, 0] + C[1, 1]))
     assert 0 < a["sigma_boresight_arcsec"] < a["sigma_roll_arcsec"]  # roll is the weak axis of a star field
     fit = res.identification.camera_fit
-    assert fit is not None and abs(fit.focal_length_px - CAMERAS["f only"].focal_length_px) < 4 * \
-        fit.sigma_focal_length_px + 0.5
+    assert (
+        fit is not None
+        and abs(fit.focal_length_px - CAMERAS["f only"].focal_length_px) < 4 * fit.sigma_focal_length_px + 0.5
+    )

@@ -60,8 +60,9 @@ def test_angles_broadcast_and_pairwise_matches_brute_force():
     np.testing.assert_array_equal(self_angles, self_angles.T)
 
 
-@pytest.mark.parametrize("a, b", [(np.ones((3, 2)), np.ones((3, 2))), (np.ones(3), np.float64(1.0)),
-                                  (np.ones((2, 3)), np.ones((4, 3)))])
+@pytest.mark.parametrize(
+    "a, b", [(np.ones((3, 2)), np.ones((3, 2))), (np.ones(3), np.float64(1.0)), (np.ones((2, 3)), np.ones((4, 3)))]
+)
 def test_angle_rejects_bad_shapes(a, b):
     with pytest.raises(ValueError, match="shape|broadcast"):
         g.angle_between_rad(a, b)
@@ -82,8 +83,9 @@ def test_radec_round_trip_and_known_directions():
     np.testing.assert_allclose(dec2, dec, atol=2e-15)
     np.testing.assert_allclose(np.angle(np.exp(1j * (ra2 - ra))), 0.0, atol=2e-15 / np.cos(dec).min())
     assert np.all((ra2 >= 0) & (ra2 < 2 * np.pi))
-    ra3, dec3 = g.vectors_to_radec(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0], [-1.0, -1e-300, 0.0],
-                                             [1.0, -1e-300, 0.0]]))
+    ra3, dec3 = g.vectors_to_radec(
+        np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0], [-1.0, -1e-300, 0.0], [1.0, -1e-300, 0.0]])
+    )
     np.testing.assert_allclose(ra3, [np.pi / 2, 0.0, np.pi, 0.0], atol=1e-15)
     np.testing.assert_allclose(dec3, [0.0, np.pi / 2, 0.0, 0.0], atol=1e-15)
     assert ra3[3] == 0.0  # a tiny negative angle must not round to 2π
@@ -144,8 +146,7 @@ def test_rotation_exp_matches_scipy_at_all_angles():
 def test_small_rotation_has_no_cancellation():
     w = np.array([3e-9, -4e-9, 0.0])  # |w| = 5e-9: 1 - cos would be 0 in double precision
     R = g.rotation_exp(w)
-    np.testing.assert_allclose(R - np.eye(3), Rotation.from_rotvec(w).as_matrix() - np.eye(3), rtol=1e-7,
-                               atol=1e-30)
+    np.testing.assert_allclose(R - np.eye(3), Rotation.from_rotvec(w).as_matrix() - np.eye(3), rtol=1e-7, atol=1e-30)
     assert R[0, 1] == pytest.approx(0.5 * w[0] * w[1], rel=1e-6)  # the second-order term survives
 
 

@@ -1,4 +1,5 @@
 """Identification corrects stellar aberration: attitude and focal length unbiased by the observer's motion."""
+
 import numpy as np
 import pytest
 

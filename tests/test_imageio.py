@@ -1,4 +1,5 @@
 """startrack.imageio: grey float images from PNG/TIFF/FITS/.npy files, clear errors for bad files."""
+
 from __future__ import annotations
 
 import os
@@ -89,8 +90,10 @@ def test_missing_file_names_it(tmp_path):
         read_image(p)
 
 
-@pytest.mark.parametrize("name, data", [("junk.png", b"\x89PNG but not really"), ("empty.tiff", b""),
-                                        ("text.jpg", b"hello"), ("bad.npy", b"not numpy")])
+@pytest.mark.parametrize(
+    "name, data",
+    [("junk.png", b"\x89PNG but not really"), ("empty.tiff", b""), ("text.jpg", b"hello"), ("bad.npy", b"not numpy")],
+)
 def test_unreadable_file_names_it(tmp_path, name, data):
     p = tmp_path / name
     p.write_bytes(data)
@@ -144,6 +147,7 @@ def test_real_frames_read():
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 def test_header_matches_decoded_image(tmp_path, suffix, channels, dtype):
     from startrack.imageio import read_image_header
+
     if suffix == ".jpg" and (dtype != np.uint8 or channels == 4):
         pytest.skip("JPEG is 8-bit grey or RGB")
     if suffix == ".fits" and channels != 1:
@@ -171,6 +175,7 @@ def test_header_matches_decoded_image(tmp_path, suffix, channels, dtype):
 
 def test_unrecognised_file_has_no_header_and_still_fails_clearly(tmp_path):
     from startrack.imageio import read_image_header
+
     p = tmp_path / "junk.png.txt"
     p.write_bytes(b"not an image at all")
     assert read_image_header(p) is None

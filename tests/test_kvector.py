@@ -1,4 +1,5 @@
 """The 1-D k-vector against a brute-force scan."""
+
 import numpy as np
 import pytest
 
@@ -22,7 +23,7 @@ def check_queries(y, queries):
     hi = np.array([q[1] for q in queries], float)
     starts, ends = kv.bounds_many(lo, hi)
     for t in range(lo.size):
-        assert np.array_equal(np.sort(kv.order[starts[t]:ends[t]]), brute(y, lo[t], hi[t]))
+        assert np.array_equal(np.sort(kv.order[starts[t] : ends[t]]), brute(y, lo[t], hi[t]))
 
 
 def random_queries(rng, y, n):
@@ -43,11 +44,13 @@ def random_queries(rng, y, n):
 def test_random_data_matches_brute_force(dist):
     rng = np.random.default_rng(42)
     n = 3000
-    y = {"uniform": lambda: rng.uniform(0, 0.5, n),
-         "normal": lambda: rng.normal(3.0, 2.0, n),
-         "exponential": lambda: rng.exponential(1.0, n) ** 3,
-         "clustered": lambda: np.concatenate([rng.normal(0, 1e-6, n // 2), rng.normal(1e3, 1.0, n - n // 2)]),
-         "integers": lambda: rng.integers(0, 20, n).astype(float)}[dist]()
+    y = {
+        "uniform": lambda: rng.uniform(0, 0.5, n),
+        "normal": lambda: rng.normal(3.0, 2.0, n),
+        "exponential": lambda: rng.exponential(1.0, n) ** 3,
+        "clustered": lambda: np.concatenate([rng.normal(0, 1e-6, n // 2), rng.normal(1e3, 1.0, n - n // 2)]),
+        "integers": lambda: rng.integers(0, 20, n).astype(float),
+    }[dist]()
     check_queries(y, random_queries(rng, y, 300))
 
 
@@ -55,11 +58,11 @@ def test_edge_cases_empty_beyond_inverted():
     rng = np.random.default_rng(1)
     y = rng.uniform(10, 20, 500)
     kv = build_kvector(y)
-    assert kv.query(0, 5).size == 0                 # below the data
-    assert kv.query(25, 30).size == 0               # above the data
-    assert kv.query(15, 14).size == 0               # inverted range
-    assert kv.query(np.nan, 15).size == 0           # NaN bound
-    assert kv.query(-np.inf, np.inf).size == 500    # everything
+    assert kv.query(0, 5).size == 0  # below the data
+    assert kv.query(25, 30).size == 0  # above the data
+    assert kv.query(15, 14).size == 0  # inverted range
+    assert kv.query(np.nan, 15).size == 0  # NaN bound
+    assert kv.query(-np.inf, np.inf).size == 500  # everything
     assert kv.query(-1e308, 1e308).size == 500
     assert np.array_equal(np.sort(kv.query(y.min(), y.min())), [np.argmin(y)])
     assert np.array_equal(np.sort(kv.query(y.max(), y.max())), [np.argmax(y)])

@@ -1,5 +1,6 @@
 """The memory budget (startrack.limits): images, databases, scenes and centroid lists that would not fit
 are refused or scaled down before anything large is allocated."""
+
 from __future__ import annotations
 
 import json
@@ -31,8 +32,9 @@ def huge_png(path: Path, width: int, height: int, depth: int = 16) -> Path:
     """A small, well-formed PNG file whose header declares ``width`` × ``height`` grey pixels."""
     ihdr = struct.pack(">IIBBBBB", width, height, depth, 0, 0, 0, 0)
     idat = zlib.compress(bytes(width * depth // 8 + 1))  # one zero row: the rest is missing
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat)
-                     + _png_chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
+    )
     return path
 
 
@@ -67,6 +69,7 @@ def test_image_size_limit_and_message(monkeypatch):
 
 def test_centroider_stays_within_the_documented_copies():
     from startrack.centroid import extract_centroids
+
     rng = np.random.default_rng(3)
     n = 512
     img = (100 + rng.normal(0, 5, (n, n))).astype(np.float32)
@@ -87,6 +90,7 @@ def test_centroider_stays_within_the_documented_copies():
 
 def test_huge_declared_png_is_refused_without_allocating(tmp_path, monkeypatch):
     from startrack.imageio import load_image, read_image_header
+
     monkeypatch.delenv(limits.ENV_VAR, raising=False)
     p = huge_png(tmp_path / "huge.png", 40000, 30000)
     assert p.stat().st_size < 1000
@@ -107,6 +111,7 @@ def test_image_over_an_explicit_budget_is_refused(tmp_path, monkeypatch):
     import cv2
 
     from startrack.imageio import read_image
+
     p = tmp_path / "small.png"
     a = np.arange(128 * 96, dtype=np.uint16).reshape(96, 128)
     assert cv2.imwrite(str(p), a)
@@ -128,6 +133,7 @@ def test_pair_estimate_matches_brute_force():
 def test_database_bytes_per_item():
     from startrack.identify.pairs import build_pyramid_database
     from startrack.identify.triangles import build_triangle_database, estimate_triangles
+
     cat = load_catalog(4.0, 2025.0)
     db = build_pyramid_database(cat, np.degrees(DIAG_RAD))
     held = db.pair_rows.nbytes + db.pair_angle_rad.nbytes + sum(a.nbytes for a in db.kvector.to_arrays().values())
@@ -142,11 +148,13 @@ def test_database_bytes_per_item():
 def test_pyramid_database_over_budget_uses_brighter_stars_and_still_identifies(monkeypatch, capsys):
     from startrack.app.solver import Solver, SolverConfig
     from startrack.attitude import random_attitudes
+
     monkeypatch.setenv(limits.ENV_VAR, "300")  # Pyramid share: ~37 MiB, ~1.9e5 pairs
     max_pairs = database_bytes(PYRAMID_SHARE) / sizing.PAIR_BUILD_BYTES
     cam = Camera.pinhole(2803.9, 1024, 1024)
-    solver = Solver(cam, SolverConfig(method="pyramid", mag_limit=7.0, extend=False, sigma_arcsec=5.0),
-                    databases=DatabaseStore())
+    solver = Solver(
+        cam, SolverConfig(method="pyramid", mag_limit=7.0, extend=False, sigma_arcsec=5.0), databases=DatabaseStore()
+    )
     db = solver.pyramid_db
     err = capsys.readouterr().err
     assert "Pyramid database at Hp <= 7" in err and "STARTRACK_MEMORY_BUDGET_MB" in err
@@ -176,19 +184,32 @@ def test_identify_mag_limit_9_stays_within_the_budget(tmp_path):
     cam = Camera.pinhole(2803.9, 1024, 1024)
     cam.write(tmp_path / "cam.cameramodel")
     rng = np.random.default_rng(1)
-    cents = [{"x": float(x), "y": float(y), "flux": float(f)}
-             for x, y, f in zip(*rng.uniform(0, 1023, (2, 12)), rng.uniform(1, 100, 12))]
+    cents = [
+        {"x": float(x), "y": float(y), "flux": float(f)}
+        for x, y, f in zip(*rng.uniform(0, 1023, (2, 12)), rng.uniform(1, 100, 12))
+    ]
     (tmp_path / "c.json").write_text(json.dumps(cents))
     exe = Path(sys.executable).parent / "startrack"
-    cmd = [str(exe), "identify", "--centroids", str(tmp_path / "c.json"), "--camera", str(tmp_path / "cam.cameramodel"),
-           "--mag-limit", "9", "--json"]
+    cmd = [
+        str(exe),
+        "identify",
+        "--centroids",
+        str(tmp_path / "c.json"),
+        "--camera",
+        str(tmp_path / "cam.cameramodel"),
+        "--mag-limit",
+        "9",
+        "--json",
+    ]
     # a wrapper process whose only child is the command: its RUSAGE_CHILDREN is the command's own peak;
     # RLIMIT_AS keeps a regression from taking the machine down
-    wrapper = ("import json, resource, subprocess, sys\n"
-               "lim = lambda: resource.setrlimit(resource.RLIMIT_AS, (16 * 2**30, 16 * 2**30))\n"
-               "r = subprocess.run(sys.argv[1:], capture_output=True, text=True, preexec_fn=lim)\n"
-               "print(json.dumps({'rc': r.returncode, 'err': r.stderr, 'out': r.stdout,\n"
-               "                  'maxrss_kb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))\n")
+    wrapper = (
+        "import json, resource, subprocess, sys\n"
+        "lim = lambda: resource.setrlimit(resource.RLIMIT_AS, (16 * 2**30, 16 * 2**30))\n"
+        "r = subprocess.run(sys.argv[1:], capture_output=True, text=True, preexec_fn=lim)\n"
+        "print(json.dumps({'rc': r.returncode, 'err': r.stderr, 'out': r.stdout,\n"
+        "                  'maxrss_kb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))\n"
+    )
     env = {**os.environ, limits.ENV_VAR: str(budget_mb)}
     run = subprocess.run([sys.executable, "-c", wrapper, *cmd], capture_output=True, text=True, env=env, timeout=300)
     rep = json.loads(run.stdout)
@@ -214,6 +235,7 @@ mag_limit = 12
 
 def test_scene_with_a_huge_imager_is_refused(tmp_path, monkeypatch):
     from startrack.scene import load_scene
+
     monkeypatch.delenv(limits.ENV_VAR, raising=False)
     p = tmp_path / "huge.toml"
     p.write_text(SCENE.format(w=40000, h=40000, f=100000.0, sigma=1.0))
@@ -226,6 +248,7 @@ def test_scene_with_a_huge_imager_is_refused(tmp_path, monkeypatch):
 
 def test_scene_drawing_too_many_stars_is_refused(tmp_path, monkeypatch):
     from startrack.scene import load_scene
+
     monkeypatch.delenv(limits.ENV_VAR, raising=False)
     p = tmp_path / "wide.toml"
     p.write_text(SCENE.format(w=2048, h=2048, f=600.0, sigma=4.0))  # ~120° field, 41² px stamps
@@ -240,6 +263,7 @@ def test_scene_drawing_too_many_stars_is_refused(tmp_path, monkeypatch):
 def test_star_count_bound_holds_for_rendered_fields():
     from startrack.attitude import random_attitudes
     from startrack.scene import expected_stars_per_frame, load_scene
+
     scene = load_scene("paper/test1").with_section("catalog", mag_limit=8.0)
     cat = load_catalog(8.0, 2025.0)
     bound = expected_stars_per_frame(scene)
@@ -252,6 +276,7 @@ def test_star_count_bound_holds_for_rendered_fields():
 # ---- centroid lists -------------------------------------------------------------------------
 def test_centroid_file_over_the_size_limit_is_refused(tmp_path):
     from startrack.cli.identify import read_centroid_file
+
     p = tmp_path / "big.json"
     with open(p, "wb") as fh:  # a sparse file: no disk space used
         fh.truncate(limits.MAX_CENTROID_FILE_BYTES + 1)
@@ -261,6 +286,7 @@ def test_centroid_file_over_the_size_limit_is_refused(tmp_path):
 
 def test_too_many_centroids_in_a_frame_are_refused(tmp_path, monkeypatch):
     import startrack.cli.identify as cli
+
     monkeypatch.setattr(cli, "MAX_CENTROIDS_PER_FRAME", 10)
     p = tmp_path / "c.json"
     p.write_text(json.dumps([{"x": float(i), "y": 1.0} for i in range(10)]))
@@ -270,17 +296,21 @@ def test_too_many_centroids_in_a_frame_are_refused(tmp_path, monkeypatch):
         cli.read_centroid_file(p)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("[" * 200000 + "]" * 200000, "nested too deeply"),
-    ('[{"x": 1, "y": 2}, [3, 4]]', "every centroid must be an object"),
-    ('[[{"x": 1, "y": 2}]]', "every centroid must be an object"),
-    ('[{"stars": [{"x": 1, "y": 2}]}, [1]]', "every frame must be an object with a 'stars' list"),
-    ('[{"stars": [{"x": 1, "y": 2}]}, {"stars": 5}]', "every frame must be an object with a 'stars' list"),
-    ('{"x": 1}', "expected a JSON list"),
-    ('[{"x": 1}]', "numeric 'x' and 'y'"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[" * 200000 + "]" * 200000, "nested too deeply"),
+        ('[{"x": 1, "y": 2}, [3, 4]]', "every centroid must be an object"),
+        ('[[{"x": 1, "y": 2}]]', "every centroid must be an object"),
+        ('[{"stars": [{"x": 1, "y": 2}]}, [1]]', "every frame must be an object with a 'stars' list"),
+        ('[{"stars": [{"x": 1, "y": 2}]}, {"stars": 5}]', "every frame must be an object with a 'stars' list"),
+        ('{"x": 1}', "expected a JSON list"),
+        ('[{"x": 1}]', "numeric 'x' and 'y'"),
+    ],
+)
 def test_malformed_centroid_files_raise_value_error(tmp_path, text, match):
     from startrack.cli.identify import read_centroid_file
+
     p = tmp_path / "bad.json"
     p.write_text(text)
     with pytest.raises(ValueError, match=match):

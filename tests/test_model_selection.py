@@ -4,6 +4,7 @@ Truth is simulated: synthetic matches (startrack.calibrate.synthetic: stars proj
 camera, Gaussian centroid noise) for the library, and rendered scenes (a copy of scenes/demo.toml)
 for the command line.
 """
+
 from __future__ import annotations
 
 import json
@@ -87,8 +88,9 @@ def test_auto_picks_pinhole_for_a_pinhole_camera(catalog):
 
 
 def test_one_frame_cross_validates_by_star(wide_sim):
-    sel = select_model(wide_sim.frames[:1] * 1, wide_sim.nominal, candidates=("pinhole", "opencv4"), folds=3,
-                       priors_when_weak=True)
+    sel = select_model(
+        wide_sim.frames[:1] * 1, wide_sim.nominal, candidates=("pinhole", "opencv4"), folds=3, priors_when_weak=True
+    )
     assert sel.cv == "stars" and all(np.isfinite(s.heldout_rms_px) for s in sel.scores)
 
 
@@ -99,8 +101,9 @@ def narrow_sim():
     nominal = Camera.pinhole(f, W, H)
     cx, cy = nominal.center_px
     actual = Camera.pinhole(f * 1.003, W, H, cx + 5, cy - 3)
-    return simulate_matches(load_catalog(7.5), nominal, actual, 6, 0.1, np.random.default_rng(2), min_stars=8,
-                            max_stars=12)
+    return simulate_matches(
+        load_catalog(7.5), nominal, actual, 6, 0.1, np.random.default_rng(2), min_stars=8, max_stars=12
+    )
 
 
 def test_prior_instead_of_refusal(narrow_sim, tmp_path):
@@ -131,8 +134,7 @@ def test_fix_principal_point_and_f_only(narrow_sim):
     assert (fixed.camera.cx_px, fixed.camera.cy_px) == (nom.cx_px, nom.cy_px)
     # the truth's principal point is 5.8 px away: f absorbs little of it on a 6° field
     assert abs(fixed.camera.focal_length_px / narrow_sim.actual.focal_length_px - 1) < 5e-4
-    f_only = calibrate_camera(narrow_sim.frames, nom, model="opencv4", fit_principal_point=False,
-                              fit_distortion=False)
+    f_only = calibrate_camera(narrow_sim.frames, nom, model="opencv4", fit_principal_point=False, fit_distortion=False)
     assert f_only.param_names == ("f",) and np.all(f_only.camera.distortion == 0)
 
 
@@ -160,6 +162,7 @@ def test_projection_sigma_and_valid_region(narrow_sim, wide_selection):
 
     def area(p):
         return abs(np.dot(p[:, 0], np.roll(p[:, 1], 1)) - np.dot(p[:, 1], np.roll(p[:, 0], 1))) / 2
+
     assert area(tight) < area(loose)
     assert valid_intrinsics_region(wide_selection.result).shape == (5, 2)
 
@@ -203,8 +206,19 @@ def test_cli_auto_on_a_wide_distorted_scene(tmp_path, capsys):
     assert region is not None and len(region) >= 5
     # the explicit pinhole keeps its old behaviour, and the map says it is wrong
     pin = tmp_path / "pin.cameramodel"
-    assert main(["calibrate", str(folder), "-o", str(pin), "--model", "pinhole", "--report",
-                 str(tmp_path / "pin.json"), "--quiet"]) in (0, 1)
+    assert main(
+        [
+            "calibrate",
+            str(folder),
+            "-o",
+            str(pin),
+            "--model",
+            "pinhole",
+            "--report",
+            str(tmp_path / "pin.json"),
+            "--quiet",
+        ]
+    ) in (0, 1)
     rep = json.loads((tmp_path / "pin.json").read_text())
     assert "model_selection" not in rep and rep["residual_map"]["structured"]
     assert any("structured residuals" in w for w in rep["warnings"])
@@ -220,8 +234,9 @@ def test_cli_auto_on_the_undistorted_demo_and_f_only(tmp_path, capsys):
     # f only (for narrow fields): the principal point stays the nominal one; on this 27° field the frames then
     # disagree (the axis is 7 px off), which the one-camera test says: exit 0 or 1, the fit is reported either way
     f_only = tmp_path / "f.cameramodel"
-    assert main(["calibrate", str(folder), "-o", str(f_only), "--fit", "f", "--report", str(tmp_path / "f.json"),
-                 "--quiet"]) in (0, 1)
+    assert main(
+        ["calibrate", str(folder), "-o", str(f_only), "--fit", "f", "--report", str(tmp_path / "f.json"), "--quiet"]
+    ) in (0, 1)
     nominal = Camera.read(folder / "nominal.cameramodel")
     rep = json.loads((tmp_path / "f.json").read_text())
     assert rep["calibration"]["fitted"] == ["f"] and "model_selection" not in rep

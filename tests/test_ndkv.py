@@ -1,4 +1,5 @@
 """n-dimensional k-vector: orthogonal range searches against brute force."""
+
 import numpy as np
 import pytest
 
@@ -35,7 +36,7 @@ def test_random_3d_boxes_match_brute_force(dist):
     sizes = kv.window_sizes(lo, hi)
     for t in range(q):
         want = _brute(data, lo[t], hi[t])
-        got = np.sort(rows[offsets[t]:offsets[t + 1]])
+        got = np.sort(rows[offsets[t] : offsets[t + 1]])
         np.testing.assert_array_equal(got, want)
         assert counts[t] == want.size
         assert set(first[t][first[t] >= 0]) <= set(want) and np.sum(first[t] >= 0) == min(2, want.size)
@@ -58,7 +59,7 @@ def test_boxes_outside_empty_and_everything():
     rng_hi = rng_lo + rng.uniform(-0.05, 0.4, (50, 2))
     offsets, rows, values = kv.query_many_values(rng_lo, rng_hi)
     for t in range(50):
-        got = rows[offsets[t]:offsets[t + 1]]
+        got = rows[offsets[t] : offsets[t + 1]]
         np.testing.assert_array_equal(np.sort(got), _brute(data, rng_lo[t], rng_hi[t]))
     np.testing.assert_array_equal(values, data[rows])
     # a box exactly on the extreme values

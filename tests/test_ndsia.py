@@ -1,4 +1,5 @@
 """NDSIA on the paper's vector-level frames (Eq. 2-3): never a wrong HIP, clean failures."""
+
 from itertools import permutations
 
 import numpy as np
@@ -30,8 +31,10 @@ def db():
 
 def _frames(db, test, n, seed):
     rng = np.random.default_rng(seed)
-    return [observe_vectors(db.catalog, R, NOMINAL, ACTUAL[test], 10.0, rng, int(rng.integers(0, 6)))
-            for R in random_attitudes(rng, n)]
+    return [
+        observe_vectors(db.catalog, R, NOMINAL, ACTUAL[test], 10.0, rng, int(rng.integers(0, 6)))
+        for R in random_attitudes(rng, n)
+    ]
 
 
 def _check_run(db, frames, **kw):
@@ -205,12 +208,16 @@ def test_bad_input(db):
     with pytest.raises(ValueError, match="epsilon_rad"):
         identify_ndsia(v, db, epsilon_rad=-1.0)
     with pytest.raises(ValueError, match="epsilon_rad"):
-        identify_ndsia(NOMINAL.unproject(np.random.default_rng(0).uniform(0, 1000, (8, 2))), db,
-                       epsilon_rad=lambda b, a: np.zeros(1))
+        identify_ndsia(
+            NOMINAL.unproject(np.random.default_rng(0).uniform(0, 1000, (8, 2))),
+            db,
+            epsilon_rad=lambda b, a: np.zeros(1),
+        )
 
 
 def test_unique_triangle_stars_agrees_with_frame_lookup(db):
     from startrack.identify.ndsia import unique_triangle_stars
+
     n_real = n_right = 0
     for f in _frames(db, 1, 4, seed=21):
         n = len(f)

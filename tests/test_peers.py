@@ -1,4 +1,5 @@
 """startrack.app.peers: the one definition of a peer's success, pixel conventions, HIP mapping (no peer needed)."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -42,11 +43,26 @@ def test_cedar_pixel_convention_round_trip():
 
     def solve_from_centroids(cen, size, return_matches, **kw):
         seen.update(cen=cen, size=size, kw=kw)
-        return {"RA": 30.0, "Dec": -10.0, "Roll": 45.0, "FOV": 20.0, "Matches": 2,
-                "matched_centroids": cen[[2, 0]].tolist(), "matched_catID": [11, 22]}
+        return {
+            "RA": 30.0,
+            "Dec": -10.0,
+            "Roll": 45.0,
+            "FOV": 20.0,
+            "Matches": 2,
+            "matched_centroids": cen[[2, 0]].tolist(),
+            "matched_catID": [11, 22],
+        }
 
-    sol = peers.cedar_solve_centroids(SimpleNamespace(solve_from_centroids=solve_from_centroids), x, y, 1024, 768,
-                                      fov_estimate_deg=20.0, fov_max_error_deg=1.0, timeout_ms=100.0)
+    sol = peers.cedar_solve_centroids(
+        SimpleNamespace(solve_from_centroids=solve_from_centroids),
+        x,
+        y,
+        1024,
+        768,
+        fov_estimate_deg=20.0,
+        fov_max_error_deg=1.0,
+        timeout_ms=100.0,
+    )
     # cedar-solve: (y, x) from the top-left corner of the top-left pixel
     assert np.array_equal(seen["cen"], np.column_stack([y + 0.5, x + 0.5])) and seen["size"] == (768, 1024)
     assert seen["kw"] == {"fov_estimate": 20.0, "fov_max_error": 1.0, "solve_timeout": 100.0}
@@ -68,9 +84,11 @@ def test_hip_of_tetra3rs_stars_by_position():
     v = cat.vectors_icrs
     ra = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360
     dec = np.degrees(np.arcsin(v[:, 2]))
-    stars = {1: SimpleNamespace(ra_deg=ra[i], dec_deg=dec[i]),  # on a Hipparcos star
-             2: SimpleNamespace(ra_deg=ra[j], dec_deg=dec[j] + 20.0 / 3600),  # 20" off: still it
-             3: SimpleNamespace(ra_deg=ra[j], dec_deg=dec[j] + 90.0 / 3600)}  # 90" off: none
+    stars = {
+        1: SimpleNamespace(ra_deg=ra[i], dec_deg=dec[i]),  # on a Hipparcos star
+        2: SimpleNamespace(ra_deg=ra[j], dec_deg=dec[j] + 20.0 / 3600),  # 20" off: still it
+        3: SimpleNamespace(ra_deg=ra[j], dec_deg=dec[j] + 90.0 / 3600),
+    }  # 90" off: none
     db = SimpleNamespace(get_star_by_id=stars.get)
     hip = peers.hip_of_tetra3rs_stars(db, [1, 2, 3, 4], cat)  # 4: unknown to the database
     assert hip.tolist() == [cat.hip[i], cat.hip[j], peers.NOT_HIPPARCOS, peers.NOT_HIPPARCOS]

@@ -1,4 +1,5 @@
 """End to end: simulate -> centroid -> identify, scored against the renderer's truth."""
+
 import json
 
 import numpy as np
@@ -33,8 +34,16 @@ def test_paper_test1_images_precision_and_recall(test1_frames):
         assert s["wrong"] == 0
         n_truth += s["detected_truth"]
         n_correct += s["correct"]
-        assert np.degrees(np.arccos(np.clip(
-            (np.trace(res.identification.R_cam_icrs @ np.array(fr.truth["R_cam_icrs"]).T) - 1) / 2, -1, 1))) < 0.01
+        assert (
+            np.degrees(
+                np.arccos(
+                    np.clip(
+                        (np.trace(res.identification.R_cam_icrs @ np.array(fr.truth["R_cam_icrs"]).T) - 1) / 2, -1, 1
+                    )
+                )
+            )
+            < 0.01
+        )
     assert n_correct >= 0.9 * n_truth
 
 
@@ -48,7 +57,7 @@ def test_noise_only_and_spike_only_images_fail(test1_frames):
     img = noise.copy()
     yy, xx = np.mgrid[-3:4, -3:4]
     for x, y in rng.uniform(20, 1000, (12, 2)).astype(int):
-        img[y - 3:y + 4, x - 3:x + 4] += (20000 * np.exp(-(xx ** 2 + yy ** 2) / 2)).astype(np.uint16)
+        img[y - 3 : y + 4, x - 3 : x + 4] += (20000 * np.exp(-(xx**2 + yy**2) / 2)).astype(np.uint16)
     res = solver.identify_image(img)
     assert not res.ok and res.identification.R_cam_icrs is None
 
@@ -72,8 +81,23 @@ def test_identify_cli_on_simulate_folder_and_centroid_list(tmp_path, capsys):
     stars = [{"x": s["x"], "y": s["y"], "flux": s["flux"]} for s in data[0]["stars"]]
     cl = tmp_path / "stars.json"
     cl.write_text(json.dumps(stars))
-    assert main(["identify", "--centroids", str(cl), "--camera", str(out / "nominal.cameramodel"), "--json",
-                 "--mag-limit", "5.1", "--sigma-arcsec", "10"]) == 0
+    assert (
+        main(
+            [
+                "identify",
+                "--centroids",
+                str(cl),
+                "--camera",
+                str(out / "nominal.cameramodel"),
+                "--json",
+                "--mag-limit",
+                "5.1",
+                "--sigma-arcsec",
+                "10",
+            ]
+        )
+        == 0
+    )
     d2 = json.loads(capsys.readouterr().out)[0]
     assert [s["hip"] for s in d2["stars"]] == [s["hip"] for s in data[0]["stars"]]
 
@@ -96,6 +120,7 @@ def test_identify_cli_bad_input(tmp_path, capsys):
 
 def test_default_mag_limit_scales_with_fov():
     from startrack.camera import Camera
+
     wide = default_mag_limit(Camera.from_mm(50.47, 0.018, 1024, 1024))
     narrow = default_mag_limit(Camera.pinhole(13000.0, 1392, 1040))
     assert 4.5 < wide < 6.0 < narrow
@@ -131,6 +156,7 @@ def test_epsilon_factor_reaches_the_range_searches(paper_camera):
     from startrack.app.evaluate.state import solver_for
     from startrack.attitude import R_from_radec_roll
     from startrack.render.vectors import observe_vectors
+
     scene = load_scene("paper/test1").with_section("identify", epsilon_factor=4.5)
     solver = solver_for(scene, "pyramid")
     assert solver.config.n_sigma == 4.5

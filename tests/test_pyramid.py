@@ -1,4 +1,5 @@
 """Database cache, Pyramid pair database and the Pyramid algorithm (vector level)."""
+
 import numpy as np
 import pytest
 
@@ -95,8 +96,9 @@ def test_pair_database_matches_brute_force():
     assert got == want and db.n_pairs == len(want)
     assert np.all(np.diff(db.pair_angle_rad) >= 0)
     assert np.all(db.pair_rows[:, 0] < db.pair_rows[:, 1])
-    np.testing.assert_allclose(db.pair_angle_rad, interstellar_angles_rad(v[db.pair_rows[:, 0]],
-                                                                          v[db.pair_rows[:, 1]]), atol=1e-15)
+    np.testing.assert_allclose(
+        db.pair_angle_rad, interstellar_angles_rad(v[db.pair_rows[:, 0]], v[db.pair_rows[:, 1]]), atol=1e-15
+    )
     lo, hi = np.radians(10.0), np.radians(10.5)
     sel = db.pairs_in_range(lo, hi)
     assert {tuple(p) for p in sel.tolist()} == {(int(a), int(b)) for a, b, x in zip(i, j, ang) if lo <= x <= hi}
@@ -223,8 +225,9 @@ def test_mirrored_sky_is_never_identified(cat51, db51, camera):
         res = identify_pyramid(v, db51)
         assert not res.ok, f"a mirrored sky was identified: {res.hip}"
         # the orientation (triple-product) checks alone reject it, without the post-fit checks
-        res = identify_pyramid(v, db51, max_residual_sigma=1e9, max_rms_sigma=1e9, max_scale_sigma=None,
-                               min_present_fraction=0.0)
+        res = identify_pyramid(
+            v, db51, max_residual_sigma=1e9, max_rms_sigma=1e9, max_scale_sigma=None, min_present_fraction=0.0
+        )
         assert not res.ok, f"a mirrored sky passed the orientation checks: {res.hip}"
 
 
@@ -252,8 +255,15 @@ def test_close_double_is_not_reported():
     dec = np.radians(rng.uniform(-8, 8, 40))
     ra[1], dec[1] = ra[0] + np.radians(5 / 3600), dec[0]
     v = radec_to_vectors(ra, dec)
-    cat = Catalog(hip=np.arange(1, 41), ra_rad=ra, dec_rad=dec, mag=np.linspace(1, 5, 40), vectors_icrs=v,
-                  epoch_jyear=2000.0, mag_limit=5.0)
+    cat = Catalog(
+        hip=np.arange(1, 41),
+        ra_rad=ra,
+        dec_rad=dec,
+        mag=np.linspace(1, 5, 40),
+        vectors_icrs=v,
+        epoch_jyear=2000.0,
+        mag_limit=5.0,
+    )
     cam = Camera.from_mm(**PAPER_CAMERA)
     db = build_pyramid_database(cat, max_pair_angle_deg(cam))
     R = R_from_radec_roll(0.0, 0.0, 10.0)

@@ -12,6 +12,7 @@ horizontal FOV within 0.03° of 11.42°; science_cam 9/9 within 0.5′ of the WC
 feb16 at least 5/6 within 1.5′; no identified HIP star disagrees with an
 astrometry.net match.
 """
+
 from __future__ import annotations
 
 import io
@@ -40,33 +41,55 @@ from startrack.wcs import (  # noqa: E402
 
 _ENV = os.environ.get("STARTRACK_REAL_DATA")
 REAL = Path(_ENV) if _ENV else None
-pytestmark = pytest.mark.skipif(REAL is None or not REAL.is_dir(),
-                                reason="real frames not available: set STARTRACK_REAL_DATA to ../shared/real "
-                                       "(.ci/run does)")
+pytestmark = pytest.mark.skipif(
+    REAL is None or not REAL.is_dir(),
+    reason="real frames not available: set STARTRACK_REAL_DATA to ../shared/real (.ci/run does)",
+)
 
 # cedar-solve's solutions (README): RA, Dec, roll, FOV in degrees, keyed by the Alt/Az part of the name
-CEDAR = {"Alt40_Azi-135": (230.668, 11.036, 332.28, 11.422), "Alt40_Azi-45": (172.369, 57.649, 303.42, 11.425),
-         "Alt40_Azi135": (296.757, 11.314, 24.89, 11.424), "Alt40_Azi45": (355.206, 58.152, 53.30, 11.425),
-         "Alt60_Azi-135": (240.464, 28.940, 329.05, 11.421), "Alt60_Azi-45": (212.210, 64.201, 268.33, 11.423),
-         "Alt60_Azi135": (286.436, 28.944, 28.63, 11.421), "Alt60_Azi45": (314.694, 64.225, 89.38, 11.422)}
+CEDAR = {
+    "Alt40_Azi-135": (230.668, 11.036, 332.28, 11.422),
+    "Alt40_Azi-45": (172.369, 57.649, 303.42, 11.425),
+    "Alt40_Azi135": (296.757, 11.314, 24.89, 11.424),
+    "Alt40_Azi45": (355.206, 58.152, 53.30, 11.425),
+    "Alt60_Azi-135": (240.464, 28.940, 329.05, 11.421),
+    "Alt60_Azi-45": (212.210, 64.201, 268.33, 11.423),
+    "Alt60_Azi135": (286.436, 28.944, 28.63, 11.421),
+    "Alt60_Azi45": (314.694, 64.225, 89.38, 11.422),
+}
 # the README's WCS references at the image centre, to check that we read the .wcs files as it did
 README_WCS = {
     "science_cam_0.1s_gain40": {
-        "img0": (152.497, 15.956, 330.62, 6.073), "img1": (168.293, 12.095, 348.65, 6.076),
-        "img2": (175.260, 12.904, 357.91, 6.063), "img3": (182.874, 8.694, 8.52, 6.071),
-        "img4": (193.108, 14.131, 25.25, 6.085), "img5": (156.875, 15.604, 335.23, 6.072),
-        "img7": (177.199, 3.212, 0.75, 6.071), "img8": (177.276, 16.729, 2.52, 6.078),
-        "img9": (200.586, 4.425, 25.68, 6.072)},
-    "feb16": {"2": (308.111, 39.771, 26.17, 13.219), "3": (321.290, 29.410, 20.09, 13.282),
-              "5": (337.909, 9.945, 14.53, 13.243), "6": (350.181, -8.245, 12.35, 13.211),
-              "8": (211.257, 14.172, 40.20, 13.246), "9": (223.456, 24.638, 20.77, 13.231)},
+        "img0": (152.497, 15.956, 330.62, 6.073),
+        "img1": (168.293, 12.095, 348.65, 6.076),
+        "img2": (175.260, 12.904, 357.91, 6.063),
+        "img3": (182.874, 8.694, 8.52, 6.071),
+        "img4": (193.108, 14.131, 25.25, 6.085),
+        "img5": (156.875, 15.604, 335.23, 6.072),
+        "img7": (177.199, 3.212, 0.75, 6.071),
+        "img8": (177.276, 16.729, 2.52, 6.078),
+        "img9": (200.586, 4.425, 25.68, 6.072),
+    },
+    "feb16": {
+        "2": (308.111, 39.771, 26.17, 13.219),
+        "3": (321.290, 29.410, 20.09, 13.282),
+        "5": (337.909, 9.945, 14.53, 13.243),
+        "6": (350.181, -8.245, 12.35, 13.211),
+        "8": (211.257, 14.172, 40.20, 13.246),
+        "9": (223.456, 24.638, 20.77, 13.231),
+    },
 }
 
 # set → (folder, `startrack camera` arguments, frames, frames that must identify, boresight tolerance arcmin)
 SETS = {
     "esa_tetra3": ("esa_tetra3", ["--focal-mm", "35", "--pixel-um", "6.9", "--size", "1024x768"], 8, 8, 1.0),
-    "science_cam": ("openstartracker/science_cam_0.1s_gain40", ["--pixscale-arcsec", "15.71", "--size", "1392x1040"],
-                    9, 9, 0.5),
+    "science_cam": (
+        "openstartracker/science_cam_0.1s_gain40",
+        ["--pixscale-arcsec", "15.71", "--size", "1392x1040"],
+        9,
+        9,
+        0.5,
+    ),
     "feb16": ("openstartracker/feb16", ["--pixscale-arcsec", "34.3", "--size", "1392x1040"], 6, 5, 1.5),
 }
 CORR_SETS = ["science_cam", "feb16"]
@@ -162,6 +185,7 @@ def test_corr_pixels_are_fits_one_based(set_name):
 
     from startrack.centroid import extract_centroids
     from startrack.imageio import read_image
+
     folder = REAL / SETS[set_name][0]
     d_ours = []
     for img in _images(folder):
@@ -188,12 +212,15 @@ def test_identified_frames_and_boresight(set_name, identified, nominal_cameras):
     assert len(results) == n_frames
     lines = _frame_lines(set_name, results, nominal)
     ok = [d for d in results if d["status"] == "identified"]
-    assert len(ok) >= n_required, (f"{set_name}: {len(ok)}/{n_frames} identified, need {n_required}:\n  "
-                                   + "\n  ".join(lines))
+    assert len(ok) >= n_required, f"{set_name}: {len(ok)}/{n_frames} identified, need {n_required}:\n  " + "\n  ".join(
+        lines
+    )
     for d in ok:
         err = _angle_arcmin(centre_pointing(d, nominal), reference_boresight(set_name, Path(d["image"])))
-        assert err < tol_arcmin, f"{Path(d['image']).name}: boresight {err:.2f}' from the reference " \
-                                 f"(limit {tol_arcmin}')\n  " + "\n  ".join(lines)
+        assert err < tol_arcmin, (
+            f"{Path(d['image']).name}: boresight {err:.2f}' from the reference "
+            f"(limit {tol_arcmin}')\n  " + "\n  ".join(lines)
+        )
 
 
 _J2000 = {}
@@ -218,6 +245,7 @@ def corr_check(x, y, hip, image: Path) -> dict:
     separation ", hip nearest to the index star)), ``n_corr``.
     """
     from startrack.catalog import load_catalog
+
     if not _J2000:
         _J2000["cat"] = load_catalog(10.0, 2000.0)  # the astrometry.net index positions are (about) J2000
     cat = _J2000["cat"]
@@ -227,8 +255,14 @@ def corr_check(x, y, hip, image: Path) -> dict:
     corr = read_corr(image.with_suffix(".corr"))
     ref = read_wcs(image.with_suffix(".wcs"))
     cmp = compare_with_corr(x, y, hip, corr, lambda h: cat.vectors_icrs[rows_of(h)], radius_px=3.0)
-    out = {"compared": cmp["compared"], "n_corr": len(corr), "same": [], "proper_motion": [], "excused": [],
-           "wrong": []}
+    out = {
+        "compared": cmp["compared"],
+        "n_corr": len(corr),
+        "same": [],
+        "proper_motion": [],
+        "excused": [],
+        "wrong": [],
+    }
     for px, py, h, sep in cmp["pairs"]:
         k = int(np.argmin(np.hypot(corr.x_px - px, corr.y_px - py)))
         dist, nearest = tree.query(corr.index_vectors[k])
@@ -240,8 +274,10 @@ def corr_check(x, y, hip, image: Path) -> dict:
             out["proper_motion"].append(entry)
             continue
         pred = wcs_vectors_to_pixel(ref, cat.vectors_icrs[rows_of(np.array([h]))])[0]
-        only_candidate = (int(np.argmin(np.hypot(x - pred[0], y - pred[1]))) == int(np.argmin(np.hypot(x - px, y - py)))
-                          and np.hypot(*(pred - [px, py])) < 10.0)
+        only_candidate = (
+            int(np.argmin(np.hypot(x - pred[0], y - pred[1]))) == int(np.argmin(np.hypot(x - px, y - py)))
+            and np.hypot(*(pred - [px, py])) < 10.0
+        )
         idx_mag = cat.mag[nearest] if np.degrees(dist) * 3600 < 10.0 else np.inf
         if only_candidate and idx_mag - cat.mag[rows_of(np.array([h]))[0]] >= 2.0:
             out["excused"].append(entry)
@@ -262,11 +298,14 @@ def test_no_wrong_identification(set_name, identified):
         hip = np.array([s["hip"] if s["hip"] is not None else -1 for s in d["stars"]], np.int64)
         name = Path(d["image"]).name
         c = corr_check(x, y, hip, Path(d["image"]))
-        assert not c["wrong"], f"{name}: HIP ids that disagree with astrometry.net " \
-                               f"(x, y, our hip, separation \", hip nearest to its index star): {c['wrong']}"
+        assert not c["wrong"], (
+            f"{name}: HIP ids that disagree with astrometry.net "
+            f'(x, y, our hip, separation ", hip nearest to its index star): {c["wrong"]}'
+        )
         # an identification in the wrong place would share few stars with astrometry.net's matches
-        assert c["compared"] >= min(3, c["n_corr"]), f"{name}: only {c['compared']} of our " \
-                                                     f"{int(np.sum(hip >= 0))} ids are among its {c['n_corr']} matches"
+        assert c["compared"] >= min(3, c["n_corr"]), (
+            f"{name}: only {c['compared']} of our {int(np.sum(hip >= 0))} ids are among its {c['n_corr']} matches"
+        )
         excused += [(name, *e) for e in c["excused"]]
         checked += 1
     if not checked:
@@ -292,8 +331,9 @@ def test_wcs_output_agrees_with_astrometry_net(identified):
         corr = read_corr(folder / f"{stem}.corr")
         a, b = wcs_pixel_to_vectors(ours, corr.xy), corr.index_vectors
         sep = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1))) * 3600
-        assert np.median(sep) < 10.0, f"{stem}: our WCS puts astrometry.net's stars {np.median(sep):.1f}\" " \
-                                      f"(median) from their index stars"
+        assert np.median(sep) < 10.0, (
+            f"{stem}: our WCS puts astrometry.net's stars {np.median(sep):.1f}\" (median) from their index stars"
+        )
         centre = _angle_arcmin(wcs_pointing(ours)["R_cam_icrs"][2], wcs_pointing(ref)["R_cam_icrs"][2])
         assert centre < 0.5, f"{stem}: WCS centre {centre:.2f}' from astrometry.net's"
 
@@ -302,8 +342,18 @@ def test_wcs_output_agrees_with_astrometry_net(identified):
 def test_esa_calibrate_fov(nominal_cameras, tmp_path):
     out = tmp_path / "esa_calibrated.cameramodel"
     report_path = tmp_path / "report.json"
-    rc, text = _run_cli(["calibrate", REAL / "esa_tetra3", "--camera", nominal_cameras["esa_tetra3"], "-o", out,
-                         "--report", report_path])
+    rc, text = _run_cli(
+        [
+            "calibrate",
+            REAL / "esa_tetra3",
+            "--camera",
+            nominal_cameras["esa_tetra3"],
+            "-o",
+            out,
+            "--report",
+            report_path,
+        ]
+    )
     report = json.loads(report_path.read_text())
     assert out.is_file(), f"no calibrated camera written (exit {rc}):\n{text}\n{report.get('error')}"
     cam = Camera.read(out)

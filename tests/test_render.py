@@ -1,5 +1,6 @@
 """Renderer properties against independent truth: PSF flux, positions, noise model, saturation, seeds,
 motion smear, and the paper's vector-level model (Eq. 2-3)."""
+
 import numpy as np
 import pytest
 
@@ -59,8 +60,8 @@ def test_psf_conserves_flux_and_matches_brute_force_integration(sigma):
     cols, rows = np.arange(24, 38), np.arange(34, 48)
     gx = (cols[:, None] + sub[None, :]).ravel()
     gy = (rows[:, None] + sub[None, :]).ravel()
-    g = np.exp(-((gy[:, None] - y[0]) ** 2 + (gx[None, :] - x[0]) ** 2) / (2 * sigma ** 2)) / (2 * np.pi * sigma ** 2)
-    brute = g.reshape(len(rows), n, len(cols), n).sum(axis=(1, 3)) / n ** 2
+    g = np.exp(-((gy[:, None] - y[0]) ** 2 + (gx[None, :] - x[0]) ** 2) / (2 * sigma**2)) / (2 * np.pi * sigma**2)
+    brute = g.reshape(len(rows), n, len(cols), n).sum(axis=(1, 3)) / n**2
     np.testing.assert_allclose(one[34:48, 24:38], brute, atol=2e-3 * brute.max())
 
 
@@ -105,7 +106,7 @@ def test_blank_frame_noise_mean_and_variance_match_the_model():
     s = sc.sensor
     lam = (sc.background.sky_e_per_s + s.dark_current_e_per_s) * s.exposure_s
     mean = s.bias_adu + lam / s.gain_e_per_adu
-    var = (lam + s.read_noise_e ** 2) / s.gain_e_per_adu ** 2 + 1 / 12
+    var = (lam + s.read_noise_e**2) / s.gain_e_per_adu**2 + 1 / 12
     n = img.size
     assert img.mean() == pytest.approx(mean, abs=5 * np.sqrt(var / n))
     assert img.var() == pytest.approx(var, rel=5 * np.sqrt(2 / n) + 0.01)
@@ -113,7 +114,7 @@ def test_blank_frame_noise_mean_and_variance_match_the_model():
     g = sc.with_section("background", sky_e_per_s=200.0, gradient_fraction=[1.0, 0.0])
     img2 = Renderer(g).render(np.eye(3), np.random.default_rng(3), n_spikes=0).image.astype(float)
     lam2 = (200.0 + s.dark_current_e_per_s) * s.exposure_s
-    var2 = (lam2 + s.read_noise_e ** 2) / s.gain_e_per_adu ** 2 + 1 / 12
+    var2 = (lam2 + s.read_noise_e**2) / s.gain_e_per_adu**2 + 1 / 12
     assert img2.mean() == pytest.approx(s.bias_adu + lam2 / s.gain_e_per_adu, abs=5 * np.sqrt(var2 / n))
     left, right = img2[:, :40].mean(), img2[:, -40:].mean()
     slope_adu = 200.0 * s.exposure_s * 1.0 / s.gain_e_per_adu  # across the full width
@@ -128,8 +129,9 @@ def test_saturation_clips_at_full_well_and_at_the_adc():
     adu2 = sample_adu(np.full(1000, 9e4), s2, np.random.default_rng(0))
     assert np.all(adu2 == 4095)  # ADC clip
     # in a rendered frame, a very bright star's core sits at the full-well level
-    sc = small_scene().with_section("sensor", read_noise_e=0.0, full_well_e=5000.0, gain_e_per_adu=5.0,
-                                    zero_point_photons_per_s=1e9)
+    sc = small_scene().with_section(
+        "sensor", read_noise_e=0.0, full_well_e=5000.0, gain_e_per_adu=5.0, zero_point_photons_per_s=1e9
+    )
     fr = Renderer(sc).render_index(0)
     assert fr.image.max() == 5000 / 5 + 100
     assert np.sum(fr.image == fr.image.max()) > 4
@@ -151,7 +153,7 @@ def test_brightest_pixel_of_isolated_stars_is_within_one_pixel_of_truth():
             if not (isolated and inside and st["flux_e"] > 3000):
                 continue
             cx, cy = int(round(st["x"])), int(round(st["y"]))
-            win = fr.image[cy - 5:cy + 6, cx - 5:cx + 6]
+            win = fr.image[cy - 5 : cy + 6, cx - 5 : cx + 6]
             jy, jx = np.unravel_index(np.argmax(win), win.shape)
             assert np.hypot(cx - 5 + jx - st["x"], cy - 5 + jy - st["y"]) <= 1.0
             checked += 1
@@ -201,8 +203,9 @@ def test_same_seed_gives_identical_bytes_and_another_seed_differs():
 
 def test_motion_smear_spreads_light_along_the_path_and_keeps_the_centroid():
     rate = 4.0  # deg/s about camera +y: stars move along image x
-    base = small_scene(sensor={"exposure_s": 0.05, "read_noise_e": 0.0, "dark_current_e_per_s": 0.0},
-                       background={"sky_e_per_s": 0.0})
+    base = small_scene(
+        sensor={"exposure_s": 0.05, "read_noise_e": 0.0, "dark_current_e_per_s": 0.0}, background={"sky_e_per_s": 0.0}
+    )
     moving = base.with_section("motion", angular_rate_deg_per_s=[0.0, rate, 0.0])
     R = R_from_radec_roll(83.8, -5.4, 30.0)
     full = Renderer(base)
@@ -225,7 +228,7 @@ def test_motion_smear_spreads_light_along_the_path_and_keeps_the_centroid():
     mx0, my0, vx0, vy0 = moments(idx0, val0)
     mx1, my1, vx1, vy1 = moments(idx1, val1)
     assert np.hypot(mx1 - mx0, my1 - my0) < 0.05  # mid-exposure attitude: centroid unchanged
-    assert vx1 - vx0 == pytest.approx(length_px ** 2 / 12, rel=0.1)  # uniform motion adds L^2/12
+    assert vx1 - vx0 == pytest.approx(length_px**2 / 12, rel=0.1)  # uniform motion adds L^2/12
     assert vy1 == pytest.approx(vy0, abs=0.02)
     assert val1.sum() == pytest.approx(val0.sum(), rel=1e-3)
 
@@ -259,8 +262,9 @@ def test_vector_model_focal_error_scales_off_axis_angles(frac):
     assert len(obs) > 5
     np.testing.assert_allclose(np.tan(theta_obs), (1 + frac) * np.tan(theta_true), rtol=1e-9)
     # azimuths about the boresight do not change
-    np.testing.assert_allclose(np.arctan2(obs.vectors_cam[:, 1], obs.vectors_cam[:, 0]),
-                               np.arctan2(true[:, 1], true[:, 0]), atol=1e-9)
+    np.testing.assert_allclose(
+        np.arctan2(obs.vectors_cam[:, 1], obs.vectors_cam[:, 0]), np.arctan2(true[:, 1], true[:, 0]), atol=1e-9
+    )
 
 
 def test_vector_model_noise_has_the_requested_sigma():
@@ -272,11 +276,12 @@ def test_vector_model_noise_has_the_requested_sigma():
         true = cat.vectors_icrs[obs.catalog_rows] @ R.T
         errs.append(angle_between_rad(obs.vectors_cam, true) * ARCSEC_PER_RAD)
     e = np.concatenate(errs)
-    assert np.sqrt(np.mean(e ** 2)) == pytest.approx(10.0, rel=0.1)  # |θ| with θ ~ N(0, σ²)
+    assert np.sqrt(np.mean(e**2)) == pytest.approx(10.0, rel=0.1)  # |θ| with θ ~ N(0, σ²)
 
 
 def test_scene_vector_runs_follow_the_scene():
     from startrack.render.vectors import observe_scene_vectors
+
     sc = load_scene("paper/test7")
     cat = sc.load_catalog()
     counts = []
@@ -324,8 +329,10 @@ def test_psf_centroid_is_the_source_position_in_the_pixel_centre_convention():
 def test_rendered_bright_stars_centroid_on_their_truth_positions():
     sc = small_scene("[false_stars]\nmax_count = 0\n")
     r = Renderer(sc)
-    bias = sc.sensor.bias_adu + (sc.background.sky_e_per_s + sc.sensor.dark_current_e_per_s) \
-        * sc.sensor.exposure_s / sc.sensor.gain_e_per_adu
+    bias = (
+        sc.sensor.bias_adu
+        + (sc.background.sky_e_per_s + sc.sensor.dark_current_e_per_s) * sc.sensor.exposure_s / sc.sensor.gain_e_per_adu
+    )
     errs = []
     for i in range(8):
         fr = r.render(random_attitudes(frame_rng(21, i), 1)[0], frame_rng(22, i))
@@ -336,7 +343,7 @@ def test_rendered_bright_stars_centroid_on_their_truth_positions():
             if np.sum(np.hypot(*(xy - [st["x"], st["y"]]).T) < 12) > 1:  # a neighbour in the window
                 continue
             cx, cy = int(round(st["x"])), int(round(st["y"]))
-            win = fr.image[cy - 6:cy + 7, cx - 6:cx + 7].astype(float) - bias
+            win = fr.image[cy - 6 : cy + 7, cx - 6 : cx + 7].astype(float) - bias
             if win.max() >= sc.sensor.full_well_e / sc.sensor.gain_e_per_adu:
                 continue
             rows, cols = np.mgrid[-6:7, -6:7]
@@ -348,8 +355,11 @@ def test_rendered_bright_stars_centroid_on_their_truth_positions():
 
 # ---- real sky: the renderer's geometry against real frames ---------------------------------------
 # cedar-solve's solutions of three ESA tetra3 test frames (../shared/real/README.md): RA, Dec, roll, FOV
-_TETRA3_REFS = {"Alt40_Azi-135": (230.668, 11.036, 332.28, 11.422), "Alt40_Azi45": (355.206, 58.152, 53.30, 11.425),
-                "Alt60_Azi135": (286.436, 28.944, 28.63, 11.421)}
+_TETRA3_REFS = {
+    "Alt40_Azi-135": (230.668, 11.036, 332.28, 11.422),
+    "Alt40_Azi45": (355.206, 58.152, 53.30, 11.425),
+    "Alt60_Azi135": (286.436, 28.944, 28.63, 11.421),
+}
 
 
 @pytest.mark.parametrize("key", sorted(_TETRA3_REFS))
@@ -375,8 +385,10 @@ def test_rendered_stars_fall_on_real_stars_of_a_solved_real_frame(key):
     ra, dec, roll, fov = _TETRA3_REFS[key]
     h, w = img.shape
     f_px = (w / 2) / np.tan(np.radians(fov / 2))
-    sc = parse_scene(f"[camera]\nwidth_px = {w}\nheight_px = {h}\nfocal_length_px = {f_px}\n"
-                     "[catalog]\nmag_limit = 6.5\n", "tetra3 camera")
+    sc = parse_scene(
+        f"[camera]\nwidth_px = {w}\nheight_px = {h}\nfocal_length_px = {f_px}\n[catalog]\nmag_limit = 6.5\n",
+        "tetra3 camera",
+    )
     fr = Renderer(sc).render(R_from_radec_roll(ra, dec, roll), np.random.default_rng(0), n_spikes=0)
     brightest = fr.truth["stars"][:8]
     assert len(brightest) >= 5
@@ -459,11 +471,15 @@ def test_vector_model_places_stars_at_their_aberrated_directions():
     np.testing.assert_allclose(obs.vectors_cam, aberrate(cat.vectors_icrs[obs.catalog_rows], v) @ R.T, atol=1e-12)
     plain = observe_vectors(cat, R, nominal, actual, 0.0, np.random.default_rng(0))
     same = np.intersect1d(obs.hip, plain.hip)
-    assert angle_between_rad(obs.vectors_cam[np.isin(obs.hip, same)],
-                             plain.vectors_cam[np.isin(plain.hip, same)]).min() * ARCSEC_PER_RAD > 5
+    assert (
+        angle_between_rad(obs.vectors_cam[np.isin(obs.hip, same)], plain.vectors_cam[np.isin(plain.hip, same)]).min()
+        * ARCSEC_PER_RAD
+        > 5
+    )
     # the scene's [observer] reaches the Monte-Carlo runs
     sc = load_scene("paper/test1").with_section("observer", velocity_kms=list(v))
     run = observe_scene_vectors(sc, R, np.random.default_rng(0), catalog=cat)
     real = run.hip >= 0
-    np.testing.assert_allclose(run.vectors_cam[real] @ R, aberrate(cat.vectors_icrs[run.catalog_rows[real]], v),
-                               atol=2e-4)  # centroid noise of the scene: 10"
+    np.testing.assert_allclose(
+        run.vectors_cam[real] @ R, aberrate(cat.vectors_icrs[run.catalog_rows[real]], v), atol=2e-4
+    )  # centroid noise of the scene: 10"

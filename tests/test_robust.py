@@ -1,4 +1,5 @@
 """The improved chain: per-triangle tolerances, verified NDSIA hypotheses, in-frame camera fit."""
+
 import numpy as np
 import pytest
 
@@ -57,8 +58,13 @@ def test_robust_ndsia_never_wrong_and_identifies_drifted_frames(solver, df, oa):
     Rs = random_attitudes(rng, 25)
     for R in Rs:
         o = observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=int(rng.integers(0, 6)))
-        res = identify_ndsia_robust(o.vectors_cam, solver.nd_db, sigma_arcsec=10.0, focal_fraction=0.03,
-                                    oa_offset_rad=15.0 / NOM.focal_length_px)
+        res = identify_ndsia_robust(
+            o.vectors_cam,
+            solver.nd_db,
+            sigma_arcsec=10.0,
+            focal_fraction=0.03,
+            oa_offset_rad=15.0 / NOM.focal_length_px,
+        )
         if res.ok:
             ok += 1
             assert np.all(res.hip[res.hip >= 0] == o.hip[res.hip >= 0])  # precision 100 %
@@ -99,6 +105,7 @@ def test_in_frame_fit_recovers_focal_length_and_principal_point():
     act = _actual(0.02, 10.24)
     from startrack.camera import stars_in_view
     from startrack.catalog import load_catalog
+
     cat = load_catalog(6.0)
     R = random_attitudes(rng, 1)[0]
     rows, v, px = stars_in_view(cat, R, act)
@@ -113,6 +120,7 @@ def test_in_frame_fit_recovers_focal_length_and_principal_point():
 def _reference_hypotheses(db, v, triple_obs, a_sorted, eps, side_tol, ff, max_candidates=20000):
     """The per-kernel-triangle loop the batched pre-checks replace (np.linalg.det, angle_between_rad, np.ptp)."""
     from startrack.geometry import angle_between_rad
+
     out = []
     for q in range(len(a_sorted)):
         cand = db.ndkv.query(a_sorted[q] - eps[q], a_sorted[q] + eps[q])
@@ -133,9 +141,11 @@ def _reference_hypotheses(db, v, triple_obs, a_sorted, eps, side_tol, ff, max_ca
             obs_sides = angle_between_rad(v[obs3][[0, 0, 1]], v[obs3][[1, 2, 2]])
             ratio = obs_sides / np.maximum(cat_sides, 1e-12)
             tol_r = side_tol / np.maximum(cat_sides, 1e-9)
-            keep = (det_cat == (np.linalg.det(v[obs3]) > 0)) \
-                & np.all(np.abs(ratio - 1) <= ff + tol_r, axis=1) \
+            keep = (
+                (det_cat == (np.linalg.det(v[obs3]) > 0))
+                & np.all(np.abs(ratio - 1) <= ff + tol_r, axis=1)
                 & (np.ptp(ratio, axis=1) <= 2 * np.max(tol_r, axis=1) + 0.1 * ff)
+            )
             out += [(q, tuple(obs3), int(r)) for r in cand[keep]]
     return out
 
@@ -143,6 +153,7 @@ def _reference_hypotheses(db, v, triple_obs, a_sorted, eps, side_tol, ff, max_ca
 def test_sides_and_handedness_by_components_match_numpy():
     from startrack.geometry import angle_between_rad
     from startrack.identify.robust import _right_handed, _sides
+
     rng = np.random.default_rng(21)
     b = rng.normal(size=(2000, 3, 3))
     b /= np.linalg.norm(b, axis=2, keepdims=True)
@@ -159,11 +170,13 @@ def test_sides_and_handedness_by_components_match_numpy():
 def test_batched_precheck_equals_per_triangle_loop(solver, kind):
     """Hypotheses of a batch of kernel triangles, in order, equal the per-triangle loop's (real and noise fields)."""
     from startrack.identify.robust import _kernel_triangles, _PreCheck
+
     rng = np.random.default_rng(22)
     db = solver.nd_db
     if kind == "frame":
-        v = observe_vectors(solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng,
-                            n_spikes=3).vectors_cam
+        v = observe_vectors(
+            solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng, n_spikes=3
+        ).vectors_cam
     else:
         v = NOM.unproject(rng.uniform(0, 1023, (30, 2)))
     ff, oa = 0.03, 15.0 / NOM.focal_length_px
@@ -183,6 +196,7 @@ def test_batched_precheck_equals_per_triangle_loop(solver, kind):
 def test_precheck_kernel_against_brute_force_on_random_candidates(solver):
     """The numba pre-check on random database rows, random vertex orders and observed sides near the catalogue's."""
     from startrack.identify.robust import _PERMS, _precheck, _right_handed, _sides
+
     rng = np.random.default_rng(23)
     db = solver.nd_db
     n_tri = 40
@@ -211,8 +225,11 @@ def test_precheck_kernel_against_brute_force_on_random_candidates(solver):
                 cs = _sides(rr[None])[0]
                 ratio = sides_obs[t, k] / np.maximum(cs, 1e-12)
                 tol = side_tol / np.maximum(cs, 1e-9)
-                if (np.linalg.det(rr) > 0) == hand_obs[t, k] and np.all(np.abs(ratio - 1) <= ff + tol) \
-                        and np.ptp(ratio) <= 2 * tol.max() + 0.1 * ff:
+                if (
+                    (np.linalg.det(rr) > 0) == hand_obs[t, k]
+                    and np.all(np.abs(ratio - 1) <= ff + tol)
+                    and np.ptp(ratio) <= 2 * tol.max() + 0.1 * ff
+                ):
                     want.append((t, k, c))
     assert list(zip(got_t.tolist(), got_k.tolist(), got_c.tolist())) == want
     assert 5 <= len(want) < len(rows)
@@ -220,6 +237,7 @@ def test_precheck_kernel_against_brute_force_on_random_candidates(solver):
 
 def test_screen_in_one_call_equals_one_hypothesis_at_a_time(solver):
     from startrack.identify.robust import _tangent, _Verifier
+
     rng = np.random.default_rng(24)
     db = solver.nd_db
     o = observe_vectors(solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng)
@@ -232,7 +250,7 @@ def test_screen_in_one_call_equals_one_hypothesis_at_a_time(solver):
     rows3 = np.vstack([true_rows, db.stars[rng.integers(0, len(db), 30)]])
     assert min(true_rows) >= 0
     counts = ver.screen(obs3, rows3)
-    one = np.array([ver.screen(obs3[i:i + 1], rows3[i:i + 1])[0] for i in range(len(obs3))])
+    one = np.array([ver.screen(obs3[i : i + 1], rows3[i : i + 1])[0] for i in range(len(obs3))])
     np.testing.assert_array_equal(counts, one)
     assert counts[0] >= 5 and np.all(counts[1:] < 5)  # the true kernel sees the frame, random ones do not
     assert ver.screen(np.zeros((0, 3), int), np.zeros((0, 3), int)).shape == (0,)
@@ -265,6 +283,7 @@ def test_verify_batch_order_and_first_success():
 def test_precheck_kernel_at_the_tolerance_edge(solver, edge):
     """Observed sides just inside / just outside a side's bound: accepted / rejected exactly as the direct test."""
     from startrack.identify.robust import _precheck, _right_handed, _sides
+
     rng = np.random.default_rng(25)
     db = solver.nd_db
     rows = rng.integers(0, len(db), 200)
@@ -284,8 +303,9 @@ def test_precheck_kernel_at_the_tolerance_edge(solver, edge):
     use[:, 0] = True
     hand_obs = np.zeros((n, 3), bool)
     hand_obs[:, 0] = _right_handed(rr)
-    t, k, c = _precheck(np.arange(n + 1), rows, db.stars, db.catalog.vectors_icrs, use, hand_obs, sides_obs,
-                        side_tol, ff)
+    t, k, c = _precheck(
+        np.arange(n + 1), rows, db.stars, db.catalog.vectors_icrs, use, hand_obs, sides_obs, side_tol, ff
+    )
     ratio = so / cs
     tol = side_tol / cs
     want = np.all(np.abs(ratio - 1) <= ff + tol, axis=1) & (np.ptp(ratio, axis=1) <= 2 * tol.max(axis=1) + 0.1 * ff)
@@ -295,6 +315,7 @@ def test_precheck_kernel_at_the_tolerance_edge(solver, edge):
 
 def test_tangent_round_trip():
     from startrack.identify.robust import _from_tangent, _tangent
+
     rng = np.random.default_rng(26)
     t = rng.normal(0, 0.2, (50, 3, 2))
     v = _from_tangent(t)

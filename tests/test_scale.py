@@ -2,6 +2,7 @@
 
 Dask tests use a LocalCluster on loopback only and skip when dask.distributed is not installed.
 """
+
 from __future__ import annotations
 
 import json
@@ -48,6 +49,7 @@ def reference(small):
 def client():
     distributed = pytest.importorskip("distributed")
     from startrack.app.distributed import local_cluster
+
     with local_cluster(2) as cluster, distributed.Client(cluster) as c:
         yield c
 
@@ -55,6 +57,7 @@ def client():
 # ---- no Dask needed ---------------------------------------------------------------------------
 def test_missing_dask_names_the_extra(monkeypatch):
     from startrack.app.distributed import DaskUnavailable, require_distributed
+
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     with pytest.raises(DaskUnavailable, match=r"startrack\[distributed\].*scripts/setup.sh"):
         require_distributed()
@@ -62,6 +65,7 @@ def test_missing_dask_names_the_extra(monkeypatch):
 
 def test_scheduler_address_is_checked():
     from startrack.app.distributed import SchedulerError, check_address
+
     assert check_address("local") == "local"
     assert check_address(" tcp://127.0.0.1:8786 ") == "tcp://127.0.0.1:8786"
     for bad in ("127.0.0.1:8786", "http://x:1", "tcp://", ""):
@@ -87,8 +91,9 @@ def test_chunk_files_and_resume_give_the_same_summary(small, reference, tmp_path
         p.unlink()
     calls = []
     real = runs.run_one
-    monkeypatch.setattr(runs, "run_one", lambda case, r, config: calls.append((case.number, r)) or real(case, r,
-                                                                                                        config))
+    monkeypatch.setattr(
+        runs, "run_one", lambda case, r, config: calls.append((case.number, r)) or real(case, r, config)
+    )
     resumed = ev.evaluate(cases, cfg, progress=False, chunk_runs=2, out_dir=tmp_path, resume=True)
     _same(resumed, reference)
     assert resumed.resumed_chunks == 8 - len(files[1::3])
@@ -105,6 +110,7 @@ def test_interrupted_run_then_resume(small, reference, tmp_path, monkeypatch):
         if len(calls) == 3:
             raise KeyboardInterrupt
         return real(case, r, config)
+
     monkeypatch.setattr(runs, "run_one", stop_at_third)
     with pytest.raises(runs.EvaluationIncomplete) as info:
         ev.evaluate(cases, cfg, progress=False, chunk_runs=1, out_dir=tmp_path)
@@ -152,6 +158,7 @@ def test_cli_workers_cap_partial_output_and_unwritable(tmp_path, capsys, monkeyp
 
     def interrupt(case, r, config):
         raise KeyboardInterrupt
+
     monkeypatch.setattr(runs, "run_one", interrupt)
     assert cli_main(base + ["-o", str(tmp_path / "b")]) == 130
     err = capsys.readouterr().err
@@ -169,12 +176,26 @@ def test_cli_workers_cap_partial_output_and_unwritable(tmp_path, capsys, monkeyp
 def test_unreachable_scheduler_is_a_clear_error_before_any_work(small, tmp_path, capsys):
     pytest.importorskip("distributed")
     from startrack.app.distributed import SchedulerError
+
     cases, cfg = small
     with pytest.raises(SchedulerError, match=r"cannot reach the Dask scheduler at tcp://127.0.0.1:1 within 2 s"):
         ev.evaluate(cases, cfg, progress=False, scheduler="tcp://127.0.0.1:1", timeout_s=2.0, out_dir=tmp_path)
     assert not list(tmp_path.glob("chunks/*.json"))
-    code = cli_main(["evaluate", str(PAPER_DIR / "test1.toml"), "--runs", "1", "--no-progress", "-o",
-                     str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:1", "--connect-timeout", "2"])
+    code = cli_main(
+        [
+            "evaluate",
+            str(PAPER_DIR / "test1.toml"),
+            "--runs",
+            "1",
+            "--no-progress",
+            "-o",
+            str(tmp_path / "o"),
+            "--scheduler",
+            "tcp://127.0.0.1:1",
+            "--connect-timeout",
+            "2",
+        ]
+    )
     assert code == 2 and "cannot reach the Dask scheduler" in capsys.readouterr().err
 
 
@@ -194,11 +215,11 @@ def test_same_summary_on_the_pool_and_on_dask_whatever_the_chunking(small, clien
 def test_cli_local_cluster_matches_local_processes(tmp_path):
     pytest.importorskip("distributed")
     scene = str(PAPER_DIR / "test1.toml")
-    base = ["evaluate", scene, "--runs", "3", "--algorithms", "pyramid", "--no-progress", "--no-figures",
-            "--seed", "2"]
+    base = ["evaluate", scene, "--runs", "3", "--algorithms", "pyramid", "--no-progress", "--no-figures", "--seed", "2"]
     assert cli_main(base + ["-o", str(tmp_path / "p")]) == 0
-    assert cli_main(base + ["--scheduler", "local", "--workers", "2", "--chunk-runs", "1", "-o",
-                            str(tmp_path / "d")]) == 0
+    assert (
+        cli_main(base + ["--scheduler", "local", "--workers", "2", "--chunk-runs", "1", "-o", str(tmp_path / "d")]) == 0
+    )
     p, d = (json.loads((tmp_path / x / "results.json").read_text()) for x in "pd")
     assert _no_timing(p["summary"]) == _no_timing(d["summary"])
 
@@ -208,6 +229,7 @@ def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):
     from startrack.app.output import frame_result_to_dict
     from startrack.app.solver import Solver, SolverConfig
     from startrack.camera import Camera
+
     frames = tmp_path / "frames"
     assert cli_main(["simulate", "paper/test1", "-o", str(frames), "--frames", "3", "--seed", "4", "--quiet"]) == 0
     paths = sorted(frames.glob("*.png")) + [frames / "missing.png"]
@@ -258,6 +280,7 @@ def test_identify_cli_on_a_local_cluster(tmp_path, capsys):
     import json
 
     from startrack.cli import main
+
     sim = tmp_path / "sim"
     assert main(["simulate", "paper/test1", "-o", str(sim), "--frames", "2", "--seed", "4", "--quiet"]) == 0
     frames = sorted(str(p) for p in sim.glob("frame_*.png"))
@@ -268,6 +291,7 @@ def test_identify_cli_on_a_local_cluster(tmp_path, capsys):
     remote = json.loads(capsys.readouterr().out)
     # identical answers; numbers to the last digits only (a Dask worker computes with one BLAS thread)
     import numpy as np
+
     assert [d["status"] for d in remote] == [d["status"] for d in local] == ["identified"] * 2
     for r, lo in zip(remote, local):
         assert [st["hip"] for st in r["stars"]] == [st["hip"] for st in lo["stars"]]
@@ -282,12 +306,41 @@ def test_calibrate_cli_on_a_local_cluster(tmp_path, capsys):
 
     from startrack.camera import Camera
     from startrack.cli import main
+
     sim = tmp_path / "sim"
     assert main(["simulate", "demo", "-o", str(sim), "--frames", "3", "--seed", "2", "--quiet"]) == 0
     a, b = tmp_path / "a.cameramodel", tmp_path / "b.cameramodel"
     assert main(["calibrate", str(sim), "-o", str(a), "--quiet", "--model", "pinhole"]) == 0
-    assert main(["calibrate", str(sim), "-o", str(b), "--quiet", "--model", "pinhole", "--scheduler", "local",
-                 "--workers", "1"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                str(sim),
+                "-o",
+                str(b),
+                "--quiet",
+                "--model",
+                "pinhole",
+                "--scheduler",
+                "local",
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(Camera.read(b).intrinsics, Camera.read(a).intrinsics, rtol=1e-7)
-    assert main(["calibrate", str(sim), "--scheduler", "tcp://127.0.0.1:1", "-o", str(tmp_path / "c.cameramodel"),
-                 "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "calibrate",
+                str(sim),
+                "--scheduler",
+                "tcp://127.0.0.1:1",
+                "-o",
+                str(tmp_path / "c.cameramodel"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )

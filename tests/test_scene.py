@@ -1,4 +1,5 @@
 """Scene files: schema validation with clear errors, packaged scenes, nominal/actual cameras."""
+
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,13 +34,16 @@ def test_minimal_scene_defaults_and_cameras():
 
 @pytest.mark.parametrize("frac", [0.02, -0.02, 0.005, -0.005])
 def test_focal_error_both_signs_and_offset_fractions(frac):
-    s = parse_scene(MINIMAL + f"""
+    s = parse_scene(
+        MINIMAL
+        + f"""
 [perturbation]
 delta_f_fraction = {frac}
 delta_x_fraction = {frac}
 delta_y_fraction = {-frac}
 distortion = [0.01, -0.002, 0.0, 0.0]
-""")
+"""
+    )
     act = s.actual_camera()
     assert act.focal_length_px == pytest.approx(1000.0 * (1 + frac))
     # fractions of half the width (320 px) and half the height (240 px)
@@ -55,8 +59,16 @@ def test_mm_and_pitch_give_focal_px():
 
 
 def test_paper_scenes_follow_table2_and_section3():
-    expected = {1: (0, 0, 10), 2: (0.005, 0, 10), 3: (0.02, 0, 10), 4: (0, 0.005, 10), 5: (0, 0.02, 10),
-                6: (0.005, 0.005, 10), 7: (0.02, 0.02, 10), 8: (0.005, 0.005, 15)}
+    expected = {
+        1: (0, 0, 10),
+        2: (0.005, 0, 10),
+        3: (0.02, 0, 10),
+        4: (0, 0.005, 10),
+        5: (0, 0.02, 10),
+        6: (0.005, 0.005, 10),
+        7: (0.02, 0.02, 10),
+        8: (0.005, 0.005, 15),
+    }
     for n, (df, doa, sigma) in expected.items():
         s = load_scene(REPO / "scenes" / "paper" / f"test{n}.toml")
         nom, act = s.nominal_camera(), s.actual_camera()
@@ -104,26 +116,34 @@ def test_with_frames_overrides_and_validates():
         s.with_frames(count=0)
 
 
-@pytest.mark.parametrize("extra, pieces", [
-    ("[sensor]\nread_noise_e = -1.0\n", ["bad.toml", "[sensor] read_noise_e = -1.0", "in [0, 10000]"]),
-    ("[sensor]\nread_nosie_e = 3.0\n", ["bad.toml", "unknown key 'read_nosie_e' in [sensor]", "read_noise_e"]),
-    ("[sensr]\nx = 1\n", ["unknown section [sensr]", "sensor"]),
-    ("[sensor]\nbit_depth = 12.5\n", ["[sensor] bit_depth = 12.5", "an integer in [8, 16]"]),
-    ("[sensor]\nexposure_s = 0\n", ["[sensor] exposure_s = 0", "in (0, 3600]"]),
-    ("[sensor]\nexposure_s = \"fast\"\n", ["exposure_s = 'fast'", "a number"]),
-    ("[sensor]\nbit_depth = true\n", ["bit_depth = True", "an integer"]),
-    ("[attitude]\nmode = \"spin\"\n", ["[attitude] mode = 'spin'", "one of 'random', 'fixed'"]),
-    ("[attitude]\nmode = \"fixed\"\nra_deg = [1.0]\ndec_deg = [2.0, 3.0]\nroll_deg = [0.0]\n",
-     ["[attitude]", "equal, non-zero length"]),
-    ("[attitude]\ndec_deg = [95.0]\n", ["[attitude] dec_deg = [95.0]", "each in [-90, 90]"]),
-    ("[perturbation]\ndelta_f_px = 1.0\ndelta_f_fraction = 0.01\n", ["delta_f_px or delta_f_fraction, not both"]),
-    ("[perturbation]\ndistortion = [0.1, 0.2, 0.3]\n", ["distortion = [0.1, 0.2, 0.3]", "of length 0 or 4 or 5 or 8"]),
-    ("[motion]\nangular_rate_deg_per_s = [0.0, 1.0]\n", ["angular_rate_deg_per_s", "of length 3"]),
-    ("[background]\ngradient_fraction = [1.5, 1.5]\n", ["gradient_fraction", "|gx| + |gy| <= 2"]),
-    ("[false_stars]\nmag_min = 7.0\nmag_max = 6.0\n", ["mag_min = 7.0", "fainter than mag_max = 6.0"]),
-    ("[camera.extra]\n", ["unknown key 'extra' in [camera]"]),
-    ("oops = 1\n", ["unknown section [oops]"]),
-])
+@pytest.mark.parametrize(
+    "extra, pieces",
+    [
+        ("[sensor]\nread_noise_e = -1.0\n", ["bad.toml", "[sensor] read_noise_e = -1.0", "in [0, 10000]"]),
+        ("[sensor]\nread_nosie_e = 3.0\n", ["bad.toml", "unknown key 'read_nosie_e' in [sensor]", "read_noise_e"]),
+        ("[sensr]\nx = 1\n", ["unknown section [sensr]", "sensor"]),
+        ("[sensor]\nbit_depth = 12.5\n", ["[sensor] bit_depth = 12.5", "an integer in [8, 16]"]),
+        ("[sensor]\nexposure_s = 0\n", ["[sensor] exposure_s = 0", "in (0, 3600]"]),
+        ('[sensor]\nexposure_s = "fast"\n', ["exposure_s = 'fast'", "a number"]),
+        ("[sensor]\nbit_depth = true\n", ["bit_depth = True", "an integer"]),
+        ('[attitude]\nmode = "spin"\n', ["[attitude] mode = 'spin'", "one of 'random', 'fixed'"]),
+        (
+            '[attitude]\nmode = "fixed"\nra_deg = [1.0]\ndec_deg = [2.0, 3.0]\nroll_deg = [0.0]\n',
+            ["[attitude]", "equal, non-zero length"],
+        ),
+        ("[attitude]\ndec_deg = [95.0]\n", ["[attitude] dec_deg = [95.0]", "each in [-90, 90]"]),
+        ("[perturbation]\ndelta_f_px = 1.0\ndelta_f_fraction = 0.01\n", ["delta_f_px or delta_f_fraction, not both"]),
+        (
+            "[perturbation]\ndistortion = [0.1, 0.2, 0.3]\n",
+            ["distortion = [0.1, 0.2, 0.3]", "of length 0 or 4 or 5 or 8"],
+        ),
+        ("[motion]\nangular_rate_deg_per_s = [0.0, 1.0]\n", ["angular_rate_deg_per_s", "of length 3"]),
+        ("[background]\ngradient_fraction = [1.5, 1.5]\n", ["gradient_fraction", "|gx| + |gy| <= 2"]),
+        ("[false_stars]\nmag_min = 7.0\nmag_max = 6.0\n", ["mag_min = 7.0", "fainter than mag_max = 6.0"]),
+        ("[camera.extra]\n", ["unknown key 'extra' in [camera]"]),
+        ("oops = 1\n", ["unknown section [oops]"]),
+    ],
+)
 def test_bad_scene_files_fail_with_clear_messages(tmp_path, extra, pieces):
     p = write(tmp_path, MINIMAL + extra) if not extra.startswith("oops") else write(tmp_path, extra + MINIMAL)
     with pytest.raises(ValueError) as ei:
@@ -137,10 +157,15 @@ def test_bad_scene_files_fail_with_clear_messages(tmp_path, extra, pieces):
 def test_camera_section_errors(tmp_path):
     cases = [
         ("[camera]\nwidth_px = 640\nheight_px = 480\n", "needs focal_length_mm and pixel_pitch_mm"),
-        ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_mm = 50.0\n",
-         "needs focal_length_mm and pixel_pitch_mm"),
-        ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_px = 900.0\nfocal_length_mm = 5.0\n"
-         "pixel_pitch_mm = 0.005\n", "not both"),
+        (
+            "[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_mm = 50.0\n",
+            "needs focal_length_mm and pixel_pitch_mm",
+        ),
+        (
+            "[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_px = 900.0\nfocal_length_mm = 5.0\n"
+            "pixel_pitch_mm = 0.005\n",
+            "not both",
+        ),
         ("[camera]\nheight_px = 480\nfocal_length_px = 900.0\n", "[camera] width_px is required"),
         ("[camera]\nwidth_px = 640\nheight_px = 480\nfocal_length_px = 900.0\ncx_px = 700.0\n", "cx_px = 700.0"),
         ("[sensor]\nexposure_s = 1.0\n", "the [camera] section is required"),
@@ -155,8 +180,9 @@ def test_camera_section_errors(tmp_path):
 
 
 def test_fixed_attitudes_parse():
-    s = parse_scene(MINIMAL + "[attitude]\nmode = \"fixed\"\nra_deg = [10.0, 20.0]\ndec_deg = [-5.0, 80.0]\n"
-                    "roll_deg = [0.0, 90.0]\n")
+    s = parse_scene(
+        MINIMAL + '[attitude]\nmode = "fixed"\nra_deg = [10.0, 20.0]\ndec_deg = [-5.0, 80.0]\nroll_deg = [0.0, 90.0]\n'
+    )
     assert s.attitude.ra_deg == (10.0, 20.0)
 
 
@@ -170,7 +196,7 @@ def test_docs_scene_format_is_generated_from_the_schema():
 def test_observer_section_is_optional_and_parses():
     s = parse_scene(MINIMAL)
     assert not s.has_aberration and s.observer_velocity_kms() is None and s.obstime_utc is None
-    v = parse_scene(MINIMAL + '[observer]\nvelocity_kms = [7.5, 0.0, -1.0]\n')
+    v = parse_scene(MINIMAL + "[observer]\nvelocity_kms = [7.5, 0.0, -1.0]\n")
     assert v.has_aberration and v.obstime_utc is None
     np.testing.assert_array_equal(v.observer_velocity_kms(), [7.5, 0.0, -1.0])  # alone: the whole velocity
     t = parse_scene(MINIMAL + '[observer]\nobstime_utc = "2025-03-20T13:00:00+01:00"\nvelocity_kms = [7.5, 0, 0]\n')
@@ -183,14 +209,19 @@ def test_observer_section_is_optional_and_parses():
     assert 25 < np.linalg.norm(t.observer_velocity_kms()) < 40
 
 
-@pytest.mark.parametrize("extra, pieces", [
-    ('[observer]\nobstime_utc = "20 March 2025"\n', ["bad.toml", "[observer] obstime_utc", "20 March 2025",
-                                                      "ISO 8601"]),
-    ("[observer]\nobstime_utc = 2025\n", ["bad.toml", "[observer] obstime_utc = 2025", "a string"]),
-    ("[observer]\nvelocity_kms = [1.0, 2.0]\n", ["bad.toml", "[observer] velocity_kms", "length 3"]),
-    ("[observer]\nvelocity_kms = [1.0, 2.0, 3e5]\n", ["bad.toml", "velocity_kms", "[-10000, 10000]"]),
-    ("[observer]\nspeed = 3.0\n", ["bad.toml", "unknown key 'speed' in [observer]", "velocity_kms"]),
-])
+@pytest.mark.parametrize(
+    "extra, pieces",
+    [
+        (
+            '[observer]\nobstime_utc = "20 March 2025"\n',
+            ["bad.toml", "[observer] obstime_utc", "20 March 2025", "ISO 8601"],
+        ),
+        ("[observer]\nobstime_utc = 2025\n", ["bad.toml", "[observer] obstime_utc = 2025", "a string"]),
+        ("[observer]\nvelocity_kms = [1.0, 2.0]\n", ["bad.toml", "[observer] velocity_kms", "length 3"]),
+        ("[observer]\nvelocity_kms = [1.0, 2.0, 3e5]\n", ["bad.toml", "velocity_kms", "[-10000, 10000]"]),
+        ("[observer]\nspeed = 3.0\n", ["bad.toml", "unknown key 'speed' in [observer]", "velocity_kms"]),
+    ],
+)
 def test_bad_observer_sections_fail_with_clear_messages(tmp_path, extra, pieces):
     with pytest.raises(ValueError) as ei:
         load_scene(write(tmp_path, MINIMAL + extra))

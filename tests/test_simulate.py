@@ -1,4 +1,5 @@
 """`startrack simulate`: the frame folder it writes, seeds, errors, and the .rrd recording."""
+
 import json
 import shutil
 import subprocess
@@ -27,8 +28,17 @@ def test_demo_scene_writes_every_file_and_a_readable_recording(tmp_path):
     out, rrd = tmp_path / "demo", tmp_path / "demo.rrd"
     assert run(["-o", str(out), "--frames", "3", "--rrd", str(rrd)]) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["actual.cameramodel", "frame_0000.json", "frame_0000.png", "frame_0001.json", "frame_0001.png",
-                     "frame_0002.json", "frame_0002.png", "nominal.cameramodel", "scene.toml"]
+    assert names == [
+        "actual.cameramodel",
+        "frame_0000.json",
+        "frame_0000.png",
+        "frame_0001.json",
+        "frame_0001.png",
+        "frame_0002.json",
+        "frame_0002.png",
+        "nominal.cameramodel",
+        "scene.toml",
+    ]
     scene = load_scene("demo")
     nominal, actual = read_cameras(out)
     np.testing.assert_allclose(nominal.intrinsics, scene.nominal_camera().intrinsics, rtol=1e-6)
@@ -54,6 +64,7 @@ def test_demo_scene_writes_every_file_and_a_readable_recording(tmp_path):
         np.testing.assert_allclose(actual.project(cat.vectors_icrs[rows] @ t["R_cam_icrs"].T), xy[:5], atol=1e-6)
     # the recording is readable by rerun
     import rerun as rr
+
     rec = rr.dataframe.load_recording(str(rrd))
     paths = {c.entity_path for c in rec.schema().component_columns()}
     assert {"/frame/image", "/frame/image/stars", "/frame/image/spikes"} <= paths
@@ -112,6 +123,7 @@ def test_unrelated_folder_is_refused(tmp_path, capsys):
 
 def test_lock_file_refuses_a_concurrent_run_and_names_the_file(tmp_path, capsys):
     import os
+
     out = tmp_path / "o"
     out.mkdir()
     lock = out / ".startrack.lock"
@@ -160,6 +172,7 @@ def test_summary_and_progress(tmp_path, capsys):
 
 def test_frame_readers_reject_bad_files(tmp_path):
     from startrack.frames import read_frame, write_frame
+
     img = np.arange(12, dtype=np.uint16).reshape(3, 4) * 1000
     png, js = write_frame(tmp_path, 5, img, {"R_cam_icrs": np.eye(3).tolist(), "stars": [], "spikes": []})
     assert png.name == "frame_0005.png" and js.name == "frame_0005.json"

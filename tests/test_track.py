@@ -5,6 +5,7 @@ axes), R(t + dt) = exp(-[ω dt ×]) R(t), centroids = catalogue stars projected 
 the actual camera + Gaussian noise + false stars, so every id and the rate have
 an independent truth.
 """
+
 import numpy as np
 import pytest
 
@@ -44,7 +45,7 @@ def simulate(catalog, camera, n, seed, *, ra_deg=80.0, dec_deg=20.0, n_false=3, 
         order = np.argsort(catalog.mag[rows], kind="stable")
         rows, px = rows[order], px[order]
         if keep_brightest is not None and keep_brightest.get(k) is not None:
-            rows, px = rows[:keep_brightest[k]], px[:keep_brightest[k]]
+            rows, px = rows[: keep_brightest[k]], px[: keep_brightest[k]]
         q = np.vstack([px + rng.normal(0, NOISE_PX, px.shape), rng.uniform(10, 1013, (n_false, 2))])
         flux = np.concatenate([10 ** (-0.4 * catalog.mag[rows]), rng.uniform(1e-4, 2e-3, n_false)])
         hip = np.concatenate([catalog.hip[rows], np.full(n_false, -1)])
@@ -59,13 +60,18 @@ def truth_sorted(flux, hip):
 
 def score(res: TrackResult, flux, hip_true):
     h, t = res.identification.hip, truth_sorted(flux, hip_true)
-    return int(np.count_nonzero((h >= 0) & (h == t))), int(np.count_nonzero((h >= 0) & (h != t))), \
-        int(np.count_nonzero(t >= 0))
+    return (
+        int(np.count_nonzero((h >= 0) & (h == t))),
+        int(np.count_nonzero((h >= 0) & (h != t))),
+        int(np.count_nonzero(t >= 0)),
+    )
 
 
 def run(tracker, frames, **kw):
-    return [tracker.feed(x, y, f, name=f"f{k}", **({"time_s": k * DT_S} if kw.get("times") else {}))
-            for k, (x, y, f, _, _) in enumerate(frames)]
+    return [
+        tracker.feed(x, y, f, name=f"f{k}", **({"time_s": k * DT_S} if kw.get("times") else {}))
+        for k, (x, y, f, _, _) in enumerate(frames)
+    ]
 
 
 # ---- the stage: match_predicted ---------------------------------------------------------------
@@ -104,7 +110,7 @@ def test_match_predicted_recovers_ids_and_attitude_from_a_perturbed_prior(paper_
     # the covariance matches the attitude error's scale (error/σ per axis small) and Wahba's formula
     assert ident.attitude_covariance_arcsec2.shape == (3, 3)
     b = paper_camera.unproject(np.column_stack([x, y])[ident.hip >= 0])
-    s = np.sqrt(ident.residual_rms_arcsec ** 2 * ident.n_identified / (2 * ident.n_identified - 3))
+    s = np.sqrt(ident.residual_rms_arcsec**2 * ident.n_identified / (2 * ident.n_identified - 3))
     s = max(s, 10.0 / np.sqrt(2.0))  # the stated σ (a direction error) per axis is the floor
     np.testing.assert_allclose(ident.attitude_covariance_arcsec2, wahba_covariance_arcsec2(b, s), rtol=1e-6)
 
@@ -174,6 +180,7 @@ def test_tracked_sequence_ids_correct_and_rate_within_3_sigma(paper_camera, cata
 
 def test_irregular_frame_times_give_the_rate_and_a_json_record(paper_camera, catalog, solver):
     from startrack.app.output import frame_result_to_dict
+
     times = np.cumsum(np.random.default_rng(2).uniform(0.05, 0.3, 8))
     frames = simulate(catalog, paper_camera, 8, seed=12, times_s=times)
     tracker = Tracker(solver)  # no dt_s: the frames' own times
@@ -202,8 +209,10 @@ def test_tracked_frames_are_faster_than_lost_in_space(paper_camera, catalog, sol
         # the same frame identified lost-in-space gives the same ids where both identify
         both = (ref.identification.hip >= 0) & (r.identification.hip >= 0)
         assert np.array_equal(ref.identification.hip[both], r.identification.hip[both])
-    print(f"\nidentify median: tracked {np.median(tracked):.2f} ms, lost-in-space {np.median(lis):.2f} ms, "
-          f"ratio {np.median(tracked) / np.median(lis):.3f}")
+    print(
+        f"\nidentify median: tracked {np.median(tracked):.2f} ms, lost-in-space {np.median(lis):.2f} ms, "
+        f"ratio {np.median(tracked) / np.median(lis):.3f}"
+    )
     assert len(tracked) == 10 and all(np.isfinite(tracked))
 
 
@@ -272,6 +281,7 @@ def test_tracker_bad_input(solver):
 def test_image_level_sequence_tracks(paper_camera, catalog, solver):
     from startrack.render import Renderer
     from startrack.scene import load_scene
+
     renderer = Renderer(load_scene("paper/test1"))
     tracker = Tracker(solver)
     rng = np.random.default_rng(5)
@@ -283,5 +293,6 @@ def test_image_level_sequence_tracks(paper_camera, catalog, solver):
         assert r.mode == ("track" if k >= 2 else "lost_in_space")
         assert {"read", "centroid", "identify"} <= set(r.timings_ms)
         from startrack.app.truth import score_against_truth
+
         s = score_against_truth(r.x_px, r.y_px, r.identification.hip, fr.truth)
         assert s["wrong"] == 0 and s["correct"] >= 0.9 * s["detected_truth"]

@@ -4,6 +4,7 @@
 The truth is independent of the tracker: the renderer connects frames with the scene's rate, every
 frame's JSON holds the true star pixels (HIP), the time and the rate.
 """
+
 import json
 import shutil
 from pathlib import Path
@@ -33,8 +34,7 @@ focal_length_px = 100.0
 @pytest.fixture(scope="module")
 def fast_folder(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("seq") / "fast"
-    assert main(["simulate", "sequence/fast", "-o", str(out), "--frames", str(N_FRAMES), "--seed", "3",
-                 "--quiet"]) == 0
+    assert main(["simulate", "sequence/fast", "-o", str(out), "--frames", str(N_FRAMES), "--seed", "3", "--quiet"]) == 0
     return out
 
 
@@ -69,13 +69,17 @@ def test_sequence_section_is_validated_and_old_scenes_are_unchanged():
     assert s.is_sequence and s.sequence.body_rate_deg_s == (0.1, 0.0, -0.2)
     assert parse_scene(s.to_toml()) == parse_scene(s.to_toml())  # round trip keeps the section
     assert parse_scene(s.to_toml(), "<string>").sequence == s.sequence
-    for text, match in ((SEQ + "body_rate_deg_s = [1.0, 0.0, 0.0]\n", "needs frame_interval_s"),
-                        (SEQ + "frame_interval_s = 0.0\n", r"frame_interval_s = 0\.0 is not allowed"),
-                        (SEQ + "frame_interval_s = 0.1\nbody_rate_deg_s = [1.0, 0.0]\n", "of length 3"),
-                        (SEQ + "frame_interval_s = 0.1\nrate_noise_deg_s = -1.0\n", "rate_noise_deg_s"),
-                        (SEQ + "frame_interval_s = 0.1\nspeed = 1\n", "unknown key 'speed'"),
-                        (SEQ + "frame_interval_s = 0.1\n[motion]\nangular_rate_deg_per_s = [0.0, 0.0, 1.0]\n",
-                         r"not allowed with \[sequence\]")):
+    for text, match in (
+        (SEQ + "body_rate_deg_s = [1.0, 0.0, 0.0]\n", "needs frame_interval_s"),
+        (SEQ + "frame_interval_s = 0.0\n", r"frame_interval_s = 0\.0 is not allowed"),
+        (SEQ + "frame_interval_s = 0.1\nbody_rate_deg_s = [1.0, 0.0]\n", "of length 3"),
+        (SEQ + "frame_interval_s = 0.1\nrate_noise_deg_s = -1.0\n", "rate_noise_deg_s"),
+        (SEQ + "frame_interval_s = 0.1\nspeed = 1\n", "unknown key 'speed'"),
+        (
+            SEQ + "frame_interval_s = 0.1\n[motion]\nangular_rate_deg_per_s = [0.0, 0.0, 1.0]\n",
+            r"not allowed with \[sequence\]",
+        ),
+    ):
         with pytest.raises(ValueError, match=match):
             parse_scene(text)
     demo = load_scene("demo")
@@ -104,6 +108,7 @@ def test_sequence_frames_follow_the_rate_and_record_time(fast_folder):
 def test_smear_follows_the_sequence_rate(fast_folder):
     """The trail of a bright star lies along its frame-to-frame motion, as long as exposure/interval of it."""
     from startrack.frames import read_image
+
     scene = load_scene("sequence/fast")
     frac = scene.sensor.exposure_s / scene.sequence.frame_interval_s
     ts = truths(fast_folder)
@@ -115,15 +120,19 @@ def test_smear_follows_the_sequence_rate(fast_folder):
         x, y, h = int(round(s["x"])), int(round(s["y"])), s["hip"]
         if h not in prev or h not in nxt or not (15 <= x < 1009 and 15 <= y < 1009) or s["mag"] > 4.5:
             continue
-        cut = img[y - 12:y + 13, x - 12:x + 13]
+        cut = img[y - 12 : y + 13, x - 12 : x + 13]
         cut = np.where(cut > 8.0, cut, 0.0)  # 4x the read noise (2 ADU): the noise would widen the moments
-        if cut.max() >= 2 ** scene.sensor.bit_depth - 1 - scene.sensor.bias_adu:
+        if cut.max() >= 2**scene.sensor.bit_depth - 1 - scene.sensor.bias_adu:
             continue  # saturated: the moments are clipped
         yy, xx = np.mgrid[-12:13, -12:13]
         w = cut / cut.sum()
         mx, my = (w * xx).sum(), (w * yy).sum()
-        cov = np.array([[(w * (xx - mx) ** 2).sum(), (w * (xx - mx) * (yy - my)).sum()],
-                        [(w * (xx - mx) * (yy - my)).sum(), (w * (yy - my) ** 2).sum()]])
+        cov = np.array(
+            [
+                [(w * (xx - mx) ** 2).sum(), (w * (xx - mx) * (yy - my)).sum()],
+                [(w * (xx - mx) * (yy - my)).sum(), (w * (yy - my) ** 2).sum()],
+            ]
+        )
         vals, vecs = np.linalg.eigh(cov)
         motion = (nxt[h] - prev[h]) / 2  # px per frame interval
         length = np.linalg.norm(motion) * frac
@@ -213,11 +222,19 @@ def test_log_tracking_marks_tracked_frames_and_logs_the_rate():
 
     v = Recorded(recording=object())
     ident = Identification.failed("none", 0, "no usable stars")
-    common = dict(x_px=np.zeros(0), y_px=np.zeros(0), flux=np.zeros(0), identification=ident, catalog=None,
-                  camera=None)
-    tracked = TrackResult(name="a", **common, index=4, mode="track", predicted_from=3, R_predicted=np.eye(3),
-                          window_px=4.0, time_s=0.4, rate_deg_s=np.array([0.1, 0.2, 0.3]),
-                          rate_sigma_deg_s=np.array([0.01, 0.01, 0.05]))
+    common = dict(x_px=np.zeros(0), y_px=np.zeros(0), flux=np.zeros(0), identification=ident, catalog=None, camera=None)
+    tracked = TrackResult(
+        name="a",
+        **common,
+        index=4,
+        mode="track",
+        predicted_from=3,
+        R_predicted=np.eye(3),
+        window_px=4.0,
+        time_s=0.4,
+        rate_deg_s=np.array([0.1, 0.2, 0.3]),
+        rate_sigma_deg_s=np.array([0.01, 0.01, 0.05]),
+    )
     lost = TrackResult(name="b", **common, index=5, mode="lost_in_space")
     viz.log_tracking(v, 4, tracked)
     viz.log_tracking(v, 5, lost)
@@ -234,11 +251,14 @@ def test_log_tracking_marks_tracked_frames_and_logs_the_rate():
 def test_track_acceptance_choices_are_the_trackers():
     from startrack.app.tracker import ACCEPTANCE_MODES
     from startrack.cli.identify import TRACK_ACCEPTANCE_MODES
+
     assert TRACK_ACCEPTANCE_MODES == ACCEPTANCE_MODES
 
 
-@pytest.mark.parametrize("argv, match", [(["--dt", "0"], "--dt 0 is not allowed"),
-                                         (["--max-window-px", "1"], "smaller than --window-floor-px")])
+@pytest.mark.parametrize(
+    "argv, match",
+    [(["--dt", "0"], "--dt 0 is not allowed"), (["--max-window-px", "1"], "smaller than --window-floor-px")],
+)
 def test_bad_track_options_are_usage_errors(fast_folder, argv, match, capsys):
     assert main(["identify", str(fast_folder), "--track", *argv]) == 2
     assert match in capsys.readouterr().err
@@ -246,6 +266,7 @@ def test_bad_track_options_are_usage_errors(fast_folder, argv, match, capsys):
 
 def test_frame_times_from_the_files_else_the_truth_else_none(tmp_path):
     from startrack.cli.identify import frame_times_s
+
     paths = []
     for k, t in enumerate((5.0, 5.5, 6.25)):
         p = tmp_path / f"frame_{k:04d}.png"

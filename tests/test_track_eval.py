@@ -1,4 +1,5 @@
 """The tracking test of ``startrack evaluate`` (startrack.app.evaluate.tracking) on a tiny case."""
+
 import numpy as np
 import pytest
 
@@ -41,7 +42,7 @@ def test_tracking_markdown_shows_every_scene(summary):
 
 def test_runs_are_seeded_apart_and_bad_input_is_refused():
     seeds = {sequence_seed(0, i, r) for i in range(3) for r in range(20)}
-    assert len(seeds) == 60 and all(0 <= s < 2 ** 63 for s in seeds)
+    assert len(seeds) == 60 and all(0 <= s < 2**63 for s in seeds)
     assert sequence_seed(5, 1, 2) == sequence_seed(5, 1, 2)
     with pytest.raises(ValueError, match="runs must be >= 1"):
         run_tracking_evaluation(["sequence/slow"], runs=0)
@@ -51,8 +52,10 @@ def test_runs_are_seeded_apart_and_bad_input_is_refused():
 
 def test_score_frame_against_brute_force():
     rng = np.random.default_rng(1)
-    stars = [{"hip": int(h), "x": float(x), "y": float(y)} for h, (x, y) in
-             zip(range(100, 130), rng.uniform(0, 500, (30, 2)))]
+    stars = [
+        {"hip": int(h), "x": float(x), "y": float(y)}
+        for h, (x, y) in zip(range(100, 130), rng.uniform(0, 500, (30, 2)))
+    ]
     truth = {"stars": stars}
     x = np.array([s["x"] for s in stars[:10]]) + 0.3
     y = np.array([s["y"] for s in stars[:10]])
@@ -68,9 +71,29 @@ def test_evaluate_cli_adds_the_tracking_section(tmp_path):
     import json
 
     from startrack.cli import main
+
     out = tmp_path / "ev"
-    assert main(["evaluate", "scenes/paper", "--tests", "1", "--runs", "2", "--level", "vectors", "--no-figures",
-                 "--no-progress", "--tracking", "1", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "scenes/paper",
+                "--tests",
+                "1",
+                "--runs",
+                "2",
+                "--level",
+                "vectors",
+                "--no-figures",
+                "--no-progress",
+                "--tracking",
+                "1",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "## Tracking mode" in (out / "results.md").read_text()
     tracking = json.loads((out / "results.json").read_text())["tracking"]
     assert tracking["runs"] == 1

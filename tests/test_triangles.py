@@ -1,4 +1,5 @@
 """The non-dimensional (dihedral-angle) triangle database."""
+
 from itertools import combinations
 
 import numpy as np
@@ -20,8 +21,11 @@ def test_pairs_and_triangles_match_brute_force():
     want = {(i, j) for i, j in combinations(range(len(cat)), 2) if angle_between_rad(v[i], v[j]) <= fov}
     assert set(map(tuple, pairs.tolist())) == want
     tri = triangles_from_pairs(pairs, len(cat))
-    want_t = {t for t in combinations(range(len(cat)), 3)
-              if all(p in want for p in ((t[0], t[1]), (t[0], t[2]), (t[1], t[2])))}
+    want_t = {
+        t
+        for t in combinations(range(len(cat)), 3)
+        if all(p in want for p in ((t[0], t[1]), (t[0], t[2]), (t[1], t[2])))
+    }
     got_t = set(map(tuple, tri.tolist()))
     assert len(got_t) == tri.shape[0]  # no duplicates
     assert got_t == want_t and len(want_t) > 1000
@@ -67,7 +71,7 @@ def test_paper_database_layout_and_ndkv():
         for d in range(3):
             inside &= np.abs(cols[d] - centres[q, d]) <= eps
         want = np.flatnonzero(inside)
-        np.testing.assert_array_equal(np.sort(rows[offsets[q]:offsets[q + 1]]), want)
+        np.testing.assert_array_equal(np.sort(rows[offsets[q] : offsets[q + 1]]), want)
 
 
 def test_cache_round_trip_and_bad_input(tmp_path, monkeypatch):

@@ -1,4 +1,5 @@
 """rerun logging helpers: a saved recording holds what was logged, where it was logged; disabled is a no-op."""
+
 import numpy as np
 import pytest
 
@@ -17,12 +18,13 @@ def test_recording_round_trip(tmp_path):
     path = tmp_path / "t.rrd"
     v = viz.init("startrack test", rrd=path)
     assert v.enabled
-    img = (np.arange(64 * 48, dtype=np.uint16).reshape(48, 64) * 7)
+    img = np.arange(64 * 48, dtype=np.uint16).reshape(48, 64) * 7
     for i in range(3):
         v.set_frame(i)
         v.log_image("frame/image", img)
-        v.log_points("frame/image/stars", [[10.0, 20.0], [30.0, 5.0]], labels=["HIP 1", "HIP 2"],
-                     colors=[0, 255, 0], radii=3.0)
+        v.log_points(
+            "frame/image/stars", [[10.0, 20.0], [30.0, 5.0]], labels=["HIP 1", "HIP 2"], colors=[0, 255, 0], radii=3.0
+        )
         v.log_attitude("frame/attitude", R_from_radec_roll(10.0 * i, 20.0, 30.0))
     v.close()
     assert path.stat().st_size > img.nbytes * 3  # three uncompressed images at least
@@ -58,6 +60,7 @@ def test_from_args_reads_the_cli_options(tmp_path):
     class A:
         rrd = str(tmp_path / "sub" / "x.rrd")
         rerun = False
+
     with viz.from_args(A(), "t") as v:
         assert v.enabled and v.rrd_path == tmp_path / "sub" / "x.rrd"
         v.log_text("note", "hello")
@@ -66,6 +69,7 @@ def test_from_args_reads_the_cli_options(tmp_path):
     class B:
         rrd = None
         rerun = False
+
     assert not viz.from_args(B(), "t").enabled
 
 
@@ -75,6 +79,7 @@ def test_identification_residuals_are_drawn_through_the_fitted_camera(tmp_path):
     from startrack.app.solver import Solver, SolverConfig
     from startrack.camera import Camera
     from startrack.render.vectors import observe_vectors
+
     nominal = Camera.pinhole(2803.9, 1024, 1024)
     actual = Camera.pinhole(2803.9 * 1.02, 1024, 1024, cx_px=521.74, cy_px=501.26)  # Test 7's drift
     solver = Solver(nominal, SolverConfig(sigma_arcsec=10.0, mag_limit=5.1))
@@ -99,17 +104,17 @@ def test_identification_residuals_are_drawn_through_the_fitted_camera(tmp_path):
     r = res.catalog.vectors_of(np.array([s["hip"] for s in ids]))
     expected = cam.project(r @ R.T) - np.array([[s["x"], s["y"]] for s in ids])
     np.testing.assert_allclose(arrows_px, expected, atol=1e-6)
-    assert np.sqrt(np.mean(np.sum(arrows_px ** 2, axis=1))) < 0.5  # the nominal camera's would be 10-40 px
+    assert np.sqrt(np.mean(np.sum(arrows_px**2, axis=1))) < 0.5  # the nominal camera's would be 10-40 px
 
 
 def test_identification_logs_the_camera_on_the_sky(tmp_path):
     from startrack.app.solver import Solver, SolverConfig
     from startrack.camera import Camera
     from startrack.render.vectors import observe_vectors
+
     cam = Camera.pinhole(2803.9, 1024, 1024)
     solver = Solver(cam, SolverConfig(sigma_arcsec=10.0, mag_limit=5.1))
-    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), cam, cam, 10.0,
-                          np.random.default_rng(1))
+    obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), cam, cam, 10.0, np.random.default_rng(1))
     res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1])
     assert res.ok
     path = tmp_path / "sky.rrd"

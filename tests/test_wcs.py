@@ -3,6 +3,7 @@
 Truth is the camera model itself (mrcal projection with a known attitude): a
 WCS written from it must map every sky direction to the pixel mrcal gives.
 """
+
 import json
 
 import numpy as np
@@ -119,11 +120,17 @@ def test_fit_from_matches_absorbs_focal_error():
 def test_image_centre_pointing_and_camera_fit():
     from startrack.identify.result import CameraFit, Identification
     from startrack.wcs import image_center_vector
+
     R = R_from_radec_roll(10.0, 20.0, 30.0)
     centred = Camera.pinhole(5000.0, 1024, 768)
     assert np.allclose(image_center_vector(R, centred), R[2], atol=1e-15)
-    ident = Identification(status="identified", method="test", hip=np.zeros(0, np.int64), R_cam_icrs=R,
-                           camera_fit=CameraFit(5100.0, 536.5, 383.5, True, 0.1, 10))
+    ident = Identification(
+        status="identified",
+        method="test",
+        hip=np.zeros(0, np.int64),
+        R_cam_icrs=R,
+        camera_fit=CameraFit(5100.0, 536.5, 383.5, True, 0.1, 10),
+    )
     fitted = ident.camera_for(centred)
     assert (fitted.focal_length_px, fitted.cx_px, fitted.cy_px) == (5100.0, 536.5, 383.5)
     ident.camera_fit = None
@@ -143,16 +150,27 @@ def test_radec_vectors_round_trip():
 
 
 def _write_corr(path, cols):
-    table = fits.BinTableHDU.from_columns([fits.Column(name=k, format="D", array=np.asarray(v, float))
-                                           for k, v in cols.items()])
+    table = fits.BinTableHDU.from_columns(
+        [fits.Column(name=k, format="D", array=np.asarray(v, float)) for k, v in cols.items()]
+    )
     fits.HDUList([fits.PrimaryHDU(), table]).writeto(path)
 
 
 def _corr_cols(x1, y1, ra, dec):
     n = len(x1)
-    return {"field_x": x1, "field_y": y1, "field_ra": ra, "field_dec": dec, "index_x": x1, "index_y": y1,
-            "index_ra": ra, "index_dec": dec, "index_id": np.arange(n), "field_id": np.arange(n),
-            "match_weight": np.ones(n)}
+    return {
+        "field_x": x1,
+        "field_y": y1,
+        "field_ra": ra,
+        "field_dec": dec,
+        "index_x": x1,
+        "index_y": y1,
+        "index_ra": ra,
+        "index_dec": dec,
+        "index_id": np.arange(n),
+        "field_id": np.arange(n),
+        "match_weight": np.ones(n),
+    }
 
 
 def test_read_corr_is_zero_based_and_compare(tmp_path):
@@ -220,6 +238,7 @@ def test_wcs_output_path(tmp_path):
 def _simulated_centroids(tmp_path, actual, nominal, R, seed=3):
     from startrack.catalog import load_catalog
     from startrack.render.vectors import observe_vectors
+
     obs = observe_vectors(load_catalog(6.0, 2025.0), R, nominal, actual, 3.0, np.random.default_rng(seed))
     stars = [{"x": float(x), "y": float(y), "flux": float(1000.0 - i)} for i, (x, y) in enumerate(obs.px)]
     path = tmp_path / "frame.json"
@@ -243,6 +262,7 @@ def test_identify_wcs_option_end_to_end(tmp_path, capsys):
     assert attitude_error_deg(p["R_cam_icrs"], R) * 3600 < 5.0
     # the WCS puts every catalogue star of the frame where it was observed (3" noise, 7.4"/px)
     from startrack.catalog import load_catalog
+
     r = load_catalog(6.0, 2025.0).vectors_icrs[obs.catalog_rows[obs.hip >= 0]]
     assert np.median(np.linalg.norm(wcs_vectors_to_pixel(w, r) - obs.px[obs.hip >= 0], axis=1)) < 1.0
 
@@ -254,6 +274,7 @@ def test_frame_wcs_from_camera_and_from_matches(tmp_path):
     from startrack.attitude import solve_wahba_svd
     from startrack.catalog import load_catalog
     from startrack.identify.result import Identification
+
     actual = Camera.pinhole(2803.9 * 1.004, 1024, 1024, cx_px=515.0, cy_px=508.0)
     nominal = Camera.pinhole(2803.9, 1024, 1024)
     R = R_from_radec_roll(250.0, 36.0, 100.0)
@@ -261,13 +282,27 @@ def test_frame_wcs_from_camera_and_from_matches(tmp_path):
     cat = load_catalog(6.0, 2025.0)
     star = obs.hip >= 0
     R_nominal = solve_wahba_svd(nominal.unproject(obs.px[star]), cat.vectors_icrs[obs.catalog_rows[star]])
-    ident = Identification(status="identified", method="truth", hip=np.where(star, obs.hip, -1).astype(np.int64),
-                           R_cam_icrs=R_nominal, residual_rms_arcsec=0.0)
-    res = FrameResult(name="sim", x_px=obs.px[:, 0], y_px=obs.px[:, 1], flux=np.ones(len(obs.px)),
-                      identification=ident, catalog=cat, camera=nominal)
+    ident = Identification(
+        status="identified",
+        method="truth",
+        hip=np.where(star, obs.hip, -1).astype(np.int64),
+        R_cam_icrs=R_nominal,
+        residual_rms_arcsec=0.0,
+    )
+    res = FrameResult(
+        name="sim",
+        x_px=obs.px[:, 0],
+        y_px=obs.px[:, 1],
+        flux=np.ones(len(obs.px)),
+        identification=ident,
+        catalog=cat,
+        camera=nominal,
+    )
     grid, r_grid = _sky_in_view(actual, R, n=300)
-    err = {fit: _sep_arcsec(wcs_pixel_to_vectors(frame_wcs(res, fit=fit), grid), r_grid).max()
-           for fit in ("camera", "matches", "auto")}
+    err = {
+        fit: _sep_arcsec(wcs_pixel_to_vectors(frame_wcs(res, fit=fit), grid), r_grid).max()
+        for fit in ("camera", "matches", "auto")
+    }
     # fitted scale; what is left is 3" noise and the plane tilt of the unknown 5 px principal-point offset
     # (tilt 1.8e-3 rad · θ² at the 14.5° corners ≈ 23")
     assert err["matches"] < 30.0, err
@@ -275,8 +310,14 @@ def test_frame_wcs_from_camera_and_from_matches(tmp_path):
     assert err["auto"] == err["matches"]  # many stars: auto fits
     with pytest.raises(ValueError, match="fit must be"):
         frame_wcs(res, fit="bogus")
-    failed = FrameResult(name="nothing", x_px=obs.px[:, 0], y_px=obs.px[:, 1], flux=np.ones(len(obs.px)),
-                         identification=Identification.failed("truth", len(obs.px), "test"), catalog=cat,
-                         camera=nominal)
+    failed = FrameResult(
+        name="nothing",
+        x_px=obs.px[:, 0],
+        y_px=obs.px[:, 1],
+        flux=np.ones(len(obs.px)),
+        identification=Identification.failed("truth", len(obs.px), "test"),
+        catalog=cat,
+        camera=nominal,
+    )
     with pytest.raises(ValueError, match="nothing: not identified"):
         frame_wcs(failed)

@@ -3,6 +3,7 @@
 Truth: the distorted camera itself (mrcal unprojection with the true attitude) and the simulated
 frame's identified stars; a plain TAN of the same frame is the control that shows the SIP terms matter.
 """
+
 import csv
 import json
 
@@ -51,8 +52,7 @@ def solved():
     """A distorted frame identified with its (distorted) camera: the FrameResult and the observation."""
     solver = Solver(WIDE, SolverConfig(sigma_arcsec=SIGMA_ARCSEC * 5, mag_limit=6.0))
     obs = observe_vectors(solver.match_catalog, R_TRUE, WIDE, WIDE, SIGMA_ARCSEC, np.random.default_rng(7))
-    res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1], 1000.0 - np.arange(len(obs.px)),
-                                    name="wide_é.png")
+    res = solver.identify_centroids(obs.px[:, 0], obs.px[:, 1], 1000.0 - np.arange(len(obs.px)), name="wide_é.png")
     assert res.ok and res.identification.n_identified >= 50
     return res, obs
 
@@ -70,8 +70,10 @@ def test_sip_follows_the_camera_and_tan_does_not(solved):
     assert tan.sip is None
     px, r, _ = res.matched()
     sip_at_stars, tan_at_stars = wcs_residuals_arcsec(w, px, r), wcs_residuals_arcsec(tan, px, r)
-    assert np.median(sip_at_stars) < 5.0 and np.median(tan_at_stars) > 20.0, (np.median(sip_at_stars),
-                                                                               np.median(tan_at_stars))
+    assert np.median(sip_at_stars) < 5.0 and np.median(tan_at_stars) > 20.0, (
+        np.median(sip_at_stars),
+        np.median(tan_at_stars),
+    )
     assert tan_at_stars.max() > 5 * sip_at_stars.max()
     # against the camera itself over the whole imager (the attitude as solved: ~0.3″ from the truth)
     q, r_grid = _grid(WIDE)
@@ -170,20 +172,39 @@ def test_match_tables_csv_and_fits(solved, tmp_path):
 def test_identify_cli_writes_sip_wcs_and_tables(tmp_path, capsys):
     cam_path = tmp_path / "wide.cameramodel"
     WIDE.write(cam_path)
-    obs = observe_vectors(Solver(WIDE, SolverConfig(mag_limit=6.0)).match_catalog, R_TRUE, WIDE, WIDE,
-                          SIGMA_ARCSEC, np.random.default_rng(7))
+    obs = observe_vectors(
+        Solver(WIDE, SolverConfig(mag_limit=6.0)).match_catalog,
+        R_TRUE,
+        WIDE,
+        WIDE,
+        SIGMA_ARCSEC,
+        np.random.default_rng(7),
+    )
     stars = [{"x": float(x), "y": float(y), "flux": float(1000.0 - i)} for i, (x, y) in enumerate(obs.px)]
     (tmp_path / "frame.json").write_text(json.dumps(stars))
-    argv = ["identify", "--centroids", str(tmp_path / "frame.json"), "--camera", str(cam_path), "--mag-limit", "6",
-            "--sigma-arcsec", "5", "--json", "--quiet"]
+    argv = [
+        "identify",
+        "--centroids",
+        str(tmp_path / "frame.json"),
+        "--camera",
+        str(cam_path),
+        "--mag-limit",
+        "6",
+        "--sigma-arcsec",
+        "5",
+        "--json",
+        "--quiet",
+    ]
     assert main([*argv, "--wcs", str(tmp_path / "f.wcs"), "--matches", str(tmp_path / "m.fits")]) == 0
     w = read_wcs(tmp_path / "f.wcs")
     assert w.sip is not None
     t = read_matches(tmp_path / "m.fits")
     star = np.column_stack([t["x_px"], t["y_px"]])
     from startrack.wcs import vectors_from_radec_deg
-    assert np.median(_sep_arcsec(wcs_pixel_to_vectors(w, star), vectors_from_radec_deg(t["ra_deg"], t["dec_deg"]))) \
-        < 5.0
+
+    assert (
+        np.median(_sep_arcsec(wcs_pixel_to_vectors(w, star), vectors_from_radec_deg(t["ra_deg"], t["dec_deg"]))) < 5.0
+    )
     assert main([*argv, "--wcs", str(tmp_path / "g.wcs"), "--wcs-sip", "3"]) == 0
     assert np.asarray(read_wcs(tmp_path / "g.wcs").sip.a).shape == (4, 4)
     capsys.readouterr()
@@ -197,12 +218,32 @@ def test_identify_cli_writes_sip_wcs_and_tables(tmp_path, capsys):
 
 def test_identify_cli_fits_copy_of_a_16_bit_png(tmp_path, capsys):
     from startrack.imageio import load_image
+
     sim = tmp_path / "sim"
     assert main(["simulate", "paper/test1", "-o", str(sim), "--frames", "1", "--seed", "5", "--quiet"]) == 0
     frame = sorted(sim.glob("frame_*.png"))[0]
     out = str(tmp_path / "out") + "/"
-    assert main(["identify", str(frame), "--mag-limit", "5.1", "--sigma-arcsec", "10", "--quiet", "--json",
-                 "--wcs", out, "--wcs-fits", out, "--matches", out]) == 0
+    assert (
+        main(
+            [
+                "identify",
+                str(frame),
+                "--mag-limit",
+                "5.1",
+                "--sigma-arcsec",
+                "10",
+                "--quiet",
+                "--json",
+                "--wcs",
+                out,
+                "--wcs-fits",
+                out,
+                "--matches",
+                out,
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)[0]
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
     assert names == [f"{frame.stem}.csv", f"{frame.stem}.fits", f"{frame.stem}.wcs"]
@@ -217,6 +258,8 @@ def test_identify_cli_fits_copy_of_a_16_bit_png(tmp_path, capsys):
     assert len(t["hip"]) == d["n_identified"]
     assert set(t["hip"].tolist()) == {s["hip"] for s in d["stars"] if s["hip"] is not None}
     from startrack.wcs import vectors_from_radec_deg
+
     star = np.column_stack([t["x_px"], t["y_px"]])
-    assert np.median(_sep_arcsec(wcs_pixel_to_vectors(w, star), vectors_from_radec_deg(t["ra_deg"], t["dec_deg"]))) \
-        < 5.0
+    assert (
+        np.median(_sep_arcsec(wcs_pixel_to_vectors(w, star), vectors_from_radec_deg(t["ra_deg"], t["dec_deg"]))) < 5.0
+    )

@@ -7,6 +7,7 @@ the joint estimate is determined *and* the frames are consistent with one camera
 (:mod:`startrack.calibrate.consistency`: per-frame fits that agree within their σ, joint residuals
 near the frames' own). The report, with the residual map (and its PNG), is always written.
 """
+
 from __future__ import annotations
 
 import sys
@@ -28,13 +29,16 @@ def list_images(folder) -> list[Path]:
     this folder wrote them there): it is no frame.
     """
     folder = Path(folder)
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-                  and not _is_residual_map(p))
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and not _is_residual_map(p)
+    )
 
 
 def _is_residual_map(path: Path) -> bool:
     name = path.name
-    return name.endswith("_residuals.png") and path.with_name(name[:-len("_residuals.png")] + ".json").is_file()
+    return name.endswith("_residuals.png") and path.with_name(name[: -len("_residuals.png")] + ".json").is_file()
 
 
 def default_report_path(output) -> Path:
@@ -47,17 +51,36 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
 
     def pm(k):
         return f" ± {s[k]:.3g}" if s.get(k) else ""
-    return (f"{label:<11} f = {cam.focal_length_px:10.3f}{pm('f')} px   cx = {cam.cx_px:8.3f}{pm('cx')}   "
-            f"cy = {cam.cy_px:8.3f}{pm('cy')}" + (f"   dist = {np.round(cam.distortion, 6).tolist()}"
-                                                  if cam.distortion.size else ""))
+
+    return (
+        f"{label:<11} f = {cam.focal_length_px:10.3f}{pm('f')} px   cx = {cam.cx_px:8.3f}{pm('cx')}   "
+        f"cy = {cam.cy_px:8.3f}{pm('cy')}"
+        + (f"   dist = {np.round(cam.distortion, 6).tolist()}" if cam.distortion.size else "")
+    )
 
 
-def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fxfy_separately: bool = False,
-                     config: SolverConfig | None = None, report_path=None, viz=None, progress: bool = True,
-                     centroid_frames=None, consistency_alpha: float = 1e-3,
-                     max_birge_ratio: float = 4.0, max_residual_ratio: float = 3.0, fit: str = "all",
-                     fix_principal_point: bool = False, oa_uncertainty_px: float | None = None,
-                     priors: bool = True, residual_png: bool = True, identify_map=None) -> dict:
+def calibrate_folder(
+    folder,
+    camera_path,
+    output,
+    *,
+    model: str = "auto",
+    fit_fxfy_separately: bool = False,
+    config: SolverConfig | None = None,
+    report_path=None,
+    viz=None,
+    progress: bool = True,
+    centroid_frames=None,
+    consistency_alpha: float = 1e-3,
+    max_birge_ratio: float = 4.0,
+    max_residual_ratio: float = 3.0,
+    fit: str = "all",
+    fix_principal_point: bool = False,
+    oa_uncertainty_px: float | None = None,
+    priors: bool = True,
+    residual_png: bool = True,
+    identify_map=None,
+) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
     Parameters
@@ -105,32 +128,49 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fx
         reported and skipped.
     """
     from startrack.app import viz as vizmod
+
     folder = Path(folder)
     v = viz or vizmod.disabled()
     jobs = list(centroid_frames) if centroid_frames is not None else list_images(folder)
     if not jobs:
-        raise ValueError("no centroid frames given" if centroid_frames is not None else
-                         f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})")
+        raise ValueError(
+            "no centroid frames given"
+            if centroid_frames is not None
+            else f"{folder}: no images (looked for {', '.join(IMAGE_SUFFIXES)})"
+        )
     nominal = Camera.read(camera_path)
     report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, config or SolverConfig())
     results, errors, matches = _identify_all(solver, jobs, v, progress, identify_map)
-    report = {"format": "startrack.calibrate/1",
-              "folder": str(folder), "nominal_camera": nominal.to_dict(), "images": len(jobs),
-              "input": "centroids" if centroid_frames is not None else "images",
-              "unreadable": errors, "identified_before": _method_counts(results), "written": False,
-              "not_written": [], "output": str(output), "report_path": str(report_path)}
+    report = {
+        "format": "startrack.calibrate/1",
+        "folder": str(folder),
+        "nominal_camera": nominal.to_dict(),
+        "images": len(jobs),
+        "input": "centroids" if centroid_frames is not None else "images",
+        "unreadable": errors,
+        "identified_before": _method_counts(results),
+        "written": False,
+        "not_written": [],
+        "output": str(output),
+        "report_path": str(report_path),
+    }
     n_pyr_before = report["identified_before"]["pyramid"]
     kind = "centroid frames" if centroid_frames is not None else "images"
-    lines = [f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified "
-             f"({n_pyr_before} by Pyramid with the nominal camera)"]
-    options = {"fit_fxfy_separately": fit_fxfy_separately, "priors_when_weak": priors,
-               "prior_pp_px": oa_uncertainty_px, "fit_principal_point": not (fix_principal_point or fit == "f"),
-               "fit_distortion": fit != "f"}
+    lines = [
+        f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified "
+        f"({n_pyr_before} by Pyramid with the nominal camera)"
+    ]
+    options = {
+        "fit_fxfy_separately": fit_fxfy_separately,
+        "priors_when_weak": priors,
+        "prior_pp_px": oa_uncertainty_px,
+        "fit_principal_point": not (fix_principal_point or fit == "f"),
+        "fit_distortion": fit != "f",
+    }
     if fit not in ("all", "f"):
         raise ValueError(f"fit must be 'all' or 'f', got {fit!r}")
-    cal = _calibrate(matches, nominal, model if not (model == "auto" and fit == "f") else None, options, report,
-                     lines)
+    cal = _calibrate(matches, nominal, model if not (model == "auto" and fit == "f") else None, options, report, lines)
     if cal is not None:
         _residual_map(matches, cal, report, report_path if residual_png else None, lines)
         vizmod.log_calibration(v, cal, matches)
@@ -139,8 +179,10 @@ def calibrate_folder(folder, camera_path, output, *, model: str = "auto", fit_fx
         _write_if_sound(cal, cons, output, folder, len(matches), report, lines)
         n_after = _reidentify(cal.camera, solver, results, progress)
         report["identified_after"] = {"frames": len(results), "pyramid": n_after}
-        lines.append(f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
-                     f"{n_after}/{len(results)} with the calibrated one")
+        lines.append(
+            f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
+            f"{n_after}/{len(results)} with the calibrated one"
+        )
     report["summary_text"] = "\n".join(lines)
     _write_report(report, report_path)
     return report
@@ -189,10 +231,12 @@ def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None):
 
     from startrack.app import viz as vizmod
     from startrack.calibrate import FrameMatches
+
     results, errors, matches = [], [], []
     stream = _identify_stream(solver, jobs, v.enabled, identify_map)
-    for i, (job, res) in enumerate(tqdm(stream, total=len(jobs), desc="identify", unit="frame",
-                                        disable=not progress, leave=False)):
+    for i, (job, res) in enumerate(
+        tqdm(stream, total=len(jobs), desc="identify", unit="frame", disable=not progress, leave=False)
+    ):
         name = str(job[0]) if isinstance(job, tuple) else Path(job).name
         if isinstance(res, BaseException):
             msg = str(res) or type(res).__name__
@@ -204,23 +248,26 @@ def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None):
         res.image = None
         if res.ok and res.identification.n_identified >= 4:
             px, r, hip = res.matched()
-            matches.append(FrameMatches(name=name, px=px, r_icrs=r, R_init=res.identification.R_cam_icrs,
-                                        hip=hip))
+            matches.append(FrameMatches(name=name, px=px, r_icrs=r, R_init=res.identification.R_cam_icrs, hip=hip))
     return results, errors, matches
 
 
 def _method_counts(results) -> dict:
     ok = [r for r in results if r.ok]
     methods = sorted({r.identification.method for r in ok})
-    return {"frames": len(results), "any_method": len(ok),
-            "pyramid": sum(1 for r in ok if r.identification.method == "pyramid"),
-            "methods": {m: sum(1 for r in ok if r.identification.method == m) for m in methods}}
+    return {
+        "frames": len(results),
+        "any_method": len(ok),
+        "pyramid": sum(1 for r in ok if r.identification.method == "pyramid"),
+        "methods": {m: sum(1 for r in ok if r.identification.method == m) for m in methods},
+    }
 
 
 def _calibrate(matches, nominal: Camera, model, options: dict, report: dict, lines: list):
     """The joint fit (or the model selection), or None (with the reason in the report) when it fails."""
     from startrack.calibrate import CalibrationError, calibrate_camera
     from startrack.calibrate.selection import select_model
+
     if not matches:
         report["error"] = "no frame was identified: nothing to calibrate"
         report["calibration"] = {"reasons": [report["error"]]}
@@ -231,8 +278,10 @@ def _calibrate(matches, nominal: Camera, model, options: dict, report: dict, lin
         if model == "auto":
             sel = select_model(matches, nominal, **options)
             report["model_selection"] = sel.to_dict()
-            lines.append(f"lens models compared (held-out RMS: k-fold by {sel.cv}, {sel.folds} folds; "
-                         f"chosen by {sel.criterion}):")
+            lines.append(
+                f"lens models compared (held-out RMS: k-fold by {sel.cv}, {sel.folds} folds; "
+                f"chosen by {sel.criterion}):"
+            )
             lines += ["  " + t for t in sel.table_lines()] + ["  " + n for n in sel.notes]
             cal = sel.result
         else:
@@ -252,6 +301,7 @@ def _calibrate(matches, nominal: Camera, model, options: dict, report: dict, lin
 def _residual_map(matches, cal, report: dict, report_path, lines: list) -> None:
     """The residual map of the chosen fit into the report (a warning when structured) and, optionally, a PNG."""
     from startrack.calibrate.selection import residual_map
+
     rmap = residual_map(matches, cal)
     report["residual_map"] = rmap.to_dict()
     if rmap.structured:
@@ -260,6 +310,7 @@ def _residual_map(matches, cal, report: dict, report_path, lines: list) -> None:
     if report_path is None:
         return
     from startrack.app.residual_plot import plot_residual_map, residual_png_path
+
     png = residual_png_path(report_path)
     try:
         plot_residual_map(rmap, png, title=f"{cal.camera.lensmodel}: {rmap.message()}")
@@ -273,39 +324,57 @@ def _residual_map(matches, cal, report: dict, report_path, lines: list) -> None:
 def _camera_lines(nominal: Camera, cal, folder: Path, report: dict) -> list[str]:
     """Nominal, calibrated (and, for a simulated folder, actual) camera lines; the error vs truth into the report."""
     cam = cal.camera
-    lines = [_camera_line("nominal", nominal),
-             _camera_line("calibrated", cam, cal.sigma if "f" in cal.sigma else {**cal.sigma, "f": cal.sigma_of("f")})]
+    lines = [
+        _camera_line("nominal", nominal),
+        _camera_line("calibrated", cam, cal.sigma if "f" in cal.sigma else {**cal.sigma, "f": cal.sigma_of("f")}),
+    ]
     actual_path = folder / "actual.cameramodel"
     if actual_path.is_file():
         actual = Camera.read(actual_path)
         lines.append(_camera_line("actual", actual))
-        err = {"f_px": cam.focal_length_px - actual.focal_length_px, "cx_px": cam.cx_px - actual.cx_px,
-               "cy_px": cam.cy_px - actual.cy_px}
+        err = {
+            "f_px": cam.focal_length_px - actual.focal_length_px,
+            "cx_px": cam.cx_px - actual.cx_px,
+            "cy_px": cam.cy_px - actual.cy_px,
+        }
         sig = {"f_px": cal.sigma_of("f"), "cx_px": cal.sigma_of("cx"), "cy_px": cal.sigma_of("cy")}
-        report["truth"] = {"actual_camera": actual.to_dict(), "error": err,
-                           "error_in_sigma": {k: (err[k] / sig[k] if sig[k] else None) for k in err},
-                           "f_relative_error": err["f_px"] / actual.focal_length_px}
-        lines.append("error vs actual: " + ", ".join(
-            f"{k} {err[k]:+.3f} px ({err[k] / sig[k]:+.1f}σ)" if sig[k] else f"{k} {err[k]:+.3f} px" for k in err)
-            + f", |Δf|/f = {abs(err['f_px']) / actual.focal_length_px:.2e}")
-    lines.append(f"RMS reprojection error: {cal.rms_before_px:.3f} px before, {cal.rms_after_px:.3f} px after; "
-                 f"{cal.n_frames_used}/{len(cal.frames)} frames and {cal.n_stars_used} stars used, "
-                 f"{cal.n_stars_rejected} stars rejected")
+        report["truth"] = {
+            "actual_camera": actual.to_dict(),
+            "error": err,
+            "error_in_sigma": {k: (err[k] / sig[k] if sig[k] else None) for k in err},
+            "f_relative_error": err["f_px"] / actual.focal_length_px,
+        }
+        lines.append(
+            "error vs actual: "
+            + ", ".join(
+                f"{k} {err[k]:+.3f} px ({err[k] / sig[k]:+.1f}σ)" if sig[k] else f"{k} {err[k]:+.3f} px" for k in err
+            )
+            + f", |Δf|/f = {abs(err['f_px']) / actual.focal_length_px:.2e}"
+        )
+    lines.append(
+        f"RMS reprojection error: {cal.rms_before_px:.3f} px before, {cal.rms_after_px:.3f} px after; "
+        f"{cal.n_frames_used}/{len(cal.frames)} frames and {cal.n_stars_used} stars used, "
+        f"{cal.n_stars_rejected} stars rejected"
+    )
     return lines
 
 
 def _consistency(matches, cal, thresholds, report: dict, lines: list):
     """The one-camera test on every identified frame, into the report and the summary."""
     from startrack.calibrate.consistency import frames_consistency
+
     alpha, max_birge, max_ratio = thresholds
-    cons = frames_consistency(matches, cal.camera, cal.sigma_residual, alpha=alpha, max_birge_ratio=max_birge,
-                              max_residual_ratio=max_ratio)
+    cons = frames_consistency(
+        matches, cal.camera, cal.sigma_residual, alpha=alpha, max_birge_ratio=max_birge, max_residual_ratio=max_ratio
+    )
     report["consistency"] = cons.to_dict()
     n_tested = sum(e.tested for e in cons.frames)
     if cons.verdict == "consistent":
         p = f"p = {cons.p_value:.2g}, " if np.isfinite(cons.p_value) else ""
-        lines.append(f"one camera: the {n_tested} frames fitted alone agree ({p}residuals "
-                     f"{cons.residual_ratio:.2f}× the in-frame ones)")
+        lines.append(
+            f"one camera: the {n_tested} frames fitted alone agree ({p}residuals "
+            f"{cons.residual_ratio:.2f}× the in-frame ones)"
+        )
     elif cons.verdict == "excess scatter":
         lines.append(f"one camera: yes, but {'; '.join(cons.notes)}")
     elif cons.verdict == "not tested":
@@ -315,10 +384,13 @@ def _consistency(matches, cal, thresholds, report: dict, lines: list):
         if cons.disagreeing:
             by_name = {e.name: e for e in cons.frames}
             n_group = n_tested - len(cons.disagreeing)
-            lines.append(f"frames that disagree with the largest consistent group ({n_group} frames, f = "
-                         f"{cons.group_mean[0]:.2f} px): " + ", ".join(
-                             f"{n} (f = {by_name[n].value[0]:.2f} ± {by_name[n].sigma[0]:.2g} px)"
-                             for n in cons.disagreeing))
+            lines.append(
+                f"frames that disagree with the largest consistent group ({n_group} frames, f = "
+                f"{cons.group_mean[0]:.2f} px): "
+                + ", ".join(
+                    f"{n} (f = {by_name[n].value[0]:.2f} ± {by_name[n].sigma[0]:.2g} px)" for n in cons.disagreeing
+                )
+            )
     return cons
 
 
@@ -335,6 +407,7 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
         lines.append(f"not written: {'; '.join(report['not_written'])}")
         return
     from startrack.calibrate.validity import valid_intrinsics_region
+
     note = f"startrack calibrate from {n_frames} frames of {folder}"
     region = valid_intrinsics_region(cal)
     report["valid_intrinsics_region_px"] = region.tolist()
@@ -348,8 +421,12 @@ def _reidentify(camera: Camera, solver: Solver, results, progress: bool) -> int:
     from dataclasses import replace
 
     from tqdm import tqdm
-    after = Solver(camera, replace(solver.config, method="pyramid", sigma_arcsec=solver.sigma_arcsec,
-                                   mag_limit=solver.mag_limit), databases=solver.databases)
+
+    after = Solver(
+        camera,
+        replace(solver.config, method="pyramid", sigma_arcsec=solver.sigma_arcsec, mag_limit=solver.mag_limit),
+        databases=solver.databases,
+    )
     n_after = 0
     for res in tqdm(results, desc="re-identify", unit="frame", disable=not progress, leave=False):
         n_after += int(after.identify_centroids(res.x_px, res.y_px, res.flux, name=res.name).ok)
@@ -358,6 +435,7 @@ def _reidentify(camera: Camera, solver: Solver, results, progress: bool) -> int:
 
 def _write_report(report: dict, path: Path) -> None:
     from startrack.io_util import atomic_write_json, to_jsonable
+
     report["summary_text"] += f"\nreport: {path}"
     atomic_write_json(path, to_jsonable(report))
 

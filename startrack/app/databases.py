@@ -16,6 +16,7 @@ that both fit, built in either order. A database over its share is built from a
 brighter catalogue: the magnitude limit is lowered in 0.25 mag steps, with a
 message on stderr.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,8 +46,9 @@ def database_bytes(share: float, budget_mb: float | None = None) -> int:
     return int(share * max(total - RESERVE_BYTES, total / 4))
 
 
-def plan_mag_limit(catalog: Catalog, mag_limit: float, estimate: Callable[[Catalog], float], max_count: float,
-                   power: float) -> tuple[float, float, float]:
+def plan_mag_limit(
+    catalog: Catalog, mag_limit: float, estimate: Callable[[Catalog], float], max_count: float, power: float
+) -> tuple[float, float, float]:
     """(limit, estimate at limit, estimate at ``mag_limit``): the faintest limit on the 0.25 mag grid
     below ``mag_limit`` (down to :data:`LOWEST_MAG_LIMIT`) whose estimated count is <= ``max_count``.
 
@@ -116,14 +118,21 @@ class DatabaseStore:
         Hp <= ``mag_limit``, the limit lowered in 0.25 mag steps (with a message) until the estimated
         number of triangles is at most ``max_triangles`` and the build fits the triangle share of
         the memory budget."""
-        key = ("triangles", catalog_key(catalog), round(float(fov_rad), 12), round(float(mag_limit), 6),
-               float(max_triangles), budget_bytes())
+        key = (
+            "triangles",
+            catalog_key(catalog),
+            round(float(fov_rad), 12),
+            round(float(mag_limit), 6),
+            float(max_triangles),
+            budget_bytes(),
+        )
         return self.get(key, lambda: _build_triangles(catalog, fov_rad, mag_limit, max_triangles))
 
 
 def _build_pyramid(catalog: Catalog, max_angle_deg: float):
     from startrack.identify.pairs import load_or_build_pyramid_database
     from startrack.identify.sizing import PAIR_BUILD_BYTES, estimate_pairs
+
     share = database_bytes(PYRAMID_SHARE)
     max_pairs = share / PAIR_BUILD_BYTES
     angle_rad = np.radians(float(max_angle_deg))
@@ -131,26 +140,35 @@ def _build_pyramid(catalog: Catalog, max_angle_deg: float):
     limit, _, first = plan_mag_limit(catalog, top, lambda c: estimate_pairs(c, angle_rad), max_pairs, power=2)
     if limit == top:
         return load_or_build_pyramid_database(catalog, max_angle_deg)
-    print(f"startrack: the Pyramid database at Hp <= {catalog.mag_limit:g} would hold ~{first:.3g} pairs "
-          f"(~{format_bytes(first * PAIR_BUILD_BYTES)} to build), over its share ({format_bytes(share)}) of "
-          f"{budget_text()}; using Hp <= {limit:g}", file=sys.stderr)
+    print(
+        f"startrack: the Pyramid database at Hp <= {catalog.mag_limit:g} would hold ~{first:.3g} pairs "
+        f"(~{format_bytes(first * PAIR_BUILD_BYTES)} to build), over its share ({format_bytes(share)}) of "
+        f"{budget_text()}; using Hp <= {limit:g}",
+        file=sys.stderr,
+    )
     return load_or_build_pyramid_database(_brighter(catalog, limit), max_angle_deg)
 
 
 def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_triangles: float):
     from startrack.identify.sizing import TRIANGLE_BUILD_BYTES, estimate_triangles
     from startrack.identify.triangles import build_triangle_database
+
     share = database_bytes(TRIANGLE_SHARE)
     cap = min(float(max_triangles), share / TRIANGLE_BUILD_BYTES)
     limit, _, first = plan_mag_limit(catalog, mag_limit, lambda c: estimate_triangles(c, fov_rad), cap, power=3)
     if limit != mag_limit:
-        why = (f"limit {max_triangles:.3g}" if cap == max_triangles else
-               f"~{format_bytes(first * TRIANGLE_BUILD_BYTES)} to build, over its share ({format_bytes(share)}) "
-               f"of {budget_text()}")
-        print(f"startrack: the triangle database at Hp <= {mag_limit:g} would hold ~{first:.3g} triangles "
-              f"({why}); using Hp <= {limit:g}", file=sys.stderr)
+        why = (
+            f"limit {max_triangles:.3g}"
+            if cap == max_triangles
+            else f"~{format_bytes(first * TRIANGLE_BUILD_BYTES)} to build, over its share ({format_bytes(share)}) "
+            f"of {budget_text()}"
+        )
+        print(
+            f"startrack: the triangle database at Hp <= {mag_limit:g} would hold ~{first:.3g} triangles "
+            f"({why}); using Hp <= {limit:g}",
+            file=sys.stderr,
+        )
     return build_triangle_database(catalog.subset(catalog.mag <= limit), fov_rad), float(limit)
 
 
-__all__ = ["DatabaseStore", "database_bytes", "plan_mag_limit", "RESERVE_BYTES", "PYRAMID_SHARE",
-           "TRIANGLE_SHARE"]
+__all__ = ["DatabaseStore", "database_bytes", "plan_mag_limit", "RESERVE_BYTES", "PYRAMID_SHARE", "TRIANGLE_SHARE"]

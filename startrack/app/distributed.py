@@ -12,6 +12,7 @@ once per worker process and kept for its later tasks. Images are read by the wor
 from their paths: a folder identified on a cluster must be visible at the same path on
 every worker (a shared file system). See ``docs/scale.md``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -19,8 +20,10 @@ import re
 from contextlib import contextmanager
 from pathlib import Path
 
-DASK_EXTRA_HINT = ("install the distributed extra: pip install 'startrack[distributed]' (or scripts/setup.sh), "
-                   "which installs dask and distributed")
+DASK_EXTRA_HINT = (
+    "install the distributed extra: pip install 'startrack[distributed]' (or scripts/setup.sh), "
+    "which installs dask and distributed"
+)
 #: how long a connection to a scheduler may take before it is reported unreachable (s)
 DEFAULT_TIMEOUT_S = 10.0
 #: how long a scheduler may have no worker before the run is abandoned (s)
@@ -43,8 +46,9 @@ def require_distributed():
     try:
         import distributed
     except ImportError as exc:
-        raise DaskUnavailable(f"a Dask scheduler needs dask.distributed, which is not installed: "
-                              f"{DASK_EXTRA_HINT}") from exc
+        raise DaskUnavailable(
+            f"a Dask scheduler needs dask.distributed, which is not installed: {DASK_EXTRA_HINT}"
+        ) from exc
     return distributed
 
 
@@ -53,13 +57,15 @@ def check_address(scheduler: str) -> str:
     s = str(scheduler).strip()
     if s == "local" or _ADDRESS.match(s):
         return s
-    raise SchedulerError(f"--scheduler {scheduler!r}: expected 'local' or a Dask scheduler address like "
-                         f"tcp://HOST:8786")
+    raise SchedulerError(
+        f"--scheduler {scheduler!r}: expected 'local' or a Dask scheduler address like tcp://HOST:8786"
+    )
 
 
 @contextmanager
-def dask_client(scheduler, workers: int = 1, timeout_s: float = DEFAULT_TIMEOUT_S,
-                worker_wait_s: float = DEFAULT_WORKER_WAIT_S):
+def dask_client(
+    scheduler, workers: int = 1, timeout_s: float = DEFAULT_TIMEOUT_S, worker_wait_s: float = DEFAULT_WORKER_WAIT_S
+):
     """A ``distributed.Client`` for the block; closed (with the cluster it started) afterwards.
 
     Parameters
@@ -104,19 +110,28 @@ def local_cluster(workers: int):
     "port 8787 is already in use" notice (another cluster on this machine) is silenced.
     """
     import warnings
+
     distributed = require_distributed()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Port .* is already in use")
-        return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+        return distributed.LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
 
 
 def _connect(distributed, address: str, timeout_s: float):
     try:
         return distributed.Client(address, timeout=f"{timeout_s}s")
     except (OSError, TimeoutError) as exc:
-        raise SchedulerError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s ({exc}); is "
-                             f"`dask scheduler` running there (see docs/scale.md)?") from None
+        raise SchedulerError(
+            f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s ({exc}); is "
+            f"`dask scheduler` running there (see docs/scale.md)?"
+        ) from None
 
 
 def _wait_for_workers(client, address: str, wait_s: float) -> None:
@@ -124,13 +139,15 @@ def _wait_for_workers(client, address: str, wait_s: float) -> None:
         client.wait_for_workers(1, timeout=wait_s)
     except TimeoutError:
         client.close()
-        raise SchedulerError(f"the Dask scheduler at {address} has no worker after {wait_s:g} s; start some with "
-                             f"`dask worker {address}`") from None
+        raise SchedulerError(
+            f"the Dask scheduler at {address} has no worker after {wait_s:g} s; start some with `dask worker {address}`"
+        ) from None
 
 
 def progress_bar(total: int, desc: str, unit: str, enabled: bool):
     """A tqdm bar on the client (disabled when ``enabled`` is false)."""
     from tqdm import tqdm
+
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, smoothing=0.05)
 
 
@@ -142,6 +159,7 @@ def _worker_solver(camera_path: str, config):
     """The :class:`~startrack.app.solver.Solver` of this worker process for (camera, config), built once."""
     from startrack.app.solver import Solver
     from startrack.camera import Camera
+
     key = (str(camera_path), repr(config))
     if key not in _SOLVERS:
         _SOLVERS[key] = Solver(Camera.read(camera_path), config)
@@ -155,6 +173,7 @@ def identify_paths(paths, camera_path: str, config) -> list[dict]:
     ``status`` ``"error"`` and the message, like ``startrack identify`` does for one image.
     """
     from startrack.app.output import frame_result_to_dict
+
     solver = _worker_solver(camera_path, config)
     out = []
     for p in paths:
@@ -166,12 +185,21 @@ def identify_paths(paths, camera_path: str, config) -> list[dict]:
 
 
 def _chunks(items: list, size: int) -> list[list]:
-    return [items[i:i + size] for i in range(0, len(items), size)]
+    return [items[i : i + size] for i in range(0, len(items), size)]
 
 
-def identify_folder_distributed(paths, camera_path, config=None, scheduler="local", *, workers: int = 2,
-                                chunk_size: int = 16, ordered: bool = True, progress: bool = False,
-                                timeout_s: float = DEFAULT_TIMEOUT_S):
+def identify_folder_distributed(
+    paths,
+    camera_path,
+    config=None,
+    scheduler="local",
+    *,
+    workers: int = 2,
+    chunk_size: int = 16,
+    ordered: bool = True,
+    progress: bool = False,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+):
     """Identify many images on a Dask cluster: an iterator of their identify JSON objects.
 
     Parameters
@@ -199,6 +227,7 @@ def identify_folder_distributed(paths, camera_path, config=None, scheduler="loca
         ``{"image", "status": "error", "reason"}`` for an unreadable image).
     """
     from startrack.app.solver import SolverConfig
+
     paths = [str(Path(p)) for p in paths]
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -242,14 +271,14 @@ def identify_map_distributed(client, camera_path, config, chunk_size: int = 16):
 
     def identify_map(paths):
         chunks = _chunks([str(p) for p in paths], chunk_size)
-        futs = [client.submit(_results_of, c, camera_path, config, retries=TASK_RETRIES, pure=False)
-                for c in chunks]
+        futs = [client.submit(_results_of, c, camera_path, config, retries=TASK_RETRIES, pure=False) for c in chunks]
         try:
             for f in futs:
                 yield from f.result()
                 f.release()
         finally:
             client.cancel(futs)
+
     return identify_map
 
 
@@ -267,5 +296,15 @@ def _results_of(paths, camera_path: str, config) -> list:
     return out
 
 
-__all__ = ["DaskUnavailable", "SchedulerError", "require_distributed", "check_address", "dask_client", "local_cluster",
-           "identify_folder_distributed", "identify_paths", "identify_map_distributed", "DASK_EXTRA_HINT"]
+__all__ = [
+    "DaskUnavailable",
+    "SchedulerError",
+    "require_distributed",
+    "check_address",
+    "dask_client",
+    "local_cluster",
+    "identify_folder_distributed",
+    "identify_paths",
+    "identify_map_distributed",
+    "DASK_EXTRA_HINT",
+]

@@ -5,6 +5,7 @@ Format 1 keeps the keys scripts read (``image``, ``status``, ``stars[].x/y/flux/
 that produced it, and the ``camera`` with its lens model and distortion. Values that are not known are
 ``null`` rather than missing, and no value is NaN (:func:`startrack.io_util.to_jsonable`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,9 +23,18 @@ IDENTIFY_FORMAT = "startrack.identify/1"
 
 def camera_to_dict(cam) -> dict:
     """The ``camera`` block: pinhole terms (px), field of view (deg), mrcal lens model and its distortion terms."""
-    return {"focal_length_px": cam.focal_length_px, "cx_px": cam.cx_px, "cy_px": cam.cy_px,
-            "fov_deg": cam.fov_deg(), "lensmodel": cam.lensmodel, "fx_px": cam.fx_px, "fy_px": cam.fy_px,
-            "distortion": [float(v) for v in cam.distortion], "width_px": cam.width_px, "height_px": cam.height_px}
+    return {
+        "focal_length_px": cam.focal_length_px,
+        "cx_px": cam.cx_px,
+        "cy_px": cam.cy_px,
+        "fov_deg": cam.fov_deg(),
+        "lensmodel": cam.lensmodel,
+        "fx_px": cam.fx_px,
+        "fy_px": cam.fy_px,
+        "distortion": [float(v) for v in cam.distortion],
+        "width_px": cam.width_px,
+        "height_px": cam.height_px,
+    }
 
 
 def config_to_dict(config) -> dict | None:
@@ -52,15 +62,25 @@ def frame_result_to_dict(res: FrameResult, config=None) -> dict:
         Plain JSON values (no numpy, no NaN).
     """
     from startrack import __version__
+
     ident = res.identification
     ok = ident is not None and ident.ok
     hips = ident.hip if ident is not None else np.full(res.x_px.size, -1)
-    d = {"format": IDENTIFY_FORMAT, "startrack_version": __version__, "config": config_to_dict(config),
-         "image": res.name, "status": ident.status if ident is not None else "failed",
-         "reason": (ident.reason if ident is not None else res.error), "method": ident.method if ident else None,
-         "n_identified": int(np.count_nonzero(hips >= 0)) if ok else 0,
-         "stars": _stars(res, hips, ok), "attitude": None, "residual_rms_arcsec": None,
-         "camera": camera_to_dict(res.camera), "camera_fit": None}
+    d = {
+        "format": IDENTIFY_FORMAT,
+        "startrack_version": __version__,
+        "config": config_to_dict(config),
+        "image": res.name,
+        "status": ident.status if ident is not None else "failed",
+        "reason": (ident.reason if ident is not None else res.error),
+        "method": ident.method if ident else None,
+        "n_identified": int(np.count_nonzero(hips >= 0)) if ok else 0,
+        "stars": _stars(res, hips, ok),
+        "attitude": None,
+        "residual_rms_arcsec": None,
+        "camera": camera_to_dict(res.camera),
+        "camera_fit": None,
+    }
     d["obstime_utc"] = res.obstime_utc
     d["observer_velocity_kms"] = None if res.velocity_kms is None else [float(v) for v in res.velocity_kms]
     acc = getattr(ident, "acceptance", None) if ident is not None else None
@@ -94,14 +114,20 @@ def _tracking(res: FrameResult) -> dict | None:
     when not estimated (fewer than two frames identified in a row).
     """
     from startrack.app.tracker import TrackResult
+
     if not isinstance(res, TrackResult):
         return None
-    return {"mode": res.mode, "index": int(res.index), "time_s": None if res.time_s is None else float(res.time_s),
-            "predicted_from": None if res.predicted_from is None else int(res.predicted_from),
-            "window_px": None if res.window_px is None else float(res.window_px),
-            "rate_deg_s": _vector(res.rate_deg_s), "rate_sigma_deg_s": _vector(res.rate_sigma_deg_s),
-            "rate_deg_per_frame": _vector(res.rate_deg_per_frame),
-            "rate_sigma_deg_per_frame": _vector(res.rate_sigma_deg_per_frame)}
+    return {
+        "mode": res.mode,
+        "index": int(res.index),
+        "time_s": None if res.time_s is None else float(res.time_s),
+        "predicted_from": None if res.predicted_from is None else int(res.predicted_from),
+        "window_px": None if res.window_px is None else float(res.window_px),
+        "rate_deg_s": _vector(res.rate_deg_s),
+        "rate_sigma_deg_s": _vector(res.rate_sigma_deg_s),
+        "rate_deg_per_frame": _vector(res.rate_deg_per_frame),
+        "rate_sigma_deg_per_frame": _vector(res.rate_sigma_deg_per_frame),
+    }
 
 
 def _stars(res: FrameResult, hips: np.ndarray, ok: bool) -> list[dict]:
@@ -110,9 +136,16 @@ def _stars(res: FrameResult, hips: np.ndarray, ok: bool) -> list[dict]:
     if ok:
         ids = hips[hips >= 0]
         mags = dict(zip(ids.tolist(), res.catalog.mag[res.catalog.rows_of(ids)].tolist()))
-    return [{"x": float(x), "y": float(y), "flux": float(f), "hip": (int(h) if h >= 0 else None),
-             "mag": mags.get(int(h)) if h >= 0 else None}
-            for x, y, f, h in zip(res.x_px, res.y_px, res.flux, hips)]
+    return [
+        {
+            "x": float(x),
+            "y": float(y),
+            "flux": float(f),
+            "hip": (int(h) if h >= 0 else None),
+            "mag": mags.get(int(h)) if h >= 0 else None,
+        }
+        for x, y, f, h in zip(res.x_px, res.y_px, res.flux, hips)
+    ]
 
 
 def _attitude(res: FrameResult) -> dict:
@@ -123,10 +156,16 @@ def _attitude(res: FrameResult) -> dict:
     cam = res.solved_camera
     centre = R.T @ cam.unproject(np.array(cam.center_px))
     cra, cdec = vectors_to_radec(centre)
-    a = {"R_cam_icrs": R.tolist(), "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
-         "ra_deg": ra, "dec_deg": dec, "roll_deg": roll,
-         "center_ra_deg": float(np.degrees(cra)), "center_dec_deg": float(np.degrees(cdec)),
-         "fov_deg": cam.fov_deg()["horizontal"]}
+    a = {
+        "R_cam_icrs": R.tolist(),
+        "quaternion_wxyz": quaternion_from_matrix(R).tolist(),
+        "ra_deg": ra,
+        "dec_deg": dec,
+        "roll_deg": roll,
+        "center_ra_deg": float(np.degrees(cra)),
+        "center_dec_deg": float(np.degrees(cdec)),
+        "fov_deg": cam.fov_deg()["horizontal"],
+    }
     cov = ident.attitude_covariance_arcsec2
     if cov is not None:
         c = np.asarray(cov, float)

@@ -5,6 +5,7 @@ imager; detected centroids (circles), identified stars (green, labelled with the
 catalogue stars predicted by the solved attitude and camera (red crosses). matplotlib loads on first use
 (the ``Agg`` back end: no display needed).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -34,6 +35,7 @@ def plot_frame(res, path, image=None, width_in: float = 8.0) -> Path:
         ``path``.
     """
     import matplotlib
+
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
@@ -61,24 +63,45 @@ def plot_frame(res, path, image=None, width_in: float = 8.0) -> Path:
 
 def _draw_stars(ax, res) -> None:
     """Detected, identified (HIP labels) and predicted stars on ``ax``."""
-    ax.scatter(res.x_px, res.y_px, s=60, facecolors="none", edgecolors="#4fa3ff", linewidths=0.8,
-               label=f"detected ({res.x_px.size})")
+    ax.scatter(
+        res.x_px,
+        res.y_px,
+        s=60,
+        facecolors="none",
+        edgecolors="#4fa3ff",
+        linewidths=0.8,
+        label=f"detected ({res.x_px.size})",
+    )
     ident = res.identification
     title = f"{Path(str(res.name)).name}: " + (ident.status if ident is not None else f"failed ({res.error})")
     if ident is not None and ident.ok:
         _, _, px = stars_in_view(res.catalog, ident.R_cam_icrs, res.solved_camera)
-        ax.scatter(px[:, 0], px[:, 1], marker="x", s=30, c="#ff5050", linewidths=0.8,
-                   label=f"predicted ({len(px)})")
+        ax.scatter(px[:, 0], px[:, 1], marker="x", s=30, c="#ff5050", linewidths=0.8, label=f"predicted ({len(px)})")
         sel = ident.hip >= 0
-        ax.scatter(res.x_px[sel], res.y_px[sel], s=90, facecolors="none", edgecolors="#40e040", linewidths=1.2,
-                   label=f"identified ({int(sel.sum())})")
+        ax.scatter(
+            res.x_px[sel],
+            res.y_px[sel],
+            s=90,
+            facecolors="none",
+            edgecolors="#40e040",
+            linewidths=1.2,
+            label=f"identified ({int(sel.sum())})",
+        )
         for x, y, h in zip(res.x_px[sel], res.y_px[sel], ident.hip[sel]):
-            ax.annotate(f"HIP {int(h)}", (x, y), xytext=(6, 6), textcoords="offset points", color="#40e040",
-                        fontsize=7)
+            ax.annotate(f"HIP {int(h)}", (x, y), xytext=(6, 6), textcoords="offset points", color="#40e040", fontsize=7)
         title += f" by {ident.method}, {int(sel.sum())} stars"
     ax.legend(loc="lower right", fontsize=7, framealpha=0.6)
-    ax.text(0.01, 0.99, title, transform=ax.transAxes, va="top", ha="left", color="white", fontsize=8,
-            bbox=dict(facecolor="black", alpha=0.5, edgecolor="none"))
+    ax.text(
+        0.01,
+        0.99,
+        title,
+        transform=ax.transAxes,
+        va="top",
+        ha="left",
+        color="white",
+        fontsize=8,
+        bbox=dict(facecolor="black", alpha=0.5, edgecolor="none"),
+    )
 
 
 __all__ = ["plot_frame"]

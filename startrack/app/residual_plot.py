@@ -2,6 +2,7 @@
 
 matplotlib is imported only when a figure is drawn (it is slow to import).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,11 +24,13 @@ def plot_residual_map(rmap, path, title: str = "", scale_px: float | None = None
     outlined in red; the count of stars is written in each cell. Image axes: x right, y down.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
     from startrack.io_util import atomic_path
+
     xe, ye = rmap.x_edges_px, rmap.y_edges_px
     xc, yc = 0.5 * (xe[1:] + xe[:-1]), 0.5 * (ye[1:] + ye[:-1])
     X, Y = np.meshgrid(xc, yc)
@@ -53,8 +56,11 @@ def plot_residual_map(rmap, path, title: str = "", scale_px: float | None = None
     ax.set_aspect("equal")
     ax.set_xlabel("x (px)")
     ax.set_ylabel("y (px)")
-    ax.set_title((title + "\n" if title else "") + f"mean residual per cell (arrow of one cell = {scale_px:.3g} px); "
-                 f"red: beyond 3 standard errors", fontsize=9)
+    ax.set_title(
+        (title + "\n" if title else "") + f"mean residual per cell (arrow of one cell = {scale_px:.3g} px); "
+        f"red: beyond 3 standard errors",
+        fontsize=9,
+    )
     path = Path(path)
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", dpi=100)

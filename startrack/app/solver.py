@@ -5,6 +5,7 @@ nominal camera, so that many frames are identified without rebuilding them;
 solvers given one :class:`~startrack.app.databases.DatabaseStore` share their
 databases. See docs/architecture.md for the data flow.
 """
+
 from __future__ import annotations
 
 import time
@@ -140,6 +141,7 @@ class SolverConfig:
             raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
         if self.obstime_utc is not None:
             from startrack.aberration import format_obstime, parse_obstime
+
             self.obstime_utc = format_obstime(parse_obstime(self.obstime_utc))
         if self.velocity_kms is not None:
             v = np.asarray(self.velocity_kms, float)
@@ -191,6 +193,7 @@ class FrameResult:
         r = self.catalog.vectors_icrs[rows]
         if self.velocity_kms is not None:
             from startrack.aberration import aberrate
+
             r = aberrate(r, self.velocity_kms)
         return px, r, hip[sel]
 
@@ -235,8 +238,9 @@ class Solver:
     @property
     def nd_db(self):
         """The triangle database (``nd_mag_limit``, lowered when it would exceed ``max_triangles``)."""
-        db, used = self.databases.triangles(self.catalog, np.radians(self.fov_deg["diagonal"]), self.nd_mag_limit,
-                                            self.config.max_triangles)
+        db, used = self.databases.triangles(
+            self.catalog, np.radians(self.fov_deg["diagonal"]), self.nd_mag_limit, self.config.max_triangles
+        )
         self.nd_mag_limit = used
         return db
 
@@ -266,8 +270,9 @@ class Solver:
         ident, _ = self._solve(px[:, 0], px[:, 1], None, v, method=method, pixel_level=False)
         return ident
 
-    def identify_centroids(self, x_px, y_px, flux=None, name: str = "", centroids=None, sigma_px=None,
-                           obstime_utc: str | None = None) -> FrameResult:
+    def identify_centroids(
+        self, x_px, y_px, flux=None, name: str = "", centroids=None, sigma_px=None, obstime_utc: str | None = None
+    ) -> FrameResult:
         """Identify centroids (pixel coordinates, brightest first or sorted here by ``flux``).
 
         The brightest ``max_stars`` go to the solve chain (Pyramid, then NDSIA);
@@ -282,6 +287,7 @@ class Solver:
         final fit); ``obstime_utc``: the frame's time for aberration (default the config's).
         """
         from startrack.identify.result import centroid_arrays
+
         x, y, f = centroid_arrays(x_px, y_px, flux)
         f = np.ones_like(x) if f is None else f
         s = None if sigma_px is None else np.asarray(sigma_px, float).ravel()
@@ -297,16 +303,26 @@ class Solver:
         n = min(x.size, self.config.max_stars)
         v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
         t1 = time.perf_counter()
-        ident, t_post = self._solve(x, y, f if flux is not None else None, v, pixel_level=True, star_sigma_px=s,
-                                    velocity_kms=vel)
+        ident, t_post = self._solve(
+            x, y, f if flux is not None else None, v, pixel_level=True, star_sigma_px=s, velocity_kms=vel
+        )
         t2 = time.perf_counter()
         # "identify": everything after centroiding up to the final answer; sub-steps beside it
-        timings = {"identify": (t2 - t0) * 1e3, "identify.unproject": (t1 - t0) * 1e3,
-                   "identify.extend": t_post}
+        timings = {"identify": (t2 - t0) * 1e3, "identify.unproject": (t1 - t0) * 1e3, "identify.extend": t_post}
         timings.update({f"identify.{k}": val for k, val in ident.timings_ms.items()})
-        return FrameResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.match_catalog,
-                           camera=self.camera, centroids=centroids, timings_ms=timings, obstime_utc=obstime,
-                           velocity_kms=vel)
+        return FrameResult(
+            name=name,
+            x_px=x,
+            y_px=y,
+            flux=f,
+            identification=ident,
+            catalog=self.match_catalog,
+            camera=self.camera,
+            centroids=centroids,
+            timings_ms=timings,
+            obstime_utc=obstime,
+            velocity_kms=vel,
+        )
 
     def observer_velocity_kms(self, obstime_utc: str | None = None):
         """The observer's velocity (ICRS axes, km/s) aberration is corrected for, or None."""
@@ -316,10 +332,12 @@ class Solver:
         if obstime_utc is None:
             return np.asarray(cfg.velocity_kms, float)
         from startrack.aberration import observer_velocity_kms
+
         return observer_velocity_kms(obstime_utc, cfg.velocity_kms)
 
-    def _solve(self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None,
-               velocity_kms=None):
+    def _solve(
+        self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None, velocity_kms=None
+    ):
         """The σ ladder around chain → (extend → audit → final fit, iterated) → false-match test.
 
         ``x``, ``y``: every centroid (NaN where a vector is behind the camera);
@@ -331,6 +349,7 @@ class Solver:
         from startrack.calibrate.frame_fit import fit_frame
         from startrack.identify.chain import identify_chain
         from startrack.identify.result import FAILED
+
         m = method or self.config.method
         ladder = (1.0,) if self.config.sigma_arcsec is not None else tuple(self.config.sigma_ladder)
         t0 = time.perf_counter()
@@ -338,14 +357,22 @@ class Solver:
         t_post = 0.0
         for factor in ladder:
             sigma = self.sigma_arcsec * factor
-            res = identify_chain(v, method=m, camera=self.camera, catalog_vectors_of=self.catalog_vectors_of,
-                                 pyramid_db=(lambda: self.pyramid_db), nd_db=(lambda: self.nd_db),
-                                 sigma_arcsec=sigma, improved=self.config.improved,
-                                 focal_uncertainty=self.config.focal_uncertainty,
-                                 oa_uncertainty_px=self.config.oa_uncertainty_px, verify_catalog=self.catalog,
-                                 n_sigma=self.config.n_sigma, camera_fitter=fit_frame,
-                                 ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms}
-                                               if self.config.improved else None))
+            res = identify_chain(
+                v,
+                method=m,
+                camera=self.camera,
+                catalog_vectors_of=self.catalog_vectors_of,
+                pyramid_db=(lambda: self.pyramid_db),
+                nd_db=(lambda: self.nd_db),
+                sigma_arcsec=sigma,
+                improved=self.config.improved,
+                focal_uncertainty=self.config.focal_uncertainty,
+                oa_uncertainty_px=self.config.oa_uncertainty_px,
+                verify_catalog=self.catalog,
+                n_sigma=self.config.n_sigma,
+                camera_fitter=fit_frame,
+                ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms} if self.config.improved else None),
+            )
             res.info["sigma_arcsec"] = sigma
             n_trials += int(res.info.get("hypotheses_total", 0))
             if x.size > res.hip.size:  # centroids beyond max_stars start unidentified
@@ -360,18 +387,21 @@ class Solver:
                 break
             acc = res.acceptance
             res.status = FAILED
-            res.reason = (f"{res.method} answer rejected by the false-match test: probability "
-                          f"{acc.false_match_probability:.2g} > {acc.threshold:.2g} ({acc.n_matched} stars matched "
-                          f"within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
-                          f"{acc.n_observed} centroids, {acc.n_trials} hypotheses)")
+            res.reason = (
+                f"{res.method} answer rejected by the false-match test: probability "
+                f"{acc.false_match_probability:.2g} > {acc.threshold:.2g} ({acc.n_matched} stars matched "
+                f"within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
+                f"{acc.n_observed} centroids, {acc.n_trials} hypotheses)"
+            )
             res.hip = np.full(x.size, -1, dtype=np.int64)
             res.R_cam_icrs = None  # a rejected answer has no attitude (its test stays in res.acceptance)
         res.info["hypotheses_total"] = n_trials
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post
 
-    def _refine(self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool,
-                velocity_kms=None) -> Catalog:
+    def _refine(
+        self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool, velocity_kms=None
+    ) -> Catalog:
         """Extension, audit and the final fit, repeated until the identified set is stable (in place).
 
         Returns the catalogue the matches come from.
@@ -386,8 +416,9 @@ class Solver:
                 break
         return catalog
 
-    def _final_fit(self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None,
-                   velocity_kms=None) -> None:
+    def _final_fit(
+        self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None, velocity_kms=None
+    ) -> None:
         """The attitude and the camera terms the identified stars support, with covariance (in place).
 
         :func:`startrack.calibrate.select_frame_model` on every identified star, from the
@@ -402,6 +433,7 @@ class Solver:
         from startrack.calibrate.frame_fit import select_frame_model
         from startrack.geometry import ARCSEC_PER_RAD
         from startrack.identify.result import CameraFit
+
         sel = np.flatnonzero(ident.hip >= 0)
         if sel.size < 3:
             return
@@ -409,6 +441,7 @@ class Solver:
         r = catalog.vectors_of(ident.hip[sel])
         if velocity_kms is not None:
             from startrack.aberration import aberrate
+
             r = aberrate(r, velocity_kms)
         if star_sigma_px is not None:
             # the centroider's σ is the noise; pixel-phase and PSF-model errors add a floor that
@@ -423,32 +456,49 @@ class Solver:
         oa_px = self.config.oa_uncertainty_px
         if oa_px is None:
             oa_px = 0.03 * max(cam0.width_px, cam0.height_px) / 2
-        fit = select_frame_model(q, r, ident.R_cam_icrs, cam0, sigma_px=sig, prior_pp_px=max(oa_px, 1e-3),
-                                 rescale=rescale)
+        fit = select_frame_model(
+            q, r, ident.R_cam_icrs, cam0, sigma_px=sig, prior_pp_px=max(oa_px, 1e-3), rescale=rescale
+        )
         old = ident.camera_fit
         cam = fit.camera
         ident.R_cam_icrs = fit.R_cam_icrs
         if "f" in fit.names:
             ident.camera_fit = CameraFit(
-                focal_length_px=cam.focal_length_px, cx_px=cam.cx_px, cy_px=cam.cy_px,
-                principal_point_fitted="cx" in fit.names, rms_px=fit.rms_px, n_stars=int(sel.size),
+                focal_length_px=cam.focal_length_px,
+                cx_px=cam.cx_px,
+                cy_px=cam.cy_px,
+                principal_point_fitted="cx" in fit.names,
+                rms_px=fit.rms_px,
+                n_stars=int(sel.size),
                 second_pass=old.second_pass if old is not None else "",
-                sigma_focal_length_px=fit.sigma_of("f"), sigma_cx_px=fit.sigma_of("cx"), sigma_cy_px=fit.sigma_of("cy"))
+                sigma_focal_length_px=fit.sigma_of("f"),
+                sigma_cx_px=fit.sigma_of("cx"),
+                sigma_cy_px=fit.sigma_of("cy"),
+            )
         else:
             ident.camera_fit = None
         res = angular_residuals_arcsec(fit.R_cam_icrs, cam.unproject(q), r)
-        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res ** 2)))
-        ident.attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD ** 2
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
+        ident.attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD**2
 
     def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float) -> Catalog:
         """Extension by projection and the ambiguity audit (in place); the catalogue matches come from."""
         from startrack.identify.audit import audit_identifications
         from startrack.identify.extend import extend_by_projection
+
         if self.config.extend:
-            extend_by_projection(x, y, ident, ident.camera_for(self.camera), self.match_catalog, sigma_arcsec,
-                                 n_sigma=self.config.n_sigma)
-        audit_identifications(x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog,
-                              flux=flux)
+            extend_by_projection(
+                x,
+                y,
+                ident,
+                ident.camera_for(self.camera),
+                self.match_catalog,
+                sigma_arcsec,
+                n_sigma=self.config.n_sigma,
+            )
+        audit_identifications(
+            x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog, flux=flux
+        )
         return self.match_catalog if self.config.extend else self.catalog
 
     def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog):
@@ -460,6 +510,7 @@ class Solver:
         """
         from startrack.camera import stars_in_view
         from startrack.identify.acceptance import false_match_test, free_matches
+
         cam = ident.camera_for(self.camera)
         R = np.asarray(ident.R_cam_icrs, float)
         sel = np.flatnonzero(ident.hip >= 0)
@@ -471,16 +522,23 @@ class Solver:
         n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
         fit = ident.camera_fit
         terms = 0 if fit is None else (3 if fit.principal_point_fitted else 1)
-        return false_match_test(resid, n_observed=max(n_obs, sel.size), n_catalog_in_field=rows.size,
-                                field_area_px2=float(cam.width_px * cam.height_px),
-                                n_free=free_matches(ident.method, terms), n_trials=max(int(n_trials), 1),
-                                threshold=self.config.max_false_match_probability)
+        return false_match_test(
+            resid,
+            n_observed=max(n_obs, sel.size),
+            n_catalog_in_field=rows.size,
+            field_area_px2=float(cam.width_px * cam.height_px),
+            n_free=free_matches(ident.method, terms),
+            n_trials=max(int(n_trials), 1),
+            threshold=self.config.max_false_match_probability,
+        )
 
-    def identify_image(self, image_or_path, name: str | None = None, keep_image: bool = False,
-                       **centroid_options) -> FrameResult:
+    def identify_image(
+        self, image_or_path, name: str | None = None, keep_image: bool = False, **centroid_options
+    ) -> FrameResult:
         """Centroid and identify one image (array or file path); ``keep_image`` keeps the pixels in the result."""
         from startrack.centroid import extract_centroids
         from startrack.imageio import read_image
+
         t0 = time.perf_counter()
         if isinstance(image_or_path, (str, Path)):
             name = name or str(image_or_path)
@@ -489,22 +547,30 @@ class Solver:
             image = np.asarray(image_or_path)
         t1 = time.perf_counter()
         if image.shape[:2] != (self.camera.height_px, self.camera.width_px):
-            raise ValueError(f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
-                             f"model's {self.camera.width_px}x{self.camera.height_px}")
+            raise ValueError(
+                f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
+                f"model's {self.camera.width_px}x{self.camera.height_px}"
+            )
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
         obstime = self.config.obstime_utc
         if obstime is None and self.config.image_time and isinstance(image_or_path, (str, Path)):
             from startrack.imageio import read_image_time
+
             obstime = read_image_time(image_or_path)
-        res = self.identify_centroids(cents.x, cents.y, cents.flux, name=name or "", centroids=cents,
-                                      sigma_px=getattr(cents, "sigma_px", None), obstime_utc=obstime)
+        res = self.identify_centroids(
+            cents.x,
+            cents.y,
+            cents.flux,
+            name=name or "",
+            centroids=cents,
+            sigma_px=getattr(cents, "sigma_px", None),
+            obstime_utc=obstime,
+        )
         res.timings_ms = {"read": (t1 - t0) * 1e3, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
         if keep_image:
             res.image = image
         return res
-
-
 
 
 __all__ = ["Solver", "SolverConfig", "FrameResult", "default_mag_limit", "default_sigma_arcsec", "METHODS"]

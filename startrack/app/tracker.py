@@ -44,6 +44,7 @@ residuals at the refitted attitude, three free matches (plus one per two camera
 terms of the carried fit) — stricter, and it needs about as many stars as
 lost-in-space does.
 """
+
 from __future__ import annotations
 
 import time
@@ -129,6 +130,7 @@ def rotation_log(R) -> np.ndarray:
 
 def _check_centroids(x_px, y_px, flux):
     from startrack.identify.result import centroid_arrays
+
     x, y, f = centroid_arrays(x_px, y_px, flux)
     if f is None:
         return x, y, np.ones_like(x)
@@ -160,9 +162,17 @@ class Tracker:
         ``"prior"`` (default) or ``"fit"``: the false-match test of tracked answers (module docstring).
     """
 
-    def __init__(self, solver: Solver, dt_s: float | None = None, *, window_floor_px: float = 2.0,
-                 max_window_px: float = 30.0, n_sigma: float | None = None, max_gap_frames: int = 3,
-                 acceptance: str = "prior"):
+    def __init__(
+        self,
+        solver: Solver,
+        dt_s: float | None = None,
+        *,
+        window_floor_px: float = 2.0,
+        max_window_px: float = 30.0,
+        n_sigma: float | None = None,
+        max_gap_frames: int = 3,
+        acceptance: str = "prior",
+    ):
         if dt_s is not None and not (np.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"dt_s must be a finite number of seconds > 0 (or None), got {dt_s}")
         if not (np.isfinite(window_floor_px) and window_floor_px > 0):
@@ -247,23 +257,32 @@ class Tracker:
         if rate is None:
             return {}
         w, s = np.degrees(rate.omega_rad), np.degrees(rate.sigma_rad)
-        return {"rate_deg_s": w, "rate_sigma_deg_s": s} if rate.unit == "s" else \
-            {"rate_deg_per_frame": w, "rate_sigma_deg_per_frame": s}
+        return (
+            {"rate_deg_s": w, "rate_sigma_deg_s": s}
+            if rate.unit == "s"
+            else {"rate_deg_per_frame": w, "rate_sigma_deg_per_frame": s}
+        )
 
     def _anchor_of(self, index: int, time_s, ident, x, y) -> _Anchor:
         from startrack.identify.track import wahba_covariance_arcsec2
+
         cam = ident.camera_for(self.solver.camera)
         cov = ident.attitude_covariance_arcsec2
         if cov is None:
             sel = ident.hip >= 0
             b = cam.unproject(np.column_stack([x[sel], y[sel]]))
             cov = wahba_covariance_arcsec2(b, self.solver.sigma_arcsec / np.sqrt(2.0))
-        return _Anchor(index, None if time_s is None else float(time_s), np.asarray(ident.R_cam_icrs, float),
-                       np.asarray(cov, float), cam, ident.camera_fit)
+        return _Anchor(
+            index,
+            None if time_s is None else float(time_s),
+            np.asarray(ident.R_cam_icrs, float),
+            np.asarray(cov, float),
+            cam,
+            ident.camera_fit,
+        )
 
     # ---- one frame -------------------------------------------------------------------------------
-    def feed(self, x_px, y_px, flux=None, time_s: float | None = None, name: str = "",
-             centroids=None) -> TrackResult:
+    def feed(self, x_px, y_px, flux=None, time_s: float | None = None, name: str = "", centroids=None) -> TrackResult:
         """Identify the next frame of the stream from its centroids (px; sorted brightest first by ``flux``).
 
         Returns a :class:`TrackResult` whose ``x_px``, ``y_px``, ``flux`` are the
@@ -279,8 +298,7 @@ class Tracker:
         if x.size < 3:
             res = self._no_stars(x, y, f, name, centroids)
         elif pred is None:
-            res = self.solver.identify_centroids(x, y, f if flux is not None else None, name=name,
-                                                 centroids=centroids)
+            res = self.solver.identify_centroids(x, y, f if flux is not None else None, name=name, centroids=centroids)
             res = TrackResult(**{fl.name: getattr(res, fl.name) for fl in fields(FrameResult)}, mode=LOST_IN_SPACE)
         else:  # "identify" covers the prediction too, as the solver's covers everything after centroiding
             res = self._track(x, y, f, name, centroids, *pred)
@@ -295,11 +313,13 @@ class Tracker:
                 setattr(res, k, v)
         return res
 
-    def feed_image(self, image_or_path, time_s: float | None = None, name: str | None = None,
-                   **centroid_options) -> TrackResult:
+    def feed_image(
+        self, image_or_path, time_s: float | None = None, name: str | None = None, **centroid_options
+    ) -> TrackResult:
         """Centroid (:func:`startrack.centroid.extract_centroids`) and :meth:`feed` one image (array or path)."""
         from startrack.centroid import extract_centroids
         from startrack.imageio import read_image
+
         t0 = time.perf_counter()
         if isinstance(image_or_path, (str, Path)):
             name = name or str(image_or_path)
@@ -308,8 +328,10 @@ class Tracker:
             image = np.asarray(image_or_path)
         cam = self.solver.camera
         if image.shape[:2] != (cam.height_px, cam.width_px):
-            raise ValueError(f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
-                             f"model's {cam.width_px}x{cam.height_px}")
+            raise ValueError(
+                f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
+                f"model's {cam.width_px}x{cam.height_px}"
+            )
         t1 = time.perf_counter()
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
@@ -319,17 +341,30 @@ class Tracker:
 
     def _no_stars(self, x, y, f, name, centroids) -> TrackResult:
         from startrack.identify.result import Identification
+
         ident = Identification.failed(NONE, x.size, f"no usable stars: {x.size} centroids (need 3)")
-        return TrackResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=self.solver.match_catalog,
-                           camera=self.solver.camera, centroids=centroids, timings_ms={"identify": 0.0}, mode=NONE)
+        return TrackResult(
+            name=name,
+            x_px=x,
+            y_px=y,
+            flux=f,
+            identification=ident,
+            catalog=self.solver.match_catalog,
+            camera=self.solver.camera,
+            centroids=centroids,
+            timings_ms={"identify": 0.0},
+            mode=NONE,
+        )
 
     def _track(self, x, y, f, name, centroids, anchor: _Anchor, R_pred, window_px: float) -> TrackResult:
         from startrack.identify.result import FAILED
         from startrack.identify.track import match_predicted
+
         solver = self.solver
         t0 = time.perf_counter()
-        ident = match_predicted(x, y, solver.match_catalog, R_pred, anchor.camera, window_px,
-                                sigma_arcsec=solver.sigma_arcsec)
+        ident = match_predicted(
+            x, y, solver.match_catalog, R_pred, anchor.camera, window_px, sigma_arcsec=solver.sigma_arcsec
+        )
         ident.camera_fit = anchor.camera_fit  # the attitude refers to the carried camera
         ident.info.update(predicted_from=anchor.index, acceptance_mode=self.acceptance)
         t1 = time.perf_counter()
@@ -338,18 +373,32 @@ class Tracker:
             acc = ident.acceptance
             if not acc.accepted and solver.config.acceptance:
                 ident.status = FAILED
-                ident.reason = (f"track answer rejected by the false-match test: probability "
-                                f"{acc.false_match_probability:.2g} > {acc.threshold:.2g} ({acc.n_matched} stars "
-                                f"matched within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
-                                f"{acc.n_observed} centroids)")
+                ident.reason = (
+                    f"track answer rejected by the false-match test: probability "
+                    f"{acc.false_match_probability:.2g} > {acc.threshold:.2g} ({acc.n_matched} stars "
+                    f"matched within {acc.match_radius_px:.2f} px of {acc.n_catalog_in_field} predicted, "
+                    f"{acc.n_observed} centroids)"
+                )
                 ident.hip = np.full(x.size, -1, dtype=np.int64)
                 ident.R_cam_icrs = None
         t2 = time.perf_counter()
         timings = {"identify": (t2 - t0) * 1e3, "identify.match": (t1 - t0) * 1e3, "identify.test": (t2 - t1) * 1e3}
         ident.timings_ms = {"match": timings["identify.match"], "test": timings["identify.test"]}
-        return TrackResult(name=name, x_px=x, y_px=y, flux=f, identification=ident, catalog=solver.match_catalog,
-                           camera=solver.camera, centroids=centroids, timings_ms=timings, mode=TRACK,
-                           predicted_from=anchor.index, R_predicted=R_pred, window_px=window_px)
+        return TrackResult(
+            name=name,
+            x_px=x,
+            y_px=y,
+            flux=f,
+            identification=ident,
+            catalog=solver.match_catalog,
+            camera=solver.camera,
+            centroids=centroids,
+            timings_ms=timings,
+            mode=TRACK,
+            predicted_from=anchor.index,
+            R_predicted=R_pred,
+            window_px=window_px,
+        )
 
     def _test(self, x, y, ident, R_pred, camera: Camera):
         """The false-match test of a tracked answer (``self.acceptance``; module docstring)."""
@@ -357,6 +406,7 @@ class Tracker:
         if self.acceptance == "fit":
             return solver.acceptance_of(x, y, ident, n_trials=1, catalog=solver.match_catalog)
         from startrack.identify.acceptance import false_match_test
+
         cat = solver.match_catalog
         sel = np.flatnonzero(ident.hip >= 0)
         q = np.column_stack([x, y])
@@ -364,9 +414,15 @@ class Tracker:
         resid = np.linalg.norm(pred - q[sel], axis=1)
         rows, _, _ = stars_in_view(cat, R_pred, camera)
         n_obs = int(np.count_nonzero(camera.in_image(q)))
-        return false_match_test(resid, n_observed=max(n_obs, sel.size), n_catalog_in_field=rows.size,
-                                field_area_px2=float(camera.width_px * camera.height_px), n_free=0, n_trials=1,
-                                threshold=solver.config.max_false_match_probability)
+        return false_match_test(
+            resid,
+            n_observed=max(n_obs, sel.size),
+            n_catalog_in_field=rows.size,
+            field_area_px2=float(camera.width_px * camera.height_px),
+            n_free=0,
+            n_trials=1,
+            threshold=solver.config.max_false_match_probability,
+        )
 
 
 __all__ = ["Tracker", "TrackResult", "rotation_log", "MODES", "ACCEPTANCE_MODES"]

@@ -1,4 +1,5 @@
 """Scoring identifications against a simulate truth record (``frame_NNNN.json``)."""
+
 from __future__ import annotations
 
 import numpy as np

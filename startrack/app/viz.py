@@ -22,6 +22,7 @@ Works with rerun-sdk 0.23 and later: it uses only ``RecordingStream`` with
 archetypes ``Image``, ``Points2D``, ``TextDocument``, ``Scalars`` (``Scalar``
 before 0.23).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -54,6 +55,7 @@ class Viz:
         """Log an image (H, W) or (H, W, 3) of any integer or float dtype, as is."""
         if self.rec is not None:
             import rerun as rr
+
             self.rec.log(path, rr.Image(np.ascontiguousarray(image)))
 
     def log_points(self, path: str, xy_px, labels=None, colors=None, radii=None, show_labels=None) -> None:
@@ -65,6 +67,7 @@ class Viz:
         if self.rec is None:
             return
         import rerun as rr
+
         xy = np.asarray(xy_px, float).reshape(-1, 2) + RERUN_PIXEL_OFFSET
         kw = {}
         if labels is not None:
@@ -81,6 +84,7 @@ class Viz:
     def log_text(self, path: str, text: str, markdown: bool = False) -> None:
         if self.rec is not None:
             import rerun as rr
+
             self.rec.log(path, rr.TextDocument(text, media_type="text/markdown" if markdown else "text/plain"))
 
     def log_scalar(self, path: str, value: float) -> None:
@@ -88,6 +92,7 @@ class Viz:
         if self.rec is None:
             return
         import rerun as rr
+
         arch = rr.Scalars(float(value)) if hasattr(rr, "Scalars") else rr.Scalar(float(value))
         self.rec.log(path, arch)
 
@@ -98,9 +103,11 @@ class Viz:
         R = np.asarray(R_cam_icrs, float)
         ra, dec, roll = radec_roll_from_R(R)
         q = quaternion_from_matrix(R)
-        text = (f"{label}\nRA {ra:.6f} deg  Dec {dec:+.6f} deg  roll {roll:.6f} deg\n"
-                f"q_wxyz [{q[0]:.9f}, {q[1]:.9f}, {q[2]:.9f}, {q[3]:.9f}]\nR_cam_icrs\n"
-                + "\n".join("  " + "  ".join(f"{x:+.9f}" for x in row) for row in R))
+        text = (
+            f"{label}\nRA {ra:.6f} deg  Dec {dec:+.6f} deg  roll {roll:.6f} deg\n"
+            f"q_wxyz [{q[0]:.9f}, {q[1]:.9f}, {q[2]:.9f}, {q[3]:.9f}]\nR_cam_icrs\n"
+            + "\n".join("  " + "  ".join(f"{x:+.9f}" for x in row) for row in R)
+        )
         self.log_text(f"{path}/text", text)
         for name, val in (("ra_deg", ra), ("dec_deg", dec), ("roll_deg", roll)):
             self.log_scalar(f"{path}/{name}", val)
@@ -150,6 +157,7 @@ def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = No
     if rrd is None and not spawn:
         return disabled()
     import rerun as rr
+
     kw = {"recording_id": recording_id} if recording_id else {}
     rec = rr.RecordingStream(name, **kw)
     path = None
@@ -162,14 +170,17 @@ def init(name: str, rrd=None, spawn: bool = False, recording_id: str | None = No
         try:
             _spawn_viewer(port)
         except RuntimeError as exc:
-            raise RuntimeError(f"--rerun could not start the rerun viewer ({exc}); save a recording with "
-                               "--rrd FILE.rrd and open it with `rerun FILE.rrd`") from exc
+            raise RuntimeError(
+                f"--rerun could not start the rerun viewer ({exc}); save a recording with "
+                "--rrd FILE.rrd and open it with `rerun FILE.rrd`"
+            ) from exc
         rec.connect_grpc(f"rerun+http://{VIEWER_HOST}:{port}/proxy")
     return Viz(rec, path)
 
 
 def _listening(port: int) -> bool:
     import socket
+
     try:
         with socket.create_connection((VIEWER_HOST, int(port)), timeout=0.5):
             return True
@@ -181,6 +192,7 @@ def _viewer_executable() -> str:
     """The ``rerun`` viewer: on PATH, or installed beside this Python (a venv not on PATH)."""
     import shutil
     import sys
+
     exe = shutil.which("rerun")
     here = Path(sys.executable).parent / "rerun"
     if exe is None and here.exists():
@@ -201,11 +213,17 @@ def _spawn_viewer(port: int) -> None:
     import subprocess
     import tempfile
     import time
+
     if _listening(port):
         return
     log = tempfile.TemporaryFile()
-    proc = subprocess.Popen(viewer_command(_viewer_executable(), port), stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
+    proc = subprocess.Popen(
+        viewer_command(_viewer_executable(), port),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
     while time.monotonic() < deadline and proc.poll() is None:
         if _listening(port):
@@ -243,15 +261,24 @@ def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> 
     if image is not None:
         v.log_image(f"{prefix}/image", image)
     stars = truth.get("stars", [])
-    v.log_points(f"{prefix}/image/stars", [[s["x"], s["y"]] for s in stars],
-                 labels=[f"HIP {s['hip']}" for s in stars], colors=[80, 220, 80], radii=4.0)
+    v.log_points(
+        f"{prefix}/image/stars",
+        [[s["x"], s["y"]] for s in stars],
+        labels=[f"HIP {s['hip']}" for s in stars],
+        colors=[80, 220, 80],
+        radii=4.0,
+    )
     spikes = truth.get("spikes", [])
-    v.log_points(f"{prefix}/image/spikes", [[s["x"], s["y"]] for s in spikes],
-                 labels=["spike"] * len(spikes), colors=[240, 70, 70], radii=4.0)
+    v.log_points(
+        f"{prefix}/image/spikes",
+        [[s["x"], s["y"]] for s in spikes],
+        labels=["spike"] * len(spikes),
+        colors=[240, 70, 70],
+        radii=4.0,
+    )
     hot = truth.get("hot_pixels", [])
     if hot:
-        v.log_points(f"{prefix}/image/hot_pixels", [[h["x"], h["y"]] for h in hot], colors=[240, 200, 40],
-                     radii=2.0)
+        v.log_points(f"{prefix}/image/hot_pixels", [[h["x"], h["y"]] for h in hot], colors=[240, 200, 40], radii=2.0)
     v.log_attitude(f"{prefix}/attitude", truth["R_cam_icrs"], label="true attitude (ICRS -> camera)")
     v.log_scalar(f"{prefix}/n_stars", len(stars))
     v.log_scalar(f"{prefix}/n_spikes", len(spikes))
@@ -262,6 +289,7 @@ def log_arrows(v: Viz, path: str, origins_px, vectors_px, colors=None, labels=No
     if not v.enabled:
         return
     import rerun as rr
+
     o = np.asarray(origins_px, float).reshape(-1, 2) + RERUN_PIXEL_OFFSET
     kw = {}
     if colors is not None:
@@ -288,8 +316,10 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     xy = np.column_stack([res.x_px, res.y_px])
     v.log_points(f"{prefix}/image/centroids", xy, colors=[120, 160, 255], radii=5.0)
     ident = res.identification
-    v.log_text(f"{prefix}/status", f"{res.name}: {ident.status} by {ident.method}"
-               + (f" ({ident.reason})" if ident.reason else ""))
+    v.log_text(
+        f"{prefix}/status",
+        f"{res.name}: {ident.status} by {ident.method}" + (f" ({ident.reason})" if ident.reason else ""),
+    )
     acc = getattr(ident, "acceptance", None)
     if acc is not None:
         v.log_scalar(f"{prefix}/log10_false_match_probability", acc.log10_false_match_probability)
@@ -303,11 +333,17 @@ def log_identification(v: Viz, index: int, res, prefix: str = "identify", residu
     labels = [f"HIP {h} ({res.catalog.mag[r]:.1f})" for h, r in zip(ident.hip[sel], rows)]
     v.log_points(f"{prefix}/image/identified", xy[sel], labels=labels, colors=[80, 220, 80], radii=7.0)
     from startrack.camera import stars_in_view
+
     _, _, pred = stars_in_view(res.catalog, ident.R_cam_icrs, cam)
     v.log_points(f"{prefix}/image/catalogue", pred, colors=[240, 200, 40], radii=3.0)
     proj = cam.project(res.catalog.vectors_icrs[rows] @ np.asarray(ident.R_cam_icrs).T)
-    log_arrows(v, f"{prefix}/image/residuals_x{residual_gain:g}", xy[sel], (proj - xy[sel]) * residual_gain,
-               colors=[255, 90, 200])
+    log_arrows(
+        v,
+        f"{prefix}/image/residuals_x{residual_gain:g}",
+        xy[sel],
+        (proj - xy[sel]) * residual_gain,
+        colors=[255, 90, 200],
+    )
     v.log_attitude(f"{prefix}/attitude", ident.R_cam_icrs, label=f"solved attitude ({ident.method})")
     v.log_scalar(f"{prefix}/n_identified", int(sel.sum()))
     v.log_scalar(f"{prefix}/residual_rms_arcsec", float(ident.residual_rms_arcsec))
@@ -321,6 +357,7 @@ def log_sky_view(v: Viz, index: int, res, prefix: str = "sky", field_factor: flo
     if not v.enabled or not res.ok:
         return
     import rerun as rr
+
     v.set_frame(index)
     cam = res.solved_camera
     R = np.asarray(res.identification.R_cam_icrs, float)
@@ -328,16 +365,26 @@ def log_sky_view(v: Viz, index: int, res, prefix: str = "sky", field_factor: flo
     half_fov = np.radians(cam.fov_deg()["diagonal"]) / 2 * field_factor
     near = cat.vectors_icrs @ R[2] > np.cos(min(half_fov, np.pi / 2))
     mags = cat.mag[near]
-    v.rec.log(f"{prefix}/stars", rr.Points3D(cat.vectors_icrs[near], radii=np.clip(0.004 * (7.0 - mags), 5e-4, 0.02),
-                                             colors=[200, 200, 255]))
+    v.rec.log(
+        f"{prefix}/stars",
+        rr.Points3D(cat.vectors_icrs[near], radii=np.clip(0.004 * (7.0 - mags), 5e-4, 0.02), colors=[200, 200, 255]),
+    )
     ids = res.identification.hip[res.identification.hip >= 0]
-    v.rec.log(f"{prefix}/identified", rr.Points3D(cat.vectors_of(ids), radii=0.006, colors=[80, 220, 80],
-                                                  labels=[f"HIP {h}" for h in ids]))
+    v.rec.log(
+        f"{prefix}/identified",
+        rr.Points3D(cat.vectors_of(ids), radii=0.006, colors=[80, 220, 80], labels=[f"HIP {h}" for h in ids]),
+    )
     v.rec.log(f"{prefix}/camera", rr.Transform3D(mat3x3=R.T, translation=[0.0, 0.0, 0.0]))
-    v.rec.log(f"{prefix}/camera", rr.Pinhole(focal_length=[cam.fx_px, cam.fy_px],
-                                            principal_point=[cam.cx_px + RERUN_PIXEL_OFFSET,
-                                                             cam.cy_px + RERUN_PIXEL_OFFSET],
-                                            width=cam.width_px, height=cam.height_px, image_plane_distance=0.3))
+    v.rec.log(
+        f"{prefix}/camera",
+        rr.Pinhole(
+            focal_length=[cam.fx_px, cam.fy_px],
+            principal_point=[cam.cx_px + RERUN_PIXEL_OFFSET, cam.cy_px + RERUN_PIXEL_OFFSET],
+            width=cam.width_px,
+            height=cam.height_px,
+            image_plane_distance=0.3,
+        ),
+    )
 
 
 def log_tracking(v: Viz, index: int, track_result, prefix: str = "identify") -> None:
@@ -358,10 +405,15 @@ def log_tracking(v: Viz, index: int, track_result, prefix: str = "identify") -> 
     v.log_scalar(f"{prefix}/tracked", 1.0 if tracked else 0.0)
     ident = r.identification
     status = "identified" if r.ok else f"failed ({ident.reason if ident is not None else r.error})"
-    how = {"track": f"tracked from frame {r.predicted_from} (window {r.window_px:.1f} px)" if tracked else "",
-           "lost_in_space": "lost-in-space", "none": "no usable stars"}.get(r.mode, r.mode)
-    v.log_text(f"{prefix}/track/status", f"frame {r.index} {r.name}: {how}, {status}"
-               + ("" if r.time_s is None else f", t = {r.time_s:.6g} s"))
+    how = {
+        "track": f"tracked from frame {r.predicted_from} (window {r.window_px:.1f} px)" if tracked else "",
+        "lost_in_space": "lost-in-space",
+        "none": "no usable stars",
+    }.get(r.mode, r.mode)
+    v.log_text(
+        f"{prefix}/track/status",
+        f"frame {r.index} {r.name}: {how}, {status}" + ("" if r.time_s is None else f", t = {r.time_s:.6g} s"),
+    )
     if r.time_s is not None:
         v.log_scalar(f"{prefix}/track/time_s", float(r.time_s))
     if tracked and r.R_predicted is not None:
@@ -382,13 +434,28 @@ def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_ga
         v.set_frame(i)
         px = np.asarray(fm.px, float)
         if fr.residuals_before_px is not None:
-            log_arrows(v, f"{prefix}/residuals_before_x{residual_gain:g}", px, fr.residuals_before_px * residual_gain,
-                       colors=[255, 120, 60])
+            log_arrows(
+                v,
+                f"{prefix}/residuals_before_x{residual_gain:g}",
+                px,
+                fr.residuals_before_px * residual_gain,
+                colors=[255, 120, 60],
+            )
         if fr.residuals_after_px is not None:
-            log_arrows(v, f"{prefix}/residuals_after_x{residual_gain:g}", px, fr.residuals_after_px * residual_gain,
-                       colors=[60, 200, 255])
-        v.log_points(f"{prefix}/stars", px, labels=[f"HIP {h}" for h in (fm.hip if fm.hip is not None else [])]
-                     or None, colors=[80, 220, 80], radii=4.0)
+            log_arrows(
+                v,
+                f"{prefix}/residuals_after_x{residual_gain:g}",
+                px,
+                fr.residuals_after_px * residual_gain,
+                colors=[60, 200, 255],
+            )
+        v.log_points(
+            f"{prefix}/stars",
+            px,
+            labels=[f"HIP {h}" for h in (fm.hip if fm.hip is not None else [])] or None,
+            colors=[80, 220, 80],
+            radii=4.0,
+        )
         v.log_scalar(f"{prefix}/frame_rms_before_px", fr.rms_before_px)
         v.log_scalar(f"{prefix}/frame_rms_after_px", fr.rms_after_px)
     for k, rec in enumerate(cal.history):
@@ -396,9 +463,20 @@ def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_ga
         for key in ("fx_px", "fy_px", "cx_px", "cy_px", "cost"):
             if key in rec and rec[key] is not None:
                 v.log_scalar(f"{prefix}/convergence/{key}", float(rec[key]))
-    v.log_text(f"{prefix}/result", "\n".join(f"{n} = {cal.estimate[n]:.6g} ± {cal.sigma[n]:.3g}"
-                                             for n in cal.param_names))
+    v.log_text(
+        f"{prefix}/result", "\n".join(f"{n} = {cal.estimate[n]:.6g} ± {cal.sigma[n]:.3g}" for n in cal.param_names)
+    )
 
 
-__all__ = ["Viz", "init", "disabled", "from_args", "log_frame", "log_arrows", "log_identification",
-           "log_tracking", "log_calibration", "FRAME_TIMELINE"]
+__all__ = [
+    "Viz",
+    "init",
+    "disabled",
+    "from_args",
+    "log_frame",
+    "log_arrows",
+    "log_identification",
+    "log_tracking",
+    "log_calibration",
+    "FRAME_TIMELINE",
+]

@@ -3,6 +3,7 @@
 Each subcommand module defines ``add_parser(subparsers)`` that registers its
 options and sets ``func`` to a function ``run(args) -> int`` (the exit code).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,6 +19,7 @@ class CliError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     from startrack import __version__
+
     p = argparse.ArgumentParser(prog="startrack", description="Star tracker simulator and calibration tool.")
     p.add_argument("--version", action="version", version=f"startrack {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -43,6 +45,7 @@ def add_viz_options(p: argparse.ArgumentParser) -> None:
 def viz_from_args(args, name: str):
     """The rerun recording that ``--rrd`` / ``--rerun`` ask for; a viewer that cannot start is a usage error."""
     from startrack.app import viz
+
     try:
         return viz.from_args(args, name)
     except RuntimeError as exc:
@@ -63,6 +66,7 @@ def expand_inputs(items, suffixes=None, what: str = "image") -> list[str]:
     """
     import glob
     from pathlib import Path
+
     out = []
     for item in items:
         item = str(item)
@@ -85,9 +89,13 @@ def expand_inputs(items, suffixes=None, what: str = "image") -> list[str]:
 def _folder_files(folder, suffixes) -> list[str]:
     if suffixes is None:
         from startrack.app.calibrate_folder import list_images
+
         return [str(p) for p in list_images(folder)]
-    return [str(p) for p in sorted(folder.iterdir())
-            if p.suffix.lower() in suffixes and not p.name.startswith(".") and p.is_file()]
+    return [
+        str(p)
+        for p in sorted(folder.iterdir())
+        if p.suffix.lower() in suffixes and not p.name.startswith(".") and p.is_file()
+    ]
 
 
 def check_outputs(inputs, outputs) -> None:
@@ -97,6 +105,7 @@ def check_outputs(inputs, outputs) -> None:
     resolved, so ``./a.png`` and ``a.png`` are the same file.
     """
     from pathlib import Path
+
     ins = {Path(p).resolve(): str(p) for p in inputs if p is not None}
     seen = {}
     for p in outputs:
@@ -113,6 +122,7 @@ def check_outputs(inputs, outputs) -> None:
 def is_folder_output(out) -> bool:
     """Whether output path ``out`` names a folder: an existing one, or a path ending in ``/``."""
     from pathlib import Path
+
     return Path(out).is_dir() or str(out).endswith(("/", "\\"))
 
 
@@ -121,6 +131,7 @@ def check_output_folder(out) -> None:
     before any frame is processed; ``NotADirectoryError`` when a path component is a file."""
     import os
     from pathlib import Path
+
     p = Path(out)
     folder = p if is_folder_output(out) else p.parent
     existing = folder
@@ -144,6 +155,7 @@ class Progress:
         self.bar = None
         if not quiet and total > 1:
             from tqdm import tqdm
+
             self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, leave=False, dynamic_ncols=True)
 
     def print(self, text: str, file=None) -> None:
@@ -182,6 +194,7 @@ def _lenient_streams() -> None:
 def _quiet_broken_pipe() -> int:
     """``startrack ... | head``: the reader left; stop without a message (exit 141, as for SIGPIPE)."""
     import os
+
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

@@ -5,6 +5,7 @@ Data safety: every output (the camera, the report, the recording) is checked aga
 against the other outputs, resolved, before anything is read; the nominal camera may be replaced
 only with ``--overwrite``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,57 +22,92 @@ MODELS = ("auto", "pinhole", "opencv4", "opencv5", "opencv8")
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("calibrate", help="recover f, cx, cy (and distortion) from star images",
-                       description=wrap("Centroid and identify every image of DIR with the nominal camera (Pyramid, "
-                                   "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
-                                   "write the calibrated mrcal .cameramodel, then re-identify with it. The lens model "
-                                   "is chosen by cross-validation (--model auto); a principal point or distortion term "
-                                   "the stars "
-                                   "determine weakly is fitted with a prior and a warning. "
-                                   "No camera is written (exit 1) when the estimate is not determined or the frames "
-                                   "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
-                                   "or joint residuals far above the frames' own). Frames that cannot be read or "
-                                   "identified are reported and skipped."),
-                       epilog=epilog("it wrote the calibrated camera (frames it could not identify are reported, "
-                                     "not an error)",
-                                     "it refused to write a camera (not determined, frames not of one camera) or "
-                                     "the fit failed"),
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "calibrate",
+        help="recover f, cx, cy (and distortion) from star images",
+        description=wrap(
+            "Centroid and identify every image of DIR with the nominal camera (Pyramid, "
+            "then NDSIA), fit the intrinsics shared by all frames and each frame's attitude, "
+            "write the calibrated mrcal .cameramodel, then re-identify with it. The lens model "
+            "is chosen by cross-validation (--model auto); a principal point or distortion term "
+            "the stars "
+            "determine weakly is fitted with a prior and a warning. "
+            "No camera is written (exit 1) when the estimate is not determined or the frames "
+            "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
+            "or joint residuals far above the frames' own). Frames that cannot be read or "
+            "identified are reported and skipped."
+        ),
+        epilog=epilog(
+            "it wrote the calibrated camera (frames it could not identify are reported, not an error)",
+            "it refused to write a camera (not determined, frames not of one camera) or the fit failed",
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("folder", metavar="DIR", help="folder of PNG/TIFF/FITS frames (a simulate output works as is)")
-    p.add_argument("--camera", metavar="NOMINAL.cameramodel",
-                   help="nominal camera (default: DIR/nominal.cameramodel)")
-    p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
-                   help="centroid lists instead of the images of DIR: a JSON list of {x, y[, flux]} per file, or "
-                        "the output of `startrack centroid --json` (one frame per image); repeatable")
-    p.add_argument("-o", "--output", metavar="CALIBRATED.cameramodel",
-                   help="calibrated camera file (default: DIR/calibrated.cameramodel)")
-    p.add_argument("--model", choices=MODELS, default="auto",
-                   help="lens model to fit; auto (default): fit pinhole, opencv4, opencv5 (and opencv8 when stars "
-                        "reach the corners) and choose by held-out reprojection RMS (k-fold by frame); the comparison "
-                        "table is printed and reported")
+    p.add_argument("--camera", metavar="NOMINAL.cameramodel", help="nominal camera (default: DIR/nominal.cameramodel)")
+    p.add_argument(
+        "--centroids",
+        action="append",
+        default=[],
+        metavar="FILE.json",
+        help="centroid lists instead of the images of DIR: a JSON list of {x, y[, flux]} per file, or "
+        "the output of `startrack centroid --json` (one frame per image); repeatable",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="CALIBRATED.cameramodel",
+        help="calibrated camera file (default: DIR/calibrated.cameramodel)",
+    )
+    p.add_argument(
+        "--model",
+        choices=MODELS,
+        default="auto",
+        help="lens model to fit; auto (default): fit pinhole, opencv4, opencv5 (and opencv8 when stars "
+        "reach the corners) and choose by held-out reprojection RMS (k-fold by frame); the comparison "
+        "table is printed and reported",
+    )
     p.add_argument("--fxfy", action="store_true", help="fit fx and fy separately (default: one f)")
-    p.add_argument("--fit", choices=("all", "f"), default="all",
-                   help="f: fit the focal length only (principal point and distortion kept at the nominal camera's; "
-                        "for narrow fields); all (default): every term of the model")
-    p.add_argument("--fix-principal-point", action="store_true",
-                   help="keep the principal point at the nominal camera's")
-    p.add_argument("--no-priors", action="store_true",
-                   help="refuse (write nothing) when the principal point or a distortion term is weakly determined, "
-                        "instead of fitting it with a prior (nominal ± --oa-uncertainty-px for the principal point, "
-                        "± 0.05 for radial and ± 0.01 for tangential terms)")
-    p.add_argument("--report", metavar="report.json",
-                   help="full report as JSON (default: report.json beside the calibrated camera); always written, "
-                        "with the one-camera consistency test of the frames")
-    p.add_argument("--overwrite", action="store_true",
-                   help="let -o replace the nominal camera file (never an image, truth or centroid file)")
+    p.add_argument(
+        "--fit",
+        choices=("all", "f"),
+        default="all",
+        help="f: fit the focal length only (principal point and distortion kept at the nominal camera's; "
+        "for narrow fields); all (default): every term of the model",
+    )
+    p.add_argument(
+        "--fix-principal-point", action="store_true", help="keep the principal point at the nominal camera's"
+    )
+    p.add_argument(
+        "--no-priors",
+        action="store_true",
+        help="refuse (write nothing) when the principal point or a distortion term is weakly determined, "
+        "instead of fitting it with a prior (nominal ± --oa-uncertainty-px for the principal point, "
+        "± 0.05 for radial and ± 0.01 for tangential terms)",
+    )
+    p.add_argument(
+        "--report",
+        metavar="report.json",
+        help="full report as JSON (default: report.json beside the calibrated camera); always written, "
+        "with the one-camera consistency test of the frames",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="let -o replace the nominal camera file (never an image, truth or centroid file)",
+    )
     add_quiet_option(p, "no progress bars or summary")
     add_solver_options(p)
     g = p.add_argument_group("scale-out")
-    g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="identify the frames on a Dask cluster: tcp://HOST:PORT or 'local'; the fit runs here "
-                        "(needs the distributed extra; docs/scale.md)")
-    g.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="worker processes of --scheduler local (default 2)")
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="identify the frames on a Dask cluster: tcp://HOST:PORT or 'local'; the fit runs here "
+        "(needs the distributed extra; docs/scale.md)",
+    )
+    g.add_argument(
+        "--workers", type=int, default=2, metavar="N", help="worker processes of --scheduler local (default 2)"
+    )
     add_viz_options(p)
     p.set_defaults(func=run)
 
@@ -80,15 +116,22 @@ def _inputs(folder: Path, cam_path: Path, centroid_files: list) -> dict:
     """Every file the run reads, by description (for :func:`startrack.cli.safety.check_outputs`)."""
     from startrack.app.calibrate_folder import list_images
     from startrack.frames import ACTUAL_CAMERA, SCENE_COPY
+
     images = [] if centroid_files else list_images(folder)
-    return {"input image": images, "truth file": [p.with_suffix(".json") for p in images],
-            "nominal camera": [cam_path], "actual camera": [folder / ACTUAL_CAMERA],
-            "scene copy": [folder / SCENE_COPY], "centroid file": [Path(c) for c in centroid_files]}
+    return {
+        "input image": images,
+        "truth file": [p.with_suffix(".json") for p in images],
+        "nominal camera": [cam_path],
+        "actual camera": [folder / ACTUAL_CAMERA],
+        "scene copy": [folder / SCENE_COPY],
+        "centroid file": [Path(c) for c in centroid_files],
+    }
 
 
 def _read_centroids(files: list) -> list:
     """(name, x, y, flux) of every frame of the centroid files (``ValueError`` naming a bad file)."""
     from startrack.cli.identify import read_centroid_file
+
     frames = []
     for path in files:
         frames += read_centroid_file(Path(path))
@@ -102,6 +145,7 @@ def _cluster(args):
         yield None
         return
     from startrack.app.distributed import DaskUnavailable, SchedulerError, check_address, dask_client
+
     if args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
     try:
@@ -118,6 +162,7 @@ def _cluster(args):
 
 def run(args) -> int:
     from startrack.app.calibrate_folder import calibrate_folder, default_report_path
+
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{folder}: not a folder")
@@ -129,10 +174,17 @@ def run(args) -> int:
     if args.oa_uncertainty_px is not None and not args.oa_uncertainty_px > 0:
         raise CliError(f"--oa-uncertainty-px must be > 0, got {args.oa_uncertainty_px}")
     from startrack.app.residual_plot import residual_png_path
-    check_outputs(_inputs(folder, cam_path, args.centroids),
-                  {"-o": out, "--report": report_path, "residual map": residual_png_path(report_path),
-                   "--rrd": getattr(args, "rrd", None)},
-                  allow_overwrite={"-o": ("nominal camera",)} if args.overwrite else None)
+
+    check_outputs(
+        _inputs(folder, cam_path, args.centroids),
+        {
+            "-o": out,
+            "--report": report_path,
+            "residual map": residual_png_path(report_path),
+            "--rrd": getattr(args, "rrd", None),
+        },
+        allow_overwrite={"-o": ("nominal camera",)} if args.overwrite else None,
+    )
     frames = _read_centroids(args.centroids) if args.centroids else None
     config = solver_config(args)
     if args.scheduler and args.centroids:
@@ -143,19 +195,33 @@ def run(args) -> int:
             hook = None
             if client is not None:
                 from startrack.app.distributed import identify_map_distributed
+
                 hook = identify_map_distributed(client, cam_path, config)
-            report = calibrate_folder(folder, cam_path, out, model=args.model, fit_fxfy_separately=args.fxfy,
-                                      config=config, report_path=report_path, viz=v, progress=not args.quiet,
-                                      centroid_frames=frames, fit=args.fit,
-                                      fix_principal_point=args.fix_principal_point,
-                                      oa_uncertainty_px=args.oa_uncertainty_px, priors=not args.no_priors,
-                                      identify_map=hook)
+            report = calibrate_folder(
+                folder,
+                cam_path,
+                out,
+                model=args.model,
+                fit_fxfy_separately=args.fxfy,
+                config=config,
+                report_path=report_path,
+                viz=v,
+                progress=not args.quiet,
+                centroid_frames=frames,
+                fit=args.fit,
+                fix_principal_point=args.fix_principal_point,
+                oa_uncertainty_px=args.oa_uncertainty_px,
+                priors=not args.no_priors,
+                identify_map=hook,
+            )
     finally:
         v.close()
     if not args.quiet:
         print(report["summary_text"])
     if not report["written"]:
-        print(f"startrack calibrate: {out} not written: {'; '.join(report['not_written'])} (report: {report_path})",
-              file=sys.stderr)
+        print(
+            f"startrack calibrate: {out} not written: {'; '.join(report['not_written'])} (report: {report_path})",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -9,6 +9,7 @@ patterns alike. ``--json`` objects are of format ``startrack.centroid/1`` (docs/
 Exit status: 0 when the output was written (every image processed), 1 when an image could not be read or
 an output could not be written, 2 for a usage error (a bad option, an output that names an input).
 """
+
 from __future__ import annotations
 
 import json
@@ -30,42 +31,72 @@ if TYPE_CHECKING:
 
 CENTROID_FORMAT = "startrack.centroid/1"
 """The ``format`` of every centroid ``--json`` object."""
-EPILOG = ("exit status: 0 the output was written; 1 an image could not be read or an output written (the other "
-          "images are still processed); 2 usage error")
+EPILOG = (
+    "exit status: 0 the output was written; 1 an image could not be read or an output written (the other "
+    "images are still processed); 2 usage error"
+)
 
 REFINE_MODES = ("none", "gaussian")
 """The ``--refine`` choices: :data:`startrack.centroid.REFINE_MODES`, repeated so that ``--help`` needs no import
 of the centroid stage (tests/test_cli_imports.py checks they are equal)."""
 
 _FLAG_COLORS = {  # rerun colours of the detections, by their most important flag
-    "ok": (60, 220, 60), "SATURATED": (240, 60, 60), "MERGED": (250, 160, 30), "ELONGATED": (250, 220, 40),
-    "EDGE": (80, 160, 250), "rejected": (200, 60, 220),
+    "ok": (60, 220, 60),
+    "SATURATED": (240, 60, 60),
+    "MERGED": (250, 160, 30),
+    "ELONGATED": (250, 220, 40),
+    "EDGE": (80, 160, 250),
+    "rejected": (200, 60, 220),
 }
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "centroid", help="find stars and their sub-pixel centroids in images",
+        "centroid",
+        help="find stars and their sub-pixel centroids in images",
         description="Find the stars in each image and list them brightest first: x, y (px; (0, 0) is the "
-                    "centre of the top-left pixel, x the column), flux (ADU), SNR and flags "
-                    "(1 saturated, 2 merged, 4 elongated, 8 edge, 16 Gaussian fit failed).", epilog=EPILOG)
-    p.add_argument("images", nargs="+", metavar="IMAGE",
-                   help="PNG/TIFF (8 or 16 bit, mono or RGB), FITS, .npy; folders of images or glob patterns")
-    p.add_argument("--json", action="store_true",
-                   help="print a JSON list: per image {image, stars: [{x, y, flux, snr, flags}], background, "
-                        "noise, psf_sigma_px}")
+        "centre of the top-left pixel, x the column), flux (ADU), SNR and flags "
+        "(1 saturated, 2 merged, 4 elongated, 8 edge, 16 Gaussian fit failed).",
+        epilog=EPILOG,
+    )
+    p.add_argument(
+        "images",
+        nargs="+",
+        metavar="IMAGE",
+        help="PNG/TIFF (8 or 16 bit, mono or RGB), FITS, .npy; folders of images or glob patterns",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print a JSON list: per image {image, stars: [{x, y, flux, snr, flags}], background, noise, psf_sigma_px}",
+    )
     p.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in sigma (default 5)")
     p.add_argument("--max-stars", type=int, default=None, help="keep only the N brightest")
-    p.add_argument("--refine", choices=REFINE_MODES, default="none",
-                   help="'gaussian': refine centroids with a pixel-integrated Gaussian fit")
-    p.add_argument("--psf-sigma", type=float, default=None, metavar="PX",
-                   help="PSF sigma in px (default: estimated from each image)")
+    p.add_argument(
+        "--refine",
+        choices=REFINE_MODES,
+        default="none",
+        help="'gaussian': refine centroids with a pixel-integrated Gaussian fit",
+    )
+    p.add_argument(
+        "--psf-sigma",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="PSF sigma in px (default: estimated from each image)",
+    )
     p.add_argument("--min-area", type=int, default=2, metavar="PX", help="smallest detection area (default 2)")
     p.add_argument("--max-area", type=int, default=3000, metavar="PX", help="largest detection area (default 3000)")
-    p.add_argument("--saturation", type=float, default=None, metavar="ADU",
-                   help="saturation level (default: from the file's bit depth / clipped maximum)")
-    p.add_argument("--gain", type=float, default=None, metavar="E_PER_ADU",
-                   help="electrons per ADU, adds shot noise to the SNR")
+    p.add_argument(
+        "--saturation",
+        type=float,
+        default=None,
+        metavar="ADU",
+        help="saturation level (default: from the file's bit depth / clipped maximum)",
+    )
+    p.add_argument(
+        "--gain", type=float, default=None, metavar="E_PER_ADU", help="electrons per ADU, adds shot noise to the SNR"
+    )
     p.add_argument("--limit", type=int, default=20, help="rows per image in the text listing (default 20)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-image messages on stderr")
     add_viz_options(p)
@@ -76,10 +107,19 @@ def result_to_json(image_name: str, res, options: dict | None = None) -> dict:
     """The ``--json`` object of one image (format :data:`CENTROID_FORMAT`; NaN written as null)."""
     from startrack import __version__
     from startrack.io_util import to_jsonable
-    return to_jsonable({"format": CENTROID_FORMAT, "startrack_version": __version__, "config": options,
-                        "image": str(image_name), "stars": res.stars_as_dicts(),
-                        "background": float(res.background_adu), "noise": float(res.noise_adu),
-                        "psf_sigma_px": float(res.psf_sigma_px)})
+
+    return to_jsonable(
+        {
+            "format": CENTROID_FORMAT,
+            "startrack_version": __version__,
+            "config": options,
+            "image": str(image_name),
+            "stars": res.stars_as_dicts(),
+            "background": float(res.background_adu),
+            "noise": float(res.noise_adu),
+            "psf_sigma_px": float(res.psf_sigma_px),
+        }
+    )
 
 
 def check_options(args) -> None:
@@ -91,6 +131,7 @@ def check_options(args) -> None:
             return
         if not (math.isfinite(value) and value > 0):
             raise CliError(f"{name} must be a finite number > 0, got {value}")
+
     positive("--k-sigma", args.k_sigma, allow_none=False)
     positive("--psf-sigma", args.psf_sigma)
     positive("--saturation", args.saturation)
@@ -115,31 +156,49 @@ def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
     if res.background is not None:  # a smooth map: 1/step of the resolution (≤ 256 px a side) is plenty
         step = max(1, max(res.shape) // 256)
         v.log_image(f"{prefix}/background", res.background.upsample()[::step, ::step])
-        v.log_text(f"{prefix}/background/info", f"background map, every {step}th pixel; cell grid "
-                   f"{res.background.level_adu.shape[1]}x{res.background.level_adu.shape[0]}")
+        v.log_text(
+            f"{prefix}/background/info",
+            f"background map, every {step}th pixel; cell grid "
+            f"{res.background.level_adu.shape[1]}x{res.background.level_adu.shape[0]}",
+        )
     if len(res):
         colors = np.empty((len(res), 3), np.uint8)
         colors[:] = _FLAG_COLORS["ok"]
         for name in ("EDGE", "ELONGATED", "MERGED", "SATURATED"):  # later ones win
             colors[res.has_flag(CentroidFlag[name])] = _FLAG_COLORS[name]
-        labels = [f"#{i} snr {res.snr[i]:.0f}" + (" " + "|".join(res.flag_names(i)) if res.flags[i] else "")
-                  for i in range(len(res))]
-        v.log_points(f"{prefix}/image/stars", res.xy, labels=labels, colors=colors,
-                     radii=np.clip(1.5 * res.psf_sigma_px + 0.5 * np.log10(np.maximum(res.snr, 1.0)), 1.5, 8.0))
+        labels = [
+            f"#{i} snr {res.snr[i]:.0f}" + (" " + "|".join(res.flag_names(i)) if res.flags[i] else "")
+            for i in range(len(res))
+        ]
+        v.log_points(
+            f"{prefix}/image/stars",
+            res.xy,
+            labels=labels,
+            colors=colors,
+            radii=np.clip(1.5 * res.psf_sigma_px + 0.5 * np.log10(np.maximum(res.snr, 1.0)), 1.5, 8.0),
+        )
     if res.rejected_x.size:
-        v.log_points(f"{prefix}/image/rejected", np.column_stack([res.rejected_x, res.rejected_y]),
-                     labels=[RejectReason(int(r)).name for r in res.rejected_reason],
-                     colors=_FLAG_COLORS["rejected"], radii=1.5)
-    v.log_text(f"{prefix}/summary",
-               f"{len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
-               f"PSF sigma {res.psf_sigma_px:.2f} px, {res.rejected_x.size} rejected, "
-               f"{res.timings_ms.get('total', float('nan')):.1f} ms")
+        v.log_points(
+            f"{prefix}/image/rejected",
+            np.column_stack([res.rejected_x, res.rejected_y]),
+            labels=[RejectReason(int(r)).name for r in res.rejected_reason],
+            colors=_FLAG_COLORS["rejected"],
+            radii=1.5,
+        )
+    v.log_text(
+        f"{prefix}/summary",
+        f"{len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
+        f"PSF sigma {res.psf_sigma_px:.2f} px, {res.rejected_x.size} rejected, "
+        f"{res.timings_ms.get('total', float('nan')):.1f} ms",
+    )
     v.log_scalar(f"{prefix}/n_stars", len(res))
 
 
 def _print_table(name: str, res, limit: int, emit=print) -> None:
-    emit(f"{name}: {len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
-         f"PSF sigma {res.psf_sigma_px:.2f} px ({res.timings_ms.get('total', float('nan')):.1f} ms)")
+    emit(
+        f"{name}: {len(res)} stars, background {res.background_adu:.2f} ADU, noise {res.noise_adu:.3f} ADU, "
+        f"PSF sigma {res.psf_sigma_px:.2f} px ({res.timings_ms.get('total', float('nan')):.1f} ms)"
+    )
     if len(res):
         emit(f"  {'#':>4} {'x_px':>9} {'y_px':>9} {'flux_adu':>11} {'snr':>8}  flags")
     n = len(res) if limit is None or limit < 0 else min(limit, len(res))
@@ -151,10 +210,16 @@ def _print_table(name: str, res, limit: int, emit=print) -> None:
 
 
 def _options(args) -> dict:
-    return dict(k_sigma=args.k_sigma, max_stars=args.max_stars, refine=args.refine,
-                psf_sigma_px=args.psf_sigma, min_area_px=args.min_area, max_area_px=args.max_area,
-                saturation_adu="auto" if args.saturation is None else args.saturation,
-                gain_e_per_adu=args.gain)
+    return dict(
+        k_sigma=args.k_sigma,
+        max_stars=args.max_stars,
+        refine=args.refine,
+        psf_sigma_px=args.psf_sigma,
+        min_area_px=args.min_area,
+        max_area_px=args.max_area,
+        saturation_adu="auto" if args.saturation is None else args.saturation,
+        gain_e_per_adu=args.gain,
+    )
 
 
 def run(args) -> int:

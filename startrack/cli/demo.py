@@ -9,6 +9,7 @@ folder of another scene or other frames is refused unless ``--overwrite``); the
 recording is ``OUT/demo.rrd`` unless ``--rrd FILE``, ``--rerun`` (a live viewer) or
 ``--no-rrd`` says otherwise.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,18 +22,27 @@ from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 
 def add_parser(sub) -> None:
     from startrack.cli.calibrate import MODELS
-    p = sub.add_parser("demo", help="simulate the demo scene, calibrate it, compare with the truth",
-                       description=wrap(__doc__.split("\n\n")[1]),
-                       epilog=epilog("it wrote the frames, the calibrated camera and the report",
-                                     "the calibration was not determined (no camera written)"),
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    p = sub.add_parser(
+        "demo",
+        help="simulate the demo scene, calibrate it, compare with the truth",
+        description=wrap(__doc__.split("\n\n")[1]),
+        epilog=epilog(
+            "it wrote the frames, the calibrated camera and the report",
+            "the calibration was not determined (no camera written)",
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("-o", "--output", default="out/demo", metavar="OUT/", help="output folder (default out/demo)")
     p.add_argument("--scene", default="demo", help="scene to use instead of the packaged demo")
     p.add_argument("--frames", type=int, help="number of frames (default: the scene's)")
     p.add_argument("--seed", type=int, help="random seed (default: the scene's)")
     p.add_argument("--model", choices=MODELS, default="pinhole", help="lens model to fit (default pinhole)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the frames of OUT/frames/ when they are of another scene or frame count")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the frames of OUT/frames/ when they are of another scene or frame count",
+    )
     p.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording (default OUT/demo.rrd)")
     add_quiet_option(p, "no progress bars or summary")
     add_viz_options(p)
@@ -55,6 +65,7 @@ def _log_truth(v, frames: Path) -> None:
     import json
 
     from startrack.app import viz
+
     if not v.enabled:
         return
     for i, path in enumerate(sorted(frames.glob("frame_*.json"))):
@@ -65,6 +76,7 @@ def run(args) -> int:
     from startrack.app import viz
     from startrack.app.calibrate_folder import calibrate_folder
     from startrack.cli import simulate
+
     out = Path(args.output)
     frames = out / "frames"
     cal_path, report_path = out / "calibrated.cameramodel", out / "report.json"
@@ -73,8 +85,18 @@ def run(args) -> int:
     check_outputs({"frame file": existing}, {"calibrated camera": cal_path, "report": report_path, "--rrd": rrd})
     say = (lambda *a, **k: None) if args.quiet else print
     say(f"== 1/2 simulate {args.scene} -> {frames}/", flush=True)
-    rc = simulate.run(argparse.Namespace(scene=args.scene, output=str(frames), frames=args.frames, seed=args.seed,
-                                         overwrite=args.overwrite, quiet=args.quiet, rerun=False, rrd=None))
+    rc = simulate.run(
+        argparse.Namespace(
+            scene=args.scene,
+            output=str(frames),
+            frames=args.frames,
+            seed=args.seed,
+            overwrite=args.overwrite,
+            quiet=args.quiet,
+            rerun=False,
+            rrd=None,
+        )
+    )
     if rc:
         return rc
     say(f"\n== 2/2 calibrate {frames}/ with its nominal camera", flush=True)
@@ -84,8 +106,15 @@ def run(args) -> int:
         raise CliError(str(exc)) from exc
     try:
         _log_truth(v, frames)
-        report = calibrate_folder(frames, frames / "nominal.cameramodel", cal_path, model=args.model,
-                                  report_path=report_path, viz=v, progress=not args.quiet)
+        report = calibrate_folder(
+            frames,
+            frames / "nominal.cameramodel",
+            cal_path,
+            model=args.model,
+            report_path=report_path,
+            viz=v,
+            progress=not args.quiet,
+        )
     finally:
         v.close()
     say(report["summary_text"])

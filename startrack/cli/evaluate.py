@@ -1,4 +1,5 @@
 """``startrack evaluate``: the paper's Monte-Carlo tests (Tables 3 and 4, Figures 1–16), our metrics, peers."""
+
 from __future__ import annotations
 
 import shlex
@@ -8,71 +9,125 @@ from pathlib import Path
 
 from startrack.cli import CliError
 
-FALSE_FIELD_DEFAULTS = dict(false_fields=0, false_field_stars=(10, 60), false_dense_share=0.1,
-                            false_dense_max_stars=500)
+FALSE_FIELD_DEFAULTS = dict(
+    false_fields=0, false_field_stars=(10, 60), false_dense_share=0.1, false_dense_max_stars=500
+)
 """The false-match defaults of :class:`startrack.app.evaluate.EvalConfig` that the help quotes, repeated so that
 ``--help`` imports no part of the evaluation (tests/test_cli_imports.py checks they are equal)."""
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
-        "evaluate", help="run the paper's Monte-Carlo tests and write Tables 3/4, histograms and JSON",
+        "evaluate",
+        help="run the paper's Monte-Carlo tests and write Tables 3/4, histograms and JSON",
         description="Run every test scene of a folder (e.g. scenes/paper/: the paper's Tests 1-8) --runs times "
-                    "with uniform random attitudes, identify with Pyramid (strict and with the paper's checks), NDSIA "
-                    "(paper's rule) and the improved auto chain, and write OUT/results.md (Table 3 and Table 4 "
-                    "layouts beside the paper's values, "
-                    "per-star precision/recall, attitude errors), OUT/results.json (every number) and attitude-"
-                    "error histograms OUT/fig_test<N>_<algorithm>.png. Results depend only on --seed, not on "
-                    "--workers.")
-    p.add_argument("scenes", metavar="SCENES", help="folder of scene files (test<N>.toml) or one scene file; "
-                                                     "packaged names work too (scenes/paper, paper/test3)")
+        "with uniform random attitudes, identify with Pyramid (strict and with the paper's checks), NDSIA "
+        "(paper's rule) and the improved auto chain, and write OUT/results.md (Table 3 and Table 4 "
+        "layouts beside the paper's values, "
+        "per-star precision/recall, attitude errors), OUT/results.json (every number) and attitude-"
+        "error histograms OUT/fig_test<N>_<algorithm>.png. Results depend only on --seed, not on "
+        "--workers.",
+    )
+    p.add_argument(
+        "scenes",
+        metavar="SCENES",
+        help="folder of scene files (test<N>.toml) or one scene file; "
+        "packaged names work too (scenes/paper, paper/test3)",
+    )
     p.add_argument("--runs", type=int, default=1000, help="runs per test (default 1000, as in the paper)")
-    p.add_argument("--level", choices=("vectors", "images", "both"), default="vectors",
-                   help="vectors: the paper's Eq. 2-3 model (default); images: render, centroid, identify "
-                        "(and run the installed peers); both")
+    p.add_argument(
+        "--level",
+        choices=("vectors", "images", "both"),
+        default="vectors",
+        help="vectors: the paper's Eq. 2-3 model (default); images: render, centroid, identify "
+        "(and run the installed peers); both",
+    )
     p.add_argument("--tests", metavar="LIST", help="test numbers to run, e.g. 1,3,7 or 1-4 (default all)")
-    p.add_argument("--algorithms", default="pyramid,pyramid-paper,ndsia,auto", metavar="LIST",
-                   help="comma-separated, among pyramid (strict), pyramid-paper (the paper's checks only), "
-                        "ndsia (the paper's rule), auto (the improved chain); default all four")
-    p.add_argument("--workers", type=int, default=1,
-                   help="worker processes (default 1; local processes are capped at the CPU count); with "
-                        "--scheduler local, the local cluster's workers")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on a Dask cluster: tcp://HOST:PORT of a running `dask scheduler`, or 'local' "
-                        "(a LocalCluster of --workers processes); default: local processes, no Dask "
-                        "(needs the distributed extra, see docs/scale.md)")
-    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
-                   help="seconds allowed to reach the --scheduler (default 10)")
-    p.add_argument("--chunk-runs", type=int, metavar="N",
-                   help="runs per task (default: about 4 tasks per worker, at most 50 runs)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue an interrupted evaluation from OUT/chunks/ (finished chunks of the same "
-                        "settings are kept; only the missing runs are run); without it OUT/chunks/ starts empty")
+    p.add_argument(
+        "--algorithms",
+        default="pyramid,pyramid-paper,ndsia,auto",
+        metavar="LIST",
+        help="comma-separated, among pyramid (strict), pyramid-paper (the paper's checks only), "
+        "ndsia (the paper's rule), auto (the improved chain); default all four",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="worker processes (default 1; local processes are capped at the CPU count); with "
+        "--scheduler local, the local cluster's workers",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on a Dask cluster: tcp://HOST:PORT of a running `dask scheduler`, or 'local' "
+        "(a LocalCluster of --workers processes); default: local processes, no Dask "
+        "(needs the distributed extra, see docs/scale.md)",
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds allowed to reach the --scheduler (default 10)",
+    )
+    p.add_argument(
+        "--chunk-runs", type=int, metavar="N", help="runs per task (default: about 4 tasks per worker, at most 50 runs)"
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted evaluation from OUT/chunks/ (finished chunks of the same "
+        "settings are kept; only the missing runs are run); without it OUT/chunks/ starts empty",
+    )
     p.add_argument("--seed", type=int, default=0, help="run (test, r) uses numpy.random.default_rng([seed, test, r])")
-    p.add_argument("--sweep-test", type=int, default=6,
-                   help="test whose frames the Table 4 sweep re-runs with each selected Pyramid "
-                        "(default 6; 0: no sweep)")
-    p.add_argument("--sweep-sigmas", default="10,15,20,25,30,35,40", metavar="LIST",
-                   help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep")
+    p.add_argument(
+        "--sweep-test",
+        type=int,
+        default=6,
+        help="test whose frames the Table 4 sweep re-runs with each selected Pyramid (default 6; 0: no sweep)",
+    )
+    p.add_argument(
+        "--sweep-sigmas",
+        default="10,15,20,25,30,35,40",
+        metavar="LIST",
+        help="sigmas (arcsec) Pyramid assumes in the Table 4 sweep",
+    )
     p.add_argument("--no-peers", action="store_true", help="do not run cedar-solve / tetra3rs at image level")
     p.add_argument("--peer-timeout-ms", type=float, default=2000.0, help="peers' time limit per frame")
     lo, hi = FALSE_FIELD_DEFAULTS["false_field_stars"]
-    p.add_argument("--tracking", type=int, default=0, metavar="N",
-                   help="also run N seeded sequences of each packaged tracking scene (scenes/sequence/: slow, fast, "
-                        "drifted) through `identify --track`'s tracker and add a tracking section "
-                        "(frames identified, wrong ids, tracked / lost-in-space time, rate error) (default 0: off)")
-    p.add_argument("--false-fields", type=int, default=FALSE_FIELD_DEFAULTS["false_fields"], metavar="N",
-                   help=f"false-match Monte-Carlo: N random fields per test (points uniform over the nominal "
-                        f"imager, {lo}-{hi} of them, {100 * FALSE_FIELD_DEFAULTS['false_dense_share']:g} %% of the "
-                        f"fields dense with up to {FALSE_FIELD_DEFAULTS['false_dense_max_stars']}) given to every "
-                        f"selected algorithm and to auto; any identification is a false one "
-                        f"(default {FALSE_FIELD_DEFAULTS['false_fields']}: off)")
-    p.add_argument("--extend", action="store_true",
-                   help="image level: also identify the remaining centroids by projection after a solve")
+    p.add_argument(
+        "--tracking",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run N seeded sequences of each packaged tracking scene (scenes/sequence/: slow, fast, "
+        "drifted) through `identify --track`'s tracker and add a tracking section "
+        "(frames identified, wrong ids, tracked / lost-in-space time, rate error) (default 0: off)",
+    )
+    p.add_argument(
+        "--false-fields",
+        type=int,
+        default=FALSE_FIELD_DEFAULTS["false_fields"],
+        metavar="N",
+        help=f"false-match Monte-Carlo: N random fields per test (points uniform over the nominal "
+        f"imager, {lo}-{hi} of them, {100 * FALSE_FIELD_DEFAULTS['false_dense_share']:g} %% of the "
+        f"fields dense with up to {FALSE_FIELD_DEFAULTS['false_dense_max_stars']}) given to every "
+        f"selected algorithm and to auto; any identification is a false one "
+        f"(default {FALSE_FIELD_DEFAULTS['false_fields']}: off)",
+    )
+    p.add_argument(
+        "--extend",
+        action="store_true",
+        help="image level: also identify the remaining centroids by projection after a solve",
+    )
     p.add_argument("-o", "--output", required=True, metavar="OUT/", help="output folder")
-    p.add_argument("--docs", action="store_true",
-                   help="write a documentation page: histograms in OUT/figures/, results.json without per-run "
-                        "records (e.g. -o docs/ for docs/results.md)")
+    p.add_argument(
+        "--docs",
+        action="store_true",
+        help="write a documentation page: histograms in OUT/figures/, results.json without per-run "
+        "records (e.g. -o docs/ for docs/results.md)",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the histogram PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -125,6 +180,7 @@ def _check_writable(out: Path) -> None:
 
 def _config(args):
     from startrack.app.evaluate import EvalConfig
+
     for name in ("runs", "workers"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -143,10 +199,18 @@ def _config(args):
         raise CliError(f"--sweep-sigmas: expected numbers like 10,15,20, got {args.sweep_sigmas!r}") from None
     levels = ("vectors", "images") if args.level == "both" else (args.level,)
     try:
-        return EvalConfig(runs=args.runs, levels=levels, algorithms=algorithms, seed=args.seed,
-                          sweep_test=args.sweep_test or None, sweep_sigmas_arcsec=sigmas,
-                          peers=not args.no_peers, peer_timeout_ms=args.peer_timeout_ms, extend=args.extend,
-                          false_fields=args.false_fields)
+        return EvalConfig(
+            runs=args.runs,
+            levels=levels,
+            algorithms=algorithms,
+            seed=args.seed,
+            sweep_test=args.sweep_test or None,
+            sweep_sigmas_arcsec=sigmas,
+            peers=not args.no_peers,
+            peer_timeout_ms=args.peer_timeout_ms,
+            extend=args.extend,
+            false_fields=args.false_fields,
+        )
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
@@ -154,6 +218,7 @@ def _config(args):
 def _workers(args) -> int:
     """``--workers``, capped at the CPU count for local processes and a local cluster (with a message)."""
     from startrack.app.evaluate.runs import cap_workers
+
     if args.scheduler not in (None, "local"):
         return args.workers
     n, message = cap_workers(args.workers)
@@ -166,17 +231,29 @@ def _evaluate(cases, config, args, out: Path, workers: int):
     """Run the evaluation; an incomplete one writes OUT/results.partial.json and ends the command."""
     from startrack.app.distributed import DaskUnavailable, SchedulerError
     from startrack.app.evaluate.runs import EvaluationIncomplete, evaluate, write_partial
+
     try:
-        return evaluate(cases, config, workers=workers, progress=not args.no_progress, chunk_runs=args.chunk_runs,
-                        scheduler=args.scheduler, out_dir=out, resume=args.resume, timeout_s=args.connect_timeout)
+        return evaluate(
+            cases,
+            config,
+            workers=workers,
+            progress=not args.no_progress,
+            chunk_runs=args.chunk_runs,
+            scheduler=args.scheduler,
+            out_dir=out,
+            resume=args.resume,
+            timeout_s=args.connect_timeout,
+        )
     except (SchedulerError, DaskUnavailable) as exc:
         raise CliError(str(exc)) from None
     except EvaluationIncomplete as exc:
         path = write_partial(exc.result, out, canonical_command(args), exc.reason)
         done = len({(r["test"], r["run"]) for r in exc.result.records})
-        print(f"startrack evaluate: {exc.reason}: stopped after {done} of {config.runs * len(cases)} runs; wrote "
-              f"{path} (partial: no results.json/md); continue with the same command and --resume",
-              file=sys.stderr)
+        print(
+            f"startrack evaluate: {exc.reason}: stopped after {done} of {config.runs * len(cases)} runs; wrote "
+            f"{path} (partial: no results.json/md); continue with the same command and --resume",
+            file=sys.stderr,
+        )
         raise _Stop(130 if exc.interrupted else 1) from None
 
 
@@ -194,6 +271,7 @@ def _add_tracking(paths: dict, args) -> None:
 
     from startrack.app.evaluate.tracking import run_tracking_evaluation, tracking_markdown
     from startrack.io_util import atomic_write_json, atomic_write_text, to_jsonable
+
     print(f"startrack evaluate: tracking, {args.tracking} sequence(s) per scene", file=sys.stderr)
     summary = run_tracking_evaluation(runs=args.tracking, seed=args.seed)
     md = Path(paths["markdown"])
@@ -207,9 +285,11 @@ def _add_tracking(paths: dict, args) -> None:
 def run(args) -> int:
     from startrack.app.evaluate import discover_tests, write_report
     from startrack.app.evaluate.runs import PARTIAL_NAME
+
     config = _config(args)
     if args.scheduler is not None:
         from startrack.app.distributed import SchedulerError, check_address
+
         try:
             args.scheduler = check_address(args.scheduler)
         except SchedulerError as exc:
@@ -219,40 +299,62 @@ def run(args) -> int:
     _check_writable(out)
     workers = _workers(args)
     where = f"Dask scheduler {args.scheduler}" if args.scheduler else f"{workers} worker(s)"
-    print(f"startrack evaluate: {len(cases)} test(s) ({', '.join(str(c.number) for c in cases)}) x {args.runs} "
-          f"runs, level {args.level}, algorithms {', '.join(config.algorithms)}, {where}", file=sys.stderr)
+    print(
+        f"startrack evaluate: {len(cases)} test(s) ({', '.join(str(c.number) for c in cases)}) x {args.runs} "
+        f"runs, level {args.level}, algorithms {', '.join(config.algorithms)}, {where}",
+        file=sys.stderr,
+    )
     try:
         result = _evaluate(cases, config, args, out, workers)
     except _Stop as stop:
         return stop.code
     if result.resumed_chunks:
-        print(f"startrack evaluate: resumed from {result.resumed_chunks} chunk file(s) in {out / 'chunks'}",
-              file=sys.stderr)
-    paths = write_report(result, out, canonical_command(args), figures_subdir="figures" if args.docs else "",
-                         with_records=not args.docs, figures=not args.no_figures)
+        print(
+            f"startrack evaluate: resumed from {result.resumed_chunks} chunk file(s) in {out / 'chunks'}",
+            file=sys.stderr,
+        )
+    paths = write_report(
+        result,
+        out,
+        canonical_command(args),
+        figures_subdir="figures" if args.docs else "",
+        with_records=not args.docs,
+        figures=not args.no_figures,
+    )
     (out / PARTIAL_NAME).unlink(missing_ok=True)
     if args.tracking:
         _add_tracking(paths, args)
     _print_summary(result, config.levels)
-    print(f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) "
-          f"in {result.wall_s:.1f} s", file=sys.stderr)
+    print(
+        f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) in {result.wall_s:.1f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
 def _print_summary(result, levels) -> None:
     for level in levels:
         for row in result.rows(level=level, table="3"):
-            print(f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
-                  f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
-                  f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}")
+            print(
+                f"{level:>7} test {row['test']} {row['algorithm']:>13}: n_id {row['n_id_pct']:6.1f} %  "
+                f"n<3deg {row['n_lt3_pct']:6.1f} %  t_avg {row['t_avg_ms']:8.3f} ms  "
+                f"precision {row['precision_pct']:6.2f} %  wrong {row['wrong_ids']}"
+            )
     for row in result.false_summary:
         if row["test"] is None:
-            print(f"  false matches {row['algorithm']:>13}: {row['identified']} of {row['fields']} random fields "
-                  f"identified ({row['identified_dense']} of {row['dense_fields']} dense)")
+            print(
+                f"  false matches {row['algorithm']:>13}: {row['identified']} of {row['fields']} random fields "
+                f"identified ({row['identified_dense']} of {row['dense_fields']} dense)"
+            )
     if result.code_changed:
-        print("startrack evaluate: warning: the code changed while the evaluation ran; rerun for consistent "
-              "results", file=sys.stderr)
+        print(
+            "startrack evaluate: warning: the code changed while the evaluation ran; rerun for consistent results",
+            file=sys.stderr,
+        )
     errors = [r for r in result.records if r.get("error")]
     if errors:
-        print(f"startrack evaluate: warning: {len(errors)} identification(s) raised an exception (counted as failed), "
-              f"e.g. {errors[0]['error']}", file=sys.stderr)
+        print(
+            f"startrack evaluate: warning: {len(errors)} identification(s) raised an exception (counted as failed), "
+            f"e.g. {errors[0]['error']}",
+            file=sys.stderr,
+        )

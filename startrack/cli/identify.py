@@ -4,6 +4,7 @@ Inputs are files, folders (their images, sorted by name) and glob patterns alike
 frame, or with ``--json`` / ``--jsonl`` objects of format ``startrack.identify/1``
 (docs/schema/identify-1.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,28 +49,45 @@ folder's name (b_frame_0000.wcs), or else a counter (frame_0000_2.wcs).
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("identify", help="identify stars in images and print the attitude",
-                       description="Centroid each image, identify its stars (Pyramid, then NDSIA when Pyramid "
-                                   "fails: --method auto) and print the image centre's RA/Dec, the roll and the "
-                                   "optical axis. Star ids are HIP numbers.",
-                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("images", nargs="*", metavar="IMAGE",
-                   help="PNG/TIFF (8/16-bit, mono or RGB) images, folders of images, or glob patterns")
-    p.add_argument("--camera", metavar="CAM.cameramodel",
-                   help="nominal camera model (default: nominal.cameramodel beside the first input)")
-    p.add_argument("--centroids", action="append", default=[], metavar="FILE.json",
-                   help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
-                        "`startrack centroid --json`); repeatable, glob patterns allowed")
+    p = sub.add_parser(
+        "identify",
+        help="identify stars in images and print the attitude",
+        description="Centroid each image, identify its stars (Pyramid, then NDSIA when Pyramid "
+        "fails: --method auto) and print the image centre's RA/Dec, the roll and the "
+        "optical axis. Star ids are HIP numbers.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "images",
+        nargs="*",
+        metavar="IMAGE",
+        help="PNG/TIFF (8/16-bit, mono or RGB) images, folders of images, or glob patterns",
+    )
+    p.add_argument(
+        "--camera",
+        metavar="CAM.cameramodel",
+        help="nominal camera model (default: nominal.cameramodel beside the first input)",
+    )
+    p.add_argument(
+        "--centroids",
+        action="append",
+        default=[],
+        metavar="FILE.json",
+        help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
+        "`startrack centroid --json`); repeatable, glob patterns allowed",
+    )
     add_solver_options(p)
     out = p.add_mutually_exclusive_group()
-    out.add_argument("--json", action="store_true",
-                     help="print one JSON object per frame (a JSON list, at the end)")
-    out.add_argument("--jsonl", action="store_true",
-                     help="print one JSON object per line, each as its frame finishes")
+    out.add_argument("--json", action="store_true", help="print one JSON object per frame (a JSON list, at the end)")
+    out.add_argument("--jsonl", action="store_true", help="print one JSON object per line, each as its frame finishes")
     add_wcs_options(p)
-    p.add_argument("--plot", metavar="FILE.png",
-                   help="draw each frame (image, detected centroids, identified stars with HIP labels, predicted "
-                        "catalogue stars) to a PNG (needs matplotlib); several frames: FILE_<stem>.png or a folder")
+    p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="draw each frame (image, detected centroids, identified stars with HIP labels, predicted "
+        "catalogue stars) to a PNG (needs matplotlib); several frames: FILE_<stem>.png or a folder",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-frame messages on stderr")
     add_track_options(p)
     add_scheduler_options(p)
@@ -80,31 +98,47 @@ def add_parser(sub) -> None:
 def add_scheduler_options(p) -> None:
     """``--scheduler`` and ``--workers``: identify the images on a Dask cluster (docs/scale.md)."""
     g = p.add_argument_group("scale-out")
-    g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="identify the images on a Dask cluster: tcp://HOST:PORT, or 'local' for a local cluster "
-                        "(needs the distributed extra; docs/scale.md); centroid files stay local")
-    g.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="worker processes of --scheduler local (default 2)")
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="identify the images on a Dask cluster: tcp://HOST:PORT, or 'local' for a local cluster "
+        "(needs the distributed extra; docs/scale.md); centroid files stay local",
+    )
+    g.add_argument(
+        "--workers", type=int, default=2, metavar="N", help="worker processes of --scheduler local (default 2)"
+    )
 
 
 def add_track_options(p) -> None:
     """``--track`` and its options (tracking mode: startrack.app.tracker; imports nothing heavy)."""
     g = p.add_argument_group("tracking mode (--track)")
-    g.add_argument("--track", action="store_true",
-                   help="the inputs are one sequence, in name order: identify the first frame (and any frame "
-                        "after lock was lost) lost-in-space, then each frame from the previous attitude and "
-                        "the estimated body rate. Frame times: FITS DATE-OBS or EXIF, else the simulate truth "
-                        "JSON beside a frame (time_s), else --dt; without any, a constant unknown interval "
-                        "(the rate is per frame). Adds a 'tracking' block to the JSON")
-    g.add_argument("--dt", type=float, metavar="SECONDS",
-                   help="frame interval, s (overrides the frames' own times)")
-    g.add_argument("--window-floor-px", type=float, default=2.0, metavar="PX",
-                   help="added to every tracking window, px (default 2)")
-    g.add_argument("--max-window-px", type=float, default=30.0, metavar="PX",
-                   help="largest tracking window, px (default 30)")
-    g.add_argument("--track-acceptance", choices=TRACK_ACCEPTANCE_MODES, default="prior",
-                   help="false-match test of tracked frames: 'prior' (at the predicted attitude, no free "
-                        "match: identifies frames of 3 stars) or 'fit' (as lost-in-space); default prior")
+    g.add_argument(
+        "--track",
+        action="store_true",
+        help="the inputs are one sequence, in name order: identify the first frame (and any frame "
+        "after lock was lost) lost-in-space, then each frame from the previous attitude and "
+        "the estimated body rate. Frame times: FITS DATE-OBS or EXIF, else the simulate truth "
+        "JSON beside a frame (time_s), else --dt; without any, a constant unknown interval "
+        "(the rate is per frame). Adds a 'tracking' block to the JSON",
+    )
+    g.add_argument("--dt", type=float, metavar="SECONDS", help="frame interval, s (overrides the frames' own times)")
+    g.add_argument(
+        "--window-floor-px",
+        type=float,
+        default=2.0,
+        metavar="PX",
+        help="added to every tracking window, px (default 2)",
+    )
+    g.add_argument(
+        "--max-window-px", type=float, default=30.0, metavar="PX", help="largest tracking window, px (default 30)"
+    )
+    g.add_argument(
+        "--track-acceptance",
+        choices=TRACK_ACCEPTANCE_MODES,
+        default="prior",
+        help="false-match test of tracked frames: 'prior' (at the predicted attitude, no free "
+        "match: identifies frames of 3 stars) or 'fit' (as lost-in-space); default prior",
+    )
 
 
 def read_centroid_file(path: Path):
@@ -119,8 +153,10 @@ def read_centroid_file(path: Path):
     except FileNotFoundError:
         raise FileNotFoundError(f"centroid file not found: {path}") from None
     if size > MAX_CENTROID_FILE_BYTES:
-        raise ValueError(f"{path}: centroid file of {format_bytes(size)} is over the limit of "
-                         f"{format_bytes(MAX_CENTROID_FILE_BYTES)} (startrack.limits.MAX_CENTROID_FILE_BYTES)")
+        raise ValueError(
+            f"{path}: centroid file of {format_bytes(size)} is over the limit of "
+            f"{format_bytes(MAX_CENTROID_FILE_BYTES)} (startrack.limits.MAX_CENTROID_FILE_BYTES)"
+        )
     layout = "expected a JSON list of {x, y[, flux]} objects, or the output of `startrack centroid --json`"
     try:
         data = json.loads(Path(path).read_text())
@@ -144,12 +180,17 @@ def read_centroid_file(path: Path):
 def _centroid_arrays(path: Path, name: str, stars: list, layout: str):
     """(name, x, y, flux) of one frame's list of centroid objects (``ValueError`` naming ``path`` if bad)."""
     import numpy as np
+
     if len(stars) > MAX_CENTROIDS_PER_FRAME:
-        raise ValueError(f"{path}: frame {name} lists {len(stars)} centroids, over the limit of "
-                         f"{MAX_CENTROIDS_PER_FRAME} a frame (startrack.limits.MAX_CENTROIDS_PER_FRAME)")
+        raise ValueError(
+            f"{path}: frame {name} lists {len(stars)} centroids, over the limit of "
+            f"{MAX_CENTROIDS_PER_FRAME} a frame (startrack.limits.MAX_CENTROIDS_PER_FRAME)"
+        )
     if not all(isinstance(s, dict) for s in stars):
-        raise ValueError(f"{path}: every centroid must be an object {{x, y[, flux]}} (found a "
-                         f"{type(next(s for s in stars if not isinstance(s, dict))).__name__}): {layout}")
+        raise ValueError(
+            f"{path}: every centroid must be an object {{x, y[, flux]}} (found a "
+            f"{type(next(s for s in stars if not isinstance(s, dict))).__name__}): {layout}"
+        )
     try:
         x = np.array([float(s["x"]) for s in stars])
         y = np.array([float(s["y"]) for s in stars])
@@ -169,8 +210,9 @@ def find_camera(args) -> Path:
         cand = Path(first).parent / "nominal.cameramodel"
         if cand.is_file():
             return cand
-    raise CliError("no camera model: give --camera CAM.cameramodel (or run on a simulate folder, which has "
-                   "nominal.cameramodel)")
+    raise CliError(
+        "no camera model: give --camera CAM.cameramodel (or run on a simulate folder, which has nominal.cameramodel)"
+    )
 
 
 def check_centroid_range(name: str, x, y, camera, factor: float = CENTROID_RANGE_FACTOR) -> None:
@@ -186,25 +228,34 @@ def check_centroid_range(name: str, x, y, camera, factor: float = CENTROID_RANGE
         The camera the centroids are of (its imager size and principal point, px).
     """
     import numpy as np
+
     x, y = np.asarray(x, float), np.asarray(y, float)
     w, h = camera.size_px
     with np.errstate(invalid="ignore", over="ignore"):
-        good = np.isfinite(x) & np.isfinite(y) & (np.abs(x - camera.cx_px) <= factor * w) \
+        good = (
+            np.isfinite(x)
+            & np.isfinite(y)
+            & (np.abs(x - camera.cx_px) <= factor * w)
             & (np.abs(y - camera.cy_px) <= factor * h)
+        )
     if not good.all():
         i = int(np.argmin(good))
-        raise ValueError(f"{name}: centroid {i} at ({x[i]:g}, {y[i]:g}) px is not finite or more than {factor:g}x "
-                         f"the imager size ({w}x{h} px) from the principal point: not a centroid of this camera")
+        raise ValueError(
+            f"{name}: centroid {i} at ({x[i]:g}, {y[i]:g}) px is not finite or more than {factor:g}x "
+            f"the imager size ({w}x{h} px) from the principal point: not a centroid of this camera"
+        )
 
 
 def summary_line(d: dict) -> str:
     """One text line of a frame: the image centre's RA/Dec and the roll, then the optical axis separately."""
     if d["status"] == "identified":
         a = d["attitude"]
-        return (f"{d['image']}: identified {d['n_identified']}/{len(d['stars'])} stars by {d['method']}, "
-                f"centre RA {a['center_ra_deg']:.4f} Dec {a['center_dec_deg']:+.4f} deg, roll {a['roll_deg']:.3f} "
-                f"deg (optical axis RA {a['ra_deg']:.4f} Dec {a['dec_deg']:+.4f}), "
-                f"residual {d['residual_rms_arcsec']:.1f}\", {d['timings_ms']['total']:.1f} ms")
+        return (
+            f"{d['image']}: identified {d['n_identified']}/{len(d['stars'])} stars by {d['method']}, "
+            f"centre RA {a['center_ra_deg']:.4f} Dec {a['center_dec_deg']:+.4f} deg, roll {a['roll_deg']:.3f} "
+            f"deg (optical axis RA {a['ra_deg']:.4f} Dec {a['dec_deg']:+.4f}), "
+            f'residual {d["residual_rms_arcsec"]:.1f}", {d["timings_ms"]["total"]:.1f} ms'
+        )
     return f"{d['image']}: failed ({d['reason']}), {len(d['stars'])} centroids"
 
 
@@ -246,6 +297,7 @@ class OutputNames:
 def _ascii_name(res):
     """``res`` with its name escaped to ASCII (FITS headers hold ASCII only)."""
     import dataclasses
+
     name = str(res.name)
     if name.isascii():
         return res
@@ -257,6 +309,7 @@ class _Run:
 
     def __init__(self, args, solver, rec):
         import dataclasses
+
         self.args, self.solver, self.rec = args, solver, rec
         self.config = dataclasses.asdict(solver.config)
         self.results, self.n_frames, self.io_errors, self.unidentified = [], 0, 0, 0
@@ -288,6 +341,7 @@ class _Run:
         """Print, write and log one frame."""
         from startrack.app import viz
         from startrack.app.output import frame_result_to_dict
+
         d = frame_result_to_dict(res, self.config)
         self.n_frames += 1
         self.unidentified += not res.ok
@@ -298,8 +352,9 @@ class _Run:
         else:
             progress.print(summary_line(d))
         viz.log_identification(self.rec, self.n_frames - 1, res)
-        write_wcs_outputs(self.args, res, self.wcs_names, lambda *job: self._write(progress, *job, res), several,
-                          _write_wcs)
+        write_wcs_outputs(
+            self.args, res, self.wcs_names, lambda *job: self._write(progress, *job, res), several, _write_wcs
+        )
         if self.plot_names is not None:
             self._write(progress, "plot", self.plot_names.path_for(res.name, several), _write_plot, res)
         res.image = None
@@ -315,11 +370,13 @@ class _Run:
 
 def _write_wcs(out: Path, res) -> None:
     from startrack import wcs as wcsmod
+
     wcsmod.write_frame_wcs(out, _ascii_name(res))
 
 
 def _write_plot(out: Path, res) -> None:
     from startrack.app.plot import plot_frame
+
     plot_frame(res, out)
 
 
@@ -336,6 +393,7 @@ def _prepare(args) -> list[tuple[str, str]]:
     if args.wcs:
         try:
             from startrack import wcs as wcsmod
+
             wcsmod.require_astropy()
         except ImportError as exc:
             raise CliError(str(exc)) from None
@@ -354,6 +412,7 @@ def run(args) -> int:
     """Identify every input; the exit status of the epilog (0, 3 or 1)."""
     from startrack.app.solver import Solver
     from startrack.camera import Camera
+
     jobs = _prepare(args)
     if args.track and args.scheduler:
         raise CliError("--track follows one sequence in order; it cannot be used with --scheduler")
@@ -399,6 +458,7 @@ def _run_distributed(state, progress, jobs, camera_path) -> list:
         dask_client,
         identify_map_distributed,
     )
+
     if state.args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {state.args.workers}")
     images = [p for k, p in jobs if k == "image"]
@@ -423,13 +483,17 @@ TRUTH_TIME_MAX_BYTES = MAX_CENTROID_FILE_BYTES
 
 def _track_jobs(args, jobs):
     """Check the tracking options; the jobs with the images in name order (centroid files after, as given)."""
-    for key, v in (("--dt", args.dt), ("--window-floor-px", args.window_floor_px),
-                   ("--max-window-px", args.max_window_px)):
+    for key, v in (
+        ("--dt", args.dt),
+        ("--window-floor-px", args.window_floor_px),
+        ("--max-window-px", args.max_window_px),
+    ):
         if v is not None and not (v > 0 and v < float("inf")):
             raise CliError(f"{key} {v:g} is not allowed: expected a number > 0")
     if args.max_window_px < args.window_floor_px:
-        raise CliError(f"--max-window-px {args.max_window_px:g} is smaller than --window-floor-px "
-                       f"{args.window_floor_px:g}")
+        raise CliError(
+            f"--max-window-px {args.max_window_px:g} is smaller than --window-floor-px {args.window_floor_px:g}"
+        )
     images = sorted((p for k, p in jobs if k == "image"), key=lambda p: (Path(p).name, str(p)))
     return [("image", p) for p in images] + [j for j in jobs if j[0] != "image"]
 
@@ -451,6 +515,7 @@ def file_time_s(path) -> float | None:
     """The image's own time (FITS DATE-OBS, EXIF) as POSIX seconds, or None (also for a bad or missing file)."""
     from startrack.aberration import parse_obstime
     from startrack.imageio import read_image_time
+
     try:
         text = read_image_time(path)
         return None if text is None else parse_obstime(text).timestamp()
@@ -476,8 +541,10 @@ def frame_times_s(paths) -> tuple[list, str]:
         bad = [i for i in range(1, len(times)) if not times[i] > times[i - 1]]
         if bad:
             i = bad[0]
-            return none, (f"{source} do not increase in name order ({Path(paths[i - 1]).name} at {times[i - 1]:g} s, "
-                          f"{Path(paths[i]).name} at {times[i]:g} s): not used")
+            return none, (
+                f"{source} do not increase in name order ({Path(paths[i - 1]).name} at {times[i - 1]:g} s, "
+                f"{Path(paths[i]).name} at {times[i]:g} s): not used"
+            )
         return times, source
     return none, "no frame times"
 
@@ -486,14 +553,23 @@ def _run_track(state, progress, jobs) -> None:
     """Feed every job to one :class:`~startrack.app.tracker.Tracker` and report each frame."""
     from startrack.app import viz
     from startrack.app.tracker import Tracker
+
     args = state.args
-    tracker = Tracker(state.solver, dt_s=args.dt, window_floor_px=args.window_floor_px,
-                      max_window_px=args.max_window_px, acceptance=args.track_acceptance)
+    tracker = Tracker(
+        state.solver,
+        dt_s=args.dt,
+        window_floor_px=args.window_floor_px,
+        max_window_px=args.max_window_px,
+        acceptance=args.track_acceptance,
+    )
     images = [p for k, p in jobs if k == "image"]
     times, source = ([None] * len(images), "--dt") if args.dt is not None else frame_times_s(images)
     if args.dt is None:
-        progress.info(f"tracking: frame times from {source}" if times and times[0] is not None else
-                      f"tracking: {source}; the interval is taken as constant and the rate is per frame")
+        progress.info(
+            f"tracking: frame times from {source}"
+            if times and times[0] is not None
+            else f"tracking: {source}; the interval is taken as constant and the rate is per frame"
+        )
     time_of = dict(zip(images, times))
     for kind, path in jobs:
         try:
@@ -518,6 +594,7 @@ def _track_frames(state, tracker, kind: str, path: str, time_s):
         res = tracker.feed_image(path, time_s=time_s)
         if state.rec.enabled or state.args.plot:
             from startrack.imageio import read_image
+
             res.image = read_image(path)
         return [res]
     frames = []

@@ -8,6 +8,7 @@
 :func:`epilog` is the exit-status paragraph of a command's ``--help``; ``startrack.cli.main`` gives
 status 1 for an input/output error (``OSError``) and 2 for a usage error.
 """
+
 from __future__ import annotations
 
 import os
@@ -24,6 +25,7 @@ def wrap(text: str) -> str:
     """A ``--help`` description wrapped to :data:`HELP_WIDTH` (paragraphs kept), for
     ``formatter_class=argparse.RawDescriptionHelpFormatter``, which shows it as is."""
     import textwrap
+
     return "\n\n".join(textwrap.fill(" ".join(par.split()), HELP_WIDTH) for par in text.split("\n\n"))
 
 
@@ -31,11 +33,15 @@ def epilog(ok: str, fail: str = "") -> str:
     """The ``--help`` epilog stating a command's exit statuses (``ok``: when it exits 0; ``fail``: when it exits 1
     besides an input/output error); use with ``formatter_class=argparse.RawDescriptionHelpFormatter``."""
     import textwrap
-    rows = [("0", ok), ("1", f"{fail + ', or ' if fail else ''}an input could not be read or an output could not "
-                            "be written"),
-            ("2", "usage error (bad option, missing input, an output that would overwrite an input)")]
-    return "exit status:\n" + "\n".join(textwrap.fill(text, HELP_WIDTH, initial_indent=f"  {code}  ",
-                                                         subsequent_indent="     ") for code, text in rows)
+
+    rows = [
+        ("0", ok),
+        ("1", f"{fail + ', or ' if fail else ''}an input could not be read or an output could not be written"),
+        ("2", "usage error (bad option, missing input, an output that would overwrite an input)"),
+    ]
+    return "exit status:\n" + "\n".join(
+        textwrap.fill(text, HELP_WIDTH, initial_indent=f"  {code}  ", subsequent_indent="     ") for code, text in rows
+    )
 
 
 def add_quiet_option(p, what: str = "no progress bars or summary") -> None:
@@ -61,9 +67,10 @@ def check_outputs(inputs: dict, outputs: dict, *, allow_overwrite: dict | None =
         ``--overwrite``).
     """
     from startrack.cli import CliError
+
     seen_in = {}
     for what, paths in inputs.items():
-        for p in ([paths] if isinstance(paths, (str, Path)) else paths or []):
+        for p in [paths] if isinstance(paths, (str, Path)) else paths or []:
             seen_in.setdefault(_resolved(p), (what, p))
     seen_out = {}
     for opt, p in outputs.items():
@@ -111,11 +118,16 @@ class FolderLock:
         except (OSError, ValueError, IndexError):
             pid = None
         if pid is not None and _process_exists(pid):
-            return (f"{self.path.parent} is being written by another startrack run (process {pid}; lock file "
-                    f"{self.path}): wait for it to finish, or write elsewhere")
-        return (f"stale lock file {self.path} (left by a run that ended without removing it"
-                + (f", process {pid}" if pid is not None else "") + "): delete it if no other startrack run "
-                "writes into this folder")
+            return (
+                f"{self.path.parent} is being written by another startrack run (process {pid}; lock file "
+                f"{self.path}): wait for it to finish, or write elsewhere"
+            )
+        return (
+            f"stale lock file {self.path} (left by a run that ended without removing it"
+            + (f", process {pid}" if pid is not None else "")
+            + "): delete it if no other startrack run "
+            "writes into this folder"
+        )
 
     def __exit__(self, *exc):
         if self._held:

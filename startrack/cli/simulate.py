@@ -12,6 +12,7 @@ unless ``--overwrite``, which first removes the old ``frame_NNNN.png/json``. Whi
 it writes, the folder holds ``.startrack.lock`` (created exclusively) so that two
 runs into one folder cannot interleave.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,22 +26,33 @@ from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, check_
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "simulate", help="render a scene into a folder of frames",
-        description=wrap("Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
-                    "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene. "
-                    "A folder that holds anything else than this scene's frames is refused unless --overwrite."),
+        "simulate",
+        help="render a scene into a folder of frames",
+        description=wrap(
+            "Render star-tracker frames of a scene (default: the packaged demo scene) into a folder: "
+            "16-bit PNG images, truth JSON, nominal and actual camera models, and the scene. "
+            "A folder that holds anything else than this scene's frames is refused unless --overwrite."
+        ),
         epilog=epilog("it wrote the frames", "another run holds the folder's lock file (.startrack.lock)"),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scene", nargs="?", default="demo",
-                   help="scene file, or a packaged scene name (demo, paper/test1 ... paper/test8); default demo. "
-                        "An existing file of that name wins over the packaged scene")
-    p.add_argument("-o", "--output", default="out/simulate", metavar="OUT/",
-                   help="output folder (default out/simulate)")
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "scene",
+        nargs="?",
+        default="demo",
+        help="scene file, or a packaged scene name (demo, paper/test1 ... paper/test8); default demo. "
+        "An existing file of that name wins over the packaged scene",
+    )
+    p.add_argument(
+        "-o", "--output", default="out/simulate", metavar="OUT/", help="output folder (default out/simulate)"
+    )
     p.add_argument("--frames", type=int, metavar="N", help="number of frames (default: the scene's [frames] count)")
     p.add_argument("--seed", type=int, metavar="S", help="random seed (default: the scene's [frames] seed)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="write into a folder that holds another scene or other frames (its old frame files are "
-                        "removed first)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into a folder that holds another scene or other frames (its old frame files are removed first)",
+    )
     add_quiet_option(p, "no progress bar or summary")
     add_viz_options(p)
     p.set_defaults(func=run)
@@ -53,6 +65,7 @@ def check_output_folder(out: Path, scene_toml: str, overwrite: bool) -> str | No
     same frames and seed), else a description of what ``--overwrite`` replaces.
     """
     from startrack.frames import SCENE_COPY
+
     if out.exists() and not out.is_dir():
         raise CliError(f"output {out} exists and is not a folder")
     if not out.is_dir():
@@ -64,8 +77,11 @@ def check_output_folder(out: Path, scene_toml: str, overwrite: bool) -> str | No
     old = copy.read_text(encoding="utf-8", errors="replace") if copy.is_file() else None
     if old is not None and _settings(old) == _settings(scene_toml):
         return None
-    what = ("another scene, or other frames or seed, than this run (its scene.toml differs)" if old is not None
-            else f"{len(entries)} files that are not a startrack frame folder")
+    what = (
+        "another scene, or other frames or seed, than this run (its scene.toml differs)"
+        if old is not None
+        else f"{len(entries)} files that are not a startrack frame folder"
+    )
     if not overwrite:
         raise CliError(f"output folder {out} holds {what}: give --overwrite to replace its frames, or write elsewhere")
     return what
@@ -78,10 +94,14 @@ def _settings(toml_text: str) -> list[str]:
 
 def run(args) -> int:
     from startrack.scene import load_scene
+
     scene = load_scene(args.scene).with_frames(count=args.frames, seed=args.seed)
     if Path(args.scene).is_dir() and not args.quiet:
-        print(f"startrack simulate: {args.scene} is a folder, not a scene file: using the packaged scene "
-              f"({scene.source})", file=sys.stderr)
+        print(
+            f"startrack simulate: {args.scene} is a folder, not a scene file: using the packaged scene "
+            f"({scene.source})",
+            file=sys.stderr,
+        )
     out = Path(args.output)
     replaced = check_output_folder(out, scene.to_toml(), getattr(args, "overwrite", False))
     _check_recording(args, scene, out)
@@ -99,6 +119,7 @@ def run(args) -> int:
 def _check_recording(args, scene, out: Path) -> None:
     """Refuse a ``--rrd`` that is the scene file or a file this run writes (``CliError``)."""
     from startrack.frames import ACTUAL_CAMERA, NOMINAL_CAMERA, SCENE_COPY, frame_stem
+
     if getattr(args, "rrd", None) is None:
         return
     written = [out / n for n in (NOMINAL_CAMERA, ACTUAL_CAMERA, SCENE_COPY)]
@@ -114,6 +135,7 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
     from startrack.app import viz
     from startrack.frames import remove_stale_frames, write_folder_header, write_frame
     from startrack.render import Renderer
+
     t0 = time.perf_counter()
     renderer = Renderer(scene)
     n = scene.frames.count
@@ -127,8 +149,13 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
         viz.log_frame(v, i, fr.image, fr.truth)
         n_stars.append(len(fr.truth["stars"]))
         n_spikes.append(len(fr.truth["spikes"]))
-    return {"renderer": renderer, "n_stars": n_stars, "n_spikes": n_spikes, "removed": removed,
-            "seconds": time.perf_counter() - t0}
+    return {
+        "renderer": renderer,
+        "n_stars": n_stars,
+        "n_spikes": n_spikes,
+        "removed": removed,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
@@ -136,12 +163,16 @@ def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
     n_stars, n = s["n_stars"], scene.frames.count
     dx, dy = scene.delta_xy_px
     print(f"scene      {scene.name} ({scene.source})")
-    print(f"camera     {nom.width_px}x{nom.height_px} px, nominal f {nom.focal_length_px:.2f} px, "
-          f"actual f {act.focal_length_px:.2f} px (δf {scene.delta_f_px:+.2f} px), "
-          f"OA offset ({dx:+.2f}, {dy:+.2f}) px, FOV {nom.fov_deg()['horizontal']:.2f} deg")
+    print(
+        f"camera     {nom.width_px}x{nom.height_px} px, nominal f {nom.focal_length_px:.2f} px, "
+        f"actual f {act.focal_length_px:.2f} px (δf {scene.delta_f_px:+.2f} px), "
+        f"OA offset ({dx:+.2f}, {dy:+.2f}) px, FOV {nom.fov_deg()['horizontal']:.2f} deg"
+    )
     print(f"catalogue  {len(s['renderer'].catalog)} stars with Hp <= {scene.render_mag_limit:g} rendered")
-    print(f"frames     {n} (seed {scene.frames.seed}), stars per frame {min(n_stars)}..{max(n_stars)} "
-          f"(mean {sum(n_stars) / n:.1f}), spikes {sum(s['n_spikes'])} in total")
+    print(
+        f"frames     {n} (seed {scene.frames.seed}), stars per frame {min(n_stars)}..{max(n_stars)} "
+        f"(mean {sum(n_stars) / n:.1f}), spikes {sum(s['n_spikes'])} in total"
+    )
     if replaced:
         print(f"replaced   {s['removed']} frame files of {replaced} (--overwrite)")
     print(f"wrote      {out}/ in {s['seconds']:.1f} s" + (f"; recording {v.rrd_path}" if v.rrd_path else ""))

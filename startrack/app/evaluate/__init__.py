@@ -52,6 +52,7 @@ Modules: :mod:`~startrack.app.evaluate.config` (what to run),
 :mod:`~startrack.app.evaluate.report` (Markdown and JSON),
 :mod:`~startrack.app.evaluate.figures` (histograms, matplotlib).
 """
+
 from __future__ import annotations
 
 from startrack.app.evaluate.config import (
@@ -76,8 +77,37 @@ from startrack.app.evaluate.state import identify_with, solver_for
 from startrack.app.evaluate.stats import summarize
 from startrack.app.peers import PEER_LABELS, PEERS, available_peers
 
-__all__ = ["EvalConfig", "EvalResult", "TestCase", "ALGORITHMS", "DEFAULT_ALGORITHMS", "PAPER_PYRAMID_CHECKS",
-           "LEVELS", "PEERS", "PEER_LABELS", "PAPER_TABLE3", "PAPER_TABLE4", "PYRAMIDS", "SWEEP_SIGMAS_ARCSEC",
-           "identify_with", "code_version", "discover_tests", "parse_tests", "evaluate", "run_one", "run_rng",
-           "summarize", "summarize_false", "field_rng", "random_field", "available_peers", "machine_description",
-           "results_markdown", "write_report", "write_figures", "plot_histogram", "figure_name", "solver_for"]
+__all__ = [
+    "EvalConfig",
+    "EvalResult",
+    "TestCase",
+    "ALGORITHMS",
+    "DEFAULT_ALGORITHMS",
+    "PAPER_PYRAMID_CHECKS",
+    "LEVELS",
+    "PEERS",
+    "PEER_LABELS",
+    "PAPER_TABLE3",
+    "PAPER_TABLE4",
+    "PYRAMIDS",
+    "SWEEP_SIGMAS_ARCSEC",
+    "identify_with",
+    "code_version",
+    "discover_tests",
+    "parse_tests",
+    "evaluate",
+    "run_one",
+    "run_rng",
+    "summarize",
+    "summarize_false",
+    "field_rng",
+    "random_field",
+    "available_peers",
+    "machine_description",
+    "results_markdown",
+    "write_report",
+    "write_figures",
+    "plot_histogram",
+    "figure_name",
+    "solver_for",
+]

@@ -21,6 +21,7 @@ no σ):
 ``bound_n_stars``, ``bound_sigma_px``
     The true stars the bound used and their (median) centroid σ per axis (px).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,9 +31,15 @@ import numpy as np
 #: an identified centroid is a true star when a truth star lies within this radius (as the scoring)
 MATCH_RADIUS_PX = 1.5
 
-BOUND_KEYS = ("boresight_bound_arcsec", "boresight_bound_known_camera_arcsec", "boresight_error_over_bound",
-              "boresight_error_over_known_camera_bound", "boresight_error_over_sigma", "bound_n_stars",
-              "bound_sigma_px")
+BOUND_KEYS = (
+    "boresight_bound_arcsec",
+    "boresight_bound_known_camera_arcsec",
+    "boresight_error_over_bound",
+    "boresight_error_over_known_camera_bound",
+    "boresight_error_over_sigma",
+    "bound_n_stars",
+    "bound_sigma_px",
+)
 
 
 def empty_fields() -> dict:
@@ -48,6 +55,7 @@ def bounds_arcsec(camera, R_true, r_icrs, sigma_px, cache: dict | None = None) -
     same stars); the key is the stars' vectors and σ.
     """
     from startrack.calibrate.covariance import attitude_bound, boresight_bound_arcsec
+
     r = np.asarray(r_icrs, float).reshape(-1, 3)
     sig = np.broadcast_to(np.asarray(sigma_px, float), (r.shape[0],))
     if r.shape[0] < 3 or not np.all(np.isfinite(sig) & (sig > 0)):
@@ -57,8 +65,7 @@ def bounds_arcsec(camera, R_true, r_icrs, sigma_px, cache: dict | None = None) -
     if cache is not None and key in cache:
         return cache[key]
     free = boresight_bound_arcsec(attitude_bound(camera, R_true, r, sig, fit_focal=True, fit_principal_point=True))
-    known = boresight_bound_arcsec(attitude_bound(camera, R_true, r, sig, fit_focal=False,
-                                                  fit_principal_point=False))
+    known = boresight_bound_arcsec(attitude_bound(camera, R_true, r, sig, fit_focal=False, fit_principal_point=False))
     out = (free, known)
     if cache is not None:
         cache[key] = out
@@ -91,9 +98,14 @@ def bound_fields(record: dict, camera, R_true, r_icrs, sigma_px, cov_arcsec2=Non
     b = bounds_arcsec(camera, R_true, r, sigma_px, cache)
     if b is None:
         return out
-    out.update(boresight_bound_arcsec=b[0], boresight_bound_known_camera_arcsec=b[1],
-               boresight_error_over_bound=_ratio(err, b[0]), boresight_error_over_known_camera_bound=_ratio(err, b[1]),
-               bound_n_stars=int(r.shape[0]), bound_sigma_px=float(np.median(sigma_px)))
+    out.update(
+        boresight_bound_arcsec=b[0],
+        boresight_bound_known_camera_arcsec=b[1],
+        boresight_error_over_bound=_ratio(err, b[0]),
+        boresight_error_over_known_camera_bound=_ratio(err, b[1]),
+        bound_n_stars=int(r.shape[0]),
+        bound_sigma_px=float(np.median(sigma_px)),
+    )
     return out
 
 
@@ -122,6 +134,7 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
         axes); None when no star matched.
     """
     from scipy.spatial import cKDTree
+
     stars = truth.get("stars", [])
     q = np.column_stack([np.asarray(qx, float), np.asarray(qy, float)])[np.asarray(hip) >= 0]
     if not stars or q.shape[0] == 0:

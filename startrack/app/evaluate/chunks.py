@@ -11,6 +11,7 @@ uninterrupted one (run ``(test, r)`` depends only on the seed, see
 :func:`startrack.app.evaluate.runs.run_rng`). Asking for more runs than before
 (``--runs``) with ``--resume`` extends an evaluation.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -33,8 +34,11 @@ _FREE_FIELDS = ("runs", "false_fields")
 def config_hash(config: EvalConfig, case: TestCase) -> str:
     """Hash (16 hex digits) of what the records of ``case`` depend on: the settings (not the run counts), the scene."""
     settings = {k: v for k, v in asdict(config).items() if k not in _FREE_FIELDS}
-    text = json.dumps({"format": CHUNK_FORMAT, "config": settings, "test": int(case.number),
-                       "scene": repr(case.scene)}, sort_keys=True, default=str)
+    text = json.dumps(
+        {"format": CHUNK_FORMAT, "config": settings, "test": int(case.number), "scene": repr(case.scene)},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
@@ -65,8 +69,16 @@ class ChunkStore:
 
     def write(self, kind: str, test: int, runs: range, records: list) -> list[dict]:
         """Write a finished chunk atomically; its records as plain JSON data (what a resume reads back)."""
-        payload = to_jsonable({"format": CHUNK_FORMAT, "config_hash": self.hashes[test], "kind": kind,
-                               "test": int(test), "runs": [runs.start, runs.stop], "records": records})
+        payload = to_jsonable(
+            {
+                "format": CHUNK_FORMAT,
+                "config_hash": self.hashes[test],
+                "kind": kind,
+                "test": int(test),
+                "runs": [runs.start, runs.stop],
+                "records": records,
+            }
+        )
         atomic_write_json(self.path(kind, test, runs), payload, indent=None)
         return payload["records"]
 
@@ -104,9 +116,15 @@ class ChunkStore:
             d = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
-        ok = (isinstance(d, dict) and d.get("format") == CHUNK_FORMAT and d.get("kind") in KINDS
-              and d.get("test") in self.hashes and d.get("config_hash") == self.hashes[d["test"]]
-              and isinstance(d.get("runs"), list) and isinstance(d.get("records"), list))
+        ok = (
+            isinstance(d, dict)
+            and d.get("format") == CHUNK_FORMAT
+            and d.get("kind") in KINDS
+            and d.get("test") in self.hashes
+            and d.get("config_hash") == self.hashes[d["test"]]
+            and isinstance(d.get("runs"), list)
+            and isinstance(d.get("records"), list)
+        )
         return d if ok else None
 
 

@@ -3,6 +3,7 @@
 Also the paper's published values (Tables 3 and 4) that the report shows beside ours.
 See :mod:`startrack.app.evaluate` for what one run is.
 """
+
 from __future__ import annotations
 
 import re
@@ -13,17 +14,31 @@ from pathlib import Path
 LEVELS = ("vectors", "images")
 LEVEL_LABELS = {"vectors": "vector level", "images": "image level"}
 #: our algorithm names -> (Solver method, improved)
-ALGORITHMS = {"pyramid": ("pyramid", False), "pyramid-paper": ("pyramid", False), "ndsia": ("ndsia", False),
-              "auto": ("auto", True)}
+ALGORITHMS = {
+    "pyramid": ("pyramid", False),
+    "pyramid-paper": ("pyramid", False),
+    "ndsia": ("ndsia", False),
+    "auto": ("auto", True),
+}
 DEFAULT_ALGORITHMS = ("pyramid", "pyramid-paper", "ndsia", "auto")
 #: reproductions of the paper's algorithms as specified: their answers skip the false-match test
 PAPER_RULE_ALGORITHMS = ("pyramid-paper", "ndsia")
-ALGORITHM_LABELS = {"pyramid": "Pyramid", "pyramid-paper": "Pyramid (paper's checks)", "ndsia": "NDSIA (paper)",
-                    "auto": "auto (improved chain)"}
+ALGORITHM_LABELS = {
+    "pyramid": "Pyramid",
+    "pyramid-paper": "Pyramid (paper's checks)",
+    "ndsia": "NDSIA (paper)",
+    "auto": "auto (improved chain)",
+}
 #: ``identify_pyramid`` options of "pyramid-paper": the paper's Pyramid, without this project's extra
 #: checks (post-fit residual, focal scale, predicted stars present, a fifth star, close doubles)
-PAPER_PYRAMID_CHECKS = dict(max_residual_sigma=1e9, max_rms_sigma=1e9, max_scale_sigma=None,
-                            min_present_fraction=0.0, min_identified=4, double_sigma=0.0)
+PAPER_PYRAMID_CHECKS = dict(
+    max_residual_sigma=1e9,
+    max_rms_sigma=1e9,
+    max_scale_sigma=None,
+    min_present_fraction=0.0,
+    min_identified=4,
+    double_sigma=0.0,
+)
 PYRAMIDS = ("pyramid", "pyramid-paper")
 SWEEP_SIGMAS_ARCSEC = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
 #: a completed run counts as correct (the paper's n_<3°) when its attitude error is below this
@@ -48,9 +63,15 @@ PAPER_TABLE3 = {
     8: {"pyramid": (75.5, 96.026, 6.918), "ndsia": (75.9, 100.0, 7.057)},
 }
 #: the paper's Table 4 (Pyramid on Test 6): assumed σ" -> (n_id %, n_<3° %, t_avg ms)
-PAPER_TABLE4 = {10.0: (41.7, 96.163, 10.887), 15.0: (74.6, 96.515, 7.155), 20.0: (93.3, 95.498, 3.629),
-                25.0: (98.2, 94.603, 2.648), 30.0: (99.3, 95.972, 2.931), 35.0: (99.8, 94.890, 4.045),
-                40.0: (99.9, 94.494, 7.264)}
+PAPER_TABLE4 = {
+    10.0: (41.7, 96.163, 10.887),
+    15.0: (74.6, 96.515, 7.155),
+    20.0: (93.3, 95.498, 3.629),
+    25.0: (98.2, 94.603, 2.648),
+    30.0: (99.3, 95.972, 2.931),
+    35.0: (99.8, 94.890, 4.045),
+    40.0: (99.9, 94.494, 7.264),
+}
 PAPER_SWEEP_TEST = 6
 
 
@@ -115,8 +136,10 @@ class EvalConfig:
             raise ValueError(f"levels must be among {', '.join(LEVELS)}, got {list(self.levels)!r}")
         bad = [a for a in self.algorithms if a not in ALGORITHMS]
         if bad or not self.algorithms:
-            raise ValueError(f"unknown algorithm(s) {', '.join(map(repr, bad)) or '(none given)'}: "
-                             f"expected some of {', '.join(ALGORITHMS)}")
+            raise ValueError(
+                f"unknown algorithm(s) {', '.join(map(repr, bad)) or '(none given)'}: "
+                f"expected some of {', '.join(ALGORITHMS)}"
+            )
         if any(not (s > 0) for s in self.sweep_sigmas_arcsec):
             raise ValueError(f"sweep sigmas must be > 0 arcsec, got {list(self.sweep_sigmas_arcsec)!r}")
         if self.seed < 0:
@@ -127,16 +150,19 @@ class EvalConfig:
         if not isinstance(self.false_fields, int) or self.false_fields < 0:
             raise ValueError(f"false_fields must be an integer >= 0, got {self.false_fields!r}")
         if self.false_fields and self.runs > FALSE_FIELD_OFFSET:
-            raise ValueError(f"with false_fields, runs must be <= {FALSE_FIELD_OFFSET} (the fields' seeds start "
-                             f"there), got {self.runs}")
+            raise ValueError(
+                f"with false_fields, runs must be <= {FALSE_FIELD_OFFSET} (the fields' seeds start "
+                f"there), got {self.runs}"
+            )
         lo, hi = (tuple(self.false_field_stars) + (None, None))[:2]
         if len(self.false_field_stars) != 2 or not (isinstance(lo, int) and isinstance(hi, int) and 3 <= lo <= hi):
             raise ValueError(f"false_field_stars must be two integers 3 <= lo <= hi, got {self.false_field_stars!r}")
         if not 0.0 <= self.false_dense_share <= 1.0:
             raise ValueError(f"false_dense_share must be a fraction in [0, 1], got {self.false_dense_share!r}")
         if self.false_dense_share > 0 and not self.false_dense_max_stars > hi:
-            raise ValueError(f"false_dense_max_stars must exceed false_field_stars[1] = {hi}, "
-                             f"got {self.false_dense_max_stars!r}")
+            raise ValueError(
+                f"false_dense_max_stars must exceed false_field_stars[1] = {hi}, got {self.false_dense_max_stars!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -166,18 +192,28 @@ class TestCase:
         (Eq. 2's σ per image axis through the actual camera, px: the vector level's bound uses it).
         """
         sc = self.scene
-        return {"number": self.number, "name": self.name, "description": sc.scene.description,
-                "source": sc.source, "paper": self.is_paper, "width_px": int(sc.camera.width_px),
-                "height_px": int(sc.camera.height_px), "false_stars_max": int(sc.false_stars.max_count),
-                "centroid_sigma_arcsec": float(sc.centroid_noise.sigma_arcsec),
-                "assumed_sigma_arcsec": float(sc.assumed_sigma_arcsec), "mag_limit": float(sc.catalog.mag_limit),
-                "oa_offset_px": [float(d) for d in sc.delta_xy_px], "delta_f_px": float(sc.delta_f_px),
-                "centroid_sigma_px_per_axis": _sigma_px_per_axis(sc)}
+        return {
+            "number": self.number,
+            "name": self.name,
+            "description": sc.scene.description,
+            "source": sc.source,
+            "paper": self.is_paper,
+            "width_px": int(sc.camera.width_px),
+            "height_px": int(sc.camera.height_px),
+            "false_stars_max": int(sc.false_stars.max_count),
+            "centroid_sigma_arcsec": float(sc.centroid_noise.sigma_arcsec),
+            "assumed_sigma_arcsec": float(sc.assumed_sigma_arcsec),
+            "mag_limit": float(sc.catalog.mag_limit),
+            "oa_offset_px": [float(d) for d in sc.delta_xy_px],
+            "delta_f_px": float(sc.delta_f_px),
+            "centroid_sigma_px_per_axis": _sigma_px_per_axis(sc),
+        }
 
 
 def _sigma_px_per_axis(scene) -> float:
     """Eq. 2's centroid σ per image axis (px) through the scene's actual camera: σ / pixel scale / √2."""
     from startrack.calibrate.synthetic import sigma_px_per_axis
+
     return sigma_px_per_axis(float(scene.centroid_noise.sigma_arcsec), scene.actual_camera())
 
 
@@ -207,14 +243,19 @@ def _test_number(path: Path, default: int) -> int:
 def _packaged_cases(path) -> list[TestCase]:
     """The tests of a packaged folder or scene (``scenes/paper``, ``paper``, ``paper/test3``)."""
     from startrack.scene import load_scene, parse_scene
+
     name = str(path).replace("\\", "/").strip("/").removeprefix("scenes/").removesuffix(".toml")
     root = resources.files("startrack.scenes")
     res = root.joinpath(*name.split("/")) if name else None
     if res is not None and res.is_dir():
         items = sorted((r for r in res.iterdir() if r.name.endswith(".toml")), key=lambda r: r.name)
-        return [TestCase(_test_number(Path(r.name), i + 1),
-                         parse_scene(r.read_text(encoding="utf-8"), f"startrack.scenes:{name}/{r.name}"))
-                for i, r in enumerate(items)]
+        return [
+            TestCase(
+                _test_number(Path(r.name), i + 1),
+                parse_scene(r.read_text(encoding="utf-8"), f"startrack.scenes:{name}/{r.name}"),
+            )
+            for i, r in enumerate(items)
+        ]
     return [TestCase(_test_number(Path(name), 1), load_scene(path))]  # FileNotFoundError if absent
 
 
@@ -227,6 +268,7 @@ def discover_tests(path, tests=None) -> list[TestCase]:
     ``ValueError`` for a bad scene file or a test number that is not there.
     """
     from startrack.scene import load_scene
+
     p = Path(path)
     wanted = parse_tests(tests) if isinstance(tests, str) else (tuple(tests) if tests else None)
     if p.is_dir():
@@ -246,7 +288,9 @@ def discover_tests(path, tests=None) -> list[TestCase]:
     if wanted is not None:
         missing = [n for n in wanted if n not in nums]
         if missing:
-            raise ValueError(f"--tests: no test {', '.join(map(str, missing))} in {p} "
-                             f"(found tests {', '.join(map(str, sorted(nums)))})")
+            raise ValueError(
+                f"--tests: no test {', '.join(map(str, missing))} in {p} "
+                f"(found tests {', '.join(map(str, sorted(nums)))})"
+            )
         cases = [c for c in cases if c.number in wanted]
     return cases

@@ -18,6 +18,7 @@ for ``pyramid-paper``). The ``auto`` chain is always included, since it is what
 (``Identification.acceptance.false_match_probability``, when present) over the
 identified fields tells how sure the solver was of its wrong answers.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,8 +37,9 @@ def field_rng(seed: int, test: int, field_index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(test), FALSE_FIELD_OFFSET + int(field_index)])
 
 
-def random_field(camera, rng: np.random.Generator, stars: tuple = (10, 60), dense_share: float = 0.1,
-                 dense_max_stars: int = 500) -> tuple[np.ndarray, np.ndarray, bool]:
+def random_field(
+    camera, rng: np.random.Generator, stars: tuple = (10, 60), dense_share: float = 0.1, dense_max_stars: int = 500
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """``(xy_px (n, 2), vectors_cam (n, 3), dense)``: n points uniform over ``camera``'s imager.
 
     n is U[stars[0], stars[1]], or with probability ``dense_share`` U[stars[1] + 1,
@@ -70,18 +72,27 @@ def field_records(case: TestCase, field_index: int, config: EvalConfig) -> list[
     scene = case.scene
     nominal = state.scene_parts(scene)["nominal"]
     rng = field_rng(config.seed, case.number, field_index)
-    _, v, dense = random_field(nominal, rng, config.false_field_stars, config.false_dense_share,
-                               config.false_dense_max_stars)
+    _, v, dense = random_field(
+        nominal, rng, config.false_field_stars, config.false_dense_share, config.false_dense_max_stars
+    )
     out = []
     for alg in field_algorithms(config):
         solver = state.solver_for(scene, alg)
         t0 = time.perf_counter()
         ident, error = state.guarded(partial(state.identify_with, alg, solver, v), alg, len(v))
         dt = (time.perf_counter() - t0) * 1e3
-        rec = {"test": case.number, "field": int(field_index), "algorithm": alg, "n_stars": int(len(v)),
-               "dense": dense, "identified": bool(ident.ok), "method": ident.method if ident.ok else "",
-               "n_identified": int(np.count_nonzero(ident.hip >= 0)) if ident.ok else 0,
-               "false_match_probability": _false_match_probability(ident), "time_ms": float(dt)}
+        rec = {
+            "test": case.number,
+            "field": int(field_index),
+            "algorithm": alg,
+            "n_stars": int(len(v)),
+            "dense": dense,
+            "identified": bool(ident.ok),
+            "method": ident.method if ident.ok else "",
+            "n_identified": int(np.count_nonzero(ident.hip >= 0)) if ident.ok else 0,
+            "false_match_probability": _false_match_probability(ident),
+            "time_ms": float(dt),
+        }
         rec.update(error)
         out.append(rec)
     return out
@@ -99,6 +110,7 @@ def _upper95_pct(k: int, n: int) -> float:
     if k >= n:
         return 100.0
     from scipy.stats import beta
+
     return float(100.0 * beta.ppf(0.95, k + 1, n - k))
 
 
@@ -106,15 +118,22 @@ def _summary_row(test, alg: str, rs: list) -> dict:
     hit = [r for r in rs if r["identified"]]
     probs = [r["false_match_probability"] for r in hit if r["false_match_probability"] is not None]
     t = np.array([r["time_ms"] for r in rs], float)
-    return {"test": test, "algorithm": alg, "fields": len(rs), "dense_fields": sum(1 for r in rs if r["dense"]),
-            "identified": len(hit), "identified_pct": pct(len(hit), len(rs)),
-            "identified_upper95_pct": _upper95_pct(len(hit), len(rs)),
-            "identified_dense": sum(1 for r in hit if r["dense"]),
-            "identified_stars": sum(r["n_identified"] for r in hit),
-            "max_false_match_probability": max(probs) if probs else None,
-            "n_stars_min": min(r["n_stars"] for r in rs), "n_stars_max": max(r["n_stars"] for r in rs),
-            "errors": sum(1 for r in rs if r.get("error")),
-            "t_median_ms": float(np.median(t)) if t.size else float("nan")}
+    return {
+        "test": test,
+        "algorithm": alg,
+        "fields": len(rs),
+        "dense_fields": sum(1 for r in rs if r["dense"]),
+        "identified": len(hit),
+        "identified_pct": pct(len(hit), len(rs)),
+        "identified_upper95_pct": _upper95_pct(len(hit), len(rs)),
+        "identified_dense": sum(1 for r in hit if r["dense"]),
+        "identified_stars": sum(r["n_identified"] for r in hit),
+        "max_false_match_probability": max(probs) if probs else None,
+        "n_stars_min": min(r["n_stars"] for r in rs),
+        "n_stars_max": max(r["n_stars"] for r in rs),
+        "errors": sum(1 for r in rs if r.get("error")),
+        "t_median_ms": float(np.median(t)) if t.size else float("nan"),
+    }
 
 
 def summarize_false(records) -> list[dict]:
@@ -128,6 +147,7 @@ def summarize_false(records) -> list[dict]:
     identified field reports one).
     """
     from startrack.app.evaluate.stats import algorithm_rank
+
     groups: dict[tuple, list] = {}
     for r in records:
         groups.setdefault((r["test"], r["algorithm"]), []).append(r)

@@ -1,4 +1,5 @@
 """The attitude-error histograms of an evaluation (the paper's Figures 1–16); matplotlib is imported only here."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,10 +20,12 @@ def figure_name(level: str, test: int, algorithm: str) -> str:
 def plot_histogram(errors_arcsec, path, title: str, runs: int) -> None:
     """Histogram of attitude errors (arcsec, log axis from 0.1″ to 180°) with the 3° limit marked."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from startrack.io_util import atomic_path
+
     e = np.asarray(errors_arcsec, float)
     e = e[np.isfinite(e)]
     fig, ax = plt.subplots(figsize=(5.0, 3.2), dpi=100)

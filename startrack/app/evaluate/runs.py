@@ -10,6 +10,7 @@ Dask cluster (:mod:`startrack.app.distributed`), writes each finished chunk to d
 given an output folder (:mod:`startrack.app.evaluate.chunks`, for ``--resume``), and sorts
 the records (each once) so that they depend neither on the workers nor on the chunking.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,20 +50,52 @@ def _angle_arcsec(a, b) -> float:
     return float(angle_between_rad(a, b) * ARCSEC_PER_RAD)
 
 
-def _record(level, test, run, algorithm, ok, R_est, R_true, n_true, n_identified, n_correct, n_wrong, time_ms,
-            method="", table="3", sigma=None, extra=None, residual_rms_arcsec=None) -> dict:
+def _record(
+    level,
+    test,
+    run,
+    algorithm,
+    ok,
+    R_est,
+    R_true,
+    n_true,
+    n_identified,
+    n_correct,
+    n_wrong,
+    time_ms,
+    method="",
+    table="3",
+    sigma=None,
+    extra=None,
+    residual_rms_arcsec=None,
+) -> dict:
     err = None
     bore = None
     if ok and R_est is not None:
         err = rotation_angle_rad(np.asarray(R_est, float) @ np.asarray(R_true, float).T) * ARCSEC_PER_RAD
         bore = _angle_arcsec(np.asarray(R_est, float)[2], np.asarray(R_true, float)[2])
-    rec = {"level": level, "table": table, "test": int(test), "run": int(run), "algorithm": algorithm,
-           "sigma_arcsec": None if sigma is None else float(sigma), "ok": bool(ok), "method": method,
-           "attitude_error_arcsec": err, "boresight_error_arcsec": bore, "n_true": int(n_true),
-           "n_identified": int(n_identified), "n_correct": int(n_correct), "n_wrong": int(n_wrong),
-           "time_ms": float(time_ms),
-           "residual_rms_arcsec": (float(residual_rms_arcsec) if ok and residual_rms_arcsec is not None
-                                   and math.isfinite(residual_rms_arcsec) else None)}
+    rec = {
+        "level": level,
+        "table": table,
+        "test": int(test),
+        "run": int(run),
+        "algorithm": algorithm,
+        "sigma_arcsec": None if sigma is None else float(sigma),
+        "ok": bool(ok),
+        "method": method,
+        "attitude_error_arcsec": err,
+        "boresight_error_arcsec": bore,
+        "n_true": int(n_true),
+        "n_identified": int(n_identified),
+        "n_correct": int(n_correct),
+        "n_wrong": int(n_wrong),
+        "time_ms": float(time_ms),
+        "residual_rms_arcsec": (
+            float(residual_rms_arcsec)
+            if ok and residual_rms_arcsec is not None and math.isfinite(residual_rms_arcsec)
+            else None
+        ),
+    }
     if extra:
         rec.update(extra)
     return rec
@@ -76,12 +109,14 @@ def _reason(ident) -> dict:
 def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     from startrack.calibrate.synthetic import sigma_px_per_axis
     from startrack.render.vectors import observe_scene_vectors
+
     scene = case.scene
     parts = state.scene_parts(scene)
     rng = run_rng(config.seed, case.number, run)
     R_true = random_attitudes(rng, 1)[0]
-    obs = observe_scene_vectors(scene, R_true, rng, catalog=parts["catalog"], nominal=parts["nominal"],
-                                actual=parts["actual"])
+    obs = observe_scene_vectors(
+        scene, R_true, rng, catalog=parts["catalog"], nominal=parts["nominal"], actual=parts["actual"]
+    )
     out = []
     cache: dict = {}
     for alg, sigma, table in _jobs(case, config):
@@ -94,30 +129,52 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         hip = ident.hip if ident.ok else np.full(n, -1)
         idm = hip >= 0
         correct = int(np.count_nonzero(idm & (hip == truth)))
-        rec = _record("vectors", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true,
-                      np.count_nonzero(truth >= 0), np.count_nonzero(idm), correct,
-                      np.count_nonzero(idm) - correct, dt, method=ident.method if ident.ok else "",
-                      table=table, sigma=solver.sigma_arcsec, residual_rms_arcsec=ident.residual_rms_arcsec,
-                      extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)),
-                             **_reason(ident), **error})
+        rec = _record(
+            "vectors",
+            case.number,
+            run,
+            alg,
+            ident.ok,
+            ident.R_cam_icrs,
+            R_true,
+            np.count_nonzero(truth >= 0),
+            np.count_nonzero(idm),
+            correct,
+            np.count_nonzero(idm) - correct,
+            dt,
+            method=ident.method if ident.ok else "",
+            table=table,
+            sigma=solver.sigma_arcsec,
+            residual_rms_arcsec=ident.residual_rms_arcsec,
+            extra={"n_obs": int(n), "n_spikes": int(np.count_nonzero(truth < 0)), **_reason(ident), **error},
+        )
         # the bound: identified observations that are truly stars, at their true directions
         rows = obs.catalog_rows[:n][idm & (truth >= 0)]
-        rec.update(bounds.bound_fields(rec, parts["actual"], R_true, parts["catalog"].vectors_icrs[rows],
-                                       sigma_px_per_axis(float(scene.centroid_noise.sigma_arcsec), parts["actual"]),
-                                       getattr(ident, "attitude_covariance_arcsec2", None), cache))
+        rec.update(
+            bounds.bound_fields(
+                rec,
+                parts["actual"],
+                R_true,
+                parts["catalog"].vectors_icrs[rows],
+                sigma_px_per_axis(float(scene.centroid_noise.sigma_arcsec), parts["actual"]),
+                getattr(ident, "attitude_covariance_arcsec2", None),
+                cache,
+            )
+        )
         out.append(rec)
     return out
 
 
-
 def _score(x_px, y_px, hip, truth) -> dict:
     from startrack.app.truth import score_against_truth
+
     return score_against_truth(x_px, y_px, hip, truth)
 
 
 def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     from startrack.app.peers import available_peers
     from startrack.centroid import extract_centroids
+
     scene = case.scene
     rng = run_rng(config.seed, case.number, run)
     R_true = random_attitudes(rng, 1)[0]
@@ -131,8 +188,12 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     n_true = sum(1 for s in frame.truth["stars"] if s["mag"] <= scene.catalog.mag_limit)
     common = {"n_centroids": int(x.size), "centroid_ms": centroid_ms}
     sig = getattr(cents, "sigma_px", None)  # the centroider's per-star σ, when it gives one
-    truth_bound = _TruthBound(frame.truth, state.scene_parts(scene)["actual"], R_true,
-                              (x, y, None if sig is None else np.asarray(sig, float)[order]))
+    truth_bound = _TruthBound(
+        frame.truth,
+        state.scene_parts(scene)["actual"],
+        R_true,
+        (x, y, None if sig is None else np.asarray(sig, float)[order]),
+    )
     out = []
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma, extend=config.extend)
@@ -142,11 +203,25 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         rx, ry, ident = (x, y, res) if error else res
         hip = ident.hip if ident.ok else np.full(rx.size, -1)
         sc = _score(rx, ry, hip, frame.truth)
-        rec = _record("images", case.number, run, alg, ident.ok, ident.R_cam_icrs, R_true, n_true,
-                      sc["identified"], sc["correct"], sc["wrong"], dt,
-                      method=ident.method if ident.ok else "", table=table, sigma=solver.sigma_arcsec,
-                      residual_rms_arcsec=ident.residual_rms_arcsec,
-                      extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error))
+        rec = _record(
+            "images",
+            case.number,
+            run,
+            alg,
+            ident.ok,
+            ident.R_cam_icrs,
+            R_true,
+            n_true,
+            sc["identified"],
+            sc["correct"],
+            sc["wrong"],
+            dt,
+            method=ident.method if ident.ok else "",
+            table=table,
+            sigma=solver.sigma_arcsec,
+            residual_rms_arcsec=ident.residual_rms_arcsec,
+            extra=dict(common, n_detected_truth=sc["detected_truth"], **_reason(ident), **error),
+        )
         rec.update(truth_bound.fields(rec, rx, ry, hip, getattr(ident, "attitude_covariance_arcsec2", None)))
         out.append(rec)
     if config.peers:
@@ -173,6 +248,7 @@ class _TruthBound:
 def _peer_solve(peer: str, scene, x, y, config: EvalConfig):
     """``(PeerSolution, info)`` of one peer on the centroids (brightest first); matched ids become HIP numbers."""
     from startrack.app import peers as pe
+
     nom = state.scene_parts(scene)["nominal"]
     W, H = nom.width_px, nom.height_px
     fov = float(nom.fov_deg()["horizontal"])
@@ -207,12 +283,33 @@ def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common, t
     if ok and ident_xy is not None and len(ident_xy):
         sc = _score(ident_xy[:, 0], ident_xy[:, 1], ident_hip, truth)
         n_id, n_correct, n_wrong = sc["identified"], sc["correct"], sc["wrong"]
-    rec = _record("images", case.number, run, "peer:" + peer, ok, R, R_true, n_true, n_id, n_correct, n_wrong,
-                  dt, method=peer if ok else "", table="peers", extra=dict(common, **info))
+    rec = _record(
+        "images",
+        case.number,
+        run,
+        "peer:" + peer,
+        ok,
+        R,
+        R_true,
+        n_true,
+        n_id,
+        n_correct,
+        n_wrong,
+        dt,
+        method=peer if ok else "",
+        table="peers",
+        extra=dict(common, **info),
+    )
     if truth_bound is not None:
         has = ok and ident_xy is not None and len(ident_xy)
-        rec.update(truth_bound.fields(rec, ident_xy[:, 0] if has else None, ident_xy[:, 1] if has else None,
-                                      np.zeros(len(ident_xy), np.int64) if has else None))  # all matched
+        rec.update(
+            truth_bound.fields(
+                rec,
+                ident_xy[:, 0] if has else None,
+                ident_xy[:, 1] if has else None,
+                np.zeros(len(ident_xy), np.int64) if has else None,
+            )
+        )  # all matched
     return rec
 
 
@@ -237,15 +334,22 @@ def _run_chunk(case: TestCase, runs: range, config: EvalConfig, kind: str = "run
 def _warm(config: EvalConfig, cases) -> None:
     """Build databases and compile numba kernels before any timed identification (own seeds, not the runs')."""
     from startrack.render.vectors import observe_scene_vectors
+
     for case in cases:
         parts = state.scene_parts(case.scene)
         for alg in config.algorithms:
             s = state.solver_for(case.scene, alg, extend=config.extend)
             for k in range(2):
                 rng = np.random.default_rng([2**31 - 1, k])
-                obs = observe_scene_vectors(case.scene, random_attitudes(rng, 1)[0], rng, catalog=parts["catalog"],
-                                            nominal=parts["nominal"], actual=parts["actual"])
-                state.identify_with(alg, s, obs.vectors_cam[:s.config.max_stars])
+                obs = observe_scene_vectors(
+                    case.scene,
+                    random_attitudes(rng, 1)[0],
+                    rng,
+                    catalog=parts["catalog"],
+                    nominal=parts["nominal"],
+                    actual=parts["actual"],
+                )
+                state.identify_with(alg, s, obs.vectors_cam[: s.config.max_stars])
 
 
 def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True) -> None:
@@ -283,12 +387,18 @@ class EvalResult:
     complete: bool = True  # False: stopped part-way (see EvaluationIncomplete)
     resumed_chunks: int = 0  # chunk files an evaluation resumed from
 
-    def rows(self, level: str | None = None, table: str | None = None, test: int | None = None,
-             algorithm: str | None = None) -> list[dict]:
+    def rows(
+        self, level: str | None = None, table: str | None = None, test: int | None = None, algorithm: str | None = None
+    ) -> list[dict]:
         """Summary rows matching the given keys."""
-        return [r for r in self.summary if (level is None or r["level"] == level)
-                and (table is None or r["table"] == table) and (test is None or r["test"] == test)
-                and (algorithm is None or r["algorithm"] == algorithm)]
+        return [
+            r
+            for r in self.summary
+            if (level is None or r["level"] == level)
+            and (table is None or r["table"] == table)
+            and (test is None or r["test"] == test)
+            and (algorithm is None or r["algorithm"] == algorithm)
+        ]
 
 
 def _segments(todo: list[int], chunk: int) -> list[range]:
@@ -379,8 +489,10 @@ def _local_results(tasks, config: EvalConfig, cases, workers: int):
                 limiter.restore_original_limits()
         return
     import multiprocessing as mp
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(config, cases))
+
+    ex = ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(config, cases)
+    )
     finished = False
     try:
         with _child_env(state.SINGLE_THREAD_ENV):  # the processes start (spawn) as work is submitted
@@ -406,12 +518,25 @@ def _dask_results(tasks, config: EvalConfig, cases, client):
     from distributed import as_completed as dask_completed
 
     from startrack.app.distributed import TASK_RETRIES
+
     [config_f, cases_f] = client.scatter([config, list(cases)], broadcast=True, hash=False)
     warm_key = "-".join(chunks.config_hash(config, c) for c in cases)
     token = uuid.uuid4().hex[:8]
-    futs = {client.submit(_dask_chunk, config_f, cases_f, warm_key, c.number, rr.start, rr.stop, kind,
-                          key=f"startrack-{kind}-test{c.number}-{rr.start}-{rr.stop}-{token}",
-                          retries=TASK_RETRIES): (c, rr, kind) for c, rr, kind in tasks}
+    futs = {
+        client.submit(
+            _dask_chunk,
+            config_f,
+            cases_f,
+            warm_key,
+            c.number,
+            rr.start,
+            rr.stop,
+            kind,
+            key=f"startrack-{kind}-test{c.number}-{rr.start}-{rr.stop}-{token}",
+            retries=TASK_RETRIES,
+        ): (c, rr, kind)
+        for c, rr, kind in tasks
+    }
     try:
         for f in dask_completed(list(futs)):
             task = futs.pop(f)
@@ -429,6 +554,7 @@ def _backend(scheduler, workers: int, timeout_s: float, config: EvalConfig, case
         yield partial(_local_results, config=config, cases=cases, workers=workers), workers
         return
     from startrack.app.distributed import dask_client
+
     with dask_client(scheduler, workers, timeout_s) as client:
         n = max(1, sum(client.nthreads().values()))
         yield partial(_dask_results, config=config, cases=cases, client=client), n
@@ -437,6 +563,7 @@ def _backend(scheduler, workers: int, timeout_s: float, config: EvalConfig, case
 def _collect(stream, got: dict, store, bar) -> int:
     """Gather the records of finished chunks (written to ``store`` as they come); chunks done."""
     from startrack.io_util import to_jsonable
+
     n = 0
     with closing(stream):
         for (case, rr, kind), recs in stream:
@@ -459,8 +586,14 @@ def _unique(records, key) -> list[dict]:
 
 
 def _run_key(r: dict) -> tuple:
-    return (r["level"], r["table"], r["test"], r["run"], r["algorithm"],
-            r["sigma_arcsec"] if r["sigma_arcsec"] is not None else -1.0)
+    return (
+        r["level"],
+        r["table"],
+        r["test"],
+        r["run"],
+        r["algorithm"],
+        r["sigma_arcsec"] if r["sigma_arcsec"] is not None else -1.0,
+    )
 
 
 class EvaluationIncomplete(RuntimeError):
@@ -476,9 +609,18 @@ class EvaluationIncomplete(RuntimeError):
         self.result, self.reason, self.interrupted = result, reason, interrupted
 
 
-def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
-             chunk_runs: int | None = None, *, scheduler=None, out_dir=None, resume: bool = False,
-             timeout_s: float = 10.0) -> EvalResult:
+def evaluate(
+    cases,
+    config: EvalConfig,
+    workers: int = 1,
+    progress: bool = True,
+    chunk_runs: int | None = None,
+    *,
+    scheduler=None,
+    out_dir=None,
+    resume: bool = False,
+    timeout_s: float = 10.0,
+) -> EvalResult:
     """Run every test of ``cases`` (from :func:`discover_tests`) ``config.runs`` times.
 
     Parameters
@@ -508,6 +650,7 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
     scheduler cannot be reached.
     """
     from startrack.app.evaluate.report import code_version
+
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     cases = list(cases)
@@ -528,33 +671,49 @@ def evaluate(cases, config: EvalConfig, workers: int = 1, progress: bool = True,
             try:
                 _collect(results(tasks), got, store, bar)
             except KeyboardInterrupt:
-                raise EvaluationIncomplete(_result(cases, config, got, workers, code, t0, False, n_resumed),
-                                           "interrupted (Ctrl-C)", interrupted=True) from None
+                raise EvaluationIncomplete(
+                    _result(cases, config, got, workers, code, t0, False, n_resumed),
+                    "interrupted (Ctrl-C)",
+                    interrupted=True,
+                ) from None
             except Exception as exc:  # noqa: BLE001 - the finished chunks are kept and reported
-                raise EvaluationIncomplete(_result(cases, config, got, workers, code, t0, False, n_resumed),
-                                           f"{type(exc).__name__}: {exc}") from exc
+                raise EvaluationIncomplete(
+                    _result(cases, config, got, workers, code, t0, False, n_resumed), f"{type(exc).__name__}: {exc}"
+                ) from exc
     return _result(cases, config, got, workers, code, t0, True, n_resumed)
 
 
 def _bar(total: int, initial: int, progress: bool):
     from tqdm import tqdm
+
     return tqdm(total=total, initial=initial, desc="evaluate", unit="run", disable=not progress, smoothing=0.05)
 
 
 def _result(cases, config, got, workers, code, t0, complete: bool, n_resumed: int) -> EvalResult:
     """The :class:`EvalResult` of the records gathered (sorted, each once)."""
     from startrack.app.evaluate.report import code_version
+
     wall = time.perf_counter() - t0
     records = sorted(_unique(got["runs"], _run_key), key=_run_key)
     false_records = falsematch.sort_records(_unique(got["false"], lambda r: (r["test"], r["field"], r["algorithm"])))
     peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
     # worker processes import the code when they start: a checkout edited meanwhile may mix versions
     changed = bool(code) and code_version() != code
-    return EvalResult(config=config, tests=[c.describe() for c in cases], records=records,
-                      summary=summarize(records), peers=peers, wall_s=wall, workers=workers, code=code,
-                      code_changed=changed, false_records=false_records,
-                      false_summary=falsematch.summarize_false(false_records), complete=complete,
-                      resumed_chunks=n_resumed)
+    return EvalResult(
+        config=config,
+        tests=[c.describe() for c in cases],
+        records=records,
+        summary=summarize(records),
+        peers=peers,
+        wall_s=wall,
+        workers=workers,
+        code=code,
+        code_changed=changed,
+        false_records=false_records,
+        false_summary=falsematch.summarize_false(false_records),
+        complete=complete,
+        resumed_chunks=n_resumed,
+    )
 
 
 PARTIAL_NAME = "results.partial.json"
@@ -567,11 +726,26 @@ def write_partial(result: EvalResult, out_dir, command: str, reason: str) -> Pat
     ``runs_total``. ``--resume`` continues from the chunk files.
     """
     from startrack.io_util import atomic_write_json, to_jsonable
+
     path = Path(out_dir) / PARTIAL_NAME
     total = result.config.runs * len(result.tests)
     done = len({(r["test"], r["run"]) for r in result.records})
-    atomic_write_json(path, to_jsonable({
-        "complete": False, "reason": reason, "command": command, "config": asdict(result.config),
-        "tests": result.tests, "runs_done": done, "runs_total": total, "wall_s": result.wall_s,
-        "summary": result.summary, "false_summary": result.false_summary, "records": result.records}))
+    atomic_write_json(
+        path,
+        to_jsonable(
+            {
+                "complete": False,
+                "reason": reason,
+                "command": command,
+                "config": asdict(result.config),
+                "tests": result.tests,
+                "runs_done": done,
+                "runs_total": total,
+                "wall_s": result.wall_s,
+                "summary": result.summary,
+                "false_summary": result.false_summary,
+                "records": result.records,
+            }
+        ),
+    )
     return path

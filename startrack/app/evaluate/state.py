@@ -3,6 +3,7 @@
 Solvers of scenes with the same catalogue and nominal camera share their
 databases through one :class:`startrack.app.databases.DatabaseStore` per process.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,6 +16,7 @@ _STATE: dict = {}
 def databases():
     """This process's :class:`~startrack.app.databases.DatabaseStore` (one for every solver)."""
     from startrack.app.databases import DatabaseStore
+
     if "databases" not in _STATE:
         _STATE["databases"] = DatabaseStore()
     return _STATE["databases"]
@@ -23,19 +25,26 @@ def databases():
 def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend: bool = False):
     """The cached :class:`startrack.app.solver.Solver` of ``scene`` for ``algorithm`` (in this process)."""
     from startrack.app.solver import Solver, SolverConfig
+
     sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)
     if algorithm == "pyramid-paper":
         algorithm = "pyramid"  # the same solver; identify_with applies the paper's checks
     key = ("solver", scene.source, scene.name, algorithm, sigma, bool(extend))
     if key not in _STATE:
         method, improved = ALGORITHMS[algorithm]
-        cfg = SolverConfig(method=method, sigma_arcsec=sigma, mag_limit=float(scene.catalog.mag_limit),
-                           n_sigma=float(scene.identify.epsilon_factor),
-                           improved=improved, epoch_jyear=float(scene.catalog.epoch_jyear), extend=bool(extend),
-                           time_budget_ms=None,  # results must not depend on the machine's load
-                           # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
-                           # test (every answer startrack gives a user passes it; see docs/architecture.md)
-                           acceptance=algorithm not in PAPER_RULE_ALGORITHMS)
+        cfg = SolverConfig(
+            method=method,
+            sigma_arcsec=sigma,
+            mag_limit=float(scene.catalog.mag_limit),
+            n_sigma=float(scene.identify.epsilon_factor),
+            improved=improved,
+            epoch_jyear=float(scene.catalog.epoch_jyear),
+            extend=bool(extend),
+            time_budget_ms=None,  # results must not depend on the machine's load
+            # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
+            # test (every answer startrack gives a user passes it; see docs/architecture.md)
+            acceptance=algorithm not in PAPER_RULE_ALGORITHMS,
+        )
         _STATE[key] = Solver(scene.nominal_camera(), cfg, databases=databases())
     return _STATE[key]
 
@@ -44,9 +53,14 @@ def identify_with(algorithm: str, solver, vectors_cam):
     """Identify unit vectors with ``algorithm`` using ``solver`` (from :func:`solver_for`)."""
     if algorithm == "pyramid-paper":
         from startrack.identify.pyramid import identify_pyramid
-        return identify_pyramid(vectors_cam, solver.pyramid_db, sigma_arcsec=solver.sigma_arcsec,
-                                n_sigma=solver.config.n_sigma,
-                                **PAPER_PYRAMID_CHECKS)
+
+        return identify_pyramid(
+            vectors_cam,
+            solver.pyramid_db,
+            sigma_arcsec=solver.sigma_arcsec,
+            n_sigma=solver.config.n_sigma,
+            **PAPER_PYRAMID_CHECKS,
+        )
     return solver.identify_vectors(vectors_cam)
 
 
@@ -68,6 +82,7 @@ def guarded(identify, algorithm: str, n: int):
     ending a long evaluation.
     """
     from startrack.identify.result import Identification
+
     try:
         return identify(), {}
     except Exception as exc:  # noqa: BLE001 - reported in the record and the summary
@@ -79,8 +94,11 @@ def scene_parts(scene) -> dict:
     """The scene's catalogue and its nominal and actual cameras (built once)."""
     key = ("parts", scene.source, scene.name)
     if key not in _STATE:
-        _STATE[key] = {"catalog": scene.load_catalog(), "nominal": scene.nominal_camera(),
-                       "actual": scene.actual_camera()}
+        _STATE[key] = {
+            "catalog": scene.load_catalog(),
+            "nominal": scene.nominal_camera(),
+            "actual": scene.actual_camera(),
+        }
     return _STATE[key]
 
 
@@ -89,6 +107,7 @@ def renderer(scene):
     key = ("renderer", scene.source, scene.name)
     if key not in _STATE:
         from startrack.render import Renderer
+
         _STATE[key] = Renderer(scene)
     return _STATE[key]
 

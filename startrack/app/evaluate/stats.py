@@ -1,4 +1,5 @@
 """Statistics of an evaluation's records: one summary row per (level, table, test, algorithm, σ)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,16 +37,20 @@ def _bound_stats(ok: list) -> dict:
 
     See :mod:`startrack.app.evaluate.bounds` for the record fields (None where not available).
     """
+
     def col(k):
         return [r.get(k) for r in ok]
-    return {"error_over_bound_median": median_of(col("boresight_error_over_bound")),
-            "error_over_bound_p99": percentile_of(col("boresight_error_over_bound"), 99),
-            "error_over_known_camera_bound_median": median_of(col("boresight_error_over_known_camera_bound")),
-            "error_over_sigma_median": median_of(col("boresight_error_over_sigma")),
-            "error_over_sigma_p99": percentile_of(col("boresight_error_over_sigma"), 99),
-            "boresight_bound_median_arcsec": median_of(col("boresight_bound_arcsec")),
-            "boresight_bound_known_camera_median_arcsec": median_of(col("boresight_bound_known_camera_arcsec")),
-            "bound_sigma_median_px": median_of(col("bound_sigma_px"))}
+
+    return {
+        "error_over_bound_median": median_of(col("boresight_error_over_bound")),
+        "error_over_bound_p99": percentile_of(col("boresight_error_over_bound"), 99),
+        "error_over_known_camera_bound_median": median_of(col("boresight_error_over_known_camera_bound")),
+        "error_over_sigma_median": median_of(col("boresight_error_over_sigma")),
+        "error_over_sigma_p99": percentile_of(col("boresight_error_over_sigma"), 99),
+        "boresight_bound_median_arcsec": median_of(col("boresight_bound_arcsec")),
+        "boresight_bound_known_camera_median_arcsec": median_of(col("boresight_bound_known_camera_arcsec")),
+        "bound_sigma_median_px": median_of(col("bound_sigma_px")),
+    }
 
 
 def pct(a, b) -> float:
@@ -91,23 +96,35 @@ def _row(key: tuple, rs: list) -> dict:
     true = sum(r["n_true"] for r in rs)
     t = np.array([r["time_ms"] for r in rs], float)
     t = t[np.isfinite(t)]
-    return {"level": level, "table": table, "test": test, "algorithm": alg, "sigma_arcsec": sigma,
-            "runs": n, "completed": len(ok), "n_id_pct": pct(len(ok), n), "n_lt3_pct": pct(n_lt3, len(ok)),
-            "correct_pct": pct(n_lt3, n),
-            "t_avg_ms": float(t.mean()) if t.size else float("nan"),
-            "t_median_ms": float(np.median(t)) if t.size else float("nan"),
-            "identified_stars": ident, "correct_stars": corr, "true_stars": true,
-            "precision_pct": pct(corr, ident), "recall_pct": pct(corr, true),
-            "wrong_ids": sum(r["n_wrong"] for r in rs),
-            "runs_with_wrong": sum(1 for r in ok if r["n_wrong"] > 0),
-            "errors": sum(1 for r in rs if r.get("error")),
-            "time_budget_failures": sum(1 for r in rs if timed_out(r)),
-            "answered_by": {m: sum(1 for r in ok if r["method"] == m) for m in sorted({r["method"] for r in ok})},
-            "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
-            "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan"),
-            "residual_rms_median_arcsec": median_of([r.get("residual_rms_arcsec") for r in ok]),
-            **_bound_stats(ok),
-            "paper": _paper_values(table, test, alg, sigma)}
+    return {
+        "level": level,
+        "table": table,
+        "test": test,
+        "algorithm": alg,
+        "sigma_arcsec": sigma,
+        "runs": n,
+        "completed": len(ok),
+        "n_id_pct": pct(len(ok), n),
+        "n_lt3_pct": pct(n_lt3, len(ok)),
+        "correct_pct": pct(n_lt3, n),
+        "t_avg_ms": float(t.mean()) if t.size else float("nan"),
+        "t_median_ms": float(np.median(t)) if t.size else float("nan"),
+        "identified_stars": ident,
+        "correct_stars": corr,
+        "true_stars": true,
+        "precision_pct": pct(corr, ident),
+        "recall_pct": pct(corr, true),
+        "wrong_ids": sum(r["n_wrong"] for r in rs),
+        "runs_with_wrong": sum(1 for r in ok if r["n_wrong"] > 0),
+        "errors": sum(1 for r in rs if r.get("error")),
+        "time_budget_failures": sum(1 for r in rs if timed_out(r)),
+        "answered_by": {m: sum(1 for r in ok if r["method"] == m) for m in sorted({r["method"] for r in ok})},
+        "attitude_error_median_arcsec": float(np.median(err)) if err.size else float("nan"),
+        "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan"),
+        "residual_rms_median_arcsec": median_of([r.get("residual_rms_arcsec") for r in ok]),
+        **_bound_stats(ok),
+        "paper": _paper_values(table, test, alg, sigma),
+    }
 
 
 def summarize(records) -> list[dict]:

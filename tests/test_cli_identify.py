@@ -408,3 +408,22 @@ def test_centroid_json_validates_and_an_all_nan_image_gives_null(sim, tmp_path, 
     assert data[1]["background"] is None and data[1]["noise"] is None  # all-NaN: null, not NaN
     assert data[0]["format"] == "startrack.centroid/1" and data[0]["config"]["k_sigma"] == 5.0
     assert len(data[0]["stars"]) > 5
+
+
+def test_identify_and_calibrate_take_the_centroid_options(tmp_path, capsys):
+    """--k-sigma and friends reach the centroider from identify and calibrate; bad values are usage errors."""
+    import json
+
+    from startrack.cli import main
+
+    sim = tmp_path / "sim"
+    assert main(["simulate", "paper/test1", "-o", str(sim), "--frames", "1", "--seed", "3", "--quiet"]) == 0
+    frame = str(sim / "frame_0000.png")
+    capsys.readouterr()
+    main(["identify", frame, "--json", "--quiet"])
+    n_default = len(json.loads(capsys.readouterr().out)[0]["stars"])
+    main(["identify", frame, "--json", "--quiet", "--k-sigma", "200"])
+    n_strict = len(json.loads(capsys.readouterr().out)[0]["stars"])
+    assert 0 < n_strict < n_default
+    assert main(["identify", frame, "--k-sigma", "0"]) == 2
+    assert main(["calibrate", str(sim), "--min-area", "0", "-o", str(tmp_path / "c.cameramodel")]) == 2

@@ -86,3 +86,15 @@ def test_false_field_defaults_equal_eval_config():
     for name, value in evaluate.FALSE_FIELD_DEFAULTS.items():
         assert getattr(EvalConfig, name) == value, name
     assert build_parser().parse_args(["evaluate", "S", "-o", "O"]).false_fields == EvalConfig.false_fields
+
+
+def test_centroid_tuning_defaults_equal_the_centroiders():
+    import inspect
+
+    from startrack.centroid import REFINE_MODES, extract_centroids
+    from startrack.cli import centroid_options
+
+    assert centroid_options.REFINE_MODES == tuple(REFINE_MODES)
+    sig = inspect.signature(extract_centroids).parameters
+    for name, value in centroid_options.DEFAULTS.items():
+        assert sig[name].default == value, name

@@ -80,6 +80,7 @@ def calibrate_folder(
     priors: bool = True,
     residual_png: bool = True,
     identify_map=None,
+    centroid_options: dict | None = None,
 ) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
@@ -103,6 +104,9 @@ def calibrate_folder(
         Fit weakly determined terms with those priors (and warn) instead of refusing to write the camera.
     residual_png : bool
         Draw the residual map (``report["residual_map"]``) as ``STEM_residuals.png`` beside the report.
+    centroid_options : dict, optional
+        Keywords of :func:`startrack.centroid.extract_centroids` for every image (frames identified
+        through ``identify_map`` use the defaults).
     identify_map : callable, optional
         ``identify_map(image_paths)`` yields, in order, each image's FrameResult or the exception
         that stopped it (e.g. :func:`startrack.app.distributed.identify_map_distributed`: the
@@ -141,7 +145,7 @@ def calibrate_folder(
     nominal = Camera.read(camera_path)
     report_path = Path(report_path) if report_path else default_report_path(output)
     solver = Solver(nominal, config or SolverConfig())
-    results, errors, matches = _identify_all(solver, jobs, v, progress, identify_map)
+    results, errors, matches = _identify_all(solver, jobs, v, progress, identify_map, centroid_options)
     report = {
         "format": "startrack.calibrate/1",
         "folder": str(folder),
@@ -189,37 +193,37 @@ def calibrate_folder(
 
 
 # ---- steps ----------------------------------------------------------------------
-def _identify_one(solver: Solver, job, keep_image: bool):
+def _identify_one(solver: Solver, job, keep_image: bool, centroid_options: dict | None = None):
     """Identify one image path, or one ``(name, x, y, flux)`` centroid frame."""
     if isinstance(job, tuple):
         name, x, y, flux = job
         return solver.identify_centroids(x, y, flux, name=str(name))
-    return solver.identify_image(job, name=job.name, keep_image=keep_image)
+    return solver.identify_image(job, name=job.name, keep_image=keep_image, **(centroid_options or {}))
 
 
-def _identify_stream(solver: Solver, jobs, keep_image: bool, identify_map):
+def _identify_stream(solver: Solver, jobs, keep_image: bool, identify_map, centroid_options=None):
     """(job, FrameResult or the exception that stopped it) per job, in order."""
     if identify_map is not None:
         images = [j for j in jobs if not isinstance(j, tuple)]
         remote = iter(identify_map(images)) if images else iter(())
         for job in jobs:
             if isinstance(job, tuple):
-                yield job, _identify_guarded(solver, job, keep_image)
+                yield job, _identify_guarded(solver, job, keep_image, centroid_options)
             else:
                 yield job, next(remote)
         return
     for job in jobs:
-        yield job, _identify_guarded(solver, job, keep_image)
+        yield job, _identify_guarded(solver, job, keep_image, centroid_options)
 
 
-def _identify_guarded(solver: Solver, job, keep_image: bool):
+def _identify_guarded(solver: Solver, job, keep_image: bool, centroid_options=None):
     try:
-        return _identify_one(solver, job, keep_image)
+        return _identify_one(solver, job, keep_image, centroid_options)
     except (OSError, ValueError, MemoryError) as exc:
         return exc
 
 
-def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None):
+def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None, centroid_options=None):
     """Identify every frame: the results, the unreadable frames and the matches of the identified frames.
 
     ``jobs`` are image paths or ``(name, x, y, flux)`` centroid frames. A frame that cannot be read
@@ -233,7 +237,7 @@ def _identify_all(solver: Solver, jobs, v, progress: bool, identify_map=None):
     from startrack.calibrate import FrameMatches
 
     results, errors, matches = [], [], []
-    stream = _identify_stream(solver, jobs, v.enabled, identify_map)
+    stream = _identify_stream(solver, jobs, v.enabled, identify_map, centroid_options)
     for i, (job, res) in enumerate(
         tqdm(stream, total=len(jobs), desc="identify", unit="frame", disable=not progress, leave=False)
     ):

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.centroid_options import OptionError, add_centroid_tuning, centroid_tuning, check_centroid_tuning
 from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 from startrack.cli.solver_options import add_solver_options, solver_config
 
@@ -98,6 +99,7 @@ def add_parser(sub) -> None:
     )
     add_quiet_option(p, "no progress bars or summary")
     add_solver_options(p)
+    add_centroid_tuning(p, "centroiding (as in startrack centroid)")
     g = p.add_argument_group("scale-out")
     g.add_argument(
         "--scheduler",
@@ -187,6 +189,10 @@ def run(args) -> int:
     )
     frames = _read_centroids(args.centroids) if args.centroids else None
     config = solver_config(args)
+    try:
+        check_centroid_tuning(args)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
     if args.scheduler and args.centroids:
         raise CliError("--scheduler identifies images; it cannot be used with --centroids")
     v = viz_from_args(args, "startrack calibrate")
@@ -213,6 +219,7 @@ def run(args) -> int:
                 oa_uncertainty_px=args.oa_uncertainty_px,
                 priors=not args.no_priors,
                 identify_map=hook,
+                centroid_options=centroid_tuning(args),
             )
     finally:
         v.close()

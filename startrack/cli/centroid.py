@@ -25,6 +25,13 @@ from startrack.cli import (
     expand_inputs,
     viz_from_args,
 )
+from startrack.cli.centroid_options import (
+    REFINE_MODES,  # noqa: F401 (re-exported: the --refine choices)
+    OptionError,
+    add_centroid_tuning,
+    centroid_tuning,
+    check_centroid_tuning,
+)
 
 if TYPE_CHECKING:
     import numpy as np
@@ -36,9 +43,6 @@ EPILOG = (
     "images are still processed); 2 usage error"
 )
 
-REFINE_MODES = ("none", "gaussian")
-"""The ``--refine`` choices: :data:`startrack.centroid.REFINE_MODES`, repeated so that ``--help`` needs no import
-of the centroid stage (tests/test_cli_imports.py checks they are equal)."""
 
 _FLAG_COLORS = {  # rerun colours of the detections, by their most important flag
     "ok": (60, 220, 60),
@@ -70,33 +74,8 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="print a JSON list: per image {image, stars: [{x, y, flux, snr, flags}], background, noise, psf_sigma_px}",
     )
-    p.add_argument("--k-sigma", type=float, default=5.0, help="detection threshold in sigma (default 5)")
     p.add_argument("--max-stars", type=int, default=None, help="keep only the N brightest")
-    p.add_argument(
-        "--refine",
-        choices=REFINE_MODES,
-        default="none",
-        help="'gaussian': refine centroids with a pixel-integrated Gaussian fit",
-    )
-    p.add_argument(
-        "--psf-sigma",
-        type=float,
-        default=None,
-        metavar="PX",
-        help="PSF sigma in px (default: estimated from each image)",
-    )
-    p.add_argument("--min-area", type=int, default=2, metavar="PX", help="smallest detection area (default 2)")
-    p.add_argument("--max-area", type=int, default=3000, metavar="PX", help="largest detection area (default 3000)")
-    p.add_argument(
-        "--saturation",
-        type=float,
-        default=None,
-        metavar="ADU",
-        help="saturation level (default: from the file's bit depth / clipped maximum)",
-    )
-    p.add_argument(
-        "--gain", type=float, default=None, metavar="E_PER_ADU", help="electrons per ADU, adds shot noise to the SNR"
-    )
+    add_centroid_tuning(p)
     p.add_argument("--limit", type=int, default=20, help="rows per image in the text listing (default 20)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-image messages on stderr")
     add_viz_options(p)
@@ -124,24 +103,12 @@ def result_to_json(image_name: str, res, options: dict | None = None) -> dict:
 
 def check_options(args) -> None:
     """``CliError`` naming the option for a value out of range (checked before any image is read)."""
-    import math
-
-    def positive(name, value, allow_none=True):
-        if value is None and allow_none:
-            return
-        if not (math.isfinite(value) and value > 0):
-            raise CliError(f"{name} must be a finite number > 0, got {value}")
-
-    positive("--k-sigma", args.k_sigma, allow_none=False)
-    positive("--psf-sigma", args.psf_sigma)
-    positive("--saturation", args.saturation)
-    positive("--gain", args.gain)
+    try:
+        check_centroid_tuning(args)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
     if args.max_stars is not None and args.max_stars < 1:
         raise CliError(f"--max-stars must be >= 1, got {args.max_stars}")
-    if args.min_area < 1:
-        raise CliError(f"--min-area must be >= 1 px, got {args.min_area}")
-    if args.max_area < args.min_area:
-        raise CliError(f"--max-area ({args.max_area} px) must be >= --min-area ({args.min_area} px)")
 
 
 def log_centroids(v, image: np.ndarray, res, prefix: str = "centroid") -> None:
@@ -210,16 +177,7 @@ def _print_table(name: str, res, limit: int, emit=print) -> None:
 
 
 def _options(args) -> dict:
-    return dict(
-        k_sigma=args.k_sigma,
-        max_stars=args.max_stars,
-        refine=args.refine,
-        psf_sigma_px=args.psf_sigma,
-        min_area_px=args.min_area,
-        max_area_px=args.max_area,
-        saturation_adu="auto" if args.saturation is None else args.saturation,
-        gain_e_per_adu=args.gain,
-    )
+    return dict(max_stars=args.max_stars, **centroid_tuning(args))
 
 
 def run(args) -> int:

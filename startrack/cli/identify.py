@@ -22,6 +22,7 @@ from startrack.cli import (
     is_folder_output,
     viz_from_args,
 )
+from startrack.cli.centroid_options import OptionError, add_centroid_tuning, centroid_tuning, check_centroid_tuning
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.cli.wcs_options import add_wcs_options, wcs_output_names, write_wcs_outputs
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes
@@ -78,6 +79,7 @@ def add_parser(sub) -> None:
         "`startrack centroid --json`); repeatable, glob patterns allowed",
     )
     add_solver_options(p)
+    add_centroid_tuning(p, "centroiding (as in startrack centroid)")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="print one JSON object per frame (a JSON list, at the end)")
     out.add_argument("--jsonl", action="store_true", help="print one JSON object per line, each as its frame finishes")
@@ -326,7 +328,7 @@ class _Run:
         centroids are out of range is its ``ValueError`` instead)."""
         if kind == "image":
             keep = self.rec.enabled or bool(self.args.plot)
-            return [self.solver.identify_image(path, keep_image=keep)]
+            return [self.solver.identify_image(path, keep_image=keep, **centroid_tuning(self.args))]
         frames = []
         for name, x, y, f in read_centroid_file(Path(path)):
             try:
@@ -382,6 +384,10 @@ def _write_plot(out: Path, res) -> None:
 
 def _prepare(args) -> list[tuple[str, str]]:
     """Expand the inputs, check the outputs and optional libraries before any frame is processed; the jobs."""
+    try:
+        check_centroid_tuning(args)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
     args.images = expand_inputs(args.images)
     args.centroids = expand_inputs(args.centroids, suffixes=(".json",), what="centroid JSON")
     if not args.images and not args.centroids:

@@ -1,0 +1,140 @@
+"""Compiled pre-check of the robust NDSIA's hypotheses (:mod:`startrack.identify.robust`, step 2).
+
+:func:`_precheck` keeps the (kernel triangle, vertex order, database candidate) triples
+whose catalogue triangle has the observed handedness and whose three sides share one focal
+scale with the observed sides within the stated focal uncertainty; its loop
+(:func:`_precheck_kernel`) is compiled with numba and tests squared chords first, so that
+most candidates are rejected before any arctangent.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _side_rad(v, i, j):
+    """Angle (rad) between rows ``i`` and ``j`` of the unit vectors ``v``.
+
+    By the formula of :func:`startrack.identify.robust_verify._sides`.
+    """
+    cx = v[i, 1] * v[j, 2] - v[i, 2] * v[j, 1]
+    cy = v[i, 2] * v[j, 0] - v[i, 0] * v[j, 2]
+    cz = v[i, 0] * v[j, 1] - v[i, 1] * v[j, 0]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), v[i, 0] * v[j, 0] + v[i, 1] * v[j, 1] + v[i, 2] * v[j, 2])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ratio_ok(so, cs, side_tol, ff):
+    """One side: ratio observed / catalogue (``cs`` rad) within ``ff`` plus the side's noise."""
+    return abs(so / max(cs, 1e-12) - 1) <= ff + side_tol / max(cs, 1e-9)
+
+
+@numba.njit(cache=True, nogil=True)
+def _common_scale(s0, s1, s2, vec, i0, i1, i2, side_tol, ff):
+    """The common-scale test of catalogue triangle ``(i0, i1, i2)`` against the observed sides ``s0, s1, s2``.
+
+    Each side ratio within ``ff`` plus its noise, side by side (most candidates fail
+    on the first, so the other sides are rarely computed), then their spread.
+    """
+    c0 = _side_rad(vec, i0, i1)
+    if not _ratio_ok(s0, c0, side_tol, ff):
+        return False
+    c1 = _side_rad(vec, i0, i2)
+    if not _ratio_ok(s1, c1, side_tol, ff):
+        return False
+    c2 = _side_rad(vec, i1, i2)
+    if not _ratio_ok(s2, c2, side_tol, ff):
+        return False
+    r0, r1, r2 = s0 / max(c0, 1e-12), s1 / max(c1, 1e-12), s2 / max(c2, 1e-12)
+    tmax = max(max(side_tol / max(c0, 1e-9), side_tol / max(c1, 1e-9)), side_tol / max(c2, 1e-9))
+    return max(max(r0, r1), r2) - min(min(r0, r1), r2) <= 2 * tmax + 0.1 * ff
+
+
+def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: float, ff: float):
+    """Hypotheses of a batch: the (triangle, vertex order, candidate) triples that pass the pre-checks.
+
+    Candidates ``starts[t]:starts[t + 1]`` (database rows ``rows``) belong to kernel
+    triangle ``t``; for each of its vertex orders ``k`` with ``use[t, k]`` (identity
+    first), the candidates whose catalogue triangle has the handedness ``hand_obs[t, k]``
+    and whose sides share one focal scale with ``sides_obs[t, k]`` (rad; see
+    :func:`_common_scale`). Returns ``(t, k, c)`` arrays, in that order.
+
+    A side passes only if its angle lies in ``[(s - T) / (1 + ff), (s + T) / (1 - ff)]``
+    (``s`` the observed side, ``T = side_tol``); that interval as squared chords, widened
+    by 1e-7 (far beyond rounding), rejects most candidates before any arctangent.
+    """
+    lo = np.clip((sides_obs - side_tol) / (1 + ff), 0.0, np.pi)
+    hi = np.clip((sides_obs + side_tol) / (1 - ff), 0.0, np.pi) if ff < 1 else np.full_like(sides_obs, np.pi)
+    chord2_lo = (2 * np.sin(lo / 2)) ** 2 * (1 - 1e-7)
+    chord2_hi = np.where(hi >= np.pi, np.inf, (2 * np.sin(hi / 2)) ** 2 * (1 + 1e-7))
+    return _precheck_kernel(
+        starts,
+        rows,
+        stars,
+        vec,
+        use,
+        hand_obs,
+        np.ascontiguousarray(sides_obs),
+        np.ascontiguousarray(chord2_lo),
+        np.ascontiguousarray(chord2_hi),
+        side_tol,
+        ff,
+    )
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _chord2(vec, i, j):
+    dx, dy, dz = vec[i, 0] - vec[j, 0], vec[i, 1] - vec[j, 1], vec[i, 2] - vec[j, 2]
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _chords_ok(vec, i0, i1, i2, lo, hi):
+    """The squared chords of sides 0-1, 0-2, 1-2 within ``lo``, ``hi`` (3,) (a necessary condition)."""
+    c0, c1, c2 = _chord2(vec, i0, i1), _chord2(vec, i0, i2), _chord2(vec, i1, i2)
+    return lo[0] <= c0 <= hi[0] and lo[1] <= c1 <= hi[1] and lo[2] <= c2 <= hi[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_lo, chord2_hi, side_tol, ff):
+    """The loop of :func:`_precheck`: one pass over the candidates' stars per vertex order.
+
+    Measured on feb16 frames: ~150 ns per candidate in numpy (gathers of (C, 3, 3)
+    temporaries), most of it avoided here by testing the chords first.
+    """
+    n = rows.shape[0]
+    out_t = np.empty(n, np.int64)
+    out_k = np.empty(n, np.int64)
+    out_c = np.empty(n, np.int64)
+    m = 0
+    for t in range(starts.shape[0] - 1):
+        for k in range(3):
+            if not use[t, k]:
+                continue
+            lo, hi, so = chord2_lo[t, k], chord2_hi[t, k], sides_obs[t, k]
+            for c in range(starts[t], starts[t + 1]):
+                i0, i1, i2 = stars[rows[c], 0], stars[rows[c], 1], stars[rows[c], 2]
+                if not _chords_ok(vec, i0, i1, i2, lo, hi):
+                    continue
+                det = (
+                    vec[i0, 0] * (vec[i1, 1] * vec[i2, 2] - vec[i1, 2] * vec[i2, 1])
+                    + vec[i0, 1] * (vec[i1, 2] * vec[i2, 0] - vec[i1, 0] * vec[i2, 2])
+                    + vec[i0, 2] * (vec[i1, 0] * vec[i2, 1] - vec[i1, 1] * vec[i2, 0])
+                )
+                if (det > 0) != hand_obs[t, k]:
+                    continue
+                if _common_scale(so[0], so[1], so[2], vec, i0, i1, i2, side_tol, ff):
+                    if m == out_t.shape[0]:  # more hypotheses than candidates (several orders): grow
+                        out_t, out_k, out_c = _grow(out_t), _grow(out_k), _grow(out_c)
+                    out_t[m], out_k[m], out_c[m] = t, k, c
+                    m += 1
+    return out_t[:m].copy(), out_k[:m].copy(), out_c[:m].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow(a):
+    b = np.empty(2 * a.shape[0] + 1, a.dtype)
+    b[: a.shape[0]] = a
+    return b

@@ -14,29 +14,33 @@ residual variance of that fit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import mrcal
 import numpy as np
-from scipy.optimize import least_squares
 
 from startrack.attitude import solve_wahba_svd
 from startrack.calibrate.covariance import marginal_information
+from startrack.calibrate.lsq import _Fit, _subproblem
 from startrack.calibrate.matches import CalibrationError, FrameMatches, check_frame
 from startrack.calibrate.model import (
     IntrinsicsLayout,
     StackedStars,
-    assemble_jacobian,
     convert_intrinsics,
     lensmodel_of,
     residuals_and_jacobian,
 )
+from startrack.calibrate.priors import (
+    DISTORTION_PRIOR_SIGMA,
+    _posterior_covariance,
+    _Prior,
+    _weak_terms,
+    distortion_prior_sigma,
+)
+from startrack.calibrate.rejection import _anneal, _check_final_set, _reject_outliers, _Rejection
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.camera import Camera
-from startrack.geometry import rotation_exp
 
-_MAD_TO_SIGMA = 1.4826
-_SPARSE_ABOVE = 25_000  # Jacobian entries above which the sparse (LSMR) path is used (measured faster)
+__all__ = ["calibrate_camera", "DISTORTION_PRIOR_SIGMA", "distortion_prior_sigma"]
 
 
 def calibrate_camera(
@@ -177,64 +181,6 @@ def calibrate_camera(
     return again
 
 
-#: default 1σ of the priors on distortion terms (centred on the starting camera's): radial terms
-#: k1..k6 0.05, tangential p1, p2 and thin-prism s1..s4 0.01
-DISTORTION_PRIOR_SIGMA = {
-    "k1": 0.05,
-    "k2": 0.05,
-    "k3": 0.05,
-    "k4": 0.05,
-    "k5": 0.05,
-    "k6": 0.05,
-    "p1": 0.01,
-    "p2": 0.01,
-    "s1": 0.01,
-    "s2": 0.01,
-    "s3": 0.01,
-    "s4": 0.01,
-}
-
-
-def distortion_prior_sigma(names, prior_distortion=None) -> dict:
-    """1σ of the prior of every distortion term among ``names`` (see :func:`calibrate_camera`)."""
-    terms = [n for n in names if n in DISTORTION_PRIOR_SIGMA]
-    if prior_distortion is None:
-        return {n: DISTORTION_PRIOR_SIGMA[n] for n in terms}
-    if isinstance(prior_distortion, dict):
-        out = {n: float(prior_distortion.get(n, DISTORTION_PRIOR_SIGMA[n])) for n in terms}
-    else:
-        out = {n: float(prior_distortion) for n in terms}
-    if not all(v > 0 for v in out.values()):
-        raise ValueError(f"prior_distortion must be > 0, got {prior_distortion!r}")
-    return out
-
-
-def _weak_terms(
-    result: CalibrationResult, layout, max_sigma_pp_px: float, pp_sigma: float, dist_sigma: dict, given: dict
-):
-    """Priors ({name: 1σ}) for the weakly determined terms of ``result``, and a warning per group."""
-    sig = result.sigma
-    weak, notes = {}, []
-    pp = [n for n in ("cx", "cy") if n in layout.names and n not in given]
-    if pp and any(not np.isfinite(sig[n]) or sig[n] > max_sigma_pp_px for n in pp):
-        weak.update({n: pp_sigma for n in pp})
-        worst = max(sig[n] for n in pp)
-        notes.append(
-            f"the principal point is weakly determined by these stars (sigma {worst:.3g} px > "
-            f"{max_sigma_pp_px:.3g} px without a prior): fitted with a prior, nominal ± {pp_sigma:.3g} px"
-        )
-    bad = [n for n, s in dist_sigma.items() if n not in given and (not np.isfinite(sig[n]) or sig[n] > s)]
-    if bad:
-        weak.update({n: dist_sigma[n] for n in bad})
-        notes.append(
-            "distortion terms weakly determined (sigma above the prior's): "
-            + ", ".join(f"{n} (sigma {sig[n]:.3g})" for n in bad)
-            + "; fitted with priors "
-            + ", ".join(f"{n} = nominal ± {dist_sigma[n]:.3g}" for n in bad)
-        )
-    return weak, notes
-
-
 @dataclass(frozen=True)
 class _Options:
     """Solver options of :func:`calibrate_camera`."""
@@ -247,39 +193,6 @@ class _Options:
     scale_covariance: bool
     rejection: _Rejection
     limits: tuple  # min_dof, max_sigma_f_rel, max_sigma_pp_px
-
-
-@dataclass(frozen=True)
-class _Prior:
-    """Gaussian priors on some free intrinsics: rows ``s·(p[idx] - mean) / sigma`` of the whitened problem."""
-
-    idx: np.ndarray
-    mean: np.ndarray
-    sigma: np.ndarray
-    names: tuple
-
-    @classmethod
-    def of(cls, layout: IntrinsicsLayout, base, sigma_by_name: dict) -> _Prior | None:
-        if not sigma_by_name:
-            return None
-        names = tuple(n for n in layout.names if n in sigma_by_name)
-        idx = np.array([layout.names.index(n) for n in names])
-        p0 = layout.pack(base)
-        return cls(idx, p0[idx], np.array([float(sigma_by_name[n]) for n in names]), names)
-
-    def rows(self, p, scale: float) -> np.ndarray:
-        return scale * (np.asarray(p)[self.idx] - self.mean) / self.sigma
-
-    def jacobian(self, n_cols: int, scale: float) -> np.ndarray:
-        J = np.zeros((self.idx.size, n_cols))
-        J[np.arange(self.idx.size), self.idx] = scale / self.sigma
-        return J
-
-    def information(self, P: int) -> np.ndarray:
-        """Prior information (P, P) in the parameters' own units (1/σ² on the diagonal)."""
-        out = np.zeros((P, P))
-        out[self.idx, self.idx] = 1.0 / self.sigma**2
-        return out
 
 
 def _calibrate_once(
@@ -347,59 +260,6 @@ def _calibrate_once(
 
 
 # ---- sections of calibrate_camera -----------------------------------------------
-@dataclass
-class _Fit:
-    """The fixed parts of the least-squares problem: stars, parameterisation and solver options."""
-
-    stars: StackedStars
-    layout: IntrinsicsLayout
-    base: np.ndarray
-    loss: str
-    max_iterations: int
-    callback: object
-    sparse: bool | None
-    history: list = field(default_factory=list)
-    prior: _Prior | None = None
-    prior_scale: float = 1.0
-
-    def residuals(self, p, R_ref):
-        """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
-        return _all_residuals(p, self.stars, self.layout, self.base, R_ref)
-
-    def solve(self, p, R_ref, use, active, loss, f_scale, rnd, stage):
-        """One least-squares fit over the stars ``use`` of the ``active`` frames."""
-        return _solve(
-            p,
-            R_ref,
-            self.stars,
-            use,
-            active,
-            self.layout,
-            self.base,
-            loss,
-            f_scale,
-            self.max_iterations,
-            self.history,
-            rnd,
-            stage,
-            self.callback,
-            self.sparse,
-            self.prior,
-            self.prior_scale,
-        )
-
-
-@dataclass(frozen=True)
-class _Rejection:
-    """Outlier-rejection thresholds (see :func:`calibrate_camera`)."""
-
-    outlier_sigma: float
-    max_residual_px: float
-    min_stars_per_frame: int
-    min_inlier_fraction: float
-    min_dof: int
-
-
 def _check_options(loss, outlier_sigma, max_residual_px, min_stars_per_frame) -> None:
     if loss not in ("linear", "soft_l1", "huber", "cauchy", "arctan"):
         raise ValueError(f"loss must be linear, soft_l1, huber, cauchy or arctan, got {loss!r}")
@@ -452,100 +312,6 @@ def _stack(data, P: int):
     return stars, np.array([d[3] for d in data])
 
 
-def _anneal(fit: _Fit, p, R_ref, max_rounds: int):
-    """Robust rounds with the loss scale shrinking to the residual scale until it settles.
-
-    The initial residuals are dominated by the wrong camera and attitudes, not by noise:
-    no star is judged before this settles. Returns p, R_ref, the scale, the in-front mask
-    and the last round number.
-    """
-    active = np.ones(fit.stars.n_frames, bool)
-    res_w, _, front = fit.residuals(p, R_ref)
-    inlier = front.copy()
-    if not inlier.any():
-        raise CalibrationError("no matched star is in front of the camera with the initial attitudes (R_init)")
-    scale = _robust_scale(res_w[inlier])
-    rnd = 0
-    for rnd in range(max_rounds):
-        fit.prior_scale = max(scale, 1e-6)
-        p, R_ref = fit.solve(p, R_ref, inlier, active, fit.loss, max(scale, 1e-6), rnd, "robust")
-        res_w, _, front = fit.residuals(p, R_ref)
-        inlier = front
-        new_scale = _robust_scale(res_w[inlier]) if inlier.any() else scale
-        settled = new_scale > 0.7 * scale
-        scale = new_scale
-        if settled:
-            break
-    return p, R_ref, scale, front, rnd
-
-
-def _reject_frames(stars: StackedStars, new_inlier, active, frame_reason, rej: _Rejection):
-    """Frames left with too few inliers (or too small an inlier fraction) are deactivated, with a reason."""
-    new_active = active.copy()
-    for k in np.flatnonzero(active):
-        sel = stars.frame == k
-        n_in, n = int(new_inlier[sel].sum()), int(sel.sum())
-        if n_in < rej.min_stars_per_frame:
-            new_active[k], frame_reason[k] = (
-                False,
-                (f"only {n_in} of {n} stars fit the camera (need >= {rej.min_stars_per_frame})"),
-            )
-        elif n_in < rej.min_inlier_fraction * n:
-            new_active[k], frame_reason[k] = (
-                False,
-                (f"only {n_in} of {n} stars fit the camera (< {rej.min_inlier_fraction:.0%}): misidentified?"),
-            )
-    return new_active
-
-
-def _reject_outliers(fit: _Fit, rej: _Rejection, p, R_ref, scale, front, rnd: int, max_rounds: int):
-    """Reject stars (re-admitting those that fit again) and frames left with too few, re-solve, repeat.
-
-    Returns p, R_ref, the stars used (M,) bool, the active frames (K,) bool and each frame's rejection reason.
-    """
-    stars, P = fit.stars, fit.layout.size
-    active = np.ones(stars.n_frames, bool)
-    frame_reason = [""] * stars.n_frames
-    inlier = front
-    res_w, res_px, front = fit.residuals(p, R_ref)
-    for rnd in range(rnd + 1, rnd + 1 + max_rounds):  # noqa: B020 (continues the round count of _anneal)
-        use = inlier & active[stars.frame]
-        n_used, k_used = int(use.sum()), int(np.unique(stars.frame[use]).size)
-        dof_round = 2 * n_used - P - 3 * k_used
-        if dof_round < rej.min_dof:
-            break  # too few residual degrees of freedom to tell outliers from noise
-        # the fitted residuals are smaller than the noise by sqrt(dof / m): undo that bias
-        scale = _robust_scale(res_w[use]) * np.sqrt(2 * n_used / dof_round)
-        norm_w = np.hypot(res_w[:, 0], res_w[:, 1])
-        norm_px = np.hypot(res_px[:, 0], res_px[:, 1])
-        new_inlier = front & (norm_w <= max(rej.outlier_sigma * scale, 1e-6)) & (norm_px <= rej.max_residual_px)
-        new_active = _reject_frames(stars, new_inlier, active, frame_reason, rej)
-        stable = np.array_equal(new_inlier & new_active[stars.frame], use) and np.array_equal(new_active, active)
-        inlier, active = new_inlier, new_active
-        if stable or not (inlier & active[stars.frame]).any():
-            break
-        p, R_ref = fit.solve(p, R_ref, inlier & active[stars.frame], active, fit.loss, max(scale, 1e-6), rnd, "robust")
-        res_w, res_px, front = fit.residuals(p, R_ref)
-    return p, R_ref, inlier & active[stars.frame], active, frame_reason
-
-
-def _check_final_set(use, active, P: int, reports, data, frame_reason) -> int:
-    """Residual degrees of freedom of the final inlier set (raises when nothing or too little is left)."""
-    if not active.any() or not use.any():
-        raise CalibrationError(
-            "every frame was rejected: "
-            + "; ".join(f"{reports[d[0]].name}: {frame_reason[k]}" for k, d in enumerate(data))
-        )
-    n_use, K_use = int(use.sum()), int(active.sum())
-    dof = 2 * n_use - P - 3 * K_use
-    if dof <= 0:
-        raise CalibrationError(
-            f"too few stars to constrain the model after outlier rejection: {n_use} stars in "
-            f"{K_use} frames give {2 * n_use} residuals for {P + 3 * K_use} unknowns"
-        )
-    return dof
-
-
 def _covariance(fit: _Fit, p, R_ref, use, active, dof: int, scale_covariance: bool):
     """chi², the intrinsics' covariance (attitudes marginalised, priors added), 1σ, the marginal information of
     the stars and the condition number of the posterior information (scaled to unit diagonal)."""
@@ -560,21 +326,6 @@ def _covariance(fit: _Fit, p, R_ref, use, active, dof: int, scale_covariance: bo
     else:
         cov, cond = _posterior_covariance(mi.information / s2 + fit.prior.information(fit.layout.size))
     return chi2, cov, np.sqrt(np.clip(np.diag(cov), 0, None)), mi, cond
-
-
-def _posterior_covariance(info):
-    """Inverse of an information matrix in unit-diagonal form, and its condition number (inf when singular)."""
-    P = info.shape[0]
-    d = np.sqrt(np.clip(np.diag(info), 0, None))
-    if np.any(d == 0):
-        return np.full((P, P), np.inf), float("inf")
-    n = info / np.outer(d, d)
-    ev = np.linalg.eigvalsh(0.5 * (n + n.T))
-    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    if not np.isfinite(cond) or cond > 1e14:
-        return np.full((P, P), np.inf), float("inf")
-    cov = np.linalg.inv(n) / np.outer(d, d)
-    return 0.5 * (cov + cov.T), cond
 
 
 def _determination_reasons(
@@ -638,120 +389,3 @@ def _safe_len(fm) -> int:
 def _rms(res) -> float:
     res = np.asarray(res, float)
     return float(np.sqrt(np.mean(res**2))) if res.size else float("nan")
-
-
-def _robust_scale(res_w) -> float:
-    """Per-axis standard deviation from the median absolute residual (robust to outliers)."""
-    return float(_MAD_TO_SIGMA * np.median(np.abs(res_w)))
-
-
-def _all_residuals(p, stars: StackedStars, layout, base, R_ref):
-    """Whitened and pixel residuals (M, 2) of every star, and whether it is in front of the camera."""
-    intr = layout.unpack(p, base)
-    v = np.einsum("mij,mj->mi", R_ref[stars.frame], stars.r_icrs)
-    q = np.asarray(mrcal.project(np.ascontiguousarray(v), layout.lensmodel, intr))
-    res_px = q - stars.px
-    front = v[:, 2] > 0
-    res_px[~front] = np.inf
-    return res_px / stars.sigma_px[:, None], res_px, front
-
-
-def _subproblem(stars: StackedStars, use, active, R_ref):
-    """The stars in ``use`` with frames re-indexed over the active frames."""
-    idx = np.cumsum(active) - 1
-    sub = stars.subset(use)
-    sub.frame = idx[sub.frame]
-    sub.n_frames = int(active.sum())
-    return sub, R_ref[active]
-
-
-def _solve(
-    p,
-    R_ref,
-    stars,
-    use,
-    active,
-    layout,
-    base,
-    loss,
-    f_scale,
-    max_iterations,
-    history,
-    rnd,
-    stage,
-    callback,
-    sparse,
-    prior=None,
-    prior_scale=1.0,
-):
-    """One least-squares fit over the used stars; returns the intrinsics and the re-centred attitudes."""
-    sub, R_sub = _subproblem(stars, use, active, R_ref)
-    P = layout.size
-    n = P + 3 * sub.n_frames
-    use_sparse = (2 * len(sub.frame) * n > _SPARSE_ABOVE) if sparse is None else bool(sparse)
-    cache = {}
-
-    def fun(x):
-        res, Ji, Jr = residuals_and_jacobian(x, sub, layout, base, R_sub)
-        cache["x"], cache["J"] = x.copy(), (Ji, Jr)
-        if prior is None:
-            return res
-        return np.concatenate([res, prior.rows(x[:P], prior_scale)])
-
-    def jac(x):
-        if "x" not in cache or not np.array_equal(cache["x"], x):
-            fun(x)
-        Ji, Jr = cache["J"]
-        J = assemble_jacobian(Ji, Jr, sub.frame, sub.n_frames, use_sparse)
-        if prior is None:
-            return J
-        Jp = prior.jacobian(n, prior_scale)
-        if use_sparse:
-            from scipy.sparse import csr_matrix, vstack
-
-            return vstack([J, csr_matrix(Jp)], format="csr")
-        return np.vstack([J, Jp])
-
-    def cb(intermediate_result):
-        intr = layout.unpack(intermediate_result.x[:P], base)
-        n_done = sum(1 for h in history if h["round"] == rnd and h["stage"] == stage)
-        rec = {
-            "round": int(rnd),
-            "stage": stage,
-            "iteration": n_done,
-            "f_px": float(0.5 * (intr[0] + intr[1])),
-            "fx_px": float(intr[0]),
-            "fy_px": float(intr[1]),
-            "cx_px": float(intr[2]),
-            "cy_px": float(intr[3]),
-            "cost": float(intermediate_result.cost),
-        }
-        history.append(rec)
-        if callback is not None:
-            callback(rec)
-
-    x0 = np.concatenate([p, np.zeros(3 * sub.n_frames)])
-    # tight LSMR tolerances: the default ones give inexact steps and hundreds of iterations
-    kw = dict(tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12}) if use_sparse else {}
-    sol = least_squares(
-        fun,
-        x0,
-        jac=jac,
-        method="trf",
-        loss=loss,
-        f_scale=f_scale,
-        x_scale="jac",
-        max_nfev=max_iterations,
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-12,
-        callback=cb,
-        **kw,
-    )
-    p_new = sol.x[:P]
-    omega = sol.x[P:].reshape(-1, 3)
-    R_new = R_ref.copy()
-    R_new[active] = rotation_exp(omega) @ R_sub
-    # keep the attitudes exact rotations after re-centring
-    U, _, Vt = np.linalg.svd(R_new)
-    return p_new, U @ Vt

@@ -45,11 +45,15 @@ between the solvers of scenes with the same catalogue and nominal camera.
 
 Modules: :mod:`~startrack.app.evaluate.config` (what to run),
 :mod:`~startrack.app.evaluate.state` (per-process solvers),
-:mod:`~startrack.app.evaluate.runs` (records, the process pool),
+:mod:`~startrack.app.evaluate.records` (one run's records),
+:mod:`~startrack.app.evaluate.runs` (chunks, the process pool, Dask),
+:mod:`~startrack.app.evaluate.chunks` (resumable chunk files),
+:mod:`~startrack.app.evaluate.tracking` (the tracking sequences),
 :mod:`~startrack.app.evaluate.falsematch` (random fields),
 :mod:`~startrack.app.evaluate.bounds` (error against the Cramér–Rao bound),
 :mod:`~startrack.app.evaluate.stats` (summaries),
-:mod:`~startrack.app.evaluate.report` (Markdown and JSON),
+:mod:`~startrack.app.evaluate.report` (Markdown and JSON; sections in ``report_sections``, formats in
+``report_format``),
 :mod:`~startrack.app.evaluate.figures` (histograms, matplotlib).
 """
 

@@ -129,7 +129,14 @@ def add_parser(sub) -> None:
         "records (e.g. -o docs/ for docs/results.md)",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the histogram PNGs")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "-q",
+        "--quiet",
+        "--no-progress",
+        dest="no_progress",
+        action="store_true",
+        help="no progress bar (--no-progress is the older name)",
+    )
     p.set_defaults(func=run)
 
 

@@ -26,9 +26,20 @@ def _cli(*argv: str) -> str:
     return out.stdout
 
 
+def _rounded(x):
+    """Floats to 9 significant digits: another process's numpy SIMD sums differ in the last bit."""
+    if isinstance(x, float):
+        return float(f"{x:.9g}")
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    return x
+
+
 def _comparable(d: dict) -> dict:
-    """An identify JSON object without its wall-clock timings, through JSON like the CLI's."""
-    return {k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"}
+    """An identify JSON object without its wall-clock timings, through JSON like the CLI's, floats to 9 digits."""
+    return _rounded({k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"})
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +58,9 @@ def test_identify_image_equals_the_cli_json(demo):
     assert _comparable(res.to_dict()) == _comparable(cli[0])
     a, ca = res.attitude, cli[0]["attitude"]
     for key in ("ra_deg", "dec_deg", "roll_deg", "center_ra_deg", "center_dec_deg", "sigma_boresight_arcsec"):
-        assert getattr(a, key) == ca[key], key
-    np.testing.assert_array_equal(a.R_cam_icrs, ca["R_cam_icrs"])
-    np.testing.assert_array_equal(a.quaternion_wxyz, ca["quaternion_wxyz"])
+        assert getattr(a, key) == pytest.approx(ca[key], rel=1e-8), key
+    np.testing.assert_allclose(a.R_cam_icrs, ca["R_cam_icrs"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.quaternion_wxyz, ca["quaternion_wxyz"], rtol=0, atol=1e-12)
     assert [s.hip for s in res.stars] == [s["hip"] for s in cli[0]["stars"] if s["hip"] is not None]
     # and the answer is the truth's: HIP numbers of the rendered stars, boresight within a few arcsec
     truth = demo.frames[0].truth

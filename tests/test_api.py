@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import rounded
 
 import startrack
 from startrack import api
@@ -26,20 +27,9 @@ def _cli(*argv: str) -> str:
     return out.stdout
 
 
-def _rounded(x):
-    """Floats to 9 significant digits: another process's numpy SIMD sums differ in the last bit."""
-    if isinstance(x, float):
-        return float(f"{x:.9g}")
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_rounded(v) for v in x]
-    return x
-
-
 def _comparable(d: dict) -> dict:
     """An identify JSON object without its wall-clock timings, through JSON like the CLI's, floats to 9 digits."""
-    return _rounded({k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"})
+    return rounded({k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"}, 9)
 
 
 @pytest.fixture(scope="module")

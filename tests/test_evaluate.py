@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import rounded
 
 from startrack.app import evaluate as ev
 from startrack.attitude import attitude_error_deg, random_attitudes
@@ -19,19 +20,7 @@ PAPER_DIR = Path(__file__).resolve().parents[1] / "scenes" / "paper"
 def _no_timing(rows):
     """The rows without timings, as JSON text (so that NaN equals NaN), floats to 7 digits."""
     drop = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
-    return json.dumps([_rounded({k: v for k, v in r.items() if k not in drop}) for r in rows], sort_keys=True)
-
-
-def _rounded(x):
-    """Floats to 7 significant digits: the free-camera bounds amplify last-bit differences of numpy's
-    SIMD sums (memory alignment differs between processes) to ~1e-9 relative."""
-    if isinstance(x, float):
-        return float(f"{x:.7g}")
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_rounded(v) for v in x]
-    return x
+    return json.dumps([rounded({k: v for k, v in r.items() if k not in drop}) for r in rows], sort_keys=True)
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _helpers import rounded
 
 from startrack.app import evaluate as ev
 from startrack.app.evaluate import runs
@@ -22,19 +23,7 @@ TIMING = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
 
 def _no_timing(rows) -> str:
     """Rows without timings as JSON text (NaN equals NaN), floats to 7 digits."""
-    return json.dumps([_rounded({k: v for k, v in r.items() if k not in TIMING}) for r in rows], sort_keys=True)
-
-
-def _rounded(x):
-    """Floats to 7 significant digits: the free-camera bounds amplify last-bit differences of numpy's
-    SIMD sums (memory alignment differs between processes) to ~1e-9 relative."""
-    if isinstance(x, float):
-        return float(f"{x:.7g}")
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_rounded(v) for v in x]
-    return x
+    return json.dumps([rounded({k: v for k, v in r.items() if k not in TIMING}) for r in rows], sort_keys=True)
 
 
 def _same(a, b) -> None:

@@ -532,25 +532,32 @@ class Solver:
             threshold=self.config.max_false_match_probability,
         )
 
-    def identify_image(
-        self, image_or_path, name: str | None = None, keep_image: bool = False, **centroid_options
-    ) -> FrameResult:
-        """Centroid and identify one image (array or file path); ``keep_image`` keeps the pixels in the result."""
-        from startrack.centroid import extract_centroids
+    def load_image(self, image_or_path, name: str | None = None):
+        """``(image, name)``: a file read (:func:`startrack.imageio.read_image`) or an array taken as is,
+        checked against the camera's size (``ValueError`` naming the image otherwise)."""
         from startrack.imageio import read_image
 
-        t0 = time.perf_counter()
         if isinstance(image_or_path, (str, Path)):
             name = name or str(image_or_path)
             image = read_image(image_or_path)
         else:
             image = np.asarray(image_or_path)
-        t1 = time.perf_counter()
         if image.shape[:2] != (self.camera.height_px, self.camera.width_px):
             raise ValueError(
                 f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
                 f"model's {self.camera.width_px}x{self.camera.height_px}"
             )
+        return image, name
+
+    def identify_image(
+        self, image_or_path, name: str | None = None, keep_image: bool = False, **centroid_options
+    ) -> FrameResult:
+        """Centroid and identify one image (array or file path); ``keep_image`` keeps the pixels in the result."""
+        from startrack.centroid import extract_centroids
+
+        t0 = time.perf_counter()
+        image, name = self.load_image(image_or_path, name)
+        t1 = time.perf_counter()
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
         obstime = self.config.obstime_utc

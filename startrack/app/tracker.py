@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, fields
-from pathlib import Path
 
 import numpy as np
 
@@ -318,20 +317,9 @@ class Tracker:
     ) -> TrackResult:
         """Centroid (:func:`startrack.centroid.extract_centroids`) and :meth:`feed` one image (array or path)."""
         from startrack.centroid import extract_centroids
-        from startrack.imageio import read_image
 
         t0 = time.perf_counter()
-        if isinstance(image_or_path, (str, Path)):
-            name = name or str(image_or_path)
-            image = read_image(image_or_path)
-        else:
-            image = np.asarray(image_or_path)
-        cam = self.solver.camera
-        if image.shape[:2] != (cam.height_px, cam.width_px):
-            raise ValueError(
-                f"{name or 'image'}: size {image.shape[1]}x{image.shape[0]} does not match the camera "
-                f"model's {cam.width_px}x{cam.height_px}"
-            )
+        image, name = self.solver.load_image(image_or_path, name)
         t1 = time.perf_counter()
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()

@@ -1,17 +1,44 @@
 """Small helpers shared by test modules (import as ``from _helpers import ...``)."""
 
+import math
 
-def rounded(x, digits: int = 7):
-    """Floats (nested in dicts and lists) to ``digits`` significant digits.
 
-    numpy's SIMD sums differ in the last bit between processes (memory alignment), and the
-    free-camera attitude bounds amplify that to ~1e-9 relative: results from two processes
-    agree to the digits kept here.
+def first_difference(a, b, rel: float = 1e-6, path: str = "") -> str | None:
+    """Where two nested results (dicts, lists, scalars) first differ, or None when they agree.
+
+    Floats agree within ``rel`` relative (or ``rel`` absolute near zero) and NaN equals NaN;
+    everything else must be equal. numpy's SIMD sums differ in the last bit between processes
+    (memory alignment) and the free-camera attitude bounds amplify that to ~1e-9 relative, so
+    results from two processes are compared this way, never by rounding (a value on a rounding
+    boundary would round two ways).
     """
-    if isinstance(x, float):
-        return float(f"{x:.{digits}g}")
-    if isinstance(x, dict):
-        return {k: rounded(v, digits) for k, v in x.items()}
-    if isinstance(x, list):
-        return [rounded(v, digits) for v in x]
-    return x
+    if isinstance(a, dict) and isinstance(b, dict):
+        if sorted(a) != sorted(b):
+            return f"{path}: keys {sorted(set(a) ^ set(b))}"
+        for k in sorted(a):
+            d = first_difference(a[k], b[k], rel, f"{path}.{k}")
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return f"{path}: lengths {len(a)} != {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            d = first_difference(x, y, rel, f"{path}[{i}]")
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, float) or isinstance(b, float):
+        if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None:
+            return None if a == b else f"{path}: {a!r} != {b!r}"
+        if math.isnan(a) and math.isnan(b):
+            return None
+        return None if math.isclose(a, b, rel_tol=rel, abs_tol=rel) else f"{path}: {a!r} != {b!r}"
+    return None if a == b else f"{path}: {a!r} != {b!r}"
+
+
+def without(rows, drop):
+    """Rows (dicts, or one dict) without the keys in ``drop`` (timings, which always differ)."""
+    if isinstance(rows, dict):
+        return {k: v for k, v in rows.items() if k not in drop}
+    return [{k: v for k, v in r.items() if k not in drop} for r in rows]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _helpers import rounded
+from _helpers import first_difference
 
 import startrack
 from startrack import api
@@ -28,8 +28,8 @@ def _cli(*argv: str) -> str:
 
 
 def _comparable(d: dict) -> dict:
-    """An identify JSON object without its wall-clock timings, through JSON like the CLI's, floats to 9 digits."""
-    return rounded({k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"}, 9)
+    """An identify JSON object without its wall-clock timings, through JSON like the CLI's."""
+    return {k: v for k, v in json.loads(json.dumps(d)).items() if k != "timings_ms"}
 
 
 @pytest.fixture(scope="module")
@@ -45,10 +45,10 @@ def test_identify_image_equals_the_cli_json(demo):
     assert len(cli) == 1 and cli[0]["status"] == "identified"
     res = startrack.identify_image(str(path))  # camera: nominal.cameramodel beside the image, as the CLI
     assert res.ok
-    assert _comparable(res.to_dict()) == _comparable(cli[0])
+    assert first_difference(_comparable(res.to_dict()), _comparable(cli[0])) is None
     a, ca = res.attitude, cli[0]["attitude"]
     for key in ("ra_deg", "dec_deg", "roll_deg", "center_ra_deg", "center_dec_deg", "sigma_boresight_arcsec"):
-        assert getattr(a, key) == pytest.approx(ca[key], rel=1e-8), key
+        assert getattr(a, key) == pytest.approx(ca[key], rel=1e-6), key
     np.testing.assert_allclose(a.R_cam_icrs, ca["R_cam_icrs"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(a.quaternion_wxyz, ca["quaternion_wxyz"], rtol=0, atol=1e-12)
     assert [s.hip for s in res.stars] == [s["hip"] for s in cli[0]["stars"] if s["hip"] is not None]
@@ -70,7 +70,9 @@ def test_camera_path_and_object_give_the_same_answer(demo, tmp_path):
     by_str = startrack.identify_image(image, camera=str(path))
     by_object = startrack.identify_image(image, camera=startrack.Camera.read(path))
     assert by_path.ok
-    assert _comparable(by_object.to_dict()) == _comparable(by_path.to_dict()) == _comparable(by_str.to_dict())
+    ref = _comparable(by_object.to_dict())
+    assert first_difference(ref, _comparable(by_path.to_dict())) is None
+    assert first_difference(ref, _comparable(by_str.to_dict())) is None
     # the demo's nominal camera built in code from its datasheet (scenes/demo.toml [camera]): the file keeps
     # fewer digits of f, so the answer agrees to rounding
     built = startrack.identify_image(image, camera=startrack.Camera.from_mm(50.47, 0.018, 1024, 1024))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _helpers import rounded
+from _helpers import first_difference, without
 
 from startrack.app import evaluate as ev
 from startrack.attitude import attitude_error_deg, random_attitudes
@@ -17,10 +17,10 @@ from startrack.render.vectors import observe_scene_vectors
 PAPER_DIR = Path(__file__).resolve().parents[1] / "scenes" / "paper"
 
 
-def _no_timing(rows):
-    """The rows without timings, as JSON text (so that NaN equals NaN), floats to 7 digits."""
+def _differ(a, b) -> str | None:
+    """Where two result lists first differ, timings aside (floats within 1e-6 relative)."""
     drop = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
-    return json.dumps([rounded({k: v for k, v in r.items() if k not in drop}) for r in rows], sort_keys=True)
+    return first_difference(without(a, drop), without(b, drop))
 
 
 @pytest.fixture(scope="module")
@@ -153,12 +153,12 @@ def test_workers_give_identical_results():
     cfg = ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=11, sweep_test=None)
     one = ev.evaluate(cases, cfg, workers=1, progress=False, chunk_runs=1)
     two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=1)
-    assert _no_timing(one.records) == _no_timing(two.records)
-    assert _no_timing(one.summary) == _no_timing(two.summary)
+    assert _differ(one.records, two.records) is None
+    assert _differ(one.summary, two.summary) is None
     other = ev.evaluate(
         cases, ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=12, sweep_test=None), progress=False
     )
-    assert _no_timing(other.records) != _no_timing(one.records)  # the seed matters
+    assert _differ(other.records, one.records) is not None  # the seed matters
 
 
 def test_report_files(small_run, tmp_path):
@@ -400,7 +400,7 @@ def test_false_fields_report_and_workers(false_run, tmp_path):
     assert [r["identified"] for r in data["false_match"]["summary"]] == [r["identified"] for r in res.false_summary]
     assert len(data["false_match"]["records"]) == len(res.false_records)
     two = ev.evaluate(cases, cfg, workers=2, progress=False, chunk_runs=2)
-    assert _no_timing(two.false_records) == _no_timing(res.false_records)
+    assert _differ(two.false_records, res.false_records) is None
 
 
 # ---- the attitude error against the Cramér–Rao bound ------------------------------------------------------------

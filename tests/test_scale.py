@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from _helpers import rounded
+from _helpers import first_difference, without
 
 from startrack.app import evaluate as ev
 from startrack.app.evaluate import runs
@@ -21,14 +21,14 @@ PAPER_DIR = Path(__file__).resolve().parents[1] / "scenes" / "paper"
 TIMING = ("time_ms", "centroid_ms", "t_avg_ms", "t_median_ms")
 
 
-def _no_timing(rows) -> str:
-    """Rows without timings as JSON text (NaN equals NaN), floats to 7 digits."""
-    return json.dumps([rounded({k: v for k, v in r.items() if k not in TIMING}) for r in rows], sort_keys=True)
+def _differ(a, b) -> str | None:
+    """Where two result lists first differ, timings aside (floats within 1e-6 relative)."""
+    return first_difference(without(a, TIMING), without(b, TIMING))
 
 
 def _same(a, b) -> None:
-    assert _no_timing(a.records) == _no_timing(b.records)
-    assert _no_timing(a.summary) == _no_timing(b.summary)
+    assert _differ(a.records, b.records) is None
+    assert _differ(a.summary, b.summary) is None
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +136,7 @@ def test_overlapping_chunks_are_counted_once_and_other_settings_ignored(small, r
     other = ev.EvalConfig(runs=4, algorithms=("pyramid", "ndsia"), seed=6, sweep_test=None)
     again = ev.evaluate(cases, other, progress=False, out_dir=tmp_path / "a", resume=True)
     assert again.resumed_chunks == 0  # another seed: no chunk file matches
-    assert _no_timing(again.records) != _no_timing(reference.records)
+    assert _differ(again.records, reference.records) is not None
 
 
 def test_resume_extends_the_run_count(small, reference, tmp_path):
@@ -222,7 +222,7 @@ def test_cli_local_cluster_matches_local_processes(tmp_path):
         cli_main(base + ["--scheduler", "local", "--workers", "2", "--chunk-runs", "1", "-o", str(tmp_path / "d")]) == 0
     )
     p, d = (json.loads((tmp_path / x / "results.json").read_text()) for x in "pd")
-    assert _no_timing(p["summary"]) == _no_timing(d["summary"])
+    assert _differ(p["summary"], d["summary"]) is None
 
 
 def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):

@@ -22,11 +22,13 @@ import numpy as np
 from startrack.geometry import RAD_PER_MAS, east_north, radec_to_vectors, vectors_to_radec
 from startrack.io_util import atomic_write_npz, cache_dir
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 HIP2_EPOCH_JYEAR = 1991.25
 
-# whitespace-split field indices (0-based) in hip2.dat
-_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP = 0, 4, 5, 7, 8, 19
+# whitespace-split field indices (0-based) in hip2.dat (ESA I/311 ReadMe: HIP, Sn, So, Nc, RArad, DErad,
+# Plx, pmRA, pmDE, 5 errors, Ntr, F2, F1, var, ic, Hpmag, e_Hpmag, sHp, VA, B-V, e_B-V, V-I, UW...);
+# checked on the file: B-V is 0.009 for Sirius (HIP 32349), 1.500 for Betelgeuse (HIP 27989)
+_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP, _F_BV = 0, 4, 5, 7, 8, 19, 23
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,9 @@ class Catalog:
         Julian epoch of the positions.
     mag_limit : float
         The magnitude limit applied (stars with ``mag <= mag_limit``).
+    b_v : (N,) float64
+        Hipparcos-2 B−V colour index, mag (NaN where the catalogue has none; every hip2.dat entry has
+        one). Optional when building a catalogue by hand: default all NaN.
     """
 
     hip: np.ndarray
@@ -56,6 +61,13 @@ class Catalog:
     vectors_icrs: np.ndarray
     epoch_jyear: float
     mag_limit: float
+    b_v: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.b_v is None:
+            object.__setattr__(self, "b_v", np.full(np.shape(self.hip), np.nan))
+        elif np.shape(self.b_v) != np.shape(self.hip):
+            raise ValueError(f"b_v must have the shape of hip {np.shape(self.hip)}, got {np.shape(self.b_v)}")
 
     def __len__(self) -> int:
         return int(self.hip.size)
@@ -114,6 +126,7 @@ class Catalog:
             self.vectors_icrs[rows],
             self.epoch_jyear,
             self.mag_limit,
+            self.b_v[rows],
         )
 
 
@@ -171,7 +184,7 @@ def catalog_source_path() -> Path:
 
 
 def _parse_hip2(path: Path) -> dict[str, np.ndarray]:
-    cols = (_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP)
+    cols = (_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP, _F_BV)
     data = np.loadtxt(path, usecols=cols, dtype=float)
     return {
         "hip": data[:, 0].astype(np.int64),
@@ -180,6 +193,7 @@ def _parse_hip2(path: Path) -> dict[str, np.ndarray]:
         "pmra_masyr": data[:, 3],
         "pmdec_masyr": data[:, 4],
         "mag": data[:, 5],
+        "b_v": data[:, 6],
     }
 
 
@@ -189,11 +203,14 @@ def _source_key(path: Path) -> str:
 
 
 def load_raw_catalog(source: Path | None = None, use_cache: bool = True) -> dict[str, np.ndarray]:
-    """All Hipparcos-2 entries (117,955) at J1991.25 as a dict of arrays, from the cache when valid."""
+    """All Hipparcos-2 entries (117,955) at J1991.25 as a dict of arrays, from the cache when valid.
+
+    Keys: ``hip``, ``ra_rad``, ``dec_rad``, ``pmra_masyr``, ``pmdec_masyr``, ``mag`` (Hp), ``b_v`` (B−V).
+    """
     path = Path(source) if source is not None else catalog_source_path()
     key = _source_key(path)
     cache_file = cache_dir() / f"hip2-{key}.npz"
-    names = ("hip", "ra_rad", "dec_rad", "pmra_masyr", "pmdec_masyr", "mag")
+    names = ("hip", "ra_rad", "dec_rad", "pmra_masyr", "pmdec_masyr", "mag", "b_v")
     if use_cache and cache_file.is_file():
         try:
             with np.load(cache_file, allow_pickle=False) as z:
@@ -248,6 +265,7 @@ def load_catalog(
         vectors_icrs=radec_to_vectors(ra, dec),
         epoch_jyear=float(epoch_jyear),
         mag_limit=float(mag_limit),
+        b_v=sel["b_v"],
     )
 
 

@@ -16,6 +16,7 @@ with a ``ValueError`` (:func:`read_image_header`, :func:`check_image_file`).
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -400,6 +401,23 @@ def _to_utc_text(text: str, timesys: str, what: str) -> str:
     return format_obstime(t.to_datetime())
 
 
+def _png_chunks_after_pixels(p: Path) -> bool:
+    """Whether a PNG has any chunk but IEND after its pixel data (IDAT): chunk headers only are read."""
+    seen_idat = False
+    with open(p, "rb") as f:
+        f.seek(8)  # the signature
+        while len(head := f.read(8)) == 8:
+            length, kind = struct.unpack(">I4s", head)
+            if kind == b"IEND":
+                return False
+            if kind == b"IDAT":
+                seen_idat = True
+            elif seen_idat:
+                return True
+            f.seek(length + 4, 1)  # data and CRC
+    return True  # truncated: let Pillow decide
+
+
 def _exif_time(p: Path) -> str | None:
     try:
         from PIL import Image
@@ -409,7 +427,9 @@ def _exif_time(p: Path) -> str | None:
     Image.MAX_IMAGE_PIXELS = None  # only the header is read
     try:
         with Image.open(p) as im:
-            exif = im.getexif()
+            # Pillow decodes a whole PNG to look for EXIF after the pixels; skip that when no chunk follows them
+            late = im.format != "PNG" or "exif" in im.info or _png_chunks_after_pixels(p)
+            exif = im.getexif() if late else Image.Image.getexif(im)
     except Exception:
         return None  # not an image Pillow knows: it records no time we can read
     finally:

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 
 import mrcal
 import numpy as np
-from scipy.optimize import least_squares
 
 from startrack.calibrate.model import IntrinsicsLayout, StackedStars, assemble_jacobian, residuals_and_jacobian
 from startrack.calibrate.priors import _Prior
@@ -147,6 +146,8 @@ def _solve(
         history.append(rec)
         if callback is not None:
             callback(rec)
+
+    from scipy.optimize import least_squares  # here: scipy.optimize costs 0.1-0.2 s at start-up
 
     x0 = np.concatenate([p, np.zeros(3 * sub.n_frames)])
     # tight LSMR tolerances: the default ones give inexact steps and hundreds of iterations

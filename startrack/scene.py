@@ -27,9 +27,11 @@ Usage::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -52,10 +54,13 @@ from startrack.scene_schema import (
     MotionSpec,
     ObserverSpec,
     OpticsSpec,
+    OutputSpec,
     PerturbationSpec,
+    PhotometrySpec,
     SceneInfo,
     SensorSpec,
     SequenceSpec,
+    VignettingSpec,
     _build_section,
     _section_as_dict,
     _toml_value,
@@ -86,6 +91,8 @@ class Scene:
     perturbation: PerturbationSpec
     sensor: SensorSpec
     optics: OpticsSpec
+    vignetting: VignettingSpec
+    photometry: PhotometrySpec
     background: BackgroundSpec
     catalog: CatalogSpec
     attitude: AttitudeSpec
@@ -96,6 +103,7 @@ class Scene:
     observer: ObserverSpec
     sequence: SequenceSpec
     frames: FramesSpec
+    output: OutputSpec
     source: str = "<string>"
 
     # ---- resolved values ----------------------------------------------
@@ -105,8 +113,10 @@ class Scene:
 
     @property
     def focal_length_px(self) -> float:
-        """Nominal focal length, px."""
+        """Nominal focal length, px (the mean of fx and fy of a ``cameramodel``)."""
         c = self.camera
+        if c.cameramodel is not None:
+            return read_camera_model(c.cameramodel).focal_length_px
         if c.focal_length_px is not None:
             return float(c.focal_length_px)
         return float(c.focal_length_mm) / float(c.pixel_pitch_mm)
@@ -211,14 +221,33 @@ class Scene:
         return out
 
     def nominal_camera(self) -> Camera:
-        """The camera the tracker's software believes in (pinhole)."""
+        """The camera the tracker's software believes in: a pinhole, or the ``cameramodel`` file's camera."""
         c = self.camera
+        if c.cameramodel is not None:
+            return read_camera_model(c.cameramodel)
         return Camera.pinhole(self.focal_length_px, c.width_px, c.height_px, c.cx_px, c.cy_px)
 
     def actual_camera(self) -> Camera:
-        """The camera that images the sky: f + δf, principal point + (δx, δy), optional distortion."""
+        """The camera that images the sky: f + δf, principal point + (δx, δy), optional distortion.
+
+        With a ``cameramodel`` the file's lens model and distortion are kept (fx and fy scaled
+        together to f + δf); ``[perturbation] distortion`` is allowed only on a pinhole model.
+        """
         nom = self.nominal_camera()
         dx, dy = self.delta_xy_px
+        if self.camera.cameramodel is not None:
+            cam = nom.with_pinhole_terms(self.focal_length_px + self.delta_f_px, nom.cx_px + dx, nom.cy_px + dy)
+            if not self.perturbation.distortion:
+                return cam
+            return Camera.pinhole(
+                cam.fx_px,
+                cam.width_px,
+                cam.height_px,
+                cam.cx_px,
+                cam.cy_px,
+                list(self.perturbation.distortion),
+                fy_px=cam.fy_px,
+            )
         return Camera.pinhole(
             self.focal_length_px + self.delta_f_px,
             nom.width_px,
@@ -252,14 +281,31 @@ class Scene:
         _check_scene(new, f"{self.source} (override)")
         return new
 
+    def hot_pixel_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(flat_index (M,) int64, e_per_s (M,))`` of the ``[sensor] hot_pixel_map`` file (empty without one).
+
+        Flat indices are ``y * W + x``, sorted and unique (rows naming one pixel twice are summed).
+        """
+        path = self.sensor.hot_pixel_map
+        if path is None:
+            return np.zeros(0, np.int64), np.zeros(0)
+        return read_hot_pixel_map(path, self.camera.width_px, self.camera.height_px)
+
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        """The scene as TOML-ready tables (keys left at None are omitted)."""
+        """The scene as TOML-ready tables (keys left at None, and newer keys at their default, are omitted)."""
         out = {}
         for name in SECTIONS:
-            d = _section_as_dict(getattr(self, name))
+            sec = getattr(self, name)
+            d = {
+                f.name: getattr(sec, f.name)
+                for f in fields(sec)
+                if not (f.metadata["omit_default"] and getattr(sec, f.name) == _default_of(f))
+            }
             if name == "sequence" and all(v is None for v in d.values()):
                 continue  # scenes without a sequence read and write as before the section existed
-            out[name] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if v is not None}
+            table = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if v is not None}
+            if table or d:
+                out[name] = table
         return out
 
     def to_toml(self) -> str:
@@ -272,6 +318,67 @@ class Scene:
         return "\n".join(lines) + "\n"
 
 
+def _default_of(f):
+    """The default of a schema field (its factory's value for a list)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+@lru_cache(maxsize=32)
+def _read_camera_model_cached(path: str, mtime_ns: int, size: int) -> Camera:
+    return Camera.read(path)
+
+
+def read_camera_model(path) -> Camera:
+    """The camera of an mrcal ``.cameramodel`` file (read once per file version)."""
+    p = Path(path)
+    st = p.stat()
+    return _read_camera_model_cached(str(p), st.st_mtime_ns, st.st_size)
+
+
+HOT_PIXEL_MAP_HEADER = ("x_px", "y_px", "e_per_s")
+"""The header of a ``[sensor] hot_pixel_map`` CSV file."""
+
+
+@lru_cache(maxsize=32)
+def _read_hot_pixel_map_cached(path: str, mtime_ns: int, size: int, width_px: int, height_px: int):
+    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    rows = [(n, ln) for n, ln in enumerate(lines, 1) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not rows or tuple(h.strip() for h in rows[0][1].split(",")) != HOT_PIXEL_MAP_HEADER:
+        raise ValueError(f"{path}: expected the header line {','.join(HOT_PIXEL_MAP_HEADER)}")
+    xs, ys, rates = [], [], []
+    for n, ln in rows[1:]:
+        parts = [t.strip() for t in ln.split(",")]
+        try:
+            x, y, r = (float(t) for t in parts) if len(parts) == 3 else (None, None, None)
+        except ValueError:
+            x = None
+        ok = x is not None and x == round(x) and y == round(y) and 0 <= x < width_px and 0 <= y < height_px
+        if not ok or not (math.isfinite(r) and r >= 0):
+            raise ValueError(
+                f"{path}, line {n}: {ln.strip()!r} is not allowed: expected integer x_px in [0, {width_px - 1}], "
+                f"integer y_px in [0, {height_px - 1}] and e_per_s >= 0"
+            )
+        xs.append(int(x))
+        ys.append(int(y))
+        rates.append(r)
+    flat = np.asarray(ys, np.int64) * int(width_px) + np.asarray(xs, np.int64)
+    idx, inv = np.unique(flat, return_inverse=True)
+    total = np.bincount(inv.ravel(), weights=np.asarray(rates, float), minlength=idx.size)
+    idx.setflags(write=False)
+    total.setflags(write=False)
+    return idx, total
+
+
+def read_hot_pixel_map(path, width_px: int, height_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Read a hot-pixel map CSV (``x_px,y_px,e_per_s``): sorted unique flat indices ``y * W + x`` and rates (e/s).
+
+    Raises ``ValueError`` naming the file and line of a malformed row or a pixel off the imager.
+    """
+    p = Path(path)
+    st = p.stat()
+    return _read_hot_pixel_map_cached(str(p), st.st_mtime_ns, st.st_size, int(width_px), int(height_px))
+
+
 def _exclusive(where: str, section: str, obj, a: str, b: str):
     if getattr(obj, a) is not None and getattr(obj, b) is not None:
         raise ValueError(
@@ -279,13 +386,63 @@ def _exclusive(where: str, section: str, obj, a: str, b: str):
         )
 
 
-def _check_scene(s: Scene, where: str) -> None:
+def _check_camera_model(s: Scene, where: str) -> None:
+    """``[camera] cameramodel``: a readable file, without focal-length or principal-point keys, of the imager size."""
     c = s.camera
+    keys = ("focal_length_mm", "pixel_pitch_mm", "focal_length_px", "cx_px", "cy_px")
+    given = [k for k in keys if getattr(c, k) is not None]
+    if given:
+        raise ValueError(
+            f"{where}: [camera] give cameramodel or {', '.join(given)}, not both (the model file holds the "
+            "focal length and principal point)"
+        )
+    try:
+        cam = read_camera_model(c.cameramodel)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{where}: [camera] cameramodel = {c.cameramodel!r}: {exc}") from None
+    if (c.width_px, c.height_px) != (cam.width_px, cam.height_px):
+        raise ValueError(
+            f"{where}: [camera] width_px x height_px = {c.width_px}x{c.height_px} does not match the "
+            f"cameramodel's imager {cam.width_px}x{cam.height_px} (leave them out to take the model's)"
+        )
+    if s.perturbation.distortion and not cam.is_pinhole:
+        raise ValueError(
+            f"{where}: [perturbation] distortion is not allowed with a {cam.lensmodel} cameramodel (it has "
+            "its own distortion): give the distorted model as the cameramodel instead"
+        )
+
+
+def _check_output(s: Scene, where: str) -> None:
+    """``[output]`` against the sensor, and the hot-pixel map file."""
+    o = s.output
+    if o.file_format == "jpeg" and s.sensor.bit_depth != 8:
+        raise ValueError(
+            f'{where}: [output] file_format = "jpeg" stores 8-bit samples: set [sensor] bit_depth = 8 '
+            f"(it is {s.sensor.bit_depth})"
+        )
+    if s.sensor.hot_pixel_map is not None:
+        try:
+            s.hot_pixel_map()
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{where}: [sensor] hot_pixel_map = {s.sensor.hot_pixel_map!r}: {exc}") from None
+
+
+def _check_camera(s: Scene, where: str) -> None:
+    """``[camera]``: the imager size, and one way of giving the focal length (keys, or a cameramodel)."""
+    c = s.camera
+    for key in ("width_px", "height_px"):
+        if getattr(c, key) is None:
+            raise ValueError(f"{where}: [camera] {key} is required (or a cameramodel that gives it)")
+    if c.cameramodel is not None:
+        _check_camera_model(s, where)
+        return
     has_mm = c.focal_length_mm is not None or c.pixel_pitch_mm is not None
     if c.focal_length_px is not None and has_mm:
         raise ValueError(f"{where}: [camera] give focal_length_px, or focal_length_mm and pixel_pitch_mm, not both")
     if c.focal_length_px is None and (c.focal_length_mm is None or c.pixel_pitch_mm is None):
-        raise ValueError(f"{where}: [camera] needs focal_length_mm and pixel_pitch_mm (both), or focal_length_px")
+        raise ValueError(
+            f"{where}: [camera] needs focal_length_mm and pixel_pitch_mm (both), or focal_length_px, or cameramodel"
+        )
     for key, size in (("cx_px", c.width_px), ("cy_px", c.height_px)):
         v = getattr(c, key)
         if v is not None and not (-0.5 <= v <= size - 0.5):
@@ -293,6 +450,10 @@ def _check_scene(s: Scene, where: str) -> None:
                 f"{where}: [camera] {key} = {v!r} is not allowed: expected a number in "
                 f"[-0.5, {size - 0.5}] (on the imager)"
             )
+
+
+def _check_scene(s: Scene, where: str) -> None:
+    _check_camera(s, where)
     p = s.perturbation
     _exclusive(where, "perturbation", p, "delta_f_px", "delta_f_fraction")
     _exclusive(where, "perturbation", p, "delta_x_px", "delta_x_fraction")
@@ -329,6 +490,7 @@ def _check_scene(s: Scene, where: str) -> None:
         except ValueError as exc:
             raise ValueError(f"{where}: [observer] obstime_utc: {exc}") from None
     _check_sequence(s, where)
+    _check_output(s, where)
     _check_memory(s, where)
 
 
@@ -417,9 +579,36 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     if "camera" not in data:
         raise ValueError(f"{source}: the [camera] section is required")
     sections = {name: _build_section(name, cls, data.get(name, {}), source) for name, cls in SECTIONS.items()}
+    _resolve_files(sections, source)
     scene = Scene(**sections, source=str(source))
     _check_scene(scene, source)
     return scene
+
+
+def _resolve_files(sections: dict, source) -> None:
+    """Make the file keys (``[camera] cameramodel``, ``[sensor] hot_pixel_map``) absolute paths, relative to
+    the scene file's folder (the working folder for a scene not read from a file); fill the imager size
+    from a camera model. ``ValueError`` naming the key for a missing file."""
+    src = Path(str(source))
+    base = src.parent if src.is_file() else Path.cwd()
+    for name, key in (("camera", "cameramodel"), ("sensor", "hot_pixel_map")):
+        value = getattr(sections[name], key)
+        if value is None:
+            continue
+        p = Path(value).expanduser()
+        p = (p if p.is_absolute() else base / p).resolve()
+        if not p.is_file():
+            raise ValueError(f"{source}: [{name}] {key} = {value!r}: no such file ({p})")
+        sections[name] = replace(sections[name], **{key: str(p)})
+    c = sections["camera"]
+    if c.cameramodel is not None and (c.width_px is None or c.height_px is None):
+        try:
+            cam = read_camera_model(c.cameramodel)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{source}: [camera] cameramodel = {c.cameramodel!r}: {exc}") from None
+        w = cam.width_px if c.width_px is None else c.width_px
+        h = cam.height_px if c.height_px is None else c.height_px
+        sections["camera"] = replace(c, width_px=w, height_px=h)
 
 
 def packaged_scenes() -> list[str]:
@@ -462,6 +651,9 @@ __all__ = [
     "render_star_bytes",
     "load_scene",
     "parse_scene",
+    "read_camera_model",
+    "read_hot_pixel_map",
+    "HOT_PIXEL_MAP_HEADER",
     "packaged_scenes",
     "schema_markdown",
 ]

@@ -33,14 +33,18 @@ def _key(
     hi_open=False,
     choices=None,
     lengths=None,
+    omit_default=False,
 ):
     """A schema key: a dataclass field with validation metadata.
 
-    ``kind`` is one of ``float``, ``int``, ``str``, ``floats`` (a list of
+    ``kind`` is one of ``float``, ``int``, ``bool``, ``str``, ``floats`` (a list of
     numbers), ``strs``. ``lo``/``hi`` bound numbers (each element of a list);
-    ``lengths`` lists the allowed lengths of a list.
+    ``lengths`` lists the allowed lengths of a list. ``omit_default``: the key is
+    left out of a written scene while it has its default (keys added after scene
+    copies existed, so that an old scene writes the same ``scene.toml``).
     """
     meta = dict(
+        omit_default=omit_default,
         doc=doc,
         kind=kind,
         lo=lo,
@@ -71,11 +75,19 @@ class SceneInfo:
 class CameraSpec:
     """[camera]: the nominal camera (datasheet values the tracker's software uses).
 
-    Give either ``focal_length_mm`` and ``pixel_pitch_mm``, or ``focal_length_px``.
+    Give either ``focal_length_mm`` and ``pixel_pitch_mm``, or ``focal_length_px``, or
+    ``cameramodel``: an mrcal ``.cameramodel`` file (path relative to the scene file) whose lens
+    model, distortion, focal lengths, principal point and imager size make the nominal camera
+    (``width_px``/``height_px`` may then be left out; given, they must match the file).
+    ``[perturbation]`` applies on top of either.
     """
 
-    width_px: int = _key(doc="imager width (columns)", kind="int", lo=2, hi=65535)
-    height_px: int = _key(doc="imager height (rows)", kind="int", lo=2, hi=65535)
+    width_px: int = _key(
+        None, "imager width (columns); required unless cameramodel gives it", kind="int", lo=2, hi=65535
+    )
+    height_px: int = _key(
+        None, "imager height (rows); required unless cameramodel gives it", kind="int", lo=2, hi=65535
+    )
     focal_length_mm: float | None = _key(None, "focal length (needs pixel_pitch_mm)", lo=0, lo_open=True, hi=10000)
     pixel_pitch_mm: float | None = _key(None, "pixel pitch (square pixels)", lo=0, lo_open=True, hi=1)
     focal_length_px: float | None = _key(
@@ -83,6 +95,13 @@ class CameraSpec:
     )
     cx_px: float | None = _key(None, "nominal principal point x; default the imager centre (W-1)/2")
     cy_px: float | None = _key(None, "nominal principal point y; default the imager centre (H-1)/2")
+    cameramodel: str | None = _key(
+        None,
+        "mrcal .cameramodel file of the nominal camera (PINHOLE or OPENCV4/5/8/12), relative to the scene "
+        "file; instead of focal_length_* and cx_px/cy_px",
+        kind="str",
+        omit_default=True,
+    )
 
 
 @dataclass(frozen=True)
@@ -144,13 +163,40 @@ class SensorSpec:
     hot_pixel_seed: int = _key(
         1, "seed of the hot-pixel positions (a property of the sensor, not the frame)", kind="int", lo=0, hi=2**63 - 1
     )
+    hot_pixel_map: str | None = _key(
+        None,
+        "CSV file of measured hot pixels, relative to the scene file: header x_px,y_px,e_per_s, one pixel a "
+        "row (integer column and row on the imager, extra dark current e/s >= 0); added to the "
+        "hot_pixel_count random ones (rates add where both fall)",
+        kind="str",
+        omit_default=True,
+    )
 
 
 @dataclass(frozen=True)
 class OpticsSpec:
-    """[optics]: the point spread function (pixel-integrated circular Gaussian)."""
+    """[optics]: the point spread function (pixel-integrated Gaussian, circular by default).
 
-    psf_sigma_px: float = _key(1.0, "PSF standard deviation, px", lo=0.05, hi=50)
+    At normalised field radius ρ (distance of the star from the imager centre ((W-1)/2, (H-1)/2)
+    over the half-diagonal ½·hypot(W-1, H-1), so ρ = 1 at the corner pixels' centres) the PSF's
+    σ is ``psf_sigma_px * (1 + psf_sigma_radial_fraction * ρ²)``. With ``psf_ellipticity`` e > 0
+    the Gaussian is elliptical, e = 1 - σ_minor/σ_major, σ = sqrt(σ_major σ_minor) (so
+    σ_major = σ/sqrt(1-e), σ_minor = σ sqrt(1-e)), its major axis at ``psf_angle_deg`` from +x
+    towards +y (image y is down). False stars without their own ``sigma_px`` take the same shape.
+    """
+
+    psf_sigma_px: float = _key(1.0, "PSF standard deviation at the imager centre, px", lo=0.05, hi=50)
+    psf_sigma_radial_fraction: float = _key(
+        0.0,
+        "a in σ(ρ) = psf_sigma_px (1 + a ρ²): relative growth of σ at the corners",
+        lo=-0.9,
+        hi=10,
+        omit_default=True,
+    )
+    psf_ellipticity: float = _key(0.0, "e = 1 - σ_minor/σ_major", lo=0, hi=0.9, omit_default=True)
+    psf_angle_deg: float = _key(
+        0.0, "angle of the major axis from +x towards +y, deg", lo=-360, hi=360, omit_default=True
+    )
 
 
 @dataclass(frozen=True)
@@ -169,6 +215,66 @@ class BackgroundSpec:
         lo=-2,
         hi=2,
         lengths=(2,),
+    )
+
+
+@dataclass(frozen=True)
+class VignettingSpec:
+    """[vignetting]: relative throughput across the field.
+
+    At normalised field radius ρ (as in ``[optics]``) the optics pass ``max(0, 1 + v2 ρ² + v4 ρ⁴)``
+    of the light, with ``radial_coeffs = [v2, v4]``: star fluxes (at the star's mid-exposure
+    position) are multiplied by it, and, with ``applies_to_background``, the sky background too
+    (dark current, hot pixels and false stars are not).
+    """
+
+    radial_coeffs: tuple = _key(
+        [0.0, 0.0],
+        "[v2, v4]: throughput 1 + v2 ρ² + v4 ρ⁴ (clipped at 0)",
+        kind="floats",
+        lo=-10,
+        hi=10,
+        lengths=(2,),
+        omit_default=True,
+    )
+    applies_to_background: bool = _key(
+        True, "vignette the sky background as well as the stars", kind="bool", omit_default=True
+    )
+
+
+@dataclass(frozen=True)
+class PhotometrySpec:
+    """[photometry]: the passband of the camera against the catalogue's Hp.
+
+    A star of Hp magnitude ``mag`` and colour index ``B−V`` (Hipparcos-2) is rendered at the
+    effective magnitude ``mag + colour_term * (B−V)``: its flux changes by
+    ``10**(-0.4 colour_term (B−V))``. A star without B−V takes ``B−V = 0.6`` (every Hipparcos-2
+    entry has one). False stars have no colour.
+    """
+
+    colour_term: float = _key(0.0, "c in m = Hp + c (B−V), mag per mag of B−V", lo=-5, hi=5, omit_default=True)
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """[output]: the file the camera writes (the frame's ADU through its tone curve).
+
+    From the sensor's ADU ``a`` (``[sensor] bit_depth``, max ``M = 2**bit_depth - 1``) the stored
+    value is ``clip(round(M (a/M)**(1/gamma) - dark_subtract_adu), 0, M)``; with the defaults it
+    is ``a`` itself. ``png`` and ``tiff`` store 16-bit samples (8-bit when ``bit_depth = 8``),
+    ``fits`` 16-bit unsigned (with EXPTIME, and DATE-OBS when the frame has a time), ``jpeg``
+    8-bit (needs ``bit_depth = 8``; lossy, ``jpeg_quality``). ``rgb`` writes the mono image as
+    three equal colour channels (a colour JPEG's layout); startrack's reader averages them back.
+    """
+
+    file_format: str = _key(
+        "png", "png, tiff, fits or jpeg", kind="str", choices=("png", "tiff", "fits", "jpeg"), omit_default=True
+    )
+    jpeg_quality: int = _key(90, 'JPEG quality (file_format = "jpeg")', kind="int", lo=1, hi=100, omit_default=True)
+    gamma: float = _key(1.0, "tone curve: out = M (adu/M)**(1/gamma)", lo=0.1, hi=10, omit_default=True)
+    rgb: bool = _key(False, "write three equal colour channels instead of one", kind="bool", omit_default=True)
+    dark_subtract_adu: float = _key(
+        0.0, "constant subtracted after the tone curve (clipped at 0), ADU", lo=0, hi=65535, omit_default=True
     )
 
 
@@ -317,6 +423,8 @@ SECTIONS: dict[str, type] = {
     "perturbation": PerturbationSpec,
     "sensor": SensorSpec,
     "optics": OpticsSpec,
+    "vignetting": VignettingSpec,
+    "photometry": PhotometrySpec,
     "background": BackgroundSpec,
     "catalog": CatalogSpec,
     "attitude": AttitudeSpec,
@@ -327,6 +435,7 @@ SECTIONS: dict[str, type] = {
     "observer": ObserverSpec,
     "sequence": SequenceSpec,
     "frames": FramesSpec,
+    "output": OutputSpec,
 }
 
 
@@ -357,6 +466,7 @@ def _allowed_text(meta) -> str:
     base = {
         "float": "a number",
         "int": "an integer",
+        "bool": "true or false",
         "str": "a string",
         "floats": "a list of numbers",
         "strs": "a list of strings",
@@ -405,6 +515,10 @@ def _check_value(section: str, key: str, value, meta, where: str):
         if not isinstance(value, int) or isinstance(value, bool) or not _in_range(value, meta):
             raise bad()
         return int(value)
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise bad()
+        return value
     if kind == "str":
         if not isinstance(value, str) or (meta["choices"] and value not in meta["choices"]):
             raise bad()
@@ -505,6 +619,9 @@ __all__ = [
     "PerturbationSpec",
     "SensorSpec",
     "OpticsSpec",
+    "VignettingSpec",
+    "PhotometrySpec",
+    "OutputSpec",
     "BackgroundSpec",
     "CatalogSpec",
     "AttitudeSpec",

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import time
 
-import numba
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
@@ -89,22 +88,22 @@ def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool):
     return None
 
 
-@numba.njit(cache=True, nogil=True)
-def _count_nonfinite(img):  # pragma: no cover - compiled
-    """Number of NaN/inf pixels of a 2-D float array (one branch-free pass)."""
-    n = 0
-    for v in img.ravel():
-        n += not np.isfinite(v)
-    return n
+def _count_nonfinite(img) -> int:
+    """Number of NaN/inf pixels of a float array.
+
+    The float32 sum is finite when every pixel is (NaN and inf propagate); only a sum that
+    is not (bad pixels, or an overflow of large finite values) costs the exact count.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = img.sum()
+    if np.isfinite(total):
+        return 0
+    return int(img.size - np.count_nonzero(np.isfinite(img)))
 
 
-@numba.njit(cache=True, nogil=True)
-def _count_equal(img, value):  # pragma: no cover - compiled
-    """Number of pixels of a 2-D array equal to ``value`` (one branch-free pass, no temporary mask)."""
-    n = 0
-    for v in img.ravel():
-        n += v == value
-    return n
+def _count_equal(img, value) -> int:
+    """Number of pixels of an array equal to ``value``."""
+    return int(np.count_nonzero(img == value))
 
 
 def _prepare(image):

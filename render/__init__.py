@@ -1,8 +1,10 @@
 """startrack.render: render star-tracker frames, and the paper's vector-level model.
 
 * :mod:`startrack.render.renderer`: :class:`Renderer`, :func:`render_frame` (images + truth).
-* :mod:`startrack.render.psf`: pixel-integrated Gaussian PSF.
+* :mod:`startrack.render.psf`: pixel-integrated Gaussian PSF (circular or elliptical, σ per source).
+* :mod:`startrack.render.optics`: field radius, PSF width across the field, vignetting.
 * :mod:`startrack.render.sensor`: shot/read noise, gain, bit depth, saturation.
+* :mod:`startrack.render.output`: the camera's tone curve, dark subtraction and sample type.
 * :mod:`startrack.render.motion`: motion smear from a body rate.
 * :mod:`startrack.render.vectors`: Eq. 2-3 observation model (unit vectors, no pixels).
 """

@@ -7,14 +7,20 @@ One frame (see startrack.scene for the parameters):
    the apparent direction is the catalogue one displaced by stellar aberration
    when the scene's ``[observer]`` gives a time and/or a velocity
    (startrack.aberration), else the catalogue direction itself;
-2. their flux ``zero_point_photons_per_s * quantum_efficiency * 10**(-0.4 mag) * exposure_s``
-   electrons, spread by the pixel-integrated Gaussian PSF (startrack.render.psf)
-   along the path the body rate sweeps (startrack.render.motion);
+2. their flux ``zero_point_photons_per_s * quantum_efficiency * 10**(-0.4 m) * exposure_s``
+   electrons, with ``m = mag + colour_term * (B−V)`` (``[photometry]``; B−V 0.6 where the
+   catalogue has none), times the vignetting throughput at the star (``[vignetting]``,
+   startrack.render.optics), spread by the pixel-integrated Gaussian PSF (startrack.render.psf;
+   its σ may grow across the field and it may be elliptical, ``[optics]``) along the path the
+   body rate sweeps (startrack.render.motion);
 3. false stars ("spikes"): U[0, max_count] point sources, uniform on the
    imager, magnitude uniform in the scene's spike range, not smeared;
-4. sky background (optionally a linear gradient), dark current, hot pixels;
+4. sky background (optionally a linear gradient, vignetted), dark current, hot pixels
+   (random ones and those of the ``hot_pixel_map`` file);
 5. the detector (startrack.render.sensor): Poisson shot noise, full well,
-   read noise, gain, bias, bit depth.
+   read noise, gain, bias, bit depth;
+6. the camera's output (startrack.render.output, ``[output]``): tone curve, dark subtraction,
+   the file's sample type.
 
 Random draws, in order, come from the one generator given: spikes (count,
 positions, magnitudes), then the pixel noise. ``frame_rng(seed, i)`` is the
@@ -42,8 +48,13 @@ from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_
 from startrack.camera import stars_in_view
 from startrack.geometry import rotation_exp
 from startrack.render.motion import smear_steps, smeared_positions
+from startrack.render.optics import psf_sigma_at, throughput_map, vignetting_throughput
+from startrack.render.output import stored_levels
 from startrack.render.psf import accumulate, psf_stamps
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, sample_adu
+
+B_V_DEFAULT = 0.6
+"""B−V (mag) of a star the catalogue gives none for, in the colour term (every Hipparcos-2 entry has one)."""
 
 
 def frame_rng(seed: int, index: int) -> np.random.Generator:
@@ -61,9 +72,33 @@ def frame_attitude(scene, index: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def star_flux_e(mag, scene) -> np.ndarray:
-    """Electrons collected over the exposure from stars of Hp magnitude ``mag``."""
+    """Electrons collected over the exposure from stars of (effective) magnitude ``mag``, before vignetting."""
     s = scene.sensor
     return s.zero_point_photons_per_s * s.quantum_efficiency * s.exposure_s * 10.0 ** (-0.4 * np.asarray(mag, float))
+
+
+def effective_mag(mag, b_v, scene) -> np.ndarray:
+    """The magnitude the camera sees: ``mag + colour_term * (B−V)`` (B−V :data:`B_V_DEFAULT` where NaN)."""
+    c = scene.photometry.colour_term
+    mag = np.asarray(mag, float)
+    if c == 0:
+        return mag
+    bv = np.asarray(b_v, float)
+    return mag + c * np.where(np.isfinite(bv), bv, B_V_DEFAULT)
+
+
+def hot_pixel_table(scene) -> tuple[np.ndarray, np.ndarray]:
+    """``(flat_index (M,) int64, e_per_s (M,))``: the random hot pixels and those of the map, sorted, rates summed."""
+    idx = hot_pixel_positions(scene)
+    rates = np.full(idx.size, float(scene.sensor.hot_pixel_e_per_s))
+    map_idx, map_rates = scene.hot_pixel_map()
+    if map_idx.size == 0:
+        return idx, rates
+    both = np.union1d(idx, map_idx)
+    total = np.zeros(both.size)
+    np.add.at(total, np.searchsorted(both, idx), rates)
+    np.add.at(total, np.searchsorted(both, map_idx), map_rates)
+    return both, total
 
 
 def hot_pixel_positions(scene) -> np.ndarray:
@@ -79,21 +114,27 @@ def hot_pixel_positions(scene) -> np.ndarray:
 
 
 def background_rate_e_per_s(scene) -> np.ndarray | float:
-    """Sky + dark rate per pixel (e/s): a float when flat, else a (H, W) map."""
+    """Sky + dark rate per pixel (e/s): a float when flat, else a (H, W) map (gradient, vignetting)."""
     b, c = scene.background, scene.camera
     base = b.sky_e_per_s
     gx, gy = b.gradient_fraction
     dark = scene.sensor.dark_current_e_per_s
-    if (gx == 0 and gy == 0) or base == 0:
+    vig = scene.vignetting
+    vignetted = vig.applies_to_background and any(vig.radial_coeffs) and base != 0
+    if ((gx == 0 and gy == 0) or base == 0) and not vignetted:
         return float(base + dark)
     x = np.arange(c.width_px) / (c.width_px - 1) - 0.5
     y = np.arange(c.height_px) / (c.height_px - 1) - 0.5
-    return base * (1.0 + gx * x[None, :] + gy * y[:, None]) + dark
+    sky = base * (1.0 + gx * x[None, :] + gy * y[:, None])
+    if vignetted:
+        sky = sky * throughput_map(vig.radial_coeffs, c.width_px, c.height_px)
+    return sky + dark
 
 
 @dataclass
 class RenderedFrame:
-    """One rendered frame: the image (H, W) uint16 in ADU and its truth (see :meth:`Renderer.render`)."""
+    """One rendered frame: the image (H, W) as the camera stores it (uint16 ADU; uint8 when ``bit_depth = 8``;
+    through the ``[output]`` tone curve) and its truth (see :meth:`Renderer.render`)."""
 
     image: np.ndarray
     truth: dict = field(repr=False)
@@ -132,7 +173,7 @@ class Renderer:
             bit_depth=s.bit_depth,
             full_well_e=s.full_well_e,
         )
-        self.hot_pixels = hot_pixel_positions(scene)
+        self.hot_pixels, self.hot_rates_e_per_s = hot_pixel_table(scene)
         rate = background_rate_e_per_s(scene)
         self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))
         self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) else None
@@ -155,16 +196,21 @@ class Renderer:
         R = np.asarray(R_cam_icrs, float)
         rows, v, px = stars_in_view(self.apparent, R, self.actual)
         mag = self.catalog.mag[rows]
-        flux = star_flux_e(mag, sc)
-        sigma = sc.optics.psf_sigma_px
-        n_steps = smear_steps(self.actual, v, rate, sc.sensor.exposure_s, sigma)
+        flux = star_flux_e(effective_mag(mag, self.catalog.b_v[rows], sc), sc)
+        if any(sc.vignetting.radial_coeffs):
+            flux = flux * vignetting_throughput(px[:, 0], px[:, 1], sc.vignetting.radial_coeffs, W, H)
+        o = sc.optics
+        shape = {"ellipticity": o.psf_ellipticity, "angle_deg": o.psf_angle_deg}
+        sigma_min = o.psf_sigma_px * min(1.0, 1.0 + o.psf_sigma_radial_fraction)  # the smear steps resolve it
+        n_steps = smear_steps(self.actual, v, rate, sc.sensor.exposure_s, sigma_min)
         if n_steps > 1:
             path = smeared_positions(self.actual, v, rate, sc.sensor.exposure_s, n_steps)
-            fs, vs = psf_stamps(
-                path[..., 0].ravel(), path[..., 1].ravel(), np.tile(flux / n_steps, n_steps), sigma, W, H
-            )
+            x, y = path[..., 0].ravel(), path[..., 1].ravel()
+            sigma = psf_sigma_at(x, y, o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
+            fs, vs = psf_stamps(x, y, np.tile(flux / n_steps, n_steps), sigma, W, H, **shape)
         else:
-            fs, vs = psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H)
+            sigma = psf_sigma_at(px[:, 0], px[:, 1], o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
+            fs, vs = psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H, **shape)
 
         n = int(rng.integers(0, sc.false_stars.max_count + 1)) if n_spikes is None else int(n_spikes)
         sx = rng.uniform(-0.5, W - 0.5, n)
@@ -173,7 +219,11 @@ class Renderer:
         smag = rng.uniform(lo, hi, n)
         sflux = star_flux_e(smag, sc)
         if n:
-            f2, v2 = psf_stamps(sx, sy, sflux, sc.spike_sigma_px, W, H)
+            if sc.false_stars.sigma_px is None:  # the PSF's shape
+                ssig = psf_sigma_at(sx, sy, o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
+                f2, v2 = psf_stamps(sx, sy, sflux, ssig, W, H, **shape)
+            else:
+                f2, v2 = psf_stamps(sx, sy, sflux, sc.spike_sigma_px, W, H)
             fs, vs = np.concatenate([fs, f2]), np.concatenate([vs, v2])
         idx, val = accumulate(fs, vs)
         stars = [
@@ -190,7 +240,7 @@ class Renderer:
         """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU."""
         H, W = self.shape
         t = self.scene.sensor.exposure_s
-        hot_e = self.scene.sensor.hot_pixel_e_per_s * t
+        hot_e = self.hot_rates_e_per_s * t
         if self._sampler is None:  # spatially varying background: every pixel drawn exactly
             lam = np.array(self.background_e, float).reshape(-1)
             np.add.at(lam, signal_index, signal_e)
@@ -225,21 +275,24 @@ class Renderer:
         Returns
         -------
         RenderedFrame
-            ``image``: (H, W) uint16, ADU. ``truth``: a JSON-ready dict with
+            ``image``: (H, W) uint16 ADU (uint8 when ``bit_depth = 8``), after the ``[output]`` tone
+            curve and dark subtraction (the file's values; rgb and JPEG coding happen when it is
+            written, startrack.frames). ``truth``: a JSON-ready dict with
             ``R_cam_icrs`` (3×3 list), ``quaternion_wxyz``, ``ra_deg``, ``dec_deg``,
             ``roll_deg`` (boresight, tetra3 roll), ``stars`` (every rendered
             catalogue star, brightest first: ``hip``, ``x``, ``y`` (px, actual
-            camera, mid-exposure), ``mag``, ``flux_e`` (expected electrons)),
-            ``spikes`` (``x``, ``y``, ``mag``, ``flux_e``), ``hot_pixels``
-            (``x``, ``y``), ``obstime_utc`` (ISO 8601 UTC of the scene's ``[observer]``, or
-            None) and ``observer_velocity_kms`` (the velocity that aberrated the stars, km/s,
-            ICRS axes, or None), and ``frame``, ``scene``, ``image_shape``. Star pixels are
+            camera, mid-exposure), ``mag`` (Hp), ``flux_e`` (expected electrons, colour term
+            and vignetting included)), ``spikes`` (``x``, ``y``, ``mag``, ``flux_e``),
+            ``hot_pixels`` (``x``, ``y``, and ``e_per_s`` with a hot-pixel map),
+            ``obstime_utc`` (ISO 8601 UTC of the scene's ``[observer]``, or None) and
+            ``observer_velocity_kms`` (the velocity that aberrated the stars, km/s, ICRS
+            axes, or None), and ``frame``, ``scene``, ``image_shape``. Star pixels are
             at the apparent (aberrated) directions; ``R_cam_icrs`` maps ICRS to the camera.
         """
         R = np.asarray(R_cam_icrs, float)
         rate_rad = None if rate_deg_s is None else np.radians(np.asarray(rate_deg_s, float))
         idx, val, stars, spikes = self.signal_e(R, rng, n_spikes, rate_rad_per_s=rate_rad)
-        image = self.expose(idx, val, rng)
+        image = stored_levels(self.expose(idx, val, rng), self.scene.output, self.scene.sensor.bit_depth)
         ra, dec, roll = radec_roll_from_R(R)
         W = self.actual.width_px
         truth = {
@@ -253,7 +306,7 @@ class Renderer:
             "roll_deg": roll,
             "stars": stars,
             "spikes": spikes,
-            "hot_pixels": [{"x": int(i % W), "y": int(i // W)} for i in self.hot_pixels],
+            "hot_pixels": self._hot_pixel_truth(W),
             "obstime_utc": self.scene.obstime_utc,
             "observer_velocity_kms": None if self.velocity_kms is None else [float(x) for x in self.velocity_kms],
         }
@@ -262,6 +315,15 @@ class Renderer:
         if rate_deg_s is not None:
             truth["body_rate_deg_s"] = [float(w) for w in rate_deg_s]
         return RenderedFrame(image=image, truth=truth)
+
+    def _hot_pixel_truth(self, W: int) -> list[dict]:
+        """``{x, y}`` of every hot pixel, with its ``e_per_s`` when the scene has a hot-pixel map."""
+        if self.scene.sensor.hot_pixel_map is None:
+            return [{"x": int(i % W), "y": int(i // W)} for i in self.hot_pixels]
+        return [
+            {"x": int(i % W), "y": int(i // W), "e_per_s": float(r)}
+            for i, r in zip(self.hot_pixels, self.hot_rates_e_per_s)
+        ]
 
     def render_index(self, index: int, seed: int | None = None) -> RenderedFrame:
         """Frame ``index`` of the scene: its generator ``frame_rng(seed, index)``, attitude, then render."""
@@ -315,6 +377,9 @@ __all__ = [
     "frame_rng",
     "frame_attitude",
     "star_flux_e",
+    "effective_mag",
     "hot_pixel_positions",
+    "hot_pixel_table",
+    "B_V_DEFAULT",
     "background_rate_e_per_s",
 ]

@@ -2,7 +2,8 @@
 
 A frame folder holds::
 
-    frame_NNNN.png         16-bit grayscale image, pixel values in ADU
+    frame_NNNN.png         16-bit grayscale image, pixel values in ADU (8-bit when [sensor]
+                           bit_depth = 8; .tiff, .fits or .jpg with [output] file_format)
     frame_NNNN.json        truth of that frame (below)
     nominal.cameramodel    the camera the tracker's software believes (mrcal)
     actual.cameramodel     the camera that rendered the images (mrcal)
@@ -25,6 +26,11 @@ frame_NNNN.json, format version 1 (keys are stable; new keys may be added):
                          barycentre that aberrated the stars (x, y are at the apparent
                          directions), or null (no aberration)
 
+A folder rendered at the attitudes of real frames (``startrack simulate SCENE --attitudes-from
+DIR``, startrack.app.twin.replay) names each frame after its real frame (``img7.png`` for
+``DIR/img7.jpg``) and adds to the truth ``source_image`` (the real frame), ``exposure_s`` and
+``attitude_source``; its ``replay.json`` lists the frames.
+
 Every file is written to a temporary name and renamed into place.
 """
 
@@ -45,7 +51,9 @@ TRUTH_VERSION = 1
 NOMINAL_CAMERA = "nominal.cameramodel"
 ACTUAL_CAMERA = "actual.cameramodel"
 SCENE_COPY = "scene.toml"
-_FRAME_RE = re.compile(r"^frame_(\d{4,})\.(png|json)$")
+IMAGE_SUFFIX = {"png": ".png", "tiff": ".tiff", "fits": ".fits", "jpeg": ".jpg"}
+"""The file suffix of each ``[output] file_format``."""
+_FRAME_RE = re.compile(r"^frame_(\d{4,})\.(png|tiff|fits|jpg|json)$")
 
 
 def frame_stem(index: int) -> str:
@@ -56,28 +64,73 @@ def frame_stem(index: int) -> str:
 
 
 # ---- writing ------------------------------------------------------------------
-def write_image(path, image) -> None:
-    """Write a (H, W) uint16 (or uint8) image as PNG, atomically."""
+def write_image(path, image, rgb: bool = False, jpeg_quality: int = 90, fits_cards: dict | None = None) -> None:
+    """Write a (H, W) uint16 (or uint8) image atomically, in the format its suffix names.
+
+    ``.png`` and ``.tiff``/``.tif`` keep the sample type; ``.jpg``/``.jpeg`` needs uint8 (quality
+    ``jpeg_quality``); ``.fits``/``.fit`` (astropy) stores the values with ``fits_cards`` in the
+    header. ``rgb`` writes three equal colour channels ((3, H, W) in FITS).
+    """
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8):
         raise ValueError(f"expected a 2-D uint16 or uint8 image, got {img.dtype} {img.shape}")
-    ok, buf = cv2.imencode(".png", img)
+    suffix = Path(path).suffix.lower()
+    if suffix in (".fits", ".fit"):
+        atomic_write_bytes(path, _fits_bytes(img, rgb, fits_cards or {}))
+        return
+    params = []
+    if suffix in (".jpg", ".jpeg"):
+        if img.dtype != np.uint8:
+            raise ValueError(f"{path}: JPEG stores 8-bit samples, got a {img.dtype} image")
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    elif suffix not in (".png", ".tif", ".tiff"):
+        raise ValueError(f"{path}: cannot write images of type {suffix!r} (.png, .tiff, .fits, .jpg)")
+    data = np.dstack([img, img, img]) if rgb else img
+    ok, buf = cv2.imencode(suffix, data, params)
     if not ok:  # pragma: no cover - OpenCV failure
-        raise OSError(f"OpenCV could not encode {path} as PNG")
+        raise OSError(f"OpenCV could not encode {path} as {suffix}")
     atomic_write_bytes(path, buf.tobytes())
 
 
-def write_frame(folder, index: int, image, truth: dict) -> tuple[Path, Path]:
-    """Write ``frame_NNNN.png`` and ``frame_NNNN.json`` (image first, truth last); returns both paths."""
+def _fits_bytes(img: np.ndarray, rgb: bool, cards: dict) -> bytes:
+    import io
+
+    try:
+        from astropy.io import fits
+    except ImportError:
+        raise ValueError("writing FITS needs astropy (pip install 'startrack[fits]')") from None
+    data = np.stack([img, img, img]) if rgb else img
+    hdu = fits.PrimaryHDU(data)
+    for key, value in cards.items():
+        if value is not None:
+            hdu.header[key] = value
+    buf = io.BytesIO()
+    hdu.writeto(buf)
+    return buf.getvalue()
+
+
+def write_frame(
+    folder, index: int, image, truth: dict, stem: str | None = None, output=None, fits_cards: dict | None = None
+) -> tuple[Path, Path]:
+    """Write the image and ``STEM.json`` (image first, truth last); returns both paths.
+
+    ``stem`` defaults to ``frame_NNNN`` (:func:`frame_stem`). ``output`` (a scene's ``[output]``:
+    ``file_format``, ``rgb``, ``jpeg_quality``) chooses the file; default a PNG. ``fits_cards`` go
+    into a FITS header.
+    """
     folder = Path(folder)
-    stem = frame_stem(index)
-    png, js = folder / f"{stem}.png", folder / f"{stem}.json"
-    write_image(png, image)
-    doc = {"format": TRUTH_FORMAT, "version": TRUTH_VERSION, "image": png.name}
+    stem = frame_stem(index) if stem is None else str(stem)
+    fmt = "png" if output is None else output.file_format
+    img_path, js = folder / f"{stem}{IMAGE_SUFFIX[fmt]}", folder / f"{stem}.json"
+    if output is None:
+        write_image(img_path, image)
+    else:
+        write_image(img_path, image, rgb=output.rgb, jpeg_quality=output.jpeg_quality, fits_cards=fits_cards)
+    doc = {"format": TRUTH_FORMAT, "version": TRUTH_VERSION, "image": img_path.name}
     doc.update({k: v for k, v in truth.items() if k not in doc})
     doc["frame"] = int(index)
     atomic_write_json(js, doc)
-    return png, js
+    return img_path, js
 
 
 def write_folder_header(folder, scene, nominal: Camera, actual: Camera) -> None:
@@ -90,7 +143,7 @@ def write_folder_header(folder, scene, nominal: Camera, actual: Camera) -> None:
 
 
 def remove_stale_frames(folder, keep: int) -> int:
-    """Delete ``frame_NNNN.png/json`` with N >= ``keep`` (left by an earlier, longer run); returns how many."""
+    """Delete ``frame_NNNN`` images and truth with N >= ``keep`` (left by an earlier, longer run); returns how many."""
     n = 0
     for p in Path(folder).glob("frame_*"):
         m = _FRAME_RE.match(p.name)
@@ -102,14 +155,14 @@ def remove_stale_frames(folder, keep: int) -> int:
 
 # ---- reading ------------------------------------------------------------------
 def list_frames(folder) -> list[Path]:
-    """The ``frame_NNNN.png`` images of a folder, in frame order."""
+    """The ``frame_NNNN`` images of a folder (``.png``, ``.tiff``, ``.fits``, ``.jpg``), in frame order."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"frame folder not found: {folder}")
     found = []
     for p in folder.iterdir():
         m = _FRAME_RE.match(p.name)
-        if m and m.group(2) == "png":
+        if m and m.group(2) != "json":
             found.append((int(m.group(1)), p))
     return [p for _, p in sorted(found)]
 
@@ -120,13 +173,21 @@ def truth_path(image_path) -> Path:
 
 
 def read_image(path) -> np.ndarray:
-    """Read a frame image unchanged (uint16 for startrack's PNGs)."""
+    """Read a frame image unchanged (uint16 for startrack's 16-bit frames; a FITS file's values; the mean of
+    an RGB file's equal channels)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image not found: {path}")
+    if path.suffix.lower() in (".fits", ".fit"):
+        from startrack.imageio import load_image
+
+        li = load_image(path)
+        return li.pixels.astype(np.dtype(li.dtype)) if li.dtype in ("uint8", "uint16") else li.pixels
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"{path}: not an image OpenCV can read")
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = np.floor(img[:, :, :3].astype(float).mean(axis=2) + 0.5).astype(img.dtype)
     if img.ndim != 2:
         raise ValueError(f"{path}: expected a single-channel image, got shape {img.shape}")
     return img
@@ -209,4 +270,5 @@ __all__ = [
     "NOMINAL_CAMERA",
     "ACTUAL_CAMERA",
     "SCENE_COPY",
+    "IMAGE_SUFFIX",
 ]

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ["simulate", "centroid", "identify", "calibrate", "evaluate", "camera", "demo", "cache"]
+SUBCOMMANDS = ["simulate", "centroid", "identify", "calibrate", "evaluate", "camera", "demo", "cache", "fit_scene"]
 
 
 class CliError(Exception):

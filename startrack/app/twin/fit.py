@@ -1,0 +1,320 @@
+"""Fit a scene to a folder of real frames: the camera twin (``startrack fit-scene``).
+
+Steps (docs/architecture.md, app/twin): the camera (given, or calibrated from a nominal one with
+:func:`startrack.app.calibrate_folder.calibrate_folder`); every frame identified and measured
+(:mod:`startrack.app.twin.measure`); the sensor terms from the star-free tiles
+(:mod:`startrack.app.twin.sensor_fit`); PSF, photometry, magnitudes, false stars, hot pixels and
+output terms (:mod:`startrack.app.twin.terms`). Writes the scene (values with ``± σ, measured|assumed``
+comments), the camera and the hot-pixel map beside it, and a JSON report; returns the report.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from startrack.app.twin.estimate import Estimate, assumed
+from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
+from startrack.app.twin.measure import exposure_from_name, measure_frame
+from startrack.app.twin.scene_writer import write_scene, write_text_atomic
+from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
+from startrack.app.twin.terms import hot_pixel_terms, magnitude_terms, optics_terms, output_terms, photometry_terms
+
+
+class NothingIdentified(ValueError):
+    """No frame of the folder was identified: the fit has no stars to measure."""
+
+
+def default_report_path(scene_path) -> Path:
+    """``SCENE.fit.json`` beside the scene."""
+    p = Path(scene_path)
+    return p.with_name(p.stem + ".fit.json")
+
+
+def side_files(scene_path) -> dict:
+    """The files written beside the scene: ``camera`` (.cameramodel), ``hot_pixels`` (.csv), ``calibration``."""
+    p = Path(scene_path)
+    return {
+        "camera": p.with_name(p.stem + ".cameramodel"),
+        "hot_pixels": p.with_name(p.stem + ".hotpixels.csv"),
+        "calibration": p.with_name(p.stem + ".calibration.json"),
+    }
+
+
+def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, config=None, progress=False):
+    """The camera the twin uses, written beside the scene: ``(Camera, note)``.
+
+    ``camera_path``: used as given. Otherwise ``nominal_path`` (default ``DIR/nominal.cameramodel``)
+    is calibrated on the folder's frames; a calibration that writes no camera leaves the nominal one
+    (said in the note). ``ValueError`` naming what is missing when there is no camera at all.
+    """
+    from startrack.camera import Camera
+
+    files = side_files(scene_path)
+    if camera_path is not None:
+        cam = Camera.read(camera_path)
+        cam.write(files["camera"], note=f"startrack fit-scene: the given camera {camera_path}")
+        return cam, f"given ({camera_path})"
+    nominal = Path(nominal_path) if nominal_path else Path(folder) / "nominal.cameramodel"
+    if not nominal.is_file():
+        raise ValueError(
+            f"no camera for {folder}: give --camera CAM.cameramodel (a calibrated camera) or --nominal "
+            f"NOMINAL.cameramodel (calibrated here first; `startrack camera` writes one from datasheet "
+            f"numbers), or put nominal.cameramodel in the folder"
+        )
+    from startrack.app.calibrate_folder import calibrate_folder
+
+    rep = calibrate_folder(
+        folder,
+        nominal,
+        files["camera"],
+        config=config,
+        report_path=files["calibration"],
+        progress=progress,
+        residual_png=False,
+    )
+    if rep.get("written"):
+        return Camera.read(files["camera"]), f"calibrated on the frames from {nominal} (report {files['calibration']})"
+    cam = Camera.read(nominal)
+    cam.write(files["camera"], note=f"startrack fit-scene: nominal {nominal} (calibration not written)")
+    return cam, f"nominal {nominal}: calibration wrote no camera ({'; '.join(rep.get('not_written', []))})"
+
+
+def _exposures(paths, exposure_s):
+    if exposure_s is not None:
+        return [float(exposure_s)] * len(paths), Estimate(float(exposure_s), None, "assumed", "given (--exposure-s)")
+    hints = [exposure_from_name(Path(p).stem) or exposure_from_name(Path(p).parent.name) for p in paths]
+    if all(h is not None for h in hints):
+        t = [float(h) for h in hints]
+        return t, Estimate(float(np.median(t)), None, "measured", "from the file names (median over frames)")
+    return [1.0] * len(paths), assumed(1.0, "exposure unknown: 1 s taken (rates are per second of this exposure)")
+
+
+def _measure_all(solver, paths, progress: bool):
+    from startrack.cli import Progress
+
+    k = K_SIGMA if len(paths) > 1 else SINGLE_FRAME_K_SIGMA
+    frames = []
+    with Progress(len(paths), quiet=not progress, desc="fit-scene") as bar:
+        for p in paths:
+            try:
+                frames.append(measure_frame(solver, p, deep_catalog=solver.deep_catalog, hot_k_sigma=k))
+            except (ValueError, OSError) as exc:
+                bar.info(f"{p}: skipped ({exc})")
+            bar.update()
+    return frames
+
+
+def _require_identified(folder, frames, n_paths: int):
+    ok = [f for f in frames if f.identified]
+    if ok:
+        return ok
+    reasons = "; ".join(f"{f.name}: {f.reason}" for f in frames[:5]) or "no frame could be read"
+    raise NothingIdentified(
+        f"{folder}: no frame identified ({len(frames)} of {n_paths} read) — a scene needs identified stars "
+        f"for the PSF, the zero point and the magnitude limit. Missing: a camera model close to the real "
+        f"one (--camera, or --nominal to calibrate) and frames with enough stars ({reasons})"
+    )
+
+
+def _single_frame_notes(sections: dict, n_frames: int) -> None:
+    """With one frame, terms that need several (σ from scatter, hot-pixel confirmation) say so."""
+    if n_frames > 1:
+        return
+    for key in ("sky_e_per_s", "gradient_fraction"):
+        e = sections["background"][key]
+        if isinstance(e, Estimate) and e.status == "measured":
+            sections["background"][key] = Estimate(e.value, e.sigma, "measured", e.note + "; one frame only")
+
+
+def fit_scene(
+    folder,
+    output,
+    *,
+    camera_path=None,
+    nominal_path=None,
+    bias_adu: float | None = None,
+    exposure_s: float | None = None,
+    config=None,
+    report_path=None,
+    markdown_path=None,
+    progress: bool = False,
+) -> dict:
+    """Fit a scene to the frames of ``folder`` and write it to ``output`` (see the module docstring).
+
+    Returns the report (also written as JSON to ``report_path``, default :func:`default_report_path`).
+    ``NothingIdentified`` (a ``ValueError``) when no frame is identified; ``ValueError`` for a
+    folder without images or without any camera.
+    """
+    from startrack.app.calibrate_folder import list_images
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.imageio import read_image_header
+
+    folder, output = Path(folder), Path(output)
+    paths = list_images(folder) if folder.is_dir() else []
+    if not paths:
+        raise ValueError(f"{folder}: no images to fit (a folder of PNG, TIFF, FITS or JPEG frames)")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    config = config or SolverConfig()
+    camera, camera_note = resolve_camera(folder, output, camera_path, nominal_path, config, progress)
+    solver = Solver(camera, config)
+    frames = _measure_all(solver, paths, progress)
+    ident = _require_identified(folder, frames, len(paths))
+    read_paths = [f.path for f in frames]
+    headers = [read_image_header(p) for p in read_paths]
+    t_frames, exposure = _exposures(read_paths, exposure_s)
+    t_ident = [t for f, t in zip(frames, t_frames) if f.identified]
+    low_bit = any(Path(p).suffix.lower() in (".jpg", ".jpeg") for p in read_paths) or all(
+        h is not None and h.bytes_per_sample == 1 for h in headers
+    )
+    sensor = fit_sensor(frames, low_bit, bias_adu)
+    sky, gradient, sky_frames = sky_and_gradient(frames, sensor, t_frames)
+    g = float(sensor.gain.value)
+    W, H = camera.width_px, camera.height_px
+    optics = optics_terms(ident, W, H)
+    phot, phot_terms = photometry_terms(ident, g, t_ident, W, H)
+    mags = magnitude_terms(ident, phot, g, t_ident)
+    hot = hot_pixel_map([f.hot_candidates for f in frames], W)
+    t_scene = float(exposure.value)
+    hot_terms, hot_rates = hot_pixel_terms(hot, g, t_scene, len(frames))
+    out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract)
+    files = side_files(output)
+    write_hot_pixel_csv(files["hot_pixels"], hot, hot_rates)
+    sections = _sections(
+        files, camera, sensor, exposure, sky, gradient, optics, phot_terms, mags, hot_terms, out_terms, ident
+    )
+    _single_frame_notes(sections, len(frames))
+    header = (
+        f"Camera twin fitted by `startrack fit-scene {folder}` to {len(frames)} frame(s), "
+        f"{len(ident)} identified.\nCamera: {camera_note}.\n"
+        f"Sensor model: {sensor.mode}. Each value: ± 1σ, measured (from the frames), derived or assumed."
+    )
+    write_scene(output, sections, header)
+    report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
+    rp = Path(report_path) if report_path else default_report_path(output)
+    report["report_path"] = str(rp)
+    write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
+    if markdown_path is not None:
+        from startrack.app.twin.report_md import report_markdown
+
+        write_text_atomic(markdown_path, report_markdown(report))
+    return report
+
+
+def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags, hot, out, ident) -> dict:
+    """The scene's tables, in the order of docs/scene-format.md."""
+    from startrack.attitude import radec_roll_from_R
+
+    att = [radec_roll_from_R(f.R_cam_icrs) for f in ident]
+    g = float(sensor.gain.value)
+    top = 2 ** int(out["bit_depth"].value) - 1
+    full_well = max(1.2 * (top - float(sensor.bias.value) + float(sensor.dark_subtract.value)) * g, 1.0)
+    spikes = {"max_count": mags["max_count"]}
+    if "false_mag_min" in mags:
+        spikes.update(mag_min=mags["false_mag_min"], mag_max=mags["false_mag_max"])
+    return {
+        "scene": {"name": "twin", "description": f"camera twin of {len(ident)} identified real frame(s)"},
+        "camera": {
+            "cameramodel": files["camera"].name,
+            "width_px": int(camera.width_px),
+            "height_px": int(camera.height_px),
+        },
+        "sensor": {
+            "exposure_s": exposure,
+            "zero_point_photons_per_s": phot["zero_point_e_per_s"],
+            "quantum_efficiency": assumed(1.0, "folded into the zero point"),
+            "read_noise_e": sensor.read_noise,
+            "dark_current_e_per_s": assumed(0.0, "not separable from the sky without dark frames: in the sky"),
+            "gain_e_per_adu": sensor.gain,
+            "bias_adu": sensor.bias,
+            "bit_depth": out["bit_depth"],
+            "full_well_e": assumed(float(full_well), "the ADC clips first (1.2 × its range)"),
+            "hot_pixel_count": 0,
+            "hot_pixel_map": Estimate(
+                files["hot_pixels"].name,
+                None,
+                "measured",
+                f"{hot['hot_pixel_map'].value} pixels: {hot['hot_pixel_map'].note}",
+            ),
+        },
+        "optics": optics,
+        "background": {"sky_e_per_s": sky, "gradient_fraction": gradient},
+        "vignetting": {"radial_coeffs": phot["radial_coeffs"]},
+        "photometry": {"colour_term": phot["colour_term"]},
+        "output": {k: v for k, v in out.items() if k != "bit_depth"},
+        "catalog": {"mag_limit": mags["mag_limit"], "render_mag_limit": mags["render_mag_limit"]},
+        "attitude": {
+            "mode": "fixed",
+            "ra_deg": [round(a[0], 6) for a in att],
+            "dec_deg": [round(a[1], 6) for a in att],
+            "roll_deg": [round(a[2], 6) for a in att],
+        },
+        "false_stars": spikes,
+        "frames": {"count": len(ident), "seed": 0},
+    }
+
+
+def _frame_row(f, sky, t) -> dict:
+    psf = f.psf
+    return {
+        "name": f.name,
+        "identified": bool(f.identified),
+        "reason": f.reason,
+        "exposure_s": t,
+        "detections": f.n_detections,
+        "identified_stars": f.n_identified,
+        "false_detections": int(f.false_flux_adu.size),
+        "background_adu": f.plane.level_adu if f.plane else f.level_median_adu,
+        "noise_adu": f.noise_adu,
+        "psf_sigma_px": float(np.median(psf.sigma_px[psf.ok])) if psf is not None and psf.ok.any() else None,
+        "psf_sigma_centroider_px": f.psf_sigma_centroider_px,
+        "sky_e_per_s": sky,
+        "ra_dec_roll_deg": list(f.attitude_radec_roll_deg) if f.attitude_radec_roll_deg else None,
+        "hot_pixel_candidates": int(np.asarray(f.hot_candidates[0]).size),
+    }
+
+
+def _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot) -> dict:
+    est = {
+        f"{sec}.{k}": v.to_dict() for sec, keys in sections.items() for k, v in keys.items() if isinstance(v, Estimate)
+    }
+    pt = sensor.transfer
+    return {
+        "format": "startrack.fit-scene/1",
+        "folder": str(folder),
+        "scene": str(output),
+        "camera": camera_note,
+        "sensor_mode": sensor.mode,
+        "photon_transfer": None
+        if pt is None
+        else {
+            "intercept_adu2": pt.intercept_adu2,
+            "slope_adu": pt.slope_adu,
+            "sigma_intercept_adu2": pt.sigma_intercept,
+            "sigma_slope_adu": pt.sigma_slope,
+            "mean_span_adu": pt.mean_span_adu,
+            "tiles": pt.n_tiles,
+        },
+        "photometry": {"names": list(phot.names), "rms_mag": phot.rms_mag, "stars": phot.n_stars},
+        "hot_pixels": int(hot.x_px.size),
+        "estimates": est,
+        "frames": [_frame_row(f, s, t) for f, s, t in zip(frames, sky_frames, t_frames)],
+    }
+
+
+def _clean(o):
+    """JSON-ready: numpy scalars and arrays as Python values, non-finite numbers as None."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple, np.ndarray)):
+        return [_clean(v) for v in (o.tolist() if isinstance(o, np.ndarray) else o)]
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
+
+__all__ = ["fit_scene", "resolve_camera", "NothingIdentified", "default_report_path", "side_files"]

@@ -1,0 +1,164 @@
+"""Per-frame measurements of a real frame for the camera twin (identification, background, PSF, stars).
+
+:func:`measure_frame` identifies one image with a :class:`~startrack.app.solver.Solver` and
+measures, in the reader's units (:func:`startrack.imageio.read_image`): the star-free tiles and the
+background plane (:mod:`startrack.app.twin.noise`), the elliptical PSF of the identified stars
+(:mod:`startrack.app.twin.psf_fit`), the identified stars' catalogue magnitudes and colours, and the
+detections that are neither identified nor near a catalogue star (false-star candidates).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from startrack.app.twin.hotpixels import K_SIGMA, candidates
+from startrack.app.twin.noise import Plane, TileStats, fit_plane, star_mask, tile_statistics
+from startrack.app.twin.psf_fit import PsfFits, fit_elliptical
+
+#: centroid flags that keep a star out of the PSF and flux fits: SATURATED | MERGED | EDGE
+EXCLUDED_FLAGS = 1 | 2 | 8
+MIN_PSF_SNR = 15.0
+MAX_PSF_STARS = 200
+
+_EXPOSURE_RE = re.compile(r"(?<![0-9.])(\d+(?:\.\d+)?)\s*s(?:ec|ecs|econds?)?(?![a-z])", re.IGNORECASE)
+
+
+def exposure_from_name(name: str) -> float | None:
+    """An exposure time (s) a file or folder name states (``polar_05sec``, ``0.1s_gain40``), or None."""
+    m = _EXPOSURE_RE.search(name)
+    if not m:
+        return None
+    t = float(m.group(1))
+    return t if 0 < t <= 3600 else None
+
+
+@dataclass
+class FrameMeasurement:
+    """What one frame gives the fit (arrays of the identified, fitted stars are aligned)."""
+
+    name: str
+    path: str
+    shape: tuple
+    identified: bool
+    reason: str = ""
+    n_detections: int = 0
+    n_identified: int = 0
+    tiles: TileStats | None = None
+    plane: Plane | None = None
+    noise_adu: float = float("nan")
+    level_median_adu: float = float("nan")
+    level_q84_adu: float = float("nan")
+    zero_fraction: float = 0.0
+    max_adu: float = 0.0
+    psf: PsfFits | None = None
+    star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    star_b_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    identified_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    detection_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    false_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    attitude_radec_roll_deg: tuple | None = None
+    R_cam_icrs: np.ndarray | None = None
+    psf_sigma_centroider_px: float = float("nan")
+    hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
+    result: object = None
+
+
+def _mask(cents, shape) -> np.ndarray:
+    """Star-free pixels: away from every detection and rejected candidate, farther from bright ones."""
+    sig = max(float(cents.psf_sigma_px), 0.5)
+    xs = np.concatenate([cents.x, cents.rejected_x])
+    ys = np.concatenate([cents.y, cents.rejected_y])
+    mask = star_mask(shape, xs, ys, 4.0 * sig + 2.0)
+    noise = max(float(cents.noise_adu), 1e-6)
+    bright = cents.peak_adu > 50 * noise
+    if np.any(bright):
+        mask |= star_mask(shape, cents.x[bright], cents.y[bright], 10.0 * sig + 6.0)
+    very = cents.peak_adu > 1000 * noise
+    if np.any(very):
+        mask |= star_mask(shape, cents.x[very], cents.y[very], 25.0 * sig + 10.0)
+    return mask
+
+
+def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
+    h, w = image.shape
+    fm.tiles = tile_statistics(image, mask, tile_px=tile_px)
+    free = image[~mask]
+    fm.level_median_adu = float(np.median(free))
+    fm.level_q84_adu = float(np.percentile(free, 84.134))
+    fm.zero_fraction = float(np.mean(free <= 0))
+    if fm.tiles.mean_adu.size >= 4:
+        fm.plane = fit_plane(fm.tiles, w, h)
+        fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))
+
+
+def _stars(fm: FrameMeasurement, res, image, solver) -> None:
+    """PSF fits of the identified, unsaturated, isolated stars; their Hp and B-V."""
+    cents = res.centroids
+    hip = res.identification.hip
+    good = (hip >= 0) & ((cents.flags & EXCLUDED_FLAGS) == 0) & (cents.snr >= MIN_PSF_SNR)
+    idx = np.flatnonzero(good)[:MAX_PSF_STARS]
+    fm.identified_hp = res.catalog.mag[res.catalog.rows_of(hip[hip >= 0])]
+    if idx.size == 0:
+        return
+    fm.psf = fit_elliptical(image, cents.x[idx], cents.y[idx], float(cents.psf_sigma_px))
+    rows = res.catalog.rows_of(hip[idx])
+    fm.star_hp = res.catalog.mag[rows]
+    bv = getattr(res.catalog, "b_v", None)
+    fm.star_b_v = np.full(idx.size, np.nan) if bv is None else np.asarray(bv, float)[rows]
+
+
+def _false_detections(fm: FrameMeasurement, res, deep_catalog, radius_px: float = 2.0) -> None:
+    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit."""
+    from startrack.camera import stars_in_view
+
+    cents = res.centroids
+    unid = np.flatnonzero(res.identification.hip < 0)
+    if unid.size == 0 or deep_catalog is None:
+        fm.false_flux_adu = cents.flux[unid]
+        return
+    cam = res.solved_camera
+    _, _, px = stars_in_view(deep_catalog, np.asarray(res.identification.R_cam_icrs, float), cam)
+    if px.shape[0] == 0:
+        fm.false_flux_adu = cents.flux[unid]
+        return
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(px).query(np.column_stack([cents.x[unid], cents.y[unid]]), k=1)
+    fm.false_flux_adu = cents.flux[unid][d > radius_px]
+
+
+def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigma: float = K_SIGMA) -> FrameMeasurement:
+    """Identify and measure one image file (see the module docstring); hot-pixel candidates above
+    ``hot_k_sigma`` noise σ (:func:`startrack.app.twin.hotpixels.candidates`)."""
+    from startrack.attitude import radec_roll_from_R
+
+    p = Path(path)
+    res = solver.identify_image(p, name=p.name, keep_image=True)
+    image = np.asarray(res.image, float)
+    cents = res.centroids
+    fm = FrameMeasurement(name=p.name, path=str(p), shape=image.shape, identified=res.ok, result=res)
+    fm.n_detections = len(cents)
+    fm.max_adu = float(image.max())
+    fm.psf_sigma_centroider_px = float(cents.psf_sigma_px)
+    fm.detection_flux_adu = np.asarray(cents.flux, float)
+    _background(fm, image, _mask(cents, image.shape), tile_px)
+    if res.ok:
+        ident = res.identification
+        fm.n_identified = int(np.count_nonzero(ident.hip >= 0))
+        fm.R_cam_icrs = np.asarray(ident.R_cam_icrs, float)
+        fm.attitude_radec_roll_deg = tuple(float(v) for v in radec_roll_from_R(fm.R_cam_icrs))
+        _stars(fm, res, image, solver)
+        _false_detections(fm, res, deep_catalog)
+    else:
+        fm.reason = str(getattr(res.identification, "reason", "") or res.error or "not identified")
+    if np.isfinite(fm.noise_adu):
+        fm.hot_candidates = candidates(image, fm.noise_adu, k_sigma=hot_k_sigma)
+    res.image = None
+    return fm
+
+
+__all__ = ["FrameMeasurement", "measure_frame", "exposure_from_name", "EXCLUDED_FLAGS"]

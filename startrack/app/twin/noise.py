@@ -1,0 +1,206 @@
+"""Background and noise of real frames: star-free tiles, a robust plane, and photon transfer.
+
+A frame's pixels away from every detection (:func:`star_mask`) are cut into square tiles; each tile
+gives a robust level and variance (:func:`tile_statistics`: 3σ-clipped mean and variance, the
+variance corrected for the clip). The levels give the background plane of the frame
+(:func:`fit_plane`); the variances against the levels, over all tiles of all frames, give the photon
+transfer curve ``var = a + b · mean`` (ADU², ADU), whose slope is ``1 / gain_e_per_adu`` and whose
+intercept is ``read_noise_e² / gain² - bias_adu / gain`` (:func:`photon_transfer`). Bias and read
+noise enter only through that intercept: any pair on it reproduces every level's variance.
+Pixel convention (docs/architecture.md): ``image[y, x]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: variance of a unit Gaussian clipped at ±3σ (the clipped variance is divided by it)
+CLIP3_VARIANCE = 0.973327
+
+
+def star_mask(shape, x_px, y_px, radius_px: float) -> np.ndarray:
+    """(H, W) bool: True within ``radius_px`` of any of the points (stars, rejected candidates)."""
+    h, w = shape
+    mask = np.zeros((h, w), bool)
+    r = int(np.ceil(radius_px))
+    x = np.round(np.asarray(x_px, float)).astype(int)
+    y = np.round(np.asarray(y_px, float)).astype(int)
+    keep = (x >= -r) & (x < w + r) & (y >= -r) & (y < h + r)
+    x, y = x[keep], y[keep]
+    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+    disk = dx * dx + dy * dy <= radius_px * radius_px
+    for ox, oy in zip(dx[disk], dy[disk]):
+        xx, yy = x + ox, y + oy
+        ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+        mask[yy[ok], xx[ok]] = True
+    return mask
+
+
+@dataclass(frozen=True)
+class TileStats:
+    """Robust statistics of a frame's star-free tiles (all arrays (K,)).
+
+    ``x_px``, ``y_px``: tile centres; ``mean_adu``: 3σ-clipped mean; ``var_adu2``: clipped variance
+    / :data:`CLIP3_VARIANCE`; ``n``: pixels used; ``zero_fraction``: pixels at 0 ADU (a clipped,
+    dark-subtracted background); ``full_fraction``: pixels at the file's full scale.
+    """
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    mean_adu: np.ndarray
+    var_adu2: np.ndarray
+    n: np.ndarray
+    zero_fraction: np.ndarray
+
+
+def _clipped(vals: np.ndarray, n_iter: int = 5) -> tuple[float, float, int]:
+    m, s = float(np.median(vals)), float(np.std(vals))
+    keep = vals
+    for _ in range(n_iter):
+        keep = vals[np.abs(vals - m) <= 3.0 * max(s, 1e-9)]
+        if keep.size < 8:
+            break
+        m_new, s_new = float(keep.mean()), float(keep.std())
+        if abs(m_new - m) < 1e-6 * (1 + abs(m)) and abs(s_new - s) < 1e-6 * (1 + s):
+            break
+        m, s = m_new, s_new
+    return m, s * s / CLIP3_VARIANCE, int(keep.size)
+
+
+def tile_statistics(image, mask, tile_px: int = 32, min_free_fraction: float = 0.7) -> TileStats:
+    """Clipped mean and variance of each ``tile_px`` square tile with ≥ ``min_free_fraction`` star-free pixels.
+
+    The tile's own linear trend is removed before the variance (a gradient does not inflate it).
+    """
+    img = np.asarray(image, float)
+    h, w = img.shape
+    out = {k: [] for k in ("x", "y", "m", "v", "n", "z")}
+    t = int(tile_px)
+    yy, xx = np.mgrid[0:t, 0:t].astype(float)
+    for y0 in range(0, h - t + 1, t):
+        for x0 in range(0, w - t + 1, t):
+            free = ~mask[y0 : y0 + t, x0 : x0 + t]
+            if free.mean() < min_free_fraction:
+                continue
+            vals = img[y0 : y0 + t, x0 : x0 + t][free]
+            a = np.column_stack([np.ones(vals.size), xx[free] - t / 2, yy[free] - t / 2])
+            coef, *_ = np.linalg.lstsq(a, vals, rcond=None)
+            resid = vals - a[:, 1:] @ coef[1:]
+            m, v, n = _clipped(resid)
+            out["x"].append(x0 + (t - 1) / 2)
+            out["y"].append(y0 + (t - 1) / 2)
+            out["m"].append(m)
+            out["v"].append(v)
+            out["n"].append(n)
+            out["z"].append(float(np.mean(vals <= 0)))
+    a = {k: np.asarray(v, float) for k, v in out.items()}
+    return TileStats(a["x"], a["y"], a["m"], a["v"], a["n"].astype(int), a["z"])
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A background plane ``level + sx · (x/(W-1) - ½) + sy · (y/(H-1) - ½)`` (ADU) with 1σ of each term."""
+
+    level_adu: float
+    slope_x_adu: float
+    slope_y_adu: float
+    sigma: tuple  # (level, slope_x, slope_y)
+    rms_adu: float
+
+
+def fit_plane(tiles: TileStats, width_px: int, height_px: int) -> Plane:
+    """Robust (iteratively 3σ-clipped) least-squares plane through the tiles' levels."""
+    u = tiles.x_px / (width_px - 1) - 0.5
+    v = tiles.y_px / (height_px - 1) - 0.5
+    a = np.column_stack([np.ones(u.size), u, v])
+    y = tiles.mean_adu
+    keep = np.ones(u.size, bool)
+    coef = np.array([np.median(y), 0.0, 0.0])
+    for _ in range(5):
+        if keep.sum() < 4:
+            break
+        coef, *_ = np.linalg.lstsq(a[keep], y[keep], rcond=None)
+        r = y - a @ coef
+        s = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep]))) + 1e-9
+        new = np.abs(r) <= 3.0 * s
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    r = (y - a @ coef)[keep]
+    dof = max(int(keep.sum()) - 3, 1)
+    s2 = float(r @ r) / dof
+    try:
+        cov = np.linalg.inv(a[keep].T @ a[keep]) * s2
+        sig = tuple(float(x) for x in np.sqrt(np.diag(cov)))
+    except np.linalg.LinAlgError:
+        sig = (np.nan, np.nan, np.nan)
+    return Plane(float(coef[0]), float(coef[1]), float(coef[2]), sig, float(np.sqrt(s2)))
+
+
+@dataclass(frozen=True)
+class PhotonTransfer:
+    """``var = intercept + slope · mean`` over tiles (ADU², ADU) with the covariance of the two terms.
+
+    ``mean_span_adu``: the range of tile means the fit saw (a narrow span leaves the slope
+    undetermined); ``n_tiles``: tiles used (after clipping).
+    """
+
+    intercept_adu2: float
+    slope_adu: float
+    cov: np.ndarray
+    mean_span_adu: float
+    n_tiles: int
+
+    @property
+    def sigma_slope(self) -> float:
+        return float(np.sqrt(self.cov[1, 1]))
+
+    @property
+    def sigma_intercept(self) -> float:
+        return float(np.sqrt(self.cov[0, 0]))
+
+    def variance_at(self, mean_adu) -> np.ndarray:
+        return self.intercept_adu2 + self.slope_adu * np.asarray(mean_adu, float)
+
+
+def photon_transfer(mean_adu, var_adu2, n) -> PhotonTransfer:
+    """Weighted, clipped straight-line fit of tile variances against tile means.
+
+    A variance estimated from ``n`` Gaussian pixels has relative 1σ ``√(2/(n-1))``: the weights;
+    tiles more than 4σ from the line (faint stars, hot pixels left in) are dropped and the fit
+    repeated; the covariance is scaled by the reduced χ² when it exceeds 1.
+    """
+    m = np.asarray(mean_adu, float)
+    v = np.asarray(var_adu2, float)
+    nn = np.maximum(np.asarray(n, float), 9.0)
+    ok = np.isfinite(m) & np.isfinite(v) & (v > 0)
+    if ok.sum() < 3:
+        raise ValueError("photon transfer needs at least 3 star-free tiles")
+    a = np.column_stack([np.ones(m.size), m])
+    keep = ok.copy()
+    coef = np.array([np.median(v[ok]), 0.0])
+    cov = np.full((2, 2), np.nan)
+    for _ in range(6):
+        model = np.maximum(a @ coef, 1e-12)
+        sig = model * np.sqrt(2.0 / (nn - 1.0))
+        w = np.where(keep, 1.0 / sig**2, 0.0)
+        aw = a * w[:, None]
+        normal = a.T @ aw
+        coef = np.linalg.lstsq(normal, aw.T @ v, rcond=None)[0]
+        r = (v - a @ coef) / sig
+        new = ok & (np.abs(r) <= 4.0)
+        chi2 = float(np.sum(r[keep] ** 2)) / max(int(keep.sum()) - 2, 1)
+        try:
+            cov = np.linalg.inv(normal) * max(chi2, 1.0)
+        except np.linalg.LinAlgError:
+            cov = np.full((2, 2), np.inf)
+        if np.array_equal(new, keep) or new.sum() < 3:
+            break
+        keep = new
+    span = float(np.ptp(m[keep])) if keep.any() else 0.0
+    return PhotonTransfer(float(coef[0]), float(coef[1]), cov, span, int(keep.sum()))
+
+
+__all__ = ["star_mask", "TileStats", "tile_statistics", "Plane", "fit_plane", "PhotonTransfer", "photon_transfer"]

@@ -1,0 +1,212 @@
+"""From per-frame measurements to the scene's optics, photometry, hot-pixel, magnitude, false-star and output terms.
+
+Each function takes :class:`~startrack.app.twin.measure.FrameMeasurement` s (and the sensor terms
+where the unit needs them) and returns :class:`~startrack.app.twin.estimate.Estimate` s; the
+orchestration is :mod:`startrack.app.twin.fit`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from startrack.app.twin.estimate import Estimate, assumed
+from startrack.app.twin.photometry import fit_photometry
+from startrack.app.twin.psf_fit import PsfFits, field_radius, summarise_psf
+
+#: render stars this much fainter than the faintest detection (sub-threshold stars raise the background)
+RENDER_MARGIN_MAG = 0.5
+
+
+def pooled_psf(frames) -> PsfFits | None:
+    """The PSF fits of every frame, concatenated (None when no frame has any)."""
+    fits = [f.psf for f in frames if f.psf is not None]
+    if not fits:
+        return None
+    cat = {k: np.concatenate([getattr(p, k) for p in fits]) for k in PsfFits.__dataclass_fields__}
+    return PsfFits(**cat)
+
+
+def optics_terms(frames, width_px: int, height_px: int) -> dict:
+    """``psf_sigma_px``, ``psf_sigma_radial_fraction``, ``psf_ellipticity``, ``psf_angle_deg``."""
+    fits = pooled_psf(frames)
+    if fits is None or fits.ok.sum() < 3:
+        sig = float(np.nanmedian([f.psf_sigma_centroider_px for f in frames]))
+        sig = float(np.sqrt(max(sig * sig - 1.0 / 12.0, 0.05**2))) if np.isfinite(sig) else 1.0
+        note = "too few isolated identified stars to fit: the centroider's σ less the pixel's 1/12 px²"
+        return {
+            "psf_sigma_px": assumed(sig, note),
+            "psf_sigma_radial_fraction": assumed(0.0, note),
+            "psf_ellipticity": assumed(0.0, note),
+            "psf_angle_deg": assumed(0.0, note),
+        }
+    s = summarise_psf(fits, width_px, height_px)
+    n = f"elliptical pixel-integrated Gaussian fits to {s.n_stars} identified stars"
+    radial = (
+        Estimate(s.radial_fraction, s.sigma_radial_fraction, "measured", f"{n}: σ against ρ²")
+        if np.isfinite(s.sigma_radial_fraction)
+        else assumed(0.0, "the stars do not span the field")
+    )
+    return {
+        "psf_sigma_px": Estimate(s.sigma_px, s.sigma_sigma_px, "measured", f"{n}: geometric-mean σ at the centre"),
+        "psf_sigma_radial_fraction": radial,
+        "psf_ellipticity": Estimate(s.ellipticity, s.sigma_ellipticity, "measured", f"{n}: from the mean shape"),
+        "psf_angle_deg": Estimate(s.angle_deg, s.sigma_angle_deg, "measured", f"{n}: major axis from +x towards +y"),
+    }
+
+
+def photometry_terms(frames, gain: float, exposure_s, width_px: int, height_px: int):
+    """The fit of :mod:`startrack.app.twin.photometry` on every frame's fitted stars, and its Estimates.
+
+    Returns ``(fit, {"zero_point_e_per_s", "colour_term", "radial_coeffs"})``.
+    """
+    rate, hp, bv, rho = [], [], [], []
+    for f, t in zip(frames, exposure_s):
+        if f.psf is None:
+            continue
+        ok = f.psf.ok
+        rate.append(f.psf.flux_adu[ok] * gain / t)
+        hp.append(f.star_hp[ok])
+        bv.append(f.star_b_v[ok])
+        rho.append(field_radius(f.psf.x_px[ok], f.psf.y_px[ok], width_px, height_px))
+    if not rate:
+        raise ValueError("photometry: no identified star with a PSF fit in any frame")
+    fit = fit_photometry(*(np.concatenate(a) for a in (rate, hp, bv, rho)))
+    n = f"robust fit of {fit.n_stars} identified stars' fluxes against Hp (rms {fit.rms_mag:.3f} mag)"
+    zp = Estimate(fit.zero_point_e_per_s, fit.sigma_zero_point_e_per_s, "measured", n + "; electrons/s of Hp = 0")
+    col = (
+        Estimate(fit.colour_term, fit.sigma["c"], "measured", n + " and B-V")
+        if "c" in fit.names
+        else assumed(0.0, "too few identified stars with a catalogue B-V colour, or too narrow a colour range")
+    )
+    if "v2" in fit.names:
+        vig = Estimate(
+            (fit.v2, fit.v4),
+            (fit.sigma["v2"], fit.sigma.get("v4", 0.0)),
+            "measured",
+            n + ": flux residual against ρ" + ("" if "v4" in fit.names else "; v4 not fitted (few stars beyond ρ 0.7)"),
+        )
+    else:
+        vig = assumed((0.0, 0.0), "too few identified stars off-centre to fit the vignetting")
+    return fit, {"zero_point_e_per_s": zp, "colour_term": col, "radial_coeffs": vig}
+
+
+def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
+    """``mag_limit`` (90 % of the identified stars are brighter), ``render_mag_limit`` (the faintest
+    detection's Hp-equivalent + margin) and the false stars' count and magnitude range."""
+    ident = np.concatenate([f.identified_hp for f in frames if f.identified])
+    mag_limit = float(np.round(np.percentile(ident, 90) / 0.05) * 0.05)
+
+    def hp_equivalent(flux_adu, t):
+        fl = np.asarray(flux_adu, float)
+        fl = fl[fl > 0]
+        return -2.5 * np.log10(fl * gain / t) - fit.z_mag
+
+    det = np.concatenate([hp_equivalent(f.detection_flux_adu, t) for f, t in zip(frames, exposure_s) if f.identified])
+    faint = float(np.percentile(det, 98)) if det.size else float(ident.max())
+    render = float(np.clip(np.round((max(faint, ident.max()) + RENDER_MARGIN_MAG) / 0.05) * 0.05, mag_limit, 12.0))
+    false_n = np.array([f.false_flux_adu.size for f in frames if f.identified], float)
+    false_m = np.concatenate(
+        [hp_equivalent(f.false_flux_adu, t) for f, t in zip(frames, exposure_s) if f.identified] + [np.zeros(0)]
+    )
+    mean_false = float(false_n.mean())
+    out = {
+        "mag_limit": Estimate(mag_limit, None, "derived", f"90 % of {ident.size} identified stars are brighter"),
+        "render_mag_limit": Estimate(
+            render,
+            None,
+            "derived",
+            f"faintest detections (98th percentile) reach Hp {faint:.2f} by the zero point; + {RENDER_MARGIN_MAG} mag",
+        ),
+        "max_count": Estimate(
+            int(round(2 * mean_false)),
+            float(2 * false_n.std() / np.sqrt(false_n.size)) if false_n.size > 1 else None,
+            "derived",
+            f"{mean_false:.2f} unidentified detections per frame away from catalogue stars; U[0, max_count] "
+            "has that mean",
+        ),
+    }
+    if false_m.size >= 2:
+        lo, hi = (float(np.clip(np.round(np.percentile(false_m, q), 2), -2, 20)) for q in (5, 95))
+        out["false_mag_min"] = Estimate(lo, None, "derived", "5th percentile of their Hp-equivalent magnitudes")
+        out["false_mag_max"] = Estimate(max(hi, lo), None, "derived", "95th percentile")
+    return out
+
+
+def hot_pixel_terms(hot, gain: float, exposure_s: float, n_frames: int) -> tuple[dict, np.ndarray]:
+    """The hot-pixel map's note and per-pixel rates (e/s); ``{"hot_pixel_map": Estimate(count)}``."""
+    rates = hot.excess_adu * gain / exposure_s
+    if n_frames == 1:
+        note = "one frame: only extreme single-pixel outliers (≥ 50σ above their neighbours) claimed"
+    else:
+        note = f"single-pixel outliers (≥ 8σ) at the same place in ≥ 80 % of {n_frames} frames"
+    return {"hot_pixel_map": Estimate(int(hot.x_px.size), None, "measured", note)}, rates
+
+
+def jpeg_quality(path) -> int | None:
+    """The quality (1-100) of a JPEG's luminance quantisation table against the IJG standard one, or None."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            tables = getattr(im, "quantization", None)
+        if not tables:
+            return None
+        q = np.asarray(tables[min(tables)], float)[:64]
+    except Exception:
+        return None
+    std = np.array(_IJG_LUMA, float)
+    scale = float(q.sum() / std.sum() * 100.0)  # sums: independent of the table's order
+    quality = (200.0 - scale) / 2.0 if scale <= 100 else 5000.0 / scale
+    return int(np.clip(round(quality), 1, 100))
+
+
+_IJG_LUMA = [
+    16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
+    14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
+    49, 64, 78, 87, 103, 121, 120, 101, 72, 92, 95, 98, 112, 100, 103, 99,
+]  # fmt: skip
+
+
+FORMATS = {".png": "png", ".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fit": "fits", ".fts": "fits"}
+FORMATS.update({".jpg": "jpeg", ".jpeg": "jpeg"})
+
+
+def output_terms(paths, headers, frames, dark_subtract) -> dict:
+    """``[output]``: format, JPEG quality, gamma, rgb, dark subtraction, and the ADC bit depth."""
+    suffixes = [Path(p).suffix.lower() for p in paths]
+    fmt = max(set(suffixes), key=suffixes.count)
+    out = {"file_format": Estimate(FORMATS.get(fmt, "png"), None, "measured", f"the frames are {fmt} files")}
+    if FORMATS.get(fmt) == "jpeg":
+        qs = [q for q in (jpeg_quality(p) for p, s in zip(paths, suffixes) if s == fmt) if q is not None]
+        out["jpeg_quality"] = (
+            Estimate(int(np.median(qs)), None, "measured", "from the luminance quantisation table")
+            if qs
+            else assumed(90, "no quantisation table read")
+        )
+    out["gamma"] = assumed(1.0, "tone curve not estimated (a linear response taken)")
+    channels = [h.channels for h in headers if h is not None]
+    rgb = bool(channels) and int(np.median(channels)) >= 3
+    out["rgb"] = Estimate(
+        rgb, None, "measured", f"{int(np.median(channels)) if channels else 1} channel(s) in the files"
+    )
+    out["dark_subtract_adu"] = dark_subtract
+    top = max(f.max_adu for f in frames)
+    bits = next((b for b in (8, 10, 12, 14, 16) if top <= 2**b - 1), 16)
+    bps = [h.bytes_per_sample for h in headers if h is not None]
+    if bps and max(bps) == 1:
+        bits = 8
+    out["bit_depth"] = Estimate(bits, None, "measured", f"largest value in the frames {top:g} ADU")
+    return out
+
+
+__all__ = [
+    "pooled_psf",
+    "optics_terms",
+    "photometry_terms",
+    "magnitude_terms",
+    "hot_pixel_terms",
+    "output_terms",
+    "jpeg_quality",
+]

@@ -14,13 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    import mrcal
-except ImportError as exc:  # pragma: no cover - install problem
-    raise ImportError("startrack needs mrcal: run scripts/setup.sh (Debian: apt-get install python3-mrcal)") from exc
-
 from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.io_util import atomic_path
+from startrack.mrcal_import import mrcal  # not plain ``import mrcal``: see startrack.mrcal_import
 
 _OPENCV_BY_NDIST = {4: "LENSMODEL_OPENCV4", 5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}
 SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE",) + tuple(_OPENCV_BY_NDIST.values())

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from startrack.cli import check_outputs, main
+from startrack.cli import main
+from startrack.cli.safety import check_outputs
 from startrack.frames import write_image
 
 STARS_XY = [(20.3, 30.7), (70.1, 15.2), (40.6, 80.4), (85.5, 60.9)]
@@ -81,9 +82,9 @@ def test_check_outputs_compares_resolved_paths(tmp_path):
     check_outputs([a], [tmp_path / "b.rrd", tmp_path / "c.wcs", None])
     from startrack.cli import CliError
 
-    with pytest.raises(CliError, match="is the input"):
+    with pytest.raises(CliError, match="would overwrite the input"):
         check_outputs([a], [tmp_path / "sub" / ".." / "a.png"])
-    with pytest.raises(CliError, match="same file"):
+    with pytest.raises(CliError, match="is also another output"):
         check_outputs([a], [tmp_path / "x.json", tmp_path / "./x.json"])
 
 

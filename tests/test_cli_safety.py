@@ -8,7 +8,8 @@ import pytest
 
 from startrack.camera import SUPPORTED_LENSMODELS, Camera
 from startrack.cli import main
-from startrack.cli.safety import FolderLock, check_outputs
+from startrack.cli.safety import check_outputs
+from startrack.folders import FolderLock
 
 
 def _write_model(path, lensmodel, intrinsics, size=(640, 480)):

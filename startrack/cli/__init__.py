@@ -98,27 +98,6 @@ def _folder_files(folder, suffixes) -> list[str]:
     ]
 
 
-def check_outputs(inputs, outputs) -> None:
-    """Refuse (``CliError``) an output path that is an input, or that another output also names.
-
-    ``inputs`` and ``outputs`` are paths (``None`` entries are skipped); they are compared
-    resolved, so ``./a.png`` and ``a.png`` are the same file.
-    """
-    from pathlib import Path
-
-    ins = {Path(p).resolve(): str(p) for p in inputs if p is not None}
-    seen = {}
-    for p in outputs:
-        if p is None:
-            continue
-        r = Path(p).resolve()
-        if r in ins:
-            raise CliError(f"output {p} is the input {ins[r]}: refusing to overwrite an input")
-        if r in seen:
-            raise CliError(f"outputs {seen[r]} and {p} are the same file: give them different names")
-        seen[r] = str(p)
-
-
 def is_folder_output(out) -> bool:
     """Whether output path ``out`` names a folder: an existing one, or a path ending in ``/``."""
     from pathlib import Path

@@ -21,7 +21,6 @@ from startrack.cli import (
     Progress,
     add_viz_options,
     check_output_folder,
-    check_outputs,
     expand_inputs,
     viz_from_args,
 )
@@ -32,6 +31,7 @@ from startrack.cli.centroid_options import (
     centroid_tuning,
     check_centroid_tuning,
 )
+from startrack.cli.safety import check_outputs
 
 if TYPE_CHECKING:
     import numpy as np

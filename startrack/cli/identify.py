@@ -17,7 +17,6 @@ from startrack.cli import (
     Progress,
     add_viz_options,
     check_output_folder,
-    check_outputs,
     expand_inputs,
     is_folder_output,
     viz_from_args,
@@ -33,6 +32,7 @@ from startrack.cli.identify_track import (  # noqa: F401 (re-exported: tracking 
     frame_times_s,
     truth_time_s,
 )
+from startrack.cli.safety import check_outputs
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.cli.wcs_options import add_wcs_options, wcs_output_names, write_wcs_outputs
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes

@@ -20,8 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-from startrack.cli import CliError, add_viz_options, viz_from_args
-from startrack.cli.safety import LOCK_NAME, FolderLock, add_quiet_option, check_outputs, epilog, wrap
+from startrack.cli import add_viz_options, viz_from_args
+from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
+from startrack.folders import FolderLock, check_frame_folder
 
 
 def add_parser(subparsers) -> None:
@@ -58,40 +59,6 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def check_output_folder(out: Path, scene_toml: str, overwrite: bool) -> str | None:
-    """Refuse (``CliError``) a non-empty ``out`` that is not this scene's earlier output, unless ``overwrite``.
-
-    Returns None when ``out`` is new, empty or holds the very same scene (same ``scene.toml``: the
-    same frames and seed), else a description of what ``--overwrite`` replaces.
-    """
-    from startrack.frames import SCENE_COPY
-
-    if out.exists() and not out.is_dir():
-        raise CliError(f"output {out} exists and is not a folder")
-    if not out.is_dir():
-        return None
-    entries = [p for p in out.iterdir() if p.name != LOCK_NAME]
-    if not entries:
-        return None
-    copy = out / SCENE_COPY
-    old = copy.read_text(encoding="utf-8", errors="replace") if copy.is_file() else None
-    if old is not None and _settings(old) == _settings(scene_toml):
-        return None
-    what = (
-        "another scene, or other frames or seed, than this run (its scene.toml differs)"
-        if old is not None
-        else f"{len(entries)} files that are not a startrack frame folder"
-    )
-    if not overwrite:
-        raise CliError(f"output folder {out} holds {what}: give --overwrite to replace its frames, or write elsewhere")
-    return what
-
-
-def _settings(toml_text: str) -> list[str]:
-    """The lines of a scene copy without its comments (which name the file it came from)."""
-    return [ln.strip() for ln in toml_text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-
-
 def run(args) -> int:
     from startrack.scene import load_scene
 
@@ -103,7 +70,7 @@ def run(args) -> int:
             file=sys.stderr,
         )
     out = Path(args.output)
-    replaced = check_output_folder(out, scene.to_toml(), getattr(args, "overwrite", False))
+    replaced = check_frame_folder(out, scene.to_toml(), getattr(args, "overwrite", False), "--overwrite")
     _check_recording(args, scene, out)
     v = viz_from_args(args, f"startrack simulate {scene.name}")
     try:

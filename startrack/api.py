@@ -459,7 +459,9 @@ def as_scene(scene) -> Scene:
     )
 
 
-def simulate(scene="demo", output=None, frames: int | None = None, seed: int | None = None) -> Simulation:
+def simulate(
+    scene="demo", output=None, frames: int | None = None, seed: int | None = None, *, overwrite: bool = False
+) -> Simulation:
     """Render the frames of a scene, as ``startrack simulate`` does (the same seed gives the same bytes).
 
     Parameters
@@ -469,34 +471,56 @@ def simulate(scene="demo", output=None, frames: int | None = None, seed: int | N
         :class:`~startrack.scene.Scene` (e.g. ``load_scene("demo").with_section("sensor", ...)``).
     output : path, optional
         Folder to write (``frame_NNNN.png`` + ``.json``, ``nominal.cameramodel``, ``actual.cameramodel``,
-        ``scene.toml``; stale frames of an earlier, longer run are removed). None: nothing is written.
+        ``scene.toml``). None: nothing is written. As for ``startrack simulate``, a non-empty folder is
+        written into only when it holds this very scene (same frames and seed), and the folder is
+        locked (``.startrack.lock``) while the frames are written (:mod:`startrack.folders`).
     frames, seed : int, optional
         Frame count and seed (default the scene's ``[frames]``); frame ``i`` draws from
         ``numpy.random.default_rng([seed, i])``.
+    overwrite : bool
+        Write into a folder that holds another scene or other files (its old ``frame_NNNN`` files are
+        removed first).
 
     Returns
     -------
     Simulation
         The images (kept in memory: 2 bytes a pixel a frame) with their truth, and the cameras.
+
+    Raises
+    ------
+    startrack.folders.FolderRefused
+        (a ``ValueError``) ``output`` is a file, or holds another scene or other files and ``overwrite``
+        is False.
+    FileExistsError
+        Another run is writing into ``output`` (its lock file names the process), or a stale lock is left.
     """
-    from startrack.frames import remove_stale_frames, write_folder_header, write_frame
+    from startrack.folders import FolderLock, check_frame_folder
     from startrack.render import Renderer
 
     sc = as_scene(scene).with_frames(count=frames, seed=seed)
     out = None if output is None else Path(output)
-    if out is not None and out.exists() and not out.is_dir():
-        raise ValueError(f"output {out} exists and is not a folder")
+    replaced = None if out is None else check_frame_folder(out, sc.to_toml(), overwrite)
     renderer = Renderer(sc)
     sim = Simulation(scene=sc, nominal=renderer.nominal, actual=renderer.actual, frames=[], output=out)
-    if out is not None:
-        write_folder_header(out, sc, renderer.nominal, renderer.actual)
-        remove_stale_frames(out, keep=sc.frames.count)
-    for i in range(sc.frames.count):
+    if out is None:
+        sim.frames.extend(renderer.render_index(i) for i in range(sc.frames.count))
+        return sim
+    with FolderLock(out, "startrack.simulate"):
+        _write_frames(sim, renderer, out, remove_old=replaced is not None)
+    return sim
+
+
+def _write_frames(sim: Simulation, renderer, out: Path, remove_old: bool) -> None:
+    """Render every frame of ``sim.scene`` into ``out`` (the caller holds its lock), keeping them in ``sim``."""
+    from startrack.frames import remove_stale_frames, write_folder_header, write_frame
+
+    n = sim.scene.frames.count
+    remove_stale_frames(out, keep=0 if remove_old else n)
+    write_folder_header(out, sim.scene, renderer.nominal, renderer.actual)
+    for i in range(n):
         fr = renderer.render_index(i)
         sim.frames.append(fr)
-        if out is not None:
-            sim.image_paths.append(write_frame(out, i, fr.image, fr.truth)[0])
-    return sim
+        sim.image_paths.append(write_frame(out, i, fr.image, fr.truth)[0])
 
 
 __all__ = [

@@ -241,7 +241,10 @@ def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags
         },
         "optics": optics,
         "background": {"sky_e_per_s": sky, "gradient_fraction": gradient},
-        "vignetting": {"radial_coeffs": phot["radial_coeffs"]},
+        "vignetting": {
+            "radial_coeffs": phot["radial_coeffs"],
+            "applies_to_background": assumed(False, "the measured background plane already holds any sky vignetting"),
+        },
         "photometry": {"colour_term": phot["colour_term"]},
         "output": {k: v for k, v in out.items() if k != "bit_depth"},
         "catalog": {"mag_limit": mags["mag_limit"], "render_mag_limit": mags["render_mag_limit"]},

@@ -19,6 +19,10 @@ from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
 from startrack.camera import Camera
 from startrack.geometry import rotation_exp
 
+#: prior degrees of freedom of the ``"shrink"`` variance factor (:func:`fit_frame_model`): the stated σ
+#: counts as much as this many residuals
+SHRINK_PRIOR_DOF = 4.0
+
 
 def fit_frame(
     px,
@@ -185,6 +189,10 @@ class FrameFit:
         RMS pixel residual (norm per star), px.
     weights : (M,)
         The robust (Huber) weight of each star, 1 for a star within ``huber_k`` σ.
+    marginal_rotation_covariance_rad2 : (3, 3) or None
+        Set by :func:`select_frame_model` when it held camera terms: the expected squared
+        error of this attitude with the held terms uncertain as their priors state (see
+        :attr:`attitude_covariance_rad2`); None when every term was fitted.
     """
 
     camera: Camera
@@ -196,12 +204,28 @@ class FrameFit:
     scale: float
     rms_px: float
     weights: np.ndarray
+    marginal_rotation_covariance_rad2: np.ndarray | None = None
 
     @property
     def rotation_covariance_rad2(self) -> np.ndarray:
         """3×3 covariance of the small rotation about the camera x, y, z axes (rad²), marginal over the
-        fitted camera terms (their correlation with the attitude included)."""
+        fitted camera terms (their correlation with the attitude included), conditional on the held ones."""
         return self.covariance[-3:, -3:]
+
+    @property
+    def attitude_covariance_rad2(self) -> np.ndarray:
+        """The attitude's honest 3×3 covariance (rad², camera axes): marginal over every camera term.
+
+        With every pinhole term fitted this is :attr:`rotation_covariance_rad2`. When
+        :func:`select_frame_model` held the principal point (or f) at the camera's value, a
+        true axis elsewhere biases the attitude, which the conditional covariance does not
+        cover; the held terms are then marginalised over their posterior instead (the fit
+        with every term free and the stated priors), and the difference between this
+        attitude and that fit's is added: ``C_full + Δw Δwᵀ``, the posterior expected squared
+        error of the held attitude.
+        """
+        m = self.marginal_rotation_covariance_rad2
+        return self.rotation_covariance_rad2 if m is None else m
 
     def sigma_of(self, name: str) -> float:
         """1σ of a free parameter (px or rad); 0 for one that was not fitted."""
@@ -221,6 +245,7 @@ def fit_frame_model(
     fit_focal: bool = True,
     fit_principal_point: bool = False,
     prior_pp_px: float | None = None,
+    prior_f_px: float | None = None,
     huber_k: float = 3.0,
     iterations: int = 10,
     rescale: str = "up",
@@ -248,25 +273,34 @@ def fit_frame_model(
         Which pinhole terms are free (the rotation always is).
     prior_pp_px : float, optional
         Prior 1σ of the principal point (default 5 % of half the width).
+    prior_f_px : float, optional
+        Prior 1σ (px) of a Gaussian prior holding f near the starting one when it is fitted;
+        None: no prior.
     huber_k : float
         Huber threshold in σ (``inf``: plain least squares).
-    rescale : {"up", "both"}
+    rescale : {"up", "both", "shrink"}
         How the covariance follows the residuals: ``"up"`` scales it up when χ²/dof > 1
         (the stated σ is a floor); ``"both"`` by χ²/dof either way (the stated σ is only a
-        starting guess: the a-posteriori variance factor).
+        starting guess: the a-posteriori variance factor); ``"shrink"`` by
+        ``(χ² + ν₀) / (dof + ν₀)`` with ν₀ = :data:`SHRINK_PRIOR_DOF`: the residuals' variance
+        factor pulled towards 1 when there are few of them (a stated σ believed to within a
+        factor, e.g. a centroider's σ with a systematic floor).
 
     Returns
     -------
     FrameFit
     """
-    if rescale not in ("up", "both"):
-        raise ValueError(f"rescale must be 'up' or 'both', got {rescale!r}")
+    if rescale not in ("up", "both", "shrink"):
+        raise ValueError(f"rescale must be 'up', 'both' or 'shrink', got {rescale!r}")
     q, r, R = _check_inputs(px, r_icrs, R_init, 1.0, prior_pp_px)
     m = q.shape[0]
     sig = np.broadcast_to(np.asarray(sigma_px, float), (m,)).copy()
     if not np.all(np.isfinite(sig) & (sig > 0)):
         raise ValueError("sigma_px must be finite and > 0")
-    prior = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
+    if prior_f_px is not None and not prior_f_px > 0:
+        raise ValueError(f"prior_f_px must be > 0 (or None), got {prior_f_px}")
+    pp = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
+    prior = (pp if fit_principal_point else None, prior_f_px if fit_focal else None, fit_focal)
     layout = IntrinsicsLayout(
         camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px, fit_distortion=False
     )
@@ -283,7 +317,7 @@ def fit_frame_model(
         wts = _huber_weights(res, huber_k)
         sw = np.repeat(np.sqrt(wts), 2)
         res, J = res * sw, J[:, keep] * sw[:, None]
-        res, J = _with_prior(res, J, p, p0, prior, fit_principal_point, fit_focal)
+        res, J = _with_prior(res, J, p, p0, prior)
         step = np.zeros(P + 3)
         step[keep] = _gauss_newton_step(J, res)
         p = p + step[:P]
@@ -294,11 +328,13 @@ def fit_frame_model(
     wts = _huber_weights(res, huber_k)
     sw = np.repeat(np.sqrt(wts), 2)
     chi2 = float(np.sum((res * sw) ** 2))
-    _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior, fit_principal_point, fit_focal)
+    _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
     dof = max(2 * m - int(keep.sum()), 1)
     scale = float(np.sqrt(chi2 / dof))
     if rescale == "up":
         scale = max(1.0, scale)
+    elif rescale == "shrink":
+        scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
     cov = np.linalg.pinv(Jw.T @ Jw) * scale**2
     d = res.reshape(m, 2) * sig[:, None]
     rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
@@ -322,14 +358,31 @@ def _huber_weights(res, k: float) -> np.ndarray:
         return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
 
 
-def _with_prior(res, J, p, p0, prior: float, fit_principal_point: bool, fit_focal: bool):
-    """Append the principal-point prior rows (cx, cy) to whitened residuals and Jacobian."""
-    if not fit_principal_point:
+def _with_prior(res, J, p, p0, prior):
+    """Append the prior rows to whitened residuals and Jacobian.
+
+    ``prior``: ``(σ_pp or None, σ_f or None, f free)``; the principal point (cx, cy:
+    packed columns 1, 2) and f (packed column 0) are held near ``p0`` by Gaussian priors
+    of these 1σ (px) when not None (a term given a prior must be free). Among the kept
+    columns f comes first when it is free, then cx, cy.
+    """
+    pp, pf, f_free = prior
+    rows, vals = [], []
+    i0 = 1 if f_free else 0
+    if pf is not None:
+        row = np.zeros(J.shape[1])
+        row[0] = 1.0 / pf
+        rows.append(row)
+        vals.append((p[0] - p0[0]) / pf)
+    if pp is not None:
+        for k in (0, 1):
+            row = np.zeros(J.shape[1])
+            row[i0 + k] = 1.0 / pp
+            rows.append(row)
+            vals.append((p[1 + k] - p0[1 + k]) / pp)
+    if not rows:
         return res, J
-    rows = np.zeros((2, J.shape[1]))
-    i0 = 1 if fit_focal else 0  # cx, cy follow f among the kept columns
-    rows[0, i0] = rows[1, i0 + 1] = 1.0 / prior
-    return np.concatenate([res, (p[1:3] - p0[1:3]) / prior]), np.vstack([J, rows])
+    return np.concatenate([res, vals]), np.vstack([J, rows])
 
 
 def select_frame_model(
@@ -340,8 +393,9 @@ def select_frame_model(
     *,
     sigma_px,
     prior_pp_px: float,
+    prior_f_px: float | None = None,
     min_stars_focal: int = 5,
-    min_stars_pp: int = 8,
+    min_stars_pp: int = 5,
     alpha: float = 0.01,
     huber_k: float = 3.0,
     rescale: str = "up",
@@ -354,35 +408,47 @@ def select_frame_model(
     ``alpha`` (2 more terms, the larger model's residual variance), with at least ``min_stars_pp`` stars:
     in one frame it is nearly degenerate with the attitude, and freeing it without need
     costs accuracy. Returns the chosen :class:`FrameFit`.
+
+    The fit with every term free (f with the prior ``prior_f_px`` (1σ, px; None: none), the
+    principal point with ``prior_pp_px``, both centred on ``camera``) is always made: when
+    the chosen model holds a term, its :attr:`FrameFit.attitude_covariance_rad2` is
+    marginalised over the held terms' stated uncertainty through that fit (a held axis
+    that moved biases the attitude; the conditional covariance would not cover it).
     """
     m = np.asarray(px).shape[0]
     fit_f = m >= min_stars_focal
-    base = fit_frame_model(
-        px,
-        r_icrs,
-        R_init,
-        camera,
-        sigma_px=sigma_px,
-        fit_focal=fit_f,
-        fit_principal_point=False,
-        huber_k=huber_k,
-        rescale=rescale,
-    )
-    if m < min_stars_pp or not fit_f:
-        return base
-    free = fit_frame_model(
+    kw = dict(sigma_px=sigma_px, huber_k=huber_k, rescale=rescale)
+    base = fit_frame_model(px, r_icrs, R_init, camera, fit_focal=fit_f, fit_principal_point=False, **kw)
+    full = fit_frame_model(
         px,
         r_icrs,
         base.R_cam_icrs,
-        base.camera,
-        sigma_px=sigma_px,
+        camera,
         fit_focal=True,
         fit_principal_point=True,
         prior_pp_px=prior_pp_px,
-        huber_k=huber_k,
-        rescale=rescale,
+        prior_f_px=prior_f_px,
+        **kw,
     )
-    return free if _f_test_p_value(base, free) < alpha else base
+    if m >= min_stars_pp and fit_f and _f_test_p_value(base, full) < alpha:
+        return full
+    base.marginal_rotation_covariance_rad2 = held_attitude_covariance_rad2(base.R_cam_icrs, full)
+    return base
+
+
+def held_attitude_covariance_rad2(R_held, full: FrameFit) -> np.ndarray:
+    """Posterior expected squared error (rad², camera axes) of an attitude fitted with camera terms held.
+
+    ``full`` is the fit with every term free under its prior; its attitude ``R_full`` and
+    rotation covariance ``C`` are the posterior of the attitude with the camera terms
+    marginalised. The held attitude ``R_held = exp([Δw×]) R_full`` is off its mean by Δw,
+    so its expected squared error is ``C + Δw Δwᵀ`` (averaged over cameras drawn from the
+    priors this is exact to first order; for one camera it covers a held term's bias).
+    """
+    d = np.asarray(R_held, float) @ full.R_cam_icrs.T
+    dw = 0.5 * np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
+    C = full.rotation_covariance_rad2 + np.outer(dw, dw)
+    return 0.5 * (C + C.T)
 
 
 def _f_test_p_value(base: FrameFit, free: FrameFit) -> float:

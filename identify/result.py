@@ -102,7 +102,12 @@ class Identification:
         The false-match test of the answer (:mod:`startrack.identify.acceptance`).
     attitude_covariance_arcsec2 : (3, 3) or None
         Covariance of the small rotation about the camera x, y, z axes that takes the
-        estimated attitude to the true one, arcsec² (marginal over the fitted camera terms).
+        estimated attitude to the true one, arcsec² (marginal over the fitted camera terms,
+        and over held ones as uncertain as stated).
+    relative_attitude_covariance_arcsec2 : (3, 3) or None
+        The same conditional on the camera the attitude refers to (``camera_for``): the
+        scatter between frames that share that camera (the camera's error, common to them,
+        cancels in their relative rotation; the tracker's rate and window).
     """
 
     status: str
@@ -116,6 +121,7 @@ class Identification:
     camera_fit: CameraFit | None = None
     acceptance: object | None = None  # startrack.identify.acceptance.Acceptance, set by the service
     attitude_covariance_arcsec2: np.ndarray | None = None
+    relative_attitude_covariance_arcsec2: np.ndarray | None = None
 
     def camera_for(self, camera):
         """The camera the attitude refers to: ``camera`` (the one the observations were read with)

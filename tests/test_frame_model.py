@@ -99,7 +99,11 @@ def test_identify_json_carries_the_attitude_covariance(paper_camera):
     C = np.array(a["covariance_arcsec2"])
     assert C.shape == (3, 3) and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
     assert a["sigma_boresight_arcsec"] == pytest.approx(np.sqrt(C[0, 0] + C[1, 1]))
-    assert 0 < a["sigma_boresight_arcsec"] < a["sigma_roll_arcsec"]  # roll is the weak axis of a star field
+    # the axis (held: it did not move) is uncertain by the default 15 px, ~1100″ of boresight: the stated σ
+    # carries it; given the camera, roll is the weak axis of a star field
+    Crel = res.identification.relative_attitude_covariance_arcsec2
+    assert 0 < np.sqrt(Crel[0, 0] + Crel[1, 1]) < np.sqrt(Crel[2, 2]) < a["sigma_boresight_arcsec"]
+    assert a["sigma_roll_arcsec"] == pytest.approx(np.sqrt(C[2, 2]))
     fit = res.identification.camera_fit
     assert (
         fit is not None

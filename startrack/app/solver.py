@@ -381,7 +381,7 @@ class Solver:
                 continue
             tp = time.perf_counter()
             catalog = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level, velocity_kms)
-            res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog)
+            res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog, velocity_kms)
             t_post += (time.perf_counter() - tp) * 1e3
             if res.acceptance.accepted or not self.config.acceptance:
                 break
@@ -427,7 +427,10 @@ class Solver:
         each star weighted by its centroid σ (the centroider's, else σ of the range
         searches per axis), robustly (Huber), against the stars' apparent directions when
         ``velocity_kms`` is given (stellar aberration; the attitude stays ICRS → camera).
-        Sets ``R_cam_icrs``, ``camera_fit``, ``residual_rms_arcsec`` and ``attitude_covariance_arcsec2``.
+        Sets ``R_cam_icrs``, ``camera_fit``, ``residual_rms_arcsec``, ``attitude_covariance_arcsec2``
+        (marginal over f and the principal point as uncertain as the config states,
+        ``focal_uncertainty`` and ``oa_uncertainty_px`` taken as 1σ, also when they were held)
+        and ``relative_attitude_covariance_arcsec2`` (conditional on the camera of the answer).
         """
         from startrack.attitude import angular_residuals_arcsec
         from startrack.calibrate.frame_fit import select_frame_model
@@ -447,7 +450,9 @@ class Solver:
             # the centroider's σ is the noise; pixel-phase and PSF-model errors add a floor that
             # the noise of bright stars falls below (a principal point freed to fit it costs arcminutes)
             sig = np.hypot(np.asarray(star_sigma_px, float)[sel], CENTROID_SYSTEMATIC_PX)
-            rescale = "up"
+            # that floor is a guess (rendered frames scatter ~0.02 px, trailed real ones more):
+            # the covariance follows the residuals, pulled towards the floor when they are few
+            rescale = "shrink"
         else:  # σ of Eq. 2 is a direction error: σ/√2 per image axis
             sig = np.full(sel.size, sigma_arcsec / self.camera.pixel_scale_arcsec() / np.sqrt(2.0))
             # a σ the user stated is a floor; the default one is only a guess, so follow the residuals
@@ -457,7 +462,14 @@ class Solver:
         if oa_px is None:
             oa_px = 0.03 * max(cam0.width_px, cam0.height_px) / 2
         fit = select_frame_model(
-            q, r, ident.R_cam_icrs, cam0, sigma_px=sig, prior_pp_px=max(oa_px, 1e-3), rescale=rescale
+            q,
+            r,
+            ident.R_cam_icrs,
+            cam0,
+            sigma_px=sig,
+            prior_pp_px=max(oa_px, 1e-3),
+            prior_f_px=max(self.config.focal_uncertainty, 1e-6) * cam0.focal_length_px,
+            rescale=rescale,
         )
         old = ident.camera_fit
         cam = fit.camera
@@ -479,7 +491,9 @@ class Solver:
             ident.camera_fit = None
         res = angular_residuals_arcsec(fit.R_cam_icrs, cam.unproject(q), r)
         ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
-        ident.attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD**2
+        # marginal over the camera terms' stated uncertainty, held ones included (FrameFit)
+        ident.attitude_covariance_arcsec2 = fit.attitude_covariance_rad2 * ARCSEC_PER_RAD**2
+        ident.relative_attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD**2
 
     def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float) -> Catalog:
         """Extension by projection and the ambiguity audit (in place); the catalogue matches come from."""
@@ -501,12 +515,14 @@ class Solver:
         )
         return self.match_catalog if self.config.extend else self.catalog
 
-    def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog):
+    def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog, velocity_kms=None):
         """The false-match test of an answer (:func:`startrack.identify.acceptance.false_match_test`).
 
         ``x_px``, ``y_px``: every centroid of the frame (``ident.hip`` aligned with
         them); ``catalog``: the stars matches were drawn from; ``n_trials``: the
-        attitude hypotheses examined to reach this answer.
+        attitude hypotheses examined to reach this answer; ``velocity_kms``: the observer
+        velocity the attitude was corrected for (the matched stars' residuals are taken at
+        their apparent directions).
         """
         from startrack.camera import stars_in_view
         from startrack.identify.acceptance import false_match_test, free_matches
@@ -515,7 +531,12 @@ class Solver:
         R = np.asarray(ident.R_cam_icrs, float)
         sel = np.flatnonzero(ident.hip >= 0)
         q = np.column_stack([x_px, y_px])
-        pred = cam.project(catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])] @ R.T)
+        r = catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])]
+        if velocity_kms is not None:
+            from startrack.aberration import aberrate
+
+            r = aberrate(r, velocity_kms)
+        pred = cam.project(r @ R.T)
         resid = np.linalg.norm(pred - q[sel], axis=1)
         rows, _, _ = stars_in_view(catalog, R, cam)
         finite = np.all(np.isfinite(q), axis=1)

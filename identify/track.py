@@ -155,8 +155,27 @@ def _check_inputs(x_px, y_px, R_pred, window_px):
     return x, y, R
 
 
+def apparent_catalog(catalog: Catalog, velocity_kms) -> Catalog:
+    """``catalog`` with its unit vectors replaced by the directions an observer moving at ``velocity_kms``
+    (km/s, ICRS axes) sees (:func:`startrack.aberration.aberrate`); ``catalog`` itself when None."""
+    if velocity_kms is None:
+        return catalog
+    from dataclasses import replace
+
+    from startrack.aberration import aberrate
+
+    return replace(catalog, vectors_icrs=aberrate(catalog.vectors_icrs, velocity_kms))
+
+
 def match_predicted(
-    x_px, y_px, catalog: Catalog, R_pred, camera: Camera, window_px: float, sigma_arcsec: float | None = None
+    x_px,
+    y_px,
+    catalog: Catalog,
+    R_pred,
+    camera: Camera,
+    window_px: float,
+    sigma_arcsec: float | None = None,
+    velocity_kms=None,
 ) -> Identification:
     """Identify centroids from a predicted attitude (method ``"track"``).
 
@@ -188,6 +207,10 @@ def match_predicted(
     sigma_arcsec : float or None
         Floor of the per-axis direction σ used for the attitude covariance (the
         range searches' σ); None: the fit's residuals alone.
+    velocity_kms : (3,) or None
+        The observer's velocity (km/s, ICRS axes): the stars are projected and fitted at
+        their apparent (aberrated) directions, so that ``R_cam_icrs`` stays ICRS → camera
+        (:func:`apparent_catalog`); None: catalogue directions.
 
     Returns
     -------
@@ -207,7 +230,8 @@ def match_predicted(
             METHOD, q.shape[0], f"{q.shape[0]} centroids, tracking needs {MIN_MATCHES}", info=info
         )
     v_obs = camera.unproject(q)
-    catalog = _sky_cone(catalog, R, camera, window_px)  # every pass projects these stars only
+    # every pass projects these stars only, at their apparent directions
+    catalog = apparent_catalog(_sky_cone(catalog, R, camera, window_px), velocity_kms)
     px_per_arcsec = camera.focal_length_px / ARCSEC_PER_RAD
     hip, info["n_predicted"] = _match_pass(q, v_obs, catalog, R, camera, window_px)
     info["matched_first_pass"] = int(np.count_nonzero(hip >= 0))
@@ -258,4 +282,4 @@ def match_predicted(
     )
 
 
-__all__ = ["match_predicted", "match_nearest", "wahba_covariance_arcsec2", "METHOD", "MIN_MATCHES"]
+__all__ = ["match_predicted", "match_nearest", "wahba_covariance_arcsec2", "apparent_catalog", "METHOD", "MIN_MATCHES"]

@@ -19,7 +19,8 @@ ICRS, so that a fixed star's camera-frame direction moves as ``db/dt = -ω × b`
 and, for a rate constant in camera axes, ``R(t + Δt) = exp(-[ω Δt ×]) R(t)``.
 It is estimated from the two last identified frames as
 ``ω = -log(R₂ R₁ᵀ) / Δt`` with covariance ``(C₁ + C₂) / Δt²`` (their attitude
-covariances). ``Δt`` comes from the frames' ``time_s`` when both have one, else
+covariances given the camera, ``relative_attitude_covariance_arcsec2``: the camera's own error
+is common to the frames and cancels). ``Δt`` comes from the frames' ``time_s`` when both have one, else
 from ``Tracker(dt_s=...)`` times the frame count between them; without either the
 interval is one frame, assumed constant, and the rate is per frame.
 
@@ -49,6 +50,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 
@@ -266,7 +268,10 @@ class Tracker:
         from startrack.identify.track import wahba_covariance_arcsec2
 
         cam = ident.camera_for(self.solver.camera)
-        cov = ident.attitude_covariance_arcsec2
+        # frames predicted from this one share its camera: its error cancels in their relative rotation
+        cov = getattr(ident, "relative_attitude_covariance_arcsec2", None)
+        if cov is None:
+            cov = ident.attitude_covariance_arcsec2
         if cov is None:
             sel = ident.hip >= 0
             b = cam.unproject(np.column_stack([x[sel], y[sel]]))
@@ -281,15 +286,29 @@ class Tracker:
         )
 
     # ---- one frame -------------------------------------------------------------------------------
-    def feed(self, x_px, y_px, flux=None, time_s: float | None = None, name: str = "", centroids=None) -> TrackResult:
+    def feed(
+        self,
+        x_px,
+        y_px,
+        flux=None,
+        time_s: float | None = None,
+        name: str = "",
+        centroids=None,
+        obstime_utc: str | None = None,
+    ) -> TrackResult:
         """Identify the next frame of the stream from its centroids (px; sorted brightest first by ``flux``).
 
-        Returns a :class:`TrackResult` whose ``x_px``, ``y_px``, ``flux`` are the
-        centroids in that order, ``identification.hip`` aligned with them.
+        ``obstime_utc``: this frame's observation time (ISO 8601, UTC) for stellar aberration,
+        lost-in-space and tracked alike (default the solver's ``obstime_utc``; the observer
+        velocity is :meth:`Solver.observer_velocity_kms` of it). Returns a :class:`TrackResult`
+        whose ``x_px``, ``y_px``, ``flux`` are the centroids in that order, ``identification.hip``
+        aligned with them, and ``obstime_utc``, ``velocity_kms`` the aberration corrected for.
         """
         if time_s is not None and not np.isfinite(time_s):
             raise ValueError(f"time_s must be finite seconds (or None), got {time_s}")
         x, y, f = _check_centroids(x_px, y_px, flux)
+        obstime = self._obstime(obstime_utc)
+        vel = self.solver.observer_velocity_kms(obstime)
         index = self._index
         t0 = time.perf_counter()
         pred = self._prediction(index, time_s)
@@ -297,12 +316,15 @@ class Tracker:
         if x.size < 3:
             res = self._no_stars(x, y, f, name, centroids)
         elif pred is None:
-            res = self.solver.identify_centroids(x, y, f if flux is not None else None, name=name, centroids=centroids)
+            res = self.solver.identify_centroids(
+                x, y, f if flux is not None else None, name=name, centroids=centroids, obstime_utc=obstime
+            )
             res = TrackResult(**{fl.name: getattr(res, fl.name) for fl in fields(FrameResult)}, mode=LOST_IN_SPACE)
         else:  # "identify" covers the prediction too, as the solver's covers everything after centroiding
-            res = self._track(x, y, f, name, centroids, *pred)
+            res = self._track(x, y, f, name, centroids, *pred, velocity_kms=vel)
             res.timings_ms["identify"] += t_predict_ms
             res.timings_ms["identify.predict"] = t_predict_ms
+        res.obstime_utc, res.velocity_kms = obstime, vel
         res.index, res.time_s = index, (None if time_s is None else float(time_s))
         self._index += 1
         self._locked = res.ok
@@ -313,9 +335,19 @@ class Tracker:
         return res
 
     def feed_image(
-        self, image_or_path, time_s: float | None = None, name: str | None = None, **centroid_options
+        self,
+        image_or_path,
+        time_s: float | None = None,
+        name: str | None = None,
+        obstime_utc: str | None = None,
+        **centroid_options,
     ) -> TrackResult:
-        """Centroid (:func:`startrack.centroid.extract_centroids`) and :meth:`feed` one image (array or path)."""
+        """Centroid (:func:`startrack.centroid.extract_centroids`) and :meth:`feed` one image (array or path).
+
+        The observation time for aberration is ``obstime_utc``, else the solver's, else (with
+        ``SolverConfig.image_time``) the file's own (FITS ``DATE-OBS``, EXIF), as
+        :meth:`Solver.identify_image` reads it.
+        """
         from startrack.centroid import extract_centroids
 
         t0 = time.perf_counter()
@@ -323,9 +355,25 @@ class Tracker:
         t1 = time.perf_counter()
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
-        res = self.feed(cents.x, cents.y, cents.flux, time_s=time_s, name=name or "", centroids=cents)
+        cfg = self.solver.config
+        from_file = cfg.image_time and isinstance(image_or_path, (str, Path))
+        if obstime_utc is None and cfg.obstime_utc is None and from_file:
+            from startrack.imageio import read_image_time
+
+            obstime_utc = read_image_time(image_or_path)
+        res = self.feed(
+            cents.x, cents.y, cents.flux, time_s=time_s, name=name or "", centroids=cents, obstime_utc=obstime_utc
+        )
         res.timings_ms = {"read": (t1 - t0) * 1e3, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
         return res
+
+    def _obstime(self, obstime_utc) -> str | None:
+        """A frame's observation time (ISO 8601 UTC, validated), the solver's when not given."""
+        if obstime_utc is None:
+            return self.solver.config.obstime_utc
+        from startrack.aberration import format_obstime, parse_obstime
+
+        return format_obstime(parse_obstime(obstime_utc))
 
     def _no_stars(self, x, y, f, name, centroids) -> TrackResult:
         from startrack.identify.result import Identification
@@ -344,20 +392,29 @@ class Tracker:
             mode=NONE,
         )
 
-    def _track(self, x, y, f, name, centroids, anchor: _Anchor, R_pred, window_px: float) -> TrackResult:
+    def _track(
+        self, x, y, f, name, centroids, anchor: _Anchor, R_pred, window_px: float, velocity_kms=None
+    ) -> TrackResult:
         from startrack.identify.result import FAILED
         from startrack.identify.track import match_predicted
 
         solver = self.solver
         t0 = time.perf_counter()
         ident = match_predicted(
-            x, y, solver.match_catalog, R_pred, anchor.camera, window_px, sigma_arcsec=solver.sigma_arcsec
+            x,
+            y,
+            solver.match_catalog,
+            R_pred,
+            anchor.camera,
+            window_px,
+            sigma_arcsec=solver.sigma_arcsec,
+            velocity_kms=velocity_kms,
         )
         ident.camera_fit = anchor.camera_fit  # the attitude refers to the carried camera
         ident.info.update(predicted_from=anchor.index, acceptance_mode=self.acceptance)
         t1 = time.perf_counter()
         if ident.ok:
-            ident.acceptance = self._test(x, y, ident, R_pred, anchor.camera)
+            ident.acceptance = self._test(x, y, ident, R_pred, anchor.camera, velocity_kms)
             acc = ident.acceptance
             if not acc.accepted and solver.config.acceptance:
                 ident.status = FAILED
@@ -388,17 +445,21 @@ class Tracker:
             window_px=window_px,
         )
 
-    def _test(self, x, y, ident, R_pred, camera: Camera):
+    def _test(self, x, y, ident, R_pred, camera: Camera, velocity_kms=None):
         """The false-match test of a tracked answer (``self.acceptance``; module docstring)."""
         solver = self.solver
         if self.acceptance == "fit":
-            return solver.acceptance_of(x, y, ident, n_trials=1, catalog=solver.match_catalog)
+            return solver.acceptance_of(
+                x, y, ident, n_trials=1, catalog=solver.match_catalog, velocity_kms=velocity_kms
+            )
         from startrack.identify.acceptance import false_match_test
+        from startrack.identify.track import apparent_catalog
 
         cat = solver.match_catalog
         sel = np.flatnonzero(ident.hip >= 0)
         q = np.column_stack([x, y])
-        pred = camera.project(cat.vectors_of(ident.hip[sel]) @ np.asarray(R_pred, float).T)
+        r = apparent_catalog(cat.subset(cat.rows_of(ident.hip[sel])), velocity_kms).vectors_icrs
+        pred = camera.project(r @ np.asarray(R_pred, float).T)
         resid = np.linalg.norm(pred - q[sel], axis=1)
         rows, _, _ = stars_in_view(cat, R_pred, camera)
         n_obs = int(np.count_nonzero(camera.in_image(q)))

@@ -2,8 +2,8 @@
 
 Both follow the scene's ``[optics]`` and ``[vignetting]`` sections (startrack.scene_schema):
 
-- the normalised field radius of pixel (x, y) is ``ρ = hypot(x - cx, y - cy) / (½ hypot(W-1, H-1))``
-  with (cx, cy) = ((W-1)/2, (H-1)/2) the imager centre, so ρ = 1 at the centres of the corner pixels;
+- the normalised field radius of pixel (x, y) is ``ρ = hypot(x - cx, y - cy) / (½ hypot(W, H))``
+  with (cx, cy) = ((W-1)/2, (H-1)/2) the imager centre, so ρ = 1 at the imager's outer corners;
 - the PSF's σ there is ``σ0 (1 + a ρ²)`` (``psf_sigma_radial_fraction`` a);
 - the relative throughput is ``max(0, 1 + v2 ρ² + v4 ρ⁴)`` (``radial_coeffs`` [v2, v4]).
 
@@ -16,7 +16,7 @@ import numpy as np
 
 
 def normalised_field_radius(x_px, y_px, width_px: int, height_px: int) -> np.ndarray:
-    """ρ of pixel positions: distance from the imager centre over the half-diagonal (1 at the corner pixels).
+    """ρ of pixel positions: distance from the imager centre over the half-diagonal ½ hypot(W, H) (1 at the corners).
 
     Parameters
     ----------
@@ -31,7 +31,7 @@ def normalised_field_radius(x_px, y_px, width_px: int, height_px: int) -> np.nda
         ρ, dimensionless, the broadcast shape of ``x_px`` and ``y_px``.
     """
     cx, cy = (width_px - 1) / 2.0, (height_px - 1) / 2.0
-    half_diag = 0.5 * np.hypot(width_px - 1, height_px - 1)
+    half_diag = 0.5 * np.hypot(width_px, height_px)
     return np.hypot(np.asarray(x_px, float) - cx, np.asarray(y_px, float) - cy) / half_diag
 
 

@@ -178,7 +178,7 @@ class OpticsSpec:
     """[optics]: the point spread function (pixel-integrated Gaussian, circular by default).
 
     At normalised field radius ρ (distance of the star from the imager centre ((W-1)/2, (H-1)/2)
-    over the half-diagonal ½·hypot(W-1, H-1), so ρ = 1 at the corner pixels' centres) the PSF's
+    over the half-diagonal ½·hypot(W, H), so ρ = 1 at the imager's outer corners) the PSF's
     σ is ``psf_sigma_px * (1 + psf_sigma_radial_fraction * ρ²)``. With ``psf_ellipticity`` e > 0
     the Gaussian is elliptical, e = 1 - σ_minor/σ_major, σ = sqrt(σ_major σ_minor) (so
     σ_major = σ/sqrt(1-e), σ_minor = σ sqrt(1-e)), its major axis at ``psf_angle_deg`` from +x

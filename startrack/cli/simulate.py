@@ -5,10 +5,14 @@ Writes ``frame_NNNN.png`` + ``frame_NNNN.json`` per frame, ``nominal.cameramodel
 draws everything from ``numpy.random.default_rng([seed, i])``: the same seed
 gives the same bytes.
 
+With ``--attitudes-from DIR`` (a folder of real frames, or identify JSON) one frame is rendered per
+identified real frame, at its attitude, named with its stem (startrack.app.twin.replay, which does
+the work; this module parses and prints).
+
 Data safety: a non-empty output folder is written into only when it holds the
-same scene with the same frames (a re-run rewrites the same bytes); any other
-content (another scene, another frame count or seed, unrelated files) is refused
-unless ``--overwrite``, which first removes the old ``frame_NNNN.png/json``. While
+same scene with the same frames (a re-run rewrites the same bytes; for a replay, the same
+``--attitudes-from``); any other content (another scene, another frame count or seed, unrelated
+files) is refused unless ``--overwrite``, which first removes the old frame files. While
 it writes, the folder holds ``.startrack.lock`` (created exclusively) so that two
 runs into one folder cannot interleave.
 """
@@ -20,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from startrack.cli import add_viz_options, viz_from_args
+from startrack.cli import CliError, add_viz_options, viz_from_args
 from startrack.cli.safety import add_quiet_option, check_outputs, epilog, wrap
 from startrack.folders import FolderLock, check_frame_folder
 
@@ -50,6 +54,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--frames", type=int, metavar="N", help="number of frames (default: the scene's [frames] count)")
     p.add_argument("--seed", type=int, metavar="S", help="random seed (default: the scene's [frames] seed)")
     p.add_argument(
+        "--attitudes-from",
+        metavar="DIR",
+        help="render one frame per identified real frame of DIR (identified with the scene's nominal camera), "
+        "at its attitude, exposure time and epoch, named with its stem; DIR may also be identify JSON "
+        "(a .jsonl/.json file or a folder of .json files, format startrack.identify/1)",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="write into a folder that holds another scene or other frames (its old frame files are removed first)",
@@ -62,6 +73,8 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from startrack.scene import load_scene
 
+    if getattr(args, "attitudes_from", None) is not None:
+        return _run_replay(args)
     scene = load_scene(args.scene).with_frames(count=args.frames, seed=args.seed)
     if Path(args.scene).is_dir() and not args.quiet:
         print(
@@ -71,10 +84,18 @@ def run(args) -> int:
         )
     out = Path(args.output)
     replaced = check_frame_folder(out, scene.to_toml(), getattr(args, "overwrite", False), "--overwrite")
+    if replaced is None:
+        from startrack.app.twin.replay import check_replay_folder
+
+        replaced = check_replay_folder(out, None, getattr(args, "overwrite", False))
     _check_recording(args, scene, out)
     v = viz_from_args(args, f"startrack simulate {scene.name}")
     try:
         with FolderLock(out, "startrack simulate"):
+            if replaced is not None:
+                from startrack.app.twin.replay import remove_replayed
+
+                remove_replayed(out)
             summary = _render(scene, out, v, args.quiet, replaced is not None)
     finally:
         v.close()
@@ -89,8 +110,11 @@ def _check_recording(args, scene, out: Path) -> None:
 
     if getattr(args, "rrd", None) is None:
         return
+    from startrack.frames import IMAGE_SUFFIX
+
     written = [out / n for n in (NOMINAL_CAMERA, ACTUAL_CAMERA, SCENE_COPY)]
-    written += [out / f"{frame_stem(i)}.{ext}" for i in range(scene.frames.count) for ext in ("png", "json")]
+    suffixes = (IMAGE_SUFFIX[scene.output.file_format], ".json")
+    written += [out / f"{frame_stem(i)}{ext}" for i in range(scene.frames.count) for ext in suffixes]
     scene_file = [Path(args.scene)] if Path(args.scene).is_file() else []
     check_outputs({"scene file": scene_file, "file this run writes": written}, {"--rrd": args.rrd})
 
@@ -110,9 +134,10 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
     write_folder_header(out, scene, renderer.nominal, renderer.actual)
     n_stars, n_spikes = [], []
     bar = tqdm(range(n), desc=f"simulate {scene.name}", unit="frame", disable=quiet or n < 2, file=sys.stderr)
+    cards = {"EXPTIME": scene.sensor.exposure_s, "DATE-OBS": scene.obstime_utc}
     for i in bar:
         fr = renderer.render_index(i)
-        write_frame(out, i, fr.image, fr.truth)
+        write_frame(out, i, fr.image, fr.truth, output=scene.output, fits_cards=cards)
         viz.log_frame(v, i, fr.image, fr.truth)
         n_stars.append(len(fr.truth["stars"]))
         n_spikes.append(len(fr.truth["spikes"]))
@@ -143,3 +168,56 @@ def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
     if replaced:
         print(f"replaced   {s['removed']} frame files of {replaced} (--overwrite)")
     print(f"wrote      {out}/ in {s['seconds']:.1f} s" + (f"; recording {v.rrd_path}" if v.rrd_path else ""))
+
+
+def _run_replay(args) -> int:
+    """``--attitudes-from``: render the scene at the real frames' attitudes (startrack.app.twin.replay)."""
+    from startrack.app import viz
+    from startrack.app.twin.replay import check_replay_folder, remove_replayed, replay_folder
+    from startrack.frames import remove_stale_frames
+    from startrack.scene import load_scene
+
+    if args.frames is not None:
+        raise CliError("--frames does not apply with --attitudes-from (one frame per identified real frame)")
+    scene = load_scene(args.scene).with_frames(seed=args.seed)
+    src = Path(args.attitudes_from)
+    if not src.exists():
+        raise CliError(f"--attitudes-from {src}: no such file or folder")
+    out = Path(args.output)
+    if out.resolve() == src.resolve():
+        raise CliError(f"-o {out} is the --attitudes-from folder: write the simulated frames elsewhere")
+    overwrite = getattr(args, "overwrite", False)
+    replaced = check_frame_folder(out, scene.to_toml(), overwrite, "--overwrite")
+    replaced = replaced or check_replay_folder(out, str(src.resolve()), overwrite)
+    v = viz_from_args(args, f"startrack simulate {scene.name} --attitudes-from {src}")
+    t0 = time.perf_counter()
+    try:
+        with FolderLock(out, "startrack simulate"):
+            removed = 0
+            if replaced is not None:
+                removed = remove_replayed(out) + remove_stale_frames(out, keep=0)
+            result = replay_folder(
+                scene, src, out, progress=not args.quiet, on_frame=lambda i, img, t: viz.log_frame(v, i, img, t)
+            )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        v.close()
+    if not args.quiet:
+        _print_replay(scene, out, result, removed if replaced else None, time.perf_counter() - t0)
+    return 0
+
+
+def _print_replay(scene, out: Path, result, removed: int | None, seconds: float) -> None:
+    n, k = len(result.frames), len(result.skipped)
+    print(f"scene      {scene.name} ({scene.source})")
+    how = "identified with the scene's nominal camera" if result.mode == "images" else "from identify JSON"
+    print(f"attitudes  {result.attitudes_from} ({how}): {n} of {n + k} frames")
+    for s in result.skipped:
+        print(f"skipped    {s.image}: {s.reason}")
+    for f in result.frames:
+        exposure = f.truth["exposure_s"]
+        print(f"frame      {f.image_path.name} <- {f.source.image}: {f.n_stars} stars, exposure {exposure:g} s")
+    if removed is not None:
+        print(f"replaced   {removed} frame files (--overwrite)")
+    print(f"wrote      {out}/ in {seconds:.1f} s (listing {out / 'replay.json'})")

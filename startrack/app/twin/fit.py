@@ -192,6 +192,8 @@ def fit_scene(
         f"Sensor model: {sensor.mode}. Each value: ± 1σ, measured (from the frames), derived or assumed."
     )
     write_scene(output, sections, header)
+    if _match_psf(output, sections, ident):
+        write_scene(output, sections, header)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
@@ -201,6 +203,38 @@ def fit_scene(
 
         write_text_atomic(markdown_path, report_markdown(report))
     return report
+
+
+def _match_psf(output, sections: dict, ident, n_frames: int = 2) -> bool:
+    """Make startrack's centroider measure on the twin the PSF σ it measures on the real frames.
+
+    Real PSFs have wings a Gaussian fit to the core leaves out, and the centroider's σ sees them:
+    up to ``n_frames`` twin frames are rendered at the real attitudes and the scene's σ is moved by
+    the difference of the centroider's σ² (real minus twin). Returns whether the scene changed
+    (False when the scene cannot be rendered, e.g. a schema without the fitted keys).
+    """
+    from startrack.centroid import extract_centroids
+    from startrack.render import Renderer
+    from startrack.scene import load_scene
+
+    est = sections["optics"]["psf_sigma_px"]
+    try:
+        renderer = Renderer(load_scene(output))
+        k = min(n_frames, len(ident))
+        sim = [float(extract_centroids(renderer.render_index(i).image).psf_sigma_px) for i in range(k)]
+    except (ValueError, KeyError, OSError):
+        return False
+    real = float(np.median([f.psf_sigma_centroider_px for f in ident[:k]]))
+    d2 = real**2 - float(np.median(sim)) ** 2
+    new = float(np.sqrt(max(float(est.value) ** 2 + d2, 0.05**2)))
+    if abs(new - float(est.value)) < 0.005 * float(est.value):
+        return False
+    note = (
+        f"{est.note}; fitted core σ {float(est.value):.4g} px moved to {new:.4g} px so that the centroider "
+        f"measures the real frames' σ {real:.3g} px on {k} twin frame(s) (it measured {np.median(sim):.3g} px)"
+    )
+    sections["optics"]["psf_sigma_px"] = Estimate(new, est.sigma, est.status, note)
+    return True
 
 
 def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags, hot, out, ident) -> dict:

@@ -56,6 +56,7 @@ class FrameMeasurement:
     max_adu: float = 0.0
     psf: PsfFits | None = None
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    star_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the centroider's window flux
     star_b_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
     identified_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     detection_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -105,6 +106,7 @@ def _stars(fm: FrameMeasurement, res, image, solver) -> None:
     if idx.size == 0:
         return
     fm.psf = fit_elliptical(image, cents.x[idx], cents.y[idx], float(cents.psf_sigma_px))
+    fm.star_flux_adu = np.asarray(cents.flux, float)[idx]
     rows = res.catalog.rows_of(hip[idx])
     fm.star_hp = res.catalog.mag[rows]
     bv = getattr(res.catalog, "b_v", None)

@@ -66,7 +66,8 @@ def photometry_terms(frames, gain: float, exposure_s, width_px: int, height_px: 
         if f.psf is None:
             continue
         ok = f.psf.ok
-        rate.append(f.psf.flux_adu[ok] * gain / t)
+        # the centroider's window flux: what a comparison of real and twin frames measures on both
+        rate.append(f.star_flux_adu[ok] * gain / t)
         hp.append(f.star_hp[ok])
         bv.append(f.star_b_v[ok])
         rho.append(field_radius(f.psf.x_px[ok], f.psf.y_px[ok], width_px, height_px))

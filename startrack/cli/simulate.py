@@ -173,7 +173,13 @@ def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
 def _run_replay(args) -> int:
     """``--attitudes-from``: render the scene at the real frames' attitudes (startrack.app.twin.replay)."""
     from startrack.app import viz
-    from startrack.app.twin.replay import check_replay_folder, remove_replayed, replay_folder
+    from startrack.app.twin.replay import (
+        attitude_sources,
+        check_replay_folder,
+        remove_replayed,
+        require_identified,
+        write_replay,
+    )
     from startrack.frames import remove_stale_frames
     from startrack.scene import load_scene
 
@@ -189,6 +195,11 @@ def _run_replay(args) -> int:
     overwrite = getattr(args, "overwrite", False)
     replaced = check_frame_folder(out, scene.to_toml(), overwrite, "--overwrite")
     replaced = replaced or check_replay_folder(out, str(src.resolve()), overwrite)
+    try:  # identify first: nothing is written when no frame is identified
+        sources, mode = attitude_sources(scene, src, progress=not args.quiet)
+        require_identified(sources, src)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     v = viz_from_args(args, f"startrack simulate {scene.name} --attitudes-from {src}")
     t0 = time.perf_counter()
     try:
@@ -196,11 +207,15 @@ def _run_replay(args) -> int:
             removed = 0
             if replaced is not None:
                 removed = remove_replayed(out) + remove_stale_frames(out, keep=0)
-            result = replay_folder(
-                scene, src, out, progress=not args.quiet, on_frame=lambda i, img, t: viz.log_frame(v, i, img, t)
+            result = write_replay(
+                scene,
+                sources,
+                mode,
+                src,
+                out,
+                progress=not args.quiet,
+                on_frame=lambda i, img, t: viz.log_frame(v, i, img, t),
             )
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     finally:
         v.close()
     if not args.quiet:

@@ -442,18 +442,37 @@ def write_listing(result: ReplayResult, scene) -> Path:
     return path
 
 
-def replay_folder(
-    scene, attitudes_from, out, seed=None, config=None, progress=False, on_frame=None, **centroid_options
-):
-    """:func:`attitude_sources` then :func:`replay` then :func:`write_listing`; returns the :class:`ReplayResult`."""
-    sources, mode = attitude_sources(scene, attitudes_from, config, progress, **centroid_options)
+def require_identified(sources, attitudes_from) -> None:
+    """``ValueError`` naming ``attitudes_from`` (and the first frames' reasons) when no source is identified."""
     if not any(s.ok for s in sources):
         reasons = "; ".join(f"{Path(s.image).name}: {s.reason}" for s in sources[:5])
         raise ValueError(f"{attitudes_from}: no frame was identified with the scene's nominal camera ({reasons})")
+
+
+def write_replay(
+    scene, sources, mode: str, attitudes_from, out, seed=None, progress=False, on_frame=None
+) -> ReplayResult:
+    """:func:`replay` then :func:`write_listing` (the caller holds the folder's lock)."""
     result = replay(scene, sources, out, seed, progress, on_frame)
     result.attitudes_from, result.mode = str(Path(attitudes_from).resolve()), mode
     write_listing(result, scene)
     return result
+
+
+def replay_folder(
+    scene, attitudes_from, out, seed=None, config=None, progress=False, on_frame=None, **centroid_options
+):
+    """:func:`attitude_sources`, then (under the folder's lock) :func:`write_replay`; returns the :class:`ReplayResult`.
+
+    Nothing is written when no frame is identified. The caller checks the folder first
+    (:func:`startrack.folders.check_frame_folder`, :func:`check_replay_folder`).
+    """
+    from startrack.folders import FolderLock
+
+    sources, mode = attitude_sources(scene, attitudes_from, config, progress, **centroid_options)
+    require_identified(sources, attitudes_from)
+    with FolderLock(out, "startrack simulate --attitudes-from"):
+        return write_replay(scene, sources, mode, attitudes_from, out, seed, progress, on_frame)
 
 
 def listed_files(folder) -> list[Path]:
@@ -464,7 +483,7 @@ def listed_files(folder) -> list[Path]:
     except (OSError, ValueError):
         return []
     names = [f.get(k) for f in doc.get("frames", []) if isinstance(f, dict) for k in ("image", "truth")]
-    return [Path(folder) / n for n in names if isinstance(n, str) and "/" not in n and n]
+    return [Path(folder) / n for n in names if isinstance(n, str) and n and "/" not in n and "\\" not in n]
 
 
 def remove_replayed(folder) -> int:
@@ -518,6 +537,8 @@ __all__ = [
     "frame_scene",
     "replay",
     "replay_folder",
+    "write_replay",
+    "require_identified",
     "write_listing",
     "listed_files",
     "listed_source",

@@ -69,3 +69,19 @@ def test_bad_obstime_is_refused(paper_camera):
     tracker = Tracker(Solver(paper_camera, SolverConfig(mag_limit=5.1, sigma_arcsec=2.0)))
     with pytest.raises(ValueError):
         tracker.feed([1.0, 2.0, 3.0], [1.0, 2.0, 3.0], obstime_utc="not a time")
+
+
+def test_feed_image_takes_the_files_own_time(paper_camera, tmp_path, monkeypatch):
+    """An image's DATE-OBS / EXIF time (read_image_time) becomes that frame's aberration time."""
+    import cv2
+
+    import startrack.imageio
+
+    path = tmp_path / "frame.png"
+    cv2.imwrite(str(path), np.full((paper_camera.height_px, paper_camera.width_px), 100, np.uint16))
+    monkeypatch.setattr(startrack.imageio, "read_image_time", lambda p: TIMES[1] if str(p) == str(path) else None)
+    tracker = Tracker(Solver(paper_camera, SolverConfig(mag_limit=5.1, sigma_arcsec=2.0)))
+    res = tracker.feed_image(path)
+    assert res.obstime_utc == TIMES[1]
+    np.testing.assert_allclose(res.velocity_kms, observer_velocity_kms(TIMES[1]))
+    assert tracker.feed_image(path, obstime_utc=TIMES[0]).obstime_utc == TIMES[0]  # an explicit time wins

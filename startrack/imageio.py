@@ -401,24 +401,33 @@ def _to_utc_text(text: str, timesys: str, what: str) -> str:
     return format_obstime(t.to_datetime())
 
 
-def _png_chunks_after_pixels(p: Path) -> bool:
-    """Whether a PNG has any chunk but IEND after its pixel data (IDAT): chunk headers only are read."""
-    seen_idat = False
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: PNG chunks from which Pillow reads EXIF (eXIf, or a "Raw profile type exif" / XMP text chunk)
+_PNG_EXIF_CHUNKS = (b"eXIf", b"tEXt", b"zTXt", b"iTXt")
+
+
+def _png_without_exif(p: Path) -> bool:
+    """Whether ``p`` is a PNG with none of the chunks EXIF can come from (chunk headers only are read).
+
+    Pillow's ``getexif`` decodes the whole image to look for EXIF after the pixels (13-16 ms a frame);
+    a PNG that has no such chunk records no time, and needs neither that nor Pillow.
+    """
     with open(p, "rb") as f:
-        f.seek(8)  # the signature
+        if f.read(8) != _PNG_SIGNATURE:
+            return False
         while len(head := f.read(8)) == 8:
             length, kind = struct.unpack(">I4s", head)
             if kind == b"IEND":
-                return False
-            if kind == b"IDAT":
-                seen_idat = True
-            elif seen_idat:
                 return True
+            if kind in _PNG_EXIF_CHUNKS:
+                return False
             f.seek(length + 4, 1)  # data and CRC
-    return True  # truncated: let Pillow decide
+    return False  # truncated: let Pillow decide
 
 
 def _exif_time(p: Path) -> str | None:
+    if _png_without_exif(p):
+        return None
     try:
         from PIL import Image
     except ImportError:
@@ -427,9 +436,7 @@ def _exif_time(p: Path) -> str | None:
     Image.MAX_IMAGE_PIXELS = None  # only the header is read
     try:
         with Image.open(p) as im:
-            # Pillow decodes a whole PNG to look for EXIF after the pixels; skip that when no chunk follows them
-            late = im.format != "PNG" or "exif" in im.info or _png_chunks_after_pixels(p)
-            exif = im.getexif() if late else Image.Image.getexif(im)
+            exif = im.getexif()
     except Exception:
         return None  # not an image Pillow knows: it records no time we can read
     finally:

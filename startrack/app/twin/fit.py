@@ -83,13 +83,27 @@ def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, conf
 
 
 def _exposures(paths, exposure_s):
+    """Per-frame exposure times (s) and the scene's: given, else each file's header (as the replay reads
+    it, :func:`startrack.app.twin.replay.image_exposure_s`), else its name (``polar_05sec``), else 1 s."""
+    from startrack.app.twin.replay import image_exposure_s
+
     if exposure_s is not None:
         return [float(exposure_s)] * len(paths), Estimate(float(exposure_s), None, "assumed", "given (--exposure-s)")
-    hints = [exposure_from_name(Path(p).stem) or exposure_from_name(Path(p).parent.name) for p in paths]
-    if all(h is not None for h in hints):
-        t = [float(h) for h in hints]
-        return t, Estimate(float(np.median(t)), None, "measured", "from the file names (median over frames)")
-    return [1.0] * len(paths), assumed(1.0, "exposure unknown: 1 s taken (rates are per second of this exposure)")
+    known = [
+        image_exposure_s(p) or exposure_from_name(Path(p).stem) or exposure_from_name(Path(p).parent.name)
+        for p in paths
+    ]
+    got = [float(t) for t in known if t is not None]
+    if not got:
+        return [1.0] * len(paths), assumed(1.0, "exposure unknown: 1 s taken (rates are per second of this exposure)")
+    med = float(np.median(got))
+    t = [float(v) if v is not None else med for v in known]
+    note = "from the file headers or names, median over frames"
+    if len(got) < len(paths):
+        note += f" ({len(paths) - len(got)} of {len(paths)} frames without one took the median)"
+    if np.ptp(got) > 0:
+        note += f"; frames range {min(got):g}–{max(got):g} s (rates are per second, each frame by its own)"
+    return t, Estimate(med, None, "measured", note)
 
 
 def _measure_all(solver, paths, progress: bool):
@@ -192,8 +206,7 @@ def fit_scene(
         f"Sensor model: {sensor.mode}. Each value: ± 1σ, measured (from the frames), derived or assumed."
     )
     write_scene(output, sections, header)
-    if _match_psf(output, sections, ident):
-        write_scene(output, sections, header)
+    _match_psf(output, sections, header, ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
@@ -205,36 +218,39 @@ def fit_scene(
     return report
 
 
-def _match_psf(output, sections: dict, ident, n_frames: int = 2) -> bool:
+def _match_psf(output, sections: dict, header: str, ident, n_frames: int = 4, n_iter: int = 3) -> None:
     """Make startrack's centroider measure on the twin the PSF σ it measures on the real frames.
 
-    Real PSFs have wings a Gaussian fit to the core leaves out, and the centroider's σ sees them:
-    up to ``n_frames`` twin frames are rendered at the real attitudes and the scene's σ is moved by
-    the difference of the centroider's σ² (real minus twin). Returns whether the scene changed
-    (False when the scene cannot be rendered, e.g. a schema without the fitted keys).
+    Real PSFs have wings (and trails) a Gaussian fit to the core leaves out, and the centroider's σ
+    sees them: up to ``n_frames`` twin frames are rendered at the real attitudes and the scene's σ is
+    moved by the difference of the centroider's σ² (real minus twin), up to ``n_iter`` times, the
+    scene rewritten each time. Nothing changes when the scene cannot be rendered.
     """
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
     from startrack.scene import load_scene
 
     est = sections["optics"]["psf_sigma_px"]
-    try:
-        renderer = Renderer(load_scene(output))
-        k = min(n_frames, len(ident))
-        sim = [float(extract_centroids(renderer.render_index(i).image).psf_sigma_px) for i in range(k)]
-    except (ValueError, KeyError, OSError):
-        return False
+    k = min(n_frames, len(ident))
     real = float(np.median([f.psf_sigma_centroider_px for f in ident[:k]]))
-    d2 = real**2 - float(np.median(sim)) ** 2
-    new = float(np.sqrt(max(float(est.value) ** 2 + d2, 0.05**2)))
-    if abs(new - float(est.value)) < 0.005 * float(est.value):
-        return False
-    note = (
-        f"{est.note}; fitted core σ {float(est.value):.4g} px moved to {new:.4g} px so that the centroider "
-        f"measures the real frames' σ {real:.3g} px on {k} twin frame(s) (it measured {np.median(sim):.3g} px)"
-    )
-    sections["optics"]["psf_sigma_px"] = Estimate(new, est.sigma, est.status, note)
-    return True
+    fitted = sigma = float(est.value)
+    sim = float("nan")
+    for _ in range(n_iter):
+        try:
+            renderer = Renderer(load_scene(output))
+            sim = float(np.median([extract_centroids(renderer.render_index(i).image).psf_sigma_px for i in range(k)]))
+        except (ValueError, KeyError, OSError):
+            return
+        new = float(np.sqrt(max(sigma**2 + real**2 - sim**2, 0.05**2)))
+        if abs(new - sigma) < 0.005 * sigma:
+            break
+        sigma = new
+        note = (
+            f"{est.note}; fitted core σ {fitted:.4g} px moved to {sigma:.4g} px so that the centroider "
+            f"measures the real frames' σ {real:.3g} px on {k} twin frame(s)"
+        )
+        sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note)
+        write_scene(output, sections, header)
 
 
 def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags, hot, out, ident) -> dict:

@@ -111,7 +111,7 @@ def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
     false_m = np.concatenate(
         [hp_equivalent(f.false_flux_adu, t) for f, t in zip(frames, exposure_s) if f.identified] + [np.zeros(0)]
     )
-    mean_false = float(false_n.mean())
+    mean_false = float(np.median(false_n))  # the median: robust to a few frames of another kind
     out = {
         "mag_limit": Estimate(mag_limit, None, "derived", f"90 % of {ident.size} identified stars are brighter"),
         "render_mag_limit": Estimate(
@@ -124,8 +124,8 @@ def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
             int(round(2 * mean_false)),
             float(2 * false_n.std() / np.sqrt(false_n.size)) if false_n.size > 1 else None,
             "derived",
-            f"{mean_false:.2f} unidentified detections per frame away from catalogue stars; U[0, max_count] "
-            "has that mean",
+            f"median {mean_false:.1f} unidentified detections per frame away from catalogue stars (mean "
+            f"{false_n.mean():.1f}); U[0, max_count] has the median as its mean",
         ),
     }
     if false_m.size >= 2:

@@ -219,11 +219,17 @@ def _robust_sorted(s, clip, tail):  # pragma: no cover - compiled
 
 
 def _median3(grid: np.ndarray) -> np.ndarray:
+    """3×3 median of a cell grid, edges repeated (scipy's ``median_filter(size=3, mode="nearest")``).
+
+    The 5th of the 9 sorted neighbours, taken in numpy: the grids are small, and scipy.ndimage
+    costs ~40 ms to import.
+    """
     if grid.shape[0] < 3 and grid.shape[1] < 3:
         return grid
-    from scipy.ndimage import median_filter
-
-    return median_filter(grid, size=3, mode="nearest")
+    h, w = grid.shape
+    pad = np.pad(grid, 1, mode="edge")
+    stack = np.stack([pad[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
+    return np.partition(stack, 4, axis=0)[4]
 
 
 def _replace_outlier_cells(level: np.ndarray, noise: np.ndarray, k: float = 5.0) -> np.ndarray:

@@ -10,7 +10,6 @@ left out of the fit.
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import erf
 
 _SQRT2 = np.sqrt(2.0)
 _SQRT2PI = np.sqrt(2.0 * np.pi)
@@ -23,6 +22,8 @@ def _axis_profile(coord, centre, sigma):
     ``coord`` (N, M) pixel centres, ``centre`` and ``sigma`` (N, 1).
     Returns (e, de_dcentre, de_dsigma), each (N, M).
     """
+    from scipy.special import erf  # here: only refine='gaussian' needs scipy.special
+
     s2 = _SQRT2 * sigma
     a = (coord + 0.5 - centre) / s2
     b = (coord - 0.5 - centre) / s2

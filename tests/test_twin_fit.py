@@ -146,6 +146,13 @@ def test_cli_writes_a_scene_the_schema_loads(frames, tmp_path):
     truth = TRUTH["read_noise"] ** 2 / TRUTH["gain"] ** 2 - TRUTH["bias"] / TRUTH["gain"]
     assert abs(pt["intercept_adu2"] - truth) <= 3 * pt["sigma_intercept_adu2"]
     assert rep["estimates"]["sensor.bias_adu"]["status"] == "assumed"
+    # real against twin: six pairs, the twin rendered with the real frames' stems; PSF, identified stars
+    # and zero point match (background and detections do not pair by pair: one scene holds one sky)
+    comp = rep["comparison"]
+    assert len(comp["pairs"]) == 6 and (out.parent / "twin.twin" / "a_frame_0000.png").is_file()
+    for key in ("psf_sigma_px", "identified", "zero_point_mag"):
+        assert comp["summary"][key]["met"], (key, comp["summary"][key])
+    assert md.with_name("twin_flux.png").stat().st_size > 1000 and "Real against twin" in md.read_text()
     scene = load_scene(out)
     assert scene.output.file_format == "png"
     assert "# ±" in out.read_text() or "± " in out.read_text()

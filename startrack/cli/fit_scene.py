@@ -39,7 +39,13 @@ def add_parser(sub) -> None:
         metavar="NOMINAL.cameramodel",
         help="nominal camera to calibrate on the frames first (default without --camera: DIR/nominal.cameramodel)",
     )
-    p.add_argument("--report", metavar="REPORT.md", help="also write a Markdown report of the fit")
+    p.add_argument(
+        "--report",
+        metavar="REPORT.md",
+        help="also write a Markdown report: the fit, then real against twin frame by frame (the twin rendered "
+        "at each real frame's attitude into SCENE.twin/, both measured by the same centroider and "
+        "identification; REPORT_flux.png: flux against magnitude); the comparison goes into the JSON too",
+    )
     p.add_argument("--json", metavar="REPORT.json", help="JSON report (default SCENE.fit.json beside the scene)")
     p.add_argument("--bias-adu", type=float, help="the sensor's bias when known (dark frames); default: assumed")
     p.add_argument("--exposure-s", type=float, help="exposure time of the frames (default: from file names, else 1 s)")
@@ -64,6 +70,9 @@ def run(args) -> int:
     files = side_files(out)
     json_path = Path(args.json) if args.json else default_report_path(out)
     images = list_images(folder)
+    if files["twin"].resolve() == folder.resolve():
+        raise CliError(f"the twin frames' folder {files['twin']} is the input folder: choose another -o")
+    md = Path(args.report) if args.report else None
     check_outputs(
         {
             "input image": images,
@@ -73,7 +82,8 @@ def run(args) -> int:
         {
             "-o": out,
             "--json": json_path,
-            "--report": Path(args.report) if args.report else None,
+            "--report": md,
+            "flux plot": md.with_name(md.stem + "_flux.png") if md else None,
             "camera copy": files["camera"],
             "hot-pixel map": files["hot_pixels"],
             "calibration report": files["calibration"],
@@ -120,4 +130,11 @@ def summary_text(report: dict) -> str:
         sig = "" if e["sigma"] is None else f" ± {e['sigma']:.3g}"
         val = f"{e['value']:.4g}" if isinstance(e["value"], float) else str(e["value"])
         lines.append(f"  {key:<34} {val}{sig}  ({e['status']})")
+    comp = report.get("comparison")
+    if comp:
+        lines.append(f"real against twin ({len(comp['pairs'])} pairs, medians; twin frames in {comp['folder']}):")
+        for key, sm in comp["summary"].items():
+            val = sm.get("median_ratio", sm.get("median_difference_mag"))
+            shown = "–" if val is None else (f"{val:+.3f} mag" if key == "zero_point_mag" else f"ratio {val:.3f}")
+            lines.append(f"  {key:<34} {shown}  (target ± {sm['target']:g}: {'met' if sm['met'] else 'not met'})")
     return "\n".join(lines)

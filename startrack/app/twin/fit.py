@@ -40,6 +40,7 @@ def side_files(scene_path) -> dict:
         "camera": p.with_name(p.stem + ".cameramodel"),
         "hot_pixels": p.with_name(p.stem + ".hotpixels.csv"),
         "calibration": p.with_name(p.stem + ".calibration.json"),
+        "twin": p.with_name(p.stem + ".twin"),
     }
 
 
@@ -210,12 +211,26 @@ def fit_scene(
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
-    write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     if markdown_path is not None:
-        from startrack.app.twin.report_md import report_markdown
-
-        write_text_atomic(markdown_path, report_markdown(report))
+        _comparison(report, output, markdown_path, ident, t_ident, solver, progress)
+    write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
+
+
+def _comparison(report: dict, output, markdown_path, ident, exposures, solver, progress: bool) -> None:
+    """Replay the twin at the real frames' attitudes, compare pair by pair, write the Markdown (and PNG)."""
+    from startrack.app.twin.compare import compare_twin, comparison_markdown, plot_flux_magnitude
+    from startrack.app.twin.report_md import report_markdown
+
+    md = Path(markdown_path)
+    comp = compare_twin(output, ident, exposures, solver, side_files(output)["twin"], progress=progress)
+    png = md.with_name(md.stem + "_flux.png")
+    plot_flux_magnitude(comp, png)
+    for p in comp["pairs"]:
+        for side in ("real", "twin"):
+            p[side].pop("hp"), p[side].pop("inst_mag")
+    report["comparison"] = comp
+    write_text_atomic(md, report_markdown(report) + "\n" + comparison_markdown(comp, png.name))
 
 
 def _match_psf(output, sections: dict, header: str, ident, n_frames: int = 4, n_iter: int = 3) -> None:

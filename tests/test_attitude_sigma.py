@@ -92,3 +92,37 @@ def test_undetectable_fixed_axis_offset_is_covered():
     d2, held = _run(None, lambda rng: actual, seed=13, n=100)
     assert held.mean() > 0.6
     assert np.mean(d2 > CHI2_2_P99) < 0.03 and np.mean(d2) < 2.6
+
+
+def test_tracked_answers_carry_the_cameras_uncertainty():
+    """Tracked frames use the lost-in-space answer's camera: its error stays in their stated σ.
+
+    Test 6's camera, sequences at 0.5 deg/s: every tracked frame's boresight error is within
+    its σ (d² < 13.8, χ²₂ at 0.999), though far beyond the σ given the camera (its relative one).
+    """
+    from startrack.app.tracker import Tracker
+    from startrack.camera import stars_in_view
+    from startrack.catalog import load_catalog
+    from startrack.geometry import rotation_exp
+
+    actual = Camera.pinhole(F_PX * 1.005, SIZE, SIZE, cx_px=(SIZE - 1) / 2 + 2.56, cy_px=(SIZE - 1) / 2 - 2.56)
+    nominal = Camera.pinhole(F_PX, SIZE, SIZE)
+    solver = Solver(nominal, SolverConfig(sigma_arcsec=SIGMA_ARCSEC, mag_limit=5.1))
+    catalog = load_catalog(6.0, 2025.0)
+    rng = np.random.default_rng(21)
+    omega = np.radians(0.5) * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    d2_abs, d2_rel = [], []
+    for R0 in random_attitudes(rng, 3):
+        tracker = Tracker(solver, dt_s=0.1)
+        for k in range(6):
+            R = rotation_exp(-omega * 0.1 * k) @ R0
+            rows, _, px = stars_in_view(catalog, R, actual)
+            q = px + rng.normal(0, 0.1, px.shape)
+            res = tracker.feed(q[:, 0], q[:, 1], 10 ** (-0.4 * catalog.mag[rows]))
+            if res.ok and res.mode == "track":
+                d2_abs.append(_boresight_d2(res.identification, R))
+                ident = res.identification
+                ident.attitude_covariance_arcsec2 = ident.relative_attitude_covariance_arcsec2
+                d2_rel.append(_boresight_d2(ident, R))
+    assert len(d2_abs) >= 10
+    assert max(d2_abs) < 13.8 and np.median(d2_rel) > 13.8

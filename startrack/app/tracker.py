@@ -20,9 +20,12 @@ and, for a rate constant in camera axes, ``R(t + Δt) = exp(-[ω Δt ×]) R(t)``
 It is estimated from the two last identified frames as
 ``ω = -log(R₂ R₁ᵀ) / Δt`` with covariance ``(C₁ + C₂) / Δt²`` (their attitude
 covariances given the camera, ``relative_attitude_covariance_arcsec2``: the camera's own error
-is common to the frames and cancels). ``Δt`` comes from the frames' ``time_s`` when both have one, else
-from ``Tracker(dt_s=...)`` times the frame count between them; without either the
-interval is one frame, assumed constant, and the rate is per frame.
+is common to the frames and cancels). A tracked answer's ``attitude_covariance_arcsec2`` is its
+fit's plus the camera's part of the lost-in-space answer's (its covariance less Wahba's for its
+stars with the camera known), which the carried camera passes on to every frame unchanged. ``Δt`` comes
+from the frames' ``time_s`` when both have one, else from ``Tracker(dt_s=...)`` times the frame
+count between them; without either the interval is one frame, assumed constant, and the rate is
+per frame.
 
 The false-match test of a tracked answer
 ----------------------------------------
@@ -108,9 +111,10 @@ class _Anchor:
     index: int
     time_s: float | None
     R_cam_icrs: np.ndarray
-    cov_arcsec2: np.ndarray
+    cov_arcsec2: np.ndarray  # given the camera (what the frames predicted from it differ by)
     camera: Camera
     camera_fit: object | None  # startrack.identify.result.CameraFit
+    camera_cov_arcsec2: np.ndarray | None = None  # the camera's own part of the attitude covariance
 
 
 @dataclass
@@ -127,6 +131,13 @@ def rotation_log(R) -> np.ndarray:
     if s < 1e-12:
         return 2.0 * q[1:]
     return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+
+
+def _psd_part(C) -> np.ndarray:
+    """The positive semi-definite part of a symmetric matrix (negative eigenvalues set to 0)."""
+    C = 0.5 * (C + C.T)
+    w, V = np.linalg.eigh(C)
+    return (V * np.clip(w, 0.0, None)) @ V.T
 
 
 def _check_centroids(x_px, y_px, flux):
@@ -269,13 +280,23 @@ class Tracker:
 
         cam = ident.camera_for(self.solver.camera)
         # frames predicted from this one share its camera: its error cancels in their relative rotation
-        cov = getattr(ident, "relative_attitude_covariance_arcsec2", None)
-        if cov is None:
-            cov = ident.attitude_covariance_arcsec2
+        rel = ident.relative_attitude_covariance_arcsec2
+        cov = rel if rel is not None else ident.attitude_covariance_arcsec2
         if cov is None:
             sel = ident.hip >= 0
             b = cam.unproject(np.column_stack([x[sel], y[sel]]))
             cov = wahba_covariance_arcsec2(b, self.solver.sigma_arcsec / np.sqrt(2.0))
+        camera_cov = None
+        if ident.method == "track":  # the carried camera's part, passed on unchanged
+            camera_cov = self._anchors[-1].camera_cov_arcsec2 if self._anchors else None
+        elif ident.attitude_covariance_arcsec2 is not None and np.count_nonzero(ident.hip >= 0) >= 3:
+            # the attitude's covariance beyond what its stars give with the camera known (Wahba's, at
+            # the fit's residual σ per axis): the camera's error, common to the frames tracked from it
+            sel = ident.hip >= 0
+            b = cam.unproject(np.column_stack([x[sel], y[sel]]))
+            s = max(float(ident.residual_rms_arcsec) / np.sqrt(2.0), 1e-6)
+            full = np.asarray(ident.attitude_covariance_arcsec2, float)
+            camera_cov = _psd_part(full - wahba_covariance_arcsec2(b, s))
         return _Anchor(
             index,
             None if time_s is None else float(time_s),
@@ -283,6 +304,7 @@ class Tracker:
             np.asarray(cov, float),
             cam,
             ident.camera_fit,
+            camera_cov,
         )
 
     # ---- one frame -------------------------------------------------------------------------------
@@ -412,6 +434,12 @@ class Tracker:
         )
         ident.camera_fit = anchor.camera_fit  # the attitude refers to the carried camera
         ident.info.update(predicted_from=anchor.index, acceptance_mode=self.acceptance)
+        if ident.ok and ident.attitude_covariance_arcsec2 is not None:
+            # the carried camera's error moves every tracked attitude alike (camera axes): the
+            # absolute covariance carries it, the relative one (the rate's) does not
+            ident.relative_attitude_covariance_arcsec2 = ident.attitude_covariance_arcsec2
+            if anchor.camera_cov_arcsec2 is not None:
+                ident.attitude_covariance_arcsec2 = ident.attitude_covariance_arcsec2 + anchor.camera_cov_arcsec2
         t1 = time.perf_counter()
         if ident.ok:
             ident.acceptance = self._test(x, y, ident, R_pred, anchor.camera, velocity_kms)

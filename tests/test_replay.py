@@ -138,12 +138,39 @@ def test_replay_from_identify_json_uses_its_attitudes_without_identifying(real_f
     listing = json.loads((out / "replay.json").read_text())
     assert listing["mode"] == "identify-json"
     assert listing["skipped"] == [{"source_image": "gone/img9.jpg", "reason": "not identified: too few stars"}]
+    assert t["source_identification"]["refitted_to_scene_camera"] is False  # no stars to refit from
     # a folder of .json files is read the same way
     folder = tmp_path / "json"
     folder.mkdir()
     (folder / "a.json").write_text(json.dumps(docs))
     src = sources_from_identify_json(folder)
     assert [s.stem for s in src] == ["img7", "img9"] and src[0].ok and not src[1].ok
+
+
+def test_identified_attitude_is_refitted_to_the_scene_camera_from_json_and_images_alike(real_folder):
+    """The solver's attitude refers to its in-frame camera fit; replay refits it to the scene's actual camera from
+    the identified stars, the same from an identify JSON as from the images, and nearer the truth."""
+    from startrack.app.output import frame_result_to_dict
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.app.twin.replay import sources_from_images
+
+    root, real, truth = real_folder
+    scene = load_scene(root / "scene.toml")
+    res = Solver(scene.nominal_camera(), SolverConfig()).identify_image(real / "img7.png")
+    doc = frame_result_to_dict(res)
+    from_json = sources_from_identify_json(_write(root / "img7.identify.json", doc), scene)[0]
+    from_images = sources_from_images(scene, [real / "img7.png"])[0]
+    assert from_json.identification["refitted_to_scene_camera"]
+    assert from_images.identification["refitted_to_scene_camera"]
+    assert _angle_arcsec(from_json.R_cam_icrs, from_images.R_cam_icrs) < 0.05  # arccos resolves ~0.01″
+    assert from_images.identification["scene_camera_rms_px"] < 0.3
+    # within the attitude error of ~60 stars at 0.05 px (boresight ~2″, roll ~15″ at 258″/px)
+    assert _angle_arcsec(from_images.R_cam_icrs, truth["img7"]["R_cam_icrs"]) < 30.0
+
+
+def _write(path, doc):
+    path.write_text(json.dumps(doc))
+    return path
 
 
 def test_exposure_time_is_read_from_fits_and_exif(tmp_path):

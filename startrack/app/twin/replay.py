@@ -2,14 +2,13 @@
 
 ``startrack simulate SCENE.toml --attitudes-from DIR -o OUT/`` (the CLI only parses and prints):
 
-1. :func:`attitude_sources` gives one :class:`ReplaySource` per real frame: from a folder of images
-   (the suffixes of :data:`startrack.app.calibrate_folder.IMAGE_SUFFIXES`), each identified with the
-   scene's *nominal* camera by the :class:`~startrack.app.solver.Solver`; or from identify JSON
-   (format ``startrack.identify/1``: a ``.jsonl`` file, a ``.json`` file holding one object or a
-   list, or a folder of ``.json`` files), whose ``attitude.R_cam_icrs`` and ``image`` are used as
-   they are (no re-identification). A frame's exposure time is read from its header (FITS
-   ``EXPTIME``/``EXPOSURE``, EXIF ``ExposureTime``), its time from FITS ``DATE-OBS`` or EXIF
-   (:func:`startrack.imageio.read_image_time`; an identify JSON's ``obstime_utc``).
+1. :func:`~startrack.app.twin.replay_sources.attitude_sources` gives one ``ReplaySource`` per real
+   frame: from a folder of images (the suffixes of :data:`startrack.app.calibrate_folder.IMAGE_SUFFIXES`),
+   each identified with the scene's *nominal* camera by the :class:`~startrack.app.solver.Solver`; or
+   from identify JSON (format ``startrack.identify/1``: a ``.jsonl`` file, a ``.json`` file holding one
+   object or a list, or a folder of ``.json`` files: no re-identification). The attitude is refitted to
+   the scene's *actual* camera from the identified stars, so that the rendered stars fall where the
+   real ones are; exposure time and time come from the frame's header (startrack.app.twin.replay_sources).
 2. :func:`replay` renders each identified frame at its attitude with the scene (frame ``i`` of the
    listing draws from ``startrack.render.frame_rng(seed, i)``), with the frame's exposure time in
    ``[sensor] exposure_s`` and its time as ``[observer] obstime_utc`` (stellar aberration, as the
@@ -25,61 +24,24 @@ and listed; none identified is a ``ValueError`` naming the folder. Conventions: 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
+from startrack.app.twin.replay_sources import (
+    ReplaySource,
+    attitude_for_camera,
+    attitude_sources,
+    image_exposure_s,
+    julian_year,
+    sources_from_identify_json,
+    sources_from_images,
+)
 from startrack.io_util import atomic_write_json
 
 REPLAY_FORMAT = "startrack.replay/1"
 """The ``format`` of ``replay.json``."""
 REPLAY_NAME = "replay.json"
 """The listing a replay writes into its output folder."""
-IDENTIFY_FORMAT = "startrack.identify/1"
-
-_EXIF_IFD = 0x8769
-_EXIF_EXPOSURE_TIME = 0x829A
-
-
-@dataclass(frozen=True)
-class ReplaySource:
-    """One real frame: where it is, its stem, and (when identified) its attitude.
-
-    Attributes
-    ----------
-    image : str
-        The real frame's path (as listed, or as the identify JSON names it).
-    stem : str
-        Its file stem: the simulated frame's name.
-    R_cam_icrs : (3, 3) ndarray or None
-        ICRS → camera rotation; None when the frame was not identified.
-    exposure_s : float or None
-        Exposure time from the file's header, s (None: not recorded; the scene's is used).
-    obstime_utc : str or None
-        Observation time, ISO 8601 UTC (None: not recorded).
-    attitude_source : str
-        ``"identified"`` (by this replay) or ``"identify-json"``.
-    reason : str
-        Why the frame is skipped (empty when identified).
-    identification : dict
-        ``method``, ``n_identified``, ``residual_rms_arcsec``, ``sigma_boresight_arcsec``,
-        ``sigma_roll_arcsec`` of the identification (None where not known).
-    """
-
-    image: str
-    stem: str
-    R_cam_icrs: np.ndarray | None
-    exposure_s: float | None = None
-    obstime_utc: str | None = None
-    attitude_source: str = "identified"
-    reason: str = ""
-    identification: dict = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        return self.R_cam_icrs is not None
 
 
 @dataclass
@@ -104,228 +66,7 @@ class ReplayResult:
     mode: str
 
 
-# ---- the real frames' headers ------------------------------------------------------------------
-def image_exposure_s(path) -> float | None:
-    """The exposure time a file's header records, s: FITS ``EXPTIME`` (or ``EXPOSURE``), EXIF ``ExposureTime``.
-
-    None when the file records none (PNG, a FITS or JPEG without it) or cannot be read; a value
-    that is not a positive number is ignored (None).
-    """
-    p = Path(path)
-    if not p.is_file():
-        return None
-    if p.name.lower().endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")):
-        value = _fits_exposure(p)
-    else:
-        value = _exif_exposure(p)
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) and value > 0 else None
-
-
-def _fits_exposure(p: Path):
-    try:
-        from astropy.io import fits
-
-        with fits.open(p, memmap=True, lazy_load_hdus=True) as hdul:
-            for hdu in hdul:
-                for key in ("EXPTIME", "EXPOSURE"):
-                    if key in hdu.header:
-                        return hdu.header[key]
-    except Exception:
-        return None
-    return None
-
-
-def _exif_exposure(p: Path):
-    try:
-        from PIL import Image
-    except ImportError:
-        return None
-    old = Image.MAX_IMAGE_PIXELS
-    Image.MAX_IMAGE_PIXELS = None  # only the header is read
-    try:
-        with Image.open(p) as im:
-            return im.getexif().get_ifd(_EXIF_IFD).get(_EXIF_EXPOSURE_TIME)
-    except Exception:
-        return None
-    finally:
-        Image.MAX_IMAGE_PIXELS = old
-
-
-def _image_time(path) -> str | None:
-    from startrack.imageio import read_image_time
-
-    try:
-        return read_image_time(path)
-    except (OSError, ValueError):
-        return None
-
-
-# ---- attitudes: identified here, or read from identify JSON -------------------------------------
-def _identification_info(res) -> dict:
-    ident = res.identification
-    cov = getattr(ident, "attitude_covariance_arcsec2", None)
-    c = None if cov is None else np.asarray(cov, float)
-    return {
-        "method": ident.method,
-        "n_identified": int(np.count_nonzero(np.asarray(ident.hip) >= 0)),
-        "residual_rms_arcsec": float(ident.residual_rms_arcsec),
-        "sigma_boresight_arcsec": None if c is None else float(np.sqrt(max(c[0, 0] + c[1, 1], 0.0))),
-        "sigma_roll_arcsec": None if c is None else float(np.sqrt(max(c[2, 2], 0.0))),
-    }
-
-
-def sources_from_images(scene, images, config=None, progress: bool = False, **centroid_options) -> list[ReplaySource]:
-    """Identify each image with the scene's nominal camera; one :class:`ReplaySource` per image, in order.
-
-    ``config`` is a :class:`~startrack.app.solver.SolverConfig` (default: its defaults at the scene's
-    catalogue epoch). A frame that cannot be read or identified gets ``R_cam_icrs = None`` and a reason.
-    """
-    from tqdm import tqdm
-
-    from startrack.app.solver import Solver, SolverConfig
-
-    solver = Solver(scene.nominal_camera(), config or SolverConfig(epoch_jyear=scene.catalog.epoch_jyear))
-    out = []
-    for path in tqdm(list(images), desc="identify", unit="frame", disable=not progress, leave=False):
-        p = Path(path)
-        common = {"image": str(p), "stem": p.stem, "exposure_s": image_exposure_s(p), "obstime_utc": _image_time(p)}
-        try:
-            res = solver.identify_image(p, **centroid_options)
-        except (OSError, ValueError) as exc:
-            out.append(ReplaySource(R_cam_icrs=None, reason=str(exc), **common))
-            continue
-        if not res.ok:
-            why = (res.identification.reason if res.identification is not None else res.error) or "not identified"
-            out.append(ReplaySource(R_cam_icrs=None, reason=f"not identified: {why}", **common))
-            continue
-        common["obstime_utc"] = res.obstime_utc or common["obstime_utc"]
-        R = np.asarray(res.identification.R_cam_icrs, float)
-        out.append(ReplaySource(R_cam_icrs=R, identification=_identification_info(res), **common))
-    return out
-
-
-def _identify_objects(path: Path) -> list[tuple[dict, Path]]:
-    """The identify objects of a ``.jsonl``/``.json`` file or a folder of ``.json`` files, with the file of each."""
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() == ".json") if path.is_dir() else [path]
-    objs = []
-    for f in files:
-        text = f.read_text(encoding="utf-8")
-        try:
-            if f.suffix.lower() == ".jsonl":
-                docs = [json.loads(line) for line in text.splitlines() if line.strip()]
-            else:
-                doc = json.loads(text)
-                docs = doc if isinstance(doc, list) else [doc]
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{f}: not valid JSON ({exc})") from None
-        objs += [(d, f) for d in docs]
-    return objs
-
-
-def _is_identify_object(d) -> bool:
-    return isinstance(d, dict) and d.get("format") == IDENTIFY_FORMAT
-
-
-def _resolve_image(name: str, json_file: Path) -> Path | None:
-    """The real frame an identify object names: as written, else beside its JSON file."""
-    p = Path(name)
-    for cand in (p, json_file.parent / p, json_file.parent / p.name):
-        if cand.is_file():
-            return cand
-    return None
-
-
-def sources_from_identify_json(path) -> list[ReplaySource]:
-    """One :class:`ReplaySource` per identify object (format ``startrack.identify/1``) of ``path``.
-
-    ``path``: a ``.jsonl`` file, a ``.json`` file (one object or a list) or a folder of ``.json`` files.
-    Objects of another format are refused (``ValueError`` naming the file); failed frames are kept,
-    unidentified. The exposure time is read from the named image when it is found.
-    """
-    path = Path(path)
-    out = []
-    for d, f in _identify_objects(path):
-        if not _is_identify_object(d) or not isinstance(d.get("image"), str):
-            raise ValueError(
-                f'{f}: not a startrack identify object (expected "format": "{IDENTIFY_FORMAT}" and "image")'
-            )
-        img = _resolve_image(d["image"], f)
-        common = {
-            "image": d["image"],
-            "stem": Path(d["image"]).stem,
-            "exposure_s": image_exposure_s(img) if img is not None else None,
-            "obstime_utc": d.get("obstime_utc"),
-            "attitude_source": "identify-json",
-        }
-        att = d.get("attitude") or {}
-        R = np.asarray(att.get("R_cam_icrs", np.nan), float) if d.get("status") == "identified" else None
-        if R is None or R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            reason = d.get("reason") or "no attitude.R_cam_icrs"
-            out.append(ReplaySource(R_cam_icrs=None, reason=f"not identified: {reason}", **common))
-            continue
-        info = {
-            "method": d.get("method"),
-            "n_identified": d.get("n_identified"),
-            "residual_rms_arcsec": d.get("residual_rms_arcsec"),
-            "sigma_boresight_arcsec": att.get("sigma_boresight_arcsec"),
-            "sigma_roll_arcsec": att.get("sigma_roll_arcsec"),
-        }
-        out.append(ReplaySource(R_cam_icrs=R, identification=info, **common))
-    return out
-
-
-def _holds_identify_json(path: Path) -> bool:
-    for p in sorted(path.iterdir()):
-        if p.suffix.lower() == ".json":
-            try:
-                docs = _identify_objects(p)
-            except (OSError, ValueError):
-                continue
-            if docs and _is_identify_object(docs[0][0]):
-                return True
-    return False
-
-
-def attitude_sources(scene, path, config=None, progress: bool = False, **centroid_options):
-    """``(sources, mode)``: the real frames of ``path`` with their attitudes (module docstring).
-
-    ``mode`` is ``"identify-json"`` for a ``.json``/``.jsonl`` file or a folder holding identify JSON
-    files, else ``"images"`` (the folder's images are identified). Raises ``FileNotFoundError`` for a
-    missing path and ``ValueError`` for a folder with neither images nor identify JSON.
-    """
-    from startrack.app.calibrate_folder import IMAGE_SUFFIXES, list_images
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"--attitudes-from {path}: no such file or folder")
-    if path.is_file():
-        if path.suffix.lower() not in (".json", ".jsonl"):
-            raise ValueError(f"--attitudes-from {path}: expected a folder of frames, or identify .json/.jsonl")
-        return sources_from_identify_json(path), "identify-json"
-    if _holds_identify_json(path):
-        return sources_from_identify_json(path), "identify-json"
-    images = list_images(path)
-    if not images:
-        raise ValueError(
-            f"--attitudes-from {path}: no images (looked for {', '.join(IMAGE_SUFFIXES)}) and no identify JSON files"
-        )
-    return sources_from_images(scene, images, config, progress, **centroid_options), "images"
-
-
 # ---- rendering -----------------------------------------------------------------------------------
-def _julian_year(obstime_utc: str) -> float:
-    """The Julian epoch (J2000.0 + days/365.25) of an ISO 8601 UTC time (UTC taken for TT: < 70 s)."""
-    from startrack.aberration import parse_obstime
-
-    t = parse_obstime(obstime_utc)
-    j2000 = parse_obstime("2000-01-01T12:00:00")
-    return 2000.0 + (t - j2000).total_seconds() / 86400.0 / 365.25
-
-
 def frame_scene(scene, source: ReplaySource):
     """The scene of one replayed frame: its exposure time, and its time as observer time and catalogue epoch."""
     s = scene
@@ -333,7 +74,7 @@ def frame_scene(scene, source: ReplaySource):
         s = s.with_section("sensor", exposure_s=float(source.exposure_s))
     if source.obstime_utc is not None:
         s = s.with_section("observer", obstime_utc=source.obstime_utc)
-        s = s.with_section("catalog", epoch_jyear=round(_julian_year(source.obstime_utc), 6))
+        s = s.with_section("catalog", epoch_jyear=round(julian_year(source.obstime_utc), 6))
     return s
 
 
@@ -531,6 +272,7 @@ __all__ = [
     "ReplayFrame",
     "ReplayResult",
     "image_exposure_s",
+    "attitude_for_camera",
     "sources_from_images",
     "sources_from_identify_json",
     "attitude_sources",

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.special import erf, ndtr, ndtri
 
 _SQRT2 = math.sqrt(2.0)
-_CHUNK_SOURCES = 2048  # elliptical stamps are built this many sources at a time (memory)
+_CHUNK_BYTES = 64e6  # elliptical stamps are built a few sources at a time: about this much scratch memory
 
 
 def default_radius_px(sigma_px: float) -> int:
@@ -181,7 +181,7 @@ def psf_stamps(
 
 
 def _elliptical_stamps(x, y, f, sigma_px, width_px, height_px, radius_px, ellipticity, angle_deg):
-    """:func:`psf_stamps` of elliptical Gaussians, built :data:`_CHUNK_SOURCES` sources at a time."""
+    """:func:`psf_stamps` of elliptical Gaussians, built in chunks of about :data:`_CHUNK_BYTES` of scratch."""
     sig = np.broadcast_to(np.asarray(sigma_px, float), x.shape).ravel()
     sxx, sxy, syy = elliptical_covariance_px2(sig, ellipticity, angle_deg)
     major, minor = elliptical_axes_px(np.max(sig), ellipticity)
@@ -191,9 +191,10 @@ def _elliptical_stamps(x, y, f, sigma_px, width_px, height_px, radius_px, ellipt
     n_nodes = int(np.clip(math.ceil(3.0 / max(float(np.min(sig)) * math.sqrt(1.0 - ellipticity), 1e-3)), 8, 48))
     x0 = np.floor(x + 0.5).astype(np.int64) - r
     y0 = np.floor(y + 0.5).astype(np.int64) - r
+    chunk = max(1, int(_CHUNK_BYTES // (3 * 8 * n * (n + 1) * n_nodes)))
     flats, vals = [], []
-    for k in range(0, x.size, _CHUNK_SOURCES):
-        s = slice(k, k + _CHUNK_SOURCES)
+    for k in range(0, x.size, chunk):
+        s = slice(k, k + chunk)
         w = _elliptical_weights(x[s], y[s], x0[s], y0[s], n, sxx[s], sxy[s], syy[s], n_nodes)
         fl, v = _window_pixels(f[s], w, x0[s], y0[s], n, width_px, height_px)
         flats.append(fl)

@@ -536,7 +536,9 @@ def expected_stars_per_frame(s: Scene, n_catalog: int | None = None) -> float:
 
 def render_star_bytes(s: Scene, n_stars: float) -> float:
     """Bytes that drawing ``n_stars`` stars (PSF stamps, smear steps, truth) needs (planning)."""
-    sigma = max(s.optics.psf_sigma_px, s.spike_sigma_px)
+    o = s.optics
+    widest = (1.0 + max(0.0, o.psf_sigma_radial_fraction)) / math.sqrt(1.0 - o.psf_ellipticity)  # σ_major / σ
+    sigma = max(o.psf_sigma_px, s.spike_sigma_px) * widest
     side = 2 * max(2, math.ceil(5.0 * sigma)) + 1
     rate_rad = math.radians(s.max_rate_deg_s)
     f = s.focal_length_px + s.delta_f_px

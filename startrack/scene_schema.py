@@ -261,8 +261,8 @@ class OutputSpec:
 
     From the sensor's ADU ``a`` (``[sensor] bit_depth``, max ``M = 2**bit_depth - 1``) the stored
     value is ``clip(round(M (a/M)**(1/gamma) - dark_subtract_adu), 0, M)``; with the defaults it
-    is ``a`` itself. ``png`` and ``tiff`` store 16-bit samples (8-bit when ``bit_depth = 8``),
-    ``fits`` 16-bit unsigned (with EXPTIME, and DATE-OBS when the frame has a time), ``jpeg``
+    is ``a`` itself. ``png``, ``tiff`` and ``fits`` store 16-bit unsigned samples (8-bit when
+    ``bit_depth = 8``; FITS with EXPTIME, and DATE-OBS when the frame has a time), ``jpeg``
     8-bit (needs ``bit_depth = 8``; lossy, ``jpeg_quality``). ``rgb`` writes the mono image as
     three equal colour channels (a colour JPEG's layout); startrack's reader averages them back.
     """

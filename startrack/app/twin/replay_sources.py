@@ -187,7 +187,8 @@ def sources_from_images(scene, images, config=None, progress: bool = False, **ce
         try:
             res = solver.identify_image(p, **centroid_options)
         except (OSError, ValueError) as exc:
-            out.append(ReplaySource(R_cam_icrs=None, reason=str(exc), **common))
+            reason = str(exc).removeprefix(f"{p}: ")  # the listing names the frame already
+            out.append(ReplaySource(R_cam_icrs=None, reason=reason, **common))
             continue
         if not res.ok:
             why = (res.identification.reason if res.identification is not None else res.error) or "not identified"

@@ -24,7 +24,8 @@ true value (Tests 1, 3).
 ``--level vectors``: the paper's vector-level frames (Eq. 2–3, the scene's σ, as ``startrack
 evaluate``) instead; there the centroid σ is known, so ``bound_meas`` is ``bound``.
 
-Usage: .venv/bin/python benchmarks/bench_attitude.py [--frames N] [--seed S] [--tests 1,3,7] [--level vectors]
+Usage: .venv/bin/python benchmarks/run.py attitude
+       .venv/bin/python benchmarks/bench_attitude.py [--frames N] [--seed S] [--tests 1,3,7] [--level vectors]
 """
 
 from __future__ import annotations

@@ -81,6 +81,8 @@ def calibrate_folder(
     residual_png: bool = True,
     identify_map=None,
     centroid_options: dict | None = None,
+    force: bool = False,
+    rms_tolerance: float = 0.05,
 ) -> dict:
     """Centroid and identify every image of ``folder``, calibrate, check, write ``output``, re-identify.
 
@@ -121,12 +123,19 @@ def calibrate_folder(
         instead of the images of ``folder`` (which then only gives the truth camera, if any).
     consistency_alpha, max_birge_ratio, max_residual_ratio : float
         Thresholds of the one-camera test (:func:`startrack.calibrate.consistency.check_consistency`).
+    force, rms_tolerance : bool, float
+        The calibrated camera re-identifies the frames (Pyramid and the configured method,
+        :func:`startrack.app.reidentify.compare_reidentification`); when it identifies fewer frames than
+        the nominal camera, or its reprojection RMS on the stars both identified exceeds the nominal's by
+        more than ``rms_tolerance`` (a fraction), it is not written unless ``force`` (then written with a
+        warning in the report and the model's note).
 
     Returns
     -------
     dict
         The report. ``report["written"]`` says whether the camera file was written and
-        ``report["not_written"]`` why not; ``report["consistency"]`` holds the one-camera test
+        ``report["not_written"]`` why not; ``report["reidentification"]`` the comparison of the nominal
+        and the calibrated camera on the frames; ``report["consistency"]`` holds the one-camera test
         (per-frame f ± σ, χ², p-value, the frames that disagree, verdict); ``report["report_path"]``
         where the report went. Unreadable images and frames where nothing is identified are
         reported and skipped.
@@ -159,11 +168,11 @@ def calibrate_folder(
         "output": str(output),
         "report_path": str(report_path),
     }
-    n_pyr_before = report["identified_before"]["pyramid"]
     kind = "centroid frames" if centroid_frames is not None else "images"
+    by_method = ", ".join(f"{m} {n}" for m, n in report["identified_before"]["methods"].items())
     lines = [
-        f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified "
-        f"({n_pyr_before} by Pyramid with the nominal camera)"
+        f"{folder}: {len(jobs)} {kind}, {len(results)} read, {sum(r.ok for r in results)} identified with the "
+        f"nominal camera" + (f" ({by_method})" if by_method else "")
     ]
     options = {
         "fit_fxfy_separately": fit_fxfy_separately,
@@ -180,13 +189,8 @@ def calibrate_folder(
         vizmod.log_calibration(v, cal, matches)
         lines += _camera_lines(nominal, cal, folder, report)
         cons = _consistency(matches, cal, (consistency_alpha, max_birge_ratio, max_residual_ratio), report, lines)
-        _write_if_sound(cal, cons, output, folder, len(matches), report, lines)
-        n_after = _reidentify(cal.camera, solver, results, progress)
-        report["identified_after"] = {"frames": len(results), "pyramid": n_after}
-        lines.append(
-            f"Pyramid identifies {n_pyr_before}/{len(results)} frames with the nominal camera, "
-            f"{n_after}/{len(results)} with the calibrated one"
-        )
+        check = _reidentify(cal.camera, solver, results, progress, rms_tolerance, report, lines)
+        _write_if_sound(cal, cons, check, force, output, folder, len(matches), report, lines)
     report["summary_text"] = "\n".join(lines)
     _write_report(report, report_path)
     return report
@@ -398,8 +402,20 @@ def _consistency(matches, cal, thresholds, report: dict, lines: list):
     return cons
 
 
-def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict, lines: list) -> None:
-    """Write the camera when it is determined and the frames are consistent; else say why not."""
+def _write_if_sound(cal, cons, check, force: bool, output, folder: Path, n_frames: int, report: dict, lines: list):
+    """Write the camera when it is determined, the frames are consistent and it identifies them no worse than
+    the nominal camera (or ``force``); else say why not."""
+    note = f"startrack calibrate from {n_frames} frames of {folder}"
+    if check.worse:
+        msg = "the calibrated camera identifies the calibration frames worse than the nominal one: " + "; ".join(
+            check.reasons
+        )
+        if force:
+            report.setdefault("warnings", []).append(f"{msg} (written because of --force)")
+            lines.append(f"warning: {msg}; written because of --force")
+            note += f"\nWARNING: {msg} (written with --force)"
+        else:
+            report["not_written"].append(f"{msg} (--force writes it anyway)")
     if not cal.determined:
         report["not_written"].append(f"not determined: {'; '.join(cal.reasons)}")
     if not cons.consistent:
@@ -412,7 +428,6 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
         return
     from startrack.calibrate.validity import valid_intrinsics_region
 
-    note = f"startrack calibrate from {n_frames} frames of {folder}"
     region = valid_intrinsics_region(cal)
     report["valid_intrinsics_region_px"] = region.tolist()
     cal.write_camera(output, note=note, valid_region_px=region)
@@ -420,21 +435,20 @@ def _write_if_sound(cal, cons, output, folder: Path, n_frames: int, report: dict
     lines.append(f"wrote {output}")
 
 
-def _reidentify(camera: Camera, solver: Solver, results, progress: bool) -> int:
-    """Frames that Pyramid identifies with ``camera`` (does the nominal algorithm work again?)."""
-    from dataclasses import replace
+def _reidentify(camera: Camera, solver: Solver, results, progress: bool, rms_tolerance: float, report, lines):
+    """Identify the frames again with the calibrated camera and compare with the nominal one (into the report)."""
+    from startrack.app.reidentify import compare_reidentification
 
-    from tqdm import tqdm
-
-    after = Solver(
-        camera,
-        replace(solver.config, method="pyramid", sigma_arcsec=solver.sigma_arcsec, mag_limit=solver.mag_limit),
-        databases=solver.databases,
-    )
-    n_after = 0
-    for res in tqdm(results, desc="re-identify", unit="frame", disable=not progress, leave=False):
-        n_after += int(after.identify_centroids(res.x_px, res.y_px, res.flux, name=res.name).ok)
-    return n_after
+    check = compare_reidentification(solver, camera, results, rms_tolerance=rms_tolerance, progress=progress)
+    report["reidentification"] = check.to_dict()
+    report["identified_after"] = {
+        "frames": len(results),
+        "pyramid": check.identified("calibrated", "pyramid"),
+        check.default_method: check.identified("calibrated", check.default_method),
+    }
+    report["identified_before"]["pyramid_alone"] = check.identified("nominal", "pyramid")
+    lines += check.summary_lines()
+    return check
 
 
 def _write_report(report: dict, path: Path) -> None:

@@ -33,14 +33,17 @@ def add_parser(sub) -> None:
             "is chosen by cross-validation (--model auto); a principal point or distortion term "
             "the stars "
             "determine weakly is fitted with a prior and a warning. "
-            "No camera is written (exit 1) when the estimate is not determined or the frames "
+            "No camera is written (exit 1) when the estimate is not determined, the frames "
             "are not consistent with one camera (per-frame fits that disagree beyond their σ, "
-            "or joint residuals far above the frames' own). Frames that cannot be read or "
-            "identified are reported and skipped."
+            "or joint residuals far above the frames' own), or the calibrated camera identifies "
+            "the frames worse than the nominal one (fewer frames with Pyramid or the default "
+            "method, or a larger reprojection RMS on the stars both identify; --force writes it). "
+            "Frames that cannot be read or identified are reported and skipped."
         ),
         epilog=epilog(
             "it wrote the calibrated camera (frames it could not identify are reported, not an error)",
-            "it refused to write a camera (not determined, frames not of one camera) or the fit failed",
+            "it refused to write a camera (not determined, frames not of one camera, worse than the nominal "
+            "camera) or the fit failed",
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -85,6 +88,13 @@ def add_parser(sub) -> None:
         help="refuse (write nothing) when the principal point or a distortion term is weakly determined, "
         "instead of fitting it with a prior (nominal ± --oa-uncertainty-px for the principal point, "
         "± 0.05 for radial and ± 0.01 for tangential terms)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write the calibrated camera even when it identifies the calibration frames worse than the "
+        "nominal camera (fewer frames, or a reprojection RMS more than 5 %% larger on the stars both "
+        "identify); the report and the model's note carry the warning",
     )
     p.add_argument(
         "--report",
@@ -220,6 +230,7 @@ def run(args) -> int:
                 priors=not args.no_priors,
                 identify_map=hook,
                 centroid_options=centroid_tuning(args),
+                force=args.force,
             )
     finally:
         v.close()

@@ -22,6 +22,9 @@ from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import hot_pixel_terms, magnitude_terms, optics_terms, output_terms, photometry_terms
 
+#: a noise correlation (4 var(2×2 bins) / var(pixels)) above this is reported as a warning in the scene
+CORRELATED_NOISE = 1.15
+
 
 class NothingIdentified(ValueError):
     """No frame of the folder was identified: the fit has no stars to measure."""
@@ -134,6 +137,22 @@ def _require_identified(folder, frames, n_paths: int):
     )
 
 
+def _noise_correlation(frames) -> Estimate:
+    """The frames' median noise correlation (:func:`startrack.app.twin.noise.noise_correlation`), a diagnostic."""
+    c = np.array([f.noise_correlation for f in frames], float)
+    c = c[np.isfinite(c)]
+    if not c.size:
+        return assumed(1.0, "no star-free tiles to measure the noise correlation on")
+    med = float(np.median(c))
+    note = f"4·var(2×2 bins)/var(pixels) over star-free tiles, median of {c.size} frame(s) (white noise: 1)"
+    if med > CORRELATED_NOISE:
+        note += (
+            f"; the frames' noise is correlated between pixels ({med:.2f}: demosaicing, resampling or "
+            "compression), the twin's is white: the twin will detect fainter stars than the real frames"
+        )
+    return Estimate(med, float(np.std(c) / np.sqrt(c.size)) if c.size > 1 else None, "measured", note)
+
+
 def _single_frame_notes(sections: dict, n_frames: int) -> None:
     """With one frame, terms that need several (σ from scatter, hot-pixel confirmation) say so."""
     if n_frames > 1:
@@ -201,16 +220,20 @@ def fit_scene(
         files, camera, sensor, exposure, sky, gradient, optics, phot_terms, mags, hot_terms, out_terms, ident
     )
     _single_frame_notes(sections, len(frames))
+    corr = _noise_correlation(frames)
     header = (
         f"Camera twin fitted by `startrack fit-scene {folder}` to {len(frames)} frame(s), "
         f"{len(ident)} identified.\nCamera: {camera_note}.\n"
         f"Sensor model: {sensor.mode}. Each value: ± 1σ, measured (from the frames), derived or assumed."
     )
+    if corr.value > CORRELATED_NOISE:
+        header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
     _match_psf(output, sections, header, ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
+    report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
     if markdown_path is not None:
         _comparison(report, output, markdown_path, ident, t_ident, solver, progress)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
@@ -341,6 +364,7 @@ def _frame_row(f, sky, t) -> dict:
         "sky_e_per_s": sky,
         "ra_dec_roll_deg": list(f.attitude_radec_roll_deg) if f.attitude_radec_roll_deg else None,
         "hot_pixel_candidates": int(np.asarray(f.hot_candidates[0]).size),
+        "noise_correlation": f.noise_correlation,
     }
 
 

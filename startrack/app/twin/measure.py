@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from startrack.app.twin.hotpixels import K_SIGMA, candidates
-from startrack.app.twin.noise import Plane, TileStats, fit_plane, star_mask, tile_statistics
+from startrack.app.twin.noise import Plane, TileStats, fit_plane, noise_correlation, star_mask, tile_statistics
 from startrack.app.twin.psf_fit import PsfFits, fit_elliptical
 
 #: centroid flags that keep a star out of the PSF and flux fits: SATURATED | MERGED | EDGE
@@ -53,6 +53,7 @@ class FrameMeasurement:
     level_median_adu: float = float("nan")
     level_q84_adu: float = float("nan")
     zero_fraction: float = 0.0
+    noise_correlation: float = float("nan")
     max_adu: float = 0.0
     psf: PsfFits | None = None
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -91,6 +92,7 @@ def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
     fm.level_median_adu = float(np.median(free))
     fm.level_q84_adu = float(np.percentile(free, 84.134))
     fm.zero_fraction = float(np.mean(free <= 0))
+    fm.noise_correlation = noise_correlation(image, mask, tile_px=tile_px)
     if fm.tiles.mean_adu.size >= 4:
         fm.plane = fit_plane(fm.tiles, w, h)
         fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))

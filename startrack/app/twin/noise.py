@@ -16,8 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: variance of a unit Gaussian clipped at ±3σ (the clipped variance is divided by it)
-CLIP3_VARIANCE = 0.973327
+#: variance of a unit Gaussian under iterated 3σ clipping, at its fixed point (the clip at 3 × the
+#: clipped σ itself): s² = 1 - 2k φ(k)/(2Φ(k) - 1), k = 3s; the clipped variance is divided by it
+CLIP3_VARIANCE = 0.969922
 
 
 def star_mask(shape, x_px, y_px, radius_px: float) -> np.ndarray:
@@ -55,15 +56,18 @@ class TileStats:
     zero_fraction: np.ndarray
 
 
-def _clipped(vals: np.ndarray, n_iter: int = 5) -> tuple[float, float, int]:
+def _clipped(vals: np.ndarray, n_fitted: int = 1, n_iter: int = 10) -> tuple[float, float, int]:
+    """Iterated 3σ-clipped mean and variance (``n_fitted`` terms already fitted to ``vals``: the
+    variance's degrees of freedom), the variance corrected for the clip."""
     m, s = float(np.median(vals)), float(np.std(vals))
     keep = vals
     for _ in range(n_iter):
         keep = vals[np.abs(vals - m) <= 3.0 * max(s, 1e-9)]
         if keep.size < 8:
             break
-        m_new, s_new = float(keep.mean()), float(keep.std())
-        if abs(m_new - m) < 1e-6 * (1 + abs(m)) and abs(s_new - s) < 1e-6 * (1 + s):
+        m_new = float(keep.mean())
+        s_new = float(np.sqrt(np.sum((keep - m_new) ** 2) / max(keep.size - n_fitted, 1)))
+        if abs(m_new - m) < 1e-7 * (1 + abs(m)) and abs(s_new - s) < 1e-7 * (1 + s):
             break
         m, s = m_new, s_new
     return m, s * s / CLIP3_VARIANCE, int(keep.size)
@@ -88,7 +92,7 @@ def tile_statistics(image, mask, tile_px: int = 32, min_free_fraction: float = 0
             a = np.column_stack([np.ones(vals.size), xx[free] - t / 2, yy[free] - t / 2])
             coef, *_ = np.linalg.lstsq(a, vals, rcond=None)
             resid = vals - a[:, 1:] @ coef[1:]
-            m, v, n = _clipped(resid)
+            m, v, n = _clipped(resid, n_fitted=3)
             out["x"].append(x0 + (t - 1) / 2)
             out["y"].append(y0 + (t - 1) / 2)
             out["m"].append(m)
@@ -97,6 +101,32 @@ def tile_statistics(image, mask, tile_px: int = 32, min_free_fraction: float = 0
             out["z"].append(float(np.mean(vals <= 0)))
     a = {k: np.asarray(v, float) for k, v in out.items()}
     return TileStats(a["x"], a["y"], a["m"], a["v"], a["n"].astype(int), a["z"])
+
+
+def noise_correlation(image, mask, tile_px: int = 32, min_free_fraction: float = 0.95) -> float:
+    """Median over star-free tiles of ``4 · var(2×2 binned means) / var(pixels)``: 1 for white noise.
+
+    Above 1 the noise is correlated between neighbouring pixels (demosaiced colour, resampling,
+    compression, smoothing), which raises the noise of a detection filter above what the per-pixel
+    noise says; the twin's noise is white. NaN without such tiles.
+    """
+    img = np.asarray(image, float)
+    h, w = img.shape
+    t = int(tile_px) // 2 * 2
+    ratios = []
+    for y0 in range(0, h - t + 1, t):
+        for x0 in range(0, w - t + 1, t):
+            if (~mask[y0 : y0 + t, x0 : x0 + t]).mean() < min_free_fraction:
+                continue
+            a = img[y0 : y0 + t, x0 : x0 + t]
+            a = a - a.mean(axis=0, keepdims=True) - a.mean(axis=1, keepdims=True) + a.mean()  # row/column trends
+            v1 = float(a.var())
+            b = a.reshape(t // 2, 2, t // 2, 2).mean(axis=(1, 3))
+            if v1 > 0:
+                ratios.append(4.0 * float(b.var()) / v1)
+    # the row and column means removed take ((t-1)/t)² of the pixels' variance and ((t/2-1)/(t/2))² of the bins'
+    dof = ((t - 1) / t) ** 2 / ((t / 2 - 1) / (t / 2)) ** 2
+    return float(np.median(ratios) * dof) if ratios else float("nan")
 
 
 @dataclass(frozen=True)
@@ -203,4 +233,13 @@ def photon_transfer(mean_adu, var_adu2, n) -> PhotonTransfer:
     return PhotonTransfer(float(coef[0]), float(coef[1]), cov, span, int(keep.sum()))
 
 
-__all__ = ["star_mask", "TileStats", "tile_statistics", "Plane", "fit_plane", "PhotonTransfer", "photon_transfer"]
+__all__ = [
+    "noise_correlation",
+    "star_mask",
+    "TileStats",
+    "tile_statistics",
+    "Plane",
+    "fit_plane",
+    "PhotonTransfer",
+    "photon_transfer",
+]

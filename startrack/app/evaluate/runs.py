@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from startrack.app.evaluate import chunks, falsematch, state
+from startrack.app.evaluate import chunks, falsematch, lifeline, state
 from startrack.app.evaluate.config import EvalConfig, TestCase
 from startrack.app.evaluate.records import (  # noqa: F401 (re-exported: a run's records live there)
     run_one,
@@ -61,12 +61,17 @@ def _warm(config: EvalConfig, cases) -> None:
                 state.identify_with(alg, s, obs.vectors_cam[: s.config.max_stars])
 
 
-def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True) -> None:
+def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True, die_with_parent: bool = False) -> None:
     """Set up a worker process: one BLAS thread, databases built and kernels compiled.
 
     A pool's workers ignore Ctrl-C (the parent ends them), so that an interrupted
-    evaluation prints no traceback per process.
+    evaluation prints no traceback per process; they are born with it blocked
+    (:func:`~startrack.app.evaluate.lifeline.children_without_sigint`). With ``die_with_parent``
+    (a local pool's workers) the worker exits when its parent process ends, also when the parent
+    was killed (:func:`~startrack.app.evaluate.lifeline.die_with_parent`).
     """
+    if die_with_parent:
+        lifeline.die_with_parent()
     if ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.update(state.SINGLE_THREAD_ENV)
@@ -200,11 +205,15 @@ def _local_results(tasks, config: EvalConfig, cases, workers: int):
     import multiprocessing as mp
 
     ex = ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(config, cases)
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(config, cases, True, True),
     )
     finished = False
     try:
-        with _child_env(state.SINGLE_THREAD_ENV):  # the processes start (spawn) as work is submitted
+        # the processes start (spawn) as work is submitted: one BLAS thread, Ctrl-C blocked from birth
+        with _child_env(state.SINGLE_THREAD_ENV), lifeline.children_without_sigint():
             futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
         for f in as_completed(futs):
             yield futs[f], f.result()[1]

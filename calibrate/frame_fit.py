@@ -22,6 +22,9 @@ from startrack.geometry import rotation_exp
 #: prior degrees of freedom of the ``"shrink"`` variance factor (:func:`fit_frame_model`): the stated σ
 #: counts as much as this many residuals
 SHRINK_PRIOR_DOF = 4.0
+#: the ``"shrink"`` fits' Huber threshold follows the residuals' robust scale down to this fraction of
+#: the stated σ (:func:`_huber_weights`)
+HUBER_MIN_SCALE = 0.25
 
 
 def fit_frame(
@@ -284,7 +287,8 @@ def fit_frame_model(
         starting guess: the a-posteriori variance factor); ``"shrink"`` by
         ``(χ² + ν₀) / (dof + ν₀)`` with ν₀ = :data:`SHRINK_PRIOR_DOF`: the residuals' variance
         factor pulled towards 1 when there are few of them (a stated σ believed to within a
-        factor, e.g. a centroider's σ with a systematic floor).
+        factor, e.g. a centroider's σ with a systematic floor); its Huber threshold then follows
+        the residuals' robust scale as well (:func:`_huber_weights`).
 
     Returns
     -------
@@ -314,7 +318,7 @@ def fit_frame_model(
     wts = np.ones(m)
     for _ in range(iterations):
         res, J = _linearise(layout, base, p, R, q, r, sig)
-        wts = _huber_weights(res, huber_k)
+        wts = _huber_weights(res, huber_k, adaptive=rescale == "shrink")
         sw = np.repeat(np.sqrt(wts), 2)
         res, J = res * sw, J[:, keep] * sw[:, None]
         res, J = _with_prior(res, J, p, p0, prior)
@@ -325,7 +329,7 @@ def fit_frame_model(
         if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
             break
     res, J = _linearise(layout, base, p, R, q, r, sig)
-    wts = _huber_weights(res, huber_k)
+    wts = _huber_weights(res, huber_k, adaptive=rescale == "shrink")
     sw = np.repeat(np.sqrt(wts), 2)
     chi2 = float(np.sum((res * sw) ** 2))
     _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
@@ -351,9 +355,17 @@ def fit_frame_model(
     )
 
 
-def _huber_weights(res, k: float) -> np.ndarray:
-    """Per-star Huber weights of whitened residuals (2M,) flattened star by star."""
+def _huber_weights(res, k: float, adaptive: bool = False) -> np.ndarray:
+    """Per-star Huber weights of whitened residuals (2M,) flattened star by star.
+
+    ``adaptive``: the threshold is ``k`` times the residuals' robust scale (per axis, from the
+    median squared norm: ``median χ²₂ = 1.386``), clipped to [:data:`HUBER_MIN_SCALE`, 1], for a
+    stated σ that is an upper estimate (a centroid floor): outliers are then judged against the
+    scatter the stars show, never more leniently than against the stated σ.
+    """
     e = np.sqrt(np.sum(res.reshape(-1, 2) ** 2, axis=1))
+    if adaptive and e.size:
+        k = k * float(np.clip(np.sqrt(np.median(e**2) / 1.386), HUBER_MIN_SCALE, 1.0))
     with np.errstate(divide="ignore"):
         return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
 

@@ -74,6 +74,20 @@ def test_robust_weights_hold_off_an_outlier(catalog):
     )
 
 
+def test_shrink_fit_judges_outliers_against_the_scatter_the_stars_show(catalog):
+    """σ stated 5× the true one (a centroid floor): "shrink" follows the residuals, for the covariance and
+    for Huber's threshold; a star 12 true σ off (2.4 stated σ) is held off there and kept by "up"."""
+    R, q, r = next(_frames(catalog, NOM, 1, seed=3, sigma_px=0.02))
+    q_bad = q.copy()
+    q_bad[0] += [0.24, 0.0]
+    up = fit_frame_model(q_bad, r, R, NOM, sigma_px=0.1)
+    shrink = fit_frame_model(q_bad, r, R, NOM, sigma_px=0.1, rescale="shrink")
+    assert up.weights[0] == 1.0 and shrink.weights[0] < 0.5 and np.all(shrink.weights[1:] > 0.5)
+    m = len(q)
+    assert 0.15 < shrink.scale < 0.5 < up.scale == 1.0  # (χ² + 4) / (dof + 4) of 0.02-px residuals stated 0.1
+    assert shrink.dof == 2 * m - 4
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="sigma_px"):
         fit_frame_model(np.zeros((4, 2)) + 500, np.tile([0, 0, 1.0], (4, 1)), np.eye(3), NOM, sigma_px=0.0)

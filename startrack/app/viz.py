@@ -468,6 +468,50 @@ def log_calibration(v: Viz, cal, matches, prefix: str = "calibrate", residual_ga
     )
 
 
+def set_sequence(v: Viz, timeline: str, value: int) -> None:
+    """Set the sequence time ``value`` on ``timeline`` (e.g. ``"test"``) for what is logged next."""
+    if v.enabled:
+        v.rec.set_time(timeline, sequence=int(value))
+
+
+def log_bar_chart(v: Viz, path: str, values, color=None) -> None:
+    """Log a bar chart of ``values`` (1-D; the bars are in their order, NaN drawn as 0)."""
+    if not v.enabled:
+        return
+    import rerun as rr
+
+    vals = np.nan_to_num(np.asarray(values, float).ravel(), nan=0.0, posinf=0.0, neginf=0.0)
+    kw = {} if color is None else {"color": [int(c) for c in color]}
+    v.rec.log(path, rr.BarChart(vals, **kw))
+
+
+def log_sample_identification(v: Viz, prefix: str, catalogue_px, catalogue_hip, observed_px, hip, true_hip) -> None:
+    """Log one identified sample frame as 2-D points (startrack pixel coordinates, no image needed).
+
+    ``{prefix}/catalogue``: the catalogue stars in view at the true attitude (``catalogue_px`` (M, 2),
+    labelled with ``catalogue_hip``); ``{prefix}/observed``: every observation (``observed_px`` (N, 2):
+    centroids, false stars too); ``{prefix}/identified``: the observations given a HIP number ``hip``
+    (N,; -1 for none), green where it is ``true_hip`` (N,; -1 for a false star), red where wrong.
+    """
+    if not v.enabled:
+        return
+    cat = np.asarray(catalogue_px, float).reshape(-1, 2)
+    v.log_points(
+        f"{prefix}/catalogue", cat, labels=[f"HIP {h}" for h in catalogue_hip], colors=[240, 200, 40], radii=3.0
+    )
+    obs = np.asarray(observed_px, float).reshape(-1, 2)
+    v.log_points(f"{prefix}/observed", obs, colors=[120, 160, 255], radii=5.0)
+    hip, true_hip = np.asarray(hip, np.int64), np.asarray(true_hip, np.int64)
+    sel = hip >= 0
+    good = hip[sel] == true_hip[sel]
+    colors = np.where(good[:, None], np.array([[80, 220, 80]]), np.array([[240, 70, 70]])).astype(np.uint8)
+    labels = [
+        f"HIP {h}" + ("" if ok else f" (wrong; true {t if t >= 0 else 'false star'})")
+        for h, t, ok in zip(hip[sel], true_hip[sel], good)
+    ]
+    v.log_points(f"{prefix}/identified", obs[sel], labels=labels, colors=colors.reshape(-1, 3), radii=7.0)
+
+
 __all__ = [
     "Viz",
     "init",
@@ -478,5 +522,8 @@ __all__ = [
     "log_identification",
     "log_tracking",
     "log_calibration",
+    "log_bar_chart",
+    "log_sample_identification",
+    "set_sequence",
     "FRAME_TIMELINE",
 ]

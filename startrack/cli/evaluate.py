@@ -7,7 +7,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from startrack.cli import CliError
+from startrack.cli import CliError, add_viz_options, check_output_folder, viz_from_args
 
 FALSE_FIELD_DEFAULTS = dict(
     false_fields=0, false_field_stars=(10, 60), false_dense_share=0.1, false_dense_max_stars=500
@@ -137,6 +137,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="no progress bar (--no-progress is the older name)",
     )
+    add_viz_options(p)
     p.set_defaults(func=run)
 
 
@@ -290,8 +291,7 @@ def _add_tracking(paths: dict, args) -> None:
 
 
 def run(args) -> int:
-    from startrack.app.evaluate import discover_tests, write_report
-    from startrack.app.evaluate.runs import PARTIAL_NAME
+    from startrack.app.evaluate import discover_tests
 
     config = _config(args)
     if args.scheduler is not None:
@@ -304,6 +304,7 @@ def run(args) -> int:
     cases = discover_tests(args.scenes, args.tests)
     out = Path(args.output)
     _check_writable(out)
+    _check_recording(args, cases, out)
     workers = _workers(args)
     where = f"Dask scheduler {args.scheduler}" if args.scheduler else f"{workers} worker(s)"
     print(
@@ -311,6 +312,30 @@ def run(args) -> int:
         f"runs, level {args.level}, algorithms {', '.join(config.algorithms)}, {where}",
         file=sys.stderr,
     )
+    v = viz_from_args(args, "startrack evaluate")  # a viewer that cannot start is reported before any work
+    try:
+        return _run(args, cases, config, out, workers, v)
+    finally:
+        v.close()
+
+
+def _check_recording(args, cases, out: Path) -> None:
+    """Refuse a ``--rrd`` that is a scene file or a file of OUT/ (``CliError``), or in an unwritable folder."""
+    from startrack.app.evaluate.runs import PARTIAL_NAME
+    from startrack.cli.safety import check_outputs
+
+    if getattr(args, "rrd", None) is None:
+        return
+    scenes = [Path(c.scene.source) for c in cases if Path(c.scene.source).is_file()]
+    written = [out / n for n in ("results.md", "results.json", PARTIAL_NAME)]
+    check_outputs({"scene file": scenes, "file this run writes": written}, {"--rrd": args.rrd})
+    check_output_folder(args.rrd)
+
+
+def _run(args, cases, config, out: Path, workers: int, v) -> int:
+    from startrack.app.evaluate import write_report
+    from startrack.app.evaluate.runs import PARTIAL_NAME
+
     try:
         result = _evaluate(cases, config, args, out, workers)
     except _Stop as stop:
@@ -332,8 +357,14 @@ def run(args) -> int:
     if args.tracking:
         _add_tracking(paths, args)
     _print_summary(result, config.levels)
+    if v.enabled:
+        from startrack.app.evaluate.recording import log_evaluation
+
+        print("startrack evaluate: logging the summary and each test's first run to rerun", file=sys.stderr)
+        log_evaluation(v, result, cases, config)
     print(
-        f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) in {result.wall_s:.1f} s",
+        f"wrote {paths['markdown']}, {paths['json']} and {len(paths['figures'])} figure(s) in {result.wall_s:.1f} s"
+        + (f"; recording {v.rrd_path}" if v.rrd_path else ""),
         file=sys.stderr,
     )
     return 0

@@ -186,7 +186,7 @@ def test_nothing_identified_is_a_clear_error(frames, tmp_path):
     rc, _, err = _cli(["fit-scene", noise, "-o", tmp_path / "n.toml", "--camera", frames["camera"], "-q"])
     assert rc == 2 and "no frame identified" in err and "camera" in err
     rc, _, err = _cli(["fit-scene", noise, "-o", tmp_path / "n.toml", "-q"])
-    assert rc == 2 and "no camera" in err
+    assert rc == 2 and "no camera given" in err and "--fov-deg" in err
     empty = tmp_path / "empty"
     empty.mkdir()
     rc, _, err = _cli(["fit-scene", empty, "-o", tmp_path / "e.toml", "--camera", frames["camera"], "-q"])

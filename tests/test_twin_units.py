@@ -141,3 +141,14 @@ def test_noise_correlation_is_one_for_white_noise_and_more_when_smoothed():
     assert abs(noise_correlation(white, free) - 1.0) < 0.05
     assert noise_correlation(uniform_filter(white, 2), free) > 1.5
     assert np.isnan(noise_correlation(white, np.ones(white.shape, bool)))
+
+
+def test_fov_ladder_goes_outwards_and_focal_from_fov_round_trips():
+    from startrack.app.twin.blind import focal_from_fov, fov_ladder
+    from startrack.camera import Camera
+
+    lad = fov_ladder(15.0, 1.25, (2.0, 70.0))
+    assert lad[:3] == pytest.approx([15.0, 12.0, 18.75])
+    assert min(lad) >= 2.0 and max(lad) <= 70.0 and len(lad) == len(set(lad))
+    cam = Camera.pinhole(focal_from_fov(11.4, 1024), 1024, 768)
+    assert cam.fov_deg()["horizontal"] == pytest.approx(11.4, abs=1e-3)

@@ -18,7 +18,8 @@ def add_parser(sub) -> None:
         "fit-scene",
         help="fit a scene (camera twin) to a folder of real frames",
         description=wrap(
-            "Identify every frame of DIR (calibrating the camera first when no --camera is given), "
+            "Identify every frame of DIR (calibrating the camera first when no --camera is given: from "
+            "--nominal, DIR/nominal.cameramodel, --fov-deg, or a search over fields of view), "
             "then estimate and write a scene that reproduces the camera: imager and lens model, bias, "
             "gain and read noise (photon transfer over star-free tiles; an effective noise model on "
             "8-bit/JPEG frames), sky background and gradient, PSF σ with its radial variation and "
@@ -38,6 +39,12 @@ def add_parser(sub) -> None:
         "--nominal",
         metavar="NOMINAL.cameramodel",
         help="nominal camera to calibrate on the frames first (default without --camera: DIR/nominal.cameramodel)",
+    )
+    p.add_argument(
+        "--fov-deg",
+        type=float,
+        help="horizontal field of view of a nominal pinhole camera to calibrate (without --camera, --nominal "
+        "or DIR/nominal.cameramodel; default: a search over fields of view, slower)",
     )
     p.add_argument(
         "--report",
@@ -61,8 +68,10 @@ def run(args) -> int:
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{folder}: not a folder")
-    if args.camera and args.nominal:
-        raise CliError("give --camera (used as is) or --nominal (calibrated first), not both")
+    if sum(x is not None for x in (args.camera, args.nominal, args.fov_deg)) > 1:
+        raise CliError("give one of --camera (used as is), --nominal or --fov-deg (calibrated first)")
+    if args.fov_deg is not None and not 0.1 <= args.fov_deg <= 170:
+        raise CliError(f"--fov-deg must be in [0.1, 170] degrees, got {args.fov_deg}")
     for opt, val in (("--bias-adu", args.bias_adu), ("--exposure-s", args.exposure_s)):
         if val is not None and not (val >= 0 if opt == "--bias-adu" else val > 0):
             raise CliError(f"{opt} must be {'>= 0' if opt == '--bias-adu' else '> 0'}, got {val}")
@@ -87,6 +96,7 @@ def run(args) -> int:
             "camera copy": files["camera"],
             "hot-pixel map": files["hot_pixels"],
             "calibration report": files["calibration"],
+            "nominal camera guess": files["nominal"],
         },
     )
     report = fit_scene(
@@ -94,6 +104,7 @@ def run(args) -> int:
         out,
         camera_path=args.camera,
         nominal_path=args.nominal,
+        fov_deg=args.fov_deg,
         bias_adu=args.bias_adu,
         exposure_s=args.exposure_s,
         config=solver_config(args),

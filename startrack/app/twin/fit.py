@@ -44,16 +44,44 @@ def side_files(scene_path) -> dict:
         "hot_pixels": p.with_name(p.stem + ".hotpixels.csv"),
         "calibration": p.with_name(p.stem + ".calibration.json"),
         "twin": p.with_name(p.stem + ".twin"),
+        "nominal": p.with_name(p.stem + ".nominal.cameramodel"),
     }
 
 
-def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, config=None, progress=False):
+def _imager_size(paths) -> tuple[int, int]:
+    from startrack.imageio import read_image_header
+
+    for p in paths:
+        h = read_image_header(p)
+        if h is not None:
+            return h.width_px, h.height_px
+    raise ValueError(f"{Path(paths[0]).parent}: no readable image header to take the imager size from")
+
+
+def _guess_nominal(folder, paths, files, fov_deg, config, log):
+    """A nominal camera when none is given: from ``fov_deg``, else a field-of-view search; written beside the scene."""
+    from startrack.app.twin.blind import focal_from_fov, search_camera
+    from startrack.camera import Camera
+
+    w, h = _imager_size(paths)
+    if fov_deg is not None:
+        cam = Camera.pinhole(focal_from_fov(float(fov_deg), w), w, h)
+        note = f"a pinhole of horizontal FOV {float(fov_deg):g}° (--fov-deg)"
+    else:
+        cam, note = search_camera(paths, w, h, config, log=log)
+    cam.write(files["nominal"], note=f"startrack fit-scene: {note}")
+    return files["nominal"], note
+
+
+def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, config=None, progress=False, fov_deg=None):
     """The camera the twin uses, written beside the scene: ``(Camera, note)``.
 
-    ``camera_path``: used as given. Otherwise ``nominal_path`` (default ``DIR/nominal.cameramodel``)
-    is calibrated on the folder's frames; a calibration that writes no camera leaves the nominal one
-    (said in the note). ``ValueError`` naming what is missing when there is no camera at all.
+    ``camera_path``: used as given. Otherwise a nominal camera (``nominal_path``, else
+    ``DIR/nominal.cameramodel``, else a pinhole of ``fov_deg``, else the field-of-view search of
+    :mod:`startrack.app.twin.blind`) is calibrated on the folder's frames; a calibration that writes
+    no camera leaves the nominal one (said in the note).
     """
+    from startrack.app.calibrate_folder import calibrate_folder, list_images
     from startrack.camera import Camera
 
     files = side_files(scene_path)
@@ -62,14 +90,12 @@ def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, conf
         cam.write(files["camera"], note=f"startrack fit-scene: the given camera {camera_path}")
         return cam, f"given ({camera_path})"
     nominal = Path(nominal_path) if nominal_path else Path(folder) / "nominal.cameramodel"
-    if not nominal.is_file():
-        raise ValueError(
-            f"no camera for {folder}: give --camera CAM.cameramodel (a calibrated camera) or --nominal "
-            f"NOMINAL.cameramodel (calibrated here first; `startrack camera` writes one from datasheet "
-            f"numbers), or put nominal.cameramodel in the folder"
-        )
-    from startrack.app.calibrate_folder import calibrate_folder
+    origin = str(nominal)
+    if nominal_path is None and not nominal.is_file():
+        from startrack.cli import Progress
 
+        with Progress(1, quiet=not progress) as bar:
+            nominal, origin = _guess_nominal(folder, list_images(folder), files, fov_deg, config, bar.info)
     rep = calibrate_folder(
         folder,
         nominal,
@@ -80,10 +106,10 @@ def resolve_camera(folder, scene_path, camera_path=None, nominal_path=None, conf
         residual_png=False,
     )
     if rep.get("written"):
-        return Camera.read(files["camera"]), f"calibrated on the frames from {nominal} (report {files['calibration']})"
+        return Camera.read(files["camera"]), f"calibrated on the frames from {origin} (report {files['calibration']})"
     cam = Camera.read(nominal)
-    cam.write(files["camera"], note=f"startrack fit-scene: nominal {nominal} (calibration not written)")
-    return cam, f"nominal {nominal}: calibration wrote no camera ({'; '.join(rep.get('not_written', []))})"
+    cam.write(files["camera"], note=f"startrack fit-scene: nominal {origin} (calibration not written)")
+    return cam, f"nominal {origin}: calibration wrote no camera ({'; '.join(rep.get('not_written', []))})"
 
 
 def _exposures(paths, exposure_s):
@@ -169,6 +195,7 @@ def fit_scene(
     *,
     camera_path=None,
     nominal_path=None,
+    fov_deg: float | None = None,
     bias_adu: float | None = None,
     exposure_s: float | None = None,
     config=None,
@@ -180,7 +207,7 @@ def fit_scene(
 
     Returns the report (also written as JSON to ``report_path``, default :func:`default_report_path`).
     ``NothingIdentified`` (a ``ValueError``) when no frame is identified; ``ValueError`` for a
-    folder without images or without any camera.
+    folder without images, or when no camera is given and the field-of-view search finds none.
     """
     from startrack.app.calibrate_folder import list_images
     from startrack.app.solver import Solver, SolverConfig
@@ -192,7 +219,7 @@ def fit_scene(
         raise ValueError(f"{folder}: no images to fit (a folder of PNG, TIFF, FITS or JPEG frames)")
     output.parent.mkdir(parents=True, exist_ok=True)
     config = config or SolverConfig()
-    camera, camera_note = resolve_camera(folder, output, camera_path, nominal_path, config, progress)
+    camera, camera_note = resolve_camera(folder, output, camera_path, nominal_path, config, progress, fov_deg)
     solver = Solver(camera, config)
     frames = _measure_all(solver, paths, progress)
     ident = _require_identified(folder, frames, len(paths))

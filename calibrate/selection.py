@@ -36,6 +36,7 @@ class ModelScore:
     """One candidate's row of the comparison table (RMS per axis, px)."""
 
     model: str
+    fxfy: bool = False
     n_params: int = 0
     rms_px: float = float("nan")
     heldout_rms_px: float = float("nan")
@@ -51,6 +52,7 @@ class ModelScore:
 
         return {
             "model": self.model,
+            "fxfy": self.fxfy,
             "parameters": self.n_params,
             "rms_px": num(self.rms_px),
             "heldout_rms_px": num(self.heldout_rms_px),
@@ -71,6 +73,8 @@ class ModelSelection:
         One per candidate, in candidate order (simplest first).
     chosen : str
         The chosen model's name.
+    chosen_fxfy : bool
+        Whether the chosen fit has separate fx and fy (the extra candidate of :func:`select_model`).
     criterion : str
         ``"heldout"`` (cross-validated RMS, by ``cv``) or ``"bic"``.
     cv : str
@@ -83,18 +87,24 @@ class ModelSelection:
     cv: str
     folds: int = 0
     notes: list = field(default_factory=list)
+    chosen_fxfy: bool = False
 
     @property
     def result(self) -> CalibrationResult:
         """The chosen model's calibration."""
-        return next(s.result for s in self.scores if s.model == self.chosen)
+        return next(s.result for s in self.scores if s.chosen)
+
+    def score(self, model: str, fxfy: bool = False) -> ModelScore:
+        """The row of ``model`` (with one f, or with fx and fy)."""
+        return next(s for s in self.scores if s.model == model and s.fxfy == fxfy)
 
     def table_lines(self) -> list[str]:
         """The comparison table as text lines."""
-        lines = [f"{'model':<8} {'params':>6} {'RMS px':>8} {'held-out':>9} {'BIC':>10}  chosen"]
+        lines = [f"{'model':<13} {'params':>6} {'RMS px':>8} {'held-out':>9} {'BIC':>10}  chosen"]
         for s in self.scores:
+            name = s.model + (" fx,fy" if s.fxfy else "")
             lines.append(
-                f"{s.model:<8} {s.n_params:>6d} {_fmt(s.rms_px, 8, 4)} {_fmt(s.heldout_rms_px, 9, 4)} "
+                f"{name:<13} {s.n_params:>6d} {_fmt(s.rms_px, 8, 4)} {_fmt(s.heldout_rms_px, 9, 4)} "
                 f"{_fmt(s.bic, 10, 1)}  {'*' if s.chosen else ''}{('  ' + s.note) if s.note else ''}"
             )
         return lines
@@ -102,6 +112,7 @@ class ModelSelection:
     def to_dict(self) -> dict:
         return {
             "chosen": self.chosen,
+            "chosen_fxfy": self.chosen_fxfy,
             "criterion": self.criterion,
             "cross_validation": self.cv,
             "folds": self.folds,
@@ -137,6 +148,7 @@ def select_model(
     tolerance: float = 0.02,
     min_corner_stars: int = 10,
     min_stars_per_param: int = 15,
+    try_fxfy: bool = True,
     **calibrate_kw,
 ) -> ModelSelection:
     """Fit every candidate lens model and choose one by cross-validated reprojection RMS.
@@ -155,6 +167,11 @@ def select_model(
     min_corner_stars, min_stars_per_param : int
         OPENCV8 is tried only with this many stars in each image quadrant beyond 0.7 of the
         half-diagonal, and this many stars per intrinsic parameter.
+    try_fxfy : bool
+        When the choice was made by held-out RMS with one focal length, also fit the chosen model with
+        fx and fy separately and take it when its held-out RMS is lower by more than ``tolerance``
+        (an anisotropic scale: non-square pixels, or the atmosphere's refraction compressing the vertical
+        of a levelled ground camera; the row is marked ``fx,fy``).
     **calibrate_kw
         Passed to :func:`calibrate_camera` for every fit (``priors_when_weak``, ``fit_fxfy_separately``, ...).
 
@@ -180,7 +197,34 @@ def select_model(
     k = min(folds, len(used)) if cv == "frames" else folds
     for s in fitted:
         s.heldout_rms_px = _heldout_rms(frames, s.result, keep, used, k, cv, calibrate_kw)
-    return _choose(scores, tolerance, cv, k)
+    sel = _choose(scores, tolerance, cv, k)
+    if try_fxfy and sel.criterion == "heldout" and not calibrate_kw.get("fit_fxfy_separately"):
+        _try_fxfy(sel, frames, initial, (keep, used, k, cv), tolerance, calibrate_kw)
+    return sel
+
+
+def _try_fxfy(sel: ModelSelection, frames, initial: Camera, folds: tuple, tolerance: float, kw: dict) -> None:
+    """The chosen model with fx and fy separately: a row of the table, chosen when it predicts better."""
+    keep, used, k, cv = folds
+    base = next(s for s in sel.scores if s.chosen)
+    kw = {**kw, "fit_fxfy_separately": True}
+    extra = _fit_candidate(frames, initial, base.model, 0, 0, kw)
+    extra.fxfy = True
+    sel.scores.insert(sel.scores.index(base) + 1, extra)
+    if extra.result is None:
+        return
+    extra.heldout_rms_px = _heldout_rms(frames, extra.result, keep, used, k, cv, kw)
+    no_worse_fit = (extra.determined or not base.determined) and (
+        not _distortion_held_by_prior(extra.result) or _distortion_held_by_prior(base.result)
+    )
+    if no_worse_fit and extra.heldout_rms_px * (1.0 + tolerance) < base.heldout_rms_px:
+        base.chosen, extra.chosen, sel.chosen_fxfy = False, True, True
+        sel.notes.append(
+            f"fx and fy fitted separately: held-out RMS {extra.heldout_rms_px:.4g} px against "
+            f"{base.heldout_rms_px:.4g} px with one f (fx - fy = "
+            f"{extra.result.estimate['fx'] - extra.result.estimate['fy']:.3g} px: non-square pixels, or "
+            "refraction compressing the vertical of a ground camera, which changes with the altitude)"
+        )
 
 
 def _fit_candidate(frames, initial, model, min_corner, min_per_param, kw) -> ModelScore:

@@ -55,7 +55,7 @@ def wide_selection(wide_sim):
 def test_auto_picks_opencv4_for_a_distorted_wide_lens(wide_selection, wide_sim):
     sel = wide_selection
     assert sel.chosen == "opencv4" and sel.criterion == "heldout" and sel.cv == "frames"
-    rows = {s.model: s for s in sel.scores}
+    rows = {s.model: s for s in sel.scores if not s.fxfy}
     assert rows["pinhole"].heldout_rms_px > 5 * rows["opencv4"].heldout_rms_px
     assert rows["opencv4"].heldout_rms_px < 2 * wide_sim.sigma_px
     cal, act = sel.result, wide_sim.actual
@@ -63,11 +63,29 @@ def test_auto_picks_opencv4_for_a_distorted_wide_lens(wide_selection, wide_sim):
     assert abs(cal.estimate["k1"] - (-0.12)) < 4 * cal.sigma["k1"]
     table = "\n".join(sel.table_lines())
     assert "held-out" in table and re.search(r"opencv4 .*\*", table)
-    assert [r["model"] for r in sel.to_dict()["table"]] == ["pinhole", "opencv4", "opencv5"]
+    assert [r["model"] for r in sel.to_dict()["table"] if not r["fxfy"]] == ["pinhole", "opencv4", "opencv5"]
+    # square pixels: the chosen model with fx, fy separately is tried and not taken
+    assert not sel.chosen_fxfy and not sel.score("opencv4", fxfy=True).chosen
+    assert np.isfinite(sel.score("opencv4", fxfy=True).heldout_rms_px)
+
+
+def test_auto_takes_fx_fy_for_an_anisotropic_scale(catalog):
+    """fy 0.2 % below fx (non-square pixels, or refraction on the ground): auto fits them separately."""
+    nominal, actual = _wide()
+    fx, fy, cx, cy, *dist = actual.intrinsics
+    aniso = Camera(actual.lensmodel, [fx, fy * 0.998, cx, cy, *dist], W, H)
+    sim = simulate_matches(catalog, nominal, aniso, 6, 0.05, np.random.default_rng(5), max_stars=40)
+    sel = select_model(sim.frames, nominal, candidates=("pinhole", "opencv4"), folds=3)
+    assert sel.chosen == "opencv4" and sel.chosen_fxfy
+    one_f, two_f = sel.score("opencv4"), sel.score("opencv4", fxfy=True)
+    assert two_f.chosen and two_f.heldout_rms_px < 0.5 * one_f.heldout_rms_px
+    est, sig = sel.result.estimate, sel.result.sigma
+    assert abs(est["fy"] - fy * 0.998) < 4 * sig["fy"] and abs(est["fx"] - fx) < 4 * sig["fx"]
+    assert any("fx and fy fitted separately" in n for n in sel.notes)
 
 
 def test_residual_map_flags_the_wrong_model(wide_selection, wide_sim):
-    rows = {s.model: s for s in wide_selection.scores}
+    rows = {s.model: s for s in wide_selection.scores if not s.fxfy}
     bad = residual_map(wide_sim.frames, rows["pinhole"].result)
     good = residual_map(wide_sim.frames, rows["opencv4"].result)
     assert bad.structured and bad.flagged.sum() >= 5 and "structured" in bad.message()

@@ -52,10 +52,14 @@ def _camera_line(label: str, cam: Camera, sig: dict | None = None) -> str:
     def pm(k):
         return f" ± {s[k]:.3g}" if s.get(k) else ""
 
-    return (
-        f"{label:<11} f = {cam.focal_length_px:10.3f}{pm('f')} px   cx = {cam.cx_px:8.3f}{pm('cx')}   "
-        f"cy = {cam.cy_px:8.3f}{pm('cy')}"
-        + (f"   dist = {np.round(cam.distortion, 6).tolist()}" if cam.distortion.size else "")
+    fx, fy = cam.intrinsics[:2]
+    focal = (
+        f"f = {cam.focal_length_px:10.3f}{pm('f')} px"
+        if fx == fy
+        else f"fx = {fx:10.3f}{pm('fx')}, fy = {fy:10.3f}{pm('fy')} px"
+    )
+    return f"{label:<11} {focal}   cx = {cam.cx_px:8.3f}{pm('cx')}   cy = {cam.cy_px:8.3f}{pm('cy')}" + (
+        f"   dist = {np.round(cam.distortion, 6).tolist()}" if cam.distortion.size else ""
     )
 
 

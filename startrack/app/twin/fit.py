@@ -20,7 +20,14 @@ from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixe
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
-from startrack.app.twin.terms import hot_pixel_terms, magnitude_terms, optics_terms, output_terms, photometry_terms
+from startrack.app.twin.terms import (
+    gamma_term,
+    hot_pixel_terms,
+    magnitude_terms,
+    optics_terms,
+    output_terms,
+    photometry_terms,
+)
 
 #: a noise correlation (4 var(2×2 bins) / var(pixels)) above this is reported as a warning in the scene
 CORRELATED_NOISE = 1.15
@@ -240,7 +247,7 @@ def fit_scene(
     hot = hot_pixel_map([f.hot_candidates for f in frames], W)
     t_scene = float(exposure.value)
     hot_terms, hot_rates = hot_pixel_terms(hot, g, t_scene, len(frames))
-    out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract)
+    out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma_term(phot_terms["linearity"]))
     files = side_files(output)
     write_hot_pixel_csv(files["hot_pixels"], hot, hot_rates)
     sections = _sections(

@@ -74,6 +74,7 @@ def photometry_terms(frames, gain: float, exposure_s, width_px: int, height_px: 
     if not rate:
         raise ValueError("photometry: no identified star with a PSF fit in any frame")
     fit = fit_photometry(*(np.concatenate(a) for a in (rate, hp, bv, rho)))
+    linearity = flux_slope(fit, np.concatenate(hp))
     n = f"robust fit of {fit.n_stars} identified stars' fluxes against Hp (rms {fit.rms_mag:.3f} mag)"
     zp = Estimate(fit.zero_point_e_per_s, fit.sigma_zero_point_e_per_s, "measured", n + "; electrons/s of Hp = 0")
     col = (
@@ -90,7 +91,33 @@ def photometry_terms(frames, gain: float, exposure_s, width_px: int, height_px: 
         )
     else:
         vig = assumed((0.0, 0.0), "too few identified stars off-centre to fit the vignetting")
-    return fit, {"zero_point_e_per_s": zp, "colour_term": col, "radial_coeffs": vig}
+    return fit, {"zero_point_e_per_s": zp, "colour_term": col, "radial_coeffs": vig, "linearity": linearity}
+
+
+def flux_slope(fit, hp_mag) -> tuple[float, float]:
+    """``(s, σ)``: the slope of instrumental magnitude against Hp left after the photometric fit (1 + the
+    slope of its residuals): 1 for a linear response, ``1/γ`` roughly for a tone curve of exponent ``1/γ``."""
+    r = fit.residual_mag
+    ok = np.isfinite(r) & (np.abs(r) <= 3 * max(fit.rms_mag, 0.02))
+    if ok.sum() < 5 or np.ptp(hp_mag[ok]) < 1.0:
+        return 1.0, float("nan")
+    a = np.column_stack([np.ones(ok.sum()), hp_mag[ok]])
+    coef, *_ = np.linalg.lstsq(a, r[ok], rcond=None)
+    res = r[ok] - a @ coef
+    cov = np.linalg.inv(a.T @ a) * float(res @ res) / max(ok.sum() - 2, 1)
+    return float(1.0 + coef[1]), float(np.sqrt(cov[1, 1]))
+
+
+def gamma_term(linearity) -> Estimate:
+    """``[output] gamma``: 1, assumed, with the flux–magnitude slope in the note as a check of linearity.
+
+    The slope is not turned into a gamma: faint detections are biased bright (only the stars that
+    fluctuate up pass the threshold), which lowers it on linear frames too (ESA's 16-bit frames: 0.95).
+    """
+    s, sig = linearity
+    if not np.isfinite(sig):
+        return assumed(1.0, "tone curve not estimated (too few stars over too narrow a magnitude range)")
+    return assumed(1.0, f"a linear response taken; flux-magnitude slope {s:.3f} ± {sig:.3f} (1: linear)")
 
 
 def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
@@ -174,7 +201,7 @@ FORMATS = {".png": "png", ".tif": "tiff", ".tiff": "tiff", ".fits": "fits", ".fi
 FORMATS.update({".jpg": "jpeg", ".jpeg": "jpeg"})
 
 
-def output_terms(paths, headers, frames, dark_subtract) -> dict:
+def output_terms(paths, headers, frames, dark_subtract, gamma: Estimate | None = None) -> dict:
     """``[output]``: format, JPEG quality, gamma, rgb, dark subtraction, and the ADC bit depth."""
     suffixes = [Path(p).suffix.lower() for p in paths]
     fmt = max(set(suffixes), key=suffixes.count)
@@ -186,7 +213,7 @@ def output_terms(paths, headers, frames, dark_subtract) -> dict:
             if qs
             else assumed(90, "no quantisation table read")
         )
-    out["gamma"] = assumed(1.0, "tone curve not estimated (a linear response taken)")
+    out["gamma"] = gamma or assumed(1.0, "tone curve not estimated (a linear response taken)")
     channels = [h.channels for h in headers if h is not None]
     rgb = bool(channels) and int(np.median(channels)) >= 3
     out["rgb"] = Estimate(
@@ -209,5 +236,7 @@ __all__ = [
     "magnitude_terms",
     "hot_pixel_terms",
     "output_terms",
+    "flux_slope",
+    "gamma_term",
     "jpeg_quality",
 ]

@@ -8,7 +8,10 @@ identifications checked against astrometry.net's ``.corr`` matches; then
 cedar-solve (``tetra3.Tetra3().solve_from_image``, its default 10–30°
 database) and tetra3rs (``extract_centroids`` + ``solve_from_centroids``
 with a Gaia 4–40° database, cached on disk) on the same frames. Per set, the
-camera calibrated from our identified frames (f, cx, cy ± 1σ, RMS residual).
+lens model ``startrack calibrate --model auto`` chooses from our identified frames
+(the comparison table, its parameters ± 1σ), and identify's pointing with that
+camera against the references, beside the nominal camera's (Pyramid and the
+default method, :func:`startrack.app.reidentify.compare_reidentification`).
 
 Every tool gets the set's nominal camera only: the datasheet/plate-scale FOV
 as ``fov_estimate`` (cedar-solve, tetra3rs) or the ``startrack camera`` model
@@ -42,6 +45,29 @@ ROOT = Path(__file__).resolve().parents[1]
 # cedar-solve's blob-area limit is raised for feb16 (trailed ~8x14 px stars), as the data README did
 CEDAR_KWARGS = {"feb16": {"max_area": 400}}
 TETRA3RS_FOV_DEG = (4.0, 40.0)
+# granasat_dmk (not among tests/test_real_data.py's SETS): folder, `startrack camera` arguments, frames,
+# frames that must identify (14/15 with the nominal camera when issue 15 was filed), tolerance (′) of the
+# image-centre pointing against the references
+GRANASAT = ("granasat_dmk", ["--fov-deg", "27.5", "--size", "1280x960"], 15, 14, 3.0)
+# cedar-solve's solutions of granasat_dmk (the data README): RA, Dec, roll, FOV (deg); astrometry.net's
+# NAME.wcs.fits is the reference where it exists (3 frames), cedar-solve's answer (a peer's) elsewhere
+GRANASAT_CEDAR = {
+    "polar_05sec": (11.410, 88.798, 132.17, 27.092),
+    "polar_30sec": (11.413, 88.755, 132.34, 27.104),
+    "vega_05sec": (276.201, 41.561, 279.63, 27.094),
+    "andromeda_05sec": (15.508, 36.115, 73.77, 27.050),
+    "pleiades_05sec": (52.301, 24.209, 56.08, 27.087),
+    "pleiades_8sec": (52.441, 24.225, 56.10, 27.096),
+    "cygnus_02sec": (295.766, 49.782, 235.32, 27.083),
+    "cassiopeia_01sec_gainmax": (16.526, 58.663, 92.66, 27.079),
+    "sagittarius_10sec_gainmax": (291.683, -6.010, 331.80, 27.096),
+    "sagittarius_02sec_gainmax": (291.427, -6.007, 331.80, 27.085),
+    "sagittarius2_10sec_gain700": (283.947, -0.896, 322.88, 27.088),
+    "sagittarius2_10sec_gain870": (284.127, -0.889, 322.89, 27.093),
+    "sagittarius2_10sec_gainmax": (283.770, -0.889, 322.83, 27.075),
+    "test01": (24.734, 9.713, 53.59, 27.107),
+    "IMG_007985": (81.526, -9.224, 20.02, 27.195),
+}
 
 
 def _refs():
@@ -79,12 +105,49 @@ def _nominal_camera(cam_args, folder):
     return path
 
 
+def _sets(refs) -> dict:
+    """The sets of tests/test_real_data.py and granasat_dmk."""
+    return {**refs.SETS, "granasat_dmk": GRANASAT}
+
+
+def _set_images(refs, set_name, folder):
+    if set_name == "granasat_dmk":
+        return sorted(folder.glob("*.jpg"))
+    return refs._images(folder)
+
+
+def _granasat_wcs(image):
+    return image.with_name(image.stem + ".wcs.fits")
+
+
+def reference_source(set_name, image) -> str:
+    """Whose solution the frame's reference is: ``astrometry.net`` or ``cedar-solve``."""
+    if set_name == "esa_tetra3" or (set_name == "granasat_dmk" and not _granasat_wcs(image).is_file()):
+        return "cedar-solve"
+    return "astrometry.net"
+
+
+def reference_boresight(refs, set_name, image):
+    """ICRS unit vector of the frame's reference at the image centre."""
+    if set_name != "granasat_dmk":
+        return refs.reference_boresight(set_name, image)
+    if _granasat_wcs(image).is_file():
+        from startrack.wcs import read_wcs, wcs_pointing
+
+        return wcs_pointing(read_wcs(_granasat_wcs(image)))["R_cam_icrs"][2]
+    ra, dec = GRANASAT_CEDAR[image.stem][:2]
+    return _vec(ra, dec)
+
+
 def _reference_fov(refs, set_name, image):
+    from startrack.wcs import read_wcs, wcs_pointing
+
     if set_name == "esa_tetra3":
         key = next(k for k in refs.CEDAR if f"_{k}_" in image.name)
         return refs.CEDAR[key][3]
-    from startrack.wcs import read_wcs, wcs_pointing
-
+    if set_name == "granasat_dmk":
+        wcs = _granasat_wcs(image)
+        return wcs_pointing(read_wcs(wcs))["fov_deg"] if wcs.is_file() else GRANASAT_CEDAR[image.stem][3]
     return wcs_pointing(read_wcs(image.with_suffix(".wcs")))["fov_deg"]
 
 
@@ -101,11 +164,12 @@ def run_ours(refs, set_name, images, cam_path):
     _ = (solver.pyramid_db, solver.nd_db)  # build (or load) both databases before timing frames
     setup_s = time.perf_counter() - t0
     solver.identify_image(images[0])  # warm-up (numba JIT, caches): frame times are steady state
-    rows, matches = [], []
+    rows, matches, results = [], [], []
     for img in images:
         t0 = time.perf_counter()
         res = solver.identify_image(img, name=img.name)
         wall = (time.perf_counter() - t0) * 1e3
+        results.append(res)
         t = res.timings_ms
         row = {
             "frame": img.stem,
@@ -127,8 +191,8 @@ def run_ours(refs, set_name, images, cam_path):
             row["n_id"] = ident.n_identified
             # the pointing of the image centre (what the references give), not the fitted optical axis
             centre = image_center_vector(ident.R_cam_icrs, res.solved_camera)
-            row["err_arcmin"] = _angle_arcmin(centre, refs.reference_boresight(set_name, img))
-            row["axis_err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], refs.reference_boresight(set_name, img))
+            row["err_arcmin"] = _angle_arcmin(centre, reference_boresight(refs, set_name, img))
+            row["axis_err_arcmin"] = _angle_arcmin(ident.R_cam_icrs[2], reference_boresight(refs, set_name, img))
             try:
                 row["fov_deg"] = wcs_pointing(frame_wcs(res))["fov_deg"]
             except ValueError:
@@ -148,6 +212,9 @@ def run_ours(refs, set_name, images, cam_path):
     return {
         "setup_s": setup_s,
         "rows": rows,
+        "results": results,
+        "images": images,
+        "solver": solver,
         "matches": matches,
         "camera": cam,
         "mag_limit": solver.mag_limit,
@@ -155,36 +222,148 @@ def run_ours(refs, set_name, images, cam_path):
     }
 
 
-def calibrate_set(ours):
-    from startrack.calibrate import CalibrationError, calibrate_camera
+def calibrate_set(ours, refs, set_name):
+    """``calibrate --model auto`` on our identified frames (its default options), then identify again.
+
+    The lens-model comparison, the chosen camera's parameters ± 1σ (priors, warnings, the residual
+    map's verdict), and per frame the image-centre pointing of identify with the nominal and with the
+    calibrated camera against the reference.
+    """
+    from startrack.app.reidentify import compare_reidentification
+    from startrack.calibrate import CalibrationError
+    from startrack.calibrate.selection import residual_map, select_model
+    from startrack.wcs import image_center_vector
 
     if len(ours["matches"]) < 2:
         return {"error": f"{len(ours['matches'])} identified frame(s): not enough to calibrate"}
     t0 = time.perf_counter()
     try:
-        cal = calibrate_camera(ours["matches"], ours["camera"])
+        sel = select_model(ours["matches"], ours["camera"], priors_when_weak=True)
     except CalibrationError as exc:
         return {"error": str(exc)}
-    c = cal.camera
+    fit_ms = (time.perf_counter() - t0) * 1e3
+    cal = sel.result
+    rmap = residual_map(ours["matches"], cal)
+    check = compare_reidentification(ours["solver"], cal.camera, ours["results"])
+    frames = []
+    for img, before, after in zip(ours["images"], ours["results"], check.results[("calibrated", check.default_method)]):
+        ref = reference_boresight(refs, set_name, img)
+        row = {"frame": img.stem, "source": reference_source(set_name, img)}
+        for key, res in (("nominal", before), ("calibrated", after)):
+            ok = res.ok
+            ident = res.identification
+            row[key] = {
+                "ok": ok,
+                "method": ident.method if ok else "",
+                "stars": ident.n_identified if ok else 0,
+                "err_arcmin": _angle_arcmin(image_center_vector(ident.R_cam_icrs, res.solved_camera), ref)
+                if ok
+                else np.nan,
+                "residual_arcsec": float(ident.residual_rms_arcsec) if ok else np.nan,
+            }
+        frames.append(row)
     return {
-        "f": c.focal_length_px,
-        "f_sigma": cal.sigma_of("f"),
-        "cx": c.cx_px,
-        "cx_sigma": cal.sigma_of("cx"),
-        "cy": c.cy_px,
-        "cy_sigma": cal.sigma_of("cy"),
-        "fov_deg": c.fov_deg()["horizontal"],
-        "pixscale_arcsec": c.pixel_scale_arcsec(),
-        "rms_px": cal.rms_after_px,
-        "rms_arcsec": cal.rms_after_px * c.pixel_scale_arcsec(),
-        "frames": cal.n_frames_used,
-        "stars": cal.n_stars_used,
-        "rejected": cal.n_stars_rejected,
-        "determined": cal.determined,
-        "time_ms": (time.perf_counter() - t0) * 1e3,
-        "nominal_f": ours["camera"].focal_length_px,
-        "nominal_fov_deg": ours["camera"].fov_deg()["horizontal"],
+        "selection": sel,
+        "cal": cal,
+        "residual_map": rmap,
+        "check": check,
+        "frames": frames,
+        "time_ms": fit_ms,
+        "nominal": ours["camera"],
     }
+
+
+def _parameter_lines(cal) -> list[str]:
+    """The chosen camera's fitted terms ± 1σ (px for f, cx, cy), priors marked."""
+    cells = []
+    for name in cal.param_names:
+        v, sig = cal.estimate[name], cal.sigma[name]
+        prior = " (prior)" if name in cal.priors else ""
+        fmt = ".2f" if name in ("f", "fx", "fy", "cx", "cy") else ".3g"
+        unit = " px" if name in ("f", "fx", "fy", "cx", "cy") else ""
+        cells.append(f"{name} = {format(v, fmt)} ± {format(sig, '.2g')}{unit}{prior}")
+    return ["- " + ", ".join(cells)]
+
+
+def _calibration_summary_row(name, c) -> str:
+    if "error" in c:
+        return f"| {name} | not calibrated: {c['error']} | | | | | | | | |"
+    sel, cal, check, nominal = c["selection"], c["cal"], c["check"], c["nominal"]
+    est, sig = cal.estimate, cal.sigma
+    focal = (
+        f"{est['f']:.2f} ± {sig['f']:.2g}"
+        if "f" in est
+        else f"{est['fx']:.2f} ± {sig['fx']:.2g}, {est['fy']:.2f} ± {sig['fy']:.2g}"
+    )
+    cam = cal.camera
+    pp = (
+        f"{cam.cx_px - nominal.cx_px:+.1f} ± {sig.get('cx', 0):.2g}, "
+        f"{cam.cy_px - nominal.cy_px:+.1f} ± {sig.get('cy', 0):.2g}"
+    )
+    if any(n in cal.priors for n in ("cx", "cy")):
+        pp += " (prior)"
+    n = check.n_frames
+
+    def errs(key):
+        e = [r[key]["err_arcmin"] for r in c["frames"] if r[key]["ok"]]
+        return (np.median(e), np.max(e)) if e else (np.nan, np.nan)
+
+    (m0, w0), (m1, w1) = errs("nominal"), errs("calibrated")
+    d = check.default_method
+    return (
+        f"| {name} | {sel.chosen}{' fx,fy' if sel.chosen_fxfy else ''} | {focal} | {pp} | {cal.rms_after_px:.3f} | "
+        f"{check.identified('nominal', 'pyramid')}/{n} → {check.identified('calibrated', 'pyramid')}/{n} | "
+        f"{check.identified('nominal', d)}/{n} → {check.identified('calibrated', d)}/{n} | "
+        f"{_f(m0, '.2f')} → {_f(m1, '.2f')} | {_f(w0, '.2f')} → {_f(w1, '.2f')} | "
+        f"{'yes: ' + '; '.join(check.reasons) if check.worse else 'no'} |"
+    )
+
+
+def calibration_markdown(c) -> list[str]:
+    """The per-set section on the lens model auto chose and identify with it."""
+    out = ["", "`startrack calibrate --model auto` on our identified frames (default options):", ""]
+    if "error" in c:
+        return out + [f"- not calibrated: {c['error']}"]
+    sel, cal, check, nominal = c["selection"], c["cal"], c["check"], c["nominal"]
+    out += ["    " + line for line in sel.table_lines()]
+    out += [
+        "",
+        f"Chosen: **{sel.chosen}{' with fx, fy' if sel.chosen_fxfy else ''}** ({sel.criterion}, "
+        f"k-fold by {sel.cv}, {sel.folds} folds; {c['time_ms'] / 1e3:.1f} s):",
+        "",
+    ]
+    out += _parameter_lines(cal)
+    cam = cal.camera
+    out.append(
+        f"- horizontal FOV {cam.fov_deg()['horizontal']:.4f}° (nominal {nominal.fov_deg()['horizontal']:.4f}°); "
+        f"principal point {cam.cx_px - nominal.cx_px:+.1f}, {cam.cy_px - nominal.cy_px:+.1f} px from the "
+        f"image centre; RMS {cal.rms_after_px:.3f} px ({cal.rms_after_px * cam.pixel_scale_arcsec():.2f}″), "
+        f"{cal.n_frames_used} frames, {cal.n_stars_used} stars, {cal.n_stars_rejected} rejected; "
+        f"determined: {cal.determined}"
+    )
+    out += [f"- note: {n}" for n in sel.notes]
+    out += [f"- warning: {w}" for w in cal.warnings]
+    out.append(f"- {c['residual_map'].message()}")
+    out += [f"- {line}" for line in check.summary_lines()]
+    out.append(f"- {'worse than the nominal camera: ' + '; '.join(check.reasons) if check.worse else 'not worse'}")
+    out += [
+        "",
+        "| frame | reference | nominal: method | stars | err ′ | residual ″ | calibrated: method | stars | err ′ "
+        "| residual ″ |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    names = _short_names([r["frame"] for r in c["frames"]]) if len(c["frames"]) > 1 else [c["frames"][0]["frame"]]
+    for name, r in zip(names, c["frames"]):
+        cells = []
+        for key in ("nominal", "calibrated"):
+            e = r[key]
+            cells += (
+                [e["method"], str(e["stars"]), _f(e["err_arcmin"], ".2f"), _f(e["residual_arcsec"], ".1f")]
+                if e["ok"]
+                else ["no", "–", "–", "–"]
+            )
+        out.append(f"| {name} | {r['source']} | " + " | ".join(cells) + " |")
+    return out
 
 
 # ---- peers (startrack.app.peers: the adapters and the one definition of a peer's success) ----------
@@ -215,7 +394,7 @@ def run_cedar(t3, refs, set_name, images, fov_deg):
                 "wall_ms": sol.wall_ms,
                 "extract_ms": sol.extract_ms,
                 "solve_ms": sol.solve_ms,
-                "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+                "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), reference_boresight(refs, set_name, img))
                 if sol.ok
                 else np.nan,
                 "fov_deg": sol.fov_deg if sol.ok else np.nan,
@@ -247,7 +426,7 @@ def _tetra3rs_row(sol, refs, set_name, img, extract_ms=None):
         "wall_ms": sol.wall_ms + (extract_ms or 0.0),
         "extract_ms": sol.extract_ms if extract_ms is None else extract_ms,
         "solve_ms": sol.solve_ms,
-        "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), refs.reference_boresight(set_name, img))
+        "err_arcmin": _angle_arcmin(_vec(sol.ra_deg, sol.dec_deg), reference_boresight(refs, set_name, img))
         if ok
         else np.nan,
         "fov_deg": sol.fov_deg if ok else np.nan,
@@ -341,23 +520,7 @@ def set_markdown(set_name, folder, cam_args, ours, cal, cedar, t3rs, tol, need):
     if fails:
         out += ["", "Failures (startrack's reason):", ""]
         out += [f"- {r['frame']}: {r['reason']}" for r in fails]
-    out += ["", "Calibrated from our identified frames (pinhole f, cx, cy ± 1σ):", ""]
-    if "error" in cal:
-        out.append(f"- not calibrated: {cal['error']}")
-    else:
-        out.append(
-            f"- f = {cal['f']:.2f} ± {cal['f_sigma']:.2f} px (nominal {cal['nominal_f']:.2f}), "
-            f"horizontal FOV {cal['fov_deg']:.4f}° (nominal {cal['nominal_fov_deg']:.4f}°), "
-            f"{cal['pixscale_arcsec']:.4f}″/px"
-        )
-        out.append(
-            f"- cx = {cal['cx']:.2f} ± {cal['cx_sigma']:.2f} px, cy = {cal['cy']:.2f} ± {cal['cy_sigma']:.2f} px"
-        )
-        out.append(
-            f"- RMS residual {cal['rms_px']:.3f} px ({cal['rms_arcsec']:.2f}″); {cal['frames']} frames, "
-            f"{cal['stars']} stars used, {cal['rejected']} rejected; determined: {cal['determined']}; "
-            f"{cal['time_ms']:.0f} ms"
-        )
+    out += calibration_markdown(cal)
     return out
 
 
@@ -408,10 +571,11 @@ def main(argv=None) -> int:
     import cv2
 
     cv2.setNumThreads(1)
-    names = args.sets or list(refs.SETS)
-    unknown = [n for n in names if n not in refs.SETS]
+    sets = _sets(refs)
+    names = args.sets or list(sets)
+    unknown = [n for n in names if n not in sets]
     if unknown:
-        raise SystemExit(f"unknown set(s) {unknown}; have {list(refs.SETS)}")
+        raise SystemExit(f"unknown set(s) {unknown}; have {list(sets)}")
     t3, t3_note = (None, "skipped (--no-peers)") if args.no_peers else cedar_solver()
     db, db_note, db_s = (None, "skipped (--no-peers)", 0.0) if args.no_peers else tetra3rs_database()
     md = [
@@ -425,7 +589,8 @@ def main(argv=None) -> int:
         f"{platform.python_version()}; {_versions()}.",
         "",
         "Data: `../shared/real` (see its README for sources and licences). References: astrometry.net's `.wcs` "
-        "at the image centre (openstartracker sets), cedar-solve's published solutions (esa_tetra3; no ground "
+        "at the image centre (openstartracker sets; granasat_dmk's three `NAME.wcs.fits`), cedar-solve's "
+        "published solutions (esa_tetra3, and the other granasat_dmk frames; a peer's answer, no ground "
         "truth). Every tool gets only the set's nominal camera (datasheet or plate scale). `err ′`: error of "
         "the pointing at the image centre in arcminutes (what the references and peers report); `axis ′`: the "
         "same for our optical axis R_cam_icrs[2] (the JSON's ra/dec), which an in-frame camera fit moves off "
@@ -451,16 +616,16 @@ def main(argv=None) -> int:
     elif db is not None:
         md.append(f"tetra3rs database loaded/built in {db_s:.1f} s.")
     md.append("")
-    summary = []
+    summary, cal_summary = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
-            folder, cam_args, n_frames, need, tol = refs.SETS[name]
-            images = refs._images(data / folder)
+            folder, cam_args, n_frames, need, tol = sets[name]
+            images = _set_images(refs, name, data / folder)
             (Path(tmp) / name).mkdir()
             cam_path = _nominal_camera(cam_args, Path(tmp) / name)
             print(f"\n{name}: {len(images)} frames, nominal `startrack camera {' '.join(cam_args)}`", flush=True)
             ours = run_ours(refs, name, images, cam_path)
-            cal = calibrate_set(ours)
+            cal = calibrate_set(ours, refs, name)
             fov = ours["camera"].fov_deg()["horizontal"]
             cedar = run_cedar(t3, refs, name, images, fov) if t3 is not None else None
             t3rs = run_tetra3rs(db, refs, name, images, fov) if db is not None else None
@@ -469,6 +634,7 @@ def main(argv=None) -> int:
             md += lines + [""]
             rows = ours["rows"]
             worst = np.nanmax([r["err_arcmin"] for r in rows]) if any(r["ok"] for r in rows) else np.nan
+            cal_summary.append(_calibration_summary_row(name, cal))
             summary.append(
                 f"| {name} | {sum(r['ok'] for r in rows)}/{len(rows)} (≥ {need}) | "
                 f"{_f(worst, '.2f')}"
@@ -488,6 +654,15 @@ def main(argv=None) -> int:
         "|---|---|---|---|---|---|---|---|",
         *summary,
         "",
+        "Lens model chosen by `startrack calibrate --model auto` from our identified frames, and identify "
+        "with it (the image-centre pointing error against the references, median and worst over the frames "
+        "identified, nominal → calibrated camera; Pyramid alone and the default method, frames identified):",
+        "",
+        "| set | auto chose | f or fx, fy (px) | principal point − centre (px) | RMS px | Pyramid | default "
+        "| median err ′ | worst err ′ | calibrated worse? |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *cal_summary,
+        "",
         "## Per frame",
         "",
     ]
@@ -497,6 +672,8 @@ def main(argv=None) -> int:
         "    startrack camera --focal-mm 35 --pixel-um 6.9 --size 1024x768 -o nominal.cameramodel",
         "    startrack identify ../shared/real/esa_tetra3/*.tiff --camera nominal.cameramodel --json --wcs out/",
         "    startrack calibrate ../shared/real/esa_tetra3 --camera nominal.cameramodel -o calibrated.cameramodel",
+        "    startrack camera --fov-deg 27.5 --size 1280x960 -o granasat.cameramodel",
+        "    startrack calibrate ../shared/real/granasat_dmk --camera granasat.cameramodel -o granasat_cal.cameramodel",
         "    STARTRACK_REAL_DATA=../shared/real .venv/bin/python -m pytest -q tests/test_real_data.py",
         "    .venv/bin/python benchmarks/bench_real.py --markdown docs/real-data.md   # this page",
         "",

@@ -77,6 +77,8 @@ class Reidentification:
         ``rms_tolerance``.
     reasons : list of str
         Why it is worse (empty otherwise).
+    results : dict
+        ``{(camera, method): [FrameResult, ...]}``, the passes themselves (not in :meth:`to_dict`).
     """
 
     passes: dict
@@ -88,6 +90,7 @@ class Reidentification:
     rms_tolerance: float
     worse: bool
     reasons: list = field(default_factory=list)
+    results: dict = field(default_factory=dict, repr=False)
 
     def identified(self, camera: str, method: str) -> int:
         return self.passes[(camera, method)].identified
@@ -250,6 +253,7 @@ def compare_reidentification(
         rms_tolerance=rms_tolerance,
         worse=bool(reasons),
         reasons=reasons,
+        results=raw,
     )
 
 

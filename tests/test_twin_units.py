@@ -107,7 +107,7 @@ def test_hot_pixels_need_most_frames_and_stars_are_not_hot():
         cands.append(candidates(img, 3.0))
     m = hot_pixel_map(cands, w)
     assert set(zip(m.x_px.tolist(), m.y_px.tolist())) == set(hot)
-    assert np.allclose(m.excess_adu, 200, atol=15)
+    assert np.allclose(m.excess, 200, atol=15)
 
 
 def test_exposure_from_names():

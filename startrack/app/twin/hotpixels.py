@@ -46,11 +46,12 @@ def candidates(image, noise_adu: float, k_sigma: float = K_SIGMA, peak_fraction:
 
 @dataclass(frozen=True)
 class HotPixelMap:
-    """Hot pixels: ``x_px``, ``y_px`` (int), ``excess_adu`` (median over frames), ``frames_seen`` (counts)."""
+    """Hot pixels: ``x_px``, ``y_px`` (int), ``excess`` (median over frames, in the candidates' unit:
+    ADU, or e/s when each frame's excess was scaled by gain / exposure), ``frames_seen`` (counts)."""
 
     x_px: np.ndarray
     y_px: np.ndarray
-    excess_adu: np.ndarray
+    excess: np.ndarray
     frames_seen: np.ndarray
     n_frames: int
     candidates_per_frame: np.ndarray

@@ -162,9 +162,9 @@ def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
     return out
 
 
-def hot_pixel_terms(hot, gain: float, exposure_s: float, n_frames: int) -> tuple[dict, np.ndarray]:
+def hot_pixel_terms(hot, n_frames: int) -> tuple[dict, np.ndarray]:
     """The hot-pixel map's note and per-pixel rates (e/s); ``{"hot_pixel_map": Estimate(count)}``."""
-    rates = hot.excess_adu * gain / exposure_s
+    rates = hot.excess  # e/s: each frame's excess ADU × gain / its exposure
     if n_frames == 1:
         note = "one frame: only extreme single-pixel outliers (≥ 50σ above their neighbours) claimed"
     else:

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
+
+from startrack.compiled import njit
 
 _P16 = 0.158655
 _P84 = 0.841345
@@ -143,7 +144,7 @@ def gather_grid(img: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
     return _gather_kernel(np.ascontiguousarray(img), np.asarray(iy, np.int64), np.asarray(ix, np.int64))
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _gather_kernel(img, iy, ix):  # pragma: no cover - compiled
     out = np.empty((iy.size, ix.size), np.float32)
     for a in range(iy.size):
@@ -191,7 +192,7 @@ def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_s
     return level.reshape(a.shape[:-1]), noise.reshape(a.shape[:-1])
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _robust_sorted(s, clip, tail):  # pragma: no cover - compiled
     """:func:`robust_level_noise` on the rows of a sorted (M, n) float32 array (float32 arithmetic)."""
     m, n = s.shape

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.sparse import label_pixels, threshold_crossings, threshold_crossings_rows
+from startrack.compiled import njit
 
 
 @dataclass
@@ -306,7 +306,7 @@ def _mark_flat_topped(img, comps: Components, comp_sat, mx, my, mlab, bg: Backgr
     comp_sat[ci] |= (n_top[ci + 1] >= 5) & (top[ci + 1] > base[ci + 1])
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _group_max(lab, values, n_lab):  # pragma: no cover - compiled
     """(n_lab,) maximum of ``values`` per label (−inf for labels without values)."""
     top = np.full(n_lab, -np.inf, values.dtype)
@@ -321,7 +321,7 @@ def _smoothed_maxima(filt: np.ndarray, mx, my, mlab):
     return mx[is_max], my[is_max], mlab[is_max]
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _is_local_max(img, xs, ys, r):  # pragma: no cover - compiled
     """(P,) bool: ``img[y, x] >=`` every pixel of its (2r+1)² neighbourhood (clamped at the border)."""
     h, w = img.shape
@@ -354,7 +354,7 @@ def _significant_maxima(filt: np.ndarray, px, py, plab, bg: BackgroundMap, merge
     return px[sel], py[sel], plab[sel]
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _select_maxima(px, py, plab, height, merge_fraction):  # pragma: no cover - compiled
     """Per label (rows sorted by label, then decreasing height): the highest, then each next one at least
     ``merge_fraction`` of it and 2.5 px or more from those accepted before it."""
@@ -435,7 +435,7 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     )
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _dip_to_nearest(img, x, y, ax, ay, n):  # pragma: no cover - compiled
     """Lowest pixel of ``img`` on the ``n``-point straight line from (x, y) to (ax, ay) (``np.linspace``, rounded)."""
     low = np.inf
@@ -449,7 +449,7 @@ def _dip_to_nearest(img, x, y, ax, ay, n):  # pragma: no cover - compiled
     return low
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _deblend_kernel(img, cx, cy, clab, ch, cn, bgc, px, py, plab, k_sigma):  # pragma: no cover - compiled
     """The dip test of :func:`_deblend_raw` over candidates sorted by label, then decreasing height."""
     nc = cx.size

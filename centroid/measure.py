@@ -8,8 +8,9 @@ window's centre pixel.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from startrack.compiled import njit
 
 
 def cut_windows(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, radius_px: int):
@@ -30,7 +31,7 @@ def cut_windows(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, radius_px
     )
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _cut_kernel(image, xs, ys, r):  # pragma: no cover - compiled
     h, w = image.shape
     m = 2 * r + 1
@@ -120,7 +121,7 @@ def windowed_centroid(
     return x, y, ok, swi
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _windowed_centroid_kernel(z, x, y, ok, swi, inv2s2, lim, n_iter, tol):  # pragma: no cover - compiled
     n, m, _ = z.shape
     c = (m - 1) // 2
@@ -186,7 +187,7 @@ def windowed_moments(stamps: np.ndarray, valid: np.ndarray, x: np.ndarray, y: np
     return cxx, cyy, cxy
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _windowed_second_moments(stamps, valid, x, y, inv2s2):  # pragma: no cover - compiled
     """Gaussian-windowed second moments (Mxx, Myy, Mxy) about (x, y); NaN where the windowed sum is not > 0."""
     n, m, _ = stamps.shape

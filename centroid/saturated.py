@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Components
+from startrack.compiled import njit
 
 
 @dataclass
@@ -51,7 +51,7 @@ class SaturatedStars:
     rejected_hot: np.ndarray
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _positive_sum_3x3(z, ky, kx):  # pragma: no cover - compiled
     """Sum of the positive values of ``z`` in the 3×3 around (ky, kx), clipped to the array."""
     ny, nx = z.shape
@@ -62,7 +62,7 @@ def _positive_sum_3x3(z, ky, kx):  # pragma: no cover - compiled
     return total
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _component_kernel(img, cx, cy, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction, out):  # pragma: no cover
     """Measure one saturated component (pixels ``cx, cy``) on its grown box; fills ``out`` (kind, x, y, flux, peak).
 
@@ -119,7 +119,7 @@ def _component_kernel(img, cx, cy, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fractio
     out[0], out[1], out[2], out[3], out[4] = 1.0, wx / tot, wy / tot, max(zsum, tot), zmax
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _components_kernel(img, px, py, start, x_lo, y_lo, x_hi, y_hi, bgs, max_peak_fraction):  # pragma: no cover
     """:func:`_component_kernel` for each component k, whose pixels are ``px, py[start[k]:start[k + 1]]``."""
     out = np.zeros((x_lo.size, 5))

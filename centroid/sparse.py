@@ -11,11 +11,12 @@ component's first pixel, 0 the background.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 
-@numba.njit(cache=True, nogil=True)
+
+@njit(cache=True, nogil=True)
 def _crossings_kernel(filt, thr):  # pragma: no cover - compiled
     h, w = filt.shape
     cap = 4096
@@ -53,7 +54,7 @@ def threshold_crossings(filt: np.ndarray, thr: np.ndarray):
     return _crossings_kernel(np.ascontiguousarray(filt, np.float32), np.ascontiguousarray(thr, np.float32))
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # pragma: no cover - compiled
     """Row ``y`` of the separable threshold map (see :class:`startrack.centroid.detect.ThresholdRows`)."""
     h = i0.size
@@ -73,7 +74,7 @@ def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # p
             out[w - 1 - dx] += corner[dy, dx]
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _crossings_rows_kernel(filt, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover - compiled
     h, w = filt.shape
     thr = np.empty(w, np.float32)
@@ -124,7 +125,7 @@ def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, co
     )
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _find(parent, i):  # pragma: no cover - compiled
     while parent[i] != i:
         parent[i] = parent[parent[i]]
@@ -132,7 +133,7 @@ def _find(parent, i):  # pragma: no cover - compiled
     return i
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _union(parent, a, b):  # pragma: no cover - compiled
     ra = _find(parent, a)
     rb = _find(parent, b)
@@ -142,7 +143,7 @@ def _union(parent, a, b):  # pragma: no cover - compiled
         parent[ra] = rb
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _label_kernel(ys, xs):  # pragma: no cover - compiled
     n = ys.size
     parent = np.arange(n)

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 
-@numba.njit(cache=True, nogil=True)
+
+@njit(cache=True, nogil=True)
 def _lower_bound(s, x, a, b):
     """First position p in [a, b) with s[p] >= x (b if none)."""
     while a < b:
@@ -40,7 +41,7 @@ def _lower_bound(s, x, a, b):
     return a
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _upper_bound(s, x, a, b):
     """First position p in [a, b) with s[p] > x (b if none)."""
     while a < b:
@@ -52,7 +53,7 @@ def _upper_bound(s, x, a, b):
     return a
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def kvector_bounds(s, K, m, q, lo, hi):
     """Positions ``(start, end)`` in the sorted values ``s`` with ``lo <= s[start:end] <= hi``.
 
@@ -92,7 +93,7 @@ def kvector_bounds(s, K, m, q, lo, hi):
     return start, end
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def kvector_bounds_many(s, K, m, q, lo, hi, starts, ends):
     """Batched :func:`kvector_bounds` over arrays ``lo``, ``hi``; writes ``starts``, ``ends``."""
     for t in range(lo.shape[0]):

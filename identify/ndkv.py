@@ -18,11 +18,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 
-@numba.njit(cache=True, nogil=True)
+
+@njit(cache=True, nogil=True)
 def _window(kv, z0, inv_h, nb, lo, hi):
     """Sorted-position window [start, stop) containing every value in [lo, hi]."""
     if hi < lo:
@@ -37,7 +38,7 @@ def _window(kv, z0, inv_h, nb, lo, hi):
     return kv[ia], kv[ib]
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
     nd = lo.shape[0]
     best, bstart, bstop = -1, 0, 0
@@ -48,7 +49,7 @@ def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
     return best, bstart, bstop
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
     """Rows inside one box: the k-vector window of the best dimension ``d``, filtered on the
     columns ``sdata[d]`` (the points in ``d``'s sorted order, contiguous per dimension).
@@ -88,7 +89,7 @@ def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
     return c
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out):
     """Write the first ``out.size`` rows inside the box to ``out`` (one pass over the window)."""
     d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
@@ -107,7 +108,7 @@ def _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out):
             w += 1
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
     """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
     m = los.shape[0]
@@ -117,7 +118,7 @@ def _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, max_keep, f
     return counts
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _gather(cols, d, s, e, lo, hi, out, w):
     """Append the sorted positions ``s..e`` (of dimension ``d``) inside the box to ``out`` from ``w``.
 
@@ -148,7 +149,7 @@ def _gather(cols, d, s, e, lo, hi, out, w):
     return w
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _positions(sdata, kvs, z0s, inv_hs, nb, los, his):
     """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the sorted positions inside it.
 
@@ -173,7 +174,7 @@ def _positions(sdata, kvs, z0s, inv_hs, nb, los, his):
     return best, offsets, pos
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _query_many(orders, sdata, kvs, z0s, inv_hs, nb, los, his, with_values):
     """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``.
 
@@ -196,7 +197,7 @@ def _query_many(orders, sdata, kvs, z0s, inv_hs, nb, los, his, with_values):
     return offsets, rows, values
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
     m, nd = los.shape
     out = np.empty((m, nd), np.int64)

@@ -15,9 +15,9 @@ observations and ICRS for the catalogue; angles and tolerances in radians.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 from startrack.identify.ndkv import _scan
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
@@ -26,7 +26,7 @@ _PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
 _NOT_DONE = -2
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
     """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
 
@@ -93,7 +93,7 @@ def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, i
     return n_valid == 1
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _lookup_one(
     table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out
 ):
@@ -130,7 +130,7 @@ def _lookup_one(
     return out[0] >= 0
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
     m = triples.shape[0]
@@ -159,7 +159,7 @@ def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s,
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _consistent_stars(
     table,
     eps_table,
@@ -216,7 +216,7 @@ def _consistent_stars(
     return n_cand
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _reference_pair(
     table,
     eps_table,
@@ -285,7 +285,7 @@ def _reference_pair(
     return -1, -1
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _search(
     kernel,
     table,
@@ -375,7 +375,7 @@ def _search(
     return -1, core, ijk, kernel.shape[0], n_unique_ijk
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)

@@ -15,16 +15,16 @@ observations and ICRS for the catalogue; ``R`` maps ICRS to camera
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 from startrack.identify.kvector import kvector_bounds
 
 # stats slots filled by the compiled core
 _S_TRIPLES, _S_UNIQUE, _S_AMBIGUOUS, _S_NO_REF = range(4)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _ang(b, i, j):
     """Angle (rad) between rows i and j of unit vectors b, accurate at small angles."""
     cx = b[i, 1] * b[j, 2] - b[i, 2] * b[j, 1]
@@ -34,7 +34,7 @@ def _ang(b, i, j):
     return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), d)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _angle_matrix(b, n):
     """Angles between the first ``n`` rows of ``b`` (n, n)."""
     A = np.zeros((n, n))
@@ -46,12 +46,12 @@ def _angle_matrix(b, n):
     return A
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _dot(c, a, b):
     return c[a, 0] * c[b, 0] + c[a, 1] * c[b, 1] + c[a, 2] * c[b, 2]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _triple(v, a, b, c):
     """v[a] · (v[b] × v[c])."""
     return (
@@ -61,7 +61,7 @@ def _triple(v, a, b, c):
     )
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cos_window(theta, eps):
     """(cos_lo, cos_hi): an angle is within theta ± eps iff cos_lo <= cos(angle) <= cos_hi."""
     hi = theta + eps
@@ -71,7 +71,7 @@ def _cos_window(theta, eps):
     return cos_lo, cos_hi
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
     """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
 
@@ -132,7 +132,7 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
 
 
 # numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _pyramid_core(  # noqa: C901
     b,
     n_use,
@@ -302,7 +302,7 @@ def _pyramid_core(  # noqa: C901
     return t_end
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _wahba_fit(b, cat, rows, R_out, res_out):
     """Wahba by SVD (the same solution as :func:`startrack.attitude.solve_wahba_svd`, unit weights)
     on observations with ``rows >= 0``; residual angles (rad) into ``res_out`` (NaN elsewhere)."""
@@ -333,7 +333,7 @@ def _wahba_fit(b, cat, rows, R_out, res_out):
         res_out[x] = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), b[x, 0] * p0 + b[x, 1] * p1 + b[x, 2] * p2)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _focal_scale(b, cat, rows, R):
     """Least-squares radial scale s of observed vs predicted gnomonic coordinates (u_obs ≈ s u_pred)
     and the RMS radius of the predictions (rad); s = 1 for a camera whose focal length is right."""
@@ -358,7 +358,7 @@ def _focal_scale(b, cat, rows, R):
     return num / den, np.sqrt(den / n)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _predicted_presence(b, cat, cat_mag, rows, R, cos_tol):
     """Catalogue stars no fainter than the faintest identified one that ``R`` puts inside the
     observations' bounding box (gnomonic coordinates), and how many of them have an observation
@@ -407,7 +407,7 @@ def _predicted_presence(b, cat, cat_mag, rows, R, cos_tol):
 _FIT_OK, _FIT_FEW, _FIT_PYRAMID_OUTLIER, _FIT_UNSETTLED = range(4)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _post_fit_core(b, cat, rows, pyr_obs, tol_rad, min_identified, max_passes, R_out, res_out):
     """Fit, discard stars with residual > tol, refit (up to ``max_passes``). ``rows`` is edited in place."""
     n = b.shape[0]

@@ -9,11 +9,12 @@ most candidates are rejected before any arctangent.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from startrack.compiled import njit
 
-@numba.njit(cache=True, nogil=True)
+
+@njit(cache=True, nogil=True)
 def _side_rad(v, i, j):
     """Angle (rad) between rows ``i`` and ``j`` of the unit vectors ``v``.
 
@@ -25,13 +26,13 @@ def _side_rad(v, i, j):
     return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), v[i, 0] * v[j, 0] + v[i, 1] * v[j, 1] + v[i, 2] * v[j, 2])
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _ratio_ok(so, cs, side_tol, ff):
     """One side: ratio observed / catalogue (``cs`` rad) within ``ff`` plus the side's noise."""
     return abs(so / max(cs, 1e-12) - 1) <= ff + side_tol / max(cs, 1e-9)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _common_scale(s0, s1, s2, vec, i0, i1, i2, side_tol, ff):
     """The common-scale test of catalogue triangle ``(i0, i1, i2)`` against the observed sides ``s0, s1, s2``.
 
@@ -84,20 +85,20 @@ def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: floa
     )
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _chord2(vec, i, j):
     dx, dy, dz = vec[i, 0] - vec[j, 0], vec[i, 1] - vec[j, 1], vec[i, 2] - vec[j, 2]
     return dx * dx + dy * dy + dz * dz
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _chords_ok(vec, i0, i1, i2, lo, hi):
     """The squared chords of sides 0-1, 0-2, 1-2 within ``lo``, ``hi`` (3,) (a necessary condition)."""
     c0, c1, c2 = _chord2(vec, i0, i1), _chord2(vec, i0, i2), _chord2(vec, i1, i2)
     return lo[0] <= c0 <= hi[0] and lo[1] <= c1 <= hi[1] and lo[2] <= c2 <= hi[2]
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_lo, chord2_hi, side_tol, ff):
     """The loop of :func:`_precheck`: one pass over the candidates' stars per vertex order.
 
@@ -133,7 +134,7 @@ def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_
     return out_t[:m].copy(), out_k[:m].copy(), out_c[:m].copy()
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _grow(a):
     b = np.empty(2 * a.shape[0] + 1, a.dtype)
     b[: a.shape[0]] = a

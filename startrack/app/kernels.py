@@ -1,0 +1,46 @@
+"""The ahead-of-time build of the compiled kernels: ``python -m startrack.app.kernels`` (issue 13).
+
+See :mod:`startrack.compiled`. The build runs :func:`workload` to learn the argument types the
+kernels meet, compiles them into one extension module under ``<cache folder>/kernels`` and from
+then on no process imports numba unless it meets a type the build lacks (it is then recorded, and
+the next build holds it). Takes about a minute; run it again after changing a kernel (a stale
+build is ignored, never used).
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+def workload() -> None:
+    """Two frames each of the paper's camera nominal (Test 1) and drifted (Test 7), identified as the
+    CLI reads them (float32) and centroided as 8- and 16-bit arrays given to the API."""
+    from startrack.app.solver import Solver
+    from startrack.centroid import extract_centroids
+    from startrack.render import Renderer
+    from startrack.scene import load_scene
+
+    for name in ("paper/test1", "paper/test7"):
+        scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=2, seed=1)
+        renderer = Renderer(scene)
+        solver = Solver(renderer.nominal)
+        for i in range(2):
+            image = renderer.render_index(i).image
+            solver.identify_image(image.astype("float32"))  # what read_image gives
+            for top, dtype in ((255, "uint8"), (65535, "uint16")):
+                extract_centroids(image.clip(0, top).astype(dtype))
+
+
+def main(argv=None) -> int:
+    from startrack.compiled import build
+
+    try:
+        build(workload=workload)
+    except Exception as exc:  # noqa: BLE001 - no compiler, no numba...: the kernels stay compiled on first use
+        print(f"startrack: ahead-of-time kernel build failed ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,379 @@
+"""Compiled kernels: numba functions, used ahead-of-time compiled when built, else compiled on first use.
+
+Importing numba and initialising its compiler costs ~0.5 s and ~110 MB in every process, about what
+a whole identification of a frame needs besides (issue 13). The stages' kernels are therefore
+declared with :func:`njit` (in place of ``numba.njit``), which returns a :class:`Kernel`:
+
+- when an ahead-of-time build of the kernels exists (``python -m startrack.app.kernels``, which writes
+  one extension module under ``<cache folder>/kernels``; see :func:`build`) and was built from the
+  same kernel sources, numba, numpy, Python and CPU, a call whose argument types the build holds runs
+  the built code, and numba is never imported;
+- otherwise (no build, another argument type, ``STARTRACK_JIT=1``), numba is imported, every kernel
+  becomes a ``numba.njit`` dispatcher with its options (``cache=True``: compiled once per machine,
+  then loaded), and the call runs it.
+
+Both run the same numba compilation of the same Python source (no fastmath), so results are the same.
+The build compiles the signatures the kernels are called with on a short workload (frames of the
+paper's camera, nominal and drifted, through centroiding and identification:
+:func:`startrack.app.kernels.workload`) and those in
+``<cache folder>/kernels/signatures.json``, where every process that had to compile appends the
+types it met.
+
+Kernels call other kernels by their module-level names; numba resolves those when it compiles, so
+switching to numba replaces every :class:`Kernel` in the modules' globals by its dispatcher.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: every kernel declared so far, in declaration order
+_KERNELS: list[Kernel] = []
+#: the ahead-of-time module: None before it was looked for, False when there is none (or a stale one)
+_AOT = None
+_JIT_ON = False
+_ENV_JIT = "STARTRACK_JIT"
+_MODULE = "startrack_kernels"
+
+
+class Kernel:
+    """A numba function run ahead-of-time compiled when possible (see the module docstring).
+
+    Attributes
+    ----------
+    py_func : callable
+        The Python function.
+    options : dict
+        Its ``numba.njit`` options.
+    """
+
+    def __init__(self, py_func, options: dict):
+        self.py_func = py_func
+        self.options = dict(options)
+        self.__name__ = py_func.__name__
+        self.__qualname__ = py_func.__qualname__
+        self.__module__ = py_func.__module__
+        self.__doc__ = py_func.__doc__
+        self.__wrapped__ = py_func
+        self._dispatcher = None
+        self._aot: dict = {}
+        _KERNELS.append(self)
+
+    @property
+    def export_name(self) -> str:
+        return f"{self.__module__}.{self.__name__}".replace(".", "__")
+
+    @property
+    def dispatcher(self):
+        """The ``numba.njit`` dispatcher (numba imported and every kernel switched over on first use)."""
+        if self._dispatcher is None:
+            _switch_to_numba()
+        return self._dispatcher
+
+    def __call__(self, *args):
+        if not _JIT_ON:
+            fn = _aot_function(self, args)
+            if fn is not None:
+                return fn(*args)
+        return self.dispatcher(*args)
+
+    def __repr__(self) -> str:
+        return f"<startrack kernel {self.__module__}.{self.__name__}>"
+
+
+def njit(fn=None, **options):
+    """``numba.njit`` without importing numba: ``@njit(cache=True, nogil=True)`` returns a :class:`Kernel`."""
+    if fn is None:
+        return lambda f: Kernel(f, options)
+    return Kernel(fn, options)
+
+
+# ---- argument types ---------------------------------------------------------------------------------
+def _arg_key(a):
+    """``a``'s numba type as a hashable key (arrays: dtype, ndim, layout, writable, aligned); None for
+    an argument no build holds (numba compiles the call). See :func:`_key_of_text`."""
+    t = type(a)
+    if t is float:
+        return _F8
+    if t is int:
+        return _I8
+    if t is bool:
+        return _B1
+    if t is np.ndarray:
+        if a.dtype.kind not in "biuf":
+            return None
+        fl = a.flags
+        layout = "C" if fl.c_contiguous else ("F" if fl.f_contiguous else "A")
+        return (a.dtype, a.ndim, layout, fl.writeable, fl.aligned)
+    if isinstance(a, (np.integer, np.floating, np.bool_)):
+        return ("scalar", a.dtype)
+    return None
+
+
+_F8, _I8, _B1 = (("scalar", np.dtype(x)) for x in ("float64", "int64", "bool"))
+
+
+def _key_of_text(text: str):
+    """The :func:`_arg_key` of one argument type named as in ``build.json`` (``float32[2C]``, ``int64``...)."""
+    if "[" not in text:
+        return ("scalar", np.dtype(text))
+    name, rest = text[:-1].split("[")
+    ndim = int("".join(c for c in rest if c.isdigit()))
+    layout = next(c for c in rest if c in "CFA")
+    return (np.dtype(name), ndim, layout, "r" not in rest, "u" not in rest)
+
+
+def _dtype_name(dt) -> str:
+    return "bool" if dt.kind == "b" else dt.name
+
+
+def _type_key(numba_type) -> str | None:
+    """:func:`_arg_key` of a numba type (build side)."""
+    from numba.core import types
+    from numba.np.numpy_support import as_dtype
+
+    if isinstance(numba_type, types.Literal):
+        return None  # a constant argument of a kernel-to-kernel call: never a call from Python
+    if isinstance(numba_type, types.Array):
+        name = _dtype_name(as_dtype(numba_type.dtype))
+        return (
+            f"{name}[{numba_type.ndim}{numba_type.layout}{'' if numba_type.mutable else 'r'}"
+            f"{'' if numba_type.aligned else 'u'}]"
+        )
+    if isinstance(numba_type, types.Boolean):
+        return "bool"
+    if isinstance(numba_type, (types.Integer, types.Float)):
+        return str(numba_type)
+    return None
+
+
+# ---- the ahead-of-time module ----------------------------------------------------------------------
+def kernels_dir() -> Path:
+    """``<cache folder>/kernels`` (see :func:`startrack.io_util.cache_dir`)."""
+    from startrack.io_util import cache_dir
+
+    return cache_dir() / "kernels"
+
+
+def _stamp() -> str:
+    """What a build depends on: the kernel sources, numba, numpy, Python, the CPU."""
+    h = hashlib.sha256()
+    files = sorted({sys.modules[k.__module__].__file__ for k in _KERNELS if k.__module__ in sys.modules} | {__file__})
+    for f in files:
+        h.update(f.encode())
+        h.update(Path(f).read_bytes())
+    try:
+        from importlib.metadata import version
+
+        libs = f"numba {version('numba')} numpy {version('numpy')}"
+    except Exception:  # noqa: BLE001 - no metadata: no build matches
+        libs = "unknown"
+    h.update(f"{libs} {sys.version} {platform.machine()} {_cpu()}".encode())
+    return h.hexdigest()[:16]
+
+
+def _cpu() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor()
+    lines = [x for x in text.splitlines() if x.startswith(("model name", "flags"))]
+    return "\n".join(sorted(set(lines)))
+
+
+def _kernel_modules() -> None:
+    """Import every module that declares kernels (so that the stamp covers them all)."""
+    import importlib
+
+    for name in KERNEL_MODULES:
+        importlib.import_module(name)
+
+
+#: the modules that declare kernels
+KERNEL_MODULES = (
+    "startrack.centroid.background",
+    "startrack.centroid.detect",
+    "startrack.centroid.measure",
+    "startrack.centroid.saturated",
+    "startrack.centroid.sparse",
+    "startrack.identify.kvector",
+    "startrack.identify.ndkv",
+    "startrack.identify.ndsia_kernels",
+    "startrack.identify.pyramid_kernels",
+    "startrack.identify.robust_kernels",
+)
+
+
+def _load_aot():
+    global _AOT
+    _AOT = False
+    if os.environ.get(_ENV_JIT, "") not in ("", "0"):
+        return
+    try:
+        d = kernels_dir()
+        meta = json.loads((d / "build.json").read_text())
+        _kernel_modules()
+        if meta.get("stamp") != _stamp():
+            return
+        path = d / meta["file"]
+        loader = importlib.machinery.ExtensionFileLoader(_MODULE, str(path))
+        spec = importlib.util.spec_from_file_location(_MODULE, path, loader=loader)
+        mod = importlib.util.module_from_spec(spec)
+        loader.exec_module(mod)
+    except Exception:  # noqa: BLE001 - no usable build: numba compiles on first use
+        return
+    table = meta.get("exports", {})
+    for k in _KERNELS:
+        for text, export in table.get(k.export_name, {}).items():
+            fn = getattr(mod, export, None)
+            if fn is not None:
+                k._aot[tuple(_key_of_text(x) for x in text.split(","))] = fn
+    _AOT = mod
+
+
+def _aot_function(kernel: Kernel, args):
+    if _AOT is None:
+        _load_aot()
+    if not kernel._aot:
+        return None
+    return kernel._aot.get(tuple(map(_arg_key, args)))
+
+
+# ---- numba ------------------------------------------------------------------------------------------
+def _switch_to_numba() -> None:
+    """Import numba, make every kernel's dispatcher and put the dispatchers in the modules' globals."""
+    global _JIT_ON
+    import numba
+
+    for k in _KERNELS:
+        if k._dispatcher is None:
+            k._dispatcher = numba.njit(**k.options)(k.py_func)
+    by_id = {id(k): k for k in _KERNELS}
+    for name, mod in list(sys.modules.items()):
+        if not name.startswith("startrack") or mod is None:
+            continue
+        g = vars(mod)
+        for attr, value in list(g.items()):
+            if id(value) in by_id and value is by_id[id(value)]:
+                g[attr] = value._dispatcher
+    if not _JIT_ON:
+        _JIT_ON = True
+        import atexit
+
+        atexit.register(_record_signatures)
+
+
+def _signatures() -> dict[str, list[str]]:
+    """Argument-type keys of every compiled overload, per kernel export name."""
+    out = {}
+    for k in _KERNELS:
+        if k._dispatcher is None:
+            continue
+        keys = []
+        for sig in k._dispatcher.signatures:
+            parts = [_type_key(t) for t in sig]
+            if all(p is not None for p in parts):
+                keys.append(",".join(parts))
+        if keys:
+            out[k.export_name] = keys
+    return out
+
+
+def _record_signatures() -> None:
+    """Append the argument types this process compiled to ``signatures.json`` (for the next build)."""
+    try:
+        d = kernels_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / "signatures.json"
+        known = json.loads(path.read_text()) if path.exists() else {}
+        new = _signatures()
+        merged = {n: sorted(set(known.get(n, [])) | set(new.get(n, []))) for n in set(known) | set(new)}
+        if merged != known:
+            from startrack.io_util import atomic_path
+
+            with atomic_path(path, suffix=".json") as tmp:
+                Path(tmp).write_text(json.dumps(merged, indent=1, sort_keys=True))
+    except Exception:  # noqa: BLE001 - a cache that cannot be written: the next build knows less
+        pass
+
+
+# ---- the build ----------------------------------------------------------------------------------------
+def _numba_type(key: str):
+    """The numba type a key of :func:`_type_key` names."""
+    from numba.core import types
+
+    if "[" not in key:
+        return types.boolean if key == "bool" else getattr(types, key)
+    name, rest = key[:-1].split("[")
+    dtype = types.boolean if name == "bool" else getattr(types, name)
+    ndim = int("".join(c for c in rest if c.isdigit()))
+    layout = next(c for c in rest if c in "CFA")
+    return types.Array(dtype, ndim, layout, readonly="r" in rest, aligned="u" not in rest)
+
+
+def build(workload=None, verbose: bool = True) -> Path:
+    """Compile every kernel ahead of time for the argument types met (needs numba and a C compiler).
+
+    The types are those the kernels meet while ``workload()`` runs (when given; the application's
+    is :func:`startrack.app.kernels.workload`) and those of ``signatures.json``. Writes
+    ``startrack_kernels_<stamp>.so`` and ``build.json`` (the stamp and the exports) into
+    :func:`kernels_dir` and returns the module's path.
+    """
+    import tempfile
+
+    from numba.pycc import CC
+
+    _kernel_modules()
+    _switch_to_numba()
+    if workload is not None:
+        workload()
+    d = kernels_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    known = json.loads((d / "signatures.json").read_text()) if (d / "signatures.json").exists() else {}
+    seen = _signatures()
+    cc = CC(_MODULE)
+    cc.target_cpu = "host"  # numba's own compilations target the host too
+    cc.verbose = False
+    exports: dict[str, dict[str, str]] = {}
+    for k in _KERNELS:
+        keys = sorted(set(seen.get(k.export_name, [])) | set(known.get(k.export_name, [])))
+        for i, key in enumerate(keys):
+            try:
+                args = tuple(_numba_type(x) for x in key.split(","))
+                k._dispatcher.compile(args)
+                sig = next(o.signature for o in k._dispatcher.overloads.values() if tuple(o.signature.args) == args)
+            except Exception as exc:  # noqa: BLE001 - a type numba cannot compile: calls of it compile
+                if verbose:
+                    print(f"skipped {k.export_name}({key}): {type(exc).__name__}", file=sys.stderr)
+                continue
+            export = f"{k.export_name}__{i}"
+            cc.export(export, sig)(k.py_func)
+            exports.setdefault(k.export_name, {})[key] = export
+    stamp = _stamp()
+    with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp:
+        cc.output_dir = tmp
+        cc.output_file = f"{_MODULE}_{stamp}.so"
+        cc.compile()
+        target = d / cc.output_file
+        os.replace(Path(tmp) / cc.output_file, target)
+    for old in d.glob(f"{_MODULE}_*.so"):
+        if old != target:
+            old.unlink(missing_ok=True)
+    meta = {"stamp": stamp, "file": target.name, "exports": exports}
+    (d / "build.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    if verbose:
+        n = sum(len(v) for v in exports.values())
+        print(f"startrack: {n} kernel signatures of {len(exports)} kernels compiled into {target}")
+    return target
+
+
+__all__ = ["Kernel", "njit", "build", "kernels_dir", "KERNEL_MODULES"]

@@ -1,0 +1,90 @@
+"""startrack.compiled: argument types named as numba names them, and an ahead-of-time build that runs
+without numba and returns what numba's own compilation returns (a stale build is never used)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from startrack.compiled import _arg_key, _key_of_text, _type_key
+
+
+def _arrays():
+    a = np.arange(12.0).reshape(3, 4)
+    ro = np.arange(5, dtype=np.int32)
+    ro.flags.writeable = False
+    return [
+        a,
+        a.T,  # F layout
+        a[:, ::2],  # A layout
+        a.astype(np.float32),
+        np.zeros(3, np.bool_),
+        np.zeros((2, 2, 2), np.uint16),
+        ro,
+        np.zeros(0, np.int64),
+    ]
+
+
+@pytest.mark.parametrize("value", [*_arrays(), 1.5, 3, True, np.float32(2.0), np.int64(7), np.bool_(False)])
+def test_argument_keys_agree_with_numba_typeof(value):
+    import numba
+
+    text = _type_key(numba.typeof(value))
+    assert text is not None
+    assert _arg_key(value) == _key_of_text(text)
+
+
+def test_unsupported_arguments_have_no_key():
+    assert _arg_key(None) is None
+    assert _arg_key((1, 2)) is None
+    assert _arg_key(np.zeros(3, dtype=[("a", "f8")])) is None
+
+
+_CALL = """
+import json, sys
+import numpy as np
+from startrack.identify.kvector import kvector_bounds_many, build_kvector
+kv = build_kvector(np.random.default_rng(3).random(500))
+lo = np.linspace(0, 1, 40); hi = lo + 0.05
+s = np.empty(40, np.int64); e = np.empty(40, np.int64)
+kvector_bounds_many(kv.sorted_values, kv.K, kv.m, kv.q, lo, hi, s, e)
+print(json.dumps({"numba": "numba" in sys.modules, "s": s.tolist(), "e": e.tolist()}))
+"""
+
+_BUILD = (
+    _CALL
+    + """
+from startrack.compiled import build
+build(workload=None, verbose=False)
+"""
+)
+
+
+def _run(code, cache, **env):
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=dict(os.environ, STARTRACK_CACHE_DIR=str(cache), **env),
+    )
+    return json.loads(out.stdout.splitlines()[0])
+
+
+def test_ahead_of_time_build_runs_without_numba_and_agrees(tmp_path):
+    jit = _run(_BUILD, tmp_path)  # compiles with numba, then builds what it met
+    assert jit["numba"]
+    built = json.loads((tmp_path / "kernels" / "build.json").read_text())
+    assert "startrack__identify__kvector__kvector_bounds_many" in built["exports"]
+    aot = _run(_CALL, tmp_path)
+    assert not aot["numba"], "the built module should serve the call without importing numba"
+    assert (aot["s"], aot["e"]) == (jit["s"], jit["e"])
+    assert _run(_CALL, tmp_path, STARTRACK_JIT="1")["numba"]  # the switch back to numba
+    # a build whose stamp does not match the sources is ignored
+    built["stamp"] = "0" * 16
+    (tmp_path / "kernels" / "build.json").write_text(json.dumps(built))
+    stale = _run(_CALL, tmp_path)
+    assert stale["numba"] and (stale["s"], stale["e"]) == (jit["s"], jit["e"])

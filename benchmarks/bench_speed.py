@@ -24,7 +24,7 @@ thread in this process; the child processes run with their defaults (all cores).
 
 Usage: .venv/bin/python benchmarks/run.py speed
        .venv/bin/python benchmarks/bench_speed.py [--quick] [--data DIR] [--sets drifted nominal esa_tetra3 ...]
-                                                  [--markdown docs/performance.md]
+                                                  [--jit] [--markdown docs/performance.md]
 """
 
 import argparse
@@ -644,7 +644,10 @@ def process_rows(
 
 def _setup(kind: str, args, cache: Path) -> tuple[float, float]:
     """(set-up ms inside the child, its peak MB) of one database set-up with ``STARTRACK_CACHE_DIR=cache``."""
-    env = dict(os.environ, STARTRACK_CACHE_DIR=str(cache))
+    from startrack.compiled import kernels_dir
+
+    # a cold database, not uncompiled code: the kernels' build stays where it is (as numba's cache does)
+    env = dict(os.environ, STARTRACK_CACHE_DIR=str(cache), STARTRACK_KERNELS_DIR=str(kernels_dir()))
     run = run_child([sys.executable, "-c", SETUP_SCRIPT, kind, *args], env=env)
     return float(_json_or_raise(run, f"{kind} database set-up")["setup_ms"]), run.peak_mb
 
@@ -721,6 +724,24 @@ def measure_set(
         return rows + process_rows(fs, db_path, script, *((1, 0) if quick else (3, 1)))
     except RuntimeError as exc:  # a child that failed: say so in the table and go on with the next set
         return rows + [Row(fs.name, "processes", math.nan, note=f"failed: {exc}"[:300])]
+
+
+def build_kernels(jit: bool) -> str:
+    """Build the kernels ahead of time in a child (``python -m startrack.app.kernels``), as an install
+    would, or with ``jit`` set ``STARTRACK_JIT=1`` for this process and its children; the page's note."""
+    if jit:
+        os.environ["STARTRACK_JIT"] = "1"
+        return "kernels: compiled by numba on first use in every process (`--jit`, `STARTRACK_JIT=1`)"
+    t0 = time.perf_counter()
+    run = subprocess.run([sys.executable, "-m", "startrack.app.kernels"], capture_output=True, text=True)
+    took = time.perf_counter() - t0
+    if run.returncode != 0:
+        last = (run.stderr.strip().splitlines() or ["no message"])[-1]
+        return f"kernels: the ahead-of-time build failed ({last[:200]}); numba compiles them on first use"
+    return (
+        f"kernels: built ahead of time first (`python -m startrack.app.kernels`, {took:.0f} s, as an install "
+        "would), so that no startrack process imports numba; `--jit` measures numba's compilation on first use"
+    )
 
 
 def _load_average() -> str:
@@ -805,6 +826,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sets", nargs="*", help="sets to run: drifted nominal " + " ".join(REAL_SETS))
     ap.add_argument("--no-peers", action="store_true", help="startrack only")
     ap.add_argument("--markdown", metavar="FILE.md", help="also write the page (docs/performance.md)")
+    ap.add_argument(
+        "--jit", action="store_true", help="no ahead-of-time kernel build: numba compiles (STARTRACK_JIT=1)"
+    )
     args = ap.parse_args([] if argv is None else argv)
     if args.frames is not None and args.frames < 1:
         raise SystemExit(f"--frames must be >= 1, got {args.frames}")
@@ -814,6 +838,7 @@ def main(argv=None) -> int:
     started = datetime.datetime.now(datetime.UTC)
     command = "python benchmarks/bench_speed.py " + " ".join(argv or [])
     have_tetra3rs, t3, notes = _peers(not args.no_peers)
+    notes.append(build_kernels(args.jit))
     load_start = _load_average()
     rows, db_cache = [], {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmpname:

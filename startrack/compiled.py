@@ -5,7 +5,7 @@ a whole identification of a frame needs besides (issue 13). The stages' kernels 
 declared with :func:`njit` (in place of ``numba.njit``), which returns a :class:`Kernel`:
 
 - when an ahead-of-time build of the kernels exists (``python -m startrack.app.kernels``, which writes
-  one extension module under ``<cache folder>/kernels``; see :func:`build`) and was built from the
+  one extension module under :func:`kernels_dir`; see :func:`build`) and was built from the
   same kernel sources, numba, numpy, Python and CPU, a call whose argument types the build holds runs
   the built code, and numba is never imported;
 - otherwise (no build, another argument type, ``STARTRACK_JIT=1``), numba is imported, every kernel
@@ -158,7 +158,10 @@ def _type_key(numba_type) -> str | None:
 
 # ---- the ahead-of-time module ----------------------------------------------------------------------
 def kernels_dir() -> Path:
-    """``<cache folder>/kernels`` (see :func:`startrack.io_util.cache_dir`)."""
+    """``$STARTRACK_KERNELS_DIR``, else ``<cache folder>/kernels`` (see :func:`startrack.io_util.cache_dir`)."""
+    env = os.environ.get("STARTRACK_KERNELS_DIR")
+    if env:
+        return Path(env).expanduser()
     from startrack.io_util import cache_dir
 
     return cache_dir() / "kernels"

@@ -512,7 +512,7 @@ def simulate(
 
 def _write_frames(sim: Simulation, renderer, out: Path, remove_old: bool) -> None:
     """Render every frame of ``sim.scene`` into ``out`` (the caller holds its lock), keeping them in ``sim``."""
-    from startrack.frames import remove_stale_frames, write_folder_header, write_frame
+    from startrack.frames import remove_stale_frames, scene_fits_cards, write_folder_header, write_frame
 
     n = sim.scene.frames.count
     remove_stale_frames(out, keep=0 if remove_old else n)
@@ -520,7 +520,8 @@ def _write_frames(sim: Simulation, renderer, out: Path, remove_old: bool) -> Non
     for i in range(n):
         fr = renderer.render_index(i)
         sim.frames.append(fr)
-        sim.image_paths.append(write_frame(out, i, fr.image, fr.truth)[0])
+        paths = write_frame(out, i, fr.image, fr.truth, output=sim.scene.output, fits_cards=scene_fits_cards(sim.scene))
+        sim.image_paths.append(paths[0])
 
 
 __all__ = [

@@ -109,6 +109,11 @@ def _fits_bytes(img: np.ndarray, rgb: bool, cards: dict) -> bytes:
     return buf.getvalue()
 
 
+def scene_fits_cards(scene) -> dict:
+    """The FITS header cards a frame of ``scene`` carries (exposure time and observation time)."""
+    return {"EXPTIME": float(scene.sensor.exposure_s), "DATE-OBS": scene.obstime_utc}
+
+
 def write_frame(
     folder, index: int, image, truth: dict, stem: str | None = None, output=None, fits_cards: dict | None = None
 ) -> tuple[Path, Path]:
@@ -257,6 +262,7 @@ __all__ = [
     "frame_stem",
     "write_image",
     "write_frame",
+    "scene_fits_cards",
     "write_folder_header",
     "remove_stale_frames",
     "list_frames",

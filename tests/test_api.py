@@ -208,3 +208,18 @@ def test_docs_api_examples(tmp_path, monkeypatch):
     )
     assert result.attempted > 20
     assert result.failed == 0
+
+
+def test_simulate_writes_the_scenes_output_format(tmp_path):
+    """``[output] file_format`` reaches the API's files as it reaches the CLI's (FITS with the exposure card)."""
+    from astropy.io import fits
+
+    text = (ROOT / "scenes" / "demo.toml").read_text().replace("count = 10", "count = 1")
+    scene = tmp_path / "fits.toml"
+    scene.write_text(text + '\n[output]\nfile_format = "fits"\n')
+    sim = startrack.simulate(str(scene), output=tmp_path / "out")
+    (path,) = sim.image_paths
+    assert path.suffix in (".fits", ".fit")
+    with fits.open(path) as hdul:
+        assert hdul[0].header["EXPTIME"] == pytest.approx(sim.scene.sensor.exposure_s)
+        np.testing.assert_array_equal(hdul[0].data, sim.frames[0].image)

@@ -124,7 +124,7 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
     from tqdm import tqdm
 
     from startrack.app import viz
-    from startrack.frames import remove_stale_frames, write_folder_header, write_frame
+    from startrack.frames import remove_stale_frames, scene_fits_cards, write_folder_header, write_frame
     from startrack.render import Renderer
 
     t0 = time.perf_counter()
@@ -134,7 +134,7 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
     write_folder_header(out, scene, renderer.nominal, renderer.actual)
     n_stars, n_spikes = [], []
     bar = tqdm(range(n), desc=f"simulate {scene.name}", unit="frame", disable=quiet or n < 2, file=sys.stderr)
-    cards = {"EXPTIME": scene.sensor.exposure_s, "DATE-OBS": scene.obstime_utc}
+    cards = scene_fits_cards(scene)
     for i in bar:
         fr = renderer.render_index(i)
         write_frame(out, i, fr.image, fr.truth, output=scene.output, fits_cards=cards)

@@ -120,7 +120,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
     """
     from tqdm import tqdm
 
-    from startrack.frames import write_folder_header, write_frame
+    from startrack.frames import scene_fits_cards, write_folder_header, write_frame
     from startrack.render import Renderer, frame_rng
 
     sources = _unique_stems(list(sources))
@@ -149,7 +149,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
             attitude_source=src.attitude_source,
             source_identification=src.identification,
         )
-        cards = {"EXPTIME": float(fs.sensor.exposure_s), "DATE-OBS": fs.obstime_utc}
+        cards = scene_fits_cards(fs)
         img_path, js = write_frame(out, i, fr.image, truth, stem=src.stem, output=scene.output, fits_cards=cards)
         frames.append(ReplayFrame(src, img_path, js, len(fr.truth["stars"]), truth))
         if on_frame is not None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
+from startrack.app.twin.matching import match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
@@ -262,7 +263,9 @@ def fit_scene(
     if corr.value > CORRELATED_NOISE:
         header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
-    _match_psf(output, sections, header, ident)
+    if sensor.mode == "effective":
+        match_noise(output, sections, header, ident)
+    match_psf(output, sections, header, ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
@@ -287,41 +290,6 @@ def _comparison(report: dict, output, markdown_path, ident, exposures, solver, p
             p[side].pop("hp"), p[side].pop("inst_mag")
     report["comparison"] = comp
     write_text_atomic(md, report_markdown(report) + "\n" + comparison_markdown(comp, png.name))
-
-
-def _match_psf(output, sections: dict, header: str, ident, n_frames: int = 4, n_iter: int = 3) -> None:
-    """Make startrack's centroider measure on the twin the PSF σ it measures on the real frames.
-
-    Real PSFs have wings (and trails) a Gaussian fit to the core leaves out, and the centroider's σ
-    sees them: up to ``n_frames`` twin frames are rendered at the real attitudes and the scene's σ is
-    moved by the difference of the centroider's σ² (real minus twin), up to ``n_iter`` times, the
-    scene rewritten each time. Nothing changes when the scene cannot be rendered.
-    """
-    from startrack.centroid import extract_centroids
-    from startrack.render import Renderer
-    from startrack.scene import load_scene
-
-    est = sections["optics"]["psf_sigma_px"]
-    k = min(n_frames, len(ident))
-    real = float(np.median([f.psf_sigma_centroider_px for f in ident[:k]]))
-    fitted = sigma = float(est.value)
-    sim = float("nan")
-    for _ in range(n_iter):
-        try:
-            renderer = Renderer(load_scene(output))
-            sim = float(np.median([extract_centroids(renderer.render_index(i).image).psf_sigma_px for i in range(k)]))
-        except (ValueError, KeyError, OSError):
-            return
-        new = float(np.sqrt(max(sigma**2 + real**2 - sim**2, 0.05**2)))
-        if abs(new - sigma) < 0.005 * sigma:
-            break
-        sigma = new
-        note = (
-            f"{est.note}; fitted core σ {fitted:.4g} px moved to {sigma:.4g} px so that the centroider "
-            f"measures the real frames' σ {real:.3g} px on {k} twin frame(s)"
-        )
-        sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note)
-        write_scene(output, sections, header)
 
 
 def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags, hot, out, ident) -> dict:

@@ -264,8 +264,8 @@ def fit_scene(
         header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
     if sensor.mode == "effective":
-        match_noise(output, sections, header, ident)
-    match_psf(output, sections, header, ident)
+        match_noise(output, sections, header, ident, t_ident)
+    match_psf(output, sections, header, ident, t_ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)

@@ -16,27 +16,45 @@ from startrack.app.twin.estimate import Estimate
 from startrack.app.twin.scene_writer import write_scene
 
 
-def twin_centroids(scene_path, n_frames: int):
-    """Centroid results of the scene's first ``n_frames`` frames, or None when it cannot be rendered."""
+def spread(n: int, k: int) -> list[int]:
+    """``k`` indices spread evenly over ``range(n)`` (all of them when ``n <= k``)."""
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
+
+
+def twin_centroids(scene_path, indices, exposures_s):
+    """Centroid results of the scene's frames ``indices`` (attitude ``i`` of its ``[attitude]`` list),
+    each rendered at its real frame's exposure; None when the scene cannot be rendered."""
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
     from startrack.scene import load_scene
 
     try:
-        renderer = Renderer(load_scene(scene_path))
-        return [extract_centroids(renderer.render_index(i).image) for i in range(n_frames)]
+        scene = load_scene(scene_path)
+        renderers, out = {}, []
+        for i in indices:
+            t = float(exposures_s[i])
+            if t not in renderers:
+                renderers[t] = Renderer(
+                    scene if t == scene.sensor.exposure_s else scene.with_section("sensor", exposure_s=t)
+                )
+            out.append(extract_centroids(renderers[t].render_index(i).image))
+        return out
     except (ValueError, KeyError, OSError):
         return None
 
 
-def match_psf(scene_path, sections: dict, header: str, ident, n_frames: int = 4, n_iter: int = 3) -> None:
-    """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin)."""
+def match_psf(scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3):
+    """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin).
+
+    The real σ is the median over every identified frame (the twin's varies little between frames).
+    """
     est = sections["optics"]["psf_sigma_px"]
-    k = min(n_frames, len(ident))
-    real = float(np.median([f.psf_sigma_centroider_px for f in ident[:k]]))
+    idx = spread(len(ident), n_frames)
+    k = len(idx)
+    real = float(np.median([f.psf_sigma_centroider_px for f in ident]))
     fitted = sigma = float(est.value)
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, k)
+        cents = twin_centroids(scene_path, idx, exposures_s)
         if cents is None:
             return
         sim = float(np.median([c.psf_sigma_px for c in cents]))
@@ -46,13 +64,13 @@ def match_psf(scene_path, sections: dict, header: str, ident, n_frames: int = 4,
         sigma = new
         note = (
             f"{est.note}; fitted core σ {fitted:.4g} px moved to {sigma:.4g} px so that the centroider "
-            f"measures the real frames' σ {real:.3g} px on {k} twin frame(s)"
+            f"measures the real frames' median σ {real:.3g} px on {k} twin frame(s)"
         )
         sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note)
         write_scene(scene_path, sections, header)
 
 
-def match_noise(scene_path, sections: dict, header: str, ident, n_frames: int = 4, n_iter: int = 3) -> None:
+def match_noise(scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3):
     """Move ``[sensor] read_noise_e`` until the centroider's background noise (ADU) matches the real frames'.
 
     The read noise takes the difference of the variances (in ADU² times gain²); it cannot go below 0,
@@ -60,12 +78,13 @@ def match_noise(scene_path, sections: dict, header: str, ident, n_frames: int = 
     """
     est = sections["sensor"]["read_noise_e"]
     g = float(sections["sensor"]["gain_e_per_adu"].value)
-    k = min(n_frames, len(ident))
-    real = float(np.median([f.result.centroids.noise_adu for f in ident[:k]]))
+    idx = spread(len(ident), n_frames)
+    k = len(idx)
+    real = float(np.median([ident[i].result.centroids.noise_adu for i in idx]))
     start = r = float(est.value)
     sim = float("nan")
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, k)
+        cents = twin_centroids(scene_path, idx, exposures_s)
         if cents is None:
             return
         sim = float(np.median([c.noise_adu for c in cents]))
@@ -85,4 +104,4 @@ def match_noise(scene_path, sections: dict, header: str, ident, n_frames: int = 
         write_scene(scene_path, sections, header)
 
 
-__all__ = ["twin_centroids", "match_psf", "match_noise"]
+__all__ = ["spread", "twin_centroids", "match_psf", "match_noise"]

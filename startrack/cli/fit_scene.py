@@ -55,7 +55,9 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--json", metavar="REPORT.json", help="JSON report (default SCENE.fit.json beside the scene)")
     p.add_argument("--bias-adu", type=float, help="the sensor's bias when known (dark frames); default: assumed")
-    p.add_argument("--exposure-s", type=float, help="exposure time of the frames (default: from file names, else 1 s)")
+    p.add_argument(
+        "--exposure-s", type=float, help="exposure time of the frames (default: each file's header or name, else 1 s)"
+    )
     add_quiet_option(p, "no progress bar or summary")
     add_solver_options(p)
     p.set_defaults(func=run)

@@ -395,7 +395,16 @@ def extract_centroids(
     )
     out = _brightest_first(_append_saturated(out, sat_stars), max_stars)
     out["sigma_px"] = centroid_sigma_px(
-        out["flux"], out["snr"], stars.psf_sigma_px, gain_e_per_adu, (out["flags"] & CentroidFlag.SATURATED) != 0
+        out["flux"],
+        out["snr"],
+        stars.psf_sigma_px,
+        gain_e_per_adu,
+        (out["flags"] & CentroidFlag.SATURATED) != 0,
+        image=img,
+        x_px=out["x"],
+        y_px=out["y"],
+        noise_adu=bg.sample(bg.noise_adu, out["x"], out["y"]),
+        clean=(out["flags"] == 0) & (out["snr"] >= 20),
     )
     t5 = time.perf_counter()
     timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3, "total": (t5 - t0) * 1e3})

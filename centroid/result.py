@@ -42,36 +42,147 @@ class RejectReason(enum.IntEnum):
     EXTENDED = 6  #: faint per pixel and broader than the PSF along both axes (background structure)
 
 
-SIGMA_FLOOR_PX = 0.0015  #: systematic floor of ``CentroidResult.sigma_px`` (pixel-phase, PSF-model residuals)
+SIGMA_FLOOR_PX = 0.0015  #: systematic floor of ``CentroidResult.sigma_px`` (PSF-model residuals)
 SATURATED_SIGMA_FLOOR_PX = 0.02  #: floor of ``sigma_px`` for saturated stars (centroid of the clipped core)
+#: pixel-phase error (px RMS per axis) of the windowed centroid of an undersampled PSF of effective σ s:
+#: ``PIXEL_PHASE_AMPLITUDE_PX · exp(−PIXEL_PHASE_RATE_PX2 · s²)`` (aliasing of the window-weighted PSF;
+#: fitted to rendered frames: 0.070 px at s = 0.67, 0.021 at 0.76, 0.006 at 0.85, < 3e-4 from s = 1.04)
+PIXEL_PHASE_AMPLITUDE_PX = 3.7
+PIXEL_PHASE_RATE_PX2 = 8.9  #: 1/px²
+_GAIN_STARS = 60  #: brightest clean stars whose pixels estimate the effective gain
+_GAIN_RADIUS_PX = 2  #: half-size of the (2r+1)² cores they contribute
+_CHI2_1_MEDIAN = 0.454936  #: median of the χ² distribution with 1 degree of freedom
+
+
+def _erf(x: np.ndarray) -> np.ndarray:
+    """erf (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7), without importing scipy.special."""
+    t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    return np.sign(x) * (1.0 - poly * np.exp(-x * x))
+
+
+def _pixel_gaussian(u_px: np.ndarray, s_px: float):
+    """Pixel-integrated 1-D Gaussian of σ ``s_px`` at pixel offsets ``u_px`` and its derivative in the centre."""
+    a, b = (u_px + 0.5) / (np.sqrt(2.0) * s_px), (u_px - 0.5) / (np.sqrt(2.0) * s_px)
+    val = 0.5 * (_erf(a) - _erf(b))
+    der = -(np.exp(-a * a) - np.exp(-b * b)) / (np.sqrt(2.0 * np.pi) * s_px)
+    return val, der
+
+
+def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, use) -> float | None:
+    """Effective gain (e⁻/ADU) from the scatter of the brightest clean stars' core pixels about a PSF model.
+
+    Each star's (2r+1)² core (r = ``_GAIN_RADIUS_PX``) is fitted by linear least squares with a
+    pixel-integrated Gaussian of the intrinsic σ (√(``psf_sigma_px``² − 1/12)) plus a constant:
+    amplitude, shifts in x and y, width change. Over all their pixels, the leverage-corrected
+    squared residuals r² are compared with the background variance ``noise_adu``² plus
+    the model m: the inverse gain is where the pixels' r² / (σ_bg² + m/gain) has the χ²₁ median
+    (pixels with m above the background noise; the median keeps neighbours, hot pixels and misfits
+    out). A PSF that the Gaussian does not fit reads as extra shot noise (σ errs high). Returns None
+    when too few stars or no shot noise above the background is measured.
+
+    Parameters
+    ----------
+    image : (H, W) array, ADU.
+    x_px, y_px, noise_adu : (N,) float64
+        Centroids (px) and background noise per pixel (ADU) of the stars.
+    psf_sigma_px : float
+        Effective (pixel-sampled) PSF σ, px.
+    use : (N,) bool
+        Stars that may be used (unsaturated, unblended, away from the border).
+    """
+    idx = np.flatnonzero(use)[:_GAIN_STARS]
+    if idx.size < 5:
+        return None
+    r = _GAIN_RADIUS_PX
+    h, w = image.shape
+    xi, yi = np.rint(x_px[idx]).astype(int), np.rint(y_px[idx]).astype(int)
+    inside = (xi >= r) & (xi < w - r) & (yi >= r) & (yi < h - r)
+    idx, xi, yi = idx[inside], xi[inside], yi[inside]
+    if idx.size < 5:
+        return None
+    o = np.arange(-r, r + 1)
+    stamps = image[(yi[:, None] + o)[:, :, None], (xi[:, None] + o)[:, None, :]].astype(float)
+    s = float(np.sqrt(max(psf_sigma_px**2 - 1.0 / 12.0, 0.09)))
+    ux, uy = xi[:, None] + o - x_px[idx, None], yi[:, None] + o - y_px[idx, None]
+    px, dpx = _pixel_gaussian(ux, s)
+    py, dpy = _pixel_gaussian(uy, s)
+    ps = (_pixel_gaussian(ux, s * 1.01)[0][:, None, :] * _pixel_gaussian(uy, s * 1.01)[0][:, :, None]) - (
+        px[:, None, :] * py[:, :, None]
+    )
+    cols = [px[:, None, :] * py[:, :, None], dpx[:, None, :] * py[:, :, None], px[:, None, :] * dpy[:, :, None], ps]
+    n, k = idx.size, (2 * r + 1) ** 2
+    design = np.stack([c.reshape(n, k) for c in cols] + [np.ones((n, k))], axis=2)  # (n, k, 5)
+    d = stamps.reshape(n, k)
+    normal = np.einsum("nkp,nkq->npq", design, design)
+    coef = np.linalg.solve(normal, np.einsum("nkp,nk->np", design, d)[..., None])[..., 0]
+    model = np.einsum("nkp,np->nk", design[..., :1], coef[:, :1])
+    resid = d - np.einsum("nkp,np->nk", design, coef)
+    lev = np.einsum("nkp,npq,nkq->nk", design, np.linalg.inv(normal), design)
+    q = (resid**2 / np.clip(1.0 - lev, 0.05, 1.0)).ravel()
+    var0, m = (np.broadcast_to(noise_adu[idx, None] ** 2, resid.shape).ravel(), np.maximum(model, 0.0).ravel())
+    keep = m > np.sqrt(var0)  # pixels where the star's light is at least the background noise
+    if np.count_nonzero(keep) < 25:
+        return None
+    q, var0, m = q[keep], var0[keep], m[keep]
+    # the inverse gain a (ADU per e⁻) at which r² / (σ_bg² + a·m) has the χ²₁ median: robust against
+    # neighbours, hot pixels and the odd misfit star; bisection on log a
+    lo, hi = np.log(1e-6), np.log(1e3)
+    if np.median(q / (var0 + np.exp(lo) * m)) <= _CHI2_1_MEDIAN:
+        return None  # no shot noise measured above the background's
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.median(q / (var0 + np.exp(mid) * m)) > _CHI2_1_MEDIAN else (lo, mid)
+    return float(np.exp(-0.5 * (lo + hi)))
 
 
 def centroid_sigma_px(
-    flux_adu, snr, psf_sigma_px: float, gain_e_per_adu: float | None = None, saturated=None
+    flux_adu,
+    snr,
+    psf_sigma_px: float,
+    gain_e_per_adu: float | None = None,
+    saturated=None,
+    *,
+    image=None,
+    x_px=None,
+    y_px=None,
+    noise_adu=None,
+    clean=None,
 ) -> np.ndarray:
-    """1σ error per image axis (px) of the Gaussian-windowed centroid, with a floor in quadrature.
+    """1σ error per image axis (px) of the Gaussian-windowed centroid, with the systematic terms in quadrature.
 
     For a Gaussian PSF of σ (the effective ``psf_sigma_px``) and a window of the same σ, the
     centroid's variance is ``σ²/F² · (2·B + (16/9)·S)`` with F the flux, B = 4πσ²·noise² the
-    background term and S = F/gain the star's shot-noise term of the SNR (all in ADU²), i.e.
-    √2 (background-limited) to 4/3 (photon-limited) times the Cramér–Rao bound
-    σ²/N_e · (1 + 4πσ² b/N_e) = (σ/SNR)². B and S are recovered from ``flux_adu`` and ``snr``
-    (``F²/SNR² = B + S``); without a gain S = 0 (the star's own shot noise is unknown and bright
-    stars' errors are underestimated). The floor is ``SIGMA_FLOOR_PX``, or
+    background term and S = F/gain the star's shot-noise term (ADU²), i.e. √2 (background-limited)
+    to 4/3 (photon-limited) times the Cramér–Rao bound (σ/SNR)². B comes from ``flux_adu`` and
+    ``snr`` (``F²/SNR² = B + S``, the SNR of :class:`CentroidResult`). The gain is
+    ``gain_e_per_adu`` when given (then the SNR holds S); otherwise, with ``image``, ``x_px``,
+    ``y_px``, ``noise_adu`` (per star) and ``clean`` (stars usable for it), it is measured from the
+    stars' own pixels (:func:`estimate_gain_e_per_adu`; the SNR then holds no S), else S = 0
+    (bright stars' errors underestimated). In quadrature: the pixel-phase error of an undersampled
+    PSF (``PIXEL_PHASE_AMPLITUDE_PX``, ``PIXEL_PHASE_RATE_PX2``) and the floor ``SIGMA_FLOOR_PX``, or
     ``SATURATED_SIGMA_FLOOR_PX`` where ``saturated``. Non-positive SNR or flux gives inf.
     """
     f = np.asarray(flux_adu, float)
     snr = np.asarray(snr, float)
     ok = (snr > 0) & (f > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        total = np.where(ok, (f / np.where(ok, snr, 1.0)) ** 2, np.inf)  # B + S, ADU²
-        shot = np.clip(f / gain_e_per_adu, 0.0, total) if gain_e_per_adu else np.zeros_like(total)
-        var = np.where(
-            ok, float(psf_sigma_px) ** 2 * (2.0 * (total - shot) + 16.0 / 9.0 * shot) / np.where(ok, f * f, 1.0), np.inf
+    in_snr = bool(gain_e_per_adu)
+    if not in_snr and image is not None and f.size:
+        use = np.asarray(clean, bool) & ok
+        gain_e_per_adu = estimate_gain_e_per_adu(
+            image, np.asarray(x_px, float), np.asarray(y_px, float), np.asarray(noise_adu, float), psf_sigma_px, use
         )
-    floor = np.full(f.shape, SIGMA_FLOOR_PX)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total = np.where(ok, (f / np.where(ok, snr, 1.0)) ** 2, np.inf)  # B (+ S when the SNR holds it), ADU²
+        shot = np.maximum(f, 0.0) / gain_e_per_adu if gain_e_per_adu else np.zeros_like(total)
+        back = np.clip(total - shot, 0.0, None) if in_snr else total
+        var = np.where(
+            ok, float(psf_sigma_px) ** 2 * (2.0 * back + 16.0 / 9.0 * shot) / np.where(ok, f * f, 1.0), np.inf
+        )
+    phase = PIXEL_PHASE_AMPLITUDE_PX * np.exp(-PIXEL_PHASE_RATE_PX2 * float(psf_sigma_px) ** 2)
+    floor = np.full(f.shape, np.hypot(SIGMA_FLOOR_PX, phase))
     if saturated is not None:
-        floor = np.where(saturated, SATURATED_SIGMA_FLOOR_PX, floor)
+        floor = np.where(saturated, np.hypot(SATURATED_SIGMA_FLOOR_PX, phase), floor)
     return np.sqrt(var + floor * floor)
 
 

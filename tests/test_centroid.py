@@ -155,19 +155,18 @@ def test_sigma_px_matches_the_scatter_of_centroids(refine):
         assert 0.8 <= rms <= 1.25, f"RMS of normalised errors {rms:.2f} at SNR {lo}-{hi} ({refine})"
 
 
-def test_sigma_px_without_gain_is_background_limited():
-    """Without the gain the star's shot noise is left out: sigma_px is smaller, most for bright stars."""
+def test_sigma_px_without_gain_measures_the_gain():
+    """Without the gain, the stars' own pixels measure it: sigma_px is close to that with the gain given."""
     img, xs, ys, *_ = _field(33, 30, 300, shape=(256, 256))
     with_gain = extract_centroids(img, gain_e_per_adu=1.0)
     no_gain = extract_centroids(img)
     assert np.allclose(with_gain.x, no_gain.x) and len(with_gain) > 20
     ratio = no_gain.sigma_px / with_gain.sigma_px
-    assert np.all(ratio <= 1.0 + 1e-12)
-    bright = with_gain.snr > np.median(with_gain.snr)
-    assert np.median(ratio[bright]) < np.median(ratio[~bright])
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.12)
+    assert np.all((ratio > 0.75) & (ratio < 1.33))
     # and it falls with the SNR as psf / SNR does
     order = np.argsort(no_gain.snr)
-    assert np.corrcoef(np.log(no_gain.snr[order]), np.log(no_gain.sigma_px[order]))[0, 1] < -0.99
+    assert np.corrcoef(np.log(no_gain.snr[order]), np.log(no_gain.sigma_px[order]))[0, 1] < -0.95
 
 
 def test_error_decreases_with_snr():

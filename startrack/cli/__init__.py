@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-SUBCOMMANDS = ["simulate", "centroid", "identify", "calibrate", "evaluate", "camera", "demo", "cache", "fit_scene"]
+SUBCOMMANDS = ["simulate", "centroid", "identify", "calibrate", "evaluate", "camera", "demo", "cache", "fit-scene"]
 
 
 class CliError(Exception):
@@ -26,9 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name in SUBCOMMANDS:
         try:
-            mod = importlib.import_module(f"startrack.cli.{name}")
+            mod = importlib.import_module(f"startrack.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name == f"startrack.cli.{name}":
+            if exc.name == f"startrack.cli.{name.replace('-', '_')}":
                 continue  # subcommand not built yet
             raise
         mod.add_parser(sub)

@@ -79,12 +79,12 @@ class Kernel:
             _switch_to_numba()
         return self._dispatcher
 
-    def __call__(self, *args):
-        if not _JIT_ON:
+    def __call__(self, *args, **kwargs):
+        if not _JIT_ON and not kwargs:
             fn = _aot_function(self, args)
             if fn is not None:
                 return fn(*args)
-        return self.dispatcher(*args)
+        return self.dispatcher(*args, **kwargs)
 
     def __repr__(self) -> str:
         return f"<startrack kernel {self.__module__}.{self.__name__}>"
@@ -174,14 +174,19 @@ def _stamp() -> str:
     for f in files:
         h.update(f.encode())
         h.update(Path(f).read_bytes())
-    try:
-        from importlib.metadata import version
-
-        libs = f"numba {version('numba')} numpy {version('numpy')}"
-    except Exception:  # noqa: BLE001 - no metadata: no build matches
-        libs = "unknown"
-    h.update(f"{libs} {sys.version} {platform.machine()} {_cpu()}".encode())
+    h.update(f"numba {_numba_version()} numpy {np.__version__} {sys.version} {platform.machine()} {_cpu()}".encode())
     return h.hexdigest()[:16]
+
+
+def _numba_version() -> str:
+    """numba's version file, read without importing numba (importlib.metadata costs ~15 ms)."""
+    spec = importlib.util.find_spec("numba")
+    if spec is None or not spec.origin:
+        return "absent"
+    try:
+        return (Path(spec.origin).parent / "_version.py").read_text()
+    except OSError:
+        return "unknown"
 
 
 def _cpu() -> str:

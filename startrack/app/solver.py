@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,10 @@ METHODS = ("auto", "pyramid", "ndsia")
 #: systematic part of centroid errors (pixel phase, PSF model, trails): rendered Test 1 frames leave
 #: 0.02-0.06 px of residual per star where the centroider states ~0.01 px, and on the trailed real
 #: feb16 frames a smaller floor pulls the attitude towards the brightest (least Gaussian) stars
-CENTROID_SYSTEMATIC_PX = 0.05
+CENTROID_SYSTEMATIC_PX = 0.02
+#: χ²/dof of the final fit above which the residuals' excess over the centroider's σ is added to every
+#: star in quadrature and the fit redone (model errors the centroider cannot know)
+EXCESS_CHI2_PER_DOF = 4.0
 
 
 def default_mag_limit(camera: Camera, stars_per_fov: float = 22.0, lo: float = 4.0, hi: float = 8.0) -> float:
@@ -461,16 +465,22 @@ class Solver:
         oa_px = self.config.oa_uncertainty_px
         if oa_px is None:
             oa_px = 0.03 * max(cam0.width_px, cam0.height_px) / 2
-        fit = select_frame_model(
+        fit_with = partial(
+            select_frame_model,
             q,
             r,
             ident.R_cam_icrs,
             cam0,
-            sigma_px=sig,
             prior_pp_px=max(oa_px, 1e-3),
             prior_f_px=max(self.config.focal_uncertainty, 1e-6) * cam0.focal_length_px,
             rescale=rescale,
         )
+        fit = fit_with(sigma_px=sig)
+        if star_sigma_px is not None and fit.chi2 > EXCESS_CHI2_PER_DOF * fit.dof:
+            # residuals well above the centroider's σ (lens or trail errors it cannot know, as on
+            # trailed real frames): their excess is every star's alike, so the stars are weighted equally
+            extra_px = np.sqrt(max(0.5 * fit.rms_px**2 - float(np.median(sig**2)), 0.0))
+            fit = fit_with(sigma_px=np.hypot(sig, extra_px))
         old = ident.camera_fit
         cam = fit.camera
         ident.R_cam_icrs = fit.R_cam_icrs

@@ -171,7 +171,7 @@ def _image_sample(v: viz.Viz, case, config, run: int = 0) -> None:
     frame = state.renderer(case.scene).render(R_true, rng, frame_index=run)
     cents = extract_centroids(frame.image)
     order = np.argsort(-np.asarray(cents.flux, float), kind="stable")
-    x, y, flux = (np.asarray(a, float)[order] for a in (cents.x, cents.y, cents.flux))
+    x, y, flux, sig = (np.asarray(a, float)[order] for a in (cents.x, cents.y, cents.flux, cents.sigma_px))
     stars = frame.truth["stars"]
     cat_px = np.array([[s["x"], s["y"]] for s in stars], float).reshape(-1, 2)
     cat_hip = np.array([s["hip"] for s in stars], np.int64)
@@ -179,7 +179,7 @@ def _image_sample(v: viz.Viz, case, config, run: int = 0) -> None:
     v.log_image(f"{base}/image", frame.image)
     for alg in config.algorithms:
         solver = state.solver_for(case.scene, alg, extend=config.extend)
-        res, error = state.guarded(partial(state.identify_pixels, alg, solver, x, y, flux), alg, x.size)
+        res, error = state.guarded(partial(state.identify_pixels, alg, solver, x, y, flux, sig), alg, x.size)
         rx, ry, ident = (x, y, res) if error else res
         hip = ident.hip if ident.ok else np.full(rx.size, -1)
         q = np.column_stack([rx, ry])

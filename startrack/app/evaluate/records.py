@@ -179,17 +179,14 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     n_true = sum(1 for s in frame.truth["stars"] if s["mag"] <= scene.catalog.mag_limit)
     common = {"n_centroids": int(x.size), "centroid_ms": centroid_ms}
     sig = getattr(cents, "sigma_px", None)  # the centroider's per-star σ, when it gives one
-    truth_bound = _TruthBound(
-        frame.truth,
-        state.scene_parts(scene)["actual"],
-        R_true,
-        (x, y, None if sig is None else np.asarray(sig, float)[order]),
-    )
+    sig = None if sig is None else np.asarray(sig, float)[order]
+    # the solver weights and states its σ with the centroider's σ, and the bound uses the same σ
+    truth_bound = _TruthBound(frame.truth, state.scene_parts(scene)["actual"], R_true, (x, y, sig))
     out = []
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma, extend=config.extend)
         t1 = time.perf_counter()
-        res, error = state.guarded(partial(state.identify_pixels, alg, solver, x, y, flux), alg, x.size)
+        res, error = state.guarded(partial(state.identify_pixels, alg, solver, x, y, flux, sig), alg, x.size)
         dt = (time.perf_counter() - t1) * 1e3
         rx, ry, ident = (x, y, res) if error else res
         hip = ident.hip if ident.ok else np.full(rx.size, -1)

@@ -64,14 +64,18 @@ def identify_with(algorithm: str, solver, vectors_cam):
     return solver.identify_vectors(vectors_cam)
 
 
-def identify_pixels(algorithm: str, solver, x, y, flux):
-    """Identify centroids (brightest first): ``(x, y, Identification)`` aligned with the returned x, y."""
+def identify_pixels(algorithm: str, solver, x, y, flux, sigma_px=None):
+    """Identify centroids (brightest first): ``(x, y, Identification)`` aligned with the returned x, y.
+
+    ``sigma_px`` (one per centroid, px per axis): the centroider's σ, the weights of the solver's
+    final fit and its attitude covariance (as ``startrack identify``); None: the solver's stated σ.
+    """
     if algorithm == "pyramid-paper":
         n = min(x.size, solver.config.max_stars)
         ident = identify_with(algorithm, solver, solver.camera.unproject(np.column_stack([x[:n], y[:n]])))
         ident.hip = np.concatenate([ident.hip, np.full(x.size - n, -1, np.int64)])
         return x, y, ident
-    res = solver.identify_centroids(x, y, flux)
+    res = solver.identify_centroids(x, y, flux, sigma_px=sigma_px)
     return res.x_px, res.y_px, res.identification
 
 

@@ -21,9 +21,9 @@ from startrack.catalog import Catalog, load_raw_catalog
 
 METHODS = ("auto", "pyramid", "ndsia")
 #: 1σ per axis (px) added in quadrature to the centroider's per-star σ in the final fit: the
-#: systematic part of centroid errors (pixel phase, PSF model, trails): rendered Test 1 frames leave
-#: 0.02-0.06 px of residual per star where the centroider states ~0.01 px, and on the trailed real
-#: feb16 frames a smaller floor pulls the attitude towards the brightest (least Gaussian) stars
+#: systematic part of centroid errors (PSF model, trails) that its noise model leaves out. With that σ
+#: honest on rendered frames (error/σ of unit robust RMS), the attitude's own σ is honest with 0.02 px
+#: (Tests 1-7: err/σ median 0.84, the χ²₂ value 0.83); larger residuals add their excess (below)
 CENTROID_SYSTEMATIC_PX = 0.02
 #: χ²/dof of the final fit above which the residuals' excess over the centroider's σ is added to every
 #: star in quadrature and the fit redone (model errors the centroider cannot know)
@@ -454,7 +454,6 @@ class Solver:
             # the centroider's σ is the noise; pixel-phase and PSF-model errors add a floor that
             # the noise of bright stars falls below (a principal point freed to fit it costs arcminutes)
             sig = np.hypot(np.asarray(star_sigma_px, float)[sel], CENTROID_SYSTEMATIC_PX)
-            # that floor is a guess (rendered frames scatter ~0.02 px, trailed real ones more):
             # the covariance follows the residuals, pulled towards the floor when they are few
             rescale = "shrink"
         else:  # σ of Eq. 2 is a direction error: σ/√2 per image axis

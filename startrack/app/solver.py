@@ -23,7 +23,7 @@ METHODS = ("auto", "pyramid", "ndsia")
 #: 1σ per axis (px) added in quadrature to the centroider's per-star σ in the final fit: the
 #: systematic part of centroid errors (PSF model, trails) that its noise model leaves out. With that σ
 #: honest on rendered frames (error/σ of unit robust RMS), the attitude's own σ is honest with 0.02 px
-#: (Tests 1-7: err/σ median 0.84, the χ²₂ value 0.83); larger residuals add their excess (below)
+#: (Test 7, 40 frames: err/σ median 0.84, the χ²₂ value 0.83); larger residuals add their excess (below)
 CENTROID_SYSTEMATIC_PX = 0.02
 #: χ²/dof of the final fit above which the residuals' excess over the centroider's σ is added to every
 #: star in quadrature and the fit redone (model errors the centroider cannot know)

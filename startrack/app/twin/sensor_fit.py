@@ -176,7 +176,7 @@ def sky_and_gradient(frames, sensor: SensorEstimates, exposure_s) -> tuple[Estim
     """
     g = float(sensor.gain.value)
     bias = float(sensor.bias.value) - float(sensor.dark_subtract.value)
-    per_frame, gx, gy = [], [], []
+    per_frame, gx, gy, plane_sig = [], [], [], []
     for f, t in zip(frames, exposure_s):
         if f.plane is None:
             per_frame.append(float("nan"))
@@ -187,9 +187,12 @@ def sky_and_gradient(frames, sensor: SensorEstimates, exposure_s) -> tuple[Estim
         if sky_adu > 0 and sensor.dark_subtract.value == 0:
             gx.append(f.plane.slope_x_adu / sky_adu)
             gy.append(f.plane.slope_y_adu / sky_adu)
+            sl, sx, sy = f.plane.sigma  # one frame: the plane fit's own σ (statistical only)
+            plane_sig.append((sl * g / t, sx / sky_adu, sy / sky_adu))
     s = np.asarray(per_frame, float)
     s = s[np.isfinite(s)]
-    sky_sig = float(np.std(s) / np.sqrt(s.size)) if s.size > 1 else None
+    one = s.size == 1 and len(plane_sig) == 1
+    sky_sig = float(np.std(s) / np.sqrt(s.size)) if s.size > 1 else (float(plane_sig[0][0]) if one else None)
     note = f"median over {s.size} frame(s) of the background plane above the bias; dark current included"
     if s.size > 1:
         note += f" (frames range {s.min():.4g}–{s.max():.4g} e/s)"
@@ -198,13 +201,16 @@ def sky_and_gradient(frames, sensor: SensorEstimates, exposure_s) -> tuple[Estim
         grad = assumed((0.0, 0.0), "no background above the bias to measure a gradient on")
     else:
         gxa, gya = np.clip(gx, -2, 2), np.clip(gy, -2, 2)
-        sig = (float(np.std(gxa) / np.sqrt(gxa.size)), float(np.std(gya) / np.sqrt(gya.size))) if gxa.size > 1 else None
+        if gxa.size > 1:
+            sig = (float(np.std(gxa) / np.sqrt(gxa.size)), float(np.std(gya) / np.sqrt(gya.size)))
+        else:
+            sig = (float(plane_sig[0][1]), float(plane_sig[0][2]))
         grad = Estimate(
             (float(np.median(gxa)), float(np.median(gya))),
             sig,
             "measured",
             f"robust plane over star-free tiles, median over {gxa.size} frame(s)"
-            + ("; one frame: σ not available" if gxa.size == 1 else ""),
+            + ("; one frame: σ of its plane fit" if gxa.size == 1 else ""),
         )
     return sky, grad, per_frame
 

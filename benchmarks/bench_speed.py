@@ -789,6 +789,22 @@ def markdown_page(rows: list[Row], notes: list[str], command: str, started: date
     return "\n".join(out)
 
 
+#: the sections this script writes; any other ``## `` section of the page (e.g. the scale-out table of
+#: benchmarks/bench_scale.py) is kept when the page is regenerated
+OWN_SECTIONS = ("## Measurements", "## The issue's targets")
+
+
+def kept_sections(path: Path) -> str:
+    """The sections of an existing page that this script does not write, in their order ("" if none)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError:
+        return ""
+    parts = text.split("\n## ")[1:]
+    kept = ["## " + x.rstrip() for x in parts if not any(("## " + x).startswith(o) for o in OWN_SECTIONS)]
+    return "".join("\n" + x + "\n" for x in kept)
+
+
 def build_sets(args, tmp: Path) -> tuple[list[FrameSet], list[str]]:
     """The frame sets asked for (simulated ones rendered into ``tmp``), and notes on the skipped ones."""
     q = 1 if args.quick else 0
@@ -869,7 +885,8 @@ def main(argv=None) -> int:
     for n in notes:
         print(f"note: {n}")
     if args.markdown:
-        Path(args.markdown).write_text(markdown_page(rows, notes, command.strip(), started), encoding="utf-8")
+        page = markdown_page(rows, notes, command.strip(), started)
+        Path(args.markdown).write_text(page + kept_sections(Path(args.markdown)), encoding="utf-8")
         print(f"wrote {args.markdown}")
     return 0
 

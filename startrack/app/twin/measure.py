@@ -98,7 +98,7 @@ def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
         fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))
 
 
-def _stars(fm: FrameMeasurement, res, image, solver) -> None:
+def _stars(fm: FrameMeasurement, res, image) -> None:
     """PSF fits of the identified, unsaturated, isolated stars; their Hp and B-V."""
     cents = res.centroids
     hip = res.identification.hip
@@ -155,7 +155,7 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
         fm.n_identified = int(np.count_nonzero(ident.hip >= 0))
         fm.R_cam_icrs = np.asarray(ident.R_cam_icrs, float)
         fm.attitude_radec_roll_deg = tuple(float(v) for v in radec_roll_from_R(fm.R_cam_icrs))
-        _stars(fm, res, image, solver)
+        _stars(fm, res, image)
         _false_detections(fm, res, deep_catalog)
     else:
         fm.reason = str(getattr(res.identification, "reason", "") or res.error or "not identified")

@@ -405,6 +405,7 @@ def extract_centroids(
         y_px=out["y"],
         noise_adu=bg.sample(bg.noise_adu, out["x"], out["y"]),
         clean=(out["flags"] == 0) & (out["snr"] >= 20),
+        edge=(out["flags"] & CentroidFlag.EDGE) != 0,
     )
     t5 = time.perf_counter()
     timings.update({"measure": (t3 - t2) * 1e3 + (t5 - t4) * 1e3, "refine": (t4 - t3) * 1e3, "total": (t5 - t0) * 1e3})

@@ -49,6 +49,11 @@ SATURATED_SIGMA_FLOOR_PX = 0.02  #: floor of ``sigma_px`` for saturated stars (c
 #: fitted to rendered frames: 0.070 px at s = 0.67, 0.021 at 0.76, 0.006 at 0.85, < 3e-4 from s = 1.04)
 PIXEL_PHASE_AMPLITUDE_PX = 3.7
 PIXEL_PHASE_RATE_PX2 = 8.9  #: 1/px²
+#: error of a star whose window crosses the image border (EDGE), per axis, in units of the PSF σ s:
+#: ``EDGE_ERROR_PSF · s · exp(−d / (EDGE_DECAY_PSF · s))`` at a distance d (px) of the centroid from the
+#: border (the truncated window pulls it inwards; rendered frames: 0.5–0.65 s at the border, 0.2 s at 0.7 s)
+EDGE_ERROR_PSF = 0.55
+EDGE_DECAY_PSF = 0.7
 _GAIN_STARS = 60  #: brightest clean stars whose pixels estimate the effective gain
 _GAIN_RADIUS_PX = 2  #: half-size of the (2r+1)² cores they contribute
 _CHI2_1_MEDIAN = 0.454936  #: median of the χ² distribution with 1 degree of freedom
@@ -148,6 +153,7 @@ def centroid_sigma_px(
     y_px=None,
     noise_adu=None,
     clean=None,
+    edge=None,
 ) -> np.ndarray:
     """1σ error per image axis (px) of the Gaussian-windowed centroid, with the systematic terms in quadrature.
 
@@ -160,8 +166,10 @@ def centroid_sigma_px(
     ``y_px``, ``noise_adu`` (per star) and ``clean`` (stars usable for it), it is measured from the
     stars' own pixels (:func:`estimate_gain_e_per_adu`; the SNR then holds no S), else S = 0
     (bright stars' errors underestimated). In quadrature: the pixel-phase error of an undersampled
-    PSF (``PIXEL_PHASE_AMPLITUDE_PX``, ``PIXEL_PHASE_RATE_PX2``) and the floor ``SIGMA_FLOOR_PX``, or
-    ``SATURATED_SIGMA_FLOOR_PX`` where ``saturated``. Non-positive SNR or flux gives inf.
+    PSF (``PIXEL_PHASE_AMPLITUDE_PX``, ``PIXEL_PHASE_RATE_PX2``), the floor ``SIGMA_FLOOR_PX``, or
+    ``SATURATED_SIGMA_FLOOR_PX`` where ``saturated``, and where ``edge`` (windows crossing the border
+    of ``image``) the truncated window's pull (``EDGE_ERROR_PSF``, ``EDGE_DECAY_PSF``). Non-positive
+    SNR or flux gives inf.
     """
     f = np.asarray(flux_adu, float)
     snr = np.asarray(snr, float)
@@ -183,6 +191,12 @@ def centroid_sigma_px(
     floor = np.full(f.shape, np.hypot(SIGMA_FLOOR_PX, phase))
     if saturated is not None:
         floor = np.where(saturated, np.hypot(SATURATED_SIGMA_FLOOR_PX, phase), floor)
+    if edge is not None and image is not None and f.size:
+        h, w = np.shape(image)[:2]
+        x, y = np.asarray(x_px, float), np.asarray(y_px, float)
+        d_px = np.clip(np.minimum.reduce([x, y, w - 1.0 - x, h - 1.0 - y]), 0.0, None)
+        s = float(psf_sigma_px)
+        floor = np.where(edge, np.hypot(floor, EDGE_ERROR_PSF * s * np.exp(-d_px / (EDGE_DECAY_PSF * s))), floor)
     return np.sqrt(var + floor * floor)
 
 

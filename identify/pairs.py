@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
@@ -101,6 +100,8 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
         rows = np.zeros((0, 2), np.int32)
     else:
         chord = 2.0 * np.sin(max_rad / 2.0) * (1.0 + 1e-9)  # a hair wide; trimmed exactly by angle below
+        from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
+
         rows = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int32)
     ang = interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]) if rows.size else np.zeros(0)
     keep = ang <= max_rad

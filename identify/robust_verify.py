@@ -12,7 +12,6 @@ unit-weight Wahba solution).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def _tangent(v):
@@ -51,6 +50,8 @@ class _Verifier:
         self.r_db = db.catalog.vectors_icrs
         self.r = catalog.vectors_icrs
         self.t_obs = t_obs
+        from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
+
         self.tree = cKDTree(t_obs)
         # catalogue stars near a boresight: a KD-tree on the unit vectors, radius ~ the FOV
         self.cat_tree = catalog.tree  # built once per catalogue, not per frame

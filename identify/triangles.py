@@ -28,7 +28,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
@@ -101,6 +100,8 @@ def neighbour_pairs(vectors, max_angle_rad: float) -> np.ndarray:
     if not (0.0 < max_angle_rad < np.pi):
         raise ValueError(f"max_angle_rad must be in (0, π), got {max_angle_rad}")
     chord = 2.0 * np.sin(max_angle_rad / 2.0)
+    from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
+
     pairs = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int64)
     if pairs.size == 0:
         return np.zeros((0, 2), np.int64)

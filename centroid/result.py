@@ -54,7 +54,7 @@ PIXEL_PHASE_RATE_PX2 = 8.9  #: 1/px²
 #: border (the truncated window pulls it inwards; rendered frames: 0.5–0.65 s at the border, 0.2 s at 0.7 s)
 EDGE_ERROR_PSF = 0.55
 EDGE_DECAY_PSF = 0.7
-_GAIN_STARS = 60  #: brightest clean stars whose pixels estimate the effective gain
+_GAIN_STARS = 40  #: brightest clean stars whose pixels estimate the effective gain
 _GAIN_RADIUS_PX = 2  #: half-size of the (2r+1)² cores they contribute
 _CHI2_1_MEDIAN = 0.454936  #: median of the χ² distribution with 1 degree of freedom
 
@@ -79,7 +79,7 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
 
     Each star's (2r+1)² core (r = ``_GAIN_RADIUS_PX``) is fitted by linear least squares with a
     pixel-integrated Gaussian of the intrinsic σ (√(``psf_sigma_px``² − 1/12)) plus a constant:
-    amplitude, shifts in x and y, width change. Over all their pixels, the leverage-corrected
+    amplitude, shifts in x and y, width change. Over all their pixels, the (mean-)leverage-corrected
     squared residuals r² are compared with the background variance ``noise_adu``² plus
     the model m: the inverse gain is where the pixels' r² / (σ_bg² + m/gain) has the χ²₁ median
     (pixels with m above the background noise; the median keeps neighbours, hot pixels and misfits
@@ -121,23 +121,28 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
     d = stamps.reshape(n, k)
     normal = np.einsum("nkp,nkq->npq", design, design)
     coef = np.linalg.solve(normal, np.einsum("nkp,nk->np", design, d)[..., None])[..., 0]
-    model = np.einsum("nkp,np->nk", design[..., :1], coef[:, :1])
+    model = design[..., 0] * coef[:, :1]
     resid = d - np.einsum("nkp,np->nk", design, coef)
-    lev = np.einsum("nkp,npq,nkq->nk", design, np.linalg.inv(normal), design)
-    q = (resid**2 / np.clip(1.0 - lev, 0.05, 1.0)).ravel()
+    # squared residuals, corrected by the mean leverage p/k of the fit
+    q = (resid**2 / (1.0 - design.shape[2] / k)).ravel()
     var0, m = (np.broadcast_to(noise_adu[idx, None] ** 2, resid.shape).ravel(), np.maximum(model, 0.0).ravel())
     keep = m > np.sqrt(var0)  # pixels where the star's light is at least the background noise
     if np.count_nonzero(keep) < 25:
         return None
     q, var0, m = q[keep], var0[keep], m[keep]
+    half = q.size // 2
+
+    def median_ratio(a: float) -> float:
+        return float(np.partition(q / (var0 + a * m), half)[half])
+
     # the inverse gain a (ADU per e⁻) at which r² / (σ_bg² + a·m) has the χ²₁ median: robust against
-    # neighbours, hot pixels and the odd misfit star; bisection on log a
+    # neighbours, hot pixels and the odd misfit star; bisection on log a (to 0.1 %)
     lo, hi = np.log(1e-6), np.log(1e3)
-    if np.median(q / (var0 + np.exp(lo) * m)) <= _CHI2_1_MEDIAN:
+    if median_ratio(np.exp(lo)) <= _CHI2_1_MEDIAN:
         return None  # no shot noise measured above the background's
-    for _ in range(40):
+    for _ in range(15):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if np.median(q / (var0 + np.exp(mid) * m)) > _CHI2_1_MEDIAN else (lo, mid)
+        lo, hi = (mid, hi) if median_ratio(np.exp(mid)) > _CHI2_1_MEDIAN else (lo, mid)
     return float(np.exp(-0.5 * (lo + hi)))
 
 

@@ -223,15 +223,15 @@ class CentroidResult:
         Gaussian PSF, ``noise`` the local background noise per pixel in ADU, and the shot
         term is present only when ``gain_e_per_adu`` is given (else background-limited).
     sigma_px : (N,) float64
-        Estimated 1σ error of the centroid along each image axis (x and y alike), in px, from the
-        flux, the local background noise, ``psf_sigma_px`` and the gain where given
+        Estimated 1σ error of the centroid along each image axis (x and y alike), in px
         (:func:`centroid_sigma_px`): the Cramér–Rao bound of a Gaussian PSF,
-        σ_PSF²/N_e · (1 + 4π σ_PSF² b/N_e) = (σ_PSF/SNR)², times the windowed centroid's
-        efficiency factor (√2 background-limited, 4/3 photon-limited), with a small floor in
-        quadrature. It shares the SNR's noise model: without ``gain_e_per_adu`` the star's own shot
-        noise is left out and bright stars' errors are underestimated. Saturated stars get a
-        larger floor (``SATURATED_SIGMA_FLOOR_PX``). Round PSF assumed (ELONGATED trails err more
-        along the trail).
+        σ_PSF²/N_e · (1 + 4π σ_PSF² b/N_e), times the windowed centroid's efficiency factor (√2
+        background-limited, 4/3 photon-limited), from the flux, the local background noise,
+        ``psf_sigma_px`` and the gain (``gain_e_per_adu``, else measured from the stars' own pixels,
+        :func:`estimate_gain_e_per_adu`), with in quadrature the pixel-phase error of an undersampled
+        PSF, a small floor (larger for saturated stars, ``SATURATED_SIGMA_FLOOR_PX``) and, for EDGE
+        stars, the pull of the truncated window. Round PSF assumed (ELONGATED trails err more along
+        the trail).
     flags : (N,) int32
         :class:`CentroidFlag` bits.
     peak_adu : (N,) float64

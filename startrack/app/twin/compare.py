@@ -1,6 +1,7 @@
 """Real against twin, frame by frame: the comparison of ``startrack fit-scene --report``.
 
-The fitted scene is rendered at each identified real frame's attitude (and exposure) with
+The fitted scene is rendered at each identified real frame's attitude (refitted to the scene's camera),
+exposure and sky level with
 :func:`startrack.app.twin.replay.replay`, into ``SCENE.twin/`` beside the scene (the simulated
 frames keep the real frames' stems). Both frames of a pair go through the same centroider and
 identification (the fit's :class:`~startrack.app.solver.Solver`); per pair: background, noise, PSF σ
@@ -75,27 +76,51 @@ def summarise(pairs: list) -> dict:
     return out
 
 
-def compare_twin(scene_path, frames, exposures, solver, out_dir, progress: bool = False) -> dict:
+def twin_sources(scene, frames, exposures, skies=None) -> list:
+    """One :class:`~startrack.app.twin.replay.ReplaySource` per measured frame, for ``scene``'s actual camera.
+
+    The attitude is the solver's refitted to the scene's camera from the frame's identified stars
+    (:func:`~startrack.app.twin.replay_sources.refit_result_attitude`; the solver's own refers to its
+    in-frame camera fit); ``exposures`` (s) and ``skies`` (e⁻/s, None: the scene's) per frame.
+    """
+    from startrack.app.twin.replay import ReplaySource
+    from startrack.app.twin.replay_sources import refit_result_attitude
+
+    camera = scene.actual_camera()
+    skies = [None] * len(frames) if skies is None else list(skies)
+    out = []
+    for f, t, sky in zip(frames, exposures, skies):
+        R, info = (None, {})
+        if f.identified:
+            R, info = refit_result_attitude(f.result, camera)
+        ok_sky = sky is not None and np.isfinite(sky)
+        out.append(
+            ReplaySource(
+                image=f.path,
+                stem=Path(f.path).stem,
+                R_cam_icrs=R,
+                exposure_s=t,
+                obstime_utc=getattr(f.result, "obstime_utc", None),
+                sky_e_per_s=max(float(sky), 0.0) if ok_sky else None,
+                reason="" if f.identified else f.reason,
+                identification=info,
+            )
+        )
+    return out
+
+
+def compare_twin(scene_path, frames, exposures, solver, out_dir, progress: bool = False, skies=None) -> dict:
     """Replay the scene at the identified frames' attitudes into ``out_dir`` and compare pair by pair.
 
     ``frames``: :class:`~startrack.app.twin.measure.FrameMeasurement` s (their ``result`` kept),
-    ``exposures``: each frame's exposure (s). Returns ``{"folder", "pairs", "summary"}``.
+    ``exposures``: each frame's exposure (s); ``skies``: each frame's sky (e⁻/s, the fit's
+    ``frames[].sky_e_per_s``; None: the scene's one level). Returns ``{"folder", "pairs", "summary"}``.
     """
-    from startrack.app.twin.replay import ReplaySource, replay
+    from startrack.app.twin.replay import replay
     from startrack.scene import load_scene
 
     scene = load_scene(scene_path)
-    sources = [
-        ReplaySource(
-            image=f.path,
-            stem=Path(f.path).stem,
-            R_cam_icrs=f.R_cam_icrs if f.identified else None,
-            exposure_s=t,
-            obstime_utc=getattr(f.result, "obstime_utc", None),
-            reason="" if f.identified else f.reason,
-        )
-        for f, t in zip(frames, exposures)
-    ]
+    sources = twin_sources(scene, frames, exposures, skies)
     result = replay(scene, sources, out_dir, progress=progress)
     by_image = {f.path: f for f in frames}
     pairs = []
@@ -171,4 +196,12 @@ def comparison_markdown(comparison: dict, plot_name: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["TARGETS", "frame_stats", "summarise", "compare_twin", "plot_flux_magnitude", "comparison_markdown"]
+__all__ = [
+    "TARGETS",
+    "frame_stats",
+    "summarise",
+    "twin_sources",
+    "compare_twin",
+    "plot_flux_magnitude",
+    "comparison_markdown",
+]

@@ -4,7 +4,10 @@
 measures, in the reader's units (:func:`startrack.imageio.read_image`): the star-free tiles and the
 background plane (:mod:`startrack.app.twin.noise`), the elliptical PSF of the identified stars
 (:mod:`startrack.app.twin.psf_fit`), the identified stars' catalogue magnitudes and colours, and the
-detections that are neither identified nor near a catalogue star (false-star candidates).
+detections that are neither identified nor near a catalogue star (false-star candidates). The
+attitude kept is refitted to the solver's camera (the scene's) from the identified stars
+(:func:`startrack.app.twin.replay_sources.refit_result_attitude`): the solver's own refers to its
+in-frame camera fit, and rendering it with the scene's camera would shift every star.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 from startrack.app.twin.hotpixels import K_SIGMA, candidates
 from startrack.app.twin.noise import Plane, TileStats, fit_plane, noise_correlation, star_mask, tile_statistics
 from startrack.app.twin.psf_fit import PsfFits, fit_elliptical
+from startrack.app.twin.replay_sources import refit_result_attitude
 
 #: centroid flags that keep a star out of the PSF and flux fits: SATURATED | MERGED | EDGE
 EXCLUDED_FLAGS = 1 | 2 | 8
@@ -63,7 +67,9 @@ class FrameMeasurement:
     detection_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     false_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     attitude_radec_roll_deg: tuple | None = None
-    R_cam_icrs: np.ndarray | None = None
+    R_cam_icrs: np.ndarray | None = None  # refitted to the solver's camera (the scene's), not its in-frame fit
+    identified_R_cam_icrs: np.ndarray | None = None  # the solver's, for the camera it solved
+    camera_rms_px: float = float("nan")  # identified stars against their pixels through the scene's camera
     psf_sigma_centroider_px: float = float("nan")
     hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
     result: object = None
@@ -153,7 +159,10 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
     if res.ok:
         ident = res.identification
         fm.n_identified = int(np.count_nonzero(ident.hip >= 0))
-        fm.R_cam_icrs = np.asarray(ident.R_cam_icrs, float)
+        fm.identified_R_cam_icrs = np.asarray(ident.R_cam_icrs, float)
+        R, info = refit_result_attitude(res, solver.camera)
+        fm.R_cam_icrs = np.asarray(R, float)
+        fm.camera_rms_px = float(info.get("scene_camera_rms_px", float("nan")))
         fm.attitude_radec_roll_deg = tuple(float(v) for v in radec_roll_from_R(fm.R_cam_icrs))
         _stars(fm, res, image)
         _false_detections(fm, res, deep_catalog)

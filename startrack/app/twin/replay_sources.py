@@ -42,8 +42,11 @@ class ReplaySource:
         Exposure time from the file's header, s (None: not recorded; the scene's is used).
     obstime_utc : str or None
         Observation time, ISO 8601 UTC (None: not recorded).
+    sky_e_per_s : float or None
+        The frame's own sky background, e⁻/s per pixel (the fit's ``frames[].sky_e_per_s``; None:
+        the scene's ``[background] sky_e_per_s``).
     attitude_source : str
-        ``"identified"`` (by this replay) or ``"identify-json"``.
+        ``"identified"`` (by this replay), ``"identify-json"`` or ``"fit-json"``.
     reason : str
         Why the frame is skipped (empty when identified).
     identification : dict
@@ -59,6 +62,7 @@ class ReplaySource:
     R_cam_icrs: np.ndarray | None
     exposure_s: float | None = None
     obstime_utc: str | None = None
+    sky_e_per_s: float | None = None
     attitude_source: str = "identified"
     reason: str = ""
     identification: dict = field(default_factory=dict)
@@ -155,6 +159,18 @@ def _refit_info(R_identified, px, r_icrs, camera) -> tuple[np.ndarray, dict]:
     return R, info
 
 
+def refit_result_attitude(res, camera) -> tuple[np.ndarray, dict]:
+    """``(R_cam_icrs, info)`` of an identified :class:`~startrack.app.solver.FrameResult` for ``camera``.
+
+    The solver's attitude refers to the camera it solved (``res.solved_camera``: an in-frame fit may
+    move the principal point); the attitude returned is refitted (:func:`attitude_for_camera`) to the
+    identified stars' pixels through ``camera`` (kept as it is with fewer than 3 stars). ``info``:
+    ``refitted_to_scene_camera``, ``identified_R_cam_icrs`` and, when refitted, ``scene_camera_rms_px``.
+    """
+    px, r_icrs, _ = res.matched()
+    return _refit_info(res.identification.R_cam_icrs, px, r_icrs, camera)
+
+
 def _identification_info(res) -> dict:
     ident = res.identification
     cov = getattr(ident, "attitude_covariance_arcsec2", None)
@@ -195,8 +211,7 @@ def sources_from_images(scene, images, config=None, progress: bool = False, **ce
             out.append(ReplaySource(R_cam_icrs=None, reason=f"not identified: {why}", **common))
             continue
         common["obstime_utc"] = res.obstime_utc or common["obstime_utc"]
-        px, r_icrs, _ = res.matched()
-        R, refit = _refit_info(res.identification.R_cam_icrs, px, r_icrs, actual)
+        R, refit = refit_result_attitude(res, actual)
         out.append(ReplaySource(R_cam_icrs=R, identification={**_identification_info(res), **refit}, **common))
     return out
 
@@ -352,6 +367,7 @@ __all__ = [
     "IDENTIFY_FORMAT",
     "image_exposure_s",
     "attitude_for_camera",
+    "refit_result_attitude",
     "sources_from_images",
     "sources_from_identify_json",
     "attitude_sources",

@@ -1,0 +1,114 @@
+"""The twin's frames against the real ones (startrack.app.twin.compare): stars where the real frame has them,
+the real frame's own sky level.
+
+"Real" frames are rendered by a camera whose principal point is 6, -4 px off the nominal one; the
+solver, given the nominal camera, fits the offset inside each frame, so its attitude refers to that
+fitted camera. The twin scene has the nominal camera: rendered at the solver's attitude every star
+would shift by ~7 px; at the attitude refitted to the twin's camera (``twin_sources``) the twin's
+stars must fall within 0.5 px of the real frame's identified centroids. Frames at two sky levels
+replayed with their own ``sky_e_per_s`` must show the real background pair by pair (2 %).
+"""
+
+from __future__ import annotations
+
+import io
+from contextlib import redirect_stderr, redirect_stdout
+
+import numpy as np
+import pytest
+
+from startrack.cli import main
+
+SCENE = """
+[camera]
+width_px = 512
+height_px = 384
+focal_length_px = 2000.0
+[sensor]
+exposure_s = 1.0
+gain_e_per_adu = 2.0
+bias_adu = 100.0
+[background]
+sky_e_per_s = {sky}
+[catalog]
+mag_limit = 6.5
+render_mag_limit = 8.5
+[attitude]
+mode = "fixed"
+ra_deg = [83.8, 280.0]
+dec_deg = [-5.0, 38.0]
+roll_deg = [0.0, 40.0]
+[frames]
+count = 2
+seed = {seed}
+"""
+OFFSET = "[perturbation]\ndelta_x_px = 6.0\ndelta_y_px = -4.0\n"
+SKY = (150.0, 900.0)
+
+
+def _simulate(scene, out):
+    with redirect_stdout(io.StringIO()), redirect_stderr(io.StringIO()):
+        assert main(["simulate", str(scene), "-o", str(out), "-q"]) == 0
+
+
+@pytest.fixture(scope="module")
+def measured(tmp_path_factory):
+    """Four 'real' frames (two at each sky level) measured with the nominal camera, and the twin scene."""
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.app.twin.measure import measure_frame
+    from startrack.scene import load_scene
+
+    root = tmp_path_factory.mktemp("twin-compare")
+    frames, skies = [], []
+    for k, sky in enumerate(SKY):
+        (root / f"real{k}.toml").write_text(SCENE.format(sky=sky, seed=k + 1) + OFFSET)
+        _simulate(root / f"real{k}.toml", root / f"real{k}")
+        frames += sorted((root / f"real{k}").glob("frame_*.png"))
+        skies += [sky, sky]
+    (root / "twin.toml").write_text(SCENE.format(sky=500.0, seed=9))
+    twin = load_scene(root / "twin.toml")
+    solver = Solver(twin.nominal_camera(), SolverConfig())
+    fms = [measure_frame(solver, p) for p in frames]
+    assert all(f.identified for f in fms)
+    return root, twin, fms, skies
+
+
+def _replay(twin, fms, skies, out):
+    from startrack.app.twin.compare import twin_sources
+    from startrack.app.twin.replay import replay
+
+    return replay(twin, twin_sources(twin, fms, [1.0] * len(fms), skies), out)
+
+
+def test_twin_stars_land_on_the_real_frames_identified_centroids(measured, tmp_path):
+    root, twin, fms, skies = measured
+    result = _replay(twin, fms, skies, tmp_path / "twin")
+    cam = twin.actual_camera()
+    for f, rf in zip(fms, result.frames):
+        px, r_icrs, hip = f.result.matched()
+        rendered = {s["hip"]: (s["x"], s["y"]) for s in rf.truth["stars"]}
+        common = [i for i, h in enumerate(hip) if int(h) in rendered]
+        assert len(common) >= 0.9 * len(hip) and len(common) >= 20
+        twin_px = np.array([rendered[int(hip[i])] for i in common])
+        d = np.hypot(*(twin_px - px[common]).T)
+        assert np.median(d) < 0.5, (f.name, np.median(d))
+        # the solver's own attitude, through the twin's camera, would put them ~7 px off (the test can fail)
+        shifted = cam.project(r_icrs @ np.asarray(f.identified_R_cam_icrs).T)
+        assert np.median(np.hypot(*(shifted - px).T)) > 3.0
+        assert rf.truth["source_identification"]["refitted_to_scene_camera"]
+
+
+def test_each_twin_frame_has_its_real_frames_sky(measured, tmp_path):
+    from startrack.centroid import extract_centroids
+    from startrack.frames import read_image
+
+    root, twin, fms, skies = measured
+    own = _replay(twin, fms, skies, tmp_path / "own")
+    one = _replay(twin, fms, None, tmp_path / "one")
+    for f, sky, a, b in zip(fms, skies, own.frames, one.frames):
+        real = float(f.result.centroids.background_adu)
+        assert a.truth["sky_e_per_s"] == sky and b.truth["sky_e_per_s"] == 500.0
+        bg_own = float(extract_centroids(read_image(a.image_path)).background_adu)
+        bg_one = float(extract_centroids(read_image(b.image_path)).background_adu)
+        assert abs(bg_own / real - 1) < 0.02, (f.name, bg_own, real)
+        assert abs(bg_one / real - 1) > 0.3  # one sky level for all frames misses every one of them

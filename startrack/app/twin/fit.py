@@ -263,26 +263,29 @@ def fit_scene(
     if corr.value > CORRELATED_NOISE:
         header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
+    sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
     if sensor.mode == "effective":
-        match_noise(output, sections, header, ident, t_ident)
-    match_psf(output, sections, header, ident, t_ident)
+        match_noise(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
+    match_psf(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
     if markdown_path is not None:
-        _comparison(report, output, markdown_path, ident, t_ident, solver, progress)
+        _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
 
 
-def _comparison(report: dict, output, markdown_path, ident, exposures, solver, progress: bool) -> None:
-    """Replay the twin at the real frames' attitudes, compare pair by pair, write the Markdown (and PNG)."""
+def _comparison(report: dict, output, markdown_path, ident, exposures, skies, solver, progress: bool) -> None:
+    """Replay the twin at the real frames' attitudes, exposures and skies, compare pair by pair, write the
+    Markdown (and PNG)."""
     from startrack.app.twin.compare import compare_twin, comparison_markdown, plot_flux_magnitude
     from startrack.app.twin.report_md import report_markdown
 
     md = Path(markdown_path)
-    comp = compare_twin(output, ident, exposures, solver, side_files(output)["twin"], progress=progress)
+    twin = side_files(output)["twin"]
+    comp = compare_twin(output, ident, exposures, solver, twin, progress=progress, skies=skies)
     png = md.with_name(md.stem + "_flux.png")
     plot_flux_magnitude(comp, png)
     for p in comp["pairs"]:
@@ -364,6 +367,9 @@ def _frame_row(f, sky, t) -> dict:
         "psf_sigma_centroider_px": f.psf_sigma_centroider_px,
         "sky_e_per_s": sky,
         "ra_dec_roll_deg": list(f.attitude_radec_roll_deg) if f.attitude_radec_roll_deg else None,
+        "R_cam_icrs": None if f.R_cam_icrs is None else np.asarray(f.R_cam_icrs, float).tolist(),
+        "camera_rms_px": f.camera_rms_px,
+        "obstime_utc": getattr(f.result, "obstime_utc", None),
         "hot_pixel_candidates": int(np.asarray(f.hot_candidates[0]).size),
         "noise_correlation": f.noise_correlation,
     }

@@ -4,8 +4,9 @@ Some terms are defined by what the centroider sees rather than by a model the fr
 PSF σ (real PSFs have wings and trails a Gaussian fit to the core leaves out) and, on 8-bit, JPEG
 or dark-subtracted frames, the noise (clipping at 0 and compression make the per-pixel noise no
 Gaussian σ). Up to ``n_frames`` twin frames are rendered at the real attitudes (the scene's
-``[attitude]``), centroided, and the term moved, up to ``n_iter`` times, the scene rewritten each
-time (:func:`match_psf`, :func:`match_noise`). Nothing changes when the scene cannot be rendered.
+``[attitude]``), exposures and sky levels, centroided, and the term moved, up to ``n_iter`` times,
+the scene rewritten each time (:func:`match_psf`, :func:`match_noise`).
+Nothing changes when the scene cannot be rendered.
 """
 
 from __future__ import annotations
@@ -21,9 +22,17 @@ def spread(n: int, k: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
 
 
-def twin_centroids(scene_path, indices, exposures_s):
+def _frame_scene(scene, t: float, sky):
+    s = scene if t == scene.sensor.exposure_s else scene.with_section("sensor", exposure_s=t)
+    if sky is not None and np.isfinite(sky) and sky != scene.background.sky_e_per_s:
+        s = s.with_section("background", sky_e_per_s=max(float(sky), 0.0))
+    return s
+
+
+def twin_centroids(scene_path, indices, exposures_s, skies_e_per_s=None):
     """Centroid results of the scene's frames ``indices`` (attitude ``i`` of its ``[attitude]`` list),
-    each rendered at its real frame's exposure; None when the scene cannot be rendered."""
+    each rendered at its real frame's exposure (s) and sky (e⁻/s; None: the scene's); None when the
+    scene cannot be rendered."""
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
     from startrack.scene import load_scene
@@ -33,17 +42,18 @@ def twin_centroids(scene_path, indices, exposures_s):
         renderers, out = {}, []
         for i in indices:
             t = float(exposures_s[i])
-            if t not in renderers:
-                renderers[t] = Renderer(
-                    scene if t == scene.sensor.exposure_s else scene.with_section("sensor", exposure_s=t)
-                )
-            out.append(extract_centroids(renderers[t].render_index(i).image))
+            sky = None if skies_e_per_s is None else skies_e_per_s[i]
+            if (t, sky) not in renderers:
+                renderers[(t, sky)] = Renderer(_frame_scene(scene, t, sky))
+            out.append(extract_centroids(renderers[(t, sky)].render_index(i).image))
         return out
     except (ValueError, KeyError, OSError):
         return None
 
 
-def match_psf(scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3):
+def match_psf(
+    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3, skies_e_per_s=None
+):
     """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin).
 
     The real σ is the median over every identified frame (the twin's varies little between frames).
@@ -54,7 +64,7 @@ def match_psf(scene_path, sections: dict, header: str, ident, exposures_s, n_fra
     real = float(np.median([f.psf_sigma_centroider_px for f in ident]))
     fitted = sigma = float(est.value)
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, idx, exposures_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
         if cents is None:
             return
         sim = float(np.median([c.psf_sigma_px for c in cents]))
@@ -70,7 +80,9 @@ def match_psf(scene_path, sections: dict, header: str, ident, exposures_s, n_fra
         write_scene(scene_path, sections, header)
 
 
-def match_noise(scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3):
+def match_noise(
+    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3, skies_e_per_s=None
+):
     """Move ``[sensor] read_noise_e`` until the centroider's background noise (ADU) matches the real frames'.
 
     The read noise takes the difference of the variances (in ADU² times gain²); it cannot go below 0,
@@ -84,7 +96,7 @@ def match_noise(scene_path, sections: dict, header: str, ident, exposures_s, n_f
     start = r = float(est.value)
     sim = float("nan")
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, idx, exposures_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
         if cents is None:
             return
         sim = float(np.median([c.noise_adu for c in cents]))

@@ -68,10 +68,13 @@ class ReplayResult:
 
 # ---- rendering -----------------------------------------------------------------------------------
 def frame_scene(scene, source: ReplaySource):
-    """The scene of one replayed frame: its exposure time, and its time as observer time and catalogue epoch."""
+    """The scene of one replayed frame: its exposure time, its sky (when the source has its own), and its
+    time as observer time and catalogue epoch."""
     s = scene
     if source.exposure_s is not None and source.exposure_s != scene.sensor.exposure_s:
         s = s.with_section("sensor", exposure_s=float(source.exposure_s))
+    if source.sky_e_per_s is not None and source.sky_e_per_s != scene.background.sky_e_per_s:
+        s = s.with_section("background", sky_e_per_s=max(float(source.sky_e_per_s), 0.0))
     if source.obstime_utc is not None:
         s = s.with_section("observer", obstime_utc=source.obstime_utc)
         s = s.with_section("catalog", epoch_jyear=round(julian_year(source.obstime_utc), 6))
@@ -133,12 +136,12 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
     seed = scene.frames.seed if seed is None else int(seed)
     base = Renderer(scene)
     write_folder_header(out, scene, base.nominal, base.actual)
-    renderers = {(scene.sensor.exposure_s, scene.observer.obstime_utc): base}
+    renderers = {(scene.sensor.exposure_s, scene.background.sky_e_per_s, scene.observer.obstime_utc): base}
     frames = []
     for i in tqdm(ok, desc=f"replay {scene.name}", unit="frame", disable=not progress or len(ok) < 2, leave=False):
         src = sources[i]
         fs = frame_scene(scene, src)
-        key = (fs.sensor.exposure_s, fs.observer.obstime_utc)
+        key = (fs.sensor.exposure_s, fs.background.sky_e_per_s, fs.observer.obstime_utc)
         if key not in renderers:
             renderers[key] = Renderer(fs)
         fr = renderers[key].render(src.R_cam_icrs, frame_rng(seed, i), frame_index=i)
@@ -146,6 +149,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
         truth.update(
             source_image=src.image,
             exposure_s=float(fs.sensor.exposure_s),
+            sky_e_per_s=float(fs.background.sky_e_per_s),
             attitude_source=src.attitude_source,
             source_identification=src.identification,
         )
@@ -172,6 +176,7 @@ def write_listing(result: ReplayResult, scene) -> Path:
                 "truth": f.truth_path.name,
                 "attitude_source": f.source.attitude_source,
                 "exposure_s": f.truth.get("exposure_s"),
+                "sky_e_per_s": f.truth.get("sky_e_per_s"),
                 "obstime_utc": f.truth.get("obstime_utc"),
             }
             for f in result.frames

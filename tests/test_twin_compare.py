@@ -6,13 +6,15 @@ solver, given the nominal camera, fits the offset inside each frame, so its atti
 fitted camera. The twin scene has the nominal camera: rendered at the solver's attitude every star
 would shift by ~7 px; at the attitude refitted to the twin's camera (``twin_sources``) the twin's
 stars must fall within 0.5 px of the real frame's identified centroids. Frames at two sky levels
-replayed with their own ``sky_e_per_s`` must show the real background pair by pair (2 %).
+replayed with their own ``sky_e_per_s`` must show the real background pair by pair (2 %); a fit
+report (``SCENE.fit.json``) gives ``--attitudes-from`` each frame's attitude, exposure and sky.
 """
 
 from __future__ import annotations
 
 import io
 from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,3 +114,36 @@ def test_each_twin_frame_has_its_real_frames_sky(measured, tmp_path):
         bg_one = float(extract_centroids(read_image(b.image_path)).background_adu)
         assert abs(bg_own / real - 1) < 0.02, (f.name, bg_own, real)
         assert abs(bg_one / real - 1) > 0.3  # one sky level for all frames misses every one of them
+
+
+def test_a_fit_report_gives_each_frame_its_attitude_exposure_and_sky(measured, tmp_path):
+    import json
+
+    from startrack.app.twin.compare import twin_sources
+    from startrack.app.twin.replay_sources import attitude_sources
+
+    root, twin, fms, skies = measured
+    ref = twin_sources(twin, fms, [1.0] * len(fms), skies)
+    rows = [
+        {
+            "name": f.name,
+            "identified": True,
+            "R_cam_icrs": s.R_cam_icrs.tolist() if k else None,  # the first row as an older report: no attitude
+            "exposure_s": 0.5 + k,
+            "sky_e_per_s": sky,
+            "identified_stars": f.n_identified,
+        }
+        for k, (f, s, sky) in enumerate(zip(fms, ref, skies))
+    ]
+    rows = [dict(r, name=f"{Path(f.path).parent.name}/{f.name}") for r, f in zip(rows, fms)]  # under the folder
+    rows.append({"name": "gone.png", "identified": False, "reason": "too few stars"})
+    report = tmp_path / "twin.fit.json"
+    report.write_text(json.dumps({"format": "startrack.fit-scene/1", "folder": str(root), "frames": rows}))
+    sources, mode = attitude_sources(twin, report)
+    assert mode == "fit-json" and len(sources) == len(fms) + 1
+    assert [s.sky_e_per_s for s in sources[:-1]] == skies
+    assert [s.exposure_s for s in sources[:-1]] == [0.5 + k for k in range(len(fms))]
+    assert not sources[-1].ok and "too few stars" in sources[-1].reason
+    for s, r in zip(sources[:-1], ref):
+        assert s.ok and np.allclose(s.R_cam_icrs, r.R_cam_icrs, atol=1e-9)
+    assert sources[0].attitude_source == "identified" and sources[1].attitude_source == "fit-json"

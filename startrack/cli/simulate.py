@@ -5,7 +5,7 @@ Writes ``frame_NNNN.png`` + ``frame_NNNN.json`` per frame, ``nominal.cameramodel
 draws everything from ``numpy.random.default_rng([seed, i])``: the same seed
 gives the same bytes.
 
-With ``--attitudes-from DIR`` (a folder of real frames, or identify JSON) one frame is rendered per
+With ``--attitudes-from DIR`` (a folder of real frames, identify JSON, or a fit-scene report) one frame is rendered per
 identified real frame, at its attitude, named with its stem (startrack.app.twin.replay, which does
 the work; this module parses and prints).
 
@@ -58,7 +58,8 @@ def add_parser(subparsers) -> None:
         metavar="DIR",
         help="render one frame per identified real frame of DIR (identified with the scene's nominal camera), "
         "at its attitude, exposure time and epoch, named with its stem; DIR may also be identify JSON "
-        "(a .jsonl/.json file or a folder of .json files, format startrack.identify/1)",
+        "(a .jsonl/.json file or a folder of .json files, format startrack.identify/1), or the SCENE.fit.json "
+        "of startrack fit-scene (each frame at its own attitude, exposure and sky level)",
     )
     p.add_argument(
         "--overwrite",
@@ -226,13 +227,18 @@ def _run_replay(args) -> int:
 def _print_replay(scene, out: Path, result, removed: int | None, seconds: float) -> None:
     n, k = len(result.frames), len(result.skipped)
     print(f"scene      {scene.name} ({scene.source})")
-    how = "identified with the scene's nominal camera" if result.mode == "images" else "from identify JSON"
+    how = {"images": "identified with the scene's nominal camera", "fit-json": "from the fit-scene report"}.get(
+        result.mode, "from identify JSON"
+    )
     print(f"attitudes  {result.attitudes_from} ({how}): {n} of {n + k} frames")
     for s in result.skipped:
         print(f"skipped    {s.image}: {s.reason}")
     for f in result.frames:
-        exposure = f.truth["exposure_s"]
-        print(f"frame      {f.image_path.name} <- {f.source.image}: {f.n_stars} stars, exposure {exposure:g} s")
+        exposure, sky = f.truth["exposure_s"], f.truth.get("sky_e_per_s")
+        sky_text = "" if sky is None else f", sky {sky:.4g} e/s"
+        print(
+            f"frame      {f.image_path.name} <- {f.source.image}: {f.n_stars} stars, exposure {exposure:g} s{sky_text}"
+        )
     if removed is not None:
         print(f"replaced   {removed} frame files (--overwrite)")
     print(f"wrote      {out}/ in {seconds:.1f} s (listing {out / 'replay.json'})")

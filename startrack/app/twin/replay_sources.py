@@ -2,25 +2,30 @@
 
 A :class:`ReplaySource` per real frame, from a folder of images identified with the scene's *nominal*
 camera by the :class:`~startrack.app.solver.Solver` (:func:`sources_from_images`), or from identify JSON
-(format ``startrack.identify/1``, :func:`sources_from_identify_json`); :func:`attitude_sources` chooses.
+(format ``startrack.identify/1``, :func:`sources_from_identify_json`), or from a ``startrack fit-scene``
+report (``SCENE.fit.json``, :func:`sources_from_fit_report`: each frame's attitude, exposure and sky
+level as the fit measured them); :func:`attitude_sources` chooses.
 The identification's attitude refers to the camera it solved (an in-frame fit may move the principal
 point and the focal length), so the attitude replayed is refitted (Wahba, :func:`attitude_for_camera`)
 to the identified stars' pixels unprojected through the scene's *actual* camera: the rendered stars
 then fall where the real ones are. Exposure time: FITS ``EXPTIME``/``EXPOSURE``, EXIF ``ExposureTime``
 (:func:`image_exposure_s`); time: FITS ``DATE-OBS`` or EXIF (:func:`startrack.imageio.read_image_time`),
-an identify JSON's ``obstime_utc``. Conventions: docs/architecture.md.
+an identify JSON's ``obstime_utc``. A source's own sky level (``sky_e_per_s``, e⁻/s) replaces the
+scene's for its frame: from the fit report, or an identify object's optional ``sky_e_per_s`` (and
+``exposure_s``) keys. Conventions: docs/architecture.md.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 IDENTIFY_FORMAT = "startrack.identify/1"
+FIT_FORMAT = "startrack.fit-scene/1"
 
 _EXIF_IFD = 0x8769
 _EXIF_EXPOSURE_TIME = 0x829A
@@ -273,7 +278,8 @@ def sources_from_identify_json(path, scene=None) -> list[ReplaySource]:
 
     ``path``: a ``.jsonl`` file, a ``.json`` file (one object or a list) or a folder of ``.json`` files.
     Objects of another format are refused (``ValueError`` naming the file); failed frames are kept,
-    unidentified. The exposure time is read from the named image when it is found. With ``scene``, the
+    unidentified. The exposure time is the object's ``exposure_s`` when it has one, else read from the
+    named image when it is found; an optional ``sky_e_per_s`` gives the frame's sky. With ``scene``, the
     attitude is refitted to its actual camera from the object's identified ``stars`` (``x``, ``y``,
     ``hip``; at least 3), else ``attitude.R_cam_icrs`` is used as it is.
     """
@@ -290,8 +296,9 @@ def sources_from_identify_json(path, scene=None) -> list[ReplaySource]:
         common = {
             "image": d["image"],
             "stem": Path(d["image"]).stem,
-            "exposure_s": image_exposure_s(img) if img is not None else None,
+            "exposure_s": _positive(d.get("exposure_s")) or (image_exposure_s(img) if img is not None else None),
             "obstime_utc": d.get("obstime_utc"),
+            "sky_e_per_s": _non_negative(d.get("sky_e_per_s")),
             "attitude_source": "identify-json",
         }
         att = d.get("attitude") or {}
@@ -315,6 +322,82 @@ def sources_from_identify_json(path, scene=None) -> list[ReplaySource]:
     return out
 
 
+def _positive(v) -> float | None:
+    """A finite positive number, else None (an optional JSON key)."""
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
+def _non_negative(v) -> float | None:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v >= 0 else None
+
+
+def is_fit_report(path) -> bool:
+    """Whether ``path`` is a ``startrack fit-scene`` JSON report (``SCENE.fit.json``, ``startrack.fit-scene/1``)."""
+    p = Path(path)
+    if not p.is_file() or p.suffix.lower() != ".json":
+        return False
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == FIT_FORMAT
+
+
+def sources_from_fit_report(path, scene, config=None, progress: bool = False) -> list[ReplaySource]:
+    """One :class:`ReplaySource` per frame of a ``startrack fit-scene`` report (``SCENE.fit.json``).
+
+    Each identified frame's row gives its attitude (``R_cam_icrs``, refitted by the fit to the
+    fitted scene's camera), exposure time, sky level (``sky_e_per_s``: the twin then renders each
+    frame at the real frame's own sky) and time; the images themselves are not read, except for
+    rows without ``R_cam_icrs`` (reports of older versions), which are identified with the scene's
+    nominal camera (:func:`sources_from_images`). The frames are ``folder/name`` of the report.
+    """
+    path = Path(path)
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    folder = Path(doc.get("folder") or path.parent)
+    rows = [r for r in doc.get("frames") or [] if isinstance(r, dict) and isinstance(r.get("name"), str)]
+    if not rows:
+        raise ValueError(f"{path}: a fit-scene report without frames")
+    out, missing = [], []
+    for row in rows:
+        image = folder / row["name"]
+        R = np.asarray(row.get("R_cam_icrs") if row.get("R_cam_icrs") is not None else np.nan, float)
+        common = {
+            "image": str(image),
+            "stem": image.stem,
+            "exposure_s": _positive(row.get("exposure_s")),
+            "obstime_utc": row.get("obstime_utc"),
+            "sky_e_per_s": _non_negative(row.get("sky_e_per_s")),
+            "attitude_source": "fit-json",
+        }
+        if not row.get("identified"):
+            out.append(ReplaySource(R_cam_icrs=None, reason=f"not identified: {row.get('reason') or '?'}", **common))
+        elif R.shape == (3, 3) and np.all(np.isfinite(R)):
+            info = {
+                "n_identified": row.get("identified_stars"),
+                "refitted_to_scene_camera": True,
+                "scene_camera_rms_px": row.get("camera_rms_px"),
+            }
+            out.append(ReplaySource(R_cam_icrs=R, identification=info, **common))
+        else:
+            missing.append(len(out))
+            out.append(ReplaySource(R_cam_icrs=None, reason="no attitude in the report", **common))
+    if missing:
+        found = sources_from_images(scene, [out[i].image for i in missing], config, progress)
+        for i, src in zip(missing, found):
+            keep = {k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s")}
+            out[i] = replace(src, **{k: v for k, v in keep.items() if v is not None})
+    return out
+
+
 def _holds_identify_json(path: Path) -> bool:
     for p in sorted(path.iterdir()):
         if p.suffix.lower() == ".json":
@@ -330,15 +413,18 @@ def _holds_identify_json(path: Path) -> bool:
 def attitude_sources(scene, path, config=None, progress: bool = False, **centroid_options):
     """``(sources, mode)``: the real frames of ``path`` with their attitudes (module docstring).
 
-    ``mode`` is ``"identify-json"`` for a ``.json``/``.jsonl`` file or a folder holding identify JSON
-    files, else ``"images"`` (the folder's images are identified). Raises ``FileNotFoundError`` for a
-    missing path and ``ValueError`` for a folder with neither images nor identify JSON.
+    ``mode`` is ``"fit-json"`` for a ``startrack fit-scene`` report (:func:`sources_from_fit_report`),
+    ``"identify-json"`` for a ``.json``/``.jsonl`` file or a folder holding identify JSON files, else
+    ``"images"`` (the folder's images are identified). Raises ``FileNotFoundError`` for a missing path
+    and ``ValueError`` for a folder with neither images nor identify JSON.
     """
     from startrack.app.calibrate_folder import IMAGE_SUFFIXES, list_images
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"--attitudes-from {path}: no such file or folder")
+    if is_fit_report(path):
+        return sources_from_fit_report(path, scene, config, progress), "fit-json"
     if path.is_file():
         if path.suffix.lower() not in (".json", ".jsonl"):
             raise ValueError(f"--attitudes-from {path}: expected a folder of frames, or identify .json/.jsonl")
@@ -370,6 +456,8 @@ __all__ = [
     "refit_result_attitude",
     "sources_from_images",
     "sources_from_identify_json",
+    "sources_from_fit_report",
+    "is_fit_report",
     "attitude_sources",
     "julian_year",
 ]

@@ -421,7 +421,7 @@ def _result(cases, config, got, workers, code, t0, complete: bool, n_resumed: in
         config=config,
         tests=[c.describe() for c in cases],
         records=records,
-        summary=summarize(records),
+        summary=summarize(records, paper_tests={c.number for c in cases if c.is_paper}),
         peers=peers,
         wall_s=wall,
         workers=workers,

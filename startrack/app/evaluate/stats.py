@@ -85,7 +85,7 @@ def _paper_values(table: str, test: int, alg: str, sigma) -> dict | None:
     return None if paper is None else {"n_id_pct": paper[0], "n_lt3_pct": paper[1], "t_avg_ms": paper[2]}
 
 
-def _row(key: tuple, rs: list) -> dict:
+def _row(key: tuple, rs: list, paper_tests=None) -> dict:
     level, table, test, alg, sigma = key
     n = len(rs)
     ok = [r for r in rs if r["ok"]]
@@ -123,11 +123,11 @@ def _row(key: tuple, rs: list) -> dict:
         "attitude_error_p99_arcsec": float(np.percentile(err, 99)) if err.size else float("nan"),
         "residual_rms_median_arcsec": median_of([r.get("residual_rms_arcsec") for r in ok]),
         **_bound_stats(ok),
-        "paper": _paper_values(table, test, alg, sigma),
+        "paper": _paper_values(table, test, alg, sigma) if paper_tests is None or test in paper_tests else None,
     }
 
 
-def summarize(records) -> list[dict]:
+def summarize(records, paper_tests=None) -> list[dict]:
     """One row per (level, table, test, algorithm, σ) with the paper's metrics and ours.
 
     ``n_id_pct``: % of runs where the star-ID completed. ``n_lt3_pct``: % of
@@ -143,10 +143,11 @@ def summarize(records) -> list[dict]:
     with the camera known), ``error_over_sigma_*``: over the answer's own 1σ (NaN for
     algorithms that give none), ``boresight_bound_median_arcsec`` (and ``..._known_camera_...``):
     the median bound (:mod:`startrack.app.evaluate.bounds`). ``paper``: the paper's values of
-    the row, or None.
+    the row, or None (also for a test not in ``paper_tests``, when given: a user's scene numbered 1
+    is not the paper's Test 1).
     """
     groups: dict[tuple, list] = {}
     for r in records:
         groups.setdefault((r["level"], r["table"], r["test"], r["algorithm"], r["sigma_arcsec"]), []).append(r)
     order = sorted(groups, key=lambda k: (k[0], k[1], k[2], algorithm_rank(k[3]), -1.0 if k[4] is None else k[4]))
-    return [_row(k, groups[k]) for k in order]
+    return [_row(k, groups[k], paper_tests) for k in order]

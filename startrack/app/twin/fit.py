@@ -22,6 +22,7 @@ from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import (
+    centroid_noise_term,
     gamma_term,
     hot_pixel_terms,
     magnitude_terms,
@@ -340,6 +341,7 @@ def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags
         "photometry": {"colour_term": phot["colour_term"]},
         "output": {k: v for k, v in out.items() if k != "bit_depth"},
         "catalog": {"mag_limit": mags["mag_limit"], "render_mag_limit": mags["render_mag_limit"]},
+        "centroid_noise": {"sigma_arcsec": centroid_noise_term(ident)},
         "attitude": {
             "mode": "fixed",
             "ra_deg": [round(a[0], 6) for a in att],

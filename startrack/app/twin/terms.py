@@ -162,6 +162,26 @@ def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
     return out
 
 
+def centroid_noise_term(frames) -> Estimate:
+    """``[centroid_noise] sigma_arcsec``: the vector level's Eq. 2 σ for this camera.
+
+    The median over identified frames of the solver's RMS angular residual of the identified stars
+    after its attitude (and in-frame camera) fit, arcsec: the centroid error plus what the camera
+    model leaves, as ``startrack evaluate --level vectors`` draws it (the fit's few free parameters
+    make it a slight underestimate).
+    """
+    r = np.array([getattr(f.result.identification, "residual_rms_arcsec", np.nan) for f in frames if f.identified])
+    r = r[np.isfinite(r) & (r > 0)]
+    if not r.size:
+        return assumed(10.0, "no identified frame's residual: the paper's 10 arcsec")
+    sig = float(np.std(r) / np.sqrt(r.size)) if r.size > 1 else None
+    note = (
+        f"median over {r.size} frame(s) of the identified stars' RMS residual after the attitude fit "
+        f"(frames {r.min():.3g}–{r.max():.3g} arcsec): the vector level's centroid error"
+    )
+    return Estimate(float(np.median(r)), sig, "measured", note)
+
+
 def hot_pixel_terms(hot, n_frames: int) -> tuple[dict, np.ndarray]:
     """The hot-pixel map's note and per-pixel rates (e/s); ``{"hot_pixel_map": Estimate(count)}``."""
     rates = hot.excess  # e/s: each frame's excess ADU × gain / its exposure
@@ -231,6 +251,7 @@ def output_terms(paths, headers, frames, dark_subtract, gamma: Estimate | None =
 
 __all__ = [
     "pooled_psf",
+    "centroid_noise_term",
     "optics_terms",
     "photometry_terms",
     "magnitude_terms",

@@ -1,0 +1,80 @@
+"""`startrack evaluate` on a fitted scene (issue 19 item 6): Tables 3-4-style results for the user's camera.
+
+Three frames are simulated with a known camera, ``fit-scene`` fits a scene to them, and
+``startrack evaluate SCENE.toml`` runs it 3 times at both levels: the scene loads as one test, the
+runs identify at the image level with the fitted camera, the vector level draws the fitted centroid
+error (``[centroid_noise] sigma_arcsec``, the real frames' residual), and no paper value is shown
+beside a scene that is not the paper's.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from contextlib import redirect_stderr, redirect_stdout
+
+from startrack.cli import main
+
+SCENE = """
+[scene]
+name = "user-camera"
+[camera]
+width_px = 512
+height_px = 384
+focal_length_px = 1600.0
+[sensor]
+exposure_s = 1.0
+gain_e_per_adu = 2.0
+bias_adu = 100.0
+read_noise_e = 5.0
+[background]
+sky_e_per_s = 400.0
+[catalog]
+mag_limit = 6.0
+render_mag_limit = 8.0
+[attitude]
+mode = "fixed"
+ra_deg = [83.8, 280.0, 10.0]
+dec_deg = [-5.0, 38.0, 60.0]
+roll_deg = [0.0, 40.0, 100.0]
+[frames]
+count = 3
+seed = 2
+"""
+
+
+def _cli(argv) -> tuple[int, str]:
+    err = io.StringIO()
+    with redirect_stdout(io.StringIO()), redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, err.getvalue()
+
+
+def test_evaluate_runs_a_fitted_scene(tmp_path):
+    (tmp_path / "user.toml").write_text(SCENE)
+    assert _cli(["simulate", tmp_path / "user.toml", "-o", tmp_path / "frames", "-q"])[0] == 0
+    scene = tmp_path / "twin" / "camera.toml"
+    rc, err = _cli(
+        ["fit-scene", tmp_path / "frames", "-o", scene, "--camera", tmp_path / "frames" / "nominal.cameramodel", "-q"]
+    )
+    assert rc == 0, err
+    fit = json.loads(scene.with_name("camera.fit.json").read_text())
+    sigma = fit["estimates"]["centroid_noise.sigma_arcsec"]
+    assert sigma["status"] == "measured" and 0.1 < sigma["value"] < 60.0  # ~0.05-0.3 px at 129″/px
+    out = tmp_path / "eval"
+    argv = ["evaluate", scene, "--runs", "3", "--level", "both", "--no-peers", "--algorithms", "pyramid,auto"]
+    rc, err = _cli([*argv, "--no-figures", "-q", "-o", out])
+    assert rc == 0, err
+    res = json.loads((out / "results.json").read_text())
+    (test,) = res["tests"]
+    assert test["number"] == 1 and not test["paper"]
+    assert abs(test["centroid_sigma_arcsec"] - sigma["value"]) < 1e-6
+    rows = [r for r in res["summary"] if r["test"] == 1 and r["table"] == "3"]
+    assert {(r["level"], r["algorithm"]) for r in rows} == {
+        (lv, a) for lv in ("vectors", "images") for a in ("pyramid", "auto")
+    }
+    assert all(r["runs"] == 3 and r["paper"] is None for r in rows)
+    images = [r for r in rows if r["level"] == "images"]
+    assert all(r["completed"] >= 2 and r["wrong_ids"] == 0 for r in images)  # the user's camera identifies
+    md = (out / "results.md").read_text()
+    assert "camera twin of 3 identified real frame(s)" in md and "(100.0)" not in md

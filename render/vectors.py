@@ -77,6 +77,7 @@ def observe_vectors(
     rng: np.random.Generator,
     n_spikes: int = 0,
     velocity_kms=None,
+    spike_mag_range=None,
 ) -> VectorObservation:
     """Simulate one frame at the vector level (Eq. 2 then Eq. 3).
 
@@ -97,6 +98,9 @@ def observe_vectors(
     velocity_kms : (3,) array_like, optional
         Observer velocity w.r.t. the barycentre, km/s, ICRS axes: the stars are seen at their
         aberrated directions (startrack.aberration.aberrate). None: no aberration.
+    spike_mag_range : (float, float), optional
+        The spikes' magnitudes are uniform in it; None (the paper's): from the catalogue's brightest
+        star to its magnitude limit.
     """
     if sigma_arcsec < 0:
         raise ValueError(f"sigma_arcsec must be >= 0, got {sigma_arcsec}")
@@ -114,8 +118,11 @@ def observe_vectors(
         spx = np.column_stack(
             [rng.uniform(-0.5, actual.width_px - 0.5, n_spikes), rng.uniform(-0.5, actual.height_px - 0.5, n_spikes)]
         )
-        lo = float(catalog.mag.min()) if len(catalog) else 0.0
-        smag = rng.uniform(lo, catalog.mag_limit, n_spikes)
+        if spike_mag_range is None:
+            lo, hi = (float(catalog.mag.min()) if len(catalog) else 0.0), catalog.mag_limit
+        else:
+            lo, hi = (float(m) for m in spike_mag_range)
+        smag = rng.uniform(lo, hi, n_spikes)
         px = np.vstack([px, spx])
         mag = np.concatenate([mag, smag])
         hip = np.concatenate([hip, np.full(n_spikes, -1, dtype=np.int64)])
@@ -144,7 +151,9 @@ def observe_scene_vectors(
 
     Draws the number of spikes from U[0, ``[false_stars] max_count``] first, then
     calls :func:`observe_vectors` with the scene's cameras and
-    ``[centroid_noise] sigma_arcsec`` and the ``[observer]`` velocity (aberration; Earth's
+    ``[centroid_noise] sigma_arcsec``, the spikes' magnitudes in ``[false_stars]`` ``mag_min``..``mag_max``
+    when the scene gives ``mag_max`` (a fitted camera twin does; else the paper's catalogue range), and
+    the ``[observer]`` velocity (aberration; Earth's
     velocity is computed once per observation time and cached). Pass ``catalog`` (default: the scene's
     tracker catalogue, ``[catalog] mag_limit``) and the cameras to avoid
     rebuilding them for every run.
@@ -162,4 +171,5 @@ def observe_scene_vectors(
         rng,
         n_spikes=n_spikes,
         velocity_kms=scene.observer_velocity_kms(),
+        spike_mag_range=scene.spike_mag_range if scene.false_stars.mag_max is not None else None,
     )

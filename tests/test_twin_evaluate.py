@@ -78,3 +78,25 @@ def test_evaluate_runs_a_fitted_scene(tmp_path):
     assert all(r["completed"] >= 2 and r["wrong_ids"] == 0 for r in images)  # the user's camera identifies
     md = (out / "results.md").read_text()
     assert "camera twin of 3 identified real frame(s)" in md and "(100.0)" not in md
+
+
+def test_vector_level_spikes_take_the_scenes_magnitude_range():
+    """A fitted scene states its false stars' magnitudes (``[false_stars] mag_min``/``mag_max``): the vector
+    level draws them there; without ``mag_max`` (the paper's scenes) over the catalogue's range, as before."""
+    import numpy as np
+
+    from startrack.render.vectors import observe_scene_vectors
+    from startrack.scene import parse_scene
+
+    base = SCENE + "[false_stars]\nmax_count = 200\n"
+    R = np.eye(3)
+    twin = parse_scene(base + "mag_min = 7.0\nmag_max = 8.5\n", "twin")
+    paper = parse_scene(base, "paper-like")
+    cat = paper.load_catalog()
+    for scene, lo, hi in ((twin, 7.0, 8.5), (paper, float(cat.mag.min()), cat.mag_limit)):
+        obs = [observe_scene_vectors(scene, R, np.random.default_rng(s), catalog=cat) for s in range(5)]
+        mags = np.concatenate([o.mag for o in obs])
+        spikes = np.concatenate([o.hip < 0 for o in obs])
+        assert spikes.sum() > 100
+        assert mags[spikes].min() >= lo and mags[spikes].max() <= hi
+        assert mags[spikes].max() - mags[spikes].min() > 0.8 * (hi - lo)

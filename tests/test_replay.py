@@ -223,3 +223,26 @@ def test_bad_input_gives_clear_errors(real_folder, tmp_path, capsys):
     assert [f["image"] for f in listing["frames"]] == ["img7.png", "img8.png"]
     assert [s["source_image"].split("/")[-1] for s in listing["skipped"]] == ["zz.png"]
     assert load_scene(out / "scene.toml").camera.width_px == 320
+
+
+def test_rerun_shows_the_real_frame_beside_its_twin(real_folder, tmp_path):
+    """``--rrd``: each pair under parallel entity paths (frames/real, frames/twin), the real image as startrack
+    reads it, the twin's stars on both."""
+    rr = pytest.importorskip("rerun")
+    root, real, truth = real_folder
+    rrd = tmp_path / "replay.rrd"
+    assert (
+        run([str(root / "scene.toml"), "--attitudes-from", str(real), "-o", str(tmp_path / "out"), "--rrd", str(rrd)])
+        == 0
+    )
+    rec = rr.dataframe.load_recording(str(rrd))
+    paths = {c.entity_path for c in rec.schema().component_columns()}
+    want = {"/frames/real/image", "/frames/twin/image", "/frames/real/image/twin_stars", "/frames/twin/image/stars"}
+    assert want <= paths, paths
+    for entity in ("/frames/real/image", "/frames/twin/image", "/frames/pair"):
+        assert rec.view(index="frame", contents=entity).select().read_all().num_rows == 2
+    # the real image logged is the real frame's pixels (16-bit PNG: uint16, the same values)
+    t = rec.view(index="frame", contents="/frames/real/image").select().read_all()
+    buf = [c for c in t.column_names if "buffer" in c.lower()][0]
+    pixels = np.asarray(t.column(buf)[0].as_py()[0], np.uint8).view(np.uint16)
+    np.testing.assert_array_equal(pixels.reshape(240, 320), load_image(real / "img7.png").pixels.astype(np.uint16))

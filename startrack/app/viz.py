@@ -284,6 +284,55 @@ def log_frame(v: Viz, index: int, image, truth: dict, prefix: str = "frame") -> 
     v.log_scalar(f"{prefix}/n_spikes", len(spikes))
 
 
+def _display_array(image) -> np.ndarray:
+    """An image as rerun shows it best: integral values in 0..255 as uint8, in 0..65535 as uint16, else float32."""
+    a = np.asarray(image)
+    if a.dtype.kind in "ui":
+        return a
+    f = np.asarray(a, np.float32)
+    if f.size and np.all(np.isfinite(f)) and np.all(f == np.round(f)) and f.min() >= 0:
+        top = float(f.max())
+        if top <= 255:
+            return f.astype(np.uint8)
+        if top <= 65535:
+            return f.astype(np.uint16)
+    return f
+
+
+def log_replay_pair(v: Viz, index: int, real_image, twin_image, truth: dict, prefix: str = "frames") -> None:
+    """Log a replayed pair side by side: ``{prefix}/real/image`` and ``{prefix}/twin/image``.
+
+    ``real_image`` (None: not readable) and ``twin_image`` are (H, W) arrays as startrack's reader gives
+    them (the same units the centroider sees). The twin is logged as :func:`log_frame` logs a frame
+    (under ``{prefix}/twin``: its rendered stars, spikes, hot pixels, attitude); the twin's stars are
+    drawn on the real image too (``{prefix}/real/image/twin_stars``), so that an offset between the
+    frames shows; ``{prefix}/pair`` names the real frame, exposure and sky.
+    """
+    if not v.enabled:
+        return
+    v.set_frame(index)
+    stars = truth.get("stars", [])
+    if real_image is not None:
+        v.log_image(f"{prefix}/real/image", _display_array(real_image))
+        v.log_points(
+            f"{prefix}/real/image/twin_stars",
+            [[s["x"], s["y"]] for s in stars],
+            labels=[f"HIP {s['hip']}" for s in stars],
+            colors=[80, 220, 80],
+            radii=4.0,
+            show_labels=False,
+        )
+    log_frame(v, index, None if twin_image is None else _display_array(twin_image), truth, prefix=f"{prefix}/twin")
+    sky = truth.get("sky_e_per_s")
+    v.log_text(
+        f"{prefix}/pair",
+        f"real  {truth.get('source_image', '?')}\ntwin  {truth.get('image', '?')}\n"
+        f"exposure {truth.get('exposure_s', float('nan')):g} s"
+        + ("" if sky is None else f", sky {sky:.4g} e/s")
+        + f", {len(stars)} stars rendered",
+    )
+
+
 def log_arrows(v: Viz, path: str, origins_px, vectors_px, colors=None, labels=None) -> None:
     """Log 2-D arrows from ``origins_px`` (N, 2) along ``vectors_px`` (N, 2), startrack pixel coordinates."""
     if not v.enabled:

@@ -173,7 +173,6 @@ def _print_summary(scene, out: Path, v, s: dict, replaced: str | None) -> None:
 
 def _run_replay(args) -> int:
     """``--attitudes-from``: render the scene at the real frames' attitudes (startrack.app.twin.replay)."""
-    from startrack.app import viz
     from startrack.app.twin.replay import (
         attitude_sources,
         check_replay_folder,
@@ -215,13 +214,28 @@ def _run_replay(args) -> int:
                 src,
                 out,
                 progress=not args.quiet,
-                on_frame=lambda i, img, t: viz.log_frame(v, i, img, t),
+                on_frame=(lambda i, img, t: _log_pair(v, out, i, t)) if v.enabled else None,
             )
     finally:
         v.close()
     if not args.quiet:
         _print_replay(scene, out, result, removed if replaced else None, time.perf_counter() - t0)
     return 0
+
+
+def _log_pair(v, out: Path, index: int, truth: dict) -> None:
+    """rerun: the real frame beside its twin (``frames/real``, ``frames/twin``), both as startrack reads them."""
+    from startrack.app import viz
+    from startrack.imageio import read_image
+
+    def read(path):
+        try:
+            return read_image(path)
+        except (OSError, ValueError):
+            return None
+
+    real = read(truth.get("source_image", ""))
+    viz.log_replay_pair(v, index, real, read(out / truth["image"]), truth)
 
 
 def _print_replay(scene, out: Path, result, removed: int | None, seconds: float) -> None:

@@ -110,7 +110,8 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
     progress : bool
         A progress bar on stderr.
     on_frame : callable, optional
-        ``on_frame(index, image, truth)`` after each frame is written (e.g. rerun logging).
+        ``on_frame(index, image, truth)`` after each frame is written (e.g. rerun logging; ``truth["image"]``
+        is the written file's name).
 
     Returns
     -------
@@ -155,6 +156,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
         )
         cards = scene_fits_cards(fs)
         img_path, js = write_frame(out, i, fr.image, truth, stem=src.stem, output=scene.output, fits_cards=cards)
+        truth.setdefault("image", Path(img_path).name)
         frames.append(ReplayFrame(src, img_path, js, len(fr.truth["stars"]), truth))
         if on_frame is not None:
             on_frame(i, fr.image, truth)

@@ -173,7 +173,8 @@ def comparison_markdown(comparison: dict, plot_name: str | None = None) -> str:
     lines = [
         "## Real against twin",
         "",
-        f"Twin frames: `{comparison['folder']}` (rendered at each real frame's attitude and exposure). "
+        f"Twin frames: `{comparison['folder']}` (rendered at each real frame's attitude, refitted to the "
+        "scene's camera, and at its exposure and sky level). "
         "Each cell: twin / real, both measured by startrack's centroider and identification.",
         "",
         "| frame | background ADU | noise ADU | PSF σ px | detections | identified | zero point mag |",

@@ -21,11 +21,11 @@ def test_concurrent_simulate_calls_into_one_folder_do_not_interleave(tmp_path, m
     entered, release = threading.Event(), threading.Event()
     real_write = frames_mod.write_frame
 
-    def held_write(folder, i, image, truth):
+    def held_write(folder, i, image, truth, **options):
         if threading.current_thread().name == "first":
             entered.set()
             assert release.wait(60), "the test never released the first run"
-        return real_write(folder, i, image, truth)
+        return real_write(folder, i, image, truth, **options)
 
     monkeypatch.setattr(frames_mod, "write_frame", held_write)
     result = {}

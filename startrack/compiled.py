@@ -248,6 +248,13 @@ def _load_aot():
     _AOT = mod
 
 
+def build_is_current() -> bool:
+    """Whether an ahead-of-time build of the current kernel sources exists and loads here."""
+    if _AOT is None:
+        _load_aot()
+    return bool(_AOT)
+
+
 def _aot_function(kernel: Kernel, args):
     if _AOT is None:
         _load_aot()

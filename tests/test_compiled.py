@@ -88,3 +88,10 @@ def test_ahead_of_time_build_runs_without_numba_and_agrees(tmp_path):
     (tmp_path / "kernels" / "build.json").write_text(json.dumps(built))
     stale = _run(_CALL, tmp_path)
     assert stale["numba"] and (stale["s"], stale["e"]) == (jit["s"], jit["e"])
+
+
+def test_kernel_build_command_refuses_unknown_options(capsys):
+    from startrack.app import kernels
+
+    assert kernels.main(["--bogus"]) == 2
+    assert "--if-stale" in capsys.readouterr().err

@@ -4,7 +4,7 @@ See :mod:`startrack.compiled`. The build runs :func:`workload` to learn the argu
 kernels meet, compiles them into one extension module under ``<cache folder>/kernels`` and from
 then on no process imports numba unless it meets a type the build lacks (it is then recorded, and
 the next build holds it). Takes about a minute; run it again after changing a kernel (a stale
-build is ignored, never used).
+build is ignored, never used); ``--if-stale`` builds only when no current build exists (set-up runs that).
 """
 
 from __future__ import annotations
@@ -32,8 +32,17 @@ def workload() -> None:
 
 
 def main(argv=None) -> int:
-    from startrack.compiled import build
+    """Build the kernels; ``--if-stale``: only when no current build exists (what set-up runs)."""
+    from startrack.compiled import build, build_is_current
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    unknown = [a for a in argv if a != "--if-stale"]
+    if unknown:
+        print(f"usage: python -m startrack.app.kernels [--if-stale] (unknown: {' '.join(unknown)})", file=sys.stderr)
+        return 2
+    if "--if-stale" in argv and build_is_current():
+        print("startrack: the ahead-of-time kernel build is current")
+        return 0
     try:
         build(workload=workload)
     except Exception as exc:  # noqa: BLE001 - no compiler, no numba...: the kernels stay compiled on first use

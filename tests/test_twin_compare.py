@@ -147,3 +147,20 @@ def test_a_fit_report_gives_each_frame_its_attitude_exposure_and_sky(measured, t
     for s, r in zip(sources[:-1], ref):
         assert s.ok and np.allclose(s.R_cam_icrs, r.R_cam_icrs, atol=1e-9)
     assert sources[0].attitude_source == "identified" and sources[1].attitude_source == "fit-json"
+
+
+def test_read_noise_brings_the_median_noise_ratio_to_one():
+    from startrack.app.twin.matching import read_noise_for_ratio
+
+    rng = np.random.default_rng(4)
+    real = rng.uniform(2.0, 10.0, 9)
+    rest = rng.uniform(0.5, 2.0, 9) ** 2  # ADU²: what is not read noise in the twin's variance
+    g, r0 = 1.7, 3.0
+    sim = np.sqrt(rest + (r0 / g) ** 2)
+    r = read_noise_for_ratio(sim, real, r0, g)
+    assert abs(np.median(np.sqrt(rest + (r / g) ** 2) / real) - 1) < 1e-6
+    # brute force over a grid: the smallest read noise whose median ratio reaches 1
+    grid = np.linspace(0, 60, 60001)
+    med = np.median(np.sqrt(rest + (grid[:, None] / g) ** 2) / real, axis=1)
+    assert abs(grid[np.argmax(med >= 1)] - r) < 2e-3
+    assert read_noise_for_ratio(real * 1.5, real, r0, g) == 0.0  # noisier already: no read noise left to take

@@ -69,6 +69,9 @@ def test_evaluate_runs_a_fitted_scene(tmp_path):
     (test,) = res["tests"]
     assert test["number"] == 1 and not test["paper"]
     assert abs(test["centroid_sigma_arcsec"] - sigma["value"]) < 1e-6
+    # the star-ID assumes the σ with which the solver identified the frames (its default from the plate scale)
+    assumed_sigma = fit["estimates"]["identify.assumed_sigma_arcsec"]["value"]
+    assert abs(test["assumed_sigma_arcsec"] - assumed_sigma) < 1e-6 and assumed_sigma > 0
     rows = [r for r in res["summary"] if r["test"] == 1 and r["table"] == "3"]
     assert {(r["level"], r["algorithm"]) for r in rows} == {
         (lv, a) for lv in ("vectors", "images") for a in ("pyramid", "auto")

@@ -25,6 +25,7 @@ from startrack.app.twin.terms import (
     centroid_noise_term,
     gamma_term,
     hot_pixel_terms,
+    identify_sigma_term,
     magnitude_terms,
     optics_terms,
     output_terms,
@@ -342,6 +343,7 @@ def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags
         "output": {k: v for k, v in out.items() if k != "bit_depth"},
         "catalog": {"mag_limit": mags["mag_limit"], "render_mag_limit": mags["render_mag_limit"]},
         "centroid_noise": {"sigma_arcsec": centroid_noise_term(ident)},
+        "identify": {"assumed_sigma_arcsec": identify_sigma_term(ident)},
         "attitude": {
             "mode": "fixed",
             "ra_deg": [round(a[0], 6) for a in att],

@@ -80,40 +80,62 @@ def match_psf(
         write_scene(scene_path, sections, header)
 
 
-def match_noise(
-    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3, skies_e_per_s=None
-):
-    """Move ``[sensor] read_noise_e`` until the centroider's background noise (ADU) matches the real frames'.
+def read_noise_for_ratio(sim_adu, real_adu, read_noise_e: float, gain_e_per_adu: float) -> float:
+    """The read noise (e) that brings the median over frames of twin/real noise to 1, predicted from one render.
 
-    The read noise takes the difference of the variances (in ADU² times gain²); it cannot go below 0,
-    so a twin noisier than the real frames with no read noise left stays as it is.
+    Each frame's twin variance is split into the read noise's share ``(r/g)²`` and the rest (sky and
+    dark shot noise, quantisation), which is kept; the median ratio grows with the read noise, so the
+    root is found by bisection. 0 when even no read noise leaves the twin noisier than the real frames.
+    """
+    sim, real = np.asarray(sim_adu, float), np.asarray(real_adu, float)
+    g = float(gain_e_per_adu)
+    rest = np.maximum(sim**2 - (read_noise_e / g) ** 2, 0.0)
+
+    def ratio(r):
+        return float(np.median(np.sqrt(rest + (r / g) ** 2) / real))
+
+    if ratio(0.0) >= 1.0:
+        return 0.0
+    lo, hi = 0.0, g * 4.0 * float(real.max())
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ratio(mid) < 1.0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def match_noise(
+    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 8, n_iter: int = 3, skies_e_per_s=None
+):
+    """Move ``[sensor] read_noise_e`` until the median over frames of the twin/real background noise is 1.
+
+    Each twin frame is rendered at its real frame's exposure and sky (``skies_e_per_s``), so the
+    ratio is taken pair by pair, as the comparison does (:func:`read_noise_for_ratio`); the read noise
+    cannot go below 0, so a twin noisier than the real frames with no read noise left stays as it is.
     """
     est = sections["sensor"]["read_noise_e"]
     g = float(sections["sensor"]["gain_e_per_adu"].value)
     idx = spread(len(ident), n_frames)
     k = len(idx)
-    real = float(np.median([ident[i].result.centroids.noise_adu for i in idx]))
+    real = np.array([ident[i].result.centroids.noise_adu for i in idx], float)
     start = r = float(est.value)
-    sim = float("nan")
     for _ in range(n_iter):
         cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
         if cents is None:
             return
-        sim = float(np.median([c.noise_adu for c in cents]))
-        if sim <= 0 or abs(sim - real) < 0.02 * real:
+        sim = np.array([c.noise_adu for c in cents], float)
+        ok = (sim > 0) & (real > 0)
+        if not ok.any() or abs(float(np.median(sim[ok] / real[ok])) - 1) < 0.02:
             break
-        # the centroider's noise is not linear in σ on clipped frames: scale the read noise's share
-        var_r = (r / g) ** 2
-        var_new = var_r + sim**2 * ((real / sim) ** 2 - 1)
-        if var_new < 0 and var_r == 0:
+        new = read_noise_for_ratio(sim[ok], real[ok], r, g)
+        if abs(new - r) < 1e-3 * max(r, 1e-3):
             break
-        r = float(g * np.sqrt(max(var_new, 0.0)) if var_new > 0 else r * real / sim)
+        r = new
         note = (
-            f"{est.note}; moved from {start:.4g} to {r:.4g} e so that the centroider measures the real "
-            f"frames' noise {real:.3g} ADU on {k} twin frame(s)"
+            f"{est.note}; moved from {start:.4g} to {r:.4g} e so that the centroider's background noise on "
+            f"{k} twin frame(s), each at its real frame's exposure and sky, is the real frames' (median ratio)"
         )
         sections["sensor"]["read_noise_e"] = Estimate(r, None, est.status, note)
         write_scene(scene_path, sections, header)
 
 
-__all__ = ["spread", "twin_centroids", "match_psf", "match_noise"]
+__all__ = ["spread", "twin_centroids", "match_psf", "read_noise_for_ratio", "match_noise"]

@@ -182,6 +182,28 @@ def centroid_noise_term(frames) -> Estimate:
     return Estimate(float(np.median(r)), sig, "measured", note)
 
 
+def identify_sigma_term(frames) -> Estimate:
+    """``[identify] assumed_sigma_arcsec``: the σ the identification of the real frames assumed.
+
+    The median over identified frames of the solver's range-search σ (its default from the plate
+    scale, times the step of its σ ladder that identified the frame), so that ``startrack evaluate``
+    identifies the twin's frames as the real ones were, whatever the centroid error it draws.
+    """
+    s = np.array(
+        [
+            (getattr(f.result.identification, "info", None) or {}).get("sigma_arcsec", np.nan)
+            for f in frames
+            if f.identified
+        ],
+        float,
+    )
+    s = s[np.isfinite(s) & (s > 0)]
+    if not s.size:
+        return assumed(10.0, "no identified frame's σ: the paper's 10 arcsec")
+    note = f"median over {s.size} frame(s) of the σ the solver's range searches assumed when it identified them"
+    return Estimate(float(np.median(s)), None, "derived", note)
+
+
 def hot_pixel_terms(hot, n_frames: int) -> tuple[dict, np.ndarray]:
     """The hot-pixel map's note and per-pixel rates (e/s); ``{"hot_pixel_map": Estimate(count)}``."""
     rates = hot.excess  # e/s: each frame's excess ADU × gain / its exposure
@@ -252,6 +274,7 @@ def output_terms(paths, headers, frames, dark_subtract, gamma: Estimate | None =
 __all__ = [
     "pooled_psf",
     "centroid_noise_term",
+    "identify_sigma_term",
     "optics_terms",
     "photometry_terms",
     "magnitude_terms",

@@ -164,3 +164,6 @@ def test_read_noise_brings_the_median_noise_ratio_to_one():
     med = np.median(np.sqrt(rest + (grid[:, None] / g) ** 2) / real, axis=1)
     assert abs(grid[np.argmax(med >= 1)] - r) < 2e-3
     assert read_noise_for_ratio(real * 1.5, real, r0, g) == 0.0  # noisier already: no read noise left to take
+    # clipped at 0 (the measured noise below the read noise itself): the noise scales with the read noise
+    r = read_noise_for_ratio([0.29, 0.29, 0.29], [0.33, 0.33, 0.33], 0.408, 1.0)
+    assert abs(r - 0.408 * 0.33 / 0.29) < 1e-6

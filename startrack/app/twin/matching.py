@@ -83,20 +83,25 @@ def match_psf(
 def read_noise_for_ratio(sim_adu, real_adu, read_noise_e: float, gain_e_per_adu: float) -> float:
     """The read noise (e) that brings the median over frames of twin/real noise to 1, predicted from one render.
 
-    Each frame's twin variance is split into the read noise's share ``(r/g)²`` and the rest (sky and
-    dark shot noise, quantisation), which is kept; the median ratio grows with the read noise, so the
-    root is found by bisection. 0 when even no read noise leaves the twin noisier than the real frames.
+    Each frame's twin variance is split into the read noise's share ``(r/g)²`` and the rest ``q``
+    (sky and dark shot noise, quantisation), which is kept: the twin's noise at read noise ``r'`` is
+    predicted as ``sim · sqrt((q + r'²/g²) / (q + r²/g²))`` (proportional to ``r'`` where clipping at 0
+    makes the measured noise smaller than the read noise itself, ``q = 0``). The median ratio grows
+    with the read noise, so the root is found by bisection; 0 when even no read noise leaves the twin
+    noisier than the real frames.
     """
     sim, real = np.asarray(sim_adu, float), np.asarray(real_adu, float)
     g = float(gain_e_per_adu)
-    rest = np.maximum(sim**2 - (read_noise_e / g) ** 2, 0.0)
+    v_read = (float(read_noise_e) / g) ** 2
+    rest = np.maximum(sim**2 - v_read, 0.0)
+    base = np.maximum(rest + v_read, 1e-300)
 
     def ratio(r):
-        return float(np.median(np.sqrt(rest + (r / g) ** 2) / real))
+        return float(np.median(sim * np.sqrt((rest + (r / g) ** 2) / base) / real))
 
     if ratio(0.0) >= 1.0:
         return 0.0
-    lo, hi = 0.0, g * 4.0 * float(real.max())
+    lo, hi = 0.0, g * 4.0 * float(real.max()) * max(1.0, float(np.max(np.sqrt(base) / sim)))
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if ratio(mid) < 1.0 else (lo, mid)
@@ -118,24 +123,35 @@ def match_noise(
     k = len(idx)
     real = np.array([ident[i].result.centroids.noise_adu for i in idx], float)
     start = r = float(est.value)
-    for _ in range(n_iter):
+    tried = []  # (|median ratio - 1|, read noise) of every rendered read noise
+    for it in range(n_iter + 1):
         cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
         if cents is None:
-            return
+            break
         sim = np.array([c.noise_adu for c in cents], float)
         ok = (sim > 0) & (real > 0)
-        if not ok.any() or abs(float(np.median(sim[ok] / real[ok])) - 1) < 0.02:
+        if not ok.any():
             break
+        miss = abs(float(np.median(sim[ok] / real[ok])) - 1)
+        tried.append((miss, r))
         new = read_noise_for_ratio(sim[ok], real[ok], r, g)
-        if abs(new - r) < 1e-3 * max(r, 1e-3):
+        if it == n_iter or miss < 0.02 or abs(new - r) < 1e-3 * max(r, 1e-3):
             break
         r = new
-        note = (
-            f"{est.note}; moved from {start:.4g} to {r:.4g} e so that the centroider's background noise on "
-            f"{k} twin frame(s), each at its real frame's exposure and sky, is the real frames' (median ratio)"
-        )
-        sections["sensor"]["read_noise_e"] = Estimate(r, None, est.status, note)
-        write_scene(scene_path, sections, header)
+        _write_read_noise(scene_path, sections, header, est, start, r, k)
+    if tried:  # the centroider's noise is quantised on 8-bit frames: keep the best read noise rendered
+        best = min(tried)[1]
+        if best != r:
+            _write_read_noise(scene_path, sections, header, est, start, best, k)
+
+
+def _write_read_noise(scene_path, sections, header, est, start: float, r: float, k: int) -> None:
+    note = (
+        f"{est.note}; moved from {start:.4g} to {r:.4g} e so that the centroider's background noise on "
+        f"{k} twin frame(s), each at its real frame's exposure and sky, is the real frames' (median ratio)"
+    )
+    sections["sensor"]["read_noise_e"] = Estimate(r, None, est.status, note) if r != start else est
+    write_scene(scene_path, sections, header)
 
 
 __all__ = ["spread", "twin_centroids", "match_psf", "read_noise_for_ratio", "match_noise"]

@@ -95,6 +95,12 @@ def fit_frame(
     J = np.zeros((2 * m + (2 if fit_principal_point else 0), P + 3))
     if fit_principal_point:
         J[2 * m, 1] = J[2 * m + 1, 2] = 1.0 / prior
+    keep = np.ones(P + 3, bool)
+    prior_rows = (prior if fit_principal_point else None, None, True)
+    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior_rows, keep, np.inf, False, iterations, (1e-6, 1e-10))
+    if fast is not None:
+        p, R = fast
+        iterations = 0  # the compiled loop ran them
     for _ in range(iterations):
         res, J[: 2 * m] = _linearise(layout, base, p, R, q, r, sig)
         if fit_principal_point:
@@ -315,7 +321,10 @@ def fit_frame_model(
     p = layout.pack(base)
     p0 = p.copy()
     P = layout.size
-    wts = np.ones(m)
+    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, rescale == "shrink", iterations)
+    if fast is not None:
+        p, R = fast
+        iterations = 0  # the compiled loop ran them
     for _ in range(iterations):
         res, J = _linearise(layout, base, p, R, q, r, sig)
         wts = _huber_weights(res, huber_k, adaptive=rescale == "shrink")
@@ -339,7 +348,7 @@ def fit_frame_model(
         scale = max(1.0, scale)
     elif rescale == "shrink":
         scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
-    cov = np.linalg.pinv(Jw.T @ Jw) * scale**2
+    cov = _covariance(Jw) * scale**2
     d = res.reshape(m, 2) * sig[:, None]
     rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
     return FrameFit(
@@ -353,6 +362,51 @@ def fit_frame_model(
         rms_px=rms,
         weights=wts,
     )
+
+
+def _covariance(Jw) -> np.ndarray:
+    """``(JᵀJ)⁺`` through unit-norm columns: f and cx, cy (px) against the rotation (rad) make the
+    plain normal matrix so ill-conditioned that its pseudo-inverse is asymmetric at ~10⁻⁶ (roundoff)."""
+    col = np.sqrt(np.einsum("ij,ij->j", Jw, Jw))
+    col[col == 0] = 1.0
+    Js = Jw / col
+    C = np.linalg.pinv(Js.T @ Js) / np.outer(col, col)
+    return 0.5 * (C + C.T)
+
+
+def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, tol=(1e-7, 1e-11)):
+    """:func:`fit_frame_model`'s (and :func:`fit_frame`'s) iterations compiled
+    (:mod:`startrack.calibrate.frame_fit_kernels`) for a pinhole camera: ``(p, R)`` after them, or None
+    (another lens model, a singular step: the numpy loop). ``tol``: the stopping steps (px, rad)."""
+    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
+        return None
+    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _irls_pinhole
+
+    pp, pf, _ = prior
+    p_out, R_out = np.empty_like(p), np.empty((3, 3))
+    status = _irls_pinhole(
+        np.ascontiguousarray(q),
+        np.ascontiguousarray(r),
+        np.ascontiguousarray(R),
+        np.ascontiguousarray(sig),
+        np.ascontiguousarray(p, dtype=float),
+        float(layout.aspect),
+        float(base[2]),
+        float(base[3]),
+        bool(layout.fit_principal_point),
+        np.ascontiguousarray(keep),
+        -1.0 if pp is None else float(pp),
+        -1.0 if pf is None else float(pf),
+        float(huber_k),
+        bool(adaptive),
+        float(HUBER_MIN_SCALE),
+        int(iterations),
+        float(tol[0]),
+        float(tol[1]),
+        p_out,
+        R_out,
+    )
+    return (p_out, R_out) if status == IRLS_DONE else None
 
 
 def _huber_weights(res, k: float, adaptive: bool = False) -> np.ndarray:

@@ -66,6 +66,7 @@ from startrack.identify.pyramid_kernels import (
     _S_TRIPLES,
     _S_UNIQUE,
     _focal_scale,
+    _pair_bounds,
     _post_fit_core,
     _predicted_presence,
     _pyramid_core,
@@ -302,6 +303,7 @@ def identify_pyramid(
     pyr = np.full(8, -1, np.int64)
     R = np.empty((3, 3))
     res = np.empty(n)
+    pair_bounds = _pair_bounds(b, n_use, kv.sorted_values, kv.K, kv.m, kv.q, eps)
     t_next = 0
     n_trip = triples.shape[0]
     rejected = []
@@ -332,6 +334,7 @@ def identify_pyramid(
             rows,
             stats,
             pyr,
+            *pair_bounds,
         )
         if pyr[0] < 0:
             continue

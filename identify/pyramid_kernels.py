@@ -131,6 +131,21 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
     return found
 
 
+@njit(cache=True, nogil=True)
+def _pair_bounds(b, n_use, s, K, m, q, eps):
+    """The angles (rad) between the first ``n_use`` observations (n_use, n_use) and each pair's
+    k-vector range ``lo[a, x]:hi[a, x]`` of catalogue pairs within ``eps`` (both (n_use, n_use))."""
+    A = _angle_matrix(b, n_use)
+    lo = np.zeros((n_use, n_use), np.int64)
+    hi = np.zeros((n_use, n_use), np.int64)
+    for a in range(n_use):
+        for x in range(a + 1, n_use):
+            lo[a, x], hi[a, x] = kvector_bounds(s, K, m, q, A[a, x] - eps, A[a, x] + eps)
+            lo[x, a] = lo[a, x]
+            hi[x, a] = hi[a, x]
+    return A, lo, hi
+
+
 # numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
 @njit(cache=True, nogil=True)
 def _pyramid_core(  # noqa: C901
@@ -150,41 +165,53 @@ def _pyramid_core(  # noqa: C901
     rows_out,
     stats,
     pyr,
+    A,
+    pair_lo,
+    pair_hi,
 ):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
     and return t + 1.
 
     Returns the index of the next triple to try; ``pyr`` receives
-    ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found).
+    ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found). ``A``, ``pair_lo``,
+    ``pair_hi``: the observations' angles and their pairs' catalogue ranges (:func:`_pair_bounds`).
     """
     n = b.shape[0]
     ncat = cat.shape[0]
-    A = _angle_matrix(b, n_use)
     head = np.full(ncat, -1, np.int64)
     head_stamp = np.full(ncat, -1, np.int64)
     exclude = np.zeros(ncat, np.bool_)
     anchors_obs = np.empty(4, np.int64)
     anchors_cat = np.empty(4, np.int64)
+    link = np.empty(512, np.int64)
+    partner = np.empty(512, np.int64)
     pyr[0] = -1
     for t in range(t_begin, t_end):
         i = triples[t, 0]
         j = triples[t, 1]
         k = triples[t, 2]
         stats[_S_TRIPLES] += 1
-        a1, b1 = kvector_bounds(s, K, m, q, A[i, j] - eps, A[i, j] + eps)
+        a1 = pair_lo[i, j]
+        b1 = pair_hi[i, j]
         if a1 == b1:
             continue
-        a2, b2 = kvector_bounds(s, K, m, q, A[i, k] - eps, A[i, k] + eps)
+        a2 = pair_lo[i, k]
+        b2 = pair_hi[i, k]
         if a2 == b2:
             continue
         cjk_lo, cjk_hi = _cos_window(A[j, k], eps)
         tp_obs = _triple(b, i, j, k)
         # sign check only where the observed orientation is clear of the noise
         signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
-        # linked lists of the ik candidates by star: node 2p+side holds the partner
+        # linked lists by star of the shorter range's candidates (node 2p+side holds the partner),
+        # the longer range scanned against them: the (I, J, K) examined are the same either way
+        swap = b2 - a2 > b1 - a1
+        if swap:
+            a1, b1, a2, b2 = a2, b2, a1, b1
         n2 = 2 * (b2 - a2)
-        link = np.empty(n2, np.int64)
-        partner = np.empty(n2, np.int64)
+        if n2 > link.shape[0]:
+            link = np.empty(2 * n2, np.int64)
+            partner = np.empty(2 * n2, np.int64)
         for p in range(a2, b2):
             for side in range(2):
                 star = prows[p, side]
@@ -202,15 +229,18 @@ def _pyramid_core(  # noqa: C901
         for p in range(a1, b1):
             for side in range(2):
                 I_cat = prows[p, side]
-                J_cat = prows[p, 1 - side]
                 if head_stamp[I_cat] != t:
                     continue
+                O_cat = prows[p, 1 - side]
                 node = head[I_cat]
                 while node >= 0:
-                    K_cat = partner[node]
+                    L_cat = partner[node]
                     node = link[node]
-                    if K_cat == J_cat:
+                    if L_cat == O_cat:
                         continue
+                    # the scanned pair's partner is J's (K's when swapped), the listed one the other
+                    J_cat = L_cat if swap else O_cat
+                    K_cat = O_cat if swap else L_cat
                     d = _dot(cat, J_cat, K_cat)
                     if d < cjk_lo or d > cjk_hi:
                         continue

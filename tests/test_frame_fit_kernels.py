@@ -1,0 +1,68 @@
+"""The compiled pinhole iterations of the single-frame fit give the numpy loop's answer, step for step."""
+
+import numpy as np
+import pytest
+
+import startrack.calibrate.frame_fit as ff
+from startrack.attitude import R_from_radec_roll
+from startrack.camera import Camera, stars_in_view
+from startrack.catalog import load_catalog
+
+NOM = Camera.pinhole(2803.9, 1024, 1024)
+ACTUAL = Camera.pinhole(2803.9 * 1.02, 1024, 1024, cx_px=522.0, cy_px=501.0)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    catalog = load_catalog(6.0, 2025.0)
+    rng = np.random.default_rng(7)
+    out = []
+    for _ in range(6):
+        R = R_from_radec_roll(rng.uniform(0, 360), rng.uniform(-60, 60), rng.uniform(0, 360))
+        rows, _, px = stars_in_view(catalog, R, ACTUAL, margin_px=2.0)
+        q = px + rng.normal(0, 0.2, px.shape)
+        q[0] += 4.0  # one outlier, so that the Huber weights act
+        sig = rng.uniform(0.1, 0.3, rows.size)
+        out.append((q, catalog.vectors_icrs[rows], R, sig))
+    return out
+
+
+def _numpy_loop(monkeypatch):
+    monkeypatch.setattr(ff, "_iterate_pinhole", lambda *a, **k: None)
+
+
+@pytest.mark.parametrize("rescale", ["up", "both", "shrink"])
+def test_select_frame_model_matches_the_numpy_loop(frames, monkeypatch, rescale):
+    kw = dict(sigma_px=None, prior_pp_px=15.0, prior_f_px=84.0, rescale=rescale)
+    fast = [ff.select_frame_model(q, r, R, NOM, **{**kw, "sigma_px": s}) for q, r, R, s in frames]
+    _numpy_loop(monkeypatch)
+    slow = [ff.select_frame_model(q, r, R, NOM, **{**kw, "sigma_px": s}) for q, r, R, s in frames]
+    for a, b in zip(fast, slow):
+        assert a.names == b.names
+        np.testing.assert_allclose(a.R_cam_icrs, b.R_cam_icrs, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(a.camera.intrinsics, b.camera.intrinsics, rtol=1e-13)
+        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-9)
+        np.testing.assert_allclose(a.attitude_covariance_rad2, b.attitude_covariance_rad2, rtol=1e-8)
+        assert a.chi2 == pytest.approx(b.chi2, rel=1e-9)
+        # the covariance is symmetric (unit-norm columns keep its pseudo-inverse accurate)
+        np.testing.assert_array_equal(a.covariance, a.covariance.T)
+
+
+@pytest.mark.parametrize("fit_pp", [False, True])
+def test_fit_frame_matches_the_numpy_loop(frames, monkeypatch, fit_pp):
+    fast = [ff.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
+    _numpy_loop(monkeypatch)
+    slow = [ff.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
+    for (cam_a, R_a, rms_a), (cam_b, R_b, rms_b) in zip(fast, slow):
+        np.testing.assert_allclose(R_a, R_b, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(cam_a.intrinsics, cam_b.intrinsics, rtol=1e-13)
+        assert rms_a == pytest.approx(rms_b, rel=1e-9)
+    # and the fit finds the drifted camera (truth within a pixel: 0.2 px noise, one outlier)
+    cam, _, _ = fast[0]
+    assert abs(cam.focal_length_px - ACTUAL.focal_length_px) < 1.0
+
+
+def test_other_lens_models_take_the_numpy_loop():
+    layout = ff.IntrinsicsLayout("LENSMODEL_OPENCV4", False, True, 1.0, fit_distortion=False)
+    args = (layout, np.zeros(8), np.zeros(3), np.eye(3), None, None, None, (None, None, True))
+    assert ff._iterate_pinhole(*args, np.ones(6, bool), 3.0, False, 10) is None

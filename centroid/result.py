@@ -132,17 +132,19 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
     q, var0, m = q[keep], var0[keep], m[keep]
     half = q.size // 2
 
-    def median_ratio(a: float) -> float:
-        return float(np.partition(q / (var0 + a * m), half)[half])
+    def median_ratio_above(a: float) -> bool:
+        """Whether the median (element ``half`` in order) of r² / (σ_bg² + a·m) exceeds the χ²₁ median:
+        it does when more than ``q.size - half - 1`` ratios do (a count, not a partition)."""
+        return int(np.count_nonzero(q / (var0 + a * m) > _CHI2_1_MEDIAN)) >= q.size - half
 
     # the inverse gain a (ADU per e⁻) at which r² / (σ_bg² + a·m) has the χ²₁ median: robust against
     # neighbours, hot pixels and the odd misfit star; bisection on log a (to 0.1 %)
     lo, hi = np.log(1e-6), np.log(1e3)
-    if median_ratio(np.exp(lo)) <= _CHI2_1_MEDIAN:
+    if not median_ratio_above(np.exp(lo)):
         return None  # no shot noise measured above the background's
     for _ in range(15):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if median_ratio(np.exp(mid)) > _CHI2_1_MEDIAN else (lo, mid)
+        lo, hi = (mid, hi) if median_ratio_above(np.exp(mid)) else (lo, mid)
     return float(np.exp(-0.5 * (lo + hi)))
 
 

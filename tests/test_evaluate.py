@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -547,3 +548,17 @@ def test_bound_stats_by_hand():
     assert row["error_over_bound_p99"] == pytest.approx(np.percentile([0.5, 1.0, 3.0], 99))
     assert row["error_over_sigma_median"] == 1.5 and row["boresight_bound_median_arcsec"] == 20.0
     assert np.isnan(row["error_over_known_camera_bound_median"])  # no record has it
+
+
+def test_the_default_sweep_runs_on_the_papers_test6_only():
+    """A user's scene numbered 6 (``esa6.toml``) is not the paper's Test 6: no Table 4 rows unless asked."""
+    (paper6,) = ev.discover_tests(PAPER_DIR, "6")
+    sc = paper6.scene
+    mine = ev.TestCase(6, dataclasses.replace(sc, scene=dataclasses.replace(sc.scene, name="esa6")))
+    assert paper6.is_paper and not mine.is_paper
+    base = dict(runs=1, algorithms=("pyramid",), seed=3, sweep_sigmas_arcsec=(10.0,))
+    tables = {}
+    for label, case, any_scene in (("paper", paper6, False), ("mine", mine, False), ("asked", mine, True)):
+        res = ev.evaluate([case], ev.EvalConfig(**base, sweep_any_scene=any_scene), progress=False)
+        tables[label] = sorted({r["table"] for r in res.records})
+    assert tables == {"paper": ["3", "4"], "mine": ["3"], "asked": ["3", "4"]}

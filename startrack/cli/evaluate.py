@@ -84,8 +84,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--sweep-test",
         type=int,
-        default=6,
-        help="test whose frames the Table 4 sweep re-runs with each selected Pyramid (default 6; 0: no sweep)",
+        default=None,
+        help="test whose frames the Table 4 sweep re-runs with each selected Pyramid (default: the paper's "
+        "Test 6, when it is among the tests; N: the test numbered N, whatever its scene; 0: no sweep)",
     )
     p.add_argument(
         "--sweep-sigmas",
@@ -154,7 +155,7 @@ def canonical_command(args) -> str:
     if args.tests:
         parts += ["--tests", args.tests]
     parts += ["--algorithms", args.algorithms, "--seed", str(args.seed), "--workers", str(args.workers)]
-    if args.sweep_test != 6:
+    if args.sweep_test is not None:
         parts += ["--sweep-test", str(args.sweep_test)]
     if args.sweep_sigmas != "10,15,20,25,30,35,40":
         parts += ["--sweep-sigmas", args.sweep_sigmas]
@@ -212,7 +213,8 @@ def _config(args):
             levels=levels,
             algorithms=algorithms,
             seed=args.seed,
-            sweep_test=args.sweep_test or None,
+            sweep_test=(6 if args.sweep_test is None else args.sweep_test) or None,
+            sweep_any_scene=args.sweep_test is not None,
             sweep_sigmas_arcsec=sigmas,
             peers=not args.no_peers,
             peer_timeout_ms=args.peer_timeout_ms,

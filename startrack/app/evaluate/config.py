@@ -91,6 +91,9 @@ class EvalConfig:
         Run ``(test, run)`` draws from ``numpy.random.default_rng([seed, test, run])``.
     sweep_test : int or None
         Test whose frames the Table 4 sweep re-runs with each selected Pyramid (None: no sweep).
+    sweep_any_scene : bool
+        False (default): the sweep runs only when that test is the paper's own scene (a user's
+        ``esa6.toml`` is not the paper's Test 6); True: on whatever scene has that number.
     sweep_sigmas_arcsec : tuple of float
         σ values Pyramid assumes in the sweep.
     peers : bool
@@ -119,6 +122,7 @@ class EvalConfig:
     algorithms: tuple = DEFAULT_ALGORITHMS
     seed: int = 0
     sweep_test: int | None = PAPER_SWEEP_TEST
+    sweep_any_scene: bool = False
     sweep_sigmas_arcsec: tuple = SWEEP_SIGMAS_ARCSEC
     peers: bool = True
     peer_timeout_ms: float = 2000.0

@@ -31,7 +31,7 @@ def run_rng(seed: int, test: int, run: int) -> np.random.Generator:
 def _jobs(case: TestCase, config: EvalConfig) -> list[tuple]:
     """(algorithm, assumed σ or None, table) of one run: Table 3's algorithms, then Table 4's sweep."""
     jobs = [(a, None, "3") for a in config.algorithms]
-    if config.sweep_test == case.number:
+    if config.sweep_test == case.number and (case.is_paper or config.sweep_any_scene):
         jobs += [(p, s, "4") for p in PYRAMIDS if p in config.algorithms for s in config.sweep_sigmas_arcsec]
     return jobs
 

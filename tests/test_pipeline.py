@@ -157,9 +157,10 @@ def test_epsilon_factor_reaches_the_range_searches(paper_camera):
     from startrack.attitude import R_from_radec_roll
     from startrack.render.vectors import observe_vectors
 
+    plain = solver_for(load_scene("paper/test1"), "pyramid")  # cached first: same source and name
     scene = load_scene("paper/test1").with_section("identify", epsilon_factor=4.5)
     solver = solver_for(scene, "pyramid")
-    assert solver.config.n_sigma == 4.5
+    assert solver.config.n_sigma == 4.5 and plain.config.n_sigma == 3.0
     rng = np.random.default_rng(2)
     obs = observe_vectors(solver.catalog, R_from_radec_roll(83.8, -5.4, 20.0), paper_camera, paper_camera, 10.0, rng)
     res = solver.identify_vectors(obs.vectors_cam)

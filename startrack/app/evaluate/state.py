@@ -29,23 +29,33 @@ def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend:
     sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)
     if algorithm == "pyramid-paper":
         algorithm = "pyramid"  # the same solver; identify_with applies the paper's checks
-    key = ("solver", scene.source, scene.name, algorithm, sigma, bool(extend))
+    method, improved = ALGORITHMS[algorithm]
+    cfg = SolverConfig(
+        method=method,
+        sigma_arcsec=sigma,
+        mag_limit=float(scene.catalog.mag_limit),
+        n_sigma=float(scene.identify.epsilon_factor),
+        improved=improved,
+        epoch_jyear=float(scene.catalog.epoch_jyear),
+        extend=bool(extend),
+        time_budget_ms=None,  # results must not depend on the machine's load
+        # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
+        # test (every answer startrack gives a user passes it; see docs/architecture.md)
+        acceptance=algorithm not in PAPER_RULE_ALGORITHMS,
+    )
+    camera = scene.nominal_camera()
+    # keyed by what the solver is made of, not the scene's name: a scene changed in code
+    # (Scene.with_section) keeps its source and name
+    key = (
+        "solver",
+        repr(cfg),
+        camera.lensmodel,
+        tuple(map(float, camera.intrinsics)),
+        camera.width_px,
+        camera.height_px,
+    )
     if key not in _STATE:
-        method, improved = ALGORITHMS[algorithm]
-        cfg = SolverConfig(
-            method=method,
-            sigma_arcsec=sigma,
-            mag_limit=float(scene.catalog.mag_limit),
-            n_sigma=float(scene.identify.epsilon_factor),
-            improved=improved,
-            epoch_jyear=float(scene.catalog.epoch_jyear),
-            extend=bool(extend),
-            time_budget_ms=None,  # results must not depend on the machine's load
-            # the paper's NDSIA is reproduced as the paper specifies it, without our false-match
-            # test (every answer startrack gives a user passes it; see docs/architecture.md)
-            acceptance=algorithm not in PAPER_RULE_ALGORITHMS,
-        )
-        _STATE[key] = Solver(scene.nominal_camera(), cfg, databases=databases())
+        _STATE[key] = Solver(camera, cfg, databases=databases())
     return _STATE[key]
 
 

@@ -16,6 +16,7 @@ with a ``ValueError`` (:func:`read_image_header`, :func:`check_image_file`).
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -425,7 +426,8 @@ def _png_without_exif(p: Path) -> bool:
     return False  # truncated: let Pillow decide
 
 
-def _exif_time(p: Path) -> str | None:
+def _read_exif(p: Path):
+    """The file's EXIF (Pillow's ``Image.Exif``), or None when it has none or Pillow cannot read it."""
     if _png_without_exif(p):
         return None
     try:
@@ -436,11 +438,17 @@ def _exif_time(p: Path) -> str | None:
     Image.MAX_IMAGE_PIXELS = None  # only the header is read
     try:
         with Image.open(p) as im:
-            exif = im.getexif()
+            return im.getexif()
     except Exception:
-        return None  # not an image Pillow knows: it records no time we can read
+        return None  # not an image Pillow knows: it records nothing we can read
     finally:
         Image.MAX_IMAGE_PIXELS = old
+
+
+def _exif_time(p: Path) -> str | None:
+    exif = _read_exif(p)
+    if exif is None:
+        return None
     sub = exif.get_ifd(_EXIF_IFD)
     raw, subsec = sub.get(_EXIF_DATETIME_ORIGINAL), sub.get(_EXIF_SUBSEC_ORIGINAL)
     if raw is None:
@@ -455,6 +463,44 @@ def _exif_time(p: Path) -> str | None:
     return _to_utc_text(text, "UTC", f"{p}: EXIF DateTimeOriginal")
 
 
+_EXIF_EXPOSURE_TIME = 0x829A  # in the Exif sub-IFD
+
+
+def read_image_exposure_s(path) -> float | None:
+    """The exposure time a file's header records, s: FITS ``EXPTIME`` (or ``EXPOSURE``), EXIF ``ExposureTime``.
+
+    None when the file records none (PNG, a FITS or JPEG without it) or cannot be read; a value
+    that is not a positive number is ignored (None).
+    """
+    p = Path(path)
+    if not p.is_file():
+        return None
+    if p.name.lower().endswith(FITS_SUFFIXES):
+        value = _fits_exposure(p)
+    else:
+        exif = _read_exif(p)
+        value = None if exif is None else exif.get_ifd(_EXIF_IFD).get(_EXIF_EXPOSURE_TIME)
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) and value > 0 else None
+
+
+def _fits_exposure(p: Path):
+    try:
+        from astropy.io import fits
+
+        with fits.open(p, memmap=True, lazy_load_hdus=True) as hdul:
+            for hdu in hdul:
+                for key in ("EXPTIME", "EXPOSURE"):
+                    if key in hdu.header:
+                        return hdu.header[key]
+    except Exception:
+        return None
+    return None
+
+
 __all__ = [
     "LoadedImage",
     "ImageHeader",
@@ -464,5 +510,6 @@ __all__ = [
     "check_image_file",
     "to_grey",
     "read_image_time",
+    "read_image_exposure_s",
     "FITS_SUFFIXES",
 ]

@@ -27,9 +27,6 @@ import numpy as np
 IDENTIFY_FORMAT = "startrack.identify/1"
 FIT_FORMAT = "startrack.fit-scene/1"
 
-_EXIF_IFD = 0x8769
-_EXIF_EXPOSURE_TIME = 0x829A
-
 
 @dataclass(frozen=True)
 class ReplaySource:
@@ -79,53 +76,10 @@ class ReplaySource:
 
 # ---- the real frames' headers ------------------------------------------------------------------
 def image_exposure_s(path) -> float | None:
-    """The exposure time a file's header records, s: FITS ``EXPTIME`` (or ``EXPOSURE``), EXIF ``ExposureTime``.
+    """The exposure time a file's header records, s (:func:`startrack.imageio.read_image_exposure_s`)."""
+    from startrack.imageio import read_image_exposure_s
 
-    None when the file records none (PNG, a FITS or JPEG without it) or cannot be read; a value
-    that is not a positive number is ignored (None).
-    """
-    p = Path(path)
-    if not p.is_file():
-        return None
-    if p.name.lower().endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")):
-        value = _fits_exposure(p)
-    else:
-        value = _exif_exposure(p)
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) and value > 0 else None
-
-
-def _fits_exposure(p: Path):
-    try:
-        from astropy.io import fits
-
-        with fits.open(p, memmap=True, lazy_load_hdus=True) as hdul:
-            for hdu in hdul:
-                for key in ("EXPTIME", "EXPOSURE"):
-                    if key in hdu.header:
-                        return hdu.header[key]
-    except Exception:
-        return None
-    return None
-
-
-def _exif_exposure(p: Path):
-    try:
-        from PIL import Image
-    except ImportError:
-        return None
-    old = Image.MAX_IMAGE_PIXELS
-    Image.MAX_IMAGE_PIXELS = None  # only the header is read
-    try:
-        with Image.open(p) as im:
-            return im.getexif().get_ifd(_EXIF_IFD).get(_EXIF_EXPOSURE_TIME)
-    except Exception:
-        return None
-    finally:
-        Image.MAX_IMAGE_PIXELS = old
+    return read_image_exposure_s(path)
 
 
 def _image_time(path) -> str | None:

@@ -202,6 +202,10 @@ class FrameFit:
         Set by :func:`select_frame_model` when it held camera terms: the expected squared
         error of this attitude with the held terms uncertain as their priors state (see
         :attr:`attitude_covariance_rad2`); None when every term was fitted.
+    held_fit : FrameFit or None
+        Set by :func:`select_frame_model` when it freed the principal point: the fit it made with
+        the principal point held (the alternative the F-test rejected), so that an answer can be
+        tested under both models (the false-match test: ``Solver.acceptance_of``).
     """
 
     camera: Camera
@@ -214,6 +218,7 @@ class FrameFit:
     rms_px: float
     weights: np.ndarray
     marginal_rotation_covariance_rad2: np.ndarray | None = None
+    held_fit: FrameFit | None = None
 
     @property
     def rotation_covariance_rad2(self) -> np.ndarray:
@@ -497,6 +502,7 @@ def select_frame_model(
         **kw,
     )
     if m >= min_stars_pp and fit_f and _f_test_p_value(base, full) < alpha:
+        full.held_fit = base
         return full
     base.marginal_rotation_covariance_rad2 = held_attitude_covariance_rad2(base.R_cam_icrs, full)
     return base

@@ -108,6 +108,10 @@ class Identification:
         The same conditional on the camera the attitude refers to (``camera_for``): the
         scatter between frames that share that camera (the camera's error, common to them,
         cancels in their relative rotation; the tracker's rate and window).
+    held_pp_answer : tuple or None
+        When the final fit freed the principal point: ``(camera, R_cam_icrs, fitted terms)`` of the
+        same stars fitted with it held (f only), the model the F-test rejected. The false-match test
+        tries both models and pays for the second try (see docs/architecture.md).
     """
 
     status: str
@@ -122,6 +126,7 @@ class Identification:
     acceptance: object | None = None  # startrack.identify.acceptance.Acceptance, set by the service
     attitude_covariance_arcsec2: np.ndarray | None = None
     relative_attitude_covariance_arcsec2: np.ndarray | None = None
+    held_pp_answer: tuple | None = None
 
     def camera_for(self, camera):
         """The camera the attitude refers to: ``camera`` (the one the observations were read with)

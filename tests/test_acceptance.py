@@ -206,3 +206,18 @@ def test_random_blob_images_are_not_identified(solver):
             img[sl] += amp * np.exp(-((xx[sl] - cx) ** 2 + (yy[sl] - cy) ** 2) / (2 * 1.2**2))
         res = solver.identify_image(np.clip(img, 0, 65535).astype(np.uint16))
         assert not res.ok
+
+
+def test_a_correct_five_star_answer_with_the_axis_freed_is_accepted():
+    """Test 5, vector-level runs whose final fit frees the principal point from 5 stars: 3 fitted terms
+    leave one match as evidence, so the answer is also tested with the axis held (f only, the model the
+    F-test rejected), paying a factor 2 in hypotheses; the correct answers pass, none with a wrong star."""
+    from pathlib import Path
+
+    from startrack.app.evaluate import EvalConfig, discover_tests, run_one
+
+    (case,) = discover_tests(Path(__file__).resolve().parents[1] / "scenes" / "paper", "5")
+    cfg = EvalConfig(runs=1000, levels=("vectors",), algorithms=("auto",), seed=0, sweep_test=None, peers=False)
+    recs = [rec for run in (191, 561, 577) for rec in run_one(case, run, cfg)]
+    assert [r["ok"] for r in recs] == [True] * 3
+    assert [r["n_correct"] for r in recs] == [r["n_identified"] for r in recs] and all(r["n_wrong"] == 0 for r in recs)

@@ -483,6 +483,8 @@ class Solver:
         old = ident.camera_fit
         cam = fit.camera
         ident.R_cam_icrs = fit.R_cam_icrs
+        held = fit.held_fit
+        ident.held_pp_answer = None if held is None else (held.camera, held.R_cam_icrs, int("f" in held.names))
         if "f" in fit.names:
             ident.camera_fit = CameraFit(
                 focal_length_px=cam.focal_length_px,
@@ -533,11 +535,25 @@ class Solver:
         velocity the attitude was corrected for (the matched stars' residuals are taken at
         their apparent directions).
         """
+        fit = ident.camera_fit
+        terms = 0 if fit is None else (3 if fit.principal_point_fitted else 1)
+        models = [(ident.camera_for(self.camera), np.asarray(ident.R_cam_icrs, float), terms)]
+        if ident.held_pp_answer is not None and terms == 3:
+            # a freed principal point makes 2 more matches free: a correct 5-star answer would fail
+            # where the f-only model the F-test rejected passes; try both, Bonferroni over the two
+            models.append(ident.held_pp_answer)
+        tests = [
+            self._acceptance_at(x_px, y_px, ident, cam, R, t, len(models) * n_trials, catalog, velocity_kms)
+            for cam, R, t in models
+        ]
+        return min(tests, key=lambda a: a.log10_false_match_probability)
+
+    def _acceptance_at(self, x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog, velocity_kms):
+        """The false-match test of ``ident``'s matches under one camera model (``cam``, ``R``, ``terms`` fitted)."""
         from startrack.camera import stars_in_view
         from startrack.identify.acceptance import false_match_test, free_matches
 
-        cam = ident.camera_for(self.camera)
-        R = np.asarray(ident.R_cam_icrs, float)
+        R = np.asarray(R, float)
         sel = np.flatnonzero(ident.hip >= 0)
         q = np.column_stack([x_px, y_px])
         r = catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])]
@@ -550,8 +566,6 @@ class Solver:
         rows, _, _ = stars_in_view(catalog, R, cam)
         finite = np.all(np.isfinite(q), axis=1)
         n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
-        fit = ident.camera_fit
-        terms = 0 if fit is None else (3 if fit.principal_point_fitted else 1)
         return false_match_test(
             resid,
             n_observed=max(n_obs, sel.size),

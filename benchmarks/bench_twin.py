@@ -28,6 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from startrack.app.twin.report_md import format_value  # noqa: E402 - after the path set-up
+
 TERMS = [
     ("sensor.gain_e_per_adu", "gain, e/ADU"),
     ("sensor.read_noise_e", "read noise, e"),
@@ -49,16 +51,6 @@ TERMS = [
     ("false_stars.max_count", "false stars max_count"),
     ("diagnostics.noise_correlation", "noise correlation (white: 1)"),
 ]
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    return str(v)
 
 
 def _cli(argv) -> int:
@@ -242,8 +234,8 @@ def markdown(results: dict, figures: dict, evaluate_runs: int = 0) -> list[str]:
             if e is None:
                 cells.append("–")
                 continue
-            sig = "" if e["sigma"] is None else f" ± {_fmt(e['sigma'])}"
-            cells.append(f"{_fmt(e['value'])}{sig} ({e['status'][0]})")
+            sig = "" if e["sigma"] is None else f" ± {format_value(e['sigma'])}"
+            cells.append(f"{format_value(e['value'])}{sig} ({e['status'][0]})")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [
         "",

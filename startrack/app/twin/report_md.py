@@ -4,13 +4,14 @@ the per-frame measurements of the real frames, from the JSON report of :mod:`sta
 from __future__ import annotations
 
 
-def _num(v) -> str:
+def format_value(v) -> str:
+    """A report cell: floats to 4 significant digits, lists bracketed, None as a dash."""
     if v is None:
         return "–"
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_num(x) for x in v) + "]"
+        return "[" + ", ".join(format_value(x) for x in v) + "]"
     return str(v)
 
 
@@ -26,7 +27,7 @@ def report_markdown(report: dict) -> str:
     ]
     for key, e in report["estimates"].items():
         note = str(e["note"]).replace("|", "/")
-        lines.append(f"| `{key}` | {_num(e['value'])} | {_num(e['sigma'])} | {e['status']} | {note} |")
+        lines.append(f"| `{key}` | {format_value(e['value'])} | {format_value(e['sigma'])} | {e['status']} | {note} |")
     lines += [
         "",
         "## Frames",
@@ -37,8 +38,8 @@ def report_markdown(report: dict) -> str:
     for f in report["frames"]:
         lines.append(
             f"| {f['name']} | {'yes' if f['identified'] else 'no'} | {f['detections']} | {f['identified_stars']} | "
-            f"{f['false_detections']} | {_num(f['background_adu'])} | {_num(f['noise_adu'])} | "
-            f"{_num(f['psf_sigma_px'])} | {_num(f['sky_e_per_s'])} |"
+            f"{f['false_detections']} | {format_value(f['background_adu'])} | {format_value(f['noise_adu'])} | "
+            f"{format_value(f['psf_sigma_px'])} | {format_value(f['sky_e_per_s'])} |"
         )
     return "\n".join(lines) + "\n"
 

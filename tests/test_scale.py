@@ -240,7 +240,8 @@ def test_identify_folder_on_a_cluster_equals_local(client, tmp_path):
     solver = Solver(Camera.read(cam), cfg)
     want = [frame_result_to_dict(solver.identify_image(p, name=str(p)), cfg) for p in paths[:-1]]
     strip = [{k: v for k, v in d.items() if k != "timings_ms"} for d in got]
-    assert strip[:-1] == [{k: v for k, v in d.items() if k != "timings_ms"} for d in want]
+    # the same answers; floats within 1e-6 (a Dask worker computes with one BLAS thread)
+    assert first_difference(strip[:-1], [{k: v for k, v in d.items() if k != "timings_ms"} for d in want]) is None
     assert strip[-1]["status"] == "error" and "missing.png" in strip[-1]["image"]
     assert any(d["n_identified"] >= 4 for d in got[:-1])
     unordered = list(identify_folder_distributed(paths, cam, cfg, client, chunk_size=1, ordered=False))

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from startrack.app.answer_test import acceptance_at
 from startrack.app.databases import DatabaseStore
 from startrack.camera import Camera
 from startrack.catalog import Catalog, load_raw_catalog
@@ -543,38 +544,21 @@ class Solver:
             # where the f-only model the F-test rejected passes; try both, Bonferroni over the two
             models.append(ident.held_pp_answer)
         tests = [
-            self._acceptance_at(x_px, y_px, ident, cam, R, t, len(models) * n_trials, catalog, velocity_kms)
+            acceptance_at(
+                x_px,
+                y_px,
+                ident,
+                cam,
+                R,
+                t,
+                len(models) * n_trials,
+                catalog,
+                velocity_kms,
+                self.config.max_false_match_probability,
+            )
             for cam, R, t in models
         ]
         return min(tests, key=lambda a: a.log10_false_match_probability)
-
-    def _acceptance_at(self, x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog, velocity_kms):
-        """The false-match test of ``ident``'s matches under one camera model (``cam``, ``R``, ``terms`` fitted)."""
-        from startrack.camera import stars_in_view
-        from startrack.identify.acceptance import false_match_test, free_matches
-
-        R = np.asarray(R, float)
-        sel = np.flatnonzero(ident.hip >= 0)
-        q = np.column_stack([x_px, y_px])
-        r = catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])]
-        if velocity_kms is not None:
-            from startrack.aberration import aberrate
-
-            r = aberrate(r, velocity_kms)
-        pred = cam.project(r @ R.T)
-        resid = np.linalg.norm(pred - q[sel], axis=1)
-        rows, _, _ = stars_in_view(catalog, R, cam)
-        finite = np.all(np.isfinite(q), axis=1)
-        n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
-        return false_match_test(
-            resid,
-            n_observed=max(n_obs, sel.size),
-            n_catalog_in_field=rows.size,
-            field_area_px2=float(cam.width_px * cam.height_px),
-            n_free=free_matches(ident.method, terms),
-            n_trials=max(int(n_trials), 1),
-            threshold=self.config.max_false_match_probability,
-        )
 
     def load_image(self, image_or_path, name: str | None = None):
         """``(image, name)``: a file read (:func:`startrack.imageio.read_image`) or an array taken as is,

@@ -170,10 +170,12 @@ def kernels_dir() -> Path:
 def _stamp() -> str:
     """What a build depends on: the kernel sources, numba, numpy, Python, the CPU."""
     h = hashlib.sha256()
-    files = sorted({sys.modules[k.__module__].__file__ for k in _KERNELS if k.__module__ in sys.modules} | {__file__})
-    for f in files:
-        h.update(f.encode())
-        h.update(Path(f).read_bytes())
+    # by module name, not path: a moved checkout or a git worktree of the same sources reuses the build
+    files = {k.__module__: sys.modules[k.__module__].__file__ for k in _KERNELS if k.__module__ in sys.modules}
+    files[__name__] = __file__
+    for name in sorted(files):
+        h.update(name.encode())
+        h.update(Path(files[name]).read_bytes())
     h.update(f"numba {_numba_version()} numpy {np.__version__} {sys.version} {platform.machine()} {_cpu()}".encode())
     return h.hexdigest()[:16]
 

@@ -95,3 +95,18 @@ def test_kernel_build_command_refuses_unknown_options(capsys):
 
     assert kernels.main(["--bogus"]) == 2
     assert "--if-stale" in capsys.readouterr().err
+
+
+def test_build_stamp_follows_the_sources_not_their_paths(tmp_path, monkeypatch):
+    """A copy of the same kernel sources elsewhere (a moved checkout, a git worktree) reuses the build;
+    an edited kernel file makes it stale."""
+    import startrack.identify.kvector as kv
+    from startrack import compiled
+
+    before = compiled._stamp()
+    copy = tmp_path / "kvector.py"
+    copy.write_bytes(open(kv.__file__, "rb").read())
+    monkeypatch.setattr(kv, "__file__", str(copy))
+    assert compiled._stamp() == before
+    copy.write_bytes(copy.read_bytes() + b"\n# edited\n")
+    assert compiled._stamp() != before

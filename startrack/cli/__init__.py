@@ -98,30 +98,6 @@ def _folder_files(folder, suffixes) -> list[str]:
     ]
 
 
-def is_folder_output(out) -> bool:
-    """Whether output path ``out`` names a folder: an existing one, or a path ending in ``/``."""
-    from pathlib import Path
-
-    return Path(out).is_dir() or str(out).endswith(("/", "\\"))
-
-
-def check_output_folder(out) -> None:
-    """``PermissionError`` (exit 1) unless the folder of output ``out`` can be written (or created), checked
-    before any frame is processed; ``NotADirectoryError`` when a path component is a file."""
-    import os
-    from pathlib import Path
-
-    p = Path(out)
-    folder = p if is_folder_output(out) else p.parent
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise NotADirectoryError(20, "not a folder (checked before starting)", str(existing))
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise PermissionError(13, "folder is not writable (checked before starting)", str(existing))
-
-
 class Progress:
     """A tqdm progress bar on stderr for several items (none with ``quiet`` or one item); tqdm loads lazily.
 

@@ -20,7 +20,6 @@ from startrack.cli import (
     CliError,
     Progress,
     add_viz_options,
-    check_output_folder,
     expand_inputs,
     viz_from_args,
 )
@@ -31,7 +30,7 @@ from startrack.cli.centroid_options import (
     centroid_tuning,
     check_centroid_tuning,
 )
-from startrack.cli.safety import check_outputs
+from startrack.cli.safety import check_output_folder, check_outputs
 
 if TYPE_CHECKING:
     import numpy as np

@@ -7,7 +7,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from startrack.cli import CliError, add_viz_options, check_output_folder, viz_from_args
+from startrack.cli import CliError, add_viz_options, viz_from_args
+from startrack.cli.safety import check_output_folder
 
 FALSE_FIELD_DEFAULTS = dict(
     false_fields=0, false_field_stars=(10, 60), false_dense_share=0.1, false_dense_max_stars=500

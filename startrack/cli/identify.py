@@ -16,9 +16,7 @@ from startrack.cli import (
     CliError,
     Progress,
     add_viz_options,
-    check_output_folder,
     expand_inputs,
-    is_folder_output,
     viz_from_args,
 )
 from startrack.cli.centroid_options import OptionError, add_centroid_tuning, centroid_tuning, check_centroid_tuning
@@ -32,7 +30,7 @@ from startrack.cli.identify_track import (  # noqa: F401 (re-exported: tracking 
     frame_times_s,
     truth_time_s,
 )
-from startrack.cli.safety import check_outputs
+from startrack.cli.safety import check_output_folder, check_outputs, is_folder_output
 from startrack.cli.solver_options import add_solver_options, solver_config
 from startrack.cli.wcs_options import add_wcs_options, wcs_output_names, write_wcs_outputs
 from startrack.limits import MAX_CENTROID_FILE_BYTES, MAX_CENTROIDS_PER_FRAME, format_bytes

@@ -106,4 +106,31 @@ def check_outputs(inputs, outputs, *, allow_overwrite: dict | None = None) -> No
             )
 
 
-__all__ = ["HELP_WIDTH", "add_quiet_option", "check_outputs", "epilog", "wrap"]
+def is_folder_output(out) -> bool:
+    """Whether output path ``out`` names a folder: an existing one, or a path ending in ``/``."""
+    return Path(out).is_dir() or str(out).endswith(("/", "\\"))
+
+
+def check_output_folder(out) -> None:
+    """``PermissionError`` (exit 1) unless the folder of output ``out`` can be written (or created), checked
+    before any frame is processed; ``NotADirectoryError`` when a path component is a file."""
+    p = Path(out)
+    folder = p if is_folder_output(out) else p.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise NotADirectoryError(20, "not a folder (checked before starting)", str(existing))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise PermissionError(13, "folder is not writable (checked before starting)", str(existing))
+
+
+__all__ = [
+    "HELP_WIDTH",
+    "add_quiet_option",
+    "check_output_folder",
+    "check_outputs",
+    "epilog",
+    "is_folder_output",
+    "wrap",
+]

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from startrack.cli import CliError, check_output_folder, is_folder_output
-from startrack.cli.safety import check_outputs
+from startrack.cli import CliError
+from startrack.cli.safety import check_output_folder, check_outputs, is_folder_output
 
 WCS_FITS = ("auto", "camera", "matches")
 MATCH_SUFFIXES = (".csv", ".fits", ".fit", ".fts")

@@ -7,6 +7,7 @@ import numpy as np
 
 from startrack.app import viz
 from startrack.app.evaluate import recording
+from startrack.app.truth import MATCH_RADIUS_PX, nearest_true_hip
 from startrack.cli import main
 
 TINY = ["paper/test1", "--runs", "2", "--algorithms", "pyramid,auto", "--sweep-test", "0", "--no-figures", "-q"]
@@ -98,16 +99,16 @@ def test_error_histogram_counts_by_brute_force():
     assert counts.tolist() == expect and counts.sum() == 500
 
 
-def test_true_hip_of_by_brute_force():
+def test_nearest_true_hip_by_brute_force():
     rng = np.random.default_rng(2)
     stars = rng.uniform(0, 100, (40, 2))
     hip = np.arange(1000, 1040)
     q = np.vstack([stars[:10] + rng.normal(0, 0.3, (10, 2)), rng.uniform(0, 100, (30, 2))])
-    got = recording.true_hip_of(q, stars, hip)
+    got = nearest_true_hip(q, stars, hip)
     d = np.linalg.norm(q[:, None, :] - stars[None, :, :], axis=2)
-    expect = np.where(d.min(axis=1) <= recording.MATCH_RADIUS_PX, hip[d.argmin(axis=1)], -1)
+    expect = np.where(d.min(axis=1) <= MATCH_RADIUS_PX, hip[d.argmin(axis=1)], -1)
     assert np.array_equal(got, expect) and np.all(got[:10] == hip[:10])
-    assert recording.true_hip_of(q, np.zeros((0, 2)), []).tolist() == [-1] * len(q)
+    assert nearest_true_hip(q, np.zeros((0, 2)), []).tolist() == [-1] * len(q)
 
 
 def test_image_level_sample_has_the_image(tmp_path):

@@ -28,8 +28,7 @@ import math
 
 import numpy as np
 
-#: an identified centroid is a true star when a truth star lies within this radius (as the scoring)
-MATCH_RADIUS_PX = 1.5
+from startrack.app.truth import MATCH_RADIUS_PX
 
 BOUND_KEYS = (
     "boresight_bound_arcsec",

@@ -29,6 +29,7 @@ from startrack.app import viz
 from startrack.app.evaluate import state
 from startrack.app.evaluate.records import run_rng
 from startrack.app.evaluate.stats import algorithm_label
+from startrack.app.truth import nearest_true_hip
 
 TEST_TIMELINE = "test"
 SIGMA_TIMELINE = "assumed_sigma_arcsec"
@@ -51,10 +52,6 @@ BAR_METRICS = ("n_id_pct", "precision_pct", "attitude_error_median_arcsec", "att
 HISTOGRAM_EDGES_LOG10_ARCSEC = np.linspace(-1.0, 6.0, 29)
 """Bin edges of the attitude-error histograms, log10(arcsec): 0.1″ to 10⁶″ (≈ 278°) in 0.25 steps; errors
 outside go to the first or last bin."""
-
-MATCH_RADIUS_PX = 1.5
-"""A centroid is a true star's when it lies this close to the star's true position (as in
-:func:`startrack.app.truth.score_against_truth`)."""
 
 
 def _path(level: str, *parts) -> str:
@@ -184,22 +181,8 @@ def _image_sample(v: viz.Viz, case, config, run: int = 0) -> None:
         hip = ident.hip if ident.ok else np.full(rx.size, -1)
         q = np.column_stack([rx, ry])
         prefix = f"{base}/image/{alg.replace(':', '_')}"
-        viz.log_sample_identification(v, prefix, cat_px, cat_hip, q, hip, true_hip_of(q, cat_px, cat_hip))
+        viz.log_sample_identification(v, prefix, cat_px, cat_hip, q, hip, nearest_true_hip(q, cat_px, cat_hip))
         v.log_text(f"{base}/{alg.replace(':', '_')}/status", _status(alg, ident))
-
-
-def true_hip_of(q_px, star_px, star_hip, radius_px: float = MATCH_RADIUS_PX) -> np.ndarray:
-    """The HIP number of the true star nearest each centroid ``q_px`` (N, 2) within ``radius_px``, else -1."""
-    from scipy.spatial import cKDTree
-
-    q = np.asarray(q_px, float).reshape(-1, 2)
-    out = np.full(len(q), -1, np.int64)
-    if len(star_px) == 0 or len(q) == 0:
-        return out
-    d, idx = cKDTree(np.asarray(star_px, float)).query(q, k=1)
-    near = d <= radius_px
-    out[near] = np.asarray(star_hip, np.int64)[idx[near]]
-    return out
 
 
 def _status(alg: str, ident) -> str:
@@ -217,4 +200,4 @@ def log_evaluation(v: viz.Viz, result, cases, config) -> None:
     log_samples(v, cases, config)
 
 
-__all__ = ["log_evaluation", "log_summary", "log_samples", "error_histogram", "summary_markdown", "true_hip_of"]
+__all__ = ["log_evaluation", "log_summary", "log_samples", "error_histogram", "summary_markdown"]

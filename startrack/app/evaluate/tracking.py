@@ -29,9 +29,9 @@ from dataclasses import asdict
 
 import numpy as np
 
-from startrack.app.evaluate.bounds import MATCH_RADIUS_PX
 from startrack.app.solver import Solver, SolverConfig
 from startrack.app.tracker import LOST_IN_SPACE, NONE, TRACK, Tracker
+from startrack.app.truth import MATCH_RADIUS_PX, score_against_truth
 
 SEQUENCE_SCENES = ("sequence/slow", "sequence/fast", "sequence/drifted")
 """The packaged sequence scenes the tracking test runs."""
@@ -46,20 +46,8 @@ def sequence_seed(seed: int, scene_index: int, run: int) -> int:
 
 def score_frame(x_px, y_px, hip, truth: dict, radius_px: float = MATCH_RADIUS_PX) -> tuple[int, int]:
     """(correct, wrong) identified centroids of one frame against its truth (``stars``: hip, x, y px)."""
-    from scipy.spatial import cKDTree
-
-    hip = np.asarray(hip)
-    sel = hip >= 0
-    if not sel.any():
-        return 0, 0
-    stars = truth.get("stars", [])
-    if not stars:
-        return 0, int(sel.sum())
-    tx = np.array([[s["x"], s["y"]] for s in stars], float)
-    th = np.array([s["hip"] for s in stars])
-    d, j = cKDTree(tx).query(np.column_stack([np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel]]), k=1)
-    good = (d <= radius_px) & (th[j] == hip[sel])
-    return int(good.sum()), int((~good).sum())
+    sc = score_against_truth(x_px, y_px, hip, truth, radius_px)
+    return sc["correct"], sc["wrong"]
 
 
 def _frame_record(res, truth: dict, lis) -> dict:

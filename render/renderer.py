@@ -18,7 +18,8 @@ One frame (see startrack.scene for the parameters):
 4. sky background (optionally a linear gradient, vignetted), dark current, hot pixels
    (random ones and those of the ``hot_pixel_map`` file);
 5. the detector (startrack.render.sensor): Poisson shot noise, full well,
-   read noise, gain, bias, bit depth;
+   read noise, gain, bias, bit depth; with ``[sensor] noise_correlation_px`` > 0 the noise is
+   correlated between neighbouring pixels at the same per-pixel σ (startrack.render.correlated);
 6. the camera's output (startrack.render.output, ``[output]``): tone curve, dark subtraction,
    the file's sample type.
 
@@ -47,6 +48,7 @@ from startrack.aberration import apparent_catalog
 from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R, random_attitudes
 from startrack.camera import stars_in_view
 from startrack.geometry import rotation_exp
+from startrack.render.correlated import correlated_adu
 from startrack.render.motion import smear_steps, smeared_positions
 from startrack.render.optics import psf_sigma_at, throughput_map, vignetting_throughput
 from startrack.render.output import stored_levels
@@ -176,7 +178,9 @@ class Renderer:
         self.hot_pixels, self.hot_rates_e_per_s = hot_pixel_table(scene)
         rate = background_rate_e_per_s(scene)
         self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))
-        self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if np.isscalar(self.background_e) else None
+        self.noise_correlation_px = float(s.noise_correlation_px)
+        white_flat = np.isscalar(self.background_e) and self.noise_correlation_px == 0
+        self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if white_flat else None
         self.rate_rad_per_s = np.radians(np.asarray(scene.motion.angular_rate_deg_per_s, float))
         self._sequence: dict[int, tuple[list, np.ndarray]] = {}  # seed -> (attitudes so far, rates deg/s)
 
@@ -241,10 +245,12 @@ class Renderer:
         H, W = self.shape
         t = self.scene.sensor.exposure_s
         hot_e = self.hot_rates_e_per_s * t
-        if self._sampler is None:  # spatially varying background: every pixel drawn exactly
-            lam = np.array(self.background_e, float).reshape(-1)
+        if self._sampler is None:  # varying background or correlated noise: every pixel drawn
+            lam = np.array(np.broadcast_to(self.background_e, (H, W)), float).reshape(-1)
             np.add.at(lam, signal_index, signal_e)
             lam[self.hot_pixels] += hot_e
+            if self.noise_correlation_px > 0:
+                return correlated_adu(lam.reshape(H, W), self.sensor, self.noise_correlation_px, rng)
             return sample_adu(lam, self.sensor, rng).reshape(H, W)
         img = self._sampler.sample(H * W, rng)
         if len(self.hot_pixels):

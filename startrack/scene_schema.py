@@ -106,7 +106,11 @@ class SensorSpec:
     A star of magnitude m yields ``zero_point_photons_per_s * quantum_efficiency
     * 10**(-0.4 m) * exposure_s`` electrons. Pixel values are ADU:
     ``round(e / gain_e_per_adu + bias_adu)`` with the collected charge clipped at
-    ``full_well_e`` and the result clipped to ``[0, 2**bit_depth - 1]``.
+    ``full_well_e`` and the result clipped to ``[0, 2**bit_depth - 1]``. With
+    ``noise_correlation_px`` σ > 0 the shot and read noise are convolved with a pixel-sampled
+    Gaussian of that σ normalised to keep each pixel's noise σ (demosaiced, resampled or
+    compressed frames: neighbours share noise, so a detection filter sees more of it);
+    m×m block means then have ``R_m`` times the variance of white noise's (startrack.render.correlated).
     """
 
     exposure_s: float = _key(0.1, "exposure time, s", lo=0, lo_open=True, hi=3600)
@@ -133,6 +137,14 @@ class SensorSpec:
         "row (integer column and row on the imager, extra dark current e/s >= 0); added to the "
         "hot_pixel_count random ones (rates add where both fall)",
         kind="str",
+        omit_default=True,
+    )
+    noise_correlation_px: float = _key(
+        0.0,
+        "σ of the Gaussian that correlates the pixel noise between neighbours, px (0: white); every pixel "
+        "keeps its noise σ",
+        lo=0,
+        hi=4,
         omit_default=True,
     )
 

@@ -43,6 +43,21 @@ def test_discover_paper_tests_folder_and_packaged():
     assert [c.number for c in one] == [4]
 
 
+def test_user_scene_names_are_not_test_numbers(tmp_path):
+    """``test<N>.toml`` is Test N; ``feb16.toml`` is not Test 16: other names follow the highest N."""
+    text = (PAPER_DIR / "test2.toml").read_text()
+    for name in ("test2.toml", "feb16.toml", "esa.toml"):
+        (tmp_path / name).write_text(text)
+    cases = ev.discover_tests(tmp_path)
+    assert {c.scene.source.rsplit("/", 1)[-1]: c.number for c in cases} == {
+        "test2.toml": 2,
+        "esa.toml": 3,
+        "feb16.toml": 4,
+    }
+    assert [c.number for c in ev.discover_tests(tmp_path / "feb16.toml")] == [1]
+    assert [c.number for c in ev.discover_tests(tmp_path / "test2.toml")] == [2]
+
+
 def test_parse_tests():
     assert ev.parse_tests("1,3,7") == (1, 3, 7)
     assert ev.parse_tests("1-3, 8,2") == (1, 2, 3, 8)

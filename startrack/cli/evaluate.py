@@ -32,8 +32,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "scenes",
         metavar="SCENES",
-        help="folder of scene files (test<N>.toml) or one scene file; "
-        "packaged names work too (scenes/paper, paper/test3)",
+        help="folder of scene files or one scene file: test<N>.toml is Test N, other names are numbered "
+        "after the highest N (one file alone: Test 1); packaged names work too (scenes/paper, paper/test3)",
     )
     p.add_argument("--runs", type=int, default=1000, help="runs per test (default 1000, as in the paper)")
     p.add_argument(

@@ -239,9 +239,23 @@ def parse_tests(text: str | None) -> tuple[int, ...] | None:
     return tuple(sorted(set(out)))
 
 
-def _test_number(path: Path, default: int) -> int:
-    m = re.search(r"(\d+)$", path.stem)
-    return int(m.group(1)) if m else default
+def _test_number(path: Path) -> int | None:
+    """N of a scene file named ``test<N>.toml`` (``test_3``, ``Test-3`` too), else None."""
+    m = re.fullmatch(r"test[_-]?(\d+)", path.stem, flags=re.IGNORECASE)
+    return int(m.group(1)) if m else None
+
+
+def _numbered(names) -> list[int]:
+    """Test numbers of scene files in order: ``test<N>`` gives N, any other name the next number after
+    the highest of those (in order), so that ``feb16.toml`` is not taken for Test 16."""
+    nums = [_test_number(Path(n)) for n in names]
+    nxt = max((n for n in nums if n is not None), default=0) + 1
+    out = []
+    for n in nums:
+        if n is None:
+            n, nxt = nxt, nxt + 1
+        out.append(n)
+    return out
 
 
 def _packaged_cases(path) -> list[TestCase]:
@@ -254,17 +268,17 @@ def _packaged_cases(path) -> list[TestCase]:
     if res is not None and res.is_dir():
         items = sorted((r for r in res.iterdir() if r.name.endswith(".toml")), key=lambda r: r.name)
         return [
-            TestCase(
-                _test_number(Path(r.name), i + 1),
-                parse_scene(r.read_text(encoding="utf-8"), f"startrack.scenes:{name}/{r.name}"),
-            )
-            for i, r in enumerate(items)
+            TestCase(n, parse_scene(r.read_text(encoding="utf-8"), f"startrack.scenes:{name}/{r.name}"))
+            for n, r in zip(_numbered(r.name for r in items), items)
         ]
-    return [TestCase(_test_number(Path(name), 1), load_scene(path))]  # FileNotFoundError if absent
+    return [TestCase(_numbered([name])[0], load_scene(path))]  # FileNotFoundError if absent
 
 
 def discover_tests(path, tests=None) -> list[TestCase]:
-    """The tests of a scene folder (every ``*.toml``, numbered from ``test<N>``) or of one scene file.
+    """The tests of a scene folder (every ``*.toml``) or of one scene file.
+
+    ``test<N>.toml`` is Test N; other names are numbered after the highest N, in name order
+    (one file alone: Test 1).
 
     ``path`` may also name a packaged folder or scene (``scenes/paper``, ``paper``,
     ``paper/test3``) when no such file exists. ``tests`` keeps only those numbers.
@@ -279,9 +293,9 @@ def discover_tests(path, tests=None) -> list[TestCase]:
         files = sorted(p.glob("*.toml"))
         if not files:
             raise FileNotFoundError(f"{p}: no scene files (*.toml) in this folder")
-        cases = [TestCase(_test_number(f, i + 1), load_scene(f)) for i, f in enumerate(files)]
+        cases = [TestCase(n, load_scene(f)) for n, f in zip(_numbered(f.name for f in files), files)]
     elif p.is_file():
-        cases = [TestCase(_test_number(p, 1), load_scene(p))]
+        cases = [TestCase(_numbered([p.name])[0], load_scene(p))]
     else:
         cases = _packaged_cases(path)
     nums = [c.number for c in cases]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from startrack.camera_uncertainty import StatedSigma, read_stated_sigma
 from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.io_util import atomic_path
 from startrack.mrcal_import import mrcal  # not plain ``import mrcal``: see startrack.mrcal_import
@@ -36,12 +37,17 @@ class Camera:
         ``fx, fy, cx, cy`` in px, then the lens model's distortion terms.
     width_px, height_px : int
         Imager size.
+    stated_sigma : startrack.camera_uncertainty.StatedSigma or None
+        The 1σ of f (or fx, fy), cx, cy that the model file states (a ``startrack calibrate``
+        note, read by :meth:`read`); None when unknown. Not part of equality; cameras derived
+        with other intrinsics (:meth:`with_intrinsics`) drop it.
     """
 
     lensmodel: str
     intrinsics: np.ndarray = field(repr=False)
     width_px: int
     height_px: int
+    stated_sigma: StatedSigma | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         intr = np.array(self.intrinsics, dtype=float).ravel()
@@ -61,6 +67,19 @@ class Camera:
         object.__setattr__(self, "intrinsics", intr)
         object.__setattr__(self, "width_px", int(self.width_px))
         object.__setattr__(self, "height_px", int(self.height_px))
+
+    def __eq__(self, other) -> bool:
+        """Same lens model, intrinsics and imager size (``stated_sigma`` is not compared)."""
+        if not isinstance(other, Camera):
+            return NotImplemented
+        return (
+            self.lensmodel == other.lensmodel
+            and self.size_px == other.size_px
+            and np.array_equal(self.intrinsics, other.intrinsics)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.lensmodel, self.size_px, self.intrinsics.tobytes()))
 
     # ---- construction -------------------------------------------------
     @classmethod
@@ -101,7 +120,11 @@ class Camera:
     @classmethod
     def read(cls, path) -> Camera:
         """Read an mrcal ``.cameramodel`` file; ``ValueError`` for a lens model not in :data:`SUPPORTED_LENSMODELS`
-        (LATLON, STEREOGRAPHIC, splined ...)."""
+        (LATLON, STEREOGRAPHIC, splined ...).
+
+        The 1σ of the pinhole terms that the file's note states (``startrack calibrate``'s σ
+        table) becomes :attr:`stated_sigma` (None when the note has none).
+        """
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"camera model file not found: {path}")
@@ -116,7 +139,8 @@ class Camera:
                 f"{', '.join(SUPPORTED_LENSMODELS)}); fit a pinhole or OPENCV model of the camera"
             )
         w, h = m.imagersize()
-        return cls(lensmodel, intr, int(w), int(h))
+        stated = read_stated_sigma(path)
+        return cls(lensmodel, intr, int(w), int(h), stated_sigma=None if stated is None or stated.empty else stated)
 
     def write(self, path, note: str | None = None) -> None:
         """Write an mrcal ``.cameramodel`` file atomically."""
@@ -129,7 +153,9 @@ class Camera:
             m.write(str(tmp), note=note)
 
     def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> Camera:
-        return replace(self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel)
+        return replace(
+            self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel, stated_sigma=None
+        )
 
     def with_pinhole_terms(
         self, focal_length_px: float, cx_px: float | None = None, cy_px: float | None = None

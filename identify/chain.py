@@ -24,6 +24,12 @@ from startrack.camera import Camera
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
 from startrack.identify.result import FAILED, CameraFit, Identification
 
+#: Triples the first Pyramid attempt of ``auto`` (with the robust NDSIA) tries before NDSIA: Pyramid
+#: answers within a few triples when the camera is as believed (in ``startrack evaluate``'s 2,325
+#: Pyramid answers of 100 runs per test, 99.9 % within 116 triples, none beyond 144); a drifted camera
+#: fails only after all of them (4,060 of 30 stars). The rest are tried when NDSIA fails.
+PYRAMID_PROBE_TRIPLES = 160
+
 
 def hypotheses_of(ident: Identification) -> int:
     """Attitude hypotheses an algorithm examined (for the false-match test's look-elsewhere factor):
@@ -152,7 +158,7 @@ def identify_chain(
     range search's half width, ε = ``n_sigma`` · ``sigma_arcsec`` (the paper: 3).
     """
     from startrack.identify.ndsia import identify_ndsia
-    from startrack.identify.pyramid import identify_pyramid
+    from startrack.identify.pyramid import PyramidSearch
     from startrack.identify.robust import identify_ndsia_robust
 
     v = np.asarray(vectors_cam, float)
@@ -162,14 +168,24 @@ def identify_chain(
     t0 = time.perf_counter()
     n_hyp = 0
     pyramid_kwargs = {"n_sigma": n_sigma, **(pyramid_kwargs or {})}
+    search = None
     if method in ("auto", "pyramid"):
-        res = identify_pyramid(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
-        tried.append(("pyramid", res.status, res.reason))
-        n_hyp += hypotheses_of(res)
+        search = PyramidSearch(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
+        # auto with the robust NDSIA: a bounded first attempt (a drifted camera fails Pyramid only after
+        # every triple); the rest of the triples are tried after NDSIA, when NDSIA fails
+        probe = PYRAMID_PROBE_TRIPLES if (method == "auto" and improved) else None
+        res = search.run(probe)
         if res.ok or method == "pyramid":
+            tried.append(("pyramid", res.status, res.reason))
             res.info["chain"] = tried
-            res.info["hypotheses_total"] = n_hyp
+            res.info["hypotheses_total"] = hypotheses_of(res)
             return res
+        if search.finished:
+            tried.append(("pyramid", res.status, res.reason))
+            n_hyp += hypotheses_of(res)
+            search = None
+        else:
+            probe_res = res
     if improved:
         oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
         res = identify_ndsia_robust(
@@ -185,6 +201,21 @@ def identify_chain(
     else:
         kw = {"epsilon_rad": n_sigma * sigma_arcsec * ARCSEC, **(ndsia_kwargs or {})}
         res = identify_ndsia(v, _get(nd_db), sigma_arcsec=sigma_arcsec, **kw)
+    if search is not None:  # Pyramid stopped after its probe
+        if not res.ok:  # NDSIA failed: Pyramid resumes where it stopped (every baseline answer kept)
+            tried.append((res.method, res.status, res.reason))
+            n_hyp += hypotheses_of(res)
+            res = search.run()
+            tried.append(("pyramid", res.status, res.reason))
+            n_hyp += hypotheses_of(res)
+            res.info["chain"] = tried
+            res.info["hypotheses_total"] = n_hyp
+            if not res.ok:
+                res.reason = "; ".join(f"{m}: {r}" for m, s, r in tried if s == FAILED)
+            res.timings_ms["chain_total"] = (time.perf_counter() - t0) * 1e3
+            return res
+        tried.append(("pyramid", probe_res.status, probe_res.reason))
+        n_hyp += hypotheses_of(probe_res)
     tried.append((res.method, res.status, res.reason))
     n_hyp += hypotheses_of(res)
     if res.ok and improved and camera_fitter is not None:

@@ -269,103 +269,184 @@ def identify_pyramid(
         ``rejected_pyramids``, ``focal_scale`` (observed/predicted radial
         scale) and ``residuals_arcsec`` per input (NaN where unidentified).
     """
-    t0 = time.perf_counter()
-    b = _check_vectors(vectors_cam)
-    n = b.shape[0]
-    _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma)
-    info = {"sigma_arcsec": float(sigma_arcsec), "n_sigma": float(n_sigma), "n_observed": n}
-    if n < max(4, int(min_identified)):
-        return Identification.failed(
-            METHOD,
-            n,
-            f"Pyramid needs at least {max(4, int(min_identified))} observed stars, got {n}",
-            timings_ms={"total": (time.perf_counter() - t0) * 1e3},
-            info=info,
-        )
-    n_use = n if max_stars is None else min(n, int(max_stars))
-    triples = pattern_shifting_array(n_use)
-    eps = n_sigma * sigma_arcsec / ARCSEC_PER_RAD
-    sigma_rad = sigma_arcsec / ARCSEC_PER_RAD
-    checks = _PostFitChecks(
-        tol_rad=max_residual_sigma * sigma_rad,
-        sigma_rad=sigma_rad,
-        min_identified=int(min_identified),
+    return PyramidSearch(
+        vectors_cam,
+        db,
+        sigma_arcsec=sigma_arcsec,
+        n_sigma=n_sigma,
+        max_stars=max_stars,
+        time_budget_ms=time_budget_ms,
         max_residual_sigma=max_residual_sigma,
         max_rms_sigma=max_rms_sigma,
         max_scale_sigma=max_scale_sigma,
         min_present_fraction=min_present_fraction,
-    )
-    kv = db.kvector
-    cat = db.catalog_vectors_icrs
-    ambiguous = _close_doubles(db, double_sigma * eps)
-    rows = np.full(n, -1, np.int64)
-    stats = np.zeros(4, np.int64)
-    pyr = np.full(8, -1, np.int64)
-    R = np.empty((3, 3))
-    res = np.empty(n)
-    pair_bounds = _pair_bounds(b, n_use, kv.sorted_values, kv.K, kv.m, kv.q, eps)
-    t_next = 0
-    n_trip = triples.shape[0]
-    rejected = []
-    t_fit = 0.0
-    t_search0 = time.perf_counter()
-    accepted = False
-    budget_hit = False
-    scale = float("nan")
-    while t_next < n_trip and len(rejected) < max_rejected:
-        if time_budget_ms is not None and (time.perf_counter() - t0) * 1e3 > time_budget_ms:
-            budget_hit = True
-            break
-        t_stop = min(n_trip, t_next + chunk)
-        t_next = _pyramid_core(
-            b,
-            n_use,
-            cat,
-            db.pair_rows,
-            kv.sorted_values,
-            kv.K,
-            kv.m,
-            kv.q,
-            triples,
-            t_next,
-            t_stop,
-            eps,
-            ambiguous,
-            rows,
-            stats,
-            pyr,
-            *pair_bounds,
-        )
-        if pyr[0] < 0:
-            continue
-        tf = time.perf_counter()
-        why, fit_scale = _post_fit_check(b, db, rows, pyr, R, res, checks)
-        if fit_scale is not None:
-            scale = fit_scale
-        t_fit += time.perf_counter() - tf
-        if why:
-            rejected.append(why)
-            pyr[:] = -1
-            continue
-        accepted = True
-        break
-    t_end = time.perf_counter()
-    info.update(
-        triples_tried=int(stats[_S_TRIPLES]),
-        unique_triangles=int(stats[_S_UNIQUE]),
-        ambiguous_triangles=int(stats[_S_AMBIGUOUS]),
-        unconfirmed_triangles=int(stats[_S_NO_REF]),
-        rejected_pyramids=len(rejected),
-        n_triples_available=int(n_trip),
-        rejections=rejected[-5:],
-        focal_scale=float(scale),
-    )
-    timings = {"search": (t_end - t_search0 - t_fit) * 1e3, "fit": t_fit * 1e3, "total": (t_end - t0) * 1e3}
-    if not accepted:
-        return Identification.failed(
-            METHOD, n, _failure_reason(rejected, budget_hit, stats, time_budget_ms), timings_ms=timings, info=info
-        )
-    return _identified(db, rows, pyr, R, res, timings, info)
+        min_identified=min_identified,
+        double_sigma=double_sigma,
+        max_rejected=max_rejected,
+        chunk=chunk,
+    ).run()
 
 
-__all__ = ["identify_pyramid", "METHOD"]
+class PyramidSearch:
+    """A Pyramid search that can stop after some triples and resume where it stopped.
+
+    Takes the arguments of :func:`identify_pyramid`; :meth:`run` tries triples up to a
+    given count (all by default) and returns the result so far. Runs that stop and
+    resume examine the same triples, in the same order, with the same counts and the
+    same answer as one run over them all (the solve chain tries NDSIA between them:
+    :func:`startrack.identify.chain.identify_chain`).
+    """
+
+    def __init__(
+        self,
+        vectors_cam,
+        db: PyramidDatabase,
+        *,
+        sigma_arcsec: float = 10.0,
+        n_sigma: float = 3.0,
+        max_stars: int | None = 30,
+        time_budget_ms: float | None = None,
+        max_residual_sigma: float = 3.0,
+        max_rms_sigma: float = 2.0,
+        max_scale_sigma: float | None = 1.5,
+        min_present_fraction: float = 0.5,
+        min_identified: int = 5,
+        double_sigma: float = 4.0,
+        max_rejected: int = 3,
+        chunk: int = 512,
+    ):
+        self.t_total = 0.0
+        t0 = time.perf_counter()
+        b = _check_vectors(vectors_cam)
+        n = b.shape[0]
+        _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma)
+        self.db, self.b, self.n = db, b, n
+        self.time_budget_ms, self.max_rejected, self.chunk = time_budget_ms, max_rejected, chunk
+        self.info = {"sigma_arcsec": float(sigma_arcsec), "n_sigma": float(n_sigma), "n_observed": n}
+        self.result = None  # the final result (answer, or failure with every triple tried)
+        if n < max(4, int(min_identified)):
+            self.result = Identification.failed(
+                METHOD,
+                n,
+                f"Pyramid needs at least {max(4, int(min_identified))} observed stars, got {n}",
+                timings_ms={"total": (time.perf_counter() - t0) * 1e3},
+                info=self.info,
+            )
+            return
+        n_use = n if max_stars is None else min(n, int(max_stars))
+        self.n_use = n_use
+        self.triples = pattern_shifting_array(n_use)
+        self.eps = n_sigma * sigma_arcsec / ARCSEC_PER_RAD
+        sigma_rad = sigma_arcsec / ARCSEC_PER_RAD
+        self.checks = _PostFitChecks(
+            tol_rad=max_residual_sigma * sigma_rad,
+            sigma_rad=sigma_rad,
+            min_identified=int(min_identified),
+            max_residual_sigma=max_residual_sigma,
+            max_rms_sigma=max_rms_sigma,
+            max_scale_sigma=max_scale_sigma,
+            min_present_fraction=min_present_fraction,
+        )
+        kv = db.kvector
+        self.ambiguous = _close_doubles(db, double_sigma * self.eps)
+        self.rows = np.full(n, -1, np.int64)
+        self.stats = np.zeros(4, np.int64)
+        self.pyr = np.full(8, -1, np.int64)
+        self.R = np.empty((3, 3))
+        self.res = np.empty(n)
+        self.pair_bounds = _pair_bounds(b, n_use, kv.sorted_values, kv.K, kv.m, kv.q, self.eps)
+        self.t_next = 0
+        self.rejected = []
+        self.t_fit = 0.0
+        self.t_search = 0.0
+        self.budget_hit = False
+        self.scale = float("nan")
+        self.t_total = time.perf_counter() - t0
+
+    @property
+    def finished(self) -> bool:
+        """True when the search has its final result (an answer, or every triple tried)."""
+        return self.result is not None
+
+    def run(self, max_triples: int | None = None) -> Identification:
+        """Try triples until an answer, the end, or ``max_triples`` tried in all (None: no limit).
+
+        Returns the final result once :attr:`finished`; otherwise a failed result whose
+        reason says where the search stopped (its ``info`` counts the triples so far).
+        """
+        if self.result is not None:
+            return self.result
+        t0 = time.perf_counter()
+        n_trip = self.triples.shape[0]
+        stop_at = n_trip if max_triples is None else min(n_trip, int(max_triples))
+        accepted = self._search(stop_at, t0)
+        t_end = time.perf_counter()
+        self.t_total += t_end - t0
+        exhausted = accepted or self.t_next >= n_trip or len(self.rejected) >= self.max_rejected or self.budget_hit
+        self.info.update(
+            triples_tried=int(self.stats[_S_TRIPLES]),
+            unique_triangles=int(self.stats[_S_UNIQUE]),
+            ambiguous_triangles=int(self.stats[_S_AMBIGUOUS]),
+            unconfirmed_triangles=int(self.stats[_S_NO_REF]),
+            rejected_pyramids=len(self.rejected),
+            n_triples_available=int(n_trip),
+            rejections=self.rejected[-5:],
+            focal_scale=float(self.scale),
+        )
+        timings = {"search": self.t_search * 1e3, "fit": self.t_fit * 1e3, "total": self.t_total * 1e3}
+        if accepted:
+            self.result = _identified(self.db, self.rows, self.pyr, self.R, self.res, timings, dict(self.info))
+            return self.result
+        if exhausted:
+            reason = _failure_reason(self.rejected, self.budget_hit, self.stats, self.time_budget_ms)
+            self.result = Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
+            return self.result
+        reason = f"stopped after {self.t_next} of {n_trip} triples (resumable)"
+        return Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
+
+    def _search(self, stop_at: int, t0: float) -> bool:
+        """The chunked search up to triple ``stop_at``; True when a pyramid passed the post-fit checks."""
+        db, kv = self.db, self.db.kvector
+        while self.t_next < stop_at and len(self.rejected) < self.max_rejected:
+            elapsed_ms = (self.t_total + time.perf_counter() - t0) * 1e3
+            if self.time_budget_ms is not None and elapsed_ms > self.time_budget_ms:
+                self.budget_hit = True
+                return False
+            ts = time.perf_counter()
+            t_stop = min(stop_at, self.t_next + self.chunk)
+            self.t_next = _pyramid_core(
+                self.b,
+                self.n_use,
+                db.catalog_vectors_icrs,
+                db.pair_rows,
+                kv.sorted_values,
+                kv.K,
+                kv.m,
+                kv.q,
+                self.triples,
+                self.t_next,
+                t_stop,
+                self.eps,
+                self.ambiguous,
+                self.rows,
+                self.stats,
+                self.pyr,
+                *self.pair_bounds,
+            )
+            tf = time.perf_counter()
+            self.t_search += tf - ts
+            if self.pyr[0] < 0:
+                continue
+            why, fit_scale = _post_fit_check(self.b, db, self.rows, self.pyr, self.R, self.res, self.checks)
+            if fit_scale is not None:
+                self.scale = fit_scale
+            self.t_fit += time.perf_counter() - tf
+            if why:
+                self.rejected.append(why)
+                self.pyr[:] = -1
+                continue
+            return True
+        return False
+
+
+__all__ = ["identify_pyramid", "PyramidSearch", "METHOD"]

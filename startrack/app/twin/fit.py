@@ -3,7 +3,8 @@
 Steps (docs/architecture.md, app/twin): the camera (given, or calibrated from a nominal one with
 :func:`startrack.app.calibrate_folder.calibrate_folder`); every frame identified and measured
 (:mod:`startrack.app.twin.measure`); the sensor terms from the star-free tiles
-(:mod:`startrack.app.twin.sensor_fit`); PSF, photometry, magnitudes, false stars, hot pixels and
+(:mod:`startrack.app.twin.sensor_fit`) and the noise's correlation between pixels
+(:mod:`startrack.app.twin.correlation`); PSF, photometry, magnitudes, false stars, hot pixels and
 output terms (:mod:`startrack.app.twin.terms`). Writes the scene (values with ``± σ, measured|assumed``
 comments), the camera and the hot-pixel map beside it, and a JSON report; returns the report.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
 from startrack.app.twin.matching import match_noise, match_psf
@@ -184,7 +186,7 @@ def _noise_correlation(frames) -> Estimate:
     if med > CORRELATED_NOISE:
         note += (
             f"; the frames' noise is correlated between pixels ({med:.2f}: demosaicing, resampling or "
-            "compression), the twin's is white: the twin will detect fainter stars than the real frames"
+            "compression): the twin renders it with [sensor] noise_correlation_px"
         )
     return Estimate(med, float(np.std(c) / np.sqrt(c.size)) if c.size > 1 else None, "measured", note)
 
@@ -255,6 +257,7 @@ def fit_scene(
     sections = _sections(
         files, camera, sensor, exposure, sky, gradient, optics, phot_terms, mags, hot_terms, out_terms, ident
     )
+    sections["sensor"]["noise_correlation_px"] = correlation_term(frames)
     _single_frame_notes(sections, len(frames))
     corr = _noise_correlation(frames)
     header = (
@@ -268,6 +271,7 @@ def fit_scene(
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
     if sensor.mode == "effective":
         match_noise(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
+    match_correlation(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     match_psf(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
@@ -376,6 +380,7 @@ def _frame_row(f, sky, t) -> dict:
         "obstime_utc": getattr(f.result, "obstime_utc", None),
         "hot_pixel_candidates": int(np.asarray(f.hot_candidates[0]).size),
         "noise_correlation": f.noise_correlation,
+        "noise_block_ratio3": f.block_ratio3,
     }
 
 

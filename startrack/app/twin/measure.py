@@ -19,7 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from startrack.app.twin.hotpixels import K_SIGMA, candidates
-from startrack.app.twin.noise import Plane, TileStats, fit_plane, noise_correlation, star_mask, tile_statistics
+from startrack.app.twin.noise import (
+    Plane,
+    TileStats,
+    fit_plane,
+    median_block_ratio,
+    noise_correlation,
+    star_mask,
+    tile_statistics,
+)
 from startrack.app.twin.psf_fit import PsfFits, fit_elliptical
 from startrack.app.twin.replay_sources import refit_result_attitude
 
@@ -58,6 +66,8 @@ class FrameMeasurement:
     level_q84_adu: float = float("nan")
     zero_fraction: float = 0.0
     noise_correlation: float = float("nan")
+    block_ratio3: float = float("nan")  # R_3 of the star-free tiles (startrack.app.twin.noise.median_block_ratio)
+    block_ratio3_sigma: float = float("nan")
     max_adu: float = 0.0
     psf: PsfFits | None = None
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -75,7 +85,7 @@ class FrameMeasurement:
     result: object = None
 
 
-def _mask(cents, shape) -> np.ndarray:
+def star_free_mask(cents, shape) -> np.ndarray:
     """Star-free pixels: away from every detection and rejected candidate, farther from bright ones."""
     sig = max(float(cents.psf_sigma_px), 0.5)
     xs = np.concatenate([cents.x, cents.rejected_x])
@@ -99,6 +109,7 @@ def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
     fm.level_q84_adu = float(np.percentile(free, 84.134))
     fm.zero_fraction = float(np.mean(free <= 0))
     fm.noise_correlation = noise_correlation(image, mask, tile_px=tile_px)
+    fm.block_ratio3, fm.block_ratio3_sigma, _ = median_block_ratio(image, mask, 3, 30)
     if fm.tiles.mean_adu.size >= 4:
         fm.plane = fit_plane(fm.tiles, w, h)
         fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))
@@ -155,7 +166,7 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
     fm.max_adu = float(image.max())
     fm.psf_sigma_centroider_px = float(cents.psf_sigma_px)
     fm.detection_flux_adu = np.asarray(cents.flux, float)
-    _background(fm, image, _mask(cents, image.shape), tile_px)
+    _background(fm, image, star_free_mask(cents, image.shape), tile_px)
     if res.ok:
         ident = res.identification
         fm.n_identified = int(np.count_nonzero(ident.hip >= 0))
@@ -174,4 +185,4 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
     return fm
 
 
-__all__ = ["FrameMeasurement", "measure_frame", "exposure_from_name", "EXCLUDED_FLAGS"]
+__all__ = ["FrameMeasurement", "measure_frame", "exposure_from_name", "star_free_mask", "EXCLUDED_FLAGS"]

@@ -129,6 +129,51 @@ def noise_correlation(image, mask, tile_px: int = 32, min_free_fraction: float =
     return float(np.median(ratios) * dof) if ratios else float("nan")
 
 
+def block_variances(image, mask, m: int = 3, tile_px: int = 30, min_free_fraction: float = 0.95):
+    """Per star-free tile: ``(var(m×m block means), var(pixels))`` (ADU², two (K,) arrays).
+
+    Each tile (side ``tile_px``, a multiple of ``m``; ≥ ``min_free_fraction`` of its pixels
+    star-free) has its row and column means removed first (a gradient or banding does not count as
+    correlation); :func:`startrack.app.twin.correlation.tile_model_ratio` is the renderer's model
+    measured the same way.
+    """
+    img = np.asarray(image, float)
+    h, w = img.shape
+    m = int(m)
+    t = int(tile_px) // m * m
+    nb = t // m
+    vb, vp = [], []
+    for y0 in range(0, h - t + 1, t):
+        for x0 in range(0, w - t + 1, t):
+            if (~mask[y0 : y0 + t, x0 : x0 + t]).mean() < min_free_fraction:
+                continue
+            a = img[y0 : y0 + t, x0 : x0 + t]
+            a = a - a.mean(axis=0, keepdims=True) - a.mean(axis=1, keepdims=True) + a.mean()
+            v1 = float(a.var())
+            if v1 > 0:
+                vp.append(v1)
+                vb.append(float(a.reshape(nb, m, nb, m).mean(axis=(1, 3)).var()))
+    return np.asarray(vb, float), np.asarray(vp, float)
+
+
+def median_block_ratio(image, mask, m: int = 3, tile_px: int = 30) -> tuple[float, float, int]:
+    """``(R_m, its 1σ, tiles)``: ``R_m = m² · Σ var(block means) / Σ var(pixels)`` over the tiles of
+    :func:`block_variances` (1 for white noise without the tiles' detrending), tiles whose own ratio
+    is more than 5 robust σ from the median (a faint star left in) left out; σ from the tiles'
+    scatter. (NaN, NaN, 0) without tiles.
+    """
+    vb, vp = block_variances(image, mask, m, tile_px)
+    if vp.size == 0:
+        return float("nan"), float("nan"), 0
+    r = m * m * vb / vp
+    med = float(np.median(r))
+    sd = 1.4826 * float(np.median(np.abs(r - med)))
+    keep = np.abs(r - med) <= 5.0 * sd + 1e-12
+    ratio = m * m * float(vb[keep].sum() / vp[keep].sum())
+    sigma = float(np.std(r[keep])) / np.sqrt(keep.sum()) if keep.sum() > 1 else float("nan")
+    return ratio, sigma, int(keep.sum())
+
+
 @dataclass(frozen=True)
 class Plane:
     """A background plane ``level + sx · (x/(W-1) - ½) + sy · (y/(H-1) - ½)`` (ADU) with 1σ of each term."""
@@ -235,6 +280,8 @@ def photon_transfer(mean_adu, var_adu2, n) -> PhotonTransfer:
 
 __all__ = [
     "noise_correlation",
+    "block_variances",
+    "median_block_ratio",
     "star_mask",
     "TileStats",
     "tile_statistics",

@@ -200,6 +200,26 @@ def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturati
     return sat, (sat - 0.5 if integer_valued else sat * (1 - 1e-6))
 
 
+def box_mean(img: np.ndarray, filter_px: int, cv2=None) -> np.ndarray:
+    """(H, W) float32 mean of ``img`` over a ``filter_px`` square box (reflected border, ``cv2.BORDER_REFLECT``).
+
+    float32 images are summed with a separable filter of ones and divided by ``filter_px``² (OpenCV's
+    box filter of float32 accumulates in float64, 2-3x slower): for integer-valued pixels the sums are
+    exact, so the mean is the correctly rounded one, as the box filter's; for other values it differs
+    by an ulp. Integer images go through OpenCV's (integer) box filter.
+    """
+    if cv2 is None:
+        import cv2
+    if filter_px <= 1:
+        return img.astype(np.float32, copy=False)
+    if img.dtype != np.float32:
+        return cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
+    ones = np.ones(filter_px, np.float32)
+    filt = cv2.sepFilter2D(img, cv2.CV_32F, ones, ones, borderType=cv2.BORDER_REFLECT)
+    np.divide(filt, np.float32(filter_px * filter_px), out=filt)
+    return filt
+
+
 def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float):
     """Stage 1: the smoothed image and the background map.
 
@@ -215,11 +235,7 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     import cv2
 
     h, w = img.shape
-    filt = (
-        cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
-        if filter_px > 1
-        else img.astype(np.float32, copy=False)
-    )
+    filt = box_mean(img, filter_px, cv2)
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
     noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))

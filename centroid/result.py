@@ -439,18 +439,36 @@ def _append_saturated(out: dict, sat: SaturatedStars) -> dict:
     return {k: np.concatenate([out[k], add[k]]) for k in out}
 
 
+def _close_pairs(x, y, min_sep_px: float) -> np.ndarray:
+    """(K, 2) index pairs (i < j) of the points closer than ``min_sep_px`` (px) to each other.
+
+    A sweep over the points sorted by x: lag k compares each point with the k-th next one and
+    stops at the first lag where no two points are within ``min_sep_px`` in x (O(N) per lag; a
+    sparse star list needs one or two).
+    """
+    o = np.argsort(x, kind="stable")
+    xs, ys = x[o], y[o]
+    r2 = min_sep_px * min_sep_px
+    found = []
+    for k in range(1, o.size):
+        dx = xs[k:] - xs[:-k]
+        if not np.any(dx < min_sep_px):
+            break
+        dy = ys[k:] - ys[:-k]
+        a = np.nonzero(dx * dx + dy * dy < r2)[0]
+        if a.size:
+            found.append(np.column_stack([o[a], o[a + k]]))
+    if not found:
+        return np.zeros((0, 2), int)
+    pairs = np.concatenate(found)
+    return np.sort(pairs, axis=1)
+
+
 def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     """``order`` (brightest first) without detections closer than ``min_sep_px`` to a brighter one."""
     if order.size < 2:
         return order
-    if order.size <= 64:  # brute force is cheaper than building a tree for a few dozen points
-        d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
-        i, j = np.nonzero(np.triu(d2 < min_sep_px * min_sep_px, k=1))
-        pairs = np.column_stack([i, j])
-    else:
-        from scipy.spatial import cKDTree
-
-        pairs = cKDTree(np.column_stack([x, y])).query_pairs(min_sep_px, output_type="ndarray")
+    pairs = _close_pairs(np.asarray(x, float), np.asarray(y, float), min_sep_px)
     if pairs.size == 0:
         return order
     rank = np.empty(order.size, int)

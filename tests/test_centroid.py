@@ -707,7 +707,7 @@ def test_estimate_background_follows_gradient_not_stars():
     )
 
 
-@pytest.mark.parametrize("n", [60, 900])  # brute-force and k-d tree paths
+@pytest.mark.parametrize("n", [60, 900])  # a sparse and a crowded list (the sweep needs one lag, then many)
 def test_drop_duplicates_keeps_the_brighter_of_close_pairs(n):
     from startrack.centroid.extract import _drop_duplicates
 

@@ -139,3 +139,69 @@ def _grow(a):
     b = np.empty(2 * a.shape[0] + 1, a.dtype)
     b[: a.shape[0]] = a
     return b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sorted_vertex_angles(x0, y0, x1, y1, x2, y2):
+    """Sorted dihedral angles (rad) of the triangle of tangent-plane points ``(x_i, y_i)``.
+
+    The formulas and operation order of :func:`startrack.identify.tolerance._angles_from_tangent`.
+    """
+    n0 = np.sqrt(x0 * x0 + y0 * y0 + 1.0)
+    n1 = np.sqrt(x1 * x1 + y1 * y1 + 1.0)
+    n2 = np.sqrt(x2 * x2 + y2 * y2 + 1.0)
+    ax, ay, az = x0 / n0, y0 / n0, 1.0 / n0
+    bx, by, bz = x1 / n1, y1 / n1, 1.0 / n1
+    cx, cy, cz = x2 / n2, y2 / n2, 1.0 / n2
+    cos_a = bx * cx + by * cy + bz * cz
+    cos_b = ax * cx + ay * cy + az * cz
+    cos_c = ax * bx + ay * by + az * bz
+    s = abs(ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx))
+    a0 = np.arctan2(s, cos_a - cos_b * cos_c)
+    a1 = np.arctan2(s, cos_b - cos_a * cos_c)
+    a2 = np.arctan2(s, cos_c - cos_a * cos_b)
+    lo, hi = min(a0, a1), max(a0, a1)
+    return min(lo, a2), max(lo, min(hi, a2)), max(hi, a2)
+
+
+@njit(cache=True, nogil=True)
+def _propagated_eps(t, n_sigma_sig, ff, oa, h, floor):
+    """The tolerance of :func:`startrack.identify.tolerance.propagated_epsilon` per triangle (M,), rad.
+
+    ``t`` (M, 3, 2) tangent-plane vertices; ``n_sigma_sig`` = n_sigma · σ (rad); ``ff`` the
+    focal fraction, ``oa`` the optical-axis angle (0 disables either), ``h`` the step.
+    One pass per triangle over the same perturbed copies, in the same order of operations.
+    """
+    m = t.shape[0]
+    out = np.empty(m)
+    p = np.empty(6)
+    for q in range(m):
+        for v in range(3):
+            p[2 * v] = t[q, v, 0]
+            p[2 * v + 1] = t[q, v, 1]
+        b0, b1, b2 = _sorted_vertex_angles(p[0], p[1], p[2], p[3], p[4], p[5])
+        v0 = v1 = v2 = 0.0
+        for c in range(6):
+            keep = p[c]
+            p[c] = keep + h
+            a0, a1, a2 = _sorted_vertex_angles(p[0], p[1], p[2], p[3], p[4], p[5])
+            p[c] = keep
+            v0 += ((a0 - b0) / h) ** 2
+            v1 += ((a1 - b1) / h) ** 2
+            v2 += ((a2 - b2) / h) ** 2
+        e0, e1, e2 = n_sigma_sig * np.sqrt(v0), n_sigma_sig * np.sqrt(v1), n_sigma_sig * np.sqrt(v2)
+        if ff > 0:
+            u, w = 1 + ff, 1 - ff
+            a0, a1, a2 = _sorted_vertex_angles(p[0] / u, p[1] / u, p[2] / u, p[3] / u, p[4] / u, p[5] / u)
+            c0, c1, c2 = _sorted_vertex_angles(p[0] / w, p[1] / w, p[2] / w, p[3] / w, p[4] / w, p[5] / w)
+            e0 += max(abs(a0 - b0), abs(c0 - b0))
+            e1 += max(abs(a1 - b1), abs(c1 - b1))
+            e2 += max(abs(a2 - b2), abs(c2 - b2))
+        if oa > 0:
+            a0, a1, a2 = _sorted_vertex_angles(p[0] - h, p[1], p[2] - h, p[3], p[4] - h, p[5])
+            c0, c1, c2 = _sorted_vertex_angles(p[0], p[1] - h, p[2], p[3] - h, p[4], p[5] - h)
+            e0 += oa * np.hypot((a0 - b0) / h, (c0 - b0) / h)
+            e1 += oa * np.hypot((a1 - b1) / h, (c1 - b1) / h)
+            e2 += oa * np.hypot((a2 - b2) / h, (c2 - b2) / h)
+        out[q] = max(max(max(e0, e1), e2), floor)
+    return out

@@ -83,9 +83,32 @@ def propagated_epsilon(
     h = sig  # finite-difference step: one sigma, in tangent-plane radians
 
     def eps(b, angles):
+        from startrack.identify.robust_kernels import _propagated_eps
+
+        b = np.asarray(b, float)
+        t = np.ascontiguousarray(b[..., :2] / b[..., 2:3]).reshape(-1, 3, 2)
+        out = _propagated_eps(t, n_sigma * sig, float(focal_fraction), float(oa_offset_rad), h, floor)
+        return out.reshape(b.shape[:-2])
+
+    return eps
+
+
+def propagated_epsilon_numpy(
+    sigma_arcsec: float,
+    focal_fraction: float = 0.0,
+    oa_offset_rad: float = 0.0,
+    n_sigma: float = 3.0,
+    floor_arcsec: float | None = None,
+):
+    """:func:`propagated_epsilon` in numpy, one array operation per perturbed copy (the reference
+    that the compiled pass is tested against)."""
+    sig = sigma_arcsec * RAD_PER_ARCSEC
+    floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * RAD_PER_ARCSEC
+    h = sig
+
+    def eps(b, angles):
         b = np.asarray(b, float)
         t = b[..., :2] / b[..., 2:3]
-        # every perturbed copy of the triangles in one call (the same numbers as one call per copy)
         variants = [t]
         for vtx in range(3):  # centroid noise: each of the 6 vertex coordinates
             for ax in range(2):

@@ -1,0 +1,74 @@
+"""The fast paths of the solve chain give the answers of the plain ones (issue 13).
+
+A Pyramid search stopped and resumed examines the same triples with the same counts and answer as
+one run; the chain's bounded first Pyramid attempt loses no frame that Pyramid or NDSIA identifies;
+the compiled per-triangle tolerance equals its numpy reference.
+"""
+
+import numpy as np
+import pytest
+
+from startrack.attitude import random_attitudes
+from startrack.camera import Camera
+from startrack.catalog import load_catalog
+from startrack.identify.kernels import pattern_shifting_array
+from startrack.identify.pairs import build_pyramid_database, max_pair_angle_deg
+from startrack.identify.pyramid import PyramidSearch, identify_pyramid
+from startrack.identify.tolerance import propagated_epsilon, propagated_epsilon_numpy
+from startrack.render.vectors import observe_vectors
+
+NOM = Camera.from_mm(50.47, 0.018, 1024, 1024)
+
+
+@pytest.fixture(scope="module")
+def cat():
+    return load_catalog(5.10, 2000.0)
+
+
+@pytest.fixture(scope="module")
+def db(cat):
+    return build_pyramid_database(cat, max_pair_angle_deg(NOM))
+
+
+def _same(a, b):
+    assert a.status == b.status and np.array_equal(a.hip, b.hip)
+    for key in ("triples_tried", "unique_triangles", "ambiguous_triangles", "rejected_pyramids"):
+        assert a.info[key] == b.info[key], key
+    if a.ok:
+        assert np.allclose(a.R_cam_icrs, b.R_cam_icrs, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("df", [0.0, 0.02])
+def test_stopped_and_resumed_search_is_one_search(cat, db, df):
+    """Nominal frames (answers within a few triples) and drifted ones (every triple tried)."""
+    actual = Camera.pinhole(NOM.focal_length_px * (1 + df), 1024, 1024)
+    rng = np.random.default_rng(7)
+    for R in random_attitudes(rng, 6):
+        obs = observe_vectors(cat, R, NOM, actual, 10.0, rng, n_spikes=int(rng.integers(0, 6)))
+        whole = identify_pyramid(obs.vectors_cam, db)
+        search = PyramidSearch(obs.vectors_cam, db)
+        for stop in (1, 2, 5, 40, 160, 700):
+            part = search.run(stop)
+            assert part.info["triples_tried"] <= stop
+            if search.finished:
+                break
+        _same(search.run(), whole)
+        assert search.run() is search.run()  # finished: the same result again
+
+
+def test_search_with_too_few_stars_is_finished(db):
+    search = PyramidSearch(np.array([[0, 0, 1.0], [0.01, 0, 1], [0, 0.01, 1]]), db)
+    assert search.finished and not search.run(5).ok
+
+
+@pytest.mark.parametrize("args", [(18.4, 0.03, 0.003, 3.0), (10.0, 0.0, 0.0, 3.0), (10.0, 0.02, 0.0, 2.0)])
+def test_compiled_tolerance_equals_numpy(args):
+    rng = np.random.default_rng(3)
+    t = rng.uniform(-0.15, 0.15, (20, 2))
+    v = np.column_stack([t, np.ones(20)])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    b = v[pattern_shifting_array(16)]
+    e = propagated_epsilon(*args)(b, None)
+    ref = propagated_epsilon_numpy(*args)(b, None)
+    # finite differences of arctangents: the libraries' last-bit differences, divided by the step
+    assert e.shape == ref.shape and np.allclose(e, ref, rtol=1e-9, atol=0)

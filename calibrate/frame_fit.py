@@ -326,7 +326,8 @@ def fit_frame_model(
     p = layout.pack(base)
     p0 = p.copy()
     P = layout.size
-    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, rescale == "shrink", iterations)
+    adaptive = rescale == "shrink"
+    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations)
     if fast is not None:
         p, R = fast
         iterations = 0  # the compiled loop ran them
@@ -342,18 +343,22 @@ def fit_frame_model(
         R = rotation_exp(step[P:]) @ R
         if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
             break
-    res, J = _linearise(layout, base, p, R, q, r, sig)
-    wts = _huber_weights(res, huber_k, adaptive=rescale == "shrink")
-    sw = np.repeat(np.sqrt(wts), 2)
-    chi2 = float(np.sum((res * sw) ** 2))
-    _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
+    if fast is not None:  # the compiled solution's residuals, weights and covariance
+        res, wts, chi2, cov = _final_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive)
+    else:
+        res, J = _linearise(layout, base, p, R, q, r, sig)
+        wts = _huber_weights(res, huber_k, adaptive=adaptive)
+        sw = np.repeat(np.sqrt(wts), 2)
+        chi2 = float(np.sum((res * sw) ** 2))
+        _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
+        cov = _covariance(Jw)
     dof = max(2 * m - int(keep.sum()), 1)
     scale = float(np.sqrt(chi2 / dof))
     if rescale == "up":
         scale = max(1.0, scale)
     elif rescale == "shrink":
         scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
-    cov = _covariance(Jw) * scale**2
+    cov = cov * scale**2
     d = res.reshape(m, 2) * sig[:, None]
     rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
     return FrameFit(
@@ -412,6 +417,38 @@ def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adapti
         R_out,
     )
     return (p_out, R_out) if status == IRLS_DONE else None
+
+
+def _final_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive):
+    """Whitened residuals, Huber weights, χ² and unscaled covariance at a pinhole solution, compiled
+    (:func:`startrack.calibrate.frame_fit_kernels._pinhole_final`; the numpy steps of :func:`fit_frame_model`)."""
+    from startrack.calibrate.frame_fit_kernels import _pinhole_final
+
+    pp, pf, _ = prior
+    m = q.shape[0]
+    nk = int(np.count_nonzero(keep))
+    res, wts, cov = np.empty(2 * m), np.empty(m), np.empty((nk, nk))
+    chi2 = _pinhole_final(
+        np.ascontiguousarray(q),
+        np.ascontiguousarray(r),
+        np.ascontiguousarray(R),
+        np.ascontiguousarray(sig),
+        np.ascontiguousarray(p, dtype=float),
+        float(layout.aspect),
+        float(base[2]),
+        float(base[3]),
+        bool(layout.fit_principal_point),
+        np.ascontiguousarray(keep),
+        -1.0 if pp is None else float(pp),
+        -1.0 if pf is None else float(pf),
+        float(huber_k),
+        bool(adaptive),
+        float(HUBER_MIN_SCALE),
+        res,
+        wts,
+        cov,
+    )
+    return res, wts, float(chi2), cov
 
 
 def _huber_weights(res, k: float, adaptive: bool = False) -> np.ndarray:

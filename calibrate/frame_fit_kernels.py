@@ -196,3 +196,72 @@ def _irls_pinhole(  # noqa: C901
     p_out[:] = p
     R_out[:, :] = R
     return IRLS_DONE
+
+
+@njit(cache=True, nogil=True)
+def _pinhole_final(
+    q,
+    r,
+    R,
+    sig,
+    p,
+    aspect,
+    cx0,
+    cy0,
+    fit_pp,
+    keep,
+    prior_pp,
+    prior_f,
+    huber_k,
+    adaptive,
+    min_scale,
+    res_out,
+    wts_out,
+    cov_out,
+):
+    """What ``fit_frame_model`` computes at its solution for a pinhole camera, compiled.
+
+    Writes the whitened residuals (2M,) into ``res_out``, the Huber weights (M,) into ``wts_out``
+    and the unscaled covariance ``(JᵀJ)⁺`` of the kept columns (the weighted Jacobian with the prior
+    rows, through unit-norm columns, symmetrised: ``frame_fit._covariance``) into ``cov_out``;
+    returns χ² of the weighted residuals (prior terms excluded). Arguments as :func:`_irls_pinhole`.
+    """
+    res, J = _pinhole_system(q, r, R, sig, p, aspect, cx0, cy0, fit_pp)
+    wts = _huber(res, huber_k, adaptive, min_scale)
+    cols = np.flatnonzero(keep)
+    nk = cols.shape[0]
+    i0 = 1 if keep[0] else 0
+    n = res.shape[0]
+    n_prior = (1 if prior_f > 0 else 0) + (2 if prior_pp > 0 else 0)
+    A = np.zeros((n + n_prior, nk))
+    chi2 = 0.0
+    for i in range(n):
+        sw = np.sqrt(wts[i // 2])
+        chi2 += (res[i] * sw) ** 2
+        for jj in range(nk):
+            A[i, jj] = J[i, cols[jj]] * sw
+    row = n
+    if prior_f > 0:
+        A[row, 0] = 1.0 / prior_f
+        row += 1
+    if prior_pp > 0:
+        for kk in range(2):
+            A[row, i0 + kk] = 1.0 / prior_pp
+            row += 1
+    col = np.empty(nk)
+    for jj in range(nk):
+        s2 = 0.0
+        for i in range(n + n_prior):
+            s2 += A[i, jj] * A[i, jj]
+        col[jj] = np.sqrt(s2) if s2 != 0.0 else 1.0
+    As = A / col
+    C = np.linalg.pinv(As.T @ As)
+    for a in range(nk):
+        for b in range(nk):
+            C[a, b] /= col[a] * col[b]
+    res_out[:] = res
+    wts_out[:] = wts
+    for a in range(nk):
+        for b in range(nk):
+            cov_out[a, b] = 0.5 * (C[a, b] + C[b, a])
+    return chi2

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
-from startrack.camera import Camera, stars_in_view
+from startrack.camera import Camera
 from startrack.catalog import Catalog
 from startrack.geometry import ARCSEC_PER_RAD
+from startrack.identify.extend_kernels import _mutual_nearest
+from startrack.identify.field import FieldCatalog, stars_in_view_field
 from startrack.identify.result import Identification
 
 
@@ -21,12 +22,14 @@ def extend_by_projection(
     sigma_arcsec: float,
     n_sigma: float = 3.0,
     iterations: int = 2,
+    field: FieldCatalog | None = None,
 ) -> None:
     """Identify the remaining centroids by re-projecting catalogue stars with the solved attitude (in place).
 
     ``camera`` is the camera the attitude refers to (``ident.camera_for(nominal)``);
     ``x_px``, ``y_px`` are all centroids (``ident.hip`` aligned with them) and
-    ``catalog`` the stars they may be matched to.
+    ``catalog`` the stars they may be matched to; ``field``: the same catalogue cut to the
+    frame's cone (:func:`startrack.identify.field.field_catalog`; the same answer, faster).
 
     A centroid takes the catalogue star predicted nearest to it when that star
     is within the tolerance, no other catalogue star is within twice the
@@ -36,50 +39,53 @@ def extend_by_projection(
     to all matches, matches beyond the tolerance are dropped, and this repeats.
     Stars identified by the algorithm itself are kept as they are.
     """
+    if field is not None and field.catalog is not catalog:
+        raise ValueError("field must be cut from catalog")
     cam = camera
     q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
-    v_obs = cam.unproject(q)
     base = ident.hip >= 0
-    hip = ident.hip.copy()
-    R = ident.R_cam_icrs
-    px_per_arcsec = cam.focal_length_px / ARCSEC_PER_RAD
     if np.count_nonzero(base) < 2:
         return  # nothing to extend from (an audit may have withdrawn the rest)
-    centroid_tree = cKDTree(q)
+    v_obs = cam.unproject(q)
+    hip = ident.hip.copy()
+    row = np.full(hip.size, -1, np.int64)  # catalogue rows beside the HIP numbers (no look-ups per iteration)
+    row[base] = catalog.rows_of(hip[base])
+    R = ident.R_cam_icrs
+    px_per_arcsec = cam.focal_length_px / ARCSEC_PER_RAD
+    sel = np.flatnonzero(base)
+    res = angular_residuals_arcsec(R, v_obs[sel], catalog.vectors_icrs[row[sel]])
+    nearest = np.empty(len(q), np.int64)
+    candidate = np.empty(len(q), np.bool_)
+    refit = False
     for _ in range(iterations):
-        rows, _, pred = stars_in_view(catalog, R, cam, margin_px=-3.0)
+        rows, _, pred = stars_in_view_field(field if field is not None else catalog, R, cam, margin_px=-3.0)
         if rows.size == 0:
             return
-        sel = np.flatnonzero(hip >= 0)
-        r_sel = catalog.vectors_of(hip[sel])
-        rms = float(np.sqrt(np.mean(angular_residuals_arcsec(R, v_obs[sel], r_sel) ** 2))) if sel.size else 0.0
+        rms = float(np.sqrt(np.mean(res**2))) if sel.size else 0.0
         tol_px = max(n_sigma * sigma_arcsec, 4.0 * rms) * px_per_arcsec
-        tree = cKDTree(pred)
-        k = min(2, rows.size)
-        d, idx = tree.query(q, k=k)
-        d = d.reshape(len(q), k)
-        idx = idx.reshape(len(q), k)
-        d2 = d[:, 1] if k == 2 else np.full(len(q), np.inf)
-        cand = (d[:, 0] <= tol_px) & (d2 > 2 * tol_px)
-        # mutual nearest: the predicted star's nearest centroid must be this centroid
-        _, back_i = centroid_tree.query(pred[idx[:, 0]], k=1)
-        cand &= back_i == np.arange(len(q))
-        new_hip = np.where(base, ident.hip, np.where(cand, catalog.hip[rows[idx[:, 0]]], -1))
+        _mutual_nearest(q, np.ascontiguousarray(pred), float(tol_px), nearest, candidate)
+        new_row = np.where(base, row, np.where(candidate, rows[nearest], -1))
+        new_hip = np.where(base, ident.hip, np.where(candidate, catalog.hip[new_row], -1))
         _, first = np.unique(new_hip, return_index=True)
         dup = np.ones(new_hip.size, bool)
         dup[first] = False
         new_hip[dup & ~base] = -1
+        new_row[new_hip < 0] = -1
         sel = np.flatnonzero(new_hip >= 0)
-        r_all = catalog.vectors_of(new_hip[sel])
+        r_all = catalog.vectors_icrs[new_row[sel]]
         R = solve_wahba_svd(v_obs[sel], r_all)
         res = angular_residuals_arcsec(R, v_obs[sel], r_all)
         drop = (res * px_per_arcsec > tol_px) & ~base[sel]
         new_hip[sel[drop]] = -1
-        hip = new_hip
-    sel = np.flatnonzero(hip >= 0)
-    r_all = catalog.vectors_of(hip[sel])
-    R = solve_wahba_svd(v_obs[sel], r_all)
-    res = angular_residuals_arcsec(R, v_obs[sel], r_all)
+        new_row[sel[drop]] = -1
+        hip, row = new_hip, new_row
+        refit = bool(np.any(drop))  # R was fitted to more stars than remain
+        if refit:
+            sel, res = sel[~drop], res[~drop]  # the residuals the next iteration's tolerance takes
+    if refit:  # the same stars as the last fit give the same attitude: refit only after a drop
+        r_all = catalog.vectors_icrs[row[sel]]
+        R = solve_wahba_svd(v_obs[sel], r_all)
+        res = angular_residuals_arcsec(R, v_obs[sel], r_all)
     ident.info["extended"] = int(np.count_nonzero(hip >= 0) - np.count_nonzero(base))
     ident.hip = hip
     ident.R_cam_icrs = R

@@ -216,6 +216,7 @@ KERNEL_MODULES = (
     "startrack.centroid.measure",
     "startrack.centroid.saturated",
     "startrack.centroid.sparse",
+    "startrack.identify.extend_kernels",
     "startrack.identify.kvector",
     "startrack.identify.ndkv",
     "startrack.identify.ndsia_kernels",

@@ -8,15 +8,18 @@ from __future__ import annotations
 import numpy as np
 
 
-def acceptance_at(x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog, velocity_kms, threshold: float):
+def acceptance_at(
+    x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog, velocity_kms, threshold: float, field=None
+):
     """The false-match test of ``ident``'s matches under one camera model (``cam``, ``R``, ``terms`` fitted).
 
     ``x_px``, ``y_px``: every centroid of the frame; ``catalog``: the stars matches were drawn from;
     ``velocity_kms``: the observer velocity the attitude was corrected for (or None); ``threshold``:
-    the largest false-match probability accepted. Used by ``Solver.acceptance_of``.
+    the largest false-match probability accepted; ``field``: ``catalog`` cut to the frame's cone
+    (:func:`startrack.identify.field.field_catalog`; the same test, faster). Used by ``Solver.acceptance_of``.
     """
-    from startrack.camera import stars_in_view
     from startrack.identify.acceptance import false_match_test, free_matches
+    from startrack.identify.field import stars_in_view_field
 
     R = np.asarray(R, float)
     sel = np.flatnonzero(ident.hip >= 0)
@@ -28,7 +31,7 @@ def acceptance_at(x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog,
         r = aberrate(r, velocity_kms)
     pred = cam.project(r @ R.T)
     resid = np.linalg.norm(pred - q[sel], axis=1)
-    rows, _, _ = stars_in_view(catalog, R, cam)
+    rows, _, _ = stars_in_view_field(field if field is not None else catalog, R, cam)
     finite = np.all(np.isfinite(q), axis=1)
     n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
     return false_match_test(

@@ -385,8 +385,8 @@ class Solver:
             if not res.ok:
                 continue
             tp = time.perf_counter()
-            catalog = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level, velocity_kms)
-            res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog, velocity_kms)
+            catalog, field = self._refine(x, y, flux, star_sigma_px, res, sigma, pixel_level, velocity_kms)
+            res.acceptance = self.acceptance_of(x, y, res, n_trials, catalog, velocity_kms, field=field)
             t_post += (time.perf_counter() - tp) * 1e3
             if res.acceptance.accepted or not self.config.acceptance:
                 break
@@ -404,22 +404,43 @@ class Solver:
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post
 
-    def _refine(
-        self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool, velocity_kms=None
-    ) -> Catalog:
+    def _refine(self, x, y, flux, star_sigma_px, ident, sigma_arcsec: float, pixel_level: bool, velocity_kms=None):
         """Extension, audit and the final fit, repeated until the identified set is stable (in place).
 
-        Returns the catalogue the matches come from.
+        Returns the catalogue the matches come from and, when that is the extension's, the same cut
+        to the frame's cone (:func:`startrack.identify.field.field_catalog`, once per frame; else None).
+        The final fit of a set already fitted is not made again: the same stars and weights from
+        another starting attitude converge to the same solution (within the fit's stopping step).
         """
         catalog = self.catalog
+        field = None
+        fitted = None  # (hip, the final fit's attributes) of the last set fitted
+        # what _final_fit sets on the Identification (restored when a set is not fitted again)
+        fit_attributes = (
+            "R_cam_icrs",
+            "held_pp_answer",
+            "camera_fit",
+            "residual_rms_arcsec",
+            "attitude_covariance_arcsec2",
+            "relative_attitude_covariance_arcsec2",
+        )
         for _ in range(3):
             before = ident.hip.copy()
             if pixel_level:
-                catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec)
-            self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px, velocity_kms)
+                if field is None and self.config.extend:
+                    from startrack.identify.field import field_catalog
+
+                    field = field_catalog(self.match_catalog, ident.R_cam_icrs, ident.camera_for(self.camera))
+                catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec, field)
+            if fitted is not None and np.array_equal(fitted[0], ident.hip):
+                for name, value in fitted[1].items():
+                    setattr(ident, name, value)
+            else:
+                self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px, velocity_kms)
+                fitted = (ident.hip.copy(), {name: getattr(ident, name, None) for name in fit_attributes})
             if not pixel_level or np.array_equal(before, ident.hip):
                 break
-        return catalog
+        return catalog, field
 
     def _final_fit(
         self, x, y, ident, sigma_arcsec: float, catalog: Catalog, star_sigma_px=None, velocity_kms=None
@@ -507,8 +528,10 @@ class Solver:
         ident.attitude_covariance_arcsec2 = fit.attitude_covariance_rad2 * ARCSEC_PER_RAD**2
         ident.relative_attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD**2
 
-    def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float) -> Catalog:
-        """Extension by projection and the ambiguity audit (in place); the catalogue matches come from."""
+    def _extend_and_audit(self, x, y, flux, ident, sigma_arcsec: float, field=None) -> Catalog:
+        """Extension by projection and the ambiguity audit (in place); the catalogue matches come from.
+
+        ``field``: the match catalogue cut to the frame's cone (the same answer, faster)."""
         from startrack.identify.audit import audit_identifications
         from startrack.identify.extend import extend_by_projection
 
@@ -521,21 +544,25 @@ class Solver:
                 self.match_catalog,
                 sigma_arcsec,
                 n_sigma=self.config.n_sigma,
+                field=field,
             )
         audit_identifications(
             x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog, flux=flux
         )
         return self.match_catalog if self.config.extend else self.catalog
 
-    def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog, velocity_kms=None):
+    def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog, velocity_kms=None, field=None):
         """The false-match test of an answer (:func:`startrack.identify.acceptance.false_match_test`).
 
         ``x_px``, ``y_px``: every centroid of the frame (``ident.hip`` aligned with
         them); ``catalog``: the stars matches were drawn from; ``n_trials``: the
         attitude hypotheses examined to reach this answer; ``velocity_kms``: the observer
         velocity the attitude was corrected for (the matched stars' residuals are taken at
-        their apparent directions).
+        their apparent directions); ``field``: ``catalog`` cut to the frame's cone
+        (:func:`startrack.identify.field.field_catalog`; the same test, faster), or None.
         """
+        if field is not None and field.catalog is not catalog:
+            field = None
         fit = ident.camera_fit
         terms = 0 if fit is None else (3 if fit.principal_point_fitted else 1)
         models = [(ident.camera_for(self.camera), np.asarray(ident.R_cam_icrs, float), terms)]
@@ -555,6 +582,7 @@ class Solver:
                 catalog,
                 velocity_kms,
                 self.config.max_false_match_probability,
+                field=field,
             )
             for cam, R, t in models
         ]

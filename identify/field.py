@@ -1,0 +1,108 @@
+"""A catalogue cut to a cone around one frame's boresight, so that per-frame look-ups skip the rest of the sky.
+
+After the chain found an answer, the extension, the audit and the false-match test ask many times
+which catalogue stars an attitude puts on the imager (:func:`startrack.camera.stars_in_view`),
+each time over the whole catalogue. :func:`field_catalog` keeps the stars within a cone a few
+degrees wider than the field of view, once per frame, and :func:`stars_in_view_field` answers the
+same question from them: exactly the rows of the whole catalogue that ``stars_in_view`` returns,
+as long as the cone covers the one ``stars_in_view`` itself cuts (else it asks the whole catalogue).
+See docs/architecture.md ("Identification").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from startrack.camera import Camera, stars_in_view
+from startrack.catalog import Catalog
+
+
+@dataclass(frozen=True)
+class FieldCatalog:
+    """The stars of ``catalog`` within ``radius_rad`` of ``axis_icrs``.
+
+    Attributes
+    ----------
+    catalog : Catalog
+        The whole catalogue (rows refer to it).
+    rows : (M,) int64
+        Its rows within the cone, ascending.
+    vectors_icrs : (M, 3)
+        Their ICRS unit vectors.
+    axis_icrs : (3,)
+        The cone's axis (ICRS unit vector).
+    radius_rad : float
+        The cone's half angle, rad.
+    """
+
+    catalog: Catalog
+    rows: np.ndarray
+    vectors_icrs: np.ndarray
+    axis_icrs: np.ndarray
+    radius_rad: float
+
+
+def _view_cone_rad(camera: Camera) -> float:
+    """Half angle (rad) of the cone :func:`startrack.camera.stars_in_view` cuts before projecting (its formula)."""
+    half_diag = (
+        np.hypot(camera.width_px, camera.height_px) / 2
+        + abs(camera.cx_px - camera.center_px[0])
+        + abs(camera.cy_px - camera.center_px[1])
+    )
+    return float(min(np.arctan(half_diag / camera.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
+
+
+def field_catalog(catalog: Catalog, R_cam_icrs, camera: Camera, margin_deg: float = 5.0) -> FieldCatalog:
+    """The stars of ``catalog`` within ``margin_deg`` beyond the view cone of ``camera`` at ``R_cam_icrs``.
+
+    Parameters
+    ----------
+    catalog : Catalog
+    R_cam_icrs : (3, 3)
+        The attitude the cone is centred on (its boresight, row 2).
+    camera : Camera
+        The camera whose view cone (:func:`startrack.camera.stars_in_view`'s) is widened.
+    margin_deg : float
+        How far (deg) the attitude and the camera may move later before the cone stops covering
+        the view (then :func:`stars_in_view_field` asks the whole catalogue).
+
+    Returns
+    -------
+    FieldCatalog
+    """
+    axis = np.array(np.asarray(R_cam_icrs, float)[2], float)
+    axis /= np.linalg.norm(axis)
+    radius = min(_view_cone_rad(camera) + np.radians(margin_deg), np.pi)
+    rows = np.flatnonzero(catalog.vectors_icrs @ axis >= np.cos(radius))
+    return FieldCatalog(catalog, rows, catalog.vectors_icrs[rows], axis, float(radius))
+
+
+def covers(field: FieldCatalog, R_cam_icrs, camera: Camera, slack_rad: float = 1e-6) -> bool:
+    """True when ``field``'s cone holds every star ``stars_in_view`` would consider at ``R_cam_icrs``."""
+    b = np.asarray(R_cam_icrs, float)[2]
+    off = float(np.arctan2(np.linalg.norm(np.cross(b, field.axis_icrs)), b @ field.axis_icrs))
+    return off + _view_cone_rad(camera) + slack_rad <= field.radius_rad
+
+
+def stars_in_view_field(field: FieldCatalog | Catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
+    """:func:`startrack.camera.stars_in_view` of ``field.catalog``, from the cone's stars when it covers the view.
+
+    ``field`` may also be a whole :class:`~startrack.catalog.Catalog` (then this is ``stars_in_view``).
+    Returns ``(rows, v_cam, px)`` as ``stars_in_view`` does: rows of the whole catalogue, ascending,
+    their camera-frame unit vectors and pixels.
+    """
+    if isinstance(field, Catalog):
+        return stars_in_view(field, R_cam_icrs, camera, margin_px)
+    if not covers(field, R_cam_icrs, camera):
+        return stars_in_view(field.catalog, R_cam_icrs, camera, margin_px)
+    R = np.asarray(R_cam_icrs, float)
+    v = field.vectors_icrs @ R.T
+    sel = np.flatnonzero(v[:, 2] > np.cos(_view_cone_rad(camera)))
+    px = camera.project(v[sel])
+    inside = camera.in_image(px, margin_px)
+    return field.rows[sel[inside]], v[sel[inside]], px[inside]
+
+
+__all__ = ["FieldCatalog", "field_catalog", "covers", "stars_in_view_field"]

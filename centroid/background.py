@@ -12,6 +12,7 @@ scales larger than a cell, unlike one global number.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -134,9 +135,23 @@ def _sample_index(edges: np.ndarray, m: int) -> np.ndarray:
 
 def sample_grid(y_edges: np.ndarray, x_edges: np.ndarray, samples_per_axis: int = 16):
     """Row and column indices of the per-cell sub-sample: ``iy`` (ny*my,), ``ix`` (nx*mx,), and (my, mx)."""
-    my = int(min(samples_per_axis, np.min(np.diff(y_edges))))
-    mx = int(min(samples_per_axis, np.min(np.diff(x_edges))))
-    return _sample_index(y_edges, my).ravel(), _sample_index(x_edges, mx).ravel(), (my, mx)
+    iy, ix, m = _sample_grid(tuple(int(e) for e in y_edges), tuple(int(e) for e in x_edges), int(samples_per_axis))
+    return iy.copy(), ix.copy(), m
+
+
+def _read_only(*arrays):
+    for a in arrays:
+        a.setflags(write=False)
+    return arrays
+
+
+@lru_cache(maxsize=16)
+def _sample_grid(y_edges: tuple, x_edges: tuple, samples_per_axis: int):
+    ye, xe = np.asarray(y_edges), np.asarray(x_edges)
+    my = int(min(samples_per_axis, np.min(np.diff(ye))))
+    mx = int(min(samples_per_axis, np.min(np.diff(xe))))
+    # cached, not to be modified (writable: a compiled kernel's signature holds writable arrays)
+    return _sample_index(ye, my).ravel(), _sample_index(xe, mx).ravel(), (my, mx)
 
 
 def gather_grid(img: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
@@ -166,13 +181,34 @@ def grid_at(grid: np.ndarray, y_edges: np.ndarray, x_edges: np.ndarray, iy: np.n
     ``iy × ix``: (len(iy), len(ix)) float32."""
     g = grid.astype(np.float32)
     ny, nx = g.shape
-    i0, fy = _interp_index(np.asarray(iy, float), y_edges)
-    j0, fx = _interp_index(np.asarray(ix, float), x_edges)
-    i1, j1 = np.minimum(i0 + 1, ny - 1), np.minimum(j0 + 1, nx - 1)
-    fy = fy.astype(np.float32)[:, None]
-    fx = fx.astype(np.float32)[None, :]
-    rows = g[:, j0] * (1 - fx) + g[:, j1] * fx  # along x on the grid's rows first, then along y
-    return rows[i0] * (1 - fy) + rows[i1] * fy
+    i0, i1, fy = _axis_weights(np.asarray(iy, float), y_edges, ny)
+    j0, j1, fx = _axis_weights(np.asarray(ix, float), x_edges, nx)
+    rows = g[:, j0] * (1 - fx[None, :]) + g[:, j1] * fx[None, :]  # along x on the grid's rows first, then along y
+    return rows[i0] * (1 - fy[:, None]) + rows[i1] * fy[:, None]
+
+
+def _axis_weights(coords: np.ndarray, edges: np.ndarray, n_cells: int):
+    """(i0, i1, f float32) of :func:`grid_at` along one axis."""
+    i0, f = _interp_index(coords, edges)
+    return i0, np.minimum(i0 + 1, n_cells - 1), f.astype(np.float32)
+
+
+@lru_cache(maxsize=16)
+def _level_weights(y_edges: tuple, x_edges: tuple, samples_per_axis: int):
+    """:func:`_axis_weights` of both axes on the sub-sample grid of :func:`sample_grid`, cached per cell grid."""
+    iy, ix, _ = _sample_grid(y_edges, x_edges, samples_per_axis)
+    ye, xe = np.asarray(y_edges), np.asarray(x_edges)
+    wy = _read_only(*_axis_weights(iy.astype(float), ye, ye.size - 1))
+    wx = _read_only(*_axis_weights(ix.astype(float), xe, xe.size - 1))
+    return wy, wx
+
+
+def _grid_at_weights(grid: np.ndarray, weights) -> np.ndarray:
+    """:func:`grid_at` with the weights of :func:`_level_weights` (the same arithmetic)."""
+    (i0, i1, fy), (j0, j1, fx) = weights
+    g = grid.astype(np.float32)
+    rows = g[:, j0] * (1 - fx[None, :]) + g[:, j1] * fx[None, :]
+    return rows[i0] * (1 - fy[:, None]) + rows[i1] * fy[:, None]
 
 
 def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):
@@ -227,10 +263,23 @@ def _median3(grid: np.ndarray) -> np.ndarray:
     """
     if grid.shape[0] < 3 and grid.shape[1] < 3:
         return grid
-    h, w = grid.shape
-    pad = np.pad(grid, 1, mode="edge")
-    stack = np.stack([pad[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
-    return np.partition(stack, 4, axis=0)[4]
+    idx = _median3_index(grid.shape)
+    return np.partition(grid.ravel()[idx], 4, axis=0)[4].reshape(grid.shape)
+
+
+@lru_cache(maxsize=16)
+def _median3_index(shape: tuple) -> np.ndarray:
+    """(9, h*w) flat indices of the 3×3 neighbours of every cell (edges repeated), read-only."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    idx = np.stack(
+        [
+            (np.clip(yy + dy, 0, h - 1) * w + np.clip(xx + dx, 0, w - 1)).ravel()
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+        ]
+    )
+    return _read_only(idx)[0]
 
 
 def _replace_outlier_cells(level: np.ndarray, noise: np.ndarray, k: float = 5.0) -> np.ndarray:
@@ -260,7 +309,8 @@ def background_and_noise(
 
     Returns (level (ny, nx), [noise (ny, nx) per image]).
     """
-    iy, ix, m = sample_grid(y_edges, x_edges, samples_per_axis)
+    grid_key = (tuple(int(e) for e in y_edges), tuple(int(e) for e in x_edges), int(samples_per_axis))
+    iy, ix, m = _sample_grid(*grid_key)
     nc = (y_edges.size - 1, x_edges.size - 1)
 
     def samples(img):
@@ -269,7 +319,7 @@ def background_and_noise(
     first = samples(images[0])
     level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
     level = _replace_outlier_cells(level, _median3(nse0))
-    lev_px = grid_at(level, y_edges, x_edges, iy, ix).astype(np.float32)
+    lev_px = _grid_at_weights(level, _level_weights(*grid_key))
     # all residual sets in one call: (n_images * ny, nx, m) cells
     res = [to_cells((first if k == 0 else samples(img)) - lev_px, nc, m) for k, img in enumerate(images)]
     _, nse = robust_level_noise(np.concatenate(res, axis=0), clip_sigma)

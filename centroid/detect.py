@@ -9,6 +9,7 @@ y the row. Component labels follow OpenCV: 0 is the background, component
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -79,8 +80,12 @@ class Detections:
     saturated_labels: np.ndarray
 
 
+@lru_cache(maxsize=32)
 def _border_noise_factor(n_px: int, filter_px: int) -> np.ndarray:
-    """Noise of a reflected-border box mean relative to the interior, for the first ``r`` pixels of an axis."""
+    """Noise of a reflected-border box mean relative to the interior, for the first ``r`` pixels of an axis.
+
+    Cached per (n_px, filter_px); read-only.
+    """
     r = filter_px // 2
     out = np.ones(min(r, n_px))
     for d in range(out.size):
@@ -89,6 +94,7 @@ def _border_noise_factor(n_px: int, filter_px: int) -> np.ndarray:
         idx = np.minimum(idx, n_px - 1)
         counts = np.bincount(idx)
         out[d] = np.sqrt(np.sum(counts.astype(float) ** 2) / filter_px)
+    out.setflags(write=False)
     return out
 
 
@@ -177,8 +183,13 @@ class ThresholdRows:
     corner: np.ndarray
 
 
+@lru_cache(maxsize=16)
 def _vertical_weights(ny: int, h: int):
-    """(i0, i1, b0, b1) of OpenCV's linear resize from ``ny`` to ``h`` rows, read off a resized identity."""
+    """(i0, i1, b0, b1) of OpenCV's linear resize from ``ny`` to ``h`` rows, read off a resized identity.
+
+    Cached per (ny, h): not to be modified (writable: they go to a compiled kernel, whose signature holds
+    writable arrays).
+    """
     import cv2
 
     if ny == 1:

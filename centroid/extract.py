@@ -66,51 +66,60 @@ REFINE_MODES = ("none", "gaussian")
 _FULL_SCALES = {float(2**b - 1) for b in range(8, 17)} | {float((2**b - 1) * 2 ** (16 - b)) for b in range(8, 17)}
 
 
-def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool):
-    """The saturation level of ``saturation_adu="auto"`` (see :func:`extract_centroids`)."""
+def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool, row_max=None):
+    """The saturation level of ``saturation_adu="auto"`` (see :func:`extract_centroids`).
+
+    ``row_max``: the maxima of the rows of ``img`` when known (else computed here).
+    """
     if in_dtype.kind == "b" or not is_integer_valued:
         return None
-    vmax = float(img.max())
+    if row_max is None:
+        row_max = img.max(axis=1)
+    vmax = float(row_max.max())
     n_at_max = None
     if in_dtype.kind in "ui":
         full = float(np.iinfo(in_dtype).max)
         if vmax < full and vmax in _FULL_SCALES:  # e.g. a 12-bit sensor in a 16-bit file
-            n_at_max = int(_count_equal(img, img.dtype.type(vmax)))
+            n_at_max = _count_max(img, img.dtype.type(vmax), row_max)
             if n_at_max >= 2:
                 return vmax
         return full
     if vmax in _FULL_SCALES:
         return vmax
     if n_at_max is None:
-        n_at_max = int(_count_equal(img, img.dtype.type(vmax)))
+        n_at_max = _count_max(img, img.dtype.type(vmax), row_max)
     if n_at_max >= 3:  # a plateau at the maximum of integer data: clipping
         return vmax
     return None
 
 
-def _count_nonfinite(img) -> int:
-    """Number of NaN/inf pixels of a float array.
+def _nonfinite_and_row_max(img: np.ndarray):
+    """(number of NaN/inf pixels, the rows' maxima or None) of a float32 image.
 
-    The float32 sum is finite when every pixel is (NaN and inf propagate); only a sum that
-    is not (bad pixels, or an overflow of large finite values) costs the exact count.
+    The row maxima and the minimum are finite when every pixel is (NaN propagates through
+    them, +inf shows in a maximum, -inf in the minimum); only an image where they are not costs
+    the exact count (and then no row maxima: the bad pixels are to be replaced first).
     """
-    with np.errstate(over="ignore", invalid="ignore"):
-        total = img.sum()
-    if np.isfinite(total):
-        return 0
-    return int(img.size - np.count_nonzero(np.isfinite(img)))
+    row_max = img.max(axis=1)
+    if np.isfinite(row_max.max()) and np.isfinite(img.min()):
+        return 0, row_max
+    return int(img.size - np.count_nonzero(np.isfinite(img))), None
 
 
-def _count_equal(img, value) -> int:
-    """Number of pixels of an array equal to ``value``."""
-    return int(np.count_nonzero(img == value))
+def _count_max(img, value, row_max) -> int:
+    """Number of pixels of ``img`` equal to its maximum ``value``, scanning only the rows whose maximum
+    (``row_max``) it is."""
+    rows = np.flatnonzero(row_max == value)
+    return int(np.count_nonzero(img[rows] == value))
 
 
 def _prepare(image):
-    """Validate; returns (img, in_dtype, n_nonfinite).
+    """Validate; returns (img, in_dtype, n_nonfinite, row_max).
 
     ``img`` is (H, W) uint8/uint16 (kept as is: OpenCV filters them directly) or
-    float32 with non-finite pixels replaced by the median of the finite ones.
+    float32 with non-finite pixels replaced by the median of the finite ones; ``row_max``
+    the maxima of its rows when they were computed on the way (float input without bad
+    pixels), else None.
     """
     from startrack.imageio import to_grey
 
@@ -127,18 +136,18 @@ def _prepare(image):
     if a.ndim != 2:
         raise ValueError(f"expected a 2-D (H, W) image or (H, W, 3) colour image, got shape {a.shape}")
     if a.dtype in (np.uint8, np.uint16):
-        return np.ascontiguousarray(a), in_dtype, 0
+        return np.ascontiguousarray(a), in_dtype, 0, None
     img = np.ascontiguousarray(a, dtype=np.float32)
     if a.dtype.kind == "f":
-        n_bad = _count_nonfinite(img)
+        n_bad, row_max = _nonfinite_and_row_max(img)
         if n_bad:
             fin = np.isfinite(img)
             if n_bad == img.size:
-                return img, in_dtype, n_bad
+                return img, in_dtype, n_bad, None
             img = img.copy() if img is a else img
             img[~fin] = np.median(img[fin])
-        return img, in_dtype, n_bad
-    return img, in_dtype, 0
+        return img, in_dtype, n_bad, row_max
+    return img, in_dtype, 0, None
 
 
 def _check_options(
@@ -187,13 +196,13 @@ def _integer_valued_and_noise_floor(img: np.ndarray):
     return integer_valued, noise_floor
 
 
-def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturation_adu):
+def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturation_adu, row_max=None):
     """(saturation level, threshold) in ADU, both None without a saturation level.
 
     Pixels at or above the threshold are saturated: half an ADU below the level for
-    integer data, a relative 1e-6 below it for float data.
+    integer data, a relative 1e-6 below it for float data. ``row_max``: as in :func:`_auto_saturation`.
     """
-    sat = _auto_saturation(img, in_dtype, integer_valued) if saturation_adu == "auto" else saturation_adu
+    sat = _auto_saturation(img, in_dtype, integer_valued, row_max) if saturation_adu == "auto" else saturation_adu
     if sat is None:
         return None, None
     sat = float(sat)
@@ -336,13 +345,13 @@ def extract_centroids(
         gain_e_per_adu,
         cell_px,
     )
-    img, in_dtype, n_bad = _prepare(image)
+    img, in_dtype, n_bad, row_max = _prepare(image)
     if n_bad == img.size:
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
 
     # ---- 1. background and noise ---------------------------------------------------------
     integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
-    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu)
+    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, row_max)
     filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()

@@ -405,6 +405,22 @@ def test_nan_pixels_are_ignored():
     assert found.mean() >= 0.9
     assert np.all(np.isfinite(res.xy))
     assert len(extract_centroids(np.full((50, 50), np.nan))) == 0
+    g = img.astype(np.float32)
+    g[150, 3] = -np.inf  # only the minimum shows it (the row maxima stay finite)
+    res = extract_centroids(g)
+    assert np.all(np.isfinite(res.xy)) and match(res, xs, ys)[0].mean() >= 0.9
+
+
+@pytest.mark.parametrize("n_at_max, expected", [(1, None), (2, None), (3, 2000.0)])
+def test_auto_saturation_of_float_integer_data_is_a_plateau_at_the_maximum(n_at_max, expected):
+    from startrack.centroid.extract import _auto_saturation, _count_max
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(90, 110, (64, 80)).astype(np.float32)
+    pos = rng.choice(img.size, n_at_max, replace=False)
+    img.flat[pos] = 2000.0  # not an n-bit full scale: the plateau decides
+    assert _count_max(img, np.float32(2000.0), img.max(axis=1)) == n_at_max == np.count_nonzero(img == 2000.0)
+    assert _auto_saturation(img, img.dtype, True) == expected
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (2, 3), (3, 3), (5, 5), (7, 400), (400, 7)])

@@ -129,6 +129,13 @@ def read_stated_sigma(path) -> StatedSigma | None:
     return parse_stated_sigma("\n".join(note))
 
 
+def rule_oa_uncertainty_px(camera) -> float:
+    """The optical-axis 1σ of a camera that states none: :data:`DEFAULT_OA_FRACTION` of half the
+    imager's larger side, px (15.36 px on 1024²; also the width NDSIA's searches allow, whatever
+    the file states: see docs/architecture.md)."""
+    return float(DEFAULT_OA_FRACTION * max(camera.width_px, camera.height_px) / 2)
+
+
 def default_focal_uncertainty(camera, stated: StatedSigma | None = None) -> float:
     """``SolverConfig.focal_uncertainty`` (fraction, 1σ) for ``camera``.
 
@@ -150,8 +157,7 @@ def default_oa_uncertainty_px(camera, stated: StatedSigma | None = None) -> floa
     imager's larger side.
     """
     stated = getattr(camera, "stated_sigma", None) if stated is None else stated
-    rule = DEFAULT_OA_FRACTION * max(camera.width_px, camera.height_px) / 2
     axis = None if stated is None else stated.axis_px
     if axis is None:
-        return float(rule)
+        return rule_oa_uncertainty_px(camera)
     return float(max(axis, DRIFT_FRACTION * camera.focal_length_px))

@@ -95,7 +95,8 @@ def test_calibrated_sigma_follows_chi2_and_is_not_the_priors(tmp_path, n_frames,
     assert oa == pytest.approx(stated.axis_px)  # these calibrations know the axis worse than the drift floor
     assert oa > DRIFT_FRACTION * cam.focal_length_px and foc == pytest.approx(DRIFT_FRACTION)  # f: the floor
 
-    base = dict(sigma_arcsec=SIGMA_ARCSEC, mag_limit=5.1, time_budget_ms=None)
+    # Pyramid alone: the σ is the final fit's, and the triangle database of each calibrated camera costs ~1 min
+    base = dict(method="pyramid", sigma_arcsec=SIGMA_ARCSEC, mag_limit=5.1, time_budget_ms=None)
     cal = _run(cam, SolverConfig(oa_uncertainty_px=oa, focal_uncertainty=foc, **base), (foc, oa), seed=31)
     d2, d3, err, sig, sig_rel = cal.T
     assert d2.size > 0.9 * N_FRAMES
@@ -161,3 +162,67 @@ def test_files_with_and_without_a_table(tmp_path):
     assert replace(cam, stated_sigma=None) == cam
     assert cam.with_pinhole_terms(2800.0).stated_sigma is None
     assert cam.to_dict() == nominal.to_dict()
+
+
+def _frame_fit_d2(camera, truth_of, n_frames: int, seed: int, stated=None):
+    """The final fit as the wiring proposes it, on seeded vector-level frames of the true stars.
+
+    The model is chosen with today's wide priors (3 % of f, 3 % of half the imager: a drift after
+    calibration stays detectable); with ``stated`` = (focal fraction, axis px) a held answer is
+    then marginalised over them (:func:`startrack.app.stated_camera.marginal_over_stated`).
+    Returns per frame: boresight d², error (″), the axis freed.
+    """
+    from startrack.app.stated_camera import marginal_over_stated
+    from startrack.calibrate.frame_fit import select_frame_model
+
+    catalog = load_catalog(5.1, 2025.0)
+    rng = np.random.default_rng(seed)
+    sig = SIGMA_ARCSEC / camera.pixel_scale_arcsec() / np.sqrt(2)
+    wide = dict(prior_pp_px=0.03 * 512, prior_f_px=0.03 * camera.focal_length_px, sigma_px=sig, rescale="up")
+    rows = []
+    for R in random_attitudes(rng, n_frames):
+        obs = observe_vectors(catalog, R, camera, truth_of(rng), SIGMA_ARCSEC, rng)
+        keep = obs.hip[:30] >= 0
+        if keep.sum() < 5:
+            continue
+        q = camera.project(obs.vectors_cam[:30][keep])
+        r = catalog.vectors_of(obs.hip[:30][keep])
+        fit = select_frame_model(q, r, R, camera, **wide)
+        if stated is not None:
+            fit = marginal_over_stated(
+                fit, q, r, camera, sigma_px=sig, focal_uncertainty=stated[0], oa_uncertainty_px=stated[1]
+            )
+        d = fit.R_cam_icrs @ R.T
+        w = 0.5 * np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0]]) * ARCSEC_PER_RAD
+        C = fit.attitude_covariance_rad2[:2, :2] * ARCSEC_PER_RAD**2
+        rows.append((w @ np.linalg.solve(C, w), np.hypot(*w), "cx" in fit.names))
+    return np.array(rows)
+
+
+def test_wired_final_fit_keeps_drift_detectable_and_sigma_calibrated(tmp_path):
+    """The proposed wiring: model chosen with wide priors, held answers marginal over the stated σ.
+
+    Truths drawn from the calibrated σ: d² is χ²₂ and σ is the calibration's (not the 3 % prior's).
+    A camera that drifted after calibration by Test 7's amounts (f +2 %, axis (10.24, -10.24) px):
+    the wide choice frees the axis as today (the tight prior would hold it: error = whole offset).
+    """
+    cam = _calibrated_camera(tmp_path, 20, False)
+    foc, oa = default_focal_uncertainty(cam), default_oa_uncertainty_px(cam)
+
+    def drawn(rng):
+        f = cam.focal_length_px * (1 + rng.normal(0, foc))
+        cx, cy = np.array([cam.cx_px, cam.cy_px]) + rng.normal(0, oa, 2)
+        return cam.with_pinhole_terms(f, cx, cy)
+
+    a = _frame_fit_d2(cam, drawn, N_FRAMES, seed=41, stated=(foc, oa))
+    d2, err, freed = a.T
+    assert d2.size > 0.9 * N_FRAMES and freed.mean() < 0.05
+    assert 1.6 < np.mean(d2) < 2.5 and np.mean(d2 > CHI2_2_P99) < 0.03, np.mean(d2)
+    assert 0.65 < np.median(np.sqrt(d2 / 2)) < 1.0
+    old = _frame_fit_d2(cam, drawn, N_FRAMES, seed=41)  # today: marginal over the 3 % rules
+    assert np.median(np.sqrt(old[:, 0] / 2)) < 0.3
+
+    drifted = cam.with_pinhole_terms(cam.focal_length_px * 1.02, cam.cx_px + 10.24, cam.cy_px - 10.24)
+    b = _frame_fit_d2(cam, lambda rng: drifted, 100, seed=42, stated=(foc, oa))
+    assert b[:, 2].mean() > 0.7  # the axis is freed where the stars show the drift
+    assert np.median(b[:, 1]) < 0.4 * 10.24 * np.sqrt(2) * cam.pixel_scale_arcsec()

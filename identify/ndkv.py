@@ -208,6 +208,19 @@ def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
     return out
 
 
+def _sorted_copies_of(data, orders) -> np.ndarray:
+    """``data[orders[d]].T`` per dimension (n, n, M): one compiled pass (a build step)."""
+    from startrack.identify.triangle_kernels import sorted_copies
+
+    nd, m = orders.shape
+    out = np.empty((nd, nd, m), np.float64)
+    if m:
+        if data.shape != (m, nd) or int(orders.min()) < 0 or int(orders.max()) >= m:
+            raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
+        sorted_copies(np.ascontiguousarray(data, dtype=np.float64), np.ascontiguousarray(orders, np.int64), out)
+    return out
+
+
 @dataclass(frozen=True)
 class NDKVector:
     """An n-dimensional k-vector over the rows of ``data`` (M, n).
@@ -239,13 +252,7 @@ class NDKVector:
         if self.sorted_data is None:
             # per dimension, the points in that dimension's sorted order, one column per
             # dimension: the scan of a k-vector window then reads contiguous memory
-            nd = self.data.shape[1]
-            cols = np.ascontiguousarray(self.data.T)
-            sd = np.empty((nd, nd, self.data.shape[0]), np.float64)
-            for d in range(nd):
-                for dd in range(nd):
-                    np.take(cols[dd], self.orders[d], out=sd[d, dd])
-            object.__setattr__(self, "sorted_data", sd)
+            object.__setattr__(self, "sorted_data", _sorted_copies_of(self.data, self.orders))
 
     @property
     def n_bins(self) -> int:
@@ -282,15 +289,18 @@ class NDKVector:
         m, nd = data.shape
         nb = max(1, int(n_bins if n_bins is not None else m // 16))
         if orders is None:
-            orders = np.stack([np.argsort(data[:, d]) for d in range(nd)]) if m else np.zeros((nd, 0), np.int64)
+            orders = np.empty((nd, m), np.int64)
+            for d in range(nd):
+                orders[d] = np.argsort(data[:, d])
         orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
         if orders.shape != (nd, m):
             raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
+        sorted_data = _sorted_copies_of(data, orders)
         kvs = np.empty((nd, nb + 2), np.int64)
         z0 = np.zeros(nd)
         inv_h = np.ones(nd)
         for d in range(nd):
-            s = data[orders[d], d]
+            s = sorted_data[d, d]
             if m:
                 lo, hi = float(s[0]), float(s[-1])
                 span = hi - lo
@@ -304,7 +314,7 @@ class NDKVector:
             else:
                 kvs[d, : nb + 1] = 0
             kvs[d, nb + 1] = m
-        return cls(data, orders, kvs, z0, inv_h)
+        return cls(data, orders, kvs, z0, inv_h, sorted_data=sorted_data)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays that :meth:`from_arrays` takes back (for an on-disk cache; orders as int32 when they fit)."""

@@ -14,12 +14,13 @@ the orthogonal range searches.
 
 Build: ``scipy.spatial.cKDTree.query_pairs`` gives every pair closer than the
 FOV; triangles ``i < j < k`` are the pairs ``(i, j)`` extended by each upper
-neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted-key
-membership test with ``np.searchsorted``). Everything is vectorised and the
-result is cached on disk (:mod:`startrack.identify.cache`), keyed by the
-catalogue's content, the FOV and :data:`FORMAT_VERSION`. The cache holds the k-vector's
-derived arrays too (about 132 bytes a triangle on disk), so that a cached database is
-memory-mapped as it is: a process reads only the pages its range searches touch.
+neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted merge of
+the two upper adjacencies, compiled: :mod:`startrack.identify.triangle_kernels`, which
+also writes the dihedral angles' arguments and sorts each row). The result is cached
+on disk (:mod:`startrack.identify.cache`), keyed by the catalogue's content, the FOV and
+:data:`FORMAT_VERSION`. The cache holds the k-vector's derived arrays too (about 132 bytes
+a triangle on disk), so that a cached database is memory-mapped as it is: a process reads only
+the pages its range searches touch.
 """
 
 from __future__ import annotations
@@ -32,11 +33,10 @@ import numpy as np
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import cached_arrays
-from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndkv import NDKVector
+from startrack.identify.triangle_kernels import count_triangles, fill_triangles, sort_rows3
 
 FORMAT_VERSION = 3  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored
-_CHUNK = 1 << 21  # triangle candidates processed per block (bounds the memory of the build)
 
 
 @dataclass(frozen=True)
@@ -112,43 +112,53 @@ def neighbour_pairs(vectors, max_angle_rad: float) -> np.ndarray:
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
+def _upper_adjacency(pairs, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR ``(start (n + 1,), nbr (P,))`` of pairs ``(low, high)``: the sorted upper neighbours of each vertex."""
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    start = np.searchsorted(pairs[:, 0], np.arange(int(n_vertices) + 1)).astype(np.int64)
+    return start, np.ascontiguousarray(pairs[:, 1])
+
+
 def triangles_from_pairs(pairs, n_vertices: int) -> np.ndarray:
-    """Every triangle ``(i, j, k)``, ``i < j < k``, all of whose sides are in ``pairs`` (T, 3) int64.
+    """Every triangle ``(i, j, k)``, ``i < j < k``, all of whose sides are in ``pairs`` (T, 3) int64,
+    in lexicographic order.
 
     ``pairs`` must hold each pair once as ``(low, high)``.
     """
     pairs = np.asarray(pairs, np.int64)
-    n = int(n_vertices)
     if pairs.size == 0:
         return np.zeros((0, 3), np.int64)
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    keys = pairs[:, 0] * n + pairs[:, 1]
-    # upper adjacency of each vertex: pairs (j, k) with j < k, as CSR over the sorted pairs
-    start = np.searchsorted(pairs[:, 0], np.arange(n + 1))
-    deg = np.diff(start)
-    # candidates: pair (i, j) extended by every k in the upper adjacency of j
-    n_cand = deg[pairs[:, 1]]
-    out = []
-    csum = np.concatenate([[0], np.cumsum(n_cand)])
-    p0 = 0
-    while p0 < pairs.shape[0]:
-        p1 = int(np.searchsorted(csum, csum[p0] + _CHUNK, side="right")) - 1
-        p1 = max(p1, p0 + 1)
-        blk = np.arange(p0, p1)
-        cnt = n_cand[blk]
-        rep = np.repeat(blk, cnt)
-        # position within j's upper adjacency for each candidate
-        within = np.arange(rep.size) - np.repeat(csum[blk] - csum[p0], cnt)
-        i = pairs[rep, 0]
-        j = pairs[rep, 1]
-        k = pairs[start[j] + within, 1]
-        cand = i * n + k
-        pos = np.searchsorted(keys, cand)
-        pos[pos >= keys.size] = keys.size - 1
-        hit = keys[pos] == cand
-        out.append(np.column_stack([i[hit], j[hit], k[hit]]))
-        p0 = p1
-    return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
+    start, nbr = _upper_adjacency(pairs, n_vertices)
+    tri = np.empty((count_triangles(start, nbr), 3), np.int64)
+    fill_triangles(start, nbr, np.zeros((0, 3)), tri, np.zeros(0), np.zeros((3, 0)), False)
+    return tri
+
+
+def sorted_triangles(pairs, vectors) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles of ``pairs`` (as :func:`triangles_from_pairs`) with their dihedral angles sorted.
+
+    Returns ``angles_rad`` (T, 3) float64, ascending per row (the angles of
+    :func:`~startrack.identify.dihedral.dihedral_angles`, bit for bit), and ``stars`` (T, 3) int32,
+    the vertices in that order (ties in vertex order ``i, j, k``).
+    """
+    v = np.ascontiguousarray(vectors, dtype=np.float64)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    start, nbr = _upper_adjacency(pairs, v.shape[0])
+    m = count_triangles(start, nbr) if pairs.size else 0
+    tri = np.empty((m, 3), np.int32)
+    sin_num = np.empty(m)
+    cos_den = np.empty((3, m))
+    if m:
+        fill_triangles(start, nbr, v, tri, sin_num, cos_den, True)
+    # numpy's arctan2 on contiguous columns, as dihedral_angles computes it (see triangle_kernels);
+    # in place, and the vertices sorted in place: fresh memory is what a big build pays for
+    for d in range(3):
+        np.arctan2(sin_num, cos_den[d], out=cos_den[d])
+    del sin_num
+    ang = np.empty((m, 3))
+    if m:
+        sort_rows3(cos_den, tri, ang, tri)
+    return ang, tri
 
 
 def close_pair_stars(vectors, min_separation_rad: float) -> np.ndarray:
@@ -162,11 +172,7 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
     excluded = close_pair_stars(vectors, min_separation_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
-    tri = triangles_from_pairs(pairs, vectors.shape[0])
-    ang = dihedral_angles(vectors[tri[:, 0]], vectors[tri[:, 1]], vectors[tri[:, 2]])
-    order = np.argsort(ang, axis=1, kind="stable")
-    ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
-    stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
+    ang, stars = sorted_triangles(pairs, vectors)
     ndkv = NDKVector.build(ang)
     # stored whole (orders as int64, the per-dimension sorted copies included) so that a cached
     # database is memory-mapped as it is used, with no conversion or derivation on loading
@@ -175,8 +181,10 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        **ndkv.arrays(),
         "ndkv_orders": ndkv.orders,
+        "ndkv_kvs": ndkv.kvs,
+        "ndkv_z0": ndkv.z0,
+        "ndkv_inv_h": ndkv.inv_h,
         "ndkv_sorted_data": ndkv.sorted_data,
     }
 

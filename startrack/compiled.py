@@ -222,6 +222,7 @@ KERNEL_MODULES = (
     "startrack.identify.ndsia_kernels",
     "startrack.identify.pyramid_kernels",
     "startrack.identify.robust_kernels",
+    "startrack.identify.triangle_kernels",
 )
 
 

@@ -14,7 +14,8 @@ import sys
 
 def workload() -> None:
     """Two frames each of the paper's camera nominal (Test 1) and drifted (Test 7), identified as the
-    CLI reads them (float32) and centroided as 8- and 16-bit arrays given to the API."""
+    CLI reads them (float32) and centroided as 8- and 16-bit arrays given to the API; a small
+    triangle database built."""
     from startrack.app.solver import Solver
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
@@ -29,6 +30,18 @@ def workload() -> None:
             solver.identify_image(image.astype("float32"))  # what read_image gives
             for top, dtype in ((255, "uint8"), (65535, "uint16")):
                 extract_centroids(image.clip(0, top).astype(dtype))
+    _database_build()
+
+
+def _database_build() -> None:
+    """A small triangle database built uncached: the build kernels' types (a cached database skips them)."""
+    import numpy as np
+
+    from startrack.catalog import load_catalog
+    from startrack.identify.triangles import build_triangle_database
+
+    catalog = load_catalog(3.5, 2000.0)
+    build_triangle_database(catalog, np.radians(20.0), use_cache=False)
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,130 @@
+"""Compiled loops of the NDSIA database build (issue 13): triangle enumeration and row sorting.
+
+The triangles ``i < j < k`` of a graph given as its upper adjacency in CSR form
+(``start`` (n + 1,), ``nbr``: the sorted upper neighbours of each vertex) are the
+pairs ``(i, j)`` extended by every ``k > j`` that is a neighbour of both: a sorted
+merge of ``i``'s neighbours after ``j`` with ``j``'s neighbours. They come out in
+lexicographic ``(i, j, k)`` order, the order of the vectorised build they replace.
+
+The dihedral angles' ``atan2`` stays with numpy (its SIMD ``arctan2`` and libm's
+differ in the last bit), so :func:`fill_triangles` writes its two arguments and
+:func:`sort_rows3` sorts the angles of each row afterwards; every other operation
+is the same IEEE arithmetic in the same order as :func:`startrack.identify.dihedral.dihedral_angles`
+(no fastmath), so the database is bit for bit the same.
+"""
+
+from __future__ import annotations
+
+from startrack.compiled import njit
+
+
+@njit(cache=True, nogil=True)
+def count_triangles(start, nbr):
+    """Number of triangles of the upper-adjacency graph ``(start, nbr)``."""
+    n = start.shape[0] - 1
+    total = 0
+    for i in range(n):
+        ie = start[i + 1]
+        for p in range(start[i], ie):
+            j = nbr[p]
+            a, b, be = p + 1, start[j], start[j + 1]
+            while a < ie and b < be:
+                x, y = nbr[a], nbr[b]
+                if x < y:
+                    a += 1
+                elif x > y:
+                    b += 1
+                else:
+                    total += 1
+                    a += 1
+                    b += 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def fill_triangles(start, nbr, vectors, tri, sin_num, cos_den, with_angles):
+    """Write the triangles ``(i, j, k)`` to ``tri`` (T, 3) and their dihedral angles' atan2 arguments.
+
+    For vertices ``A = i, B = j, C = k`` (unit vectors, rows of ``vectors``) the angle at
+    vertex ``d`` is ``atan2(sin_num[t], cos_den[d, t])`` with ``sin_num = |b_A · (b_B × b_C)|``
+    and ``cos_den[0] = cos a - cos b cos c`` (and its rotations), as in ``dihedral_angles``.
+    ``tri`` needs :func:`count_triangles` rows; with ``with_angles`` false only ``tri`` is written.
+    Returns the number written.
+    """
+    n = start.shape[0] - 1
+    t = 0
+    for i in range(n):
+        ie = start[i + 1]
+        for p in range(start[i], ie):
+            j = nbr[p]
+            a, b, be = p + 1, start[j], start[j + 1]
+            while a < ie and b < be:
+                x, y = nbr[a], nbr[b]
+                if x < y:
+                    a += 1
+                elif x > y:
+                    b += 1
+                else:
+                    tri[t, 0] = i
+                    tri[t, 1] = j
+                    tri[t, 2] = x
+                    if with_angles:
+                        _angle_args(vectors, i, j, x, t, sin_num, cos_den)
+                    t += 1
+                    a += 1
+                    b += 1
+    return t
+
+
+@njit(cache=True, nogil=True)
+def _angle_args(v, i, j, k, t, sin_num, cos_den):
+    a0, a1, a2 = v[i, 0], v[i, 1], v[i, 2]
+    b0, b1, b2 = v[j, 0], v[j, 1], v[j, 2]
+    c0, c1, c2 = v[k, 0], v[k, 1], v[k, 2]
+    cos_a = b0 * c0 + b1 * c1 + b2 * c2
+    cos_b = a0 * c0 + a1 * c1 + a2 * c2
+    cos_c = a0 * b0 + a1 * b1 + a2 * b2
+    det = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+    sin_num[t] = abs(det)
+    cos_den[0, t] = cos_a - cos_b * cos_c
+    cos_den[1, t] = cos_b - cos_a * cos_c
+    cos_den[2, t] = cos_c - cos_a * cos_b
+
+
+@njit(cache=True, nogil=True)
+def sort_rows3(ang_cols, tri, ang_out, stars_out):
+    """Per row, the three angles ``ang_cols[:, t]`` sorted ascending (ties keep vertex order, as a
+    stable argsort) into ``ang_out`` (T, 3), and the vertices ``tri[t]`` in that order into ``stars_out``
+    (which may be ``tri`` itself)."""
+    for t in range(tri.shape[0]):
+        o0, o1, o2 = 0, 1, 2
+        x0, x1, x2 = ang_cols[0, t], ang_cols[1, t], ang_cols[2, t]
+        # a stable three-element insertion sort
+        if x1 < x0:
+            x0, x1 = x1, x0
+            o0, o1 = o1, o0
+        if x2 < x1:
+            x1, x2 = x2, x1
+            o1, o2 = o2, o1
+            if x1 < x0:
+                x0, x1 = x1, x0
+                o0, o1 = o1, o0
+        ang_out[t, 0], ang_out[t, 1], ang_out[t, 2] = x0, x1, x2
+        s0, s1, s2 = tri[t, o0], tri[t, o1], tri[t, o2]
+        stars_out[t, 0], stars_out[t, 1], stars_out[t, 2] = s0, s1, s2
+
+
+@njit(cache=True, nogil=True)
+def sorted_copies(data, orders, out):
+    """``out[d, dd, p] = data[orders[d, p], dd]``: the points in each dimension's sorted order (one
+    random row read per point and dimension, instead of one per column)."""
+    nd, m = orders.shape
+    for d in range(nd):
+        od = orders[d]
+        for p in range(m):
+            r = od[p]
+            for dd in range(nd):
+                out[d, dd, p] = data[r, dd]
+
+
+__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "sorted_copies"]

@@ -1,0 +1,128 @@
+"""The compiled NDSIA database build (issue 13) against brute force and the vectorised build it replaced."""
+
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from startrack.identify.dihedral import dihedral_angles
+from startrack.identify.ndkv import NDKVector
+from startrack.identify.triangles import (
+    _build_arrays,
+    close_pair_stars,
+    neighbour_pairs,
+    sorted_triangles,
+    triangles_from_pairs,
+)
+
+
+def _sphere(n, seed):
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _reference_triangles(pairs, n):
+    """The vectorised enumeration of FORMAT_VERSION 3 (sorted-key membership test), verbatim in effect."""
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    start = np.searchsorted(pairs[:, 0], np.arange(n + 1))
+    n_cand = np.diff(start)[pairs[:, 1]]
+    rep = np.repeat(np.arange(pairs.shape[0]), n_cand)
+    within = np.arange(rep.size) - np.repeat(np.concatenate([[0], np.cumsum(n_cand)])[:-1], n_cand)
+    i, j = pairs[rep, 0], pairs[rep, 1]
+    k = pairs[start[j] + within, 1]
+    cand = i * n + k
+    pos = np.minimum(np.searchsorted(keys, cand), keys.size - 1)
+    hit = keys[pos] == cand
+    return np.column_stack([i[hit], j[hit], k[hit]])
+
+
+def _reference_build(vectors, fov_rad, min_sep_rad):
+    """The FORMAT_VERSION 3 build (numpy only): the same arrays, bytes and order the cache stores."""
+    excluded = close_pair_stars(vectors, min_sep_rad)
+    keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
+    pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
+    tri = _reference_triangles(pairs, vectors.shape[0])
+    ang = dihedral_angles(vectors[tri[:, 0]], vectors[tri[:, 1]], vectors[tri[:, 2]])
+    order = np.argsort(ang, axis=1, kind="stable")
+    ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
+    stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
+    m, nd = ang.shape
+    nb = max(1, m // 16)
+    orders = np.stack([np.argsort(ang[:, d]) for d in range(nd)])
+    kvs = np.empty((nd, nb + 2), np.int64)
+    z0, inv_h = np.zeros(nd), np.ones(nd)
+    for d in range(nd):
+        s = ang[orders[d], d]
+        lo, hi = float(s[0]), float(s[-1])
+        pad = 4 * np.finfo(float).eps * max(abs(lo), abs(hi), 1.0)
+        lo, span = lo - pad, hi - lo + 2 * pad
+        z0[d], inv_h[d] = lo, nb / span
+        kvs[d, : nb + 1] = np.searchsorted(s, lo + np.arange(nb + 1) * (span / nb), side="left")
+        kvs[d, nb + 1] = m
+    sorted_data = np.stack([ang[orders[d]].T for d in range(nd)])
+    return {
+        "angles_rad": ang,
+        "stars": stars,
+        "n_pairs": np.int64(pairs.shape[0]),
+        "excluded": excluded,
+        "ndkv_orders": orders,
+        "ndkv_kvs": kvs,
+        "ndkv_z0": z0,
+        "ndkv_inv_h": inv_h,
+        "ndkv_sorted_data": sorted_data,
+    }
+
+
+def test_triangles_match_brute_force():
+    v = _sphere(220, seed=3)
+    fov = np.radians(40.0)
+    pairs = neighbour_pairs(v, fov)
+    got = triangles_from_pairs(pairs, v.shape[0])
+    cos_fov = np.cos(fov)
+    close = (v @ v.T) >= cos_fov
+    want = [(i, j, k) for i, j, k in combinations(range(v.shape[0]), 3) if close[i, j] and close[i, k] and close[j, k]]
+    assert len(want) > 1000
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, np.array(want, np.int64))  # same triangles, lexicographic order
+
+
+@pytest.mark.parametrize("seed, n, fov_deg", [(0, 1500, 12.0), (1, 900, 25.0)])
+def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg):
+    v = _sphere(n, seed)
+    min_sep = np.radians(0.4)  # a few close pairs left out
+    got = _build_arrays(v, np.radians(fov_deg), min_sep)
+    want = _reference_build(v, np.radians(fov_deg), min_sep)
+    assert want["angles_rad"].shape[0] > 5000 and want["excluded"].size > 0
+    assert list(got) == list(want)  # the cache file's member order too
+    for name, w in want.items():
+        g = np.asarray(got[name])
+        assert g.dtype == w.dtype and g.shape == w.shape, name
+        assert g.tobytes() == w.tobytes(), name
+
+
+def test_sorted_triangles_angles_are_dihedral_angles():
+    v = _sphere(300, seed=5)
+    pairs = neighbour_pairs(v, np.radians(30.0))
+    ang, stars = sorted_triangles(pairs, v)
+    assert stars.dtype == np.int32 and np.all(np.diff(ang, axis=1) >= 0)
+    # each sorted angle sits at its vertex (to rounding: the vertices are taken in another order here)
+    np.testing.assert_allclose(dihedral_angles(v[stars[:, 0]], v[stars[:, 1]], v[stars[:, 2]]), ang, atol=1e-12)
+
+
+def test_empty_and_tiny_inputs():
+    v = _sphere(5, seed=2)
+    assert triangles_from_pairs(np.zeros((0, 2), np.int64), 5).shape == (0, 3)
+    ang, stars = sorted_triangles(np.zeros((0, 2), np.int64), v)
+    assert ang.shape == (0, 3) and stars.shape == (0, 3)
+    tri = triangles_from_pairs(np.array([[0, 1], [0, 2], [1, 2], [2, 3]]), 5)
+    np.testing.assert_array_equal(tri, [[0, 1, 2]])
+
+
+def test_ndkv_sorted_copies_refuse_bad_orders():
+    data = np.random.default_rng(0).random((10, 3))
+    k = NDKVector.build(data)
+    for d in range(3):
+        np.testing.assert_array_equal(k.sorted_data[d], data[k.orders[d]].T)
+    with pytest.raises(ValueError):
+        NDKVector(data, np.full((3, 10), 10, np.int64), k.kvs, k.z0, k.inv_h)

@@ -205,3 +205,80 @@ def _propagated_eps(t, n_sigma_sig, ff, oa, h, floor):
             e2 += oa * np.hypot((a2 - b2) / h, (c2 - b2) / h)
         out[q] = max(max(max(e0, e1), e2), floor)
     return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unit_of_tangent(x, y):
+    """``(x, y, 1) / |(x, y, 1)|`` (the formula of :func:`startrack.identify.robust_verify._from_tangent`)."""
+    n = np.sqrt(x * x + y * y + 1.0)
+    return x / n, y / n, 1.0 / n
+
+
+@njit(cache=True, nogil=True)
+def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
+    """The counts of :meth:`startrack.identify.robust_verify._Verifier.screen`, one hypothesis at a time.
+
+    ``t_obs`` (N, 2) observed tangent coordinates, ``t3`` (H, 3, 2) and ``r3`` (H, 3, 3) the
+    hypotheses' observed and catalogue triangles, ``cat`` (M, 3) the verification catalogue.
+    Per hypothesis: the focal scale from the sides, the three-star attitude (SVD), each
+    observation rotated into ICRS and counted when a catalogue star lies within its
+    tolerance (chord). Only catalogue stars near the hypothesis' boresight can be that
+    close: the others are skipped by one dot product each.
+    """
+    h_n = t3.shape[0]
+    n = t_obs.shape[0]
+    counts = np.zeros(h_n, np.int64)
+    v3 = np.empty((3, 3))
+    w = np.empty((n, 3))
+    tol = np.empty(n)
+    near = np.empty(cat.shape[0], np.int64)
+    for h in range(h_n):
+        for k in range(3):
+            v3[k, 0], v3[k, 1], v3[k, 2] = _unit_of_tangent(t3[h, k, 0], t3[h, k, 1])
+        c0, c1, c2 = _side_rad(r3[h], 0, 1), _side_rad(r3[h], 0, 2), _side_rad(r3[h], 1, 2)
+        o0, o1, o2 = _side_rad(v3, 0, 1), _side_rad(v3, 0, 2), _side_rad(v3, 1, 2)
+        scale = (o0 + o1 + o2) / (c0 + c1 + c2)
+        mean_side = max((c0 + c1 + c2) / 3, 1e-6)
+        if not abs(scale - 1) <= focal_fraction + 3 * sigma * np.sqrt(2) / mean_side:
+            continue
+        B = np.zeros((3, 3))
+        for k in range(3):
+            bx, by, bz = _unit_of_tangent(t3[h, k, 0] / scale, t3[h, k, 1] / scale)
+            for j in range(3):
+                B[0, j] += bx * r3[h, k, j]
+                B[1, j] += by * r3[h, k, j]
+                B[2, j] += bz * r3[h, k, j]
+        U, _, Vt = np.linalg.svd(B)
+        d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+        for i in range(3):
+            U[i, 2] *= d
+        R = U @ Vt
+        mx = (t3[h, 0, 0] + t3[h, 1, 0] + t3[h, 2, 0]) / 3
+        my = (t3[h, 0, 1] + t3[h, 1, 1] + t3[h, 2, 1]) / 3
+        tol_max = 0.0
+        min_z = 1.0
+        for i in range(n):
+            bx, by, bz = _unit_of_tangent(t_obs[i, 0] / scale, t_obs[i, 1] / scale)
+            min_z = min(min_z, bz)
+            for j in range(3):
+                w[i, j] = bx * R[0, j] + by * R[1, j] + bz * R[2, j]
+            dx, dy = t_obs[i, 0] - mx, t_obs[i, 1] - my
+            tol[i] = n_sigma * sigma * (1.0 + 2.0 * np.sqrt(dx * dx + dy * dy) / mean_side) + oa * 0.05
+            tol_max = max(tol_max, tol[i])
+        # a star within the chord tol_max of an observation is within the field's radius plus that
+        cos_lim = np.cos(min(np.arccos(min(max(min_z, -1.0), 1.0)) + 2 * tol_max + 1e-6, np.pi))
+        m = 0
+        for c in range(cat.shape[0]):
+            if cat[c, 0] * R[2, 0] + cat[c, 1] * R[2, 1] + cat[c, 2] * R[2, 2] >= cos_lim:
+                near[m] = c
+                m += 1
+        for i in range(n):
+            t2 = tol[i] * tol[i]
+            for u in range(m):
+                c = near[u]
+                dx, dy, dz = w[i, 0] - cat[c, 0], w[i, 1] - cat[c, 1], w[i, 2] - cat[c, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 <= t2 * (1 + 1e-9) and np.sqrt(d2) <= tol[i]:
+                    counts[h] += 1
+                    break
+    return counts

@@ -48,8 +48,8 @@ class _Verifier:
     ):
         self.db = db
         self.r_db = db.catalog.vectors_icrs
-        self.r = catalog.vectors_icrs
-        self.t_obs = t_obs
+        self.r = np.ascontiguousarray(catalog.vectors_icrs, dtype=np.float64)
+        self.t_obs = np.ascontiguousarray(t_obs, dtype=np.float64)
         from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
 
         self.tree = cKDTree(t_obs)
@@ -112,6 +112,25 @@ class _Verifier:
         return np.flatnonzero(ok), j[ok, 0]
 
     def screen(self, obs3, rows3) -> np.ndarray:
+        """Pre-check of H hypotheses (H, 3) obs -> (H, 3) database rows; returns (H,) counts.
+
+        Per hypothesis: the scale from the sides (hypotheses outside the stated focal
+        uncertainty count 0), the attitude from the three stars, every observation rotated
+        into ICRS, and the count of those that land within the loose tolerance of a
+        catalogue star (compiled: :func:`startrack.identify.robust_kernels._screen_kernel`;
+        :meth:`screen_numpy` is the array version it is tested against).
+        """
+        from startrack.identify.robust_kernels import _screen_kernel
+
+        if len(obs3) == 0:
+            return np.zeros(0, np.int64)
+        t3 = np.ascontiguousarray(self.t_obs[obs3])
+        r3 = np.ascontiguousarray(self.r_db[rows3])
+        return _screen_kernel(
+            self.t_obs, t3, r3, self.r, self.focal_fraction, self.sigma, float(self.n_sigma), float(self.oa)
+        )
+
+    def screen_numpy(self, obs3, rows3) -> np.ndarray:
         """Vectorised pre-check of H hypotheses (H, 3) obs -> (H, 3) database rows.
 
         Per hypothesis: the scale from the sides (hypotheses outside the stated focal

@@ -72,3 +72,36 @@ def test_compiled_tolerance_equals_numpy(args):
     ref = propagated_epsilon_numpy(*args)(b, None)
     # finite differences of arctangents: the libraries' last-bit differences, divided by the step
     assert e.shape == ref.shape and np.allclose(e, ref, rtol=1e-9, atol=0)
+
+
+def test_compiled_screen_counts_equal_numpy(monkeypatch):
+    """Every hypothesis the robust NDSIA screens on drifted frames gets the count of the array version."""
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.identify.robust import identify_ndsia_robust
+    from startrack.identify.robust_verify import _Verifier
+
+    solver = Solver(NOM, SolverConfig(mag_limit=5.1, sigma_arcsec=10.0))
+    actual = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024, 511.5 + 10.24, 511.5 - 10.24)
+    compiled = _Verifier.screen
+    seen = []
+
+    def both(self, obs3, rows3):
+        counts = compiled(self, obs3, rows3)
+        assert np.array_equal(counts, self.screen_numpy(obs3, rows3))
+        seen.append(len(counts))
+        return counts
+
+    monkeypatch.setattr(_Verifier, "screen", both)
+    rng = np.random.default_rng(5)
+    n_ok = 0
+    for R in random_attitudes(rng, 8):
+        o = observe_vectors(solver.catalog, R, NOM, actual, 10.0, rng, n_spikes=int(rng.integers(0, 6)))
+        res = identify_ndsia_robust(
+            o.vectors_cam,
+            solver.nd_db,
+            sigma_arcsec=10.0,
+            focal_fraction=0.03,
+            oa_offset_rad=15.0 / NOM.focal_length_px,
+        )
+        n_ok += res.ok
+    assert sum(seen) >= 20 and n_ok >= 6

@@ -14,6 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap
+from startrack.centroid.smooth import BoxSums
 from startrack.centroid.sparse import label_pixels, threshold_crossings, threshold_crossings_rows
 from startrack.compiled import njit
 
@@ -248,21 +249,23 @@ def threshold_rows(bg: BackgroundMap, noise_f: np.ndarray, k_sigma: float, filte
     )
 
 
-def label_components(filt: np.ndarray, thr, min_area_px: int, max_area_px: int) -> Components:
+def label_components(filt, thr, min_area_px: int, max_area_px: int) -> Components:
     """8-connected components of the pixels with ``filt > thr`` (the detection mask).
 
-    ``thr`` is the (H, W) float32 threshold map or its separable form (:class:`ThresholdRows`,
+    ``filt`` is the smoothed image: (H, W) float32, or its box sums (:class:`BoxSums`, compared as
+    means). ``thr`` is the (H, W) float32 threshold map or its separable form (:class:`ThresholdRows`,
     never expanded to a full image). A component is accepted if its area is within
     [``min_area_px``, ``max_area_px``]. The crossings are found and labelled as a sparse pixel
     list (:mod:`startrack.centroid.sparse`), several times cheaper than a full-frame mask and
     connected-component pass (no label image).
     """
+    sums, div = (filt.sum_adu, filt.divisor) if isinstance(filt, BoxSums) else (filt, 1.0)
     if isinstance(thr, ThresholdRows):
         ys, xs = threshold_crossings_rows(
-            filt, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner
+            sums, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner, divisor=div
         )
     else:
-        ys, xs = threshold_crossings(filt, thr)
+        ys, xs = threshold_crossings(sums, thr, divisor=div)
     lab, area, left, top, width, height = label_pixels(ys, xs)
     return Components(
         n_labels=int(area.size) + 1,
@@ -326,23 +329,24 @@ def _group_max(lab, values, n_lab):  # pragma: no cover - compiled
     return top
 
 
-def _smoothed_maxima(filt: np.ndarray, mx, my, mlab):
+def _smoothed_maxima(filt: BoxSums, mx, my, mlab):
     """(x, y, label) of the pixels ``mx, my`` that are 5×5 local maxima of the smoothed image."""
-    is_max = _is_local_max(filt, mx.astype(np.int64), my.astype(np.int64), 2)
+    is_max = _is_local_max(filt.sum_adu, filt.divisor, mx.astype(np.int64), my.astype(np.int64), 2)
     return mx[is_max], my[is_max], mlab[is_max]
 
 
 @njit(cache=True, nogil=True)
-def _is_local_max(img, xs, ys, r):  # pragma: no cover - compiled
-    """(P,) bool: ``img[y, x] >=`` every pixel of its (2r+1)² neighbourhood (clamped at the border)."""
+def _is_local_max(img, div, xs, ys, r):  # pragma: no cover - compiled
+    """(P,) bool: ``img[y, x] / div >=`` every pixel of its (2r+1)² neighbourhood (clamped at the border),
+    the quotients rounded to float32 (``div`` 1 for an image, the box area for box sums)."""
     h, w = img.shape
     out = np.ones(xs.size, np.bool_)
     for i in range(xs.size):
-        v = img[ys[i], xs[i]]
+        v = np.float32(img[ys[i], xs[i]] / div)
         for dy in range(-r, r + 1):
             yy = min(max(ys[i] + dy, 0), h - 1)
             for dx in range(-r, r + 1):
-                if v < img[yy, min(max(xs[i] + dx, 0), w - 1)]:
+                if v < np.float32(img[yy, min(max(xs[i] + dx, 0), w - 1)] / div):
                     out[i] = False
                     break
             if not out[i]:
@@ -350,13 +354,13 @@ def _is_local_max(img, xs, ys, r):  # pragma: no cover - compiled
     return out
 
 
-def _significant_maxima(filt: np.ndarray, px, py, plab, bg: BackgroundMap, merge_fraction: float):
+def _significant_maxima(filt: BoxSums, px, py, plab, bg: BackgroundMap, merge_fraction: float):
     """The maxima that are stars: per component the highest, and those at least ``merge_fraction`` of it.
 
     A secondary maximum also needs to be 2.5 px or more from every maximum accepted
     before it. Returned sorted by label, then by decreasing height.
     """
-    height = filt[py, px] - bg.sample(bg.level_adu, px, py)
+    height = filt.at(py, px) - bg.sample(bg.level_adu, px, py)
     order = np.lexsort((-height, plab))
     py, px, plab, height = py[order], px[order], plab[order], height[order]
     sel = _select_maxima(
@@ -405,7 +409,7 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     """
     if mx.size == 0:
         return px, py, plab
-    rmax = _is_local_max(img, mx.astype(np.int64), my.astype(np.int64), 1)
+    rmax = _is_local_max(img, np.float32(1.0), mx.astype(np.int64), my.astype(np.int64), 1)
     cx, cy, clab = mx[rmax], my[rmax], mlab[rmax]
     if cx.size <= 1:
         return px, py, plab
@@ -500,7 +504,7 @@ def _deblend_kernel(img, cx, cy, clab, ch, cn, bgc, px, py, plab, k_sigma):  # p
 
 def find_stars(
     img: np.ndarray,
-    filt: np.ndarray,
+    filt,
     comps: Components,
     bg: BackgroundMap,
     sat_thr: float | None,
@@ -518,8 +522,8 @@ def find_stars(
     ----------
     img : (H, W) array
         The image in ADU (as prepared by :func:`startrack.centroid.extract._prepare`).
-    filt : (H, W) float32
-        ``img`` smoothed for detection, in ADU.
+    filt : BoxSums or (H, W) float32
+        ``img`` smoothed for detection (box sums, or the means in ADU).
     comps : Components
         Components of the detection mask (:func:`label_components`), at least one besides the background.
     bg : BackgroundMap
@@ -529,6 +533,8 @@ def find_stars(
     merge_fraction, k_sigma : float
         As in :func:`startrack.centroid.extract_centroids`.
     """
+    if not isinstance(filt, BoxSums):
+        filt = BoxSums(np.asarray(filt, np.float32), np.float32(1.0))
     comp_sat = _reach_saturation(img, comps, sat_thr)
     mx, my, mlab = _accepted_pixels(comps)
     _mark_flat_topped(img, comps, comp_sat, mx, my, mlab, bg)

@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges
+from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges, gather_grid, sample_grid
 from startrack.centroid.detect import find_stars, label_components, threshold_map, threshold_rows
 from startrack.centroid.result import (  # noqa: F401 - re-exported (the result's public names; tests import _drop_duplicates here)
     SATURATED_SIGMA_FLOOR_PX,
@@ -58,9 +58,11 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
     centroid_sigma_px,
 )
 from startrack.centroid.saturated import measure_saturated
+from startrack.centroid.smooth import box_sums
 from startrack.centroid.stars import measure_stars, refine_gaussian
 
 REFINE_MODES = ("none", "gaussian")
+_SAMPLES_PER_AXIS = 16  #: background samples per cell and axis (16 → 256 per cell)
 
 
 _FULL_SCALES = {float(2**b - 1) for b in range(8, 17)} | {float((2**b - 1) * 2 ** (16 - b)) for b in range(8, 17)}
@@ -209,33 +211,13 @@ def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturati
     return sat, (sat - 0.5 if integer_valued else sat * (1 - 1e-6))
 
 
-def box_mean(img: np.ndarray, filter_px: int, cv2=None) -> np.ndarray:
-    """(H, W) float32 mean of ``img`` over a ``filter_px`` square box (reflected border, ``cv2.BORDER_REFLECT``).
-
-    float32 images are summed with a separable filter of ones and divided by ``filter_px``² (OpenCV's
-    box filter of float32 accumulates in float64, 2-3x slower): for integer-valued pixels the sums are
-    exact, so the mean is the correctly rounded one, as the box filter's; for other values it differs
-    by an ulp. Integer images go through OpenCV's (integer) box filter.
-    """
-    if cv2 is None:
-        import cv2
-    if filter_px <= 1:
-        return img.astype(np.float32, copy=False)
-    if img.dtype != np.float32:
-        return cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
-    ones = np.ones(filter_px, np.float32)
-    filt = cv2.sepFilter2D(img, cv2.CV_32F, ones, ones, borderType=cv2.BORDER_REFLECT)
-    np.divide(filt, np.float32(filter_px * filter_px), out=filt)
-    return filt
-
-
 def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float):
     """Stage 1: the smoothed image and the background map.
 
     Returns
     -------
-    filt : (H, W) float32
-        ``img`` smoothed with a ``filter_px`` box (reflected border), in ADU.
+    filt : BoxSums
+        ``img`` smoothed with a ``filter_px`` box (reflected border), as box sums.
     bg : BackgroundMap
         Level of ``filt`` and per-pixel noise of ``img`` per cell of about ``cell_px``, in ADU.
     noise_f : (ny, nx) float32
@@ -244,9 +226,11 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     import cv2
 
     h, w = img.shape
-    filt = box_mean(img, filter_px, cv2)
+    filt = box_sums(img, filter_px, cv2)
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
-    level_f, (noise_f, noise_r) = background_and_noise([filt, img], ye, xe, samples_per_axis=16)
+    iy, ix, _ = sample_grid(ye, xe, _SAMPLES_PER_AXIS)
+    samples = [filt.scale(gather_grid(filt.sum_adu, iy, ix)), gather_grid(img, iy, ix)]
+    level_f, (noise_f, noise_r) = background_and_noise(samples, ye, xe, _SAMPLES_PER_AXIS, sampled=True)
     noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))
     noise_f = np.maximum(noise_f, np.float32(noise_floor_adu / filter_px))
     bg = BackgroundMap(level_adu=level_f, noise_adu=noise_r, y_edges_px=ye, x_edges_px=xe, shape=(h, w))

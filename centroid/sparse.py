@@ -17,7 +17,7 @@ from startrack.compiled import njit
 
 
 @njit(cache=True, nogil=True)
-def _crossings_kernel(filt, thr):  # pragma: no cover - compiled
+def _crossings_kernel(filt, div, thr):  # pragma: no cover - compiled
     h, w = filt.shape
     cap = 4096
     ys = np.empty(cap, np.int32)
@@ -26,7 +26,7 @@ def _crossings_kernel(filt, thr):  # pragma: no cover - compiled
     for y in range(h):
         c = 0
         for x in range(w):  # branch-free count (vectorised by the compiler)
-            c += filt[y, x] > thr[y, x]
+            c += np.float32(filt[y, x] / div) > thr[y, x]
         if c == 0:
             continue
         if n + c > cap:
@@ -39,19 +39,22 @@ def _crossings_kernel(filt, thr):  # pragma: no cover - compiled
             ys = ys2
             xs = xs2
         for x in range(w):
-            if filt[y, x] > thr[y, x]:
+            if np.float32(filt[y, x] / div) > thr[y, x]:
                 ys[n] = y
                 xs[n] = x
                 n += 1
     return ys[:n].copy(), xs[:n].copy()
 
 
-def threshold_crossings(filt: np.ndarray, thr: np.ndarray):
-    """(y, x) int32 arrays, in raster order, of the pixels where ``filt > thr`` (both (H, W) float32).
+def threshold_crossings(filt: np.ndarray, thr: np.ndarray, divisor: float = 1.0):
+    """(y, x) int32 arrays, in raster order, of the pixels where ``filt / divisor > thr`` (both (H, W) float32;
+    the quotient rounded to float32: ``filt`` may hold box sums, :class:`startrack.centroid.smooth.BoxSums`).
 
     One pass: a branch-free count per row, then a fill of that row if it has crossings.
     """
-    return _crossings_kernel(np.ascontiguousarray(filt, np.float32), np.ascontiguousarray(thr, np.float32))
+    return _crossings_kernel(
+        np.ascontiguousarray(filt, np.float32), np.float32(divisor), np.ascontiguousarray(thr, np.float32)
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -75,7 +78,7 @@ def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # p
 
 
 @njit(cache=True, nogil=True)
-def _crossings_rows_kernel(filt, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover - compiled
+def _crossings_rows_kernel(filt, div, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
     h, w = filt.shape
     thr = np.empty(w, np.float32)
     cap = 4096
@@ -86,7 +89,7 @@ def _crossings_rows_kernel(filt, rows, i0, i1, b0, b1, row_add, col_add, corner)
         _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
         c = 0
         for x in range(w):  # branch-free count (vectorised by the compiler)
-            c += filt[y, x] > thr[x]
+            c += np.float32(filt[y, x] / div) > thr[x]
         if c == 0:
             continue
         if n + c > cap:
@@ -99,14 +102,14 @@ def _crossings_rows_kernel(filt, rows, i0, i1, b0, b1, row_add, col_add, corner)
             ys = ys2
             xs = xs2
         for x in range(w):
-            if filt[y, x] > thr[x]:
+            if np.float32(filt[y, x] / div) > thr[x]:
                 ys[n] = y
                 xs[n] = x
                 n += 1
     return ys[:n].copy(), xs[:n].copy()
 
 
-def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, col_add, corner):
+def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, col_add, corner, divisor: float = 1.0):
     """:func:`threshold_crossings` against a separable threshold map, built one row at a time.
 
     The arguments after ``filt`` are the fields of :class:`startrack.centroid.detect.ThresholdRows`.
@@ -114,6 +117,7 @@ def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, co
     f32 = np.float32
     return _crossings_rows_kernel(
         np.ascontiguousarray(filt, f32),
+        f32(divisor),
         np.ascontiguousarray(rows, f32),
         np.asarray(i0, np.int64),
         np.asarray(i1, np.int64),

@@ -794,10 +794,34 @@ def test_separable_threshold_equals_dense_map(filter_px):
     from startrack.centroid.sparse import threshold_crossings, threshold_crossings_rows
 
     img, *_ = _field(41, 5, 50, shape=(300, 410), gradient=0.5)
-    filt, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))
+    box, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))
     dense = threshold_map(bg, noise_f, 5.0, filter_px)
     t = threshold_rows(bg, noise_f, 5.0, filter_px)
-    ys, xs = threshold_crossings_rows(filt, t.rows, t.i0, t.i1, t.b0, t.b1, t.row_add, t.col_add, t.corner)
+    sums, div = box.sum_adu, box.divisor
+    ys, xs = threshold_crossings_rows(sums, t.rows, t.i0, t.i1, t.b0, t.b1, t.row_add, t.col_add, t.corner, div)
+    filt = box.mean()
     y2, x2 = np.nonzero(filt > dense)
     assert ys.size > 100 and np.array_equal(ys, y2) and np.array_equal(xs, x2)
-    assert np.array_equal(threshold_crossings(filt, dense)[0], y2)
+    assert np.array_equal(threshold_crossings(sums, dense, div)[0], y2)
+    assert np.array_equal(threshold_crossings(filt, dense)[0], y2)  # the means themselves, divisor 1
+
+
+@pytest.mark.parametrize("filter_px", [3, 5])
+def test_box_sums_give_the_box_filter_means(filter_px):
+    """Box sums / divisor: OpenCV's box filter exactly for integer pixels (float32 or uint16), within an ulp else."""
+    import cv2
+
+    from startrack.centroid.smooth import box_sums
+
+    rng = np.random.default_rng(filter_px)
+    ints = rng.integers(0, 4096, (37, 53)).astype(np.float32)
+    for img in (ints, ints.astype(np.uint16)):
+        ref = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
+        box = box_sums(img, filter_px)
+        assert np.array_equal(box.mean(), ref)
+        ys, xs = np.nonzero(rng.random(img.shape) < 0.1)
+        assert np.array_equal(box.at(ys, xs), ref[ys, xs])
+    frac = rng.normal(100.0, 5.0, (37, 53)).astype(np.float32)
+    ref = cv2.boxFilter(frac, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
+    np.testing.assert_allclose(box_sums(frac, filter_px).mean(), ref, rtol=3e-7)
+    assert box_sums(frac, 1).mean() is frac  # no smoothing: the image itself

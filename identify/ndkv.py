@@ -266,7 +266,7 @@ class NDKVector:
         return int(self.data.shape[0])
 
     @classmethod
-    def build(cls, data, n_bins: int | None = None, orders=None) -> NDKVector:
+    def build(cls, data, n_bins: int | None = None, orders=None, sorted_data=None) -> NDKVector:
         """Sort each dimension and build its k-vector.
 
         Parameters
@@ -280,6 +280,8 @@ class NDKVector:
             2.4-million-triangle database).
         orders : (n, M) array_like, optional
             Precomputed sorting permutations (e.g. from a cache).
+        sorted_data : (n, n, M) ndarray, optional
+            ``data[orders[d]].T`` per dimension, when the caller has it (trusted, not checked).
         """
         data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
         if data.ndim != 2 or data.shape[1] < 1:
@@ -295,7 +297,10 @@ class NDKVector:
         orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
         if orders.shape != (nd, m):
             raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
-        sorted_data = _sorted_copies_of(data, orders)
+        if sorted_data is None:
+            sorted_data = _sorted_copies_of(data, orders)
+        elif sorted_data.shape != (nd, nd, m):
+            raise ValueError(f"sorted_data must have shape {(nd, nd, m)}, got {sorted_data.shape}")
         kvs = np.empty((nd, nb + 2), np.int64)
         z0 = np.zeros(nd)
         inv_h = np.ones(nd)

@@ -15,6 +15,8 @@ is the same IEEE arithmetic in the same order as :func:`startrack.identify.dihed
 
 from __future__ import annotations
 
+import numpy as np
+
 from startrack.compiled import njit
 
 
@@ -127,4 +129,58 @@ def sorted_copies(data, orders, out):
                 out[d, dd, p] = data[r, dd]
 
 
-__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "sorted_copies"]
+@njit(cache=True, nogil=True)
+def _is_pair(start, nbr, a, b):
+    """Whether ``(min(a, b), max(a, b))`` is in the upper-adjacency graph (binary search of a row)."""
+    lo, hi = (a, b) if a < b else (b, a)
+    s, e = start[lo], start[lo + 1]
+    while s < e:
+        mid = (s + e) // 2
+        if nbr[mid] < hi:
+            s = mid + 1
+        else:
+            e = mid
+    return s < start[lo + 1] and nbr[s] == hi
+
+
+@njit(cache=True, nogil=True)
+def triangles_within(start, nbr, stars, keep):
+    """``keep[t]``: all three sides of triangle ``stars[t]`` are pairs of ``(start, nbr)``; returns the count."""
+    c = 0
+    for t in range(stars.shape[0]):
+        a, b, d = stars[t, 0], stars[t, 1], stars[t, 2]
+        ok = _is_pair(start, nbr, a, b) and _is_pair(start, nbr, a, d) and _is_pair(start, nbr, b, d)
+        keep[t] = ok
+        c += ok
+    return c
+
+
+@njit(cache=True, nogil=True)
+def subset_rows(keep, angles, stars, orders, sorted_data, angles_out, stars_out, orders_out, sorted_out):
+    """The rows with ``keep`` of a k-vector's data and its per-dimension orders and sorted copies,
+    renumbered: each dimension's order stays the order of the kept rows (a sorted sequence minus
+    some of its elements is still sorted)."""
+    m = keep.shape[0]
+    nd = orders.shape[0]
+    new = np.empty(m, np.int64)
+    w = 0
+    for t in range(m):
+        new[t] = w
+        if keep[t]:
+            for dd in range(nd):
+                angles_out[w, dd] = angles[t, dd]
+                stars_out[w, dd] = stars[t, dd]
+            w += 1
+    for d in range(nd):
+        od = orders[d]
+        w = 0
+        for p in range(m):
+            r = od[p]
+            if keep[r]:
+                orders_out[d, w] = new[r]
+                for dd in range(nd):
+                    sorted_out[d, dd, w] = sorted_data[d, dd, p]
+                w += 1
+
+
+__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "sorted_copies", "triangles_within", "subset_rows"]

@@ -34,7 +34,13 @@ from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import cached_arrays
 from startrack.identify.ndkv import NDKVector
-from startrack.identify.triangle_kernels import count_triangles, fill_triangles, sort_rows3
+from startrack.identify.triangle_kernels import (
+    count_triangles,
+    fill_triangles,
+    sort_rows3,
+    subset_rows,
+    triangles_within,
+)
 
 FORMAT_VERSION = 3  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored
 
@@ -173,7 +179,10 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
     ang, stars = sorted_triangles(pairs, vectors)
-    ndkv = NDKVector.build(ang)
+    return _arrays_of(ang, stars, pairs, excluded, NDKVector.build(ang))
+
+
+def _arrays_of(ang, stars, pairs, excluded, ndkv: NDKVector) -> dict[str, np.ndarray]:
     # stored whole (orders as int64, the per-dimension sorted copies included) so that a cached
     # database is memory-mapped as it is used, with no conversion or derivation on loading
     return {
@@ -187,6 +196,47 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
         "ndkv_inv_h": ndkv.inv_h,
         "ndkv_sorted_data": ndkv.sorted_data,
     }
+
+
+def _superset_usable(superset, catalog_digest: str, fov_rad: float, min_separation_rad: float) -> bool:
+    return (
+        superset is not None
+        and superset.fov_rad >= fov_rad
+        and superset.min_separation_rad == min_separation_rad
+        and catalog_key(superset.catalog) == catalog_digest
+    )
+
+
+def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_separation_rad: float) -> dict:
+    """The arrays :func:`_build_arrays` gives for ``fov_rad``, from the database of a larger FOV.
+
+    Its triangles whose three sides are pairs at ``fov_rad`` are those of the smaller FOV, in the
+    same (lexicographic) order; each dimension's order is the superset's with the other rows
+    left out, which is the order a sort gives unless the column holds equal values (then it is
+    sorted again, as a build sorts it). Linear passes, no enumeration and no sort.
+    """
+    excluded = close_pair_stars(vectors, min_separation_rad)
+    if not np.array_equal(excluded, superset.excluded):
+        return _build_arrays(vectors, fov_rad, min_separation_rad)
+    keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
+    pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
+    start, nbr = _upper_adjacency(pairs, vectors.shape[0])
+    sup_stars = np.ascontiguousarray(superset.stars)
+    mask = np.empty(sup_stars.shape[0], np.bool_)
+    m = triangles_within(start, nbr.astype(np.int64), sup_stars, mask)
+    nd = 3
+    ang, stars = np.empty((m, nd)), np.empty((m, nd), np.int32)
+    orders, sorted_data = np.empty((nd, m), np.int64), np.empty((nd, nd, m))
+    k = superset.ndkv
+    subset_rows(mask, superset.angles_rad, sup_stars, k.orders, k.sorted_data, ang, stars, orders, sorted_data)
+    for d in range(nd):
+        col = sorted_data[d, d]
+        if np.any(col[1:] == col[:-1]):  # ties: their order is the sort's, not the superset's
+            orders[d] = np.argsort(ang[:, d])
+            for dd in range(nd):
+                np.take(ang[:, dd], orders[d], out=sorted_data[d, dd])
+    ndkv = NDKVector.build(ang, orders=orders, sorted_data=sorted_data)
+    return _arrays_of(ang, stars, pairs, excluded, ndkv)
 
 
 def _validate_arrays(a: dict, n_stars: int) -> bool:
@@ -238,7 +288,12 @@ DEFAULT_MIN_SEPARATION_RAD = 300.0 * RAD_PER_ARCSEC
 
 
 def build_triangle_database(
-    catalog: Catalog, fov_rad: float, *, min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD, use_cache: bool = True
+    catalog: Catalog,
+    fov_rad: float,
+    *,
+    min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD,
+    use_cache: bool = True,
+    superset: TriangleDatabase | None = None,
 ) -> TriangleDatabase:
     """Build (or load from the on-disk cache) the non-dimensional database of ``catalog``.
 
@@ -257,6 +312,11 @@ def build_triangle_database(
         0 keeps every star.
     use_cache : bool
         Read and write the cache (``$STARTRACK_CACHE_DIR``).
+    superset : TriangleDatabase, optional
+        A database of the same catalogue and ``min_separation_rad`` for a FOV at least
+        ``fov_rad`` (e.g. a nominal camera's, for a calibrated camera of a slightly longer focal
+        length): on a cache miss the database is taken out of it (linear passes) instead of being
+        built. The arrays are the same either way; a database that does not qualify is ignored.
     """
     fov_rad = float(fov_rad)
     if not (0.0 < fov_rad < np.pi / 2):
@@ -277,7 +337,10 @@ def build_triangle_database(
 
     def build():
         t0 = time.perf_counter()
-        arrays = _build_arrays(vectors, fov_rad, min_separation_rad)
+        if _superset_usable(superset, key["catalog"], fov_rad, min_separation_rad):
+            arrays = _derive_arrays(superset, vectors, fov_rad, min_separation_rad)
+        else:
+            arrays = _build_arrays(vectors, fov_rad, min_separation_rad)
         built["seconds"] = time.perf_counter() - t0
         return arrays
 

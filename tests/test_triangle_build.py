@@ -126,3 +126,61 @@ def test_ndkv_sorted_copies_refuse_bad_orders():
         np.testing.assert_array_equal(k.sorted_data[d], data[k.orders[d]].T)
     with pytest.raises(ValueError):
         NDKVector(data, np.full((3, 10), 10, np.int64), k.kvs, k.z0, k.inv_h)
+
+
+def _arrays_of_db(db):
+    k = db.ndkv
+    return {
+        "angles_rad": db.angles_rad,
+        "stars": db.stars,
+        "excluded": db.excluded,
+        "orders": k.orders,
+        "kvs": k.kvs,
+        "z0": k.z0,
+        "inv_h": k.inv_h,
+        "sorted_data": k.sorted_data,
+    }
+
+
+def _assert_same_bytes(got, want):
+    for name, w in want.items():
+        g = np.asarray(got[name])
+        assert g.dtype == w.dtype and g.shape == w.shape and g.tobytes() == w.tobytes(), name
+
+
+def test_database_cut_from_a_wider_one_is_the_built_one():
+    from startrack.catalog import load_catalog
+    from startrack.identify.triangles import build_triangle_database
+
+    cat = load_catalog(4.5, 2000.0)
+    fov = np.radians(16.0)
+    wide = build_triangle_database(cat, fov * 1.03, use_cache=False)
+    built = build_triangle_database(cat, fov, use_cache=False)
+    cut = build_triangle_database(cat, fov, use_cache=False, superset=wide)
+    assert 0.8 * len(wide) < len(built) < len(wide) and built.fov_rad == cut.fov_rad == fov
+    _assert_same_bytes(_arrays_of_db(cut), _arrays_of_db(built))
+    # a narrower database cannot be cut down: it is ignored, the database is built
+    narrow = build_triangle_database(cat, fov * 0.98, use_cache=False)
+    again = build_triangle_database(cat, fov, use_cache=False, superset=narrow)
+    _assert_same_bytes(_arrays_of_db(again), _arrays_of_db(built))
+
+
+def test_store_cuts_a_calibrated_cameras_database_from_the_nominal_one(tmp_path, monkeypatch):
+    import startrack.identify.triangles as tri
+    from startrack.app.databases import DatabaseStore
+
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    calls = []
+    build, derive = tri._build_arrays, tri._derive_arrays
+    monkeypatch.setattr(tri, "_build_arrays", lambda *a: calls.append("build") or build(*a))
+    monkeypatch.setattr(tri, "_derive_arrays", lambda *a: calls.append("derive") or derive(*a))
+    store = DatabaseStore()
+    cat = store.catalog(4.5, 2000.0)
+    fov = np.radians(16.0)
+    store.triangles(cat, fov, 4.5, 1e9)  # the nominal camera
+    db, limit = store.triangles(cat, fov / 1.005, 4.5, 1e9)  # f 0.5 % longer
+    assert calls == ["build", "derive"] and limit == 4.5
+    store.triangles(cat, fov * 1.005, 4.5, 1e9)  # f 0.5 % shorter: wider than any held, built
+    assert calls == ["build", "derive", "build"]
+    fresh = tri.build_triangle_database(cat.subset(cat.mag <= 4.5), fov / 1.005, use_cache=False)
+    _assert_same_bytes(_arrays_of_db(db), _arrays_of_db(fresh))

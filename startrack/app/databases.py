@@ -15,6 +15,12 @@ that) and the triangle database :data:`TRIANGLE_SHARE` while it is built, so
 that both fit, built in either order. A database over its share is built from a
 brighter catalogue: the magnitude limit is lowered in 0.25 mag steps, with a
 message on stderr.
+
+A triangle database for a field of view this store already holds one slightly wider
+for (up to :data:`SUPERSET_RATIO`, the same stars), e.g. a calibrated camera whose focal
+length came out a little longer than the nominal one's, is cut out of the wider one
+(:func:`startrack.identify.triangles.build_triangle_database`'s ``superset``): the same
+arrays as a build, in linear passes.
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ PYRAMID_SHARE = 0.5
 """Fraction of the budget (after :data:`RESERVE_BYTES`) the Pyramid database may use while it is built."""
 TRIANGLE_SHARE = 0.9
 """Fraction of the budget (after :data:`RESERVE_BYTES`) the triangle database may use while it is built."""
+SUPERSET_RATIO = 1.05
+"""A triangle database for a FOV up to this factor wider is cut down to a smaller FOV instead of a new build."""
 LIMIT_STEP_MAG = 0.25
 """Magnitude step by which a limit is lowered."""
 LOWEST_MAG_LIMIT = 3.0
@@ -126,7 +134,14 @@ class DatabaseStore:
             float(max_triangles),
             budget_bytes(),
         )
-        return self.get(key, lambda: _build_triangles(catalog, fov_rad, mag_limit, max_triangles))
+        # a database this store holds for a field up to SUPERSET_RATIO wider qualifies as the
+        # superset of this one (a calibrated camera beside its nominal one): taken out of it, not built
+        supersets = [
+            item[0]
+            for k, item in self._items.items()
+            if k[0] == "triangles" and k[1] == key[1] and k[3:] == key[3:] and key[2] <= k[2] <= SUPERSET_RATIO * key[2]
+        ]
+        return self.get(key, lambda: _build_triangles(catalog, fov_rad, mag_limit, max_triangles, supersets))
 
 
 def _build_pyramid(catalog: Catalog, max_angle_deg: float):
@@ -149,7 +164,7 @@ def _build_pyramid(catalog: Catalog, max_angle_deg: float):
     return load_or_build_pyramid_database(_brighter(catalog, limit), max_angle_deg)
 
 
-def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_triangles: float):
+def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_triangles: float, supersets=()):
     from startrack.identify.sizing import TRIANGLE_BUILD_BYTES, estimate_triangles
     from startrack.identify.triangles import build_triangle_database
 
@@ -168,7 +183,11 @@ def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_tri
             f"({why}); using Hp <= {limit:g}",
             file=sys.stderr,
         )
-    return build_triangle_database(catalog.subset(catalog.mag <= limit), fov_rad), float(limit)
+    stars = catalog.subset(catalog.mag <= limit)
+    digest = catalog_key(stars)
+    # the smallest qualifying superset of the same stars (the magnitude plan may differ with the FOV)
+    fits = sorted((db for db in supersets if catalog_key(db.catalog) == digest), key=lambda db: db.fov_rad)
+    return build_triangle_database(stars, fov_rad, superset=fits[0] if fits else None), float(limit)
 
 
 __all__ = ["DatabaseStore", "database_bytes", "plan_mag_limit", "RESERVE_BYTES", "PYRAMID_SHARE", "TRIANGLE_SHARE"]

@@ -282,3 +282,141 @@ def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
                     counts[h] += 1
                     break
     return counts
+
+
+@njit(cache=True, nogil=True)
+def _rotate_obs(t_obs, scale, R):
+    """Observations ``t_obs`` (N, 2) at ``scale`` in ICRS (N, 3): ``from_tangent(t / scale) @ R``;
+    and the smallest z of their camera-frame unit vectors (the widest angle from the boresight)."""
+    n = t_obs.shape[0]
+    w = np.empty((n, 3))
+    min_z = 1.0
+    for i in range(n):
+        bx, by, bz = _unit_of_tangent(t_obs[i, 0] / scale, t_obs[i, 1] / scale)
+        min_z = min(min_z, bz)
+        for j in range(3):
+            w[i, j] = bx * R[0, j] + by * R[1, j] + bz * R[2, j]
+    return w, min_z
+
+
+@njit(cache=True, nogil=True)
+def _match_obs_kernel(t_obs, scale, R, tol, cat):
+    """:meth:`startrack.identify.robust_verify._Verifier._match_obs` (the KD-tree's k=2 query by a scan).
+
+    Observations whose nearest catalogue star (chord) is within ``tol`` (N,) and whose
+    second nearest is beyond ``2 tol``, keeping only catalogue stars claimed once.
+    Only the stars near the boresight can be that close; the rest are skipped.
+    Returns ``(obs, rows)``.
+    """
+    n = t_obs.shape[0]
+    w, min_z = _rotate_obs(t_obs, scale, R)
+    tol_max = 0.0
+    for i in range(n):
+        tol_max = max(tol_max, tol[i])
+    cos_lim = np.cos(min(np.arccos(min(max(min_z, -1.0), 1.0)) + 2.02 * tol_max + 1e-6, np.pi))
+    near = np.empty(cat.shape[0], np.int64)
+    m = 0
+    for c in range(cat.shape[0]):
+        if cat[c, 0] * R[2, 0] + cat[c, 1] * R[2, 1] + cat[c, 2] * R[2, 2] >= cos_lim:
+            near[m] = c
+            m += 1
+    j0 = np.full(n, -1, np.int64)
+    ok = np.zeros(n, np.bool_)
+    for i in range(n):
+        d0 = np.inf
+        d1 = np.inf
+        for u in range(m):
+            c = near[u]
+            dx, dy, dz = w[i, 0] - cat[c, 0], w[i, 1] - cat[c, 1], w[i, 2] - cat[c, 2]
+            d = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if d < d0:
+                d1 = d0
+                d0 = d
+                j0[i] = c
+            elif d < d1:
+                d1 = d
+        ok[i] = d0 <= tol[i] and d1 > 2 * tol[i]
+    claimed = np.zeros(cat.shape[0], np.int64)
+    for i in range(n):
+        if ok[i]:
+            claimed[j0[i]] += 1
+    k = 0
+    for i in range(n):
+        ok[i] = ok[i] and claimed[j0[i]] == 1
+        k += ok[i]
+    obs = np.empty(k, np.int64)
+    rows = np.empty(k, np.int64)
+    k = 0
+    for i in range(n):
+        if ok[i]:
+            obs[k] = i
+            rows[k] = j0[i]
+            k += 1
+    return obs, rows
+
+
+@njit(cache=True, nogil=True)
+def _match_kernel(t_obs, lo, hi, chord, scale, R, tol, cat):
+    """:meth:`startrack.identify.robust_verify._Verifier._match` (KD-tree queries by scans).
+
+    Catalogue stars within ``chord`` of the boresight ``R[2]`` predicted inside the observed
+    field (``lo``, ``hi`` (2,) tangent bounds, widened by ``tol``), each matched to its nearest
+    observation within ``tol`` when the second nearest is beyond ``2 tol`` and no other
+    prediction within ``2 tol`` claims it. Returns ``(obs, rows, n_predicted)``; the matches
+    in ascending catalogue row.
+    """
+    n = t_obs.shape[0]
+    m_cat = cat.shape[0]
+    pred = np.empty(m_cat, np.int64)
+    tcx = np.empty(m_cat)
+    tcy = np.empty(m_cat)
+    n_pred = 0
+    for c in range(m_cat):
+        dx, dy, dz = cat[c, 0] - R[2, 0], cat[c, 1] - R[2, 1], cat[c, 2] - R[2, 2]
+        if not np.sqrt(dx * dx + dy * dy + dz * dz) <= chord:
+            continue
+        p0 = cat[c, 0] * R[0, 0] + cat[c, 1] * R[0, 1] + cat[c, 2] * R[0, 2]
+        p1 = cat[c, 0] * R[1, 0] + cat[c, 1] * R[1, 1] + cat[c, 2] * R[1, 2]
+        p2 = cat[c, 0] * R[2, 0] + cat[c, 1] * R[2, 1] + cat[c, 2] * R[2, 2]
+        x = p0 / p2 * scale
+        y = p1 / p2 * scale
+        if p2 > 0 and lo[0] - tol <= x <= hi[0] + tol and lo[1] - tol <= y <= hi[1] + tol:
+            pred[n_pred] = c
+            tcx[n_pred] = x
+            tcy[n_pred] = y
+            n_pred += 1
+    i0 = np.empty(n_pred, np.int64)
+    d0s = np.empty(n_pred)
+    d1s = np.empty(n_pred)
+    for p in range(n_pred):
+        d0 = np.inf
+        d1 = np.inf
+        best = 0
+        for i in range(n):
+            dx, dy = tcx[p] - t_obs[i, 0], tcy[p] - t_obs[i, 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            if d < d0:
+                d1 = d0
+                d0 = d
+                best = i
+            elif d < d1:
+                d1 = d
+        i0[p], d0s[p], d1s[p] = best, d0, d1
+    claimed = np.zeros(n, np.int64)
+    for p in range(n_pred):
+        if d0s[p] <= 2 * tol:
+            claimed[i0[p]] += 1
+    k = 0
+    ok = np.zeros(n_pred, np.bool_)
+    for p in range(n_pred):
+        ok[p] = d0s[p] <= tol and (n < 2 or d1s[p] > 2 * tol) and claimed[i0[p]] == 1
+        k += ok[p]
+    obs = np.empty(k, np.int64)
+    rows = np.empty(k, np.int64)
+    k = 0
+    for p in range(n_pred):
+        if ok[p]:
+            obs[k] = i0[p]
+            rows[k] = pred[p]
+            k += 1
+    return obs, rows, n_pred

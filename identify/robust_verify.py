@@ -85,6 +85,26 @@ class _Verifier:
         return int(np.count_nonzero(np.isfinite(d)))
 
     def _match(self, R, scale, tol):
+        """(obs indices, catalogue rows, n predicted in field): unambiguous one-to-one matches.
+
+        Compiled (:func:`startrack.identify.robust_kernels._match_kernel`); :meth:`_match_numpy`
+        is the KD-tree version it is tested against.
+        """
+        from startrack.identify.robust_kernels import _match_kernel
+
+        return _match_kernel(self.t_obs, self.lo, self.hi, self.chord, float(scale), R, float(tol), self.r)
+
+    def _match_obs(self, R, scale, tol):
+        """Observations matched to the catalogue star they land on (within ``tol`` (N,), unambiguous).
+
+        Compiled (:func:`startrack.identify.robust_kernels._match_obs_kernel`); :meth:`_match_obs_numpy`
+        is the KD-tree version it is tested against.
+        """
+        from startrack.identify.robust_kernels import _match_obs_kernel
+
+        return _match_obs_kernel(self.t_obs, float(scale), R, np.ascontiguousarray(tol, dtype=np.float64), self.r)
+
+    def _match_numpy(self, R, scale, tol):
         """(obs indices, catalogue rows, n predicted in field): unambiguous one-to-one matches."""
         front, tc = self._predict(R, scale, tol)
         if front.size == 0:
@@ -102,7 +122,7 @@ class _Verifier:
         ok &= claimed[i[:, 0]] == 1
         return i[ok, 0], front[ok], int(front.size)
 
-    def _match_obs(self, R, scale, tol):
+    def _match_obs_numpy(self, R, scale, tol):
         """Observations matched to the catalogue star they land on (within ``tol`` (N,), unambiguous)."""
         w = _from_tangent(self.t_obs / scale) @ R
         d, j = self.cat_tree.query(w, k=2)

@@ -74,8 +74,13 @@ def test_compiled_tolerance_equals_numpy(args):
     assert e.shape == ref.shape and np.allclose(e, ref, rtol=1e-9, atol=0)
 
 
-def test_compiled_screen_counts_equal_numpy(monkeypatch):
-    """Every hypothesis the robust NDSIA screens on drifted frames gets the count of the array version."""
+def _pairs(obs, rows):
+    return sorted(zip(np.asarray(obs).tolist(), np.asarray(rows).tolist()))
+
+
+def test_compiled_screen_and_matches_equal_numpy(monkeypatch):
+    """On drifted frames every hypothesis the robust NDSIA screens gets the count of the array version,
+    and every verification's matches are those of the KD-tree version."""
     from startrack.app.solver import Solver, SolverConfig
     from startrack.identify.robust import identify_ndsia_robust
     from startrack.identify.robust_verify import _Verifier
@@ -91,7 +96,24 @@ def test_compiled_screen_counts_equal_numpy(monkeypatch):
         seen.append(len(counts))
         return counts
 
+    match, match_obs = _Verifier._match, _Verifier._match_obs
+
+    def match_both(self, R, scale, tol):
+        out = match(self, R, scale, tol)
+        ref = self._match_numpy(R, scale, tol)
+        assert out[2] == ref[2] and _pairs(*out[:2]) == _pairs(*ref[:2])
+        seen_match.append(1)
+        return out
+
+    def match_obs_both(self, R, scale, tol):
+        out = match_obs(self, R, scale, tol)
+        assert _pairs(*out) == _pairs(*self._match_obs_numpy(R, scale, tol))
+        return out
+
+    seen_match = []
     monkeypatch.setattr(_Verifier, "screen", both)
+    monkeypatch.setattr(_Verifier, "_match", match_both)
+    monkeypatch.setattr(_Verifier, "_match_obs", match_obs_both)
     rng = np.random.default_rng(5)
     n_ok = 0
     for R in random_attitudes(rng, 8):
@@ -104,4 +126,4 @@ def test_compiled_screen_counts_equal_numpy(monkeypatch):
             oa_offset_rad=15.0 / NOM.focal_length_px,
         )
         n_ok += res.ok
-    assert sum(seen) >= 20 and n_ok >= 6
+    assert sum(seen) >= 20 and len(seen_match) >= 2 * n_ok and n_ok >= 6

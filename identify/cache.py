@@ -282,4 +282,35 @@ def cached_arrays(
     return built
 
 
-__all__ = ["cached_arrays", "cache_path", "cache_key_text", "write_arrays", "map_arrays", "CONTAINER_VERSION"]
+def cached_keys(name: str, version: int) -> list[tuple[Path, dict]]:
+    """``(path, key)`` of the readable cache files of ``name`` at format ``version`` in the cache folder.
+
+    ``key`` is the stored canonical form (floats as their ``repr`` text): for finding a
+    database built for other inputs that serves these (e.g. a wider field of view). Only the
+    small key member of each file is read; files that cannot be read are left out.
+    """
+    try:
+        folder = cache_dir()
+    except OSError:
+        return []
+    out = []
+    for path in sorted(folder.glob(f"{name}-*.npz")):
+        try:
+            with zipfile.ZipFile(path) as zf, zf.open(f"{_KEY_FIELD}.npy") as f:
+                stored = json.loads(str(np.lib.format.read_array(f)[()]))
+        except Exception:  # noqa: BLE001 - unreadable or foreign file: not a candidate
+            continue
+        if stored.get("format_version") == version and stored.get("container_version") == CONTAINER_VERSION:
+            out.append((path, stored.get("key", {})))
+    return out
+
+
+__all__ = [
+    "cached_keys",
+    "cached_arrays",
+    "cache_path",
+    "cache_key_text",
+    "write_arrays",
+    "map_arrays",
+    "CONTAINER_VERSION",
+]

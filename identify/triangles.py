@@ -32,7 +32,7 @@ import numpy as np
 
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
-from startrack.identify.cache import cached_arrays
+from startrack.identify.cache import cached_arrays, cached_keys
 from startrack.identify.ndkv import NDKVector
 from startrack.identify.triangle_kernels import (
     count_triangles,
@@ -198,6 +198,35 @@ def _arrays_of(ang, stars, pairs, excluded, ndkv: NDKVector) -> dict[str, np.nda
     }
 
 
+SUPERSET_RATIO = 1.05
+"""A database for a FOV up to this factor wider serves as the superset of a smaller FOV's."""
+
+
+class _NotCached(Exception):
+    pass
+
+
+def _cached_superset(catalog: Catalog, digest: str, fov_rad: float, min_separation_rad: float):
+    """The cached database of ``catalog`` with the smallest FOV in ``[fov_rad, SUPERSET_RATIO fov_rad]``
+    (memory-mapped, nothing built), or None."""
+    fovs = []
+    for _, key in cached_keys("ndsia-triangles", FORMAT_VERSION):
+        try:
+            same = key["catalog"] == digest and key["n_stars"] == len(catalog)
+            fov = float(key["fov_rad"])
+            same = same and float(key["min_separation_rad"]) == min_separation_rad
+        except (KeyError, TypeError, ValueError):
+            continue
+        if same and fov_rad < fov <= SUPERSET_RATIO * fov_rad:
+            fovs.append(fov)
+    for fov in sorted(fovs):
+        try:
+            return build_triangle_database(catalog, fov, min_separation_rad=min_separation_rad, _cached_only=True)
+        except _NotCached:
+            continue
+    return None
+
+
 def _superset_usable(superset, catalog_digest: str, fov_rad: float, min_separation_rad: float) -> bool:
     return (
         superset is not None
@@ -294,6 +323,7 @@ def build_triangle_database(
     min_separation_rad: float = DEFAULT_MIN_SEPARATION_RAD,
     use_cache: bool = True,
     superset: TriangleDatabase | None = None,
+    _cached_only: bool = False,
 ) -> TriangleDatabase:
     """Build (or load from the on-disk cache) the non-dimensional database of ``catalog``.
 
@@ -317,6 +347,7 @@ def build_triangle_database(
         ``fov_rad`` (e.g. a nominal camera's, for a calibrated camera of a slightly longer focal
         length): on a cache miss the database is taken out of it (linear passes) instead of being
         built. The arrays are the same either way; a database that does not qualify is ignored.
+        Without one, a cached database up to :data:`SUPERSET_RATIO` wider is looked for.
     """
     fov_rad = float(fov_rad)
     if not (0.0 < fov_rad < np.pi / 2):
@@ -336,9 +367,14 @@ def build_triangle_database(
     built = {}
 
     def build():
+        if _cached_only:
+            raise _NotCached
         t0 = time.perf_counter()
-        if _superset_usable(superset, key["catalog"], fov_rad, min_separation_rad):
-            arrays = _derive_arrays(superset, vectors, fov_rad, min_separation_rad)
+        sup = superset if _superset_usable(superset, key["catalog"], fov_rad, min_separation_rad) else None
+        if sup is None and use_cache:
+            sup = _cached_superset(catalog, key["catalog"], fov_rad, min_separation_rad)
+        if sup is not None:
+            arrays = _derive_arrays(sup, vectors, fov_rad, min_separation_rad)
         else:
             arrays = _build_arrays(vectors, fov_rad, min_separation_rad)
         built["seconds"] = time.perf_counter() - t0
@@ -390,4 +426,5 @@ __all__ = [
     "close_pair_stars",
     "DEFAULT_MIN_SEPARATION_RAD",
     "FORMAT_VERSION",
+    "SUPERSET_RATIO",
 ]

@@ -184,3 +184,24 @@ def test_store_cuts_a_calibrated_cameras_database_from_the_nominal_one(tmp_path,
     assert calls == ["build", "derive", "build"]
     fresh = tri.build_triangle_database(cat.subset(cat.mag <= 4.5), fov / 1.005, use_cache=False)
     _assert_same_bytes(_arrays_of_db(db), _arrays_of_db(fresh))
+
+
+def test_a_cached_wider_database_serves_a_new_process(tmp_path, monkeypatch):
+    import startrack.identify.triangles as tri
+    from startrack.catalog import load_catalog
+
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    cat = load_catalog(4.5, 2000.0)
+    fov = np.radians(16.0)
+    tri.build_triangle_database(cat, fov * 1.01)  # cached, as a nominal camera's run leaves it
+    fresh = tri.build_triangle_database(cat, fov, use_cache=False)
+    calls = []
+    build = tri._build_arrays
+    monkeypatch.setattr(tri, "_build_arrays", lambda *a: calls.append("build") or build(*a))
+    cut = tri.build_triangle_database(cat, fov)  # nothing held in memory: the cache file is the superset
+    assert calls == [] and not cut.from_cache
+    again = tri.build_triangle_database(cat, fov)  # and the cut is cached under its own key
+    assert again.from_cache
+    _assert_same_bytes(_arrays_of_db(again), _arrays_of_db(fresh))
+    tri.build_triangle_database(cat, fov * 1.02)  # wider than any cached: built
+    assert calls == ["build"]

@@ -17,7 +17,7 @@ brighter catalogue: the magnitude limit is lowered in 0.25 mag steps, with a
 message on stderr.
 
 A triangle database for a field of view this store already holds one slightly wider
-for (up to :data:`SUPERSET_RATIO`, the same stars), e.g. a calibrated camera whose focal
+for (up to :data:`startrack.identify.triangles.SUPERSET_RATIO`, the same stars), e.g. a calibrated camera whose focal
 length came out a little longer than the nominal one's, is cut out of the wider one
 (:func:`startrack.identify.triangles.build_triangle_database`'s ``superset``): the same
 arrays as a build, in linear passes.
@@ -40,8 +40,6 @@ PYRAMID_SHARE = 0.5
 """Fraction of the budget (after :data:`RESERVE_BYTES`) the Pyramid database may use while it is built."""
 TRIANGLE_SHARE = 0.9
 """Fraction of the budget (after :data:`RESERVE_BYTES`) the triangle database may use while it is built."""
-SUPERSET_RATIO = 1.05
-"""A triangle database for a FOV up to this factor wider is cut down to a smaller FOV instead of a new build."""
 LIMIT_STEP_MAG = 0.25
 """Magnitude step by which a limit is lowered."""
 LOWEST_MAG_LIMIT = 3.0
@@ -134,6 +132,8 @@ class DatabaseStore:
             float(max_triangles),
             budget_bytes(),
         )
+        from startrack.identify.triangles import SUPERSET_RATIO
+
         # a database this store holds for a field up to SUPERSET_RATIO wider qualifies as the
         # superset of this one (a calibrated camera beside its nominal one): taken out of it, not built
         supersets = [

@@ -19,7 +19,7 @@ import numpy as np
 from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
-from startrack.app.twin.matching import match_noise, match_psf
+from startrack.app.twin.matching import match_background, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
@@ -269,9 +269,11 @@ def fit_scene(
         header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
-    if sensor.mode == "effective":
-        match_noise(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     match_correlation(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
+    if sensor.mode == "effective":  # the noise the detection sees (correlation, clipping, quantisation)
+        for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
+            match_noise(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident, detection=True)
+            match_background(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     match_psf(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)

@@ -22,6 +22,7 @@ from startrack.app.twin.hotpixels import K_SIGMA, candidates
 from startrack.app.twin.noise import (
     Plane,
     TileStats,
+    detection_noise,
     fit_plane,
     median_block_ratio,
     noise_correlation,
@@ -68,6 +69,7 @@ class FrameMeasurement:
     noise_correlation: float = float("nan")
     block_ratio3: float = float("nan")  # R_3 of the star-free tiles (startrack.app.twin.noise.median_block_ratio)
     block_ratio3_sigma: float = float("nan")
+    detection_noise_adu: float = float("nan")  # the 3×3 box-filtered noise (startrack.app.twin.noise.detection_noise)
     max_adu: float = 0.0
     psf: PsfFits | None = None
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -110,6 +112,7 @@ def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
     fm.zero_fraction = float(np.mean(free <= 0))
     fm.noise_correlation = noise_correlation(image, mask, tile_px=tile_px)
     fm.block_ratio3, fm.block_ratio3_sigma, _ = median_block_ratio(image, mask, 3, 30)
+    fm.detection_noise_adu = detection_noise(image, mask)
     if fm.tiles.mean_adu.size >= 4:
         fm.plane = fit_plane(fm.tiles, w, h)
         fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))

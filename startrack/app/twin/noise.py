@@ -174,6 +174,32 @@ def median_block_ratio(image, mask, m: int = 3, tile_px: int = 30) -> tuple[floa
     return ratio, sigma, int(keep.sum())
 
 
+def detection_noise(image, mask, filter_px: int = 3, tile_px: int = 32, min_free_fraction: float = 0.7) -> float:
+    """The noise the centroider's detection sees: ``(p84.13 - p15.87) / 2`` of the ``filter_px`` box-filtered
+    image's star-free pixels, per tile, median over tiles (ADU; NaN without tiles).
+
+    The centroider thresholds the box-filtered image at its own robust spread (startrack.centroid), so
+    this, not the per-pixel noise, sets how faint a detected star is: on frames whose noise is
+    correlated, clipped at 0 or quantised to few ADU the two are not in the white-noise ratio
+    ``1/filter_px``.
+    """
+    from scipy.ndimage import uniform_filter
+
+    img = np.asarray(image, float)
+    filt = uniform_filter(img, size=int(filter_px), mode="reflect")
+    h, w = img.shape
+    t = int(tile_px)
+    out = []
+    for y0 in range(0, h - t + 1, t):
+        for x0 in range(0, w - t + 1, t):
+            free = ~mask[y0 : y0 + t, x0 : x0 + t]
+            if free.mean() < min_free_fraction:
+                continue
+            lo, hi = np.percentile(filt[y0 : y0 + t, x0 : x0 + t][free], [15.87, 84.13])
+            out.append(0.5 * (hi - lo))
+    return float(np.median(out)) if out else float("nan")
+
+
 @dataclass(frozen=True)
 class Plane:
     """A background plane ``level + sx · (x/(W-1) - ½) + sy · (y/(H-1) - ½)`` (ADU) with 1σ of each term."""
@@ -281,6 +307,7 @@ def photon_transfer(mean_adu, var_adu2, n) -> PhotonTransfer:
 __all__ = [
     "noise_correlation",
     "block_variances",
+    "detection_noise",
     "median_block_ratio",
     "star_mask",
     "TileStats",

@@ -46,47 +46,38 @@ def audit_identifications(
     v_obs = cam.unproject(q)
     R = np.asarray(ident.R_cam_icrs)
     w = v_obs @ R  # observed directions in ICRS
-    assigned = catalog.vectors_of(ident.hip[sel])
-    d_assigned = np.linalg.norm(w - assigned, axis=1)
+    hip = ident.hip[sel]
+    rows = catalog.rows_of(hip)  # one look-up for the vectors and the magnitudes
+    # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
+    d_assigned = np.linalg.norm(w - catalog.vectors_icrs[rows], axis=1)
     d, j = deep.tree.query(w, k=3)
-    # a neighbour within the measurement scatter of the assigned star competes with it
-    res_rad = np.linalg.norm(w - assigned, axis=1)
     sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
-    margin = 2.0 * max(float(np.sqrt(np.mean(res_rad**2))), sigma_rad)
-    m_obs = None
+    margin = 2.0 * max(float(np.sqrt(np.mean(d_assigned**2))), sigma_rad)
+    m_assigned = catalog.mag[rows]
+    closer = (deep.hip[j] != hip[:, None]) & (d < (d_assigned + margin)[:, None])
     if flux is not None:
         f = np.asarray(flux, float)[sel]
         good = f > 0
         if np.count_nonzero(good) >= 3 and np.ptp(f[good]) > 0:
             m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
-            zp = np.nanmedian(_mags_of(catalog, ident.hip[sel])[good] - m_inst[good])
-            m_obs = m_inst + zp
-    m_assigned = _mags_of(catalog, ident.hip[sel])
-    other_closer = np.zeros(sel.size, bool)
-    for col in range(d.shape[1]):
-        closer = (deep.hip[j[:, col]] != ident.hip[sel]) & (d[:, col] < d_assigned + margin)
-        if m_obs is not None:
-            photometry_keeps = np.isfinite(m_obs) & (
-                np.abs(m_obs - m_assigned) + photometric_margin_mag < np.abs(m_obs - deep.mag[j[:, col]])
+            m_obs = m_inst + np.nanmedian(m_assigned[good] - m_inst[good])
+            photometry_keeps = np.isfinite(m_obs)[:, None] & (
+                (np.abs(m_obs - m_assigned) + photometric_margin_mag)[:, None] < np.abs(m_obs[:, None] - deep.mag[j])
             )
             closer &= ~photometry_keeps
-        other_closer |= closer
+    other_closer = np.any(closer, axis=1)
     if not np.any(other_closer):
         return 0
     ident.hip[sel[other_closer]] = -1
-    keep = sel[~other_closer]
+    kept = ~other_closer
     ident.info["audit_withdrawn"] = int(other_closer.sum())
-    if keep.size >= 3:
-        r = catalog.vectors_of(ident.hip[keep])
-        vk = cam.unproject(np.column_stack([np.asarray(x_px, float)[keep], np.asarray(y_px, float)[keep]]))
+    if np.count_nonzero(kept) >= 3:
+        r = catalog.vectors_icrs[rows[kept]]
+        vk = v_obs[kept]  # the same pixels unprojected with the same camera
         ident.R_cam_icrs = solve_wahba_svd(vk, r)
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
         ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
     return int(other_closer.sum())
-
-
-def _mags_of(catalog: Catalog, hip) -> np.ndarray:
-    return catalog.mag[catalog.rows_of(hip)]
 
 
 __all__ = ["audit_identifications"]

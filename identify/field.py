@@ -75,15 +75,18 @@ def field_catalog(catalog: Catalog, R_cam_icrs, camera: Camera, margin_deg: floa
     axis = np.array(np.asarray(R_cam_icrs, float)[2], float)
     axis /= np.linalg.norm(axis)
     radius = min(_view_cone_rad(camera) + np.radians(margin_deg), np.pi)
-    rows = np.flatnonzero(catalog.vectors_icrs @ axis >= np.cos(radius))
+    V = catalog.vectors_icrs  # by components: a threaded BLAS product waits for its threads on a busy machine
+    rows = np.flatnonzero(V[:, 0] * axis[0] + V[:, 1] * axis[1] + V[:, 2] * axis[2] >= np.cos(radius))
     return FieldCatalog(catalog, rows, catalog.vectors_icrs[rows], axis, float(radius))
 
 
 def covers(field: FieldCatalog, R_cam_icrs, camera: Camera, slack_rad: float = 1e-6) -> bool:
     """True when ``field``'s cone holds every star ``stars_in_view`` would consider at ``R_cam_icrs``."""
+    room = field.radius_rad - _view_cone_rad(camera) - slack_rad  # how far the boresight may be off the axis
+    if room < 0:
+        return False
     b = np.asarray(R_cam_icrs, float)[2]
-    off = float(np.arctan2(np.linalg.norm(np.cross(b, field.axis_icrs)), b @ field.axis_icrs))
-    return off + _view_cone_rad(camera) + slack_rad <= field.radius_rad
+    return float(b @ field.axis_icrs) >= float(np.cos(room)) * float(np.sqrt(b @ b))
 
 
 def stars_in_view_field(field: FieldCatalog | Catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):
@@ -101,7 +104,9 @@ def stars_in_view_field(field: FieldCatalog | Catalog, R_cam_icrs, camera: Camer
     v = field.vectors_icrs @ R.T
     sel = np.flatnonzero(v[:, 2] > np.cos(_view_cone_rad(camera)))
     px = camera.project(v[sel])
-    inside = camera.in_image(px, margin_px)
+    x, y = px[:, 0], px[:, 1]  # camera.in_image's test (the pixels are finite: every star is in front)
+    lo, right, bottom = -0.5 + margin_px, camera.width_px - 0.5 - margin_px, camera.height_px - 0.5 - margin_px
+    inside = (x >= lo) & (x <= right) & (y >= lo) & (y <= bottom)
     return field.rows[sel[inside]], v[sel[inside]], px[inside]
 
 

@@ -114,9 +114,21 @@ def boresight_error_deg(R_est, R_true) -> float:
 
 
 def angular_residuals_arcsec(R_cam_icrs, b_cam, r_icrs) -> np.ndarray:
-    """Angle (arcsec) between each observed ``b_cam`` and the rotated reference ``R @ r_icrs``."""
+    """Angle (arcsec) between each observed ``b_cam`` and the rotated reference ``R @ r_icrs``.
+
+    ``atan2(|b × p|, b · p)`` as :func:`startrack.geometry.angle_between_rad`; for (N, 3) pairs
+    written out by components (the same arithmetic, without ``np.cross``'s per-call overhead).
+    """
     pred = np.asarray(r_icrs, float) @ np.asarray(R_cam_icrs, float).T
-    return angle_between_rad(b_cam, pred) * ARCSEC_PER_RAD
+    b = np.asarray(b_cam, float)
+    if b.ndim != 2 or b.shape != pred.shape or b.shape[1] != 3:
+        return angle_between_rad(b, pred) * ARCSEC_PER_RAD
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    p0, p1, p2 = pred[:, 0], pred[:, 1], pred[:, 2]
+    c0 = b1 * p2 - b2 * p1
+    c1 = b2 * p0 - b0 * p2
+    c2 = b0 * p1 - b1 * p0
+    return np.arctan2(np.sqrt(c0 * c0 + c1 * c1 + c2 * c2), b0 * p0 + b1 * p1 + b2 * p2) * ARCSEC_PER_RAD
 
 
 # ---- Wahba's problem ----------------------------------------------------

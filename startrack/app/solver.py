@@ -535,20 +535,19 @@ class Solver:
         from startrack.identify.audit import audit_identifications
         from startrack.identify.extend import extend_by_projection
 
+        cam = ident.camera_for(self.camera)  # the extension moves the attitude, not the camera
         if self.config.extend:
             extend_by_projection(
                 x,
                 y,
                 ident,
-                ident.camera_for(self.camera),
+                cam,
                 self.match_catalog,
                 sigma_arcsec,
                 n_sigma=self.config.n_sigma,
                 field=field,
             )
-        audit_identifications(
-            x, y, ident, ident.camera_for(self.camera), self.deep_catalog, self.match_catalog, flux=flux
-        )
+        audit_identifications(x, y, ident, cam, self.deep_catalog, self.match_catalog, flux=flux)
         return self.match_catalog if self.config.extend else self.catalog
 
     def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog, velocity_kms=None, field=None):

@@ -14,8 +14,13 @@ from functools import lru_cache
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap
-from startrack.centroid.smooth import BoxSums
-from startrack.centroid.sparse import label_pixels, threshold_crossings, threshold_crossings_rows
+from startrack.centroid.smooth import BoxSums, box_means_in_boxes
+from startrack.centroid.sparse import (
+    box_threshold_crossings_rows,
+    label_pixels,
+    threshold_crossings,
+    threshold_crossings_rows,
+)
 from startrack.compiled import njit
 
 
@@ -266,6 +271,28 @@ def label_components(filt, thr, min_area_px: int, max_area_px: int) -> Component
         )
     else:
         ys, xs = threshold_crossings(sums, thr, divisor=div)
+    return _components(ys, xs, min_area_px, max_area_px)
+
+
+def label_box_components(img: np.ndarray, filter_px: int, thr: ThresholdRows, min_area_px: int, max_area_px: int):
+    """:func:`label_components` of the ``filter_px`` box means of a float32 image, computed on the fly.
+
+    Returns the components and the box means (:class:`BoxSums`) inside the bounding boxes of the accepted
+    components grown by 2 px (what :func:`find_stars` reads: 5×5 maxima); the rest of the smoothed image is
+    never computed.
+    """
+    ys, xs = box_threshold_crossings_rows(
+        img, filter_px, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner
+    )
+    comps = _components(ys, xs, min_area_px, max_area_px)
+    a = comps.accepted
+    x0, y0 = comps.left_px[a].astype(np.int64) - 2, comps.top_px[a].astype(np.int64) - 2
+    filt = box_means_in_boxes(img, filter_px, x0, y0, x0 + comps.width_px[a] + 4, y0 + comps.height_px[a] + 4)
+    return comps, filt
+
+
+def _components(ys, xs, min_area_px: int, max_area_px: int) -> Components:
+    """:class:`Components` of the raster-ordered crossing pixels ``ys, xs``."""
     lab, area, left, top, width, height = label_pixels(ys, xs)
     return Components(
         n_labels=int(area.size) + 1,

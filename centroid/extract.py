@@ -39,7 +39,13 @@ import time
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges, gather_grid, sample_grid
-from startrack.centroid.detect import find_stars, label_components, threshold_map, threshold_rows
+from startrack.centroid.detect import (
+    find_stars,
+    label_box_components,
+    label_components,
+    threshold_map,
+    threshold_rows,
+)
 from startrack.centroid.result import (  # noqa: F401 - re-exported (the result's public names; tests import _drop_duplicates here)
     SATURATED_SIGMA_FLOOR_PX,
     SIGMA_FLOOR_PX,
@@ -58,7 +64,7 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
     centroid_sigma_px,
 )
 from startrack.centroid.saturated import measure_saturated
-from startrack.centroid.smooth import box_sums
+from startrack.centroid.smooth import box_means_grid, box_sums
 from startrack.centroid.stars import measure_stars, refine_gaussian
 
 REFINE_MODES = ("none", "gaussian")
@@ -211,30 +217,52 @@ def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturati
     return sat, (sat - 0.5 if integer_valued else sat * (1 - 1e-6))
 
 
+def _fused_detection(img: np.ndarray, filter_px: int) -> bool:
+    """Whether the box means of ``img`` are computed inside the detection kernel (float32 images smoothed by a
+    box no larger than twice their sides) rather than as a smoothed image."""
+    r = filter_px // 2
+    return img.dtype == np.float32 and r > 0 and min(img.shape) >= 2 * r
+
+
 def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float):
     """Stage 1: the smoothed image and the background map.
 
     Returns
     -------
-    filt : BoxSums
-        ``img`` smoothed with a ``filter_px`` box (reflected border), as box sums.
+    filt : BoxSums or None
+        ``img`` smoothed with a ``filter_px`` box (reflected border), as box sums; None when the
+        detection computes the box means itself (:func:`_fused_detection`).
     bg : BackgroundMap
-        Level of ``filt`` and per-pixel noise of ``img`` per cell of about ``cell_px``, in ADU.
+        Level of the smoothed image and per-pixel noise of ``img`` per cell of about ``cell_px``, in ADU.
     noise_f : (ny, nx) float32
-        Noise of ``filt`` per cell in ADU.
+        Noise of the smoothed image per cell in ADU.
     """
     import cv2
 
     h, w = img.shape
-    filt = box_sums(img, filter_px, cv2)
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     iy, ix, _ = sample_grid(ye, xe, _SAMPLES_PER_AXIS)
-    samples = [filt.scale(gather_grid(filt.sum_adu, iy, ix)), gather_grid(img, iy, ix)]
+    if _fused_detection(img, filter_px):
+        filt, samples_f = None, box_means_grid(img, filter_px, iy, ix)
+    else:
+        filt = box_sums(img, filter_px, cv2)
+        samples_f = filt.scale(gather_grid(filt.sum_adu, iy, ix))
+    samples = [samples_f, gather_grid(img, iy, ix)]
     level_f, (noise_f, noise_r) = background_and_noise(samples, ye, xe, _SAMPLES_PER_AXIS, sampled=True)
     noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))
     noise_f = np.maximum(noise_f, np.float32(noise_floor_adu / filter_px))
     bg = BackgroundMap(level_adu=level_f, noise_adu=noise_r, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
     return filt, bg, noise_f
+
+
+def _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px):
+    """Stage 2's threshold and components: (components, the smoothed image as :class:`BoxSums`)."""
+    thr = threshold_rows(bg, noise_f, k_sigma, filter_px)  # separable: the full map is never built
+    if filt is None:  # the box means inside the detection kernel (thr is separable then)
+        return label_box_components(img, filter_px, thr, min_area_px, max_area_px)
+    if thr is None:  # an image narrower than the box filter
+        thr = threshold_map(bg, noise_f, k_sigma, filter_px)
+    return label_components(filt, thr, min_area_px, max_area_px), filt
 
 
 def extract_centroids(
@@ -342,10 +370,7 @@ def extract_centroids(
     timings = {"background": (t1 - t0) * 1e3}
 
     # ---- 2. detection ------------------------------------------------------------------
-    thr = threshold_rows(bg, noise_f, k_sigma, filter_px)  # separable: the full map is never built
-    if thr is None:  # an image narrower than the box filter
-        thr = threshold_map(bg, noise_f, k_sigma, filter_px)
-    comps = label_components(filt, thr, min_area_px, max_area_px)
+    comps, filt = _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px)
     rejected = _Rejections()
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3

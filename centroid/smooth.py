@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.compiled import njit
+
 
 @dataclass(frozen=True)
 class BoxSums:
@@ -69,4 +71,132 @@ def box_sums(img: np.ndarray, filter_px: int, cv2=None) -> BoxSums:
     return BoxSums(sums, np.float32(filter_px * filter_px))
 
 
-__all__ = ["BoxSums", "box_sums"]
+# ---- the box means computed in the kernels (float32 images): one arithmetic for every use ------------------
+# The sum of a pixel's box is accumulated in float32, the rows of the box first (top to bottom), then the
+# columns (left to right); the mean is the sum / divisor (float32 division: correctly rounded). For
+# integer-valued pixels (below 2^24 / area) the sums are exact, so the means are those of OpenCV's box
+# filter (float32); for other values they differ from them by about an ulp.
+
+
+@njit(cache=True, nogil=True)
+def _reflect(i, n):  # pragma: no cover - compiled
+    """``cv2.BORDER_REFLECT`` index (fedcba|abcdef) for -n <= i < 2n."""
+    if i < 0:
+        return -i - 1
+    if i >= n:
+        return 2 * n - 1 - i
+    return i
+
+
+@njit(cache=True, nogil=True)
+def _sum3(a, b, c, out, n):  # pragma: no cover - compiled
+    for k in range(n):
+        out[k] = (a[k] + b[k]) + c[k]
+
+
+@njit(cache=True, nogil=True)
+def _add(a, out, n):  # pragma: no cover - compiled
+    for k in range(n):
+        out[k] += a[k]
+
+
+@njit(cache=True, nogil=True)
+def _div(out, div, n):  # pragma: no cover - compiled
+    for k in range(n):
+        out[k] = out[k] / div
+
+
+@njit(cache=True, nogil=True)
+def box_mean_segment(img, y, x0, x1, r, div, col, out):  # pragma: no cover - compiled
+    """``out[:x1 - x0]`` = the (2r+1)² box means of row ``y`` at columns ``x0 <= x < x1`` (float32).
+
+    ``img`` (H, W) float32; ``col`` a float32 buffer of at least x1 - x0 + 2r; ``div`` the box area
+    (float32). The column sums inside the image are vector loops over rows; the (at most 2r) columns
+    beyond the border are reflected, with the same order of additions.
+    """
+    h, w = img.shape
+    n = x1 - x0 + 2 * r
+    a = x0 - r
+    lo, hi = max(a, 0), min(a + n, w)
+    k0, m_in = lo - a, hi - lo
+    c = col[k0:]
+    if r == 1:
+        _sum3(img[_reflect(y - 1, h)][lo:hi], img[y][lo:hi], img[_reflect(y + 1, h)][lo:hi], c, m_in)
+    else:
+        c[:m_in] = img[_reflect(y - r, h)][lo:hi]
+        for d in range(1, 2 * r + 1):
+            _add(img[_reflect(y - r + d, h)][lo:hi], c, m_in)
+    for k in range(n):
+        if k0 <= k < k0 + m_in:
+            continue
+        x = _reflect(a + k, w)
+        v = img[_reflect(y - r, h), x]
+        for d in range(1, 2 * r + 1):
+            v += img[_reflect(y - r + d, h), x]
+        col[k] = v
+    m = x1 - x0
+    if r == 1:
+        _sum3(col[0:], col[1:], col[2:], out, m)
+    else:
+        out[:m] = col[:m]
+        for j in range(1, 2 * r + 1):
+            _add(col[j:], out, m)
+    _div(out, div, m)
+
+
+@njit(cache=True, nogil=True)
+def _box_means_grid(img, r, div, iy, ix):  # pragma: no cover - compiled
+    """(len(iy), len(ix)) float32 box means at the pixels ``np.ix_(iy, ix)`` (one row pass per sampled row)."""
+    h, w = img.shape
+    out = np.empty((iy.size, ix.size), np.float32)
+    col = np.empty(w + 2 * r, np.float32)
+    row = np.empty(w, np.float32)
+    for i in range(iy.size):
+        box_mean_segment(img, iy[i], 0, w, r, div, col, row)
+        for j in range(ix.size):
+            out[i, j] = row[ix[j]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi):  # pragma: no cover - compiled
+    """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``."""
+    w = img.shape[1]
+    col = np.empty(w + 2 * r, np.float32)
+    for k in range(x_lo.size):
+        for y in range(y_lo[k], y_hi[k]):
+            box_mean_segment(img, y, x_lo[k], x_hi[k], r, div, col, out[y, x_lo[k] :])
+
+
+def box_means_grid(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+    """Box means (float32, ADU) of a float32 image at the pixels ``np.ix_(iy, ix)`` (a background sub-sample)."""
+    r = filter_px // 2
+    return _box_means_grid(
+        np.ascontiguousarray(img, np.float32),
+        r,
+        np.float32(filter_px * filter_px),
+        np.asarray(iy, np.int64),
+        np.asarray(ix, np.int64),
+    )
+
+
+def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi) -> BoxSums:
+    """The box means of a float32 image as :class:`BoxSums` (divisor 1) holding them only inside the
+    rectangles ``[y_lo, y_hi) × [x_lo, x_hi)`` (px, clipped to the image; elsewhere undefined)."""
+    h, w = img.shape
+    out = np.empty((h, w), np.float32)  # pages never written are never touched
+    i64 = np.int64
+    _fill_box_means(
+        np.ascontiguousarray(img, np.float32),
+        filter_px // 2,
+        np.float32(filter_px * filter_px),
+        out,
+        np.clip(np.asarray(x_lo, i64), 0, w),
+        np.clip(np.asarray(y_lo, i64), 0, h),
+        np.clip(np.asarray(x_hi, i64), 0, w),
+        np.clip(np.asarray(y_hi, i64), 0, h),
+    )
+    return BoxSums(out, np.float32(1.0))
+
+
+__all__ = ["BoxSums", "box_sums", "box_means_grid", "box_means_in_boxes"]

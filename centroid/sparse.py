@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.centroid.smooth import box_mean_segment
 from startrack.compiled import njit
 
 
@@ -130,6 +131,61 @@ def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, co
 
 
 @njit(cache=True, nogil=True)
+def _box_crossings_rows_kernel(img, r, div, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
+    """:func:`_crossings_rows_kernel` on the box means of ``img`` computed row by row (never stored)."""
+    h, w = img.shape
+    thr = np.empty(w, np.float32)
+    mean = np.empty(w, np.float32)
+    col = np.empty(w + 2 * r, np.float32)
+    cap = 4096
+    ys = np.empty(cap, np.int32)
+    xs = np.empty(cap, np.int32)
+    n = 0
+    for y in range(h):
+        _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
+        box_mean_segment(img, y, 0, w, r, div, col, mean)
+        c = 0
+        for x in range(w):  # branch-free count (vectorised by the compiler)
+            c += mean[x] > thr[x]
+        if c == 0:
+            continue
+        if n + c > cap:
+            while n + c > cap:
+                cap *= 2
+            ys2 = np.empty(cap, np.int32)
+            xs2 = np.empty(cap, np.int32)
+            ys2[:n] = ys[:n]
+            xs2[:n] = xs[:n]
+            ys = ys2
+            xs = xs2
+        for x in range(w):
+            if mean[x] > thr[x]:
+                ys[n] = y
+                xs[n] = x
+                n += 1
+    return ys[:n].copy(), xs[:n].copy()
+
+
+def box_threshold_crossings_rows(img: np.ndarray, filter_px: int, rows, i0, i1, b0, b1, row_add, col_add, corner):
+    """:func:`threshold_crossings_rows` of the ``filter_px`` box means of a float32 image, computed on the fly
+    (:func:`startrack.centroid.smooth.box_mean_segment`: no smoothed image is written)."""
+    f32 = np.float32
+    return _box_crossings_rows_kernel(
+        np.ascontiguousarray(img, f32),
+        filter_px // 2,
+        f32(filter_px * filter_px),
+        np.ascontiguousarray(rows, f32),
+        np.asarray(i0, np.int64),
+        np.asarray(i1, np.int64),
+        np.asarray(b0, f32),
+        np.asarray(b1, f32),
+        np.asarray(row_add, f32),
+        np.asarray(col_add, f32),
+        np.ascontiguousarray(corner, f32),
+    )
+
+
+@njit(cache=True, nogil=True)
 def _find(parent, i):  # pragma: no cover - compiled
     while parent[i] != i:
         parent[i] = parent[parent[i]]
@@ -216,4 +272,4 @@ def label_pixels(ys: np.ndarray, xs: np.ndarray):
     return _label_kernel(np.ascontiguousarray(ys, np.int32), np.ascontiguousarray(xs, np.int32))
 
 
-__all__ = ["threshold_crossings", "threshold_crossings_rows", "label_pixels"]
+__all__ = ["threshold_crossings", "threshold_crossings_rows", "box_threshold_crossings_rows", "label_pixels"]

@@ -791,10 +791,12 @@ def test_separable_threshold_equals_dense_map(filter_px):
     """The row-by-row threshold (never built as an image) finds the same crossings as the dense map."""
     from startrack.centroid.detect import threshold_map, threshold_rows
     from startrack.centroid.extract import _background
-    from startrack.centroid.sparse import threshold_crossings, threshold_crossings_rows
+    from startrack.centroid.smooth import box_sums
+    from startrack.centroid.sparse import box_threshold_crossings_rows, threshold_crossings, threshold_crossings_rows
 
     img, *_ = _field(41, 5, 50, shape=(300, 410), gradient=0.5)
-    box, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))
+    _, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))
+    box = box_sums(img, filter_px)
     dense = threshold_map(bg, noise_f, 5.0, filter_px)
     t = threshold_rows(bg, noise_f, 5.0, filter_px)
     sums, div = box.sum_adu, box.divisor
@@ -804,6 +806,11 @@ def test_separable_threshold_equals_dense_map(filter_px):
     assert ys.size > 100 and np.array_equal(ys, y2) and np.array_equal(xs, x2)
     assert np.array_equal(threshold_crossings(sums, dense, div)[0], y2)
     assert np.array_equal(threshold_crossings(filt, dense)[0], y2)  # the means themselves, divisor 1
+    if filter_px > 1:  # the box means inside the kernel: the same crossings (integer pixels: exact sums)
+        yb, xb = box_threshold_crossings_rows(
+            img.astype(np.float32), filter_px, t.rows, t.i0, t.i1, t.b0, t.b1, t.row_add, t.col_add, t.corner
+        )
+        assert np.array_equal(yb, y2) and np.array_equal(xb, x2)
 
 
 @pytest.mark.parametrize("filter_px", [3, 5])
@@ -825,3 +832,31 @@ def test_box_sums_give_the_box_filter_means(filter_px):
     ref = cv2.boxFilter(frac, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
     np.testing.assert_allclose(box_sums(frac, filter_px).mean(), ref, rtol=3e-7)
     assert box_sums(frac, 1).mean() is frac  # no smoothing: the image itself
+
+
+@pytest.mark.parametrize("filter_px", [3, 5])
+def test_box_means_in_kernels_equal_the_box_filter(filter_px):
+    """The box means computed in the kernels (sub-sample grid, rectangles, at and beyond the borders) are
+    OpenCV's box filter's for integer pixels, and within an ulp of them otherwise."""
+    import cv2
+
+    from startrack.centroid.smooth import box_means_grid, box_means_in_boxes
+
+    rng = np.random.default_rng(10 + filter_px)
+    ints = rng.integers(0, 4096, (41, 57)).astype(np.float32)
+    frac = rng.normal(100.0, 5.0, (41, 57)).astype(np.float32)
+    iy, ix = np.array([0, 1, 7, 39, 40]), np.array([0, 2, 30, 55, 56])
+    x_lo, y_lo, x_hi, y_hi = (
+        np.array([-2, 20, 50]),
+        np.array([-2, 10, 35]),
+        np.array([5, 30, 60]),
+        np.array([4, 15, 45]),
+    )
+    for img, exact in ((ints, True), (frac, False)):
+        ref = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
+        close = np.testing.assert_array_equal if exact else lambda a, b: np.testing.assert_allclose(a, b, rtol=3e-7)
+        close(box_means_grid(img, filter_px, iy, ix), ref[np.ix_(iy, ix)])
+        box = box_means_in_boxes(img, filter_px, x_lo, y_lo, x_hi, y_hi)
+        for k in range(3):
+            ys, xs = slice(max(y_lo[k], 0), y_hi[k]), slice(max(x_lo[k], 0), min(x_hi[k], 57))
+            close(box.sum_adu[ys, xs], ref[ys, xs])

@@ -274,21 +274,28 @@ def label_components(filt, thr, min_area_px: int, max_area_px: int) -> Component
     return _components(ys, xs, min_area_px, max_area_px)
 
 
-def label_box_components(img: np.ndarray, filter_px: int, thr: ThresholdRows, min_area_px: int, max_area_px: int):
+def label_box_components(
+    img: np.ndarray,
+    filter_px: int,
+    thr: ThresholdRows,
+    min_area_px: int,
+    max_area_px: int,
+    exact_float32: bool = True,
+):
     """:func:`label_components` of the ``filter_px`` box means of a float32 image, computed on the fly.
 
     Returns the components and the box means (:class:`BoxSums`) inside the bounding boxes of the accepted
     components grown by 2 px (what :func:`find_stars` reads: 5×5 maxima); the rest of the smoothed image is
-    never computed.
+    never computed. ``exact_float32``: the pixels are integers (float32 sums are exact; else float64).
     """
     ys, xs = box_threshold_crossings_rows(
-        img, filter_px, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner
+        img, filter_px, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner, exact_float32
     )
     comps = _components(ys, xs, min_area_px, max_area_px)
     a = comps.accepted
     x0, y0 = comps.left_px[a].astype(np.int64) - 2, comps.top_px[a].astype(np.int64) - 2
-    filt = box_means_in_boxes(img, filter_px, x0, y0, x0 + comps.width_px[a] + 4, y0 + comps.height_px[a] + 4)
-    return comps, filt
+    x1, y1 = x0 + comps.width_px[a] + 4, y0 + comps.height_px[a] + 4
+    return comps, box_means_in_boxes(img, filter_px, x0, y0, x1, y1, exact_float32)
 
 
 def _components(ys, xs, min_area_px: int, max_area_px: int) -> Components:

@@ -224,7 +224,7 @@ def _fused_detection(img: np.ndarray, filter_px: int) -> bool:
     return img.dtype == np.float32 and r > 0 and min(img.shape) >= 2 * r
 
 
-def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float):
+def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float, integer_valued: bool = True):
     """Stage 1: the smoothed image and the background map.
 
     Returns
@@ -236,6 +236,8 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
         Level of the smoothed image and per-pixel noise of ``img`` per cell of about ``cell_px``, in ADU.
     noise_f : (ny, nx) float32
         Noise of the smoothed image per cell in ADU.
+
+    ``integer_valued``: the pixels are integers (box sums in float32 are exact; else float64).
     """
     import cv2
 
@@ -243,7 +245,7 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     iy, ix, _ = sample_grid(ye, xe, _SAMPLES_PER_AXIS)
     if _fused_detection(img, filter_px):
-        filt, samples_f = None, box_means_grid(img, filter_px, iy, ix)
+        filt, samples_f = None, box_means_grid(img, filter_px, iy, ix, integer_valued)
     else:
         filt = box_sums(img, filter_px, cv2)
         samples_f = filt.scale(gather_grid(filt.sum_adu, iy, ix))
@@ -255,11 +257,11 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     return filt, bg, noise_f
 
 
-def _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px):
+def _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued):
     """Stage 2's threshold and components: (components, the smoothed image as :class:`BoxSums`)."""
     thr = threshold_rows(bg, noise_f, k_sigma, filter_px)  # separable: the full map is never built
     if filt is None:  # the box means inside the detection kernel (thr is separable then)
-        return label_box_components(img, filter_px, thr, min_area_px, max_area_px)
+        return label_box_components(img, filter_px, thr, min_area_px, max_area_px, integer_valued)
     if thr is None:  # an image narrower than the box filter
         thr = threshold_map(bg, noise_f, k_sigma, filter_px)
     return label_components(filt, thr, min_area_px, max_area_px), filt
@@ -364,13 +366,15 @@ def extract_centroids(
     # ---- 1. background and noise ---------------------------------------------------------
     integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
     sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, row_max)
-    filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu)
+    filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu, integer_valued)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()
     timings = {"background": (t1 - t0) * 1e3}
 
     # ---- 2. detection ------------------------------------------------------------------
-    comps, filt = _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px)
+    comps, filt = _detect_components(
+        img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued
+    )
     rejected = _Rejections()
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3

@@ -72,10 +72,11 @@ def box_sums(img: np.ndarray, filter_px: int, cv2=None) -> BoxSums:
 
 
 # ---- the box means computed in the kernels (float32 images): one arithmetic for every use ------------------
-# The sum of a pixel's box is accumulated in float32, the rows of the box first (top to bottom), then the
-# columns (left to right); the mean is the sum / divisor (float32 division: correctly rounded). For
-# integer-valued pixels (below 2^24 / area) the sums are exact, so the means are those of OpenCV's box
-# filter (float32); for other values they differ from them by about an ulp.
+# The sum of a pixel's box is accumulated the rows of the box first (top to bottom), then the columns (left
+# to right); the mean is the sum / divisor, rounded to float32 (correctly rounded). Sums are float32 for
+# integer-valued pixels (exact below 2^24 / area: the means are those of OpenCV's box filter) and float64
+# for other values (OpenCV's float32 box filter accumulates in float64 too: the same means but for
+# rounding ties).
 
 
 @njit(cache=True, nogil=True)
@@ -90,8 +91,11 @@ def _reflect(i, n):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _sum3(a, b, c, out, n):  # pragma: no cover - compiled
+    """``out[k] = (a[k] + b[k]) + c[k]`` in the precision of ``out``."""
     for k in range(n):
-        out[k] = (a[k] + b[k]) + c[k]
+        out[k] = a[k]
+        out[k] += b[k]
+        out[k] += c[k]
 
 
 @njit(cache=True, nogil=True)
@@ -101,18 +105,19 @@ def _add(a, out, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _div(out, div, n):  # pragma: no cover - compiled
+def _div(acc, div, out, n):  # pragma: no cover - compiled
     for k in range(n):
-        out[k] = out[k] / div
+        out[k] = acc[k] / div
 
 
 @njit(cache=True, nogil=True)
-def box_mean_segment(img, y, x0, x1, r, div, col, out):  # pragma: no cover - compiled
+def box_mean_segment(img, y, x0, x1, r, div, col, acc, out):  # pragma: no cover - compiled
     """``out[:x1 - x0]`` = the (2r+1)² box means of row ``y`` at columns ``x0 <= x < x1`` (float32).
 
-    ``img`` (H, W) float32; ``col`` a float32 buffer of at least x1 - x0 + 2r; ``div`` the box area
-    (float32). The column sums inside the image are vector loops over rows; the (at most 2r) columns
-    beyond the border are reflected, with the same order of additions.
+    ``img`` (H, W) float32; ``col`` and ``acc`` buffers of at least x1 - x0 + 2r in the precision of the
+    sums (float32, exact for integer pixels, or float64); ``div`` the box area (float32). The column sums
+    inside the image are vector loops over rows; the (at most 2r) columns beyond the border are
+    reflected, with the same order of additions.
     """
     h, w = img.shape
     n = x1 - x0 + 2 * r
@@ -130,62 +135,68 @@ def box_mean_segment(img, y, x0, x1, r, div, col, out):  # pragma: no cover - co
         if k0 <= k < k0 + m_in:
             continue
         x = _reflect(a + k, w)
-        v = img[_reflect(y - r, h), x]
+        col[k] = img[_reflect(y - r, h), x]
         for d in range(1, 2 * r + 1):
-            v += img[_reflect(y - r + d, h), x]
-        col[k] = v
+            col[k] += img[_reflect(y - r + d, h), x]
     m = x1 - x0
     if r == 1:
-        _sum3(col[0:], col[1:], col[2:], out, m)
+        _sum3(col[0:], col[1:], col[2:], acc, m)
     else:
-        out[:m] = col[:m]
+        acc[:m] = col[:m]
         for j in range(1, 2 * r + 1):
-            _add(col[j:], out, m)
-    _div(out, div, m)
+            _add(col[j:], acc, m)
+    _div(acc, div, out, m)
 
 
 @njit(cache=True, nogil=True)
-def _box_means_grid(img, r, div, iy, ix):  # pragma: no cover - compiled
+def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compiled
     """(len(iy), len(ix)) float32 box means at the pixels ``np.ix_(iy, ix)`` (one row pass per sampled row)."""
     h, w = img.shape
     out = np.empty((iy.size, ix.size), np.float32)
-    col = np.empty(w + 2 * r, np.float32)
     row = np.empty(w, np.float32)
     for i in range(iy.size):
-        box_mean_segment(img, iy[i], 0, w, r, div, col, row)
+        box_mean_segment(img, iy[i], 0, w, r, div, col, acc, row)
         for j in range(ix.size):
             out[i, j] = row[ix[j]]
     return out
 
 
 @njit(cache=True, nogil=True)
-def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi):  # pragma: no cover - compiled
+def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
     """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``."""
-    w = img.shape[1]
-    col = np.empty(w + 2 * r, np.float32)
     for k in range(x_lo.size):
         for y in range(y_lo[k], y_hi[k]):
-            box_mean_segment(img, y, x_lo[k], x_hi[k], r, div, col, out[y, x_lo[k] :])
+            box_mean_segment(img, y, x_lo[k], x_hi[k], r, div, col, acc, out[y, x_lo[k] :])
 
 
-def box_means_grid(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
-    """Box means (float32, ADU) of a float32 image at the pixels ``np.ix_(iy, ix)`` (a background sub-sample)."""
-    r = filter_px // 2
-    return _box_means_grid(
-        np.ascontiguousarray(img, np.float32),
-        r,
-        np.float32(filter_px * filter_px),
-        np.asarray(iy, np.int64),
-        np.asarray(ix, np.int64),
-    )
+def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):
+    """The two accumulator buffers of :func:`box_mean_segment` for rows of ``width_px``: float32 when
+    ``exact_float32`` (integer-valued pixels: exact sums), else float64."""
+    dt = np.float32 if exact_float32 else np.float64
+    n = width_px + 2 * (filter_px // 2)
+    return np.empty(n, dt), np.empty(n, dt)
 
 
-def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi) -> BoxSums:
+def box_means_grid(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray, exact_float32: bool = True):
+    """Box means (float32, ADU) of a float32 image at the pixels ``np.ix_(iy, ix)`` (a background sub-sample).
+
+    ``exact_float32``: the pixels are integers (sums in float32 are exact), else the sums are float64.
+    """
+    img = np.ascontiguousarray(img, np.float32)
+    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32)
+    i64 = np.int64
+    div = np.float32(filter_px * filter_px)
+    return _box_means_grid(img, filter_px // 2, div, np.asarray(iy, i64), np.asarray(ix, i64), col, acc)
+
+
+def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi, exact_float32: bool = True) -> BoxSums:
     """The box means of a float32 image as :class:`BoxSums` (divisor 1) holding them only inside the
-    rectangles ``[y_lo, y_hi) × [x_lo, x_hi)`` (px, clipped to the image; elsewhere undefined)."""
+    rectangles ``[y_lo, y_hi) × [x_lo, x_hi)`` (px, clipped to the image; elsewhere undefined).
+    ``exact_float32``: as in :func:`box_means_grid`."""
     h, w = img.shape
     out = np.empty((h, w), np.float32)  # pages never written are never touched
     i64 = np.int64
+    col, acc = sum_buffers(w, filter_px, exact_float32)
     _fill_box_means(
         np.ascontiguousarray(img, np.float32),
         filter_px // 2,
@@ -195,6 +206,8 @@ def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi) 
         np.clip(np.asarray(y_lo, i64), 0, h),
         np.clip(np.asarray(x_hi, i64), 0, w),
         np.clip(np.asarray(y_hi, i64), 0, h),
+        col,
+        acc,
     )
     return BoxSums(out, np.float32(1.0))
 

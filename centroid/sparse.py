@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.centroid.smooth import box_mean_segment
+from startrack.centroid.smooth import box_mean_segment, sum_buffers
 from startrack.compiled import njit
 
 
@@ -131,19 +131,20 @@ def threshold_crossings_rows(filt: np.ndarray, rows, i0, i1, b0, b1, row_add, co
 
 
 @njit(cache=True, nogil=True)
-def _box_crossings_rows_kernel(img, r, div, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
+def _box_crossings_rows_kernel(
+    img, r, div, col, acc, rows, i0, i1, b0, b1, row_add, col_add, corner
+):  # pragma: no cover
     """:func:`_crossings_rows_kernel` on the box means of ``img`` computed row by row (never stored)."""
     h, w = img.shape
     thr = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
-    col = np.empty(w + 2 * r, np.float32)
     cap = 4096
     ys = np.empty(cap, np.int32)
     xs = np.empty(cap, np.int32)
     n = 0
     for y in range(h):
         _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
-        box_mean_segment(img, y, 0, w, r, div, col, mean)
+        box_mean_segment(img, y, 0, w, r, div, col, acc, mean)
         c = 0
         for x in range(w):  # branch-free count (vectorised by the compiler)
             c += mean[x] > thr[x]
@@ -166,14 +167,21 @@ def _box_crossings_rows_kernel(img, r, div, rows, i0, i1, b0, b1, row_add, col_a
     return ys[:n].copy(), xs[:n].copy()
 
 
-def box_threshold_crossings_rows(img: np.ndarray, filter_px: int, rows, i0, i1, b0, b1, row_add, col_add, corner):
+def box_threshold_crossings_rows(
+    img: np.ndarray, filter_px: int, rows, i0, i1, b0, b1, row_add, col_add, corner, exact_float32: bool = True
+):
     """:func:`threshold_crossings_rows` of the ``filter_px`` box means of a float32 image, computed on the fly
-    (:func:`startrack.centroid.smooth.box_mean_segment`: no smoothed image is written)."""
+    (:func:`startrack.centroid.smooth.box_mean_segment`: no smoothed image is written). ``exact_float32``:
+    the pixels are integers (float32 sums are exact), else the sums are float64."""
     f32 = np.float32
+    img = np.ascontiguousarray(img, f32)
+    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32)
     return _box_crossings_rows_kernel(
-        np.ascontiguousarray(img, f32),
+        img,
         filter_px // 2,
         f32(filter_px * filter_px),
+        col,
+        acc,
         np.ascontiguousarray(rows, f32),
         np.asarray(i0, np.int64),
         np.asarray(i1, np.int64),

@@ -852,11 +852,11 @@ def test_box_means_in_kernels_equal_the_box_filter(filter_px):
         np.array([5, 30, 60]),
         np.array([4, 15, 45]),
     )
-    for img, exact in ((ints, True), (frac, False)):
+    for img, exact, f32 in ((ints, True, True), (frac, False, True), (frac, False, False)):
         ref = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
         close = np.testing.assert_array_equal if exact else lambda a, b: np.testing.assert_allclose(a, b, rtol=3e-7)
-        close(box_means_grid(img, filter_px, iy, ix), ref[np.ix_(iy, ix)])
-        box = box_means_in_boxes(img, filter_px, x_lo, y_lo, x_hi, y_hi)
+        close(box_means_grid(img, filter_px, iy, ix, f32), ref[np.ix_(iy, ix)])
+        box = box_means_in_boxes(img, filter_px, x_lo, y_lo, x_hi, y_hi, f32)
         for k in range(3):
             ys, xs = slice(max(y_lo[k], 0), y_hi[k]), slice(max(x_lo[k], 0), min(x_hi[k], 57))
             close(box.sum_adu[ys, xs], ref[ys, xs])

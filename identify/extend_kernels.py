@@ -34,32 +34,34 @@ def _mutual_nearest(q, pred, tol_px, nearest, candidate):
     n = q.shape[0]
     k = pred.shape[0]
     for i in range(n):
-        d1 = np.inf
-        d2 = np.inf
+        s1 = np.inf  # squared distances in the loops, the distances themselves compared with the tolerance
+        s2 = np.inf
         j1 = -1
         for j in range(k):
             dx = q[i, 0] - pred[j, 0]
             dy = q[i, 1] - pred[j, 1]
-            d = np.sqrt(dx * dx + dy * dy)
-            if d < d1:
-                d2 = d1
-                d1 = d
+            d = dx * dx + dy * dy
+            if d < s1:
+                s2 = s1
+                s1 = d
                 j1 = j
-            elif d < d2:
-                d2 = d
+            elif d < s2:
+                s2 = d
         nearest[i] = j1
-        candidate[i] = j1 >= 0 and d1 <= tol_px and d2 > 2.0 * tol_px
+        candidate[i] = j1 >= 0 and np.sqrt(s1) <= tol_px and np.sqrt(s2) > 2.0 * tol_px
     for i in range(n):
         if not candidate[i]:
             continue
         j1 = nearest[i]
-        best = np.inf
-        back = -1
-        for m in range(n):
+        dx = q[i, 0] - pred[j1, 0]
+        dy = q[i, 1] - pred[j1, 1]
+        own = dx * dx + dy * dy
+        for m in range(n):  # another centroid nearer the star (or as near and first) takes it
+            if m == i:
+                continue
             dx = q[m, 0] - pred[j1, 0]
             dy = q[m, 1] - pred[j1, 1]
-            d = np.sqrt(dx * dx + dy * dy)
-            if d < best:
-                best = d
-                back = m
-        candidate[i] = back == i
+            d = dx * dx + dy * dy
+            if d < own or (d == own and m < i):
+                candidate[i] = False
+                break

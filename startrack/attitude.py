@@ -161,7 +161,7 @@ def solve_wahba_svd(b_cam, r_icrs, weights=None) -> np.ndarray:
     B = (b * w[:, None]).T @ r
     U, _, Vt = np.linalg.svd(B)
     d = np.linalg.det(U) * np.linalg.det(Vt)
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
+    return (U * np.array([1.0, 1.0, d])) @ Vt  # U diag(1, 1, d) Vt, the diagonal product written out
 
 
 def solve_wahba_quest(b_cam, r_icrs, weights=None, iterations: int = 6) -> np.ndarray:

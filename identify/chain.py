@@ -45,6 +45,18 @@ def _get(db_or_factory):
     return db_or_factory() if callable(db_or_factory) else db_or_factory
 
 
+def _once(db_or_factory):
+    """A zero-argument callable that builds (or looks up) the database on its first call only."""
+    got = []
+
+    def get():
+        if not got:
+            got.append(_get(db_or_factory))
+        return got[0]
+
+    return get
+
+
 def refine_with_camera_fit(
     vectors_cam,
     ident: Identification,
@@ -168,6 +180,7 @@ def identify_chain(
     t0 = time.perf_counter()
     n_hyp = 0
     pyramid_kwargs = {"n_sigma": n_sigma, **(pyramid_kwargs or {})}
+    pyramid_db = _once(pyramid_db)  # the probe, its resumption and the refit's second pass share one look-up
     search = None
     if method in ("auto", "pyramid"):
         search = PyramidSearch(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)

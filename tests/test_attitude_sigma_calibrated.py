@@ -25,12 +25,14 @@ from startrack.calibrate import calibrate_camera
 from startrack.calibrate.synthetic import paper_cameras, sigma_px_per_axis, simulate_matches
 from startrack.camera import Camera
 from startrack.camera_uncertainty import (
+    DEFAULT_FOCAL_UNCERTAINTY,
     DRIFT_FRACTION,
     StatedSigma,
     default_focal_uncertainty,
     default_oa_uncertainty_px,
     parse_stated_sigma,
     read_stated_sigma,
+    rule_oa_uncertainty_px,
 )
 from startrack.catalog import load_catalog
 from startrack.geometry import ARCSEC_PER_RAD
@@ -105,8 +107,9 @@ def test_calibrated_sigma_follows_chi2_and_is_not_the_priors(tmp_path, n_frames,
     assert np.mean(d2 > CHI2_2_P99) < 0.03
     assert 2.4 < np.mean(d3) < 3.6, np.mean(d3)
 
-    # the same frames with today's 3 % rules: σ is the prior's, many times the error
-    old = _run(cam, SolverConfig(**base), (foc, oa), seed=31)
+    # the same frames with the 3 % rules (today's defaults, stated explicitly): σ is the prior's
+    rules = dict(oa_uncertainty_px=rule_oa_uncertainty_px(cam), focal_uncertainty=DEFAULT_FOCAL_UNCERTAINTY)
+    old = _run(cam, SolverConfig(**rules, **base), (foc, oa), seed=31)
     assert np.median(sig) < 0.3 * np.median(old[:, 3])
     assert np.median(np.sqrt(old[:, 0] / 2)) < 0.3
     # and the calibrated σ is what the calibration's axis σ makes of the given-camera σ

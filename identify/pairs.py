@@ -93,6 +93,35 @@ def _check_angle(max_angle_deg) -> float:
     return ang
 
 
+_BLOCK = 1 << 17  # pairs per block of the angle computation: its temporaries stay small and reused
+
+
+def _angles_blocked(v, rows) -> np.ndarray:
+    """:func:`interstellar_angles_rad` of the pairs ``rows`` (P, 2), block by block (the same values:
+    each angle depends on its own pair only); fresh memory, not arithmetic, is what millions cost."""
+    out = np.empty(rows.shape[0])
+    for s in range(0, rows.shape[0], _BLOCK):
+        r = rows[s : s + _BLOCK]
+        out[s : s + _BLOCK] = interstellar_angles_rad(v[r[:, 0]], v[r[:, 1]])
+    return out
+
+
+def _order_by_angle(rows, ang) -> np.ndarray:
+    """``np.lexsort((rows[:, 1], rows[:, 0], ang))``: by angle, equal angles by rows (the same
+    permutation: a plain sort of the angles, then the runs of equal angles, rare, sorted by rows)."""
+    order = np.argsort(ang)
+    sa = ang[order]
+    tie = np.flatnonzero(sa[1:] == sa[:-1])
+    if tie.size:
+        in_run = np.zeros(ang.size, bool)
+        in_run[tie] = in_run[tie + 1] = True
+        idx = np.flatnonzero(in_run)
+        group = np.cumsum(np.concatenate([[True], sa[idx[1:]] != sa[idx[:-1]]]))
+        sub = order[idx]
+        order[idx] = sub[np.lexsort((sub, rows[sub, 1], rows[sub, 0], group))]  # last: lexsort is stable
+    return order
+
+
 def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, np.ndarray]:
     v = np.ascontiguousarray(vectors_icrs, dtype=np.float64)
     max_rad = np.radians(max_angle_deg)
@@ -103,11 +132,11 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
         from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
 
         rows = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int32)
-    ang = interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]) if rows.size else np.zeros(0)
+    ang = _angles_blocked(v, rows)
     keep = ang <= max_rad
     rows, ang = rows[keep], ang[keep]
     rows = np.sort(rows, axis=1)
-    order = np.lexsort((rows[:, 1], rows[:, 0], ang))  # by angle, ties by rows: deterministic
+    order = _order_by_angle(rows, ang)  # by angle, ties by rows: deterministic
     rows, ang = np.ascontiguousarray(rows[order]), np.ascontiguousarray(ang[order])
     kv = build_kvector(ang)
     return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays()}

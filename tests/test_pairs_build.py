@@ -1,0 +1,42 @@
+"""The Pyramid pair build's blocked angles and angle order (issue 13) against the direct numpy forms."""
+
+import numpy as np
+
+import startrack.identify.pairs as pairs
+
+
+def test_blocked_angles_are_the_direct_ones(monkeypatch):
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(400, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    rows = rng.integers(0, 400, size=(5000, 2))
+    monkeypatch.setattr(pairs, "_BLOCK", 777)  # several blocks and a short last one
+    got = pairs._angles_blocked(v, rows)
+    assert got.tobytes() == pairs.interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]).tobytes()
+
+
+def test_order_by_angle_is_lexsort_with_ties():
+    rng = np.random.default_rng(1)
+    rows = np.sort(rng.integers(0, 50, size=(3000, 2)), axis=1)
+    ang = rng.integers(0, 400, size=3000) * 0.001  # many runs of equal angles
+    np.testing.assert_array_equal(pairs._order_by_angle(rows, ang), np.lexsort((rows[:, 1], rows[:, 0], ang)))
+    ang = rng.random(3000)  # no ties
+    np.testing.assert_array_equal(pairs._order_by_angle(rows, ang), np.lexsort((rows[:, 1], rows[:, 0], ang)))
+    assert pairs._order_by_angle(rows[:0], ang[:0]).size == 0
+
+
+def test_build_matches_the_lexsort_build():
+    from startrack.catalog import load_catalog
+
+    cat = load_catalog(5.0, 2000.0)
+    v = np.ascontiguousarray(cat.vectors_icrs)
+    got = pairs._build_arrays(v, 20.0)
+    rows = np.sort(got["pair_rows"], axis=1)
+    assert got["pair_rows"].shape[0] > 30000
+    # independent: every pair within 20°, by brute force, ordered by (angle, rows)
+    ang = pairs.interstellar_angles_rad(v[:, None, :], v[None, :, :])
+    i, j = np.nonzero(np.triu(ang <= np.radians(20.0), 1))
+    a = ang[i, j]
+    order = np.lexsort((j, i, a))
+    np.testing.assert_array_equal(rows, np.column_stack([i, j])[order])
+    np.testing.assert_array_equal(got["pair_angle_rad"], a[order])

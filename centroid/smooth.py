@@ -111,6 +111,15 @@ def _div(acc, div, out, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _edge_column(img, y, r, x, col, k):  # pragma: no cover - compiled
+    """``col[k]``: the sum of column ``x`` over rows y - r .. y + r (reflected), top to bottom."""
+    h = img.shape[0]
+    col[k] = img[_reflect(y - r, h), x]
+    for d in range(1, 2 * r + 1):
+        col[k] += img[_reflect(y - r + d, h), x]
+
+
+@njit(cache=True, nogil=True)
 def box_mean_segment(img, y, x0, x1, r, div, col, acc, out):  # pragma: no cover - compiled
     """``out[:x1 - x0]`` = the (2r+1)² box means of row ``y`` at columns ``x0 <= x < x1`` (float32).
 
@@ -131,13 +140,10 @@ def box_mean_segment(img, y, x0, x1, r, div, col, acc, out):  # pragma: no cover
         c[:m_in] = img[_reflect(y - r, h)][lo:hi]
         for d in range(1, 2 * r + 1):
             _add(img[_reflect(y - r + d, h)][lo:hi], c, m_in)
-    for k in range(n):
-        if k0 <= k < k0 + m_in:
-            continue
-        x = _reflect(a + k, w)
-        col[k] = img[_reflect(y - r, h), x]
-        for d in range(1, 2 * r + 1):
-            col[k] += img[_reflect(y - r + d, h), x]
+    for k in range(k0):  # the columns beyond the left border, then beyond the right one
+        _edge_column(img, y, r, _reflect(a + k, w), col, k)
+    for k in range(k0 + m_in, n):
+        _edge_column(img, y, r, _reflect(a + k, w), col, k)
     m = x1 - x0
     if r == 1:
         _sum3(col[0:], col[1:], col[2:], acc, m)

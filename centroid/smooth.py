@@ -169,10 +169,21 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
 
 @njit(cache=True, nogil=True)
 def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
-    """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``."""
+    """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``.
+
+    Row by row, from the leftmost to the rightmost rectangle on that row (overlapping rectangles are
+    computed once; a mean does not depend on the segment it is computed in).
+    """
+    h, w = img.shape
+    row_lo = np.full(h, w, np.int64)
+    row_hi = np.zeros(h, np.int64)
     for k in range(x_lo.size):
         for y in range(y_lo[k], y_hi[k]):
-            box_mean_segment(img, y, x_lo[k], x_hi[k], r, div, col, acc, out[y, x_lo[k] :])
+            row_lo[y] = min(row_lo[y], x_lo[k])
+            row_hi[y] = max(row_hi[y], x_hi[k])
+    for y in range(h):
+        if row_hi[y] > row_lo[y]:
+            box_mean_segment(img, y, row_lo[y], row_hi[y], r, div, col, acc, out[y, row_lo[y] :])
 
 
 def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):

@@ -218,10 +218,10 @@ def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturati
 
 
 def _fused_detection(img: np.ndarray, filter_px: int) -> bool:
-    """Whether the box means of ``img`` are computed inside the detection kernel (float32 images smoothed by a
-    box no larger than twice their sides) rather than as a smoothed image."""
+    """Whether the box means of ``img`` are computed inside the detection kernel (images smoothed by a box no
+    larger than twice their sides) rather than as a smoothed image."""
     r = filter_px // 2
-    return img.dtype == np.float32 and r > 0 and min(img.shape) >= 2 * r
+    return img.dtype in (np.float32, np.uint16, np.uint8) and r > 0 and min(img.shape) >= 2 * r
 
 
 def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float, integer_valued: bool = True):

@@ -106,8 +106,15 @@ def _add(a, out, n):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _div(acc, div, out, n):  # pragma: no cover - compiled
-    for k in range(n):
-        out[k] = acc[k] / div
+    """``out = acc / div``; a negative ``div`` is minus the reciprocal to multiply by (``out = acc · (−div)``,
+    OpenCV's normalisation of integer images: float32 sum times the float32 reciprocal of the area)."""
+    if div < 0:
+        inv = -div
+        for k in range(n):
+            out[k] = acc[k] * inv
+    else:
+        for k in range(n):
+            out[k] = acc[k] / div
 
 
 @njit(cache=True, nogil=True)
@@ -123,8 +130,9 @@ def _edge_column(img, y, r, x, col, k):  # pragma: no cover - compiled
 def box_mean_segment(img, y, x0, x1, r, div, col, acc, out):  # pragma: no cover - compiled
     """``out[:x1 - x0]`` = the (2r+1)² box means of row ``y`` at columns ``x0 <= x < x1`` (float32).
 
-    ``img`` (H, W) float32; ``col`` and ``acc`` buffers of at least x1 - x0 + 2r in the precision of the
-    sums (float32, exact for integer pixels, or float64); ``div`` the box area (float32). The column sums
+    ``img`` (H, W) float32, uint16 or uint8; ``col`` and ``acc`` buffers of at least x1 - x0 + 2r in the
+    precision of the sums (float32, exact for integer pixels, or float64); ``div`` the box area (float32),
+    or minus its float32 reciprocal (:func:`_div`). The column sums
     inside the image are vector loops over rows; the (at most 2r) columns beyond the border are
     reflected, with the same order of additions.
     """
@@ -194,30 +202,46 @@ def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):
     return np.empty(n, dt), np.empty(n, dt)
 
 
+def kernel_image(img: np.ndarray):
+    """(image, divisor sign) for the kernels: uint8/uint16 images as they are (their means are OpenCV's for
+    integer images: sum times the float32 reciprocal, sign -1), others as float32 (correctly rounded quotient,
+    sign 1)."""
+    if img.dtype in (np.uint8, np.uint16):
+        return np.ascontiguousarray(img), -1
+    return np.ascontiguousarray(img, np.float32), 1
+
+
+def kernel_divisor(filter_px: int, sign: int) -> np.float32:
+    """The ``div`` argument of :func:`box_mean_segment` (see :func:`kernel_image`)."""
+    area = filter_px * filter_px
+    return np.float32(area) if sign > 0 else -np.float32(1.0 / area)
+
+
 def box_means_grid(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray, exact_float32: bool = True):
-    """Box means (float32, ADU) of a float32 image at the pixels ``np.ix_(iy, ix)`` (a background sub-sample).
+    """Box means (float32, ADU) of an image at the pixels ``np.ix_(iy, ix)`` (a background sub-sample).
 
     ``exact_float32``: the pixels are integers (sums in float32 are exact), else the sums are float64.
     """
-    img = np.ascontiguousarray(img, np.float32)
-    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32)
+    img, sign = kernel_image(img)
+    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
     i64 = np.int64
-    div = np.float32(filter_px * filter_px)
+    div = kernel_divisor(filter_px, sign)
     return _box_means_grid(img, filter_px // 2, div, np.asarray(iy, i64), np.asarray(ix, i64), col, acc)
 
 
 def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi, exact_float32: bool = True) -> BoxSums:
-    """The box means of a float32 image as :class:`BoxSums` (divisor 1) holding them only inside the
+    """The box means of an image as :class:`BoxSums` (divisor 1) holding them only inside the
     rectangles ``[y_lo, y_hi) × [x_lo, x_hi)`` (px, clipped to the image; elsewhere undefined).
     ``exact_float32``: as in :func:`box_means_grid`."""
     h, w = img.shape
     out = np.empty((h, w), np.float32)  # pages never written are never touched
     i64 = np.int64
-    col, acc = sum_buffers(w, filter_px, exact_float32)
+    img, sign = kernel_image(img)
+    col, acc = sum_buffers(w, filter_px, exact_float32 or sign < 0)
     _fill_box_means(
-        np.ascontiguousarray(img, np.float32),
+        img,
         filter_px // 2,
-        np.float32(filter_px * filter_px),
+        kernel_divisor(filter_px, sign),
         out,
         np.clip(np.asarray(x_lo, i64), 0, w),
         np.clip(np.asarray(y_lo, i64), 0, h),
@@ -229,4 +253,4 @@ def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi, 
     return BoxSums(out, np.float32(1.0))
 
 
-__all__ = ["BoxSums", "box_sums", "box_means_grid", "box_means_in_boxes"]
+__all__ = ["BoxSums", "box_sums", "box_means_grid", "box_means_in_boxes", "kernel_image", "kernel_divisor"]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.centroid.smooth import box_mean_segment, sum_buffers
+from startrack.centroid.smooth import box_mean_segment, kernel_divisor, kernel_image, sum_buffers
 from startrack.compiled import njit
 
 
@@ -174,12 +174,12 @@ def box_threshold_crossings_rows(
     (:func:`startrack.centroid.smooth.box_mean_segment`: no smoothed image is written). ``exact_float32``:
     the pixels are integers (float32 sums are exact), else the sums are float64."""
     f32 = np.float32
-    img = np.ascontiguousarray(img, f32)
-    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32)
+    img, sign = kernel_image(img)
+    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
     return _box_crossings_rows_kernel(
         img,
         filter_px // 2,
-        f32(filter_px * filter_px),
+        kernel_divisor(filter_px, sign),
         col,
         acc,
         np.ascontiguousarray(rows, f32),

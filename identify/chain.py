@@ -21,6 +21,7 @@ import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
+from startrack.camera_uncertainty import rule_oa_uncertainty_px
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
 from startrack.identify.result import FAILED, CameraFit, Identification
 
@@ -200,7 +201,7 @@ def identify_chain(
         else:
             probe_res = res
     if improved:
-        oa_px = 0.03 * max(camera.width_px, camera.height_px) / 2 if oa_uncertainty_px is None else oa_uncertainty_px
+        oa_px = rule_oa_uncertainty_px(camera) if oa_uncertainty_px is None else oa_uncertainty_px
         res = identify_ndsia_robust(
             v,
             _get(nd_db),

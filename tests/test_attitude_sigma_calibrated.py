@@ -117,6 +117,24 @@ def test_calibrated_sigma_follows_chi2_and_is_not_the_priors(tmp_path, n_frames,
     expected = np.hypot(sig_rel, oa * pixel_arcsec)
     assert 0.6 < np.median(sig / expected) < 1.4
 
+    # the solver's defaults: the searches keep the 3 % rules, σ takes the model's stated σ by itself
+    solver = Solver(cam, SolverConfig(**base), databases=_STORE)
+    assert solver.marginal_over == {
+        "focal_uncertainty": pytest.approx(foc),
+        "oa_uncertainty_px": pytest.approx(oa),
+        "focal_source": "camera model",
+        "oa_source": "camera model",
+    }
+    assert solver.search_oa_uncertainty_px == pytest.approx(rule_oa_uncertainty_px(cam))
+    assert solver.search_focal_uncertainty == DEFAULT_FOCAL_UNCERTAINTY
+    wired = _run(cam, SolverConfig(**base), (foc, oa), seed=31)
+    assert 1.6 < np.mean(wired[:, 0]) < 2.5, np.mean(wired[:, 0])
+    assert np.median(wired[:, 3]) < 0.3 * np.median(old[:, 3])
+    assert (
+        Solver(cam.with_intrinsics(cam.intrinsics), SolverConfig(**base), databases=_STORE).marginal_over["oa_source"]
+        == "3 % rule"
+    )
+
 
 NOTE = """\
 # startrack calibrate from 8 frames of somewhere

@@ -118,6 +118,13 @@ def test_identify_json_carries_the_attitude_covariance(paper_camera):
     Crel = res.identification.relative_attitude_covariance_arcsec2
     assert 0 < np.sqrt(Crel[0, 0] + Crel[1, 1]) < np.sqrt(Crel[2, 2]) < a["sigma_boresight_arcsec"]
     assert a["sigma_roll_arcsec"] == pytest.approx(np.sqrt(C[2, 2]))
+    # a datasheet camera states no σ: the attitude σ is marginal over the 3 % rules, and says so
+    assert a["marginal_over"] == {
+        "focal_uncertainty": 0.03,
+        "oa_uncertainty_px": pytest.approx(0.03 * 512),
+        "focal_source": "3 % rule",
+        "oa_source": "3 % rule",
+    }
     fit = res.identification.camera_fit
     assert (
         fit is not None

@@ -172,6 +172,7 @@ def _attitude(res: FrameResult) -> dict:
         a["covariance_arcsec2"] = c.tolist()
         a["sigma_boresight_arcsec"] = float(np.sqrt(max(c[0, 0] + c[1, 1], 0.0)))
         a["sigma_roll_arcsec"] = float(np.sqrt(max(c[2, 2], 0.0)))
+        a["marginal_over"] = res.marginal_over
     else:
         a.update(covariance_arcsec2=None, sigma_boresight_arcsec=None, sigma_roll_arcsec=None)
     return a

@@ -18,6 +18,12 @@ import numpy as np
 from startrack.app.answer_test import acceptance_at
 from startrack.app.databases import DatabaseStore
 from startrack.camera import Camera
+from startrack.camera_uncertainty import (
+    DEFAULT_FOCAL_UNCERTAINTY,
+    default_focal_uncertainty,
+    default_oa_uncertainty_px,
+    rule_oa_uncertainty_px,
+)
 from startrack.catalog import Catalog, load_raw_catalog
 
 METHODS = ("auto", "pyramid", "ndsia")
@@ -74,11 +80,17 @@ class SolverConfig:
         The "beyond the paper" chain: NDSIA with per-triangle tolerances and hypotheses
         verified on the frame, then an in-frame camera fit and Pyramid again. False: the
         paper's NDSIA (ε = 3σ, unique triangles).
-    focal_uncertainty : float
-        How far (fraction) the true focal length may be from the nominal one (improved chain).
+    focal_uncertainty : float or None
+        1σ (fraction) of the true focal length about the camera's: NDSIA's search width, the final
+        fit's prior and what the attitude σ is marginal over. None: 3 % for the searches and the
+        model choice, and for the σ the camera model's stated one
+        (:func:`startrack.camera_uncertainty.default_focal_uncertainty`: a ``startrack calibrate``
+        note's σ_f/f, at least 1e-4; 3 % when it states none).
     oa_uncertainty_px : float or None
-        How far (px) the optical axis may be from the nominal one; default 3 % of half
-        the imager's larger side (improved chain).
+        1σ (px) of the optical axis about the camera's, the same three uses. None: 3 % of half the
+        imager's larger side for the searches and the model choice, and for the σ
+        :func:`startrack.camera_uncertainty.default_oa_uncertainty_px` (the calibrated σ of cx, cy,
+        at least 1e-4 of f; else that 3 % rule).
     epoch_jyear : float
         Epoch of the catalogue positions.
     extend : bool
@@ -119,7 +131,7 @@ class SolverConfig:
     nd_mag_limit: float | None = None
     max_stars: int = 30
     improved: bool = True
-    focal_uncertainty: float = 0.03
+    focal_uncertainty: float | None = None
     oa_uncertainty_px: float | None = None
     epoch_jyear: float = 2025.0
     extend: bool = True
@@ -140,7 +152,7 @@ class SolverConfig:
             raise ValueError(f"n_sigma must be > 0, got {self.n_sigma}")
         if self.sigma_arcsec is not None and not self.sigma_arcsec > 0:
             raise ValueError(f"sigma_arcsec must be > 0, got {self.sigma_arcsec}")
-        if not 0 <= self.focal_uncertainty < 0.5:
+        if self.focal_uncertainty is not None and not 0 <= self.focal_uncertainty < 0.5:
             raise ValueError(f"focal_uncertainty must be a fraction in [0, 0.5), got {self.focal_uncertainty}")
         if self.oa_uncertainty_px is not None and self.oa_uncertainty_px < 0:
             raise ValueError(f"oa_uncertainty_px must be >= 0, got {self.oa_uncertainty_px}")
@@ -157,6 +169,13 @@ class SolverConfig:
             raise ValueError(f"max_false_match_probability must be in (0, 1), got {self.max_false_match_probability}")
         if self.max_stars < 3:
             raise ValueError(f"max_stars must be >= 3, got {self.max_stars}")
+
+
+def _source(configured, stated: bool) -> str:
+    """Where a camera term's 1σ came from: the config, the camera model's note, or the 3 % rule."""
+    if configured is not None:
+        return "config"
+    return "camera model" if stated else "3 % rule"
 
 
 @dataclass
@@ -176,6 +195,7 @@ class FrameResult:
     image: np.ndarray | None = None  # kept only when asked (for logging)
     obstime_utc: str | None = None
     velocity_kms: np.ndarray | None = None  # the observer velocity aberration was corrected for (ICRS, km/s)
+    marginal_over: dict | None = None  # the camera terms' 1σ the attitude σ is marginal over (Solver.marginal_over)
 
     @property
     def ok(self) -> bool:
@@ -233,6 +253,30 @@ class Solver:
         self.catalog = self.databases.catalog(self.mag_limit, cfg.epoch_jyear)
         self.match_catalog = self.databases.catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
         self.fov_deg = camera.fov_deg()
+        # 1σ of the camera terms: the searches and the model choice take the stated or the 3 % rules
+        # (a camera that drifted after its calibration stays identifiable and its drift detectable);
+        # the attitude σ of a held answer takes the camera model's own σ (docs/architecture.md)
+        self.search_focal_uncertainty = (
+            DEFAULT_FOCAL_UNCERTAINTY if cfg.focal_uncertainty is None else cfg.focal_uncertainty
+        )
+        self.search_oa_uncertainty_px = (
+            rule_oa_uncertainty_px(camera) if cfg.oa_uncertainty_px is None else cfg.oa_uncertainty_px
+        )
+        self.focal_uncertainty = (
+            default_focal_uncertainty(camera) if cfg.focal_uncertainty is None else cfg.focal_uncertainty
+        )
+        self.oa_uncertainty_px = (
+            default_oa_uncertainty_px(camera) if cfg.oa_uncertainty_px is None else cfg.oa_uncertainty_px
+        )
+        st = camera.stated_sigma
+        f_stated = st is not None and st.focal_fraction_of(camera.fx_px, camera.fy_px) is not None
+        #: what every answer's attitude σ is marginal over (the identify JSON's ``attitude.marginal_over``)
+        self.marginal_over = {
+            "focal_uncertainty": float(self.focal_uncertainty),
+            "oa_uncertainty_px": float(self.oa_uncertainty_px),
+            "focal_source": _source(cfg.focal_uncertainty, f_stated),
+            "oa_source": _source(cfg.oa_uncertainty_px, st is not None and st.axis_px is not None),
+        }
 
     # databases are built on first use: Pyramid-only runs never pay for the triangle database
     @property
@@ -327,6 +371,7 @@ class Solver:
             timings_ms=timings,
             obstime_utc=obstime,
             velocity_kms=vel,
+            marginal_over=dict(self.marginal_over),
         )
 
     def observer_velocity_kms(self, obstime_utc: str | None = None):
@@ -371,8 +416,8 @@ class Solver:
                 nd_db=(lambda: self.nd_db),
                 sigma_arcsec=sigma,
                 improved=self.config.improved,
-                focal_uncertainty=self.config.focal_uncertainty,
-                oa_uncertainty_px=self.config.oa_uncertainty_px,
+                focal_uncertainty=self.search_focal_uncertainty,
+                oa_uncertainty_px=self.search_oa_uncertainty_px,
                 verify_catalog=self.catalog,
                 n_sigma=self.config.n_sigma,
                 camera_fitter=fit_frame,
@@ -455,9 +500,11 @@ class Solver:
         ``velocity_kms`` is given (stellar aberration; the attitude stays ICRS → camera).
         Sets ``R_cam_icrs``, ``camera_fit``, ``residual_rms_arcsec``, ``attitude_covariance_arcsec2``
         (marginal over f and the principal point as uncertain as the config states,
-        ``focal_uncertainty`` and ``oa_uncertainty_px`` taken as 1σ, also when they were held)
+        the camera's stated σ or the config's, :attr:`focal_uncertainty` and :attr:`oa_uncertainty_px`
+        taken as 1σ, also when they were held: :func:`startrack.app.stated_camera.marginal_over_stated`)
         and ``relative_attitude_covariance_arcsec2`` (conditional on the camera of the answer).
         """
+        from startrack.app.stated_camera import marginal_over_stated
         from startrack.attitude import angular_residuals_arcsec
         from startrack.calibrate.frame_fit import select_frame_model
         from startrack.geometry import ARCSEC_PER_RAD
@@ -483,17 +530,14 @@ class Solver:
             # a σ the user stated is a floor; the default one is only a guess, so follow the residuals
             rescale = "up" if self.config.sigma_arcsec is not None or sel.size < 8 else "both"
         cam0 = self.camera
-        oa_px = self.config.oa_uncertainty_px
-        if oa_px is None:
-            oa_px = 0.03 * max(cam0.width_px, cam0.height_px) / 2
         fit_with = partial(
             select_frame_model,
             q,
             r,
             ident.R_cam_icrs,
             cam0,
-            prior_pp_px=max(oa_px, 1e-3),
-            prior_f_px=max(self.config.focal_uncertainty, 1e-6) * cam0.focal_length_px,
+            prior_pp_px=max(self.search_oa_uncertainty_px, 1e-3),
+            prior_f_px=max(self.search_focal_uncertainty, 1e-6) * cam0.focal_length_px,
             rescale=rescale,
         )
         fit = fit_with(sigma_px=sig)
@@ -501,7 +545,22 @@ class Solver:
             # residuals well above the centroider's σ (lens or trail errors it cannot know, as on
             # trailed real frames): their excess is every star's alike, so the stars are weighted equally
             extra_px = np.sqrt(max(0.5 * fit.rms_px**2 - float(np.median(sig**2)), 0.0))
-            fit = fit_with(sigma_px=np.hypot(sig, extra_px))
+            sig = np.hypot(sig, extra_px)
+            fit = fit_with(sigma_px=sig)
+        if (self.focal_uncertainty, self.oa_uncertainty_px) != (
+            self.search_focal_uncertainty,
+            self.search_oa_uncertainty_px,
+        ):  # a held answer on a camera that states its σ: marginal over that σ, not the 3 % rules
+            fit = marginal_over_stated(
+                fit,
+                q,
+                r,
+                cam0,
+                sigma_px=sig,
+                focal_uncertainty=self.focal_uncertainty,
+                oa_uncertainty_px=self.oa_uncertainty_px,
+                rescale=rescale,
+            )
         old = ident.camera_fit
         cam = fit.camera
         ident.R_cam_icrs = fit.R_cam_icrs

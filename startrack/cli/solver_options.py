@@ -20,7 +20,7 @@ DEFAULTS = dict(
     mag_limit=None,
     max_stars=30,
     improved=True,
-    focal_uncertainty=0.03,
+    focal_uncertainty=None,
     oa_uncertainty_px=None,
     max_false_match_probability=1e-8,
     obstime_utc=None,
@@ -67,15 +67,16 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=_D.focal_uncertainty,
         metavar="FRACTION",
-        help=f"how far the true focal length may be from the camera model's "
-        f"(default {_D.focal_uncertainty:g} = ±{100 * _D.focal_uncertainty:g} %%)",
+        help="1-sigma of the true focal length about the camera model's, a fraction (default: 0.03 for "
+        "the searches; for the attitude sigma the model's own, when startrack calibrate wrote it, else 0.03)",
     )
     g.add_argument(
         "--oa-uncertainty-px",
         type=float,
         default=_D.oa_uncertainty_px,
         metavar="PX",
-        help="how far the optical axis may be from the model's (default 3 %% of half the width)",
+        help="1-sigma of the optical axis about the model's, px (default: 3 %% of half the larger side "
+        "for the searches; for the attitude sigma the model's own, when startrack calibrate wrote it, else the same)",
     )
     g.add_argument(
         "--max-false-match-probability",

@@ -203,9 +203,10 @@ def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):
 
 
 def kernel_image(img: np.ndarray):
-    """(image, divisor sign) for the kernels: uint8/uint16 images as they are (their means are OpenCV's for
-    integer images: sum times the float32 reciprocal, sign -1), others as float32 (correctly rounded quotient,
-    sign 1)."""
+    """(image, divisor sign) for the kernels: uint8/uint16 images as they are (their means as OpenCV's box
+    filter of integer images: sum times the float32 reciprocal, sign -1; OpenCV rounds the columns its
+    vector loop leaves to a scalar tail from float64 instead, within an ulp), others as float32 (correctly
+    rounded quotient, sign 1)."""
     if img.dtype in (np.uint8, np.uint16):
         return np.ascontiguousarray(img), -1
     return np.ascontiguousarray(img, np.float32), 1

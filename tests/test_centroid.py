@@ -852,14 +852,11 @@ def test_box_means_in_kernels_equal_the_box_filter(filter_px):
         np.array([5, 30, 60]),
         np.array([4, 15, 45]),
     )
-    u16, u8 = ints.astype(np.uint16), (ints // 16).astype(np.uint8)  # OpenCV's own rounding for integer types
-    for img, exact, f32 in (
-        (ints, True, True),
-        (u16, True, True),
-        (u8, True, True),
-        (frac, False, True),
-        (frac, False, False),
-    ):
+    # uint8/uint16: OpenCV's own normalisation (float32 sum times the float32 reciprocal), equal but in the
+    # columns its vector loop leaves to a scalar tail (rounded from float64 there): within an ulp
+    u16, u8 = ints.astype(np.uint16), (ints // 16).astype(np.uint8)
+    cases = ((ints, True, True), (u16, False, True), (u8, False, True), (frac, False, True), (frac, False, False))
+    for img, exact, f32 in cases:
         ref = cv2.boxFilter(img, cv2.CV_32F, (filter_px, filter_px), normalize=True, borderType=cv2.BORDER_REFLECT)
         close = np.testing.assert_array_equal if exact else lambda a, b: np.testing.assert_allclose(a, b, rtol=3e-7)
         close(box_means_grid(img, filter_px, iy, ix, f32), ref[np.ix_(iy, ix)])

@@ -538,7 +538,7 @@ def select_frame_model(
         prior_f_px=prior_f_px,
         **kw,
     )
-    if m >= min_stars_pp and fit_f and _f_test_p_value(base, full) < alpha:
+    if m >= min_stars_pp and fit_f and _f_test_p_value(base, full, sigma_is_floor=rescale == "up") < alpha:
         full.held_fit = base
         return full
     base.marginal_rotation_covariance_rad2 = held_attitude_covariance_rad2(base.R_cam_icrs, full)
@@ -560,15 +560,23 @@ def held_attitude_covariance_rad2(R_held, full: FrameFit) -> np.ndarray:
     return 0.5 * (C + C.T)
 
 
-def _f_test_p_value(base: FrameFit, free: FrameFit) -> float:
-    """p-value of the F-test of ``free`` (2 more terms) against ``base``.
+def _f_test_p_value(base: FrameFit, free: FrameFit, sigma_is_floor: bool = False) -> float:
+    """p-value of freeing the 2 terms of ``free`` (the principal point) against ``base``.
 
-    The χ² gain per added term is compared with the residual variance of the larger
-    model, not with the stated σ: a σ that is off by a factor scales both alike, and the
-    simpler model's own χ² is inflated precisely when it lacks the terms.
+    The χ² gain is compared with the residual variance of the larger model, not with the
+    stated σ alone: a σ that is off by a factor scales both alike, and the simpler model's
+    own χ² is inflated precisely when it lacks the terms. When the σ is known
+    (``sigma_is_floor``: stated, as ``rescale="up"`` takes it) the variance is that σ or
+    more, never less, and the gain is a χ²₂ (likelihood ratio) test: the F-test's heavy
+    tail at 10–36 degrees of freedom missed axis offsets the stars showed at 2–4σ (the
+    p99 of error / bound on the paper's Tests 5 and 7 was 4.6 and 4.1, all held axes).
+    Otherwise (a σ only estimated) the F-test with the larger model's variance.
     """
+    gain = max(base.chi2 - free.chi2, 0.0)
+    if sigma_is_floor:
+        var = max(free.chi2 / max(free.dof, 1), 1.0)
+        return float(np.exp(-0.5 * gain / var))  # survival function of χ²₂
     from scipy.special import fdtrc
 
-    gain = max(base.chi2 - free.chi2, 0.0) / 2.0
     var = max(free.chi2 / free.dof, 1e-300)
-    return float(fdtrc(2.0, float(free.dof), gain / var))
+    return float(fdtrc(2.0, float(free.dof), 0.5 * gain / var))

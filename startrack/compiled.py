@@ -364,20 +364,29 @@ def build(workload=None, verbose: bool = True) -> Path:
     cc.target_cpu = "host"  # numba's own compilations target the host too
     cc.verbose = False
     exports: dict[str, dict[str, str]] = {}
+    stale = 0
     for k in _KERNELS:
-        keys = sorted(set(seen.get(k.export_name, [])) | set(known.get(k.export_name, [])))
+        met = set(seen.get(k.export_name, []))
+        keys = sorted(met | set(known.get(k.export_name, [])))
         for i, key in enumerate(keys):
             try:
                 args = tuple(_numba_type(x) for x in key.split(","))
                 k._dispatcher.compile(args)
                 sig = next(o.signature for o in k._dispatcher.overloads.values() if tuple(o.signature.args) == args)
             except Exception as exc:  # noqa: BLE001 - a type numba cannot compile: calls of it compile
-                if verbose:
+                if key not in met:  # recorded by an older version of the kernel: forget it
+                    stale += 1
+                    known[k.export_name].remove(key)
+                elif verbose:
                     print(f"skipped {k.export_name}({key}): {type(exc).__name__}", file=sys.stderr)
                 continue
             export = f"{k.export_name}__{i}"
             cc.export(export, sig)(k.py_func)
             exports.setdefault(k.export_name, {})[key] = export
+    if stale:
+        (d / "signatures.json").write_text(json.dumps(known, indent=1, sort_keys=True))
+        if verbose:
+            print(f"startrack: {stale} recorded argument type(s) the current kernels no longer take were dropped")
     stamp = _stamp()
     with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp:
         cc.output_dir = tmp

@@ -384,17 +384,10 @@ def _covariance(Jw) -> np.ndarray:
     return 0.5 * (C + C.T)
 
 
-def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, tol=(1e-7, 1e-11)):
-    """:func:`fit_frame_model`'s (and :func:`fit_frame`'s) iterations compiled
-    (:mod:`startrack.calibrate.frame_fit_kernels`) for a pinhole camera: ``(p, R)`` after them, or None
-    (another lens model, a singular step: the numpy loop). ``tol``: the stopping steps (px, rad)."""
-    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
-        return None
-    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _irls_pinhole
-
+def _kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive) -> tuple:
+    """The leading arguments the pinhole kernels share (contiguous arrays; -1 for an absent prior)."""
     pp, pf, _ = prior
-    p_out, R_out = np.empty_like(p), np.empty((3, 3))
-    status = _irls_pinhole(
+    return (
         np.ascontiguousarray(q),
         np.ascontiguousarray(r),
         np.ascontiguousarray(R),
@@ -410,6 +403,20 @@ def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adapti
         float(huber_k),
         bool(adaptive),
         float(HUBER_MIN_SCALE),
+    )
+
+
+def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, tol=(1e-7, 1e-11)):
+    """:func:`fit_frame_model`'s (and :func:`fit_frame`'s) iterations compiled
+    (:mod:`startrack.calibrate.frame_fit_kernels`) for a pinhole camera: ``(p, R)`` after them, or None
+    (another lens model, a singular step: the numpy loop). ``tol``: the stopping steps (px, rad)."""
+    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
+        return None
+    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _irls_pinhole
+
+    p_out, R_out = np.empty_like(p), np.empty((3, 3))
+    status = _irls_pinhole(
+        *_kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive),
         int(iterations),
         float(tol[0]),
         float(tol[1]),
@@ -424,26 +431,11 @@ def _final_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive
     (:func:`startrack.calibrate.frame_fit_kernels._pinhole_final`; the numpy steps of :func:`fit_frame_model`)."""
     from startrack.calibrate.frame_fit_kernels import _pinhole_final
 
-    pp, pf, _ = prior
     m = q.shape[0]
     nk = int(np.count_nonzero(keep))
     res, wts, cov = np.empty(2 * m), np.empty(m), np.empty((nk, nk))
     chi2 = _pinhole_final(
-        np.ascontiguousarray(q),
-        np.ascontiguousarray(r),
-        np.ascontiguousarray(R),
-        np.ascontiguousarray(sig),
-        np.ascontiguousarray(p, dtype=float),
-        float(layout.aspect),
-        float(base[2]),
-        float(base[3]),
-        bool(layout.fit_principal_point),
-        np.ascontiguousarray(keep),
-        -1.0 if pp is None else float(pp),
-        -1.0 if pf is None else float(pf),
-        float(huber_k),
-        bool(adaptive),
-        float(HUBER_MIN_SCALE),
+        *_kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive),
         res,
         wts,
         cov,

@@ -277,9 +277,17 @@ def identify_map_distributed(client, camera_path, config, chunk_size: int = 16):
                 yield from f.result()
                 f.release()
         finally:
-            client.cancel(futs)
+            _cancel_quietly(client, futs)
 
     return identify_map
+
+
+def _cancel_quietly(client, futs) -> None:
+    """Cancel what is left; a generator closed after its client (garbage-collected late) has nothing to cancel."""
+    try:
+        client.cancel(futs)
+    except RuntimeError:  # "IOLoop is closed": the client and its tasks are gone already
+        pass
 
 
 def _results_of(paths, camera_path: str, config) -> list:

@@ -11,6 +11,43 @@ from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
+def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float = np.radians(0.5)):
+    """``(chord distances (N, k), rows (N, k))`` of the ``k`` catalogue vectors nearest each of ``w`` (N, 3).
+
+    What ``cKDTree(vectors_icrs).query(w, k)`` returns, without a tree (scipy.spatial costs ~0.25 s to
+    import and the deep catalogue's tree more to build, in every process): the stars of a cone around
+    ``w`` are scanned, the cone ``margin_rad`` wider than ``w`` spreads; a direction whose k-th
+    neighbour lies beyond that margin (a sparse catalogue) is scanned against every star, so the
+    answer is exact either way.
+    """
+    w = np.asarray(w, float).reshape(-1, 3)
+    v = np.asarray(vectors_icrs, float)
+    n, k = w.shape[0], min(k, v.shape[0])
+    if n == 0 or k == 0:
+        return np.zeros((n, k)), np.zeros((n, k), np.int64)
+    axis = w.sum(axis=0)
+    axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else w[0]
+    spread = float(np.arccos(np.clip((w @ axis).min(), -1.0, 1.0)))
+    rows = np.flatnonzero(v @ axis >= np.cos(min(spread + margin_rad, np.pi)))
+    d, j = _scan(w, v, rows, k)
+    far = d[:, -1] > 2 * np.sin(margin_rad / 2) if rows.size >= k else np.ones(n, bool)
+    if np.any(far):  # a star outside the cone could be nearer than the k-th found
+        d[far], j[far] = _scan(w[far], v, np.arange(v.shape[0]), k)
+    return d, j
+
+
+def _scan(w, v, rows, k):
+    """The ``k`` nearest of ``v[rows]`` to each ``w``, nearest first (chord distances, rows of ``v``)."""
+    if rows.size < k:
+        return np.full((w.shape[0], k), np.inf), np.zeros((w.shape[0], k), np.int64)
+    dots = w @ v[rows].T
+    part = np.argpartition(-dots, k - 1, axis=1)[:, :k] if rows.size > k else np.tile(np.arange(k), (w.shape[0], 1))
+    cand = rows[part]
+    d = np.linalg.norm(w[:, None, :] - v[cand], axis=2)
+    order = np.argsort(d, axis=1, kind="stable")
+    return np.take_along_axis(d, order, axis=1), np.take_along_axis(cand, order, axis=1)
+
+
 def audit_identifications(
     x_px,
     y_px,
@@ -50,7 +87,7 @@ def audit_identifications(
     rows = catalog.rows_of(hip)  # one look-up for the vectors and the magnitudes
     # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
     d_assigned = np.linalg.norm(w - catalog.vectors_icrs[rows], axis=1)
-    d, j = deep.tree.query(w, k=3)
+    d, j = nearest_stars(w, deep.vectors_icrs, k=3)
     sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
     margin = 2.0 * max(float(np.sqrt(np.mean(d_assigned**2))), sigma_rad)
     m_assigned = catalog.mag[rows]
@@ -80,4 +117,4 @@ def audit_identifications(
     return int(other_closer.sum())
 
 
-__all__ = ["audit_identifications"]
+__all__ = ["audit_identifications", "nearest_stars"]

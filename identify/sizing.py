@@ -1,6 +1,6 @@
 """Size estimates of the identification databases, made before they are built (for memory planning).
 
-Counts come from a k-d tree of the catalogue: the number of neighbours within
+Counts come from a declination sweep (a k-d tree for a deep catalogue): the number of neighbours within
 the angle of a sample of at most ``sample`` stars (all of them when the
 catalogue is smaller, so that the estimate is then the exact pair count), so an
 estimate costs a fraction of a second even for the whole of Hipparcos-2.
@@ -35,6 +35,9 @@ TRIANGLE_BUILD_BYTES = 240
 """Peak bytes a triangle needs while the triangle database is built."""
 DEFAULT_SAMPLE = 5000
 """Stars whose neighbours are counted (all stars of a smaller catalogue: the count is then exact)."""
+SWEEP_MAX_STARS = 20000
+"""Catalogues up to this size are counted by a declination sweep (as fast as a k-d tree there, and
+without importing scipy.spatial); larger ones by the catalogue's k-d tree (the same counts)."""
 
 
 def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE) -> tuple[np.ndarray, float]:
@@ -49,8 +52,36 @@ def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE
     if n > sample:
         rows = np.sort(np.random.default_rng(0).choice(n, size=int(sample), replace=False))
     chord = 2.0 * np.sin(float(max_angle_rad) / 2.0) * (1.0 + 1e-9)
-    d = catalog.tree.query_ball_point(catalog.vectors_icrs[rows], chord, return_length=True) - 1
+    if n > SWEEP_MAX_STARS:  # a deep catalogue: the k-d tree is faster, and its import no longer matters
+        d = catalog.tree.query_ball_point(catalog.vectors_icrs[rows], chord, return_length=True) - 1
+    else:
+        d = _count_within(np.asarray(catalog.vectors_icrs, float), rows, chord) - 1
     return np.asarray(d, float), n / rows.size
+
+
+def _count_within(v, rows, chord: float, block: int = 256) -> np.ndarray:
+    """Stars of ``v`` (N, 3) within chord distance ``chord`` of each ``v[rows]`` (themselves included).
+
+    What a k-d tree's ``query_ball_point(..., return_length=True)`` gives, by a sweep in declination:
+    the sampled stars in blocks of similar declination, each block against the band of stars whose
+    declination can be within the angle (scipy.spatial costs ~0.25 s to import in every process that
+    sizes a database, a cached one included).
+    """
+    angle = 2.0 * np.arcsin(min(chord / 2.0, 1.0))
+    cos_lim = 1.0 - 0.5 * chord * chord  # |a - b| <= chord  <=>  a·b >= 1 - chord²/2 for unit vectors
+    order = np.argsort(v[:, 2], kind="stable")
+    z_sorted = v[order, 2]
+    v_sorted = v[order]
+    samp = np.asarray(rows)[np.argsort(v[rows, 2], kind="stable")]
+    counts = np.zeros(v.shape[0], np.int64)
+    for i in range(0, samp.size, block):
+        part = samp[i : i + block]
+        dec = np.arcsin(np.clip(v[part, 2], -1.0, 1.0))
+        z_lo = np.sin(max(dec.min() - angle, -np.pi / 2))
+        z_hi = np.sin(min(dec.max() + angle, np.pi / 2))
+        lo, hi = np.searchsorted(z_sorted, [z_lo - 1e-12, z_hi + 1e-12])
+        counts[part] = np.count_nonzero(v_sorted[lo:hi] @ v[part].T >= cos_lim, axis=0)
+    return counts[np.asarray(rows)]
 
 
 def estimate_pairs(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE) -> float:

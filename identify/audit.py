@@ -11,20 +11,22 @@ from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
-def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float = np.radians(0.5)):
+def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float | None = None):
     """``(chord distances (N, k), rows (N, k))`` of the ``k`` catalogue vectors nearest each of ``w`` (N, 3).
 
     What ``cKDTree(vectors_icrs).query(w, k)`` returns, without a tree (scipy.spatial costs ~0.25 s to
     import and the deep catalogue's tree more to build, in every process): the stars of a cone around
-    ``w`` are scanned, the cone ``margin_rad`` wider than ``w`` spreads; a direction whose k-th
-    neighbour lies beyond that margin (a sparse catalogue) is scanned against every star, so the
-    answer is exact either way.
+    ``w`` are scanned, the cone ``margin_rad`` wider than ``w`` spreads (default: three times the
+    radius that holds ``k`` stars on average); a direction whose k-th neighbour lies beyond that
+    margin is scanned against every star, so the answer is exact either way.
     """
     w = np.asarray(w, float).reshape(-1, 3)
     v = np.asarray(vectors_icrs, float)
     n, k = w.shape[0], min(k, v.shape[0])
     if n == 0 or k == 0:
         return np.zeros((n, k)), np.zeros((n, k), np.int64)
+    if margin_rad is None:
+        margin_rad = min(3.0 * np.sqrt(4.0 * k / v.shape[0]), np.pi)  # k stars per π r² of 4π sr
     axis = w.sum(axis=0)
     axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else w[0]
     spread = float(np.arccos(np.clip((w @ axis).min(), -1.0, 1.0)))
@@ -41,7 +43,11 @@ def _scan(w, v, rows, k):
     if rows.size < k:
         return np.full((w.shape[0], k), np.inf), np.zeros((w.shape[0], k), np.int64)
     dots = w @ v[rows].T
-    part = np.argpartition(-dots, k - 1, axis=1)[:, :k] if rows.size > k else np.tile(np.arange(k), (w.shape[0], 1))
+    part = np.empty((w.shape[0], k), np.int64)
+    at = np.arange(w.shape[0])
+    for t in range(k):  # k (3) argmax passes: cheaper than a partition of every row
+        part[:, t] = np.argmax(dots, axis=1)
+        dots[at, part[:, t]] = -np.inf
     cand = rows[part]
     d = np.linalg.norm(w[:, None, :] - v[cand], axis=2)
     order = np.argsort(d, axis=1, kind="stable")

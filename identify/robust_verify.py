@@ -11,6 +11,8 @@ unit-weight Wahba solution).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -50,11 +52,7 @@ class _Verifier:
         self.r_db = db.catalog.vectors_icrs
         self.r = np.ascontiguousarray(catalog.vectors_icrs, dtype=np.float64)
         self.t_obs = np.ascontiguousarray(t_obs, dtype=np.float64)
-        from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
-
-        self.tree = cKDTree(t_obs)
-        # catalogue stars near a boresight: a KD-tree on the unit vectors, radius ~ the FOV
-        self.cat_tree = catalog.tree  # built once per catalogue, not per frame
+        self._catalog = catalog
         self.chord = 2 * np.sin(min(fov_rad * 0.75, np.pi / 2 - 1e-3) / 2)
         # half extent of the observed field in tangent units (for "in field" predictions)
         self.lo = t_obs.min(axis=0)
@@ -65,6 +63,19 @@ class _Verifier:
         self.focal_fraction = focal_fraction
         self.oa = oa_rad
         self.n_sigma = n_sigma
+
+    @functools.cached_property
+    def tree(self):
+        """A k-d tree of the observations (the numpy reference methods only: scipy.spatial costs
+        ~0.2 s to import, so the compiled path never asks for it)."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.t_obs)
+
+    @property
+    def cat_tree(self):
+        """The catalogue's k-d tree (built once per catalogue, not per frame; reference methods only)."""
+        return self._catalog.tree
 
     def _predict(self, R, scale, tol):
         """Catalogue rows predicted in the observed field and their tangent coordinates."""

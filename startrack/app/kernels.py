@@ -14,9 +14,9 @@ import sys
 
 def workload() -> None:
     """Two frames each of the paper's camera nominal (Test 1) and drifted (Test 7), identified as the
-    CLI reads them (float32) and centroided as 8- and 16-bit arrays given to the API; a small
-    triangle database built."""
-    from startrack.app.solver import Solver
+    CLI reads them (float32), also by the paper's NDSIA (``startrack evaluate``'s ``ndsia``), and
+    centroided as 8- and 16-bit arrays given to the API; a small triangle database built."""
+    from startrack.app.solver import Solver, SolverConfig
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
     from startrack.scene import load_scene
@@ -25,9 +25,11 @@ def workload() -> None:
         scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=2, seed=1)
         renderer = Renderer(scene)
         solver = Solver(renderer.nominal)
+        paper = Solver(renderer.nominal, SolverConfig(method="ndsia", improved=False), databases=solver.databases)
         for i in range(2):
             image = renderer.render_index(i).image
             solver.identify_image(image.astype("float32"))  # what read_image gives
+            paper.identify_image(image.astype("float32"))
             for top, dtype in ((255, "uint8"), (65535, "uint16")):
                 extract_centroids(image.clip(0, top).astype(dtype))
     _database_build()

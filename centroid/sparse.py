@@ -18,32 +18,43 @@ from startrack.compiled import njit
 
 
 @njit(cache=True, nogil=True)
+def _append_crossings(y, mean, thr, ys, xs, n):  # pragma: no cover - compiled
+    """Append the pixels of row ``y`` where ``mean > thr`` (both (W,) float32) to ``ys``, ``xs`` (their first
+    ``n`` entries used; grown by doubling when full): ``(ys, xs, n)`` after. Shared by the crossing kernels."""
+    c = 0
+    for x in range(mean.size):  # branch-free count (vectorised by the compiler)
+        c += mean[x] > thr[x]
+    if c == 0:
+        return ys, xs, n
+    if n + c > ys.size:
+        cap = ys.size
+        while n + c > cap:
+            cap *= 2
+        ys2 = np.empty(cap, np.int32)
+        xs2 = np.empty(cap, np.int32)
+        ys2[:n] = ys[:n]
+        xs2[:n] = xs[:n]
+        ys = ys2
+        xs = xs2
+    for x in range(mean.size):
+        if mean[x] > thr[x]:
+            ys[n] = y
+            xs[n] = x
+            n += 1
+    return ys, xs, n
+
+
+@njit(cache=True, nogil=True)
 def _crossings_kernel(filt, div, thr):  # pragma: no cover - compiled
     h, w = filt.shape
-    cap = 4096
-    ys = np.empty(cap, np.int32)
-    xs = np.empty(cap, np.int32)
+    mean = np.empty(w, np.float32)
+    ys = np.empty(4096, np.int32)
+    xs = np.empty(4096, np.int32)
     n = 0
     for y in range(h):
-        c = 0
-        for x in range(w):  # branch-free count (vectorised by the compiler)
-            c += np.float32(filt[y, x] / div) > thr[y, x]
-        if c == 0:
-            continue
-        if n + c > cap:
-            while n + c > cap:
-                cap *= 2
-            ys2 = np.empty(cap, np.int32)
-            xs2 = np.empty(cap, np.int32)
-            ys2[:n] = ys[:n]
-            xs2[:n] = xs[:n]
-            ys = ys2
-            xs = xs2
         for x in range(w):
-            if np.float32(filt[y, x] / div) > thr[y, x]:
-                ys[n] = y
-                xs[n] = x
-                n += 1
+            mean[x] = np.float32(filt[y, x] / div)
+        ys, xs, n = _append_crossings(y, mean, thr[y], ys, xs, n)
     return ys[:n].copy(), xs[:n].copy()
 
 
@@ -82,31 +93,15 @@ def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # p
 def _crossings_rows_kernel(filt, div, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
     h, w = filt.shape
     thr = np.empty(w, np.float32)
-    cap = 4096
-    ys = np.empty(cap, np.int32)
-    xs = np.empty(cap, np.int32)
+    mean = np.empty(w, np.float32)
+    ys = np.empty(4096, np.int32)
+    xs = np.empty(4096, np.int32)
     n = 0
     for y in range(h):
         _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
-        c = 0
-        for x in range(w):  # branch-free count (vectorised by the compiler)
-            c += np.float32(filt[y, x] / div) > thr[x]
-        if c == 0:
-            continue
-        if n + c > cap:
-            while n + c > cap:
-                cap *= 2
-            ys2 = np.empty(cap, np.int32)
-            xs2 = np.empty(cap, np.int32)
-            ys2[:n] = ys[:n]
-            xs2[:n] = xs[:n]
-            ys = ys2
-            xs = xs2
         for x in range(w):
-            if np.float32(filt[y, x] / div) > thr[x]:
-                ys[n] = y
-                xs[n] = x
-                n += 1
+            mean[x] = np.float32(filt[y, x] / div)
+        ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
     return ys[:n].copy(), xs[:n].copy()
 
 
@@ -138,32 +133,13 @@ def _box_crossings_rows_kernel(
     h, w = img.shape
     thr = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
-    cap = 4096
-    ys = np.empty(cap, np.int32)
-    xs = np.empty(cap, np.int32)
+    ys = np.empty(4096, np.int32)
+    xs = np.empty(4096, np.int32)
     n = 0
     for y in range(h):
         _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, thr)
         box_mean_segment(img, y, 0, w, r, div, col, acc, mean)
-        c = 0
-        for x in range(w):  # branch-free count (vectorised by the compiler)
-            c += mean[x] > thr[x]
-        if c == 0:
-            continue
-        if n + c > cap:
-            while n + c > cap:
-                cap *= 2
-            ys2 = np.empty(cap, np.int32)
-            xs2 = np.empty(cap, np.int32)
-            ys2[:n] = ys[:n]
-            xs2[:n] = xs[:n]
-            ys = ys2
-            xs = xs2
-        for x in range(w):
-            if mean[x] > thr[x]:
-                ys[n] = y
-                xs[n] = x
-                n += 1
+        ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
     return ys[:n].copy(), xs[:n].copy()
 
 

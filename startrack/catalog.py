@@ -206,22 +206,51 @@ def load_raw_catalog(source: Path | None = None, use_cache: bool = True) -> dict
     """All Hipparcos-2 entries (117,955) at J1991.25 as a dict of arrays, from the cache when valid.
 
     Keys: ``hip``, ``ra_rad``, ``dec_rad``, ``pmra_masyr``, ``pmdec_masyr``, ``mag`` (Hp), ``b_v`` (B−V).
+    Arrays read from the cache are read-only: the process shares them between calls.
     """
     path = Path(source) if source is not None else catalog_source_path()
     key = _source_key(path)
     cache_file = cache_dir() / f"hip2-{key}.npz"
-    names = ("hip", "ra_rad", "dec_rad", "pmra_masyr", "pmdec_masyr", "mag", "b_v")
-    if use_cache and cache_file.is_file():
-        try:
-            with np.load(cache_file, allow_pickle=False) as z:
-                raw = {n: z[n] for n in names}
-                if int(z["version"]) == CACHE_VERSION and all(raw[n].shape == raw["hip"].shape for n in names):
-                    return raw
-        except Exception:  # corrupt cache: rebuilt below
-            pass
+    if use_cache:
+        raw = _read_raw_cache(cache_file)
+        if raw is not None:
+            return dict(raw)
     raw = _parse_hip2(path)
     if use_cache:
         atomic_write_npz(cache_file, version=np.int64(CACHE_VERSION), **raw)
+    return raw
+
+
+_RAW_NAMES = ("hip", "ra_rad", "dec_rad", "pmra_masyr", "pmdec_masyr", "mag", "b_v")
+#: the cache file last read in this process: (path, size, mtime, inode) → its arrays (read-only)
+_RAW_MEMO: dict = {}
+
+
+def _read_raw_cache(cache_file: Path) -> dict[str, np.ndarray] | None:
+    """The arrays of a valid cache file (None when absent, corrupt or of another version).
+
+    A process reads the file once: later calls of an unchanged file (same size, modification time and
+    inode) return the same arrays, made read-only (a solver's start-up asks for the catalogue five
+    times, ~5 ms a read).
+    """
+    try:
+        st = cache_file.stat()
+    except OSError:
+        return None
+    stamp = (str(cache_file), st.st_size, st.st_mtime_ns, st.st_ino)
+    if stamp in _RAW_MEMO:
+        return _RAW_MEMO[stamp]
+    try:
+        with np.load(cache_file, allow_pickle=False) as z:
+            raw = {n: z[n] for n in _RAW_NAMES}
+            if int(z["version"]) != CACHE_VERSION or not all(raw[n].shape == raw["hip"].shape for n in _RAW_NAMES):
+                return None
+    except Exception:  # corrupt cache: rebuilt by the caller
+        return None
+    for a in raw.values():
+        a.flags.writeable = False
+    _RAW_MEMO.clear()
+    _RAW_MEMO[stamp] = raw
     return raw
 
 

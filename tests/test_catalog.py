@@ -109,3 +109,21 @@ def test_vectors_of_matches_rows_and_names_missing_hip():
         c.vectors_of([int(hips[0]), 12.5])
     with pytest.raises(ValueError, match="integers"):
         c.vectors_of(["HIP 1"])
+
+
+def test_cached_catalogue_is_read_once_and_shared_read_only(tmp_path, monkeypatch):
+    """Later reads of an unchanged cache file share the first read's arrays (read-only); a rewritten file
+    is read again."""
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    first = cat.load_raw_catalog()  # parses hip2.dat and writes the cache
+    a, b = cat.load_raw_catalog(), cat.load_raw_catalog()
+    assert a is not b and all(a[k] is b[k] for k in a)
+    assert not any(v.flags.writeable for v in a.values())
+    assert all(np.array_equal(first[k], a[k]) for k in a)
+    with pytest.raises(ValueError):
+        a["mag"][0] = 0.0
+    a["mag"] = None  # the dict is the caller's own
+    assert cat.load_raw_catalog()["mag"] is b["mag"]
+    (f,) = tmp_path.glob("hip2-*.npz")
+    cat.atomic_write_npz(f, version=np.int64(cat.CACHE_VERSION), **{k: v[:10] for k, v in first.items()})
+    assert cat.load_raw_catalog()["hip"].size == 10  # a changed file is read again

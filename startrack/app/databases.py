@@ -26,12 +26,16 @@ arrays as a build, in linear passes.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from startrack.catalog import Catalog, catalog_key, load_catalog
+from startrack.io_util import atomic_write_text, cache_dir
 from startrack.limits import budget_bytes, budget_text, format_bytes
 
 RESERVE_BYTES = 256 * 2**20
@@ -75,6 +79,66 @@ def plan_mag_limit(
         while nxt - LIMIT_STEP_MAG >= LOWEST_MAG_LIMIT and np.searchsorted(mags, nxt, side="right") > n_fit:
             nxt = round(nxt - LIMIT_STEP_MAG, 2)
         limit = max(nxt, LOWEST_MAG_LIMIT)
+
+
+ESTIMATES_FILE = "size-estimates.json"
+"""The cache folder's file of size estimates already made (see :func:`remembered_estimate`)."""
+MAX_REMEMBERED = 2000
+"""Estimates the file keeps (the most recent ones)."""
+_ESTIMATES: dict[str, dict] = {}
+"""The estimates file's contents, per cache folder, read once a process."""
+
+
+def remembered_estimate(
+    kind: str, angle_rad: float, estimate: Callable[[Catalog], float]
+) -> Callable[[Catalog], float]:
+    """``estimate`` (a database's size estimate of a catalogue, up to ``angle_rad``), remembered in the cache folder.
+
+    An estimate is a fixed function of the catalogue's stars, the angle and the sizing code
+    (:mod:`startrack.identify.sizing`, seeded), 20-40 ms each; a process whose databases are cached
+    reads the numbers it planned with before (the same plan) instead of counting again. Keyed by
+    ``kind``, :func:`startrack.catalog.catalog_key`, the angle and a digest of the sizing module's source.
+    """
+
+    def remembered(catalog: Catalog) -> float:
+        key = f"{kind} {catalog_key(catalog)} {float(angle_rad)!r} {_sizing_digest()}"
+        try:
+            path = cache_dir() / ESTIMATES_FILE
+        except OSError:
+            return float(estimate(catalog))
+        memo = _estimates_of(path)
+        if key not in memo:
+            memo[key] = float(estimate(catalog))
+            _save_estimates(path, memo)
+        return memo[key]
+
+    return remembered
+
+
+def _sizing_digest() -> str:
+    from startrack.identify import sizing
+
+    return hashlib.sha1(Path(sizing.__file__).read_bytes()).hexdigest()[:12]
+
+
+def _estimates_of(path: Path) -> dict:
+    memo = _ESTIMATES.get(str(path))
+    if memo is None:
+        try:
+            memo = {str(k): float(v) for k, v in json.loads(path.read_text()).items()}
+        except (OSError, ValueError, AttributeError, TypeError):
+            memo = {}  # absent or unreadable: estimated again, and rewritten
+        _ESTIMATES[str(path)] = memo
+    return memo
+
+
+def _save_estimates(path: Path, memo: dict) -> None:
+    while len(memo) > MAX_REMEMBERED:
+        memo.pop(next(iter(memo)))
+    try:
+        atomic_write_text(path, json.dumps(memo, indent=0) + "\n")
+    except OSError:
+        pass  # a read-only cache folder: the next process estimates again
 
 
 def _brighter(catalog: Catalog, limit: float) -> Catalog:
@@ -152,7 +216,8 @@ def _build_pyramid(catalog: Catalog, max_angle_deg: float):
     max_pairs = share / PAIR_BUILD_BYTES
     angle_rad = np.radians(float(max_angle_deg))
     top = float(catalog.mag_limit)
-    limit, _, first = plan_mag_limit(catalog, top, lambda c: estimate_pairs(c, angle_rad), max_pairs, power=2)
+    estimate = remembered_estimate("pairs", angle_rad, lambda c: estimate_pairs(c, angle_rad))
+    limit, _, first = plan_mag_limit(catalog, top, estimate, max_pairs, power=2)
     if limit == top:
         return load_or_build_pyramid_database(catalog, max_angle_deg)
     print(
@@ -170,7 +235,8 @@ def _build_triangles(catalog: Catalog, fov_rad: float, mag_limit: float, max_tri
 
     share = database_bytes(TRIANGLE_SHARE)
     cap = min(float(max_triangles), share / TRIANGLE_BUILD_BYTES)
-    limit, _, first = plan_mag_limit(catalog, mag_limit, lambda c: estimate_triangles(c, fov_rad), cap, power=3)
+    estimate = remembered_estimate("triangles", fov_rad, lambda c: estimate_triangles(c, fov_rad))
+    limit, _, first = plan_mag_limit(catalog, mag_limit, estimate, cap, power=3)
     if limit != mag_limit:
         why = (
             f"limit {max_triangles:.3g}"

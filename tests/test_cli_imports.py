@@ -98,3 +98,39 @@ def test_centroid_tuning_defaults_equal_the_centroiders():
     sig = inspect.signature(extract_centroids).parameters
     for name, value in centroid_options.DEFAULTS.items():
         assert sig[name].default == value, name
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["identify", "a.png", "b.png", "--camera", "c.cameramodel", "--json", "--method", "ndsia"],
+        ["calibrate", "DIR", "--camera", "n.cameramodel", "-o", "x.cameramodel"],
+        ["evaluate", "S", "-o", "O", "--runs", "3"],
+        ["centroid", "a.png", "--json"],
+        ["cache", "list"],
+    ],
+)
+def test_one_subcommand_parser_parses_as_the_full_one(argv):
+    from startrack.cli import build_parser
+
+    assert vars(build_parser(argv[0]).parse_args(argv)) == vars(build_parser().parse_args(argv))
+
+
+def test_a_subcommand_imports_no_other_subcommand():
+    code = "import startrack.cli as c\ntry:\n c.main(['identify', '--help'])\nexcept SystemExit:\n pass"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code + "\nimport sys; print(sorted(m for m in sys.modules if m.startswith('startrack.')))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    loaded = set(eval(out.stdout.splitlines()[-1]))
+    others = {
+        f"startrack.cli.{n}" for n in ("simulate", "calibrate", "evaluate", "camera", "demo", "cache", "fit_scene")
+    }
+    assert "startrack.cli.identify" in loaded and not loaded & others
+    assert "startrack.app.viz" not in loaded

@@ -17,14 +17,19 @@ class CliError(Exception):
     """A user error: printed as ``startrack: error: ...`` with exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``startrack`` parser: every subcommand, or with ``only`` (one of :data:`SUBCOMMANDS`) that one alone.
+
+    A command line that names its subcommand first is parsed by the parser of that subcommand alone:
+    the other subcommands' modules are not imported (~20 ms of start-up); it parses as the full one does.
+    """
     from startrack import __version__
 
     p = argparse.ArgumentParser(prog="startrack", description="Star tracker simulator and calibration tool.")
     p.add_argument("--version", action="version", version=f"startrack {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in SUBCOMMANDS:
+    for name in SUBCOMMANDS if only is None else [only]:
         try:
             mod = importlib.import_module(f"startrack.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
@@ -161,7 +166,8 @@ def _quiet_broken_pipe() -> int:
 def main(argv=None) -> int:
     """Run one subcommand; the exit status: its own, 2 for a usage error, 1 for an input/output error
     (a one-line message, never a traceback), 141 for a closed pipe, 130 for Ctrl-C."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     _lenient_streams()
     try:

@@ -9,6 +9,7 @@ that produced it, and the ``camera`` with its lens model and distortion. Values 
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import numpy as np
 
@@ -27,7 +28,7 @@ def camera_to_dict(cam) -> dict:
         "focal_length_px": cam.focal_length_px,
         "cx_px": cam.cx_px,
         "cy_px": cam.cy_px,
-        "fov_deg": cam.fov_deg(),
+        "fov_deg": dict(fov_deg_of(cam)),
         "lensmodel": cam.lensmodel,
         "fx_px": cam.fx_px,
         "fy_px": cam.fy_px,
@@ -37,6 +38,22 @@ def camera_to_dict(cam) -> dict:
     }
 
 
+_FOV_DEG: dict = {}
+"""Fields of view already computed: (lens model, intrinsics, imager size) → ``Camera.fov_deg()``."""
+
+
+def fov_deg_of(cam) -> dict[str, float]:
+    """``cam.fov_deg()`` (deg), computed once per camera (lens model, intrinsics and imager size): every
+    frame of a run writes its camera's (~0.3 ms of unprojections a call)."""
+    key = (cam.lensmodel, tuple(np.asarray(cam.intrinsics, float).ravel().tolist()), cam.width_px, cam.height_px)
+    fov = _FOV_DEG.get(key)
+    if fov is None:
+        if len(_FOV_DEG) >= 256:
+            _FOV_DEG.clear()
+        fov = _FOV_DEG[key] = cam.fov_deg()
+    return fov
+
+
 def config_to_dict(config) -> dict | None:
     """A :class:`~startrack.app.solver.SolverConfig` (or any dataclass) as a plain dict; ``None`` stays ``None``."""
     if config is None:
@@ -44,6 +61,13 @@ def config_to_dict(config) -> dict | None:
     if dataclasses.is_dataclass(config):
         config = dataclasses.asdict(config)
     return to_jsonable(dict(config))
+
+
+def _config_dict(config) -> dict | None:
+    """:func:`config_to_dict` without its conversion to plain values (the caller converts)."""
+    if config is None:
+        return None
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
 def frame_result_to_dict(res: FrameResult, config=None) -> dict:
@@ -69,7 +93,7 @@ def frame_result_to_dict(res: FrameResult, config=None) -> dict:
     d = {
         "format": IDENTIFY_FORMAT,
         "startrack_version": __version__,
-        "config": config_to_dict(config),
+        "config": _config_dict(config),  # made plain with the rest of the object below
         "image": res.name,
         "status": ident.status if ident is not None else "failed",
         "reason": (ident.reason if ident is not None else res.error),
@@ -113,9 +137,8 @@ def _tracking(res: FrameResult) -> dict | None:
     or ``rate_deg_per_frame`` / ``rate_sigma_deg_per_frame`` when the frames' interval is unknown; null
     when not estimated (fewer than two frames identified in a row).
     """
-    from startrack.app.tracker import TrackResult
-
-    if not isinstance(res, TrackResult):
+    tracker = sys.modules.get("startrack.app.tracker")  # a TrackResult exists only once it is imported
+    if tracker is None or not isinstance(res, tracker.TrackResult):
         return None
     return {
         "mode": res.mode,
@@ -164,7 +187,7 @@ def _attitude(res: FrameResult) -> dict:
         "roll_deg": roll,
         "center_ra_deg": float(np.degrees(cra)),
         "center_dec_deg": float(np.degrees(cdec)),
-        "fov_deg": cam.fov_deg()["horizontal"],
+        "fov_deg": fov_deg_of(cam)["horizontal"],
     }
     cov = ident.attitude_covariance_arcsec2
     if cov is not None:

@@ -315,7 +315,6 @@ class _Run:
 
     def report(self, progress: Progress, res, several: bool) -> None:
         """Print, write and log one frame."""
-        from startrack.app import viz
         from startrack.app.output import frame_result_to_dict
 
         d = frame_result_to_dict(res, self.config)
@@ -327,7 +326,10 @@ class _Run:
             self.results.append(d)
         else:
             progress.print(summary_line(d))
-        viz.log_identification(self.rec, self.n_frames - 1, res)
+        if self.rec.enabled:
+            from startrack.app import viz
+
+            viz.log_identification(self.rec, self.n_frames - 1, res)
         write_wcs_outputs(
             self.args, res, self.wcs_names, lambda *job: self._write(progress, *job, res), several, _write_wcs
         )
@@ -400,7 +402,7 @@ def run(args) -> int:
         jobs = _track_jobs(args, jobs)
     camera = Camera.read(find_camera(args))
     solver = Solver(camera, solver_config(args))
-    rec = viz_from_args(args, "startrack identify")
+    rec = viz_from_args(args, "startrack identify") if args.rerun or args.rrd or args.track else NO_RECORDING
     state = _Run(args, solver, rec)
     with Progress(len(jobs), args.quiet, "identify") as progress:
         if args.track:
@@ -427,6 +429,19 @@ def run(args) -> int:
     if state.io_errors:
         return EXIT_IO_ERROR
     return EXIT_NOT_IDENTIFIED if state.unidentified else EXIT_OK
+
+
+class _NoRecording:
+    """What ``--rerun``/``--rrd`` give when neither is given (a disabled recording), without importing the
+    viewer's module (``startrack.app.viz``)."""
+
+    enabled = False
+
+    def close(self) -> None:
+        pass
+
+
+NO_RECORDING = _NoRecording()
 
 
 def _run_distributed(state, progress, jobs, camera_path) -> list:

@@ -244,6 +244,7 @@ def _load_aot():
         loader.exec_module(mod)
     except Exception:  # noqa: BLE001 - no usable build: numba compiles on first use
         return
+    _load_cython_linalg()
     table = meta.get("exports", {})
     for k in _KERNELS:
         for text, export in table.get(k.export_name, {}).items():
@@ -251,6 +252,51 @@ def _load_aot():
             if fn is not None:
                 k._aot[tuple(_key_of_text(x) for x in text.split(","))] = fn
     _AOT = mod
+
+
+#: scipy's Cython BLAS and LAPACK modules, from which numba's compiled code takes its linear algebra
+CYTHON_LINALG = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+
+
+def _load_cython_linalg() -> None:
+    """Load :data:`CYTHON_LINALG` as modules of their own, without the ``scipy.linalg`` package.
+
+    A kernel that calls ``np.linalg`` imports ``scipy.linalg.cython_lapack`` by name on its first call
+    (numba takes the LAPACK functions from it), and importing it the usual way first imports all of
+    ``scipy.linalg`` (~40 ms and 6 MB of start-up that no kernel uses). Loaded here (the same
+    extension modules, registered under the same names in ``sys.modules``), the kernels' import finds
+    them. A later ``import scipy.linalg`` works as usual; only the attributes
+    ``scipy.linalg.cython_blas``/``cython_lapack`` are then absent (``from scipy.linalg import
+    cython_lapack`` still works). Nothing is done when ``scipy.linalg`` is already imported or scipy
+    is absent; a module that fails to load is left to the usual import.
+    """
+    if "scipy.linalg" in sys.modules:
+        return
+    try:
+        spec = importlib.util.find_spec("scipy")
+    except (ImportError, ValueError):
+        return
+    if spec is None or not spec.submodule_search_locations:
+        return
+    folder = Path(next(iter(spec.submodule_search_locations))) / "linalg"
+    for name in CYTHON_LINALG:
+        if name in sys.modules:
+            continue
+        short = name.rsplit(".", 1)[1]
+        path = next(
+            (folder / (short + s) for s in importlib.machinery.EXTENSION_SUFFIXES if (folder / (short + s)).is_file()),
+            None,
+        )
+        if path is None:
+            return
+        try:
+            loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+            mod = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path, loader=loader))
+            sys.modules[name] = mod
+            loader.exec_module(mod)
+        except Exception:  # noqa: BLE001 - the usual import (of the whole package) is left to do it
+            sys.modules.pop(name, None)
+            return
 
 
 def build_is_current() -> bool:

@@ -110,3 +110,34 @@ def test_build_stamp_follows_the_sources_not_their_paths(tmp_path, monkeypatch):
     assert compiled._stamp() == before
     copy.write_bytes(copy.read_bytes() + b"\n# edited\n")
     assert compiled._stamp() != before
+
+
+_LINALG = """
+import json, sys
+import numpy as np
+from startrack.compiled import _load_cython_linalg
+_load_cython_linalg()
+lapack = sys.modules["scipy.linalg.cython_lapack"]
+loaded = {"package": "scipy.linalg" in sys.modules, "lapack": "dgesdd" in lapack.__pyx_capi__}
+import numba
+
+@numba.njit(cache=False)
+def solve(a, b):
+    return np.linalg.solve(a, b), np.linalg.svd(a)[1]
+
+a = np.random.default_rng(1).random((5, 5)) + 5 * np.eye(5)
+b = np.arange(5.0)
+x, s = solve(a, b)
+import scipy.linalg
+from scipy.linalg import cython_lapack
+print(json.dumps({**loaded, "x": bool(np.allclose(a @ x, b, rtol=0, atol=1e-12)),
+                  "s": bool(np.allclose(s, np.linalg.svd(a, compute_uv=False), rtol=1e-13, atol=0)),
+                  "same": cython_lapack is sys.modules["scipy.linalg.cython_lapack"]}))
+"""
+
+
+def test_cython_lapack_loads_without_scipy_linalg(tmp_path):
+    """Compiled code's LAPACK comes from scipy's Cython module loaded alone: no scipy.linalg package at
+    start-up, the same answers as numpy's LAPACK, and a later ``import scipy.linalg`` is unaffected."""
+    got = _run(_LINALG, tmp_path)
+    assert got == {"package": False, "lapack": True, "x": True, "s": True, "same": True}

@@ -104,7 +104,7 @@ def _folder_files(folder, suffixes) -> list[str]:
 
 
 class Progress:
-    """A tqdm progress bar on stderr for several items (none with ``quiet`` or one item); tqdm loads lazily.
+    """A progress bar on stderr for several items (none with ``quiet`` or one item).
 
     ``print`` writes a line to stdout (or ``file``) without breaking the bar; ``info`` writes to stderr
     unless ``quiet``.
@@ -114,9 +114,7 @@ class Progress:
         self.quiet = quiet
         self.bar = None
         if not quiet and total > 1:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, leave=False, dynamic_ncols=True)
+            self.bar = ProgressBar(total=total, desc=desc, unit="frame", file=sys.stderr)
 
     def print(self, text: str, file=None) -> None:
         file = sys.stdout if file is None else file
@@ -140,6 +138,78 @@ class Progress:
         if self.bar is not None:
             self.bar.close()
         return False
+
+
+class ProgressBar:
+    """One line redrawn in place (tqdm's layout, ``identify:  37%|███▋      | 11/30 [00:01<00:01,  9.52frame/s]``),
+    erased when closed.
+
+    Drawn when made, then at most every :attr:`MIN_INTERVAL_S` and at the last item. Written here rather
+    than taken from tqdm, whose import (its version lookup, logging, a monitor thread) costs ~15 ms and
+    5 MB in every process of several frames.
+    """
+
+    MIN_INTERVAL_S = 0.1
+    WIDTH = 10
+    _EIGHTHS = " ▏▎▍▌▋▊▉"
+
+    def __init__(self, total: int, desc: str = "", unit: str = "it", file=None):
+        import time
+
+        self._clock = time.monotonic
+        self.total, self.desc, self.unit = int(total), desc, unit
+        self.file = sys.stderr if file is None else file
+        self.n, self.shown, self.t0 = 0, 0, self._clock()
+        self._draw()
+
+    def line(self) -> str:
+        """The bar's text now."""
+        elapsed = self._clock() - self.t0
+        frac = min(self.n / self.total, 1.0) if self.total > 0 else 1.0
+        eighths = int(frac * self.WIDTH * 8)
+        full, part = divmod(eighths, 8)
+        bar = ("█" * full + (self._EIGHTHS[part] if full < self.WIDTH else "")).ljust(self.WIDTH)
+        rate = self.n / elapsed if self.n and elapsed > 0 else None
+        if rate is None:
+            rate_text, left = f"?{self.unit}/s", "?"
+        else:
+            rate_text = f"{rate:5.2f}{self.unit}/s" if rate >= 1 else f"{1 / rate:5.2f}s/{self.unit}"
+            left = _clock_text(max(self.total - self.n, 0) / rate)
+        head = f"{self.desc}: " if self.desc else ""
+        return f"{head}{frac * 100:3.0f}%|{bar}| {self.n}/{self.total} [{_clock_text(elapsed)}<{left}, {rate_text}]"
+
+    def _draw(self) -> None:
+        text = self.line()
+        self.file.write("\r" + text + " " * max(self.shown - len(text), 0))
+        self.file.flush()
+        self.shown, self.drawn = len(text), self._clock()
+
+    def _erase(self) -> None:
+        if self.shown:
+            self.file.write("\r" + " " * self.shown + "\r")
+            self.file.flush()
+            self.shown = 0
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if self.n >= self.total or self._clock() - self.drawn >= self.MIN_INTERVAL_S:
+            self._draw()
+
+    def write(self, text: str, file=None) -> None:
+        """Print ``text`` (a line, to ``file``, default stdout) with the bar erased, then draw the bar again."""
+        self._erase()
+        print(text, file=sys.stdout if file is None else file, flush=True)
+        self._draw()
+
+    def close(self) -> None:
+        self._erase()
+
+
+def _clock_text(seconds: float) -> str:
+    """``MM:SS`` or ``H:MM:SS``."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
 
 
 def _lenient_streams() -> None:

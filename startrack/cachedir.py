@@ -18,8 +18,9 @@ from startrack.io_util import cache_dir
 
 ENV_MAX_MB = "STARTRACK_CACHE_MAX_MB"
 DEFAULT_MAX_MB = 4096.0
-#: cache files startrack writes (anything else in the folder is left alone)
+#: cache files startrack writes (anything else in the folder is left alone): by suffix, and by name
 SUFFIXES = (".npz",)
+NAMES = ("size-estimates.json",)  # startrack.app.databases.ESTIMATES_FILE
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ def entries(folder: Path | None = None) -> list[CacheEntry]:
     d = Path(folder) if folder is not None else cache_dir()
     out = []
     for p in d.iterdir():
-        if p.is_file() and p.suffix in SUFFIXES and not p.name.startswith("."):
+        if p.is_file() and (p.suffix in SUFFIXES or p.name in NAMES) and not p.name.startswith("."):
             st = p.stat()
             out.append(CacheEntry(p, int(st.st_size), float(st.st_mtime)))
     return sorted(out, key=lambda e: -e.last_used)

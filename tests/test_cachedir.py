@@ -68,3 +68,14 @@ def test_cache_command(tmp_path, monkeypatch, capsys):
     assert main(["cache", "prune", "--max-mb", "0.6"]) == 0
     assert "removed 1 file(s)" in capsys.readouterr().out
     assert main(["cache", "clear", "-q"]) == 0 and cachedir.entries(tmp_path) == []
+
+
+def test_size_estimates_file_is_a_cache_file(tmp_path):
+    from startrack import cachedir
+    from startrack.app.databases import ESTIMATES_FILE
+
+    (tmp_path / ESTIMATES_FILE).write_text("{}\n")
+    (tmp_path / "notes.json").write_text("{}\n")  # not startrack's: left alone
+    assert [e.path.name for e in cachedir.entries(tmp_path)] == [ESTIMATES_FILE]
+    cachedir.clear(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.json"]

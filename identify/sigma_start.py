@@ -18,7 +18,15 @@ the default; the ladder then starts at its largest factor the estimate reaches, 
 stars (flux/peak within the pixel sampling of ``2π σ_psf²``) keep the ladder as it is.
 
 The windowed flux of a trail longer than the centroid window is cut by the window, so ``L`` (and the
-σ) is underestimated there: the start can only be too low, never above what the stars show.
+σ) is underestimated there: the start can only be too low, never above what the stars show. The same
+holds when the PSF σ given is too wide: the centroider's own estimate is a second moment of its brightest
+stars, which takes in a trail short enough for its window (every star trailed alike); the frame then
+keeps the ladder as configured. Saturated stars are left out by the caller (a clipped peak makes a
+round star look trailed).
+
+Measured on the real sets (docs/real-data.md; the frame's estimate over the default σ): feb16 8.6–16.4
+(its stars trail ~14 px), granasat's trailed IMG_007985 13.0, every other real frame 1.0–2.5, the
+simulated paper-camera frames 1.0–2.0; with the ladder (1, 5) only the trailed frames start at 5.
 """
 
 from __future__ import annotations

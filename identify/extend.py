@@ -46,10 +46,62 @@ def extend_by_projection(
     base = ident.hip >= 0
     if np.count_nonzero(base) < 2:
         return  # nothing to extend from (an audit may have withdrawn the rest)
+    row = np.full(base.size, -1, np.int64)  # catalogue rows beside the HIP numbers (no look-ups per iteration)
+    row[base] = catalog.rows_of(ident.hip[base])
+    if field is not None and cam.is_pinhole:
+        done = _extend_compiled(q, base, row, ident, cam, catalog, field, n_sigma * sigma_arcsec, iterations)
+        if done is not None:
+            return
+    _extend_numpy(q, base, row, ident, cam, catalog, field, n_sigma * sigma_arcsec, iterations)
+
+
+def _extend_compiled(q, base, row, ident, cam, catalog, field, tol_arcsec, iterations):
+    """The extension by :func:`startrack.identify.extend_kernels._extend_pinhole` (in place): True when done,
+    None when the field's cone stopped covering the view (then :func:`_extend_numpy` does it all)."""
+    from startrack.identify.extend_kernels import _extend_pinhole
+    from startrack.identify.field import _view_cone_rad
+
+    cone = _view_cone_rad(cam)
+    room = field.radius_rad - cone - 1e-6  # field.covers' room and slack
+    lo, right, bottom = -0.5 - 3.0, cam.width_px - 0.5 + 3.0, cam.height_px - 0.5 + 3.0  # margin_px=-3
+    ax = field.axis_icrs
+    view = np.array([np.cos(cone), lo, right, bottom, ax[0], ax[1], ax[2], np.cos(room) if room >= 0 else 2.0])
+    n = base.size
+    hip, row_out, R, res = np.empty(n, np.int64), np.empty(n, np.int64), np.empty((3, 3)), np.empty(n)
+    status = _extend_pinhole(
+        q,
+        base,
+        np.ascontiguousarray(ident.hip, np.int64),
+        row,
+        field.vectors_icrs,
+        field.rows,
+        catalog.hip,
+        catalog.vectors_icrs,
+        np.ascontiguousarray(ident.R_cam_icrs, float),
+        np.array(cam.intrinsics[:4], float),
+        view,
+        np.array([float(tol_arcsec), cam.focal_length_px / ARCSEC_PER_RAD]),
+        int(iterations),
+        hip,
+        row_out,
+        R,
+        res,
+    )
+    if status < 0:
+        return None
+    if status > 0:
+        matched = row_out >= 0
+        ident.info["extended"] = int(np.count_nonzero(matched) - np.count_nonzero(base))
+        ident.hip = hip
+        ident.R_cam_icrs = R
+        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res[matched] ** 2)))
+    return True
+
+
+def _extend_numpy(q, base, row, ident, cam, catalog, field, tol_arcsec, iterations):
+    """The extension in numpy (in place): any lens model, a field or the whole catalogue."""
     v_obs = cam.unproject(q)
     hip = ident.hip.copy()
-    row = np.full(hip.size, -1, np.int64)  # catalogue rows beside the HIP numbers (no look-ups per iteration)
-    row[base] = catalog.rows_of(hip[base])
     R = ident.R_cam_icrs
     px_per_arcsec = cam.focal_length_px / ARCSEC_PER_RAD
     sel = np.flatnonzero(base)
@@ -62,7 +114,7 @@ def extend_by_projection(
         if rows.size == 0:
             return
         rms = float(np.sqrt(np.mean(res**2))) if sel.size else 0.0
-        tol_px = max(n_sigma * sigma_arcsec, 4.0 * rms) * px_per_arcsec
+        tol_px = max(tol_arcsec, 4.0 * rms) * px_per_arcsec
         _mutual_nearest(q, np.ascontiguousarray(pred), float(tol_px), nearest, candidate)
         new_row = np.where(base, row, np.where(candidate, rows[nearest], -1))
         new_hip = np.where(base, ident.hip, np.where(candidate, catalog.hip[new_row], -1))

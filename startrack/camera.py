@@ -225,6 +225,8 @@ class Camera:
             raise ValueError(f"pixel coordinates must have shape (..., 2), got {q.shape}")
         if q.size == 0:
             return np.zeros(q.shape[:-1] + (3,))
+        if self.lensmodel == "LENSMODEL_PINHOLE":
+            return _unproject_pinhole(q, self.intrinsics)
         return np.array(mrcal.unproject(q, self.lensmodel, np.array(self.intrinsics), normalize=True))
 
     def in_image(self, q_px, margin_px: float = 0.0) -> np.ndarray:
@@ -275,6 +277,21 @@ class Camera:
             "width_px": self.width_px,
             "height_px": self.height_px,
         }
+
+
+def _unproject_pinhole(q, intrinsics) -> np.ndarray:
+    """mrcal's normalised pinhole unprojection (..., 2) → (..., 3), bit for bit:
+    ``((x - cx)/fx, (y - cy)/fy, 1) / sqrt(u² + v² + 1)``, without mrcal's per-call overhead (a third of
+    the call for the few hundred centroids of one frame)."""
+    fx, fy, cx, cy = intrinsics[:4].tolist()
+    u = (q[..., 0] - cx) / fx
+    w = (q[..., 1] - cy) / fy
+    n = np.sqrt(u * u + w * w + 1.0)
+    v = np.empty(q.shape[:-1] + (3,))
+    v[..., 0] = u / n
+    v[..., 1] = w / n
+    v[..., 2] = 1.0 / n
+    return v
 
 
 def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):

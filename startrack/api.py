@@ -30,12 +30,15 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from startrack.app.solver import FrameResult, Solver, SolverConfig
 from startrack.camera import Camera
-from startrack.scene import Scene, load_scene
+
+if TYPE_CHECKING:
+    from startrack.scene import Scene, load_scene  # noqa: F401 (loaded on first use: __getattr__)
 
 MAX_CACHED_SOLVERS = 8
 """Solvers kept by the per-process cache (least recently used dropped first)."""
@@ -446,9 +449,21 @@ def calibrate_folder(folder, camera=None, output=None, *, config: SolverConfig |
         return run(folder, path, out, config=cfg, **cal_opts)
 
 
+def __getattr__(name: str):
+    """``Scene`` and ``load_scene`` (re-exported) load :mod:`startrack.scene` on first use: identifying
+    needs no scene."""
+    if name in ("Scene", "load_scene"):
+        from startrack import scene
+
+        return getattr(scene, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 # ---- simulation ---------------------------------------------------------------
 def as_scene(scene) -> Scene:
     """A :class:`~startrack.scene.Scene` from a Scene, a scene file path or a packaged name (``"demo"``)."""
+    from startrack.scene import Scene, load_scene
+
     if isinstance(scene, Scene):
         return scene
     if isinstance(scene, (str, os.PathLike)):

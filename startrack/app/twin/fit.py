@@ -4,7 +4,8 @@ Steps (docs/architecture.md, app/twin): the camera (given, or calibrated from a 
 :func:`startrack.app.calibrate_folder.calibrate_folder`); every frame identified and measured
 (:mod:`startrack.app.twin.measure`); the sensor terms from the star-free tiles
 (:mod:`startrack.app.twin.sensor_fit`) and the noise's correlation between pixels
-(:mod:`startrack.app.twin.correlation`); PSF, photometry, magnitudes, false stars, hot pixels and
+(:mod:`startrack.app.twin.correlation`); the star trails' body rate
+(:mod:`startrack.app.twin.motion_fit`); PSF, photometry, magnitudes, false stars, hot pixels and
 output terms (:mod:`startrack.app.twin.terms`). Writes the scene (values with ``± σ, measured|assumed``
 comments), the camera and the hot-pixel map beside it, and a JSON report; returns the report.
 """
@@ -21,6 +22,7 @@ from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
 from startrack.app.twin.matching import match_background, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
+from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import (
@@ -247,6 +249,9 @@ def fit_scene(
     g = float(sensor.gain.value)
     W, H = camera.width_px, camera.height_px
     optics = optics_terms(ident, W, H)
+    motion, rate, motion_report = motion_terms(ident, t_ident, exposure)
+    if rate.significant:
+        optics = untrailed_optics(optics, ident)
     phot, phot_terms = photometry_terms(ident, g, t_ident, W, H)
     mags = magnitude_terms(ident, phot, g, t_ident)
     hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(frames, t_frames)], W)
@@ -258,6 +263,7 @@ def fit_scene(
         files, camera, sensor, exposure, sky, gradient, optics, phot_terms, mags, hot_terms, out_terms, ident
     )
     sections["sensor"]["noise_correlation_px"] = correlation_term(frames)
+    sections["motion"] = motion
     _single_frame_notes(sections, len(frames))
     corr = _noise_correlation(frames)
     header = (
@@ -279,6 +285,7 @@ def fit_scene(
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
+    report["motion"] = motion_report
     if markdown_path is not None:
         _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")

@@ -31,11 +31,13 @@ from startrack.app.twin.noise import (
 )
 from startrack.app.twin.psf_fit import PsfFits, fit_elliptical
 from startrack.app.twin.replay_sources import refit_result_attitude
+from startrack.app.twin.trail import TrailFits, fit_trailed, rate_matrix
 
 #: centroid flags that keep a star out of the PSF and flux fits: SATURATED | MERGED | EDGE
 EXCLUDED_FLAGS = 1 | 2 | 8
 MIN_PSF_SNR = 15.0
 MAX_PSF_STARS = 200
+MAX_TRAIL_STARS = 60  # the highest-SNR PSF stars get a trailed-PSF fit (startrack.app.twin.trail)
 
 _EXPOSURE_RE = re.compile(r"(?<![0-9.])(\d+(?:\.\d+)?)\s*s(?:ec|ecs|econds?)?(?![a-z])", re.IGNORECASE)
 
@@ -72,6 +74,8 @@ class FrameMeasurement:
     detection_noise_adu: float = float("nan")  # the 3×3 box-filtered noise (startrack.app.twin.noise.detection_noise)
     max_adu: float = 0.0
     psf: PsfFits | None = None
+    trail: TrailFits | None = None  # trailed-PSF fits of the brightest PSF stars
+    trail_rate_matrix: np.ndarray | None = None  # (N, 2, 3) px per rad of their trails (trail.rate_matrix)
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     star_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the centroider's window flux
     star_b_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -118,7 +122,16 @@ def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
         fm.noise_adu = float(np.sqrt(np.median(fm.tiles.var_adu2)))
 
 
-def _stars(fm: FrameMeasurement, res, image) -> None:
+def _trails(fm: FrameMeasurement, image, cents, idx, camera) -> None:
+    """Trailed-PSF fits (stamps wide enough for a trail of a few σ) of the highest-SNR PSF stars."""
+    top = idx[np.argsort(-np.asarray(cents.snr, float)[idx], kind="stable")[:MAX_TRAIL_STARS]]
+    sig = float(cents.psf_sigma_px)
+    hw = int(np.clip(np.ceil(4.0 * sig) + 6, 6, 12))
+    fm.trail = fit_trailed(image, cents.x[top], cents.y[top], sig, hw)
+    fm.trail_rate_matrix = rate_matrix(camera, fm.trail.x_px, fm.trail.y_px)
+
+
+def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     """PSF fits of the identified, unsaturated, isolated stars; their Hp and B-V."""
     cents = res.centroids
     hip = res.identification.hip
@@ -128,6 +141,7 @@ def _stars(fm: FrameMeasurement, res, image) -> None:
     if idx.size == 0:
         return
     fm.psf = fit_elliptical(image, cents.x[idx], cents.y[idx], float(cents.psf_sigma_px))
+    _trails(fm, image, cents, idx, camera)
     fm.star_flux_adu = np.asarray(cents.flux, float)[idx]
     rows = res.catalog.rows_of(hip[idx])
     fm.star_hp = res.catalog.mag[rows]
@@ -178,7 +192,7 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
         fm.R_cam_icrs = np.asarray(R, float)
         fm.camera_rms_px = float(info.get("scene_camera_rms_px", float("nan")))
         fm.attitude_radec_roll_deg = tuple(float(v) for v in radec_roll_from_R(fm.R_cam_icrs))
-        _stars(fm, res, image)
+        _stars(fm, res, image, solver.camera)
         _false_detections(fm, res, deep_catalog)
     else:
         fm.reason = str(getattr(res.identification, "reason", "") or res.error or "not identified")

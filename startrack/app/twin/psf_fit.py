@@ -102,7 +102,6 @@ def fit_elliptical(image, x_px, y_px, sigma0_px: float, half_width: int | None =
 
 def _lm(stamps, dx0, dy0, sigma0_px: float, hw: int, n_iter: int):
     n = stamps.shape[0]
-    data = stamps.reshape(n, -1)
     edge = np.concatenate([stamps[:, 0, :], stamps[:, -1, :], stamps[:, :, 0], stamps[:, :, -1]], axis=1)
     bg0 = np.median(edge, axis=1)
     f0 = np.clip((stamps - bg0[:, None, None]).sum(axis=(1, 2)), 1.0, None)
@@ -110,16 +109,35 @@ def _lm(stamps, dx0, dy0, sigma0_px: float, hw: int, n_iter: int):
     p = np.column_stack([dx0, dy0, f0, bg0, np.full(n, ls), np.full(n, ls - 0.05), np.full(n, 0.3)])
     scale = np.column_stack([np.full(n, 1e-3), np.full(n, 1e-3), 1e-4 * f0 + 1e-3, np.full(n, 1e-2)])
     scale = np.column_stack([scale, np.full((n, 3), 1e-4)])
+
+    def clamp(pn):
+        pn[:, 4:6] = np.clip(pn[:, 4:6], np.log(0.15), np.log(10.0))
+
+    p, _ = fit_stamps(stamps, p, scale, lambda q: _model(q, hw), clamp, hw, n_iter)
+    ok = np.all(np.isfinite(p), axis=1) & (np.abs(p[:, 0]) < hw) & (np.abs(p[:, 1]) < hw) & (p[:, 2] > 0)
+    return p, ok
+
+
+def fit_stamps(stamps, p, scale, model, clamp, hw: int, n_iter: int):
+    """Levenberg–Marquardt on all stamps at once (numerical Jacobian): ``(params, cost)``.
+
+    ``p`` (N, K) starting parameters, the first two the position offsets (px, clipped to the stamp);
+    ``scale`` (N, K) finite-difference steps; ``model(p)`` the (N, M, M) model stamps; ``clamp(p)``
+    bounds a proposed step in place.
+    """
+    n, k_par = p.shape
+    data = stamps.reshape(n, -1)
+    p = p.copy()
     lam = np.full(n, 1e-2)
-    res = data - _model(p, hw).reshape(n, -1)
+    res = data - model(p).reshape(n, -1)
     cost = np.sum(res * res, axis=1)
-    eye = np.eye(7)
+    eye = np.eye(k_par)
     for _ in range(n_iter):
-        jac = np.empty((n, data.shape[1], 7))
-        for k in range(7):
+        jac = np.empty((n, data.shape[1], k_par))
+        for k in range(k_par):
             dp = p.copy()
             dp[:, k] += scale[:, k]
-            jac[:, :, k] = (_model(dp, hw).reshape(n, -1) - (data - res)) / scale[:, k, None]
+            jac[:, :, k] = (model(dp).reshape(n, -1) - (data - res)) / scale[:, k, None]
         jtj = np.einsum("npi,npj->nij", jac, jac)
         g = np.einsum("npi,np->ni", jac, res)
         diag = np.einsum("nii->ni", jtj)
@@ -130,16 +148,15 @@ def _lm(stamps, dx0, dy0, sigma0_px: float, hw: int, n_iter: int):
             step = np.stack([np.linalg.lstsq(a[i], g[i], rcond=None)[0] for i in range(n)])
         pn = p + step
         pn[:, 0:2] = np.clip(pn[:, 0:2], -hw, hw)
-        pn[:, 4:6] = np.clip(pn[:, 4:6], np.log(0.15), np.log(10.0))
-        rn = data - _model(pn, hw).reshape(n, -1)
+        clamp(pn)
+        rn = data - model(pn).reshape(n, -1)
         cn = np.sum(rn * rn, axis=1)
         better = np.isfinite(cn) & (cn < cost)
         p[better], res[better], cost[better] = pn[better], rn[better], cn[better]
         lam = np.where(better, lam / 3.0, np.minimum(lam * 4.0, 1e8))
         if np.all(np.abs(step[:, :2]).max(axis=1) < 1e-5):
             break
-    ok = np.all(np.isfinite(p), axis=1) & (np.abs(p[:, 0]) < hw) & (np.abs(p[:, 1]) < hw) & (p[:, 2] > 0)
-    return p, ok
+    return p, cost
 
 
 @dataclass(frozen=True)
@@ -211,4 +228,4 @@ def summarise_psf(fits: PsfFits, width_px: int, height_px: int) -> PsfSummary:
     return PsfSummary(s0, sig0, float(frac), float(sig_frac), ell, sig_ell, angle, sig_angle, int(keep.sum()))
 
 
-__all__ = ["cut_stamps", "fit_elliptical", "PsfFits", "PsfSummary", "summarise_psf", "field_radius"]
+__all__ = ["cut_stamps", "fit_elliptical", "fit_stamps", "PsfFits", "PsfSummary", "summarise_psf", "field_radius"]

@@ -12,7 +12,8 @@
 2. :func:`replay` renders each identified frame at its attitude with the scene (frame ``i`` of the
    listing draws from ``startrack.render.frame_rng(seed, i)``), with the frame's exposure time in
    ``[sensor] exposure_s`` and its time as ``[observer] obstime_utc`` (stellar aberration, as the
-   identification corrected it) and as the catalogue epoch. Each frame is written with the real
+   identification corrected it) and as the catalogue epoch; the scene's ``[motion]`` rate (fit-scene's
+   trail fit, startrack.app.twin.motion_fit) trails the stars over that exposure. Each frame is written with the real
    frame's stem (``OUT/img7.png`` for ``DIR/img7.jpg``; the suffix of ``[output] file_format``) and
    its truth JSON (startrack.frames, plus ``source_image``, ``exposure_s``, ``attitude_source`` and
    ``source_identification``); ``replay.json`` lists the frames and the skipped ones.
@@ -153,6 +154,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
             sky_e_per_s=float(fs.background.sky_e_per_s),
             attitude_source=src.attitude_source,
             source_identification=src.identification,
+            angular_rate_deg_per_s=[float(v) for v in fs.motion.angular_rate_deg_per_s],
         )
         cards = scene_fits_cards(fs)
         img_path, js = write_frame(out, i, fr.image, truth, stem=src.stem, output=scene.output, fits_cards=cards)

@@ -1,0 +1,228 @@
+"""The twin's ``[motion]``: the body rate that trails the real frames' stars, or zero when they are not trailed.
+
+From each identified frame's trailed-PSF fits (:mod:`startrack.app.twin.trail`, measured by
+:mod:`startrack.app.twin.measure`) the rate ω (camera axes) is fitted to all stars of all frames at
+once, each frame by its own exposure. A narrow field's trails from a rate about the x and y axes are
+one constant elongation, which an elliptical PSF gives too: the rate is a trail only when it also
+follows the field as a rate does (roll about the boresight, projection), better than one constant
+elongation (:func:`elongation_tests`). When it does not but the elongation differs between frames
+(the body turned differently during each; an optical elongation is the same in every frame) and at
+least half of the frames with enough stars are trailed significantly on their own, ω is the
+component-wise median of the per-frame rates (signs aligned, ω and −ω giving the same trails), its σ
+from their scatter. Otherwise the elongation is the PSF's (``[optics] psf_ellipticity``). ω is
+written only when significant (:attr:`startrack.app.twin.trail.RateFit.significant`), else
+``[motion]`` stays zero and says why. With an unknown exposure, the trail ``ω·t`` is what the frames
+give: ω is the rate over the assumed exposure, marked assumed. When a trail is written, the PSF σ is
+the trailed fits' un-trailed one and the PSF round (the trail carries the elongation), so that the
+renderer does not widen the stars twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from startrack.app.twin.estimate import Estimate, assumed
+from startrack.app.twin.trail import (
+    MIN_LENGTH_SIGMA,
+    SIGNIFICANCE,
+    RateFit,
+    fit_body_rate,
+    predicted_q,
+    q_weights,
+)
+
+#: Δχ² by which the rate's trails must beat one constant elongation (a PSF's) to be taken as a trail
+FIELD_PATTERN_CHI2 = 9.0
+
+
+def _frame_data(frames, exposures_s):
+    """Per frame: (m_px (N, 2, 3) scaled by the exposure, q (N, 2), σ_q (N, 2), σ (N,)), ok stars only."""
+    out = []
+    for f, t in zip(frames, exposures_s):
+        tf = getattr(f, "trail", None)
+        if tf is None or f.trail_rate_matrix is None:
+            out.append(None)
+            continue
+        ok = tf.ok & np.all(np.isfinite(f.trail_rate_matrix), axis=(1, 2))
+        out.append((f.trail_rate_matrix[ok] * float(t), tf.q_px2[ok], tf.q_sigma_px2[ok], tf.sigma_px[ok]))
+    return out
+
+
+def elongation_tests(data, rate: RateFit) -> dict:
+    """Is the stars' elongation a trail, or the PSF's own (the same over the field and the frames)?
+
+    On the stars ``rate`` kept, weighted χ² of three models of the trail components: one constant
+    (an elliptical PSF), one constant per frame, and the rate's trails. With ``s²`` the smallest reduced
+    χ² of the three (the stars' shapes scatter beyond their fit errors), ``field_pattern_chi2`` =
+    (χ²_constant − χ²_rate) / s² (> 9: the trails follow the field as the rate predicts, which a PSF's
+    constant ellipticity does not) and ``frames_differ_chi2`` = (χ²_constant − χ²_per-frame) / s²
+    against ``frames_differ_threshold``, the χ² of 2·(frames − 1) degrees of freedom exceeded with the
+    probability of 3σ (the elongation changes between frames: motion, not optics).
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    have = [d for d in data if d is not None and d[1].shape[0]]
+    frame = np.concatenate([np.full(d[1].shape[0], k) for k, d in enumerate(have)])
+    m, q, qs = (np.concatenate([d[k] for d in have]) for k in range(3))
+    keep = rate.kept if rate.kept.size == q.shape[0] else np.ones(q.shape[0], bool)
+    m, q, frame = m[keep], q[keep], frame[keep]
+    w2 = q_weights(qs[keep], q.shape) ** 2
+    qbar = (q * w2).sum(axis=0) / w2.sum(axis=0)
+    c_const = float(np.sum((q - qbar) ** 2 * w2))
+    c_frames, n_frames = 0.0, 0
+    for k in np.unique(frame):
+        sel = frame == k
+        qk = (q[sel] * w2[sel]).sum(axis=0) / w2[sel].sum(axis=0)
+        c_frames += float(np.sum((q[sel] - qk) ** 2 * w2[sel]))
+        n_frames += 1
+    c_rate = float(np.sum((q - predicted_q(m, rate.omega_rad_per_s)) ** 2 * w2))
+    n = q.size
+    s2 = max(min(c_const / max(n - 2, 1), c_frames / max(n - 2 * n_frames, 1), c_rate / max(n - 3, 1)), 1e-300)
+    df = 2 * (n_frames - 1)
+    return {
+        "field_pattern_chi2": (c_const - c_rate) / s2,
+        "frames_differ_chi2": (c_const - c_frames) / s2,
+        "frames_differ_threshold": float(chi2_dist.isf(0.00135, df)) if df > 0 else float("inf"),
+        "frames": n_frames,
+    }
+
+
+def fit_frames_rate(frames, exposures_s) -> tuple[RateFit, list, str, dict]:
+    """``(rate, per_frame, how, tests)``: the rate chosen (see the module docstring), the per-frame fits
+    (None where a frame has no trail fits), ``"global"``, ``"per-frame median"`` or ``"none"``, and
+    :func:`elongation_tests` (empty without stars). The chosen rate has ``reason`` set when the
+    elongation is not a trail by those tests."""
+    data = _frame_data(frames, exposures_s)
+    have = [d for d in data if d is not None and d[1].shape[0]]
+    per = [None if d is None else fit_body_rate(*d) for d in data]
+    if not have:
+        return fit_body_rate(np.zeros((0, 2, 3)), np.zeros((0, 2))), per, "none", {}
+    glob = fit_body_rate(*(np.concatenate([d[k] for d in have]) for k in range(4)))
+    if glob.reason:
+        return glob, per, "global", {}
+    tests = elongation_tests(data, glob)
+    fitted = [r for r in per if r is not None and not r.reason]
+    if glob.significant and tests["field_pattern_chi2"] > FIELD_PATTERN_CHI2:
+        return glob, per, "global", tests
+    differ = tests["frames_differ_chi2"] > tests["frames_differ_threshold"]
+    if not differ or not fitted or sum(r.significant for r in fitted) * 2 < len(fitted):
+        return _not_a_trail(glob, tests), per, "global", tests
+    ref = max(fitted, key=lambda r: r.significance).omega_rad_per_s
+    om = np.array([r.omega_rad_per_s * (1.0 if r.omega_rad_per_s @ ref >= 0 else -1.0) for r in fitted])
+    med = np.median(om, axis=0)
+    sd = 1.2533 * 1.4826 * np.median(np.abs(om - med), axis=0) / np.sqrt(len(fitted))
+    rate = RateFit(
+        med,
+        np.diag(sd**2),
+        float(np.median([r.significance for r in fitted])),
+        int(sum(r.n_stars for r in fitted)),
+        int(sum(r.n_input for r in fitted)),
+        float(np.median([r.median_length_px for r in fitted])),
+        float(np.median([r.median_sigma_px for r in fitted])),
+        float(np.median([r.rms_px2 for r in fitted])),
+    )
+    return rate, per, "per-frame median", tests
+
+
+def _not_a_trail(glob: RateFit, tests: dict) -> RateFit:
+    """``glob`` with the reason its elongation is taken as the PSF's."""
+    if not glob.significant:
+        return glob
+    why = (
+        "the elongation is the same over the field and the frames (rate against one constant elongation "
+        f"Δχ² {tests['field_pattern_chi2']:.1f} ≤ {FIELD_PATTERN_CHI2:g}; frames differ by Δχ² "
+        f"{tests['frames_differ_chi2']:.1f} ≤ {tests['frames_differ_threshold']:.1f}): the PSF's own "
+        "([optics] psf_ellipticity), not a trail"
+    )
+    return replace(glob, reason=why)
+
+
+def _rate_note(rate: RateFit, how: str, per: list) -> str:
+    sig = [r for r in per if r is not None and not r.reason]
+    n_sig = sum(r.significant for r in sig)
+    return (
+        f"body rate fitted to the trails of {rate.n_stars} of {rate.n_input} stars (trailed-PSF fits; {how}"
+        f"{'' if how == 'global' else ' of ' + str(len(sig)) + ' frames'}): trail variance at "
+        f"{rate.significance:.1f}σ, median trail {rate.median_length_px:.2f} px against the PSF's σ "
+        f"{rate.median_sigma_px:.2f} px; {n_sig} of {len(sig)} frame(s) trailed on their own"
+    )
+
+
+def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit, dict]:
+    """``({"angular_rate_deg_per_s": Estimate}, rate, report)`` for the identified ``frames``.
+
+    The Estimate is ω in deg/s (camera axes) with its per-axis 1σ when significant, else ``[0, 0, 0]``
+    assumed with the reason; with an assumed ``exposure`` a significant ω is marked assumed too (the
+    rate over that exposure). ``report`` holds the chosen rate, its significance and the per-frame fits.
+    """
+    rate, per, how, tests = fit_frames_rate(frames, exposures_s)
+    deg = [float(v) for v in np.degrees(rate.omega_rad_per_s)]
+    sd = [float(v) for v in np.degrees(rate.sigma_rad_per_s)]
+    report = {
+        "how": how,
+        "significant": bool(rate.significant),
+        "angular_rate_deg_per_s": deg,
+        "sigma_deg_per_s": sd,
+        "significance": rate.significance,
+        "median_trail_px": rate.median_length_px,
+        "median_sigma_px": rate.median_sigma_px,
+        "stars": rate.n_stars,
+        "reason": rate.reason,
+        "exposure_assumed": exposure.status == "assumed",
+        "tests": tests,
+        "per_frame": [
+            None
+            if r is None
+            else {
+                "name": f.name,
+                "angular_rate_deg_per_s": [float(v) for v in np.degrees(r.omega_rad_per_s)],
+                "sigma_deg_per_s": [float(v) for v in np.degrees(r.sigma_rad_per_s)],
+                "significance": r.significance,
+                "median_trail_px": r.median_length_px,
+                "stars": r.n_stars,
+                "reason": r.reason,
+            }
+            for f, r in zip(frames, per)
+        ],
+    }
+    if rate.reason:
+        est = assumed([0.0, 0.0, 0.0], f"no trail fitted: {rate.reason}; [motion] stays zero")
+        return {"angular_rate_deg_per_s": est}, rate, report
+    note = _rate_note(rate, how, per)
+    if not rate.significant:
+        why = (
+            f"not significant (needs > {SIGNIFICANCE:g}σ and a median trail ≥ {MIN_LENGTH_SIGMA:g} PSF σ): "
+            f"no motion rendered; fitted {[round(v, 5) for v in deg]} ± {[round(v, 5) for v in sd]} deg/s"
+        )
+        return {"angular_rate_deg_per_s": assumed([0.0, 0.0, 0.0], f"{note}; {why}")}, rate, report
+    value = [round(v, 8) for v in deg]
+    if exposure.status == "assumed":
+        note += (
+            f"; the exposure is unknown: the frames give the trail ω·t, and ω is the rate over the assumed "
+            f"{float(exposure.value):g} s exposure"
+        )
+        return {"angular_rate_deg_per_s": Estimate(value, sd, "assumed", note)}, rate, report
+    est = Estimate(value, sd, "measured", note + "; sign-free (−ω trails alike)")
+    return {"angular_rate_deg_per_s": est}, rate, report
+
+
+def untrailed_optics(optics: dict, frames) -> dict:
+    """``[optics]`` with the PSF σ the trailed fits' un-trailed one (median over stars) and the PSF round."""
+    s = np.concatenate([f.trail.sigma_px[f.trail.ok] for f in frames if getattr(f, "trail", None) is not None])
+    if s.size < 3:
+        return optics
+    med = float(np.median(s))
+    sd = float(1.2533 * np.std(s) / np.sqrt(s.size))
+    out = dict(optics)
+    out["psf_sigma_px"] = Estimate(
+        med, sd, "measured", f"median un-trailed σ of {s.size} trailed-PSF fits (the trail is rendered by [motion])"
+    )
+    note = "the trail ([motion]) carries the stars' elongation"
+    out["psf_ellipticity"] = assumed(0.0, note)
+    out["psf_angle_deg"] = assumed(0.0, note)
+    return out
+
+
+__all__ = ["fit_frames_rate", "motion_terms", "untrailed_optics"]

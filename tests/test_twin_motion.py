@@ -1,0 +1,159 @@
+"""Star trails → body rate (startrack.app.twin.trail, startrack.app.twin.motion_fit).
+
+Frames rendered with a known ``[motion]`` rate (startrack.render smears the stars along the path the
+rate sweeps) must give that rate back within 3σ of the fit's own uncertainty (sign-free: ω and −ω
+trail alike), significant; round stars must give no significant trail; too few stars, a rate marked
+zero with the reason; an unknown exposure, a rate marked assumed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from startrack.app.twin.estimate import Estimate, assumed
+from startrack.app.twin.motion_fit import motion_terms
+from startrack.app.twin.trail import fit_body_rate, fit_trailed, predicted_q, rate_matrix
+from startrack.attitude import R_from_radec_roll
+from startrack.centroid import extract_centroids
+from startrack.render import Renderer
+from startrack.scene import parse_scene
+
+SCENE = """
+[scene]
+name = "trail-truth"
+[camera]
+width_px = 512
+height_px = 384
+focal_length_px = 900.0
+[sensor]
+exposure_s = 1.0
+zero_point_photons_per_s = 3.0e6
+read_noise_e = 5.0
+dark_current_e_per_s = 0.0
+gain_e_per_adu = 2.0
+bias_adu = 100.0
+bit_depth = 16
+full_well_e = 1.0e8
+[optics]
+psf_sigma_px = 1.0
+[background]
+sky_e_per_s = 50.0
+[catalog]
+mag_limit = 7.0
+render_mag_limit = 7.5
+[false_stars]
+max_count = 0
+[frames]
+count = 3
+"""
+ATTITUDES = [(83.8, -5.4, 30.0), (200.0, 40.0, 100.0), (300.0, -30.0, 200.0)]
+RATE_DEG_S = np.array([0.12, -0.08, 0.6])  # trails of ~3.4 px from x/y plus up to ~3 px of roll at the corners
+
+
+class _Frame:
+    """What motion_fit reads of a FrameMeasurement."""
+
+    def __init__(self, name, trail, m):
+        self.name, self.trail, self.trail_rate_matrix = name, trail, m
+
+
+def _frames(rate_deg_s, seed=0, n_frames=3, ellipticity=0.0):
+    sc = parse_scene(SCENE, "trail").with_section("optics", psf_ellipticity=ellipticity, psf_angle_deg=30.0)
+    sc = sc.with_section("motion", angular_rate_deg_per_s=[float(v) for v in rate_deg_s])
+    r = Renderer(sc)
+    out = []
+    for i, (ra, dec, roll) in enumerate(ATTITUDES[:n_frames]):
+        img = r.render(R_from_radec_roll(ra, dec, roll), np.random.default_rng([seed, i]), n_spikes=0).image
+        img = np.asarray(img, float)
+        c = extract_centroids(img)
+        top = np.argsort(-c.snr)[:40]
+        top = top[c.snr[top] > 30]
+        tf = fit_trailed(img, c.x[top], c.y[top], float(c.psf_sigma_px), 9)
+        out.append(_Frame(f"f{i}", tf, rate_matrix(r.actual, tf.x_px, tf.y_px)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def trailed():
+    return _frames(RATE_DEG_S)
+
+
+def test_known_rate_is_recovered_within_3_sigma(trailed):
+    est, rate, rep = motion_terms(trailed, [1.0] * 3, Estimate(1.0, None, "measured", "given"))
+    assert rate.significant and rep["significant"] and rate.n_stars >= 60
+    got = np.degrees(rate.omega_rad_per_s)
+    sd = np.degrees(rate.sigma_rad_per_s)
+    sign = 1.0 if got @ RATE_DEG_S >= 0 else -1.0  # sign-free
+    assert np.all(np.abs(sign * got - RATE_DEG_S) <= 3 * sd + 1e-6), (got, sd)
+    assert np.all(sd < 0.2 * np.abs(RATE_DEG_S))  # and the fit is informative
+    assert est["angular_rate_deg_per_s"].status == "measured"
+    # the un-trailed PSF σ of the trailed fits is the rendered one
+    s = np.concatenate([f.trail.sigma_px[f.trail.ok] for f in trailed])
+    assert np.median(s) == pytest.approx(1.0, abs=0.1)
+
+
+def test_predicted_trails_match_the_rendered_tensor(trailed):
+    """Per star: the fitted q scatters about the q the true rate predicts (no bias beyond 3σ of the mean)."""
+    f = trailed[0]
+    ok = f.trail.ok
+    pred = predicted_q(f.trail_rate_matrix[ok], np.radians(RATE_DEG_S))
+    d = f.trail.q_px2[ok] - pred
+    assert np.all(np.abs(d.mean(axis=0)) <= 3 * d.std(axis=0) / np.sqrt(ok.sum()) + 0.05)
+
+
+def test_round_stars_give_no_significant_trail():
+    frames = _frames([0.0, 0.0, 0.0], seed=1, n_frames=2)
+    est, rate, rep = motion_terms(frames, [1.0] * 2, Estimate(1.0, None, "measured", "given"))
+    assert not rate.significant and not rep["significant"]
+    e = est["angular_rate_deg_per_s"]
+    assert e.value == [0.0, 0.0, 0.0] and e.status == "assumed" and "not significant" in e.note
+
+
+def test_an_elliptical_psf_is_not_taken_for_a_trail():
+    """A constant elongation (the optics', the same over the field and the frames) stays the PSF's."""
+    frames = _frames([0.0, 0.0, 0.0], seed=2, n_frames=2, ellipticity=0.25)
+    est, rate, rep = motion_terms(frames, [1.0] * 2, Estimate(1.0, None, "measured", "given"))
+    assert not rate.significant and est["angular_rate_deg_per_s"].value == [0.0, 0.0, 0.0]
+    assert rep["tests"]["field_pattern_chi2"] <= 9.0
+
+
+def test_unknown_exposure_marks_the_rate_assumed(trailed):
+    est, rate, rep = motion_terms(trailed, [1.0] * 3, assumed(1.0, "exposure unknown"))
+    e = est["angular_rate_deg_per_s"]
+    assert rate.significant and e.status == "assumed" and "assumed 1 s exposure" in e.note
+    assert rep["exposure_assumed"] and e.sigma is not None
+
+
+def test_too_few_stars_give_zero_with_the_reason(trailed):
+    f = trailed[0]
+    ok = np.flatnonzero(f.trail.ok)[:3]
+    r = fit_body_rate(f.trail_rate_matrix[ok], f.trail.q_px2[ok])
+    assert r.reason and "need at least" in r.reason and not r.significant and not np.any(r.omega_rad_per_s)
+    est, rate, _ = motion_terms([_Frame("none", None, None)], [1.0], Estimate(1.0, None, "measured", ""))
+    e = est["angular_rate_deg_per_s"]
+    assert e.value == [0.0, 0.0, 0.0] and e.status == "assumed" and "no trail fitted" in e.note
+
+
+def test_replay_trails_the_stars_with_the_scene_rate(tmp_path):
+    """``startrack simulate SCENE --attitudes-from DIR`` renders with ``[motion]``: trailed along x for a
+    rate about y, round without one; the truth records the rate."""
+    from startrack.app.twin.replay import ReplaySource, replay
+    from startrack.imageio import read_image
+
+    R = R_from_radec_roll(*ATTITUDES[0])
+    src = [ReplaySource(image=str(tmp_path / "real" / "f0.png"), stem="f0", R_cam_icrs=R, exposure_s=0.5)]
+    lengths = {}
+    for name, rate in (("round", [0.0, 0.0, 0.0]), ("trailed", [0.0, 0.6, 0.0])):
+        sc = parse_scene(SCENE, "trail").with_section("motion", angular_rate_deg_per_s=rate)
+        res = replay(sc, src, tmp_path / name)
+        assert res.frames[0].truth["angular_rate_deg_per_s"] == rate
+        img = np.asarray(read_image(res.frames[0].image_path), float)
+        c = extract_centroids(img)
+        top = np.argsort(-c.snr)[:15]
+        tf = fit_trailed(img, c.x[top], c.y[top], float(c.psf_sigma_px), 8)
+        lengths[name] = (np.median(tf.length_px[tf.ok]), np.median(np.degrees(tf.angle_rad[tf.ok])))
+    expected = np.radians(0.6) * 0.5 * 900.0  # px: rate × exposure × focal length, along x
+    assert lengths["trailed"][0] == pytest.approx(expected, rel=0.15)
+    assert min(lengths["trailed"][1], 180 - lengths["trailed"][1]) < 10  # along x
+    assert lengths["round"][0] < 0.5 * expected

@@ -411,19 +411,40 @@ def _png_without_exif(p: Path) -> bool:
     """Whether ``p`` is a PNG with none of the chunks EXIF can come from (chunk headers only are read).
 
     Pillow's ``getexif`` decodes the whole image to look for EXIF after the pixels (13-16 ms a frame);
-    a PNG that has no such chunk records no time, and needs neither that nor Pillow.
+    a PNG that has no such chunk records no time, and needs neither that nor Pillow. The headers are
+    read from the file mapped into memory (a frame holds ~100 chunks: a seek and a read each otherwise).
     """
+    import mmap
+
     with open(p, "rb") as f:
         if f.read(8) != _PNG_SIGNATURE:
             return False
-        while len(head := f.read(8)) == 8:
-            length, kind = struct.unpack(">I4s", head)
+        try:
+            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):  # not mappable (a pipe, a special file): read the headers one by one
+            return _png_chunks_without_exif(f)
+    with data:
+        pos, end = 8, len(data)
+        while pos + 8 <= end:
+            length, kind = struct.unpack_from(">I4s", data, pos)
             if kind == b"IEND":
                 return True
             if kind in _PNG_EXIF_CHUNKS:
                 return False
-            f.seek(length + 4, 1)  # data and CRC
+            pos += 12 + length  # header, data and CRC
     return False  # truncated: let Pillow decide
+
+
+def _png_chunks_without_exif(f) -> bool:
+    """:func:`_png_without_exif` on an open file positioned after the signature."""
+    while len(head := f.read(8)) == 8:
+        length, kind = struct.unpack(">I4s", head)
+        if kind == b"IEND":
+            return True
+        if kind in _PNG_EXIF_CHUNKS:
+            return False
+        f.seek(length + 4, 1)  # data and CRC
+    return False
 
 
 def _read_exif(p: Path):

@@ -188,3 +188,33 @@ def test_truncated_png_header_is_a_clear_error(tmp_path):
     p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
     with pytest.raises(ValueError, match="not a valid PNG"):
         load_image(p)
+
+
+def test_png_exif_chunk_scan(tmp_path):
+    """A PNG's chunk headers say whether it can hold EXIF: none, a text chunk, a truncated file; the mapped
+    scan and the chunk-by-chunk reader agree."""
+    import struct
+    import zlib
+
+    import cv2
+
+    from startrack import imageio as io_mod
+
+    plain = tmp_path / "plain.png"
+    cv2.imwrite(str(plain), np.arange(64 * 64, dtype=np.uint16).reshape(64, 64))
+    data = plain.read_bytes()
+    body = b"Comment\x00hello"
+    chunk = struct.pack(">I4s", len(body), b"tEXt") + body + struct.pack(">I", zlib.crc32(b"tEXt" + body))
+    text = tmp_path / "text.png"
+    text.write_bytes(data[:-12] + chunk + data[-12:])  # before IEND
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(data[: len(data) // 2])
+    not_png = tmp_path / "x.png"
+    not_png.write_bytes(b"GIF89a" + bytes(20))
+    expect = {plain: True, text: False, cut: False, not_png: False}
+    for path, want in expect.items():
+        assert io_mod._png_without_exif(path) is want, path.name
+        with open(path, "rb") as f:
+            if f.read(8) == io_mod._PNG_SIGNATURE:
+                assert io_mod._png_chunks_without_exif(f) is want, path.name
+    assert cv2.imread(str(text), cv2.IMREAD_UNCHANGED).shape == (64, 64)  # a valid PNG

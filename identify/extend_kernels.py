@@ -248,3 +248,39 @@ def _extend_pinhole(
         R[:, :] = R_fit
     row_out[:] = row
     return 1
+
+
+@njit(cache=True, nogil=True)
+def _cone_rows(V, axis, cos_radius, rows_out):
+    """Rows (ascending) of the unit vectors ``V`` (M, 3) within the cone ``V · axis >= cos_radius``; returns
+    how many. The dot product by components, as :func:`startrack.identify.field.field_catalog` writes it."""
+    c = 0
+    for i in range(V.shape[0]):
+        if V[i, 0] * axis[0] + V[i, 1] * axis[1] + V[i, 2] * axis[2] >= cos_radius:
+            rows_out[c] = i
+            c += 1
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _in_view_pinhole_v(fvec, R, intr, cos_cone, box, idx_out, v_out, pred_out):
+    """:func:`_in_view_pinhole` with the stars' camera-frame vectors (``v_out``) as well."""
+    c = 0
+    for i in range(fvec.shape[0]):
+        z = fvec[i, 0] * R[2, 0] + fvec[i, 1] * R[2, 1] + fvec[i, 2] * R[2, 2]
+        if not z > cos_cone:
+            continue
+        x = fvec[i, 0] * R[0, 0] + fvec[i, 1] * R[0, 1] + fvec[i, 2] * R[0, 2]
+        y = fvec[i, 0] * R[1, 0] + fvec[i, 1] * R[1, 1] + fvec[i, 2] * R[1, 2]
+        iz = 1.0 / z
+        px = x * iz * intr[0] + intr[2]
+        py = y * iz * intr[1] + intr[3]
+        if px >= box[0] and px <= box[1] and py >= box[0] and py <= box[2]:
+            idx_out[c] = i
+            v_out[c, 0] = x
+            v_out[c, 1] = y
+            v_out[c, 2] = z
+            pred_out[c, 0] = px
+            pred_out[c, 1] = py
+            c += 1
+    return c

@@ -75,9 +75,14 @@ def field_catalog(catalog: Catalog, R_cam_icrs, camera: Camera, margin_deg: floa
     axis = np.array(np.asarray(R_cam_icrs, float)[2], float)
     axis /= np.linalg.norm(axis)
     radius = min(_view_cone_rad(camera) + np.radians(margin_deg), np.pi)
-    V = catalog.vectors_icrs  # by components: a threaded BLAS product waits for its threads on a busy machine
-    rows = np.flatnonzero(V[:, 0] * axis[0] + V[:, 1] * axis[1] + V[:, 2] * axis[2] >= np.cos(radius))
-    return FieldCatalog(catalog, rows, catalog.vectors_icrs[rows], axis, float(radius))
+    from startrack.identify.extend_kernels import _cone_rows
+
+    # by components (compiled: one pass, no temporaries): a threaded BLAS product waits for its threads on a
+    # busy machine
+    V = np.ascontiguousarray(catalog.vectors_icrs, float)
+    rows = np.empty(V.shape[0], np.int64)
+    rows = rows[: _cone_rows(V, axis, float(np.cos(radius)), rows)]
+    return FieldCatalog(catalog, rows, V[rows], axis, float(radius))
 
 
 def covers(field: FieldCatalog, R_cam_icrs, camera: Camera, slack_rad: float = 1e-6) -> bool:
@@ -101,6 +106,8 @@ def stars_in_view_field(field: FieldCatalog | Catalog, R_cam_icrs, camera: Camer
     if not covers(field, R_cam_icrs, camera):
         return stars_in_view(field.catalog, R_cam_icrs, camera, margin_px)
     R = np.asarray(R_cam_icrs, float)
+    if camera.is_pinhole:
+        return _in_view_pinhole(field, R, camera, margin_px)
     v = field.vectors_icrs @ R.T
     sel = np.flatnonzero(v[:, 2] > np.cos(_view_cone_rad(camera)))
     px = camera.project(v[sel])
@@ -108,6 +115,27 @@ def stars_in_view_field(field: FieldCatalog | Catalog, R_cam_icrs, camera: Camer
     lo, right, bottom = -0.5 + margin_px, camera.width_px - 0.5 - margin_px, camera.height_px - 0.5 - margin_px
     inside = (x >= lo) & (x <= right) & (y >= lo) & (y <= bottom)
     return field.rows[sel[inside]], v[sel[inside]], px[inside]
+
+
+def _in_view_pinhole(field: FieldCatalog, R, camera: Camera, margin_px: float):
+    """:func:`stars_in_view_field` for a pinhole camera, compiled
+    (:func:`startrack.identify.extend_kernels._in_view_pinhole_v`: the same test and projection, by components)."""
+    from startrack.identify.extend_kernels import _in_view_pinhole_v
+
+    m = field.rows.size
+    idx, v, px = np.empty(m, np.int64), np.empty((m, 3)), np.empty((m, 2))
+    box = np.array([-0.5 + margin_px, camera.width_px - 0.5 - margin_px, camera.height_px - 0.5 - margin_px])
+    k = _in_view_pinhole_v(
+        field.vectors_icrs,
+        np.ascontiguousarray(R),
+        np.array(camera.intrinsics[:4], float),
+        float(np.cos(_view_cone_rad(camera))),
+        box,
+        idx,
+        v,
+        px,
+    )
+    return field.rows[idx[:k]], v[:k], px[:k]
 
 
 __all__ = ["FieldCatalog", "field_catalog", "covers", "stars_in_view_field"]

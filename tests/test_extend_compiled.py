@@ -81,3 +81,14 @@ def test_a_cone_that_stops_covering_falls_back_to_the_whole_catalogue(catalog, m
         np.testing.assert_array_equal(x.hip, c.hip)
         np.testing.assert_array_equal(x.R_cam_icrs, c.R_cam_icrs)
     assert c.info["extended"] > 0 and not a.info["compiled"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_field_cut_is_the_numpy_cone_test(catalog, seed):
+    rng = np.random.default_rng(seed)
+    R = R_from_radec_roll(rng.uniform(0, 360), rng.uniform(-89, 89), rng.uniform(0, 360))
+    field = field_catalog(catalog, R, NOM, margin_deg=float(rng.uniform(0.5, 10.0)))
+    V, a = catalog.vectors_icrs, field.axis_icrs
+    want = np.flatnonzero(V[:, 0] * a[0] + V[:, 1] * a[1] + V[:, 2] * a[2] >= np.cos(field.radius_rad))
+    np.testing.assert_array_equal(field.rows, want)
+    np.testing.assert_array_equal(field.vectors_icrs, V[want])

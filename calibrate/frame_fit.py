@@ -126,7 +126,7 @@ def _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px):
         raise ValueError(f"r_icrs must be ({q.shape[0]}, 3) like px, got shape {r.shape}")
     if R.shape != (3, 3):
         raise ValueError(f"R_init must be (3, 3), got shape {R.shape}")
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(r)) and np.all(np.isfinite(R))):
+    if not (np.isfinite(q).all() and np.isfinite(r).all() and np.isfinite(R).all()):
         raise ValueError("px, r_icrs and R_init must be finite")
     if not sigma_px > 0:
         raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
@@ -309,8 +309,9 @@ def fit_frame_model(
         raise ValueError(f"rescale must be 'up', 'both' or 'shrink', got {rescale!r}")
     q, r, R = _check_inputs(px, r_icrs, R_init, 1.0, prior_pp_px)
     m = q.shape[0]
-    sig = np.broadcast_to(np.asarray(sigma_px, float), (m,)).copy()
-    if not np.all(np.isfinite(sig) & (sig > 0)):
+    sig = np.asarray(sigma_px, float)
+    sig = sig.copy() if sig.shape == (m,) else np.broadcast_to(sig, (m,)).copy()
+    if not (np.isfinite(sig) & (sig > 0)).all():
         raise ValueError("sigma_px must be finite and > 0")
     if prior_f_px is not None and not prior_f_px > 0:
         raise ValueError(f"prior_f_px must be > 0 (or None), got {prior_f_px}")
@@ -352,7 +353,7 @@ def fit_frame_model(
         chi2 = float(np.sum((res * sw) ** 2))
         _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
         cov = _covariance(Jw)
-    dof = max(2 * m - int(keep.sum()), 1)
+    dof = max(2 * m - int(np.count_nonzero(keep)), 1)
     scale = float(np.sqrt(chi2 / dof))
     if rescale == "up":
         scale = max(1.0, scale)
@@ -360,7 +361,7 @@ def fit_frame_model(
         scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
     cov = cov * scale**2
     d = res.reshape(m, 2) * sig[:, None]
-    rms = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    rms = float(np.sqrt(np.add.reduce(d[:, 0] ** 2 + d[:, 1] ** 2) / m))  # np.mean(np.sum(d**2, 1)), its sums
     return FrameFit(
         camera=camera.with_intrinsics(layout.unpack(p, base)),
         R_cam_icrs=R,

@@ -31,10 +31,20 @@ from startrack.app.twin.trail import (
     fit_body_rate,
     predicted_q,
     q_weights,
+    star_size_px,
 )
 
 #: Δχ² by which the rate's trails must beat one constant elongation (a PSF's) to be taken as a trail
 FIELD_PATTERN_CHI2 = 9.0
+
+
+def _size_px(f, tf, ok) -> np.ndarray:
+    """The stars' size σ: the frame's elliptical PSF fits' median geometric-mean σ, else each trailed fit's
+    :func:`~startrack.app.twin.trail.star_size_px`."""
+    psf = getattr(f, "psf", None)
+    if psf is not None and np.any(psf.ok):
+        return np.full(int(ok.sum()), float(np.median(psf.sigma_px[psf.ok])))
+    return star_size_px(tf.q_px2[ok], tf.sigma_px[ok])
 
 
 def _frame_data(frames, exposures_s):
@@ -46,7 +56,7 @@ def _frame_data(frames, exposures_s):
             out.append(None)
             continue
         ok = tf.ok & np.all(np.isfinite(f.trail_rate_matrix), axis=(1, 2))
-        out.append((f.trail_rate_matrix[ok] * float(t), tf.q_px2[ok], tf.q_sigma_px2[ok], tf.sigma_px[ok]))
+        out.append((f.trail_rate_matrix[ok] * float(t), tf.q_px2[ok], tf.q_sigma_px2[ok], _size_px(f, tf, ok)))
     return out
 
 
@@ -145,7 +155,7 @@ def _rate_note(rate: RateFit, how: str, per: list) -> str:
     return (
         f"body rate fitted to the trails of {rate.n_stars} of {rate.n_input} stars (trailed-PSF fits; {how}"
         f"{'' if how == 'global' else ' of ' + str(len(sig)) + ' frames'}): trail variance at "
-        f"{rate.significance:.1f}σ, median trail {rate.median_length_px:.2f} px against the PSF's σ "
+        f"{rate.significance:.1f}σ, median trail {rate.median_length_px:.2f} px against the stars' size σ "
         f"{rate.median_sigma_px:.2f} px; {n_sig} of {len(sig)} frame(s) trailed on their own"
     )
 
@@ -193,7 +203,8 @@ def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit
     note = _rate_note(rate, how, per)
     if not rate.significant:
         why = (
-            f"not significant (needs > {SIGNIFICANCE:g}σ and a median trail ≥ {MIN_LENGTH_SIGMA:g} PSF σ): "
+            f"not significant (needs > {SIGNIFICANCE:g}σ and a median trail ≥ {MIN_LENGTH_SIGMA:g} × the "
+            "stars' size σ): "
             f"no motion rendered; fitted {[round(v, 5) for v in deg]} ± {[round(v, 5) for v in sd]} deg/s"
         )
         return {"angular_rate_deg_per_s": assumed([0.0, 0.0, 0.0], f"{note}; {why}")}, rate, report

@@ -26,8 +26,9 @@ from startrack.app.twin.psf_fit import cut_stamps, fit_stamps
 
 #: a trail is written to the scene when detected above this many σ ...
 SIGNIFICANCE = 3.0
-#: ... and its median length over the stars is at least this many PSF σ (shorter: the PSF hides it)
-MIN_LENGTH_SIGMA = 1.0
+#: ... and its median length over the stars is at least this many times their size σ (shorter: the
+#: star's major axis grows by < 15 %, which an elliptical PSF reproduces as well)
+MIN_LENGTH_SIGMA = 2.0
 #: fewer stars than this: no rate is fitted
 MIN_STARS = 6
 _SQRT2 = np.sqrt(2.0)
@@ -219,9 +220,10 @@ class RateFit:
     """A body rate fitted to star trails.
 
     ``omega_rad_per_s`` (3,), camera axes (sign-free: −ω gives the same trails); ``cov`` (3, 3) its
-    covariance; ``significance``: the fitted trail variance ``|ω|²`` over its 1σ; ``n_stars`` used
-    (after the robust clip, ``kept``) of ``n_input``; ``median_length_px`` of the predicted trails and
-    ``median_sigma_px`` of the stars' un-trailed σ; ``rms_px2`` the residual of ``q``; ``reason`` why no
+    covariance; ``significance``: the stars' mean trail variance ``|d|²/12`` over its 1σ; ``n_stars``
+    used (after the robust clip, ``kept``) of ``n_input``; ``median_length_px`` of the predicted trails
+    and ``median_sigma_px`` of the stars' size σ (given to :func:`fit_body_rate`); ``rms_px2`` the
+    residual of ``q``; ``reason`` why no
     rate was fitted (empty when one was).
     """
 
@@ -252,12 +254,20 @@ class RateFit:
 
     @property
     def significant(self) -> bool:
-        """Detected above :data:`SIGNIFICANCE` σ and at least :data:`MIN_LENGTH_SIGMA` PSF σ long."""
+        """Detected above :data:`SIGNIFICANCE` σ and at least :data:`MIN_LENGTH_SIGMA` size σ long."""
         return (
             not self.reason
             and self.significance > SIGNIFICANCE
             and self.median_length_px >= MIN_LENGTH_SIGMA * self.median_sigma_px
         )
+
+
+def star_size_px(q_px2, sigma_px) -> np.ndarray:
+    """(N,) a trailed star's size: the geometric mean of its second-moment axes, ``(σ² (σ² + L²/12))^¼``
+    (``σ`` NaN: the trail alone, ``sqrt(L²/12)``)."""
+    qn = np.hypot(*np.asarray(q_px2, float).reshape(-1, 2).T)
+    s2 = np.nan_to_num(np.asarray(sigma_px, float) ** 2, nan=0.0)
+    return np.where(s2 > 0, (s2 * (s2 + qn)) ** 0.25, np.sqrt(qn))
 
 
 def q_weights(q_sigma_px2, shape) -> np.ndarray:
@@ -284,7 +294,7 @@ def fit_body_rate(m_px, q_px2, q_sigma_px2=None, sigma_px=None, n_iter: int = 30
     q_sigma_px2 : (N, 2) array, optional
         Their 1σ: weights ``1 / (σ² + (0.05 px²)²)``; default equal weights.
     sigma_px : (N,) array, optional
-        The stars' un-trailed PSF σ, for :attr:`RateFit.median_sigma_px`.
+        The stars' size σ (px), for :attr:`RateFit.median_sigma_px`; default :func:`star_size_px`.
 
     Returns
     -------
@@ -295,7 +305,9 @@ def fit_body_rate(m_px, q_px2, q_sigma_px2=None, sigma_px=None, n_iter: int = 30
     m = np.asarray(m_px, float).reshape(-1, 2, 3)
     q = np.asarray(q_px2, float).reshape(-1, 2)
     n = q.shape[0]
-    sig_med = float(np.median(sigma_px)) if sigma_px is not None and np.size(sigma_px) else float("nan")
+    if sigma_px is None and n:
+        sigma_px = star_size_px(q, np.full(n, np.nan))
+    sig_med = float(np.nanmedian(sigma_px)) if sigma_px is not None and np.size(sigma_px) else float("nan")
     if n < MIN_STARS:
         return _none(f"{n} star(s) with a trail fit (need at least {MIN_STARS})", n, sig_med)
     w = q_weights(q_sigma_px2, q.shape)
@@ -406,6 +418,7 @@ __all__ = [
     "predicted_q",
     "fit_body_rate",
     "q_weights",
+    "star_size_px",
     "SIGNIFICANCE",
     "MIN_LENGTH_SIGMA",
     "MIN_STARS",

@@ -1,4 +1,5 @@
-"""Ambiguity audit: withdraw identifications that a fainter catalogue star explains better."""
+"""Ambiguity audit: withdraw identifications that a fainter catalogue star explains better, or that the
+answer's own residual scatter does not explain (a blend with an uncatalogued source)."""
 
 from __future__ import annotations
 
@@ -54,6 +55,114 @@ def _scan(w, v, rows, k):
     return np.take_along_axis(d, order, axis=1), np.take_along_axis(cand, order, axis=1)
 
 
+#: stars compared with each identified star's residual (its scatter's estimate), at least
+MIN_SCATTER_STARS = 5
+#: the chance, per frame, of withdrawing a correct star for its residual under Gaussian errors
+#: (Bonferroni over the stars tested): a withdrawn star costs one star, a kept wrong one a wrong id
+RESIDUAL_OUTLIER_PROBABILITY = 1e-2
+#: a star's squared residual must also be at least this many times its group's mean square (4.5
+#: times its RMS): real centroid errors have heavier tails than Gaussian ones (saturated cores, JPEG,
+#: a PSF cut by the image edge; correct stars of granasat_dmk reach 17 among groups of 30-50 stars,
+#: where the Gaussian test alone would withdraw them)
+BLEND_MIN_F = 20.0
+#: px: a centroid nearer its star's prediction than this is not withdrawn for its residual: sub-pixel
+#: offsets are what a correct centroid suffers from a PSF cut by the image edge, its pixel phase or a
+#: faint neighbour, many times the scatter of a frame of sharp stars (0.4-0.8 px on the paper's
+#: scenes), while another source's light pulls it by a good part of the PSF (and
+#: ``startrack.app.truth`` takes a centroid 1.5 px from a star for another source)
+BLEND_MIN_OFFSET_PX = 1.0
+
+
+def _groups(flux, n: int) -> np.ndarray:
+    """``(n, n) bool``: row i the stars star i's residual is compared with: those fainter than it
+    (``flux``), or the :data:`MIN_SCATTER_STARS` faintest others when fewer are; every other without ``flux``."""
+    if flux is None:
+        return ~np.eye(n, dtype=bool)
+    rank = np.empty(n, np.int64)
+    rank[np.argsort(np.asarray(flux, float), kind="stable")] = np.arange(n)
+    fainter = rank[None, :] < rank[:, None]
+    faintest = (rank[None, :] <= MIN_SCATTER_STARS) & ~np.eye(n, dtype=bool)
+    return np.where((rank >= MIN_SCATTER_STARS)[:, None], fainter, faintest)
+
+
+def studentized_f(q_px, pred_px, flux=None):
+    """``(F (N,), m (N,), e_px (N,))``: each centroid's residual against the scatter of the fainter ones,
+    their count, and the residual (px).
+
+    ``q_px`` (N, 2) the centroids, ``pred_px`` (N, 2) their stars projected with the answer's
+    attitude and camera. For each star i, a 2-D similarity ``q ≈ a p + b`` (complex ``a``: scale and
+    roll, ``b``: shift; what an attitude or focal length a little off leaves, to first order over a
+    narrow field) is fitted by least squares to the other stars, so that a displaced centroid does not
+    pull its own prediction. ``F_i`` is star i's residual from that fit over the mean of the residuals
+    of the m stars it is compared with (:func:`_groups`; a centroid's error grows as its star gets
+    fainter), each squared residual divided by its variance factor (``1 + h`` for the predicted
+    star, ``1 - h`` for the fitted ones, ``h`` the leverage). Under isotropic Gaussian errors no
+    smaller for the fainter stars, ``F_i`` follows F(2, 2m) (approximately: the group's residuals
+    share the fit's four parameters with the rest). ``e_px``: the distance of each centroid from its
+    star predicted by the fit to the others.
+    """
+    q = np.asarray(q_px, float) @ np.array([1.0, 1j])
+    p = np.asarray(pred_px, float) @ np.array([1.0, 1j])
+    n = q.size
+    q, p = q - q.mean(), p - p.mean()  # centred: the sums below lose no digits
+    out = ~np.eye(n, dtype=bool)  # row i: the fit without star i
+    k = n - 1.0
+    qm, pm = (q.sum() - q) / k, (p.sum() - p) / k
+    var = np.maximum(np.sum(np.abs(p) ** 2) - np.abs(p) ** 2 - k * np.abs(pm) ** 2, 1e-300)
+    a = (np.sum(q * np.conj(p)) - q * np.conj(p) - k * qm * np.conj(pm)) / var
+    dp = p[None, :] - pm[:, None]
+    e2 = np.abs(q[None, :] - (a[:, None] * dp + qm[:, None])) ** 2
+    h = 1.0 / k + np.abs(dp) ** 2 / var[:, None]
+    g = _groups(flux, n) & out
+    m = g.sum(axis=1)
+    scaled = np.where(g, e2 / np.maximum(1.0 - h, 1e-12), 0.0)
+    s2 = scaled.sum(axis=1) / np.maximum(m, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(s2 > 0, (np.diagonal(e2) / (1.0 + np.diagonal(h))) / s2, 0.0)
+    return f, m, np.sqrt(np.diagonal(e2))
+
+
+def loo_residuals_px(q_px, pred_px) -> np.ndarray:
+    """``(N,)`` px: the residuals of :func:`studentized_f` (each star predicted by the similarity
+    fitted to the others) in O(N): the full fit's residual over ``1 - h``, ``h`` the star's leverage."""
+    q = np.asarray(q_px, float) @ np.array([1.0, 1j])
+    p = np.asarray(pred_px, float) @ np.array([1.0, 1j])
+    qm, dp = q.mean(), p - p.mean()
+    var = max(float(np.sum(np.abs(dp) ** 2)), 1e-300)
+    a = np.sum((q - qm) * np.conj(dp)) / var
+    h = 1.0 / q.size + np.abs(dp) ** 2 / var
+    return np.abs(q - qm - a * dp) / np.maximum(1.0 - h, 1e-12)
+
+
+def blend_outliers(q_px, pred_px, flux=None, probability: float = RESIDUAL_OUTLIER_PROBABILITY, passes: int = 3):
+    """``(N,) bool``: identified centroids too far from their stars for the answer's own scatter.
+
+    :func:`studentized_f` of each star: its chance under F(2, 2m), ``(1 + F/m)^-m``, times the
+    stars tested, below ``probability`` makes it an outlier when ``F`` is at least
+    :data:`BLEND_MIN_F` and it lies at least :data:`BLEND_MIN_OFFSET_PX` from its predicted star.
+    The test is repeated without the outliers found (at most ``passes`` times). Fewer than
+    ``MIN_SCATTER_STARS + 2`` stars: none (their scatter is not known). An outlier in a group
+    inflates its scale: it hides other outliers rather than expose a correct star.
+    """
+    f_all = None if flux is None else np.asarray(flux, float)
+    q, pred = np.asarray(q_px, float).reshape(-1, 2), np.asarray(pred_px, float).reshape(-1, 2)
+    out = np.zeros(q.shape[0], bool)
+    for _ in range(passes):
+        keep = np.flatnonzero(~out)
+        if keep.size < MIN_SCATTER_STARS + 2 or not np.any(
+            loo_residuals_px(q[keep], pred[keep]) >= BLEND_MIN_OFFSET_PX
+        ):
+            break  # (a star nearer its prediction than the offset is never an outlier: the O(N²) test is skipped)
+        f, m, e_px = studentized_f(q[keep], pred[keep], None if f_all is None else f_all[keep])
+        log_sf = -m * np.log1p(f / np.maximum(m, 1))
+        new = (m >= MIN_SCATTER_STARS) & (e_px >= BLEND_MIN_OFFSET_PX) & (f >= BLEND_MIN_F)
+        new &= log_sf + np.log(keep.size) < np.log(probability)
+        if not np.any(new):
+            break
+        out[keep[new]] = True
+    return out
+
+
 def audit_identifications(
     x_px,
     y_px,
@@ -78,8 +187,13 @@ def audit_identifications(
     ``flux`` is given, the photometry can save the assignment: the centroid's
     magnitude (its flux on the zero point of the identified stars) must then be
     closer to the neighbour's than to the assigned star's plus
-    ``photometric_margin_mag`` for the identification to be withdrawn. The attitude
-    is refitted to the stars that remain. Returns how many were withdrawn.
+    ``photometric_margin_mag`` for the identification to be withdrawn. A centroid
+    whose residual the scatter of the fainter identified stars does not explain
+    (:func:`blend_outliers`) is withdrawn too: a false star or hot pixel a few
+    pixels from a catalogue star, inside the matching tolerance of a σ stated for
+    worse stars than the frame's, is not that star. The attitude is refitted to
+    the stars that remain. Returns how many were withdrawn (``ident.info``:
+    ``audit_withdrawn``, and ``audit_residual_outliers`` of them for the residual).
     """
     sel = np.flatnonzero(ident.hip >= 0)
     if sel.size == 0:
@@ -109,18 +223,25 @@ def audit_identifications(
             )
             closer &= ~photometry_keeps
     other_closer = np.any(closer, axis=1)
-    if not np.any(other_closer):
+    # a centroid displaced far beyond the scatter of the answer's other stars is not (only) its
+    # star's light: a blend with a false star or hot pixel within the matching tolerance
+    pred = cam.project(catalog.vectors_icrs[rows] @ R.T)
+    outlier = blend_outliers(q, pred, None if flux is None else np.asarray(flux, float)[sel]) & ~other_closer
+    withdrawn = other_closer | outlier
+    if not np.any(withdrawn):
         return 0
-    ident.hip[sel[other_closer]] = -1
-    kept = ~other_closer
-    ident.info["audit_withdrawn"] = int(other_closer.sum())
+    ident.hip[sel[withdrawn]] = -1
+    kept = ~withdrawn
+    ident.info["audit_withdrawn"] = int(withdrawn.sum())
+    if np.any(outlier):
+        ident.info["audit_residual_outliers"] = int(outlier.sum())
     if np.count_nonzero(kept) >= 3:
         r = catalog.vectors_icrs[rows[kept]]
         vk = v_obs[kept]  # the same pixels unprojected with the same camera
         ident.R_cam_icrs = solve_wahba_svd(vk, r)
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
         ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
-    return int(other_closer.sum())
+    return int(withdrawn.sum())
 
 
 __all__ = ["audit_identifications", "nearest_stars"]

@@ -9,11 +9,12 @@ the frames' true times. Every frame the tracker tracked is identified again lost
 (:meth:`Solver.identify_centroids`) from the same centroids, so the two times compare on the
 same frames (``timings_ms["identify"]``, centroiding excluded).
 
-Scored against the rendered truth: an identified centroid is correct when the truth star
-nearest to it within :data:`MATCH_RADIUS_PX` has its HIP, wrong otherwise (another star, a
-false star or a hot pixel). The rate estimated on a frame (from it and the identified frame
-before it) is compared with the truth rate of that interval (``body_rate_deg_s`` of the frame):
-its error (deg/s, norm) and the error per axis over its σ (an honest σ gives an RMS near 1).
+Scored against the rendered truth: an identified centroid is correct when its true star
+(:func:`startrack.app.truth.true_hip_of_centroids`: of the truth stars within :data:`MATCH_RADIUS_PX`,
+a blend's brightest) has its HIP, wrong otherwise (another star, a false star or a hot pixel).
+The rate estimated on a frame (from it and the identified frame before it) is compared with the
+truth rate of that interval (``body_rate_deg_s`` of the frame): its error (deg/s, norm) and the
+error per axis over its σ (an honest σ gives an RMS near 1).
 
 Usage::
 
@@ -208,9 +209,9 @@ def tracking_markdown(summary: dict) -> str:
         f"{summary['runs']} sequences per scene (seed {summary['seed']}), tracked with the previous attitude "
         f"and the estimated body rate (false-match test `{summary['acceptance']}`); every tracked frame is "
         'also identified lost-in-space from the same centroids. Times are `timings_ms["identify"]` medians '
-        "(centroiding excluded); wrong ids are identified centroids whose nearest true star (within "
-        f"{MATCH_RADIUS_PX:g} px) has another HIP, or that are no star. The rate error is against the "
-        "simulated rate of each interval; z RMS is the RMS of the per-axis error over its σ.",
+        "(centroiding excluded); wrong ids are identified centroids whose true star (within "
+        f"{MATCH_RADIUS_PX:g} px; of a blend, the brightest) has another HIP, or that are no star. The rate "
+        "error is against the simulated rate of each interval; z RMS is the RMS of the per-axis error over its σ.",
         "",
         "| scene | frames | identified | tracked | lost-in-space | wrong ids | track ms | lost-in-space ms "
         "(same frames) | ratio | lost-in-space ms (acquisition) | rate error deg/s | rate z RMS |",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.centroid.smooth import box_mean_segment, kernel_divisor, kernel_image, sum_buffers
+from startrack.centroid.smooth import _reflect, _sum3, box_mean_segment, kernel_divisor, kernel_image, sum_buffers
 from startrack.compiled import njit
 
 
@@ -143,6 +143,46 @@ def _box_crossings_rows_kernel(
     return ys[:n].copy(), xs[:n].copy()
 
 
+@njit(cache=True, nogil=True)
+def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
+    """:func:`_box_crossings_rows_kernel` for the 3×3 box (r = 1) with the row's horizontal sum, mean,
+    threshold and count in one loop: the same additions in the same order (columns top to bottom into
+    ``col``, then left to right), the same quotient and threshold arithmetic, so the same crossings."""
+    h, w = img.shape
+    thr = np.empty(w, np.float32)
+    mean = np.empty(w, np.float32)
+    ys = np.empty(4096, np.int32)
+    xs = np.empty(4096, np.int32)
+    n = 0
+    inv = -div  # div < 0: minus the reciprocal to multiply by (see smooth._div)
+    for y in range(h):
+        _sum3(img[_reflect(y - 1, h)], img[y], img[_reflect(y + 1, h)], col[1:], w)
+        col[0] = col[1]  # BORDER_REFLECT: column -1 is column 0, column w is column w - 1
+        col[w + 1] = col[w]
+        r0 = rows[i0[y]]
+        r1 = rows[i1[y]]
+        c0 = b0[y]
+        c1 = b1[y]
+        ra = row_add[y]
+        c = 0
+        for x in range(w):
+            s = col[x]
+            s += col[x + 1]
+            s += col[x + 2]
+            m = np.float32(s / div) if div > 0 else np.float32(s * inv)
+            t = (r0[x] * c0 + r1[x] * c1 + ra) + col_add[x]
+            mean[x] = m
+            thr[x] = t
+            c += m > t
+        if y < 1 or y >= h - 1:  # the corner terms of the border rows (_threshold_row)
+            thr[0] += corner[0, 0]
+            thr[w - 1] += corner[0, 0]
+            c = 1
+        if c:
+            ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
+    return ys[:n].copy(), xs[:n].copy()
+
+
 def box_threshold_crossings_rows(
     img: np.ndarray, filter_px: int, rows, i0, i1, b0, b1, row_add, col_add, corner, exact_float32: bool = True
 ):
@@ -152,6 +192,20 @@ def box_threshold_crossings_rows(
     f32 = np.float32
     img, sign = kernel_image(img)
     col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
+    if filter_px == 3 and min(img.shape) >= 2:
+        return _box3_crossings_rows_kernel(
+            img,
+            kernel_divisor(filter_px, sign),
+            col,
+            np.ascontiguousarray(rows, f32),
+            np.asarray(i0, np.int64),
+            np.asarray(i1, np.int64),
+            np.asarray(b0, f32),
+            np.asarray(b1, f32),
+            np.asarray(row_add, f32),
+            np.asarray(col_add, f32),
+            np.ascontiguousarray(corner, f32),
+        )
     return _box_crossings_rows_kernel(
         img,
         filter_px // 2,

@@ -12,7 +12,7 @@ scales larger than a cell, unlike one global number.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -53,6 +53,11 @@ class BackgroundMap:
     def median_noise_adu(self) -> float:
         return float(np.median(self.noise_adu))
 
+    @cached_property
+    def _centres(self):
+        """(x, y) cell centres in px (float64) of :func:`_interp_index`, for :func:`_sample_kernel`."""
+        return tuple(0.5 * (e[:-1] + e[1:]) - 0.5 for e in (self.x_edges_px, self.y_edges_px))
+
     def sample(self, grid: np.ndarray, x_px, y_px) -> np.ndarray:
         """Bilinear interpolation of a (ny, nx) ``grid`` (e.g. ``level_adu``) at pixel positions.
 
@@ -61,13 +66,17 @@ class BackgroundMap:
         """
         x = np.atleast_1d(np.asarray(x_px, float))
         y = np.atleast_1d(np.asarray(y_px, float))
+        shape = np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape
+        if x.ndim == 1 and x.shape == y.shape:  # one compiled pass (the same arithmetic as below)
+            xc, yc = self._centres
+            return _sample_kernel(np.ascontiguousarray(grid, float), xc, yc, x, y).reshape(shape)
         g = grid.astype(float)
         ny, nx = g.shape
         j0, fx = _interp_index(x, self.x_edges_px)
         i0, fy = _interp_index(y, self.y_edges_px)
         j1, i1 = np.minimum(j0 + 1, nx - 1), np.minimum(i0 + 1, ny - 1)
         out = (1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1]) + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1])
-        return out.reshape(np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape)
+        return out.reshape(shape)
 
     def upsample(self, grid: np.ndarray | None = None) -> np.ndarray:
         """The (H, W) float32 map of ``grid`` (default ``level_adu``), bilinear between cell centres."""
@@ -76,6 +85,29 @@ class BackgroundMap:
         g = self.level_adu if grid is None else grid
         h, w = self.shape
         return upsample_grid(np.asarray(g, np.float32), h, w, cv2)
+
+
+@njit(cache=True, nogil=True)
+def _interp_at(c, centres):  # pragma: no cover - compiled
+    """(lower index, fraction) of :func:`_interp_index` at one coordinate (its arithmetic)."""
+    n = centres.size
+    if n == 1:
+        return 0, 0.0
+    i0 = min(max(np.searchsorted(centres, c, side="right") - 1, 0), n - 2)
+    return i0, (c - centres[i0]) / (centres[i0 + 1] - centres[i0])
+
+
+@njit(cache=True, nogil=True)
+def _sample_kernel(g, xc, yc, x, y):  # pragma: no cover - compiled
+    """:meth:`BackgroundMap.sample` of the (ny, nx) float64 grid ``g`` at the points (x, y) (float64, px)."""
+    ny, nx = g.shape
+    out = np.empty(x.size)
+    for k in range(x.size):
+        j0, fx = _interp_at(x[k], xc)
+        i0, fy = _interp_at(y[k], yc)
+        j1, i1 = min(j0 + 1, nx - 1), min(i0 + 1, ny - 1)
+        out[k] = (1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1]) + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1])
+    return out
 
 
 def _interp_index(coords: np.ndarray, edges: np.ndarray):
@@ -203,6 +235,16 @@ def _level_weights(y_edges: tuple, x_edges: tuple, samples_per_axis: int):
     return wy, wx
 
 
+@lru_cache(maxsize=16)
+def _kernel_level_weights(y_edges: tuple, x_edges: tuple, samples_per_axis: int):
+    """:func:`_level_weights` as (i0, i1, fy, j0, j1, fx) contiguous int64/float32 arrays for
+    :func:`_residual_cells`; cached, not to be modified (writable: a compiled kernel's signature holds
+    writable arrays)."""
+    (i0, i1, fy), (j0, j1, fx) = _level_weights(y_edges, x_edges, samples_per_axis)
+    i64, f32 = np.int64, np.float32
+    return tuple(np.array(a, t) for a, t in ((i0, i64), (i1, i64), (fy, f32), (j0, i64), (j1, i64), (fx, f32)))
+
+
 def _grid_at_weights(grid: np.ndarray, weights) -> np.ndarray:
     """:func:`grid_at` with the weights of :func:`_level_weights` (the same arithmetic)."""
     (i0, i1, fy), (j0, j1, fx) = weights
@@ -319,11 +361,44 @@ def background_and_noise(
     first = samples(images[0])
     level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
     level = _replace_outlier_cells(level, _median3(nse0))
-    lev_px = _grid_at_weights(level, _level_weights(*grid_key))
-    # all residual sets in one call: (n_images * ny, nx, m) cells
-    res = [to_cells((first if k == 0 else samples(img)) - lev_px, nc, m) for k, img in enumerate(images)]
-    _, nse = robust_level_noise(np.concatenate(res, axis=0), clip_sigma)
+    i0, i1, fy, j0, j1, fx = _kernel_level_weights(*grid_key)
+    # all residual sets in one call: (n_images * ny, nx, m) cells of (samples - interpolated level)
+    res = np.empty((len(images) * nc[0], nc[1], m[0] * m[1]), np.float32)
+    lev = np.ascontiguousarray(level, np.float32)
+    for k, img in enumerate(images):
+        s = np.ascontiguousarray(first if k == 0 else samples(img), np.float32)
+        _residual_cells(s, lev, i0, i1, fy, j0, j1, fx, m[0], m[1], res[k * nc[0] : (k + 1) * nc[0]])
+    _, nse = robust_level_noise(res, clip_sigma)
     return level, [_median3(nse[k * nc[0] : (k + 1) * nc[0]]) for k in range(len(images))]
+
+
+@njit(cache=True, nogil=True)
+def _residual_cells(samples, level, i0, i1, fy, j0, j1, fx, my, mx, out):  # pragma: no cover - compiled
+    """``to_cells(samples - _grid_at_weights(level, weights), ...)`` into ``out`` (ny, nx, my*mx) float32:
+    the level interpolated along x on the grid's rows first, then along y, in float32 (the same arithmetic
+    as :func:`_grid_at_weights`), subtracted and written in cell order."""
+    ny, nx = level.shape
+    n_sy, n_sx = samples.shape
+    one = np.float32(1.0)
+    rows = np.empty((ny, n_sx), np.float32)
+    for k in range(ny):
+        for q in range(n_sx):
+            rows[k, q] = level[k, j0[q]] * (one - fx[q]) + level[k, j1[q]] * fx[q]
+    lev = np.empty(n_sx, np.float32)
+    for p in range(n_sy):
+        a = one - fy[p]
+        b = fy[p]
+        ra = rows[i0[p]]
+        rb = rows[i1[p]]
+        for q in range(n_sx):
+            lev[q] = ra[q] * a + rb[q] * b
+        cy, sy = p // my, p % my
+        for cx in range(nx):
+            o = out[cy, cx, sy * mx : (sy + 1) * mx]
+            sp = samples[p, cx * mx : (cx + 1) * mx]
+            lp = lev[cx * mx : (cx + 1) * mx]
+            for b in range(mx):
+                o[b] = sp[b] - lp[b]
 
 
 def estimate_background(

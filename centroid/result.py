@@ -66,8 +66,9 @@ def _erf(x: np.ndarray) -> np.ndarray:
     return np.sign(x) * (1.0 - poly * np.exp(-x * x))
 
 
-def _pixel_gaussian(u_px: np.ndarray, s_px: float):
-    """Pixel-integrated 1-D Gaussian of σ ``s_px`` at pixel offsets ``u_px`` and its derivative in the centre."""
+def _pixel_gaussian(u_px: np.ndarray, s_px):
+    """Pixel-integrated 1-D Gaussian of σ ``s_px`` (px; a float or an array broadcasting with ``u_px``) at
+    pixel offsets ``u_px`` and its derivative in the centre."""
     a, b = (u_px + 0.5) / (np.sqrt(2.0) * s_px), (u_px - 0.5) / (np.sqrt(2.0) * s_px)
     val = 0.5 * (_erf(a) - _erf(b))
     der = -(np.exp(-a * a) - np.exp(-b * b)) / (np.sqrt(2.0 * np.pi) * s_px)
@@ -110,11 +111,13 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
     stamps = image[(yi[:, None] + o)[:, :, None], (xi[:, None] + o)[:, None, :]].astype(float)
     s = float(np.sqrt(max(psf_sigma_px**2 - 1.0 / 12.0, 0.09)))
     ux, uy = xi[:, None] + o - x_px[idx, None], yi[:, None] + o - y_px[idx, None]
-    px, dpx = _pixel_gaussian(ux, s)
-    py, dpy = _pixel_gaussian(uy, s)
-    ps = (_pixel_gaussian(ux, s * 1.01)[0][:, None, :] * _pixel_gaussian(uy, s * 1.01)[0][:, :, None]) - (
-        px[:, None, :] * py[:, :, None]
-    )
+    # the four profiles (x and y, of σ s and 1.01 s) in one elementwise call: the same values
+    n0 = idx.size
+    s_col = np.repeat(np.array([s, s * 1.01]), 2 * n0)[:, None]
+    val, der = _pixel_gaussian(np.concatenate([ux, uy, ux, uy]), s_col)
+    px, py, px1, py1 = val[:n0], val[n0 : 2 * n0], val[2 * n0 : 3 * n0], val[3 * n0 :]
+    dpx, dpy = der[:n0], der[n0 : 2 * n0]
+    ps = (px1[:, None, :] * py1[:, :, None]) - (px[:, None, :] * py[:, :, None])
     cols = [px[:, None, :] * py[:, :, None], dpx[:, None, :] * py[:, :, None], px[:, None, :] * dpy[:, :, None], ps]
     n, k = idx.size, (2 * r + 1) ** 2
     design = np.stack([c.reshape(n, k) for c in cols] + [np.ones((n, k))], axis=2)  # (n, k, 5)

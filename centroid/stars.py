@@ -83,28 +83,33 @@ class StarMeasurements:
         return self.hot | self.sharp | self.faint | self.extended
 
 
-def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: float = 1.0) -> float:
-    """Effective (pixel-sampled) PSF σ in px from the brightest usable unsaturated stars.
+def _psf_stars(peaks, cand, n_use: int = 8):
+    """The stars (indices of ``cand``, brightest first) whose windows estimate the PSF: the ``n_use`` highest
+    ``peaks`` (background-subtracted centre pixels, in the order of ``cand``), without those above 70 % of the
+    highest when five or more others are left (near-saturated or clipped stars look wider than the PSF)."""
+    if cand.size == 0:
+        return cand
+    lower = peaks < 0.7 * peaks.max()
+    if np.count_nonzero(lower) >= 5:
+        cand, peaks = cand[lower], peaks[lower]
+    return cand[np.argsort(-peaks)][:n_use]
+
+
+def _psf_of_windows(wins, valid, big_r, default_px: float = 1.0) -> float:
+    """Effective (pixel-sampled) PSF σ in px from the (2·``big_r``+1)² windows of the stars of :func:`_psf_stars`.
 
     Gaussian-windowed second moments with a window of σ_w = 1.5 px (then of the
     estimate, if wider), deconvolved (M⁻¹ = C⁻¹ − 1/σ_w²), median over the stars.
-    Stars whose peak exceeds 70 % of the brightest peak are skipped when there are
-    enough others (near-saturated or clipped stars look wider than the PSF).
-    Returns ``default_px`` without usable stars; clipped to [0.5, 4] px.
+    Returns ``default_px`` without stars; clipped to [0.5, 4] px.
     """
-    cand = np.nonzero(usable & valid.all(axis=(1, 2)))[0]
-    if cand.size == 0:
+    if wins.shape[0] == 0:
         return default_px
-    peaks = wins[cand, big_r, big_r]
-    lower = cand[peaks < 0.7 * peaks.max()]
-    if lower.size >= 5:
-        cand = lower
-    cand = cand[np.argsort(-wins[cand, big_r, big_r])][:n_use]
     s_w, est = 1.5, float("nan")
+    n = wins.shape[0]
     for _ in range(2):
         r = int(min(big_r, np.ceil(3.0 * s_w)))
-        st, va = centre_crop(wins[cand], r), centre_crop(valid[cand], r)
-        x, y, ok, _ = windowed_centroid(st, va, np.zeros(cand.size), np.zeros(cand.size), s_w, n_iter=10, tol_px=1e-3)
+        st, va = centre_crop(wins, r), centre_crop(valid, r)
+        x, y, ok, _ = windowed_centroid(st, va, np.zeros(n), np.zeros(n), s_w, n_iter=10, tol_px=1e-3)
         cxx, cyy, _ = windowed_moments(st, va, x, y, s_w)
         width = np.sqrt(0.5 * (cxx + cyy))
         width = width[ok & np.isfinite(width)]
@@ -115,6 +120,18 @@ def _estimate_psf_sigma(wins, valid, usable, big_r, n_use: int = 8, default_px: 
             break
         s_w = est
     return float(np.clip(est, 0.5, 4.0)) if np.isfinite(est) else default_px
+
+
+def _estimate_psf_sigma(img, px, py, bgl, usable) -> float:
+    """Effective PSF σ in px from the brightest usable unsaturated stars whose probe window (radius
+    ``_PROBE_RADIUS_PX``) lies inside the image (:func:`_psf_stars`, :func:`_psf_of_windows`); the probe
+    windows are cut for those (at most 8) stars only."""
+    h, w = img.shape
+    big = _PROBE_RADIUS_PX
+    cand = np.flatnonzero(usable & (px >= big) & (px < w - big) & (py >= big) & (py < h - big))
+    sel = _psf_stars(img[py[cand], px[cand]] - bgl[cand], cand)
+    wins, valid, _ = _windows(img, px[sel], py[sel], big, bgl[sel], None)
+    return _psf_of_windows(wins, valid, big)
 
 
 def _windows(img, px, py, radius_px: int, bgl, sat_thr: float | None):
@@ -244,19 +261,20 @@ def measure_stars(
     n = px.size
     bgl = bg.sample(bg.level_adu, px, py).astype(np.float32)
     nse = bg.sample(bg.noise_adu, px, py)
-    wins, valid, valid_unsat = _windows(img, px, py, _PROBE_RADIUS_PX, bgl, sat_thr)
-    frac, pdx, pdy = _brightest_pixel(wins, valid)
+    r = None if window_radius_px is None else int(window_radius_px)
+    if r is None and psf_sigma_px is not None:
+        r = int(np.clip(np.ceil(3.0 * float(psf_sigma_px)), 2, _PROBE_RADIUS_PX))
+    # windows of radius r once known, else (the PSF estimated) 5×5 ones first for the hot-pixel test
+    core, vcore, valid_unsat = _windows(img, px, py, 2 if r is None else max(r, 2), bgl, sat_thr)
+    frac, pdx, pdy = _brightest_pixel(core, vcore)
     hot = frac > max_peak_fraction
 
-    if psf_sigma_px is None:
-        psf = _estimate_psf_sigma(wins, valid, ~hot & ~merged, _PROBE_RADIUS_PX)
-    else:
-        psf = float(psf_sigma_px)
-    r = int(window_radius_px) if window_radius_px is not None else int(np.clip(np.ceil(3.0 * psf), 2, _PROBE_RADIUS_PX))
-    if r > _PROBE_RADIUS_PX:
-        wins, valid, valid_unsat = _windows(img, px, py, r, bgl, sat_thr)
-    stamp = centre_crop(wins, r)
-    vstamp = centre_crop(valid, r)
+    psf = _estimate_psf_sigma(img, px, py, bgl, ~hot & ~merged) if psf_sigma_px is None else float(psf_sigma_px)
+    if r is None:
+        r = int(np.clip(np.ceil(3.0 * psf), 2, _PROBE_RADIUS_PX))
+        if r != 2:
+            core, vcore, valid_unsat = _windows(img, px, py, r, bgl, sat_thr)
+    stamp, vstamp = core, vcore
 
     x0, y0 = _start_centroid(stamp, vstamp, pdx, pdy, r)
     # window σ: the PSF's, but not below 0.5 px (narrower windows see one pixel and lock onto it)
@@ -301,7 +319,7 @@ def measure_stars(
         psf_sigma_px=psf,
         radius_px=r,
         stamps=stamp,
-        unsaturated=centre_crop(valid_unsat, r),
+        unsaturated=valid_unsat,
         hot=hot,
         sharp=sharp,
         extended=extended,

@@ -212,6 +212,7 @@ def _extend_pinhole(
     v_obs = np.empty((n, 3))
     _unproject_pinhole(q, intr, v_obs)
     R[:, :] = R0
+    hip_out[:] = hip0
     row = row0.copy()
     _residuals(v_obs, cat_vec, row, R, res)
     nearest = np.empty(n, np.int64)

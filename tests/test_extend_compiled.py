@@ -32,16 +32,20 @@ def _case(catalog, seed):
     return xy, Identification(status="identified", method="test", hip=hip, R_cam_icrs=R0, residual_rms_arcsec=1.0)
 
 
-def _both(catalog, xy, ident, field, sigma_arcsec, monkeypatch):
+def _both(catalog, xy, ident, field, sigma_arcsec, monkeypatch, iterations=2):
     a, b = _clone(ident), _clone(ident)
     compiled, ran = extend._extend_compiled, []
     with monkeypatch.context() as m:
         m.setattr(extend, "_extend_compiled", lambda *args: ran.append(compiled(*args)) or ran[-1])
-        extend.extend_by_projection(xy[:, 0], xy[:, 1], a, NOM, catalog, sigma_arcsec, field=field)
+        extend.extend_by_projection(
+            xy[:, 0], xy[:, 1], a, NOM, catalog, sigma_arcsec, field=field, iterations=iterations
+        )
     a.info["compiled"] = ran == [True]
     with monkeypatch.context() as m:
         m.setattr(extend, "_extend_compiled", lambda *args: None)  # the numpy reference
-        extend.extend_by_projection(xy[:, 0], xy[:, 1], b, NOM, catalog, sigma_arcsec, field=field)
+        extend.extend_by_projection(
+            xy[:, 0], xy[:, 1], b, NOM, catalog, sigma_arcsec, field=field, iterations=iterations
+        )
     return a, b
 
 
@@ -92,3 +96,16 @@ def test_field_cut_is_the_numpy_cone_test(catalog, seed):
     want = np.flatnonzero(V[:, 0] * a[0] + V[:, 1] * a[1] + V[:, 2] * a[2] >= np.cos(field.radius_rad))
     np.testing.assert_array_equal(field.rows, want)
     np.testing.assert_array_equal(field.vectors_icrs, V[want])
+
+
+@pytest.mark.parametrize("iterations", [0, 1, 3])
+def test_compiled_extension_at_other_iteration_counts(catalog, iterations, monkeypatch):
+    xy, ident = _case(catalog, 5)
+    field = field_catalog(catalog, ident.R_cam_icrs, NOM)
+    a, b = _both(catalog, xy, _clone(ident), field, 10.0, monkeypatch, iterations=iterations)
+    assert a.info["compiled"]
+    np.testing.assert_array_equal(a.hip, b.hip)
+    assert a.info["extended"] == b.info["extended"]
+    assert (a.info["extended"] == 0) == (iterations == 0)
+    np.testing.assert_allclose(a.R_cam_icrs, b.R_cam_icrs, rtol=0, atol=1e-14)
+    assert abs(a.residual_rms_arcsec - b.residual_rms_arcsec) < 1e-9

@@ -6,8 +6,9 @@ once, each frame by its own exposure. A narrow field's trails from a rate about 
 one constant elongation, which an elliptical PSF gives too: the rate is a trail only when it also
 follows the field as a rate does (roll about the boresight, projection), better than one constant
 elongation (:func:`elongation_tests`). When it does not but the elongation differs between frames
-(the body turned differently during each; an optical elongation is the same in every frame) and at
-least half of the frames with enough stars are trailed significantly on their own, ω is the
+(the body turned differently during each; an optical elongation is the same in every frame), grows
+with the exposure where the exposures differ (an optical one does not) and at least half of the
+frames with enough stars are trailed significantly on their own, ω is the
 component-wise median of the per-frame rates (signs aligned, ω and −ω giving the same trails), its σ
 from their scatter. Otherwise the elongation is the PSF's (``[optics] psf_ellipticity``). ω is
 written only when significant (:attr:`startrack.app.twin.trail.RateFit.significant`), else
@@ -36,6 +37,9 @@ from startrack.app.twin.trail import (
 
 #: Δχ² by which the rate's trails must beat one constant elongation (a PSF's) to be taken as a trail
 FIELD_PATTERN_CHI2 = 9.0
+#: frames that differ are trailed only if their trails grow with the exposure at least as t^this
+#: (when their exposures span a factor 2 or more)
+MIN_EXPOSURE_SLOPE = 0.5
 
 
 def _size_px(f, tf, ok) -> np.ndarray:
@@ -117,7 +121,9 @@ def fit_frames_rate(frames, exposures_s) -> tuple[RateFit, list, str, dict]:
     if glob.significant and tests["field_pattern_chi2"] > FIELD_PATTERN_CHI2:
         return glob, per, "global", tests
     differ = tests["frames_differ_chi2"] > tests["frames_differ_threshold"]
-    if not differ or not fitted or sum(r.significant for r in fitted) * 2 < len(fitted):
+    tests["exposure_slope"] = _exposure_slope(per, exposures_s)
+    grows = not np.isfinite(tests["exposure_slope"]) or tests["exposure_slope"] >= MIN_EXPOSURE_SLOPE
+    if not differ or not grows or not fitted or sum(r.significant for r in fitted) * 2 < len(fitted):
         return _not_a_trail(glob, tests), per, "global", tests
     ref = max(fitted, key=lambda r: r.significance).omega_rad_per_s
     om = np.array([r.omega_rad_per_s * (1.0 if r.omega_rad_per_s @ ref >= 0 else -1.0) for r in fitted])
@@ -136,15 +142,33 @@ def fit_frames_rate(frames, exposures_s) -> tuple[RateFit, list, str, dict]:
     return rate, per, "per-frame median", tests
 
 
+def _exposure_slope(per: list, exposures_s) -> float:
+    """α of ``trail length ∝ t^α`` over the frames with a fitted trail (NaN when their exposures span less
+    than a factor 2): a trail grows with the exposure (α = 1), an optical elongation does not (α = 0)."""
+    pairs = [
+        (float(t), r.median_length_px)
+        for r, t in zip(per, exposures_s)
+        if r is not None and not r.reason and r.median_length_px > 0 and t and t > 0
+    ]
+    if len(pairs) < 3:
+        return float("nan")
+    t, length = np.log(np.array(pairs)).T
+    if np.ptp(t) < np.log(2.0):
+        return float("nan")
+    return float(np.polyfit(t, length, 1)[0])
+
+
 def _not_a_trail(glob: RateFit, tests: dict) -> RateFit:
     """``glob`` with the reason its elongation is taken as the PSF's."""
     if not glob.significant:
         return glob
+    slope = tests.get("exposure_slope", float("nan"))
+    grows = "" if not np.isfinite(slope) else f"; trail length ∝ exposure^{slope:.2f}"
     why = (
-        "the elongation is the same over the field and the frames (rate against one constant elongation "
+        "the elongation is one the PSF gives (rate against one constant elongation "
         f"Δχ² {tests['field_pattern_chi2']:.1f} ≤ {FIELD_PATTERN_CHI2:g}; frames differ by Δχ² "
-        f"{tests['frames_differ_chi2']:.1f} ≤ {tests['frames_differ_threshold']:.1f}): the PSF's own "
-        "([optics] psf_ellipticity), not a trail"
+        f"{tests['frames_differ_chi2']:.1f} against {tests['frames_differ_threshold']:.1f}{grows}, a trail's "
+        f"grows as exposure^1, needed ≥ {MIN_EXPOSURE_SLOPE:g}): [optics] psf_ellipticity, not a trail"
     )
     return replace(glob, reason=why)
 

@@ -40,6 +40,8 @@ import numpy as np
 _KERNELS: list[Kernel] = []
 #: the ahead-of-time module: None before it was looked for, False when there is none (or a stale one)
 _AOT = None
+#: the loaded build: its module, the exports of each kernel and those that call BLAS/LAPACK
+_BUILT: dict = {}
 _JIT_ON = False
 _ENV_JIT = "STARTRACK_JIT"
 _MODULE = "startrack_kernels"
@@ -67,6 +69,8 @@ class Kernel:
         self._dispatcher = None
         self._aot: dict = {}
         _KERNELS.append(self)
+        if _AOT:
+            _take_built(self)
 
     @property
     def export_name(self) -> str:
@@ -167,17 +171,48 @@ def kernels_dir() -> Path:
     return cache_dir() / "kernels"
 
 
-def _stamp() -> str:
-    """What a build depends on: the kernel sources, numba, numpy, Python, the CPU."""
+def _stamp(modules=None) -> str:
+    """What a build depends on: the kernel sources, numba, numpy, Python, the CPU.
+
+    ``modules``: the kernel modules whose sources count (a build records those it compiled, and a
+    process checks the same ones); default :data:`KERNEL_MODULES` and the modules of every kernel
+    declared so far.
+    """
     h = hashlib.sha256()
-    # by module name, not path: a moved checkout or a git worktree of the same sources reuses the build
-    files = {k.__module__: sys.modules[k.__module__].__file__ for k in _KERNELS if k.__module__ in sys.modules}
+    # by module name, not path: a moved checkout or a git worktree of the same sources reuses the build;
+    # the sources are found without importing the modules (a process that only centroids imports
+    # neither the identification nor the calibration kernels)
+    names = _stamped_modules() if modules is None else set(modules)
+    files = {name: _module_file(name) for name in names}
     files[__name__] = __file__
     for name in sorted(files):
         h.update(name.encode())
-        h.update(Path(files[name]).read_bytes())
+        h.update(Path(files[name]).read_bytes() if files[name] else b"<missing>")
     h.update(f"numba {_numba_version()} numpy {np.__version__} {sys.version} {platform.machine()} {_cpu()}".encode())
     return h.hexdigest()[:16]
+
+
+def _stamped_modules() -> list[str]:
+    """:data:`KERNEL_MODULES` and the modules of every kernel declared so far, sorted."""
+    return sorted(set(KERNEL_MODULES) | {k.__module__ for k in _KERNELS if k.__module__ in sys.modules})
+
+
+def _module_file(name: str) -> str | None:
+    """The source file of module ``name``: its ``__file__`` once imported, else found in its package's
+    folders without importing the module (its package is imported; None when not found)."""
+    mod = sys.modules.get(name)
+    if mod is not None and getattr(mod, "__file__", None):
+        return mod.__file__
+    parent, _, leaf = name.rpartition(".")
+    try:
+        spec = importlib.util.find_spec(parent)  # imports the parent's parents, not the parent
+    except (ImportError, ValueError):
+        return None
+    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+        path = Path(folder) / f"{leaf}.py"
+        if path.is_file():
+            return str(path)
+    return None
 
 
 def _numba_version() -> str:
@@ -215,6 +250,7 @@ KERNEL_MODULES = (
     "startrack.centroid.detect",
     "startrack.centroid.measure",
     "startrack.centroid.saturated",
+    "startrack.centroid.smooth",
     "startrack.centroid.sparse",
     "startrack.identify.extend_kernels",
     "startrack.identify.kvector",
@@ -234,8 +270,7 @@ def _load_aot():
     try:
         d = kernels_dir()
         meta = json.loads((d / "build.json").read_text())
-        _kernel_modules()
-        if meta.get("stamp") != _stamp():
+        if meta.get("stamp") != _stamp(meta.get("modules")):
             return
         path = d / meta["file"]
         loader = importlib.machinery.ExtensionFileLoader(_MODULE, str(path))
@@ -244,14 +279,33 @@ def _load_aot():
         loader.exec_module(mod)
     except Exception:  # noqa: BLE001 - no usable build: numba compiles on first use
         return
-    _load_cython_linalg()
-    table = meta.get("exports", {})
+    _BUILT.update(module=mod, exports=meta.get("exports", {}), linalg=set(meta.get("linalg", [])))
     for k in _KERNELS:
-        for text, export in table.get(k.export_name, {}).items():
-            fn = getattr(mod, export, None)
-            if fn is not None:
-                k._aot[tuple(_key_of_text(x) for x in text.split(","))] = fn
+        _take_built(k)
     _AOT = mod
+
+
+def _take_built(k: Kernel) -> None:
+    """Give ``k`` the built functions of its argument types (a kernel of a module imported after the
+    build was loaded takes them when it is declared)."""
+    mod, linalg = _BUILT["module"], _BUILT["linalg"]
+    for text, export in _BUILT["exports"].get(k.export_name, {}).items():
+        fn = getattr(mod, export, None)
+        if fn is not None:
+            key = tuple(_key_of_text(x) for x in text.split(","))
+            k._aot[key] = _linalg_first(k, key, fn) if export in linalg else fn
+
+
+def _linalg_first(kernel: Kernel, key: tuple, fn):
+    """``fn`` (a built kernel that calls BLAS/LAPACK) preceded, on its first call, by
+    :func:`_load_cython_linalg`; the call then puts ``fn`` itself in its place."""
+
+    def first(*args):
+        _load_cython_linalg()
+        kernel._aot[key] = fn
+        return fn(*args)
+
+    return first
 
 
 #: scipy's Cython BLAS and LAPACK modules, from which numba's compiled code takes its linear algebra
@@ -261,14 +315,16 @@ CYTHON_LINALG = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
 def _load_cython_linalg() -> None:
     """Load :data:`CYTHON_LINALG` as modules of their own, without the ``scipy.linalg`` package.
 
-    A kernel that calls ``np.linalg`` imports ``scipy.linalg.cython_lapack`` by name on its first call
-    (numba takes the LAPACK functions from it), and importing it the usual way first imports all of
-    ``scipy.linalg`` (~40 ms and 6 MB of start-up that no kernel uses). Loaded here (the same
-    extension modules, registered under the same names in ``sys.modules``), the kernels' import finds
-    them. A later ``import scipy.linalg`` works as usual; only the attributes
-    ``scipy.linalg.cython_blas``/``cython_lapack`` are then absent (``from scipy.linalg import
-    cython_lapack`` still works). Nothing is done when ``scipy.linalg`` is already imported or scipy
-    is absent; a module that fails to load is left to the usual import.
+    A kernel that calls BLAS or LAPACK (``np.linalg``, a matrix product) imports
+    ``scipy.linalg.cython_blas``/``cython_lapack`` by name on its first such call (numba takes the
+    functions from them), and importing them the usual way first imports all of ``scipy.linalg``
+    (~40 ms and 6 MB of start-up that no kernel uses). Loaded here (the same extension modules,
+    registered under the same names in ``sys.modules``), the kernels' import finds them. It is run
+    before the first call of a built kernel that the build found calling them (``build.json``'s
+    ``linalg``; a process that only centroids loads no scipy). A later ``import scipy.linalg`` works
+    as usual; only the attributes ``scipy.linalg.cython_blas``/``cython_lapack`` are then absent
+    (``from scipy.linalg import cython_lapack`` still works). Nothing is done when ``scipy.linalg`` is
+    already imported or scipy is absent; a module that fails to load is left to the usual import.
     """
     if "scipy.linalg" in sys.modules:
         return
@@ -373,6 +429,41 @@ def _record_signatures() -> None:
 
 
 # ---- the build ----------------------------------------------------------------------------------------
+#: attributes whose use in a kernel's source means BLAS/LAPACK (``np.linalg.*``, ``np.dot``, ``a.dot(b)``)
+_LINALG_NAMES = frozenset({"linalg", "dot", "vdot"})
+
+
+def _calls_linalg(kernel: Kernel, seen: set | None = None) -> bool:
+    """Whether ``kernel``'s source, or that of a kernel it calls by name, uses BLAS/LAPACK: ``np.linalg``,
+    ``np.dot``/``vdot``/``.dot`` or the ``@`` operator (read from the source: a build's compiled code
+    keeps no inspectable IR). A kernel missed here only takes the usual import of ``scipy.linalg``."""
+    import ast
+    import inspect
+    import textwrap
+
+    seen = set() if seen is None else seen
+    if id(kernel) in seen:
+        return False
+    seen.add(id(kernel))
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(kernel.py_func)))
+    except (OSError, TypeError, SyntaxError):
+        return True  # no source to read: assume it does (the modules are then loaded before its first call)
+    by_func = {k.py_func: k for k in _KERNELS}
+    names = kernel.py_func.__globals__
+    for node in ast.walk(tree):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.MatMult):
+            return True
+        if isinstance(node, ast.Attribute) and node.attr in _LINALG_NAMES:
+            return True
+        if isinstance(node, ast.Name) and node.id != kernel.__name__:
+            value = names.get(node.id)  # a Kernel, or its dispatcher once numba took over
+            callee = value if isinstance(value, Kernel) else by_func.get(getattr(value, "py_func", None))
+            if callee is not None and _calls_linalg(callee, seen):
+                return True
+    return False
+
+
 def _numba_type(key: str):
     """The numba type a key of :func:`_type_key` names."""
     from numba.core import types
@@ -410,10 +501,12 @@ def build(workload=None, verbose: bool = True) -> Path:
     cc.target_cpu = "host"  # numba's own compilations target the host too
     cc.verbose = False
     exports: dict[str, dict[str, str]] = {}
+    linalg: list[str] = []
     stale = 0
     for k in _KERNELS:
         met = set(seen.get(k.export_name, []))
         keys = sorted(met | set(known.get(k.export_name, [])))
+        uses_linalg = bool(keys) and _calls_linalg(k)
         for i, key in enumerate(keys):
             try:
                 args = tuple(_numba_type(x) for x in key.split(","))
@@ -429,11 +522,14 @@ def build(workload=None, verbose: bool = True) -> Path:
             export = f"{k.export_name}__{i}"
             cc.export(export, sig)(k.py_func)
             exports.setdefault(k.export_name, {})[key] = export
+            if uses_linalg:
+                linalg.append(export)
     if stale:
         (d / "signatures.json").write_text(json.dumps(known, indent=1, sort_keys=True))
         if verbose:
             print(f"startrack: {stale} recorded argument type(s) the current kernels no longer take were dropped")
-    stamp = _stamp()
+    modules = _stamped_modules()
+    stamp = _stamp(modules)
     with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp:
         cc.output_dir = tmp
         cc.output_file = f"{_MODULE}_{stamp}.so"
@@ -443,7 +539,7 @@ def build(workload=None, verbose: bool = True) -> Path:
     for old in d.glob(f"{_MODULE}_*.so"):
         if old != target:
             old.unlink(missing_ok=True)
-    meta = {"stamp": stamp, "file": target.name, "exports": exports}
+    meta = {"stamp": stamp, "modules": modules, "file": target.name, "exports": exports, "linalg": linalg}
     (d / "build.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     if verbose:
         n = sum(len(v) for v in exports.values())

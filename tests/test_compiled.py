@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from startrack.compiled import _arg_key, _key_of_text, _type_key
+from startrack.compiled import _KERNELS, Kernel, _arg_key, _key_of_text, _type_key
 
 
 def _arrays():
@@ -141,3 +141,86 @@ def test_cython_lapack_loads_without_scipy_linalg(tmp_path):
     start-up, the same answers as numpy's LAPACK, and a later ``import scipy.linalg`` is unaffected."""
     got = _run(_LINALG, tmp_path)
     assert got == {"package": False, "lapack": True, "x": True, "s": True, "same": True}
+
+
+def test_kernels_calling_blas_or_lapack_are_found_in_their_source():
+    """The build marks the kernels whose source (or a kernel they call) uses np.linalg, np.dot or ``@``:
+    before their first call scipy's Cython LAPACK is loaded alone; a centroid-only process loads no scipy."""
+    from startrack import compiled
+    from startrack.identify import kvector, pyramid_kernels
+
+    compiled._kernel_modules()
+    assert compiled._calls_linalg(pyramid_kernels._wahba_fit)  # np.linalg.svd
+    assert not compiled._calls_linalg(kvector.kvector_bounds_many)
+    calls = {k.__module__ for k in compiled._KERNELS if compiled._calls_linalg(k)}
+    assert not {m for m in calls if m.startswith("startrack.centroid")}
+    assert compiled._calls_linalg(_outer_kernel)  # through the kernel it calls
+    assert not compiled._calls_linalg(_plain_kernel)
+
+
+def _inner(a):
+    return np.linalg.det(a)
+
+
+def _outer(a):
+    return _inner_kernel(a) + 1.0
+
+
+def _plain(a):
+    return a.sum()  # "np.linalg" in a comment or a string is not a call
+
+
+_inner_kernel, _outer_kernel, _plain_kernel = (Kernel(f, {}) for f in (_inner, _outer, _plain))
+for _k in (_inner_kernel, _outer_kernel, _plain_kernel):
+    _KERNELS.remove(_k)  # not kernels of the package
+
+
+def test_a_linalg_kernel_loads_the_cython_modules_on_its_first_call(monkeypatch):
+    from startrack import compiled
+
+    loads = []
+    monkeypatch.setattr(compiled, "_load_cython_linalg", lambda: loads.append(1))
+    k = compiled.Kernel(lambda a: a + 1, {})
+    compiled._KERNELS.remove(k)  # not a kernel of the package
+    key = (compiled._F8,)
+    k._aot[key] = compiled._linalg_first(k, key, lambda a: a * 2.0)
+    assert k._aot[key](3.0) == 6.0 and loads == [1]
+    assert k._aot[key](4.0) == 8.0 and loads == [1]  # the built function itself from then on
+
+
+def test_a_kernel_declared_after_the_build_loaded_takes_its_built_functions(monkeypatch):
+    """A process loads the build at its first kernel call and imports the other kernel modules later
+    (a centroid-only process never imports identify's or calibrate's): their kernels take the built
+    functions when declared; the stamp is the same before and after they are imported."""
+    import types
+
+    from startrack import compiled
+
+    def _late(a):
+        return a
+
+    name = f"{__name__}._late"
+    export = name.replace(".", "__")
+    built = types.SimpleNamespace(**{f"{export}__0": lambda a: a * 3.0})
+    monkeypatch.setattr(compiled, "_AOT", built)
+    monkeypatch.setattr(
+        compiled, "_BUILT", {"module": built, "exports": {export: {"float64": f"{export}__0"}}, "linalg": set()}
+    )
+    k = compiled.Kernel(_late, {})
+    compiled._KERNELS.remove(k)
+    assert k(2.0) == 6.0  # the built function, not numba
+
+
+_STAMP_WITHOUT_IMPORTS = """
+import json, sys
+from startrack import compiled
+before = compiled._stamp(); loaded = [m for m in compiled.KERNEL_MODULES if m in sys.modules]
+compiled._kernel_modules()
+same = before == compiled._stamp()
+print(json.dumps({"loaded": loaded, "same": same, "calibrate": "startrack.calibrate" in sys.modules}))
+"""
+
+
+def test_stamp_is_found_without_importing_the_kernel_modules(tmp_path):
+    got = _run(_STAMP_WITHOUT_IMPORTS, tmp_path)
+    assert got == {"loaded": [], "same": True, "calibrate": True}

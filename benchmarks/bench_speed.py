@@ -20,7 +20,8 @@ frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 
 database set-up of the paper camera in a child process, cold (``STARTRACK_CACHE_DIR`` a fresh folder)
 and warm. Every tool sees the same pixels (colour files: the mean of the channels). Identification
 counts sit beside the times so that speed is compared at equal work. OpenCV and tetra3rs run on one
-thread in this process; the child processes run with their defaults (all cores).
+thread in this process, whose allocator keeps freed buffers mapped (:func:`steady_allocator`: every tool
+warm); the child processes run with their defaults (all cores).
 
 Usage: .venv/bin/python benchmarks/run.py speed
        .venv/bin/python benchmarks/bench_speed.py [--quick] [--data DIR] [--sets drifted nominal esa_tetra3 ...]
@@ -744,6 +745,39 @@ def build_kernels(jit: bool) -> str:
     )
 
 
+#: glibc's mmap and trim thresholds (bytes) fixed in this process by :func:`steady_allocator`
+STEADY_MMAP_THRESHOLD, STEADY_TRIM_THRESHOLD = 32 << 20, 64 << 20
+
+
+def steady_allocator() -> str:
+    """Fix glibc's mmap and trim thresholds in this process (``mallopt``); the page's note.
+
+    With glibc's defaults, an allocation above a threshold that moves with what the process freed
+    before is a fresh mapping, paid in page faults when touched. tetra3rs's ``extract_centroids``
+    allocates ~9 MB a call on a 1024² frame: ~2300 page faults (10.5 against 5.9 ms of CPU a frame on a
+    loaded 2-core VM) or none, depending on what ran earlier in the process (its own script pays them on
+    every frame; this process, after the solver's work, sometimes not). Fixed thresholds keep freed
+    buffers mapped, so that both tools' in-process stages are measured warm whatever ran before. The
+    child processes keep the defaults.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        ok = libc.mallopt(-3, STEADY_MMAP_THRESHOLD) == 1 and libc.mallopt(-1, STEADY_TRIM_THRESHOLD) == 1
+    except (OSError, AttributeError):  # not glibc
+        ok = False
+    if not ok:
+        return "allocator: the C library's defaults (no glibc mallopt); in-process stages may pay page faults"
+    return (
+        f"allocator: glibc's mmap threshold fixed at {STEADY_MMAP_THRESHOLD >> 20} MB and its trim threshold at "
+        f"{STEADY_TRIM_THRESHOLD >> 20} MB in this process (`mallopt`), so that no tool's in-process stage pays "
+        "page faults for buffers mapped afresh depending on what ran before (tetra3rs's extraction: ~2300 a "
+        "1024² frame otherwise); the child processes keep the defaults"
+    )
+
+
 def _load_average() -> str:
     try:
         return "(" + ", ".join(f"{x:.1f}" for x in os.getloadavg()) + ")"
@@ -855,6 +889,7 @@ def main(argv=None) -> int:
     command = "python benchmarks/bench_speed.py " + " ".join(argv or [])
     have_tetra3rs, t3, notes = _peers(not args.no_peers)
     notes.append(build_kernels(args.jit))
+    notes.append(steady_allocator())
     load_start = _load_average()
     rows, db_cache = [], {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmpname:

@@ -218,8 +218,31 @@ class Solver:
         n = min(x.size, self.config.max_stars)
         v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
         t1 = time.perf_counter()
+        ladder = None
+        if centroids is not None and self.config.sigma_arcsec is None:
+            from startrack.centroid.result import CentroidFlag
+            from startrack.identify.sigma_start import ladder_for_blobs
+
+            ladder = ladder_for_blobs(
+                self.config.sigma_ladder,
+                self.sigma_arcsec,
+                self.camera.pixel_scale_arcsec(),
+                centroids.flux,
+                centroids.peak_adu,
+                centroids.psf_sigma_px,
+                centroids.sigma_px,
+                usable=(centroids.flags & CentroidFlag.SATURATED) == 0,
+                max_stars=self.config.max_stars,
+            )
         ident, t_post = self._solve(
-            x, y, f if flux is not None else None, v, pixel_level=True, star_sigma_px=s, velocity_kms=vel
+            x,
+            y,
+            f if flux is not None else None,
+            v,
+            pixel_level=True,
+            star_sigma_px=s,
+            velocity_kms=vel,
+            ladder=ladder,
         )
         t2 = time.perf_counter()
         # "identify": everything after centroiding up to the final answer; sub-steps beside it
@@ -252,13 +275,24 @@ class Solver:
         return observer_velocity_kms(obstime_utc, cfg.velocity_kms)
 
     def _solve(
-        self, x, y, flux, v, *, method: str | None = None, pixel_level: bool, star_sigma_px=None, velocity_kms=None
+        self,
+        x,
+        y,
+        flux,
+        v,
+        *,
+        method: str | None = None,
+        pixel_level: bool,
+        star_sigma_px=None,
+        velocity_kms=None,
+        ladder=None,
     ):
         """The σ ladder around chain → (extend → audit → final fit, iterated) → false-match test.
 
         ``x``, ``y``: every centroid (NaN where a vector is behind the camera);
         ``v``: unit vectors of the first ones (the chain's input); ``star_sigma_px``:
-        each centroid's 1σ per axis when the centroider measured it. Returns the
+        each centroid's 1σ per axis when the centroider measured it; ``ladder``: the σ factors to try,
+        in order (default the config's; :func:`startrack.identify.sigma_start.ladder_for_blobs`). Returns the
         Identification (hip aligned with ``x``) and the milliseconds spent after
         the chain (extension, audit, fit, test).
         """
@@ -267,7 +301,10 @@ class Solver:
         from startrack.identify.result import FAILED
 
         m = method or self.config.method
-        ladder = (1.0,) if self.config.sigma_arcsec is not None else tuple(self.config.sigma_ladder)
+        if self.config.sigma_arcsec is not None:
+            ladder = (1.0,)
+        elif ladder is None:
+            ladder = tuple(self.config.sigma_ladder)
         t0 = time.perf_counter()
         n_trials = 0
         t_post = 0.0

@@ -150,7 +150,14 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
 
 
 def _false_detections(fm: FrameMeasurement, res, deep_catalog, radius_px: float = 2.0) -> None:
-    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit."""
+    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit.
+
+    The radius grows to twice the identified stars' RMS residual (``camera_rms_px``) where that is
+    larger, so that real stars displaced as the identified ones are (98 % of a 2-D Gaussian scatter)
+    are not counted as false stars (feb16: 3–4.6 px residuals put half of its unidentified detections
+    within 6 px of a catalogue star)."""
+    if np.isfinite(fm.camera_rms_px):
+        radius_px = max(float(radius_px), 2.0 * float(fm.camera_rms_px))
     from startrack.camera import stars_in_view
 
     cents = res.centroids

@@ -79,10 +79,6 @@ def box_sums(img: np.ndarray, filter_px: int, cv2=None) -> BoxSums:
 # rounding ties).
 
 
-#: segments of box means up to this length (px) are computed by scalar loops (:func:`_short_segment`)
-_SHORT_SEGMENT_PX = 48
-
-
 @njit(cache=True, nogil=True)
 def _reflect(i, n):  # pragma: no cover - compiled
     """``cv2.BORDER_REFLECT`` index (fedcba|abcdef) for -n <= i < 2n."""
@@ -180,69 +176,22 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
 
 
 @njit(cache=True, nogil=True)
-def _short_segment(img, y, x0, x1, r, div, col, acc, out):  # pragma: no cover - compiled
-    """:func:`box_mean_segment` into ``out[y, x0:x1]`` with scalar loops and no array views (whose reference
-    counting dominates short segments): the same additions in the same order, the same quotient."""
-    h, w = img.shape
-    for k in range(x1 - x0 + 2 * r):
-        xx = _reflect(x0 - r + k, w)
-        col[k] = img[_reflect(y - r, h), xx]
-        for d in range(1, 2 * r + 1):
-            col[k] += img[_reflect(y - r + d, h), xx]
-    for k in range(x1 - x0):
-        acc[0] = col[k]
-        for j in range(1, 2 * r + 1):
-            acc[0] += col[k + j]
-        if div < 0:
-            out[y, x0 + k] = acc[0] * -div
-        else:
-            out[y, x0 + k] = acc[0] / div
-
-
-@njit(cache=True, nogil=True)
 def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
     """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``.
 
-    Row by row over the union of the rectangles' spans on that row (overlaps computed once, the gaps not at
-    all; a mean does not depend on the segment it is computed in): short segments by :func:`_short_segment`,
-    long ones by :func:`box_mean_segment`'s vector loops.
+    Row by row, from the leftmost to the rightmost rectangle on that row (overlapping rectangles are
+    computed once; a mean does not depend on the segment it is computed in).
     """
     h, w = img.shape
-    start = np.zeros(h + 1, np.int64)  # the rectangles' spans bucketed by row (a counting sort)
+    row_lo = np.full(h, w, np.int64)
+    row_hi = np.zeros(h, np.int64)
     for k in range(x_lo.size):
-        if x_hi[k] > x_lo[k]:
-            for y in range(y_lo[k], y_hi[k]):
-                start[y + 1] += 1
+        for y in range(y_lo[k], y_hi[k]):
+            row_lo[y] = min(row_lo[y], x_lo[k])
+            row_hi[y] = max(row_hi[y], x_hi[k])
     for y in range(h):
-        start[y + 1] += start[y]
-    lo_of = np.empty(start[h], np.int64)
-    hi_of = np.empty(start[h], np.int64)
-    fill = start[:h].copy()
-    for k in range(x_lo.size):
-        if x_hi[k] > x_lo[k]:
-            for y in range(y_lo[k], y_hi[k]):
-                lo_of[fill[y]] = x_lo[k]
-                hi_of[fill[y]] = x_hi[k]
-                fill[y] += 1
-    for y in range(h):
-        a, b = start[y], start[y + 1]
-        for i in range(a + 1, b):  # the row's few spans by their left end (insertion sort)
-            lo, hi, j = lo_of[i], hi_of[i], i
-            while j > a and lo_of[j - 1] > lo:
-                lo_of[j], hi_of[j] = lo_of[j - 1], hi_of[j - 1]
-                j -= 1
-            lo_of[j], hi_of[j] = lo, hi
-        i = a
-        while i < b:
-            lo, hi = lo_of[i], hi_of[i]
-            i += 1
-            while i < b and lo_of[i] <= hi:
-                hi = max(hi, hi_of[i])
-                i += 1
-            if hi - lo <= _SHORT_SEGMENT_PX:
-                _short_segment(img, y, lo, hi, r, div, col, acc, out)
-            else:
-                box_mean_segment(img, y, lo, hi, r, div, col, acc, out[y, lo:])
+        if row_hi[y] > row_lo[y]:
+            box_mean_segment(img, y, row_lo[y], row_hi[y], r, div, col, acc, out[y, row_lo[y] :])
 
 
 def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):

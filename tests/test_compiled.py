@@ -203,6 +203,7 @@ def test_a_kernel_declared_after_the_build_loaded_takes_its_built_functions(monk
     export = name.replace(".", "__")
     built = types.SimpleNamespace(**{f"{export}__0": lambda a: a * 3.0})
     monkeypatch.setattr(compiled, "_AOT", built)
+    monkeypatch.setattr(compiled, "_JIT_ON", False)  # an earlier test of this process may have switched
     monkeypatch.setattr(
         compiled, "_BUILT", {"module": built, "exports": {export: {"float64": f"{export}__0"}}, "linalg": set()}
     )

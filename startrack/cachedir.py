@@ -34,7 +34,7 @@ class CacheEntry:
     @property
     def kind(self) -> str:
         """What it caches: the file name up to its key (``pyramid``, ``ndsia-triangles``, ``hip2``)."""
-        return self.path.stem.rsplit("-", 1)[0]
+        return self.path.stem if self.path.name in NAMES else self.path.stem.rsplit("-", 1)[0]
 
 
 def max_cache_bytes(max_mb: float | None = None) -> int:

@@ -76,6 +76,6 @@ def test_size_estimates_file_is_a_cache_file(tmp_path):
 
     (tmp_path / ESTIMATES_FILE).write_text("{}\n")
     (tmp_path / "notes.json").write_text("{}\n")  # not startrack's: left alone
-    assert [e.path.name for e in cachedir.entries(tmp_path)] == [ESTIMATES_FILE]
+    assert [(e.path.name, e.kind) for e in cachedir.entries(tmp_path)] == [(ESTIMATES_FILE, "size-estimates")]
     cachedir.clear(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.json"]

@@ -386,19 +386,19 @@ def _residual_cells(samples, level, i0, i1, fy, j0, j1, fx, my, mx, out):  # pra
             rows[k, q] = level[k, j0[q]] * (one - fx[q]) + level[k, j1[q]] * fx[q]
     lev = np.empty(n_sx, np.float32)
     for p in range(n_sy):
-        a = one - fy[p]
-        b = fy[p]
+        w0 = one - fy[p]
+        w1 = fy[p]
         ra = rows[i0[p]]
         rb = rows[i1[p]]
         for q in range(n_sx):
-            lev[q] = ra[q] * a + rb[q] * b
+            lev[q] = ra[q] * w0 + rb[q] * w1
         cy, sy = p // my, p % my
         for cx in range(nx):
             o = out[cy, cx, sy * mx : (sy + 1) * mx]
             sp = samples[p, cx * mx : (cx + 1) * mx]
             lp = lev[cx * mx : (cx + 1) * mx]
-            for b in range(mx):
-                o[b] = sp[b] - lp[b]
+            for t in range(mx):
+                o[t] = sp[t] - lp[t]
 
 
 def estimate_background(

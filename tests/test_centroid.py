@@ -864,3 +864,31 @@ def test_box_means_in_kernels_equal_the_box_filter(filter_px):
         for k in range(3):
             ys, xs = slice(max(y_lo[k], 0), y_hi[k]), slice(max(x_lo[k], 0), min(x_hi[k], 57))
             close(box.sum_adu[ys, xs], ref[ys, xs])
+
+
+def test_compiled_background_paths_equal_their_numpy_references():
+    """The residual cells and the map's point samples computed in compiled passes are bit for bit the numpy
+    arithmetic they replace (background level interpolated on the sub-sample grid, bilinear samples)."""
+    from startrack.centroid import background as bgm
+
+    rng = np.random.default_rng(7)
+    h, w = 300, 420
+    ye, xe = bgm.cell_edges(h, 64), bgm.cell_edges(w, 64)
+    key = (tuple(int(e) for e in ye), tuple(int(e) for e in xe), 16)
+    iy, ix, m = bgm.sample_grid(ye, xe, 16)
+    nc = (ye.size - 1, xe.size - 1)
+    level = rng.normal(100.0, 7.0, nc).astype(np.float32)
+    samples = rng.normal(100.0, 9.0, (iy.size, ix.size)).astype(np.float32)
+    ref = bgm.to_cells(samples - bgm._grid_at_weights(level, bgm._level_weights(*key)), nc, m)
+    out = np.empty_like(ref)
+    bgm._residual_cells(samples, level, *bgm._kernel_level_weights(*key), m[0], m[1], out)
+    np.testing.assert_array_equal(out, ref)
+    bg = bgm.BackgroundMap(level_adu=level, noise_adu=level, y_edges_px=ye, x_edges_px=xe, shape=(h, w))
+    x, y = rng.uniform(-3, w + 3, 500), rng.uniform(-3, h + 3, 500)
+    g = level.astype(float)
+    j0, fx = bgm._interp_index(x, xe)
+    i0, fy = bgm._interp_index(y, ye)
+    j1, i1 = np.minimum(j0 + 1, nc[1] - 1), np.minimum(i0 + 1, nc[0] - 1)
+    want = (1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1]) + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1])
+    np.testing.assert_array_equal(bg.sample(level, x, y), want)
+    np.testing.assert_array_equal(bg.sample(level, x.reshape(20, 25), y.reshape(20, 25)), want.reshape(20, 25))

@@ -69,7 +69,9 @@ class BackgroundMap:
         shape = np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape
         if x.ndim == 1 and x.shape == y.shape:  # one compiled pass (the same arithmetic as below)
             xc, yc = self._centres
-            return _sample_kernel(np.ascontiguousarray(grid, float), xc, yc, x, y).reshape(shape)
+            f8 = np.float64
+            g, xk, yk = (np.ascontiguousarray(a, f8) for a in (grid, x, y))
+            return _sample_kernel(g, xc, yc, xk, yk).reshape(shape)
         g = grid.astype(float)
         ny, nx = g.shape
         j0, fx = _interp_index(x, self.x_edges_px)

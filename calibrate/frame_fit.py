@@ -569,7 +569,7 @@ def _f_test_p_value(base: FrameFit, free: FrameFit, sigma_is_floor: bool = False
     if sigma_is_floor:
         var = max(free.chi2 / max(free.dof, 1), 1.0)
         return float(np.exp(-0.5 * gain / var))  # survival function of χ²₂
-    from scipy.special import fdtrc
-
     var = max(free.chi2 / free.dof, 1e-300)
-    return float(fdtrc(2.0, float(free.dof), 0.5 * gain / var))
+    # survival function of F(2, d) at x, in closed form (scipy.special's fdtrc, without its ~0.1 s import)
+    d = float(free.dof)
+    return float((1.0 + 2.0 * (0.5 * gain / var) / d) ** (-0.5 * d))

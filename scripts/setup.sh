@@ -46,6 +46,9 @@ fi
 # Kernels compiled ahead of time, so that no startrack process pays numba's import (~0.5 s, ~110 MB);
 # without a C compiler this fails and the kernels are compiled by numba on first use instead.
 "$VENV/bin/python" -m startrack.app.kernels --if-stale || echo "setup: kernels will be compiled by numba on first use"
+# Bytecode written as a (non-editable) install writes it, so that processes run with
+# PYTHONDONTWRITEBYTECODE set do not compile startrack's sources again at every start (~0.1 s).
+"$VENV/bin/python" -m compileall -q startrack render centroid identify calibrate >/dev/null || true
 
 if [ "$PEERS" = 1 ]; then
     CONS=""; "$VENV/bin/python" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' || CONS="-c constraints-debian12.txt"

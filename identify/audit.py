@@ -19,40 +19,32 @@ def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float | None = None):
     import and the deep catalogue's tree more to build, in every process): the stars of a cone around
     ``w`` are scanned, the cone ``margin_rad`` wider than ``w`` spreads (default: three times the
     radius that holds ``k`` stars on average); a direction whose k-th neighbour lies beyond that
-    margin is scanned against every star, so the answer is exact either way.
+    margin is scanned against every star, so the answer is exact either way. The cone test and the
+    scan are one compiled pass over the catalogue
+    (:func:`startrack.identify.audit_kernels._nearest_in_cone`, no BLAS); equal dot products rank the
+    lower row first, equal distances keep that order.
     """
-    w = np.asarray(w, float).reshape(-1, 3)
-    v = np.asarray(vectors_icrs, float)
+    from startrack.identify.audit_kernels import _nearest_in_cone
+
+    w = np.ascontiguousarray(np.asarray(w, float).reshape(-1, 3))
+    v = np.ascontiguousarray(vectors_icrs, float)
     n, k = w.shape[0], min(k, v.shape[0])
     if n == 0 or k == 0:
         return np.zeros((n, k)), np.zeros((n, k), np.int64)
     if margin_rad is None:
         margin_rad = min(3.0 * np.sqrt(4.0 * k / v.shape[0]), np.pi)  # k stars per π r² of 4π sr
     axis = w.sum(axis=0)
-    axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else w[0]
-    spread = float(np.arccos(np.clip((w @ axis).min(), -1.0, 1.0)))
-    rows = np.flatnonzero(v @ axis >= np.cos(min(spread + margin_rad, np.pi)))
-    d, j = _scan(w, v, rows, k)
-    far = d[:, -1] > 2 * np.sin(margin_rad / 2) if rows.size >= k else np.ones(n, bool)
+    norm = float(np.sqrt(axis @ axis))
+    axis = axis / norm if norm > 0 else w[0].copy()
+    spread = float(np.arccos(np.clip(np.min(w @ axis), -1.0, 1.0)))
+    d, j = np.empty((n, k)), np.empty((n, k), np.int64)
+    count = _nearest_in_cone(w, v, axis, float(np.cos(min(spread + margin_rad, np.pi))), d, j)
+    far = d[:, -1] > 2 * np.sin(margin_rad / 2) if count >= k else np.ones(n, bool)
     if np.any(far):  # a star outside the cone could be nearer than the k-th found
-        d[far], j[far] = _scan(w[far], v, np.arange(v.shape[0]), k)
+        df, jf = np.empty((int(far.sum()), k)), np.empty((int(far.sum()), k), np.int64)
+        _nearest_in_cone(np.ascontiguousarray(w[far]), v, axis, -np.inf, df, jf)
+        d[far], j[far] = df, jf
     return d, j
-
-
-def _scan(w, v, rows, k):
-    """The ``k`` nearest of ``v[rows]`` to each ``w``, nearest first (chord distances, rows of ``v``)."""
-    if rows.size < k:
-        return np.full((w.shape[0], k), np.inf), np.zeros((w.shape[0], k), np.int64)
-    dots = w @ v[rows].T
-    part = np.empty((w.shape[0], k), np.int64)
-    at = np.arange(w.shape[0])
-    for t in range(k):  # k (3) argmax passes: cheaper than a partition of every row
-        part[:, t] = np.argmax(dots, axis=1)
-        dots[at, part[:, t]] = -np.inf
-    cand = rows[part]
-    d = np.linalg.norm(w[:, None, :] - v[cand], axis=2)
-    order = np.argsort(d, axis=1, kind="stable")
-    return np.take_along_axis(d, order, axis=1), np.take_along_axis(cand, order, axis=1)
 
 
 #: stars compared with each identified star's residual (its scatter's estimate), at least

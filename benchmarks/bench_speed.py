@@ -736,12 +736,18 @@ def build_kernels(jit: bool) -> str:
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "-m", "startrack.app.kernels"], capture_output=True, text=True)
     took = time.perf_counter() - t0
+    # bytecode as an install (and scripts/setup.sh) writes it: with PYTHONDONTWRITEBYTECODE set, a child
+    # would otherwise compile startrack's sources at every start (the peers' packages have theirs)
+    root = Path(__file__).resolve().parent.parent
+    folders = [str(root / d) for d in ("startrack", "render", "centroid", "identify", "calibrate")]
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *folders], capture_output=True)
     if run.returncode != 0:
         last = (run.stderr.strip().splitlines() or ["no message"])[-1]
         return f"kernels: the ahead-of-time build failed ({last[:200]}); numba compiles them on first use"
     return (
         f"kernels: built ahead of time first (`python -m startrack.app.kernels`, {took:.0f} s, as an install "
-        "would), so that no startrack process imports numba; `--jit` measures numba's compilation on first use"
+        "would), so that no startrack process imports numba, and the sources' bytecode compiled (`compileall`, "
+        "as scripts/setup.sh does); `--jit` measures numba's compilation on first use"
     )
 
 

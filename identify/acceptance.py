@@ -106,19 +106,23 @@ def log10_binomial_sf(k, n, p) -> np.ndarray:
     k = np.asarray(k, float)
     n = np.broadcast_to(np.asarray(n, float), k.shape)
     p = np.broadcast_to(np.clip(np.asarray(p, float), 0.0, 1.0), k.shape)
-    out = np.full(k.shape, LOG10_FLOOR)
     certain = (k <= 0) | (p >= 1.0) & (k <= n)
-    out[certain] = 0.0
     live = ~certain & (k <= n) & (p > 0)
+    if k.ndim and live.all():  # the usual case: no element to pick out or put back
+        return _log10_sf_live(k, n, p)
+    out = np.full(k.shape, LOG10_FLOOR)
+    out[certain] = 0.0
     if np.any(live):
-        kk, nn, pp = k[live], n[live], p[live]
-        sf = betainc(kk, nn - kk + 1.0, pp)
-        with np.errstate(divide="ignore"):
-            direct = np.log10(sf)
-        bound = (gammaln(nn + 1) - gammaln(kk + 1) - gammaln(nn - kk + 1) + kk * np.log(pp)) / np.log(10.0)
-        val = np.where(sf > 1e-290, direct, np.minimum(bound, 0.0))
-        out[live] = np.maximum(val, LOG10_FLOOR)
+        out[live] = _log10_sf_live(k[live], n[live], p[live])
     return out
+
+
+def _log10_sf_live(k, n, p) -> np.ndarray:
+    """:func:`log10_binomial_sf` where ``0 < k <= n`` and ``0 < p < 1``."""
+    sf = betainc(k, n - k + 1.0, p)
+    direct = np.log10(np.maximum(sf, 1e-300))  # (used only where sf > 1e-290)
+    bound = (gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1) + k * np.log(p)) / np.log(10.0)
+    return np.maximum(np.where(sf > 1e-290, direct, np.minimum(bound, 0.0)), LOG10_FLOOR)
 
 
 def false_match_test(

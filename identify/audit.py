@@ -155,6 +155,12 @@ def blend_outliers(q_px, pred_px, flux=None, probability: float = RESIDUAL_OUTLI
     return out
 
 
+def _nanmedian(a) -> float:
+    """``np.nanmedian`` of a 1-D array, by ``np.median`` when it holds no NaN (the same value, without
+    the NaN handling's copies)."""
+    return np.nanmedian(a) if np.isnan(a).any() else np.median(a)
+
+
 def audit_identifications(
     x_px,
     y_px,
@@ -207,9 +213,10 @@ def audit_identifications(
     if flux is not None:
         f = np.asarray(flux, float)[sel]
         good = f > 0
-        if np.count_nonzero(good) >= 3 and np.ptp(f[good]) > 0:
+        fg = f[good]
+        if fg.size >= 3 and fg.max() > fg.min():
             m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
-            m_obs = m_inst + np.nanmedian(m_assigned[good] - m_inst[good])
+            m_obs = m_inst + _nanmedian(m_assigned[good] - m_inst[good])
             photometry_keeps = np.isfinite(m_obs)[:, None] & (
                 (np.abs(m_obs - m_assigned) + photometric_margin_mag)[:, None] < np.abs(m_obs[:, None] - deep.mag[j])
             )

@@ -32,8 +32,7 @@ def acceptance_at(
     pred = cam.project(r @ R.T)
     resid = np.linalg.norm(pred - q[sel], axis=1)
     rows, _, _ = stars_in_view_field(field if field is not None else catalog, R, cam)
-    finite = np.all(np.isfinite(q), axis=1)
-    n_obs = int(np.count_nonzero(cam.in_image(q[finite]))) if np.any(finite) else 0
+    n_obs = int(np.count_nonzero(cam.in_image(q)))  # a non-finite centroid is in no image
     return false_match_test(
         resid,
         n_observed=max(n_obs, sel.size),

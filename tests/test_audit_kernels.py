@@ -104,6 +104,30 @@ def test_k_beyond_the_catalogue_and_equal_distances():
     assert np.array_equal(j, j_np) and np.array_equal(d, d_np)
 
 
+def test_equal_dot_products_rank_the_lower_row_first():
+    """A tie of dot products (and distances) gives the lower row first, as the numpy version's argmax."""
+    cat = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    w = np.array([[1.0, 0.0, 1.0]]) / np.sqrt(2.0)
+    d, j = nearest_stars(w, cat, k=2)
+    d_np, j_np = _nearest_numpy(w, cat, k=2)
+    assert j.tolist() == [[0, 1]] and np.array_equal(j, j_np) and np.array_equal(d, d_np)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("pole", [1.0, -1.0])
+def test_fields_at_the_poles(seed, pole):
+    """A cone holding a pole (the band of z is a cap) or just off it."""
+    rng = np.random.default_rng(seed)
+    cat = _sphere(rng, 20000)
+    for off_deg in (0.0, 8.0, 14.0):
+        axis = np.array([np.sin(np.radians(off_deg)), 0.0, pole * np.cos(np.radians(off_deg))])
+        w = axis + np.radians(10.0) * rng.normal(size=(30, 3)) / 2
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        d, j = nearest_stars(w, cat, k=3)
+        d_bf, j_bf = _brute(w, cat, 3)
+        assert np.array_equal(j, j_bf) and np.allclose(d, d_bf, rtol=1e-13, atol=1e-16)
+
+
 def test_nearest_stars_of_nothing():
     d, j = nearest_stars(np.zeros((0, 3)), _sphere(np.random.default_rng(0), 10))
     assert d.shape == (0, 3) and j.shape == (0, 3)

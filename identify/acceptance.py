@@ -34,11 +34,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import betainc, gammaln
+
+# the binomial tail, summed without scipy.special (whose import costs ~0.1-0.2 s a process);
+# LOG10_FLOOR: log10 floor of a probability (below double precision's smallest normal number)
+from startrack.identify.binomial import LOG10_FLOOR, log10_binomial_sf
 
 DEFAULT_THRESHOLD = 1e-8
-# log10 floor of a probability (below double precision's smallest normal number)
-LOG10_FLOOR = -300.0
 
 
 @dataclass
@@ -94,35 +95,6 @@ class Acceptance:
             "match_radius_px": float(self.match_radius_px),
             "n_trials": int(self.n_trials),
         }
-
-
-def log10_binomial_sf(k, n, p) -> np.ndarray:
-    """log10 P(X >= k) for X ~ Binomial(n, p), elementwise, accurate far into the tail.
-
-    ``k <= 0`` gives 0 (certain); ``k > n`` gives the floor. Where the regularised
-    incomplete beta function underflows, the bound ``C(n, k) p^k`` (tight in the
-    far tail) is used.
-    """
-    k = np.asarray(k, float)
-    n = np.broadcast_to(np.asarray(n, float), k.shape)
-    p = np.broadcast_to(np.clip(np.asarray(p, float), 0.0, 1.0), k.shape)
-    certain = (k <= 0) | (p >= 1.0) & (k <= n)
-    live = ~certain & (k <= n) & (p > 0)
-    if k.ndim and live.all():  # the usual case: no element to pick out or put back
-        return _log10_sf_live(k, n, p)
-    out = np.full(k.shape, LOG10_FLOOR)
-    out[certain] = 0.0
-    if np.any(live):
-        out[live] = _log10_sf_live(k[live], n[live], p[live])
-    return out
-
-
-def _log10_sf_live(k, n, p) -> np.ndarray:
-    """:func:`log10_binomial_sf` where ``0 < k <= n`` and ``0 < p < 1``."""
-    sf = betainc(k, n - k + 1.0, p)
-    direct = np.log10(np.maximum(sf, 1e-300))  # (used only where sf > 1e-290)
-    bound = (gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1) + k * np.log(p)) / np.log(10.0)
-    return np.maximum(np.where(sf > 1e-290, direct, np.minimum(bound, 0.0)), LOG10_FLOOR)
 
 
 def false_match_test(

@@ -252,6 +252,7 @@ KERNEL_MODULES = (
     "startrack.centroid.saturated",
     "startrack.centroid.smooth",
     "startrack.centroid.sparse",
+    "startrack.identify.audit_kernels",
     "startrack.identify.binomial",
     "startrack.identify.extend_kernels",
     "startrack.identify.kvector",

@@ -61,4 +61,21 @@ def smeared_positions(camera, v_cam, rate_rad_per_s, exposure_s: float, n_steps:
     return camera.project(vv)
 
 
-__all__ = ["path_rotations", "smear_steps", "smeared_positions"]
+def trail_ends(camera, v_cam, rate_rad_per_s, exposure_s: float) -> np.ndarray:
+    """Pixel positions (2, N, 2) of directions ``v_cam`` (N, 3) at the exposure's start and end (τ = ∓t/2).
+
+    The trail a star's light lies along: its smeared image is the PSF spread uniformly over the
+    path between them (a constant rate sweeps it at constant speed, so the light centre is the
+    mid-exposure position). The path is an arc about ω; the segment between its ends differs from
+    it by the sagitta ``r (|ω| t)² / 8`` (px, r the distance from the rate axis's image in px):
+    0.002 px for a 0.25 °/s roll 700 px off axis in 1 s.
+    """
+    v = np.asarray(v_cam, float)
+    w = np.asarray(rate_rad_per_s, float)
+    speed = float(np.linalg.norm(w))
+    taus = np.array([-0.5, 0.5]) * float(exposure_s)
+    Rs = np.repeat(np.eye(3)[None], 2, axis=0) if speed == 0.0 else rotation_from_axis_angle(w, -speed * taus)
+    return camera.project(np.einsum("kij,nj->kni", Rs, v))
+
+
+__all__ = ["path_rotations", "smear_steps", "smeared_positions", "trail_ends"]

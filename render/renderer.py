@@ -49,7 +49,7 @@ from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_
 from startrack.camera import stars_in_view
 from startrack.geometry import rotation_exp
 from startrack.render.correlated import correlated_adu
-from startrack.render.motion import smear_steps, smeared_positions
+from startrack.render.motion import smear_steps, smeared_positions, trail_ends
 from startrack.render.optics import psf_sigma_at, throughput_map, vignetting_throughput
 from startrack.render.output import stored_levels
 from startrack.render.psf import accumulate, psf_stamps
@@ -234,6 +234,10 @@ class Renderer:
             {"hip": int(h), "x": float(p[0]), "y": float(p[1]), "mag": float(m), "flux_e": float(f)}
             for h, p, m, f in zip(self.catalog.hip[rows], px, mag, flux)
         ]
+        if n_steps > 1:  # a trailed star's light lies along its trail: the truth records its ends
+            ends = trail_ends(self.actual, v, rate, sc.sensor.exposure_s)
+            for s, a, b in zip(stars, ends[0], ends[1]):
+                s["trail_px"] = [[float(a[0]), float(a[1])], [float(b[0]), float(b[1])]]
         spikes = [
             {"x": float(x), "y": float(y), "mag": float(m), "flux_e": float(f)}
             for x, y, m, f in zip(sx, sy, smag, sflux)
@@ -288,7 +292,10 @@ class Renderer:
             ``roll_deg`` (boresight, tetra3 roll), ``stars`` (every rendered
             catalogue star, brightest first: ``hip``, ``x``, ``y`` (px, actual
             camera, mid-exposure), ``mag`` (Hp), ``flux_e`` (expected electrons, colour term
-            and vignetting included)), ``spikes`` (``x``, ``y``, ``mag``, ``flux_e``),
+            and vignetting included), and ``trail_px`` when the rate smears the stars: the
+            trail's ends ``[[x, y] at the exposure's start, [x, y] at its end]``, px, between
+            which its light lies, :func:`startrack.render.motion.trail_ends`), ``spikes``
+            (``x``, ``y``, ``mag``, ``flux_e``),
             ``hot_pixels`` (``x``, ``y``, and ``e_per_s`` with a hot-pixel map),
             ``obstime_utc`` (ISO 8601 UTC of the scene's ``[observer]``, or None) and
             ``observer_velocity_kms`` (the velocity that aberrated the stars, km/s, ICRS

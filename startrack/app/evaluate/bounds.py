@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from startrack.app.truth import MATCH_RADIUS_PX
+from startrack.app.truth import MATCH_RADIUS_PX, nearest_true_hip, truth_star_trails
 
 BOUND_KEYS = (
     "boresight_bound_arcsec",
@@ -125,8 +125,9 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
     Returns
     -------
     r_icrs : (M, 3)
-        The true ICRS directions of the truth stars nearest (within :data:`MATCH_RADIUS_PX`) to
-        identified centroids (each truth star once).
+        The true ICRS directions of the truth stars nearest (within :data:`MATCH_RADIUS_PX` of
+        their positions, or of their trails on a trailed frame) to identified centroids (each
+        truth star once).
     sigma_px : (M,) or float or None
         The centroider's σ of those centroids (a centroid within 0.5 px of the identified one), else
         the measured scatter of the centroids about the truth positions, per axis (RMS over both
@@ -139,8 +140,8 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
     if not stars or q.shape[0] == 0:
         return np.zeros((0, 3)), None
     tx = np.array([[s["x"], s["y"]] for s in stars], float)
-    d, idx = cKDTree(tx).query(q, k=1)
-    near = d <= MATCH_RADIUS_PX
+    idx = nearest_true_hip(q, tx, np.arange(len(stars)), MATCH_RADIUS_PX, truth_star_trails(truth))  # trails too
+    near = idx >= 0
     idx, keep = np.unique(idx[near], return_index=True)
     q = q[near][keep]
     r = actual.unproject(tx[idx]) @ np.asarray(R_true, float)  # camera → ICRS

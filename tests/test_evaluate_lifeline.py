@@ -60,6 +60,8 @@ def _start(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=err,
         start_new_session=True,  # its own process group: SIGINT to the group is a terminal's Ctrl-C
+        # a shell's background job (make test &) inherits SIGINT ignored; a terminal's command does not
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     err.close()
     assert _wait_until(lambda: len(_workers_of(proc.pid)) >= 2 or proc.poll() is not None), "no workers started"

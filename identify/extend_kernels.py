@@ -17,6 +17,7 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.geometry import ARCSEC_PER_RAD
+from startrack.identify.pyramid_kernels import _wahba_rows
 
 
 @njit(cache=True, nogil=True)
@@ -93,22 +94,8 @@ def _in_view_pinhole(fvec, R, intr, cos_cone, box, idx_out, pred_out):
     ``fvec``: (M, 3) ICRS vectors; ``cos_cone``: cosine of the view cone's half angle; ``box``: (lo, right,
     bottom) pixel bounds. Writes the rows of ``fvec`` in view (ascending) and their pixels; returns how many.
     """
-    c = 0
-    for i in range(fvec.shape[0]):
-        z = fvec[i, 0] * R[2, 0] + fvec[i, 1] * R[2, 1] + fvec[i, 2] * R[2, 2]
-        if not z > cos_cone:
-            continue
-        x = fvec[i, 0] * R[0, 0] + fvec[i, 1] * R[0, 1] + fvec[i, 2] * R[0, 2]
-        y = fvec[i, 0] * R[1, 0] + fvec[i, 1] * R[1, 1] + fvec[i, 2] * R[1, 2]
-        iz = 1.0 / z
-        px = x * iz * intr[0] + intr[2]
-        py = y * iz * intr[1] + intr[3]
-        if px >= box[0] and px <= box[1] and py >= box[0] and py <= box[2]:
-            idx_out[c] = i
-            pred_out[c, 0] = px
-            pred_out[c, 1] = py
-            c += 1
-    return c
+    v_scratch = np.empty((idx_out.shape[0], 3))
+    return _in_view_pinhole_v(fvec, R, intr, cos_cone, box, idx_out, v_scratch, pred_out)
 
 
 @njit(cache=True, nogil=True)
@@ -141,19 +128,7 @@ def _assign(base, hip0, row, frows, idx, nearest, candidate, cat_hip, new_hip, n
 def _wahba_residuals(v_obs, cat_vec, row, R_out, res_out):
     """Wahba by SVD on the observations with ``row >= 0`` (:func:`startrack.attitude.solve_wahba_svd`,
     unit weights), and their residual angles (arcsec; NaN elsewhere) at it."""
-    B = np.zeros((3, 3))
-    for x in range(v_obs.shape[0]):
-        c = row[x]
-        if c < 0:
-            continue
-        for u in range(3):
-            for w in range(3):
-                B[u, w] += v_obs[x, u] * cat_vec[c, w]
-    U, _, Vt = np.linalg.svd(B)
-    d = np.linalg.det(U) * np.linalg.det(Vt)
-    for u in range(3):
-        for w in range(3):
-            R_out[u, w] = U[u, 0] * Vt[0, w] + U[u, 1] * Vt[1, w] + U[u, 2] * d * Vt[2, w]
+    _wahba_rows(v_obs, cat_vec, row, R_out)
     _residuals(v_obs, cat_vec, row, R_out, res_out)
 
 

@@ -333,9 +333,9 @@ def _pyramid_core(  # noqa: C901
 
 
 @njit(cache=True, nogil=True)
-def _wahba_fit(b, cat, rows, R_out, res_out):
-    """Wahba by SVD (the same solution as :func:`startrack.attitude.solve_wahba_svd`, unit weights)
-    on observations with ``rows >= 0``; residual angles (rad) into ``res_out`` (NaN elsewhere)."""
+def _wahba_rows(b, cat, rows, R_out):
+    """Wahba by SVD (the same solution as :func:`startrack.attitude.solve_wahba_svd`, unit weights) on
+    the observations ``b`` with ``rows >= 0`` against ``cat[rows]``: the rotation into ``R_out``."""
     B = np.zeros((3, 3))
     for x in range(b.shape[0]):
         c = rows[x]
@@ -349,6 +349,12 @@ def _wahba_fit(b, cat, rows, R_out, res_out):
     for u in range(3):
         for v in range(3):
             R_out[u, v] = U[u, 0] * Vt[0, v] + U[u, 1] * Vt[1, v] + d * U[u, 2] * Vt[2, v]
+
+
+@njit(cache=True, nogil=True)
+def _wahba_fit(b, cat, rows, R_out, res_out):
+    """:func:`_wahba_rows`, and the residual angles (rad) into ``res_out`` (NaN where ``rows < 0``)."""
+    _wahba_rows(b, cat, rows, R_out)
     for x in range(b.shape[0]):
         c = rows[x]
         if c < 0:

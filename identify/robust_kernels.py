@@ -256,12 +256,8 @@ def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
         mx = (t3[h, 0, 0] + t3[h, 1, 0] + t3[h, 2, 0]) / 3
         my = (t3[h, 0, 1] + t3[h, 1, 1] + t3[h, 2, 1]) / 3
         tol_max = 0.0
-        min_z = 1.0
+        min_z = _rotate_obs_into(t_obs, scale, R, w)
         for i in range(n):
-            bx, by, bz = _unit_of_tangent(t_obs[i, 0] / scale, t_obs[i, 1] / scale)
-            min_z = min(min_z, bz)
-            for j in range(3):
-                w[i, j] = bx * R[0, j] + by * R[1, j] + bz * R[2, j]
             dx, dy = t_obs[i, 0] - mx, t_obs[i, 1] - my
             tol[i] = n_sigma * sigma * (1.0 + 2.0 * np.sqrt(dx * dx + dy * dy) / mean_side) + oa * 0.05
             tol_max = max(tol_max, tol[i])
@@ -288,15 +284,20 @@ def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
 def _rotate_obs(t_obs, scale, R):
     """Observations ``t_obs`` (N, 2) at ``scale`` in ICRS (N, 3): ``from_tangent(t / scale) @ R``;
     and the smallest z of their camera-frame unit vectors (the widest angle from the boresight)."""
-    n = t_obs.shape[0]
-    w = np.empty((n, 3))
+    w = np.empty((t_obs.shape[0], 3))
+    return w, _rotate_obs_into(t_obs, scale, R, w)
+
+
+@njit(cache=True, nogil=True)
+def _rotate_obs_into(t_obs, scale, R, w):
+    """:func:`_rotate_obs` into ``w`` (N, 3); returns the smallest z."""
     min_z = 1.0
-    for i in range(n):
+    for i in range(t_obs.shape[0]):
         bx, by, bz = _unit_of_tangent(t_obs[i, 0] / scale, t_obs[i, 1] / scale)
         min_z = min(min_z, bz)
         for j in range(3):
             w[i, j] = bx * R[0, j] + by * R[1, j] + bz * R[2, j]
-    return w, min_z
+    return min_z
 
 
 @njit(cache=True, nogil=True)

@@ -21,37 +21,11 @@ from startrack.compiled import njit
 
 
 @njit(cache=True, nogil=True)
-def count_triangles(start, nbr):
-    """Number of triangles of the upper-adjacency graph ``(start, nbr)``."""
-    n = start.shape[0] - 1
-    total = 0
-    for i in range(n):
-        ie = start[i + 1]
-        for p in range(start[i], ie):
-            j = nbr[p]
-            a, b, be = p + 1, start[j], start[j + 1]
-            while a < ie and b < be:
-                x, y = nbr[a], nbr[b]
-                if x < y:
-                    a += 1
-                elif x > y:
-                    b += 1
-                else:
-                    total += 1
-                    a += 1
-                    b += 1
-    return total
+def _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, write, with_angles):
+    """Every triangle ``(i, j, k)`` of the upper-adjacency graph ``(start, nbr)``, in order; returns how many.
 
-
-@njit(cache=True, nogil=True)
-def fill_triangles(start, nbr, vectors, tri, sin_num, cos_den, with_angles):
-    """Write the triangles ``(i, j, k)`` to ``tri`` (T, 3) and their dihedral angles' atan2 arguments.
-
-    For vertices ``A = i, B = j, C = k`` (unit vectors, rows of ``vectors``) the angle at
-    vertex ``d`` is ``atan2(sin_num[t], cos_den[d, t])`` with ``sin_num = |b_A · (b_B × b_C)|``
-    and ``cos_den[0] = cos a - cos b cos c`` (and its rotations), as in ``dihedral_angles``.
-    ``tri`` needs :func:`count_triangles` rows; with ``with_angles`` false only ``tri`` is written.
-    Returns the number written.
+    With ``write`` each goes into row ``t`` of ``tri`` (and, with ``with_angles``, its dihedral
+    angles' atan2 arguments into ``sin_num``/``cos_den``); without, they are only counted.
     """
     n = start.shape[0] - 1
     t = 0
@@ -67,15 +41,37 @@ def fill_triangles(start, nbr, vectors, tri, sin_num, cos_den, with_angles):
                 elif x > y:
                     b += 1
                 else:
-                    tri[t, 0] = i
-                    tri[t, 1] = j
-                    tri[t, 2] = x
-                    if with_angles:
-                        _angle_args(vectors, i, j, x, t, sin_num, cos_den)
+                    if write:
+                        tri[t, 0] = i
+                        tri[t, 1] = j
+                        tri[t, 2] = x
+                        if with_angles:
+                            _angle_args(vectors, i, j, x, t, sin_num, cos_den)
                     t += 1
                     a += 1
                     b += 1
     return t
+
+
+@njit(cache=True, nogil=True)
+def count_triangles(start, nbr):
+    """Number of triangles of the upper-adjacency graph ``(start, nbr)``."""
+    return _walk_triangles(
+        start, nbr, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((3, 0)), False, False
+    )
+
+
+@njit(cache=True, nogil=True)
+def fill_triangles(start, nbr, vectors, tri, sin_num, cos_den, with_angles):
+    """Write the triangles ``(i, j, k)`` to ``tri`` (T, 3) and their dihedral angles' atan2 arguments.
+
+    For vertices ``A = i, B = j, C = k`` (unit vectors, rows of ``vectors``) the angle at
+    vertex ``d`` is ``atan2(sin_num[t], cos_den[d, t])`` with ``sin_num = |b_A · (b_B × b_C)|``
+    and ``cos_den[0] = cos a - cos b cos c`` (and its rotations), as in ``dihedral_angles``.
+    ``tri`` needs :func:`count_triangles` rows; with ``with_angles`` false only ``tri`` is written.
+    Returns the number written.
+    """
+    return _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, True, with_angles)
 
 
 @njit(cache=True, nogil=True)

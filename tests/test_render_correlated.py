@@ -6,6 +6,7 @@ import hashlib
 
 import numpy as np
 import pytest
+from _helpers import first_difference
 
 from startrack.render import Renderer
 from startrack.render.correlated import (
@@ -88,8 +89,10 @@ def test_old_scene_unchanged_by_the_key_at_zero_and_changed_by_it_above():
     assert "noise_correlation_px = 0.7" in sc.to_toml()
     assert "noise_correlation_px" not in parse_scene(SCENE.format(extra=""), "a").to_toml()
     # same stars and spikes (the draws before the noise are the white path's)
-    assert corr.truth["stars"] == base.render_index(0).truth["stars"]
-    assert corr.truth["spikes"] == base.render_index(0).truth["spikes"]
+    # (within 1e-12 relative: numpy's SIMD products differ in the last bit with memory alignment)
+    again = base.render_index(0).truth
+    assert first_difference(corr.truth["stars"], again["stars"], rel=1e-12) is None
+    assert first_difference(corr.truth["spikes"], again["spikes"], rel=1e-12) is None
 
 
 @pytest.mark.parametrize(

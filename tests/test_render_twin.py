@@ -3,9 +3,11 @@ colour term, hot-pixel map, output formats, the camera model file, B−V in the 
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import first_difference
 
 from startrack.camera import Camera
 from startrack.catalog import Catalog, load_catalog, vectors_to_radec
@@ -86,7 +88,11 @@ def test_an_old_scene_renders_the_same_bytes(tmp_path, catalog):
     fr = Renderer(sc, catalog).render_index(0)
     png, js = write_frame(tmp_path, 0, fr.image, fr.truth, output=sc.output)
     assert hashlib.sha256(png.read_bytes()).hexdigest() == OLD_PNG
-    assert hashlib.sha256(js.read_bytes()).hexdigest() == OLD_JSON
+    # the truth as the old code wrote it (the file whose sha256 is OLD_JSON); its floats within 1e-12
+    # relative, not bit for bit: numpy's SIMD products differ in the last bit with memory alignment
+    old_truth = Path(__file__).parent / "data" / "old_scene_flat_truth.json"
+    assert hashlib.sha256(old_truth.read_bytes()).hexdigest() == OLD_JSON
+    assert first_difference(json.loads(js.read_text()), json.loads(old_truth.read_text()), rel=1e-12) is None
     # an old scene writes the same scene copy: no new section or key appears
     assert parse_scene(OLD_SCENE + DEFAULTS, "x").to_toml() == sc.to_toml().replace("flat", "x")
     assert "[output]" not in sc.to_toml() and "cameramodel" not in sc.to_toml()

@@ -207,6 +207,29 @@ def test_exit_status_0_3_1_2(sim, tmp_path, capsys):
     assert "exit status" in help_text and "3  some inputs were not identified" in help_text
 
 
+def test_a_folder_read_ahead_gives_what_frames_one_by_one_give(sim, tmp_path, capsys):
+    """Several images are read one ahead in a thread (startrack.app.prefetch): the same answers, in
+    order, and a broken file between two good ones still reported at its place."""
+    frames = _frames(sim)
+    cam = str(sim / "nominal.cameramodel")
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not a png")
+
+    def without_timings(d):
+        return {k: v for k, v in d.items() if k != "timings_ms"}
+
+    alone = []
+    for f in frames:
+        rc, out, _ = _identify(capsys, f, "--camera", cam, "--json", "--quiet", *OPTS)
+        assert rc == 0
+        alone += [without_timings(d) for d in _strict_json(out)]
+    rc, out, err = _identify(capsys, frames[0], str(broken), frames[1], "--camera", cam, "--json", "--quiet", *OPTS)
+    assert rc == 1 and "broken.png" in err and len(err.strip().splitlines()) == 1
+    together = _strict_json(out)
+    assert [without_timings(d) for d in together] == alone
+    assert all(d["timings_ms"]["read"] > 0 for d in together)  # the read is timed in the thread that did it
+
+
 def test_a_folder_without_images_is_a_usage_error(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("x")
     rc, _, err = _identify(capsys, str(tmp_path), "--camera", "c.cameramodel")

@@ -89,6 +89,29 @@ class FrameResult:
         return px, r, hip[sel]
 
 
+@dataclass(frozen=True)
+class LoadedFrame:
+    """An image file read for :meth:`Solver.identify_image` (by :meth:`Solver.read_frame`, possibly in
+    another thread while the previous frame is identified: :mod:`startrack.app.prefetch`).
+
+    Attributes
+    ----------
+    pixels : (H, W) float32
+        The grey pixels (ADU), checked against the camera's size.
+    name : str
+        The frame's name (its path unless given).
+    read_ms : float
+        Milliseconds the file read and decode took (``timings_ms["read"]``).
+    obstime_utc : str or None
+        The time the file records (when the solver's config reads image times), else None.
+    """
+
+    pixels: np.ndarray
+    name: str
+    read_ms: float
+    obstime_utc: str | None = None
+
+
 class Solver:
     """Identification for one nominal camera: catalogue and databases built once, reused per frame.
 
@@ -566,22 +589,39 @@ class Solver:
             )
         return image, name
 
+    def read_frame(self, path, name: str | None = None) -> LoadedFrame:
+        """Read an image file for :meth:`identify_image` (the file's time too when the config reads it).
+
+        Thread-safe: it only reads the file. Raises what :meth:`load_image` raises."""
+        t0 = time.perf_counter()
+        image, name = self.load_image(path, name)
+        read_ms = (time.perf_counter() - t0) * 1e3
+        obstime = None
+        if self.config.obstime_utc is None and self.config.image_time:
+            from startrack.imageio import read_image_time
+
+            obstime = read_image_time(path)
+        return LoadedFrame(image, name, read_ms, obstime)
+
     def identify_image(
         self, image_or_path, name: str | None = None, keep_image: bool = False, **centroid_options
     ) -> FrameResult:
-        """Centroid and identify one image (array or file path); ``keep_image`` keeps the pixels in the result."""
+        """Centroid and identify one image (array, file path or :class:`LoadedFrame`); ``keep_image`` keeps
+        the pixels in the result."""
         from startrack.centroid import extract_centroids
 
-        t0 = time.perf_counter()
-        image, name = self.load_image(image_or_path, name)
+        if not isinstance(image_or_path, LoadedFrame):
+            image_or_path = (
+                self.read_frame(image_or_path, name)
+                if isinstance(image_or_path, (str, Path))
+                else LoadedFrame(*self.load_image(image_or_path, name), read_ms=0.0)
+            )
+        frame = image_or_path
+        image, name = frame.pixels, frame.name
         t1 = time.perf_counter()
         cents = extract_centroids(image, **centroid_options)
         t2 = time.perf_counter()
-        obstime = self.config.obstime_utc
-        if obstime is None and self.config.image_time and isinstance(image_or_path, (str, Path)):
-            from startrack.imageio import read_image_time
-
-            obstime = read_image_time(image_or_path)
+        obstime = self.config.obstime_utc if frame.obstime_utc is None else frame.obstime_utc
         res = self.identify_centroids(
             cents.x,
             cents.y,
@@ -591,10 +631,18 @@ class Solver:
             sigma_px=getattr(cents, "sigma_px", None),
             obstime_utc=obstime,
         )
-        res.timings_ms = {"read": (t1 - t0) * 1e3, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
+        res.timings_ms = {"read": frame.read_ms, "centroid": (t2 - t1) * 1e3, **res.timings_ms}
         if keep_image:
             res.image = image
         return res
 
 
-__all__ = ["Solver", "SolverConfig", "FrameResult", "default_mag_limit", "default_sigma_arcsec", "METHODS"]
+__all__ = [
+    "Solver",
+    "SolverConfig",
+    "FrameResult",
+    "LoadedFrame",
+    "default_mag_limit",
+    "default_sigma_arcsec",
+    "METHODS",
+]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from functools import partial
 from pathlib import Path
 
 from startrack.cli import (
@@ -297,12 +298,14 @@ class _Run:
         self.io_errors += 1
         progress.print(f"startrack identify: error: {msg}", file=sys.stderr)
 
-    def frames_of(self, kind: str, path: str):
+    def frames_of(self, kind: str, path, loaded=None):
         """The :class:`FrameResult` of one input (several for a centroid file of several frames; a frame whose
-        centroids are out of range is its ``ValueError`` instead)."""
+        centroids are out of range is its ``ValueError`` instead); ``loaded``: the image already read
+        (:meth:`~startrack.app.solver.Solver.read_frame`)."""
         if kind == "image":
             keep = self.rec.enabled or bool(self.args.plot)
-            return [self.solver.identify_image(path, keep_image=keep, **centroid_tuning(self.args))]
+            frame = path if loaded is None else loaded
+            return [self.solver.identify_image(frame, keep_image=keep, **centroid_tuning(self.args))]
         frames = []
         for name, x, y, f in read_centroid_file(Path(path)):
             try:
@@ -392,6 +395,7 @@ def _prepare(args) -> list[tuple[str, str]]:
 
 def run(args) -> int:
     """Identify every input; the exit status of the epilog (0, 3 or 1)."""
+    from startrack.app.prefetch import Prefetcher
     from startrack.app.solver import Solver
     from startrack.camera import Camera
 
@@ -409,19 +413,24 @@ def run(args) -> int:
             _run_track(state, progress, jobs)
         elif args.scheduler:
             jobs = _run_distributed(state, progress, jobs, find_camera(args))
-        for kind, path in [] if args.track else jobs:
-            try:
-                frames = state.frames_of(kind, path)
-            except (OSError, ValueError) as exc:
-                state.error(progress, str(exc) if str(path) in str(exc) else f"{path}: {exc}")
+        ahead = 1 if len(jobs) > 1 else 0  # read the next image while this one is identified
+        with Prefetcher([] if args.track else jobs, partial(_read_job, solver), ahead=ahead) as reads:
+            for _ in [] if args.track else jobs:
+                (kind, path), loaded = reads.next()
+                try:
+                    if isinstance(loaded, Exception):
+                        raise loaded
+                    frames = state.frames_of(kind, path, loaded)
+                except (OSError, ValueError) as exc:
+                    state.error(progress, str(exc) if str(path) in str(exc) else f"{path}: {exc}")
+                    progress.update()
+                    continue
+                for res in frames:
+                    if isinstance(res, Exception):
+                        state.error(progress, f"{path}: {res}")
+                    else:
+                        state.report(progress, res, several=len(jobs) > 1 or len(frames) > 1)
                 progress.update()
-                continue
-            for res in frames:
-                if isinstance(res, Exception):
-                    state.error(progress, f"{path}: {res}")
-                else:
-                    state.report(progress, res, several=len(jobs) > 1 or len(frames) > 1)
-            progress.update()
     if args.json:
         sys.stdout.write(json.dumps(state.results, indent=1, allow_nan=False) + "\n")
         sys.stdout.flush()
@@ -429,6 +438,19 @@ def run(args) -> int:
     if state.io_errors:
         return EXIT_IO_ERROR
     return EXIT_NOT_IDENTIFIED if state.unidentified else EXIT_OK
+
+
+def _read_job(solver, job):
+    """The image of an image job read (:meth:`~startrack.app.solver.Solver.read_frame`), or the read's
+    ``OSError``/``ValueError``; None for a centroid file (read when it is identified). Runs in the
+    prefetch thread (:mod:`startrack.app.prefetch`)."""
+    kind, path = job
+    if kind != "image":
+        return None
+    try:
+        return solver.read_frame(path)
+    except (OSError, ValueError) as exc:
+        return exc
 
 
 class _NoRecording:

@@ -64,7 +64,7 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
     centroid_sigma_px,
 )
 from startrack.centroid.saturated import measure_saturated
-from startrack.centroid.smooth import box_means_grid, box_sums
+from startrack.centroid.smooth import box_means_grid, box_sums, column_max
 from startrack.centroid.stars import measure_stars, refine_gaussian
 
 REFINE_MODES = ("none", "gaussian")
@@ -74,59 +74,58 @@ _SAMPLES_PER_AXIS = 16  #: background samples per cell and axis (16 → 256 per 
 _FULL_SCALES = {float(2**b - 1) for b in range(8, 17)} | {float((2**b - 1) * 2 ** (16 - b)) for b in range(8, 17)}
 
 
-def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool, row_max=None):
+def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool, col_max=None):
     """The saturation level of ``saturation_adu="auto"`` (see :func:`extract_centroids`).
 
-    ``row_max``: the maxima of the rows of ``img`` when known (else computed here).
+    ``col_max``: the maxima of the columns of ``img`` when known (else computed here).
     """
     if in_dtype.kind == "b" or not is_integer_valued:
         return None
-    if row_max is None:
-        row_max = img.max(axis=1)
-    vmax = float(row_max.max())
+    if col_max is None:
+        col_max = column_max(img)[0]
+    vmax = float(col_max.max())
     n_at_max = None
     if in_dtype.kind in "ui":
         full = float(np.iinfo(in_dtype).max)
         if vmax < full and vmax in _FULL_SCALES:  # e.g. a 12-bit sensor in a 16-bit file
-            n_at_max = _count_max(img, img.dtype.type(vmax), row_max)
+            n_at_max = _count_max(img, img.dtype.type(vmax), col_max)
             if n_at_max >= 2:
                 return vmax
         return full
     if vmax in _FULL_SCALES:
         return vmax
     if n_at_max is None:
-        n_at_max = _count_max(img, img.dtype.type(vmax), row_max)
+        n_at_max = _count_max(img, img.dtype.type(vmax), col_max)
     if n_at_max >= 3:  # a plateau at the maximum of integer data: clipping
         return vmax
     return None
 
 
-def _nonfinite_and_row_max(img: np.ndarray):
-    """(number of NaN/inf pixels, the rows' maxima or None) of a float32 image.
+def _nonfinite_and_col_max(img: np.ndarray):
+    """(number of NaN/inf pixels, the columns' maxima or None) of a float32 image.
 
-    The row maxima and the minimum are finite when every pixel is (NaN propagates through
-    them, +inf shows in a maximum, -inf in the minimum); only an image where they are not costs
-    the exact count (and then no row maxima: the bad pixels are to be replaced first).
+    One compiled pass gives the column maxima and whether every pixel is finite; only an image that is
+    not costs the exact count (and then no column maxima: the bad pixels are to be replaced first).
     """
-    row_max = img.max(axis=1)
-    if np.isfinite(row_max.max()) and np.isfinite(img.min()):
-        return 0, row_max
+    col_max, finite = column_max(img)
+    if finite:
+        return 0, col_max
     return int(img.size - np.count_nonzero(np.isfinite(img))), None
 
 
-def _count_max(img, value, row_max) -> int:
-    """Number of pixels of ``img`` equal to its maximum ``value``, scanning only the rows whose maximum
-    (``row_max``) it is."""
-    rows = np.flatnonzero(row_max == value)
-    return int(np.count_nonzero(img[rows] == value))
+def _count_max(img, value, col_max) -> int:
+    """Number of pixels of ``img`` equal to its maximum ``value``, scanning only the columns whose maximum
+    (``col_max``) it is."""
+    cols = np.flatnonzero(col_max == value)
+    return int(np.count_nonzero(img[:, cols] == value))
 
 
 def _prepare(image):
-    """Validate; returns (img, in_dtype, n_nonfinite, row_max).
+    """Validate; returns (img, in_dtype, n_nonfinite, col_max).
 
     ``img`` is (H, W) uint8/uint16 (kept as is: OpenCV filters them directly) or
-    float32 with non-finite pixels replaced by the median of the finite ones; ``row_max``
-    the maxima of its rows when they were computed on the way (float input without bad
+    float32 with non-finite pixels replaced by the median of the finite ones; ``col_max``
+    the maxima of its columns when they were computed on the way (float input without bad
     pixels), else None.
     """
     from startrack.imageio import to_grey
@@ -147,14 +146,14 @@ def _prepare(image):
         return np.ascontiguousarray(a), in_dtype, 0, None
     img = np.ascontiguousarray(a, dtype=np.float32)
     if a.dtype.kind == "f":
-        n_bad, row_max = _nonfinite_and_row_max(img)
+        n_bad, col_max = _nonfinite_and_col_max(img)
         if n_bad:
             fin = np.isfinite(img)
             if n_bad == img.size:
                 return img, in_dtype, n_bad, None
             img = img.copy() if img is a else img
             img[~fin] = np.median(img[fin])
-        return img, in_dtype, n_bad, row_max
+        return img, in_dtype, n_bad, col_max
     return img, in_dtype, 0, None
 
 
@@ -204,13 +203,13 @@ def _integer_valued_and_noise_floor(img: np.ndarray):
     return integer_valued, noise_floor
 
 
-def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturation_adu, row_max=None):
+def _saturation_levels(img: np.ndarray, in_dtype, integer_valued: bool, saturation_adu, col_max=None):
     """(saturation level, threshold) in ADU, both None without a saturation level.
 
     Pixels at or above the threshold are saturated: half an ADU below the level for
-    integer data, a relative 1e-6 below it for float data. ``row_max``: as in :func:`_auto_saturation`.
+    integer data, a relative 1e-6 below it for float data. ``col_max``: as in :func:`_auto_saturation`.
     """
-    sat = _auto_saturation(img, in_dtype, integer_valued, row_max) if saturation_adu == "auto" else saturation_adu
+    sat = _auto_saturation(img, in_dtype, integer_valued, col_max) if saturation_adu == "auto" else saturation_adu
     if sat is None:
         return None, None
     sat = float(sat)
@@ -359,13 +358,13 @@ def extract_centroids(
         gain_e_per_adu,
         cell_px,
     )
-    img, in_dtype, n_bad, row_max = _prepare(image)
+    img, in_dtype, n_bad, col_max = _prepare(image)
     if n_bad == img.size:
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
 
     # ---- 1. background and noise ---------------------------------------------------------
     integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
-    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, row_max)
+    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, col_max)
     filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu, integer_valued)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()

@@ -194,6 +194,37 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
             box_mean_segment(img, y, row_lo[y], row_hi[y], r, div, col, acc, out[y, row_lo[y] :])
 
 
+@njit(cache=True, nogil=True)
+def _column_max_rows(row, cmax, z, w):  # pragma: no cover - compiled
+    """``cmax = max(cmax, row)`` and ``z += row - row`` elementwise (vector loops: no reduction order)."""
+    for x in range(w):
+        v = row[x]
+        cmax[x] = v if v > cmax[x] else cmax[x]
+        z[x] += v - v
+
+
+@njit(cache=True, nogil=True)
+def _column_max_kernel(img):  # pragma: no cover - compiled
+    h, w = img.shape
+    cmax = img[0].copy()
+    z = np.zeros(w, img.dtype)
+    for y in range(h):
+        _column_max_rows(img[y], cmax, z, w)
+    finite = True
+    for x in range(w):
+        finite &= z[x] == 0
+    return cmax, finite
+
+
+def column_max(img: np.ndarray):
+    """(the maxima of the columns of a C-contiguous (H, W) image, whether every pixel is finite), one pass.
+
+    The maxima are exact for finite images (NaN is skipped, an infinite pixel shows in ``finite``): the
+    image's maximum is theirs, and the pixels equal to it lie in the columns that reach it.
+    """
+    return _column_max_kernel(img)
+
+
 def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):
     """The two accumulator buffers of :func:`box_mean_segment` for rows of ``width_px``: float32 when
     ``exact_float32`` (integer-valued pixels: exact sums), else float64."""
@@ -254,4 +285,12 @@ def box_means_in_boxes(img: np.ndarray, filter_px: int, x_lo, y_lo, x_hi, y_hi, 
     return BoxSums(out, np.float32(1.0))
 
 
-__all__ = ["BoxSums", "box_sums", "box_means_grid", "box_means_in_boxes", "kernel_image", "kernel_divisor"]
+__all__ = [
+    "BoxSums",
+    "box_sums",
+    "column_max",
+    "box_means_grid",
+    "box_means_in_boxes",
+    "kernel_image",
+    "kernel_divisor",
+]

@@ -419,7 +419,7 @@ def test_auto_saturation_of_float_integer_data_is_a_plateau_at_the_maximum(n_at_
     img = rng.integers(90, 110, (64, 80)).astype(np.float32)
     pos = rng.choice(img.size, n_at_max, replace=False)
     img.flat[pos] = 2000.0  # not an n-bit full scale: the plateau decides
-    assert _count_max(img, np.float32(2000.0), img.max(axis=1)) == n_at_max == np.count_nonzero(img == 2000.0)
+    assert _count_max(img, np.float32(2000.0), img.max(axis=0)) == n_at_max == np.count_nonzero(img == 2000.0)
     assert _auto_saturation(img, img.dtype, True) == expected
 
 

@@ -176,22 +176,83 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
 
 
 @njit(cache=True, nogil=True)
+def _segment3(img, y, a, b, div, col, out_row):  # pragma: no cover - compiled
+    """:func:`box_mean_segment` for the 3×3 box (r = 1) written into ``out_row[a:b]``, without array views:
+    the same additions in the same order (the columns top to bottom into ``col``, then left to right; the
+    column beyond a border is the border's, ``BORDER_REFLECT``) and the same quotient (:func:`_div`)."""
+    h, w = img.shape
+    top = img[_reflect(y - 1, h)]
+    mid = img[y]
+    bot = img[_reflect(y + 1, h)]
+    n = b - a + 2
+    lo, hi = max(a - 1, 0), min(b + 1, w)
+    k0 = lo - (a - 1)
+    for x in range(lo, hi):
+        k = x - lo + k0
+        col[k] = top[x]
+        col[k] += mid[x]
+        col[k] += bot[x]
+    if a == 0:
+        col[0] = col[1]
+    if b == w:
+        col[n - 1] = col[n - 2]
+    if div < 0:
+        inv = -div
+        for k in range(b - a):
+            s = col[k]
+            s += col[k + 1]
+            s += col[k + 2]
+            out_row[a + k] = s * inv
+    else:
+        for k in range(b - a):
+            s = col[k]
+            s += col[k + 1]
+            s += col[k + 2]
+            out_row[a + k] = s / div
+
+
+#: spans on a row closer than this (px) are computed as one segment (a segment costs about as much as
+#: the box means of ~50 px computed in passing)
+_SPAN_GAP_PX = 16
+
+
+@njit(cache=True, nogil=True)
 def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
     """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``.
 
-    Row by row, from the leftmost to the rightmost rectangle on that row (overlapping rectangles are
-    computed once; a mean does not depend on the segment it is computed in).
+    Row by row over the union of the rectangles' spans on that row (a mean does not depend on the segment it
+    is computed in): the spans are bucketed by row in the order of their left ends (one sort of the
+    rectangles), then merged left to right, across gaps below ``_SPAN_GAP_PX``.
     """
     h, w = img.shape
-    row_lo = np.full(h, w, np.int64)
-    row_hi = np.zeros(h, np.int64)
+    start = np.zeros(h + 1, np.int64)
     for k in range(x_lo.size):
-        for y in range(y_lo[k], y_hi[k]):
-            row_lo[y] = min(row_lo[y], x_lo[k])
-            row_hi[y] = max(row_hi[y], x_hi[k])
+        if x_hi[k] > x_lo[k]:
+            for y in range(y_lo[k], y_hi[k]):
+                start[y + 1] += 1
     for y in range(h):
-        if row_hi[y] > row_lo[y]:
-            box_mean_segment(img, y, row_lo[y], row_hi[y], r, div, col, acc, out[y, row_lo[y] :])
+        start[y + 1] += start[y]
+    pos = start[:-1].copy()
+    lo = np.empty(start[h], np.int64)
+    hi = np.empty(start[h], np.int64)
+    for k in np.argsort(x_lo, kind="mergesort"):
+        if x_hi[k] > x_lo[k]:
+            for y in range(y_lo[k], y_hi[k]):
+                lo[pos[y]] = x_lo[k]
+                hi[pos[y]] = x_hi[k]
+                pos[y] += 1
+    for y in range(h):
+        i, end = start[y], pos[y]
+        while i < end:
+            a, b = lo[i], hi[i]
+            i += 1
+            while i < end and lo[i] <= b + _SPAN_GAP_PX:
+                b = max(b, hi[i])
+                i += 1
+            if r == 1:
+                _segment3(img, y, a, b, div, col, out[y])
+            else:
+                box_mean_segment(img, y, a, b, r, div, col, acc, out[y, a:])
 
 
 @njit(cache=True, nogil=True)

@@ -17,11 +17,12 @@ Per set, median per frame of each stage, in this process, one warm-up frame per 
 then whole processes (start-up included, caches warm): ``startrack identify FRAMES --json`` beside a
 tetra3rs script doing the same work (read, extract, solve every frame), on the folder and on one
 frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 10⁶ bytes); and the
-database set-up of the paper camera in a child process, cold (``STARTRACK_CACHE_DIR`` a fresh folder)
-and warm. Every tool sees the same pixels (colour files: the mean of the channels). Identification
-counts sit beside the times so that speed is compared at equal work. OpenCV and tetra3rs run on one
-thread in this process, whose allocator keeps freed buffers mapped (:func:`steady_allocator`: every tool
-warm); the child processes run with their defaults (all cores).
+database set-up of the paper camera (beside tetra3rs's) and of each real set's nominal camera in a child
+process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
+warm (the same folder again: loaded). Every tool sees the same pixels (colour files: the mean of the
+channels). Identification counts sit beside the times so that speed is compared at equal work. OpenCV
+and tetra3rs run on one thread in this process, whose allocator keeps freed buffers mapped
+(:func:`steady_allocator`: every tool warm); the child processes run with their defaults (all cores).
 
 Usage: .venv/bin/python benchmarks/run.py speed
        .venv/bin/python benchmarks/bench_speed.py [--quick] [--data DIR] [--sets drifted nominal esa_tetra3 ...]
@@ -653,15 +654,19 @@ def _setup(kind: str, args, cache: Path) -> tuple[float, float]:
     return float(_json_or_raise(run, f"{kind} database set-up")["setup_ms"]), run.peak_mb
 
 
-def database_rows(camera_path: Path, tetra3rs_fov, tmp: Path, with_tetra3rs: bool) -> list[Row]:
-    """Database set-up of the paper camera in a child, cold (fresh cache folder) and warm (the same folder again)."""
-    ours_cache, t3_cache = tmp / "cache-startrack", tmp / "cache-tetra3rs"
+def database_rows(
+    camera_path: Path, tetra3rs_fov, tmp: Path, with_tetra3rs: bool, label: str = "paper camera"
+) -> list[Row]:
+    """Database set-up of a camera (``label``) in a child, cold (fresh cache folder) and warm (the same folder
+    again); tetra3rs's for ``tetra3rs_fov`` beside it when ``with_tetra3rs``."""
+    key = label.replace(" ", "-")
+    ours_cache, t3_cache = tmp / f"cache-startrack-{key}", tmp / f"cache-tetra3rs-{key}"
     fov = [f"{tetra3rs_fov[0]:g}", f"{tetra3rs_fov[1]:g}"]
     cold, cold_mb = _setup("startrack", [camera_path], ours_cache)
     warm, warm_mb = _setup("startrack", [camera_path], ours_cache)
     t_cold, t_cold_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
     t_warm, t_warm_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
-    g = "databases (paper camera)"
+    g = f"databases ({label})"
     return [
         Row(
             g,
@@ -916,6 +921,9 @@ def main(argv=None) -> int:
                 tmp,
                 have_tetra3rs,
             )
+        for fs in sets:  # each real camera's own databases: what a user with that camera pays once
+            if fs.kind == "real":
+                rows += database_rows(fs.camera_path, fs.tetra3rs_fov_deg, tmp, False, label=fs.name)
     notes.append(
         f"load average (1, 5, 15 min) at the start {load_start}, at the end {_load_average()} on "
         f"{os.cpu_count()} CPUs: other work on the machine slows every tool; the per-frame stages of "

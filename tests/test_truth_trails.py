@@ -162,3 +162,32 @@ def test_the_centroids_of_a_trailed_frame_with_false_stars_are_scored_by_the_lig
     # the case the trails fix: a star's centroid farther than the match radius from its mid-exposure position
     off = np.linalg.norm(q[of_star] - xy[dominant[of_star]], axis=1) > MATCH_RADIUS_PX
     assert off.any()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_truth_match_per_frame_scores_and_bounds_every_answer_alike(seed):
+    """startrack evaluate matches a frame's centroids with the truth once (match_truth) and scores every
+    algorithm's answer from it: the same scores and bound star sets as matching afresh per answer."""
+    from startrack.app.evaluate.bounds import true_stars_of_image
+    from startrack.app.truth import match_truth
+
+    sc, rend, R, rng = _frame(seed)
+    fr = rend.render(R, rng)
+    c = extract_centroids(fr.image)
+    x, y = np.asarray(c.x, float), np.asarray(c.y, float)
+    m = match_truth(x, y, fr.truth)
+    _, hip_true = truth_stars(fr.truth)
+    answers = [
+        m.true_hip,  # every centroid named as its true star
+        np.where(rng.random(x.size) < 0.5, m.true_hip, -1),  # half of them
+        np.where(m.true_hip >= 0, np.roll(m.true_hip, 1), 17),  # wrong names, and false stars named
+        np.full(x.size, -1),
+    ]
+    assert (m.true_hip >= 0).sum() >= 5
+    for hip in answers:
+        assert m.score(hip) == score_against_truth(x, y, hip, fr.truth)
+        r0, s0 = true_stars_of_image(x, y, hip, fr.truth, rend.actual, R)
+        r1, s1 = true_stars_of_image(x, y, hip, fr.truth, rend.actual, R, nearest_star=m.nearest_star)
+        assert np.array_equal(r0, r1) and (s0 == s1 if s0 is None or s1 is None else np.array_equal(s0, s1))
+    assert m.score(answers[0])["wrong"] == 0 and m.score(answers[2])["correct"] < m.score(answers[0])["correct"]
+    assert hip_true.size > 0

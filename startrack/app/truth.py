@@ -12,6 +12,8 @@ star, or a centroid with no true star within the radius (a false star, a hot pix
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 #: px: a centroid is the light of the true stars within this radius (of a trailed star: of its trail)
@@ -125,35 +127,67 @@ def true_hip_of_centroids(
     return out
 
 
+@dataclass(frozen=True)
+class TruthMatch:
+    """Each centroid of a frame matched with the truth once, for the scores of every answer on those centroids.
+
+    Attributes
+    ----------
+    true_hip : (N,) int64
+        Each centroid's true star (:func:`true_hip_of_centroids`), -1 for none.
+    nearest_star : (N,) int64
+        The row of the truth record's ``stars`` nearest each centroid within the radius
+        (:func:`nearest_true_hip`), -1 for none.
+    """
+
+    true_hip: np.ndarray
+    nearest_star: np.ndarray
+
+    def score(self, hip) -> dict:
+        """:func:`score_against_truth` of the HIP numbers ``hip`` (N,) identified for these centroids."""
+        hip = np.asarray(hip, np.int64)
+        ident = hip >= 0
+        good = ident & (self.true_hip >= 0) & (self.true_hip == hip)
+        detected = self.nearest_star[self.nearest_star >= 0]
+        return {
+            "identified": int(np.count_nonzero(ident)),
+            "correct": int(np.count_nonzero(good)),
+            "wrong": int(np.count_nonzero(ident & ~good)),
+            # detected truth stars: those with a centroid within the radius (each once)
+            "detected_truth": int(np.unique(detected).size),
+        }
+
+
+def match_truth(x_px, y_px, truth: dict, match_radius_px: float = MATCH_RADIUS_PX) -> TruthMatch:
+    """The true star of each centroid ``(x_px, y_px)`` (N,) of a frame with truth record ``truth`` (see
+    :func:`score_against_truth`)."""
+    tx, th = truth_stars(truth)
+    trails = truth_star_trails(truth)
+    q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
+    if tx.shape[0] == 0:
+        none = np.full(q.shape[0], -1, np.int64)
+        return TruthMatch(none, none.copy())
+    true_hip = true_hip_of_centroids(q, tx, th, truth_star_flux(truth), match_radius_px, trails)
+    nearest = nearest_true_hip(q, tx, np.arange(tx.shape[0]), match_radius_px, trails)
+    return TruthMatch(true_hip, nearest)
+
+
 def score_against_truth(x_px, y_px, hip, truth: dict, match_radius_px: float = MATCH_RADIUS_PX) -> dict:
     """Compare identified HIP numbers with a simulate truth record (``frame_NNNN.json``).
 
     An identified centroid is *correct* when its true star (:func:`true_hip_of_centroids`, within
     ``match_radius_px`` of its position or, on a trailed frame, of its trail) has that HIP number;
     otherwise (another star, a false star, a hot pixel or nothing) it is *wrong*. ``recall`` is
-    correct / truth stars that were detected (a centroid within the radius).
+    correct / truth stars that were detected (a centroid within the radius). Scoring several answers on
+    the same centroids: :func:`match_truth` once, then :meth:`TruthMatch.score` each.
     """
-    tx, th = truth_stars(truth)
-    trails = truth_star_trails(truth)
-    q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
-    hip = np.asarray(hip, np.int64)
-    out = {"identified": int(np.count_nonzero(hip >= 0)), "correct": 0, "wrong": 0, "detected_truth": 0}
-    if tx.shape[0] == 0:
-        out["wrong"] = out["identified"]
-        return out
-    true_hip = true_hip_of_centroids(q, tx, th, truth_star_flux(truth), match_radius_px, trails)
-    ident = hip >= 0
-    good = ident & (true_hip >= 0) & (true_hip == hip)
-    out["correct"] = int(np.count_nonzero(good))
-    out["wrong"] = int(np.count_nonzero(ident & ~good))
-    # detected truth stars: those with a centroid within the radius (each once)
-    detected = nearest_true_hip(q, tx, np.arange(tx.shape[0]), match_radius_px, trails)
-    out["detected_truth"] = int(np.unique(detected[detected >= 0]).size)
-    return out
+    return match_truth(x_px, y_px, truth, match_radius_px).score(hip)
 
 
 __all__ = [
     "MATCH_RADIUS_PX",
+    "TruthMatch",
+    "match_truth",
     "nearest_true_hip",
     "score_against_truth",
     "true_hip_of_centroids",

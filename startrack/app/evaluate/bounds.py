@@ -108,7 +108,7 @@ def bound_fields(record: dict, camera, R_true, r_icrs, sigma_px, cov_arcsec2=Non
     return out
 
 
-def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None):
+def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None, nearest_star=None):
     """The true directions and centroid σ of a frame's identified centroids that are truly stars.
 
     Parameters
@@ -121,6 +121,9 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
         The actual camera; ``R_true`` the true attitude.
     centroids : (x (K,), y (K,), sigma_px (K,)) or None
         Every centroid of the frame with the centroider's per-star σ (px per axis), when it gives one.
+    nearest_star : (N,) int or None
+        Each of ``qx, qy``'s nearest truth star (row of ``stars``, -1: none) when already known
+        (:attr:`startrack.app.truth.TruthMatch.nearest_star`); None: found here.
 
     Returns
     -------
@@ -136,11 +139,15 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
     from scipy.spatial import cKDTree
 
     stars = truth.get("stars", [])
-    q = np.column_stack([np.asarray(qx, float), np.asarray(qy, float)])[np.asarray(hip) >= 0]
+    ident = np.asarray(hip) >= 0
+    q = np.column_stack([np.asarray(qx, float), np.asarray(qy, float)])[ident]
     if not stars or q.shape[0] == 0:
         return np.zeros((0, 3)), None
     tx = np.array([[s["x"], s["y"]] for s in stars], float)
-    idx = nearest_true_hip(q, tx, np.arange(len(stars)), MATCH_RADIUS_PX, truth_star_trails(truth))  # trails too
+    if nearest_star is not None:
+        idx = np.asarray(nearest_star, np.int64)[ident]
+    else:  # trails too
+        idx = nearest_true_hip(q, tx, np.arange(len(stars)), MATCH_RADIUS_PX, truth_star_trails(truth))
     near = idx >= 0
     idx, keep = np.unique(idx[near], return_index=True)
     q = q[near][keep]

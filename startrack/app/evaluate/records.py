@@ -190,7 +190,7 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
         dt = (time.perf_counter() - t1) * 1e3
         rx, ry, ident = (x, y, res) if error else res
         hip = ident.hip if ident.ok else np.full(rx.size, -1)
-        sc = _score(rx, ry, hip, frame.truth)
+        sc = truth_bound.score(rx, ry, hip)
         rec = _record(
             "images",
             case.number,
@@ -219,17 +219,46 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
 
 
 class _TruthBound:
-    """The bound fields of one frame's records (:mod:`startrack.app.evaluate.bounds`), star sets cached."""
+    """The scores and bound fields of one frame's records (:mod:`startrack.app.truth`,
+    :mod:`startrack.app.evaluate.bounds`): the frame's centroids matched with the truth once
+    (:func:`startrack.app.truth.match_truth`), star sets cached."""
 
     def __init__(self, truth: dict, actual, R_true, centroids):
         self.truth, self.actual, self.R_true, self.centroids = truth, actual, R_true, centroids
         self.cache: dict = {}
+        self._match = None
+
+    def _match_of(self, qx, qy):
+        """The truth match of ``qx, qy`` when they are the frame's centroids (the same values), else None."""
+        x, y = self.centroids[0], self.centroids[1]
+        if not (np.array_equal(qx, x, equal_nan=True) and np.array_equal(qy, y, equal_nan=True)):
+            return None
+        if self._match is None:
+            from startrack.app.truth import match_truth
+
+            self._match = match_truth(qx, qy, self.truth)
+        return self._match
+
+    def score(self, qx, qy, hip) -> dict:
+        """:func:`startrack.app.truth.score_against_truth` of centroids ``qx``, ``qy`` identified as ``hip``."""
+        match = self._match_of(qx, qy)
+        return _score(qx, qy, hip, self.truth) if match is None else match.score(hip)
 
     def fields(self, rec: dict, qx, qy, hip, cov_arcsec2=None) -> dict:
         """Bound fields of ``rec`` whose answer identified centroids ``qx``, ``qy`` as ``hip`` (-1: none)."""
         if not rec["ok"] or qx is None:
             return bounds.empty_fields()
-        r, sig = bounds.true_stars_of_image(qx, qy, hip, self.truth, self.actual, self.R_true, self.centroids)
+        match = self._match_of(qx, qy)
+        r, sig = bounds.true_stars_of_image(
+            qx,
+            qy,
+            hip,
+            self.truth,
+            self.actual,
+            self.R_true,
+            self.centroids,
+            nearest_star=None if match is None else match.nearest_star,
+        )
         return bounds.bound_fields(rec, self.actual, self.R_true, r, sig, cov_arcsec2, self.cache)
 
 

@@ -64,7 +64,7 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
     centroid_sigma_px,
 )
 from startrack.centroid.saturated import measure_saturated
-from startrack.centroid.smooth import box_means_grid, box_sums, column_max
+from startrack.centroid.smooth import box_means_grid, box_sums, column_max, scan_frame
 from startrack.centroid.stars import measure_stars, refine_gaussian
 
 REFINE_MODES = ("none", "gaussian")
@@ -101,16 +101,16 @@ def _auto_saturation(img: np.ndarray, in_dtype, is_integer_valued: bool, col_max
     return None
 
 
-def _nonfinite_and_col_max(img: np.ndarray):
-    """(number of NaN/inf pixels, the columns' maxima or None) of a float32 image.
-
-    One compiled pass gives the column maxima and whether every pixel is finite; only an image that is
-    not costs the exact count (and then no column maxima: the bad pixels are to be replaced first).
-    """
-    col_max, finite = column_max(img)
-    if finite:
-        return 0, col_max
-    return int(img.size - np.count_nonzero(np.isfinite(img))), None
+def _replace_nonfinite(img: np.ndarray):
+    """(a copy of the float32 ``img`` with its NaN/inf pixels replaced by the median of the finite ones, their
+    number); the image itself when every pixel is bad."""
+    fin = np.isfinite(img)
+    n_bad = int(img.size - np.count_nonzero(fin))
+    if n_bad == img.size:
+        return img, n_bad
+    img = img.copy()
+    img[~fin] = np.median(img[fin])
+    return img, n_bad
 
 
 def _count_max(img, value, col_max) -> int:
@@ -121,12 +121,10 @@ def _count_max(img, value, col_max) -> int:
 
 
 def _prepare(image):
-    """Validate; returns (img, in_dtype, n_nonfinite, col_max).
+    """Validate; returns (img, in_dtype).
 
-    ``img`` is (H, W) uint8/uint16 (kept as is: OpenCV filters them directly) or
-    float32 with non-finite pixels replaced by the median of the finite ones; ``col_max``
-    the maxima of its columns when they were computed on the way (float input without bad
-    pixels), else None.
+    ``img`` is (H, W) uint8/uint16 (kept as is: the kernels read them directly) or float32 (non-finite
+    pixels are found and replaced afterwards, :func:`_scan_and_replace`).
     """
     from startrack.imageio import to_grey
 
@@ -143,18 +141,41 @@ def _prepare(image):
     if a.ndim != 2:
         raise ValueError(f"expected a 2-D (H, W) image or (H, W, 3) colour image, got shape {a.shape}")
     if a.dtype in (np.uint8, np.uint16):
-        return np.ascontiguousarray(a), in_dtype, 0, None
-    img = np.ascontiguousarray(a, dtype=np.float32)
-    if a.dtype.kind == "f":
-        n_bad, col_max = _nonfinite_and_col_max(img)
-        if n_bad:
-            fin = np.isfinite(img)
-            if n_bad == img.size:
-                return img, in_dtype, n_bad, None
-            img = img.copy() if img is a else img
-            img[~fin] = np.median(img[fin])
-        return img, in_dtype, n_bad, col_max
-    return img, in_dtype, 0, None
+        return np.ascontiguousarray(a), in_dtype
+    return np.ascontiguousarray(a, dtype=np.float32), in_dtype
+
+
+def _scan(img: np.ndarray, filter_px: int, cell_px: int, integer_valued: bool):
+    """One sweep of the image: (column maxima, every pixel finite, the background sub-sample or None).
+
+    The sub-sample (box means and pixels at :func:`sample_grid`, for :func:`_background`) is taken in the
+    same sweep when the detection is fused (:func:`_fused_detection`), else it is None.
+    """
+    if not _fused_detection(img, filter_px):
+        return (*column_max(img), None)
+    h, w = img.shape
+    iy, ix, _ = sample_grid(cell_edges(h, cell_px), cell_edges(w, cell_px), _SAMPLES_PER_AXIS)
+    col_max, finite, box, raw = scan_frame(img, filter_px, iy, ix, integer_valued)
+    return col_max, finite, [box, raw]
+
+
+def _scan_and_replace(img: np.ndarray, filter_px: int, cell_px: int):
+    """Stage 1's pass over the pixels: (img, n_nonfinite, integer_valued, noise floor, column maxima, samples).
+
+    A float image with NaN/inf pixels gets them replaced (:func:`_replace_nonfinite`) and is scanned again
+    (its column maxima and samples are those of the replaced image); when every pixel is bad, the column
+    maxima and samples are None.
+    """
+    integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
+    col_max, finite, samples = _scan(img, filter_px, cell_px, integer_valued)
+    n_bad = 0
+    if not finite:
+        img, n_bad = _replace_nonfinite(img)
+        if n_bad == img.size:
+            return img, n_bad, integer_valued, noise_floor_adu, None, None
+        integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
+        col_max, _, samples = _scan(img, filter_px, cell_px, integer_valued)
+    return img, n_bad, integer_valued, noise_floor_adu, col_max, samples
 
 
 def _check_options(
@@ -223,7 +244,9 @@ def _fused_detection(img: np.ndarray, filter_px: int) -> bool:
     return img.dtype in (np.float32, np.uint16, np.uint8) and r > 0 and min(img.shape) >= 2 * r
 
 
-def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float, integer_valued: bool = True):
+def _background(
+    img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: float, integer_valued: bool = True, samples=None
+):
     """Stage 1: the smoothed image and the background map.
 
     Returns
@@ -236,19 +259,21 @@ def _background(img: np.ndarray, filter_px: int, cell_px: int, noise_floor_adu: 
     noise_f : (ny, nx) float32
         Noise of the smoothed image per cell in ADU.
 
-    ``integer_valued``: the pixels are integers (box sums in float32 are exact; else float64).
+    ``integer_valued``: the pixels are integers (box sums in float32 are exact; else float64). ``samples``:
+    the sub-sample of :func:`_scan` when it was taken (fused detection), else None.
     """
     import cv2
 
     h, w = img.shape
     ye, xe = cell_edges(h, cell_px), cell_edges(w, cell_px)
     iy, ix, _ = sample_grid(ye, xe, _SAMPLES_PER_AXIS)
-    if _fused_detection(img, filter_px):
-        filt, samples_f = None, box_means_grid(img, filter_px, iy, ix, integer_valued)
+    if samples is not None:
+        filt = None
+    elif _fused_detection(img, filter_px):
+        filt, samples = None, [box_means_grid(img, filter_px, iy, ix, integer_valued), gather_grid(img, iy, ix)]
     else:
         filt = box_sums(img, filter_px, cv2)
-        samples_f = filt.scale(gather_grid(filt.sum_adu, iy, ix))
-    samples = [samples_f, gather_grid(img, iy, ix)]
+        samples = [filt.scale(gather_grid(filt.sum_adu, iy, ix)), gather_grid(img, iy, ix)]
     level_f, (noise_f, noise_r) = background_and_noise(samples, ye, xe, _SAMPLES_PER_AXIS, sampled=True)
     noise_r = np.maximum(noise_r, np.float32(noise_floor_adu))
     noise_f = np.maximum(noise_f, np.float32(noise_floor_adu / filter_px))
@@ -358,14 +383,14 @@ def extract_centroids(
         gain_e_per_adu,
         cell_px,
     )
-    img, in_dtype, n_bad, col_max = _prepare(image)
+    img, in_dtype = _prepare(image)
+    img, n_bad, integer_valued, noise_floor_adu, col_max, samples = _scan_and_replace(img, filter_px, cell_px)
     if n_bad == img.size:
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
 
     # ---- 1. background and noise ---------------------------------------------------------
-    integer_valued, noise_floor_adu = _integer_valued_and_noise_floor(img)
     sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, col_max)
-    filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu, integer_valued)
+    filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu, integer_valued, samples)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()
     timings = {"background": (t1 - t0) * 1e3}

@@ -286,6 +286,72 @@ def column_max(img: np.ndarray):
     return _column_max_kernel(img)
 
 
+@njit(cache=True, nogil=True)
+def _box3_at(img, y, ix, div, col, out, raw):  # pragma: no cover - compiled
+    """``out[j]`` = the 3×3 box mean of row ``y`` at column ``ix[j]`` (the arithmetic of :func:`_segment3`,
+    the columns summed over the whole row, the means only at ``ix``), ``raw[j]`` = the pixel there."""
+    h, w = img.shape
+    top = img[_reflect(y - 1, h)]
+    mid = img[y]
+    bot = img[_reflect(y + 1, h)]
+    for x in range(w):
+        col[x + 1] = top[x]
+        col[x + 1] += mid[x]
+        col[x + 1] += bot[x]
+    col[0] = col[1]
+    col[w + 1] = col[w]
+    inv = -div
+    for j in range(ix.size):
+        k = ix[j]
+        s = col[k]
+        s += col[k + 1]
+        s += col[k + 2]
+        out[j] = s * inv if div < 0 else s / div
+        raw[j] = mid[k]
+
+
+@njit(cache=True, nogil=True)
+def _scan_kernel(img, r, div, iy, ix, col, acc):  # pragma: no cover - compiled
+    """:func:`_column_max_kernel`, :func:`_box_means_grid` and the raw pixels at ``np.ix_(iy, ix)`` in one
+    sweep of the rows (``iy`` ascending): each row is read from memory once."""
+    h, w = img.shape
+    cmax = img[0].copy()
+    z = np.zeros(w, img.dtype)
+    box = np.empty((iy.size, ix.size), np.float32)
+    raw = np.empty((iy.size, ix.size), np.float32)
+    row = np.empty(w, np.float32)
+    i = 0
+    for y in range(h):
+        _column_max_rows(img[y], cmax, z, w)
+        while i < iy.size and iy[i] == y:
+            if r == 1:
+                _box3_at(img, y, ix, div, col, box[i], raw[i])
+            else:
+                box_mean_segment(img, y, 0, w, r, div, col, acc, row)
+                for j in range(ix.size):
+                    box[i, j] = row[ix[j]]
+                    raw[i, j] = img[y, ix[j]]
+            i += 1
+    finite = True
+    for x in range(w):
+        finite &= z[x] == 0
+    return cmax, finite, box, raw
+
+
+def scan_frame(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray, exact_float32: bool = True):
+    """One sweep of a C-contiguous (H, W) image: :func:`column_max` and the background sub-sample.
+
+    Returns (column maxima, every pixel finite, box means (float32, ADU) at ``np.ix_(iy, ix)`` as
+    :func:`box_means_grid`, the pixels there as float32). ``iy`` ascending, ``filter_px`` > 1 and
+    ``img`` float32, uint16 or uint8 (:func:`startrack.centroid.extract._fused_detection`).
+    """
+    img, sign = kernel_image(img)
+    col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
+    i64 = np.int64
+    div = kernel_divisor(filter_px, sign)
+    return _scan_kernel(img, filter_px // 2, div, np.asarray(iy, i64), np.asarray(ix, i64), col, acc)
+
+
 def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):
     """The two accumulator buffers of :func:`box_mean_segment` for rows of ``width_px``: float32 when
     ``exact_float32`` (integer-valued pixels: exact sums), else float64."""
@@ -350,6 +416,7 @@ __all__ = [
     "BoxSums",
     "box_sums",
     "column_max",
+    "scan_frame",
     "box_means_grid",
     "box_means_in_boxes",
     "kernel_image",

@@ -142,8 +142,11 @@ class ConstantLevelSampler:
     def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
         """ADU values (uint16) of the given shape."""
         # the top 16 bits of a 32-bit uniform draw; the low 16 bits are drawn only where needed
+        from startrack.render.sensor_kernels import _table_lookup
+
         hi16 = rng.integers(0, 1 << 16, size=shape, dtype=np.uint16).reshape(-1)
-        out = np.take(self._table, hi16)
+        out = np.empty(hi16.size, np.uint16)
+        _table_lookup(self._table, hi16, out)  # np.take(self._table, hi16), without an int64 copy of hi16
         amb = np.flatnonzero(out == self._sentinel)
         if amb.size:
             lo16 = rng.integers(0, 1 << 16, size=amb.size, dtype=np.uint64)

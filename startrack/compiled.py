@@ -261,6 +261,7 @@ KERNEL_MODULES = (
     "startrack.identify.pyramid_kernels",
     "startrack.identify.robust_kernels",
     "startrack.identify.triangle_kernels",
+    "startrack.render.sensor_kernels",
 )
 
 

@@ -98,6 +98,22 @@ def test_fast_sampler_draws_the_same_distribution_as_direct_draws():
         assert chi2 < ok.sum() + 6 * np.sqrt(2 * ok.sum())  # chi-square within ~6 sigma of its mean
 
 
+def test_constant_level_draws_are_the_table_look_up_of_the_same_random_stream():
+    """The compiled table look-up (render.sensor_kernels) draws what np.take of the table did, bit for bit."""
+    s = SensorModel(read_noise_e=3.0, gain_e_per_adu=1.5, bias_adu=20.0)
+    sampler = ConstantLevelSampler(7.5, s)
+    draws = sampler.sample((300, 400), np.random.default_rng(9))
+    rng = np.random.default_rng(9)
+    hi16 = rng.integers(0, 1 << 16, size=(300, 400), dtype=np.uint16).reshape(-1)
+    ref = np.take(sampler._table, hi16)
+    amb = np.flatnonzero(ref == sampler._sentinel)
+    assert amb.size > 0  # some draws are settled on the low 16 bits
+    u = (hi16[amb].astype(np.uint64) << np.uint64(16)) | rng.integers(0, 1 << 16, size=amb.size, dtype=np.uint64)
+    ref[amb] = sampler.adu[np.searchsorted(sampler._thresholds, u, side="right")]
+    assert draws.dtype == np.uint16 and draws.shape == (300, 400)
+    assert np.array_equal(draws, ref.reshape(300, 400))
+
+
 def test_blank_frame_noise_mean_and_variance_match_the_model():
     sc = small_scene(**BLANK)
     r = Renderer(sc)

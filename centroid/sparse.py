@@ -13,19 +13,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.centroid.smooth import _reflect, _sum3, box_mean_segment, kernel_divisor, kernel_image, sum_buffers
+from startrack.centroid.smooth import _reflect, box_mean_segment, kernel_divisor, kernel_image, sum_buffers
 from startrack.compiled import njit
 
 
 @njit(cache=True, nogil=True)
-def _append_crossings(y, mean, thr, ys, xs, n):  # pragma: no cover - compiled
-    """Append the pixels of row ``y`` where ``mean > thr`` (both (W,) float32) to ``ys``, ``xs`` (their first
-    ``n`` entries used; grown by doubling when full): ``(ys, xs, n)`` after. Shared by the crossing kernels."""
-    c = 0
-    for x in range(mean.size):  # branch-free count (vectorised by the compiler)
-        c += mean[x] > thr[x]
-    if c == 0:
-        return ys, xs, n
+def _append_counted(y, mean, thr, ys, xs, n, c):  # pragma: no cover - compiled
+    """Append the ``c`` pixels of row ``y`` where ``mean > thr`` (both (W,) float32) to ``ys``, ``xs`` (their first
+    ``n`` entries used; grown by doubling when full), scanning the row up to the last of them: ``(ys, xs, n)``
+    after."""
     if n + c > ys.size:
         cap = ys.size
         while n + c > cap:
@@ -36,12 +32,27 @@ def _append_crossings(y, mean, thr, ys, xs, n):  # pragma: no cover - compiled
         xs2[:n] = xs[:n]
         ys = ys2
         xs = xs2
-    for x in range(mean.size):
+    end = n + c
+    x = 0
+    while n < end:
         if mean[x] > thr[x]:
             ys[n] = y
             xs[n] = x
             n += 1
+        x += 1
     return ys, xs, n
+
+
+@njit(cache=True, nogil=True)
+def _append_crossings(y, mean, thr, ys, xs, n):  # pragma: no cover - compiled
+    """:func:`_append_counted` of the pixels of row ``y`` where ``mean > thr``, counted first (branch-free).
+    Shared by the crossing kernels."""
+    c = 0
+    for x in range(mean.size):  # branch-free count (vectorised by the compiler)
+        c += mean[x] > thr[x]
+    if c == 0:
+        return ys, xs, n
+    return _append_counted(y, mean, thr, ys, xs, n, c)
 
 
 @njit(cache=True, nogil=True)
@@ -145,9 +156,10 @@ def _box_crossings_rows_kernel(
 
 @njit(cache=True, nogil=True)
 def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
-    """:func:`_box_crossings_rows_kernel` for the 3×3 box (r = 1) with the row's horizontal sum, mean,
-    threshold and count in one loop: the same additions in the same order (columns top to bottom into
-    ``col``, then left to right), the same quotient and threshold arithmetic, so the same crossings."""
+    """:func:`_box_crossings_rows_kernel` for the 3×3 box (r = 1) with the row's column sums in one loop and its
+    horizontal sum, mean, threshold and count in another: the same additions in the same order (columns top
+    to bottom into ``col``, then left to right), the same quotient and threshold arithmetic, so the same
+    crossings."""
     h, w = img.shape
     thr = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
@@ -156,7 +168,13 @@ def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, co
     n = 0
     inv = -div  # div < 0: minus the reciprocal to multiply by (see smooth._div)
     for y in range(h):
-        _sum3(img[_reflect(y - 1, h)], img[y], img[_reflect(y + 1, h)], col[1:], w)
+        top = img[_reflect(y - 1, h)]
+        mid = img[y]
+        bot = img[_reflect(y + 1, h)]
+        for x in range(w):  # smooth._sum3, inlined
+            col[x + 1] = top[x]
+            col[x + 1] += mid[x]
+            col[x + 1] += bot[x]
         col[0] = col[1]  # BORDER_REFLECT: column -1 is column 0, column w is column w - 1
         col[w + 1] = col[w]
         r0 = rows[i0[y]]
@@ -177,9 +195,9 @@ def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, co
         if y < 1 or y >= h - 1:  # the corner terms of the border rows (_threshold_row)
             thr[0] += corner[0, 0]
             thr[w - 1] += corner[0, 0]
-            c = 1
-        if c:
             ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
+        elif c:
+            ys, xs, n = _append_counted(y, mean, thr, ys, xs, n, c)
     return ys[:n].copy(), xs[:n].copy()
 
 

@@ -107,11 +107,13 @@ def correlation_term(frames) -> Estimate:
     return Estimate(s, 0.5 * (hi - lo), "measured", note)
 
 
-def twin_block_ratios(scene_path, indices, exposures_s, skies_e_per_s=None, sigma_px: float | None = None):
+def twin_block_ratios(
+    scene_path, indices, exposures_s, skies_e_per_s=None, sigma_px: float | None = None, rates_deg_per_s=None
+):
     """``R_3`` of the scene's frames ``indices``, each rendered at its real frame's exposure and sky (as
     :func:`startrack.app.twin.matching.twin_centroids`), ``sigma_px`` replacing the scene's
     ``noise_correlation_px`` when given; (k,) float, or None when the scene cannot be rendered."""
-    from startrack.app.twin.matching import _frame_scene
+    from startrack.app.twin.matching import _frame_scene, frame_key
     from startrack.app.twin.measure import star_free_mask
     from startrack.app.twin.noise import median_block_ratio
     from startrack.centroid import extract_centroids
@@ -124,11 +126,10 @@ def twin_block_ratios(scene_path, indices, exposures_s, skies_e_per_s=None, sigm
             scene = scene.with_section("sensor", noise_correlation_px=float(sigma_px))
         renderers, out = {}, []
         for i in indices:
-            t = float(exposures_s[i])
-            sky = None if skies_e_per_s is None else skies_e_per_s[i]
-            if (t, sky) not in renderers:
-                renderers[(t, sky)] = Renderer(_frame_scene(scene, t, sky))
-            img = np.asarray(renderers[(t, sky)].render_index(i).image, float)
+            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i)
+            if key not in renderers:
+                renderers[key] = Renderer(_frame_scene(scene, *key))
+            img = np.asarray(renderers[key].render_index(i).image, float)
             mask = star_free_mask(extract_centroids(img), img.shape)
             out.append(median_block_ratio(img, mask, BOX_PX, TILE_PX)[0])
         return np.asarray(out, float)
@@ -151,7 +152,15 @@ def next_sigma(real: float, white_twin: float, twin: float, sigma_px: float) -> 
 
 
 def match_correlation(
-    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3, skies_e_per_s=None
+    scene_path,
+    sections: dict,
+    header: str,
+    ident,
+    exposures_s,
+    n_frames: int = 4,
+    n_iter: int = 3,
+    skies_e_per_s=None,
+    rates_deg_per_s=None,
 ):
     """Move ``[sensor] noise_correlation_px`` until the twin's median ``R_3`` is the real frames' (module docstring).
 
@@ -166,14 +175,14 @@ def match_correlation(
     if est is None or n == 0 or float(est.value) <= 0:
         return
     idx = spread(len(ident), n_frames)
-    white = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, sigma_px=0.0)
+    white = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, 0.0, rates_deg_per_s)
     if white is None or not np.isfinite(white).any():
         return
     w = float(np.nanmedian(white))
     tried = [(abs(w - real), 0.0, w)]
     sigma = next_sigma(real, w, w, 0.0)
     for _ in range(n_iter):
-        got = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, sigma_px=sigma)
+        got = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, sigma, rates_deg_per_s)
         if got is None or not np.isfinite(got).any():
             break
         t = float(np.nanmedian(got))

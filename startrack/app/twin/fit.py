@@ -20,7 +20,7 @@ import numpy as np
 from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
-from startrack.app.twin.matching import match_background, match_noise, match_psf
+from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
@@ -275,32 +275,49 @@ def fit_scene(
         header += "\nWarning: " + corr.note
     write_scene(output, sections, header)
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
-    match_correlation(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
+    rates = _own_rates(motion_report, len(ident))
+    cond = {"skies_e_per_s": sky_ident, "rates_deg_per_s": rates}
+    match_correlation(output, sections, header, ident, t_ident, **cond)
     if sensor.mode == "effective":  # the noise the detection sees (correlation, clipping, quantisation)
         for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
-            match_noise(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident, detection=True)
-            match_background(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
-    match_psf(output, sections, header, ident, t_ident, skies_e_per_s=sky_ident)
+            match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
+            match_background(output, sections, header, ident, t_ident, **cond)
+    if rate.significant and not rate.reason:  # trailed: the centroider's σ does not describe the faint stars
+        match_box_magnitude(output, sections, header, ident, t_ident, **cond)
+    else:
+        match_psf(output, sections, header, ident, t_ident, **cond)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
     report["motion"] = motion_report
+    own = iter(rates)
+    for row in report["frames"]:
+        row["angular_rate_deg_per_s"] = next(own) if row["identified"] else None
     if markdown_path is not None:
-        _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress)
+        _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress, rates)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
 
 
-def _comparison(report: dict, output, markdown_path, ident, exposures, skies, solver, progress: bool) -> None:
-    """Replay the twin at the real frames' attitudes, exposures and skies, compare pair by pair, write the
-    Markdown (and PNG)."""
+def _own_rates(motion_report: dict, n: int) -> list:
+    """Per identified frame, its own trail's body rate (deg/s, :func:`startrack.app.twin.motion_fit.frame_trail_rates`)
+    or None (the scene's ``[motion]``)."""
+    per = motion_report.get("per_frame") or [None] * n
+    return [None if p is None else p.get("own_rate_deg_per_s") for p in per]
+
+
+def _comparison(
+    report: dict, output, markdown_path, ident, exposures, skies, solver, progress: bool, rates=None
+) -> None:
+    """Replay the twin at the real frames' attitudes, exposures, skies and trails, compare pair by pair, write
+    the Markdown (and PNG)."""
     from startrack.app.twin.compare import compare_twin, comparison_markdown, plot_flux_magnitude
     from startrack.app.twin.report_md import report_markdown
 
     md = Path(markdown_path)
     twin = side_files(output)["twin"]
-    comp = compare_twin(output, ident, exposures, solver, twin, progress=progress, skies=skies)
+    comp = compare_twin(output, ident, exposures, solver, twin, progress=progress, skies=skies, rates=rates)
     png = md.with_name(md.stem + "_flux.png")
     plot_flux_magnitude(comp, png)
     for p in comp["pairs"]:

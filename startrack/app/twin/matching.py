@@ -22,55 +22,86 @@ def spread(n: int, k: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
 
 
-def _frame_scene(scene, t: float, sky):
+def _frame_scene(scene, t: float, sky, rate_deg_per_s=None):
+    """The scene of one twin frame: its exposure ``t`` (s), sky (e⁻/s) and body rate (deg/s, (3,); None: the
+    scene's)."""
     s = scene if t == scene.sensor.exposure_s else scene.with_section("sensor", exposure_s=t)
     if sky is not None and np.isfinite(sky) and sky != scene.background.sky_e_per_s:
         s = s.with_section("background", sky_e_per_s=max(float(sky), 0.0))
+    if rate_deg_per_s is not None:
+        s = s.with_section("motion", angular_rate_deg_per_s=[float(v) for v in rate_deg_per_s])
     return s
 
 
-def twin_frames(scene_path, indices, exposures_s, skies_e_per_s=None):
-    """``(image, centroids)`` of the scene's frames ``indices`` (attitude ``i`` of its ``[attitude]`` list),
-    each rendered at its real frame's exposure (s) and sky (e⁻/s; None: the scene's); None when the
-    scene cannot be rendered."""
-    from startrack.centroid import extract_centroids
+def frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i: int) -> tuple:
+    """``(t, sky, rate)`` of frame ``i``: what its scene differs from the others by (a renderer's key)."""
+    sky = None if skies_e_per_s is None else skies_e_per_s[i]
+    rate = (
+        None if rates_deg_per_s is None or rates_deg_per_s[i] is None else tuple(float(v) for v in rates_deg_per_s[i])
+    )
+    return float(exposures_s[i]), sky, rate
+
+
+def twin_renders(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, **section_overrides):
+    """The rendered frames (:meth:`startrack.render.Renderer.render_index`) of the scene's frames ``indices``
+    (attitude ``i`` of its ``[attitude]`` list), each at its real frame's exposure (s), sky (e⁻/s) and own
+    trail rate (deg/s; None: the scene's); ``section_overrides`` (``optics={"psf_sigma_px": 2.0}``) replace
+    scene keys. None when the scene cannot be rendered."""
     from startrack.render import Renderer
     from startrack.scene import load_scene
 
     try:
         scene = load_scene(scene_path)
+        for sec, keys in section_overrides.items():
+            scene = scene.with_section(sec, **keys)
         renderers, out = {}, []
         for i in indices:
-            t = float(exposures_s[i])
-            sky = None if skies_e_per_s is None else skies_e_per_s[i]
-            if (t, sky) not in renderers:
-                renderers[(t, sky)] = Renderer(_frame_scene(scene, t, sky))
-            img = renderers[(t, sky)].render_index(i).image
-            out.append((img, extract_centroids(img)))
+            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i)
+            if key not in renderers:
+                renderers[key] = Renderer(_frame_scene(scene, *key))
+            out.append(renderers[key].render_index(i))
         return out
     except (ValueError, KeyError, OSError):
         return None
 
 
-def twin_centroids(scene_path, indices, exposures_s, skies_e_per_s=None):
+def twin_frames(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
+    """``(image, centroids)`` of :func:`twin_renders`; None when the scene cannot be rendered."""
+    from startrack.centroid import extract_centroids
+
+    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
+    if frames is None:
+        return None
+    return [(fr.image, extract_centroids(fr.image)) for fr in frames]
+
+
+def twin_centroids(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
     """The centroid results of :func:`twin_frames` (None when the scene cannot be rendered)."""
-    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s)
+    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
     return None if frames is None else [c for _, c in frames]
 
 
-def twin_detection_noise(scene_path, indices, exposures_s, skies_e_per_s=None):
+def twin_detection_noise(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
     """(k,) :func:`startrack.app.twin.noise.detection_noise` of :func:`twin_frames` (None: not rendered)."""
     from startrack.app.twin.measure import star_free_mask
     from startrack.app.twin.noise import detection_noise
 
-    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s)
+    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
     if frames is None:
         return None
     return np.array([detection_noise(img, star_free_mask(c, img.shape)) for img, c in frames], float)
 
 
 def match_psf(
-    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 4, n_iter: int = 3, skies_e_per_s=None
+    scene_path,
+    sections: dict,
+    header: str,
+    ident,
+    exposures_s,
+    n_frames: int = 4,
+    n_iter: int = 3,
+    skies_e_per_s=None,
+    rates_deg_per_s=None,
 ):
     """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin).
 
@@ -82,7 +113,7 @@ def match_psf(
     real = float(np.median([f.psf_sigma_centroider_px for f in ident]))
     fitted = sigma = float(est.value)
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
         if cents is None:
             return
         sim = float(np.median([c.psf_sigma_px for c in cents]))
@@ -96,6 +127,125 @@ def match_psf(
         )
         sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note)
         write_scene(scene_path, sections, header)
+
+
+def twin_box_stars(
+    scene_path, indices, radii_px, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, **section_overrides
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(box_mag, window_mag, concentration)`` (:mod:`startrack.app.twin.concentration`; the window
+    magnitude ``−2.5 log10 flux − Hp`` with the centroider's window flux) of the twin frames' isolated,
+    unflagged stars of SNR ≥ the PSF stars' (:data:`startrack.app.twin.measure.MIN_PSF_SNR`) that are
+    rendered catalogue stars (not false ones; their truth magnitude), each frame's in its real frame's
+    aperture (``radii_px[i]``), pooled; ``section_overrides`` as :func:`twin_renders`'. None when the
+    scene cannot be rendered."""
+    from startrack.app.twin.concentration import box_and_aperture, isolated, truth_matched
+    from startrack.app.twin.measure import EXCLUDED_FLAGS, MIN_PSF_SNR
+    from startrack.centroid import extract_centroids
+
+    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, **section_overrides)
+    if frames is None:
+        return None
+    out = [[np.zeros(0)] for _ in range(3)]
+    for i, fr in zip(indices, frames):
+        c = extract_centroids(fr.image)
+        R = int(radii_px[i])
+        matched, hp = truth_matched(c, fr.truth)
+        idx = np.flatnonzero(((c.flags & EXCLUDED_FLAGS) == 0) & (c.snr >= MIN_PSF_SNR) & matched & (c.flux > 0))
+        idx = idx[isolated(c.x[idx], c.y[idx], c.x, c.y, R)]
+        box, flux = box_and_aperture(fr.image, c.x[idx], c.y[idx], R)
+        ok = (box > 0) & (flux > 0)
+        out[0].append(-2.5 * np.log10(box[ok]) - hp[idx][ok])
+        out[1].append(-2.5 * np.log10(c.flux[idx][ok]) - hp[idx][ok])
+        out[2].append(box[ok] / flux[ok])
+    return tuple(np.concatenate(v) for v in out)
+
+
+def _pooled(frames, idx, name: str) -> np.ndarray:
+    v = np.concatenate([np.asarray(getattr(frames[i], name), float) for i in idx] + [np.zeros(0)])
+    return v[np.isfinite(v)]
+
+
+def match_box_magnitude(
+    scene_path,
+    sections: dict,
+    header: str,
+    ident,
+    exposures_s,
+    n_frames: int = 4,
+    n_iter: int = 5,
+    skies_e_per_s=None,
+    rates_deg_per_s=None,
+) -> None:
+    """Move ``[optics] psf_sigma_px`` and ``[sensor] zero_point_photons_per_s`` until the twin's stars give
+    the detection's 3×3 box, and the centroider's window, what the real ones give them for their catalogue
+    magnitude: the medians of the box and window magnitudes (``−2.5 log10 box − Hp``,
+    ``−2.5 log10 flux − Hp``, :mod:`startrack.app.twin.concentration`) of the same frames' PSF stars. Used
+    in place of :func:`match_psf` on trailed frames, where the centroider's σ does not describe the faint
+    stars.
+
+    The zero point shifts both medians alike; σ moves their difference (the box's share of the window's
+    light falls with σ, ≈ σ⁻² for a wide round Gaussian: 5 log10 σ in mag). Each step scales the zero
+    point by the window's miss and moves σ by a secant of the difference against ln σ (2.17 mag to start,
+    kept within [0.3, 4]); the pair whose misses came closest is kept. Nothing changes with fewer than 5
+    real stars or when the scene cannot be rendered.
+    """
+    est, zp_est = sections["optics"]["psf_sigma_px"], sections["sensor"]["zero_point_photons_per_s"]
+    idx = spread(len(ident), n_frames)
+    real_b, real_w = _pooled(ident, idx, "box_mag"), _pooled(ident, idx, "window_mag")
+    if min(real_b.size, real_w.size) < 5:
+        return
+    rb, rw = float(np.median(real_b)), float(np.median(real_w))
+    real_c = float(np.median(_pooled(ident, idx, "concentration")))
+    radii = [int(f.concentration_radius_px) for f in ident]
+    sigma, zp = float(est.value), float(zp_est.value)
+    tried, prev = [], None  # (miss, σ, zp, twin medians, twin c); (ln σ, difference) of the previous render
+    for _ in range(n_iter):
+        over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
+        got = twin_box_stars(scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, **over)
+        if got is None or got[0].size < 3:
+            break
+        mb, mw = float(np.median(got[0])), float(np.median(got[1]))
+        miss_d, miss_w = (mb - mw) - (rb - rw), mw - rw
+        tried.append((max(abs(miss_d), abs(miss_w)), sigma, zp, mb, mw, float(np.median(got[2]))))
+        if max(abs(miss_d), abs(miss_w)) < 0.03:
+            break
+        slope = 5.0 / np.log(10.0)
+        if prev is not None and abs(np.log(sigma) - prev[0]) > 1e-6:
+            slope = float(np.clip((mb - mw - prev[1]) / (np.log(sigma) - prev[0]), 0.3, 4.0))
+        prev = (float(np.log(sigma)), mb - mw)
+        sigma = float(np.clip(sigma * np.exp(-miss_d / slope), 0.3, 20.0))
+        zp = zp * 10.0 ** (0.4 * miss_w)
+    if not tried:
+        return
+    _, best, best_zp, mb, mw, c_best = min(tried)
+    what = (
+        f"so that {len(idx)} twin frame(s) give the detection's 3×3 box and the centroider's window the real "
+        f"stars' signal for their magnitude (median −2.5 log10 box − Hp {rb:.2f} mag, twin {mb:.2f}; window "
+        f"{rw:.2f}, twin {mw:.2f}; {real_b.size} real stars; share of the light in the box real {real_c:.3f}, "
+        f"twin {c_best:.3f})"
+    )
+    sections["optics"]["psf_sigma_px"] = Estimate(
+        best, est.sigma, est.status, f"{est.note}; moved from {float(est.value):.4g} to {best:.4g} px {what}"
+    )
+    sections["sensor"]["zero_point_photons_per_s"] = Estimate(
+        best_zp,
+        zp_est.sigma,
+        zp_est.status,
+        f"{zp_est.note}; moved from {float(zp_est.value):.4g} to {best_zp:.4g} e/s with [optics] psf_sigma_px {what}",
+    )
+    _shift_false_magnitudes(sections, 2.5 * np.log10(best_zp / float(zp_est.value)))
+    write_scene(scene_path, sections, header)
+
+
+def _shift_false_magnitudes(sections: dict, dmag: float) -> None:
+    """False stars' magnitudes + ``dmag``: the electrons they are rendered with stay the real detections'
+    (their Hp-equivalents were taken through the zero point that moved by ``dmag``)."""
+    fs = sections.get("false_stars", {})
+    for key in ("mag_min", "mag_max"):
+        e = fs.get(key)
+        if isinstance(e, Estimate) and dmag:
+            note = f"{e.note}; + {dmag:.3f} mag with the zero point's move (the same electrons)"
+            fs[key] = Estimate(round(float(e.value) + dmag, 2), e.sigma, e.status, note)
 
 
 def read_noise_for_ratio(sim_adu, real_adu, read_noise_e: float, gain_e_per_adu: float) -> float:
@@ -136,6 +286,7 @@ def match_noise(
     n_iter: int = 3,
     skies_e_per_s=None,
     detection: bool = False,
+    rates_deg_per_s=None,
 ):
     """Move ``[sensor] read_noise_e`` until the median over frames of the twin/real background noise is 1.
 
@@ -158,9 +309,9 @@ def match_noise(
     tried = []  # (|median ratio - 1|, read noise) of every rendered read noise
     for it in range(n_iter + 1):
         if detection:
-            sim = twin_detection_noise(scene_path, idx, exposures_s, skies_e_per_s)
+            sim = twin_detection_noise(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
         else:
-            cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
+            cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
             sim = None if cents is None else np.array([c.noise_adu for c in cents], float)
         if sim is None:
             break
@@ -191,7 +342,15 @@ def _write_read_noise(scene_path, sections, header, est, start: float, r: float,
 
 
 def match_background(
-    scene_path, sections: dict, header: str, ident, exposures_s, n_frames: int = 8, n_iter: int = 3, skies_e_per_s=None
+    scene_path,
+    sections: dict,
+    header: str,
+    ident,
+    exposures_s,
+    n_frames: int = 8,
+    n_iter: int = 3,
+    skies_e_per_s=None,
+    rates_deg_per_s=None,
 ):
     """Move ``[sensor] bias_adu`` until the median over frames of the twin−real centroider background is 0.
 
@@ -209,7 +368,7 @@ def match_background(
     start = b = float(est.value)
     tried, prev = [], None  # (|median difference|, bias); (bias, difference) of the previous render
     for _ in range(n_iter + 1):
-        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
         if cents is None:
             break
         diff = float(np.median(np.array([c.background_adu for c in cents], float) - real))
@@ -237,10 +396,14 @@ def _write_bias(scene_path, sections, header, est, start: float, b: float, k: in
 
 __all__ = [
     "spread",
+    "frame_key",
+    "twin_renders",
     "twin_frames",
     "twin_centroids",
     "twin_detection_noise",
     "match_psf",
+    "twin_box_stars",
+    "match_box_magnitude",
     "read_noise_for_ratio",
     "match_noise",
 ]

@@ -87,6 +87,11 @@ class FrameMeasurement:
     identified_R_cam_icrs: np.ndarray | None = None  # the solver's, for the camera it solved
     camera_rms_px: float = float("nan")  # identified stars against their pixels through the scene's camera
     psf_sigma_centroider_px: float = float("nan")
+    # c and box magnitudes of the isolated PSF stars (startrack.app.twin.concentration), apertures of this radius
+    concentration: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    box_mag: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    window_mag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # -2.5 log10 window flux - Hp, same stars
+    concentration_radius_px: int = 0
     hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
     result: object = None
 
@@ -131,6 +136,28 @@ def _trails(fm: FrameMeasurement, image, cents, idx, camera) -> None:
     fm.trail_rate_matrix = rate_matrix(camera, fm.trail.x_px, fm.trail.y_px)
 
 
+def _concentration(fm: FrameMeasurement, image, cents, idx, hp) -> None:
+    """Concentration and box magnitude of the isolated PSF stars ``idx`` (catalogue magnitudes ``hp``), in
+    apertures sized by their trailed fits."""
+    from startrack.app.twin.concentration import aperture_radius_px, box_and_aperture, isolated
+
+    tf = fm.trail
+    if tf is not None and tf.ok.any():
+        fm.concentration_radius_px = aperture_radius_px(tf.sigma_px[tf.ok], tf.length_px[tf.ok])
+    else:
+        fm.concentration_radius_px = aperture_radius_px([float(cents.psf_sigma_px)])
+    R = fm.concentration_radius_px
+    keep = isolated(cents.x[idx], cents.y[idx], cents.x, cents.y, R)
+    box, flux = box_and_aperture(image, cents.x[idx[keep]], cents.y[idx[keep]], R)
+    ok = (box > 0) & (flux > 0)
+    fm.concentration = box[ok] / flux[ok]
+    fm.box_mag = -2.5 * np.log10(box[ok]) - np.asarray(hp, float)[keep][ok]
+    win = np.asarray(cents.flux, float)[idx[keep]][ok]
+    fm.window_mag = (
+        np.where(win > 0, -2.5 * np.log10(np.clip(win, 1e-300, None)), np.nan) - np.asarray(hp, float)[keep][ok]
+    )
+
+
 def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     """PSF fits of the identified, unsaturated, isolated stars; their Hp and B-V."""
     cents = res.centroids
@@ -145,6 +172,7 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     fm.star_flux_adu = np.asarray(cents.flux, float)[idx]
     rows = res.catalog.rows_of(hip[idx])
     fm.star_hp = res.catalog.mag[rows]
+    _concentration(fm, image, cents, idx, fm.star_hp)
     bv = getattr(res.catalog, "b_v", None)
     fm.star_b_v = np.full(idx.size, np.nan) if bv is None else np.asarray(bv, float)[rows]
 

@@ -8,8 +8,9 @@ follows the field as a rate does (roll about the boresight, projection), better 
 elongation (:func:`elongation_tests`). When it does not but the elongation differs between frames
 (the body turned differently during each; an optical elongation is the same in every frame), grows
 with the exposure where the exposures differ (an optical one does not) and at least half of the
-frames with enough stars are trailed significantly on their own, ω is the
-component-wise median of the per-frame rates (signs aligned, ω and −ω giving the same trails), its σ
+frames with enough stars are trailed significantly on their own, each frame's trail is its stars' mean
+trail (:func:`frame_trail_rates`: a rate about the x and y axes, rendered for that frame by the replay)
+and ω the component-wise median of those rates (signs aligned, ω and −ω giving the same trails), its σ
 from their scatter. Otherwise the elongation is the PSF's (``[optics] psf_ellipticity``). ω is
 written only when significant (:attr:`startrack.app.twin.trail.RateFit.significant`), else
 ``[motion]`` stays zero and says why. With an unknown exposure, the trail ``ω·t`` is what the frames
@@ -125,10 +126,15 @@ def fit_frames_rate(frames, exposures_s) -> tuple[RateFit, list, str, dict]:
     grows = not np.isfinite(tests["exposure_slope"]) or tests["exposure_slope"] >= MIN_EXPOSURE_SLOPE
     if not differ or not grows or not fitted or sum(r.significant for r in fitted) * 2 < len(fitted):
         return _not_a_trail(glob, tests), per, "global", tests
-    ref = max(fitted, key=lambda r: r.significance).omega_rad_per_s
-    om = np.array([r.omega_rad_per_s * (1.0 if r.omega_rad_per_s @ ref >= 0 else -1.0) for r in fitted])
+    own = [w for w in _own_rates(frames, exposures_s) if w is not None]
+    if len(own) >= 2:  # each frame's own (constant-elongation) trail: no roll, which none determines
+        ref = max(own, key=lambda w: float(np.linalg.norm(w)))
+        om = np.array([w * (1.0 if w @ ref >= 0 else -1.0) for w in own])
+    else:
+        ref = max(fitted, key=lambda r: r.significance).omega_rad_per_s
+        om = np.array([r.omega_rad_per_s * (1.0 if r.omega_rad_per_s @ ref >= 0 else -1.0) for r in fitted])
     med = np.median(om, axis=0)
-    sd = 1.2533 * 1.4826 * np.median(np.abs(om - med), axis=0) / np.sqrt(len(fitted))
+    sd = 1.2533 * 1.4826 * np.median(np.abs(om - med), axis=0) / np.sqrt(len(om))
     rate = RateFit(
         med,
         np.diag(sd**2),
@@ -192,6 +198,7 @@ def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit
     rate over that exposure). ``report`` holds the chosen rate, its significance and the per-frame fits.
     """
     rate, per, how, tests = fit_frames_rate(frames, exposures_s)
+    own = frame_trail_rates(frames, exposures_s, how) if rate.significant and not rate.reason else [None] * len(frames)
     deg = [float(v) for v in np.degrees(rate.omega_rad_per_s)]
     sd = [float(v) for v in np.degrees(rate.sigma_rad_per_s)]
     report = {
@@ -217,8 +224,9 @@ def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit
                 "median_trail_px": r.median_length_px,
                 "stars": r.n_stars,
                 "reason": r.reason,
+                "own_rate_deg_per_s": None if w is None else [float(v) for v in np.degrees(w)],
             }
-            for f, r in zip(frames, per)
+            for f, r, w in zip(frames, per, own)
         ],
     }
     if rate.reason:
@@ -243,6 +251,48 @@ def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit
     return {"angular_rate_deg_per_s": est}, rate, report
 
 
+def frame_trail_rates(frames, exposures_s, how: str) -> list:
+    """Per frame, the rate (rad/s, camera axes, (3,)) that gives its stars their own trail, or None.
+
+    Only where the chosen rate is ``"per-frame median"`` (:func:`fit_frames_rate`): the frames trail
+    differently and, within a frame, as one constant elongation (the rate's field pattern is not
+    significant). Each frame's trail is then the weighted mean of its stars' trail tensors ``q̄`` (the
+    constant-per-frame model of :func:`elongation_tests`): the segment ``d`` of length ``√(12 |q̄|)`` along
+    its direction, turned into the rate about the camera's x and y axes that moves the frame's stars by
+    ``d`` over its exposure (least squares on their mean pixel motion per rate; no roll, which the
+    elongation does not determine). A frame without trail fits, or any frame with a global rate: None
+    (the scene's ``[motion]``). Sign-free, as every rate here.
+    """
+    if how != "per-frame median":
+        return [None] * len(frames)
+    return _own_rates(frames, exposures_s)
+
+
+def _own_rates(frames, exposures_s) -> list:
+    """Each frame's translation rate from its mean trail tensor (:func:`frame_trail_rates`), or None."""
+    from startrack.app.twin.trail import q_weights
+
+    out = [None] * len(frames)
+    for k, (f, t) in enumerate(zip(frames, exposures_s)):
+        tf, m = getattr(f, "trail", None), getattr(f, "trail_rate_matrix", None)
+        if tf is None or m is None or not t or t <= 0:
+            continue
+        ok = tf.ok & np.all(np.isfinite(m), axis=(1, 2)) & np.all(np.isfinite(tf.q_sigma_px2), axis=1)
+        if ok.sum() < 3:
+            continue
+        w2 = q_weights(tf.q_sigma_px2[ok], tf.q_px2[ok].shape) ** 2
+        q = (tf.q_px2[ok] * w2).sum(axis=0) / w2.sum(axis=0)
+        length = float(np.sqrt(12.0 * np.hypot(q[0], q[1])))
+        th = 0.5 * float(np.arctan2(q[1], q[0]))
+        d = length * np.array([np.cos(th), np.sin(th)])
+        mxy = np.mean(m[ok], axis=0)[:, :2] * float(t)  # px per rad: rates about x and y
+        wxy, *_ = np.linalg.lstsq(mxy, d, rcond=None)
+        om = np.array([wxy[0], wxy[1], 0.0])
+        big = int(np.argmax(np.abs(om)))
+        out[k] = om * (1.0 if om[big] >= 0 else -1.0)
+    return out
+
+
 def untrailed_optics(optics: dict, frames) -> dict:
     """``[optics]`` with the PSF σ the trailed fits' un-trailed one (median over stars) and the PSF round."""
     s = np.concatenate([f.trail.sigma_px[f.trail.ok] for f in frames if getattr(f, "trail", None) is not None])
@@ -260,4 +310,4 @@ def untrailed_optics(optics: dict, frames) -> dict:
     return out
 
 
-__all__ = ["fit_frames_rate", "motion_terms", "untrailed_optics"]
+__all__ = ["fit_frames_rate", "frame_trail_rates", "motion_terms", "untrailed_optics"]

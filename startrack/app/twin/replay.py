@@ -13,7 +13,8 @@
    listing draws from ``startrack.render.frame_rng(seed, i)``), with the frame's exposure time in
    ``[sensor] exposure_s`` and its time as ``[observer] obstime_utc`` (stellar aberration, as the
    identification corrected it) and as the catalogue epoch; the scene's ``[motion]`` rate (fit-scene's
-   trail fit, startrack.app.twin.motion_fit) trails the stars over that exposure. Each frame is written with the real
+   trail fit, startrack.app.twin.motion_fit), or the frame's own where the fit gave one, trails the stars
+   over that exposure. Each frame is written with the real
    frame's stem (``OUT/img7.png`` for ``DIR/img7.jpg``; the suffix of ``[output] file_format``) and
    its truth JSON (startrack.frames, plus ``source_image``, ``exposure_s``, ``attitude_source`` and
    ``source_identification``); ``replay.json`` lists the frames and the skipped ones.
@@ -69,13 +70,15 @@ class ReplayResult:
 
 # ---- rendering -----------------------------------------------------------------------------------
 def frame_scene(scene, source: ReplaySource):
-    """The scene of one replayed frame: its exposure time, its sky (when the source has its own), and its
-    time as observer time and catalogue epoch."""
+    """The scene of one replayed frame: its exposure time, its sky and body rate (when the source has its
+    own), and its time as observer time and catalogue epoch."""
     s = scene
     if source.exposure_s is not None and source.exposure_s != scene.sensor.exposure_s:
         s = s.with_section("sensor", exposure_s=float(source.exposure_s))
     if source.sky_e_per_s is not None and source.sky_e_per_s != scene.background.sky_e_per_s:
         s = s.with_section("background", sky_e_per_s=max(float(source.sky_e_per_s), 0.0))
+    if source.angular_rate_deg_per_s is not None:
+        s = s.with_section("motion", angular_rate_deg_per_s=[float(v) for v in source.angular_rate_deg_per_s])
     if source.obstime_utc is not None:
         s = s.with_section("observer", obstime_utc=source.obstime_utc)
         s = s.with_section("catalog", epoch_jyear=round(julian_year(source.obstime_utc), 6))
@@ -138,12 +141,21 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
     seed = scene.frames.seed if seed is None else int(seed)
     base = Renderer(scene)
     write_folder_header(out, scene, base.nominal, base.actual)
-    renderers = {(scene.sensor.exposure_s, scene.background.sky_e_per_s, scene.observer.obstime_utc): base}
+
+    def key_of(s):
+        return (
+            s.sensor.exposure_s,
+            s.background.sky_e_per_s,
+            s.observer.obstime_utc,
+            tuple(s.motion.angular_rate_deg_per_s),
+        )
+
+    renderers = {key_of(scene): base}
     frames = []
     for i in tqdm(ok, desc=f"replay {scene.name}", unit="frame", disable=not progress or len(ok) < 2, leave=False):
         src = sources[i]
         fs = frame_scene(scene, src)
-        key = (fs.sensor.exposure_s, fs.background.sky_e_per_s, fs.observer.obstime_utc)
+        key = key_of(fs)
         if key not in renderers:
             renderers[key] = Renderer(fs)
         fr = renderers[key].render(src.R_cam_icrs, frame_rng(seed, i), frame_index=i)

@@ -47,6 +47,9 @@ class ReplaySource:
     sky_e_per_s : float or None
         The frame's own sky background, e⁻/s per pixel (the fit's ``frames[].sky_e_per_s``; None:
         the scene's ``[background] sky_e_per_s``).
+    angular_rate_deg_per_s : tuple or None
+        The frame's own body rate, deg/s in camera axes (the fit's ``frames[].angular_rate_deg_per_s``:
+        its stars' own trail; None: the scene's ``[motion]`` rate).
     attitude_source : str
         ``"identified"`` (by this replay), ``"identify-json"`` or ``"fit-json"``.
     reason : str
@@ -65,6 +68,7 @@ class ReplaySource:
     exposure_s: float | None = None
     obstime_utc: str | None = None
     sky_e_per_s: float | None = None
+    angular_rate_deg_per_s: tuple | None = None
     attitude_source: str = "identified"
     reason: str = ""
     identification: dict = field(default_factory=dict)
@@ -305,12 +309,22 @@ def is_fit_report(path) -> bool:
     return isinstance(doc, dict) and doc.get("format") == FIT_FORMAT
 
 
+def _rate(v) -> tuple | None:
+    """A body rate (3 finite numbers, deg/s) as a tuple, else None."""
+    try:
+        r = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        return None
+    return r if len(r) == 3 and all(np.isfinite(r)) else None
+
+
 def sources_from_fit_report(path, scene, config=None, progress: bool = False) -> list[ReplaySource]:
     """One :class:`ReplaySource` per frame of a ``startrack fit-scene`` report (``SCENE.fit.json``).
 
     Each identified frame's row gives its attitude (``R_cam_icrs``, refitted by the fit to the
     fitted scene's camera), exposure time, sky level (``sky_e_per_s``: the twin then renders each
-    frame at the real frame's own sky) and time; the images themselves are not read, except for
+    frame at the real frame's own sky), its own trail's rate where the fit gave one
+    (``angular_rate_deg_per_s``) and time; the images themselves are not read, except for
     rows without ``R_cam_icrs`` (reports of older versions), which are identified with the scene's
     nominal camera (:func:`sources_from_images`). The frames are ``folder/name`` of the report.
     """
@@ -330,6 +344,7 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
             "exposure_s": _positive(row.get("exposure_s")),
             "obstime_utc": row.get("obstime_utc"),
             "sky_e_per_s": _non_negative(row.get("sky_e_per_s")),
+            "angular_rate_deg_per_s": _rate(row.get("angular_rate_deg_per_s")),
             "attitude_source": "fit-json",
         }
         if not row.get("identified"):
@@ -347,7 +362,7 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
     if missing:
         found = sources_from_images(scene, [out[i].image for i in missing], config, progress)
         for i, src in zip(missing, found):
-            keep = {k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s")}
+            keep = {k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s", "angular_rate_deg_per_s")}
             out[i] = replace(src, **{k: v for k, v in keep.items() if v is not None})
     return out
 

@@ -156,10 +156,31 @@ def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
         ),
     }
     if false_m.size >= 2:
-        lo, hi = (float(np.clip(np.round(np.percentile(false_m, q), 2), -2, 20)) for q in (5, 95))
-        out["false_mag_min"] = Estimate(lo, None, "derived", "5th percentile of their Hp-equivalent magnitudes")
-        out["false_mag_max"] = Estimate(max(hi, lo), None, "derived", "95th percentile")
+        lo, hi, note = false_magnitude_range(false_m)
+        out["false_mag_min"] = Estimate(lo, None, "derived", note)
+        out["false_mag_max"] = Estimate(hi, None, "derived", note)
     return out
+
+
+def false_magnitude_range(mag) -> tuple[float, float, str]:
+    """``(mag_min, mag_max, note)``: the uniform range the renderer draws false stars from, with the real false
+    detections' median and interquartile range (their Hp-equivalent magnitudes ``mag``, (N,)).
+
+    A uniform over [a, b] has quartiles a + (b − a)/4 and a + 3(b − a)/4: b − a = 2 IQR, centred on the
+    median. The 5th–95th percentile range it replaces puts a uniform's median ~0.8 mag brighter than the
+    real one where the detections crowd at the faint end (noise peaks near the threshold: feb16's median
+    Hp 8.0 in [5.7, 8.7]), so the twin's false stars were brighter, and all detected.
+    """
+    m = np.asarray(mag, float)
+    m = m[np.isfinite(m)]
+    q25, q50, q75 = (float(v) for v in np.percentile(m, [25, 50, 75]))
+    half = max(q75 - q25, 0.05)  # half the uniform's width is one IQR
+    lo, hi = (float(np.clip(np.round(v, 2), -2, 20)) for v in (q50 - half, q50 + half))
+    note = (
+        f"uniform with the median {q50:.2f} and interquartile range {q75 - q25:.2f} mag of the {m.size} "
+        "unidentified detections' Hp-equivalent magnitudes"
+    )
+    return lo, max(hi, lo), note
 
 
 def centroid_noise_term(frames) -> Estimate:
@@ -281,6 +302,7 @@ __all__ = [
     "hot_pixel_terms",
     "output_terms",
     "flux_slope",
+    "false_magnitude_range",
     "gamma_term",
     "jpeg_quality",
 ]

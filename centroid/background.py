@@ -156,6 +156,11 @@ def upsample_grid(grid: np.ndarray, h: int, w: int, cv2=None) -> np.ndarray:
 
 def cell_edges(n_px: int, cell_px: int) -> np.ndarray:
     """Boundaries of about ``n_px / cell_px`` (at least 1) near-equal cells along one axis."""
+    return _cell_edges(int(n_px), cell_px).copy()
+
+
+@lru_cache(maxsize=32)
+def _cell_edges(n_px: int, cell_px) -> np.ndarray:
     n_cells = max(1, int(round(n_px / float(cell_px))))
     return np.round(np.linspace(0, n_px, n_cells + 1)).astype(int)
 
@@ -302,13 +307,44 @@ def _robust_sorted(s, clip, tail):  # pragma: no cover - compiled
 def _median3(grid: np.ndarray) -> np.ndarray:
     """3×3 median of a cell grid, edges repeated (scipy's ``median_filter(size=3, mode="nearest")``).
 
-    The 5th of the 9 sorted neighbours, taken in numpy: the grids are small, and scipy.ndimage
-    costs ~40 ms to import.
+    The 5th of the 9 sorted neighbours (:func:`_median3_kernel`; a grid holding NaN goes through numpy's
+    partition, which orders NaN last): the grids are small, and scipy.ndimage costs ~40 ms to import.
     """
     if grid.shape[0] < 3 and grid.shape[1] < 3:
         return grid
+    g = np.ascontiguousarray(grid)
+    if g.dtype == np.float32:
+        out, ok = _median3_kernel(g)
+        if ok:
+            return out
     idx = _median3_index(grid.shape)
     return np.partition(grid.ravel()[idx], 4, axis=0)[4].reshape(grid.shape)
+
+
+@njit(cache=True, nogil=True)
+def _median3_kernel(g):  # pragma: no cover - compiled
+    """(the 3×3 medians of a float32 grid, edges repeated; False when it holds NaN): each cell's 9 neighbours
+    by insertion sort, the 5th kept (the order statistic ``np.partition`` finds)."""
+    h, w = g.shape
+    out = np.empty((h, w), np.float32)
+    buf = np.empty(9, np.float32)
+    for y in range(h):
+        for x in range(w):
+            k = 0
+            for dy in range(-1, 2):
+                yy = min(max(y + dy, 0), h - 1)
+                for dx in range(-1, 2):
+                    v = g[yy, min(max(x + dx, 0), w - 1)]
+                    if v != v:
+                        return out, False
+                    j = k - 1
+                    while j >= 0 and buf[j] > v:
+                        buf[j + 1] = buf[j]
+                        j -= 1
+                    buf[j + 1] = v
+                    k += 1
+            out[y, x] = buf[4]
+    return out, True
 
 
 @lru_cache(maxsize=16)

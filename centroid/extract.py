@@ -64,7 +64,7 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
     centroid_sigma_px,
 )
 from startrack.centroid.saturated import measure_saturated
-from startrack.centroid.smooth import box_means_grid, box_sums, column_max, scan_frame
+from startrack.centroid.smooth import box_means_grid, box_sums, column_max, integer_on_grid, scan_frame
 from startrack.centroid.stars import measure_stars, refine_gaussian
 
 REFINE_MODES = ("none", "gaussian")
@@ -215,11 +215,11 @@ def _integer_valued_and_noise_floor(img: np.ndarray):
     """Whether ``img`` holds integers (probed on a sparse sub-grid), and the noise floor in ADU."""
     h, w = img.shape
     step = (max(1, h // 64), max(1, w // 64))
-    probe = img[:: step[0], :: step[1]]
-    integer_valued = img.dtype.kind in "ui" or bool(np.all(probe == np.round(probe)))
+    integer_valued = img.dtype.kind in "ui" or integer_on_grid(img, *step)
     if integer_valued:
         noise_floor = 1.0 / np.sqrt(12.0)  # quantisation noise of integer ADU
     else:  # float data of any scale: a floor far below its own spread, only to avoid a zero noise
+        probe = img[:: step[0], :: step[1]]
         noise_floor = 1e-7 * max(float(np.abs(np.median(probe))), float(np.ptp(probe))) + 1e-30
     return integer_valued, noise_floor
 

@@ -287,6 +287,24 @@ def column_max(img: np.ndarray):
 
 
 @njit(cache=True, nogil=True)
+def _integer_grid_kernel(img, sy, sx):  # pragma: no cover - compiled
+    h, w = img.shape
+    for y in range(0, h, sy):
+        row = img[y]
+        for x in range(0, w, sx):
+            v = row[x]
+            if v != np.rint(v):
+                return False
+    return True
+
+
+def integer_on_grid(img: np.ndarray, step_y: int, step_x: int) -> bool:
+    """Whether every pixel ``img[::step_y, ::step_x]`` of a C-contiguous float image is an integer (or infinite),
+    as ``np.all(probe == np.round(probe))``; stops at the first that is not."""
+    return bool(_integer_grid_kernel(img, int(step_y), int(step_x)))
+
+
+@njit(cache=True, nogil=True)
 def _box3_at(img, y, ix, div, col, out, raw):  # pragma: no cover - compiled
     """``out[j]`` = the 3×3 box mean of row ``y`` at column ``ix[j]`` (the arithmetic of :func:`_segment3`,
     the columns summed over the whole row, the means only at ``ix``), ``raw[j]`` = the pixel there."""
@@ -416,6 +434,7 @@ __all__ = [
     "BoxSums",
     "box_sums",
     "column_max",
+    "integer_on_grid",
     "scan_frame",
     "box_means_grid",
     "box_means_in_boxes",

@@ -892,3 +892,35 @@ def test_compiled_background_paths_equal_their_numpy_references():
     want = (1 - fy) * ((1 - fx) * g[i0, j0] + fx * g[i0, j1]) + fy * ((1 - fx) * g[i1, j0] + fx * g[i1, j1])
     np.testing.assert_array_equal(bg.sample(level, x, y), want)
     np.testing.assert_array_equal(bg.sample(level, x.reshape(20, 25), y.reshape(20, 25)), want.reshape(20, 25))
+
+
+def test_median3_kernel_equals_the_partition_of_the_nine_neighbours():
+    """The compiled 3x3 median of a cell grid (edges repeated) is numpy's 5th of the 9 neighbours, NaN included."""
+    from startrack.centroid.background import _median3, _median3_index
+
+    rng = np.random.default_rng(5)
+    for shape in [(3, 3), (2, 5), (5, 2), (12, 16), (1, 7)]:
+        for t in range(20):
+            g = (rng.integers(0, 4, shape) if t % 2 else rng.normal(0, 1, shape)).astype(np.float32)
+            if t == 3:
+                g.flat[rng.integers(g.size)] = np.nan
+            ref = np.partition(g.ravel()[_median3_index(shape)], 4, axis=0)[4].reshape(shape)
+            assert np.array_equal(_median3(g), ref, equal_nan=True)
+
+
+def test_integer_probe_and_column_maxima_equal_numpy():
+    """The compiled integer probe and column maxima of a frame equal their numpy definitions."""
+    from startrack.centroid.smooth import column_max, integer_on_grid
+
+    rng = np.random.default_rng(6)
+    img = rng.integers(0, 4000, (70, 90)).astype(np.float32)
+    assert integer_on_grid(img, 3, 4)
+    img[30, 40] += 0.5
+    assert integer_on_grid(img, 3, 4) == bool(np.all(img[::3, ::4] == np.round(img[::3, ::4])))
+    assert not integer_on_grid(img, 1, 1)
+    cmax, finite = column_max(img)
+    assert finite and np.array_equal(cmax, img.max(axis=0))
+    for bad in (np.nan, np.inf, -np.inf):
+        g = img.copy()
+        g[5, 7] = bad
+        assert not column_max(g)[1]

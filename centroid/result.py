@@ -371,7 +371,7 @@ class _Rejections:
         if np.size(x_px):
             self._x.append(x_px)
             self._y.append(y_px)
-            self._reason.append(np.broadcast_to(np.asarray(reason, int), np.shape(x_px)))
+            self._reason.append(np.asarray(reason, int) * np.ones(np.shape(x_px), int))
 
     def arrays(self):
         """(x_px, y_px, reason) arrays: (M,) float64, float64, int."""
@@ -477,7 +477,9 @@ def _drop_duplicates(x, y, order, min_sep_px: float = 1.0):
     rank = np.empty(order.size, int)
     rank[order] = np.arange(order.size)
     fainter = np.where(rank[pairs[:, 0]] > rank[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
-    return order[~np.isin(order, fainter)]
+    drop = np.zeros(np.size(x), bool)
+    drop[fainter] = True
+    return order[~drop[order]]  # np.isin(order, fainter) by a lookup table (order: a permutation)
 
 
 def _brightest_first(out: dict, max_stars: int | None) -> dict:

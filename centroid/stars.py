@@ -206,7 +206,9 @@ def _centre_trails(img, det: Detections, trail, bgl, xw, yw, flux, snr, noise_te
     n_lab, mlab, mx, my = det.components.n_labels, det.pixel_label, det.pixel_x_px, det.pixel_y_px
     px, py = det.peak_x_px, det.peak_y_px
     labs_t = det.peak_label[trail]
-    in_t = np.isin(mlab, labs_t)
+    is_t = np.zeros(n_lab, bool)
+    is_t[labs_t] = True
+    in_t = is_t[mlab]  # np.isin(mlab, labs_t) by a lookup table
     tl, tx, ty = mlab[in_t], mx[in_t], my[in_t]
     base_t = np.zeros(n_lab)
     base_t[labs_t] = bgl[trail]

@@ -224,6 +224,19 @@ def _windowed_second_moments(stamps, valid, x, y, inv2s2):  # pragma: no cover -
     return mxx, myy, mxy
 
 
+@njit(cache=True, nogil=True)
+def _count_ratio_above_kernel(q, var0, m, a, c):  # pragma: no cover - compiled
+    n = 0
+    for k in range(q.size):
+        n += q[k] / (var0[k] + a * m[k]) > c
+    return n
+
+
+def count_ratio_above(q: np.ndarray, var0: np.ndarray, m: np.ndarray, a: float, c: float) -> int:
+    """``np.count_nonzero(q / (var0 + a * m) > c)`` of float64 arrays in one compiled pass (the same arithmetic)."""
+    return int(_count_ratio_above_kernel(q, var0, m, float(a), float(c)))
+
+
 def axis_sigmas(cxx, cyy, cxy):
     """Major and minor 1σ widths (px) of covariances (Cxx, Cyy, Cxy)."""
     tr = 0.5 * (cxx + cyy)
@@ -231,4 +244,12 @@ def axis_sigmas(cxx, cyy, cxy):
     return np.sqrt(np.maximum(tr + d, 0.0)), np.sqrt(np.maximum(tr - d, 0.0))
 
 
-__all__ = ["cut_windows", "centre_crop", "peak_fraction", "windowed_centroid", "windowed_moments", "axis_sigmas"]
+__all__ = [
+    "count_ratio_above",
+    "cut_windows",
+    "centre_crop",
+    "peak_fraction",
+    "windowed_centroid",
+    "windowed_moments",
+    "axis_sigmas",
+]

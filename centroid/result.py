@@ -17,6 +17,7 @@ import numpy as np
 
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Components, Detections
+from startrack.centroid.measure import count_ratio_above
 from startrack.centroid.saturated import SaturatedStars
 from startrack.centroid.stars import StarMeasurements
 
@@ -132,13 +133,13 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
     keep = m > np.sqrt(var0)  # pixels where the star's light is at least the background noise
     if np.count_nonzero(keep) < 25:
         return None
-    q, var0, m = q[keep], var0[keep], m[keep]
+    q, var0, m = (np.ascontiguousarray(a, float) for a in (q[keep], var0[keep], m[keep]))
     half = q.size // 2
 
     def median_ratio_above(a: float) -> bool:
         """Whether the median (element ``half`` in order) of r² / (σ_bg² + a·m) exceeds the χ²₁ median:
-        it does when more than ``q.size - half - 1`` ratios do (a count, not a partition)."""
-        return int(np.count_nonzero(q / (var0 + a * m) > _CHI2_1_MEDIAN)) >= q.size - half
+        it does when more than ``q.size - half - 1`` ratios do (a count, not a partition; compiled)."""
+        return count_ratio_above(q, var0, m, a, _CHI2_1_MEDIAN) >= q.size - half
 
     # the inverse gain a (ADU per e⁻) at which r² / (σ_bg² + a·m) has the χ²₁ median: robust against
     # neighbours, hot pixels and the odd misfit star; bisection on log a (to 0.1 %)

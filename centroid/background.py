@@ -58,18 +58,33 @@ class BackgroundMap:
         """(x, y) cell centres in px (float64) of :func:`_interp_index`, for :func:`_sample_kernel`."""
         return tuple(0.5 * (e[:-1] + e[1:]) - 0.5 for e in (self.x_edges_px, self.y_edges_px))
 
+    @cached_property
+    def _f8(self):
+        """``level_adu`` and ``noise_adu`` as contiguous float64 grids (for :func:`_sample_kernel`), by identity."""
+        return {id(g): (g, np.ascontiguousarray(g, np.float64)) for g in (self.level_adu, self.noise_adu)}
+
+    def _grid_f8(self, grid: np.ndarray) -> np.ndarray:
+        hit = self._f8.get(id(grid))
+        if hit is not None and hit[0] is grid:
+            return hit[1]
+        return np.ascontiguousarray(grid, np.float64)
+
     def sample(self, grid: np.ndarray, x_px, y_px) -> np.ndarray:
         """Bilinear interpolation of a (ny, nx) ``grid`` (e.g. ``level_adu``) at pixel positions.
 
         Between cell centres the map is bilinear; beyond the outermost centres
         (the half cell at the image border) it is extrapolated linearly.
         """
+        f8 = np.float64
+        if type(x_px) is np.ndarray and type(y_px) is np.ndarray and x_px.ndim == 1 and x_px.shape == y_px.shape:
+            xc, yc = self._centres  # point lists: one compiled pass (the same arithmetic as below)
+            xk, yk = np.ascontiguousarray(x_px, f8), np.ascontiguousarray(y_px, f8)
+            return _sample_kernel(self._grid_f8(grid), xc, yc, xk, yk)
         x = np.atleast_1d(np.asarray(x_px, float))
         y = np.atleast_1d(np.asarray(y_px, float))
         shape = np.broadcast(np.asarray(x_px), np.asarray(y_px)).shape
-        if x.ndim == 1 and x.shape == y.shape:  # one compiled pass (the same arithmetic as below)
+        if x.ndim == 1 and x.shape == y.shape:
             xc, yc = self._centres
-            f8 = np.float64
             g, xk, yk = (np.ascontiguousarray(a, f8) for a in (grid, x, y))
             return _sample_kernel(g, xc, yc, xk, yk).reshape(shape)
         g = grid.astype(float)
@@ -260,7 +275,9 @@ def _grid_at_weights(grid: np.ndarray, weights) -> np.ndarray:
     return rows[i0] * (1 - fy[:, None]) + rows[i1] * fy[:, None]
 
 
-def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):
+def robust_level_noise(
+    samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0, overwrite_input: bool = False
+):
     """Sigma-clipped median and robust 1σ noise along the last axis.
 
     A first median and spread (half the 15.87–84.13 % range) give one clipping
@@ -269,10 +286,15 @@ def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_s
     spread ``(p97.72 − median) / 2`` of the samples below ``tail_clip_sigma``:
     equal for Gaussian noise, but the upper spread is the honest one for
     images whose noise has a heavy positive tail (warm pixels, debayering) or
-    whose low side is clipped at zero (dark-subtracted frames).
+    whose low side is clipped at zero (dark-subtracted frames). ``overwrite_input``: a contiguous float32
+    ``samples`` may be sorted in place (no copy).
     """
     a = np.asarray(samples, np.float32)
-    s = np.sort(a.reshape(-1, a.shape[-1]), axis=-1)
+    if overwrite_input and a.flags.c_contiguous:
+        s = a.reshape(-1, a.shape[-1])
+        s.sort(axis=-1)
+    else:
+        s = np.sort(a.reshape(-1, a.shape[-1]), axis=-1)
     level, noise = _robust_sorted(s, np.float32(clip_sigma), np.float32(tail_clip_sigma))
     return level.reshape(a.shape[:-1]), noise.reshape(a.shape[:-1])
 
@@ -397,7 +419,10 @@ def background_and_noise(
         return img if sampled else gather_grid(img, iy, ix)
 
     first = samples(images[0])
-    level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
+    cells = to_cells(first, nc, m)  # a copy but for degenerate grids (then copied: first is used below)
+    if np.may_share_memory(cells, first):
+        cells = cells.copy()
+    level, nse0 = robust_level_noise(cells, clip_sigma, overwrite_input=True)
     level = _replace_outlier_cells(level, _median3(nse0))
     i0, i1, fy, j0, j1, fx = _kernel_level_weights(*grid_key)
     # all residual sets in one call: (n_images * ny, nx, m) cells of (samples - interpolated level)
@@ -406,7 +431,7 @@ def background_and_noise(
     for k, img in enumerate(images):
         s = np.ascontiguousarray(first if k == 0 else samples(img), np.float32)
         _residual_cells(s, lev, i0, i1, fy, j0, j1, fx, m[0], m[1], res[k * nc[0] : (k + 1) * nc[0]])
-    _, nse = robust_level_noise(res, clip_sigma)
+    _, nse = robust_level_noise(res, clip_sigma, overwrite_input=True)
     return level, [_median3(nse[k * nc[0] : (k + 1) * nc[0]]) for k in range(len(images))]
 
 

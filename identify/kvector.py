@@ -162,8 +162,13 @@ class KVector:
         }
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "kv_") -> KVector:
-        """Inverse of :meth:`to_arrays`; checks shapes, order and the line (``ValueError`` if inconsistent)."""
+    def from_arrays(cls, arrays, prefix: str = "kv_", scan: bool = True) -> KVector:
+        """Inverse of :meth:`to_arrays`; checks shapes, order and the line (``ValueError`` if inconsistent).
+
+        ``scan=False`` checks shapes, the line and the ends of ``K`` and the values only, not that
+        every value and count is sorted: for memory-mapped arrays already written whole (a scan
+        reads every page of them; :mod:`startrack.identify.cache`).
+        """
         s = np.ascontiguousarray(arrays[prefix + "sorted_values"], dtype=np.float64)
         order = np.ascontiguousarray(arrays[prefix + "order"], dtype=np.int64)
         K = np.ascontiguousarray(arrays[prefix + "K"], dtype=np.int64)
@@ -171,9 +176,11 @@ class KVector:
         n = s.size
         if s.ndim != 1 or order.shape != (n,) or K.shape != (n,) or line.shape != (2,):
             raise ValueError("k-vector arrays have inconsistent shapes")
+        unsorted = scan and (np.any(np.diff(s) < 0) or np.any(np.diff(K) < 0))
         if n and (
-            np.any(np.diff(s) < 0)
-            or np.any(np.diff(K) < 0)
+            unsorted
+            or s[0] > s[-1]
+            or K[0] > K[-1]
             or K[-1] > n
             or K[0] < 0
             or not np.all(np.isfinite(line))

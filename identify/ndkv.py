@@ -8,7 +8,9 @@ box ``[lo, hi]`` the sorted positions of the values inside ``[lo_d, hi_d]``
 lie within ``kv[d][floor((lo_d - z_0)/h)] .. kv[d][floor((hi_d - z_0)/h) + 1]``,
 found in O(1), and the width of that window is an O(1) upper bound on the
 number of candidates of dimension ``d``. A query takes the dimension with the
-smallest window and checks only its elements against every bound.
+smallest window and checks its elements against every bound; they are stored in
+blocks ordered by a second dimension (:class:`NDKVector`), so that only those also
+within the second dimension's bounds are read.
 
 The query loops are compiled with numba. Indices returned are rows of the
 data, in ascending order of the chosen dimension's values (not row order).
@@ -21,6 +23,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from startrack.compiled import njit
+
+BLOCK_SHIFT = 14
+"""log2 of :data:`BLOCK`."""
+BLOCK = 1 << BLOCK_SHIFT
+"""Sorted positions per block of a dimension's entries (see :class:`NDKVector`)."""
+FENCE_SHIFT = 6
+"""log2 of :data:`FENCE`."""
+FENCE = 1 << FENCE_SHIFT
+"""Entries per fence interval (see :class:`NDKVector`)."""
+_ROW_MASK = 0xFFFFFFFF  # the row in a packed entry's low 32 bits
 
 
 @njit(cache=True, nogil=True)
@@ -50,111 +62,183 @@ def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
-    """Rows inside one box: the k-vector window of the best dimension ``d``, filtered on the
-    columns ``sdata[d]`` (the points in ``d``'s sorted order, contiguous per dimension).
+def _lower(key, x, a, b):
+    """First position in [a, b) with ``key >= x`` (``b`` if none; ``key[a:b]`` ascending)."""
+    while a < b:
+        mid = (a + b) >> 1
+        if key[mid] < x:
+            a = mid + 1
+        else:
+            b = mid
+    return a
 
-    A first branch-free pass counts the hits and remembers the last one (LLVM vectorises it);
-    a second pass collects them only when more than one is wanted. Writes up to ``max_keep``
-    rows to ``out`` and returns the count.
-    """
-    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+
+@njit(cache=True, nogil=True)
+def _upper(key, x, a, b):
+    """First position in [a, b) with ``key > x`` (``b`` if none; ``key[a:b]`` ascending)."""
+    while a < b:
+        mid = (a + b) >> 1
+        if key[mid] <= x:
+            a = mid + 1
+        else:
+            b = mid
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _lower_col(vals_d, sd, x, a, b):
+    """:func:`_lower` on column ``sd`` of the entries ``vals_d`` (M, n + 1)."""
+    while a < b:
+        mid = (a + b) >> 1
+        if vals_d[mid, sd] < x:
+            a = mid + 1
+        else:
+            b = mid
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _upper_col(vals_d, sd, x, a, b):
+    """:func:`_upper` on column ``sd`` of the entries ``vals_d`` (M, n + 1)."""
+    while a < b:
+        mid = (a + b) >> 1
+        if vals_d[mid, sd] <= x:
+            a = mid + 1
+        else:
+            b = mid
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _block_range(vals_d, fence_d, sd, b, lo_sd, hi_sd):
+    """Entries ``[i0, i1)`` of block ``b`` whose secondary value (column ``sd``) lies in
+    ``[lo_sd, hi_sd]``. With a fence (the secondary value of every :data:`FENCE`-th entry) the
+    binary searches read the fence and one fence interval of entries; without (``fence_d`` empty)
+    they read the block's entries."""
+    m = vals_d.shape[0]
+    bs = b << BLOCK_SHIFT
+    be = min(bs + (1 << BLOCK_SHIFT), m)
+    if fence_d.shape[0] == 0:
+        i0 = _lower_col(vals_d, sd, lo_sd, bs, be)
+        return i0, _upper_col(vals_d, sd, hi_sd, i0, be)
+    fs = bs >> FENCE_SHIFT
+    fe = (be + (1 << FENCE_SHIFT) - 1) >> FENCE_SHIFT
+    # the first fence value >= lo: the bound is after the fence before it, at most at this one
+    f = _lower(fence_d, lo_sd, fs, fe)
+    a = bs if f == fs else (f - 1) << FENCE_SHIFT
+    i0 = _lower_col(vals_d, sd, lo_sd, a, be if f == fe else f << FENCE_SHIFT)
+    g = _upper(fence_d, hi_sd, fs, fe)
+    a = bs if g == fs else (g - 1) << FENCE_SHIFT
+    return i0, _upper_col(vals_d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT)
+
+
+@njit(cache=True, nogil=True)
+def _inside(vals_d, bits_d, i, s, e, lo, hi):
+    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box."""
+    nd = lo.shape[0]
+    p = bits_d[i, nd] >> 32
+    ok = (p >= s) & (p < e)
+    for dd in range(nd):
+        v = vals_d[i, dd]
+        ok &= (v >= lo[dd]) & (v <= hi[dd])
+    return ok
+
+
+@njit(cache=True, nogil=True)
+def _sort_by_position(bits_d, nd, buf, a, b):
+    """Sort the entries ``buf[a:b]`` by their sorted position (insertion sort when few)."""
+    if b - a > 32:
+        keys = np.empty(b - a, np.int64)
+        for t in range(a, b):
+            keys[t - a] = bits_d[buf[t], nd] >> 32
+        order = np.argsort(keys)
+        tmp = buf[a:b].copy()
+        for t in range(b - a):
+            buf[a + t] = tmp[order[t]]
+        return
+    for t in range(a + 1, b):
+        x = buf[t]
+        px = bits_d[x, nd] >> 32
+        u = t - 1
+        while u >= a and (bits_d[buf[u], nd] >> 32) > px:
+            buf[u + 1] = buf[u]
+            u -= 1
+        buf[u + 1] = x
+
+
+@njit(cache=True, nogil=True)
+def _hits(bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
+    """Append the entries of dimension ``d`` that are points of the sorted-position window
+    ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
+    of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more."""
     if e <= s:
-        return 0
-    cols = sdata[d]
-    nd = lo.shape[0]
-    c = 0
-    last = -1
-    if nd == 3:
-        x0, x1, x2 = cols[0], cols[1], cols[2]
-        l0, l1, l2, h0, h1, h2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
-        for p in range(s, e):
-            ok = (x0[p] >= l0) & (x0[p] <= h0) & (x1[p] >= l1) & (x1[p] <= h1) & (x2[p] >= l2) & (x2[p] <= h2)
-            c += ok
-            last = max(last, p if ok else -1)
-    else:
-        for p in range(s, e):
-            ok = True
-            for dd in range(nd):
-                v = cols[dd, p]
-                ok &= (v >= lo[dd]) & (v <= hi[dd])
-            c += ok
-            last = max(last, p if ok else -1)
-    if c == 0 or max_keep <= 0:
-        return c
-    if c == 1 or max_keep == 1:
-        out[0] = orders[d][last]
-        return c
-    _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out[:max_keep])
-    return c
-
-
-@njit(cache=True, nogil=True)
-def _collect(orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, out):
-    """Write the first ``out.size`` rows inside the box to ``out`` (one pass over the window)."""
-    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
-    cols = sdata[d]
-    nd = lo.shape[0]
-    w = 0
-    for p in range(s, e):
-        if w == out.shape[0]:
-            break
-        ok = True
-        for dd in range(nd):
-            v = cols[dd, p]
-            ok &= (v >= lo[dd]) & (v <= hi[dd])
-        if ok:
-            out[w] = orders[d][p]
-            w += 1
-
-
-@njit(cache=True, nogil=True)
-def _count_many(data, orders, sdata, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
-    """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
-    m = los.shape[0]
-    counts = np.zeros(m, np.int64)
-    for q in range(m):
-        counts[q] = _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep)
-    return counts
-
-
-@njit(cache=True, nogil=True)
-def _gather(cols, d, s, e, lo, hi, out, w):
-    """Append the sorted positions ``s..e`` (of dimension ``d``) inside the box to ``out`` from ``w``.
-
-    Column ``d`` is sorted, so a binary search trims ``s..e`` to its exact range and
-    the scan tests only the other columns. Branch-free: every position is stored and
-    the end advances only for those inside, so ``out`` needs room for the whole
-    window past ``w``. Returns the new end.
-    """
-    s = s + np.searchsorted(cols[d, s:e], lo[d], side="left")
-    e = s + np.searchsorted(cols[d, s:e], hi[d], side="right")
-    nd = lo.shape[0]
-    if nd == 3:
-        d1 = 1 if d == 0 else 0
-        d2 = 1 if d == 2 else 2
-        x1, x2 = cols[d1], cols[d2]
-        l1, l2, h1, h2 = lo[d1], lo[d2], hi[d1], hi[d2]
-        for p in range(s, e):
-            out[w] = p
-            w += (x1[p] >= l1) & (x1[p] <= h1) & (x2[p] >= l2) & (x2[p] <= h2)
         return w
-    for p in range(s, e):
-        ok = True
-        for dd in range(nd):
-            v = cols[dd, p]
-            ok &= (v >= lo[dd]) & (v <= hi[dd])
-        out[w] = p
-        w += ok
+    nd = lo.shape[0]
+    sd = (d + 1) % nd
+    for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
+        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo[sd], hi[sd])
+        w0 = w
+        for i in range(i0, i1):
+            if _inside(vals_d, bits_d, i, s, e, lo, hi):
+                buf[w] = i
+                w += 1
+        _sort_by_position(bits_d, nd, buf, w0, w)
     return w
 
 
 @njit(cache=True, nogil=True)
-def _positions(sdata, kvs, z0s, inv_hs, nb, los, his):
-    """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the sorted positions inside it.
+def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
+    """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its
+    entries (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows
+    to ``out`` and returns the count; with one row wanted (or found), it is the last one in sorted
+    order, else the first ``max_keep`` in sorted order. ``data`` is not read (the callers' signature).
+    """
+    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
+    if e <= s:
+        return 0
+    bits_d = entries[d]
+    vals_d = values[d]
+    nd = lo.shape[0]
+    sd = (d + 1) % nd
+    no_fence = np.empty(0)
+    c = 0
+    last = -1
+    last_p = -1
+    for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
+        i0, i1 = _block_range(vals_d, no_fence, sd, b, lo[sd], hi[sd])
+        for i in range(i0, i1):
+            if _inside(vals_d, bits_d, i, s, e, lo, hi):
+                c += 1
+                p = bits_d[i, nd] >> 32
+                if p > last_p:
+                    last_p, last = p, i
+    if c == 0 or max_keep <= 0:
+        return c
+    if c == 1 or max_keep == 1:
+        out[0] = bits_d[last, nd] & _ROW_MASK
+        return c
+    buf = np.empty(e - s, np.int64)
+    w = _hits(bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0)
+    for t in range(min(w, out.shape[0], max_keep)):
+        out[t] = bits_d[buf[t], nd] & _ROW_MASK
+    return c
 
-    One pass over each box's window; the windows' total size bounds the output, so
-    the positions are gathered into one buffer of that size, box after box.
+
+@njit(cache=True, nogil=True)
+def _count_many(data, entries, values, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
+    """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
+    m = los.shape[0]
+    counts = np.zeros(m, np.int64)
+    for q in range(m):
+        counts[q] = _scan(data, entries, values, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep)
+    return counts
+
+
+@njit(cache=True, nogil=True)
+def _positions(entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
+    """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the entries inside it (in
+    ascending sorted position). The windows' total size bounds the output, so the entries
+    are gathered into one buffer of that size, box after box.
     """
     m = los.shape[0]
     best = np.empty(m, np.int64)
@@ -168,33 +252,33 @@ def _positions(sdata, kvs, z0s, inv_hs, nb, los, his):
     offsets = np.zeros(m + 1, np.int64)
     w = 0
     for q in range(m):
-        if stop[q] > start[q]:
-            w = _gather(sdata[best[q]], best[q], start[q], stop[q], los[q], his[q], pos, w)
+        d = best[q]
+        w = _hits(entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w)
         offsets[q + 1] = w
     return best, offsets, pos
 
 
 @njit(cache=True, nogil=True)
-def _query_many(orders, sdata, kvs, z0s, inv_hs, nb, los, his, with_values):
+def _query_many(entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values):
     """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``.
 
-    The values come from the per-dimension sorted copies, read in order, not from
-    random rows of ``data`` (the same numbers).
+    The values come from the entries, read beside the rows, not from random rows of
+    ``data`` (the same numbers).
     """
-    best, offsets, pos = _positions(sdata, kvs, z0s, inv_hs, nb, los, his)
+    best, offsets, pos = _positions(entries, values, fence, kvs, z0s, inv_hs, nb, los, his)
     nd = los.shape[1]
     rows = np.empty(offsets[-1], np.int64)
-    values = np.empty((offsets[-1] if with_values else 0, nd), np.float64)
+    out = np.empty((offsets[-1] if with_values else 0, nd), np.float64)
     for q in range(los.shape[0]):
         d = best[q]
-        order = orders[d]
-        cols = sdata[d]
+        bits_d = entries[d]
+        vals_d = values[d]
         for i in range(offsets[q], offsets[q + 1]):
-            rows[i] = order[pos[i]]
+            rows[i] = bits_d[pos[i], nd] & _ROW_MASK
             if with_values:
                 for dd in range(nd):
-                    values[i, dd] = cols[dd, pos[i]]
-    return offsets, rows, values
+                    out[i, dd] = vals_d[pos[i], dd]
+    return offsets, rows, out
 
 
 @njit(cache=True, nogil=True)
@@ -208,17 +292,34 @@ def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
     return out
 
 
-def _sorted_copies_of(data, orders) -> np.ndarray:
-    """``data[orders[d]].T`` per dimension (n, n, M): one compiled pass (a build step)."""
-    from startrack.identify.triangle_kernels import sorted_copies
-
+def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
+    """``(entries (n, M, n + 1) int64, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
+    with per-dimension sorting permutations ``orders`` (n, M): see :class:`NDKVector` (a build step)."""
     nd, m = orders.shape
-    out = np.empty((nd, nd, m), np.float64)
-    if m:
-        if data.shape != (m, nd) or int(orders.min()) < 0 or int(orders.max()) >= m:
-            raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
-        sorted_copies(np.ascontiguousarray(data, dtype=np.float64), np.ascontiguousarray(orders, np.int64), out)
-    return out
+    if m and (data.shape != (m, nd) or int(orders.min()) < 0 or int(orders.max()) >= m):
+        raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
+    if m >= 2**31:
+        raise ValueError(f"{m} points: an NDKVector holds fewer than 2**31")
+    block = 1 << BLOCK_SHIFT
+    n_blocks = -(-m // block)
+    entries = np.empty((nd, m, nd + 1), np.int64)
+    values = entries.view(np.float64)
+    for d in range(nd):
+        key = np.full(n_blocks * block, np.inf)
+        key[:m] = data[orders[d], (d + 1) % nd]
+        # within each block of sorted positions, by the secondary value (ties by position: stable)
+        local = np.argsort(key.reshape(n_blocks, block), axis=1, kind="stable")
+        del key
+        local += (np.arange(n_blocks, dtype=np.int64) * block)[:, None]
+        pos = local.reshape(-1)[:m]  # the padding (inf) sorts last in the last block
+        del local
+        rows = orders[d][pos]
+        for dd in range(nd):
+            values[d, :, dd] = data[rows, dd]
+        np.left_shift(pos, 32, out=entries[d, :, nd])
+        entries[d, :, nd] |= rows
+    fence = np.stack([values[d, :: 1 << FENCE_SHIFT, (d + 1) % nd] for d in range(nd)])
+    return entries, fence
 
 
 @dataclass(frozen=True)
@@ -227,32 +328,44 @@ class NDKVector:
 
     Build with :meth:`build` (or :meth:`from_arrays` for stored arrays).
 
+    Per dimension ``d`` the points are kept as *entries* in ``d``'s sorted order cut into
+    blocks of :data:`BLOCK` sorted positions, and within each block ordered by the next
+    dimension ``(d + 1) % n`` (the *secondary* one). An entry holds the point's ``n`` values
+    and, packed in one int64, its sorted position ``p`` (high 32 bits) and row (low 32 bits),
+    side by side (``n + 1`` words). The points of a k-vector window of ``d`` are those of a
+    few blocks, and in each block a binary search on the secondary value (through
+    :attr:`fence`, every :data:`FENCE`-th entry's secondary value) finds the contiguous run of
+    entries that can be inside the box. A query reads those runs only: the other points of
+    the window are not touched, nor their memory pages (a memory-mapped database holds in
+    memory only what its searches read, and the kernel maps a file's pages 64 kB at a time).
+    Rows come back in ascending order of ``d``'s values, as a scan of the whole window gives them.
+
     Attributes
     ----------
     data : (M, n) float64
         The points (C-contiguous).
-    orders : (n, M) int64
-        ``orders[d]`` sorts ``data[:, d]`` ascending.
     kvs : (n, B + 2) int64
         k-vector counts per dimension on ``B + 1`` grid points (plus a final ``M``).
     z0, inv_h : (n,) float64
         Grid origin and inverse spacing per dimension.
-    sorted_data : (n, n, M) float64
-        ``data[orders[d]].T`` per dimension, derived (not stored in caches).
+    entries : (n, M, n + 1) int64
+        Per dimension, the entries in blocked order: ``n`` float64 values (their bits; see
+        :attr:`values`) and the packed position and row.
+    fence : (n, ceil(M / FENCE)) float64
+        Per dimension, the secondary value of every :data:`FENCE`-th entry.
     """
 
     data: np.ndarray
-    orders: np.ndarray
     kvs: np.ndarray
     z0: np.ndarray
     inv_h: np.ndarray
-    sorted_data: np.ndarray = field(default=None, repr=False)
+    entries: np.ndarray = field(repr=False)
+    fence: np.ndarray = field(repr=False)
 
-    def __post_init__(self):
-        if self.sorted_data is None:
-            # per dimension, the points in that dimension's sorted order, one column per
-            # dimension: the scan of a k-vector window then reads contiguous memory
-            object.__setattr__(self, "sorted_data", _sorted_copies_of(self.data, self.orders))
+    @property
+    def values(self) -> np.ndarray:
+        """:attr:`entries` as float64 (n, M, n + 1): columns ``0..n-1`` are the values (a view)."""
+        return self.entries.view(np.float64)
 
     @property
     def n_bins(self) -> int:
@@ -265,9 +378,28 @@ class NDKVector:
     def __len__(self) -> int:
         return int(self.data.shape[0])
 
+    @property
+    def orders(self) -> np.ndarray:
+        """``orders[d]`` (n, M) int64 sorts ``data[:, d]`` ascending (derived from :attr:`entries`: a copy)."""
+        nd = self.entries.shape[0]
+        out = np.empty((nd, self.entries.shape[1]), np.int64)
+        for d in range(nd):
+            packed = self.entries[d, :, nd]
+            out[d, packed >> 32] = packed & _ROW_MASK
+        return out
+
+    @property
+    def sorted_data(self) -> np.ndarray:
+        """``data[orders[d]].T`` per dimension (n, n, M) (derived: a copy)."""
+        nd, m = self.entries.shape[:2]
+        out = np.empty((nd, nd, m))
+        for d in range(nd):
+            out[d][:, self.entries[d, :, nd] >> 32] = self.values[d, :, :nd].T
+        return out
+
     @classmethod
-    def build(cls, data, n_bins: int | None = None, orders=None, sorted_data=None) -> NDKVector:
-        """Sort each dimension and build its k-vector.
+    def build(cls, data, n_bins: int | None = None, orders=None) -> NDKVector:
+        """Sort each dimension and build its k-vector and entries.
 
         Parameters
         ----------
@@ -280,8 +412,6 @@ class NDKVector:
             2.4-million-triangle database).
         orders : (n, M) array_like, optional
             Precomputed sorting permutations (e.g. from a cache).
-        sorted_data : (n, n, M) ndarray, optional
-            ``data[orders[d]].T`` per dimension, when the caller has it (trusted, not checked).
         """
         data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
         if data.ndim != 2 or data.shape[1] < 1:
@@ -297,16 +427,13 @@ class NDKVector:
         orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
         if orders.shape != (nd, m):
             raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
-        if sorted_data is None:
-            sorted_data = _sorted_copies_of(data, orders)
-        elif sorted_data.shape != (nd, nd, m):
-            raise ValueError(f"sorted_data must have shape {(nd, nd, m)}, got {sorted_data.shape}")
+        entries, fence = _blocked_copies(data, orders)
         kvs = np.empty((nd, nb + 2), np.int64)
         z0 = np.zeros(nd)
         inv_h = np.ones(nd)
         for d in range(nd):
-            s = sorted_data[d, d]
             if m:
+                s = data[orders[d], d]
                 lo, hi = float(s[0]), float(s[-1])
                 span = hi - lo
                 # widen by a few ulps so that both extremes fall strictly inside the grid
@@ -319,11 +446,12 @@ class NDKVector:
             else:
                 kvs[d, : nb + 1] = 0
             kvs[d, nb + 1] = m
-        return cls(data, orders, kvs, z0, inv_h, sorted_data=sorted_data)
+        return cls(data, kvs, z0, inv_h, entries, fence)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays that :meth:`from_arrays` takes back (for an on-disk cache; orders as int32 when they fit)."""
-        orders = self.orders.astype(np.int32) if self.orders.shape[1] < 2**31 else self.orders
+        orders = self.orders
+        orders = orders.astype(np.int32) if orders.shape[1] < 2**31 else orders
         return {"ndkv_orders": orders, "ndkv_kvs": self.kvs, "ndkv_z0": self.z0, "ndkv_inv_h": self.inv_h}
 
     @classmethod
@@ -338,7 +466,10 @@ class NDKVector:
                 f"stored n-dimensional k-vector arrays (for {m} points in {nd} dimensions) "
                 f"do not match the data {data.shape}"
             )
-        return cls(data, orders, kvs, np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float))
+        entries, fence = _blocked_copies(data, orders)
+        return cls(
+            data, kvs, np.asarray(arrays["ndkv_z0"], float), np.asarray(arrays["ndkv_inv_h"], float), entries, fence
+        )
 
     # ---- queries --------------------------------------------------------
     def _boxes(self, lo, hi):
@@ -359,14 +490,16 @@ class NDKVector:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
         offsets, rows, _ = _query_many(
-            self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
+            self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
         )
         return offsets, rows
 
     def query_many_values(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`query_many`, plus ``values = data[rows]`` (C, n), read without random access."""
         lo, hi = self._boxes(lo, hi)
-        return _query_many(self.orders, self.sorted_data, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True)
+        return _query_many(
+            self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True
+        )
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Number of rows in each box and the first ``max_keep`` of them (-1 padded).
@@ -378,8 +511,8 @@ class NDKVector:
         first = np.full((lo.shape[0], max(1, int(max_keep))), -1, np.int64)
         counts = _count_many(
             self.data,
-            self.orders,
-            self.sorted_data,
+            self.entries,
+            self.values,
             self.kvs,
             self.z0,
             self.inv_h,
@@ -397,4 +530,4 @@ class NDKVector:
         return _window_sizes(self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
 
 
-__all__ = ["NDKVector"]
+__all__ = ["NDKVector", "BLOCK", "FENCE"]

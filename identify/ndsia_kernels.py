@@ -10,7 +10,10 @@ triangles. The Python side (input checks, tolerances, the memo's set-up, the
 fit and the result) is in :mod:`startrack.identify.ndsia`.
 
 Conventions (docs/architecture.md): unit vectors as rows, camera frame for
-observations and ICRS for the catalogue; angles and tolerances in radians.
+observations and ICRS for the catalogue; angles and tolerances in radians. The
+database arguments ``orders`` and ``sdata`` are the k-vector's ``entries`` and
+``values`` arrays (:class:`startrack.identify.ndkv.NDKVector`), passed on to
+:func:`startrack.identify.ndkv._scan`.
 """
 
 from __future__ import annotations

@@ -165,13 +165,16 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
     }
 
     def validate(arr):
+        # shapes and ends only: a scan of the mapped arrays would read (and hold) every page of them
         rows, a = arr["pair_rows"], arr["pair_angle_rad"]
-        KVector.from_arrays(arr)  # raises if inconsistent
+        KVector.from_arrays(arr, scan=False)  # raises if inconsistent
+        ends = rows[[0, -1]] if rows.size else np.zeros((0, 2), np.int64)
         return (
             rows.ndim == 2
             and rows.shape == (a.size, 2)
+            and rows.dtype == np.int32
             and arr["kv_sorted_values"].size == a.size
-            and (rows.size == 0 or (int(rows.min()) >= 0 and int(rows.max()) < n))
+            and (rows.size == 0 or (int(ends.min()) >= 0 and int(ends.max()) < n))
         )
 
     arrays = cached_arrays(
@@ -182,7 +185,7 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         validate=validate,
         use_cache=use_cache,
     )
-    kv = KVector.from_arrays(arrays)
+    kv = KVector.from_arrays(arrays, scan=False)  # built here or validated on reading
     return PyramidDatabase(
         max_angle_deg=ang,
         catalog_hip=np.asarray(catalog.hip, np.int64),

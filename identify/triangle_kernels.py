@@ -113,19 +113,6 @@ def sort_rows3(ang_cols, tri, ang_out, stars_out):
 
 
 @njit(cache=True, nogil=True)
-def sorted_copies(data, orders, out):
-    """``out[d, dd, p] = data[orders[d, p], dd]``: the points in each dimension's sorted order (one
-    random row read per point and dimension, instead of one per column)."""
-    nd, m = orders.shape
-    for d in range(nd):
-        od = orders[d]
-        for p in range(m):
-            r = od[p]
-            for dd in range(nd):
-                out[d, dd, p] = data[r, dd]
-
-
-@njit(cache=True, nogil=True)
 def _is_pair(start, nbr, a, b):
     """Whether ``(min(a, b), max(a, b))`` is in the upper-adjacency graph (binary search of a row)."""
     lo, hi = (a, b) if a < b else (b, a)
@@ -152,10 +139,10 @@ def triangles_within(start, nbr, stars, keep):
 
 
 @njit(cache=True, nogil=True)
-def subset_rows(keep, angles, stars, orders, sorted_data, angles_out, stars_out, orders_out, sorted_out):
-    """The rows with ``keep`` of a k-vector's data and its per-dimension orders and sorted copies,
-    renumbered: each dimension's order stays the order of the kept rows (a sorted sequence minus
-    some of its elements is still sorted)."""
+def subset_rows(keep, angles, stars, orders, angles_out, stars_out, orders_out):
+    """The rows with ``keep`` of a k-vector's data and its per-dimension orders, renumbered: each
+    dimension's order stays the order of the kept rows (a sorted sequence minus some of its
+    elements is still sorted)."""
     m = keep.shape[0]
     nd = orders.shape[0]
     new = np.empty(m, np.int64)
@@ -174,9 +161,7 @@ def subset_rows(keep, angles, stars, orders, sorted_data, angles_out, stars_out,
             r = od[p]
             if keep[r]:
                 orders_out[d, w] = new[r]
-                for dd in range(nd):
-                    sorted_out[d, dd, w] = sorted_data[d, dd, p]
                 w += 1
 
 
-__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "sorted_copies", "triangles_within", "subset_rows"]
+__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "triangles_within", "subset_rows"]

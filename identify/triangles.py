@@ -18,9 +18,9 @@ neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted merge of
 the two upper adjacencies, compiled: :mod:`startrack.identify.triangle_kernels`, which
 also writes the dihedral angles' arguments and sorts each row). The result is cached
 on disk (:mod:`startrack.identify.cache`), keyed by the catalogue's content, the FOV and
-:data:`FORMAT_VERSION`. The cache holds the k-vector's derived arrays too (about 132 bytes
-a triangle on disk), so that a cached database is memory-mapped as it is: a process reads only
-the pages its range searches touch.
+:data:`FORMAT_VERSION`. The cache holds the k-vector's derived arrays too (its entries and
+fence, about 134 bytes a triangle on disk), so that a cached database is memory-mapped as it
+is: a process reads only the pages its range searches touch.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import cached_arrays, cached_keys
-from startrack.identify.ndkv import NDKVector
+from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
@@ -42,7 +42,9 @@ from startrack.identify.triangle_kernels import (
     triangles_within,
 )
 
-FORMAT_VERSION = 3  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored
+FORMAT_VERSION = 4  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
+# 4: the k-vector's entries (blocked, values beside packed positions and rows) and fence in place of the
+# orders and sorted copies
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,7 @@ class TriangleDatabase:
     def nbytes_total(self) -> int:
         """Bytes including the n-dimensional k-vector."""
         k = self.ndkv
-        return self.nbytes + int(k.orders.nbytes + k.kvs.nbytes + k.z0.nbytes + k.inv_h.nbytes)
+        return self.nbytes + int(k.entries.nbytes + k.fence.nbytes + k.kvs.nbytes + k.z0.nbytes + k.inv_h.nbytes)
 
     def hip(self, rows) -> np.ndarray:
         """HIP numbers of database triangle rows (..., 3)."""
@@ -183,18 +185,18 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[st
 
 
 def _arrays_of(ang, stars, pairs, excluded, ndkv: NDKVector) -> dict[str, np.ndarray]:
-    # stored whole (orders as int64, the per-dimension sorted copies included) so that a cached
+    # stored whole (the k-vector's entries and fence included) so that a cached
     # database is memory-mapped as it is used, with no conversion or derivation on loading
     return {
         "angles_rad": ang,
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        "ndkv_orders": ndkv.orders,
+        "ndkv_entries": ndkv.entries,
         "ndkv_kvs": ndkv.kvs,
         "ndkv_z0": ndkv.z0,
         "ndkv_inv_h": ndkv.inv_h,
-        "ndkv_sorted_data": ndkv.sorted_data,
+        "ndkv_fence": ndkv.fence,
     }
 
 
@@ -242,7 +244,8 @@ def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_sepa
     Its triangles whose three sides are pairs at ``fov_rad`` are those of the smaller FOV, in the
     same (lexicographic) order; each dimension's order is the superset's with the other rows
     left out, which is the order a sort gives unless the column holds equal values (then it is
-    sorted again, as a build sorts it). Linear passes, no enumeration and no sort.
+    sorted again, as a build sorts it). Linear passes and the entries' sorts within
+    blocks, no enumeration and no global sort.
     """
     excluded = close_pair_stars(vectors, min_separation_rad)
     if not np.array_equal(excluded, superset.excluded):
@@ -255,16 +258,13 @@ def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_sepa
     m = triangles_within(start, nbr.astype(np.int64), sup_stars, mask)
     nd = 3
     ang, stars = np.empty((m, nd)), np.empty((m, nd), np.int32)
-    orders, sorted_data = np.empty((nd, m), np.int64), np.empty((nd, nd, m))
-    k = superset.ndkv
-    subset_rows(mask, superset.angles_rad, sup_stars, k.orders, k.sorted_data, ang, stars, orders, sorted_data)
+    orders = np.empty((nd, m), np.int64)
+    subset_rows(mask, superset.angles_rad, sup_stars, superset.ndkv.orders, ang, stars, orders)
     for d in range(nd):
-        col = sorted_data[d, d]
+        col = ang[orders[d], d]
         if np.any(col[1:] == col[:-1]):  # ties: their order is the sort's, not the superset's
             orders[d] = np.argsort(ang[:, d])
-            for dd in range(nd):
-                np.take(ang[:, dd], orders[d], out=sorted_data[d, dd])
-    ndkv = NDKVector.build(ang, orders=orders, sorted_data=sorted_data)
+    ndkv = NDKVector.build(ang, orders=orders)
     return _arrays_of(ang, stars, pairs, excluded, ndkv)
 
 
@@ -275,8 +275,8 @@ def _validate_arrays(a: dict, n_stars: int) -> bool:
     shapes_ok = (
         a["angles_rad"].shape == (m, nd)
         and a["stars"].shape == (m, nd)
-        and a["ndkv_orders"].shape == (nd, m)
-        and a["ndkv_sorted_data"].shape == (nd, nd, m)
+        and a["ndkv_entries"].shape == (nd, m, nd + 1)
+        and a["ndkv_fence"].shape == (nd, -(-m // FENCE))
         and a["ndkv_kvs"].ndim == 2
         and a["ndkv_kvs"].shape[0] == nd
         and a["ndkv_kvs"].shape[1] >= 3
@@ -286,8 +286,8 @@ def _validate_arrays(a: dict, n_stars: int) -> bool:
     dtypes_ok = (
         a["angles_rad"].dtype == np.float64
         and a["stars"].dtype == np.int32
-        and a["ndkv_orders"].dtype == np.int64
-        and a["ndkv_sorted_data"].dtype == np.float64
+        and a["ndkv_entries"].dtype == np.int64
+        and a["ndkv_fence"].dtype == np.float64
         and a["ndkv_kvs"].dtype == np.int64
     )
     if not (shapes_ok and dtypes_ok):
@@ -305,11 +305,11 @@ def _ndkv_of(arrays: dict) -> NDKVector:
     """The :class:`NDKVector` of (validated) cached or built arrays, without copies."""
     return NDKVector(
         np.ascontiguousarray(arrays["angles_rad"], dtype=np.float64),
-        np.ascontiguousarray(arrays["ndkv_orders"], dtype=np.int64),
         np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
         np.asarray(arrays["ndkv_z0"], float),
         np.asarray(arrays["ndkv_inv_h"], float),
-        sorted_data=np.ascontiguousarray(arrays["ndkv_sorted_data"], dtype=np.float64),
+        np.ascontiguousarray(arrays["ndkv_entries"], dtype=np.int64),
+        np.ascontiguousarray(arrays["ndkv_fence"], dtype=np.float64),
     )
 
 

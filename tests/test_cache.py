@@ -175,10 +175,10 @@ def test_triangle_database_from_cache_equals_built(tmp_path, monkeypatch):
     db = build_triangle_database(cat, fov)
     assert db.from_cache and len(db) == len(built) > 100
     assert np.array_equal(db.angles_rad, built.angles_rad) and np.array_equal(db.stars, built.stars)
-    for name in ("orders", "kvs", "z0", "inv_h", "sorted_data"):
+    for name in ("entries", "kvs", "z0", "inv_h", "fence", "orders"):
         assert np.array_equal(getattr(db.ndkv, name), getattr(built.ndkv, name)), name
     # the tables are memory-mapped as stored (no copy on loading) and queries agree with a brute-force box test
-    for a in (db.angles_rad, db.stars, db.ndkv.orders, db.ndkv.sorted_data):
+    for a in (db.angles_rad, db.stars, db.ndkv.entries, db.ndkv.values):
         assert _is_mapped(a)
     lo, hi = built.angles_rad[7] - 0.01, built.angles_rad[7] + 0.01
     brute = np.flatnonzero(np.all((built.angles_rad >= lo) & (built.angles_rad <= hi), axis=1))
@@ -192,8 +192,8 @@ def test_triangle_cache_with_bad_shapes_is_rebuilt(tmp_path, monkeypatch):
     build_triangle_database(cat, fov)
     (path,) = tmp_path.glob("ndsia-triangles-*.npz")
     arrays = {k: np.array(v) for k, v in map_arrays(path).items()}
-    arrays["ndkv_sorted_data"] = arrays["ndkv_sorted_data"][:, :, :-1]  # one triangle short
+    arrays["ndkv_entries"] = arrays["ndkv_entries"][:, :-1]  # one triangle short
     write_arrays(path, arrays)
     db = build_triangle_database(cat, fov)
-    assert not db.from_cache and db.ndkv.sorted_data.shape == (3, 3, len(db))
+    assert not db.from_cache and db.ndkv.entries.shape == (3, len(db), 4)
     assert build_triangle_database(cat, fov).from_cache

@@ -13,7 +13,7 @@ def _brute(data, lo, hi):
 @pytest.mark.parametrize("dist", ["uniform", "clustered", "ties"])
 def test_random_3d_boxes_match_brute_force(dist):
     rng = np.random.default_rng(10)
-    m = 20000
+    m = 40000  # three blocks of the blocked copies (BLOCK = 16384)
     if dist == "uniform":
         data = rng.uniform(-1, 1, (m, 3))
     elif dist == "clustered":
@@ -33,9 +33,16 @@ def test_random_3d_boxes_match_brute_force(dist):
     np.testing.assert_array_equal(rows_v, rows)
     np.testing.assert_array_equal(values, data[rows])
     counts, first = kv.count_many(lo, hi, max_keep=2)
+    counts1, last = kv.count_many(lo, hi, max_keep=1)
     sizes = kv.window_sizes(lo, hi)
+    positions = np.argsort(np.stack([np.argsort(data[:, d]) for d in range(3)]), axis=1)
     for t in range(q):
         want = _brute(data, lo[t], hi[t])
+        # in ascending sorted position of the dimension with the smallest window (the first such)
+        in_order = want[np.argsort(positions[np.argmin(sizes[t])][want])]
+        np.testing.assert_array_equal(rows[offsets[t] : offsets[t + 1]], in_order)
+        np.testing.assert_array_equal(first[t][first[t] >= 0], in_order[:2])
+        assert counts1[t] == want.size and (want.size == 0 or last[t, 0] == in_order[-1])
         got = np.sort(rows[offsets[t] : offsets[t + 1]])
         np.testing.assert_array_equal(got, want)
         assert counts[t] == want.size

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from startrack.identify.dihedral import dihedral_angles
-from startrack.identify.ndkv import NDKVector
+from startrack.identify.ndkv import BLOCK, FENCE, NDKVector
 from startrack.identify.triangles import (
     _build_arrays,
     close_pair_stars,
@@ -38,7 +38,7 @@ def _reference_triangles(pairs, n):
 
 
 def _reference_build(vectors, fov_rad, min_sep_rad):
-    """The FORMAT_VERSION 3 build (numpy only): the same arrays, bytes and order the cache stores."""
+    """The FORMAT_VERSION 4 build (numpy only): the same arrays, bytes and order the cache stores."""
     excluded = close_pair_stars(vectors, min_sep_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
@@ -60,18 +60,35 @@ def _reference_build(vectors, fov_rad, min_sep_rad):
         z0[d], inv_h[d] = lo, nb / span
         kvs[d, : nb + 1] = np.searchsorted(s, lo + np.arange(nb + 1) * (span / nb), side="left")
         kvs[d, nb + 1] = m
-    sorted_data = np.stack([ang[orders[d]].T for d in range(nd)])
+    entries, fence = _reference_blocked(ang, orders)
     return {
         "angles_rad": ang,
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        "ndkv_orders": orders,
+        "ndkv_entries": entries,
         "ndkv_kvs": kvs,
         "ndkv_z0": z0,
         "ndkv_inv_h": inv_h,
-        "ndkv_sorted_data": sorted_data,
+        "ndkv_fence": fence,
     }
+
+
+def _reference_blocked(ang, orders):
+    """FORMAT_VERSION 4's entries by a lexsort: per dimension d, sorted positions by (block, the
+    next dimension's value, position); each entry the values, then position << 32 | row; the fence
+    every FENCE-th entry's next-dimension value."""
+    nd, m = orders.shape
+    pos = np.arange(m)
+    entries = np.empty((nd, m, nd + 1), np.int64)
+    fence = np.empty((nd, -(-m // FENCE)))
+    for d in range(nd):
+        perm = np.lexsort((pos, ang[orders[d], (d + 1) % nd], pos // BLOCK))
+        rows = orders[d][perm]
+        entries[d, :, :nd] = ang[rows].view(np.int64)
+        entries[d, :, nd] = (perm << 32) | rows
+        fence[d] = ang[rows[::FENCE], (d + 1) % nd]
+    return entries, fence
 
 
 def test_triangles_match_brute_force():
@@ -119,13 +136,17 @@ def test_empty_and_tiny_inputs():
     np.testing.assert_array_equal(tri, [[0, 1, 2]])
 
 
-def test_ndkv_sorted_copies_refuse_bad_orders():
-    data = np.random.default_rng(0).random((10, 3))
+def test_ndkv_blocked_copies_refuse_bad_orders():
+    data = np.random.default_rng(0).random((2 * BLOCK + 77, 3))
     k = NDKVector.build(data)
+    entries, fence = _reference_blocked(data, np.stack([np.argsort(data[:, d]) for d in range(3)]))
+    np.testing.assert_array_equal(k.entries, entries)
+    np.testing.assert_array_equal(k.fence, fence)
     for d in range(3):
+        np.testing.assert_array_equal(k.orders[d], np.argsort(data[:, d]))
         np.testing.assert_array_equal(k.sorted_data[d], data[k.orders[d]].T)
     with pytest.raises(ValueError):
-        NDKVector(data, np.full((3, 10), 10, np.int64), k.kvs, k.z0, k.inv_h)
+        NDKVector.build(data[:10], orders=np.full((3, 10), 10, np.int64))
 
 
 def _arrays_of_db(db):
@@ -134,11 +155,11 @@ def _arrays_of_db(db):
         "angles_rad": db.angles_rad,
         "stars": db.stars,
         "excluded": db.excluded,
-        "orders": k.orders,
+        "entries": k.entries,
         "kvs": k.kvs,
         "z0": k.z0,
         "inv_h": k.inv_h,
-        "sorted_data": k.sorted_data,
+        "fence": k.fence,
     }
 
 

@@ -163,6 +163,11 @@ def measure_saturated(
     """
     h, w = img.shape
     labs = np.asarray(labels, np.int64).reshape(-1)
+    if labs.size == 0:  # what the general path gives for no components
+        f, b = np.zeros(0), np.zeros(0, bool)
+        return SaturatedStars(
+            f, f.copy(), f.copy(), f.copy(), f.copy(), np.zeros(0, int), b, f.copy(), f.copy(), b.copy()
+        )
     i = labs - 1
     bx, by = comps.left_px[i].astype(np.int64), comps.top_px[i].astype(np.int64)
     bw, bh = comps.width_px[i].astype(np.int64), comps.height_px[i].astype(np.int64)

@@ -98,35 +98,48 @@ def match_psf(
     header: str,
     ident,
     exposures_s,
-    n_frames: int = 4,
+    n_frames: int = 8,
     n_iter: int = 3,
     skies_e_per_s=None,
     rates_deg_per_s=None,
 ):
     """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin).
 
-    The real σ is the median over every identified frame (the twin's varies little between frames).
+    Pair by pair, as the comparison takes it: up to ``n_frames`` frames, the twin's σ against its real
+    frame's, their median ratio ``q`` taken as a twin σ of ``q`` times the real frames' median, and the
+    σ whose ``|q − 1|`` came closest kept (the centroider's σ, a median over a frame's few brightest
+    stars, scatters by a few % from frame to frame: the last step alone would keep that noise).
     """
     est = sections["optics"]["psf_sigma_px"]
     idx = spread(len(ident), n_frames)
     k = len(idx)
-    real = float(np.median([f.psf_sigma_centroider_px for f in ident]))
+    real_i = np.array([ident[i].psf_sigma_centroider_px for i in idx], float)
+    real = float(np.median(real_i))
     fitted = sigma = float(est.value)
+    tried = []  # (|q - 1|, σ)
     for _ in range(n_iter):
         cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
         if cents is None:
             return
-        sim = float(np.median([c.psf_sigma_px for c in cents]))
-        new = float(np.sqrt(max(sigma**2 + real**2 - sim**2, 0.05**2)))
+        q = float(np.median(np.array([c.psf_sigma_px for c in cents], float) / real_i))
+        tried.append((abs(q - 1.0), sigma))
+        new = float(np.sqrt(max(sigma**2 + real**2 - (q * real) ** 2, 0.05**2)))
         if abs(new - sigma) < 0.005 * sigma:
             break
         sigma = new
-        note = (
-            f"{est.note}; fitted core σ {fitted:.4g} px moved to {sigma:.4g} px so that the centroider "
-            f"measures the real frames' median σ {real:.3g} px on {k} twin frame(s)"
-        )
-        sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note)
-        write_scene(scene_path, sections, header)
+        _write_psf(scene_path, sections, header, est, fitted, sigma, real, k)
+    best = min(tried)[1] if tried else sigma
+    if best != sigma:
+        _write_psf(scene_path, sections, header, est, fitted, best, real, k)
+
+
+def _write_psf(scene_path, sections, header, est, fitted: float, sigma: float, real: float, k: int) -> None:
+    note = (
+        f"{est.note}; fitted core σ {fitted:.4g} px moved to {sigma:.4g} px so that the centroider "
+        f"measures the real frames' σ (median {real:.3g} px) on {k} twin frame(s), pair by pair"
+    )
+    sections["optics"]["psf_sigma_px"] = Estimate(sigma, est.sigma, est.status, note) if sigma != fitted else est
+    write_scene(scene_path, sections, header)
 
 
 def twin_box_stars(

@@ -372,9 +372,22 @@ def _smoothed_maxima(filt: BoxSums, mx, my, mlab):
 @njit(cache=True, nogil=True)
 def _is_local_max(img, div, xs, ys, r):  # pragma: no cover - compiled
     """(P,) bool: ``img[y, x] / div >=`` every pixel of its (2r+1)² neighbourhood (clamped at the border),
-    the quotients rounded to float32 (``div`` 1 for an image, the box area for box sums)."""
+    the quotients rounded to float32 (``div`` 1 for an image, the box area for box sums). With ``div`` 1 the
+    pixels are compared as they are (a float32 quotient by 1 is the pixel itself; integers are exact in it)."""
     h, w = img.shape
     out = np.ones(xs.size, np.bool_)
+    if div == 1:
+        for i in range(xs.size):
+            v = img[ys[i], xs[i]]
+            for dy in range(-r, r + 1):
+                yy = min(max(ys[i] + dy, 0), h - 1)
+                for dx in range(-r, r + 1):
+                    if v < img[yy, min(max(xs[i] + dx, 0), w - 1)]:
+                        out[i] = False
+                        break
+                if not out[i]:
+                    break
+        return out
     for i in range(xs.size):
         v = np.float32(img[ys[i], xs[i]] / div)
         for dy in range(-r, r + 1):
@@ -430,6 +443,25 @@ def _select_maxima(px, py, plab, height, merge_fraction):  # pragma: no cover - 
     return sel
 
 
+def _by_label_then_height(ci, clab, ch):
+    """``ci`` (sorted by label, stable) with each label's entries by decreasing ``ch``: per label
+    ``g[np.argsort(-ch[g])]``. One stable sort orders every label whose heights are distinct (the order is
+    then unique); a label with equal heights keeps its own ``argsort`` (whose order of ties is its own)."""
+    lab, key = clab[ci], -ch[ci]
+    o = np.lexsort((key, lab))
+    out = ci[o]
+    tied = (np.diff(lab[o]) == 0) & (np.diff(key[o]) == 0)
+    if not np.any(tied):
+        return out
+    starts = np.concatenate([[0], np.nonzero(np.diff(lab))[0] + 1, [ci.size]])
+    tied_labels = set(lab[o][1:][tied].tolist())
+    parts = []
+    for a, b in zip(starts[:-1], starts[1:]):
+        g = ci[a:b]
+        parts.append(g[np.argsort(-ch[g])] if int(lab[a]) in tied_labels else out[a:b])
+    return np.concatenate(parts)
+
+
 def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge_fraction, k_sigma):
     """Add the stars of blends that the smoothed image merges into one maximum.
 
@@ -458,9 +490,7 @@ def _deblend_raw(img, mx, my, mlab, px, py, plab, bg, level, noise, n_lab, merge
     # candidates of the labels with two or more, sorted by label, then decreasing height
     # (per label the same argsort as a per-label loop would do, so that ties keep their order)
     ci = np.nonzero(cand & (counts[clab] >= 2))[0]
-    ci = ci[np.argsort(clab[ci], kind="stable")]
-    groups = np.split(ci, np.nonzero(np.diff(clab[ci]))[0] + 1)
-    ci = np.concatenate([g[np.argsort(-ch[g])] for g in groups])
+    ci = _by_label_then_height(ci[np.argsort(clab[ci], kind="stable")], clab, ch)
     so = np.argsort(plab, kind="stable")
     add_x, add_y, add_l = _deblend_kernel(
         img,

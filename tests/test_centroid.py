@@ -924,3 +924,22 @@ def test_integer_probe_and_column_maxima_equal_numpy():
         g = img.copy()
         g[5, 7] = bad
         assert not column_max(g)[1]
+
+
+def test_deblend_candidates_by_label_then_height_equal_the_per_label_argsort():
+    """One stable sort of the deblend candidates gives each label's own argsort by decreasing height, ties
+    included (labels with equal heights keep theirs)."""
+    from startrack.centroid.detect import _by_label_then_height
+
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        n = int(rng.integers(2, 300))
+        clab = rng.integers(1, int(rng.integers(2, 50)), n)
+        ch = np.round(rng.normal(10, 5, n), int(rng.integers(0, 3)))  # rounded: ties
+        ci = np.nonzero(rng.random(n) < 0.8)[0]
+        ci = ci[np.argsort(clab[ci], kind="stable")]
+        if ci.size == 0:
+            continue
+        groups = np.split(ci, np.nonzero(np.diff(clab[ci]))[0] + 1)
+        ref = np.concatenate([g[np.argsort(-ch[g])] for g in groups])
+        assert np.array_equal(_by_label_then_height(ci, clab, ch), ref)

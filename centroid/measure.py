@@ -38,6 +38,13 @@ def _cut_kernel(image, xs, ys, r):  # pragma: no cover - compiled
     win = np.empty((xs.size, m, m), image.dtype)
     valid = np.empty((xs.size, m, m), np.bool_)
     for i in range(xs.size):
+        x0, y0 = xs[i] - r, ys[i] - r
+        if x0 >= 0 and y0 >= 0 and x0 + m <= w and y0 + m <= h:  # inside the image: plain copies
+            for a in range(m):
+                for b in range(m):
+                    win[i, a, b] = image[y0 + a, x0 + b]
+                    valid[i, a, b] = True
+            continue
         for a in range(m):
             yy = ys[i] + a - r
             vy = 0 <= yy < h

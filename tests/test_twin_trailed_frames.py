@@ -178,15 +178,15 @@ def test_match_box_magnitude_recovers_the_rendering_sigma_and_zero_point(tmp_pat
     true_path = tmp_path / "true.toml"
     write_scene(true_path, sections)
     radius = 8
-    b, w, c = twin_box_stars(true_path, [0, 1], [radius] * 2, [1.0, 1.0])
-    real = [_Measured(b, w, c, radius), _Measured(b[:0], w[:0], c[:0], radius)]  # pooled on frame 0
+    b, w, c = twin_box_stars(true_path, [0], [radius], [1.0])
+    real = [_Measured(b, w, c, radius)]  # frame 0, measured as the fit measures a real frame
     assert b.size >= 10
     zp_true = float(sections["sensor"]["zero_point_photons_per_s"])
     sections["optics"]["psf_sigma_px"] = Estimate(1.2, 0.1, "measured", "start")
     sections["sensor"]["zero_point_photons_per_s"] = Estimate(zp_true * 10**-0.2, None, "measured", "start")
     path = tmp_path / "twin.toml"
     write_scene(path, sections)
-    match_box_magnitude(path, sections, "", real, [1.0, 1.0], n_frames=2)
+    match_box_magnitude(path, sections, "", real, [1.0], n_frames=1)
     got_sigma = float(sections["optics"]["psf_sigma_px"].value)
     got_zp = float(sections["sensor"]["zero_point_photons_per_s"].value)
     assert got_sigma == pytest.approx(2.0, rel=0.1)

@@ -342,16 +342,35 @@ def _mark_flat_topped(img, comps: Components, comp_sat, mx, my, mlab, bg: Backgr
     cand = comps.accepted & ~comp_sat & (area >= 12)
     if not np.any(cand):
         return
-    sel_px = cand[mlab - 1]
-    cl, cxp, cyp = mlab[sel_px], mx[sel_px], my[sel_px]
-    rvals = img[cyp, cxp].astype(np.float32)
-    top = _group_max(cl.astype(np.int64), rvals, n_lab)
     ci = np.nonzero(cand)[0]
     base = np.zeros(n_lab, np.float32)
     base[ci + 1] = bg.sample(bg.level_adu, bx[ci] + 0.5 * bw[ci], by[ci] + 0.5 * bh[ci])
-    near_top = rvals - base[cl] >= 0.9 * (top[cl] - base[cl])
-    n_top = np.bincount(cl[near_top], minlength=n_lab)
+    i32 = np.int32
+    top, n_top = _near_top_counts(
+        np.ascontiguousarray(img), cand, mx.astype(i32), my.astype(i32), mlab.astype(i32), base, n_lab
+    )
     comp_sat[ci] |= (n_top[ci + 1] >= 5) & (top[ci + 1] > base[ci + 1])
+
+
+@njit(cache=True, nogil=True)
+def _near_top_counts(img, cand, mx, my, mlab, base, n_lab):  # pragma: no cover - compiled
+    """Per label (``cand[label - 1]``): the highest pixel (float32, −inf without pixels, as :func:`_group_max`)
+    and the number of pixels ``v − base >= 0.9·(top − base)`` (float32 arithmetic, numpy's for a float32
+    array times a Python float)."""
+    top = np.full(n_lab, -np.inf, np.float32)
+    for i in range(mlab.size):
+        lab = mlab[i]
+        if cand[lab - 1]:
+            top[lab] = max(top[lab], np.float32(img[my[i], mx[i]]))
+    n_top = np.zeros(n_lab, np.int64)
+    f = np.float32(0.9)
+    for i in range(mlab.size):
+        lab = mlab[i]
+        if cand[lab - 1]:
+            b = base[lab]
+            if np.float32(img[my[i], mx[i]]) - b >= f * (top[lab] - b):
+                n_top[lab] += 1
+    return top, n_top
 
 
 @njit(cache=True, nogil=True)

@@ -133,42 +133,37 @@ class _PreCheck:
         self.ff = focal_fraction
         self.max_candidates = max_candidates
 
-    def candidates(self, a_sorted, eps):
-        """``(q, rows)``: database triangles within each kernel triangle's box and the L2 condition of Eq. 1.
-
-        ``q`` (C,) is the kernel triangle (row of ``a_sorted``) of each candidate, ascending.
-        """
-        offsets, rows, ang = self.db.ndkv.query_many_values(a_sorted - eps[:, None], a_sorted + eps[:, None])
-        sizes = np.diff(offsets)
-        q = np.repeat(np.arange(len(a_sorted)), sizes)
-        if np.any(sizes > self.max_candidates):
-            keep = (sizes <= self.max_candidates)[q]
-            q, rows, ang = q[keep], rows[keep], ang[keep]
-        d = ang - a_sorted[q]
-        d0, d1, d2 = d[:, 0], d[:, 1], d[:, 2]
-        keep = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < eps[q] * np.sqrt(3)
-        return q[keep], rows[keep]
-
     def hypotheses(self, triple_obs, a_sorted, eps):
         """Hypotheses ``(q (H,), obs3 (H, 3), rows (H,))`` of a batch of kernel triangles.
 
-        Per kernel triangle ``q``: the vertex orders (both where two sorted angles are
-        within 2 ε), then per order its candidates that pass the handedness check and
+        Per kernel triangle ``q``: its database triangles within the box of its sorted angles ± ε
+        (the n-dimensional k-vector) and the L2 ball of Eq. 1 (``|Δangles| < ε √3``; a triangle with
+        more than ``max_candidates`` of them is skipped), the vertex orders (both where two sorted angles
+        are within 2 ε), then per order its candidates that pass the handedness check and
         one common focal scale of the three sides (each side's ratio within the focal
         uncertainty plus its noise, tested side by side on the survivors, then their
         spread). Ordered by kernel triangle, then vertex order, then candidate, as the
         per-triangle loop they replace.
         """
-        q, rows = self.candidates(a_sorted, eps)
+        offsets, rows, ang = self.db.ndkv.query_many_values(a_sorted - eps[:, None], a_sorted + eps[:, None])
         gaps = np.diff(a_sorted, axis=1)
         use = np.column_stack([np.ones(len(eps), bool), gaps[:, 0] < 2 * eps, gaps[:, 1] < 2 * eps])  # (B, 3)
         obs_p = triple_obs[:, _PERMS]  # (B, 3 orders, 3)
         b_obs = self.v[obs_p.reshape(-1, 3)]
         hand_obs = _right_handed(b_obs).reshape(-1, 3)
         sides_obs = _sides(b_obs).reshape(-1, 3, 3)
-        starts = np.searchsorted(q, np.arange(len(eps) + 1))
+        # the L2 ball and the size cap are tested in the kernel's loop, on the query's arrays as they come
         h_q, h_k, h_c = _precheck(
-            starts, rows, self.db.stars, self.db.catalog.vectors_icrs, use, hand_obs, sides_obs, self.side_tol, self.ff
+            offsets,
+            rows,
+            self.db.stars,
+            self.db.catalog.vectors_icrs,
+            use,
+            hand_obs,
+            sides_obs,
+            self.side_tol,
+            self.ff,
+            box=(ang, a_sorted, eps, self.max_candidates),
         )
         return h_q, obs_p[h_q, h_k], rows[h_c]
 

@@ -53,7 +53,7 @@ def _common_scale(s0, s1, s2, vec, i0, i1, i2, side_tol, ff):
     return max(max(r0, r1), r2) - min(min(r0, r1), r2) <= 2 * tmax + 0.1 * ff
 
 
-def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: float, ff: float):
+def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: float, ff: float, box=None):
     """Hypotheses of a batch: the (triangle, vertex order, candidate) triples that pass the pre-checks.
 
     Candidates ``starts[t]:starts[t + 1]`` (database rows ``rows``) belong to kernel
@@ -65,14 +65,29 @@ def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: floa
     A side passes only if its angle lies in ``[(s - T) / (1 + ff), (s + T) / (1 - ff)]``
     (``s`` the observed side, ``T = side_tol``); that interval as squared chords, widened
     by 1e-7 (far beyond rounding), rejects most candidates before any arctangent.
+
+    ``box``: ``(angles (C, 3), a_sorted (T, 3), eps (T,), max_candidates)``, the k-vector's candidates
+    straight from its query: a triangle with more than ``max_candidates`` is skipped and a candidate
+    passes only within the L2 ball of Eq. 1, ``|angles - a_sorted[t]| < eps[t] · √3`` (numpy's
+    ``sqrt(d0 * d0 + d1 * d1 + d2 * d2)``, the same arithmetic); None: every candidate.
     """
+    if box is None:
+        ang, a_sorted = np.zeros((rows.shape[0], 3)), np.zeros((starts.shape[0] - 1, 3))
+        eps_l2, max_candidates = np.full(starts.shape[0] - 1, np.inf), np.iinfo(np.int64).max
+    else:
+        ang, a_sorted, eps, max_candidates = box
+        eps_l2 = np.asarray(eps, float) * np.sqrt(3)
     lo = np.clip((sides_obs - side_tol) / (1 + ff), 0.0, np.pi)
     hi = np.clip((sides_obs + side_tol) / (1 - ff), 0.0, np.pi) if ff < 1 else np.full_like(sides_obs, np.pi)
     chord2_lo = (2 * np.sin(lo / 2)) ** 2 * (1 - 1e-7)
     chord2_hi = np.where(hi >= np.pi, np.inf, (2 * np.sin(hi / 2)) ** 2 * (1 + 1e-7))
     return _precheck_kernel(
-        starts,
+        np.ascontiguousarray(starts, np.int64),
         rows,
+        np.ascontiguousarray(ang, float),
+        np.ascontiguousarray(a_sorted, float),
+        np.ascontiguousarray(eps_l2),
+        int(max_candidates),
         stars,
         vec,
         use,
@@ -99,8 +114,25 @@ def _chords_ok(vec, i0, i1, i2, lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_lo, chord2_hi, side_tol, ff):
-    """The loop of :func:`_precheck`: one pass over the candidates' stars per vertex order.
+def _precheck_kernel(
+    starts,
+    rows,
+    ang,
+    a_sorted,
+    eps_l2,
+    max_candidates,
+    stars,
+    vec,
+    use,
+    hand_obs,
+    sides_obs,
+    chord2_lo,
+    chord2_hi,
+    side_tol,
+    ff,
+):
+    """The loop of :func:`_precheck`: the L2 ball of each candidate once, then one pass over the candidates'
+    stars per vertex order.
 
     Measured on feb16 frames: ~150 ns per candidate in numpy (gathers of (C, 3, 3)
     temporaries), most of it avoided here by testing the chords first.
@@ -109,13 +141,21 @@ def _precheck_kernel(starts, rows, stars, vec, use, hand_obs, sides_obs, chord2_
     out_t = np.empty(n, np.int64)
     out_k = np.empty(n, np.int64)
     out_c = np.empty(n, np.int64)
+    inside = np.empty(n, np.bool_)
     m = 0
     for t in range(starts.shape[0] - 1):
+        if starts[t + 1] - starts[t] > max_candidates:
+            continue
+        for c in range(starts[t], starts[t + 1]):  # as numpy: sqrt(d0 * d0 + d1 * d1 + d2 * d2) < eps · √3
+            d0, d1, d2 = ang[c, 0] - a_sorted[t, 0], ang[c, 1] - a_sorted[t, 1], ang[c, 2] - a_sorted[t, 2]
+            inside[c] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < eps_l2[t]
         for k in range(3):
             if not use[t, k]:
                 continue
             lo, hi, so = chord2_lo[t, k], chord2_hi[t, k], sides_obs[t, k]
             for c in range(starts[t], starts[t + 1]):
+                if not inside[c]:
+                    continue
                 i0, i1, i2 = stars[rows[c], 0], stars[rows[c], 1], stars[rows[c], 2]
                 if not _chords_ok(vec, i0, i1, i2, lo, hi):
                     continue

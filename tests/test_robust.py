@@ -166,8 +166,9 @@ def test_sides_and_handedness_by_components_match_numpy():
     np.testing.assert_array_equal(_right_handed(b)[clear], det[clear] > 0)
 
 
+@pytest.mark.parametrize("max_candidates", [20000, 40])
 @pytest.mark.parametrize("kind", ["frame", "noise"])
-def test_batched_precheck_equals_per_triangle_loop(solver, kind):
+def test_batched_precheck_equals_per_triangle_loop(solver, kind, max_candidates):
     """Hypotheses of a batch of kernel triangles, in order, equal the per-triangle loop's (real and noise fields)."""
     from startrack.identify.robust import _kernel_triangles, _PreCheck
 
@@ -182,12 +183,14 @@ def test_batched_precheck_equals_per_triangle_loop(solver, kind):
     ff, oa = 0.03, 15.0 / NOM.focal_length_px
     kern = _kernel_triangles(v, db, propagated_epsilon(10.0, ff, oa), 16, 300_000, 400)
     side_tol = 3.0 * 10.0 * ARCSEC * np.sqrt(2)
-    checks = _PreCheck(db, v, side_tol, ff, 20000)
+    checks = _PreCheck(db, v, side_tol, ff, max_candidates)
     total = 0
     for sel in (kern.rank[:4], kern.rank[40:88], kern.rank[300:348]):
         h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
         got = [(int(q), tuple(int(x) for x in o), int(r)) for q, o, r in zip(h_q, h_obs, h_rows)]
-        want = _reference_hypotheses(db, v, kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel], side_tol, ff)
+        want = _reference_hypotheses(
+            db, v, kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel], side_tol, ff, max_candidates
+        )
         assert got == want
         total += len(got)
     assert total > 0  # the comparison is not vacuous

@@ -318,10 +318,19 @@ def _components(ys, xs, min_area_px: int, max_area_px: int) -> Components:
 def _reach_saturation(img: np.ndarray, comps: Components, sat_thr: float | None) -> np.ndarray:
     """(n_labels − 1,) bool: components holding a pixel at or above ``sat_thr`` (ADU)."""
     comp_sat = np.zeros(comps.n_labels - 1, bool)
-    if sat_thr is not None:
-        lab_s = comps.pixel_label[img[comps.pixel_y_px, comps.pixel_x_px] >= sat_thr]
-        comp_sat[lab_s - 1] = True
+    if sat_thr is not None and comps.pixel_label.size:
+        # numpy compares a float32 image with a Python float in float32, an integer image in float64
+        thr = np.float32(sat_thr) if img.dtype == np.float32 else np.float64(sat_thr)
+        _mark_reaching(np.ascontiguousarray(img), comps.pixel_x_px, comps.pixel_y_px, comps.pixel_label, thr, comp_sat)
     return comp_sat
+
+
+@njit(cache=True, nogil=True)
+def _mark_reaching(img, xs, ys, labels, thr, out):  # pragma: no cover - compiled
+    """``out[label - 1] = True`` for the pixels at or above ``thr``."""
+    for i in range(labels.size):
+        if img[ys[i], xs[i]] >= thr:
+            out[labels[i] - 1] = True
 
 
 def _accepted_pixels(comps: Components):

@@ -943,3 +943,23 @@ def test_deblend_candidates_by_label_then_height_equal_the_per_label_argsort():
         groups = np.split(ci, np.nonzero(np.diff(clab[ci]))[0] + 1)
         ref = np.concatenate([g[np.argsort(-ch[g])] for g in groups])
         assert np.array_equal(_by_label_then_height(ci, clab, ch), ref)
+
+
+def test_components_reaching_saturation_compare_as_numpy_does():
+    """The compiled saturation test marks the components numpy's ``img >= sat_thr`` marks (float32 images
+    compared in float32, integer images in float64), also for a threshold float32 cannot hold."""
+    from startrack.centroid.detect import _components, _reach_saturation
+
+    rng = np.random.default_rng(9)
+    t = 254.9997450000001  # float32(t) = 254.99974..., below t
+    for img in (
+        rng.choice(np.array([0.0, np.float32(t)], np.float32), (40, 50), p=[0.7, 0.3]),
+        rng.integers(60000, 65536, (40, 50)).astype(np.uint16),
+    ):
+        thr = t if img.dtype == np.float32 else 65534.5
+        ys, xs = np.nonzero(img > 0)
+        comps = _components(ys.astype(np.int32), xs.astype(np.int32), 1, 10**6)
+        ref = np.zeros(comps.n_labels - 1, bool)
+        ref[comps.pixel_label[img[comps.pixel_y_px, comps.pixel_x_px] >= thr] - 1] = True
+        assert np.array_equal(_reach_saturation(img, comps, thr), ref)
+        assert ref.any()

@@ -522,13 +522,15 @@ print(json.dumps({"import_ms": (t1 - t0) * 1e3, "setup_ms": (t2 - t1) * 1e3}))
 
 @dataclass
 class ChildRun:
-    """One finished child process: wall time (ms, start-up included), peak RSS (MB), exit code, stdout."""
+    """One finished child process: wall time (ms, start-up included), peak RSS (MB), exit code, stdout, and
+    the CPU time (ms, user + system, its threads and children included)."""
 
     wall_ms: float
     peak_mb: float
     returncode: int
     stdout: str
     stderr: str
+    cpu_ms: float = math.nan
 
 
 def run_child(argv, env=None) -> ChildRun:
@@ -553,7 +555,8 @@ def run_child(argv, env=None) -> ChildRun:
             text, errors = out.read(), err.read()
         rusage_kb = usage.ru_maxrss / (1.0 if sys.platform == "linux" else 1024.0)  # kB on Linux, bytes on macOS
         peak_kb = _time_peak_kb(rss_file) if GNU_TIME else rusage_kb
-    return ChildRun(wall_ms, peak_kb * 1024.0 / 1e6, proc.returncode, text, errors)
+    cpu_ms = (usage.ru_utime + usage.ru_stime) * 1e3  # wait4: the child's and its waited-for children's
+    return ChildRun(wall_ms, peak_kb * 1024.0 / 1e6, proc.returncode, text, errors, cpu_ms)
 
 
 def _time_peak_kb(path: Path) -> float:
@@ -625,6 +628,13 @@ def process_rows(
             note=f"solved {ours_all[1]} vs {t3_all[1] if t3_all else '–'}",
         ),
         Row(fs.name, "process, folder, per frame", ours_all[0].wall_ms / n, t3_wall / n),
+        Row(
+            fs.name,
+            "process, folder, CPU time (user + system)",
+            ours_all[0].cpu_ms,
+            t3_all[0].cpu_ms if t3_all else math.nan,
+            note="startrack reads the next image in a thread while it identifies one: wall < CPU",
+        ),
         Row(
             fs.name,
             "peak memory, folder process",

@@ -954,7 +954,7 @@ def test_components_reaching_saturation_compare_as_numpy_does():
     t = 254.9997450000001  # float32(t) = 254.99974..., below t
     for img in (
         rng.choice(np.array([0.0, np.float32(t)], np.float32), (40, 50), p=[0.7, 0.3]),
-        rng.integers(60000, 65536, (40, 50)).astype(np.uint16),
+        rng.choice(np.array([0, 65534, 65535], np.uint16), (40, 50), p=[0.7, 0.2, 0.1]),
     ):
         thr = t if img.dtype == np.float32 else 65534.5
         ys, xs = np.nonzero(img > 0)

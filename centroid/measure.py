@@ -232,6 +232,38 @@ def _windowed_second_moments(stamps, valid, x, y, inv2s2):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
+def _component_sums_kernel(img, xs, ys, labels, use, base, n_lab):  # pragma: no cover - compiled
+    sw = np.zeros(n_lab)
+    sx = np.zeros(n_lab)
+    sy = np.zeros(n_lab)
+    for i in range(labels.size):
+        lab = labels[i]
+        if use[lab]:
+            v = float(img[ys[i], xs[i]]) - base[lab]
+            if not (v >= 0.0 or v != v):  # np.maximum(v, 0.0)
+                v = 0.0
+            sw[lab] += v
+            sx[lab] += v * xs[i]
+            sy[lab] += v * ys[i]
+    return sw, sx, sy
+
+
+def component_sums(img: np.ndarray, xs, ys, labels, use: np.ndarray, base: np.ndarray):
+    """Per label (of ``use`` (n_lab,) bool): Σw, Σw·x, Σw·y over the pixels ``(xs, ys)`` of that label, with
+    w = max(pixel − ``base[label]``, 0) in float64: ``np.bincount(labels, weights=...)`` in pixel order."""
+    i32 = np.int32
+    return _component_sums_kernel(
+        np.ascontiguousarray(img),
+        np.asarray(xs, i32),
+        np.asarray(ys, i32),
+        np.asarray(labels, i32),
+        np.ascontiguousarray(use, np.bool_),
+        np.ascontiguousarray(base, np.float64),
+        int(use.size),
+    )
+
+
+@njit(cache=True, nogil=True)
 def _count_ratio_above_kernel(q, var0, m, a, c):  # pragma: no cover - compiled
     n = 0
     for k in range(q.size):
@@ -252,6 +284,7 @@ def axis_sigmas(cxx, cyy, cxy):
 
 
 __all__ = [
+    "component_sums",
     "count_ratio_above",
     "cut_windows",
     "centre_crop",

@@ -17,6 +17,7 @@ from startrack.centroid.gaussfit import fit_gaussians
 from startrack.centroid.measure import (
     axis_sigmas,
     centre_crop,
+    component_sums,
     cut_windows,
     peak_fraction,
     windowed_centroid,
@@ -208,14 +209,11 @@ def _centre_trails(img, det: Detections, trail, bgl, xw, yw, flux, snr, noise_te
     labs_t = det.peak_label[trail]
     is_t = np.zeros(n_lab, bool)
     is_t[labs_t] = True
-    in_t = is_t[mlab]  # np.isin(mlab, labs_t) by a lookup table
-    tl, tx, ty = mlab[in_t], mx[in_t], my[in_t]
     base_t = np.zeros(n_lab)
     base_t[labs_t] = bgl[trail]
-    wv = np.maximum(img[ty, tx].astype(float) - base_t[tl], 0.0)
-    sw = np.bincount(tl, weights=wv, minlength=n_lab)
-    cgx = np.bincount(tl, weights=wv * tx, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
-    cgy = np.bincount(tl, weights=wv * ty, minlength=n_lab) / np.where(sw > 0, sw, 1.0)
+    sw, swx, swy = component_sums(img, mx, my, mlab, is_t, base_t)  # one pass over the components' pixels
+    cgx = swx / np.where(sw > 0, sw, 1.0)
+    cgy = swy / np.where(sw > 0, sw, 1.0)
     ti = np.nonzero(trail)[0]
     xw[ti] = cgx[labs_t] - px[ti]
     yw[ti] = cgy[labs_t] - py[ti]

@@ -149,20 +149,18 @@ def test_truth_matched_takes_catalogue_stars_not_false_ones():
 
 
 class _Measured:
-    """What match_box_magnitude reads of a FrameMeasurement."""
+    """What match_box_magnitude reads of a FrameMeasurement (no solver result: no zero point in the note)."""
 
-    def __init__(self, box_mag, window_mag, conc, radius):
-        self.box_mag, self.window_mag, self.concentration, self.concentration_radius_px = (
-            box_mag,
-            window_mag,
-            conc,
-            radius,
-        )
+    def __init__(self, stars: dict, radius):
+        hips = sorted(k for k in stars if k != "zero_point_mag")
+        self.box_hip = np.array(hips, np.int64)
+        self.box_mag, self.window_mag, self.concentration = (np.array([stars[h][k] for h in hips]) for k in range(3))
+        self.concentration_radius_px, self.identified_hp, self.result = radius, np.zeros(0), None
 
 
 def test_match_box_magnitude_recovers_the_rendering_sigma_and_zero_point(tmp_path):
     """ "Real" frames rendered at σ 2.0 px with a trail: the twin started at σ 1.2 px and 0.5 mag too faint is
-    moved back to them by the stars' box and window magnitudes."""
+    moved back to them by the same stars' box and window magnitudes."""
     from startrack.app.twin.matching import match_box_magnitude, twin_box_stars
     from startrack.app.twin.scene_writer import write_scene
     from startrack.attitude import radec_roll_from_R
@@ -178,9 +176,9 @@ def test_match_box_magnitude_recovers_the_rendering_sigma_and_zero_point(tmp_pat
     true_path = tmp_path / "true.toml"
     write_scene(true_path, sections)
     radius = 8
-    b, w, c = twin_box_stars(true_path, [0], [radius], [1.0])
-    real = [_Measured(b, w, c, radius)]  # frame 0, measured as the fit measures a real frame
-    assert b.size >= 10
+    (stars,) = twin_box_stars(true_path, [0], [radius], [1.0])
+    real = [_Measured(stars, radius)]  # frame 0, measured as the fit measures a real frame: the same stars
+    assert real[0].box_hip.size >= 10
     zp_true = float(sections["sensor"]["zero_point_photons_per_s"])
     sections["optics"]["psf_sigma_px"] = Estimate(1.2, 0.1, "measured", "start")
     sections["sensor"]["zero_point_photons_per_s"] = Estimate(zp_true * 10**-0.2, None, "measured", "start")

@@ -89,14 +89,15 @@ def box_magnitude(image, x_px, y_px, radius_px: int, hp_mag) -> np.ndarray:
         return np.where(box > 0, -2.5 * np.log10(box), np.nan) - np.asarray(hp_mag, float)
 
 
-def truth_matched(cents, truth: dict, radius_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+def truth_matched(cents, truth: dict, radius_px: float = 2.0, with_hip: bool = False):
     """``(matched, mag)`` (N,) each: centroids within ``radius_px`` of a rendered catalogue star (its trail's
     half length added on a trailed frame), not of a false star, and that star's catalogue magnitude (NaN
-    where unmatched); ``truth`` a render's truth dict."""
+    where unmatched); ``truth`` a render's truth dict. With ``with_hip`` also its HIP (-1 where unmatched)."""
     stars = truth.get("stars") or []
     n = len(cents)
     if not stars or n == 0:
-        return np.zeros(n, bool), np.full(n, np.nan)
+        none = (np.zeros(n, bool), np.full(n, np.nan))
+        return (*none, np.full(n, -1, np.int64)) if with_hip else none
     sx = np.array([s["x"] for s in stars], float)
     sy = np.array([s["y"] for s in stars], float)
     mag = np.array([s["mag"] for s in stars], float)
@@ -105,6 +106,9 @@ def truth_matched(cents, truth: dict, radius_px: float = 2.0) -> tuple[np.ndarra
     d = np.hypot(cx[:, None] - sx[None, :], cy[:, None] - sy[None, :]) - half[None, :]
     j = np.argmin(d, axis=1)
     ok = d[np.arange(n), j] <= radius_px
+    if with_hip:
+        hip = np.array([int(s["hip"]) for s in stars], np.int64)
+        return ok, np.where(ok, mag[j], np.nan), np.where(ok, hip[j], -1)
     return ok, np.where(ok, mag[j], np.nan)
 
 

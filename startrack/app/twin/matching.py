@@ -143,39 +143,88 @@ def _write_psf(scene_path, sections, header, est, fitted: float, sigma: float, r
 
 
 def twin_box_stars(
-    scene_path, indices, radii_px, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, **section_overrides
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(box_mag, window_mag, concentration)`` (:mod:`startrack.app.twin.concentration`; the window
-    magnitude ``−2.5 log10 flux − Hp`` with the centroider's window flux) of the twin frames' isolated,
-    unflagged stars of SNR ≥ the PSF stars' (:data:`startrack.app.twin.measure.MIN_PSF_SNR`) that are
-    rendered catalogue stars (not false ones; their truth magnitude), each frame's in its real frame's
-    aperture (``radii_px[i]``), pooled; ``section_overrides`` as :func:`twin_renders`'. None when the
-    scene cannot be rendered."""
+    scene_path,
+    indices,
+    radii_px,
+    exposures_s,
+    skies_e_per_s=None,
+    rates_deg_per_s=None,
+    mag_limits=None,
+    **section_overrides,
+) -> list | None:
+    """Per frame of ``indices``: ``{hip: (box_mag, window_mag, concentration)}``
+    (:mod:`startrack.app.twin.concentration`; the window magnitude ``−2.5 log10 flux − Hp`` with the
+    centroider's window flux) of the twin frame's isolated, unflagged stars that are rendered catalogue
+    stars (not false ones; their truth magnitude and HIP), in its real frame's aperture (``radii_px[i]``),
+    and under ``"zero_point_mag"`` the median window magnitude of its unsaturated catalogue stars to
+    ``mag_limits[i]`` (the comparison's zero point, :func:`startrack.app.twin.compare.frame_stats`, on the
+    stars the real frame identified: none fainter than its faintest); ``section_overrides`` as
+    :func:`twin_renders`'. None when the scene cannot be rendered."""
     from startrack.app.twin.concentration import box_and_aperture, isolated, truth_matched
-    from startrack.app.twin.measure import EXCLUDED_FLAGS, MIN_PSF_SNR
+    from startrack.app.twin.measure import EXCLUDED_FLAGS
     from startrack.centroid import extract_centroids
 
     frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, **section_overrides)
     if frames is None:
         return None
-    out = [[np.zeros(0)] for _ in range(3)]
+    mag_limits = [np.inf] * (max(indices) + 1) if mag_limits is None else mag_limits
+    out = []
     for i, fr in zip(indices, frames):
         c = extract_centroids(fr.image)
         R = int(radii_px[i])
-        matched, hp = truth_matched(c, fr.truth)
-        idx = np.flatnonzero(((c.flags & EXCLUDED_FLAGS) == 0) & (c.snr >= MIN_PSF_SNR) & matched & (c.flux > 0))
+        matched, hp, hip = truth_matched(c, fr.truth, with_hip=True)
+        idx = np.flatnonzero(((c.flags & EXCLUDED_FLAGS) == 0) & matched & (c.flux > 0))
         idx = idx[isolated(c.x[idx], c.y[idx], c.x, c.y, R)]
         box, flux = box_and_aperture(fr.image, c.x[idx], c.y[idx], R)
         ok = (box > 0) & (flux > 0)
-        out[0].append(-2.5 * np.log10(box[ok]) - hp[idx][ok])
-        out[1].append(-2.5 * np.log10(c.flux[idx][ok]) - hp[idx][ok])
-        out[2].append(box[ok] / flux[ok])
-    return tuple(np.concatenate(v) for v in out)
+        bm = -2.5 * np.log10(box[ok]) - hp[idx][ok]
+        wm = -2.5 * np.log10(c.flux[idx][ok]) - hp[idx][ok]
+        stars = {int(h): (b, w, q) for h, b, w, q in zip(hip[idx][ok], bm, wm, box[ok] / flux[ok])}
+        unsat = matched & (c.flux > 0) & ((c.flags & 1) == 0) & (hp <= float(mag_limits[i]))
+        stars["zero_point_mag"] = (
+            float(np.median(-2.5 * np.log10(c.flux[unsat]) - hp[unsat])) if unsat.sum() >= 3 else float("nan")
+        )
+        out.append(stars)
+    return out
 
 
 def _pooled(frames, idx, name: str) -> np.ndarray:
     v = np.concatenate([np.asarray(getattr(frames[i], name), float) for i in idx] + [np.zeros(0)])
     return v[np.isfinite(v)]
+
+
+def paired_misses(ident, indices, twin: list) -> tuple[float, float, int, float]:
+    """``(box, window, n, c)``: the medians over the stars measured in both (the same HIP in a real frame of
+    ``indices`` and in its twin, :func:`twin_box_stars`) of twin − real box and window magnitude (mag;
+    > 0: the twin's fainter), how many stars, and the twin's median concentration."""
+    db, dw, cs = [], [], []
+    for i, t in zip(indices, twin):
+        f = ident[i]
+        t = {k: v for k, v in t.items() if k != "zero_point_mag"}
+        for h, b, w in zip(np.asarray(f.box_hip), np.asarray(f.box_mag), np.asarray(f.window_mag)):
+            got = t.get(int(h))
+            if got is not None and np.isfinite(b) and np.isfinite(w):
+                db.append(got[0] - b)
+                dw.append(got[1] - w)
+                cs.append(got[2])
+    if not db:
+        return float("nan"), float("nan"), 0, float("nan")
+    return float(np.median(db)), float(np.median(dw)), len(db), float(np.median(cs))
+
+
+def zero_point_miss(ident, indices, twin: list) -> float:
+    """Median over frames of twin − real zero point (mag, :func:`startrack.app.twin.compare.frame_stats`'s:
+    the median window magnitude of the identified unsaturated stars; the twin's from :func:`twin_box_stars`)."""
+    from startrack.app.twin.compare import frame_stats
+
+    d = [
+        t["zero_point_mag"] - (frame_stats(ident[i].result)["zero_point_mag"] or np.nan)
+        for i, t in zip(indices, twin)
+        if getattr(ident[i], "result", None) is not None
+    ]
+    d = np.asarray(d, float)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else float("nan")
 
 
 def match_box_magnitude(
@@ -184,58 +233,58 @@ def match_box_magnitude(
     header: str,
     ident,
     exposures_s,
-    n_frames: int = 4,
-    n_iter: int = 5,
+    n_frames: int = 8,
+    n_iter: int = 6,
     skies_e_per_s=None,
     rates_deg_per_s=None,
 ) -> None:
     """Move ``[optics] psf_sigma_px`` and ``[sensor] zero_point_photons_per_s`` until the twin's stars give
-    the detection's 3×3 box, and the centroider's window, what the real ones give them for their catalogue
-    magnitude: the medians of the box and window magnitudes (``−2.5 log10 box − Hp``,
-    ``−2.5 log10 flux − Hp``, :mod:`startrack.app.twin.concentration`) of the same frames' PSF stars. Used
-    in place of :func:`match_psf` on trailed frames, where the centroider's σ does not describe the faint
-    stars.
+    the detection's 3×3 box, and the centroider's window, what the real ones give them: star by star (the
+    same catalogue stars, the real frame's isolated PSF stars found again in its twin), the medians of the
+    twin − real box and window magnitudes (``−2.5 log10 box − Hp``, ``−2.5 log10 flux − Hp``,
+    :mod:`startrack.app.twin.concentration`) are 0. Used in place of :func:`match_psf` on trailed frames,
+    where the centroider's σ does not describe the faint stars.
 
-    The zero point shifts both medians alike; σ moves their difference (the box's share of the window's
-    light falls with σ, ≈ σ⁻² for a wide round Gaussian: 5 log10 σ in mag). Each step scales the zero
-    point by the window's miss and moves σ by a secant of the difference against ln σ (2.17 mag to start,
-    kept within [0.3, 4]); the pair whose misses came closest is kept. Nothing changes with fewer than 5
-    real stars or when the scene cannot be rendered.
+    Each step scales the zero point by the window's miss (the same stars: their window flux follows it)
+    and moves σ by a secant of the box's miss less the window's against ln σ (2.17 mag to start: a wide
+    round Gaussian's box holds ∝ σ⁻²; kept within [0.3, 4]); the pair whose larger miss came closest is
+    kept. Nothing changes with fewer than 5 stars in common or when the scene cannot be rendered.
     """
     est, zp_est = sections["optics"]["psf_sigma_px"], sections["sensor"]["zero_point_photons_per_s"]
     idx = spread(len(ident), n_frames)
-    real_b, real_w = _pooled(ident, idx, "box_mag"), _pooled(ident, idx, "window_mag")
-    if min(real_b.size, real_w.size) < 5:
-        return
-    rb, rw = float(np.median(real_b)), float(np.median(real_w))
-    real_c = float(np.median(_pooled(ident, idx, "concentration")))
+    real_c = _pooled(ident, idx, "concentration")
     radii = [int(f.concentration_radius_px) for f in ident]
+    limits = [float(np.max(f.identified_hp)) if np.size(f.identified_hp) else np.inf for f in ident]
     sigma, zp = float(est.value), float(zp_est.value)
-    tried, prev = [], None  # (miss, σ, zp, twin medians, twin c); (ln σ, difference) of the previous render
+    tried, prev = [], None  # (larger miss, σ, zp, box miss, window miss, n, twin c); (ln σ, box − window miss)
     for _ in range(n_iter):
         over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
-        got = twin_box_stars(scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, **over)
-        if got is None or got[0].size < 3:
+        twin = twin_box_stars(scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, **over)
+        if twin is None:
             break
-        mb, mw = float(np.median(got[0])), float(np.median(got[1]))
-        miss_d, miss_w = (mb - mw) - (rb - rw), mw - rw
-        tried.append((max(abs(miss_d), abs(miss_w)), sigma, zp, mb, mw, float(np.median(got[2]))))
-        if max(abs(miss_d), abs(miss_w)) < 0.03:
+        miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
+        miss_z = zero_point_miss(ident, idx, twin)
+        if n < 5:
+            break
+        miss_d = miss_b - miss_w  # the PSF's shape: box against window, star by star
+        tried.append((max(abs(miss_b), abs(miss_w)), sigma, zp, miss_b, miss_w, n, c, miss_z))
+        if tried[-1][0] < 0.02:
             break
         slope = 5.0 / np.log(10.0)
         if prev is not None and abs(np.log(sigma) - prev[0]) > 1e-6:
-            slope = float(np.clip((mb - mw - prev[1]) / (np.log(sigma) - prev[0]), 0.3, 4.0))
-        prev = (float(np.log(sigma)), mb - mw)
+            slope = float(np.clip((miss_d - prev[1]) / (np.log(sigma) - prev[0]), 0.3, 4.0))
+        prev = (float(np.log(sigma)), miss_d)
         sigma = float(np.clip(sigma * np.exp(-miss_d / slope), 0.3, 20.0))
         zp = zp * 10.0 ** (0.4 * miss_w)
     if not tried:
         return
-    _, best, best_zp, mb, mw, c_best = min(tried)
+    _, best, best_zp, mb, mw, n, c_best, mz = min(tried)
     what = (
         f"so that {len(idx)} twin frame(s) give the detection's 3×3 box and the centroider's window the real "
-        f"stars' signal for their magnitude (median −2.5 log10 box − Hp {rb:.2f} mag, twin {mb:.2f}; window "
-        f"{rw:.2f}, twin {mw:.2f}; {real_b.size} real stars; share of the light in the box real {real_c:.3f}, "
-        f"twin {c_best:.3f})"
+        f"stars' signal, star by star ({n} stars in both: twin − real median box {mb:+.3f} mag, window "
+        f"{mw:+.3f} mag; share of the light in the box real {float(np.median(real_c)):.3f}, twin {c_best:.3f}; "
+        f"the identified stars' zero point, which the real stars' flux scatter biases bright near the limit, "
+        f"twin − real {mz:+.3f} mag)"
     )
     sections["optics"]["psf_sigma_px"] = Estimate(
         best, est.sigma, est.status, f"{est.note}; moved from {float(est.value):.4g} to {best:.4g} px {what}"
@@ -416,6 +465,7 @@ __all__ = [
     "twin_detection_noise",
     "match_psf",
     "twin_box_stars",
+    "paired_misses",
     "match_box_magnitude",
     "read_noise_for_ratio",
     "match_noise",

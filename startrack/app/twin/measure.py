@@ -91,6 +91,7 @@ class FrameMeasurement:
     concentration: np.ndarray = field(default_factory=lambda: np.zeros(0))
     box_mag: np.ndarray = field(default_factory=lambda: np.zeros(0))
     window_mag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # -2.5 log10 window flux - Hp, same stars
+    box_hip: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # their HIP numbers
     concentration_radius_px: int = 0
     hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
     result: object = None
@@ -136,7 +137,7 @@ def _trails(fm: FrameMeasurement, image, cents, idx, camera) -> None:
     fm.trail_rate_matrix = rate_matrix(camera, fm.trail.x_px, fm.trail.y_px)
 
 
-def _concentration(fm: FrameMeasurement, image, cents, idx, hp) -> None:
+def _concentration(fm: FrameMeasurement, image, cents, idx, hp, hip) -> None:
     """Concentration and box magnitude of the isolated PSF stars ``idx`` (catalogue magnitudes ``hp``), in
     apertures sized by their trailed fits."""
     from startrack.app.twin.concentration import aperture_radius_px, box_and_aperture, isolated
@@ -152,6 +153,7 @@ def _concentration(fm: FrameMeasurement, image, cents, idx, hp) -> None:
     ok = (box > 0) & (flux > 0)
     fm.concentration = box[ok] / flux[ok]
     fm.box_mag = -2.5 * np.log10(box[ok]) - np.asarray(hp, float)[keep][ok]
+    fm.box_hip = np.asarray(hip, np.int64)[keep][ok]
     win = np.asarray(cents.flux, float)[idx[keep]][ok]
     fm.window_mag = (
         np.where(win > 0, -2.5 * np.log10(np.clip(win, 1e-300, None)), np.nan) - np.asarray(hp, float)[keep][ok]
@@ -172,7 +174,7 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     fm.star_flux_adu = np.asarray(cents.flux, float)[idx]
     rows = res.catalog.rows_of(hip[idx])
     fm.star_hp = res.catalog.mag[rows]
-    _concentration(fm, image, cents, idx, fm.star_hp)
+    _concentration(fm, image, cents, idx, fm.star_hp, hip[idx])
     bv = getattr(res.catalog, "b_v", None)
     fm.star_b_v = np.full(idx.size, np.nan) if bv is None else np.asarray(bv, float)[rows]
 

@@ -34,7 +34,8 @@ import json
 import struct
 import sys
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,66 @@ def cache_path(name: str, key: Mapping, version: int):
 
 
 # ---- writing ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Pieces:
+    """An array made on demand in C-order pieces, written without being held whole.
+
+    ``pieces()`` yields arrays of ``dtype`` whose elements, in order, fill ``shape``; it must give
+    the same arrays each call (a failed write is followed by :func:`materialize`).
+    """
+
+    shape: tuple
+    dtype: object
+    pieces: Callable[[], Iterable[np.ndarray]]
+
+
+def _value(v):
+    """An array value: itself, a zero-argument callable's result, or :class:`Pieces` (unchanged)."""
+    if isinstance(v, Pieces):
+        return v
+    return np.asanyarray(v() if callable(v) else v)
+
+
+def _materialized(v) -> np.ndarray:
+    v = _value(v)
+    if not isinstance(v, Pieces):
+        return np.asarray(v)
+    out = np.empty(v.shape, v.dtype)
+    flat = out.reshape(-1)
+    w = 0
+    for piece in v.pieces():
+        piece = np.asarray(piece, v.dtype).reshape(-1)
+        flat[w : w + piece.size] = piece
+        w += piece.size
+        del piece
+    if w != flat.size:
+        raise ValueError(f"pieces of {w} elements for an array of shape {v.shape}")
+    return out
+
+
+def materialize(arrays: Mapping) -> dict[str, np.ndarray]:
+    """The arrays of a mapping whose values may be arrays, zero-argument callables or :class:`Pieces`,
+    made in the mapping's order (a later callable may use what an earlier piece computed)."""
+    return {k: _materialized(v) for k, v in arrays.items()}
+
+
+def _write_pieces(out, v: Pieces) -> None:
+    dtype = np.dtype(v.dtype)
+    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(v.shape)}
+    np.lib.format.write_array_header_1_0(out, header)
+    want = int(np.prod(v.shape, dtype=np.int64))
+    step = max(1, (16 << 20) // max(dtype.itemsize, 1))  # 16 MiB writes, as numpy's write_array
+    w = 0
+    for piece in v.pieces():
+        flat = np.ascontiguousarray(piece, dtype).reshape(-1)
+        for a in range(0, flat.size, step):
+            out.write(flat[a : a + step].tobytes())
+        w += flat.size
+        del piece, flat  # before the next piece is made
+    if w != want:
+        raise ValueError(f"pieces of {w} elements for an array of shape {v.shape}")
+
+
 def _padding_extra(header_offset: int, member_name: bytes) -> bytes:
     """Extra-field bytes that put a member's data, after its local header, on an :data:`_ALIGN` boundary."""
     start = header_offset + _LOCAL_HEADER.size + len(member_name) + _ZIP64_EXTRA_BYTES
@@ -104,6 +165,9 @@ def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
     """Write ``arrays`` as an uncompressed ``.npz`` whose array data are 64-byte aligned, atomically.
 
     Readable by ``numpy.load`` and by :func:`map_arrays`. Object arrays are refused (``ValueError``).
+    A value may also be a zero-argument callable (called when its member is written, after the
+    members before it) or :class:`Pieces` (written piece by piece): a build then holds one of
+    its big arrays at a time.
     """
     with (
         atomic_path(path, suffix=".npz") as tmp,
@@ -111,15 +175,19 @@ def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
         zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
     ):
         for name, value in arrays.items():
-            arr = np.asanyarray(value)
-            if arr.dtype.hasobject:
+            arr = _value(value)
+            if np.dtype(arr.dtype).hasobject:
                 raise ValueError(f"array {name!r} has dtype object; store numeric or string arrays")
             member = f"{name}.npy"
             info = zipfile.ZipInfo(member, date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_STORED
             info.extra = _padding_extra(f.tell(), member.encode())
             with zf.open(info, "w", force_zip64=True) as out:
-                np.lib.format.write_array(out, arr, allow_pickle=False)
+                if isinstance(arr, Pieces):
+                    _write_pieces(out, arr)
+                else:
+                    np.lib.format.write_array(out, arr, allow_pickle=False)
+            del arr, value  # a big member is let go once written
 
 
 # ---- reading ------------------------------------------------------------------
@@ -199,19 +267,20 @@ def _read(path, key_text: str, validate) -> dict[str, np.ndarray] | None:
     return arrays
 
 
-def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
+def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> bool:
+    """Write the cache file (True), or say why not (False); prunes the cache folder after a write."""
     try:
         write_arrays(path, arrays)
     except OSError as exc:  # read-only or full cache folder: the database is still returned
         print(
             f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time", file=sys.stderr
         )
-        return
+        return False
     try:
         removed = prune(keep=[path], folder=Path(path).parent)
     except (OSError, ValueError) as exc:
         print(f"startrack: cache not pruned ({exc})", file=sys.stderr)
-        return
+        return True
     if removed:
         mib = sum(e.size_bytes for e in removed) / 2**20
         print(
@@ -219,6 +288,7 @@ def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> None:
             f"file(s), {mib:.0f} MiB",
             file=sys.stderr,
         )
+    return True
 
 
 def cached_arrays(
@@ -256,11 +326,14 @@ def cached_arrays(
     Returns
     -------
     dict of str to ndarray
-        The database arrays (same names as ``build`` returned). From the cache they
-        are copy-on-write memory maps: writing to one changes this process's copy only.
+        The database arrays (same names as ``build`` returned). From the cache, and once
+        written to it, they are copy-on-write memory maps: writing to one changes this
+        process's copy only. ``build``'s values may be zero-argument callables or
+        :class:`Pieces` (see :func:`write_arrays`): made when written, or in memory
+        (:func:`materialize`) when the cache cannot be written.
     """
     if not use_cache:
-        return {k: np.asarray(v) for k, v in build().items()}
+        return materialize(build())
     key_text = cache_key_text(key, version)
     try:
         path = cache_path(name, key, version)
@@ -271,15 +344,24 @@ def cached_arrays(
         arrays = _read(path, key_text, validate)
         if arrays is not None:
             return arrays
-    built = {k: np.asarray(v) for k, v in build().items()}
-    for k, v in built.items():
+    built = dict(build())
+    for k in built:
         if k.startswith("__"):
             raise ValueError(f"database array names must not start with '__', got {k!r}")
+    if path is not None:
+        if _write_or_skip(path, {_KEY_FIELD: np.array(key_text), **built}):
+            try:  # what was written, mapped: the build's memory goes back
+                arrays = map_arrays(path)
+            except (OSError, ValueError, zipfile.BadZipFile):
+                arrays = None
+            if arrays is not None:
+                arrays.pop(_KEY_FIELD, None)
+                return arrays
+    out = materialize(built)
+    for k, v in out.items():
         if v.dtype == object:
             raise ValueError(f"database array {k!r} has dtype object; store numeric or string arrays")
-    if path is not None:
-        _write_or_skip(path, {_KEY_FIELD: np.array(key_text), **built})
-    return built
+    return out
 
 
 def cached_keys(name: str, version: int) -> list[tuple[Path, dict]]:
@@ -306,6 +388,8 @@ def cached_keys(name: str, version: int) -> list[tuple[Path, dict]]:
 
 
 __all__ = [
+    "Pieces",
+    "materialize",
     "cached_keys",
     "cached_arrays",
     "cache_path",

@@ -33,6 +33,7 @@ FENCE_SHIFT = 6
 FENCE = 1 << FENCE_SHIFT
 """Entries per fence interval (see :class:`NDKVector`)."""
 _ROW_MASK = 0xFFFFFFFF  # the row in a packed entry's low 32 bits
+_BUILD_BLOCKS = 16  # blocks per pass of the entries' build
 
 
 @njit(cache=True, nogil=True)
@@ -292,34 +293,88 @@ def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
     return out
 
 
-def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
-    """``(entries (n, M, n + 1) int64, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
-    with per-dimension sorting permutations ``orders`` (n, M): see :class:`NDKVector` (a build step)."""
+def _check_orders(orders, data) -> None:
     nd, m = orders.shape
     if m and (data.shape != (m, nd) or int(orders.min()) < 0 or int(orders.max()) >= m):
         raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
-    if m >= 2**31:
-        raise ValueError(f"{m} points: an NDKVector holds fewer than 2**31")
+
+
+def _fill_entries(data, od, d: int, entries_d) -> None:
+    """Dimension ``d``'s entries ``entries_d`` ((M, n + 1) int64) of points ``data`` (M, n) sorted by
+    ``od`` (M,): blocks of sorted positions, each by the secondary value (see :class:`NDKVector`)."""
+    m, nd = data.shape
     block = 1 << BLOCK_SHIFT
-    n_blocks = -(-m // block)
-    entries = np.empty((nd, m, nd + 1), np.int64)
-    values = entries.view(np.float64)
-    for d in range(nd):
+    values = entries_d.view(np.float64)
+    step = _BUILD_BLOCKS * block  # sorted positions per pass: the temporaries stay small
+    for c0 in range(0, m, step):
+        c1 = min(c0 + step, m)
+        n_blocks = -(-(c1 - c0) // block)
         key = np.full(n_blocks * block, np.inf)
-        key[:m] = data[orders[d], (d + 1) % nd]
+        key[: c1 - c0] = data[od[c0:c1], (d + 1) % nd]
         # within each block of sorted positions, by the secondary value (ties by position: stable)
         local = np.argsort(key.reshape(n_blocks, block), axis=1, kind="stable")
-        del key
-        local += (np.arange(n_blocks, dtype=np.int64) * block)[:, None]
-        pos = local.reshape(-1)[:m]  # the padding (inf) sorts last in the last block
-        del local
-        rows = orders[d][pos]
+        local += (c0 + np.arange(n_blocks, dtype=np.int64) * block)[:, None]
+        pos = local.reshape(-1)[: c1 - c0]  # the padding (inf) sorts last in the last block
+        rows = od[pos]
         for dd in range(nd):
-            values[d, :, dd] = data[rows, dd]
-        np.left_shift(pos, 32, out=entries[d, :, nd])
-        entries[d, :, nd] |= rows
-    fence = np.stack([values[d, :: 1 << FENCE_SHIFT, (d + 1) % nd] for d in range(nd)])
-    return entries, fence
+            values[c0:c1, dd] = data[rows, dd]
+        np.left_shift(pos, 32, out=entries_d[c0:c1, nd])
+        entries_d[c0:c1, nd] |= rows
+
+
+def dimension_arrays(data, d: int, n_bins: int, od=None, out=None):
+    """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous float64,
+    finite), built alone (a build can write it and let it go before the next dimension):
+    ``(entries_d (M, n + 1) int64, kvs_d (n_bins + 2,) int64, z0, inv_h, fence_d)``; ``od`` the
+    dimension's sorting permutation (default ``np.argsort(data[:, d])``), ``out`` where to write
+    ``entries_d``."""
+    m, nd = data.shape
+    od = np.argsort(data[:, d]) if od is None else od
+    entries_d = np.empty((m, nd + 1), np.int64) if out is None else out
+    _fill_entries(data, od, d, entries_d)
+    kvs_d = np.empty(n_bins + 2, np.int64)
+    z0, inv_h = _kvector_row(data[od, d], n_bins, kvs_d)
+    return entries_d, kvs_d, z0, inv_h, entries_d.view(np.float64)[:: 1 << FENCE_SHIFT, (d + 1) % nd].copy()
+
+
+def default_bins(m: int) -> int:
+    """Grid intervals per dimension of :meth:`NDKVector.build`'s default."""
+    return max(1, m // 16)
+
+
+def _fence_of(entries) -> np.ndarray:
+    nd = entries.shape[0]
+    values = entries.view(np.float64)
+    return np.stack([values[d, :: 1 << FENCE_SHIFT, (d + 1) % nd] for d in range(nd)])
+
+
+def _kvector_row(s, nb: int, out) -> tuple[float, float]:
+    """k-vector counts ``out`` (nb + 2,) of the sorted values ``s`` (M,); returns the grid's (z0, inv_h)."""
+    m = s.shape[0]
+    out[nb + 1] = m
+    if not m:
+        out[: nb + 1] = 0
+        return 0.0, 1.0
+    lo, hi = float(s[0]), float(s[-1])
+    span = hi - lo
+    # widen by a few ulps so that both extremes fall strictly inside the grid
+    pad = 4 * np.finfo(float).eps * max(abs(lo), abs(hi), 1.0)
+    lo -= pad
+    span += 2 * pad
+    grid = lo + np.arange(nb + 1) * (span / nb)
+    out[: nb + 1] = np.searchsorted(s, grid, side="left")
+    return lo, nb / span
+
+
+def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
+    """``(entries (n, M, n + 1) int64, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
+    with per-dimension sorting permutations ``orders`` (n, M): see :class:`NDKVector` (a build step)."""
+    _check_orders(orders, data)
+    nd, m = orders.shape
+    entries = np.empty((nd, m, nd + 1), np.int64)
+    for d in range(nd):
+        _fill_entries(data, orders[d], d, entries[d])
+    return entries, _fence_of(entries)
 
 
 @dataclass(frozen=True)
@@ -419,33 +474,22 @@ class NDKVector:
         if not np.all(np.isfinite(data)):
             raise ValueError("data must be finite (NaN or inf found)")
         m, nd = data.shape
-        nb = max(1, int(n_bins if n_bins is not None else m // 16))
-        if orders is None:
-            orders = np.empty((nd, m), np.int64)
-            for d in range(nd):
-                orders[d] = np.argsort(data[:, d])
-        orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
-        if orders.shape != (nd, m):
-            raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
-        entries, fence = _blocked_copies(data, orders)
+        if m >= 2**31:
+            raise ValueError(f"{m} points: an NDKVector holds fewer than 2**31")
+        nb = max(1, int(n_bins)) if n_bins is not None else default_bins(m)
+        if orders is not None:
+            orders = np.ascontiguousarray(np.asarray(orders, dtype=np.int64))
+            if orders.shape != (nd, m):
+                raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
+            _check_orders(orders, data)
+        entries = np.empty((nd, m, nd + 1), np.int64)
         kvs = np.empty((nd, nb + 2), np.int64)
         z0 = np.zeros(nd)
         inv_h = np.ones(nd)
-        for d in range(nd):
-            if m:
-                s = data[orders[d], d]
-                lo, hi = float(s[0]), float(s[-1])
-                span = hi - lo
-                # widen by a few ulps so that both extremes fall strictly inside the grid
-                pad = 4 * np.finfo(float).eps * max(abs(lo), abs(hi), 1.0)
-                lo -= pad
-                span += 2 * pad
-                z0[d], inv_h[d] = lo, nb / span
-                grid = lo + np.arange(nb + 1) * (span / nb)
-                kvs[d, : nb + 1] = np.searchsorted(s, grid, side="left")
-            else:
-                kvs[d, : nb + 1] = 0
-            kvs[d, nb + 1] = m
+        fence = np.empty((nd, -(-m // FENCE)))
+        for d in range(nd):  # one dimension's order at a time (a build holds no (n, M) orders)
+            od = None if orders is None else orders[d]
+            _, kvs[d], z0[d], inv_h[d], fence[d] = dimension_arrays(data, d, nb, od, out=entries[d])
         return cls(data, kvs, z0, inv_h, entries, fence)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -530,4 +574,4 @@ class NDKVector:
         return _window_sizes(self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
 
 
-__all__ = ["NDKVector", "BLOCK", "FENCE"]
+__all__ = ["NDKVector", "BLOCK", "FENCE", "dimension_arrays", "default_bins"]

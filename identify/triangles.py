@@ -32,8 +32,8 @@ import numpy as np
 
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
-from startrack.identify.cache import cached_arrays, cached_keys
-from startrack.identify.ndkv import FENCE, NDKVector
+from startrack.identify.cache import Pieces, cached_arrays, cached_keys
+from startrack.identify.ndkv import FENCE, NDKVector, default_bins, dimension_arrays
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
@@ -176,27 +176,45 @@ def close_pair_stars(vectors, min_separation_rad: float) -> np.ndarray:
     return np.unique(neighbour_pairs(vectors, min_separation_rad))
 
 
-def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict[str, np.ndarray]:
+def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict:
     excluded = close_pair_stars(vectors, min_separation_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
     ang, stars = sorted_triangles(pairs, vectors)
-    return _arrays_of(ang, stars, pairs, excluded, NDKVector.build(ang))
+    return _arrays_of(ang, stars, pairs, excluded)
 
 
-def _arrays_of(ang, stars, pairs, excluded, ndkv: NDKVector) -> dict[str, np.ndarray]:
-    # stored whole (the k-vector's entries and fence included) so that a cached
-    # database is memory-mapped as it is used, with no conversion or derivation on loading
+def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
+    """The cached arrays (the k-vector's entries and fence included, so that a cached database is
+    memory-mapped as it is used, with no conversion or derivation on loading).
+
+    The entries (:meth:`NDKVector.build`'s, with ``orders`` its sorting permutations when given) are
+    made one dimension at a time as they are written (:class:`~startrack.identify.cache.Pieces`), and
+    the k-vector's counts with them: a build holds one dimension's entries, not all
+    (:func:`~startrack.identify.cache.materialize` makes them in memory).
+    """
+    m, nd = ang.shape
+    nb = default_bins(m)
+    kvs, z0, inv_h = np.empty((nd, nb + 2), np.int64), np.zeros(nd), np.ones(nd)
+    fence = np.empty((nd, -(-m // FENCE)))
+
+    def entries():
+        for d in range(nd):
+            part = dimension_arrays(ang, d, nb, None if orders is None else orders[d])
+            kvs[d], z0[d], inv_h[d], fence[d] = part[1:]
+            yield part[0]
+            del part
+
     return {
         "angles_rad": ang,
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        "ndkv_entries": ndkv.entries,
-        "ndkv_kvs": ndkv.kvs,
-        "ndkv_z0": ndkv.z0,
-        "ndkv_inv_h": ndkv.inv_h,
-        "ndkv_fence": ndkv.fence,
+        "ndkv_entries": Pieces((nd, m, nd + 1), np.int64, entries),
+        "ndkv_kvs": lambda: kvs,
+        "ndkv_z0": lambda: z0,
+        "ndkv_inv_h": lambda: inv_h,
+        "ndkv_fence": lambda: fence,
     }
 
 
@@ -264,8 +282,7 @@ def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_sepa
         col = ang[orders[d], d]
         if np.any(col[1:] == col[:-1]):  # ties: their order is the sort's, not the superset's
             orders[d] = np.argsort(ang[:, d])
-    ndkv = NDKVector.build(ang, orders=orders)
-    return _arrays_of(ang, stars, pairs, excluded, ndkv)
+    return _arrays_of(ang, stars, pairs, excluded, orders)
 
 
 def _validate_arrays(a: dict, n_stars: int) -> bool:
@@ -365,11 +382,11 @@ def build_triangle_database(
         "min_separation_rad": min_separation_rad,
     }
     built = {}
+    t0 = time.perf_counter()
 
     def build():
         if _cached_only:
             raise _NotCached
-        t0 = time.perf_counter()
         sup = superset if _superset_usable(superset, key["catalog"], fov_rad, min_separation_rad) else None
         if sup is None and use_cache:
             sup = _cached_superset(catalog, key["catalog"], fov_rad, min_separation_rad)
@@ -377,7 +394,7 @@ def build_triangle_database(
             arrays = _derive_arrays(sup, vectors, fov_rad, min_separation_rad)
         else:
             arrays = _build_arrays(vectors, fov_rad, min_separation_rad)
-        built["seconds"] = time.perf_counter() - t0
+        built["seconds"] = 0.0  # built (the entries are made as they are written: timed below)
         return arrays
 
     arrays = cached_arrays(
@@ -388,6 +405,8 @@ def build_triangle_database(
         validate=lambda a: _validate_arrays(a, len(catalog)),
         use_cache=use_cache,
     )
+    if "seconds" in built:
+        built["seconds"] = time.perf_counter() - t0
     ndkv = _ndkv_of(arrays)
     return TriangleDatabase(
         catalog=catalog,

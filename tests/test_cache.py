@@ -98,7 +98,8 @@ def test_cache_hit_is_memory_mapped(cache_env):
     _, calls, build = cache_env
     first = cached_arrays("demo", {"k": 1}, build)
     again = cached_arrays("demo", {"k": 1}, build)
-    assert len(calls) == 1 and not _is_mapped(first["ints"]) and _is_mapped(again["ints"])
+    # the build's arrays are written, then mapped from the file (the build's memory goes back)
+    assert len(calls) == 1 and _is_mapped(first["ints"]) and _is_mapped(again["ints"])
     assert all(np.array_equal(again[k], v) for k, v in _arrays().items())
 
 

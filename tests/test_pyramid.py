@@ -123,9 +123,12 @@ def test_database_cache_round_trip_and_corruption(cat51, tmp_path, monkeypatch):
     assert len(files) == 1
     db2 = load_or_build_pyramid_database(cat, 20.0)
     assert np.array_equal(db1.pair_rows, db2.pair_rows) and np.array_equal(db1.kvector.K, db2.kvector.K)
+    # overwritten in place here (the cache renames a new file over an old one), so its maps go first
+    rows1 = np.array(db1.pair_rows)
+    del db1, db2
     files[0].write_bytes(b"not a zip file")
     db3 = load_or_build_pyramid_database(cat, 20.0)
-    assert np.array_equal(db1.pair_rows, db3.pair_rows)
+    assert np.array_equal(rows1, db3.pair_rows)
     assert files[0].stat().st_size > 100  # rewritten
     load_or_build_pyramid_database(cat, 21.0)
     load_or_build_pyramid_database(cat51.subset(np.arange(301)), 20.0)

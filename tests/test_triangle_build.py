@@ -5,6 +5,7 @@ from itertools import combinations
 import numpy as np
 import pytest
 
+from startrack.identify.cache import materialize
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndkv import BLOCK, FENCE, NDKVector
 from startrack.identify.triangles import (
@@ -108,7 +109,7 @@ def test_triangles_match_brute_force():
 def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg):
     v = _sphere(n, seed)
     min_sep = np.radians(0.4)  # a few close pairs left out
-    got = _build_arrays(v, np.radians(fov_deg), min_sep)
+    got = materialize(_build_arrays(v, np.radians(fov_deg), min_sep))
     want = _reference_build(v, np.radians(fov_deg), min_sep)
     assert want["angles_rad"].shape[0] > 5000 and want["excluded"].size > 0
     assert list(got) == list(want)  # the cache file's member order too

@@ -85,12 +85,15 @@ def test_cache_round_trip_and_bad_input(tmp_path, monkeypatch):
     np.testing.assert_array_equal(again.ndkv.orders, first.ndkv.orders)
     other = build_triangle_database(cat, np.radians(19.0))  # a different key builds a new file
     assert not other.from_cache and len(other) < len(first)
-    # a corrupt cache file is rebuilt
+    # a corrupt cache file is rebuilt (overwritten in place here, so the maps of it are let go first:
+    # the cache itself only ever replaces a file by renaming a new one over it)
+    first_stars = np.array(first.stars)
+    del first, again, other
     for f in tmp_path.glob("ndsia-triangles-*.npz"):
         f.write_bytes(b"garbage")
     rebuilt = build_triangle_database(cat, np.radians(20.0))
     assert not rebuilt.from_cache
-    np.testing.assert_array_equal(rebuilt.stars, first.stars)
+    np.testing.assert_array_equal(rebuilt.stars, first_stars)
     assert build_triangle_database(cat, np.radians(20.0)).from_cache
     with pytest.raises(ValueError, match="fov_rad"):
         build_triangle_database(cat, 2.0)

@@ -36,16 +36,18 @@ def workload() -> None:
 
 
 def _database_build() -> None:
-    """A small triangle database built uncached, and one cut out of it: the build kernels' types (a cached
-    database skips them)."""
+    """A small triangle database built uncached, and one cut out of it, and a small Pyramid database built
+    uncached: the build kernels' types (a cached database skips them)."""
     import numpy as np
 
     from startrack.catalog import load_catalog
+    from startrack.identify.pairs import build_pyramid_database
     from startrack.identify.triangles import build_triangle_database
 
     catalog = load_catalog(3.5, 2000.0)
     wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
     build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
+    build_pyramid_database(catalog, 20.0)
 
 
 def main(argv=None) -> int:

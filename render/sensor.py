@@ -142,17 +142,47 @@ class ConstantLevelSampler:
     def sample(self, shape, rng: np.random.Generator) -> np.ndarray:
         """ADU values (uint16) of the given shape."""
         # the top 16 bits of a 32-bit uniform draw; the low 16 bits are drawn only where needed
-        from startrack.render.sensor_kernels import _table_lookup
+        from startrack.render.sensor_kernels import _lookup_marking
 
-        hi16 = rng.integers(0, 1 << 16, size=shape, dtype=np.uint16).reshape(-1)
-        out = np.empty(hi16.size, np.uint16)
-        _table_lookup(self._table, hi16, out)  # np.take(self._table, hi16), without an int64 copy of hi16
-        amb = np.flatnonzero(out == self._sentinel)
+        n = int(np.prod(shape))
+        head, body = uint16_draws(rng, n)
+        out = np.empty(n, np.uint16)
+        marked = np.empty(n, np.int64)
+        amb = marked[: _lookup_marking(self._table, head, body, out, self._sentinel, marked)]
         if amb.size:
+            k = int(np.searchsorted(amb, head.size))  # amb is increasing: its first k draws are in head
+            hi16 = np.concatenate([head[amb[:k]], body[amb[k:] - head.size]])
             lo16 = rng.integers(0, 1 << 16, size=amb.size, dtype=np.uint64)
-            u = (hi16[amb].astype(np.uint64) << np.uint64(16)) | lo16
+            u = (hi16.astype(np.uint64) << np.uint64(16)) | lo16
             out[amb] = self.adu[np.searchsorted(self._thresholds, u, side="right")]
         return out.reshape(shape)
 
 
-__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler"]
+def uint16_draws(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``rng.integers(0, 2**16, size=n, dtype=np.uint16)`` as ``head ++ body[:n - head.size]`` (uint16).
+
+    The same draws, leaving ``rng`` in the same state. For numpy's PCG64 (``default_rng``) they are read
+    from the 64-bit outputs directly, about twice as fast: numpy splits each 64-bit output into two
+    32-bit ones (low half first, the high half kept in the generator for its next 32-bit draw) and each
+    32-bit draw into two 16-bit ones (low half first), so the draws are the little-endian 16-bit words
+    of the outputs, after the two of a 32-bit half the generator still holds (``head``). Other bit
+    generators (and tiny ``n``) draw through ``rng.integers`` (``head`` empty).
+    """
+    n = int(n)
+    bg = rng.bit_generator
+    if type(bg) is not np.random.PCG64 or n < 8:
+        return np.zeros(0, np.uint16), rng.integers(0, 1 << 16, size=n, dtype=np.uint16)
+    state = bg.state
+    head = np.zeros(0, np.uint16)
+    if state["has_uint32"]:
+        head = np.array([state["uinteger"]], np.uint32).view(np.uint16)
+    n32 = (n - head.size + 1) // 2  # 32-bit draws taken from new outputs
+    raw = bg.random_raw((n32 + 1) // 2)
+    after = bg.state
+    after["has_uint32"] = n32 % 2  # an odd count leaves the last output's high half held
+    after["uinteger"] = int(raw[-1] >> np.uint64(32))
+    bg.state = after
+    return head, raw.view(np.uint16)
+
+
+__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler", "uint16_draws"]

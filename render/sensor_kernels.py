@@ -1,7 +1,9 @@
-"""Compiled (numba) kernel of the constant-level sampler (:class:`startrack.render.sensor.ConstantLevelSampler`).
+"""Compiled (numba) kernels of the constant-level sampler (:class:`startrack.render.sensor.ConstantLevelSampler`).
 
 :func:`_table_lookup` is ``np.take(table, index)`` for uint16 tables and indices without the int64 copy of
 the indices that ``np.take`` makes first: a 1024² frame's 2**20 draws in ~0.6 ms instead of ~2.3 ms.
+:func:`_lookup_marking` does the same look-up and lists, in the same pass, the draws the table does not
+settle (those that hit its sentinel).
 """
 
 from __future__ import annotations
@@ -14,3 +16,26 @@ def _table_lookup(table, index, out):
     """``out[i] = table[index[i]]`` for every ``i`` (``index`` (N,) uint16, every value a row of ``table``)."""
     for i in range(index.shape[0]):
         out[i] = table[index[i]]
+
+
+@njit(cache=True, nogil=True)
+def _lookup_marking(table, head, body, out, sentinel, marked):
+    """``out[i] = table[d[i]]`` for the draws ``d = head ++ body`` (uint16, ``out.size`` of them, ``body`` may be
+    longer); the indices ``i`` where ``out[i] == sentinel`` go to ``marked`` (int64, ``out.size``) in
+    increasing order. Returns how many."""
+    n = out.shape[0]
+    h = min(head.shape[0], n)
+    m = 0
+    for i in range(h):
+        a = table[head[i]]
+        out[i] = a
+        if a == sentinel:
+            marked[m] = i
+            m += 1
+    for i in range(h, n):
+        a = table[body[i - h]]
+        out[i] = a
+        if a == sentinel:
+            marked[m] = i
+            m += 1
+    return m

@@ -9,7 +9,7 @@ from startrack.camera import Camera
 from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.render import Renderer, frame_rng
 from startrack.render.psf import psf_stamps, render_psf
-from startrack.render.sensor import ConstantLevelSampler, SensorModel, adu_distribution, sample_adu
+from startrack.render.sensor import ConstantLevelSampler, SensorModel, adu_distribution, sample_adu, uint16_draws
 from startrack.render.vectors import observe_vectors
 from startrack.scene import load_scene, parse_scene
 
@@ -112,6 +112,36 @@ def test_constant_level_draws_are_the_table_look_up_of_the_same_random_stream():
     ref[amb] = sampler.adu[np.searchsorted(sampler._thresholds, u, side="right")]
     assert draws.dtype == np.uint16 and draws.shape == (300, 400)
     assert np.array_equal(draws, ref.reshape(300, 400))
+
+
+@pytest.mark.parametrize("before", ["none", "int", "int+float", "uint32"])
+@pytest.mark.parametrize("n", [3, 8, 9, 10, 11, 1001, 4096])
+def test_uint16_draws_are_the_integers_draws_and_leave_the_same_state(before, n):
+    """uint16_draws reads PCG64's outputs directly: the draws of rng.integers(uint16), and the same state after
+    (both halves of the generator's held 32-bit word, then the next draws of every kind)."""
+    gens = [np.random.default_rng([4, n]) for _ in range(2)]
+    for g in gens:  # leave a 32-bit half held (or not) as the renderer's earlier draws do
+        if "int" in before:
+            g.integers(0, 6)
+        if "float" in before:
+            g.uniform(size=3)
+        if before == "uint32":
+            g.integers(0, 1 << 32, size=3, dtype=np.uint32)
+    head, body = uint16_draws(gens[0], n)
+    ref = gens[1].integers(0, 1 << 16, size=n, dtype=np.uint16)
+    assert np.array_equal(np.concatenate([head, body])[:n], ref)
+    assert gens[0].bit_generator.state == gens[1].bit_generator.state
+    a, b = gens
+    assert np.array_equal(
+        a.integers(0, 1 << 16, size=5, dtype=np.uint64), b.integers(0, 1 << 16, size=5, dtype=np.uint64)
+    )
+    assert np.array_equal(a.poisson(3.0, 5), b.poisson(3.0, 5)) and np.array_equal(a.random(3), b.random(3))
+
+
+def test_uint16_draws_of_another_bit_generator_are_its_integers_draws():
+    a, b = np.random.Generator(np.random.MT19937(3)), np.random.Generator(np.random.MT19937(3))
+    head, body = uint16_draws(a, 777)
+    assert head.size == 0 and np.array_equal(body, b.integers(0, 1 << 16, size=777, dtype=np.uint16))
 
 
 def test_blank_frame_noise_mean_and_variance_match_the_model():

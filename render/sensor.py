@@ -59,14 +59,26 @@ class SensorModel:
 
 def sample_adu(lam_e, sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
     """Draw ADU values (uint16, shape of ``lam_e``) for expected charges ``lam_e`` (electrons)."""
+    from startrack.render.sensor_kernels import _digitise
+
     lam = np.asarray(lam_e, float)
-    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+    if lam.size and not (lam.min() >= 0 and lam.max() < np.inf):  # NaN fails both
         raise ValueError("expected charges must be finite and >= 0")
-    charge = np.minimum(rng.poisson(lam), sensor.full_well_e).astype(float)
-    if sensor.read_noise_e > 0:
-        charge += sensor.read_noise_e * rng.standard_normal(lam.shape)
-    adu = np.floor(charge / sensor.gain_e_per_adu + sensor.bias_adu + 0.5)
-    return np.clip(adu, 0, sensor.max_adu).astype(np.uint16)
+    counts = np.asarray(rng.poisson(lam)).reshape(-1)
+    z = rng.standard_normal(lam.size) if sensor.read_noise_e > 0 else np.zeros(0)
+    out = np.empty(lam.size, np.uint16)
+    s = sensor
+    _digitise(
+        counts,
+        z,
+        float(s.read_noise_e),
+        float(s.full_well_e),
+        float(s.gain_e_per_adu),
+        float(s.bias_adu),
+        float(s.max_adu),
+        out,
+    )
+    return out.reshape(lam.shape)
 
 
 def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:

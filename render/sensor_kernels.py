@@ -8,6 +8,8 @@ settle (those that hit its sentinel).
 
 from __future__ import annotations
 
+import numpy as np
+
 from startrack.compiled import njit
 
 
@@ -39,3 +41,23 @@ def _lookup_marking(table, head, body, out, sentinel, marked):
             marked[m] = i
             m += 1
     return m
+
+
+@njit(cache=True, nogil=True)
+def _digitise(counts, z, read_noise_e, full_well_e, gain_e_per_adu, bias_adu, max_adu, out):
+    """The ADC of :func:`startrack.render.sensor.sample_adu`, in numpy's float64 arithmetic and order:
+    ``out[i] = clip(floor((min(counts[i], full_well_e) + read_noise_e * z[i]) / gain_e_per_adu + bias_adu
+    + 0.5), 0, max_adu)`` (no read-noise term when ``z`` is empty)."""
+    noisy = z.shape[0] > 0
+    for i in range(counts.shape[0]):
+        c = float(counts[i])
+        if c > full_well_e:
+            c = full_well_e
+        if noisy:
+            c += read_noise_e * z[i]
+        a = np.floor(c / gain_e_per_adu + bias_adu + 0.5)
+        if a < 0.0:
+            a = 0.0
+        elif a > max_adu:
+            a = max_adu
+        out[i] = np.uint16(a)

@@ -144,6 +144,30 @@ def test_uint16_draws_of_another_bit_generator_are_its_integers_draws():
     assert head.size == 0 and np.array_equal(body, b.integers(0, 1 << 16, size=777, dtype=np.uint16))
 
 
+@pytest.mark.parametrize("read_noise", [0.0, 4.0, 40.0])
+def test_sample_adu_is_the_numpy_model_bit_for_bit(read_noise):
+    """The compiled ADC of sample_adu (render.sensor_kernels._digitise) gives what the numpy formula of the model
+    gives on the same draws: full well, read noise, gain, bias and both ADC clips reached."""
+    s = SensorModel(read_noise_e=read_noise, gain_e_per_adu=2.5, bias_adu=2.0, bit_depth=10, full_well_e=2500.0)
+    lam = np.random.default_rng(1).uniform(0, 4000, (60, 70))
+    lam[0, :5] = 0.0
+    got = sample_adu(lam, s, np.random.default_rng(2))
+    rng = np.random.default_rng(2)
+    charge = np.minimum(rng.poisson(lam), s.full_well_e).astype(float)
+    if read_noise > 0:
+        charge += read_noise * rng.standard_normal(lam.shape)
+    ref = np.clip(np.floor(charge / s.gain_e_per_adu + s.bias_adu + 0.5), 0, s.max_adu).astype(np.uint16)
+    assert got.dtype == np.uint16 and got.shape == lam.shape and np.array_equal(got, ref)
+    if read_noise == 0:
+        assert (ref == 1002).any()  # the full well's level
+    if read_noise == 40:
+        assert (ref == s.max_adu).any() and (ref == 0).any()  # both ADC clips
+    with pytest.raises(ValueError):
+        sample_adu(np.array([1.0, np.nan]), s, rng)
+    with pytest.raises(ValueError):
+        sample_adu(np.array([1.0, -1e-9]), s, rng)
+
+
 def test_blank_frame_noise_mean_and_variance_match_the_model():
     sc = small_scene(**BLANK)
     r = Renderer(sc)

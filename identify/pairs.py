@@ -27,7 +27,7 @@ from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
 from startrack.identify.kvector import KVector, build_kvector
 
-FORMAT_VERSION = 2  # 2: each star's pairs (CSR) stored
+FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -52,11 +52,6 @@ class PyramidDatabase:
         k-vector over ``pair_angle_rad`` (its ``order`` is the identity).
     catalog_digest : str
         :func:`startrack.catalog.catalog_key` of the catalogue it was built from.
-    star_pair_start : (N + 1,) int64
-        CSR offsets of ``star_pairs`` per catalogue row.
-    star_pairs : (2 P,) int32
-        The pairs of each catalogue row, ascending (ascending angle):
-        ``star_pairs[star_pair_start[a]:star_pair_start[a + 1]]``.
     """
 
     max_angle_deg: float
@@ -67,8 +62,6 @@ class PyramidDatabase:
     pair_angle_rad: np.ndarray
     kvector: KVector
     catalog_digest: str
-    star_pair_start: np.ndarray
-    star_pairs: np.ndarray
 
     @property
     def n_pairs(self) -> int:
@@ -146,10 +139,7 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
     order = _order_by_angle(rows, ang)  # by angle, ties by rows: deterministic
     rows, ang = np.ascontiguousarray(rows[order]), np.ascontiguousarray(ang[order])
     kv = build_kvector(ang)
-    from startrack.identify.pyramid_kernels import star_pair_adjacency
-
-    start, adj = star_pair_adjacency(rows, v.shape[0])
-    return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(), "star_pair_start": start, "star_pairs": adj}
+    return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays()}
 
 
 def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bool = False) -> PyramidDatabase:
@@ -179,19 +169,12 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         rows, a = arr["pair_rows"], arr["pair_angle_rad"]
         KVector.from_arrays(arr, scan=False)  # raises if inconsistent
         ends = rows[[0, -1]] if rows.size else np.zeros((0, 2), np.int64)
-        start, adj = arr["star_pair_start"], arr["star_pairs"]
         return (
             rows.ndim == 2
             and rows.shape == (a.size, 2)
             and rows.dtype == np.int32
             and arr["kv_sorted_values"].size == a.size
             and (rows.size == 0 or (int(ends.min()) >= 0 and int(ends.max()) < n))
-            and start.shape == (n + 1,)
-            and start.dtype == np.int64
-            and adj.shape == (2 * a.size,)
-            and adj.dtype == np.int32
-            and int(start[0]) == 0
-            and int(start[-1]) == adj.size
         )
 
     arrays = cached_arrays(
@@ -212,8 +195,6 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         pair_angle_rad=np.ascontiguousarray(arrays["pair_angle_rad"], np.float64),
         kvector=kv,
         catalog_digest=key["catalog"],
-        star_pair_start=np.ascontiguousarray(arrays["star_pair_start"], np.int64),
-        star_pairs=np.ascontiguousarray(arrays["star_pairs"], np.int32),
     )
 
 

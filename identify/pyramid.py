@@ -432,8 +432,6 @@ class PyramidSearch:
                 self.stats,
                 self.pyr,
                 *self.pair_bounds,
-                db.star_pair_start,
-                db.star_pairs,
             )
             tf = time.perf_counter()
             self.t_search += tf - ts

@@ -72,48 +72,11 @@ def _cos_window(theta, eps):
 
 
 @njit(cache=True, nogil=True)
-def star_pair_adjacency(prows, n_stars):
-    """``(start (n_stars + 1,) int64, pairs (2 P,) int32)``: the pairs of each catalogue star (CSR),
-    each star's pair indices ascending (the pairs are sorted by angle: ascending angle)."""
-    n_pairs = prows.shape[0]
-    start = np.zeros(n_stars + 1, np.int64)
-    for p in range(n_pairs):
-        start[prows[p, 0] + 1] += 1
-        start[prows[p, 1] + 1] += 1
-    for a in range(n_stars):
-        start[a + 1] += start[a]
-    fill = start[:-1].copy()
-    pairs = np.empty(2 * n_pairs, np.int32)
-    for p in range(n_pairs):
-        for side in range(2):
-            a = prows[p, side]
-            pairs[fill[a]] = p
-            fill[a] += 1
-    return start, pairs
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _first_at_or_after(adj, a, b, p):
-    """First position in [a, b) with ``adj >= p`` (``b`` if none; ``adj[a:b]`` ascending)."""
-    while a < b:
-        mid = (a + b) >> 1
-        if adj[mid] < p:
-            a = mid + 1
-        else:
-            b = mid
-    return a
-
-
-@njit(cache=True, nogil=True)
-def _unique_completion(
-    b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask, adj_start, adj
-):
+def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
     """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
 
     Candidates come from the k-vector range of the angle (x, anchor 0) joined on
-    the anchor's catalogue star (its pairs in that range: a binary search in its ascending pair
-    indices ``adj[adj_start[a]:adj_start[a + 1]]``, the same pairs in the same order as a scan
-    of the range); the other anchors are checked by dot products,
+    the anchor's catalogue star; the other anchors are checked by dot products,
     and the orientation (triple product) of ``x`` with the best-conditioned
     anchor pair must match when it is clear of the noise (a mirrored sky keeps
     every angle). Returns the row, -1 if none, -2 if more than one.
@@ -142,12 +105,15 @@ def _unique_completion(
     for t in range(1, n_anchor):
         cos_lo[t], cos_hi[t] = _cos_window(_ang(b, x, anchors_obs[t]), eps)
     found = -1
-    e = adj_start[a0 + 1]
-    for u in range(_first_at_or_after(adj, adj_start[a0], e, lo_b), e):
-        p = adj[u]
-        if p >= hi_b:
-            break
-        cand = prows[p, 1] if prows[p, 0] == a0 else prows[p, 0]
+    for p in range(lo_b, hi_b):
+        pa = prows[p, 0]
+        pb = prows[p, 1]
+        if pa == a0:
+            cand = pb
+        elif pb == a0:
+            cand = pa
+        else:
+            continue
         if exclude_mask[cand]:
             continue
         ok = True
@@ -202,16 +168,13 @@ def _pyramid_core(  # noqa: C901
     A,
     pair_lo,
     pair_hi,
-    adj_start,
-    adj,
 ):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
     and return t + 1.
 
     Returns the index of the next triple to try; ``pyr`` receives
     ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found). ``A``, ``pair_lo``,
-    ``pair_hi``: the observations' angles and their pairs' catalogue ranges (:func:`_pair_bounds`);
-    ``adj_start``, ``adj``: each catalogue star's pairs (:func:`star_pair_adjacency`).
+    ``pair_hi``: the observations' angles and their pairs' catalogue ranges (:func:`_pair_bounds`).
     """
     n = b.shape[0]
     ncat = cat.shape[0]
@@ -315,9 +278,7 @@ def _pyramid_core(  # noqa: C901
         for x in range(n):
             if x == i or x == j or x == k:
                 continue
-            c = _unique_completion(
-                b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude, adj_start, adj
-            )
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude)
             if c >= 0 and not ambiguous[c]:
                 r = x
                 R = c
@@ -341,9 +302,7 @@ def _pyramid_core(  # noqa: C901
         for x in range(n):
             if x == i or x == j or x == k or x == r:
                 continue
-            c = _unique_completion(
-                b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude, adj_start, adj
-            )
+            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude)
             rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
         # two observations claiming one catalogue star: discard both
         for x in range(n):

@@ -40,8 +40,3 @@ def test_build_matches_the_lexsort_build():
     order = np.lexsort((j, i, a))
     np.testing.assert_array_equal(rows, np.column_stack([i, j])[order])
     np.testing.assert_array_equal(got["pair_angle_rad"], a[order])
-    # each star's pairs (CSR), ascending: what a scan of the pair list for the star gives
-    start, adj = got["star_pair_start"], got["star_pairs"]
-    assert start.shape == (v.shape[0] + 1,) and adj.size == 2 * rows.shape[0] and start[-1] == adj.size
-    for a in np.random.default_rng(2).integers(0, v.shape[0], 60):
-        np.testing.assert_array_equal(adj[start[a] : start[a + 1]], np.flatnonzero(np.any(rows == a, axis=1)))

@@ -24,22 +24,32 @@ def _table_lookup(table, index, out):
 def _lookup_marking(table, head, body, out, sentinel, marked):
     """``out[i] = table[d[i]]`` for the draws ``d = head ++ body`` (uint16, ``out.size`` of them, ``body`` may be
     longer); the indices ``i`` where ``out[i] == sentinel`` go to ``marked`` (int64, ``out.size``) in
-    increasing order. Returns how many."""
+    increasing order. Returns how many.
+
+    Blocks of 1024 draws are looked up with a running "sentinel seen" flag (no branch, no index store per
+    draw) and only the rare blocks that hold one are scanned again.
+    """
     n = out.shape[0]
     h = min(head.shape[0], n)
     m = 0
     for i in range(h):
-        a = table[head[i]]
-        out[i] = a
-        if a == sentinel:
+        out[i] = table[head[i]]
+        if out[i] == sentinel:
             marked[m] = i
             m += 1
-    for i in range(h, n):
-        a = table[body[i - h]]
-        out[i] = a
-        if a == sentinel:
-            marked[m] = i
-            m += 1
+    block = 1024
+    for start in range(h, n, block):
+        stop = min(n, start + block)
+        seen = 0
+        for i in range(start, stop):
+            a = table[body[i - h]]
+            out[i] = a
+            seen |= a == sentinel
+        if seen:
+            for i in range(start, stop):
+                if out[i] == sentinel:
+                    marked[m] = i
+                    m += 1
     return m
 
 

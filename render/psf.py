@@ -203,11 +203,23 @@ def _elliptical_stamps(x, y, f, sigma_px, width_px, height_px, radius_px, ellipt
 
 
 def accumulate(flat_index, value) -> tuple[np.ndarray, np.ndarray]:
-    """Sum repeated contributions: unique flat indices (sorted) and their totals."""
-    if len(flat_index) == 0:
+    """Sum repeated contributions: unique flat indices (sorted) and their totals.
+
+    Each total adds its contributions in their input order (``np.bincount``), whichever way the indices
+    are found: by sorting them (few contributions) or, when they are many for the range they span (the
+    sub-steps of trailed stars), by marking them on a dense array, without a sort.
+    """
+    flat = np.asarray(flat_index).ravel()
+    if flat.size == 0:
         return np.zeros(0, np.int64), np.zeros(0)
-    idx, inv = np.unique(flat_index, return_inverse=True)
-    return idx, np.bincount(inv.ravel(), weights=value, minlength=idx.size)
+    span = int(flat.max()) + 1
+    if flat.size * 8 < span or flat.min() < 0:
+        idx, inv = np.unique(flat, return_inverse=True)
+        return idx, np.bincount(inv.ravel(), weights=value, minlength=idx.size)
+    seen = np.zeros(span, bool)
+    seen[flat] = True
+    idx = np.flatnonzero(seen)
+    return idx, np.bincount(flat, weights=value, minlength=span)[idx]
 
 
 def render_psf(

@@ -8,7 +8,7 @@ from startrack.attitude import R_from_radec_roll, random_attitudes
 from startrack.camera import Camera
 from startrack.geometry import ARCSEC_PER_RAD, angle_between_rad
 from startrack.render import Renderer, frame_rng
-from startrack.render.psf import psf_stamps, render_psf
+from startrack.render.psf import accumulate, psf_stamps, render_psf
 from startrack.render.sensor import ConstantLevelSampler, SensorModel, adu_distribution, sample_adu, uint16_draws
 from startrack.render.vectors import observe_vectors
 from startrack.scene import load_scene, parse_scene
@@ -166,6 +166,23 @@ def test_sample_adu_is_the_numpy_model_bit_for_bit(read_noise):
         sample_adu(np.array([1.0, np.nan]), s, rng)
     with pytest.raises(ValueError):
         sample_adu(np.array([1.0, -1e-9]), s, rng)
+
+
+@pytest.mark.parametrize("count", [50, 40_000])
+def test_accumulate_sums_each_pixel_in_input_order(count):
+    """accumulate's totals, sorted or dense, are the input-order sums of each pixel's contributions, bit for bit
+    (values of very different sizes, so another order would change the last bits)."""
+    rng = np.random.default_rng(5)
+    flat = rng.integers(0, 5000, count)
+    value = rng.random(count) * 10.0 ** rng.integers(-12, 6, count)
+    idx, tot = accumulate(flat, value)
+    ref_idx = np.unique(flat)
+    ref = np.zeros(ref_idx.size)
+    for f, v in zip(np.searchsorted(ref_idx, flat), value):
+        ref[f] += v
+    assert np.array_equal(idx, ref_idx) and np.array_equal(tot, ref)
+    zero = accumulate(np.array([7, 7, 3]), np.zeros(3))  # pixels whose contributions sum to 0 are kept
+    assert np.array_equal(zero[0], [3, 7]) and np.array_equal(zero[1], [0.0, 0.0])
 
 
 def test_blank_frame_noise_mean_and_variance_match_the_model():

@@ -1,9 +1,9 @@
 """Compiled (numba) kernels of the constant-level sampler (:class:`startrack.render.sensor.ConstantLevelSampler`).
 
-:func:`_table_lookup` is ``np.take(table, index)`` for uint16 tables and indices without the int64 copy of
-the indices that ``np.take`` makes first: a 1024² frame's 2**20 draws in ~0.6 ms instead of ~2.3 ms.
-:func:`_lookup_marking` does the same look-up and lists, in the same pass, the draws the table does not
-settle (those that hit its sentinel).
+:func:`_lookup_marking` is ``np.take(table, draws)`` for uint16 tables and draws (without the int64 copy of
+the draws that ``np.take`` makes first) that lists, in the same pass, the draws the table does not settle
+(those that hit its sentinel): a 1024² frame's 2**20 draws in ~0.8 ms instead of ~3 ms for ``np.take``,
+``==`` and ``np.flatnonzero``. :func:`_digitise` is the ADC of :func:`startrack.render.sensor.sample_adu`.
 """
 
 from __future__ import annotations
@@ -11,13 +11,6 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-
-
-@njit(cache=True, nogil=True)
-def _table_lookup(table, index, out):
-    """``out[i] = table[index[i]]`` for every ``i`` (``index`` (N,) uint16, every value a row of ``table``)."""
-    for i in range(index.shape[0]):
-        out[i] = table[index[i]]
 
 
 @njit(cache=True, nogil=True)

@@ -245,13 +245,16 @@ class Renderer:
         return idx, val, stars, spikes
 
     def expose(self, signal_index, signal_e, rng: np.random.Generator) -> np.ndarray:
-        """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU."""
+        """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU.
+
+        ``signal_index`` holds unique flat indices, as :meth:`signal_e` gives them.
+        """
         H, W = self.shape
         t = self.scene.sensor.exposure_s
         hot_e = self.hot_rates_e_per_s * t
         if self._sampler is None:  # varying background or correlated noise: every pixel drawn
             lam = np.array(np.broadcast_to(self.background_e, (H, W)), float).reshape(-1)
-            np.add.at(lam, signal_index, signal_e)
+            lam[signal_index] += signal_e  # the indices are unique (psf.accumulate): one addition each, as np.add.at
             lam[self.hot_pixels] += hot_e
             if self.noise_correlation_px > 0:
                 return correlated_adu(lam.reshape(H, W), self.sensor, self.noise_correlation_px, rng)

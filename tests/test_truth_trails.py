@@ -191,3 +191,20 @@ def test_one_truth_match_per_frame_scores_and_bounds_every_answer_alike(seed):
         assert np.array_equal(r0, r1) and (s0 == s1 if s0 is None or s1 is None else np.array_equal(s0, s1))
     assert m.score(answers[0])["wrong"] == 0 and m.score(answers[2])["correct"] < m.score(answers[0])["correct"]
     assert hip_true.size > 0
+
+
+def test_the_match_radius_follows_a_broad_psf_and_keeps_1_5_px_for_sharp_ones():
+    """A camera twin's faint trailed stars of PSF σ 2.25 px have their centroids 1.5-2.2 px off their own
+    trails: within the scene's σ they are that star's; sharp scenes keep MATCH_RADIUS_PX."""
+    from startrack.app.truth import match_radius_px
+
+    assert match_radius_px(1.0) == MATCH_RADIUS_PX == match_radius_px(None)
+    assert match_radius_px(1.2, 0.2) == MATCH_RADIUS_PX
+    assert match_radius_px(2.25) == 2.25 and match_radius_px(1.4, 0.5) == pytest.approx(2.1)
+    trail = np.array([[[47.0, 50.0], [53.0, 50.0]]])
+    truth = {"stars": [{"hip": 7, "x": 50.0, "y": 50.0, "mag": 6.5, "flux_e": 50.0, "trail_px": trail[0].tolist()}]}
+    q = np.array([[51.0, 51.9], [48.0, 47.3], [60.0, 50.0]])  # 1.9 and 2.7 px off the trail; one far away
+    tight = score_against_truth(q[:, 0], q[:, 1], [7, 7, 7], truth)
+    broad = score_against_truth(q[:, 0], q[:, 1], [7, 7, 7], truth, match_radius_px(2.25))
+    assert (tight["correct"], tight["wrong"]) == (0, 3)
+    assert (broad["correct"], broad["wrong"]) == (1, 2)

@@ -16,8 +16,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: px: a centroid is the light of the true stars within this radius (of a trailed star: of its trail)
+#: px: a centroid is the light of the true stars within this radius (of a trailed star: of its trail), or
+#: within the scene's PSF σ where that is wider (:func:`match_radius_px`)
 MATCH_RADIUS_PX = 1.5
+
+
+def match_radius_px(psf_sigma_px: float | None = None, radial_fraction: float = 0.0) -> float:
+    """px: the truth match radius of a scene whose PSF σ is ``psf_sigma_px`` at the field centre, varying as
+    ``1 + radial_fraction ρ²`` (its ``[optics]``): :data:`MATCH_RADIUS_PX`, or the widest σ over the
+    field when that is wider.
+
+    A faint star of a broad PSF has its centroid as far from the star as its light spreads (a camera
+    twin's trailed, defocused faint stars: σ 2.25 px, centroids 1.5–2.2 px off their own trails, no
+    other source within 19 px); the paper's scenes (σ ≤ 1.2 px) keep 1.5 px.
+    """
+    if psf_sigma_px is None or not np.isfinite(psf_sigma_px):
+        return MATCH_RADIUS_PX
+    widest = float(psf_sigma_px) * max(1.0, 1.0 + float(radial_fraction))
+    return max(MATCH_RADIUS_PX, widest)
 
 
 def truth_stars(truth: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +203,7 @@ def score_against_truth(x_px, y_px, hip, truth: dict, match_radius_px: float = M
 __all__ = [
     "MATCH_RADIUS_PX",
     "TruthMatch",
+    "match_radius_px",
     "match_truth",
     "nearest_true_hip",
     "score_against_truth",

@@ -108,7 +108,9 @@ def bound_fields(record: dict, camera, R_true, r_icrs, sigma_px, cov_arcsec2=Non
     return out
 
 
-def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None, nearest_star=None):
+def true_stars_of_image(
+    qx, qy, hip, truth: dict, actual, R_true, centroids=None, nearest_star=None, radius_px: float = MATCH_RADIUS_PX
+):
     """The true directions and centroid σ of a frame's identified centroids that are truly stars.
 
     Parameters
@@ -124,11 +126,13 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
     nearest_star : (N,) int or None
         Each of ``qx, qy``'s nearest truth star (row of ``stars``, -1: none) when already known
         (:attr:`startrack.app.truth.TruthMatch.nearest_star`); None: found here.
+    radius_px : float
+        The truth match radius (:func:`startrack.app.truth.match_radius_px`).
 
     Returns
     -------
     r_icrs : (M, 3)
-        The true ICRS directions of the truth stars nearest (within :data:`MATCH_RADIUS_PX` of
+        The true ICRS directions of the truth stars nearest (within ``radius_px`` of
         their positions, or of their trails on a trailed frame) to identified centroids (each
         truth star once).
     sigma_px : (M,) or float or None
@@ -147,7 +151,7 @@ def true_stars_of_image(qx, qy, hip, truth: dict, actual, R_true, centroids=None
     if nearest_star is not None:
         idx = np.asarray(nearest_star, np.int64)[ident]
     else:  # trails too
-        idx = nearest_true_hip(q, tx, np.arange(len(stars)), MATCH_RADIUS_PX, truth_star_trails(truth))
+        idx = nearest_true_hip(q, tx, np.arange(len(stars)), radius_px, truth_star_trails(truth))
     near = idx >= 0
     idx, keep = np.unique(idx[near], return_index=True)
     q = q[near][keep]

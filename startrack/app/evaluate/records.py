@@ -156,10 +156,18 @@ def _vector_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     return out
 
 
-def _score(x_px, y_px, hip, truth) -> dict:
+def _score(x_px, y_px, hip, truth, radius_px: float) -> dict:
     from startrack.app.truth import score_against_truth
 
-    return score_against_truth(x_px, y_px, hip, truth)
+    return score_against_truth(x_px, y_px, hip, truth, radius_px)
+
+
+def _match_radius(scene) -> float:
+    """px: the truth match radius of ``scene``'s frames (:func:`startrack.app.truth.match_radius_px`)."""
+    from startrack.app.truth import match_radius_px
+
+    o = scene.optics
+    return match_radius_px(o.psf_sigma_px, o.psf_sigma_radial_fraction)
 
 
 def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
@@ -181,7 +189,8 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     sig = getattr(cents, "sigma_px", None)  # the centroider's per-star σ, when it gives one
     sig = None if sig is None else np.asarray(sig, float)[order]
     # the solver weights and states its σ with the centroider's σ, and the bound uses the same σ
-    truth_bound = _TruthBound(frame.truth, state.scene_parts(scene)["actual"], R_true, (x, y, sig))
+    actual = state.scene_parts(scene)["actual"]
+    truth_bound = _TruthBound(frame.truth, actual, R_true, (x, y, sig), _match_radius(scene))
     out = []
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma, extend=config.extend)
@@ -223,8 +232,9 @@ class _TruthBound:
     :mod:`startrack.app.evaluate.bounds`): the frame's centroids matched with the truth once
     (:func:`startrack.app.truth.match_truth`), star sets cached."""
 
-    def __init__(self, truth: dict, actual, R_true, centroids):
+    def __init__(self, truth: dict, actual, R_true, centroids, radius_px: float):
         self.truth, self.actual, self.R_true, self.centroids = truth, actual, R_true, centroids
+        self.radius_px = radius_px
         self.cache: dict = {}
         self._match = None
 
@@ -236,13 +246,13 @@ class _TruthBound:
         if self._match is None:
             from startrack.app.truth import match_truth
 
-            self._match = match_truth(qx, qy, self.truth)
+            self._match = match_truth(qx, qy, self.truth, self.radius_px)
         return self._match
 
     def score(self, qx, qy, hip) -> dict:
         """:func:`startrack.app.truth.score_against_truth` of centroids ``qx``, ``qy`` identified as ``hip``."""
         match = self._match_of(qx, qy)
-        return _score(qx, qy, hip, self.truth) if match is None else match.score(hip)
+        return _score(qx, qy, hip, self.truth, self.radius_px) if match is None else match.score(hip)
 
     def fields(self, rec: dict, qx, qy, hip, cov_arcsec2=None) -> dict:
         """Bound fields of ``rec`` whose answer identified centroids ``qx``, ``qy`` as ``hip`` (-1: none)."""
@@ -258,6 +268,7 @@ class _TruthBound:
             self.R_true,
             self.centroids,
             nearest_star=None if match is None else match.nearest_star,
+            radius_px=self.radius_px,
         )
         return bounds.bound_fields(rec, self.actual, self.R_true, r, sig, cov_arcsec2, self.cache)
 
@@ -298,7 +309,7 @@ def _peer_record(peer, case, run, x, y, truth, R_true, n_true, config, common, t
         ok = False
     n_id = n_correct = n_wrong = 0
     if ok and ident_xy is not None and len(ident_xy):
-        sc = _score(ident_xy[:, 0], ident_xy[:, 1], ident_hip, truth)
+        sc = _score(ident_xy[:, 0], ident_xy[:, 1], ident_hip, truth, _match_radius(case.scene))
         n_id, n_correct, n_wrong = sc["identified"], sc["correct"], sc["wrong"]
     rec = _record(
         "images",

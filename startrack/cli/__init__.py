@@ -233,9 +233,30 @@ def _quiet_broken_pipe() -> int:
     return 141
 
 
+#: the BLAS thread count of a command whose environment sets none (before numpy is imported: :func:`main`)
+BLAS_THREADS_DEFAULT = {"OPENBLAS_NUM_THREADS": "1"}
+
+
+def _one_blas_thread() -> None:
+    """BLAS on one thread unless the environment says otherwise (and when numpy is not imported yet).
+
+    Every matrix here is tiny (3×3 rotations, (N, 3) star vectors, normal equations of a few terms):
+    OpenBLAS's worker threads only spin beside the work, and beside the thread that reads the next
+    image (:mod:`startrack.app.prefetch`) they cost a folder of 30 drifted frames ~20 % of its wall time
+    and ~30 % of its CPU (1.12 -> 0.88 s, 1.77 -> 1.27 s CPU). Evaluation workers inherit it.
+    """
+    if "numpy" in sys.modules:
+        return
+    import os
+
+    for name, value in BLAS_THREADS_DEFAULT.items():
+        os.environ.setdefault(name, value)
+
+
 def main(argv=None) -> int:
     """Run one subcommand; the exit status: its own, 2 for a usage error, 1 for an input/output error
     (a one-line message, never a traceback), 141 for a closed pipe, 130 for Ctrl-C."""
+    _one_blas_thread()
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)

@@ -39,13 +39,7 @@ import time
 import numpy as np
 
 from startrack.centroid.background import BackgroundMap, background_and_noise, cell_edges, gather_grid, sample_grid
-from startrack.centroid.detect import (
-    find_stars,
-    label_box_components,
-    label_components,
-    threshold_map,
-    threshold_rows,
-)
+from startrack.centroid.detect import find_stars, label_box_components, label_components
 from startrack.centroid.result import (  # noqa: F401 - re-exported (the result's public names; tests import _drop_duplicates here)
     SATURATED_SIGMA_FLOOR_PX,
     SIGMA_FLOOR_PX,
@@ -66,6 +60,7 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
 from startrack.centroid.saturated import measure_saturated
 from startrack.centroid.smooth import box_means_grid, box_sums, column_max, integer_on_grid, scan_frame
 from startrack.centroid.stars import measure_stars, refine_gaussian
+from startrack.centroid.threshold import threshold_map, threshold_rows
 
 REFINE_MODES = ("none", "gaussian")
 _SAMPLES_PER_AXIS = 16  #: background samples per cell and axis (16 → 256 per cell)

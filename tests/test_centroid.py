@@ -789,10 +789,10 @@ def test_sparse_labels_equal_opencv_connected_components(density):
 @pytest.mark.parametrize("filter_px", [1, 3, 5])
 def test_separable_threshold_equals_dense_map(filter_px):
     """The row-by-row threshold (never built as an image) finds the same crossings as the dense map."""
-    from startrack.centroid.detect import threshold_map, threshold_rows
     from startrack.centroid.extract import _background
     from startrack.centroid.smooth import box_sums
     from startrack.centroid.sparse import box_threshold_crossings_rows, threshold_crossings, threshold_crossings_rows
+    from startrack.centroid.threshold import threshold_map, threshold_rows
 
     img, *_ = _field(41, 5, 50, shape=(300, 410), gradient=0.5)
     _, bg, noise_f = _background(img, filter_px, 64, 1 / np.sqrt(12))

@@ -16,7 +16,8 @@ WAIT_S = 60.0  # generous deadlines for a loaded machine; nothing here asserts a
 
 
 def _workers_of(pid: int) -> list[int]:
-    """Process ids of the multiprocessing workers (spawn_main) whose parent is ``pid``."""
+    """Process ids of the multiprocessing workers whose parent is ``pid`` (forked on Linux, spawned elsewhere:
+    every child but multiprocessing's resource tracker)."""
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -26,7 +27,7 @@ def _workers_of(pid: int) -> list[int]:
             cmd = (d / "cmdline").read_bytes()
         except (OSError, IndexError, ValueError):
             continue
-        if ppid == pid and b"spawn_main" in cmd:
+        if ppid == pid and b"resource_tracker" not in cmd:
             out.append(int(d.name))
     return out
 

@@ -61,8 +61,11 @@ def _warm(config: EvalConfig, cases) -> None:
                 state.identify_with(alg, s, obs.vectors_cam[: s.config.max_stars])
 
 
-def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True, die_with_parent: bool = False) -> None:
-    """Set up a worker process: one BLAS thread, databases built and kernels compiled.
+def _worker_init(
+    config: EvalConfig, cases, ignore_sigint: bool = True, die_with_parent: bool = False, warm: bool = True
+) -> None:
+    """Set up a worker process: one BLAS thread, databases built and kernels compiled (``warm``; a forked
+    worker has them from its parent).
 
     A pool's workers ignore Ctrl-C (the parent ends them), so that an interrupted
     evaluation prints no traceback per process; they are born with it blocked
@@ -76,7 +79,22 @@ def _worker_init(config: EvalConfig, cases, ignore_sigint: bool = True, die_with
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.update(state.SINGLE_THREAD_ENV)
     state.limit_blas_threads()
-    _warm(config, cases)
+    if warm:
+        _warm(config, cases)
+
+
+def _start_method() -> str:
+    """How local workers start: ``fork`` on Linux, ``spawn`` elsewhere.
+
+    A forked worker starts with its parent's imports, databases and compiled kernels (the parent
+    warms once, :func:`_warm`), where a spawned one imports and loads them again: ~0.5 s of wall
+    time per evaluation here, a quarter of a short one. Elsewhere (macOS) ``fork`` is unsafe
+    beside the system's frameworks. The parent runs no thread when it forks (the progress bar's
+    monitor thread is off: :func:`_bar`).
+    """
+    import sys
+
+    return "fork" if sys.platform.startswith("linux") else "spawn"
 
 
 @dataclass
@@ -191,28 +209,35 @@ def _child_env(env: dict):
 
 
 def _local_results(tasks, config: EvalConfig, cases, workers: int):
-    """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in spawned processes."""
-    if workers == 1:
-        limiter = state.limit_blas_threads()
-        try:
+    """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in worker processes."""
+    method = "here" if workers == 1 else _start_method()
+    limiter = state.limit_blas_threads() if method != "spawn" else None
+    try:
+        if method != "spawn":
             _warm(config, cases)
+        if method == "here":
             for c, rr, kind in tasks:
                 yield (c, rr, kind), _run_chunk(c, rr, config, kind)[1]
-        finally:
-            if limiter is not None:
-                limiter.restore_original_limits()
-        return
+            return
+        yield from _pool_results(tasks, config, cases, workers, method)
+    finally:
+        if limiter is not None:
+            limiter.restore_original_limits()
+
+
+def _pool_results(tasks, config: EvalConfig, cases, workers: int, method: str):
+    """Yield ``(task, records)`` from a pool of ``workers`` processes started by ``method``."""
     import multiprocessing as mp
 
     ex = ProcessPoolExecutor(
         max_workers=workers,
-        mp_context=mp.get_context("spawn"),
+        mp_context=mp.get_context(method),
         initializer=_worker_init,
-        initargs=(config, cases, True, True),
+        initargs=(config, cases, True, True, method != "fork"),
     )
     finished = False
     try:
-        # the processes start (spawn) as work is submitted: one BLAS thread, Ctrl-C blocked from birth
+        # the processes start as work is submitted: one BLAS thread, Ctrl-C blocked from birth
         with _child_env(state.SINGLE_THREAD_ENV), lifeline.children_without_sigint():
             futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
         for f in as_completed(futs):
@@ -404,6 +429,7 @@ def evaluate(
 def _bar(total: int, initial: int, progress: bool):
     from tqdm import tqdm
 
+    tqdm.monitor_interval = 0  # no monitor thread: local workers fork (:func:`_start_method`)
     return tqdm(total=total, initial=initial, desc="evaluate", unit="run", disable=not progress, smoothing=0.05)
 
 

@@ -58,15 +58,10 @@ def machine_description() -> dict:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
     }
-    try:
-        import numba
-
-        d["numba"] = numba.__version__
-    except ImportError:
-        pass
     from importlib.metadata import PackageNotFoundError, version
 
-    for dist in ("startrack", "cedar-solve", "tetra3rs"):
+    # numba's version from its metadata: importing it costs ~0.13 s where the kernels are built ahead of time
+    for dist in ("numba", "startrack", "cedar-solve", "tetra3rs"):
         try:
             d[dist] = version(dist)
         except PackageNotFoundError:

@@ -10,6 +10,14 @@
 * :mod:`startrack.render.vectors`: Eq. 2-3 observation model (unit vectors, no pixels).
 """
 
-from startrack.render.renderer import RenderedFrame, Renderer, frame_attitude, frame_rng, render_frame, star_flux_e
-
 __all__ = ["Renderer", "RenderedFrame", "render_frame", "frame_rng", "frame_attitude", "star_flux_e"]
+
+
+def __getattr__(name: str):
+    # the renderer is imported on first use (PEP 562): the vector-level model (startrack.render.vectors)
+    # needs none of it, and its PSF and noise pull scipy.special (~0.2 s)
+    if name in __all__:
+        from startrack.render import renderer
+
+        return getattr(renderer, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -10,8 +10,9 @@ imported)::
 Frames 0-2 of seeds 0, 5 and 11 (``Renderer.render_index``) of the paper's eight tests and of variants of the
 demo scene that take the renderer's other paths: hot pixels and a trail (the demo itself), a faster trail,
 no motion, a sky gradient (every pixel drawn), an elliptical PSF, correlated noise, a tone curve with dark
-subtraction. ``cmp`` prints each differing image and truth key (numbers: the largest difference) and exits
-1 on any difference.
+subtraction, a PSF with a halo, faint-end loss and flux scatter (where the revision has these keys). ``cmp``
+prints each differing image and truth key (numbers: the largest difference) and exits 1 on any difference; frames
+only the new revision renders are listed, not counted.
 """
 
 from __future__ import annotations
@@ -42,6 +43,14 @@ def scenes():
     yield "demo elliptical", d.with_section("optics", psf_ellipticity=0.3, psf_angle_deg=25.0)
     yield "demo correlated", d.with_section("sensor", noise_correlation_px=0.7)
     yield "demo tone curve", d.with_section("output", gamma=2.2, dark_subtract_adu=20.0)
+    try:  # keys a revision may not have yet: skipped there (``cmp`` lists them as new frames)
+        yield "demo halo", d.with_section("optics", psf_halo_fraction=0.4, psf_halo_sigma_px=3.0)
+        yield (
+            "demo photometry",
+            d.with_section("photometry", faint_knee_e=2000.0, faint_slope=0.3, flux_scatter_mag=0.2),
+        )
+    except (TypeError, ValueError):
+        pass
 
 
 def frames() -> dict:
@@ -77,8 +86,11 @@ def compare(old: dict, new: dict) -> int:
     """Print every difference; the number of differing frames."""
     bad = 0
     for key in sorted(set(old) | set(new)):
-        if key not in old or key not in new:
-            print(f"{key}: only in {'new' if key in new else 'old'}")
+        if key not in old:  # a variant the old revision cannot render: nothing to compare
+            print(f"{key}: only in new")
+            continue
+        if key not in new:
+            print(f"{key}: only in old")
             bad += 1
             continue
         (ha, ta), (hb, tb) = old[key], new[key]

@@ -9,10 +9,12 @@ One frame (see startrack.scene for the parameters):
    (startrack.aberration), else the catalogue direction itself;
 2. their flux ``zero_point_photons_per_s * quantum_efficiency * 10**(-0.4 m) * exposure_s``
    electrons, with ``m = mag + colour_term * (B−V)`` (``[photometry]``; B−V 0.6 where the
-   catalogue has none), times the vignetting throughput at the star (``[vignetting]``,
+   catalogue has none), times the vignetting throughput at the star (``[vignetting]``, then the
+   ``[photometry]`` faint-end term and flux scatter when set,
    startrack.render.optics), spread by the pixel-integrated Gaussian PSF (startrack.render.psf;
-   its σ may grow across the field and it may be elliptical, ``[optics]``) along the path the
-   body rate sweeps (startrack.render.motion);
+   its σ may grow across the field and it may be elliptical, ``[optics]``; with
+   ``psf_halo_fraction`` h > 0 a share h of the light goes to a broad circular halo Gaussian) along
+   the path the body rate sweeps (startrack.render.motion);
 3. false stars ("spikes"): U[0, max_count] point sources, uniform on the
    imager, magnitude uniform in the scene's spike range, not smeared;
 4. sky background (optionally a linear gradient, vignetted), dark current, hot pixels
@@ -24,7 +26,8 @@ One frame (see startrack.scene for the parameters):
    the file's sample type.
 
 Random draws, in order, come from the one generator given: spikes (count,
-positions, magnitudes), then the pixel noise. ``frame_rng(seed, i)`` is the
+positions, magnitudes), the stars' flux scatter (only with ``[photometry] flux_scatter_mag`` > 0),
+then the pixel noise. ``frame_rng(seed, i)`` is the
 generator of frame ``i`` of a scene, so frames are independent of how many are
 made; ``frame_attitude`` draws frame ``i``'s attitude from it first.
 
@@ -77,6 +80,16 @@ def star_flux_e(mag, scene) -> np.ndarray:
     """Electrons collected over the exposure from stars of (effective) magnitude ``mag``, before vignetting."""
     s = scene.sensor
     return s.zero_point_photons_per_s * s.quantum_efficiency * s.exposure_s * 10.0 ** (-0.4 * np.asarray(mag, float))
+
+
+def faint_end_flux_e(flux_e, knee_e: float, slope: float) -> np.ndarray:
+    """Star fluxes (electrons) through the ``[photometry]`` faint-end term: ``F (1 + knee_e/F)**(-slope)``
+    (F where ``knee_e`` or ``slope`` is 0)."""
+    f = np.asarray(flux_e, float)
+    if knee_e <= 0 or slope <= 0:
+        return f
+    with np.errstate(divide="ignore"):
+        return np.where(f > 0, f * (1.0 + float(knee_e) / np.maximum(f, 1e-300)) ** (-float(slope)), 0.0)
 
 
 def effective_mag(mag, b_v, scene) -> np.ndarray:
@@ -200,32 +213,29 @@ class Renderer:
         R = np.asarray(R_cam_icrs, float)
         rows, v, px = stars_in_view(self.apparent, R, self.actual)
         mag = self.catalog.mag[rows]
-        flux = star_flux_e(effective_mag(mag, self.catalog.b_v[rows], sc), sc)
-        if any(sc.vignetting.radial_coeffs):
-            flux = flux * vignetting_throughput(px[:, 0], px[:, 1], sc.vignetting.radial_coeffs, W, H)
-        o = sc.optics
-        shape = {"ellipticity": o.psf_ellipticity, "angle_deg": o.psf_angle_deg}
-        sigma_min = o.psf_sigma_px * min(1.0, 1.0 + o.psf_sigma_radial_fraction)  # the smear steps resolve it
-        n_steps = smear_steps(self.actual, v, rate, sc.sensor.exposure_s, sigma_min)
-        if n_steps > 1:
-            path = smeared_positions(self.actual, v, rate, sc.sensor.exposure_s, n_steps)
-            x, y = path[..., 0].ravel(), path[..., 1].ravel()
-            sigma = psf_sigma_at(x, y, o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
-            fs, vs = psf_stamps(x, y, np.tile(flux / n_steps, n_steps), sigma, W, H, **shape)
-        else:
-            sigma = psf_sigma_at(px[:, 0], px[:, 1], o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
-            fs, vs = psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H, **shape)
-
+        # the false stars' draws come first (the star stamps draw nothing), then the stars' flux scatter
         n = int(rng.integers(0, sc.false_stars.max_count + 1)) if n_spikes is None else int(n_spikes)
         sx = rng.uniform(-0.5, W - 0.5, n)
         sy = rng.uniform(-0.5, H - 0.5, n)
         lo, hi = sc.spike_mag_range
         smag = rng.uniform(lo, hi, n)
         sflux = star_flux_e(smag, sc)
+        flux = self._star_flux_e(rows, px, rng)
+        o = sc.optics
+        shape = {"ellipticity": o.psf_ellipticity, "angle_deg": o.psf_angle_deg}
+        h = float(o.psf_halo_fraction)
+        n_steps, fs, vs = self._smeared_stamps(px, v, flux if h == 0 else flux * (1.0 - h), rate, o.psf_sigma_px, shape)
+        if h > 0:  # the PSF's wings: a broad circular Gaussian with its own (fewer) smear steps
+            _, f_h, v_h = self._smeared_stamps(px, v, flux * h, rate, o.psf_halo_sigma_px, {})
+            fs, vs = np.concatenate([fs, f_h]), np.concatenate([vs, v_h])
         if n:
             if sc.false_stars.sigma_px is None:  # the PSF's shape
                 ssig = psf_sigma_at(sx, sy, o.psf_sigma_px, o.psf_sigma_radial_fraction, W, H)
-                f2, v2 = psf_stamps(sx, sy, sflux, ssig, W, H, **shape)
+                f2, v2 = psf_stamps(sx, sy, sflux if h == 0 else sflux * (1.0 - h), ssig, W, H, **shape)
+                if h > 0:
+                    hsig = psf_sigma_at(sx, sy, o.psf_halo_sigma_px, o.psf_sigma_radial_fraction, W, H)
+                    f3, v3 = psf_stamps(sx, sy, sflux * h, hsig, W, H)
+                    f2, v2 = np.concatenate([f2, f3]), np.concatenate([v2, v3])
             else:
                 f2, v2 = psf_stamps(sx, sy, sflux, sc.spike_sigma_px, W, H)
             fs, vs = np.concatenate([fs, f2]), np.concatenate([vs, v2])
@@ -243,6 +253,35 @@ class Renderer:
             for x, y, m, f in zip(sx, sy, smag, sflux)
         ]
         return idx, val, stars, spikes
+
+    def _star_flux_e(self, rows, px, rng: np.random.Generator) -> np.ndarray:
+        """Electrons over the exposure of the catalogue stars ``rows`` at pixels ``px`` (N, 2): colour term,
+        vignetting, the ``[photometry]`` faint-end term and flux scatter (drawn from ``rng`` when set)."""
+        sc, W, H = self.scene, self.actual.width_px, self.actual.height_px
+        flux = star_flux_e(effective_mag(self.catalog.mag[rows], self.catalog.b_v[rows], sc), sc)
+        if any(sc.vignetting.radial_coeffs):
+            flux = flux * vignetting_throughput(px[:, 0], px[:, 1], sc.vignetting.radial_coeffs, W, H)
+        ph = sc.photometry
+        if ph.faint_knee_e > 0 and ph.faint_slope > 0:
+            flux = faint_end_flux_e(flux, ph.faint_knee_e, ph.faint_slope)
+        if ph.flux_scatter_mag > 0:
+            flux = flux * 10.0 ** (-0.4 * rng.normal(0.0, ph.flux_scatter_mag, flux.size))
+        return flux
+
+    def _smeared_stamps(self, px, v, flux, rate, sigma0_px: float, shape: dict):
+        """``(n_steps, flat_index, value)``: Gaussian stamps of σ ``sigma0_px`` (px, at the imager centre; the
+        scene's radial growth applied) of stars at ``px`` (N, 2; directions ``v`` (N, 3)) along the path the
+        ``rate`` (rad/s) sweeps, in as many smear steps as resolve the narrowest σ."""
+        o, W, H, t = self.scene.optics, self.actual.width_px, self.actual.height_px, self.scene.sensor.exposure_s
+        sigma_min = sigma0_px * min(1.0, 1.0 + o.psf_sigma_radial_fraction)  # the smear steps resolve it
+        n_steps = smear_steps(self.actual, v, rate, t, sigma_min)
+        if n_steps > 1:
+            path = smeared_positions(self.actual, v, rate, t, n_steps)
+            x, y = path[..., 0].ravel(), path[..., 1].ravel()
+            sigma = psf_sigma_at(x, y, sigma0_px, o.psf_sigma_radial_fraction, W, H)
+            return n_steps, *psf_stamps(x, y, np.tile(flux / n_steps, n_steps), sigma, W, H, **shape)
+        sigma = psf_sigma_at(px[:, 0], px[:, 1], sigma0_px, o.psf_sigma_radial_fraction, W, H)
+        return n_steps, *psf_stamps(px[:, 0], px[:, 1], flux, sigma, W, H, **shape)
 
     def expose(self, signal_index, signal_e, rng: np.random.Generator) -> np.ndarray:
         """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU.
@@ -394,6 +433,7 @@ __all__ = [
     "frame_attitude",
     "star_flux_e",
     "effective_mag",
+    "faint_end_flux_e",
     "hot_pixel_positions",
     "hot_pixel_table",
     "B_V_DEFAULT",

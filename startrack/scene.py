@@ -392,6 +392,18 @@ def _check_scene(s: Scene, where: str) -> None:
         raise ValueError(
             f'{where}: [attitude] ra_deg/dec_deg/roll_deg are only used with mode = "fixed" (mode is {a.mode!r})'
         )
+    o = s.optics
+    if o.psf_halo_fraction > 0 and o.psf_halo_sigma_px < o.psf_sigma_px:
+        raise ValueError(
+            f"{where}: [optics] psf_halo_sigma_px = {o.psf_halo_sigma_px!r} is narrower than the core's "
+            f"psf_sigma_px = {o.psf_sigma_px!r}: the halo (psf_halo_fraction > 0) must be at least as wide"
+        )
+    ph = s.photometry
+    if ph.faint_slope > 0 and ph.faint_knee_e <= 0:
+        raise ValueError(
+            f"{where}: [photometry] faint_slope = {ph.faint_slope!r} needs faint_knee_e > 0 (the star flux, "
+            "electrons, below which faint stars lose light)"
+        )
     lo, hi = s.spike_mag_range
     if lo > hi:
         raise ValueError(f"{where}: [false_stars] mag_min = {lo!r} is fainter than mag_max = {hi!r}")
@@ -446,17 +458,24 @@ def expected_stars_per_frame(s: Scene, n_catalog: int | None = None) -> float:
 
 
 def render_star_bytes(s: Scene, n_stars: float) -> float:
-    """Bytes that drawing ``n_stars`` stars (PSF stamps, smear steps, truth) needs (planning)."""
+    """Bytes that drawing ``n_stars`` stars (PSF stamps, smear steps, truth) needs (planning); with a halo
+    (``[optics] psf_halo_fraction`` > 0) its stamps and smear steps too."""
     o = s.optics
-    widest = (1.0 + max(0.0, o.psf_sigma_radial_fraction)) / math.sqrt(1.0 - o.psf_ellipticity)  # σ_major / σ
-    sigma = max(o.psf_sigma_px, s.spike_sigma_px) * widest
-    side = 2 * max(2, math.ceil(5.0 * sigma)) + 1
+    growth = 1.0 + max(0.0, o.psf_sigma_radial_fraction)
+    widest = growth / math.sqrt(1.0 - o.psf_ellipticity)  # σ_major / σ
     rate_rad = math.radians(s.max_rate_deg_s)
     f = s.focal_length_px + s.delta_f_px
     smear_px = rate_rad * s.sensor.exposure_s * max(f, math.hypot(s.camera.width_px, s.camera.height_px) / 2)
-    steps = min(512, max(1, math.ceil(smear_px / (0.25 * s.optics.psf_sigma_px))))
+
+    def stamp_px(sigma_px: float, step_sigma_px: float) -> float:
+        side = 2 * max(2, math.ceil(5.0 * sigma_px)) + 1
+        return side * side * min(512, max(1, math.ceil(smear_px / (0.25 * step_sigma_px))))
+
+    px = stamp_px(max(o.psf_sigma_px, s.spike_sigma_px) * widest, o.psf_sigma_px)
+    if o.psf_halo_fraction > 0:
+        px += stamp_px(o.psf_halo_sigma_px * growth, o.psf_halo_sigma_px)
     n = n_stars + s.false_stars.max_count
-    return n * (side * side * steps * RENDER_BYTES_PER_STAMP_PX + TRUTH_BYTES_PER_STAR)
+    return n * (px * RENDER_BYTES_PER_STAMP_PX + TRUTH_BYTES_PER_STAR)
 
 
 def _check_memory(s: Scene, where: str) -> None:

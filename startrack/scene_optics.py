@@ -23,6 +23,12 @@ class OpticsSpec:
     the Gaussian is elliptical, e = 1 - σ_minor/σ_major, σ = sqrt(σ_major σ_minor) (so
     σ_major = σ/sqrt(1-e), σ_minor = σ sqrt(1-e)), its major axis at ``psf_angle_deg`` from +x
     towards +y (image y is down). False stars without their own ``sigma_px`` take the same shape.
+
+    With ``psf_halo_fraction`` h > 0 the PSF has wings: a share h of each star's light is spread
+    by a broad circular Gaussian of σ ``psf_halo_sigma_px`` (times the same ``1 + a ρ²``), the rest
+    1 − h by the core above (both pixel-integrated, both along the smear path), so the PSF is
+    ``(1 − h) G(σ_core) + h G(σ_halo)``: the core sets the centroider's windowed σ and the bright stars'
+    peaks, the halo the share of a faint star's light a small box holds.
     """
 
     psf_sigma_px: float = _key(1.0, "PSF standard deviation at the imager centre, px", lo=0.05, hi=50)
@@ -36,6 +42,16 @@ class OpticsSpec:
     psf_ellipticity: float = _key(0.0, "e = 1 - σ_minor/σ_major", lo=0, hi=0.9, omit_default=True)
     psf_angle_deg: float = _key(
         0.0, "angle of the major axis from +x towards +y, deg", lo=-360, hi=360, omit_default=True
+    )
+    psf_halo_fraction: float = _key(
+        0.0,
+        "h: share of a star's light in the PSF's broad halo (0: a single Gaussian)",
+        lo=0,
+        hi=0.99,
+        omit_default=True,
+    )
+    psf_halo_sigma_px: float = _key(
+        4.0, "σ of the halo's circular Gaussian at the imager centre, px", lo=0.1, hi=50, omit_default=True
     )
 
 
@@ -71,9 +87,29 @@ class PhotometrySpec:
     effective magnitude ``mag + colour_term * (B−V)``: its flux changes by
     ``10**(-0.4 colour_term (B−V))``. A star without B−V takes ``B−V = 0.6`` (every Hipparcos-2
     entry has one). False stars have no colour.
+
+    A faint-end term (``faint_knee_e`` F_k > 0 and ``faint_slope`` p > 0) makes faint stars fainter than
+    linear: a star that would collect F electrons over the exposure (after the colour term and vignetting)
+    is rendered with ``F (1 + F_k/F)**(-p)``: F itself well above the knee, ∝ F**(1+p) well below it
+    (a camera's low-signal loss; false stars are not affected). With the defaults (0) the response is linear.
+    ``flux_scatter_mag`` σ > 0 scatters each catalogue star's flux, frame by frame, by ``10**(-0.4 δ)``,
+    δ ~ N(0, σ) mag (what a catalogue's magnitudes, a passband or the sky leave unexplained).
     """
 
     colour_term: float = _key(0.0, "c in m = Hp + c (B−V), mag per mag of B−V", lo=-5, hi=5, omit_default=True)
+    faint_knee_e: float = _key(
+        0.0,
+        "F_k: star flux (electrons over the exposure) below which the faint-end loss sets in",
+        lo=0,
+        hi=1e12,
+        omit_default=True,
+    )
+    faint_slope: float = _key(
+        0.0, "p: a star of F electrons is rendered with F (1 + F_k/F)**(-p)", lo=0, hi=3, omit_default=True
+    )
+    flux_scatter_mag: float = _key(
+        0.0, "σ of each star's flux scatter, frame by frame, mag (0: none)", lo=0, hi=3, omit_default=True
+    )
 
 
 @dataclass(frozen=True)

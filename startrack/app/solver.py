@@ -74,6 +74,7 @@ class Solver:
         self.catalog = self.databases.catalog(self.mag_limit, cfg.epoch_jyear)
         self.match_catalog = self.databases.catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
         self.fov_deg = camera.fov_deg()
+        self._pyramid_db = self._nd_db = None  # looked up on first use (the properties below)
         # 1σ of the camera terms: the searches and the model choice take the stated or the 3 % rules
         # (a camera that drifted after its calibration stays identifiable and its drift detectable);
         # the attitude σ of a held answer takes the camera model's own σ (docs/architecture.md)
@@ -99,20 +100,25 @@ class Solver:
             "oa_source": _source(cfg.oa_uncertainty_px, st is not None and st.axis_px is not None),
         }
 
-    # databases are built on first use: Pyramid-only runs never pay for the triangle database
+    # databases are built on first use: Pyramid-only runs never pay for the triangle database; the
+    # store is asked once per solver (its key digests the whole catalogue: ~0.1 ms a look-up)
     @property
     def pyramid_db(self):
         """The Pyramid pair database (catalogue to ``mag_limit``, pairs up to the diagonal FOV)."""
-        return self.databases.pyramid(self.catalog, self.fov_deg["diagonal"])
+        if self._pyramid_db is None:
+            self._pyramid_db = self.databases.pyramid(self.catalog, self.fov_deg["diagonal"])
+        return self._pyramid_db
 
     @property
     def nd_db(self):
         """The triangle database (``nd_mag_limit``, lowered when it would exceed ``max_triangles``)."""
-        db, used = self.databases.triangles(
-            self.catalog, np.radians(self.fov_deg["diagonal"]), self.nd_mag_limit, self.config.max_triangles
-        )
-        self.nd_mag_limit = used
-        return db
+        if self._nd_db is None:
+            db, used = self.databases.triangles(
+                self.catalog, np.radians(self.fov_deg["diagonal"]), self.nd_mag_limit, self.config.max_triangles
+            )
+            self.nd_mag_limit = used
+            self._nd_db = db
+        return self._nd_db
 
     @property
     def deep_catalog(self) -> Catalog:

@@ -24,6 +24,17 @@ def databases():
 
 def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend: bool = False):
     """The cached :class:`startrack.app.solver.Solver` of ``scene`` for ``algorithm`` (in this process)."""
+    # asked once per run and algorithm: the scene object itself is remembered (it stays alive, so its
+    # id is not reused) before the key of what the solver is made of is composed (~0.15 ms)
+    fast = ("solver-of", id(scene), algorithm, sigma_arcsec, bool(extend))
+    if fast in _STATE and _STATE[fast][0] is scene:
+        return _STATE[fast][1]
+    solver = _solver_for(scene, algorithm, sigma_arcsec, extend)
+    _STATE[fast] = (scene, solver)
+    return solver
+
+
+def _solver_for(scene, algorithm: str, sigma_arcsec: float | None, extend: bool):
     from startrack.app.solver import Solver, SolverConfig
 
     sigma = float(scene.assumed_sigma_arcsec if sigma_arcsec is None else sigma_arcsec)

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import gammaln, ndtr, pdtrc, xlogy
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,13 @@ def sample_adu(lam_e, sensor: SensorModel, rng: np.random.Generator) -> np.ndarr
     return out.reshape(lam.shape)
 
 
+def _poisson_pmf(c, lam: float) -> np.ndarray:
+    """Poisson probabilities of the integers ``c`` (>= 0) at mean ``lam`` (>= 0): scipy.stats.poisson.pmf's
+    formula, ``exp(xlogy(c, lam) - gammaln(c + 1) - lam)``, the same values without importing scipy.stats
+    (~1 s: every process that renders a frame would pay it)."""
+    return np.exp(xlogy(c, lam) - gammaln(c + 1) - lam)
+
+
 def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
     """The exact ADU distribution of a pixel with expected charge ``lam_e``.
 
@@ -91,19 +98,17 @@ def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.
     pmf : (K,) float64
         Their probabilities (sum 1 up to ~1e-15; tails beyond 12σ are dropped).
     """
-    from scipy.stats import poisson  # imported here: scipy.stats adds about a second to every CLI start-up
-
     lam = float(lam_e)
     if not (lam >= 0 and np.isfinite(lam)):
         raise ValueError(f"expected charge must be finite and >= 0, got {lam_e!r}")
     spread = 12.0 * np.sqrt(lam) + 12.0
     c = np.arange(max(0, int(np.floor(lam - spread))), int(np.ceil(lam + spread)) + 1)
-    pc = poisson.pmf(c, lam)
+    pc = _poisson_pmf(c, lam)
     fw = sensor.full_well_e
     if c[-1] >= fw:  # charges at or above the full well are read as full_well_e
         above = c >= fw
         charge = np.concatenate([c[~above].astype(float), [fw]])
-        pc = np.concatenate([pc[~above], [pc[above].sum() + poisson.sf(c[-1], lam)]])
+        pc = np.concatenate([pc[~above], [pc[above].sum() + pdtrc(float(c[-1]), lam)]])
     else:
         charge = c.astype(float)
     g, b, sr = sensor.gain_e_per_adu, sensor.bias_adu, sensor.read_noise_e

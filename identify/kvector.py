@@ -110,8 +110,9 @@ class KVector:
     ----------
     sorted_values : (N,) float64
         ``y`` sorted ascending.
-    order : (N,) int64
-        ``y[order] == sorted_values`` (stable sort, so equal values keep input order).
+    order : (N,) int64 or None
+        ``y[order] == sorted_values`` (stable sort, so equal values keep input order); None when ``y``
+        was sorted already (the identity, not stored: :func:`kvector_of_sorted`).
     K : (N,) int64
         ``K[j]`` = number of sorted values ``<= m * j + q``.
     m, q : float
@@ -119,7 +120,7 @@ class KVector:
     """
 
     sorted_values: np.ndarray
-    order: np.ndarray
+    order: np.ndarray | None
     K: np.ndarray
     m: float
     q: float
@@ -135,7 +136,7 @@ class KVector:
     def query(self, lo: float, hi: float) -> np.ndarray:
         """Indices into the original ``y`` of the values with ``lo <= y <= hi``, in ascending value order."""
         a, b = self.bounds(lo, hi)
-        return self.order[a:b]
+        return np.arange(a, b, dtype=np.int64) if self.order is None else self.order[a:b]
 
     def bounds_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Batched :meth:`bounds`: arrays ``starts, ends`` (int64) for arrays of ``lo`` and ``hi``."""
@@ -152,29 +153,34 @@ class KVector:
         a, b = self.bounds(lo, hi)
         return b - a
 
-    def to_arrays(self, prefix: str = "kv_") -> dict[str, np.ndarray]:
-        """The arrays to store (e.g. in :func:`startrack.identify.cache.cached_arrays`)."""
-        return {
-            prefix + "sorted_values": self.sorted_values,
-            prefix + "order": self.order,
-            prefix + "K": self.K,
-            prefix + "line": np.array([self.m, self.q]),
-        }
+    def to_arrays(self, prefix: str = "kv_", with_values: bool = True) -> dict[str, np.ndarray]:
+        """The arrays to store (e.g. in :func:`startrack.identify.cache.cached_arrays`); the order only when
+        it is not the identity, the sorted values only ``with_values`` (a caller that stores them
+        itself gives them back to :meth:`from_arrays`)."""
+        out = {prefix + "sorted_values": self.sorted_values} if with_values else {}
+        if self.order is not None:
+            out[prefix + "order"] = self.order
+        return {**out, prefix + "K": self.K, prefix + "line": np.array([self.m, self.q])}
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "kv_", scan: bool = True) -> KVector:
+    def from_arrays(cls, arrays, prefix: str = "kv_", scan: bool = True, sorted_values=None) -> KVector:
         """Inverse of :meth:`to_arrays`; checks shapes, order and the line (``ValueError`` if inconsistent).
 
         ``scan=False`` checks shapes, the line and the ends of ``K`` and the values only, not that
         every value and count is sorted: for memory-mapped arrays already written whole (a scan
-        reads every page of them; :mod:`startrack.identify.cache`).
+        reads every page of them; :mod:`startrack.identify.cache`). ``sorted_values``: the values
+        when they were not stored with the k-vector (``to_arrays(with_values=False)``); an absent
+        order is the identity.
         """
-        s = np.ascontiguousarray(arrays[prefix + "sorted_values"], dtype=np.float64)
-        order = np.ascontiguousarray(arrays[prefix + "order"], dtype=np.int64)
+        s = arrays[prefix + "sorted_values"] if sorted_values is None else sorted_values
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        order = arrays.get(prefix + "order")
+        order = None if order is None else np.ascontiguousarray(order, dtype=np.int64)
         K = np.ascontiguousarray(arrays[prefix + "K"], dtype=np.int64)
         line = np.asarray(arrays[prefix + "line"], dtype=np.float64)
         n = s.size
-        if s.ndim != 1 or order.shape != (n,) or K.shape != (n,) or line.shape != (2,):
+        bad_order = order is not None and order.shape != (n,)
+        if s.ndim != 1 or bad_order or K.shape != (n,) or line.shape != (2,):
             raise ValueError("k-vector arrays have inconsistent shapes")
         unsorted = scan and (np.any(np.diff(s) < 0) or np.any(np.diff(K) < 0))
         if n and (
@@ -207,9 +213,18 @@ def build_kvector(values) -> KVector:
         raise ValueError(f"build_kvector takes a 1-D array, got shape {y.shape}")
     if not np.all(np.isfinite(y)):
         raise ValueError("build_kvector: values must be finite (found NaN or inf)")
-    n = y.size
     order = np.argsort(y, kind="stable").astype(np.int64)
-    s = np.ascontiguousarray(y[order])
+    return _kvector(np.ascontiguousarray(y[order]), order)
+
+
+def kvector_of_sorted(sorted_values) -> KVector:
+    """:func:`build_kvector` of values already sorted ascending (finite; not checked): the same k-vector,
+    its order the identity (``None``), without a sort or a copy of the values."""
+    return _kvector(np.ascontiguousarray(sorted_values, dtype=np.float64), None)
+
+
+def _kvector(s, order) -> KVector:
+    n = s.size
     if n == 0:
         return KVector(s, order, np.zeros(0, np.int64), 1.0, 0.0)
     ymin, ymax = float(s[0]), float(s[-1])
@@ -225,4 +240,4 @@ def build_kvector(values) -> KVector:
     return KVector(s, order, K, float(m), float(q))
 
 
-__all__ = ["KVector", "build_kvector", "kvector_bounds", "kvector_bounds_many"]
+__all__ = ["KVector", "build_kvector", "kvector_of_sorted", "kvector_bounds", "kvector_bounds_many"]

@@ -25,9 +25,9 @@ from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
-from startrack.identify.kvector import KVector, build_kvector
+from startrack.identify.kvector import KVector, kvector_of_sorted
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 3  # 3: the k-vector's sorted values (the pair angles) and order (the identity) not stored twice
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,8 @@ class PyramidDatabase:
     pair_angle_rad : (P,) float64
         Interstellar angle of each pair, ascending.
     kvector : KVector
-        k-vector over ``pair_angle_rad`` (its ``order`` is the identity).
+        k-vector over ``pair_angle_rad`` (its ``sorted_values`` are that array; its ``order`` is the
+        identity, ``None``).
     catalog_digest : str
         :func:`startrack.catalog.catalog_key` of the catalogue it was built from.
     """
@@ -138,8 +139,8 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
     rows = np.sort(rows, axis=1)
     order = _order_by_angle(rows, ang)  # by angle, ties by rows: deterministic
     rows, ang = np.ascontiguousarray(rows[order]), np.ascontiguousarray(ang[order])
-    kv = build_kvector(ang)
-    return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays()}
+    kv = kvector_of_sorted(ang)  # its values are the angles, its order the identity: neither stored again
+    return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(with_values=False)}
 
 
 def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bool = False) -> PyramidDatabase:
@@ -167,13 +168,13 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
     def validate(arr):
         # shapes and ends only: a scan of the mapped arrays would read (and hold) every page of them
         rows, a = arr["pair_rows"], arr["pair_angle_rad"]
-        KVector.from_arrays(arr, scan=False)  # raises if inconsistent
+        KVector.from_arrays(arr, scan=False, sorted_values=a)  # raises if inconsistent
         ends = rows[[0, -1]] if rows.size else np.zeros((0, 2), np.int64)
         return (
             rows.ndim == 2
             and rows.shape == (a.size, 2)
             and rows.dtype == np.int32
-            and arr["kv_sorted_values"].size == a.size
+            and "kv_order" not in arr
             and (rows.size == 0 or (int(ends.min()) >= 0 and int(ends.max()) < n))
         )
 
@@ -185,7 +186,7 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         validate=validate,
         use_cache=use_cache,
     )
-    kv = KVector.from_arrays(arrays, scan=False)  # built here or validated on reading
+    kv = KVector.from_arrays(arrays, scan=False, sorted_values=arrays["pair_angle_rad"])  # built or validated
     return PyramidDatabase(
         max_angle_deg=ang,
         catalog_hip=np.asarray(catalog.hip, np.int64),

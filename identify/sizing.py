@@ -12,12 +12,12 @@ Bytes per item, measured on Hipparcos-2 (diagonal FOV 28.96°) with
 ============  ====================  =====================================================
 database      built (held)          peak while building
 ============  ====================  =====================================================
-Pyramid       40 B a pair           165 B (Hp <= 7.0, 6.7e6 pairs) - 209 B (Hp <= 6.5, 2.2e6)
+Pyramid       24 B a pair           165 B (Hp <= 7.0, 6.7e6 pairs) - 209 B (Hp <= 6.5, 2.2e6)
 triangles     133.9 B a triangle    227 B (Hp <= 6.0, 4.6e7 triangles) - 237 B (Hp <= 5.5, 9.3e6)
 ============  ====================  =====================================================
 
-A pair holds its two rows (int32), its angle and the k-vector's sorted value,
-order and K entry (float64/int64); a triangle holds its three angles, three
+A pair holds its two rows (int32), its angle and the k-vector's K entry (float64/int64; the
+k-vector's values are the angles and its order the identity, not stored); a triangle holds its three angles, three
 star rows and the n-dimensional k-vector's three entries (``TriangleDatabase.nbytes_total``).
 """
 
@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-PAIR_BYTES = 40
-"""Bytes a Pyramid pair holds once built (rows, angle, k-vector)."""
+PAIR_BYTES = 24
+"""Bytes a Pyramid pair holds once built (rows, angle, k-vector count)."""
 PAIR_BUILD_BYTES = 210
 """Peak bytes a pair needs while the Pyramid database is built (k-d tree query, angles, sort)."""
 TRIANGLE_BYTES = 135

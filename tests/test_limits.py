@@ -136,7 +136,8 @@ def test_database_bytes_per_item():
 
     cat = load_catalog(4.0, 2025.0)
     db = build_pyramid_database(cat, np.degrees(DIAG_RAD))
-    held = db.pair_rows.nbytes + db.pair_angle_rad.nbytes + sum(a.nbytes for a in db.kvector.to_arrays().values())
+    stored = db.kvector.to_arrays(with_values=False)  # its values are pair_angle_rad
+    held = db.pair_rows.nbytes + db.pair_angle_rad.nbytes + sum(a.nbytes for a in stored.values())
     assert held <= sizing.PAIR_BYTES * db.n_pairs + 64
     assert sizing.estimate_pairs(cat, DIAG_RAD) == db.n_pairs
     tri = build_triangle_database(cat, DIAG_RAD)

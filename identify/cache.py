@@ -96,13 +96,16 @@ def cache_path(name: str, key: Mapping, version: int):
 class Pieces:
     """An array made on demand in C-order pieces, written without being held whole.
 
-    ``pieces()`` yields arrays of ``dtype`` whose elements, in order, fill ``shape``; it must give
-    the same arrays each call (a failed write is followed by :func:`materialize`).
+    ``pieces(*needed)`` yields arrays of ``dtype`` whose elements, in order, fill ``shape``; it must give
+    the same arrays each call (a failed write is followed by :func:`materialize`). ``needs`` names
+    members before it that it reads, given to it in that order: when written, as maps of what the
+    file holds (the build's own copies can go once written); in memory, as the arrays.
     """
 
     shape: tuple
     dtype: object
-    pieces: Callable[[], Iterable[np.ndarray]]
+    pieces: Callable[..., Iterable[np.ndarray]]
+    needs: tuple = ()
 
 
 def _value(v):
@@ -112,14 +115,14 @@ def _value(v):
     return np.asanyarray(v() if callable(v) else v)
 
 
-def _materialized(v) -> np.ndarray:
+def _materialized(v, done: Mapping) -> np.ndarray:
     v = _value(v)
     if not isinstance(v, Pieces):
         return np.asarray(v)
     out = np.empty(v.shape, v.dtype)
     flat = out.reshape(-1)
     w = 0
-    for piece in v.pieces():
+    for piece in v.pieces(*(done[n] for n in v.needs)):
         piece = np.asarray(piece, v.dtype).reshape(-1)
         flat[w : w + piece.size] = piece
         w += piece.size
@@ -132,24 +135,58 @@ def _materialized(v) -> np.ndarray:
 def materialize(arrays: Mapping) -> dict[str, np.ndarray]:
     """The arrays of a mapping whose values may be arrays, zero-argument callables or :class:`Pieces`,
     made in the mapping's order (a later callable may use what an earlier piece computed)."""
-    return {k: _materialized(v) for k, v in arrays.items()}
+    out: dict[str, np.ndarray] = {}
+    for k, v in arrays.items():
+        out[k] = _materialized(v, out)
+    return out
 
 
-def _write_pieces(out, v: Pieces) -> None:
+def _write_pieces(out, v: Pieces, needed=()) -> None:
     dtype = np.dtype(v.dtype)
     header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(v.shape)}
     np.lib.format.write_array_header_1_0(out, header)
     want = int(np.prod(v.shape, dtype=np.int64))
-    step = max(1, (16 << 20) // max(dtype.itemsize, 1))  # 16 MiB writes, as numpy's write_array
+    step = max(1, WRITE_BYTES // max(dtype.itemsize, 1))
     w = 0
-    for piece in v.pieces():
+    for piece in v.pieces(*needed):
         flat = np.ascontiguousarray(piece, dtype).reshape(-1)
         for a in range(0, flat.size, step):
-            out.write(flat[a : a + step].tobytes())
+            out.write(_bytes_view(flat[a : a + step]))
         w += flat.size
         del piece, flat  # before the next piece is made
     if w != want:
         raise ValueError(f"pieces of {w} elements for an array of shape {v.shape}")
+
+
+WRITE_BYTES = 64 << 10
+"""Bytes per write of a member's data. The page cache keeps a written file in pieces (folios) as large as
+the writes that made them (up to 2 MiB on Linux with large folios), and a fault of a process that maps
+the file maps the whole piece, or the 64 kB around it for small pieces: a range search reading a few
+entries of a database written in 16 MiB writes held ~1 MiB of the file in its memory for each (the
+esa_tetra3 folder process 190 MB of its triangle database), written in 64 kB writes 64 kB."""
+
+
+def _bytes_view(flat: np.ndarray) -> memoryview:
+    """The bytes of a contiguous 1-D array, without a copy (``tobytes`` would make fresh memory for each write)."""
+    return memoryview(flat.view(np.uint8)) if flat.dtype.itemsize else memoryview(b"")
+
+
+def _write_array(out, arr, f=None) -> int | None:
+    """``numpy.lib.format.write_array`` (the same bytes), a C-contiguous array's data written from the
+    array itself: numpy writes a zip member through 16 MiB copies (``tobytes``), fresh memory each.
+    Returns where the data start in ``f`` (the file under ``out``) for such an array, else None."""
+    arr = np.asanyarray(arr)
+    write_header = getattr(np.lib.format, "_write_array_header", None)
+    if write_header is None or arr.dtype.hasobject or not arr.flags.c_contiguous or arr.dtype.itemsize == 0:
+        np.lib.format.write_array(out, arr, allow_pickle=False)
+        return None
+    write_header(out, np.lib.format.header_data_from_array_1_0(arr), None)
+    start = None if f is None else f.tell()
+    flat = arr.reshape(-1)
+    step = max(1, WRITE_BYTES // arr.dtype.itemsize)
+    for a in range(0, flat.size, step):
+        out.write(_bytes_view(flat[a : a + step]))
+    return start
 
 
 def _padding_extra(header_offset: int, member_name: bytes) -> bytes:
@@ -161,21 +198,27 @@ def _padding_extra(header_offset: int, member_name: bytes) -> bytes:
     return struct.pack("<HH", _PAD_EXTRA_ID, pad - 4) + bytes(pad - 4) if pad else b""
 
 
-def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
+def write_arrays(path, arrays: Mapping[str, np.ndarray], consume: bool = False) -> None:
     """Write ``arrays`` as an uncompressed ``.npz`` whose array data are 64-byte aligned, atomically.
 
     Readable by ``numpy.load`` and by :func:`map_arrays`. Object arrays are refused (``ValueError``).
     A value may also be a zero-argument callable (called when its member is written, after the
-    members before it) or :class:`Pieces` (written piece by piece): a build then holds one of
-    its big arrays at a time.
+    members before it) or :class:`Pieces` (written piece by piece, reading the members it
+    ``needs`` from the file as written): a build then holds one of its big arrays at a time.
+    With ``consume`` (a dict) each value is taken out of ``arrays`` as it is written, so that
+    nothing holds it after.
     """
+    names = list(arrays)
     with (
         atomic_path(path, suffix=".npz") as tmp,
         open(tmp, "wb") as f,
         zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
     ):
-        for name, value in arrays.items():
+        written: dict[str, tuple] = {}  # name -> (data offset, shape, dtype) in the file being written
+        for name in names:
+            value = arrays.pop(name) if consume else arrays[name]
             arr = _value(value)
+            del value
             if np.dtype(arr.dtype).hasobject:
                 raise ValueError(f"array {name!r} has dtype object; store numeric or string arrays")
             member = f"{name}.npy"
@@ -184,10 +227,23 @@ def write_arrays(path, arrays: Mapping[str, np.ndarray]) -> None:
             info.extra = _padding_extra(f.tell(), member.encode())
             with zf.open(info, "w", force_zip64=True) as out:
                 if isinstance(arr, Pieces):
-                    _write_pieces(out, arr)
+                    f.flush()
+                    needed = [_written_map(tmp, *written[n]) for n in arr.needs]
+                    _write_pieces(out, arr, needed)
+                    del needed
                 else:
-                    np.lib.format.write_array(out, arr, allow_pickle=False)
-            del arr, value  # a big member is let go once written
+                    written[name] = (_write_array(out, arr, f), arr.shape, arr.dtype)
+            del arr  # a big member is let go once written
+
+
+def _written_map(path, offset, shape, dtype) -> np.ndarray:
+    """A member already written to ``path`` (flushed), mapped copy-on-write (writable, as :func:`map_arrays`'
+    maps: the compiled kernels take both alike)."""
+    if int(np.prod(shape, dtype=np.int64)) == 0:
+        return np.zeros(shape, dtype)
+    if offset is None:
+        raise ValueError("a member a later one needs was not written from a C-contiguous array")
+    return np.memmap(path, dtype=dtype, mode="c", offset=offset, shape=shape).view(np.ndarray)
 
 
 # ---- reading ------------------------------------------------------------------
@@ -267,10 +323,11 @@ def _read(path, key_text: str, validate) -> dict[str, np.ndarray] | None:
     return arrays
 
 
-def _write_or_skip(path, arrays: Mapping[str, np.ndarray]) -> bool:
-    """Write the cache file (True), or say why not (False); prunes the cache folder after a write."""
+def _write_or_skip(path, arrays: dict) -> bool:
+    """Write the cache file (True), or say why not (False); prunes the cache folder after a write.
+    ``arrays`` is emptied as it is written (see :func:`write_arrays`' ``consume``)."""
     try:
-        write_arrays(path, arrays)
+        write_arrays(path, arrays, consume=True)
     except OSError as exc:  # read-only or full cache folder: the database is still returned
         print(
             f"startrack: could not write the cache file {path} ({exc}); it will be rebuilt next time", file=sys.stderr
@@ -344,12 +401,14 @@ def cached_arrays(
         arrays = _read(path, key_text, validate)
         if arrays is not None:
             return arrays
-    built = dict(build())
-    for k in built:
+    built = {_KEY_FIELD: np.array(key_text), **build()}
+    names = list(built)
+    for k in names[1:]:
         if k.startswith("__"):
             raise ValueError(f"database array names must not start with '__', got {k!r}")
     if path is not None:
-        if _write_or_skip(path, {_KEY_FIELD: np.array(key_text), **built}):
+        # written member by member, each let go once written (a Pieces member reads earlier ones from the file)
+        if _write_or_skip(path, built):
             try:  # what was written, mapped: the build's memory goes back
                 arrays = map_arrays(path)
             except (OSError, ValueError, zipfile.BadZipFile):
@@ -357,6 +416,9 @@ def cached_arrays(
             if arrays is not None:
                 arrays.pop(_KEY_FIELD, None)
                 return arrays
+        if len(built) != len(names):  # the write failed part way, its members gone: built again, in memory
+            built = {_KEY_FIELD: None, **build()}
+    built.pop(_KEY_FIELD, None)
     out = materialize(built)
     for k, v in out.items():
         if v.dtype == object:

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.radix import radix_order
 
-BLOCK_SHIFT = 14
-"""log2 of :data:`BLOCK`."""
+BLOCK_SHIFT = 14  # log2 of BLOCK
 BLOCK = 1 << BLOCK_SHIFT
 """Sorted positions per block of a dimension's entries (see :class:`NDKVector`)."""
 FENCE_SHIFT = 6
@@ -33,7 +33,7 @@ FENCE_SHIFT = 6
 FENCE = 1 << FENCE_SHIFT
 """Entries per fence interval (see :class:`NDKVector`)."""
 _ROW_MASK = 0xFFFFFFFF  # the row in a packed entry's low 32 bits
-_BUILD_BLOCKS = 16  # blocks per pass of the entries' build
+_BUILD_BLOCKS = 16  # blocks per piece of the entries
 
 
 @njit(cache=True, nogil=True)
@@ -299,53 +299,75 @@ def _check_orders(orders, data) -> None:
         raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
 
 
-def _fill_entries(data, od, d: int, entries_d) -> None:
-    """Dimension ``d``'s entries ``entries_d`` ((M, n + 1) int64) of points ``data`` (M, n) sorted by
-    ``od`` (M,): blocks of sorted positions, each by the secondary value (see :class:`NDKVector`)."""
+@njit(cache=True, nogil=True)
+def _entries_chunk(data, od, d, c0, c1, bits, vals):
+    """Dimension ``d``'s entries of sorted positions ``[c0, c1)`` (``c0`` a multiple of :data:`BLOCK`) into
+    ``bits`` (c1 - c0, n + 1) int64 and its float64 view ``vals``: each block by the secondary value
+    (stable: ties by position); one gather of each point's row, then the block's permutation."""
+    nd = data.shape[1]
+    sd = (d + 1) % nd
+    rows_v = np.empty((1 << BLOCK_SHIFT, nd))
+    key = np.empty(1 << BLOCK_SHIFT)
+    order = np.empty(1 << BLOCK_SHIFT, np.int64)
+    for bs in range(c0, c1, 1 << BLOCK_SHIFT):
+        n = min(bs + (1 << BLOCK_SHIFT), c1) - bs
+        for t in range(n):
+            r = od[bs + t]
+            for dd in range(nd):
+                rows_v[t, dd] = data[r, dd]
+            key[t] = rows_v[t, sd]
+        local = order[:n]
+        radix_order(key[:n], local, 8)  # a stable sort's order (a mergesort's)
+        w0 = bs - c0
+        for t in range(n):
+            q = local[t]
+            for dd in range(nd):
+                vals[w0 + t, dd] = rows_v[q, dd]
+            bits[w0 + t, nd] = ((bs + q) << 32) | od[bs + q]
+
+
+CHUNK = _BUILD_BLOCKS * BLOCK
+"""Sorted positions per piece of :func:`dimension_pieces` (a multiple of :data:`FENCE`)."""
+
+
+def dimension_pieces(data, d: int, n_bins: int, od=None):
+    """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous, finite), its
+    entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
+    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 1) int64, one buffer refilled: use each before
+    the next) and fills ``fence_d``. ``od``: the sorting permutation (default ``np.argsort(data[:, d])``)."""
     m, nd = data.shape
-    block = 1 << BLOCK_SHIFT
-    values = entries_d.view(np.float64)
-    step = _BUILD_BLOCKS * block  # sorted positions per pass: the temporaries stay small
-    for c0 in range(0, m, step):
-        c1 = min(c0 + step, m)
-        n_blocks = -(-(c1 - c0) // block)
-        key = np.full(n_blocks * block, np.inf)
-        key[: c1 - c0] = data[od[c0:c1], (d + 1) % nd]
-        # within each block of sorted positions, by the secondary value (ties by position: stable)
-        local = np.argsort(key.reshape(n_blocks, block), axis=1, kind="stable")
-        local += (c0 + np.arange(n_blocks, dtype=np.int64) * block)[:, None]
-        pos = local.reshape(-1)[: c1 - c0]  # the padding (inf) sorts last in the last block
-        rows = od[pos]
-        for dd in range(nd):
-            values[c0:c1, dd] = data[rows, dd]
-        np.left_shift(pos, 32, out=entries_d[c0:c1, nd])
-        entries_d[c0:c1, nd] |= rows
+    od = np.argsort(data[:, d]) if od is None else np.ascontiguousarray(od, dtype=np.int64)
+    kvs_d = np.empty(n_bins + 2, np.int64)
+    line = _kvector_row(data[od, d], n_bins, kvs_d)
+    fence_d = np.empty(-(-m // FENCE))
+    sd = (d + 1) % nd
+
+    def pieces():
+        buf = np.empty((min(CHUNK, m), nd + 1), np.int64)
+        for c0 in range(0, m, CHUNK):
+            c1 = min(c0 + CHUNK, m)
+            bits = buf[: c1 - c0]
+            vals = bits.view(np.float64)
+            _entries_chunk(data, od, d, c0, c1, bits, vals)
+            fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]
+            yield bits
+
+    return kvs_d, line, fence_d, pieces
 
 
 def dimension_arrays(data, d: int, n_bins: int, od=None, out=None):
-    """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous float64,
-    finite), built alone (a build can write it and let it go before the next dimension):
-    ``(entries_d (M, n + 1) int64, kvs_d (n_bins + 2,) int64, z0, inv_h, fence_d)``; ``od`` the
-    dimension's sorting permutation (default ``np.argsort(data[:, d])``), ``out`` where to write
-    ``entries_d``."""
-    m, nd = data.shape
-    od = np.argsort(data[:, d]) if od is None else od
-    entries_d = np.empty((m, nd + 1), np.int64) if out is None else out
-    _fill_entries(data, od, d, entries_d)
-    kvs_d = np.empty(n_bins + 2, np.int64)
-    z0, inv_h = _kvector_row(data[od, d], n_bins, kvs_d)
-    return entries_d, kvs_d, z0, inv_h, entries_d.view(np.float64)[:: 1 << FENCE_SHIFT, (d + 1) % nd].copy()
+    """:func:`dimension_pieces` in one array: ``(entries_d (M, n + 1) int64, kvs_d (n_bins + 2,) int64, z0,
+    inv_h, fence_d)``, the entries written to ``out`` when given."""
+    kvs_d, (z0, inv_h), fence_d, pieces = dimension_pieces(data, d, n_bins, od)
+    entries_d = np.empty((data.shape[0], data.shape[1] + 1), np.int64) if out is None else out
+    for c0, piece in zip(range(0, data.shape[0], CHUNK), pieces()):
+        entries_d[c0 : c0 + piece.shape[0]] = piece
+    return entries_d, kvs_d, z0, inv_h, fence_d
 
 
 def default_bins(m: int) -> int:
     """Grid intervals per dimension of :meth:`NDKVector.build`'s default."""
     return max(1, m // 16)
-
-
-def _fence_of(entries) -> np.ndarray:
-    nd = entries.shape[0]
-    values = entries.view(np.float64)
-    return np.stack([values[d, :: 1 << FENCE_SHIFT, (d + 1) % nd] for d in range(nd)])
 
 
 def _kvector_row(s, nb: int, out) -> tuple[float, float]:
@@ -372,9 +394,10 @@ def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
     _check_orders(orders, data)
     nd, m = orders.shape
     entries = np.empty((nd, m, nd + 1), np.int64)
+    fence = np.empty((nd, -(-m // FENCE)))
     for d in range(nd):
-        _fill_entries(data, orders[d], d, entries[d])
-    return entries, _fence_of(entries)
+        fence[d] = dimension_arrays(data, d, 1, orders[d], out=entries[d])[4]
+    return entries, fence
 
 
 @dataclass(frozen=True)
@@ -574,4 +597,4 @@ class NDKVector:
         return _window_sizes(self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi)
 
 
-__all__ = ["NDKVector", "BLOCK", "FENCE", "dimension_arrays", "default_bins"]
+__all__ = ["NDKVector", "BLOCK", "FENCE", "CHUNK", "dimension_arrays", "dimension_pieces", "default_bins"]

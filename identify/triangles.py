@@ -33,7 +33,7 @@ import numpy as np
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
-from startrack.identify.ndkv import FENCE, NDKVector, default_bins, dimension_arrays
+from startrack.identify.ndkv import FENCE, NDKVector, default_bins, dimension_pieces
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
@@ -189,8 +189,10 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     memory-mapped as it is used, with no conversion or derivation on loading).
 
     The entries (:meth:`NDKVector.build`'s, with ``orders`` its sorting permutations when given) are
-    made one dimension at a time as they are written (:class:`~startrack.identify.cache.Pieces`), and
-    the k-vector's counts with them: a build holds one dimension's entries, not all
+    made in pieces of :data:`~startrack.identify.ndkv.CHUNK` sorted positions as they are written
+    (:class:`~startrack.identify.cache.Pieces`), one dimension's order at a time, and the k-vector's
+    counts and fence with them, from the angles as the file holds them: a build holds one piece of
+    the entries, not a dimension's or all, and neither its angles nor its stars once they are written
     (:func:`~startrack.identify.cache.materialize` makes them in memory).
     """
     m, nd = ang.shape
@@ -198,19 +200,21 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     kvs, z0, inv_h = np.empty((nd, nb + 2), np.int64), np.zeros(nd), np.ones(nd)
     fence = np.empty((nd, -(-m // FENCE)))
 
-    def entries():
+    def entries(angles):  # the angles as written (mapped from the file), not the build's copy: that one goes
         for d in range(nd):
-            part = dimension_arrays(ang, d, nb, None if orders is None else orders[d])
-            kvs[d], z0[d], inv_h[d], fence[d] = part[1:]
-            yield part[0]
-            del part
+            kvs[d], (z0[d], inv_h[d]), fence_d, pieces = dimension_pieces(
+                angles, d, nb, None if orders is None else orders[d]
+            )
+            yield from pieces()
+            fence[d] = fence_d
+            del fence_d, pieces  # the dimension's order goes before the next one's is made
 
     return {
         "angles_rad": ang,
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        "ndkv_entries": Pieces((nd, m, nd + 1), np.int64, entries),
+        "ndkv_entries": Pieces((nd, m, nd + 1), np.int64, entries, needs=("angles_rad",)),
         "ndkv_kvs": lambda: kvs,
         "ndkv_z0": lambda: z0,
         "ndkv_inv_h": lambda: inv_h,

@@ -1,0 +1,124 @@
+"""Database builds that hold less memory (issue 13): the same arrays as before, made and stored with less.
+
+Truth: the in-memory builds (``NDKVector.build``, ``build_kvector``, numpy's own ``.npy`` writer and
+stable sort) and brute-force scans; the pieces, the stored-once Pyramid k-vector, the radix sort and a
+build whose entries read the angles back from the file being written must give the same bytes and answers.
+"""
+
+import io
+
+import numpy as np
+import pytest
+
+from startrack.identify import cache as cache_mod
+from startrack.identify.kvector import KVector, build_kvector, kvector_of_sorted
+from startrack.identify.ndkv import CHUNK, NDKVector, dimension_arrays, dimension_pieces
+
+
+def _old_entries(data, od, d):
+    """The entries as the numpy build made them (blocks of 16384 sorted positions, stable by the next value)."""
+    m, nd = data.shape
+    block = 1 << 14
+    out = np.empty((m, nd + 1), np.int64)
+    vals = out.view(np.float64)
+    nb = -(-m // block)
+    key = np.full(nb * block, np.inf)
+    key[:m] = data[od, (d + 1) % nd]
+    local = np.argsort(key.reshape(nb, block), axis=1, kind="stable") + (np.arange(nb) * block)[:, None]
+    pos = local.reshape(-1)[:m]
+    rows = od[pos]
+    vals[:, :nd] = data[rows]
+    out[:, nd] = (pos << 32) | rows
+    return out
+
+
+@pytest.mark.parametrize("m", [0, 1, 7, 16384, 16385, CHUNK + 1000])
+def test_pieces_are_the_entries_of_the_numpy_build(m):
+    rng = np.random.default_rng(m)
+    data = np.sort(rng.random((m, 3)), axis=1)
+    if m > 20:
+        data[::5, 1] = data[3, 1]  # ties in a secondary value: their order is the positions'
+        data[::9, 0] = data[2, 0]
+    data = np.ascontiguousarray(data)
+    for d in range(3):
+        od = np.argsort(data[:, d])
+        kvs, line, fence, pieces = dimension_pieces(data, d, max(1, m // 16), od)
+        parts = [p.copy() for p in pieces()]
+        assert all(p.shape[0] <= CHUNK for p in parts)
+        ent = np.concatenate(parts) if parts else np.zeros((0, 4), np.int64)
+        np.testing.assert_array_equal(ent, _old_entries(data, od, d))
+        np.testing.assert_array_equal(fence, ent.view(np.float64)[::64, (d + 1) % 3])
+        whole = dimension_arrays(data, d, max(1, m // 16), od)
+        np.testing.assert_array_equal(whole[0], ent)
+        np.testing.assert_array_equal(whole[1], kvs)
+        assert (whole[2], whole[3]) == line
+
+
+def test_pieces_database_answers_like_brute_force():
+    rng = np.random.default_rng(3)
+    data = np.sort(rng.random((CHUNK + 5000, 3)), axis=1)
+    kv = NDKVector.build(data)
+    lo = data[rng.integers(0, len(data), 50)] - 0.01
+    hi = lo + 0.02
+    offsets, rows = kv.query_many(lo, hi)
+    for q in range(50):
+        want = np.flatnonzero(np.all((data >= lo[q]) & (data <= hi[q]), axis=1))
+        np.testing.assert_array_equal(np.sort(rows[offsets[q] : offsets[q + 1]]), want)
+
+
+def test_kvector_of_sorted_values_is_the_built_one():
+    rng = np.random.default_rng(4)
+    y = np.sort(np.concatenate([rng.random(5000), np.full(50, 0.5)]))  # ties too
+    a, b = build_kvector(y), kvector_of_sorted(y)
+    np.testing.assert_array_equal(a.order, np.arange(y.size))
+    assert b.order is None and b.sorted_values is y
+    np.testing.assert_array_equal(a.K, b.K)
+    assert (a.m, a.q) == (b.m, b.q)
+    for lo, hi in [(0.1, 0.2), (0.5, 0.5), (-1.0, 2.0), (0.7, 0.6)]:
+        assert a.bounds(lo, hi) == b.bounds(lo, hi)
+        np.testing.assert_array_equal(a.query(lo, hi), b.query(lo, hi))
+    stored = b.to_arrays(with_values=False)
+    assert set(stored) == {"kv_K", "kv_line"}
+    again = KVector.from_arrays(stored, sorted_values=y)
+    np.testing.assert_array_equal(again.query(0.2, 0.4), np.flatnonzero((y >= 0.2) & (y <= 0.4)))
+    with pytest.raises(ValueError):
+        KVector.from_arrays(stored, sorted_values=y[:-1])
+
+
+def test_array_members_are_numpys_bytes(tmp_path):
+    rng = np.random.default_rng(5)
+    for arr in (rng.random((3 << 20) // 4 * 2), np.arange(10), rng.random((700, 4000)).T, np.array("key")):
+        mine, theirs = io.BytesIO(), io.BytesIO()
+        cache_mod._write_array(mine, arr)
+        np.lib.format.write_array(theirs, arr, allow_pickle=False)
+        assert mine.getvalue() == theirs.getvalue()
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        np.zeros(0),
+        np.array([1.0]),
+        np.array([0.0, -0.0, 1.0, -0.0, 0.0, -1.0, -2.5, 3.0, np.pi]),  # signed zeros compare equal
+        np.random.default_rng(7).random(16384),
+        np.random.default_rng(8).normal(size=100_000),  # both signs, 11-bit digits
+        np.random.default_rng(9).integers(0, 5, 70_000) - 2.0,  # many ties: kept in input order
+    ],
+)
+def test_radix_order_is_a_stable_sorts(keys):
+    from startrack.identify.radix import argsort_stable
+
+    np.testing.assert_array_equal(argsort_stable(keys), np.argsort(keys, kind="stable"))
+
+
+def test_pieces_read_earlier_members_from_the_file(tmp_path):
+    a = np.arange(12.0).reshape(4, 3)
+    twice = cache_mod.Pieces((4, 3), np.float64, lambda x: iter([2 * x]), needs=("a",))
+    arrays = {"a": a, "n": np.int64(4), "b": twice}
+    given = dict(arrays)
+    cache_mod.write_arrays(tmp_path / "f.npz", given, consume=True)
+    assert given == {}  # each value let go once written
+    mapped = cache_mod.map_arrays(tmp_path / "f.npz")
+    np.testing.assert_array_equal(mapped["b"], 2 * a)
+    np.testing.assert_array_equal(np.load(tmp_path / "f.npz")["b"], 2 * a)
+    np.testing.assert_array_equal(cache_mod.materialize(arrays)["b"], 2 * a)

@@ -122,3 +122,23 @@ def test_pieces_read_earlier_members_from_the_file(tmp_path):
     np.testing.assert_array_equal(mapped["b"], 2 * a)
     np.testing.assert_array_equal(np.load(tmp_path / "f.npz")["b"], 2 * a)
     np.testing.assert_array_equal(cache_mod.materialize(arrays)["b"], 2 * a)
+
+
+def test_a_write_failing_part_way_builds_again_in_memory(tmp_path, monkeypatch, capsys):
+    from startrack.catalog import load_catalog
+    from startrack.identify.triangles import build_triangle_database
+
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    cat = load_catalog(4.0, 2000.0)
+    ref = build_triangle_database(cat, np.radians(20.0), use_cache=False)
+
+    def full_disk(*args, **kwargs):
+        raise OSError("disk full (test)")
+
+    monkeypatch.setattr(cache_mod, "_write_pieces", full_disk)  # after the angles and stars were let go
+    db = build_triangle_database(cat, np.radians(20.0))
+    assert "could not write" in capsys.readouterr().err and not db.from_cache
+    for name in ("entries", "fence", "kvs", "z0", "inv_h"):
+        np.testing.assert_array_equal(getattr(db.ndkv, name), getattr(ref.ndkv, name))
+    np.testing.assert_array_equal(db.stars, ref.stars)
+    np.testing.assert_array_equal(db.angles_rad, ref.angles_rad)

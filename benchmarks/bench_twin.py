@@ -42,8 +42,13 @@ TERMS = [
     ("optics.psf_sigma_radial_fraction", "PSF radial fraction"),
     ("optics.psf_ellipticity", "PSF ellipticity"),
     ("optics.psf_angle_deg", "PSF angle, deg"),
+    ("optics.psf_halo_fraction", "PSF halo share of the light"),
+    ("optics.psf_halo_sigma_px", "PSF halo σ, px"),
     ("sensor.zero_point_photons_per_s", "zero point, e/s at Hp 0"),
     ("photometry.colour_term", "colour term (B-V)"),
+    ("photometry.faint_knee_e", "faint-end knee F_k, e"),
+    ("photometry.faint_slope", "faint-end slope p"),
+    ("photometry.flux_scatter_mag", "star-to-star flux scatter, mag"),
     ("vignetting.radial_coeffs", "vignetting [v2, v4]"),
     ("sensor.hot_pixel_map", "hot pixels"),
     ("catalog.mag_limit", "magnitude limit"),
@@ -51,6 +56,7 @@ TERMS = [
     ("false_stars.max_count", "false stars max_count"),
     ("sensor.noise_correlation_px", "noise correlation σ, px (white: 0)"),
     ("diagnostics.noise_correlation", "4 var(2×2 bins)/var(pixels) (white: 1)"),
+    ("diagnostics.false_star_sigma_px", "compact false detections' σ, px (not rendered)"),
 ]
 
 
@@ -260,26 +266,40 @@ def markdown(results: dict, figures: dict, evaluate_runs: int = 0) -> list[str]:
         "  at each frame's exposure; per-frame gain is not modelled (its noise pairs).",
         "- feb16's median-subtracted 8-bit frames have a background of ~0.1 ADU and a noise of ~0.3 ADU, below",
         "  the file's 1-ADU step: levels and noises that small are coarse ratios.",
+        "- PSF wings: where the stars are round, the stacked encircled-energy profile of the isolated",
+        "  identified stars is fitted by a core + halo Gaussian pair (`[optics] psf_halo_fraction`,",
+        "  `psf_halo_sigma_px`; the halo holds 0.23–0.48 of the light in esa_tetra3, science_cam and",
+        "  granasat_dmk, whose profiles one Gaussian misses by 40–400× the pair's squared residual), and the",
+        "  core σ, halo share and zero point are then moved together until the twin gives the centroider's σ,",
+        "  the detection's 3×3 box and the centroider's window what the real frames give them. One halo",
+        "  Gaussian for the whole field: the wings' variation across it is not fitted.",
+        "- The faint end: science_cam's real faint stars hold less light than linear (forced 3×3 box",
+        "  photometry at the twin's star positions, real/twin ~0.6 at 50 e⁻ against ~0.93 above 200 e⁻), which",
+        "  `[photometry] faint_knee_e`, `faint_slope` render (F (1 + F_k/F)^-p; the fit reaches the slope's",
+        "  bound, 3: only the curve's shape over 50–500 e⁻ is determined). Where the real response is not that",
+        "  shape (feb16, granasat_dmk: real/twin rising with flux) the response stays linear.",
         "- Trails: fit-scene fits a body rate to the stars' trails (`[motion]`, only where it is not one",
         "  constant elongation an elliptical PSF gives: the other sets' 1-px elongations stay the PSF's).",
         "  feb16's trails (~6 px, differing between frames; residuals 104–156″) are rendered frame by frame",
         "  with each frame's own rate (its stars' mean trail, about x and y: a constant elongation cannot",
         "  tell roll apart) over an assumed 1 s exposure (its exposure is unknown). Its PSF σ and zero point",
         "  are moved until the twin's faint PSF stars give, star by star, the real stars' signal in the",
-        "  detection's 3×3 box and the centroider's window (real faint stars are ~10 px diffuse blobs whose",
-        "  box holds 0.15 of their light): detections and identified stars then match, but one Gaussian",
-        "  cannot also give the centroider's σ, which it reads on the flat-topped bright blobs (PSF σ 1.31×),",
-        "  and the zero-point row, a median over all identified stars, is pulled bright by the real stars'",
-        "  0.56-mag flux scatter and their super-linear bright end (+0.34 mag; the same stars paired one by",
-        "  one agree within 0.07 mag). Both need the renderer: a non-Gaussian PSF (core and halo) and a",
-        "  per-star flux scatter. `evaluate` on it scores a centroid within the scene's PSF σ (2.25 px) of",
+        "  detection's 3×3 box and the centroider's window (real faint stars are ~10 px flat diffuse blobs",
+        "  whose box holds 0.145 of their light, a single trailed Gaussian's ~0.3: neither a Gaussian nor a",
+        "  core + halo pair gives both box and window; the stacked profile's core went to 0 px, so feb16",
+        "  keeps one Gaussian). Its stars scatter by 0.36 mag about their frame's photometric fit",
+        "  (`[photometry] flux_scatter_mag`, drawn star by star, frame by frame), which biases the",
+        "  identified stars' zero point bright near the limit alike in real and twin frames. Its PSF σ row",
+        "  is the centroider's σ on its brightest unsaturated detections, which on feb16 are mostly false",
+        "  detections: compact noise blobs (Gaussian σ 0.91 px against the stars' 1.62, reported as",
+        "  `diagnostics.false_star_sigma_px`). Rendered with that σ the false stars bring the row to 0.93,",
+        "  but the box match then finds no σ that gives box and window alike (detections 1.41×), so they",
+        "  keep the PSF's shape. `evaluate` on it scores a centroid within the scene's PSF σ of",
         "  its star's trail as that star's (`truth.match_radius_px`), draws the trailed frames' centroid",
         "  error at the vector level and assumes the widened σ, which leaves Pyramid's triangles ambiguous",
         "  among the fitted false stars (the auto chain's in-frame fit still identifies).",
-        "- science_cam identifies 1.5× the real frames' stars: its real stars have wings (box share 0.75",
-        "  against the twin's Gaussian 0.84) and its faint stars are fainter than linear (real/twin flux at",
-        "  catalogue positions 0.97, 0.83, 0.67 at Hp 7.0, 7.5, 8.0): the twin detects 0.3–0.4 mag deeper.",
-        "  A faint-end photometric term and a PSF with wings in the renderer are what it lacks.",
+        "- The vector level (`evaluate --level vectors`) draws no halo, faint-end loss or flux scatter: it",
+        "  keeps the catalogue stars to the scene's `mag_limit`.",
         "- `evaluate` caps the databases by the memory budget (`STARTRACK_MEMORY_BUDGET_MB`): NDSIA's",
         "  triangles reach Hp ≈ 6 only for these fields, hence its low rates; a fitted scene is Test 1",
         "  (only `test<N>.toml` names a number), never with the paper's values beside it.",
@@ -316,6 +336,7 @@ def main(argv=None) -> int:
         metavar="N",
         help="also run startrack evaluate on each fitted scene, N runs at both levels (default 0: not)",
     )
+    ap.add_argument("--only", metavar="SET", action="append", help="run this set only (repeatable; default: all)")
     args = ap.parse_args(argv)
     import bench_real
 
@@ -328,7 +349,7 @@ def main(argv=None) -> int:
     results, figures = {}, {}
     try:
         for name, spec in _sets().items():
-            if not (data / spec[0]).is_dir():
+            if not (data / spec[0]).is_dir() or (args.only and name not in args.only):
                 continue
             print(f"{name}: fit-scene ...", flush=True)
             results[name] = run_set(name, spec, data, base / name)

@@ -152,7 +152,7 @@ class _Measured:
     """What match_box_magnitude reads of a FrameMeasurement (no solver result: no zero point in the note)."""
 
     def __init__(self, stars: dict, radius):
-        hips = sorted(k for k in stars if k != "zero_point_mag")
+        hips = sorted(k for k in stars if not isinstance(k, str))  # HIP keys; "zero_point_mag", "psf_sigma_px"
         self.box_hip = np.array(hips, np.int64)
         self.box_mag, self.window_mag, self.concentration = (np.array([stars[h][k] for h in hips]) for k in range(3))
         self.concentration_radius_px, self.identified_hp, self.result = radius, np.zeros(0), None

@@ -82,7 +82,8 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
     The attitude is the solver's refitted to the scene's camera from the frame's identified stars
     (:func:`~startrack.app.twin.replay_sources.refit_result_attitude`; the solver's own refers to its
     in-frame camera fit); ``exposures`` (s), ``skies`` (e⁻/s, None: the scene's) and ``rates`` (the
-    frames' own body rates, deg/s; None: the scene's) per frame.
+    frames' own body rates, deg/s; None: the scene's) per frame; each twin frame draws as many false stars as
+    its real frame has false detections.
     """
     from startrack.app.twin.replay import ReplaySource
     from startrack.app.twin.replay_sources import refit_result_attitude
@@ -105,6 +106,7 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
                 obstime_utc=getattr(f.result, "obstime_utc", None),
                 sky_e_per_s=max(float(sky), 0.0) if ok_sky else None,
                 angular_rate_deg_per_s=None if rate is None else tuple(float(v) for v in rate),
+                false_stars=int(np.asarray(f.false_flux_adu).size) if f.identified else None,
                 reason="" if f.identified else f.reason,
                 identification=info,
             )

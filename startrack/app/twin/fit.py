@@ -19,6 +19,8 @@ import numpy as np
 
 from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
+from startrack.app.twin.faint_end import match_faint_end
+from startrack.app.twin.halo_match import match_halo
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
 from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
@@ -27,7 +29,10 @@ from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import (
     centroid_noise_term,
+    false_star_sigma_term,
+    flux_scatter_term,
     gamma_term,
+    halo_terms,
     hot_pixel_terms,
     identify_sigma_term,
     magnitude_terms,
@@ -252,8 +257,19 @@ def fit_scene(
     motion, rate, motion_report = motion_terms(ident, t_ident, exposure)
     if rate.significant:
         optics = untrailed_optics(optics, ident)
+    trailed = rate.significant and not rate.reason
+    # a halo where the stars are round: on trailed frames (feb16) the stacked profile's core went to 0 px and the
+    # twin missed the centroider's σ and the zero point by more than one Gaussian does (docs/camera-twin.md)
+    halo = {} if trailed else halo_terms(ident)
+    if halo and float(halo["psf_halo_sigma_px"].value) < float(optics["psf_sigma_px"].value):
+        optics["psf_sigma_px"] = halo.pop("psf_halo_core_sigma_px")  # the scene needs the halo wider than the core
+    halo.pop("psf_halo_core_sigma_px", None)
+    optics.update(halo)
     phot, phot_terms = photometry_terms(ident, g, t_ident, W, H)
     mags = magnitude_terms(ident, phot, g, t_ident)
+    scatter = flux_scatter_term(ident, phot)
+    if scatter is not None:
+        phot_terms["flux_scatter_mag"] = scatter
     hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(frames, t_frames)], W)
     hot_terms, hot_rates = hot_pixel_terms(hot, len(frames))
     out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma_term(phot_terms["linearity"]))
@@ -282,15 +298,19 @@ def fit_scene(
         for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
             match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
             match_background(output, sections, header, ident, t_ident, **cond)
-    if rate.significant and not rate.reason:  # trailed: the centroider's σ does not describe the faint stars
-        match_box_magnitude(output, sections, header, ident, t_ident, **cond)
-    else:
-        match_psf(output, sections, header, ident, t_ident, **cond)
+    _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
+    faint = match_faint_end(output, sections, header, ident, t_ident, **cond)
+    if faint is not None and faint.kept:  # the stars the PSF and zero point are matched on changed: match again
+        _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
+    compact = false_star_sigma_term(ident)  # not written: on feb16 it met the PSF σ row but lost detections
+    if compact is not None:
+        report["estimates"]["diagnostics.false_star_sigma_px"] = compact.to_dict()
     report["motion"] = motion_report
+    report["faint_end"] = None if faint is None else _faint_end_row(faint)
     own = iter(rates)
     for row in report["frames"]:
         row["angular_rate_deg_per_s"] = next(own) if row["identified"] else None
@@ -298,6 +318,33 @@ def fit_scene(
         _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress, rates)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
+
+
+def _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond) -> None:
+    """The PSF (and, with a halo or trails, the zero point) moved until the centroider sees on the twin what it
+    sees on the real frames (:mod:`startrack.app.twin.halo_match`, :mod:`startrack.app.twin.matching`)."""
+    if halo:  # core, halo share and zero point together
+        match_halo(output, sections, header, ident, t_ident, **cond)
+    elif rate.significant and not rate.reason:  # trailed: the centroider's σ does not describe the faint stars
+        match_box_magnitude(output, sections, header, ident, t_ident, **cond)
+    else:
+        match_psf(output, sections, header, ident, t_ident, **cond)
+
+
+def _faint_end_row(fit) -> dict:
+    """The faint-end fit (:mod:`startrack.app.twin.faint_end`) for the report, kept or not."""
+    return {
+        "kept": bool(fit.kept),
+        "knee_e": fit.knee_e,
+        "slope": fit.slope,
+        "scale": fit.scale,
+        "rms_ln": fit.rms_ln,
+        "loss_at_faintest": fit.loss_at_faintest,
+        "bins": [
+            {"flux_e": float(f), "real_over_twin": float(r), "stars": int(n)}
+            for f, r, n in zip(fit.bin_flux_e, fit.bin_ratio, fit.bin_count)
+        ],
+    }
 
 
 def _own_rates(motion_report: dict, n: int) -> list:
@@ -338,6 +385,7 @@ def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags
     spikes = {"max_count": mags["max_count"]}
     if "false_mag_min" in mags:
         spikes.update(mag_min=mags["false_mag_min"], mag_max=mags["false_mag_max"])
+
     return {
         "scene": {"name": "twin", "description": f"camera twin of {len(ident)} identified real frame(s)"},
         "camera": {
@@ -369,7 +417,7 @@ def _sections(files, camera, sensor, exposure, sky, gradient, optics, phot, mags
             "radial_coeffs": phot["radial_coeffs"],
             "applies_to_background": assumed(False, "the measured background plane already holds any sky vignetting"),
         },
-        "photometry": {"colour_term": phot["colour_term"]},
+        "photometry": {k: v for k, v in phot.items() if k in ("colour_term", "flux_scatter_mag")},
         "output": {k: v for k, v in out.items() if k != "bit_depth"},
         "catalog": {"mag_limit": mags["mag_limit"], "render_mag_limit": mags["render_mag_limit"]},
         "centroid_noise": {"sigma_arcsec": centroid_noise_term(ident)},

@@ -16,6 +16,11 @@ import numpy as np
 from startrack.app.twin.estimate import Estimate
 from startrack.app.twin.scene_writer import write_scene
 
+#: section overrides of a render that measures every catalogue star (no selection): no star-to-star flux scatter
+#: (``[photometry] flux_scatter_mag``), which would only add noise. The star-by-star matches keep it: their real
+#: stars are selected (SNR, isolation) and so scattered bright, which a twin without scatter would not follow
+NO_SCATTER = {"photometry": {"flux_scatter_mag": 0.0}}
+
 
 def spread(n: int, k: int) -> list[int]:
     """``k`` indices spread evenly over ``range(n)`` (all of them when ``n <= k``)."""
@@ -158,8 +163,8 @@ def twin_box_stars(
     stars (not false ones; their truth magnitude and HIP), in its real frame's aperture (``radii_px[i]``),
     and under ``"zero_point_mag"`` the median window magnitude of its unsaturated catalogue stars to
     ``mag_limits[i]`` (the comparison's zero point, :func:`startrack.app.twin.compare.frame_stats`, on the
-    stars the real frame identified: none fainter than its faintest); ``section_overrides`` as
-    :func:`twin_renders`'. None when the scene cannot be rendered."""
+    stars the real frame identified: none fainter than its faintest), under ``"psf_sigma_px"`` the
+    centroider's σ; ``section_overrides`` as :func:`twin_renders`'. None when the scene cannot be rendered."""
     from startrack.app.twin.concentration import box_and_aperture, isolated, truth_matched
     from startrack.app.twin.measure import EXCLUDED_FLAGS
     from startrack.centroid import extract_centroids
@@ -180,6 +185,7 @@ def twin_box_stars(
         bm = -2.5 * np.log10(box[ok]) - hp[idx][ok]
         wm = -2.5 * np.log10(c.flux[idx][ok]) - hp[idx][ok]
         stars = {int(h): (b, w, q) for h, b, w, q in zip(hip[idx][ok], bm, wm, box[ok] / flux[ok])}
+        stars["psf_sigma_px"] = float(c.psf_sigma_px)
         unsat = matched & (c.flux > 0) & ((c.flags & 1) == 0) & (hp <= float(mag_limits[i]))
         stars["zero_point_mag"] = (
             float(np.median(-2.5 * np.log10(c.flux[unsat]) - hp[unsat])) if unsat.sum() >= 3 else float("nan")
@@ -200,7 +206,7 @@ def paired_misses(ident, indices, twin: list) -> tuple[float, float, int, float]
     db, dw, cs = [], [], []
     for i, t in zip(indices, twin):
         f = ident[i]
-        t = {k: v for k, v in t.items() if k != "zero_point_mag"}
+        t = {k: v for k, v in t.items() if not isinstance(k, str)}
         for h, b, w in zip(np.asarray(f.box_hip), np.asarray(f.box_mag), np.asarray(f.window_mag)):
             got = t.get(int(h))
             if got is not None and np.isfinite(b) and np.isfinite(w):
@@ -247,8 +253,10 @@ def match_box_magnitude(
 
     Each step scales the zero point by the window's miss (the same stars: their window flux follows it)
     and moves σ by a secant of the box's miss less the window's against ln σ (2.17 mag to start: a wide
-    round Gaussian's box holds ∝ σ⁻²; kept within [0.3, 4]); the pair whose larger miss came closest is
-    kept. Nothing changes with fewer than 5 stars in common or when the scene cannot be rendered.
+    round Gaussian's box holds ∝ σ⁻²; kept within [0.3, 4]; a step of at most ±0.3 in ln σ, σ within a
+    factor 2 of the fitted one); the pair whose larger miss came closest is kept, the search stopping where
+    fewer than half the first render's stars are left in both. Nothing changes with fewer than 5 stars in
+    common or when the scene cannot be rendered.
     """
     est, zp_est = sections["optics"]["psf_sigma_px"], sections["sensor"]["zero_point_photons_per_s"]
     idx = spread(len(ident), n_frames)
@@ -256,6 +264,7 @@ def match_box_magnitude(
     radii = [int(f.concentration_radius_px) for f in ident]
     limits = [float(np.max(f.identified_hp)) if np.size(f.identified_hp) else np.inf for f in ident]
     sigma, zp = float(est.value), float(zp_est.value)
+    bounds = (max(0.3, 0.5 * sigma), min(20.0, 2.0 * sigma))  # within a factor 2 of the fitted σ
     tried, prev = [], None  # (larger miss, σ, zp, box miss, window miss, n, twin c); (ln σ, box − window miss)
     for _ in range(n_iter):
         over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
@@ -264,7 +273,7 @@ def match_box_magnitude(
             break
         miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
         miss_z = zero_point_miss(ident, idx, twin)
-        if n < 5:
+        if n < 5 or (tried and n < 0.5 * tried[0][5]):  # too few stars left in both to judge by
             break
         miss_d = miss_b - miss_w  # the PSF's shape: box against window, star by star
         tried.append((max(abs(miss_b), abs(miss_w)), sigma, zp, miss_b, miss_w, n, c, miss_z))
@@ -274,7 +283,8 @@ def match_box_magnitude(
         if prev is not None and abs(np.log(sigma) - prev[0]) > 1e-6:
             slope = float(np.clip((miss_d - prev[1]) / (np.log(sigma) - prev[0]), 0.3, 4.0))
         prev = (float(np.log(sigma)), miss_d)
-        sigma = float(np.clip(sigma * np.exp(-miss_d / slope), 0.3, 20.0))
+        # at most ±0.3 in ln σ a step: the paired medians of a few tens of stars scatter by ~0.1 mag
+        sigma = float(np.clip(sigma * np.exp(np.clip(-miss_d / slope, -0.3, 0.3)), *bounds))
         zp = zp * 10.0 ** (0.4 * miss_w)
     if not tried:
         return
@@ -458,6 +468,7 @@ def _write_bias(scene_path, sections, header, est, start: float, b: float, k: in
 
 __all__ = [
     "spread",
+    "NO_SCATTER",
     "frame_key",
     "twin_renders",
     "twin_frames",

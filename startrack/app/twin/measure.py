@@ -78,10 +78,12 @@ class FrameMeasurement:
     trail_rate_matrix: np.ndarray | None = None  # (N, 2, 3) px per rad of their trails (trail.rate_matrix)
     star_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     star_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the centroider's window flux
+    star_snr: np.ndarray = field(default_factory=lambda: np.zeros(0))  # and its SNR
     star_b_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
     identified_hp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     detection_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     false_flux_adu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    false_sigma_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # Gaussian fits to those detections
     attitude_radec_roll_deg: tuple | None = None
     R_cam_icrs: np.ndarray | None = None  # refitted to the solver's camera (the scene's), not its in-frame fit
     identified_R_cam_icrs: np.ndarray | None = None  # the solver's, for the camera it solved
@@ -93,6 +95,7 @@ class FrameMeasurement:
     window_mag: np.ndarray = field(default_factory=lambda: np.zeros(0))  # -2.5 log10 window flux - Hp, same stars
     box_hip: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # their HIP numbers
     concentration_radius_px: int = 0
+    profile: np.ndarray | None = None  # (N, R) encircled-energy profiles of those stars (startrack.app.twin.halo_fit)
     hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
     result: object = None
 
@@ -149,8 +152,11 @@ def _concentration(fm: FrameMeasurement, image, cents, idx, hp, hip) -> None:
         fm.concentration_radius_px = aperture_radius_px([float(cents.psf_sigma_px)])
     R = fm.concentration_radius_px
     keep = isolated(cents.x[idx], cents.y[idx], cents.x, cents.y, R)
+    from startrack.app.twin.halo_fit import encircled_profiles
+
     box, flux = box_and_aperture(image, cents.x[idx[keep]], cents.y[idx[keep]], R)
     ok = (box > 0) & (flux > 0)
+    fm.profile = encircled_profiles(image, cents.x[idx[keep]][ok], cents.y[idx[keep]][ok], R)
     fm.concentration = box[ok] / flux[ok]
     fm.box_mag = -2.5 * np.log10(box[ok]) - np.asarray(hp, float)[keep][ok]
     fm.box_hip = np.asarray(hip, np.int64)[keep][ok]
@@ -172,6 +178,7 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     fm.psf = fit_elliptical(image, cents.x[idx], cents.y[idx], float(cents.psf_sigma_px))
     _trails(fm, image, cents, idx, camera)
     fm.star_flux_adu = np.asarray(cents.flux, float)[idx]
+    fm.star_snr = np.asarray(cents.snr, float)[idx]
     rows = res.catalog.rows_of(hip[idx])
     fm.star_hp = res.catalog.mag[rows]
     _concentration(fm, image, cents, idx, fm.star_hp, hip[idx])
@@ -179,8 +186,9 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     fm.star_b_v = np.full(idx.size, np.nan) if bv is None else np.asarray(bv, float)[rows]
 
 
-def _false_detections(fm: FrameMeasurement, res, deep_catalog, radius_px: float = 2.0) -> None:
-    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit.
+def _false_detections(fm: FrameMeasurement, res, deep_catalog, image=None, radius_px: float = 2.0) -> None:
+    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit: their
+    window fluxes and (with ``image``) the σ of Gaussian fits to them (``psf_fit.fit_elliptical``).
 
     The radius grows to twice the identified stars' RMS residual (``camera_rms_px``) where that is
     larger, so that real stars displaced as the identified ones are (98 % of a 2-D Gaussian scatter)
@@ -191,19 +199,19 @@ def _false_detections(fm: FrameMeasurement, res, deep_catalog, radius_px: float 
     from startrack.camera import stars_in_view
 
     cents = res.centroids
-    unid = np.flatnonzero(res.identification.hip < 0)
-    if unid.size == 0 or deep_catalog is None:
-        fm.false_flux_adu = cents.flux[unid]
-        return
-    cam = res.solved_camera
-    _, _, px = stars_in_view(deep_catalog, np.asarray(res.identification.R_cam_icrs, float), cam)
-    if px.shape[0] == 0:
-        fm.false_flux_adu = cents.flux[unid]
-        return
-    from scipy.spatial import cKDTree
+    false = np.flatnonzero(res.identification.hip < 0)
+    if false.size and deep_catalog is not None:
+        _, _, px = stars_in_view(deep_catalog, np.asarray(res.identification.R_cam_icrs, float), res.solved_camera)
+        if px.shape[0]:
+            from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(px).query(np.column_stack([cents.x[unid], cents.y[unid]]), k=1)
-    fm.false_flux_adu = cents.flux[unid][d > radius_px]
+            d, _ = cKDTree(px).query(np.column_stack([cents.x[false], cents.y[false]]), k=1)
+            false = false[d > radius_px]
+    fm.false_flux_adu = cents.flux[false]
+    usable = false[(cents.flags[false] & EXCLUDED_FLAGS) == 0]
+    if image is not None and usable.size:
+        fits = fit_elliptical(image, cents.x[usable], cents.y[usable], float(cents.psf_sigma_px))
+        fm.false_sigma_px = fits.sigma_px[fits.ok]
 
 
 def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigma: float = K_SIGMA) -> FrameMeasurement:
@@ -230,7 +238,7 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
         fm.camera_rms_px = float(info.get("scene_camera_rms_px", float("nan")))
         fm.attitude_radec_roll_deg = tuple(float(v) for v in radec_roll_from_R(fm.R_cam_icrs))
         _stars(fm, res, image, solver.camera)
-        _false_detections(fm, res, deep_catalog)
+        _false_detections(fm, res, deep_catalog, image)
     else:
         fm.reason = str(getattr(res.identification, "reason", "") or res.error or "not identified")
     if np.isfinite(fm.noise_adu):

@@ -158,7 +158,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
         key = key_of(fs)
         if key not in renderers:
             renderers[key] = Renderer(fs)
-        fr = renderers[key].render(src.R_cam_icrs, frame_rng(seed, i), frame_index=i)
+        fr = renderers[key].render(src.R_cam_icrs, frame_rng(seed, i), n_spikes=src.false_stars, frame_index=i)
         truth = dict(fr.truth)
         truth.update(
             source_image=src.image,

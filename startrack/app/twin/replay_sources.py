@@ -50,6 +50,9 @@ class ReplaySource:
     angular_rate_deg_per_s : tuple or None
         The frame's own body rate, deg/s in camera axes (the fit's ``frames[].angular_rate_deg_per_s``:
         its stars' own trail; None: the scene's ``[motion]`` rate).
+    false_stars : int or None
+        How many false stars the twin frame draws: the real frame's false detections (the fit's
+        ``frames[].false_detections``; None: U[0, ``[false_stars] max_count``]).
     attitude_source : str
         ``"identified"`` (by this replay), ``"identify-json"`` or ``"fit-json"``.
     reason : str
@@ -69,6 +72,7 @@ class ReplaySource:
     obstime_utc: str | None = None
     sky_e_per_s: float | None = None
     angular_rate_deg_per_s: tuple | None = None
+    false_stars: int | None = None
     attitude_source: str = "identified"
     reason: str = ""
     identification: dict = field(default_factory=dict)
@@ -297,6 +301,15 @@ def _non_negative(v) -> float | None:
     return v if math.isfinite(v) and v >= 0 else None
 
 
+def _count(v) -> int | None:
+    """A non-negative whole number, else None."""
+    try:
+        n = int(v)
+    except (TypeError, ValueError):
+        return None
+    return n if n >= 0 else None
+
+
 def is_fit_report(path) -> bool:
     """Whether ``path`` is a ``startrack fit-scene`` JSON report (``SCENE.fit.json``, ``startrack.fit-scene/1``)."""
     p = Path(path)
@@ -345,6 +358,7 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
             "obstime_utc": row.get("obstime_utc"),
             "sky_e_per_s": _non_negative(row.get("sky_e_per_s")),
             "angular_rate_deg_per_s": _rate(row.get("angular_rate_deg_per_s")),
+            "false_stars": _count(row.get("false_detections")),
             "attitude_source": "fit-json",
         }
         if not row.get("identified"):
@@ -362,7 +376,9 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
     if missing:
         found = sources_from_images(scene, [out[i].image for i in missing], config, progress)
         for i, src in zip(missing, found):
-            keep = {k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s", "angular_rate_deg_per_s")}
+            keep = {
+                k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s", "angular_rate_deg_per_s", "false_stars")
+            }
             out[i] = replace(src, **{k: v for k, v in keep.items() if v is not None})
     return out
 

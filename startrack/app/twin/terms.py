@@ -56,6 +56,96 @@ def optics_terms(frames, width_px: int, height_px: int) -> dict:
     }
 
 
+#: a star-to-star flux scatter below this (mag) is left out of the twin
+MIN_FLUX_SCATTER_MAG = 0.2
+
+
+def flux_scatter_term(frames, fit) -> Estimate | None:
+    """``[photometry] flux_scatter_mag``: the star-to-star scatter within frames of the photometric fit's
+    residuals (``fit.residual_mag``, in the order :func:`photometry_terms` stacks the frames' stars, each frame's
+    median taken out: offsets between frames, a folder mixing gains, are not the stars'; robust σ) less, in
+    quadrature, the stars' median measurement error ``1.0857 / SNR``; None below :data:`MIN_FLUX_SCATTER_MAG`
+    (the twin's stars keep their catalogue fluxes)."""
+    res = np.asarray(getattr(fit, "residual_mag", np.zeros(0)), float)
+    within, snr, k = [], [], 0
+    for f in frames:
+        if f.psf is None:
+            continue
+        n = int(np.count_nonzero(f.psf.ok))
+        r = res[k : k + n]
+        k += n
+        r = r[np.isfinite(r)]
+        if r.size >= 3:
+            within.append(r - np.median(r))
+        snr.append(np.asarray(f.star_snr, float)[f.psf.ok])
+    d = np.concatenate(within + [np.zeros(0)])
+    q = np.concatenate(snr + [np.zeros(0)])
+    q = q[np.isfinite(q) & (q > 0)]
+    if d.size < 5 or q.size < 5:
+        return None
+    rms = float(1.4826 * np.median(np.abs(d)))
+    meas = float(np.median(1.0857 / q))
+    scatter = float(np.sqrt(max(rms**2 - meas**2, 0.0)))
+    if scatter < MIN_FLUX_SCATTER_MAG:
+        return None
+    note = (
+        f"robust scatter {rms:.3f} mag of {d.size} stars' photometric residuals about their frame's median (the fit's "
+        f"over all frames: {fit.rms_mag:.3f}) less their median measurement error {meas:.3f} mag (1.0857/SNR), in "
+        f"quadrature: drawn star by star, frame by frame"
+    )
+    return Estimate(scatter, None, "measured", note)
+
+
+#: false detections narrower than this share of the identified stars' σ are rendered with their own σ
+COMPACT_FALSE_RATIO = 0.75
+
+
+def false_star_sigma_term(frames) -> Estimate | None:
+    """A ``[false_stars] sigma_px`` candidate: the median σ of Gaussian fits to the false detections
+    (``false_sigma_px``) where it is below :data:`COMPACT_FALSE_RATIO` of the identified stars' (``psf``, fitted
+    alike); None otherwise. feb16's false detections are noise blobs of σ ~0.9 px beside ~1.6 px stars: rendered
+    with the stars' PSF they widen the centroider's σ, which reads them among its brightest unsaturated
+    detections. fit-scene reports it as a diagnostic only: written into feb16's scene it brought the PSF σ row
+    to 0.93 but left the trailed frames' box match without a σ that gives box and window alike (detections
+    1.41×), docs/camera-twin.md."""
+    fs = np.concatenate([np.asarray(f.false_sigma_px, float) for f in frames] + [np.zeros(0)])
+    st = np.concatenate([f.psf.sigma_px[f.psf.ok] for f in frames if f.psf is not None] + [np.zeros(0)])
+    fs, st = fs[np.isfinite(fs)], st[np.isfinite(st)]
+    if fs.size < 10 or st.size < 5:
+        return None
+    s_false, s_star = float(np.median(fs)), float(np.median(st))
+    if s_false >= COMPACT_FALSE_RATIO * s_star:
+        return None
+    sig = float(1.2533 * np.std(fs) / np.sqrt(fs.size))
+    note = (
+        f"median σ of Gaussian fits to {fs.size} false detections (unidentified, no catalogue star near), "
+        f"against the identified stars' {s_star:.3g} px: rendered with their own σ, not the PSF's"
+    )
+    return Estimate(max(s_false, 0.3), sig, "measured", note)
+
+
+def halo_terms(frames) -> dict:
+    """``psf_halo_fraction`` and ``psf_halo_sigma_px`` of the stars' stacked profiles
+    (:func:`startrack.app.twin.halo_fit.stacked_halo`); empty when the stack shows no halo (one Gaussian).
+    Also ``psf_halo_core_sigma_px``, the fit's core σ (not a scene key: the caller takes it where the
+    elliptical fits' σ is wider than the halo)."""
+    from startrack.app.twin.halo_fit import MIN_GAIN, stacked_halo
+
+    fit = stacked_halo(frames)
+    if fit is None or not fit.kept:
+        return {}
+    n = (
+        f"core + halo Gaussians fitted to the stacked encircled-energy profile of {fit.n_stars} isolated "
+        f"identified stars (squared residual {fit.rss_two:.2g} against one Gaussian's {fit.rss_one:.2g}; kept "
+        f"above a gain of {MIN_GAIN:g}; core σ {fit.sigma_core_px:.3g} px)"
+    )
+    return {
+        "psf_halo_fraction": Estimate(fit.fraction, None, "measured", n + ": the halo's share of the light"),
+        "psf_halo_sigma_px": Estimate(fit.sigma_halo_px, None, "measured", n + ": the halo's σ"),
+        "psf_halo_core_sigma_px": Estimate(fit.sigma_core_px, None, "measured", n + ": the core's σ"),
+    }
+
+
 def photometry_terms(frames, gain: float, exposure_s, width_px: int, height_px: int):
     """The fit of :mod:`startrack.app.twin.photometry` on every frame's fitted stars, and its Estimates.
 

@@ -259,6 +259,7 @@ KERNEL_MODULES = (
     "startrack.identify.ndkv",
     "startrack.identify.ndsia_kernels",
     "startrack.identify.pyramid_kernels",
+    "startrack.identify.radix",
     "startrack.identify.robust_kernels",
     "startrack.identify.triangle_kernels",
     "startrack.render.sensor_kernels",

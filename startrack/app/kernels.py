@@ -15,7 +15,11 @@ import sys
 def workload() -> None:
     """Two frames each of the paper's camera nominal (Test 1) and drifted (Test 7), identified as the
     CLI reads them (float32), also by the paper's NDSIA (``startrack evaluate``'s ``ndsia``), and
-    centroided as 8- and 16-bit arrays given to the API; a small triangle database built."""
+    centroided as 8- and 16-bit arrays given to the API, and as the 12-bit frame ``evaluate`` renders with
+    its brightest stars saturated (the saturated stars' kernels); the same frames identified from the
+    files a user has (:func:`_file_frames`); a small triangle database built."""
+    import numpy as np
+
     from startrack.app.solver import Solver, SolverConfig
     from startrack.centroid import extract_centroids
     from startrack.render import Renderer
@@ -32,7 +36,34 @@ def workload() -> None:
             paper.identify_image(image.astype("float32"))
             for top, dtype in ((255, "uint8"), (65535, "uint16")):
                 extract_centroids(image.clip(0, top).astype(dtype))
+            bright = np.minimum(image.astype(np.float64) * 16, 4095)  # the brightest stars saturate
+            extract_centroids(bright.astype(np.uint16))
+            _file_frames(solver, bright)
     _database_build()
+
+
+def _file_frames(solver, image) -> None:
+    """``image`` (12-bit ADU, saturated stars) identified from a 16-bit PNG, an 8-bit PNG, a colour PNG whose
+    channels differ (its grey is not integer-valued) and a colour JPEG: the reader's float32 frames with
+    the saturation level the file's type gives (their own kernel types)."""
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    eight = np.minimum(image / 16, 255).astype(np.uint8)
+    with tempfile.TemporaryDirectory(prefix="startrack_workload_") as tmp:
+        files = {
+            "f16.png": image.astype(np.uint16),
+            "f8.png": eight,
+            "rgb.png": np.dstack([eight, eight // 2, eight]),
+            "rgb.jpg": np.dstack([eight] * 3),
+        }
+        for name, pixels in files.items():
+            path = Path(tmp) / name
+            cv2.imwrite(str(path), pixels)
+            solver.identify_image(path)
 
 
 def _database_build() -> None:

@@ -172,20 +172,23 @@ def _bytes_view(flat: np.ndarray) -> memoryview:
 
 
 def _write_array(out, arr, f=None) -> int | None:
-    """``numpy.lib.format.write_array`` (the same bytes), a C-contiguous array's data written from the
-    array itself: numpy writes a zip member through 16 MiB copies (``tobytes``), fresh memory each.
-    Returns where the data start in ``f`` (the file under ``out``) for such an array, else None."""
+    """``numpy.lib.format.write_array`` (its bytes for a C- or Fortran-contiguous array; any other is
+    written in C order), the data written from the array itself: numpy writes a zip member through
+    16 MiB copies (``tobytes``), fresh memory each. Returns where the data start in ``f`` (the file
+    under ``out``; None without it)."""
     arr = np.asanyarray(arr)
-    write_header = getattr(np.lib.format, "_write_array_header", None)
-    if write_header is None or arr.dtype.hasobject or not arr.flags.c_contiguous or arr.dtype.itemsize == 0:
-        np.lib.format.write_array(out, arr, allow_pickle=False)
-        return None
-    write_header(out, np.lib.format.header_data_from_array_1_0(arr), None)
+    if arr.dtype.hasobject:  # refused, as write_array refuses it
+        raise ValueError("object arrays cannot be written to a cache file")
+    if not (arr.flags.c_contiguous or arr.flags.f_contiguous):
+        arr = np.ascontiguousarray(arr)  # (not a 0-d array: ascontiguousarray would make it 1-d)
+    header = np.lib.format.header_data_from_array_1_0(arr)
+    np.lib.format.write_array_header_1_0(out, header)
     start = None if f is None else f.tell()
-    flat = arr.reshape(-1)
-    step = max(1, WRITE_BYTES // arr.dtype.itemsize)
-    for a in range(0, flat.size, step):
-        out.write(_bytes_view(flat[a : a + step]))
+    if arr.dtype.itemsize:
+        flat = (arr.T if header["fortran_order"] else arr).reshape(-1)  # the data in the header's order
+        step = max(1, WRITE_BYTES // arr.dtype.itemsize)
+        for a in range(0, flat.size, step):
+            out.write(_bytes_view(flat[a : a + step]))
     return start
 
 

@@ -198,3 +198,25 @@ def test_triangle_cache_with_bad_shapes_is_rebuilt(tmp_path, monkeypatch):
     db = build_triangle_database(cat, fov)
     assert not db.from_cache and db.ndkv.entries.shape == (3, len(db), 4)
     assert build_triangle_database(cat, fov).from_cache
+
+
+def test_members_are_written_as_numpy_writes_them():
+    """The cache's own writer (data written from the array, 64 kB at a time) gives numpy's bytes for C- and
+    Fortran-ordered, empty, 0-d and text arrays, and a non-contiguous array's values in C order."""
+    import io
+
+    from startrack.identify.cache import _write_array
+
+    arrays = dict(_arrays(), big=np.arange(50_000, dtype=np.float64).reshape(100, 500))
+    for name, v in arrays.items():
+        ours, theirs = io.BytesIO(), io.BytesIO()
+        _write_array(ours, v)
+        np.lib.format.write_array(theirs, np.asanyarray(v), allow_pickle=False)
+        assert ours.getvalue() == theirs.getvalue(), name
+    strided = np.arange(40.0).reshape(5, 8)[:, ::2]
+    buf = io.BytesIO()
+    _write_array(buf, strided)
+    buf.seek(0)
+    np.testing.assert_array_equal(np.lib.format.read_array(buf), strided)
+    with pytest.raises(ValueError, match="object"):
+        _write_array(io.BytesIO(), np.array([None, 1], dtype=object))

@@ -395,7 +395,7 @@ def _switch_to_numba() -> None:
         _JIT_ON = True
         import atexit
 
-        atexit.register(_record_signatures)
+        atexit.register(record_signatures)
 
 
 def _signatures() -> dict[str, list[str]]:
@@ -414,8 +414,12 @@ def _signatures() -> dict[str, list[str]]:
     return out
 
 
-def _record_signatures() -> None:
-    """Append the argument types this process compiled to ``signatures.json`` (for the next build)."""
+def record_signatures() -> None:
+    """Append the argument types this process compiled to ``signatures.json`` (for the next build);
+    nothing when it compiled none. Runs at exit (``atexit``; a forked worker registers it with
+    multiprocessing, whose children end without ``atexit``)."""
+    if not _JIT_ON:
+        return
     try:
         d = kernels_dir()
         d.mkdir(parents=True, exist_ok=True)
@@ -551,4 +555,4 @@ def build(workload=None, verbose: bool = True) -> Path:
     return target
 
 
-__all__ = ["Kernel", "njit", "build", "kernels_dir", "KERNEL_MODULES"]
+__all__ = ["Kernel", "njit", "build", "kernels_dir", "record_signatures", "KERNEL_MODULES"]

@@ -90,3 +90,28 @@ def test_round_trip_through_arrays_and_bad_input():
         NDKVector.from_arrays(data[:10], kv.arrays())
     empty = NDKVector.build(np.zeros((0, 3)))
     assert empty.query([0, 0, 0], [1, 1, 1]).size == 0
+
+
+def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
+    """NDSIA's unique-triangle test (:func:`startrack.identify.ndsia_kernels._scan_unique`): the count up to 2
+    of the full scan, and the box's row when it holds exactly one, against brute force."""
+    from startrack.identify.ndsia_kernels import _scan_unique
+
+    rng = np.random.default_rng(5)
+    data = rng.uniform(0, 1, (20000, 3))
+    kv = NDKVector.build(data)
+    q = 400
+    centre = data[rng.integers(0, data.shape[0], q)] + rng.normal(0, 0.01, (q, 3))
+    half = rng.uniform(0.0, 0.03, (q, 3)) ** 2 * 30  # many empty or single-row boxes, some crowded
+    lo, hi = centre - half, centre + half
+    counts, _ = kv.count_many(lo, hi, max_keep=1)
+    seen = set()
+    for t in range(q):
+        want = _brute(data, lo[t], hi[t])
+        out = np.full(1, -1, np.int64)
+        got = _scan_unique(kv.kvs, kv.z0, kv.inv_h, kv.n_bins, kv.entries, kv.values, lo[t], hi[t], out)
+        assert got == min(want.size, 2) == min(counts[t], 2)
+        if want.size == 1:
+            assert out[0] == want[0]
+        seen.add(min(want.size, 2))
+    assert seen == {0, 1, 2}

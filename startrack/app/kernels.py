@@ -62,7 +62,8 @@ def _file_frames(solver, image) -> None:
         }
         for name, pixels in files.items():
             path = Path(tmp) / name
-            cv2.imwrite(str(path), pixels)
+            if not cv2.imwrite(str(path), pixels):
+                raise OSError(f"could not write the workload frame {path}")
             solver.identify_image(path)
 
 

@@ -75,12 +75,24 @@ def _worker_init(
     """
     if die_with_parent:
         lifeline.die_with_parent()
+    _record_compiled_types_at_exit()
     if ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.update(state.SINGLE_THREAD_ENV)
     state.limit_blas_threads()
     if warm:
         _warm(config, cases)
+
+
+def _record_compiled_types_at_exit() -> None:
+    """Kernel argument types this worker compiles are recorded for the next build when it ends
+    (:mod:`startrack.compiled`): a forked process ends by ``os._exit``, without ``atexit``, but with
+    multiprocessing's finalizers."""
+    from multiprocessing import util
+
+    from startrack import compiled
+
+    util.Finalize(None, compiled.record_signatures, exitpriority=0)
 
 
 def _start_method() -> str:
@@ -369,7 +381,8 @@ def evaluate(
     Parameters
     ----------
     workers : int
-        Local worker processes (``scheduler`` None; each builds its databases once), or the
+        Local worker processes (``scheduler`` None; forked on Linux, they start with the databases
+        this process loaded while warming up, spawned elsewhere each loads them once), or the
         workers of a ``scheduler="local"`` cluster.
     chunk_runs : int, optional
         Runs per chunk (default :func:`default_chunk_runs`).
@@ -429,8 +442,12 @@ def evaluate(
 def _bar(total: int, initial: int, progress: bool):
     from tqdm import tqdm
 
-    tqdm.monitor_interval = 0  # no monitor thread: local workers fork (:func:`_start_method`)
-    return tqdm(total=total, initial=initial, desc="evaluate", unit="run", disable=not progress, smoothing=0.05)
+    # this bar starts no monitor thread: local workers fork while it is open (:func:`_start_method`)
+    interval, tqdm.monitor_interval = tqdm.monitor_interval, 0
+    try:
+        return tqdm(total=total, initial=initial, desc="evaluate", unit="run", disable=not progress, smoothing=0.05)
+    finally:
+        tqdm.monitor_interval = interval
 
 
 def _result(cases, config, got, workers, code, t0, complete: bool, n_resumed: int) -> EvalResult:
@@ -441,7 +458,8 @@ def _result(cases, config, got, workers, code, t0, complete: bool, n_resumed: in
     records = sorted(_unique(got["runs"], _run_key), key=_run_key)
     false_records = falsematch.sort_records(_unique(got["false"], lambda r: (r["test"], r["field"], r["algorithm"])))
     peers = sorted({r["algorithm"][5:] for r in records if r["algorithm"].startswith("peer:")})
-    # worker processes import the code when they start: a checkout edited meanwhile may mix versions
+    # workers import code when they start (spawned) or first use it (forked), and Dask workers have their
+    # own: a checkout edited meanwhile may mix versions
     changed = bool(code) and code_version() != code
     return EvalResult(
         config=config,

@@ -24,9 +24,10 @@ def databases():
 
 def solver_for(scene, algorithm: str, sigma_arcsec: float | None = None, extend: bool = False):
     """The cached :class:`startrack.app.solver.Solver` of ``scene`` for ``algorithm`` (in this process)."""
-    # asked once per run and algorithm: the scene object itself is remembered (it stays alive, so its
-    # id is not reused) before the key of what the solver is made of is composed (~0.15 ms)
-    fast = ("solver-of", id(scene), algorithm, sigma_arcsec, bool(extend))
+    # asked once per run and algorithm: the last scene object asked about under its name is remembered
+    # (the same object: the same solver) before the key of what the solver is made of is composed
+    # (~0.15 ms); a worker gets a new copy of the scene with each chunk, which replaces the entry
+    fast = ("solver-of", scene.source, scene.name, algorithm, sigma_arcsec, bool(extend))
     if fast in _STATE and _STATE[fast][0] is scene:
         return _STATE[fast][1]
     solver = _solver_for(scene, algorithm, sigma_arcsec, extend)

@@ -223,10 +223,12 @@ def _child_env(env: dict):
 def _local_results(tasks, config: EvalConfig, cases, workers: int):
     """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in worker processes."""
     method = "here" if workers == 1 else _start_method()
-    limiter = state.limit_blas_threads() if method != "spawn" else None
+    limiter = None
     try:
         if method != "spawn":
             _warm(config, cases)
+            # after the warm-up: it loads scipy's BLAS as well, which the limit must cover
+            limiter = state.limit_blas_threads()
         if method == "here":
             for c, rr, kind in tasks:
                 yield (c, rr, kind), _run_chunk(c, rr, config, kind)[1]

@@ -42,3 +42,18 @@ def without(rows, drop):
     if isinstance(rows, dict):
         return {k: v for k, v in rows.items() if k not in drop}
     return [{k: v for k, v in r.items() if k not in drop} for r in rows]
+
+
+def modules_after(code: str) -> set[str]:
+    """Every module a fresh interpreter has imported after running ``code``."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return set(json.loads(out.stdout.splitlines()[-1]))

@@ -1,11 +1,11 @@
 """``startrack --help`` imports no heavy library, and the literals the parser repeats equal the library's values."""
 
 import dataclasses
-import json
 import subprocess
 import sys
 
 import pytest
+from _helpers import modules_after
 
 HEAVY = (
     "numpy",
@@ -25,13 +25,7 @@ HEAVY = (
 
 def _modules_after(code: str) -> set[str]:
     """Top-level packages imported by a fresh interpreter that runs ``code``."""
-    out = subprocess.run(
-        [sys.executable, "-c", code + "\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return {m.split(".")[0] for m in json.loads(out.stdout.splitlines()[-1])}
+    return {m.split(".")[0] for m in modules_after(code)}
 
 
 @pytest.mark.parametrize(

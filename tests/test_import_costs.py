@@ -2,27 +2,13 @@
 not scipy.stats (its Poisson tables are computed by scipy.stats' own formula, bit for bit), the evaluate
 report not numba."""
 
-import json
-import subprocess
-import sys
-
 import numpy as np
 import pytest
-
-
-def _modules_after(code: str) -> set[str]:
-    """Every module a fresh interpreter has imported after running ``code``."""
-    out = subprocess.run(
-        [sys.executable, "-c", code + "\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return set(json.loads(out.stdout.splitlines()[-1]))
+from _helpers import modules_after
 
 
 def test_the_vector_level_model_imports_no_renderer():
-    mods = _modules_after("import startrack.render.vectors")
+    mods = modules_after("import startrack.render.vectors")
     assert "startrack.render.renderer" not in mods and "scipy.special" not in mods
 
 
@@ -31,12 +17,12 @@ def test_rendering_a_frame_imports_no_scipy_stats():
         "from startrack.scene import load_scene\nfrom startrack.render import Renderer\n"
         "Renderer(load_scene('demo').with_frames(count=1, seed=1)).render_index(0)"
     )
-    assert "scipy.stats" not in _modules_after(code)
+    assert "scipy.stats" not in modules_after(code)
 
 
 def test_the_evaluate_report_names_numba_without_importing_it():
     code = "from startrack.app.evaluate.report import machine_description\nassert machine_description()['numba']"
-    assert "numba" not in _modules_after(code)
+    assert "numba" not in modules_after(code)
 
 
 def test_the_render_package_exports_on_first_use():

@@ -267,9 +267,6 @@ def fit_scene(
     optics.update(halo)
     phot, phot_terms = photometry_terms(ident, g, t_ident, W, H)
     mags = magnitude_terms(ident, phot, g, t_ident)
-    scatter = flux_scatter_term(ident, phot)
-    if scatter is not None:
-        phot_terms["flux_scatter_mag"] = scatter
     hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(frames, t_frames)], W)
     hot_terms, hot_rates = hot_pixel_terms(hot, len(frames))
     out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma_term(phot_terms["linearity"]))
@@ -306,6 +303,11 @@ def fit_scene(
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
+    # not written into the scene (docs/camera-twin.md): on feb16, the one set above 0.2 mag, the star-by-star box
+    # match did not settle with it (detections 0.59, identified 0.66, zero point +0.54 mag; 0.88, 1.03, +0.03 without)
+    scatter = flux_scatter_term(ident, phot)
+    if scatter is not None:
+        report["estimates"]["diagnostics.flux_scatter_mag"] = scatter.to_dict()
     compact = false_star_sigma_term(ident)  # not written: on feb16 it met the PSF σ row but lost detections
     if compact is not None:
         report["estimates"]["diagnostics.false_star_sigma_px"] = compact.to_dict()

@@ -1,16 +1,13 @@
 """The n-dimensional k-vector (Arnas, Leake & Mortari 2020) for orthogonal range searching.
 
-A k-vector is kept for every dimension ``d`` of an ``(M, n)`` data set: the
-permutation ``order[d]`` that sorts column ``d`` and, on an evenly spaced grid
-``z_i = lo_d + i h_d`` (``i = 0..B``, the straight line of Mortari's k-vector
-through the extreme values), the counts ``kv[d][i] = #{values < z_i}``. For a
-box ``[lo, hi]`` the sorted positions of the values inside ``[lo_d, hi_d]``
-lie within ``kv[d][floor((lo_d - z_0)/h)] .. kv[d][floor((hi_d - z_0)/h) + 1]``,
-found in O(1), and the width of that window is an O(1) upper bound on the
-number of candidates of dimension ``d``. A query takes the dimension with the
-smallest window and checks its elements against every bound; they are stored in
-blocks ordered by a second dimension (:class:`NDKVector`), so that only those also
-within the second dimension's bounds are read.
+A k-vector is kept for every dimension ``d`` of an ``(M, n)`` data set: the permutation ``order[d]`` that
+sorts column ``d`` and, on an evenly spaced grid ``z_i = lo_d + i h_d`` (``i = 0..B``, the straight line of
+Mortari's k-vector through the extreme values), the counts ``kv[d][i] = #{values < z_i}``. For a box
+``[lo, hi]`` the sorted positions of the values inside ``[lo_d, hi_d]`` lie within
+``kv[d][floor((lo_d - z_0)/h)] .. kv[d][floor((hi_d - z_0)/h) + 1]``, found in O(1), and the width of that
+window is an O(1) upper bound on the number of candidates of dimension ``d``. A query takes the dimension with the smallest window and checks
+its elements against every bound; they are stored in blocks ordered by a second dimension
+(:class:`NDKVector`), so that only those also within the second dimension's bounds are read.
 
 The query loops are compiled with numba. Indices returned are rows of the
 data, in ascending order of the chosen dimension's values (not row order).
@@ -188,12 +185,12 @@ def _hits(bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
 
 
 @njit(cache=True, nogil=True)
-def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
-    """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its
-    entries (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows
-    to ``out`` and returns the count; with one row wanted (or found), it is the last one in sorted
-    order, else the first ``max_keep`` in sorted order. ``data`` is not read (the callers' signature).
-    """
+def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, stop_at):
+    """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its entries
+    (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows to ``out``
+    and returns the count (the count reached when it stops at ``stop_at`` > 0: is a row unique?); with
+    one row wanted (or found) it is the last in sorted order, else the first ``max_keep``. ``data`` is
+    not read (the callers' signature)."""
     d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
     if e <= s:
         return 0
@@ -213,6 +210,8 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep):
                 p = bits_d[i, nd] >> 32
                 if p > last_p:
                     last_p, last = p, i
+                if c == stop_at:
+                    return c
     if c == 0 or max_keep <= 0:
         return c
     if c == 1 or max_keep == 1:
@@ -231,7 +230,7 @@ def _count_many(data, entries, values, kvs, z0s, inv_hs, nb, los, his, max_keep,
     m = los.shape[0]
     counts = np.zeros(m, np.int64)
     for q in range(m):
-        counts[q] = _scan(data, entries, values, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep)
+        counts[q] = _scan(data, entries, values, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep, 0)
     return counts
 
 

@@ -13,7 +13,7 @@ Conventions (docs/architecture.md): unit vectors as rows, camera frame for
 observations and ICRS for the catalogue; angles and tolerances in radians. The
 database arguments ``orders`` and ``sdata`` are the k-vector's ``entries`` and
 ``values`` arrays (:class:`startrack.identify.ndkv.NDKVector`), passed on to
-:func:`_scan_unique` (the k-vector's pass of :func:`startrack.identify.ndkv._scan`, stopped at a second row).
+:func:`startrack.identify.ndkv._scan`.
 """
 
 from __future__ import annotations
@@ -21,39 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.ndkv import _ROW_MASK, BLOCK_SHIFT, _best_dim, _block_range, _inside
-
-
-@njit(cache=True, nogil=True)
-def _scan_unique(kvs, z0s, inv_hs, nb, entries, values, lo, hi, out):
-    """Whether one box holds exactly one database triangle (its row to ``out[0]``).
-
-    :func:`startrack.identify.ndkv._scan`'s pass over the box's best dimension, stopped at the
-    second row inside: a small camera triangle's box holds thousands of database triangles, and
-    the test needs only to know that there is more than one. Returns the count up to 2.
-    """
-    d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
-    if e <= s:
-        return 0
-    bits_d = entries[d]
-    vals_d = values[d]
-    nd = lo.shape[0]
-    sd = (d + 1) % nd
-    no_fence = np.empty(0)
-    c = 0
-    last = -1
-    for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, no_fence, sd, b, lo[sd], hi[sd])
-        for i in range(i0, i1):
-            if _inside(vals_d, bits_d, i, s, e, lo, hi):
-                c += 1
-                if c > 1:
-                    return c
-                last = i
-    if c == 1:
-        out[0] = bits_d[last, nd] & _ROW_MASK
-    return c
-
+from startrack.identify.ndkv import _scan
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
 _PERMS = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]], dtype=np.int64)
@@ -99,7 +67,8 @@ def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, i
     lo = srt - es
     hi = srt + es
     first = np.empty(1, np.int64)
-    if _scan_unique(kvs, z0s, inv_hs, nb, orders, sdata, lo, hi, first) != 1:
+    # the scan stops at a second triangle in the box: not unique (a small triangle's box holds thousands)
+    if _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, first, 1, 2) != 1:
         return False
     row = first[0]
     l2 = 0.0

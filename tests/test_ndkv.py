@@ -93,9 +93,9 @@ def test_round_trip_through_arrays_and_bad_input():
 
 
 def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
-    """NDSIA's unique-triangle test (:func:`startrack.identify.ndsia_kernels._scan_unique`): the count up to 2
-    of the full scan, and the box's row when it holds exactly one, against brute force."""
-    from startrack.identify.ndsia_kernels import _scan_unique
+    """The scan NDSIA's unique-triangle test makes (``stop_at=2``): the count up to 2 of the full scan, and
+    the box's row when it holds exactly one, against brute force."""
+    from startrack.identify.ndkv import _scan
 
     rng = np.random.default_rng(5)
     data = rng.uniform(0, 1, (20000, 3))
@@ -105,11 +105,12 @@ def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
     half = rng.uniform(0.0, 0.03, (q, 3)) ** 2 * 30  # many empty or single-row boxes, some crowded
     lo, hi = centre - half, centre + half
     counts, _ = kv.count_many(lo, hi, max_keep=1)
+    args = (kv.entries, kv.values, kv.kvs, kv.z0, kv.inv_h, kv.n_bins)
     seen = set()
     for t in range(q):
         want = _brute(data, lo[t], hi[t])
         out = np.full(1, -1, np.int64)
-        got = _scan_unique(kv.kvs, kv.z0, kv.inv_h, kv.n_bins, kv.entries, kv.values, lo[t], hi[t], out)
+        got = _scan(data, *args, lo[t], hi[t], out, 1, 2)
         assert got == min(want.size, 2) == min(counts[t], 2)
         if want.size == 1:
             assert out[0] == want[0]

@@ -5,9 +5,9 @@ sorts column ``d`` and, on an evenly spaced grid ``z_i = lo_d + i h_d`` (``i = 0
 Mortari's k-vector through the extreme values), the counts ``kv[d][i] = #{values < z_i}``. For a box
 ``[lo, hi]`` the sorted positions of the values inside ``[lo_d, hi_d]`` lie within
 ``kv[d][floor((lo_d - z_0)/h)] .. kv[d][floor((hi_d - z_0)/h) + 1]``, found in O(1), and the width of that
-window is an O(1) upper bound on the number of candidates of dimension ``d``. A query takes the dimension with the smallest window and checks
-its elements against every bound; they are stored in blocks ordered by a second dimension
-(:class:`NDKVector`), so that only those also within the second dimension's bounds are read.
+window is an O(1) upper bound on the number of candidates of dimension ``d``. A query takes the dimension
+with the smallest window and checks its elements against every bound; they are stored in blocks ordered by a
+second dimension (:class:`NDKVector`), so that only those also within the second dimension's bounds are read.
 
 The query loops are compiled with numba. Indices returned are rows of the
 data, in ascending order of the chosen dimension's values (not row order).

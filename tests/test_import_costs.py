@@ -31,7 +31,7 @@ def test_the_render_package_exports_on_first_use():
 
     assert Renderer.__module__ == "startrack.render.renderer" and callable(render_frame)
     with pytest.raises(AttributeError, match="no attribute"):
-        render.not_a_name  # noqa: B018
+        render.__getattr__("not_a_name")
 
 
 def test_poisson_tables_equal_scipy_stats():

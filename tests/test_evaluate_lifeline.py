@@ -56,8 +56,9 @@ def _start(tmp_path):
         else [sys.executable, "-c", "import sys; from startrack.cli import main; sys.exit(main())"]
     )
     err = open(tmp_path / "stderr.txt", "w")
+    # runs enough to be still running when the tests act (forked workers make ~200 runs a second here)
     proc = subprocess.Popen(
-        [*cmd, "evaluate", "paper/test1", "--runs", "200", "--workers", "2", "-o", str(tmp_path / "out")],
+        [*cmd, "evaluate", "paper/test1", "--runs", "5000", "--workers", "2", "-o", str(tmp_path / "out")],
         stdout=subprocess.DEVNULL,
         stderr=err,
         start_new_session=True,  # its own process group: SIGINT to the group is a terminal's Ctrl-C

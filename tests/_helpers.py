@@ -57,3 +57,35 @@ def modules_after(code: str) -> set[str]:
         check=True,
     )
     return set(json.loads(out.stdout.splitlines()[-1]))
+
+
+def trailed_scene_text(name: str, frames: int) -> str:
+    """A scene file's text: a 512×384 camera (f 900 px), a 16-bit sensor of no dark current, stars to Hp 7
+    (rendered to 7.5), no false stars, ``frames`` frames; the twin's trail tests add their [motion]."""
+    return (
+        f'[scene]\nname = "{name}"\n'
+        + """[camera]
+width_px = 512
+height_px = 384
+focal_length_px = 900.0
+[sensor]
+exposure_s = 1.0
+zero_point_photons_per_s = 3.0e6
+read_noise_e = 5.0
+dark_current_e_per_s = 0.0
+gain_e_per_adu = 2.0
+bias_adu = 100.0
+bit_depth = 16
+full_well_e = 1.0e8
+[optics]
+psf_sigma_px = 1.0
+[background]
+sky_e_per_s = 50.0
+[catalog]
+mag_limit = 7.0
+render_mag_limit = 7.5
+[false_stars]
+max_count = 0
+"""
+        + f"[frames]\ncount = {frames}\n"
+    )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _helpers import trailed_scene_text
 
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.motion_fit import motion_terms
@@ -19,34 +20,7 @@ from startrack.centroid import extract_centroids
 from startrack.render import Renderer
 from startrack.scene import parse_scene
 
-SCENE = """
-[scene]
-name = "trail-truth"
-[camera]
-width_px = 512
-height_px = 384
-focal_length_px = 900.0
-[sensor]
-exposure_s = 1.0
-zero_point_photons_per_s = 3.0e6
-read_noise_e = 5.0
-dark_current_e_per_s = 0.0
-gain_e_per_adu = 2.0
-bias_adu = 100.0
-bit_depth = 16
-full_well_e = 1.0e8
-[optics]
-psf_sigma_px = 1.0
-[background]
-sky_e_per_s = 50.0
-[catalog]
-mag_limit = 7.0
-render_mag_limit = 7.5
-[false_stars]
-max_count = 0
-[frames]
-count = 3
-"""
+SCENE = trailed_scene_text("trail-truth", 3)
 ATTITUDES = [(83.8, -5.4, 30.0), (200.0, 40.0, 100.0), (300.0, -30.0, 200.0)]
 RATE_DEG_S = np.array([0.12, -0.08, 0.6])  # trails of ~3.4 px from x/y plus up to ~3 px of roll at the corners
 

@@ -16,6 +16,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from _helpers import trailed_scene_text
 from scipy.special import erf
 
 from startrack.app.twin.concentration import box_and_aperture, box_magnitude, star_concentration, truth_matched
@@ -28,34 +29,7 @@ from startrack.centroid import extract_centroids
 from startrack.render import Renderer
 from startrack.scene import parse_scene
 
-SCENE = """
-[scene]
-name = "trailed-twin"
-[camera]
-width_px = 512
-height_px = 384
-focal_length_px = 900.0
-[sensor]
-exposure_s = 1.0
-zero_point_photons_per_s = 3.0e6
-read_noise_e = 5.0
-dark_current_e_per_s = 0.0
-gain_e_per_adu = 2.0
-bias_adu = 100.0
-bit_depth = 16
-full_well_e = 1.0e8
-[optics]
-psf_sigma_px = 1.0
-[background]
-sky_e_per_s = 50.0
-[catalog]
-mag_limit = 7.0
-render_mag_limit = 7.5
-[false_stars]
-max_count = 0
-[frames]
-count = 2
-"""
+SCENE = trailed_scene_text("trailed-twin", 2)
 ATTITUDES = [(83.8, -5.4, 30.0), (200.0, 40.0, 100.0)]
 RATES_DEG_S = [np.array([0.5, 0.0, 0.0]), np.array([0.3, -0.4, 0.0])]  # 7.9 px along y; 7.9 px at -53°
 

@@ -50,9 +50,10 @@ def isolated(x_px, y_px, all_x_px, all_y_px, radius_px: int) -> np.ndarray:
     return d.min(axis=1) > radius_px + 6 + ISOLATION_MARGIN_PX
 
 
-def box_and_aperture(image, x_px, y_px, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) each: the 3×3 box's and the aperture's (r ≤ R) sums at (x, y) (px) less the annulus mean
-    (module docstring), ADU; NaN where the annulus leaves the image."""
+def star_stamps(image, x_px, y_px, radius_px: int):
+    """``(n, rr, ann, stamps)``: the number of stars, the stamp's radii (px) about its centre pixel, the
+    background annulus (R + 2 … R + 6 px) and the ``(k, stamp)`` of each star at (x, y) (px, rounded) whose
+    annulus lies inside the image (colour images averaged to grey)."""
     img = np.asarray(image, float)
     if img.ndim == 3:
         img = img.mean(axis=2)
@@ -61,13 +62,24 @@ def box_and_aperture(image, x_px, y_px, radius_px: int) -> tuple[np.ndarray, np.
     half = R + 6
     yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
     rr = np.hypot(xx, yy)
-    ap, ann = rr <= R, (rr >= R + 2) & (rr <= R + 6)
+    ann = (rr >= R + 2) & (rr <= R + 6)
     xi = np.round(np.asarray(x_px, float)).astype(np.int64)
     yi = np.round(np.asarray(y_px, float)).astype(np.int64)
-    box, flux = np.full(xi.size, np.nan), np.full(xi.size, np.nan)
     inside = (xi >= half) & (xi < w - half) & (yi >= half) & (yi < h - half)
-    for k in np.flatnonzero(inside):
-        s = img[yi[k] - half : yi[k] + half + 1, xi[k] - half : xi[k] + half + 1]
+    stamps = (
+        (k, img[yi[k] - half : yi[k] + half + 1, xi[k] - half : xi[k] + half + 1]) for k in np.flatnonzero(inside)
+    )
+    return xi.size, rr, ann, stamps
+
+
+def box_and_aperture(image, x_px, y_px, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) each: the 3×3 box's and the aperture's (r ≤ R) sums at (x, y) (px) less the annulus mean
+    (module docstring), ADU; NaN where the annulus leaves the image."""
+    n, rr, ann, stamps = star_stamps(image, x_px, y_px, radius_px)
+    ap = rr <= int(radius_px)
+    half = rr.shape[0] // 2
+    box, flux = np.full(n, np.nan), np.full(n, np.nan)
+    for k, s in stamps:
         b = float(s[ann].mean())
         flux[k] = float(s[ap].sum()) - b * int(ap.sum())
         box[k] = float(s[half - 1 : half + 2, half - 1 : half + 2].sum()) - 9.0 * b

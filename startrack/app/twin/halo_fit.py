@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.app.twin.concentration import star_stamps
+
 #: a halo must lower the stacked profile's sum of squared residuals by this factor over one Gaussian
 MIN_GAIN = 2.0
 #: and hold at least this share of the light
@@ -25,23 +27,12 @@ MIN_FRACTION = 0.03
 def encircled_profiles(image, x_px, y_px, radius_px: int) -> np.ndarray:
     """(N, R) ``e(r)`` at r = 1 … R px of the stars at (x, y) (px): the background-subtracted light within r
     over that within R (the annulus R + 2 … R + 6 px gives the background); NaN rows off the image."""
-    img = np.asarray(image, float)
-    if img.ndim == 3:
-        img = img.mean(axis=2)
-    h, w = img.shape
     R = int(radius_px)
-    half = R + 6
-    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
-    rr = np.hypot(xx, yy)
-    ann = (rr >= R + 2) & (rr <= R + 6)
+    n, rr, ann, stamps = star_stamps(image, x_px, y_px, R)
     masks = np.stack([rr <= r for r in range(1, R + 1)])  # (R, S, S)
     counts = masks.sum(axis=(1, 2))
-    xi = np.round(np.asarray(x_px, float)).astype(np.int64)
-    yi = np.round(np.asarray(y_px, float)).astype(np.int64)
-    out = np.full((xi.size, R), np.nan)
-    inside = (xi >= half) & (xi < w - half) & (yi >= half) & (yi < h - half)
-    for k in np.flatnonzero(inside):
-        s = img[yi[k] - half : yi[k] + half + 1, xi[k] - half : xi[k] + half + 1]
+    out = np.full((n, R), np.nan)
+    for k, s in stamps:
         e = np.einsum("rij,ij->r", masks, s) - float(s[ann].mean()) * counts
         if e[-1] > 0:
             out[k] = e / e[-1]

@@ -33,6 +33,7 @@ import io
 import json
 import struct
 import sys
+import time
 import zipfile
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from startrack.cachedir import ENV_MAX_MB, prune, touch
-from startrack.io_util import atomic_path, cache_dir
+from startrack.io_util import atomic_path, cache_dir, notice
 
 _KEY_FIELD = "__cache_key__"
 CONTAINER_VERSION = 2
@@ -359,6 +360,7 @@ def cached_arrays(
     version: int = 1,
     validate: Callable[[dict], bool] | None = None,
     use_cache: bool = True,
+    what: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Return the arrays built by ``build()``, memory-mapped from the on-disk cache when it is valid.
 
@@ -382,6 +384,10 @@ def cached_arrays(
         whole array reads it from disk.
     use_cache : bool
         ``False`` always builds and neither reads nor writes the cache.
+    what : str, optional
+        What the database is, for the notices of a build for the cache (a build takes seconds:
+        :func:`startrack.io_util.notice` says it started and how long it took); default
+        ``"the <name> database"``.
 
     Returns
     -------
@@ -404,6 +410,10 @@ def cached_arrays(
         arrays = _read(path, key_text, validate)
         if arrays is not None:
             return arrays
+    what = what or f"the {name} database"
+    if path is not None:
+        notice(f"building {what} (once: it is cached for later runs in {path.parent}) ...")
+    t0 = time.perf_counter()
     built = {_KEY_FIELD: np.array(key_text), **build()}
     names = list(built)
     for k in names[1:]:
@@ -418,6 +428,7 @@ def cached_arrays(
                 arrays = None
             if arrays is not None:
                 arrays.pop(_KEY_FIELD, None)
+                notice(f"built {what} in {time.perf_counter() - t0:.1f} s ({path.stat().st_size / 1e6:.0f} MB)")
                 return arrays
         if len(built) != len(names):  # the write failed part way, its members gone: built again, in memory
             built = {_KEY_FIELD: None, **build()}

@@ -185,6 +185,7 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         version=FORMAT_VERSION,
         validate=validate,
         use_cache=use_cache,
+        what=f"the Pyramid pair database of {len(catalog):,} stars, pairs up to {ang:.3g}°",
     )
     kv = KVector.from_arrays(arrays, scan=False, sorted_values=arrays["pair_angle_rad"])  # built or validated
     return PyramidDatabase(

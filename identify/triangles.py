@@ -408,6 +408,7 @@ def build_triangle_database(
         version=FORMAT_VERSION,
         validate=lambda a: _validate_arrays(a, len(catalog)),
         use_cache=use_cache,
+        what=f"the NDSIA triangle database of {len(catalog):,} stars, field {np.degrees(fov_rad):.3g}°",
     )
     if "seconds" in built:
         built["seconds"] = time.perf_counter() - t0

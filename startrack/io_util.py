@@ -1,13 +1,18 @@
-"""Small file helpers: atomic writes and the cache folder.
+"""Small file helpers: atomic writes, the cache folder, and notices on stderr.
 
 Every file startrack writes goes to a temporary name in the same folder and
 is renamed into place, so a crash never leaves a half-written file.
+
+:func:`notice` prints what a user should know about a pause (a database built on
+first use, seconds long) on stderr; the command line's ``--quiet`` turns notices
+off (:func:`set_notices`), errors are printed regardless.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -38,6 +43,22 @@ def cache_dir() -> Path:
             f"{where} cannot be created ({exc.strerror}): point STARTRACK_CACHE_DIR at a writable folder"
         ) from None
     return d
+
+
+_NOTICES = {"on": True}
+
+
+def set_notices(on: bool) -> bool:
+    """Turn :func:`notice` on or off for this process; returns the previous setting."""
+    was = _NOTICES["on"]
+    _NOTICES["on"] = bool(on)
+    return was
+
+
+def notice(text: str) -> None:
+    """``startrack: text`` on stderr (flushed), unless notices are off (:func:`set_notices`)."""
+    if _NOTICES["on"]:
+        print(f"startrack: {text}", file=sys.stderr, flush=True)
 
 
 @contextmanager

@@ -103,6 +103,25 @@ def test_cache_hit_is_memory_mapped(cache_env):
     assert all(np.array_equal(again[k], v) for k, v in _arrays().items())
 
 
+def test_a_build_for_the_cache_says_so_unless_notices_are_off(cache_env, capsys):
+    from startrack.io_util import set_notices
+
+    _, calls, build = cache_env
+    cached_arrays("demo", {"k": 7}, build, what="the demo table")
+    err = capsys.readouterr().err.splitlines()
+    assert len(calls) == 1 and len(err) == 2
+    assert err[0].startswith("startrack: building the demo table") and str(cache_env[0]) in err[0]
+    assert err[1].startswith("startrack: built the demo table in ") and err[1].endswith(" MB)")
+    cached_arrays("demo", {"k": 7}, build)  # a hit: silent
+    assert capsys.readouterr().err == ""
+    was = set_notices(False)
+    try:
+        cached_arrays("demo", {"k": 8}, build)  # a miss with notices off (--quiet): built, silent
+    finally:
+        set_notices(was)
+    assert len(calls) == 2 and capsys.readouterr().err == ""
+
+
 def test_corrupt_or_stale_files_are_rebuilt(cache_env):
     tmp_path, calls, build = cache_env
     key = {"catalog": "abc", "angle": 29.0}

@@ -261,6 +261,10 @@ def main(argv=None) -> int:
     parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     _lenient_streams()
+    from startrack.io_util import set_notices
+
+    # a database built on first use says so on stderr, unless --quiet (restored: main may be called in-process)
+    notices_were = set_notices(not getattr(args, "quiet", False))
     try:
         return int(args.func(args) or 0)
     except CliError as exc:
@@ -276,6 +280,8 @@ def main(argv=None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    finally:
+        set_notices(notices_were)
 
 
 def _os_error_text(exc: OSError) -> str:

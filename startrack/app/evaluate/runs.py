@@ -40,6 +40,12 @@ def _run_chunk(case: TestCase, runs: range, config: EvalConfig, kind: str = "run
     return kind, out
 
 
+WARM_FRAMES = 1
+"""Frames identified per test and algorithm by :func:`_warm`. One loads every database and kernel a
+test's algorithm uses; a second cost a 30-run evaluation ~0.3 s (~8 % of its wall time) and did not
+lower the first timed runs' times (their mean within 0.1 ms of the later runs' either way)."""
+
+
 def _warm(config: EvalConfig, cases) -> None:
     """Build databases and compile numba kernels before any timed identification (own seeds, not the runs')."""
     from startrack.render.vectors import observe_scene_vectors
@@ -48,7 +54,7 @@ def _warm(config: EvalConfig, cases) -> None:
         parts = state.scene_parts(case.scene)
         for alg in config.algorithms:
             s = state.solver_for(case.scene, alg, extend=config.extend)
-            for k in range(2):
+            for k in range(WARM_FRAMES):
                 rng = np.random.default_rng([2**31 - 1, k])
                 obs = observe_scene_vectors(
                     case.scene,

@@ -28,6 +28,7 @@ from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import (
+    bit_depth_term,
     centroid_noise_term,
     false_star_sigma_term,
     flux_scatter_term,
@@ -249,8 +250,10 @@ def fit_scene(
     low_bit = any(Path(p).suffix.lower() in (".jpg", ".jpeg") for p in read_paths) or all(
         h is not None and h.bytes_per_sample == 1 for h in headers
     )
-    sensor = fit_sensor(frames, low_bit, bias_adu)
-    sky, gradient, sky_frames = sky_and_gradient(frames, sensor, t_frames)
+    tone, lin_frames = _tone_curve(frames, ident, headers, solver, camera, low_bit)
+    lin_ident = [f for f in lin_frames if f.identified]
+    sensor = fit_sensor(lin_frames, low_bit, bias_adu)
+    sky, gradient, sky_frames = sky_and_gradient(lin_frames, sensor, t_frames)
     g = float(sensor.gain.value)
     W, H = camera.width_px, camera.height_px
     optics = optics_terms(ident, W, H)
@@ -265,11 +268,12 @@ def fit_scene(
         optics["psf_sigma_px"] = halo.pop("psf_halo_core_sigma_px")  # the scene needs the halo wider than the core
     halo.pop("psf_halo_core_sigma_px", None)
     optics.update(halo)
-    phot, phot_terms = photometry_terms(ident, g, t_ident, W, H)
-    mags = magnitude_terms(ident, phot, g, t_ident)
-    hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(frames, t_frames)], W)
+    phot, phot_terms = photometry_terms(lin_ident, g, t_ident, W, H)
+    mags = magnitude_terms(lin_ident, phot, g, t_ident)
+    hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(lin_frames, t_frames)], W)
     hot_terms, hot_rates = hot_pixel_terms(hot, len(frames))
-    out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma_term(phot_terms["linearity"]))
+    gamma = gamma_term(phot_terms["linearity"], tone, low_bit)
+    out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma)
     files = side_files(output)
     write_hot_pixel_csv(files["hot_pixels"], hot, hot_rates)
     sections = _sections(
@@ -313,6 +317,7 @@ def fit_scene(
         report["estimates"]["diagnostics.false_star_sigma_px"] = compact.to_dict()
     report["motion"] = motion_report
     report["faint_end"] = None if faint is None else _faint_end_row(faint)
+    report["tone_curve"] = _tone_curve_row(tone, gamma)
     own = iter(rates)
     for row in report["frames"]:
         row["angular_rate_deg_per_s"] = next(own) if row["identified"] else None
@@ -331,6 +336,38 @@ def _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
         match_box_magnitude(output, sections, header, ident, t_ident, **cond)
     else:
         match_psf(output, sections, header, ident, t_ident, **cond)
+
+
+def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
+    """``(fit, frames)``: the tone curve's fit (:mod:`startrack.app.twin.tone_curve`; None: too few stars) and the
+    frames in the sensor's linear ADU for the γ the scene gets (:mod:`startrack.app.twin.linear_domain`; the
+    frames themselves where it is 1)."""
+    from startrack.app.twin.linear_domain import linear_frame
+    from startrack.app.twin.tone_curve import gamma_estimate, measure_tone_curve
+
+    full = float(2 ** int(bit_depth_term(frames, headers).value) - 1)
+    tone, samples = measure_tone_curve(ident, solver.deep_catalog, camera, full)
+    g = float(gamma_estimate(tone, low_bit).value)
+    if g == 1.0:
+        return tone, frames
+    own = {id(f): s for f, s in zip(ident, samples)}
+    return tone, [linear_frame(f, g, full, own.get(id(f))) for f in frames]
+
+
+def _tone_curve_row(fit, gamma: Estimate) -> dict | None:
+    """The tone curve's fit for the report (None: not fitted) and the γ written."""
+    if fit is None:
+        return None
+    return {
+        "gamma_fitted": fit.gamma,
+        "sigma": fit.sigma,
+        "gamma_written": float(gamma.value),
+        "slope_at_gamma_1": fit.slope_linear,
+        "frames": fit.n_frames,
+        "bins": fit.n_bins,
+        "stars": fit.n_stars,
+        "jackknife": [float(v) for v in fit.jackknife],
+    }
 
 
 def _faint_end_row(fit) -> dict:

@@ -198,16 +198,18 @@ def flux_slope(fit, hp_mag) -> tuple[float, float]:
     return float(1.0 + coef[1]), float(np.sqrt(cov[1, 1]))
 
 
-def gamma_term(linearity) -> Estimate:
-    """``[output] gamma``: 1, assumed, with the flux–magnitude slope in the note as a check of linearity.
+def gamma_term(linearity, tone=None, low_bit: bool = True) -> Estimate:
+    """``[output] gamma``: from the forced aperture photometry of the tone curve's fit ``tone``
+    (:func:`startrack.app.twin.tone_curve.gamma_estimate`), the flux–magnitude slope ``linearity`` quoted as a
+    check; 1, assumed, without a fit.
 
     The slope is not turned into a gamma: faint detections are biased bright (only the stars that
-    fluctuate up pass the threshold), which lowers it on linear frames too (ESA's 16-bit frames: 0.95).
+    fluctuate up pass the threshold), which lowers it on linear frames too (ESA's 16-bit frames: 0.95),
+    and one zero point over frames of several gains mixes them (granasat_dmk: 0.81).
     """
-    s, sig = linearity
-    if not np.isfinite(sig):
-        return assumed(1.0, "tone curve not estimated (too few stars over too narrow a magnitude range)")
-    return assumed(1.0, f"a linear response taken; flux-magnitude slope {s:.3f} ± {sig:.3f} (1: linear)")
+    from startrack.app.twin.tone_curve import gamma_estimate
+
+    return gamma_estimate(tone, low_bit, linearity)
 
 
 def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
@@ -373,13 +375,19 @@ def output_terms(paths, headers, frames, dark_subtract, gamma: Estimate | None =
         rgb, None, "measured", f"{int(np.median(channels)) if channels else 1} channel(s) in the files"
     )
     out["dark_subtract_adu"] = dark_subtract
+    out["bit_depth"] = bit_depth_term(frames, headers)
+    return out
+
+
+def bit_depth_term(frames, headers) -> Estimate:
+    """``[sensor] bit_depth``: the fewest of 8, 10, 12, 14, 16 bits that hold the frames' largest value (8 where
+    every file stores one byte a sample)."""
     top = max(f.max_adu for f in frames)
     bits = next((b for b in (8, 10, 12, 14, 16) if top <= 2**b - 1), 16)
     bps = [h.bytes_per_sample for h in headers if h is not None]
     if bps and max(bps) == 1:
         bits = 8
-    out["bit_depth"] = Estimate(bits, None, "measured", f"largest value in the frames {top:g} ADU")
-    return out
+    return Estimate(bits, None, "measured", f"largest value in the frames {top:g} ADU")
 
 
 __all__ = [
@@ -394,5 +402,6 @@ __all__ = [
     "flux_slope",
     "false_magnitude_range",
     "gamma_term",
+    "bit_depth_term",
     "jpeg_quality",
 ]

@@ -194,7 +194,32 @@ class _Verifier:
         return counts
 
     def verify(self, obs3, rows3):
-        """Full verification of the hypothesis obs3 -> rows3; returns (obs, rows, R, scale) or None."""
+        """Full verification of the hypothesis obs3 -> rows3; returns (obs, rows, R, scale) or None.
+
+        Compiled (:func:`startrack.identify.verify_kernels._verify_kernel`, one pass); :meth:`verify_numpy`
+        is the version it is tested against.
+        """
+        from startrack.identify.verify_kernels import _verify_kernel
+
+        ok, obs, rows, R, scale = _verify_kernel(
+            self.t_obs,
+            self.lo,
+            self.hi,
+            float(self.chord),
+            np.ascontiguousarray(self.t_obs[obs3]),
+            np.ascontiguousarray(self.r_db[rows3], dtype=np.float64),
+            self.r,
+            float(self.sigma),
+            float(self.n_sigma),
+            float(self.oa),
+            float(self.focal_fraction),
+            int(self.min_matches),
+            float(self.min_fraction),
+        )
+        return (obs, rows, R, float(scale)) if ok else None
+
+    def verify_numpy(self, obs3, rows3):
+        """:meth:`verify` in numpy and the matching kernels: returns (obs, rows, R, scale) or None."""
         t3 = self.t_obs[obs3]
         v3 = _from_tangent(t3)
         r3 = self.r_db[rows3]

@@ -262,6 +262,7 @@ KERNEL_MODULES = (
     "startrack.identify.radix",
     "startrack.identify.robust_kernels",
     "startrack.identify.triangle_kernels",
+    "startrack.identify.verify_kernels",
     "startrack.render.sensor_kernels",
 )
 

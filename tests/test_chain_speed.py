@@ -2,7 +2,7 @@
 
 A Pyramid search stopped and resumed examines the same triples with the same counts and answer as
 one run; the chain's bounded first Pyramid attempt loses no frame that Pyramid or NDSIA identifies;
-the compiled per-triangle tolerance equals its numpy reference.
+the compiled per-triangle tolerance, screen and verification equal their numpy references.
 """
 
 import numpy as np
@@ -78,9 +78,10 @@ def _pairs(obs, rows):
     return sorted(zip(np.asarray(obs).tolist(), np.asarray(rows).tolist()))
 
 
-def test_compiled_screen_and_matches_equal_numpy(monkeypatch):
+def test_compiled_screen_verify_and_matches_equal_numpy(monkeypatch):
     """On drifted frames every hypothesis the robust NDSIA screens gets the count of the array version,
-    and every verification's matches are those of the KD-tree version."""
+    every compiled verification the outcome, matches, attitude and scale of the numpy one, and every
+    match in that one those of the KD-tree version."""
     from startrack.app.solver import Solver, SolverConfig
     from startrack.identify.robust import identify_ndsia_robust
     from startrack.identify.robust_verify import _Verifier
@@ -110,7 +111,21 @@ def test_compiled_screen_and_matches_equal_numpy(monkeypatch):
         assert _pairs(*out) == _pairs(*self._match_obs_numpy(R, scale, tol))
         return out
 
-    seen_match = []
+    verify = _Verifier.verify
+
+    def verify_both(self, obs3, rows3):
+        out = verify(self, obs3, rows3)
+        ref = self.verify_numpy(obs3, rows3)
+        assert (out is None) == (ref is None)
+        if out is not None:
+            assert np.array_equal(out[0], ref[0]) and np.array_equal(out[1], ref[1])
+            # the same formulas; the small products and SVDs of two BLAS/LAPACK builds differ in the last bits
+            assert np.allclose(out[2], ref[2], rtol=0, atol=1e-13) and abs(out[3] - ref[3]) < 1e-13
+            seen_verified.append(1)
+        return out
+
+    seen_match, seen_verified = [], []
+    monkeypatch.setattr(_Verifier, "verify", verify_both)
     monkeypatch.setattr(_Verifier, "screen", both)
     monkeypatch.setattr(_Verifier, "_match", match_both)
     monkeypatch.setattr(_Verifier, "_match_obs", match_obs_both)
@@ -126,4 +141,17 @@ def test_compiled_screen_and_matches_equal_numpy(monkeypatch):
             oa_offset_rad=15.0 / NOM.focal_length_px,
         )
         n_ok += res.ok
-    assert sum(seen) >= 20 and len(seen_match) >= 2 * n_ok and n_ok >= 6
+    assert sum(seen) >= 20 and len(seen_match) >= 2 * n_ok and n_ok >= 6 and len(seen_verified) >= n_ok
+
+
+def test_pairwise_sums_are_numpys_to_the_bit():
+    """The verification's scale fit sums as numpy does: blocks of 8 partial sums, long runs split in two."""
+    from startrack.identify.verify_kernels import _np_sum_products, _pairwise_sum
+
+    rng = np.random.default_rng(11)
+    for n in [*range(0, 140), 255, 256, 257, 1000, 4099]:
+        a = rng.standard_normal(n) * 10.0 ** rng.integers(-8, 8, n)  # wide range: the order shows
+        assert _pairwise_sum(a, 0, n) == np.sum(a)
+        x = a[: n - n % 2].reshape(-1, 2)
+        y = rng.standard_normal(x.shape)
+        assert _np_sum_products(np.ascontiguousarray(x), y) == np.sum(x * y)

@@ -235,6 +235,24 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert "test 1" in capsys.readouterr().out
 
 
+def test_ctrl_c_while_the_report_is_written_says_how_to_finish(tmp_path, capsys, monkeypatch):
+    import startrack.app.evaluate as ev
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev, "write_report", interrupted)
+    out = tmp_path / "report"
+    argv = ["evaluate", str(PAPER_DIR / "test1.toml"), "--runs", "2", "--algorithms", "pyramid", "--no-progress"]
+    assert cli_main([*argv, "-o", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted (Ctrl-C) before the report was complete" in err and "--resume" in err
+    assert not (out / "results.json").exists() and len(list((out / "chunks").glob("*.json"))) >= 1
+    monkeypatch.undo()
+    assert cli_main([*argv, "--resume", "-o", str(out)]) == 0  # the runs kept: the report written from them
+    assert "resumed from" in capsys.readouterr().err and (out / "results.json").is_file()
+
+
 def test_image_level_same_attitudes_and_peers():
     cases = ev.discover_tests(PAPER_DIR, "1")
     cfg = ev.EvalConfig(

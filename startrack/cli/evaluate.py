@@ -336,13 +336,25 @@ def _check_recording(args, cases, out: Path) -> None:
 
 
 def _run(args, cases, config, out: Path, workers: int, v) -> int:
+    try:
+        return _run_and_report(args, cases, config, out, workers, v)
+    except _Stop as stop:
+        return stop.code
+    except KeyboardInterrupt:
+        # after the last run (the runs' own Ctrl-C is reported by _evaluate): the pool's end, the report
+        print(
+            f"startrack evaluate: interrupted (Ctrl-C) before the report was complete; the finished runs are in "
+            f"{out / 'chunks'}: the same command with --resume writes it without running them again",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _run_and_report(args, cases, config, out: Path, workers: int, v) -> int:
     from startrack.app.evaluate import write_report
     from startrack.app.evaluate.runs import PARTIAL_NAME
 
-    try:
-        result = _evaluate(cases, config, args, out, workers)
-    except _Stop as stop:
-        return stop.code
+    result = _evaluate(cases, config, args, out, workers)
     if result.resumed_chunks:
         print(
             f"startrack evaluate: resumed from {result.resumed_chunks} chunk file(s) in {out / 'chunks'}",

@@ -33,7 +33,8 @@ import numpy as np
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
-from startrack.identify.ndkv import FENCE, NDKVector, default_bins, dimension_pieces
+from startrack.identify.ndkv import FENCE, NDKVector
+from startrack.identify.ndkv_build import default_bins, dimension_pieces
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
@@ -189,7 +190,7 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     memory-mapped as it is used, with no conversion or derivation on loading).
 
     The entries (:meth:`NDKVector.build`'s, with ``orders`` its sorting permutations when given) are
-    made in pieces of :data:`~startrack.identify.ndkv.CHUNK` sorted positions as they are written
+    made in pieces of :data:`~startrack.identify.ndkv_build.CHUNK` sorted positions as they are written
     (:class:`~startrack.identify.cache.Pieces`), one dimension's order at a time, and the k-vector's
     counts and fence with them, from the angles as the file holds them: a build holds one piece of
     the entries, not a dimension's or all, and neither its angles nor its stars once they are written

@@ -257,6 +257,7 @@ KERNEL_MODULES = (
     "startrack.identify.extend_kernels",
     "startrack.identify.kvector",
     "startrack.identify.ndkv",
+    "startrack.identify.ndkv_build",
     "startrack.identify.ndsia_kernels",
     "startrack.identify.pyramid_kernels",
     "startrack.identify.radix",

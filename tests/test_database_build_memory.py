@@ -12,7 +12,8 @@ import pytest
 
 from startrack.identify import cache as cache_mod
 from startrack.identify.kvector import KVector, build_kvector, kvector_of_sorted
-from startrack.identify.ndkv import CHUNK, NDKVector, dimension_arrays, dimension_pieces
+from startrack.identify.ndkv import NDKVector
+from startrack.identify.ndkv_build import CHUNK, dimension_arrays, dimension_pieces
 
 
 def _old_entries(data, od, d):

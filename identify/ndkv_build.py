@@ -1,0 +1,131 @@
+"""Building the n-dimensional k-vector's per-dimension arrays (:class:`startrack.identify.ndkv.NDKVector`).
+
+A dimension's part is its sorting permutation's k-vector counts on an evenly spaced grid
+(:func:`_kvector_row`) and its entries: every point's values and packed (sorted position, row),
+in blocks of :data:`startrack.identify.ndkv.BLOCK` sorted positions each ordered by the next
+dimension's value, with a fence of every :data:`startrack.identify.ndkv.FENCE`-th secondary value
+(:func:`_entries_chunk`, compiled). :func:`dimension_pieces` yields the entries in pieces of
+:data:`CHUNK` positions, so that a large database is written to its cache piece by piece
+(:class:`startrack.identify.cache.Pieces`) instead of being held whole; :func:`dimension_arrays`
+gives them in one array. The queries are in :mod:`startrack.identify.ndkv`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from startrack.compiled import njit
+from startrack.identify.ndkv import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
+from startrack.identify.radix import radix_order
+
+_BUILD_BLOCKS = 16  # blocks per piece of the entries
+
+
+def _check_orders(orders, data) -> None:
+    nd, m = orders.shape
+    if m and (data.shape != (m, nd) or int(orders.min()) < 0 or int(orders.max()) >= m):
+        raise ValueError(f"orders {orders.shape} do not index the rows of data {data.shape}")
+
+
+@njit(cache=True, nogil=True)
+def _entries_chunk(data, od, d, c0, c1, bits, vals):
+    """Dimension ``d``'s entries of sorted positions ``[c0, c1)`` (``c0`` a multiple of :data:`BLOCK`) into
+    ``bits`` (c1 - c0, n + 1) int64 and its float64 view ``vals``: each block by the secondary value
+    (stable: ties by position); one gather of each point's row, then the block's permutation."""
+    nd = data.shape[1]
+    sd = (d + 1) % nd
+    rows_v = np.empty((1 << BLOCK_SHIFT, nd))
+    key = np.empty(1 << BLOCK_SHIFT)
+    order = np.empty(1 << BLOCK_SHIFT, np.int64)
+    for bs in range(c0, c1, 1 << BLOCK_SHIFT):
+        n = min(bs + (1 << BLOCK_SHIFT), c1) - bs
+        for t in range(n):
+            r = od[bs + t]
+            for dd in range(nd):
+                rows_v[t, dd] = data[r, dd]
+            key[t] = rows_v[t, sd]
+        local = order[:n]
+        radix_order(key[:n], local, 8)  # a stable sort's order (a mergesort's)
+        w0 = bs - c0
+        for t in range(n):
+            q = local[t]
+            for dd in range(nd):
+                vals[w0 + t, dd] = rows_v[q, dd]
+            bits[w0 + t, nd] = ((bs + q) << 32) | od[bs + q]
+
+
+CHUNK = _BUILD_BLOCKS * BLOCK
+"""Sorted positions per piece of :func:`dimension_pieces` (a multiple of :data:`FENCE`)."""
+
+
+def dimension_pieces(data, d: int, n_bins: int, od=None):
+    """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous, finite), its
+    entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
+    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 1) int64, one buffer refilled: use each before
+    the next) and fills ``fence_d``. ``od``: the sorting permutation (default ``np.argsort(data[:, d])``)."""
+    m, nd = data.shape
+    od = np.argsort(data[:, d]) if od is None else np.ascontiguousarray(od, dtype=np.int64)
+    kvs_d = np.empty(n_bins + 2, np.int64)
+    line = _kvector_row(data[od, d], n_bins, kvs_d)
+    fence_d = np.empty(-(-m // FENCE))
+    sd = (d + 1) % nd
+
+    def pieces():
+        buf = np.empty((min(CHUNK, m), nd + 1), np.int64)
+        for c0 in range(0, m, CHUNK):
+            c1 = min(c0 + CHUNK, m)
+            bits = buf[: c1 - c0]
+            vals = bits.view(np.float64)
+            _entries_chunk(data, od, d, c0, c1, bits, vals)
+            fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]
+            yield bits
+
+    return kvs_d, line, fence_d, pieces
+
+
+def dimension_arrays(data, d: int, n_bins: int, od=None, out=None):
+    """:func:`dimension_pieces` in one array: ``(entries_d (M, n + 1) int64, kvs_d (n_bins + 2,) int64, z0,
+    inv_h, fence_d)``, the entries written to ``out`` when given."""
+    kvs_d, (z0, inv_h), fence_d, pieces = dimension_pieces(data, d, n_bins, od)
+    entries_d = np.empty((data.shape[0], data.shape[1] + 1), np.int64) if out is None else out
+    for c0, piece in zip(range(0, data.shape[0], CHUNK), pieces()):
+        entries_d[c0 : c0 + piece.shape[0]] = piece
+    return entries_d, kvs_d, z0, inv_h, fence_d
+
+
+def default_bins(m: int) -> int:
+    """Grid intervals per dimension of :meth:`NDKVector.build`'s default."""
+    return max(1, m // 16)
+
+
+def _kvector_row(s, nb: int, out) -> tuple[float, float]:
+    """k-vector counts ``out`` (nb + 2,) of the sorted values ``s`` (M,); returns the grid's (z0, inv_h)."""
+    m = s.shape[0]
+    out[nb + 1] = m
+    if not m:
+        out[: nb + 1] = 0
+        return 0.0, 1.0
+    lo, hi = float(s[0]), float(s[-1])
+    span = hi - lo
+    # widen by a few ulps so that both extremes fall strictly inside the grid
+    pad = 4 * np.finfo(float).eps * max(abs(lo), abs(hi), 1.0)
+    lo -= pad
+    span += 2 * pad
+    grid = lo + np.arange(nb + 1) * (span / nb)
+    out[: nb + 1] = np.searchsorted(s, grid, side="left")
+    return lo, nb / span
+
+
+def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
+    """``(entries (n, M, n + 1) int64, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
+    with per-dimension sorting permutations ``orders`` (n, M): see :class:`NDKVector` (a build step)."""
+    _check_orders(orders, data)
+    nd, m = orders.shape
+    entries = np.empty((nd, m, nd + 1), np.int64)
+    fence = np.empty((nd, -(-m // FENCE)))
+    for d in range(nd):
+        fence[d] = dimension_arrays(data, d, 1, orders[d], out=entries[d])[4]
+    return entries, fence
+
+
+__all__ = ["CHUNK", "default_bins", "dimension_arrays", "dimension_pieces"]

@@ -140,3 +140,66 @@ def test_bad_input_gives_no_fit_and_an_assumed_linear_response(catalog):
     img = np.zeros((480, 640))
     got = frame_samples(img, catalog.subset(np.zeros(0, np.int64)), far, r.actual, RADIUS_PX)
     assert got is None
+
+
+def _gain_samples(scales, catalog, seed: int = 21):
+    """Frames of one camera whose zero points differ by ``scales`` (a folder mixing gains)."""
+    base = parse_scene(SCENE.format(gamma=1.0, seed=seed), "gains")
+    out = []
+    for i, s in enumerate(scales):
+        sc = base.with_section("sensor", zero_point_photons_per_s=base.sensor.zero_point_photons_per_s * s)
+        r = Renderer(sc, catalog)
+        fr = r.render_index(i)
+        out.append(frame_samples(fr.image, catalog, np.asarray(fr.truth["R_cam_icrs"]), r.actual, RADIUS_PX))
+    return out
+
+
+def test_frames_at_other_gains_get_their_own_zero_point_and_one_setting_keeps_one(catalog):
+    from startrack.app.twin.frame_gain import MIN_SPREAD_MAG, frame_scales
+    from startrack.app.twin.tone_curve import frame_offsets_mag
+
+    scales = [1.0, 2.5, 0.4, 1.0, 6.0]
+    samples = _gain_samples(scales, catalog)
+    dm, sig = frame_offsets_mag(samples, [1.0] * 5, FULL)
+    truth = -2.5 * np.log10(scales)
+    truth -= np.median(truth)
+    assert np.all(np.isfinite(dm)) and np.all(sig > 0)
+    assert np.all(np.abs(dm - truth) <= np.maximum(3 * sig, 0.03))  # light per catalogue flux, frame by frame
+    got, off, rep = frame_scales(samples, [1.0] * 5, FULL)
+    assert rep["used"] and rep["spread_mag"] > MIN_SPREAD_MAG
+    assert np.allclose(np.array(got) / np.median(got), np.array(scales) / np.median(scales), rtol=0.05)
+    # the exposure is taken out: the same frames called 2 s long are 0.75 mag fainter per second
+    dm2, _ = frame_offsets_mag(samples[:3] + [samples[3]], [1.0, 1.0, 1.0, 2.0], FULL)
+    assert dm2[3] - dm2[0] == pytest.approx(dm[3] - dm[0] + 2.5 * np.log10(2.0), abs=1e-9)
+    # shifted onto a reference (the photometric residuals), which also fills a frame without an offset
+    ref = np.array([0.5, np.nan, np.nan, 0.5, np.nan])
+    _, off_ref, _ = frame_scales(samples[:4] + [None], [1.0] * 5, FULL, reference_mag=ref)
+    assert off_ref[0] == pytest.approx(0.5 + (dm[0] - dm[3]) / 2, abs=0.05) and off_ref[4] == 0.0
+    one, _, rep1 = frame_scales(_gain_samples([1.0] * 4, catalog, seed=22), [1.0] * 4, FULL)
+    assert one is None and not rep1["used"] and rep1["spread_mag"] < MIN_SPREAD_MAG
+
+
+def test_a_frames_zero_point_scale_reaches_the_twins_renders_and_the_replay(tmp_path):
+    import json
+
+    from startrack.app.twin.matching import _frame_scene, frame_key
+    from startrack.app.twin.replay import ReplaySource, frame_scene
+    from startrack.app.twin.replay_sources import sources_from_fit_report
+
+    sc = parse_scene(SCENE.format(gamma=1.0, seed=1), "gains")
+    zp = sc.sensor.zero_point_photons_per_s
+    key = frame_key([1.0, 2.0], [None, 3.0], None, 1, [1.0, 0.25])
+    assert key == (2.0, 3.0, None, 0.25)
+    s = _frame_scene(sc, *key)
+    assert s.sensor.zero_point_photons_per_s == pytest.approx(0.25 * zp) and s.sensor.exposure_s == 2.0
+    assert frame_key([1.0], None, None, 0)[3] is None and _frame_scene(sc, 1.0, None).sensor == sc.sensor
+    R = np.eye(3)
+    src = ReplaySource(image="f.png", stem="f", R_cam_icrs=R, zero_point_scale=4.0)
+    assert frame_scene(sc, src).sensor.zero_point_photons_per_s == pytest.approx(4.0 * zp)
+    rep = {
+        "folder": str(tmp_path),
+        "frames": [{"name": "f.png", "identified": True, "R_cam_icrs": R.tolist(), "zero_point_scale": 0.5}],
+    }
+    (tmp_path / "f.fit.json").write_text(json.dumps(rep))
+    got = sources_from_fit_report(tmp_path / "f.fit.json", sc)
+    assert got[0].zero_point_scale == 0.5

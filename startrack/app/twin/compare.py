@@ -76,13 +76,14 @@ def summarise(pairs: list) -> dict:
     return out
 
 
-def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
+def twin_sources(scene, frames, exposures, skies=None, rates=None, scales=None) -> list:
     """One :class:`~startrack.app.twin.replay.ReplaySource` per measured frame, for ``scene``'s actual camera.
 
     The attitude is the solver's refitted to the scene's camera from the frame's identified stars
     (:func:`~startrack.app.twin.replay_sources.refit_result_attitude`; the solver's own refers to its
     in-frame camera fit); ``exposures`` (s), ``skies`` (e⁻/s, None: the scene's) and ``rates`` (the
-    frames' own body rates, deg/s; None: the scene's) per frame; each twin frame draws as many false stars as
+    frames' own body rates, deg/s; None: the scene's) and ``scales`` (zero-point scales, a folder mixing gains;
+    None: 1) per frame; each twin frame draws as many false stars as
     its real frame has false detections.
     """
     from startrack.app.twin.replay import ReplaySource
@@ -91,8 +92,9 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
     camera = scene.actual_camera()
     skies = [None] * len(frames) if skies is None else list(skies)
     rates = [None] * len(frames) if rates is None else list(rates)
+    scales = [None] * len(frames) if scales is None else list(scales)
     out = []
-    for f, t, sky, rate in zip(frames, exposures, skies, rates):
+    for f, t, sky, rate, scale in zip(frames, exposures, skies, rates, scales):
         R, info = (None, {})
         if f.identified:
             R, info = refit_result_attitude(f.result, camera)
@@ -106,6 +108,7 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
                 obstime_utc=getattr(f.result, "obstime_utc", None),
                 sky_e_per_s=max(float(sky), 0.0) if ok_sky else None,
                 angular_rate_deg_per_s=None if rate is None else tuple(float(v) for v in rate),
+                zero_point_scale=None if scale is None else float(scale),
                 false_stars=int(np.asarray(f.false_flux_adu).size) if f.identified else None,
                 reason="" if f.identified else f.reason,
                 identification=info,
@@ -115,20 +118,21 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None) -> list:
 
 
 def compare_twin(
-    scene_path, frames, exposures, solver, out_dir, progress: bool = False, skies=None, rates=None
+    scene_path, frames, exposures, solver, out_dir, progress: bool = False, skies=None, rates=None, scales=None
 ) -> dict:
     """Replay the scene at the identified frames' attitudes into ``out_dir`` and compare pair by pair.
 
     ``frames``: :class:`~startrack.app.twin.measure.FrameMeasurement` s (their ``result`` kept),
     ``exposures``: each frame's exposure (s); ``skies``: each frame's sky (e⁻/s, the fit's
     ``frames[].sky_e_per_s``; None: the scene's one level); ``rates``: each frame's own body rate (deg/s,
-    the fit's ``frames[].angular_rate_deg_per_s``; None: the scene's). Returns ``{"folder", "pairs", "summary"}``.
+    the fit's ``frames[].angular_rate_deg_per_s``; None: the scene's); ``scales``: each frame's zero-point
+    scale (the fit's ``frames[].zero_point_scale``; None: 1). Returns ``{"folder", "pairs", "summary"}``.
     """
     from startrack.app.twin.replay import replay
     from startrack.scene import load_scene
 
     scene = load_scene(scene_path)
-    sources = twin_sources(scene, frames, exposures, skies, rates)
+    sources = twin_sources(scene, frames, exposures, skies, rates, scales)
     result = replay(scene, sources, out_dir, progress=progress)
     by_image = {f.path: f for f in frames}
     pairs = []

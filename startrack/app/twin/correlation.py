@@ -108,7 +108,13 @@ def correlation_term(frames) -> Estimate:
 
 
 def twin_block_ratios(
-    scene_path, indices, exposures_s, skies_e_per_s=None, sigma_px: float | None = None, rates_deg_per_s=None
+    scene_path,
+    indices,
+    exposures_s,
+    skies_e_per_s=None,
+    sigma_px: float | None = None,
+    rates_deg_per_s=None,
+    scales=None,
 ):
     """``R_3`` of the scene's frames ``indices``, each rendered at its real frame's exposure and sky (as
     :func:`startrack.app.twin.matching.twin_centroids`), ``sigma_px`` replacing the scene's
@@ -126,7 +132,7 @@ def twin_block_ratios(
             scene = scene.with_section("sensor", noise_correlation_px=float(sigma_px))
         renderers, out = {}, []
         for i in indices:
-            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i)
+            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i, scales)
             if key not in renderers:
                 renderers[key] = Renderer(_frame_scene(scene, *key))
             img = np.asarray(renderers[key].render_index(i).image, float)
@@ -161,6 +167,7 @@ def match_correlation(
     n_iter: int = 3,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ):
     """Move ``[sensor] noise_correlation_px`` until the twin's median ``R_3`` is the real frames' (module docstring).
 
@@ -175,14 +182,14 @@ def match_correlation(
     if est is None or n == 0 or float(est.value) <= 0:
         return
     idx = spread(len(ident), n_frames)
-    white = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, 0.0, rates_deg_per_s)
+    white = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, 0.0, rates_deg_per_s, scales=scales)
     if white is None or not np.isfinite(white).any():
         return
     w = float(np.nanmedian(white))
     tried = [(abs(w - real), 0.0, w)]
     sigma = next_sigma(real, w, w, 0.0)
     for _ in range(n_iter):
-        got = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, sigma, rates_deg_per_s)
+        got = twin_block_ratios(scene_path, idx, exposures_s, skies_e_per_s, sigma, rates_deg_per_s, scales=scales)
         if got is None or not np.isfinite(got).any():
             break
         t = float(np.nanmedian(got))

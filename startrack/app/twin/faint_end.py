@@ -53,13 +53,13 @@ class FaintEnd:
     kept: bool
 
 
-def forced_box_pairs(scene_path, ident, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
+def forced_box_pairs(scene_path, ident, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, scales=None):
     """``(F_e, real_box, twin_box, box_noise)`` (M,) each over the twin frames ``indices``' isolated catalogue
     stars (module docstring); None when the scene cannot be rendered."""
     from startrack.app.twin.concentration import box_and_aperture
     from startrack.imageio import read_image
 
-    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, **NO_SCATTER)
+    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales, **NO_SCATTER)
     if frames is None:
         return None
     out = []
@@ -144,11 +144,12 @@ def match_faint_end(
     n_frames: int = 8,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ) -> FaintEnd | None:
     """Fit the faint-end term on the twin as the scene stands and write it into ``[photometry]`` when kept
     (module docstring); returns the fit (None: too few stars, or the scene cannot be rendered)."""
     idx = spread(len(ident), n_frames)
-    pairs = forced_box_pairs(scene_path, ident, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
+    pairs = forced_box_pairs(scene_path, ident, idx, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
     if pairs is None:
         return None
     fit = fit_faint_end(*pairs)

@@ -20,6 +20,7 @@ import numpy as np
 from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.faint_end import match_faint_end
+from startrack.app.twin.frame_gain import frame_scales, photometric_offsets_mag
 from startrack.app.twin.halo_match import match_halo
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
 from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
@@ -250,7 +251,7 @@ def fit_scene(
     low_bit = any(Path(p).suffix.lower() in (".jpg", ".jpeg") for p in read_paths) or all(
         h is not None and h.bytes_per_sample == 1 for h in headers
     )
-    tone, lin_frames = _tone_curve(frames, ident, headers, solver, camera, low_bit)
+    tone, lin_frames, samples, full, gamma_value = _tone_curve(frames, ident, headers, solver, camera, low_bit)
     lin_ident = [f for f in lin_frames if f.identified]
     sensor = fit_sensor(lin_frames, low_bit, bias_adu)
     sky, gradient, sky_frames = sky_and_gradient(lin_frames, sensor, t_frames)
@@ -269,7 +270,9 @@ def fit_scene(
     halo.pop("psf_halo_core_sigma_px", None)
     optics.update(halo)
     phot, phot_terms = photometry_terms(lin_ident, g, t_ident, W, H)
-    mags = magnitude_terms(lin_ident, phot, g, t_ident)
+    # a folder mixing gains: each frame's zero point (startrack.app.twin.frame_gain), its false stars at its own
+    scales, offsets, gains = frame_scales(samples, t_ident, full, gamma_value, photometric_offsets_mag(lin_ident, phot))
+    mags = magnitude_terms(lin_ident, phot, g, t_ident, offsets)
     hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(lin_frames, t_frames)], W)
     hot_terms, hot_rates = hot_pixel_terms(hot, len(frames))
     gamma = gamma_term(phot_terms["linearity"], tone, low_bit)
@@ -293,7 +296,7 @@ def fit_scene(
     write_scene(output, sections, header)
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
     rates = _own_rates(motion_report, len(ident))
-    cond = {"skies_e_per_s": sky_ident, "rates_deg_per_s": rates}
+    cond = {"skies_e_per_s": sky_ident, "rates_deg_per_s": rates, "scales": scales}
     match_correlation(output, sections, header, ident, t_ident, **cond)
     if sensor.mode == "effective":  # the noise the detection sees (correlation, clipping, quantisation)
         for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
@@ -318,11 +321,13 @@ def fit_scene(
     report["motion"] = motion_report
     report["faint_end"] = None if faint is None else _faint_end_row(faint)
     report["tone_curve"] = _tone_curve_row(tone, gamma)
-    own = iter(rates)
+    report["frame_zero_points"] = gains
+    own, own_scale = iter(rates), iter(scales or [None] * len(ident))
     for row in report["frames"]:
         row["angular_rate_deg_per_s"] = next(own) if row["identified"] else None
+        row["zero_point_scale"] = next(own_scale) if row["identified"] else None
     if markdown_path is not None:
-        _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress, rates)
+        _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress, rates, scales)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
 
@@ -339,9 +344,10 @@ def _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
 
 
 def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
-    """``(fit, frames)``: the tone curve's fit (:mod:`startrack.app.twin.tone_curve`; None: too few stars) and the
-    frames in the sensor's linear ADU for the γ the scene gets (:mod:`startrack.app.twin.linear_domain`; the
-    frames themselves where it is 1)."""
+    """``(fit, frames, samples, M, γ)``: the tone curve's fit (:mod:`startrack.app.twin.tone_curve`; None: too few
+    stars), the frames in the sensor's linear ADU for the γ the scene gets (:mod:`startrack.app.twin.linear_domain`;
+    the frames themselves where it is 1), the identified frames' forced-photometry samples and the file's full
+    scale M (ADU), and the γ the scene gets."""
     from startrack.app.twin.linear_domain import linear_frame
     from startrack.app.twin.tone_curve import gamma_estimate, measure_tone_curve
 
@@ -349,9 +355,9 @@ def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
     tone, samples = measure_tone_curve(ident, solver.deep_catalog, camera, full)
     g = float(gamma_estimate(tone, low_bit).value)
     if g == 1.0:
-        return tone, frames
+        return tone, frames, samples, full, g
     own = {id(f): s for f, s in zip(ident, samples)}
-    return tone, [linear_frame(f, g, full, own.get(id(f))) for f in frames]
+    return tone, [linear_frame(f, g, full, own.get(id(f))) for f in frames], samples, full, g
 
 
 def _tone_curve_row(fit, gamma: Estimate) -> dict | None:
@@ -394,7 +400,7 @@ def _own_rates(motion_report: dict, n: int) -> list:
 
 
 def _comparison(
-    report: dict, output, markdown_path, ident, exposures, skies, solver, progress: bool, rates=None
+    report: dict, output, markdown_path, ident, exposures, skies, solver, progress: bool, rates=None, scales=None
 ) -> None:
     """Replay the twin at the real frames' attitudes, exposures, skies and trails, compare pair by pair, write
     the Markdown (and PNG)."""
@@ -403,7 +409,9 @@ def _comparison(
 
     md = Path(markdown_path)
     twin = side_files(output)["twin"]
-    comp = compare_twin(output, ident, exposures, solver, twin, progress=progress, skies=skies, rates=rates)
+    comp = compare_twin(
+        output, ident, exposures, solver, twin, progress=progress, skies=skies, rates=rates, scales=scales
+    )
     png = md.with_name(md.stem + "_flux.png")
     plot_flux_magnitude(comp, png)
     for p in comp["pairs"]:

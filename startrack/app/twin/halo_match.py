@@ -42,6 +42,7 @@ def match_halo(
     n_iter: int = 6,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ) -> None:
     """Move ``[optics] psf_sigma_px``, ``psf_halo_fraction`` and ``[sensor] zero_point_photons_per_s`` (module
     docstring). Nothing changes with fewer than 5 stars in common or when the scene cannot be rendered."""
@@ -57,7 +58,9 @@ def match_halo(
     tried, prev = [], None  # (largest miss, σ, h, zp, σ ratio, box miss, window miss, n); (logit h, box − window)
     for _ in range(n_iter):
         over = {"optics": {"psf_sigma_px": sigma, "psf_halo_fraction": h}, "sensor": {"zero_point_photons_per_s": zp}}
-        twin = twin_box_stars(scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, **over)
+        twin = twin_box_stars(
+            scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, scales=scales, **over
+        )
         if twin is None:
             break
         miss_b, miss_w, n, _ = paired_misses(ident, idx, twin)

@@ -27,30 +27,38 @@ def spread(n: int, k: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
 
 
-def _frame_scene(scene, t: float, sky, rate_deg_per_s=None):
-    """The scene of one twin frame: its exposure ``t`` (s), sky (e⁻/s) and body rate (deg/s, (3,); None: the
-    scene's)."""
+def _frame_scene(scene, t: float, sky, rate_deg_per_s=None, scale=None):
+    """The scene of one twin frame: its exposure ``t`` (s), sky (e⁻/s), body rate (deg/s, (3,); None: the
+    scene's) and zero-point scale (its stars' light against the scene's zero point, a folder mixing gains:
+    :func:`startrack.app.twin.frame_gain.frame_scales`; None: 1)."""
     s = scene if t == scene.sensor.exposure_s else scene.with_section("sensor", exposure_s=t)
     if sky is not None and np.isfinite(sky) and sky != scene.background.sky_e_per_s:
         s = s.with_section("background", sky_e_per_s=max(float(sky), 0.0))
     if rate_deg_per_s is not None:
         s = s.with_section("motion", angular_rate_deg_per_s=[float(v) for v in rate_deg_per_s])
+    if scale is not None and scale != 1.0:
+        s = s.with_section("sensor", zero_point_photons_per_s=float(scene.sensor.zero_point_photons_per_s) * scale)
     return s
 
 
-def frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i: int) -> tuple:
-    """``(t, sky, rate)`` of frame ``i``: what its scene differs from the others by (a renderer's key)."""
+def frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i: int, scales=None) -> tuple:
+    """``(t, sky, rate, scale)`` of frame ``i``: what its scene differs from the others by (a renderer's key);
+    ``scales``: the frames' zero-point scales (None: the scene's zero point for all)."""
     sky = None if skies_e_per_s is None else skies_e_per_s[i]
     rate = (
         None if rates_deg_per_s is None or rates_deg_per_s[i] is None else tuple(float(v) for v in rates_deg_per_s[i])
     )
-    return float(exposures_s[i]), sky, rate
+    scale = None if scales is None or scales[i] is None else float(scales[i])
+    return float(exposures_s[i]), sky, rate, scale
 
 
-def twin_renders(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, **section_overrides):
+def twin_renders(
+    scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, scales=None, **section_overrides
+):
     """The rendered frames (:meth:`startrack.render.Renderer.render_index`) of the scene's frames ``indices``
-    (attitude ``i`` of its ``[attitude]`` list), each at its real frame's exposure (s), sky (e⁻/s) and own
-    trail rate (deg/s; None: the scene's); ``section_overrides`` (``optics={"psf_sigma_px": 2.0}``) replace
+    (attitude ``i`` of its ``[attitude]`` list), each at its real frame's exposure (s), sky (e⁻/s), own
+    trail rate (deg/s; None: the scene's) and zero-point scale (``scales``, :func:`_frame_scene`);
+    ``section_overrides`` (``optics={"psf_sigma_px": 2.0}``) replace
     scene keys. None when the scene cannot be rendered."""
     from startrack.render import Renderer
     from startrack.scene import load_scene
@@ -61,7 +69,7 @@ def twin_renders(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg
             scene = scene.with_section(sec, **keys)
         renderers, out = {}, []
         for i in indices:
-            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i)
+            key = frame_key(exposures_s, skies_e_per_s, rates_deg_per_s, i, scales)
             if key not in renderers:
                 renderers[key] = Renderer(_frame_scene(scene, *key))
             out.append(renderers[key].render_index(i))
@@ -70,28 +78,28 @@ def twin_renders(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg
         return None
 
 
-def twin_frames(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
+def twin_frames(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, scales=None):
     """``(image, centroids)`` of :func:`twin_renders`; None when the scene cannot be rendered."""
     from startrack.centroid import extract_centroids
 
-    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
+    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
     if frames is None:
         return None
     return [(fr.image, extract_centroids(fr.image)) for fr in frames]
 
 
-def twin_centroids(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
+def twin_centroids(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, scales=None):
     """The centroid results of :func:`twin_frames` (None when the scene cannot be rendered)."""
-    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
+    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
     return None if frames is None else [c for _, c in frames]
 
 
-def twin_detection_noise(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None):
+def twin_detection_noise(scene_path, indices, exposures_s, skies_e_per_s=None, rates_deg_per_s=None, scales=None):
     """(k,) :func:`startrack.app.twin.noise.detection_noise` of :func:`twin_frames` (None: not rendered)."""
     from startrack.app.twin.measure import star_free_mask
     from startrack.app.twin.noise import detection_noise
 
-    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s)
+    frames = twin_frames(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
     if frames is None:
         return None
     return np.array([detection_noise(img, star_free_mask(c, img.shape)) for img, c in frames], float)
@@ -107,6 +115,7 @@ def match_psf(
     n_iter: int = 3,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ):
     """Move ``[optics] psf_sigma_px`` by the difference of the centroider's σ² (real minus twin).
 
@@ -123,7 +132,7 @@ def match_psf(
     fitted = sigma = float(est.value)
     tried = []  # (|q - 1|, σ)
     for _ in range(n_iter):
-        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
         if cents is None:
             return
         q = float(np.median(np.array([c.psf_sigma_px for c in cents], float) / real_i))
@@ -155,6 +164,7 @@ def twin_box_stars(
     skies_e_per_s=None,
     rates_deg_per_s=None,
     mag_limits=None,
+    scales=None,
     **section_overrides,
 ) -> list | None:
     """Per frame of ``indices``: ``{hip: (box_mag, window_mag, concentration)}``
@@ -169,7 +179,9 @@ def twin_box_stars(
     from startrack.app.twin.measure import EXCLUDED_FLAGS
     from startrack.centroid import extract_centroids
 
-    frames = twin_renders(scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, **section_overrides)
+    frames = twin_renders(
+        scene_path, indices, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales, **section_overrides
+    )
     if frames is None:
         return None
     mag_limits = [np.inf] * (max(indices) + 1) if mag_limits is None else mag_limits
@@ -243,6 +255,7 @@ def match_box_magnitude(
     n_iter: int = 6,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ) -> None:
     """Move ``[optics] psf_sigma_px`` and ``[sensor] zero_point_photons_per_s`` until the twin's stars give
     the detection's 3×3 box, and the centroider's window, what the real ones give them: star by star (the
@@ -268,7 +281,9 @@ def match_box_magnitude(
     tried, prev = [], None  # (larger miss, σ, zp, box miss, window miss, n, twin c); (ln σ, box − window miss)
     for _ in range(n_iter):
         over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
-        twin = twin_box_stars(scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, **over)
+        twin = twin_box_stars(
+            scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, scales=scales, **over
+        )
         if twin is None:
             break
         miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
@@ -359,6 +374,7 @@ def match_noise(
     skies_e_per_s=None,
     detection: bool = False,
     rates_deg_per_s=None,
+    scales=None,
 ):
     """Move ``[sensor] read_noise_e`` until the median over frames of the twin/real background noise is 1.
 
@@ -381,9 +397,9 @@ def match_noise(
     tried = []  # (|median ratio - 1|, read noise) of every rendered read noise
     for it in range(n_iter + 1):
         if detection:
-            sim = twin_detection_noise(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
+            sim = twin_detection_noise(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
         else:
-            cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
+            cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
             sim = None if cents is None else np.array([c.noise_adu for c in cents], float)
         if sim is None:
             break
@@ -423,6 +439,7 @@ def match_background(
     n_iter: int = 3,
     skies_e_per_s=None,
     rates_deg_per_s=None,
+    scales=None,
 ):
     """Move ``[sensor] bias_adu`` until the median over frames of the twin−real centroider background is 0.
 
@@ -440,7 +457,7 @@ def match_background(
     start = b = float(est.value)
     tried, prev = [], None  # (|median difference|, bias); (bias, difference) of the previous render
     for _ in range(n_iter + 1):
-        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s)
+        cents = twin_centroids(scene_path, idx, exposures_s, skies_e_per_s, rates_deg_per_s, scales=scales)
         if cents is None:
             break
         diff = float(np.median(np.array([c.background_adu for c in cents], float) - real))

@@ -70,8 +70,8 @@ class ReplayResult:
 
 # ---- rendering -----------------------------------------------------------------------------------
 def frame_scene(scene, source: ReplaySource):
-    """The scene of one replayed frame: its exposure time, its sky and body rate (when the source has its
-    own), and its time as observer time and catalogue epoch."""
+    """The scene of one replayed frame: its exposure time, its sky, body rate and zero-point scale (when the
+    source has its own), and its time as observer time and catalogue epoch."""
     s = scene
     if source.exposure_s is not None and source.exposure_s != scene.sensor.exposure_s:
         s = s.with_section("sensor", exposure_s=float(source.exposure_s))
@@ -79,6 +79,9 @@ def frame_scene(scene, source: ReplaySource):
         s = s.with_section("background", sky_e_per_s=max(float(source.sky_e_per_s), 0.0))
     if source.angular_rate_deg_per_s is not None:
         s = s.with_section("motion", angular_rate_deg_per_s=[float(v) for v in source.angular_rate_deg_per_s])
+    if source.zero_point_scale is not None and source.zero_point_scale != 1.0:
+        zp = float(scene.sensor.zero_point_photons_per_s) * float(source.zero_point_scale)
+        s = s.with_section("sensor", zero_point_photons_per_s=zp)
     if source.obstime_utc is not None:
         s = s.with_section("observer", obstime_utc=source.obstime_utc)
         s = s.with_section("catalog", epoch_jyear=round(julian_year(source.obstime_utc), 6))
@@ -145,6 +148,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
     def key_of(s):
         return (
             s.sensor.exposure_s,
+            s.sensor.zero_point_photons_per_s,
             s.background.sky_e_per_s,
             s.observer.obstime_utc,
             tuple(s.motion.angular_rate_deg_per_s),
@@ -164,6 +168,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
             source_image=src.image,
             exposure_s=float(fs.sensor.exposure_s),
             sky_e_per_s=float(fs.background.sky_e_per_s),
+            zero_point_scale=1.0 if src.zero_point_scale is None else float(src.zero_point_scale),
             attitude_source=src.attitude_source,
             source_identification=src.identification,
             angular_rate_deg_per_s=[float(v) for v in fs.motion.angular_rate_deg_per_s],

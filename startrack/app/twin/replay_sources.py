@@ -50,6 +50,9 @@ class ReplaySource:
     angular_rate_deg_per_s : tuple or None
         The frame's own body rate, deg/s in camera axes (the fit's ``frames[].angular_rate_deg_per_s``:
         its stars' own trail; None: the scene's ``[motion]`` rate).
+    zero_point_scale : float or None
+        The frame's stars' light against the scene's zero point (the fit's ``frames[].zero_point_scale``: a
+        folder mixing gains, startrack.app.twin.frame_gain; None: 1).
     false_stars : int or None
         How many false stars the twin frame draws: the real frame's false detections (the fit's
         ``frames[].false_detections``; None: U[0, ``[false_stars] max_count``]).
@@ -72,6 +75,7 @@ class ReplaySource:
     obstime_utc: str | None = None
     sky_e_per_s: float | None = None
     angular_rate_deg_per_s: tuple | None = None
+    zero_point_scale: float | None = None
     false_stars: int | None = None
     attitude_source: str = "identified"
     reason: str = ""
@@ -337,7 +341,8 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
     Each identified frame's row gives its attitude (``R_cam_icrs``, refitted by the fit to the
     fitted scene's camera), exposure time, sky level (``sky_e_per_s``: the twin then renders each
     frame at the real frame's own sky), its own trail's rate where the fit gave one
-    (``angular_rate_deg_per_s``) and time; the images themselves are not read, except for
+    (``angular_rate_deg_per_s``), its zero-point scale where the folder mixes gains (``zero_point_scale``)
+    and time; the images themselves are not read, except for
     rows without ``R_cam_icrs`` (reports of older versions), which are identified with the scene's
     nominal camera (:func:`sources_from_images`). The frames are ``folder/name`` of the report.
     """
@@ -358,6 +363,7 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
             "obstime_utc": row.get("obstime_utc"),
             "sky_e_per_s": _non_negative(row.get("sky_e_per_s")),
             "angular_rate_deg_per_s": _rate(row.get("angular_rate_deg_per_s")),
+            "zero_point_scale": _positive(row.get("zero_point_scale")),
             "false_stars": _count(row.get("false_detections")),
             "attitude_source": "fit-json",
         }
@@ -377,7 +383,8 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
         found = sources_from_images(scene, [out[i].image for i in missing], config, progress)
         for i, src in zip(missing, found):
             keep = {
-                k: getattr(out[i], k) for k in ("exposure_s", "sky_e_per_s", "angular_rate_deg_per_s", "false_stars")
+                k: getattr(out[i], k)
+                for k in ("exposure_s", "sky_e_per_s", "angular_rate_deg_per_s", "zero_point_scale", "false_stars")
             }
             out[i] = replace(src, **{k: v for k, v in keep.items() if v is not None})
     return out

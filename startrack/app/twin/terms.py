@@ -66,14 +66,12 @@ def flux_scatter_term(frames, fit) -> Estimate | None:
     median taken out: offsets between frames, a folder mixing gains, are not the stars'; robust σ) less, in
     quadrature, the stars' median measurement error ``1.0857 / SNR``; None below :data:`MIN_FLUX_SCATTER_MAG`
     (the twin's stars keep their catalogue fluxes)."""
-    res = np.asarray(getattr(fit, "residual_mag", np.zeros(0)), float)
-    within, snr, k = [], [], 0
-    for f in frames:
-        if f.psf is None:
+    from startrack.app.twin.frame_gain import frame_residuals
+
+    within, snr = [], []
+    for f, r in zip(frames, frame_residuals(frames, fit)):
+        if r is None:
             continue
-        n = int(np.count_nonzero(f.psf.ok))
-        r = res[k : k + n]
-        k += n
         r = r[np.isfinite(r)]
         if r.size >= 3:
             within.append(r - np.median(r))
@@ -212,24 +210,26 @@ def gamma_term(linearity, tone=None, low_bit: bool = True) -> Estimate:
     return gamma_estimate(tone, low_bit, linearity)
 
 
-def magnitude_terms(frames, fit, gain: float, exposure_s) -> dict:
+def magnitude_terms(frames, fit, gain: float, exposure_s, offsets_mag=None) -> dict:
     """``mag_limit`` (90 % of the identified stars are brighter), ``render_mag_limit`` (the faintest
-    detection's Hp-equivalent + margin) and the false stars' count and magnitude range."""
+    detection's Hp-equivalent + margin) and the false stars' count and magnitude range. ``offsets_mag``: each
+    frame's zero point against the scene's (mag, > 0: fainter; a folder mixing gains,
+    :mod:`startrack.app.twin.frame_gain`), by which its detections' Hp-equivalents are taken."""
     ident = np.concatenate([f.identified_hp for f in frames if f.identified])
     mag_limit = float(np.round(np.percentile(ident, 90) / 0.05) * 0.05)
+    off = np.zeros(len(frames)) if offsets_mag is None else np.asarray(offsets_mag, float)
 
-    def hp_equivalent(flux_adu, t):
+    def hp_equivalent(flux_adu, t, dm):
         fl = np.asarray(flux_adu, float)
         fl = fl[fl > 0]
-        return -2.5 * np.log10(fl * gain / t) - fit.z_mag
+        return -2.5 * np.log10(fl * gain / t) - fit.z_mag - dm
 
-    det = np.concatenate([hp_equivalent(f.detection_flux_adu, t) for f, t in zip(frames, exposure_s) if f.identified])
+    rows = [(f, t, dm) for f, t, dm in zip(frames, exposure_s, off) if f.identified]
+    det = np.concatenate([hp_equivalent(f.detection_flux_adu, t, dm) for f, t, dm in rows])
     faint = float(np.percentile(det, 98)) if det.size else float(ident.max())
     render = float(np.clip(np.round((max(faint, ident.max()) + RENDER_MARGIN_MAG) / 0.05) * 0.05, mag_limit, 12.0))
     false_n = np.array([f.false_flux_adu.size for f in frames if f.identified], float)
-    false_m = np.concatenate(
-        [hp_equivalent(f.false_flux_adu, t) for f, t in zip(frames, exposure_s) if f.identified] + [np.zeros(0)]
-    )
+    false_m = np.concatenate([hp_equivalent(f.false_flux_adu, t, dm) for f, t, dm in rows] + [np.zeros(0)])
     mean_false = float(np.median(false_n))  # the median: robust to a few frames of another kind
     out = {
         "mag_limit": Estimate(mag_limit, None, "derived", f"90 % of {ident.size} identified stars are brighter"),

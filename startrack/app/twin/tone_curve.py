@@ -223,6 +223,31 @@ def fit_tone_curve(samples, full_adu: float) -> ToneCurveFit | None:
     return ToneCurveFit(g, sigma, beta1, len(frames), len(bins), n_stars, jack)
 
 
+def frame_offsets_mag(samples, exposures_s, full_adu: float, gamma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(Δm, σ)`` (n,) each, mag: each frame's light per catalogue flux and second (its forced aperture
+    photometry in ``L_γ`` units, the bins of :func:`fit_tone_curve` with a slope of 1) against the median frame's
+    (> 0: the frame's stars fainter); NaN for a frame without two usable bins (``samples[i]`` None or too few
+    stars). σ: the scatter of the frame's bins about their mean over √bins."""
+    n = len(samples)
+    dm, sig = np.full(n, np.nan), np.full(n, np.nan)
+    keep = [i for i, s in enumerate(samples) if s is not None and len(s.hp_mag)]
+    bins = _usable(_bins([samples[i] for i in keep], full_adu)) if keep else []
+    per = {}
+    for j, b in bins:
+        s = samples[keep[j]]
+        light = aperture_light(s, gamma, full_adu)[0]
+        m = float(np.median(light[b]))
+        if m > 0:
+            per.setdefault(keep[j], []).append(-2.5 * np.log10(m) - float(np.median(s.hp_mag[b])))
+    for i, v in per.items():
+        if len(v) >= 2:
+            dm[i] = float(np.mean(v)) - 2.5 * np.log10(1.0 / float(exposures_s[i]))
+            sig[i] = float(np.std(v, ddof=1) / np.sqrt(len(v)))
+    if np.isfinite(dm).any():
+        dm -= np.nanmedian(dm)
+    return dm, sig
+
+
 #: the fitted γ is written where it is this many σ from 1: 8-bit / JPEG input; other input (16-bit TIFF, FITS,
 #: PNG: a linear sensor unless the data clearly say otherwise) at TIGHT_SIGMAS and MIN_DEPARTURE from 1
 CLEAR_SIGMAS = 3.0
@@ -301,5 +326,6 @@ __all__ = [
     "slope",
     "fit_tone_curve",
     "measure_tone_curve",
+    "frame_offsets_mag",
     "gamma_estimate",
 ]

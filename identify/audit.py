@@ -155,6 +155,27 @@ def blend_outliers(q_px, pred_px, flux=None, probability: float = RESIDUAL_OUTLI
     return out
 
 
+def competitors_numpy(w, assigned, hip, deep: Catalog, m_assigned, flux, sigma_rad: float, margin_mag: float, d, j):
+    """:func:`startrack.identify.audit_kernels._competitors` in numpy (its reference): (M,) bool, another star
+    of ``deep`` (``d``, ``j``: each direction's nearest, :func:`nearest_stars`) closer to the observed
+    direction ``w`` than its assigned star ``assigned`` plus the margin, the photometry not keeping it."""
+    d_assigned = np.linalg.norm(w - assigned, axis=1)
+    margin = 2.0 * max(float(np.sqrt(np.mean(d_assigned**2))), sigma_rad)
+    closer = (deep.hip[j] != hip[:, None]) & (d < (d_assigned + margin)[:, None])
+    if flux is not None:
+        f = np.asarray(flux, float)
+        good = f > 0
+        fg = f[good]
+        if fg.size >= 3 and fg.max() > fg.min():
+            m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
+            m_obs = m_inst + _nanmedian(m_assigned[good] - m_inst[good])
+            photometry_keeps = np.isfinite(m_obs)[:, None] & (
+                (np.abs(m_obs - m_assigned) + margin_mag)[:, None] < np.abs(m_obs[:, None] - deep.mag[j])
+            )
+            closer &= ~photometry_keeps
+    return np.any(closer, axis=1)
+
+
 def _nanmedian(a) -> float:
     """``np.nanmedian`` of a 1-D array, by ``np.median`` when it holds no NaN (the same value, without
     the NaN handling's copies)."""
@@ -204,24 +225,22 @@ def audit_identifications(
     hip = ident.hip[sel]
     rows = catalog.rows_of(hip)  # one look-up for the vectors and the magnitudes
     # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
-    d_assigned = np.linalg.norm(w - catalog.vectors_icrs[rows], axis=1)
+    from startrack.identify.audit_kernels import _competitors
+
     d, j = nearest_stars(w, deep.vectors_icrs, k=3)
-    sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
-    margin = 2.0 * max(float(np.sqrt(np.mean(d_assigned**2))), sigma_rad)
-    m_assigned = catalog.mag[rows]
-    closer = (deep.hip[j] != hip[:, None]) & (d < (d_assigned + margin)[:, None])
-    if flux is not None:
-        f = np.asarray(flux, float)[sel]
-        good = f > 0
-        fg = f[good]
-        if fg.size >= 3 and fg.max() > fg.min():
-            m_inst = np.where(good, -2.5 * np.log10(np.where(good, f, 1.0)), np.nan)
-            m_obs = m_inst + _nanmedian(m_assigned[good] - m_inst[good])
-            photometry_keeps = np.isfinite(m_obs)[:, None] & (
-                (np.abs(m_obs - m_assigned) + photometric_margin_mag)[:, None] < np.abs(m_obs[:, None] - deep.mag[j])
-            )
-            closer &= ~photometry_keeps
-    other_closer = np.any(closer, axis=1)
+    other_closer = _competitors(
+        np.ascontiguousarray(w),
+        np.ascontiguousarray(catalog.vectors_icrs[rows], dtype=np.float64),
+        np.ascontiguousarray(hip, dtype=np.int64),
+        np.ascontiguousarray(deep.hip, dtype=np.int64),
+        np.ascontiguousarray(deep.mag, dtype=np.float64),
+        np.ascontiguousarray(catalog.mag[rows], dtype=np.float64),
+        np.zeros(0) if flux is None else np.ascontiguousarray(np.asarray(flux, float)[sel]),
+        float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD,
+        float(photometric_margin_mag),
+        d,
+        j,
+    )
     # a centroid displaced far beyond the scatter of the answer's other stars is not (only) its
     # star's light: a blend with a false star or hot pixel within the matching tolerance
     pred = cam.project(catalog.vectors_icrs[rows] @ R.T)

@@ -1,4 +1,5 @@
-"""Compiled (numba) kernel of the ambiguity audit (issue 13): the k nearest catalogue stars in one pass.
+"""Compiled (numba) kernels of the ambiguity audit (issue 13): the k nearest catalogue stars in one pass,
+and which identified stars a nearer deep star competes for (:func:`_competitors`).
 
 :func:`_nearest_in_cone` is the cone test and the top-k scan of
 :func:`startrack.identify.audit.nearest_stars` (``v @ axis`` over the deep catalogue, then ``w @ v[rows].T``
@@ -13,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.verify_kernels import _pairwise_sum
 
 
 @njit(cache=True, nogil=True)
@@ -83,3 +85,77 @@ def _nearest_in_cone(w, v, axis, cos_cone, d_out, j_out):
             d_out[a, s] = d
             j_out[a, s] = r
     return count
+
+
+@njit(cache=True, nogil=True)
+def _mean_sq_sum(a):
+    """``np.sum(a**2)`` of a 1-D array, in numpy's pairwise order
+    (:func:`startrack.identify.verify_kernels._pairwise_sum`)."""
+    return _pairwise_sum(a * a, 0, a.size)
+
+
+@njit(cache=True, nogil=True)
+def _competitors(w, assigned, hip, deep_hip, deep_mag, m_assigned, flux, sigma_rad, phot_margin_mag, d, j):
+    """Which identified stars a deeper catalogue star competes for (the audit's first test).
+
+    See :func:`startrack.identify.audit.audit_identifications`. ``w`` (M, 3) the observed directions
+    in ICRS, ``assigned`` (M, 3) their assigned stars' vectors, ``hip`` (M,) their HIP numbers,
+    ``m_assigned`` (M,) magnitudes; ``deep_*`` the deeper catalogue; ``flux`` (M,) or empty (no
+    photometry); ``d``, ``j`` (M, 3) the three nearest deep stars of each direction
+    (:func:`startrack.identify.audit.nearest_stars`). Returns (M,) bool: another deep star lies closer
+    than the assigned one plus the margin (twice the residual RMS, at least σ) and the photometry does
+    not keep the assignment. The same formulas and order of operations as
+    :func:`startrack.identify.audit.competitors_numpy`, the reference it is tested against.
+    """
+    n = w.shape[0]
+    d_assigned = np.empty(n)
+    for i in range(n):
+        dx, dy, dz = w[i, 0] - assigned[i, 0], w[i, 1] - assigned[i, 1], w[i, 2] - assigned[i, 2]
+        d_assigned[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    margin = 2.0 * max(np.sqrt(_mean_sq_sum(d_assigned) / n), sigma_rad)
+    k = d.shape[1]
+    closer = np.zeros((n, k), np.bool_)
+    for i in range(n):
+        for t in range(k):
+            closer[i, t] = deep_hip[j[i, t]] != hip[i] and d[i, t] < d_assigned[i] + margin
+    if flux.size:
+        _photometry_keeps(closer, m_assigned, flux, deep_mag, j, phot_margin_mag)
+    out = np.zeros(n, np.bool_)
+    for i in range(n):
+        for t in range(k):
+            out[i] = out[i] or closer[i, t]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _photometry_keeps(closer, m_assigned, flux, deep_mag, j, phot_margin_mag):
+    """Clear ``closer[i, t]`` (in place) where star i's magnitude on the identified stars' zero point is
+    nearer its assigned star's than the competitor's by more than ``phot_margin_mag`` (at least three
+    positive fluxes, not all equal)."""
+    n, k = closer.shape
+    n_good = 0
+    f_lo, f_hi = np.inf, -np.inf
+    for i in range(n):
+        if flux[i] > 0:
+            n_good += 1
+            f_lo, f_hi = min(f_lo, flux[i]), max(f_hi, flux[i])
+    if n_good < 3 or not f_hi > f_lo:
+        return
+    m_inst = np.full(n, np.nan)
+    diff = np.empty(n_good)
+    g = 0
+    for i in range(n):
+        if flux[i] > 0:
+            m_inst[i] = -2.5 * np.log10(flux[i])
+            diff[g] = m_assigned[i] - m_inst[i]
+            g += 1
+    finite = diff[~np.isnan(diff)]  # np.nanmedian's: the median of the values that are not NaN
+    zero = np.median(finite) if finite.size else np.nan
+    for i in range(n):
+        m_obs = m_inst[i] + zero
+        if not np.isfinite(m_obs):
+            continue
+        keep_at = abs(m_obs - m_assigned[i]) + phot_margin_mag
+        for t in range(k):
+            if keep_at < abs(m_obs - deep_mag[j[i, t]]):
+                closer[i, t] = False

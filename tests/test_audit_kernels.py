@@ -131,3 +131,43 @@ def test_fields_at_the_poles(seed, pole):
 def test_nearest_stars_of_nothing():
     d, j = nearest_stars(np.zeros((0, 3)), _sphere(np.random.default_rng(0), 10))
     assert d.shape == (0, 3) and j.shape == (0, 3)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_competitors_equal_numpy(seed):
+    """The audit's competitor test compiled gives the numpy reference's verdicts, with and without fluxes,
+    with non-positive and NaN fluxes, NaN magnitudes, and competitors near the margin and the
+    photometric margin (so that both outcomes occur)."""
+    from types import SimpleNamespace
+
+    from startrack.identify.audit import competitors_numpy
+    from startrack.identify.audit_kernels import _competitors
+
+    rng = np.random.default_rng(seed)
+    m, n_deep = int(rng.integers(3, 60)), 400
+    deep_v = rng.normal(size=(n_deep, 3))
+    deep_v /= np.linalg.norm(deep_v, axis=1, keepdims=True)
+    deep = SimpleNamespace(hip=np.arange(n_deep, dtype=np.int64) * 7 + 1, mag=rng.uniform(2, 9, n_deep))
+    rows = rng.choice(n_deep // 2, m, replace=False)
+    deep_v[n_deep // 2 : n_deep // 2 + m] = deep_v[rows] + rng.normal(scale=4e-4, size=(m, 3))  # companions
+    deep_v /= np.linalg.norm(deep_v, axis=1, keepdims=True)
+    w = deep_v[rows] + rng.normal(scale=2e-4, size=(m, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    d, j = nearest_stars(w, deep_v, k=3)
+    d = d * rng.uniform(0.5, 1.5, d.shape)  # competitors on both sides of the margin
+    m_assigned = deep.mag[rows] + rng.normal(scale=0.5, size=m)
+    m_assigned[rng.random(m) < 0.1] = np.nan
+    flux = 10 ** (-0.4 * (m_assigned - 12)) * rng.uniform(0.5, 2, m)
+    flux[rng.random(m) < 0.1] = 0.0
+    flux[rng.random(m) < 0.05] = np.nan
+    args = (w, deep_v[rows], deep.hip[rows], deep, m_assigned)
+    outcomes = set()
+    for f, sigma, margin_mag in ((flux, 1e-4, 1.0), (None, 0.0, 1.0), (flux, 0.0, 0.2), (np.full(m, 5.0), 1e-5, 1.0)):
+        want = competitors_numpy(*args, f, sigma, margin_mag, d, j)
+        got = _competitors(
+            w, deep_v[rows], deep.hip[rows], deep.hip, deep.mag, m_assigned, np.zeros(0) if f is None else f,
+            sigma, margin_mag, d, j,
+        )  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+        outcomes |= set(want.tolist())
+    assert outcomes == {True, False}

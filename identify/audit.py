@@ -139,12 +139,14 @@ def blend_outliers(q_px, pred_px, flux=None, probability: float = RESIDUAL_OUTLI
     f_all = None if flux is None else np.asarray(flux, float)
     q, pred = np.asarray(q_px, float).reshape(-1, 2), np.asarray(pred_px, float).reshape(-1, 2)
     out = np.zeros(q.shape[0], bool)
+    from startrack.identify.audit_kernels import _loo_max_px
+
     for _ in range(passes):
         keep = np.flatnonzero(~out)
-        if keep.size < MIN_SCATTER_STARS + 2 or not np.any(
-            loo_residuals_px(q[keep], pred[keep]) >= BLEND_MIN_OFFSET_PX
-        ):
-            break  # (a star nearer its prediction than the offset is never an outlier: the O(N²) test is skipped)
+        # a star nearer its prediction than the offset is never an outlier: then the O(N²) test is skipped
+        # (the largest leave-one-out residual compiled; loo_residuals_px is its numpy reference)
+        if keep.size < MIN_SCATTER_STARS + 2 or not _loo_max_px(q[keep], pred[keep]) >= BLEND_MIN_OFFSET_PX:
+            break
         f, m, e_px = studentized_f(q[keep], pred[keep], None if f_all is None else f_all[keep])
         log_sf = -m * np.log1p(f / np.maximum(m, 1))
         new = (m >= MIN_SCATTER_STARS) & (e_px >= BLEND_MIN_OFFSET_PX) & (f >= BLEND_MIN_F)

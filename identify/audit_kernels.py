@@ -159,3 +159,37 @@ def _photometry_keeps(closer, m_assigned, flux, deep_mag, j, phot_margin_mag):
         for t in range(k):
             if keep_at < abs(m_obs - deep_mag[j[i, t]]):
                 closer[i, t] = False
+
+
+@njit(cache=True, nogil=True)
+def _loo_max_px(q, p):
+    """The largest of :func:`startrack.identify.audit.loo_residuals_px` (px) of centroids ``q`` (N, 2) and their
+    predictions ``p`` (N, 2): the similarity ``q ≈ a p + b`` (complex ``a``) fitted to all, each residual
+    over ``1 - h``. By real components, in the numpy version's order of terms (its complex sums' pairing
+    aside: the last bits may differ, which only a residual within ~1e-13 px of a threshold would show)."""
+    n = q.shape[0]
+    qmx = qmy = pmx = pmy = 0.0
+    for i in range(n):
+        qmx += q[i, 0]
+        qmy += q[i, 1]
+        pmx += p[i, 0]
+        pmy += p[i, 1]
+    qmx, qmy, pmx, pmy = qmx / n, qmy / n, pmx / n, pmy / n
+    var = 0.0
+    ar = ai = 0.0
+    for i in range(n):
+        dx, dy = p[i, 0] - pmx, p[i, 1] - pmy
+        var += dx * dx + dy * dy
+        ux, uy = q[i, 0] - qmx, q[i, 1] - qmy
+        ar += ux * dx + uy * dy  # (u)(conj d), real part
+        ai += uy * dx - ux * dy
+    var = max(var, 1e-300)
+    ar, ai = ar / var, ai / var
+    worst = 0.0
+    for i in range(n):
+        dx, dy = p[i, 0] - pmx, p[i, 1] - pmy
+        h = 1.0 / n + (dx * dx + dy * dy) / var
+        rx = q[i, 0] - qmx - (ar * dx - ai * dy)
+        ry = q[i, 1] - qmy - (ar * dy + ai * dx)
+        worst = max(worst, np.hypot(rx, ry) / max(1.0 - h, 1e-12))
+    return worst

@@ -171,3 +171,21 @@ def test_competitors_equal_numpy(seed):
         np.testing.assert_array_equal(got, want)
         outcomes |= set(want.tolist())
     assert outcomes == {True, False}
+
+
+def test_largest_leave_one_out_residual_equals_numpy():
+    """The blend test's gate compiled: the largest leave-one-out residual of the numpy reference, to
+    ~1e-12 px (the similarity's terms are ~1000 px, its residuals ~0.01-1 px)."""
+    from startrack.identify.audit import loo_residuals_px
+    from startrack.identify.audit_kernels import _loo_max_px
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n = int(rng.integers(7, 120))
+        q = rng.uniform(0, 2048, (n, 2))
+        th, s = rng.normal() * 0.01, 1 + rng.normal() * 0.01
+        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]) * s
+        p = (q - 1024) @ rot.T + 1024 + rng.normal(size=2) * 5
+        q = q + rng.normal(size=(n, 2)) * rng.uniform(0.01, 1.0)
+        q[rng.integers(n)] += rng.normal(size=2) * rng.uniform(0, 5)  # a displaced centroid, sometimes
+        assert abs(_loo_max_px(q, p) - loo_residuals_px(q, p).max()) < 1e-10

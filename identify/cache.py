@@ -142,10 +142,13 @@ def materialize(arrays: Mapping) -> dict[str, np.ndarray]:
     return out
 
 
-def _write_pieces(out, v: Pieces, needed=()) -> None:
+def _write_pieces(out, v: Pieces, needed=(), f=None) -> int | None:
+    """Write ``v``'s pieces as one member's array; returns where its data start in ``f`` (the file under
+    ``out``; None without it), so that a later member may need it."""
     dtype = np.dtype(v.dtype)
     header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(v.shape)}
     np.lib.format.write_array_header_1_0(out, header)
+    start = None if f is None else f.tell()
     want = int(np.prod(v.shape, dtype=np.int64))
     step = max(1, WRITE_BYTES // max(dtype.itemsize, 1))
     w = 0
@@ -157,6 +160,7 @@ def _write_pieces(out, v: Pieces, needed=()) -> None:
         del piece, flat  # before the next piece is made
     if w != want:
         raise ValueError(f"pieces of {w} elements for an array of shape {v.shape}")
+    return start
 
 
 WRITE_BYTES = 64 << 10
@@ -233,7 +237,7 @@ def write_arrays(path, arrays: Mapping[str, np.ndarray], consume: bool = False) 
                 if isinstance(arr, Pieces):
                     f.flush()
                     needed = [_written_map(tmp, *written[n]) for n in arr.needs]
-                    _write_pieces(out, arr, needed)
+                    written[name] = (_write_pieces(out, arr, needed, f), tuple(arr.shape), np.dtype(arr.dtype))
                     del needed
                 else:
                     written[name] = (_write_array(out, arr, f), arr.shape, arr.dtype)

@@ -21,15 +21,16 @@ from startrack.compiled import njit
 
 
 @njit(cache=True, nogil=True)
-def _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, write, with_angles):
-    """Every triangle ``(i, j, k)`` of the upper-adjacency graph ``(start, nbr)``, in order; returns how many.
+def _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, write, with_angles, i0, i1):
+    """Every triangle ``(i, j, k)``, ``i0 <= i < i1``, of the upper-adjacency graph ``(start, nbr)``, in
+    order; returns how many.
 
-    With ``write`` each goes into row ``t`` of ``tri`` (and, with ``with_angles``, its dihedral
-    angles' atan2 arguments into ``sin_num``/``cos_den``); without, they are only counted.
+    With ``write`` each goes into row ``t`` of ``tri`` (counted from the first of vertex ``i0``; and,
+    with ``with_angles``, its dihedral angles' atan2 arguments into ``sin_num``/``cos_den``); without,
+    they are only counted.
     """
-    n = start.shape[0] - 1
     t = 0
-    for i in range(n):
+    for i in range(i0, i1):
         ie = start[i + 1]
         for p in range(start[i], ie):
             j = nbr[p]
@@ -57,8 +58,28 @@ def _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, write, with_angl
 def count_triangles(start, nbr):
     """Number of triangles of the upper-adjacency graph ``(start, nbr)``."""
     return _walk_triangles(
-        start, nbr, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((3, 0)), False, False
+        start,
+        nbr,
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        np.zeros(0),
+        np.zeros((3, 0)),
+        False,
+        False,
+        0,
+        start.shape[0] - 1,
     )
+
+
+@njit(cache=True, nogil=True)
+def triangles_per_vertex(start, nbr):
+    """(n,) int64: the triangles ``(i, j, k)`` of each first vertex ``i`` (their sum is :func:`count_triangles`)."""
+    n = start.shape[0] - 1
+    out = np.zeros(n, np.int64)
+    no_v, no_t, no_s, no_c = np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((3, 0))
+    for i in range(n):
+        out[i] = _walk_triangles(start, nbr, no_v, no_t, no_s, no_c, False, False, i, i + 1)
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -71,7 +92,14 @@ def fill_triangles(start, nbr, vectors, tri, sin_num, cos_den, with_angles):
     ``tri`` needs :func:`count_triangles` rows; with ``with_angles`` false only ``tri`` is written.
     Returns the number written.
     """
-    return _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, True, with_angles)
+    return _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, True, with_angles, 0, start.shape[0] - 1)
+
+
+@njit(cache=True, nogil=True)
+def fill_triangles_range(start, nbr, vectors, i0, i1, tri, sin_num, cos_den):
+    """:func:`fill_triangles` (with the angles) of the triangles whose first vertex is in ``[i0, i1)``, into
+    rows from 0 of ``tri``, ``sin_num`` and ``cos_den`` (each at least that many rows); returns how many."""
+    return _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, True, True, i0, i1)
 
 
 @njit(cache=True, nogil=True)
@@ -164,4 +192,12 @@ def subset_rows(keep, angles, stars, orders, angles_out, stars_out, orders_out):
                 w += 1
 
 
-__all__ = ["count_triangles", "fill_triangles", "sort_rows3", "triangles_within", "subset_rows"]
+__all__ = [
+    "count_triangles",
+    "fill_triangles",
+    "fill_triangles_range",
+    "sort_rows3",
+    "subset_rows",
+    "triangles_per_vertex",
+    "triangles_within",
+]

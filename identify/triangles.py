@@ -38,8 +38,10 @@ from startrack.identify.ndkv_build import default_bins, dimension_pieces
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
+    fill_triangles_range,
     sort_rows3,
     subset_rows,
+    triangles_per_vertex,
     triangles_within,
 )
 
@@ -170,6 +172,50 @@ def sorted_triangles(pairs, vectors) -> tuple[np.ndarray, np.ndarray]:
     return ang, tri
 
 
+#: triangles per piece of :func:`sorted_triangle_pieces` (whole first vertices: a piece may hold more)
+PIECE_TRIANGLES = 1 << 20
+
+
+def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLES):
+    """:func:`sorted_triangles` in pieces: ``(m, angle_pieces, star_pieces)``, ``m`` the triangles.
+
+    ``angle_pieces()`` and ``star_pieces()`` yield the rows of ``angles_rad`` (float64) and ``stars``
+    (int32) in order, in pieces of the triangles of whole first vertices (about ``piece_triangles``
+    rows), each made anew by the same steps as the whole arrays (the angles' arguments compiled, numpy's
+    ``arctan2``, the rows sorted), into buffers refilled for the next piece: use each piece before the
+    next. A cold build writes them to the cache as they come (:class:`~startrack.identify.cache.Pieces`)
+    instead of holding the arrays and their arguments whole: on this project's machine fresh memory
+    costs ~7-8 ms per MB at first touch (docs/architecture.md), and a 4-million-triangle build
+    touched ~260 MB of it before the file's own pages.
+    """
+    v = np.ascontiguousarray(vectors, dtype=np.float64)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    start, nbr = _upper_adjacency(pairs, v.shape[0])
+    per_vertex = triangles_per_vertex(start, nbr) if pairs.size else np.zeros(v.shape[0], np.int64)
+    ends = np.concatenate([[0], np.cumsum(per_vertex)])
+    m = int(ends[-1])
+    spans, i0 = [], 0  # (first vertex, vertex after the last) of each piece
+    while i0 < per_vertex.size and ends[i0] < m:
+        i1 = max(int(np.searchsorted(ends, ends[i0] + piece_triangles, side="right")) - 1, i0 + 1)
+        spans.append((i0, i1))
+        i0 = i1
+    rows = max((int(ends[b] - ends[a]) for a, b in spans), default=0)
+
+    def pieces(angles: bool):
+        tri = np.empty((rows, 3), np.int32)
+        sin_num, cos_buf, ang = np.empty(rows), np.empty(3 * rows), np.empty((rows, 3))
+        for a, b in spans:
+            k = int(ends[b] - ends[a])
+            cos_den = cos_buf[: 3 * k].reshape(3, k)  # the piece's three columns, each contiguous
+            fill_triangles_range(start, nbr, v, a, b, tri, sin_num, cos_den)
+            for d in range(3):  # numpy's arctan2 on contiguous columns, as sorted_triangles
+                np.arctan2(sin_num[:k], cos_den[d], out=cos_den[d])
+            sort_rows3(cos_den, tri[:k], ang[:k], tri[:k])
+            yield ang[:k] if angles else tri[:k]
+
+    return m, (lambda: pieces(True)), (lambda: pieces(False))
+
+
 def close_pair_stars(vectors, min_separation_rad: float) -> np.ndarray:
     """Rows of stars that have another star closer than ``min_separation_rad`` (sorted, unique)."""
     if min_separation_rad <= 0:
@@ -181,8 +227,9 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict:
     excluded = close_pair_stars(vectors, min_separation_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
-    ang, stars = sorted_triangles(pairs, vectors)
-    return _arrays_of(ang, stars, pairs, excluded)
+    m, angle_pieces, star_pieces = sorted_triangle_pieces(pairs, vectors)
+    ang = Pieces((m, 3), np.float64, angle_pieces)
+    return _arrays_of(ang, Pieces((m, 3), np.int32, star_pieces), pairs, excluded)
 
 
 def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:

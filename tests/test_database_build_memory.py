@@ -125,6 +125,17 @@ def test_pieces_read_earlier_members_from_the_file(tmp_path):
     np.testing.assert_array_equal(cache_mod.materialize(arrays)["b"], 2 * a)
 
 
+def test_a_member_written_in_pieces_is_read_by_a_later_one(tmp_path):
+    a = np.arange(12.0).reshape(4, 3)
+    first = cache_mod.Pieces((4, 3), np.float64, lambda: iter([a[:1], a[1:]]))
+    twice = cache_mod.Pieces((4, 3), np.float64, lambda x: iter([2 * x]), needs=("a",))
+    cache_mod.write_arrays(tmp_path / "f.npz", {"a": first, "b": twice}, consume=True)
+    mapped = cache_mod.map_arrays(tmp_path / "f.npz")
+    np.testing.assert_array_equal(mapped["a"], a)
+    np.testing.assert_array_equal(mapped["b"], 2 * a)
+    np.testing.assert_array_equal(cache_mod.materialize({"a": first, "b": twice})["b"], 2 * a)
+
+
 def test_a_write_failing_part_way_builds_again_in_memory(tmp_path, monkeypatch, capsys):
     from startrack.catalog import load_catalog
     from startrack.identify.triangles import build_triangle_database

@@ -119,6 +119,25 @@ def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg):
         assert g.tobytes() == w.tobytes(), name
 
 
+@pytest.mark.parametrize("piece_triangles", [1, 997, 10**9])
+def test_sorted_triangles_in_pieces_are_the_whole_arrays_to_the_bit(piece_triangles):
+    """A cold build makes the angles and stars piece by piece (whole first vertices each): the same
+    bytes as the whole arrays, whatever the piece size (one vertex a piece, a few thousand rows, one)."""
+    from startrack.identify.triangles import sorted_triangle_pieces
+
+    v = _sphere(700, seed=4)
+    pairs = neighbour_pairs(v, np.radians(20.0))
+    ang, stars = sorted_triangles(pairs, v)
+    m, angle_pieces, star_pieces = sorted_triangle_pieces(pairs, v, piece_triangles=piece_triangles)
+    got_a = [p.copy() for p in angle_pieces()]
+    got_s = [p.copy() for p in star_pieces()]
+    assert m == ang.shape[0] > 10000 and len(got_a) == len(got_s)
+    assert (len(got_a) == 1) == (piece_triangles > m)
+    assert np.concatenate(got_a).tobytes() == ang.tobytes()
+    assert np.concatenate(got_s).tobytes() == stars.tobytes()
+    assert sorted_triangle_pieces(np.zeros((0, 2), np.int64), v)[0] == 0
+
+
 def test_sorted_triangles_angles_are_dihedral_angles():
     v = _sphere(300, seed=5)
     pairs = neighbour_pairs(v, np.radians(30.0))

@@ -45,13 +45,16 @@ def cache_dir() -> Path:
     return d
 
 
-_NOTICES = {"on": True}
+_NOTICES_ENV = "STARTRACK_NOTICES"
+_NOTICES = {"on": os.environ.get(_NOTICES_ENV, "1") != "0"}
 
 
 def set_notices(on: bool) -> bool:
-    """Turn :func:`notice` on or off for this process; returns the previous setting."""
+    """Turn :func:`notice` on or off for this process and the processes it starts (``$STARTRACK_NOTICES``:
+    a spawned evaluation worker builds its own databases); returns the previous setting."""
     was = _NOTICES["on"]
     _NOTICES["on"] = bool(on)
+    os.environ[_NOTICES_ENV] = "1" if on else "0"
     return was
 
 

@@ -122,6 +122,22 @@ def test_a_build_for_the_cache_says_so_unless_notices_are_off(cache_env, capsys)
     assert len(calls) == 2 and capsys.readouterr().err == ""
 
 
+def test_notices_off_reach_the_processes_started_meanwhile():
+    import subprocess
+    import sys
+
+    from startrack.io_util import set_notices
+
+    code = "from startrack.io_util import notice; notice('hello')"
+    was = set_notices(False)
+    try:
+        quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    finally:
+        set_notices(was)
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert quiet.stderr == "" and loud.stderr == ("startrack: hello\n" if was else "")
+
+
 def test_corrupt_or_stale_files_are_rebuilt(cache_env):
     tmp_path, calls, build = cache_env
     key = {"catalog": "abc", "angle": 29.0}

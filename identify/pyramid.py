@@ -72,6 +72,7 @@ from startrack.identify.pyramid_kernels import (
     _pyramid_core,
 )
 from startrack.identify.result import IDENTIFIED, Identification
+from startrack.identify.star_lists import lists_for, new_owner
 
 METHOD = "pyramid"
 
@@ -355,6 +356,7 @@ class PyramidSearch:
         self.R = np.empty((3, 3))
         self.res = np.empty(n)
         self.pair_bounds = _pair_bounds(b, n_use, kv.sorted_values, kv.K, kv.m, kv.q, self.eps)
+        self.owner = new_owner()  # of this thread's star lists while it runs (star_lists.lists_for)
         self.t_next = 0
         self.rejected = []
         self.t_fit = 0.0
@@ -432,6 +434,7 @@ class PyramidSearch:
                 self.stats,
                 self.pyr,
                 *self.pair_bounds,
+                *lists_for(self.owner, self.pair_bounds[1], self.pair_bounds[2], db.n_stars),
             )
             tf = time.perf_counter()
             self.t_search += tf - ts

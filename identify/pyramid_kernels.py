@@ -19,6 +19,14 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.kvector import kvector_bounds
+from startrack.identify.star_lists import (
+    _dot,
+    _triple,
+    make_filter,
+    make_list,
+    partners_of,
+    triangles,
+)
 
 # stats slots filled by the compiled core
 _S_TRIPLES, _S_UNIQUE, _S_AMBIGUOUS, _S_NO_REF = range(4)
@@ -47,21 +55,6 @@ def _angle_matrix(b, n):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _dot(c, a, b):
-    return c[a, 0] * c[b, 0] + c[a, 1] * c[b, 1] + c[a, 2] * c[b, 2]
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _triple(v, a, b, c):
-    """v[a] · (v[b] × v[c])."""
-    return (
-        v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1])
-        + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
-        + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0])
-    )
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _cos_window(theta, eps):
     """(cos_lo, cos_hi): an angle is within theta ± eps iff cos_lo <= cos(angle) <= cos_hi."""
     hi = theta + eps
@@ -71,12 +64,26 @@ def _cos_window(theta, eps):
     return cos_lo, cos_hi
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _completes(cat, cand, anchors_cat, n_anchor, cos_lo, cos_hi, signed, best, u_best, v_best, exclude_mask):
+    """True when catalogue star ``cand`` has every anchor's angle window and (``signed``) the orientation."""
+    if exclude_mask[cand]:
+        return False
+    for t in range(1, n_anchor):
+        d = _dot(cat, anchors_cat[t], cand)
+        if d < cos_lo[t] or d > cos_hi[t]:
+            return False
+    return not (signed and best * _triple(cat, anchors_cat[u_best], anchors_cat[v_best], cand) < 0.0)
+
+
 @njit(cache=True, nogil=True)
-def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask):
+def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, n_anchor, x, exclude_mask, lists):
     """The unique catalogue star whose angles to the catalogue anchors match those of observation ``x``.
 
-    Candidates come from the k-vector range of the angle (x, anchor 0) joined on
-    the anchor's catalogue star; the other anchors are checked by dot products,
+    Candidates are anchor 0's catalogue partners in the k-vector range of the angle (x, anchor 0):
+    looked up in that observation pair's star list when it was made (``lists``,
+    :mod:`startrack.identify.star_lists`),
+    else by a scan of the range; the other anchors are checked by dot products,
     and the orientation (triple product) of ``x`` with the best-conditioned
     anchor pair must match when it is clear of the noise (a mirrored sky keeps
     every angle). Returns the row, -1 if none, -2 if more than one.
@@ -96,15 +103,23 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
     ov = anchors_obs[v_best]
     signed = abs(best) > eps * (_ang(b, ou, ov) + _ang(b, ou, x) + _ang(b, ov, x))
     a0 = anchors_cat[0]
-    ax0 = _ang(b, x, anchors_obs[0])
-    lo_b, hi_b = kvector_bounds(s, K, m, q, ax0 - eps, ax0 + eps)
-    if lo_b == hi_b:
-        return -1
     cos_lo = np.empty(n_anchor)
     cos_hi = np.empty(n_anchor)
     for t in range(1, n_anchor):
         cos_lo[t], cos_hi[t] = _cos_window(_ang(b, x, anchors_obs[t]), eps)
     found = -1
+    first, stop = partners_of(lists, x, anchors_obs[0], a0)
+    if first >= 0:  # the range of (x, anchor 0) grouped by star: a0's partners
+        partners = lists[0]
+        for p in range(first, stop):
+            cand = partners[p]
+            if _completes(cat, cand, anchors_cat, n_anchor, cos_lo, cos_hi, signed, best, u_best, v_best, exclude_mask):
+                if found >= 0 and found != cand:
+                    return -2
+                found = cand
+        return found
+    ax0 = _ang(b, x, anchors_obs[0])
+    lo_b, hi_b = kvector_bounds(s, K, m, q, ax0 - eps, ax0 + eps)
     for p in range(lo_b, hi_b):
         pa = prows[p, 0]
         pb = prows[p, 1]
@@ -114,17 +129,7 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
             cand = pa
         else:
             continue
-        if exclude_mask[cand]:
-            continue
-        ok = True
-        for t in range(1, n_anchor):
-            d = _dot(cat, anchors_cat[t], cand)
-            if d < cos_lo[t] or d > cos_hi[t]:
-                ok = False
-                break
-        if ok and signed and best * _triple(cat, anchors_cat[u_best], anchors_cat[v_best], cand) < 0.0:
-            ok = False  # mirror image
-        if ok:
+        if _completes(cat, cand, anchors_cat, n_anchor, cos_lo, cos_hi, signed, best, u_best, v_best, exclude_mask):
             if found >= 0 and found != cand:
                 return -2
             found = cand
@@ -146,9 +151,66 @@ def _pair_bounds(b, n_use, s, K, m, q, eps):
     return A, lo, hi
 
 
-# numba compiles one flat loop nest best, so this kernel keeps its shape (above the complexity cap)
 @njit(cache=True, nogil=True)
-def _pyramid_core(  # noqa: C901
+def _discard_shared(rows_out, i, j, k, r):
+    """Two observations claiming one catalogue star (the pyramid's ``i, j, k, r`` aside): discard both."""
+    n = rows_out.shape[0]
+    for x in range(n):
+        cx = rows_out[x]
+        if cx < 0 or x == i or x == j or x == k or x == r:
+            continue
+        dup = False
+        for y in range(x + 1, n):
+            if rows_out[y] == cx:
+                rows_out[y] = -1
+                dup = True
+        if dup:
+            rows_out[x] = -1
+
+
+@njit(cache=True, nogil=True)
+def _confirm_pyramid(b, cat, prows, s, K, m, q, eps, ambiguous, anchors_obs, anchors_cat, exclude, lists, rows_out):
+    """Steps 2-3 for the unique triangle ``anchors_*[:3]``: the first observation that completes it
+    uniquely becomes the reference star (``anchors_*[3]``); then every other observation is identified
+    against the four vertices or discarded, two claiming one catalogue star both discarded
+    (``rows_out``). Returns False, ``rows_out`` untouched, when no observation confirms the triangle."""
+    n = b.shape[0]
+    i, j, k = anchors_obs[0], anchors_obs[1], anchors_obs[2]
+    for v in range(3):
+        exclude[anchors_cat[v]] = True
+    r = -1
+    for x in range(n):
+        if x == i or x == j or x == k:
+            continue
+        c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude, lists)
+        if c >= 0 and not ambiguous[c]:
+            r = x
+            anchors_obs[3] = x
+            anchors_cat[3] = c
+            break
+    if r < 0:
+        for v in range(3):
+            exclude[anchors_cat[v]] = False
+        return False
+    # the pyramid stands: identify or discard every other star against all four vertices
+    exclude[anchors_cat[3]] = True
+    for x in range(n):
+        rows_out[x] = -1
+    for v in range(4):
+        rows_out[anchors_obs[v]] = anchors_cat[v]
+    for x in range(n):
+        if x == i or x == j or x == k or x == r:
+            continue
+        c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude, lists)
+        rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
+    _discard_shared(rows_out, i, j, k, r)
+    for v in range(4):
+        exclude[anchors_cat[v]] = False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _pyramid_core(
     b,
     n_use,
     cat,
@@ -168,94 +230,60 @@ def _pyramid_core(  # noqa: C901
     A,
     pair_lo,
     pair_hi,
+    list_partners,
+    list_runs,
+    list_start,
+    list_end,
+    list_built,
+    list_bits,
+    list_rank,
+    filter_bits,
+    filter_built,
+    list_scratch,
 ):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
     and return t + 1.
 
     Returns the index of the next triple to try; ``pyr`` receives
     ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found). ``A``, ``pair_lo``,
-    ``pair_hi``: the observations' angles and their pairs' catalogue ranges (:func:`_pair_bounds`).
+    ``pair_hi``: the observations' angles and their pairs' catalogue ranges (:func:`_pair_bounds`);
+    ``list_*``, ``filter_*``: the ranges grouped by star and the third sides' filters
+    (:func:`startrack.identify.star_lists.lists_for`), made on first use.
     """
-    n = b.shape[0]
     ncat = cat.shape[0]
-    head = np.full(ncat, -1, np.int64)
-    head_stamp = np.full(ncat, -1, np.int64)
     exclude = np.zeros(ncat, np.bool_)
     anchors_obs = np.empty(4, np.int64)
     anchors_cat = np.empty(4, np.int64)
-    link = np.empty(512, np.int64)
-    partner = np.empty(512, np.int64)
+    lists = (list_partners, list_runs, list_start, list_end, list_built, list_bits, list_rank, list_scratch)
     pyr[0] = -1
     for t in range(t_begin, t_end):
         i = triples[t, 0]
         j = triples[t, 1]
         k = triples[t, 2]
         stats[_S_TRIPLES] += 1
-        a1 = pair_lo[i, j]
-        b1 = pair_hi[i, j]
-        if a1 == b1:
-            continue
-        a2 = pair_lo[i, k]
-        b2 = pair_hi[i, k]
-        if a2 == b2:
+        if pair_lo[i, j] == pair_hi[i, j] or pair_lo[i, k] == pair_hi[i, k]:
             continue
         cjk_lo, cjk_hi = _cos_window(A[j, k], eps)
         tp_obs = _triple(b, i, j, k)
         # sign check only where the observed orientation is clear of the noise
         signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
-        # linked lists by star of the shorter range's candidates (node 2p+side holds the partner),
-        # the longer range scanned against them: the (I, J, K) examined are the same either way
-        swap = b2 - a2 > b1 - a1
-        if swap:
-            a1, b1, a2, b2 = a2, b2, a1, b1
-        n2 = 2 * (b2 - a2)
-        if n2 > link.shape[0]:
-            link = np.empty(2 * n2, np.int64)
-            partner = np.empty(2 * n2, np.int64)
-        for p in range(a2, b2):
-            for side in range(2):
-                star = prows[p, side]
-                node = 2 * (p - a2) + side
-                partner[node] = prows[p, 1 - side]
-                if head_stamp[star] != t:
-                    head_stamp[star] = t
-                    head[star] = -1
-                link[node] = head[star]
-                head[star] = node
-        count = 0
-        fI = -1
-        fJ = -1
-        fK = -1
-        for p in range(a1, b1):
-            for side in range(2):
-                I_cat = prows[p, side]
-                if head_stamp[I_cat] != t:
-                    continue
-                O_cat = prows[p, 1 - side]
-                node = head[I_cat]
-                while node >= 0:
-                    L_cat = partner[node]
-                    node = link[node]
-                    if L_cat == O_cat:
-                        continue
-                    # the scanned pair's partner is J's (K's when swapped), the listed one the other
-                    J_cat = L_cat if swap else O_cat
-                    K_cat = O_cat if swap else L_cat
-                    d = _dot(cat, J_cat, K_cat)
-                    if d < cjk_lo or d > cjk_hi:
-                        continue
-                    if signed and tp_obs * _triple(cat, I_cat, J_cat, K_cat) < 0.0:
-                        continue  # mirror image
-                    count += 1
-                    fI = I_cat
-                    fJ = J_cat
-                    fK = K_cat
-                    if count > 1:
-                        break
-                if count > 1:
-                    break
-            if count > 1:
-                break
+        row_ij = make_list(i, j, prows, pair_lo, pair_hi, lists, ncat)
+        # the (i, j) pair's list is used again by the next triples of the same gaps, (i, k)'s rarely
+        row_jk = make_filter(j, k, A[j, k], eps, prows, s, K, m, q, filter_bits, filter_built)
+        count, fI, fJ, fK = triangles(
+            lists,
+            row_ij,
+            list_start[i, j],
+            prows,
+            pair_lo[i, k],
+            pair_hi[i, k],
+            filter_bits[row_jk],
+            cat,
+            cjk_lo,
+            cjk_hi,
+            signed,
+            tp_obs,
+        )
         if count == 1 and (ambiguous[fI] or ambiguous[fJ] or ambiguous[fK]):
             count = 2  # a vertex is one of a close double: not uniquely identifiable
         if count != 1:
@@ -263,72 +291,20 @@ def _pyramid_core(  # noqa: C901
                 stats[_S_AMBIGUOUS] += 1
             continue
         stats[_S_UNIQUE] += 1
-        # reference star
         anchors_obs[0] = i
         anchors_obs[1] = j
         anchors_obs[2] = k
         anchors_cat[0] = fI
         anchors_cat[1] = fJ
         anchors_cat[2] = fK
-        exclude[fI] = True
-        exclude[fJ] = True
-        exclude[fK] = True
-        r = -1
-        R = -1
-        for x in range(n):
-            if x == i or x == j or x == k:
-                continue
-            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 3, x, exclude)
-            if c >= 0 and not ambiguous[c]:
-                r = x
-                R = c
-                break
-        if r < 0:
-            exclude[fI] = False
-            exclude[fJ] = False
-            exclude[fK] = False
-            stats[_S_NO_REF] += 1
-            continue
-        # the pyramid stands: identify or discard every other star against all four vertices
-        anchors_obs[3] = r
-        anchors_cat[3] = R
-        exclude[R] = True
-        for x in range(n):
-            rows_out[x] = -1
-        rows_out[i] = fI
-        rows_out[j] = fJ
-        rows_out[k] = fK
-        rows_out[r] = R
-        for x in range(n):
-            if x == i or x == j or x == k or x == r:
-                continue
-            c = _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat, 4, x, exclude)
-            rows_out[x] = c if (c >= 0 and not ambiguous[c]) else -1
-        # two observations claiming one catalogue star: discard both
-        for x in range(n):
-            cx = rows_out[x]
-            if cx < 0 or x == i or x == j or x == k or x == r:
-                continue
-            dup = False
-            for y in range(x + 1, n):
-                if rows_out[y] == cx:
-                    rows_out[y] = -1
-                    dup = True
-            if dup:
-                rows_out[x] = -1
-        exclude[fI] = False
-        exclude[fJ] = False
-        exclude[fK] = False
-        exclude[R] = False
-        pyr[0] = i
-        pyr[1] = j
-        pyr[2] = k
-        pyr[3] = r
-        pyr[4] = fI
-        pyr[5] = fJ
-        pyr[6] = fK
-        pyr[7] = R
-        return t + 1
+        if _confirm_pyramid(
+            b, cat, prows, s, K, m, q, eps, ambiguous, anchors_obs, anchors_cat, exclude, lists, rows_out
+        ):
+            for v in range(4):
+                pyr[v] = anchors_obs[v]
+                pyr[4 + v] = anchors_cat[v]
+            return t + 1
+        stats[_S_NO_REF] += 1
     return t_end
 
 

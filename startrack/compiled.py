@@ -262,6 +262,7 @@ KERNEL_MODULES = (
     "startrack.identify.pyramid_kernels",
     "startrack.identify.radix",
     "startrack.identify.robust_kernels",
+    "startrack.identify.star_lists",
     "startrack.identify.triangle_kernels",
     "startrack.identify.verify_kernels",
     "startrack.render.sensor_kernels",

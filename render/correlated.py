@@ -73,7 +73,8 @@ def sigma_for_block_ratio(ratio: float, m: int, hi_px: float = 4.0) -> float:
     return 0.5 * (lo + hi)
 
 
-def _correlate(field: np.ndarray, k: np.ndarray) -> np.ndarray:
+def correlate_field(field: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``field`` (H, W) correlated by the separable 1-D kernel ``k`` along both axes (reflected borders)."""
     from scipy.ndimage import correlate1d
 
     return correlate1d(correlate1d(field, k, axis=0, mode="reflect"), k, axis=1, mode="reflect")
@@ -91,11 +92,18 @@ def correlated_adu(lam_e, sensor: SensorModel, sigma_px: float, rng: np.random.G
         raise ValueError("expected charges must be finite and >= 0")
     k = correlation_kernel(sigma_px)
     shot = rng.poisson(lam).astype(float) - lam
-    v = np.minimum(lam + _correlate(shot, k), sensor.full_well_e)
+    v = np.minimum(lam + correlate_field(shot, k), sensor.full_well_e)
     if sensor.read_noise_e > 0:
-        v += _correlate(sensor.read_noise_e * rng.standard_normal(lam.shape), k)
+        v += correlate_field(sensor.read_noise_e * rng.standard_normal(lam.shape), k)
     adu = np.floor(v / sensor.gain_e_per_adu + sensor.bias_adu + 0.5)
     return np.clip(adu, 0, sensor.max_adu).astype(np.uint16)
 
 
-__all__ = ["correlation_kernel", "autocorrelation_1d", "block_ratio", "sigma_for_block_ratio", "correlated_adu"]
+__all__ = [
+    "correlation_kernel",
+    "correlate_field",
+    "autocorrelation_1d",
+    "block_ratio",
+    "sigma_for_block_ratio",
+    "correlated_adu",
+]

@@ -22,8 +22,11 @@ One frame (see startrack.scene for the parameters):
 5. the detector (startrack.render.sensor): Poisson shot noise, full well,
    read noise, gain, bias, bit depth; with ``[sensor] noise_correlation_px`` > 0 the noise is
    correlated between neighbouring pixels at the same per-pixel σ (startrack.render.correlated);
+   with ``rgb`` and ``[output] channel_noise_correlation`` < 1 three colour channels, each with a
+   noise of its own (startrack.render.channels);
 6. the camera's output (startrack.render.output, ``[output]``): tone curve, dark subtraction,
-   the file's sample type.
+   the file's sample type (per channel; the frame's ``image`` is then the channels' mean, as
+   startrack's reader makes it).
 
 Random draws, in order, come from the one generator given: spikes (count,
 positions, magnitudes), the stars' flux scatter (only with ``[photometry] flux_scatter_mag`` > 0),
@@ -51,6 +54,8 @@ from startrack.aberration import apparent_catalog
 from startrack.attitude import R_from_radec_roll, quaternion_from_matrix, radec_roll_from_R, random_attitudes
 from startrack.camera import stars_in_view
 from startrack.geometry import rotation_exp
+from startrack.imageio import to_grey
+from startrack.render.channels import channel_adu
 from startrack.render.correlated import correlated_adu
 from startrack.render.motion import smear_steps, smeared_positions, trail_ends
 from startrack.render.optics import psf_sigma_at, throughput_map, vignetting_throughput
@@ -149,10 +154,20 @@ def background_rate_e_per_s(scene) -> np.ndarray | float:
 @dataclass
 class RenderedFrame:
     """One rendered frame: the image (H, W) as the camera stores it (uint16 ADU; uint8 when ``bit_depth = 8``;
-    through the ``[output]`` tone curve) and its truth (see :meth:`Renderer.render`)."""
+    through the ``[output]`` tone curve) and its truth (see :meth:`Renderer.render`).
+
+    With colour channels of their own noise (``[output] channel_noise_correlation`` < 1) ``channels`` holds
+    the stored (H, W, 3) samples and ``image`` is what startrack's reader makes of them (their mean, float32,
+    :func:`startrack.imageio.to_grey`); otherwise ``channels`` is None."""
 
     image: np.ndarray
     truth: dict = field(repr=False)
+    channels: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def stored(self) -> np.ndarray:
+        """The samples the file holds: ``channels`` where the channels differ, else ``image``."""
+        return self.image if self.channels is None else self.channels
 
 
 class Renderer:
@@ -192,7 +207,9 @@ class Renderer:
         rate = background_rate_e_per_s(scene)
         self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))
         self.noise_correlation_px = float(s.noise_correlation_px)
-        white_flat = np.isscalar(self.background_e) and self.noise_correlation_px == 0
+        o = scene.output
+        self.channel_rho = float(o.channel_noise_correlation) if o.rgb else 1.0  # < 1: channels of their own noise
+        white_flat = np.isscalar(self.background_e) and self.noise_correlation_px == 0 and self.channel_rho == 1
         self._sampler = ConstantLevelSampler(self.background_e, self.sensor) if white_flat else None
         self.rate_rad_per_s = np.radians(np.asarray(scene.motion.angular_rate_deg_per_s, float))
         self._sequence: dict[int, tuple[list, np.ndarray]] = {}  # seed -> (attitudes so far, rates deg/s)
@@ -286,7 +303,8 @@ class Renderer:
     def expose(self, signal_index, signal_e, rng: np.random.Generator) -> np.ndarray:
         """Add background, dark current, hot pixels and detector noise to a sparse signal: (H, W) uint16 ADU.
 
-        ``signal_index`` holds unique flat indices, as :meth:`signal_e` gives them.
+        ``signal_index`` holds unique flat indices, as :meth:`signal_e` gives them. With colour channels of
+        their own noise, (H, W, 3) (:func:`startrack.render.channels.channel_adu`).
         """
         H, W = self.shape
         t = self.scene.sensor.exposure_s
@@ -295,6 +313,8 @@ class Renderer:
             lam = np.array(np.broadcast_to(self.background_e, (H, W)), float).reshape(-1)
             lam[signal_index] += signal_e  # the indices are unique (psf.accumulate): one addition each, as np.add.at
             lam[self.hot_pixels] += hot_e
+            if self.channel_rho < 1:
+                return channel_adu(lam.reshape(H, W), self.sensor, self.channel_rho, rng, self.noise_correlation_px)
             if self.noise_correlation_px > 0:
                 return correlated_adu(lam.reshape(H, W), self.sensor, self.noise_correlation_px, rng)
             return sample_adu(lam, self.sensor, rng).reshape(H, W)
@@ -348,6 +368,9 @@ class Renderer:
         rate_rad = None if rate_deg_s is None else np.radians(np.asarray(rate_deg_s, float))
         idx, val, stars, spikes = self.signal_e(R, rng, n_spikes, rate_rad_per_s=rate_rad)
         image = stored_levels(self.expose(idx, val, rng), self.scene.output, self.scene.sensor.bit_depth)
+        channels = None
+        if image.ndim == 3:  # colour channels of their own noise: the frame is what the reader makes of them
+            channels, image = image, to_grey(image)
         ra, dec, roll = radec_roll_from_R(R)
         W = self.actual.width_px
         truth = {
@@ -369,7 +392,7 @@ class Renderer:
             truth["time_s"] = float(time_s)
         if rate_deg_s is not None:
             truth["body_rate_deg_s"] = [float(w) for w in rate_deg_s]
-        return RenderedFrame(image=image, truth=truth)
+        return RenderedFrame(image=image, truth=truth, channels=channels)
 
     def _hot_pixel_truth(self, W: int) -> list[dict]:
         """``{x, y}`` of every hot pixel, with its ``e_per_s`` when the scene has a hot-pixel map."""

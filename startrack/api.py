@@ -535,7 +535,9 @@ def _write_frames(sim: Simulation, renderer, out: Path, remove_old: bool) -> Non
     for i in range(n):
         fr = renderer.render_index(i)
         sim.frames.append(fr)
-        paths = write_frame(out, i, fr.image, fr.truth, output=sim.scene.output, fits_cards=scene_fits_cards(sim.scene))
+        paths = write_frame(
+            out, i, fr.stored, fr.truth, output=sim.scene.output, fits_cards=scene_fits_cards(sim.scene)
+        )
         sim.image_paths.append(paths[0])
 
 

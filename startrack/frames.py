@@ -69,11 +69,15 @@ def write_image(path, image, rgb: bool = False, jpeg_quality: int = 90, fits_car
 
     ``.png`` and ``.tiff``/``.tif`` keep the sample type; ``.jpg``/``.jpeg`` needs uint8 (quality
     ``jpeg_quality``); ``.fits``/``.fit`` (astropy) stores the values with ``fits_cards`` in the
-    header. ``rgb`` writes three equal colour channels ((3, H, W) in FITS).
+    header. ``rgb`` writes three equal colour channels ((3, H, W) in FITS); an (H, W, 3) image is
+    written as its three (R, G, B) channels.
     """
     img = np.asarray(image)
-    if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8):
-        raise ValueError(f"expected a 2-D uint16 or uint8 image, got {img.dtype} {img.shape}")
+    colour = img.ndim == 3 and img.shape[2] == 3
+    if not (img.ndim == 2 or colour) or img.dtype not in (np.uint16, np.uint8):
+        raise ValueError(f"expected a 2-D (or (H, W, 3) colour) uint16 or uint8 image, got {img.dtype} {img.shape}")
+    if colour:
+        rgb = False
     suffix = Path(path).suffix.lower()
     if suffix in (".fits", ".fit"):
         atomic_write_bytes(path, _fits_bytes(img, rgb, fits_cards or {}))
@@ -85,7 +89,7 @@ def write_image(path, image, rgb: bool = False, jpeg_quality: int = 90, fits_car
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
     elif suffix not in (".png", ".tif", ".tiff"):
         raise ValueError(f"{path}: cannot write images of type {suffix!r} (.png, .tiff, .fits, .jpg)")
-    data = np.dstack([img, img, img]) if rgb else img
+    data = np.dstack([img, img, img]) if rgb else (img[..., ::-1] if colour else img)  # OpenCV writes BGR
     ok, buf = cv2.imencode(suffix, data, params)
     if not ok:  # pragma: no cover - OpenCV failure
         raise OSError(f"OpenCV could not encode {path} as {suffix}")
@@ -99,7 +103,7 @@ def _fits_bytes(img: np.ndarray, rgb: bool, cards: dict) -> bytes:
         from astropy.io import fits
     except ImportError:
         raise ValueError("writing FITS needs astropy (pip install 'startrack[fits]')") from None
-    data = np.stack([img, img, img]) if rgb else img
+    data = np.stack([img, img, img]) if rgb else (np.moveaxis(img, -1, 0) if img.ndim == 3 else img)
     hdu = fits.PrimaryHDU(data)
     for key, value in cards.items():
         if value is not None:

@@ -81,19 +81,7 @@ def load_image(path) -> LoadedImage:
         memory budget of :mod:`startrack.limits` (the message names the file).
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such image file")
-    check_image_file(p)
-    name = p.name.lower()
-    if name.endswith(FITS_SUFFIXES):
-        raw = _read_fits(p)
-    elif name.endswith(".npy"):
-        try:
-            raw = np.load(p, allow_pickle=False)
-        except Exception as exc:
-            raise ValueError(f"{p}: not a readable .npy array ({exc})") from None
-    else:
-        raw = _read_with_opencv(p)
+    raw = read_samples(p)
     if raw.size == 0 or raw.ndim not in (2, 3):
         raise ValueError(f"{p}: expected a 2-D image, got an array of shape {raw.shape}")
     if raw.dtype.kind not in "uif":
@@ -105,6 +93,26 @@ def load_image(path) -> LoadedImage:
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None
     return LoadedImage(pixels=grey, full_scale_adu=full, path=str(p), dtype=str(raw.dtype), channels=channels)
+
+
+def read_samples(path) -> np.ndarray:
+    """The file's samples as stored, before any conversion to grey: (H, W) or (H, W, C) (colour in R, G, B order).
+
+    Raises FileNotFoundError or ValueError as :func:`load_image` does.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such image file")
+    check_image_file(p)
+    name = p.name.lower()
+    if name.endswith(FITS_SUFFIXES):
+        return _read_fits(p)
+    if name.endswith(".npy"):
+        try:
+            return np.load(p, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{p}: not a readable .npy array ({exc})") from None
+    return _read_with_opencv(p)
 
 
 def read_image(path) -> np.ndarray:
@@ -526,6 +534,7 @@ __all__ = [
     "LoadedImage",
     "ImageHeader",
     "load_image",
+    "read_samples",
     "read_image",
     "read_image_header",
     "check_image_file",

@@ -404,6 +404,11 @@ def _check_scene(s: Scene, where: str) -> None:
             f"{where}: [photometry] faint_slope = {ph.faint_slope!r} needs faint_knee_e > 0 (the star flux, "
             "electrons, below which faint stars lose light)"
         )
+    if s.output.channel_noise_correlation < 1 and not s.output.rgb:
+        raise ValueError(
+            f"{where}: [output] channel_noise_correlation = {s.output.channel_noise_correlation!r} needs rgb = true "
+            "(the colour channels whose noise it correlates)"
+        )
     lo, hi = s.spike_mag_range
     if lo > hi:
         raise ValueError(f"{where}: [false_stars] mag_min = {lo!r} is fainter than mag_max = {hi!r}")

@@ -121,7 +121,10 @@ class OutputSpec:
     is ``a`` itself. ``png``, ``tiff`` and ``fits`` store 16-bit unsigned samples (8-bit when
     ``bit_depth = 8``; FITS with EXPTIME, and DATE-OBS when the frame has a time), ``jpeg``
     8-bit (needs ``bit_depth = 8``; lossy, ``jpeg_quality``). ``rgb`` writes the mono image as
-    three equal colour channels (a colour JPEG's layout); startrack's reader averages them back.
+    three equal colour channels (a colour JPEG's layout); startrack's reader averages them back. With
+    ``rgb`` and ``channel_noise_correlation`` ρ < 1 each channel gets its own noise, sharing the share ρ
+    of its variance with the others, and is digitised on its own (a demosaiced colour camera:
+    startrack.render.channels), so the reader's grey levels come in steps of 1/3 ADU.
     """
 
     file_format: str = _key(
@@ -130,6 +133,13 @@ class OutputSpec:
     jpeg_quality: int = _key(90, 'JPEG quality (file_format = "jpeg")', kind="int", lo=1, hi=100, omit_default=True)
     gamma: float = _key(1.0, "tone curve: out = M (adu/M)**(1/gamma)", lo=0.1, hi=10, omit_default=True)
     rgb: bool = _key(False, "write three equal colour channels instead of one", kind="bool", omit_default=True)
+    channel_noise_correlation: float = _key(
+        1.0,
+        "rgb: correlation of the colour channels' noise (1: three equal channels; below: each its own noise)",
+        lo=0,
+        hi=1,
+        omit_default=True,
+    )
     dark_subtract_adu: float = _key(
         0.0, "constant subtracted after the tone curve (clipped at 0), ADU", lo=0, hi=65535, omit_default=True
     )

@@ -138,7 +138,7 @@ def _render(scene, out: Path, v, quiet: bool, remove_old: bool) -> dict:
     cards = scene_fits_cards(scene)
     for i in bar:
         fr = renderer.render_index(i)
-        write_frame(out, i, fr.image, fr.truth, output=scene.output, fits_cards=cards)
+        write_frame(out, i, fr.stored, fr.truth, output=scene.output, fits_cards=cards)
         viz.log_frame(v, i, fr.image, fr.truth)
         n_stars.append(len(fr.truth["stars"]))
         n_spikes.append(len(fr.truth["spikes"]))

@@ -174,7 +174,7 @@ def replay(scene, sources, out, seed: int | None = None, progress: bool = False,
             angular_rate_deg_per_s=[float(v) for v in fs.motion.angular_rate_deg_per_s],
         )
         cards = scene_fits_cards(fs)
-        img_path, js = write_frame(out, i, fr.image, truth, stem=src.stem, output=scene.output, fits_cards=cards)
+        img_path, js = write_frame(out, i, fr.stored, truth, stem=src.stem, output=scene.output, fits_cards=cards)
         truth.setdefault("image", Path(img_path).name)
         frames.append(ReplayFrame(src, img_path, js, len(fr.truth["stars"]), truth))
         if on_frame is not None:

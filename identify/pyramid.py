@@ -9,11 +9,12 @@ a :class:`~startrack.identify.pairs.PyramidDatabase`. Steps:
    three interstellar angles are searched in the pair database with the
    k-vector over ``θ ± ε`` (``ε = n_sigma · sigma_arcsec``). Catalogue
    triangles ``(I, J, K)`` are built by joining the ``ij`` and ``ik``
-   candidate pairs on their shared star ``I`` (a per-star linked list of the
-   ``ik`` candidates, so the join costs O(|ij| + |ik|)) and checking the third
-   side ``JK`` against ``θ_jk ± ε``. The mirror image is rejected by the sign
-   of the triple product ``b_i · (b_j × b_k)`` versus ``r_I · (r_J × r_K)``
-   whenever the observed sign is clear of the noise. Exactly one catalogue
+   candidate pairs on their shared star ``I`` (the ``ij`` candidates grouped by
+   star once a search, :mod:`startrack.identify.star_lists`, and the ``ik`` ones
+   scanned against them) and checking the third side ``JK`` against
+   ``θ_jk ± ε``. The mirror image is rejected by the sign of the triple
+   product ``b_i · (b_j × b_k)`` versus ``r_I · (r_J × r_K)`` whenever the
+   observed sign is clear of the noise. Exactly one catalogue
    triangle must remain, and none of its stars may be one of a close
    catalogue double (closer than ``double_sigma · ε``: indistinguishable).
 2. **Reference star.** Another observation ``r`` confirms the triangle when

@@ -20,6 +20,7 @@ import numpy as np
 from startrack.compiled import njit
 from startrack.identify.kvector import kvector_bounds
 from startrack.identify.star_lists import (
+    BLOCK_PAIRS,
     _dot,
     _triple,
     make_filter,
@@ -255,6 +256,7 @@ def _pyramid_core(
     anchors_obs = np.empty(4, np.int64)
     anchors_cat = np.empty(4, np.int64)
     lists = (list_partners, list_runs, list_start, list_end, list_built, list_bits, list_rank, list_scratch)
+    candidates = np.empty(2 * BLOCK_PAIRS, np.int64)
     pyr[0] = -1
     for t in range(t_begin, t_end):
         i = triples[t, 0]
@@ -267,7 +269,7 @@ def _pyramid_core(
         tp_obs = _triple(b, i, j, k)
         # sign check only where the observed orientation is clear of the noise
         signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
-        row_ij = make_list(i, j, prows, pair_lo, pair_hi, lists, ncat)
+        row_ij = make_list(i, j, prows, pair_lo, pair_hi, lists)
         # the (i, j) pair's list is used again by the next triples of the same gaps, (i, k)'s rarely
         row_jk = make_filter(j, k, A[j, k], eps, prows, s, K, m, q, filter_bits, filter_built)
         count, fI, fJ, fK = triangles(
@@ -283,6 +285,7 @@ def _pyramid_core(
             cjk_hi,
             signed,
             tp_obs,
+            candidates,
         )
         if count == 1 and (ambiguous[fI] or ambiguous[fJ] or ambiguous[fK]):
             count = 2  # a vertex is one of a close double: not uniquely identifiable

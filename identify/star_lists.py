@@ -2,21 +2,26 @@
 
 Pyramid (:mod:`startrack.identify.pyramid`) joins, for each observed triple ``(i, j, k)``, the
 catalogue pairs whose angle matches ``θ_ij`` with those matching ``θ_ik`` on their shared star
-``I``; the reference and remaining stars look up anchor ``I``'s partners in the pairs matching
-``θ_xi``. Each observation pair's range of catalogue pairs (the k-vector's ``lo:hi``) is the same
-in every triple it is part of, so it is grouped by star once, on its first use, into a
-:class:`list<_new_lists>` of
+``I`` and checks the third side ``JK``; the reference and remaining stars look up anchor ``I``'s
+partners among the pairs matching ``θ_xi``. An observation pair's range of catalogue pairs (the
+k-vector's ``lo:hi``) is the same in every triple it is part of, so it is grouped by star once, on
+its first use (:func:`make_list`, a counting sort), into
 
-- the partners of each star (every pair twice, once from each end), sorted by star (a least
-  significant digit first radix sort),
-- each distinct star's run ``runs[r]:runs[r + 1]`` in that order,
+- the partners of each star (every pair twice, once from each end), star after star,
+- each present star's run ``runs[r]:runs[r + 1]`` of them,
 - a bitmap of the stars present (64 a word) and the runs before each word (``rank``), so that a
-  star's run is found by a population count, and two pairs' shared stars by ANDing their words.
+  star's run is found by a population count.
 
-A triple's catalogue triangles are then the shared stars' runs (:func:`triangles`), the same
-``(I, J, K)`` as a scan of one range against a per-star linked list of the other, found without
-touching the stars either range lacks. Lists are indexed by the observation pair ``(a, c)``,
-``a < c < n_use``; :func:`new_lists` makes the room (nothing is sorted until a list is asked for).
+A triple then scans the ``(i, k)`` range against the ``(i, j)`` list (the ``(i, j)`` pair is the one
+the next triples of the pattern-shifting order use again), screening its pairs a block at a time
+without branches: ``I`` must be in the list and ``K`` in the third side's filter (:func:`make_filter`:
+the stars of the pairs within the ``JK`` window widened by far more than any rounding, so that no star
+of a pair passing the window is left out). The triangles found are exactly those of the plain scan
+(the same ``(I, J, K)`` checked by the same dot and triple products), in another order; the count
+stops at two either way (tests/test_pyramid_lists.py checks them against a numpy brute force).
+
+Lists are indexed by the observation pair ``(a, c)``, ``a < c < n_use``; :func:`lists_for` lays them
+out in pools that a thread reuses from search to search (fresh memory costs a page fault every 4 KiB).
 """
 
 from __future__ import annotations
@@ -36,8 +41,6 @@ _H01 = np.uint64(0x0101010101010101)
 _ONE = np.uint64(1)
 _ZERO = np.uint64(0)
 _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
-#: the radix passes' counts at the end of the scratch (2 ** _MAX_DIGIT_BITS)
-_COUNT_SLOTS = 2048
 #: the third side's filter widens its window by this (rad): far beyond the rounding of a dot product
 #: and of the database's angles above :data:`_FILTER_MIN_RAD`
 _FILTER_MARGIN_RAD = 1e-7
@@ -88,18 +91,16 @@ def _grown(a, shape, dtype):
 @njit(cache=True, nogil=True)
 def _layout(pair_lo, pair_hi, start, end):
     """Each observation pair's place in the pools (``start``, ``end`` filled for ``a < c``: ``2 m`` partners
-    and ``2 m + 1`` runs from ``start``); returns the pools' size and the longest list's ``2 m``."""
+    and ``2 m + 1`` runs from ``start``); returns the pools' size."""
     n = pair_lo.shape[0]
     pos = 0
-    longest = 0
     for a in range(n):
         for c in range(a + 1, n):
             m2 = 2 * (pair_hi[a, c] - pair_lo[a, c])
             start[a, c] = pos
             end[a, c] = pos + m2
             pos += m2 + 1
-            longest = max(longest, m2)
-    return pos, longest
+    return pos
 
 
 def lists_for(owner: int, pair_lo, pair_hi, n_stars: int) -> tuple:
@@ -112,7 +113,8 @@ def lists_for(owner: int, pair_lo, pair_hi, n_stars: int) -> tuple:
     pair ``(a, c)``, ``a < c``, has ``2 m`` partners from ``start[a, c]`` to ``end[a, c]`` (``m`` its pairs)
     and ``2 m + 1`` slots of ``runs``; ``built`` whether its list is made; ``bits``, ``rank``: its row
     ``a · n_use + c`` of the stars' bitmap (uint64 words) and runs before each word (int32);
-    ``filter_*``: the third sides' filters (:func:`make_filter`); ``scratch``: int32 room for the sort.
+    ``filter_*``: the third sides' filters (:func:`make_filter`); ``scratch``: a zero counter (int32) a
+    catalogue star, for :func:`make_list`.
     """
     pools = _POOLS
     if pools.owner == owner and pools.arrays is not None:
@@ -120,7 +122,7 @@ def lists_for(owner: int, pair_lo, pair_hi, n_stars: int) -> tuple:
     n = pair_lo.shape[0]
     start = np.zeros((n, n), np.int64)
     end = np.zeros((n, n), np.int64)
-    total, longest = _layout(pair_lo, pair_hi, start, end)
+    total = _layout(pair_lo, pair_hi, start, end)
     n_words = max(1, (int(n_stars) + 63) // 64)
     old = pools.arrays or (None,) * 10
     partners = _grown(old[0], (total,), np.int32)
@@ -128,7 +130,7 @@ def lists_for(owner: int, pair_lo, pair_hi, n_stars: int) -> tuple:
     bits = _grown(old[5], (n * n, n_words), np.uint64)
     rank = _grown(old[6], (n * n, n_words), np.int32)
     filter_bits = _grown(old[7], (n * n, n_words), np.uint64)
-    scratch = _grown(old[9], (3 * longest + _COUNT_SLOTS,), np.int32)
+    scratch = old[9] if old[9] is not None and old[9].shape[0] >= n_stars else np.zeros(int(n_stars), np.int32)
     built = np.zeros((n, n), np.bool_)
     arrays = (partners, runs, start, end, built, bits, rank, filter_bits, np.zeros((n, n), np.bool_), scratch)
     pools.owner, pools.arrays = owner, arrays
@@ -144,126 +146,70 @@ def _popcount(x):
     return np.int64((x * _H01) >> np.uint64(56))
 
 
-@njit(cache=True, nogil=True)
-def sort_by_star(prows, lo, m, keys, partners, tmp_keys, tmp_partners, count, digit_bits, n_passes):
-    """The ``2 m`` ends of the catalogue pairs ``prows[lo:lo + m]`` as (star, partner) sorted by star
-    into ``keys``, ``partners``: ``n_passes`` stable counting passes of ``digit_bits`` bits
-    (``count``: ``2**digit_bits`` slots; ``tmp_*``: scratch of at least ``2 m``); an insertion sort when
-    ``n_passes`` is 0."""
-    n = 2 * m
-    # the passes alternate between the output and the scratch arrays and end in the output
-    if n_passes % 2 == 0:
-        src_k, src_p, dst_k, dst_p = keys, partners, tmp_keys, tmp_partners
-    else:
-        src_k, src_p, dst_k, dst_p = tmp_keys, tmp_partners, keys, partners
-    for e in range(m):
-        src_k[2 * e] = prows[lo + e, 0]
-        src_p[2 * e] = prows[lo + e, 1]
-        src_k[2 * e + 1] = prows[lo + e, 1]
-        src_p[2 * e + 1] = prows[lo + e, 0]
-    if n_passes == 0:
-        for e in range(1, n):
-            k, p = keys[e], partners[e]
-            f = e
-            while f > 0 and keys[f - 1] > k:
-                keys[f] = keys[f - 1]
-                partners[f] = partners[f - 1]
-                f -= 1
-            keys[f] = k
-            partners[f] = p
-        return
-    mask = (1 << digit_bits) - 1
-    for ps in range(n_passes):
-        shift = ps * digit_bits
-        count[: mask + 1] = 0
-        for e in range(n):
-            count[(src_k[e] >> shift) & mask] += 1
-        pos = 0
-        for d in range(mask + 1):
-            c = count[d]
-            count[d] = pos
-            pos += c
-        for e in range(n):
-            d = (src_k[e] >> shift) & mask
-            dst_k[count[d]] = src_k[e]
-            dst_p[count[d]] = src_p[e]
-            count[d] += 1
-        src_k, src_p, dst_k, dst_p = dst_k, dst_p, src_k, src_p
-
-
-@njit(cache=True, nogil=True)
-def _index_runs(keys, n, runs, start, bits, rank):
-    """The runs of equal stars of the sorted ``keys[:n]`` (into ``runs`` from ``start``: positions in the
-    pool of the list starting at ``start``, one past the last run its end), the stars' bitmap and the
-    runs before each word."""
-    bits[:] = _ZERO
-    n_runs = 0
-    for e in range(n):
-        star = keys[e]
-        if e == 0 or star != keys[e - 1]:
-            runs[start + n_runs] = start + e
-            n_runs += 1
-            bits[star >> 6] |= _ONE << np.uint64(star & 63)
-    runs[start + n_runs] = start + n
-    before = 0
-    for w in range(bits.shape[0]):
-        rank[w] = before
-        before += _popcount(bits[w])
-
-
-#: entries up to which a list is sorted by insertion; the radix's digits of at most this many bits
-_INSERTION_MAX = 32
-_MAX_DIGIT_BITS = 11
-
-
-@njit(cache=True, nogil=True)
-def _digits(n_stars, n):
-    """The radix sort of ``n`` keys below ``n_stars``: its digit bits and passes (the fewest passes of
-    digits no wider than ``n`` has bits, 4 to 11); 0 passes (insertion) for up to 32 keys."""
-    if n <= _INSERTION_MAX:
-        return 0, 0
-    bits = 1
-    while (1 << bits) < n_stars:
-        bits += 1
-    widest = 4
-    while widest < _MAX_DIGIT_BITS and (1 << widest) < n:
-        widest += 1
-    n_passes = (bits + widest - 1) // widest
-    return (bits + n_passes - 1) // n_passes, n_passes
-
-
-@njit(cache=True, nogil=True)
-def make_list(a, c, prows, pair_lo, pair_hi, lists, n_stars):
-    """Observation pair ``(a, c)``'s list (made on its first use: :func:`sort_by_star`, its runs and
-    bitmap; ``lists``: the first seven arrays of :func:`lists_for` and its scratch); returns the pair's
-    row in the bitmap and rank (``a · n_use + c``, ``a < c``)."""
-    partners, runs, start, end, built, bits, rank, scratch = lists
+@njit(cache=True, nogil=True, inline="always")
+def _claim(a, c, built, bits):
+    """``(a, c, row, new)`` of observation pair ``(a, c)`` (``a < c`` from here on; ``row = a · n_use + c``):
+    ``new`` when its entry was not made yet, then marked made, its bitmap row cleared."""
     if a > c:
         a, c = c, a
     row = a * built.shape[0] + c
-    if not built[a, c]:
-        s0 = start[a, c]
-        s1 = end[a, c]
-        lo = pair_lo[a, c]
-        m = pair_hi[a, c] - lo
-        n = 2 * m
-        room = (scratch.shape[0] - _COUNT_SLOTS) // 3
-        keys = scratch[:room]
-        digit_bits, n_passes = _digits(n_stars, n)
-        sort_by_star(
-            prows,
-            lo,
-            m,
-            keys,
-            partners[s0:s1],
-            scratch[room : 2 * room],
-            scratch[2 * room : 3 * room],
-            scratch[3 * room :],
-            digit_bits,
-            n_passes,
-        )
-        _index_runs(keys, n, runs, s0, bits[row], rank[row])
-        built[a, c] = True
+    if built[a, c]:
+        return a, c, row, False
+    built[a, c] = True
+    bits[row][:] = _ZERO
+    return a, c, row, True
+
+
+@njit(cache=True, nogil=True)
+def make_list(a, c, prows, pair_lo, pair_hi, lists):
+    """Observation pair ``(a, c)``'s list, made on its first use (``lists``: the first seven arrays of
+    :func:`lists_for` and its scratch); returns the pair's row in the bitmap and rank (``a · n_use + c``,
+    ``a < c``).
+
+    A counting sort by star: each star's ends counted and its bit set; the bitmap walked in star
+    order gives each star's run (and the runs before each word); the partners placed in their runs.
+    ``scratch`` (one counter a catalogue star) is all zero before and after."""
+    partners, runs, start, end, built, bits, rank, count = lists
+    a, c, row, new = _claim(a, c, built, bits)
+    if not new:
+        return row
+    s0 = start[a, c]
+    lo = pair_lo[a, c]
+    hi = pair_hi[a, c]
+    words = bits[row]
+    for p in range(lo, hi):
+        x = prows[p, 0]
+        y = prows[p, 1]
+        count[x] += 1
+        count[y] += 1
+        words[x >> 6] |= _ONE << np.uint64(x & 63)
+        words[y >> 6] |= _ONE << np.uint64(y & 63)
+    n_runs = 0
+    pos = s0
+    ranks = rank[row]
+    for w in range(words.shape[0]):
+        ranks[w] = n_runs
+        word = words[w]
+        while word != _ZERO:
+            low = word & (~word + _ONE)
+            star = w * 64 + _popcount(low - _ONE)
+            runs[s0 + n_runs] = pos
+            n_runs += 1
+            ends = count[star]
+            count[star] = pos  # from here on, where its next partner goes
+            pos += ends
+            word &= word - _ONE
+    runs[s0 + n_runs] = pos
+    for p in range(lo, hi):
+        x = prows[p, 0]
+        y = prows[p, 1]
+        partners[count[x]] = y
+        count[x] += 1
+        partners[count[y]] = x
+        count[y] += 1
+    for p in range(lo, hi):
+        count[prows[p, 0]] = 0
+        count[prows[p, 1]] = 0
     return row
 
 
@@ -306,14 +252,10 @@ def make_filter(j, k, theta_rad, eps, prows, s, K, m, q, fbits, fbuilt):
     of a pair whose dot product passes the third side's window ``theta_rad ± eps`` is one of them.
     Where that cannot be promised (the window beyond the database's largest angle, or all of it
     within :data:`_FILTER_MIN_RAD`) every bit is set. Returns the row."""
-    if j > k:
-        j, k = k, j
-    row = j * fbuilt.shape[0] + k
-    if fbuilt[j, k]:
+    j, k, row, new = _claim(j, k, fbuilt, fbits)
+    if not new:
         return row
-    fbuilt[j, k] = True
     words = fbits[row]
-    words[:] = _ZERO
     hi = theta_rad + eps + _FILTER_MARGIN_RAD
     if s.shape[0] == 0 or hi > s[s.shape[0] - 1] - _FILTER_MARGIN_RAD or theta_rad + eps < _FILTER_MIN_RAD:
         words[:] = _ALL
@@ -329,15 +271,28 @@ def make_filter(j, k, theta_rad, eps, prows, s, K, m, q, fbits, fbuilt):
     return row
 
 
+#: pairs of a range screened at a time by :func:`triangles` (its candidate buffer holds twice as many)
+BLOCK_PAIRS = 64
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bit(bits, star):
+    """``star``'s bit of the bitmap ``bits`` (uint64 0 or 1)."""
+    return (bits[star >> 6] >> np.uint64(star & 63)) & _ONE
+
+
 @njit(cache=True, nogil=True)
-def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo, cjk_hi, signed, tp_obs):
+def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo, cjk_hi, signed, tp_obs, buf):
     """The catalogue triangles (I, J, K) of a triple: ``(I, K)`` a pair of the range ``prows[lo_ik:hi_ik]``
     (either end ``I``), ``(I, J)`` one of ``I``'s pairs in the made list of ``ij`` (row and start in
     ``lists``), ``J ≠ K`` with ``J · K`` in ``[cjk_lo, cjk_hi]`` and, when ``signed``,
     ``tp_obs · I · (J × K) >= 0``. ``jk_bits``: the third side's filter (:func:`make_filter`): a J or K
     outside it cannot pass the window, so is not looked at.
 
-    Returns ``(count, I, J, K)``: the count stops at 2 (ambiguous); the triangle is the last found.
+    The range is screened :data:`BLOCK_PAIRS` pairs at a time without branches (the ends whose ``I`` is
+    in the list and ``K`` in the filter, into ``buf``: room for ``2 · BLOCK_PAIRS``), then the ends
+    kept are joined. Returns ``(count, I, J, K)``: the count stops at 2 (ambiguous); the triangle is
+    the last found.
     """
     partners, runs, start, end, built, bits, rank, scratch = lists
     bij = bits[row_ij]
@@ -346,12 +301,20 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
     fI = -1
     fJ = -1
     fK = -1
-    for p in range(lo_ik, hi_ik):
-        for side in range(2):
-            K_cat = prows[p, 1 - side]
-            if not _has(jk_bits, K_cat):
-                continue
+    for p0 in range(lo_ik, hi_ik, BLOCK_PAIRS):
+        n_kept = 0
+        for p in range(p0, min(hi_ik, p0 + BLOCK_PAIRS)):
+            a = prows[p, 0]
+            c = prows[p, 1]
+            buf[n_kept] = 2 * p  # I = a, K = c
+            n_kept += np.int64(_bit(bij, a) & _bit(jk_bits, c))
+            buf[n_kept] = 2 * p + 1  # I = c, K = a
+            n_kept += np.int64(_bit(bij, c) & _bit(jk_bits, a))
+        for e in range(n_kept):
+            p = buf[e] >> 1
+            side = buf[e] & 1
             I_cat = prows[p, side]
+            K_cat = prows[p, 1 - side]
             first, stop = _run_of(bij, rij, runs, start_ij, I_cat)
             for u in range(first, stop):
                 J_cat = partners[u]
@@ -371,4 +334,4 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
     return count, fI, fJ, fK
 
 
-__all__ = ["lists_for", "new_owner", "make_list", "make_filter", "partners_of", "triangles", "sort_by_star"]
+__all__ = ["lists_for", "new_owner", "make_list", "make_filter", "partners_of", "triangles", "BLOCK_PAIRS"]

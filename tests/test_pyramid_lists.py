@@ -77,11 +77,12 @@ def test_triangles_of_every_triple_are_the_brute_force(cat, db):
         kv = db.kvector
         lists = sl.lists_for(search.owner, lo, hi, db.n_stars)
         list_part = lists[:7] + (lists[9],)
+        buf = np.empty(2 * sl.BLOCK_PAIRS, np.int64)
         for t in range(0, search.triples.shape[0], 7):
             i, j, k = (int(x) for x in search.triples[t])
             if lo[i, j] == hi[i, j] or lo[i, k] == hi[i, k]:
                 continue
-            row = sl.make_list(i, j, db.pair_rows, lo, hi, list_part, db.n_stars)
+            row = sl.make_list(i, j, db.pair_rows, lo, hi, list_part)
             row_jk = sl.make_filter(
                 j, k, A[j, k], search.eps, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, *lists[7:9]
             )
@@ -90,7 +91,7 @@ def test_triangles_of_every_triple_are_the_brute_force(cat, db):
             signed = abs(tp) > search.eps * (A[i, j] + A[i, k] + A[j, k])
             count, fI, fJ, fK = sl.triangles(
                 list_part, row, lists[2][i, j], db.pair_rows, lo[i, k], hi[i, k], lists[7][row_jk],
-                db.catalog_vectors_icrs, cos_lo, cos_hi, signed, tp,
+                db.catalog_vectors_icrs, cos_lo, cos_hi, signed, tp, buf,
             )  # fmt: skip
             brute = _brute_triangles(db, search, i, j, k)
             assert count == min(len(brute), 2)
@@ -100,7 +101,9 @@ def test_triangles_of_every_triple_are_the_brute_force(cat, db):
     assert seen["ambiguous"] > 100 and seen["unique"] > 20  # both kinds met
 
 
-def test_lists_are_sorted_runs_and_bitmaps(cat, db):
+def test_lists_are_runs_by_star_and_bitmaps(cat, db):
+    """Each star's run holds its partners, the runs tile the list in star order, the bitmap is the
+    stars present, the counters are left zero."""
     v = _frames(cat, 1, 32)[0]
     search = PyramidSearch(v, db, sigma_arcsec=SIGMA_ARCSEC)
     A, lo, hi = search.pair_bounds
@@ -108,17 +111,22 @@ def test_lists_are_sorted_runs_and_bitmaps(cat, db):
     part = lists[:7] + (lists[9],)
     partners, runs, start, end, built, bits, rank = lists[:7]
     for a, c in [(0, 1), (2, 7), (5, search.n_use - 1)]:
-        row = sl.make_list(a, c, db.pair_rows, lo, hi, part, db.n_stars)
+        row = sl.make_list(a, c, db.pair_rows, lo, hi, part)
         pairs = db.pair_rows[lo[a, c] : hi[a, c]]
         ends = np.concatenate([pairs, pairs[:, ::-1]])
-        for star in np.unique(ends[:, 0])[:50]:
+        stars = np.unique(ends[:, 0])
+        firsts = []
+        for star in stars:
             first, stop = sl.partners_of(part, a, c, star)
             assert sorted(partners[first:stop]) == sorted(ends[ends[:, 0] == star, 1])
-        assert sl.partners_of(part, c, a, int(np.setdiff1d(np.arange(db.n_stars), ends[:, 0])[0]))[0] == 0
+            firsts.append(first)
+        assert np.all(np.diff(firsts) > 0) and firsts[0] == start[a, c]
+        assert sl.partners_of(part, c, a, int(np.setdiff1d(np.arange(db.n_stars), stars)[0]))[0] == 0
         present = np.zeros(db.n_stars, bool)
-        present[ends[:, 0]] = True
+        present[stars] = True
         got = np.unpackbits(bits[row].view(np.uint8), bitorder="little")[: db.n_stars].astype(bool)
         assert np.array_equal(got, present)
+        assert not lists[9].any()
     assert sl.partners_of(part, 3, 4, 0) == (-1, -1)  # not made
 
 
@@ -161,7 +169,7 @@ def test_completion_by_list_is_the_scan(cat, db):
             args = (search.b, db.catalog_vectors_icrs, db.pair_rows, kv.sorted_values, kv.K, kv.m, kv.q, search.eps)
             part[4][:] = False
             scanned = pk._unique_completion(*args, pyr, anchors_cat, 4, x, exclude, part)
-            sl.make_list(x, int(pyr[0]), db.pair_rows, lo, hi, part, db.n_stars)
+            sl.make_list(x, int(pyr[0]), db.pair_rows, lo, hi, part)
             looked_up = pk._unique_completion(*args, pyr, anchors_cat, 4, x, exclude, part)
             assert looked_up == scanned
             n_compared += scanned >= 0
@@ -179,21 +187,3 @@ def test_searches_sharing_the_pools_keep_their_answers(cat, db):
     assert again.status == whole.status and np.array_equal(again.hip, whole.hip)
     for key in ("triples_tried", "unique_triangles", "ambiguous_triangles", "rejected_pyramids"):
         assert again.info[key] == whole.info[key]
-
-
-@pytest.mark.parametrize("m", [0, 1, 16, 17, 200, 5000])
-def test_sort_by_star_is_a_sort(db, m):
-    """Insertion (up to 32 ends) and radix passes alike: the pairs' ends ordered by star, each with its partner."""
-    lo = 1000
-    n = 2 * m
-    for n_stars in (db.n_stars, 40000, 3_000_000):
-        digit_bits, n_passes = sl._digits(n_stars, n)
-        keys, partners = np.empty(n, np.int32), np.empty(n, np.int32)
-        tmp = np.empty((2, n), np.int32)
-        sl.sort_by_star(
-            db.pair_rows, lo, m, keys, partners, tmp[0], tmp[1], np.empty(2048, np.int32), digit_bits, n_passes
-        )
-        pairs = db.pair_rows[lo : lo + m]
-        ends = np.concatenate([pairs, pairs[:, ::-1]])
-        assert np.all(np.diff(keys) >= 0)
-        assert sorted(zip(keys.tolist(), partners.tolist())) == sorted(map(tuple, ends.tolist()))

@@ -396,13 +396,17 @@ def _predicted_presence(b, cat, cat_mag, rows, R, cos_tol):
         xmax = max(xmax, ux)
         ymin = min(ymin, uy)
         ymax = max(ymax, uy)
+    # a direction inside the box is within the cone through its farthest corner: p2 >= |p| / sqrt(1 + r²)
+    # (slackened far beyond rounding), so the stars outside that cone are passed over unprojected
+    r2 = max(xmin * xmin, xmax * xmax) + max(ymin * ymin, ymax * ymax)
+    p2_min = (1.0 - 1e-9) / np.sqrt(1.0 + r2)
     n_pred = 0
     n_present = 0
     for c in range(cat.shape[0]):
         if cat_mag[c] > mag_lim:
             continue
         p2 = R[2, 0] * cat[c, 0] + R[2, 1] * cat[c, 1] + R[2, 2] * cat[c, 2]
-        if p2 <= 0.0:
+        if p2 <= 0.0 or p2 < p2_min:
             continue
         p0 = R[0, 0] * cat[c, 0] + R[0, 1] * cat[c, 1] + R[0, 2] * cat[c, 2]
         p1 = R[1, 0] * cat[c, 0] + R[1, 1] * cat[c, 1] + R[1, 2] * cat[c, 2]

@@ -1,10 +1,10 @@
 """Pyramid's star lists (identify.star_lists) give the triangles and completions of a brute force (issue 13).
 
 Each observation pair's catalogue range grouped by star once a search, its bitmap and runs, and the third
-side's filter: a triple's catalogue triangles are those of a numpy join of the two ranges (every triple of
+side's filter: a triple's catalogue triangles are those of a numpy join of the two ranges (every 7th triple of
 drifted frames with false stars and a wide σ, where most triangles are ambiguous), a completion looked up
 in a list is the one a scan of the range gives, and searches sharing the thread's pools do not disturb
-one another.
+one another. The post-fit presence check (screened by a cone) counts what numpy counts.
 """
 
 import numpy as np
@@ -187,3 +187,27 @@ def test_searches_sharing_the_pools_keep_their_answers(cat, db):
     assert again.status == whole.status and np.array_equal(again.hip, whole.hip)
     for key in ("triples_tried", "unique_triangles", "ambiguous_triangles", "rejected_pyramids"):
         assert again.info[key] == whole.info[key]
+
+
+def test_predicted_presence_is_the_numpy_count(cat, db):
+    """The post-fit presence check (its cone screen aside) counts what numpy counts: the catalogue stars
+    no fainter than the faintest identified one inside the observations' gnomonic box, and those seen."""
+    rng = np.random.default_rng(36)
+    c = db.catalog_vectors_icrs
+    total = 0
+    for R in random_attitudes(rng, 12):
+        obs = observe_vectors(CAT, R, NOM, NOM, 10.0, rng, n_spikes=2)
+        b = obs.vectors_cam / np.linalg.norm(obs.vectors_cam, axis=1)[:, None]
+        rows = np.where(rng.random(len(b)) < 0.7, obs.catalog_rows, -1).astype(np.int64)
+        cos_tol = np.cos(np.radians(30.0 / 3600.0))
+        got = pk._predicted_presence(b, c, db.catalog_mag, rows, R, cos_tol)
+        p = c @ R.T
+        mag_lim = db.catalog_mag[rows[rows >= 0]].max()
+        u = b[b[:, 2] > 0, :2] / b[b[:, 2] > 0, 2:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = p[:, :2] / p[:, 2:]
+        inside = (db.catalog_mag <= mag_lim) & (p[:, 2] > 0) & np.all((g >= u.min(0)) & (g <= u.max(0)), axis=1)
+        seen = (p[inside] @ b.T >= cos_tol).any(axis=1)
+        assert got == (int(inside.sum()), int(seen.sum()))
+        total += got[0]
+    assert total > 50

@@ -7,7 +7,12 @@ import hashlib
 import numpy as np
 import pytest
 
-from startrack.app.twin.channel_fit import patch_correlation, real_channel_correlation, rho_for_correlation
+from startrack.app.twin.channel_fit import (
+    channel_term,
+    patch_correlation,
+    real_channel_correlation,
+    rho_for_correlation,
+)
 from startrack.frames import write_frame
 from startrack.imageio import load_image, read_samples
 from startrack.render import Renderer
@@ -142,3 +147,28 @@ def test_frames_real_channel_correlation_is_measured_on_star_free_pixels(tmp_pat
     fr = Renderer(_scene("")).render_index(0)
     write_frame(tmp_path, 9, fr.image, fr.truth, stem="grey")
     assert real_channel_correlation([grey])[2] == 0
+
+
+def test_the_fit_writes_rho_only_for_colour_frames_at_sub_adu_noise(tmp_path):
+    from types import SimpleNamespace
+
+    from startrack.centroid import extract_centroids
+
+    # an 8-bit dark-subtracted colour camera at ~0.5 ADU of noise, as openstartracker's feb16 frames
+    text = "[output]\nrgb = true\nchannel_noise_correlation = 0.6\ndark_subtract_adu = 5.0"
+    sc = parse_scene(
+        SCENE.format(output=text)
+        .replace("bias_adu = 10.0", "bias_adu = 5.0")
+        .replace("read_noise_e = 2.0", "read_noise_e = 0.5"),
+        "c.toml",
+    )
+    fr = Renderer(sc).render_index(0)
+    p, _ = write_frame(tmp_path, 0, fr.stored, fr.truth, output=sc.output)
+    cents = extract_centroids(fr.image)
+    frame = SimpleNamespace(path=str(p), result=SimpleNamespace(centroids=cents))
+    assert cents.noise_adu < 1.0
+    term = channel_term([frame], sc)
+    assert term is not None and term.status == "measured"
+    assert abs(float(term.value) - 0.6) < 0.1  # the scene's ρ, back through the digitised channels
+    noisy = SimpleNamespace(path=frame.path, result=SimpleNamespace(centroids=SimpleNamespace(noise_adu=2.7)))
+    assert channel_term([noisy], sc) is None

@@ -11,7 +11,10 @@ The real channels' correlation is measured on the star-free pixels of every colo
 the one whose digitised channels, rendered on a star-free patch at the scene's sensor, sky and output
 (:func:`startrack.render.channels.channel_adu`, then the output stage), correlate alike
 (:func:`rho_for_correlation`; digitising lowers the correlation, most at sub-ADU noise). Frames whose
-channels are equal (grey stored as colour) give no term.
+channels are equal (grey stored as colour) give no term, nor do frames whose grey noise is above
+:data:`SUB_ADU_NOISE`: there the reader's 1/3-ADU steps are a small part of the noise, and on science_cam
+(2.7 ADU) the term moved the later faint-end fit off its fit (not kept) and the twin detected 1.25× the
+real stars, against 1.05× with equal channels.
 """
 
 from __future__ import annotations
@@ -22,6 +25,10 @@ from startrack.app.twin.estimate import Estimate
 
 #: channels correlating above this are taken as equal (grey written as colour)
 EQUAL_CHANNELS = 0.98
+#: the term is fitted where the frames' grey noise is below this (ADU): there the channels' own digitising decides
+#: what the centroider sees (1-ADU against 1/3-ADU steps, its quantisation floor); above it the steps are a small
+#: part of the noise (module docstring)
+SUB_ADU_NOISE = 1.0
 #: side of the star-free patch :func:`rho_for_correlation` renders (px), and its generator's seed
 PATCH_PX = 256
 PATCH_SEED = 12345
@@ -85,12 +92,23 @@ def rho_for_correlation(target: float, sensor, output, lam_e: float, sigma_px: f
     return 0.5 * (lo + hi)
 
 
+def _centroider_noise_adu(frame) -> float:
+    """The noise the centroider measured on a frame (ADU; NaN without its result)."""
+    res = getattr(frame, "result", None)
+    cents = getattr(res, "centroids", None)
+    return float(cents.noise_adu) if cents is not None else float("nan")
+
+
 def channel_term(frames, scene) -> Estimate | None:
     """``[output] channel_noise_correlation`` for the colour frames ``frames`` (measured ``FrameMeasurement``s,
     their results kept) with the sensor, sky and output of ``scene`` (a :class:`startrack.scene.Scene`); None
-    where no frame is colour or their channels are equal (module docstring)."""
+    where no frame is colour, their channels are equal or the noise the centroider measured on them (median) is
+    not below :data:`SUB_ADU_NOISE` (module docstring)."""
     from startrack.render.sensor import SensorModel
 
+    noise = np.asarray([_centroider_noise_adu(f) for f in frames], float)
+    if not (noise[np.isfinite(noise)].size and float(np.median(noise[np.isfinite(noise)])) < SUB_ADU_NOISE):
+        return None
     real, sig, n = real_channel_correlation(frames)
     if n == 0 or not np.isfinite(real) or real >= EQUAL_CHANNELS:
         return None

@@ -299,9 +299,15 @@ def fit_scene(
     cond = {"skies_e_per_s": sky_ident, "rates_deg_per_s": rates, "scales": scales}
     match_correlation(output, sections, header, ident, t_ident, **cond)
     if sensor.mode == "effective":  # the noise the detection sees (correlation, clipping, quantisation)
+        _channels(output, sections, header, ident)
         for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
             match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
             match_background(output, sections, header, ident, t_ident, **cond)
+        if _channels(output, sections, header, ident):  # ρ moved with the read noise: the noise once more
+            match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
+            match_background(output, sections, header, ident, t_ident, **cond)
+    else:
+        _channels(output, sections, header, ident)
     _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
     faint = match_faint_end(output, sections, header, ident, t_ident, **cond)
     if faint is not None and faint.kept:  # the stars the PSF and zero point are matched on changed: match again
@@ -330,6 +336,21 @@ def fit_scene(
         _comparison(report, output, markdown_path, ident, t_ident, sky_ident, solver, progress, rates, scales)
     write_text_atomic(rp, json.dumps(_clean(report), indent=1, allow_nan=False) + "\n")
     return report
+
+
+def _channels(output, sections, header, ident, min_move: float = 0.02) -> bool:
+    """Write ``[output] channel_noise_correlation`` for colour frames (:mod:`startrack.app.twin.channel_fit`) at
+    the scene's current sensor; whether it moved by more than ``min_move`` (False where the term is absent)."""
+    from startrack.app.twin.channel_fit import channel_term
+    from startrack.scene import load_scene
+
+    term = channel_term(ident, load_scene(output))
+    if term is None:
+        return False
+    before = sections["output"].get("channel_noise_correlation")
+    sections["output"]["channel_noise_correlation"] = term
+    write_scene(output, sections, header)
+    return before is None or abs(float(before.value) - float(term.value)) > min_move
 
 
 def _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond) -> None:

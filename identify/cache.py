@@ -346,13 +346,11 @@ def _write_or_skip(path, arrays: dict) -> bool:
     except (OSError, ValueError) as exc:
         print(f"startrack: cache not pruned ({exc})", file=sys.stderr)
         return True
-    if removed:
+    if removed:  # information, not a fault: a notice, which --quiet silences
+        from startrack.io_util import notice
+
         mib = sum(e.size_bytes for e in removed) / 2**20
-        print(
-            f"startrack: cache over its cap (${ENV_MAX_MB}): removed {len(removed)} least recently used "
-            f"file(s), {mib:.0f} MiB",
-            file=sys.stderr,
-        )
+        notice(f"cache over its cap (${ENV_MAX_MB}): removed {len(removed)} least recently used file(s), {mib:.0f} MiB")
     return True
 
 

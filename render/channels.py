@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.render.sensor import SensorModel
+from startrack.render.sensor import SensorModel, charge_map
 
 #: the channels a colour file holds
 N_CHANNELS = 3
@@ -51,11 +51,7 @@ def channel_adu(
     Draws, in order, the shared and then each channel's Poisson charges, then the shared and each channel's
     read noise, from ``rng``.
     """
-    lam = np.asarray(lam_e, float)
-    if lam.ndim != 2:
-        raise ValueError(f"expected charges must be an (H, W) array, got shape {lam.shape}")
-    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
-        raise ValueError("expected charges must be finite and >= 0")
+    lam = charge_map(lam_e)
     r = float(rho)
     if not 0.0 <= r <= 1.0:
         raise ValueError(f"channel noise correlation must be in [0, 1], got {rho!r}")

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.render.sensor import SensorModel
+from startrack.render.sensor import SensorModel, charge_map
 
 
 def correlation_kernel(sigma_px: float) -> np.ndarray:
@@ -85,11 +85,7 @@ def correlated_adu(lam_e, sensor: SensorModel, sigma_px: float, rng: np.random.G
 
     Draws, in order, the Poisson charges and the read noise of every pixel from ``rng``.
     """
-    lam = np.asarray(lam_e, float)
-    if lam.ndim != 2:
-        raise ValueError(f"expected charges must be an (H, W) array, got shape {lam.shape}")
-    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
-        raise ValueError("expected charges must be finite and >= 0")
+    lam = charge_map(lam_e)
     k = correlation_kernel(sigma_px)
     shot = rng.poisson(lam).astype(float) - lam
     v = np.minimum(lam + correlate_field(shot, k), sensor.full_well_e)

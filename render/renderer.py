@@ -196,13 +196,7 @@ class Renderer:
         self.nominal = scene.nominal_camera()
         self.actual = scene.actual_camera()
         s = scene.sensor
-        self.sensor = SensorModel(
-            read_noise_e=s.read_noise_e,
-            gain_e_per_adu=s.gain_e_per_adu,
-            bias_adu=s.bias_adu,
-            bit_depth=s.bit_depth,
-            full_well_e=s.full_well_e,
-        )
+        self.sensor = SensorModel.of_scene(s)
         self.hot_pixels, self.hot_rates_e_per_s = hot_pixel_table(scene)
         rate = background_rate_e_per_s(scene)
         self.background_e = rate * s.exposure_s  # expected charge per pixel (float or (H, W))

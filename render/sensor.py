@@ -47,6 +47,12 @@ class SensorModel:
         ):
             raise ValueError(f"invalid sensor parameters: {self}")
 
+    @classmethod
+    def of_scene(cls, sensor_spec) -> SensorModel:
+        """The read-out parameters of a scene's ``[sensor]`` (:class:`startrack.scene.SensorSpec`)."""
+        s = sensor_spec
+        return cls(s.read_noise_e, s.gain_e_per_adu, s.bias_adu, s.bit_depth, s.full_well_e)
+
     @property
     def max_adu(self) -> int:
         return (1 << int(self.bit_depth)) - 1
@@ -55,6 +61,16 @@ class SensorModel:
         """Noise-free ADC of a charge (electrons), with the full-well and ADC clips."""
         c = np.minimum(np.asarray(charge_e, float), self.full_well_e)
         return np.clip(np.floor(c / self.gain_e_per_adu + self.bias_adu + 0.5), 0, self.max_adu)
+
+
+def charge_map(lam_e) -> np.ndarray:
+    """``lam_e`` as a float (H, W) array of expected charges (e), checked: 2-D, finite, >= 0 (ValueError)."""
+    lam = np.asarray(lam_e, float)
+    if lam.ndim != 2:
+        raise ValueError(f"expected charges must be an (H, W) array, got shape {lam.shape}")
+    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise ValueError("expected charges must be finite and >= 0")
+    return lam
 
 
 def sample_adu(lam_e, sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
@@ -202,4 +218,4 @@ def uint16_draws(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarr
     return head, raw.view(np.uint16)
 
 
-__all__ = ["SensorModel", "sample_adu", "adu_distribution", "ConstantLevelSampler", "uint16_draws"]
+__all__ = ["SensorModel", "charge_map", "sample_adu", "adu_distribution", "ConstantLevelSampler", "uint16_draws"]

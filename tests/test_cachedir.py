@@ -58,6 +58,22 @@ def test_writing_a_database_prunes_to_the_cap(tmp_path, monkeypatch, capsys):
     assert "least recently used" in capsys.readouterr().err
 
 
+def test_pruning_is_a_notice_that_quiet_silences(tmp_path, monkeypatch, capsys):
+    from startrack.identify.cache import cached_arrays
+    from startrack.io_util import set_notices
+
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(cachedir.ENV_MAX_MB, "1.5")
+    stale = _file(tmp_path, "pyramid-old.npz", 1.0, 500)
+    was = set_notices(False)
+    try:
+        cached_arrays("test", {"n": 2}, lambda: {"a": np.arange(2**17, dtype=np.float64)})
+    finally:
+        set_notices(was)
+    assert not stale.exists()  # pruned all the same
+    assert capsys.readouterr().err == ""
+
+
 def test_cache_command(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
     _file(tmp_path, "pyramid-a.npz", 0.5, 100)

@@ -21,10 +21,7 @@ from startrack.render.sensor import SensorModel
 from startrack.scene import parse_scene
 
 SCENE = """
-[camera]
-width_px = 160
-height_px = 120
-focal_length_px = 400.0
+camera = {{ width_px = 160, height_px = 120, focal_length_px = 400.0 }}
 [sensor]
 hot_pixel_count = 3
 bit_depth = 8

@@ -113,13 +113,7 @@ def channel_term(frames, scene) -> Estimate | None:
     if n == 0 or not np.isfinite(real) or real >= EQUAL_CHANNELS:
         return None
     s = scene.sensor
-    sensor = SensorModel(
-        read_noise_e=s.read_noise_e,
-        gain_e_per_adu=s.gain_e_per_adu,
-        bias_adu=s.bias_adu,
-        bit_depth=s.bit_depth,
-        full_well_e=s.full_well_e,
-    )
+    sensor = SensorModel.of_scene(s)
     lam = (scene.background.sky_e_per_s + s.dark_current_e_per_s) * s.exposure_s
     rho = rho_for_correlation(real, sensor, scene.output, lam, float(s.noise_correlation_px))
     got = patch_correlation(rho, sensor, scene.output, lam, float(s.noise_correlation_px))

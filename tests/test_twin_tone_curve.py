@@ -72,6 +72,29 @@ def test_a_rendered_tone_curve_is_fitted_back_within_3_sigma(gamma, seed, catalo
         assert est.value == pytest.approx(fit.gamma)
 
 
+@pytest.mark.parametrize("gamma,seed", [(0.55, 21), (1.0, 22)])
+def test_a_super_linear_response_is_reported_star_by_star_when_the_twin_stays_linear(gamma, seed, catalog):
+    from startrack.app.twin.tone_curve import POWER_WARNING, response_power, response_power_term
+
+    samples = _samples(gamma, seed, catalog)
+    p, sig, n = response_power(samples, FULL)
+    assert n >= 20 and 0 < sig < 0.1
+    # light in file units grows as flux^(1/γ) where a star outshines the level it sits on, and linearly (the
+    # curve's slope at that level) where it does not: p lies between 1 and 1/γ; selecting bright-enough stars
+    # flattens it a little more
+    if gamma < 1:
+        assert 1 + POWER_WARNING + 3 * sig < p <= 1 / gamma + 3 * sig
+    else:
+        assert 1 - 0.25 - 3 * sig <= p <= 1 + 3 * sig
+    term = response_power_term(samples, FULL, gamma=1.0)
+    if gamma < 1:  # the scene keeps gamma 1 (say the binned fit gave none): the diagnostic says so
+        assert term is not None and term.value == pytest.approx(p) and "not linear" in term.note
+    else:
+        assert term is None
+    assert response_power_term(samples, FULL, gamma=0.55) is None  # a scene with the curve: nothing to report
+    assert response_power([None], FULL)[2] == 0
+
+
 def test_16_bit_input_stays_linear_unless_clearly_not_and_a_bound_is_no_measurement():
     from startrack.app.twin.tone_curve import ToneCurveFit
 

@@ -42,6 +42,7 @@ from startrack.app.twin.terms import (
     output_terms,
     photometry_terms,
 )
+from startrack.app.twin.tone_curve import response_power_term
 
 #: a noise correlation (4 var(2×2 bins) / var(pixels)) above this is reported as a warning in the scene
 CORRELATED_NOISE = 1.15
@@ -293,6 +294,9 @@ def fit_scene(
     )
     if corr.value > CORRELATED_NOISE:
         header += "\nWarning: " + corr.note
+    power = response_power_term(samples, full, gamma_value)  # a response the twin does not reproduce
+    if power is not None:
+        header += "\nWarning: " + power.note
     write_scene(output, sections, header)
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
     rates = _own_rates(motion_report, len(ident))
@@ -316,6 +320,8 @@ def fit_scene(
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
     report["estimates"]["diagnostics.noise_correlation"] = corr.to_dict()
+    if power is not None:
+        report["estimates"]["diagnostics.response_power"] = power.to_dict()
     # not written into the scene (docs/camera-twin.md): on feb16, the one set above 0.2 mag, the star-by-star box
     # match did not settle with it (detections 0.59, identified 0.66, zero point +0.54 mag; 0.88, 1.03, +0.03 without)
     scatter = flux_scatter_term(ident, phot)

@@ -317,7 +317,73 @@ def gamma_estimate(fit: ToneCurveFit | None, low_bit: bool, linearity=None):
     return Estimate(1.0, float(fit.sigma), "measured", f"{how}: {why}, a linear response written{check}")
 
 
+#: a response steeper than linear by this much (and 3σ) is reported (:func:`response_power`)
+POWER_WARNING = 0.15
+
+
+def response_power(samples, full_adu: float) -> tuple[float, float, int]:
+    """``(p, σ, stars)``: the power of light against catalogue flux, star by star, where the binned fit cannot say.
+
+    Every isolated unclipped star of the frames' :class:`FrameSample` s whose aperture light (file units) is at
+    least :data:`MIN_BIN_SNR` times its noise: ``log10 light = p · (−0.4 Hp) + c_frame`` by least squares, each
+    frame with its own intercept, after one clip at 3 robust σ (1: linear). Selecting bright-enough stars biases
+    the faint end bright, which flattens the slope: a p above 1 is a lower bound. NaN with fewer than 5 stars.
+    """
+    xs, ys, fs = [], [], []
+    for j, smp in enumerate(s for s in samples if s is not None and len(s.hp_mag)):
+        light, noise = aperture_light(smp, 1.0, full_adu)
+        unclipped = smp.stamps.reshape(len(smp.hp_mag), -1).max(axis=1) < float(full_adu) - CLIP_MARGIN
+        ok = unclipped & np.isfinite(light) & (light > MIN_BIN_SNR * noise) & (light > 0)
+        if np.count_nonzero(ok) >= 3:
+            xs.append(-0.4 * smp.hp_mag[ok]), ys.append(np.log10(light[ok])), fs.append(np.full(ok.sum(), j))
+    if not xs or sum(x.size for x in xs) < 5:
+        return float("nan"), float("nan"), 0
+    x, y, f = (np.concatenate(v) for v in (xs, ys, fs))
+    keep = np.ones(x.size, bool)
+    for _ in range(2):  # fit, clip at 3 robust σ, fit again
+        xc, yc = x.copy(), y.copy()
+        for j in np.unique(f):
+            m = (f == j) & keep
+            if m.any():
+                xc[f == j] -= x[m].mean()
+                yc[f == j] -= y[m].mean()
+        sxx = float(np.sum(xc[keep] ** 2))
+        if sxx <= 0:
+            return float("nan"), float("nan"), 0
+        p = float(np.sum(xc[keep] * yc[keep]) / sxx)
+        res = yc - p * xc
+        mad = 1.4826 * float(np.median(np.abs(res[keep] - np.median(res[keep]))))
+        keep = np.abs(res) <= 3 * max(mad, 1e-6)
+    dof = max(int(keep.sum()) - np.unique(f[keep]).size - 1, 1)
+    sig = float(np.sqrt(np.sum(res[keep] ** 2) / dof / max(sxx, 1e-300)))
+    return p, sig, int(keep.sum())
+
+
+def response_power_term(samples, full_adu: float, gamma: float):
+    """A diagnostic :class:`~startrack.app.twin.estimate.Estimate` of :func:`response_power` where the scene keeps a
+    linear response (``gamma`` 1) and the frames' light is clearly steeper than linear (by :data:`POWER_WARNING`
+    and 3σ: feb16's 8-bit copies, p ≈ 1.9); None otherwise. The twin is then linear where the camera is not, and
+    what is fitted to it (PSF, zero point, faint end) is fitted to the wrong response."""
+    from startrack.app.twin.estimate import Estimate
+
+    if gamma != 1.0:
+        return None
+    p, sig, n = response_power(samples, full_adu)
+    if not (np.isfinite(p) and np.isfinite(sig)) or p - 1.0 <= max(POWER_WARNING, 3.0 * sig):
+        return None
+    note = (
+        f"the frames' aperture light grows as catalogue flux^{p:.2f} ± {sig:.2f} ({n} isolated unclipped stars, star "
+        "by star, each frame its own intercept; a linear response gives 1, a little less with the selection of "
+        "bright-enough stars): the camera's response is not linear, the twin's is ([output] gamma 1, the binned "
+        "tone-curve fit undetermined), so its PSF, zero point and faint end are fitted to the wrong response"
+    )
+    return Estimate(p, sig, "measured", note)
+
+
 __all__ = [
+    "response_power_term",
+    "response_power",
+    "POWER_WARNING",
     "linearise",
     "FrameSample",
     "ToneCurveFit",

@@ -255,15 +255,18 @@ def _unit_of_tangent(x, y):
 
 
 @njit(cache=True, nogil=True)
-def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
+def _screen_kernel(t_obs, t3, r3, cat, z_order, z_sorted, focal_fraction, sigma, n_sigma, oa):
     """The counts of :meth:`startrack.identify.robust_verify._Verifier.screen`, one hypothesis at a time.
 
     ``t_obs`` (N, 2) observed tangent coordinates, ``t3`` (H, 3, 2) and ``r3`` (H, 3, 3) the
-    hypotheses' observed and catalogue triangles, ``cat`` (M, 3) the verification catalogue.
+    hypotheses' observed and catalogue triangles, ``cat`` (M, 3) the verification catalogue,
+    ``z_order`` (M,) its rows by ascending z and ``z_sorted`` (M,) their z.
     Per hypothesis: the focal scale from the sides, the three-star attitude (SVD), each
     observation rotated into ICRS and counted when a catalogue star lies within its
     tolerance (chord). Only catalogue stars near the hypothesis' boresight can be that
-    close: the others are skipped by one dot product each.
+    close: the others are skipped by one dot product each, and only those in the boresight's
+    band of declination (:func:`_z_band`, a superset of the stars that pass that dot product)
+    are read. A count does not depend on the order the stars are tried in.
     """
     h_n = t3.shape[0]
     n = t_obs.shape[0]
@@ -304,7 +307,9 @@ def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
         # a star within the chord tol_max of an observation is within the field's radius plus that
         cos_lim = np.cos(min(np.arccos(min(max(min_z, -1.0), 1.0)) + 2 * tol_max + 1e-6, np.pi))
         m = 0
-        for c in range(cat.shape[0]):
+        b0, b1 = _z_band(z_sorted, R[2, 2], cos_lim)
+        for u in range(b0, b1):
+            c = z_order[u]
             if cat[c, 0] * R[2, 0] + cat[c, 1] * R[2, 1] + cat[c, 2] * R[2, 2] >= cos_lim:
                 near[m] = c
                 m += 1
@@ -318,6 +323,21 @@ def _screen_kernel(t_obs, t3, r3, cat, focal_fraction, sigma, n_sigma, oa):
                     counts[h] += 1
                     break
     return counts
+
+
+_BAND_SLACK_RAD = 1e-5  # widens a declination band far beyond the rounding of the dot-product test it bounds
+
+
+@njit(cache=True, nogil=True)
+def _z_band(z_sorted, bz, cos_lim):
+    """``[start, stop)`` of the ascending catalogue z ``z_sorted`` that can lie within the angle
+    ``arccos(cos_lim)`` of a unit boresight of z ``bz``: its declination band, widened by
+    :data:`_BAND_SLACK_RAD` (every star with ``c · b >= cos_lim`` is inside; the band only saves reads)."""
+    theta = np.arccos(min(max(cos_lim, -1.0), 1.0)) + _BAND_SLACK_RAD
+    dec = np.arcsin(min(max(bz, -1.0), 1.0))
+    z_lo = -2.0 if dec - theta <= -np.pi / 2 else np.sin(dec - theta)
+    z_hi = 2.0 if dec + theta >= np.pi / 2 else np.sin(dec + theta)
+    return np.searchsorted(z_sorted, z_lo, side="left"), np.searchsorted(z_sorted, z_hi, side="right")
 
 
 @njit(cache=True, nogil=True)

@@ -12,8 +12,25 @@ unit-weight Wahba solution).
 from __future__ import annotations
 
 import functools
+import weakref
 
 import numpy as np
+
+_Z_INDEX = {}  # id of a catalogue's (M, 3) vectors -> (weak reference to them, rows by ascending z, those z)
+
+
+def _z_index(r):
+    """Rows of the unit vectors ``r`` (M, 3) by ascending z and their z (M,): the screen's declination
+    bands (:func:`startrack.identify.robust_kernels._z_band`); sorted once per catalogue array."""
+    hit = _Z_INDEX.get(id(r))
+    if hit is not None and hit[0]() is r:
+        return hit[1], hit[2]
+    order = np.argsort(r[:, 2], kind="stable").astype(np.int64)
+    z = np.ascontiguousarray(r[order, 2])
+    for k in [k for k, v in _Z_INDEX.items() if v[0]() is None]:
+        del _Z_INDEX[k]
+    _Z_INDEX[id(r)] = (weakref.ref(r), order, z)
+    return order, z
 
 
 def _tangent(v):
@@ -157,8 +174,18 @@ class _Verifier:
             return np.zeros(0, np.int64)
         t3 = np.ascontiguousarray(self.t_obs[obs3])
         r3 = np.ascontiguousarray(self.r_db[rows3])
+        z_order, z_sorted = _z_index(self.r)
         return _screen_kernel(
-            self.t_obs, t3, r3, self.r, self.focal_fraction, self.sigma, float(self.n_sigma), float(self.oa)
+            self.t_obs,
+            t3,
+            r3,
+            self.r,
+            z_order,
+            z_sorted,
+            self.focal_fraction,
+            self.sigma,
+            float(self.n_sigma),
+            float(self.oa),
         )
 
     def screen_numpy(self, obs3, rows3) -> np.ndarray:

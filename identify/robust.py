@@ -60,10 +60,6 @@ from startrack.identify.robust_verify import (  # noqa: F401 - re-exported (fit_
 )
 from startrack.identify.tolerance import propagated_epsilon
 
-# k-vector rows (summed windows) searched at most per batch of kernel triangles (see _batch_bounds)
-_BATCH_ROWS = 1 << 18
-# hypotheses screened at least per call (whole kernel triangles; see _first_verified)
-_SCREEN_CHUNK = 64
 # vertex orders tried for a kernel triangle (rows: identity, swap of the two smallest angles, of the two largest)
 _PERMS = np.array([[0, 1, 2], [1, 0, 2], [0, 2, 1]])
 
@@ -71,9 +67,8 @@ _PERMS = np.array([[0, 1, 2], [1, 0, 2], [0, 2, 1]])
 class _Kernels:
     """Kernel triangles in the order they are tried (see :func:`_kernel_triangles`)."""
 
-    def __init__(self, rank, triple_obs, a_sorted, eps, window=None):
+    def __init__(self, rank, triple_obs, a_sorted, eps):
         self.rank = rank  # (K,) rows of the arrays below, most discriminating first
-        self.window = window  # (K,) k-vector window (an upper bound of the candidates) of rank's triangles
         self.triple_obs = triple_obs  # (M, 3) observation indices, ordered by ascending dihedral angle
         self.a_sorted = a_sorted  # (M, 3) sorted dihedral angles, rad
         self.eps = eps  # (M,) tolerance, rad
@@ -99,30 +94,23 @@ def _kernel_triangles(v, db, eps_fn, max_stars: int, max_window: int, max_triang
     rank = rank[window[rank] <= max_window]
     if max_triangles is not None:
         rank = rank[:max_triangles]
-    return _Kernels(rank, np.take_along_axis(triples, order_all, axis=1), a_all, eps_all, window[rank])
+    return _Kernels(rank, np.take_along_axis(triples, order_all, axis=1), a_all, eps_all)
 
 
-def _batch_bounds(n: int, batch: int, window=None, budget: int = _BATCH_ROWS) -> list[tuple[int, int]]:
-    """``(start, stop)`` of the kernel-triangle batches: 4, 8, 16, ... up to ``batch`` per step.
+def _batch_bounds(n: int, batch: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` of the kernel-triangle batches: 4, 4, 8, 8, 16, 16, ... up to ``batch`` per step.
 
-    The first few kernel triangles usually succeed, so they are searched alone first. With
-    ``window`` (n,) (each triangle's k-vector window, an upper bound of its candidates) a batch
-    also ends before its windows would sum past ``budget`` (at least one triangle a batch): the
-    search and pre-check cost about 0.2 µs a candidate and a batch is searched whole, so a wide
-    batch searched for the one triangle that verifies early in it is mostly wasted. The bounds
-    change only the work done, never the answer (the batches are tried in the order of a
-    per-triangle loop).
+    The first few kernel triangles usually succeed, so they are searched alone first, each size
+    twice: a batch is searched and pre-checked whole, so a success midway through one wastes the
+    rest of it, and two more batches cost far less than half a batch of 16 or 32 wide triangles
+    (feb16 frames 3 and 9 verify their 16th triangle). The bounds change only the work done,
+    never the answer: the batches are tried in the order of a per-triangle loop.
     """
     starts = [0]
-    size = 4
-    cum = None if window is None else np.concatenate([[0], np.cumsum(window, dtype=np.int64)])
+    step = 0
     while starts[-1] < n:
-        s = starts[-1]
-        e = min(s + size, n)
-        if cum is not None:
-            e = max(s + 1, min(e, int(np.searchsorted(cum, cum[s] + budget, side="right")) - 1))
-        starts.append(e)
-        size = min(2 * size, batch)
+        starts.append(min(starts[-1] + min(4 << (step // 2), batch), n))
+        step += 1
     return list(zip(starts[:-1], starts[1:]))
 
 
@@ -182,29 +170,6 @@ class _PreCheck:
             box=(ang, a_sorted, eps, self.max_candidates),
         )
         return h_q, obs_p[h_q, h_k], rows[h_c]
-
-
-def _first_verified(ver, h_q, h_obs, h_stars, min_matches: int, chunk: int = _SCREEN_CHUNK):
-    """:func:`_verify_batch` of a batch with the screen counts computed a few kernel triangles at a time.
-
-    The hypotheses are screened in runs of whole kernel triangles of about ``chunk`` hypotheses,
-    each only when the runs before it did not verify, so the screens after the first success
-    are not spent; the same hypotheses are verified in the same order as
-    ``_verify_batch(ver, h_q, ..., ver.screen(h_obs, h_stars), ...)``.
-    """
-    if h_q.size == 0:
-        return None
-    bounds = np.flatnonzero(np.diff(h_q)) + 1
-    s = 0
-    while s < h_q.size:
-        i = int(np.searchsorted(bounds, s + chunk, side="left"))  # the run ends at a triangle's start
-        e = int(bounds[i]) if i < bounds.size else int(h_q.size)
-        counts = ver.screen(h_obs[s:e], h_stars[s:e])
-        found = _verify_batch(ver, h_q[s:e], h_obs[s:e], h_stars[s:e], counts, min_matches)
-        if found is not None:
-            return s + found[0], found[1]
-        s = e
-    return None
 
 
 def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):
@@ -331,12 +296,13 @@ def identify_ndsia_robust(
     )
     checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
     tried = hyps = 0
-    for s, e in _batch_bounds(len(kern.rank), batch, kern.window):
+    for s, e in _batch_bounds(len(kern.rank), batch):
         if time_budget_ms is not None and (time.perf_counter() - t_start) * 1e3 > time_budget_ms:
             break
         sel = kern.rank[s:e]
         h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
-        found = _first_verified(ver, h_q, h_obs, db.stars[h_rows], min_matches)
+        counts = ver.screen(h_obs, db.stars[h_rows])
+        found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)
         if found is not None:
             h, out = found
             q = h_q[h]

@@ -1,5 +1,6 @@
-"""The robust NDSIA's batching (kernel-triangle batches by k-vector window, screens run by run)
-changes only the work done: the answers equal the all-at-once path's (brute force of the batch loop)."""
+"""The robust NDSIA's kernel-triangle batches (4, 4, 8, 8, ...) and the screen's declination bands
+change only the work done: the answers equal those of the former batches (4, 8, 16, ...) and of
+batches of one triangle, and the bands hold every star the screen's test can keep."""
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import startrack.identify.robust as robust
 from startrack.app.solver import Solver, SolverConfig
 from startrack.attitude import random_attitudes
 from startrack.camera import Camera
-from startrack.identify.robust import _batch_bounds, _first_verified, _verify_batch, identify_ndsia_robust
+from startrack.identify.robust import _batch_bounds, identify_ndsia_robust
 from startrack.render.vectors import observe_vectors
 
 NOM = Camera.from_mm(50.47, 0.018, 1024, 1024)
@@ -19,70 +20,34 @@ def solver():
     return Solver(NOM, SolverConfig(mag_limit=5.1, sigma_arcsec=10.0))
 
 
-def _check_bounds(bounds, n, batch, window, budget):
-    assert bounds[0][0] == 0 and bounds[-1][1] == n
-    assert all(b[1] == c[0] for b, c in zip(bounds[:-1], bounds[1:]))  # contiguous, in order
-    for s, e in bounds:
-        assert 1 <= e - s <= max(4, batch)
-        if window is not None and e - s > 1:
-            assert window[s:e].sum() <= budget
-
-
-def test_batch_bounds_cover_every_triangle_once_within_the_budget():
-    rng = np.random.default_rng(3)
+def test_batch_bounds_cover_every_triangle_once_in_order():
     for n in (1, 3, 5, 17, 400):
-        window = rng.integers(0, 5000, n)
-        for budget in (1, 2000, 10**9):
-            _check_bounds(_batch_bounds(n, 48, window, budget), n, 48, window, budget)
-        assert _batch_bounds(n, 48, window, 10**9) == _batch_bounds(n, 48)  # no budget: 4, 8, 16, ... 48
-        assert all(e - s == 1 for s, e in _batch_bounds(n, 48, window + 2, 1))
-    assert _batch_bounds(0, 48, np.zeros(0, int)) == []
+        bounds = _batch_bounds(n, 48)
+        assert bounds[0][0] == 0 and bounds[-1][1] == n
+        assert all(b[1] == c[0] and b[0] < b[1] for b, c in zip(bounds[:-1], bounds[1:]))
+    sizes = [e - s for s, e in _batch_bounds(400, 48)]
+    assert sizes[:9] == [4, 4, 8, 8, 16, 16, 32, 32, 48] and set(sizes[9:-1]) == {48} and sum(sizes) == 400
+    assert _batch_bounds(0, 48) == [] and _batch_bounds(10, 2) == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 10)]
 
 
-class _Recorder:
-    """A verifier whose screen counts are given and whose verification accepts one hypothesis."""
-
-    def __init__(self, counts, accept):
-        self.counts, self.accept, self.calls, self.screened = counts, accept, [], 0
-
-    def screen(self, obs3, stars3):
-        self.screened += len(obs3)
-        return self.counts[obs3[:, 0]]
-
-    def verify(self, obs3, stars3):
-        self.calls.append(int(obs3[0]))
-        return ("ok",) if int(obs3[0]) == self.accept else None
-
-
-@pytest.mark.parametrize("chunk", [1, 3, 64])
-def test_first_verified_equals_the_whole_batch_screened(chunk):
-    """Run-by-run screening verifies the same hypotheses in the same order and finds the same first success."""
-    rng = np.random.default_rng(9)
-    for _ in range(200):
-        h_q = np.sort(rng.integers(0, 12, rng.integers(0, 60)))
-        h_obs = np.arange(h_q.size)[:, None].repeat(3, axis=1)
-        counts = rng.integers(0, 10, h_q.size)
-        accept = int(rng.integers(-1, max(h_q.size, 1)))
-        ref, new = _Recorder(counts, accept), _Recorder(counts, accept)
-        want = _verify_batch(ref, h_q, h_obs, h_obs, ref.screen(h_obs, h_obs), 5)
-        got = _first_verified(new, h_q, h_obs, h_obs, 5, chunk)
-        assert got == want and new.calls == ref.calls and new.screened <= ref.screened
+def _old_bounds(n, batch):
+    """The batches before: 4, 8, 16, ... up to ``batch`` triangles."""
+    starts, size = [0], 4
+    while starts[-1] < n:
+        starts.append(min(starts[-1] + size, n))
+        size = min(2 * size, batch)
+    return list(zip(starts[:-1], starts[1:]))
 
 
 def _all_at_once(monkeypatch):
-    """The batch loop as before the batching by window: 4, 8, 16, ... triangles, each batch screened whole."""
-    monkeypatch.setattr(robust, "_batch_bounds", lambda n, batch, window=None: _batch_bounds(n, batch))
-
-    def whole(ver, h_q, h_obs, h_stars, min_matches):
-        return _verify_batch(ver, h_q, h_obs, h_stars, ver.screen(h_obs, h_stars), min_matches)
-
-    monkeypatch.setattr(robust, "_first_verified", whole)
+    """The batch loop as before: 4, 8, 16, ... triangles."""
+    monkeypatch.setattr(robust, "_batch_bounds", _old_bounds)
 
 
-@pytest.mark.parametrize("budget", [None, 3000])
-def test_identify_equals_the_all_at_once_loop_on_drifted_frames(solver, monkeypatch, budget):
+@pytest.mark.parametrize("batch", [48, 1])
+def test_identify_equals_the_all_at_once_loop_on_drifted_frames(solver, monkeypatch, batch):
     """Seeded drifted frames (2 % focal, 10 px axis; some with spikes, some noise only): same results
-    (with the default window budget and with a small one, which splits nearly every batch)."""
+    (with the default batches and with batches of one triangle)."""
     rng = np.random.default_rng(21)
     act = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024, 521.74, 501.26)
     inputs = [
@@ -91,10 +56,7 @@ def test_identify_equals_the_all_at_once_loop_on_drifted_frames(solver, monkeypa
     ]
     inputs += [NOM.unproject(rng.uniform(0, 1023, (20, 2))) for _ in range(2)]
     kw = dict(sigma_arcsec=10.0, focal_fraction=0.03, oa_offset_rad=15.0 / NOM.focal_length_px, max_triangles=120)
-    with monkeypatch.context() as m:
-        if budget is not None:
-            m.setattr(robust, "_batch_bounds", lambda n, batch, window=None: _batch_bounds(n, batch, window, budget))
-        new = [identify_ndsia_robust(v, solver.nd_db, **kw, time_budget_ms=None) for v in inputs]
+    new = [identify_ndsia_robust(v, solver.nd_db, **kw, batch=batch, time_budget_ms=None) for v in inputs]
     with monkeypatch.context() as m:
         _all_at_once(m)
         old = [identify_ndsia_robust(v, solver.nd_db, **kw, time_budget_ms=None) for v in inputs]

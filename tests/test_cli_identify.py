@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import first_difference
 
 from startrack.cli import main
 
@@ -226,7 +227,9 @@ def test_a_folder_read_ahead_gives_what_frames_one_by_one_give(sim, tmp_path, ca
     rc, out, err = _identify(capsys, frames[0], str(broken), frames[1], "--camera", cam, "--json", "--quiet", *OPTS)
     assert rc == 1 and "broken.png" in err and len(err.strip().splitlines()) == 1
     together = _strict_json(out)
-    assert [without_timings(d) for d in together] == alone
+    # the same stars and answers; floats to 1e-9 (numpy's SIMD sums differ in the last bit with the arrays'
+    # memory alignment, which differs between calls; _helpers.first_difference): it failed once in a full run
+    assert first_difference([without_timings(d) for d in together], alone, rel=1e-9) is None
     assert all(d["timings_ms"]["read"] > 0 for d in together)  # the read is timed in the thread that did it
 
 

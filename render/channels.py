@@ -67,8 +67,7 @@ def channel_adu(
     out = np.empty(lam.shape + (int(n_channels),), np.uint16)
     for c in range(int(n_channels)):
         v = np.minimum(lam + _mixed(shot[0], shot[c + 1], r), sensor.full_well_e) + _mixed(read[0], read[c + 1], r)
-        adu = np.floor(v / sensor.gain_e_per_adu + sensor.bias_adu + 0.5)
-        out[..., c] = np.clip(adu, 0, sensor.max_adu)
+        out[..., c] = sensor.digitise(v)
     return out
 
 

@@ -91,8 +91,7 @@ def correlated_adu(lam_e, sensor: SensorModel, sigma_px: float, rng: np.random.G
     v = np.minimum(lam + correlate_field(shot, k), sensor.full_well_e)
     if sensor.read_noise_e > 0:
         v += correlate_field(sensor.read_noise_e * rng.standard_normal(lam.shape), k)
-    adu = np.floor(v / sensor.gain_e_per_adu + sensor.bias_adu + 0.5)
-    return np.clip(adu, 0, sensor.max_adu).astype(np.uint16)
+    return sensor.digitise(v).astype(np.uint16)
 
 
 __all__ = [

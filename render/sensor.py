@@ -57,10 +57,16 @@ class SensorModel:
     def max_adu(self) -> int:
         return (1 << int(self.bit_depth)) - 1
 
+    def digitise(self, charge_e) -> np.ndarray:
+        """The ADC of a charge (electrons, read noise included): ``clip(floor(v/gain + bias + ½), 0, max_adu)``
+        (float; the full-well clip is the caller's, before the read noise)."""
+        return np.clip(
+            np.floor(np.asarray(charge_e, float) / self.gain_e_per_adu + self.bias_adu + 0.5), 0, self.max_adu
+        )
+
     def electrons_to_adu(self, charge_e) -> np.ndarray:
         """Noise-free ADC of a charge (electrons), with the full-well and ADC clips."""
-        c = np.minimum(np.asarray(charge_e, float), self.full_well_e)
-        return np.clip(np.floor(c / self.gain_e_per_adu + self.bias_adu + 0.5), 0, self.max_adu)
+        return self.digitise(np.minimum(np.asarray(charge_e, float), self.full_well_e))
 
 
 def charge_map(lam_e) -> np.ndarray:
@@ -128,12 +134,10 @@ def adu_distribution(lam_e: float, sensor: SensorModel) -> tuple[np.ndarray, np.
     else:
         charge = c.astype(float)
     g, b, sr = sensor.gain_e_per_adu, sensor.bias_adu, sensor.read_noise_e
-    lo = np.floor((charge.min() - 12 * sr) / g + b + 0.5)
-    hi = np.floor((charge.max() + 12 * sr) / g + b + 0.5)
-    lo, hi = int(np.clip(lo, 0, sensor.max_adu)), int(np.clip(hi, 0, sensor.max_adu))
+    lo, hi = (int(sensor.digitise(v)) for v in (charge.min() - 12 * sr, charge.max() + 12 * sr))
     adu = np.arange(lo, hi + 1)
     if sr == 0:
-        a = np.clip(np.floor(charge / g + b + 0.5), 0, sensor.max_adu).astype(np.int64)
+        a = sensor.digitise(charge).astype(np.int64)
         pmf = np.bincount(a - lo, weights=pc, minlength=adu.size)
     else:
         # P(adu = a | charge) = Φ((g(a + ½ - b) - charge)/σ) - Φ((g(a - ½ - b) - charge)/σ)

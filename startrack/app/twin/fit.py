@@ -302,16 +302,14 @@ def fit_scene(
     rates = _own_rates(motion_report, len(ident))
     cond = {"skies_e_per_s": sky_ident, "rates_deg_per_s": rates, "scales": scales}
     match_correlation(output, sections, header, ident, t_ident, **cond)
+    _channels(output, sections, header, ident)
     if sensor.mode == "effective":  # the noise the detection sees (correlation, clipping, quantisation)
-        _channels(output, sections, header, ident)
         for _ in range(2):  # on clipped frames the level moves with the noise and the noise with the level
             match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
             match_background(output, sections, header, ident, t_ident, **cond)
         if _channels(output, sections, header, ident):  # ρ moved with the read noise: the noise once more
             match_noise(output, sections, header, ident, t_ident, detection=True, **cond)
             match_background(output, sections, header, ident, t_ident, **cond)
-    else:
-        _channels(output, sections, header, ident)
     _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
     faint = match_faint_end(output, sections, header, ident, t_ident, **cond)
     if faint is not None and faint.kept:  # the stars the PSF and zero point are matched on changed: match again

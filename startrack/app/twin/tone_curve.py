@@ -139,6 +139,21 @@ def _usable(bins) -> list[tuple[int, np.ndarray]]:
     return [(j, b) for j, b in bins if j in two]
 
 
+def _within_frames(f, x, y, w) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """``(β, Σ w xc², xc, yc)``: the weighted least-squares slope of ``y`` on ``x`` with an intercept per frame
+    ``f`` (each frame's weighted means taken off; a frame without weight is left as it is); β NaN without
+    spread."""
+    xc, yc = x.astype(float), y.astype(float)
+    for j in np.unique(f):
+        s = f == j
+        if np.sum(w[s]) > 0:
+            xc[s] -= np.average(x[s], weights=w[s])
+            yc[s] -= np.average(y[s], weights=w[s])
+    sxx = float(np.sum(w * xc * xc))
+    beta = float(np.sum(w * xc * yc) / sxx) if sxx > 0 else float("nan")
+    return beta, sxx, xc, yc
+
+
 def slope(samples, bins, gamma: float, full_adu: float) -> tuple[float, float]:
     """``(β, σ_β)``: the weighted slope of the bins' ln(median light) against ``−0.4 ln 10 · median Hp``, each
     frame with its own intercept (weights: the bins' star counts); NaN with fewer than 3 bins."""
@@ -152,15 +167,9 @@ def slope(samples, bins, gamma: float, full_adu: float) -> tuple[float, float]:
     f, x, y, w = (np.asarray(v) for v in (f, x, y, w))
     if x.size < 3:
         return float("nan"), float("nan")
-    xc, yc = x.copy(), y.copy()
-    for j in np.unique(f):
-        s = f == j
-        xc[s] -= np.average(x[s], weights=w[s])
-        yc[s] -= np.average(y[s], weights=w[s])
-    sxx = float(np.sum(w * xc * xc))
+    beta, sxx, xc, yc = _within_frames(f, x, y, w)
     if sxx <= 0:
         return float("nan"), float("nan")
-    beta = float(np.sum(w * xc * yc) / sxx)
     dof = max(x.size - np.unique(f).size - 1, 1)
     s2 = float(np.sum(w * (yc - beta * xc) ** 2)) / dof
     return beta, float(np.sqrt(s2 / sxx))
@@ -341,16 +350,9 @@ def response_power(samples, full_adu: float) -> tuple[float, float, int]:
     x, y, f = (np.concatenate(v) for v in (xs, ys, fs))
     keep = np.ones(x.size, bool)
     for _ in range(2):  # fit, clip at 3 robust σ, fit again
-        xc, yc = x.copy(), y.copy()
-        for j in np.unique(f):
-            m = (f == j) & keep
-            if m.any():
-                xc[f == j] -= x[m].mean()
-                yc[f == j] -= y[m].mean()
-        sxx = float(np.sum(xc[keep] ** 2))
+        p, sxx, xc, yc = _within_frames(f, x, y, keep.astype(float))
         if sxx <= 0:
             return float("nan"), float("nan"), 0
-        p = float(np.sum(xc[keep] * yc[keep]) / sxx)
         res = yc - p * xc
         mad = 1.4826 * float(np.median(np.abs(res[keep] - np.median(res[keep]))))
         keep = np.abs(res) <= 3 * max(mad, 1e-6)

@@ -74,6 +74,7 @@ from startrack.identify.pyramid_kernels import (
 )
 from startrack.identify.result import IDENTIFIED, Identification
 from startrack.identify.star_lists import lists_for, new_owner
+from startrack.work_clock import compile_seconds
 
 METHOD = "pyramid"
 
@@ -231,7 +232,8 @@ def identify_pyramid(
         (reference and remaining stars come from all of them); None = all.
     time_budget_ms : float or None
         Stop trying triples after this much wall time (checked every ``chunk``
-        triples); None = try them all.
+        triples), numba's first-use compilation left out
+        (:mod:`startrack.work_clock`); None = try them all.
     max_residual_sigma : float
         A star whose post-fit residual exceeds this many σ is discarded.
     max_rms_sigma : float
@@ -319,6 +321,7 @@ class PyramidSearch:
     ):
         self.t_total = 0.0
         t0 = time.perf_counter()
+        self.compile_s0 = compile_seconds()  # the budget leaves out numba's first-use compilation
         b = _check_vectors(vectors_cam)
         n = b.shape[0]
         _check_parameters(sigma_arcsec, n_sigma, max_stars, min_identified, max_residual_sigma, max_rms_sigma)
@@ -411,7 +414,7 @@ class PyramidSearch:
         """The chunked search up to triple ``stop_at``; True when a pyramid passed the post-fit checks."""
         db, kv = self.db, self.db.kvector
         while self.t_next < stop_at and len(self.rejected) < self.max_rejected:
-            elapsed_ms = (self.t_total + time.perf_counter() - t0) * 1e3
+            elapsed_ms = (self.t_total + time.perf_counter() - t0 - (compile_seconds() - self.compile_s0)) * 1e3
             if self.time_budget_ms is not None and elapsed_ms > self.time_budget_ms:
                 self.budget_hit = True
                 return False

@@ -59,6 +59,7 @@ from startrack.identify.robust_verify import (  # noqa: F401 - re-exported (fit_
     fit_scale_attitude,
 )
 from startrack.identify.tolerance import propagated_epsilon
+from startrack.work_clock import WorkClock
 
 # vertex orders tried for a kernel triangle (rows: identity, swap of the two smallest angles, of the two largest)
 _PERMS = np.array([[0, 1, 2], [1, 0, 2], [0, 2, 1]])
@@ -264,13 +265,15 @@ def identify_ndsia_robust(
         Kernel triangles whose smallest k-vector window (rows scanned) exceeds this
         are not searched: too slow and too ambiguous.
     time_budget_ms : float or None
-        Give up after this much wall time (checked between kernel-triangle batches).
+        Give up after this much wall time (checked between kernel-triangle batches), numba's
+        first-use compilation left out (:class:`startrack.work_clock.WorkClock`).
     verify_catalog : Catalog, optional
         Stars predicted and matched in the verification (default the database's own).
         A deeper catalogue than the triangle database's helps sparse fields: the
         triangles need only three database stars, the verification counts them all.
     """
     t_start = time.perf_counter()
+    clock = WorkClock()
     v = np.asarray(vectors_cam, float)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vectors_cam must be (N, 3), got {v.shape}")
@@ -297,7 +300,7 @@ def identify_ndsia_robust(
     checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
     tried = hyps = 0
     for s, e in _batch_bounds(len(kern.rank), batch):
-        if time_budget_ms is not None and (time.perf_counter() - t_start) * 1e3 > time_budget_ms:
+        if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
             break
         sel = kern.rank[s:e]
         h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])

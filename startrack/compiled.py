@@ -383,6 +383,9 @@ def _switch_to_numba() -> None:
     global _JIT_ON
     import numba
 
+    from startrack.work_clock import count_compilation
+
+    count_compilation()  # time budgets leave out what numba compiles from here on
     for k in _KERNELS:
         if k._dispatcher is None:
             k._dispatcher = numba.njit(**k.options)(k.py_func)

@@ -1,11 +1,35 @@
-"""Fixtures shared by the test modules: the paper's camera and scene, and the real-frame folder."""
+"""Fixtures shared by the test modules: the paper's camera and scene, and the real-frame folder; the
+order of the tests and the guard that keeps the test process on the ahead-of-time kernel build."""
 
 import os
 from pathlib import Path
 
 import pytest
 
+from startrack import compiled
 from startrack.camera import Camera
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``jit`` run last: they switch the process to numba for good (every kernel compiled on
+    first use from then on, seconds each on a cold numba cache), and every other test should run the built
+    kernels, as a user's process does."""
+    items.sort(key=lambda item: item.get_closest_marker("jit") is not None)  # stable: the order otherwise kept
+
+
+@pytest.fixture(autouse=True)
+def _stays_on_the_kernel_build(request):
+    """A test not marked ``jit`` that switches a process running the ahead-of-time build over to numba fails:
+    it met an argument type the build lacks (extend ``startrack.app.kernels.workload``, or mark it)."""
+    before = compiled._JIT_ON
+    yield
+    if not before and compiled._JIT_ON and compiled._AOT and request.node.get_closest_marker("jit") is None:
+        pytest.fail(
+            "this test switched the test process from the ahead-of-time kernel build to numba "
+            "(a kernel met argument types the build lacks): extend startrack.app.kernels.workload, "
+            "or mark the test pytest.mark.jit"
+        )
+
 
 #: the paper's Table 2 camera: 1024 × 1024 px, f = 50.47 mm at 0.018 mm pitch
 PAPER_FOCAL_PX = 2803.9

@@ -19,6 +19,8 @@ from startrack.identify.pairs import build_pyramid_database, max_pair_angle_deg
 from startrack.identify.pyramid import PyramidSearch, identify_pyramid
 from startrack.render.vectors import observe_vectors
 
+pytestmark = pytest.mark.jit  # the star lists' kernels are called directly, with tuples of arrays
+
 NOM = Camera.from_mm(50.47, 0.018, 1024, 1024)
 DRIFTED = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024, 511.5 + 10.24, 511.5 - 10.24)
 SIGMA_ARCSEC = 100.0  # wide: most triangles ambiguous, some unique

@@ -26,6 +26,7 @@ from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixe
 from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
+from startrack.app.twin.power_response import power_response
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
 from startrack.app.twin.terms import (
@@ -253,8 +254,9 @@ def fit_scene(
         h is not None and h.bytes_per_sample == 1 for h in headers
     )
     tone, lin_frames, samples, full, gamma_value = _tone_curve(frames, ident, headers, solver, camera, low_bit)
+    lin_frames, sensor, gamma_value, power, curve = _sensor(frames, ident, lin_frames, samples, full, gamma_value,
+                                                          low_bit, bias_adu)  # fmt: skip
     lin_ident = [f for f in lin_frames if f.identified]
-    sensor = fit_sensor(lin_frames, low_bit, bias_adu)
     sky, gradient, sky_frames = sky_and_gradient(lin_frames, sensor, t_frames)
     g = float(sensor.gain.value)
     W, H = camera.width_px, camera.height_px
@@ -276,7 +278,7 @@ def fit_scene(
     mags = magnitude_terms(lin_ident, phot, g, t_ident, offsets)
     hot = hot_pixel_map([(f.hot_candidates[0], f.hot_candidates[1] * g / t) for f, t in zip(lin_frames, t_frames)], W)
     hot_terms, hot_rates = hot_pixel_terms(hot, len(frames))
-    gamma = gamma_term(phot_terms["linearity"], tone, low_bit)
+    gamma = curve.gamma if curve is not None else gamma_term(phot_terms["linearity"], tone, low_bit)
     out_terms = output_terms(read_paths, headers, frames, sensor.dark_subtract, gamma)
     files = side_files(output)
     write_hot_pixel_csv(files["hot_pixels"], hot, hot_rates)
@@ -294,8 +296,7 @@ def fit_scene(
     )
     if corr.value > CORRELATED_NOISE:
         header += "\nWarning: " + corr.note
-    power = response_power_term(samples, full, gamma_value)  # a response the twin does not reproduce
-    if power is not None:
+    if power is not None:  # a response the twin does not reproduce
         header += "\nWarning: " + power.note
     write_scene(output, sections, header)
     sky_ident = [s for f, s in zip(frames, sky_frames) if f.identified]
@@ -373,7 +374,6 @@ def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
     stars), the frames in the sensor's linear ADU for the γ the scene gets (:mod:`startrack.app.twin.linear_domain`;
     the frames themselves where it is 1), the identified frames' forced-photometry samples and the file's full
     scale M (ADU), and the γ the scene gets."""
-    from startrack.app.twin.linear_domain import linear_frame
     from startrack.app.twin.tone_curve import gamma_estimate, measure_tone_curve
 
     full = float(2 ** int(bit_depth_term(frames, headers).value) - 1)
@@ -381,8 +381,34 @@ def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
     g = float(gamma_estimate(tone, low_bit).value)
     if g == 1.0:
         return tone, frames, samples, full, g
+    return tone, _linearised(frames, ident, samples, g, full), samples, full, g
+
+
+def _sensor(frames, ident, lin_frames, samples, full: float, gamma: float, low_bit: bool, bias_adu):
+    """``(frames in linear ADU, sensor estimates, γ, response power warning, power response)``: the sensor fitted
+    to the linearised frames. Dark-subtracted frames (no bias given) have it put under their curve
+    (:mod:`startrack.app.twin.power_response`): the binned tone curve's γ where that was fitted, else the power of
+    the stars' light where it is clearly beyond linear (feb16), which the scene then gets as its γ."""
+    sensor = fit_sensor(lin_frames, low_bit, bias_adu)
+    power = response_power_term(samples, full, gamma)  # light steeper than the linear twin's (gamma 1 only)
+    if bias_adu is not None:
+        return lin_frames, sensor, gamma, power, None
+    if gamma != 1.0:  # the binned tone curve's: its sensor goes under the curve too
+        curve = power_response(ident, Estimate(1.0 / gamma, None, "measured", "the tone curve's"), sensor, full)
+        return lin_frames, (sensor if curve is None else curve.sensor), gamma, power, None
+    curve = power_response(ident, power, sensor, full)
+    if curve is None:
+        return lin_frames, sensor, gamma, power, None
+    g = float(curve.gamma.value)
+    return _linearised(frames, ident, samples, g, full), curve.sensor, g, None, curve
+
+
+def _linearised(frames, ident, samples, gamma: float, full: float) -> list:
+    """The frames in the sensor's linear ADU for ``gamma`` (each identified one by its own forced-photometry sample)."""
+    from startrack.app.twin.linear_domain import linear_frame
+
     own = {id(f): s for f, s in zip(ident, samples)}
-    return tone, [linear_frame(f, g, full, own.get(id(f))) for f in frames], samples, full, g
+    return [linear_frame(f, gamma, full, own.get(id(f))) for f in frames]
 
 
 def _tone_curve_row(fit, gamma: Estimate) -> dict | None:

@@ -177,3 +177,24 @@ def test_false_magnitude_range_has_the_median_and_iqr():
     assert 0.5 * (lo + hi) == pytest.approx(q50, abs=0.01)
     assert 0.5 * (hi - lo) == pytest.approx(q75 - q25, abs=0.01)
     assert "median" in note
+
+
+def test_plane_solution_finds_where_both_misses_vanish():
+    """Misses linear in ln σ and ln zp (with noise): the planes' common zero, against the truth (σ 2.3, zp 2e5),
+    closer than the least-missing render; too few renders or renders along one line give None."""
+    from startrack.app.twin.matching import _plane_solution
+
+    rng = np.random.default_rng(4)
+    s0, z0 = 2.3, 2.0e5
+    tried = []
+    for s, z in [(1.9, 3.5e5), (2.2, 2.5e5), (2.25, 2.1e5), (2.2, 1.9e5), (2.3, 2.6e5), (2.5, 1.7e5)]:
+        box = 1.5 * np.log(s / s0) - 1.086 * np.log(z / z0) + rng.normal(0, 0.05)
+        win = 0.3 * np.log(s / s0) - 1.086 * np.log(z / z0) + rng.normal(0, 0.05)
+        tried.append((max(abs(box), abs(win)), s, z, box, win, 30, 0.2, 0.0))
+    s, z = _plane_solution(tried, (1.0, 4.0), (1e5, 4e5))
+    assert s == pytest.approx(s0, rel=0.08) and z == pytest.approx(z0, rel=0.08)
+    assert _plane_solution(tried[:3], (1.0, 4.0), (1e5, 4e5)) is None
+    line = [(0.1, 2.0 + 0.1 * k, 2e5 * (1.0 + 0.05 * k), 0.1, 0.1, 30, 0.2, 0.0) for k in range(5)]
+    assert _plane_solution(line, (1.0, 4.0), (1e5, 4e5)) is None  # σ and zp moved together: no point fixed
+    s, z = _plane_solution(tried, (1.0, 2.1), (1e5, 1.5e5))
+    assert s == 2.1 and z == 1.5e5  # held within the bounds

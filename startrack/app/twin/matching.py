@@ -267,9 +267,12 @@ def match_box_magnitude(
     Each step scales the zero point by the window's miss (the same stars: their window flux follows it)
     and moves σ by a secant of the box's miss less the window's against ln σ (2.17 mag to start: a wide
     round Gaussian's box holds ∝ σ⁻²; kept within [0.3, 4]; a step of at most ±0.3 in ln σ, σ within a
-    factor 2 of the fitted one); the pair whose larger miss came closest is kept, the search stopping where
-    fewer than half the first render's stars are left in both. Nothing changes with fewer than 5 stars in
-    common or when the scene cannot be rendered.
+    factor 2 of the fitted one), the search stopping where fewer than half the first render's stars are left in
+    both. Planes fitted to every render's misses then give the pair where both vanish, kept after one render
+    more (:func:`_plane_solution`: each render's medians scatter by ~0.1 mag, so the render that missed least
+    is mostly its noise: feb16's fits landed 0.17 mag apart on inputs 1e-4 apart); without it, the pair whose
+    larger miss came closest. Nothing changes with fewer than 5 stars in common or when the scene cannot be
+    rendered.
     """
     est, zp_est = sections["optics"]["psf_sigma_px"], sections["sensor"]["zero_point_photons_per_s"]
     idx = spread(len(ident), n_frames)
@@ -303,6 +306,18 @@ def match_box_magnitude(
         zp = zp * 10.0 ** (0.4 * miss_w)
     if not tried:
         return
+    refined = _plane_solution(tried, bounds, (0.5 * float(zp_est.value), 2.0 * float(zp_est.value)))
+    if refined is not None:  # the misses' planes in (ln σ, ln zp): one render more where both are 0
+        sigma, zp = refined
+        over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
+        twin = twin_box_stars(
+            scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, scales=scales, **over
+        )
+        if twin is not None:
+            miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
+            if n >= 5 and n >= 0.5 * tried[0][5]:  # kept: the planes pool every render, the least miss is one's noise
+                miss_z = zero_point_miss(ident, idx, twin)
+                tried = [(0.0, sigma, zp, miss_b, miss_w, n, c, miss_z)]
     _, best, best_zp, mb, mw, n, c_best, mz = min(tried)
     what = (
         f"so that {len(idx)} twin frame(s) give the detection's 3×3 box and the centroider's window the real "
@@ -322,6 +337,26 @@ def match_box_magnitude(
     )
     _shift_false_magnitudes(sections, 2.5 * np.log10(best_zp / float(zp_est.value)))
     write_scene(scene_path, sections, header)
+
+
+def _plane_solution(tried, sigma_bounds, zp_bounds):
+    """``(σ, zp)`` where planes fitted to the box and window misses of every render tried (against ln σ and ln zp,
+    least squares) are both 0, within the bounds; None with fewer than 4 renders or planes that do not fix a point
+    (each render's misses are medians over a few tens of stars, ~0.1 mag apart on a tiny change of the inputs:
+    the planes pool them)."""
+    if len(tried) < 4:
+        return None
+    t = np.asarray([row[1:5] for row in tried], float)  # σ, zp, box miss, window miss
+    X = np.column_stack([np.ones(len(t)), np.log(t[:, 0]), np.log(t[:, 1])])
+    if np.linalg.cond(X) > 1e6:
+        return None
+    cb = np.linalg.lstsq(X, t[:, 2], rcond=None)[0]
+    cw = np.linalg.lstsq(X, t[:, 3], rcond=None)[0]
+    A = np.array([cb[1:], cw[1:]])
+    if not np.all(np.isfinite(A)) or abs(np.linalg.det(A)) < 1e-3:
+        return None
+    ln_s, ln_z = np.linalg.solve(A, -np.array([cb[0], cw[0]]))
+    return float(np.clip(np.exp(ln_s), *sigma_bounds)), float(np.clip(np.exp(ln_z), *zp_bounds))
 
 
 def _shift_false_magnitudes(sections: dict, dmag: float) -> None:

@@ -160,3 +160,37 @@ def test_the_stars_power_gives_gamma_and_the_sensor_under_it(frames):
     assert curve.background.level_adu == pytest.approx(2.0, abs=1.0)
     assert curve.background.sigma_adu == pytest.approx(6.0, rel=0.1)
     assert curve.background.predicted[2] == pytest.approx(curve.background.measured[2], rel=0.15)
+
+
+def _plane_frame(level, sx, sy, sigma_level):
+    from startrack.app.twin.noise import Plane
+
+    plane = Plane(level, sx, sy, (sigma_level, 0.1, 0.1), 1.0)
+    return SimpleNamespace(plane=plane, level_median_adu=level)
+
+
+def _linear_sensor(bias):
+    from startrack.app.twin.estimate import assumed
+
+    return SimpleNamespace(gain=Estimate(1.0), bias=Estimate(bias), dark_subtract=assumed(0.0, "none"))
+
+
+def test_a_level_within_its_noise_of_the_bias_has_no_gradient():
+    """Under a power-law curve a dark-subtracted frame's linearised level is its bias's: a gradient as a fraction of
+    the sky above it was 2 and more, which the scene refuses (|gx| + |gy| <= 2)."""
+    from startrack.app.twin.sensor_fit import sky_and_gradient
+
+    frames = [_plane_frame(3.6, 0.4, -0.5, 0.2), _plane_frame(3.55, 0.3, -0.4, 0.2)]
+    sky, grad, _ = sky_and_gradient(frames, _linear_sensor(3.5), [1.0, 1.0])
+    assert grad.status == "assumed" and grad.value == (0.0, 0.0)
+    assert sky.value == pytest.approx(0.075)
+
+
+def test_gradients_keep_the_sky_positive():
+    from startrack.app.twin.sensor_fit import sky_and_gradient
+
+    frames = [_plane_frame(110.0, 30.0, -15.0, 0.1), _plane_frame(110.0, 2.0, -1.0, 0.1)]  # 3.0 + 1.5 > 2 on one
+    _, grad, _ = sky_and_gradient(frames, _linear_sensor(100.0), [1.0, 1.0])
+    gx, gy = grad.value
+    assert abs(gx) + abs(gy) <= 2.0 + 1e-12
+    assert gx / gy == pytest.approx(-2.0)  # the direction kept

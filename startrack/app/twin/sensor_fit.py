@@ -184,7 +184,9 @@ def sky_and_gradient(frames, sensor: SensorEstimates, exposure_s) -> tuple[Estim
         level = f.plane.level_adu if sensor.dark_subtract.value == 0 else max(f.level_median_adu, 0.0)
         sky_adu = level - bias
         per_frame.append(float(sky_adu * g / t))
-        if sky_adu > 0 and sensor.dark_subtract.value == 0:
+        # a gradient is a fraction of the sky: not of a level within its own noise of 0 (a dark-subtracted
+        # frame's under a power-law curve: its linearised level is the bias's, ± the plane's σ)
+        if sky_adu > 3.0 * float(f.plane.sigma[0]) and sensor.dark_subtract.value == 0:
             gx.append(f.plane.slope_x_adu / sky_adu)
             gy.append(f.plane.slope_y_adu / sky_adu)
             sl, sx, sy = f.plane.sigma  # one frame: the plane fit's own σ (statistical only)
@@ -200,13 +202,17 @@ def sky_and_gradient(frames, sensor: SensorEstimates, exposure_s) -> tuple[Estim
     if not gx:
         grad = assumed((0.0, 0.0), "no background above the bias to measure a gradient on")
     else:
-        gxa, gya = np.clip(gx, -2, 2), np.clip(gy, -2, 2)
+        g_sum = np.abs(np.asarray(gx)) + np.abs(np.asarray(gy))
+        shrink = np.minimum(1.0, 2.0 / np.maximum(g_sum, 1e-12))  # |gx| + |gy| <= 2: the sky stays >= 0
+        gxa, gya = np.asarray(gx) * shrink, np.asarray(gy) * shrink
         if gxa.size > 1:
             sig = (float(np.std(gxa) / np.sqrt(gxa.size)), float(np.std(gya) / np.sqrt(gya.size)))
         else:
             sig = (float(plane_sig[0][1]), float(plane_sig[0][2]))
+        mx, my = float(np.median(gxa)), float(np.median(gya))
+        k = min(1.0, 2.0 / max(abs(mx) + abs(my), 1e-12))  # the medians of frames within it may not be
         grad = Estimate(
-            (float(np.median(gxa)), float(np.median(gya))),
+            (mx * k, my * k),
             sig,
             "measured",
             f"robust plane over star-free tiles, median over {gxa.size} frame(s)"

@@ -3,7 +3,7 @@
 Dark-subtracted frames (background at ~0 ADU, most star-free pixels at 0) leave the binned tone-curve fit
 (:mod:`startrack.app.twin.tone_curve`) too few background levels to work with, and the scene used to stay
 linear although the stars' aperture light grows as a power p of catalogue flux clearly above 1
-(:func:`~startrack.app.twin.tone_curve.response_power_term`: feb16 p = 1.84 ± 0.10). A linear twin of such a
+(:func:`~startrack.app.twin.tone_curve.response_power_term`: feb16 p = 1.84–1.89 ± 0.10). A linear twin of such a
 camera must choose between the stars' light and their width: feb16's twin had the light and a PSF σ 1.6× the
 real one, and identified 1.3× the real stars.
 

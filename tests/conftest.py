@@ -2,6 +2,7 @@
 order of the tests and the guard that keeps the test process on the ahead-of-time kernel build."""
 
 import os
+import warnings
 from pathlib import Path
 
 import pytest
@@ -19,15 +20,19 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _stays_on_the_kernel_build(request):
-    """A test not marked ``jit`` that switches a process running the ahead-of-time build over to numba fails:
-    it met an argument type the build lacks (extend ``startrack.app.kernels.workload``, or mark it)."""
+    """A test not marked ``jit`` that switches a process running the ahead-of-time build over to numba is named
+    in a warning (the run's warnings summary): it met an argument type the build lacks, and every later test
+    compiles its kernels on first use. Extend ``startrack.app.kernels.workload`` for it (or mark it ``jit``).
+    A warning, not a failure: a build holds the types of its workload, and types differ between numpy versions."""
     before = compiled._JIT_ON
     yield
     if not before and compiled._JIT_ON and compiled._AOT and request.node.get_closest_marker("jit") is None:
-        pytest.fail(
-            "this test switched the test process from the ahead-of-time kernel build to numba "
-            "(a kernel met argument types the build lacks): extend startrack.app.kernels.workload, "
-            "or mark the test pytest.mark.jit"
+        warnings.warn(
+            pytest.PytestWarning(
+                f"{request.node.nodeid} switched the test process from the ahead-of-time kernel build to numba "
+                "(a kernel met argument types the build lacks): extend startrack.app.kernels.workload"
+            ),
+            stacklevel=1,
         )
 
 

@@ -154,7 +154,11 @@ def test_simulate_writes_the_cli_folder(tmp_path):
     names = sorted(p.name for p in (tmp_path / "cli").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "api").iterdir())
     for name in names:
-        assert (tmp_path / "api" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name
+        api, cli = (tmp_path / side / name for side in ("api", "cli"))
+        if name.endswith(".json"):  # floats to 1e-9 (numpy's SIMD sums differ in the last bit with memory alignment)
+            assert first_difference(json.loads(api.read_text()), json.loads(cli.read_text()), rel=1e-9) is None, name
+        else:
+            assert api.read_bytes() == cli.read_bytes(), name
     unwritten = startrack.simulate(startrack.load_scene("demo"), frames=1, seed=7)
     assert unwritten.output is None and unwritten.image_paths == []
     np.testing.assert_array_equal(unwritten.frames[0].image, sim.frames[0].image)

@@ -15,9 +15,11 @@ import sys
 def workload() -> None:
     """Two frames each of the paper's camera nominal (Test 1) and drifted (Test 7), identified as the
     CLI reads them (float32), also by the paper's NDSIA (``startrack evaluate``'s ``ndsia``), and
-    centroided as 8- and 16-bit arrays given to the API, and as the 12-bit frame ``evaluate`` renders with
-    its brightest stars saturated (the saturated stars' kernels); the same frames identified from the
-    files a user has (:func:`_file_frames`); a small triangle database built."""
+    centroided as 8- and 16-bit arrays given to the API (and a 200² corner of each, float32 too, without
+    the box filter and with a 5-px one: those kernels' types and a small frame's; float64 too, and tiny
+    frames), and as the 12-bit frame
+    ``evaluate`` renders with its brightest stars saturated (the saturated stars' kernels); the same frames
+    identified from the files a user has (:func:`_file_frames`); a small triangle database built."""
     import numpy as np
 
     from startrack.app.solver import Solver, SolverConfig
@@ -36,6 +38,17 @@ def workload() -> None:
             paper.identify_image(image.astype("float32"))
             for top, dtype in ((255, "uint8"), (65535, "uint16")):
                 extract_centroids(image.clip(0, top).astype(dtype))
+            corners = (
+                image.astype("float32"),
+                image.clip(0, 65535).astype("uint16"),
+                image.clip(0, 255).astype("uint8"),
+            )
+            for frame in corners:
+                for filter_px in (1, 5):  # no box filter, a wider one; a small frame's background cells
+                    extract_centroids(frame[:200, :200], filter_px=filter_px)
+            extract_centroids(image.astype(np.float64))  # a float64 array given to the API
+            for shape in ((1, 1), (3, 3), (7, 400), (400, 7)):  # frames too small for background cells
+                extract_centroids(np.ascontiguousarray(image[: shape[0], : shape[1]], dtype=np.float64))
             bright = np.minimum(image.astype(np.float64) * 16, 4095)  # the brightest stars saturate
             extract_centroids(bright.astype(np.uint16))
             _file_frames(solver, bright)

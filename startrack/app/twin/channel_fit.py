@@ -34,29 +34,20 @@ PATCH_PX = 256
 PATCH_SEED = 12345
 
 
-def frame_channels(path) -> np.ndarray | None:
-    """The (H, W, 3) colour samples of an image file (R, G, B), or None for a grey file."""
-    from startrack.imageio import read_samples
-
-    raw = read_samples(path)
-    return raw[:, :, :3] if raw.ndim == 3 and raw.shape[2] >= 3 else None
-
-
 def real_channel_correlation(frames) -> tuple[float, float, int]:
     """``(median, σ of the median, frames)`` of the colour frames' channel correlation over their star-free
     pixels (:func:`startrack.app.twin.measure.star_free_mask` of each frame's detections); NaN, NaN, 0 where no
     frame is colour."""
-    from startrack.app.twin.measure import star_free_mask
+    from startrack.app.twin.measure import star_free_samples
     from startrack.render.channels import channel_correlation
 
     vals = []
     for f in frames:
-        ch = frame_channels(f.path)
-        res = getattr(f, "result", None)
-        if ch is None or res is None or res.centroids is None:
+        got = star_free_samples(f)
+        if got is None or got[0].ndim != 3 or got[0].shape[2] < 3:  # no result, or a grey file
             continue
-        free = ~star_free_mask(res.centroids, ch.shape[:2])
-        r = channel_correlation(ch, free)
+        raw, free = got
+        r = channel_correlation(raw[:, :, :3], free)
         if np.isfinite(r):
             vals.append(r)
     if not vals:
@@ -127,4 +118,4 @@ def channel_term(frames, scene) -> Estimate | None:
     return Estimate(round(rho, 4), None, "measured", note)
 
 
-__all__ = ["channel_term", "real_channel_correlation", "rho_for_correlation", "patch_correlation", "frame_channels"]
+__all__ = ["channel_term", "real_channel_correlation", "rho_for_correlation", "patch_correlation"]

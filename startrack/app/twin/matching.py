@@ -282,20 +282,29 @@ def match_box_magnitude(
     sigma, zp = float(est.value), float(zp_est.value)
     bounds = (max(0.3, 0.5 * sigma), min(20.0, 2.0 * sigma))  # within a factor 2 of the fitted σ
     tried, prev = [], None  # (larger miss, σ, zp, box miss, window miss, n, twin c); (ln σ, box − window miss)
-    for _ in range(n_iter):
+
+    def judged(sigma: float, zp: float):
+        """``(larger miss, σ, zp, box miss, window miss, n, twin c, zero-point miss)`` of a render, or None when it
+        fails or leaves too few stars in both to judge by (fewer than 5, or than half the first render's)."""
         over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
         twin = twin_box_stars(
             scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, scales=scales, **over
         )
         if twin is None:
-            break
+            return None
         miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
-        miss_z = zero_point_miss(ident, idx, twin)
-        if n < 5 or (tried and n < 0.5 * tried[0][5]):  # too few stars left in both to judge by
+        if n < 5 or (tried and n < 0.5 * tried[0][5]):
+            return None
+        return (max(abs(miss_b), abs(miss_w)), sigma, zp, miss_b, miss_w, n, c, zero_point_miss(ident, idx, twin))
+
+    for _ in range(n_iter):
+        row = judged(sigma, zp)
+        if row is None:
             break
+        tried.append(row)
+        miss_b, miss_w = row[3], row[4]
         miss_d = miss_b - miss_w  # the PSF's shape: box against window, star by star
-        tried.append((max(abs(miss_b), abs(miss_w)), sigma, zp, miss_b, miss_w, n, c, miss_z))
-        if tried[-1][0] < 0.02:
+        if row[0] < 0.02:
             break
         slope = 5.0 / np.log(10.0)
         if prev is not None and abs(np.log(sigma) - prev[0]) > 1e-6:
@@ -307,17 +316,9 @@ def match_box_magnitude(
     if not tried:
         return
     refined = _plane_solution(tried, bounds, (0.5 * float(zp_est.value), 2.0 * float(zp_est.value)))
-    if refined is not None:  # the misses' planes in (ln σ, ln zp): one render more where both are 0
-        sigma, zp = refined
-        over = {"optics": {"psf_sigma_px": sigma}, "sensor": {"zero_point_photons_per_s": zp}}
-        twin = twin_box_stars(
-            scene_path, idx, radii, exposures_s, skies_e_per_s, rates_deg_per_s, limits, scales=scales, **over
-        )
-        if twin is not None:
-            miss_b, miss_w, n, c = paired_misses(ident, idx, twin)
-            if n >= 5 and n >= 0.5 * tried[0][5]:  # kept: the planes pool every render, the least miss is one's noise
-                miss_z = zero_point_miss(ident, idx, twin)
-                tried = [(0.0, sigma, zp, miss_b, miss_w, n, c, miss_z)]
+    row = None if refined is None else judged(*refined)  # the misses' planes in (ln σ, ln zp): where both are 0
+    if row is not None:  # kept: the planes pool every render, the least miss is one render's noise
+        tried = [(0.0, *row[1:])]
     _, best, best_zp, mb, mw, n, c_best, mz = min(tried)
     what = (
         f"so that {len(idx)} twin frame(s) give the detection's 3×3 box and the centroider's window the real "

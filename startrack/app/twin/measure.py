@@ -116,6 +116,18 @@ def star_free_mask(cents, shape) -> np.ndarray:
     return mask
 
 
+def star_free_samples(fm: FrameMeasurement):
+    """``(samples, free)``: a measured frame's file samples as read (:func:`startrack.imageio.read_samples`: (H, W) or
+    (H, W, channels)) and its star-free pixels (not :func:`star_free_mask`); None without its centroids."""
+    from startrack.imageio import read_samples
+
+    res = getattr(fm, "result", None)
+    if res is None or getattr(res, "centroids", None) is None:
+        return None
+    samples = read_samples(fm.path)
+    return samples, ~star_free_mask(res.centroids, samples.shape[:2])
+
+
 def _background(fm: FrameMeasurement, image, mask, tile_px: int) -> None:
     h, w = image.shape
     fm.tiles = tile_statistics(image, mask, tile_px=tile_px)
@@ -247,4 +259,11 @@ def measure_frame(solver, path, tile_px: int = 32, deep_catalog=None, hot_k_sigm
     return fm
 
 
-__all__ = ["FrameMeasurement", "measure_frame", "exposure_from_name", "star_free_mask", "EXCLUDED_FLAGS"]
+__all__ = [
+    "star_free_samples",
+    "FrameMeasurement",
+    "measure_frame",
+    "exposure_from_name",
+    "star_free_mask",
+    "EXCLUDED_FLAGS",
+]

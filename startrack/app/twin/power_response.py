@@ -35,14 +35,12 @@ LEVELS = 4
 
 def file_level_fractions(frames) -> tuple[np.ndarray, int]:
     """``(fractions (LEVELS,), pixels)``: the share of the identified frames' star-free samples (each colour
-    channel of a colour file) at the file values 0, 1, 2, 3 (:func:`~startrack.app.twin.measure.star_free_mask`)."""
-    from startrack.app.twin.measure import star_free_mask
-    from startrack.imageio import read_samples
+    channel of a colour file) at the file values 0, 1, 2, 3 (:func:`~startrack.app.twin.measure.star_free_samples`)."""
+    from startrack.app.twin.measure import star_free_samples
 
     counts, total = np.zeros(LEVELS), 0
-    for f in frames:
-        samples = read_samples(f.path)
-        free = ~star_free_mask(f.result.centroids, samples.shape[:2])
+    for got in filter(None, map(star_free_samples, frames)):
+        samples, free = got
         values = samples[free]  # (N,) grey or (N, channels)
         total += values.size
         counts += np.bincount(np.clip(values.ravel(), 0, LEVELS).astype(np.int64), minlength=LEVELS + 1)[:LEVELS]

@@ -28,7 +28,8 @@ FENCE_SHIFT = 6
 """log2 of :data:`FENCE`."""
 FENCE = 1 << FENCE_SHIFT
 """Entries per fence interval (see :class:`NDKVector`)."""
-_ROW_MASK = 0xFFFFFFFF  # the row in a packed entry's low 32 bits
+_F32_REL = 2.0**-23  # twice float32's rounding, relative: the widening of a box for the float32 values
+_F32_ABS = 1e-37  # and absolute (float32's smallest normal is 1.2e-38)
 
 
 @njit(cache=True, nogil=True)
@@ -129,15 +130,38 @@ def _block_range(vals_d, fence_d, sd, b, lo_sd, hi_sd):
 
 
 @njit(cache=True, nogil=True)
-def _inside(vals_d, bits_d, i, s, e, lo, hi):
-    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box."""
+def _widened(lo, hi):
+    """The box ``[lo, hi]`` widened by a float32 rounding on each side: every float64 value inside the
+    box has its float32 copy (an entry's value) inside the widened box."""
     nd = lo.shape[0]
-    p = bits_d[i, nd] >> 32
-    ok = (p >= s) & (p < e)
+    lo_w = np.empty(nd)
+    hi_w = np.empty(nd)
+    for dd in range(nd):
+        tol = max(abs(lo[dd]), abs(hi[dd])) * _F32_REL + _F32_ABS
+        lo_w[dd] = lo[dd] - tol
+        hi_w[dd] = hi[dd] + tol
+    return lo_w, hi_w
+
+
+@njit(cache=True, nogil=True)
+def _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
+    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box: its float32
+    values inside the widened box ``[lo_w, hi_w]`` (:func:`_widened`), then its row's float64 values
+    (``data``) inside ``[lo, hi]``, so that the answer is the float64 data's."""
+    nd = lo.shape[0]
+    p = bits_d[i, nd + 1]
+    if p < s or p >= e:
+        return False
     for dd in range(nd):
         v = vals_d[i, dd]
-        ok &= (v >= lo[dd]) & (v <= hi[dd])
-    return ok
+        if v < lo_w[dd] or v > hi_w[dd]:
+            return False
+    r = bits_d[i, nd]
+    for dd in range(nd):
+        v = data[r, dd]
+        if v < lo[dd] or v > hi[dd]:
+            return False
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -146,7 +170,7 @@ def _sort_by_position(bits_d, nd, buf, a, b):
     if b - a > 32:
         keys = np.empty(b - a, np.int64)
         for t in range(a, b):
-            keys[t - a] = bits_d[buf[t], nd] >> 32
+            keys[t - a] = bits_d[buf[t], nd + 1]
         order = np.argsort(keys)
         tmp = buf[a:b].copy()
         for t in range(b - a):
@@ -154,16 +178,16 @@ def _sort_by_position(bits_d, nd, buf, a, b):
         return
     for t in range(a + 1, b):
         x = buf[t]
-        px = bits_d[x, nd] >> 32
+        px = bits_d[x, nd + 1]
         u = t - 1
-        while u >= a and (bits_d[buf[u], nd] >> 32) > px:
+        while u >= a and bits_d[buf[u], nd + 1] > px:
             buf[u + 1] = buf[u]
             u -= 1
         buf[u + 1] = x
 
 
 @njit(cache=True, nogil=True)
-def _hits(bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
+def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
     """Append the entries of dimension ``d`` that are points of the sorted-position window
     ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
     of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more."""
@@ -171,11 +195,12 @@ def _hits(bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
         return w
     nd = lo.shape[0]
     sd = (d + 1) % nd
+    lo_w, hi_w = _widened(lo, hi)
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo[sd], hi[sd])
+        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
         w0 = w
         for i in range(i0, i1):
-            if _inside(vals_d, bits_d, i, s, e, lo, hi):
+            if _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
                 buf[w] = i
                 w += 1
         _sort_by_position(bits_d, nd, buf, w0, w)
@@ -187,8 +212,8 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
     """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its entries
     (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows to ``out``
     and returns the count (the count reached when it stops at ``stop_at`` > 0: is a row unique?); with
-    one row wanted (or found) it is the last in sorted order, else the first ``max_keep``. ``data`` is
-    not read (the callers' signature)."""
+    one row wanted (or found) it is the last in sorted order, else the first ``max_keep``. ``data``
+    (float64) decides the entries whose float32 values lie within rounding of the box."""
     d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)
     if e <= s:
         return 0
@@ -197,15 +222,16 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
     nd = lo.shape[0]
     sd = (d + 1) % nd
     no_fence = np.empty(0)
+    lo_w, hi_w = _widened(lo, hi)
     c = 0
     last = -1
     last_p = -1
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, no_fence, sd, b, lo[sd], hi[sd])
+        i0, i1 = _block_range(vals_d, no_fence, sd, b, lo_w[sd], hi_w[sd])
         for i in range(i0, i1):
-            if _inside(vals_d, bits_d, i, s, e, lo, hi):
+            if _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
                 c += 1
-                p = bits_d[i, nd] >> 32
+                p = bits_d[i, nd + 1]
                 if p > last_p:
                     last_p, last = p, i
                 if c == stop_at:
@@ -213,12 +239,12 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
     if c == 0 or max_keep <= 0:
         return c
     if c == 1 or max_keep == 1:
-        out[0] = bits_d[last, nd] & _ROW_MASK
+        out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0)
+    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0)
     for t in range(min(w, out.shape[0], max_keep)):
-        out[t] = bits_d[buf[t], nd] & _ROW_MASK
+        out[t] = bits_d[buf[t], nd]
     return c
 
 
@@ -233,7 +259,7 @@ def _count_many(data, entries, values, kvs, z0s, inv_hs, nb, los, his, max_keep,
 
 
 @njit(cache=True, nogil=True)
-def _positions(entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
+def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
     """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the entries inside it (in
     ascending sorted position). The windows' total size bounds the output, so the entries
     are gathered into one buffer of that size, box after box.
@@ -251,31 +277,28 @@ def _positions(entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
     w = 0
     for q in range(m):
         d = best[q]
-        w = _hits(entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w)
+        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w)
         offsets[q + 1] = w
     return best, offsets, pos
 
 
 @njit(cache=True, nogil=True)
-def _query_many(entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values):
-    """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``.
-
-    The values come from the entries, read beside the rows, not from random rows of
-    ``data`` (the same numbers).
-    """
-    best, offsets, pos = _positions(entries, values, fence, kvs, z0s, inv_hs, nb, los, his)
+def _query_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values):
+    """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``
+    (``data``'s float64 rows, which :func:`_inside` has read already)."""
+    best, offsets, pos = _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his)
     nd = los.shape[1]
     rows = np.empty(offsets[-1], np.int64)
     out = np.empty((offsets[-1] if with_values else 0, nd), np.float64)
     for q in range(los.shape[0]):
         d = best[q]
         bits_d = entries[d]
-        vals_d = values[d]
         for i in range(offsets[q], offsets[q + 1]):
-            rows[i] = bits_d[pos[i], nd] & _ROW_MASK
+            r = bits_d[pos[i], nd]
+            rows[i] = r
             if with_values:
                 for dd in range(nd):
-                    out[i, dd] = vals_d[pos[i], dd]
+                    out[i, dd] = data[r, dd]
     return offsets, rows, out
 
 
@@ -298,9 +321,11 @@ class NDKVector:
 
     Per dimension ``d`` the points are kept as *entries* in ``d``'s sorted order cut into
     blocks of :data:`BLOCK` sorted positions, and within each block ordered by the next
-    dimension ``(d + 1) % n`` (the *secondary* one). An entry holds the point's ``n`` values
-    and, packed in one int64, its sorted position ``p`` (high 32 bits) and row (low 32 bits),
-    side by side (``n + 1`` words). The points of a k-vector window of ``d`` are those of a
+    dimension ``(d + 1) % n`` (the *secondary* one). An entry holds the point's ``n`` values as
+    float32, its row and its sorted position ``p`` (int32), side by side (``n + 2`` 4-byte words:
+    20 bytes for a triangle, where float64 values would take 32). A search compares the float32 values
+    with the box widened by their rounding and decides on the row's float64 values (:attr:`data`), so
+    that its answer is the float64 data's. The points of a k-vector window of ``d`` are those of a
     few blocks, and in each block a binary search on the secondary value (through
     :attr:`fence`, every :data:`FENCE`-th entry's secondary value) finds the contiguous run of
     entries that can be inside the box. A query reads those runs only: the other points of
@@ -316,11 +341,11 @@ class NDKVector:
         k-vector counts per dimension on ``B + 1`` grid points (plus a final ``M``).
     z0, inv_h : (n,) float64
         Grid origin and inverse spacing per dimension.
-    entries : (n, M, n + 1) int64
-        Per dimension, the entries in blocked order: ``n`` float64 values (their bits; see
-        :attr:`values`) and the packed position and row.
+    entries : (n, M, n + 2) int32
+        Per dimension, the entries in blocked order: ``n`` float32 values (their bits; see
+        :attr:`values`), the row and the sorted position.
     fence : (n, ceil(M / FENCE)) float64
-        Per dimension, the secondary value of every :data:`FENCE`-th entry.
+        Per dimension, the (float32) secondary value of every :data:`FENCE`-th entry.
     """
 
     data: np.ndarray
@@ -332,8 +357,8 @@ class NDKVector:
 
     @property
     def values(self) -> np.ndarray:
-        """:attr:`entries` as float64 (n, M, n + 1): columns ``0..n-1`` are the values (a view)."""
-        return self.entries.view(np.float64)
+        """:attr:`entries` as float32 (n, M, n + 2): columns ``0..n-1`` are the values (a view)."""
+        return self.entries.view(np.float32)
 
     @property
     def n_bins(self) -> int:
@@ -352,8 +377,7 @@ class NDKVector:
         nd = self.entries.shape[0]
         out = np.empty((nd, self.entries.shape[1]), np.int64)
         for d in range(nd):
-            packed = self.entries[d, :, nd]
-            out[d, packed >> 32] = packed & _ROW_MASK
+            out[d, self.entries[d, :, nd + 1]] = self.entries[d, :, nd]
         return out
 
     @property
@@ -362,7 +386,7 @@ class NDKVector:
         nd, m = self.entries.shape[:2]
         out = np.empty((nd, nd, m))
         for d in range(nd):
-            out[d][:, self.entries[d, :, nd] >> 32] = self.values[d, :, :nd].T
+            out[d][:, self.entries[d, :, nd + 1]] = self.data[self.entries[d, :, nd]].T
         return out
 
     @classmethod
@@ -397,7 +421,7 @@ class NDKVector:
             if orders.shape != (nd, m):
                 raise ValueError(f"orders must have shape {(nd, m)}, got {orders.shape}")
             _check_orders(orders, data)
-        entries = np.empty((nd, m, nd + 1), np.int64)
+        entries = np.empty((nd, m, nd + 2), np.int32)
         kvs = np.empty((nd, nb + 2), np.int64)
         z0 = np.zeros(nd)
         inv_h = np.ones(nd)
@@ -451,7 +475,7 @@ class NDKVector:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
         offsets, rows, _ = _query_many(
-            self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
+            self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
         )
         return offsets, rows
 
@@ -459,7 +483,7 @@ class NDKVector:
         """As :meth:`query_many`, plus ``values = data[rows]`` (C, n), read without random access."""
         lo, hi = self._boxes(lo, hi)
         return _query_many(
-            self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True
+            self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True
         )
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """Building the n-dimensional k-vector's per-dimension arrays (:class:`startrack.identify.ndkv.NDKVector`).
 
 A dimension's part is its sorting permutation's k-vector counts on an evenly spaced grid
-(:func:`_kvector_row`) and its entries: every point's values and packed (sorted position, row),
+(:func:`_kvector_row`) and its entries: every point's float32 values, row and sorted position,
 in blocks of :data:`startrack.identify.ndkv.BLOCK` sorted positions each ordered by the next
 dimension's value, with a fence of every :data:`startrack.identify.ndkv.FENCE`-th secondary value
 (:func:`_entries_chunk`, compiled). :func:`dimension_pieces` yields the entries in pieces of
@@ -30,8 +30,9 @@ def _check_orders(orders, data) -> None:
 @njit(cache=True, nogil=True)
 def _entries_chunk(data, od, d, c0, c1, bits, vals):
     """Dimension ``d``'s entries of sorted positions ``[c0, c1)`` (``c0`` a multiple of :data:`BLOCK`) into
-    ``bits`` (c1 - c0, n + 1) int64 and its float64 view ``vals``: each block by the secondary value
-    (stable: ties by position); one gather of each point's row, then the block's permutation."""
+    ``bits`` (c1 - c0, n + 2) int32 and its float32 view ``vals``: each block by the (float64) secondary
+    value (stable: ties by position; the float32 copies keep that order, rounding being monotone); one
+    gather of each point's row, then the block's permutation."""
     nd = data.shape[1]
     sd = (d + 1) % nd
     rows_v = np.empty((1 << BLOCK_SHIFT, nd))
@@ -51,7 +52,8 @@ def _entries_chunk(data, od, d, c0, c1, bits, vals):
             q = local[t]
             for dd in range(nd):
                 vals[w0 + t, dd] = rows_v[q, dd]
-            bits[w0 + t, nd] = ((bs + q) << 32) | od[bs + q]
+            bits[w0 + t, nd] = od[bs + q]
+            bits[w0 + t, nd + 1] = bs + q
 
 
 CHUNK = _BUILD_BLOCKS * BLOCK
@@ -61,7 +63,7 @@ CHUNK = _BUILD_BLOCKS * BLOCK
 def dimension_pieces(data, d: int, n_bins: int, od=None):
     """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous, finite), its
     entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
-    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 1) int64, one buffer refilled: use each before
+    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 2) int32, one buffer refilled: use each before
     the next) and fills ``fence_d``. ``od``: the sorting permutation (default ``np.argsort(data[:, d])``)."""
     m, nd = data.shape
     od = np.argsort(data[:, d]) if od is None else np.ascontiguousarray(od, dtype=np.int64)
@@ -71,11 +73,11 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
     sd = (d + 1) % nd
 
     def pieces():
-        buf = np.empty((min(CHUNK, m), nd + 1), np.int64)
+        buf = np.empty((min(CHUNK, m), nd + 2), np.int32)
         for c0 in range(0, m, CHUNK):
             c1 = min(c0 + CHUNK, m)
             bits = buf[: c1 - c0]
-            vals = bits.view(np.float64)
+            vals = bits.view(np.float32)
             _entries_chunk(data, od, d, c0, c1, bits, vals)
             fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]
             yield bits
@@ -84,10 +86,10 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
 
 
 def dimension_arrays(data, d: int, n_bins: int, od=None, out=None):
-    """:func:`dimension_pieces` in one array: ``(entries_d (M, n + 1) int64, kvs_d (n_bins + 2,) int64, z0,
+    """:func:`dimension_pieces` in one array: ``(entries_d (M, n + 2) int32, kvs_d (n_bins + 2,) int64, z0,
     inv_h, fence_d)``, the entries written to ``out`` when given."""
     kvs_d, (z0, inv_h), fence_d, pieces = dimension_pieces(data, d, n_bins, od)
-    entries_d = np.empty((data.shape[0], data.shape[1] + 1), np.int64) if out is None else out
+    entries_d = np.empty((data.shape[0], data.shape[1] + 2), np.int32) if out is None else out
     for c0, piece in zip(range(0, data.shape[0], CHUNK), pieces()):
         entries_d[c0 : c0 + piece.shape[0]] = piece
     return entries_d, kvs_d, z0, inv_h, fence_d
@@ -117,11 +119,11 @@ def _kvector_row(s, nb: int, out) -> tuple[float, float]:
 
 
 def _blocked_copies(data, orders) -> tuple[np.ndarray, np.ndarray]:
-    """``(entries (n, M, n + 1) int64, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
+    """``(entries (n, M, n + 2) int32, fence (n, ceil(M / FENCE)) float64)`` of points ``data`` (M, n)
     with per-dimension sorting permutations ``orders`` (n, M): see :class:`NDKVector` (a build step)."""
     _check_orders(orders, data)
     nd, m = orders.shape
-    entries = np.empty((nd, m, nd + 1), np.int64)
+    entries = np.empty((nd, m, nd + 2), np.int32)
     fence = np.empty((nd, -(-m // FENCE)))
     for d in range(nd):
         fence[d] = dimension_arrays(data, d, 1, orders[d], out=entries[d])[4]

@@ -13,12 +13,13 @@ Bytes per item, measured on Hipparcos-2 (diagonal FOV 28.96°) with
 database      built (held)          peak while building
 ============  ====================  =====================================================
 Pyramid       24 B a pair           165 B (Hp <= 7.0, 6.7e6 pairs) - 209 B (Hp <= 6.5, 2.2e6)
-triangles     133.9 B a triangle    227 B (Hp <= 6.0, 4.6e7 triangles) - 237 B (Hp <= 5.5, 9.3e6)
+triangles     97.9 B a triangle     227 B (Hp <= 6.0, 4.6e7 triangles) - 237 B (Hp <= 5.5, 9.3e6)
 ============  ====================  =====================================================
 
 A pair holds its two rows (int32), its angle and the k-vector's K entry (float64/int64; the
 k-vector's values are the angles and its order the identity, not stored); a triangle holds its three angles, three
-star rows and the n-dimensional k-vector's three entries (``TriangleDatabase.nbytes_total``).
+star rows and the n-dimensional k-vector's three entries (``TriangleDatabase.nbytes_total``; 133.9 B before the
+entries' values became float32, with the peak while building measured then).
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ PAIR_BYTES = 24
 """Bytes a Pyramid pair holds once built (rows, angle, k-vector count)."""
 PAIR_BUILD_BYTES = 210
 """Peak bytes a pair needs while the Pyramid database is built (k-d tree query, angles, sort)."""
-TRIANGLE_BYTES = 135
-"""Bytes a triangle holds once built, with its n-dimensional k-vector's entries and fence (measured 133.9;
+TRIANGLE_BYTES = 99
+"""Bytes a triangle holds once built, with its n-dimensional k-vector's entries and fence (measured 97.9;
 memory-mapped from the cache, of which a process holds the pages its searches read)."""
 TRIANGLE_BUILD_BYTES = 240
 """Peak bytes a triangle needs while the triangle database is built."""

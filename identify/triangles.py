@@ -19,7 +19,7 @@ the two upper adjacencies, compiled: :mod:`startrack.identify.triangle_kernels`,
 also writes the dihedral angles' arguments and sorts each row). The result is cached
 on disk (:mod:`startrack.identify.cache`), keyed by the catalogue's content, the FOV and
 :data:`FORMAT_VERSION`. The cache holds the k-vector's derived arrays too (its entries and
-fence, about 134 bytes a triangle on disk), so that a cached database is memory-mapped as it
+fence, about 98 bytes a triangle on disk), so that a cached database is memory-mapped as it
 is: a process reads only the pages its range searches touch.
 """
 
@@ -45,9 +45,9 @@ from startrack.identify.triangle_kernels import (
     triangles_within,
 )
 
-FORMAT_VERSION = 4  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
+FORMAT_VERSION = 5  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
 # 4: the k-vector's entries (blocked, values beside packed positions and rows) and fence in place of the
-# orders and sorted copies
+# orders and sorted copies; 5: the entries' values float32 and their row and position int32 (20 bytes, not 32)
 
 
 @dataclass(frozen=True)
@@ -262,7 +262,7 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
         "stars": stars,
         "n_pairs": np.int64(pairs.shape[0]),
         "excluded": excluded,
-        "ndkv_entries": Pieces((nd, m, nd + 1), np.int64, entries, needs=("angles_rad",)),
+        "ndkv_entries": Pieces((nd, m, nd + 2), np.int32, entries, needs=("angles_rad",)),
         "ndkv_kvs": lambda: kvs,
         "ndkv_z0": lambda: z0,
         "ndkv_inv_h": lambda: inv_h,
@@ -344,7 +344,7 @@ def _validate_arrays(a: dict, n_stars: int) -> bool:
     shapes_ok = (
         a["angles_rad"].shape == (m, nd)
         and a["stars"].shape == (m, nd)
-        and a["ndkv_entries"].shape == (nd, m, nd + 1)
+        and a["ndkv_entries"].shape == (nd, m, nd + 2)
         and a["ndkv_fence"].shape == (nd, -(-m // FENCE))
         and a["ndkv_kvs"].ndim == 2
         and a["ndkv_kvs"].shape[0] == nd
@@ -355,7 +355,7 @@ def _validate_arrays(a: dict, n_stars: int) -> bool:
     dtypes_ok = (
         a["angles_rad"].dtype == np.float64
         and a["stars"].dtype == np.int32
-        and a["ndkv_entries"].dtype == np.int64
+        and a["ndkv_entries"].dtype == np.int32
         and a["ndkv_fence"].dtype == np.float64
         and a["ndkv_kvs"].dtype == np.int64
     )
@@ -377,7 +377,7 @@ def _ndkv_of(arrays: dict) -> NDKVector:
         np.ascontiguousarray(arrays["ndkv_kvs"], dtype=np.int64),
         np.asarray(arrays["ndkv_z0"], float),
         np.asarray(arrays["ndkv_inv_h"], float),
-        np.ascontiguousarray(arrays["ndkv_entries"], dtype=np.int64),
+        np.ascontiguousarray(arrays["ndkv_entries"], dtype=np.int32),
         np.ascontiguousarray(arrays["ndkv_fence"], dtype=np.float64),
     )
 

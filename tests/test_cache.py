@@ -231,7 +231,7 @@ def test_triangle_cache_with_bad_shapes_is_rebuilt(tmp_path, monkeypatch):
     arrays["ndkv_entries"] = arrays["ndkv_entries"][:, :-1]  # one triangle short
     write_arrays(path, arrays)
     db = build_triangle_database(cat, fov)
-    assert not db.from_cache and db.ndkv.entries.shape == (3, len(db), 4)
+    assert not db.from_cache and db.ndkv.entries.shape == (3, len(db), 5)
     assert build_triangle_database(cat, fov).from_cache
 
 

@@ -786,6 +786,7 @@ def test_sparse_labels_equal_opencv_connected_components(density):
     assert np.array_equal(height[k], st[:, cv2.CC_STAT_HEIGHT])
 
 
+@pytest.mark.jit  # the dense threshold map and its crossings: kernels the pipeline never calls (no build holds them)
 @pytest.mark.parametrize("filter_px", [1, 3, 5])
 def test_separable_threshold_equals_dense_map(filter_px):
     """The row-by-row threshold (never built as an image) finds the same crossings as the dense map."""
@@ -834,6 +835,7 @@ def test_box_sums_give_the_box_filter_means(filter_px):
     assert box_sums(frac, 1).mean() is frac  # no smoothing: the image itself
 
 
+@pytest.mark.jit  # the box-mean kernels called alone, on index arrays of their own
 @pytest.mark.parametrize("filter_px", [3, 5])
 def test_box_means_in_kernels_equal_the_box_filter(filter_px):
     """The box means computed in the kernels (sub-sample grid, rectangles, at and beyond the borders) are

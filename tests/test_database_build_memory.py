@@ -17,11 +17,12 @@ from startrack.identify.ndkv_build import CHUNK, dimension_arrays, dimension_pie
 
 
 def _old_entries(data, od, d):
-    """The entries as the numpy build made them (blocks of 16384 sorted positions, stable by the next value)."""
+    """The entries as the numpy build made them (blocks of 16384 sorted positions, stable by the next value),
+    with float32 values, then the row and the position."""
     m, nd = data.shape
     block = 1 << 14
-    out = np.empty((m, nd + 1), np.int64)
-    vals = out.view(np.float64)
+    out = np.empty((m, nd + 2), np.int32)
+    vals = out.view(np.float32)
     nb = -(-m // block)
     key = np.full(nb * block, np.inf)
     key[:m] = data[od, (d + 1) % nd]
@@ -29,7 +30,8 @@ def _old_entries(data, od, d):
     pos = local.reshape(-1)[:m]
     rows = od[pos]
     vals[:, :nd] = data[rows]
-    out[:, nd] = (pos << 32) | rows
+    out[:, nd] = rows
+    out[:, nd + 1] = pos
     return out
 
 
@@ -46,9 +48,9 @@ def test_pieces_are_the_entries_of_the_numpy_build(m):
         kvs, line, fence, pieces = dimension_pieces(data, d, max(1, m // 16), od)
         parts = [p.copy() for p in pieces()]
         assert all(p.shape[0] <= CHUNK for p in parts)
-        ent = np.concatenate(parts) if parts else np.zeros((0, 4), np.int64)
+        ent = np.concatenate(parts) if parts else np.zeros((0, 5), np.int32)
         np.testing.assert_array_equal(ent, _old_entries(data, od, d))
-        np.testing.assert_array_equal(fence, ent.view(np.float64)[::64, (d + 1) % 3])
+        np.testing.assert_array_equal(fence, ent.view(np.float32)[::64, (d + 1) % 3])
         whole = dimension_arrays(data, d, max(1, m // 16), od)
         np.testing.assert_array_equal(whole[0], ent)
         np.testing.assert_array_equal(whole[1], kvs)

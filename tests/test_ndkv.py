@@ -92,6 +92,7 @@ def test_round_trip_through_arrays_and_bad_input():
     assert empty.query([0, 0, 0], [1, 1, 1]).size == 0
 
 
+@pytest.mark.jit  # the scan kernel called on its own
 def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
     """The scan NDSIA's unique-triangle test makes (``stop_at=2``): the count up to 2 of the full scan, and
     the box's row when it holds exactly one, against brute force."""
@@ -116,3 +117,25 @@ def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
             assert out[0] == want[0]
         seen.add(min(want.size, 2))
     assert seen == {0, 1, 2}
+
+
+def test_box_edges_within_float32_rounding_follow_the_float64_data():
+    """The entries hold float32 copies of the values: a box edge one float64 ulp inside or outside a
+    value (far below float32's rounding) must still include or exclude it as the float64 data say."""
+    rng = np.random.default_rng(12)
+    data = rng.uniform(0.1, 3.0, (30000, 3))
+    kv = NDKVector.build(data)
+    rows = rng.integers(0, data.shape[0], 200)
+    half = rng.uniform(1e-4, 1e-2, (200, 3))
+    for side in (-1.0, 1.0):  # the edges on each point's values, nudged one ulp in or out
+        lo = np.nextafter(data[rows], data[rows] + side * np.inf)
+        hi = lo + half
+        other = (data[rows] - half, np.nextafter(data[rows], data[rows] - side * np.inf))  # the upper edge on it
+        lo_b, hi_b = np.where(rng.random((200, 3)) < 0.5, (lo, hi), other)
+        offsets, got = kv.query_many(lo_b, hi_b)
+        counts, _ = kv.count_many(lo_b, hi_b)
+        for t in range(200):
+            want = _brute(data, lo_b[t], hi_b[t])
+            np.testing.assert_array_equal(np.sort(got[offsets[t] : offsets[t + 1]]), want)
+            assert counts[t] == want.size
+            assert (rows[t] in want) == (side < 0), (t, side)

@@ -39,7 +39,7 @@ def _reference_triangles(pairs, n):
 
 
 def _reference_build(vectors, fov_rad, min_sep_rad):
-    """The FORMAT_VERSION 4 build (numpy only): the same arrays, bytes and order the cache stores."""
+    """The FORMAT_VERSION 5 build (numpy only): the same arrays, bytes and order the cache stores."""
     excluded = close_pair_stars(vectors, min_sep_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
@@ -76,19 +76,20 @@ def _reference_build(vectors, fov_rad, min_sep_rad):
 
 
 def _reference_blocked(ang, orders):
-    """FORMAT_VERSION 4's entries by a lexsort: per dimension d, sorted positions by (block, the
-    next dimension's value, position); each entry the values, then position << 32 | row; the fence
-    every FENCE-th entry's next-dimension value."""
+    """FORMAT_VERSION 5's entries by a lexsort: per dimension d, sorted positions by (block, the
+    next dimension's value, position); each entry the values as float32, then the row and the
+    position; the fence every FENCE-th entry's next-dimension float32 value."""
     nd, m = orders.shape
     pos = np.arange(m)
-    entries = np.empty((nd, m, nd + 1), np.int64)
+    entries = np.empty((nd, m, nd + 2), np.int32)
     fence = np.empty((nd, -(-m // FENCE)))
     for d in range(nd):
         perm = np.lexsort((pos, ang[orders[d], (d + 1) % nd], pos // BLOCK))
         rows = orders[d][perm]
-        entries[d, :, :nd] = ang[rows].view(np.int64)
-        entries[d, :, nd] = (perm << 32) | rows
-        fence[d] = ang[rows[::FENCE], (d + 1) % nd]
+        entries[d, :, :nd] = ang[rows].astype(np.float32).view(np.int32)
+        entries[d, :, nd] = rows
+        entries[d, :, nd + 1] = perm
+        fence[d] = ang[rows[::FENCE], (d + 1) % nd].astype(np.float32)
     return entries, fence
 
 

@@ -17,13 +17,13 @@ def workload() -> None:
     CLI reads them (float32), also by the paper's NDSIA (``startrack evaluate``'s ``ndsia``), and
     centroided as 8- and 16-bit arrays given to the API (and a 200² corner of each, float32 too, without
     the box filter and with a 5-px one: those kernels' types and a small frame's; float64 too, and tiny
-    frames), and as the 12-bit frame
+    frames, and the background map alone), and as the 12-bit frame
     ``evaluate`` renders with its brightest stars saturated (the saturated stars' kernels); the same frames
     identified from the files a user has (:func:`_file_frames`); a small triangle database built."""
     import numpy as np
 
     from startrack.app.solver import Solver, SolverConfig
-    from startrack.centroid import extract_centroids
+    from startrack.centroid import estimate_background, extract_centroids
     from startrack.render import Renderer
     from startrack.scene import load_scene
 
@@ -47,6 +47,7 @@ def workload() -> None:
                 for filter_px in (1, 5):  # no box filter, a wider one; a small frame's background cells
                     extract_centroids(frame[:200, :200], filter_px=filter_px)
             extract_centroids(image.astype(np.float64))  # a float64 array given to the API
+            estimate_background(image.astype(np.float64), cell_px=50)  # the background map on its own
             for shape in ((1, 1), (3, 3), (7, 400), (400, 7)):  # frames too small for background cells
                 extract_centroids(np.ascontiguousarray(image[: shape[0], : shape[1]], dtype=np.float64))
             bright = np.minimum(image.astype(np.float64) * 16, 4095)  # the brightest stars saturate
@@ -82,17 +83,28 @@ def _file_frames(solver, image) -> None:
 
 def _database_build() -> None:
     """A small triangle database built uncached, and one cut out of it, and a small Pyramid database built
-    uncached: the build kernels' types (a cached database skips them)."""
+    uncached: the build kernels' types (a cached database skips them); its triangles looked up alone (the
+    memoised unique-triangle test outside a frame's search, and the public searches)."""
     import numpy as np
 
     from startrack.catalog import load_catalog
+    from startrack.identify.ndsia import _FrameTriangles, match_triangle, match_triangles, unique_triangle_stars
     from startrack.identify.pairs import build_pyramid_database
-    from startrack.identify.triangles import build_triangle_database
+    from startrack.identify.triangles import build_triangle_database, neighbour_pairs, triangles_from_pairs
 
     catalog = load_catalog(3.5, 2000.0)
     wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
     build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
     build_pyramid_database(catalog, 20.0)
+    vectors = catalog.vectors_icrs[wide.stars[0]]
+    _FrameTriangles(wide, vectors, np.radians(0.01), 1e-6).lookup(np.array([[0, 1, 2]]))
+    triangles_from_pairs(neighbour_pairs(catalog.vectors_icrs, np.radians(20.0)), len(catalog))
+    eps = np.radians(0.01)  # the public searches of the database, on their own
+    match_triangle(wide, wide.angles_rad[0], eps)
+    match_triangles(wide, wide.angles_rad[:2], eps, max_keep=2)
+    unique_triangle_stars(wide, vectors[None], eps)
+    wide.ndkv.query_many_values(wide.angles_rad[:2] - eps, wide.angles_rad[:2] + eps)
+    wide.ndkv.window_sizes(wide.angles_rad[:2] - eps, wide.angles_rad[:2] + eps)
 
 
 def main(argv=None) -> int:

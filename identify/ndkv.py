@@ -145,17 +145,24 @@ def _widened(lo, hi):
 
 @njit(cache=True, nogil=True)
 def _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
-    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box: its float32
-    values inside the widened box ``[lo_w, hi_w]`` (:func:`_widened`), then its row's float64 values
-    (``data``) inside ``[lo, hi]``, so that the answer is the float64 data's."""
+    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box. Its float32
+    values decide, except within their rounding of an edge (outside ``[lo_w, hi_w]``: out; inside the box
+    narrowed alike: in); there its row's float64 values (``data``) do, so that the answer is the float64
+    data's and ``data`` is read for the rare edge cases only (a memory-mapped table stays unread)."""
     nd = lo.shape[0]
     p = bits_d[i, nd + 1]
     if p < s or p >= e:
         return False
+    edge = False
     for dd in range(nd):
         v = vals_d[i, dd]
         if v < lo_w[dd] or v > hi_w[dd]:
             return False
+        # lo_w = lo - tol: v within tol above lo (or below hi) may be on either side of the edge
+        if v <= 2.0 * lo[dd] - lo_w[dd] or v >= 2.0 * hi[dd] - hi_w[dd]:
+            edge = True
+    if not edge:
+        return True
     r = bits_d[i, nd]
     for dd in range(nd):
         v = data[r, dd]
@@ -284,8 +291,9 @@ def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
 
 @njit(cache=True, nogil=True)
 def _query_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values):
-    """All rows inside each box as CSR ``(offsets, rows)``, and their data (C, n) if ``with_values``
-    (``data``'s float64 rows, which :func:`_inside` has read already)."""
+    """All rows inside each box as CSR ``(offsets, rows)``, and their values (C, n) if ``with_values``: the
+    entries' float32 values (within 2**-24 relative of ``data``'s), read beside the rows, not from random
+    rows of ``data``."""
     best, offsets, pos = _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his)
     nd = los.shape[1]
     rows = np.empty(offsets[-1], np.int64)
@@ -293,12 +301,12 @@ def _query_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, wi
     for q in range(los.shape[0]):
         d = best[q]
         bits_d = entries[d]
+        vals_d = values[d]
         for i in range(offsets[q], offsets[q + 1]):
-            r = bits_d[pos[i], nd]
-            rows[i] = r
+            rows[i] = bits_d[pos[i], nd]
             if with_values:
                 for dd in range(nd):
-                    out[i, dd] = data[r, dd]
+                    out[i, dd] = vals_d[pos[i], dd]
     return offsets, rows, out
 
 
@@ -323,9 +331,9 @@ class NDKVector:
     blocks of :data:`BLOCK` sorted positions, and within each block ordered by the next
     dimension ``(d + 1) % n`` (the *secondary* one). An entry holds the point's ``n`` values as
     float32, its row and its sorted position ``p`` (int32), side by side (``n + 2`` 4-byte words:
-    20 bytes for a triangle, where float64 values would take 32). A search compares the float32 values
-    with the box widened by their rounding and decides on the row's float64 values (:attr:`data`), so
-    that its answer is the float64 data's. The points of a k-vector window of ``d`` are those of a
+    20 bytes for a triangle, where float64 values would take 32). A search decides on the float32 values
+    and, for a value within their rounding of the box's edge, on the row's float64 values (:attr:`data`),
+    so that its answer is the float64 data's. The points of a k-vector window of ``d`` are those of a
     few blocks, and in each block a binary search on the secondary value (through
     :attr:`fence`, every :data:`FENCE`-th entry's secondary value) finds the contiguous run of
     entries that can be inside the box. A query reads those runs only: the other points of
@@ -480,7 +488,8 @@ class NDKVector:
         return offsets, rows
 
     def query_many_values(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """As :meth:`query_many`, plus ``values = data[rows]`` (C, n), read without random access."""
+        """As :meth:`query_many`, plus ``values`` (C, n): ``data[rows]`` as the entries hold it (float32, within
+        2**-24 relative), read without random access."""
         lo, hi = self._boxes(lo, hi)
         return _query_many(
             self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True

@@ -31,7 +31,7 @@ def test_random_3d_boxes_match_brute_force(dist):
     off_v, rows_v, values = kv.query_many_values(lo, hi)
     np.testing.assert_array_equal(off_v, offsets)
     np.testing.assert_array_equal(rows_v, rows)
-    np.testing.assert_array_equal(values, data[rows])
+    np.testing.assert_array_equal(values, data[rows].astype(np.float32))  # the entries' float32 copies
     counts, first = kv.count_many(lo, hi, max_keep=2)
     counts1, last = kv.count_many(lo, hi, max_keep=1)
     sizes = kv.window_sizes(lo, hi)
@@ -68,7 +68,7 @@ def test_boxes_outside_empty_and_everything():
     for t in range(50):
         got = rows[offsets[t] : offsets[t + 1]]
         np.testing.assert_array_equal(np.sort(got), _brute(data, rng_lo[t], rng_hi[t]))
-    np.testing.assert_array_equal(values, data[rows])
+    np.testing.assert_array_equal(values, data[rows].astype(np.float32))  # the entries' float32 copies
     # a box exactly on the extreme values
     lo, hi = data.min(axis=0), data.max(axis=0)
     np.testing.assert_array_equal(np.sort(kv.query(lo, hi)), np.arange(1000))

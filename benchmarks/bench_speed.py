@@ -19,7 +19,7 @@ tetra3rs script doing the same work (read, extract, solve every frame), on the f
 frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 10⁶ bytes); and the
 database set-up of the paper camera (beside tetra3rs's) and of each real set's nominal camera in a child
 process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
-warm (the same folder again: loaded). Every tool sees the same pixels (colour files: the mean of the
+warm (the same folder again: loaded), each the median of three. Every tool sees the same pixels (colour files: the mean of the
 channels). Identification counts sit beside the times so that speed is compared at equal work. OpenCV
 and tetra3rs run on one thread in this process, whose allocator keeps freed buffers mapped
 (:func:`steady_allocator`: every tool warm); the child processes run with their defaults (all cores).
@@ -664,19 +664,36 @@ def _setup(kind: str, args, cache: Path) -> tuple[float, float]:
     return float(_json_or_raise(run, f"{kind} database set-up")["setup_ms"]), run.peak_mb
 
 
+#: database set-ups timed per camera and kind (cold: each in a fresh cache folder); the rows give their median
+SETUP_REPEATS = 3
+
+
+def _setups(kind: str, args, folders) -> tuple[float, float, str]:
+    """(median set-up ms, median peak MB, "range a–b ms") of one set-up per cache folder of ``folders`` in turn."""
+    runs = [_setup(kind, args, f) for f in folders]
+    ms = [r[0] for r in runs]
+    return float(np.median(ms)), float(np.median([r[1] for r in runs])), f"{min(ms):.0f}–{max(ms):.0f} ms"
+
+
 def database_rows(
     camera_path: Path, tetra3rs_fov, tmp: Path, with_tetra3rs: bool, label: str = "paper camera"
 ) -> list[Row]:
-    """Database set-up of a camera (``label``) in a child, cold (fresh cache folder) and warm (the same folder
-    again); tetra3rs's for ``tetra3rs_fov`` beside it when ``with_tetra3rs``."""
+    """Database set-up of a camera (``label``) in a child, cold (a fresh cache folder) and warm (the last such
+    folder again), each :data:`SETUP_REPEATS` times, their medians (one cold set-up varies by up to 2× on
+    this project's machine, whose fresh memory costs ~7 ms a MB at first touch: docs/architecture.md);
+    tetra3rs's for ``tetra3rs_fov`` beside it when ``with_tetra3rs``."""
     key = label.replace(" ", "-")
-    ours_cache, t3_cache = tmp / f"cache-startrack-{key}", tmp / f"cache-tetra3rs-{key}"
     fov = [f"{tetra3rs_fov[0]:g}", f"{tetra3rs_fov[1]:g}"]
-    cold, cold_mb = _setup("startrack", [camera_path], ours_cache)
-    warm, warm_mb = _setup("startrack", [camera_path], ours_cache)
-    t_cold, t_cold_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
-    t_warm, t_warm_mb = _setup("tetra3rs", fov, t3_cache) if with_tetra3rs else (math.nan, math.nan)
+    nan = (math.nan, math.nan, "")
+    out = {}
+    for kind, args, run in (("startrack", [camera_path], True), ("tetra3rs", fov, with_tetra3rs)):
+        folders = [tmp / f"cache-{kind}-{key}-{k}" for k in range(SETUP_REPEATS)]
+        warm_folders = folders[-1:] * SETUP_REPEATS
+        out[kind] = (_setups(kind, args, folders), _setups(kind, args, warm_folders)) if run else (nan, nan)
+    (cold, cold_mb, cold_range), (warm, warm_mb, warm_range) = out["startrack"]
+    (t_cold, t_cold_mb, _), (t_warm, t_warm_mb, _) = out["tetra3rs"]
     g = f"databases ({label})"
+    reps = f"median of {SETUP_REPEATS}"
     return [
         Row(
             g,
@@ -684,11 +701,11 @@ def database_rows(
             cold,
             t_cold,
             target=Target("value", 2000.0),
-            note=f"tetra3rs: generate_from_gaia {fov[0]}–{fov[1]}°",
+            note=f"{reps}, ours {cold_range}; tetra3rs: generate_from_gaia {fov[0]}–{fov[1]}°",
         ),
-        Row(g, "set-up, warm", warm, t_warm),
-        Row(g, "peak memory, cold set-up", cold_mb, t_cold_mb, unit="MB"),
-        Row(g, "peak memory, warm set-up", warm_mb, t_warm_mb, unit="MB"),
+        Row(g, "set-up, warm", warm, t_warm, note=f"{reps}, ours {warm_range}"),
+        Row(g, "peak memory, cold set-up", cold_mb, t_cold_mb, unit="MB", note=reps),
+        Row(g, "peak memory, warm set-up", warm_mb, t_warm_mb, unit="MB", note=reps),
     ]
 
 

@@ -19,8 +19,9 @@ tetra3rs script doing the same work (read, extract, solve every frame), on the f
 frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 10⁶ bytes); and the
 database set-up of the paper camera (beside tetra3rs's) and of each real set's nominal camera in a child
 process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
-warm (the same folder again: loaded), each the median of three. Every tool sees the same pixels (colour files: the mean of the
-channels). Identification counts sit beside the times so that speed is compared at equal work. OpenCV
+warm (the same folder again: loaded), each the median of three. Every tool sees the same pixels (colour
+files: the mean of the channels). Identification counts sit beside the times so that speed is compared at
+equal work. OpenCV
 and tetra3rs run on one thread in this process, whose allocator keeps freed buffers mapped
 (:func:`steady_allocator`: every tool warm); the child processes run with their defaults (all cores).
 

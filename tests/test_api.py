@@ -163,7 +163,9 @@ def test_simulate_writes_the_cli_folder(tmp_path):
     assert unwritten.output is None and unwritten.image_paths == []
     np.testing.assert_array_equal(unwritten.frames[0].image, sim.frames[0].image)
     written = json.loads((tmp_path / "cli" / "frame_0000.json").read_text())
-    assert unwritten.frames[0].truth == {k: v for k, v in written.items() if k in unwritten.frames[0].truth}
+    truth = json.loads(json.dumps(unwritten.frames[0].truth))  # as JSON holds it (tuples as lists)
+    same_keys = {k: v for k, v in written.items() if k in truth}
+    assert first_difference(truth, same_keys, rel=1e-9) is None  # floats to 1e-9, as the files above
     assert written["hot_pixels"] and written["stars"]
 
 

@@ -144,6 +144,7 @@ def test_compiled_screen_verify_and_matches_equal_numpy(monkeypatch):
     assert sum(seen) >= 20 and len(seen_match) >= 2 * n_ok and n_ok >= 6 and len(seen_verified) >= n_ok
 
 
+@pytest.mark.jit  # the verification's sum kernels called alone
 def test_pairwise_sums_are_numpys_to_the_bit():
     """The verification's scale fit sums as numpy does: blocks of 8 partial sums, long runs split in two."""
     from startrack.identify.verify_kernels import _np_sum_products, _pairwise_sum

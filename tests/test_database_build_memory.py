@@ -97,6 +97,7 @@ def test_array_members_are_numpys_bytes(tmp_path):
         assert mine.getvalue() == theirs.getvalue()
 
 
+@pytest.mark.jit  # the radix sort called alone, on keys of its own
 @pytest.mark.parametrize(
     "keys",
     [

@@ -109,7 +109,7 @@ def twin_sources(scene, frames, exposures, skies=None, rates=None, scales=None) 
                 sky_e_per_s=max(float(sky), 0.0) if ok_sky else None,
                 angular_rate_deg_per_s=None if rate is None else tuple(float(v) for v in rate),
                 zero_point_scale=None if scale is None else float(scale),
-                false_stars=int(np.asarray(f.false_flux_adu).size) if f.identified else None,
+                false_stars=f.false_stars_drawn if f.identified else None,
                 reason="" if f.identified else f.reason,
                 identification=info,
             )

@@ -20,17 +20,17 @@ import numpy as np
 from startrack.app.twin.correlation import correlation_term, match_correlation
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.faint_end import match_faint_end
+from startrack.app.twin.false_rate import twin_false_detections
 from startrack.app.twin.frame_gain import frame_scales, photometric_offsets_mag
 from startrack.app.twin.halo_match import match_halo
 from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixel_map, write_hot_pixel_csv
 from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
-from startrack.app.twin.power_response import power_response
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
-from startrack.app.twin.sensor_fit import fit_sensor, sky_and_gradient
+from startrack.app.twin.sensor_fit import sky_and_gradient
+from startrack.app.twin.sensor_model import sensor_model, tone_curve_fit
 from startrack.app.twin.terms import (
-    bit_depth_term,
     centroid_noise_term,
     false_star_sigma_term,
     flux_scatter_term,
@@ -43,7 +43,6 @@ from startrack.app.twin.terms import (
     output_terms,
     photometry_terms,
 )
-from startrack.app.twin.tone_curve import response_power_term
 
 #: a noise correlation (4 var(2×2 bins) / var(pixels)) above this is reported as a warning in the scene
 CORRELATED_NOISE = 1.15
@@ -253,8 +252,8 @@ def fit_scene(
     low_bit = any(Path(p).suffix.lower() in (".jpg", ".jpeg") for p in read_paths) or all(
         h is not None and h.bytes_per_sample == 1 for h in headers
     )
-    tone, lin_frames, samples, full, gamma_value = _tone_curve(frames, ident, headers, solver, camera, low_bit)
-    lin_frames, sensor, gamma_value, power, curve = _sensor(frames, ident, lin_frames, samples, full, gamma_value,
+    tone, lin_frames, samples, full, gamma_value = tone_curve_fit(frames, ident, headers, solver, camera, low_bit)
+    lin_frames, sensor, gamma_value, power, curve = sensor_model(frames, ident, lin_frames, samples, full, gamma_value,
                                                           low_bit, bias_adu)  # fmt: skip
     lin_ident = [f for f in lin_frames if f.identified]
     sky, gradient, sky_frames = sky_and_gradient(lin_frames, sensor, t_frames)
@@ -315,6 +314,7 @@ def fit_scene(
     faint = match_faint_end(output, sections, header, ident, t_ident, **cond)
     if faint is not None and faint.kept:  # the stars the PSF and zero point are matched on changed: match again
         _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
+    _false_stars_less_own(output, sections, header, ident, lin_ident, t_ident, cond, (phot, g, offsets))
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
     report["report_path"] = str(rp)
@@ -343,6 +343,20 @@ def fit_scene(
     return report
 
 
+def _false_stars_less_own(output, sections, header, ident, lin_ident, t_ident, cond, photometry) -> None:
+    """``[false_stars] max_count`` and each frame's false stars less the twin's own false detections
+    (:mod:`startrack.app.twin.false_rate`), at the scene as matched; ``photometry``: ``(fit, gain, offsets)``
+    of :func:`~startrack.app.twin.terms.magnitude_terms`."""
+    own = twin_false_detections(output, ident, t_ident, **cond)
+    if own is None:
+        return
+    for f, lf, n in zip(ident, lin_ident, own):
+        f.twin_false_detections = lf.twin_false_detections = int(n)
+    phot, g, offsets = photometry
+    sections["false_stars"]["max_count"] = magnitude_terms(lin_ident, phot, g, t_ident, offsets)["max_count"]
+    write_scene(output, sections, header)
+
+
 def _channels(output, sections, header, ident, min_move: float = 0.02) -> bool:
     """Write ``[output] channel_noise_correlation`` for colour frames (:mod:`startrack.app.twin.channel_fit`) at
     the scene's current sensor; whether it moved by more than ``min_move`` (False where the term is absent)."""
@@ -367,48 +381,6 @@ def _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
         match_box_magnitude(output, sections, header, ident, t_ident, **cond)
     else:
         match_psf(output, sections, header, ident, t_ident, **cond)
-
-
-def _tone_curve(frames, ident, headers, solver, camera, low_bit: bool):
-    """``(fit, frames, samples, M, γ)``: the tone curve's fit (:mod:`startrack.app.twin.tone_curve`; None: too few
-    stars), the frames in the sensor's linear ADU for the γ the scene gets (:mod:`startrack.app.twin.linear_domain`;
-    the frames themselves where it is 1), the identified frames' forced-photometry samples and the file's full
-    scale M (ADU), and the γ the scene gets."""
-    from startrack.app.twin.tone_curve import gamma_estimate, measure_tone_curve
-
-    full = float(2 ** int(bit_depth_term(frames, headers).value) - 1)
-    tone, samples = measure_tone_curve(ident, solver.deep_catalog, camera, full)
-    g = float(gamma_estimate(tone, low_bit).value)
-    if g == 1.0:
-        return tone, frames, samples, full, g
-    return tone, _linearised(frames, ident, samples, g, full), samples, full, g
-
-
-def _sensor(frames, ident, lin_frames, samples, full: float, gamma: float, low_bit: bool, bias_adu):
-    """``(frames in linear ADU, sensor estimates, γ, response power warning, power response)``: the sensor fitted
-    to the linearised frames. Dark-subtracted frames (no bias given) have it put under their curve
-    (:mod:`startrack.app.twin.power_response`): the binned tone curve's γ where that was fitted, else the power of
-    the stars' light where it is clearly beyond linear (feb16), which the scene then gets as its γ."""
-    sensor = fit_sensor(lin_frames, low_bit, bias_adu)
-    power = response_power_term(samples, full, gamma)  # light steeper than the linear twin's (gamma 1 only)
-    if bias_adu is not None:
-        return lin_frames, sensor, gamma, power, None
-    if gamma != 1.0:  # the binned tone curve's: its sensor goes under the curve too
-        curve = power_response(ident, Estimate(1.0 / gamma, None, "measured", "the tone curve's"), sensor, full)
-        return lin_frames, (sensor if curve is None else curve.sensor), gamma, power, None
-    curve = power_response(ident, power, sensor, full)
-    if curve is None:
-        return lin_frames, sensor, gamma, power, None
-    g = float(curve.gamma.value)
-    return _linearised(frames, ident, samples, g, full), curve.sensor, g, None, curve
-
-
-def _linearised(frames, ident, samples, gamma: float, full: float) -> list:
-    """The frames in the sensor's linear ADU for ``gamma`` (each identified one by its own forced-photometry sample)."""
-    from startrack.app.twin.linear_domain import linear_frame
-
-    own = {id(f): s for f, s in zip(ident, samples)}
-    return [linear_frame(f, gamma, full, own.get(id(f))) for f in frames]
 
 
 def _tone_curve_row(fit, gamma: Estimate) -> dict | None:
@@ -541,6 +513,7 @@ def _frame_row(f, sky, t) -> dict:
         "detections": f.n_detections,
         "identified_stars": f.n_identified,
         "false_detections": int(f.false_flux_adu.size),
+        "false_stars_drawn": f.false_stars_drawn,
         "background_adu": f.plane.level_adu if f.plane else f.level_median_adu,
         "noise_adu": f.noise_adu,
         "psf_sigma_px": float(np.median(psf.sigma_px[psf.ok])) if psf is not None and psf.ok.any() else None,

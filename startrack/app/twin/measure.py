@@ -98,6 +98,14 @@ class FrameMeasurement:
     profile: np.ndarray | None = None  # (N, R) encircled-energy profiles of those stars (startrack.app.twin.halo_fit)
     hot_candidates: tuple = (np.zeros(0, np.int64), np.zeros(0))
     result: object = None
+    # the false detections the twin gives this frame with no false star drawn (its noise, its hot pixels):
+    # startrack.app.twin.false_rate
+    twin_false_detections: int = 0
+
+    @property
+    def false_stars_drawn(self) -> int:
+        """The false stars the twin draws for this frame: its false detections less the twin's own."""
+        return max(int(np.asarray(self.false_flux_adu).size) - int(self.twin_false_detections), 0)
 
 
 def star_free_mask(cents, shape) -> np.ndarray:

@@ -54,8 +54,9 @@ class ReplaySource:
         The frame's stars' light against the scene's zero point (the fit's ``frames[].zero_point_scale``: a
         folder mixing gains, startrack.app.twin.frame_gain; None: 1).
     false_stars : int or None
-        How many false stars the twin frame draws: the real frame's false detections (the fit's
-        ``frames[].false_detections``; None: U[0, ``[false_stars] max_count``]).
+        How many false stars the twin frame draws: the real frame's false detections less those the twin
+        gives on its own (the fit's ``frames[].false_stars_drawn``, else ``frames[].false_detections`` of
+        an older fit; None: U[0, ``[false_stars] max_count``]).
     attitude_source : str
         ``"identified"`` (by this replay), ``"identify-json"`` or ``"fit-json"``.
     reason : str
@@ -364,7 +365,7 @@ def sources_from_fit_report(path, scene, config=None, progress: bool = False) ->
             "sky_e_per_s": _non_negative(row.get("sky_e_per_s")),
             "angular_rate_deg_per_s": _rate(row.get("angular_rate_deg_per_s")),
             "zero_point_scale": _positive(row.get("zero_point_scale")),
-            "false_stars": _count(row.get("false_detections")),
+            "false_stars": _count(row.get("false_stars_drawn", row.get("false_detections"))),
             "attitude_source": "fit-json",
         }
         if not row.get("identified"):

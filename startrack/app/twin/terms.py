@@ -228,7 +228,7 @@ def magnitude_terms(frames, fit, gain: float, exposure_s, offsets_mag=None) -> d
     det = np.concatenate([hp_equivalent(f.detection_flux_adu, t, dm) for f, t, dm in rows])
     faint = float(np.percentile(det, 98)) if det.size else float(ident.max())
     render = float(np.clip(np.round((max(faint, ident.max()) + RENDER_MARGIN_MAG) / 0.05) * 0.05, mag_limit, 12.0))
-    false_n = np.array([f.false_flux_adu.size for f in frames if f.identified], float)
+    false_n = np.array([f.false_stars_drawn for f in frames if f.identified], float)
     false_m = np.concatenate([hp_equivalent(f.false_flux_adu, t, dm) for f, t, dm in rows] + [np.zeros(0)])
     mean_false = float(np.median(false_n))  # the median: robust to a few frames of another kind
     out = {
@@ -243,8 +243,8 @@ def magnitude_terms(frames, fit, gain: float, exposure_s, offsets_mag=None) -> d
             int(round(2 * mean_false)),
             float(2 * false_n.std() / np.sqrt(false_n.size)) if false_n.size > 1 else None,
             "derived",
-            f"median {mean_false:.1f} unidentified detections per frame away from catalogue stars (mean "
-            f"{false_n.mean():.1f}); U[0, max_count] has the median as its mean",
+            f"median {mean_false:.1f} {_false_what(frames)} per frame (mean {false_n.mean():.1f}); U[0, max_count] "
+            "has the median as its mean",
         ),
     }
     if false_m.size >= 2:
@@ -252,6 +252,21 @@ def magnitude_terms(frames, fit, gain: float, exposure_s, offsets_mag=None) -> d
         out["false_mag_min"] = Estimate(lo, None, "derived", note)
         out["false_mag_max"] = Estimate(hi, None, "derived", note)
     return out
+
+
+def _false_what(frames) -> str:
+    """What the false-star count counts: the unidentified detections away from catalogue stars, less the twin's
+    own (:mod:`startrack.app.twin.false_rate`) once they are known."""
+    own = [int(f.twin_false_detections) for f in frames if f.identified]
+    what = "unidentified detections away from catalogue stars"
+    if not any(own):
+        return what
+    real = [int(f.false_flux_adu.size) for f in frames if f.identified]
+    return (
+        f"false stars to draw: the {what} (median {float(np.median(real)):.1f}) less those the twin's own noise and "
+        f"hot pixels give with no false star drawn (median {float(np.median(own)):.1f}, "
+        "startrack.app.twin.false_rate)"
+    )
 
 
 def false_magnitude_range(mag) -> tuple[float, float, str]:

@@ -31,13 +31,10 @@ max_count = {false}
 mag_min = 2.0
 mag_max = 3.0
 [attitude]
-mode = "fixed"
-ra_deg = [83.8, 280.0]
-dec_deg = [-5.0, 38.0]
-roll_deg = [0.0, 40.0]
+mode = "random"  # each frame's own attitude, from the frame's generator
 [frames]
 count = 2
-seed = 1
+seed = 2
 """
 
 

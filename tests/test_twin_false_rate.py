@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from startrack.app.twin.false_rate import MIN_RADIUS_PX, false_count, twin_false_detections
-from startrack.app.twin.measure import FrameMeasurement
+from startrack.app.twin.false_rate import false_count, twin_false_detections
+from startrack.app.twin.measure import FALSE_RADIUS_PX, FrameMeasurement
 from startrack.scene import parse_scene
 
 SCENE = """
@@ -87,7 +87,7 @@ def test_the_twins_own_false_detections_leave_its_false_stars_out(tmp_path):
     path = _scene_file(tmp_path, 15, 40)
     t = load_scene(path).sensor.exposure_s  # each frame at the scene's exposure, as the brute force renders it
     got = twin_false_detections(path, frames, [t, t])
-    radii = [MIN_RADIUS_PX, 3.0]  # 2 px, or twice the frame's RMS residual where larger
+    radii = [FALSE_RADIUS_PX, 3.0]  # 2 px, or twice the frame's RMS residual where larger
     assert got == [_brute_false(path, i, r, max_count=0) for i, r in enumerate(radii)]
     # the scene's own false stars would have been counted: the twin renders them, the count leaves them out
     with_false = [_brute_false(path, i, r) for i, r in enumerate(radii)]

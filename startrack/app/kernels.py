@@ -96,10 +96,9 @@ def _database_build() -> None:
     wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
     build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
     build_pyramid_database(catalog, 20.0)
-    vectors = catalog.vectors_icrs[wide.stars[0]]
-    _FrameTriangles(wide, vectors, np.radians(0.01), 1e-6).lookup(np.array([[0, 1, 2]]))
     triangles_from_pairs(neighbour_pairs(catalog.vectors_icrs, np.radians(20.0)), len(catalog))
-    eps = np.radians(0.01)  # the public searches of the database, on their own
+    vectors, eps = catalog.vectors_icrs[wide.stars[0]], np.radians(0.01)  # its searches, on their own
+    _FrameTriangles(wide, vectors, eps, 1e-6).lookup(np.array([[0, 1, 2]]))
     match_triangle(wide, wide.angles_rad[0], eps)
     match_triangles(wide, wide.angles_rad[:2], eps, max_keep=2)
     unique_triangle_stars(wide, vectors[None], eps)

@@ -15,30 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.app.twin.matching import twin_renders
-
-#: px: the least distance from a rendered star at which a detection is false (the real frames' rule)
-MIN_RADIUS_PX = 2.0
-
-
-def _radius_px(frame) -> float:
-    """The real frame's radius (:func:`startrack.app.twin.measure._false_detections`): 2 px, or twice its
-    identified stars' RMS residual where that is larger."""
-    rms = float(getattr(frame, "camera_rms_px", np.nan))
-    return max(MIN_RADIUS_PX, 2.0 * rms) if np.isfinite(rms) else MIN_RADIUS_PX
+from startrack.app.twin.measure import away_from_stars, false_radius_px
 
 
 def false_count(x_px, y_px, star_xy_px, radius_px: float) -> int:
-    """Detections at (x, y) (px) farther than ``radius_px`` from every star of ``star_xy_px`` (S, 2)."""
-    q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
-    s = np.asarray(star_xy_px, float).reshape(-1, 2)
-    if q.shape[0] == 0:
-        return 0
-    if s.shape[0] == 0:
-        return int(q.shape[0])
-    from scipy.spatial import cKDTree
-
-    d, _ = cKDTree(s).query(q, k=1)
-    return int(np.count_nonzero(d > radius_px))
+    """Detections at (x, y) (px) farther than ``radius_px`` from every star of ``star_xy_px`` (S, 2)
+    (:func:`startrack.app.twin.measure.away_from_stars`)."""
+    return int(np.count_nonzero(away_from_stars(x_px, y_px, star_xy_px, radius_px)))
 
 
 def twin_false_detections(
@@ -65,8 +48,8 @@ def twin_false_detections(
     for f, fr in zip(ident, frames):
         c = extract_centroids(fr.image)
         xy, _ = truth_stars(fr.truth)
-        out.append(false_count(c.x, c.y, xy, _radius_px(f)))
+        out.append(false_count(c.x, c.y, xy, false_radius_px(getattr(f, "camera_rms_px", np.nan))))
     return out
 
 
-__all__ = ["MIN_RADIUS_PX", "false_count", "twin_false_detections"]
+__all__ = ["false_count", "twin_false_detections"]

@@ -206,27 +206,42 @@ def _stars(fm: FrameMeasurement, res, image, camera) -> None:
     fm.star_b_v = np.full(idx.size, np.nan) if bv is None else np.asarray(bv, float)[rows]
 
 
-def _false_detections(fm: FrameMeasurement, res, deep_catalog, image=None, radius_px: float = 2.0) -> None:
-    """Detections neither identified nor within ``radius_px`` of a catalogue star to the render limit: their
-    window fluxes and (with ``image``) the σ of Gaussian fits to them (``psf_fit.fit_elliptical``).
+#: px: a detection farther than this from every catalogue star (or twice the frame's RMS residual) is false
+FALSE_RADIUS_PX = 2.0
 
-    The radius grows to twice the identified stars' RMS residual (``camera_rms_px``) where that is
-    larger, so that real stars displaced as the identified ones are (98 % of a 2-D Gaussian scatter)
-    are not counted as false stars (feb16: 3–4.6 px residuals put half of its unidentified detections
-    within 6 px of a catalogue star)."""
-    if np.isfinite(fm.camera_rms_px):
-        radius_px = max(float(radius_px), 2.0 * float(fm.camera_rms_px))
+
+def false_radius_px(camera_rms_px: float) -> float:
+    """px: :data:`FALSE_RADIUS_PX`, or twice the identified stars' RMS residual where that is larger, so that
+    real stars displaced as the identified ones are (98 % of a 2-D Gaussian scatter) are not counted as
+    false stars (feb16: 3–4.6 px residuals put half of its unidentified detections within 6 px of a
+    catalogue star)."""
+    rms = float(camera_rms_px)
+    return max(FALSE_RADIUS_PX, 2.0 * rms) if np.isfinite(rms) else FALSE_RADIUS_PX
+
+
+def away_from_stars(x_px, y_px, star_xy_px, radius_px: float) -> np.ndarray:
+    """(N,) bool: the detections at (x, y) (px) farther than ``radius_px`` from every star of ``star_xy_px``
+    (S, 2); all of them without stars."""
+    q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
+    s = np.asarray(star_xy_px, float).reshape(-1, 2)
+    if q.shape[0] == 0 or s.shape[0] == 0:
+        return np.ones(q.shape[0], bool)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(s).query(q, k=1)
+    return d > radius_px
+
+
+def _false_detections(fm: FrameMeasurement, res, deep_catalog, image=None) -> None:
+    """Detections neither identified nor within :func:`false_radius_px` of a catalogue star to the render limit:
+    their window fluxes and (with ``image``) the σ of Gaussian fits to them (``psf_fit.fit_elliptical``)."""
     from startrack.camera import stars_in_view
 
     cents = res.centroids
     false = np.flatnonzero(res.identification.hip < 0)
     if false.size and deep_catalog is not None:
         _, _, px = stars_in_view(deep_catalog, np.asarray(res.identification.R_cam_icrs, float), res.solved_camera)
-        if px.shape[0]:
-            from scipy.spatial import cKDTree
-
-            d, _ = cKDTree(px).query(np.column_stack([cents.x[false], cents.y[false]]), k=1)
-            false = false[d > radius_px]
+        false = false[away_from_stars(cents.x[false], cents.y[false], px, false_radius_px(fm.camera_rms_px))]
     fm.false_flux_adu = cents.flux[false]
     usable = false[(cents.flags[false] & EXCLUDED_FLAGS) == 0]
     if image is not None and usable.size:

@@ -77,7 +77,9 @@ def test_centroider_stays_within_the_documented_copies():
     for x0, y0 in rng.uniform(20, n - 20, (15, 2)):
         img += (3000 * np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / 2.0)).astype(np.float32)
     del xx, yy
-    extract_centroids(img[:64, :64].copy())  # the first call also allocates for imports
+    # the first call also allocates for imports (and, in a process on numba, compiles what the frame's
+    # size and types need): the peak of the second is the centroider's working memory alone
+    extract_centroids(img)
     tracemalloc.start()
     try:
         cents = extract_centroids(img)

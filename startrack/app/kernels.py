@@ -84,19 +84,28 @@ def _file_frames(solver, image) -> None:
 def _database_build() -> None:
     """A small triangle database built uncached, and one cut out of it, and a small Pyramid database built
     uncached: the build kernels' types (a cached database skips them); its triangles looked up alone (the
-    memoised unique-triangle test outside a frame's search, and the public searches)."""
+    memoised unique-triangle test outside a frame's search, and the public searches); the triangles sorted
+    whole; the 1-D k-vector's."""
     import numpy as np
 
     from startrack.catalog import load_catalog
+    from startrack.identify.kvector import build_kvector
     from startrack.identify.ndsia import _FrameTriangles, match_triangle, match_triangles, unique_triangle_stars
     from startrack.identify.pairs import build_pyramid_database
-    from startrack.identify.triangles import build_triangle_database, neighbour_pairs, triangles_from_pairs
+    from startrack.identify.triangles import (
+        build_triangle_database,
+        neighbour_pairs,
+        sorted_triangles,
+        triangles_from_pairs,
+    )
 
     catalog = load_catalog(3.5, 2000.0)
     wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
     build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
     build_pyramid_database(catalog, 20.0)
-    triangles_from_pairs(neighbour_pairs(catalog.vectors_icrs, np.radians(20.0)), len(catalog))
+    pairs = neighbour_pairs(catalog.vectors_icrs, np.radians(20.0))
+    triangles_from_pairs(pairs, len(catalog))
+    sorted_triangles(pairs, catalog.vectors_icrs)  # the whole arrays at once (a build makes them in pieces)
     vectors, eps = catalog.vectors_icrs[wide.stars[0]], np.radians(0.01)  # its searches, on their own
     _FrameTriangles(wide, vectors, eps, 1e-6).lookup(np.array([[0, 1, 2]]))
     match_triangle(wide, wide.angles_rad[0], eps)
@@ -104,6 +113,9 @@ def _database_build() -> None:
     unique_triangle_stars(wide, vectors[None], eps)
     wide.ndkv.query_many_values(wide.angles_rad[:2] - eps, wide.angles_rad[:2] + eps)
     wide.ndkv.window_sizes(wide.angles_rad[:2] - eps, wide.angles_rad[:2] + eps)
+    kv = build_kvector(np.linspace(0.0, 1.0, 50))  # the 1-D k-vector's public API, on its own
+    kv.query(0.2, 0.4)
+    kv.bounds_many(np.array([0.1, 0.5]), np.array([0.2, 0.7]))
 
 
 def main(argv=None) -> int:

@@ -30,8 +30,8 @@ One frame (see startrack.scene for the parameters):
 
 Random draws, in order, come from the one generator given: spikes (count,
 positions, magnitudes), the stars' flux scatter (only with ``[photometry] flux_scatter_mag`` > 0),
-then the pixel noise. ``frame_rng(seed, i)`` is the
-generator of frame ``i`` of a scene, so frames are independent of how many are
+their position scatter (only with ``[optics] position_scatter_px`` > 0), then the pixel noise.
+``frame_rng(seed, i)`` is the generator of frame ``i`` of a scene, so frames are independent of how many are
 made; ``frame_attitude`` draws frame ``i``'s attitude from it first.
 
 A scene with ``[sequence]`` connects its frames: frame 0 has the attitude above,
@@ -233,11 +233,16 @@ class Renderer:
         sflux = star_flux_e(smag, sc)
         flux = self._star_flux_e(rows, px, rng)
         o = sc.optics
+        offset = None
+        if o.position_scatter_px > 0:  # each star's image off the camera model's point (truth: where it lands)
+            offset = rng.normal(0.0, o.position_scatter_px, px.shape)
+            px = px + offset
         shape = {"ellipticity": o.psf_ellipticity, "angle_deg": o.psf_angle_deg}
         h = float(o.psf_halo_fraction)
-        n_steps, fs, vs = self._smeared_stamps(px, v, flux if h == 0 else flux * (1.0 - h), rate, o.psf_sigma_px, shape)
+        core = flux if h == 0 else flux * (1.0 - h)
+        n_steps, fs, vs = self._smeared_stamps(px, v, core, rate, o.psf_sigma_px, shape, offset)
         if h > 0:  # the PSF's wings: a broad circular Gaussian with its own (fewer) smear steps
-            _, f_h, v_h = self._smeared_stamps(px, v, flux * h, rate, o.psf_halo_sigma_px, {})
+            _, f_h, v_h = self._smeared_stamps(px, v, flux * h, rate, o.psf_halo_sigma_px, {}, offset)
             fs, vs = np.concatenate([fs, f_h]), np.concatenate([vs, v_h])
         if n:
             if sc.false_stars.sigma_px is None:  # the PSF's shape
@@ -257,6 +262,8 @@ class Renderer:
         ]
         if n_steps > 1:  # a trailed star's light lies along its trail: the truth records its ends
             ends = trail_ends(self.actual, v, rate, sc.sensor.exposure_s)
+            if offset is not None:
+                ends = ends + offset
             for s, a, b in zip(stars, ends[0], ends[1]):
                 s["trail_px"] = [[float(a[0]), float(a[1])], [float(b[0]), float(b[1])]]
         spikes = [
@@ -279,15 +286,18 @@ class Renderer:
             flux = flux * 10.0 ** (-0.4 * rng.normal(0.0, ph.flux_scatter_mag, flux.size))
         return flux
 
-    def _smeared_stamps(self, px, v, flux, rate, sigma0_px: float, shape: dict):
+    def _smeared_stamps(self, px, v, flux, rate, sigma0_px: float, shape: dict, offset=None):
         """``(n_steps, flat_index, value)``: Gaussian stamps of σ ``sigma0_px`` (px, at the imager centre; the
         scene's radial growth applied) of stars at ``px`` (N, 2; directions ``v`` (N, 3)) along the path the
-        ``rate`` (rad/s) sweeps, in as many smear steps as resolve the narrowest σ."""
+        ``rate`` (rad/s) sweeps, in as many smear steps as resolve the narrowest σ; ``offset`` (N, 2) px, when
+        given, moves each star's path as it moved ``px`` (the position scatter)."""
         o, W, H, t = self.scene.optics, self.actual.width_px, self.actual.height_px, self.scene.sensor.exposure_s
         sigma_min = sigma0_px * min(1.0, 1.0 + o.psf_sigma_radial_fraction)  # the smear steps resolve it
         n_steps = smear_steps(self.actual, v, rate, t, sigma_min)
         if n_steps > 1:
             path = smeared_positions(self.actual, v, rate, t, n_steps)
+            if offset is not None:
+                path = path + offset
             x, y = path[..., 0].ravel(), path[..., 1].ravel()
             sigma = psf_sigma_at(x, y, sigma0_px, o.psf_sigma_radial_fraction, W, H)
             return n_steps, *psf_stamps(x, y, np.tile(flux / n_steps, n_steps), sigma, W, H, **shape)

@@ -29,6 +29,11 @@ class OpticsSpec:
     1 − h by the core above (both pixel-integrated, both along the smear path), so the PSF is
     ``(1 − h) G(σ_core) + h G(σ_halo)``: the core sets the centroider's windowed σ and the bright stars'
     peaks, the halo the share of a faint star's light a small box holds.
+
+    With ``position_scatter_px`` s > 0 each catalogue star's image is moved, frame by frame, by an offset
+    drawn from N(0, s²) in x and in y (its whole trail with it): where a real camera's stars scatter about
+    its model beyond the centroider's own error (a fitted twin's, startrack.app.twin.position_scatter). The
+    truth lists the moved positions (where the light lands); false stars are not moved.
     """
 
     psf_sigma_px: float = _key(1.0, "PSF standard deviation at the imager centre, px", lo=0.05, hi=50)
@@ -52,6 +57,13 @@ class OpticsSpec:
     )
     psf_halo_sigma_px: float = _key(
         4.0, "σ of the halo's circular Gaussian at the imager centre, px", lo=0.1, hi=50, omit_default=True
+    )
+    position_scatter_px: float = _key(
+        0.0,
+        "σ of each star's image offset off the camera model, per axis, frame by frame, px",
+        lo=0,
+        hi=50,
+        omit_default=True,
     )
 
 

@@ -69,20 +69,27 @@ def _cli(argv) -> tuple[int, str, str]:
     return rc, out.getvalue(), err.getvalue()
 
 
-@pytest.fixture(scope="module")
-def frames(tmp_path_factory):
-    """Six simulated frames in one folder, the camera, and the truth hot pixels."""
-    root = tmp_path_factory.mktemp("twin")
+def _simulated_folder(root, optics: str = ""):
+    """Six frames of the two scenes (``optics`` lines added to their ``[optics]``) in ``root/frames``."""
     folder = root / "frames"
     folder.mkdir()
     pointings = {"a": ([83.8, 280.0, 10.0], [-5.0, 38.0, 60.0]), "b": ([300.0, 50.0, 120.0], [40.0, 20.0, 10.0])}
     for tag, sky in zip("ab", TRUTH["sky"]):
         ra, dec = pointings[tag]
-        (root / f"{tag}.toml").write_text(SCENE.format(tag=tag, sky=sky, ra=ra, dec=dec))
+        text = SCENE.format(tag=tag, sky=sky, ra=ra, dec=dec).replace("[optics]\n", "[optics]\n" + optics)
+        (root / f"{tag}.toml").write_text(text)
         rc, _, err = _cli(["simulate", root / f"{tag}.toml", "-o", root / tag, "-q"])
         assert rc == 0, err
         for png in sorted((root / tag).glob("*.png")):
             shutil.copy(png, folder / f"{tag}_{png.name}")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """Six simulated frames in one folder, the camera, and the truth hot pixels."""
+    root = tmp_path_factory.mktemp("twin")
+    folder = _simulated_folder(root)
     hot = json.loads((root / "a" / "frame_0000.json").read_text())["hot_pixels"]
     return {"folder": folder, "camera": root / "a" / "nominal.cameramodel", "hot": hot, "root": root}
 
@@ -127,9 +134,28 @@ def test_fit_recovers_the_simulated_camera(frames, tmp_path):
     assert np.all(np.abs(csv[:, 2] - 4000.0) < 200.0)
     # no false stars rendered: none claimed
     assert e["false_stars.max_count"]["value"] <= 1
+    # the stars lie where the camera puts them: no scatter beyond the twin's own centroids
+    ps = e["optics.position_scatter_px"]
+    assert ps["value"] == 0.0 or ps["value"] <= 3 * ps["sigma"] + 0.1, ps
     scene = load_scene(out)
     assert scene.sensor.hot_pixel_map is not None and scene.camera.cameramodel is not None
     assert scene.frames.count == 6 and scene.attitude.mode == "fixed"
+
+
+def test_fit_recovers_a_simulated_position_scatter(tmp_path):
+    """Frames whose stars the renderer moved by N(0, 1.5²) px per axis: the fitted scatter within 3σ plus 10 %,
+    and the twin's stars then as far off the camera as the frames' (startrack.app.twin.position_scatter)."""
+    from startrack.app.twin.fit import fit_scene
+
+    truth = 1.5
+    folder = _simulated_folder(tmp_path, f"position_scatter_px = {truth}\n")
+    rep = fit_scene(folder, tmp_path / "s.toml", camera_path=tmp_path / "a" / "nominal.cameramodel")
+    ps = rep["estimates"]["optics.position_scatter_px"]
+    assert ps["status"] == "measured" and ps["sigma"] > 0
+    assert abs(ps["value"] - truth) <= 3 * ps["sigma"] + 0.1 * truth, ps
+    row = rep["position_scatter"]
+    assert row["real_rms_px"] > 2 * row["twin_rms_px"]  # 2-D RMS √2 · 1.5 px against the centroids' own
+    assert row["twin_scattered_rms_px"] == pytest.approx(row["real_rms_px"], rel=0.25)
 
 
 def test_cli_writes_a_scene_the_schema_loads(frames, tmp_path):

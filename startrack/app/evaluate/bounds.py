@@ -19,7 +19,8 @@ no σ):
     The boresight error over the answer's own 1σ, from
     ``Identification.attitude_covariance_arcsec2`` (None when the algorithm gives none).
 ``bound_n_stars``, ``bound_sigma_px``
-    The true stars the bound used and their (median) centroid σ per axis (px).
+    The true stars the bound used and their (median) centroid σ per axis (px); with the scene's
+    ``[optics] position_scatter_px`` added in quadrature where it has one.
 """
 
 from __future__ import annotations

@@ -190,7 +190,9 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
     sig = None if sig is None else np.asarray(sig, float)[order]
     # the solver weights and states its σ with the centroider's σ, and the bound uses the same σ
     actual = state.scene_parts(scene)["actual"]
-    truth_bound = _TruthBound(frame.truth, actual, R_true, (x, y, sig), _match_radius(scene))
+    truth_bound = _TruthBound(
+        frame.truth, actual, R_true, (x, y, sig), _match_radius(scene), float(scene.optics.position_scatter_px)
+    )
     out = []
     for alg, sigma, table in _jobs(case, config):
         solver = state.solver_for(scene, alg, sigma, extend=config.extend)
@@ -230,11 +232,13 @@ def _image_records(case: TestCase, run: int, config: EvalConfig) -> list[dict]:
 class _TruthBound:
     """The scores and bound fields of one frame's records (:mod:`startrack.app.truth`,
     :mod:`startrack.app.evaluate.bounds`): the frame's centroids matched with the truth once
-    (:func:`startrack.app.truth.match_truth`), star sets cached."""
+    (:func:`startrack.app.truth.match_truth`), star sets cached. ``scatter_px``: the scene's
+    ``[optics] position_scatter_px``, added in quadrature to the centroid σ the bound uses (the stars' images
+    lie that far off the camera model besides the centroider's error: the bound the data allow)."""
 
-    def __init__(self, truth: dict, actual, R_true, centroids, radius_px: float):
+    def __init__(self, truth: dict, actual, R_true, centroids, radius_px: float, scatter_px: float = 0.0):
         self.truth, self.actual, self.R_true, self.centroids = truth, actual, R_true, centroids
-        self.radius_px = radius_px
+        self.radius_px, self.scatter_px = radius_px, float(scatter_px)
         self.cache: dict = {}
         self._match = None
 
@@ -270,6 +274,8 @@ class _TruthBound:
             nearest_star=None if match is None else match.nearest_star,
             radius_px=self.radius_px,
         )
+        if sig is not None and self.scatter_px > 0:
+            sig = np.hypot(sig, self.scatter_px)
         return bounds.bound_fields(rec, self.actual, self.R_true, r, sig, cov_arcsec2, self.cache)
 
 

@@ -6,7 +6,8 @@ Steps (docs/architecture.md, app/twin): the camera (given, or calibrated from a 
 (:mod:`startrack.app.twin.sensor_fit`) and the noise's correlation between pixels
 (:mod:`startrack.app.twin.correlation`); the star trails' body rate
 (:mod:`startrack.app.twin.motion_fit`); PSF, photometry, magnitudes, false stars, hot pixels and
-output terms (:mod:`startrack.app.twin.terms`). Writes the scene (values with ``± σ, measured|assumed``
+output terms (:mod:`startrack.app.twin.terms`), matched on twin frames; the stars' scatter about the camera
+(:mod:`startrack.app.twin.position_scatter`). Writes the scene (values with ``± σ, measured|assumed``
 comments), the camera and the hot-pixel map beside it, and a JSON report; returns the report.
 """
 
@@ -27,6 +28,7 @@ from startrack.app.twin.hotpixels import K_SIGMA, SINGLE_FRAME_K_SIGMA, hot_pixe
 from startrack.app.twin.matching import match_background, match_box_magnitude, match_noise, match_psf
 from startrack.app.twin.measure import exposure_from_name, measure_frame
 from startrack.app.twin.motion_fit import motion_terms, untrailed_optics
+from startrack.app.twin.position_scatter import match_position_scatter
 from startrack.app.twin.scene_writer import write_scene, write_text_atomic
 from startrack.app.twin.sensor_fit import sky_and_gradient
 from startrack.app.twin.sensor_model import sensor_model, tone_curve_fit
@@ -314,6 +316,7 @@ def fit_scene(
     faint = match_faint_end(output, sections, header, ident, t_ident, **cond)
     if faint is not None and faint.kept:  # the stars the PSF and zero point are matched on changed: match again
         _match_psf_terms(output, sections, header, ident, t_ident, halo, rate, cond)
+    scatter_row = match_position_scatter(output, sections, header, ident, t_ident, solver, **cond)
     _false_stars_less_own(output, sections, header, ident, lin_ident, t_ident, cond, (phot, g, offsets))
     report = _report(folder, output, camera_note, sections, frames, sky_frames, t_frames, sensor, phot, hot)
     rp = Path(report_path) if report_path else default_report_path(output)
@@ -330,6 +333,7 @@ def fit_scene(
     if compact is not None:
         report["estimates"]["diagnostics.false_star_sigma_px"] = compact.to_dict()
     report["motion"] = motion_report
+    report["position_scatter"] = scatter_row
     report["faint_end"] = None if faint is None else _faint_end_row(faint)
     report["tone_curve"] = _tone_curve_row(tone, gamma)
     report["frame_zero_points"] = gains

@@ -8,12 +8,19 @@ zero with the reason; an unknown exposure, a rate marked assumed.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from _helpers import trailed_scene_text
 
 from startrack.app.twin.estimate import Estimate, assumed
-from startrack.app.twin.motion_fit import motion_terms
+from startrack.app.twin.motion_fit import (
+    CENTROIDER_DEFAULT_SIGMA_PX,
+    _bright_stars_trailed,
+    motion_terms,
+    trailed_sigma_floor_px,
+)
 from startrack.app.twin.trail import fit_body_rate, fit_trailed, predicted_q, rate_matrix
 from startrack.attitude import R_from_radec_roll
 from startrack.centroid import extract_centroids
@@ -28,8 +35,9 @@ RATE_DEG_S = np.array([0.12, -0.08, 0.6])  # trails of ~3.4 px from x/y plus up 
 class _Frame:
     """What motion_fit reads of a FrameMeasurement."""
 
-    def __init__(self, name, trail, m):
+    def __init__(self, name, trail, m, psf_sigma_centroider_px=float("nan")):
         self.name, self.trail, self.trail_rate_matrix = name, trail, m
+        self.psf_sigma_centroider_px = psf_sigma_centroider_px
 
 
 def _frames(rate_deg_s, seed=0, n_frames=3, ellipticity=0.0):
@@ -44,7 +52,7 @@ def _frames(rate_deg_s, seed=0, n_frames=3, ellipticity=0.0):
         top = np.argsort(-c.snr)[:40]
         top = top[c.snr[top] > 30]
         tf = fit_trailed(img, c.x[top], c.y[top], float(c.psf_sigma_px), 9)
-        out.append(_Frame(f"f{i}", tf, rate_matrix(r.actual, tf.x_px, tf.y_px)))
+        out.append(_Frame(f"f{i}", tf, rate_matrix(r.actual, tf.x_px, tf.y_px), float(c.psf_sigma_px)))
     return out
 
 
@@ -65,6 +73,46 @@ def test_known_rate_is_recovered_within_3_sigma(trailed):
     # the un-trailed PSF σ of the trailed fits is the rendered one
     s = np.concatenate([f.trail.sigma_px[f.trail.ok] for f in trailed])
     assert np.median(s) == pytest.approx(1.0, abs=0.1)
+
+
+def test_bright_stars_narrower_than_the_trail_refuse_it(trailed):
+    """Rendered trails keep their bright stars above the floor a trail of their length sets (the rate above
+    was taken); the same trail fits with bright stars narrower than that floor are the stars' shape."""
+    _, rate, _ = motion_terms(trailed, [1.0] * 3, Estimate(1.0, None, "measured", "given"))
+    floor = trailed_sigma_floor_px(rate.median_length_px)
+    assert rate.significant and all(f.psf_sigma_centroider_px >= floor for f in trailed)
+    narrow = [_Frame(f.name, f.trail, f.trail_rate_matrix, 0.8 * floor) for f in trailed]
+    est, rate2, rep = motion_terms(narrow, [1.0] * 3, Estimate(1.0, None, "measured", "given"))
+    e = est["angular_rate_deg_per_s"]
+    assert not rate2.significant and e.value == [0.0, 0.0, 0.0] and e.status == "assumed"
+    assert "brightest stars" in rep["reason"] and "not motion" in e.note
+    # a frame whose centroider measured no star (its default σ) says nothing, even against a long trail's floor
+    long = replace(rate, median_length_px=8.0)
+    assert trailed_sigma_floor_px(8.0) > CENTROIDER_DEFAULT_SIGMA_PX
+    unknown = [_Frame(f.name, f.trail, f.trail_rate_matrix, CENTROIDER_DEFAULT_SIGMA_PX) for f in trailed]
+    assert _bright_stars_trailed(long, unknown) is long
+    assert _bright_stars_trailed(long, narrow).reason
+
+
+@pytest.mark.parametrize("length_px, sigma0_px", [(2.0, 0.3), (4.0, 0.3), (4.0, 0.8), (6.4, 0.3), (6.4, 0.8)])
+def test_the_centroider_measures_a_trailed_star_at_least_the_floor(length_px, sigma0_px):
+    """Known geometry: stars drawn as a Gaussian swept uniformly along a segment of length L; the centroider's
+    σ of the brightest is no less than √(L²/24 + 1/12) (within 3 %), and within the trailed Gaussian's
+    √(σ0² + L²/24 + 1/12) by 25 %."""
+    rng = np.random.default_rng(int(length_px * 10 + sigma0_px * 100))
+    n = 200
+    img = 100 + rng.normal(0, 2, (n, n))
+    yy, xx = np.mgrid[:n, :n]
+    for x0, y0 in rng.uniform(30, 170, (8, 2)):
+        th = rng.uniform(0, np.pi)
+        for t in np.linspace(-0.5, 0.5, 60):
+            x, y = x0 + t * length_px * np.cos(th), y0 + t * length_px * np.sin(th)
+            img += (
+                20000 / 60 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma0_px**2)) / (2 * np.pi * sigma0_px**2)
+            )
+    got = float(extract_centroids(img.astype(np.float32)).psf_sigma_px)
+    assert got >= 0.97 * trailed_sigma_floor_px(length_px)
+    assert got == pytest.approx(np.sqrt(sigma0_px**2 + length_px**2 / 24 + 1 / 12), rel=0.25)
 
 
 def test_predicted_trails_match_the_rendered_tensor(trailed):

@@ -11,7 +11,9 @@ with the exposure where the exposures differ (an optical one does not) and at le
 frames with enough stars are trailed significantly on their own, each frame's trail is its stars' mean
 trail (:func:`frame_trail_rates`: a rate about the x and y axes, rendered for that frame by the replay)
 and ω the component-wise median of those rates (signs aligned, ω and −ω giving the same trails), its σ
-from their scatter. Otherwise the elongation is the PSF's (``[optics] psf_ellipticity``). ω is
+from their scatter. Otherwise the elongation is the PSF's (``[optics] psf_ellipticity``). A trail is
+also refused where the brightest stars are narrower than a trail of its length could make them
+(:func:`trailed_sigma_floor_px`): every star of a frame trails alike. ω is
 written only when significant (:attr:`startrack.app.twin.trail.RateFit.significant`), else
 ``[motion]`` stays zero and says why. With an unknown exposure, the trail ``ω·t`` is what the frames
 give: ω is the rate over the assumed exposure, marked assumed. When a trail is written, the PSF σ is
@@ -41,6 +43,8 @@ FIELD_PATTERN_CHI2 = 9.0
 #: frames that differ are trailed only if their trails grow with the exposure at least as t^this
 #: (when their exposures span a factor 2 or more)
 MIN_EXPOSURE_SLOPE = 0.5
+#: the σ the centroider reports when no star's window measured one (startrack.centroid.stars._psf_of_windows)
+CENTROIDER_DEFAULT_SIGMA_PX = 1.0
 
 
 def _size_px(f, tf, ok) -> np.ndarray:
@@ -179,6 +183,33 @@ def _not_a_trail(glob: RateFit, tests: dict) -> RateFit:
     return replace(glob, reason=why)
 
 
+def trailed_sigma_floor_px(length_px: float) -> float:
+    """The smallest σ (px) the centroider can measure on a star trailed over ``length_px``: a point source's
+    pixel-sampled variance (1/12 px²) plus the trail's, L²/12 along it and none across, in the centroider's
+    ``√(½ (σ_xx² + σ_yy²))`` (:func:`startrack.centroid.stars._psf_of_windows`): ``√(L²/24 + 1/12)``."""
+    return float(np.sqrt(float(length_px) ** 2 / 24.0 + 1.0 / 12.0))
+
+
+def _bright_stars_trailed(rate: RateFit, frames) -> RateFit:
+    """``rate``, with the reason it is not a trail when the brightest stars are narrower than a trail of its
+    median length could be (:func:`trailed_sigma_floor_px`; the centroider's σ of each frame's brightest
+    unsaturated stars, median over frames). Every star of a frame trails alike: trails the fainter stars'
+    fits give but the bright stars do not show are the faint stars' diffuse shape (feb16: 6.4 px fitted,
+    bright stars 1.05–1.4 px against a floor of 1.34 px), not motion. Frames whose centroider found no star
+    to measure (its σ then :data:`CENTROIDER_DEFAULT_SIGMA_PX`) are left out."""
+    bright = np.array([float(getattr(f, "psf_sigma_centroider_px", np.nan)) for f in frames], float)
+    bright = bright[np.isfinite(bright) & (bright != CENTROIDER_DEFAULT_SIGMA_PX)]
+    floor = trailed_sigma_floor_px(rate.median_length_px)
+    if bright.size == 0 or float(np.median(bright)) >= floor:
+        return rate
+    why = (
+        f"the brightest stars' σ (centroider, median of {bright.size} frames) is {float(np.median(bright)):.2f} px, "
+        f"below the {floor:.2f} px a trail of the fitted {rate.median_length_px:.2f} px gives a point source: the "
+        "fainter stars' elongation is their shape, not motion"
+    )
+    return replace(rate, reason=why)
+
+
 def _rate_note(rate: RateFit, how: str, per: list) -> str:
     sig = [r for r in per if r is not None and not r.reason]
     n_sig = sum(r.significant for r in sig)
@@ -198,6 +229,8 @@ def motion_terms(frames, exposures_s, exposure: Estimate) -> tuple[dict, RateFit
     rate over that exposure). ``report`` holds the chosen rate, its significance and the per-frame fits.
     """
     rate, per, how, tests = fit_frames_rate(frames, exposures_s)
+    if rate.significant:
+        rate = _bright_stars_trailed(rate, frames)
     own = frame_trail_rates(frames, exposures_s, how) if rate.significant and not rate.reason else [None] * len(frames)
     deg = [float(v) for v in np.degrees(rate.omega_rad_per_s)]
     sd = [float(v) for v in np.degrees(rate.sigma_rad_per_s)]
@@ -310,4 +343,4 @@ def untrailed_optics(optics: dict, frames) -> dict:
     return out
 
 
-__all__ = ["fit_frames_rate", "frame_trail_rates", "motion_terms", "untrailed_optics"]
+__all__ = ["fit_frames_rate", "frame_trail_rates", "motion_terms", "trailed_sigma_floor_px", "untrailed_optics"]

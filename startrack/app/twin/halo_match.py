@@ -8,13 +8,15 @@ attitudes, exposures, skies and trails and moves, each step, the core σ by the 
 centroider's σ² (real minus twin, pair by pair, as :func:`startrack.app.twin.matching.match_psf`), h by a
 secant of the box's miss less the window's (star by star, the same catalogue stars,
 :func:`startrack.app.twin.matching.paired_misses`) against logit h, and the zero point by the window's
-miss; the step whose largest miss came closest is kept. The halo's σ stays the stacked profile's.
+miss; the step whose misses, each over what the comparison allows it (:func:`miss_score`), came closest
+is kept. The halo's σ stays the stacked profile's.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from startrack.app.twin.compare import TARGETS
 from startrack.app.twin.estimate import Estimate
 from startrack.app.twin.matching import paired_misses, spread, twin_box_stars
 from startrack.app.twin.scene_writer import write_scene
@@ -30,6 +32,24 @@ def _step_fraction(h: float, miss_d: float, slope: float) -> float:
     """The halo share after a step of ``-miss_d / slope`` (at most ±1) in logit h, within [H_MIN, H_MAX]."""
     z = _logit(float(np.clip(h, H_MIN, H_MAX))) - float(np.clip(miss_d / slope, -1.0, 1.0))
     return float(np.clip(1.0 / (1.0 + np.exp(-z)), H_MIN, H_MAX))
+
+
+#: the box's miss (mag) taken as much as the detections' 25 % target: a detection limit 0.25 mag off moves a
+#: count of stars by about a quarter
+BOX_MISS_MAG = 0.25
+
+
+def miss_score(sigma_ratio: float, box_miss_mag: float, window_miss_mag: float) -> float:
+    """The largest of a try's misses, each over what the comparison allows it (:data:`TARGETS`): the centroider's
+    σ ratio against ``psf_sigma_px``'s, the window's miss (the zero point) against ``zero_point_mag``'s and
+    the box's (what detection sees) against :data:`BOX_MISS_MAG`. Tries are ranked by it: misses in different
+    units do not rank alike (feb16: the box's 0.17–0.33 mag, out of reach with h at its bound, had ranked
+    above a centroider's σ 1.17× the real one)."""
+    return max(
+        abs(sigma_ratio - 1.0) / TARGETS["psf_sigma_px"],
+        abs(window_miss_mag) / TARGETS["zero_point_mag"],
+        abs(box_miss_mag) / BOX_MISS_MAG,
+    )
 
 
 def match_halo(
@@ -55,7 +75,7 @@ def match_halo(
     real_i = np.array([ident[i].psf_sigma_centroider_px for i in idx], float)
     real = float(np.median(real_i))
     sigma, h, zp = min(float(est_s.value), halo_sigma), float(est_h.value), float(zp_est.value)
-    tried, prev = [], None  # (largest miss, σ, h, zp, σ ratio, box miss, window miss, n); (logit h, box − window)
+    tried, prev = [], None  # (miss_score, σ, h, zp, σ ratio, box miss, window miss, n); (logit h, box − window)
     for _ in range(n_iter):
         over = {"optics": {"psf_sigma_px": sigma, "psf_halo_fraction": h}, "sensor": {"zero_point_photons_per_s": zp}}
         twin = twin_box_stars(
@@ -68,8 +88,8 @@ def match_halo(
             break
         q = float(np.median(np.array([t["psf_sigma_px"] for t in twin], float) / real_i))
         miss_d = miss_b - miss_w
-        tried.append((max(abs(miss_b), abs(miss_w), abs(q - 1.0)), sigma, h, zp, q, miss_b, miss_w, n))
-        if tried[-1][0] < 0.02:
+        tried.append((miss_score(q, miss_b, miss_w), sigma, h, zp, q, miss_b, miss_w, n))
+        if tried[-1][0] < 0.2:  # every miss within a fifth of what it is allowed
             break
         slope = 1.0
         if prev is not None and abs(_logit(h) - prev[0]) > 1e-3:

@@ -171,8 +171,13 @@ def kernels_dir() -> Path:
     return cache_dir() / "kernels"
 
 
+#: the module whose ``workload()`` a build runs to learn its argument types (part of the stamp: a build made
+#: before the workload grew lacks the types it added, and set-up's ``--if-stale`` then builds again)
+WORKLOAD_MODULE = "startrack.app.kernels"
+
+
 def _stamp(modules=None) -> str:
-    """What a build depends on: the kernel sources, numba, numpy, Python, the CPU.
+    """What a build depends on: the kernel sources, the workload's, numba, numpy, Python, the CPU.
 
     ``modules``: the kernel modules whose sources count (a build records those it compiled, and a
     process checks the same ones); default :data:`KERNEL_MODULES` and the modules of every kernel
@@ -185,6 +190,7 @@ def _stamp(modules=None) -> str:
     names = _stamped_modules() if modules is None else set(modules)
     files = {name: _module_file(name) for name in names}
     files[__name__] = __file__
+    files[WORKLOAD_MODULE] = _module_file(WORKLOAD_MODULE)  # the types a build holds are its workload's
     for name in sorted(files):
         h.update(name.encode())
         h.update(Path(files[name]).read_bytes() if files[name] else b"<missing>")

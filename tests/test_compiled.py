@@ -110,6 +110,15 @@ def test_build_stamp_follows_the_sources_not_their_paths(tmp_path, monkeypatch):
     assert compiled._stamp() == before
     copy.write_bytes(copy.read_bytes() + b"\n# edited\n")
     assert compiled._stamp() != before
+    # the workload too: a build made before it grew lacks the types it added
+    import startrack.app.kernels as workload
+
+    monkeypatch.undo()  # the kernel file back
+    before = compiled._stamp()
+    grown = tmp_path / "kernels.py"
+    grown.write_bytes(open(workload.__file__, "rb").read() + b"\n# a grown workload\n")
+    monkeypatch.setattr(workload, "__file__", str(grown))
+    assert compiled._stamp() != before
 
 
 _LINALG = """

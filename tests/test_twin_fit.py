@@ -198,6 +198,7 @@ def test_one_frame_marks_what_it_cannot_determine(frames, tmp_path):
     assert e["sensor.read_noise_e"]["status"] == "assumed"
     assert "one frame" in e["sensor.hot_pixel_map"]["note"]
     assert "one frame" in e["background.sky_e_per_s"]["note"]
+    assert e["optics.position_scatter_px"]["status"] == "assumed" and rep["position_scatter"] is None
     load_scene(out)
 
 

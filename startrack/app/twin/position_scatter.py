@@ -65,18 +65,22 @@ def match_position_scatter(
     scene_path, sections: dict, header: str, ident, exposures_s, solver, n_frames: int = 6, **cond
 ) -> dict | None:
     """Write ``[optics] position_scatter_px`` (module docstring) and return what was measured (the report's
-    ``position_scatter``); None when fewer than 2 frames are identified on both sides or the scene cannot
-    be rendered (the scene is then left as it is)."""
+    ``position_scatter``); None, with the scatter written as assumed 0, when fewer than 2 frames are
+    identified on both sides or the scene cannot be rendered."""
     idx = spread(len(ident), n_frames)
     real = np.array([float(getattr(ident[i], "camera_rms_px", np.nan)) for i in idx])
     cond = {k: v for k, v in cond.items() if k in ("skies_e_per_s", "rates_deg_per_s", "scales")}
-    own = twin_rms_px(scene_path, solver, idx, exposures_s, 0.0, **cond)
+    own = twin_rms_px(scene_path, solver, idx, exposures_s, 0.0, **cond) if len(idx) >= 2 else None
+    opt = sections["optics"]
     if own is None or np.count_nonzero(np.isfinite(real) & np.isfinite(own)) < 2:
+        opt["position_scatter_px"] = assumed(
+            0.0, "not measured: it needs 2 frames identified, real and twin (one frame's residual is its own)"
+        )
+        write_scene(scene_path, sections, header)
         return None
     ok = np.isfinite(real) & np.isfinite(own)
     r_med, r0_med = float(np.median(real[ok])), float(np.median(own[ok]))
     row = {"frames": int(ok.sum()), "real_rms_px": r_med, "twin_rms_px": r0_med}
-    opt = sections["optics"]
     if r_med <= MIN_EXCESS * r0_med:
         opt["position_scatter_px"] = assumed(
             0.0,

@@ -45,6 +45,7 @@ TERMS = [
     ("optics.psf_angle_deg", "PSF angle, deg"),
     ("optics.psf_halo_fraction", "PSF halo share of the light"),
     ("optics.psf_halo_sigma_px", "PSF halo σ, px"),
+    ("optics.position_scatter_px", "stars' position scatter, px per axis"),
     ("sensor.zero_point_photons_per_s", "zero point, e/s at Hp 0"),
     ("photometry.colour_term", "colour term (B-V)"),
     ("photometry.faint_knee_e", "faint-end knee F_k, e"),

@@ -16,6 +16,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
+from startrack.centroid.row_sort import sort_rows
 from startrack.compiled import njit
 
 _P16 = 0.158655
@@ -290,11 +291,11 @@ def robust_level_noise(
     ``samples`` may be sorted in place (no copy).
     """
     a = np.asarray(samples, np.float32)
-    if overwrite_input and a.flags.c_contiguous:
+    if overwrite_input and a.flags.c_contiguous and a.flags.writeable:
         s = a.reshape(-1, a.shape[-1])
-        s.sort(axis=-1)
     else:
-        s = np.sort(a.reshape(-1, a.shape[-1]), axis=-1)
+        s = np.array(a.reshape(-1, a.shape[-1]), np.float32, order="C")
+    sort_rows(s)  # np.sort's rows, about twice as fast on these short rows (startrack.centroid.row_sort)
     level, noise = _robust_sorted(s, np.float32(clip_sigma), np.float32(tail_clip_sigma))
     return level.reshape(a.shape[:-1]), noise.reshape(a.shape[:-1])
 

@@ -255,6 +255,7 @@ KERNEL_MODULES = (
     "startrack.centroid.background",
     "startrack.centroid.detect",
     "startrack.centroid.measure",
+    "startrack.centroid.row_sort",
     "startrack.centroid.saturated",
     "startrack.centroid.smooth",
     "startrack.centroid.sparse",

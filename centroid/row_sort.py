@@ -1,29 +1,59 @@
 """Sorting many short float32 rows in place: the background cells' sub-samples (a few hundred values a row).
 
-numpy's row sort (an introsort per row, ~47 ns a value on 256-value rows here) was half of the centroider's
-time on a 1024² frame. :func:`sort_rows` sorts each row by a least-significant-digit radix sort on the
-float32 bits, turned into unsigned keys that order as the floats do (negative values' bits all flipped,
-positive values' sign bit set), 8 bits a pass, a pass skipped where every key of the row shares its byte
-(the exponent byte of a background's level, mostly): ~2× faster. The result is ``np.sort``'s, value for
-value (−0.0 before +0.0, which ``np.sort`` leaves in either order); a row holding NaN, which the keys would
-not put last, is left to ``np.sort``.
+On a CPU without AVX-512 numpy's row sort (an introsort per row, ~47 ns a value on 256-value rows) was half
+of the centroider's time on a 1024² frame; with AVX-512 numpy sorts float32 by SIMD, several times faster.
+:func:`sort_rows` has a least-significant-digit radix sort on the float32 bits, turned into unsigned keys
+that order as the floats do (negative values' bits all flipped, positive values' sign bit set), 8 bits a
+pass, a pass skipped where every key of the row shares its byte (the exponent byte of a background's level,
+mostly): ~2.2× numpy's speed on a CPU without AVX-512. Which of the two sorts is faster is measured once a
+process, on a synthetic block of such rows (:func:`radix_is_faster`); both give the same rows, so the
+choice changes the time only. The radix result is ``np.sort``'s value for value (−0.0 before +0.0, which
+``np.sort`` leaves in either order); a row holding NaN, which the keys would not put last, is left to
+``np.sort``.
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
 from startrack.compiled import njit
 
 
-def sort_rows(a: np.ndarray) -> None:
-    """Sort each row of a C-contiguous (M, n) float32 array in place, as ``a.sort(axis=-1)`` does."""
+def sort_rows(a: np.ndarray, method: str | None = None) -> None:
+    """Sort each row of a C-contiguous (M, n) float32 array in place, as ``a.sort(axis=-1)`` does.
+
+    ``method``: ``"radix"`` or ``"numpy"``; None: the faster here (:func:`radix_is_faster`).
+    """
     if a.dtype != np.float32 or a.ndim != 2 or not a.flags.c_contiguous or not a.flags.writeable:
         raise ValueError(f"sort_rows needs a writeable C-contiguous (M, n) float32 array, got {a.dtype} {a.shape}")
+    if method not in (None, "radix", "numpy"):
+        raise ValueError(f"method must be 'radix', 'numpy' or None, got {method!r}")
     if a.shape[1] < 2 or a.shape[0] == 0:
         return
-    if not _radix_sort_rows(a.view(np.uint32)):  # a NaN: rows already sorted stay sorted under np.sort
+    radix = radix_is_faster() if method is None else method == "radix"
+    if not radix or not _radix_sort_rows(a.view(np.uint32)):  # a NaN: sorted rows stay sorted under np.sort
         a.sort(axis=-1)
+
+
+@lru_cache(maxsize=1)
+def radix_is_faster() -> bool:
+    """Whether the radix sort beats ``np.sort`` on this CPU: the best of 3 times each on 64 rows of 256 quantised
+    background samples (~1 ms once a process; AVX-512 numpy sorts float32 by SIMD)."""
+    import time
+
+    block = np.round(100 + np.random.default_rng(0).normal(0, 5, (64, 256))).astype(np.float32)
+    best = {}
+    for name in ("radix", "numpy", "radix", "numpy", "radix", "numpy"):
+        work = block.copy()
+        t0 = time.perf_counter()
+        if name == "radix":
+            _radix_sort_rows(work.view(np.uint32))
+        else:
+            work.sort(axis=-1)
+        best[name] = min(best.get(name, np.inf), time.perf_counter() - t0)
+    return best["radix"] < best["numpy"]
 
 
 @njit(cache=True, nogil=True)
@@ -69,4 +99,4 @@ def _radix_sort_rows(bits):  # pragma: no cover - compiled
     return True
 
 
-__all__ = ["sort_rows"]
+__all__ = ["radix_is_faster", "sort_rows"]

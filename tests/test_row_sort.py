@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from startrack.centroid.background import _robust_sorted, robust_level_noise
-from startrack.centroid.row_sort import sort_rows
+from startrack.centroid.row_sort import radix_is_faster, sort_rows
 
 
 @pytest.mark.parametrize("kind", ["normal", "quantised", "infinities", "zeros", "nan", "constant", "wide"])
@@ -28,9 +28,10 @@ def test_rows_sort_as_numpy_sorts_them(kind):
         elif kind == "wide":  # every exponent byte, subnormals too
             a = (rng.standard_normal((m, n)) * 10.0 ** rng.uniform(-44, 38, (m, n))).astype(np.float32)
         want = np.sort(a, axis=-1)
-        got = a.copy()
-        sort_rows(got)
-        assert np.array_equal(got, want, equal_nan=True)
+        for method in ("radix", "numpy", None):  # the choice changes the time only
+            got = a.copy()
+            sort_rows(got, method)
+            assert np.array_equal(got, want, equal_nan=True), method
 
 
 def test_robust_level_noise_is_that_of_numpy_sorted_rows():
@@ -50,6 +51,9 @@ def test_bad_input_is_refused_and_tiny_rows_are_left():
         sort_rows(np.zeros((3, 4)))
     with pytest.raises(ValueError, match="C-contiguous"):
         sort_rows(np.zeros((4, 6), np.float32)[:, ::2])
+    with pytest.raises(ValueError, match="method"):
+        sort_rows(np.zeros((4, 6), np.float32), "quick")
+    assert isinstance(radix_is_faster(), bool)
     one = np.array([[3.0], [1.0]], np.float32)
     sort_rows(one)
     assert one.ravel().tolist() == [3.0, 1.0]

@@ -16,7 +16,7 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.ndkv import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
-from startrack.identify.radix import radix_order
+from startrack.identify.stable_sort import bucket_order, sorted_with_order
 
 _BUILD_BLOCKS = 16  # blocks per piece of the entries
 
@@ -37,6 +37,7 @@ def _entries_chunk(data, od, d, c0, c1, bits, vals):
     sd = (d + 1) % nd
     rows_v = np.empty((1 << BLOCK_SHIFT, nd))
     key = np.empty(1 << BLOCK_SHIFT)
+    key_sorted = np.empty(1 << BLOCK_SHIFT)
     order = np.empty(1 << BLOCK_SHIFT, np.int64)
     for bs in range(c0, c1, 1 << BLOCK_SHIFT):
         n = min(bs + (1 << BLOCK_SHIFT), c1) - bs
@@ -46,7 +47,7 @@ def _entries_chunk(data, od, d, c0, c1, bits, vals):
                 rows_v[t, dd] = data[r, dd]
             key[t] = rows_v[t, sd]
         local = order[:n]
-        radix_order(key[:n], local, 8)  # a stable sort's order (a mergesort's)
+        bucket_order(key[:n], local, key_sorted[:n])  # a stable sort's order (a mergesort's)
         w0 = bs - c0
         for t in range(n):
             q = local[t]
@@ -64,11 +65,17 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
     """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous, finite), its
     entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
     pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 2) int32, one buffer refilled: use each before
-    the next) and fills ``fence_d``. ``od``: the sorting permutation (default ``np.argsort(data[:, d])``)."""
+    the next) and fills ``fence_d``. ``od``: the sorting permutation (default the stable one,
+    ``np.argsort(data[:, d], kind="stable")``, by :func:`~startrack.identify.stable_sort.sorted_with_order`)."""
     m, nd = data.shape
-    od = np.argsort(data[:, d]) if od is None else np.ascontiguousarray(od, dtype=np.int64)
+    if od is None:
+        od, col = sorted_with_order(data[:, d])
+    else:
+        od = np.ascontiguousarray(od, dtype=np.int64)
+        col = data[od, d]
     kvs_d = np.empty(n_bins + 2, np.int64)
-    line = _kvector_row(data[od, d], n_bins, kvs_d)
+    line = _kvector_row(col, n_bins, kvs_d)
+    del col
     fence_d = np.empty(-(-m // FENCE))
     sd = (d + 1) % nd
 

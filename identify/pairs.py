@@ -26,6 +26,7 @@ from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
 from startrack.identify.kvector import KVector, kvector_of_sorted
+from startrack.identify.stable_sort import sorted_with_order
 
 FORMAT_VERSION = 3  # 3: the k-vector's sorted values (the pair angles) and order (the identity) not stored twice
 
@@ -110,8 +111,7 @@ def _angles_blocked(v, rows) -> np.ndarray:
 def _order_by_angle(rows, ang) -> np.ndarray:
     """``np.lexsort((rows[:, 1], rows[:, 0], ang))``: by angle, equal angles by rows (the same
     permutation: a plain sort of the angles, then the runs of equal angles, rare, sorted by rows)."""
-    order = np.argsort(ang)
-    sa = ang[order]
+    order, sa = sorted_with_order(ang)
     tie = np.flatnonzero(sa[1:] == sa[:-1])
     if tie.size:
         in_run = np.zeros(ang.size, bool)

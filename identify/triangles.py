@@ -35,6 +35,7 @@ from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
 from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.ndkv_build import default_bins, dimension_pieces
+from startrack.identify.stable_sort import sorted_with_order
 from startrack.identify.triangle_kernels import (
     count_triangles,
     fill_triangles,
@@ -333,7 +334,7 @@ def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_sepa
     for d in range(nd):
         col = ang[orders[d], d]
         if np.any(col[1:] == col[:-1]):  # ties: their order is the sort's, not the superset's
-            orders[d] = np.argsort(ang[:, d])
+            orders[d] = sorted_with_order(ang[:, d])[0]
     return _arrays_of(ang, stars, pairs, excluded, orders)
 
 

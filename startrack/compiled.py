@@ -267,7 +267,7 @@ KERNEL_MODULES = (
     "startrack.identify.ndkv_build",
     "startrack.identify.ndsia_kernels",
     "startrack.identify.pyramid_kernels",
-    "startrack.identify.radix",
+    "startrack.identify.stable_sort",
     "startrack.identify.robust_kernels",
     "startrack.identify.star_lists",
     "startrack.identify.triangle_kernels",

@@ -1,7 +1,7 @@
 """Database builds that hold less memory (issue 13): the same arrays as before, made and stored with less.
 
 Truth: the in-memory builds (``NDKVector.build``, ``build_kvector``, numpy's own ``.npy`` writer and
-stable sort) and brute-force scans; the pieces, the stored-once Pyramid k-vector, the radix sort and a
+stable sort) and brute-force scans; the pieces, the stored-once Pyramid k-vector, the bucket sort and a
 build whose entries read the angles back from the file being written must give the same bytes and answers.
 """
 
@@ -97,22 +97,38 @@ def test_array_members_are_numpys_bytes(tmp_path):
         assert mine.getvalue() == theirs.getvalue()
 
 
-@pytest.mark.jit  # the radix sort called alone, on keys of its own
 @pytest.mark.parametrize(
     "keys",
     [
         np.zeros(0),
         np.array([1.0]),
         np.array([0.0, -0.0, 1.0, -0.0, 0.0, -1.0, -2.5, 3.0, np.pi]),  # signed zeros compare equal
+        np.full(50, -0.0),  # one value: the input order
         np.random.default_rng(7).random(16384),
-        np.random.default_rng(8).normal(size=100_000),  # both signs, 11-bit digits
-        np.random.default_rng(9).integers(0, 5, 70_000) - 2.0,  # many ties: kept in input order
+        np.random.default_rng(8).normal(size=100_000),  # both signs, long tails: crowded central buckets
+        np.random.default_rng(9).integers(0, 5, 70_000) - 2.0,  # many ties in few buckets: merge-sorted
+        np.r_[np.random.default_rng(10).random(5000) * 1e-9, 1e3],  # all but one key in the first bucket
+        np.random.default_rng(11).uniform(0.01, 0.25, (30_000, 3))[:, 1],  # a strided column, as builds give
+        np.nextafter(1.0, np.arange(2000) % 3 - 1.0),  # keys an ulp apart
     ],
 )
-def test_radix_order_is_a_stable_sorts(keys):
-    from startrack.identify.radix import argsort_stable
+def test_bucket_sort_is_a_stable_sort(keys):
+    from startrack.identify.stable_sort import sorted_with_order
 
-    np.testing.assert_array_equal(argsort_stable(keys), np.argsort(keys, kind="stable"))
+    order, sorted_keys = sorted_with_order(keys)
+    want = np.argsort(keys, kind="stable")
+    np.testing.assert_array_equal(order, want)
+    np.testing.assert_array_equal(sorted_keys, keys[want])
+
+
+def test_bucket_sort_refuses_bad_keys():
+    from startrack.identify.stable_sort import sorted_with_order
+
+    for bad in (np.array([0.0, np.nan, 1.0]), np.array([np.inf, 1.0]), np.array([-np.inf])):
+        with pytest.raises(ValueError, match="finite"):
+            sorted_with_order(bad)
+    with pytest.raises(ValueError, match="1-D"):
+        sorted_with_order(np.zeros((2, 2)))
 
 
 def test_pieces_read_earlier_members_from_the_file(tmp_path):

@@ -35,7 +35,7 @@ def test_random_3d_boxes_match_brute_force(dist):
     counts, first = kv.count_many(lo, hi, max_keep=2)
     counts1, last = kv.count_many(lo, hi, max_keep=1)
     sizes = kv.window_sizes(lo, hi)
-    positions = np.argsort(np.stack([np.argsort(data[:, d]) for d in range(3)]), axis=1)
+    positions = np.argsort(np.stack([np.argsort(data[:, d], kind="stable") for d in range(3)]), axis=1)
     for t in range(q):
         want = _brute(data, lo[t], hi[t])
         # in ascending sorted position of the dimension with the smallest window (the first such)

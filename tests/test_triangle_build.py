@@ -50,7 +50,7 @@ def _reference_build(vectors, fov_rad, min_sep_rad):
     stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
     m, nd = ang.shape
     nb = max(1, m // 16)
-    orders = np.stack([np.argsort(ang[:, d]) for d in range(nd)])
+    orders = np.stack([np.argsort(ang[:, d], kind="stable") for d in range(nd)])
     kvs = np.empty((nd, nb + 2), np.int64)
     z0, inv_h = np.zeros(nd), np.ones(nd)
     for d in range(nd):
@@ -160,11 +160,11 @@ def test_empty_and_tiny_inputs():
 def test_ndkv_blocked_copies_refuse_bad_orders():
     data = np.random.default_rng(0).random((2 * BLOCK + 77, 3))
     k = NDKVector.build(data)
-    entries, fence = _reference_blocked(data, np.stack([np.argsort(data[:, d]) for d in range(3)]))
+    entries, fence = _reference_blocked(data, np.stack([np.argsort(data[:, d], kind="stable") for d in range(3)]))
     np.testing.assert_array_equal(k.entries, entries)
     np.testing.assert_array_equal(k.fence, fence)
     for d in range(3):
-        np.testing.assert_array_equal(k.orders[d], np.argsort(data[:, d]))
+        np.testing.assert_array_equal(k.orders[d], np.argsort(data[:, d], kind="stable"))
         np.testing.assert_array_equal(k.sorted_data[d], data[k.orders[d]].T)
     with pytest.raises(ValueError):
         NDKVector.build(data[:10], orders=np.full((3, 10), 10, np.int64))

@@ -85,13 +85,14 @@ def _database_build() -> None:
     """A small triangle database built uncached, and one cut out of it, and a small Pyramid database built
     uncached: the build kernels' types (a cached database skips them); its triangles looked up alone (the
     memoised unique-triangle test outside a frame's search, and the public searches); the triangles sorted
-    whole; the 1-D k-vector's."""
+    whole; the 1-D k-vector's; the builds' stable sort on a contiguous array (a build gives it columns)."""
     import numpy as np
 
     from startrack.catalog import load_catalog
     from startrack.identify.kvector import build_kvector
     from startrack.identify.ndsia import _FrameTriangles, match_triangle, match_triangles, unique_triangle_stars
     from startrack.identify.pairs import build_pyramid_database
+    from startrack.identify.stable_sort import sorted_with_order
     from startrack.identify.triangles import (
         build_triangle_database,
         neighbour_pairs,
@@ -116,6 +117,7 @@ def _database_build() -> None:
     kv = build_kvector(np.linspace(0.0, 1.0, 50))  # the 1-D k-vector's public API, on its own
     kv.query(0.2, 0.4)
     kv.bounds_many(np.array([0.1, 0.5]), np.array([0.2, 0.7]))
+    sorted_with_order(np.array([0.3, 0.1, 0.2, 0.1]))
 
 
 def main(argv=None) -> int:

@@ -256,10 +256,11 @@ import os
 import startrack.app.evaluate.runs as R
 _real = R.run_one
 def _die_once(case, r, config, _real=_real, _mark={mark!r}):
-    if not os.path.exists(_mark):
-        open(_mark, "w").close()
-        os._exit(1)  # the worker process dies in the middle of its chunk
-    return _real(case, r, config)
+    try:  # created atomically: of two workers at this point at once, one dies (a check, then a create, let both)
+        os.close(os.open(_mark, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return _real(case, r, config)
+    os._exit(1)  # the worker process dies in the middle of its chunk
 R.run_one = _die_once
 """
 

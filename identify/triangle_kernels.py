@@ -117,26 +117,62 @@ def _angle_args(v, i, j, k, t, sin_num, cos_den):
     cos_den[2, t] = cos_c - cos_a * cos_b
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _order3(x0, x1, x2):
+    """The positions ``(o0, o1, o2)`` of three values in ascending order (a stable three-element insertion
+    sort: ties keep their order) and the values so sorted."""
+    o0, o1, o2 = 0, 1, 2
+    if x1 < x0:
+        x0, x1 = x1, x0
+        o0, o1 = o1, o0
+    if x2 < x1:
+        x1, x2 = x2, x1
+        o1, o2 = o2, o1
+        if x1 < x0:
+            x0, x1 = x1, x0
+            o0, o1 = o1, o0
+    return o0, o1, o2, x0, x1, x2
+
+
 @njit(cache=True, nogil=True)
 def sort_rows3(ang_cols, tri, ang_out, stars_out):
     """Per row, the three angles ``ang_cols[:, t]`` sorted ascending (ties keep vertex order, as a
     stable argsort) into ``ang_out`` (T, 3), and the vertices ``tri[t]`` in that order into ``stars_out``
     (which may be ``tri`` itself)."""
     for t in range(tri.shape[0]):
-        o0, o1, o2 = 0, 1, 2
-        x0, x1, x2 = ang_cols[0, t], ang_cols[1, t], ang_cols[2, t]
-        # a stable three-element insertion sort
-        if x1 < x0:
-            x0, x1 = x1, x0
-            o0, o1 = o1, o0
-        if x2 < x1:
-            x1, x2 = x2, x1
-            o1, o2 = o2, o1
-            if x1 < x0:
-                x0, x1 = x1, x0
-                o0, o1 = o1, o0
+        o0, o1, o2, x0, x1, x2 = _order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
         ang_out[t, 0], ang_out[t, 1], ang_out[t, 2] = x0, x1, x2
         s0, s1, s2 = tri[t, o0], tri[t, o1], tri[t, o2]
+        stars_out[t, 0], stars_out[t, 1], stars_out[t, 2] = s0, s1, s2
+
+
+@njit(cache=True, nogil=True)
+def sort_rows3_coded(ang_cols, tri, ang_out, codes):
+    """:func:`sort_rows3` of the angles only, each row's vertex order kept as a code ``3 o0 + o1`` in
+    ``codes`` (uint8): :func:`apply_codes3` puts the vertices of the same rows in that order later."""
+    for t in range(tri.shape[0]):
+        o0, o1, o2, x0, x1, x2 = _order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
+        ang_out[t, 0], ang_out[t, 1], ang_out[t, 2] = x0, x1, x2
+        codes[t] = 3 * o0 + o1
+
+
+@njit(cache=True, nogil=True)
+def vertices_range(start, nbr, i0, i1, tri):
+    """The triangles ``(i, j, k)`` whose first vertex is in ``[i0, i1)``, into rows from 0 of ``tri``, without
+    their angles (:func:`fill_triangles_range`'s rows); returns how many."""
+    no_v, no_s, no_c = np.zeros((0, 3)), np.zeros(0), np.zeros((3, 0))
+    return _walk_triangles(start, nbr, no_v, tri, no_s, no_c, True, False, i0, i1)
+
+
+@njit(cache=True, nogil=True)
+def apply_codes3(tri, codes, stars_out):
+    """Each row's vertices ``tri[t]`` in the order of its code (:func:`sort_rows3_coded`) into ``stars_out``
+    (which may be ``tri`` itself): what :func:`sort_rows3` gives for the same rows."""
+    for t in range(tri.shape[0]):
+        c = np.int64(codes[t])
+        o0 = c // 3
+        o1 = c - 3 * o0
+        s0, s1, s2 = tri[t, o0], tri[t, o1], tri[t, 3 - o0 - o1]
         stars_out[t, 0], stars_out[t, 1], stars_out[t, 2] = s0, s1, s2
 
 
@@ -193,11 +229,14 @@ def subset_rows(keep, angles, stars, orders, angles_out, stars_out, orders_out):
 
 
 __all__ = [
+    "apply_codes3",
     "count_triangles",
     "fill_triangles",
     "fill_triangles_range",
     "sort_rows3",
+    "sort_rows3_coded",
     "subset_rows",
     "triangles_per_vertex",
     "triangles_within",
+    "vertices_range",
 ]

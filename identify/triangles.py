@@ -37,13 +37,16 @@ from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.ndkv_build import default_bins, dimension_pieces
 from startrack.identify.stable_sort import sorted_with_order
 from startrack.identify.triangle_kernels import (
+    apply_codes3,
     count_triangles,
     fill_triangles,
     fill_triangles_range,
     sort_rows3,
+    sort_rows3_coded,
     subset_rows,
     triangles_per_vertex,
     triangles_within,
+    vertices_range,
 )
 
 FORMAT_VERSION = 5  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
@@ -184,10 +187,12 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     (int32) in order, in pieces of the triangles of whole first vertices (about ``piece_triangles``
     rows), each made anew by the same steps as the whole arrays (the angles' arguments compiled, numpy's
     ``arctan2``, the rows sorted), into buffers refilled for the next piece: use each piece before the
-    next. A cold build writes them to the cache as they come (:class:`~startrack.identify.cache.Pieces`)
-    instead of holding the arrays and their arguments whole: on this project's machine fresh memory
-    costs ~7-8 ms per MB at first touch (docs/architecture.md), and a 4-million-triangle build
-    touched ~260 MB of it before the file's own pages.
+    next. A full pass of ``angle_pieces`` keeps each row's vertex order as a one-byte code, so that
+    ``star_pieces`` after it only enumerates the vertices again and reorders them (no angles; before it,
+    it makes the angles too). A cold build writes them to the cache as they come
+    (:class:`~startrack.identify.cache.Pieces`) instead of holding the arrays and their arguments whole:
+    on this project's machine fresh memory costs ~7-8 ms per MB at first touch (docs/architecture.md),
+    and a 4-million-triangle build touched ~260 MB of it before the file's own pages.
     """
     v = np.ascontiguousarray(vectors, dtype=np.float64)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
@@ -201,9 +206,17 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
         spans.append((i0, i1))
         i0 = i1
     rows = max((int(ends[b] - ends[a]) for a, b in spans), default=0)
+    codes = np.empty(m, np.uint8)  # each row's vertex order (sort_rows3_coded), once a full angle pass made it
+    coded = [False]
 
     def pieces(angles: bool):
         tri = np.empty((rows, 3), np.int32)
+        if not angles and coded[0]:
+            for a, b in spans:
+                k = vertices_range(start, nbr, a, b, tri)
+                apply_codes3(tri[:k], codes[ends[a] : ends[b]], tri[:k])
+                yield tri[:k]
+            return
         sin_num, cos_buf, ang = np.empty(rows), np.empty(3 * rows), np.empty((rows, 3))
         for a, b in spans:
             k = int(ends[b] - ends[a])
@@ -211,8 +224,13 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
             fill_triangles_range(start, nbr, v, a, b, tri, sin_num, cos_den)
             for d in range(3):  # numpy's arctan2 on contiguous columns, as sorted_triangles
                 np.arctan2(sin_num[:k], cos_den[d], out=cos_den[d])
-            sort_rows3(cos_den, tri[:k], ang[:k], tri[:k])
-            yield ang[:k] if angles else tri[:k]
+            if angles:
+                sort_rows3_coded(cos_den, tri[:k], ang[:k], codes[ends[a] : ends[b]])
+                yield ang[:k]
+            else:
+                sort_rows3(cos_den, tri[:k], ang[:k], tri[:k])
+                yield tri[:k]
+        coded[0] = coded[0] or angles
 
     return m, (lambda: pieces(True)), (lambda: pieces(False))
 

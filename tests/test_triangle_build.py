@@ -130,9 +130,11 @@ def test_sorted_triangles_in_pieces_are_the_whole_arrays_to_the_bit(piece_triang
     pairs = neighbour_pairs(v, np.radians(20.0))
     ang, stars = sorted_triangles(pairs, v)
     m, angle_pieces, star_pieces = sorted_triangle_pieces(pairs, v, piece_triangles=piece_triangles)
+    before = [p.copy() for p in star_pieces()]  # no angle pass yet: the stars made with their angles
     got_a = [p.copy() for p in angle_pieces()]
-    got_s = [p.copy() for p in star_pieces()]
-    assert m == ang.shape[0] > 10000 and len(got_a) == len(got_s)
+    got_s = [p.copy() for p in star_pieces()]  # after one: the vertices reordered by the pass's codes
+    assert m == ang.shape[0] > 10000 and len(got_a) == len(got_s) == len(before)
+    assert np.concatenate(before).tobytes() == stars.tobytes()
     assert (len(got_a) == 1) == (piece_triangles > m)
     assert np.concatenate(got_a).tobytes() == ang.tobytes()
     assert np.concatenate(got_s).tobytes() == stars.tobytes()
@@ -247,3 +249,20 @@ def test_a_cached_wider_database_serves_a_new_process(tmp_path, monkeypatch):
     _assert_same_bytes(_arrays_of_db(again), _arrays_of_db(fresh))
     tri.build_triangle_database(cat, fov * 1.02)  # wider than any cached: built
     assert calls == ["build"]
+
+
+def test_coded_row_sort_is_the_stable_row_sort():
+    """sort_rows3_coded + apply_codes3 (the stars' pass after the angles') against np.argsort(kind="stable")
+    per row, with ties in every position (equal angles keep their vertex order)."""
+    from startrack.identify.triangle_kernels import apply_codes3, sort_rows3_coded
+
+    rng = np.random.default_rng(12)
+    cols = np.ascontiguousarray(rng.integers(0, 3, (3, 5000)).astype(float))  # many ties
+    tri = rng.integers(0, 10**6, (5000, 3)).astype(np.int32)
+    ang, codes = np.empty((5000, 3)), np.empty(5000, np.uint8)
+    sort_rows3_coded(cols, tri, ang, codes)
+    order = np.argsort(cols.T, axis=1, kind="stable")
+    np.testing.assert_array_equal(ang, np.take_along_axis(cols.T, order, axis=1))
+    stars = tri.copy()
+    apply_codes3(stars, codes, stars)  # in place, as the build reorders its buffer
+    np.testing.assert_array_equal(stars, np.take_along_axis(tri, order, axis=1))

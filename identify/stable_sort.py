@@ -22,12 +22,15 @@ INSERTION_MAX = 32
 
 @njit(cache=True, nogil=True, inline="always")
 def _bucket(v, lo, scale, nb):
-    """The bucket of key ``v``, clamped to ``[0, nb)`` (a NaN, which a caller must not give, to 0: never
-    out of bounds)."""
+    """The bucket of key ``v``, clamped to ``[0, nb)`` before the conversion to an integer (``scale`` is
+    infinite for keys a few subnormals apart, and a NaN, which a caller must not give, goes to 0): never
+    out of bounds. Monotone in ``v``, as IEEE subtraction and multiplication are."""
     f = (v - lo) * scale
     if not f >= 1.0:
         return 0
-    return min(np.int64(f), nb - 1)
+    if f >= nb:
+        return nb - 1
+    return np.int64(f)
 
 
 @njit(cache=True, nogil=True)

@@ -110,6 +110,8 @@ def test_array_members_are_numpys_bytes(tmp_path):
         np.r_[np.random.default_rng(10).random(5000) * 1e-9, 1e3],  # all but one key in the first bucket
         np.random.default_rng(11).uniform(0.01, 0.25, (30_000, 3))[:, 1],  # a strided column, as builds give
         np.nextafter(1.0, np.arange(2000) % 3 - 1.0),  # keys an ulp apart
+        np.array([0.0, 1e-323, 5e-324, 0.0, 1e-323] * 3),  # subnormals apart: an infinite bucket scale
+        np.array([1e308, -1e308, 0.0, -1e308, 1.0]),  # a range that overflows to infinity
     ],
 )
 def test_bucket_sort_is_a_stable_sort(keys):

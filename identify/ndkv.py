@@ -194,15 +194,18 @@ def _sort_by_position(bits_d, nd, buf, a, b):
 
 
 @njit(cache=True, nogil=True)
-def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
+def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit):
     """Append the entries of dimension ``d`` that are points of the sorted-position window
     ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
-    of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more."""
+    of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more
+    (``limit + 1`` more with ``limit`` >= 0: the scan then stops at the ``limit + 1``-th entry, its
+    entries left unsorted, and returns ``w + limit + 1``)."""
     if e <= s:
         return w
     nd = lo.shape[0]
     sd = (d + 1) % nd
     lo_w, hi_w = _widened(lo, hi)
+    start = w
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
         i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
         w0 = w
@@ -210,6 +213,8 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w):
             if _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
                 buf[w] = i
                 w += 1
+                if limit >= 0 and w - start > limit:
+                    return w
         _sort_by_position(bits_d, nd, buf, w0, w)
     return w
 
@@ -249,7 +254,7 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
         out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0)
+    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1)
     for t in range(min(w, out.shape[0], max_keep)):
         out[t] = bits_d[buf[t], nd]
     return c
@@ -266,10 +271,11 @@ def _count_many(data, entries, values, kvs, z0s, inv_hs, nb, los, his, max_keep,
 
 
 @njit(cache=True, nogil=True)
-def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
+def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, limit):
     """Per box its best dimension (Q,), CSR offsets (Q + 1,) and the entries inside it (in
     ascending sorted position). The windows' total size bounds the output, so the entries
-    are gathered into one buffer of that size, box after box.
+    are gathered into one buffer of that size, box after box. With ``limit`` >= 0 a box holding
+    more than ``limit`` entries is left empty, its scan stopped at the first entry over.
     """
     m = los.shape[0]
     best = np.empty(m, np.int64)
@@ -278,23 +284,27 @@ def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his):
     total = 0
     for q in range(m):
         best[q], start[q], stop[q] = _best_dim(kvs, z0s, inv_hs, nb, los[q], his[q])
-        total += max(stop[q] - start[q], 0)
+        window = max(stop[q] - start[q], 0)
+        total += window if limit < 0 else min(window, limit + 1)
     pos = np.empty(total, np.int64)
     offsets = np.zeros(m + 1, np.int64)
     w = 0
     for q in range(m):
         d = best[q]
-        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w)
+        w0 = w
+        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w, limit)
+        if limit >= 0 and w - w0 > limit:
+            w = w0
         offsets[q + 1] = w
     return best, offsets, pos
 
 
 @njit(cache=True, nogil=True)
-def _query_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values):
+def _query_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, with_values, limit):
     """All rows inside each box as CSR ``(offsets, rows)``, and their values (C, n) if ``with_values``: the
     entries' float32 values (within 2**-24 relative of ``data``'s), read beside the rows, not from random
-    rows of ``data``."""
-    best, offsets, pos = _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his)
+    rows of ``data``. ``limit`` >= 0: a box holding more rows than that comes back empty."""
+    best, offsets, pos = _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, limit)
     nd = los.shape[1]
     rows = np.empty(offsets[-1], np.int64)
     out = np.empty((offsets[-1] if with_values else 0, nd), np.float64)
@@ -483,16 +493,45 @@ class NDKVector:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
         lo, hi = self._boxes(lo, hi)
         offsets, rows, _ = _query_many(
-            self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, False
+            self.data,
+            self.entries,
+            self.values,
+            self.fence,
+            self.kvs,
+            self.z0,
+            self.inv_h,
+            self.n_bins,
+            lo,
+            hi,
+            False,
+            -1,
         )
         return offsets, rows
 
-    def query_many_values(self, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def query_many_values(self, lo, hi, max_rows: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`query_many`, plus ``values`` (C, n): ``data[rows]`` as the entries hold it (float32, within
-        2**-24 relative), read without random access."""
+        2**-24 relative), read without random access.
+
+        ``max_rows``: a box holding more rows than this comes back empty (its scan stops at the first row
+        over), for a caller that would skip such a box anyway (the robust NDSIA's ``max_candidates``).
+        """
         lo, hi = self._boxes(lo, hi)
+        if max_rows is not None and int(max_rows) < 0:
+            raise ValueError(f"max_rows must be >= 0 or None, got {max_rows!r}")
+        limit = -1 if max_rows is None else int(max_rows)
         return _query_many(
-            self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins, lo, hi, True
+            self.data,
+            self.entries,
+            self.values,
+            self.fence,
+            self.kvs,
+            self.z0,
+            self.inv_h,
+            self.n_bins,
+            lo,
+            hi,
+            True,
+            limit,
         )
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:

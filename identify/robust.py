@@ -150,7 +150,10 @@ class _PreCheck:
         spread). Ordered by kernel triangle, then vertex order, then candidate, as the
         per-triangle loop they replace.
         """
-        offsets, rows, ang = self.db.ndkv.query_many_values(a_sorted - eps[:, None], a_sorted + eps[:, None])
+        # a box over max_candidates is skipped by the pre-check: its query stops there and returns it empty
+        offsets, rows, ang = self.db.ndkv.query_many_values(
+            a_sorted - eps[:, None], a_sorted + eps[:, None], max_rows=self.max_candidates
+        )
         gaps = np.diff(a_sorted, axis=1)
         use = np.column_stack([np.ones(len(eps), bool), gaps[:, 0] < 2 * eps, gaps[:, 1] < 2 * eps])  # (B, 3)
         obs_p = triple_obs[:, _PERMS]  # (B, 3 orders, 3)

@@ -139,3 +139,30 @@ def test_box_edges_within_float32_rounding_follow_the_float64_data():
             np.testing.assert_array_equal(np.sort(got[offsets[t] : offsets[t + 1]]), want)
             assert counts[t] == want.size
             assert (rows[t] in want) == (side < 0), (t, side)
+
+
+@pytest.mark.parametrize("max_rows", [0, 1, 37, 500])
+def test_boxes_over_max_rows_come_back_empty_and_the_rest_whole(max_rows):
+    """``query_many_values(max_rows=)``: a box with more rows than ``max_rows`` (brute count) is empty, every
+    other box gives exactly the unlimited query's rows and values, in its order."""
+    rng = np.random.default_rng(21)
+    m = 40000  # several blocks, so that a stopped scan leaves blocks unread
+    data = rng.uniform(0, 1, (m, 3))
+    kv = NDKVector.build(data)
+    centre = rng.uniform(0, 1, (60, 3))
+    half = np.concatenate([rng.uniform(0.0, 0.03, (30, 3)), rng.uniform(0.0, 0.2, (30, 3))])  # few rows, many
+    lo, hi = centre - half, centre + half
+    full_off, full_rows, full_vals = kv.query_many_values(lo, hi)
+    off, rows, vals = kv.query_many_values(lo, hi, max_rows=max_rows)
+    sizes = np.diff(full_off)
+    assert np.any(sizes > max_rows) and (max_rows == 0 or np.any((sizes > 0) & (sizes <= max_rows)))
+    for t in range(lo.shape[0]):
+        assert sizes[t] == _brute(data, lo[t], hi[t]).size
+        got, want = slice(off[t], off[t + 1]), slice(full_off[t], full_off[t + 1])
+        if sizes[t] > max_rows:
+            assert off[t + 1] == off[t]
+        else:
+            np.testing.assert_array_equal(rows[got], full_rows[want])
+            np.testing.assert_array_equal(vals[got], full_vals[want])
+    with pytest.raises(ValueError, match="max_rows"):
+        kv.query_many_values(lo, hi, max_rows=-1)

@@ -491,21 +491,7 @@ class NDKVector:
 
     def query_many(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Rows inside each of ``Q`` boxes as CSR: box ``q`` has ``rows[offsets[q]:offsets[q+1]]``."""
-        lo, hi = self._boxes(lo, hi)
-        offsets, rows, _ = _query_many(
-            self.data,
-            self.entries,
-            self.values,
-            self.fence,
-            self.kvs,
-            self.z0,
-            self.inv_h,
-            self.n_bins,
-            lo,
-            hi,
-            False,
-            -1,
-        )
+        offsets, rows, _ = self._query(lo, hi, False, -1)
         return offsets, rows
 
     def query_many_values(self, lo, hi, max_rows: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -515,24 +501,14 @@ class NDKVector:
         ``max_rows``: a box holding more rows than this comes back empty (its scan stops at the first row
         over), for a caller that would skip such a box anyway (the robust NDSIA's ``max_candidates``).
         """
-        lo, hi = self._boxes(lo, hi)
         if max_rows is not None and int(max_rows) < 0:
             raise ValueError(f"max_rows must be >= 0 or None, got {max_rows!r}")
-        limit = -1 if max_rows is None else int(max_rows)
-        return _query_many(
-            self.data,
-            self.entries,
-            self.values,
-            self.fence,
-            self.kvs,
-            self.z0,
-            self.inv_h,
-            self.n_bins,
-            lo,
-            hi,
-            True,
-            limit,
-        )
+        return self._query(lo, hi, True, -1 if max_rows is None else int(max_rows))
+
+    def _query(self, lo, hi, with_values: bool, limit: int):
+        lo, hi = self._boxes(lo, hi)
+        arrays = (self.data, self.entries, self.values, self.fence, self.kvs, self.z0, self.inv_h, self.n_bins)
+        return _query_many(*arrays, lo, hi, with_values, limit)
 
     def count_many(self, lo, hi, max_keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Number of rows in each box and the first ``max_keep`` of them (-1 padded).

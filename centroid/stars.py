@@ -24,6 +24,8 @@ from startrack.centroid.measure import (
     windowed_moments,
 )
 
+DEFAULT_PSF_SIGMA_PX = 1.0
+"""The PSF σ (px) reported when no star's window measures one (:func:`_psf_of_windows`)."""
 _PROBE_RADIUS_PX = 8  #: radius of the first windows (hot-pixel test, PSF estimate); the default window's maximum
 
 
@@ -96,7 +98,7 @@ def _psf_stars(peaks, cand, n_use: int = 8):
     return cand[np.argsort(-peaks)][:n_use]
 
 
-def _psf_of_windows(wins, valid, big_r, default_px: float = 1.0) -> float:
+def _psf_of_windows(wins, valid, big_r, default_px: float = DEFAULT_PSF_SIGMA_PX) -> float:
     """Effective (pixel-sampled) PSF σ in px from the (2·``big_r``+1)² windows of the stars of :func:`_psf_stars`.
 
     Gaussian-windowed second moments with a window of σ_w = 1.5 px (then of the

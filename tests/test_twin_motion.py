@@ -16,7 +16,6 @@ from _helpers import trailed_scene_text
 
 from startrack.app.twin.estimate import Estimate, assumed
 from startrack.app.twin.motion_fit import (
-    CENTROIDER_DEFAULT_SIGMA_PX,
     _bright_stars_trailed,
     motion_terms,
     trailed_sigma_floor_px,
@@ -24,6 +23,7 @@ from startrack.app.twin.motion_fit import (
 from startrack.app.twin.trail import fit_body_rate, fit_trailed, predicted_q, rate_matrix
 from startrack.attitude import R_from_radec_roll
 from startrack.centroid import extract_centroids
+from startrack.centroid.stars import DEFAULT_PSF_SIGMA_PX
 from startrack.render import Renderer
 from startrack.scene import parse_scene
 
@@ -88,8 +88,8 @@ def test_bright_stars_narrower_than_the_trail_refuse_it(trailed):
     assert "brightest stars" in rep["reason"] and "not motion" in e.note
     # a frame whose centroider measured no star (its default σ) says nothing, even against a long trail's floor
     long = replace(rate, median_length_px=8.0)
-    assert trailed_sigma_floor_px(8.0) > CENTROIDER_DEFAULT_SIGMA_PX
-    unknown = [_Frame(f.name, f.trail, f.trail_rate_matrix, CENTROIDER_DEFAULT_SIGMA_PX) for f in trailed]
+    assert trailed_sigma_floor_px(8.0) > DEFAULT_PSF_SIGMA_PX
+    unknown = [_Frame(f.name, f.trail, f.trail_rate_matrix, DEFAULT_PSF_SIGMA_PX) for f in trailed]
     assert _bright_stars_trailed(long, unknown) is long
     assert _bright_stars_trailed(long, narrow).reason
 

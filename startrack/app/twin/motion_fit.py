@@ -37,14 +37,13 @@ from startrack.app.twin.trail import (
     q_weights,
     star_size_px,
 )
+from startrack.centroid.stars import DEFAULT_PSF_SIGMA_PX
 
 #: Δχ² by which the rate's trails must beat one constant elongation (a PSF's) to be taken as a trail
 FIELD_PATTERN_CHI2 = 9.0
 #: frames that differ are trailed only if their trails grow with the exposure at least as t^this
 #: (when their exposures span a factor 2 or more)
 MIN_EXPOSURE_SLOPE = 0.5
-#: the σ the centroider reports when no star's window measured one (startrack.centroid.stars._psf_of_windows)
-CENTROIDER_DEFAULT_SIGMA_PX = 1.0
 
 
 def _size_px(f, tf, ok) -> np.ndarray:
@@ -196,9 +195,9 @@ def _bright_stars_trailed(rate: RateFit, frames) -> RateFit:
     unsaturated stars, median over frames). Every star of a frame trails alike: trails the fainter stars'
     fits give but the bright stars do not show are the faint stars' diffuse shape (feb16: 6.4 px fitted,
     bright stars 1.05–1.4 px against a floor of 1.34 px), not motion. Frames whose centroider found no star
-    to measure (its σ then :data:`CENTROIDER_DEFAULT_SIGMA_PX`) are left out."""
+    to measure (its σ then :data:`startrack.centroid.stars.DEFAULT_PSF_SIGMA_PX`) are left out."""
     bright = np.array([float(getattr(f, "psf_sigma_centroider_px", np.nan)) for f in frames], float)
-    bright = bright[np.isfinite(bright) & (bright != CENTROIDER_DEFAULT_SIGMA_PX)]
+    bright = bright[np.isfinite(bright) & (bright != DEFAULT_PSF_SIGMA_PX)]
     floor = trailed_sigma_floor_px(rate.median_length_px)
     if bright.size == 0 or float(np.median(bright)) >= floor:
         return rate

@@ -144,15 +144,15 @@ def _widened(lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
-    """Whether entry ``i`` is a point of the sorted-position window ``[s, e)`` inside the box. Its float32
-    values decide, except within their rounding of an edge (outside ``[lo_w, hi_w]``: out; inside the box
-    narrowed alike: in); there its row's float64 values (``data``) do, so that the answer is the float64
-    data's and ``data`` is read for the rare edge cases only (a memory-mapped table stays unread)."""
+def _inside(data, vals_d, bits_d, i, lo, hi, lo_w, hi_w):
+    """Whether entry ``i`` is inside the box. Its float32 values decide, except within their rounding of an
+    edge (outside ``[lo_w, hi_w]``: out; inside the box narrowed alike: in); there its row's float64 values
+    (``data``) do, so that the answer is the float64 data's and ``data`` is read for the rare edge cases only
+    (a memory-mapped table stays unread). The caller tests the entry's sorted position first (:func:`_in_window`):
+    most entries of a block's run fail that test, and a call of this function per entry (its array arguments
+    passed and reference-counted) took ~20 times the loop's own time. :func:`_hits`, the range query's loop,
+    writes this test out in its loop; :func:`_scan` (counts) calls it."""
     nd = lo.shape[0]
-    p = bits_d[i, nd + 1]
-    if p < s or p >= e:
-        return False
     edge = False
     for dd in range(nd):
         v = vals_d[i, dd]
@@ -169,6 +169,13 @@ def _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
         if v < lo[dd] or v > hi[dd]:
             return False
     return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _in_window(bits_d, i, nd, s, e):
+    """Whether entry ``i``'s sorted position lies in the window ``[s, e)``."""
+    p = bits_d[i, nd + 1]
+    return s <= p < e
 
 
 @njit(cache=True, nogil=True)
@@ -210,11 +217,29 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit):
         i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
         w0 = w
         for i in range(i0, i1):
-            if _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
-                buf[w] = i
-                w += 1
-                if limit >= 0 and w - start > limit:
-                    return w
+            if not _in_window(bits_d, i, nd, s, e):
+                continue
+            # the test of _inside written out: a call per entry took 2.5 times this loop on a paper-camera box
+            keep = True
+            edge = False
+            for dd in range(nd):
+                v = vals_d[i, dd]
+                if v < lo_w[dd] or v > hi_w[dd]:
+                    keep = False
+                    break
+                if v <= 2.0 * lo[dd] - lo_w[dd] or v >= 2.0 * hi[dd] - hi_w[dd]:
+                    edge = True
+            if keep and edge:
+                r = bits_d[i, nd]
+                for dd in range(nd):
+                    if data[r, dd] < lo[dd] or data[r, dd] > hi[dd]:
+                        keep = False
+            if not keep:
+                continue
+            buf[w] = i
+            w += 1
+            if limit >= 0 and w - start > limit:
+                return w
         _sort_by_position(bits_d, nd, buf, w0, w)
     return w
 
@@ -241,7 +266,7 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
         i0, i1 = _block_range(vals_d, no_fence, sd, b, lo_w[sd], hi_w[sd])
         for i in range(i0, i1):
-            if _inside(data, vals_d, bits_d, i, s, e, lo, hi, lo_w, hi_w):
+            if _in_window(bits_d, i, nd, s, e) and _inside(data, vals_d, bits_d, i, lo, hi, lo_w, hi_w):
                 c += 1
                 p = bits_d[i, nd + 1]
                 if p > last_p:

@@ -100,19 +100,6 @@ def _precheck(starts, rows, stars, vec, use, hand_obs, sides_obs, side_tol: floa
     )
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _chord2(vec, i, j):
-    dx, dy, dz = vec[i, 0] - vec[j, 0], vec[i, 1] - vec[j, 1], vec[i, 2] - vec[j, 2]
-    return dx * dx + dy * dy + dz * dz
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _chords_ok(vec, i0, i1, i2, lo, hi):
-    """The squared chords of sides 0-1, 0-2, 1-2 within ``lo``, ``hi`` (3,) (a necessary condition)."""
-    c0, c1, c2 = _chord2(vec, i0, i1), _chord2(vec, i0, i2), _chord2(vec, i1, i2)
-    return lo[0] <= c0 <= hi[0] and lo[1] <= c1 <= hi[1] and lo[2] <= c2 <= hi[2]
-
-
 @njit(cache=True, nogil=True)
 def _precheck_kernel(
     starts,
@@ -138,9 +125,15 @@ def _precheck_kernel(
     temporaries), most of it avoided here by testing the chords first.
     """
     n = rows.shape[0]
-    out_t = np.empty(n, np.int64)
-    out_k = np.empty(n, np.int64)
-    out_c = np.empty(n, np.int64)
+    # room for every (triangle, order, candidate) tried: output arrays that never grow (a reassigned
+    # output array in the loop made the whole loop 1.6 times slower)
+    room = 0
+    for t in range(starts.shape[0] - 1):
+        if starts[t + 1] - starts[t] <= max_candidates:
+            room += (int(use[t, 0]) + int(use[t, 1]) + int(use[t, 2])) * (starts[t + 1] - starts[t])
+    out_t = np.empty(room, np.int64)
+    out_k = np.empty(room, np.int64)
+    out_c = np.empty(room, np.int64)
     inside = np.empty(n, np.bool_)
     m = 0
     for t in range(starts.shape[0] - 1):
@@ -152,33 +145,35 @@ def _precheck_kernel(
         for k in range(3):
             if not use[t, k]:
                 continue
-            lo, hi, so = chord2_lo[t, k], chord2_hi[t, k], sides_obs[t, k]
+            lo0, lo1, lo2 = chord2_lo[t, k, 0], chord2_lo[t, k, 1], chord2_lo[t, k, 2]
+            hi0, hi1, hi2 = chord2_hi[t, k, 0], chord2_hi[t, k, 1], chord2_hi[t, k, 2]
             for c in range(starts[t], starts[t + 1]):
                 if not inside[c]:
                     continue
-                i0, i1, i2 = stars[rows[c], 0], stars[rows[c], 1], stars[rows[c], 2]
-                if not _chords_ok(vec, i0, i1, i2, lo, hi):
+                r = rows[c]
+                i0, i1, i2 = stars[r, 0], stars[r, 1], stars[r, 2]
+                ax, ay, az = vec[i0, 0], vec[i0, 1], vec[i0, 2]
+                bx, by, bz = vec[i1, 0], vec[i1, 1], vec[i1, 2]
+                cx, cy, cz = vec[i2, 0], vec[i2, 1], vec[i2, 2]
+                # the squared chords of sides 0-1, 0-2, 1-2 within their bounds (a necessary condition),
+                # written out: helper calls per candidate (array arguments) took 1.6 times this loop
+                dx, dy, dz = ax - bx, ay - by, az - bz
+                if not lo0 <= dx * dx + dy * dy + dz * dz <= hi0:
                     continue
-                det = (
-                    vec[i0, 0] * (vec[i1, 1] * vec[i2, 2] - vec[i1, 2] * vec[i2, 1])
-                    + vec[i0, 1] * (vec[i1, 2] * vec[i2, 0] - vec[i1, 0] * vec[i2, 2])
-                    + vec[i0, 2] * (vec[i1, 0] * vec[i2, 1] - vec[i1, 1] * vec[i2, 0])
-                )
+                dx, dy, dz = ax - cx, ay - cy, az - cz
+                if not lo1 <= dx * dx + dy * dy + dz * dz <= hi1:
+                    continue
+                dx, dy, dz = bx - cx, by - cy, bz - cz
+                if not lo2 <= dx * dx + dy * dy + dz * dz <= hi2:
+                    continue
+                det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
                 if (det > 0) != hand_obs[t, k]:
                     continue
+                so = sides_obs[t, k]
                 if _common_scale(so[0], so[1], so[2], vec, i0, i1, i2, side_tol, ff):
-                    if m == out_t.shape[0]:  # more hypotheses than candidates (several orders): grow
-                        out_t, out_k, out_c = _grow(out_t), _grow(out_k), _grow(out_c)
                     out_t[m], out_k[m], out_c[m] = t, k, c
                     m += 1
     return out_t[:m].copy(), out_k[:m].copy(), out_c[:m].copy()
-
-
-@njit(cache=True, nogil=True)
-def _grow(a):
-    b = np.empty(2 * a.shape[0] + 1, a.dtype)
-    b[: a.shape[0]] = a
-    return b
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -275,12 +275,6 @@ def make_filter(j, k, theta_rad, eps, prows, s, K, m, q, fbits, fbuilt):
 BLOCK_PAIRS = 64
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _bit(bits, star):
-    """``star``'s bit of the bitmap ``bits`` (uint64 0 or 1)."""
-    return (bits[star >> 6] >> np.uint64(star & 63)) & _ONE
-
-
 @njit(cache=True, nogil=True)
 def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo, cjk_hi, signed, tp_obs, buf):
     """The catalogue triangles (I, J, K) of a triple: ``(I, K)`` a pair of the range ``prows[lo_ik:hi_ik]``
@@ -306,10 +300,11 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
         for p in range(p0, min(hi_ik, p0 + BLOCK_PAIRS)):
             a = prows[p, 0]
             c = prows[p, 1]
+            ba, bc = np.uint64(a & 63), np.uint64(c & 63)
             buf[n_kept] = 2 * p  # I = a, K = c
-            n_kept += np.int64(_bit(bij, a) & _bit(jk_bits, c))
+            n_kept += np.int64((bij[a >> 6] >> ba) & (jk_bits[c >> 6] >> bc) & _ONE)
             buf[n_kept] = 2 * p + 1  # I = c, K = a
-            n_kept += np.int64(_bit(bij, c) & _bit(jk_bits, a))
+            n_kept += np.int64((bij[c >> 6] >> bc) & (jk_bits[a >> 6] >> ba) & _ONE)
         for e in range(n_kept):
             p = buf[e] >> 1
             side = buf[e] & 1

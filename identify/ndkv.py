@@ -179,29 +179,51 @@ def _in_window(bits_d, i, nd, s, e):
 
 
 @njit(cache=True, nogil=True)
-def _sort_by_position(bits_d, nd, buf, a, b):
-    """Sort the entries ``buf[a:b]`` by their sorted position (insertion sort when few)."""
-    if b - a > 32:
-        keys = np.empty(b - a, np.int64)
-        for t in range(a, b):
-            keys[t - a] = bits_d[buf[t], nd + 1]
-        order = np.argsort(keys)
-        tmp = buf[a:b].copy()
-        for t in range(b - a):
-            buf[a + t] = tmp[order[t]]
+def _sort_by_position(bits_d, nd, buf, a, b, slots):
+    """Sort the entries ``buf[a:b]`` by their sorted position (positions are unique in a dimension).
+
+    Few entries: an insertion sort. Many whose positions lie close together (within 8 slots an entry,
+    as most of a wide box's hits do): each placed in ``slots`` at its position's offset, then collected
+    in slot order (``slots``: -1 everywhere, at least as long as the window; left so). Else np.argsort.
+    """
+    if b - a <= 32:
+        for t in range(a + 1, b):
+            x = buf[t]
+            px = bits_d[x, nd + 1]
+            u = t - 1
+            while u >= a and bits_d[buf[u], nd + 1] > px:
+                buf[u + 1] = buf[u]
+                u -= 1
+            buf[u + 1] = x
         return
+    p_min = bits_d[buf[a], nd + 1]
+    p_max = p_min
     for t in range(a + 1, b):
-        x = buf[t]
-        px = bits_d[x, nd + 1]
-        u = t - 1
-        while u >= a and bits_d[buf[u], nd + 1] > px:
-            buf[u + 1] = buf[u]
-            u -= 1
-        buf[u + 1] = x
+        p = bits_d[buf[t], nd + 1]
+        p_min = min(p_min, p)
+        p_max = max(p_max, p)
+    span = p_max - p_min + 1
+    if span <= 8 * (b - a) and span <= slots.shape[0]:
+        for t in range(a, b):
+            slots[bits_d[buf[t], nd + 1] - p_min] = buf[t]
+        w = a
+        for u in range(span):
+            if slots[u] >= 0:
+                buf[w] = slots[u]
+                slots[u] = -1
+                w += 1
+        return
+    keys = np.empty(b - a, np.int64)
+    for t in range(a, b):
+        keys[t - a] = bits_d[buf[t], nd + 1]
+    order = np.argsort(keys)
+    tmp = buf[a:b].copy()
+    for t in range(b - a):
+        buf[a + t] = tmp[order[t]]
 
 
 @njit(cache=True, nogil=True)
-def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit):
+def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit, slots):
     """Append the entries of dimension ``d`` that are points of the sorted-position window
     ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
     of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more
@@ -240,7 +262,7 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit):
             w += 1
             if limit >= 0 and w - start > limit:
                 return w
-        _sort_by_position(bits_d, nd, buf, w0, w)
+        _sort_by_position(bits_d, nd, buf, w0, w, slots)
     return w
 
 
@@ -279,7 +301,7 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
         out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1)
+    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1, np.full(e - s, -1, np.int64))
     for t in range(min(w, out.shape[0], max_keep)):
         out[t] = bits_d[buf[t], nd]
     return c
@@ -307,17 +329,20 @@ def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, lim
     start = np.empty(m, np.int64)
     stop = np.empty(m, np.int64)
     total = 0
+    widest = 0
     for q in range(m):
         best[q], start[q], stop[q] = _best_dim(kvs, z0s, inv_hs, nb, los[q], his[q])
         window = max(stop[q] - start[q], 0)
         total += window if limit < 0 else min(window, limit + 1)
+        widest = max(widest, window)
+    slots = np.full(min(widest, BLOCK), -1, np.int64)  # a block's hits span at most its positions
     pos = np.empty(total, np.int64)
     offsets = np.zeros(m + 1, np.int64)
     w = 0
     for q in range(m):
         d = best[q]
         w0 = w
-        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w, limit)
+        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w, limit, slots)
         if limit >= 0 and w - w0 > limit:
             w = w0
         offsets[q + 1] = w

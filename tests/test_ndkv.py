@@ -10,12 +10,15 @@ def _brute(data, lo, hi):
     return np.flatnonzero(np.all((data >= lo) & (data <= hi), axis=1))
 
 
-@pytest.mark.parametrize("dist", ["uniform", "clustered", "ties"])
+@pytest.mark.parametrize("dist", ["uniform", "clustered", "ties", "correlated"])
 def test_random_3d_boxes_match_brute_force(dist):
     rng = np.random.default_rng(10)
     m = 40000  # three blocks of the blocked copies (BLOCK = 16384)
     if dist == "uniform":
         data = rng.uniform(-1, 1, (m, 3))
+    elif dist == "correlated":  # as sorted dihedral angles: boxes whose hits fill much of their window
+        x = rng.uniform(-1, 1, m)
+        data = np.column_stack([x, x + rng.normal(0, 0.003, m), x + rng.normal(0, 0.003, m)])
     elif dist == "clustered":
         data = np.concatenate([rng.normal(0, 0.01, (m // 2, 3)), rng.exponential(1.0, (m - m // 2, 3))])
     else:  # many exact ties, and box edges falling exactly on values
@@ -51,6 +54,16 @@ def test_random_3d_boxes_match_brute_force(dist):
         for d in range(3):
             assert sizes[t, d] >= np.count_nonzero((data[:, d] >= lo[t, d]) & (data[:, d] <= hi[t, d]))
     np.testing.assert_array_equal(np.sort(kv.query(lo[0], hi[0])), _brute(data, lo[0], hi[0]))
+    # the order is checked both where a box's many hits lie close together in sorted position (placed
+    # by position) and where they are spread (sorted); "dense": within 8 positions a hit
+    best = np.argmin(sizes, axis=1)
+    hits = [_brute(data, lo[t], hi[t]) for t in range(q)]
+    spans = [(np.ptp(positions[best[t]][h]) + 1 if h.size else 0, h.size) for t, h in enumerate(hits)]
+    dense = [n > 32 and span <= 8 * n for span, n in spans]
+    if dist == "correlated":
+        assert any(dense)
+    if dist == "uniform":
+        assert any(n > 32 and not d for (_, n), d in zip(spans, dense))
 
 
 def test_boxes_outside_empty_and_everything():

@@ -184,7 +184,7 @@ def _sort_by_position(bits_d, nd, buf, a, b, slots):
 
     Few entries: an insertion sort. Many whose positions lie close together (within 8 slots an entry,
     as most of a wide box's hits do): each placed in ``slots`` at its position's offset, then collected
-    in slot order (``slots``: -1 everywhere, at least as long as the window; left so). Else np.argsort.
+    in slot order (``slots``: -1 everywhere and left so; a span longer than it is sorted). Else np.argsort.
     """
     if b - a <= 32:
         for t in range(a + 1, b):
@@ -228,7 +228,8 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit, slots):
     ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
     of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more
     (``limit + 1`` more with ``limit`` >= 0: the scan then stops at the ``limit + 1``-th entry, its
-    entries left unsorted, and returns ``w + limit + 1``)."""
+    entries left unsorted, and returns ``w + limit + 1``). ``slots``: :func:`_sort_by_position`'s scratch
+    (int64, -1 everywhere; a block's hits span at most ``min(e - s, BLOCK)`` positions)."""
     if e <= s:
         return w
     nd = lo.shape[0]
@@ -301,7 +302,7 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
         out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1, np.full(e - s, -1, np.int64))
+    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1, np.full(min(e - s, BLOCK), -1, np.int64))
     for t in range(min(w, out.shape[0], max_keep)):
         out[t] = bits_d[buf[t], nd]
     return c

@@ -25,6 +25,7 @@ from startrack.identify.star_lists import (
     _triple,
     make_filter,
     make_list,
+    pair_row,
     partners_of,
     triangles,
 )
@@ -257,7 +258,6 @@ def _pyramid_core(
     anchors_cat = np.empty(4, np.int64)
     lists = (list_partners, list_runs, list_start, list_end, list_built, list_bits, list_rank, list_scratch)
     candidates = np.empty(2 * BLOCK_PAIRS, np.int64)
-    n_obs = list_built.shape[0]  # a made list's row of pair (a, c), a < c: a · n_obs + c (star_lists._claim)
     pyr[0] = -1
     for t in range(t_begin, t_end):
         i = triples[t, 0]
@@ -272,12 +272,10 @@ def _pyramid_core(
         signed = abs(tp_obs) > eps * (A[i, j] + A[i, k] + A[j, k])
         # the (i, j) pair's list is used again by the next triples of the same gaps, (i, k)'s rarely; most
         # triples find both made, tested here: a call of the makers (array arguments) costs ~0.2 µs a triple
-        lo_ij, hi_ij = min(i, j), max(i, j)
-        row_ij = lo_ij * n_obs + hi_ij
+        lo_ij, hi_ij, row_ij = pair_row(i, j, list_built.shape[0])
         if not list_built[lo_ij, hi_ij]:
             row_ij = make_list(i, j, prows, pair_lo, pair_hi, lists)
-        lo_jk, hi_jk = min(j, k), max(j, k)
-        row_jk = lo_jk * filter_built.shape[0] + hi_jk
+        lo_jk, hi_jk, row_jk = pair_row(j, k, filter_built.shape[0])
         if not filter_built[lo_jk, hi_jk]:
             row_jk = make_filter(j, k, A[j, k], eps, prows, s, K, m, q, filter_bits, filter_built)
         count, fI, fJ, fK = triangles(

@@ -147,12 +147,18 @@ def _popcount(x):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def pair_row(a, c, n_use):
+    """``(lo, hi, row)`` of observation pair ``(a, c)``: ``lo < hi`` its observations, ``row = lo · n_use + hi``
+    its row of the lists' and filters' bitmaps (``built[lo, hi]`` says whether it is made)."""
+    lo, hi = min(a, c), max(a, c)
+    return lo, hi, lo * n_use + hi
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _claim(a, c, built, bits):
-    """``(a, c, row, new)`` of observation pair ``(a, c)`` (``a < c`` from here on; ``row = a · n_use + c``):
+    """``(a, c, row, new)`` of observation pair ``(a, c)`` (``a < c`` from here on, :func:`pair_row`):
     ``new`` when its entry was not made yet, then marked made, its bitmap row cleared."""
-    if a > c:
-        a, c = c, a
-    row = a * built.shape[0] + c
+    a, c, row = pair_row(a, c, built.shape[0])
     if built[a, c]:
         return a, c, row, False
     built[a, c] = True
@@ -329,4 +335,4 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
     return count, fI, fJ, fK
 
 
-__all__ = ["lists_for", "new_owner", "make_list", "make_filter", "partners_of", "triangles", "BLOCK_PAIRS"]
+__all__ = ["lists_for", "new_owner", "make_list", "make_filter", "pair_row", "partners_of", "triangles", "BLOCK_PAIRS"]

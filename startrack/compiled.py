@@ -25,6 +25,7 @@ switching to numba replaces every :class:`Kernel` in the modules' globals by its
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -498,6 +499,31 @@ def _numba_type(key: str):
     return types.Array(dtype, ndim, layout, readonly="r" in rest, aligned="u" not in rest)
 
 
+@contextlib.contextmanager
+def _releasing_the_gil():
+    """numba's ahead-of-time compiler (``numba.pycc``) wraps every export in a wrapper that holds the GIL:
+    within this block, the wrappers of the kernels declared ``nogil=True`` release it around the compiled
+    call, as their numba dispatchers do. Without it, a kernel running in one thread stops every other
+    Python thread of the process (the database builds overlap their sorts with writing the cache file:
+    docs/architecture.md)."""
+    import numba.pycc.compiler as pycc_compiler
+
+    nogil = {k.py_func for k in _KERNELS if k.options.get("nogil")}
+    plain = pycc_compiler.compile_extra
+
+    def compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kwargs):
+        if func in nogil:
+            flags = flags.copy()
+            flags.release_gil = True
+        return plain(typingctx, targetctx, func, args, return_type, flags, *rest, **kwargs)
+
+    pycc_compiler.compile_extra = compile_extra
+    try:
+        yield
+    finally:
+        pycc_compiler.compile_extra = plain
+
+
 def build(workload=None, verbose: bool = True) -> Path:
     """Compile every kernel ahead of time for the argument types met (needs numba and a C compiler).
 
@@ -551,7 +577,7 @@ def build(workload=None, verbose: bool = True) -> Path:
             print(f"startrack: {stale} recorded argument type(s) the current kernels no longer take were dropped")
     modules = _stamped_modules()
     stamp = _stamp(modules)
-    with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp, _releasing_the_gil():
         cc.output_dir = tmp
         cc.output_file = f"{_MODULE}_{stamp}.so"
         cc.compile()

@@ -51,7 +51,24 @@ kv = build_kvector(np.random.default_rng(3).random(500))
 lo = np.linspace(0, 1, 40); hi = lo + 0.05
 s = np.empty(40, np.int64); e = np.empty(40, np.int64)
 kvector_bounds_many(kv.sorted_values, kv.K, kv.m, kv.q, lo, hi, s, e)
-print(json.dumps({"numba": "numba" in sys.modules, "s": s.tolist(), "e": e.tolist()}))
+# a kernel declared nogil lets the other threads run: the main thread's clock readings during a long call
+import threading, time
+from startrack.identify.stable_sort import sorted_with_order
+keys = np.random.default_rng(4).random(3_000_000)
+sorted_with_order(keys[:10])
+span, stamps = [], []
+def sort():
+    t0 = time.perf_counter()
+    sorted_with_order(keys)
+    span.extend([t0, time.perf_counter()])
+worker = threading.Thread(target=sort)
+worker.start()
+while worker.is_alive():
+    stamps.append(time.perf_counter())
+worker.join()
+a, b = span[0] + 0.2 * (span[1] - span[0]), span[1] - 0.2 * (span[1] - span[0])
+inside = sum(a < t < b for t in stamps)
+print(json.dumps({"numba": "numba" in sys.modules, "s": s.tolist(), "e": e.tolist(), "inside": inside}))
 """
 
 _BUILD = (
@@ -81,6 +98,7 @@ def test_ahead_of_time_build_runs_without_numba_and_agrees(tmp_path):
     assert "startrack__identify__kvector__kvector_bounds_many" in built["exports"]
     aot = _run(_CALL, tmp_path)
     assert not aot["numba"], "the built module should serve the call without importing numba"
+    assert jit["inside"] > 0 and aot["inside"] > 0, "a nogil kernel, built or not, must release the GIL"
     assert (aot["s"], aot["e"]) == (jit["s"], jit["e"])
     assert _run(_CALL, tmp_path, STARTRACK_JIT="1")["numba"]  # the switch back to numba
     # a build whose stamp does not match the sources is ignored

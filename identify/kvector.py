@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.stable_sort import sorted_counts
 
 
 @njit(cache=True, nogil=True)
@@ -233,10 +234,11 @@ def _kvector(s, order) -> KVector:
     span = (ymax - ymin) + 2.0 * xi
     m = span / (n - 1) if n > 1 else span
     q = ymin - xi
-    z = m * np.arange(n) + q
-    K = np.searchsorted(s, z, side="right").astype(np.int64)
     if not np.isfinite(m) or m <= 0:
         raise ValueError(f"build_kvector: value range too large or degenerate ({ymin} .. {ymax})")
+    z = m * np.arange(n) + q  # ascending, as m > 0
+    K = np.empty(n, np.int64)
+    sorted_counts(s, z, True, K)  # numpy's searchsorted(s, z, side="right"), in one merge
     return KVector(s, order, K, float(m), float(q))
 
 

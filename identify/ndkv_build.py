@@ -16,7 +16,7 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.ndkv import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
-from startrack.identify.stable_sort import bucket_order, sorted_with_order
+from startrack.identify.stable_sort import bucket_order, sorted_counts, sorted_rows
 
 _BUILD_BLOCKS = 16  # blocks per piece of the entries
 
@@ -28,12 +28,13 @@ def _check_orders(orders, data) -> None:
 
 
 @njit(cache=True, nogil=True)
-def _entries_chunk(data, od, d, c0, c1, bits, vals):
+def _entries_chunk(src, od, in_order, d, c0, c1, bits, vals):
     """Dimension ``d``'s entries of sorted positions ``[c0, c1)`` (``c0`` a multiple of :data:`BLOCK`) into
     ``bits`` (c1 - c0, n + 2) int32 and its float32 view ``vals``: each block by the (float64) secondary
-    value (stable: ties by position; the float32 copies keep that order, rounding being monotone); one
-    gather of each point's row, then the block's permutation."""
-    nd = data.shape[1]
+    value (stable: ties by position; the float32 copies keep that order, rounding being monotone).
+    ``src`` holds the points in sorted order (``in_order``: row ``p`` is sorted position ``p``'s point)
+    or in their own order (``in_order`` false: each is gathered through ``od``, the sorting permutation)."""
+    nd = src.shape[1]
     sd = (d + 1) % nd
     rows_v = np.empty((1 << BLOCK_SHIFT, nd))
     key = np.empty(1 << BLOCK_SHIFT)
@@ -42,9 +43,9 @@ def _entries_chunk(data, od, d, c0, c1, bits, vals):
     for bs in range(c0, c1, 1 << BLOCK_SHIFT):
         n = min(bs + (1 << BLOCK_SHIFT), c1) - bs
         for t in range(n):
-            r = od[bs + t]
+            r = bs + t if in_order else od[bs + t]
             for dd in range(nd):
-                rows_v[t, dd] = data[r, dd]
+                rows_v[t, dd] = src[r, dd]
             key[t] = rows_v[t, sd]
         local = order[:n]
         bucket_order(key[:n], local, key_sorted[:n])  # a stable sort's order (a mergesort's)
@@ -66,13 +67,16 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
     entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
     pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 2) int32, one buffer refilled: use each before
     the next) and fills ``fence_d``. ``od``: the sorting permutation (default the stable one,
-    ``np.argsort(data[:, d], kind="stable")``, by :func:`~startrack.identify.stable_sort.sorted_with_order`)."""
+    ``np.argsort(data[:, d], kind="stable")``, by :func:`~startrack.identify.stable_sort.sorted_rows`, which
+    carries the points along: the entries then read them in sequence, not one scattered row at a time)."""
     m, nd = data.shape
     if od is None:
-        od, col = sorted_with_order(data[:, d])
+        od, src = sorted_rows(data, d)
+        col = src[:, d]
     else:
-        od = np.ascontiguousarray(od, dtype=np.int64)
+        od, src = np.ascontiguousarray(od, dtype=np.int64), data
         col = data[od, d]
+    in_order = src is not data
     kvs_d = np.empty(n_bins + 2, np.int64)
     line = _kvector_row(col, n_bins, kvs_d)
     del col
@@ -85,7 +89,7 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
             c1 = min(c0 + CHUNK, m)
             bits = buf[: c1 - c0]
             vals = bits.view(np.float32)
-            _entries_chunk(data, od, d, c0, c1, bits, vals)
+            _entries_chunk(src, od, in_order, d, c0, c1, bits, vals)
             fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]
             yield bits
 
@@ -121,7 +125,7 @@ def _kvector_row(s, nb: int, out) -> tuple[float, float]:
     lo -= pad
     span += 2 * pad
     grid = lo + np.arange(nb + 1) * (span / nb)
-    out[: nb + 1] = np.searchsorted(s, grid, side="left")
+    sorted_counts(s, grid, False, out[: nb + 1])
     return lo, nb / span
 
 

@@ -1,11 +1,20 @@
-"""A stable argsort of float64 keys, compiled: the database builds' sorts (issue 13).
+"""A stable argsort of float64 keys and counts of sorted values, compiled: the database builds' sorts (issue 13).
 
 :func:`bucket_order` spreads the keys over evenly spaced buckets of their range, in input order, and
 sorts each bucket by insertion (a merge sort for a crowded one): two linear passes and short sorts of
 adjacent memory. The result is the permutation of a stable comparison sort
-(``numpy.argsort(kind="stable")``) of the same keys. On a column of 3.9 million triangles' dihedral
-angles (the esa_tetra3 camera's database) it takes 0.3 s on this project's machine, numpy's default
-sort 0.7-1.0 s and the 11-bit LSD radix sort the builds used before 0.6-1.3 s.
+(``numpy.argsort(kind="stable")``) of the same keys.
+
+:func:`sort_rows` sorts the rows of a table by one column in two levels and carries the rows along:
+the rows go to :data:`COARSE_KEYS`-key buckets of the column's range in input order (each bucket
+written in sequence), then each bucket, a few tens of kB, is put in order by :func:`bucket_order`.
+On this project's machine a random access to memory costs 100-250 ns (a virtual machine's page
+walks, huge pages or not: docs/architecture.md), so one bucket pass over millions of keys, each
+written to its own place, and a gather of each row in sorted order are what a build pays for; the two
+levels write every row to one of ~2000 places filled in turn and read it back from the cache. On
+the 3.9 million triangles of the esa_tetra3 camera's database, a column's order and its sorted rows
+take ~0.3 s, against 0.4-0.5 s for :func:`bucket_order`'s order alone and 0.5-1 s more for the
+gather of the rows in that order (numpy's ``data[order]``).
 """
 
 from __future__ import annotations
@@ -18,6 +27,8 @@ from startrack.compiled import njit
 KEYS_PER_BUCKET = 4
 #: a bucket with more keys than this is merge-sorted (insertion sort is quadratic)
 INSERTION_MAX = 32
+#: keys per first-level bucket of :func:`sort_rows`, on average (a bucket's rows stay in the L2 cache)
+COARSE_KEYS = 2048
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -89,17 +100,108 @@ def bucket_order(x, order, keys):
         start = end
 
 
+@njit(cache=True, nogil=True)
+def sort_rows(data, kcol, order, rows):
+    """Write the stable ascending order of the finite keys ``data[:, kcol]`` to ``order`` (int64) and the
+    rows of ``data`` (N, k) float64 (any strides) in that order to ``rows`` (N, k) float64: ``order`` is
+    ``numpy.argsort(data[:, kcol], kind="stable")`` and ``rows`` is ``data[order]``.
+
+    First level: buckets of equal width over the column's range, :data:`COARSE_KEYS` rows each on
+    average, filled in input order; second: each bucket's rows put in order in place by
+    :func:`bucket_order` of its keys (stable within a bucket, and the buckets are in key order)."""
+    n, k = data.shape
+    if n == 0:
+        return
+    lo = data[0, kcol]
+    hi = lo
+    for i in range(n):
+        lo = min(lo, data[i, kcol])
+        hi = max(hi, data[i, kcol])
+    nc = max(1, n // COARSE_KEYS) if hi > lo else 1
+    scale = nc / (hi - lo) if hi > lo else 0.0
+    ends = np.zeros(nc + 1, np.int64)
+    for i in range(n):
+        ends[_bucket(data[i, kcol], lo, scale, nc) + 1] += 1
+    for b in range(nc):
+        ends[b + 1] += ends[b]
+    fill = ends[:nc].copy()
+    for i in range(n):
+        b = _bucket(data[i, kcol], lo, scale, nc)
+        p = fill[b]
+        fill[b] = p + 1
+        order[p] = i
+        for c in range(k):
+            rows[p, c] = data[i, c]
+    big = 0
+    for b in range(nc):
+        big = max(big, ends[b + 1] - ends[b])
+    local = np.empty(big, np.int64)
+    keys = np.empty(big)
+    order_b = np.empty(big, np.int64)
+    rows_b = np.empty((big, k))
+    for b in range(nc):
+        s = ends[b]
+        m = ends[b + 1] - s
+        if m < 2:
+            continue
+        bucket_order(rows[s : s + m, kcol], local[:m], keys[:m])
+        for t in range(m):
+            order_b[t] = order[s + t]
+            for c in range(k):
+                rows_b[t, c] = rows[s + t, c]
+        for t in range(m):
+            q = local[t]
+            order[s + t] = order_b[q]
+            for c in range(k):
+                rows[s + t, c] = rows_b[q, c]
+
+
+@njit(cache=True, nogil=True)
+def sorted_counts(s, z, inclusive, out):
+    """``out[j]`` = ``numpy.searchsorted(s, z[j], side="right" if inclusive else "left")``: how many of the
+    ascending values ``s`` are below (``inclusive``: at most) each of the ascending values ``z``, by one
+    merge of the two. A binary search per value of ``z`` reads ~20 scattered values of a column of
+    millions, each a cache miss on this project's machine: a k-vector's counts took 0.2 s that way."""
+    i = 0
+    n = s.shape[0]
+    for j in range(z.shape[0]):
+        g = z[j]
+        if inclusive:
+            while i < n and s[i] <= g:
+                i += 1
+        else:
+            while i < n and s[i] < g:
+                i += 1
+        out[j] = i
+
+
+def _finite_keys(x, what: str) -> None:
+    if not np.isfinite(x).all():
+        raise ValueError(f"{what} must be finite (NaN or infinity given)")
+
+
 def sorted_with_order(x) -> tuple[np.ndarray, np.ndarray]:
     """``(order, x[order])``, ``order`` = ``numpy.argsort(x, kind="stable")`` of finite float64 keys (1-D),
-    by :func:`bucket_order`."""
+    by :func:`sort_rows`."""
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 1:
         raise ValueError(f"keys must be 1-D, got shape {x.shape}")
-    if not np.isfinite(x).all():
-        raise ValueError("keys must be finite (NaN or infinity given)")
-    order, keys = np.empty(x.shape[0], np.int64), np.empty(x.shape[0])
-    bucket_order(x, order, keys)
-    return order, keys
+    _finite_keys(x, "keys")
+    order, keys = np.empty(x.shape[0], np.int64), np.empty((x.shape[0], 1))
+    sort_rows(np.ascontiguousarray(x).reshape(-1, 1), 0, order, keys)  # contiguous: one compiled type
+    return order, keys.reshape(-1)
 
 
-__all__ = ["bucket_order", "sorted_with_order"]
+def sorted_rows(data, kcol: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(order, data[order])``, ``order`` = ``numpy.argsort(data[:, kcol], kind="stable")``, of a table
+    ``data`` (N, k) of finite float64 values (its column ``kcol`` the keys), by :func:`sort_rows`."""
+    data = np.ascontiguousarray(data, dtype=np.float64)  # one compiled type
+    if data.ndim != 2 or not (0 <= int(kcol) < data.shape[1]):
+        raise ValueError(f"data must be 2-D with a column {kcol!r}, got shape {data.shape}")
+    _finite_keys(data[:, kcol], "keys")
+    order, rows = np.empty(data.shape[0], np.int64), np.empty(data.shape)
+    sort_rows(data, int(kcol), order, rows)
+    return order, rows
+
+
+__all__ = ["bucket_order", "sort_rows", "sorted_counts", "sorted_rows", "sorted_with_order"]

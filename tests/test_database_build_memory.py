@@ -97,23 +97,24 @@ def test_array_members_are_numpys_bytes(tmp_path):
         assert mine.getvalue() == theirs.getvalue()
 
 
-@pytest.mark.parametrize(
-    "keys",
-    [
-        np.zeros(0),
-        np.array([1.0]),
-        np.array([0.0, -0.0, 1.0, -0.0, 0.0, -1.0, -2.5, 3.0, np.pi]),  # signed zeros compare equal
-        np.full(50, -0.0),  # one value: the input order
-        np.random.default_rng(7).random(16384),
-        np.random.default_rng(8).normal(size=100_000),  # both signs, long tails: crowded central buckets
-        np.random.default_rng(9).integers(0, 5, 70_000) - 2.0,  # many ties in few buckets: merge-sorted
-        np.r_[np.random.default_rng(10).random(5000) * 1e-9, 1e3],  # all but one key in the first bucket
-        np.random.default_rng(11).uniform(0.01, 0.25, (30_000, 3))[:, 1],  # a strided column, as builds give
-        np.nextafter(1.0, np.arange(2000) % 3 - 1.0),  # keys an ulp apart
-        np.array([0.0, 1e-323, 5e-324, 0.0, 1e-323] * 3),  # subnormals apart: an infinite bucket scale
-        np.array([1e308, -1e308, 0.0, -1e308, 1.0]),  # a range that overflows to infinity
-    ],
-)
+#: key sets of the stable sorts' tests: what a build meets and what breaks a bucket sort
+SORT_KEYS = [
+    np.zeros(0),
+    np.array([1.0]),
+    np.array([0.0, -0.0, 1.0, -0.0, 0.0, -1.0, -2.5, 3.0, np.pi]),  # signed zeros compare equal
+    np.full(50, -0.0),  # one value: the input order
+    np.random.default_rng(7).random(16384),
+    np.random.default_rng(8).normal(size=100_000),  # both signs, long tails: crowded central buckets
+    np.random.default_rng(9).integers(0, 5, 70_000) - 2.0,  # many ties in few buckets: merge-sorted
+    np.r_[np.random.default_rng(10).random(5000) * 1e-9, 1e3],  # all but one key in the first bucket
+    np.random.default_rng(11).uniform(0.01, 0.25, (30_000, 3))[:, 1],  # a strided column, as builds give
+    np.nextafter(1.0, np.arange(2000) % 3 - 1.0),  # keys an ulp apart
+    np.array([0.0, 1e-323, 5e-324, 0.0, 1e-323] * 3),  # subnormals apart: an infinite bucket scale
+    np.array([1e308, -1e308, 0.0, -1e308, 1.0]),  # a range that overflows to infinity
+]
+
+
+@pytest.mark.parametrize("keys", SORT_KEYS)
 def test_bucket_sort_is_a_stable_sort(keys):
     from startrack.identify.stable_sort import sorted_with_order
 
@@ -121,6 +122,49 @@ def test_bucket_sort_is_a_stable_sort(keys):
     want = np.argsort(keys, kind="stable")
     np.testing.assert_array_equal(order, want)
     np.testing.assert_array_equal(sorted_keys, keys[want])
+
+
+@pytest.mark.parametrize("keys", SORT_KEYS)
+def test_row_sort_is_a_stable_sort_carrying_the_rows(keys):
+    from startrack.identify.stable_sort import sorted_rows
+
+    rng = np.random.default_rng(keys.size)
+    data = np.column_stack([rng.random(keys.size), keys, np.arange(keys.size) * 0.5])
+    for table, kcol in ((data, 1), (keys[:, None], 0), (data[::-1][:, ::-1], 1)):  # reversed: strides of any sign
+        order, rows = sorted_rows(table, kcol)
+        want = np.argsort(table[:, kcol], kind="stable")
+        np.testing.assert_array_equal(order, want)
+        np.testing.assert_array_equal(rows, table[want])
+
+
+@pytest.mark.parametrize("inclusive", [False, True])
+def test_sorted_counts_are_searchsorted(inclusive):
+    from startrack.identify.stable_sort import sorted_counts
+
+    rng = np.random.default_rng(12)
+    s = np.sort(np.concatenate([rng.random(3000), np.full(40, 0.25), [0.0, 1.0]]))
+    for z in (
+        np.sort(rng.uniform(-0.5, 1.5, 500)),
+        np.linspace(0.0, 1.0, 101),  # grid values on the ends and on the run of ties
+        np.array([0.25, 0.25, 0.25]),
+        np.zeros(0),
+    ):
+        for values in (s, s[::2], np.zeros(0)):
+            out = np.full(z.size, -1, np.int64)
+            sorted_counts(values, z, inclusive, out)
+            np.testing.assert_array_equal(out, np.searchsorted(values, z, side="right" if inclusive else "left"))
+
+
+def test_entries_sorted_with_their_points_are_those_of_a_given_order():
+    rng = np.random.default_rng(13)
+    data = np.sort(rng.random((CHUNK + 3000, 3)), axis=1)
+    data[::7, 2] = data[5, 2]  # ties in a sorted column: the stable order's
+    data = np.ascontiguousarray(data)
+    for d in range(3):
+        own = dimension_arrays(data, d, 500)
+        given = dimension_arrays(data, d, 500, np.argsort(data[:, d], kind="stable"))
+        for a, b in zip(own, given):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_bucket_sort_refuses_bad_keys():
@@ -131,6 +175,18 @@ def test_bucket_sort_refuses_bad_keys():
             sorted_with_order(bad)
     with pytest.raises(ValueError, match="1-D"):
         sorted_with_order(np.zeros((2, 2)))
+    from startrack.identify.stable_sort import sorted_rows
+
+    table = np.zeros((3, 2))
+    table[1, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        sorted_rows(table, 1)
+    sorted_rows(table, 0)  # a NaN in a column carried along, not sorted by, is the caller's
+    for bad_col in (-1, 2):
+        with pytest.raises(ValueError, match="column"):
+            sorted_rows(table, bad_col)
+    with pytest.raises(ValueError, match="2-D"):
+        sorted_rows(np.zeros(3), 0)
 
 
 def test_pieces_read_earlier_members_from_the_file(tmp_path):

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from startrack.ahead import ahead
 from startrack.cachedir import ENV_MAX_MB, prune, touch
 from startrack.io_util import atomic_path, cache_dir, notice
 
@@ -98,9 +99,12 @@ class Pieces:
     """An array made on demand in C-order pieces, written without being held whole.
 
     ``pieces(*needed)`` yields arrays of ``dtype`` whose elements, in order, fill ``shape``; it must give
-    the same arrays each call (a failed write is followed by :func:`materialize`). ``needs`` names
-    members before it that it reads, given to it in that order: when written, as maps of what the
-    file holds (the build's own copies can go once written); in memory, as the arrays.
+    the same arrays each call (a failed write is followed by :func:`materialize`). A piece must stay as
+    it is until the piece after the next is asked for (a producer that refills a buffer alternates two):
+    :func:`write_arrays` makes the next piece in a worker thread while it writes one
+    (:func:`startrack.ahead.ahead`). ``needs`` names members before it that it reads, given to it in
+    that order: when written, as maps of what the file holds (the build's own copies can go once
+    written); in memory, as the arrays.
     """
 
     shape: tuple
@@ -152,7 +156,7 @@ def _write_pieces(out, v: Pieces, needed=(), f=None) -> int | None:
     want = int(np.prod(v.shape, dtype=np.int64))
     step = max(1, WRITE_BYTES // max(dtype.itemsize, 1))
     w = 0
-    for piece in v.pieces(*needed):
+    for piece in ahead(v.pieces(*needed)):  # the next piece is made while this one is written
         flat = np.ascontiguousarray(piece, dtype).reshape(-1)
         for a in range(0, flat.size, step):
             out.write(_bytes_view(flat[a : a + step]))

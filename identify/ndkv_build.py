@@ -62,21 +62,23 @@ CHUNK = _BUILD_BLOCKS * BLOCK
 """Sorted positions per piece of :func:`dimension_pieces` (a multiple of :data:`FENCE`)."""
 
 
-def dimension_pieces(data, d: int, n_bins: int, od=None):
+def dimension_pieces(data, d: int, n_bins: int, od=None, rows=None):
     """Dimension ``d``'s part of an :class:`NDKVector` of points ``data`` (M, n) (C-contiguous, finite), its
     entries in pieces of :data:`CHUNK` sorted positions: ``(kvs_d (n_bins + 2,), (z0, inv_h), fence_d,
-    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 2) int32, one buffer refilled: use each before
-    the next) and fills ``fence_d``. ``od``: the sorting permutation (default the stable one,
-    ``np.argsort(data[:, d], kind="stable")``, by :func:`~startrack.identify.stable_sort.sorted_rows`, which
-    carries the points along: the entries then read them in sequence, not one scattered row at a time)."""
+    pieces)``; ``pieces()`` yields them ((<= CHUNK, n + 2) int32, two buffers refilled in turn: each stays
+    as it is until the piece after the next is asked for) and fills ``fence_d``. ``od``: the sorting
+    permutation (default the stable one, ``np.argsort(data[:, d], kind="stable")``, by
+    :func:`~startrack.identify.stable_sort.sorted_rows`, which carries the points along: the entries then
+    read them in sequence, not one scattered row at a time); ``rows``: with ``od``, ``data[od]`` (what
+    ``sorted_rows`` gives, e.g. made ahead in another thread)."""
     m, nd = data.shape
     if od is None:
-        od, src = sorted_rows(data, d)
-        col = src[:, d]
+        od, rows = sorted_rows(data, d)
     else:
-        od, src = np.ascontiguousarray(od, dtype=np.int64), data
-        col = data[od, d]
-    in_order = src is not data
+        od = np.ascontiguousarray(od, dtype=np.int64)
+    in_order = rows is not None
+    src = rows if in_order else data
+    col = src[:, d] if in_order else data[od, d]
     kvs_d = np.empty(n_bins + 2, np.int64)
     line = _kvector_row(col, n_bins, kvs_d)
     del col
@@ -84,10 +86,10 @@ def dimension_pieces(data, d: int, n_bins: int, od=None):
     sd = (d + 1) % nd
 
     def pieces():
-        buf = np.empty((min(CHUNK, m), nd + 2), np.int32)
-        for c0 in range(0, m, CHUNK):
+        bufs = [np.empty((min(CHUNK, m), nd + 2), np.int32) for _ in range(2 if m > CHUNK else 1)]
+        for k, c0 in enumerate(range(0, m, CHUNK)):
             c1 = min(c0 + CHUNK, m)
-            bits = buf[: c1 - c0]
+            bits = bufs[k % len(bufs)][: c1 - c0]
             vals = bits.view(np.float32)
             _entries_chunk(src, od, in_order, d, c0, c1, bits, vals)
             fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]

@@ -30,12 +30,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from startrack.ahead import ahead
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
 from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.ndkv_build import default_bins, dimension_pieces
-from startrack.identify.stable_sort import sorted_with_order
+from startrack.identify.stable_sort import sorted_rows, sorted_with_order
 from startrack.identify.triangle_kernels import (
     apply_codes3,
     count_triangles,
@@ -186,13 +187,14 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     ``angle_pieces()`` and ``star_pieces()`` yield the rows of ``angles_rad`` (float64) and ``stars``
     (int32) in order, in pieces of the triangles of whole first vertices (about ``piece_triangles``
     rows), each made anew by the same steps as the whole arrays (the angles' arguments compiled, numpy's
-    ``arctan2``, the rows sorted), into buffers refilled for the next piece: use each piece before the
-    next. A full pass of ``angle_pieces`` keeps each row's vertex order as a one-byte code, so that
-    ``star_pieces`` after it only enumerates the vertices again and reorders them (no angles; before it,
-    it makes the angles too). A cold build writes them to the cache as they come
-    (:class:`~startrack.identify.cache.Pieces`) instead of holding the arrays and their arguments whole:
-    on this project's machine fresh memory costs ~7-8 ms per MB at first touch (docs/architecture.md),
-    and a 4-million-triangle build touched ~260 MB of it before the file's own pages.
+    ``arctan2``, the rows sorted), into two buffers refilled in turn: each piece stays as it is until the
+    piece after the next is asked for (:class:`~startrack.identify.cache.Pieces`). A full pass of
+    ``angle_pieces`` keeps each row's vertex order as a one-byte code, so that ``star_pieces`` after it
+    only enumerates the vertices again and reorders them (no angles; before it, it makes the angles too).
+    A cold build writes them to the cache as they come instead of holding the arrays and their
+    arguments whole: fresh memory costs 0.2-8 ms per MB at first touch on the machines this project ran
+    on (docs/architecture.md), and a 4-million-triangle build touched ~260 MB of it before the file's
+    own pages.
     """
     v = np.ascontiguousarray(vectors, dtype=np.float64)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
@@ -210,15 +212,19 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     coded = [False]
 
     def pieces(angles: bool):
-        tri = np.empty((rows, 3), np.int32)
+        turns = 2 if len(spans) > 1 else 1  # what is yielded alternates two buffers (see Pieces)
+        tris = [np.empty((rows, 3), np.int32) for _ in range(turns)]
         if not angles and coded[0]:
-            for a, b in spans:
+            for i, (a, b) in enumerate(spans):
+                tri = tris[i % turns]
                 k = vertices_range(start, nbr, a, b, tri)
                 apply_codes3(tri[:k], codes[ends[a] : ends[b]], tri[:k])
                 yield tri[:k]
             return
-        sin_num, cos_buf, ang = np.empty(rows), np.empty(3 * rows), np.empty((rows, 3))
-        for a, b in spans:
+        sin_num, cos_buf = np.empty(rows), np.empty(3 * rows)
+        angs = [np.empty((rows, 3)) for _ in range(turns if angles else 1)]
+        for i, (a, b) in enumerate(spans):
+            tri, ang = tris[i % turns], angs[i % len(angs)]
             k = int(ends[b] - ends[a])
             cos_den = cos_buf[: 3 * k].reshape(3, k)  # the piece's three columns, each contiguous
             fill_triangles_range(start, nbr, v, a, b, tri, sin_num, cos_den)
@@ -258,8 +264,10 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     The entries (:meth:`NDKVector.build`'s, with ``orders`` its sorting permutations when given) are
     made in pieces of :data:`~startrack.identify.ndkv_build.CHUNK` sorted positions as they are written
     (:class:`~startrack.identify.cache.Pieces`), one dimension's order at a time, and the k-vector's
-    counts and fence with them, from the angles as the file holds them: a build holds one piece of
-    the entries, not a dimension's or all, and neither its angles nor its stars once they are written
+    counts and fence with them, from the angles as the file holds them: a build holds two pieces of
+    the entries, not a dimension's or all, the sorted points of two dimensions (the next one's sort
+    runs in a worker thread while this one's entries are made: :func:`startrack.ahead.ahead`), and
+    neither its angles nor its stars once they are written
     (:func:`~startrack.identify.cache.materialize` makes them in memory).
     """
     m, nd = ang.shape
@@ -268,13 +276,19 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     fence = np.empty((nd, -(-m // FENCE)))
 
     def entries(angles):  # the angles as written (mapped from the file), not the build's copy: that one goes
-        for d in range(nd):
-            kvs[d], (z0[d], inv_h[d]), fence_d, pieces = dimension_pieces(
-                angles, d, nb, None if orders is None else orders[d]
-            )
-            yield from pieces()
-            fence[d] = fence_d
-            del fence_d, pieces  # the dimension's order goes before the next one's is made
+        # the next dimension's sort is made while this one's entries are (both compiled, outside the GIL)
+        sorts = ahead(sorted_rows(angles, d) for d in range(nd)) if orders is None else None
+        try:
+            for d in range(nd):
+                od, rows = next(sorts) if sorts is not None else (orders[d], None)
+                kvs[d], (z0[d], inv_h[d]), fence_d, pieces = dimension_pieces(angles, d, nb, od, rows)
+                del od, rows
+                yield from pieces()
+                fence[d] = fence_d
+                del fence_d, pieces  # the dimension's order and sorted points go
+        finally:
+            if sorts is not None:
+                sorts.close()
 
     return {
         "angles_rad": ang,

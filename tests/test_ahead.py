@@ -1,0 +1,89 @@
+"""One item ahead in a worker thread (startrack.ahead): order, overlap, the two-buffer bound, errors, early close."""
+
+import threading
+
+import pytest
+
+from startrack.ahead import ahead
+
+
+def test_items_come_in_order_and_all():
+    assert list(ahead(range(50))) == list(range(50))
+    assert list(ahead([])) == []
+    assert list(ahead(iter([None, 0, "x"]))) == [None, 0, "x"]
+
+
+def test_the_next_item_is_made_while_the_caller_holds_one():
+    made_second = threading.Event()
+
+    def producer():
+        yield 0
+        made_second.set()
+        yield 1
+
+    it = ahead(producer())
+    assert next(it) == 0
+    # the caller has not asked for item 1: a worker that made it anyway sets the event
+    assert made_second.wait(timeout=30.0)
+    assert next(it) == 1
+
+
+def test_an_item_is_never_made_two_ahead_of_the_callers():
+    log = []
+    lock = threading.Lock()
+
+    def producer():
+        for k in range(6):
+            with lock:
+                log.append(("make", k))
+            yield k
+
+    for k in ahead(producer()):
+        with lock:
+            log.append(("got", k))
+            made = [j for e, j in log if e == "make"]
+        assert max(made) <= k + 1  # when the caller has item k, at most item k + 1 has been started
+    for k in range(2, 6):  # item k started only after the caller received item k - 1
+        assert log.index(("make", k)) > log.index(("got", k - 1))
+
+
+def test_an_error_is_raised_where_its_item_would_come():
+    def producer():
+        yield 1
+        yield 2
+        raise KeyError("the third")
+
+    got = []
+    with pytest.raises(KeyError, match="the third"):
+        for x in ahead(producer()):
+            got.append(x)
+    assert got == [1, 2]
+
+
+def test_closing_early_stops_the_worker_and_closes_the_generator():
+    closed, started = threading.Event(), []
+
+    def producer():
+        try:
+            for k in range(1000):
+                started.append(k)
+                yield k
+        finally:
+            closed.set()
+
+    before = threading.active_count()
+    for x in ahead(producer()):
+        if x == 3:
+            break
+    assert closed.is_set() and max(started) <= 5  # stopped after the item it was making
+    assert threading.active_count() == before
+
+    def failing_caller():
+        for x in ahead(producer()):
+            if x == 1:
+                raise ValueError("caller")
+
+    closed.clear()
+    with pytest.raises(ValueError, match="caller"):
+        failing_caller()
+    assert closed.is_set()

@@ -4,7 +4,8 @@ Every pair of catalogue stars whose angular separation is at most the camera's
 largest possible interstellar angle (its *diagonal* field of view, docs/architecture.md)
 is stored once, ``(row_a, row_b)`` with ``row_a < row_b``, sorted by the angle
 in radians, together with the 1-D k-vector of those angles. Pairs are found
-with a k-d tree on the unit vectors (a separation θ is a chord 2 sin(θ/2)),
+by their chord on the unit vectors (a separation θ is a chord 2 sin(θ/2):
+:func:`~startrack.identify.chord_pairs.chord_pairs`),
 and angles are computed as ``atan2(|a × b|, a · b)`` (accurate at small angles).
 
 With Hipparcos-2 at epoch J2000, Hp <= 5.0 (1,471 stars) gives 75,980 pairs at
@@ -25,8 +26,9 @@ from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
+from startrack.identify.chord_pairs import chord_pairs
 from startrack.identify.kvector import KVector, kvector_of_sorted
-from startrack.identify.stable_sort import sorted_with_order
+from startrack.identify.stable_sort import sorted_rows
 
 FORMAT_VERSION = 3  # 3: the k-vector's sorted values (the pair angles) and order (the identity) not stored twice
 
@@ -108,19 +110,28 @@ def _angles_blocked(v, rows) -> np.ndarray:
     return out
 
 
-def _order_by_angle(rows, ang) -> np.ndarray:
-    """``np.lexsort((rows[:, 1], rows[:, 0], ang))``: by angle, equal angles by rows (the same
-    permutation: a plain sort of the angles, then the runs of equal angles, rare, sorted by rows)."""
-    order, sa = sorted_with_order(ang)
+def _sorted_by_angle(rows, ang) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows[o], ang[o])`` for ``o = np.lexsort((rows[:, 1], rows[:, 0], ang))``: by angle, equal angles by
+    rows. One stable sort of the angles that carries the rows along
+    (:func:`~startrack.identify.stable_sort.sorted_rows`: the pairs come out in sequence, where a gather
+    of millions of them in a random order costs 0.3-0.5 s on this project's machine), then the runs of
+    equal angles, rare, put in order of their rows."""
+    table = np.empty((ang.size, 3))
+    table[:, 0] = ang
+    table[:, 1:] = rows
+    order, table = sorted_rows(table, 0)
+    sa = np.ascontiguousarray(table[:, 0])
+    sr = table[:, 1:].astype(rows.dtype)
+    del table
     tie = np.flatnonzero(sa[1:] == sa[:-1])
     if tie.size:
         in_run = np.zeros(ang.size, bool)
         in_run[tie] = in_run[tie + 1] = True
         idx = np.flatnonzero(in_run)
         group = np.cumsum(np.concatenate([[True], sa[idx[1:]] != sa[idx[:-1]]]))
-        sub = order[idx]
-        order[idx] = sub[np.lexsort((sub, rows[sub, 1], rows[sub, 0], group))]  # last: lexsort is stable
-    return order
+        sub = sr[idx]
+        sr[idx] = sub[np.lexsort((order[idx], sub[:, 1], sub[:, 0], group))]  # last: lexsort is stable
+    return sr, sa
 
 
 def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, np.ndarray]:
@@ -130,15 +141,12 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
         rows = np.zeros((0, 2), np.int32)
     else:
         chord = 2.0 * np.sin(max_rad / 2.0) * (1.0 + 1e-9)  # a hair wide; trimmed exactly by angle below
-        from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
-
-        rows = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int32)
+        rows = chord_pairs(v, chord).astype(np.int32)
     ang = _angles_blocked(v, rows)
     keep = ang <= max_rad
     rows, ang = rows[keep], ang[keep]
     rows = np.sort(rows, axis=1)
-    order = _order_by_angle(rows, ang)  # by angle, ties by rows: deterministic
-    rows, ang = np.ascontiguousarray(rows[order]), np.ascontiguousarray(ang[order])
+    rows, ang = _sorted_by_angle(rows, ang)  # by angle, ties by rows: deterministic
     kv = kvector_of_sorted(ang)  # its values are the angles, its order the identity: neither stored again
     return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(with_values=False)}
 

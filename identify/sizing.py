@@ -1,6 +1,6 @@
 """Size estimates of the identification databases, made before they are built (for memory planning).
 
-Counts come from a declination sweep (a k-d tree for a deep catalogue): the number of neighbours within
+Counts come from a declination sweep (a k-d tree for a deep, wide one): the number of neighbours within
 the angle of a sample of at most ``sample`` stars (all of them when the
 catalogue is smaller, so that the estimate is then the exact pair count), so an
 estimate costs a fraction of a second even for the whole of Hipparcos-2.
@@ -37,9 +37,11 @@ TRIANGLE_BUILD_BYTES = 240
 """Peak bytes a triangle needs while the triangle database is built."""
 DEFAULT_SAMPLE = 5000
 """Stars whose neighbours are counted (all stars of a smaller catalogue: the count is then exact)."""
-SWEEP_MAX_STARS = 20000
-"""Catalogues up to this size are counted by a declination sweep (as fast as a k-d tree there, and
-without importing scipy.spatial); larger ones by the catalogue's k-d tree (the same counts)."""
+SWEEP_MAX_CHECKS = 5e7
+"""Counts whose declination sweep would test more (sampled star, star) pairs than this (~0.1 s) come from
+the catalogue's k-d tree (the same counts, and then faster); smaller ones by the sweep, without importing
+scipy.spatial (0.2-0.5 s in a process that needs it for nothing else: a cold set-up of a camera's
+databases, whose neighbour search is :mod:`startrack.identify.chord_pairs`)."""
 
 
 def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE) -> tuple[np.ndarray, float]:
@@ -54,7 +56,7 @@ def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE
     if n > sample:
         rows = np.sort(np.random.default_rng(0).choice(n, size=int(sample), replace=False))
     chord = 2.0 * np.sin(float(max_angle_rad) / 2.0) * (1.0 + 1e-9)
-    if n > SWEEP_MAX_STARS:  # a deep catalogue: the k-d tree is faster, and its import no longer matters
+    if rows.size * n * min(chord, 2.0) / 2.0 > SWEEP_MAX_CHECKS:  # ~ the pairs in the samples' z bands
         d = catalog.tree.query_ball_point(catalog.vectors_icrs[rows], chord, return_length=True) - 1
     else:
         d = _count_within(np.asarray(catalog.vectors_icrs, float), rows, chord) - 1

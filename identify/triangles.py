@@ -12,7 +12,7 @@ dihedral angles sorted ascending and its stars in the matching order:
 plus an :class:`~startrack.identify.ndkv.NDKVector` over ``angles_rad`` for
 the orthogonal range searches.
 
-Build: ``scipy.spatial.cKDTree.query_pairs`` gives every pair closer than the
+Build: :func:`~startrack.identify.chord_pairs.chord_pairs` gives every pair closer than the
 FOV; triangles ``i < j < k`` are the pairs ``(i, j)`` extended by each upper
 neighbour ``k`` of ``j`` for which ``(i, k)`` is also a pair (a sorted merge of
 the two upper adjacencies, compiled: :mod:`startrack.identify.triangle_kernels`, which
@@ -34,6 +34,7 @@ from startrack.ahead import ahead
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
+from startrack.identify.chord_pairs import chord_pairs
 from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.ndkv_build import default_bins, dimension_pieces
 from startrack.identify.stable_sort import sorted_rows, sorted_with_order
@@ -116,9 +117,7 @@ def neighbour_pairs(vectors, max_angle_rad: float) -> np.ndarray:
     if not (0.0 < max_angle_rad < np.pi):
         raise ValueError(f"max_angle_rad must be in (0, π), got {max_angle_rad}")
     chord = 2.0 * np.sin(max_angle_rad / 2.0)
-    from scipy.spatial import cKDTree  # here: scipy.spatial costs ~0.2 s to import
-
-    pairs = cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int64)
+    pairs = chord_pairs(v, chord)
     if pairs.size == 0:
         return np.zeros((0, 2), np.int64)
     pairs.sort(axis=1)

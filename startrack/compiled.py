@@ -262,6 +262,7 @@ KERNEL_MODULES = (
     "startrack.centroid.sparse",
     "startrack.identify.audit_kernels",
     "startrack.identify.binomial",
+    "startrack.identify.chord_pairs",
     "startrack.identify.extend_kernels",
     "startrack.identify.kvector",
     "startrack.identify.ndkv",

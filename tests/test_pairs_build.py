@@ -15,14 +15,17 @@ def test_blocked_angles_are_the_direct_ones(monkeypatch):
     assert got.tobytes() == pairs.interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]).tobytes()
 
 
-def test_order_by_angle_is_lexsort_with_ties():
+def test_sorted_by_angle_is_lexsort_with_ties():
     rng = np.random.default_rng(1)
-    rows = np.sort(rng.integers(0, 50, size=(3000, 2)), axis=1)
-    ang = rng.integers(0, 400, size=3000) * 0.001  # many runs of equal angles
-    np.testing.assert_array_equal(pairs._order_by_angle(rows, ang), np.lexsort((rows[:, 1], rows[:, 0], ang)))
-    ang = rng.random(3000)  # no ties
-    np.testing.assert_array_equal(pairs._order_by_angle(rows, ang), np.lexsort((rows[:, 1], rows[:, 0], ang)))
-    assert pairs._order_by_angle(rows[:0], ang[:0]).size == 0
+    rows = np.sort(rng.integers(0, 50, size=(3000, 2)), axis=1).astype(np.int32)
+    for ang in (rng.integers(0, 400, size=3000) * 0.001, rng.random(3000)):  # many runs of equal angles; none
+        order = np.lexsort((rows[:, 1], rows[:, 0], ang))
+        got_rows, got_ang = pairs._sorted_by_angle(rows, ang)
+        assert got_rows.dtype == np.int32 and got_rows.flags.c_contiguous and got_ang.flags.c_contiguous
+        np.testing.assert_array_equal(got_rows, rows[order])
+        np.testing.assert_array_equal(got_ang, ang[order])
+    got_rows, got_ang = pairs._sorted_by_angle(rows[:0], ang[:0])
+    assert got_rows.shape == (0, 2) and got_ang.size == 0
 
 
 def test_build_matches_the_lexsort_build():

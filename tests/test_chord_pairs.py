@@ -1,0 +1,52 @@
+"""The builds' neighbour search (identify/chord_pairs.py) against scipy's k-d tree, the truth it replaces."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from startrack.identify import chord_pairs as cp
+
+
+def _sky(n, seed, clump=False):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    if clump:  # a dense cluster and exact duplicates: many pairs in few z bands
+        v[: n // 4] = v[0] + 0.01 * rng.normal(size=(n // 4, 3))
+        v[n // 4 : n // 4 + 5] = v[1]
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _as_set(pairs):
+    return set(map(tuple, np.asarray(pairs).tolist()))
+
+
+@pytest.mark.parametrize(
+    ("n", "chord", "clump"), [(2000, 0.25, False), (3000, 0.05, True), (500, 2.0, False), (2, 0.1, False)]
+)
+def test_sweep_gives_the_k_d_trees_pairs(n, chord, clump):
+    v = _sky(n, n, clump)
+    got = cp.chord_pairs(v, chord)
+    assert got.dtype == np.int64 and got.shape[1] == 2 and np.all(got[:, 0] < got[:, 1])
+    assert len(_as_set(got)) == got.shape[0]  # each pair once
+    want = cKDTree(v).query_pairs(chord, output_type="ndarray")
+    assert _as_set(got) == _as_set(want)
+
+
+def test_large_searches_go_to_the_k_d_tree(monkeypatch):
+    v = _sky(1500, 5)
+    monkeypatch.setattr(cp, "SWEEP_MAX_CHECKS", 10.0)
+    tree = cp.chord_pairs(v, 0.2)
+    monkeypatch.setattr(cp, "SWEEP_MAX_CHECKS", 1e12)
+    assert _as_set(tree) == _as_set(cp.chord_pairs(v, 0.2))
+
+
+def test_no_pairs_and_bad_input():
+    assert cp.chord_pairs(np.zeros((0, 3)), 0.1).shape == (0, 2)
+    assert cp.chord_pairs(np.eye(3), 0.1).shape == (0, 2)  # 90° apart
+    assert cp.chord_pairs(np.eye(3), 0.0).shape == (0, 2)
+    with pytest.raises(ValueError, match="N, 3"):
+        cp.chord_pairs(np.zeros((4, 2)), 0.1)
+    with pytest.raises(ValueError, match="chord"):
+        cp.chord_pairs(np.eye(3), -1.0)
+    with pytest.raises(ValueError, match="chord"):
+        cp.chord_pairs(np.eye(3), float("nan"))

@@ -8,7 +8,7 @@ adjacent memory. The result is the permutation of a stable comparison sort
 :func:`sort_rows` sorts the rows of a table by one column in two levels and carries the rows along:
 the rows go to :data:`COARSE_KEYS`-key buckets of the column's range in input order (each bucket
 written in sequence), then each bucket, a few tens of kB, is put in order by :func:`bucket_order`.
-On this project's machine a random access to memory costs 100-250 ns (a virtual machine's page
+On this project's machine a random access to memory costs 130-260 ns (a virtual machine's page
 walks, huge pages or not: docs/architecture.md), so one bucket pass over millions of keys, each
 written to its own place, and a gather of each row in sorted order are what a build pays for; the two
 levels write every row to one of ~2000 places filled in turn and read it back from the cache. On

@@ -510,7 +510,10 @@ def _releasing_the_gil():
     import numba.pycc.compiler as pycc_compiler
 
     nogil = {k.py_func for k in _KERNELS if k.options.get("nogil")}
-    plain = pycc_compiler.compile_extra
+    plain = getattr(pycc_compiler, "compile_extra", None)
+    if plain is None:  # a numba whose compiler is laid out otherwise: built as it is (holding the GIL)
+        yield
+        return
 
     def compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kwargs):
         if func in nogil:

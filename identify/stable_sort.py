@@ -117,8 +117,10 @@ def sort_rows(data, kcol, order, rows):
     for i in range(n):
         lo = min(lo, data[i, kcol])
         hi = max(hi, data[i, kcol])
-    nc = max(1, n // COARSE_KEYS) if hi > lo else 1
-    scale = nc / (hi - lo) if hi > lo else 0.0
+    nc, scale = 1, 0.0  # one value: one bucket
+    if hi > lo:
+        nc = max(1, n // COARSE_KEYS)
+        scale = nc / (hi - lo)
     ends = np.zeros(nc + 1, np.int64)
     for i in range(n):
         ends[_bucket(data[i, kcol], lo, scale, nc) + 1] += 1

@@ -5,7 +5,7 @@ a whole identification of a frame needs besides (issue 13). The stages' kernels 
 declared with :func:`njit` (in place of ``numba.njit``), which returns a :class:`Kernel`:
 
 - when an ahead-of-time build of the kernels exists (``python -m startrack.app.kernels``, which writes
-  one extension module under :func:`kernels_dir`; see :func:`build`) and was built from the
+  one extension module under :func:`kernels_dir`; see :func:`startrack.compiled_build.build`) and was built from the
   same kernel sources, numba, numpy, Python and CPU, a call whose argument types the build holds runs
   the built code, and numba is never imported;
 - otherwise (no build, another argument type, ``STARTRACK_JIT=1``), numba is imported, every kernel
@@ -25,7 +25,6 @@ switching to numba replaces every :class:`Kernel` in the modules' globals by its
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -175,6 +174,8 @@ def kernels_dir() -> Path:
 #: the module whose ``workload()`` a build runs to learn its argument types (part of the stamp: a build made
 #: before the workload grew lacks the types it added, and set-up's ``--if-stale`` then builds again)
 WORKLOAD_MODULE = "startrack.app.kernels"
+BUILD_MODULE = "startrack.compiled_build"
+"""The module that compiles the build (:mod:`startrack.compiled_build`): its source is stamped too."""
 
 
 def _stamp(modules=None) -> str:
@@ -192,6 +193,7 @@ def _stamp(modules=None) -> str:
     files = {name: _module_file(name) for name in names}
     files[__name__] = __file__
     files[WORKLOAD_MODULE] = _module_file(WORKLOAD_MODULE)  # the types a build holds are its workload's
+    files[BUILD_MODULE] = _module_file(BUILD_MODULE)  # how it compiles them (e.g. releasing the GIL)
     for name in sorted(files):
         h.update(name.encode())
         h.update(Path(files[name]).read_bytes() if files[name] else b"<missing>")
@@ -453,149 +455,4 @@ def record_signatures() -> None:
 
 # ---- the build ----------------------------------------------------------------------------------------
 #: attributes whose use in a kernel's source means BLAS/LAPACK (``np.linalg.*``, ``np.dot``, ``a.dot(b)``)
-_LINALG_NAMES = frozenset({"linalg", "dot", "vdot"})
-
-
-def _calls_linalg(kernel: Kernel, seen: set | None = None) -> bool:
-    """Whether ``kernel``'s source, or that of a kernel it calls by name, uses BLAS/LAPACK: ``np.linalg``,
-    ``np.dot``/``vdot``/``.dot`` or the ``@`` operator (read from the source: a build's compiled code
-    keeps no inspectable IR). A kernel missed here only takes the usual import of ``scipy.linalg``."""
-    import ast
-    import inspect
-    import textwrap
-
-    seen = set() if seen is None else seen
-    if id(kernel) in seen:
-        return False
-    seen.add(id(kernel))
-    try:
-        tree = ast.parse(textwrap.dedent(inspect.getsource(kernel.py_func)))
-    except (OSError, TypeError, SyntaxError):
-        return True  # no source to read: assume it does (the modules are then loaded before its first call)
-    by_func = {k.py_func: k for k in _KERNELS}
-    names = kernel.py_func.__globals__
-    for node in ast.walk(tree):
-        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.MatMult):
-            return True
-        if isinstance(node, ast.Attribute) and node.attr in _LINALG_NAMES:
-            return True
-        if isinstance(node, ast.Name) and node.id != kernel.__name__:
-            value = names.get(node.id)  # a Kernel, or its dispatcher once numba took over
-            callee = value if isinstance(value, Kernel) else by_func.get(getattr(value, "py_func", None))
-            if callee is not None and _calls_linalg(callee, seen):
-                return True
-    return False
-
-
-def _numba_type(key: str):
-    """The numba type a key of :func:`_type_key` names."""
-    from numba.core import types
-
-    if "[" not in key:
-        return types.boolean if key == "bool" else getattr(types, key)
-    name, rest = key[:-1].split("[")
-    dtype = types.boolean if name == "bool" else getattr(types, name)
-    ndim = int("".join(c for c in rest if c.isdigit()))
-    layout = next(c for c in rest if c in "CFA")
-    return types.Array(dtype, ndim, layout, readonly="r" in rest, aligned="u" not in rest)
-
-
-@contextlib.contextmanager
-def _releasing_the_gil():
-    """numba's ahead-of-time compiler (``numba.pycc``) wraps every export in a wrapper that holds the GIL:
-    within this block, the wrappers of the kernels declared ``nogil=True`` release it around the compiled
-    call, as their numba dispatchers do. Without it, a kernel running in one thread stops every other
-    Python thread of the process (the database builds overlap their sorts with writing the cache file:
-    docs/architecture.md)."""
-    import numba.pycc.compiler as pycc_compiler
-
-    nogil = {k.py_func for k in _KERNELS if k.options.get("nogil")}
-    plain = getattr(pycc_compiler, "compile_extra", None)
-    if plain is None:  # a numba whose compiler is laid out otherwise: built as it is (holding the GIL)
-        yield
-        return
-
-    def compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kwargs):
-        if func in nogil:
-            flags = flags.copy()
-            flags.release_gil = True
-        return plain(typingctx, targetctx, func, args, return_type, flags, *rest, **kwargs)
-
-    pycc_compiler.compile_extra = compile_extra
-    try:
-        yield
-    finally:
-        pycc_compiler.compile_extra = plain
-
-
-def build(workload=None, verbose: bool = True) -> Path:
-    """Compile every kernel ahead of time for the argument types met (needs numba and a C compiler).
-
-    The types are those the kernels meet while ``workload()`` runs (when given; the application's
-    is :func:`startrack.app.kernels.workload`) and those of ``signatures.json``. Writes
-    ``startrack_kernels_<stamp>.so`` and ``build.json`` (the stamp and the exports) into
-    :func:`kernels_dir` and returns the module's path.
-    """
-    import tempfile
-
-    from numba.pycc import CC
-
-    _kernel_modules()
-    _switch_to_numba()
-    if workload is not None:
-        workload()
-    d = kernels_dir()
-    d.mkdir(parents=True, exist_ok=True)
-    known = json.loads((d / "signatures.json").read_text()) if (d / "signatures.json").exists() else {}
-    seen = _signatures()
-    cc = CC(_MODULE)
-    cc.target_cpu = "host"  # numba's own compilations target the host too
-    cc.verbose = False
-    exports: dict[str, dict[str, str]] = {}
-    linalg: list[str] = []
-    stale = 0
-    for k in _KERNELS:
-        met = set(seen.get(k.export_name, []))
-        keys = sorted(met | set(known.get(k.export_name, [])))
-        uses_linalg = bool(keys) and _calls_linalg(k)
-        for i, key in enumerate(keys):
-            try:
-                args = tuple(_numba_type(x) for x in key.split(","))
-                k._dispatcher.compile(args)
-                sig = next(o.signature for o in k._dispatcher.overloads.values() if tuple(o.signature.args) == args)
-            except Exception as exc:  # noqa: BLE001 - a type numba cannot compile: calls of it compile
-                if key not in met:  # recorded by an older version of the kernel: forget it
-                    stale += 1
-                    known[k.export_name].remove(key)
-                elif verbose:
-                    print(f"skipped {k.export_name}({key}): {type(exc).__name__}", file=sys.stderr)
-                continue
-            export = f"{k.export_name}__{i}"
-            cc.export(export, sig)(k.py_func)
-            exports.setdefault(k.export_name, {})[key] = export
-            if uses_linalg:
-                linalg.append(export)
-    if stale:
-        (d / "signatures.json").write_text(json.dumps(known, indent=1, sort_keys=True))
-        if verbose:
-            print(f"startrack: {stale} recorded argument type(s) the current kernels no longer take were dropped")
-    modules = _stamped_modules()
-    stamp = _stamp(modules)
-    with tempfile.TemporaryDirectory(prefix="startrack_kernels_") as tmp, _releasing_the_gil():
-        cc.output_dir = tmp
-        cc.output_file = f"{_MODULE}_{stamp}.so"
-        cc.compile()
-        target = d / cc.output_file
-        os.replace(Path(tmp) / cc.output_file, target)
-    for old in d.glob(f"{_MODULE}_*.so"):
-        if old != target:
-            old.unlink(missing_ok=True)
-    meta = {"stamp": stamp, "modules": modules, "file": target.name, "exports": exports, "linalg": linalg}
-    (d / "build.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
-    if verbose:
-        n = sum(len(v) for v in exports.values())
-        print(f"startrack: {n} kernel signatures of {len(exports)} kernels compiled into {target}")
-    return target
-
-
-__all__ = ["Kernel", "njit", "build", "kernels_dir", "record_signatures", "KERNEL_MODULES"]
+__all__ = ["Kernel", "njit", "kernels_dir", "record_signatures", "KERNEL_MODULES", "BUILD_MODULE"]

@@ -74,7 +74,7 @@ print(json.dumps({"numba": "numba" in sys.modules, "s": s.tolist(), "e": e.tolis
 _BUILD = (
     _CALL
     + """
-from startrack.compiled import build
+from startrack.compiled_build import build
 build(workload=None, verbose=False)
 """
 )
@@ -173,16 +173,16 @@ def test_cython_lapack_loads_without_scipy_linalg(tmp_path):
 def test_kernels_calling_blas_or_lapack_are_found_in_their_source():
     """The build marks the kernels whose source (or a kernel they call) uses np.linalg, np.dot or ``@``:
     before their first call scipy's Cython LAPACK is loaded alone; a centroid-only process loads no scipy."""
-    from startrack import compiled
+    from startrack import compiled, compiled_build
     from startrack.identify import kvector, pyramid_kernels
 
     compiled._kernel_modules()
-    assert compiled._calls_linalg(pyramid_kernels._wahba_fit)  # np.linalg.svd
-    assert not compiled._calls_linalg(kvector.kvector_bounds_many)
-    calls = {k.__module__ for k in compiled._KERNELS if compiled._calls_linalg(k)}
+    assert compiled_build._calls_linalg(pyramid_kernels._wahba_fit)  # np.linalg.svd
+    assert not compiled_build._calls_linalg(kvector.kvector_bounds_many)
+    calls = {k.__module__ for k in compiled._KERNELS if compiled_build._calls_linalg(k)}
     assert not {m for m in calls if m.startswith("startrack.centroid")}
-    assert compiled._calls_linalg(_outer_kernel)  # through the kernel it calls
-    assert not compiled._calls_linalg(_plain_kernel)
+    assert compiled_build._calls_linalg(_outer_kernel)  # through the kernel it calls
+    assert not compiled_build._calls_linalg(_plain_kernel)
 
 
 def _inner(a):

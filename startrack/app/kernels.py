@@ -122,7 +122,8 @@ def _database_build() -> None:
 
 def main(argv=None) -> int:
     """Build the kernels; ``--if-stale``: only when no current build exists (what set-up runs)."""
-    from startrack.compiled import build, build_is_current
+    from startrack.compiled import build_is_current
+    from startrack.compiled_build import build
 
     argv = list(sys.argv[1:] if argv is None else argv)
     unknown = [a for a in argv if a != "--if-stale"]

@@ -7,7 +7,10 @@ linearly on the sphere to the requested epoch. Star ids are HIP numbers.
 
 The parsed catalogue is cached on disk (``$STARTRACK_CACHE_DIR`` or
 ``~/.cache/startrack``) keyed by the source file's size and modification time
-and the cache format version; a corrupt or stale cache is rebuilt.
+and the cache format version; a corrupt or stale cache is rebuilt. So is each
+catalogue :func:`load_catalog` cuts from it (one file per magnitude limit and epoch:
+the cut and the proper-motion propagation cost a process ~45 ms for a solver's three
+catalogues, reading them back ~5 ms).
 """
 
 from __future__ import annotations
@@ -20,9 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from startrack.geometry import RAD_PER_MAS, east_north, radec_to_vectors, vectors_to_radec
-from startrack.io_util import atomic_write_npz, cache_dir
+from startrack.io_util import atomic_write_npz, cache_dir, notice
 
 CACHE_VERSION = 2
+#: the format of a cut catalogue's cache file (``catalog-KEY.npz``: :func:`load_catalog`'s arrays)
+CUT_CACHE_VERSION = 1
 HIP2_EPOCH_JYEAR = 1991.25
 
 # whitespace-split field indices (0-based) in hip2.dat (ESA I/311 ReadMe: HIP, Sn, So, Nc, RArad, DErad,
@@ -221,6 +226,38 @@ def load_raw_catalog(source: Path | None = None, use_cache: bool = True) -> dict
     return raw
 
 
+def raw_magnitudes(source: Path | None = None, use_cache: bool = True) -> np.ndarray:
+    """``load_raw_catalog(source, use_cache)["mag"]`` (read-only), read alone from a valid cache file.
+
+    The magnitudes are an eighth of the cache file: a process that finds its catalogues cut already
+    (:func:`load_catalog`) reads them without the rest (~2 ms instead of ~25 ms).
+    """
+    path = Path(source) if source is not None else catalog_source_path()
+    cache_file = cache_dir() / f"hip2-{_source_key(path)}.npz"
+    if use_cache:
+        try:
+            st = cache_file.stat()
+            stamp = (str(cache_file), st.st_size, st.st_mtime_ns, st.st_ino)
+            if stamp in _RAW_MEMO:
+                return _RAW_MEMO[stamp]["mag"]
+            if stamp in _MAG_MEMO:
+                return _MAG_MEMO[stamp]
+            with np.load(cache_file, allow_pickle=False) as z:
+                mag = z["mag"] if int(z["version"]) == CACHE_VERSION else None
+        except Exception:  # absent or corrupt: load_raw_catalog parses (and caches) the source
+            mag = None
+        if mag is not None and mag.ndim == 1 and mag.dtype == np.float64:
+            mag.flags.writeable = False
+            _MAG_MEMO.clear()
+            _MAG_MEMO[stamp] = mag
+            return mag
+    return load_raw_catalog(path, use_cache)["mag"]
+
+
+#: the magnitudes :func:`raw_magnitudes` read alone last, by the cache file's stamp (as ``_RAW_MEMO``)
+_MAG_MEMO: dict = {}
+
+
 _RAW_NAMES = ("hip", "ra_rad", "dec_rad", "pmra_masyr", "pmdec_masyr", "mag", "b_v")
 #: the cache file last read in this process: (path, size, mtime, inode) → its arrays (read-only)
 _RAW_MEMO: dict = {}
@@ -279,14 +316,20 @@ def load_catalog(
         raise ValueError(f"mag_limit must be a finite magnitude, got {mag_limit!r}")
     if not (1000.0 <= epoch_jyear <= 3000.0):
         raise ValueError(f"epoch_jyear must be a Julian year between 1000 and 3000, got {epoch_jyear!r}")
-    raw = load_raw_catalog(source, use_cache)
+    path = Path(source) if source is not None else catalog_source_path()
+    cut_file = _cut_cache_file(path, mag_limit, epoch_jyear)
+    if use_cache:
+        cat = _read_cut_cache(cut_file, mag_limit, epoch_jyear)
+        if cat is not None:
+            return cat
+    raw = load_raw_catalog(path, use_cache)
     keep = raw["mag"] <= mag_limit
     order = np.lexsort((raw["hip"][keep], raw["mag"][keep]))
     sel = {k: v[keep][order] for k, v in raw.items()}
     ra, dec = propagate_proper_motion(
         sel["ra_rad"], sel["dec_rad"], sel["pmra_masyr"], sel["pmdec_masyr"], epoch_jyear - HIP2_EPOCH_JYEAR
     )
-    return Catalog(
+    cat = Catalog(
         hip=sel["hip"],
         ra_rad=ra,
         dec_rad=dec,
@@ -296,6 +339,46 @@ def load_catalog(
         mag_limit=float(mag_limit),
         b_v=sel["b_v"],
     )
+    if use_cache:
+        arrays = {n: np.ascontiguousarray(getattr(cat, n)) for n in _CUT_NAMES}
+        try:
+            atomic_write_npz(cut_file, version=np.int64(CUT_CACHE_VERSION), **arrays)
+        except OSError as exc:  # a read-only or full cache folder: the catalogue is cut again next time
+            notice(f"could not write the cache file {cut_file} ({exc}); it will be cut again next time")
+    return cat
+
+
+_CUT_NAMES = ("hip", "ra_rad", "dec_rad", "mag", "vectors_icrs", "b_v")
+
+
+def _cut_cache_file(path: Path, mag_limit: float, epoch_jyear: float) -> Path:
+    """The cache file of :func:`load_catalog`'s cut of the source ``path`` (its key: the raw cache's, the limit
+    and the epoch, as exact floats, and the format)."""
+    text = f"{_source_key(path)}|{float(mag_limit)!r}|{float(epoch_jyear)!r}|c{CUT_CACHE_VERSION}"
+    return cache_dir() / f"catalog-{hashlib.sha1(text.encode()).hexdigest()[:16]}.npz"
+
+
+def _read_cut_cache(cut_file: Path, mag_limit: float, epoch_jyear: float) -> Catalog | None:
+    """The catalogue of a valid cut cache file, its arrays as written (None when absent, corrupt or of another
+    format); the file is marked used (:func:`startrack.cachedir.touch`)."""
+    from startrack.cachedir import touch
+
+    try:
+        with np.load(cut_file, allow_pickle=False) as z:
+            if int(z["version"]) != CUT_CACHE_VERSION:
+                return None
+            a = {n: z[n] for n in _CUT_NAMES}
+    except Exception:  # absent or corrupt: cut again (and rewritten)
+        return None
+    n = a["hip"].shape
+    if (
+        len(n) != 1
+        or a["vectors_icrs"].shape != (*n, 3)
+        or any(a[k].shape != n for k in _CUT_NAMES if k != "vectors_icrs")
+    ):
+        return None
+    touch(cut_file)
+    return Catalog(**a, epoch_jyear=float(epoch_jyear), mag_limit=float(mag_limit))
 
 
 def catalog_key(catalog: Catalog) -> str:
@@ -310,6 +393,7 @@ __all__ = [
     "Catalog",
     "load_catalog",
     "load_raw_catalog",
+    "raw_magnitudes",
     "radec_to_vectors",
     "vectors_to_radec",
     "propagate_proper_motion",

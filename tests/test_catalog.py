@@ -127,3 +127,81 @@ def test_cached_catalogue_is_read_once_and_shared_read_only(tmp_path, monkeypatc
     (f,) = tmp_path.glob("hip2-*.npz")
     cat.atomic_write_npz(f, version=np.int64(cat.CACHE_VERSION), **{k: v[:10] for k, v in first.items()})
     assert cat.load_raw_catalog()["hip"].size == 10  # a changed file is read again
+
+
+def _catalogue_arrays(c):
+    return {n: getattr(c, n) for n in ("hip", "ra_rad", "dec_rad", "mag", "vectors_icrs", "b_v")}
+
+
+def test_cut_catalogue_from_its_cache_equals_the_cut(tmp_path, monkeypatch):
+    """A catalogue read back from its cache file holds the bytes of the one cut from the raw catalogue; each limit
+    and epoch has its own file; a corrupt or truncated file is cut again and rewritten."""
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    built = load_catalog(5.5, 2025.0)  # cut, then written
+    (f,) = tmp_path.glob("catalog-*.npz")
+    fresh = load_catalog(5.5, 2025.0, use_cache=False)
+    read = load_catalog(5.5, 2025.0)
+    for c in (built, read):
+        assert c.mag_limit == 5.5 and c.epoch_jyear == 2025.0
+        for name, a in _catalogue_arrays(c).items():
+            b = getattr(fresh, name)
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
+    other = load_catalog(5.5, 2000.0)  # another epoch: another file, other positions
+    assert len(list(tmp_path.glob("catalog-*.npz"))) == 2
+    assert np.array_equal(other.hip, read.hip) and not np.array_equal(other.vectors_icrs, read.vectors_icrs)
+    assert len(load_catalog(4.0)) == len(load_catalog(4.0, use_cache=False)) < len(read)
+    assert len(list(tmp_path.glob("catalog-*.npz"))) == 3
+    for bad in (b"not a zip file", None):
+        if bad is None:  # a valid archive whose arrays disagree in length
+            arrays = {**_catalogue_arrays(fresh), "hip": fresh.hip[:3]}
+            cat.atomic_write_npz(f, version=np.int64(cat.CUT_CACHE_VERSION), **arrays)
+        else:
+            f.write_bytes(bad)
+        again = load_catalog(5.5, 2025.0)
+        assert again.vectors_icrs.tobytes() == fresh.vectors_icrs.tobytes()
+        assert load_catalog(5.5, 2025.0).hip.size == fresh.hip.size  # rewritten valid
+
+
+def test_cut_catalogue_in_a_read_only_cache_folder(tmp_path, monkeypatch, capsys):
+    """A cache folder that refuses writes: the catalogue is still cut (a notice says the file was not written)."""
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    cat.load_raw_catalog()  # the raw cache, written while the folder was writable
+
+    def refuse(*a, **k):
+        raise PermissionError(13, "Read-only file system")
+
+    monkeypatch.setattr("startrack.io_util.tempfile.mkstemp", refuse)
+    c = load_catalog(4.5)
+    assert c.hip.size == len(load_catalog(4.5, use_cache=False))
+    assert "could not write the cache file" in capsys.readouterr().err
+    assert not list(tmp_path.glob("catalog-*.npz"))
+
+
+def test_raw_magnitudes_are_the_raw_catalogues(tmp_path, monkeypatch):
+    """Read alone from the cache, from the memo, or parsed when the cache is absent: ``load_raw_catalog()["mag"]``."""
+    monkeypatch.setenv("STARTRACK_CACHE_DIR", str(tmp_path))
+    mags = cat.raw_magnitudes()  # no cache yet: parsed (and cached)
+    ref = cat.load_raw_catalog(use_cache=False)["mag"]
+    assert mags.tobytes() == ref.tobytes() and mags.size == 117955
+    cat._RAW_MEMO.clear()
+    alone = cat.raw_magnitudes()  # read alone from the file
+    assert alone.tobytes() == ref.tobytes() and not alone.flags.writeable
+    assert cat.raw_magnitudes() is alone
+    (f,) = tmp_path.glob("hip2-*.npz")
+    f.write_bytes(b"corrupt")
+    assert cat.raw_magnitudes().tobytes() == ref.tobytes()  # parsed again
+
+
+def test_default_mag_limit_is_the_sorted_magnitudes_element():
+    """The limit at which the field holds the stated stars on average: element n_sky of the sorted magnitudes
+    (a brute-force sort beside the partition), rounded to 0.05 mag and clipped."""
+    from startrack.app.solver_config import default_mag_limit
+    from startrack.camera import Camera
+
+    mags = np.sort(cat.load_raw_catalog()["mag"])
+    for f_px, stars in ((1500.0, 22.0), (3000.0, 12.0), (800.0, 22.0)):
+        cam = Camera.pinhole(f_px, 1024, 1024)
+        fov = cam.fov_deg()
+        n_sky = stars * 4 * np.pi / (np.radians(fov["horizontal"]) * np.radians(fov["vertical"]))
+        want = round(float(np.clip(np.round(mags[int(min(n_sky, mags.size - 1))] / 0.05) * 0.05, 4.0, 8.0)), 2)
+        assert default_mag_limit(cam, stars_per_fov=stars) == want

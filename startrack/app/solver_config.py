@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from startrack.camera import Camera
-from startrack.catalog import load_raw_catalog
+from startrack.catalog import raw_magnitudes
 
 METHODS = ("auto", "pyramid", "ndsia")
 
@@ -24,8 +24,9 @@ def default_mag_limit(camera: Camera, stars_per_fov: float = 22.0, lo: float = 4
     fov = camera.fov_deg()
     solid_sr = np.radians(fov["horizontal"]) * np.radians(fov["vertical"])
     n_sky = stars_per_fov * 4 * np.pi / solid_sr
-    mags = np.sort(load_raw_catalog()["mag"])
-    mag = mags[int(min(n_sky, mags.size - 1))]
+    mags = raw_magnitudes()
+    k = int(min(n_sky, mags.size - 1))
+    mag = np.partition(mags, k)[k]  # element k of the sorted magnitudes, without sorting them all
     return round(float(np.clip(np.round(mag / 0.05) * 0.05, lo, hi)), 2)
 
 

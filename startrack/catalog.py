@@ -26,7 +26,8 @@ from startrack.geometry import RAD_PER_MAS, east_north, radec_to_vectors, vector
 from startrack.io_util import atomic_write_npz, cache_dir, notice
 
 CACHE_VERSION = 2
-#: the format of a cut catalogue's cache file (``catalog-KEY.npz``: :func:`load_catalog`'s arrays)
+#: the format of a cut catalogue's cache file (``catalog-KEY.npz``: :func:`load_catalog`'s arrays); part of
+#: the file's key: raise it when the cut or :func:`propagate_proper_motion` changes what they compute
 CUT_CACHE_VERSION = 1
 HIP2_EPOCH_JYEAR = 1991.25
 
@@ -229,8 +230,8 @@ def load_raw_catalog(source: Path | None = None, use_cache: bool = True) -> dict
 def raw_magnitudes(source: Path | None = None, use_cache: bool = True) -> np.ndarray:
     """``load_raw_catalog(source, use_cache)["mag"]`` (read-only), read alone from a valid cache file.
 
-    The magnitudes are an eighth of the cache file: a process that finds its catalogues cut already
-    (:func:`load_catalog`) reads them without the rest (~2 ms instead of ~25 ms).
+    The magnitudes are one of the cache file's seven columns: a process that finds its catalogues cut
+    already (:func:`load_catalog`) reads them without the rest (~2 ms instead of ~25 ms).
     """
     path = Path(source) if source is not None else catalog_source_path()
     cache_file = cache_dir() / f"hip2-{_source_key(path)}.npz"

@@ -30,6 +30,8 @@ CACHE_VERSION = 2
 #: the file's key: raise it when the cut or :func:`propagate_proper_motion` changes what they compute
 CUT_CACHE_VERSION = 1
 HIP2_EPOCH_JYEAR = 1991.25
+#: HIP numbers below this are looked up in a table (``Catalog._hip_table``; Hipparcos ends at 120,404)
+HIP_TABLE_MAX = 1 << 21
 
 # whitespace-split field indices (0-based) in hip2.dat (ESA I/311 ReadMe: HIP, Sn, So, Nc, RArad, DErad,
 # Plx, pmRA, pmDE, 5 errors, Ntr, F2, F1, var, ic, Hpmag, e_Hpmag, sHp, VA, B-V, e_B-V, V-I, UW...);
@@ -89,6 +91,22 @@ class Catalog:
     def _hip_order(self) -> np.ndarray:
         return np.argsort(self.hip, kind="stable")
 
+    @cached_property
+    def _hip_table(self) -> np.ndarray | None:
+        """``table[h]``: the first row of HIP number ``h`` (int32, -1 where none), for HIP numbers in
+        ``[0, HIP_TABLE_MAX)``; None for a catalogue with a number outside (then :meth:`rows_of` searches).
+
+        One look-up a star where the sorted search reads ~13 scattered entries of the catalogue's
+        order, each a cache miss once the catalogue is out of the cache (a frame's identification looks up
+        its stars ~10 times: ~0.3 ms of cache misses on this project's machine, docs/architecture.md)."""
+        h = self.hip
+        if h.size == 0 or h.dtype.kind not in "iu" or int(h.min()) < 0 or int(h.max()) >= HIP_TABLE_MAX:
+            return None
+        table = np.full(int(h.max()) + 1, -1, np.int64)
+        first = np.unique(h, return_index=True)[1]  # the lowest row of a HIP number given twice
+        table[h[first]] = first
+        return table
+
     def rows_of(self, hip) -> np.ndarray:
         """Rows (M,) of HIP numbers (M,) (or a scalar, giving (1,)).
 
@@ -104,9 +122,16 @@ class Catalog:
             if hip.size:
                 raise KeyError(f"HIP {_some(hip)} not in this (empty) catalogue")
             return np.zeros(0, np.int64)
-        idx = np.clip(np.searchsorted(self.hip, hip, sorter=self._hip_order), 0, self.hip.size - 1)
-        rows = self._hip_order[idx]
-        missing = self.hip[rows] != hip
+        table = self._hip_table
+        if table is not None and hip.size and int(hip.min()) >= 0 and int(hip.max()) < table.size:
+            rows = table[hip]
+            if int(rows.min()) >= 0:  # all present: a few array calls (this runs ~10 times a frame)
+                return rows
+            missing = rows < 0
+        else:
+            idx = np.clip(np.searchsorted(self.hip, hip, sorter=self._hip_order), 0, self.hip.size - 1)
+            rows = self._hip_order[idx]
+            missing = self.hip[rows] != hip
         if np.any(missing):
             raise KeyError(f"HIP {_some(hip[missing])} not in this catalogue (mag <= {self.mag_limit})")
         return rows

@@ -90,6 +90,34 @@ def test_rows_of_matches_a_scan_and_rejects_unknown_hip():
     assert np.array_equal(i, np.arange(5)) and c.tree is c.tree
 
 
+def _hand_catalog(hip):
+    hip = np.asarray(hip, np.int64)
+    n = hip.size
+    v = np.tile([0.0, 0.0, 1.0], (n, 1))
+    return cat.Catalog(hip, np.zeros(n), np.zeros(n), np.arange(n, dtype=float), v, 2000.0, 9.0)
+
+
+@pytest.mark.parametrize(
+    "hip",
+    [
+        [5, 3, 9, 3, 0, 120404],  # a HIP number twice (its first row), 0, the last Hipparcos number
+        [7, -4, 2],  # a negative number: no table, the sorted search
+        [11, cat.HIP_TABLE_MAX, 3],  # beyond the table's range: the sorted search
+    ],
+)
+def test_rows_of_table_and_search_agree_with_a_scan(hip):
+    """The table look-up (HIP numbers in [0, HIP_TABLE_MAX)) and the sorted search give a scan's first row of
+    each number; absent numbers (negative, beyond the largest, between) are named in the KeyError."""
+    c = _hand_catalog(hip)
+    assert (c._hip_table is not None) == (min(hip) >= 0 and max(hip) < cat.HIP_TABLE_MAX)
+    ask = np.array(hip[::-1] + hip[:2])
+    assert np.array_equal(c.rows_of(ask), [hip.index(h) for h in ask])
+    assert c.rows_of(ask).dtype == np.int64 and c.rows_of([]).shape == (0,)
+    for absent in (-1, 1, max(hip) + 1, 10**12):
+        with pytest.raises(KeyError, match=rf"HIP \[{absent}\]"):
+            c.rows_of([hip[0], absent])
+
+
 def test_vectors_of_matches_rows_and_names_missing_hip():
     c = load_catalog(4.0)
     hips = np.random.default_rng(1).choice(c.hip, 20)

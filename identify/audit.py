@@ -12,8 +12,12 @@ from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.result import Identification
 
 
-def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float | None = None):
+def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float | None = None, grid=None):
     """``(chord distances (N, k), rows (N, k))`` of the ``k`` catalogue vectors nearest each of ``w`` (N, 3).
+
+    ``grid``: a :class:`~startrack.identify.sky_grid.SkyGrid` of ``vectors_icrs`` (the same array): the
+    directions whose ``k`` nearest lie within its band height are answered from the cells around them
+    (:func:`~startrack.identify.sky_grid.nearest_in_grid`: the same rows and distances), the rest as below.
 
     What ``cKDTree(vectors_icrs).query(w, k)`` returns, without a tree (scipy.spatial costs ~0.25 s to
     import and the deep catalogue's tree more to build, in every process): the stars of a cone around
@@ -31,6 +35,16 @@ def nearest_stars(w, vectors_icrs, k: int = 3, margin_rad: float | None = None):
     n, k = w.shape[0], min(k, v.shape[0])
     if n == 0 or k == 0:
         return np.zeros((n, k)), np.zeros((n, k), np.int64)
+    if grid is not None:
+        if grid.source is not vectors_icrs:
+            raise ValueError("grid must be built from vectors_icrs (the same array)")
+        from startrack.identify.sky_grid import nearest_in_grid
+
+        d, j, found = nearest_in_grid(grid, w, k)
+        if not found.all():  # a sparse patch of sky: those directions by the scan
+            rest = np.flatnonzero(~found)
+            d[rest], j[rest] = nearest_stars(w[rest], v, k, margin_rad)
+        return d, j
     if margin_rad is None:
         margin_rad = min(3.0 * np.sqrt(4.0 * k / v.shape[0]), np.pi)  # k stars per π r² of 4π sr
     axis = w.sum(axis=0)
@@ -193,6 +207,7 @@ def audit_identifications(
     catalog: Catalog,
     flux=None,
     photometric_margin_mag: float = 1.0,
+    deep_grid=None,
 ) -> int:
     """Withdraw identifications that a fainter catalogue star explains better (in place).
 
@@ -215,6 +230,8 @@ def audit_identifications(
     worse stars than the frame's, is not that star. The attitude is refitted to
     the stars that remain. Returns how many were withdrawn (``ident.info``:
     ``audit_withdrawn``, and ``audit_residual_outliers`` of them for the residual).
+    ``deep_grid``: a :class:`~startrack.identify.sky_grid.SkyGrid` of ``deep.vectors_icrs`` (the
+    neighbours looked up around each star instead of in the frame's cone; the same answer).
     """
     sel = np.flatnonzero(ident.hip >= 0)
     if sel.size == 0:
@@ -229,7 +246,7 @@ def audit_identifications(
     # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
     from startrack.identify.audit_kernels import _competitors
 
-    d, j = nearest_stars(w, deep.vectors_icrs, k=3)
+    d, j = nearest_stars(w, deep.vectors_icrs, k=3, grid=deep_grid)
     other_closer = _competitors(
         np.ascontiguousarray(w),
         np.ascontiguousarray(catalog.vectors_icrs[rows], dtype=np.float64),

@@ -193,3 +193,100 @@ def _loo_max_px(q, p):
         ry = q[i, 1] - qmy - (ar * dy + ai * dx)
         worst = max(worst, np.hypot(rx, ry) / max(1.0 - h, 1e-12))
     return worst
+
+
+@njit(cache=True, nogil=True)
+def _nearest_in_grid(w, v, rows, cell_start, band_first, band_cells, h, rho, d_out, j_out, found):
+    """The ``k`` nearest stars of each direction among the cells of a :class:`~startrack.identify.sky_grid.SkyGrid`
+    within ``rho`` of it.
+
+    Parameters
+    ----------
+    w : (N, 3) float
+        Directions (ICRS; unit up to rounding).
+    v, rows, cell_start, band_first, band_cells, h
+        The grid (:class:`~startrack.identify.sky_grid.SkyGrid`'s arrays and band height, rad).
+    rho : float
+        Radius (rad) of the cap read around each direction, < π/2.
+    d_out, j_out : (N, k) float, int64, out
+        As :func:`_nearest_in_cone` gives them (chord distances nearest first; rows of the grid's source,
+        equal dot products the lower row first), where ``found``.
+    found : (N,) bool, out
+        True where the ``k`` nearest all lie within ``rho``: every star of the cap was read (the cells of
+        its declination range and of the cap's right-ascension half-width ``asin(sin ρ / cos δ)``, with a
+        margin for rounding), so no star outside can be nearer. False elsewhere (outputs undefined).
+    """
+    n = w.shape[0]
+    k = d_out.shape[1]
+    n_bands = band_first.shape[0]
+    half_pi = 0.5 * np.pi
+    two_pi = 2.0 * np.pi
+    slack = 1e-9
+    sin_rho = np.sin(rho)
+    cos_rho = np.cos(rho)
+    top = np.empty(k)
+    rid = np.empty(k, np.int64)
+    pos = np.empty(k, np.int64)
+    for a in range(n):
+        wx, wy, wz = w[a, 0], w[a, 1], w[a, 2]
+        norm = np.sqrt(wx * wx + wy * wy + wz * wz)
+        if not norm > 0:
+            found[a] = False
+            continue
+        dec = np.arcsin(min(max(wz / norm, -1.0), 1.0))
+        ra = np.arctan2(wy, wx)
+        if ra < 0.0:
+            ra += two_pi
+        lo, hi = dec - rho - slack, dec + rho + slack
+        full = lo <= -half_pi or hi >= half_pi or np.cos(dec) <= sin_rho
+        da = np.pi if full else np.arcsin(min(sin_rho / np.cos(dec), 1.0)) + slack
+        b0 = max(0, int(np.floor((lo + half_pi) / h)))
+        b1 = min(n_bands - 1, int(np.floor((hi + half_pi) / h)))
+        for t in range(k):
+            top[t] = -np.inf
+            rid[t] = -1
+        got = 0
+        for b in range(b0, b1 + 1):
+            nc = band_cells[b]
+            if full or 2.0 * da >= two_pi:
+                c0, span = 0, nc
+            else:
+                width = two_pi / nc
+                c0 = int(np.floor((ra - da) / width))
+                span = min(int(np.floor((ra + da) / width)) - c0 + 1, nc)
+            for s in range(span):
+                c = (c0 + s) % nc
+                g = band_first[b] + c
+                for r in range(cell_start[g], cell_start[g + 1]):
+                    cdot = wx * v[r, 0] + wy * v[r, 1] + wz * v[r, 2]
+                    row = rows[r]
+                    got += 1
+                    # ranked by dot product, equal ones by the lower row (the scan's order)
+                    if not (cdot > top[k - 1] or (cdot == top[k - 1] and row < rid[k - 1])):
+                        continue
+                    t = k - 1
+                    while t > 0 and (cdot > top[t - 1] or (cdot == top[t - 1] and row < rid[t - 1])):
+                        top[t] = top[t - 1]
+                        rid[t] = rid[t - 1]
+                        pos[t] = pos[t - 1]
+                        t -= 1
+                    top[t] = cdot
+                    rid[t] = row
+                    pos[t] = r
+        # inside the cap (a margin for the dot product's rounding): no star outside it can rank before
+        found[a] = got >= k and top[k - 1] >= norm * cos_rho + 1e-12
+        if not found[a]:
+            continue
+        for t in range(k):  # chord distances as _nearest_in_cone computes them, then its stable insertion sort
+            r = pos[t]
+            dx = wx - v[r, 0]
+            dy = wy - v[r, 1]
+            dz = wz - v[r, 2]
+            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            s = t
+            while s > 0 and dist < d_out[a, s - 1]:
+                d_out[a, s] = d_out[a, s - 1]
+                j_out[a, s] = j_out[a, s - 1]
+                s -= 1
+            d_out[a, s] = dist
+            j_out[a, s] = rid[t]

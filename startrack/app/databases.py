@@ -172,6 +172,13 @@ class DatabaseStore:
         key = ("catalog", round(float(mag_limit), 6), float(epoch_jyear))
         return self.get(key, lambda: load_catalog(mag_limit, epoch_jyear))
 
+    def sky_grid(self, mag_limit: float, epoch_jyear: float):
+        """The :class:`~startrack.identify.sky_grid.SkyGrid` of :meth:`catalog`'s stars (built once, ~3 ms)."""
+        from startrack.identify.sky_grid import build_sky_grid
+
+        key = ("sky_grid", round(float(mag_limit), 6), float(epoch_jyear))
+        return self.get(key, lambda: build_sky_grid(self.catalog(mag_limit, epoch_jyear).vectors_icrs))
+
     def pyramid(self, catalog: Catalog, max_angle_deg: float):
         """The Pyramid pair database of ``catalog`` up to ``max_angle_deg`` (disk-cached).
 

@@ -125,6 +125,11 @@ class Solver:
         """Stars 2.5 mag fainter than the databases', for the ambiguity audit."""
         return self.databases.catalog(self.mag_limit + 2.5, self.config.epoch_jyear)
 
+    @property
+    def deep_grid(self):
+        """The sky grid of :attr:`deep_catalog` (:mod:`startrack.identify.sky_grid`: the audit's look-ups)."""
+        return self.databases.sky_grid(self.mag_limit + 2.5, self.config.epoch_jyear)
+
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
         return self.catalog.vectors_of(hip)
@@ -470,7 +475,8 @@ class Solver:
                 n_sigma=self.config.n_sigma,
                 field=field,
             )
-        audit_identifications(x, y, ident, cam, self.deep_catalog, self.match_catalog, flux=flux)
+        deep, grid = self.deep_catalog, self.deep_grid
+        audit_identifications(x, y, ident, cam, deep, self.match_catalog, flux=flux, deep_grid=grid)
         return self.match_catalog if self.config.extend else self.catalog
 
     def acceptance_of(self, x_px, y_px, ident, n_trials: int, catalog: Catalog, velocity_kms=None, field=None):

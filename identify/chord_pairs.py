@@ -20,6 +20,10 @@ from startrack.compiled import njit
 SWEEP_MAX_CHECKS = 2e8
 """A sweep that would test more pairs than this (~0.8 s here, about what the k-d tree and its import take)
 goes to the k-d tree."""
+GRID_MIN_STARS = 1000
+"""Catalogues of at least this many stars, searched for chords of angle below π/4, read the cells of a sky
+grid (:mod:`startrack.identify.sky_grid`) around each star instead of its z band: ~9 θ² of sky instead of
+~4π θ (θ the chord's angle), 5-10 times fewer pairs tested for a camera's database (the same pairs)."""
 
 
 @njit(cache=True, nogil=True)
@@ -65,16 +69,57 @@ def chord_pairs(vectors, chord: float) -> np.ndarray:
         from scipy.spatial import cKDTree
 
         return cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+    chord2 = chord * chord
+    theta = 2.0 * np.arcsin(min(chord / 2.0, 1.0))  # the chord's angle
+    if n >= GRID_MIN_STARS and theta < np.pi / 4:
+        from startrack.identify.sky_grid import build_sky_grid
+        from startrack.identify.sky_grid_kernels import _grid_pairs
+
+        grid = build_sky_grid(v, band_height_rad=max(theta, 1e-6))
+        rho = theta * (1.0 + 1e-9) + 1e-12  # every pair within the chord, rounding aside
+        arrays = (grid.vectors, grid.rows, grid.cell_start, grid.band_first, grid.band_cells, grid.band_height_rad)
+        return _filled(lambda out: _grid_pairs(*arrays, rho, chord2, out), n, chord2)
     order = np.argsort(v[:, 2], kind="stable")
     vz = np.ascontiguousarray(v[order])
-    chord2 = chord * chord
+    return _filled(lambda out: _sweep(vz, order, chord2, out), n, chord2)
+
+
+@njit(cache=True, nogil=True)
+def pair_angle_terms(v, rows, num, den):  # pragma: no cover - compiled
+    """The arguments of :func:`startrack.geometry.angle_between_rad` for the pairs ``rows`` (P, 2) of unit
+    vectors ``v`` (N, 3): ``num`` = ``|a × b|`` and ``den`` = ``a · b`` (P,), the products, sums and square
+    root in numpy's order (``np.cross``, then ``np.linalg.norm`` and ``np.sum`` over the last axis), so that
+    ``np.arctan2(num, den)`` is that function's value, bit for bit, without its (P, 3) temporaries."""
+    for p in range(rows.shape[0]):
+        i = rows[p, 0]
+        j = rows[p, 1]
+        a0, a1, a2 = v[i, 0], v[i, 1], v[i, 2]
+        b0, b1, b2 = v[j, 0], v[j, 1], v[j, 2]
+        c0 = a1 * b2 - a2 * b1
+        c1 = a2 * b0 - a0 * b2
+        c2 = a0 * b1 - a1 * b0
+        s = 0.0
+        s += c0 * c0
+        s += c1 * c1
+        s += c2 * c2
+        num[p] = np.sqrt(s)
+        d = 0.0
+        d += a0 * b0
+        d += a1 * b1
+        d += a2 * b2
+        den[p] = d
+
+
+def _filled(search, n: int, chord2: float) -> np.ndarray:
+    """The pairs ``search(out)`` writes (it returns how many there are), ``out`` sized for a uniform sky and
+    sized again for all when the sky is clustered."""
     # a spherical cap of chord c is c²/4 of the sky: ~n² c² / 8 pairs on a uniform one (room for more)
     out = np.empty((int(1.5 * n * n * min(chord2, 4.0) / 8.0) + 1024, 2), np.int64)
-    count = _sweep(vz, order, chord2, out)
+    count = search(out)
     if count > out.shape[0]:  # a clustered sky: once more, with room for all
         out = np.empty((count, 2), np.int64)
-        _sweep(vz, order, chord2, out)
+        search(out)
     return out[:count]
 
 
-__all__ = ["SWEEP_MAX_CHECKS", "chord_pairs"]
+__all__ = ["GRID_MIN_STARS", "SWEEP_MAX_CHECKS", "chord_pairs", "pair_angle_terms"]

@@ -26,7 +26,7 @@ from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
 from startrack.identify.cache import cached_arrays
-from startrack.identify.chord_pairs import chord_pairs
+from startrack.identify.chord_pairs import chord_pairs, pair_angle_terms
 from startrack.identify.kvector import KVector, kvector_of_sorted
 from startrack.identify.stable_sort import sorted_rows
 
@@ -97,17 +97,14 @@ def _check_angle(max_angle_deg) -> float:
     return ang
 
 
-_BLOCK = 1 << 17  # pairs per block of the angle computation: its temporaries stay small and reused
-
-
 def _angles_blocked(v, rows) -> np.ndarray:
-    """:func:`interstellar_angles_rad` of the pairs ``rows`` (P, 2), block by block (the same values:
-    each angle depends on its own pair only); fresh memory, not arithmetic, is what millions cost."""
-    out = np.empty(rows.shape[0])
-    for s in range(0, rows.shape[0], _BLOCK):
-        r = rows[s : s + _BLOCK]
-        out[s : s + _BLOCK] = interstellar_angles_rad(v[r[:, 0]], v[r[:, 1]])
-    return out
+    """:func:`interstellar_angles_rad` of the pairs ``rows`` (P, 2): its arguments compiled
+    (:func:`~startrack.identify.chord_pairs.pair_angle_terms`), numpy's ``arctan2`` on them in place (the
+    same values, bit for bit); fresh memory, not arithmetic, is what millions cost."""
+    num, den = np.empty(rows.shape[0]), np.empty(rows.shape[0])
+    if rows.shape[0]:
+        pair_angle_terms(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(rows, np.int32), num, den)
+    return np.arctan2(num, den, out=num)
 
 
 def _sorted_by_angle(rows, ang) -> tuple[np.ndarray, np.ndarray]:

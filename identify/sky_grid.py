@@ -89,7 +89,7 @@ def nearest_in_grid(grid: SkyGrid, w, k: int, radius_rad: float | None = None):
     ``grid.source`` where they lie within ``radius_rad`` of it (``found``), as
     :func:`startrack.identify.audit.nearest_stars` gives them (equal dot products: the lower row first);
     elsewhere undefined (``found`` False). Default radius: ``grid``'s band height."""
-    from startrack.identify.audit_kernels import _nearest_in_grid
+    from startrack.identify.sky_grid_kernels import _nearest_in_grid
 
     w = np.ascontiguousarray(np.asarray(w, float).reshape(-1, 3))
     rho = grid.band_height_rad if radius_rad is None else float(radius_rad)

@@ -273,6 +273,7 @@ KERNEL_MODULES = (
     "startrack.identify.pyramid_kernels",
     "startrack.identify.stable_sort",
     "startrack.identify.robust_kernels",
+    "startrack.identify.sky_grid_kernels",
     "startrack.identify.star_lists",
     "startrack.identify.triangle_kernels",
     "startrack.identify.verify_kernels",

@@ -5,14 +5,21 @@ import numpy as np
 import startrack.identify.pairs as pairs
 
 
-def test_blocked_angles_are_the_direct_ones(monkeypatch):
+def test_compiled_angles_are_the_direct_ones():
+    """The compiled arguments and numpy's arctan2: interstellar_angles_rad's values, bit for bit (int32 and
+    int64 rows, pairs of one star, antipodes and near neighbours, either order of a pair)."""
     rng = np.random.default_rng(0)
     v = rng.normal(size=(400, 3))
+    v[1] = -v[0]
+    v[3] = v[2] + 1e-9
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     rows = rng.integers(0, 400, size=(5000, 2))
-    monkeypatch.setattr(pairs, "_BLOCK", 777)  # several blocks and a short last one
-    got = pairs._angles_blocked(v, rows)
-    assert got.tobytes() == pairs.interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]).tobytes()
+    rows[:4] = [[0, 1], [2, 3], [5, 5], [3, 2]]
+    want = pairs.interstellar_angles_rad(v[rows[:, 0]], v[rows[:, 1]]).tobytes()
+    for r in (rows, rows.astype(np.int32)):
+        assert pairs._angles_blocked(v, r).tobytes() == want
+    assert pairs._angles_blocked(v, rows[:, ::-1]).tobytes() == want
+    assert pairs._angles_blocked(v, rows[:0]).shape == (0,)
 
 
 def test_sorted_by_angle_is_lexsort_with_ties():

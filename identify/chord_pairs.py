@@ -20,10 +20,11 @@ from startrack.compiled import njit
 SWEEP_MAX_CHECKS = 2e8
 """A sweep that would test more pairs than this (~0.8 s here, about what the k-d tree and its import take)
 goes to the k-d tree."""
-GRID_MIN_STARS = 1000
-"""Catalogues of at least this many stars, searched for chords of angle below π/4, read the cells of a sky
+GRID_MIN_CHECKS = 2e6
+"""A sweep that would test more pairs than this, for a chord of angle θ below π/4, reads the cells of a sky
 grid (:mod:`startrack.identify.sky_grid`) around each star instead of its z band: ~9 θ² of sky instead of
-~4π θ (θ the chord's angle), 5-10 times fewer pairs tested for a camera's database (the same pairs)."""
+~4π θ, 2-3 times faster for a camera's pairs (the same pairs); a smaller search (a close doubles' chord)
+costs less than the grid's making."""
 
 
 @njit(cache=True, nogil=True)
@@ -71,11 +72,12 @@ def chord_pairs(vectors, chord: float) -> np.ndarray:
         return cKDTree(v).query_pairs(chord, output_type="ndarray").astype(np.int64).reshape(-1, 2)
     chord2 = chord * chord
     theta = 2.0 * np.arcsin(min(chord / 2.0, 1.0))  # the chord's angle
-    if n >= GRID_MIN_STARS and theta < np.pi / 4:
+    if n * n * min(chord, 2.0) / 2.0 > GRID_MIN_CHECKS and theta < np.pi / 4:
         from startrack.identify.sky_grid import build_sky_grid
         from startrack.identify.sky_grid_kernels import _grid_pairs
 
-        grid = build_sky_grid(v, band_height_rad=max(theta, 1e-6))
+        # cells no smaller than one star's share of the sky: a tiny chord (the close doubles') reads a few
+        grid = build_sky_grid(v, band_height_rad=max(theta, np.sqrt(4.0 * np.pi / n)))
         rho = theta * (1.0 + 1e-9) + 1e-12  # every pair within the chord, rounding aside
         arrays = (grid.vectors, grid.rows, grid.cell_start, grid.band_first, grid.band_cells, grid.band_height_rad)
         return _filled(lambda out: _grid_pairs(*arrays, rho, chord2, out), n, chord2)
@@ -122,4 +124,4 @@ def _filled(search, n: int, chord2: float) -> np.ndarray:
     return out[:count]
 
 
-__all__ = ["GRID_MIN_STARS", "SWEEP_MAX_CHECKS", "chord_pairs", "pair_angle_terms"]
+__all__ = ["GRID_MIN_CHECKS", "SWEEP_MAX_CHECKS", "chord_pairs", "pair_angle_terms"]

@@ -32,15 +32,16 @@ def test_sweep_gives_the_k_d_trees_pairs(n, chord, clump):
     assert _as_set(got) == _as_set(want)
 
 
-@pytest.mark.parametrize(("n", "chord", "clump"), [(5000, 0.13, False), (3000, 0.25, True), (1200, 0.7, False)])
+@pytest.mark.parametrize(("n", "chord", "clump"), [(5000, 0.2, False), (3000, 0.5, True), (2500, 0.75, False)])
 def test_grid_and_sweep_give_the_same_pairs(n, chord, clump, monkeypatch):
-    """The sky grid's cells (catalogues of GRID_MIN_STARS or more) and the z-band sweep: the same pairs, each
+    """The sky grid's cells (searches of more than GRID_MIN_CHECKS pairs) and the z-band sweep: the same pairs, each
     once as (low, high), the k-d tree's; with stars at the poles and on RA 0 (cells' edges)."""
+    assert n * n * chord / 2 > cp.GRID_MIN_CHECKS and 2 * np.arcsin(chord / 2) < np.pi / 4  # the grid's searches
     v = _sky(n, n + 1, clump)
     v[-6:] = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [1, -1e-12, 0], [1, 1e-12, 0], [0.999, -0.01, 0.01]]
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     grid = cp.chord_pairs(v, chord)
-    monkeypatch.setattr(cp, "GRID_MIN_STARS", 10**9)
+    monkeypatch.setattr(cp, "GRID_MIN_CHECKS", 1e30)
     sweep = cp.chord_pairs(v, chord)
     assert np.all(grid[:, 0] < grid[:, 1]) and len(_as_set(grid)) == grid.shape[0]
     assert _as_set(grid) == _as_set(sweep) == _as_set(cKDTree(v).query_pairs(chord, output_type="ndarray"))

@@ -72,19 +72,26 @@ def _nearest_in_cone(w, v, axis, cos_cone, d_out, j_out):
                 j_out[a, t] = 0
             continue
         for t in range(k):  # the chord distances, then a stable insertion sort on them
-            r = row[a, t]
-            dx = w[a, 0] - v[r, 0]
-            dy = w[a, 1] - v[r, 1]
-            dz = w[a, 2] - v[r, 2]
-            d = np.sqrt(dx * dx + dy * dy + dz * dz)
-            s = t
-            while s > 0 and d < d_out[a, s - 1]:
-                d_out[a, s] = d_out[a, s - 1]
-                j_out[a, s] = j_out[a, s - 1]
-                s -= 1
-            d_out[a, s] = d
-            j_out[a, s] = r
+            _place_by_distance(w, a, v, row[a, t], row[a, t], t, d_out, j_out)
     return count
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _place_by_distance(w, a, v, r, label, t, d_out, j_out):
+    """Put the chord distance ``sqrt(dx² + dy² + dz²)`` of ``w[a]`` and ``v[r]`` (as ``np.linalg.norm``) in
+    ``d_out[a, :t + 1]``, sorted so far over ``:t``, after those it does not undercut (a stable insertion),
+    with ``label`` beside it in ``j_out``."""
+    dx = w[a, 0] - v[r, 0]
+    dy = w[a, 1] - v[r, 1]
+    dz = w[a, 2] - v[r, 2]
+    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+    s = t
+    while s > 0 and d < d_out[a, s - 1]:
+        d_out[a, s] = d_out[a, s - 1]
+        j_out[a, s] = j_out[a, s - 1]
+        s -= 1
+    d_out[a, s] = d
+    j_out[a, s] = label
 
 
 @njit(cache=True, nogil=True)

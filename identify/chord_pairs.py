@@ -33,7 +33,6 @@ def _sweep(vz, order, chord2, out):
     ``vz`` (N, 3) holds the stars in that order (ascending ``z``, read in sequence), ``order`` their rows.
     Written to ``out`` (P, 2) int64 while it has room; returns how many there are."""
     n = order.shape[0]
-    cap = out.shape[0]
     k = 0
     for a in range(n):
         xi, yi, zi = vz[a, 0], vz[a, 1], vz[a, 2]
@@ -41,18 +40,24 @@ def _sweep(vz, order, chord2, out):
             dz = vz[b, 2] - zi
             if dz * dz > chord2:  # sorted by z: every later star is farther in z alone
                 break
-            dx = vz[b, 0] - xi
-            dy = vz[b, 1] - yi
-            s = dx * dx
-            s += dy * dy
-            s += dz * dz
-            if s <= chord2:
-                if k < cap:
-                    i, j = order[a], order[b]
-                    out[k, 0] = min(i, j)
-                    out[k, 1] = max(i, j)
-                k += 1
+            i, j = order[a], order[b]
+            k = _keep_pair(vz[b, 0] - xi, vz[b, 1] - yi, dz, chord2, min(i, j), max(i, j), out, k)
     return k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _keep_pair(dx, dy, dz, chord2, i, j, out, count):
+    """Count the pair ``(i, j)`` (and write it to ``out`` while it has room) when its squared chord, summed
+    ``(dx² + dy²) + dz²`` as the k-d tree sums it, is at most ``chord2``; returns the count."""
+    s = dx * dx
+    s += dy * dy
+    s += dz * dz
+    if s <= chord2:
+        if count < out.shape[0]:
+            out[count, 0] = i
+            out[count, 1] = j
+        count += 1
+    return count
 
 
 def chord_pairs(vectors, chord: float) -> np.ndarray:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.audit_kernels import _place_by_distance
+from startrack.identify.chord_pairs import _keep_pair
 
 #: rad added to a cap's declination range and RA half-width: a star on a cell's edge, put in the cell beside
 #: by rounding, is still read
@@ -122,18 +124,7 @@ def _nearest_in_grid(w, v, rows, cell_start, band_first, band_cells, h, rho, d_o
             continue
         found[a] = True
         for t in range(k):  # chord distances as _nearest_in_cone computes them, then its stable insertion sort
-            r = pos[t]
-            dx = wx - v[r, 0]
-            dy = wy - v[r, 1]
-            dz = wz - v[r, 2]
-            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
-            s = t
-            while s > 0 and dist < d_out[a, s - 1]:
-                d_out[a, s] = d_out[a, s - 1]
-                j_out[a, s] = j_out[a, s - 1]
-                s -= 1
-            d_out[a, s] = dist
-            j_out[a, s] = rid[t]
+            _place_by_distance(w, a, v, pos[t], rid[t], t, d_out, j_out)
 
 
 @njit(cache=True, nogil=True)
@@ -142,7 +133,6 @@ def _grid_pairs(v, rows, cell_start, band_first, band_cells, h, rho, chord2, out
     ``(dx² + dy²) + dz²`` as :func:`startrack.identify.chord_pairs._sweep` sums it, is at most ``chord2``;
     ``rho`` (rad, < π/2) at least the angle of that chord. Written to ``out`` (P, 2) int64 while it has
     room; returns how many there are."""
-    cap = out.shape[0]
     runs = np.empty((2 * band_first.shape[0], 2), np.int64)
     count = 0
     for p in range(v.shape[0]):
@@ -153,15 +143,5 @@ def _grid_pairs(v, rows, cell_start, band_first, band_cells, h, rho, chord2, out
                 j = rows[r]
                 if j <= i:
                     continue
-                dx = v[r, 0] - x
-                dy = v[r, 1] - y
-                dz = v[r, 2] - z
-                s = dx * dx
-                s += dy * dy
-                s += dz * dz
-                if s <= chord2:
-                    if count < cap:
-                        out[count, 0] = i
-                        out[count, 1] = j
-                    count += 1
+                count = _keep_pair(v[r, 0] - x, v[r, 1] - y, v[r, 2] - z, chord2, i, j, out, count)
     return count

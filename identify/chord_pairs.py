@@ -1,7 +1,8 @@
 """Every pair of unit vectors within a chord distance: the database builds' neighbour search (issue 13).
 
-:func:`chord_pairs` gives what ``scipy.spatial.cKDTree(v).query_pairs(chord)`` gives, by a sweep in
-``z`` (compiled) for catalogues of the size a camera's databases hold: importing scipy.spatial costs
+:func:`chord_pairs` gives what ``scipy.spatial.cKDTree(v).query_pairs(chord)`` gives, from the cells of a
+sky grid around each star (:mod:`startrack.identify.sky_grid`), or for a small search by a sweep in ``z``
+(both compiled), for catalogues of the size a camera's databases hold: importing scipy.spatial costs
 0.2-0.55 s in a process that builds a database and needs it for nothing else (a cold set-up of the
 esa_tetra3 camera spent more on that import than on its Pyramid pairs). A pair is kept when its squared
 chord, summed as the k-d tree sums it (``(dx² + dy²) + dz²``), is at most ``chord²``: the k-d tree's own

@@ -93,12 +93,12 @@ class Catalog:
 
     @cached_property
     def _hip_table(self) -> np.ndarray | None:
-        """``table[h]``: the first row of HIP number ``h`` (int32, -1 where none), for HIP numbers in
+        """``table[h]``: the first row of HIP number ``h`` (int64, -1 where none), for HIP numbers in
         ``[0, HIP_TABLE_MAX)``; None for a catalogue with a number outside (then :meth:`rows_of` searches).
 
-        One look-up a star where the sorted search reads ~13 scattered entries of the catalogue's
-        order, each a cache miss once the catalogue is out of the cache (a frame's identification looks up
-        its stars ~10 times: ~0.3 ms of cache misses on this project's machine, docs/architecture.md)."""
+        A frame's identification looks its ~40 stars up ~10 times: by the table, a few array calls
+        (~16 µs each in a frame here) where the sorted search took ~36 µs (4 MB for all of Hipparcos;
+        ~1 MB for a camera's catalogue)."""
         h = self.hip
         if h.size == 0 or h.dtype.kind not in "iu" or int(h.min()) < 0 or int(h.max()) >= HIP_TABLE_MAX:
             return None

@@ -173,7 +173,8 @@ class DatabaseStore:
         return self.get(key, lambda: load_catalog(mag_limit, epoch_jyear))
 
     def sky_grid(self, mag_limit: float, epoch_jyear: float):
-        """The :class:`~startrack.identify.sky_grid.SkyGrid` of :meth:`catalog`'s stars (built once, ~3 ms)."""
+        """The :class:`~startrack.identify.sky_grid.SkyGrid` of :meth:`catalog`'s stars (built once: ~5 ms for
+        the audit's 31,000 stars)."""
         from startrack.identify.sky_grid import build_sky_grid
 
         key = ("sky_grid", round(float(mag_limit), 6), float(epoch_jyear))

@@ -97,8 +97,8 @@ class Catalog:
         ``[0, HIP_TABLE_MAX)``; None for a catalogue with a number outside (then :meth:`rows_of` searches).
 
         A frame's identification looks its ~40 stars up ~10 times: by the table, a few array calls
-        (~16 µs each in a frame here) where the sorted search took ~36 µs (4 MB for all of Hipparcos;
-        ~1 MB for a camera's catalogue)."""
+        (~16 µs each in a frame here) where the sorted search took ~36 µs; ~1 MB (HIP numbers run to
+        120,404)."""
         h = self.hip
         if h.size == 0 or h.dtype.kind not in "iu" or int(h.min()) < 0 or int(h.max()) >= HIP_TABLE_MAX:
             return None

@@ -19,7 +19,8 @@ def workload() -> None:
     the box filter and with a 5-px one: those kernels' types and a small frame's; float64 too, and tiny
     frames, and the background map alone), and as the 12-bit frame
     ``evaluate`` renders with its brightest stars saturated (the saturated stars' kernels); the same frames
-    identified from the files a user has (:func:`_file_frames`); a small triangle database built."""
+    identified from the files a user has (:func:`_file_frames`); what the sky grid leaves to the scans
+    (:func:`_grid_fallbacks`); a small triangle database built."""
     import numpy as np
 
     from startrack.app.solver import Solver, SolverConfig
@@ -53,7 +54,21 @@ def workload() -> None:
             bright = np.minimum(image.astype(np.float64) * 16, 4095)  # the brightest stars saturate
             extract_centroids(bright.astype(np.uint16))
             _file_frames(solver, bright)
+        _grid_fallbacks(solver)
     _database_build()
+
+
+def _grid_fallbacks(solver) -> None:
+    """What the frames' sky-grid look-ups leave to others: the audit's cone scan of the deep catalogue (a
+    direction the grid's cells do not answer) and the pair search of a catalogue big enough for the grid's
+    (the real sets' cameras; the paper camera's pairs are few enough for the sweep)."""
+    from startrack.catalog import load_catalog
+    from startrack.identify.audit import nearest_stars
+    from startrack.identify.chord_pairs import chord_pairs
+
+    deep = solver.deep_catalog.vectors_icrs
+    nearest_stars(deep[:40] * 1.0, deep, k=3)
+    chord_pairs(load_catalog(6.0).vectors_icrs, 0.2)
 
 
 def _file_frames(solver, image) -> None:

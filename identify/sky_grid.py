@@ -84,15 +84,14 @@ def build_sky_grid(vectors_icrs, band_height_rad: float | None = None) -> SkyGri
     return SkyGrid(source, np.ascontiguousarray(v[order]), order.astype(np.int64), start, first, cells, float(h))
 
 
-def nearest_in_grid(grid: SkyGrid, w, k: int, radius_rad: float | None = None):
+def nearest_in_grid(grid: SkyGrid, w, k: int):
     """``(chord distances (N, k), rows (N, k), found (N,) bool)``: each direction's ``k`` nearest stars of
-    ``grid.source`` where they lie within ``radius_rad`` of it (``found``), as
+    ``grid.source`` where they lie within ``grid``'s band height of it (``found``), as
     :func:`startrack.identify.audit.nearest_stars` gives them (equal dot products: the lower row first);
-    elsewhere undefined (``found`` False). Default radius: ``grid``'s band height."""
+    elsewhere undefined (``found`` False)."""
     from startrack.identify.sky_grid_kernels import _nearest_in_grid
 
     w = np.ascontiguousarray(np.asarray(w, float).reshape(-1, 3))
-    rho = grid.band_height_rad if radius_rad is None else float(radius_rad)
     n = w.shape[0]
     d, j, found = np.empty((n, k)), np.empty((n, k), np.int64), np.zeros(n, np.bool_)
     if n and k and grid.vectors.shape[0] >= k:
@@ -104,7 +103,7 @@ def nearest_in_grid(grid: SkyGrid, w, k: int, radius_rad: float | None = None):
             grid.band_first,
             grid.band_cells,
             float(grid.band_height_rad),
-            min(rho, np.pi / 2),
+            min(grid.band_height_rad, np.pi / 2),
             d,
             j,
             found,

@@ -263,19 +263,6 @@ def component_sums(img: np.ndarray, xs, ys, labels, use: np.ndarray, base: np.nd
     )
 
 
-@njit(cache=True, nogil=True)
-def _count_ratio_above_kernel(q, var0, m, a, c):  # pragma: no cover - compiled
-    n = 0
-    for k in range(q.size):
-        n += q[k] / (var0[k] + a * m[k]) > c
-    return n
-
-
-def count_ratio_above(q: np.ndarray, var0: np.ndarray, m: np.ndarray, a: float, c: float) -> int:
-    """``np.count_nonzero(q / (var0 + a * m) > c)`` of float64 arrays in one compiled pass (the same arithmetic)."""
-    return int(_count_ratio_above_kernel(q, var0, m, float(a), float(c)))
-
-
 def axis_sigmas(cxx, cyy, cxy):
     """Major and minor 1σ widths (px) of covariances (Cxx, Cyy, Cxy)."""
     tr = 0.5 * (cxx + cyy)
@@ -285,7 +272,6 @@ def axis_sigmas(cxx, cyy, cxy):
 
 __all__ = [
     "component_sums",
-    "count_ratio_above",
     "cut_windows",
     "centre_crop",
     "peak_fraction",

@@ -17,7 +17,7 @@ import numpy as np
 
 from startrack.centroid.background import BackgroundMap
 from startrack.centroid.detect import Components, Detections
-from startrack.centroid.measure import count_ratio_above
+from startrack.centroid.gain import estimate_gain_e_per_adu
 from startrack.centroid.saturated import SaturatedStars
 from startrack.centroid.stars import StarMeasurements
 
@@ -55,101 +55,6 @@ PIXEL_PHASE_RATE_PX2 = 8.9  #: 1/px²
 #: border (the truncated window pulls it inwards; rendered frames: 0.5–0.65 s at the border, 0.2 s at 0.7 s)
 EDGE_ERROR_PSF = 0.55
 EDGE_DECAY_PSF = 0.7
-_GAIN_STARS = 40  #: brightest clean stars whose pixels estimate the effective gain
-_GAIN_RADIUS_PX = 2  #: half-size of the (2r+1)² cores they contribute
-_CHI2_1_MEDIAN = 0.454936  #: median of the χ² distribution with 1 degree of freedom
-
-
-def _erf(x: np.ndarray) -> np.ndarray:
-    """erf (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7), without importing scipy.special."""
-    t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
-    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
-    return np.sign(x) * (1.0 - poly * np.exp(-x * x))
-
-
-def _pixel_gaussian(u_px: np.ndarray, s_px):
-    """Pixel-integrated 1-D Gaussian of σ ``s_px`` (px; a float or an array broadcasting with ``u_px``) at
-    pixel offsets ``u_px`` and its derivative in the centre."""
-    a, b = (u_px + 0.5) / (np.sqrt(2.0) * s_px), (u_px - 0.5) / (np.sqrt(2.0) * s_px)
-    val = 0.5 * (_erf(a) - _erf(b))
-    der = -(np.exp(-a * a) - np.exp(-b * b)) / (np.sqrt(2.0 * np.pi) * s_px)
-    return val, der
-
-
-def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, use) -> float | None:
-    """Effective gain (e⁻/ADU) from the scatter of the brightest clean stars' core pixels about a PSF model.
-
-    Each star's (2r+1)² core (r = ``_GAIN_RADIUS_PX``) is fitted by linear least squares with a
-    pixel-integrated Gaussian of the intrinsic σ (√(``psf_sigma_px``² − 1/12)) plus a constant:
-    amplitude, shifts in x and y, width change. Over all their pixels, the (mean-)leverage-corrected
-    squared residuals r² are compared with the background variance ``noise_adu``² plus
-    the model m: the inverse gain is where the pixels' r² / (σ_bg² + m/gain) has the χ²₁ median
-    (pixels with m above the background noise; the median keeps neighbours, hot pixels and misfits
-    out). A PSF that the Gaussian does not fit reads as extra shot noise (σ errs high). Returns None
-    when too few stars or no shot noise above the background is measured.
-
-    Parameters
-    ----------
-    image : (H, W) array, ADU.
-    x_px, y_px, noise_adu : (N,) float64
-        Centroids (px) and background noise per pixel (ADU) of the stars.
-    psf_sigma_px : float
-        Effective (pixel-sampled) PSF σ, px.
-    use : (N,) bool
-        Stars that may be used (unsaturated, unblended, away from the border).
-    """
-    idx = np.flatnonzero(use)[:_GAIN_STARS]
-    if idx.size < 5:
-        return None
-    r = _GAIN_RADIUS_PX
-    h, w = image.shape
-    xi, yi = np.rint(x_px[idx]).astype(int), np.rint(y_px[idx]).astype(int)
-    inside = (xi >= r) & (xi < w - r) & (yi >= r) & (yi < h - r)
-    idx, xi, yi = idx[inside], xi[inside], yi[inside]
-    if idx.size < 5:
-        return None
-    o = np.arange(-r, r + 1)
-    stamps = image[(yi[:, None] + o)[:, :, None], (xi[:, None] + o)[:, None, :]].astype(float)
-    s = float(np.sqrt(max(psf_sigma_px**2 - 1.0 / 12.0, 0.09)))
-    ux, uy = xi[:, None] + o - x_px[idx, None], yi[:, None] + o - y_px[idx, None]
-    # the four profiles (x and y, of σ s and 1.01 s) in one elementwise call: the same values
-    n0 = idx.size
-    s_col = np.repeat(np.array([s, s * 1.01]), 2 * n0)[:, None]
-    val, der = _pixel_gaussian(np.concatenate([ux, uy, ux, uy]), s_col)
-    px, py, px1, py1 = val[:n0], val[n0 : 2 * n0], val[2 * n0 : 3 * n0], val[3 * n0 :]
-    dpx, dpy = der[:n0], der[n0 : 2 * n0]
-    ps = (px1[:, None, :] * py1[:, :, None]) - (px[:, None, :] * py[:, :, None])
-    cols = [px[:, None, :] * py[:, :, None], dpx[:, None, :] * py[:, :, None], px[:, None, :] * dpy[:, :, None], ps]
-    n, k = idx.size, (2 * r + 1) ** 2
-    design = np.stack([c.reshape(n, k) for c in cols] + [np.ones((n, k))], axis=2)  # (n, k, 5)
-    d = stamps.reshape(n, k)
-    normal = np.einsum("nkp,nkq->npq", design, design)
-    coef = np.linalg.solve(normal, np.einsum("nkp,nk->np", design, d)[..., None])[..., 0]
-    model = design[..., 0] * coef[:, :1]
-    resid = d - np.einsum("nkp,np->nk", design, coef)
-    # squared residuals, corrected by the mean leverage p/k of the fit
-    q = (resid**2 / (1.0 - design.shape[2] / k)).ravel()
-    var0, m = (np.broadcast_to(noise_adu[idx, None] ** 2, resid.shape).ravel(), np.maximum(model, 0.0).ravel())
-    keep = m > np.sqrt(var0)  # pixels where the star's light is at least the background noise
-    if np.count_nonzero(keep) < 25:
-        return None
-    q, var0, m = (np.ascontiguousarray(a, float) for a in (q[keep], var0[keep], m[keep]))
-    half = q.size // 2
-
-    def median_ratio_above(a: float) -> bool:
-        """Whether the median (element ``half`` in order) of r² / (σ_bg² + a·m) exceeds the χ²₁ median:
-        it does when more than ``q.size - half - 1`` ratios do (a count, not a partition; compiled)."""
-        return count_ratio_above(q, var0, m, a, _CHI2_1_MEDIAN) >= q.size - half
-
-    # the inverse gain a (ADU per e⁻) at which r² / (σ_bg² + a·m) has the χ²₁ median: robust against
-    # neighbours, hot pixels and the odd misfit star; bisection on log a (to 0.1 %)
-    lo, hi = np.log(1e-6), np.log(1e3)
-    if not median_ratio_above(np.exp(lo)):
-        return None  # no shot noise measured above the background's
-    for _ in range(15):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if median_ratio_above(np.exp(mid)) else (lo, mid)
-    return float(np.exp(-0.5 * (lo + hi)))
 
 
 def centroid_sigma_px(

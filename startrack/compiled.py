@@ -257,6 +257,7 @@ KERNEL_MODULES = (
     "startrack.calibrate.frame_fit_kernels",
     "startrack.centroid.background",
     "startrack.centroid.detect",
+    "startrack.centroid.gain",
     "startrack.centroid.measure",
     "startrack.centroid.row_sort",
     "startrack.centroid.saturated",

@@ -25,36 +25,57 @@ LOG10_FLOOR = -300.0
 _LOG10_E = 1.0 / math.log(10.0)
 
 
-@njit(cache=True, nogil=True)
-def _log_sf(kk, nn, pp, out):
-    """``out[i] = log P(X >= k_i)``, X ~ Binomial(n_i, p_i) (natural log; 0 < p < 1, 1 <= k <= n).
+@njit(cache=True, nogil=True, inline="always")
+def _log_sf(k, n, p):
+    """log P(X >= k), X ~ Binomial(n, p) (natural log; 0 < p < 1, 1 <= k <= n integers).
 
     The first term from :func:`math.lgamma`, the next ones by their ratio
     ``(n − j) p / ((j + 1)(1 − p))``, summed relative to the first (rescaled before overflow)
     until a term below 1e-17 of the sum once the terms fall: the rest is smaller still.
     """
-    for i in range(kk.size):
-        k, n, p = kk[i], nn[i], pp[i]
-        log_first = (
-            math.lgamma(n + 1.0)
-            - math.lgamma(k + 1.0)
-            - math.lgamma(n - k + 1.0)
-            + k * math.log(p)
-            + (n - k) * math.log1p(-p)
-        )
-        odds = p / (1.0 - p)
-        total, term, offset = 1.0, 1.0, 0.0
-        for j in range(k, n):
-            ratio = (n - j) * odds / (j + 1.0)
-            term *= ratio
-            total += term
-            if ratio < 1.0 and term < 1e-17 * total:
-                break
-            if total > 1e250:
-                total *= 1e-250
-                term *= 1e-250
-                offset += 250.0 * math.log(10.0)
-        out[i] = log_first + math.log(total) + offset
+    log_first = (
+        math.lgamma(n + 1.0)
+        - math.lgamma(k + 1.0)
+        - math.lgamma(n - k + 1.0)
+        + k * math.log(p)
+        + (n - k) * math.log1p(-p)
+    )
+    odds = p / (1.0 - p)
+    total, term, offset = 1.0, 1.0, 0.0
+    for j in range(k, n):
+        ratio = (n - j) * odds / (j + 1.0)
+        term *= ratio
+        total += term
+        if ratio < 1.0 and term < 1e-17 * total:
+            break
+        if total > 1e250:
+            total *= 1e-250
+            term *= 1e-250
+            offset += 250.0 * math.log(10.0)
+    return log_first + math.log(total) + offset
+
+
+@njit(cache=True, nogil=True)
+def _log10_sf_kernel(k, n, p, out):  # pragma: no cover - compiled
+    """``out[i] = log10 P(X >= k_i)`` of X ~ Binomial(n_i, p_i) as :func:`log10_binomial_sf` defines it
+    (p clipped to [0, 1]; certain 0, impossible the floor); False (``out`` unfinished) when a k or n
+    is not a finite integer or an n is negative."""
+    for i in range(k.size):
+        ki, ni, pi = k[i], n[i], p[i]
+        if not (np.isfinite(ki) and np.isfinite(ni)) or ki != np.floor(ki) or ni != np.floor(ni) or ni < 0:
+            return False
+        if pi < 0.0:
+            pi = 0.0
+        elif pi > 1.0:
+            pi = 1.0
+        if ki <= 0 or (pi >= 1.0 and ki <= ni):
+            out[i] = 0.0
+        elif ki <= ni and pi > 0:
+            v = _log_sf(np.int64(ki), np.int64(ni), pi) * _LOG10_E
+            out[i] = max(min(v, 0.0), LOG10_FLOOR)
+        else:  # k > n, p == 0 (or NaN)
+            out[i] = LOG10_FLOOR
+    return True
 
 
 def log10_binomial_sf(k, n, p) -> np.ndarray:
@@ -73,19 +94,13 @@ def log10_binomial_sf(k, n, p) -> np.ndarray:
         ``k <= 0`` gives 0 (certain), ``k > n`` or ``p == 0`` the floor :data:`LOG10_FLOOR`;
         every value is at least the floor and at most 0.
     """
-    k, n, p = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float), np.asarray(p, float))
-    p = np.clip(p, 0.0, 1.0)
-    if np.any((k != np.round(k)) | (n != np.round(n))) or np.any(n < 0):
+    k, n, p = (np.asarray(a, float) for a in (k, n, p))
+    if not k.shape == n.shape == p.shape:
+        k, n, p = np.broadcast_arrays(k, n, p)
+    out = np.empty(k.shape)
+    flat = [np.array(a, float).reshape(-1) for a in (k, n, p)]  # copies: writeable, C order (the built types)
+    if not _log10_sf_kernel(*flat, out.reshape(-1)):
         raise ValueError("k and n must be integers and n >= 0")
-    out = np.full(k.shape, LOG10_FLOOR)
-    certain = (k <= 0) | ((p >= 1.0) & (k <= n))
-    out[certain] = 0.0
-    live = ~certain & (k <= n) & (p > 0)
-    if not np.any(live):
-        return out
-    log_sf = np.empty(int(np.count_nonzero(live)))
-    _log_sf(k[live].astype(np.int64), n[live].astype(np.int64), np.ascontiguousarray(p[live]), log_sf)
-    out[live] = np.maximum(np.minimum(log_sf * _LOG10_E, 0.0), LOG10_FLOOR)
     return out
 
 

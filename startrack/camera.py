@@ -25,6 +25,21 @@ SUPPORTED_LENSMODELS = ("LENSMODEL_PINHOLE",) + tuple(_OPENCV_BY_NDIST.values())
 plate-scale, FOV and in-frame fits assume a pinhole with OPENCV distortion)."""
 
 
+_NUM_PARAMS: dict[str, int] = {}
+
+
+def _num_params(lensmodel: str) -> int:
+    """mrcal's intrinsics count of ``lensmodel`` (remembered: a frame's identification derives a camera
+    several times); ValueError for a model mrcal does not know."""
+    n = _NUM_PARAMS.get(lensmodel) if isinstance(lensmodel, str) else None
+    if n is None:
+        try:
+            n = _NUM_PARAMS[lensmodel] = int(mrcal.lensmodel_num_params(lensmodel))
+        except Exception as exc:
+            raise ValueError(f"unknown mrcal lens model {lensmodel!r}") from exc
+    return n
+
+
 @dataclass(frozen=True)
 class Camera:
     """An intrinsic camera model (no extrinsics).
@@ -51,13 +66,10 @@ class Camera:
 
     def __post_init__(self):
         intr = np.array(self.intrinsics, dtype=float).ravel()
-        try:
-            n = mrcal.lensmodel_num_params(self.lensmodel)
-        except Exception as exc:
-            raise ValueError(f"unknown mrcal lens model {self.lensmodel!r}") from exc
+        n = _num_params(self.lensmodel)
         if intr.size != n:
             raise ValueError(f"{self.lensmodel} takes {n} intrinsics, got {intr.size}")
-        if not np.all(np.isfinite(intr)):
+        if not np.isfinite(intr).all():
             raise ValueError(f"camera intrinsics must be finite, got {intr.tolist()}")
         if intr[0] <= 0 or intr[1] <= 0:
             raise ValueError(f"focal lengths fx, fy must be > 0 px, got {intr[0]}, {intr[1]}")

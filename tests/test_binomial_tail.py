@@ -50,6 +50,23 @@ def test_edges():
     assert log10_binomial_sf(200, 200, 1e-5)[()] == LOG10_FLOOR
     with pytest.raises(ValueError):
         log10_binomial_sf(1.5, 4, 0.1)
+    for k, n in [(2, -1), (2, np.inf), (np.nan, 4)]:
+        with pytest.raises(ValueError):
+            log10_binomial_sf(k, n, 0.1)
+    assert log10_binomial_sf(2, 4, np.nan)[()] == LOG10_FLOOR  # no probability: nothing certain
+    assert log10_binomial_sf(2, 4, [-0.5, 1.5]).tolist() == [LOG10_FLOOR, 0.0]  # p clipped to [0, 1]
+
+
+def test_broadcasting_and_read_only_inputs():
+    """k, n, p broadcast together; the elementwise answers are those of the scalar calls."""
+    k = np.arange(1, 7).reshape(2, 3)
+    p = np.array([1e-3, 1e-2, 0.2])
+    p.setflags(write=False)
+    out = log10_binomial_sf(k, 40, p)
+    assert out.shape == (2, 3)
+    for (i, j), v in np.ndenumerate(out):
+        assert v == log10_binomial_sf(int(k[i, j]), 40, float(p[j]))[()]
+        assert v == pytest.approx(_exact_log10_sf(int(k[i, j]), 40, float(p[j])), rel=1e-11)
 
 
 @pytest.mark.parametrize("dof", [1, 3, 10, 36, 400])

@@ -47,10 +47,22 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
         Stars that may be used (unsaturated, unblended, away from the border); the first
         :data:`GAIN_STARS` of them take part.
     """
+    cores = star_cores(image, x_px, y_px, noise_adu, psf_sigma_px, use)
+    if cores is None:
+        return None
+    found, lo, hi = _gain_bisection(*cores, CHI2_1_MEDIAN)
+    if not found:
+        return None
+    return float(np.exp(-0.5 * (lo + hi)))
+
+
+def star_cores(image, x_px, y_px, noise_adu, psf_sigma_px: float, use):
+    """The cores :func:`estimate_gain_e_per_adu` fits: ``(stamps (n, w²), ux (n, w), uy (n, w), noise (n,),
+    s)``, each star's (2r+1)² pixels (rows y, columns x), its columns' and rows' offsets from the centroid
+    (px), its background noise (ADU) and the intrinsic PSF σ (px); None when fewer than 5 of the first
+    :data:`GAIN_STARS` usable stars have their core inside the image."""
     x_px, y_px, noise_adu = (np.asarray(a, float) for a in (x_px, y_px, noise_adu))
     idx = np.flatnonzero(use)[:GAIN_STARS]
-    if idx.size < 5:
-        return None
     r = GAIN_RADIUS_PX
     h, w = np.shape(image)[:2]
     xi, yi = np.rint(x_px[idx]).astype(int), np.rint(y_px[idx]).astype(int)
@@ -63,12 +75,7 @@ def estimate_gain_e_per_adu(image, x_px, y_px, noise_adu, psf_sigma_px: float, u
     s = float(np.sqrt(max(psf_sigma_px**2 - 1.0 / 12.0, 0.09)))
     ux = np.ascontiguousarray(xi[:, None] + o - x_px[idx, None], float)
     uy = np.ascontiguousarray(yi[:, None] + o - y_px[idx, None], float)
-    found, lo, hi = _gain_bisection(
-        stamps.reshape(idx.size, -1), ux, uy, np.ascontiguousarray(noise_adu[idx]), s, CHI2_1_MEDIAN
-    )
-    if not found:
-        return None
-    return float(np.exp(-0.5 * (lo + hi)))
+    return stamps.reshape(idx.size, -1), ux, uy, np.ascontiguousarray(noise_adu[idx]), s
 
 
 @njit(cache=True, nogil=True)
@@ -213,4 +220,4 @@ def _gain_bisection(stamps, ux, uy, noise, s, c):  # pragma: no cover - compiled
     return True, lo, hi
 
 
-__all__ = ["estimate_gain_e_per_adu", "GAIN_STARS", "GAIN_RADIUS_PX", "CHI2_1_MEDIAN"]
+__all__ = ["estimate_gain_e_per_adu", "star_cores", "GAIN_STARS", "GAIN_RADIUS_PX", "CHI2_1_MEDIAN"]

@@ -21,6 +21,7 @@ from startrack.centroid.gain import (
     _erf,
     _solve_in_place,
     estimate_gain_e_per_adu,
+    star_cores,
 )
 
 
@@ -38,40 +39,32 @@ def _inputs(img):
 
 
 def _numpy_gain(image, x_px, y_px, noise_adu, psf_sigma_px, use):
-    """The estimator in numpy, array by array (an independent implementation of the same definition,
-    erf by the same Abramowitz & Stegun 7.1.26)."""
+    """The fits and the bisection in numpy, array by array, on the same cores (an independent implementation
+    of the same definition, erf by the same Abramowitz & Stegun 7.1.26)."""
 
     def erf(x):
         t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
         poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
         return np.sign(x) * (1.0 - poly * np.exp(-x * x))
 
-    idx = np.flatnonzero(use)[:GAIN_STARS]
-    r = GAIN_RADIUS_PX
-    h, w = image.shape
-    xi, yi = np.rint(x_px[idx]).astype(int), np.rint(y_px[idx]).astype(int)
-    inside = (xi >= r) & (xi < w - r) & (yi >= r) & (yi < h - r)
-    idx, xi, yi = idx[inside], xi[inside], yi[inside]
-    if idx.size < 5:
-        return None
-    o = np.arange(-r, r + 1)
-    d = image[(yi[:, None] + o)[:, :, None], (xi[:, None] + o)[:, None, :]].astype(float).reshape(idx.size, -1)
-    s = np.sqrt(max(psf_sigma_px**2 - 1.0 / 12.0, 0.09))
-
     def profile(u, sig):
         a, b = (u + 0.5) / (np.sqrt(2) * sig), (u - 0.5) / (np.sqrt(2) * sig)
         return 0.5 * (erf(a) - erf(b)), -(np.exp(-a * a) - np.exp(-b * b)) / (np.sqrt(2 * np.pi) * sig)
 
-    ux, uy = xi[:, None] + o - x_px[idx, None], yi[:, None] + o - y_px[idx, None]
+    cores = star_cores(image, x_px, y_px, noise_adu, psf_sigma_px, use)
+    if cores is None:
+        return None
+    d, ux, uy, noise, s = cores
+    n = d.shape[0]
     (px, dpx), (py, dpy) = profile(ux, s), profile(uy, s)
     px1, py1 = profile(ux, 1.01 * s)[0], profile(uy, 1.01 * s)[0]
-    outer = lambda a, b: (b[:, :, None] * a[:, None, :]).reshape(idx.size, -1)  # noqa: E731 - rows y, columns x
+    outer = lambda a, b: (b[:, :, None] * a[:, None, :]).reshape(n, -1)  # noqa: E731 - rows y, columns x
     g = outer(px, py)
     design = np.stack([g, outer(dpx, py), outer(px, dpy), outer(px1, py1) - g, np.ones_like(g)], axis=2)
     coef = np.array([np.linalg.solve(a.T @ a, a.T @ y) for a, y in zip(design, d)])
     resid = d - np.einsum("nkp,np->nk", design, coef)
     model = np.maximum(g * coef[:, :1], 0.0)
-    var0 = np.broadcast_to(noise_adu[idx, None] ** 2, model.shape)
+    var0 = np.broadcast_to(noise[:, None] ** 2, model.shape)
     keep = model > np.sqrt(var0)
     if np.count_nonzero(keep) < 25:
         return None
@@ -131,3 +124,18 @@ def test_solve_in_place_matches_numpy_and_reports_singular():
         np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
     singular = np.ones((5, 5))
     assert not _solve_in_place(singular, np.ones(5))
+
+
+def test_star_cores_are_the_first_usable_stars_pixels():
+    img, x, y, noise, psf, use = _inputs(_frame(2.0))
+    stamps, ux, uy, nz, s = star_cores(img, x, y, noise, psf, use)
+    first = np.flatnonzero(use)[:GAIN_STARS]
+    r = GAIN_RADIUS_PX
+    assert stamps.shape == (first.size, (2 * r + 1) ** 2)  # every core of this frame inside the image
+    for k, i in enumerate(first[:5]):
+        xi, yi = int(round(x[i])), int(round(y[i]))
+        np.testing.assert_array_equal(stamps[k], img[yi - r : yi + r + 1, xi - r : xi + r + 1].ravel())
+        np.testing.assert_allclose(ux[k], np.arange(xi - r, xi + r + 1) - x[i])
+        np.testing.assert_allclose(uy[k], np.arange(yi - r, yi + r + 1) - y[i])
+        assert nz[k] == noise[i]
+    assert s == pytest.approx(np.sqrt(psf**2 - 1 / 12))

@@ -81,12 +81,14 @@ build(workload=None, verbose=False)
 
 
 def _run(code, cache, **env):
+    # the kernels under ``cache`` only: a STARTRACK_KERNELS_DIR or STARTRACK_JIT of the user's would point elsewhere
+    base = {k: v for k, v in os.environ.items() if k not in ("STARTRACK_KERNELS_DIR", "STARTRACK_JIT")}
     out = subprocess.run(
         [sys.executable, "-c", code],
         capture_output=True,
         text=True,
         check=True,
-        env=dict(os.environ, STARTRACK_CACHE_DIR=str(cache), **env),
+        env=dict(base, STARTRACK_CACHE_DIR=str(cache), **env),
     )
     return json.loads(out.stdout.splitlines()[0])
 

@@ -90,13 +90,14 @@ def _erf(x):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _profile(u, s, val, der):  # pragma: no cover - compiled
     """Pixel-integrated 1-D Gaussian of σ ``s`` at offsets ``u`` (px) into ``val``, its derivative in the
-    centre into ``der``."""
+    centre into ``der`` (None: the values only)."""
     c = math.sqrt(2.0) * s
     d = math.sqrt(2.0 * math.pi) * s
     for j in range(u.size):
         a, b = (u[j] + 0.5) / c, (u[j] - 0.5) / c
         val[j] = 0.5 * (_erf(a) - _erf(b))
-        der[j] = -(math.exp(-a * a) - math.exp(-b * b)) / d
+        if der is not None:
+            der[j] = -(math.exp(-a * a) - math.exp(-b * b)) / d
 
 
 @njit(cache=True, nogil=True)
@@ -141,7 +142,7 @@ def _core_pixels(stamps, ux, uy, noise, s):  # pragma: no cover - compiled
     var0 = np.empty(n * k)
     m = np.empty(n * k)
     px, py, px1, py1 = np.empty(w), np.empty(w), np.empty(w), np.empty(w)
-    dpx, dpy, scratch = np.empty(w), np.empty(w), np.empty(w)
+    dpx, dpy = np.empty(w), np.empty(w)
     design = np.empty((k, 5))
     normal = np.empty((5, 5))
     coef = np.empty(5)
@@ -150,8 +151,8 @@ def _core_pixels(stamps, ux, uy, noise, s):  # pragma: no cover - compiled
     for i in range(n):
         _profile(ux[i], s, px, dpx)
         _profile(uy[i], s, py, dpy)
-        _profile(ux[i], 1.01 * s, px1, scratch)
-        _profile(uy[i], 1.01 * s, py1, scratch)
+        _profile(ux[i], 1.01 * s, px1, None)  # the widened copy's values only
+        _profile(uy[i], 1.01 * s, py1, None)
         for r in range(w):  # pixel r * w + c: row offset uy[r], column offset ux[c]
             for c in range(w):
                 row = r * w + c

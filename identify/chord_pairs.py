@@ -9,13 +9,17 @@ chord, summed as the k-d tree sums it (``(dx² + dy²) + dz²``), is at most ``c
 test of a pair of points. (A k-d tree also takes whole cells whose bound is within the radius without
 that test; the two can differ only for a pair whose squared chord is within rounding of ``chord²``, and
 the builds re-check every pair by its angle.) Larger searches, whose sweep would cost more than the
-import, go to the k-d tree.
+import, go to the k-d tree. The grid's stars are shared by the threads of a build
+(:func:`startrack.ahead.build_threads`), each finding the pairs of its part.
 """
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
+from startrack.ahead import build_threads, in_parallel
 from startrack.compiled import njit
 
 SWEEP_MAX_CHECKS = 2e8
@@ -86,7 +90,7 @@ def chord_pairs(vectors, chord: float) -> np.ndarray:
         grid = build_sky_grid(v, band_height_rad=max(theta, np.sqrt(4.0 * np.pi / n)))
         rho = theta * (1.0 + 1e-9) + 1e-12  # every pair within the chord, rounding aside
         arrays = (grid.vectors, grid.rows, grid.cell_start, grid.band_first, grid.band_cells, grid.band_height_rad)
-        return _filled(lambda out: _grid_pairs(*arrays, rho, chord2, out), n, chord2)
+        return _filled_in_parts(lambda p0, p1, out: _grid_pairs(*arrays, rho, chord2, p0, p1, out), n, chord2)
     order = np.argsort(v[:, 2], kind="stable")
     vz = np.ascontiguousarray(v[order])
     return _filled(lambda out: _sweep(vz, order, chord2, out), n, chord2)
@@ -128,6 +132,40 @@ def _filled(search, n: int, chord2: float) -> np.ndarray:
         out = np.empty((count, 2), np.int64)
         search(out)
     return out[:count]
+
+
+#: stars a thread's part of a grid search holds at least (a thread's start costs ~0.1 ms)
+PARALLEL_MIN_STARS = 4096
+
+
+def _filled_in_parts(search, n: int, chord2: float) -> np.ndarray:
+    """:func:`_filled` of a search over ``n`` positions cut in parts, one a thread
+    (:func:`startrack.ahead.build_threads`): ``search(p0, p1, out)`` writes the pairs of positions ``[p0, p1)``
+    and returns how many there are. The parts write to their own stretches of one buffer, sized as
+    :func:`_filled` sizes it (again for a part whose pairs did not fit), then put one after the other."""
+    parts = max(1, min(build_threads(), n // PARALLEL_MIN_STARS))
+    cuts = [n * k // parts for k in range(parts + 1)]
+    room = int(1.5 * n * n * min(chord2, 4.0) / 8.0 / parts) + 1024
+    out = np.empty((parts * room, 2), np.int64)
+
+    def part(k: int) -> tuple[int, np.ndarray | None]:
+        count = search(cuts[k], cuts[k + 1], out[k * room : (k + 1) * room])
+        if count <= room:
+            return count, None
+        extra = np.empty((count, 2), np.int64)  # a clustered sky: this part once more, into a buffer of its own
+        search(cuts[k], cuts[k + 1], extra)
+        return count, extra
+
+    done = in_parallel([partial(part, k) for k in range(parts)])
+    total = sum(c for c, _ in done)
+    if all(extra is None for _, extra in done):
+        w = done[0][0]
+        for k in range(1, parts):  # each part's pairs moved down after those before it (never past its own start)
+            c = done[k][0]
+            out[w : w + c] = out[k * room : k * room + c]
+            w += c
+        return out[:total]
+    return np.concatenate([out[k * room : k * room + c] if e is None else e for k, (c, e) in enumerate(done)])
 
 
 __all__ = ["GRID_MIN_CHECKS", "SWEEP_MAX_CHECKS", "chord_pairs", "pair_angle_terms"]

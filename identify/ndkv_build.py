@@ -12,8 +12,11 @@ gives them in one array. The queries are in :mod:`startrack.identify.ndkv`.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
+from startrack.ahead import build_threads, in_parallel
 from startrack.compiled import njit
 from startrack.identify.ndkv import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
 from startrack.identify.stable_sort import bucket_order, sorted_counts, sorted_rows
@@ -87,11 +90,20 @@ def dimension_pieces(data, d: int, n_bins: int, od=None, rows=None):
 
     def pieces():
         bufs = [np.empty((min(CHUNK, m), nd + 2), np.int32) for _ in range(2 if m > CHUNK else 1)]
+        threads = build_threads()
         for k, c0 in enumerate(range(0, m, CHUNK)):
             c1 = min(c0 + CHUNK, m)
             bits = bufs[k % len(bufs)][: c1 - c0]
             vals = bits.view(np.float32)
-            _entries_chunk(src, od, in_order, d, c0, c1, bits, vals)
+            blocks = -(-(c1 - c0) // BLOCK)  # the piece's blocks shared by the threads, whole
+            n = min(threads, blocks)
+            cuts = [min(c1, c0 + (blocks * p // n) * BLOCK) for p in range(n + 1)]
+            in_parallel(
+                [
+                    partial(_entries_chunk, src, od, in_order, d, a, b, bits[a - c0 : b - c0], vals[a - c0 : b - c0])
+                    for a, b in zip(cuts[:-1], cuts[1:])
+                ]
+            )
             fence_d[c0 >> FENCE_SHIFT : -(-c1 // FENCE)] = vals[:: 1 << FENCE_SHIFT, sd]
             yield bits
 

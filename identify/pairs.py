@@ -19,9 +19,11 @@ under a key of the catalogue's content and the angle.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
+from startrack.ahead import build_threads, in_parallel
 from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
@@ -100,11 +102,20 @@ def _check_angle(max_angle_deg) -> float:
 def _angles_blocked(v, rows) -> np.ndarray:
     """:func:`interstellar_angles_rad` of the pairs ``rows`` (P, 2): its arguments compiled
     (:func:`~startrack.identify.chord_pairs.pair_angle_terms`), numpy's ``arctan2`` on them in place (the
-    same values, bit for bit); fresh memory, not arithmetic, is what millions cost."""
-    num, den = np.empty(rows.shape[0]), np.empty(rows.shape[0])
-    if rows.shape[0]:
-        pair_angle_terms(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(rows, np.int32), num, den)
-    return np.arctan2(num, den, out=num)
+    same values, bit for bit, element by element), in parts shared by the threads of a build
+    (:func:`startrack.ahead.build_threads`); fresh memory, not arithmetic, is what millions cost."""
+    n = rows.shape[0]
+    num, den = np.empty(n), np.empty(n)
+    v, rows = np.ascontiguousarray(v, np.float64), np.ascontiguousarray(rows, np.int32)
+
+    def part(a: int, b: int) -> None:  # the kernel and numpy's arctan2 release the GIL: parts in threads
+        pair_angle_terms(v, rows[a:b], num[a:b], den[a:b])
+        np.arctan2(num[a:b], den[a:b], out=num[a:b])
+
+    parts = max(1, min(build_threads(), n // (1 << 17)))
+    cuts = [n * k // parts for k in range(parts + 1)]
+    in_parallel([partial(part, a, b) for a, b in zip(cuts[:-1], cuts[1:])])
+    return num
 
 
 def _sorted_by_angle(rows, ang) -> tuple[np.ndarray, np.ndarray]:
@@ -142,7 +153,8 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
     ang = _angles_blocked(v, rows)
     keep = ang <= max_rad
     rows, ang = rows[keep], ang[keep]
-    rows = np.sort(rows, axis=1)
+    if not bool(np.all(rows[:, 0] <= rows[:, 1])):  # chord_pairs gives (i, j), i < j: no sort of 3 million rows
+        rows = np.sort(rows, axis=1)
     rows, ang = _sorted_by_angle(rows, ang)  # by angle, ties by rows: deterministic
     kv = kvector_of_sorted(ang)  # its values are the angles, its order the identity: neither stored again
     return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(with_values=False)}

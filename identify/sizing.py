@@ -1,6 +1,7 @@
 """Size estimates of the identification databases, made before they are built (for memory planning).
 
-Counts come from a declination sweep (a k-d tree for a deep, wide one): the number of neighbours within
+Counts come from the sky grid's cells (a declination sweep for an angle of 45° or more, a k-d tree for a
+deep, wide one): the number of neighbours within
 the angle of a sample of at most ``sample`` stars (all of them when the
 catalogue is smaller, so that the estimate is then the exact pair count), so an
 estimate costs a fraction of a second even for the whole of Hipparcos-2.
@@ -38,10 +39,10 @@ TRIANGLE_BUILD_BYTES = 240
 DEFAULT_SAMPLE = 5000
 """Stars whose neighbours are counted (all stars of a smaller catalogue: the count is then exact)."""
 SWEEP_MAX_CHECKS = 5e7
-"""Counts whose declination sweep would test more (sampled star, star) pairs than this (~0.1 s) come from
-the catalogue's k-d tree (the same counts, and then faster); smaller ones by the sweep, without importing
-scipy.spatial (0.2-0.5 s in a process that needs it for nothing else: a cold set-up of a camera's
-databases, whose neighbour search is :mod:`startrack.identify.chord_pairs`)."""
+"""Counts of an angle of 45° or more (the sky grid's limit) whose declination sweep would test more (sampled
+star, star) pairs than this (~0.1 s) come from the catalogue's k-d tree (the same counts, and then faster);
+smaller ones by the sweep, without importing scipy.spatial (0.2-0.5 s in a process that needs it for nothing
+else: a cold set-up of a camera's databases, whose neighbour search is :mod:`startrack.identify.chord_pairs`)."""
 
 
 def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE) -> tuple[np.ndarray, float]:
@@ -56,7 +57,8 @@ def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE
     if n > sample:
         rows = np.sort(np.random.default_rng(0).choice(n, size=int(sample), replace=False))
     chord = 2.0 * np.sin(float(max_angle_rad) / 2.0) * (1.0 + 1e-9)
-    if rows.size * n * min(chord, 2.0) / 2.0 > SWEEP_MAX_CHECKS:  # ~ the pairs in the samples' z bands
+    by_grid = 2.0 * np.arcsin(min(chord / 2.0, 1.0)) < np.pi / 4  # (_count_within's test)
+    if not by_grid and rows.size * n * min(chord, 2.0) / 2.0 > SWEEP_MAX_CHECKS:  # ~ the pairs in the z bands
         d = catalog.tree.query_ball_point(catalog.vectors_icrs[rows], chord, return_length=True) - 1
     else:
         d = _count_within(np.asarray(catalog.vectors_icrs, float), rows, chord) - 1
@@ -66,13 +68,18 @@ def neighbour_counts(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE
 def _count_within(v, rows, chord: float, block: int = 256) -> np.ndarray:
     """Stars of ``v`` (N, 3) within chord distance ``chord`` of each ``v[rows]`` (themselves included).
 
-    What a k-d tree's ``query_ball_point(..., return_length=True)`` gives, by a sweep in declination:
-    the sampled stars in blocks of similar declination, each block against the band of stars whose
-    declination can be within the angle (scipy.spatial costs ~0.25 s to import in every process that
-    sizes a database, a cached one included).
+    What a k-d tree's ``query_ball_point(..., return_length=True)`` gives (scipy.spatial costs ~0.25 s to
+    import in every process that sizes a database, a cached one included): for an angle under 45° the
+    stars of the sky grid's cells within the angle of each sampled star (compiled:
+    :func:`~startrack.identify.sky_grid_kernels._grid_counts`; a camera's catalogue of 30,000 stars in
+    a few ms, where the sweep took 50 ms), else a sweep in declination, the sampled stars in blocks of
+    similar declination, each block against the band of stars whose declination can be within the
+    angle. Both count ``a·b >= 1 - chord²/2``.
     """
     angle = 2.0 * np.arcsin(min(chord / 2.0, 1.0))
     cos_lim = 1.0 - 0.5 * chord * chord  # |a - b| <= chord  <=>  a·b >= 1 - chord²/2 for unit vectors
+    if angle < np.pi / 4:
+        return _count_in_grid(v, np.asarray(rows), angle, cos_lim)
     order = np.argsort(v[:, 2], kind="stable")
     z_sorted = v[order, 2]
     v_sorted = v[order]
@@ -86,6 +93,30 @@ def _count_within(v, rows, chord: float, block: int = 256) -> np.ndarray:
         lo, hi = np.searchsorted(z_sorted, [z_lo - 1e-12, z_hi + 1e-12])
         counts[part] = np.count_nonzero(v_sorted[lo:hi] @ v[part].T >= cos_lim, axis=0)
     return counts[np.asarray(rows)]
+
+
+def _count_in_grid(v, rows, angle: float, cos_lim: float) -> np.ndarray:
+    """:func:`_count_within` by the sky grid (``angle`` < π/4, rad; ``cos_lim`` its cosine's test)."""
+    from startrack.identify.sky_grid import build_sky_grid
+    from startrack.identify.sky_grid_kernels import _grid_counts
+
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    # bands as high as the angle, cells no smaller than one star's share of the sky (as chord_pairs cuts them)
+    grid = build_sky_grid(v, band_height_rad=max(angle, np.sqrt(4.0 * np.pi / max(v.shape[0], 1))))
+    rho = angle * (1.0 + 1e-9) + 1e-12  # every star within the angle, rounding aside
+    out = np.empty(rows.size, np.int64)
+    _grid_counts(
+        np.ascontiguousarray(v[rows]),
+        grid.vectors,
+        grid.cell_start,
+        grid.band_first,
+        grid.band_cells,
+        grid.band_height_rad,
+        rho,
+        float(cos_lim),
+        out,
+    )
+    return out
 
 
 def estimate_pairs(catalog, max_angle_rad: float, sample: int = DEFAULT_SAMPLE) -> float:

@@ -1,5 +1,6 @@
 """Compiled (numba) kernels of :mod:`startrack.identify.sky_grid`: the cells of a spherical cap, the k nearest
-stars of directions (the audit's neighbours) and every pair of stars within a chord (the database builds').
+stars of directions (the audit's neighbours), every pair of stars within a chord (the database builds') and
+the stars within a chord of sampled stars (the builds' size estimates).
 
 A grid's cells of one band are consecutive in its arrays, so the cells of a cap are at most two ranges of
 positions a band (two where the cap crosses RA 0): :func:`_cap_runs`.
@@ -128,14 +129,30 @@ def _nearest_in_grid(w, v, rows, cell_start, band_first, band_cells, h, rho, d_o
 
 
 @njit(cache=True, nogil=True)
-def _grid_pairs(v, rows, cell_start, band_first, band_cells, h, rho, chord2, out):
-    """Pairs ``(i, j)``, ``i < j``, of the grid's stars (rows of its source) whose squared chord, summed
-    ``(dx² + dy²) + dz²`` as :func:`startrack.identify.chord_pairs._sweep` sums it, is at most ``chord2``;
-    ``rho`` (rad, < π/2) at least the angle of that chord. Written to ``out`` (P, 2) int64 while it has
-    room; returns how many there are."""
+def _grid_counts(w, v, cell_start, band_first, band_cells, h, rho, cos_lim, out):
+    """``out[a]``: the grid's stars ``v`` (in cell order) whose dot product with the unit direction ``w[a]`` is
+    at least ``cos_lim``; ``rho`` (rad, < π/2) at least the angle of ``cos_lim`` (the cap read around it)."""
+    runs = np.empty((2 * band_first.shape[0], 2), np.int64)
+    for a in range(w.shape[0]):
+        x, y, z = w[a, 0], w[a, 1], w[a, 2]
+        c = 0
+        for u in range(_cap_runs(x, y, z, rho, h, band_first, band_cells, cell_start, runs)):
+            for r in range(runs[u, 0], runs[u, 1]):
+                if x * v[r, 0] + y * v[r, 1] + z * v[r, 2] >= cos_lim:
+                    c += 1
+        out[a] = c
+
+
+@njit(cache=True, nogil=True)
+def _grid_pairs(v, rows, cell_start, band_first, band_cells, h, rho, chord2, p0, p1, out):
+    """Pairs ``(i, j)``, ``i < j``, of the grid's stars (rows of its source), ``i`` one of the stars at grid
+    positions ``[p0, p1)``, whose squared chord, summed ``(dx² + dy²) + dz²`` as
+    :func:`startrack.identify.chord_pairs._sweep` sums it, is at most ``chord2``; ``rho`` (rad, < π/2) at
+    least the angle of that chord. Written to ``out`` (P, 2) int64 while it has room; returns how many
+    there are."""
     runs = np.empty((2 * band_first.shape[0], 2), np.int64)
     count = 0
-    for p in range(v.shape[0]):
+    for p in range(p0, p1):
         i = rows[p]
         x, y, z = v[p, 0], v[p, 1], v[p, 2]
         for u in range(_cap_runs(x, y, z, rho, h, band_first, band_cells, cell_start, runs)):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.ahead import build_threads, in_parallel
 from startrack.compiled import njit
 
 #: keys per bucket of :func:`bucket_order`, on average
@@ -28,7 +29,7 @@ KEYS_PER_BUCKET = 4
 #: a bucket with more keys than this is merge-sorted (insertion sort is quadratic)
 INSERTION_MAX = 32
 #: keys per first-level bucket of :func:`sort_rows`, on average (a bucket's rows stay in the L2 cache)
-COARSE_KEYS = 2048
+COARSE_KEYS = 8192
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -101,47 +102,52 @@ def bucket_order(x, order, keys):
 
 
 @njit(cache=True, nogil=True)
-def sort_rows(data, kcol, order, rows):
-    """Write the stable ascending order of the finite keys ``data[:, kcol]`` to ``order`` (int64) and the
-    rows of ``data`` (N, k) float64 (any strides) in that order to ``rows`` (N, k) float64: ``order`` is
-    ``numpy.argsort(data[:, kcol], kind="stable")`` and ``rows`` is ``data[order]``.
-
-    First level: buckets of equal width over the column's range, :data:`COARSE_KEYS` rows each on
-    average, filled in input order; second: each bucket's rows put in order in place by
-    :func:`bucket_order` of its keys (stable within a bucket, and the buckets are in key order)."""
-    n, k = data.shape
-    if n == 0:
-        return
-    lo = data[0, kcol]
+def _key_range(data, kcol, i0, i1, out):
+    """``out[0]``, ``out[1]``: the least and greatest of the keys ``data[i0:i1, kcol]`` (``i0 < i1``)."""
+    lo = data[i0, kcol]
     hi = lo
-    for i in range(n):
+    for i in range(i0, i1):
         lo = min(lo, data[i, kcol])
         hi = max(hi, data[i, kcol])
-    nc, scale = 1, 0.0  # one value: one bucket
-    if hi > lo:
-        nc = max(1, n // COARSE_KEYS)
-        scale = nc / (hi - lo)
-    ends = np.zeros(nc + 1, np.int64)
-    for i in range(n):
-        ends[_bucket(data[i, kcol], lo, scale, nc) + 1] += 1
-    for b in range(nc):
-        ends[b + 1] += ends[b]
-    fill = ends[:nc].copy()
-    for i in range(n):
+    out[0] = lo
+    out[1] = hi
+
+
+@njit(cache=True, nogil=True)
+def _coarse_counts(data, kcol, lo, scale, nc, i0, i1, counts):
+    """Add the rows ``[i0, i1)`` to the row counts of their first-level buckets, ``counts`` (nc,) int64."""
+    for i in range(i0, i1):
+        counts[_bucket(data[i, kcol], lo, scale, nc)] += 1
+
+
+@njit(cache=True, nogil=True)
+def _coarse_scatter(data, kcol, lo, scale, nc, i0, i1, fill, order, rows):
+    """The rows ``[i0, i1)`` of ``data``, in input order, each to the next free place ``fill[b]`` of its
+    first-level bucket ``b`` (advanced): its row index into ``order``, its values into ``rows``."""
+    k = data.shape[1]
+    for i in range(i0, i1):
         b = _bucket(data[i, kcol], lo, scale, nc)
         p = fill[b]
         fill[b] = p + 1
         order[p] = i
         for c in range(k):
             rows[p, c] = data[i, c]
+
+
+@njit(cache=True, nogil=True)
+def _sort_buckets(ends, b0, b1, kcol, order, rows):
+    """Second level: each first-level bucket ``b`` of ``[b0, b1)`` (places ``ends[b]`` to ``ends[b + 1]``),
+    its rows ``rows`` and indices ``order`` put in order in place by :func:`bucket_order` of its keys
+    ``rows[:, kcol]``."""
+    k = rows.shape[1]
     big = 0
-    for b in range(nc):
+    for b in range(b0, b1):
         big = max(big, ends[b + 1] - ends[b])
     local = np.empty(big, np.int64)
     keys = np.empty(big)
     order_b = np.empty(big, np.int64)
     rows_b = np.empty((big, k))
-    for b in range(nc):
+    for b in range(b0, b1):
         s = ends[b]
         m = ends[b + 1] - s
         if m < 2:
@@ -156,6 +162,59 @@ def sort_rows(data, kcol, order, rows):
             order[s + t] = order_b[q]
             for c in range(k):
                 rows[s + t, c] = rows_b[q, c]
+
+
+def _coarse_grid(n: int, lo: float, hi: float) -> tuple[int, float]:
+    """(first-level buckets, their scale) of ``n`` keys in ``[lo, hi]``: :data:`COARSE_KEYS` keys a bucket on
+    average, one bucket when all keys are equal."""
+    if not hi > lo:
+        return 1, 0.0
+    nc = max(1, n // COARSE_KEYS)
+    return nc, nc / (hi - lo)
+
+
+def sort_rows(data, kcol: int, order, rows, threads: int = 1) -> None:
+    """Write the stable ascending order of the finite keys ``data[:, kcol]`` to ``order`` (int64) and the
+    rows of ``data`` (N, k) float64 (any strides) in that order to ``rows`` (N, k) float64: ``order`` is
+    ``numpy.argsort(data[:, kcol], kind="stable")`` and ``rows`` is ``data[order]``.
+
+    First level: buckets of equal width over the column's range, :data:`COARSE_KEYS` rows each on
+    average, filled in input order; second: each bucket's rows put in order in place by
+    :func:`bucket_order` of its keys (stable within a bucket, and the buckets are in key order).
+    With ``threads`` > 1 each level is shared by that many threads (:func:`startrack.ahead.in_parallel`):
+    the rows cut in consecutive parts, each part's rows counted and scattered to places after those of
+    the parts before it in every bucket (so the order is the same), then the buckets cut in parts of
+    about as many rows; below :data:`PARALLEL_MIN_ROWS` rows one thread does it all."""
+    n = data.shape[0]
+    if n == 0:
+        return
+    parts = max(1, min(int(threads), n // PARALLEL_MIN_ROWS))
+    cuts = [n * p // parts for p in range(parts + 1)]
+    spans = list(zip(cuts[:-1], cuts[1:]))
+    lims = np.empty((parts, 2))
+    _each(parts, lambda p: _key_range(data, kcol, spans[p][0], spans[p][1], lims[p]))
+    lo, hi = float(lims[:, 0].min()), float(lims[:, 1].max())
+    nc, scale = _coarse_grid(n, lo, hi)
+    counts = np.zeros((parts, nc), np.int64)
+    _each(parts, lambda p: _coarse_counts(data, kcol, lo, scale, nc, spans[p][0], spans[p][1], counts[p]))
+    ends = np.zeros(nc + 1, np.int64)
+    np.cumsum(counts.sum(axis=0), out=ends[1:])
+    fills = ends[:nc] + np.cumsum(counts, axis=0) - counts  # part p after parts 0..p-1 in each bucket
+    _each(parts, lambda p: _coarse_scatter(data, kcol, lo, scale, nc, spans[p][0], spans[p][1], fills[p], order, rows))
+    bcuts = [0, *np.searchsorted(ends, cuts[1:-1], side="left").tolist(), nc]
+    _each(parts, lambda p: _sort_buckets(ends, bcuts[p], max(bcuts[p], bcuts[p + 1]), kcol, order, rows))
+
+
+#: rows below which :func:`sort_rows` keeps to one thread (a thread's start costs ~0.1 ms)
+PARALLEL_MIN_ROWS = 1 << 16
+
+
+def _each(parts: int, call) -> None:
+    """``call(p)`` for every part ``p``, in parallel when there are several."""
+    if parts == 1:
+        call(0)
+    else:
+        in_parallel([lambda p=p: call(p) for p in range(parts)])
 
 
 @njit(cache=True, nogil=True)
@@ -194,15 +253,32 @@ def sorted_with_order(x) -> tuple[np.ndarray, np.ndarray]:
     return order, keys.reshape(-1)
 
 
-def sorted_rows(data, kcol: int) -> tuple[np.ndarray, np.ndarray]:
+def sorted_rows(data, kcol: int, out=None, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(order, data[order])``, ``order`` = ``numpy.argsort(data[:, kcol], kind="stable")``, of a table
-    ``data`` (N, k) of finite float64 values (its column ``kcol`` the keys), by :func:`sort_rows`."""
+    ``data`` (N, k) of finite float64 values (its column ``kcol`` the keys), by :func:`sort_rows`.
+
+    ``out``: ``(order, rows)`` to write them to (int64 (N,) and C-contiguous float64 (N, k), neither
+    overlapping ``data``), e.g. a previous sort's: a build sorting one table by each of its columns
+    in turn then touches fresh memory once. ``threads``: default :func:`startrack.ahead.build_threads`.
+    """
     data = np.ascontiguousarray(data, dtype=np.float64)  # one compiled type
     if data.ndim != 2 or not (0 <= int(kcol) < data.shape[1]):
         raise ValueError(f"data must be 2-D with a column {kcol!r}, got shape {data.shape}")
     _finite_keys(data[:, kcol], "keys")
-    order, rows = np.empty(data.shape[0], np.int64), np.empty(data.shape)
-    sort_rows(data, int(kcol), order, rows)
+    if out is None:
+        order, rows = np.empty(data.shape[0], np.int64), np.empty(data.shape)
+    else:
+        order, rows = out
+        if not (
+            order.shape == data.shape[:1]
+            and order.dtype == np.int64
+            and rows.shape == data.shape
+            and rows.dtype == np.float64
+            and order.flags.c_contiguous
+            and rows.flags.c_contiguous
+        ):
+            raise ValueError(f"out must be int64 ({data.shape[0]},) and C-contiguous float64 {data.shape}")
+    sort_rows(data, int(kcol), order, rows, build_threads() if threads is None else threads)
     return order, rows
 
 

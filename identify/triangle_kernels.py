@@ -72,14 +72,12 @@ def count_triangles(start, nbr):
 
 
 @njit(cache=True, nogil=True)
-def triangles_per_vertex(start, nbr):
-    """(n,) int64: the triangles ``(i, j, k)`` of each first vertex ``i`` (their sum is :func:`count_triangles`)."""
-    n = start.shape[0] - 1
-    out = np.zeros(n, np.int64)
+def triangles_per_vertex(start, nbr, i0, i1, out):
+    """``out[i]``: the triangles ``(i, j, k)`` of each first vertex ``i`` of ``[i0, i1)`` (over all vertices,
+    their sum is :func:`count_triangles`)."""
     no_v, no_t, no_s, no_c = np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((3, 0))
-    for i in range(n):
+    for i in range(i0, i1):
         out[i] = _walk_triangles(start, nbr, no_v, no_t, no_s, no_c, False, False, i, i + 1)
-    return out
 
 
 @njit(cache=True, nogil=True)

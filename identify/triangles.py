@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
-from startrack.ahead import ahead
+from startrack.ahead import build_threads, in_parallel
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.cache import Pieces, cached_arrays, cached_keys
@@ -124,12 +125,27 @@ def neighbour_pairs(vectors, max_angle_rad: float) -> np.ndarray:
     # the chord test is exact up to rounding: re-check with the angle itself
     cosang = np.einsum("ij,ij->i", v[pairs[:, 0]], v[pairs[:, 1]])
     pairs = pairs[cosang >= np.cos(max_angle_rad)]
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return _lexicographic(pairs, v.shape[0])
+
+
+def _lexicographic(pairs, n_vertices: int) -> np.ndarray:
+    """``pairs`` (P, 2) of rows below ``n_vertices``, in ascending ``(first, second)`` order: what
+    ``pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]`` gives, by one sort of the key ``first·n + second``
+    (equal keys are equal rows; a quarter of lexsort's time), none when they are in order already."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    if pairs.shape[0] < 2 or bool(np.all((a[1:] > a[:-1]) | ((a[1:] == a[:-1]) & (b[1:] >= b[:-1])))):
+        return pairs
+    n = np.int64(max(int(n_vertices), int(b.max()) + 1))
+    key = np.sort(a.astype(np.int64) * n + b)
+    out = np.empty(pairs.shape, pairs.dtype)
+    np.floor_divide(key, n, out=out[:, 0], casting="unsafe")
+    out[:, 1] = key - out[:, 0].astype(np.int64) * n
+    return out
 
 
 def _upper_adjacency(pairs, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """CSR ``(start (n + 1,), nbr (P,))`` of pairs ``(low, high)``: the sorted upper neighbours of each vertex."""
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    pairs = _lexicographic(pairs, n_vertices)
     start = np.searchsorted(pairs[:, 0], np.arange(int(n_vertices) + 1)).astype(np.int64)
     return start, np.ascontiguousarray(pairs[:, 1])
 
@@ -198,7 +214,14 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     v = np.ascontiguousarray(vectors, dtype=np.float64)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     start, nbr = _upper_adjacency(pairs, v.shape[0])
-    per_vertex = triangles_per_vertex(start, nbr) if pairs.size else np.zeros(v.shape[0], np.int64)
+    per_vertex = np.zeros(v.shape[0], np.int64)
+    if pairs.size:  # in parts of the vertices, one a thread, of about the same work: d² for d upper neighbours
+        work = np.cumsum(np.diff(start).astype(np.float64) ** 2)
+        parts = build_threads()
+        cuts = [0, *np.searchsorted(work, work[-1] * np.arange(1, parts) / parts).tolist(), v.shape[0]]
+        in_parallel(
+            [partial(triangles_per_vertex, start, nbr, a, max(a, b), per_vertex) for a, b in zip(cuts[:-1], cuts[1:])]
+        )
     ends = np.concatenate([[0], np.cumsum(per_vertex)])
     m = int(ends[-1])
     spans, i0 = [], 0  # (first vertex, vertex after the last) of each piece
@@ -210,31 +233,48 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     codes = np.empty(m, np.uint8)  # each row's vertex order (sort_rows3_coded), once a full angle pass made it
     coded = [False]
 
+    threads = build_threads()
+
+    def parts(a: int, b: int) -> list[tuple[int, int, int, int]]:
+        """``(first vertex, vertex after the last, first row, rows)`` of the parts of span ``[a, b)``: whole
+        first vertices, about as many triangles each, one for each thread; rows counted from the span's."""
+        n = min(threads, b - a)
+        targets = ends[a] + (ends[b] - ends[a]) * np.arange(1, n) // n
+        cuts = [a, *np.clip(np.searchsorted(ends, targets, side="left"), a, b).tolist(), b]
+        return [(x, y, int(ends[x] - ends[a]), int(ends[y] - ends[x])) for x, y in zip(cuts[:-1], cuts[1:])]
+
     def pieces(angles: bool):
         turns = 2 if len(spans) > 1 else 1  # what is yielded alternates two buffers (see Pieces)
         tris = [np.empty((rows, 3), np.int32) for _ in range(turns)]
         if not angles and coded[0]:
             for i, (a, b) in enumerate(spans):
-                tri = tris[i % turns]
-                k = vertices_range(start, nbr, a, b, tri)
-                apply_codes3(tri[:k], codes[ends[a] : ends[b]], tri[:k])
-                yield tri[:k]
+                tri, e0 = tris[i % turns], int(ends[a])
+
+                def vertices(x, y, r, k, tri=tri, e0=e0):
+                    vertices_range(start, nbr, x, y, tri[r : r + k])
+                    apply_codes3(tri[r : r + k], codes[e0 + r : e0 + r + k], tri[r : r + k])
+
+                in_parallel([partial(vertices, *part) for part in parts(a, b)])
+                yield tri[: int(ends[b]) - e0]
             return
         sin_num, cos_buf = np.empty(rows), np.empty(3 * rows)
         angs = [np.empty((rows, 3)) for _ in range(turns if angles else 1)]
         for i, (a, b) in enumerate(spans):
-            tri, ang = tris[i % turns], angs[i % len(angs)]
-            k = int(ends[b] - ends[a])
-            cos_den = cos_buf[: 3 * k].reshape(3, k)  # the piece's three columns, each contiguous
-            fill_triangles_range(start, nbr, v, a, b, tri, sin_num, cos_den)
-            for d in range(3):  # numpy's arctan2 on contiguous columns, as sorted_triangles
-                np.arctan2(sin_num[:k], cos_den[d], out=cos_den[d])
-            if angles:
-                sort_rows3_coded(cos_den, tri[:k], ang[:k], codes[ends[a] : ends[b]])
-                yield ang[:k]
-            else:
-                sort_rows3(cos_den, tri[:k], ang[:k], tri[:k])
-                yield tri[:k]
+            tri, ang, e0 = tris[i % turns], angs[i % len(angs)], int(ends[a])
+
+            def triangles(x, y, r, k, tri=tri, ang=ang, e0=e0):
+                cos_den = cos_buf[3 * r : 3 * (r + k)].reshape(3, k)  # the part's three columns, each contiguous
+                fill_triangles_range(start, nbr, v, x, y, tri[r : r + k], sin_num[r : r + k], cos_den)
+                for d in range(3):  # numpy's arctan2 on contiguous columns, as sorted_triangles
+                    np.arctan2(sin_num[r : r + k], cos_den[d], out=cos_den[d])
+                if angles:
+                    sort_rows3_coded(cos_den, tri[r : r + k], ang[r : r + k], codes[e0 + r : e0 + r + k])
+                else:
+                    sort_rows3(cos_den, tri[r : r + k], ang[r : r + k], tri[r : r + k])
+
+            in_parallel([partial(triangles, *part) for part in parts(a, b)])
+            k = int(ends[b]) - e0
+            yield ang[:k] if angles else tri[:k]
         coded[0] = coded[0] or angles
 
     return m, (lambda: pieces(True)), (lambda: pieces(False))
@@ -264,9 +304,9 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     made in pieces of :data:`~startrack.identify.ndkv_build.CHUNK` sorted positions as they are written
     (:class:`~startrack.identify.cache.Pieces`), one dimension's order at a time, and the k-vector's
     counts and fence with them, from the angles as the file holds them: a build holds two pieces of
-    the entries, not a dimension's or all, the sorted points of two dimensions (the next one's sort
-    runs in a worker thread while this one's entries are made: :func:`startrack.ahead.ahead`), and
-    neither its angles nor its stars once they are written
+    the entries, not a dimension's or all, the sorted points of one dimension (each sort, and each
+    piece, shared by the CPUs' threads: :func:`startrack.ahead.in_parallel`; the sorts into the same
+    buffers, fresh memory touched once), and neither its angles nor its stars once they are written
     (:func:`~startrack.identify.cache.materialize` makes them in memory).
     """
     m, nd = ang.shape
@@ -275,19 +315,17 @@ def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
     fence = np.empty((nd, -(-m // FENCE)))
 
     def entries(angles):  # the angles as written (mapped from the file), not the build's copy: that one goes
-        # the next dimension's sort is made while this one's entries are (both compiled, outside the GIL)
-        sorts = ahead(sorted_rows(angles, d) for d in range(nd)) if orders is None else None
-        try:
-            for d in range(nd):
-                od, rows = next(sorts) if sorts is not None else (orders[d], None)
-                kvs[d], (z0[d], inv_h[d]), fence_d, pieces = dimension_pieces(angles, d, nb, od, rows)
-                del od, rows
-                yield from pieces()
-                fence[d] = fence_d
-                del fence_d, pieces  # the dimension's order and sorted points go
-        finally:
-            if sorts is not None:
-                sorts.close()
+        sort = None  # each dimension's sort (threads: sorted_rows) into the buffers of the one before
+        for d in range(nd):
+            if orders is None:
+                od, rows = sort = sorted_rows(angles, d, out=sort)
+            else:
+                od, rows = orders[d], None
+            kvs[d], (z0[d], inv_h[d]), fence_d, pieces = dimension_pieces(angles, d, nb, od, rows)
+            del od, rows
+            yield from pieces()
+            fence[d] = fence_d
+            del fence_d, pieces
 
     return {
         "angles_rad": ang,

@@ -6,13 +6,17 @@ A database build makes its arrays in pieces and writes each to the cache file as
 the two overlap. :func:`ahead` is that overlap for any iterator whose items stay valid until the item
 after the next is asked for (a producer that refills buffers alternates two of them). See
 docs/architecture.md ("Database builds").
+
+:func:`in_parallel` runs a few calls at once (the parts of one step of a build: the halves of a sort,
+of a piece's triangles), one in each thread, :func:`build_threads` of them.
 """
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import TypeVar
 
 T = TypeVar("T")
@@ -80,4 +84,70 @@ def ahead(items: Iterable[T]) -> Iterator[T]:
             close()
 
 
-__all__ = ["ahead"]
+MAX_BUILD_THREADS = 4
+"""At most this many threads share one step of a database build by default (:func:`build_threads`)."""
+
+THREADS_ENV = "STARTRACK_BUILD_THREADS"
+"""Environment variable that sets the threads of a database build (a positive integer; 1: one thread)."""
+
+
+def build_threads() -> int:
+    """Threads a database build splits one step over: ``$STARTRACK_BUILD_THREADS`` when set, else the CPUs
+    this process may run on (``os.sched_getaffinity``; ``os.cpu_count`` where that is missing), at most
+    :data:`MAX_BUILD_THREADS`. The database is the same whatever the number.
+
+    Raises
+    ------
+    ValueError
+        If the environment variable is set to anything but a positive integer.
+    """
+    text = os.environ.get(THREADS_ENV, "").strip()
+    if text:
+        if not (text.isdigit() and int(text) > 0):
+            raise ValueError(f"{THREADS_ENV} = {text!r} is not allowed: expected a positive integer (threads, e.g. 2)")
+        return int(text)
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        usable = os.cpu_count() or 1
+    return max(1, min(MAX_BUILD_THREADS, usable))
+
+
+def in_parallel(calls: Sequence[Callable[[], T]]) -> list[T]:
+    """Each call's result, in order, the calls run at once: the first in this thread, each other one in a
+    thread of its own (the work of compiled kernels that release the global interpreter lock, e.g. parts
+    of a sort). All are waited for; then the first exception raised, in the order of ``calls``, is raised.
+
+    Examples
+    --------
+    >>> in_parallel([lambda: 1, lambda: 2])
+    [1, 2]
+    """
+    calls = list(calls)
+    results: list = [None] * len(calls)
+    errors: list = [None] * len(calls)
+
+    def run(i: int) -> None:
+        try:
+            results[i] = calls[i]()
+        except BaseException as exc:  # noqa: BLE001 - re-raised below, in the caller's thread
+            errors[i] = exc
+
+    threads = [
+        threading.Thread(target=run, args=(i,), name="startrack-part", daemon=True) for i in range(1, len(calls))
+    ]
+    for t in threads:
+        t.start()
+    try:
+        if calls:
+            run(0)
+    finally:
+        for t in threads:
+            t.join()
+    for exc in errors:
+        if exc is not None:
+            raise exc
+    return results
+
+
+__all__ = ["ahead", "build_threads", "in_parallel", "MAX_BUILD_THREADS", "THREADS_ENV"]

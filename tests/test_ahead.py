@@ -1,10 +1,11 @@
-"""One item ahead in a worker thread (startrack.ahead): order, overlap, the two-buffer bound, errors, early close."""
+"""One item ahead in a worker thread (startrack.ahead): order, overlap, the two-buffer bound, errors, early close;
+and calls run at once (in_parallel, build_threads)."""
 
 import threading
 
 import pytest
 
-from startrack.ahead import ahead
+from startrack.ahead import MAX_BUILD_THREADS, THREADS_ENV, ahead, build_threads, in_parallel
 
 
 def test_items_come_in_order_and_all():
@@ -87,3 +88,55 @@ def test_closing_early_stops_the_worker_and_closes_the_generator():
     with pytest.raises(ValueError, match="caller"):
         failing_caller()
     assert closed.is_set()
+
+
+def test_in_parallel_runs_the_calls_at_once_and_gives_their_results_in_order():
+    assert in_parallel([]) == []
+    assert in_parallel([lambda: "only"]) == ["only"]
+    barrier = threading.Barrier(3, timeout=30.0)  # passed only when all three run at the same time
+
+    def call(k):
+        barrier.wait()
+        return k * k, threading.get_ident()
+
+    got = in_parallel([lambda k=k: call(k) for k in range(3)])
+    assert [r for r, _ in got] == [0, 1, 4]
+    assert got[0][1] == threading.get_ident()  # the first in the caller's thread
+    assert len({t for _, t in got}) == 3
+
+
+def test_in_parallel_waits_for_every_call_then_raises_the_first_error_in_order():
+    done = []
+    slow_started = threading.Event()
+
+    def slow():
+        slow_started.set()
+        threading.Event().wait(0.2)
+        done.append("slow")
+
+    def late_error():
+        slow_started.wait(30.0)
+        raise KeyError("second")
+
+    def first_error():
+        slow_started.wait(30.0)
+        raise ValueError("first")
+
+    before = threading.active_count()
+    with pytest.raises(ValueError, match="first"):
+        in_parallel([slow, first_error, late_error])
+    assert done == ["slow"]  # not left running
+    assert threading.active_count() == before
+    with pytest.raises(KeyError, match="second"):
+        in_parallel([lambda: None, late_error])
+
+
+def test_build_threads_from_the_cpus_or_the_environment(monkeypatch):
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    assert 1 <= build_threads() <= MAX_BUILD_THREADS
+    monkeypatch.setenv(THREADS_ENV, " 7 ")
+    assert build_threads() == 7  # the user's number, above the default cap too
+    for bad in ("0", "-2", "1.5", "two"):
+        monkeypatch.setenv(THREADS_ENV, bad)
+        with pytest.raises(ValueError, match=THREADS_ENV):
+            build_threads()

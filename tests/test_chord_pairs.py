@@ -47,6 +47,19 @@ def test_grid_and_sweep_give_the_same_pairs(n, chord, clump, monkeypatch):
     assert _as_set(grid) == _as_set(sweep) == _as_set(cKDTree(v).query_pairs(chord, output_type="ndarray"))
 
 
+@pytest.mark.parametrize(("threads", "clump"), [("2", False), ("3", True), ("5", True)])
+def test_grid_search_shared_by_threads_gives_the_same_pairs(threads, clump, monkeypatch):
+    """The grid's stars cut in parts, one a thread, each writing to its own stretch of the buffer: the same
+    pairs, each once; a clustered sky overflows a part's stretch (~15,000 rows here for a cluster's
+    280,000 pairs), which is searched again into a buffer of its own."""
+    monkeypatch.setenv("STARTRACK_BUILD_THREADS", threads)
+    monkeypatch.setattr(cp, "PARALLEL_MIN_STARS", 1)
+    v = _sky(3000, 11, clump)
+    got = cp.chord_pairs(v, 0.5)
+    assert np.all(got[:, 0] < got[:, 1]) and len(_as_set(got)) == got.shape[0]
+    assert _as_set(got) == _as_set(cKDTree(v).query_pairs(0.5, output_type="ndarray"))
+
+
 def test_large_searches_go_to_the_k_d_tree(monkeypatch):
     v = _sky(1500, 5)
     monkeypatch.setattr(cp, "SWEEP_MAX_CHECKS", 10.0)

@@ -137,6 +137,44 @@ def test_row_sort_is_a_stable_sort_carrying_the_rows(keys):
         np.testing.assert_array_equal(rows, table[want])
 
 
+@pytest.mark.parametrize("threads", [2, 3, 5])
+def test_row_sort_shared_by_threads_is_the_same_stable_sort(threads, monkeypatch):
+    """Each level of the sort cut in parts, one a thread: the same order and rows (the parts' rows in
+    every bucket after those of the parts before), down to parts of one row and buckets left empty."""
+    from startrack.identify import stable_sort
+
+    monkeypatch.setattr(stable_sort, "PARALLEL_MIN_ROWS", 1)  # parts however few the rows
+    for keys in SORT_KEYS:
+        rng = np.random.default_rng(keys.size)
+        data = np.column_stack([keys, rng.random(keys.size)])
+        order, rows = stable_sort.sorted_rows(data, 0, threads=threads)
+        want = np.argsort(keys, kind="stable")
+        np.testing.assert_array_equal(order, want)
+        np.testing.assert_array_equal(rows, data[want])
+
+
+def test_row_sort_into_given_buffers():
+    from startrack.identify.stable_sort import sorted_rows
+
+    data = np.random.default_rng(14).random((200_000, 3))
+    data[::3, 2] = 0.5  # ties
+    out = (np.full(data.shape[0], -1, np.int64), np.full(data.shape, np.nan))
+    for kcol in range(3):  # each column's sort into the buffers of the one before, as a build sorts them
+        order, rows = sorted_rows(data, kcol, out=out, threads=2)
+        assert order is out[0] and rows is out[1]
+        want = np.argsort(data[:, kcol], kind="stable")
+        np.testing.assert_array_equal(order, want)
+        np.testing.assert_array_equal(rows, data[want])
+    bad_outs = (
+        (np.empty(data.shape[0], np.int32), np.empty(data.shape)),
+        (np.empty(data.shape[0], np.int64), np.empty((3, data.shape[0])).T),  # not C-contiguous
+        (np.empty(5, np.int64), np.empty(data.shape)),
+    )
+    for bad in bad_outs:
+        with pytest.raises(ValueError, match="out must be"):
+            sorted_rows(data, 0, out=bad)
+
+
 @pytest.mark.parametrize("inclusive", [False, True])
 def test_sorted_counts_are_searchsorted(inclusive):
     from startrack.identify.stable_sort import sorted_counts

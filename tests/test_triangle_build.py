@@ -106,8 +106,9 @@ def test_triangles_match_brute_force():
     np.testing.assert_array_equal(got, np.array(want, np.int64))  # same triangles, lexicographic order
 
 
-@pytest.mark.parametrize("seed, n, fov_deg", [(0, 1500, 12.0), (1, 900, 25.0)])
-def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg):
+@pytest.mark.parametrize("seed, n, fov_deg, threads", [(0, 1500, 12.0, "1"), (1, 900, 25.0, "3")])
+def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg, threads, monkeypatch):
+    monkeypatch.setenv("STARTRACK_BUILD_THREADS", threads)  # one thread, or each step shared by three
     v = _sphere(n, seed)
     min_sep = np.radians(0.4)  # a few close pairs left out
     got = materialize(_build_arrays(v, np.radians(fov_deg), min_sep))
@@ -120,11 +121,14 @@ def test_build_is_byte_identical_to_the_vectorised_build(seed, n, fov_deg):
         assert g.tobytes() == w.tobytes(), name
 
 
-@pytest.mark.parametrize("piece_triangles", [1, 997, 10**9])
-def test_sorted_triangles_in_pieces_are_the_whole_arrays_to_the_bit(piece_triangles):
-    """A cold build makes the angles and stars piece by piece (whole first vertices each): the same
-    bytes as the whole arrays, whatever the piece size (one vertex a piece, a few thousand rows, one)."""
+@pytest.mark.parametrize("piece_triangles, threads", [(1, "2"), (997, "3"), (10**9, "1"), (10**9, "4")])
+def test_sorted_triangles_in_pieces_are_the_whole_arrays_to_the_bit(piece_triangles, threads, monkeypatch):
+    """A cold build makes the angles and stars piece by piece (whole first vertices each), each piece's
+    vertices shared by the threads: the same bytes as the whole arrays, whatever the piece size (one
+    vertex a piece, a few thousand rows, one) and the threads."""
     from startrack.identify.triangles import sorted_triangle_pieces
+
+    monkeypatch.setenv("STARTRACK_BUILD_THREADS", threads)
 
     v = _sphere(700, seed=4)
     pairs = neighbour_pairs(v, np.radians(20.0))

@@ -11,10 +11,11 @@ written in sequence), then each bucket, a few tens of kB, is put in order by :fu
 On this project's machine a random access to memory costs 130-260 ns (a virtual machine's page
 walks, huge pages or not: docs/architecture.md), so one bucket pass over millions of keys, each
 written to its own place, and a gather of each row in sorted order are what a build pays for; the two
-levels write every row to one of ~2000 places filled in turn and read it back from the cache. On
+levels write every row to one of ~500 places filled in turn and read it back from the cache. On
 the 3.9 million triangles of the esa_tetra3 camera's database, a column's order and its sorted rows
-take ~0.3 s, against 0.4-0.5 s for :func:`bucket_order`'s order alone and 0.5-1 s more for the
-gather of the rows in that order (numpy's ``data[order]``).
+take ~0.15 s on one thread (~0.09 s on two: each level is cut in parts, one a thread), against
+0.4-0.5 s for :func:`bucket_order`'s order alone and 0.5-1 s more for the gather of the rows in that
+order (numpy's ``data[order]``).
 """
 
 from __future__ import annotations

@@ -100,7 +100,8 @@ def _database_build() -> None:
     """A small triangle database built uncached, and one cut out of it, and a small Pyramid database built
     uncached: the build kernels' types (a cached database skips them); its triangles looked up alone (the
     memoised unique-triangle test outside a frame's search, and the public searches); the triangles sorted
-    whole; the 1-D k-vector's; the builds' stable sort on a contiguous array (a build gives it columns)."""
+    whole; the 1-D k-vector's; the builds' stable sort on a contiguous array (a build gives it columns); the
+    catalogue file parsed."""
     import numpy as np
 
     from startrack.catalog import load_catalog
@@ -133,6 +134,15 @@ def _database_build() -> None:
     kv.query(0.2, 0.4)
     kv.bounds_many(np.array([0.1, 0.5]), np.array([0.2, 0.7]))
     sorted_with_order(np.array([0.3, 0.1, 0.2, 0.1]))
+    _catalog_parse()
+
+
+def _catalog_parse() -> None:
+    """The catalogue file parsed (a cold set-up's first step; the build's own cache holds it parsed)."""
+    from startrack.catalog import HIP2_COLUMNS, catalog_source_path
+    from startrack.catalog_parse import read_columns
+
+    read_columns(catalog_source_path(), HIP2_COLUMNS)
 
 
 def main(argv=None) -> int:

@@ -19,7 +19,8 @@ tetra3rs script doing the same work (read, extract, solve every frame), on the f
 frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 10⁶ bytes); and the
 database set-up of the paper camera (beside tetra3rs's) and of each real set's nominal camera in a child
 process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
-warm (the same folder again: loaded), each the median of three. Every tool sees the same pixels (colour
+warm (the same folder again: loaded), each the median of three, each after ``sync`` (the files the runs
+before it wrote already on disk: a run pays for writing its own database, not another's). Every tool sees the same pixels (colour
 files: the mean of the channels). Identification counts sit beside the times so that speed is compared at
 equal work. OpenCV
 and tetra3rs run on one thread in this process, whose allocator keeps freed buffers mapped
@@ -661,6 +662,8 @@ def _setup(kind: str, args, cache: Path) -> tuple[float, float]:
 
     # a cold database, not uncompiled code: the kernels' build stays where it is (as numba's cache does)
     env = dict(os.environ, STARTRACK_CACHE_DIR=str(cache), STARTRACK_KERNELS_DIR=str(kernels_dir()))
+    if hasattr(os, "sync"):  # the earlier set-ups' cache files written out first: their writeback is theirs
+        os.sync()
     run = run_child([sys.executable, "-c", SETUP_SCRIPT, kind, *args], env=env)
     return float(_json_or_raise(run, f"{kind} database set-up")["setup_ms"]), run.peak_mb
 

@@ -22,7 +22,7 @@ _POW10 = np.array([10.0**k for k in range(23)])
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _decimal(buf, a, b):
+def _decimal(buf, a, b):  # pragma: no cover - compiled
     """The value of the plain decimal ``buf[a:b]`` (ASCII) and whether it is one :func:`parse_columns` takes."""
     neg = False
     if buf[a] == 45 or buf[a] == 43:  # '-' or '+'

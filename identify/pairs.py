@@ -118,19 +118,26 @@ def _angles_blocked(v, rows) -> np.ndarray:
     return num
 
 
-def _sorted_by_angle(rows, ang) -> tuple[np.ndarray, np.ndarray]:
+def _sorted_by_angle(rows, ang, n_stars: int) -> tuple[np.ndarray, np.ndarray]:
     """``(rows[o], ang[o])`` for ``o = np.lexsort((rows[:, 1], rows[:, 0], ang))``: by angle, equal angles by
-    rows. One stable sort of the angles that carries the rows along
-    (:func:`~startrack.identify.stable_sort.sorted_rows`: the pairs come out in sequence, where a gather
-    of millions of them in a random order costs 0.3-0.5 s on this project's machine), then the runs of
-    equal angles, rare, put in order of their rows."""
-    table = np.empty((ang.size, 3))
+    rows (``rows`` (P, 2) of stars below ``n_stars``). One stable sort of the angles that carries the rows
+    along (:func:`~startrack.identify.stable_sort.sorted_rows`: the pairs come out in sequence, where a
+    gather of millions of them in a random order costs 0.3-0.5 s on this project's machine), the two rows
+    as one float64 key ``a·n + b`` (exact below 2⁵³: a third less to move than two columns), then the runs
+    of equal angles, rare, put in order of their rows."""
+    n = float(max(int(n_stars), 1))
+    table = np.empty((ang.size, 2))
     table[:, 0] = ang
-    table[:, 1:] = rows
+    np.multiply(rows[:, 0], n, out=table[:, 1])  # int32 · float: float64 products, exact
+    table[:, 1] += rows[:, 1]
     order, table = sorted_rows(table, 0)
     sa = np.ascontiguousarray(table[:, 0])
-    sr = table[:, 1:].astype(rows.dtype)
+    key = table[:, 1].astype(np.int64)
     del table
+    sr = np.empty(rows.shape, rows.dtype)
+    np.floor_divide(key, np.int64(n), out=sr[:, 0], casting="unsafe")
+    sr[:, 1] = key - sr[:, 0].astype(np.int64) * np.int64(n)
+    del key
     tie = np.flatnonzero(sa[1:] == sa[:-1])
     if tie.size:
         in_run = np.zeros(ang.size, bool)
@@ -152,10 +159,11 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
         rows = chord_pairs(v, chord).astype(np.int32)
     ang = _angles_blocked(v, rows)
     keep = ang <= max_rad
-    rows, ang = rows[keep], ang[keep]
+    if not keep.all():  # (the chord is a hair wide: most often every pair is kept, and two copies spared)
+        rows, ang = rows[keep], ang[keep]
     if not bool(np.all(rows[:, 0] <= rows[:, 1])):  # chord_pairs gives (i, j), i < j: no sort of 3 million rows
         rows = np.sort(rows, axis=1)
-    rows, ang = _sorted_by_angle(rows, ang)  # by angle, ties by rows: deterministic
+    rows, ang = _sorted_by_angle(rows, ang, v.shape[0])  # by angle, ties by rows: deterministic
     kv = kvector_of_sorted(ang)  # its values are the angles, its order the identity: neither stored again
     return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(with_values=False)}
 

@@ -1,6 +1,7 @@
 """The Pyramid pair build's blocked angles and angle order (issue 13) against the direct numpy forms."""
 
 import numpy as np
+import pytest
 
 import startrack.identify.pairs as pairs
 
@@ -22,16 +23,18 @@ def test_compiled_angles_are_the_direct_ones():
     assert pairs._angles_blocked(v, rows[:0]).shape == (0,)
 
 
-def test_sorted_by_angle_is_lexsort_with_ties():
+@pytest.mark.parametrize("n_stars", [50, 118_000])  # the rows' key a·n + b beyond 2**31 for the whole catalogue
+def test_sorted_by_angle_is_lexsort_with_ties(n_stars):
     rng = np.random.default_rng(1)
-    rows = np.sort(rng.integers(0, 50, size=(3000, 2)), axis=1).astype(np.int32)
+    rows = np.sort(rng.integers(0, n_stars, size=(3000, 2)), axis=1).astype(np.int32)
+    rows[:5] = [n_stars - 2, n_stars - 1]  # the largest key, and duplicates
     for ang in (rng.integers(0, 400, size=3000) * 0.001, rng.random(3000)):  # many runs of equal angles; none
         order = np.lexsort((rows[:, 1], rows[:, 0], ang))
-        got_rows, got_ang = pairs._sorted_by_angle(rows, ang)
+        got_rows, got_ang = pairs._sorted_by_angle(rows, ang, n_stars)
         assert got_rows.dtype == np.int32 and got_rows.flags.c_contiguous and got_ang.flags.c_contiguous
         np.testing.assert_array_equal(got_rows, rows[order])
         np.testing.assert_array_equal(got_ang, ang[order])
-    got_rows, got_ang = pairs._sorted_by_angle(rows[:0], ang[:0])
+    got_rows, got_ang = pairs._sorted_by_angle(rows[:0], ang[:0], n_stars)
     assert got_rows.shape == (0, 2) and got_ang.size == 0
 
 

@@ -13,6 +13,8 @@ only (no comments); the fields after the last wanted one are not read.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from startrack.compiled import njit
@@ -95,13 +97,21 @@ def parse_columns(buf, cols, out):  # pragma: no cover - compiled
 
 def read_columns(path, cols) -> np.ndarray | None:
     """``numpy.loadtxt(path, usecols=cols, dtype=float)`` (a 2-D array, lines by fields) by
-    :func:`parse_columns`, or None when the file holds a wanted field that it does not take."""
-    buf = np.fromfile(path, dtype=np.uint8)
+    :func:`parse_columns`, or None when the file holds a wanted field that it does not take.
+
+    The file is memory-mapped (its pages are the page cache's: no copy), and the output sized for the
+    most lines the file could hold (each wanted line has at least two bytes a field up to the last wanted
+    one), of which only the rows written are ever touched: no pass to count the lines."""
     cols = np.asarray(cols, dtype=np.int64)
     if cols.ndim != 1 or cols.size == 0 or np.any(np.diff(cols) <= 0) or cols[0] < 0:
         raise ValueError(f"cols must be ascending field indices, got {cols.tolist()!r}")
-    out = np.empty((int(np.count_nonzero(buf == 10)) + 1, cols.size))
+    size = os.path.getsize(path)
+    if size == 0:
+        return np.empty((0, cols.size))
+    buf = np.memmap(path, dtype=np.uint8, mode="r").view(np.ndarray)  # (a plain array: the built type)
+    out = np.empty((size // (2 * (int(cols[-1]) + 1)) + 1, cols.size))
     rows = parse_columns(buf, cols, out)
+    del buf
     return out[:rows] if rows >= 0 else None
 
 

@@ -123,7 +123,7 @@ def _sorted_by_angle(rows, ang, n_stars: int) -> tuple[np.ndarray, np.ndarray]:
     rows (``rows`` (P, 2) of stars below ``n_stars``). One stable sort of the angles that carries the rows
     along (:func:`~startrack.identify.stable_sort.sorted_rows`: the pairs come out in sequence, where a
     gather of millions of them in a random order costs 0.3-0.5 s on this project's machine), the two rows
-    as one float64 key ``a·n + b`` (exact below 2⁵³: a third less to move than two columns), then the runs
+    as one float64 key ``a·n + b`` (exact below 2⁵³: two columns to move, not three), then the runs
     of equal angles, rare, put in order of their rows."""
     n = float(max(int(n_stars), 1))
     table = np.empty((ang.size, 2))

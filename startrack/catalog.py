@@ -221,7 +221,7 @@ HIP2_COLUMNS = (_F_HIP, _F_RA, _F_DEC, _F_PMRA, _F_PMDE, _F_HP, _F_BV)
 def _parse_hip2(path: Path) -> dict[str, np.ndarray]:
     from startrack.catalog_parse import read_columns
 
-    # one compiled pass (~25 ms); numpy's loadtxt (~130 ms, the same values) for a file it does not take
+    # one compiled pass (~36 ms); numpy's loadtxt (~130 ms, the same values) for a file it does not take
     data = read_columns(path, HIP2_COLUMNS)
     if data is None:
         data = np.loadtxt(path, usecols=HIP2_COLUMNS, dtype=float)

@@ -10,7 +10,7 @@ test of a pair of points. (A k-d tree also takes whole cells whose bound is with
 that test; the two can differ only for a pair whose squared chord is within rounding of ``chord²``, and
 the builds re-check every pair by its angle.) Larger searches, whose sweep would cost more than the
 import, go to the k-d tree. The grid's stars are shared by the threads of a build
-(:func:`startrack.ahead.build_threads`), each finding the pairs of its part.
+(:func:`startrack.ahead.even_cuts`), each finding the pairs of its part.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from functools import partial
 
 import numpy as np
 
-from startrack.ahead import build_threads, in_parallel
+from startrack.ahead import even_cuts, in_parallel
 from startrack.compiled import njit
 
 SWEEP_MAX_CHECKS = 2e8
@@ -140,11 +140,11 @@ PARALLEL_MIN_STARS = 4096
 
 def _filled_in_parts(search, n: int, chord2: float) -> np.ndarray:
     """:func:`_filled` of a search over ``n`` positions cut in parts, one a thread
-    (:func:`startrack.ahead.build_threads`): ``search(p0, p1, out)`` writes the pairs of positions ``[p0, p1)``
+    (:func:`startrack.ahead.even_cuts`): ``search(p0, p1, out)`` writes the pairs of positions ``[p0, p1)``
     and returns how many there are. The parts write to their own stretches of one buffer, sized as
     :func:`_filled` sizes it (again for a part whose pairs did not fit), then put one after the other."""
-    parts = max(1, min(build_threads(), n // PARALLEL_MIN_STARS))
-    cuts = [n * k // parts for k in range(parts + 1)]
+    cuts = even_cuts(n, PARALLEL_MIN_STARS)
+    parts = len(cuts) - 1
     room = int(1.5 * n * n * min(chord2, 4.0) / 8.0 / parts) + 1024
     out = np.empty((parts * room, 2), np.int64)
 

@@ -73,7 +73,7 @@ def dimension_pieces(data, d: int, n_bins: int, od=None, rows=None):
     permutation (default the stable one, ``np.argsort(data[:, d], kind="stable")``, by
     :func:`~startrack.identify.stable_sort.sorted_rows`, which carries the points along: the entries then
     read them in sequence, not one scattered row at a time); ``rows``: with ``od``, ``data[od]`` (what
-    ``sorted_rows`` gives, e.g. made ahead in another thread)."""
+    ``sorted_rows`` gives, e.g. into the buffers of another dimension's sort)."""
     m, nd = data.shape
     if od is None:
         od, rows = sorted_rows(data, d)

@@ -23,7 +23,7 @@ from functools import partial
 
 import numpy as np
 
-from startrack.ahead import build_threads, in_parallel
+from startrack.ahead import even_cuts, in_parallel
 from startrack.camera import Camera
 from startrack.catalog import Catalog, catalog_key
 from startrack.geometry import angle_between_rad
@@ -103,7 +103,7 @@ def _angles_blocked(v, rows) -> np.ndarray:
     """:func:`interstellar_angles_rad` of the pairs ``rows`` (P, 2): its arguments compiled
     (:func:`~startrack.identify.chord_pairs.pair_angle_terms`), numpy's ``arctan2`` on them in place (the
     same values, bit for bit, element by element), in parts shared by the threads of a build
-    (:func:`startrack.ahead.build_threads`); fresh memory, not arithmetic, is what millions cost."""
+    (:func:`startrack.ahead.even_cuts`); fresh memory, not arithmetic, is what millions cost."""
     n = rows.shape[0]
     num, den = np.empty(n), np.empty(n)
     v, rows = np.ascontiguousarray(v, np.float64), np.ascontiguousarray(rows, np.int32)
@@ -112,8 +112,7 @@ def _angles_blocked(v, rows) -> np.ndarray:
         pair_angle_terms(v, rows[a:b], num[a:b], den[a:b])
         np.arctan2(num[a:b], den[a:b], out=num[a:b])
 
-    parts = max(1, min(build_threads(), n // (1 << 17)))
-    cuts = [n * k // parts for k in range(parts + 1)]
+    cuts = even_cuts(n, 1 << 17)  # parts of at least 131,072 pairs (~3 ms)
     in_parallel([partial(part, a, b) for a, b in zip(cuts[:-1], cuts[1:])])
     return num
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from startrack.ahead import build_threads, in_parallel
+from startrack.ahead import build_threads, even_cuts, in_parallel
 from startrack.compiled import njit
 
 #: keys per bucket of :func:`bucket_order`, on average
@@ -189,8 +189,8 @@ def sort_rows(data, kcol: int, order, rows, threads: int = 1) -> None:
     n = data.shape[0]
     if n == 0:
         return
-    parts = max(1, min(int(threads), n // PARALLEL_MIN_ROWS))
-    cuts = [n * p // parts for p in range(parts + 1)]
+    cuts = even_cuts(n, PARALLEL_MIN_ROWS, threads)
+    parts = len(cuts) - 1
     spans = list(zip(cuts[:-1], cuts[1:]))
     lims = np.empty((parts, 2))
     _each(parts, lambda p: _key_range(data, kcol, spans[p][0], spans[p][1], lims[p]))

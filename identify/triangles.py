@@ -214,11 +214,11 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     v = np.ascontiguousarray(vectors, dtype=np.float64)
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     start, nbr = _upper_adjacency(pairs, v.shape[0])
+    threads = build_threads()
     per_vertex = np.zeros(v.shape[0], np.int64)
     if pairs.size:  # in parts of the vertices, one a thread, of about the same work: d² for d upper neighbours
         work = np.cumsum(np.diff(start).astype(np.float64) ** 2)
-        parts = build_threads()
-        cuts = [0, *np.searchsorted(work, work[-1] * np.arange(1, parts) / parts).tolist(), v.shape[0]]
+        cuts = [0, *np.searchsorted(work, work[-1] * np.arange(1, threads) / threads).tolist(), v.shape[0]]
         in_parallel(
             [partial(triangles_per_vertex, start, nbr, a, max(a, b), per_vertex) for a, b in zip(cuts[:-1], cuts[1:])]
         )
@@ -232,8 +232,6 @@ def sorted_triangle_pieces(pairs, vectors, piece_triangles: int = PIECE_TRIANGLE
     rows = max((int(ends[b] - ends[a]) for a, b in spans), default=0)
     codes = np.empty(m, np.uint8)  # each row's vertex order (sort_rows3_coded), once a full angle pass made it
     coded = [False]
-
-    threads = build_threads()
 
     def parts(a: int, b: int) -> list[tuple[int, int, int, int]]:
         """``(first vertex, vertex after the last, first row, rows)`` of the parts of span ``[a, b)``: whole

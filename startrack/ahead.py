@@ -113,6 +113,22 @@ def build_threads() -> int:
     return max(1, min(MAX_BUILD_THREADS, usable))
 
 
+def even_cuts(n: int, min_per_part: int, threads: int | None = None) -> list[int]:
+    """Bounds ``[0, ..., n]`` of consecutive parts of ``n`` items about equal in size, one a thread (``threads``,
+    default :func:`build_threads`), each at least ``min_per_part`` items (so one part below ``2 min_per_part``):
+    a thread's start (~0.1 ms) is not spent on a few items.
+
+    Examples
+    --------
+    >>> even_cuts(10, 3, threads=2)
+    [0, 5, 10]
+    >>> even_cuts(10, 6, threads=4)
+    [0, 10]
+    """
+    parts = max(1, min(build_threads() if threads is None else int(threads), int(n) // max(int(min_per_part), 1)))
+    return [int(n) * k // parts for k in range(parts + 1)]
+
+
 def in_parallel(calls: Sequence[Callable[[], T]]) -> list[T]:
     """Each call's result, in order, the calls run at once: the first in this thread, each other one in a
     thread of its own (the work of compiled kernels that release the global interpreter lock, e.g. parts
@@ -150,4 +166,4 @@ def in_parallel(calls: Sequence[Callable[[], T]]) -> list[T]:
     return results
 
 
-__all__ = ["ahead", "build_threads", "in_parallel", "MAX_BUILD_THREADS", "THREADS_ENV"]
+__all__ = ["ahead", "build_threads", "even_cuts", "in_parallel", "MAX_BUILD_THREADS", "THREADS_ENV"]

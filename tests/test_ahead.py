@@ -5,7 +5,7 @@ import threading
 
 import pytest
 
-from startrack.ahead import MAX_BUILD_THREADS, THREADS_ENV, ahead, build_threads, in_parallel
+from startrack.ahead import MAX_BUILD_THREADS, THREADS_ENV, ahead, build_threads, even_cuts, in_parallel
 
 
 def test_items_come_in_order_and_all():
@@ -140,3 +140,13 @@ def test_build_threads_from_the_cpus_or_the_environment(monkeypatch):
         monkeypatch.setenv(THREADS_ENV, bad)
         with pytest.raises(ValueError, match=THREADS_ENV):
             build_threads()
+
+
+def test_even_cuts_are_consecutive_parts_of_at_least_the_minimum():
+    for n, least, threads in ((0, 5, 2), (9, 5, 2), (10, 5, 2), (1001, 100, 3), (7, 1, 4), (100, 0, 3)):
+        cuts = even_cuts(n, least, threads)
+        sizes = [b - a for a, b in zip(cuts[:-1], cuts[1:])]
+        assert cuts[0] == 0 and cuts[-1] == n and len(sizes) <= threads
+        assert len(sizes) == max(1, min(threads, n // max(least, 1)))
+        assert max(sizes) - min(sizes) <= 1  # about equal
+        assert len(sizes) == 1 or min(sizes) >= least

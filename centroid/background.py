@@ -16,12 +16,8 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from startrack.centroid.row_sort import sort_rows
+from startrack.centroid.row_stats import robust_level_noise_rows
 from startrack.compiled import njit
-
-_P16 = 0.158655
-_P84 = 0.841345
-_P98 = 0.977250
 
 
 @dataclass(frozen=True)
@@ -276,55 +272,21 @@ def _grid_at_weights(grid: np.ndarray, weights) -> np.ndarray:
     return rows[i0] * (1 - fy[:, None]) + rows[i1] * fy[:, None]
 
 
-def robust_level_noise(
-    samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0, overwrite_input: bool = False
-):
-    """Sigma-clipped median and robust 1σ noise along the last axis.
+def robust_level_noise(samples: np.ndarray, clip_sigma: float = 3.0, tail_clip_sigma: float = 5.0):
+    """Sigma-clipped median and robust 1σ noise along the last axis (float32 arithmetic).
 
-    A first median and spread (half the 15.87–84.13 % range) give one clipping
-    pass at ``clip_sigma``; the level is the median of the kept samples. The
-    noise is the larger of the kept samples' central spread and the upper
-    spread ``(p97.72 − median) / 2`` of the samples below ``tail_clip_sigma``:
-    equal for Gaussian noise, but the upper spread is the honest one for
-    images whose noise has a heavy positive tail (warm pixels, debayering) or
-    whose low side is clipped at zero (dark-subtracted frames). ``overwrite_input``: a contiguous float32
-    ``samples`` may be sorted in place (no copy).
+    On each row sorted: a first median and spread (half the 15.87–84.13 % range; when that is 0, more than
+    68 % equal values, the 97.72 % point minus the median) give one clipping pass at ``clip_sigma``; the
+    level is the median of the kept samples. The noise is the larger of the kept samples' central spread
+    and the upper spread ``(p97.72 − median) / 2`` of the samples below ``tail_clip_sigma``: equal for
+    Gaussian noise, but the upper spread is the honest one for images whose noise has a heavy positive
+    tail (warm pixels, debayering) or whose low side is clipped at zero (dark-subtracted frames). The rows
+    are not sorted: :mod:`startrack.centroid.row_stats` reads the same order statistics from bucketed rows.
     """
     a = np.asarray(samples, np.float32)
-    if overwrite_input and a.flags.c_contiguous and a.flags.writeable:
-        s = a.reshape(-1, a.shape[-1])
-    else:
-        s = np.array(a.reshape(-1, a.shape[-1]), np.float32, order="C")
-    sort_rows(s)  # np.sort's rows, about twice as fast on these short rows (startrack.centroid.row_sort)
-    level, noise = _robust_sorted(s, np.float32(clip_sigma), np.float32(tail_clip_sigma))
+    s = np.ascontiguousarray(a.reshape(-1, a.shape[-1]))
+    level, noise = robust_level_noise_rows(s, clip_sigma, tail_clip_sigma)
     return level.reshape(a.shape[:-1]), noise.reshape(a.shape[:-1])
-
-
-@njit(cache=True, nogil=True)
-def _robust_sorted(s, clip, tail):  # pragma: no cover - compiled
-    """:func:`robust_level_noise` on the rows of a sorted (M, n) float32 array (float32 arithmetic)."""
-    m, n = s.shape
-    level = np.empty(m, np.float32)
-    noise = np.empty(m, np.float32)
-    half = np.float32(0.5)
-    i84, i16, i98 = int(_P84 * (n - 1) + 0.5), int(_P16 * (n - 1) + 0.5), int(_P98 * (n - 1) + 0.5)
-    for k in range(m):
-        row = s[k]
-        med = row[n // 2]
-        spread = half * (row[i84] - row[i16])
-        if not spread > 0:  # more than 68 % equal values (clipped or quantised): use the upper side
-            spread = row[i98] - med
-        n_lo = np.searchsorted(row, med - clip * spread, side="left")
-        n_keep = max(np.searchsorted(row, med + clip * spread, side="right") - n_lo, 1)
-        lev = row[min(n_lo + n_keep // 2, n - 1)]
-        hi = row[min(max(n_lo + round(_P84 * (n_keep - 1)), 0), n - 1)]
-        lo = row[min(max(n_lo + round(_P16 * (n_keep - 1)), 0), n - 1)]
-        central = half * (hi - lo)
-        n_tail = max(np.searchsorted(row, lev + tail * max(central, spread), side="right"), 1)
-        upper = half * (row[min(max(round(_P98 * (n_tail - 1)), 0), n - 1)] - lev)
-        level[k] = lev
-        noise[k] = max(central, upper)
-    return level, noise
 
 
 def _median3(grid: np.ndarray) -> np.ndarray:
@@ -420,10 +382,7 @@ def background_and_noise(
         return img if sampled else gather_grid(img, iy, ix)
 
     first = samples(images[0])
-    cells = to_cells(first, nc, m)  # a copy but for degenerate grids (then copied: first is used below)
-    if np.may_share_memory(cells, first):
-        cells = cells.copy()
-    level, nse0 = robust_level_noise(cells, clip_sigma, overwrite_input=True)
+    level, nse0 = robust_level_noise(to_cells(first, nc, m), clip_sigma)
     level = _replace_outlier_cells(level, _median3(nse0))
     i0, i1, fy, j0, j1, fx = _kernel_level_weights(*grid_key)
     # all residual sets in one call: (n_images * ny, nx, m) cells of (samples - interpolated level)
@@ -432,7 +391,7 @@ def background_and_noise(
     for k, img in enumerate(images):
         s = np.ascontiguousarray(first if k == 0 else samples(img), np.float32)
         _residual_cells(s, lev, i0, i1, fy, j0, j1, fx, m[0], m[1], res[k * nc[0] : (k + 1) * nc[0]])
-    _, nse = robust_level_noise(res, clip_sigma, overwrite_input=True)
+    _, nse = robust_level_noise(res, clip_sigma)
     return level, [_median3(nse[k * nc[0] : (k + 1) * nc[0]]) for k in range(len(images))]
 
 

@@ -260,7 +260,7 @@ KERNEL_MODULES = (
     "startrack.centroid.detect",
     "startrack.centroid.gain",
     "startrack.centroid.measure",
-    "startrack.centroid.row_sort",
+    "startrack.centroid.row_stats",
     "startrack.centroid.saturated",
     "startrack.centroid.smooth",
     "startrack.centroid.sparse",

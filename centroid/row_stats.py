@@ -1,0 +1,221 @@
+"""The background's robust level and noise of many short float32 rows, without sorting the rows.
+
+:func:`robust_level_noise_rows` gives, per row, the sigma-clipped median and the robust spread that
+:func:`startrack.centroid.background.robust_level_noise` defines on the sorted row (its order statistics,
+``sorted_row[p]``, and its counts below a value, ``np.searchsorted(sorted_row, t)``), bit for bit, from
+a bucketed row instead of a sorted one. A row's values go to ``n`` buckets by a monotone map of the value
+(``trunc((v - origin) * scale)``, clamped to the buckets), one counting pass and one stable scatter; then
+
+* the value at sorted position p is in the bucket whose start offsets enclose p: only that bucket
+  (a few values) is sorted, once, when first asked;
+* the number of values below t is the start of t's bucket plus a count inside that bucket.
+
+The map is first the row's [min, max]; a row whose 1 %-99 % positions share fewer than a quarter of the
+buckets (a star or a hot pixel stretches the range) is bucketed again over that central range, the
+values beyond it clamped into the end buckets. NaN values sort last (as ``np.sort`` puts them), ±inf
+and a constant row fall in one bucket. On a CPU without AVX-512 this took ~0.7 µs (level rows: box
+means, few distinct values) to ~1.4 µs (residual rows) a 256-value row, where the radix sort the
+statistics were read from before took ~3-3.7 µs and numpy's row sort ~8 µs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from startrack.compiled import njit
+
+P16 = 0.158655  #: the 15.87 % point (−1σ of a Gaussian)
+P84 = 0.841345  #: the 84.13 % point (+1σ)
+P98 = 0.977250  #: the 97.72 % point (+2σ)
+_SPREAD_MIN = 8  #: a bucket of more values is spread over sub-buckets before its insertion sort
+
+
+def robust_level_noise_rows(rows: np.ndarray, clip_sigma: float, tail_clip_sigma: float):
+    """(level, noise) float32 of each row of a C-contiguous (M, n) float32 array (left unchanged).
+
+    The definition (float32 arithmetic) is :func:`startrack.centroid.background.robust_level_noise`'s.
+    """
+    if rows.dtype != np.float32 or rows.ndim != 2 or not rows.flags.c_contiguous:
+        raise ValueError(f"need a C-contiguous (M, n) float32 array, got {rows.dtype} {rows.shape}")
+    if rows.shape[1] == 0:
+        raise ValueError("rows must hold at least one value")
+    return _level_noise_kernel(rows, np.float32(clip_sigma), np.float32(tail_clip_sigma))
+
+
+@njit(cache=True, nogil=True)
+def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
+    """The bucket of value ``v`` (non-decreasing in v; NaN is handled by the caller; ``scale`` 0: one bucket)."""
+    if scale == 0.0:
+        return np.int64(0)
+    x = (np.float64(v) - origin) * scale
+    return np.int64(min(max(x, 0.0), top))
+
+
+@njit(cache=True, nogil=True)
+def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out):  # pragma: no cover - compiled
+    """Bucket the non-NaN values of ``row`` into ``out`` (stable), NaN after them in a last bucket.
+
+    ``start[b]``: offset of bucket b in ``out`` (``start[n_buckets]``: the first NaN's,
+    ``start[n_buckets + 1]`` = n). ``has_nan``: whether ``row`` holds NaN (else a branch-free pass).
+    """
+    n = row.size
+    top = np.float64(n_buckets - 1)
+    start[:] = 0
+    if has_nan:
+        for i in range(n):
+            v = row[i]
+            bucket[i] = n_buckets if v != v else _bucket_of(v, origin, scale, top)
+    else:
+        for i in range(n):
+            bucket[i] = _bucket_of(row[i], origin, scale, top)
+    for i in range(n):
+        start[bucket[i] + 1] += 1
+    for d in range(n_buckets + 1):
+        start[d + 1] += start[d]
+    for i in range(n):
+        b = bucket[i]
+        out[start[b]] = row[i]
+        start[b] += 1
+    for d in range(n_buckets + 1, 0, -1):
+        start[d] = start[d - 1]
+    start[0] = 0
+
+
+@njit(cache=True, nogil=True)
+def _bucket_at(start, n_buckets, p):  # pragma: no cover - compiled
+    """The bucket (of ``n_buckets + 1``, the NaN one last) whose values hold sorted position p."""
+    lo, hi = 0, n_buckets + 1
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if start[mid] <= p:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def _sort_span(vals, s, e, counts, scratch):  # pragma: no cover - compiled
+    """Sort ``vals[s:e]`` (no NaN) in place.
+
+    Values all equal: nothing to do (quantised levels: a bucket holds one value). More than
+    ``_SPREAD_MIN`` values of a finite span: spread first over as many sub-buckets by value (one counting
+    pass and a scatter through ``scratch``; a bucket's values are often bunched, e.g. integer pixels minus
+    a smooth level), which leaves them nearly sorted for the insertion sort that ends every case.
+    ``counts``: scratch of at least ``e - s + 1`` int32.
+    """
+    lo, hi = vals[s], vals[s]
+    for i in range(s + 1, e):
+        v = vals[i]
+        lo = min(lo, v)
+        hi = max(hi, v)
+    if not hi > lo:
+        return
+    m = e - s
+    span = np.float64(hi) - np.float64(lo)
+    if m > _SPREAD_MIN:
+        if not span < np.inf:
+            vals[s:e].sort()
+            return
+        sub = (m - 1) / span
+        top = np.float64(m - 1)
+        counts[: m + 1] = 0
+        for i in range(s, e):
+            counts[_bucket_of(vals[i], np.float64(lo), sub, top) + 1] += 1
+        for d in range(m):
+            counts[d + 1] += counts[d]
+        for i in range(s, e):
+            b = _bucket_of(vals[i], np.float64(lo), sub, top)
+            scratch[counts[b]] = vals[i]
+            counts[b] += 1
+        vals[s:e] = scratch[:m]
+    for i in range(s + 1, e):
+        v = vals[i]
+        j = i - 1
+        while j >= s and vals[j] > v:
+            vals[j + 1] = vals[j]
+            j -= 1
+        vals[j + 1] = v
+
+
+@njit(cache=True, nogil=True)
+def _value_at(vals, start, done, stamp, n_buckets, counts, scratch, p):  # pragma: no cover - compiled
+    """``np.sort(row)[p]``: the bucket holding p sorted (once a row: ``done[b] == stamp``), its value at p."""
+    b = _bucket_at(start, n_buckets, p)
+    if done[b] != stamp and b < n_buckets:  # the NaN bucket needs no order
+        done[b] = stamp
+        _sort_span(vals, start[b], start[b + 1], counts, scratch)
+    return vals[p]
+
+
+@njit(cache=True, nogil=True)
+def _count_below(vals, start, n_buckets, origin, scale, t, right):  # pragma: no cover - compiled
+    """``np.searchsorted(np.sort(row), t, side="right" if right else "left")`` (NaN sorting last)."""
+    n_real = start[n_buckets]
+    if t != t:  # NaN sorts after every number, among the NaN
+        return start[n_buckets + 1] if right else n_real
+    b = _bucket_of(t, origin, scale, np.float64(n_buckets - 1))
+    c = start[b]
+    for i in range(start[b], start[b + 1]):
+        v = vals[i]
+        if v < t or (right and v == t):
+            c += 1
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
+    """:func:`robust_level_noise_rows`: per row, the bucketed row's order statistics and counts."""
+    m, n = rows.shape
+    nb = n  # about one value a bucket
+    level = np.empty(m, np.float32)
+    noise = np.empty(m, np.float32)
+    half = np.float32(0.5)
+    i84, i16, i98 = int(P84 * (n - 1) + 0.5), int(P16 * (n - 1) + 0.5), int(P98 * (n - 1) + 0.5)
+    edge = n // 100
+    start = np.empty(nb + 2, np.int32)
+    done = np.full(nb + 1, -1, np.int64)
+    bucket = np.empty(n, np.int32)
+    vals = np.empty(n, np.float32)
+    counts = np.empty(n + 1, np.int32)
+    scratch = np.empty(n, np.float32)
+    for k in range(m):
+        row = rows[k]
+        lo, hi = np.float32(np.inf), np.float32(-np.inf)
+        has_nan = False
+        for i in range(n):
+            v = row[i]
+            lo = min(lo, v)
+            hi = max(hi, v)
+            has_nan |= v != v
+        span = np.float64(hi) - np.float64(lo)
+        origin = np.float64(lo) if lo <= hi else 0.0
+        scale = (nb - 1) / span if 0.0 < span < np.inf else 0.0  # else one bucket: constant, ±inf or all NaN
+        _scatter(row, origin, scale, nb, has_nan, start, bucket, vals)
+        n_real = start[nb]
+        if scale > 0.0 and n_real == n:
+            b0, b1 = _bucket_at(start, nb, edge), _bucket_at(start, nb, n - 1 - edge)
+            if 4 * (b1 - b0 + 1) < nb:  # outliers stretch the range: bucket the central values again
+                new_origin = origin + b0 / scale
+                scale = (nb - 1) / ((b1 + 1 - b0) / scale)
+                origin = new_origin
+                _scatter(row, origin, scale, nb, has_nan, start, bucket, vals)
+        st = (vals, start, done, k, nb, counts, scratch)  # done[b] == k: bucket b sorted in this row
+        med = _value_at(*st, n // 2)
+        spread = half * (_value_at(*st, i84) - _value_at(*st, i16))
+        if not spread > 0:  # more than 68 % equal values (clipped or quantised): use the upper side
+            spread = _value_at(*st, i98) - med
+        n_lo = _count_below(vals, start, nb, origin, scale, med - clip * spread, False)
+        n_keep = max(_count_below(vals, start, nb, origin, scale, med + clip * spread, True) - n_lo, 1)
+        lev = _value_at(*st, min(n_lo + n_keep // 2, n - 1))
+        hi_v = _value_at(*st, min(max(n_lo + round(P84 * (n_keep - 1)), 0), n - 1))
+        lo_v = _value_at(*st, min(max(n_lo + round(P16 * (n_keep - 1)), 0), n - 1))
+        central = half * (hi_v - lo_v)
+        n_tail = max(_count_below(vals, start, nb, origin, scale, lev + tail * max(central, spread), True), 1)
+        upper = half * (_value_at(*st, min(max(round(P98 * (n_tail - 1)), 0), n - 1)) - lev)
+        level[k] = lev
+        noise[k] = max(central, upper)
+    return level, noise
+
+
+__all__ = ["P16", "P84", "P98", "robust_level_noise_rows"]

@@ -115,29 +115,15 @@ def label_box_components(
     min_area_px: int,
     max_area_px: int,
     exact_float32: bool = True,
-    column_max_out: np.ndarray | None = None,
 ):
     """:func:`label_components` of the ``filter_px`` box means of a float32 image, computed on the fly.
 
     Returns the components and the box means (:class:`BoxSums`) inside the bounding boxes of the accepted
     components grown by 2 px (what :func:`find_stars` reads: 5×5 maxima); the rest of the smoothed image is
     never computed. ``exact_float32``: the pixels are integers (float32 sums are exact; else float64).
-    ``column_max_out``: receives the maxima of the image's columns (see
-    :func:`startrack.centroid.sparse.box_threshold_crossings_rows`).
     """
     ys, xs = box_threshold_crossings_rows(
-        img,
-        filter_px,
-        thr.rows,
-        thr.i0,
-        thr.i1,
-        thr.b0,
-        thr.b1,
-        thr.row_add,
-        thr.col_add,
-        thr.corner,
-        exact_float32,
-        column_max_out,
+        img, filter_px, thr.rows, thr.i0, thr.i1, thr.b0, thr.b1, thr.row_add, thr.col_add, thr.corner, exact_float32
     )
     comps = _components(ys, xs, min_area_px, max_area_px)
     a = comps.accepted

@@ -59,7 +59,6 @@ from startrack.centroid.result import (  # noqa: F401 - re-exported (the result'
 )
 from startrack.centroid.saturated import measure_saturated
 from startrack.centroid.smooth import box_means_grid, box_sums, column_max, integer_on_grid, scan_frame
-from startrack.centroid.sparse import column_max_in_detection
 from startrack.centroid.stars import measure_stars, refine_gaussian
 from startrack.centroid.threshold import threshold_map, threshold_rows
 
@@ -145,28 +144,14 @@ def _scan(img: np.ndarray, filter_px: int, cell_px: int, integer_valued: bool):
     """One sweep of the image: (column maxima, every pixel finite, the background sub-sample or None).
 
     The sub-sample (box means and pixels at :func:`sample_grid`, for :func:`_background`) is taken in the
-    same sweep when the detection is fused (:func:`_fused_detection`), else it is None. The column maxima
-    are None when the detection's pass gives them (:func:`_column_max_in_detection`): then only the sample
-    rows are read here.
+    same sweep when the detection is fused (:func:`_fused_detection`), else it is None.
     """
     if not _fused_detection(img, filter_px):
         return (*column_max(img), None)
     h, w = img.shape
     iy, ix, _ = sample_grid(cell_edges(h, cell_px), cell_edges(w, cell_px), _SAMPLES_PER_AXIS)
-    deferred = _column_max_in_detection(img, filter_px)
-    col_max, finite, box, raw = scan_frame(img, filter_px, iy, ix, integer_valued, column_max=not deferred)
+    col_max, finite, box, raw = scan_frame(img, filter_px, iy, ix, integer_valued)
     return col_max, finite, [box, raw]
-
-
-def _column_max_in_detection(img: np.ndarray, filter_px: int) -> bool:
-    """Whether the detection's pass over the pixels gives the column maxima (the saturation level needs them
-    only after the detection): fused 3×3 detection of an integer image, which is always finite, so the
-    first sweep need not read every row."""
-    return (
-        img.dtype in (np.uint8, np.uint16)
-        and _fused_detection(img, filter_px)
-        and column_max_in_detection(img, filter_px)
-    )
 
 
 def _scan_and_replace(img: np.ndarray, filter_px: int, cell_px: int):
@@ -291,16 +276,11 @@ def _background(
     return filt, bg, noise_f
 
 
-def _detect_components(
-    img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued, column_max_out=None
-):
-    """Stage 2's threshold and components: (components, the smoothed image as :class:`BoxSums`).
-
-    ``column_max_out``: receives the image's column maxima (the fused detection's pass; see
-    :func:`_column_max_in_detection`)."""
+def _detect_components(img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued):
+    """Stage 2's threshold and components: (components, the smoothed image as :class:`BoxSums`)."""
     thr = threshold_rows(bg, noise_f, k_sigma, filter_px)  # separable: the full map is never built
     if filt is None:  # the box means inside the detection kernel (thr is separable then)
-        return label_box_components(img, filter_px, thr, min_area_px, max_area_px, integer_valued, column_max_out)
+        return label_box_components(img, filter_px, thr, min_area_px, max_area_px, integer_valued)
     if thr is None:  # an image narrower than the box filter
         thr = threshold_map(bg, noise_f, k_sigma, filter_px)
     return label_components(filt, thr, min_area_px, max_area_px), filt
@@ -404,22 +384,16 @@ def extract_centroids(
         return _empty_result(img.shape, timings={"total": (time.perf_counter() - t0) * 1e3})
 
     # ---- 1. background and noise ---------------------------------------------------------
+    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, col_max)
     filt, bg, noise_f = _background(img, filter_px, cell_px, noise_floor_adu, integer_valued, samples)
     level_med, noise_med = bg.median_level_adu, bg.median_noise_adu
     t1 = time.perf_counter()
     timings = {"background": (t1 - t0) * 1e3}
 
     # ---- 2. detection ------------------------------------------------------------------
-    if col_max is None and _column_max_in_detection(img, filter_px):
-        col_max = np.empty(img.shape[1], img.dtype)  # filled by the detection's pass
-        col_max_out = col_max
-    else:
-        col_max_out = None
     comps, filt = _detect_components(
-        img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued, col_max_out
+        img, filt, bg, noise_f, k_sigma, filter_px, min_area_px, max_area_px, integer_valued
     )
-    # the saturation level is first needed below (its column maxima may come from the detection's pass)
-    sat, sat_thr = _saturation_levels(img, in_dtype, integer_valued, saturation_adu, col_max)
     rejected = _Rejections()
     if comps.n_labels <= 1:
         timings["detect"] = (time.perf_counter() - t1) * 1e3

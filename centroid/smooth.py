@@ -329,37 +329,26 @@ def _box3_at(img, y, ix, div, col, out, raw):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _sample_row(img, y, r, div, ix, col, acc, row, box, raw):  # pragma: no cover - compiled
-    """The box means and the pixels of row ``y`` at the columns ``ix`` into ``box`` and ``raw``."""
-    if r == 1:
-        _box3_at(img, y, ix, div, col, box, raw)
-    else:
-        box_mean_segment(img, y, 0, img.shape[1], r, div, col, acc, row)
-        for j in range(ix.size):
-            box[j] = row[ix[j]]
-            raw[j] = img[y, ix[j]]
-
-
-@njit(cache=True, nogil=True)
-def _scan_kernel(img, r, div, iy, ix, col, acc, with_max):  # pragma: no cover - compiled
+def _scan_kernel(img, r, div, iy, ix, col, acc):  # pragma: no cover - compiled
     """:func:`_column_max_kernel`, :func:`_box_means_grid` and the raw pixels at ``np.ix_(iy, ix)`` in one
-    sweep of the rows (``iy`` ascending): each row is read from memory once. ``with_max`` False: the sample
-    rows only (no column maxima: an empty array; ``finite`` True, for integer images)."""
+    sweep of the rows (``iy`` ascending): each row is read from memory once."""
     h, w = img.shape
-    cmax = img[0].copy() if with_max else img[0, :0].copy()
+    cmax = img[0].copy()
     z = np.zeros(w, img.dtype)
     box = np.empty((iy.size, ix.size), np.float32)
     raw = np.empty((iy.size, ix.size), np.float32)
     row = np.empty(w, np.float32)
-    if not with_max:
-        for i in range(iy.size):
-            _sample_row(img, iy[i], r, div, ix, col, acc, row, box[i], raw[i])
-        return cmax, True, box, raw
     i = 0
     for y in range(h):
         _column_max_rows(img[y], cmax, z, w)
         while i < iy.size and iy[i] == y:
-            _sample_row(img, y, r, div, ix, col, acc, row, box[i], raw[i])
+            if r == 1:
+                _box3_at(img, y, ix, div, col, box[i], raw[i])
+            else:
+                box_mean_segment(img, y, 0, w, r, div, col, acc, row)
+                for j in range(ix.size):
+                    box[i, j] = row[ix[j]]
+                    raw[i, j] = img[y, ix[j]]
             i += 1
     finite = True
     for x in range(w):
@@ -367,33 +356,18 @@ def _scan_kernel(img, r, div, iy, ix, col, acc, with_max):  # pragma: no cover -
     return cmax, finite, box, raw
 
 
-def scan_frame(
-    img: np.ndarray,
-    filter_px: int,
-    iy: np.ndarray,
-    ix: np.ndarray,
-    exact_float32: bool = True,
-    column_max: bool = True,
-):
+def scan_frame(img: np.ndarray, filter_px: int, iy: np.ndarray, ix: np.ndarray, exact_float32: bool = True):
     """One sweep of a C-contiguous (H, W) image: :func:`column_max` and the background sub-sample.
 
     Returns (column maxima, every pixel finite, box means (float32, ADU) at ``np.ix_(iy, ix)`` as
     :func:`box_means_grid`, the pixels there as float32). ``iy`` ascending, ``filter_px`` > 1 and
     ``img`` float32, uint16 or uint8 (:func:`startrack.centroid.extract._fused_detection`).
-    ``column_max`` False (uint8/uint16 images only: always finite): only the sample rows are read; the
-    column maxima are None (the detection's pass can give them:
-    :func:`startrack.centroid.sparse.box_threshold_crossings_rows`).
     """
-    if not column_max and img.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"column_max=False needs a uint8 or uint16 image (always finite), got {img.dtype}")
     img, sign = kernel_image(img)
     col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
     i64 = np.int64
     div = kernel_divisor(filter_px, sign)
-    cmax, finite, box, raw = _scan_kernel(
-        img, filter_px // 2, div, np.asarray(iy, i64), np.asarray(ix, i64), col, acc, bool(column_max)
-    )
-    return (cmax if column_max else None), finite, box, raw
+    return _scan_kernel(img, filter_px // 2, div, np.asarray(iy, i64), np.asarray(ix, i64), col, acc)
 
 
 def sum_buffers(width_px: int, filter_px: int, exact_float32: bool):

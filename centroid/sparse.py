@@ -155,18 +155,12 @@ def _box_crossings_rows_kernel(
 
 
 @njit(cache=True, nogil=True)
-def _box3_crossings_rows_kernel(
-    img, div, col, rows, i0, i1, b0, b1, row_add, col_add, corner, cmax
-):  # pragma: no cover - compiled
+def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
     """:func:`_box_crossings_rows_kernel` for the 3×3 box (r = 1) with the row's column sums in one loop and its
     horizontal sum, mean, threshold and count in another: the same additions in the same order (columns top
     to bottom into ``col``, then left to right), the same quotient and threshold arithmetic, so the same
-    crossings. ``cmax``: empty, or (w,) to receive the maxima of the image's columns (the rows are read here
-    anyway)."""
+    crossings."""
     h, w = img.shape
-    with_max = cmax.size == w
-    if with_max:
-        cmax[:] = img[0]
     thr = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
     ys = np.empty(4096, np.int32)
@@ -181,10 +175,6 @@ def _box3_crossings_rows_kernel(
             col[x + 1] = top[x]
             col[x + 1] += mid[x]
             col[x + 1] += bot[x]
-        if with_max:
-            for x in range(w):
-                v = mid[x]
-                cmax[x] = v if v > cmax[x] else cmax[x]
         col[0] = col[1]  # BORDER_REFLECT: column -1 is column 0, column w is column w - 1
         col[w + 1] = col[w]
         r0 = rows[i0[y]]
@@ -212,37 +202,15 @@ def _box3_crossings_rows_kernel(
 
 
 def box_threshold_crossings_rows(
-    img: np.ndarray,
-    filter_px: int,
-    rows,
-    i0,
-    i1,
-    b0,
-    b1,
-    row_add,
-    col_add,
-    corner,
-    exact_float32: bool = True,
-    column_max_out: np.ndarray | None = None,
+    img: np.ndarray, filter_px: int, rows, i0, i1, b0, b1, row_add, col_add, corner, exact_float32: bool = True
 ):
     """:func:`threshold_crossings_rows` of the ``filter_px`` box means of a float32 image, computed on the fly
     (:func:`startrack.centroid.smooth.box_mean_segment`: no smoothed image is written). ``exact_float32``:
-    the pixels are integers (float32 sums are exact), else the sums are float64.
-
-    ``column_max_out``: a (W,) array of the kernel image's dtype (:func:`startrack.centroid.smooth.kernel_image`)
-    that receives the maxima of the image's columns, in the same pass (3×3 box on images of at least 2 rows
-    and columns only: :func:`column_max_in_detection`).
-    """
+    the pixels are integers (float32 sums are exact), else the sums are float64."""
     f32 = np.float32
     img, sign = kernel_image(img)
     col, acc = sum_buffers(img.shape[1], filter_px, exact_float32 or sign < 0)
-    if column_max_out is not None:
-        if not column_max_in_detection(img, filter_px):
-            raise ValueError("column maxima come from the 3×3 box's pass of an image at least 2 px on each side")
-        if column_max_out.shape != (img.shape[1],) or column_max_out.dtype != img.dtype:
-            want, got = f"({img.shape[1]},) {img.dtype}", f"{column_max_out.shape} {column_max_out.dtype}"
-            raise ValueError(f"column_max_out must be {want}, got {got}")
-    if column_max_in_detection(img, filter_px):
+    if filter_px == 3 and min(img.shape) >= 2:
         return _box3_crossings_rows_kernel(
             img,
             kernel_divisor(filter_px, sign),
@@ -255,7 +223,6 @@ def box_threshold_crossings_rows(
             np.asarray(row_add, f32),
             np.asarray(col_add, f32),
             np.ascontiguousarray(corner, f32),
-            img[0, :0].copy() if column_max_out is None else column_max_out,
         )
     return _box_crossings_rows_kernel(
         img,
@@ -272,11 +239,6 @@ def box_threshold_crossings_rows(
         np.asarray(col_add, f32),
         np.ascontiguousarray(corner, f32),
     )
-
-
-def column_max_in_detection(img: np.ndarray, filter_px: int) -> bool:
-    """Whether :func:`box_threshold_crossings_rows` can give the image's column maxima (the 3×3 box's kernel)."""
-    return filter_px == 3 and min(img.shape) >= 2
 
 
 @njit(cache=True, nogil=True)
@@ -366,10 +328,4 @@ def label_pixels(ys: np.ndarray, xs: np.ndarray):
     return _label_kernel(np.ascontiguousarray(ys, np.int32), np.ascontiguousarray(xs, np.int32))
 
 
-__all__ = [
-    "threshold_crossings",
-    "threshold_crossings_rows",
-    "box_threshold_crossings_rows",
-    "column_max_in_detection",
-    "label_pixels",
-]
+__all__ = ["threshold_crossings", "threshold_crossings_rows", "box_threshold_crossings_rows", "label_pixels"]

@@ -928,43 +928,6 @@ def test_integer_probe_and_column_maxima_equal_numpy():
         assert not column_max(g)[1]
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_detection_pass_gives_the_column_maxima(dtype):
-    """Integer frames: the first sweep reads only the background's sample rows (the same samples) and the
-    3×3 detection pass gives the column maxima (numpy's) beside the same crossings; misuse is refused."""
-    from startrack.centroid.background import cell_edges, sample_grid
-    from startrack.centroid.extract import _background
-    from startrack.centroid.smooth import scan_frame
-    from startrack.centroid.sparse import box_threshold_crossings_rows
-    from startrack.centroid.threshold import threshold_rows
-
-    img, *_ = _field(43, 5, 50, shape=(300, 410), gradient=0.5)
-    img = np.clip(img * (0.05 if dtype == np.uint8 else 1.0), 0, np.iinfo(dtype).max).astype(dtype)
-    img[17, 5] = img.max() + (0 if img.max() == np.iinfo(dtype).max else 1)  # one column's maximum alone
-    iy, ix, _ = sample_grid(cell_edges(300, 64), cell_edges(410, 64), 16)
-    full = scan_frame(img, 3, iy, ix)
-    rows_only = scan_frame(img, 3, iy, ix, column_max=False)
-    assert rows_only[0] is None and rows_only[1] is True
-    assert np.array_equal(full[0], img.max(axis=0)) and full[1]
-    assert np.array_equal(rows_only[2], full[2]) and np.array_equal(rows_only[3], full[3])
-    _, bg, noise_f = _background(img, 3, 64, 1 / np.sqrt(12))
-    t = threshold_rows(bg, noise_f, 5.0, 3)
-    args = (t.rows, t.i0, t.i1, t.b0, t.b1, t.row_add, t.col_add, t.corner)
-    cmax = np.zeros(410, dtype)
-    plain = box_threshold_crossings_rows(img, 3, *args)
-    with_max = box_threshold_crossings_rows(img, 3, *args, column_max_out=cmax)
-    assert plain[0].size > 50 and all(np.array_equal(a, b) for a, b in zip(plain, with_max))
-    assert np.array_equal(cmax, img.max(axis=0))
-    with pytest.raises(ValueError, match="uint8 or uint16"):
-        scan_frame(img.astype(np.float32), 3, iy, ix, column_max=False)
-    with pytest.raises(ValueError, match="must be"):
-        box_threshold_crossings_rows(img, 3, *args, column_max_out=np.zeros(410, np.float32))
-    with pytest.raises(ValueError, match="must be"):
-        box_threshold_crossings_rows(img, 3, *args, column_max_out=np.zeros(409, dtype))
-    with pytest.raises(ValueError, match="3×3"):
-        box_threshold_crossings_rows(img, 5, *args, column_max_out=cmax)
-
-
 def test_deblend_candidates_by_label_then_height_equal_the_per_label_argsort():
     """One stable sort of the deblend candidates gives each label's own argsort by decreasing height, ties
     included (labels with equal heights keep theirs)."""

@@ -257,10 +257,14 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
 
 @njit(cache=True, nogil=True)
 def _column_max_rows(row, cmax, z, w):  # pragma: no cover - compiled
-    """``cmax = max(cmax, row)`` and ``z += row - row`` elementwise (vector loops: no reduction order)."""
+    """``cmax = np.maximum(cmax, row)`` and ``z += row - row`` elementwise (vector loops: no reduction order).
+
+    The maxima by ``np.maximum`` (NaN propagates): a loop of compares and selects, which keeps the maximum
+    where the pixel is NaN, compiles to scalar code on float32 (~0.55 ms a 1024² frame, ~0.1 ms so).
+    """
+    np.maximum(cmax, row, cmax)
     for x in range(w):
         v = row[x]
-        cmax[x] = v if v > cmax[x] else cmax[x]
         z[x] += v - v
 
 
@@ -280,8 +284,9 @@ def _column_max_kernel(img):  # pragma: no cover - compiled
 def column_max(img: np.ndarray):
     """(the maxima of the columns of a C-contiguous (H, W) image, whether every pixel is finite), one pass.
 
-    The maxima are exact for finite images (NaN is skipped, an infinite pixel shows in ``finite``): the
-    image's maximum is theirs, and the pixels equal to it lie in the columns that reach it.
+    The maxima are exact for finite images (a column holding NaN has NaN for its maximum; any NaN or
+    infinite pixel shows in ``finite``): the image's maximum is theirs, and the pixels equal to it lie in
+    the columns that reach it.
     """
     return _column_max_kernel(img)
 

@@ -926,6 +926,10 @@ def test_integer_probe_and_column_maxima_equal_numpy():
         g = img.copy()
         g[5, 7] = bad
         assert not column_max(g)[1]
+    for dtype in (np.uint8, np.uint16):  # the kernel images of integer frames
+        ints = (img % 256).astype(dtype)
+        cmax, finite = column_max(ints)
+        assert finite and cmax.dtype == dtype and np.array_equal(cmax, ints.max(axis=0))
 
 
 def test_deblend_candidates_by_label_then_height_equal_the_per_label_argsort():

@@ -52,11 +52,12 @@ def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out):  # pragma: no cover - compiled
+def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill):  # pragma: no cover - compiled
     """Bucket the non-NaN values of ``row`` into ``out`` (stable), NaN after them in a last bucket.
 
     ``start[b]``: offset of bucket b in ``out`` (``start[n_buckets]``: the first NaN's,
-    ``start[n_buckets + 1]`` = n). ``has_nan``: whether ``row`` holds NaN (else a branch-free pass).
+    ``start[n_buckets + 1]`` = n). ``has_nan``: whether ``row`` holds NaN (else a branch-free pass);
+    ``fill``: scratch of ``n_buckets + 2`` int32.
     """
     n = row.size
     top = np.float64(n_buckets - 1)
@@ -72,13 +73,11 @@ def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out):  # pra
         start[bucket[i] + 1] += 1
     for d in range(n_buckets + 1):
         start[d + 1] += start[d]
+    fill[: n_buckets + 1] = start[: n_buckets + 1]  # a copy to advance (a vector copy, not a shift back)
     for i in range(n):
         b = bucket[i]
-        out[start[b]] = row[i]
-        start[b] += 1
-    for d in range(n_buckets + 1, 0, -1):
-        start[d] = start[d - 1]
-    start[0] = 0
+        out[fill[b]] = row[i]
+        fill[b] += 1
 
 
 @njit(cache=True, nogil=True)
@@ -174,6 +173,7 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
     i84, i16, i98 = int(P84 * (n - 1) + 0.5), int(P16 * (n - 1) + 0.5), int(P98 * (n - 1) + 0.5)
     edge = n // 100
     start = np.empty(nb + 2, np.int32)
+    fill = np.empty(nb + 2, np.int32)
     done = np.full(nb + 1, -1, np.int64)
     bucket = np.empty(n, np.int32)
     vals = np.empty(n, np.float32)
@@ -191,7 +191,7 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
         span = np.float64(hi) - np.float64(lo)
         origin = np.float64(lo) if lo <= hi else 0.0
         scale = (nb - 1) / span if 0.0 < span < np.inf else 0.0  # else one bucket: constant, ±inf or all NaN
-        _scatter(row, origin, scale, nb, has_nan, start, bucket, vals)
+        _scatter(row, origin, scale, nb, has_nan, start, bucket, vals, fill)
         n_real = start[nb]
         if scale > 0.0 and n_real == n:
             b0, b1 = _bucket_at(start, nb, edge), _bucket_at(start, nb, n - 1 - edge)
@@ -199,7 +199,7 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
                 new_origin = origin + b0 / scale
                 scale = (nb - 1) / ((b1 + 1 - b0) / scale)
                 origin = new_origin
-                _scatter(row, origin, scale, nb, has_nan, start, bucket, vals)
+                _scatter(row, origin, scale, nb, has_nan, start, bucket, vals, fill)
         st = (vals, start, done, k, nb, counts, scratch)  # done[b] == k: bucket b sorted in this row
         med = _value_at(*st, n // 2)
         spread = half * (_value_at(*st, i84) - _value_at(*st, i16))

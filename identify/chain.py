@@ -31,6 +31,13 @@ from startrack.identify.result import FAILED, CameraFit, Identification
 #: fails only after all of them (4,060 of 30 stars). The rest are tried when NDSIA fails.
 PYRAMID_PROBE_TRIPLES = 160
 
+#: Triples the refit's second Pyramid pass tries (with the corrected camera) before it gives up and the
+#: NDSIA answer stands. Simulated, it answers within 12 triples (``startrack evaluate scenes/paper/``:
+#: 1,498 answers of 1,500 vector-level runs within 11, 240 image-level ones within 12); on the real sets
+#: within 5, but on feb16 (σ 43″, a wide field where most triangles are ambiguous) after 1,039-2,187
+#: triples, 15-47 ms, identifying fewer stars than NDSIA had (the extension then finds the rest either way).
+REFIT_PYRAMID_TRIPLES = 160
+
 
 def hypotheses_of(ident: Identification) -> int:
     """Attitude hypotheses an algorithm examined (for the false-match test's look-elsewhere factor):
@@ -75,10 +82,11 @@ def refine_with_camera_fit(
     ``fit_camera(px, r_icrs, R_init, camera, *, fit_principal_point, sigma_px) ->
     (camera, R, rms_px)`` is the camera fitter (the application layer passes
     :func:`startrack.calibrate.fit_frame`: one fitter for in-frame and multi-frame
-    fits, docs/architecture.md). Returns a new Identification (``method`` gets a
-    ``+refit`` suffix) or ``ident`` unchanged when the fit or the second pass does not hold.
+    fits, docs/architecture.md). The second pass tries at most :data:`REFIT_PYRAMID_TRIPLES` triples.
+    Returns a new Identification (``method`` gets a ``+refit`` suffix) or ``ident`` unchanged when the
+    fit does not hold.
     """
-    from startrack.identify.pyramid import identify_pyramid
+    from startrack.identify.pyramid import PyramidSearch
 
     t0 = time.perf_counter()
     v = np.asarray(vectors_cam, float)
@@ -96,7 +104,10 @@ def refine_with_camera_fit(
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
     v2 = cam2.unproject(q)
-    second = identify_pyramid(v2, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
+    search = PyramidSearch(v2, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
+    second = search.run(REFIT_PYRAMID_TRIPLES)
+    if not search.finished:
+        second.reason = f"no answer within {search.t_next} of {second.info['n_triples_available']} triples"
     out_hip = ident.hip.copy()
     if second.ok and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0]):
         # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out

@@ -91,6 +91,32 @@ def test_auto_chain_recovers_what_pyramid_loses(solver):
     assert pyr <= 2 and auto >= 11
 
 
+def test_refit_second_pass_is_bounded(solver, monkeypatch):
+    """The refit's second Pyramid pass answers within its triple bound on drifted frames; given none, it
+    stops, and the answer is NDSIA's stars (still right) with the camera refitted."""
+    import startrack.identify.chain as chain
+
+    rng = np.random.default_rng(12)
+    act = _actual(0.02, 10.24)
+    frames = [
+        observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=2) for R in random_attitudes(rng, 4)
+    ]
+    full = [solver.identify_vectors(o.vectors_cam, method="auto") for o in frames]
+    monkeypatch.setattr(chain, "REFIT_PYRAMID_TRIPLES", 0)
+    for o, whole in zip(frames, full):
+        assert whole.method == "ndsia-robust+refit" and whole.camera_fit.second_pass == "pyramid"
+        assert 0 < whole.info["second_pass_hypotheses"] <= chain.PYRAMID_PROBE_TRIPLES
+        cut = solver.identify_vectors(o.vectors_cam, method="auto")
+        assert cut.method == "ndsia-robust+refit"
+        assert cut.camera_fit.second_pass.startswith("pyramid failed: no answer within 0 of ")
+        assert cut.info["second_pass_hypotheses"] == 0
+        assert cut.info["hypotheses_total"] < whole.info["hypotheses_total"]
+        got = cut.hip >= 0
+        assert np.all(cut.hip[got] == o.hip[got])
+        assert np.count_nonzero(got) <= np.count_nonzero(whole.hip >= 0)
+        assert cut.camera_fit.focal_length_px == pytest.approx(act.focal_length_px, rel=2e-3)
+
+
 def test_noise_only_vectors_fail(solver):
     rng = np.random.default_rng(5)
     for _ in range(5):

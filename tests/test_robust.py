@@ -98,9 +98,7 @@ def test_refit_second_pass_is_bounded(solver, monkeypatch):
 
     rng = np.random.default_rng(12)
     act = _actual(0.02, 10.24)
-    frames = [
-        observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=2) for R in random_attitudes(rng, 4)
-    ]
+    frames = [observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=2) for R in random_attitudes(rng, 4)]
     full = [solver.identify_vectors(o.vectors_cam, method="auto") for o in frames]
     monkeypatch.setattr(chain, "REFIT_PYRAMID_TRIPLES", 0)
     for o, whole in zip(frames, full):

@@ -32,10 +32,13 @@ from startrack.identify.result import FAILED, CameraFit, Identification
 PYRAMID_PROBE_TRIPLES = 160
 
 #: Triples the refit's second Pyramid pass tries (with the corrected camera) before it gives up and the
-#: NDSIA answer stands. Simulated, it answers within 12 triples (``startrack evaluate scenes/paper/``:
-#: 1,498 answers of 1,500 vector-level runs within 11, 240 image-level ones within 12); on the real sets
-#: within 5, but on feb16 (σ 43″, a wide field where most triangles are ambiguous) after 1,039-2,187
-#: triples, 15-47 ms, identifying fewer stars than NDSIA had (the extension then finds the rest either way).
+#: NDSIA answer stands. Simulated it ends within 53 triples (``startrack evaluate scenes/paper/``, 300
+#: vector-level runs a test: 1,498 of 1,501 passes answered within 11, the 3 others failed; 30 image-level
+#: runs a test: 240 answers within 12) and on the real sets within 5, but on feb16 at the σ ladder's widest
+#: step (43″: on a wide field most triangles are ambiguous) it answered after 1,039 and 2,187 triples and
+#: failed after 4,026 (15-47 ms), answers of 7 and 9 stars where NDSIA's held 8 and 7. The extension finds
+#: nearly all of them: feb16 frames 3 and 5 end with 33 and 19 stars where the unbounded pass gave 34 and
+#: 21 (stars Pyramid told apart that the extension's ambiguity rule leaves out).
 REFIT_PYRAMID_TRIPLES = 160
 
 

@@ -100,10 +100,11 @@ def test_refit_second_pass_is_bounded(solver, monkeypatch):
     act = _actual(0.02, 10.24)
     frames = [observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=2) for R in random_attitudes(rng, 4)]
     full = [solver.identify_vectors(o.vectors_cam, method="auto") for o in frames]
+    bound = chain.REFIT_PYRAMID_TRIPLES
     monkeypatch.setattr(chain, "REFIT_PYRAMID_TRIPLES", 0)
     for o, whole in zip(frames, full):
         assert whole.method == "ndsia-robust+refit" and whole.camera_fit.second_pass == "pyramid"
-        assert 0 < whole.info["second_pass_hypotheses"] <= chain.PYRAMID_PROBE_TRIPLES
+        assert 0 < whole.info["second_pass_hypotheses"] <= bound
         cut = solver.identify_vectors(o.vectors_cam, method="auto")
         assert cut.method == "ndsia-robust+refit"
         assert cut.camera_fit.second_pass.startswith("pyramid failed: no answer within 0 of ")

@@ -29,81 +29,117 @@ _PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
 _NOT_DONE = -2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _before(x, y):
+    """``x`` sorts before ``y`` as numpy orders floats (NaN last)."""
+    return x < y or (y != y and x == x)
+
+
 @njit(cache=True, nogil=True)
-def _unique_triangle(v, a, b, c, eps3, det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, out):
+def _unique_triangle(
+    v,
+    a,
+    b,
+    c,
+    eps3,
+    det_min,
+    data,
+    orders,
+    sdata,
+    kvs,
+    z0s,
+    inv_hs,
+    nb,
+    db_stars,
+    cat_v,
+    out,
+    box,
+    first,
+):
     """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
 
     ``eps3`` holds the tolerance of the angle at a, b and c. Returns True when the box (each
     sorted angle ± its tolerance) holds exactly one database triangle, that triangle meets
     Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
     triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
-    vertex correspondence meets the same condition with the same handedness.
+    vertex correspondence meets the same condition with the same handedness. ``box`` and ``first`` are
+    scratch (:func:`_scratch`): no array is allocated here.
     """
-    va, vb, vc = v[a], v[b], v[c]
-    cab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
-    cac = va[0] * vc[0] + va[1] * vc[1] + va[2] * vc[2]
-    cbc = vb[0] * vc[0] + vb[1] * vc[1] + vb[2] * vc[2]
-    det = (
-        va[0] * (vb[1] * vc[2] - vb[2] * vc[1])
-        - va[1] * (vb[0] * vc[2] - vb[2] * vc[0])
-        + va[2] * (vb[0] * vc[1] - vb[1] * vc[0])
-    )
+    ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
+    bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
+    cx, cy, cz = v[c, 0], v[c, 1], v[c, 2]
+    cab = ax * bx + ay * by + az * bz
+    cac = ax * cx + ay * cy + az * cz
+    cbc = bx * cx + by * cy + bz * cz
+    det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
     # handedness noise: δdet ≈ (direction noise) × longest chord
-    chord = 0.0
-    for u, w in ((va, vb), (va, vc), (vb, vc)):
-        d2 = (u[0] - w[0]) ** 2 + (u[1] - w[1]) ** 2 + (u[2] - w[2]) ** 2
-        if d2 > chord:
-            chord = d2
+    chord = (ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2
+    d2 = (ax - cx) ** 2 + (ay - cy) ** 2 + (az - cz) ** 2
+    if d2 > chord:
+        chord = d2
+    d2 = (bx - cx) ** 2 + (by - cy) ** 2 + (bz - cz) ** 2
+    if d2 > chord:
+        chord = d2
     if abs(det) <= det_min * np.sqrt(chord):
         return False
     sd = abs(det)
-    ang = np.empty(3)
-    ang[0] = np.arctan2(sd, cbc - cab * cac)
-    ang[1] = np.arctan2(sd, cac - cab * cbc)
-    ang[2] = np.arctan2(sd, cab - cac * cbc)
-    idx = np.argsort(ang)
-    srt = ang[idx]
-    es = eps3[idx]
-    lo = srt - es
-    hi = srt + es
-    first = np.empty(1, np.int64)
+    g0 = np.arctan2(sd, cbc - cab * cac)
+    g1 = np.arctan2(sd, cac - cab * cbc)
+    g2 = np.arctan2(sd, cab - cac * cbc)
+    # the angles' order as np.argsort gives it for three (an insertion sort: ties keep their order)
+    i0, i1, i2 = 0, 1, 2
+    s0, s1, s2 = g0, g1, g2
+    if _before(s1, s0):
+        s0, s1, i0, i1 = s1, s0, i1, i0
+    if _before(s2, s1):
+        s1, s2, i1, i2 = s2, s1, i2, i1
+        if _before(s1, s0):
+            s0, s1, i0, i1 = s1, s0, i1, i0
+    e0, e1, e2 = eps3[i0], eps3[i1], eps3[i2]
+    box[0], box[1], box[2] = s0 - e0, s1 - e1, s2 - e2
+    box[3], box[4], box[5] = s0 + e0, s1 + e1, s2 + e2
     # the scan stops at a second triangle in the box: not unique (a small triangle's box holds thousands)
-    if _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, lo, hi, first, 1, 2) != 1:
+    if _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, box[0:3], box[3:6], first, 1, 2) != 1:
         return False
     row = first[0]
-    l2 = 0.0
-    for t in range(3):
-        l2 += ((srt[t] - data[row, t]) / es[t]) ** 2
+    l2 = ((s0 - data[row, 0]) / e0) ** 2
+    l2 += ((s1 - data[row, 1]) / e1) ** 2
+    l2 += ((s2 - data[row, 2]) / e2) ** 2
     if not l2 < 1.0:
         return False
-    s0, s1, s2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
-    r0, r1, r2 = cat_v[s0], cat_v[s1], cat_v[s2]
-    det_db = (
-        r0[0] * (r1[1] * r2[2] - r1[2] * r2[1])
-        - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
-        + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0])
-    )
+    q0, q1, q2 = db_stars[row, 0], db_stars[row, 1], db_stars[row, 2]
+    r0x, r0y, r0z = cat_v[q0, 0], cat_v[q0, 1], cat_v[q0, 2]
+    r1x, r1y, r1z = cat_v[q1, 0], cat_v[q1, 1], cat_v[q1, 2]
+    r2x, r2y, r2z = cat_v[q2, 0], cat_v[q2, 1], cat_v[q2, 2]
+    det_db = r0x * (r1y * r2z - r1z * r2y) - r0y * (r1x * r2z - r1z * r2x) + r0z * (r1x * r2y - r1y * r2x)
+    f0, f1, f2 = eps3[0], eps3[1], eps3[2]
     n_valid = 0
     for p in range(6):
-        cost = 0.0
-        for t in range(3):
-            cost += ((ang[t] - data[row, _PERMS[p, t]]) / eps3[t]) ** 2
+        p0, p1, p2 = _PERMS[p, 0], _PERMS[p, 1], _PERMS[p, 2]
+        cost = ((g0 - data[row, p0]) / f0) ** 2
+        cost += ((g1 - data[row, p1]) / f1) ** 2
+        cost += ((g2 - data[row, p2]) / f2) ** 2
         same = (det > 0) == (det_db * _PERM_SIGN[p] > 0)
         if cost < 1.0 and same:
             n_valid += 1
-            for t in range(3):
-                out[t] = db_stars[row, _PERMS[p, t]]
+            out[0], out[1], out[2] = db_stars[row, p0], db_stars[row, p1], db_stars[row, p2]
     return n_valid == 1
 
 
 @njit(cache=True, nogil=True)
+def _scratch():
+    """The unique-triangle test's scratch: vertex rows (3,), the box's bounds (6,), the scan's row (1,)."""
+    return np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)
+
+
+@njit(cache=True, nogil=True)
 def _lookup_one(
-    table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out
+    table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out, scr
 ):
     """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
 
     Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
-    whether the triple is unique.
+    whether the triple is unique. ``scr``: the scratch of :func:`_scratch`.
     """
     n = v.shape[0]
     # sort the three indices, remembering where each went
@@ -118,10 +154,27 @@ def _lookup_one(
     key = (x0 * n + x1) * n + x2
     if table[key, 0] == _NOT_DONE:
         stats[0] += 1
-        tmp = np.empty(3, np.int64)
+        tmp, box, first = scr
         eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
         if _unique_triangle(
-            v, x0, x1, x2, eps3, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, tmp
+            v,
+            x0,
+            x1,
+            x2,
+            eps3,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            tmp,
+            box,
+            first,
         ):
             stats[1] += 1
             table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
@@ -138,6 +191,7 @@ def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s,
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
+    scr = _scratch()
     for q in range(m):
         _lookup_one(
             table,
@@ -158,6 +212,7 @@ def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s,
             cat_v,
             stats,
             out[q],
+            scr,
         )
     return out
 
@@ -185,6 +240,7 @@ def _consistent_stars(
     c,
     cand_obs,
     cand_cat,
+    scr,
 ):
     """Stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with the catalogue rows ``ijk`` of i, j, k
     (2.2.2 and 2.2.4): written to ``cand_obs``, their catalogue rows to ``cand_cat``; returns how many."""
@@ -195,20 +251,74 @@ def _consistent_stars(
         if s == i or s == j or s == k:
             continue
         if not _lookup_one(
-            table, eps_table, v, s, i, j, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+            table,
+            eps_table,
+            v,
+            s,
+            i,
+            j,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            c,
+            scr,
         ):
             continue
         S_cat = c[0]
         if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
             continue
         if not _lookup_one(
-            table, eps_table, v, s, i, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+            table,
+            eps_table,
+            v,
+            s,
+            i,
+            k,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            c,
+            scr,
         ):
             continue
         if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
             continue
         if not _lookup_one(
-            table, eps_table, v, s, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, c
+            table,
+            eps_table,
+            v,
+            s,
+            j,
+            k,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            c,
+            scr,
         ):
             continue
         if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
@@ -243,6 +353,7 @@ def _reference_pair(
     c,
     cand_obs,
     cand_cat,
+    scr,
 ):
     """First reference star r (2.2.2), then a second one r2 (2.2.3) among the ``n_cand`` candidates.
 
@@ -277,6 +388,7 @@ def _reference_pair(
                     cat_v,
                     stats,
                     c,
+                    scr,
                 ):
                     ok = False
                     break
@@ -317,11 +429,30 @@ def _search(
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
+    scr = _scratch()
     n_unique_ijk = 0
     for t in range(kernel.shape[0]):
         i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
         if not _lookup_one(
-            table, eps_table, v, i, j, k, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, ijk
+            table,
+            eps_table,
+            v,
+            i,
+            j,
+            k,
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            stats,
+            ijk,
+            scr,
         ):
             continue
         n_unique_ijk += 1
@@ -347,6 +478,7 @@ def _search(
             c,
             cand_obs,
             cand_cat,
+            scr,
         )
         a, b = _reference_pair(
             table,
@@ -371,6 +503,7 @@ def _search(
             c,
             cand_obs,
             cand_cat,
+            scr,
         )
         if a >= 0:
             core[0], core[1], core[2], core[3], core[4] = i, j, k, cand_obs[a], cand_obs[b]
@@ -382,10 +515,27 @@ def _search(
 def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    tmp = np.empty(3, np.int64)
+    tmp, box, first = _scratch()
     for q in range(m):
         if _unique_triangle(
-            b[q], 0, 1, 2, eps[q], margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, tmp
+            b[q],
+            0,
+            1,
+            2,
+            eps[q],
+            margin,
+            data,
+            orders,
+            sdata,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            db_stars,
+            cat_v,
+            tmp,
+            box,
+            first,
         ):
             out[q] = tmp
     return out

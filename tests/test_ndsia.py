@@ -9,6 +9,7 @@ from startrack.attitude import attitude_error_deg, random_attitudes
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
+from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.ndsia import _FrameTriangles, identify_ndsia, match_triangle, match_triangles
 from startrack.identify.triangles import build_triangle_database
 from startrack.render.vectors import observe_vectors
@@ -234,6 +235,60 @@ def test_unique_triangle_stars_agrees_with_frame_lookup(db):
     assert n_real >= 20 and n_right >= 0.9 * n_real
     with pytest.raises(ValueError, match=r"\(M, 3, 3\)"):
         unique_triangle_stars(db, np.zeros((4, 3)), 1e-4)
+
+
+def _unique_by_brute_force(db, b, eps3, det_min):
+    """The unique-triangle test of one camera triangle ``b`` (3, 3) with per-vertex tolerances ``eps3``,
+    by a scan of every database triangle: vertex rows (3,), or -1 three times."""
+    none = np.full(3, -1)
+    det = float(np.linalg.det(b))
+    chord = max(np.sum((b[u] - b[w]) ** 2) for u, w in ((0, 1), (0, 2), (1, 2)))
+    if abs(det) <= det_min * np.sqrt(chord):
+        return none
+    ang = dihedral_angles(b[0], b[1], b[2])
+    order = np.argsort(ang, kind="stable")  # tied angles keep their vertex order
+    srt, es = ang[order], eps3[order]
+    inside = np.flatnonzero(np.all((db.angles_rad >= srt - es) & (db.angles_rad <= srt + es), axis=1))
+    if inside.size != 1 or not np.sum(((srt - db.angles_rad[inside[0]]) / es) ** 2) < 1.0:
+        return none
+    row = inside[0]
+    found = [
+        db.stars[row, list(p)]
+        for p in permutations(range(3))
+        if np.sum(((ang - db.angles_rad[row, list(p)]) / eps3) ** 2) < 1.0
+        and (det > 0) == (np.linalg.det(db.catalog.vectors_icrs[db.stars[row, list(p)]]) > 0)
+    ]
+    return found[0] if len(found) == 1 else none
+
+
+def test_unique_triangle_test_against_brute_force(db):
+    """The compiled unique-triangle test (box, Eq. 1, vertex correspondence and handedness) with tolerances
+    per vertex against a scan of the database: triangles of catalogue stars with noise, and exactly
+    isosceles ones (two tied angles, whose order decides which tolerance goes with which sorted angle)."""
+    from startrack.identify.ndsia import unique_triangle_stars
+
+    rng = np.random.default_rng(17)
+    cat_v = db.catalog.vectors_icrs
+    rows = db.stars[rng.integers(0, len(db), 150)]
+    b = cat_v[rows] + rng.normal(0, 10 * ARCSEC, (150, 3, 3))
+    # isosceles: the apex on the z axis, the base symmetric about it (cos to the apex equal, bit for bit)
+    half = rng.uniform(0.02, 0.1, 40)
+    rise = rng.uniform(0.02, 0.1, 40)
+    iso = np.stack(
+        [
+            np.tile([0.0, 0.0, 1.0], (40, 1)),
+            np.column_stack([half, rise, np.ones(40)]),
+            np.column_stack([-half, rise, np.ones(40)]),
+        ],
+        axis=1,
+    )
+    b = np.concatenate([b, iso])
+    b /= np.linalg.norm(b, axis=2, keepdims=True)
+    eps3 = rng.uniform(30, 400, (b.shape[0], 3)) * ARCSEC
+    got = unique_triangle_stars(db, b, eps3)
+    want = np.array([_unique_by_brute_force(db, b[m], eps3[m], DET_MIN) for m in range(b.shape[0])])
+    np.testing.assert_array_equal(got, want)
+    assert np.count_nonzero(got[:150, 0] >= 0) >= 20  # the comparison holds unique triangles, not only misses
 
 
 def test_false_star_on_top_of_a_star_is_not_identified(db):

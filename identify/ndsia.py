@@ -121,7 +121,7 @@ def _per_angle(eps, m: int) -> np.ndarray:
     if e.ndim == 1:
         e = e[:, None]
     try:
-        e = np.ascontiguousarray(np.broadcast_to(e, (m, 3)))
+        e = np.array(np.broadcast_to(e, (m, 3)), order="C")  # a writable copy: one kernel signature for all
     except ValueError:
         raise ValueError(f"epsilon_rad must be a scalar, (M,) or (M, 3) with M = {m}, got shape {e.shape}") from None
     if np.any(~np.isfinite(e)) or np.any(e <= 0):

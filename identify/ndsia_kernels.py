@@ -62,8 +62,8 @@ def _unique_triangle(
     sorted angle ± its tolerance) holds exactly one database triangle, that triangle meets
     Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
     triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
-    vertex correspondence meets the same condition with the same handedness. ``box`` and ``first`` are
-    scratch (:func:`_scratch`): no array is allocated here.
+    vertex correspondence meets the same condition with the same handedness. ``box`` (6,) float64 and
+    ``first`` (1,) int64 are scratch (the box's bounds, the scan's row): no array is allocated here.
     """
     ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
     bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
@@ -127,19 +127,14 @@ def _unique_triangle(
 
 
 @njit(cache=True, nogil=True)
-def _scratch():
-    """The unique-triangle test's scratch: vertex rows (3,), the box's bounds (6,), the scan's row (1,)."""
-    return np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)
-
-
-@njit(cache=True, nogil=True)
 def _lookup_one(
     table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out, scr
 ):
     """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
 
     Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
-    whether the triple is unique. ``scr``: the scratch of :func:`_scratch`.
+    whether the triple is unique. ``scr``: scratch, ``(rows (3,) int64, box (6,), first (1,) int64)``
+    (see :func:`_unique_triangle`), made once by the caller.
     """
     n = v.shape[0]
     # sort the three indices, remembering where each went
@@ -191,7 +186,7 @@ def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s,
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    scr = _scratch()
+    scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
     for q in range(m):
         _lookup_one(
             table,
@@ -429,7 +424,7 @@ def _search(
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
-    scr = _scratch()
+    scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
     n_unique_ijk = 0
     for t in range(kernel.shape[0]):
         i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
@@ -515,7 +510,7 @@ def _search(
 def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    tmp, box, first = _scratch()
+    tmp, box, first = np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)
     for q in range(m):
         if _unique_triangle(
             b[q],

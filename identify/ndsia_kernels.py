@@ -36,26 +36,7 @@ def _before(x, y):
 
 
 @njit(cache=True, nogil=True)
-def _unique_triangle(
-    v,
-    a,
-    b,
-    c,
-    eps3,
-    det_min,
-    data,
-    orders,
-    sdata,
-    kvs,
-    z0s,
-    inv_hs,
-    nb,
-    db_stars,
-    cat_v,
-    out,
-    box,
-    first,
-):
+def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
 
     ``eps3`` holds the tolerance of the angle at a, b and c. Returns True when the box (each
@@ -64,7 +45,9 @@ def _unique_triangle(
     triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
     vertex correspondence meets the same condition with the same handedness. ``box`` (6,) float64 and
     ``first`` (1,) int64 are scratch (the box's bounds, the scan's row): no array is allocated here.
+    ``dbt``: the handedness margin ``det_min`` and the database arrays (see :func:`_database`).
     """
+    det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt
     ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
     bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
     cx, cy, cz = v[c, 0], v[c, 1], v[c, 2]
@@ -126,10 +109,16 @@ def _unique_triangle(
     return n_valid == 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+    """The arguments every look-up passes on, as one tuple: the handedness margin, the k-vector's
+    ``data``, ``entries`` (``orders``), ``values`` (``sdata``), ``kvs``, ``z0``, ``inv_h`` and bin count
+    (``nb``), the database's stars and the catalogue's vectors."""
+    return margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v
+
+
 @njit(cache=True, nogil=True)
-def _lookup_one(
-    table, eps_table, v, t0, t1, t2, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats, out, scr
-):
+def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, scr):
     """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
 
     Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
@@ -151,26 +140,7 @@ def _lookup_one(
         stats[0] += 1
         tmp, box, first = scr
         eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
-        if _unique_triangle(
-            v,
-            x0,
-            x1,
-            x2,
-            eps3,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            tmp,
-            box,
-            first,
-        ):
+        if _unique_triangle(v, x0, x1, x2, eps3, dbt, tmp, box, first):
             stats[1] += 1
             table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
         else:
@@ -184,59 +154,17 @@ def _lookup_one(
 @njit(cache=True, nogil=True)
 def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
+    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
     scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
     for q in range(m):
-        _lookup_one(
-            table,
-            eps_table,
-            v,
-            triples[q, 0],
-            triples[q, 1],
-            triples[q, 2],
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            out[q],
-            scr,
-        )
+        _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], dbt, stats, out[q], scr)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _consistent_stars(
-    table,
-    eps_table,
-    v,
-    i,
-    j,
-    k,
-    ijk,
-    margin,
-    data,
-    orders,
-    sdata,
-    kvs,
-    z0s,
-    inv_hs,
-    nb,
-    db_stars,
-    cat_v,
-    stats,
-    c,
-    cand_obs,
-    cand_cat,
-    scr,
-):
+def _consistent_stars(table, eps_table, v, i, j, k, ijk, dbt, stats, c, cand_obs, cand_cat, scr):
     """Stars s with {s,i,j}, {s,i,k}, {s,j,k} unique and consistent with the catalogue rows ``ijk`` of i, j, k
     (2.2.2 and 2.2.4): written to ``cand_obs``, their catalogue rows to ``cand_cat``; returns how many."""
     n = v.shape[0]
@@ -245,76 +173,16 @@ def _consistent_stars(
     for s in range(n):
         if s == i or s == j or s == k:
             continue
-        if not _lookup_one(
-            table,
-            eps_table,
-            v,
-            s,
-            i,
-            j,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            c,
-            scr,
-        ):
+        if not _lookup_one(table, eps_table, v, s, i, j, dbt, stats, c, scr):
             continue
         S_cat = c[0]
         if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
             continue
-        if not _lookup_one(
-            table,
-            eps_table,
-            v,
-            s,
-            i,
-            k,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            c,
-            scr,
-        ):
+        if not _lookup_one(table, eps_table, v, s, i, k, dbt, stats, c, scr):
             continue
         if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
             continue
-        if not _lookup_one(
-            table,
-            eps_table,
-            v,
-            s,
-            j,
-            k,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            c,
-            scr,
-        ):
+        if not _lookup_one(table, eps_table, v, s, j, k, dbt, stats, c, scr):
             continue
         if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
             continue
@@ -325,31 +193,7 @@ def _consistent_stars(
 
 
 @njit(cache=True, nogil=True)
-def _reference_pair(
-    table,
-    eps_table,
-    v,
-    i,
-    j,
-    k,
-    ijk,
-    n_cand,
-    margin,
-    data,
-    orders,
-    sdata,
-    kvs,
-    z0s,
-    inv_hs,
-    nb,
-    db_stars,
-    cat_v,
-    stats,
-    c,
-    cand_obs,
-    cand_cat,
-    scr,
-):
+def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, dbt, stats, c, cand_obs, cand_cat, scr):
     """First reference star r (2.2.2), then a second one r2 (2.2.3) among the ``n_cand`` candidates.
 
     Returns the candidate indices ``(a, b)`` of r and r2, or ``(-1, -1)`` when no pair makes
@@ -364,27 +208,7 @@ def _reference_pair(
             r2, S2_cat = cand_obs[b], cand_cat[b]
             ok = True
             for base, B_cat in ((i, I_cat), (j, J_cat), (k, K_cat)):
-                if not _lookup_one(
-                    table,
-                    eps_table,
-                    v,
-                    base,
-                    r,
-                    r2,
-                    margin,
-                    data,
-                    orders,
-                    sdata,
-                    kvs,
-                    z0s,
-                    inv_hs,
-                    nb,
-                    db_stars,
-                    cat_v,
-                    stats,
-                    c,
-                    scr,
-                ):
+                if not _lookup_one(table, eps_table, v, base, r, r2, dbt, stats, c, scr):
                     ok = False
                     break
                 if c[0] != B_cat or c[1] != R_cat or c[2] != S2_cat:
@@ -421,6 +245,7 @@ def _search(
     when nothing was confirmed. On success ``cand_obs[:n_cand], cand_cat[:n_cand]`` are the stars that passed
     the three-triangle test with i, j, k (2.2.4), ``core`` holds i, j, k, r, r2.
     """
+    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
@@ -428,78 +253,11 @@ def _search(
     n_unique_ijk = 0
     for t in range(kernel.shape[0]):
         i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
-        if not _lookup_one(
-            table,
-            eps_table,
-            v,
-            i,
-            j,
-            k,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            ijk,
-            scr,
-        ):
+        if not _lookup_one(table, eps_table, v, i, j, k, dbt, stats, ijk, scr):
             continue
         n_unique_ijk += 1
-        n_cand = _consistent_stars(
-            table,
-            eps_table,
-            v,
-            i,
-            j,
-            k,
-            ijk,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            c,
-            cand_obs,
-            cand_cat,
-            scr,
-        )
-        a, b = _reference_pair(
-            table,
-            eps_table,
-            v,
-            i,
-            j,
-            k,
-            ijk,
-            n_cand,
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            stats,
-            c,
-            cand_obs,
-            cand_cat,
-            scr,
-        )
+        n_cand = _consistent_stars(table, eps_table, v, i, j, k, ijk, dbt, stats, c, cand_obs, cand_cat, scr)
+        a, b = _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, dbt, stats, c, cand_obs, cand_cat, scr)
         if a >= 0:
             core[0], core[1], core[2], core[3], core[4] = i, j, k, cand_obs[a], cand_obs[b]
             return n_cand, core, ijk, t + 1, n_unique_ijk
@@ -508,29 +266,11 @@ def _search(
 
 @njit(cache=True, nogil=True)
 def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)
     tmp, box, first = np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)
     for q in range(m):
-        if _unique_triangle(
-            b[q],
-            0,
-            1,
-            2,
-            eps[q],
-            margin,
-            data,
-            orders,
-            sdata,
-            kvs,
-            z0s,
-            inv_hs,
-            nb,
-            db_stars,
-            cat_v,
-            tmp,
-            box,
-            first,
-        ):
+        if _unique_triangle(b[q], 0, 1, 2, eps[q], dbt, tmp, box, first):
             out[q] = tmp
     return out

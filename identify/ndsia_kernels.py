@@ -22,17 +22,12 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.ndkv import _scan
+from startrack.identify.triangle_kernels import cosines_and_det, order3
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
 _PERMS = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]], dtype=np.int64)
 _PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
 _NOT_DONE = -2
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _before(x, y):
-    """``x`` sorts before ``y`` as numpy orders floats (NaN last)."""
-    return x < y or (y != y and x == x)
 
 
 @njit(cache=True, nogil=True)
@@ -48,13 +43,10 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     ``dbt``: the handedness margin ``det_min`` and the database arrays (see :func:`_database`).
     """
     det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt
+    cbc, cac, cab, det = cosines_and_det(v, a, b, c)
     ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
     bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
     cx, cy, cz = v[c, 0], v[c, 1], v[c, 2]
-    cab = ax * bx + ay * by + az * bz
-    cac = ax * cx + ay * cy + az * cz
-    cbc = bx * cx + by * cy + bz * cz
-    det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
     # handedness noise: δdet ≈ (direction noise) × longest chord
     chord = (ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2
     d2 = (ax - cx) ** 2 + (ay - cy) ** 2 + (az - cz) ** 2
@@ -70,14 +62,7 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     g1 = np.arctan2(sd, cac - cab * cbc)
     g2 = np.arctan2(sd, cab - cac * cbc)
     # the angles' order as np.argsort gives it for three (an insertion sort: ties keep their order)
-    i0, i1, i2 = 0, 1, 2
-    s0, s1, s2 = g0, g1, g2
-    if _before(s1, s0):
-        s0, s1, i0, i1 = s1, s0, i1, i0
-    if _before(s2, s1):
-        s1, s2, i1, i2 = s2, s1, i2, i1
-        if _before(s1, s0):
-            s0, s1, i0, i1 = s1, s0, i1, i0
+    i0, i1, i2, s0, s1, s2 = order3(g0, g1, g2)
     e0, e1, e2 = eps3[i0], eps3[i1], eps3[i2]
     box[0], box[1], box[2] = s0 - e0, s1 - e1, s2 - e2
     box[3], box[4], box[5] = s0 + e0, s1 + e1, s2 + e2

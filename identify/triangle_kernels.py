@@ -100,8 +100,11 @@ def fill_triangles_range(start, nbr, vectors, i0, i1, tri, sin_num, cos_den):
     return _walk_triangles(start, nbr, vectors, tri, sin_num, cos_den, True, True, i0, i1)
 
 
-@njit(cache=True, nogil=True)
-def _angle_args(v, i, j, k, t, sin_num, cos_den):
+@njit(cache=True, nogil=True, inline="always")
+def cosines_and_det(v, i, j, k):
+    """``(cos_a, cos_b, cos_c, det)`` of the triangle of unit vectors ``v[i], v[j], v[k]``: the cosines of
+    the sides opposite each vertex (``v[j]·v[k]``, ``v[i]·v[k]``, ``v[i]·v[j]``) and ``v[i]·(v[j] × v[k])``,
+    from which the vertex angles are ``atan2(|det|, cos_a - cos_b·cos_c)`` and its rotations."""
     a0, a1, a2 = v[i, 0], v[i, 1], v[i, 2]
     b0, b1, b2 = v[j, 0], v[j, 1], v[j, 2]
     c0, c1, c2 = v[k, 0], v[k, 1], v[k, 2]
@@ -109,6 +112,12 @@ def _angle_args(v, i, j, k, t, sin_num, cos_den):
     cos_b = a0 * c0 + a1 * c1 + a2 * c2
     cos_c = a0 * b0 + a1 * b1 + a2 * b2
     det = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+    return cos_a, cos_b, cos_c, det
+
+
+@njit(cache=True, nogil=True)
+def _angle_args(v, i, j, k, t, sin_num, cos_den):
+    cos_a, cos_b, cos_c, det = cosines_and_det(v, i, j, k)
     sin_num[t] = abs(det)
     cos_den[0, t] = cos_a - cos_b * cos_c
     cos_den[1, t] = cos_b - cos_a * cos_c
@@ -116,7 +125,7 @@ def _angle_args(v, i, j, k, t, sin_num, cos_den):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _order3(x0, x1, x2):
+def order3(x0, x1, x2):
     """The positions ``(o0, o1, o2)`` of three values in ascending order (a stable three-element insertion
     sort: ties keep their order) and the values so sorted."""
     o0, o1, o2 = 0, 1, 2
@@ -138,7 +147,7 @@ def sort_rows3(ang_cols, tri, ang_out, stars_out):
     stable argsort) into ``ang_out`` (T, 3), and the vertices ``tri[t]`` in that order into ``stars_out``
     (which may be ``tri`` itself)."""
     for t in range(tri.shape[0]):
-        o0, o1, o2, x0, x1, x2 = _order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
+        o0, o1, o2, x0, x1, x2 = order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
         ang_out[t, 0], ang_out[t, 1], ang_out[t, 2] = x0, x1, x2
         s0, s1, s2 = tri[t, o0], tri[t, o1], tri[t, o2]
         stars_out[t, 0], stars_out[t, 1], stars_out[t, 2] = s0, s1, s2
@@ -149,7 +158,7 @@ def sort_rows3_coded(ang_cols, tri, ang_out, codes):
     """:func:`sort_rows3` of the angles only, each row's vertex order kept as a code ``3 o0 + o1`` in
     ``codes`` (uint8): :func:`apply_codes3` puts the vertices of the same rows in that order later."""
     for t in range(tri.shape[0]):
-        o0, o1, o2, x0, x1, x2 = _order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
+        o0, o1, o2, x0, x1, x2 = order3(ang_cols[0, t], ang_cols[1, t], ang_cols[2, t])
         ang_out[t, 0], ang_out[t, 1], ang_out[t, 2] = x0, x1, x2
         codes[t] = 3 * o0 + o1
 

@@ -199,46 +199,100 @@ def _sorted_vertex_angles(x0, y0, x1, y1, x2, y2):
     return min(lo, a2), max(lo, min(hi, a2)), max(hi, a2)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _dot3(a, i, b, j):
+    """Row ``i`` of ``a`` · row ``j`` of ``b`` (3 components)."""
+    return a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
+
+
 @njit(cache=True, nogil=True)
-def _propagated_eps(t, n_sigma_sig, ff, oa, h, floor):
+def _angles_and_jacobian(t, q, u, du, cr, jac):
+    """Sorted dihedral angles of triangle ``q`` of the tangent-plane vertices ``t`` (M, 3, 2) and their exact
+    derivatives: ``jac[i, 2 k + a]`` = d(sorted angle ``i``) / d(coordinate ``a`` of vertex ``k``), rad/rad.
+
+    The angles by the formulas and operation order of :func:`_sorted_vertex_angles` (the same values); their
+    derivatives by the chain rule through the unit vectors, the cosines, the triple product and
+    ``atan2`` (d atan2(s, c) = (c ds - s dc) / (s² + c²)), so that no angle is computed twice. ``u`` (3, 3),
+    ``du`` (3, 2, 3) and ``cr`` (3, 3) are scratch: the unit vectors, their derivatives, the cross products
+    of the other two vertices. A sorted angle takes the derivative of the angle at its place in the sort.
+    """
+    for k in range(3):
+        x, y = t[q, k, 0], t[q, k, 1]
+        n = np.sqrt(x * x + y * y + 1.0)
+        ux, uy, uz = x / n, y / n, 1.0 / n
+        u[k, 0], u[k, 1], u[k, 2] = ux, uy, uz
+        # d(p / |p|) / dx = (e_x - u u_x) / |p| for p = (x, y, 1); likewise y
+        du[k, 0, 0], du[k, 0, 1], du[k, 0, 2] = (1.0 - ux * ux) / n, -uy * ux / n, -uz * ux / n
+        du[k, 1, 0], du[k, 1, 1], du[k, 1, 2] = -ux * uy / n, (1.0 - uy * uy) / n, -uz * uy / n
+    for k in range(3):  # cr[k] = u[k + 1] x u[k + 2]: the triple product's gradient in u[k]
+        i, j = (k + 1) % 3, (k + 2) % 3
+        cr[k, 0] = u[i, 1] * u[j, 2] - u[i, 2] * u[j, 1]
+        cr[k, 1] = u[i, 2] * u[j, 0] - u[i, 0] * u[j, 2]
+        cr[k, 2] = u[i, 0] * u[j, 1] - u[i, 1] * u[j, 0]
+    cos_a, cos_b, cos_c = _dot3(u, 1, u, 2), _dot3(u, 0, u, 2), _dot3(u, 0, u, 1)
+    triple = _dot3(u, 0, cr, 0)
+    sign = 1.0 if triple >= 0 else -1.0
+    s = abs(triple)
+    c0, c1, c2 = cos_a - cos_b * cos_c, cos_b - cos_a * cos_c, cos_c - cos_a * cos_b
+    a0, a1, a2 = np.arctan2(s, c0), np.arctan2(s, c1), np.arctan2(s, c2)
+    # the place of each angle in the sort of _sorted_vertex_angles (min, middle, max)
+    i_lo, i_hi = (0, 1) if a0 <= a1 else (1, 0)
+    lo, hi = min(a0, a1), max(a0, a1)
+    if a2 < lo:
+        p0, p1, p2 = 2, i_lo, i_hi
+    elif a2 < hi:
+        p0, p1, p2 = i_lo, 2, i_hi
+    else:
+        p0, p1, p2 = i_lo, i_hi, 2
+    d0, d1, d2 = s * s + c0 * c0, s * s + c1 * c1, s * s + c2 * c2
+    for k in range(3):
+        for ax in range(2):
+            g = du[k, ax]
+            # of the three cosines only the two with vertex k move; u[k]'s partner in each is the other vertex
+            dca = 0.0 if k == 0 else g[0] * u[3 - k, 0] + g[1] * u[3 - k, 1] + g[2] * u[3 - k, 2]
+            dcb = 0.0 if k == 1 else g[0] * u[2 - k, 0] + g[1] * u[2 - k, 1] + g[2] * u[2 - k, 2]
+            dcc = 0.0 if k == 2 else g[0] * u[1 - k, 0] + g[1] * u[1 - k, 1] + g[2] * u[1 - k, 2]
+            ds = sign * (g[0] * cr[k, 0] + g[1] * cr[k, 1] + g[2] * cr[k, 2])
+            e0 = (c0 * ds - s * (dca - dcb * cos_c - cos_b * dcc)) / d0 if d0 > 0 else 0.0
+            e1 = (c1 * ds - s * (dcb - dca * cos_c - cos_a * dcc)) / d1 if d1 > 0 else 0.0
+            e2 = (c2 * ds - s * (dcc - dca * cos_b - cos_a * dcb)) / d2 if d2 > 0 else 0.0
+            col = 2 * k + ax
+            for r, p in enumerate((p0, p1, p2)):
+                jac[r, col] = e0 if p == 0 else (e1 if p == 1 else e2)
+    return min(lo, a2), max(lo, min(hi, a2)), max(hi, a2)
+
+
+@njit(cache=True, nogil=True)
+def _propagated_eps(t, n_sigma_sig, ff, oa, floor):
     """The tolerance of :func:`startrack.identify.tolerance.propagated_epsilon` per triangle (M,), rad.
 
     ``t`` (M, 3, 2) tangent-plane vertices; ``n_sigma_sig`` = n_sigma · σ (rad); ``ff`` the
-    focal fraction, ``oa`` the optical-axis angle (0 disables either), ``h`` the step.
-    One pass per triangle over the same perturbed copies, in the same order of operations.
+    focal fraction, ``oa`` the optical-axis angle (0 disables either). Per sorted angle: the
+    noise through its exact Jacobian (:func:`_angles_and_jacobian`), the larger change of the two
+    focal scales (computed), the optical axis through the Jacobian of a shift of every vertex.
     """
     m = t.shape[0]
     out = np.empty(m)
-    p = np.empty(6)
+    u, du, cr, jac = np.empty((3, 3)), np.empty((3, 2, 3)), np.empty((3, 3)), np.empty((3, 6))
+    e = np.empty(3)
     for q in range(m):
-        for v in range(3):
-            p[2 * v] = t[q, v, 0]
-            p[2 * v + 1] = t[q, v, 1]
-        b0, b1, b2 = _sorted_vertex_angles(p[0], p[1], p[2], p[3], p[4], p[5])
-        v0 = v1 = v2 = 0.0
-        for c in range(6):
-            keep = p[c]
-            p[c] = keep + h
-            a0, a1, a2 = _sorted_vertex_angles(p[0], p[1], p[2], p[3], p[4], p[5])
-            p[c] = keep
-            v0 += ((a0 - b0) / h) ** 2
-            v1 += ((a1 - b1) / h) ** 2
-            v2 += ((a2 - b2) / h) ** 2
-        e0, e1, e2 = n_sigma_sig * np.sqrt(v0), n_sigma_sig * np.sqrt(v1), n_sigma_sig * np.sqrt(v2)
+        b0, b1, b2 = _angles_and_jacobian(t, q, u, du, cr, jac)
+        for r in range(3):
+            var = 0.0
+            for c in range(6):
+                var += jac[r, c] * jac[r, c]
+            e[r] = n_sigma_sig * np.sqrt(var)
+            if oa > 0:
+                e[r] += oa * np.hypot(jac[r, 0] + jac[r, 2] + jac[r, 4], jac[r, 1] + jac[r, 3] + jac[r, 5])
         if ff > 0:
-            u, w = 1 + ff, 1 - ff
-            a0, a1, a2 = _sorted_vertex_angles(p[0] / u, p[1] / u, p[2] / u, p[3] / u, p[4] / u, p[5] / u)
-            c0, c1, c2 = _sorted_vertex_angles(p[0] / w, p[1] / w, p[2] / w, p[3] / w, p[4] / w, p[5] / w)
-            e0 += max(abs(a0 - b0), abs(c0 - b0))
-            e1 += max(abs(a1 - b1), abs(c1 - b1))
-            e2 += max(abs(a2 - b2), abs(c2 - b2))
-        if oa > 0:
-            a0, a1, a2 = _sorted_vertex_angles(p[0] - h, p[1], p[2] - h, p[3], p[4] - h, p[5])
-            c0, c1, c2 = _sorted_vertex_angles(p[0], p[1] - h, p[2], p[3] - h, p[4], p[5] - h)
-            e0 += oa * np.hypot((a0 - b0) / h, (c0 - b0) / h)
-            e1 += oa * np.hypot((a1 - b1) / h, (c1 - b1) / h)
-            e2 += oa * np.hypot((a2 - b2) / h, (c2 - b2) / h)
-        out[q] = max(max(max(e0, e1), e2), floor)
+            x0, y0, x1, y1, x2, y2 = t[q, 0, 0], t[q, 0, 1], t[q, 1, 0], t[q, 1, 1], t[q, 2, 0], t[q, 2, 1]
+            v, w = 1 + ff, 1 - ff
+            a0, a1, a2 = _sorted_vertex_angles(x0 / v, y0 / v, x1 / v, y1 / v, x2 / v, y2 / v)
+            c0, c1, c2 = _sorted_vertex_angles(x0 / w, y0 / w, x1 / w, y1 / w, x2 / w, y2 / w)
+            e[0] += max(abs(a0 - b0), abs(c0 - b0))
+            e[1] += max(abs(a1 - b1), abs(c1 - b1))
+            e[2] += max(abs(a2 - b2), abs(c2 - b2))
+        out[q] = max(max(max(e[0], e[1]), e[2]), floor)
     return out
 
 

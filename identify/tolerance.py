@@ -80,17 +80,22 @@ def propagated_epsilon(
         raise ValueError("focal_fraction and oa_offset_rad must be >= 0")
     sig = sigma_arcsec * RAD_PER_ARCSEC
     floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * RAD_PER_ARCSEC
-    h = sig  # finite-difference step: one sigma, in tangent-plane radians
 
     def eps(b, angles):
         from startrack.identify.robust_kernels import _propagated_eps
 
         b = np.asarray(b, float)
         t = np.ascontiguousarray(b[..., :2] / b[..., 2:3]).reshape(-1, 3, 2)
-        out = _propagated_eps(t, n_sigma * sig, float(focal_fraction), float(oa_offset_rad), h, floor)
+        out = _propagated_eps(t, n_sigma * sig, float(focal_fraction), float(oa_offset_rad), floor)
         return out.reshape(b.shape[:-2])
 
     return eps
+
+
+REFERENCE_STEP_RAD = 1e-6
+"""Step of :func:`propagated_epsilon_numpy`'s central differences (rad in the tangent plane; ~0.2″): their
+truncation error, ~(step / side)² relative, and their rounding, ~1e-16 / step, both below 1e-6 of a
+Jacobian for sides above ~0.1°."""
 
 
 def propagated_epsilon_numpy(
@@ -100,39 +105,34 @@ def propagated_epsilon_numpy(
     n_sigma: float = 3.0,
     floor_arcsec: float | None = None,
 ):
-    """:func:`propagated_epsilon` in numpy, one array operation per perturbed copy (the reference
-    that the compiled pass is tested against)."""
+    """:func:`propagated_epsilon` in numpy, its Jacobians by central differences of step
+    :data:`REFERENCE_STEP_RAD` (one array operation per perturbed copy): the independent reference that
+    the compiled pass, which differentiates exactly, is tested against (they agree to ~1e-5 relative)."""
     sig = sigma_arcsec * RAD_PER_ARCSEC
     floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * RAD_PER_ARCSEC
-    h = sig
+    h = REFERENCE_STEP_RAD
 
     def eps(b, angles):
         b = np.asarray(b, float)
         t = b[..., :2] / b[..., 2:3]
-        variants = [t]
-        for vtx in range(3):  # centroid noise: each of the 6 vertex coordinates
+        steps = []  # (+h, -h) copies: each of the 6 vertex coordinates, then every vertex along x, along y
+        for vtx in range(3):
             for ax in range(2):
-                tp = t.copy()
-                tp[:, vtx, ax] += h
-                variants.append(tp)
+                d = np.zeros(t.shape[-2:])
+                d[vtx, ax] = h
+                steps.append(d)
+        steps += [np.tile([h, 0.0], (3, 1)), np.tile([0.0, h], (3, 1))]
+        variants = [t] + [t + sgn * d for d in steps for sgn in (1, -1)]
         if focal_fraction > 0:
             variants += [t / (1 + focal_fraction), t / (1 - focal_fraction)]
-        if oa_offset_rad > 0:
-            variants += [t - np.array([h, 0.0]), t - np.array([0.0, h])]
         a = _angles_from_tangent(np.concatenate(variants)).reshape(len(variants), *t.shape[:-2], 3)
         a0 = a[0]
-        var = np.zeros_like(a0)
-        for i in range(1, 7):
-            var += ((a[i] - a0) / h) ** 2
-        total = n_sigma * sig * np.sqrt(var)
-        i = 7
+        jac = [(a[1 + 2 * i] - a[2 + 2 * i]) / (2 * h) for i in range(8)]
+        total = n_sigma * sig * np.sqrt(sum(j**2 for j in jac[:6]))
         if focal_fraction > 0:
-            total += np.maximum(np.abs(a[i] - a0), np.abs(a[i + 1] - a0))
-            i += 2
+            total += np.maximum(np.abs(a[17] - a0), np.abs(a[18] - a0))
         if oa_offset_rad > 0:
-            jx = (a[i] - a0) / h
-            jy = (a[i + 1] - a0) / h
-            total += oa_offset_rad * np.hypot(jx, jy)
+            total += oa_offset_rad * np.hypot(jac[6], jac[7])
         return np.maximum(total.max(axis=-1), floor)
 
     return eps

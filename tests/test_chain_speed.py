@@ -11,6 +11,7 @@ import pytest
 from startrack.attitude import random_attitudes
 from startrack.camera import Camera
 from startrack.catalog import load_catalog
+from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.pairs import build_pyramid_database, max_pair_angle_deg
 from startrack.identify.pyramid import PyramidSearch, identify_pyramid
@@ -70,8 +71,24 @@ def test_compiled_tolerance_equals_numpy(args):
     b = v[pattern_shifting_array(16)]
     e = propagated_epsilon(*args)(b, None)
     ref = propagated_epsilon_numpy(*args)(b, None)
-    # finite differences of arctangents: the libraries' last-bit differences, divided by the step
-    assert e.shape == ref.shape and np.allclose(e, ref, rtol=1e-9, atol=0)
+    # exact derivatives against central differences (their truncation and rounding ~1e-7 relative)
+    assert e.shape == ref.shape and np.allclose(e, ref, rtol=1e-5, atol=0)
+
+
+def test_tolerance_near_equal_angles():
+    """Two angles within a σ-sized step of each other: the exact Jacobian of each sorted angle still agrees
+    with central differences (a finite difference of σ's step swaps them and took the other angle's slope)."""
+    sig_rad = 10.0 / 206264.806
+    t = np.array([[0.0, 0.0], [0.05, 0.0], [0.025, 0.0433013]])  # near equilateral: angles ~60°, ~3° sides
+    # two of them 1.2e-4 and 1.6e-4 rad apart: a σ step (4.8e-5) moves them ~1e-3, the reference's ~2e-5
+    t = np.stack([t + [[0, 0], [0, 0], [0, 4e-6]], t + [[0, 0], [0, 0], [6e-6, 2e-6]]])
+    b = np.concatenate([t, np.ones(t.shape[:-1] + (1,))], axis=-1)
+    b /= np.linalg.norm(b, axis=-1, keepdims=True)
+    a = np.sort(dihedral_angles(b[:, 0], b[:, 1], b[:, 2]), axis=1)
+    assert np.all(np.min(np.diff(a, axis=1), axis=1) < 4 * sig_rad)
+    for args in [(10.0, 0.0, 0.0, 3.0, 0.0), (10.0, 0.0, 0.003, 3.0, 0.0)]:
+        e = propagated_epsilon(*args)(b, None)
+        assert np.allclose(e, propagated_epsilon_numpy(*args)(b, None), rtol=1e-5, atol=0)
 
 
 def _pairs(obs, rows):

@@ -135,7 +135,7 @@ def _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px):
     r = r / np.linalg.norm(r, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(R)
     R = U @ Vt
-    if np.any((r @ R.T)[:, 2] <= 0):
+    if np.any(r @ R[2] <= 0):  # the boresight component, (r @ R.T)[:, 2]
         raise ValueError("a star is behind the camera with R_init (r_icrs · boresight <= 0)")
     return q, r, R
 
@@ -328,9 +328,9 @@ def fit_frame_model(
     p0 = p.copy()
     P = layout.size
     adaptive = rescale == "shrink"
-    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations)
+    fast = _fit_pinhole_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations)
     if fast is not None:
-        p, R = fast
+        p, R, res, wts, chi2, cov = fast
         iterations = 0  # the compiled loop ran them
     for _ in range(iterations):
         res, J = _linearise(layout, base, p, R, q, r, sig)
@@ -344,9 +344,7 @@ def fit_frame_model(
         R = rotation_exp(step[P:]) @ R
         if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
             break
-    if fast is not None:  # the compiled solution's residuals, weights and covariance
-        res, wts, chi2, cov = _final_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive)
-    else:
+    if fast is None:  # (the compiled fit computed the solution's residuals, weights and covariance)
         res, J = _linearise(layout, base, p, R, q, r, sig)
         wts = _huber_weights(res, huber_k, adaptive=adaptive)
         sw = np.repeat(np.sqrt(wts), 2)
@@ -427,21 +425,30 @@ def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adapti
     return (p_out, R_out) if status == IRLS_DONE else None
 
 
-def _final_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive):
-    """Whitened residuals, Huber weights, χ² and unscaled covariance at a pinhole solution, compiled
-    (:func:`startrack.calibrate.frame_fit_kernels._pinhole_final`; the numpy steps of :func:`fit_frame_model`)."""
-    from startrack.calibrate.frame_fit_kernels import _pinhole_final
+def _fit_pinhole_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations):
+    """:func:`fit_frame_model`'s iterations and what it computes at their solution (whitened residuals,
+    Huber weights, χ² and unscaled covariance), compiled for a pinhole camera in one call
+    (:func:`startrack.calibrate.frame_fit_kernels._fit_pinhole`): ``(p, R, res, wts, χ², cov)``, or None
+    (another lens model, a singular step: the numpy loop)."""
+    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
+        return None
+    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _fit_pinhole
 
-    m = q.shape[0]
-    nk = int(np.count_nonzero(keep))
+    m, nk = q.shape[0], int(np.count_nonzero(keep))
+    p_out, R_out = np.empty_like(p), np.empty((3, 3))
     res, wts, cov = np.empty(2 * m), np.empty(m), np.empty((nk, nk))
-    chi2 = _pinhole_final(
+    status, chi2 = _fit_pinhole(
         *_kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive),
+        int(iterations),
+        1e-7,
+        1e-11,
+        p_out,
+        R_out,
         res,
         wts,
         cov,
     )
-    return res, wts, float(chi2), cov
+    return (p_out, R_out, res, wts, float(chi2), cov) if status == IRLS_DONE else None
 
 
 def _huber_weights(res, k: float, adaptive: bool = False) -> np.ndarray:

@@ -265,3 +265,79 @@ def _pinhole_final(
         for b in range(nk):
             cov_out[a, b] = 0.5 * (C[a, b] + C[b, a])
     return chi2
+
+
+@njit(cache=True, nogil=True)
+def _fit_pinhole(
+    q,
+    r,
+    R0,
+    sig,
+    p0,
+    aspect,
+    cx0,
+    cy0,
+    fit_pp,
+    keep,
+    prior_pp,
+    prior_f,
+    huber_k,
+    adaptive,
+    min_scale,
+    iterations,
+    tol_p,
+    tol_w,
+    p_out,
+    R_out,
+    res_out,
+    wts_out,
+    cov_out,
+):
+    """:func:`_irls_pinhole`, then :func:`_pinhole_final` at its solution, in one call (a call of a compiled
+    function with some twenty arguments costs ~10 µs of conversions). Returns ``(status, χ²)``; χ² is NaN and
+    the final outputs are left as they are when the status is not :data:`IRLS_DONE`."""
+    status = _irls_pinhole(
+        q,
+        r,
+        R0,
+        sig,
+        p0,
+        aspect,
+        cx0,
+        cy0,
+        fit_pp,
+        keep,
+        prior_pp,
+        prior_f,
+        huber_k,
+        adaptive,
+        min_scale,
+        iterations,
+        tol_p,
+        tol_w,
+        p_out,
+        R_out,
+    )
+    if status != IRLS_DONE:
+        return status, np.nan
+    chi2 = _pinhole_final(
+        q,
+        r,
+        R_out,
+        sig,
+        p_out,
+        aspect,
+        cx0,
+        cy0,
+        fit_pp,
+        keep,
+        prior_pp,
+        prior_f,
+        huber_k,
+        adaptive,
+        min_scale,
+        res_out,
+        wts_out,
+        cov_out,
+    )
+    return status, chi2

@@ -17,6 +17,7 @@ nothing here reimplements a lens model.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import mrcal
 import numpy as np
@@ -69,7 +70,7 @@ class IntrinsicsLayout:
     aspect: float = 1.0
     fit_distortion: bool = True
 
-    @property
+    @cached_property
     def names(self) -> tuple[str, ...]:
         n = ("fx", "fy") if self.separate_fxfy else ("f",)
         if self.fit_principal_point:

@@ -9,7 +9,7 @@ when distortion is present (intrinsics ``fx, fy, cx, cy, k1, k2, p1, p2[, k3 ...
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -165,9 +165,8 @@ class Camera:
             m.write(str(tmp), note=note)
 
     def with_intrinsics(self, intrinsics, lensmodel: str | None = None) -> Camera:
-        return replace(
-            self, intrinsics=np.asarray(intrinsics, float), lensmodel=lensmodel or self.lensmodel, stated_sigma=None
-        )
+        """This camera with other intrinsics (and lens model); the stated σ is dropped."""
+        return Camera(lensmodel or self.lensmodel, np.asarray(intrinsics, float), self.width_px, self.height_px)
 
     def with_pinhole_terms(
         self, focal_length_px: float, cx_px: float | None = None, cy_px: float | None = None
@@ -225,6 +224,10 @@ class Camera:
     def project(self, v_cam) -> np.ndarray:
         """Pixel coordinates (..., 2) of camera-frame directions (..., 3). Points behind give NaN."""
         v = np.asarray(v_cam, dtype=float)
+        if self.lensmodel == "LENSMODEL_PINHOLE":
+            if v.shape[-1:] != (3,):
+                raise ValueError(f"directions must have shape (..., 3), got {v.shape}")
+            return _project_pinhole(v, self.intrinsics)
         q = mrcal.project(np.ascontiguousarray(v), self.lensmodel, np.array(self.intrinsics))
         q = np.array(q, dtype=float)
         q[v[..., 2] <= 0] = np.nan
@@ -289,6 +292,19 @@ class Camera:
             "width_px": self.width_px,
             "height_px": self.height_px,
         }
+
+
+def _project_pinhole(v, intrinsics) -> np.ndarray:
+    """mrcal's pinhole projection (..., 3) → (..., 2), bit for bit: ``x · (1/z) · fx + cx`` (its order of
+    operations), NaN where ``z <= 0`` (as :meth:`Camera.project` marks points behind), without mrcal's
+    per-call overhead (~10 µs, several calls a frame)."""
+    fx, fy, cx, cy = intrinsics[:4].tolist()
+    z = v[..., 2]
+    inv_z = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > 0)
+    q = np.empty(v.shape[:-1] + (2,))
+    q[..., 0] = v[..., 0] * inv_z * fx + cx
+    q[..., 1] = v[..., 1] * inv_z * fy + cy
+    return q
 
 
 def _unproject_pinhole(q, intrinsics) -> np.ndarray:

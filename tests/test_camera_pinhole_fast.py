@@ -1,4 +1,4 @@
-"""Camera.unproject's pinhole fast path (numpy, no mrcal call) against mrcal itself, bit for bit; project is mrcal's."""
+"""Camera.project's and Camera.unproject's pinhole fast paths (numpy, no mrcal call) against mrcal, bit for bit."""
 
 import numpy as np
 import pytest
@@ -21,6 +21,8 @@ def test_pinhole_project_is_mrcal_bit_for_bit(intr):
     assert np.all(np.isnan(q[v[:, 2] <= 0]))
     assert cam.project(v[5]).shape == (2,)
     assert cam.project(v[6:12].reshape(2, 3, 3)).shape == (2, 3, 2)
+    with pytest.raises(ValueError, match="shape"):
+        cam.project(v[:, :2])
 
 
 @pytest.mark.parametrize("intr", [(3127.3456, 3131.123, 521.77, 498.31), (800.0, 800.0, 511.5, 511.5)])

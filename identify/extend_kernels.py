@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.camera_kernels import unproject_pinhole as _unproject_pinhole
 from startrack.compiled import njit
 from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.pyramid_kernels import _wahba_rows
@@ -72,19 +73,6 @@ def _mutual_nearest(q, pred, tol_px, nearest, candidate):
             if d < own or (d == own and m < i):
                 candidate[i] = False
                 break
-
-
-@njit(cache=True, nogil=True)
-def _unproject_pinhole(q, intr, v_out):
-    """Unit camera vectors of pixels (N, 2) through a pinhole ``intr`` = (fx, fy, cx, cy) (as
-    :meth:`startrack.camera.Camera.unproject`: the same operations, the same bits)."""
-    for i in range(q.shape[0]):
-        u = (q[i, 0] - intr[2]) / intr[0]
-        w = (q[i, 1] - intr[3]) / intr[1]
-        n = np.sqrt(u * u + w * w + 1.0)
-        v_out[i, 0] = u / n
-        v_out[i, 1] = w / n
-        v_out[i, 2] = 1.0 / n
 
 
 @njit(cache=True, nogil=True)

@@ -294,32 +294,33 @@ class Camera:
         }
 
 
+def _pinhole_rows(a, width: int) -> np.ndarray:
+    """``a`` as a writable C-contiguous float64 (N, width) array for the pinhole kernels (a copy when needed:
+    a read-only argument would need another compiled signature)."""
+    flat = np.ascontiguousarray(a, dtype=float).reshape(-1, width)
+    return flat if flat.flags.writeable else flat.copy()
+
+
 def _project_pinhole(v, intrinsics) -> np.ndarray:
-    """mrcal's pinhole projection (..., 3) → (..., 2), bit for bit: ``x · (1/z) · fx + cx`` (its order of
-    operations), NaN where ``z <= 0`` (as :meth:`Camera.project` marks points behind), without mrcal's
-    per-call overhead (~10 µs, several calls a frame)."""
-    fx, fy, cx, cy = intrinsics[:4].tolist()
-    z = v[..., 2]
-    inv_z = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > 0)
-    q = np.empty(v.shape[:-1] + (2,))
-    q[..., 0] = v[..., 0] * inv_z * fx + cx
-    q[..., 1] = v[..., 1] * inv_z * fy + cy
-    return q
+    """mrcal's pinhole projection (..., 3) → (..., 2), bit for bit, NaN where ``z <= 0``
+    (:func:`startrack.camera_kernels.project_pinhole`)."""
+    from startrack.camera_kernels import project_pinhole
+
+    flat = _pinhole_rows(v, 3)
+    q = np.empty((flat.shape[0], 2))
+    project_pinhole(flat, np.array(intrinsics[:4], float), q)
+    return q.reshape(v.shape[:-1] + (2,))
 
 
 def _unproject_pinhole(q, intrinsics) -> np.ndarray:
-    """mrcal's normalised pinhole unprojection (..., 2) → (..., 3), bit for bit:
-    ``((x - cx)/fx, (y - cy)/fy, 1) / sqrt(u² + v² + 1)``, without mrcal's per-call overhead (a third of
-    the call for the few hundred centroids of one frame)."""
-    fx, fy, cx, cy = intrinsics[:4].tolist()
-    u = (q[..., 0] - cx) / fx
-    w = (q[..., 1] - cy) / fy
-    n = np.sqrt(u * u + w * w + 1.0)
-    v = np.empty(q.shape[:-1] + (3,))
-    v[..., 0] = u / n
-    v[..., 1] = w / n
-    v[..., 2] = 1.0 / n
-    return v
+    """mrcal's normalised pinhole unprojection (..., 2) → (..., 3), bit for bit
+    (:func:`startrack.camera_kernels.unproject_pinhole`)."""
+    from startrack.camera_kernels import unproject_pinhole
+
+    flat = _pinhole_rows(q, 2)
+    v = np.empty((flat.shape[0], 3))
+    unproject_pinhole(flat, np.array(intrinsics[:4], float), v)
+    return v.reshape(q.shape[:-1] + (3,))
 
 
 def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):

@@ -137,7 +137,7 @@ def false_match_test(
     Acceptance
     """
     r = np.sort(np.asarray(residuals_px, float).ravel())
-    if not np.all(np.isfinite(r)):
+    if not np.isfinite(r).all():
         raise ValueError("residuals_px must be finite")
     if field_area_px2 <= 0 or n_observed < 0 or n_catalog_in_field < 0:
         raise ValueError(
@@ -152,10 +152,10 @@ def false_match_test(
     beyond = np.arange(1, m + 1) - n_free
     radius = np.maximum(r, min_radius_px)
     p = np.minimum(1.0, n_observed * np.pi * radius**2 / float(field_area_px2))
-    if m == 0 or k_cat <= 0 or np.all(beyond <= 0):
+    if m == 0 or k_cat <= 0 or m <= n_free:  # (m <= n_free: no match beyond the free ones)
         log_single, best = 0.0, (m - 1 if m else -1)
     else:
-        logs = log10_binomial_sf(beyond, k_cat, p)
+        logs = log10_binomial_sf(beyond, np.full(m, float(k_cat)), p)
         best = int(np.argmin(logs))
         log_single = float(logs[best])
     log_p = min(0.0, log_single + np.log10(max(m, 1)) + np.log10(n_trials))

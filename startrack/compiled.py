@@ -255,6 +255,7 @@ def _kernel_modules() -> None:
 #: the modules that declare kernels
 KERNEL_MODULES = (
     "startrack.calibrate.frame_fit_kernels",
+    "startrack.camera_kernels",
     "startrack.catalog_parse",
     "startrack.centroid.background",
     "startrack.centroid.detect",

@@ -107,7 +107,7 @@ def propagated_epsilon_numpy(
 ):
     """:func:`propagated_epsilon` in numpy, its Jacobians by central differences of step
     :data:`REFERENCE_STEP_RAD` (one array operation per perturbed copy): the independent reference that
-    the compiled pass, which differentiates exactly, is tested against (they agree to ~1e-5 relative)."""
+    the compiled pass, which differentiates exactly, is tested against (they agree to ~1e-6 relative)."""
     sig = sigma_arcsec * RAD_PER_ARCSEC
     floor = (n_sigma * sigma_arcsec if floor_arcsec is None else floor_arcsec) * RAD_PER_ARCSEC
     h = REFERENCE_STEP_RAD

@@ -227,7 +227,9 @@ class Camera:
         if self.lensmodel == "LENSMODEL_PINHOLE":
             if v.shape[-1:] != (3,):
                 raise ValueError(f"directions must have shape (..., 3), got {v.shape}")
-            return _project_pinhole(v, self.intrinsics)
+            from startrack.camera_kernels import project_pinhole
+
+            return _pinhole(project_pinhole, v, 3, 2, self.intrinsics)
         q = mrcal.project(np.ascontiguousarray(v), self.lensmodel, np.array(self.intrinsics))
         q = np.array(q, dtype=float)
         q[v[..., 2] <= 0] = np.nan
@@ -241,7 +243,9 @@ class Camera:
         if q.size == 0:
             return np.zeros(q.shape[:-1] + (3,))
         if self.lensmodel == "LENSMODEL_PINHOLE":
-            return _unproject_pinhole(q, self.intrinsics)
+            from startrack.camera_kernels import unproject_pinhole
+
+            return _pinhole(unproject_pinhole, q, 2, 3, self.intrinsics)
         return np.array(mrcal.unproject(q, self.lensmodel, np.array(self.intrinsics), normalize=True))
 
     def in_image(self, q_px, margin_px: float = 0.0) -> np.ndarray:
@@ -294,33 +298,17 @@ class Camera:
         }
 
 
-def _pinhole_rows(a, width: int) -> np.ndarray:
-    """``a`` as a writable C-contiguous float64 (N, width) array for the pinhole kernels (a copy when needed:
-    a read-only argument would need another compiled signature)."""
-    flat = np.ascontiguousarray(a, dtype=float).reshape(-1, width)
-    return flat if flat.flags.writeable else flat.copy()
-
-
-def _project_pinhole(v, intrinsics) -> np.ndarray:
-    """mrcal's pinhole projection (..., 3) → (..., 2), bit for bit, NaN where ``z <= 0``
-    (:func:`startrack.camera_kernels.project_pinhole`)."""
-    from startrack.camera_kernels import project_pinhole
-
-    flat = _pinhole_rows(v, 3)
-    q = np.empty((flat.shape[0], 2))
-    project_pinhole(flat, np.array(intrinsics[:4], float), q)
-    return q.reshape(v.shape[:-1] + (2,))
-
-
-def _unproject_pinhole(q, intrinsics) -> np.ndarray:
-    """mrcal's normalised pinhole unprojection (..., 2) → (..., 3), bit for bit
-    (:func:`startrack.camera_kernels.unproject_pinhole`)."""
-    from startrack.camera_kernels import unproject_pinhole
-
-    flat = _pinhole_rows(q, 2)
-    v = np.empty((flat.shape[0], 3))
-    unproject_pinhole(flat, np.array(intrinsics[:4], float), v)
-    return v.reshape(q.shape[:-1] + (3,))
+def _pinhole(kernel, a, width_in: int, width_out: int, intrinsics) -> np.ndarray:
+    """(..., ``width_in``) → (..., ``width_out``) through a pinhole kernel of :mod:`startrack.camera_kernels`
+    (``project_pinhole``: mrcal's projection, NaN where ``z <= 0``; ``unproject_pinhole``: its normalised
+    unprojection; bit for bit), on a writable C-contiguous float64 copy of ``a`` when ``a`` is not one (a
+    read-only argument would need another compiled signature)."""
+    flat = np.ascontiguousarray(a, dtype=float).reshape(-1, width_in)
+    if not flat.flags.writeable:
+        flat = flat.copy()
+    out = np.empty((flat.shape[0], width_out))
+    kernel(flat, np.array(intrinsics[:4], float), out)
+    return out.reshape(a.shape[:-1] + (width_out,))
 
 
 def stars_in_view(catalog, R_cam_icrs, camera: Camera, margin_px: float = 0.0):

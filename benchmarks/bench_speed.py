@@ -820,6 +820,31 @@ def steady_allocator() -> str:
     )
 
 
+def reference_workload_ms(n_values: int = 1 << 21, fresh_mb: int = 64, repeats: int = 3) -> tuple[float, float]:
+    """``(sort ms, fresh-memory ms)``, medians of ``repeats``: numpy's sort of ``n_values`` seeded float64 values
+    (one thread) and the first touch of ``fresh_mb`` MB of fresh anonymous pages, a fixed workload timed beside
+    the rows. The cold set-ups are absolute times dominated by both (sorting and fresh memory: ~7 ms a MB at
+    first touch on some machines, docs/architecture.md): a page whose reference is slower was measured on a
+    slower machine, whatever the code."""
+    import mmap
+
+    values = np.random.default_rng(0).random(int(n_values))
+    sort_ms, fresh_ms = [], []
+    for _ in range(int(repeats)):
+        t = time.perf_counter()
+        np.sort(values)
+        sort_ms.append((time.perf_counter() - t) * 1e3)
+        with mmap.mmap(-1, int(fresh_mb) << 20) as m:  # anonymous: fresh pages whatever the allocator keeps
+            t = time.perf_counter()
+            np.frombuffer(m, np.uint8)[:: mmap.PAGESIZE] = 1
+            fresh_ms.append((time.perf_counter() - t) * 1e3)
+    return float(np.median(sort_ms)), float(np.median(fresh_ms))
+
+
+def _reference_text(ref: tuple[float, float], fresh_mb: int = 64) -> str:
+    return f"{ref[0]:.0f} ms to sort 2²¹ floats, {ref[1]:.0f} ms to touch {fresh_mb} MB of fresh pages"
+
+
 def _load_average() -> str:
     try:
         return "(" + ", ".join(f"{x:.1f}" for x in os.getloadavg()) + ")"
@@ -933,6 +958,7 @@ def main(argv=None) -> int:
     notes.append(build_kernels(args.jit))
     notes.append(steady_allocator())
     load_start = _load_average()
+    ref_start = reference_workload_ms()
     rows, db_cache = [], {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmpname:
         tmp = Path(tmpname)
@@ -959,6 +985,11 @@ def main(argv=None) -> int:
         f"load average (1, 5, 15 min) at the start {load_start}, at the end {_load_average()} on "
         f"{os.cpu_count()} CPUs: other work on the machine slows every tool; the per-frame stages of "
         "the tools run interleaved frame by frame, so their ratios suffer least from it"
+    )
+    notes.append(
+        f"reference workload (`reference_workload_ms`: the machine's speed beside the absolute rows, the cold "
+        f"set-ups above all) at the start {_reference_text(ref_start)}, at the end "
+        f"{_reference_text(reference_workload_ms())}"
     )
     print()
     print(text_table(rows))

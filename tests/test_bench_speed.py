@@ -94,3 +94,9 @@ def test_run_child_reports_exit_code_output_and_memory(bench):
     big = bench.run_child([sys.executable, "-c", "b = bytearray(200 * 1024 * 1024); b[::4096] = b'x' * len(b[::4096])"])
     assert big.returncode == 0 and big.peak_mb >= 200 * 1.048 * 0.95  # the 200 MiB buffer, touched page by page
     assert run.peak_mb < big.peak_mb - 150
+
+
+def test_reference_workload_is_two_positive_times(bench):
+    sort_ms, fresh_ms = bench.reference_workload_ms(n_values=1 << 12, fresh_mb=1, repeats=1)
+    assert sort_ms > 0 and fresh_ms > 0 and math.isfinite(sort_ms + fresh_ms)
+    assert "2²¹ floats" in bench._reference_text((1.0, 2.0)) and "64 MB" in bench._reference_text((1.0, 2.0))

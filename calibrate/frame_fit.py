@@ -405,11 +405,16 @@ def _kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive) 
     )
 
 
+def _compiled_layout(layout) -> bool:
+    """Whether the pinhole kernels fit ``layout``: a pinhole camera, one focal length, no distortion terms."""
+    return layout.lensmodel == "LENSMODEL_PINHOLE" and not layout.separate_fxfy and not layout.fit_distortion
+
+
 def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, tol=(1e-7, 1e-11)):
     """:func:`fit_frame_model`'s (and :func:`fit_frame`'s) iterations compiled
     (:mod:`startrack.calibrate.frame_fit_kernels`) for a pinhole camera: ``(p, R)`` after them, or None
     (another lens model, a singular step: the numpy loop). ``tol``: the stopping steps (px, rad)."""
-    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
+    if not _compiled_layout(layout):
         return None
     from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _irls_pinhole
 
@@ -430,7 +435,7 @@ def _fit_pinhole_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, a
     Huber weights, χ² and unscaled covariance), compiled for a pinhole camera in one call
     (:func:`startrack.calibrate.frame_fit_kernels._fit_pinhole`): ``(p, R, res, wts, χ², cov)``, or None
     (another lens model, a singular step: the numpy loop)."""
-    if layout.lensmodel != "LENSMODEL_PINHOLE" or layout.separate_fxfy or layout.fit_distortion:
+    if not _compiled_layout(layout):
         return None
     from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _fit_pinhole
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.triangle_kernels import cosines_and_det
 
 
 @njit(cache=True, nogil=True)
@@ -199,18 +200,13 @@ def _sorted_vertex_angles(x0, y0, x1, y1, x2, y2):
     return min(lo, a2), max(lo, min(hi, a2)), max(hi, a2)
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _dot3(a, i, b, j):
-    """Row ``i`` of ``a`` · row ``j`` of ``b`` (3 components)."""
-    return a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2]
-
-
 @njit(cache=True, nogil=True)
 def _angles_and_jacobian(t, q, u, du, cr, jac):
     """Sorted dihedral angles of triangle ``q`` of the tangent-plane vertices ``t`` (M, 3, 2) and their exact
     derivatives: ``jac[i, 2 k + a]`` = d(sorted angle ``i``) / d(coordinate ``a`` of vertex ``k``), rad/rad.
 
-    The angles by the formulas and operation order of :func:`_sorted_vertex_angles` (the same values); their
+    The angles by the formulas and operation order of :func:`_sorted_vertex_angles` (the same values: the
+    cosines and triple product by :func:`startrack.identify.triangle_kernels.cosines_and_det`); their
     derivatives by the chain rule through the unit vectors, the cosines, the triple product and
     ``atan2`` (d atan2(s, c) = (c ds - s dc) / (s² + c²)), so that no angle is computed twice. ``u`` (3, 3),
     ``du`` (3, 2, 3) and ``cr`` (3, 3) are scratch: the unit vectors, their derivatives, the cross products
@@ -229,8 +225,7 @@ def _angles_and_jacobian(t, q, u, du, cr, jac):
         cr[k, 0] = u[i, 1] * u[j, 2] - u[i, 2] * u[j, 1]
         cr[k, 1] = u[i, 2] * u[j, 0] - u[i, 0] * u[j, 2]
         cr[k, 2] = u[i, 0] * u[j, 1] - u[i, 1] * u[j, 0]
-    cos_a, cos_b, cos_c = _dot3(u, 1, u, 2), _dot3(u, 0, u, 2), _dot3(u, 0, u, 1)
-    triple = _dot3(u, 0, cr, 0)
+    cos_a, cos_b, cos_c, triple = cosines_and_det(u, 0, 1, 2)  # the triple product is u[0] · cr[0]
     sign = 1.0 if triple >= 0 else -1.0
     s = abs(triple)
     c0, c1, c2 = cos_a - cos_b * cos_c, cos_b - cos_a * cos_c, cos_c - cos_a * cos_b

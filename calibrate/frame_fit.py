@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.calibrate.frame_fit_kernels import FIT_BAD_SIGMA, FIT_BEHIND, FIT_NOT_FINITE
 from startrack.calibrate.model import IntrinsicsLayout, projection_residuals
 from startrack.camera import Camera
 from startrack.geometry import rotation_exp
@@ -117,6 +118,12 @@ def fit_frame(
 
 def _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px):
     """Validated (M, 2) pixels, (M, 3) unit vectors and an exact rotation."""
+    q, r, R = _check_shapes(px, r_icrs, R_init, sigma_px, prior_pp_px)
+    return _normalised(q, r, R)
+
+
+def _check_shapes(px, r_icrs, R_init, sigma_px, prior_pp_px):
+    """(M, 2) pixels, (M, 3) vectors and a 3×3 matrix as float arrays, their shapes and the scalars checked."""
     q = np.asarray(px, float)
     r = np.asarray(r_icrs, float)
     R = np.asarray(R_init, float)
@@ -126,18 +133,36 @@ def _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px):
         raise ValueError(f"r_icrs must be ({q.shape[0]}, 3) like px, got shape {r.shape}")
     if R.shape != (3, 3):
         raise ValueError(f"R_init must be (3, 3), got shape {R.shape}")
-    if not (np.isfinite(q).all() and np.isfinite(r).all() and np.isfinite(R).all()):
-        raise ValueError("px, r_icrs and R_init must be finite")
     if not sigma_px > 0:
         raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
     if prior_pp_px is not None and not prior_pp_px > 0:
         raise ValueError(f"prior_pp_px must be > 0 (or None for the default), got {prior_pp_px}")
+    return q, r, R
+
+
+def _normalised(q, r, R):
+    """Finite inputs checked, the vectors to unit norm, ``R`` to the nearest rotation, no star behind the
+    camera (the same arithmetic as the compiled ``frame_fit_kernels._checked_frame``)."""
+    if not (np.isfinite(q).all() and np.isfinite(r).all() and np.isfinite(R).all()):
+        _refuse(FIT_NOT_FINITE)
     r = r / np.linalg.norm(r, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(R)
     R = U @ Vt
     if np.any(r @ R[2] <= 0):  # the boresight component, (r @ R.T)[:, 2]
-        raise ValueError("a star is behind the camera with R_init (r_icrs · boresight <= 0)")
+        _refuse(FIT_BEHIND)
     return q, r, R
+
+
+#: the messages of the inputs a fit refuses, by the codes the compiled fit returns
+_REFUSALS = {
+    FIT_NOT_FINITE: "px, r_icrs and R_init must be finite",
+    FIT_BEHIND: "a star is behind the camera with R_init (r_icrs · boresight <= 0)",
+    FIT_BAD_SIGMA: "sigma_px must be finite and > 0",
+}
+
+
+def _refuse(code: int):
+    raise ValueError(_REFUSALS[code])
 
 
 def _linearise(layout: IntrinsicsLayout, base, p, R, q, r, sigma_px):
@@ -307,12 +332,10 @@ def fit_frame_model(
     """
     if rescale not in ("up", "both", "shrink"):
         raise ValueError(f"rescale must be 'up', 'both' or 'shrink', got {rescale!r}")
-    q, r, R = _check_inputs(px, r_icrs, R_init, 1.0, prior_pp_px)
+    q, r, R = _check_shapes(px, r_icrs, R_init, 1.0, prior_pp_px)
     m = q.shape[0]
     sig = np.asarray(sigma_px, float)
     sig = sig.copy() if sig.shape == (m,) else np.broadcast_to(sig, (m,)).copy()
-    if not (np.isfinite(sig) & (sig > 0)).all():
-        raise ValueError("sigma_px must be finite and > 0")
     if prior_f_px is not None and not prior_f_px > 0:
         raise ValueError(f"prior_f_px must be > 0 (or None), got {prior_f_px}")
     pp = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
@@ -325,41 +348,25 @@ def fit_frame_model(
     names = tuple(n for n, k in zip(layout.names + ("wx", "wy", "wz"), keep) if k)
     base = np.array(camera.intrinsics, float)
     p = layout.pack(base)
-    p0 = p.copy()
-    P = layout.size
     adaptive = rescale == "shrink"
-    fast = _fit_pinhole_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations)
+    fast = _fit_frame_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, rescale)
     if fast is not None:
-        p, R, res, wts, chi2, cov = fast
-        iterations = 0  # the compiled loop ran them
-    for _ in range(iterations):
-        res, J = _linearise(layout, base, p, R, q, r, sig)
-        wts = _huber_weights(res, huber_k, adaptive=rescale == "shrink")
-        sw = np.repeat(np.sqrt(wts), 2)
-        res, J = res * sw, J[:, keep] * sw[:, None]
-        res, J = _with_prior(res, J, p, p0, prior)
-        step = np.zeros(P + 3)
-        step[keep] = _gauss_newton_step(J, res)
-        p = p + step[:P]
-        R = rotation_exp(step[P:]) @ R
-        if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
-            break
-    if fast is None:  # (the compiled fit computed the solution's residuals, weights and covariance)
-        res, J = _linearise(layout, base, p, R, q, r, sig)
-        wts = _huber_weights(res, huber_k, adaptive=adaptive)
-        sw = np.repeat(np.sqrt(wts), 2)
-        chi2 = float(np.sum((res * sw) ** 2))
-        _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
-        cov = _covariance(Jw)
-    dof = max(2 * m - int(np.count_nonzero(keep)), 1)
-    scale = float(np.sqrt(chi2 / dof))
-    if rescale == "up":
-        scale = max(1.0, scale)
-    elif rescale == "shrink":
-        scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
-    cov = cov * scale**2
-    d = res.reshape(m, 2) * sig[:, None]
-    rms = float(np.sqrt(np.add.reduce(d[:, 0] ** 2 + d[:, 1] ** 2) / m))  # np.mean(np.sum(d**2, 1)), its sums
+        p, R, res, wts, chi2, cov, scale, rms, dof = fast
+    else:  # another lens model, or a singular step: the numpy loop
+        q, r, R = _normalised(q, r, R)
+        if not (np.isfinite(sig) & (sig > 0)).all():
+            _refuse(FIT_BAD_SIGMA)
+        fit = _iterate_numpy(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations)
+        p, R, res, wts, chi2, cov = fit
+        dof = max(2 * m - int(np.count_nonzero(keep)), 1)
+        scale = float(np.sqrt(chi2 / dof))
+        if rescale == "up":
+            scale = max(1.0, scale)
+        elif rescale == "shrink":
+            scale = float(np.sqrt((chi2 + SHRINK_PRIOR_DOF) / (dof + SHRINK_PRIOR_DOF)))
+        cov = cov * scale**2
+        d = res.reshape(m, 2) * sig[:, None]
+        rms = float(np.sqrt(np.add.reduce(d[:, 0] ** 2 + d[:, 1] ** 2) / m))  # np.mean(np.sum(d**2, 1)), its sums
     return FrameFit(
         camera=camera.with_intrinsics(layout.unpack(p, base)),
         R_cam_icrs=R,
@@ -371,6 +378,31 @@ def fit_frame_model(
         rms_px=rms,
         weights=wts,
     )
+
+
+def _iterate_numpy(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations):
+    """:func:`fit_frame_model`'s iterations in numpy (any lens model) and, at their solution, the whitened
+    residuals, Huber weights, χ² and the unscaled covariance: ``(p, R, res, wts, χ², cov)``."""
+    p0 = p.copy()
+    P = layout.size
+    for _ in range(iterations):
+        res, J = _linearise(layout, base, p, R, q, r, sig)
+        wts = _huber_weights(res, huber_k, adaptive=adaptive)
+        sw = np.repeat(np.sqrt(wts), 2)
+        res, J = res * sw, J[:, keep] * sw[:, None]
+        res, J = _with_prior(res, J, p, p0, prior)
+        step = np.zeros(P + 3)
+        step[keep] = _gauss_newton_step(J, res)
+        p = p + step[:P]
+        R = rotation_exp(step[P:]) @ R
+        if np.max(np.abs(step[:P]), initial=0.0) < 1e-7 and np.linalg.norm(step[P:]) < 1e-11:
+            break
+    res, J = _linearise(layout, base, p, R, q, r, sig)
+    wts = _huber_weights(res, huber_k, adaptive=adaptive)
+    sw = np.repeat(np.sqrt(wts), 2)
+    chi2 = float(np.sum((res * sw) ** 2))
+    _, Jw = _with_prior(res * sw, J[:, keep] * sw[:, None], p, p0, prior)
+    return p, R, res, wts, chi2, _covariance(Jw)
 
 
 def _covariance(Jw) -> np.ndarray:
@@ -430,30 +462,42 @@ def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adapti
     return (p_out, R_out) if status == IRLS_DONE else None
 
 
-def _fit_pinhole_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations):
-    """:func:`fit_frame_model`'s iterations and what it computes at their solution (whitened residuals,
-    Huber weights, χ² and unscaled covariance), compiled for a pinhole camera in one call
-    (:func:`startrack.calibrate.frame_fit_kernels._fit_pinhole`): ``(p, R, res, wts, χ², cov)``, or None
-    (another lens model, a singular step: the numpy loop)."""
+def _fit_frame_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, rescale):
+    """:func:`fit_frame_model` compiled for a pinhole camera in one call
+    (:func:`startrack.calibrate.frame_fit_kernels._fit_frame_pinhole`: the inputs' checks and normalisation,
+    the iterations, the solution's whitened residuals, Huber weights, χ², scaled covariance and RMS):
+    ``(p, R, res, wts, χ², cov, scale, rms, dof)``, or None (another lens model, a singular step: the numpy
+    loop). Raises ValueError for the inputs :func:`fit_frame_model` refuses."""
     if not _compiled_layout(layout):
         return None
-    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _fit_pinhole
+    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, IRLS_SINGULAR, RESCALE_CODES, _fit_frame_pinhole
 
     m, nk = q.shape[0], int(np.count_nonzero(keep))
+    r_checked, R_checked = np.empty((m, 3)), np.empty((3, 3))
     p_out, R_out = np.empty_like(p), np.empty((3, 3))
-    res, wts, cov = np.empty(2 * m), np.empty(m), np.empty((nk, nk))
-    status, chi2 = _fit_pinhole(
+    res, wts, cov, stats = np.empty(2 * m), np.empty(m), np.empty((nk, nk)), np.empty(4)
+    status = _fit_frame_pinhole(
         *_kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive),
         int(iterations),
         1e-7,
         1e-11,
+        RESCALE_CODES[rescale],
+        float(SHRINK_PRIOR_DOF),
+        r_checked,
+        R_checked,
         p_out,
         R_out,
         res,
         wts,
         cov,
+        stats,
     )
-    return (p_out, R_out, res, wts, float(chi2), cov) if status == IRLS_DONE else None
+    if status == IRLS_SINGULAR:
+        return None
+    if status != IRLS_DONE:
+        _refuse(status)
+    chi2, scale, rms, dof = stats
+    return p_out, R_out, res, wts, float(chi2), cov, float(scale), float(rms), int(dof)
 
 
 def _huber_weights(res, k: float, adaptive: bool = False) -> np.ndarray:

@@ -341,3 +341,207 @@ def _fit_pinhole(
         cov_out,
     )
     return status, chi2
+
+
+#: further outcome codes of :func:`_fit_frame_pinhole`: inputs ``fit_frame_model`` refuses (it raises)
+FIT_NOT_FINITE, FIT_BEHIND, FIT_BAD_SIGMA = 2, 3, 4
+#: ``rescale`` of ``fit_frame_model`` as :func:`_fit_frame_pinhole` takes it
+RESCALE_UP, RESCALE_BOTH, RESCALE_SHRINK = 0, 1, 2
+RESCALE_CODES = {"up": RESCALE_UP, "both": RESCALE_BOTH, "shrink": RESCALE_SHRINK}
+
+
+@njit(cache=True, nogil=True)
+def _block_sum(a, lo, n):
+    """numpy's pairwise summation of ``a[lo:lo + n]`` for ``n <= 128``: a plain loop below 8 values, else
+    eight accumulators, combined as a tree, then the rest."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(a, lo, n):
+    """The sum of ``a[lo:lo + n]`` in numpy's order (``np.add.reduce``'s pairwise summation: blocks of
+    at most 128 values by :func:`_block_sum`, longer spans halved at a multiple of 8 and the halves'
+    sums added), so the same float. The halving runs on an explicit stack: numba's cache of a recursive
+    function crashes when it is loaded."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    los = np.empty(64, np.int64)
+    ns = np.empty(64, np.int64)
+    state = np.zeros(64, np.int64)  # 0: neither half summed, 1: the first, 2: both
+    vals = np.empty(64)
+    nv = 0
+    top = 0
+    los[0] = lo
+    ns[0] = n
+    while top >= 0:
+        k = ns[top]
+        if k <= 128:
+            vals[nv] = _block_sum(a, los[top], k)
+            nv += 1
+            top -= 1
+            continue
+        n2 = k // 2
+        n2 -= n2 % 8
+        if state[top] == 2:
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+            top -= 1
+            continue
+        start = los[top] if state[top] == 0 else los[top] + n2
+        length = n2 if state[top] == 0 else k - n2
+        state[top] += 1
+        top += 1
+        los[top] = start
+        ns[top] = length
+        state[top] = 0
+    return vals[0]
+
+
+@njit(cache=True, nogil=True)
+def _checked_frame(q, r, R, sig, r_out, R_out):
+    """``frame_fit._check_inputs``'s arithmetic and ``fit_frame_model``'s σ check: finite pixels, vectors
+    and rotation, the vectors to unit norm into ``r_out``, the nearest rotation ``U Vᵀ`` into ``R_out``,
+    no star behind the camera, every σ finite and > 0. Returns :data:`IRLS_DONE` or the first failure's
+    code (:data:`FIT_NOT_FINITE`, :data:`FIT_BEHIND`, :data:`FIT_BAD_SIGMA`)."""
+    m = q.shape[0]
+    for i in range(m):
+        if not (np.isfinite(q[i, 0]) and np.isfinite(q[i, 1])):
+            return FIT_NOT_FINITE
+    for i in range(m):
+        for k in range(3):
+            if not np.isfinite(r[i, k]):
+                return FIT_NOT_FINITE
+    for i in range(3):
+        for k in range(3):
+            if not np.isfinite(R[i, k]):
+                return FIT_NOT_FINITE
+    for i in range(m):
+        n = np.sqrt(r[i, 0] * r[i, 0] + r[i, 1] * r[i, 1] + r[i, 2] * r[i, 2])
+        for k in range(3):
+            r_out[i, k] = r[i, k] / n
+    U, _, Vt = np.linalg.svd(R)
+    R_out[:, :] = U @ Vt
+    for i in range(m):
+        if r_out[i, 0] * R_out[2, 0] + r_out[i, 1] * R_out[2, 1] + r_out[i, 2] * R_out[2, 2] <= 0.0:
+            return FIT_BEHIND
+    for i in range(m):
+        if not (np.isfinite(sig[i]) and sig[i] > 0.0):
+            return FIT_BAD_SIGMA
+    return IRLS_DONE
+
+
+@njit(cache=True, nogil=True)
+def _fit_frame_pinhole(  # noqa: C901
+    q,
+    r,
+    R_init,
+    sig,
+    p0,
+    aspect,
+    cx0,
+    cy0,
+    fit_pp,
+    keep,
+    prior_pp,
+    prior_f,
+    huber_k,
+    adaptive,
+    min_scale,
+    iterations,
+    tol_p,
+    tol_w,
+    rescale,
+    shrink_dof,
+    r_out,
+    R0_out,
+    p_out,
+    R_out,
+    res_out,
+    wts_out,
+    cov_out,
+    stats_out,
+):
+    """``fit_frame_model`` for a pinhole camera in one call: :func:`_checked_frame`, :func:`_fit_pinhole`,
+    then the degrees of freedom, the covariance's scale (``rescale``: :data:`RESCALE_UP`, ``_BOTH`` or
+    ``_SHRINK`` with ``shrink_dof`` prior degrees of freedom) applied to ``cov_out``, and the RMS pixel
+    residual, the same operations in the same order. Writes ``stats_out`` = (χ², scale, rms px, dof).
+    Returns :data:`IRLS_DONE`, a refusal of :func:`_checked_frame` (nothing fitted), or
+    :data:`IRLS_SINGULAR` (``r_out`` and ``R0_out`` hold the checked inputs for the numpy loop)."""
+    code = _checked_frame(q, r, R_init, sig, r_out, R0_out)
+    if code != IRLS_DONE:
+        return code
+    status, chi2 = _fit_pinhole(
+        q,
+        r_out,
+        R0_out,
+        sig,
+        p0,
+        aspect,
+        cx0,
+        cy0,
+        fit_pp,
+        keep,
+        prior_pp,
+        prior_f,
+        huber_k,
+        adaptive,
+        min_scale,
+        iterations,
+        tol_p,
+        tol_w,
+        p_out,
+        R_out,
+        res_out,
+        wts_out,
+        cov_out,
+    )
+    if status != IRLS_DONE:
+        return status
+    m = q.shape[0]
+    nk = 0
+    for c in range(keep.shape[0]):
+        if keep[c]:
+            nk += 1
+    dof = max(2 * m - nk, 1)
+    scale = np.sqrt(chi2 / dof)
+    if rescale == RESCALE_UP:
+        if not scale > 1.0:  # max(1.0, scale), as Python takes it
+            scale = 1.0
+    elif rescale == RESCALE_SHRINK:
+        scale = np.sqrt((chi2 + shrink_dof) / (dof + shrink_dof))
+    s2 = scale * scale
+    for a in range(nk):
+        for b in range(nk):
+            cov_out[a, b] *= s2
+    d2 = np.empty(m)
+    for i in range(m):
+        dx = res_out[2 * i] * sig[i]
+        dy = res_out[2 * i + 1] * sig[i]
+        d2[i] = dx * dx + dy * dy
+    stats_out[0] = chi2
+    stats_out[1] = scale
+    stats_out[2] = np.sqrt(_pairwise_sum(d2, 0, m) / m)
+    stats_out[3] = dof
+    return IRLS_DONE

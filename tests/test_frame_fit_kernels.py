@@ -29,7 +29,7 @@ def frames():
 
 def _numpy_loop(monkeypatch):
     monkeypatch.setattr(ff, "_iterate_pinhole", lambda *a, **k: None)
-    monkeypatch.setattr(ff, "_fit_pinhole_compiled", lambda *a, **k: None)
+    monkeypatch.setattr(ff, "_fit_frame_compiled", lambda *a, **k: None)
 
 
 @pytest.mark.parametrize("rescale", ["up", "both", "shrink"])
@@ -67,4 +67,74 @@ def test_other_lens_models_take_the_numpy_loop():
     layout = ff.IntrinsicsLayout("LENSMODEL_OPENCV4", False, True, 1.0, fit_distortion=False)
     args = (layout, np.zeros(8), np.zeros(3), np.eye(3), None, None, None, (None, None, True))
     assert ff._iterate_pinhole(*args, np.ones(6, bool), 3.0, False, 10) is None
-    assert ff._fit_pinhole_compiled(*args, np.ones(6, bool), 3.0, False, 10) is None
+    assert ff._fit_frame_compiled(*args, np.ones(6, bool), 3.0, False, 10, "up") is None
+
+
+def test_pairwise_sum_is_numpys_sum():
+    """The compiled fit's RMS sums as ``np.add.reduce`` does (pairwise), so it is the same float."""
+    from startrack.calibrate.frame_fit_kernels import _pairwise_sum
+
+    rng = np.random.default_rng(3)
+    for n in [1, 7, 8, 9, 15, 16, 127, 128, 129, 136, 255, 256, 1000, 4099]:
+        a = rng.random(n + 2) * 10.0 ** rng.uniform(-6, 6, n + 2)  # magnitudes spread: order matters
+        assert _pairwise_sum(a, 2, n) == np.add.reduce(a[2:])
+    assert _pairwise_sum(np.zeros(0), 0, 0) == 0.0
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ("nan_px", "must be finite"),
+        ("nan_r", "must be finite"),
+        ("flip", "behind the camera"),
+        ("sigma_nan", "sigma_px must be finite and > 0"),
+        ("sigma_zero", "sigma_px must be finite and > 0"),
+    ],
+)
+@pytest.mark.parametrize("compiled", [True, False])
+def test_fit_frame_model_refuses_bad_input_on_both_paths(frames, monkeypatch, change, match, compiled):
+    q, r, R, sig = (np.array(a, float) for a in frames[0])
+    if change == "nan_px":
+        q[3, 1] = np.nan
+    elif change == "nan_r":
+        r[2, 0] = np.inf
+    elif change == "flip":  # the camera turned around: every star behind it
+        R = np.diag([1.0, -1.0, -1.0]) @ R
+    elif change == "sigma_nan":
+        sig[1] = np.nan
+    else:
+        sig[4] = 0.0
+    if not compiled:
+        _numpy_loop(monkeypatch)
+    with pytest.raises(ValueError, match=match):
+        ff.fit_frame_model(q, r, R, NOM, sigma_px=sig)
+
+
+def test_fit_frame_model_compiled_is_the_numpy_fit_bit_for_bit(frames, monkeypatch):
+    """The compiled fit (checks, normalisation, iterations, scale and RMS in one call) gives the floats the
+    numpy arithmetic around the compiled iterations gave: same unit vectors, nearest rotation and sums."""
+    from startrack.calibrate.frame_fit_kernels import _fit_pinhole
+
+    fast = [ff.fit_frame_model(q, r, R, NOM, sigma_px=s, rescale="shrink") for q, r, R, s in frames]
+
+    def iterations_only(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, rescale):
+        # the numpy checks and sums around the compiled iterations alone
+        q, r, R = ff._normalised(q, r, R)
+        m, nk = q.shape[0], int(keep.sum())
+        out = (np.empty_like(p), np.empty((3, 3)), np.empty(2 * m), np.empty(m), np.empty((nk, nk)))
+        kargs = ff._kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive)
+        status, chi2 = _fit_pinhole(*kargs, int(iterations), 1e-7, 1e-11, *out)
+        assert status == 0
+        p_out, R_out, res, wts, cov = out
+        dof = max(2 * m - nk, 1)
+        scale = float(np.sqrt((chi2 + ff.SHRINK_PRIOR_DOF) / (dof + ff.SHRINK_PRIOR_DOF)))
+        d = res.reshape(m, 2) * sig[:, None]
+        rms = float(np.sqrt(np.add.reduce(d[:, 0] ** 2 + d[:, 1] ** 2) / m))
+        return p_out, R_out, res, wts, float(chi2), cov * scale**2, scale, rms, dof
+
+    monkeypatch.setattr(ff, "_fit_frame_compiled", iterations_only)
+    slow = [ff.fit_frame_model(q, r, R, NOM, sigma_px=s, rescale="shrink") for q, r, R, s in frames]
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a.R_cam_icrs, b.R_cam_icrs)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+        assert (a.chi2, a.scale, a.rms_px, a.dof) == (b.chi2, b.scale, b.rms_px, b.dof)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.verify_kernels import _pairwise_sum  # numpy's pairwise order
 
 #: outcome codes of :func:`_irls_pinhole`
 IRLS_DONE, IRLS_SINGULAR = 0, 1
@@ -348,75 +349,6 @@ FIT_NOT_FINITE, FIT_BEHIND, FIT_BAD_SIGMA = 2, 3, 4
 #: ``rescale`` of ``fit_frame_model`` as :func:`_fit_frame_pinhole` takes it
 RESCALE_UP, RESCALE_BOTH, RESCALE_SHRINK = 0, 1, 2
 RESCALE_CODES = {"up": RESCALE_UP, "both": RESCALE_BOTH, "shrink": RESCALE_SHRINK}
-
-
-@njit(cache=True, nogil=True)
-def _block_sum(a, lo, n):
-    """numpy's pairwise summation of ``a[lo:lo + n]`` for ``n <= 128``: a plain loop below 8 values, else
-    eight accumulators, combined as a tree, then the rest."""
-    if n < 8:
-        res = 0.0
-        for i in range(n):
-            res += a[lo + i]
-        return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = 8
-    while i < n - n % 8:
-        r0 += a[lo + i]
-        r1 += a[lo + i + 1]
-        r2 += a[lo + i + 2]
-        r3 += a[lo + i + 3]
-        r4 += a[lo + i + 4]
-        r5 += a[lo + i + 5]
-        r6 += a[lo + i + 6]
-        r7 += a[lo + i + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        res += a[lo + i]
-        i += 1
-    return res
-
-
-@njit(cache=True, nogil=True)
-def _pairwise_sum(a, lo, n):
-    """The sum of ``a[lo:lo + n]`` in numpy's order (``np.add.reduce``'s pairwise summation: blocks of
-    at most 128 values by :func:`_block_sum`, longer spans halved at a multiple of 8 and the halves'
-    sums added), so the same float. The halving runs on an explicit stack: numba's cache of a recursive
-    function crashes when it is loaded."""
-    if n <= 128:
-        return _block_sum(a, lo, n)
-    los = np.empty(64, np.int64)
-    ns = np.empty(64, np.int64)
-    state = np.zeros(64, np.int64)  # 0: neither half summed, 1: the first, 2: both
-    vals = np.empty(64)
-    nv = 0
-    top = 0
-    los[0] = lo
-    ns[0] = n
-    while top >= 0:
-        k = ns[top]
-        if k <= 128:
-            vals[nv] = _block_sum(a, los[top], k)
-            nv += 1
-            top -= 1
-            continue
-        n2 = k // 2
-        n2 -= n2 % 8
-        if state[top] == 2:
-            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
-            nv -= 1
-            top -= 1
-            continue
-        start = los[top] if state[top] == 0 else los[top] + n2
-        length = n2 if state[top] == 0 else k - n2
-        state[top] += 1
-        top += 1
-        los[top] = start
-        ns[top] = length
-        state[top] = 0
-    return vals[0]
 
 
 @njit(cache=True, nogil=True)

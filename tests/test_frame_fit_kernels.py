@@ -70,17 +70,6 @@ def test_other_lens_models_take_the_numpy_loop():
     assert ff._fit_frame_compiled(*args, np.ones(6, bool), 3.0, False, 10, "up") is None
 
 
-def test_pairwise_sum_is_numpys_sum():
-    """The compiled fit's RMS sums as ``np.add.reduce`` does (pairwise), so it is the same float."""
-    from startrack.calibrate.frame_fit_kernels import _pairwise_sum
-
-    rng = np.random.default_rng(3)
-    for n in [1, 7, 8, 9, 15, 16, 127, 128, 129, 136, 255, 256, 1000, 4099]:
-        a = rng.random(n + 2) * 10.0 ** rng.uniform(-6, 6, n + 2)  # magnitudes spread: order matters
-        assert _pairwise_sum(a, 2, n) == np.add.reduce(a[2:])
-    assert _pairwise_sum(np.zeros(0), 0, 0) == 0.0
-
-
 @pytest.mark.parametrize(
     "change, match",
     [

@@ -238,32 +238,43 @@ def audit_identifications(
         return 0
     cam = camera
     q = np.column_stack([np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel]])
-    v_obs = cam.unproject(q)
     R = np.asarray(ident.R_cam_icrs)
-    w = v_obs @ R  # observed directions in ICRS
     hip = ident.hip[sel]
     rows = catalog.rows_of(hip)  # one look-up for the vectors and the magnitudes
-    # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
-    from startrack.identify.audit_kernels import _competitors
+    assigned = np.ascontiguousarray(catalog.vectors_icrs[rows], dtype=np.float64)
+    m_assigned = np.ascontiguousarray(catalog.mag[rows], dtype=np.float64)
+    f_sel = None if flux is None else np.ascontiguousarray(np.asarray(flux, float)[sel])
+    sigma_rad = float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD
+    fast = _audit_pass(q, cam, R, assigned, hip, m_assigned, f_sel, sigma_rad, photometric_margin_mag, deep, deep_grid)
+    if fast is not None:
+        v_obs, pred, other_closer, loo_max_px = fast
+        # blend_outliers's first test, on the largest leave-one-out residual the pass computed
+        none = sel.size < MIN_SCATTER_STARS + 2 or not loo_max_px >= BLEND_MIN_OFFSET_PX
+        outlier = (np.zeros(sel.size, bool) if none else blend_outliers(q, pred, f_sel)) & ~other_closer
+    else:
+        from startrack.identify.audit_kernels import _competitors
 
-    d, j = nearest_stars(w, deep.vectors_icrs, k=3, grid=deep_grid)
-    other_closer = _competitors(
-        np.ascontiguousarray(w),
-        np.ascontiguousarray(catalog.vectors_icrs[rows], dtype=np.float64),
-        np.ascontiguousarray(hip, dtype=np.int64),
-        np.ascontiguousarray(deep.hip, dtype=np.int64),
-        np.ascontiguousarray(deep.mag, dtype=np.float64),
-        np.ascontiguousarray(catalog.mag[rows], dtype=np.float64),
-        np.zeros(0) if flux is None else np.ascontiguousarray(np.asarray(flux, float)[sel]),
-        float(ident.info.get("sigma_arcsec", 0.0)) / ARCSEC_PER_RAD,
-        float(photometric_margin_mag),
-        d,
-        j,
-    )
-    # a centroid displaced far beyond the scatter of the answer's other stars is not (only) its
-    # star's light: a blend with a false star or hot pixel within the matching tolerance
-    pred = cam.project(catalog.vectors_icrs[rows] @ R.T)
-    outlier = blend_outliers(q, pred, None if flux is None else np.asarray(flux, float)[sel]) & ~other_closer
+        v_obs = cam.unproject(q)
+        w = v_obs @ R  # observed directions in ICRS
+        # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
+        d, j = nearest_stars(w, deep.vectors_icrs, k=3, grid=deep_grid)
+        other_closer = _competitors(
+            np.ascontiguousarray(w),
+            assigned,
+            np.ascontiguousarray(hip, dtype=np.int64),
+            np.ascontiguousarray(deep.hip, dtype=np.int64),
+            np.ascontiguousarray(deep.mag, dtype=np.float64),
+            m_assigned,
+            np.zeros(0) if f_sel is None else f_sel,
+            sigma_rad,
+            float(photometric_margin_mag),
+            d,
+            j,
+        )
+        # a centroid displaced far beyond the scatter of the answer's other stars is not (only) its
+        # star's light: a blend with a false star or hot pixel within the matching tolerance
+        pred = cam.project(assigned @ R.T)
+        outlier = blend_outliers(q, pred, f_sel) & ~other_closer
     withdrawn = other_closer | outlier
     if not np.any(withdrawn):
         return 0
@@ -279,6 +290,49 @@ def audit_identifications(
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
         ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
     return int(withdrawn.sum())
+
+
+def _audit_pass(q, cam: Camera, R, assigned, hip, m_assigned, flux, sigma_rad, margin_mag, deep: Catalog, grid):
+    """:func:`audit_identifications`'s measurements in one compiled pass
+    (:func:`startrack.identify.audit_pass_kernels._audit_pass_pinhole`) for a pinhole camera and a sky grid
+    of ``deep``: ``(v_obs, pred, other_closer, loo_max_px)``, or None (another lens model, no grid, a
+    direction the grid does not answer: the calls one by one)."""
+    if cam.lensmodel != "LENSMODEL_PINHOLE" or grid is None or grid.source is not deep.vectors_icrs:
+        return None
+    k = 3
+    if grid.vectors.shape[0] < k:
+        return None
+    from startrack.identify.audit_pass_kernels import AUDIT_DONE, _audit_pass_pinhole
+
+    m = q.shape[0]
+    v_obs, pred, other_closer = np.empty((m, 3)), np.empty((m, 2)), np.empty(m, np.bool_)
+    status, loo_max_px = _audit_pass_pinhole(
+        np.ascontiguousarray(q),
+        np.array(cam.intrinsics[:4], float),
+        np.ascontiguousarray(R, dtype=np.float64),
+        assigned,
+        np.ascontiguousarray(hip, dtype=np.int64),
+        np.ascontiguousarray(deep.hip, dtype=np.int64),
+        np.ascontiguousarray(deep.mag, dtype=np.float64),
+        m_assigned,
+        np.zeros(0) if flux is None else flux,
+        float(sigma_rad),
+        float(margin_mag),
+        grid.vectors,
+        grid.rows,
+        grid.cell_start,
+        grid.band_first,
+        grid.band_cells,
+        float(grid.band_height_rad),
+        min(grid.band_height_rad, np.pi / 2),
+        k,
+        v_obs,
+        pred,
+        other_closer,
+    )
+    if status != AUDIT_DONE:
+        return None
+    return v_obs, pred, other_closer, float(loo_max_px)
 
 
 __all__ = ["audit_identifications", "nearest_stars"]

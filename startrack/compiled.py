@@ -266,6 +266,7 @@ KERNEL_MODULES = (
     "startrack.centroid.smooth",
     "startrack.centroid.sparse",
     "startrack.identify.audit_kernels",
+    "startrack.identify.audit_pass_kernels",
     "startrack.identify.binomial",
     "startrack.identify.chord_pairs",
     "startrack.identify.extend_kernels",

@@ -8,9 +8,11 @@ and a close double scored against its fainter component.
 import numpy as np
 import pytest
 
+import startrack.identify.audit as audit
 from startrack.app.truth import score_against_truth, true_hip_of_centroids
 from startrack.attitude import R_from_radec_roll
 from startrack.camera import Camera, stars_in_view
+from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.audit import BLEND_MIN_OFFSET_PX, blend_outliers, studentized_f
 
 CAM = Camera.pinhole(2803.9, 1024, 1024)  # 73.6"/px
@@ -109,3 +111,62 @@ def test_truth_names_a_close_double_by_its_brighter_star():
     q2 = np.array([[100.0, 100.0], [101.4, 100.0]])
     s2 = np.array([[100.0, 100.0], [101.4, 100.0]])
     assert list(true_hip_of_centroids(q2, s2, [1, 2], [1.0, 100.0])) == [1, 2]
+
+
+# ---- the audit's compiled pass (pinhole camera, sky grid): what its calls one by one give, bit for bit
+@pytest.fixture(scope="module")
+def extending_solver():
+    from startrack.app.solver import Solver, SolverConfig
+
+    return Solver(CAM, SolverConfig(sigma_arcsec=SIGMA_ARCSEC, mag_limit=6.0, time_budget_ms=None))
+
+
+def test_the_pass_measures_what_the_calls_do(extending_solver):
+    """Unit vectors, predictions and competitors against Camera.unproject/project, nearest_stars by the scan
+    (no grid) and competitors_numpy, the numpy reference."""
+    solver = extending_solver
+    cat, deep = solver.match_catalog, solver.deep_catalog
+    for seed in (11, 15, 19):
+        x, y, flux, _, _ = _blend_frame(cat, seed)
+        ident = solver.identify_centroids(x, y, flux).identification
+        sel = np.flatnonzero(ident.hip >= 0)
+        q = np.column_stack([x[sel], y[sel]])
+        R = np.asarray(ident.R_cam_icrs)
+        rows = cat.rows_of(ident.hip[sel])
+        assigned, m_assigned = cat.vectors_icrs[rows], cat.mag[rows]
+        sigma_rad = float(ident.info["sigma_arcsec"]) / ARCSEC_PER_RAD
+        f = np.ascontiguousarray(flux[sel])
+        v_obs, pred, closer, loo = audit._audit_pass(
+            q, CAM, R, assigned, ident.hip[sel], m_assigned, f, sigma_rad, 1.0, deep, solver.deep_grid
+        )
+        np.testing.assert_array_equal(v_obs, CAM.unproject(q))
+        np.testing.assert_array_equal(pred, CAM.project(assigned @ R.T))
+        w = v_obs @ R
+        d, j = audit.nearest_stars(w, deep.vectors_icrs, k=3)  # the scan, without the grid
+        ref = audit.competitors_numpy(w, assigned, ident.hip[sel], deep, m_assigned, f, sigma_rad, 1.0, d, j)
+        np.testing.assert_array_equal(closer, ref)
+        assert loo == pytest.approx(np.max(audit.loo_residuals_px(q, pred)), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", [11, 15, 19, 23])
+def test_answers_with_and_without_the_pass_are_the_same(extending_solver, monkeypatch, seed):
+    """Whole identifications (extension, audit with its blend test, fits, false-match test) equal to the bit."""
+    solver = extending_solver
+    x, y, flux, _, _ = _blend_frame(solver.match_catalog, seed)
+    fast = solver.identify_centroids(x, y, flux).identification
+    monkeypatch.setattr(audit, "_audit_pass", lambda *a, **k: None)
+    slow = solver.identify_centroids(x, y, flux).identification
+    np.testing.assert_array_equal(fast.hip, slow.hip)
+    np.testing.assert_array_equal(fast.R_cam_icrs, slow.R_cam_icrs)
+    assert fast.info.get("audit_withdrawn") == slow.info.get("audit_withdrawn")
+    assert fast.info.get("audit_residual_outliers") == slow.info.get("audit_residual_outliers")
+    assert fast.acceptance.log10_false_match_probability == slow.acceptance.log10_false_match_probability
+
+
+def test_other_cameras_and_no_grid_take_the_calls(extending_solver):
+    solver = extending_solver
+    q, R = np.array([[500.0, 500.0]] * 3), np.eye(3)
+    args = (np.zeros((3, 3)), np.arange(3), np.zeros(3), None, 1e-4, 1.0, solver.deep_catalog)
+    assert audit._audit_pass(q, CAM, R, *args, None) is None
+    opencv = Camera("LENSMODEL_OPENCV4", np.array([2803.9, 2803.9, 511.5, 511.5, 0.0, 0.0, 0.0, 0.0]), 1024, 1024)
+    assert audit._audit_pass(q, opencv, R, *args, solver.deep_grid) is None

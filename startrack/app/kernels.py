@@ -35,7 +35,7 @@ def workload() -> None:
         paper = Solver(renderer.nominal, SolverConfig(method="ndsia", improved=False), databases=solver.databases)
         for i in range(2):
             image = renderer.render_index(i).image
-            solver.identify_image(image.astype("float32"))  # what read_image gives
+            result = solver.identify_image(image.astype("float32"))  # what read_image gives
             paper.identify_image(image.astype("float32"))
             for top, dtype in ((255, "uint8"), (65535, "uint16")):
                 extract_centroids(image.clip(0, top).astype(dtype))
@@ -55,6 +55,7 @@ def workload() -> None:
             extract_centroids(bright.astype(np.uint16))
             _file_frames(solver, bright)
         _grid_fallbacks(solver)
+        _audit_calls(solver, result)
     _database_build()
 
 
@@ -69,6 +70,27 @@ def _grid_fallbacks(solver) -> None:
     deep = solver.deep_catalog.vectors_icrs
     nearest_stars(deep[:40] * 1.0, deep, k=3)
     chord_pairs(load_catalog(6.0).vectors_icrs, 0.2)
+
+
+def _audit_calls(solver, result) -> None:
+    """The audit's kernels one by one, as a camera of another lens model takes them (the compiled pass,
+    ``audit_pass_kernels``, covers a pinhole camera's): the grid's nearest stars, the competitors, and the
+    leave-one-out residual of the blend test (here of centroids spread off their predictions)."""
+    import copy
+
+    import numpy as np
+
+    from startrack.camera import Camera
+    from startrack.identify.audit import audit_identifications, blend_outliers
+
+    ident = copy.deepcopy(result.identification)
+    if ident.R_cam_icrs is not None:
+        cam = solver.camera
+        other = Camera("LENSMODEL_OPENCV4", np.r_[cam.intrinsics[:4], np.zeros(4)], cam.width_px, cam.height_px)
+        args = (result.x_px, result.y_px, ident, other, solver.deep_catalog, solver.match_catalog)
+        audit_identifications(*args, flux=result.flux, deep_grid=solver.deep_grid)
+    q = np.column_stack([np.arange(10.0) * 50, np.arange(10.0) * 30])
+    blend_outliers(q, q + np.arange(20.0).reshape(10, 2) % 3)
 
 
 def _file_frames(solver, image) -> None:

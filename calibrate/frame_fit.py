@@ -82,38 +82,79 @@ def fit_frame(
         Bad shapes, non-finite input, fewer than 3 stars, a non-positive ``sigma_px`` or
         ``prior_pp_px``, or a star behind the camera.
     """
-    q, r, R = _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px)
+    q, r, R = _check_shapes(px, r_icrs, R_init, sigma_px, prior_pp_px)
     prior = float(prior_pp_px) if prior_pp_px is not None else 0.05 * camera.width_px / 2
     layout = IntrinsicsLayout(
         camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px, fit_distortion=False
     )
     base = np.array(camera.intrinsics, float)
     p = layout.pack(base)
+    m = q.shape[0]
+    sig = np.full(m, float(sigma_px))
+    keep = np.ones(layout.size + 3, bool)
+    prior_rows = (prior if fit_principal_point else None, None, True)
+    fast = _fit_camera_compiled(layout, base, p, R, q, r, sig, prior_rows, keep, iterations)
+    if fast is not None:
+        p, R, mean_sq = fast
+    else:  # another lens model, or a singular step: the numpy loop
+        q, r, R = _normalised(q, r, R)
+        p, R = _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, prior_rows, keep, iterations)
+        res = projection_residuals(layout, layout.unpack(p, base), r @ R.T, q, sig)[0]
+        mean_sq = np.mean(res**2)
+    rms_px = float(sigma_px * np.sqrt(2.0 * mean_sq))
+    return camera.with_intrinsics(layout.unpack(p, base)), R, rms_px
+
+
+def _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, prior_rows, keep, iterations):
+    """:func:`fit_frame`'s Gauss–Newton steps (the compiled iterations when they run, else numpy's): ``(p, R)``."""
+    fit_pp = layout.fit_principal_point
     p0 = p.copy()
     P = layout.size
     m = q.shape[0]
-    sig = np.full(m, float(sigma_px))
-    J = np.zeros((2 * m + (2 if fit_principal_point else 0), P + 3))
-    if fit_principal_point:
+    J = np.zeros((2 * m + (2 if fit_pp else 0), P + 3))
+    if fit_pp:
         J[2 * m, 1] = J[2 * m + 1, 2] = 1.0 / prior
-    keep = np.ones(P + 3, bool)
-    prior_rows = (prior if fit_principal_point else None, None, True)
     fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior_rows, keep, np.inf, False, iterations, (1e-6, 1e-10))
     if fast is not None:
-        p, R = fast
-        iterations = 0  # the compiled loop ran them
+        return fast
     for _ in range(iterations):
         res, J[: 2 * m] = _linearise(layout, base, p, R, q, r, sig)
-        if fit_principal_point:
+        if fit_pp:
             res = np.concatenate([res, (p[1:3] - p0[1:3]) / prior])
         step = _gauss_newton_step(J, res)
         p = p + step[:P]
         R = rotation_exp(step[P:]) @ R
         if np.max(np.abs(step[:P])) < 1e-6 and np.linalg.norm(step[P:]) < 1e-10:
             break
-    res = projection_residuals(layout, layout.unpack(p, base), r @ R.T, q, sig)[0]
-    rms_px = float(sigma_px * np.sqrt(2.0 * np.mean(res**2)))
-    return camera.with_intrinsics(layout.unpack(p, base)), R, rms_px
+    return p, R
+
+
+def _fit_camera_compiled(layout, base, p, R, q, r, sig, prior_rows, keep, iterations):
+    """:func:`fit_frame` compiled for a pinhole camera in one call
+    (:func:`startrack.calibrate.frame_fit_kernels._fit_camera_pinhole`: the inputs' checks, the iterations and
+    the residuals' mean square): ``(p, R, mean square)``, or None (another lens model, a singular step).
+    Raises ValueError for the inputs :func:`fit_frame` refuses."""
+    if not _compiled_layout(layout):
+        return None
+    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, IRLS_SINGULAR, _fit_camera_pinhole
+
+    m = q.shape[0]
+    p_out, R_out = np.empty_like(p), np.empty((3, 3))
+    status, mean_sq = _fit_camera_pinhole(
+        *_kernel_args(layout, base, p, R, q, r, sig, prior_rows, keep, np.inf, False),
+        int(iterations),
+        1e-6,
+        1e-10,
+        np.empty((m, 3)),
+        np.empty((3, 3)),
+        p_out,
+        R_out,
+    )
+    if status == IRLS_SINGULAR:
+        return None
+    if status != IRLS_DONE:
+        _refuse(status)
+    return p_out, R_out, float(mean_sq)
 
 
 def _check_inputs(px, r_icrs, R_init, sigma_px, prior_pp_px):

@@ -477,3 +477,77 @@ def _fit_frame_pinhole(  # noqa: C901
     stats_out[2] = np.sqrt(_pairwise_sum(d2, 0, m) / m)
     stats_out[3] = dof
     return IRLS_DONE
+
+
+@njit(cache=True, nogil=True)
+def _fit_camera_pinhole(
+    q,
+    r,
+    R_init,
+    sig,
+    p0,
+    aspect,
+    cx0,
+    cy0,
+    fit_pp,
+    keep,
+    prior_pp,
+    prior_f,
+    huber_k,
+    adaptive,
+    min_scale,
+    iterations,
+    tol_p,
+    tol_w,
+    r_out,
+    R0_out,
+    p_out,
+    R_out,
+):
+    """``fit_frame`` for a pinhole camera in one call: :func:`_checked_frame`, :func:`_irls_pinhole`, then the
+    mean square of the whitened residuals at the solution as ``fit_frame`` takes it (``r @ Rᵀ``, mrcal's
+    projection ``x · (1/z) · fx + cx``, ``(q' − q) · (1/σ)``, numpy's pairwise sum of the 2M squares over 2M).
+    Returns ``(status, mean square)``: :data:`IRLS_DONE`, a refusal of :func:`_checked_frame`, or
+    :data:`IRLS_SINGULAR` (the numpy loop then runs); the mean square is NaN unless done."""
+    code = _checked_frame(q, r, R_init, sig, r_out, R0_out)
+    if code != IRLS_DONE:
+        return code, np.nan
+    status = _irls_pinhole(
+        q,
+        r_out,
+        R0_out,
+        sig,
+        p0,
+        aspect,
+        cx0,
+        cy0,
+        fit_pp,
+        keep,
+        prior_pp,
+        prior_f,
+        huber_k,
+        adaptive,
+        min_scale,
+        iterations,
+        tol_p,
+        tol_w,
+        p_out,
+        R_out,
+    )
+    if status != IRLS_DONE:
+        return status, np.nan
+    m = q.shape[0]
+    fx = p_out[0]
+    fy = p_out[0] * aspect
+    cx = p_out[1] if fit_pp else cx0
+    cy = p_out[2] if fit_pp else cy0
+    v = r_out @ R_out.T
+    sq = np.empty(2 * m)
+    for i in range(m):
+        w = 1.0 / sig[i]
+        inv_z = 1.0 / v[i, 2]
+        ex = (v[i, 0] * inv_z * fx + cx - q[i, 0]) * w
+        ey = (v[i, 1] * inv_z * fy + cy - q[i, 1]) * w
+        sq[2 * i] = ex * ex
+        sq[2 * i + 1] = ey * ey
+    return IRLS_DONE, _pairwise_sum(sq, 0, 2 * m) / (2 * m)

@@ -30,6 +30,7 @@ def frames():
 def _numpy_loop(monkeypatch):
     monkeypatch.setattr(ff, "_iterate_pinhole", lambda *a, **k: None)
     monkeypatch.setattr(ff, "_fit_frame_compiled", lambda *a, **k: None)
+    monkeypatch.setattr(ff, "_fit_camera_compiled", lambda *a, **k: None)
 
 
 @pytest.mark.parametrize("rescale", ["up", "both", "shrink"])
@@ -68,6 +69,7 @@ def test_other_lens_models_take_the_numpy_loop():
     args = (layout, np.zeros(8), np.zeros(3), np.eye(3), None, None, None, (None, None, True))
     assert ff._iterate_pinhole(*args, np.ones(6, bool), 3.0, False, 10) is None
     assert ff._fit_frame_compiled(*args, np.ones(6, bool), 3.0, False, 10, "up") is None
+    assert ff._fit_camera_compiled(*args, np.ones(6, bool), 8) is None
 
 
 @pytest.mark.parametrize(
@@ -81,7 +83,7 @@ def test_other_lens_models_take_the_numpy_loop():
     ],
 )
 @pytest.mark.parametrize("compiled", [True, False])
-def test_fit_frame_model_refuses_bad_input_on_both_paths(frames, monkeypatch, change, match, compiled):
+def test_fits_refuse_bad_input_on_both_paths(frames, monkeypatch, change, match, compiled):
     q, r, R, sig = (np.array(a, float) for a in frames[0])
     if change == "nan_px":
         q[3, 1] = np.nan
@@ -97,6 +99,10 @@ def test_fit_frame_model_refuses_bad_input_on_both_paths(frames, monkeypatch, ch
         _numpy_loop(monkeypatch)
     with pytest.raises(ValueError, match=match):
         ff.fit_frame_model(q, r, R, NOM, sigma_px=sig)
+    if change.startswith("sigma"):  # fit_frame takes one σ, checked before
+        return
+    with pytest.raises(ValueError, match=match):
+        ff.fit_frame(q, r, R, NOM, sigma_px=0.2)
 
 
 def test_fit_frame_model_compiled_is_the_numpy_fit_bit_for_bit(frames, monkeypatch):
@@ -127,3 +133,12 @@ def test_fit_frame_model_compiled_is_the_numpy_fit_bit_for_bit(frames, monkeypat
         np.testing.assert_array_equal(a.R_cam_icrs, b.R_cam_icrs)
         np.testing.assert_array_equal(a.covariance, b.covariance)
         assert (a.chi2, a.scale, a.rms_px, a.dof) == (b.chi2, b.scale, b.rms_px, b.dof)
+
+
+def test_fit_frame_compiled_rms_is_mrcals_residuals(frames, monkeypatch):
+    """The compiled fit's RMS (its own projection of the solution) is what mrcal's projection gives at it."""
+    for q, r, R, _ in frames:
+        cam, R_fit, rms = ff.fit_frame(q, r, R, NOM, sigma_px=0.2)
+        r_unit = r / np.linalg.norm(r, axis=1, keepdims=True)
+        d = cam.project(r_unit @ R_fit.T) - q
+        assert rms == pytest.approx(float(np.sqrt(np.mean(np.sum(d**2, axis=1)))), rel=1e-12)

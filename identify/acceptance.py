@@ -97,6 +97,10 @@ class Acceptance:
         }
 
 
+#: px: the residuals' floor (sub-pixel precision beyond the centroid noise is not evidence)
+MIN_RADIUS_PX = 0.05
+
+
 def false_match_test(
     residuals_px,
     *,
@@ -106,7 +110,7 @@ def false_match_test(
     n_free: int,
     n_trials: int,
     threshold: float = DEFAULT_THRESHOLD,
-    min_radius_px: float = 0.05,
+    min_radius_px: float = MIN_RADIUS_PX,
 ) -> Acceptance:
     """Test the matches of an answer against a random field (see the module docstring).
 
@@ -139,12 +143,7 @@ def false_match_test(
     r = np.sort(np.asarray(residuals_px, float).ravel())
     if not np.isfinite(r).all():
         raise ValueError("residuals_px must be finite")
-    if field_area_px2 <= 0 or n_observed < 0 or n_catalog_in_field < 0:
-        raise ValueError(
-            f"need field_area_px2 > 0 and counts >= 0, got {field_area_px2}, {n_observed}, {n_catalog_in_field}"
-        )
-    if not 0 < threshold < 1:
-        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    check_test_inputs(field_area_px2, n_observed, n_catalog_in_field, threshold)
     n_free = max(int(n_free), 0)
     n_trials = max(int(n_trials), 1)
     m = r.size
@@ -158,6 +157,33 @@ def false_match_test(
         logs = log10_binomial_sf(beyond, np.full(m, float(k_cat)), p)
         best = int(np.argmin(logs))
         log_single = float(logs[best])
+    radius_best = float(radius[best]) if best >= 0 else float("nan")
+    return acceptance_of_tail(m, log_single, radius_best, n_free, n_observed, n_catalog_in_field, n_trials, threshold)
+
+
+def check_test_inputs(field_area_px2: float, n_observed: int, n_catalog_in_field: int, threshold: float) -> None:
+    """:func:`false_match_test`'s checks of its field and threshold (ValueError)."""
+    if field_area_px2 <= 0 or n_observed < 0 or n_catalog_in_field < 0:
+        raise ValueError(
+            f"need field_area_px2 > 0 and counts >= 0, got {field_area_px2}, {n_observed}, {n_catalog_in_field}"
+        )
+    if not 0 < threshold < 1:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+
+
+def acceptance_of_tail(
+    m: int,
+    log_single: float,
+    match_radius_px: float,
+    n_free: int,
+    n_observed: int,
+    n_catalog_in_field: int,
+    n_trials: int,
+    threshold: float,
+) -> Acceptance:
+    """The :class:`Acceptance` of ``m`` matches whose smallest binomial tail is ``log_single`` (log10) at
+    ``match_radius_px``: the look-elsewhere factors (the ``m`` radii tried, ``n_trials`` hypotheses), the
+    floor, and the verdict (:func:`false_match_test`'s last steps; ``n_free`` and ``n_trials`` as it clips them)."""
     log_p = min(0.0, log_single + np.log10(max(m, 1)) + np.log10(n_trials))
     log_p = max(log_p, LOG10_FLOOR)
     prob = float(10.0**log_p) if log_p > LOG10_FLOOR else 0.0
@@ -170,7 +196,7 @@ def false_match_test(
         n_free=n_free,
         n_observed=int(n_observed),
         n_catalog_in_field=int(n_catalog_in_field),
-        match_radius_px=float(radius[best]) if best >= 0 else float("nan"),
+        match_radius_px=float(match_radius_px),
         n_trials=n_trials,
     )
 

@@ -265,6 +265,7 @@ KERNEL_MODULES = (
     "startrack.centroid.saturated",
     "startrack.centroid.smooth",
     "startrack.centroid.sparse",
+    "startrack.identify.acceptance_kernels",
     "startrack.identify.audit_kernels",
     "startrack.identify.audit_pass_kernels",
     "startrack.identify.binomial",

@@ -221,3 +221,72 @@ def test_a_correct_five_star_answer_with_the_axis_freed_is_accepted():
     recs = [rec for run in (191, 561, 577) for rec in run_one(case, run, cfg)]
     assert [r["ok"] for r in recs] == [True] * 3
     assert [r["n_correct"] for r in recs] == [r["n_identified"] for r in recs] and all(r["n_wrong"] == 0 for r in recs)
+
+
+# ---- the compiled test of one answer (pinhole camera, a field cone) against the calls one by one ---------
+def _answer_tests(solver):
+    """Every acceptance_at call of a few sky, mixed and random frames: (arguments, Acceptance)."""
+    import startrack.app.solver as solver_module
+
+    calls = []
+    real = solver_module.acceptance_at
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        calls.append((a, k, out))
+        return out
+
+    patch = pytest.MonkeyPatch()
+    patch.setattr(solver_module, "acceptance_at", spy)
+    try:
+        rng = np.random.default_rng(12)
+        for i in range(4):
+            R = R_from_radec_roll(rng.uniform(0, 360), rng.uniform(-60, 60), rng.uniform(0, 360))
+            px, _, mag = _sky(solver, R, 6.0, rng)
+            fake = rng.uniform(0, 1023, (3 * i, 2))
+            xy = np.vstack([px, fake])
+            solver.identify_centroids(xy[:, 0], xy[:, 1], np.r_[10 ** (-0.4 * mag), np.ones(3 * i)])
+    finally:
+        patch.undo()
+    return calls
+
+
+def _same(a, b) -> bool:
+    """Field by field equal (NaN equal to NaN: the match radius of no match)."""
+    return all(u == v or (u != u and v != v) for u, v in zip(vars(a).values(), vars(b).values()))
+
+
+def test_compiled_answer_test_equals_the_calls_one_by_one(solver, monkeypatch):
+    import startrack.app.answer_test as answer_test
+
+    calls = _answer_tests(solver)
+    assert calls
+    monkeypatch.setattr(answer_test, "_test_compiled", lambda *a, **k: None)
+    for a, k, fast in calls:
+        assert _same(answer_test.acceptance_at(*a, **k), fast)  # every field, to the bit
+
+
+def test_compiled_answer_test_edges(solver):
+    """No match, matches no more than the free ones, and a matched centroid not finite (refused by both)."""
+    import startrack.app.answer_test as answer_test
+    from startrack.identify.field import field_catalog
+    from startrack.identify.result import Identification
+
+    cam = PAPER_CAM
+    R = R_from_radec_roll(83.8, -5.4, 20.0)
+    px, hip, _ = _sky(solver, R, 6.0, np.random.default_rng(1))
+    field = field_catalog(solver.match_catalog, R, cam)
+    x, y = px[:, 0], px[:, 1]
+    for n_matched in (0, 2, 3, 4, 12):
+        h = np.full(x.size, -1, np.int64)
+        h[:n_matched] = hip[:n_matched]
+        ident = Identification(status="identified", method="pyramid", hip=h, R_cam_icrs=R)
+        args = (x, y, ident, cam, R, 0, 10, solver.match_catalog, None, 1e-3)
+        fast = answer_test.acceptance_at(*args, field=field)
+        slow = answer_test.acceptance_at(*args, field=None)  # the whole catalogue: the calls one by one
+        assert _same(fast, slow)
+    x = x.copy()
+    x[0] = np.nan  # a matched centroid without a position: its residual is not finite
+    for cut in (field, None):
+        with pytest.raises(ValueError, match="finite"):
+            answer_test.acceptance_at(x, y, ident, cam, R, 0, 10, solver.match_catalog, None, 1e-3, field=cut)

@@ -98,15 +98,15 @@ def fit_frame(
         p, R, mean_sq = fast
     else:  # another lens model, or a singular step: the numpy loop
         q, r, R = _normalised(q, r, R)
-        p, R = _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, prior_rows, keep, iterations)
+        p, R = _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, iterations)
         res = projection_residuals(layout, layout.unpack(p, base), r @ R.T, q, sig)[0]
         mean_sq = np.mean(res**2)
     rms_px = float(sigma_px * np.sqrt(2.0 * mean_sq))
     return camera.with_intrinsics(layout.unpack(p, base)), R, rms_px
 
 
-def _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, prior_rows, keep, iterations):
-    """:func:`fit_frame`'s Gauss–Newton steps (the compiled iterations when they run, else numpy's): ``(p, R)``."""
+def _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, iterations):
+    """:func:`fit_frame`'s Gauss–Newton steps in numpy (any lens model): ``(p, R)``."""
     fit_pp = layout.fit_principal_point
     p0 = p.copy()
     P = layout.size
@@ -114,9 +114,6 @@ def _fit_camera_numpy(layout, base, p, R, q, r, sig, prior, prior_rows, keep, it
     J = np.zeros((2 * m + (2 if fit_pp else 0), P + 3))
     if fit_pp:
         J[2 * m, 1] = J[2 * m + 1, 2] = 1.0 / prior
-    fast = _iterate_pinhole(layout, base, p, R, q, r, sig, prior_rows, keep, np.inf, False, iterations, (1e-6, 1e-10))
-    if fast is not None:
-        return fast
     for _ in range(iterations):
         res, J[: 2 * m] = _linearise(layout, base, p, R, q, r, sig)
         if fit_pp:
@@ -481,26 +478,6 @@ def _kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive) 
 def _compiled_layout(layout) -> bool:
     """Whether the pinhole kernels fit ``layout``: a pinhole camera, one focal length, no distortion terms."""
     return layout.lensmodel == "LENSMODEL_PINHOLE" and not layout.separate_fxfy and not layout.fit_distortion
-
-
-def _iterate_pinhole(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, tol=(1e-7, 1e-11)):
-    """:func:`fit_frame_model`'s (and :func:`fit_frame`'s) iterations compiled
-    (:mod:`startrack.calibrate.frame_fit_kernels`) for a pinhole camera: ``(p, R)`` after them, or None
-    (another lens model, a singular step: the numpy loop). ``tol``: the stopping steps (px, rad)."""
-    if not _compiled_layout(layout):
-        return None
-    from startrack.calibrate.frame_fit_kernels import IRLS_DONE, _irls_pinhole
-
-    p_out, R_out = np.empty_like(p), np.empty((3, 3))
-    status = _irls_pinhole(
-        *_kernel_args(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive),
-        int(iterations),
-        float(tol[0]),
-        float(tol[1]),
-        p_out,
-        R_out,
-    )
-    return (p_out, R_out) if status == IRLS_DONE else None
 
 
 def _fit_frame_compiled(layout, base, p, R, q, r, sig, prior, keep, huber_k, adaptive, iterations, rescale):

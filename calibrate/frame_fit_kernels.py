@@ -1,13 +1,14 @@
-"""Compiled (numba) kernel of the single-frame fit's iterations for a pinhole camera (issue 13).
+"""Compiled (numba) kernels of the single-frame fits for a pinhole camera (issue 13).
 
-:func:`_irls_pinhole` runs the iteratively reweighted Gauss–Newton loop of
-:func:`startrack.calibrate.frame_fit.fit_frame_model` for ``LENSMODEL_PINHOLE``
-(``q = (fx x/z + cx, fy y/z + cy)``, fy = a·fx): the same whitened residuals,
-Jacobian in f (and cx, cy) and a left rotation increment, Huber weights, prior rows,
-column-scaled normal equations, Rodrigues update and stopping test, step for step,
-without the per-iteration cost of some forty numpy calls. Other lens models (and a
-singular normal matrix, which the numpy path solves by least squares) take the
-numpy loop of :mod:`startrack.calibrate.frame_fit`.
+:func:`_fit_frame_pinhole` is :func:`startrack.calibrate.frame_fit.fit_frame_model` and
+:func:`_fit_camera_pinhole` is :func:`startrack.calibrate.frame_fit.fit_frame` for ``LENSMODEL_PINHOLE``
+(``q = (fx x/z + cx, fy y/z + cy)``, fy = a·fx), each in one call: the inputs' checks and normalisation
+(:func:`_checked_frame`), the iteratively reweighted Gauss–Newton loop (:func:`_irls_pinhole`: the same
+whitened residuals, Jacobian in f (and cx, cy) and a left rotation increment, Huber weights, prior rows,
+column-scaled normal equations, Rodrigues update and stopping test as the numpy loop, step for step), and
+what the fit reports at its solution, without the per-iteration cost of some forty numpy calls. Other lens
+models (and a singular normal matrix, which the numpy path solves by least squares) take the numpy loop of
+:mod:`startrack.calibrate.frame_fit`.
 
 Conventions (docs/architecture.md): pixels (x right, y down), ``R`` maps ICRS to
 camera (``v = R r``), rotation increments ``R ← exp([ω×]) R`` in rad.

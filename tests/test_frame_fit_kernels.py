@@ -28,7 +28,6 @@ def frames():
 
 
 def _numpy_loop(monkeypatch):
-    monkeypatch.setattr(ff, "_iterate_pinhole", lambda *a, **k: None)
     monkeypatch.setattr(ff, "_fit_frame_compiled", lambda *a, **k: None)
     monkeypatch.setattr(ff, "_fit_camera_compiled", lambda *a, **k: None)
 
@@ -67,7 +66,6 @@ def test_fit_frame_matches_the_numpy_loop(frames, monkeypatch, fit_pp):
 def test_other_lens_models_take_the_numpy_loop():
     layout = ff.IntrinsicsLayout("LENSMODEL_OPENCV4", False, True, 1.0, fit_distortion=False)
     args = (layout, np.zeros(8), np.zeros(3), np.eye(3), None, None, None, (None, None, True))
-    assert ff._iterate_pinhole(*args, np.ones(6, bool), 3.0, False, 10) is None
     assert ff._fit_frame_compiled(*args, np.ones(6, bool), 3.0, False, 10, "up") is None
     assert ff._fit_camera_compiled(*args, np.ones(6, bool), 8) is None
 

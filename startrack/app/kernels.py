@@ -55,7 +55,7 @@ def workload() -> None:
             extract_centroids(bright.astype(np.uint16))
             _file_frames(solver, bright)
         _grid_fallbacks(solver)
-        _audit_calls(solver, result)
+        _one_by_one_calls(solver, result)
     _database_build()
 
 
@@ -72,25 +72,32 @@ def _grid_fallbacks(solver) -> None:
     chord_pairs(load_catalog(6.0).vectors_icrs, 0.2)
 
 
-def _audit_calls(solver, result) -> None:
-    """The audit's kernels one by one, as a camera of another lens model takes them (the compiled pass,
-    ``audit_pass_kernels``, covers a pinhole camera's): the grid's nearest stars, the competitors, and the
-    leave-one-out residual of the blend test (here of centroids spread off their predictions)."""
+def _one_by_one_calls(solver, result) -> None:
+    """The kernels the compiled passes of a pinhole camera's frame call inside them, called as the other
+    paths do: the audit's one by one (a camera of another lens model: the grid's nearest stars, the
+    competitors, the blend test's leave-one-out residual, here of centroids spread off their predictions),
+    the false-match test on its own (vector-level solves, the tracker) and the field's stars in view."""
     import copy
 
     import numpy as np
 
     from startrack.camera import Camera
+    from startrack.identify.acceptance import false_match_test
     from startrack.identify.audit import audit_identifications, blend_outliers
+    from startrack.identify.field import field_catalog, stars_in_view_field
 
     ident = copy.deepcopy(result.identification)
+    cam = solver.camera
     if ident.R_cam_icrs is not None:
-        cam = solver.camera
         other = Camera("LENSMODEL_OPENCV4", np.r_[cam.intrinsics[:4], np.zeros(4)], cam.width_px, cam.height_px)
         args = (result.x_px, result.y_px, ident, other, solver.deep_catalog, solver.match_catalog)
         audit_identifications(*args, flux=result.flux, deep_grid=solver.deep_grid)
+        field = field_catalog(solver.match_catalog, ident.R_cam_icrs, cam)
+        stars_in_view_field(field, ident.R_cam_icrs, cam)
     q = np.column_stack([np.arange(10.0) * 50, np.arange(10.0) * 30])
     blend_outliers(q, q + np.arange(20.0).reshape(10, 2) % 3)
+    counts = dict(n_observed=40, n_catalog_in_field=30, field_area_px2=1e6, n_free=3, n_trials=9)
+    false_match_test(np.arange(10.0) * 0.1, **counts)
 
 
 def _file_frames(solver, image) -> None:

@@ -35,6 +35,8 @@ import math
 
 import numpy as np
 
+from startrack.compiled import njit
+
 #: u = L/σ_psf grid on which g(u) is tabulated and inverted (g is monotone; beyond the grid L is clipped)
 _U_GRID = np.concatenate([np.linspace(0.0, 10.0, 201), np.geomspace(10.05, 400.0, 200)])
 _G_GRID = np.array([1.0] + [(u / math.sqrt(2 * math.pi)) / math.erf(u / (2 * math.sqrt(2))) for u in _U_GRID[1:]])
@@ -105,6 +107,32 @@ def frame_sigma_arcsec(
     return float(max(default_sigma_arcsec, np.median(sig[use])))
 
 
+@njit(cache=True, nogil=True)
+def _frame_sigma_kernel(flux, peak, psf_sigma_px, sigma_px, usable, n, default_sigma_arcsec, scale, g_grid, u_grid):
+    """:func:`frame_sigma_arcsec` in one compiled loop (the same formulas per star, then the median of the
+    usable finite ones): ``sigma_px`` and ``usable`` may be empty (none given); ``g_grid``, ``u_grid`` the
+    tabulated g(u) and u."""
+    m = min(n, flux.shape[0])
+    vals = np.empty(m)
+    c = 0
+    for i in range(m):
+        f, p = flux[i], peak[i]
+        if not (np.isfinite(f) and np.isfinite(p) and f > 0 and p > 0):
+            continue  # no trail length: a NaN σ, never used
+        if usable.size and not usable[i]:
+            continue
+        q = f / p / (2 * np.pi * psf_sigma_px * psf_sigma_px)
+        length = np.interp(q, g_grid, u_grid) * psf_sigma_px
+        sp = sigma_px[i] if sigma_px.size else 0.0
+        sig = np.hypot(np.sqrt(2.0) * sp, length / np.sqrt(12.0)) * scale
+        if np.isfinite(sig):
+            vals[c] = sig
+            c += 1
+    if c < MIN_STARS:
+        return default_sigma_arcsec
+    return max(default_sigma_arcsec, np.median(vals[:c]))
+
+
 def ladder_from(ladder, factor: float) -> tuple:
     """The ladder started at its largest factor not above ``factor`` (the others after it, in order).
 
@@ -136,13 +164,22 @@ def ladder_for_blobs(
 ) -> tuple:
     """The σ ladder (factors of the default σ) a frame is tried with, started from its blobs' estimate.
 
-    :func:`frame_sigma_arcsec` over ``default_sigma_arcsec`` gives the factor, :func:`ladder_from` the
-    order: frames of round stars get ``ladder`` unchanged, trailed ones start at the widened step.
+    :func:`frame_sigma_arcsec` over ``default_sigma_arcsec`` gives the factor (compiled:
+    :func:`_frame_sigma_kernel`), :func:`ladder_from` the order: frames of round stars get ``ladder``
+    unchanged, trailed ones start at the widened step.
     """
-    est = frame_sigma_arcsec(
-        default_sigma_arcsec, pixel_scale_arcsec, flux, peak_adu, psf_sigma_px, sigma_px, usable, max_stars
-    )
-    return ladder_from(ladder, est / float(default_sigma_arcsec))
+    s = float(psf_sigma_px)
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"psf_sigma_px must be > 0, got {psf_sigma_px!r}")
+    f = np.ascontiguousarray(flux, dtype=float).ravel()
+    p = np.ascontiguousarray(peak_adu, dtype=float).ravel()
+    sp = np.zeros(0) if sigma_px is None else np.ascontiguousarray(sigma_px, dtype=float).ravel()
+    use = np.zeros(0, np.bool_) if usable is None else np.ascontiguousarray(usable, dtype=np.bool_).ravel()
+    if p.size != f.size or (sigma_px is not None and sp.size != f.size) or (usable is not None and use.size != f.size):
+        raise ValueError("flux, peak_adu, sigma_px and usable must have one value per star")
+    scale = float(pixel_scale_arcsec)
+    est = _frame_sigma_kernel(f, p, s, sp, use, int(max_stars), float(default_sigma_arcsec), scale, _G_GRID, _U_GRID)
+    return ladder_from(ladder, float(est) / float(default_sigma_arcsec))
 
 
 __all__ = ["MIN_STARS", "frame_sigma_arcsec", "ladder_for_blobs", "ladder_from", "star_sigma_arcsec", "trail_length_px"]

@@ -278,6 +278,7 @@ KERNEL_MODULES = (
     "startrack.identify.pyramid_kernels",
     "startrack.identify.stable_sort",
     "startrack.identify.robust_kernels",
+    "startrack.identify.sigma_start",
     "startrack.identify.sky_grid_kernels",
     "startrack.identify.star_lists",
     "startrack.identify.triangle_kernels",

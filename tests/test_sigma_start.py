@@ -183,3 +183,43 @@ def test_solver_tries_the_estimated_step_first_and_counts_every_step(monkeypatch
         assert not res.ok
         assert np.allclose(np.array(tried) / solver.sigma_arcsec, [first, 6.0 - first])
         assert res.identification.info["hypotheses_total"] == 14  # both steps count
+
+
+def test_compiled_estimate_equals_the_numpy_one():
+    """ladder_for_blobs's compiled estimate (identify.sigma_start._frame_sigma_kernel) is frame_sigma_arcsec's,
+    over random blobs with non-finite, non-positive, saturated and missing values."""
+    from startrack.identify.sigma_start import _G_GRID, _U_GRID, _frame_sigma_kernel, frame_sigma_arcsec
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        n = int(rng.integers(0, 60))
+        psf = float(rng.uniform(0.6, 3.0))
+        peak = rng.uniform(50, 5000, n)
+        flux = peak * 2 * np.pi * psf**2 * rng.uniform(0.5, 30.0, n)
+        flux[rng.random(n) < 0.05] = np.nan
+        peak[rng.random(n) < 0.05] = 0.0
+        sig = None if trial % 3 == 0 else rng.uniform(0.01, 0.5, n)
+        usable = None if trial % 2 else rng.random(n) > 0.2
+        want = frame_sigma_arcsec(10.0, 20.0, flux, peak, psf, sig, usable, 30)
+        got = _frame_sigma_kernel(
+            flux,
+            peak,
+            psf,
+            np.zeros(0) if sig is None else sig,
+            np.zeros(0, bool) if usable is None else usable,
+            30,
+            10.0,
+            20.0,
+            _G_GRID,
+            _U_GRID,
+        )
+        assert got == want  # the same formulas and median: the same float
+
+
+def test_ladder_for_blobs_bad_input():
+    with pytest.raises(ValueError, match="one value per star"):
+        ladder_for_blobs((1.0, 5.0), 10.0, 20.0, np.ones(5), np.ones(4), 1.5)
+    with pytest.raises(ValueError, match="one value per star"):
+        ladder_for_blobs((1.0, 5.0), 10.0, 20.0, np.ones(5), np.ones(5), 1.5, usable=np.ones(3, bool))
+    with pytest.raises(ValueError, match="psf_sigma_px"):
+        ladder_for_blobs((1.0, 5.0), 10.0, 20.0, np.ones(5), np.ones(5), 0.0)

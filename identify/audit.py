@@ -249,8 +249,8 @@ def audit_identifications(
     if fast is not None:
         v_obs, pred, other_closer, loo_max_px = fast
         # blend_outliers's first test, on the largest leave-one-out residual the pass computed
-        none = sel.size < MIN_SCATTER_STARS + 2 or not loo_max_px >= BLEND_MIN_OFFSET_PX
-        outlier = (np.zeros(sel.size, bool) if none else blend_outliers(q, pred, f_sel)) & ~other_closer
+        clean = sel.size < MIN_SCATTER_STARS + 2 or not loo_max_px >= BLEND_MIN_OFFSET_PX
+        outlier = (np.zeros(sel.size, bool) if clean else blend_outliers(q, pred, f_sel)) & ~other_closer
     else:
         from startrack.identify.audit_kernels import _competitors
 
@@ -297,7 +297,7 @@ def _audit_pass(q, cam: Camera, R, assigned, hip, m_assigned, flux, sigma_rad, m
     (:func:`startrack.identify.audit_pass_kernels._audit_pass_pinhole`) for a pinhole camera and a sky grid
     of ``deep``: ``(v_obs, pred, other_closer, loo_max_px)``, or None (another lens model, no grid, a
     direction the grid does not answer: the calls one by one)."""
-    if cam.lensmodel != "LENSMODEL_PINHOLE" or grid is None or grid.source is not deep.vectors_icrs:
+    if not cam.is_pinhole or grid is None or grid.source is not deep.vectors_icrs:
         return None
     k = 3
     if grid.vectors.shape[0] < k:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
@@ -94,7 +96,8 @@ def _extend_compiled(q, base, row, ident, cam, catalog, field, tol_arcsec, itera
         ident.info["extended"] = int(np.count_nonzero(matched) - np.count_nonzero(base))
         ident.hip = hip
         ident.R_cam_icrs = R
-        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res[matched] ** 2)))
+        r = res[matched]
+        ident.residual_rms_arcsec = math.sqrt(np.add.reduce(r * r) / r.size)  # np.mean(r**2)'s operations
     return True
 
 

@@ -12,6 +12,7 @@ See docs/architecture.md ("Identification").
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -46,12 +47,16 @@ class FieldCatalog:
 
 def _view_cone_rad(camera: Camera) -> float:
     """Half angle (rad) of the cone :func:`startrack.camera.stars_in_view` cuts before projecting (its formula)."""
-    half_diag = (
-        np.hypot(camera.width_px, camera.height_px) / 2
-        + abs(camera.cx_px - camera.center_px[0])
-        + abs(camera.cy_px - camera.center_px[1])
-    )
-    return float(min(np.arctan(half_diag / camera.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
+    return _view_cone_of(camera.width_px, camera.height_px, camera.cx_px, camera.cy_px, camera.focal_length_px)
+
+
+@lru_cache(maxsize=256)
+def _view_cone_of(width_px: int, height_px: int, cx_px: float, cy_px: float, focal_length_px: float) -> float:
+    """:func:`_view_cone_rad` of a camera's size, principal point and focal length (a frame asks ~5 times for
+    the same few cameras: the nominal one and its in-frame fits)."""
+    cx0, cy0 = (width_px - 1) / 2.0, (height_px - 1) / 2.0  # Camera.center_px
+    half_diag = np.hypot(width_px, height_px) / 2 + abs(cx_px - cx0) + abs(cy_px - cy0)
+    return float(min(np.arctan(half_diag / focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6))
 
 
 def field_catalog(catalog: Catalog, R_cam_icrs, camera: Camera, margin_deg: float = 5.0) -> FieldCatalog:

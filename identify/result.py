@@ -131,7 +131,15 @@ class Identification:
     def camera_for(self, camera):
         """The camera the attitude refers to: ``camera`` (the one the observations were read with)
         with the in-frame fit applied when one was made."""
-        return camera if self.camera_fit is None else self.camera_fit.apply_to(camera)
+        fit = self.camera_fit
+        if fit is None:
+            return camera
+        key = (camera, fit.focal_length_px, fit.cx_px, fit.cy_px)
+        cached = self.__dict__.get("_camera_for")  # (key, camera): a frame asks ~4 times for the same one
+        if cached is None or cached[0][0] is not camera or cached[0][1:] != key[1:]:
+            cached = (key, fit.apply_to(camera))
+            self.__dict__["_camera_for"] = cached
+        return cached[1]
 
     @property
     def ok(self) -> bool:

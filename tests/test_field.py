@@ -56,3 +56,36 @@ def test_mutual_nearest_matches_kd_trees():
     cand = np.empty(2, bool)
     _mutual_nearest(np.array([[np.nan, 1.0], [5.0, 5.0]]), np.array([[5.0, 5.5]]), 1.0, nearest, cand)
     assert list(cand) == [False, True]  # a non-finite centroid matches nothing; one star: no second
+
+
+def test_view_cone_is_stars_in_views_formula_for_each_camera():
+    """The cached cone (identify.field._view_cone_of) follows each camera's size, principal point and f."""
+    from startrack.identify.field import _view_cone_rad
+
+    for cam in (
+        Camera.pinhole(2803.9, 1024, 1024),
+        Camera.pinhole(2803.9 * 1.02, 1024, 1024, cx_px=522.0, cy_px=501.0),
+        Camera.pinhole(1500.0, 1392, 1040, cx_px=690.0, cy_px=530.0),
+    ):
+        half_diag = np.hypot(cam.width_px, cam.height_px) / 2
+        half_diag += abs(cam.cx_px - cam.center_px[0]) + abs(cam.cy_px - cam.center_px[1])
+        want = min(np.arctan(half_diag / cam.focal_length_px) * 1.5 + 0.02, np.pi / 2 - 1e-6)
+        assert _view_cone_rad(cam) == want
+
+
+def test_camera_for_follows_the_fit():
+    """Identification.camera_for's cached camera is the fit applied to the camera asked for, after changes too."""
+    from startrack.identify.result import CameraFit, Identification
+
+    nominal = Camera.pinhole(2803.9, 1024, 1024)
+    other = Camera.pinhole(2000.0, 1024, 1024)
+    ident = Identification(status="identified", method="pyramid", hip=np.zeros(3, np.int64))
+    assert ident.camera_for(nominal) is nominal
+    ident.camera_fit = CameraFit(2860.0, 515.0, 508.0, True, 0.2, 20)
+    first = ident.camera_for(nominal)
+    assert first == ident.camera_fit.apply_to(nominal) and ident.camera_for(nominal) is first
+    assert ident.camera_for(other) == ident.camera_fit.apply_to(other)
+    ident.camera_fit.focal_length_px = 2870.0
+    assert ident.camera_for(nominal).focal_length_px == 2870.0
+    ident.camera_fit = None
+    assert ident.camera_for(nominal) is nominal

@@ -123,10 +123,14 @@ class Catalog:
                 raise KeyError(f"HIP {_some(hip)} not in this (empty) catalogue")
             return np.zeros(0, np.int64)
         table = self._hip_table
+        if table is not None and hip.size:
+            from startrack.catalog_kernels import table_rows
+
+            rows = np.empty(hip.size, np.int64)
+            if table_rows(table, np.ascontiguousarray(hip), rows):  # all present (this runs ~10 times a frame)
+                return rows
         if table is not None and hip.size and int(hip.min()) >= 0 and int(hip.max()) < table.size:
             rows = table[hip]
-            if int(rows.min()) >= 0:  # all present: a few array calls (this runs ~10 times a frame)
-                return rows
             missing = rows < 0
         else:
             idx = np.clip(np.searchsorted(self.hip, hip, sorter=self._hip_order), 0, self.hip.size - 1)

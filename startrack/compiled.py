@@ -256,6 +256,7 @@ def _kernel_modules() -> None:
 KERNEL_MODULES = (
     "startrack.calibrate.frame_fit_kernels",
     "startrack.camera_kernels",
+    "startrack.catalog_kernels",
     "startrack.catalog_parse",
     "startrack.centroid.background",
     "startrack.centroid.detect",

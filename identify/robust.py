@@ -85,17 +85,29 @@ def _kernel_triangles(v, db, eps_fn, max_stars: int, max_window: int, max_triang
     come last or not at all (windows above ``max_window`` rows are dropped).
     """
     triples = pattern_shifting_array(min(v.shape[0], max_stars))
-    b_all = v[triples]
-    ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
-    order_all = np.argsort(ang_all, axis=1)
-    a_all = np.take_along_axis(ang_all, order_all, axis=1)
-    eps_all = eps_fn(b_all, ang_all)
-    window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
+    terms = getattr(eps_fn, "terms", None)  # a propagated_epsilon's: the compiled pass
+    if terms is not None and db.ndkv.ndim == 3:
+        from startrack.identify.robust_kernels import _kernel_triangle_terms
+
+        m = triples.shape[0]
+        a_all, tri, eps_all, window = np.empty((m, 3)), np.empty((m, 3), np.int64), np.empty(m), np.empty(m, np.int64)
+        kv = db.ndkv
+        args = (np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(triples, dtype=np.int64), *terms)
+        _kernel_triangle_terms(*args, kv.kvs, kv.z0, kv.inv_h, kv.n_bins, a_all, tri, eps_all, window)
+        tri = tri.astype(triples.dtype)
+    else:
+        b_all = v[triples]
+        ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
+        order_all = np.argsort(ang_all, axis=1)
+        a_all = np.take_along_axis(ang_all, order_all, axis=1)
+        eps_all = eps_fn(b_all, ang_all)
+        window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
+        tri = np.take_along_axis(triples, order_all, axis=1)
     rank = np.argsort(window, kind="stable")
     rank = rank[window[rank] <= max_window]
     if max_triangles is not None:
         rank = rank[:max_triangles]
-    return _Kernels(rank, np.take_along_axis(triples, order_all, axis=1), a_all, eps_all)
+    return _Kernels(rank, tri, a_all, eps_all)
 
 
 def _batch_bounds(n: int, batch: int) -> list[tuple[int, int]]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.identify.ndkv import _window_sizes
 from startrack.identify.triangle_kernels import cosines_and_det
 
 
@@ -525,3 +526,56 @@ def _match_kernel(t_obs, lo, hi, chord, scale, R, tol, cat):
             rows[k] = pred[p]
             k += 1
     return obs, rows, n_pred
+
+
+@njit(cache=True, nogil=True)
+def _kernel_triangle_terms(
+    v, triples, n_sigma_sig, ff, oa, floor, kvs, z0s, inv_hs, nb, a_out, tri_out, eps_out, window_out
+):
+    """What :func:`startrack.identify.robust._kernel_triangles` ranks, for every triple of observations at once.
+
+    ``v`` (N, 3) unit vectors, ``triples`` (M, 3) their indices; ``n_sigma_sig`` … ``floor``: the
+    tolerance's terms (:func:`_propagated_eps`); ``kvs`` … ``nb``: the n-dimensional k-vector's
+    (``startrack.identify.ndkv._window_sizes``). Writes each triangle's dihedral angles sorted (``a_out``, the
+    operations of :func:`startrack.identify.dihedral.dihedral_angles`; equal angles keep their vertex order,
+    as numpy's sort of three does), its vertices in that order (``tri_out``), its tolerance (``eps_out``,
+    rad; from the unsorted vertices' tangent-plane points, as ``propagated_epsilon`` takes them) and the
+    smallest per-dimension window of its box ``a ± ε`` (``window_out``)."""
+    m = triples.shape[0]
+    t = np.empty((m, 3, 2))
+    ang = np.empty(3)
+    idx = np.empty(3, np.int64)
+    for q in range(m):
+        i, j, k = triples[q, 0], triples[q, 1], triples[q, 2]
+        ax, ay, az = v[i, 0], v[i, 1], v[i, 2]
+        bx, by, bz = v[j, 0], v[j, 1], v[j, 2]
+        cx, cy, cz = v[k, 0], v[k, 1], v[k, 2]
+        cos_a = bx * cx + by * cy + bz * cz
+        cos_b = ax * cx + ay * cy + az * cz
+        cos_c = ax * bx + ay * by + az * bz
+        s = abs(ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx))
+        ang[0] = np.arctan2(s, cos_a - cos_b * cos_c)
+        ang[1] = np.arctan2(s, cos_b - cos_a * cos_c)
+        ang[2] = np.arctan2(s, cos_c - cos_a * cos_b)
+        idx[0], idx[1], idx[2] = 0, 1, 2
+        for p in range(1, 3):  # insertion sort: stable
+            r = p
+            while r > 0 and ang[idx[r]] < ang[idx[r - 1]]:
+                idx[r], idx[r - 1] = idx[r - 1], idx[r]
+                r -= 1
+        for p in range(3):
+            a_out[q, p] = ang[idx[p]]
+            tri_out[q, p] = triples[q, idx[p]]
+        t[q, 0, 0], t[q, 0, 1] = ax / az, ay / az
+        t[q, 1, 0], t[q, 1, 1] = bx / bz, by / bz
+        t[q, 2, 0], t[q, 2, 1] = cx / cz, cy / cz
+    eps_out[:] = _propagated_eps(t, n_sigma_sig, ff, oa, floor)
+    lo = np.empty((m, 3))
+    hi = np.empty((m, 3))
+    for q in range(m):
+        for p in range(3):
+            lo[q, p] = a_out[q, p] - eps_out[q]
+            hi[q, p] = a_out[q, p] + eps_out[q]
+    w = _window_sizes(kvs, z0s, inv_hs, nb, lo, hi)
+    for q in range(m):
+        window_out[q] = min(min(w[q, 0], w[q, 1]), w[q, 2])

@@ -89,6 +89,8 @@ def propagated_epsilon(
         out = _propagated_eps(t, n_sigma * sig, float(focal_fraction), float(oa_offset_rad), floor)
         return out.reshape(b.shape[:-2])
 
+    # its terms as the compiled ranking of kernel triangles takes them (robust._kernel_triangles)
+    eps.terms = (n_sigma * sig, float(focal_fraction), float(oa_offset_rad), floor)
     return eps
 
 

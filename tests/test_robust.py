@@ -360,3 +360,32 @@ def test_robust_bad_input(solver):
         identify_ndsia_robust(np.zeros((4, 2)), solver.nd_db)
     behind = NOM.unproject(np.array([[10.0, 10.0], [500.0, 500.0], [900.0, 100.0]])) * [1, 1, -1]
     assert not identify_ndsia_robust(behind, solver.nd_db).ok
+
+
+@pytest.mark.parametrize("kind", ["frame", "noise", "ties"])
+def test_compiled_ranking_equals_the_numpy_steps(solver, kind):
+    """The kernel triangles' compiled ranking (robust_kernels._kernel_triangle_terms) gives the numpy steps'
+    sorted angles, vertex orders, tolerances and ranks to the bit (an eps callable without ``terms`` takes them)."""
+    from startrack.identify.robust import _kernel_triangles
+
+    rng = np.random.default_rng(31)
+    db = solver.nd_db
+    if kind == "frame":
+        v = observe_vectors(
+            solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng, n_spikes=3
+        ).vectors_cam
+    else:
+        v = NOM.unproject(rng.uniform(0, 1023, (30, 2)))
+    if kind == "ties":  # mirror-symmetric stars: isosceles triangles, equal angles keep their vertex order
+        xy = np.array([[0.0, 0.1], [-0.05, 0.0], [0.05, 0.0], [0.0, -0.08], [-0.09, 0.06], [0.09, 0.06]])
+        v = np.column_stack([xy, np.ones(len(xy))])
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        ang = dihedral_angles(v[0], v[1], v[2])
+        assert ang[1] == ang[2]  # a tie the sort meets
+    eps = propagated_epsilon(10.0, 0.03, 15.0 / NOM.focal_length_px)
+    fast = _kernel_triangles(v, db, eps, 16, 300_000, 400)
+    slow = _kernel_triangles(v, db, lambda b, a: eps(b, a), 16, 300_000, 400)
+    for name in ("rank", "triple_obs", "a_sorted", "eps"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        assert getattr(fast, name).dtype == getattr(slow, name).dtype
+    assert fast.rank.size > 0

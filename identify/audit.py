@@ -258,19 +258,8 @@ def audit_identifications(
         w = v_obs @ R  # observed directions in ICRS
         # the residual of each assigned star (rad, chord), and a neighbour within the measurement scatter competes
         d, j = nearest_stars(w, deep.vectors_icrs, k=3, grid=deep_grid)
-        other_closer = _competitors(
-            np.ascontiguousarray(w),
-            assigned,
-            np.ascontiguousarray(hip, dtype=np.int64),
-            np.ascontiguousarray(deep.hip, dtype=np.int64),
-            np.ascontiguousarray(deep.mag, dtype=np.float64),
-            m_assigned,
-            np.zeros(0) if f_sel is None else f_sel,
-            sigma_rad,
-            float(photometric_margin_mag),
-            d,
-            j,
-        )
+        args = _competitor_args(hip, deep, m_assigned, f_sel, sigma_rad, photometric_margin_mag)
+        other_closer = _competitors(np.ascontiguousarray(w), assigned, *args, d, j)
         # a centroid displaced far beyond the scatter of the answer's other stars is not (only) its
         # star's light: a blend with a false star or hot pixel within the matching tolerance
         pred = cam.project(assigned @ R.T)
@@ -292,6 +281,20 @@ def audit_identifications(
     return int(withdrawn.sum())
 
 
+def _competitor_args(hip, deep: Catalog, m_assigned, flux, sigma_rad: float, margin_mag: float) -> tuple:
+    """The arguments of :func:`startrack.identify.audit_kernels._competitors` after the directions and the
+    assigned stars' vectors (the compiled pass takes them in the same order)."""
+    return (
+        np.ascontiguousarray(hip, dtype=np.int64),
+        np.ascontiguousarray(deep.hip, dtype=np.int64),
+        np.ascontiguousarray(deep.mag, dtype=np.float64),
+        m_assigned,
+        np.zeros(0) if flux is None else flux,
+        float(sigma_rad),
+        float(margin_mag),
+    )
+
+
 def _audit_pass(q, cam: Camera, R, assigned, hip, m_assigned, flux, sigma_rad, margin_mag, deep: Catalog, grid):
     """:func:`audit_identifications`'s measurements in one compiled pass
     (:func:`startrack.identify.audit_pass_kernels._audit_pass_pinhole`) for a pinhole camera and a sky grid
@@ -303,6 +306,7 @@ def _audit_pass(q, cam: Camera, R, assigned, hip, m_assigned, flux, sigma_rad, m
     if grid.vectors.shape[0] < k:
         return None
     from startrack.identify.audit_pass_kernels import AUDIT_DONE, _audit_pass_pinhole
+    from startrack.identify.sky_grid import grid_kernel_args
 
     m = q.shape[0]
     v_obs, pred, other_closer = np.empty((m, 3)), np.empty((m, 2)), np.empty(m, np.bool_)
@@ -311,20 +315,8 @@ def _audit_pass(q, cam: Camera, R, assigned, hip, m_assigned, flux, sigma_rad, m
         np.array(cam.intrinsics[:4], float),
         np.ascontiguousarray(R, dtype=np.float64),
         assigned,
-        np.ascontiguousarray(hip, dtype=np.int64),
-        np.ascontiguousarray(deep.hip, dtype=np.int64),
-        np.ascontiguousarray(deep.mag, dtype=np.float64),
-        m_assigned,
-        np.zeros(0) if flux is None else flux,
-        float(sigma_rad),
-        float(margin_mag),
-        grid.vectors,
-        grid.rows,
-        grid.cell_start,
-        grid.band_first,
-        grid.band_cells,
-        float(grid.band_height_rad),
-        min(grid.band_height_rad, np.pi / 2),
+        *_competitor_args(hip, deep, m_assigned, flux, sigma_rad, margin_mag),
+        *grid_kernel_args(grid),
         k,
         v_obs,
         pred,

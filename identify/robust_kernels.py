@@ -547,13 +547,8 @@ def _kernel_triangle_terms(
     idx = np.empty(3, np.int64)
     for q in range(m):
         i, j, k = triples[q, 0], triples[q, 1], triples[q, 2]
-        ax, ay, az = v[i, 0], v[i, 1], v[i, 2]
-        bx, by, bz = v[j, 0], v[j, 1], v[j, 2]
-        cx, cy, cz = v[k, 0], v[k, 1], v[k, 2]
-        cos_a = bx * cx + by * cy + bz * cz
-        cos_b = ax * cx + ay * cy + az * cz
-        cos_c = ax * bx + ay * by + az * bz
-        s = abs(ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx))
+        cos_a, cos_b, cos_c, det = cosines_and_det(v, i, j, k)
+        s = abs(det)
         ang[0] = np.arctan2(s, cos_a - cos_b * cos_c)
         ang[1] = np.arctan2(s, cos_b - cos_a * cos_c)
         ang[2] = np.arctan2(s, cos_c - cos_a * cos_b)
@@ -566,9 +561,9 @@ def _kernel_triangle_terms(
         for p in range(3):
             a_out[q, p] = ang[idx[p]]
             tri_out[q, p] = triples[q, idx[p]]
-        t[q, 0, 0], t[q, 0, 1] = ax / az, ay / az
-        t[q, 1, 0], t[q, 1, 1] = bx / bz, by / bz
-        t[q, 2, 0], t[q, 2, 1] = cx / cz, cy / cz
+        for p in range(3):
+            r = triples[q, p]
+            t[q, p, 0], t[q, p, 1] = v[r, 0] / v[r, 2], v[r, 1] / v[r, 2]
     eps_out[:] = _propagated_eps(t, n_sigma_sig, ff, oa, floor)
     lo = np.empty((m, 3))
     hi = np.empty((m, 3))

@@ -84,6 +84,20 @@ def build_sky_grid(vectors_icrs, band_height_rad: float | None = None) -> SkyGri
     return SkyGrid(source, np.ascontiguousarray(v[order]), order.astype(np.int64), start, first, cells, float(h))
 
 
+def grid_kernel_args(grid: SkyGrid) -> tuple:
+    """The grid as :func:`startrack.identify.sky_grid_kernels._nearest_in_grid` takes it: its arrays, band
+    height and the cap read around a direction (rad, below π/2)."""
+    return (
+        grid.vectors,
+        grid.rows,
+        grid.cell_start,
+        grid.band_first,
+        grid.band_cells,
+        float(grid.band_height_rad),
+        min(grid.band_height_rad, np.pi / 2),
+    )
+
+
 def nearest_in_grid(grid: SkyGrid, w, k: int):
     """``(chord distances (N, k), rows (N, k), found (N,) bool)``: each direction's ``k`` nearest stars of
     ``grid.source`` where they lie within ``grid``'s band height of it (``found``), as
@@ -95,19 +109,7 @@ def nearest_in_grid(grid: SkyGrid, w, k: int):
     n = w.shape[0]
     d, j, found = np.empty((n, k)), np.empty((n, k), np.int64), np.zeros(n, np.bool_)
     if n and k and grid.vectors.shape[0] >= k:
-        _nearest_in_grid(
-            w,
-            grid.vectors,
-            grid.rows,
-            grid.cell_start,
-            grid.band_first,
-            grid.band_cells,
-            float(grid.band_height_rad),
-            min(grid.band_height_rad, np.pi / 2),
-            d,
-            j,
-            found,
-        )
+        _nearest_in_grid(w, *grid_kernel_args(grid), d, j, found)
     return d, j, found
 
 

@@ -191,20 +191,23 @@ def test_sides_and_handedness_by_components_match_numpy():
     np.testing.assert_array_equal(_right_handed(b)[clear], det[clear] > 0)
 
 
+def _observed(solver, rng, kind: str):
+    """Observed unit vectors: a drifted camera's frame with three spikes ("frame"), or 30 random points."""
+    if kind == "frame":
+        return observe_vectors(
+            solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng, n_spikes=3
+        ).vectors_cam
+    return NOM.unproject(rng.uniform(0, 1023, (30, 2)))
+
+
 @pytest.mark.parametrize("max_candidates", [20000, 40])
 @pytest.mark.parametrize("kind", ["frame", "noise"])
 def test_batched_precheck_equals_per_triangle_loop(solver, kind, max_candidates):
     """Hypotheses of a batch of kernel triangles, in order, equal the per-triangle loop's (real and noise fields)."""
     from startrack.identify.robust import _kernel_triangles, _PreCheck
 
-    rng = np.random.default_rng(22)
     db = solver.nd_db
-    if kind == "frame":
-        v = observe_vectors(
-            solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng, n_spikes=3
-        ).vectors_cam
-    else:
-        v = NOM.unproject(rng.uniform(0, 1023, (30, 2)))
+    v = _observed(solver, np.random.default_rng(22), kind)
     ff, oa = 0.03, 15.0 / NOM.focal_length_px
     kern = _kernel_triangles(v, db, propagated_epsilon(10.0, ff, oa), 16, 300_000, 400)
     side_tol = 3.0 * 10.0 * ARCSEC * np.sqrt(2)
@@ -368,14 +371,8 @@ def test_compiled_ranking_equals_the_numpy_steps(solver, kind):
     sorted angles, vertex orders, tolerances and ranks to the bit (an eps callable without ``terms`` takes them)."""
     from startrack.identify.robust import _kernel_triangles
 
-    rng = np.random.default_rng(31)
     db = solver.nd_db
-    if kind == "frame":
-        v = observe_vectors(
-            solver.catalog, random_attitudes(rng, 1)[0], NOM, _actual(0.02, 10.24), 10.0, rng, n_spikes=3
-        ).vectors_cam
-    else:
-        v = NOM.unproject(rng.uniform(0, 1023, (30, 2)))
+    v = _observed(solver, np.random.default_rng(31), kind)
     if kind == "ties":  # mirror-symmetric stars: isosceles triangles, equal angles keep their vertex order
         xy = np.array([[0.0, 0.1], [-0.05, 0.0], [0.05, 0.0], [0.0, -0.08], [-0.09, 0.06], [0.09, 0.06]])
         v = np.column_stack([xy, np.ones(len(xy))])

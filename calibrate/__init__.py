@@ -16,7 +16,8 @@ from startrack.calibrate.covariance import (
     cramer_rao_bound,
     marginal_information,
 )
-from startrack.calibrate.frame_fit import FrameFit, fit_frame, fit_frame_model, select_frame_model
+from startrack.calibrate.frame_fit import FrameFit, fit_frame_model, select_frame_model
+from startrack.calibrate.frame_refit import fit_frame
 from startrack.calibrate.matches import CalibrationError, FrameMatches
 from startrack.calibrate.result import CalibrationResult, FrameReport
 from startrack.calibrate.solver import calibrate_camera

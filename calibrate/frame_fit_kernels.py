@@ -354,7 +354,7 @@ RESCALE_CODES = {"up": RESCALE_UP, "both": RESCALE_BOTH, "shrink": RESCALE_SHRIN
 
 @njit(cache=True, nogil=True)
 def _checked_frame(q, r, R, sig, r_out, R_out):
-    """``frame_fit._check_inputs``'s arithmetic and ``fit_frame_model``'s σ check: finite pixels, vectors
+    """``frame_fit._normalised``'s arithmetic and ``fit_frame_model``'s σ check: finite pixels, vectors
     and rotation, the vectors to unit norm into ``r_out``, the nearest rotation ``U Vᵀ`` into ``R_out``,
     no star behind the camera, every σ finite and > 0. Returns :data:`IRLS_DONE` or the first failure's
     code (:data:`FIT_NOT_FINITE`, :data:`FIT_BEHIND`, :data:`FIT_BAD_SIGMA`)."""

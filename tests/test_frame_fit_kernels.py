@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import startrack.calibrate.frame_fit as ff
+import startrack.calibrate.frame_refit as fr
 from startrack.attitude import R_from_radec_roll
 from startrack.camera import Camera, stars_in_view
 from startrack.catalog import load_catalog
@@ -29,7 +30,7 @@ def frames():
 
 def _numpy_loop(monkeypatch):
     monkeypatch.setattr(ff, "_fit_frame_compiled", lambda *a, **k: None)
-    monkeypatch.setattr(ff, "_fit_camera_compiled", lambda *a, **k: None)
+    monkeypatch.setattr(fr, "_fit_camera_compiled", lambda *a, **k: None)
 
 
 @pytest.mark.parametrize("rescale", ["up", "both", "shrink"])
@@ -51,9 +52,9 @@ def test_select_frame_model_matches_the_numpy_loop(frames, monkeypatch, rescale)
 
 @pytest.mark.parametrize("fit_pp", [False, True])
 def test_fit_frame_matches_the_numpy_loop(frames, monkeypatch, fit_pp):
-    fast = [ff.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
+    fast = [fr.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
     _numpy_loop(monkeypatch)
-    slow = [ff.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
+    slow = [fr.fit_frame(q, r, R, NOM, fit_principal_point=fit_pp, sigma_px=0.2) for q, r, R, _ in frames]
     for (cam_a, R_a, rms_a), (cam_b, R_b, rms_b) in zip(fast, slow):
         np.testing.assert_allclose(R_a, R_b, rtol=0, atol=1e-13)
         np.testing.assert_allclose(cam_a.intrinsics, cam_b.intrinsics, rtol=1e-13)
@@ -67,7 +68,7 @@ def test_other_lens_models_take_the_numpy_loop():
     layout = ff.IntrinsicsLayout("LENSMODEL_OPENCV4", False, True, 1.0, fit_distortion=False)
     args = (layout, np.zeros(8), np.zeros(3), np.eye(3), None, None, None, (None, None, True))
     assert ff._fit_frame_compiled(*args, np.ones(6, bool), 3.0, False, 10, "up") is None
-    assert ff._fit_camera_compiled(*args, np.ones(6, bool), 8) is None
+    assert fr._fit_camera_compiled(*args, np.ones(6, bool), 8) is None
 
 
 @pytest.mark.parametrize(
@@ -100,7 +101,7 @@ def test_fits_refuse_bad_input_on_both_paths(frames, monkeypatch, change, match,
     if change.startswith("sigma"):  # fit_frame takes one σ, checked before
         return
     with pytest.raises(ValueError, match=match):
-        ff.fit_frame(q, r, R, NOM, sigma_px=0.2)
+        fr.fit_frame(q, r, R, NOM, sigma_px=0.2)
 
 
 def test_fit_frame_model_compiled_is_the_numpy_fit_bit_for_bit(frames, monkeypatch):
@@ -136,7 +137,7 @@ def test_fit_frame_model_compiled_is_the_numpy_fit_bit_for_bit(frames, monkeypat
 def test_fit_frame_compiled_rms_is_mrcals_residuals(frames, monkeypatch):
     """The compiled fit's RMS (its own projection of the solution) is what mrcal's projection gives at it."""
     for q, r, R, _ in frames:
-        cam, R_fit, rms = ff.fit_frame(q, r, R, NOM, sigma_px=0.2)
+        cam, R_fit, rms = fr.fit_frame(q, r, R, NOM, sigma_px=0.2)
         r_unit = r / np.linalg.norm(r, axis=1, keepdims=True)
         d = cam.project(r_unit @ R_fit.T) - q
         assert rms == pytest.approx(float(np.sqrt(np.mean(np.sum(d**2, axis=1)))), rel=1e-12)

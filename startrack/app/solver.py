@@ -262,7 +262,7 @@ class Solver:
         Identification (hip aligned with ``x``) and the milliseconds spent after
         the chain (extension, audit, fit, test).
         """
-        from startrack.calibrate.frame_fit import fit_frame
+        from startrack.calibrate.frame_refit import fit_frame
         from startrack.identify.chain import identify_chain
         from startrack.identify.result import FAILED
 

@@ -143,7 +143,7 @@ def _widened(lo, hi):
     return lo_w, hi_w
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _inside(data, vals_d, bits_d, i, lo, hi, lo_w, hi_w):
     """Whether entry ``i`` is inside the box. Its float32 values decide, except within their rounding of an
     edge (outside ``[lo_w, hi_w]``: out; inside the box narrowed alike: in); there its row's float64 values
@@ -268,7 +268,7 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit, slots):
 
 
 @njit(cache=True, nogil=True)
-def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, stop_at):
+def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, stop_at):
     """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its entries
     (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows to ``out``
     and returns the count (the count reached when it stops at ``stop_at`` > 0: is a row unique?); with
@@ -279,15 +279,15 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
         return 0
     bits_d = entries[d]
     vals_d = values[d]
+    fence_d = fence[d]
     nd = lo.shape[0]
     sd = (d + 1) % nd
-    no_fence = np.empty(0)
     lo_w, hi_w = _widened(lo, hi)
     c = 0
     last = -1
     last_p = -1
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, no_fence, sd, b, lo_w[sd], hi_w[sd])
+        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
         for i in range(i0, i1):
             if _in_window(bits_d, i, nd, s, e) and _inside(data, vals_d, bits_d, i, lo, hi, lo_w, hi_w):
                 c += 1
@@ -302,19 +302,19 @@ def _scan(data, entries, values, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, st
         out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(data, bits_d, vals_d, no_fence, d, s, e, lo, hi, buf, 0, -1, np.full(min(e - s, BLOCK), -1, np.int64))
+    w = _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, 0, -1, np.full(min(e - s, BLOCK), -1, np.int64))
     for t in range(min(w, out.shape[0], max_keep)):
         out[t] = bits_d[buf[t], nd]
     return c
 
 
 @njit(cache=True, nogil=True)
-def _count_many(data, entries, values, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
+def _count_many(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, max_keep, first):
     """Per box: number of rows inside (``counts``) and up to ``max_keep`` of them (``first``)."""
     m = los.shape[0]
     counts = np.zeros(m, np.int64)
     for q in range(m):
-        counts[q] = _scan(data, entries, values, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep, 0)
+        counts[q] = _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, los[q], his[q], first[q], max_keep, 0)
     return counts
 
 
@@ -573,6 +573,7 @@ class NDKVector:
             self.data,
             self.entries,
             self.values,
+            self.fence,
             self.kvs,
             self.z0,
             self.inv_h,

@@ -42,7 +42,7 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     ``first`` (1,) int64 are scratch (the box's bounds, the scan's row): no array is allocated here.
     ``dbt``: the handedness margin ``det_min`` and the database arrays (see :func:`_database`).
     """
-    det_min, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt
+    det_min, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt
     cbc, cac, cab, det = cosines_and_det(v, a, b, c)
     ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
     bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
@@ -67,7 +67,7 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     box[0], box[1], box[2] = s0 - e0, s1 - e1, s2 - e2
     box[3], box[4], box[5] = s0 + e0, s1 + e1, s2 + e2
     # the scan stops at a second triangle in the box: not unique (a small triangle's box holds thousands)
-    if _scan(data, orders, sdata, kvs, z0s, inv_hs, nb, box[0:3], box[3:6], first, 1, 2) != 1:
+    if _scan(data, orders, sdata, fence, kvs, z0s, inv_hs, nb, box[0:3], box[3:6], first, 1, 2) != 1:
         return False
     row = first[0]
     l2 = ((s0 - data[row, 0]) / e0) ** 2
@@ -95,11 +95,11 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+def _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v):
     """The arguments every look-up passes on, as one tuple: the handedness margin, the k-vector's
-    ``data``, ``entries`` (``orders``), ``values`` (``sdata``), ``kvs``, ``z0``, ``inv_h`` and bin count
-    (``nb``), the database's stars and the catalogue's vectors."""
-    return margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v
+    ``data``, ``entries`` (``orders``), ``values`` (``sdata``), ``fence``, ``kvs``, ``z0``, ``inv_h`` and bin
+    count (``nb``), the database's stars and the catalogue's vectors."""
+    return margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v
 
 
 @njit(cache=True, nogil=True)
@@ -137,9 +137,11 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, scr):
 
 
 @njit(cache=True, nogil=True)
-def _lookup(table, eps_table, v, triples, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats):
+def _lookup(
+    table, eps_table, v, triples, margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats
+):
     """Catalogue rows (M, 3) of the vertices of each observed triple (-1 if not unique)."""
-    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
+    dbt = _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
     scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
@@ -214,6 +216,7 @@ def _search(
     data,
     orders,
     sdata,
+    fence,
     kvs,
     z0s,
     inv_hs,
@@ -230,7 +233,7 @@ def _search(
     when nothing was confirmed. On success ``cand_obs[:n_cand], cand_cat[:n_cand]`` are the stars that passed
     the three-triangle test with i, j, k (2.2.4), ``core`` holds i, j, k, r, r2.
     """
-    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
+    dbt = _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
@@ -250,8 +253,8 @@ def _search(
 
 
 @njit(cache=True, nogil=True)
-def _unique_many(b, eps, margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v):
-    dbt = _database(margin, data, orders, sdata, kvs, z0s, inv_hs, nb, db_stars, cat_v)
+def _unique_many(b, eps, margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v):
+    dbt = _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)
     tmp, box, first = np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)

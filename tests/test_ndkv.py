@@ -119,7 +119,7 @@ def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
     half = rng.uniform(0.0, 0.03, (q, 3)) ** 2 * 30  # many empty or single-row boxes, some crowded
     lo, hi = centre - half, centre + half
     counts, _ = kv.count_many(lo, hi, max_keep=1)
-    args = (kv.entries, kv.values, kv.kvs, kv.z0, kv.inv_h, kv.n_bins)
+    args = (kv.entries, kv.values, kv.fence, kv.kvs, kv.z0, kv.inv_h, kv.n_bins)
     seen = set()
     for t in range(q):
         want = _brute(data, lo[t], hi[t])

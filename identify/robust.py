@@ -35,7 +35,8 @@ angular scale near the boresight: the true focal length divided by the nominal o
 
 This module holds the search (steps 1–2: kernel triangles, candidates, the batch loop);
 the compiled pre-check of step 2 is in :mod:`startrack.identify.robust_kernels`, the
-verification (steps 3–4) in :mod:`startrack.identify.robust_verify`.
+verification (steps 3–4) in :mod:`startrack.identify.robust_verify`. A batch's steps 2–4 run as one
+compiled call (:mod:`startrack.identify.batch_kernels`); the numpy steps it replaces are its reference.
 """
 
 from __future__ import annotations
@@ -209,6 +210,46 @@ def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):
     return None
 
 
+def _compiled_batch(checks: _PreCheck, ver: _Verifier):
+    """A batch's hypotheses, screen and verification in one compiled call
+    (:func:`startrack.identify.batch_kernels._batch_pass`, the same hypotheses and answer as
+    :meth:`_PreCheck.hypotheses`, :meth:`_Verifier.screen` and :func:`_verify_batch`):
+    ``f(triple_obs, a_sorted, eps) -> (n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``."""
+    from startrack.identify.batch_kernels import _batch_pass
+    from startrack.identify.robust_verify import _z_index
+
+    db, k = checks.db, checks.db.ndkv
+    z_order, z_sorted = _z_index(ver.r)
+    fixed = (
+        np.ascontiguousarray(checks.v, dtype=np.float64),
+        *(k.data, k.entries, k.values, k.fence, k.kvs, k.z0, k.inv_h, k.n_bins),
+        int(checks.max_candidates),
+        db.stars,
+        db.catalog.vectors_icrs,
+        float(checks.side_tol),
+        ver.t_obs,
+        np.ascontiguousarray(ver.lo, dtype=np.float64),
+        np.ascontiguousarray(ver.hi, dtype=np.float64),
+        float(ver.chord),
+        ver.r,
+        z_order,
+        z_sorted,
+        float(ver.focal_fraction),
+        float(ver.sigma),
+        float(ver.n_sigma),
+        float(ver.oa),
+        int(ver.min_matches),
+        float(ver.min_fraction),
+    )
+
+    def run(triple_obs, a_sorted, eps):
+        t = np.ascontiguousarray(triple_obs, dtype=np.int64)
+        a = np.ascontiguousarray(a_sorted, dtype=np.float64)
+        return _batch_pass(t, a, np.ascontiguousarray(eps, dtype=np.float64), *fixed)
+
+    return run
+
+
 def _identified(out, kernel, n: int, t_obs, vcat, tried: int, hyps: int, t_start: float):
     """The :class:`Identification` of a verified hypothesis ``out = (obs, rows, R, scale)`` of ``kernel`` (3,)."""
     obs, crow, R, scale = out
@@ -313,11 +354,20 @@ def identify_ndsia_robust(
         max_triangles,
     )
     checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
+    batch_pass = _compiled_batch(checks, ver) if db.ndkv.ndim == 3 else None
     tried = hyps = 0
     for s, e in _batch_bounds(len(kern.rank), batch):
         if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
             break
         sel = kern.rank[s:e]
+        if batch_pass is not None:
+            n_hyp, h, q, n_upto_q, obs3, *out = batch_pass(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+            if h >= 0:
+                out[3] = float(out[3])
+                return _identified(tuple(out), obs3, n, t_obs, vcat, tried + int(q) + 1, hyps + int(n_upto_q), t_start)
+            tried += len(sel)
+            hyps += int(n_hyp)
+            continue
         h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
         counts = ver.screen(h_obs, db.stars[h_rows])
         found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)

@@ -269,6 +269,7 @@ KERNEL_MODULES = (
     "startrack.identify.acceptance_kernels",
     "startrack.identify.audit_kernels",
     "startrack.identify.audit_pass_kernels",
+    "startrack.identify.batch_kernels",
     "startrack.identify.binomial",
     "startrack.identify.chord_pairs",
     "startrack.identify.extend_kernels",

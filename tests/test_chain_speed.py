@@ -99,6 +99,7 @@ def test_compiled_screen_verify_and_matches_equal_numpy(monkeypatch):
     """On drifted frames every hypothesis the robust NDSIA screens gets the count of the array version,
     every compiled verification the outcome, matches, attitude and scale of the numpy one, and every
     match in that one those of the KD-tree version."""
+    import startrack.identify.robust as robust
     from startrack.app.solver import Solver, SolverConfig
     from startrack.identify.robust import identify_ndsia_robust
     from startrack.identify.robust_verify import _Verifier
@@ -142,6 +143,9 @@ def test_compiled_screen_verify_and_matches_equal_numpy(monkeypatch):
         return out
 
     seen_match, seen_verified = [], []
+    # the methods one by one (the one-call batch, batch_kernels._batch_pass, is tested against them in
+    # tests/test_robust_batches.py)
+    monkeypatch.setattr(robust, "_compiled_batch", lambda checks, ver: None)
     monkeypatch.setattr(_Verifier, "verify", verify_both)
     monkeypatch.setattr(_Verifier, "screen", both)
     monkeypatch.setattr(_Verifier, "_match", match_both)

@@ -95,3 +95,73 @@ def test_z_band_holds_every_star_near_the_boresight(solver):
             if radius_deg == 10.0:
                 sizes.append(hi - lo)
     assert np.median(sizes) < 0.3 * len(cat)
+
+
+def _drifted_inputs(solver, seed: int, n_frames: int):
+    """Seeded drifted frames (2 % focal, 10 px axis; some with spikes) and two fields of random points."""
+    rng = np.random.default_rng(seed)
+    act = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024, 521.74, 501.26)
+    inputs = [
+        observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=int(rng.integers(0, 6))).vectors_cam
+        for R in random_attitudes(rng, n_frames)
+    ]
+    return inputs + [NOM.unproject(rng.uniform(0, 1023, (20, 2))) for _ in range(2)]
+
+
+def test_compiled_batch_equals_the_numpy_steps_batch_by_batch(solver):
+    """The one-call batch (batch_kernels._batch_pass) against the numpy steps it replaces
+    (_PreCheck.hypotheses, _Verifier.screen, _verify_batch), on every batch of seeded drifted frames
+    and noise fields: the same number of hypotheses, the same first verified one (index, kernel triangle,
+    observations) and the same verification to the bit; and some batches verify, some do not."""
+    from startrack.geometry import RAD_PER_ARCSEC
+    from startrack.identify.robust import _compiled_batch, _kernel_triangles, _PreCheck, _verify_batch
+    from startrack.identify.robust_verify import _tangent, _Verifier
+    from startrack.identify.tolerance import propagated_epsilon
+
+    db = solver.nd_db
+    ff, oa, sig = 0.03, 15.0 / NOM.focal_length_px, 10.0 * RAD_PER_ARCSEC
+    outcomes = set()
+    for v in _drifted_inputs(solver, 23, 6):
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+        t_obs = _tangent(v)
+        ver = _Verifier(db, db.catalog, t_obs, db.fov_rad, sig, 5, 0.35, ff, oa, 3.0)
+        checks = _PreCheck(db, v, 3.0 * sig * np.sqrt(2), ff, 20000)
+        run = _compiled_batch(checks, ver)
+        kern = _kernel_triangles(v, db, propagated_epsilon(10.0, ff, oa), 16, 300_000, 120)
+        for s, e in _batch_bounds(len(kern.rank), 48):
+            sel = kern.rank[s:e]
+            n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = run(
+                kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel]
+            )
+            h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+            counts = ver.screen(h_obs, db.stars[h_rows])
+            found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, 5)
+            assert n_hyp == h_q.size
+            assert (h >= 0) == (found is not None)
+            outcomes.add(h >= 0)
+            if found is None:
+                continue
+            want_h, (w_obs, w_rows, w_R, w_scale) = found
+            assert (h, q, n_upto_q) == (want_h, h_q[want_h], np.count_nonzero(h_q <= h_q[want_h]))
+            np.testing.assert_array_equal(obs3, h_obs[want_h])
+            np.testing.assert_array_equal(obs, w_obs)
+            np.testing.assert_array_equal(rows, w_rows)
+            np.testing.assert_array_equal(R, w_R)
+            assert scale == w_scale
+    assert outcomes == {True, False}
+
+
+def test_identify_with_the_compiled_batch_equals_the_numpy_steps(solver, monkeypatch):
+    """Whole identifications with the one-call batch and with the numpy steps (``_compiled_batch`` off): the
+    same status, ids, attitude (to the bit) and counts of triangles and hypotheses."""
+    inputs = _drifted_inputs(solver, 24, 6)
+    kw = dict(sigma_arcsec=10.0, focal_fraction=0.03, oa_offset_rad=15.0 / NOM.focal_length_px, max_triangles=120)
+    fast = [identify_ndsia_robust(v, solver.nd_db, **kw, time_budget_ms=None) for v in inputs]
+    monkeypatch.setattr(robust, "_compiled_batch", lambda checks, ver: None)
+    slow = [identify_ndsia_robust(v, solver.nd_db, **kw, time_budget_ms=None) for v in inputs]
+    assert sum(r.ok for r in fast) >= 4 and not fast[-1].ok
+    for a, b in zip(fast, slow):
+        assert a.status == b.status and np.array_equal(a.hip, b.hip)
+        if a.ok:
+            np.testing.assert_array_equal(a.R_cam_icrs, b.R_cam_icrs)
+        assert a.info == b.info

@@ -71,6 +71,7 @@ from startrack.identify.pyramid_kernels import (
     _post_fit_core,
     _predicted_presence,
     _pyramid_core,
+    _unit_rows,
 )
 from startrack.identify.result import IDENTIFIED, Identification
 from startrack.identify.star_lists import lists_for, new_owner
@@ -80,22 +81,35 @@ METHOD = "pyramid"
 
 
 def _check_vectors(vectors_cam) -> np.ndarray:
-    b = np.asarray(vectors_cam, dtype=np.float64)
+    """``vectors_cam`` (N, 3) as unit vectors (a new C-contiguous array); ValueError for another shape, a
+    value that is not finite or a zero vector (compiled: :func:`startrack.identify.pyramid_kernels._unit_rows`)."""
+    b = np.ascontiguousarray(vectors_cam, dtype=np.float64)
     if b.ndim != 2 or b.shape[1] != 3:
         raise ValueError(f"vectors_cam must be an (N, 3) array of unit vectors, got shape {b.shape}")
-    if not np.all(np.isfinite(b)):
+    if b.shape[0] == 0:
+        return b.reshape(0, 3)
+    out = np.empty_like(b)
+    code = _unit_rows(b, out)
+    if code == 1:
         raise ValueError("vectors_cam contains NaN or inf")
-    norm = np.linalg.norm(b, axis=1)
-    if b.shape[0] and np.any(norm < 1e-12):
+    if code == 2:
         raise ValueError("vectors_cam contains a zero vector")
-    return np.ascontiguousarray(b / norm[:, None]) if b.shape[0] else b.reshape(0, 3)
+    return out
 
 
 def _close_doubles(db: PyramidDatabase, max_sep_rad: float) -> np.ndarray:
-    """Mask of catalogue rows with another catalogue star within ``max_sep_rad``: not distinguishable."""
-    a, b = db.kvector.bounds(-1.0, max_sep_rad)
-    mask = np.zeros(db.n_stars, bool)
-    mask[db.pair_rows[a:b].ravel()] = True
+    """Mask of catalogue rows with another catalogue star within ``max_sep_rad``: not distinguishable.
+
+    Made once per database and separation (a search asks it for each frame and σ) and shared: read-only use."""
+    memo = db.__dict__.setdefault("_close_doubles", {})
+    mask = memo.get(max_sep_rad)
+    if mask is None:
+        a, b = db.kvector.bounds(-1.0, max_sep_rad)
+        mask = np.zeros(db.n_stars, bool)
+        mask[db.pair_rows[a:b].ravel()] = True
+        if len(memo) >= 64:  # σ values met in a process are few; a sweep over many starts afresh
+            memo.clear()
+        memo[float(max_sep_rad)] = mask
     return mask
 
 

@@ -45,6 +45,28 @@ def _ang(b, i, j):
 
 
 @njit(cache=True, nogil=True)
+def _unit_rows(b, out):
+    """``b`` (N, 3) as unit rows into ``out``: 0, or 1 when a value is not finite, 2 for a zero row (< 1e-12).
+
+    The norm as ``numpy.linalg.norm(b, axis=1)`` sums the squares, ``(x² + y²) + z²``, and each value is
+    divided by it, as ``b / norm[:, None]``: the same floats.
+    """
+    n = b.shape[0]
+    for i in range(n):
+        for j in range(3):
+            if not np.isfinite(b[i, j]):
+                return 1
+    for i in range(n):
+        if np.sqrt((b[i, 0] * b[i, 0] + b[i, 1] * b[i, 1]) + b[i, 2] * b[i, 2]) < 1e-12:
+            return 2
+    for i in range(n):
+        norm = np.sqrt((b[i, 0] * b[i, 0] + b[i, 1] * b[i, 1]) + b[i, 2] * b[i, 2])
+        for j in range(3):
+            out[i, j] = b[i, j] / norm
+    return 0
+
+
+@njit(cache=True, nogil=True)
 def _angle_matrix(b, n):
     """Angles between the first ``n`` rows of ``b`` (n, n)."""
     A = np.zeros((n, n))

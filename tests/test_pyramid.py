@@ -251,6 +251,27 @@ def test_time_budget_and_bad_input(cat51, db51, camera):
         identify_pyramid(obs.vectors_cam, db51, max_stars=3)
 
 
+def test_compiled_normalisation_is_numpys_and_the_doubles_mask_is_made_once(db51):
+    """``_check_vectors`` (compiled) gives ``b / numpy.linalg.norm(b, axis=1)`` to the bit for C and Fortran
+    arrays of any scale, and the close-doubles mask is the brute-force one, made once per separation."""
+    from startrack.identify.pyramid import _check_vectors, _close_doubles
+
+    rng = np.random.default_rng(18)
+    for n in (1, 4, 30, 5000):
+        b = rng.normal(size=(n, 3)) * rng.uniform(1e-3, 1e3, (n, 1))
+        want = b / np.linalg.norm(b, axis=1)[:, None]
+        for arr in (b, np.asfortranarray(b), b.tolist()):
+            got = _check_vectors(arr)
+            assert got.flags.c_contiguous and np.array_equal(got, want)
+    assert _check_vectors(np.zeros((0, 3))).shape == (0, 3)
+    sep = np.radians(60 / 3600)
+    mask = _close_doubles(db51, sep)
+    near = np.zeros(db51.n_stars, bool)
+    near[db51.pair_rows[db51.pair_angle_rad <= sep].ravel()] = True
+    assert np.array_equal(mask, near) and near.any()
+    assert _close_doubles(db51, sep) is mask and _close_doubles(db51, 2 * sep) is not mask
+
+
 def test_close_double_is_not_reported():
     """Two catalogue stars 5" apart cannot be told apart at σ = 10": neither is ever reported."""
     rng = np.random.default_rng(17)

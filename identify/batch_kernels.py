@@ -21,7 +21,7 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.ndkv import _query_many
-from startrack.identify.robust_kernels import _precheck_kernel, _screen_kernel, _side_rad
+from startrack.identify.robust_kernels import _precheck_kernel, _screen_kernel, _side_rad, angle_boxes
 from startrack.identify.verify_kernels import _verify_kernel
 
 # vertex orders of a kernel triangle (as robust._PERMS): identity, swap of the two smallest angles, of the two largest
@@ -87,12 +87,7 @@ def _batch_pass(
     its observations (3,) and the verification's output (else ``h = -1``).
     """
     m = triple_obs.shape[0]
-    los = np.empty((m, 3))
-    his = np.empty((m, 3))
-    for t in range(m):
-        for d in range(3):
-            los[t, d] = a_sorted[t, d] - eps[t]
-            his[t, d] = a_sorted[t, d] + eps[t]
+    los, his = angle_boxes(a_sorted, eps)
     offsets, rows_c, ang = _query_many(
         data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, True, max_candidates
     )

@@ -178,6 +178,20 @@ def _precheck_kernel(
     return out_t[:m].copy(), out_k[:m].copy(), out_c[:m].copy()
 
 
+@njit(cache=True, nogil=True)
+def angle_boxes(a_sorted, eps):
+    """The k-vector boxes ``(lo, hi)`` (M, 3) of sorted angles ``a_sorted`` (M, 3) ± their tolerance ``eps`` (M,)
+    (rad): numpy's ``a_sorted ∓ eps[:, None]``."""
+    m = a_sorted.shape[0]
+    lo = np.empty((m, 3))
+    hi = np.empty((m, 3))
+    for q in range(m):
+        for p in range(3):
+            lo[q, p] = a_sorted[q, p] - eps[q]
+            hi[q, p] = a_sorted[q, p] + eps[q]
+    return lo, hi
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _sorted_vertex_angles(x0, y0, x1, y1, x2, y2):
     """Sorted dihedral angles (rad) of the triangle of tangent-plane points ``(x_i, y_i)``.
@@ -565,12 +579,7 @@ def _kernel_triangle_terms(
             r = triples[q, p]
             t[q, p, 0], t[q, p, 1] = v[r, 0] / v[r, 2], v[r, 1] / v[r, 2]
     eps_out[:] = _propagated_eps(t, n_sigma_sig, ff, oa, floor)
-    lo = np.empty((m, 3))
-    hi = np.empty((m, 3))
-    for q in range(m):
-        for p in range(3):
-            lo[q, p] = a_out[q, p] - eps_out[q]
-            hi[q, p] = a_out[q, p] + eps_out[q]
+    lo, hi = angle_boxes(a_out, eps_out)
     w = _window_sizes(kvs, z0s, inv_hs, nb, lo, hi)
     for q in range(m):
         window_out[q] = min(min(w[q, 0], w[q, 1]), w[q, 2])

@@ -22,6 +22,7 @@ import numpy as np
 from startrack.compiled import njit
 from startrack.identify.ndkv import _query_many
 from startrack.identify.robust_kernels import _precheck_kernel, _screen_kernel, _side_rad, angle_boxes
+from startrack.identify.star_lists import _triple
 from startrack.identify.verify_kernels import _verify_kernel
 
 # vertex orders of a kernel triangle (as robust._PERMS): identity, swap of the two smallest angles, of the two largest
@@ -106,12 +107,7 @@ def _batch_pass(
         for k in range(3):
             p0, p1, p2 = triple_obs[t, _PERM[k][0]], triple_obs[t, _PERM[k][1]], triple_obs[t, _PERM[k][2]]
             obs_p[t, k, 0], obs_p[t, k, 1], obs_p[t, k, 2] = p0, p1, p2
-            # robust_verify._right_handed's triple product
-            hand[t, k] = (
-                v[p0, 0] * (v[p1, 1] * v[p2, 2] - v[p1, 2] * v[p2, 1])
-                + v[p0, 1] * (v[p1, 2] * v[p2, 0] - v[p1, 0] * v[p2, 2])
-                + v[p0, 2] * (v[p1, 0] * v[p2, 1] - v[p1, 1] * v[p2, 0])
-            ) > 0
+            hand[t, k] = _triple(v, p0, p1, p2) > 0  # robust_verify._right_handed's triple product
             sides[t, k, 0] = _side_rad(v, p0, p1)
             sides[t, k, 1] = _side_rad(v, p0, p2)
             sides[t, k, 2] = _side_rad(v, p1, p2)
@@ -135,6 +131,10 @@ def _batch_pass(
         ff,
     )
     n_hyp = h_q.shape[0]
+    none = np.zeros(0, np.int64)
+    eye = np.eye(3)
+    if n_hyp == 0:
+        return 0, -1, -1, 0, none, none, none, eye, 1.0
     t3 = np.empty((n_hyp, 3, 2))
     r3 = np.empty((n_hyp, 3, 3))
     obs3 = np.empty((n_hyp, 3), np.int64)
@@ -146,10 +146,6 @@ def _batch_pass(
             t3[h, u, 0], t3[h, u, 1] = t_obs[o, 0], t_obs[o, 1]
             s = db_stars[r, u]
             r3[h, u, 0], r3[h, u, 1], r3[h, u, 2] = vec[s, 0], vec[s, 1], vec[s, 2]
-    none = np.zeros(0, np.int64)
-    eye = np.eye(3)
-    if n_hyp == 0:
-        return 0, -1, -1, 0, none, none, none, eye, 1.0
     counts = _screen_kernel(t_obs, t3, r3, cat, z_order, z_sorted, ff, sigma, n_sigma, oa)
     # _verify_batch: kernel triangles in order, each one's hypotheses by descending count (stable)
     s = 0

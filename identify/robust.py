@@ -361,10 +361,12 @@ def identify_ndsia_robust(
             break
         sel = kern.rank[s:e]
         if batch_pass is not None:
-            n_hyp, h, q, n_upto_q, obs3, *out = batch_pass(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+            n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = batch_pass(
+                kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel]
+            )
             if h >= 0:
-                out[3] = float(out[3])
-                return _identified(tuple(out), obs3, n, t_obs, vcat, tried + int(q) + 1, hyps + int(n_upto_q), t_start)
+                out = (obs, rows, R, float(scale))
+                return _identified(out, obs3, n, t_obs, vcat, tried + int(q) + 1, hyps + int(n_upto_q), t_start)
             tried += len(sel)
             hyps += int(n_hyp)
             continue

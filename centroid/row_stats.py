@@ -42,7 +42,7 @@ def robust_level_noise_rows(rows: np.ndarray, clip_sigma: float, tail_clip_sigma
     return _level_noise_kernel(rows, np.float32(clip_sigma), np.float32(tail_clip_sigma))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
     """The bucket of value ``v`` (non-decreasing in v; NaN is handled by the caller; ``scale`` 0: one bucket)."""
     if scale == 0.0:
@@ -51,7 +51,7 @@ def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
     return np.int64(min(max(x, 0.0), top))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill):  # pragma: no cover - compiled
     """Bucket the non-NaN values of ``row`` into ``out`` (stable), NaN after them in a last bucket.
 
@@ -61,7 +61,8 @@ def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill): 
     """
     n = row.size
     top = np.float64(n_buckets - 1)
-    start[:] = 0
+    for d in range(n_buckets + 2):
+        start[d] = 0
     if has_nan:
         for i in range(n):
             v = row[i]
@@ -73,14 +74,15 @@ def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill): 
         start[bucket[i] + 1] += 1
     for d in range(n_buckets + 1):
         start[d + 1] += start[d]
-    fill[: n_buckets + 1] = start[: n_buckets + 1]  # a copy to advance (a vector copy, not a shift back)
+    for d in range(n_buckets + 1):  # a copy to advance
+        fill[d] = start[d]
     for i in range(n):
         b = bucket[i]
         out[fill[b]] = row[i]
         fill[b] += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _bucket_at(start, n_buckets, p):  # pragma: no cover - compiled
     """The bucket (of ``n_buckets + 1``, the NaN one last) whose values hold sorted position p."""
     lo, hi = 0, n_buckets + 1
@@ -127,7 +129,8 @@ def _sort_span(vals, s, e, counts, scratch):  # pragma: no cover - compiled
             b = _bucket_of(vals[i], np.float64(lo), sub, top)
             scratch[counts[b]] = vals[i]
             counts[b] += 1
-        vals[s:e] = scratch[:m]
+        for i in range(m):
+            vals[s + i] = scratch[i]
     for i in range(s + 1, e):
         v = vals[i]
         j = i - 1
@@ -137,7 +140,7 @@ def _sort_span(vals, s, e, counts, scratch):  # pragma: no cover - compiled
         vals[j + 1] = v
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _value_at(vals, start, done, stamp, n_buckets, counts, scratch, p):  # pragma: no cover - compiled
     """``np.sort(row)[p]``: the bucket holding p sorted (once a row: ``done[b] == stamp``), its value at p."""
     b = _bucket_at(start, n_buckets, p)
@@ -147,7 +150,7 @@ def _value_at(vals, start, done, stamp, n_buckets, counts, scratch, p):  # pragm
     return vals[p]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _count_below(vals, start, n_buckets, origin, scale, t, right):  # pragma: no cover - compiled
     """``np.searchsorted(np.sort(row), t, side="right" if right else "left")`` (NaN sorting last)."""
     n_real = start[n_buckets]
@@ -200,19 +203,22 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
                 scale = (nb - 1) / ((b1 + 1 - b0) / scale)
                 origin = new_origin
                 _scatter(row, origin, scale, nb, has_nan, start, bucket, vals, fill)
-        st = (vals, start, done, k, nb, counts, scratch)  # done[b] == k: bucket b sorted in this row
-        med = _value_at(*st, n // 2)
-        spread = half * (_value_at(*st, i84) - _value_at(*st, i16))
+        # _value_at(..., p) inlined (a call would count references to its arrays); done[b] == k: b sorted
+        med = _value_at(vals, start, done, k, nb, counts, scratch, n // 2)
+        v84 = _value_at(vals, start, done, k, nb, counts, scratch, i84)
+        spread = half * (v84 - _value_at(vals, start, done, k, nb, counts, scratch, i16))
         if not spread > 0:  # more than 68 % equal values (clipped or quantised): use the upper side
-            spread = _value_at(*st, i98) - med
+            spread = _value_at(vals, start, done, k, nb, counts, scratch, i98) - med
         n_lo = _count_below(vals, start, nb, origin, scale, med - clip * spread, False)
         n_keep = max(_count_below(vals, start, nb, origin, scale, med + clip * spread, True) - n_lo, 1)
-        lev = _value_at(*st, min(n_lo + n_keep // 2, n - 1))
-        hi_v = _value_at(*st, min(max(n_lo + round(P84 * (n_keep - 1)), 0), n - 1))
-        lo_v = _value_at(*st, min(max(n_lo + round(P16 * (n_keep - 1)), 0), n - 1))
-        central = half * (hi_v - lo_v)
+        lev = _value_at(vals, start, done, k, nb, counts, scratch, min(n_lo + n_keep // 2, n - 1))
+        p_hi = min(max(n_lo + round(P84 * (n_keep - 1)), 0), n - 1)
+        p_lo = min(max(n_lo + round(P16 * (n_keep - 1)), 0), n - 1)
+        hi_v = _value_at(vals, start, done, k, nb, counts, scratch, p_hi)
+        central = half * (hi_v - _value_at(vals, start, done, k, nb, counts, scratch, p_lo))
         n_tail = max(_count_below(vals, start, nb, origin, scale, lev + tail * max(central, spread), True), 1)
-        upper = half * (_value_at(*st, min(max(round(P98 * (n_tail - 1)), 0), n - 1)) - lev)
+        p_up = min(max(round(P98 * (n_tail - 1)), 0), n - 1)
+        upper = half * (_value_at(vals, start, done, k, nb, counts, scratch, p_up) - lev)
         level[k] = lev
         noise[k] = max(central, upper)
     return level, noise

@@ -175,7 +175,7 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _segment3(img, y, a, b, div, col, out_row):  # pragma: no cover - compiled
     """:func:`box_mean_segment` for the 3×3 box (r = 1) written into ``out_row[a:b]``, without array views:
     the same additions in the same order (the columns top to bottom into ``col``, then left to right; the
@@ -255,7 +255,7 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
                 box_mean_segment(img, y, a, b, r, div, col, acc, out[y, a:])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _column_max_rows(row, cmax, z, w):  # pragma: no cover - compiled
     """``cmax = np.maximum(cmax, row)`` and ``z += row - row`` elementwise (vector loops: no reduction order).
 
@@ -309,7 +309,7 @@ def integer_on_grid(img: np.ndarray, step_y: int, step_x: int) -> bool:
     return bool(_integer_grid_kernel(img, int(step_y), int(step_x)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _box3_at(img, y, ix, div, col, out, raw):  # pragma: no cover - compiled
     """``out[j]`` = the 3×3 box mean of row ``y`` at column ``ix[j]`` (the arithmetic of :func:`_segment3`,
     the columns summed over the whole row, the means only at ``ix``), ``raw[j]`` = the pixel there."""

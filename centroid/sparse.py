@@ -17,7 +17,7 @@ from startrack.centroid.smooth import _reflect, box_mean_segment, kernel_divisor
 from startrack.compiled import njit
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _append_counted(y, mean, thr, ys, xs, n, c):  # pragma: no cover - compiled
     """Append the ``c`` pixels of row ``y`` where ``mean > thr`` (both (W,) float32) to ``ys``, ``xs`` (their first
     ``n`` entries used; grown by doubling when full), scanning the row up to the last of them: ``(ys, xs, n)``
@@ -43,7 +43,7 @@ def _append_counted(y, mean, thr, ys, xs, n, c):  # pragma: no cover - compiled
     return ys, xs, n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _append_crossings(y, mean, thr, ys, xs, n):  # pragma: no cover - compiled
     """:func:`_append_counted` of the pixels of row ``y`` where ``mean > thr``, counted first (branch-free).
     Shared by the crossing kernels."""
@@ -80,7 +80,7 @@ def threshold_crossings(filt: np.ndarray, thr: np.ndarray, divisor: float = 1.0)
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _threshold_row(y, rows, i0, i1, b0, b1, row_add, col_add, corner, out):  # pragma: no cover - compiled
     """Row ``y`` of the separable threshold map (see :class:`startrack.centroid.detect.ThresholdRows`)."""
     h = i0.size

@@ -51,18 +51,24 @@ def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
     return np.int64(min(max(x, 0.0), top))
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill):  # pragma: no cover - compiled
-    """Bucket the non-NaN values of ``row`` into ``out`` (stable), NaN after them in a last bucket.
+# The work arrays of a row are two tables, not seven arrays: the helpers are inlined, and each array an
+# inlined helper receives still counts a reference (an atomic add and its release) per call.
+_START, _DONE, _COUNTS = 0, 1, 2  #: rows of the int32 table (n + 2 columns): bucket offsets, sorted stamps, sub-counts
+_VALS, _SCRATCH = 0, 1  #: rows of the float32 table (n columns): the bucketed row, scratch of a spread
 
-    ``start[b]``: offset of bucket b in ``out`` (``start[n_buckets]``: the first NaN's,
-    ``start[n_buckets + 1]`` = n). ``has_nan``: whether ``row`` holds NaN (else a branch-free pass);
-    ``fill``: scratch of ``n_buckets + 2`` int32.
+
+@njit(cache=True, nogil=True, inline="always")
+def _scatter(row, origin, scale, n_buckets, has_nan, tab, bucket, fv, fill):  # pragma: no cover - compiled
+    """Bucket the non-NaN values of ``row`` into ``fv[_VALS]`` (stable), NaN after them in a last bucket.
+
+    ``tab[_START, b]``: offset of bucket b (``tab[_START, n_buckets]``: the first NaN's,
+    ``tab[_START, n_buckets + 1]`` = n). ``has_nan``: whether ``row`` holds NaN (else a branch-free pass);
+    ``bucket``: scratch of n int32, ``fill``: of ``n_buckets + 2`` int32.
     """
     n = row.size
     top = np.float64(n_buckets - 1)
     for d in range(n_buckets + 2):
-        start[d] = 0
+        tab[_START, d] = 0
     if has_nan:
         for i in range(n):
             v = row[i]
@@ -71,24 +77,24 @@ def _scatter(row, origin, scale, n_buckets, has_nan, start, bucket, out, fill): 
         for i in range(n):
             bucket[i] = _bucket_of(row[i], origin, scale, top)
     for i in range(n):
-        start[bucket[i] + 1] += 1
+        tab[_START, bucket[i] + 1] += 1
     for d in range(n_buckets + 1):
-        start[d + 1] += start[d]
+        tab[_START, d + 1] += tab[_START, d]
     for d in range(n_buckets + 1):  # a copy to advance
-        fill[d] = start[d]
+        fill[d] = tab[_START, d]
     for i in range(n):
         b = bucket[i]
-        out[fill[b]] = row[i]
+        fv[_VALS, fill[b]] = row[i]
         fill[b] += 1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _bucket_at(start, n_buckets, p):  # pragma: no cover - compiled
+def _bucket_at(tab, n_buckets, p):  # pragma: no cover - compiled
     """The bucket (of ``n_buckets + 1``, the NaN one last) whose values hold sorted position p."""
     lo, hi = 0, n_buckets + 1
     while hi - lo > 1:
         mid = (lo + hi) >> 1
-        if start[mid] <= p:
+        if tab[_START, mid] <= p:
             lo = mid
         else:
             hi = mid
@@ -96,18 +102,18 @@ def _bucket_at(start, n_buckets, p):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _sort_span(vals, s, e, counts, scratch):  # pragma: no cover - compiled
-    """Sort ``vals[s:e]`` (no NaN) in place.
+def _sort_span(fv, tab, s, e):  # pragma: no cover - compiled
+    """Sort ``fv[_VALS, s:e]`` (no NaN) in place.
 
     Values all equal: nothing to do (quantised levels: a bucket holds one value). More than
     ``_SPREAD_MIN`` values of a finite span: spread first over as many sub-buckets by value (one counting
-    pass and a scatter through ``scratch``; a bucket's values are often bunched, e.g. integer pixels minus
-    a smooth level), which leaves them nearly sorted for the insertion sort that ends every case.
-    ``counts``: scratch of at least ``e - s + 1`` int32.
+    pass into ``tab[_COUNTS]`` and a scatter through ``fv[_SCRATCH]``; a bucket's values are often bunched,
+    e.g. integer pixels minus a smooth level), which leaves them nearly sorted for the insertion sort that
+    ends every case.
     """
-    lo, hi = vals[s], vals[s]
+    lo, hi = fv[_VALS, s], fv[_VALS, s]
     for i in range(s + 1, e):
-        v = vals[i]
+        v = fv[_VALS, i]
         lo = min(lo, v)
         hi = max(hi, v)
     if not hi > lo:
@@ -116,50 +122,51 @@ def _sort_span(vals, s, e, counts, scratch):  # pragma: no cover - compiled
     span = np.float64(hi) - np.float64(lo)
     if m > _SPREAD_MIN:
         if not span < np.inf:
-            vals[s:e].sort()
+            fv[_VALS, s:e].sort()
             return
         sub = (m - 1) / span
         top = np.float64(m - 1)
-        counts[: m + 1] = 0
+        for d in range(m + 1):
+            tab[_COUNTS, d] = 0
         for i in range(s, e):
-            counts[_bucket_of(vals[i], np.float64(lo), sub, top) + 1] += 1
+            tab[_COUNTS, _bucket_of(fv[_VALS, i], np.float64(lo), sub, top) + 1] += 1
         for d in range(m):
-            counts[d + 1] += counts[d]
+            tab[_COUNTS, d + 1] += tab[_COUNTS, d]
         for i in range(s, e):
-            b = _bucket_of(vals[i], np.float64(lo), sub, top)
-            scratch[counts[b]] = vals[i]
-            counts[b] += 1
+            b = _bucket_of(fv[_VALS, i], np.float64(lo), sub, top)
+            fv[_SCRATCH, tab[_COUNTS, b]] = fv[_VALS, i]
+            tab[_COUNTS, b] += 1
         for i in range(m):
-            vals[s + i] = scratch[i]
+            fv[_VALS, s + i] = fv[_SCRATCH, i]
     for i in range(s + 1, e):
-        v = vals[i]
+        v = fv[_VALS, i]
         j = i - 1
-        while j >= s and vals[j] > v:
-            vals[j + 1] = vals[j]
+        while j >= s and fv[_VALS, j] > v:
+            fv[_VALS, j + 1] = fv[_VALS, j]
             j -= 1
-        vals[j + 1] = v
+        fv[_VALS, j + 1] = v
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _value_at(vals, start, done, stamp, n_buckets, counts, scratch, p):  # pragma: no cover - compiled
-    """``np.sort(row)[p]``: the bucket holding p sorted (once a row: ``done[b] == stamp``), its value at p."""
-    b = _bucket_at(start, n_buckets, p)
-    if done[b] != stamp and b < n_buckets:  # the NaN bucket needs no order
-        done[b] = stamp
-        _sort_span(vals, start[b], start[b + 1], counts, scratch)
-    return vals[p]
+def _value_at(fv, tab, stamp, n_buckets, p):  # pragma: no cover - compiled
+    """``np.sort(row)[p]``: the bucket holding p sorted (once a row: ``tab[_DONE, b] == stamp``), its value at p."""
+    b = _bucket_at(tab, n_buckets, p)
+    if tab[_DONE, b] != stamp and b < n_buckets:  # the NaN bucket needs no order
+        tab[_DONE, b] = stamp
+        _sort_span(fv, tab, tab[_START, b], tab[_START, b + 1])
+    return fv[_VALS, p]
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _count_below(vals, start, n_buckets, origin, scale, t, right):  # pragma: no cover - compiled
+def _count_below(fv, tab, n_buckets, origin, scale, t, right):  # pragma: no cover - compiled
     """``np.searchsorted(np.sort(row), t, side="right" if right else "left")`` (NaN sorting last)."""
-    n_real = start[n_buckets]
+    n_real = tab[_START, n_buckets]
     if t != t:  # NaN sorts after every number, among the NaN
-        return start[n_buckets + 1] if right else n_real
+        return tab[_START, n_buckets + 1] if right else n_real
     b = _bucket_of(t, origin, scale, np.float64(n_buckets - 1))
-    c = start[b]
-    for i in range(start[b], start[b + 1]):
-        v = vals[i]
+    c = tab[_START, b]
+    for i in range(tab[_START, b], tab[_START, b + 1]):
+        v = fv[_VALS, i]
         if v < t or (right and v == t):
             c += 1
     return c
@@ -175,13 +182,11 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
     half = np.float32(0.5)
     i84, i16, i98 = int(P84 * (n - 1) + 0.5), int(P16 * (n - 1) + 0.5), int(P98 * (n - 1) + 0.5)
     edge = n // 100
-    start = np.empty(nb + 2, np.int32)
+    tab = np.empty((3, n + 2), np.int32)
+    tab[_DONE, :] = -1
+    fv = np.empty((2, n), np.float32)
     fill = np.empty(nb + 2, np.int32)
-    done = np.full(nb + 1, -1, np.int64)
     bucket = np.empty(n, np.int32)
-    vals = np.empty(n, np.float32)
-    counts = np.empty(n + 1, np.int32)
-    scratch = np.empty(n, np.float32)
     for k in range(m):
         row = rows[k]
         lo, hi = np.float32(np.inf), np.float32(-np.inf)
@@ -194,31 +199,31 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
         span = np.float64(hi) - np.float64(lo)
         origin = np.float64(lo) if lo <= hi else 0.0
         scale = (nb - 1) / span if 0.0 < span < np.inf else 0.0  # else one bucket: constant, ±inf or all NaN
-        _scatter(row, origin, scale, nb, has_nan, start, bucket, vals, fill)
-        n_real = start[nb]
+        _scatter(row, origin, scale, nb, has_nan, tab, bucket, fv, fill)
+        n_real = tab[_START, nb]
         if scale > 0.0 and n_real == n:
-            b0, b1 = _bucket_at(start, nb, edge), _bucket_at(start, nb, n - 1 - edge)
+            b0, b1 = _bucket_at(tab, nb, edge), _bucket_at(tab, nb, n - 1 - edge)
             if 4 * (b1 - b0 + 1) < nb:  # outliers stretch the range: bucket the central values again
                 new_origin = origin + b0 / scale
                 scale = (nb - 1) / ((b1 + 1 - b0) / scale)
                 origin = new_origin
-                _scatter(row, origin, scale, nb, has_nan, start, bucket, vals, fill)
-        # _value_at(..., p) inlined (a call would count references to its arrays); done[b] == k: b sorted
-        med = _value_at(vals, start, done, k, nb, counts, scratch, n // 2)
-        v84 = _value_at(vals, start, done, k, nb, counts, scratch, i84)
-        spread = half * (v84 - _value_at(vals, start, done, k, nb, counts, scratch, i16))
+                _scatter(row, origin, scale, nb, has_nan, tab, bucket, fv, fill)
+        # tab[_DONE, b] == k: bucket b sorted in this row
+        med = _value_at(fv, tab, k, nb, n // 2)
+        v84 = _value_at(fv, tab, k, nb, i84)
+        spread = half * (v84 - _value_at(fv, tab, k, nb, i16))
         if not spread > 0:  # more than 68 % equal values (clipped or quantised): use the upper side
-            spread = _value_at(vals, start, done, k, nb, counts, scratch, i98) - med
-        n_lo = _count_below(vals, start, nb, origin, scale, med - clip * spread, False)
-        n_keep = max(_count_below(vals, start, nb, origin, scale, med + clip * spread, True) - n_lo, 1)
-        lev = _value_at(vals, start, done, k, nb, counts, scratch, min(n_lo + n_keep // 2, n - 1))
+            spread = _value_at(fv, tab, k, nb, i98) - med
+        n_lo = _count_below(fv, tab, nb, origin, scale, med - clip * spread, False)
+        n_keep = max(_count_below(fv, tab, nb, origin, scale, med + clip * spread, True) - n_lo, 1)
+        lev = _value_at(fv, tab, k, nb, min(n_lo + n_keep // 2, n - 1))
         p_hi = min(max(n_lo + round(P84 * (n_keep - 1)), 0), n - 1)
         p_lo = min(max(n_lo + round(P16 * (n_keep - 1)), 0), n - 1)
-        hi_v = _value_at(vals, start, done, k, nb, counts, scratch, p_hi)
-        central = half * (hi_v - _value_at(vals, start, done, k, nb, counts, scratch, p_lo))
-        n_tail = max(_count_below(vals, start, nb, origin, scale, lev + tail * max(central, spread), True), 1)
+        hi_v = _value_at(fv, tab, k, nb, p_hi)
+        central = half * (hi_v - _value_at(fv, tab, k, nb, p_lo))
+        n_tail = max(_count_below(fv, tab, nb, origin, scale, lev + tail * max(central, spread), True), 1)
         p_up = min(max(round(P98 * (n_tail - 1)), 0), n - 1)
-        upper = half * (_value_at(vals, start, done, k, nb, counts, scratch, p_up) - lev)
+        upper = half * (_value_at(fv, tab, k, nb, p_up) - lev)
         level[k] = lev
         noise[k] = max(central, upper)
     return level, noise

@@ -176,22 +176,21 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _segment3(img, y, a, b, div, col, out_row):  # pragma: no cover - compiled
-    """:func:`box_mean_segment` for the 3×3 box (r = 1) written into ``out_row[a:b]``, without array views:
-    the same additions in the same order (the columns top to bottom into ``col``, then left to right; the
-    column beyond a border is the border's, ``BORDER_REFLECT``) and the same quotient (:func:`_div`)."""
+def _segment3(img, y, a, b, div, col, out):  # pragma: no cover - compiled
+    """:func:`box_mean_segment` for the 3×3 box (r = 1) written into ``out[y, a:b]``, without array views (a
+    view counts a reference, an atomic add, per segment): the same additions in the same order (the columns
+    top to bottom into ``col``, then left to right; the column beyond a border is the border's,
+    ``BORDER_REFLECT``) and the same quotient (:func:`_div`)."""
     h, w = img.shape
-    top = img[_reflect(y - 1, h)]
-    mid = img[y]
-    bot = img[_reflect(y + 1, h)]
+    yt, yb = _reflect(y - 1, h), _reflect(y + 1, h)
     n = b - a + 2
     lo, hi = max(a - 1, 0), min(b + 1, w)
     k0 = lo - (a - 1)
     for x in range(lo, hi):
         k = x - lo + k0
-        col[k] = top[x]
-        col[k] += mid[x]
-        col[k] += bot[x]
+        col[k] = img[yt, x]
+        col[k] += img[y, x]
+        col[k] += img[yb, x]
     if a == 0:
         col[0] = col[1]
     if b == w:
@@ -202,13 +201,13 @@ def _segment3(img, y, a, b, div, col, out_row):  # pragma: no cover - compiled
             s = col[k]
             s += col[k + 1]
             s += col[k + 2]
-            out_row[a + k] = s * inv
+            out[y, a + k] = s * inv
     else:
         for k in range(b - a):
             s = col[k]
             s += col[k + 1]
             s += col[k + 2]
-            out_row[a + k] = s / div
+            out[y, a + k] = s / div
 
 
 #: spans on a row closer than this (px) are computed as one segment (a segment costs about as much as
@@ -250,7 +249,7 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
                 b = max(b, hi[i])
                 i += 1
             if r == 1:
-                _segment3(img, y, a, b, div, col, out[y])
+                _segment3(img, y, a, b, div, col, out)
             else:
                 box_mean_segment(img, y, a, b, r, div, col, acc, out[y, a:])
 

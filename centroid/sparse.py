@@ -157,9 +157,9 @@ def _box_crossings_rows_kernel(
 @njit(cache=True, nogil=True)
 def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, col_add, corner):  # pragma: no cover
     """:func:`_box_crossings_rows_kernel` for the 3×3 box (r = 1) with the row's column sums in one loop and its
-    horizontal sum, mean, threshold and count in another: the same additions in the same order (columns top
-    to bottom into ``col``, then left to right), the same quotient and threshold arithmetic, so the same
-    crossings."""
+    horizontal sum, mean, threshold and whether any pixel crosses in another: the same additions in the same
+    order (columns top to bottom into ``col``, then left to right), the same quotient and threshold
+    arithmetic, so the same crossings."""
     h, w = img.shape
     thr = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
@@ -182,7 +182,7 @@ def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, co
         c0 = b0[y]
         c1 = b1[y]
         ra = row_add[y]
-        c = 0
+        hit = False  # a flag, not a count: an int64 count keeps the loop to four lanes
         for x in range(w):
             s = col[x]
             s += col[x + 1]
@@ -191,13 +191,13 @@ def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, co
             t = (r0[x] * c0 + r1[x] * c1 + ra) + col_add[x]
             mean[x] = m
             thr[x] = t
-            c += m > t
+            hit |= m > t
         if y < 1 or y >= h - 1:  # the corner terms of the border rows (_threshold_row)
             thr[0] += corner[0, 0]
             thr[w - 1] += corner[0, 0]
             ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
-        elif c:
-            ys, xs, n = _append_counted(y, mean, thr, ys, xs, n, c)
+        elif hit:
+            ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
     return ys[:n].copy(), xs[:n].copy()
 
 

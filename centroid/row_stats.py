@@ -28,6 +28,7 @@ P16 = 0.158655  #: the 15.87 % point (−1σ of a Gaussian)
 P84 = 0.841345  #: the 84.13 % point (+1σ)
 P98 = 0.977250  #: the 97.72 % point (+2σ)
 _SPREAD_MIN = 8  #: a bucket of more values is spread over sub-buckets before its insertion sort
+_RADIX_MIN = 64  #: a bucket of more values is radix-sorted (bunched values pile up in a spread's sub-buckets)
 
 
 def robust_level_noise_rows(rows: np.ndarray, clip_sigma: float, tail_clip_sigma: float):
@@ -53,8 +54,10 @@ def _bucket_of(v, origin, scale, top):  # pragma: no cover - compiled
 
 # The work arrays of a row are two tables, not seven arrays: the helpers are inlined, and each array an
 # inlined helper receives still counts a reference (an atomic add and its release) per call.
-_START, _DONE, _COUNTS = 0, 1, 2  #: rows of the int32 table (n + 2 columns): bucket offsets, sorted stamps, sub-counts
-_VALS, _SCRATCH = 0, 1  #: rows of the float32 table (n columns): the bucketed row, scratch of a spread
+#: rows of the int32 table (max(n + 2, 257) columns): bucket offsets, sorted stamps, sub-counts (or radix keys),
+#: radix digit counts
+_START, _DONE, _COUNTS, _DIGITS = 0, 1, 2, 3
+_VALS, _SCRATCH = 0, 1  #: rows of the float32 table (n columns): the bucketed row, scratch of a spread (or keys)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -102,6 +105,47 @@ def _bucket_at(tab, n_buckets, p):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _radix_sort(fv, tab, s, e):  # pragma: no cover - compiled
+    """Sort ``fv[_VALS, s:e]`` (no NaN) in place: LSD radix on 8-bit digits of order-preserving keys of the
+    float32 bits (sign bit flipped for positives, every bit for negatives), skipping the digits all keys
+    share (a bucket's values share their high bits). -0.0 sorts before +0.0 (a comparison sort leaves equal
+    values in either order). Keys in ``tab[_COUNTS]`` and ``fv[_SCRATCH]`` (viewed as uint32), digit counts in
+    ``tab[_DIGITS]``."""
+    m = e - s
+    bits = fv[_VALS, s:e].view(np.uint32)
+    keys = tab[_COUNTS, :m].view(np.uint32)
+    other = fv[_SCRATCH, :m].view(np.uint32)
+    counts = tab[_DIGITS]
+    all_ones = np.uint32(0xFFFFFFFF)
+    sign = np.uint32(0x80000000)
+    same, seen = all_ones, np.uint32(0)
+    for i in range(m):
+        u = bits[i]
+        k = (u ^ all_ones) if u >> 31 else (u | sign)
+        keys[i] = k
+        same &= k
+        seen |= k
+    differ = same ^ seen
+    for shift in range(0, 32, 8):
+        if (differ >> shift) & 0xFF == 0:
+            continue
+        for d in range(257):
+            counts[d] = 0
+        for i in range(m):
+            counts[((keys[i] >> shift) & 0xFF) + 1] += 1
+        for d in range(256):
+            counts[d + 1] += counts[d]
+        for i in range(m):
+            digit = (keys[i] >> shift) & 0xFF
+            other[counts[digit]] = keys[i]
+            counts[digit] += 1
+        keys, other = other, keys
+    for i in range(m):
+        k = keys[i]
+        bits[i] = (k ^ sign) if k >> 31 else (k ^ all_ones)
+
+
+@njit(cache=True, nogil=True)
 def _sort_span(fv, tab, s, e):  # pragma: no cover - compiled
     """Sort ``fv[_VALS, s:e]`` (no NaN) in place.
 
@@ -109,7 +153,8 @@ def _sort_span(fv, tab, s, e):  # pragma: no cover - compiled
     ``_SPREAD_MIN`` values of a finite span: spread first over as many sub-buckets by value (one counting
     pass into ``tab[_COUNTS]`` and a scatter through ``fv[_SCRATCH]``; a bucket's values are often bunched,
     e.g. integer pixels minus a smooth level), which leaves them nearly sorted for the insertion sort that
-    ends every case.
+    ends the case; more than ``_RADIX_MIN`` values are radix-sorted (:func:`_radix_sort`: bunches in a
+    spread's sub-buckets make the insertion sort quadratic, ~3× the radix sort's time at 170 values).
     """
     lo, hi = fv[_VALS, s], fv[_VALS, s]
     for i in range(s + 1, e):
@@ -123,6 +168,9 @@ def _sort_span(fv, tab, s, e):  # pragma: no cover - compiled
     if m > _SPREAD_MIN:
         if not span < np.inf:
             fv[_VALS, s:e].sort()
+            return
+        if m > _RADIX_MIN:
+            _radix_sort(fv, tab, s, e)
             return
         sub = (m - 1) / span
         top = np.float64(m - 1)
@@ -182,7 +230,7 @@ def _level_noise_kernel(rows, clip, tail):  # pragma: no cover - compiled
     half = np.float32(0.5)
     i84, i16, i98 = int(P84 * (n - 1) + 0.5), int(P16 * (n - 1) + 0.5), int(P98 * (n - 1) + 0.5)
     edge = n // 100
-    tab = np.empty((3, n + 2), np.int32)
+    tab = np.empty((4, max(n + 2, 257)), np.int32)
     tab[_DONE, :] = -1
     fv = np.empty((2, n), np.float32)
     fill = np.empty(nb + 2, np.int32)

@@ -40,6 +40,12 @@ def _rows(kind, rng):
         a = (np.round(rng.normal(900, 12, (m, n))) / np.float32(9)).astype(np.float32)
     elif kind == "comb":  # integer pixels minus a smooth level: values bunched near integers
         a = (np.round(rng.normal(100, 3, (m, n))) - np.linspace(99.2, 99.9, n)).astype(np.float32)
+    elif kind == "bunched":  # 8-bit residuals (ninths minus a smooth level) under stars: one bucket of ~n values
+        a = (np.round(rng.normal(0.3, 0.6, (m, n))).clip(0) / np.float32(9) - np.linspace(0.10, 0.12, n)).astype(
+            np.float32
+        )
+        a[rng.random(a.shape) < 0.02] += np.float32(rng.uniform(1, 50))
+        a[rng.random(a.shape) < 0.05] *= np.float32(-1)  # both signs in a bucket (the radix sort's keys)
     elif kind == "stars":  # a few values far above the rest stretch the range
         a[rng.random(a.shape) < 0.03] += np.float32(rng.uniform(1e2, 1e6))
         a[rng.random(a.shape) < 0.01] -= np.float32(1e5)
@@ -62,7 +68,20 @@ def _rows(kind, rng):
 
 @pytest.mark.parametrize(
     "kind",
-    ["normal", "quantised", "box_means", "comb", "stars", "infinities", "zeros", "nan", "constant", "wide", "huge"],
+    [
+        "normal",
+        "quantised",
+        "box_means",
+        "comb",
+        "bunched",
+        "stars",
+        "infinities",
+        "zeros",
+        "nan",
+        "constant",
+        "wide",
+        "huge",
+    ],
 )
 def test_statistics_are_those_of_the_sorted_rows(kind):
     rng = np.random.default_rng([ord(c) for c in kind])
@@ -90,6 +109,31 @@ def test_background_cells_with_a_star():
     # a non-contiguous float64 view gives the same (converted, not modified)
     wide = np.asarray(cells, np.float64)[:, :, ::-1]
     assert np.array_equal(robust_level_noise(wide)[1], noise)
+
+
+def test_radix_sort_of_a_bucket_is_numpy_sort():
+    """The radix sort of a bucket (more than _RADIX_MIN values) against np.sort: both signs, subnormals, values
+    sharing their high bits (the digits it skips) and ones that share none."""
+    from startrack.centroid.row_stats import _DIGITS, _RADIX_MIN, _VALS, _radix_sort
+
+    rng = np.random.default_rng(11)
+    n = 300
+    cases = [
+        rng.normal(0.05, 0.01, n),  # one narrow band: high bits shared
+        rng.normal(0, 1, n),  # both signs
+        rng.standard_normal(n) * 10.0 ** rng.uniform(-44, 38, n),  # every exponent, subnormals
+        np.round(rng.normal(0, 2, n)) / 9 - 0.1,  # ties in bunches
+    ]
+    for vals in cases:
+        vals = vals.astype(np.float32)
+        s, e = 17, 17 + _RADIX_MIN + 100
+        fv = np.zeros((2, n), np.float32)
+        fv[_VALS] = vals
+        tab = np.zeros((_DIGITS + 1, max(n + 2, 257)), np.int32)
+        _radix_sort(fv, tab, s, e)
+        want = vals.copy()
+        want[s:e] = np.sort(vals[s:e])
+        assert np.array_equal(fv[_VALS].view(np.uint32), want.view(np.uint32))  # the bits: no ±0 here
 
 
 def test_bad_input_is_refused():

@@ -175,55 +175,15 @@ def _box_means_grid(img, r, div, iy, ix, col, acc):  # pragma: no cover - compil
     return out
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _segment3(img, y, a, b, div, col, out):  # pragma: no cover - compiled
-    """:func:`box_mean_segment` for the 3×3 box (r = 1) written into ``out[y, a:b]``, without array views (a
-    view counts a reference, an atomic add, per segment): the same additions in the same order (the columns
-    top to bottom into ``col``, then left to right; the column beyond a border is the border's,
-    ``BORDER_REFLECT``) and the same quotient (:func:`_div`)."""
-    h, w = img.shape
-    yt, yb = _reflect(y - 1, h), _reflect(y + 1, h)
-    n = b - a + 2
-    lo, hi = max(a - 1, 0), min(b + 1, w)
-    k0 = lo - (a - 1)
-    for x in range(lo, hi):
-        k = x - lo + k0
-        col[k] = img[yt, x]
-        col[k] += img[y, x]
-        col[k] += img[yb, x]
-    if a == 0:
-        col[0] = col[1]
-    if b == w:
-        col[n - 1] = col[n - 2]
-    if div < 0:
-        inv = -div
-        for k in range(b - a):
-            s = col[k]
-            s += col[k + 1]
-            s += col[k + 2]
-            out[y, a + k] = s * inv
-    else:
-        for k in range(b - a):
-            s = col[k]
-            s += col[k + 1]
-            s += col[k + 2]
-            out[y, a + k] = s / div
-
-
 #: spans on a row closer than this (px) are computed as one segment (a segment costs about as much as
 #: the box means of ~50 px computed in passing)
 _SPAN_GAP_PX = 16
 
 
 @njit(cache=True, nogil=True)
-def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
-    """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``.
-
-    Row by row over the union of the rectangles' spans on that row (a mean does not depend on the segment it
-    is computed in): the spans are bucketed by row in the order of their left ends (one sort of the
-    rectangles), then merged left to right, across gaps below ``_SPAN_GAP_PX``.
-    """
-    h, w = img.shape
+def _row_spans(h, x_lo, y_lo, x_hi, y_hi):  # pragma: no cover - compiled
+    """The rectangles' spans bucketed by row, in the order of their left ends: ``(start, end, lo, hi)``, row
+    y's spans ``[lo[i], hi[i])`` for ``start[y] <= i < end[y]``."""
     start = np.zeros(h + 1, np.int64)
     for k in range(x_lo.size):
         if x_hi[k] > x_lo[k]:
@@ -240,6 +200,24 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
                 lo[pos[y]] = x_lo[k]
                 hi[pos[y]] = x_hi[k]
                 pos[y] += 1
+    return start, pos, lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # pragma: no cover - compiled
+    """Write the box means into ``out`` (H, W) float32 inside the rectangles ``[y_lo, y_hi) × [x_lo, x_hi)``.
+
+    Row by row over the union of the rectangles' spans on that row (a mean does not depend on the segment it
+    is computed in): the spans are bucketed by row in the order of their left ends (one sort of the
+    rectangles), then merged left to right, across gaps below ``_SPAN_GAP_PX``. A 3×3 segment (r = 1) is
+    :func:`box_mean_segment`'s arithmetic written out in the loop, without array views or a helper's call:
+    each array a view makes or a helper (even an inlined one) receives counts a reference, an atomic add,
+    per segment, which took half of this function's time on granasat's frames (~1000 rectangles). The same
+    additions in the same order (the columns top to bottom into ``col``, then left to right; the column
+    beyond a border is the border's, ``BORDER_REFLECT``) and the same quotient (:func:`_div`).
+    """
+    h, w = img.shape
+    start, pos, lo, hi = _row_spans(h, x_lo, y_lo, x_hi, y_hi)
     for y in range(h):
         i, end = start[y], pos[y]
         while i < end:
@@ -248,8 +226,33 @@ def _fill_box_means(img, r, div, out, x_lo, y_lo, x_hi, y_hi, col, acc):  # prag
             while i < end and lo[i] <= b + _SPAN_GAP_PX:
                 b = max(b, hi[i])
                 i += 1
-            if r == 1:
-                _segment3(img, y, a, b, div, col, out)
+            if r == 1:  # box_mean_segment's arithmetic for the 3×3 box, written out here (see the docstring)
+                yt, yb = _reflect(y - 1, h), _reflect(y + 1, h)
+                n = b - a + 2
+                c_lo, c_hi = max(a - 1, 0), min(b + 1, w)
+                k0 = c_lo - (a - 1)
+                for x in range(c_lo, c_hi):
+                    k = x - c_lo + k0
+                    col[k] = img[yt, x]
+                    col[k] += img[y, x]
+                    col[k] += img[yb, x]
+                if a == 0:
+                    col[0] = col[1]
+                if b == w:
+                    col[n - 1] = col[n - 2]
+                if div < 0:
+                    inv = -div
+                    for k in range(b - a):
+                        s = col[k]
+                        s += col[k + 1]
+                        s += col[k + 2]
+                        out[y, a + k] = s * inv
+                else:
+                    for k in range(b - a):
+                        s = col[k]
+                        s += col[k + 1]
+                        s += col[k + 2]
+                        out[y, a + k] = s / div
             else:
                 box_mean_segment(img, y, a, b, r, div, col, acc, out[y, a:])
 
@@ -310,8 +313,9 @@ def integer_on_grid(img: np.ndarray, step_y: int, step_x: int) -> bool:
 
 @njit(cache=True, nogil=True, inline="always")
 def _box3_at(img, y, ix, div, col, out, raw):  # pragma: no cover - compiled
-    """``out[j]`` = the 3×3 box mean of row ``y`` at column ``ix[j]`` (the arithmetic of :func:`_segment3`,
-    the columns summed over the whole row, the means only at ``ix``), ``raw[j]`` = the pixel there."""
+    """``out[j]`` = the 3×3 box mean of row ``y`` at column ``ix[j]`` (the arithmetic of
+    :func:`_fill_box_means`' 3×3 segments, the columns summed over the whole row, the means only at ``ix``),
+    ``raw[j]`` = the pixel there."""
     h, w = img.shape
     top = img[_reflect(y - 1, h)]
     mid = img[y]

@@ -113,7 +113,8 @@ def test_background_cells_with_a_star():
 
 def test_radix_sort_of_a_bucket_is_numpy_sort():
     """The radix sort of a bucket (more than _RADIX_MIN values) against np.sort: both signs, subnormals, values
-    sharing their high bits (the digits it skips) and ones that share none."""
+    sharing their high bits (the digits it skips) and ones that share none. Its Python source (the compiled
+    one runs inside the row statistics: the bunched rows above)."""
     from startrack.centroid.row_stats import _DIGITS, _RADIX_MIN, _VALS, _radix_sort
 
     rng = np.random.default_rng(11)
@@ -130,7 +131,7 @@ def test_radix_sort_of_a_bucket_is_numpy_sort():
         fv = np.zeros((2, n), np.float32)
         fv[_VALS] = vals
         tab = np.zeros((_DIGITS + 1, max(n + 2, 257)), np.int32)
-        _radix_sort(fv, tab, s, e)
+        _radix_sort.py_func(fv, tab, s, e)
         want = vals.copy()
         want[s:e] = np.sort(vals[s:e])
         assert np.array_equal(fv[_VALS].view(np.uint32), want.view(np.uint32))  # the bits: no ±0 here

@@ -13,9 +13,9 @@ a bucketed row instead of a sorted one. A row's values go to ``n`` buckets by a 
 The map is first the row's [min, max]; a row whose 1 %-99 % positions share fewer than a quarter of the
 buckets (a star or a hot pixel stretches the range) is bucketed again over that central range, the
 values beyond it clamped into the end buckets. NaN values sort last (as ``np.sort`` puts them), ±inf
-and a constant row fall in one bucket. On a CPU without AVX-512 this takes ~1.6 µs (level rows: box means,
-few distinct values) to ~2.4 µs (residual rows) a 256-value row, where the radix sort the statistics were
-read from before took ~3-3.5 µs and numpy's row sort ~8-9 µs.
+and a constant row fall in one bucket. This takes ~1.5-1.8 µs a 256-value row of the real sets (3.3 µs for
+feb16's residual rows, whose values bunch), where a radix sort of the whole rows took ~3-3.5 µs and numpy's
+row sort ~8-9 µs.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
 """The improved chain: per-triangle tolerances, verified NDSIA hypotheses, in-frame camera fit."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -368,7 +370,10 @@ def test_robust_bad_input(solver):
 @pytest.mark.parametrize("kind", ["frame", "noise", "ties"])
 def test_compiled_ranking_equals_the_numpy_steps(solver, kind):
     """The kernel triangles' compiled ranking (robust_kernels._kernel_triangle_terms) gives the numpy steps'
-    sorted angles, vertex orders, tolerances and ranks to the bit (an eps callable without ``terms`` takes them)."""
+    vertex orders and ranks exactly, and their sorted angles and tolerances to the bit where numpy's
+    ``arctan2`` is libm's (an eps callable without ``terms`` takes the numpy steps). On a CPU with AVX-512
+    numpy's ``arctan2`` is a SIMD one that differs from libm's (the kernels') in the last bit: there the
+    angles and tolerances agree within 2 ulp (docs/architecture.md, triangle_kernels)."""
     from startrack.identify.robust import _kernel_triangles
 
     db = solver.nd_db
@@ -382,7 +387,13 @@ def test_compiled_ranking_equals_the_numpy_steps(solver, kind):
     eps = propagated_epsilon(10.0, 0.03, 15.0 / NOM.focal_length_px)
     fast = _kernel_triangles(v, db, eps, 16, 300_000, 400)
     slow = _kernel_triangles(v, db, lambda b, a: eps(b, a), 16, 300_000, 400)
+    x = np.linspace(-1.0, 1.0, 4001)
+    libm_arctan2 = all(float(a) == math.atan2(float(b), 0.3) for a, b in zip(np.arctan2(x, 0.3), x))
     for name in ("rank", "triple_obs", "a_sorted", "eps"):
-        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
-        assert getattr(fast, name).dtype == getattr(slow, name).dtype
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        if name in ("rank", "triple_obs") or libm_arctan2:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_array_max_ulp(a, b, maxulp=2)
     assert fast.rank.size > 0

@@ -192,11 +192,11 @@ def _box3_crossings_rows_kernel(img, div, col, rows, i0, i1, b0, b1, row_add, co
             mean[x] = m
             thr[x] = t
             hit |= m > t
-        if y < 1 or y >= h - 1:  # the corner terms of the border rows (_threshold_row)
+        border = y < 1 or y >= h - 1
+        if border:  # the corner terms of the border rows (_threshold_row), added after the flag: re-tested
             thr[0] += corner[0, 0]
             thr[w - 1] += corner[0, 0]
-            ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
-        elif hit:
+        if border or hit:
             ys, xs, n = _append_crossings(y, mean, thr, ys, xs, n)
     return ys[:n].copy(), xs[:n].copy()
 

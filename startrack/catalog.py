@@ -28,7 +28,7 @@ from startrack.io_util import atomic_write_npz, cache_dir, notice
 CACHE_VERSION = 2
 #: the format of a cut catalogue's cache file (``catalog-KEY.npz``: :func:`load_catalog`'s arrays); part of
 #: the file's key: raise it when the cut or :func:`propagate_proper_motion` changes what they compute
-CUT_CACHE_VERSION = 1
+CUT_CACHE_VERSION = 2  # 2: vectors_to_radec on contiguous components (the same bits every run)
 HIP2_EPOCH_JYEAR = 1991.25
 #: HIP numbers below this are looked up in a table (``Catalog._hip_table``; Hipparcos ends at 120,404)
 HIP_TABLE_MAX = 1 << 21

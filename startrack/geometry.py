@@ -86,7 +86,10 @@ def vectors_to_radec(v) -> tuple[np.ndarray, np.ndarray]:
     ``v`` does not matter. RA of a pole is 0.
     """
     v = _vectors(v, "v")
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    # Contiguous copies, not strided views: numpy's SIMD arctan2 (SVML, on AVX-512 CPUs) falls back to libm's,
+    # which differs in the last bit, when a strided operand's span reaches into the output's memory; a fresh
+    # output can land there, so the result would hang on the heap's layout (docs/architecture.md).
+    x, y, z = (v[..., k].copy() for k in range(3))  # (a 0-d copy stays 0-d)
     ra = np.mod(np.arctan2(y, x), TWO_PI)
     ra = np.where(ra >= TWO_PI, 0.0, ra)  # a tiny negative angle rounds to 2π
     return ra, np.arctan2(z, np.hypot(x, y))

@@ -91,6 +91,32 @@ def test_radec_round_trip_and_known_directions():
     assert ra3[3] == 0.0  # a tiny negative angle must not round to 2π
 
 
+def test_radec_does_not_hang_on_where_numpy_puts_its_outputs(monkeypatch):
+    """numpy's SIMD arctan2 (SVML, on AVX-512 CPUs) falls back to libm's, last-bit different, when an operand's
+    span (start + stride × length) reaches the output's memory: a strided view's span ends past its last element,
+    where a fresh output may be allocated. Here every output that can land right after an operand's span does, as
+    the heap sometimes places it; the answer must keep its bits (the catalogue cache is compared to the bit). On a
+    CPU without SVML both paths are libm's and the test holds either way."""
+    rng = np.random.default_rng(8)
+    n = 2617
+    heap = np.zeros(8 * n)  # v, then room where the outputs land
+    v = heap[: 3 * n].reshape(n, 3)
+    v[:] = rng.normal(size=(n, 3))
+    want_ra, want_dec = g.vectors_to_radec(v.copy())
+    arctan2 = np.arctan2
+
+    def adjacent_arctan2(a, b):
+        end = max(x.ctypes.data + x.strides[0] * x.size for x in (a, b))
+        at = (end - heap.ctypes.data) // heap.itemsize
+        if 0 < at <= heap.size - a.size and np.shares_memory(heap, a):  # an operand is a view into v
+            return arctan2(a, b, out=heap[at : at + a.size])
+        return arctan2(a, b)
+
+    monkeypatch.setattr(np, "arctan2", adjacent_arctan2)
+    ra, dec = g.vectors_to_radec(v)
+    assert ra.tobytes() == want_ra.tobytes() and dec.tobytes() == want_dec.tobytes()
+
+
 def test_dec_near_the_pole_survives_the_round_trip():
     dec = np.pi / 2 - np.array([1e-12, 1e-10, 1e-7])
     _, dec2 = g.vectors_to_radec(g.radec_to_vectors(0.3, dec))
@@ -101,6 +127,10 @@ def test_dec_near_the_pole_survives_the_round_trip():
 def test_radec_broadcasts():
     v = g.radec_to_vectors(np.zeros((2, 1)), np.linspace(-1, 1, 5))
     assert v.shape == (2, 5, 3)
+    ra, dec = g.vectors_to_radec(v)
+    assert ra.shape == dec.shape == (2, 5)
+    ra, dec = g.vectors_to_radec(v[0, 0])  # one vector: 0-d angles
+    assert ra.shape == dec.shape == ()
     with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
         g.vectors_to_radec(np.ones((4, 2)))
 

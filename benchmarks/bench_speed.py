@@ -481,6 +481,27 @@ def stage_rows(fs: FrameSet, st: dict) -> list[Row]:
     return rows
 
 
+def carried_camera_row(fs: FrameSet, solver, st: dict) -> Row:
+    """``identify`` with ``--carry-camera`` (each frame tried first with the camera the last answer fitted) on
+    the same frames in the same order (one warm-up frame), beside tetra3rs's solve; no target: the default
+    row above, frames identified independently, holds the verdict."""
+    from startrack.app.solver import Solver, SolverConfig
+
+    carried = Solver(solver.camera, SolverConfig(carry_camera=True), databases=solver.databases)
+    frames = [_ours_frame(carried, p) for p in [fs.images[0], *fs.images]][1:]
+    solved, n_id = _total(frames, "ok"), _total(frames, "n_id")
+    return Row(
+        fs.name,
+        "identify, median, camera carried from frame to frame (`--carry-camera`)",
+        _col(frames, "identify"),
+        _col(st["tetra3rs"], "identify"),
+        _col(st["cedar"], "identify"),
+        work=_stars_work(n_id, _total(st["tetra3rs"], "n_id")),
+        note=f"solved {_cell(solved, 'frames')}/{len(frames)}, {_cell(n_id, 'stars')} stars (default: "
+        f"{_cell(_total(st['ours'], 'ok'), 'frames')}, {_cell(_total(st['ours'], 'n_id'), 'stars')})",
+    )
+
+
 # ---- child processes --------------------------------------------------------------------------------
 #: the tetra3rs user's script: read (cv2), extract, solve every frame; JSON list of {image, status, matches}
 TETRA3RS_SCRIPT = r"""
@@ -756,7 +777,8 @@ def measure_set(
     solver = Solver(Camera.read(fs.camera_path))
     _ = (solver.pyramid_db, solver.nd_db)
     print(f"{fs.name}: {len(fs.images)} frames, nominal FOV {fs.fov_deg:.2f}°", flush=True)
-    rows = stage_rows(fs, run_stages(fs, solver, db, t3))
+    st = run_stages(fs, solver, db, t3)
+    rows = stage_rows(fs, st) + [carried_camera_row(fs, solver, st)]
     try:
         return rows + process_rows(fs, db_path, script, *((1, 0) if quick else (3, 1)))
     except RuntimeError as exc:  # a child that failed: say so in the table and go on with the next set

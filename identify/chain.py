@@ -151,6 +151,24 @@ def refine_with_camera_fit(
     )
 
 
+def _carried_pyramid(v, camera: Camera, carried_fit: CameraFit, db, sigma_arcsec: float, pyramid_kwargs):
+    """Pyramid on the unit vectors ``v`` (of ``camera``) re-read through the camera ``carried_fit`` describes,
+    at most :data:`PYRAMID_PROBE_TRIPLES` triples; an answer is ``"pyramid+carried"`` with that camera fit."""
+    from dataclasses import replace
+
+    from startrack.identify.pyramid import PyramidSearch
+
+    carried = carried_fit.apply_to(camera)
+    search = PyramidSearch(carried.unproject(camera.project(v)), db, sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
+    res = search.run(PYRAMID_PROBE_TRIPLES)
+    res.method = "pyramid+carried"
+    if res.ok:
+        res.camera_fit = replace(carried_fit, second_pass="carried")  # the attitude refers to this camera
+    elif not search.finished:
+        res.reason = f"no answer within {search.t_next} triples"
+    return res
+
+
 def identify_chain(
     vectors_cam,
     *,
@@ -168,6 +186,7 @@ def identify_chain(
     ndsia_kwargs: dict | None = None,
     camera_fitter: Callable | None = None,
     n_sigma: float = 3.0,
+    carried_fit: CameraFit | None = None,
 ) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
@@ -183,6 +202,12 @@ def identify_chain(
     what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
     ``info["chain"]`` lists what was tried, with reasons. ``n_sigma`` sets every
     range search's half width, ε = ``n_sigma`` · ``sigma_arcsec`` (the paper: 3).
+
+    ``carried_fit`` (``method="auto"`` with ``improved``): the camera an earlier frame of the same camera
+    fitted. Pyramid tries it first (the observations re-read through it, at most
+    :data:`PYRAMID_PROBE_TRIPLES` triples) and answers as ``"pyramid+carried"``, its attitude referring to
+    that camera (``camera_fit``); when it fails the chain goes on as without it, and its hypotheses count
+    in ``info["hypotheses_total"]`` (the false-match test's look-elsewhere factor) either way.
     """
     from startrack.identify.ndsia import identify_ndsia
     from startrack.identify.pyramid import PyramidSearch
@@ -197,6 +222,15 @@ def identify_chain(
     pyramid_kwargs = {"n_sigma": n_sigma, **(pyramid_kwargs or {})}
     pyramid_db = _once(pyramid_db)  # the probe, its resumption and the refit's second pass share one look-up
     search = None
+    if carried_fit is not None and method == "auto" and improved:
+        res = _carried_pyramid(v, camera, carried_fit, _get(pyramid_db), sigma_arcsec, pyramid_kwargs)
+        tried.append((res.method, res.status, res.reason))
+        n_hyp += hypotheses_of(res)
+        if res.ok:
+            res.info["chain"] = tried
+            res.info["hypotheses_total"] = n_hyp
+            res.timings_ms["chain_total"] = (time.perf_counter() - t0) * 1e3
+            return res
     if method in ("auto", "pyramid"):
         search = PyramidSearch(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
         # auto with the robust NDSIA: a bounded first attempt (a drifted camera fails Pyramid only after
@@ -206,7 +240,7 @@ def identify_chain(
         if res.ok or method == "pyramid":
             tried.append(("pyramid", res.status, res.reason))
             res.info["chain"] = tried
-            res.info["hypotheses_total"] = hypotheses_of(res)
+            res.info["hypotheses_total"] = n_hyp + hypotheses_of(res)
             return res
         if search.finished:
             tried.append(("pyramid", res.status, res.reason))

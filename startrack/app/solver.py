@@ -75,6 +75,9 @@ class Solver:
         self.match_catalog = self.databases.catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
         self.fov_deg = camera.fov_deg()
         self._pyramid_db = self._nd_db = None  # looked up on first use (the properties below)
+        #: the camera of the last accepted answer that fitted one (``config.carry_camera``: the next frame's
+        #: first Pyramid attempt reads its stars through it); None before
+        self.carried_fit = None
         # 1σ of the camera terms: the searches and the model choice take the stated or the 3 % rules
         # (a camera that drifted after its calibration stays identifiable and its drift detectable);
         # the attitude σ of a held answer takes the camera model's own σ (docs/architecture.md)
@@ -291,6 +294,7 @@ class Solver:
                 n_sigma=self.config.n_sigma,
                 camera_fitter=fit_frame,
                 ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms} if self.config.improved else None),
+                carried_fit=self.carried_fit if self.config.carry_camera else None,
             )
             res.info["sigma_arcsec"] = sigma
             n_trials += int(res.info.get("hypotheses_total", 0))
@@ -315,6 +319,8 @@ class Solver:
             res.hip = np.full(x.size, -1, dtype=np.int64)
             res.R_cam_icrs = None  # a rejected answer has no attitude (its test stays in res.acceptance)
         res.info["hypotheses_total"] = n_trials
+        if self.config.carry_camera and res.ok and res.camera_fit is not None:
+            self.carried_fit = res.camera_fit  # (an answer that held f keeps the last camera carried)
         res.timings_ms["ladder_total"] = (time.perf_counter() - t0) * 1e3
         return res, t_post
 

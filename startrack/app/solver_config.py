@@ -98,6 +98,12 @@ class SolverConfig:
     acceptance : bool
         Apply the false-match test (True for every answer startrack gives; ``startrack
         evaluate`` turns it off only to reproduce the paper's algorithms as specified).
+    carry_camera : bool
+        Frames of one camera, in turn: the camera the last accepted answer fitted (its focal length and
+        principal point) is tried first on the next frame, by Pyramid with the stars re-read through it
+        (:func:`startrack.identify.chain.identify_chain`'s ``carried_fit``; the hypotheses it tries count
+        in the false-match test). A drifted camera then costs NDSIA and the refit on its first frame only.
+        An answer then depends on the frames before it (their order, and which worker had them).
     max_triangles : float
         Cap on the triangle database (memory: ~60 bytes a triangle with its k-vector); the
         magnitude limit of that database is lowered (with a message) to stay under it.
@@ -123,6 +129,7 @@ class SolverConfig:
     obstime_utc: str | None = None
     velocity_kms: tuple | None = None
     image_time: bool = True
+    carry_camera: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:

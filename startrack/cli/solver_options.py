@@ -26,6 +26,7 @@ DEFAULTS = dict(
     obstime_utc=None,
     velocity_kms=None,
     image_time=True,
+    carry_camera=False,
 )
 """The :class:`~startrack.app.solver.SolverConfig` defaults of the options below."""
 _D = SimpleNamespace(**DEFAULTS)
@@ -92,6 +93,14 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)",
     )
+    g.add_argument(
+        "--carry-camera",
+        action="store_true",
+        default=_D.carry_camera,
+        help="frames of one camera: try the camera the last answer fitted first (Pyramid through it), so "
+        "that a drifted camera pays NDSIA and the refit on its first frame only; an answer then depends on "
+        "the frames before it",
+    )
     a = p.add_argument_group("stellar aberration")
     a.add_argument(
         "--obstime",
@@ -144,6 +153,7 @@ def solver_config(args: argparse.Namespace, **overrides):
         obstime_utc=args.obstime,
         velocity_kms=args.velocity_kms,
         image_time=args.image_time,
+        carry_camera=args.carry_camera,
     )
     kw.update(overrides)
     return SolverConfig(**kw)

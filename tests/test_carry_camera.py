@@ -110,3 +110,7 @@ def test_carry_camera_option():
 
     assert solver_config(build_parser().parse_args(["identify", "x.png", "--carry-camera"])).carry_camera
     assert not solver_config(build_parser().parse_args(["identify", "x.png"])).carry_camera
+    # calibrate compares the nominal camera's identifications with the calibrated one's: not offered there
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["calibrate", "DIR", "--carry-camera"])
+    assert not solver_config(build_parser().parse_args(["calibrate", "DIR"])).carry_camera

@@ -85,7 +85,7 @@ def add_parser(sub) -> None:
         help="a centroid list instead of an image: JSON list of {x, y[, flux]} (or the output of "
         "`startrack centroid --json`); repeatable, glob patterns allowed",
     )
-    add_solver_options(p)
+    add_solver_options(p, carry_camera=True)
     add_centroid_tuning(p, "centroiding (as in startrack centroid)")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="print one JSON object per frame (a JSON list, at the end)")

@@ -32,8 +32,10 @@ DEFAULTS = dict(
 _D = SimpleNamespace(**DEFAULTS)
 
 
-def add_solver_options(p: argparse.ArgumentParser) -> None:
-    """Register the identification options on a subcommand's parser."""
+def add_solver_options(p: argparse.ArgumentParser, carry_camera: bool = False) -> None:
+    """Register the identification options on a subcommand's parser (``carry_camera``: with ``--carry-camera``,
+    which only ``identify`` takes: ``calibrate`` compares the nominal camera's identifications with the
+    calibrated one's, which a carried camera would blur)."""
     g = p.add_argument_group("identification")
     g.add_argument(
         "--method",
@@ -93,14 +95,8 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="the paper's NDSIA (one ε = 3σ, unique triangles; no verification or camera refit)",
     )
-    g.add_argument(
-        "--carry-camera",
-        action="store_true",
-        default=_D.carry_camera,
-        help="frames of one camera: try the camera the last answer fitted first (Pyramid through it), so "
-        "that a drifted camera pays NDSIA and the refit on its first frame only; an answer then depends on "
-        "the frames before it",
-    )
+    if carry_camera:
+        _add_carry_camera(g)
     a = p.add_argument_group("stellar aberration")
     a.add_argument(
         "--obstime",
@@ -122,6 +118,18 @@ def add_solver_options(p: argparse.ArgumentParser) -> None:
         action="store_false",
         default=_D.image_time,
         help="do not read the observation time from the images",
+    )
+
+
+def _add_carry_camera(g) -> None:
+    """``--carry-camera`` (``identify`` only: see :func:`add_solver_options`)."""
+    g.add_argument(
+        "--carry-camera",
+        action="store_true",
+        default=_D.carry_camera,
+        help="frames of one camera: try the camera the last answer fitted first (Pyramid through it), so "
+        "that a drifted camera pays NDSIA and the refit on its first frame only; an answer then depends on "
+        "the frames before it",
     )
 
 
@@ -153,7 +161,7 @@ def solver_config(args: argparse.Namespace, **overrides):
         obstime_utc=args.obstime,
         velocity_kms=args.velocity_kms,
         image_time=args.image_time,
-        carry_camera=args.carry_camera,
+        carry_camera=getattr(args, "carry_camera", _D.carry_camera),
     )
     kw.update(overrides)
     return SolverConfig(**kw)

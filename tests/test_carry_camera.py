@@ -62,7 +62,7 @@ def test_a_carried_camera_answers_the_next_frames_of_a_drifted_camera(frames):
             chain = a.info["chain"]
             assert chain[0][0] == "pyramid+carried"
             # the answer's attitude refers to the carried camera it was found through
-            assert a.camera_fit.second_pass in ("carried", "")
+            assert a.camera_fit.second_pass == "carried"
     assert methods[0] == "ndsia-robust+refit"
     assert all(m == "pyramid+carried" for m in methods[1:])
 
@@ -87,10 +87,11 @@ def test_a_carried_camera_that_fails_is_counted_and_the_chain_goes_on(frames):
     a, b = _solve(carried, nominal_frame), _solve(default, nominal_frame)
     assert a.ok and b.ok and a.method == b.method == "pyramid"
     assert np.array_equal(a.hip, b.hip)
-    (first, status, reason), *rest = a.info["chain"]
+    first, status, reason = a.info["chain"][0]
     assert first == "pyramid+carried" and status != "identified" and reason
     assert a.info["hypotheses_total"] > b.info["hypotheses_total"]  # (its unique triangles: 4 here)
-    assert a.acceptance.n_trials == a.info["hypotheses_total"] and a.acceptance.accepted
+    h = a.info["hypotheses_total"]  # (twice that when two camera models are tested: Bonferroni)
+    assert a.acceptance.n_trials in (h, 2 * h) and a.acceptance.accepted
     # the answer fitted the nominal camera's focal length: that camera is carried on
     assert abs(carried.carried_fit.focal_length_px / F_PX - 1) < 2e-3
 

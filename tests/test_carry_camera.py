@@ -115,3 +115,17 @@ def test_carry_camera_option():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["calibrate", "DIR", "--carry-camera"])
     assert not solver_config(build_parser().parse_args(["calibrate", "DIR"])).carry_camera
+
+
+def test_random_point_lists_are_not_identified_through_a_carried_camera(frames):
+    """The false-match rule holds on the carried path: once a camera is carried, random point lists (a
+    frame of false stars) still come back unidentified, the carried attempt tried first on each."""
+    solver = Solver(NOMINAL, SolverConfig(carry_camera=True))
+    assert _solve(solver, frames[0]).ok and solver.carried_fit is not None
+    rng = np.random.default_rng(17)
+    for _ in range(12):
+        n = int(rng.integers(15, 40))
+        x, y = rng.uniform(0, SIZE - 1, n), rng.uniform(0, SIZE - 1, n)
+        ident = solver.identify_centroids(x, y, np.sort(rng.lognormal(0, 1, n))[::-1]).identification
+        assert not ident.ok and np.all(ident.hip < 0)
+        assert ident.info["chain"][0][0] == "pyramid+carried"

@@ -89,7 +89,6 @@ def refine_with_camera_fit(
     Returns a new Identification (``method`` gets a ``+refit`` suffix) or ``ident`` unchanged when the
     fit does not hold.
     """
-    from startrack.identify.pyramid import PyramidSearch
 
     t0 = time.perf_counter()
     v = np.asarray(vectors_cam, float)
@@ -107,10 +106,7 @@ def refine_with_camera_fit(
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
     v2 = cam2.unproject(q)
-    search = PyramidSearch(v2, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **(pyramid_kwargs or {}))
-    second = search.run(REFIT_PYRAMID_TRIPLES)
-    if not search.finished:
-        second.reason = f"no answer within {search.t_next} of {second.info['n_triples_available']} triples"
+    second = _bounded_pyramid(v2, _get(pyramid_db), sigma_arcsec, pyramid_kwargs or {}, REFIT_PYRAMID_TRIPLES)
     out_hip = ident.hip.copy()
     if second.ok and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0]):
         # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out
@@ -151,21 +147,28 @@ def refine_with_camera_fit(
     )
 
 
+def _bounded_pyramid(v, db, sigma_arcsec: float, pyramid_kwargs: dict, max_triples: int) -> Identification:
+    """Pyramid on unit vectors ``v`` re-read through a corrected camera, at most ``max_triples`` triples (the
+    reason of a search stopped there says so)."""
+    from startrack.identify.pyramid import PyramidSearch
+
+    search = PyramidSearch(v, db, sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
+    res = search.run(max_triples)
+    if not search.finished:
+        res.reason = f"no answer within {search.t_next} of {res.info['n_triples_available']} triples"
+    return res
+
+
 def _carried_pyramid(v, camera: Camera, carried_fit: CameraFit, db, sigma_arcsec: float, pyramid_kwargs):
     """Pyramid on the unit vectors ``v`` (of ``camera``) re-read through the camera ``carried_fit`` describes,
     at most :data:`PYRAMID_PROBE_TRIPLES` triples; an answer is ``"pyramid+carried"`` with that camera fit."""
     from dataclasses import replace
 
-    from startrack.identify.pyramid import PyramidSearch
-
-    carried = carried_fit.apply_to(camera)
-    search = PyramidSearch(carried.unproject(camera.project(v)), db, sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
-    res = search.run(PYRAMID_PROBE_TRIPLES)
+    v2 = carried_fit.apply_to(camera).unproject(camera.project(v))
+    res = _bounded_pyramid(v2, db, sigma_arcsec, pyramid_kwargs, PYRAMID_PROBE_TRIPLES)
     res.method = "pyramid+carried"
     if res.ok:
         res.camera_fit = replace(carried_fit, second_pass="carried")  # the attitude refers to this camera
-    elif not search.finished:
-        res.reason = f"no answer within {search.t_next} triples"
     return res
 
 

@@ -31,6 +31,17 @@ from startrack.identify.result import FAILED, CameraFit, Identification
 #: fails only after all of them (4,060 of 30 stars). The rest are tried when NDSIA fails.
 PYRAMID_PROBE_TRIPLES = 160
 
+#: Unique triangles that no reference star confirms after which that first attempt also stops. A camera
+#: whose scale is off matches observed triangles to catalogue ones that the fourth star then refutes:
+#: the failing first attempts on esa_tetra3 (a real camera whose focal length differs from its model's)
+#: count 17-34 of them in 160 triples, spending 2-3 ms of a frame's 6 ms. A camera as believed confirms
+#: the first or second: of ``startrack evaluate``'s 898 first-attempt answers (300 runs per test, vector
+#: level) 886 came with none unconfirmed before them and 12 with one, and none of its 1,506 failing first
+#: attempts counted more than 5 (its results do not change); on the real sets an answer came after at most
+#: 4 (science_cam, 28 triples). Stopping loses no answer: NDSIA comes next, and when it fails Pyramid
+#: resumes where it stopped.
+PYRAMID_PROBE_UNCONFIRMED = 8
+
 #: Triples the refit's second Pyramid pass tries (with the corrected camera) before it gives up and the
 #: NDSIA answer stands. Simulated it ends within 53 triples (``startrack evaluate scenes/paper/``, 300
 #: vector-level runs a test: 1,498 of 1,501 passes answered within 11, the 3 others failed; 30 image-level
@@ -238,8 +249,9 @@ def identify_chain(
         search = PyramidSearch(v, _get(pyramid_db), sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
         # auto with the robust NDSIA: a bounded first attempt (a drifted camera fails Pyramid only after
         # every triple); the rest of the triples are tried after NDSIA, when NDSIA fails
-        probe = PYRAMID_PROBE_TRIPLES if (method == "auto" and improved) else None
-        res = search.run(probe)
+        bounded = method == "auto" and improved
+        probe = PYRAMID_PROBE_TRIPLES if bounded else None
+        res = search.run(probe, PYRAMID_PROBE_UNCONFIRMED if bounded else None)
         if res.ok or method == "pyramid":
             tried.append(("pyramid", res.status, res.reason))
             res.info["chain"] = tried

@@ -78,6 +78,7 @@ from startrack.identify.star_lists import lists_for, new_owner
 from startrack.work_clock import compile_seconds
 
 METHOD = "pyramid"
+_NO_LIMIT = 1 << 62  #: the unconfirmed-triangle cap of a search without one
 
 
 def _check_vectors(vectors_cam) -> np.ndarray:
@@ -388,18 +389,22 @@ class PyramidSearch:
         """True when the search has its final result (an answer, or every triple tried)."""
         return self.result is not None
 
-    def run(self, max_triples: int | None = None) -> Identification:
-        """Try triples until an answer, the end, or ``max_triples`` tried in all (None: no limit).
+    def run(self, max_triples: int | None = None, max_unconfirmed: int | None = None) -> Identification:
+        """Try triples until an answer, the end, ``max_triples`` tried in all, or ``max_unconfirmed`` unique
+        triangles found in all that no reference star confirmed (None: no limit).
 
         Returns the final result once :attr:`finished`; otherwise a failed result whose
         reason says where the search stopped (its ``info`` counts the triples so far).
         """
+        no_ref_cap = _NO_LIMIT if max_unconfirmed is None else int(max_unconfirmed)
+        if no_ref_cap < 1:
+            raise ValueError(f"max_unconfirmed must be >= 1 or None, got {max_unconfirmed!r}")
         if self.result is not None:
             return self.result
         t0 = time.perf_counter()
         n_trip = self.triples.shape[0]
         stop_at = n_trip if max_triples is None else min(n_trip, int(max_triples))
-        accepted = self._search(stop_at, t0)
+        accepted = self._search(stop_at, t0, no_ref_cap)
         t_end = time.perf_counter()
         self.t_total += t_end - t0
         exhausted = accepted or self.t_next >= n_trip or len(self.rejected) >= self.max_rejected or self.budget_hit
@@ -421,13 +426,16 @@ class PyramidSearch:
             reason = _failure_reason(self.rejected, self.budget_hit, self.stats, self.time_budget_ms)
             self.result = Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
             return self.result
-        reason = f"stopped after {self.t_next} of {n_trip} triples (resumable)"
+        n_no_ref = int(self.stats[_S_NO_REF])
+        why = f", {n_no_ref} unique triangles unconfirmed" if n_no_ref >= no_ref_cap else ""
+        reason = f"stopped after {self.t_next} of {n_trip} triples{why} (resumable)"
         return Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
 
-    def _search(self, stop_at: int, t0: float) -> bool:
-        """The chunked search up to triple ``stop_at``; True when a pyramid passed the post-fit checks."""
+    def _search(self, stop_at: int, t0: float, no_ref_cap: int = _NO_LIMIT) -> bool:
+        """The chunked search up to triple ``stop_at``, or until ``no_ref_cap`` unique triangles in all went
+        unconfirmed; True when a pyramid passed the post-fit checks."""
         db, kv = self.db, self.db.kvector
-        while self.t_next < stop_at and len(self.rejected) < self.max_rejected:
+        while self.t_next < stop_at and len(self.rejected) < self.max_rejected and self.stats[_S_NO_REF] < no_ref_cap:
             elapsed_ms = (self.t_total + time.perf_counter() - t0 - (compile_seconds() - self.compile_s0)) * 1e3
             if self.time_budget_ms is not None and elapsed_ms > self.time_budget_ms:
                 self.budget_hit = True
@@ -453,6 +461,7 @@ class PyramidSearch:
                 self.pyr,
                 *self.pair_bounds,
                 *lists_for(self.owner, self.pair_bounds[1], self.pair_bounds[2], db.n_stars),
+                no_ref_cap,
             )
             tf = time.perf_counter()
             self.t_search += tf - ts

@@ -264,9 +264,11 @@ def _pyramid_core(
     filter_bits,
     filter_built,
     list_scratch,
+    max_unconfirmed,
 ):
     """Try triples ``t_begin <= t < t_end`` (indices < ``n_use``); on a confirmed pyramid fill ``rows_out``
-    and return t + 1.
+    and return t + 1. The search also stops, after that triple, once ``stats`` counts ``max_unconfirmed``
+    unique triangles that no reference star confirmed (nothing found: ``pyr[0] = -1``).
 
     Returns the index of the next triple to try; ``pyr`` receives
     ``i, j, k, r, I, J, K, R`` (``pyr[0] = -1`` when nothing was found). ``A``, ``pair_lo``,
@@ -336,6 +338,8 @@ def _pyramid_core(
                 pyr[4 + v] = anchors_cat[v]
             return t + 1
         stats[_S_NO_REF] += 1
+        if stats[_S_NO_REF] >= max_unconfirmed:
+            return t + 1
     return t_end
 
 

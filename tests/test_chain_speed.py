@@ -1,7 +1,8 @@
 """The fast paths of the solve chain give the answers of the plain ones (issue 13).
 
-A Pyramid search stopped and resumed examines the same triples with the same counts and answer as
-one run; the chain's bounded first Pyramid attempt loses no frame that Pyramid or NDSIA identifies;
+A Pyramid search stopped and resumed (after a number of triples, or of unique triangles no reference star
+confirmed) examines the same triples with the same counts and answer as one run; the chain's bounded first
+Pyramid attempt loses no frame that Pyramid or NDSIA identifies;
 the compiled per-triangle tolerance, screen and verification equal their numpy references.
 """
 
@@ -55,6 +56,55 @@ def test_stopped_and_resumed_search_is_one_search(cat, db, df):
                 break
         _same(search.run(), whole)
         assert search.run() is search.run()  # finished: the same result again
+
+
+def test_search_stopped_at_unconfirmed_triangles_resumes_as_one_search(cat, db):
+    """A drifted camera's unique triangles go unconfirmed: a search told to stop at the k-th stops right after
+    it, resumable, and resumed it is the one search; a search that finds its answer first is unaffected."""
+    actual = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024)
+    rng = np.random.default_rng(11)
+    stopped = 0
+    for R in random_attitudes(rng, 8):
+        obs = observe_vectors(cat, R, NOM, actual, 10.0, rng, n_spikes=int(rng.integers(0, 4)))
+        whole = identify_pyramid(obs.vectors_cam, db)
+        search = PyramidSearch(obs.vectors_cam, db)
+        part = search.run(None, max_unconfirmed=2)
+        if not search.finished:
+            stopped += 1
+            assert part.info["unconfirmed_triangles"] == 2
+            assert part.info["triples_tried"] < part.info["n_triples_available"]
+            assert "2 unique triangles unconfirmed (resumable)" in part.reason
+            assert search.run(None, max_unconfirmed=2).info["triples_tried"] == part.info["triples_tried"]
+        else:
+            assert whole.info["unconfirmed_triangles"] <= 2 or whole.ok
+        _same(search.run(), whole)
+    assert stopped >= 3  # the frames exercise the stop
+    with pytest.raises(ValueError, match="max_unconfirmed"):
+        PyramidSearch(obs.vectors_cam, db).run(5, max_unconfirmed=0)
+
+
+def test_chain_first_attempt_stopped_by_unconfirmed_triangles_loses_no_frame(monkeypatch):
+    """The chain's first Pyramid attempt stopped after one unconfirmed unique triangle (the default waits for
+    more) identifies the frames the unstopped attempt identifies, the drifted ones too; the stop shows in
+    the chain's record of what was tried."""
+    import startrack.identify.chain as chain
+    from startrack.app.solver import Solver, SolverConfig
+
+    solver = Solver(NOM, SolverConfig(mag_limit=5.1, sigma_arcsec=10.0))
+    drifted = Camera.pinhole(NOM.focal_length_px * 1.02, 1024, 1024, 511.5 + 10.24, 511.5 - 10.24)
+    rng = np.random.default_rng(3)
+    frames = [
+        observe_vectors(solver.catalog, R, NOM, cam, 10.0, rng, n_spikes=2).vectors_cam
+        for cam in (NOM, drifted)
+        for R in random_attitudes(rng, 5)
+    ]
+    monkeypatch.setattr(chain, "PYRAMID_PROBE_UNCONFIRMED", None)
+    plain = [solver.identify_vectors(v) for v in frames]
+    monkeypatch.setattr(chain, "PYRAMID_PROBE_UNCONFIRMED", 1)
+    early = [solver.identify_vectors(v) for v in frames]
+    assert [r.ok for r in early] == [r.ok for r in plain] and sum(r.ok for r in plain) >= 8
+    reasons = [why for r in early for _, _, why in r.info["chain"] if why]
+    assert any("1 unique triangles unconfirmed" in why for why in reasons)
 
 
 def test_search_with_too_few_stars_is_finished(db):

@@ -158,25 +158,31 @@ def refine_with_camera_fit(
     )
 
 
-def _bounded_pyramid(v, db, sigma_arcsec: float, pyramid_kwargs: dict, max_triples: int) -> Identification:
-    """Pyramid on unit vectors ``v`` re-read through a corrected camera, at most ``max_triples`` triples (the
-    reason of a search stopped there says so)."""
+def _bounded_pyramid(
+    v, db, sigma_arcsec: float, pyramid_kwargs: dict, max_triples: int, max_unconfirmed: int | None = None
+) -> Identification:
+    """Pyramid on unit vectors ``v`` re-read through a corrected camera, at most ``max_triples`` triples and
+    ``max_unconfirmed`` unique triangles no reference star confirmed (the reason of a search stopped there
+    says so)."""
     from startrack.identify.pyramid import PyramidSearch
 
     search = PyramidSearch(v, db, sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
-    res = search.run(max_triples)
+    res = search.run(max_triples, max_unconfirmed)
     if not search.finished:
-        res.reason = f"no answer within {search.t_next} of {res.info['n_triples_available']} triples"
+        n_no_ref = res.info["unconfirmed_triangles"]
+        why = f", {n_no_ref} unique triangles unconfirmed" if n_no_ref >= (max_unconfirmed or n_no_ref + 1) else ""
+        res.reason = f"no answer within {search.t_next} of {res.info['n_triples_available']} triples{why}"
     return res
 
 
 def _carried_pyramid(v, camera: Camera, carried_fit: CameraFit, db, sigma_arcsec: float, pyramid_kwargs):
     """Pyramid on the unit vectors ``v`` (of ``camera``) re-read through the camera ``carried_fit`` describes,
-    at most :data:`PYRAMID_PROBE_TRIPLES` triples; an answer is ``"pyramid+carried"`` with that camera fit."""
+    bounded as the first attempt (:data:`PYRAMID_PROBE_TRIPLES`, :data:`PYRAMID_PROBE_UNCONFIRMED`); an answer
+    is ``"pyramid+carried"`` with that camera fit."""
     from dataclasses import replace
 
     v2 = carried_fit.apply_to(camera).unproject(camera.project(v))
-    res = _bounded_pyramid(v2, db, sigma_arcsec, pyramid_kwargs, PYRAMID_PROBE_TRIPLES)
+    res = _bounded_pyramid(v2, db, sigma_arcsec, pyramid_kwargs, PYRAMID_PROBE_TRIPLES, PYRAMID_PROBE_UNCONFIRMED)
     res.method = "pyramid+carried"
     if res.ok:
         res.camera_fit = replace(carried_fit, second_pass="carried")  # the attitude refers to this camera

@@ -67,10 +67,16 @@ def test_a_carried_camera_answers_the_next_frames_of_a_drifted_camera(frames):
     assert all(m == "pyramid+carried" for m in methods[1:])
 
 
-def test_a_carried_camera_that_fails_is_counted_and_the_chain_goes_on(frames):
+@pytest.mark.parametrize("max_unconfirmed", ["default", 1])
+def test_a_carried_camera_that_fails_is_counted_and_the_chain_goes_on(frames, monkeypatch, max_unconfirmed):
     """A camera carried from other frames that does not fit this one (here: the nominal camera's frame after
     drifted ones): Pyramid through it fails, the chain answers as without it, and the failed attempt's
-    hypotheses are added to the ones the false-match test counts."""
+    hypotheses are added to the ones the false-match test counts; the attempt stops as the first one does,
+    also once its unique triangles go unconfirmed (forced here after one)."""
+    import startrack.identify.chain as chain
+
+    if max_unconfirmed != "default":
+        monkeypatch.setattr(chain, "PYRAMID_PROBE_UNCONFIRMED", max_unconfirmed)
     catalog = load_catalog(6.0, 2025.0)
     rng = np.random.default_rng(9)
     (R,) = random_attitudes(rng, 1)
@@ -89,6 +95,7 @@ def test_a_carried_camera_that_fails_is_counted_and_the_chain_goes_on(frames):
     assert np.array_equal(a.hip, b.hip)
     first, status, reason = a.info["chain"][0]
     assert first == "pyramid+carried" and status != "identified" and reason
+    assert ("1 unique triangles unconfirmed" in reason) == (max_unconfirmed == 1)
     assert a.info["hypotheses_total"] > b.info["hypotheses_total"]  # (its unique triangles: 4 here)
     h = a.info["hypotheses_total"]  # (twice that when two camera models are tested: Bonferroni)
     assert a.acceptance.n_trials in (h, 2 * h) and a.acceptance.accepted

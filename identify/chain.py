@@ -170,7 +170,8 @@ def _bounded_pyramid(
     res = search.run(max_triples, max_unconfirmed)
     if not search.finished:
         n_no_ref = res.info["unconfirmed_triangles"]
-        why = f", {n_no_ref} unique triangles unconfirmed" if n_no_ref >= (max_unconfirmed or n_no_ref + 1) else ""
+        capped = max_unconfirmed is not None and n_no_ref >= max_unconfirmed
+        why = f", {n_no_ref} unique triangles unconfirmed" if capped else ""
         res.reason = f"no answer within {search.t_next} of {res.info['n_triples_available']} triples{why}"
     return res
 

@@ -71,6 +71,28 @@ def _brute_triangles(db, search, i, j, k):
     return tri
 
 
+@pytest.mark.parametrize("sigma_arcsec", [10.0, SIGMA_ARCSEC])
+def test_pair_bounds_are_the_brute_force_ranges(cat, db, sigma_arcsec):
+    """Each observation pair's catalogue range (pyramid_kernels._pair_bounds, a search's first read of the
+    database) holds exactly the pairs whose angle is within ε of the observed one: numpy's searchsorted on
+    the sorted angles, and the one-query k-vector's bounds."""
+    from startrack.identify.kvector import kvector_bounds
+
+    s = db.pair_angle_rad
+    for v in _frames(cat, 4, 21) + _frames(cat, 2, 22, actual=NOM):
+        search = PyramidSearch(v, db, sigma_arcsec=sigma_arcsec)
+        A, lo, hi = search.pair_bounds
+        n, eps = A.shape[0], search.eps
+        iu = np.triu_indices(n, 1)
+        assert np.array_equal(lo[iu], np.searchsorted(s, A[iu] - eps, side="left"))
+        assert np.array_equal(hi[iu], np.searchsorted(s, A[iu] + eps, side="right"))
+        assert np.array_equal(lo, lo.T) and np.array_equal(hi, hi.T)
+        kv = db.kvector
+        for a, x in zip(*iu):
+            assert (lo[a, x], hi[a, x]) == kvector_bounds(s, kv.K, kv.m, kv.q, A[a, x] - eps, A[a, x] + eps)
+        assert np.any(hi[iu] > lo[iu])  # the frames' pairs find catalogue pairs
+
+
 def test_triangles_of_every_triple_are_the_brute_force(cat, db):
     seen = {"ambiguous": 0, "unique": 0}
     for v in _frames(cat, 2, 31):

@@ -66,7 +66,25 @@ def to_grey(array) -> np.ndarray:
         raise ValueError(f"expected an (H, W) grey or (H, W, 1..4) colour image, got shape {a.shape}")
     if a.shape[2] <= 2:  # grey or grey + alpha
         return a[:, :, 0].astype(np.float32)
+    if _sums_exactly(a):
+        return _integer_channel_mean(a)
     return a[:, :, :3].astype(np.float32).mean(axis=2, dtype=np.float32)
+
+
+def _integer_channel_mean(a: np.ndarray) -> np.ndarray:
+    """The float32 mean of the first three channels of an 8- or 16-bit (H, W, C) array, one channel at a time.
+
+    Bit for bit ``a[:, :, :3].astype(np.float32).mean(axis=2, dtype=np.float32)``: the sum of three such
+    samples is an integer below 2²⁴, exact in float32 in any order, and both divide that sum by 3 in
+    float32. It needs one float32 plane where the channels' float32 copy takes three (17 MB of fresh
+    memory a 1392 × 1040 colour frame, which the next frame's read would hold while the last one is
+    identified).
+    """
+    out = a[:, :, 0].astype(np.float32)
+    out += a[:, :, 1]
+    out += a[:, :, 2]
+    out /= np.float32(3.0)
+    return out
 
 
 def load_image(path) -> LoadedImage:
@@ -81,7 +99,9 @@ def load_image(path) -> LoadedImage:
         memory budget of :mod:`startrack.limits` (the message names the file).
     """
     p = Path(path)
-    raw = read_samples(p)
+    raw, bgr = _decoded_samples(p)
+    if bgr and not _sums_exactly(raw):  # the colour mean sums channels in R, G, B order (see to_grey)
+        raw = _bgr_to_rgb(raw)
     if raw.size == 0 or raw.ndim not in (2, 3):
         raise ValueError(f"{p}: expected a 2-D image, got an array of shape {raw.shape}")
     if raw.dtype.kind not in "uif":
@@ -100,19 +120,38 @@ def read_samples(path) -> np.ndarray:
 
     Raises FileNotFoundError or ValueError as :func:`load_image` does.
     """
-    p = Path(path)
+    raw, bgr = _decoded_samples(Path(path))
+    return _bgr_to_rgb(raw) if bgr else raw
+
+
+def _decoded_samples(p: Path) -> tuple[np.ndarray, bool]:
+    """``(samples, bgr)``: :func:`read_samples`'s array before its colour is put in R, G, B order (``bgr``:
+    OpenCV's B, G, R(, A) order, left for the caller; a grey image's channels are never reordered)."""
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such image file")
     check_image_file(p)
     name = p.name.lower()
     if name.endswith(FITS_SUFFIXES):
-        return _read_fits(p)
+        return _read_fits(p), False
     if name.endswith(".npy"):
         try:
-            return np.load(p, allow_pickle=False)
+            return np.load(p, allow_pickle=False), False
         except Exception as exc:
             raise ValueError(f"{p}: not a readable .npy array ({exc})") from None
     return _read_with_opencv(p)
+
+
+def _sums_exactly(a: np.ndarray) -> bool:
+    """Whether :func:`to_grey` sums ``a``'s colour channels exactly (8- and 16-bit integers), so their order
+    does not matter."""
+    return a.dtype.kind in "ui" and a.dtype.itemsize <= 2
+
+
+def _bgr_to_rgb(img: np.ndarray) -> np.ndarray:
+    """OpenCV's B, G, R(, A) channels in R, G, B(, A) order (a copy); other arrays as they are."""
+    if img.ndim == 3 and img.shape[2] >= 3:
+        return img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))]
+    return img
 
 
 def read_image(path) -> np.ndarray:
@@ -277,7 +316,8 @@ def _pil_header(p: Path) -> ImageHeader | None:
     return ImageHeader(int(width), int(height), channels, nbytes)
 
 
-def _read_with_opencv(p: Path) -> np.ndarray:
+def _read_with_opencv(p: Path) -> tuple[np.ndarray, bool]:
+    """``(samples, bgr)`` of a file OpenCV decodes (colour in its B, G, R order: ``bgr`` True), else tifffile."""
     import cv2
 
     data = np.fromfile(p, dtype=np.uint8)
@@ -295,10 +335,8 @@ def _read_with_opencv(p: Path) -> np.ndarray:
             raise ValueError(
                 f"{p}: cannot read as an image (expected PNG or TIFF, 8/16-bit, mono or RGB; FITS needs astropy)"
             )
-        return img
-    if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV gives BGR(A); grey conversion is symmetric but keep RGB order
-        img = img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))]
-    return img
+        return img, False
+    return img, img.ndim == 3 and img.shape[2] >= 3
 
 
 def _read_fits(p: Path) -> np.ndarray:

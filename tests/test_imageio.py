@@ -45,6 +45,40 @@ def test_rgb_is_channel_mean(tmp_path, suffix, dtype):
     np.testing.assert_allclose(im.pixels, rgb.astype(np.float64).mean(axis=2), rtol=1e-6)
 
 
+def _float_channel_mean(a):
+    """The colour mean as a float32 copy of the three channels gives it (the reference of to_grey)."""
+    return a[:, :, :3].astype(np.float32).mean(axis=2, dtype=np.float32)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int8, np.int16])
+@pytest.mark.parametrize("channels", [3, 4])
+def test_integer_colour_mean_is_the_float_mean_bit_for_bit(dtype, channels):
+    """8- and 16-bit colour is summed a channel at a time: the same float32 values as the mean of a float32
+    copy of the channels, on random samples, the extremes, strided views and Fortran order."""
+    info = np.iinfo(dtype)
+    a = np.random.default_rng(3).integers(info.min, info.max, (41, 67, channels), endpoint=True).astype(dtype)
+    a[0, :, :] = info.max
+    a[1, :, :] = info.min
+    for view in (a, a[::2, 1::3], np.asfortranarray(a)):
+        g = to_grey(view)
+        assert g.dtype == np.float32 and g.shape == view.shape[:2]
+        np.testing.assert_array_equal(g, _float_channel_mean(view))
+
+
+def test_colour_file_grey_is_the_mean_of_its_rgb_samples(tmp_path):
+    """load_image leaves OpenCV's B, G, R order as it is for 8- and 16-bit files (their sum is exact);
+    read_samples still gives R, G, B; the grey is the float32 mean of those, bit for bit."""
+    from startrack.imageio import read_samples
+
+    for dtype in (np.uint8, np.uint16):
+        rgb = np.stack([_pattern(dtype), _pattern(dtype)[::-1], np.zeros_like(_pattern(dtype))], axis=2)
+        p = tmp_path / f"rgb_{np.dtype(dtype).name}.png"
+        assert cv2.imwrite(str(p), rgb[:, :, ::-1])  # OpenCV writes BGR
+        samples = read_samples(p)
+        np.testing.assert_array_equal(samples, rgb)
+        np.testing.assert_array_equal(read_image(p), _float_channel_mean(rgb))
+
+
 def test_grey_stored_as_rgb_keeps_values(tmp_path):
     g = _pattern(np.uint8)
     p = tmp_path / "grey_rgb.png"

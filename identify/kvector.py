@@ -29,6 +29,9 @@ import numpy as np
 from startrack.compiled import njit
 from startrack.identify.stable_sort import sorted_counts
 
+#: values a k-vector holds at most, less one (its counts are int32)
+MAX_VALUES = 1 << 31
+
 
 @njit(cache=True, nogil=True)
 def _lower_bound(s, x, a, b):
@@ -58,7 +61,7 @@ def _upper_bound(s, x, a, b):
 def kvector_bounds(s, K, m, q, lo, hi):
     """Positions ``(start, end)`` in the sorted values ``s`` with ``lo <= s[start:end] <= hi``.
 
-    ``s`` (N,) sorted float64, ``K`` (N,) int64 k-vector, ``m``, ``q`` the line.
+    ``s`` (N,) sorted float64, ``K`` (N,) int32 k-vector, ``m``, ``q`` the line.
     Returns ``(0, 0)``-like empty bounds (``start == end``) when nothing matches
     (including ``lo > hi`` or NaN bounds).
     """
@@ -114,8 +117,9 @@ class KVector:
     order : (N,) int64 or None
         ``y[order] == sorted_values`` (stable sort, so equal values keep input order); None when ``y``
         was sorted already (the identity, not stored: :func:`kvector_of_sorted`).
-    K : (N,) int64
-        ``K[j]`` = number of sorted values ``<= m * j + q``.
+    K : (N,) int32
+        ``K[j]`` = number of sorted values ``<= m * j + q`` (N < 2³¹: half the memory of int64, and a
+        memory-mapped Pyramid database's K is read at random, so all of it is resident).
     m, q : float
         Slope and intercept of the line.
     """
@@ -177,7 +181,7 @@ class KVector:
         s = np.ascontiguousarray(s, dtype=np.float64)
         order = arrays.get(prefix + "order")
         order = None if order is None else np.ascontiguousarray(order, dtype=np.int64)
-        K = np.ascontiguousarray(arrays[prefix + "K"], dtype=np.int64)
+        K = np.ascontiguousarray(arrays[prefix + "K"], dtype=np.int32)
         line = np.asarray(arrays[prefix + "line"], dtype=np.float64)
         n = s.size
         bad_order = order is not None and order.shape != (n,)
@@ -226,8 +230,10 @@ def kvector_of_sorted(sorted_values) -> KVector:
 
 def _kvector(s, order) -> KVector:
     n = s.size
+    if n >= MAX_VALUES:
+        raise ValueError(f"build_kvector: {n} values; a k-vector holds fewer than 2**31")
     if n == 0:
-        return KVector(s, order, np.zeros(0, np.int64), 1.0, 0.0)
+        return KVector(s, order, np.zeros(0, np.int32), 1.0, 0.0)
     ymin, ymax = float(s[0]), float(s[-1])
     # ξ keeps the line strictly outside the data at both ends (and m > 0 for constant data)
     xi = 4.0 * np.finfo(float).eps * max(abs(ymin), abs(ymax), np.finfo(float).tiny / np.finfo(float).eps)
@@ -237,7 +243,7 @@ def _kvector(s, order) -> KVector:
     if not np.isfinite(m) or m <= 0:
         raise ValueError(f"build_kvector: value range too large or degenerate ({ymin} .. {ymax})")
     z = m * np.arange(n) + q  # ascending, as m > 0
-    K = np.empty(n, np.int64)
+    K = np.empty(n, np.int32)
     sorted_counts(s, z, True, K)  # numpy's searchsorted(s, z, side="right"), in one merge
     return KVector(s, order, K, float(m), float(q))
 

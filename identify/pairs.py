@@ -31,8 +31,10 @@ from startrack.identify.cache import cached_arrays
 from startrack.identify.chord_pairs import chord_pairs, pair_angle_terms
 from startrack.identify.kvector import KVector, kvector_of_sorted
 from startrack.identify.stable_sort import sorted_rows
+from startrack.identify.star_index import star_index_dtype
 
-FORMAT_VERSION = 3  # 3: the k-vector's sorted values (the pair angles) and order (the identity) not stored twice
+FORMAT_VERSION = 4  # 3: the k-vector's sorted values (the pair angles) and order (the identity) not stored twice;
+# 4: the rows uint16 for catalogues of up to 65,536 stars (startrack.identify.star_index), the k-vector's K int32
 
 
 @dataclass(frozen=True)
@@ -49,8 +51,9 @@ class PyramidDatabase:
         ICRS unit vectors of the catalogue rows.
     catalog_mag : (N,) float64
         Magnitudes of the catalogue rows.
-    pair_rows : (P, 2) int32
-        Catalogue rows of each pair (first < second), in ascending angle order.
+    pair_rows : (P, 2) uint16 or int32
+        Catalogue rows of each pair (first < second), in ascending angle order; the dtype is
+        :func:`~startrack.identify.star_index.star_index_dtype` of the catalogue's size.
     pair_angle_rad : (P,) float64
         Interstellar angle of each pair, ascending.
     kvector : KVector
@@ -164,6 +167,7 @@ def _build_arrays(vectors_icrs: np.ndarray, max_angle_deg: float) -> dict[str, n
         rows = np.sort(rows, axis=1)
     rows, ang = _sorted_by_angle(rows, ang, v.shape[0])  # by angle, ties by rows: deterministic
     kv = kvector_of_sorted(ang)  # its values are the angles, its order the identity: neither stored again
+    rows = rows.astype(star_index_dtype(v.shape[0]), copy=False)
     return {"pair_rows": rows, "pair_angle_rad": ang, **kv.to_arrays(with_values=False)}
 
 
@@ -197,7 +201,8 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         return (
             rows.ndim == 2
             and rows.shape == (a.size, 2)
-            and rows.dtype == np.int32
+            and rows.dtype == star_index_dtype(n)
+            and arr["kv_K"].dtype == np.int32
             and "kv_order" not in arr
             and (rows.size == 0 or (int(ends.min()) >= 0 and int(ends.max()) < n))
         )
@@ -217,7 +222,7 @@ def build_pyramid_database(catalog: Catalog, max_angle_deg: float, use_cache: bo
         catalog_hip=np.asarray(catalog.hip, np.int64),
         catalog_vectors_icrs=np.ascontiguousarray(catalog.vectors_icrs, np.float64),
         catalog_mag=np.asarray(catalog.mag, np.float64),
-        pair_rows=np.ascontiguousarray(arrays["pair_rows"], np.int32),
+        pair_rows=np.ascontiguousarray(arrays["pair_rows"], star_index_dtype(n)),
         pair_angle_rad=np.ascontiguousarray(arrays["pair_angle_rad"], np.float64),
         kvector=kv,
         catalog_digest=key["catalog"],

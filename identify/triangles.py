@@ -39,6 +39,7 @@ from startrack.identify.chord_pairs import chord_pairs
 from startrack.identify.ndkv import FENCE, NDKVector
 from startrack.identify.ndkv_build import default_bins, dimension_pieces
 from startrack.identify.stable_sort import sorted_rows, sorted_with_order
+from startrack.identify.star_index import star_index_dtype
 from startrack.identify.triangle_kernels import (
     apply_codes3,
     count_triangles,
@@ -52,9 +53,10 @@ from startrack.identify.triangle_kernels import (
     vertices_range,
 )
 
-FORMAT_VERSION = 5  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
+FORMAT_VERSION = 6  # 2: close doubles left out, coarser k-vector grid; 3: int64 orders and sorted copies stored;
 # 4: the k-vector's entries (blocked, values beside packed positions and rows) and fence in place of the
-# orders and sorted copies; 5: the entries' values float32 and their row and position int32 (20 bytes, not 32)
+# orders and sorted copies; 5: the entries' values float32 and their row and position int32 (20 bytes, not 32);
+# 6: the stars uint16 for catalogues of up to 65,536 stars (startrack.identify.star_index)
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,9 @@ class TriangleDatabase:
         Catalogue rows of those stars.
     angles_rad : (M, 3) float64
         Dihedral angles sorted ascending per triangle (Table 1 rows 1-3).
-    stars : (M, 3) int32
-        Catalogue rows of the vertices in the order of ``angles_rad`` (rows 4-6).
+    stars : (M, 3) uint16 or int32
+        Catalogue rows of the vertices in the order of ``angles_rad`` (rows 4-6); the dtype is
+        :func:`~startrack.identify.star_index.star_index_dtype` of the catalogue's size.
     ndkv : NDKVector
         Range-search structure over ``angles_rad``.
     build_seconds : float
@@ -291,7 +294,7 @@ def _build_arrays(vectors, fov_rad: float, min_separation_rad: float) -> dict:
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
     m, angle_pieces, star_pieces = sorted_triangle_pieces(pairs, vectors)
     ang = Pieces((m, 3), np.float64, angle_pieces)
-    return _arrays_of(ang, Pieces((m, 3), np.int32, star_pieces), pairs, excluded)
+    return _arrays_of(ang, Pieces((m, 3), star_index_dtype(vectors.shape[0]), star_pieces), pairs, excluded)
 
 
 def _arrays_of(ang, stars, pairs, excluded, orders=None) -> dict:
@@ -395,7 +398,7 @@ def _derive_arrays(superset: TriangleDatabase, vectors, fov_rad: float, min_sepa
     mask = np.empty(sup_stars.shape[0], np.bool_)
     m = triangles_within(start, nbr.astype(np.int64), sup_stars, mask)
     nd = 3
-    ang, stars = np.empty((m, nd)), np.empty((m, nd), np.int32)
+    ang, stars = np.empty((m, nd)), np.empty((m, nd), star_index_dtype(vectors.shape[0]))
     orders = np.empty((nd, m), np.int64)
     subset_rows(mask, superset.angles_rad, sup_stars, superset.ndkv.orders, ang, stars, orders)
     for d in range(nd):
@@ -422,7 +425,7 @@ def _validate_arrays(a: dict, n_stars: int) -> bool:
     )
     dtypes_ok = (
         a["angles_rad"].dtype == np.float64
-        and a["stars"].dtype == np.int32
+        and a["stars"].dtype == star_index_dtype(n_stars)
         and a["ndkv_entries"].dtype == np.int32
         and a["ndkv_fence"].dtype == np.float64
         and a["ndkv_kvs"].dtype == np.int64
@@ -535,7 +538,7 @@ def build_triangle_database(
         min_separation_rad=min_separation_rad,
         excluded=np.asarray(arrays["excluded"], np.int64),
         angles_rad=ndkv.data,
-        stars=np.ascontiguousarray(arrays["stars"], dtype=np.int32),
+        stars=np.ascontiguousarray(arrays["stars"], dtype=star_index_dtype(len(catalog))),
         ndkv=ndkv,
         build_seconds=built.get("seconds", 0.0),
         from_cache="seconds" not in built,

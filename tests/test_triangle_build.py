@@ -39,7 +39,8 @@ def _reference_triangles(pairs, n):
 
 
 def _reference_build(vectors, fov_rad, min_sep_rad):
-    """The FORMAT_VERSION 5 build (numpy only): the same arrays, bytes and order the cache stores."""
+    """The FORMAT_VERSION 6 build (numpy only): the same arrays, bytes and order the cache stores (the stars
+    uint16: every catalogue here has fewer than 65,536)."""
     excluded = close_pair_stars(vectors, min_sep_rad)
     keep = np.setdiff1d(np.arange(vectors.shape[0]), excluded)
     pairs = keep[neighbour_pairs(vectors[keep], fov_rad)]
@@ -47,7 +48,7 @@ def _reference_build(vectors, fov_rad, min_sep_rad):
     ang = dihedral_angles(vectors[tri[:, 0]], vectors[tri[:, 1]], vectors[tri[:, 2]])
     order = np.argsort(ang, axis=1, kind="stable")
     ang = np.ascontiguousarray(np.take_along_axis(ang, order, axis=1))
-    stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.int32))
+    stars = np.ascontiguousarray(np.take_along_axis(tri, order, axis=1).astype(np.uint16))
     m, nd = ang.shape
     nb = max(1, m // 16)
     orders = np.stack([np.argsort(ang[:, d], kind="stable") for d in range(nd)])
@@ -76,7 +77,7 @@ def _reference_build(vectors, fov_rad, min_sep_rad):
 
 
 def _reference_blocked(ang, orders):
-    """FORMAT_VERSION 5's entries by a lexsort: per dimension d, sorted positions by (block, the
+    """FORMAT_VERSION 5's (and 6's) entries by a lexsort: per dimension d, sorted positions by (block, the
     next dimension's value, position); each entry the values as float32, then the row and the
     position; the fence every FENCE-th entry's next-dimension float32 value."""
     nd, m = orders.shape

@@ -10,6 +10,7 @@ build is ignored, never used); ``--if-stale`` builds only when no current build 
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
 
 
 def workload() -> None:
@@ -20,7 +21,8 @@ def workload() -> None:
     frames, and the background map alone), and as the 12-bit frame
     ``evaluate`` renders with its brightest stars saturated (the saturated stars' kernels); the same frames
     identified from the files a user has (:func:`_file_frames`); what the sky grid leaves to the scans
-    (:func:`_grid_fallbacks`); a small triangle database built."""
+    (:func:`_grid_fallbacks`); a small triangle database built; and frames on databases of int32 catalogue
+    rows (:func:`_wide_star_indices`)."""
     import numpy as np
 
     from startrack.app.solver import Solver, SolverConfig
@@ -57,6 +59,60 @@ def workload() -> None:
         _grid_fallbacks(solver)
         _one_by_one_calls(solver, result)
     _database_build()
+    _wide_star_indices()
+
+
+@contextmanager
+def int32_star_indices():
+    """Within it, databases hold their catalogue rows as int32, as those of a catalogue of more than
+    65,536 stars do (:mod:`startrack.identify.star_index`): their kernels' types on the paper camera's."""
+    from startrack.identify import star_index
+
+    old = star_index.MAX_UINT16_STARS
+    star_index.MAX_UINT16_STARS = -1
+    try:
+        yield
+    finally:
+        star_index.MAX_UINT16_STARS = old
+
+
+def _wide_star_indices() -> None:
+    """A nominal and a drifted frame identified (also by the paper's NDSIA) on databases of int32 catalogue
+    rows (:func:`int32_star_indices`: a narrow field's deep catalogue), and a triangle database cut out
+    of a wider one, built in a cache folder of their own (its files would hold int32 rows under the keys
+    of uint16 ones: a later process would rebuild them)."""
+    import os
+    import tempfile
+
+    import numpy as np
+
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.catalog import load_catalog
+    from startrack.identify.triangles import build_triangle_database
+    from startrack.render import Renderer
+    from startrack.scene import load_scene
+
+    old = os.environ.get("STARTRACK_CACHE_DIR")
+    with tempfile.TemporaryDirectory(prefix="startrack_workload_") as tmp, int32_star_indices():
+        os.environ["STARTRACK_CACHE_DIR"] = tmp
+        try:
+            for name in ("paper/test1", "paper/test7"):
+                scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=1, seed=1)
+                renderer = Renderer(scene)
+                solver = Solver(renderer.nominal)
+                config = SolverConfig(method="ndsia", improved=False)
+                paper = Solver(renderer.nominal, config, databases=solver.databases)
+                image = renderer.render_index(0).image.astype("float32")
+                solver.identify_image(image)
+                paper.identify_image(image)
+            catalog = load_catalog(3.5, 2000.0)
+            wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
+            build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
+        finally:
+            if old is None:
+                os.environ.pop("STARTRACK_CACHE_DIR", None)
+            else:
+                os.environ["STARTRACK_CACHE_DIR"] = old
 
 
 def _grid_fallbacks(solver) -> None:

@@ -32,6 +32,7 @@ import json
 import os
 import platform
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,10 @@ import numpy as np
 _KERNELS: list[Kernel] = []
 #: the ahead-of-time module: None before it was looked for, False when there is none (or a stale one)
 _AOT = None
+#: held while the build is looked for and loaded, and while a kernel takes its part of it: a process whose
+#: first kernel calls come from several threads at once (a database build's parts) saw the build half loaded
+#: (no build: the process switched to numba); re-entrant, as loading may import a package that declares kernels
+_AOT_LOCK = threading.RLock()
 #: the loaded build: its module, the exports of each kernel and those that call BLAS/LAPACK
 _BUILT: dict = {}
 _JIT_ON = False
@@ -69,8 +74,9 @@ class Kernel:
         self._dispatcher = None
         self._aot: dict = {}
         _KERNELS.append(self)
-        if _AOT:
-            _take_built(self)
+        with _AOT_LOCK:
+            if _AOT:
+                _take_built(self)
 
     @property
     def export_name(self) -> str:
@@ -290,26 +296,34 @@ KERNEL_MODULES = (
 
 
 def _load_aot():
+    """Look for the build and load it, once (under :data:`_AOT_LOCK`: another thread waits for the result)."""
     global _AOT
-    _AOT = False
+    with _AOT_LOCK:
+        if _AOT is None:
+            _AOT = _loaded_build() or False
+
+
+def _loaded_build():
+    """The build's module with every kernel declared so far given its functions, or None (no build, a stale
+    one, or ``STARTRACK_JIT`` set)."""
     if os.environ.get(_ENV_JIT, "") not in ("", "0"):
-        return
+        return None
     try:
         d = kernels_dir()
         meta = json.loads((d / "build.json").read_text())
         if meta.get("stamp") != _stamp(meta.get("modules")):
-            return
+            return None
         path = d / meta["file"]
         loader = importlib.machinery.ExtensionFileLoader(_MODULE, str(path))
         spec = importlib.util.spec_from_file_location(_MODULE, path, loader=loader)
         mod = importlib.util.module_from_spec(spec)
         loader.exec_module(mod)
     except Exception:  # noqa: BLE001 - no usable build: numba compiles on first use
-        return
+        return None
     _BUILT.update(module=mod, exports=meta.get("exports", {}), linalg=set(meta.get("linalg", [])))
     for k in _KERNELS:
         _take_built(k)
-    _AOT = mod
+    return mod
 
 
 def _take_built(k: Kernel) -> None:

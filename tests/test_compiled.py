@@ -110,6 +110,35 @@ def test_ahead_of_time_build_runs_without_numba_and_agrees(tmp_path):
     assert stale["numba"] and (stale["s"], stale["e"]) == (jit["s"], jit["e"])
 
 
+_FIRST_CALLS_IN_THREADS = """
+import json, sys, threading
+import numpy as np
+from startrack.identify.kvector import kvector_bounds_many
+kv_s = np.sort(np.random.default_rng(3).random(500))
+m = (kv_s[-1] - kv_s[0] + 1e-9) / 499; q = kv_s[0] - 5e-10
+K = np.searchsorted(kv_s, m * np.arange(500) + q, side="right").astype(np.int32)
+lo = np.linspace(0, 1, 40); hi = lo + 0.05
+gate, out = threading.Barrier(8), {}
+def first_call(i):
+    s, e = np.empty(40, np.int64), np.empty(40, np.int64)
+    gate.wait()  # the process's first kernel calls, from eight threads at once
+    kvector_bounds_many(kv_s, K, m, q, lo, hi, s, e)
+    out[i] = (s.tolist(), e.tolist())
+threads = [threading.Thread(target=first_call, args=(i,)) for i in range(8)]
+[t.start() for t in threads]; [t.join() for t in threads]
+want = (np.searchsorted(kv_s, lo, "left").tolist(), np.searchsorted(kv_s, hi, "right").tolist())
+print(json.dumps({"numba": "numba" in sys.modules, "same": all(v == want for v in out.values()), "n": len(out)}))
+"""
+
+
+def test_first_kernel_calls_from_threads_at_once_find_the_build(tmp_path):
+    """The build is loaded once, under a lock: threads whose calls come while it loads wait for it (they
+    saw it half loaded, as no build, and switched the process to numba: a cold database build's parts)."""
+    _run(_BUILD, tmp_path)
+    got = _run(_FIRST_CALLS_IN_THREADS, tmp_path)
+    assert got == {"numba": False, "same": True, "n": 8}
+
+
 def test_kernel_build_command_refuses_unknown_options(capsys):
     from startrack.app import kernels
 

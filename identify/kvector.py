@@ -29,7 +29,7 @@ import numpy as np
 from startrack.compiled import njit
 from startrack.identify.stable_sort import sorted_counts
 
-#: values a k-vector holds at most, less one (its counts are int32)
+#: a k-vector holds fewer values than this (its counts are int32)
 MAX_VALUES = 1 << 31
 
 

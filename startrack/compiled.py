@@ -41,9 +41,8 @@ import numpy as np
 _KERNELS: list[Kernel] = []
 #: the ahead-of-time module: None before it was looked for, False when there is none (or a stale one)
 _AOT = None
-#: held while the build is looked for and loaded, and while a kernel takes its part of it: a process whose
-#: first kernel calls come from several threads at once (a database build's parts) saw the build half loaded
-#: (no build: the process switched to numba); re-entrant, as loading may import a package that declares kernels
+#: held while the build is looked for and loaded: a process whose first kernel calls come from several threads
+#: at once (a database build's parts) saw the build half loaded, as no build, and switched to numba
 _AOT_LOCK = threading.RLock()
 #: the loaded build: its module, the exports of each kernel and those that call BLAS/LAPACK
 _BUILT: dict = {}
@@ -74,9 +73,8 @@ class Kernel:
         self._dispatcher = None
         self._aot: dict = {}
         _KERNELS.append(self)
-        with _AOT_LOCK:
-            if _AOT:
-                _take_built(self)
+        if _AOT:
+            _take_built(self)
 
     @property
     def export_name(self) -> str:
@@ -300,12 +298,16 @@ def _load_aot():
     global _AOT
     with _AOT_LOCK:
         if _AOT is None:
-            _AOT = _loaded_build() or False
+            mod = _loaded_build()
+            if mod is not None:  # every kernel declared so far takes its functions before the build is seen
+                for k in list(_KERNELS):
+                    _take_built(k)
+            _AOT = False if mod is None else mod
 
 
 def _loaded_build():
-    """The build's module with every kernel declared so far given its functions, or None (no build, a stale
-    one, or ``STARTRACK_JIT`` set)."""
+    """The build's module (its exports in :data:`_BUILT`), or None (no build, a stale one, or ``STARTRACK_JIT``
+    set)."""
     if os.environ.get(_ENV_JIT, "") not in ("", "0"):
         return None
     try:
@@ -321,8 +323,6 @@ def _loaded_build():
     except Exception:  # noqa: BLE001 - no usable build: numba compiles on first use
         return None
     _BUILT.update(module=mod, exports=meta.get("exports", {}), linalg=set(meta.get("linalg", [])))
-    for k in _KERNELS:
-        _take_built(k)
     return mod
 
 
@@ -407,7 +407,11 @@ def _aot_function(kernel: Kernel, args):
     if _AOT is None:
         _load_aot()
     if not kernel._aot:
-        return None
+        if not _AOT:
+            return None
+        _take_built(kernel)  # declared by another thread while the build loaded (or nothing of it is built)
+        if not kernel._aot:
+            return None
     return kernel._aot.get(tuple(map(_arg_key, args)))
 
 

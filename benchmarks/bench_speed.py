@@ -20,7 +20,8 @@ frame, with each child's peak resident memory (GNU ``time``'s maximum RSS; MB = 
 database set-up of the paper camera (beside tetra3rs's) and of each real set's nominal camera in a child
 process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
 warm (the same folder again: loaded), each the median of three, each after ``sync`` (the files the runs
-before it wrote already on disk: a run pays for writing its own database, not another's). Every tool sees
+before it wrote already on disk, the cold runs' folders before it removed: a run pays for writing its own
+database, not another's). Every tool sees
 the same pixels (colour files: the mean of the channels). Identification counts sit beside the times so
 that speed is compared at equal work. OpenCV and tetra3rs run on one thread in this process, whose
 allocator keeps freed buffers mapped (:func:`steady_allocator`: every tool warm); the child processes run
@@ -38,6 +39,7 @@ import io
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -693,9 +695,18 @@ def _setup(kind: str, args, cache: Path) -> tuple[float, float]:
 SETUP_REPEATS = 3
 
 
-def _setups(kind: str, args, folders) -> tuple[float, float, str]:
-    """(median set-up ms, median peak MB, "range a–b ms") of one set-up per cache folder of ``folders`` in turn."""
-    runs = [_setup(kind, args, f) for f in folders]
+def _setups(kind: str, args, folders, keep: Path | None = None) -> tuple[float, float, str]:
+    """(median set-up ms, median peak MB, "range a–b ms") of one set-up per cache folder of ``folders`` in turn.
+
+    ``keep``: when given, every other folder is removed once its set-up ran (the warm set-ups read ``keep``):
+    on this project's machine the page cache of database files written moments before slowed writing new
+    ones 3-4 times (esa_tetra3's cold set-up: 6-7 s after two others kept, 1.8-2.7 s after them removed, the
+    code before and after a change alike), so that each cold set-up starts as the first did."""
+    runs = []
+    for f in folders:
+        runs.append(_setup(kind, args, f))
+        if keep is not None and f != keep:
+            shutil.rmtree(f, ignore_errors=True)
     ms = [r[0] for r in runs]
     return float(np.median(ms)), float(np.median([r[1] for r in runs])), f"{min(ms):.0f}–{max(ms):.0f} ms"
 
@@ -714,7 +725,8 @@ def database_rows(
     for kind, args, run in (("startrack", [camera_path], True), ("tetra3rs", fov, with_tetra3rs)):
         folders = [tmp / f"cache-{kind}-{key}-{k}" for k in range(SETUP_REPEATS)]
         warm_folders = folders[-1:] * SETUP_REPEATS
-        out[kind] = (_setups(kind, args, folders), _setups(kind, args, warm_folders)) if run else (nan, nan)
+        first = _setups(kind, args, folders, keep=folders[-1]) if run else nan
+        out[kind] = (first, _setups(kind, args, warm_folders)) if run else (nan, nan)
     (cold, cold_mb, cold_range), (warm, warm_mb, warm_range) = out["startrack"]
     (t_cold, t_cold_mb, _), (t_warm, t_warm_mb, _) = out["tetra3rs"]
     g = f"databases ({label})"

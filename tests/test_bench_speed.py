@@ -100,3 +100,24 @@ def test_reference_workload_is_two_positive_times(bench):
     sort_ms, fresh_ms = bench.reference_workload_ms(n_values=1 << 12, fresh_mb=1, repeats=1)
     assert sort_ms > 0 and fresh_ms > 0 and math.isfinite(sort_ms + fresh_ms)
     assert "2²¹ floats" in bench._reference_text((1.0, 2.0)) and "64 MB" in bench._reference_text((1.0, 2.0))
+
+
+def test_cold_setups_remove_the_folders_before_the_last(bench, tmp_path, monkeypatch):
+    """Each cold set-up but the last leaves no folder behind (their page cache would slow the next one's
+    writes); the last stays for the warm set-ups; the median, peak and range are of every run."""
+    seen = []
+
+    def fake_setup(kind, args, cache):
+        assert all(not f.exists() for f in seen[:-1])  # the folders of the runs before are gone
+        cache.mkdir()
+        (cache / "db.npz").write_bytes(b"x")
+        seen.append(cache)
+        return 100.0 * len(seen), 10.0 * len(seen)
+
+    monkeypatch.setattr(bench, "_setup", fake_setup)
+    folders = [tmp_path / f"c{k}" for k in range(3)]
+    assert bench._setups("startrack", [], folders, keep=folders[-1]) == (200.0, 20.0, "100–300 ms")
+    assert [f.exists() for f in folders] == [False, False, True]
+    seen.clear()
+    assert bench._setups("startrack", [], [tmp_path / "w0", tmp_path / "w1"])[0] == 150.0  # no keep: all stay
+    assert (tmp_path / "w0").exists() and (tmp_path / "w1").exists()

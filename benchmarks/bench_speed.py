@@ -21,11 +21,10 @@ database set-up of the paper camera (beside tetra3rs's) and of each real set's n
 process, cold (``STARTRACK_CACHE_DIR`` a fresh folder: the catalogue parsed, the databases built) and
 warm (the same folder again: loaded), each the median of three, each after ``sync`` (the files the runs
 before it wrote already on disk, the cold runs' folders before it removed: a run pays for writing its own
-database, not another's). Every tool sees
-the same pixels (colour files: the mean of the channels). Identification counts sit beside the times so
-that speed is compared at equal work. OpenCV and tetra3rs run on one thread in this process, whose
-allocator keeps freed buffers mapped (:func:`steady_allocator`: every tool warm); the child processes run
-with their defaults (all cores).
+database, not another's). Every tool sees the same pixels (colour files: the mean of the channels).
+Identification counts sit beside the times so that speed is compared at equal work. OpenCV and tetra3rs
+run on one thread in this process, whose allocator keeps freed buffers mapped (:func:`steady_allocator`:
+every tool warm); the child processes run with their defaults (all cores).
 
 Usage: .venv/bin/python benchmarks/run.py speed
        .venv/bin/python benchmarks/bench_speed.py [--quick] [--data DIR] [--sets drifted nominal esa_tetra3 ...]

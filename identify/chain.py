@@ -164,14 +164,12 @@ def _bounded_pyramid(
     """Pyramid on unit vectors ``v`` re-read through a corrected camera, at most ``max_triples`` triples and
     ``max_unconfirmed`` unique triangles no reference star confirmed (the reason of a search stopped there
     says so)."""
-    from startrack.identify.pyramid import PyramidSearch
+    from startrack.identify.pyramid import PyramidSearch, unconfirmed_note
 
     search = PyramidSearch(v, db, sigma_arcsec=sigma_arcsec, **pyramid_kwargs)
     res = search.run(max_triples, max_unconfirmed)
     if not search.finished:
-        n_no_ref = res.info["unconfirmed_triangles"]
-        capped = max_unconfirmed is not None and n_no_ref >= max_unconfirmed
-        why = f", {n_no_ref} unique triangles unconfirmed" if capped else ""
+        why = unconfirmed_note(res.info["unconfirmed_triangles"], max_unconfirmed)
         res.reason = f"no answer within {search.t_next} of {res.info['n_triples_available']} triples{why}"
     return res
 

@@ -81,6 +81,14 @@ METHOD = "pyramid"
 _NO_LIMIT = 1 << 62  #: the unconfirmed-triangle cap of a search without one
 
 
+def unconfirmed_note(n_unconfirmed: int, max_unconfirmed: int | None) -> str:
+    """``", N unique triangles unconfirmed"`` for the reason of a search stopped at its cap ``max_unconfirmed``
+    of them (:meth:`PyramidSearch.run`), else ``""``."""
+    if max_unconfirmed is None or n_unconfirmed < max_unconfirmed:
+        return ""
+    return f", {n_unconfirmed} unique triangles unconfirmed"
+
+
 def _check_vectors(vectors_cam) -> np.ndarray:
     """``vectors_cam`` (N, 3) as unit vectors (a new C-contiguous array); ValueError for another shape, a
     value that is not finite or a zero vector (compiled: :func:`startrack.identify.pyramid_kernels._unit_rows`)."""
@@ -426,8 +434,7 @@ class PyramidSearch:
             reason = _failure_reason(self.rejected, self.budget_hit, self.stats, self.time_budget_ms)
             self.result = Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
             return self.result
-        n_no_ref = int(self.stats[_S_NO_REF])
-        why = f", {n_no_ref} unique triangles unconfirmed" if n_no_ref >= no_ref_cap else ""
+        why = unconfirmed_note(int(self.stats[_S_NO_REF]), max_unconfirmed)
         reason = f"stopped after {self.t_next} of {n_trip} triples{why} (resumable)"
         return Identification.failed(METHOD, self.n, reason, timings_ms=timings, info=dict(self.info))
 
@@ -479,4 +486,4 @@ class PyramidSearch:
         return False
 
 
-__all__ = ["identify_pyramid", "PyramidSearch", "METHOD"]
+__all__ = ["identify_pyramid", "PyramidSearch", "METHOD", "unconfirmed_note"]

@@ -49,6 +49,22 @@ _NOTICES_ENV = "STARTRACK_NOTICES"
 _NOTICES = {"on": os.environ.get(_NOTICES_ENV, "1") != "0"}
 
 
+@contextmanager
+def updated_environ(env: dict):
+    """``os.environ`` updated with ``env`` for the block (processes spawned meanwhile inherit it), then as it
+    was (a variable that was unset is removed again)."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def set_notices(on: bool) -> bool:
     """Turn :func:`notice` on or off for this process and the processes it starts (``$STARTRACK_NOTICES``:
     a spawned evaluation worker builds its own databases); returns the previous setting."""

@@ -25,16 +25,10 @@ def workload() -> None:
     rows (:func:`_wide_star_indices`)."""
     import numpy as np
 
-    from startrack.app.solver import Solver, SolverConfig
     from startrack.centroid import estimate_background, extract_centroids
-    from startrack.render import Renderer
-    from startrack.scene import load_scene
 
     for name in ("paper/test1", "paper/test7"):
-        scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=2, seed=1)
-        renderer = Renderer(scene)
-        solver = Solver(renderer.nominal)
-        paper = Solver(renderer.nominal, SolverConfig(method="ndsia", improved=False), databases=solver.databases)
+        renderer, solver, paper = _paper_solvers(name, 2)
         for i in range(2):
             image = renderer.render_index(i).image
             result = solver.identify_image(image.astype("float32"))  # what read_image gives
@@ -76,43 +70,51 @@ def int32_star_indices():
         star_index.MAX_UINT16_STARS = old
 
 
+def _paper_solvers(name: str, frames: int):
+    """``(renderer, solver, paper)`` of the paper scene ``name`` (stars to Hp 6, ``frames`` frames, seed 1):
+    the default solver and the paper's NDSIA (``startrack evaluate``'s ``ndsia``) sharing its databases."""
+    from startrack.app.solver import Solver, SolverConfig
+    from startrack.render import Renderer
+    from startrack.scene import load_scene
+
+    scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=frames, seed=1)
+    renderer = Renderer(scene)
+    solver = Solver(renderer.nominal)
+    paper = Solver(renderer.nominal, SolverConfig(method="ndsia", improved=False), databases=solver.databases)
+    return renderer, solver, paper
+
+
+def _small_triangle_databases():
+    """A small triangle database built uncached and one cut out of it (the build and cut kernels' types; a
+    cached database skips them); returns the wider one."""
+    import numpy as np
+
+    from startrack.catalog import load_catalog
+    from startrack.identify.triangles import build_triangle_database
+
+    catalog = load_catalog(3.5, 2000.0)
+    wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
+    build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
+    return wide
+
+
 def _wide_star_indices() -> None:
     """A nominal and a drifted frame identified (also by the paper's NDSIA) on databases of int32 catalogue
     rows (:func:`int32_star_indices`: a narrow field's deep catalogue), and a triangle database cut out
     of a wider one, built in a cache folder of their own (its files would hold int32 rows under the keys
     of uint16 ones: a later process would rebuild them)."""
-    import os
     import tempfile
 
-    import numpy as np
+    from startrack.io_util import updated_environ
 
-    from startrack.app.solver import Solver, SolverConfig
-    from startrack.catalog import load_catalog
-    from startrack.identify.triangles import build_triangle_database
-    from startrack.render import Renderer
-    from startrack.scene import load_scene
-
-    old = os.environ.get("STARTRACK_CACHE_DIR")
     with tempfile.TemporaryDirectory(prefix="startrack_workload_") as tmp, int32_star_indices():
-        os.environ["STARTRACK_CACHE_DIR"] = tmp
-        try:
+        with updated_environ({"STARTRACK_CACHE_DIR": tmp}):
             for name in ("paper/test1", "paper/test7"):
-                scene = load_scene(name).with_section("catalog", render_mag_limit=6.0).with_frames(count=1, seed=1)
-                renderer = Renderer(scene)
-                solver = Solver(renderer.nominal)
-                config = SolverConfig(method="ndsia", improved=False)
-                paper = Solver(renderer.nominal, config, databases=solver.databases)
+                renderer, solver, paper = _paper_solvers(name, 1)
                 image = renderer.render_index(0).image.astype("float32")
                 solver.identify_image(image)
                 paper.identify_image(image)
-            catalog = load_catalog(3.5, 2000.0)
-            wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
-            build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
-        finally:
-            if old is None:
-                os.environ.pop("STARTRACK_CACHE_DIR", None)
-            else:
-                os.environ["STARTRACK_CACHE_DIR"] = old
+            _small_triangle_databases()
 
 
 def _grid_fallbacks(solver) -> None:
@@ -189,21 +191,14 @@ def _database_build() -> None:
     catalogue file parsed."""
     import numpy as np
 
-    from startrack.catalog import load_catalog
     from startrack.identify.kvector import build_kvector
     from startrack.identify.ndsia import _FrameTriangles, match_triangle, match_triangles, unique_triangle_stars
     from startrack.identify.pairs import build_pyramid_database
     from startrack.identify.stable_sort import sorted_with_order
-    from startrack.identify.triangles import (
-        build_triangle_database,
-        neighbour_pairs,
-        sorted_triangles,
-        triangles_from_pairs,
-    )
+    from startrack.identify.triangles import neighbour_pairs, sorted_triangles, triangles_from_pairs
 
-    catalog = load_catalog(3.5, 2000.0)
-    wide = build_triangle_database(catalog, np.radians(20.0), use_cache=False)
-    build_triangle_database(catalog, np.radians(19.8), use_cache=False, superset=wide)
+    wide = _small_triangle_databases()
+    catalog = wide.catalog
     build_pyramid_database(catalog, 20.0)
     pairs = neighbour_pairs(catalog.vectors_icrs, np.radians(20.0))
     triangles_from_pairs(pairs, len(catalog))

@@ -30,6 +30,7 @@ from startrack.app.evaluate.records import (  # noqa: F401 (re-exported: a run's
 )
 from startrack.app.evaluate.stats import summarize
 from startrack.attitude import random_attitudes
+from startrack.io_util import updated_environ
 
 
 def _run_chunk(case: TestCase, runs: range, config: EvalConfig, kind: str = "runs") -> tuple[str, list[dict]]:
@@ -211,21 +212,6 @@ def _stop_pool(ex: ProcessPoolExecutor, finished: bool) -> None:
         p.join(timeout=5)
 
 
-@contextmanager
-def _child_env(env: dict):
-    """``os.environ`` updated with ``env`` for the block (processes spawned meanwhile inherit it)."""
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _local_results(tasks, config: EvalConfig, cases, workers: int):
     """Yield ``(task, records)`` as chunks finish: here (``workers == 1``) or in worker processes."""
     method = "here" if workers == 1 else _start_method()
@@ -258,7 +244,7 @@ def _pool_results(tasks, config: EvalConfig, cases, workers: int, method: str):
     finished = False
     try:
         # the processes start as work is submitted: one BLAS thread, Ctrl-C blocked from birth
-        with _child_env(state.SINGLE_THREAD_ENV), lifeline.children_without_sigint():
+        with updated_environ(state.SINGLE_THREAD_ENV), lifeline.children_without_sigint():
             futs = {ex.submit(_run_chunk, c, rr, config, kind): (c, rr, kind) for c, rr, kind in tasks}
         for f in as_completed(futs):
             yield futs[f], f.result()[1]

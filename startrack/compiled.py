@@ -89,7 +89,20 @@ class Kernel:
 
     def __call__(self, *args, **kwargs):
         if not _JIT_ON and not kwargs:
-            fn = _aot_function(self, args)
+            aot = self._aot
+            # an array's key inline (what most arguments are: :func:`_arg_key` costs a call each)
+            fn = (
+                aot.get(
+                    tuple(
+                        [
+                            (a.dtype, a.ndim, _LAYOUT_BITS[a.flags.num & _FLAG_BITS]) if type(a) is _ND else _arg_key(a)
+                            for a in args
+                        ]
+                    )
+                )
+                if aot
+                else _aot_function(self, args)
+            )
             if fn is not None:
                 return fn(*args)
         return self.dispatcher(*args, **kwargs)
@@ -106,9 +119,20 @@ def njit(fn=None, **options):
 
 
 # ---- argument types ---------------------------------------------------------------------------------
+_ND = np.ndarray
+#: numpy's flag bits an array's numba type depends on: C_CONTIGUOUS, F_CONTIGUOUS, ALIGNED, WRITEABLE
+_C, _F, _ALIGNED, _WRITEABLE = 0x1, 0x2, 0x100, 0x400
+_FLAG_BITS = _C | _F | _ALIGNED | _WRITEABLE
+#: those bits as numba reads them, by index: C-contiguous is layout C also when F-contiguous too (a 1-D
+#: array, a dimension of one), so the F bit is dropped then
+_LAYOUT_BITS = tuple(b & ~_F if b & _C else b for b in range(_FLAG_BITS + 1))
+
+
 def _arg_key(a):
-    """``a``'s numba type as a hashable key (arrays: dtype, ndim, layout, writable, aligned); None for
-    an argument no build holds (numba compiles the call). See :func:`_key_of_text`."""
+    """``a``'s numba type as a hashable key (arrays: dtype, ndim and :data:`_LAYOUT_BITS`: layout, mutability
+    and alignment); None for an argument no build holds (numba compiles the call). See :func:`_key_of_text`.
+
+    :meth:`Kernel.__call__` makes an array's key inline (the same tuple)."""
     t = type(a)
     if t is float:
         return _F8
@@ -116,12 +140,10 @@ def _arg_key(a):
         return _I8
     if t is bool:
         return _B1
-    if t is np.ndarray:
+    if t is _ND:
         if a.dtype.kind not in "biuf":
             return None
-        fl = a.flags
-        layout = "C" if fl.c_contiguous else ("F" if fl.f_contiguous else "A")
-        return (a.dtype, a.ndim, layout, fl.writeable, fl.aligned)
+        return (a.dtype, a.ndim, _LAYOUT_BITS[a.flags.num & _FLAG_BITS])
     if isinstance(a, (np.integer, np.floating, np.bool_)):
         return ("scalar", a.dtype)
     return None
@@ -137,7 +159,8 @@ def _key_of_text(text: str):
     name, rest = text[:-1].split("[")
     ndim = int("".join(c for c in rest if c.isdigit()))
     layout = next(c for c in rest if c in "CFA")
-    return (np.dtype(name), ndim, layout, "r" not in rest, "u" not in rest)
+    bits = {"C": _C, "F": _F, "A": 0}[layout] | ("r" not in rest) * _WRITEABLE | ("u" not in rest) * _ALIGNED
+    return (np.dtype(name), ndim, bits)
 
 
 def _dtype_name(dt) -> str:

@@ -25,6 +25,10 @@ def _arrays():
         np.zeros((2, 2, 2), np.uint16),
         ro,
         np.zeros(0, np.int64),
+        np.zeros((1, 4)),  # C- and F-contiguous: numba's C
+        np.zeros((0, 2)),  # an empty frame's centroids: both too
+        np.zeros((4, 1), np.int64)[::2],  # a strided column: still both
+        np.asfortranarray(np.zeros((3, 2))),
     ]
 
 
@@ -268,6 +272,32 @@ def test_a_kernel_declared_after_the_build_loaded_takes_its_built_functions(monk
     k = compiled.Kernel(_late, {})
     compiled._KERNELS.remove(k)
     assert k(2.0) == 6.0  # the built function, not numba
+
+
+@pytest.mark.parametrize("value", _arrays())
+def test_a_call_finds_the_built_function_of_its_argument_types(monkeypatch, value):
+    """:meth:`Kernel.__call__` makes the arrays' keys inline: the functions it finds are those built for
+    numba's types of the arguments, and an array of any other type finds none (numba compiles it)."""
+    import numba
+
+    from startrack import compiled
+
+    monkeypatch.setattr(compiled, "_JIT_ON", False)
+    k = compiled.Kernel(lambda a, b, c: None, {})
+    compiled._KERNELS.remove(k)
+    texts = [_type_key(numba.typeof(x)) for x in (value, 2.5, np.zeros(3))]
+    k._aot[tuple(_key_of_text(t) for t in texts)] = lambda a, b, c: ("built", a.shape, b)
+    k._dispatcher = lambda *args: "numba"
+    assert k(value, 2.5, np.zeros(3)) == ("built", value.shape, 2.5)
+    others = [value.astype(np.complex128), value.astype(">f8"), np.zeros(value.shape + (1,), value.dtype)]
+    if value.ndim > 1 and min(value.shape) > 1:  # (a dimension of one leaves both C and F)
+        others.append(value.T if value.flags.c_contiguous else value.copy(order="C"))
+    if value.flags.writeable:
+        others.append(value.copy())
+        others[-1].flags.writeable = False
+    for other in others:
+        assert k(other, 2.5, np.zeros(3)) == "numba"
+    assert k(value, 2, np.zeros(3)) == "numba"  # an int where the build has a float
 
 
 _STAMP_WITHOUT_IMPORTS = """

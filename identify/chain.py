@@ -9,7 +9,10 @@ Beyond the paper (``improved=True``): once NDSIA has identified at least five
 stars, a quick in-frame fit of the focal length and optical axis (pinhole,
 with the attitude) corrects the camera, the observations are re-read through
 the corrected camera, and Pyramid runs again to identify every remaining star.
-Its answer is taken only when it agrees with every NDSIA identification.
+Its answer is taken only when it agrees with every NDSIA identification. A caller
+that extends the answer by projection itself (the application at pixel level:
+:meth:`startrack.app.solver.Solver.identify_centroids`) leaves the second Pyramid pass out
+(``refit_pyramid=False``): the extension through the fitted camera identifies the same stars.
 """
 
 from __future__ import annotations
@@ -49,7 +52,9 @@ PYRAMID_PROBE_UNCONFIRMED = 8
 #: step (43″: on a wide field most triangles are ambiguous) it answered after 1,039 and 2,187 triples and
 #: failed after 4,026 (15-47 ms), answers of 7 and 9 stars where NDSIA's held 8 and 7. The extension finds
 #: nearly all of them: feb16 frames 3 and 5 end with 33 and 19 stars where the unbounded pass gave 34 and
-#: 21 (stars Pyramid told apart that the extension's ambiguity rule leaves out).
+#: 21 (stars Pyramid told apart that the extension's ambiguity rule leaves out). Centroids no longer
+#: take this pass (the application's extension identifies the rest: on the 68 frames of the simulated
+#: and real sets the same stars and attitudes as with it); unit vectors do.
 REFIT_PYRAMID_TRIPLES = 160
 
 
@@ -89,6 +94,7 @@ def refine_with_camera_fit(
     sigma_arcsec: float,
     fit_camera: Callable,
     pyramid_kwargs: dict | None = None,
+    second_pyramid: bool = True,
 ) -> Identification:
     """The "beyond the paper" step: in-frame camera fit, then Pyramid with the corrected camera.
 
@@ -96,7 +102,9 @@ def refine_with_camera_fit(
     ``fit_camera(px, r_icrs, R_init, camera, *, fit_principal_point, sigma_px) ->
     (camera, R, rms_px)`` is the camera fitter (the application layer passes
     :func:`startrack.calibrate.fit_frame`: one fitter for in-frame and multi-frame
-    fits, docs/architecture.md). The second pass tries at most :data:`REFIT_PYRAMID_TRIPLES` triples.
+    fits, docs/architecture.md). The second pass tries at most :data:`REFIT_PYRAMID_TRIPLES` triples;
+    ``second_pyramid=False`` leaves it out (NDSIA's stars, their attitude refitted through the corrected
+    camera, ``camera_fit.second_pass == "extension"``: for a caller that extends the answer by projection).
     Returns a new Identification (``method`` gets a ``+refit`` suffix) or ``ident`` unchanged when the
     fit does not hold.
     """
@@ -117,9 +125,21 @@ def refine_with_camera_fit(
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
     v2 = cam2.unproject(q)
-    second = _bounded_pyramid(v2, _get(pyramid_db), sigma_arcsec, pyramid_kwargs or {}, REFIT_PYRAMID_TRIPLES)
+    second = None
+    if second_pyramid:
+        second = _bounded_pyramid(v2, _get(pyramid_db), sigma_arcsec, pyramid_kwargs or {}, REFIT_PYRAMID_TRIPLES)
     out_hip = ident.hip.copy()
-    if second.ok and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0]):
+    if second is None:
+        second_pass = "extension"
+    elif second.ok:
+        second_pass = "pyramid"
+    else:
+        second_pass = f"pyramid failed: {second.reason}"
+    if (
+        second is not None
+        and second.ok
+        and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0])
+    ):
         # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out
         out_hip = np.where(second.hip >= 0, second.hip, ident.hip)
         # a star that NDSIA and Pyramid gave to different observations would be a contradiction
@@ -133,7 +153,7 @@ def refine_with_camera_fit(
         principal_point_fitted=bool(fit_pp),
         rms_px=rms_px,
         n_stars=int(sel.size),
-        second_pass="pyramid" if second.ok else f"pyramid failed: {second.reason}",
+        second_pass=second_pass,
     )
     sel2 = np.flatnonzero(out_hip >= 0)
     r2 = catalog_vectors_of(out_hip[sel2])
@@ -141,7 +161,7 @@ def refine_with_camera_fit(
     res = angular_residuals_arcsec(R, v2[sel2], r2)
     dt = (time.perf_counter() - t0) * 1e3
     info = dict(ident.info)
-    info["second_pass_hypotheses"] = int(second.info.get("unique_triangles", 0))
+    info["second_pass_hypotheses"] = 0 if second is None else int(second.info.get("unique_triangles", 0))
     timings = dict(ident.timings_ms)
     timings["refit"] = dt
     timings["total"] = timings.get("total", 0.0) + dt
@@ -206,6 +226,7 @@ def identify_chain(
     camera_fitter: Callable | None = None,
     n_sigma: float = 3.0,
     carried_fit: CameraFit | None = None,
+    refit_pyramid: bool = True,
 ) -> Identification:
     """Identify unit vectors with ``method`` in ``{"auto", "pyramid", "ndsia"}``.
 
@@ -217,7 +238,8 @@ def identify_chain(
     ``oa_uncertainty_px``, hypotheses verified on the frame against
     ``verify_catalog``, default the triangle database's stars), followed, when a
     ``camera_fitter`` is given (see :func:`refine_with_camera_fit`), by the
-    in-frame camera fit and a second Pyramid pass. The result's ``method`` names
+    in-frame camera fit and a second Pyramid pass (left out with ``refit_pyramid=False``, for a caller
+    that extends the answer by projection). The result's ``method`` names
     what answered (``"pyramid"``, ``"ndsia"``, ``"ndsia-robust+refit"``, ...);
     ``info["chain"]`` lists what was tried, with reasons. ``n_sigma`` sets every
     range search's half width, ε = ``n_sigma`` · ``sigma_arcsec`` (the paper: 3).
@@ -310,6 +332,7 @@ def identify_chain(
             sigma_arcsec=sigma_arcsec,
             fit_camera=camera_fitter,
             pyramid_kwargs=pyramid_kwargs,
+            second_pyramid=refit_pyramid,
         )
         n_hyp += int(res.info.get("second_pass_hypotheses", 0))
     res.info["chain"] = tried

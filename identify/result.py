@@ -35,6 +35,7 @@ class CameraFit:
         Stars the fit used.
     second_pass : str
         What the identification with the corrected camera gave (``"pyramid"`` or why it failed), or
+        ``"extension"``: left to the extension by projection through it (centroids), or
         ``"carried"``: the camera an earlier frame fitted, through which Pyramid answered (``carry_camera``).
     sigma_focal_length_px, sigma_cx_px, sigma_cy_px : float or None
         1σ of the fitted terms (0 for a term held at the camera's value; None when unknown).

@@ -118,6 +118,37 @@ def test_refit_second_pass_is_bounded(solver, monkeypatch):
         assert cut.camera_fit.focal_length_px == pytest.approx(act.focal_length_px, rel=2e-3)
 
 
+def test_pixel_level_refit_leaves_the_rest_to_the_extension(solver, monkeypatch):
+    """Centroids of drifted frames: the refit leaves its second Pyramid pass out, and the extension through
+    the fitted camera identifies the stars that pass would have (the same answer, every star right), with
+    fewer hypotheses in the false-match test's count."""
+    import startrack.identify.chain as chain
+
+    rng = np.random.default_rng(21)
+    act = _actual(0.02, 10.24)
+    frames = [observe_vectors(solver.catalog, R, NOM, act, 10.0, rng, n_spikes=2) for R in random_attitudes(rng, 6)]
+    frames = [o for o in frames if np.count_nonzero(o.hip >= 0) >= 10]  # (fewer stars: a rejected answer)
+    assert len(frames) >= 4
+
+    def identify(o):
+        return solver.identify_centroids(o.px[:, 0], o.px[:, 1], 10 ** (-0.4 * o.mag)).identification
+
+    got = [identify(o) for o in frames]
+    chain_of = chain.identify_chain
+    monkeypatch.setattr(chain, "identify_chain", lambda *a, **k: chain_of(*a, **{**k, "refit_pyramid": True}))
+    with_pass = [identify(o) for o in frames]
+    for o, a, b in zip(frames, got, with_pass):
+        assert a.ok and a.method == b.method == "ndsia-robust+refit"
+        assert (a.camera_fit.second_pass, b.camera_fit.second_pass) == ("extension", "pyramid")
+        assert a.info["second_pass_hypotheses"] == 0 < b.info["second_pass_hypotheses"]
+        assert a.info["hypotheses_total"] < b.info["hypotheses_total"]
+        np.testing.assert_array_equal(a.hip, b.hip)
+        ok = a.hip >= 0
+        assert np.count_nonzero(ok) >= 10 and np.all(a.hip[ok] == o.hip[ok])
+        assert attitude_error_deg(a.R_cam_icrs, b.R_cam_icrs) * 3600 < 1e-3
+        assert a.acceptance.accepted and b.acceptance.accepted
+
+
 def test_noise_only_vectors_fail(solver):
     rng = np.random.default_rng(5)
     for _ in range(5):

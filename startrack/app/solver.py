@@ -295,6 +295,8 @@ class Solver:
                 camera_fitter=fit_frame,
                 ndsia_kwargs=({"time_budget_ms": self.config.time_budget_ms} if self.config.improved else None),
                 carried_fit=self.carried_fit if self.config.carry_camera else None,
+                # the extension below identifies what a second Pyramid pass would (the same stars)
+                refit_pyramid=not (pixel_level and self.config.extend),
             )
             res.info["sigma_arcsec"] = sigma
             n_trials += int(res.info.get("hypotheses_total", 0))

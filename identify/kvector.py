@@ -63,11 +63,21 @@ def kvector_bounds(s, K, m, q, lo, hi):
 
     ``s`` (N,) sorted float64, ``K`` (N,) int32 k-vector, ``m``, ``q`` the line.
     Returns ``(0, 0)``-like empty bounds (``start == end``) when nothing matches
-    (including ``lo > hi`` or NaN bounds).
+    (including ``lo > hi`` or NaN bounds). Its two steps, :func:`kvector_window` (the k-vector's read)
+    and :func:`kvector_trim` (the sorted values' reads), may run in separate loops over many queries:
+    each loop's reads then do not wait on each other's (``pyramid_kernels._pair_bounds``).
     """
+    start, end = kvector_window(s, K, m, q, lo, hi)
+    return kvector_trim(s, lo, hi, start, end)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def kvector_window(s, K, m, q, lo, hi):
+    """:func:`kvector_bounds`'s first step: the k-vector's window ``(start, end)`` around ``[lo, hi]``, or
+    ``(-1, -1)`` when the answer is empty without one (no values, ``lo > hi`` or a NaN bound)."""
     n = s.shape[0]
     if n == 0 or not (lo <= hi):
-        return 0, 0
+        return -1, -1
     # line index of lo (one step down) and hi (one step up), clipped in float first
     fb = np.floor((lo - q) / m) - 1.0
     ft = np.ceil((hi - q) / m) + 1.0
@@ -85,6 +95,16 @@ def kvector_bounds(s, K, m, q, lo, hi):
         end = K[int(ft)]
     if start > end:
         start = end
+    return start, end
+
+
+@njit(cache=True, nogil=True, inline="always")
+def kvector_trim(s, lo, hi, start, end):
+    """:func:`kvector_bounds`'s second step: the window :func:`kvector_window` gave, trimmed to ``[lo, hi]``
+    (``(0, 0)`` for its ``(-1, -1)``)."""
+    if start < 0:
+        return 0, 0
+    n = s.shape[0]
     # trim the window's ends
     while start < end and s[start] < lo:
         start += 1
@@ -248,4 +268,12 @@ def _kvector(s, order) -> KVector:
     return KVector(s, order, K, float(m), float(q))
 
 
-__all__ = ["KVector", "build_kvector", "kvector_of_sorted", "kvector_bounds", "kvector_bounds_many"]
+__all__ = [
+    "KVector",
+    "build_kvector",
+    "kvector_of_sorted",
+    "kvector_bounds",
+    "kvector_bounds_many",
+    "kvector_window",
+    "kvector_trim",
+]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.kvector import kvector_bounds
+from startrack.identify.kvector import kvector_bounds, kvector_trim, kvector_window
 from startrack.identify.star_lists import (
     BLOCK_PAIRS,
     _dot,
@@ -167,9 +167,15 @@ def _pair_bounds(b, n_use, s, K, m, q, eps):
     A = _angle_matrix(b, n_use)
     lo = np.zeros((n_use, n_use), np.int64)
     hi = np.zeros((n_use, n_use), np.int64)
+    # kvector_bounds in two loops: every pair's k-vector window first, then the trims. A search's first
+    # frame after other work finds the database out of the cache; one loop would wait on each pair's reads
+    # in turn, two issue them together (cold: ~160 µs a call for the paper camera's 435 pairs, ~120 so)
     for a in range(n_use):
         for x in range(a + 1, n_use):
-            lo[a, x], hi[a, x] = kvector_bounds(s, K, m, q, A[a, x] - eps, A[a, x] + eps)
+            lo[a, x], hi[a, x] = kvector_window(s, K, m, q, A[a, x] - eps, A[a, x] + eps)
+    for a in range(n_use):
+        for x in range(a + 1, n_use):
+            lo[a, x], hi[a, x] = kvector_trim(s, A[a, x] - eps, A[a, x] + eps, lo[a, x], hi[a, x])
             lo[x, a] = lo[a, x]
             hi[x, a] = hi[a, x]
     return A, lo, hi

@@ -169,7 +169,7 @@ def _pair_bounds(b, n_use, s, K, m, q, eps):
     hi = np.zeros((n_use, n_use), np.int64)
     # kvector_bounds in two loops: every pair's k-vector window first, then the trims. A search's first
     # frame after other work finds the database out of the cache; one loop would wait on each pair's reads
-    # in turn, two issue them together (cold: ~160 µs a call for the paper camera's 435 pairs, ~120 so)
+    # in turn, two issue them together (cold: ~160 µs a call for the paper camera's 435 pairs, ~140 so)
     for a in range(n_use):
         for x in range(a + 1, n_use):
             lo[a, x], hi[a, x] = kvector_window(s, K, m, q, A[a, x] - eps, A[a, x] + eps)

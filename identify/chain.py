@@ -125,27 +125,24 @@ def refine_with_camera_fit(
         ident.info["camera_fit_rejected"] = f"in-frame fit RMS {rms_px:.3f} px > 4σ"
         return ident
     v2 = cam2.unproject(q)
+    out_hip, sel2, r2 = ident.hip.copy(), sel, r  # NDSIA's stars, unless Pyramid's answer adds to them
     second = None
-    if second_pyramid:
-        second = _bounded_pyramid(v2, _get(pyramid_db), sigma_arcsec, pyramid_kwargs or {}, REFIT_PYRAMID_TRIPLES)
-    out_hip = ident.hip.copy()
-    if second is None:
+    if not second_pyramid:
         second_pass = "extension"
-    elif second.ok:
-        second_pass = "pyramid"
     else:
-        second_pass = f"pyramid failed: {second.reason}"
-    if (
-        second is not None
-        and second.ok
-        and np.all(second.hip[sel][second.hip[sel] >= 0] == ident.hip[sel][second.hip[sel] >= 0])
-    ):
-        # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out
-        out_hip = np.where(second.hip >= 0, second.hip, ident.hip)
-        # a star that NDSIA and Pyramid gave to different observations would be a contradiction
-        vals, counts = np.unique(out_hip[out_hip >= 0], return_counts=True)
-        if np.any(counts > 1):
-            out_hip = ident.hip.copy()
+        second = _bounded_pyramid(v2, _get(pyramid_db), sigma_arcsec, pyramid_kwargs or {}, REFIT_PYRAMID_TRIPLES)
+        second_pass = "pyramid" if second.ok else f"pyramid failed: {second.reason}"
+        if second.ok:
+            both = second.hip[sel] >= 0
+            # Pyramid's ids must not contradict NDSIA's; keep NDSIA's where Pyramid left a star out
+            if np.all(second.hip[sel][both] == ident.hip[sel][both]):
+                merged = np.where(second.hip >= 0, second.hip, ident.hip)
+                # a star that NDSIA and Pyramid gave to different observations would be a contradiction
+                _, counts = np.unique(merged[merged >= 0], return_counts=True)
+                if not np.any(counts > 1):
+                    out_hip = merged
+                    sel2 = np.flatnonzero(out_hip >= 0)
+                    r2 = catalog_vectors_of(out_hip[sel2])
     fit = CameraFit(
         focal_length_px=cam2.focal_length_px,
         cx_px=cam2.cx_px,
@@ -155,8 +152,6 @@ def refine_with_camera_fit(
         n_stars=int(sel.size),
         second_pass=second_pass,
     )
-    sel2 = np.flatnonzero(out_hip >= 0)
-    r2 = catalog_vectors_of(out_hip[sel2])
     R = solve_wahba_svd(v2[sel2], r2)
     res = angular_residuals_arcsec(R, v2[sel2], r2)
     dt = (time.perf_counter() - t0) * 1e3

@@ -90,9 +90,8 @@ class Kernel:
     def __call__(self, *args, **kwargs):
         if not _JIT_ON and not kwargs:
             aot = self._aot
-            # an array's key inline (what most arguments are: :func:`_arg_key` costs a call each)
-            fn = (
-                aot.get(
+            if aot:  # an array's key made inline (most arguments are arrays: _arg_key costs a call each)
+                fn = aot.get(
                     tuple(
                         [
                             (a.dtype, a.ndim, _LAYOUT_BITS[a.flags.num & _FLAG_BITS]) if type(a) is _ND else _arg_key(a)
@@ -100,9 +99,8 @@ class Kernel:
                         ]
                     )
                 )
-                if aot
-                else _aot_function(self, args)
-            )
+            else:
+                fn = _aot_function(self, args)
             if fn is not None:
                 return fn(*args)
         return self.dispatcher(*args, **kwargs)
@@ -132,7 +130,8 @@ def _arg_key(a):
     """``a``'s numba type as a hashable key (arrays: dtype, ndim and :data:`_LAYOUT_BITS`: layout, mutability
     and alignment); None for an argument no build holds (numba compiles the call). See :func:`_key_of_text`.
 
-    :meth:`Kernel.__call__` makes an array's key inline (the same tuple)."""
+    :meth:`Kernel.__call__` makes an array's key inline: the same tuple for the dtypes a build holds (for
+    another it makes a key no build holds, where this gives None: numba compiles the call either way)."""
     t = type(a)
     if t is float:
         return _F8

@@ -32,9 +32,12 @@ _F32_REL = 2.0**-23  # twice float32's rounding, relative: the widening of a box
 _F32_ABS = 1e-37  # and absolute (float32's smallest normal is 1.2e-38)
 
 
-@njit(cache=True, nogil=True)
-def _window(kv, z0, inv_h, nb, lo, hi):
-    """Sorted-position window [start, stop) containing every value in [lo, hi]."""
+# The search helpers below are inlined and take the whole (n, ...) arrays with the dimension ``d``: a call,
+# or a view such as ``entries[d]``, counts a reference per array (an atomic add and its release), which took
+# about a third of a unique-triangle query's time.
+@njit(cache=True, nogil=True, inline="always")
+def _window(kvs, d, z0, inv_h, nb, lo, hi):
+    """Sorted-position window [start, stop) of dimension ``d`` containing every value in [lo, hi]."""
     if hi < lo:
         return 0, 0
     a = (lo - z0) * inv_h
@@ -44,7 +47,7 @@ def _window(kv, z0, inv_h, nb, lo, hi):
     # one grid cell of slack on each side absorbs rounding between build and query
     ia = 0 if a < 1.0 else int(a) - 1
     ib = nb + 1 if b >= nb - 1 else int(b) + 2
-    return kv[ia], kv[ib]
+    return kvs[d, ia], kvs[d, ib]
 
 
 @njit(cache=True, nogil=True)
@@ -52,81 +55,81 @@ def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
     nd = lo.shape[0]
     best, bstart, bstop = -1, 0, 0
     for d in range(nd):
-        s, e = _window(kvs[d], z0s[d], inv_hs[d], nb, lo[d], hi[d])
+        s, e = _window(kvs, d, z0s[d], inv_hs[d], nb, lo[d], hi[d])
         if best < 0 or e - s < bstop - bstart:
             best, bstart, bstop = d, s, e
     return best, bstart, bstop
 
 
-@njit(cache=True, nogil=True)
-def _lower(key, x, a, b):
-    """First position in [a, b) with ``key >= x`` (``b`` if none; ``key[a:b]`` ascending)."""
+@njit(cache=True, nogil=True, inline="always")
+def _lower(fence, d, x, a, b):
+    """First position in [a, b) with ``fence[d] >= x`` (``b`` if none; ``fence[d, a:b]`` ascending)."""
     while a < b:
         mid = (a + b) >> 1
-        if key[mid] < x:
+        if fence[d, mid] < x:
             a = mid + 1
         else:
             b = mid
     return a
 
 
-@njit(cache=True, nogil=True)
-def _upper(key, x, a, b):
-    """First position in [a, b) with ``key > x`` (``b`` if none; ``key[a:b]`` ascending)."""
+@njit(cache=True, nogil=True, inline="always")
+def _upper(fence, d, x, a, b):
+    """First position in [a, b) with ``fence[d] > x`` (``b`` if none; ``fence[d, a:b]`` ascending)."""
     while a < b:
         mid = (a + b) >> 1
-        if key[mid] <= x:
+        if fence[d, mid] <= x:
             a = mid + 1
         else:
             b = mid
     return a
 
 
-@njit(cache=True, nogil=True)
-def _lower_col(vals_d, sd, x, a, b):
-    """:func:`_lower` on column ``sd`` of the entries ``vals_d`` (M, n + 1)."""
+@njit(cache=True, nogil=True, inline="always")
+def _lower_col(values, d, sd, x, a, b):
+    """:func:`_lower` on column ``sd`` of dimension ``d``'s entries ``values[d]`` (M, n + 1)."""
     while a < b:
         mid = (a + b) >> 1
-        if vals_d[mid, sd] < x:
+        if values[d, mid, sd] < x:
             a = mid + 1
         else:
             b = mid
     return a
 
 
-@njit(cache=True, nogil=True)
-def _upper_col(vals_d, sd, x, a, b):
-    """:func:`_upper` on column ``sd`` of the entries ``vals_d`` (M, n + 1)."""
+@njit(cache=True, nogil=True, inline="always")
+def _upper_col(values, d, sd, x, a, b):
+    """:func:`_upper` on column ``sd`` of dimension ``d``'s entries ``values[d]`` (M, n + 1)."""
     while a < b:
         mid = (a + b) >> 1
-        if vals_d[mid, sd] <= x:
+        if values[d, mid, sd] <= x:
             a = mid + 1
         else:
             b = mid
     return a
 
 
-@njit(cache=True, nogil=True)
-def _block_range(vals_d, fence_d, sd, b, lo_sd, hi_sd):
-    """Entries ``[i0, i1)`` of block ``b`` whose secondary value (column ``sd``) lies in
+@njit(cache=True, nogil=True, inline="always")
+def _block_range(values, fence, d, sd, b, lo_sd, hi_sd):
+    """Entries ``[i0, i1)`` of dimension ``d``'s block ``b`` whose secondary value (column ``sd``) lies in
     ``[lo_sd, hi_sd]``. With a fence (the secondary value of every :data:`FENCE`-th entry) the
-    binary searches read the fence and one fence interval of entries; without (``fence_d`` empty)
+    binary searches read the fence and one fence interval of entries; without (``fence`` empty)
     they read the block's entries."""
-    m = vals_d.shape[0]
+    m = values.shape[1]
     bs = b << BLOCK_SHIFT
     be = min(bs + (1 << BLOCK_SHIFT), m)
-    if fence_d.shape[0] == 0:
-        i0 = _lower_col(vals_d, sd, lo_sd, bs, be)
-        return i0, _upper_col(vals_d, sd, hi_sd, i0, be)
+    if fence.shape[1] == 0:
+        i0 = _lower_col(values, d, sd, lo_sd, bs, be)
+        return i0, _upper_col(values, d, sd, hi_sd, i0, be)
     fs = bs >> FENCE_SHIFT
     fe = (be + (1 << FENCE_SHIFT) - 1) >> FENCE_SHIFT
     # the first fence value >= lo: the bound is after the fence before it, at most at this one
-    f = _lower(fence_d, lo_sd, fs, fe)
+    f = _lower(fence, d, lo_sd, fs, fe)
     a = bs if f == fs else (f - 1) << FENCE_SHIFT
-    i0 = _lower_col(vals_d, sd, lo_sd, a, be if f == fe else f << FENCE_SHIFT)
-    g = _upper(fence_d, hi_sd, fs, fe)
+    i0 = _lower_col(values, d, sd, lo_sd, a, be if f == fe else f << FENCE_SHIFT)
+    g = _upper(fence, d, hi_sd, fs, fe)
     a = bs if g == fs else (g - 1) << FENCE_SHIFT
-    return i0, _upper_col(vals_d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT)
+    return i0, _upper_col(values, d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT)
 
 
 @njit(cache=True, nogil=True)
@@ -223,7 +226,7 @@ def _sort_by_position(bits_d, nd, buf, a, b, slots):
 
 
 @njit(cache=True, nogil=True)
-def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit, slots):
+def _hits(data, entries, values, fence, d, s, e, lo, hi, buf, w, limit, slots):
     """Append the entries of dimension ``d`` that are points of the sorted-position window
     ``[s, e)`` inside the box to ``buf`` from ``w``, in ascending sorted position (the order
     of a scan of the window); returns the new end. ``buf`` needs room for ``e - s`` more
@@ -232,12 +235,14 @@ def _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, w, limit, slots):
     (int64, -1 everywhere; a block's hits span at most ``min(e - s, BLOCK)`` positions)."""
     if e <= s:
         return w
+    bits_d = entries[d]
+    vals_d = values[d]
     nd = lo.shape[0]
     sd = (d + 1) % nd
     lo_w, hi_w = _widened(lo, hi)
     start = w
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
+        i0, i1 = _block_range(values, fence, d, sd, b, lo_w[sd], hi_w[sd])
         w0 = w
         for i in range(i0, i1):
             if not _in_window(bits_d, i, nd, s, e):
@@ -279,7 +284,6 @@ def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_k
         return 0
     bits_d = entries[d]
     vals_d = values[d]
-    fence_d = fence[d]
     nd = lo.shape[0]
     sd = (d + 1) % nd
     lo_w, hi_w = _widened(lo, hi)
@@ -287,7 +291,7 @@ def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_k
     last = -1
     last_p = -1
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
-        i0, i1 = _block_range(vals_d, fence_d, sd, b, lo_w[sd], hi_w[sd])
+        i0, i1 = _block_range(values, fence, d, sd, b, lo_w[sd], hi_w[sd])
         for i in range(i0, i1):
             if _in_window(bits_d, i, nd, s, e) and _inside(data, vals_d, bits_d, i, lo, hi, lo_w, hi_w):
                 c += 1
@@ -302,10 +306,77 @@ def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_k
         out[0] = bits_d[last, nd]
         return c
     buf = np.empty(e - s, np.int64)
-    w = _hits(data, bits_d, vals_d, fence_d, d, s, e, lo, hi, buf, 0, -1, np.full(min(e - s, BLOCK), -1, np.int64))
+    w = _hits(data, entries, values, fence, d, s, e, lo, hi, buf, 0, -1, np.full(min(e - s, BLOCK), -1, np.int64))
     for t in range(min(w, out.shape[0], max_keep)):
         out[t] = bits_d[buf[t], nd]
     return c
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _edge_tolerance(lo, hi):
+    """:func:`_widened`'s widening of one dimension's bounds ``[lo, hi]``."""
+    return max(abs(lo), abs(hi)) * _F32_REL + _F32_ABS
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unique_row3(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo0, lo1, lo2, hi0, hi1, hi2):
+    """``(count, row)`` of the 3-D box ``[lo0, hi0] × [lo1, hi1] × [lo2, hi2]``: its number of rows up to 2
+    (2: two or more; the scan stops there) and, when it holds exactly one, that row (else -1).
+
+    :func:`_scan` with ``stop_at=2`` and one row kept, for the 3-D k-vector of triangle angles, written
+    with the box as scalars and inlined into its caller: no array is made, viewed or passed per query
+    (NDSIA's unique-triangle test runs it for every triangle of a frame, most of them in an empty box;
+    the paper's evaluation frames took 2.2 ms of look-ups, 1.7 ms so)."""
+    s0, e0 = _window(kvs, 0, z0s[0], inv_hs[0], nb, lo0, hi0)
+    s1, e1 = _window(kvs, 1, z0s[1], inv_hs[1], nb, lo1, hi1)
+    s2, e2 = _window(kvs, 2, z0s[2], inv_hs[2], nb, lo2, hi2)
+    d, s, e = 0, s0, e0  # the smallest window, the first on ties (as _best_dim)
+    if e1 - s1 < e - s:
+        d, s, e = 1, s1, e1
+    if e2 - s2 < e - s:
+        d, s, e = 2, s2, e2
+    if e <= s:
+        return 0, -1
+    lo = (lo0, lo1, lo2)
+    hi = (hi0, hi1, hi2)
+    t0, t1, t2 = _edge_tolerance(lo0, hi0), _edge_tolerance(lo1, hi1), _edge_tolerance(lo2, hi2)
+    lo_w = (lo0 - t0, lo1 - t1, lo2 - t2)
+    hi_w = (hi0 + t0, hi1 + t1, hi2 + t2)
+    sd = (d + 1) % 3
+    c = 0
+    last = -1
+    last_p = -1
+    for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
+        i0, i1 = _block_range(values, fence, d, sd, b, lo_w[sd], hi_w[sd])
+        for i in range(i0, i1):
+            p = entries[d, i, 4]
+            if not s <= p < e:
+                continue
+            # _inside on the entry's float32 values, its row's float64 ones within rounding of an edge
+            keep = True
+            edge = False
+            for dd in range(3):
+                v = values[d, i, dd]
+                if v < lo_w[dd] or v > hi_w[dd]:
+                    keep = False
+                    break
+                if v <= 2.0 * lo[dd] - lo_w[dd] or v >= 2.0 * hi[dd] - hi_w[dd]:
+                    edge = True
+            if keep and edge:
+                r = entries[d, i, 3]
+                for dd in range(3):
+                    if data[r, dd] < lo[dd] or data[r, dd] > hi[dd]:
+                        keep = False
+            if not keep:
+                continue
+            c += 1
+            if c == 2:
+                return 2, -1
+            if p > last_p:
+                last_p, last = p, i
+    if c == 1:
+        return 1, np.int64(entries[d, last, 3])
+    return 0, -1
 
 
 @njit(cache=True, nogil=True)
@@ -343,7 +414,7 @@ def _positions(data, entries, values, fence, kvs, z0s, inv_hs, nb, los, his, lim
     for q in range(m):
         d = best[q]
         w0 = w
-        w = _hits(data, entries[d], values[d], fence[d], d, start[q], stop[q], los[q], his[q], pos, w, limit, slots)
+        w = _hits(data, entries, values, fence, d, start[q], stop[q], los[q], his[q], pos, w, limit, slots)
         if limit >= 0 and w - w0 > limit:
             w = w0
         offsets[q + 1] = w
@@ -377,7 +448,7 @@ def _window_sizes(kvs, z0s, inv_hs, nb, los, his):
     out = np.empty((m, nd), np.int64)
     for q in range(m):
         for d in range(nd):
-            s, e = _window(kvs[d], z0s[d], inv_hs[d], nb, los[q, d], his[q, d])
+            s, e = _window(kvs, d, z0s[d], inv_hs[d], nb, los[q, d], his[q, d])
             out[q, d] = e - s
     return out
 

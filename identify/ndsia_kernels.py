@@ -13,7 +13,7 @@ Conventions (docs/architecture.md): unit vectors as rows, camera frame for
 observations and ICRS for the catalogue; angles and tolerances in radians. The
 database arguments ``orders`` and ``sdata`` are the k-vector's ``entries`` and
 ``values`` arrays (:class:`startrack.identify.ndkv.NDKVector`), passed on to
-:func:`startrack.identify.ndkv._scan`.
+:func:`startrack.identify.ndkv._unique_row3`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.ndkv import _scan
+from startrack.identify.ndkv import _unique_row3
 from startrack.identify.triangle_kernels import cosines_and_det, order3
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
@@ -30,16 +30,16 @@ _PERM_SIGN = np.array([1, -1, -1, 1, 1, -1], dtype=np.int64)
 _NOT_DONE = -2
 
 
-@njit(cache=True, nogil=True)
-def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
+@njit(cache=True, nogil=True, inline="always")
+def _unique_triangle(v, a, b, c, f0, f1, f2, dbt, out):
     """Unique-triangle test of observed stars (a, b, c); writes their catalogue rows to ``out``.
 
-    ``eps3`` holds the tolerance of the angle at a, b and c. Returns True when the box (each
+    ``f0, f1, f2`` are the tolerances of the angles at a, b and c. Returns True when the box (each
     sorted angle ± its tolerance) holds exactly one database triangle, that triangle meets
     Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
     triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
-    vertex correspondence meets the same condition with the same handedness. ``box`` (6,) float64 and
-    ``first`` (1,) int64 are scratch (the box's bounds, the scan's row): no array is allocated here.
+    vertex correspondence meets the same condition with the same handedness. No array is made or
+    viewed here (each counts a reference: see :func:`startrack.identify.ndkv._unique_row3`).
     ``dbt``: the handedness margin ``det_min`` and the database arrays (see :func:`_database`).
     """
     det_min, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt
@@ -63,13 +63,14 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     g2 = np.arctan2(sd, cab - cac * cbc)
     # the angles' order as np.argsort gives it for three (an insertion sort: ties keep their order)
     i0, i1, i2, s0, s1, s2 = order3(g0, g1, g2)
+    eps3 = (f0, f1, f2)
     e0, e1, e2 = eps3[i0], eps3[i1], eps3[i2]
-    box[0], box[1], box[2] = s0 - e0, s1 - e1, s2 - e2
-    box[3], box[4], box[5] = s0 + e0, s1 + e1, s2 + e2
     # the scan stops at a second triangle in the box: not unique (a small triangle's box holds thousands)
-    if _scan(data, orders, sdata, fence, kvs, z0s, inv_hs, nb, box[0:3], box[3:6], first, 1, 2) != 1:
+    n_in, row = _unique_row3(
+        data, orders, sdata, fence, kvs, z0s, inv_hs, nb, s0 - e0, s1 - e1, s2 - e2, s0 + e0, s1 + e1, s2 + e2
+    )
+    if n_in != 1:
         return False
-    row = first[0]
     l2 = ((s0 - data[row, 0]) / e0) ** 2
     l2 += ((s1 - data[row, 1]) / e1) ** 2
     l2 += ((s2 - data[row, 2]) / e2) ** 2
@@ -80,7 +81,6 @@ def _unique_triangle(v, a, b, c, eps3, dbt, out, box, first):
     r1x, r1y, r1z = cat_v[q1, 0], cat_v[q1, 1], cat_v[q1, 2]
     r2x, r2y, r2z = cat_v[q2, 0], cat_v[q2, 1], cat_v[q2, 2]
     det_db = r0x * (r1y * r2z - r1z * r2y) - r0y * (r1x * r2z - r1z * r2x) + r0z * (r1x * r2y - r1y * r2x)
-    f0, f1, f2 = eps3[0], eps3[1], eps3[2]
     n_valid = 0
     for p in range(6):
         p0, p1, p2 = _PERMS[p, 0], _PERMS[p, 1], _PERMS[p, 2]
@@ -102,13 +102,12 @@ def _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars
     return margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v
 
 
-@njit(cache=True, nogil=True)
-def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, scr):
+@njit(cache=True, nogil=True, inline="always")
+def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, tmp):
     """Unique-triangle look-up of observed triple (t0, t1, t2), memoised in ``table``.
 
     Writes the catalogue rows of t0, t1, t2 to ``out`` (-1 when not unique) and returns
-    whether the triple is unique. ``scr``: scratch, ``(rows (3,) int64, box (6,), first (1,) int64)``
-    (see :func:`_unique_triangle`), made once by the caller.
+    whether the triple is unique. ``tmp``: (3,) int64 scratch, made once by the caller.
     """
     n = v.shape[0]
     # sort the three indices, remembering where each went
@@ -123,9 +122,8 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, scr):
     key = (x0 * n + x1) * n + x2
     if table[key, 0] == _NOT_DONE:
         stats[0] += 1
-        tmp, box, first = scr
-        eps3 = eps_table[key] if eps_table.shape[0] > 1 else eps_table[0]
-        if _unique_triangle(v, x0, x1, x2, eps3, dbt, tmp, box, first):
+        e = key if eps_table.shape[0] > 1 else 0
+        if _unique_triangle(v, x0, x1, x2, eps_table[e, 0], eps_table[e, 1], eps_table[e, 2], dbt, tmp):
             stats[1] += 1
             table[key, 0], table[key, 1], table[key, 2] = tmp[0], tmp[1], tmp[2]
         else:
@@ -144,7 +142,7 @@ def _lookup(
     dbt = _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = triples.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
+    scr = np.empty(3, np.int64)  # _lookup_one's scratch
     for q in range(m):
         _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], dbt, stats, out[q], scr)
     return out
@@ -237,7 +235,7 @@ def _search(
     core = np.full(5, -1, np.int64)
     c = np.empty(3, np.int64)
     ijk = np.empty(3, np.int64)
-    scr = (np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64))  # _lookup_one's scratch
+    scr = np.empty(3, np.int64)  # _lookup_one's scratch
     n_unique_ijk = 0
     for t in range(kernel.shape[0]):
         i, j, k = kernel[t, 0], kernel[t, 1], kernel[t, 2]
@@ -257,8 +255,8 @@ def _unique_many(b, eps, margin, data, orders, sdata, fence, kvs, z0s, inv_hs, n
     dbt = _database(margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v)
     m = b.shape[0]
     out = np.full((m, 3), -1, np.int64)
-    tmp, box, first = np.empty(3, np.int64), np.empty(6), np.empty(1, np.int64)
+    tmp = np.empty(3, np.int64)
     for q in range(m):
-        if _unique_triangle(b[q], 0, 1, 2, eps[q], dbt, tmp, box, first):
+        if _unique_triangle(b[q], 0, 1, 2, eps[q, 0], eps[q, 1], eps[q, 2], dbt, tmp):
             out[q] = tmp
     return out

@@ -105,11 +105,12 @@ def test_round_trip_through_arrays_and_bad_input():
     assert empty.query([0, 0, 0], [1, 1, 1]).size == 0
 
 
-@pytest.mark.jit  # the scan kernel called on its own
-def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
-    """The scan NDSIA's unique-triangle test makes (``stop_at=2``): the count up to 2 of the full scan, and
-    the box's row when it holds exactly one, against brute force."""
-    from startrack.identify.ndkv import _scan
+@pytest.mark.jit  # the scan kernels called on their own
+def test_unique_box_scans_stop_at_the_second_row_and_agree_with_the_count():
+    """The scans a uniqueness test makes, ``_scan(stop_at=2)`` and NDSIA's 3-D ``_unique_row3`` (the box as
+    scalars): the count up to 2 of the full scan, and the box's row when it holds exactly one, against brute
+    force; also on boxes whose edges lie within float32 rounding of a point (the float64 data decide)."""
+    from startrack.identify.ndkv import _scan, _unique_row3
 
     rng = np.random.default_rng(5)
     data = rng.uniform(0, 1, (20000, 3))
@@ -118,18 +119,29 @@ def test_unique_box_scan_stops_at_the_second_row_and_agrees_with_the_count():
     centre = data[rng.integers(0, data.shape[0], q)] + rng.normal(0, 0.01, (q, 3))
     half = rng.uniform(0.0, 0.03, (q, 3)) ** 2 * 30  # many empty or single-row boxes, some crowded
     lo, hi = centre - half, centre + half
+    rows = rng.integers(0, data.shape[0], 100)  # boxes with an edge one float64 ulp inside or outside a point
+    for side in (-1.0, 1.0):
+        edge = np.nextafter(data[rows], data[rows] + side * np.inf)
+        lo = np.concatenate([lo, edge])
+        hi = np.concatenate([hi, edge + rng.uniform(0.0, 2e-3, (rows.size, 3))])
     counts, _ = kv.count_many(lo, hi, max_keep=1)
     args = (kv.entries, kv.values, kv.fence, kv.kvs, kv.z0, kv.inv_h, kv.n_bins)
     seen = set()
-    for t in range(q):
+    for t in range(lo.shape[0]):
         want = _brute(data, lo[t], hi[t])
         out = np.full(1, -1, np.int64)
         got = _scan(data, *args, lo[t], hi[t], out, 1, 2)
         assert got == min(want.size, 2) == min(counts[t], 2)
+        n3, row3 = _unique_row3(data, *args, *lo[t], *hi[t])
+        assert n3 == got
+        assert row3 == (want[0] if want.size == 1 else -1)
         if want.size == 1:
             assert out[0] == want[0]
         seen.add(min(want.size, 2))
     assert seen == {0, 1, 2}
+    for t in range(q, lo.shape[0]):  # the nudged edges include (side < 0) or exclude the point
+        side = -1.0 if t < q + rows.size else 1.0
+        assert (rows[(t - q) % rows.size] in _brute(data, lo[t], hi[t])) == (side < 0)
 
 
 def test_box_edges_within_float32_rounding_follow_the_float64_data():

@@ -281,7 +281,7 @@ def make_filter(j, k, theta_rad, eps, prows, s, K, m, q, fbits, fbuilt):
 BLOCK_PAIRS = 64
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo, cjk_hi, signed, tp_obs, buf):
     """The catalogue triangles (I, J, K) of a triple: ``(I, K)`` a pair of the range ``prows[lo_ik:hi_ik]``
     (either end ``I``), ``(I, J)`` one of ``I``'s pairs in the made list of ``ij`` (row and start in
@@ -292,7 +292,8 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
     The range is screened :data:`BLOCK_PAIRS` pairs at a time without branches (the ends whose ``I`` is
     in the list and ``K`` in the filter, into ``buf``: room for ``2 · BLOCK_PAIRS``), then the ends
     kept are joined. Returns ``(count, I, J, K)``: the count stops at 2 (ambiguous); the triangle is
-    the last found.
+    the last found. Inlined into :func:`startrack.identify.pyramid_kernels._pyramid_core`, which calls it a
+    triple: a call's array arguments count a reference each, ~10 % of a failing search's time.
     """
     partners, runs, start, end, built, bits, rank, scratch = lists
     bij = bits[row_ij]

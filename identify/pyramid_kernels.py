@@ -110,7 +110,7 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
     else by a scan of the range; the other anchors are checked by dot products,
     and the orientation (triple product) of ``x`` with the best-conditioned
     anchor pair must match when it is clear of the noise (a mirrored sky keeps
-    every angle). Returns the row, -1 if none, -2 if more than one.
+    every angle). ``n_anchor``: 3 or 4. Returns the row, -1 if none, -2 if more than one.
     """
     # best-conditioned anchor pair for the orientation check
     best = 0.0
@@ -127,10 +127,14 @@ def _unique_completion(b, cat, prows, s, K, m, q, eps, anchors_obs, anchors_cat,
     ov = anchors_obs[v_best]
     signed = abs(best) > eps * (_ang(b, ou, ov) + _ang(b, ou, x) + _ang(b, ov, x))
     a0 = anchors_cat[0]
-    cos_lo = np.empty(n_anchor)
-    cos_hi = np.empty(n_anchor)
-    for t in range(1, n_anchor):
-        cos_lo[t], cos_hi[t] = _cos_window(_ang(b, x, anchors_obs[t]), eps)
+    # the windows of anchors 1..3 as a tuple, not two arrays made a call (an allocation each)
+    lo1, hi1 = _cos_window(_ang(b, x, anchors_obs[1]), eps)
+    lo2, hi2 = _cos_window(_ang(b, x, anchors_obs[2]), eps)
+    lo3, hi3 = 0.0, 0.0
+    if n_anchor > 3:
+        lo3, hi3 = _cos_window(_ang(b, x, anchors_obs[3]), eps)
+    cos_lo = (0.0, lo1, lo2, lo3)
+    cos_hi = (0.0, hi1, hi2, hi3)
     found = -1
     first, stop = partners_of(lists, x, anchors_obs[0], a0)
     if first >= 0:  # the range of (x, anchor 0) grouped by star: a0's partners
@@ -315,7 +319,8 @@ def _pyramid_core(
             prows,
             pair_lo[i, k],
             pair_hi[i, k],
-            filter_bits[row_jk],
+            filter_bits,
+            row_jk,
             cat,
             cjk_lo,
             cjk_hi,

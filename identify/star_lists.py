@@ -219,22 +219,24 @@ def make_list(a, c, prows, pair_lo, pair_hi, lists):
     return row
 
 
+# The bitmaps are read as ``bits[row, word]``, not through a row view: a view counts a reference (an atomic
+# add and its release), and these run for every triple.
 @njit(cache=True, nogil=True, inline="always")
-def _has(bits, star):
-    """Whether ``star``'s bit is set in the bitmap ``bits``."""
-    return (bits[star >> 6] >> np.uint64(star & 63)) & _ONE != _ZERO
+def _has(bits, row, star):
+    """Whether ``star``'s bit is set in row ``row`` of the bitmaps ``bits``."""
+    return (bits[row, star >> 6] >> np.uint64(star & 63)) & _ONE != _ZERO
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _run_of(bits, rank, runs, start, star):
-    """``(first, stop)`` of ``star``'s partners in a made list (row ``bits``, ``rank``; ``start`` its
-    start in the pools); ``first == stop`` when the star is absent."""
+def _run_of(bits, rank, row, runs, start, star):
+    """``(first, stop)`` of ``star``'s partners in a made list (row ``row`` of ``bits`` and ``rank``;
+    ``start`` its start in the pools); ``first == stop`` when the star is absent."""
     w = star >> 6
     bit = _ONE << np.uint64(star & 63)
-    word = bits[w]
+    word = bits[row, w]
     if (word & bit) == _ZERO:
         return 0, 0
-    r = start + rank[w] + _popcount(word & (bit - _ONE))
+    r = start + rank[row, w] + _popcount(word & (bit - _ONE))
     return runs[r], runs[r + 1]
 
 
@@ -248,7 +250,7 @@ def partners_of(lists, a, c, star):
     if c >= built.shape[0] or not built[a, c]:
         return -1, -1
     row = a * built.shape[0] + c
-    return _run_of(bits[row], rank[row], runs, start[a, c], star)
+    return _run_of(bits, rank, row, runs, start[a, c], star)
 
 
 @njit(cache=True, nogil=True)
@@ -282,12 +284,12 @@ BLOCK_PAIRS = 64
 
 
 @njit(cache=True, nogil=True, inline="always")
-def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo, cjk_hi, signed, tp_obs, buf):
+def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, fbits, row_jk, cat, cjk_lo, cjk_hi, signed, tp_obs, buf):
     """The catalogue triangles (I, J, K) of a triple: ``(I, K)`` a pair of the range ``prows[lo_ik:hi_ik]``
     (either end ``I``), ``(I, J)`` one of ``I``'s pairs in the made list of ``ij`` (row and start in
     ``lists``), ``J ≠ K`` with ``J · K`` in ``[cjk_lo, cjk_hi]`` and, when ``signed``,
-    ``tp_obs · I · (J × K) >= 0``. ``jk_bits``: the third side's filter (:func:`make_filter`): a J or K
-    outside it cannot pass the window, so is not looked at.
+    ``tp_obs · I · (J × K) >= 0``. Row ``row_jk`` of ``fbits``: the third side's filter (:func:`make_filter`): a
+    J or K outside it cannot pass the window, so is not looked at.
 
     The range is screened :data:`BLOCK_PAIRS` pairs at a time without branches (the ends whose ``I`` is
     in the list and ``K`` in the filter, into ``buf``: room for ``2 · BLOCK_PAIRS``), then the ends
@@ -296,8 +298,6 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
     triple: a call's array arguments count a reference each, ~10 % of a failing search's time.
     """
     partners, runs, start, end, built, bits, rank, scratch = lists
-    bij = bits[row_ij]
-    rij = rank[row_ij]
     count = 0
     fI = -1
     fJ = -1
@@ -309,18 +309,18 @@ def triangles(lists, row_ij, start_ij, prows, lo_ik, hi_ik, jk_bits, cat, cjk_lo
             c = prows[p, 1]
             ba, bc = np.uint64(a & 63), np.uint64(c & 63)
             buf[n_kept] = 2 * p  # I = a, K = c
-            n_kept += np.int64((bij[a >> 6] >> ba) & (jk_bits[c >> 6] >> bc) & _ONE)
+            n_kept += np.int64((bits[row_ij, a >> 6] >> ba) & (fbits[row_jk, c >> 6] >> bc) & _ONE)
             buf[n_kept] = 2 * p + 1  # I = c, K = a
-            n_kept += np.int64((bij[c >> 6] >> bc) & (jk_bits[a >> 6] >> ba) & _ONE)
+            n_kept += np.int64((bits[row_ij, c >> 6] >> bc) & (fbits[row_jk, a >> 6] >> ba) & _ONE)
         for e in range(n_kept):
             p = buf[e] >> 1
             side = buf[e] & 1
             I_cat = prows[p, side]
             K_cat = prows[p, 1 - side]
-            first, stop = _run_of(bij, rij, runs, start_ij, I_cat)
+            first, stop = _run_of(bits, rank, row_ij, runs, start_ij, I_cat)
             for u in range(first, stop):
                 J_cat = partners[u]
-                if J_cat == K_cat or not _has(jk_bits, J_cat):
+                if J_cat == K_cat or not _has(fbits, row_jk, J_cat):
                     continue
                 d = _dot(cat, J_cat, K_cat)
                 if d < cjk_lo or d > cjk_hi:

@@ -114,7 +114,7 @@ def test_triangles_of_every_triple_are_the_brute_force(cat, db):
             tp = pk._triple(search.b, i, j, k)
             signed = abs(tp) > search.eps * (A[i, j] + A[i, k] + A[j, k])
             count, fI, fJ, fK = sl.triangles(
-                list_part, row, lists[2][i, j], db.pair_rows, lo[i, k], hi[i, k], lists[7][row_jk],
+                list_part, row, lists[2][i, j], db.pair_rows, lo[i, k], hi[i, k], lists[7], row_jk,
                 db.catalog_vectors_icrs, cos_lo, cos_hi, signed, tp, buf,
             )  # fmt: skip
             brute = _brute_triangles(db, search, i, j, k)

@@ -132,6 +132,12 @@ def _block_range(values, fence, d, sd, b, lo_sd, hi_sd):
     return i0, _upper_col(values, d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _edge_tolerance(lo, hi):
+    """How far :func:`_widened` widens one dimension's bounds ``[lo, hi]`` (a float32 rounding of them)."""
+    return max(abs(lo), abs(hi)) * _F32_REL + _F32_ABS
+
+
 @njit(cache=True, nogil=True)
 def _widened(lo, hi):
     """The box ``[lo, hi]`` widened by a float32 rounding on each side: every float64 value inside the
@@ -140,7 +146,7 @@ def _widened(lo, hi):
     lo_w = np.empty(nd)
     hi_w = np.empty(nd)
     for dd in range(nd):
-        tol = max(abs(lo[dd]), abs(hi[dd])) * _F32_REL + _F32_ABS
+        tol = _edge_tolerance(lo[dd], hi[dd])
         lo_w[dd] = lo[dd] - tol
         hi_w[dd] = hi[dd] + tol
     return lo_w, hi_w
@@ -313,12 +319,6 @@ def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_k
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _edge_tolerance(lo, hi):
-    """:func:`_widened`'s widening of one dimension's bounds ``[lo, hi]``."""
-    return max(abs(lo), abs(hi)) * _F32_REL + _F32_ABS
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _unique_row3(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo0, lo1, lo2, hi0, hi1, hi2):
     """``(count, row)`` of the 3-D box ``[lo0, hi0] × [lo1, hi1] × [lo2, hi2]``: its number of rows up to 2
     (2: two or more; the scan stops there) and, when it holds exactly one, that row (else -1).
@@ -344,12 +344,11 @@ def _unique_row3(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo0, lo1, l
     hi_w = (hi0 + t0, hi1 + t1, hi2 + t2)
     sd = (d + 1) % 3
     c = 0
-    last = -1
-    last_p = -1
+    first = -1
     for b in range(s >> BLOCK_SHIFT, ((e - 1) >> BLOCK_SHIFT) + 1):
         i0, i1 = _block_range(values, fence, d, sd, b, lo_w[sd], hi_w[sd])
         for i in range(i0, i1):
-            p = entries[d, i, 4]
+            p = entries[d, i, 4]  # an entry: 3 values, then its row and its sorted position
             if not s <= p < e:
                 continue
             # _inside on the entry's float32 values, its row's float64 ones within rounding of an edge
@@ -372,10 +371,9 @@ def _unique_row3(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo0, lo1, l
             c += 1
             if c == 2:
                 return 2, -1
-            if p > last_p:
-                last_p, last = p, i
+            first = i
     if c == 1:
-        return 1, np.int64(entries[d, last, 3])
+        return 1, np.int64(entries[d, first, 3])
     return 0, -1
 
 

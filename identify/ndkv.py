@@ -351,7 +351,7 @@ def _unique_row3(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo0, lo1, l
             p = entries[d, i, 4]  # an entry: 3 values, then its row and its sorted position
             if not s <= p < e:
                 continue
-            # _inside on the entry's float32 values, its row's float64 ones within rounding of an edge
+            # _inside written out, as in _hits: inlined on the whole arrays, the call made range queries 3x slower
             keep = True
             edge = False
             for dd in range(3):

@@ -135,6 +135,13 @@ def _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, tmp):
 
 
 @njit(cache=True, nogil=True)
+def _lookup_call(table, eps_table, v, t0, t1, t2, dbt, stats, out, tmp):
+    """:func:`_lookup_one` as a call, for the look-ups outside the kernel loop (mostly the memo's answers): the
+    look-up's code inlined at each of them took four times as long to compile."""
+    return _lookup_one(table, eps_table, v, t0, t1, t2, dbt, stats, out, tmp)
+
+
+@njit(cache=True, nogil=True)
 def _lookup(
     table, eps_table, v, triples, margin, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v, stats
 ):
@@ -144,7 +151,7 @@ def _lookup(
     out = np.full((m, 3), -1, np.int64)
     scr = np.empty(3, np.int64)  # _lookup_one's scratch
     for q in range(m):
-        _lookup_one(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], dbt, stats, out[q], scr)
+        _lookup_call(table, eps_table, v, triples[q, 0], triples[q, 1], triples[q, 2], dbt, stats, out[q], scr)
     return out
 
 
@@ -158,16 +165,16 @@ def _consistent_stars(table, eps_table, v, i, j, k, ijk, dbt, stats, c, cand_obs
     for s in range(n):
         if s == i or s == j or s == k:
             continue
-        if not _lookup_one(table, eps_table, v, s, i, j, dbt, stats, c, scr):
+        if not _lookup_call(table, eps_table, v, s, i, j, dbt, stats, c, scr):
             continue
         S_cat = c[0]
         if c[1] != I_cat or c[2] != J_cat or S_cat == K_cat:
             continue
-        if not _lookup_one(table, eps_table, v, s, i, k, dbt, stats, c, scr):
+        if not _lookup_call(table, eps_table, v, s, i, k, dbt, stats, c, scr):
             continue
         if c[0] != S_cat or c[1] != I_cat or c[2] != K_cat:
             continue
-        if not _lookup_one(table, eps_table, v, s, j, k, dbt, stats, c, scr):
+        if not _lookup_call(table, eps_table, v, s, j, k, dbt, stats, c, scr):
             continue
         if c[0] != S_cat or c[1] != J_cat or c[2] != K_cat:
             continue
@@ -193,7 +200,7 @@ def _reference_pair(table, eps_table, v, i, j, k, ijk, n_cand, dbt, stats, c, ca
             r2, S2_cat = cand_obs[b], cand_cat[b]
             ok = True
             for base, B_cat in ((i, I_cat), (j, J_cat), (k, K_cat)):
-                if not _lookup_one(table, eps_table, v, base, r, r2, dbt, stats, c, scr):
+                if not _lookup_call(table, eps_table, v, base, r, r2, dbt, stats, c, scr):
                     ok = False
                     break
                 if c[0] != B_cat or c[1] != R_cat or c[2] != S2_cat:

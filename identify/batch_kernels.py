@@ -2,7 +2,7 @@
 
 :func:`_batch_pass` runs, for a batch of kernel triangles, what the search's numpy steps do between
 the kernels they call: the n-dimensional k-vector's range search
-(:func:`startrack.identify.ndkv._query_many`), the vertex orders, handedness and sides of each
+(:func:`startrack.identify.ndkv_kernels._query_many`), the vertex orders, handedness and sides of each
 triangle and the side bounds of the pre-check (:func:`startrack.identify.robust_kernels._precheck_kernel`),
 the screen of every hypothesis (:func:`startrack.identify.robust_kernels._screen_kernel`), then the
 verification (:func:`startrack.identify.verify_kernels._verify_kernel`) in the order of
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.ndkv import _query_many
+from startrack.identify.ndkv_kernels import _query_many
 from startrack.identify.robust_kernels import _precheck_kernel, _screen_kernel, _side_rad, angle_boxes
 from startrack.identify.star_lists import _triple
 from startrack.identify.verify_kernels import _verify_kernel

@@ -2,12 +2,12 @@
 
 A dimension's part is its sorting permutation's k-vector counts on an evenly spaced grid
 (:func:`_kvector_row`) and its entries: every point's float32 values, row and sorted position,
-in blocks of :data:`startrack.identify.ndkv.BLOCK` sorted positions each ordered by the next
-dimension's value, with a fence of every :data:`startrack.identify.ndkv.FENCE`-th secondary value
+in blocks of :data:`startrack.identify.ndkv_kernels.BLOCK` sorted positions each ordered by the next
+dimension's value, with a fence of every :data:`startrack.identify.ndkv_kernels.FENCE`-th secondary value
 (:func:`_entries_chunk`, compiled). :func:`dimension_pieces` yields the entries in pieces of
 :data:`CHUNK` positions, so that a large database is written to its cache piece by piece
 (:class:`startrack.identify.cache.Pieces`) instead of being held whole; :func:`dimension_arrays`
-gives them in one array. The queries are in :mod:`startrack.identify.ndkv`.
+gives them in one array. The queries are in :mod:`startrack.identify.ndkv_kernels`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 from startrack.ahead import build_threads, in_parallel
 from startrack.compiled import njit
-from startrack.identify.ndkv import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
+from startrack.identify.ndkv_kernels import BLOCK, BLOCK_SHIFT, FENCE, FENCE_SHIFT
 from startrack.identify.stable_sort import bucket_order, sorted_counts, sorted_rows
 
 _BUILD_BLOCKS = 16  # blocks per piece of the entries

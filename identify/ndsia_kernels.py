@@ -13,7 +13,7 @@ Conventions (docs/architecture.md): unit vectors as rows, camera frame for
 observations and ICRS for the catalogue; angles and tolerances in radians. The
 database arguments ``orders`` and ``sdata`` are the k-vector's ``entries`` and
 ``values`` arrays (:class:`startrack.identify.ndkv.NDKVector`), passed on to
-:func:`startrack.identify.ndkv._unique_row3`.
+:func:`startrack.identify.ndkv_kernels._unique_row3`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.ndkv import _unique_row3
+from startrack.identify.ndkv_kernels import _unique_row3
 from startrack.identify.triangle_kernels import cosines_and_det, order3
 
 # the six vertex permutations: obs vertex v -> database slot _PERMS[p, v]; and their parities
@@ -39,7 +39,7 @@ def _unique_triangle(v, a, b, c, f0, f1, f2, dbt, out):
     Eq. 1 (with per-angle tolerances: the sum of (difference / tolerance)² below 1), the camera
     triangle's handedness is above noise (``|det| > det_min × longest chord``), and exactly one
     vertex correspondence meets the same condition with the same handedness. No array is made or
-    viewed here (each counts a reference: see :func:`startrack.identify.ndkv._unique_row3`).
+    viewed here (each counts a reference: see :func:`startrack.identify.ndkv_kernels._unique_row3`).
     ``dbt``: the handedness margin ``det_min`` and the database arrays (see :func:`_database`).
     """
     det_min, data, orders, sdata, fence, kvs, z0s, inv_hs, nb, db_stars, cat_v = dbt

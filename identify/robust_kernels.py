@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
-from startrack.identify.ndkv import _window_sizes
+from startrack.identify.ndkv_kernels import _window_sizes
 from startrack.identify.triangle_kernels import cosines_and_det
 
 
@@ -550,7 +550,7 @@ def _kernel_triangle_terms(
 
     ``v`` (N, 3) unit vectors, ``triples`` (M, 3) their indices; ``n_sigma_sig`` … ``floor``: the
     tolerance's terms (:func:`_propagated_eps`); ``kvs`` … ``nb``: the n-dimensional k-vector's
-    (``startrack.identify.ndkv._window_sizes``). Writes each triangle's dihedral angles sorted (``a_out``, the
+    (``startrack.identify.ndkv_kernels._window_sizes``). Writes each triangle's dihedral angles sorted (``a_out``, the
     operations of :func:`startrack.identify.dihedral.dihedral_angles`; equal angles keep their vertex order,
     as numpy's sort of three does), its vertices in that order (``tri_out``), its tolerance (``eps_out``,
     rad; from the unsorted vertices' tangent-plane points, as ``propagated_epsilon`` takes them) and the

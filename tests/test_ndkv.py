@@ -110,7 +110,7 @@ def test_unique_box_scans_stop_at_the_second_row_and_agree_with_the_count():
     """The scans a uniqueness test makes, ``_scan(stop_at=2)`` and NDSIA's 3-D ``_unique_row3`` (the box as
     scalars): the count up to 2 of the full scan, and the box's row when it holds exactly one, against brute
     force; also on boxes whose edges lie within float32 rounding of a point (the float64 data decide)."""
-    from startrack.identify.ndkv import _scan, _unique_row3
+    from startrack.identify.ndkv_kernels import _scan, _unique_row3
 
     rng = np.random.default_rng(5)
     data = rng.uniform(0, 1, (20000, 3))

@@ -19,11 +19,11 @@ from startrack.compiled import njit
 
 BLOCK_SHIFT = 14  # log2 of BLOCK
 BLOCK = 1 << BLOCK_SHIFT
-"""Sorted positions per block of a dimension's entries (see :class:`NDKVector`)."""
+"""Sorted positions per block of a dimension's entries (see :class:`startrack.identify.ndkv.NDKVector`)."""
 FENCE_SHIFT = 6
 """log2 of :data:`FENCE`."""
 FENCE = 1 << FENCE_SHIFT
-"""Entries per fence interval (see :class:`NDKVector`)."""
+"""Entries per fence interval (see :class:`startrack.identify.ndkv.NDKVector`)."""
 _F32_REL = 2.0**-23  # twice float32's rounding, relative: the widening of a box for the float32 values
 _F32_ABS = 1e-37  # and absolute (float32's smallest normal is 1.2e-38)
 
@@ -277,8 +277,8 @@ def _hits(data, entries, values, fence, d, s, e, lo, hi, buf, w, limit, slots):
 @njit(cache=True, nogil=True)
 def _scan(data, entries, values, fence, kvs, z0s, inv_hs, nb, lo, hi, out, max_keep, stop_at):
     """Rows inside one box: the points of the best dimension ``d``'s k-vector window, found in its entries
-    (``entries[d]``, ``values[d]``: see :class:`NDKVector`). Writes up to ``max_keep`` rows to ``out``
-    and returns the count (the count reached when it stops at ``stop_at`` > 0: is a row unique?); with
+    (``entries[d]``, ``values[d]``: see :class:`startrack.identify.ndkv.NDKVector`). Writes up to ``max_keep``
+    rows to ``out`` and returns the count (the count reached when it stops at ``stop_at`` > 0: is a row unique?); with
     one row wanted (or found) it is the last in sorted order, else the first ``max_keep``. ``data``
     (float64) decides the entries whose float32 values lie within rounding of the box."""
     d, s, e = _best_dim(kvs, z0s, inv_hs, nb, lo, hi)

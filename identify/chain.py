@@ -17,12 +17,12 @@ that extends the answer by projection itself (the application at pixel level:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.camera_uncertainty import rule_oa_uncertainty_px
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
@@ -152,8 +152,7 @@ def refine_with_camera_fit(
         n_stars=int(sel.size),
         second_pass=second_pass,
     )
-    R = solve_wahba_svd(v2[sel2], r2)
-    res = angular_residuals_arcsec(R, v2[sel2], r2)
+    R, rms_arcsec = _wahba_rms(v2[sel2], r2)
     dt = (time.perf_counter() - t0) * 1e3
     info = dict(ident.info)
     info["second_pass_hypotheses"] = 0 if second is None else int(second.info.get("unique_triangles", 0))
@@ -165,12 +164,32 @@ def refine_with_camera_fit(
         method=ident.method + "+refit",
         hip=out_hip,
         R_cam_icrs=R,
-        residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+        residual_rms_arcsec=rms_arcsec,
         reason="",
         timings_ms=timings,
         info=info,
         camera_fit=fit,
     )
+
+
+def _wahba_rms(b_cam, r_icrs) -> tuple[np.ndarray, float]:
+    """``(R_cam_icrs, RMS residual in arcsec)`` of the observed ``b_cam`` (M, 3) against ``r_icrs`` (M, 3):
+    Wahba's problem by SVD (:func:`startrack.attitude.solve_wahba_svd`, unit weights; equal to round-off)
+    and the residual angles, in one compiled call
+    (:func:`startrack.identify.extend_kernels._wahba_residuals`): numpy's SVD, its two determinants and the
+    residuals took ~0.1 ms a frame here, most of it in their Python wrappers."""
+    from startrack.identify.extend_kernels import _wahba_residuals
+
+    m = b_cam.shape[0]
+    R, res = np.empty((3, 3)), np.empty(m)
+    _wahba_residuals(
+        np.ascontiguousarray(b_cam, dtype=np.float64),
+        np.ascontiguousarray(r_icrs, dtype=np.float64),
+        np.arange(m, dtype=np.int64),
+        R,
+        res,
+    )
+    return R, math.sqrt(np.add.reduce(res * res) / m)  # np.mean(res**2)'s operations
 
 
 def _bounded_pyramid(

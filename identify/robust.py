@@ -45,7 +45,6 @@ import time
 
 import numpy as np
 
-from startrack.attitude import angular_residuals_arcsec
 from startrack.geometry import RAD_PER_ARCSEC
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
@@ -252,18 +251,20 @@ def _compiled_batch(checks: _PreCheck, ver: _Verifier):
 
 def _identified(out, kernel, n: int, t_obs, vcat, tried: int, hyps: int, t_start: float):
     """The :class:`Identification` of a verified hypothesis ``out = (obs, rows, R, scale)`` of ``kernel`` (3,)."""
+    from startrack.identify.verify_kernels import _answer_rms_arcsec
+
     obs, crow, R, scale = out
     hip = np.full(n, -1, dtype=np.int64)
     hip[obs] = vcat.hip[crow]
-    vv = _from_tangent(t_obs[obs] / scale)
-    res = angular_residuals_arcsec(R, vv, vcat.vectors_icrs[crow])
+    # the residuals of _from_tangent(t_obs[obs] / scale) at R, in one compiled pass (numpy's took ~0.1 ms)
+    rms_arcsec = _answer_rms_arcsec(t_obs, obs, float(scale), vcat.vectors_icrs, crow, R)
     dt = (time.perf_counter() - t_start) * 1e3
     return Identification(
         status=IDENTIFIED,
         method="ndsia-robust",
         hip=hip,
         R_cam_icrs=R,
-        residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+        residual_rms_arcsec=float(rms_arcsec),
         timings_ms={"total": dt},
         info={"focal_scale": scale, "kernel": kernel.tolist(), "triangles_tried": tried, "hypotheses": hyps},
     )

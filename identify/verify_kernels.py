@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.compiled import njit
+from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.robust_kernels import _match_kernel, _match_obs_kernel, _side_rad, _unit_of_tangent
 
 _PW_BLOCK = 128  # numpy's pairwise-summation block (loops_utils.h.src: PW_BLOCKSIZE)
@@ -183,3 +184,25 @@ def _verify_kernel(t_obs, lo, hi, chord, t3, r3, cat, sigma, n_sigma, oa, focal_
     if obs.size < min_fraction * min(n_pred, n) or abs(scale - 1) > focal_fraction * 1.5 + 1e-3:
         return False, none, none, R, scale
     return True, obs, rows, R, scale
+
+
+@njit(cache=True, nogil=True)
+def _answer_rms_arcsec(t_obs, obs, scale, cat, rows, R):
+    """RMS (arcsec) of the residual angles of a verified answer: observation ``obs[i]`` (tangent coordinates
+    ``t_obs`` divided by ``scale``, as :func:`startrack.identify.robust_verify._from_tangent` makes them unit
+    vectors) against catalogue star ``cat[rows[i]]`` rotated by ``R``, as
+    :func:`startrack.attitude.angular_residuals_arcsec` takes the angle (``atan2(|b × p|, b · p)``)."""
+    m = obs.shape[0]
+    s = 0.0
+    for i in range(m):
+        b0, b1, b2 = _unit_of_tangent(t_obs[obs[i], 0] / scale, t_obs[obs[i], 1] / scale)
+        c = rows[i]
+        p0 = cat[c, 0] * R[0, 0] + cat[c, 1] * R[0, 1] + cat[c, 2] * R[0, 2]
+        p1 = cat[c, 0] * R[1, 0] + cat[c, 1] * R[1, 1] + cat[c, 2] * R[1, 2]
+        p2 = cat[c, 0] * R[2, 0] + cat[c, 1] * R[2, 1] + cat[c, 2] * R[2, 2]
+        x0 = b1 * p2 - b2 * p1
+        x1 = b2 * p0 - b0 * p2
+        x2 = b0 * p1 - b1 * p0
+        a = np.arctan2(np.sqrt(x0 * x0 + x1 * x1 + x2 * x2), b0 * p0 + b1 * p1 + b2 * p2) * ARCSEC_PER_RAD
+        s += a * a
+    return np.sqrt(s / m) if m else 0.0

@@ -227,3 +227,30 @@ def test_pairwise_sums_are_numpys_to_the_bit():
         x = a[: n - n % 2].reshape(-1, 2)
         y = rng.standard_normal(x.shape)
         assert _np_sum_products(np.ascontiguousarray(x), y) == np.sum(x * y)
+
+
+def test_answer_rms_is_that_of_the_numpy_residuals():
+    """The robust answer's residual RMS (compiled) is numpy's: tangent points made unit vectors, their angles
+    to the rotated catalogue stars; a wrong scale or attitude shows in it."""
+    from startrack.attitude import angular_residuals_arcsec
+    from startrack.identify.robust_verify import _from_tangent
+    from startrack.identify.verify_kernels import _answer_rms_arcsec
+
+    rng = np.random.default_rng(5)
+    R = random_attitudes(rng, 1)[0]
+    t_obs = rng.uniform(-0.15, 0.15, (25, 2))
+    obs = np.ascontiguousarray(rng.permutation(25)[:12], dtype=np.int64)
+    scale = 1.013
+    v = _from_tangent(t_obs[obs] / scale)
+    noise = rng.normal(0, 2e-5, v.shape)
+    truth = (v + noise) / np.linalg.norm(v + noise, axis=1, keepdims=True)
+    cat = rng.normal(size=(40, 3))
+    cat /= np.linalg.norm(cat, axis=1, keepdims=True)
+    rows = np.ascontiguousarray(rng.permutation(40)[:12], dtype=np.int64)
+    cat[rows] = truth @ R  # the stars the observations match, in ICRS
+    want = np.sqrt(np.mean(angular_residuals_arcsec(R, v, cat[rows]) ** 2))
+    got = _answer_rms_arcsec(t_obs, obs, scale, cat, rows, R)
+    assert 2.0 < want < 10.0  # 2e-5 rad of noise per axis
+    assert got == pytest.approx(want, rel=1e-12)
+    assert _answer_rms_arcsec(t_obs, obs, 1.0, cat, rows, R) > 3 * want  # the scale matters
+    assert _answer_rms_arcsec(t_obs, obs[:0], scale, cat, rows[:0], R) == 0.0

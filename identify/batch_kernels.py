@@ -167,4 +167,93 @@ def _batch_pass(
     return n_hyp, -1, -1, 0, none, none, none, eye, 1.0
 
 
-__all__ = ["_batch_pass"]
+@njit(cache=True, nogil=True)
+def _batch_passes(
+    triple_obs,
+    a_sorted,
+    eps,
+    starts,
+    stops,
+    first,
+    max_triangles,
+    v,
+    data,
+    entries,
+    values,
+    fence,
+    kvs,
+    z0s,
+    inv_hs,
+    nb,
+    max_candidates,
+    db_stars,
+    vec,
+    side_tol,
+    t_obs,
+    lo_t,
+    hi_t,
+    chord,
+    cat,
+    z_order,
+    z_sorted,
+    ff,
+    sigma,
+    n_sigma,
+    oa,
+    min_matches,
+    min_fraction,
+):
+    """:func:`_batch_pass` over the batches ``first``, ``first + 1``, ... of the ranked kernel triangles (batch b:
+    rows ``starts[b]:stops[b]`` of ``triple_obs``, ``a_sorted``, ``eps``), stopping at the first that verifies or
+    once a batch takes the triangles of this call beyond ``max_triangles`` (the first batch is always searched).
+
+    One call instead of one a batch (each call of ~30 arguments costs 40-90 µs of a frame's Python and
+    argument passing: docs/architecture.md). The other arguments are :func:`_batch_pass`'s.
+    Returns ``(b, n_hyp_before, n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``: the batch searched last
+    (the one that verified when ``h >= 0``), the hypotheses of the batches before it in this call, and its
+    :func:`_batch_pass` result.
+    """
+    b = first
+    n_before = 0
+    used = 0
+    while True:
+        s, e = starts[b], stops[b]
+        n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = _batch_pass(
+            triple_obs[s:e],
+            a_sorted[s:e],
+            eps[s:e],
+            v,
+            data,
+            entries,
+            values,
+            fence,
+            kvs,
+            z0s,
+            inv_hs,
+            nb,
+            max_candidates,
+            db_stars,
+            vec,
+            side_tol,
+            t_obs,
+            lo_t,
+            hi_t,
+            chord,
+            cat,
+            z_order,
+            z_sorted,
+            ff,
+            sigma,
+            n_sigma,
+            oa,
+            min_matches,
+            min_fraction,
+        )
+        used += e - s
+        if h >= 0 or b + 1 >= starts.shape[0] or used + stops[b + 1] - starts[b + 1] > max_triangles:
+            return b, n_before, n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale
+        n_before += n_hyp
+        b += 1
+
+
+__all__ = ["_batch_pass", "_batch_passes"]

@@ -209,44 +209,67 @@ def _verify_batch(ver, h_q, h_obs, h_stars, counts, min_matches: int):
     return None
 
 
-def _compiled_batch(checks: _PreCheck, ver: _Verifier):
+#: kernel triangles one compiled call searches at most (more batches than one when they are small) before the
+#: time budget is looked at again: a frame usually verifies within the first 16, so one call answers it
+CALL_TRIANGLES = 64
+
+
+class _CompiledBatches:
+    """The batches' hypotheses, screen and verification compiled (:func:`_compiled_batch`): called with one
+    batch, ``(triple_obs, a_sorted, eps) -> (n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``
+    (:func:`startrack.identify.batch_kernels._batch_pass`); :meth:`batches` runs several in one call."""
+
+    def __init__(self, fixed: tuple):
+        self.fixed = fixed
+
+    def __call__(self, triple_obs, a_sorted, eps):
+        from startrack.identify.batch_kernels import _batch_pass
+
+        t = np.ascontiguousarray(triple_obs, dtype=np.int64)
+        a = np.ascontiguousarray(a_sorted, dtype=np.float64)
+        return _batch_pass(t, a, np.ascontiguousarray(eps, dtype=np.float64), *self.fixed)
+
+    def batches(self, triple_obs, a_sorted, eps, starts, stops, first: int):
+        """Batches ``first``, ... (rows ``starts[b]:stops[b]`` of the ranked triangles) up to the first that
+        verifies or :data:`CALL_TRIANGLES` triangles (:func:`startrack.identify.batch_kernels._batch_passes`):
+        ``(b, n_hyp_before, n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``."""
+        from startrack.identify.batch_kernels import _batch_passes
+
+        return _batch_passes(triple_obs, a_sorted, eps, starts, stops, int(first), CALL_TRIANGLES, *self.fixed)
+
+
+def _compiled_batch(checks: _PreCheck, ver: _Verifier) -> _CompiledBatches:
     """A batch's hypotheses, screen and verification in one compiled call
     (:func:`startrack.identify.batch_kernels._batch_pass`, the same hypotheses and answer as
-    :meth:`_PreCheck.hypotheses`, :meth:`_Verifier.screen` and :func:`_verify_batch`):
-    ``f(triple_obs, a_sorted, eps) -> (n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``."""
-    from startrack.identify.batch_kernels import _batch_pass
+    :meth:`_PreCheck.hypotheses`, :meth:`_Verifier.screen` and :func:`_verify_batch`), and several batches in
+    one (:meth:`_CompiledBatches.batches`)."""
     from startrack.identify.robust_verify import _z_index
 
     db, k = checks.db, checks.db.ndkv
     z_order, z_sorted = _z_index(ver.r)
-    fixed = (
-        np.ascontiguousarray(checks.v, dtype=np.float64),
-        *(k.data, k.entries, k.values, k.fence, k.kvs, k.z0, k.inv_h, k.n_bins),
-        int(checks.max_candidates),
-        db.stars,
-        db.catalog.vectors_icrs,
-        float(checks.side_tol),
-        ver.t_obs,
-        np.ascontiguousarray(ver.lo, dtype=np.float64),
-        np.ascontiguousarray(ver.hi, dtype=np.float64),
-        float(ver.chord),
-        ver.r,
-        z_order,
-        z_sorted,
-        float(ver.focal_fraction),
-        float(ver.sigma),
-        float(ver.n_sigma),
-        float(ver.oa),
-        int(ver.min_matches),
-        float(ver.min_fraction),
+    return _CompiledBatches(
+        (
+            np.ascontiguousarray(checks.v, dtype=np.float64),
+            *(k.data, k.entries, k.values, k.fence, k.kvs, k.z0, k.inv_h, k.n_bins),
+            int(checks.max_candidates),
+            db.stars,
+            db.catalog.vectors_icrs,
+            float(checks.side_tol),
+            ver.t_obs,
+            np.ascontiguousarray(ver.lo, dtype=np.float64),
+            np.ascontiguousarray(ver.hi, dtype=np.float64),
+            float(ver.chord),
+            ver.r,
+            z_order,
+            z_sorted,
+            float(ver.focal_fraction),
+            float(ver.sigma),
+            float(ver.n_sigma),
+            float(ver.oa),
+            int(ver.min_matches),
+            float(ver.min_fraction),
+        )
     )
-
-    def run(triple_obs, a_sorted, eps):
-        t = np.ascontiguousarray(triple_obs, dtype=np.int64)
-        a = np.ascontiguousarray(a_sorted, dtype=np.float64)
-        return _batch_pass(t, a, np.ascontiguousarray(eps, dtype=np.float64), *fixed)
-
-    return run
 
 
 def _identified(out, kernel, n: int, t_obs, vcat, tried: int, hyps: int, t_start: float):
@@ -322,7 +345,8 @@ def identify_ndsia_robust(
         Kernel triangles whose smallest k-vector window (rows scanned) exceeds this
         are not searched: too slow and too ambiguous.
     time_budget_ms : float or None
-        Give up after this much wall time (checked between kernel-triangle batches), numba's
+        Give up after this much wall time (checked between compiled calls of at most
+        :data:`CALL_TRIANGLES` kernel triangles, between batches on the numpy path), numba's
         first-use compilation left out (:class:`startrack.work_clock.WorkClock`).
     verify_catalog : Catalog, optional
         Stars predicted and matched in the verification (default the database's own).
@@ -356,21 +380,34 @@ def identify_ndsia_robust(
     )
     checks = _PreCheck(db, v, n_sigma * sig * np.sqrt(2), focal_fraction, max_candidates)
     batch_pass = _compiled_batch(checks, ver) if db.ndkv.ndim == 3 else None
+    bounds = _batch_bounds(len(kern.rank), batch)
     tried = hyps = 0
-    for s, e in _batch_bounds(len(kern.rank), batch):
+    if batch_pass is not None and bounds:  # the compiled batches
+        # the ranked triangles once, then as many batches a call as CALL_TRIANGLES allows
+        rank = kern.rank
+        t_r = np.ascontiguousarray(kern.triple_obs[rank], dtype=np.int64)
+        a_r = np.ascontiguousarray(kern.a_sorted[rank], dtype=np.float64)
+        e_r = np.ascontiguousarray(kern.eps[rank], dtype=np.float64)
+        starts = np.array([b[0] for b in bounds], np.int64)
+        stops = np.array([b[1] for b in bounds], np.int64)
+        b = 0
+        while b < len(bounds):
+            if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
+                break
+            last, n_before, n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = batch_pass.batches(
+                t_r, a_r, e_r, starts, stops, b
+            )
+            hyps += int(n_before)
+            if h >= 0:
+                out = (obs, rows, R, float(scale))
+                return _identified(out, obs3, n, t_obs, vcat, int(starts[last] + q) + 1, hyps + int(n_upto_q), t_start)
+            hyps += int(n_hyp)
+            tried = int(stops[last])
+            b = int(last) + 1
+    for s, e in () if batch_pass is not None else bounds:  # the numpy steps (a database of another dimension)
         if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
             break
         sel = kern.rank[s:e]
-        if batch_pass is not None:
-            n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = batch_pass(
-                kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel]
-            )
-            if h >= 0:
-                out = (obs, rows, R, float(scale))
-                return _identified(out, obs3, n, t_obs, vcat, tried + int(q) + 1, hyps + int(n_upto_q), t_start)
-            tried += len(sel)
-            hyps += int(n_hyp)
-            continue
         h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
         counts = ver.screen(h_obs, db.stars[h_rows])
         found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)

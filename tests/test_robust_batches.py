@@ -165,3 +165,25 @@ def test_identify_with_the_compiled_batch_equals_the_numpy_steps(solver, monkeyp
         if a.ok:
             np.testing.assert_array_equal(a.R_cam_icrs, b.R_cam_icrs)
         assert a.info == b.info
+
+
+def test_batches_searched_one_a_call_or_many_give_the_same_identifications(solver, monkeypatch):
+    """A compiled call searches batches up to ``CALL_TRIANGLES`` triangles (the first one always): with one
+    triangle a call (every call one batch) and with every batch in one call, the same status, ids,
+    attitude (to the bit) and counts of triangles and hypotheses as the default."""
+    inputs = _drifted_inputs(solver, 25, 5)
+    kw = dict(sigma_arcsec=10.0, focal_fraction=0.03, oa_offset_rad=15.0 / NOM.focal_length_px, max_triangles=120)
+    runs = {}
+    for limit in (robust.CALL_TRIANGLES, 1, 10_000):
+        with monkeypatch.context() as m:
+            m.setattr(robust, "CALL_TRIANGLES", limit)
+            runs[limit] = [identify_ndsia_robust(v, solver.nd_db, **kw, time_budget_ms=None) for v in inputs]
+    default = runs[robust.CALL_TRIANGLES]
+    assert sum(r.ok for r in default) >= 3 and not default[-1].ok
+    assert default[-1].info["triangles_tried"] > robust.CALL_TRIANGLES  # a failing field takes several calls
+    for limit in (1, 10_000):
+        for a, b in zip(runs[limit], default):
+            assert a.status == b.status and np.array_equal(a.hip, b.hip)
+            if a.ok:
+                np.testing.assert_array_equal(a.R_cam_icrs, b.R_cam_icrs)
+            assert a.info == b.info

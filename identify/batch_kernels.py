@@ -21,7 +21,13 @@ import numpy as np
 
 from startrack.compiled import njit
 from startrack.identify.ndkv_kernels import _query_many
-from startrack.identify.robust_kernels import _precheck_kernel, _screen_kernel, _side_rad, angle_boxes
+from startrack.identify.robust_kernels import (
+    _kernel_triangle_terms,
+    _precheck_kernel,
+    _screen_kernel,
+    _side_rad,
+    angle_boxes,
+)
 from startrack.identify.star_lists import _triple
 from startrack.identify.verify_kernels import _verify_kernel
 
@@ -256,4 +262,36 @@ def _batch_passes(
         b += 1
 
 
-__all__ = ["_batch_pass", "_batch_passes"]
+@njit(cache=True, nogil=True)
+def _ranked_triangles(v, triples, n_sigma_sig, ff, oa, floor, kvs, z0s, inv_hs, nb, max_window, max_triangles):
+    """:func:`startrack.identify.robust._kernel_triangles` in one call: every triple's terms
+    (:func:`startrack.identify.robust_kernels._kernel_triangle_terms`), then the rank numpy gave them (the
+    smallest window first, a stable sort; windows above ``max_window`` dropped, at most ``max_triangles``
+    kept, all when negative) and the ranked triangles' rows, which the batches take.
+
+    ``triples`` (M, 3) integer observation indices; the other arguments as ``_kernel_triangle_terms``'s.
+    Returns ``(rank, tri (M, 3) int32, a (M, 3), eps (M,), tri[rank] int64, a[rank], eps[rank])``.
+    """
+    m = triples.shape[0]
+    a_all, tri, eps_all, window = np.empty((m, 3)), np.empty((m, 3), np.int64), np.empty(m), np.empty(m, np.int64)
+    _kernel_triangle_terms(
+        v, triples.astype(np.int64), n_sigma_sig, ff, oa, floor, kvs, z0s, inv_hs, nb, a_all, tri, eps_all, window
+    )
+    order = np.argsort(window, kind="mergesort")  # stable, as numpy's kind="stable" for integers
+    k = 0
+    while k < m and window[order[k]] <= max_window:  # ascending: the windows kept are a prefix
+        k += 1
+    if max_triangles >= 0:
+        k = min(k, max_triangles)
+    rank = order[:k].copy()
+    t_r, a_r, e_r = np.empty((k, 3), np.int64), np.empty((k, 3)), np.empty(k)
+    for i in range(k):
+        r = rank[i]
+        for j in range(3):
+            t_r[i, j] = tri[r, j]
+            a_r[i, j] = a_all[r, j]
+        e_r[i] = eps_all[r]
+    return rank, tri.astype(np.int32), a_all, eps_all, t_r, a_r, e_r
+
+
+__all__ = ["_batch_pass", "_batch_passes", "_ranked_triangles"]

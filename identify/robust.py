@@ -68,11 +68,19 @@ _PERMS = np.array([[0, 1, 2], [1, 0, 2], [0, 2, 1]])
 class _Kernels:
     """Kernel triangles in the order they are tried (see :func:`_kernel_triangles`)."""
 
-    def __init__(self, rank, triple_obs, a_sorted, eps):
+    def __init__(self, rank, triple_obs, a_sorted, eps, ranked=None):
         self.rank = rank  # (K,) rows of the arrays below, most discriminating first
         self.triple_obs = triple_obs  # (M, 3) observation indices, ordered by ascending dihedral angle
         self.a_sorted = a_sorted  # (M, 3) sorted dihedral angles, rad
         self.eps = eps  # (M,) tolerance, rad
+        # (triple_obs[rank] int64, a_sorted[rank], eps[rank]), C-contiguous: what the compiled batches take
+        if ranked is None:
+            ranked = (
+                np.ascontiguousarray(triple_obs[rank], dtype=np.int64),
+                np.ascontiguousarray(a_sorted[rank], dtype=np.float64),
+                np.ascontiguousarray(eps[rank], dtype=np.float64),
+            )
+        self.ranked = ranked
 
 
 def _kernel_triangles(v, db, eps_fn, max_stars: int, max_window: int, max_triangles: int | None) -> _Kernels:
@@ -86,23 +94,22 @@ def _kernel_triangles(v, db, eps_fn, max_stars: int, max_window: int, max_triang
     """
     triples = pattern_shifting_array(min(v.shape[0], max_stars))
     terms = getattr(eps_fn, "terms", None)  # a propagated_epsilon's: the compiled pass
-    if terms is not None and db.ndkv.ndim == 3:
-        from startrack.identify.robust_kernels import _kernel_triangle_terms
+    if terms is not None and db.ndkv.ndim == 3:  # the terms, the rank and the ranked rows in one compiled call
+        from startrack.identify.batch_kernels import _ranked_triangles
 
-        m = triples.shape[0]
-        a_all, tri, eps_all, window = np.empty((m, 3)), np.empty((m, 3), np.int64), np.empty(m), np.empty(m, np.int64)
         kv = db.ndkv
-        args = (np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(triples, dtype=np.int64), *terms)
-        _kernel_triangle_terms(*args, kv.kvs, kv.z0, kv.inv_h, kv.n_bins, a_all, tri, eps_all, window)
-        tri = tri.astype(triples.dtype)
-    else:
-        b_all = v[triples]
-        ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
-        order_all = np.argsort(ang_all, axis=1)
-        a_all = np.take_along_axis(ang_all, order_all, axis=1)
-        eps_all = eps_fn(b_all, ang_all)
-        window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
-        tri = np.take_along_axis(triples, order_all, axis=1)
+        cut = -1 if max_triangles is None else int(max_triangles)
+        rank, tri, a_all, eps_all, *ranked = _ranked_triangles(
+            np.ascontiguousarray(v, dtype=float), triples, *terms, kv.kvs, kv.z0, kv.inv_h, kv.n_bins, max_window, cut
+        )
+        return _Kernels(rank, tri, a_all, eps_all, tuple(ranked))
+    b_all = v[triples]
+    ang_all = dihedral_angles(b_all[:, 0], b_all[:, 1], b_all[:, 2])
+    order_all = np.argsort(ang_all, axis=1)
+    a_all = np.take_along_axis(ang_all, order_all, axis=1)
+    eps_all = eps_fn(b_all, ang_all)
+    window = db.ndkv.window_sizes(a_all - eps_all[:, None], a_all + eps_all[:, None]).min(axis=1)
+    tri = np.take_along_axis(triples, order_all, axis=1)
     rank = np.argsort(window, kind="stable")
     rank = rank[window[rank] <= max_window]
     if max_triangles is not None:
@@ -382,12 +389,8 @@ def identify_ndsia_robust(
     batch_pass = _compiled_batch(checks, ver) if db.ndkv.ndim == 3 else None
     bounds = _batch_bounds(len(kern.rank), batch)
     tried = hyps = 0
-    if batch_pass is not None and bounds:  # the compiled batches
-        # the ranked triangles once, then as many batches a call as CALL_TRIANGLES allows
-        rank = kern.rank
-        t_r = np.ascontiguousarray(kern.triple_obs[rank], dtype=np.int64)
-        a_r = np.ascontiguousarray(kern.a_sorted[rank], dtype=np.float64)
-        e_r = np.ascontiguousarray(kern.eps[rank], dtype=np.float64)
+    if batch_pass is not None and bounds:  # the compiled batches, as many a call as CALL_TRIANGLES allows
+        t_r, a_r, e_r = kern.ranked
         starts = np.array([b[0] for b in bounds], np.int64)
         stops = np.array([b[1] for b in bounds], np.int64)
         b = 0

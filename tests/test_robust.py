@@ -427,4 +427,10 @@ def test_compiled_ranking_equals_the_numpy_steps(solver, kind):
             np.testing.assert_array_equal(a, b)
         else:
             np.testing.assert_array_max_ulp(a, b, maxulp=2)
+    for a, b, k in zip(fast.ranked, slow.ranked, range(3)):  # the rows the compiled batches take, in rank order
+        assert a.dtype == b.dtype and a.flags.c_contiguous and b.flags.c_contiguous
+        if k == 0 or libm_arctan2:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_array_max_ulp(a, b, maxulp=2)
     assert fast.rank.size > 0

@@ -8,7 +8,7 @@ import numpy as np
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera
 from startrack.catalog import Catalog
-from startrack.geometry import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD, root_mean_square
 from startrack.identify.result import Identification
 
 
@@ -277,7 +277,7 @@ def audit_identifications(
         vk = v_obs[kept]  # the same pixels unprojected with the same camera
         ident.R_cam_icrs = solve_wahba_svd(vk, r)
         res = angular_residuals_arcsec(ident.R_cam_icrs, vk, r)
-        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
+        ident.residual_rms_arcsec = root_mean_square(res)
     return int(withdrawn.sum())
 
 

@@ -54,7 +54,7 @@ from itertools import combinations
 
 import numpy as np
 
-from startrack.geometry import ARCSEC_PER_DEG, RAD_PER_ARCSEC
+from startrack.geometry import ARCSEC_PER_DEG, RAD_PER_ARCSEC, root_mean_square
 from startrack.identify.dihedral import dihedral_angles
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.ndsia_kernels import _NOT_DONE, _lookup, _search, _unique_many
@@ -445,7 +445,7 @@ def identify_ndsia(
             method=METHOD,
             hip=hip,
             R_cam_icrs=R,
-            residual_rms_arcsec=float(np.sqrt(np.mean(res**2))),
+            residual_rms_arcsec=root_mean_square(res),
             info=info,
         )
     )

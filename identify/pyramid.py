@@ -55,7 +55,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from startrack.geometry import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD, root_mean_square
 from startrack.identify.kernels import pattern_shifting_array
 from startrack.identify.pairs import PyramidDatabase
 from startrack.identify.pyramid_kernels import (
@@ -168,7 +168,7 @@ def _post_fit_check(b, db: PyramidDatabase, rows, pyr, R, res, checks: _PostFitC
 def _fit_quality_reason(b, db: PyramidDatabase, rows, R, res, scale, r_rms, checks: _PostFitChecks) -> str:
     """Why a settled fit is rejected: RMS residual, focal-length scale, stars missing from the field; "" if none."""
     sel = rows >= 0
-    rms = float(np.sqrt(np.mean(res[sel] ** 2)))
+    rms = root_mean_square(res[sel])
     rms_scale = abs(scale - 1.0) * r_rms
     if rms > checks.max_rms_sigma * checks.sigma_rad:
         return f"post-fit RMS residual {rms * ARCSEC_PER_RAD:.1f} arcsec > {checks.max_rms_sigma:g} sigma"
@@ -212,7 +212,7 @@ def _identified(db: PyramidDatabase, rows, pyr, R, res, timings: dict, info: dic
         method=METHOD,
         hip=hip,
         R_cam_icrs=R.copy(),
-        residual_rms_arcsec=float(np.sqrt(np.mean(res_arcsec[sel] ** 2))),
+        residual_rms_arcsec=root_mean_square(res_arcsec[sel]),
         reason="",
         timings_ms=timings,
         info=info,

@@ -193,3 +193,18 @@ def test_rotation_from_axis_angle_stacks_and_rejects_zero_axis():
             g.rotation_from_axis_angle(bad, 1.0)
     with pytest.raises(ValueError, match="shape"):
         g.rotation_from_axis_angle([1.0, 0.0], 1.0)
+
+
+def test_root_mean_square_is_numpys_to_the_bit():
+    """``root_mean_square`` gives ``float(np.sqrt(np.mean(a**2)))`` exactly (numpy's pairwise sums: sizes
+    around its blocks of 8 and 128), over values spanning many magnitudes; NaN for an empty array."""
+    from startrack.geometry import root_mean_square
+
+    rng = np.random.default_rng(3)
+    for n in [*range(1, 40), 127, 128, 129, 255, 256, 1000, 4097]:
+        a = rng.standard_normal(n) * 10.0 ** rng.integers(-6, 6, n)
+        assert root_mean_square(a) == float(np.sqrt(np.mean(a**2)))
+        assert root_mean_square(a[::2]) == float(np.sqrt(np.mean(a[::2] ** 2)))  # a strided view
+    assert root_mean_square([3.0, 4.0]) == pytest.approx(np.sqrt(12.5))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        assert np.isnan(root_mean_square(np.zeros(0)))

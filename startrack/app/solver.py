@@ -384,7 +384,7 @@ class Solver:
         from startrack.app.stated_camera import marginal_over_stated
         from startrack.attitude import angular_residuals_arcsec
         from startrack.calibrate.frame_fit import select_frame_model
-        from startrack.geometry import ARCSEC_PER_RAD
+        from startrack.geometry import ARCSEC_PER_RAD, root_mean_square
         from startrack.identify.result import CameraFit
 
         sel = np.flatnonzero(ident.hip >= 0)
@@ -459,7 +459,7 @@ class Solver:
         else:
             ident.camera_fit = None
         res = angular_residuals_arcsec(fit.R_cam_icrs, cam.unproject(q), r)
-        ident.residual_rms_arcsec = float(np.sqrt(np.mean(res**2)))
+        ident.residual_rms_arcsec = root_mean_square(res)
         # marginal over the camera terms' stated uncertainty, held ones included (FrameFit)
         ident.attitude_covariance_arcsec2 = fit.attitude_covariance_rad2 * ARCSEC_PER_RAD**2
         ident.relative_attitude_covariance_arcsec2 = fit.rotation_covariance_rad2 * ARCSEC_PER_RAD**2

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
-from startrack.camera import Camera
+from startrack.camera import Camera, pixel_columns
 from startrack.catalog import Catalog
 from startrack.geometry import ARCSEC_PER_RAD, root_mean_square
 from startrack.identify.result import Identification
@@ -237,7 +237,7 @@ def audit_identifications(
     if sel.size == 0:
         return 0
     cam = camera
-    q = np.column_stack([np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel]])
+    q = pixel_columns(np.asarray(x_px, float)[sel], np.asarray(y_px, float)[sel])
     R = np.asarray(ident.R_cam_icrs)
     hip = ident.hip[sel]
     rows = catalog.rows_of(hip)  # one look-up for the vectors and the magnitudes

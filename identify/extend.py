@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
-from startrack.camera import Camera
+from startrack.camera import Camera, pixel_columns
 from startrack.catalog import Catalog
 from startrack.geometry import ARCSEC_PER_RAD
 from startrack.identify.extend_kernels import _mutual_nearest
@@ -44,7 +44,7 @@ def extend_by_projection(
     if field is not None and field.catalog is not catalog:
         raise ValueError("field must be cut from catalog")
     cam = camera
-    q = np.column_stack([np.asarray(x_px, float), np.asarray(y_px, float)])
+    q = pixel_columns(x_px, y_px)
     base = ident.hip >= 0
     if np.count_nonzero(base) < 2:
         return  # nothing to extend from (an audit may have withdrawn the rest)

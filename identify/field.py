@@ -11,6 +11,7 @@ See docs/architecture.md ("Identification").
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -78,7 +79,7 @@ def field_catalog(catalog: Catalog, R_cam_icrs, camera: Camera, margin_deg: floa
     FieldCatalog
     """
     axis = np.array(np.asarray(R_cam_icrs, float)[2], float)
-    axis /= np.linalg.norm(axis)
+    axis /= math.sqrt(axis.dot(axis))  # np.linalg.norm's operations
     radius = min(_view_cone_rad(camera) + np.radians(margin_deg), np.pi)
     from startrack.identify.extend_kernels import _cone_rows
 

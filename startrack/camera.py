@@ -298,6 +298,19 @@ class Camera:
         }
 
 
+def pixel_columns(x_px, y_px) -> np.ndarray:
+    """(N, 2) float64 pixels of the columns ``x_px``, ``y_px`` (N,): ``np.column_stack`` of them, without its
+    Python layers (called a few times a frame)."""
+    x = np.asarray(x_px, dtype=np.float64)
+    y = np.asarray(y_px, dtype=np.float64)
+    if x.ndim != 1 or y.shape != x.shape:
+        raise ValueError(f"x_px and y_px must be (N,) arrays of one length, got {x.shape} and {y.shape}")
+    q = np.empty((x.shape[0], 2))
+    q[:, 0] = x
+    q[:, 1] = y
+    return q
+
+
 def _pinhole(kernel, a, width_in: int, width_out: int, intrinsics) -> np.ndarray:
     """(..., ``width_in``) → (..., ``width_out``) through a pinhole kernel of :mod:`startrack.camera_kernels`
     (``project_pinhole``: mrcal's projection, NaN where ``z <= 0``; ``unproject_pinhole``: its normalised

@@ -75,3 +75,20 @@ def test_bad_input(tmp_path):
         Camera.read(bad)
     with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
         Camera.pinhole(100.0, 100, 100).unproject(np.zeros((3, 3)))
+
+
+def test_pixel_columns_is_column_stack():
+    """``pixel_columns`` is ``np.column_stack`` of two pixel columns as float64 (ints converted); columns of
+    other shapes are refused."""
+    from startrack.camera import pixel_columns
+
+    rng = np.random.default_rng(2)
+    x, y = rng.uniform(0, 1023, 17), rng.uniform(0, 767, 17)
+    q = pixel_columns(x, y)
+    assert q.dtype == np.float64 and q.flags.c_contiguous
+    np.testing.assert_array_equal(q, np.column_stack([x, y]))
+    np.testing.assert_array_equal(pixel_columns([1, 2], [3, 4]), [[1.0, 3.0], [2.0, 4.0]])
+    assert pixel_columns(x[:0], y[:0]).shape == (0, 2)
+    for bad in ((x, y[:3]), (x.reshape(1, -1), y.reshape(1, -1))):
+        with pytest.raises(ValueError, match="x_px and y_px"):
+            pixel_columns(*bad)

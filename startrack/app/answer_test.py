@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from startrack.camera import pixel_columns
+
 
 def acceptance_at(
     x_px, y_px, ident, cam, R, terms: int, n_trials: int, catalog, velocity_kms, threshold: float, field=None
@@ -23,7 +25,7 @@ def acceptance_at(
 
     R = np.asarray(R, float)
     sel = np.flatnonzero(ident.hip >= 0)
-    q = np.column_stack([x_px, y_px])
+    q = pixel_columns(x_px, y_px)
     r = catalog.vectors_icrs[catalog.rows_of(ident.hip[sel])]
     if velocity_kms is not None:
         from startrack.aberration import aberrate

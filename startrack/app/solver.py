@@ -18,7 +18,7 @@ from startrack.app.answer_test import acceptance_at
 from startrack.app.databases import DatabaseStore
 from startrack.app.frame_result import FrameResult, LoadedFrame
 from startrack.app.solver_config import METHODS, SolverConfig, default_mag_limit, default_sigma_arcsec
-from startrack.camera import Camera
+from startrack.camera import Camera, pixel_columns
 from startrack.camera_uncertainty import (
     DEFAULT_FOCAL_UNCERTAINTY,
     default_focal_uncertainty,
@@ -35,6 +35,11 @@ CENTROID_SYSTEMATIC_PX = 0.02
 #: χ²/dof of the final fit above which the residuals' excess over the centroider's σ is added to every
 #: star in quadrature and the fit redone (model errors the centroider cannot know)
 EXCESS_CHI2_PER_DOF = 4.0
+
+
+def _same_ids(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)`` of two 1-D integer arrays, without its Python layers."""
+    return a.shape == b.shape and bool((a == b).all())
 
 
 def _source(configured, stated: bool) -> str:
@@ -126,12 +131,24 @@ class Solver:
     @property
     def deep_catalog(self) -> Catalog:
         """Stars 2.5 mag fainter than the databases', for the ambiguity audit."""
-        return self.databases.catalog(self.mag_limit + 2.5, self.config.epoch_jyear)
+        return self._deep()[1]
 
     @property
     def deep_grid(self):
         """The sky grid of :attr:`deep_catalog` (:mod:`startrack.identify.sky_grid`: the audit's look-ups)."""
-        return self.databases.sky_grid(self.mag_limit + 2.5, self.config.epoch_jyear)
+        deep = self._deep()
+        if deep[2] is None:
+            deep[2] = self.databases.sky_grid(*deep[0])
+        return deep[2]
+
+    def _deep(self) -> list:
+        """``[(limit, epoch), deep catalogue, its sky grid or None]``, remembered for the limit and epoch (each
+        frame's audit asks for both twice: the store's look-ups took ~10 µs each)."""
+        key = (self.mag_limit + 2.5, self.config.epoch_jyear)
+        deep = self.__dict__.get("_deep_memo")
+        if deep is None or deep[0] != key:
+            deep = self.__dict__["_deep_memo"] = [key, self.databases.catalog(*key), None]
+        return deep
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
@@ -185,7 +202,7 @@ class Solver:
         vel = self.observer_velocity_kms(obstime)
         t0 = time.perf_counter()
         n = min(x.size, self.config.max_stars)
-        v = self.camera.unproject(np.column_stack([x[:n], y[:n]]))
+        v = self.camera.unproject(pixel_columns(x[:n], y[:n]))
         t1 = time.perf_counter()
         ladder = None
         if centroids is not None and self.config.sigma_arcsec is None:
@@ -354,13 +371,13 @@ class Solver:
 
                     field = field_catalog(self.match_catalog, ident.R_cam_icrs, ident.camera_for(self.camera))
                 catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec, field)
-            if fitted is not None and np.array_equal(fitted[0], ident.hip):
+            if fitted is not None and _same_ids(fitted[0], ident.hip):
                 for name, value in fitted[1].items():
                     setattr(ident, name, value)
             else:
                 self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px, velocity_kms)
                 fitted = (ident.hip.copy(), {name: getattr(ident, name, None) for name in fit_attributes})
-            if not pixel_level or np.array_equal(before, ident.hip):
+            if not pixel_level or _same_ids(before, ident.hip):
                 break
         return catalog, field
 
@@ -390,7 +407,7 @@ class Solver:
         sel = np.flatnonzero(ident.hip >= 0)
         if sel.size < 3:
             return
-        q = np.column_stack([x, y])[sel]
+        q = pixel_columns(x, y)[sel]
         r = catalog.vectors_of(ident.hip[sel])
         if velocity_kms is not None:
             from startrack.aberration import aberrate

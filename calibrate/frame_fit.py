@@ -251,7 +251,8 @@ def fit_frame_model(
     layout = IntrinsicsLayout(
         camera.lensmodel, False, fit_principal_point, camera.fy_px / camera.fx_px, fit_distortion=False
     )
-    keep = np.ones(layout.size + 3, bool)
+    keep = np.empty(layout.size + 3, bool)
+    keep.fill(True)
     keep[0] = fit_focal  # column 0 is f
     names = tuple(n for n, k in zip(layout.names + ("wx", "wy", "wz"), keep) if k)
     base = np.array(camera.intrinsics, float)
@@ -493,7 +494,7 @@ def held_attitude_covariance_rad2(R_held, full: FrameFit) -> np.ndarray:
     """
     d = np.asarray(R_held, float) @ full.R_cam_icrs.T
     dw = 0.5 * np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
-    C = full.rotation_covariance_rad2 + np.outer(dw, dw)
+    C = full.rotation_covariance_rad2 + dw[:, None] * dw[None, :]  # np.outer's products
     return 0.5 * (C + C.T)
 
 

@@ -265,7 +265,7 @@ def audit_identifications(
         pred = cam.project(assigned @ R.T)
         outlier = blend_outliers(q, pred, f_sel) & ~other_closer
     withdrawn = other_closer | outlier
-    if not np.any(withdrawn):
+    if not withdrawn.any():
         return 0
     ident.hip[sel[withdrawn]] = -1
     kept = ~withdrawn

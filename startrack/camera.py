@@ -9,6 +9,7 @@ when distortion is present (intrinsics ``fx, fy, cx, cy, k1, k2, p1, p2[, k3 ...
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,7 +70,7 @@ class Camera:
         n = _num_params(self.lensmodel)
         if intr.size != n:
             raise ValueError(f"{self.lensmodel} takes {n} intrinsics, got {intr.size}")
-        if not np.isfinite(intr).all():
+        if not all(map(math.isfinite, intr.tolist())):  # np.isfinite(intr).all() without its array calls
             raise ValueError(f"camera intrinsics must be finite, got {intr.tolist()}")
         if intr[0] <= 0 or intr[1] <= 0:
             raise ValueError(f"focal lengths fx, fy must be > 0 px, got {intr[0]}, {intr[1]}")

@@ -17,7 +17,6 @@ that extends the answer by projection itself (the application at pixel level:
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 
@@ -26,6 +25,7 @@ import numpy as np
 from startrack.camera import Camera
 from startrack.camera_uncertainty import rule_oa_uncertainty_px
 from startrack.geometry import RAD_PER_ARCSEC as ARCSEC
+from startrack.geometry import root_mean_square
 from startrack.identify.result import FAILED, CameraFit, Identification
 
 #: Triples the first Pyramid attempt of ``auto`` (with the robust NDSIA) tries before NDSIA: Pyramid
@@ -189,7 +189,7 @@ def _wahba_rms(b_cam, r_icrs) -> tuple[np.ndarray, float]:
         R,
         res,
     )
-    return R, math.sqrt(np.add.reduce(res * res) / m)  # np.mean(res**2)'s operations
+    return R, root_mean_square(res)
 
 
 def _bounded_pyramid(

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from startrack.attitude import angular_residuals_arcsec, solve_wahba_svd
 from startrack.camera import Camera, pixel_columns
 from startrack.catalog import Catalog
-from startrack.geometry import ARCSEC_PER_RAD
+from startrack.geometry import ARCSEC_PER_RAD, root_mean_square
 from startrack.identify.extend_kernels import _mutual_nearest
 from startrack.identify.field import FieldCatalog, stars_in_view_field
 from startrack.identify.result import Identification
@@ -97,7 +95,7 @@ def _extend_compiled(q, base, row, ident, cam, catalog, field, tol_arcsec, itera
         ident.hip = hip
         ident.R_cam_icrs = R
         r = res[matched]
-        ident.residual_rms_arcsec = math.sqrt(np.add.reduce(r * r) / r.size)  # np.mean(r**2)'s operations
+        ident.residual_rms_arcsec = root_mean_square(r)
     return True
 
 

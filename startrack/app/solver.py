@@ -17,7 +17,7 @@ import numpy as np
 from startrack.app.answer_test import acceptance_at
 from startrack.app.databases import DatabaseStore
 from startrack.app.frame_result import FrameResult, LoadedFrame
-from startrack.app.solver_config import METHODS, SolverConfig, default_mag_limit, default_sigma_arcsec
+from startrack.app.solver_config import METHODS, SolverConfig, default_mag_limit, default_sigma_arcsec, sigma_source
 from startrack.camera import Camera, pixel_columns
 from startrack.camera_uncertainty import (
     DEFAULT_FOCAL_UNCERTAINTY,
@@ -35,18 +35,6 @@ CENTROID_SYSTEMATIC_PX = 0.02
 #: χ²/dof of the final fit above which the residuals' excess over the centroider's σ is added to every
 #: star in quadrature and the fit redone (model errors the centroider cannot know)
 EXCESS_CHI2_PER_DOF = 4.0
-
-
-def _same_ids(a: np.ndarray, b: np.ndarray) -> bool:
-    """``np.array_equal(a, b)`` of two 1-D integer arrays, without its Python layers."""
-    return a.shape == b.shape and bool((a == b).all())
-
-
-def _source(configured, stated: bool) -> str:
-    """Where a camera term's 1σ came from: the config, the camera model's note, or the 3 % rule."""
-    if configured is not None:
-        return "config"
-    return "camera model" if stated else "3 % rule"
 
 
 class Solver:
@@ -80,6 +68,7 @@ class Solver:
         self.match_catalog = self.databases.catalog(self.mag_limit + cfg.extend_mag, cfg.epoch_jyear)
         self.fov_deg = camera.fov_deg()
         self._pyramid_db = self._nd_db = None  # looked up on first use (the properties below)
+        self._deep = [None, None, None]  # (limit, epoch), the deep catalogue, its sky grid
         #: the camera of the last accepted answer that fitted one (``config.carry_camera``: the next frame's
         #: first Pyramid attempt reads its stars through it); None before
         self.carried_fit = None
@@ -104,8 +93,8 @@ class Solver:
         self.marginal_over = {
             "focal_uncertainty": float(self.focal_uncertainty),
             "oa_uncertainty_px": float(self.oa_uncertainty_px),
-            "focal_source": _source(cfg.focal_uncertainty, f_stated),
-            "oa_source": _source(cfg.oa_uncertainty_px, st is not None and st.axis_px is not None),
+            "focal_source": sigma_source(cfg.focal_uncertainty, f_stated),
+            "oa_source": sigma_source(cfg.oa_uncertainty_px, st is not None and st.axis_px is not None),
         }
 
     # databases are built on first use: Pyramid-only runs never pay for the triangle database; the
@@ -130,25 +119,19 @@ class Solver:
 
     @property
     def deep_catalog(self) -> Catalog:
-        """Stars 2.5 mag fainter than the databases', for the ambiguity audit."""
-        return self._deep()[1]
+        """Stars 2.5 mag fainter than the databases', for the ambiguity audit (remembered with its sky grid
+        for the limit and epoch: each frame's audit asks for both twice, the store's look-ups took ~10 µs)."""
+        key = (self.mag_limit + 2.5, self.config.epoch_jyear)
+        if self._deep[0] != key:
+            self._deep = [key, self.databases.catalog(*key), None]
+        return self._deep[1]
 
     @property
     def deep_grid(self):
         """The sky grid of :attr:`deep_catalog` (:mod:`startrack.identify.sky_grid`: the audit's look-ups)."""
-        deep = self._deep()
-        if deep[2] is None:
-            deep[2] = self.databases.sky_grid(*deep[0])
-        return deep[2]
-
-    def _deep(self) -> list:
-        """``[(limit, epoch), deep catalogue, its sky grid or None]``, remembered for the limit and epoch (each
-        frame's audit asks for both twice: the store's look-ups took ~10 µs each)."""
-        key = (self.mag_limit + 2.5, self.config.epoch_jyear)
-        deep = self.__dict__.get("_deep_memo")
-        if deep is None or deep[0] != key:
-            deep = self.__dict__["_deep_memo"] = [key, self.databases.catalog(*key), None]
-        return deep
+        if self.deep_catalog is not None and self._deep[2] is None:
+            self._deep[2] = self.databases.sky_grid(*self._deep[0])
+        return self._deep[2]
 
     def catalog_vectors_of(self, hip) -> np.ndarray:
         """ICRS unit vectors (M, 3) of HIP numbers (all must be in the catalogue)."""
@@ -371,13 +354,13 @@ class Solver:
 
                     field = field_catalog(self.match_catalog, ident.R_cam_icrs, ident.camera_for(self.camera))
                 catalog = self._extend_and_audit(x, y, flux, ident, sigma_arcsec, field)
-            if fitted is not None and _same_ids(fitted[0], ident.hip):
+            if fitted is not None and fitted[0].tobytes() == ident.hip.tobytes():  # np.array_equal's answer
                 for name, value in fitted[1].items():
                     setattr(ident, name, value)
             else:
                 self._final_fit(x, y, ident, sigma_arcsec, catalog, star_sigma_px, velocity_kms)
                 fitted = (ident.hip.copy(), {name: getattr(ident, name, None) for name in fit_attributes})
-            if not pixel_level or _same_ids(before, ident.hip):
+            if not pixel_level or before.tobytes() == ident.hip.tobytes():
                 break
         return catalog, field
 

@@ -157,4 +157,11 @@ class SolverConfig:
             raise ValueError(f"max_stars must be >= 3, got {self.max_stars}")
 
 
-__all__ = ["METHODS", "SolverConfig", "default_mag_limit", "default_sigma_arcsec"]
+def sigma_source(configured, stated: bool) -> str:
+    """Where a camera term's 1σ came from: the config, the camera model's note, or the 3 % rule."""
+    if configured is not None:
+        return "config"
+    return "camera model" if stated else "3 % rule"
+
+
+__all__ = ["METHODS", "SolverConfig", "default_mag_limit", "default_sigma_arcsec", "sigma_source"]

@@ -12,7 +12,9 @@ value is computed by the operations of the numpy step it replaces, in the same o
 counts and the answer are the same as those of :meth:`startrack.identify.robust._PreCheck.hypotheses`,
 :meth:`startrack.identify.robust_verify._Verifier.screen` and ``_verify_batch``, which stay as the
 reference they are tested against. Without the Python between them a batch costs ~0.2 ms less
-(docs/architecture.md, "Identification").
+(docs/architecture.md, "Identification"). :func:`_batch_passes` runs several batches in one call, and
+:func:`_ranked_triangles` ranks the kernel triangles the batches take (their terms, numpy's stable rank and
+cuts, the ranked rows), so that a frame's search is two compiled calls.
 """
 
 from __future__ import annotations

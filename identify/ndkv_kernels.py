@@ -58,11 +58,14 @@ def _best_dim(kvs, z0s, inv_hs, nb, lo, hi):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _lower(fence, d, x, a, b):
-    """First position in [a, b) with ``fence[d] >= x`` (``b`` if none; ``fence[d, a:b]`` ascending)."""
+def _bisect(fence, d, x, a, b, right):
+    """First position in [a, b) with ``fence[d] > x`` (``right``) or ``>= x`` (``b`` if none; ``fence[d, a:b]``
+    ascending): ``np.searchsorted(fence[d, a:b], x, side)`` + a. ``right`` is a constant at every call, so the
+    inlined search keeps one comparison."""
     while a < b:
         mid = (a + b) >> 1
-        if fence[d, mid] < x:
+        v = fence[d, mid]
+        if v < x or (right and v == x):
             a = mid + 1
         else:
             b = mid
@@ -70,35 +73,12 @@ def _lower(fence, d, x, a, b):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _upper(fence, d, x, a, b):
-    """First position in [a, b) with ``fence[d] > x`` (``b`` if none; ``fence[d, a:b]`` ascending)."""
+def _bisect_col(values, d, sd, x, a, b, right):
+    """:func:`_bisect` on column ``sd`` of dimension ``d``'s entries ``values[d]`` (M, n + 1)."""
     while a < b:
         mid = (a + b) >> 1
-        if fence[d, mid] <= x:
-            a = mid + 1
-        else:
-            b = mid
-    return a
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _lower_col(values, d, sd, x, a, b):
-    """:func:`_lower` on column ``sd`` of dimension ``d``'s entries ``values[d]`` (M, n + 1)."""
-    while a < b:
-        mid = (a + b) >> 1
-        if values[d, mid, sd] < x:
-            a = mid + 1
-        else:
-            b = mid
-    return a
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _upper_col(values, d, sd, x, a, b):
-    """:func:`_upper` on column ``sd`` of dimension ``d``'s entries ``values[d]`` (M, n + 1)."""
-    while a < b:
-        mid = (a + b) >> 1
-        if values[d, mid, sd] <= x:
+        v = values[d, mid, sd]
+        if v < x or (right and v == x):
             a = mid + 1
         else:
             b = mid
@@ -115,17 +95,17 @@ def _block_range(values, fence, d, sd, b, lo_sd, hi_sd):
     bs = b << BLOCK_SHIFT
     be = min(bs + (1 << BLOCK_SHIFT), m)
     if fence.shape[1] == 0:
-        i0 = _lower_col(values, d, sd, lo_sd, bs, be)
-        return i0, _upper_col(values, d, sd, hi_sd, i0, be)
+        i0 = _bisect_col(values, d, sd, lo_sd, bs, be, False)
+        return i0, _bisect_col(values, d, sd, hi_sd, i0, be, True)
     fs = bs >> FENCE_SHIFT
     fe = (be + (1 << FENCE_SHIFT) - 1) >> FENCE_SHIFT
     # the first fence value >= lo: the bound is after the fence before it, at most at this one
-    f = _lower(fence, d, lo_sd, fs, fe)
+    f = _bisect(fence, d, lo_sd, fs, fe, False)
     a = bs if f == fs else (f - 1) << FENCE_SHIFT
-    i0 = _lower_col(values, d, sd, lo_sd, a, be if f == fe else f << FENCE_SHIFT)
-    g = _upper(fence, d, hi_sd, fs, fe)
+    i0 = _bisect_col(values, d, sd, lo_sd, a, be if f == fe else f << FENCE_SHIFT, False)
+    g = _bisect(fence, d, hi_sd, fs, fe, True)
     a = bs if g == fs else (g - 1) << FENCE_SHIFT
-    return i0, _upper_col(values, d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT)
+    return i0, _bisect_col(values, d, sd, hi_sd, max(a, i0), be if g == fe else g << FENCE_SHIFT, True)
 
 
 @njit(cache=True, nogil=True, inline="always")

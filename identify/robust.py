@@ -222,19 +222,11 @@ CALL_TRIANGLES = 64
 
 
 class _CompiledBatches:
-    """The batches' hypotheses, screen and verification compiled (:func:`_compiled_batch`): called with one
-    batch, ``(triple_obs, a_sorted, eps) -> (n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale)``
-    (:func:`startrack.identify.batch_kernels._batch_pass`); :meth:`batches` runs several in one call."""
+    """The batches' hypotheses, screen and verification compiled (:func:`_compiled_batch`), several in one call
+    (:meth:`batches`), each by :func:`startrack.identify.batch_kernels._batch_pass`."""
 
     def __init__(self, fixed: tuple):
         self.fixed = fixed
-
-    def __call__(self, triple_obs, a_sorted, eps):
-        from startrack.identify.batch_kernels import _batch_pass
-
-        t = np.ascontiguousarray(triple_obs, dtype=np.int64)
-        a = np.ascontiguousarray(a_sorted, dtype=np.float64)
-        return _batch_pass(t, a, np.ascontiguousarray(eps, dtype=np.float64), *self.fixed)
 
     def batches(self, triple_obs, a_sorted, eps, starts, stops, first: int):
         """Batches ``first``, ... (rows ``starts[b]:stops[b]`` of the ranked triangles) up to the first that
@@ -389,7 +381,22 @@ def identify_ndsia_robust(
     batch_pass = _compiled_batch(checks, ver) if db.ndkv.ndim == 3 else None
     bounds = _batch_bounds(len(kern.rank), batch)
     tried = hyps = 0
-    if batch_pass is not None and bounds:  # the compiled batches, as many a call as CALL_TRIANGLES allows
+    if batch_pass is None:  # a database of another dimension: the numpy steps
+        for s, e in bounds:
+            if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
+                break
+            sel = kern.rank[s:e]
+            h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
+            counts = ver.screen(h_obs, db.stars[h_rows])
+            found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)
+            if found is not None:
+                h, out = found
+                q = h_q[h]
+                hyps_q = hyps + int(np.count_nonzero(h_q <= q))
+                return _identified(out, h_obs[h], n, t_obs, vcat, tried + int(q) + 1, hyps_q, t_start)
+            tried += len(sel)
+            hyps += int(h_q.size)
+    elif bounds:  # the compiled batches, as many a call as CALL_TRIANGLES allows
         t_r, a_r, e_r = kern.ranked
         starts = np.array([b[0] for b in bounds], np.int64)
         stops = np.array([b[1] for b in bounds], np.int64)
@@ -407,21 +414,6 @@ def identify_ndsia_robust(
             hyps += int(n_hyp)
             tried = int(stops[last])
             b = int(last) + 1
-    for s, e in () if batch_pass is not None else bounds:  # the numpy steps (a database of another dimension)
-        if time_budget_ms is not None and clock.elapsed_ms() > time_budget_ms:
-            break
-        sel = kern.rank[s:e]
-        h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
-        counts = ver.screen(h_obs, db.stars[h_rows])
-        found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, min_matches)
-        if found is not None:
-            h, out = found
-            q = h_q[h]
-            return _identified(
-                out, h_obs[h], n, t_obs, vcat, tried + int(q) + 1, hyps + int(np.count_nonzero(h_q <= q)), t_start
-            )
-        tried += len(sel)
-        hyps += int(h_q.size)
     dt = (time.perf_counter() - t_start) * 1e3
     return Identification.failed(
         "ndsia-robust",

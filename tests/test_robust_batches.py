@@ -109,7 +109,7 @@ def _drifted_inputs(solver, seed: int, n_frames: int):
 
 
 def test_compiled_batch_equals_the_numpy_steps_batch_by_batch(solver):
-    """The one-call batch (batch_kernels._batch_pass) against the numpy steps it replaces
+    """The one-call batch (batch_kernels._batch_pass, through _batch_passes) against the numpy steps it replaces
     (_PreCheck.hypotheses, _Verifier.screen, _verify_batch), on every batch of seeded drifted frames
     and noise fields: the same number of hypotheses, the same first verified one (index, kernel triangle,
     observations) and the same verification to the bit; and some batches verify, some do not."""
@@ -130,9 +130,10 @@ def test_compiled_batch_equals_the_numpy_steps_batch_by_batch(solver):
         kern = _kernel_triangles(v, db, propagated_epsilon(10.0, ff, oa), 16, 300_000, 120)
         for s, e in _batch_bounds(len(kern.rank), 48):
             sel = kern.rank[s:e]
-            n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = run(
-                kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel]
-            )
+            # one batch a call: the compiled call's only batch is the first (always searched)
+            one = np.array([s], np.int64), np.array([e], np.int64)
+            last, n_before, n_hyp, h, q, n_upto_q, obs3, obs, rows, R, scale = run.batches(*kern.ranked, *one, 0)
+            assert (last, n_before) == (0, 0)
             h_q, h_obs, h_rows = checks.hypotheses(kern.triple_obs[sel], kern.a_sorted[sel], kern.eps[sel])
             counts = ver.screen(h_obs, db.stars[h_rows])
             found = _verify_batch(ver, h_q, h_obs, db.stars[h_rows], counts, 5)

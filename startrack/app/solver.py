@@ -119,8 +119,7 @@ class Solver:
 
     @property
     def deep_catalog(self) -> Catalog:
-        """Stars 2.5 mag fainter than the databases', for the ambiguity audit (remembered with its sky grid
-        for the limit and epoch: each frame's audit asks for both twice, the store's look-ups took ~10 µs)."""
+        """Stars 2.5 mag fainter than the databases', for the audit (kept with its sky grid per limit and epoch)."""
         key = (self.mag_limit + 2.5, self.config.epoch_jyear)
         if self._deep[0] != key:
             self._deep = [key, self.databases.catalog(*key), None]
@@ -129,7 +128,8 @@ class Solver:
     @property
     def deep_grid(self):
         """The sky grid of :attr:`deep_catalog` (:mod:`startrack.identify.sky_grid`: the audit's look-ups)."""
-        if self.deep_catalog is not None and self._deep[2] is None:
+        _ = self.deep_catalog  # the memo of the current limit and epoch
+        if self._deep[2] is None:
             self._deep[2] = self.databases.sky_grid(*self._deep[0])
         return self._deep[2]
 
